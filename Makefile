@@ -1,0 +1,30 @@
+# bifrost: `make demo` runs the whole stack in simulation, `make test` runs the suite.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+export PYTHONUNBUFFERED := 1
+
+.PHONY: setup model demo test bench clean
+
+setup: $(VENV)/.installed model
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $@
+
+model: $(VENV)/.installed
+	$(PY) -m common.assets
+
+demo: setup
+	$(PY) -m deploy.demo
+
+test: setup
+	$(PY) -m pytest -q tests
+
+bench: setup
+	@for b in benchmarks/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
+clean:
+	rm -rf $(VENV) .pytest_cache .hypothesis
