@@ -1,0 +1,316 @@
+"""Zenoh sessions, typed publishers and subscribers, liveliness and heartbeats.
+
+A service opens one :class:`Bus` (a Zenoh session plus a liveliness token
+``bifrost/<robot_id>/alive/<service>``), makes typed publishers and subscribers from
+the topic table, and calls :meth:`Bus.heartbeat` from its own main loop.
+
+Staleness is part of the contract: :meth:`Subscriber.latest` takes a max age and raises
+:class:`~common.errors.StaleError` rather than hand back old data. Age is measured from
+when this process *received* the sample (a monotonic clock), so clock offsets between
+hosts cannot make fresh data look stale or stale data fresh; the message's own
+``stamp_ns`` remains what latency figures use.
+
+Decode failures never escape a Zenoh callback: they are counted per error class in
+:attr:`Bus.errors` (and the subscriber's own counter) and the sample is dropped.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Generic, TypeVar
+
+import zenoh
+
+from common.errors import ConfigError, MessageError, StaleError
+from common.messages import Heartbeat, Message, decode, encode, now_ns
+from common.topics import HEARTBEAT, Topic, alive_key
+
+__all__ = ["Bus", "BusConfig", "Publisher", "RateMeter", "Subscriber", "open_session", "zenoh_config"]
+
+M = TypeVar("M", bound=Message)
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """How a service reaches the bus.
+
+    Attributes:
+        robot_id: The ``<robot_id>`` of every key.
+        mode: Zenoh mode: ``client`` (services, the default), ``peer`` or ``router``.
+        connect: Endpoints to connect to (the router next to the robot).
+        listen: Endpoints to listen on (the router's).
+        config_file: A Zenoh JSON5 profile from ``deploy/zenoh/``; ``mode``, ``connect``
+            and ``listen`` given here override it when non-empty.
+        lease_ms: Transport lease; a cut link is noticed after about this long.
+    """
+
+    robot_id: str = "g1"
+    mode: str = "client"
+    connect: tuple[str, ...] = (DEFAULT_ENDPOINT,)
+    listen: tuple[str, ...] = ()
+    config_file: str | None = None
+    lease_ms: int | None = 1000
+
+
+def zenoh_config(cfg: BusConfig) -> zenoh.Config:
+    """A Zenoh config: the profile file if any, then explicit endpoints, multicast off."""
+    if cfg.mode not in ("client", "peer", "router"):
+        raise ConfigError(f"bus mode {cfg.mode!r} is not valid; valid modes: client, peer, router")
+    if cfg.config_file:
+        path = Path(cfg.config_file)
+        if not path.is_file():
+            raise ConfigError(f"Zenoh profile {path} does not exist; profiles live in deploy/zenoh/")
+        conf = zenoh.Config.from_file(str(path))
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("mode", json.dumps(cfg.mode))
+    if cfg.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+    if cfg.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+    if cfg.lease_ms is not None:
+        conf.insert_json5("transport/link/tx/lease", str(int(cfg.lease_ms)))
+    return conf
+
+
+def open_session(cfg: BusConfig) -> zenoh.Session:
+    try:
+        return zenoh.open(zenoh_config(cfg))
+    except zenoh.ZError as err:
+        raise ConfigError(
+            f"cannot open a Zenoh {cfg.mode} session (connect={list(cfg.connect)}, listen={list(cfg.listen)}): "
+            f"{err}; is the router running (`python -m common.router`)?"
+        ) from None
+
+
+class RateMeter:
+    """Events per second over a sliding window of ``window_s`` [s]."""
+
+    def __init__(self, window_s: float = 2.0):
+        self._window_s = window_s
+        self._times: collections.deque[float] = collections.deque()
+        self._lock = threading.Lock()
+
+    def tick(self, t: float | None = None) -> None:
+        with self._lock:
+            self._times.append(time.monotonic() if t is None else t)
+
+    def rate_hz(self) -> float:
+        now = time.monotonic()
+        with self._lock:
+            while self._times and now - self._times[0] > self._window_s:
+                self._times.popleft()
+            return len(self._times) / self._window_s
+
+
+class ErrorCounter:
+    """Thread-safe counters by error class name, and the last error text."""
+
+    def __init__(self) -> None:
+        self.counts: collections.Counter[str] = collections.Counter()
+        self.last = ""
+        self._lock = threading.Lock()
+
+    def add(self, err: Exception | str, context: str = "") -> None:
+        name = err if isinstance(err, str) else type(err).__name__
+        with self._lock:
+            self.counts[name] += 1
+            self.last = f"{context}: {err}" if context else str(err)
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self.counts)
+
+
+class Publisher(Generic[M]):
+    """Typed publisher of one topic; stamps ``seq`` and ``source`` on the wire."""
+
+    def __init__(self, session: zenoh.Session, topic: Topic, key: str, source: str):
+        self.topic = topic
+        self.key = key
+        self._source = source
+        self._pub = session.declare_publisher(key, **topic.qos.publisher_kwargs())
+        self.seq = 0
+        self.rate = RateMeter()
+
+    def put(self, msg: M) -> bytes:
+        """Publish a message; returns the exact payload bytes sent."""
+        if not isinstance(msg, self.topic.msg_type):
+            raise ConfigError(f"topic {self.topic.name!r} carries {self.topic.msg_type.__name__}, "
+                              f"not {type(msg).__name__}")
+        self.seq += 1
+        payload = encode(msg, seq=self.seq, source=self._source)
+        self._pub.put(payload)
+        self.rate.tick()
+        return payload
+
+    def close(self) -> None:
+        self._pub.undeclare()
+
+
+@dataclass
+class _Slot(Generic[M]):
+    msg: M | None = None
+    received: float = 0.0  # monotonic [s]
+    queue: collections.deque = field(default_factory=collections.deque)
+
+
+class Subscriber(Generic[M]):
+    """Typed subscriber. Control topics keep only the newest sample; others queue.
+
+    Args:
+        callback: Called from Zenoh's thread with each valid message (optional).
+        maxlen: Queue bound for non-newest-only topics (oldest dropped, counted).
+    """
+
+    def __init__(self, session: zenoh.Session, topic: Topic, key: str, errors: ErrorCounter,
+                 callback: Callable[[M], None] | None = None, maxlen: int = 10_000):
+        self.topic = topic
+        self.key = key
+        self.errors = ErrorCounter()
+        self._bus_errors = errors
+        self._callback = callback
+        self._slot: _Slot[M] = _Slot(queue=collections.deque(maxlen=None if topic.newest_only else maxlen))
+        self._maxlen = maxlen
+        self._cond = threading.Condition()
+        self.received = 0
+        self.rate = RateMeter()
+        self._sub = session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = decode(sample.payload.to_bytes(), self.topic.msg_type)
+        except MessageError as err:
+            self.errors.add(err, self.topic.name)
+            self._bus_errors.add(err, self.topic.name)
+            return
+        now = time.monotonic()
+        with self._cond:
+            self._slot.msg, self._slot.received = msg, now
+            if not self.topic.newest_only:
+                if len(self._slot.queue) == self._maxlen:
+                    self.errors.add("QueueOverflow", self.topic.name)
+                    self._bus_errors.add("QueueOverflow", self.topic.name)
+                    self._slot.queue.popleft()
+                self._slot.queue.append(msg)
+            self.received += 1
+            self._cond.notify_all()
+        self.rate.tick(now)
+        if self._callback is not None:
+            try:
+                self._callback(msg)
+            except Exception as err:  # a faulty callback must not kill Zenoh's thread
+                self._bus_errors.add(err, f"{self.topic.name} callback")
+
+    def latest(self, max_age_s: float) -> M:
+        """The newest message, if it arrived less than ``max_age_s`` [s] ago.
+
+        Raises:
+            StaleError: nothing received yet, or the newest sample is too old.
+        """
+        with self._cond:
+            msg, received = self._slot.msg, self._slot.received
+        if msg is None:
+            raise StaleError(self.topic.name, float("inf"), max_age_s)
+        age = time.monotonic() - received
+        if age > max_age_s:
+            raise StaleError(self.topic.name, age, max_age_s)
+        return msg
+
+    def age_s(self) -> float:
+        """Seconds since the newest sample arrived (inf if none)."""
+        with self._cond:
+            return float("inf") if self._slot.msg is None else time.monotonic() - self._slot.received
+
+    def wait(self, timeout_s: float) -> bool:
+        """Block until a sample arrives after this call or ``timeout_s`` [s] passes."""
+        with self._cond:
+            n = self.received
+            return self._cond.wait_for(lambda: self.received > n, timeout=timeout_s)
+
+    def drain(self) -> list[M]:
+        """All queued messages in arrival order (queued topics only)."""
+        with self._cond:
+            out = list(self._slot.queue)
+            self._slot.queue.clear()
+        return out
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+class Bus:
+    """A service's connection to the bus: session, liveliness token, heartbeat.
+
+    Use as a context manager; closing undeclares everything.
+    """
+
+    def __init__(self, cfg: BusConfig, service: str):
+        self.cfg = cfg
+        self.service = service
+        self.session = open_session(cfg)
+        self.errors = ErrorCounter()
+        self._token = self.session.liveliness().declare_token(alive_key(cfg.robot_id, service))
+        self._heartbeat = Publisher(self.session, HEARTBEAT, HEARTBEAT.key(cfg.robot_id, service=service), service)
+        self._started = time.monotonic()
+        self._last_beat = 0.0
+        self._closeables: list[Publisher | Subscriber] = []
+
+    def key(self, topic: Topic, **fields: str) -> str:
+        return topic.key(self.cfg.robot_id, **fields)
+
+    def publisher(self, topic: Topic, **fields: str) -> Publisher:
+        pub = Publisher(self.session, topic, self.key(topic, **fields), self.service)
+        self._closeables.append(pub)
+        return pub
+
+    def subscriber(self, topic: Topic, callback: Callable[[Message], None] | None = None,
+                   maxlen: int = 10_000, **fields: str) -> Subscriber:
+        sub = Subscriber(self.session, topic, self.key(topic, **fields), self.errors, callback, maxlen)
+        self._closeables.append(sub)
+        return sub
+
+    def heartbeat(self, state: str = "running", *, period_s: float = 0.5, force: bool = False,
+                  **kwargs) -> bool:
+        """Publish a heartbeat if ``period_s`` [s] passed since the last; call it from the main loop.
+
+        Keyword arguments are :class:`~common.messages.Heartbeat` fields (rates_hz,
+        latencies_ms, info, ...); bus decode errors are merged into ``errors``.
+        Returns whether one was sent.
+        """
+        now = time.monotonic()
+        if not force and now - self._last_beat < period_s:
+            return False
+        self._last_beat = now
+        errors = self.errors.snapshot()
+        errors.update(kwargs.pop("errors", {}))
+        last_error = kwargs.pop("last_error", "") or self.errors.last
+        self._heartbeat.put(Heartbeat(
+            stamp_ns=now_ns(), service=self.service, state=state, pid=os.getpid(),
+            uptime_s=now - self._started, errors=errors, last_error=last_error, **kwargs,
+        ))
+        return True
+
+    def close(self) -> None:
+        for item in self._closeables:
+            try:
+                item.close()
+            except zenoh.ZError:
+                pass
+        self._closeables.clear()
+        self._token.undeclare()
+        self.session.close()
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

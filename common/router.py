@@ -1,0 +1,38 @@
+"""A Zenoh router from the eclipse-zenoh package (PyPI ships no ``zenohd`` binary).
+
+Single host: services are clients of a router on loopback. Multi host: the router runs
+next to the robot and remote services (the policy on a GPU host) connect to it.
+
+    python -m common.router --listen tcp/127.0.0.1:7447
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+
+from common.bus import DEFAULT_ENDPOINT, BusConfig, open_session
+
+__all__ = ["main"]
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description="Run a Zenoh router for the bifrost bus.")
+    parser.add_argument("--listen", action="append", help=f"endpoint to listen on (default {DEFAULT_ENDPOINT})")
+    parser.add_argument("--connect", action="append", default=[], help="another router to connect to")
+    parser.add_argument("--config", help="Zenoh JSON5 profile (deploy/zenoh/*.json5)")
+    args = parser.parse_args(argv)
+    cfg = BusConfig(mode="router", listen=tuple(args.listen or [DEFAULT_ENDPOINT]),
+                    connect=tuple(args.connect), config_file=args.config)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    session = open_session(cfg)
+    print(f"zenoh router {session.zid()} listening on {', '.join(cfg.listen)}", flush=True)
+    stop.wait()
+    session.close()
+
+
+if __name__ == "__main__":
+    main()
