@@ -1,0 +1,16 @@
+"""Robot backends behind one interface: ``make_robot("mujoco" | "unitree", ...)``.
+
+Nothing heavy at import time: the MuJoCo and DDS backends load on first use.
+"""
+
+from services.robot.base import Robot, available_robots, make_robot, register_robot
+
+__all__ = ["MujocoSimRobot", "Robot", "SimConfig", "available_robots", "make_robot", "register_robot"]
+
+
+def __getattr__(name: str):
+    if name in ("MujocoSimRobot", "SimConfig"):
+        from services.robot import mujoco_sim
+
+        return getattr(mujoco_sim, name)
+    raise AttributeError(name)
