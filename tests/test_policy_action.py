@@ -1,0 +1,61 @@
+"""Acceptance 1: rel_action/rel_decode round trip, exact normalizer inverse, valid rotations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.geometry import mat_from_quat, transform
+from services.policy.action import ActionLayout, decode_chunk, encode_chunk, in_pelvis_frame
+from services.policy.normalizer import Normalizer
+
+
+def random_poses(rng, shape, spread=0.8):
+    q = rng.normal(size=shape + (4,))
+    return transform(rng.uniform(-spread, spread, shape + (3,)), mat_from_quat(q))
+
+
+@pytest.mark.parametrize("k", [5, 7])
+def test_round_trip_and_dims(k):
+    rng = np.random.default_rng(k)
+    lay = ActionLayout(num_keypoints=k, horizon=48)
+    assert lay.dim == {5: 47, 7: 65}[k]
+    pelvis_t = random_poses(rng, ())
+    world_t = random_poses(rng, (k,))
+    world_f = random_poses(rng, (48, k))
+    query, future = in_pelvis_frame(world_t, pelvis_t), in_pelvis_frame(world_f, pelvis_t)
+    widths = rng.uniform(0, 0.09, (48, 2))
+    a = encode_chunk(query, future, widths)
+    assert a.shape == (48, lay.dim)
+    decoded, w = decode_chunk(query, a)
+    assert np.abs(decoded - future).max() <= 1e-9
+    assert np.array_equal(w, widths)
+
+
+def test_normalizer_inverts_and_ranges():
+    rng = np.random.default_rng(0)
+    lay = ActionLayout(5, 48)
+    data = rng.normal(size=(200, 48, lay.dim)) * rng.uniform(0.01, 3, lay.dim)
+    data[..., lay.gripper_idx[0]] = 0.04  # a constant dim stays finite
+    norm = Normalizer.fit(data, lay.scaled_mask)
+    x = norm.normalize(data)
+    scaled = lay.scaled_mask.copy()
+    scaled[lay.gripper_idx[0]] = False
+    assert np.allclose(x[..., scaled].min(axis=(0, 1)), -1) and np.allclose(x[..., scaled].max(axis=(0, 1)), 1)
+    assert np.array_equal(x[..., lay.rotation_idx], data[..., lay.rotation_idx])  # rotations unscaled
+    assert np.abs(norm.unnormalize(x) - data).max() <= 1e-12
+    again = Normalizer.from_state_dict(norm.state_dict())
+    assert np.array_equal(again.scale, norm.scale) and np.array_equal(again.offset, norm.offset)
+    import torch
+    xt = norm.normalize(torch.from_numpy(data))
+    assert torch.allclose(norm.unnormalize(xt), torch.from_numpy(data), atol=1e-12)
+
+
+def test_decoded_rotations_are_valid_for_noisy_6d():
+    rng = np.random.default_rng(1)
+    current = random_poses(rng, (5,))
+    a = rng.normal(size=(48, 47))  # what an untrained network might output
+    poses, _ = decode_chunk(current, a)
+    r = poses[..., :3, :3]
+    assert np.abs(np.swapaxes(r, -1, -2) @ r - np.eye(3)).max() < 1e-9
+    assert np.abs(np.linalg.det(r) - 1).max() < 1e-9
