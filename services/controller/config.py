@@ -1,0 +1,98 @@
+"""Frozen configuration of the controller service (parsed by tyro in ``__main__``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from common.bus import BusConfig
+from common.errors import ConfigError
+from services.controller.safety import SafetyConfig
+from services.controller.twist2 import DEFAULT_TWIST2_POLICY
+
+__all__ = ["ControllerConfig", "DriftConfig", "TrackerConfig"]
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Which tracker runs.
+
+    Attributes:
+        name: ``twist2``, ``mjlab`` (BeyondMimic-convention ONNX) or ``pd`` (pass-through).
+        policy_path: The ONNX file (twist2, mjlab).
+        allow_reorder: mjlab only: permute a policy exported in another joint order.
+        threads: onnxruntime intra-op threads.
+    """
+
+    name: str = "twist2"
+    policy_path: str = DEFAULT_TWIST2_POLICY
+    allow_reorder: bool = False
+    threads: int = 1
+
+    def kwargs(self) -> dict:
+        if self.name == "twist2":
+            return {"policy_path": self.policy_path, "threads": self.threads}
+        if self.name == "mjlab":
+            return {"policy_path": self.policy_path, "allow_reorder": self.allow_reorder, "threads": self.threads}
+        return {}
+
+
+@dataclass(frozen=True)
+class DriftConfig:
+    """Closed-loop correction of the commanded root velocity from root position/yaw error.
+
+    TWIST2's command carries root velocities only, so the robot drifts from where the
+    reference walks. With ``enabled``: v_cmd = v_ref + kp_pos (p_ref − p) in the plane,
+    yaw rate ω_cmd = ω_ref + kp_yaw wrap(ψ_ref − ψ), clipped, and the velocity is
+    expressed in the robot's own heading. p and ψ come from the true base pose (sim) or
+    a state estimate (the ``base_*`` fields of RobotState).
+
+    Attributes:
+        enabled: Apply the correction (needs ``base_pos_m``/``base_quat`` in the state).
+        kp_pos: Position gain [1/s].
+        kp_yaw: Yaw gain [1/s].
+        max_correction_m_s: Largest velocity correction [m/s].
+        max_yaw_correction_rad_s: Largest yaw-rate correction [rad/s].
+    """
+
+    enabled: bool = False
+    kp_pos: float = 1.0
+    kp_yaw: float = 1.0
+    max_correction_m_s: float = 0.4
+    max_yaw_correction_rad_s: float = 0.6
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """The 50 Hz whole-body controller.
+
+    Attributes:
+        rate_hz: Control rate [Hz] (TWIST2 was trained at 50 Hz; 100 Hz makes it fall).
+        tracker: Which tracker runs.
+        safety: The safety state machine's limits and timings.
+        drift: Root-drift correction.
+        bus: How to reach the bus.
+        reference_window: References kept for finite differences.
+        reference_span: Samples the backward differences span.
+        duration_s: Stop after this long [s]; None runs until SIGINT/SIGTERM.
+        heartbeat_period_s: Heartbeat period [s].
+        service: Service name (liveliness token, heartbeat key).
+    """
+
+    rate_hz: float = 50.0
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    drift: DriftConfig = field(default_factory=DriftConfig)
+    bus: BusConfig = field(default_factory=BusConfig)
+    reference_window: int = 8
+    reference_span: int = 2
+    duration_s: float | None = None
+    heartbeat_period_s: float = 0.5
+    service: str = "controller"
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.rate_hz <= 1000:
+            raise ConfigError(f"rate_hz must be in [1, 1000] Hz, got {self.rate_hz}")
+
+    @property
+    def dt_s(self) -> float:
+        return 1.0 / self.rate_hz

@@ -1,0 +1,312 @@
+"""One controller tick, independent of where state and references come from.
+
+:class:`ControllerCore` turns (newest robot state, references received since the last
+tick) into one :class:`~common.messages.JointCommand` (or none), through the tracker and
+the safety state machine. The bus service (``service.py``) and the lockstep evaluation
+(:func:`run_lockstep`) both drive it, so what is tested offline is what runs online.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from common.g1 import POS_LOWER, POS_UPPER
+from common.geometry import mat_from_quat
+from common.messages import JointCommand, Reference, RobotState, now_ns
+from services.controller.config import ControllerConfig, DriftConfig
+from services.controller.reference import ReferenceTarget, ReferenceWindow, rpy_from_quat, wrap_angle
+from services.controller.safety import Fault, Mode, SafetySupervisor
+from services.controller.tracker import Tracker, make_tracker
+
+__all__ = ["ControllerCore", "TickInfo", "Ticker", "correct_drift", "run_lockstep", "sleep_until"]
+
+
+def sleep_until(deadline: float, spin_s: float = 0.0005) -> None:
+    """Sleep until ``deadline`` on ``time.perf_counter()``; spins only the last ``spin_s``."""
+    while True:
+        remaining = deadline - time.perf_counter()
+        if remaining <= 0:
+            return
+        if remaining > spin_s:
+            time.sleep(remaining - spin_s)
+
+
+class Ticker:
+    """Absolute deadlines: ``next += dt; sleep_until(next)`` (never ``sleep(dt)`` after the work).
+
+    If the loop falls more than ``max_lag_ticks`` behind it skips ahead instead of
+    bursting to catch up, and counts the overrun.
+    """
+
+    def __init__(self, dt_s: float, max_lag_ticks: int = 5):
+        self.dt_s = dt_s
+        self.max_lag = max_lag_ticks * dt_s
+        self.next = time.perf_counter()
+        self.overruns = 0
+        self.periods: deque[float] = deque(maxlen=3000)
+        self._last: float | None = None
+
+    def wait(self) -> float:
+        """Block until the next deadline; returns the wake-up time."""
+        self.next += self.dt_s
+        now = time.perf_counter()
+        if now - self.next > self.max_lag:
+            self.overruns += 1
+            self.next = now
+        sleep_until(self.next)
+        woke = time.perf_counter()
+        if self._last is not None:
+            self.periods.append(woke - self._last)
+        self._last = woke
+        return woke
+
+    def jitter_ms(self, q: float = 99.0) -> float:
+        """Percentile ``q`` of |period − dt| [ms] over the recent ticks."""
+        if not self.periods:
+            return 0.0
+        return float(np.percentile(np.abs(np.asarray(self.periods) - self.dt_s), q) * 1e3)
+
+
+def correct_drift(target: ReferenceTarget, state: RobotState, cfg: DriftConfig) -> ReferenceTarget:
+    """The target with root velocities corrected from the root position/yaw error.
+
+    The corrected world velocity v_cmd is re-expressed so that the tracker, which reads
+    the velocity in the reference root frame, sees v_cmd in the robot's own heading:
+    v' = Rz(ψ_ref − ψ) v_cmd.
+    """
+    if state.base_pos_m is None or state.base_quat is None:
+        return target
+    err = np.asarray(target.root_pos_m[:2]) - np.asarray(state.base_pos_m[:2])
+    dv = np.clip(cfg.kp_pos * err, -cfg.max_correction_m_s, cfg.max_correction_m_s)
+    yaw_ref = rpy_from_quat(target.root_quat)[2]
+    yaw = rpy_from_quat(state.base_quat)[2]
+    dyaw = float(wrap_angle(yaw_ref - yaw))
+    dw = float(np.clip(cfg.kp_yaw * dyaw, -cfg.max_yaw_correction_rad_s, cfg.max_yaw_correction_rad_s))
+    v_cmd = np.array(target.root_lin_vel_w, dtype=float)
+    v_cmd[:2] += dv
+    c, s = np.cos(dyaw), np.sin(dyaw)
+    v_new = v_cmd.copy()
+    v_new[0], v_new[1] = c * v_cmd[0] - s * v_cmd[1], s * v_cmd[0] + c * v_cmd[1]
+    w_new = np.array(target.root_ang_vel_w, dtype=float)
+    w_new += mat_from_quat(target.root_quat)[:, 2] * dw  # about the reference root's z axis
+    return ReferenceTarget(target.root_pos_m, target.root_quat, target.joint_pos, target.joint_vel,
+                           v_new, w_new, target.stamp_ns, target.seq)
+
+
+@dataclass
+class TickInfo:
+    """Figures of one tick (what the heartbeat reports)."""
+
+    mode: Mode
+    faults: frozenset[Fault]
+    joint_error_rad: float = float("nan")
+    root_error_m: float = float("nan")
+    yaw_error_rad: float = float("nan")
+    policy_s: float = 0.0
+    compute_s: float = 0.0
+    reference_age_ticks: int = 0
+
+
+@dataclass
+class _Counters:
+    references: int = 0
+    out_of_order: int = 0
+    commands: int = 0
+    faults: dict[str, int] = field(default_factory=dict)
+
+
+class ControllerCore:
+    """Reference window + tracker + safety: one :meth:`tick` per control period.
+
+    Thread-safe :meth:`push_reference` (Zenoh callbacks call it); :meth:`tick` from the
+    loop's own thread.
+    """
+
+    def __init__(self, cfg: ControllerConfig, tracker: Tracker | None = None):
+        self.cfg = cfg
+        self.tracker = tracker or make_tracker(cfg.tracker.name, **cfg.tracker.kwargs())
+        self.safety = SafetySupervisor(cfg.safety, cfg.dt_s)
+        self.window = ReferenceWindow(cfg.reference_window, cfg.reference_span)
+        self.counters = _Counters()
+        self._inbox: deque[Reference] = deque(maxlen=64)
+        self._lock = threading.Lock()
+        self._ticks_without_ref = 10**9
+        self._was_running = False
+        self.source = cfg.service
+
+    def push_reference(self, ref: Reference) -> None:
+        with self._lock:
+            self._inbox.append(ref)
+
+    def _drain(self) -> int:
+        with self._lock:
+            refs = list(self._inbox)
+            self._inbox.clear()
+        new = 0
+        for r in refs:
+            if self.window.push(r):
+                new += 1
+            else:
+                self.counters.out_of_order += 1
+        self.counters.references += new
+        return new
+
+    def faults_of(self, state: RobotState | None) -> set[Fault]:
+        faults: set[Fault] = set()
+        if self._ticks_without_ref >= self.cfg.safety.stale_reference_ticks or self.window.newest is None:
+            faults.add(Fault.REFERENCE_STALE)
+        if state is None:
+            faults.add(Fault.STATE_STALE)
+            return faults
+        arrays = (state.q, state.dq, state.imu_quat, state.imu_gyro)
+        if not all(np.all(np.isfinite(a)) for a in arrays):
+            faults.add(Fault.NONFINITE)
+            return faults
+        tol = self.cfg.safety.limit_tolerance_rad
+        if np.any(state.q < POS_LOWER - tol) or np.any(state.q > POS_UPPER + tol):
+            faults.add(Fault.JOINT_LIMIT)
+        up = mat_from_quat(state.imu_quat)[2, 2]  # cos of the pelvis tilt
+        if np.arccos(np.clip(up, -1, 1)) > self.cfg.safety.fall_tilt_rad:
+            faults.add(Fault.FALL)
+        if state.base_pos_m is not None and state.base_pos_m[2] < self.cfg.safety.fall_height_m:
+            faults.add(Fault.FALL)
+        return faults
+
+    def tick(self, state: RobotState | None, stamp_ns: int | None = None) -> tuple[JointCommand | None, TickInfo]:
+        """One control tick.
+
+        Args:
+            state: The newest robot state, or None when it is missing/stale.
+            stamp_ns: Stamp of the command (default: now).
+        """
+        t0 = time.perf_counter()
+        new = self._drain()
+        self._ticks_without_ref = 0 if new else self._ticks_without_ref + 1
+        faults = self.faults_of(state)
+        target = self.window.target()
+        mode = self.safety.mode
+        q_track = None
+        policy_s = 0.0
+        state_ok = state is not None and not (faults & {Fault.STATE_STALE, Fault.NONFINITE})
+        run_tracker = state_ok and target is not None and (
+            mode in (Mode.RAMP, Mode.ACTIVE, Mode.HOLD) or (mode is Mode.DAMPING and not faults))
+        if run_tracker and mode is Mode.DAMPING and not self._was_running:
+            self.tracker.reset()
+        if run_tracker:
+            tgt = target.held() if Fault.REFERENCE_STALE in faults else target
+            if self.cfg.drift.enabled:
+                tgt = correct_drift(tgt, state, self.cfg.drift)
+            try:
+                q_track = self.tracker.step(state, tgt)
+            except Exception:  # noqa: BLE001 - a failing tracker is a fault, not a crash
+                q_track = None
+                faults.add(Fault.NONFINITE)
+            policy_s = self.tracker.last_inference_s
+        self._was_running = run_tracker and mode is not Mode.DAMPING
+        out = self.safety.update(
+            faults, q_track, None if state is None else np.asarray(state.q),
+            self.tracker.kp, self.tracker.kd,
+            inputs_ready=state_ok and target is not None)
+        if self.safety.mode is Mode.DAMPING:
+            self._was_running = False
+        for f in out.faults:
+            self.counters.faults[f.value] = self.counters.faults.get(f.value, 0) + 1
+        info = TickInfo(out.mode, out.faults, policy_s=policy_s, reference_age_ticks=self._ticks_without_ref)
+        if state is not None and target is not None:
+            info.joint_error_rad = float(np.mean(np.abs(np.asarray(state.q) - target.joint_pos)))
+            if state.base_pos_m is not None and state.base_quat is not None:
+                info.root_error_m = float(np.linalg.norm(target.root_pos_m[:2] - state.base_pos_m[:2]))
+                info.yaw_error_rad = float(abs(wrap_angle(rpy_from_quat(target.root_quat)[2]
+                                                          - rpy_from_quat(state.base_quat)[2])))
+        cmd = None
+        if out.q_des is not None:
+            cmd = JointCommand(stamp_ns=now_ns() if stamp_ns is None else stamp_ns, source=self.source,
+                               q_des=out.q_des, kp=out.kp, kd=out.kd, mode=out.mode.value)
+            self.counters.commands += 1
+        info.compute_s = time.perf_counter() - t0
+        return cmd, info
+
+
+@dataclass
+class LockstepResult:
+    """Figures of an offline run."""
+
+    ticks: int
+    fell: bool
+    modes: list[str]
+    joint_error_rad: np.ndarray
+    root_error_m: np.ndarray
+    yaw_error_rad: np.ndarray
+    base_height_m: np.ndarray
+    tick_s: np.ndarray
+    policy_s: np.ndarray
+
+    def summary(self) -> dict:
+        def m(a: np.ndarray) -> float:
+            a = a[np.isfinite(a)]
+            return float(a.mean()) if a.size else float("nan")
+
+        def last(a: np.ndarray) -> float:
+            a = a[np.isfinite(a)]
+            return float(a[-1]) if a.size else float("nan")
+
+        return {
+            "ticks": self.ticks, "fell": self.fell, "final_mode": self.modes[-1] if self.modes else "",
+            "mean_joint_error_rad": m(self.joint_error_rad), "mean_root_error_m": m(self.root_error_m),
+            "final_root_error_m": last(self.root_error_m), "max_root_error_m": float(np.nanmax(self.root_error_m))
+            if np.isfinite(self.root_error_m).any() else float("nan"),
+            "final_yaw_error_rad": last(self.yaw_error_rad),
+            "min_base_height_m": float(self.base_height_m.min()) if self.base_height_m.size else float("nan"),
+            "tick_ms_mean": float(self.tick_s.mean() * 1e3) if self.tick_s.size else 0.0,
+            "policy_ms_mean": float(self.policy_s.mean() * 1e3) if self.policy_s.size else 0.0,
+        }
+
+
+def run_lockstep(robot, reference_at: Callable[[float], Reference | None], duration_s: float,
+                 cfg: ControllerConfig, core: ControllerCore | None = None,
+                 on_tick: Callable[[int, JointCommand | None, TickInfo], None] | None = None) -> LockstepResult:
+    """Run controller and a lockstep sim together for ``duration_s`` of sim time.
+
+    Args:
+        robot: A connected :class:`~services.robot.mujoco_sim.MujocoSimRobot` in lockstep mode.
+        reference_at: Reference to deliver at sim time t [s] (None: deliver nothing).
+        duration_s: Sim time to run [s].
+        cfg: Controller configuration.
+        core: An existing core (default: built from ``cfg``).
+        on_tick: Called after every tick (fault injection, logging).
+    """
+    core = core or ControllerCore(cfg)
+    n = int(round(duration_s / cfg.dt_s))
+    t0_ns = now_ns()
+    rec = {k: [] for k in ("j", "r", "y", "h", "t", "p")}
+    modes: list[str] = []
+    fell = False
+    for k in range(n):
+        t = k * cfg.dt_s
+        ref = reference_at(t)
+        if ref is not None:
+            core.push_reference(ref)
+        state = robot.read_state()
+        tw = time.perf_counter()
+        cmd, info = core.tick(state, stamp_ns=t0_ns + int(t * 1e9))
+        rec["t"].append(time.perf_counter() - tw)
+        if cmd is not None:
+            robot.send_command(cmd)
+        robot.advance(cfg.dt_s)
+        if on_tick is not None:
+            on_tick(k, cmd, info)
+        modes.append(info.mode.value)
+        rec["j"].append(info.joint_error_rad)
+        rec["r"].append(info.root_error_m)
+        rec["y"].append(info.yaw_error_rad)
+        rec["h"].append(float(state.base_pos_m[2]) if state.base_pos_m is not None else np.nan)
+        rec["p"].append(info.policy_s)
+        fell = fell or Fault.FALL in info.faults
+    a = {k: np.asarray(v, dtype=float) for k, v in rec.items()}
+    return LockstepResult(n, fell, modes, a["j"], a["r"], a["y"], a["h"], a["t"], a["p"])

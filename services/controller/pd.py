@@ -1,0 +1,33 @@
+"""Joint-space PD pass-through of the reference: the honest baseline.
+
+q_des is the reference's joint angles, with TWIST2's gains. No balance, no use of the
+root reference: it shows what a learned tracker adds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.messages import RobotState
+from services.controller.reference import ReferenceTarget
+from services.controller.tracker import Tracker, register_tracker
+from services.controller.twist2 import TWIST2_DEFAULT_POS, TWIST2_KD, TWIST2_KP
+
+__all__ = ["PassThroughTracker"]
+
+
+@register_tracker("pd")
+class PassThroughTracker(Tracker):
+    """q_des = reference joints; gains default to TWIST2's."""
+
+    def __init__(self, kp: np.ndarray | None = None, kd: np.ndarray | None = None, control_dt_s: float = 0.02):
+        self.default_joint_pos = TWIST2_DEFAULT_POS.copy()
+        self.kp = np.array(TWIST2_KP if kp is None else kp, dtype=float)
+        self.kd = np.array(TWIST2_KD if kd is None else kd, dtype=float)
+        self.control_dt_s = control_dt_s
+
+    def reset(self) -> None:
+        pass
+
+    def step(self, state: RobotState, target: ReferenceTarget) -> np.ndarray:
+        return np.array(target.joint_pos, dtype=float)

@@ -1,0 +1,131 @@
+"""The newest reference window on the 50 Hz grid, and the velocities a tracker needs.
+
+SKR publishes poses only (root position, root orientation, 29 joints). TWIST2's "mimic"
+observation wants the reference root's linear velocity and yaw rate as well; they come
+from finite differences over the window of the last few references (backward
+differences, spanning ``span`` samples to keep the noise of per-frame IK down).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.geometry import mat_from_quat, quat_conj, quat_mul
+from common.messages import Reference
+
+__all__ = ["ReferenceTarget", "ReferenceWindow", "rpy_from_quat", "yaw_from_quat", "wrap_angle"]
+
+
+def rpy_from_quat(q: np.ndarray) -> np.ndarray:
+    """Roll, pitch, yaw [rad] (ZYX Euler) of a (w, x, y, z) quaternion."""
+    w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.array([roll, pitch, yaw])
+
+
+def yaw_from_quat(q: np.ndarray) -> float:
+    return float(rpy_from_quat(q)[2])
+
+
+def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:
+    """Angle wrapped into [−π, π)."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+@dataclass(frozen=True)
+class ReferenceTarget:
+    """What the trackers consume at one tick.
+
+    Attributes:
+        root_pos_m: Reference root position in the world [m].
+        root_quat: Reference root orientation (w, x, y, z).
+        joint_pos: Reference joint angles, SDK order [rad].
+        joint_vel: Finite-difference joint velocities [rad/s].
+        root_lin_vel_w: Root linear velocity in the world frame [m/s].
+        root_ang_vel_w: Root angular velocity in the world frame [rad/s].
+        stamp_ns: Stamp of the newest reference in the window.
+        seq: Its sequence number.
+    """
+
+    root_pos_m: np.ndarray
+    root_quat: np.ndarray
+    joint_pos: np.ndarray
+    joint_vel: np.ndarray
+    root_lin_vel_w: np.ndarray
+    root_ang_vel_w: np.ndarray
+    stamp_ns: int = 0
+    seq: int = 0
+
+    def held(self) -> ReferenceTarget:
+        """The same pose with all velocities zero (what HOLD tracks)."""
+        z3 = np.zeros(3)
+        return ReferenceTarget(self.root_pos_m, self.root_quat, self.joint_pos, np.zeros_like(self.joint_vel),
+                               z3, z3, self.stamp_ns, self.seq)
+
+
+class ReferenceWindow:
+    """The last ``size`` distinct references, oldest first.
+
+    Args:
+        size: How many references to keep.
+        span: Samples the backward differences span (1 = newest minus previous).
+        max_dt_s: Differences over a longer gap than this are not trusted (velocity 0).
+    """
+
+    def __init__(self, size: int = 8, span: int = 2, max_dt_s: float = 0.25):
+        self._buf: deque[Reference] = deque(maxlen=max(size, span + 1))
+        self.span = span
+        self.max_dt_s = max_dt_s
+
+    def __len__(self) -> int:
+        return len(self._buf)
+
+    def clear(self) -> None:
+        self._buf.clear()
+
+    @property
+    def newest(self) -> Reference | None:
+        return self._buf[-1] if self._buf else None
+
+    def push(self, ref: Reference) -> bool:
+        """Add a reference; False (and ignored) if it is not newer than the newest."""
+        if self._buf and (ref.stamp_ns <= self._buf[-1].stamp_ns):
+            return False
+        self._buf.append(ref)
+        return True
+
+    def target(self) -> ReferenceTarget | None:
+        if not self._buf:
+            return None
+        new = self._buf[-1]
+        old = self._buf[max(0, len(self._buf) - 1 - self.span)]
+        dt = (new.stamp_ns - old.stamp_ns) * 1e-9
+        if old is new or not 0 < dt <= self.max_dt_s:
+            lin = np.zeros(3)
+            ang = np.zeros(3)
+            jv = np.zeros_like(new.joint_pos)
+        else:
+            lin = (new.root_pos_m - old.root_pos_m) / dt
+            jv = (new.joint_pos - old.joint_pos) / dt
+            dq = quat_mul(new.root_quat, quat_conj(old.root_quat))  # world-frame rotation old → new
+            if dq[0] < 0:
+                dq = -dq
+            s = np.linalg.norm(dq[1:])
+            angle = 2 * np.arctan2(s, dq[0])
+            ang = (dq[1:] / s * angle / dt) if s > 1e-12 else np.zeros(3)
+        return ReferenceTarget(
+            root_pos_m=np.array(new.root_pos_m), root_quat=np.array(new.root_quat),
+            joint_pos=np.array(new.joint_pos), joint_vel=jv, root_lin_vel_w=lin, root_ang_vel_w=ang,
+            stamp_ns=new.stamp_ns, seq=new.seq,
+        )
+
+
+def root_frame_velocity(target: ReferenceTarget) -> tuple[np.ndarray, np.ndarray]:
+    """Linear and angular velocity of the reference root in its own frame."""
+    rt = mat_from_quat(target.root_quat).T
+    return rt @ target.root_lin_vel_w, rt @ target.root_ang_vel_w

@@ -1,0 +1,239 @@
+"""The controller's safety state machine: damping → ramp → active → hold → damping.
+
+Every command leaves through :meth:`SafetySupervisor.update`, which is the only place
+q_des is produced: whatever the tracker or the reference did, q_des is finite, inside
+the joint limits, and moves at most ``max_step_rad`` per tick from the last command.
+
+- **damping**: kp = 0, kd = ``damping_kd``; the robot sags softly. At start-up nothing
+  is sent until the first ramp (the robot stays in its own start mode: the gantry, or
+  the simulator's initial hold), unless ``publish_before_start``.
+- **ramp**: q_des blends from where the joints were to the tracker's output over
+  ``ramp_s``; then **active**.
+- **hold**: any fault (stale reference, stale or non-finite robot state, non-finite
+  tracker output, joint limit violation, fall) moves ramp/active to hold: the last pose
+  is held with the tracker's gains (the loop keeps the tracker balancing on the frozen
+  reference when only the reference is stale). After ``hold_timeout_s`` → damping.
+  A stale reference that comes back within the timeout ramps back to active; other
+  faults do not recover by themselves.
+- Damping entered from a fault is latched until :meth:`SafetySupervisor.rearm`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+from common.errors import ConfigError
+from common.g1 import NUM_JOINTS, POS_LOWER, POS_UPPER
+
+__all__ = ["Fault", "Mode", "SafetyConfig", "SafetyOutput", "SafetySupervisor", "RECOVERABLE"]
+
+
+class Mode(str, Enum):
+    DAMPING = "damping"
+    RAMP = "ramp"
+    ACTIVE = "active"
+    HOLD = "hold"
+
+
+class Fault(str, Enum):
+    REFERENCE_STALE = "reference_stale"
+    STATE_STALE = "state_stale"
+    NONFINITE = "nonfinite"
+    JOINT_LIMIT = "joint_limit"
+    FALL = "fall"
+
+
+#: Faults after which the controller may ramp back to active by itself.
+RECOVERABLE = frozenset({Fault.REFERENCE_STALE})
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Limits and timings of the safety state machine.
+
+    Attributes:
+        stale_reference_ticks: Ticks without a new reference that make it stale (N).
+        stale_state_s: Robot state older than this is stale [s].
+        hold_timeout_s: Time in hold before damping [s].
+        ramp_s: Duration of the ramp into active [s].
+        max_step_rad: Largest change of any q_des between two ticks [rad].
+        limit_margin_rad: q_des is kept this far inside the position limits [rad].
+        limit_tolerance_rad: A measured joint this far beyond its limit is a fault [rad].
+        fall_tilt_rad: Pelvis tilt from upright that counts as a fall [rad].
+        fall_height_m: Base height below which the robot has fallen (needs a base pose) [m].
+        damping_kd: Joint damping in damping mode [N m s/rad].
+        auto_start: Ramp in as soon as state and reference are fresh.
+        recover_ticks: Fault-free ticks before a recoverable hold ramps back.
+        publish_before_start: Send damping commands before the first ramp.
+    """
+
+    stale_reference_ticks: int = 3
+    stale_state_s: float = 0.06
+    hold_timeout_s: float = 2.0
+    ramp_s: float = 1.0
+    max_step_rad: float = 0.5
+    limit_margin_rad: float = 0.0
+    limit_tolerance_rad: float = 0.2
+    fall_tilt_rad: float = 1.0
+    fall_height_m: float = 0.3
+    damping_kd: float = 2.0
+    auto_start: bool = True
+    recover_ticks: int = 5
+    publish_before_start: bool = False
+
+    def __post_init__(self) -> None:
+        if self.stale_reference_ticks < 1 or self.max_step_rad <= 0 or self.ramp_s < 0 or self.hold_timeout_s < 0:
+            raise ConfigError("stale_reference_ticks >= 1, max_step_rad > 0, ramp_s >= 0 and hold_timeout_s >= 0 "
+                              "are required")
+
+
+@dataclass(frozen=True)
+class SafetyOutput:
+    """What to send this tick; ``q_des`` None means send nothing."""
+
+    mode: Mode
+    q_des: np.ndarray | None
+    kp: np.ndarray
+    kd: np.ndarray
+    faults: frozenset[Fault]
+
+
+class SafetySupervisor:
+    """The state machine; call :meth:`update` once per tick.
+
+    Args:
+        config: Limits and timings.
+        dt_s: Control period [s].
+        lower, upper: Joint position limits, SDK order [rad].
+    """
+
+    def __init__(self, config: SafetyConfig = SafetyConfig(), dt_s: float = 0.02,
+                 lower: np.ndarray = POS_LOWER, upper: np.ndarray = POS_UPPER):
+        self.cfg = config
+        self.dt_s = dt_s
+        self.lower = np.asarray(lower, float) + config.limit_margin_rad
+        self.upper = np.asarray(upper, float) - config.limit_margin_rad
+        if np.any(self.lower > self.upper):
+            raise ConfigError("limit_margin_rad leaves an empty joint range")
+        self.mode = Mode.DAMPING
+        self.started = False
+        self.latched = False
+        self.last_q_des: np.ndarray | None = None
+        self.hold_faults: frozenset[Fault] = frozenset()
+        self.transitions: list[tuple[int, Mode, Mode, str]] = []
+        self.tick = 0
+        self._mode_since = 0
+        self._alpha = 0.0
+        self._ramp_from: np.ndarray | None = None
+        self._clear_ticks = 0
+
+    # ------------------------------------------------------------------ helpers
+    def ticks_in_mode(self) -> int:
+        return self.tick - self._mode_since
+
+    def rearm(self) -> None:
+        """Allow a ramp out of a fault-latched damping."""
+        self.latched = False
+
+    def _go(self, mode: Mode, why: str) -> None:
+        if mode != self.mode:
+            self.transitions.append((self.tick, self.mode, mode, why))
+            self.mode = mode
+            self._mode_since = self.tick
+
+    def clamp(self, q: np.ndarray, q_meas: np.ndarray | None) -> np.ndarray:
+        """Finite, inside the limits, and within ``max_step_rad`` of the last command."""
+        q = np.array(q, dtype=float).reshape(-1)
+        if q.shape != (NUM_JOINTS,):
+            q = np.full(NUM_JOINTS, np.nan)
+        prev = self.last_q_des
+        if prev is None:
+            prev = np.clip(q_meas, self.lower, self.upper) if q_meas is not None and np.all(np.isfinite(q_meas)) \
+                else np.clip(np.zeros(NUM_JOINTS), self.lower, self.upper)
+        q = np.where(np.isfinite(q), q, prev)
+        q = np.clip(q, self.lower, self.upper)
+        step = self.cfg.max_step_rad
+        q = np.clip(q, prev - step, prev + step)
+        return np.clip(q, self.lower, self.upper)
+
+    # ------------------------------------------------------------------ the machine
+    def update(self, faults: set[Fault] | frozenset[Fault], q_track: np.ndarray | None,
+               q_meas: np.ndarray | None, kp: np.ndarray, kd: np.ndarray,
+               inputs_ready: bool = True) -> SafetyOutput:
+        """Advance one tick.
+
+        Args:
+            faults: What is wrong this tick.
+            q_track: The tracker's q_des (None when it did not run).
+            q_meas: Measured joint angles (None when the state is missing).
+            kp, kd: The tracker's gains.
+            inputs_ready: Fresh state and reference exist (needed to start a ramp).
+        """
+        self.tick += 1
+        faults = frozenset(faults)
+        if q_track is not None and not np.all(np.isfinite(q_track)):
+            faults |= {Fault.NONFINITE}
+            q_track = None
+        if q_track is None and self.mode in (Mode.RAMP, Mode.ACTIVE):
+            faults |= {Fault.NONFINITE}  # the tracker did not produce a target
+        kp = np.asarray(kp, float)
+        kd = np.asarray(kd, float)
+        if self.mode in (Mode.RAMP, Mode.ACTIVE) and faults:
+            self.hold_faults = faults
+            self._clear_ticks = 0
+            self._go(Mode.HOLD, ",".join(sorted(f.value for f in faults)))
+        elif self.mode is Mode.HOLD:
+            if faults:
+                self.hold_faults |= faults
+                self._clear_ticks = 0
+            else:
+                self._clear_ticks += 1
+            if self.ticks_in_mode() * self.dt_s >= self.cfg.hold_timeout_s:
+                self.latched = True
+                self._go(Mode.DAMPING, "hold timeout")
+            elif (not faults and self.hold_faults <= RECOVERABLE and self._clear_ticks >= self.cfg.recover_ticks
+                  and q_track is not None):
+                self._start_ramp("recovered")
+        elif self.mode is Mode.DAMPING:
+            can_start = self.cfg.auto_start and not self.latched and not faults and inputs_ready
+            if can_start and q_track is not None and q_meas is not None:
+                self.started = True
+                self._start_ramp("start")
+
+        if self.mode is Mode.RAMP:
+            if self._ramp_from is None:
+                self._ramp_from = self.last_q_des if self.last_q_des is not None else np.asarray(q_meas, float)
+            self._alpha = min(1.0, self._alpha + (self.dt_s / self.cfg.ramp_s if self.cfg.ramp_s > 0 else 1.0))
+            target = (1 - self._alpha) * self._ramp_from + self._alpha * np.asarray(q_track, float)
+            out = self._emit(target, q_meas, kp, kd, faults)
+            if self._alpha >= 1.0:
+                self._go(Mode.ACTIVE, "ramp done")
+            return out
+        if self.mode is Mode.ACTIVE:
+            return self._emit(q_track, q_meas, kp, kd, faults)
+        if self.mode is Mode.HOLD:
+            use_tracker = q_track is not None and faults <= RECOVERABLE
+            target = q_track if use_tracker else self.last_q_des
+            return self._emit(target if target is not None else q_meas, q_meas, kp, kd, faults)
+        # DAMPING
+        if not self.started and not self.cfg.publish_before_start:
+            return SafetyOutput(Mode.DAMPING, None, np.zeros(NUM_JOINTS), np.zeros(NUM_JOINTS), faults)
+        target = q_meas if q_meas is not None else self.last_q_des
+        return self._emit(target if target is not None else np.zeros(NUM_JOINTS), q_meas,
+                          np.zeros(NUM_JOINTS), np.full(NUM_JOINTS, self.cfg.damping_kd), faults)
+
+    def _start_ramp(self, why: str) -> None:
+        self._alpha = 0.0
+        self._ramp_from = None
+        self._go(Mode.RAMP, why)
+
+    def _emit(self, target: np.ndarray, q_meas: np.ndarray | None, kp: np.ndarray, kd: np.ndarray,
+              faults: frozenset[Fault]) -> SafetyOutput:
+        q = self.clamp(target, q_meas)
+        self.last_q_des = q
+        kp = np.where(np.isfinite(kp), np.clip(kp, 0, None), 0.0)
+        kd = np.where(np.isfinite(kd), np.clip(kd, 0, None), self.cfg.damping_kd)
+        return SafetyOutput(self.mode, q, kp, kd, faults)
