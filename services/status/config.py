@@ -1,0 +1,56 @@
+"""Configuration of the REST status service."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from common.bus import BusConfig
+
+__all__ = ["COLLECTION_INPUTS", "StatusConfig"]
+
+#: ``service:topic`` pairs of the collection pipeline (what each service consumes).
+COLLECTION_INPUTS: tuple[str, ...] = (
+    "retarget:keypoints",
+    "controller:reference",
+    "controller:robot_state",
+    "robot:joint_command",
+)
+
+
+@dataclass(frozen=True)
+class StatusConfig:
+    """The REST status service.
+
+    Attributes:
+        bus: How to reach the bus.
+        name: Service name (liveliness token, heartbeat key).
+        host: HTTP bind address.
+        port: HTTP port.
+        expected: Services the deployment runs; one never seen on the bus shows as down.
+        inputs: ``service:topic`` pairs; a listed input whose newest sample is older than
+            ``topic_stale_after_s`` is named in that service's ``stale_inputs``.
+        stale_after_s: A heartbeat older than this makes its service stale [s].
+        topic_stale_after_s: A key with no sample for this long is stale [s].
+        supervisor_url: supervisord's XML-RPC server (``unix:///path/supervisor.sock``);
+            when set, its process states join the status.
+        token: Bearer token for the control endpoints; falls back to the environment
+            variable named by ``token_env``. Without a token control is disabled
+            (the service is read-only).
+        token_env: Environment variable holding the token.
+        heartbeat_period_s: Period of the service's own heartbeat [s].
+        recorder_timeout_s: How long a recorder command waits for the reply [s].
+    """
+
+    bus: BusConfig = field(default_factory=BusConfig)
+    name: str = "status"
+    host: str = "127.0.0.1"
+    port: int = 8080
+    expected: tuple[str, ...] = ()
+    inputs: tuple[str, ...] = COLLECTION_INPUTS
+    stale_after_s: float = 1.5
+    topic_stale_after_s: float = 1.0
+    supervisor_url: str | None = None
+    token: str | None = None
+    token_env: str = "BIFROST_STATUS_TOKEN"
+    heartbeat_period_s: float = 0.5
+    recorder_timeout_s: float = 5.0
