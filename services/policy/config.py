@@ -1,0 +1,156 @@
+"""Frozen configs of the policy: the model, its training, and the inference service.
+
+Every field is a plain scalar, string or tuple so that a config travels inside a
+checkpoint (``dataclasses.asdict``) and loads back with ``torch.load(weights_only=True)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from common.bus import BusConfig
+from common.errors import ConfigError
+
+__all__ = ["ENCODERS", "PolicyConfig", "ServiceConfig", "TrainConfig", "from_dict"]
+
+ENCODERS = ("cnn", "dinov2_vits14")
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """The diffusion policy's shape.
+
+    Attributes:
+        num_keypoints: 5 (K5, 47-D actions) or 7 (K7, 65-D).
+        horizon: Action chunk length H (48 in the paper).
+        q_low_history: Frames of the 15-D lower-body history (3 in the paper).
+        step_dt_s: Time between two chunk steps and two history frames [s] (the
+            keypoint rate is 1 / step_dt_s; 30 Hz, the wrist cameras' rate, by default).
+        encoder: ``cnn`` (small, from scratch) or ``dinov2_vits14``.
+        dinov2_weights: Local path of the official ``dinov2_vits14_pretrain.pth`` (None: random).
+        freeze_encoder: Keep the image encoder's weights fixed while training.
+        image_size: Side of the square wrist images [px].
+        feature_dim: Width of the CNN image feature (DINOv2-S gives 384).
+        cnn_channels: Channels of the CNN's stride-2 stages.
+        down_dims: U-Net channels per level (Diffusion Policy: 256, 512, 1024).
+        step_embed_dim: Width of the diffusion-step embedding.
+        kernel_size: U-Net temporal kernel; n_groups: GroupNorm groups.
+        train_timesteps: DDPM steps (squared-cosine schedule, epsilon prediction).
+        inference_steps: DDIM steps at inference.
+    """
+
+    num_keypoints: int = 5
+    horizon: int = 48
+    q_low_history: int = 3
+    step_dt_s: float = 1.0 / 30.0
+    encoder: str = "cnn"
+    dinov2_weights: str | None = None
+    freeze_encoder: bool = False
+    image_size: int = 224
+    feature_dim: int = 128
+    cnn_channels: tuple[int, ...] = (16, 32, 32, 64, 64)
+    down_dims: tuple[int, ...] = (256, 512, 1024)
+    step_embed_dim: int = 128
+    kernel_size: int = 5
+    n_groups: int = 8
+    train_timesteps: int = 100
+    inference_steps: int = 16
+
+    def __post_init__(self) -> None:
+        if self.encoder not in ENCODERS:
+            raise ConfigError(f"encoder {self.encoder!r} is unknown; valid encoders: {', '.join(ENCODERS)}")
+        if self.num_keypoints not in (5, 7):
+            raise ConfigError(f"num_keypoints is {self.num_keypoints}; valid layouts: 5 (K5), 7 (K7)")
+        if self.horizon % 2 ** (len(self.down_dims) - 1):
+            raise ConfigError(f"horizon {self.horizon} must be divisible by 2**{len(self.down_dims) - 1}")
+        if not 1 <= self.inference_steps <= self.train_timesteps:
+            raise ConfigError(f"inference_steps must be in [1, {self.train_timesteps}]")
+
+    @property
+    def action_dim(self) -> int:
+        return self.num_keypoints * 9 + 2
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training run.
+
+    Attributes:
+        dataset: Directory of an exported store (``python -m services.policy.dataset``).
+        out: Run directory (checkpoints ``last.pt`` and ``step_XXXXXX.pt``, ``metrics.jsonl``).
+        steps: Optimizer steps in total (a resumed run continues up to it).
+        batch_size, lr, weight_decay, warmup_steps: AdamW with linear warm-up then cosine decay.
+        encoder_lr_scale: Learning-rate factor of the image encoder (a pretrained ViT
+            fine-tunes with a smaller rate, as UMI does).
+        ema_power: EMA warm-up power (Diffusion Policy: 0.75); ema_max 0.9999.
+        ckpt_every: Steps between checkpoints.
+        seed: Seeds torch (model init, batches, noise) for a deterministic run.
+        device: ``cpu``, ``cuda`` or ``auto``.
+        num_threads: torch CPU threads (0: leave torch's default).
+        resume: Continue from ``out/last.pt`` if it exists.
+        val_fraction: Episodes held out for the validation metrics.
+    """
+
+    dataset: str = "data/policy_store"
+    out: str = "runs/policy"
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    steps: int = 20000
+    batch_size: int = 64
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    warmup_steps: int = 500
+    encoder_lr_scale: float = 0.1
+    ema_power: float = 0.75
+    ema_max: float = 0.9999
+    ckpt_every: int = 1000
+    log_every: int = 50
+    seed: int = 0
+    device: str = "auto"
+    num_threads: int = 0
+    resume: bool = True
+    val_fraction: float = 0.1
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """The inference service (``python -m services.policy``).
+
+    Attributes:
+        checkpoint: Trained checkpoint (``last.pt``); its EMA weights are used.
+        calibration: Latency calibration JSON (``services/policy/latency.py``); None: zeros.
+        executed_steps: Chunk steps executed before the next prediction (receding horizon).
+        max_obs_age_s: Observations (images, robot state) older than this are refused [s].
+        max_pair_skew_s: Largest left/right image stamp difference accepted [s].
+        inference_steps: DDIM steps (None: the checkpoint's).
+        device: ``cpu``, ``cuda`` or ``auto``; num_threads: torch CPU threads (0: default).
+        seed: Seeds the sampling noise.
+    """
+
+    checkpoint: str = "runs/policy/last.pt"
+    bus: BusConfig = field(default_factory=BusConfig)
+    calibration: str | None = None
+    executed_steps: int = 8
+    max_obs_age_s: float = 0.2
+    max_pair_skew_s: float = 0.02
+    inference_steps: int | None = None
+    device: str = "auto"
+    num_threads: int = 0
+    seed: int = 0
+    service: str = "policy"
+
+
+def from_dict(cls: type, data: dict[str, Any]):
+    """Rebuild a (nested) config dataclass from ``dataclasses.asdict`` output."""
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        value = data[f.name]
+        if dataclasses.is_dataclass(f.default_factory() if f.default_factory is not dataclasses.MISSING else None):
+            value = from_dict(type(f.default_factory()), value)
+        elif isinstance(value, list):
+            value = tuple(value)
+        kwargs[f.name] = value
+    return cls(**kwargs)
