@@ -76,6 +76,7 @@ class ControllerConfig:
         duration_s: Stop after this long [s]; None runs until SIGINT/SIGTERM.
         heartbeat_period_s: Heartbeat period [s].
         service: Service name (liveliness token, heartbeat key).
+        log_path: Write one JSON line per tick here (mode, faults, errors, timing).
     """
 
     rate_hz: float = 50.0
@@ -88,6 +89,7 @@ class ControllerConfig:
     duration_s: float | None = None
     heartbeat_period_s: float = 0.5
     service: str = "controller"
+    log_path: str | None = None
 
     def __post_init__(self) -> None:
         if not 1 <= self.rate_hz <= 1000:

@@ -188,3 +188,71 @@ class motion:  # noqa: N801 - reads as a function: motion("walk")(t)
 
 def tour() -> motion:
     return motion("tour")
+
+
+def publish(name: str, bus_cfg, rate_hz: float = 50.0, duration_s: float | None = None,
+            stop_after_s: float | None = None, loop: bool = False, stop=None) -> int:
+    """Publish motion ``name`` as References at ``rate_hz`` with absolute deadlines.
+
+    Args:
+        stop_after_s: Go silent after this long (the process stays alive): fault tests.
+    Returns:
+        The number of references published.
+    """
+    import threading
+    import time
+
+    from common.bus import Bus
+    from common.messages import now_ns
+    from common.topics import REFERENCE
+
+    mo = motion(name, loop=loop)
+    stop = stop or threading.Event()
+    duration = mo.duration_s if duration_s is None else duration_s
+    n = 0
+    with Bus(bus_cfg, "retarget") as bus:
+        pub = bus.publisher(REFERENCE)
+        dt = 1.0 / rate_hz
+        t0 = time.perf_counter()
+        next_t = t0
+        while not stop.is_set():
+            t = time.perf_counter() - t0
+            if t > duration:
+                break
+            if stop_after_s is None or t < stop_after_s:
+                pub.put(mo.at(t, stamp_ns=now_ns()))
+                n += 1
+            bus.heartbeat("running", rates_hz={"reference": pub.rate.rate_hz()}, info={"motion": name, "t": t})
+            next_t += dt
+            delay = next_t - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+    return n
+
+
+def main() -> None:
+    import argparse
+    import signal
+    import threading
+
+    from common.bus import BusConfig
+
+    p = argparse.ArgumentParser(description="Publish a synthetic whole-body reference on the bus (50 Hz).")
+    p.add_argument("--motion", default="stand", choices=sorted(MOTIONS))
+    p.add_argument("--connect", default="tcp/127.0.0.1:7447")
+    p.add_argument("--robot-id", default="g1")
+    p.add_argument("--rate-hz", type=float, default=50.0)
+    p.add_argument("--duration-s", type=float, default=None, help="default: the motion's length")
+    p.add_argument("--stop-after-s", type=float, default=None, help="go silent after this long")
+    p.add_argument("--loop", action="store_true")
+    a = p.parse_args()
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    n = publish(a.motion, BusConfig(robot_id=a.robot_id, connect=(a.connect,)), a.rate_hz, a.duration_s,
+                a.stop_after_s, a.loop, stop)
+    print(f'{{"published": {n}}}', flush=True)
+
+
+if __name__ == "__main__":
+    main()

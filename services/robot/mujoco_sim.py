@@ -67,6 +67,8 @@ class SimConfig:
         init_base_xy_yaw: Initial base position x, y [m] and yaw [rad]; the height is
             chosen so the feet touch the floor.
         hold_kp, hold_kd: Gains holding the initial pose until the first command.
+        freeze_until_command: In realtime mode, keep the physics still until the first
+            command arrives (the gantry a real G1 hangs on while the stack starts).
     """
 
     mjcf_path: str | None = None
@@ -83,6 +85,7 @@ class SimConfig:
     init_base_xy_yaw: tuple[float, float, float] = (0.0, 0.0, 0.0)
     hold_kp: tuple[float, ...] = _HOLD_KP
     hold_kd: tuple[float, ...] = _HOLD_KD
+    freeze_until_command: bool = True
 
     def __post_init__(self) -> None:
         if self.mode not in _MODES:
@@ -268,7 +271,10 @@ class MujocoSimRobot(Robot):
         next_t = time.perf_counter()
         self._wall_start, self._sim_start = next_t, self.sim_time_s
         while not self._stop.is_set():
-            self._step(n)
+            if self._commands or not cfg.freeze_until_command:
+                self._step(n)
+            else:
+                self._sim_start, self._wall_start = self.sim_time_s, time.perf_counter()
             next_t += period
             delay = next_t - time.perf_counter()
             if delay > 0:

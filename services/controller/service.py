@@ -1,0 +1,112 @@
+"""The controller as a bus service: Reference + RobotState in, JointCommand out, 50 Hz.
+
+The loop keeps absolute deadlines (:class:`~services.controller.loop.Ticker`); references
+arrive by Zenoh callback into the core's inbox, the robot state is read with a max age
+(stale → None → the safety machine holds). The heartbeat carries the safety state,
+tracking error, root drift, tick timing and the counts of rejected references.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+import time
+
+import numpy as np
+
+from common.bus import Bus
+from common.errors import StaleError
+from common.topics import JOINT_COMMAND, REFERENCE, ROBOT_STATE
+from services.controller.config import ControllerConfig
+from services.controller.loop import ControllerCore, Ticker
+
+__all__ = ["run"]
+
+
+def run(cfg: ControllerConfig, stop: threading.Event | None = None) -> dict:
+    """Run the controller until ``stop``, ``duration_s`` or SIGINT/SIGTERM.
+
+    Args:
+        cfg: The controller configuration.
+        stop: Set to stop the loop (tests, embedding).
+
+    Returns:
+        Summary figures of the run (also sent in the last heartbeat).
+    """
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+        signal.signal(signal.SIGINT, lambda *_: stop.set())
+    core = ControllerCore(cfg)
+    log = open(cfg.log_path, "w") if cfg.log_path else None  # noqa: SIM115 - closed below
+    joint_err: list[float] = []
+    root_err: list[float] = []
+    compute: list[float] = []
+    policy: list[float] = []
+    try:
+        with Bus(cfg.bus, cfg.service) as bus:
+            ref_sub = bus.subscriber(REFERENCE, callback=core.push_reference)
+            state_sub = bus.subscriber(ROBOT_STATE)
+            pub = bus.publisher(JOINT_COMMAND)
+            ticker = Ticker(cfg.dt_s)
+            t_end = None if cfg.duration_s is None else time.perf_counter() + cfg.duration_s
+            k = 0
+            while not stop.is_set() and (t_end is None or time.perf_counter() < t_end):
+                woke = ticker.wait()
+                try:
+                    state = state_sub.latest(cfg.safety.stale_state_s)
+                except StaleError:
+                    state = None
+                cmd, info = core.tick(state)
+                if cmd is not None:
+                    pub.put(cmd)
+                k += 1
+                compute.append(info.compute_s)
+                if info.policy_s:
+                    policy.append(info.policy_s)
+                if np.isfinite(info.joint_error_rad) and info.mode.value == "active":
+                    joint_err.append(info.joint_error_rad)
+                if np.isfinite(info.root_error_m) and info.mode.value == "active":
+                    root_err.append(info.root_error_m)
+                if log is not None:
+                    log.write(json.dumps({
+                        "k": k, "t": woke, "mode": info.mode.value, "faults": sorted(f.value for f in info.faults),
+                        "joint_err": info.joint_error_rad, "root_err": info.root_error_m,
+                        "yaw_err": info.yaw_error_rad, "compute_ms": info.compute_s * 1e3,
+                        "policy_ms": info.policy_s * 1e3, "ref_age_ticks": info.reference_age_ticks,
+                        "base_z": float(state.base_pos_m[2]) if state is not None and state.base_pos_m is not None
+                        else None,
+                    }) + "\n")
+                bus.heartbeat(
+                    info.mode.value, period_s=cfg.heartbeat_period_s,
+                    rates_hz={"reference": ref_sub.rate.rate_hz(), "state": state_sub.rate.rate_hz(),
+                              "command": pub.rate.rate_hz()},
+                    latencies_ms={"tick_jitter_p99": ticker.jitter_ms(99), "compute_mean":
+                                  float(np.mean(compute[-100:]) * 1e3),
+                                  "policy_mean": float(np.mean(policy[-100:]) * 1e3) if policy else 0.0},
+                    errors={**core.counters.faults, "overrun": ticker.overruns},
+                    info={"joint_error_rad": info.joint_error_rad, "root_error_m": info.root_error_m,
+                          "yaw_error_rad": info.yaw_error_rad, "reference_age_ticks": info.reference_age_ticks,
+                          "faults": ",".join(sorted(f.value for f in info.faults)),
+                          "references": core.counters.references, "commands": core.counters.commands,
+                          "rejected_references": sum(ref_sub.errors.snapshot().values())},
+                )
+            summary = {
+                "ticks": k, "final_mode": core.safety.mode.value,
+                "transitions": [(t, a.value, b.value, why) for t, a, b, why in core.safety.transitions],
+                "jitter_p99_ms": ticker.jitter_ms(99), "overruns": ticker.overruns,
+                "compute_ms_mean": float(np.mean(compute) * 1e3) if compute else 0.0,
+                "policy_ms_mean": float(np.mean(policy) * 1e3) if policy else 0.0,
+                "mean_joint_error_rad": float(np.mean(joint_err)) if joint_err else float("nan"),
+                "mean_root_error_m": float(np.mean(root_err)) if root_err else float("nan"),
+                "final_root_error_m": root_err[-1] if root_err else float("nan"),
+                "rejected_references": ref_sub.errors.snapshot(),
+                "faults": dict(core.counters.faults),
+            }
+            bus.heartbeat(core.safety.mode.value, force=True,
+                          info={k2: v for k2, v in summary.items() if isinstance(v, (int, float, str))})
+    finally:
+        if log is not None:
+            log.close()
+    return summary

@@ -1,0 +1,90 @@
+"""The robot bridge process: JointCommand in, RobotState out, on the bus.
+
+The simulated G1 runs in realtime mode (its own physics thread paced to the wall clock);
+this loop publishes its state at ``state_rate_hz`` with absolute deadlines, applies
+every command the moment it arrives (Zenoh callback), and publishes a heartbeat with the
+sim's real-time factor and counters. The real G1 (``backend="unitree"``) plugs in the
+same way.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+from dataclasses import dataclass, field, replace
+
+from common.bus import Bus, BusConfig
+from common.errors import ConfigError
+from common.messages import JointCommand
+from common.topics import JOINT_COMMAND, ROBOT_STATE
+from services.robot.base import make_robot
+from services.robot.mujoco_sim import SimConfig
+
+__all__ = ["RobotServiceConfig", "run"]
+
+
+@dataclass(frozen=True)
+class RobotServiceConfig:
+    """The robot bridge.
+
+    Attributes:
+        backend: Registered robot backend (``mujoco``, ``unitree``).
+        sim: Simulator settings (``mujoco`` only; the mode is forced to realtime).
+        state_rate_hz: RobotState publish rate [Hz].
+        bus: How to reach the bus.
+        duration_s: Stop after this long [s]; None runs until SIGINT/SIGTERM.
+        service: Service name.
+    """
+
+    backend: str = "mujoco"
+    sim: SimConfig = field(default_factory=lambda: SimConfig(mode="realtime"))
+    state_rate_hz: float = 200.0
+    bus: BusConfig = field(default_factory=BusConfig)
+    duration_s: float | None = None
+    service: str = "robot"
+
+
+def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
+    """Run the bridge until ``stop`` is set, ``duration_s`` passes or a signal arrives."""
+    if cfg.state_rate_hz <= 0:
+        raise ConfigError(f"state_rate_hz must be > 0, got {cfg.state_rate_hz}")
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+        signal.signal(signal.SIGINT, lambda *_: stop.set())
+    kwargs = {"config": replace(cfg.sim, mode="realtime")} if cfg.backend == "mujoco" else {}
+    robot = make_robot(cfg.backend, **kwargs)
+    counts = {"commands": 0, "states": 0, "command_errors": 0}
+    last_mode = {"mode": "none"}
+
+    with robot, Bus(cfg.bus, cfg.service) as bus:
+        def on_command(cmd: JointCommand) -> None:
+            robot.send_command(cmd)
+            counts["commands"] += 1
+            last_mode["mode"] = cmd.mode
+
+        bus.subscriber(JOINT_COMMAND, callback=on_command)
+        pub = bus.publisher(ROBOT_STATE)
+        dt = 1.0 / cfg.state_rate_hz
+        t_end = None if cfg.duration_s is None else time.perf_counter() + cfg.duration_s
+        next_t = time.perf_counter()
+        while not stop.is_set() and (t_end is None or time.perf_counter() < t_end):
+            pub.put(robot.read_state())
+            counts["states"] += 1
+            info = {"commands": counts["commands"], "command_mode": last_mode["mode"]}
+            if hasattr(robot, "real_time_factor"):
+                info["sim_rtf"] = robot.real_time_factor()
+                info["sim_time_s"] = robot.sim_time_s
+            bus.heartbeat("running", rates_hz={"state": pub.rate.rate_hz()}, info=info)
+            next_t += dt
+            delay = next_t - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -0.5:
+                next_t = time.perf_counter()
+        result = dict(counts)
+        if hasattr(robot, "real_time_factor"):
+            result["sim_rtf"] = robot.real_time_factor()
+        bus.heartbeat("stopped", force=True, info=result)
+    return result
