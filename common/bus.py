@@ -231,10 +231,16 @@ class Subscriber(Generic[M]):
             return float("inf") if self._slot.msg is None else time.monotonic() - self._slot.received
 
     def wait(self, timeout_s: float) -> bool:
-        """Block until a sample arrives after this call or ``timeout_s`` [s] passes."""
+        """Block until there is something to read or ``timeout_s`` [s] passes.
+
+        Queued topics: until the queue is non-empty. Newest-only topics: until a sample
+        arrives after this call. Returns whether one did.
+        """
         with self._cond:
             n = self.received
-            return self._cond.wait_for(lambda: self.received > n, timeout=timeout_s)
+            if self.topic.newest_only:
+                return self._cond.wait_for(lambda: self.received > n, timeout=timeout_s)
+            return self._cond.wait_for(lambda: bool(self._slot.queue), timeout=timeout_s)
 
     def drain(self) -> list[M]:
         """All queued messages in arrival order (queued topics only)."""

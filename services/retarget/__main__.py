@@ -1,0 +1,10 @@
+"""``python -m services.retarget --help``: run the retarget (SKR) service."""
+
+import logging
+
+import tyro
+
+from services.retarget.service import RetargetConfig, run
+
+logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+run(tyro.cli(RetargetConfig, description=__doc__))

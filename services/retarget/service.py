@@ -1,0 +1,223 @@
+"""The retarget service: keypoints (or policy chunks) in, G1 references out, on the bus.
+
+Collection mode: every :class:`~common.messages.KeypointFrame` on ``capture/keypoints``
+is retargeted (SKR by default) and published as a :class:`~common.messages.Reference`
+plus the lower-body joints :class:`~common.messages.LowerBody` (q_low), both stamped with
+the keypoint frame's stamp. A gap longer than ``reset_after_gap_s`` starts a new
+demonstration (SKR re-aligns on the next pelvis).
+
+Deployment mode: each :class:`~common.messages.ActionChunk` from the policy holds targets
+in the query-time pelvis frame (already decoded against the robot's forward kinematics,
+eq. rel_decode); its steps are solved and published when they fall due, steps already in
+the past are dropped, and a newer chunk replaces the rest of the old one.
+
+Bad input (NaN, zero quaternion, a missing keypoint, a target metres away, a solve whose
+residuals exceed the acceptance bounds) never produces a reference: the frame is dropped,
+counted by error class and named in the heartbeat's ``last_error``. Nothing ends the loop
+but a stop request.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import signal
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.bus import Bus, BusConfig
+from common.errors import BifrostError, ConfigError
+from common.geometry import mat_from_quat, transform
+from common.messages import ActionChunk, KeypointFrame, LowerBody, Reference, now_ns
+from common.topics import ACTION_CHUNK, KEYPOINTS, LOWER_BODY, REFERENCE
+from services.retarget.base import HumanKeypoints, RetargetResult, make_retargeter
+from services.retarget.gmr import GmrConfig
+from services.retarget.skr import SkrConfig
+
+__all__ = ["ResidualError", "RetargetConfig", "RetargetService", "run"]
+
+log = logging.getLogger("bifrost.retarget")
+_MODES = ("collection", "deployment")
+
+
+class ResidualError(BifrostError):
+    """The IK finished but its residuals exceed the acceptance bounds; the frame is dropped."""
+
+
+@dataclass(frozen=True)
+class RetargetConfig:
+    """Settings of the retarget service.
+
+    Attributes:
+        bus: How to reach the bus.
+        mode: "collection" (human keypoints in) or "deployment" (policy chunks in).
+        retargeter: Backend name: "skr" (the paper's) or "gmr" (the ablation baseline).
+        skr: SKR settings (layout, λ_leg, weights, calibration, iteration caps).
+        gmr: Settings of the GMR-style baseline, used when ``retargeter`` is "gmr".
+        reset_after_gap_s: A keypoint gap longer than this starts a new demonstration [s].
+        idle_after_s: No input for this long reports the state "idle" [s].
+        heartbeat_period_s: Heartbeat period [s].
+        service_name: Name on the bus (liveliness, heartbeat).
+    """
+
+    bus: BusConfig = field(default_factory=BusConfig)
+    mode: str = "collection"
+    retargeter: str = "skr"
+    skr: SkrConfig = field(default_factory=SkrConfig)
+    gmr: GmrConfig = field(default_factory=GmrConfig)
+    reset_after_gap_s: float = 2.0
+    idle_after_s: float = 1.0
+    heartbeat_period_s: float = 0.5
+    service_name: str = "retarget"
+
+    def __post_init__(self) -> None:
+        if self.mode not in _MODES:
+            raise ConfigError(f"retarget mode {self.mode!r} is not valid; valid modes: {', '.join(_MODES)}")
+        if self.retargeter not in ("skr", "gmr"):
+            raise ConfigError(f"unknown retargeter {self.retargeter!r}; available: gmr, skr")
+
+    @property
+    def num_keypoints(self) -> int:
+        return getattr(self, self.retargeter).num_keypoints
+
+
+class RetargetService:
+    """One retargeter on the bus; :meth:`spin_once` is one turn of the main loop."""
+
+    def __init__(self, cfg: RetargetConfig, bus: Bus):
+        self.cfg = cfg
+        self.bus = bus
+        self.retargeter = make_retargeter(cfg.retargeter, getattr(cfg, cfg.retargeter))
+        self.ref_pub = bus.publisher(REFERENCE)
+        self.low_pub = bus.publisher(LOWER_BODY)
+        if cfg.mode == "collection":
+            self.inputs = bus.subscriber(KEYPOINTS)
+        else:
+            self.inputs = bus.subscriber(ACTION_CHUNK)
+        self.errors: collections.Counter[str] = collections.Counter()
+        self.last_error = ""
+        self.solve_ms: collections.deque[float] = collections.deque(maxlen=500)
+        self.latency_ms: collections.deque[float] = collections.deque(maxlen=500)
+        self.residual_mm: collections.deque[float] = collections.deque(maxlen=500)
+        self.iterations: collections.deque[int] = collections.deque(maxlen=500)
+        self.not_converged = 0
+        self.published = 0
+        self._last_input = 0.0  # monotonic [s]
+        self._chunk: ActionChunk | None = None
+        self._next_step = 0
+
+    # ------------------------------------------------------------------ one frame
+    def _flag(self, err: Exception, what: str) -> None:
+        self.errors[type(err).__name__] += 1
+        self.last_error = f"{what}: {type(err).__name__}: {err}"
+
+    def _publish(self, stamp_ns: int, result: RetargetResult) -> None:
+        if not result.ok:
+            raise ResidualError(
+                f"IK residuals too large (max {1e3 * float(np.max(result.pos_residual_m)):.1f} mm, "
+                f"{np.degrees(float(np.max(result.rot_residual_rad))):.1f} deg); reference withheld")
+        self.ref_pub.put(Reference(
+            stamp_ns=stamp_ns, root_pos_m=result.root_pos_m, root_quat=result.root_quat_wxyz,
+            joint_pos=result.joints_rad, residual_m=result.pos_residual_m, converged=result.converged,
+        ))
+        self.low_pub.put(LowerBody(stamp_ns=stamp_ns, joint_pos=result.q_low))
+        self.published += 1
+        self.solve_ms.append(result.solve_time_s * 1e3)
+        self.latency_ms.append((now_ns() - stamp_ns) * 1e-6)
+        self.residual_mm.append(1e3 * float(np.max(result.pos_residual_m)))
+        self.iterations.append(sum(result.iterations))
+        self.not_converged += not result.converged
+
+    def handle_keypoints(self, msg: KeypointFrame) -> None:
+        now = time.monotonic()
+        if self._last_input and now - self._last_input > self.cfg.reset_after_gap_s:
+            log.info("keypoint gap of %.1f s: new demonstration", now - self._last_input)
+            self.retargeter.reset()
+        self._last_input = now
+        try:
+            frame = HumanKeypoints(msg.pos_m, msg.quat, msg.valid, msg.stamp_ns)
+            self._publish(msg.stamp_ns, self.retargeter.retarget(frame))
+        except BifrostError as err:
+            self._flag(err, f"keypoints seq {msg.seq}")
+
+    def _step_targets(self, chunk: ActionChunk, h: int) -> np.ndarray:
+        pelvis = transform(chunk.pelvis_pos_m, mat_from_quat(chunk.pelvis_quat))
+        return pelvis @ transform(chunk.pos_m[h], mat_from_quat(chunk.quat[h]))
+
+    def handle_due_steps(self) -> None:
+        """Deployment: solve and publish the chunk steps that fell due; drop past ones."""
+        chunk = self._chunk
+        if chunk is None:
+            return
+        now = now_ns()
+        stamps = chunk.step_stamps_ns
+        due = int(np.searchsorted(stamps, now, side="right"))
+        if due <= self._next_step:
+            return
+        if due - self._next_step > 1:  # more than one step fell due: only the newest matters
+            self.errors["StepDropped"] += due - self._next_step - 1
+        h = due - 1
+        self._next_step = due
+        try:
+            self._publish(int(stamps[h]), self.retargeter.solve(self._step_targets(chunk, h)))
+        except BifrostError as err:
+            self._flag(err, f"chunk seq {chunk.seq} step {h}")
+
+    def spin_once(self, timeout_s: float = 0.05) -> None:
+        if self.cfg.mode == "collection":
+            if self.inputs.wait(timeout_s):
+                for msg in self.inputs.drain():
+                    self.handle_keypoints(msg)
+        else:
+            try:
+                chunk = self.inputs.latest(max_age_s=float("inf"))
+            except BifrostError:
+                chunk = None
+            if chunk is not None and chunk is not self._chunk:
+                self._chunk, self._next_step = chunk, 0
+                self._last_input = time.monotonic()
+            self.handle_due_steps()
+            time.sleep(0.002)
+
+    # ------------------------------------------------------------------ health
+    def heartbeat(self) -> None:
+        idle = not self._last_input or time.monotonic() - self._last_input > self.cfg.idle_after_s
+        solve = np.asarray(self.solve_ms) if self.solve_ms else np.zeros(1)
+        lat = np.asarray(self.latency_ms) if self.latency_ms else np.zeros(1)
+        self.bus.heartbeat(
+            "idle" if idle else "running",
+            period_s=self.cfg.heartbeat_period_s,
+            rates_hz={"input": self.inputs.rate.rate_hz(), "reference": self.ref_pub.rate.rate_hz()},
+            latencies_ms={"solve_p50": float(np.percentile(solve, 50)), "solve_p99": float(np.percentile(solve, 99)),
+                          "input_to_reference_p99": float(np.percentile(lat, 99))},
+            errors=dict(self.errors),
+            last_error=self.last_error,
+            info={
+                "mode": self.cfg.mode, "retargeter": self.cfg.retargeter, "keypoints": self.cfg.num_keypoints,
+                "published": self.published, "not_converged": self.not_converged,
+                "residual_max_mm_p99": float(np.percentile(self.residual_mm, 99)) if self.residual_mm else 0.0,
+                "iterations_mean": float(np.mean(self.iterations)) if self.iterations else 0.0,
+            },
+        )
+
+
+def run(cfg: RetargetConfig, stop: threading.Event | None = None) -> None:
+    """Run the service until ``stop`` is set (or SIGTERM/SIGINT in the main thread)."""
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+        signal.signal(signal.SIGINT, lambda *_: stop.set())
+    with Bus(cfg.bus, cfg.service_name) as bus:
+        service = RetargetService(cfg, bus)
+        log.info("retarget (%s, %s, K%d) up", cfg.mode, cfg.retargeter, cfg.num_keypoints)
+        while not stop.is_set():
+            try:
+                service.spin_once()
+            except Exception as err:  # a bug must not take the service down; it is counted and logged
+                service._flag(err, "internal")
+                log.error("internal error:\n%s", traceback.format_exc())
+            service.heartbeat()
