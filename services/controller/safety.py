@@ -127,6 +127,7 @@ class SafetySupervisor:
         self.tick = 0
         self._mode_since = 0
         self._alpha = 0.0
+        self._ramp_ticks = 0
         self._ramp_from: np.ndarray | None = None
         self._clear_ticks = 0
 
@@ -174,7 +175,9 @@ class SafetySupervisor:
         """
         self.tick += 1
         faults = frozenset(faults)
-        if q_track is not None and not np.all(np.isfinite(q_track)):
+        if q_track is not None:
+            q_track = np.asarray(q_track, dtype=float)
+        if q_track is not None and (q_track.shape != (NUM_JOINTS,) or not np.all(np.isfinite(q_track))):
             faults |= {Fault.NONFINITE}
             q_track = None
         if q_track is None and self.mode in (Mode.RAMP, Mode.ACTIVE):
@@ -206,7 +209,9 @@ class SafetySupervisor:
         if self.mode is Mode.RAMP:
             if self._ramp_from is None:
                 self._ramp_from = self.last_q_des if self.last_q_des is not None else np.asarray(q_meas, float)
-            self._alpha = min(1.0, self._alpha + (self.dt_s / self.cfg.ramp_s if self.cfg.ramp_s > 0 else 1.0))
+            self._ramp_ticks += 1
+            n_ramp = max(1, int(round(self.cfg.ramp_s / self.dt_s)))
+            self._alpha = min(1.0, self._ramp_ticks / n_ramp)
             target = (1 - self._alpha) * self._ramp_from + self._alpha * np.asarray(q_track, float)
             out = self._emit(target, q_meas, kp, kd, faults)
             if self._alpha >= 1.0:
@@ -227,6 +232,7 @@ class SafetySupervisor:
 
     def _start_ramp(self, why: str) -> None:
         self._alpha = 0.0
+        self._ramp_ticks = 0
         self._ramp_from = None
         self._go(Mode.RAMP, why)
 

@@ -1,0 +1,110 @@
+"""Controller in lockstep with the real MuJoCo G1: TWIST2 stands and walks, PD baseline, drift correction."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.errors import AssetError, ConfigError
+from common.messages import Reference
+from services.controller import ControllerConfig, DriftConfig, TrackerConfig, make_tracker
+from services.controller.loop import ControllerCore, run_lockstep
+from services.controller.reference import ReferenceWindow
+from services.controller.synthetic import motion
+from services.controller.twist2 import OBS_DIM, Twist2Tracker, mimic_obs
+from services.robot.mujoco_sim import MujocoSimRobot
+
+
+def _ref_fn(mo):
+    return lambda t: mo.at(t, stamp_ns=int(1e9 + t * 1e9), seq=int(round(t * 50)))
+
+
+def test_reference_window_finite_differences():
+    w = ReferenceWindow(span=1)
+    yaw_rate, v = 0.5, 0.3
+    for k in range(3):
+        t = 0.02 * k
+        yaw = yaw_rate * t
+        w.push(Reference(stamp_ns=int(1e9 + t * 1e9), root_pos_m=[v * t, 0, 0.78],
+                         root_quat=[np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)], joint_pos=np.zeros(29)))
+    tgt = w.target()
+    np.testing.assert_allclose(tgt.root_lin_vel_w, [v, 0, 0], atol=1e-9)
+    np.testing.assert_allclose(tgt.root_ang_vel_w, [0, 0, yaw_rate], atol=1e-9)
+    m = mimic_obs(tgt)
+    assert m.shape == (35,)
+    assert m[2] == pytest.approx(0.78) and m[5] == pytest.approx(yaw_rate)
+    np.testing.assert_allclose(m[:2], [v * np.cos(yaw), -v * np.sin(yaw)], atol=1e-9)  # in the root frame
+
+
+def test_twist2_observation_layout():
+    tr = Twist2Tracker()
+    with MujocoSimRobot() as robot:
+        s = robot.read_state()
+        tgt = ReferenceWindow()
+        tgt.push(motion("stand").at(0.0, stamp_ns=1))
+        obs1 = tr.observation(s, tgt.target())
+        obs2 = tr.observation(s, tgt.target())
+    assert obs1.shape == (OBS_DIM,) == (1432,)
+    np.testing.assert_array_equal(obs1[127:127 * 10], 0)  # history: zeros at start
+    np.testing.assert_array_equal(obs2[127 * 10:127 * 11], obs1[:127])  # newest history slot = last obs
+    np.testing.assert_array_equal(obs1[-35:], obs1[:35])  # mimic(t) appended
+
+
+def test_tracker_registry_errors():
+    with pytest.raises(ConfigError, match="available trackers"):
+        make_tracker("nope")
+    with pytest.raises(AssetError, match="not found"):
+        make_tracker("twist2", policy_path="/nonexistent.onnx")
+
+
+def test_twist2_walks_2m_lockstep_and_drift_correction_helps():
+    mo = motion("walk")
+    res = {}
+    for drift in (False, True):
+        cfg = ControllerConfig(drift=DriftConfig(enabled=drift))
+        with MujocoSimRobot(table=False) as robot:
+            r = run_lockstep(robot, _ref_fn(mo), mo.duration_s + 0.5, cfg)
+            final_x = robot.read_state().base_pos_m[0]
+        s = r.summary()
+        assert not s["fell"] and s["final_mode"] == "active"
+        assert s["mean_joint_error_rad"] < 0.1
+        assert final_x > 1.5  # walked forward most of the 2 m
+        res[drift] = s
+    assert res[True]["final_root_error_m"] < res[False]["final_root_error_m"]
+    assert res[True]["final_yaw_error_rad"] < res[False]["final_yaw_error_rad"]
+
+
+def test_twist2_crouches_to_pelvis_height_near_055():
+    mo = motion("crouch")
+    with MujocoSimRobot(table=False) as robot:
+        r = run_lockstep(robot, _ref_fn(mo), mo.duration_s, ControllerConfig(drift=DriftConfig(enabled=True)))
+    s = r.summary()
+    assert not s["fell"] and s["min_base_height_m"] < 0.62
+
+
+def test_pd_passthrough_baseline_sends_the_reference_and_has_no_balance():
+    """The honest baseline: q_des is the reference; without balance the G1 falls (measured)."""
+    mo = motion("stand")
+    sent = []
+    with MujocoSimRobot(table=False) as robot:
+        r = run_lockstep(robot, _ref_fn(mo), 6.0, ControllerConfig(tracker=TrackerConfig(name="pd")),
+                         on_tick=lambda k, cmd, info: sent.append((info.mode.value, cmd)))
+    active = [c for m, c in sent if m == "active"]
+    assert active
+    np.testing.assert_allclose(active[0].q_des, mo.sample(0.0)[2], atol=1e-9)
+    assert r.fell and r.modes[-1] in ("hold", "damping")
+
+
+def test_stale_reference_holds_within_3_ticks_then_damps():
+    mo = motion("stand")
+    cfg = ControllerConfig()
+    cfg = ControllerConfig(safety=type(cfg.safety)(ramp_s=0.2, hold_timeout_s=0.5))
+    stop_at = 1.5
+    with MujocoSimRobot(table=False) as robot:
+        core = ControllerCore(cfg)
+        r = run_lockstep(robot, lambda t: _ref_fn(mo)(t) if t < stop_at else None, 2.5, cfg, core=core)
+    k_last = int(round(stop_at / cfg.dt_s)) - 1
+    k_hold = next(k for k, m in enumerate(r.modes) if k > k_last and m == "hold")
+    assert k_hold - k_last <= 3
+    k_damp = next(k for k, m in enumerate(r.modes) if k > k_hold and m == "damping")
+    assert (k_damp - k_hold) * cfg.dt_s == pytest.approx(0.5, abs=0.05)

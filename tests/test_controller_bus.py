@@ -1,0 +1,95 @@
+"""Controller and simulated robot on a real Zenoh bus (loopback, multicast off).
+
+The reference publisher runs as a separate process and is SIGSTOPped mid-run; garbage
+references (NaN, wrong shape) are injected on the same key and must be rejected and
+counted, never used.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+
+from common.bus import Bus
+from common.messages import Reference, encode
+from common.topics import REFERENCE
+from services.controller import ControllerConfig, SafetyConfig
+from services.controller.service import run as run_controller
+from services.robot.mujoco_sim import SimConfig
+from services.robot.service import RobotServiceConfig
+from services.robot.service import run as run_robot
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _garbage_payloads() -> list[bytes]:
+    good = Reference(stamp_ns=time.time_ns(), root_pos_m=[0, 0, 0.78], root_quat=[1, 0, 0, 0],
+                     joint_pos=np.zeros(29))
+    body = msgpack.unpackb(encode(good))
+    nan = dict(body)
+    nan["joint_pos"] = {"dtype": "<f8", "shape": [29], "data": np.full(29, np.nan).tobytes()}
+    short = dict(body)
+    short["joint_pos"] = {"dtype": "<f8", "shape": [12], "data": np.zeros(12).tobytes()}
+    return [msgpack.packb(nan), msgpack.packb(short), b"\x00not msgpack"]
+
+
+def test_bus_in_the_loop_sigstop_and_garbage(bus_config, tmp_path):
+    log = tmp_path / "ticks.jsonl"
+    stop = threading.Event()
+    ccfg = ControllerConfig(bus=bus_config, log_path=str(log),
+                            safety=SafetyConfig(ramp_s=0.5, hold_timeout_s=0.5))
+    rcfg = RobotServiceConfig(bus=bus_config, sim=SimConfig(mode="realtime", table=False))
+    out: dict = {}
+    threads = [threading.Thread(target=lambda: out.setdefault("robot", run_robot(rcfg, stop))),
+               threading.Thread(target=lambda: out.setdefault("controller", run_controller(ccfg, stop)))]
+    for t in threads:
+        t.start()
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    pub = subprocess.Popen([sys.executable, "-m", "services.controller.synthetic", "--motion", "stand",
+                            "--duration-s", "60", "--connect", bus_config.connect[0], "--robot-id",
+                            bus_config.robot_id], cwd=ROOT, env=env)
+    try:
+        deadline = time.time() + 40
+        while time.time() < deadline:  # wait until the controller is active
+            if log.exists() and '"mode": "active"' in log.read_text():
+                break
+            time.sleep(0.2)
+        with Bus(bus_config, "garbage") as bus:
+            raw = bus.session.declare_publisher(bus.key(REFERENCE))
+            for payload in _garbage_payloads():
+                raw.put(payload)
+            time.sleep(1.0)
+            raw.undeclare()
+        pub.send_signal(signal.SIGSTOP)
+        time.sleep(1.5)
+    finally:
+        pub.send_signal(signal.SIGCONT)
+        pub.terminate()
+        pub.wait(10)
+        stop.set()
+        for t in threads:
+            t.join(20)
+    ticks = [json.loads(line) for line in log.read_text().splitlines()]
+    modes = [t["mode"] for t in ticks]
+    assert "active" in modes
+    summary = out["controller"]
+    rejected = summary["rejected_references"]
+    assert rejected.get("NonFiniteError") == 1 and rejected.get("ShapeError") == 1
+    assert rejected.get("DecodeError") == 1
+    # The garbage never reached the tracker: active throughout the injection.
+    k_last_ref = max(i for i, t in enumerate(ticks) if t["ref_age_ticks"] == 0)
+    assert all(m == "active" for m in modes[k_last_ref - 40:k_last_ref + 1])
+    k_hold = next(i for i in range(k_last_ref, len(ticks)) if modes[i] == "hold")
+    assert k_hold - k_last_ref <= 3
+    k_damp = next(i for i in range(k_hold, len(ticks)) if modes[i] == "damping")
+    assert abs((k_damp - k_hold) * 0.02 - 0.5) < 0.1
+    assert out["robot"]["commands"] > 50

@@ -1,0 +1,92 @@
+"""The safety state machine: transitions, and a property test on garbage input."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common.g1 import NUM_JOINTS, POS_LOWER, POS_UPPER
+from services.controller.safety import Fault, Mode, SafetyConfig, SafetySupervisor
+from services.controller.twist2 import TWIST2_DEFAULT_POS, TWIST2_KD, TWIST2_KP
+
+Q0 = np.asarray(TWIST2_DEFAULT_POS)
+
+
+def _run(sup: SafetySupervisor, n: int, faults=frozenset(), q=Q0):
+    out = None
+    for _ in range(n):
+        out = sup.update(faults, q, Q0, TWIST2_KP, TWIST2_KD)
+    return out
+
+
+def test_start_ramp_active_hold_damping():
+    sup = SafetySupervisor(SafetyConfig(ramp_s=0.2, hold_timeout_s=0.1), dt_s=0.02)
+    out = sup.update({Fault.REFERENCE_STALE}, None, Q0, TWIST2_KP, TWIST2_KD, inputs_ready=False)
+    assert out.mode is Mode.DAMPING and out.q_des is None  # nothing sent before the first ramp
+    out = _run(sup, 1)
+    assert out.mode is Mode.RAMP
+    out = _run(sup, 10)
+    assert out.mode is Mode.ACTIVE
+    out = _run(sup, 1, {Fault.FALL})
+    assert out.mode is Mode.HOLD
+    out = _run(sup, 5)
+    assert out.mode is Mode.DAMPING and np.all(out.kp == 0) and np.all(out.kd > 0)
+    assert _run(sup, 20).mode is Mode.DAMPING  # latched
+    sup.rearm()
+    assert _run(sup, 1).mode is Mode.RAMP
+
+
+def test_stale_reference_recovers_other_faults_do_not():
+    sup = SafetySupervisor(SafetyConfig(ramp_s=0.02, hold_timeout_s=10, recover_ticks=3), dt_s=0.02)
+    _run(sup, 3)
+    assert sup.mode is Mode.ACTIVE
+    _run(sup, 1, {Fault.REFERENCE_STALE})
+    assert sup.mode is Mode.HOLD
+    _run(sup, 4)
+    assert sup.mode in (Mode.RAMP, Mode.ACTIVE)
+    _run(sup, 3)
+    _run(sup, 1, {Fault.JOINT_LIMIT})
+    _run(sup, 20)
+    assert sup.mode is Mode.HOLD
+
+
+def test_ramp_is_gradual_and_step_bounded():
+    cfg = SafetyConfig(ramp_s=1.0, max_step_rad=0.05)
+    sup = SafetySupervisor(cfg, dt_s=0.02)
+    start = Q0.copy()
+    target = np.clip(Q0 + 0.5, POS_LOWER, POS_UPPER)
+    prev = start
+    for _ in range(60):
+        out = sup.update(set(), target, start, TWIST2_KP, TWIST2_KD)
+        assert np.all(np.abs(out.q_des - prev) <= cfg.max_step_rad + 1e-12)
+        prev = out.q_des
+    np.testing.assert_allclose(prev, target, atol=1e-9)
+
+
+garbage = st.one_of(
+    st.none(),
+    st.lists(st.floats(allow_nan=True, allow_infinity=True, width=64), min_size=NUM_JOINTS, max_size=NUM_JOINTS),
+    st.lists(st.floats(-1e6, 1e6), min_size=0, max_size=40),
+)
+faults = st.sets(st.sampled_from(list(Fault)), max_size=3)
+
+
+@settings(max_examples=150, deadline=None)
+@given(steps=st.lists(st.tuples(garbage, faults), min_size=1, max_size=60),
+       max_step=st.floats(0.01, 1.0))
+def test_every_command_inside_limits_and_step_bounds(steps, max_step):
+    sup = SafetySupervisor(SafetyConfig(ramp_s=0.1, hold_timeout_s=0.2, max_step_rad=max_step,
+                                        publish_before_start=True), dt_s=0.02)
+    prev = None
+    for q_raw, fs in steps:
+        q = None if q_raw is None else np.asarray(q_raw, dtype=float)
+        out = sup.update(fs, q, Q0, TWIST2_KP, TWIST2_KD)
+        if out.q_des is None:
+            continue
+        assert out.q_des.shape == (NUM_JOINTS,) and np.all(np.isfinite(out.q_des))
+        assert np.all(out.q_des >= POS_LOWER - 1e-12) and np.all(out.q_des <= POS_UPPER + 1e-12)
+        assert np.all(out.kp >= 0) and np.all(out.kd >= 0)
+        if prev is not None:
+            assert np.all(np.abs(out.q_des - prev) <= max_step + 1e-9)
+        prev = out.q_des
