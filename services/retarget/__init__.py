@@ -23,7 +23,13 @@ from services.retarget.resample import (
     interpolate_references,
     slerp,
 )
-from services.retarget.skr import KeypointOffset, SkrConfig, SkrRetargeter, targets_from_pelvis_frame
+from services.retarget.skr import (
+    KeypointOffset,
+    SkrConfig,
+    SkrRetargeter,
+    human_from_robot_poses,
+    targets_from_pelvis_frame,
+)
 
 __all__ = [
     "CONTROL_DT_S",
@@ -39,6 +45,7 @@ __all__ = [
     "StampOrderError",
     "UnreachableKeypointError",
     "available_retargeters",
+    "human_from_robot_poses",
     "interpolate_references",
     "make_retargeter",
     "register_retargeter",

@@ -63,7 +63,7 @@ from services.retarget.base import (
     validate_keypoints,
 )
 
-__all__ = ["KeypointOffset", "SkrConfig", "SkrRetargeter", "targets_from_pelvis_frame"]
+__all__ = ["KeypointOffset", "SkrConfig", "SkrRetargeter", "human_from_robot_poses", "targets_from_pelvis_frame"]
 
 _P, _LF, _RF, _LT, _RT, _LK, _RK = (
     Keypoint.PELVIS, Keypoint.LEFT_FOOT, Keypoint.RIGHT_FOOT, Keypoint.LEFT_TCP, Keypoint.RIGHT_TCP,
@@ -242,6 +242,28 @@ def targets_from_pelvis_frame(kin: G1Kinematics, q_current: np.ndarray, targets_
     """
     pelvis = kin.keypoint_poses(q_current, (_P,))[0]
     return pelvis @ np.asarray(targets_pel, dtype=float)
+
+
+def human_from_robot_poses(poses: np.ndarray, leg_scale: float = 0.75, floor_z_m: float = 0.0,
+                           stamp_ns: int = 0) -> HumanKeypoints:
+    """A synthetic human frame whose SKR targets are ``poses``: the inverse of eq. leg_scaling.
+
+    The z of each pelvis→foot/knee displacement is divided by λ_leg (the human's legs are
+    longer), then the frame is shifted vertically so that the lower foot is at
+    ``floor_z_m``, as a tracked human would stand. Used by the simulated demonstrator,
+    the tests and the benchmarks.
+
+    Args:
+        poses: (K, 4, 4) robot keypoint poses in layout order (K5 or K7).
+    """
+    poses = np.array(poses, dtype=float)
+    kps = layout(poses.shape[0])
+    leg = np.array([kp in _LEG for kp in kps])
+    pos = poses[:, :3, 3]
+    pelvis_z = pos[kps.index(_P), 2]
+    pos[leg, 2] = pelvis_z + (pos[leg, 2] - pelvis_z) / leg_scale
+    pos[:, 2] += floor_z_m - pos[[kps.index(_LF), kps.index(_RF)], 2].min()
+    return HumanKeypoints.from_poses(poses, stamp_ns=stamp_ns)
 
 
 class SkrRetargeter(Retargeter):

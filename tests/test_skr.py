@@ -1,0 +1,192 @@
+"""SKR on the real G1 model: leg scaling, recovery of FK targets, limits, bad input, temporal consistency."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.errors import ConfigError, RetargetError
+from common.g1 import K5, K7, Keypoint
+from common.kinematics import G1Kinematics, random_stance, smooth_stance_trajectory
+from services.retarget import (
+    HumanKeypoints,
+    InvalidKeypointError,
+    MissingKeypointError,
+    RetargetResult,
+    SkrConfig,
+    SkrRetargeter,
+    UnreachableKeypointError,
+    available_retargeters,
+    human_from_robot_poses,
+    make_retargeter,
+    targets_from_pelvis_frame,
+)
+
+#: Largest joint step between consecutive 90 Hz frames on a smooth input [rad]: 13.5 rad/s,
+#: below every G1 actuator's velocity limit (20-37 rad/s) and far below a jump to another
+#: IK branch (an elbow or wrist flip is >= 1 rad); the input itself moves <= 0.035 rad/frame.
+MAX_JOINT_STEP_RAD = 0.15
+COLD = SkrConfig(max_iters=(30, 100), height_mode="none", align_xy=False)
+
+
+@pytest.fixture(scope="module")
+def kin() -> G1Kinematics:
+    return G1Kinematics()
+
+
+@pytest.fixture(scope="module")
+def skr(kin) -> SkrRetargeter:
+    return SkrRetargeter(kinematics=kin)
+
+
+@pytest.fixture(scope="module")
+def stance(kin) -> np.ndarray:
+    return random_stance(kin, np.random.default_rng(7), crouch=0.5)
+
+
+def test_leg_scaling_touches_only_foot_and_knee_z(kin, stance):
+    skr = SkrRetargeter(SkrConfig(num_keypoints=7, height_mode="none", align_xy=False), kin)
+    human = HumanKeypoints.from_poses(kin.keypoint_poses(stance, K7))
+    targets = skr.adjust(human)
+    pelvis_z = human.positions_m[0, 2]
+    for i, kp in enumerate(K7):
+        expected = human.positions_m[i].copy()
+        if kp in (Keypoint.LEFT_FOOT, Keypoint.RIGHT_FOOT, Keypoint.LEFT_KNEE, Keypoint.RIGHT_KNEE):
+            expected[2] = pelvis_z + 0.75 * (expected[2] - pelvis_z)
+        np.testing.assert_allclose(targets[i, :3, 3], expected, atol=1e-12)
+    np.testing.assert_allclose(targets[:, :3, :3], kin.keypoint_poses(stance, K7)[:, :3, :3], atol=1e-12)
+
+
+def test_floor_and_xy_alignment_put_the_feet_on_the_floor(kin, stance):
+    skr = SkrRetargeter(kinematics=kin)
+    skr.reset()
+    human = human_from_robot_poses(kin.keypoint_poses(stance, K5))
+    moved = HumanKeypoints(human.positions_m + (3.0, -2.0, 0.4), human.quats_wxyz)  # tracking origin elsewhere
+    targets = skr.adjust(moved)
+    assert min(targets[1, 2, 3], targets[2, 2, 3]) == pytest.approx(0.0, abs=1e-12)
+    np.testing.assert_allclose(targets[0, :2, 3], skr.q[:2], atol=1e-12)  # pelvis on the reset pelvis (x, y)
+    robot = kin.keypoint_poses(stance, K5)
+    np.testing.assert_allclose(targets[:, :3, 3] - targets[0, :3, 3], robot[:, :3, 3] - robot[0, :3, 3], atol=1e-12)
+
+
+def test_recovers_fk_targets_of_random_stances(kin):
+    """Cold start from the nominal pose (the hard case; a local minimum can cost the odd mm)."""
+    skr = SkrRetargeter(COLD, kin)
+    rng = np.random.default_rng(100)
+    base_mm, tcp_mm, tcp_deg = [], [], []
+    for _ in range(6):
+        q = random_stance(kin, rng)
+        skr.reset()
+        result = skr.solve(kin.keypoint_poses(q, K5))
+        assert isinstance(result, RetargetResult) and result.q.shape == (36,) and result.q_low.shape == (15,)
+        assert len(result.iterations) == 2
+        base_mm.append(1e3 * result.pos_residual_m[:3].max())  # pelvis and feet
+        assert kin.within_limits(result.q)
+        np.testing.assert_allclose(np.linalg.norm(result.q[3:7]), 1.0)
+        tcp_mm.append(1e3 * result.pos_residual_m[3:].max())
+        tcp_deg.append(np.degrees(result.rot_residual_rad[3:]).max())
+    assert np.median(base_mm) < 5.0 and max(base_mm) < 20.0
+    assert np.median(tcp_mm) < 10.0 and np.median(tcp_deg) < 5.0
+
+
+def test_human_pipeline_recovers_robot_pose(kin, stance):
+    skr = SkrRetargeter(SkrConfig(max_iters=(30, 100)), kin)
+    skr.reset()  # nominal pose, pelvis (x, y) = (0, 0) as the stance's
+    result = skr.retarget(human_from_robot_poses(kin.keypoint_poses(stance, K5)))
+    robot = kin.keypoint_poses(result.q, K5)
+    truth = kin.keypoint_poses(stance, K5)
+    assert np.linalg.norm(robot[:3, :3, 3] - truth[:3, :3, 3], axis=1).max() < 5e-3
+    assert np.linalg.norm(robot[3:, :3, 3] - truth[3:, :3, 3], axis=1).max() < 10e-3
+
+
+def test_k7_layout_and_q_low(kin, stance):
+    skr = SkrRetargeter(SkrConfig(num_keypoints=7, max_iters=(30, 100), height_mode="none", align_xy=False), kin)
+    result = skr.solve(kin.keypoint_poses(stance, K7))
+    assert result.keypoints == K7 and result.pos_residual_m.shape == (7,)
+    assert result.pos_residual_m.max() < 10e-3
+    np.testing.assert_array_equal(result.q_low, result.q[7:22])
+
+
+def test_unreachable_target_respects_limits_and_is_flagged(kin, skr):
+    q = kin.standing_configuration()
+    targets = kin.keypoint_poses(q, K5)
+    targets[3, :3, 3] += (1.0, 0.3, 0.2)  # left TCP 1 m beyond the arm's reach
+    skr.reset(q)
+    result = skr.solve(targets)
+    assert kin.within_limits(result.q)
+    assert not result.ok and result.pos_residual_m[3] > 0.05
+
+
+def _human(kin, q) -> HumanKeypoints:
+    return human_from_robot_poses(kin.keypoint_poses(q, K5))
+
+
+def test_bad_input_raises_typed_errors(kin, skr):
+    good = _human(kin, kin.standing_configuration())
+    skr.reset()
+    skr.retarget(good)
+    nan = good.positions_m.copy()
+    nan[3, 1] = np.nan
+    with pytest.raises(InvalidKeypointError, match="left_tcp"):
+        skr.retarget(HumanKeypoints(nan, good.quats_wxyz))
+    zero = good.quats_wxyz.copy()
+    zero[1] = 0.0
+    with pytest.raises(InvalidKeypointError, match="unit norm"):
+        skr.retarget(HumanKeypoints(good.positions_m, zero))
+    far = good.positions_m.copy()
+    far[4] += (5.0, 0.0, 0.0)
+    with pytest.raises(UnreachableKeypointError, match="right_tcp"):
+        skr.retarget(HumanKeypoints(far, good.quats_wxyz))
+    with pytest.raises(MissingKeypointError, match="right_foot"):
+        skr.retarget(HumanKeypoints(good.positions_m, good.quats_wxyz, np.array([1, 1, 0, 1, 1], bool)))
+    with pytest.raises(MissingKeypointError):
+        skr.retarget(HumanKeypoints(good.positions_m[:4], good.quats_wxyz[:4]))
+    bad_targets = kin.keypoint_poses(kin.standing_configuration(), K5)
+    bad_targets[2, 0, 3] = np.inf
+    with pytest.raises(InvalidKeypointError):
+        skr.solve(bad_targets)
+    for err in (InvalidKeypointError, UnreachableKeypointError, MissingKeypointError):
+        assert issubclass(err, RetargetError)
+
+
+def test_smooth_trajectory_has_no_joint_jumps(kin):
+    traj = smooth_stance_trajectory(kin, 270, seed=1)
+    skr = SkrRetargeter(kinematics=kin)
+    skr.reset(traj[0])
+    qs, worst = [], 0.0
+    for q in traj:
+        result = skr.retarget(_human(kin, q))
+        qs.append(result.q)
+        worst = max(worst, result.pos_residual_m.max())
+        assert kin.within_limits(result.q)
+    step = np.abs(np.diff(np.array(qs)[:, 7:], axis=0)).max()
+    assert step < MAX_JOINT_STEP_RAD
+    assert worst < 10e-3
+
+
+def test_deployment_targets_from_pelvis_frame(kin, stance):
+    rel = kin.keypoint_poses_in_pelvis(stance, K5)
+    np.testing.assert_allclose(targets_from_pelvis_frame(kin, stance, rel), kin.keypoint_poses(stance, K5), atol=1e-12)
+
+
+def test_config_validation_and_registry():
+    with pytest.raises(ConfigError, match="height_mode"):
+        SkrConfig(height_mode="ceiling")
+    with pytest.raises(RetargetError.__mro__[1]):  # FrameError lists the valid layouts
+        SkrConfig(num_keypoints=6)
+    assert set(available_retargeters()) >= {"skr", "gmr"}
+    with pytest.raises(ConfigError, match="available"):
+        make_retargeter("nope")
+
+
+def test_gmr_baseline_same_interface(kin, stance):
+    gmr = make_retargeter("gmr", kinematics=kin)
+    gmr.reset(kin.standing_configuration())
+    result = gmr.retarget(_human(kin, stance))
+    assert isinstance(result, RetargetResult)
+    assert result.q.shape == (36,) and result.q_low.shape == (15,) and len(result.iterations) == 2
+    assert np.all(np.isfinite(result.pos_residual_m))
+    nan = _human(kin, stance).positions_m.copy()
+    nan[0, 0] = np.nan
+    with pytest.raises(InvalidKeypointError):
+        gmr.retarget(HumanKeypoints(nan, _human(kin, stance).quats_wxyz))
