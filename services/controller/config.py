@@ -77,6 +77,9 @@ class ControllerConfig:
         heartbeat_period_s: Heartbeat period [s].
         service: Service name (liveliness token, heartbeat key).
         log_path: Write one JSON line per tick here (mode, faults, errors, timing).
+        rt_priority: SCHED_FIFO priority of the loop process (1-99; 0 leaves the default
+            scheduler). Needs CAP_SYS_NICE/root; without it a warning is logged and the
+            loop runs at normal priority.
     """
 
     rate_hz: float = 50.0
@@ -90,6 +93,7 @@ class ControllerConfig:
     heartbeat_period_s: float = 0.5
     service: str = "controller"
     log_path: str | None = None
+    rt_priority: int = 0
 
     def __post_init__(self) -> None:
         if not 1 <= self.rate_hz <= 1000:

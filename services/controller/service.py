@@ -24,6 +24,18 @@ from services.controller.loop import ControllerCore, Ticker
 __all__ = ["run"]
 
 
+def _set_rt_priority(priority: int) -> None:
+    """SCHED_FIFO for this process (the 50 Hz loop must not wait behind the sim or SKR)."""
+    import os
+    import sys
+
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError, AttributeError) as err:
+        print(f"controller: could not set SCHED_FIFO {priority} ({err}); running at normal priority",
+              file=sys.stderr, flush=True)
+
+
 def run(cfg: ControllerConfig, stop: threading.Event | None = None) -> dict:
     """Run the controller until ``stop``, ``duration_s`` or SIGINT/SIGTERM.
 
@@ -39,6 +51,8 @@ def run(cfg: ControllerConfig, stop: threading.Event | None = None) -> dict:
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
         signal.signal(signal.SIGINT, lambda *_: stop.set())
     core = ControllerCore(cfg)
+    if cfg.rt_priority > 0:
+        _set_rt_priority(cfg.rt_priority)
     log = open(cfg.log_path, "w") if cfg.log_path else None  # noqa: SIM115 - closed below
     joint_err: list[float] = []
     root_err: list[float] = []
