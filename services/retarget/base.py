@@ -85,7 +85,8 @@ class RetargetResult:
         pos_residual_m: (K,) distance between each target and the robot keypoint [m].
         rot_residual_rad: (K,) angle between each target and the robot keypoint [rad].
         iterations: Gauss-Newton (or QP) iterations per stage.
-        converged: Every stage stopped on its step tolerance, not on its iteration cap.
+        converged: The final stage (which holds every task) stopped on its tolerances, not on
+            its iteration cap.
         ok: The residuals are within the retargeter's acceptance bounds; a reference with
             ok False must be flagged downstream, never used silently.
         solve_time_s: Wall time of the solve [s].

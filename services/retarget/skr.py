@@ -73,6 +73,25 @@ _LEG = (_LF, _RF, _LK, _RK)
 _HEIGHT_MODES = ("floor", "initial", "none")
 
 
+def _quat_tensor() -> np.ndarray:
+    """T (16, 9) with R(q).ravel() = (q qᵀ).ravel() @ T / |q|² for q = (w, x, y, z) (homogeneous form)."""
+    t = np.zeros((4, 4, 3, 3))
+    w, x, y, z = range(4)
+    for (a, b), (i, j), c in (
+        ((w, w), (0, 0), 1), ((x, x), (0, 0), 1), ((y, y), (0, 0), -1), ((z, z), (0, 0), -1),
+        ((w, w), (1, 1), 1), ((x, x), (1, 1), -1), ((y, y), (1, 1), 1), ((z, z), (1, 1), -1),
+        ((w, w), (2, 2), 1), ((x, x), (2, 2), -1), ((y, y), (2, 2), -1), ((z, z), (2, 2), 1),
+        ((x, y), (0, 1), 2), ((w, z), (0, 1), -2), ((x, z), (0, 2), 2), ((w, y), (0, 2), 2),
+        ((x, y), (1, 0), 2), ((w, z), (1, 0), 2), ((y, z), (1, 2), 2), ((w, x), (1, 2), -2),
+        ((x, z), (2, 0), 2), ((w, y), (2, 0), -2), ((y, z), (2, 1), 2), ((w, x), (2, 1), 2),
+    ):
+        t[a, b, i, j] += c
+    return t.reshape(16, 9)
+
+
+_QUAT_T = _quat_tensor()
+
+
 @dataclass(frozen=True)
 class KeypointOffset:
     """Fixed calibrated pose of the robot keypoint frame in the (adjusted) human keypoint frame.
@@ -144,7 +163,7 @@ class SkrConfig:
     align_xy: bool = True
     height_mode: str = "floor"
     floor_z_m: float = 0.0
-    max_iters: tuple[int, int] = (4, 10)
+    max_iters: tuple[int, int] = (2, 10)
     step_tol: float = 1e-4
     pos_tol_m: float = 5e-4
     rot_tol_rad: float = 5e-3
@@ -303,6 +322,7 @@ class SkrRetargeter(Retargeter):
         self._off_pos = np.array([o.pos_m for o in off], dtype=float)
         self._off_rot = mat_from_quat(np.array([o.quat_wxyz for o in off], dtype=float))
         self._has_offsets = bool(cfg.offsets)
+        self._has_world = not (np.allclose(self._world_rot, np.eye(3)) and not self._world_pos.any())
         self._nominal = kin.standing_configuration()
         self._nominal_upper = self._nominal[7 + 12:].copy()
         self._posture_grad = np.zeros(NV - 18)
@@ -334,16 +354,30 @@ class SkrRetargeter(Retargeter):
     def adjust(self, frame: HumanKeypoints) -> np.ndarray:
         """Robot-frame targets (K, 4, 4) of a human frame: steps 1–4 of the module docstring.
 
-        Stateful: the first frame after :meth:`reset` fixes the alignment.
+        Stateful: the first frame after :meth:`reset` fixes the alignment. Raises the typed
+        errors of :meth:`validate`, and :class:`UnreachableKeypointError` for a target
+        farther than ``max_reach_m`` from the pelvis.
         """
-        self.validate(frame)
         cfg = self.cfg
+        k = len(self.keypoints)
+        pos = np.array(frame.positions_m, dtype=float)
         quat = np.asarray(frame.quats_wxyz, dtype=float)
-        rot = self._world_rot @ mat_from_quat(quat)
-        pos = np.asarray(frame.positions_m, dtype=float) @ self._world_rot.T + self._world_pos
+        # Fast path of validate(): the full check (and its message) runs only if something is off.
+        if pos.shape != (k, 3) or quat.shape != (k, 4) or frame.valid is not None and not np.all(frame.valid):
+            self.validate(frame)
+        qq = (quat[:, :, None] * quat[:, None, :]).reshape(k, 16)
+        n2 = qq[:, 0] + qq[:, 5] + qq[:, 10] + qq[:, 15]
+        if not (np.isfinite(pos).all() and np.isfinite(n2).all()
+                and (np.abs(np.sqrt(n2) - 1.0) <= cfg.quat_norm_tol).all()):
+            self.validate(frame)
+        rot = (qq @ _QUAT_T).reshape(k, 3, 3) / n2[:, None, None]
+        if self._has_world:
+            rot = self._world_rot @ rot
+            pos = pos @ self._world_rot.T + self._world_pos
         # eq. leg_scaling: z of the pelvis→leg-keypoint displacement (gravity-aligned pelvis frame).
         pelvis = pos[self._pelvis_idx]
-        pos[self._leg_mask, 2] = pelvis[2] + cfg.leg_scale * (pos[self._leg_mask, 2] - pelvis[2])
+        leg = self._leg_mask
+        pos[leg, 2] = pelvis[2] + cfg.leg_scale * (pos[leg, 2] - pelvis[2])
         if self._has_offsets:
             pos = pos + np.einsum("kij,kj->ki", rot, self._off_pos)
             rot = rot @ self._off_rot
@@ -357,16 +391,20 @@ class SkrRetargeter(Retargeter):
                 shift[2] = cfg.floor_z_m - pos[self._foot_idx, 2].min()
             self._align = shift
         pos += self._align
-        far = np.linalg.norm(pos - pos[self._pelvis_idx], axis=1) > cfg.max_reach_m
+        self._check_reach(pos)
+        out = np.empty((k, 4, 4))
+        out[:, :3, :3] = rot
+        out[:, :3, 3] = pos
+        out[:, 3] = (0.0, 0.0, 0.0, 1.0)
+        return out
+
+    def _check_reach(self, pos: np.ndarray) -> None:
+        d = pos - pos[self._pelvis_idx]
+        far = np.einsum("ki,ki->k", d, d) > self.cfg.max_reach_m ** 2
         if far.any():
             names = [kp.value for kp, f in zip(self.keypoints, far, strict=True) if f]
             raise UnreachableKeypointError(
-                f"targets farther than max_reach_m={cfg.max_reach_m} m from the pelvis: {', '.join(names)}")
-        out = np.zeros((len(self.keypoints), 4, 4))
-        out[:, :3, :3] = rot
-        out[:, :3, 3] = pos
-        out[:, 3, 3] = 1.0
-        return out
+                f"targets farther than max_reach_m={self.cfg.max_reach_m} m from the pelvis: {', '.join(names)}")
 
     def retarget(self, frame: HumanKeypoints) -> RetargetResult:
         """Human keypoints → reference: adjust, then IK warm-started from the last solution."""
@@ -389,11 +427,7 @@ class SkrRetargeter(Retargeter):
             raise MissingKeypointError(f"layout K{k} needs targets ({k}, 4, 4), got {targets.shape}")
         if not np.isfinite(targets).all():
             raise InvalidKeypointError("targets hold NaN/inf")
-        far = np.linalg.norm(targets[:, :3, 3] - targets[self._pelvis_idx, :3, 3], axis=1) > self.cfg.max_reach_m
-        if far.any():
-            raise UnreachableKeypointError(
-                f"targets farther than max_reach_m={self.cfg.max_reach_m} m from the pelvis: "
-                f"{', '.join(kp.value for kp, f in zip(self.keypoints, far, strict=True) if f)}")
+        self._check_reach(targets[:, :3, 3])
         if q_init is not None:
             self.reset(q_init)
         return self._solve(targets, t0)
@@ -409,6 +443,8 @@ class SkrRetargeter(Retargeter):
         log3, linearize, integrate, difference = kin.log3, kin.linearize, kin.integrate, kin.difference
         dot, multiply = np.dot, np.multiply
         fresh = False  # the last stage's pos/rot buffers are at the final q
+        first = self._stages[0]
+        lower, upper = POS_LOWER, POS_UPPER
         for st in self._stages:
             st.target_p[:] = targets[st.index, :3, 3]
             st.target_r[:] = targets[st.index, :3, :3]
@@ -424,31 +460,30 @@ class SkrRetargeter(Retargeter):
                 if (np.abs(err) <= st.tol).all():
                     done = fresh = True
                     break
-                if it == st.max_iters:
-                    fresh = True
-                    break
                 it += 1
                 a = multiply(st.jac, st.sw_col, out=st.wjac)
                 h = dot(a.T, a)
                 h += diag
                 g = dot(multiply(err, st.sw, out=st.werr), a)
-                if lam:
+                if lam and (it > 1 or st is not first):
                     g -= lam * difference(q_prev, q)
                 if posture is not None:
                     np.subtract(q[19:], nominal, out=pgrad)
                     pgrad *= posture
                     g[18:] -= pgrad
-                dq = _box_solve(h, g, POS_LOWER - q[7:], POS_UPPER - q[7:])
+                dq = _box_solve(h, g, lower - q[7:], upper - q[7:])
                 step = np.abs(dq).max()
                 if step > max_step:
                     dq *= max_step / step
                 q = integrate(q, dq)
+                fresh = False
                 if step < step_tol:
                     done = True
-                    fresh = False
+                    break
+                if it == st.max_iters:  # capped: no linearization that would go unused
                     break
             iters.append(it)
-            converged &= done
+            converged = done  # the last stage holds every task: its convergence is the solve's
         q[7:] = np.clip(q[7:], POS_LOWER, POS_UPPER)  # guard against round-off at the bounds
         self._q = q
         last = self._stages[-1]
@@ -459,7 +494,8 @@ class SkrRetargeter(Retargeter):
         else:
             kin.forward(q, self._fids, self._pos, self._rot)
             pos, rot = self._pos, self._rot
-        pos_res = np.linalg.norm(targets[:, :3, 3] - pos, axis=1)
+        d = targets[:, :3, 3] - pos
+        pos_res = np.sqrt(np.einsum("ki,ki->k", d, d))
         cos = (np.einsum("kij,kij->k", targets[:, :3, :3], rot) - 1.0) / 2.0
         rot_res = np.arccos(np.clip(cos, -1.0, 1.0))
         ok = bool(pos_res.max() <= self.cfg.accept_pos_m and rot_res.max() <= self.cfg.accept_rot_rad)
