@@ -1,0 +1,210 @@
+"""A scripted human demonstrator: plausible K5/K7 keypoint trajectories and gripper widths.
+
+The script is a loop of keyframed body states (pelvis position, heading, height, torso
+bend, both feet, both hands relative to the chest, both gripper widths) joined by
+minimum-jerk segments: stand, reach with the right hand and grasp, reach with the left
+hand and grasp, four steps forward, a 90° turn on the spot in three steps, a crouch with
+both hands low, a forward bend, the turn back and four steps back to the start. It ends
+where it starts, so it loops without a jump.
+
+Sizes are an adult's: pelvis 0.95 m high when standing, 0.62 m in the crouch, feet on
+the floor (foot keypoint ``FOOT_HEIGHT_M`` above it) except during a swing (≤ 0.10 m),
+thigh and shank 0.45 m each (knees of K7 from two-link leg geometry).
+World frame: z up, x forward at the start, origin on the floor under the start pelvis.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from common.g1 import Keypoint, layout
+from common.geometry import quat_from_mat
+
+__all__ = ["FOOT_HEIGHT_M", "BodyState", "Demonstrator", "Pose"]
+
+FOOT_HEIGHT_M = 0.04  # foot keypoint above the floor in stance [m]
+STEP_LIFT_M = 0.10  # swing foot apex [m]
+THIGH_M = SHANK_M = 0.45
+HIP_HALF_WIDTH_M = 0.09
+HIP_DROP_M = 0.08
+TORSO_M = 0.45  # pelvis to shoulder centre [m]
+GRIP_OPEN_M, GRIP_CLOSED_M = 0.08, 0.015
+
+
+@dataclass(frozen=True)
+class BodyState:
+    """A keyframe of the demonstrator (world frame, heading-relative hand offsets)."""
+
+    pelvis_xy: tuple[float, float] = (0.0, 0.0)
+    yaw: float = 0.0  # heading [rad]
+    pelvis_h: float = 0.95  # pelvis height [m]
+    bend: float = 0.0  # torso pitch forward [rad]
+    lfoot: tuple[float, float, float] = (0.0, 0.11, 0.0)  # x, y, yaw
+    rfoot: tuple[float, float, float] = (0.0, -0.11, 0.0)
+    lhand: tuple[float, float, float] = (0.30, 0.20, -0.35)  # from the chest, heading frame [m]
+    rhand: tuple[float, float, float] = (0.30, -0.20, -0.35)
+    grip: tuple[float, float] = (GRIP_OPEN_M, GRIP_OPEN_M)
+
+    def vector(self) -> np.ndarray:
+        return np.array([*self.pelvis_xy, self.yaw, self.pelvis_h, self.bend, *self.lfoot, *self.rfoot,
+                         *self.lhand, *self.rhand, *self.grip])
+
+
+@dataclass(frozen=True)
+class Pose:
+    """One frame: K keypoint positions [m] and (w, x, y, z) quaternions, gripper widths [m]."""
+
+    pos_m: np.ndarray
+    quat: np.ndarray
+    grip_m: np.ndarray
+    phase: str
+
+
+def _rz(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _ry(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _min_jerk(s: float) -> float:
+    return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+
+
+class _Script:
+    def __init__(self) -> None:
+        self.state = BodyState()
+        self.segments: list[tuple[float, np.ndarray, np.ndarray, str | None, str]] = []
+
+    def go(self, duration_s: float, phase: str, swing: str | None = None, **changes) -> None:
+        new = replace(self.state, **changes)
+        self.segments.append((duration_s, self.state.vector(), new.vector(), swing, phase))
+        self.state = new
+
+    def hold(self, duration_s: float, phase: str = "stand") -> None:
+        self.go(duration_s, phase)
+
+    def step(self, foot: str, forward_m: float, left_m: float = 0.0, turn_rad: float = 0.0, *,
+             duration_s: float = 0.7, phase: str = "step") -> None:
+        s = self.state
+        yaw = s.yaw + turn_rad
+        heading = _rz(yaw)
+        side = 0.11 if foot == "left" else -0.11
+        other = s.rfoot if foot == "left" else s.lfoot
+        # The new foot lands beside/ahead of the stance foot, in the new heading.
+        base = np.array([other[0], other[1], 0.0]) + heading @ np.array([forward_m, side * 2 + left_m, 0.0])
+        target = (float(base[0]), float(base[1]), yaw)
+        mid = (np.array(target[:2]) + np.array(other[:2])) / 2
+        key = "lfoot" if foot == "left" else "rfoot"
+        self.go(duration_s, phase, swing=foot, **{key: target, "pelvis_xy": (float(mid[0]), float(mid[1])),
+                                                   "yaw": yaw})
+
+
+def _build_script() -> _Script:
+    sc = _Script()
+    rest_l, rest_r = sc.state.lhand, sc.state.rhand
+    sc.hold(1.5)
+    # Right hand: reach to the table, grasp, lift, put down, release, back.
+    sc.go(1.5, "reach_right", rhand=(0.50, -0.15, -0.55), bend=0.15)
+    sc.go(0.6, "grasp_right", grip=(GRIP_OPEN_M, GRIP_CLOSED_M))
+    sc.go(1.0, "lift_right", rhand=(0.45, -0.05, -0.35))
+    sc.go(1.0, "place_right", rhand=(0.50, 0.05, -0.55))
+    sc.go(0.6, "release_right", grip=(GRIP_OPEN_M, GRIP_OPEN_M))
+    sc.go(1.2, "retract_right", rhand=rest_r, bend=0.0)
+    # Left hand, mirrored.
+    sc.go(1.5, "reach_left", lhand=(0.50, 0.15, -0.55), bend=0.15)
+    sc.go(0.6, "grasp_left", grip=(GRIP_CLOSED_M, GRIP_OPEN_M))
+    sc.go(1.0, "lift_left", lhand=(0.45, 0.05, -0.30))
+    sc.go(0.6, "release_left", grip=(GRIP_OPEN_M, GRIP_OPEN_M))
+    sc.go(1.2, "retract_left", lhand=rest_l, bend=0.0)
+    # Walk backwards two steps pairs, turn left 90° in three steps, crouch, bend, undo.
+    for foot in ("left", "right", "left", "right"):
+        sc.step(foot, -0.125 if foot == "left" else 0.0, phase="step_back")
+    for foot in ("left", "right", "left"):
+        sc.step(foot, 0.0, turn_rad=np.pi / 6, phase="turn_left")
+    sc.step("right", 0.0, phase="turn_left")
+    sc.go(1.5, "crouch", pelvis_h=0.62, bend=0.35, lhand=(0.40, 0.18, -0.55), rhand=(0.40, -0.18, -0.55))
+    sc.go(0.6, "crouch_grasp", grip=(GRIP_CLOSED_M, GRIP_CLOSED_M))
+    sc.go(1.5, "stand_up", pelvis_h=0.95, bend=0.0, lhand=rest_l, rhand=rest_r)
+    sc.go(1.5, "bend", bend=0.75, lhand=(0.35, 0.18, -0.45), rhand=(0.35, -0.18, -0.45), pelvis_h=0.90)
+    sc.go(0.6, "bend_release", grip=(GRIP_OPEN_M, GRIP_OPEN_M))
+    sc.go(1.5, "unbend", bend=0.0, lhand=rest_l, rhand=rest_r, pelvis_h=0.95)
+    for foot in ("right", "left", "right"):
+        sc.step(foot, 0.0, turn_rad=-np.pi / 6, phase="turn_right")
+    sc.step("left", 0.0, phase="turn_right")
+    for foot in ("left", "right", "left", "right"):
+        sc.step(foot, 0.125 if foot == "left" else 0.0, phase="step_forward")
+    sc.hold(1.0)
+    # Close the loop exactly (numerical drift of the step geometry).
+    sc.go(0.5, "stand", **{k: getattr(BodyState(), k) for k in ("pelvis_xy", "yaw", "lfoot", "rfoot")})
+    return sc
+
+
+class Demonstrator:
+    """Keypoint poses and gripper widths of the scripted demonstrator at any time.
+
+    Args:
+        num_keypoints: 5 (K5) or 7 (K7, knees added).
+        origin_xy: Where the demonstrator's start pelvis stands on the floor [m].
+    """
+
+    def __init__(self, num_keypoints: int = 5, origin_xy: tuple[float, float] = (0.0, 0.0)):
+        self.layout = layout(num_keypoints)
+        self.origin = np.array([origin_xy[0], origin_xy[1], 0.0])
+        script = _build_script()
+        self._segments = script.segments
+        self._starts = np.cumsum([0.0] + [s[0] for s in self._segments])
+        self.period_s = float(self._starts[-1])
+
+    def state_at(self, t_s: float) -> tuple[np.ndarray, str | None, float, str]:
+        t = t_s % self.period_s
+        i = int(np.searchsorted(self._starts, t, side="right") - 1)
+        i = min(i, len(self._segments) - 1)
+        dur, a, b, swing, phase = self._segments[i]
+        s = (t - self._starts[i]) / dur
+        return a + (b - a) * _min_jerk(s), swing, s, phase
+
+    def pose_at(self, t_s: float) -> Pose:
+        v, swing, s, phase = self.state_at(t_s)
+        px, py, yaw, h, bend = v[0:5]
+        lf, rf, lh, rh, grip = v[5:8], v[8:11], v[11:14], v[14:17], v[17:19]
+        heading = _rz(yaw)
+        pelvis = self.origin + np.array([px, py, h])
+        chest = pelvis + heading @ _ry(bend) @ np.array([0.0, 0.0, TORSO_M])
+        lift = STEP_LIFT_M * np.sin(np.pi * s)
+        feet = {}
+        for name, f in (("left", lf), ("right", rf)):
+            z = FOOT_HEIGHT_M + (lift if swing == name else 0.0)
+            feet[name] = (self.origin + np.array([f[0], f[1], z]), _rz(f[2]))
+        pitch = 0.25 + 0.6 * bend
+        tcp_rot = heading @ _ry(pitch)
+        frames = {
+            Keypoint.PELVIS: (pelvis, heading @ _ry(0.5 * bend)),
+            Keypoint.LEFT_FOOT: feet["left"],
+            Keypoint.RIGHT_FOOT: feet["right"],
+            Keypoint.LEFT_TCP: (chest + heading @ lh, tcp_rot),
+            Keypoint.RIGHT_TCP: (chest + heading @ rh, tcp_rot),
+        }
+        for side, sign in (("left", 1.0), ("right", -1.0)):
+            hip = pelvis + heading @ np.array([0.0, sign * HIP_HALF_WIDTH_M, -HIP_DROP_M])
+            frames[Keypoint.LEFT_KNEE if side == "left" else Keypoint.RIGHT_KNEE] = (
+                _knee(hip, feet[side][0], heading[:, 0]), heading)
+        pos = np.array([frames[k][0] for k in self.layout])
+        quat = quat_from_mat(np.array([frames[k][1] for k in self.layout]))
+        return Pose(pos_m=pos, quat=quat, grip_m=np.asarray(grip, dtype=float), phase=phase)
+
+
+def _knee(hip: np.ndarray, foot: np.ndarray, forward: np.ndarray) -> np.ndarray:
+    """Knee of a two-link leg from hip to foot, bending forward."""
+    d = foot - hip
+    dist = float(np.linalg.norm(d))
+    axis = d / dist
+    half = min(dist / 2, THIGH_M * 0.999)
+    out = forward - axis * float(forward @ axis)
+    out /= np.linalg.norm(out)
+    return hip + axis * half + out * np.sqrt(THIGH_M ** 2 - half ** 2)

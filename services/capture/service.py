@@ -1,0 +1,127 @@
+"""The capture service: sources → keypoint, gripper and wrist-image topics.
+
+``python -m services.capture --sources sim`` runs the scripted demonstrator;
+``--sources pico gripper camera`` the real rig. The loop runs at ``rate_hz`` (90, the
+keypoint rate) on absolute deadlines, polls every source, publishes what they produced
+and sends the heartbeat (rates per stream, source states, rejected-sample counters).
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+
+from common.bus import Bus, BusConfig, Publisher
+from common.errors import BifrostError, ConfigError
+from common.messages import now_ns
+from services.capture.camera import CameraConfig
+from services.capture.gripper import GripperConfig
+from services.capture.pico import PicoConfig
+from services.capture.sim import SimConfig
+from services.capture.source import Source, available_sources, make_source
+
+__all__ = ["CaptureConfig", "run"]
+
+SERVICE = "capture"
+
+
+@dataclass(frozen=True)
+class CaptureConfig:
+    """Capture settings.
+
+    Attributes:
+        bus: How to reach the bus.
+        sources: Source names (see ``available_sources()``): ``sim``, or ``pico``,
+            ``gripper`` and ``camera`` for the real rig.
+        rate_hz: Loop (keypoint) rate [Hz].
+        duration_s: Stop after this long [s] (None: until SIGINT/SIGTERM).
+        sim: Settings of the ``sim`` source.
+        pico: Settings of the ``pico`` source.
+        gripper: Settings of the ``gripper`` source.
+        camera: Settings of the ``camera`` source.
+    """
+
+    bus: BusConfig = field(default_factory=BusConfig)
+    sources: tuple[str, ...] = ("sim",)
+    rate_hz: float = 90.0
+    duration_s: float | None = None
+    sim: SimConfig = field(default_factory=SimConfig)
+    pico: PicoConfig = field(default_factory=PicoConfig)
+    gripper: GripperConfig = field(default_factory=GripperConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+
+    def __post_init__(self) -> None:
+        if not self.sources:
+            raise ConfigError(f"no capture source given; available sources: {', '.join(available_sources())}")
+        if self.rate_hz <= 0:
+            raise ConfigError("rate_hz must be positive")
+
+
+def run(cfg: CaptureConfig, stop: threading.Event | None = None) -> dict[str, int]:
+    """Run until ``stop``, a signal, or ``duration_s``; returns the messages published per key."""
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    sources: list[Source] = [make_source(name, cfg=getattr(cfg, name)) for name in cfg.sources]
+    with Bus(cfg.bus, SERVICE) as bus:
+        pubs: dict[tuple, Publisher] = {}
+        for src in sources:
+            try:
+                src.connect()
+            except BifrostError as err:
+                src.count_error(err)
+                bus.heartbeat("no device", force=True, last_error=str(err))
+                for s in sources:
+                    s.disconnect()
+                raise
+        print(f"capture: {', '.join(cfg.sources)} at {cfg.rate_hz:g} Hz on bifrost/{cfg.bus.robot_id}/capture/",
+              flush=True)
+        period = 1.0 / cfg.rate_hz
+        t_start = time.monotonic()
+        deadline = t_start
+        overruns = 0
+        try:
+            while not stop.is_set():
+                if cfg.duration_s is not None and time.monotonic() - t_start >= cfg.duration_s:
+                    break
+                now = now_ns()
+                for src in sources:
+                    try:
+                        emissions = src.poll(now)
+                    except BifrostError as err:
+                        src.count_error(err)
+                        continue
+                    for em in emissions:
+                        key = (em.topic.name, tuple(sorted(em.fields.items())))
+                        pub = pubs.get(key)
+                        if pub is None:
+                            pub = pubs[key] = bus.publisher(em.topic, **em.fields)
+                        pub.put(em.msg)
+                states = {s.name: s.state for s in sources}
+                errors: dict[str, int] = {}
+                info: dict = {"overruns": overruns}
+                for s in sources:
+                    for k, v in s.errors.items():
+                        errors[k] = errors.get(k, 0) + v
+                    info.update({f"{s.name}.{k}": v for k, v in s.info().items()})
+                    info[f"{s.name}.state"] = s.state
+                bus.heartbeat("running" if all(v == "running" for v in states.values()) else
+                              next(v for v in states.values() if v != "running"),
+                              rates_hz={p.key.rsplit("/capture/", 1)[-1]: p.rate.rate_hz() for p in pubs.values()},
+                              errors=errors, info=info,
+                              last_error=next((s.last_error for s in sources if s.last_error), ""))
+                deadline += period
+                delay = deadline - time.monotonic()
+                if delay > 0:
+                    stop.wait(delay)
+                else:
+                    overruns += 1
+                    if delay < -0.1:
+                        deadline = time.monotonic()  # far behind: do not burst to catch up
+        finally:
+            for s in sources:
+                s.disconnect()
+        return {p.key: p.seq for p in pubs.values()}

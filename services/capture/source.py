@@ -1,0 +1,130 @@
+"""The capture source interface: one ABC, backends chosen from a registry by name.
+
+A source turns some device (a PICO headset, a gripper encoder, a wrist camera, or a
+scripted demonstrator) into bus messages. The capture service calls :meth:`Source.poll`
+from its own loop at the keypoint rate; sources that produce slower streams on their own
+threads (cameras, rendering) hand back whatever arrived since the last poll.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any, Callable, ClassVar, TypeVar
+
+from common.errors import BifrostError, ConfigError
+from common.messages import Message
+from common.topics import Topic
+
+__all__ = [
+    "DeviceError", "Emission", "NoDeviceError", "Source", "StaleSampleError", "available_sources",
+    "make_source", "register_source",
+]
+
+_REGISTRY: dict[str, Callable[..., Source]] = {}
+S = TypeVar("S", bound=type)
+
+
+class DeviceError(BifrostError):
+    """A capture device failed or delivered a sample that must not become a message."""
+
+
+class NoDeviceError(DeviceError):
+    """The device is not connected (e.g. the PICO SDK returns all zeros)."""
+
+
+class StaleSampleError(DeviceError):
+    """The device repeated an old sample (its timestamp did not advance)."""
+
+
+@dataclass(frozen=True)
+class Emission:
+    """A message for one topic; ``fields`` fill the key's placeholders (``side``)."""
+
+    topic: Topic
+    msg: Message
+    fields: dict[str, str] = field(default_factory=dict)
+
+
+def register_source(name: str) -> Callable[[S], S]:
+    """Class decorator: make a backend constructible as ``make_source(name, ...)``."""
+
+    def deco(cls: S) -> S:
+        _REGISTRY[name] = cls
+        cls.name = name  # type: ignore[attr-defined]
+        return cls
+
+    return deco
+
+
+def _load_builtin() -> None:
+    # Imported lazily: `import services.capture` stays light (no MuJoCo, no OpenCV, no SDK).
+    from services.capture import camera, gripper, pico, sim  # noqa: F401
+
+
+def available_sources() -> tuple[str, ...]:
+    _load_builtin()
+    return tuple(sorted(_REGISTRY))
+
+
+def make_source(name: str, **kwargs: Any) -> Source:
+    """Build the source registered as ``name``.
+
+    Raises:
+        ConfigError: no such source; the message lists the registered ones.
+    """
+    _load_builtin()
+    try:
+        factory = _REGISTRY[name]
+    except KeyError:
+        raise ConfigError(f"capture source {name!r} does not exist; available sources: "
+                          f"{', '.join(sorted(_REGISTRY))}") from None
+    return factory(**kwargs)
+
+
+class Source(ABC):
+    """A producer of capture messages.
+
+    Attributes:
+        state: ``"running"``, ``"no device"``, ``"stale"`` ... shown in the heartbeat.
+        last_error: Text of the most recent rejected sample ("" when none).
+    """
+
+    name: ClassVar[str] = ""
+
+    def __init__(self) -> None:
+        self.state = "disconnected"
+        self.last_error = ""
+        self.errors: dict[str, int] = {}
+
+    @abstractmethod
+    def connect(self) -> None:
+        """Open the device (or build the simulation); idempotent."""
+
+    @abstractmethod
+    def disconnect(self) -> None:
+        """Release the device; idempotent."""
+
+    @abstractmethod
+    def poll(self, now_ns: int) -> list[Emission]:
+        """Messages produced since the last call; never blocks for long.
+
+        Rejected samples (no device, stale, invalid) are counted in :attr:`errors` and
+        produce no message.
+        """
+
+    def info(self) -> dict[str, Any]:
+        """Scalar figures for the heartbeat (rates, counts)."""
+        return {}
+
+    def count_error(self, err: Exception) -> None:
+        name = type(err).__name__
+        self.errors[name] = self.errors.get(name, 0) + 1
+        self.last_error = str(err)
+
+    def __enter__(self) -> Source:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.disconnect()
