@@ -1,0 +1,105 @@
+"""SKR accuracy on forward-kinematics targets of random feasible G1 stances, with the GMR-style baseline.
+
+Acceptance (issue #2): targets from FK of >= 1,000 random feasible configurations (both
+feet flat on z = 0, standing to deep crouch, random waist and arms; see
+:func:`common.kinematics.random_stance`), turned into human keypoints by the inverse leg
+scaling (:func:`services.retarget.human_from_robot_poses`: the human's legs are 1/λ_leg
+longer and the human stands on the floor). The full ``retarget()`` pipeline (leg scaling,
+floor/xy alignment, two-stage IK) must bring the robot's pelvis and feet within 5 mm
+(median), its TCPs within 10 mm and 5° (median), with no joint-limit violation.
+
+Every frame is an independent **cold start** from the nominal standing pose (the hard
+case; online SKR warm-starts from the previous frame), so the iteration caps are raised
+to (30, 100) here; everything else is the default :class:`SkrConfig`. The GMR-style
+baseline gets the same human keypoints, its own isotropic scaling (0.75 for every body)
+and GMR's loop with its iteration cap raised to 100 for the cold start; it runs on the
+first 200 frames only to keep the run short.
+
+Run: ``.venv/bin/python benchmarks/skr_accuracy.py`` (prints a table, then one JSON line).
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import json  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+from common.g1 import K5, POS_LOWER, POS_UPPER  # noqa: E402
+from common.geometry import rotation_angle  # noqa: E402
+from common.kinematics import G1Kinematics, random_stance  # noqa: E402
+from services.retarget import SkrConfig, SkrRetargeter, human_from_robot_poses  # noqa: E402
+from services.retarget.gmr import GmrConfig, GmrRetargeter  # noqa: E402
+
+N_FRAMES = 1000
+N_BASELINE = 200
+SEED = 2024
+
+
+def evaluate(retargeter, stances, truths, kin) -> dict:
+    pelvis, feet, tcp, tcp_deg, violations, iters, times = [], [], [], [], 0, [], []
+    for q_true, truth in zip(stances, truths, strict=True):
+        retargeter.reset()
+        t = time.perf_counter()
+        r = retargeter.retarget(human_from_robot_poses(truth))
+        times.append(time.perf_counter() - t)
+        robot = kin.keypoint_poses(r.q, K5)
+        err = np.linalg.norm(robot[:, :3, 3] - truth[:, :3, 3], axis=1) * 1e3
+        pelvis.append(err[0])
+        feet.extend(err[1:3])
+        tcp.extend(err[3:5])
+        tcp_deg.extend(np.degrees(rotation_angle(robot[3:5, :3, :3], truth[3:5, :3, :3])))
+        j = r.q[7:]
+        violations += int(np.any(j < POS_LOWER - 1e-9) or np.any(j > POS_UPPER + 1e-9))
+        iters.append(sum(r.iterations))
+    out = {"n": len(stances), "limit_violations": violations, "iters": float(np.mean(iters)),
+           "ms": float(np.median(times) * 1e3)}
+    for name, v in (("pelvis_mm", pelvis), ("feet_mm", feet), ("tcp_mm", tcp), ("tcp_deg", tcp_deg)):
+        out[name] = float(np.median(v))
+        out[name + "_p90"] = float(np.percentile(v, 90))
+    return out
+
+
+def main() -> None:
+    t0 = time.perf_counter()
+    kin = G1Kinematics()
+    rng = np.random.default_rng(SEED)
+    stances = [random_stance(kin, rng) for _ in range(N_FRAMES)]
+    truths = [kin.keypoint_poses(q, K5) for q in stances]
+    heights = np.array([q[2] for q in stances])
+    skr = evaluate(SkrRetargeter(SkrConfig(max_iters=(30, 100)), kin), stances, truths, kin)
+    base = evaluate(GmrRetargeter(GmrConfig(max_iter=100), kin), stances[:N_BASELINE], truths[:N_BASELINE], kin)
+    print(f"{N_FRAMES} random stances (pelvis height {heights.min():.2f}-{heights.max():.2f} m), cold start each; "
+          f"baseline on the first {N_BASELINE}")
+    print(f"{'retargeter':<20}{'n':>6}{'pelvis mm':>11}{'feet mm':>9}{'TCP mm':>9}{'TCP deg':>9}"
+          f"{'(p90 TCP mm)':>14}{'limit viol':>11}{'iters':>7}{'ms':>7}")
+    for name, r in (("SKR K5", skr), ("GMR-style (mink)", base)):
+        print(f"{name:<20}{r['n']:>6}{r['pelvis_mm']:>11.3f}{r['feet_mm']:>9.3f}{r['tcp_mm']:>9.3f}"
+              f"{r['tcp_deg']:>9.3f}{r['tcp_mm_p90']:>14.2f}{r['limit_violations']:>11}{r['iters']:>7.1f}"
+              f"{r['ms']:>7.2f}")
+    checks = {"pelvis": skr["pelvis_mm"] <= 5, "feet": skr["feet_mm"] <= 5, "tcp": skr["tcp_mm"] <= 10,
+              "tcp_deg": skr["tcp_deg"] <= 5, "limits": skr["limit_violations"] == 0}
+    print("acceptance: " + ", ".join(f"{k} {'ok' if v else 'MISSED'}" for k, v in checks.items())
+          + f"; runtime {time.perf_counter() - t0:.0f} s")
+    print(json.dumps({
+        "pelvis_mm": round(skr["pelvis_mm"], 4), "feet_mm": round(skr["feet_mm"], 4),
+        "tcp_mm": round(skr["tcp_mm"], 4), "tcp_deg": round(skr["tcp_deg"], 4),
+        "tcp_mm_p90": round(skr["tcp_mm_p90"], 3), "pelvis_mm_p90": round(skr["pelvis_mm_p90"], 3),
+        "limit_violations": skr["limit_violations"], "baseline_pelvis_mm": round(base["pelvis_mm"], 3),
+        "baseline_feet_mm": round(base["feet_mm"], 3), "baseline_tcp_mm": round(base["tcp_mm"], 3),
+        "baseline_tcp_deg": round(base["tcp_deg"], 3), "baseline_limit_violations": base["limit_violations"],
+        "n_frames": N_FRAMES, "n_baseline_frames": N_BASELINE, "accepted": all(checks.values()),
+    }))
+
+
+if __name__ == "__main__":
+    main()
