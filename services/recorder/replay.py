@@ -47,7 +47,7 @@ class ReplayConfig:
         progress: Show a tqdm progress bar.
     """
 
-    file: str
+    file: tyro.conf.Positional[str]
     bus: BusConfig = field(default_factory=BusConfig)
     speed: float = 1.0
     loop: bool = False

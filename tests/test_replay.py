@@ -1,0 +1,94 @@
+"""Record → replay → record again, on real Zenoh sessions and real files."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.bus import Bus
+from common.errors import ConfigError
+from common.messages import CameraFrame, GripperState, KeypointFrame, now_ns
+from common.topics import GRIPPER, KEYPOINTS, WRIST_CAMERA
+from services.recorder.background import RecorderThread
+from services.recorder.reader import read_recording
+from services.recorder.replay import ReplayConfig, replay
+from services.recorder.service import RecorderConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+IDENT = np.tile([1.0, 0.0, 0.0, 0.0], (5, 1))
+
+
+def record_some(bus_config, out_dir: Path, n: int = 90) -> Path:
+    with RecorderThread(RecorderConfig(bus=bus_config, out_dir=str(out_dir), autostart=True, task="orig")) as rt, \
+            Bus(bus_config, "capture") as bus:
+        kp, gr, cam = bus.publisher(KEYPOINTS), bus.publisher(GRIPPER), bus.publisher(WRIST_CAMERA, side="left")
+        for i in range(n):
+            kp.put(KeypointFrame(stamp_ns=now_ns(), pos_m=np.full((5, 3), 0.01 * i), quat=IDENT,
+                                 valid=np.ones(5, bool)))
+            gr.put(GripperState(stamp_ns=now_ns(), width_m=[0.02, 0.04], valid=[True, True]))
+            if i % 3 == 0:
+                cam.put(CameraFrame(stamp_ns=now_ns(), side="left", data=bytes([i % 256]) * 3000))
+            time.sleep(1 / 90)
+        deadline = time.monotonic() + 5
+        while rt.recorder.written < n * 2 + n // 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    (path,) = rt.files
+    return path
+
+
+def data_topics(rec):
+    return [m for m in rec.messages if "/heartbeat/" not in m.topic]
+
+
+def test_record_replay_record_gives_the_same_messages(bus_config, tmp_path):
+    original = read_recording(record_some(bus_config, tmp_path / "a"))
+    with RecorderThread(RecorderConfig(bus=bus_config, out_dir=str(tmp_path / "b"), autostart=True,
+                                       task="replayed")) as rt:
+        time.sleep(0.3)
+        result = replay(ReplayConfig(file=str(original.path), bus=bus_config, progress=False))
+        n = len(data_topics(original))
+        assert result.published == n
+        deadline = time.monotonic() + 5
+        while rt.recorder.written < n and time.monotonic() < deadline:
+            time.sleep(0.01)
+    again = read_recording(rt.files[0])
+    a, b = data_topics(original), data_topics(again)
+    assert [(m.topic, m.data) for m in a] == [(m.topic, m.data) for m in b]  # payloads and stamps equal
+    assert [m.publish_time_ns for m in a] == [m.publish_time_ns for m in b]
+    assert [m.sequence for m in a] == [m.sequence for m in b]
+
+
+def test_replay_filters_offsets_and_speed(bus_config, tmp_path):
+    original = read_recording(record_some(bus_config, tmp_path / "a", n=60))
+    with RecorderThread(RecorderConfig(bus=bus_config, out_dir=str(tmp_path / "b"), autostart=True)) as rt:
+        time.sleep(0.3)
+        result = replay(ReplayConfig(file=str(original.path), bus=bus_config, speed=4.0, progress=False,
+                                     keys=("bifrost/test/capture/keypoints",), start_offset_s=0.3))
+        deadline = time.monotonic() + 5
+        while rt.recorder.written < result.published and time.monotonic() < deadline:
+            time.sleep(0.01)
+    again = read_recording(rt.files[0])
+    kp = original.by_topic(KEYPOINTS.key("test"))
+    t0 = data_topics(original)[0].log_time_ns
+    want = [m.data for m in kp if m.log_time_ns - t0 >= 0.3e9]
+    assert 0 < len(want) < len(kp)
+    assert [m.data for m in data_topics(again)] == want
+    assert result.duration_s < (kp[-1].log_time_ns - t0) * 1e-9  # 4x faster than recorded
+
+
+def test_replay_cli_and_errors(bus_config, router_endpoint, tmp_path):
+    path = record_some(bus_config, tmp_path, n=20)
+    out = subprocess.run([sys.executable, "-m", "services.recorder.replay", str(path), "--bus.robot-id", "test",
+                          "--bus.connect", router_endpoint, "--speed", "10"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "replayed" in out.stdout and "replay" in out.stderr  # the tqdm bar goes to stderr
+    with pytest.raises(ConfigError, match="does not exist"):
+        ReplayConfig(file=str(tmp_path / "nope.mcap"))
+    with pytest.raises(ConfigError, match="speed"):
+        ReplayConfig(file=str(path), speed=0)
