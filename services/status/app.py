@@ -113,12 +113,12 @@ def create_app(monitor: Monitor) -> FastAPI:
         return {"robot_id": cfg.bus.robot_id, "topics": monitor.topics()}
 
     @app.post("/recording/{command}", dependencies=[Depends(authorize)])
-    def recording(command: str, episode: str | None = None) -> dict[str, Any]:
+    def recording(command: str, task: str | None = None) -> dict[str, Any]:
         """Start or stop a recording episode (needs the bearer token)."""
         if command not in ("start", "stop"):
             raise HTTPException(404, f"recording command {command!r} is unknown; commands: start, stop")
         replies = recorder_command(monitor.bus.session, cfg.bus.robot_id, command, cfg.recorder_timeout_s,
-                                   {"episode": episode} if episode else None)
+                                   {"task": task} if task and command == "start" else None)
         if not replies:
             raise HTTPException(503, f"no recorder answered on {recorder_control_key(cfg.bus.robot_id)} "
                                      f"within {cfg.recorder_timeout_s} s; is the recorder running?")

@@ -1,0 +1,12 @@
+"""The ``bifrost`` operations CLI: profiles under supervisord, status, logs, recording.
+
+Python callers (``deploy/demo.py``) use :func:`up`, :func:`down`, :func:`fetch_status`
+and :func:`wait_ok` directly.
+"""
+
+from bifrost_cli.cli import fetch_status, format_status, main, wait_ok
+from bifrost_cli.profiles import PROFILES, PROGRAMS, Profile, Program, render_supervisor
+from bifrost_cli.supervisor import RunDir, SupervisorError, down, up
+
+__all__ = ["PROFILES", "PROGRAMS", "Profile", "Program", "RunDir", "SupervisorError", "down", "fetch_status",
+           "format_status", "main", "render_supervisor", "up", "wait_ok"]

@@ -1,0 +1,3 @@
+from bifrost_cli.cli import main
+
+main()

@@ -1,0 +1,268 @@
+"""The ``bifrost`` command: run profiles under supervisord and talk to the status service.
+
+    bifrost up [sim|robot|gpu]     start a profile (supervisord, a log per service)
+    bifrost down                   stop it
+    bifrost status                 table from the REST status endpoint
+    bifrost logs SERVICE           a service's log
+    bifrost record start|stop      recording episodes (through the status service)
+    bifrost replay FILE ...        replay an mcap recording onto the bus
+    bifrost export ...             export recordings (the recorder's export tool)
+    bifrost render                 rewrite deploy/supervisor/*.conf from the profile table
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
+
+from common.errors import BifrostError
+
+from bifrost_cli.profiles import PROFILES, PROGRAMS, SECURE_SETTINGS, render_supervisor
+from bifrost_cli.supervisor import RunDir, SupervisorError, down as sup_down, repo_root, up as sup_up
+
+__all__ = ["main"]
+
+Positional = tyro.conf.Positional
+ProfileName = Literal["sim", "robot", "gpu"]
+
+
+def _http(method: str, url: str, token: str | None = None, timeout_s: float = 10.0) -> tuple[int, dict]:
+    req = urllib.request.Request(url, method=method, headers={"Authorization": f"Bearer {token}"} if token else {})
+    try:
+        with urllib.request.urlopen(req, timeout=timeout_s) as resp:
+            return resp.status, json.loads(resp.read())
+    except urllib.error.HTTPError as err:
+        try:
+            return err.code, json.loads(err.read())
+        except ValueError:
+            return err.code, {"detail": str(err)}
+
+
+def fetch_status(url: str, timeout_s: float = 5.0) -> dict:
+    """``GET <url>/status``; raises BifrostError naming the URL when nothing answers."""
+    try:
+        code, body = _http("GET", f"{url}/status", timeout_s=timeout_s)
+    except OSError as err:
+        raise BifrostError(f"no status service at {url} ({err}); is a profile up (`bifrost up`)?") from None
+    if code != 200:
+        raise BifrostError(f"{url}/status answered {code}: {body}")
+    return body
+
+
+def format_status(body: dict) -> str:
+    """The status document as a fixed-width table."""
+    rows = [("SERVICE", "UP", "STATE", "HB AGE", "SUPERVISOR", "RATES [Hz]", "ERRORS", "WHY")]
+    for name, s in body["services"].items():
+        rates = " ".join(f"{k}={v:.0f}" for k, v in list(s["rates_hz"].items())[:3])
+        errors = sum(s["errors"].values()) if s["errors"] else 0
+        age = "-" if s["heartbeat_age_s"] is None else f"{s['heartbeat_age_s']:.2f}s"
+        sup = (s["supervisor"] or {}).get("state", "-")
+        rows.append((name, "up" if s["up"] else "DOWN", s["state"] or "-", age, sup, rates or "-",
+                     str(errors), "; ".join(s["why"])[:90] or "ok"))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]) - 1)]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r[:-1], widths)) + "  " + r[-1] for r in rows]
+    lines.append(f"robot {body['robot_id']}: {'all ok' if body['ok'] else 'NOT ok'}")
+    return "\n".join(lines)
+
+
+def wait_ok(url: str, timeout_s: float) -> dict | None:
+    """Poll ``/status`` until every service is ok; returns the last document (None if none answered)."""
+    deadline = time.monotonic() + timeout_s
+    body = None
+    while time.monotonic() < deadline:
+        try:
+            body = fetch_status(url, timeout_s=2.0)
+            if body["ok"]:
+                return body
+        except BifrostError:
+            pass
+        time.sleep(0.5)
+    return body
+
+
+def up(profile: Positional[ProfileName] = "sim", run_dir: str = "run", robot_id: str | None = None,
+       connect: str | None = None, listen: str | None = None, status_port: int | None = None,
+       zenoh_client: str | None = None, zenoh_router: str | None = None, zenoh_controller: str | None = None,
+       robot_backend: str | None = None, secure: bool = False, record: bool = False, wait_s: float = 0.0, foreground: bool = False) -> None:
+    """Start a profile under supervisord (restarts with backoff, a log per service).
+
+    Args:
+        profile: sim (all on one host, MuJoCo G1), robot (next to a real G1), gpu (policy host).
+        run_dir: Run directory: supervisord socket, pidfile, logs, control token.
+        robot_id: The robot's key prefix (default g1).
+        connect: Router endpoint the services connect to (gpu: the robot's router, e.g. tcp/10.0.0.2:7447).
+        listen: Endpoint the router listens on.
+        status_port: HTTP port of the status service.
+        zenoh_client: Zenoh JSON5 profile of the services (deploy/zenoh/*.json5).
+        zenoh_router: Zenoh JSON5 profile of the router.
+        zenoh_controller: Zenoh JSON5 profile of the controller (its own identity when secured).
+        secure: Secured bus: TLS, user/password, ACL (secrets from deploy/make_certs.sh).
+        robot_backend: Robot backend (mujoco, unitree).
+        record: Let the recorder start an episode at launch.
+        wait_s: Wait up to this long for every service to be ok and print the table [s].
+        foreground: Keep supervisord in the foreground (Ctrl-C stops everything).
+    """
+    given = {"ROBOT_ID": robot_id, "CONNECT": connect, "LISTEN": listen,
+             "STATUS_PORT": None if status_port is None else str(status_port),
+             "ZENOH_CLIENT": zenoh_client, "ZENOH_ROUTER": zenoh_router, "ZENOH_CONTROLLER": zenoh_controller,
+             "ROBOT_BACKEND": robot_backend, "RECORDER_AUTOSTART": "--autostart" if record else None}
+    overrides = {**(SECURE_SETTINGS if secure else {}), **{k: v for k, v in given.items() if v is not None}}
+    run = sup_up(profile, run_dir, foreground=foreground, overrides=overrides)
+    print(f"bifrost {profile} up: supervisord {run.pid()} in {run.path}; logs in {run.logs}")
+    if wait_s > 0 and "status" in PROFILES[profile].programs:
+        body = wait_ok(run.status_url(), wait_s)
+        if body is not None:
+            print(format_status(body))
+        if body is None or not body["ok"]:
+            raise SystemExit(f"not every service was ok within {wait_s} s; `bifrost logs SERVICE` tells why")
+
+
+def down(run_dir: str = "run") -> None:
+    """Stop every service and supervisord.
+
+    Args:
+        run_dir: Run directory given to `bifrost up`.
+    """
+    if sup_down(run_dir):
+        print(f"bifrost in {Path(run_dir).resolve()} stopped")
+    else:
+        print(f"nothing runs in {Path(run_dir).resolve()}")
+
+
+def status(url: str | None = None, run_dir: str = "run", json_out: bool = False) -> None:
+    """Print the status table from the REST status service.
+
+    Args:
+        url: Base URL of the status service (default: from the run directory, else http://127.0.0.1:8080).
+        run_dir: Run directory given to `bifrost up`.
+        json_out: Print the raw JSON document instead of the table.
+    """
+    body = fetch_status(url or RunDir.at(run_dir).status_url())
+    print(json.dumps(body, indent=1) if json_out else format_status(body))
+    if not body["ok"]:
+        raise SystemExit(1)
+
+
+def logs(service: Positional[str], run_dir: str = "run", lines: int = 50, follow: bool = False) -> None:
+    """Show a service's log.
+
+    Args:
+        service: Program name (router, capture, retarget, robot, controller, recorder, policy, status, supervisord).
+        run_dir: Run directory given to `bifrost up`.
+        lines: Lines from the end to show.
+        follow: Keep printing new lines (Ctrl-C stops).
+    """
+    run = RunDir.at(run_dir)
+    path = run.log(service)
+    if not path.exists():
+        present = sorted(p.stem for p in run.logs.glob("*.log")) if run.logs.is_dir() else []
+        raise SystemExit(f"no log for {service!r} in {run.logs}; logs there: {', '.join(present) or 'none'} "
+                         f"(programs: {', '.join(PROGRAMS)})")
+    with open(path, "rb") as f:
+        tail = f.readlines()[-lines:] if lines > 0 else []
+        sys.stdout.write(b"".join(tail).decode(errors="replace"))
+        sys.stdout.flush()
+        while follow:
+            chunk = f.read()
+            if chunk:
+                sys.stdout.write(chunk.decode(errors="replace"))
+                sys.stdout.flush()
+            else:
+                time.sleep(0.2)
+
+
+def record(action: Positional[Literal["start", "stop"]], url: str | None = None, run_dir: str = "run",
+           task: str | None = None) -> None:
+    """Start or stop a recording episode through the status service (needs its control token).
+
+    The token comes from $BIFROST_STATUS_TOKEN, else the run directory's ``token`` file
+    that `bifrost up` wrote.
+
+    Args:
+        action: start or stop.
+        url: Base URL of the status service (default: from the run directory).
+        run_dir: Run directory given to `bifrost up`.
+        task: Task name of the episode (start).
+    """
+    run = RunDir.at(run_dir)
+    base = url or run.status_url()
+    query = f"?task={urllib.request.quote(task)}" if task else ""
+    try:
+        code, body = _http("POST", f"{base}/recording/{action}{query}", token=run.token())
+    except OSError as err:
+        raise SystemExit(f"no status service at {base} ({err}); is a profile up?") from None
+    if code != 200:
+        raise SystemExit(f"recording {action} failed ({code}): {body.get('detail', body)}")
+    print(json.dumps(body["replies"][0] if len(body["replies"]) == 1 else body["replies"]))
+
+
+def render(out_dir: str | None = None, check: bool = False) -> None:
+    """Rewrite deploy/supervisor/<profile>.conf from the profile table.
+
+    Args:
+        out_dir: Where to write (default deploy/supervisor in the checkout).
+        check: Only check the files are current; exit 1 if not.
+    """
+    out = Path(out_dir) if out_dir else repo_root() / "deploy" / "supervisor"
+    stale = []
+    for name, profile in PROFILES.items():
+        path, text = out / f"{name}.conf", render_supervisor(profile)
+        if path.exists() and path.read_text() == text:
+            continue
+        stale.append(str(path))
+        if not check:
+            out.mkdir(parents=True, exist_ok=True)
+            path.write_text(text)
+    if check and stale:
+        raise SystemExit(f"out of date (run `bifrost render`): {', '.join(stale)}")
+    print("\n".join(f"wrote {p}" for p in stale) if stale and not check else f"{out}: up to date")
+
+
+#: Subcommands that hand their arguments to a service's own tool (its --help is the tool's).
+FORWARD = {
+    "replay": ("services.recorder.replay", "Replay an mcap recording onto the bus (services.recorder.replay)."),
+    "export": ("services.recorder.export", "Export recordings (services.recorder.export)."),
+}
+
+
+def _forward(name: str, argv: list[str]) -> int:
+    module, _ = FORWARD[name]
+    if importlib.util.find_spec(module) is None:
+        print(f"`bifrost {name}` runs `python -m {module}`, which is not installed in this checkout",
+              file=sys.stderr)
+        return 2
+    if name == "replay" and argv and not argv[0].startswith("-"):
+        argv = ["--file", *argv]  # `bifrost replay FILE ...`
+    return subprocess.call([sys.executable, "-m", module, *argv], cwd=os.getcwd())
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in FORWARD:
+        raise SystemExit(_forward(argv[0], argv[1:]))
+    commands = {"up": up, "down": down, "status": status, "logs": logs, "record": record, "render": render}
+    # Forwarded commands appear in --help as stubs; their own --help is the tool's.
+    for name, (module, doc) in FORWARD.items():
+        def stub(args: Positional[tuple[str, ...]] = (), _name=name) -> None:
+            raise SystemExit(_forward(_name, list(args)))
+        stub.__doc__ = f"{doc} Arguments are passed through; `bifrost {name} --help` shows them."
+        commands[name] = stub
+    try:
+        tyro.extras.subcommand_cli_from_dict(commands, prog="bifrost", args=argv,
+                                             description=__doc__.split("\n\n")[0])
+    except (BifrostError, SupervisorError) as err:
+        raise SystemExit(f"bifrost: {err}") from None
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,234 @@
+"""The one table of deployable programs and the profiles that combine them.
+
+A :class:`Program` is one supervisord program: the module it runs (``python -m``), the
+config dataclass its arguments map onto (tests parse every rendered command line with
+tyro against that dataclass, so one name means one thing in code and in deploy files),
+and its arguments. Arguments may name settings as ``{NAME}``; they render to
+supervisord's ``%(ENV_BIFROST_NAME)s`` expansions, and ``bifrost up`` puts the values in
+supervisord's environment. A :class:`Profile` picks programs and default settings.
+
+``deploy/supervisor/<profile>.conf`` are renderings of this table (``bifrost render``
+rewrites them; a test checks they are current). ``bifrost up`` renders the same text
+into the run directory and starts supervisord on it.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+from common.errors import ConfigError
+
+__all__ = ["PROFILES", "PROGRAMS", "SECURE_SETTINGS", "SETTINGS", "Profile", "Program", "get_profile", "render_supervisor"]
+
+#: Settings of ``bifrost up --secure``: TLS + user/password + ACL with the secrets of
+#: ``deploy/make_certs.sh`` (the router's certificate must name the CONNECT host).
+SECURE_SETTINGS: dict[str, str] = {
+    "LISTEN": "tls/127.0.0.1:7447",
+    "CONNECT": "tls/localhost:7447",
+    "ZENOH_ROUTER": "deploy/zenoh/secure_router.json5",
+    "ZENOH_CLIENT": "deploy/certs/client_bifrost.json5",
+    "ZENOH_CONTROLLER": "deploy/certs/client_controller.json5",
+}
+
+#: Settings every profile provides (name → default). ``ROOT``, ``PYTHON`` and ``RUN_DIR``
+#: are filled by ``bifrost up``; profiles override the others; the command line wins.
+SETTINGS: dict[str, str] = {
+    "ROOT": "",
+    "PYTHON": "",
+    "RUN_DIR": "",
+    "ROBOT_ID": "g1",
+    "LISTEN": "tcp/127.0.0.1:7447",
+    "CONNECT": "tcp/127.0.0.1:7447",
+    "ZENOH_ROUTER": "deploy/zenoh/single_host_router.json5",
+    "ZENOH_CLIENT": "deploy/zenoh/single_host_client.json5",
+    "ZENOH_CONTROLLER": "deploy/zenoh/single_host_client.json5",
+    "STATUS_HOST": "127.0.0.1",
+    "STATUS_PORT": "8080",
+    "RECORDINGS": "recordings",
+    "RECORDER_AUTOSTART": "--no-autostart",
+    "ROBOT_BACKEND": "mujoco",
+}
+
+
+@dataclass(frozen=True)
+class Program:
+    """One supervised process.
+
+    Attributes:
+        name: Program name; for bus services also the liveliness/heartbeat service name.
+        module: Run as ``python -m <module>``.
+        config: ``module:Class`` of the frozen config dataclass the arguments map onto
+            (None for argparse programs such as the router).
+        args: Command-line arguments; ``{NAME}`` is a setting.
+        bus: Takes the common ``--bus.*`` arguments (client of the profile's router).
+        priority: supervisord start order (lower first) and reverse stop order.
+        startsecs: Seconds a process must stay up to count as started [s].
+        zenoh: The setting naming its Zenoh client profile; the controller has its own
+            (the secured profile's only identity allowed to publish joint commands).
+    """
+
+    name: str
+    module: str
+    config: str | None
+    args: tuple[str, ...] = ()
+    bus: bool = True
+    priority: int = 100
+    startsecs: int = 2
+    zenoh: str = "ZENOH_CLIENT"
+
+    def argv(self) -> tuple[str, ...]:
+        common = ("--bus.robot-id", "{ROBOT_ID}", "--bus.connect", "{CONNECT}",
+                  "--bus.config-file", "{" + self.zenoh + "}") if self.bus else ()
+        return common + self.args
+
+
+PROGRAMS: dict[str, Program] = {p.name: p for p in (
+    Program("router", "common.router", None, ("--listen", "{LISTEN}", "--config", "{ZENOH_ROUTER}"),
+            bus=False, priority=10, startsecs=1),
+    Program("robot", "services.robot", "services.robot.service:RobotServiceConfig",
+            ("--backend", "{ROBOT_BACKEND}"), priority=20),
+    Program("controller", "services.controller", "services.controller.config:ControllerConfig", priority=30,
+            zenoh="ZENOH_CONTROLLER"),
+    Program("retarget", "services.retarget", "services.retarget.service:RetargetConfig", priority=40),
+    Program("capture", "services.capture", "services.capture.service:CaptureConfig",
+            ("--sources", "sim"), priority=50),
+    Program("recorder", "services.recorder", "services.recorder.service:RecorderConfig",
+            ("--out-dir", "{RECORDINGS}", "{RECORDER_AUTOSTART}"), priority=60),
+    Program("policy", "services.policy", "services.policy.service:PolicyConfig", priority=70),
+    Program("status", "services.status", "services.status.config:StatusConfig",
+            ("--host", "{STATUS_HOST}", "--port", "{STATUS_PORT}",
+             "--supervisor-url", "unix://{RUN_DIR}/supervisor.sock"), priority=90),
+)}
+
+
+@dataclass(frozen=True)
+class Profile:
+    """A deployment: which programs run on this host, and setting defaults.
+
+    Attributes:
+        name: Profile name (``bifrost up <name>``).
+        description: One line for ``--help`` and the config header.
+        programs: Program names from :data:`PROGRAMS`.
+        settings: Overrides of :data:`SETTINGS`.
+        required: Settings the user must give (no sensible default).
+    """
+
+    name: str
+    description: str
+    programs: tuple[str, ...]
+    settings: dict[str, str] = field(default_factory=dict)
+    required: tuple[str, ...] = ()
+
+    def bus_services(self) -> tuple[str, ...]:
+        """Programs that hold a liveliness token (what the status service expects)."""
+        return tuple(p for p in self.programs if PROGRAMS[p].bus and p != "status")
+
+    def resolved(self, overrides: dict[str, str] | None = None) -> dict[str, str]:
+        values = {**SETTINGS, **self.settings, **{k: v for k, v in (overrides or {}).items() if v is not None}}
+        missing = [k for k in self.required if not values.get(k)]
+        if missing:
+            raise ConfigError(f"profile {self.name!r} needs {', '.join(missing)}: "
+                              + ", ".join(f"--{k.lower().replace('_', '-')}" for k in missing))
+        return values
+
+
+PROFILES: dict[str, Profile] = {p.name: p for p in (
+    Profile("sim", "everything on one host with the MuJoCo G1 and the simulated demonstrator",
+            ("router", "capture", "retarget", "robot", "controller", "recorder", "status")),
+    Profile("robot", "router, SKR, 50 Hz controller, recorder and status next to a real G1",
+            ("router", "retarget", "robot", "controller", "recorder", "status"),
+            settings={"LISTEN": "tcp/0.0.0.0:7447", "ROBOT_BACKEND": "unitree",
+                      "ZENOH_ROUTER": "deploy/zenoh/multi_host_router.json5",
+                      "ZENOH_CLIENT": "deploy/zenoh/multi_host_client.json5",
+                      "ZENOH_CONTROLLER": "deploy/zenoh/multi_host_client.json5"}),
+    Profile("gpu", "the diffusion policy on a GPU host, a client of the robot's router",
+            ("policy",),
+            settings={"CONNECT": "", "ZENOH_CLIENT": "deploy/zenoh/multi_host_client.json5",
+                      "ZENOH_CONTROLLER": "deploy/zenoh/multi_host_client.json5"},
+            required=("CONNECT",)),
+)}
+
+
+def get_profile(name: str) -> Profile:
+    try:
+        return PROFILES[name]
+    except KeyError:
+        raise ConfigError(f"profile {name!r} does not exist; profiles: {', '.join(PROFILES)}") from None
+
+
+_SETTING = re.compile(r"\{([A-Z_]+)\}")
+
+
+def expand(text: str, values: dict[str, str] | None = None) -> str:
+    """``{NAME}`` → the value (when given) or supervisord's ``%(ENV_BIFROST_NAME)s``."""
+    def sub(m: re.Match) -> str:
+        name = m.group(1)
+        if name not in SETTINGS:
+            raise ConfigError(f"setting {name!r} is unknown; settings: {', '.join(SETTINGS)}")
+        return values[name] if values is not None else f"%(ENV_BIFROST_{name})s"
+    return _SETTING.sub(sub, text)
+
+
+def program_argv(profile: Profile, name: str, values: dict[str, str] | None = None) -> list[str]:
+    """The argv of ``name`` in ``profile`` after ``python -m module`` (settings expanded)."""
+    program = PROGRAMS[name]
+    argv = [expand(a, values) for a in program.argv()]
+    if name == "status":
+        argv += ["--expected", *profile.bus_services()]
+    return argv
+
+
+def render_supervisor(profile: Profile) -> str:
+    """supervisord.conf text for a profile; paths and values come from ``BIFROST_*`` env."""
+    env = expand
+    lines = [
+        f"; bifrost profile {profile.name!r}: {profile.description}.",
+        "; Generated from bifrost_cli/profiles.py by `bifrost render`; do not edit by hand.",
+        "; Start it with `bifrost up " + profile.name + "`, which sets the BIFROST_* environment",
+        "; (run dir, python, robot id, endpoints, Zenoh profiles) this file expands.",
+        "",
+        "[unix_http_server]",
+        f"file={env('{RUN_DIR}')}/supervisor.sock",
+        "chmod=0700",
+        "",
+        "[supervisord]",
+        f"logfile={env('{RUN_DIR}')}/logs/supervisord.log",
+        "logfile_maxbytes=10MB",
+        "logfile_backups=3",
+        f"pidfile={env('{RUN_DIR}')}/supervisord.pid",
+        f"childlogdir={env('{RUN_DIR}')}/logs",
+        f"directory={env('{ROOT}')}",
+        f"identifier=bifrost-{profile.name}",
+        "",
+        "[rpcinterface:supervisor]",
+        "supervisor.rpcinterface_factory = supervisor.rpcinterface:make_main_rpcinterface",
+        "",
+        "[supervisorctl]",
+        f"serverurl=unix://{env('{RUN_DIR}')}/supervisor.sock",
+    ]
+    for name in sorted(profile.programs, key=lambda n: PROGRAMS[n].priority):
+        program = PROGRAMS[name]
+        command = " ".join([env("{PYTHON}"), "-m", program.module, *program_argv(profile, name)])
+        lines += [
+            "",
+            f"[program:{name}]",
+            f"command={command}",
+            f"directory={env('{ROOT}')}",
+            f"priority={program.priority}",
+            "autostart=true",
+            "autorestart=true",
+            # supervisord waits 1 s longer before each retry of a failing start: the backoff.
+            f"startsecs={program.startsecs}",
+            "startretries=8",
+            "stopsignal=INT",
+            "stopwaitsecs=10",
+            "stopasgroup=true",
+            "killasgroup=true",
+            "redirect_stderr=true",
+            f"stdout_logfile={env('{RUN_DIR}')}/logs/{name}.log",
+            "stdout_logfile_maxbytes=20MB",
+            "stdout_logfile_backups=3",
+            'environment=PYTHONUNBUFFERED="1"',
+        ]
+    return "\n".join(lines) + "\n"
