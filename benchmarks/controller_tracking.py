@@ -105,9 +105,12 @@ class Stack:
         return [json.loads(line) for line in self.controller_log.read_text().splitlines() if line.strip()]
 
 
+RT_PRIORITY = ["--rt-priority", "50"]  # SCHED_FIFO for the controller; on 2 shared cores it matters
+
+
 def tracking_run(motion: str, drift: bool, workdir: Path, tail_s: float = 2.0) -> dict:
     """One motion on the bus; figures over the ticks while active."""
-    args = ["--drift.enabled" if drift else "--drift.no-enabled"]
+    args = ["--drift.enabled" if drift else "--drift.no-enabled", *RT_PRIORITY]
     stack = Stack(workdir, args)
     try:
         pub = stack.publish(motion)
@@ -137,7 +140,7 @@ def tracking_run(motion: str, drift: bool, workdir: Path, tail_s: float = 2.0) -
 
 def fault_run(kind: str, workdir: Path, hold_timeout_s: float = 1.0) -> dict:
     """Reference stops (``stop``) or its publisher is SIGSTOPped (``sigstop``)."""
-    stack = Stack(workdir, ["--safety.hold-timeout-s", str(hold_timeout_s)])
+    stack = Stack(workdir, ["--safety.hold-timeout-s", str(hold_timeout_s), *RT_PRIORITY])
     try:
         if kind == "stop":
             pub = stack.publish("stand", "--duration-s", "8", "--stop-after-s", "4")
@@ -168,18 +171,21 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="walk only, no 60 s stand")
     ap.add_argument("--motions", nargs="*", default=None)
+    ap.add_argument("--drift", choices=["both", "on", "off"], default="both")
+    ap.add_argument("--no-faults", action="store_true")
     a = ap.parse_args()
+    drifts = {"both": (False, True), "on": (True,), "off": (False,)}[a.drift]
     motions = a.motions or (["walk"] if a.quick else ["stand", "walk", "turn", "crouch", "reach"])
     out: dict = {"runs": [], "faults": []}
     with tempfile.TemporaryDirectory() as tmp:
         for m in motions:
-            for drift in ((False,) if m == "stand" else (False, True)):
+            for drift in ((False,) if m == "stand" else drifts):
                 d = Path(tmp) / f"{m}_{int(drift)}"
                 d.mkdir()
                 r = tracking_run(m, drift, d)
                 print(json.dumps(r), flush=True)
                 out["runs"].append(r)
-        if not a.quick:
+        if not a.quick and not a.no_faults:
             for kind in ("stop", "sigstop"):
                 d = Path(tmp) / f"fault_{kind}"
                 d.mkdir()
