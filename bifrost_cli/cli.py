@@ -241,8 +241,6 @@ def _forward(name: str, argv: list[str]) -> int:
         print(f"`bifrost {name}` runs `python -m {module}`, which is not installed in this checkout",
               file=sys.stderr)
         return 2
-    if name == "replay" and argv and not argv[0].startswith("-"):
-        argv = ["--file", *argv]  # `bifrost replay FILE ...`
     return subprocess.call([sys.executable, "-m", module, *argv], cwd=os.getcwd())
 
 

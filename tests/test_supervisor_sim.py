@@ -1,0 +1,106 @@
+"""Acceptance 1: the ``sim`` profile under supervisord, read over HTTP, survives kill -9.
+
+Every service comes up with fresh heartbeats; after ``kill -9`` of any one service
+``/status`` shows it down within 2 s and up again (a new pid, a fresh heartbeat) within
+10 s, and while the controller's inputs were stale its heartbeat state was a safe one
+(hold or damping).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import signal
+import time
+
+import pytest
+
+from bifrost_cli.cli import fetch_status, format_status
+from bifrost_cli.profiles import PROFILES
+from bifrost_cli.supervisor import down, up
+from tests.conftest import free_port
+
+SIM = PROFILES["sim"]
+SERVICES = SIM.bus_services()  # capture, retarget, robot, controller, recorder
+MISSING = [f"services.{n}" for n in SERVICES if importlib.util.find_spec(f"services.{n}.__main__") is None]
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(bool(MISSING), reason=f"sim profile needs {', '.join(MISSING)} (not landed yet)"),
+]
+SAFE = {"hold", "damping"}
+DOWN_S, UP_S = 2.0, 10.0  # acceptance bounds
+
+
+def poll(url: str, pred, timeout_s: float, period_s: float = 0.1):
+    deadline = time.monotonic() + timeout_s
+    body = None
+    while time.monotonic() < deadline:
+        try:
+            body = fetch_status(url, timeout_s=1.0)
+            if pred(body):
+                return body
+        except Exception:
+            pass
+        time.sleep(period_s)
+    return None
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("sim")
+    port, http = free_port(), free_port()
+    run = up("sim", tmp / "run", overrides={
+        "LISTEN": f"tcp/127.0.0.1:{port}", "CONNECT": f"tcp/127.0.0.1:{port}", "STATUS_PORT": str(http),
+        "RECORDINGS": str(tmp / "recordings")})
+    try:
+        yield run
+    finally:
+        down(run.path)
+
+
+def test_sim_profile_all_up_then_kill9_each(sim):
+    url = sim.status_url()
+    body = poll(url, lambda b: b["ok"] and all(s["heartbeat_age_s"] is not None and s["heartbeat_age_s"] < 1.0
+                                               for n, s in b["services"].items() if n != "router"), 90)
+    assert body is not None, f"not every service came up with fresh heartbeats:\n{format_status(fetch_status(url))}"
+    assert set(SERVICES) | {"router", "status"} <= set(body["services"])
+    print("\n" + format_status(body))
+
+    figures = {}
+    # Input providers first (their loss must put the controller in a safe state), the controller last.
+    for name in ("capture", "retarget", "recorder", "robot", "controller"):
+        poll(url, lambda b: b["services"][name]["ok"], 15)
+        pid = {p["name"]: p["pid"] for p in sim.processes()}[name]
+        os.kill(pid, signal.SIGKILL)
+        t0 = time.monotonic()
+        t_down = t_up = None
+        states, stale_seen = set(), set()
+        while time.monotonic() - t0 < UP_S + 2:
+            try:
+                s = fetch_status(url, timeout_s=1.0)["services"]
+            except Exception:
+                time.sleep(0.05)
+                continue
+            t = time.monotonic() - t0
+            me, ctl = s[name], s["controller"]
+            if t_down is None and not me["up"]:
+                t_down = t
+                assert me["why"], "a down service must say why"
+            if name != "controller" and ctl["up"] and ctl["stale_inputs"]:
+                states.add(ctl["state"])
+                stale_seen.update(ctl["stale_inputs"])
+            if t_down is not None and me["up"] and me["pid"] not in (None, pid) and \
+                    me["heartbeat_age_s"] is not None and me["heartbeat_age_s"] < 1.0:
+                t_up = t
+                break
+            time.sleep(0.1)
+        figures[name] = (t_down, t_up, sorted(states), sorted(stale_seen))
+        assert t_down is not None and t_down <= DOWN_S, f"{name}: down after {t_down} s"
+        assert t_up is not None and t_up <= UP_S, f"{name}: up again after {t_up} s"
+        assert states <= SAFE, f"controller was {states - SAFE} while its inputs {stale_seen} were stale ({name} killed)"
+    print("kill -9 → down [s], up again [s], controller states while its inputs were stale, stale inputs:")
+    for name, row in figures.items():
+        print(f"  {name:11s} {row[0]:.2f} {row[1]:.2f} {row[2]} {row[3]}")
+    # Killing an input provider of the controller made its inputs stale and it held or damped.
+    assert figures["retarget"][3] == ["reference"] and figures["retarget"][2]
+    assert "robot_state" in figures["robot"][3] and figures["robot"][2]
