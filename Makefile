@@ -20,11 +20,16 @@ model: $(VENV)/.installed
 demo: setup
 	$(PY) -m deploy.demo
 
-test: setup
+# The independent mcap reader (@mcap/core) and the Foxglove JSON schemas the tests check against.
+node_modules/.installed: package.json package-lock.json
+	npm ci --no-audit --no-fund --silent
+	touch $@
+
+test: setup node_modules/.installed
 	$(PY) -m pytest -q tests
 
 bench: setup
 	@for b in benchmarks/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
 
 clean:
-	rm -rf $(VENV) .pytest_cache .hypothesis
+	rm -rf $(VENV) .pytest_cache .hypothesis node_modules
