@@ -37,7 +37,10 @@ class PolicyConfig:
         down_dims: U-Net channels per level (Diffusion Policy: 256, 512, 1024).
         step_embed_dim: Width of the diffusion-step embedding.
         kernel_size: U-Net temporal kernel; n_groups: GroupNorm groups.
-        train_timesteps: DDPM steps (squared-cosine schedule, epsilon prediction).
+        train_timesteps: DDPM steps (squared-cosine schedule).
+        prediction_type: What the U-Net predicts: ``epsilon`` (the noise; Diffusion Policy's
+            and UMI's default) or ``sample`` (the clean chunk; Diffusion Policy's other
+            option, which learns a near-deterministic mapping in far fewer steps).
         inference_steps: DDIM steps at inference.
     """
 
@@ -56,11 +59,14 @@ class PolicyConfig:
     kernel_size: int = 5
     n_groups: int = 8
     train_timesteps: int = 100
+    prediction_type: str = "epsilon"
     inference_steps: int = 16
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
             raise ConfigError(f"encoder {self.encoder!r} is unknown; valid encoders: {', '.join(ENCODERS)}")
+        if self.prediction_type not in ("epsilon", "sample"):
+            raise ConfigError(f"prediction_type {self.prediction_type!r} is unknown; valid: epsilon, sample")
         if self.num_keypoints not in (5, 7):
             raise ConfigError(f"num_keypoints is {self.num_keypoints}; valid layouts: 5 (K5), 7 (K7)")
         if self.horizon % 2 ** (len(self.down_dims) - 1):

@@ -105,14 +105,16 @@ class DiffusionPolicy(nn.Module):
     # ------------------------------------------------------------------ training
     def loss(self, images: torch.Tensor, q_low: torch.Tensor, actions: torch.Tensor,
              generator: torch.Generator | None = None) -> torch.Tensor:
-        """DDPM denoising loss: MSE of the predicted noise on normalized actions (B, H, D)."""
+        """DDPM denoising loss on normalized actions (B, H, D): MSE of the predicted noise
+        (``epsilon``) or of the predicted clean chunk (``sample``)."""
         cond = self.encode_obs(images, q_low)
         x0 = actions.float() * self.action_scale + self.action_offset
         noise = torch.randn(x0.shape, generator=generator, device=x0.device)
         t = torch.randint(0, self.cfg.train_timesteps, (x0.shape[0],), generator=generator, device=x0.device)
         a = self.alphas_cumprod[t].view(-1, 1, 1)
         noisy = a.sqrt() * x0 + (1 - a).sqrt() * noise
-        return nn.functional.mse_loss(self.unet(noisy, t, cond), noise)
+        target = noise if self.cfg.prediction_type == "epsilon" else x0
+        return nn.functional.mse_loss(self.unet(noisy, t, cond), target)
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
@@ -126,10 +128,11 @@ class DiffusionPolicy(nn.Module):
         ts = ddim_timesteps(self.cfg.train_timesteps, steps)
         ac = self.alphas_cumprod
         for i, t in enumerate(ts):
-            eps = self.unet(x, torch.full((b,), t, device=x.device, dtype=torch.long), cond)
+            out = self.unet(x, torch.full((b,), t, device=x.device, dtype=torch.long), cond)
             a_t = ac[t]
             a_prev = ac[ts[i + 1]] if i + 1 < len(ts) else torch.ones((), device=x.device)
-            x0 = ((x - (1 - a_t).sqrt() * eps) / a_t.sqrt()).clamp(-1.0, 1.0)
+            x0 = (x - (1 - a_t).sqrt() * out) / a_t.sqrt() if self.cfg.prediction_type == "epsilon" else out
+            x0 = x0.clamp(-1.0, 1.0)
             eps = (x - a_t.sqrt() * x0) / (1 - a_t).sqrt()
             x = a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * eps
         return (x - self.action_offset) / self.action_scale
