@@ -12,8 +12,10 @@
 
 from __future__ import annotations
 
+import http.client
 import importlib.util
 import json
+import socket
 import os
 import subprocess
 import sys
@@ -36,8 +38,34 @@ Positional = tyro.conf.Positional
 ProfileName = Literal["sim", "robot", "gpu"]
 
 
+class _UnixConnection(http.client.HTTPConnection):
+    def __init__(self, path: str, timeout: float):
+        super().__init__("localhost", timeout=timeout)
+        self._path = path
+
+    def connect(self) -> None:
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self.sock.settimeout(self.timeout)
+        self.sock.connect(self._path)
+
+
 def _http(method: str, url: str, token: str | None = None, timeout_s: float = 10.0) -> tuple[int, dict]:
-    req = urllib.request.Request(url, method=method, headers={"Authorization": f"Bearer {token}"} if token else {})
+    """JSON over HTTP; ``url`` is ``http://host:port/path`` or ``unix:///socket/path`` + ``/path``."""
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    if url.startswith("unix://"):
+        sock_path, _, rest = url[len("unix://"):].partition(".sock")
+        conn = _UnixConnection(sock_path + ".sock", timeout_s)
+        try:
+            conn.request(method, rest or "/", headers=headers)
+            resp = conn.getresponse()
+            raw = resp.read()
+            try:
+                return resp.status, json.loads(raw)
+            except ValueError:
+                return resp.status, {"detail": raw.decode(errors="replace")}
+        finally:
+            conn.close()
+    req = urllib.request.Request(url, method=method, headers=headers)
     try:
         with urllib.request.urlopen(req, timeout=timeout_s) as resp:
             return resp.status, json.loads(resp.read())
@@ -143,7 +171,8 @@ def status(url: str | None = None, run_dir: str = "run", json_out: bool = False)
     """Print the status table from the REST status service.
 
     Args:
-        url: Base URL of the status service (default: from the run directory, else http://127.0.0.1:8080).
+        url: Base URL of the status service, http://host:port or unix:///path/status.sock
+            (default: the run directory's status socket, else http://127.0.0.1:8080).
         run_dir: Run directory given to `bifrost up`.
         json_out: Print the raw JSON document instead of the table.
     """

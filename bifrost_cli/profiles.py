@@ -98,7 +98,8 @@ PROGRAMS: dict[str, Program] = {p.name: p for p in (
     Program("policy", "services.policy", "services.policy.service:PolicyConfig", priority=70),
     Program("status", "services.status", "services.status.config:StatusConfig",
             ("--host", "{STATUS_HOST}", "--port", "{STATUS_PORT}",
-             "--supervisor-url", "unix://{RUN_DIR}/supervisor.sock"), priority=90),
+             "--uds", "{RUN_DIR}/status.sock", "--supervisor-url", "unix://{RUN_DIR}/supervisor.sock"),
+            priority=90),
 )}
 
 
@@ -112,6 +113,8 @@ class Profile:
         programs: Program names from :data:`PROGRAMS`.
         settings: Overrides of :data:`SETTINGS`.
         required: Settings the user must give (no sensible default).
+        args: Extra arguments per program in this profile (program name → args), on top
+            of the program's own; they map onto the same config dataclass.
     """
 
     name: str
@@ -119,6 +122,7 @@ class Profile:
     programs: tuple[str, ...]
     settings: dict[str, str] = field(default_factory=dict)
     required: tuple[str, ...] = ()
+    args: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
     def bus_services(self) -> tuple[str, ...]:
         """Programs that hold a liveliness token (what the status service expects)."""
@@ -173,7 +177,7 @@ def expand(text: str, values: dict[str, str] | None = None) -> str:
 def program_argv(profile: Profile, name: str, values: dict[str, str] | None = None) -> list[str]:
     """The argv of ``name`` in ``profile`` after ``python -m module`` (settings expanded)."""
     program = PROGRAMS[name]
-    argv = [expand(a, values) for a in program.argv()]
+    argv = [expand(a, values) for a in (*program.argv(), *profile.args.get(name, ()))]
     if name == "status":
         argv += ["--expected", *profile.bus_services()]
     return argv

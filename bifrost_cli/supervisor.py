@@ -69,6 +69,9 @@ class RunDir:
             return {}
 
     def status_url(self) -> str:
+        """The status service's unix socket (``unix://...``) when it exists, else its TCP URL."""
+        if (self.path / "status.sock").exists():
+            return f"unix://{self.path / 'status.sock'}"
         s = self.settings()
         host = s.get("STATUS_HOST", "127.0.0.1")
         return f"http://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{s.get('STATUS_PORT', '8080')}"
@@ -104,7 +107,8 @@ class RunDir:
 
 
 def up(profile_name: str | Profile = "sim", run_dir: str | os.PathLike = "run", *, foreground: bool = False,
-       overrides: dict[str, str] | None = None, timeout_s: float = 20.0) -> RunDir:
+       overrides: dict[str, str] | None = None, timeout_s: float = 20.0,
+       launcher: tuple[str, ...] = ()) -> RunDir:
     """Start supervisord with a profile; returns once it answers on its socket.
 
     Args:
@@ -113,6 +117,8 @@ def up(profile_name: str | Profile = "sim", run_dir: str | os.PathLike = "run", 
         foreground: Run supervisord in this process's foreground until it exits.
         overrides: Setting values (``ROBOT_ID``, ``CONNECT``, ...) over the profile's.
         timeout_s: How long to wait for supervisord to answer [s].
+        launcher: Command prefix for supervisord (e.g. ``("ip", "netns", "exec", "robot")``
+            to run the whole profile inside a network namespace).
 
     Raises:
         SupervisorError: already running in this run dir, or did not come up.
@@ -141,7 +147,7 @@ def up(profile_name: str | Profile = "sim", run_dir: str | os.PathLike = "run", 
             run.token_file.touch(mode=0o600)
             run.token_file.write_text(secrets.token_urlsafe(24))
         env[TOKEN_ENV] = run.token_file.read_text().strip()
-    cmd = [sys.executable, "-m", "supervisor.supervisord", "-c", str(run.conf)]
+    cmd = [*launcher, sys.executable, "-m", "supervisor.supervisord", "-c", str(run.conf)]
     if foreground:
         os.execvpe(cmd[0], cmd + ["-n"], env)
     out = subprocess.run(cmd, env=env, cwd=root, capture_output=True, text=True, timeout=timeout_s)

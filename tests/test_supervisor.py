@@ -72,7 +72,7 @@ def test_up_status_restart_down(tmp_path):
         "LISTEN": f"tcp/127.0.0.1:{bus_port}", "CONNECT": f"tcp/127.0.0.1:{bus_port}", "STATUS_PORT": str(http_port)})
     try:
         url = run.status_url()
-        assert url == f"http://127.0.0.1:{http_port}"
+        assert url.startswith("unix://") or url == f"http://127.0.0.1:{http_port}"
         deadline = time.monotonic() + 30
         body = None
         while time.monotonic() < deadline:

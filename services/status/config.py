@@ -26,6 +26,8 @@ class StatusConfig:
         name: Service name (liveliness token, heartbeat key).
         host: HTTP bind address.
         port: HTTP port.
+        uds: Also serve on this unix socket (reachable from any network namespace on
+            the host, and by file permission only; ``bifrost`` uses it when present).
         expected: Services the deployment runs; one never seen on the bus shows as down.
         inputs: ``service:topic`` pairs; a listed input whose newest sample is older than
             ``topic_stale_after_s`` is named in that service's ``stale_inputs``.
@@ -45,6 +47,7 @@ class StatusConfig:
     name: str = "status"
     host: str = "127.0.0.1"
     port: int = 8080
+    uds: str | None = None
     expected: tuple[str, ...] = ()
     inputs: tuple[str, ...] = COLLECTION_INPUTS
     stale_after_s: float = 1.5

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import socket
+
 import uvicorn
 
 from services.status.app import create_app
@@ -11,12 +14,27 @@ from services.status.monitor import Monitor
 __all__ = ["run"]
 
 
+def _sockets(cfg: StatusConfig) -> list[socket.socket]:
+    tcp = socket.socket(socket.AF_INET6 if ":" in cfg.host else socket.AF_INET, socket.SOCK_STREAM)
+    tcp.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    tcp.bind((cfg.host, cfg.port))
+    socks = [tcp]
+    if cfg.uds:
+        if os.path.exists(cfg.uds):
+            os.unlink(cfg.uds)
+        unix = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        unix.bind(cfg.uds)
+        os.chmod(cfg.uds, 0o660)
+        socks.append(unix)
+    return socks
+
+
 def run(cfg: StatusConfig) -> None:
     monitor = Monitor(cfg)
     try:
-        server = uvicorn.Server(uvicorn.Config(create_app(monitor), host=cfg.host, port=cfg.port,
-                                               log_level="warning", access_log=False))
-        print(f"bifrost status on http://{cfg.host}:{cfg.port} (robot {cfg.bus.robot_id})", flush=True)
-        server.run()
+        server = uvicorn.Server(uvicorn.Config(create_app(monitor), log_level="warning", access_log=False))
+        where = f"http://{cfg.host}:{cfg.port}" + (f" and unix:{cfg.uds}" if cfg.uds else "")
+        print(f"bifrost status on {where} (robot {cfg.bus.robot_id})", flush=True)
+        server.run(sockets=_sockets(cfg))
     finally:
         monitor.close()
