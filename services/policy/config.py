@@ -129,6 +129,9 @@ class ServiceConfig:
         executed_steps: Chunk steps executed before the next prediction (receding horizon).
         max_obs_age_s: Observations (images, robot state) older than this are refused [s].
         max_pair_skew_s: Largest left/right image stamp difference accepted [s].
+        correct_camera_stamps: Subtract the calibrated camera latency from image stamps
+            (only for cameras that publish uncorrected stamps; the bus contract has
+            publishers correct them).
         inference_steps: DDIM steps (None: the checkpoint's).
         device: ``cpu``, ``cuda`` or ``auto``; num_threads: torch CPU threads (0: default).
         seed: Seeds the sampling noise.
@@ -140,6 +143,7 @@ class ServiceConfig:
     executed_steps: int = 8
     max_obs_age_s: float = 0.2
     max_pair_skew_s: float = 0.02
+    correct_camera_stamps: bool = False
     inference_steps: int | None = None
     device: str = "auto"
     num_threads: int = 0

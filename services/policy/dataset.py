@@ -294,7 +294,7 @@ class PolicyDataset(torch.utils.data.Dataset):
 
 def fit_normalizers(dataset: PolicyDataset) -> tuple[Normalizer, Normalizer]:
     """Action normalizer (translations and widths to [-1, 1], rotations unscaled) and q_low's."""
-    return (Normalizer.fit(dataset.actions, dataset.layout.scaled_mask),
+    return (Normalizer.fit(dataset.actions, dataset.layout.scaled_mask, pin_narrow=True),
             Normalizer.fit(dataset.q_low_rows()))
 
 

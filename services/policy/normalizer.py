@@ -33,11 +33,14 @@ class Normalizer:
             raise ConfigError("normalizer scale must be finite and non-zero")
 
     @classmethod
-    def fit(cls, data: np.ndarray, mask: np.ndarray | None = None, range_eps: float = 1e-4) -> Normalizer:
+    def fit(cls, data: np.ndarray, mask: np.ndarray | None = None, range_eps: float = 1e-4,
+            pin_narrow: bool = False) -> Normalizer:
         """Fit on samples (..., D): masked dims map [min, max] to [-1, 1].
 
-        A dim whose range is below ``range_eps`` is only centred (scale 1), as
-        Diffusion Policy's normalizer does, so that a constant dim stays finite.
+        A dim whose range is below ``range_eps`` is centred and, by default, left unscaled
+        (Diffusion Policy's choice), so that a constant input dim stays finite. With
+        ``pin_narrow`` (for outputs) it is scaled by ``2 / range_eps`` instead: a clipped
+        prediction in [-1, 1] then stays within ``range_eps / 2`` of what the data held.
         """
         flat = np.asarray(data, dtype=np.float64).reshape(-1, np.shape(data)[-1])
         d = flat.shape[1]
@@ -45,8 +48,8 @@ class Normalizer:
         lo, hi = flat.min(axis=0), flat.max(axis=0)
         span = hi - lo
         wide = span >= range_eps
-        scale = np.where(wide, 2.0 / np.where(wide, span, 1.0), 1.0)
-        offset = np.where(wide, -1.0 - lo * scale, -(lo + hi) / 2.0)
+        scale = np.where(wide, 2.0 / np.where(wide, span, 1.0), 2.0 / range_eps if pin_narrow else 1.0)
+        offset = np.where(wide, -1.0 - lo * scale, -(lo + hi) / 2.0 * scale)
         return cls(np.where(mask, scale, 1.0), np.where(mask, offset, 0.0))
 
     @classmethod

@@ -1,0 +1,192 @@
+"""The inference service: wrist images + robot state -> latency-matched, decoded action chunks.
+
+Loop (absolute deadlines, one prediction every ``executed_steps`` keypoint steps):
+
+1. Take the newest left/right robot wrist images and robot state, each younger than
+   ``max_obs_age_s`` (on arrival and by stamp); refuse otherwise, with the reason in the
+   heartbeat. The observation time is the left image's stamp.
+2. q_low history: the 15 lower-body joints of the robot state, interpolated to the image
+   stamp and the two step periods before it (latency matching: time-aligned observation).
+3. Predict the relative chunk, decode it against the robot's *current* keypoint FK in the
+   current pelvis frame (eq. rel_decode) into pelvis-referenced targets.
+4. Schedule: step h is due at t_obs + (h+1) dt and sent robot_action_s earlier; steps
+   already past when the chunk is ready are dropped. ``step_stamps_ns`` carries the send
+   times; a consumer executes a chunk until a newer one arrives.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from common.bus import Bus
+from common.errors import BifrostError, StaleError
+from common.g1 import LOWER_BODY_INDICES, layout
+from common.geometry import quat_from_mat
+from common.messages import ActionChunk, CameraFrame, RobotState, now_ns
+from common.topics import ACTION_CHUNK, ROBOT_CAMERA, ROBOT_STATE
+from services.policy.action import decode_chunk
+from services.policy.config import ServiceConfig
+from services.policy.dataset import decode_image, interp_linear
+from services.policy.latency import LatencyCalibration, history_stamps_ns, schedule_steps
+
+__all__ = ["ObservationError", "PolicyService", "robot_fk", "run"]
+
+#: (robot state) -> (K, 4, 4) keypoint poses in the current pelvis frame.
+FK = Callable[[RobotState], np.ndarray]
+
+
+class ObservationError(BifrostError):
+    """The observation cannot be used (images not a pair, history missing, chunk late)."""
+
+
+def robot_fk(num_keypoints: int) -> FK:
+    """Keypoint FK of the G1 (Pinocchio) in the current pelvis frame; root-pose independent."""
+    from common.kinematics import G1Kinematics
+
+    kin = G1Kinematics()
+    kps = layout(num_keypoints)
+
+    def fk(state: RobotState) -> np.ndarray:
+        q = kin.configuration(state.q, (0.0, 0.0, 0.0), state.imu_quat)
+        return kin.keypoint_poses_in_pelvis(q, kps)
+
+    return fk
+
+
+def pelvis_world(state: RobotState) -> tuple[np.ndarray, np.ndarray]:
+    """The pelvis pose in the world: the simulator's true base, else (0, IMU orientation)."""
+    if state.base_pos_m is not None and state.base_quat is not None:
+        return np.asarray(state.base_pos_m), np.asarray(state.base_quat)
+    return np.zeros(3), np.asarray(state.imu_quat)
+
+
+class PolicyService:
+    """Builds observations, runs the policy, publishes chunks.
+
+    Args:
+        cfg: Service config.
+        policy: A loaded :class:`~services.policy.diffusion.DiffusionPolicy` (default: from
+            ``cfg.checkpoint``).
+        fk: Keypoint FK (default: :func:`robot_fk`).
+        calibration: Latencies (default: ``cfg.calibration`` or zeros).
+    """
+
+    def __init__(self, cfg: ServiceConfig, policy=None, fk: FK | None = None,
+                 calibration: LatencyCalibration | None = None):
+        from services.policy.train import load_policy, resolve_device
+
+        self.cfg = cfg
+        if cfg.num_threads:
+            torch.set_num_threads(cfg.num_threads)
+        self.device = resolve_device(cfg.device)
+        self.policy = (policy or load_policy(cfg.checkpoint, self.device)).eval()
+        self.pcfg = self.policy.cfg
+        self.fk = fk or robot_fk(self.pcfg.num_keypoints)
+        self.cal = calibration or (LatencyCalibration.load(cfg.calibration) if cfg.calibration else LatencyCalibration())
+        self.steps = cfg.inference_steps or self.pcfg.inference_steps
+        self.gen = torch.Generator(device=self.device).manual_seed(cfg.seed)
+        self._states: collections.deque[RobotState] = collections.deque(maxlen=400)
+        self._lock = threading.Lock()
+        self.stats = {"chunks": 0, "refused": 0, "dropped_steps": 0}
+        self.last_inference_ms = float("nan")
+
+    def on_state(self, state: RobotState) -> None:
+        with self._lock:
+            self._states.append(state)
+
+    # ------------------------------------------------------------------ one prediction
+    def predict(self, left: CameraFrame, right: CameraFrame, state: RobotState) -> ActionChunk:
+        """One chunk from an observation (raises StaleError / ObservationError to refuse)."""
+        now = now_ns()
+        t_obs = left.stamp_ns - int(self.cal.camera_s * 1e9) if self.cfg.correct_camera_stamps else left.stamp_ns
+        for what, stamp in (("left image", t_obs), ("right image", right.stamp_ns), ("robot state", state.stamp_ns)):
+            age = (now - stamp) * 1e-9
+            if age > self.cfg.max_obs_age_s:
+                raise StaleError(f"{what} (by stamp)", age, self.cfg.max_obs_age_s)
+        skew = abs(left.stamp_ns - right.stamp_ns) * 1e-9
+        if skew > self.cfg.max_pair_skew_s:
+            raise ObservationError(f"left/right images are {skew * 1e3:.1f} ms apart "
+                                   f"(max {self.cfg.max_pair_skew_s * 1e3:.1f} ms); not a synchronized pair")
+        with self._lock:
+            states = list(self._states) or [state]
+        t_hist = history_stamps_ns(t_obs, self.pcfg.q_low_history, self.pcfg.step_dt_s)
+        stamps = np.array([s.stamp_ns for s in states], np.int64)
+        q_low = np.stack([np.asarray(s.q)[list(LOWER_BODY_INDICES)] for s in states])
+        order = np.argsort(stamps, kind="stable")
+        q_hist = interp_linear((stamps[order] - t_obs) * 1e-9, q_low[order], (t_hist - t_obs) * 1e-9)
+        size = self.pcfg.image_size
+        images = np.stack([decode_image(left, size), decode_image(right, size)]).transpose(0, 3, 1, 2)
+        t0 = time.perf_counter()
+        actions = self.policy.sample(torch.from_numpy(np.ascontiguousarray(images))[None].to(self.device),
+                                     torch.from_numpy(q_hist).float()[None].to(self.device),
+                                     steps=self.steps, generator=self.gen)[0].double().cpu().numpy()
+        self.last_inference_ms = (time.perf_counter() - t0) * 1e3
+        current = self.fk(state)
+        targets, widths = decode_chunk(current, actions)
+        sched = schedule_steps(t_obs, self.pcfg.horizon, self.pcfg.step_dt_s, now_ns(), self.cal.robot_action_s)
+        self.stats["dropped_steps"] += sched.dropped
+        if len(sched.keep) == 0:
+            raise ObservationError(f"chunk ready after all {self.pcfg.horizon} steps were due "
+                                   f"(inference {self.last_inference_ms:.0f} ms); lower inference_steps")
+        keep = sched.keep
+        pel_pos, pel_quat = pelvis_world(state)
+        return ActionChunk(
+            stamp_ns=t_obs, pos_m=targets[keep, :, :3, 3], quat=quat_from_mat(targets[keep, :, :3, :3]),
+            gripper_width_m=widths[keep], step_stamps_ns=sched.send_ns, pelvis_pos_m=pel_pos, pelvis_quat=pel_quat,
+        )
+
+    # ------------------------------------------------------------------ loop
+    def run(self, stop: threading.Event | None = None, max_chunks: int | None = None) -> None:
+        stop = stop or threading.Event()
+        cfg = self.cfg
+        period = cfg.executed_steps * self.pcfg.step_dt_s
+        with Bus(cfg.bus, cfg.service) as bus:
+            left_sub = bus.subscriber(ROBOT_CAMERA, side="left")
+            right_sub = bus.subscriber(ROBOT_CAMERA, side="right")
+            state_sub = bus.subscriber(ROBOT_STATE, callback=self.on_state)
+            pub = bus.publisher(ACTION_CHUNK)
+            errors: collections.Counter[str] = collections.Counter()
+            last_error, state_name = "", "starting"
+            deadline = time.monotonic()
+            while not stop.is_set():
+                try:
+                    left = left_sub.latest(cfg.max_obs_age_s)
+                    right = right_sub.latest(cfg.max_obs_age_s)
+                    state = state_sub.latest(cfg.max_obs_age_s)
+                    chunk = self.predict(left, right, state)
+                    pub.put(chunk)
+                    self.stats["chunks"] += 1
+                    state_name, last_error = "running", ""
+                except StaleError as err:
+                    state_name, last_error = "stale", f"observation refused: {err}"
+                    errors[type(err).__name__] += 1
+                    self.stats["refused"] += 1
+                except ObservationError as err:
+                    state_name, last_error = "refused", f"observation refused: {err}"
+                    errors[type(err).__name__] += 1
+                    self.stats["refused"] += 1
+                bus.heartbeat(
+                    state_name, force=True, last_error=last_error, errors=dict(errors),
+                    rates_hz={"chunks": pub.rate.rate_hz(), "robot_state": state_sub.rate.rate_hz(),
+                              "camera_left": left_sub.rate.rate_hz()},
+                    latencies_ms={"inference": self.last_inference_ms},
+                    info={**self.stats, "executed_steps": cfg.executed_steps, "ddim_steps": self.steps},
+                )
+                if max_chunks is not None and self.stats["chunks"] >= max_chunks:
+                    break
+                deadline += period
+                delay = deadline - time.monotonic()
+                if delay > 0:
+                    stop.wait(delay)
+                else:
+                    deadline = time.monotonic()  # inference overran the period: re-anchor
+
+
+def run(cfg: ServiceConfig) -> None:
+    PolicyService(cfg).run()
