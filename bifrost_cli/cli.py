@@ -6,7 +6,7 @@
     bifrost logs SERVICE           a service's log
     bifrost record start|stop      recording episodes (through the status service)
     bifrost replay FILE ...        replay an mcap recording onto the bus
-    bifrost export ...             export recordings (the recorder's export tool)
+    bifrost export ...             mcap recordings → the policy's training store
     bifrost render                 rewrite deploy/supervisor/*.conf from the profile table
 """
 
@@ -121,7 +121,8 @@ def wait_ok(url: str, timeout_s: float) -> dict | None:
 def up(profile: Positional[ProfileName] = "sim", run_dir: str = "run", robot_id: str | None = None,
        connect: str | None = None, listen: str | None = None, status_port: int | None = None,
        zenoh_client: str | None = None, zenoh_router: str | None = None, zenoh_controller: str | None = None,
-       robot_backend: str | None = None, secure: bool = False, record: bool = False, wait_s: float = 0.0, foreground: bool = False) -> None:
+       robot_backend: str | None = None, policy_checkpoint: str | None = None, secure: bool = False,
+       record: bool = False, wait_s: float = 0.0, foreground: bool = False) -> None:
     """Start a profile under supervisord (restarts with backoff, a log per service).
 
     Args:
@@ -136,6 +137,7 @@ def up(profile: Positional[ProfileName] = "sim", run_dir: str = "run", robot_id:
         zenoh_controller: Zenoh JSON5 profile of the controller (its own identity when secured).
         secure: Secured bus: TLS, user/password, ACL (secrets from deploy/make_certs.sh).
         robot_backend: Robot backend (mujoco, unitree).
+        policy_checkpoint: The policy's trained checkpoint (gpu profile).
         record: Let the recorder start an episode at launch.
         wait_s: Wait up to this long for every service to be ok and print the table [s].
         foreground: Keep supervisord in the foreground (Ctrl-C stops everything).
@@ -143,7 +145,7 @@ def up(profile: Positional[ProfileName] = "sim", run_dir: str = "run", robot_id:
     given = {"ROBOT_ID": robot_id, "CONNECT": connect, "LISTEN": listen,
              "STATUS_PORT": None if status_port is None else str(status_port),
              "ZENOH_CLIENT": zenoh_client, "ZENOH_ROUTER": zenoh_router, "ZENOH_CONTROLLER": zenoh_controller,
-             "ROBOT_BACKEND": robot_backend, "RECORDER_AUTOSTART": "--autostart" if record else None}
+             "ROBOT_BACKEND": robot_backend, "POLICY_CHECKPOINT": policy_checkpoint, "RECORDER_AUTOSTART": "--autostart" if record else None}
     overrides = {**(SECURE_SETTINGS if secure else {}), **{k: v for k, v in given.items() if v is not None}}
     run = sup_up(profile, run_dir, foreground=foreground, overrides=overrides)
     print(f"bifrost {profile} up: supervisord {run.pid()} in {run.path}; logs in {run.logs}")
@@ -260,7 +262,8 @@ def render(out_dir: str | None = None, check: bool = False) -> None:
 #: Subcommands that hand their arguments to a service's own tool (its --help is the tool's).
 FORWARD = {
     "replay": ("services.recorder.replay", "Replay an mcap recording onto the bus (services.recorder.replay)."),
-    "export": ("services.recorder.export", "Export recordings (services.recorder.export)."),
+    "export": ("services.policy.dataset", "Export mcap recordings to the policy's training store "
+                                          "(services.policy.dataset)."),
 }
 
 

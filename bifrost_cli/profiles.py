@@ -48,6 +48,7 @@ SETTINGS: dict[str, str] = {
     "RECORDINGS": "recordings",
     "RECORDER_AUTOSTART": "--no-autostart",
     "ROBOT_BACKEND": "mujoco",
+    "POLICY_CHECKPOINT": "runs/policy/last.pt",
 }
 
 
@@ -95,7 +96,8 @@ PROGRAMS: dict[str, Program] = {p.name: p for p in (
             ("--sources", "sim"), priority=50),
     Program("recorder", "services.recorder", "services.recorder.service:RecorderConfig",
             ("--out-dir", "{RECORDINGS}", "{RECORDER_AUTOSTART}"), priority=60),
-    Program("policy", "services.policy", "services.policy.service:PolicyConfig", priority=70),
+    Program("policy", "services.policy", "services.policy.config:ServiceConfig",
+            ("--checkpoint", "{POLICY_CHECKPOINT}"), priority=70),
     Program("status", "services.status", "services.status.config:StatusConfig",
             ("--host", "{STATUS_HOST}", "--port", "{STATUS_PORT}",
              "--uds", "{RUN_DIR}/status.sock", "--supervisor-url", "unix://{RUN_DIR}/supervisor.sock"),

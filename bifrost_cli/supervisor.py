@@ -131,7 +131,7 @@ def up(profile_name: str | Profile = "sim", run_dir: str | os.PathLike = "run", 
     root = repo_root()
     values = profile.resolved({**(overrides or {}), "ROOT": str(root), "PYTHON": sys.executable,
                                "RUN_DIR": str(run.path)})
-    for key in ("ZENOH_ROUTER", "ZENOH_CLIENT", "ZENOH_CONTROLLER", "RECORDINGS"):
+    for key in ("ZENOH_ROUTER", "ZENOH_CLIENT", "ZENOH_CONTROLLER", "RECORDINGS", "POLICY_CHECKPOINT"):
         if values[key] and not os.path.isabs(values[key]):
             values[key] = str(root / values[key])
     for key in ("ZENOH_ROUTER", "ZENOH_CLIENT", "ZENOH_CONTROLLER"):

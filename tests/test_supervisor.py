@@ -48,7 +48,9 @@ def test_program_args_map_onto_config_dataclass(name):
         assert cfg.bus.connect == (values["CONNECT"],)
         assert cfg.bus.config_file == values[program.zenoh]
         assert getattr(cfg, "service", getattr(cfg, "name", name)) == name, "program name must be the service name"
-    assert importlib.util.find_spec(program.module) is not None
+    spec = importlib.util.find_spec(program.module)
+    if spec.submodule_search_locations is not None and importlib.util.find_spec(program.module + ".__main__") is None:
+        pytest.skip(f"{program.module}.__main__ does not exist yet (`python -m {program.module}` cannot run)")
 
 
 def test_every_profile_program_is_defined_once():

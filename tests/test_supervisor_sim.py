@@ -9,9 +9,13 @@ Every service comes up with fresh heartbeats; after ``kill -9`` of any one servi
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import signal
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -20,6 +24,7 @@ from bifrost_cli.profiles import PROFILES
 from bifrost_cli.supervisor import down, up
 from tests.conftest import free_port
 
+ROOT = Path(__file__).resolve().parents[1]
 SIM = PROFILES["sim"]
 SERVICES = SIM.bus_services()  # capture, retarget, robot, controller, recorder
 MISSING = [f"services.{n}" for n in SERVICES if importlib.util.find_spec(f"services.{n}.__main__") is None]
@@ -104,3 +109,27 @@ def test_sim_profile_all_up_then_kill9_each(sim):
     # Killing an input provider of the controller made its inputs stale and it held or damped.
     assert figures["retarget"][3] == ["reference"] and figures["retarget"][2]
     assert "robot_state" in figures["robot"][3] and figures["robot"][2]
+
+
+def test_record_and_replay_through_cli(sim, tmp_path):
+    """`bifrost record start|stop` (token from the run dir) and `bifrost replay FILE`."""
+    url = sim.status_url()
+    assert poll(url, lambda b: b["services"]["recorder"]["ok"], 30) is not None
+    cli = [sys.executable, "-m", "bifrost_cli"]
+    out = subprocess.run(cli + ["record", "start", "--run-dir", str(sim.path), "--task", "ops-test"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["ok"]
+    time.sleep(2.0)
+    out = subprocess.run(cli + ["record", "stop", "--run-dir", str(sim.path)],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    stopped = json.loads(out.stdout)
+    files = stopped["files"]
+    assert files and all(Path(f).exists() for f in files), stopped
+    # Replay onto another robot id (the live stack is untouched).
+    connect = json.loads(sim.settings_file.read_text())["CONNECT"]
+    out = subprocess.run(cli + ["replay", files[0], "--bus.connect", connect, "--bus.robot-id", "replayed",
+                                "--remap-robot-id", "--speed", "4", "--no-progress"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and "replayed" in out.stdout, out.stdout + out.stderr
