@@ -35,9 +35,11 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def _spawn(args: list[str], log: Path) -> subprocess.Popen:
+def _spawn(args: list[str], log: Path, rt_priority: int = 0) -> subprocess.Popen:
+    """A Python subprocess; ``rt_priority`` > 0 starts it under ``chrt -f`` (all its threads FIFO)."""
     env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
-    return subprocess.Popen([PY, *args], cwd=ROOT, env=env, stdout=log.open("w"), stderr=subprocess.STDOUT)
+    prefix = ["chrt", "-f", str(rt_priority)] if rt_priority > 0 else []
+    return subprocess.Popen([*prefix, PY, *args], cwd=ROOT, env=env, stdout=log.open("w"), stderr=subprocess.STDOUT)
 
 
 def _stop(p: subprocess.Popen, timeout: float = 10.0) -> None:
@@ -55,13 +57,14 @@ class Stack:
     """Router + robot + controller as subprocesses; the reference publisher is started by the caller."""
 
     def __init__(self, workdir: Path, controller_args: list[str] = (), robot_args: list[str] = (),
-                 robot_id: str = "acc"):
+                 robot_id: str = "acc", router_rt_priority: int = 0):
         self.dir = workdir
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.robot_id = robot_id
         self.controller_log = workdir / "controller_ticks.jsonl"
         bus = ["--bus.robot-id", robot_id, "--bus.connect", self.endpoint]
-        self.router = _spawn(["-m", "common.router", "--listen", self.endpoint], workdir / "router.log")
+        self.router = _spawn(["-m", "common.router", "--listen", self.endpoint], workdir / "router.log",
+                             router_rt_priority)
         time.sleep(0.8)
         self.robot = _spawn(["-m", "services.robot", *bus, *robot_args], workdir / "robot.log")
         self.controller = _spawn(["-m", "services.controller", *bus, "--log-path", str(self.controller_log),

@@ -21,9 +21,11 @@ def _run(sup: SafetySupervisor, n: int, faults=frozenset(), q=Q0):
 
 
 def test_start_ramp_active_hold_damping():
-    sup = SafetySupervisor(SafetyConfig(ramp_s=0.2, hold_timeout_s=0.1), dt_s=0.02)
+    sup = SafetySupervisor(SafetyConfig(ramp_s=0.2, hold_timeout_s=0.1, start_ticks=3), dt_s=0.02)
     out = sup.update({Fault.REFERENCE_STALE}, None, Q0, TWIST2_KP, TWIST2_KD, inputs_ready=False)
     assert out.mode is Mode.DAMPING and out.q_des is None  # nothing sent before the first ramp
+    out = _run(sup, 2)
+    assert out.mode is Mode.DAMPING and out.q_des is None  # inputs fresh, but not for start_ticks yet
     out = _run(sup, 1)
     assert out.mode is Mode.RAMP
     out = _run(sup, 10)
@@ -34,11 +36,51 @@ def test_start_ramp_active_hold_damping():
     assert out.mode is Mode.DAMPING and np.all(out.kp == 0) and np.all(out.kd > 0)
     assert _run(sup, 20).mode is Mode.DAMPING  # latched
     sup.rearm()
-    assert _run(sup, 1).mode is Mode.RAMP
+    assert _run(sup, 3).mode is Mode.RAMP
+
+
+def test_start_needs_consecutive_ready_ticks():
+    sup = SafetySupervisor(SafetyConfig(start_ticks=4), dt_s=0.02)
+    for _ in range(5):  # a flickering stream never starts the robot
+        _run(sup, 3)
+        _run(sup, 1, {Fault.STATE_STALE})
+    assert sup.mode is Mode.DAMPING and not sup.started
+    _run(sup, 4)
+    assert sup.mode is Mode.RAMP
+
+
+def test_transient_stale_state_during_ramp_recovers():
+    """Measured on the bus: a 60-80 ms stall of state and reference mid-ramp used to be
+    read as a non-finite tracker output (the tracker could not run), latched, and the G1
+    collapsed in damping. A stale input is recoverable; the held pose is the last command."""
+    sup = SafetySupervisor(SafetyConfig(ramp_s=1.0, hold_timeout_s=2.0, start_ticks=1, recover_ticks=3),
+                           dt_s=0.02)
+    _run(sup, 10)
+    assert sup.mode is Mode.RAMP
+    held = sup.last_q_des.copy()
+    for _ in range(4):  # the tracker cannot run: no state, no reference
+        out = sup.update({Fault.STATE_STALE, Fault.REFERENCE_STALE}, None, None, TWIST2_KP, TWIST2_KD,
+                         inputs_ready=False)
+        assert out.mode is Mode.HOLD
+        np.testing.assert_array_equal(out.q_des, held)
+        assert np.all(out.kp > 0)  # held stiffly, not damped
+    assert Fault.NONFINITE not in sup.hold_faults
+    _run(sup, 3)
+    assert sup.mode is Mode.RAMP and sup.transitions[-1][3] == "recovered"
+    _run(sup, int(SafetyConfig().recover_ramp_s / 0.02))
+    assert sup.mode is Mode.ACTIVE and not sup.latched
+
+
+def test_tracker_without_output_and_without_cause_is_a_fault():
+    sup = SafetySupervisor(SafetyConfig(ramp_s=0.02, start_ticks=1), dt_s=0.02)
+    _run(sup, 3)
+    assert sup.mode is Mode.ACTIVE
+    sup.update(set(), None, Q0, TWIST2_KP, TWIST2_KD)
+    assert sup.mode is Mode.HOLD and Fault.NONFINITE in sup.hold_faults
 
 
 def test_stale_reference_recovers_other_faults_do_not():
-    sup = SafetySupervisor(SafetyConfig(ramp_s=0.02, hold_timeout_s=10, recover_ticks=3), dt_s=0.02)
+    sup = SafetySupervisor(SafetyConfig(ramp_s=0.02, hold_timeout_s=10, recover_ticks=3, start_ticks=1), dt_s=0.02)
     _run(sup, 3)
     assert sup.mode is Mode.ACTIVE
     _run(sup, 1, {Fault.REFERENCE_STALE})
@@ -52,7 +94,7 @@ def test_stale_reference_recovers_other_faults_do_not():
 
 
 def test_ramp_is_gradual_and_step_bounded():
-    cfg = SafetyConfig(ramp_s=1.0, max_step_rad=0.05)
+    cfg = SafetyConfig(ramp_s=1.0, max_step_rad=0.05, start_ticks=1)
     sup = SafetySupervisor(cfg, dt_s=0.02)
     start = Q0.copy()
     target = np.clip(Q0 + 0.5, POS_LOWER, POS_UPPER)

@@ -13,8 +13,11 @@ the joint limits, and moves at most ``max_step_rad`` per tick from the last comm
   tracker output, joint limit violation, fall) moves ramp/active to hold: the last pose
   is held with the tracker's gains (the loop keeps the tracker balancing on the frozen
   reference when only the reference is stale). After ``hold_timeout_s`` → damping.
-  A stale reference that comes back within the timeout ramps back to active; other
-  faults do not recover by themselves.
+  A stale reference or a stale robot state that comes back within the timeout ramps
+  back to active (over ``recover_ramp_s``); other faults do not recover by themselves.
+  A tick on which the tracker could not run *because* an input was stale is that
+  fault, not a non-finite output: a 60 ms bus stall must not latch the robot into
+  damping (measured: it did, with the robot collapsing in the middle of a stand).
 - Damping entered from a fault is latched until :meth:`SafetySupervisor.rearm`.
 """
 
@@ -46,8 +49,10 @@ class Fault(str, Enum):
     FALL = "fall"
 
 
-#: Faults after which the controller may ramp back to active by itself.
-RECOVERABLE = frozenset({Fault.REFERENCE_STALE})
+#: Faults after which the controller may ramp back to active by itself: a late input
+#: leaves the robot on its last PD target (a real G1's drivers, the sim alike), which is
+#: safe for the hold timeout; the tracker resumes when the input is fresh again.
+RECOVERABLE = frozenset({Fault.REFERENCE_STALE, Fault.STATE_STALE})
 
 
 @dataclass(frozen=True)
@@ -65,8 +70,12 @@ class SafetyConfig:
         fall_tilt_rad: Pelvis tilt from upright that counts as a fall [rad].
         fall_height_m: Base height below which the robot has fallen (needs a base pose) [m].
         damping_kd: Joint damping in damping mode [N m s/rad].
-        auto_start: Ramp in as soon as state and reference are fresh.
+        auto_start: Ramp in once state and reference have been fresh for ``start_ticks``.
+        start_ticks: Consecutive fault-free ticks with fresh inputs before the first ramp
+            (a stream that has just appeared, or flickers, does not start the robot).
         recover_ticks: Fault-free ticks before a recoverable hold ramps back.
+        recover_ramp_s: Duration of the ramp back to active after a recoverable hold [s]
+            (short: the tracker kept balancing, or the hold was a few ticks).
         publish_before_start: Send damping commands before the first ramp.
     """
 
@@ -81,13 +90,16 @@ class SafetyConfig:
     fall_height_m: float = 0.3
     damping_kd: float = 2.0
     auto_start: bool = True
+    start_ticks: int = 5
     recover_ticks: int = 5
+    recover_ramp_s: float = 0.2
     publish_before_start: bool = False
 
     def __post_init__(self) -> None:
-        if self.stale_reference_ticks < 1 or self.max_step_rad <= 0 or self.ramp_s < 0 or self.hold_timeout_s < 0:
-            raise ConfigError("stale_reference_ticks >= 1, max_step_rad > 0, ramp_s >= 0 and hold_timeout_s >= 0 "
-                              "are required")
+        if (self.stale_reference_ticks < 1 or self.max_step_rad <= 0 or self.ramp_s < 0 or self.hold_timeout_s < 0
+                or self.recover_ramp_s < 0 or self.start_ticks < 1 or self.recover_ticks < 1):
+            raise ConfigError("stale_reference_ticks >= 1, start_ticks >= 1, recover_ticks >= 1, max_step_rad > 0, "
+                              "ramp_s >= 0, recover_ramp_s >= 0 and hold_timeout_s >= 0 are required")
 
 
 @dataclass(frozen=True)
@@ -129,7 +141,9 @@ class SafetySupervisor:
         self._alpha = 0.0
         self._ramp_ticks = 0
         self._ramp_from: np.ndarray | None = None
+        self._ramp_s = config.ramp_s
         self._clear_ticks = 0
+        self._ready_ticks = 0
 
     # ------------------------------------------------------------------ helpers
     def ticks_in_mode(self) -> int:
@@ -180,8 +194,8 @@ class SafetySupervisor:
         if q_track is not None and (q_track.shape != (NUM_JOINTS,) or not np.all(np.isfinite(q_track))):
             faults |= {Fault.NONFINITE}
             q_track = None
-        if q_track is None and self.mode in (Mode.RAMP, Mode.ACTIVE):
-            faults |= {Fault.NONFINITE}  # the tracker did not produce a target
+        if q_track is None and self.mode in (Mode.RAMP, Mode.ACTIVE) and not faults:
+            faults |= {Fault.NONFINITE}  # the tracker produced no target, and no stale input explains it
         kp = np.asarray(kp, float)
         kd = np.asarray(kd, float)
         if self.mode in (Mode.RAMP, Mode.ACTIVE) and faults:
@@ -199,18 +213,19 @@ class SafetySupervisor:
                 self._go(Mode.DAMPING, "hold timeout")
             elif (not faults and self.hold_faults <= RECOVERABLE and self._clear_ticks >= self.cfg.recover_ticks
                   and q_track is not None):
-                self._start_ramp("recovered")
+                self._start_ramp("recovered", self.cfg.recover_ramp_s)
         elif self.mode is Mode.DAMPING:
-            can_start = self.cfg.auto_start and not self.latched and not faults and inputs_ready
-            if can_start and q_track is not None and q_meas is not None:
+            ready = not faults and inputs_ready and q_track is not None and q_meas is not None
+            self._ready_ticks = self._ready_ticks + 1 if ready else 0
+            if self.cfg.auto_start and not self.latched and self._ready_ticks >= self.cfg.start_ticks:
                 self.started = True
-                self._start_ramp("start")
+                self._start_ramp("start", self.cfg.ramp_s)
 
         if self.mode is Mode.RAMP:
             if self._ramp_from is None:
                 self._ramp_from = self.last_q_des if self.last_q_des is not None else np.asarray(q_meas, float)
             self._ramp_ticks += 1
-            n_ramp = max(1, int(round(self.cfg.ramp_s / self.dt_s)))
+            n_ramp = max(1, int(round(self._ramp_s / self.dt_s)))
             self._alpha = min(1.0, self._ramp_ticks / n_ramp)
             target = (1 - self._alpha) * self._ramp_from + self._alpha * np.asarray(q_track, float)
             out = self._emit(target, q_meas, kp, kd, faults)
@@ -230,7 +245,9 @@ class SafetySupervisor:
         return self._emit(target if target is not None else np.zeros(NUM_JOINTS), q_meas,
                           np.zeros(NUM_JOINTS), np.full(NUM_JOINTS, self.cfg.damping_kd), faults)
 
-    def _start_ramp(self, why: str) -> None:
+    def _start_ramp(self, why: str, ramp_s: float) -> None:
+        self._ramp_s = ramp_s
+        self._ready_ticks = 0
         self._alpha = 0.0
         self._ramp_ticks = 0
         self._ramp_from = None

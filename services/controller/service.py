@@ -91,6 +91,8 @@ def run(cfg: ControllerConfig, stop: threading.Event | None = None) -> dict:
                         "policy_ms": info.policy_s * 1e3, "ref_age_ticks": info.reference_age_ticks,
                         "base_z": float(state.base_pos_m[2]) if state is not None and state.base_pos_m is not None
                         else None,
+                        "state_seq": state.seq if state is not None else None,
+                        "state_age_ms": state_sub.age_s() * 1e3, "ref_age_ms": ref_sub.age_s() * 1e3,
                     }) + "\n")
                 bus.heartbeat(
                     info.mode.value, period_s=cfg.heartbeat_period_s,

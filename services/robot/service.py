@@ -35,6 +35,11 @@ class RobotServiceConfig:
         bus: How to reach the bus.
         duration_s: Stop after this long [s]; None runs until SIGINT/SIGTERM.
         service: Service name.
+        rt_priority: SCHED_FIFO priority of the bridge (1-99; 0 leaves the default
+            scheduler), set before the sim's physics thread and the Zenoh threads start so
+            that they inherit it. Below the controller's: the sim must keep real time, the
+            controller must keep its deadlines. Needs CAP_SYS_NICE/root; without it a
+            warning is printed and the bridge runs at normal priority.
     """
 
     backend: str = "mujoco"
@@ -43,6 +48,18 @@ class RobotServiceConfig:
     bus: BusConfig = field(default_factory=BusConfig)
     duration_s: float | None = None
     service: str = "robot"
+    rt_priority: int = 0
+
+
+def _set_rt_priority(priority: int) -> None:
+    import os
+    import sys
+
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError, AttributeError) as err:
+        print(f"robot: could not set SCHED_FIFO {priority} ({err}); running at normal priority",
+              file=sys.stderr, flush=True)
 
 
 def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
@@ -53,6 +70,8 @@ def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
         signal.signal(signal.SIGINT, lambda *_: stop.set())
+    if cfg.rt_priority > 0:
+        _set_rt_priority(cfg.rt_priority)  # before any thread starts: they inherit it
     kwargs = {"config": replace(cfg.sim, mode="realtime")} if cfg.backend == "mujoco" else {}
     robot = make_robot(cfg.backend, **kwargs)
     counts = {"commands": 0, "states": 0, "command_errors": 0}
