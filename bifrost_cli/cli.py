@@ -76,15 +76,20 @@ def _http(method: str, url: str, token: str | None = None, timeout_s: float = 10
             return err.code, {"detail": str(err)}
 
 
-def fetch_status(url: str, timeout_s: float = 5.0) -> dict:
-    """``GET <url>/status``; raises BifrostError naming the URL when nothing answers."""
+def fetch_json(url: str, path: str = "/status", timeout_s: float = 5.0) -> dict:
+    """``GET <url><path>`` of the status service; raises BifrostError naming the URL when nothing answers."""
     try:
-        code, body = _http("GET", f"{url}/status", timeout_s=timeout_s)
+        code, body = _http("GET", f"{url}{path}", timeout_s=timeout_s)
     except OSError as err:
         raise BifrostError(f"no status service at {url} ({err}); is a profile up (`bifrost up`)?") from None
     if code != 200:
-        raise BifrostError(f"{url}/status answered {code}: {body}")
+        raise BifrostError(f"{url}{path} answered {code}: {body}")
     return body
+
+
+def fetch_status(url: str, timeout_s: float = 5.0) -> dict:
+    """``GET <url>/status`` (``url``: http://host:port or unix:///path/status.sock)."""
+    return fetch_json(url, "/status", timeout_s)
 
 
 def format_status(body: dict) -> str:

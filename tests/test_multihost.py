@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from bifrost_cli.cli import fetch_status, format_status
+from bifrost_cli.cli import fetch_json, fetch_status, format_status
 from bifrost_cli.profiles import Profile
 from bifrost_cli.supervisor import down, up
 
@@ -124,7 +124,7 @@ def test_cut_and_restore_link(hosts, tmp_path):
         body = body if body and capture.poll() is None else None
         assert body is not None, "stack did not come up flowing:\n" + format_status(fetch_status(url)) + \
             (tmp_path / "capture.log").read_text()[-2000:]
-        topics = fetch_status.__globals__["_http"]("GET", url + "/topics")[1]["topics"]
+        topics = fetch_json(url, "/topics")["topics"]
         assert topics["bifrost/g1/capture/keypoints"]["rate_hz"] > 10, "keypoints do not cross the router"
         pids = {p["name"]: p["pid"] for p in run.processes()}
         capture_pid = body["services"]["capture"]["pid"]

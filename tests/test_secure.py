@@ -130,3 +130,40 @@ def test_mtls_stolen_password_without_certificate(certs, tmp_path):
             assert sub.received == 0
     finally:
         session.close()
+
+
+SIM_MISSING = [m for m in ("capture", "retarget", "robot", "controller", "recorder")
+               if __import__("importlib.util").util.find_spec(f"services.{m}.__main__") is None]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(bool(SIM_MISSING), reason=f"needs services {SIM_MISSING} (not landed yet)")
+def test_sim_profile_runs_secured(certs, tmp_path):
+    """The whole sim profile on the secured bus: the controller's identity drives the robot."""
+    from bifrost_cli.cli import fetch_json, fetch_status
+    from bifrost_cli.supervisor import down, up
+
+    router = tmp_path / "router.json5"
+    router.write_text((ROOT / "deploy" / "zenoh" / "secure_router.json5").read_text()
+                      .replace("deploy/certs/", f"{certs}/"))
+    port, http = free_port(), free_port()
+    run = up("sim", tmp_path / "run", overrides={
+        "LISTEN": f"tls/127.0.0.1:{port}", "CONNECT": f"tls/localhost:{port}", "STATUS_PORT": str(http),
+        "ZENOH_ROUTER": str(router), "ZENOH_CLIENT": str(certs / "client_bifrost.json5"),
+        "ZENOH_CONTROLLER": str(certs / "client_controller.json5"), "RECORDINGS": str(tmp_path / "rec")})
+    try:
+        deadline, body = time.monotonic() + 90, None
+        while time.monotonic() < deadline:
+            try:
+                body = fetch_status(run.status_url(), timeout_s=1.0)
+                topics = fetch_json(run.status_url(), "/topics")["topics"]
+                if body["ok"] and topics.get("bifrost/g1/controller/command", {}).get("rate_hz", 0) > 5 \
+                        and body["services"]["robot"]["rates_hz"].get("state", 0) > 5:
+                    break
+            except Exception:
+                pass
+            time.sleep(0.5)
+        else:
+            raise AssertionError(f"secured sim profile did not run: {body}")
+    finally:
+        down(run.path)
