@@ -2,8 +2,8 @@
 
 Times one chunk (batch 1: a 224 x 224 left/right image pair and a 3-frame q_low history
 -> H = 48 x 47-D) for the small CNN and the DINOv2 ViT-S/14 encoder (random weights: the
-cost does not depend on their values) with DDIM 16 and 8 steps, on the full-size U-Net
-(down_dims 256, 512, 1024). The executed horizon is executed_steps / keypoint rate; the
+cost does not depend on their values) with DDIM 16 and 8 steps, on the default U-Net
+(down_dims 64, 128, 256), and for reference with Diffusion Policy's 256, 512, 1024. The executed horizon is executed_steps / keypoint rate; the
 default configuration (the service's defaults) must finish inside it, or the robot would
 run out of steps before the next chunk arrives.
 
@@ -24,9 +24,10 @@ from services.policy.config import PolicyConfig, ServiceConfig
 from services.policy.diffusion import DiffusionPolicy
 
 
-def time_policy(encoder: str, steps: int, repeats: int) -> float:
+def time_policy(encoder: str, steps: int, repeats: int, down_dims=None) -> float:
     torch.manual_seed(0)
-    policy = DiffusionPolicy(PolicyConfig(encoder=encoder)).eval()
+    cfg = PolicyConfig(encoder=encoder) if down_dims is None else PolicyConfig(encoder=encoder, down_dims=down_dims)
+    policy = DiffusionPolicy(cfg).eval()
     images = torch.randint(0, 256, (1, 2, 3, 224, 224), dtype=torch.uint8)
     q_low = torch.zeros(1, 3, 15)
     gen = torch.Generator().manual_seed(0)
@@ -54,6 +55,10 @@ def main() -> None:
         for steps in (16, 8):
             res[f"{tag}_ddim{steps}_ms"] = round(time_policy(enc, steps, args.repeats), 1)
             print(f"{enc:>14} DDIM {steps:2d}: {res[f'{tag}_ddim{steps}_ms']:8.1f} ms (median of {args.repeats})")
+    for enc, tag in (("cnn", "cnn"), ("dinov2_vits14", "dinov2s")):
+        key = f"{tag}_ddim16_unet1024_ms"
+        res[key] = round(time_policy(enc, 16, max(1, args.repeats // 2), (256, 512, 1024)), 1)
+        print(f"{enc:>14} DDIM 16, Diffusion Policy's U-Net (256, 512, 1024): {res[key]:8.1f} ms")
     tag = "cnn" if pol.encoder == "cnn" else "dinov2s"
     default_ms = res[f"{tag}_ddim{pol.inference_steps}_ms"]
     print(f"executed horizon: {svc.executed_steps} steps at {rate_hz:.0f} Hz = {executed_ms:.1f} ms; "

@@ -34,7 +34,9 @@ class PolicyConfig:
         image_size: Side of the square wrist images [px].
         feature_dim: Width of the CNN image feature (DINOv2-S gives 384).
         cnn_channels: Channels of the CNN's stride-2 stages.
-        down_dims: U-Net channels per level (Diffusion Policy: 256, 512, 1024).
+        down_dims: U-Net channels per level. Default 64, 128, 256: a chunk fits the
+            executed horizon on a 2-core CPU (benchmarks/policy_latency.py); Diffusion
+            Policy's 256, 512, 1024 is for a GPU host.
         step_embed_dim: Width of the diffusion-step embedding.
         kernel_size: U-Net temporal kernel; n_groups: GroupNorm groups.
         train_timesteps: DDPM steps (squared-cosine schedule).
@@ -54,13 +56,13 @@ class PolicyConfig:
     image_size: int = 224
     feature_dim: int = 128
     cnn_channels: tuple[int, ...] = (16, 32, 32, 64, 64)
-    down_dims: tuple[int, ...] = (256, 512, 1024)
+    down_dims: tuple[int, ...] = (64, 128, 256)
     step_embed_dim: int = 128
     kernel_size: int = 5
     n_groups: int = 8
     train_timesteps: int = 100
     prediction_type: str = "epsilon"
-    inference_steps: int = 16
+    inference_steps: int = 8
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -88,8 +90,8 @@ class TrainConfig:
         out: Run directory (checkpoints ``last.pt`` and ``step_XXXXXX.pt``, ``metrics.jsonl``).
         steps: Optimizer steps in total (a resumed run continues up to it).
         batch_size, lr, weight_decay, warmup_steps: AdamW with linear warm-up then cosine decay.
-        encoder_lr_scale: Learning-rate factor of the image encoder (a pretrained ViT
-            fine-tunes with a smaller rate, as UMI does).
+        encoder_lr_scale: Learning-rate factor of a pretrained image encoder (DINOv2
+            fine-tunes with a smaller rate, as UMI does; the CNN always trains at ``lr``).
         ema_power: EMA warm-up power (Diffusion Policy: 0.75); ema_max 0.9999.
         ckpt_every: Steps between checkpoints.
         seed: Seeds torch (model init, batches, noise) for a deterministic run.
@@ -127,6 +129,9 @@ class ServiceConfig:
         checkpoint: Trained checkpoint (``last.pt``); its EMA weights are used.
         calibration: Latency calibration JSON (``services/policy/latency.py``); None: zeros.
         executed_steps: Chunk steps executed before the next prediction (receding horizon).
+            16 of 48 at 30 Hz = 533 ms: longer than a CPU chunk (CNN, DDIM 8) plus the
+            robot's action latency, so steps survive the drop of past ones, and short
+            enough to re-plan three times per chunk.
         max_obs_age_s: Observations (images, robot state) older than this are refused [s].
         max_pair_skew_s: Largest left/right image stamp difference accepted [s].
         correct_camera_stamps: Subtract the calibrated camera latency from image stamps
@@ -140,7 +145,7 @@ class ServiceConfig:
     checkpoint: str = "runs/policy/last.pt"
     bus: BusConfig = field(default_factory=BusConfig)
     calibration: str | None = None
-    executed_steps: int = 8
+    executed_steps: int = 16
     max_obs_age_s: float = 0.2
     max_pair_skew_s: float = 0.02
     correct_camera_stamps: bool = False

@@ -111,7 +111,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     enc = [p for p in model.encoder.parameters() if p.requires_grad]
     enc_ids = {id(p) for p in enc}
     rest = [p for p in model.parameters() if p.requires_grad and id(p) not in enc_ids]
-    groups = [{"params": rest, "lr_scale": 1.0}] + ([{"params": enc, "lr_scale": cfg.encoder_lr_scale}] if enc else [])
+    enc_scale = cfg.encoder_lr_scale if cfg.policy.encoder != "cnn" else 1.0  # the CNN trains from scratch
+    groups = [{"params": rest, "lr_scale": 1.0}] + ([{"params": enc, "lr_scale": enc_scale}] if enc else [])
     opt = torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.95, 0.999), weight_decay=cfg.weight_decay)
     step = 0
     if ckpt is not None:
