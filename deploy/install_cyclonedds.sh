@@ -36,7 +36,7 @@ fi
 if ! dpkg-query -W -f='${Status}' cyclonedds-dev 2>/dev/null | grep -q "install ok installed"; then
   SUDO=""; [[ $(id -u) -ne 0 ]] && SUDO="sudo"
   $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends cyclonedds-dev
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends cyclonedds-dev >/dev/null
 fi
 deb_version=$(dpkg-query -W -f='${Version}' cyclonedds-dev)
 if [[ "$deb_version" != "$VERSION"* ]]; then
@@ -59,5 +59,5 @@ for tool in idlc ddsperf; do
 done
 
 # 3. The Python binding, built against that prefix.
-CYCLONEDDS_HOME="$PREFIX" "$PY" -m pip install --quiet --no-binary cyclonedds "cyclonedds==$VERSION"
+CYCLONEDDS_HOME="$PREFIX" "$PY" -m pip install --quiet --disable-pip-version-check --no-binary cyclonedds "cyclonedds==$VERSION"
 "$PY" -c "import cyclonedds.domain, cyclonedds.idl; from importlib.metadata import version; print('install_cyclonedds: cyclonedds', version('cyclonedds'), 'ready in $VENV')"

@@ -22,9 +22,12 @@ command is ever built from stale data.
 QoS are CycloneDDS's defaults, as the SDK's (it passes ``qos=None`` everywhere), except
 that the LowState reader keeps only the newest sample (history is not part of matching).
 
-Verified here against a second DDS participant on loopback that plays the robot
-(``tests/test_unitree_bridge.py``); the types, CRC and RPC follow the SDK sources but
-have not met a real G1 (see ``docs`` note in the module's test).
+Tested against a second DDS participant on loopback that plays the robot
+(``tests/test_unitree_bridge.py``). The types, the CRC and the RPC follow the
+unitree_sdk2_python sources; none of it has met a real G1 yet. Untested without a robot:
+matching against the robot's own (C++) readers and writers, the robot accepting our CRC,
+the MotionSwitcher's real answers (mode names, codes, how long a release takes), and what
+the G1 does when commands stop (this bridge only stops sending).
 """
 
 from __future__ import annotations
@@ -294,8 +297,7 @@ class UnitreeRobot(Robot):
                 self._release_motion_service()
             self._start_state_reader()
             self._wait_first_state()
-            topic = dds["Topic"](self._participant, cfg.lowcmd_topic, self._idl.LowCmd_)
-            self._writer = dds["DataWriter"](self._participant, topic)
+            self._open_command_writer()
         except BaseException:
             self.disconnect()
             raise
@@ -305,7 +307,8 @@ class UnitreeRobot(Robot):
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
-        self._writer = None
+        with self._lock:
+            self._writer = None
         if self._participant is not None:
             # dds_delete of the participant deletes its readers, writers and topics too.
             self._participant.__del__()
@@ -313,6 +316,23 @@ class UnitreeRobot(Robot):
         self._domain = None
         with self._lock:
             self._latest = None
+
+    def _open_command_writer(self) -> None:
+        """The LowCmd writer, once the robot's reader has matched it (else the first commands vanish)."""
+        dds, cfg = self._dds, self.config
+        matched = threading.Event()
+
+        def on_matched(_writer: Any, status: Any) -> None:
+            if status.current_count > 0:
+                matched.set()
+
+        topic = dds["Topic"](self._participant, cfg.lowcmd_topic, self._idl.LowCmd_)
+        writer = dds["DataWriter"](self._participant, topic, listener=dds["Listener"](on_publication_matched=on_matched))
+        if not matched.wait(cfg.connect_timeout_s):
+            raise UnitreeLinkError(f"nothing subscribes to {cfg.lowcmd_topic!r} (domain {cfg.domain_id}) within "
+                                   f"{cfg.connect_timeout_s:.1f} s although LowState arrives")
+        with self._lock:
+            self._writer = writer
 
     def _release_motion_service(self) -> None:
         cfg = self.config
@@ -411,8 +431,6 @@ class UnitreeRobot(Robot):
             StaleError: the newest LowState is too old; nothing is sent.
             ShapeError, NonFiniteError: bad command; nothing is sent.
         """
-        if self._writer is None:
-            raise ConfigError("the unitree robot is not connected; call connect() first")
         q = np.asarray(cmd.q_des, dtype=float)
         kp = np.asarray(cmd.kp, dtype=float)
         kd = np.asarray(cmd.kd, dtype=float)
@@ -425,6 +443,8 @@ class UnitreeRobot(Robot):
             raise ShapeError("JointCommand gains must be non-negative; not sent to the G1")
         low, _ = self._fresh_state()
         with self._lock:
+            if self._writer is None:
+                raise ConfigError("the unitree robot is not connected; call connect() first")
             msg = self._cmd
             msg.mode_pr = self.config.mode_pr
             msg.mode_machine = int(low.mode_machine)
