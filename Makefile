@@ -18,7 +18,7 @@ model: $(VENV)/.installed
 	$(PY) -m common.assets
 
 demo: setup
-	$(PY) -m deploy.demo
+	$(PY) -m deploy.demo $(DEMO_ARGS)
 
 # The independent mcap reader (@mcap/core) and the Foxglove JSON schemas the tests check against.
 node_modules/.installed: package.json package-lock.json

@@ -217,6 +217,24 @@ def logs(service: Positional[str], run_dir: str = "run", lines: int = 50, follow
                 time.sleep(0.2)
 
 
+def recording_command(action: str, run_dir: str = "run", url: str | None = None, task: str | None = None) -> list[dict]:
+    """Send ``start``/``stop`` to the recorder(s) through the status service; returns their replies.
+
+    Raises:
+        BifrostError: no status service answered, or the command was refused.
+    """
+    run = RunDir.at(run_dir)
+    base = url or run.status_url()
+    query = f"?task={urllib.request.quote(task)}" if task else ""
+    try:
+        code, body = _http("POST", f"{base}/recording/{action}{query}", token=run.token())
+    except OSError as err:
+        raise BifrostError(f"no status service at {base} ({err}); is a profile up?") from None
+    if code != 200:
+        raise BifrostError(f"recording {action} failed ({code}): {body.get('detail', body)}")
+    return body["replies"]
+
+
 def record(action: Positional[Literal["start", "stop"]], url: str | None = None, run_dir: str = "run",
            task: str | None = None) -> None:
     """Start or stop a recording episode through the status service (needs its control token).
@@ -230,16 +248,11 @@ def record(action: Positional[Literal["start", "stop"]], url: str | None = None,
         run_dir: Run directory given to `bifrost up`.
         task: Task name of the episode (start).
     """
-    run = RunDir.at(run_dir)
-    base = url or run.status_url()
-    query = f"?task={urllib.request.quote(task)}" if task else ""
     try:
-        code, body = _http("POST", f"{base}/recording/{action}{query}", token=run.token())
-    except OSError as err:
-        raise SystemExit(f"no status service at {base} ({err}); is a profile up?") from None
-    if code != 200:
-        raise SystemExit(f"recording {action} failed ({code}): {body.get('detail', body)}")
-    print(json.dumps(body["replies"][0] if len(body["replies"]) == 1 else body["replies"]))
+        replies = recording_command(action, run_dir, url, task)
+    except BifrostError as err:
+        raise SystemExit(str(err)) from None
+    print(json.dumps(replies[0] if len(replies) == 1 else replies))
 
 
 def render(out_dir: str | None = None, check: bool = False) -> None:

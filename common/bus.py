@@ -49,6 +49,11 @@ class BusConfig:
         config_file: A Zenoh JSON5 profile from ``deploy/zenoh/``; ``mode``, ``connect``
             and ``listen`` given here override it when non-empty.
         lease_ms: Transport lease; a cut link is noticed after about this long.
+        drop_wait_us: How long a drop-on-congestion sample may wait for a full transmit
+            queue before it is dropped [µs]. Zenoh's 1 ms default drops control samples
+            on a loaded 2-core host whenever the sending thread is descheduled for a
+            millisecond; 5 ms (a quarter of a control tick) keeps them and still never
+            queues a sample for longer than it stays useful.
     """
 
     robot_id: str = "g1"
@@ -57,6 +62,7 @@ class BusConfig:
     listen: tuple[str, ...] = ()
     config_file: str | None = None
     lease_ms: int | None = 1000
+    drop_wait_us: int | None = 5000
 
 
 def zenoh_config(cfg: BusConfig) -> zenoh.Config:
@@ -78,6 +84,8 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
         conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
     if cfg.lease_ms is not None:
         conf.insert_json5("transport/link/tx/lease", str(int(cfg.lease_ms)))
+    if cfg.drop_wait_us is not None:
+        conf.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(int(cfg.drop_wait_us)))
     return conf
 
 

@@ -228,6 +228,9 @@ class Reference(Message):
     Attributes:
         residual_m: Per-keypoint position residual of the IK solve [m] (diagnostic).
         converged: Whether the IK met its tolerance within its iteration budget.
+        ok: The residuals are within the retargeter's acceptance bounds. A flagged
+            reference (False) is still a feasible configuration inside the joint limits,
+            but it does not reach every keypoint target (e.g. a reach beyond the G1's arm).
     """
 
     SCHEMA: ClassVar[str] = "bifrost.Reference"
@@ -242,6 +245,7 @@ class Reference(Message):
     joint_pos: np.ndarray
     residual_m: np.ndarray = field(default_factory=lambda: np.zeros(5))
     converged: bool = True
+    ok: bool = True
 
     def as_vector(self) -> np.ndarray:
         """The 36-D vector [root pos (3), root quat wxyz (4), joints (29)]."""

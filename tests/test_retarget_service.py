@@ -106,3 +106,20 @@ def test_bad_input_is_flagged_and_the_service_keeps_running(service, bus_config,
             return last and expected <= set(last[-1].errors) and last[-1].last_error
         assert wait_for(flagged), last[-1].errors if last else "no heartbeat"
         assert service.is_alive()
+
+
+def test_out_of_reach_target_gives_a_flagged_reference(service, bus_config, human_pose):
+    pos, quat = human_pose
+    with Bus(bus_config, "operator") as bus:
+        refs, beats = bus.subscriber(REFERENCE), bus.subscriber(HEARTBEAT, service="retarget")
+        pub = bus.publisher(KEYPOINTS)
+        time.sleep(0.5)
+        reach = pos.copy()
+        reach[3] = pos[0] + [1.0, 0.3, 0.1]  # left TCP 1 m ahead of the pelvis: beyond the G1's arm
+        pub.put(frame(reach, quat))
+        assert wait_for(lambda: refs.received == 1)
+        ref = refs.latest(max_age_s=2.0)
+        assert not ref.ok and ref.residual_m[3] > 0.05
+        last = []
+        assert wait_for(lambda: last.extend(beats.drain()) or (last and "ResidualError" in last[-1].errors))
+        assert "left_tcp" in last[-1].last_error

@@ -11,10 +11,12 @@ in the query-time pelvis frame (already decoded against the robot's forward kine
 eq. rel_decode); its steps are solved and published when they fall due, steps already in
 the past are dropped, and a newer chunk replaces the rest of the old one.
 
-Bad input (NaN, zero quaternion, a missing keypoint, a target metres away, a solve whose
-residuals exceed the acceptance bounds) never produces a reference: the frame is dropped,
-counted by error class and named in the heartbeat's ``last_error``. Nothing ends the loop
-but a stop request.
+Bad input (NaN, zero quaternion, a missing keypoint, a target metres away) never produces
+a reference: the frame is dropped, counted by error class and named in the heartbeat's
+``last_error``. A solve whose residuals exceed the acceptance bounds (a target beyond the
+G1's reach) is still a feasible configuration inside the joint limits: it is published
+flagged (``Reference.ok`` False) and counted as a :class:`ResidualError`. Nothing ends the
+loop but a stop request.
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ _MODES = ("collection", "deployment")
 
 
 class ResidualError(BifrostError):
-    """The IK finished but its residuals exceed the acceptance bounds; the frame is dropped."""
+    """The IK finished but its residuals exceed the acceptance bounds; the reference is flagged."""
 
 
 @dataclass(frozen=True)
@@ -105,6 +107,7 @@ class RetargetService:
         self.residual_mm: collections.deque[float] = collections.deque(maxlen=500)
         self.iterations: collections.deque[int] = collections.deque(maxlen=500)
         self.not_converged = 0
+        self.flagged = 0
         self.published = 0
         self._last_input = 0.0  # monotonic [s]
         self._chunk: ActionChunk | None = None
@@ -115,14 +118,11 @@ class RetargetService:
         self.errors[type(err).__name__] += 1
         self.last_error = f"{what}: {type(err).__name__}: {err}"
 
-    def _publish(self, stamp_ns: int, result: RetargetResult) -> None:
-        if not result.ok:
-            raise ResidualError(
-                f"IK residuals too large (max {1e3 * float(np.max(result.pos_residual_m)):.1f} mm, "
-                f"{np.degrees(float(np.max(result.rot_residual_rad))):.1f} deg); reference withheld")
+    def _publish(self, stamp_ns: int, result: RetargetResult, what: str) -> None:
         self.ref_pub.put(Reference(
             stamp_ns=stamp_ns, root_pos_m=result.root_pos_m, root_quat=result.root_quat_wxyz,
             joint_pos=result.joints_rad, residual_m=result.pos_residual_m, converged=result.converged,
+            ok=result.ok,
         ))
         self.low_pub.put(LowerBody(stamp_ns=stamp_ns, joint_pos=result.q_low))
         self.published += 1
@@ -131,6 +131,13 @@ class RetargetService:
         self.residual_mm.append(1e3 * float(np.max(result.pos_residual_m)))
         self.iterations.append(sum(result.iterations))
         self.not_converged += not result.converged
+        if not result.ok:
+            self.flagged += 1
+            worst = int(np.argmax(result.pos_residual_m))
+            self._flag(ResidualError(
+                f"IK residuals beyond the acceptance bounds (max {1e3 * result.pos_residual_m[worst]:.1f} mm at "
+                f"{result.keypoints[worst].value}, {np.degrees(float(np.max(result.rot_residual_rad))):.1f} deg); "
+                "reference published flagged"), what)
 
     def handle_keypoints(self, msg: KeypointFrame) -> None:
         now = time.monotonic()
@@ -140,7 +147,7 @@ class RetargetService:
         self._last_input = now
         try:
             frame = HumanKeypoints(msg.pos_m, msg.quat, msg.valid, msg.stamp_ns)
-            self._publish(msg.stamp_ns, self.retargeter.retarget(frame))
+            self._publish(msg.stamp_ns, self.retargeter.retarget(frame), f"keypoints seq {msg.seq}")
         except BifrostError as err:
             self._flag(err, f"keypoints seq {msg.seq}")
 
@@ -163,7 +170,8 @@ class RetargetService:
         h = due - 1
         self._next_step = due
         try:
-            self._publish(int(stamps[h]), self.retargeter.solve(self._step_targets(chunk, h)))
+            self._publish(int(stamps[h]), self.retargeter.solve(self._step_targets(chunk, h)),
+                          f"chunk seq {chunk.seq} step {h}")
         except BifrostError as err:
             self._flag(err, f"chunk seq {chunk.seq} step {h}")
 
@@ -198,7 +206,7 @@ class RetargetService:
             last_error=self.last_error,
             info={
                 "mode": self.cfg.mode, "retargeter": self.cfg.retargeter, "keypoints": self.cfg.num_keypoints,
-                "published": self.published, "not_converged": self.not_converged,
+                "published": self.published, "flagged": self.flagged, "not_converged": self.not_converged,
                 "residual_max_mm_p99": float(np.percentile(self.residual_mm, 99)) if self.residual_mm else 0.0,
                 "iterations_mean": float(np.mean(self.iterations)) if self.iterations else 0.0,
             },
