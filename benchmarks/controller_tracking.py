@@ -1,11 +1,21 @@
 """Acceptance runs of the controller with the bus in the loop (issue #3, items 1 and 3).
 
-Router, simulated G1 (realtime), TWIST2 controller and a reference publisher run as
-separate processes on loopback. For each motion the script reports whether the robot
-fell, the mean joint tracking error while active and the root drift, with and without
-the root-drift correction; then the fault runs (reference stops, publisher SIGSTOPped).
+Router, simulated G1 (realtime), TWIST2 controller and the reference pipeline run as
+separate processes on loopback. The reference pipeline (``--source skr``, the default)
+is the real one: a scripted human (``services.controller.human_motions``, K5 keypoints
+at 90 Hz) → ``python -m services.retarget`` (SKR) → references; ``--source synthetic``
+publishes the older joint-space motions instead. For each motion the script reports
+whether the robot fell, the mean joint tracking error while active, the root drift with
+and without the root-drift correction and the load average; the same SKR references run
+in lockstep (no bus) as the peer figure; then the fault runs (keypoints stop, the
+retarget process SIGSTOPped).
 
-    .venv/bin/python benchmarks/controller_tracking.py [--quick]
+Priorities (``--rt``, default on): controller SCHED_FIFO 50, robot bridge 45, router
+40, capture and retarget 30 — on 2 cores shared with other work, a process at normal
+priority can be starved for seconds (measured here at load 9: a reference gap of 2.3 s,
+so hold → damping, as designed).
+
+    .venv/bin/python benchmarks/controller_tracking.py [--quick] [--no-rt] [--motions walk turn]
 
 Last line: one JSON object with all figures.
 """
@@ -27,6 +37,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
+sys.path.insert(0, str(ROOT))
+
+PRIO = {"controller": 50, "robot": 45, "router": 40, "pipeline": 30}
 
 
 def free_port() -> int:
@@ -54,44 +67,62 @@ def _stop(p: subprocess.Popen, timeout: float = 10.0) -> None:
 
 
 class Stack:
-    """Router + robot + controller as subprocesses; the reference publisher is started by the caller."""
+    """Router + robot + controller (+ retarget for SKR) as subprocesses; the caller starts the source."""
 
     def __init__(self, workdir: Path, controller_args: list[str] = (), robot_args: list[str] = (),
-                 robot_id: str = "acc", router_rt_priority: int = 0):
+                 robot_id: str = "acc", rt: bool = True, source: str = "skr"):
         self.dir = workdir
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.robot_id = robot_id
+        self.rt = rt
+        self.source = source
         self.controller_log = workdir / "controller_ticks.jsonl"
         bus = ["--bus.robot-id", robot_id, "--bus.connect", self.endpoint]
+        prio = PRIO if rt else dict.fromkeys(PRIO, 0)
         self.router = _spawn(["-m", "common.router", "--listen", self.endpoint], workdir / "router.log",
-                             router_rt_priority)
+                             prio["router"])
         time.sleep(0.8)
-        self.robot = _spawn(["-m", "services.robot", *bus, *robot_args], workdir / "robot.log")
+        self.robot = _spawn(["-m", "services.robot", *bus, "--rt-priority", str(prio["robot"]), *robot_args],
+                            workdir / "robot.log")
         self.controller = _spawn(["-m", "services.controller", *bus, "--log-path", str(self.controller_log),
-                                  *controller_args], workdir / "controller.log")
+                                  "--rt-priority", str(prio["controller"]), *controller_args],
+                                 workdir / "controller.log")
+        self.retarget = (_spawn(["-m", "services.retarget", *bus], workdir / "retarget.log", prio["pipeline"])
+                         if source == "skr" else None)
         self.publisher: subprocess.Popen | None = None
         self._wait_ready()
 
+    def _procs(self):
+        yield self.robot, "robot"
+        yield self.controller, "controller"
+        if self.retarget is not None:
+            yield self.retarget, "retarget"
+
     def _wait_ready(self, timeout: float = 60.0) -> None:
-        # The controller writes its tick log from the first tick on; the robot publishes once connected.
+        # The controller writes its tick log from the first tick on; the retarget logs "up".
         t_end = time.time() + timeout
         while time.time() < t_end:
-            for p, name in ((self.robot, "robot"), (self.controller, "controller")):
+            for p, name in self._procs():
                 if p.poll() is not None:
                     raise RuntimeError(f"{name} exited early:\n{(self.dir / f'{name}.log').read_text()[-3000:]}")
-            if self.controller_log.exists() and self.controller_log.stat().st_size > 0:
+            ticking = self.controller_log.exists() and self.controller_log.stat().st_size > 0
+            up = self.retarget is None or " up" in (self.dir / "retarget.log").read_text()
+            if ticking and up:
                 time.sleep(0.5)
                 return
             time.sleep(0.2)
-        raise RuntimeError("controller did not start ticking")
+        raise RuntimeError("controller or retarget did not start")
 
     def publish(self, motion: str, *extra: str) -> subprocess.Popen:
-        self.publisher = _spawn(["-m", "services.controller.synthetic", "--motion", motion, "--connect",
-                                 self.endpoint, "--robot-id", self.robot_id, *extra], self.dir / "publisher.log")
+        """Start the reference source: human keypoints (SKR) or the synthetic joint-space publisher."""
+        module = "services.controller.human_motions" if self.source == "skr" else "services.controller.synthetic"
+        self.publisher = _spawn(["-m", module, "--motion", motion, "--connect", self.endpoint,
+                                 "--robot-id", self.robot_id, *extra], self.dir / "publisher.log",
+                                PRIO["pipeline"] if self.rt else 0)
         return self.publisher
 
     def close(self) -> dict:
-        for p in (self.publisher, self.controller, self.robot):
+        for p in (self.publisher, self.retarget, self.controller, self.robot):
             if p is not None:
                 _stop(p)
         _stop(self.router)
@@ -108,13 +139,39 @@ class Stack:
         return [json.loads(line) for line in self.controller_log.read_text().splitlines() if line.strip()]
 
 
-RT_PRIORITY = ["--rt-priority", "50"]  # SCHED_FIFO for the controller; on 2 shared cores it matters
+def _load() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
 
 
-def tracking_run(motion: str, drift: bool, workdir: Path, tail_s: float = 2.0) -> dict:
+def _figures(ticks: list[dict]) -> dict:
+    active = [t for t in ticks if t["mode"] == "active"]
+
+    def arr(key: str, rows: list[dict]) -> np.ndarray:
+        a = np.array([t[key] for t in rows if t.get(key) is not None], float)
+        return a[np.isfinite(a)]
+
+    je, re, ye = arr("joint_err", active), arr("root_err", active), arr("yaw_err", active)
+    z = arr("base_z", ticks)
+    return {
+        "fell": any("fall" in t["faults"] for t in ticks), "active_s": round(len(active) * 0.02, 2),
+        "final_mode": ticks[-1]["mode"] if ticks else None,
+        "holds": sum(1 for a, b in zip(ticks, ticks[1:]) if a["mode"] != "hold" and b["mode"] == "hold"),
+        "mean_joint_error_rad": float(je.mean()) if je.size else None,
+        "mean_root_drift_m": float(re.mean()) if re.size else None,
+        "final_root_drift_m": float(re[-1]) if re.size else None,
+        "max_root_drift_m": float(re.max()) if re.size else None,
+        "final_yaw_error_rad": float(ye[-1]) if ye.size else None,
+        "min_pelvis_height_m": float(z.min()) if z.size else None,
+        "state_age_p99_ms": float(np.percentile(arr("state_age_ms", active), 99)) if active else None,
+    }
+
+
+def tracking_run(motion: str, drift: bool, workdir: Path, tail_s: float = 1.0, rt: bool = True,
+                 source: str = "skr") -> dict:
     """One motion on the bus; figures over the ticks while active."""
-    args = ["--drift.enabled" if drift else "--drift.no-enabled", *RT_PRIORITY]
-    stack = Stack(workdir, args)
+    args = ["--drift.enabled" if drift else "--drift.no-enabled"]
+    load0 = _load()
+    stack = Stack(workdir, args, rt=rt, source=source)
     try:
         pub = stack.publish(motion)
         pub.wait(timeout=200)
@@ -122,36 +179,47 @@ def tracking_run(motion: str, drift: bool, workdir: Path, tail_s: float = 2.0) -
         ticks = stack.ticks()
     finally:
         result = stack.close()
-    active = [t for t in ticks if t["mode"] == "active"]
-    je = np.array([t["joint_err"] for t in active if t["joint_err"] is not None], float)
-    re = np.array([t["root_err"] for t in active if t["root_err"] is not None], float)
-    ye = np.array([t["yaw_err"] for t in active if t["yaw_err"] is not None], float)
-    z = np.array([t["base_z"] for t in ticks if t["base_z"] is not None], float)
-    fell = any("fall" in t["faults"] for t in ticks)
     return {
-        "motion": motion, "drift_correction": drift, "fell": fell, "active_ticks": len(active),
-        "active_s": len(active) * 0.02,
-        "mean_joint_error_rad": float(je[np.isfinite(je)].mean()) if je.size else None,
-        "mean_root_drift_m": float(re[np.isfinite(re)].mean()) if re.size else None,
-        "final_root_drift_m": float(re[np.isfinite(re)][-1]) if re.size else None,
-        "final_yaw_error_rad": float(ye[np.isfinite(ye)][-1]) if ye.size else None,
-        "min_pelvis_height_m": float(z.min()) if z.size else None,
+        "motion": motion, "source": source, "drift_correction": drift, "rt": rt, **_figures(ticks),
         "jitter_p99_ms": result["controller"].get("jitter_p99_ms"),
-        "sim_rtf": result["robot"].get("sim_rtf"),
+        "transitions": result["controller"].get("transitions"),
+        "sim_rtf": result["robot"].get("sim_rtf"), "load_avg_before": load0, "load_avg_after": _load(),
     }
 
 
-def fault_run(kind: str, workdir: Path, hold_timeout_s: float = 1.0) -> dict:
-    """Reference stops (``stop``) or its publisher is SIGSTOPped (``sigstop``)."""
-    stack = Stack(workdir, ["--safety.hold-timeout-s", str(hold_timeout_s), *RT_PRIORITY])
+def lockstep_run(motion: str, drift: bool, tail_s: float = 2.0) -> dict:
+    """The same SKR references without the bus (the controller and the sim in lockstep): the peer figure."""
+    from services.controller import ControllerConfig, DriftConfig
+    from services.controller.human_motions import SkrTrack
+    from services.controller.loop import run_lockstep
+    from services.robot.mujoco_sim import MujocoSimRobot
+
+    track = SkrTrack(motion)
+    with MujocoSimRobot(table=False) as robot:
+        r = run_lockstep(robot, lambda t: track.reference_at(t, stamp_ns=int(1e9 + t * 1e9), seq=int(round(t * 50))),
+                         track.duration_s + tail_s, ControllerConfig(drift=DriftConfig(enabled=drift)))
+    s = r.summary()
+    return {"motion": motion, "source": "skr", "drift_correction": drift, "lockstep": True, "fell": s["fell"],
+            "mean_joint_error_rad": s["mean_joint_error_rad"], "mean_root_drift_m": s["mean_root_error_m"],
+            "final_root_drift_m": s["final_root_error_m"], "max_root_drift_m": s["max_root_error_m"],
+            "final_yaw_error_rad": s["final_yaw_error_rad"], "min_pelvis_height_m": s["min_base_height_m"]}
+
+
+def fault_run(kind: str, workdir: Path, hold_timeout_s: float = 1.0, rt: bool = True) -> dict:
+    """The keypoint stream stops (``stop``) or the retarget process is SIGSTOPped (``sigstop``)."""
+    stack = Stack(workdir, ["--safety.hold-timeout-s", str(hold_timeout_s)], rt=rt)
     try:
+        pub = stack.publish("stand")  # 60 s of standing keypoints
+        t_end = time.time() + 30
+        while time.time() < t_end:  # active for 3 s
+            ticks = stack.ticks()
+            if sum(t["mode"] == "active" for t in ticks) > 150:
+                break
+            time.sleep(0.2)
         if kind == "stop":
-            pub = stack.publish("stand", "--duration-s", "8", "--stop-after-s", "4")
+            pub.terminate()  # the keypoint stream ends; the retarget process stays up, silent
         else:
-            pub = stack.publish("stand", "--duration-s", "30")
-        time.sleep(4.0 + 2.5)  # ~2.5 s to start the publisher process, then 4 s of reference
-        if kind == "sigstop":
-            pub.send_signal(signal.SIGSTOP)
+            stack.retarget.send_signal(signal.SIGSTOP)
         time.sleep(hold_timeout_s + 1.5)
         ticks = stack.ticks()
     finally:
@@ -172,30 +240,41 @@ def fault_run(kind: str, workdir: Path, hold_timeout_s: float = 1.0) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="walk only, no 60 s stand")
+    ap.add_argument("--quick", action="store_true", help="walk only, no 60 s stand, no faults")
     ap.add_argument("--motions", nargs="*", default=None)
     ap.add_argument("--drift", choices=["both", "on", "off"], default="both")
+    ap.add_argument("--source", choices=["skr", "synthetic"], default="skr")
+    ap.add_argument("--no-rt", action="store_true", help="every process at normal priority")
     ap.add_argument("--no-faults", action="store_true")
+    ap.add_argument("--no-lockstep", action="store_true")
     a = ap.parse_args()
+    rt = not a.no_rt
     drifts = {"both": (False, True), "on": (True,), "off": (False,)}[a.drift]
     motions = a.motions or (["walk"] if a.quick else ["stand", "walk", "turn", "crouch", "reach"])
-    out: dict = {"runs": [], "faults": []}
+    out: dict = {"runs": [], "lockstep": [], "faults": [], "load_avg_start": _load(), "rt": rt, "source": a.source}
+    if not a.no_lockstep and a.source == "skr":
+        for m in motions:
+            for drift in ((False,) if m == "stand" else drifts):
+                r = lockstep_run(m, drift)
+                print(json.dumps(r), flush=True)
+                out["lockstep"].append(r)
     with tempfile.TemporaryDirectory() as tmp:
         for m in motions:
             for drift in ((False,) if m == "stand" else drifts):
                 d = Path(tmp) / f"{m}_{int(drift)}"
                 d.mkdir()
-                r = tracking_run(m, drift, d)
+                r = tracking_run(m, drift, d, rt=rt, source=a.source)
                 print(json.dumps(r), flush=True)
                 out["runs"].append(r)
-        if not a.quick and not a.no_faults:
+        if not a.quick and not a.no_faults and a.source == "skr":
             for kind in ("stop", "sigstop"):
                 d = Path(tmp) / f"fault_{kind}"
                 d.mkdir()
-                r = fault_run(kind, d)
+                r = fault_run(kind, d, rt=rt)
                 print(json.dumps(r), flush=True)
                 out["faults"].append(r)
     out["falls"] = sum(r["fell"] for r in out["runs"])
+    out["load_avg_end"] = _load()
     print(json.dumps(out), flush=True)
 
 

@@ -87,7 +87,7 @@ def test_pd_passthrough_baseline_sends_the_reference_and_has_no_balance():
     mo = motion("stand")
     sent = []
     with MujocoSimRobot(table=False) as robot:
-        r = run_lockstep(robot, _ref_fn(mo), 6.0, ControllerConfig(tracker=TrackerConfig(name="pd")),
+        r = run_lockstep(robot, _ref_fn(mo), 6.0, ControllerConfig(tracker=TrackerConfig(name="pd"), start_blend_s=0.0),
                          on_tick=lambda k, cmd, info: sent.append((info.mode.value, cmd)))
     active = [c for m, c in sent if m == "active"]
     assert active

@@ -41,10 +41,20 @@ class DriftConfig:
     """Closed-loop correction of the commanded root velocity from root position/yaw error.
 
     TWIST2's command carries root velocities only, so the robot drifts from where the
-    reference walks. With ``enabled``: v_cmd = v_ref + kp_pos (p_ref − p) in the plane,
-    yaw rate ω_cmd = ω_ref + kp_yaw wrap(ψ_ref − ψ), clipped, and the velocity is
+    reference walks. With ``enabled``: v_cmd = v_ref + g · clip(kp_pos (p_ref − p)) in the
+    plane, yaw rate ω_cmd = ω_ref + g · clip(kp_yaw wrap(ψ_ref − ψ)), and the velocity is
     expressed in the robot's own heading. p and ψ come from the true base pose (sim) or
     a state estimate (the ``base_*`` fields of RobotState).
+
+    The gate g ∈ [0, 1] is how much the reference itself moves its root:
+    max(|v_ref,xy| / gate_speed_m_s, |ω_ref,z| / gate_yaw_rate_rad_s), clipped, held at
+    its peak and decaying with ``gate_decay_s``. TWIST2 is a motion tracker, not a
+    velocity-command walker: a root velocity that the reference's legs do not step for
+    is an inconsistent command. Measured (lockstep, SKR references): an ungated
+    correction at standstill made the G1 walk *away* from the target (reach: final
+    drift 1.03 → 1.73 m; crouch 0.29 → 0.53 m). Gated, a standing, crouching or reaching
+    reference gets no correction (the drift is then the tracker's own), a walk or a turn
+    gets it while the legs step and for about ``gate_decay_s`` after.
 
     Attributes:
         enabled: Apply the correction (needs ``base_pos_m``/``base_quat`` in the state).
@@ -52,13 +62,29 @@ class DriftConfig:
         kp_yaw: Yaw gain [1/s].
         max_correction_m_s: Largest velocity correction [m/s].
         max_yaw_correction_rad_s: Largest yaw-rate correction [rad/s].
+        gate_speed_m_s: Reference root speed at which the correction is fully on [m/s].
+        gate_yaw_rate_rad_s: Reference yaw rate at which the correction is fully on [rad/s].
+        gate_decay_s: Time constant of the gate's decay once the reference stops [s].
+        deadband_m: Position errors below this are not corrected [m].
+        deadband_rad: Yaw errors below this are not corrected [rad].
     """
 
     enabled: bool = False
     kp_pos: float = 1.0
     kp_yaw: float = 1.0
-    max_correction_m_s: float = 0.4
-    max_yaw_correction_rad_s: float = 0.6
+    max_correction_m_s: float = 0.3
+    max_yaw_correction_rad_s: float = 0.4
+    gate_speed_m_s: float = 0.15
+    gate_yaw_rate_rad_s: float = 0.3
+    gate_decay_s: float = 1.0
+    deadband_m: float = 0.02
+    deadband_rad: float = 0.02
+
+    def __post_init__(self) -> None:
+        if min(self.gate_speed_m_s, self.gate_yaw_rate_rad_s) <= 0 or self.gate_decay_s < 0:
+            raise ConfigError("gate_speed_m_s and gate_yaw_rate_rad_s must be > 0, gate_decay_s >= 0")
+        if min(self.max_correction_m_s, self.max_yaw_correction_rad_s, self.deadband_m, self.deadband_rad) < 0:
+            raise ConfigError("correction limits and deadbands must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -73,6 +99,12 @@ class ControllerConfig:
         bus: How to reach the bus.
         reference_window: References kept for finite differences.
         reference_span: Samples the backward differences span.
+        start_blend_s: On the ramp out of damping, the reference the tracker sees starts at
+            the robot's measured joints and pelvis height and blends into the real
+            reference over this long [s], so the tracker balances through the transition
+            instead of being handed a distant pose at once (the safety ramp still blends
+            its output). Measured (lockstep, SKR stand whose torso leans back 0.37 rad):
+            without it the G1 stepped 0.33 m forward while ramping in.
         duration_s: Stop after this long [s]; None runs until SIGINT/SIGTERM.
         heartbeat_period_s: Heartbeat period [s].
         service: Service name (liveliness token, heartbeat key).
@@ -89,6 +121,7 @@ class ControllerConfig:
     bus: BusConfig = field(default_factory=BusConfig)
     reference_window: int = 8
     reference_span: int = 2
+    start_blend_s: float = 2.0
     duration_s: float | None = None
     heartbeat_period_s: float = 0.5
     service: str = "controller"

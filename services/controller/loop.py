@@ -8,6 +8,7 @@ the safety state machine. The bus service (``service.py``) and the lockstep eval
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections import deque
@@ -24,7 +25,7 @@ from services.controller.reference import ReferenceTarget, ReferenceWindow, rpy_
 from services.controller.safety import Fault, Mode, SafetySupervisor
 from services.controller.tracker import Tracker, make_tracker
 
-__all__ = ["ControllerCore", "TickInfo", "Ticker", "correct_drift", "run_lockstep", "sleep_until"]
+__all__ = ["ControllerCore", "DriftCorrector", "TickInfo", "Ticker", "correct_drift", "run_lockstep", "sleep_until"]
 
 
 def sleep_until(deadline: float, spin_s: float = 0.0005) -> None:
@@ -73,21 +74,29 @@ class Ticker:
         return float(np.percentile(np.abs(np.asarray(self.periods) - self.dt_s), q) * 1e3)
 
 
-def correct_drift(target: ReferenceTarget, state: RobotState, cfg: DriftConfig) -> ReferenceTarget:
+def _deadband(x: np.ndarray | float, width: float) -> np.ndarray | float:
+    return np.sign(x) * np.maximum(np.abs(x) - width, 0.0)
+
+
+def correct_drift(target: ReferenceTarget, state: RobotState, cfg: DriftConfig, gate: float = 1.0) -> ReferenceTarget:
     """The target with root velocities corrected from the root position/yaw error.
 
     The corrected world velocity v_cmd is re-expressed so that the tracker, which reads
     the velocity in the reference root frame, sees v_cmd in the robot's own heading:
-    v' = Rz(ψ_ref − ψ) v_cmd.
+    v' = Rz(ψ_ref − ψ) v_cmd. ``gate`` ∈ [0, 1] scales the correction (see
+    :class:`~services.controller.config.DriftConfig`).
     """
     if state.base_pos_m is None or state.base_quat is None:
         return target
     err = np.asarray(target.root_pos_m[:2]) - np.asarray(state.base_pos_m[:2])
-    dv = np.clip(cfg.kp_pos * err, -cfg.max_correction_m_s, cfg.max_correction_m_s)
+    norm = float(np.linalg.norm(err))
+    err = err * (max(norm - cfg.deadband_m, 0.0) / norm) if norm > 0 else err
+    dv = gate * np.clip(cfg.kp_pos * err, -cfg.max_correction_m_s, cfg.max_correction_m_s)
     yaw_ref = rpy_from_quat(target.root_quat)[2]
     yaw = rpy_from_quat(state.base_quat)[2]
     dyaw = float(wrap_angle(yaw_ref - yaw))
-    dw = float(np.clip(cfg.kp_yaw * dyaw, -cfg.max_yaw_correction_rad_s, cfg.max_yaw_correction_rad_s))
+    dw = gate * float(np.clip(cfg.kp_yaw * _deadband(dyaw, cfg.deadband_rad),
+                              -cfg.max_yaw_correction_rad_s, cfg.max_yaw_correction_rad_s))
     v_cmd = np.array(target.root_lin_vel_w, dtype=float)
     v_cmd[:2] += dv
     c, s = np.cos(dyaw), np.sin(dyaw)
@@ -97,6 +106,29 @@ def correct_drift(target: ReferenceTarget, state: RobotState, cfg: DriftConfig) 
     w_new += mat_from_quat(target.root_quat)[:, 2] * dw  # about the reference root's z axis
     return ReferenceTarget(target.root_pos_m, target.root_quat, target.joint_pos, target.joint_vel,
                            v_new, w_new, target.stamp_ns, target.seq)
+
+
+class DriftCorrector:
+    """:func:`correct_drift` with the motion gate of :class:`~services.controller.config.DriftConfig`.
+
+    The gate follows how much the reference moves its root, held at its peak and decaying
+    with ``gate_decay_s``, so it does not flicker between the steps of a walk.
+    """
+
+    def __init__(self, cfg: DriftConfig, dt_s: float):
+        self.cfg = cfg
+        self._decay = float(np.exp(-dt_s / cfg.gate_decay_s)) if cfg.gate_decay_s > 0 else 0.0
+        self.gate = 0.0
+
+    def reset(self) -> None:
+        self.gate = 0.0
+
+    def __call__(self, target: ReferenceTarget, state: RobotState) -> ReferenceTarget:
+        cfg = self.cfg
+        moving = max(float(np.linalg.norm(target.root_lin_vel_w[:2])) / cfg.gate_speed_m_s,
+                     abs(float(target.root_ang_vel_w[2])) / cfg.gate_yaw_rate_rad_s)
+        self.gate = max(min(1.0, moving), self.gate * self._decay)
+        return correct_drift(target, state, cfg, self.gate)
 
 
 @dataclass
@@ -133,6 +165,9 @@ class ControllerCore:
         self.tracker = tracker or make_tracker(cfg.tracker.name, **cfg.tracker.kwargs())
         self.safety = SafetySupervisor(cfg.safety, cfg.dt_s)
         self.window = ReferenceWindow(cfg.reference_window, cfg.reference_span)
+        self.drift = DriftCorrector(cfg.drift, cfg.dt_s)
+        self._blend_from: tuple[np.ndarray, float | None] | None = None
+        self._blend_k = 0
         self.counters = _Counters()
         self._inbox: deque[Reference] = deque(maxlen=64)
         self._lock = threading.Lock()
@@ -156,6 +191,27 @@ class ControllerCore:
                 self.counters.out_of_order += 1
         self.counters.references += new
         return new
+
+    def _start_blend(self, tgt: ReferenceTarget, state: RobotState, mode: Mode) -> ReferenceTarget:
+        """Blend the reference from the measured pose on the way out of damping (``start_blend_s``)."""
+        n = int(round(self.cfg.start_blend_s / self.cfg.dt_s))
+        if n <= 0:
+            return tgt
+        if mode is Mode.DAMPING:  # the tick a ramp starts on is still a damping tick
+            z = None if state.base_pos_m is None else float(state.base_pos_m[2])
+            self._blend_from, self._blend_k = (np.array(state.q, dtype=float), z), 0
+            self.drift.reset()
+        if self._blend_from is None:
+            return tgt
+        a = min(1.0, self._blend_k / n)
+        self._blend_k += 1
+        q0, z0 = self._blend_from
+        if a >= 1.0:
+            self._blend_from = None
+        pos = np.array(tgt.root_pos_m, dtype=float)
+        if z0 is not None:
+            pos[2] = (1 - a) * z0 + a * pos[2]
+        return dataclasses.replace(tgt, root_pos_m=pos, joint_pos=(1 - a) * q0 + a * np.asarray(tgt.joint_pos))
 
     def faults_of(self, state: RobotState | None) -> set[Fault]:
         faults: set[Fault] = set()
@@ -200,8 +256,9 @@ class ControllerCore:
             self.tracker.reset()
         if run_tracker:
             tgt = target.held() if Fault.REFERENCE_STALE in faults else target
+            tgt = self._start_blend(tgt, state, mode)
             if self.cfg.drift.enabled:
-                tgt = correct_drift(tgt, state, self.cfg.drift)
+                tgt = self.drift(tgt, state)
             try:
                 q_track = self.tracker.step(state, tgt)
             except Exception:  # noqa: BLE001 - a failing tracker is a fault, not a crash

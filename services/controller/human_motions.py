@@ -1,0 +1,236 @@
+"""Synthetic human keypoint motions for the controller's acceptance runs (via SKR).
+
+The scripted demonstrator of ``services/capture/demonstrator.py`` (keyframed body
+states joined by minimum-jerk segments, K5/K7 keypoints) with one script per motion
+instead of its single loop: stand, walk forward 2 m, turn 90° on the spot, crouch (robot
+pelvis to ~0.55 m), reach forward and up with each hand. They do not loop: after the
+last keyframe the pose holds.
+
+Heights: SKR maps a human pelvis at height h to a robot pelvis at about
+λ_leg · (h − foot keypoint height) (eq. leg_scaling, floor mode, λ_leg = 0.75). The
+demonstrator's 0.95 m pelvis stands the robot at 0.68 m with its knees bent 1.2 rad;
+this operator is taller (``STAND_PELVIS_H_M``), so the robot stands near TWIST2's own
+default pose (0.75 m), and crouches to ``CROUCH_PELVIS_H_M`` (robot ~0.57 m).
+
+Reach: the hand goes 0.40 m ahead of the chest and 0.25 m below it. Measured (lockstep,
+TWIST2): a reach to 0.15 m below the chest (the G1's shoulder height; its arms are
+shorter than the operator's, SKR raises the shoulder pitch to −1.05 with the elbow
+straight) made the G1 step forward ~0.8–1.1 m while it held the pose; at 0.25 m below
+the chest it stays within 0.06 m.
+
+``python -m services.controller.human_motions --motion walk`` publishes the keypoints at
+90 Hz on ``capture/keypoints`` for ``python -m services.retarget`` to turn into
+references.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from common.errors import ConfigError
+from services.capture.demonstrator import FOOT_HEIGHT_M, BodyState, Demonstrator, _Script
+
+__all__ = ["CROUCH_PELVIS_H_M", "HUMAN_MOTIONS", "HumanMotion", "STAND_PELVIS_H_M", "SkrTrack", "robot_pelvis_height_m"]
+
+STAND_PELVIS_H_M = 1.04
+CROUCH_PELVIS_H_M = 0.76
+LEG_SCALE = 0.75  # SKR's default λ_leg
+
+
+def robot_pelvis_height_m(human_pelvis_h_m: float, leg_scale: float = LEG_SCALE) -> float:
+    """The robot pelvis height SKR gives a human pelvis height (floor mode) [m], approximately."""
+    return leg_scale * (human_pelvis_h_m - FOOT_HEIGHT_M)
+
+
+def _walk(sc: _Script, distance_m: float, step_m: float = 0.25, step_s: float = 0.65) -> None:
+    n = max(1, int(round(distance_m / step_m)))
+    for i in range(n):
+        sc.step("left" if i % 2 == 0 else "right", step_m, duration_s=step_s, phase="walk")
+    sc.step("left" if n % 2 == 0 else "right", 0.0, duration_s=step_s, phase="walk")  # feet together
+
+
+def _turn(sc: _Script, angle_rad: float, steps: int = 3, step_s: float = 0.7) -> None:
+    first = "left" if angle_rad > 0 else "right"
+    other = "right" if first == "left" else "left"
+    for i in range(steps):
+        sc.step(first if i % 2 == 0 else other, 0.0, turn_rad=angle_rad / steps, duration_s=step_s, phase="turn")
+    sc.step(other if steps % 2 == 1 else first, 0.0, duration_s=step_s, phase="turn")
+
+
+def _crouch(sc: _Script, down_s: float = 2.0, hold_s: float = 2.0) -> None:
+    up = sc.state
+    sc.go(down_s, "crouch", pelvis_h=CROUCH_PELVIS_H_M, bend=0.3, lhand=(0.40, 0.18, -0.50),
+          rhand=(0.40, -0.18, -0.50))
+    sc.hold(hold_s, "crouch")
+    sc.go(down_s, "stand_up", pelvis_h=up.pelvis_h, bend=up.bend, lhand=up.lhand, rhand=up.rhand)
+
+
+def _reach(sc: _Script, side: str, move_s: float = 1.5, hold_s: float = 1.0) -> None:
+    rest = sc.state
+    key = "lhand" if side == "left" else "rhand"
+    y = 0.15 if side == "left" else -0.15
+    sc.go(move_s, f"reach_{side}", **{key: (0.40, y, -0.25)})  # forward, table height (see module doc)
+    sc.hold(hold_s, f"reach_{side}")
+    sc.go(move_s, f"reach_{side}", **{key: getattr(rest, key)})
+
+
+def _script(name: str, stand_h: float) -> _Script:
+    sc = _Script()
+    sc.state = replace(BodyState(), pelvis_h=stand_h)
+    sc.hold(1.5)
+    if name == "stand":
+        sc.hold(58.5)
+    elif name == "walk":
+        _walk(sc, 2.0)
+    elif name == "turn":
+        _turn(sc, np.pi / 2)
+    elif name == "crouch":
+        _crouch(sc)
+    elif name == "reach":
+        _reach(sc, "left")
+        _reach(sc, "right")
+    elif name == "tour":
+        _walk(sc, 2.0)
+        sc.hold(1.0)
+        _turn(sc, np.pi / 2)
+        sc.hold(1.0)
+        _crouch(sc)
+        sc.hold(1.0)
+        _reach(sc, "left")
+        _reach(sc, "right")
+    sc.hold(2.0)
+    return sc
+
+
+HUMAN_MOTIONS = ("stand", "walk", "turn", "crouch", "reach", "tour")
+
+
+class HumanMotion(Demonstrator):
+    """One scripted human motion: ``pose_at(t)`` → K keypoint poses (no loop).
+
+    Args:
+        name: One of :data:`HUMAN_MOTIONS`.
+        num_keypoints: 5 (K5) or 7 (K7).
+        stand_pelvis_h_m: Standing pelvis height of the operator [m].
+    """
+
+    def __init__(self, name: str, num_keypoints: int = 5, stand_pelvis_h_m: float = STAND_PELVIS_H_M):
+        if name not in HUMAN_MOTIONS:
+            raise ConfigError(f"human motion {name!r} does not exist; available: {', '.join(HUMAN_MOTIONS)}")
+        super().__init__(num_keypoints)
+        self.name = name
+        self._segments = _script(name, stand_pelvis_h_m).segments
+        self._starts = np.cumsum([0.0] + [s[0] for s in self._segments])
+        self.period_s = float(self._starts[-1])
+
+    @property
+    def duration_s(self) -> float:
+        return self.period_s
+
+    def state_at(self, t_s: float):
+        return super().state_at(min(max(t_s, 0.0), self.period_s * (1 - 1e-9)))
+
+
+class SkrTrack:
+    """A human motion through SKR offline, as the retarget service would see it.
+
+    The keypoints are sampled at ``rate_hz`` (the capture rate), retargeted frame by
+    frame with warm start, and resampled onto any time (root and joints linearly, the
+    root quaternion by slerp: ``services.retarget.resample``).
+
+    Args:
+        name: One of :data:`HUMAN_MOTIONS`.
+        rate_hz: Keypoint rate [Hz].
+        skr: SKR settings (default :class:`~services.retarget.skr.SkrConfig`).
+    """
+
+    def __init__(self, name: str, rate_hz: float = 90.0, skr=None, num_keypoints: int = 5):
+        from services.retarget.base import HumanKeypoints
+        from services.retarget.skr import SkrConfig, SkrRetargeter
+
+        self.motion = HumanMotion(name, num_keypoints)
+        retargeter = SkrRetargeter(skr or SkrConfig(num_keypoints=num_keypoints))
+        n = int(np.floor(self.motion.duration_s * rate_hz)) + 1
+        self.t_s = np.arange(n) / rate_hz
+        self.q = np.empty((n, 36))
+        self.ok = np.empty(n, bool)
+        for i, t in enumerate(self.t_s):
+            pose = self.motion.pose_at(float(t))
+            r = retargeter.retarget(HumanKeypoints(pose.pos_m, pose.quat, None, 0))
+            self.q[i], self.ok[i] = r.q, r.ok
+        self.duration_s = float(self.t_s[-1])
+
+    def q_at(self, t_s: float) -> np.ndarray:
+        from services.retarget.resample import interpolate_references
+
+        return interpolate_references((self.t_s * 1e9).astype(np.int64), self.q, np.array([int(t_s * 1e9)]))[0]
+
+    def reference_at(self, t_s: float, stamp_ns: int, seq: int = 0):
+        """The :class:`~common.messages.Reference` at time ``t_s`` [s] of the motion."""
+        from common.messages import Reference
+
+        q = self.q_at(t_s)
+        return Reference(stamp_ns=stamp_ns, seq=seq, source="skr", root_pos_m=q[0:3], root_quat=q[3:7],
+                         joint_pos=q[7:])
+
+
+def publish(name: str, bus_cfg, rate_hz: float = 90.0, num_keypoints: int = 5, stop=None) -> int:
+    """Publish motion ``name`` as KeypointFrames at ``rate_hz`` (absolute deadlines); returns the count."""
+    import threading
+    import time
+
+    from common.bus import Bus
+    from common.messages import KeypointFrame, now_ns
+    from common.topics import KEYPOINTS
+
+    mo = HumanMotion(name, num_keypoints)
+    stop = stop or threading.Event()
+    n = 0
+    with Bus(bus_cfg, "capture") as bus:
+        pub = bus.publisher(KEYPOINTS)
+        dt = 1.0 / rate_hz
+        t0 = time.perf_counter()
+        next_t = t0
+        while not stop.is_set():
+            t = time.perf_counter() - t0
+            if t > mo.duration_s:
+                break
+            pose = mo.pose_at(t)
+            pub.put(KeypointFrame(stamp_ns=now_ns(), pos_m=pose.pos_m, quat=pose.quat,
+                                  valid=np.ones(len(pose.pos_m), bool)))
+            n += 1
+            bus.heartbeat("running", rates_hz={"keypoints": pub.rate.rate_hz()}, info={"motion": name, "t": t})
+            next_t += dt
+            delay = next_t - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -0.5:
+                next_t = time.perf_counter()
+    return n
+
+
+def main() -> None:
+    import argparse
+    import signal
+    import threading
+
+    from common.bus import BusConfig
+
+    p = argparse.ArgumentParser(description="Publish a synthetic human keypoint motion on the bus (90 Hz).")
+    p.add_argument("--motion", default="stand", choices=HUMAN_MOTIONS)
+    p.add_argument("--connect", default="tcp/127.0.0.1:7447")
+    p.add_argument("--robot-id", default="g1")
+    p.add_argument("--rate-hz", type=float, default=90.0)
+    p.add_argument("--keypoints", type=int, default=5, choices=(5, 7))
+    a = p.parse_args()
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    n = publish(a.motion, BusConfig(robot_id=a.robot_id, connect=(a.connect,)), a.rate_hz, a.keypoints, stop)
+    print(f'{{"published": {n}}}', flush=True)
+
+
+if __name__ == "__main__":
+    main()
