@@ -162,28 +162,18 @@ def episode(bus: Bus, streams: Streams, duration_s: float, scale: float, pid: in
 
 
 def replay_timing(bus_cfg: BusConfig, bus: Bus, path: str) -> dict:
+    """Replay the nominal file into a new episode and compare (see benchmarks/record_replay.py)."""
+    from benchmarks.record_replay import compare, data_messages, wait_drained
     recorder_command(bus.session, ROBOT, "start", task="replayed")
     time.sleep(0.3)
-    replay(ReplayConfig(file=path, bus=bus_cfg, progress=False))
-    time.sleep(0.5)
+    rep = replay(ReplayConfig(file=path, bus=bus_cfg, progress=False))
+    wait_drained(bus)
     stop = recorder_command(bus.session, ROBOT, "stop", timeout_s=30)
-    a = [m for m in read_recording(path).messages if "/heartbeat/" not in m.topic]
-    b = [m for m in read_recording(stop["files"][0]).messages if "/heartbeat/" not in m.topic]
-    topics = sorted({m.topic for m in a})
-    same = all([m.data for m in a if m.topic == t] == [m.data for m in b if m.topic == t] for t in topics)
-    errs, drift = [], []
-    for t in topics:  # per key: the bus orders within a key, not across priorities
-        ta = np.array([m.log_time_ns for m in a if m.topic == t], dtype=np.int64)
-        tb = np.array([m.log_time_ns for m in b if m.topic == t], dtype=np.int64)
-        n = min(len(ta), len(tb))
-        errs.append(np.abs(np.diff(ta[:n]) - np.diff(tb[:n])) * 1e-6)
-        drift.append(np.abs((tb[:n] - b[0].log_time_ns) - (ta[:n] - a[0].log_time_ns)) * 1e-6)
-    err, drift = np.concatenate(errs), np.concatenate(drift)
-    return {"messages": len(a), "replayed": len(b), "identical_per_key": same,
-            "interval_err_ms_p50": round(float(np.percentile(err, 50)), 3),
-            "interval_err_ms_p99": round(float(np.percentile(err, 99)), 3),
-            "interval_err_ms_max": round(float(err.max()), 3),
-            "offset_err_ms_max": round(float(drift.max()), 3)}
+    result = compare(data_messages(path), data_messages(stop["files"][0]))
+    result.pop("per_key")
+    return {**result, "identical_per_key": result["payloads_equal"] and result["missing"] == 0,
+            "interval_err_ms_p99": result["timing_err_ms_p99"], "interval_err_ms_max": result["timing_err_ms_max"],
+            "replay_late_ms_p99": round(rep.late_ms_p99, 3)}
 
 
 def sigkill_window(endpoint: str, bus: Bus, out_dir: str) -> dict:

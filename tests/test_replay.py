@@ -12,8 +12,8 @@ import pytest
 
 from common.bus import Bus
 from common.errors import ConfigError
-from common.messages import CameraFrame, GripperState, KeypointFrame, now_ns
-from common.topics import GRIPPER, KEYPOINTS, WRIST_CAMERA
+from common.messages import CameraFrame, GripperState, KeypointFrame, Reference, now_ns
+from common.topics import GRIPPER, KEYPOINTS, REFERENCE, WRIST_CAMERA
 from services.recorder.background import RecorderThread
 from services.recorder.reader import read_recording
 from services.recorder.replay import ReplayConfig, replay
@@ -92,3 +92,41 @@ def test_replay_cli_and_errors(bus_config, router_endpoint, tmp_path):
         ReplayConfig(file=str(tmp_path / "nope.mcap"))
     with pytest.raises(ConfigError, match="speed"):
         ReplayConfig(file=str(path), speed=0)
+
+
+def test_control_topics_replay_lossless_with_a_small_lookahead_and_loop(bus_config, tmp_path):
+    # References travel best effort / drop-on-congestion live; a replay must not lose them.
+    with RecorderThread(RecorderConfig(bus=bus_config, out_dir=str(tmp_path / "a"), autostart=True)) as rt, \
+            Bus(bus_config, "retarget") as bus:
+        ref = bus.publisher(REFERENCE)
+        for i in range(40):
+            ref.put(Reference(stamp_ns=now_ns(), root_pos_m=[0, 0, 0.79], root_quat=[1, 0, 0, 0],
+                              joint_pos=np.full(29, 0.01 * i)))
+            time.sleep(1 / 90)
+        deadline = time.monotonic() + 5
+        while rt.recorder.written < 40 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    original = read_recording(rt.files[0])
+    want = [m.data for m in original.by_topic(REFERENCE.key("test"))]
+    assert len(want) == 40
+    with RecorderThread(RecorderConfig(bus=bus_config, out_dir=str(tmp_path / "b"), autostart=True)) as rt:
+        time.sleep(0.3)
+        result = replay(ReplayConfig(file=str(original.path), bus=bus_config, progress=False, lookahead=1,
+                                     speed=4.0, loop=True, max_passes=2, keys=(REFERENCE.key("test"),)))
+        deadline = time.monotonic() + 5
+        while rt.recorder.written < result.published and time.monotonic() < deadline:
+            time.sleep(0.01)
+    assert result.qos == "lossless" and result.passes == 2 and result.published == 80
+    got = [m.data for m in read_recording(rt.files[0]).by_topic(REFERENCE.key("test"))]
+    assert got == want + want  # two passes, in order, nothing dropped
+
+
+def test_replay_config_names_valid_choices(tmp_path):
+    path = tmp_path / "x.mcap"
+    path.write_bytes(b"")
+    with pytest.raises(ConfigError, match="valid: lossless, topic"):
+        ReplayConfig(file=str(path), qos="fast")
+    with pytest.raises(ConfigError, match="rt_priority"):
+        ReplayConfig(file=str(path), rt_priority=100)
+    with pytest.raises(ConfigError, match="lookahead"):
+        ReplayConfig(file=str(path), lookahead=0)

@@ -1,34 +1,61 @@
 """Replay a recording onto the bus with its original timing.
 
 ``python -m services.recorder.replay FILE [--speed 2] [--loop] [--keys 'bifrost/g1/capture/**']
-[--start-offset-s 10]``, or :func:`replay` from Python.
+[--start-offset-s 10] [--rt-priority 50]``, or :func:`replay` from Python.
 
 Payloads go out byte for byte as recorded (``seq``, ``source`` and ``stamp_ns`` included),
-on their original keys with the QoS of the topic table; message i leaves at
-``t0 + (log_time_i − log_time_first) / speed`` on an absolute deadline, so errors do not
-accumulate. Rejected payloads (``_rejected/…``) are never replayed; heartbeats only on
-request (a replayed heartbeat would impersonate a live service).
+on their original keys; message i leaves at ``t0 + (log_time_i − log_time_first) / speed``
+on an absolute deadline, so errors do not accumulate. Rejected payloads (``_rejected/…``)
+are never replayed; heartbeats only on request (a replayed heartbeat would impersonate a
+live service).
+
+Fidelity (record → replay → record gives the same messages, timing within a few ms):
+
+- **QoS.** By default (``qos="lossless"``) every key is published reliable with
+  ``BLOCK`` congestion control, keeping the topic table's priority and express flag.
+  The table's control QoS (best effort, drop on congestion) is right for a live
+  controller but lets a replay silently lose references when the machine is busy;
+  ``qos="topic"`` restores the table's QoS exactly.
+- **Reading ahead.** A reader thread parses the file (chunk decoding is pure Python and
+  comes in bursts of a whole chunk) into a bounded queue while the sender sleeps; all
+  publishers of the look-ahead window are declared before the clock starts, so the
+  first message is not late by a declaration.
+- **GIL hand-over.** While replaying, the interpreter's switch interval is cut to
+  0.5 ms so that the sender, woken at its deadline, gets the GIL from the reader
+  without waiting out the default 5 ms.
+- **Priority.** ``rt_priority`` runs the process under SCHED_FIFO (needs root or
+  CAP_SYS_NICE), as the controller does; on a loaded machine that is what keeps the
+  sender's wake-ups on time.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
+import queue
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
+import numpy as np
 import tyro
 import zenoh
 from tqdm import tqdm
 
 from common.bus import Bus, BusConfig, RateMeter
 from common.errors import ConfigError
-from common.topics import RECORDING, prefix, topic_for_key
+from common.topics import RECORDING, QoS, prefix, topic_for_key
 from services.recorder.reader import Recording, iter_recording
 from services.recorder.schema import REJECTED_PREFIX
 
 __all__ = ["ReplayConfig", "ReplayResult", "replay"]
+
+_SWITCH_INTERVAL_S = 0.0005
+_END = object()
 
 
 @dataclass(frozen=True)
@@ -39,43 +66,66 @@ class ReplayConfig:
         file: The mcap recording to replay.
         bus: How to reach the bus; ``bus.robot_id`` is the prefix replayed onto.
         speed: Time scale: 2 plays twice as fast, 0.5 half as fast.
-        loop: Start over at the end, until stopped.
+        loop: Start over at the end, until stopped (or ``max_passes``).
+        max_passes: With ``loop``, stop after this many passes (0: until stopped).
         keys: Zenoh key expressions to replay (e.g. ``bifrost/g1/capture/**``); empty: all.
         start_offset_s: Skip this much of the recording's beginning [s].
         heartbeats: Replay recorded heartbeats too.
         remap_robot_id: Replay keys recorded under another robot id onto ``bus.robot_id``.
+        qos: ``lossless``: reliable + blocking on every key (topic priority and express
+            kept); ``topic``: the topic table's QoS as live publishers use it.
+        rt_priority: SCHED_FIFO priority of the replay process (1-99; 0 leaves the
+            default scheduler). Needs CAP_SYS_NICE/root; without it a warning is printed.
+        lookahead: Messages read ahead of the sender (bounds memory).
         progress: Show a tqdm progress bar.
+        json: Print the result as one JSON line (``__main__`` only).
     """
 
     file: tyro.conf.Positional[str]
     bus: BusConfig = field(default_factory=BusConfig)
     speed: float = 1.0
     loop: bool = False
+    max_passes: int = 0
     keys: tuple[str, ...] = ()
     start_offset_s: float = 0.0
     heartbeats: bool = False
     remap_robot_id: bool = False
+    qos: Literal["lossless", "topic"] = "lossless"
+    rt_priority: int = 0
+    lookahead: int = 4096
     progress: bool = True
+    json: bool = False
 
     def __post_init__(self) -> None:
         if not self.speed > 0:
             raise ConfigError(f"speed must be positive, got {self.speed}")
         if self.start_offset_s < 0:
             raise ConfigError(f"start_offset_s must be non-negative, got {self.start_offset_s}")
+        if self.qos not in ("lossless", "topic"):
+            raise ConfigError(f"qos {self.qos!r} is not valid; valid: lossless, topic")
+        if not 0 <= self.rt_priority <= 99:
+            raise ConfigError(f"rt_priority must be in 0..99, got {self.rt_priority}")
+        if self.max_passes < 0:
+            raise ConfigError(f"max_passes must be non-negative, got {self.max_passes}")
+        if self.lookahead < 1:
+            raise ConfigError(f"lookahead must be at least 1, got {self.lookahead}")
         if not os.path.isfile(self.file):
             raise ConfigError(f"recording {self.file!r} does not exist")
 
 
 @dataclass
 class ReplayResult:
-    """What a replay did: messages sent, passes, and how late sends were [ms]."""
+    """What a replay did: messages sent, passes, and how late sends were (actual − due) [ms]."""
 
     published: int = 0
     passes: int = 0
     skipped: int = 0
     late_ms_max: float = 0.0
     late_ms_mean: float = 0.0
+    late_ms_p99: float = 0.0
     duration_s: float = 0.0
+    qos: str = "lossless"
+    rt_priority: int = 0
 
 
 def _selected(cfg: ReplayConfig, topic: str, filters: list[zenoh.KeyExpr]) -> bool:
@@ -95,65 +145,154 @@ def _target_key(cfg: ReplayConfig, topic: str) -> str:
     return f"{prefix(cfg.bus.robot_id)}/{parts[2]}"
 
 
-def replay(cfg: ReplayConfig, stop: threading.Event | None = None) -> ReplayResult:
-    """Publish the recording's messages with their original timing; returns figures."""
-    stop = stop or threading.Event()
-    filters = [zenoh.KeyExpr(k) for k in cfg.keys]
-    result = ReplayResult()
-    late_sum = 0.0
-    rate = RateMeter()
-    t_start = time.monotonic()
-    with Bus(cfg.bus, "replay") as bus:
-        pubs: dict[str, zenoh.Publisher] = {}
-        while not stop.is_set():
-            rec = Recording(path=Path(cfg.file))
-            bar = tqdm(desc=f"replay {os.path.basename(cfg.file)} pass {result.passes + 1}", unit="msg",
-                       disable=not cfg.progress, mininterval=0.5)
+def _qos(cfg: ReplayConfig, key: str) -> QoS:
+    topic = topic_for_key(cfg.bus.robot_id, key)
+    qos = topic.qos if topic is not None else RECORDING
+    if cfg.qos == "topic":
+        return qos
+    return QoS(qos.priority, zenoh.CongestionControl.BLOCK, qos.express, zenoh.Reliability.RELIABLE)
+
+
+def _set_rt_priority(priority: int) -> None:
+    if priority <= 0:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as err:
+        print(f"replay: could not set SCHED_FIFO {priority} ({err}); running at normal priority",
+              file=sys.stderr, flush=True)
+
+
+def _message_count(path: str) -> int | None:
+    """Messages in a finalized file (from its summary); None when it has none."""
+    try:
+        from mcap.reader import make_reader
+        with open(path, "rb") as fh:
+            summary = make_reader(fh).get_summary()
+        return summary.statistics.message_count if summary and summary.statistics else None
+    except Exception:  # truncated or unrecovered file: no summary, no total
+        return None
+
+
+class _Reader(threading.Thread):
+    """Reads one pass of the file ahead of the sender: (offset_s, publisher, data) items."""
+
+    def __init__(self, cfg: ReplayConfig, session: zenoh.Session, pubs: dict[str, zenoh.Publisher],
+                 stop: threading.Event):
+        super().__init__(name="replay-reader", daemon=True)
+        self.cfg, self.session, self.pubs, self.stop = cfg, session, pubs, stop
+        self.items: queue.Queue = queue.Queue(maxsize=cfg.lookahead)
+        self.primed = threading.Event()  # the queue is full, or the file ended
+        self.skipped = 0
+        self.error: BaseException | None = None
+
+    def _put(self, item) -> bool:
+        while not self.stop.is_set():
+            try:
+                self.items.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                self.primed.set()
+        return False
+
+    def run(self) -> None:
+        cfg = self.cfg
+        filters = [zenoh.KeyExpr(k) for k in cfg.keys]
+        try:
             first_ns: int | None = None
-            t0 = 0.0
-            for msg in iter_recording(rec):
-                if stop.is_set():
-                    break
+            for msg in iter_recording(Recording(path=Path(cfg.file))):
                 if first_ns is None:
                     first_ns = msg.log_time_ns
                 offset_s = (msg.log_time_ns - first_ns) * 1e-9
                 if offset_s < cfg.start_offset_s or not _selected(cfg, msg.topic, filters):
-                    result.skipped += 1
+                    self.skipped += 1
                     continue
                 key = _target_key(cfg, msg.topic)
-                pub = pubs.get(key)
+                pub = self.pubs.get(key)
                 if pub is None:
-                    topic = topic_for_key(cfg.bus.robot_id, key)
-                    qos = topic.qos if topic is not None else RECORDING
-                    pub = pubs[key] = bus.session.declare_publisher(key, **qos.publisher_kwargs())
-                if t0 == 0.0:
-                    t0 = time.monotonic() - (offset_s - cfg.start_offset_s) / cfg.speed
-                due = t0 + (offset_s - cfg.start_offset_s) / cfg.speed
-                delay = due - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-                pub.put(msg.data)
-                late_ms = max(0.0, (time.monotonic() - due) * 1e3)
-                late_sum += late_ms
-                result.late_ms_max = max(result.late_ms_max, late_ms)
-                result.published += 1
-                rate.tick()
-                bar.update(1)
-                bus.heartbeat("replaying", rates_hz={"published": rate.rate_hz()},
-                              latencies_ms={"late_max": result.late_ms_max},
-                              info={"file": cfg.file, "pass": result.passes + 1, "published": result.published})
-            bar.close()
-            result.passes += 1
-            if not cfg.loop or first_ns is None:
-                break
-        for pub in pubs.values():
-            pub.undeclare()
-    result.late_ms_mean = late_sum / result.published if result.published else 0.0
+                    pub = self.pubs[key] = self.session.declare_publisher(key, **_qos(cfg, key).publisher_kwargs())
+                if not self._put((offset_s - cfg.start_offset_s, pub, msg.data)):
+                    return
+        except BaseException as err:  # surfaced by the sender
+            self.error = err
+        finally:
+            self._put(_END)
+            self.primed.set()
+
+
+def replay(cfg: ReplayConfig, stop: threading.Event | None = None) -> ReplayResult:
+    """Publish the recording's messages with their original timing; returns figures."""
+    stop = stop or threading.Event()
+    result = ReplayResult(qos=cfg.qos, rt_priority=cfg.rt_priority)
+    late: list[float] = []
+    late_max = 0.0
+    rate = RateMeter()
+    total = _message_count(cfg.file)
+    _set_rt_priority(cfg.rt_priority)
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(_SWITCH_INTERVAL_S)
+    t_start = time.monotonic()
+    try:
+        with Bus(cfg.bus, "replay") as bus:
+            pubs: dict[str, zenoh.Publisher] = {}
+            while not stop.is_set():
+                reader = _Reader(cfg, bus.session, pubs, stop)
+                reader.start()
+                reader.primed.wait()
+                bar = tqdm(desc=f"replay {os.path.basename(cfg.file)} pass {result.passes + 1}", unit="msg",
+                           total=total, disable=not cfg.progress, mininterval=0.5)
+                t0 = time.monotonic()
+                sent = 0
+                while not stop.is_set():
+                    item = reader.items.get()
+                    if item is _END:
+                        break
+                    offset_s, pub, data = item
+                    due = t0 + offset_s / cfg.speed
+                    delay = due - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                    pub.put(data)
+                    late_ms = (time.monotonic() - due) * 1e3
+                    late_max = max(late_max, late_ms)
+                    if len(late) < 2_000_000:
+                        late.append(late_ms)
+                    sent += 1
+                    rate.tick()
+                    bar.update(1)
+                    bus.heartbeat("replaying", rates_hz={"published": rate.rate_hz()},
+                                  latencies_ms={"late_max": late_max},
+                                  info={"file": cfg.file, "pass": result.passes + 1,
+                                        "published": result.published + sent})
+                stop_pass = stop.is_set()
+                reader.join(timeout=5)
+                bar.update(reader.skipped)
+                bar.close()
+                if reader.error is not None:
+                    raise reader.error
+                result.published += sent
+                result.skipped += reader.skipped
+                result.passes += 1
+                if stop_pass or not cfg.loop or sent == 0 or result.passes == cfg.max_passes:
+                    break
+            for pub in pubs.values():
+                pub.undeclare()
+    finally:
+        sys.setswitchinterval(switch)
+    if late:
+        arr = np.maximum(np.asarray(late), 0.0)
+        result.late_ms_max = float(arr.max())
+        result.late_ms_mean = float(arr.mean())
+        result.late_ms_p99 = float(np.percentile(arr, 99))
     result.duration_s = time.monotonic() - t_start
     return result
 
 
 if __name__ == "__main__":
-    out = replay(tyro.cli(ReplayConfig))
-    print(f"replayed {out.published} messages in {out.passes} pass(es), {out.duration_s:.1f} s; "
-          f"late max {out.late_ms_max:.2f} ms, mean {out.late_ms_mean:.3f} ms")
+    cfg = tyro.cli(ReplayConfig)
+    out = replay(cfg)
+    if cfg.json:
+        print(json.dumps(dataclasses.asdict(out)), flush=True)
+    else:
+        print(f"replayed {out.published} messages in {out.passes} pass(es), {out.duration_s:.1f} s; "
+              f"late p99 {out.late_ms_p99:.2f} ms, max {out.late_ms_max:.2f} ms", flush=True)

@@ -1,0 +1,171 @@
+"""Record → replay → record again: are the messages, payloads and timing the same?
+
+Acceptance #4 of issue 4. Three processes on loopback behind a Zenoh router (in this
+process): the recorder (``python -m services.recorder``), this publisher of synthetic
+nominal streams through the real topic table (two 224×224 JPEG wrist cameras at 30 Hz,
+keypoints, grippers, references and q_low at 90 Hz), and the replayer
+(``python -m services.recorder.replay``), run as its own process like an operator would.
+
+1. record ``--duration-s`` of the synthetic streams (the original);
+2. replay the original into a second episode of the same recorder (the copy);
+3. compare per key: messages missing or extra, payloads equal (byte for byte, in
+   order), and the inter-message timing error |Δt_copy − Δt_orig| of consecutive
+   messages on each key, from the recorder's receive times (``log_time``).
+
+The recorder stamps ``log_time`` in its Zenoh callback; that stamping jitter is in the
+original and in the copy alike, so the timing error bounds replay error plus twice the
+recorder's stamping jitter. The replayer's own send lateness (actual − due) is printed
+too. Machine load (``os.getloadavg``) is printed before and after: on a loaded 2-core
+box the figures are the box's as much as the code's.
+
+Prints one line per measurement; the last line is JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.recorder_load import ROBOT, Streams, free_port, start_recorder  # noqa: E402
+from common.bus import Bus, BusConfig, open_session  # noqa: E402
+from services.recorder.control import recorder_command  # noqa: E402
+from services.recorder.reader import read_recording  # noqa: E402
+
+
+def wait_drained(bus: Bus, quiet_s: float = 0.6, timeout_s: float = 60.0) -> None:
+    """Until the recorder receives no more than heartbeats (a few per ``quiet_s``)."""
+    deadline = time.monotonic() + timeout_s
+    last = -1
+    while time.monotonic() < deadline:
+        st = recorder_command(bus.session, ROBOT, "status", timeout_s=30)
+        if last >= 0 and st["received"] - last <= 10:
+            return
+        last = st["received"]
+        time.sleep(quiet_s)
+
+
+def data_messages(path: str) -> dict[str, list]:
+    out: dict[str, list] = {}
+    for m in read_recording(path).messages:
+        if "/heartbeat/" in m.topic or m.topic.startswith("_rejected/"):
+            continue
+        out.setdefault(m.topic, []).append(m)
+    return out
+
+
+def compare(orig: dict[str, list], copy: dict[str, list]) -> dict:
+    """Per-key comparison of two recordings of the same streams."""
+    per_key, errs = {}, []
+    missing = extra = 0
+    equal = True
+    for key in sorted(set(orig) | set(copy)):
+        a, b = orig.get(key, []), copy.get(key, [])
+        da, db = [m.data for m in a], [m.data for m in b]
+        same = da == db
+        equal &= same
+        # Missing = in the original, not in the copy (by payload; payloads carry seq).
+        sb = set(db)
+        miss = [i for i, d in enumerate(da) if d not in sb]
+        sa = set(da)
+        ext = sum(1 for d in db if d not in sa)
+        missing += len(miss)
+        extra += ext
+        stats = {"orig": len(a), "copy": len(b), "missing": len(miss), "extra": ext, "payloads_equal": same}
+        if miss:
+            stats["missing_at"] = [round(i / max(1, len(a) - 1), 3) for i in miss[:8]]  # where in the stream
+        if same and len(a) > 1:
+            ta = np.array([m.log_time_ns for m in a], dtype=np.int64)
+            tb = np.array([m.log_time_ns for m in b], dtype=np.int64)
+            e = np.abs(np.diff(tb) - np.diff(ta)) * 1e-6
+            errs.append(e)
+            stats.update(interval_err_ms_p99=round(float(np.percentile(e, 99)), 3),
+                         interval_err_ms_max=round(float(e.max()), 3))
+        per_key[key.rsplit("/", 2)[-1] if "camera" not in key else "camera/" + key.rsplit("/", 1)[-1]] = stats
+    err = np.concatenate(errs) if errs else np.zeros(1)
+    return {
+        "messages": sum(len(v) for v in orig.values()), "replayed": sum(len(v) for v in copy.values()),
+        "missing": missing, "extra": extra, "payloads_equal": equal,
+        "timing_err_ms_p50": round(float(np.percentile(err, 50)), 3),
+        "timing_err_ms_p99": round(float(np.percentile(err, 99)), 3),
+        "timing_err_ms_max": round(float(err.max()), 3),
+        "within_5ms_fraction": round(float(np.mean(err <= 5.0)), 5),
+        "per_key": per_key,
+    }
+
+
+def run_replay(endpoint: str, path: str, extra: list[str]) -> dict:
+    out = subprocess.run([sys.executable, "-m", "services.recorder.replay", path, "--bus.robot-id", ROBOT,
+                          "--bus.connect", endpoint, "--no-progress", "--json", *extra], cwd=ROOT,
+                         capture_output=True, text=True, timeout=600)
+    if out.returncode != 0:
+        raise RuntimeError(f"replay failed: {out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--duration-s", type=float, default=20.0, help="length of the original recording [s]")
+    ap.add_argument("--replay-arg", action="append", default=[], help="extra argument for the replayer")
+    ap.add_argument("--rt-priority", type=int, default=0,
+                    help="SCHED_FIFO priority for the whole rig (router, publisher, recorder and replayer inherit "
+                         "it); 0: normal scheduling. Needs root/CAP_SYS_NICE")
+    args = ap.parse_args()
+    if args.rt_priority:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
+        args.replay_arg += ["--rt-priority", str(args.rt_priority)]
+
+    load_before = os.getloadavg()
+    print(f"load average before: {load_before[0]:.2f} {load_before[1]:.2f} {load_before[2]:.2f} "
+          f"on {os.cpu_count()} cores", flush=True)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_session(BusConfig(mode="router", listen=(endpoint,), connect=()))
+    bus_cfg = BusConfig(robot_id=ROBOT, connect=(endpoint,))
+    out_dir = tempfile.mkdtemp(prefix="bifrost_record_replay_")
+    rec = start_recorder(endpoint, out_dir)
+    try:
+        with Bus(bus_cfg, "bench") as bus:
+            streams = Streams(bus)
+            recorder_command(bus.session, ROBOT, "start", task="original")
+            time.sleep(0.3)
+            sent = streams.run(args.duration_s, 1.0)
+            wait_drained(bus)
+            orig_file = recorder_command(bus.session, ROBOT, "stop", timeout_s=30)["files"][0]
+            print("original", json.dumps({"file": orig_file, "sent": sum(sent.values()),
+                                          "achieved_s": round(streams.achieved_s, 2)}), flush=True)
+            recorder_command(bus.session, ROBOT, "start", task="replayed")
+            time.sleep(0.3)
+            rep = run_replay(endpoint, orig_file, args.replay_arg)
+            print("replayer", json.dumps(rep), flush=True)
+            wait_drained(bus)
+            copy_file = recorder_command(bus.session, ROBOT, "stop", timeout_s=30)["files"][0]
+    finally:
+        rec.terminate()
+        try:
+            rec.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            rec.kill()
+        router.close()
+    result = compare(data_messages(orig_file), data_messages(copy_file))
+    print("per_key", json.dumps(result.pop("per_key")), flush=True)
+    load_after = os.getloadavg()
+    print(f"load average after: {load_after[0]:.2f} {load_after[1]:.2f} {load_after[2]:.2f}", flush=True)
+    print(json.dumps({"bench": "record_replay", "duration_s": args.duration_s, "rt_priority": args.rt_priority,
+                      **result,
+                      "replay_late_ms_p99": rep.get("late_ms_p99"), "replay_late_ms_max": rep.get("late_ms_max"),
+                      "loadavg_1m_before": round(load_before[0], 2), "loadavg_1m_after": round(load_after[0], 2),
+                      "cores": os.cpu_count()}), flush=True)
+
+
+if __name__ == "__main__":
+    main()
