@@ -1,18 +1,23 @@
-"""Controller tick timing at 50 Hz with the sim and a reference publisher beside it.
+"""Controller tick timing at 50 Hz with the sim and the reference pipeline beside it.
 
-Router, simulated G1 (realtime, its own process), TWIST2 controller and a synthetic
-reference publisher run as separate processes on loopback for ``--seconds``. Reports
-the tick period jitter p99 |period − 20 ms| (budget ≤ 2 ms, ARCHITECTURE.md), policy
-inference time, the controller's compute per tick and the sim's real-time factor;
-plus, as the peer figure from the same machine, the lockstep (no bus) tick cost.
+Router, simulated G1 (realtime, its own process), TWIST2 controller, and the reference
+pipeline (scripted human keypoints at 90 Hz → ``python -m services.retarget`` (SKR)) run
+as separate processes on loopback for ``--seconds``, once with real-time priorities
+(controller SCHED_FIFO 50, robot 45, router 40, capture/retarget 30) and once with every
+process at normal priority. Reports the tick period jitter p99 |period − 20 ms| (budget
+≤ 2 ms, ARCHITECTURE.md), policy inference time, the controller's compute per tick, the
+sim's real-time factor and the load average; plus, as the peer figure from the same
+machine, the lockstep (no bus) tick cost.
 
-Last line: JSON with ``jitter_p99_ms``, ``policy_ms``, ``sim_rtf`` and more.
+Last line: JSON with ``jitter_p99_ms``, ``policy_ms``, ``sim_rtf`` (of the RT run, the
+default deployment) and the same figures per run under ``runs``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
@@ -23,6 +28,39 @@ import numpy as np
 sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parents[1])]
 
 from controller_tracking import Stack  # noqa: E402
+
+
+def bus_run(seconds: float, rt: bool) -> dict:
+    load0 = [round(x, 2) for x in os.getloadavg()]
+    with tempfile.TemporaryDirectory() as tmp:
+        stack = Stack(Path(tmp), rt=rt)
+        try:
+            stack.publish("tour")
+            time.sleep(seconds)
+            ticks = stack.ticks()
+        finally:
+            result = stack.close()
+    t = np.array([x["t"] for x in ticks])
+    periods = np.diff(t)[50:]  # skip start-up
+    jitter = np.abs(periods - 0.02) * 1e3
+    policy = np.array([x["policy_ms"] for x in ticks if x["policy_ms"] > 0])
+    compute = np.array([x["compute_ms"] for x in ticks])
+    return {
+        "rt": rt, "ticks": len(ticks),
+        "jitter_p50_ms": float(np.percentile(jitter, 50)),
+        "jitter_p99_ms": float(np.percentile(jitter, 99)),
+        "jitter_max_ms": float(jitter.max()),
+        "period_mean_ms": float(periods.mean() * 1e3),
+        "overruns": result["controller"].get("overruns"),
+        "policy_ms": float(policy.mean()) if policy.size else None,
+        "policy_p99_ms": float(np.percentile(policy, 99)) if policy.size else None,
+        "compute_ms_mean": float(compute.mean()),
+        "compute_ms_p99": float(np.percentile(compute, 99)),
+        "sim_rtf": result["robot"].get("sim_rtf"),
+        "fell": any("fall" in x["faults"] for x in ticks),
+        "modes": sorted({x["mode"] for x in ticks}),
+        "load_avg_before": load0, "load_avg_after": [round(x, 2) for x in os.getloadavg()],
+    }
 
 
 def lockstep_peer(seconds: float = 5.0) -> dict:
@@ -43,36 +81,21 @@ def lockstep_peer(seconds: float = 5.0) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=30.0)
-    ap.add_argument("--rt-priority", type=int, default=50, help="controller SCHED_FIFO priority (0: off)")
+    ap.add_argument("--rt", choices=["both", "on", "off"], default="both",
+                    help="real-time priorities: run with them, without them, or both")
     a = ap.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
-        stack = Stack(Path(tmp), ["--rt-priority", str(a.rt_priority)])
-        try:
-            stack.publish("walk", "--loop", "--duration-s", str(a.seconds + 5))
-            time.sleep(a.seconds)
-            ticks = stack.ticks()
-        finally:
-            result = stack.close()
-    t = np.array([x["t"] for x in ticks])
-    periods = np.diff(t)[50:]  # skip start-up
-    jitter = np.abs(periods - 0.02) * 1e3
-    policy = np.array([x["policy_ms"] for x in ticks if x["policy_ms"] > 0])
-    compute = np.array([x["compute_ms"] for x in ticks])
-    out = {
-        "ticks": len(ticks),
-        "jitter_p50_ms": float(np.percentile(jitter, 50)),
-        "jitter_p99_ms": float(np.percentile(jitter, 99)),
-        "jitter_max_ms": float(jitter.max()),
-        "period_mean_ms": float(periods.mean() * 1e3),
-        "policy_ms": float(policy.mean()) if policy.size else None,
-        "policy_p99_ms": float(np.percentile(policy, 99)) if policy.size else None,
-        "compute_ms_mean": float(compute.mean()),
-        "compute_ms_p99": float(np.percentile(compute, 99)),
-        "sim_rtf": result["robot"].get("sim_rtf"),
-        "fell": any("fall" in x["faults"] for x in ticks),
-        "budget_jitter_p99_ms": 2.0,
-    }
+    runs = []
+    for rt in {"both": (True, False), "on": (True,), "off": (False,)}[a.rt]:
+        r = bus_run(a.seconds, rt)
+        print(json.dumps(r), flush=True)
+        runs.append(r)
+    head = runs[0]
+    out = {k: head[k] for k in ("jitter_p99_ms", "jitter_max_ms", "policy_ms", "policy_p99_ms", "compute_ms_mean",
+                                "sim_rtf", "rt", "fell")}
+    out["budget_jitter_p99_ms"] = 2.0
+    out["runs"] = runs
     out.update(lockstep_peer())
+    out["load_avg_end"] = [round(x, 2) for x in os.getloadavg()]
     print(json.dumps(out), flush=True)
 
 

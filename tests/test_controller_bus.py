@@ -1,8 +1,9 @@
 """Controller and simulated robot on a real Zenoh bus (loopback, multicast off).
 
-The reference publisher runs as a separate process and is SIGSTOPped mid-run; garbage
-references (NaN, wrong shape) are injected on the same key and must be rejected and
-counted, never used.
+The references come from the real pipeline: scripted human keypoints (a subprocess) →
+``python -m services.retarget`` (SKR, a subprocess), which is SIGSTOPped mid-run;
+garbage references (NaN, wrong shape, not msgpack) are injected on the reference key
+and must be rejected and counted, never used.
 """
 
 from __future__ import annotations
@@ -54,9 +55,11 @@ def test_bus_in_the_loop_sigstop_and_garbage(bus_config, tmp_path):
     for t in threads:
         t.start()
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    pub = subprocess.Popen([sys.executable, "-m", "services.controller.synthetic", "--motion", "stand",
-                            "--duration-s", "60", "--connect", bus_config.connect[0], "--robot-id",
-                            bus_config.robot_id], cwd=ROOT, env=env)
+    bus_args = ["--bus.connect", bus_config.connect[0], "--bus.robot-id", bus_config.robot_id]
+    retarget = subprocess.Popen([sys.executable, "-m", "services.retarget", *bus_args], cwd=ROOT, env=env)
+    human = subprocess.Popen([sys.executable, "-m", "services.controller.human_motions", "--motion", "stand",
+                              "--connect", bus_config.connect[0], "--robot-id", bus_config.robot_id],
+                             cwd=ROOT, env=env)
     try:
         deadline = time.time() + 40
         while time.time() < deadline:  # wait until the controller is active
@@ -69,12 +72,13 @@ def test_bus_in_the_loop_sigstop_and_garbage(bus_config, tmp_path):
                 raw.put(payload)
             time.sleep(1.0)
             raw.undeclare()
-        pub.send_signal(signal.SIGSTOP)
+        retarget.send_signal(signal.SIGSTOP)
         time.sleep(1.5)
     finally:
-        pub.send_signal(signal.SIGCONT)
-        pub.terminate()
-        pub.wait(10)
+        for p in (retarget, human):
+            p.send_signal(signal.SIGCONT)
+            p.terminate()
+            p.wait(10)
         stop.set()
         for t in threads:
             t.join(20)
@@ -85,9 +89,10 @@ def test_bus_in_the_loop_sigstop_and_garbage(bus_config, tmp_path):
     rejected = summary["rejected_references"]
     assert rejected.get("NonFiniteError") == 1 and rejected.get("ShapeError") == 1
     assert rejected.get("DecodeError") == 1
-    # The garbage never reached the tracker: active throughout the injection.
+    # The garbage never reached the tracker: no non-finite fault, no fall, until the retarget stopped.
     k_last_ref = max(i for i, t in enumerate(ticks) if t["ref_age_ticks"] == 0)
-    assert all(m == "active" for m in modes[k_last_ref - 40:k_last_ref + 1])
+    assert not any({"nonfinite", "fall"} & set(t["faults"]) for t in ticks[:k_last_ref + 1])
+    assert modes[k_last_ref] in ("active", "ramp")
     k_hold = next(i for i in range(k_last_ref, len(ticks)) if modes[i] == "hold")
     assert k_hold - k_last_ref <= 3
     k_damp = next(i for i in range(k_hold, len(ticks)) if modes[i] == "damping")

@@ -2,8 +2,8 @@
 
 Joint-space trajectories written directly (no human keypoints, no SKR), on the 50 Hz
 grid, with the reference root moving in the world as a human pelvis would. They exist
-to exercise the controller; the acceptance runs can swap in SKR output of synthetic
-keypoints once the retargeter is available.
+to exercise the controller in isolation; the acceptance runs use SKR output of scripted
+human keypoints (``services.controller.human_motions``).
 """
 
 from __future__ import annotations
