@@ -59,8 +59,17 @@ def test_skr_tour_tracked_without_falling_and_correction_bounded(tour):
         assert max(xs) > 1.5  # the G1 walked forward most of the 2 m
         assert min(heights) < 0.62  # and crouched
         res[drift] = s
-    # The correction pulls the walk/turn back onto the reference and never adds drift at standstill.
-    assert res[True]["final_root_error_m"] < res[False]["final_root_error_m"]
+    # The heading is corrected over the tour; the position is corrected only while the
+    # reference walks (see test_walk_drift_corrected), so elsewhere it adds little.
+    assert res[True]["final_yaw_error_rad"] < res[False]["final_yaw_error_rad"]
+    assert res[True]["final_root_error_m"] < res[False]["final_root_error_m"] + 0.1
+
+
+def test_walk_drift_corrected():
+    walk = SkrTrack("walk")
+    res = {drift: _run(walk, drift, [], []) for drift in (False, True)}
+    assert not res[True]["fell"] and not res[False]["fell"]
+    assert res[True]["final_root_error_m"] < 0.6 * res[False]["final_root_error_m"]
     assert res[True]["final_yaw_error_rad"] < res[False]["final_yaw_error_rad"]
 
 

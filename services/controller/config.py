@@ -46,15 +46,18 @@ class DriftConfig:
     expressed in the robot's own heading. p and ψ come from the true base pose (sim) or
     a state estimate (the ``base_*`` fields of RobotState).
 
-    The gate g ∈ [0, 1] is how much the reference itself moves its root:
-    max(|v_ref,xy| / gate_speed_m_s, |ω_ref,z| / gate_yaw_rate_rad_s), clipped, held at
-    its peak and decaying with ``gate_decay_s``. TWIST2 is a motion tracker, not a
+    The gate g ∈ [0, 1] is how much the reference itself moves its root: for the
+    position |v_ref,xy| / gate_speed_m_s, for the yaw the larger of that and
+    |ω_ref,z| / gate_yaw_rate_rad_s; clipped, held at its peak and decaying with
+    ``gate_decay_s``. TWIST2 is a motion tracker, not a
     velocity-command walker: a root velocity that the reference's legs do not step for
     is an inconsistent command. Measured (lockstep, SKR references): an ungated
     correction at standstill made the G1 walk *away* from the target (reach: final
     drift 1.03 → 1.73 m; crouch 0.29 → 0.53 m). Gated, a standing, crouching or reaching
-    reference gets no correction (the drift is then the tracker's own), a walk or a turn
-    gets it while the legs step and for about ``gate_decay_s`` after.
+    reference gets no correction (the drift is then the tracker's own), a walk gets it
+    while the legs step and for about ``gate_decay_s`` after, a turn on the spot gets the
+    yaw correction only (measured on the bus: the position correction during a turn on
+    the spot added drift, 0.25 → 0.32 m and 0.27 → 0.35 m, although it helped in lockstep).
 
     Attributes:
         enabled: Apply the correction (needs ``base_pos_m``/``base_quat`` in the state).

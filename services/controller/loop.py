@@ -78,12 +78,14 @@ def _deadband(x: np.ndarray | float, width: float) -> np.ndarray | float:
     return np.sign(x) * np.maximum(np.abs(x) - width, 0.0)
 
 
-def correct_drift(target: ReferenceTarget, state: RobotState, cfg: DriftConfig, gate: float = 1.0) -> ReferenceTarget:
+def correct_drift(target: ReferenceTarget, state: RobotState, cfg: DriftConfig, gate: float = 1.0,
+                  yaw_gate: float | None = None) -> ReferenceTarget:
     """The target with root velocities corrected from the root position/yaw error.
 
     The corrected world velocity v_cmd is re-expressed so that the tracker, which reads
     the velocity in the reference root frame, sees v_cmd in the robot's own heading:
-    v' = Rz(ψ_ref − ψ) v_cmd. ``gate`` ∈ [0, 1] scales the correction (see
+    v' = Rz(ψ_ref − ψ) v_cmd. ``gate`` ∈ [0, 1] scales the position correction and
+    ``yaw_gate`` (default: ``gate``) the yaw correction (see
     :class:`~services.controller.config.DriftConfig`).
     """
     if state.base_pos_m is None or state.base_quat is None:
@@ -95,7 +97,7 @@ def correct_drift(target: ReferenceTarget, state: RobotState, cfg: DriftConfig, 
     yaw_ref = rpy_from_quat(target.root_quat)[2]
     yaw = rpy_from_quat(state.base_quat)[2]
     dyaw = float(wrap_angle(yaw_ref - yaw))
-    dw = gate * float(np.clip(cfg.kp_yaw * _deadband(dyaw, cfg.deadband_rad),
+    dw = (gate if yaw_gate is None else yaw_gate) * float(np.clip(cfg.kp_yaw * _deadband(dyaw, cfg.deadband_rad),
                               -cfg.max_yaw_correction_rad_s, cfg.max_yaw_correction_rad_s))
     v_cmd = np.array(target.root_lin_vel_w, dtype=float)
     v_cmd[:2] += dv
@@ -109,26 +111,30 @@ def correct_drift(target: ReferenceTarget, state: RobotState, cfg: DriftConfig, 
 
 
 class DriftCorrector:
-    """:func:`correct_drift` with the motion gate of :class:`~services.controller.config.DriftConfig`.
+    """:func:`correct_drift` with the motion gates of :class:`~services.controller.config.DriftConfig`.
 
-    The gate follows how much the reference moves its root, held at its peak and decaying
-    with ``gate_decay_s``, so it does not flicker between the steps of a walk.
+    Each gate follows how much the reference moves its root, held at its peak and decaying
+    with ``gate_decay_s``, so it does not flicker between the steps of a walk: the
+    position gate follows the reference's root speed, the yaw gate its speed or its yaw
+    rate (a turn on the spot corrects the heading, not the position).
     """
 
     def __init__(self, cfg: DriftConfig, dt_s: float):
         self.cfg = cfg
         self._decay = float(np.exp(-dt_s / cfg.gate_decay_s)) if cfg.gate_decay_s > 0 else 0.0
         self.gate = 0.0
+        self.yaw_gate = 0.0
 
     def reset(self) -> None:
-        self.gate = 0.0
+        self.gate = self.yaw_gate = 0.0
 
     def __call__(self, target: ReferenceTarget, state: RobotState) -> ReferenceTarget:
         cfg = self.cfg
-        moving = max(float(np.linalg.norm(target.root_lin_vel_w[:2])) / cfg.gate_speed_m_s,
-                     abs(float(target.root_ang_vel_w[2])) / cfg.gate_yaw_rate_rad_s)
-        self.gate = max(min(1.0, moving), self.gate * self._decay)
-        return correct_drift(target, state, cfg, self.gate)
+        speed = float(np.linalg.norm(target.root_lin_vel_w[:2])) / cfg.gate_speed_m_s
+        turn = abs(float(target.root_ang_vel_w[2])) / cfg.gate_yaw_rate_rad_s
+        self.gate = max(min(1.0, speed), self.gate * self._decay)
+        self.yaw_gate = max(min(1.0, max(speed, turn)), self.yaw_gate * self._decay)
+        return correct_drift(target, state, cfg, self.gate, self.yaw_gate)
 
 
 @dataclass
