@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import os
 import socket
+
+# MuJoCo picks its OpenGL backend when it is first imported; headless rendering needs EGL.
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest
 

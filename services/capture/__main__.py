@@ -1,8 +1,12 @@
 """``python -m services.capture --sources sim [--sim.num-keypoints 7]``."""
 
-import tyro
+import os
 
-from services.capture.service import CaptureConfig, run
+os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is first imported: headless wrist cameras
+
+import tyro  # noqa: E402
+
+from services.capture.service import CaptureConfig, run  # noqa: E402
 
 if __name__ == "__main__":
     counts = run(tyro.cli(CaptureConfig))
