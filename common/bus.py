@@ -50,10 +50,14 @@ class BusConfig:
             and ``listen`` given here override it when non-empty.
         lease_ms: Transport lease; a cut link is noticed after about this long.
         drop_wait_us: How long a drop-on-congestion sample may wait for a full transmit
-            queue before it is dropped [µs]. Zenoh's 1 ms default drops control samples
-            on a loaded 2-core host whenever the sending thread is descheduled for a
-            millisecond; 5 ms (a quarter of a control tick) keeps them and still never
-            queues a sample for longer than it stays useful.
+            queue before it is dropped [µs] (the publisher's ``put`` blocks that long at
+            most). Zenoh's 1 ms default drops control samples on a loaded 2-core host
+            whenever its transmit task is descheduled for a millisecond; 5 ms is a quarter
+            of a control tick.
+        realtime_queue_batches: Transmit queue length of the real-time priority in batches
+            (Zenoh default 2, maximum 16). Express control samples are one batch each, so
+            the default drops the third sample published while the transmit task is
+            starved of CPU; 16 absorbs such bursts without delaying anything when idle.
     """
 
     robot_id: str = "g1"
@@ -63,6 +67,7 @@ class BusConfig:
     config_file: str | None = None
     lease_ms: int | None = 1000
     drop_wait_us: int | None = 5000
+    realtime_queue_batches: int | None = 16
 
 
 def zenoh_config(cfg: BusConfig) -> zenoh.Config:
@@ -86,6 +91,8 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
         conf.insert_json5("transport/link/tx/lease", str(int(cfg.lease_ms)))
     if cfg.drop_wait_us is not None:
         conf.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(int(cfg.drop_wait_us)))
+    if cfg.realtime_queue_batches is not None:
+        conf.insert_json5("transport/link/tx/queue/size/real_time", str(int(cfg.realtime_queue_batches)))
     return conf
 
 
