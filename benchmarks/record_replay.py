@@ -14,8 +14,9 @@ keypoints, grippers, references and q_low at 90 Hz), and the replayer
 
 The recorder stamps ``log_time`` in its Zenoh callback; that stamping jitter is in the
 original and in the copy alike, so the timing error bounds replay error plus twice the
-recorder's stamping jitter. The replayer's own send lateness (actual − due) is printed
-too. Machine load (``os.getloadavg``) is printed before and after: on a loaded 2-core
+recorder's stamping jitter; that jitter is printed too (``recorder_stamp_latency_ms``:
+publish → receive stamp of the original), as is the replayer's own send lateness
+(actual − due). Machine load (``os.getloadavg``) is printed before and after: on a loaded 2-core
 box the figures are the box's as much as the code's.
 
 Prints one line per measurement; the last line is JSON.
@@ -93,6 +94,10 @@ def compare(orig: dict[str, list], copy: dict[str, list]) -> dict:
                          interval_err_ms_max=round(float(e.max()), 3))
         per_key[key.rsplit("/", 2)[-1] if "camera" not in key else "camera/" + key.rsplit("/", 1)[-1]] = stats
     err = np.concatenate(errs) if errs else np.zeros(1)
+    # The recorder's own stamping jitter, seen in the original: publish (stamp_ns, taken right before
+    # the put) to the recorder's receive stamp. It is in both recordings, so it bounds what this measures.
+    lat = np.array([(m.log_time_ns - m.publish_time_ns) * 1e-6 for v in orig.values() for m in v]) \
+        if orig else np.zeros(1)
     return {
         "messages": sum(len(v) for v in orig.values()), "replayed": sum(len(v) for v in copy.values()),
         "missing": missing, "extra": extra, "payloads_equal": equal,
@@ -100,6 +105,8 @@ def compare(orig: dict[str, list], copy: dict[str, list]) -> dict:
         "timing_err_ms_p99": round(float(np.percentile(err, 99)), 3),
         "timing_err_ms_max": round(float(err.max()), 3),
         "within_5ms_fraction": round(float(np.mean(err <= 5.0)), 5),
+        "recorder_stamp_latency_ms_p99": round(float(np.percentile(lat, 99)), 3),
+        "recorder_stamp_latency_ms_max": round(float(lat.max()), 3),
         "per_key": per_key,
     }
 
@@ -123,7 +130,9 @@ def main() -> None:
     args = ap.parse_args()
     if args.rt_priority:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
-        args.replay_arg += ["--rt-priority", str(args.rt_priority)]
+        # The replayer above the rest: equal SCHED_FIFO priorities do not preempt each other, and the
+        # recorder works in bursts of up to 50 ms.
+        args.replay_arg += ["--rt-priority", str(min(99, args.rt_priority + 10))]
 
     load_before = os.getloadavg()
     print(f"load average before: {load_before[0]:.2f} {load_before[1]:.2f} {load_before[2]:.2f} "

@@ -55,6 +55,7 @@ from services.recorder.schema import REJECTED_PREFIX
 __all__ = ["ReplayConfig", "ReplayResult", "replay"]
 
 _SWITCH_INTERVAL_S = 0.0005
+_SETTLE_S = 0.1
 _END = object()
 
 
@@ -239,6 +240,8 @@ def replay(cfg: ReplayConfig, stop: threading.Event | None = None) -> ReplayResu
                 reader = _Reader(cfg, bus.session, pubs, stop)
                 reader.start()
                 reader.primed.wait()
+                if result.passes == 0:
+                    time.sleep(_SETTLE_S)  # let the new publishers' declarations reach the router
                 bar = tqdm(desc=f"replay {os.path.basename(cfg.file)} pass {result.passes + 1}", unit="msg",
                            total=total, disable=not cfg.progress, mininterval=0.5)
                 t0 = time.monotonic()
