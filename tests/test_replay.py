@@ -130,3 +130,25 @@ def test_replay_config_names_valid_choices(tmp_path):
         ReplayConfig(file=str(path), rt_priority=100)
     with pytest.raises(ConfigError, match="lookahead"):
         ReplayConfig(file=str(path), lookahead=0)
+
+
+def test_stop_ends_a_replay_inside_a_long_pause(bus_config, tmp_path):
+    from common.messages import encode
+    from services.recorder.mcap_file import McapFile
+    f = McapFile(tmp_path / "pause.mcap")
+    cid = f.channel(KEYPOINTS.key("test"), KeypointFrame.SCHEMA)
+    t0 = now_ns()
+    for i, dt_s in enumerate((0.0, 60.0)):  # two frames a minute apart
+        msg = KeypointFrame(stamp_ns=t0, pos_m=np.zeros((5, 3)), quat=IDENT, valid=np.ones(5, bool))
+        f.write(cid, encode(msg, seq=i + 1, source="capture"), log_time_ns=t0 + int(dt_s * 1e9), publish_time_ns=t0,
+                sequence=i + 1)
+    path = f.close()
+    import threading
+    stop, out = threading.Event(), {}
+    th = threading.Thread(target=lambda: out.update(r=replay(ReplayConfig(file=str(path), bus=bus_config,
+                                                                          progress=False), stop=stop)))
+    th.start()
+    time.sleep(0.5)
+    stop.set()
+    th.join(timeout=10)
+    assert not th.is_alive() and out["r"].published == 1

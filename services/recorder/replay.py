@@ -246,12 +246,19 @@ def replay(cfg: ReplayConfig, stop: threading.Event | None = None) -> ReplayResu
                            total=total, disable=not cfg.progress, mininterval=0.5)
                 t0 = time.monotonic()
                 sent = 0
+                next_beat = 0.0
                 while not stop.is_set():
-                    item = reader.items.get()
+                    try:
+                        item = reader.items.get(timeout=0.1)
+                    except queue.Empty:
+                        continue  # the reader is behind (or stopping): check stop, wait again
                     if item is _END:
                         break
                     offset_s, pub, data = item
                     due = t0 + offset_s / cfg.speed
+                    delay = due - time.monotonic()
+                    if delay > 0.25 and stop.wait(delay - 0.05):  # long pause in the recording: stay stoppable
+                        break
                     delay = due - time.monotonic()
                     if delay > 0:
                         time.sleep(delay)
@@ -263,10 +270,12 @@ def replay(cfg: ReplayConfig, stop: threading.Event | None = None) -> ReplayResu
                     sent += 1
                     rate.tick()
                     bar.update(1)
-                    bus.heartbeat("replaying", rates_hz={"published": rate.rate_hz()},
-                                  latencies_ms={"late_max": late_max},
-                                  info={"file": cfg.file, "pass": result.passes + 1,
-                                        "published": result.published + sent})
+                    if due >= next_beat:  # the heartbeat's arguments cost; build them twice a second
+                        next_beat = due + 0.5
+                        bus.heartbeat("replaying", rates_hz={"published": rate.rate_hz()},
+                                      latencies_ms={"late_max": late_max},
+                                      info={"file": cfg.file, "pass": result.passes + 1,
+                                            "published": result.published + sent})
                 stop_pass = stop.is_set()
                 reader.join(timeout=5)
                 bar.update(reader.skipped)
