@@ -57,6 +57,7 @@ def bus_run(seconds: float, rt: bool) -> dict:
         "compute_ms_mean": float(compute.mean()),
         "compute_ms_p99": float(np.percentile(compute, 99)),
         "sim_rtf": result["robot"].get("sim_rtf"),
+        "command_latency_p99_ms": result["robot"].get("command_latency_p99_ms"),
         "fell": any("fall" in x["faults"] for x in ticks),
         "modes": sorted({x["mode"] for x in ticks}),
         "load_avg_before": load0, "load_avg_after": [round(x, 2) for x in os.getloadavg()],

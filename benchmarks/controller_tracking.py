@@ -183,7 +183,9 @@ def tracking_run(motion: str, drift: bool, workdir: Path, tail_s: float = 1.0, r
         "motion": motion, "source": source, "drift_correction": drift, "rt": rt, **_figures(ticks),
         "jitter_p99_ms": result["controller"].get("jitter_p99_ms"),
         "transitions": result["controller"].get("transitions"),
-        "sim_rtf": result["robot"].get("sim_rtf"), "load_avg_before": load0, "load_avg_after": _load(),
+        "sim_rtf": result["robot"].get("sim_rtf"),
+        "command_latency_p99_ms": result["robot"].get("command_latency_p99_ms"),
+        "load_avg_before": load0, "load_avg_after": _load(),
     }
 
 

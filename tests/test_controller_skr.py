@@ -81,7 +81,7 @@ def _target(v=(0.0, 0.0, 0.0), w=(0.0, 0.0, 0.0)) -> ReferenceTarget:
 def test_drift_correction_is_gated_by_reference_motion_and_bounded():
     from common.messages import RobotState
 
-    cfg = DriftConfig(enabled=True, gate_decay_s=0.1)
+    cfg = DriftConfig(enabled=True)
     state = RobotState(stamp_ns=1, q=np.zeros(29), dq=np.zeros(29), tau=np.zeros(29), imu_quat=[1, 0, 0, 0],
                        imu_gyro=np.zeros(3), imu_acc=np.zeros(3), base_pos_m=[0.0, 0.0, 0.75],
                        base_quat=[np.cos(0.25), 0, 0, np.sin(0.25)], base_lin_vel=np.zeros(3))
@@ -89,12 +89,16 @@ def test_drift_correction_is_gated_by_reference_motion_and_bounded():
     still = corr(_target(), state)  # a standing reference: no correction at all
     np.testing.assert_array_equal(still.root_lin_vel_w, 0)
     np.testing.assert_array_equal(still.root_ang_vel_w, 0)
-    walking = corr(_target(v=(0.3, 0, 0)), state)  # 1 m behind, walking: corrected, within the limits
+    sway = [corr(_target(v=(0.0, 0.15 * (-1) ** (k // 35), 0)), state) for k in range(140)]  # foot to foot
+    assert corr.gate == 0.0 and np.linalg.norm(sway[-1].root_lin_vel_w) == pytest.approx(0.15)
+    for _ in range(200):  # 1 m behind, walking: corrected, within the limits
+        walking = corr(_target(v=(0.3, 0, 0)), state)
+    assert corr.gate == 1.0
     assert 0.3 < np.linalg.norm(walking.root_lin_vel_w[:2]) <= 0.3 + cfg.max_correction_m_s * np.sqrt(2) + 1e-9
     assert walking.root_ang_vel_w[2] == pytest.approx(-cfg.max_yaw_correction_rad_s)  # yaw error 0.5 rad, clipped
-    for _ in range(50):  # the reference stops: the gate decays to nothing
+    for _ in range(500):  # the reference stops: the gate closes
         after = corr(_target(), state)
-    assert corr.gate < 1e-3 and np.linalg.norm(after.root_lin_vel_w) < 1e-3
+    assert corr.gate == 0.0 and np.linalg.norm(after.root_lin_vel_w) < 1e-12
     # Inside the deadband nothing changes even fully gated.
     near = dataclasses.replace(state, base_pos_m=np.array([0.99, 0.0, 0.75]), base_quat=np.array([1.0, 0, 0, 0]))
     out = correct_drift(_target(), near, cfg, gate=1.0)

@@ -46,10 +46,11 @@ class DriftConfig:
     expressed in the robot's own heading. p and ψ come from the true base pose (sim) or
     a state estimate (the ``base_*`` fields of RobotState).
 
-    The gate g ∈ [0, 1] is how much the reference itself moves its root: for the
-    position |v_ref,xy| / gate_speed_m_s, for the yaw the larger of that and
-    |ω_ref,z| / gate_yaw_rate_rad_s; clipped, held at its peak and decaying with
-    ``gate_decay_s``. TWIST2 is a motion tracker, not a
+    The gate g ∈ [0, 1] is how much the reference itself moves its root, from its
+    velocity and yaw rate low-passed with ``gate_decay_s`` (so the foot-to-foot sway of
+    the pelvis does not count): for the position |v̄_ref,xy| ramped from 0 at
+    ``gate_speed_min_m_s`` to 1 at ``gate_speed_m_s``, for the yaw the larger of that
+    and |ω̄_ref,z| ramped from ``gate_yaw_rate_min_rad_s`` to ``gate_yaw_rate_rad_s``. TWIST2 is a motion tracker, not a
     velocity-command walker: a root velocity that the reference's legs do not step for
     is an inconsistent command. Measured (lockstep, SKR references): an ungated
     correction at standstill made the G1 walk *away* from the target (reach: final
@@ -65,9 +66,14 @@ class DriftConfig:
         kp_yaw: Yaw gain [1/s].
         max_correction_m_s: Largest velocity correction [m/s].
         max_yaw_correction_rad_s: Largest yaw-rate correction [rad/s].
+        gate_speed_min_m_s: Sustained reference root speed below which the correction is off
+            [m/s] (a turn on the spot sways the pelvis at ≤ 0.05 m/s, low-passed).
         gate_speed_m_s: Reference root speed at which the correction is fully on [m/s].
+        gate_yaw_rate_min_rad_s: Sustained reference yaw rate below which the yaw
+            correction is off (unless the reference walks) [rad/s].
         gate_yaw_rate_rad_s: Reference yaw rate at which the correction is fully on [rad/s].
-        gate_decay_s: Time constant of the gate's decay once the reference stops [s].
+        gate_decay_s: Time constant of the low-pass on the reference's velocity and yaw
+            rate that the gates read [s].
         deadband_m: Position errors below this are not corrected [m].
         deadband_rad: Yaw errors below this are not corrected [rad].
     """
@@ -77,7 +83,9 @@ class DriftConfig:
     kp_yaw: float = 1.0
     max_correction_m_s: float = 0.3
     max_yaw_correction_rad_s: float = 0.4
-    gate_speed_m_s: float = 0.15
+    gate_speed_min_m_s: float = 0.08
+    gate_speed_m_s: float = 0.2
+    gate_yaw_rate_min_rad_s: float = 0.1
     gate_yaw_rate_rad_s: float = 0.3
     gate_decay_s: float = 1.0
     deadband_m: float = 0.02

@@ -110,30 +110,40 @@ def correct_drift(target: ReferenceTarget, state: RobotState, cfg: DriftConfig, 
                            v_new, w_new, target.stamp_ns, target.seq)
 
 
+def _ramp01(x: float, lo: float, hi: float) -> float:
+    """0 below ``lo``, 1 above ``hi``, linear between."""
+    return float(np.clip((x - lo) / (hi - lo), 0.0, 1.0)) if hi > lo else float(x >= hi)
+
+
 class DriftCorrector:
     """:func:`correct_drift` with the motion gates of :class:`~services.controller.config.DriftConfig`.
 
-    Each gate follows how much the reference moves its root, held at its peak and decaying
-    with ``gate_decay_s``, so it does not flicker between the steps of a walk: the
-    position gate follows the reference's root speed, the yaw gate its speed or its yaw
-    rate (a turn on the spot corrects the heading, not the position).
+    The gates follow the reference's *sustained* root motion: its world velocity and yaw
+    rate low-passed with the time constant ``gate_decay_s``, so that the sway of the
+    pelvis from foot to foot (a turn on the spot moves it at up to 0.15 m/s, back and
+    forth) opens no position correction, and the gate does not flicker between the
+    steps of a walk. Position: |v̄_xy| ramped from 0 at ``gate_speed_min_m_s`` to 1 at
+    ``gate_speed_m_s``; yaw: the larger of that and |ω̄_z| ramped likewise.
     """
 
     def __init__(self, cfg: DriftConfig, dt_s: float):
         self.cfg = cfg
-        self._decay = float(np.exp(-dt_s / cfg.gate_decay_s)) if cfg.gate_decay_s > 0 else 0.0
-        self.gate = 0.0
-        self.yaw_gate = 0.0
+        self._alpha = 1.0 - float(np.exp(-dt_s / cfg.gate_decay_s)) if cfg.gate_decay_s > 0 else 1.0
+        self.reset()
 
     def reset(self) -> None:
+        self._v = np.zeros(2)
+        self._w = 0.0
         self.gate = self.yaw_gate = 0.0
 
     def __call__(self, target: ReferenceTarget, state: RobotState) -> ReferenceTarget:
         cfg = self.cfg
-        speed = float(np.linalg.norm(target.root_lin_vel_w[:2])) / cfg.gate_speed_m_s
-        turn = abs(float(target.root_ang_vel_w[2])) / cfg.gate_yaw_rate_rad_s
-        self.gate = max(min(1.0, speed), self.gate * self._decay)
-        self.yaw_gate = max(min(1.0, max(speed, turn)), self.yaw_gate * self._decay)
+        self._v += self._alpha * (np.asarray(target.root_lin_vel_w[:2], dtype=float) - self._v)
+        self._w += self._alpha * (float(target.root_ang_vel_w[2]) - self._w)
+        speed = _ramp01(float(np.linalg.norm(self._v)), cfg.gate_speed_min_m_s, cfg.gate_speed_m_s)
+        turn = _ramp01(abs(self._w), cfg.gate_yaw_rate_min_rad_s, cfg.gate_yaw_rate_rad_s)
+        self.gate = speed
+        self.yaw_gate = max(speed, turn)
         return correct_drift(target, state, cfg, self.gate, self.yaw_gate)
 
 
@@ -149,6 +159,8 @@ class TickInfo:
     policy_s: float = 0.0
     compute_s: float = 0.0
     reference_age_ticks: int = 0
+    drift_gate: float = 0.0
+    drift_yaw_gate: float = 0.0
 
 
 @dataclass
@@ -280,7 +292,8 @@ class ControllerCore:
             self._was_running = False
         for f in out.faults:
             self.counters.faults[f.value] = self.counters.faults.get(f.value, 0) + 1
-        info = TickInfo(out.mode, out.faults, policy_s=policy_s, reference_age_ticks=self._ticks_without_ref)
+        info = TickInfo(out.mode, out.faults, policy_s=policy_s, reference_age_ticks=self._ticks_without_ref,
+                        drift_gate=self.drift.gate, drift_yaw_gate=self.drift.yaw_gate)
         if state is not None and target is not None:
             info.joint_error_rad = float(np.mean(np.abs(np.asarray(state.q) - target.joint_pos)))
             if state.base_pos_m is not None and state.base_quat is not None:

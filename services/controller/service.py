@@ -93,6 +93,7 @@ def run(cfg: ControllerConfig, stop: threading.Event | None = None) -> dict:
                         else None,
                         "state_seq": state.seq if state is not None else None,
                         "state_age_ms": state_sub.age_s() * 1e3, "ref_age_ms": ref_sub.age_s() * 1e3,
+                        "drift_gate": round(info.drift_gate, 3), "drift_yaw_gate": round(info.drift_yaw_gate, 3),
                     }) + "\n")
                 bus.heartbeat(
                     info.mode.value, period_s=cfg.heartbeat_period_s,

@@ -9,14 +9,17 @@ same way.
 
 from __future__ import annotations
 
+import collections
 import signal
 import threading
 import time
 from dataclasses import dataclass, field, replace
 
+import numpy as np
+
 from common.bus import Bus, BusConfig
 from common.errors import ConfigError
-from common.messages import JointCommand
+from common.messages import JointCommand, now_ns
 from common.topics import JOINT_COMMAND, ROBOT_STATE
 from services.robot.base import make_robot
 from services.robot.mujoco_sim import SimConfig
@@ -62,6 +65,11 @@ def _set_rt_priority(priority: int) -> None:
               file=sys.stderr, flush=True)
 
 
+def _p99(values) -> float:
+    v = list(values)  # a copy: the command callback appends from Zenoh's thread
+    return float(np.percentile(v, 99)) if v else 0.0
+
+
 def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
     """Run the bridge until ``stop`` is set, ``duration_s`` passes or a signal arrives."""
     if cfg.state_rate_hz <= 0:
@@ -76,10 +84,12 @@ def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
     robot = make_robot(cfg.backend, **kwargs)
     counts = {"commands": 0, "states": 0, "command_errors": 0}
     last_mode = {"mode": "none"}
+    latency_ms: collections.deque[float] = collections.deque(maxlen=3000)  # command stamp → applied
 
     with robot, Bus(cfg.bus, cfg.service) as bus:
         def on_command(cmd: JointCommand) -> None:
             robot.send_command(cmd)
+            latency_ms.append((now_ns() - cmd.stamp_ns) * 1e-6)
             counts["commands"] += 1
             last_mode["mode"] = cmd.mode
 
@@ -88,6 +98,7 @@ def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
         dt = 1.0 / cfg.state_rate_hz
         t_end = None if cfg.duration_s is None else time.perf_counter() + cfg.duration_s
         next_t = time.perf_counter()
+        lat_p99 = 0.0
         while not stop.is_set() and (t_end is None or time.perf_counter() < t_end):
             pub.put(robot.read_state())
             counts["states"] += 1
@@ -95,7 +106,10 @@ def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
             if hasattr(robot, "real_time_factor"):
                 info["sim_rtf"] = robot.real_time_factor()
                 info["sim_time_s"] = robot.sim_time_s
-            bus.heartbeat("running", rates_hz={"state": pub.rate.rate_hz()}, info=info)
+            if counts["states"] % 100 == 1:
+                lat_p99 = _p99(latency_ms)
+            bus.heartbeat("running", rates_hz={"state": pub.rate.rate_hz()}, info=info,
+                          latencies_ms={"command_p99": lat_p99})
             next_t += dt
             delay = next_t - time.perf_counter()
             if delay > 0:
@@ -103,6 +117,9 @@ def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
             elif delay < -0.5:
                 next_t = time.perf_counter()
         result = dict(counts)
+        if latency_ms:
+            result["command_latency_p50_ms"] = float(np.percentile(list(latency_ms), 50))
+            result["command_latency_p99_ms"] = _p99(latency_ms)
         if hasattr(robot, "real_time_factor"):
             result["sim_rtf"] = robot.real_time_factor()
         bus.heartbeat("stopped", force=True, info=result)
