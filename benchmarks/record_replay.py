@@ -16,8 +16,10 @@ The recorder stamps ``log_time`` in its Zenoh callback; that stamping jitter is 
 original and in the copy alike, so the timing error bounds replay error plus twice the
 recorder's stamping jitter; that jitter is printed too (``recorder_stamp_latency_ms``:
 publish → receive stamp of the original), as is the replayer's own send lateness
-(actual − due). Machine load (``os.getloadavg``) is printed before and after: on a loaded 2-core
-box the figures are the box's as much as the code's.
+(actual − due). Machine load (``os.getloadavg``) is printed before and after, and so are other users'
+SCHED_FIFO/RR processes (a real-time rig of someone else's preempts this one whatever
+the load average says): on a shared 2-core box the figures are the box's as much as
+the code's.
 
 Prints one line per measurement; the last line is JSON.
 """
@@ -42,6 +44,23 @@ from benchmarks.recorder_load import ROBOT, Streams, free_port, start_recorder  
 from common.bus import Bus, BusConfig, open_session  # noqa: E402
 from services.recorder.control import recorder_command  # noqa: E402
 from services.recorder.reader import read_recording  # noqa: E402
+
+
+def foreign_rt_processes() -> list[str]:
+    """User processes under SCHED_FIFO/RR that are not ours: they preempt a normal-priority rig."""
+    mine = {os.getpid()}
+    out = []
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            if int(pid) in mine or os.sched_getscheduler(int(pid)) not in (os.SCHED_FIFO, os.SCHED_RR):
+                continue
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                cmd = f.read().replace(b"\0", b" ").decode(errors="replace").strip()
+            if cmd:  # kernel threads have no command line
+                out.append(f"{pid} prio {os.sched_getparam(int(pid)).sched_priority}: {cmd[:100]}")
+        except (OSError, ValueError):
+            continue
+    return out
 
 
 def wait_drained(bus: Bus, quiet_s: float = 0.6, timeout_s: float = 60.0) -> None:
@@ -134,6 +153,7 @@ def main() -> None:
         # recorder works in bursts of up to 50 ms.
         args.replay_arg += ["--rt-priority", str(min(99, args.rt_priority + 10))]
 
+    rt_before = foreign_rt_processes()
     load_before = os.getloadavg()
     print(f"load average before: {load_before[0]:.2f} {load_before[1]:.2f} {load_before[2]:.2f} "
           f"on {os.cpu_count()} cores", flush=True)
@@ -168,12 +188,17 @@ def main() -> None:
     result = compare(data_messages(orig_file), data_messages(copy_file))
     print("per_key", json.dumps(result.pop("per_key")), flush=True)
     load_after = os.getloadavg()
+    rt_after = [p for p in foreign_rt_processes() if p not in rt_before]
+    for p in sorted(set(rt_before + rt_after)):
+        print(f"foreign real-time process: {p}", flush=True)
     print(f"load average after: {load_after[0]:.2f} {load_after[1]:.2f} {load_after[2]:.2f}", flush=True)
     print(json.dumps({"bench": "record_replay", "duration_s": args.duration_s, "rt_priority": args.rt_priority,
                       **result,
                       "replay_late_ms_p99": rep.get("late_ms_p99"), "replay_late_ms_max": rep.get("late_ms_max"),
+                      "replay_put_ms_max": rep.get("put_ms_max"),
                       "loadavg_1m_before": round(load_before[0], 2), "loadavg_1m_after": round(load_after[0], 2),
-                      "cores": os.cpu_count()}), flush=True)
+                      "cores": os.cpu_count(),
+                      "foreign_rt_processes": len(set(rt_before + rt_after))}), flush=True)
 
 
 if __name__ == "__main__":

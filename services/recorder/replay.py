@@ -23,6 +23,9 @@ Fidelity (record → replay → record gives the same messages, timing within a 
 - **GIL hand-over.** While replaying, the interpreter's switch interval is cut to
   0.5 ms so that the sender, woken at its deadline, gets the GIL from the reader
   without waiting out the default 5 ms.
+- **No collector pauses.** The garbage collector is frozen and off while replaying (the
+  send loop makes no reference cycles); a full collection of a process that imported
+  numpy, Zenoh and tyro can stall tens of milliseconds on a busy core.
 - **Priority.** ``rt_priority`` runs the process under SCHED_FIFO (needs root or
   CAP_SYS_NICE), as the controller does; on a loaded machine that is what keeps the
   sender's wake-ups on time.
@@ -31,6 +34,7 @@ Fidelity (record → replay → record gives the same messages, timing within a 
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import os
 import queue
@@ -116,7 +120,9 @@ class ReplayConfig:
 
 @dataclass
 class ReplayResult:
-    """What a replay did: messages sent, passes, and how late sends were (actual − due) [ms]."""
+    """What a replay did: messages sent, passes, how late sends were (actual − due) [ms], and the
+    longest single ``put`` [ms] (long puts mean back-pressure from the bus, not a late wake-up).
+    ``duration_s`` is playback time: first pass's clock start to the last send [s]."""
 
     published: int = 0
     passes: int = 0
@@ -124,6 +130,7 @@ class ReplayResult:
     late_ms_max: float = 0.0
     late_ms_mean: float = 0.0
     late_ms_p99: float = 0.0
+    put_ms_max: float = 0.0
     duration_s: float = 0.0
     qos: str = "lossless"
     rt_priority: int = 0
@@ -227,12 +234,18 @@ def replay(cfg: ReplayConfig, stop: threading.Event | None = None) -> ReplayResu
     result = ReplayResult(qos=cfg.qos, rt_priority=cfg.rt_priority)
     late: list[float] = []
     late_max = 0.0
+    put_max = 0.0
     rate = RateMeter()
     total = _message_count(cfg.file)
     _set_rt_priority(cfg.rt_priority)
     switch = sys.getswitchinterval()
     sys.setswitchinterval(_SWITCH_INTERVAL_S)
-    t_start = time.monotonic()
+    gc_was_enabled = gc.isenabled()
+    gc.collect()
+    gc.freeze()  # what exists now is never scanned again
+    gc.disable()  # no collector pauses on the send path; the loop makes no reference cycles
+    t_start: float | None = None  # the first pass's clock start: duration_s is playback time
+    t_end = 0.0
     try:
         with Bus(cfg.bus, "replay") as bus:
             pubs: dict[str, zenoh.Publisher] = {}
@@ -245,6 +258,7 @@ def replay(cfg: ReplayConfig, stop: threading.Event | None = None) -> ReplayResu
                 bar = tqdm(desc=f"replay {os.path.basename(cfg.file)} pass {result.passes + 1}", unit="msg",
                            total=total, disable=not cfg.progress, mininterval=0.5)
                 t0 = time.monotonic()
+                t_start = t0 if t_start is None else t_start
                 sent = 0
                 next_beat = 0.0
                 while not stop.is_set():
@@ -262,8 +276,12 @@ def replay(cfg: ReplayConfig, stop: threading.Event | None = None) -> ReplayResu
                     delay = due - time.monotonic()
                     if delay > 0:
                         time.sleep(delay)
+                    t_put = time.monotonic()
                     pub.put(data)
-                    late_ms = (time.monotonic() - due) * 1e3
+                    t_done = time.monotonic()
+                    put_max = max(put_max, t_done - t_put)
+                    late_ms = (t_done - due) * 1e3
+                    t_end = t_done
                     late_max = max(late_max, late_ms)
                     if len(late) < 2_000_000:
                         late.append(late_ms)
@@ -291,12 +309,16 @@ def replay(cfg: ReplayConfig, stop: threading.Event | None = None) -> ReplayResu
                 pub.undeclare()
     finally:
         sys.setswitchinterval(switch)
+        gc.unfreeze()
+        if gc_was_enabled:
+            gc.enable()
     if late:
         arr = np.maximum(np.asarray(late), 0.0)
         result.late_ms_max = float(arr.max())
         result.late_ms_mean = float(arr.mean())
         result.late_ms_p99 = float(np.percentile(arr, 99))
-    result.duration_s = time.monotonic() - t_start
+    result.put_ms_max = put_max * 1e3
+    result.duration_s = max(0.0, t_end - t_start) if t_start is not None else 0.0
     return result
 
 
