@@ -23,12 +23,14 @@ never stop the recorder. Messages arriving while no episode runs are counted
 from __future__ import annotations
 
 import collections
+import gc
 import json
 import os
 import queue
 import re
 import signal
 import subprocess
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -406,7 +408,12 @@ def run(cfg: RecorderConfig, stop: threading.Event | None = None) -> dict:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
     t_end = None if cfg.duration_s is None else time.monotonic() + cfg.duration_s
+    # Receive stamps are taken in Zenoh's callback thread, which waits for the GIL while the
+    # main loop writes: a 0.5 ms switch interval (Python's default is 5 ms) bounds that wait,
+    # and freezing the start-up objects keeps collector pauses short.
+    sys.setswitchinterval(0.0005)
     with Recorder(cfg) as rec:
+        gc.freeze()
         for path in rec.recovered:
             print(f"recorder: recovered {path}", flush=True)
         print(f"recorder: listening on {rec._prefix}** ; control at {recorder_control_key(cfg.bus.robot_id)}; "
