@@ -30,8 +30,22 @@ sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve
 from controller_tracking import Stack  # noqa: E402
 
 
+def steal_s() -> float:
+    """CPU time the hypervisor took from this VM's vCPUs since boot [s] (/proc/stat; 0 if unknown).
+
+    No scheduling priority inside the VM helps against it: a stall that hits every
+    process at once, whatever its priority, with steal time rising, is the host's.
+    """
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
 def bus_run(seconds: float, rt: bool) -> dict:
     load0 = [round(x, 2) for x in os.getloadavg()]
+    steal0 = steal_s()
     with tempfile.TemporaryDirectory() as tmp:
         stack = Stack(Path(tmp), rt=rt)
         try:
@@ -60,6 +74,8 @@ def bus_run(seconds: float, rt: bool) -> dict:
         "command_latency_p99_ms": result["robot"].get("command_latency_p99_ms"),
         "fell": any("fall" in x["faults"] for x in ticks),
         "modes": sorted({x["mode"] for x in ticks}),
+        "late_wakeup_p99_ms": float(np.percentile([x.get("late_ms", 0.0) for x in ticks[50:]], 99)),
+        "steal_s": round(steal_s() - steal0, 2),
         "load_avg_before": load0, "load_avg_after": [round(x, 2) for x in os.getloadavg()],
     }
 
@@ -92,7 +108,7 @@ def main() -> None:
         runs.append(r)
     head = runs[0]
     out = {k: head[k] for k in ("jitter_p99_ms", "jitter_max_ms", "policy_ms", "policy_p99_ms", "compute_ms_mean",
-                                "sim_rtf", "rt", "fell")}
+                                "sim_rtf", "rt", "fell", "steal_s")}
     out["budget_jitter_p99_ms"] = 2.0
     out["runs"] = runs
     out.update(lockstep_peer())

@@ -66,13 +66,16 @@ def run(cfg: ControllerConfig, stop: threading.Event | None = None) -> dict:
             ticker = Ticker(cfg.dt_s)
             t_end = None if cfg.duration_s is None else time.perf_counter() + cfg.duration_s
             k = 0
+            rest_ms = 0.0  # the previous tick's work after the core (publish, log, heartbeat) [ms]
             while not stop.is_set() and (t_end is None or time.perf_counter() < t_end):
                 woke = ticker.wait()
+                late_ms = (woke - ticker.next) * 1e3
                 try:
                     state = state_sub.latest(cfg.safety.stale_state_s)
                 except StaleError:
                     state = None
                 cmd, info = core.tick(state)
+                t_core = time.perf_counter()
                 if cmd is not None:
                     pub.put(cmd)
                 k += 1
@@ -94,6 +97,7 @@ def run(cfg: ControllerConfig, stop: threading.Event | None = None) -> dict:
                         "state_seq": state.seq if state is not None else None,
                         "state_age_ms": state_sub.age_s() * 1e3, "ref_age_ms": ref_sub.age_s() * 1e3,
                         "drift_gate": round(info.drift_gate, 3), "drift_yaw_gate": round(info.drift_yaw_gate, 3),
+                        "late_ms": late_ms, "prev_rest_ms": rest_ms,
                     }) + "\n")
                 bus.heartbeat(
                     info.mode.value, period_s=cfg.heartbeat_period_s,
@@ -109,6 +113,7 @@ def run(cfg: ControllerConfig, stop: threading.Event | None = None) -> dict:
                           "references": core.counters.references, "commands": core.counters.commands,
                           "rejected_references": sum(ref_sub.errors.snapshot().values())},
                 )
+                rest_ms = (time.perf_counter() - t_core) * 1e3
             summary = {
                 "ticks": k, "final_mode": core.safety.mode.value,
                 "transitions": [(t, a.value, b.value, why) for t, a, b, why in core.safety.transitions],
