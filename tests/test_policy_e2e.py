@@ -81,7 +81,8 @@ class Observer:
         self.beats: dict[str, list] = defaultdict(list)
         self.bus.subscriber(ACTION_CHUNK, callback=lambda m: self._add(self.chunks, (now_ns(), m)))
         self.bus.subscriber(REFERENCE, callback=lambda m: self._add(self.references, (now_ns(), m.stamp_ns)))
-        self.bus.subscriber(ROBOT_CAMERA, side="left", callback=lambda m: self._add(self.frames, (now_ns(), m.stamp_ns)))
+        self.bus.subscriber(ROBOT_CAMERA, side="left",
+                            callback=lambda m: self._add(self.frames, (now_ns(), m.stamp_ns)))
         for service in ("robot", "cameras", "policy", "retarget", "controller"):
             self.bus.subscriber(HEARTBEAT, service=service, callback=lambda m: self._add(self.beats[m.service], m))
 
