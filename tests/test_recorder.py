@@ -19,7 +19,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from common.bus import Bus, BusConfig
+from common.bus import Bus
 from common.messages import CameraFrame, GripperState, KeypointFrame, encode, now_ns
 from common.topics import GRIPPER, KEYPOINTS, WRIST_CAMERA
 from services.recorder.background import RecorderThread

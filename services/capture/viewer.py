@@ -31,7 +31,7 @@ from fastapi.responses import HTMLResponse
 
 from common.bus import Bus, BusConfig
 from common.errors import ConfigError, StaleError
-from common.g1 import K7, Keypoint, layout
+from common.g1 import K7, layout
 from common.topics import KEYPOINTS, REFERENCE
 
 __all__ = ["OperatorView", "ViewerConfig", "create_app", "run"]

@@ -25,53 +25,7 @@ from services.controller.reference import ReferenceTarget, ReferenceWindow, rpy_
 from services.controller.safety import Fault, Mode, SafetySupervisor
 from services.controller.tracker import Tracker, make_tracker
 
-__all__ = ["ControllerCore", "DriftCorrector", "TickInfo", "Ticker", "correct_drift", "run_lockstep", "sleep_until"]
-
-
-def sleep_until(deadline: float, spin_s: float = 0.0005) -> None:
-    """Sleep until ``deadline`` on ``time.perf_counter()``; spins only the last ``spin_s``."""
-    while True:
-        remaining = deadline - time.perf_counter()
-        if remaining <= 0:
-            return
-        if remaining > spin_s:
-            time.sleep(remaining - spin_s)
-
-
-class Ticker:
-    """Absolute deadlines: ``next += dt; sleep_until(next)`` (never ``sleep(dt)`` after the work).
-
-    If the loop falls more than ``max_lag_ticks`` behind it skips ahead instead of
-    bursting to catch up, and counts the overrun.
-    """
-
-    def __init__(self, dt_s: float, max_lag_ticks: int = 5):
-        self.dt_s = dt_s
-        self.max_lag = max_lag_ticks * dt_s
-        self.next = time.perf_counter()
-        self.overruns = 0
-        self.periods: deque[float] = deque(maxlen=3000)
-        self._last: float | None = None
-
-    def wait(self) -> float:
-        """Block until the next deadline; returns the wake-up time."""
-        self.next += self.dt_s
-        now = time.perf_counter()
-        if now - self.next > self.max_lag:
-            self.overruns += 1
-            self.next = now
-        sleep_until(self.next)
-        woke = time.perf_counter()
-        if self._last is not None:
-            self.periods.append(woke - self._last)
-        self._last = woke
-        return woke
-
-    def jitter_ms(self, q: float = 99.0) -> float:
-        """Percentile ``q`` of |period − dt| [ms] over the recent ticks."""
-        if not self.periods:
-            return 0.0
-        return float(np.percentile(np.abs(np.asarray(self.periods) - self.dt_s), q) * 1e3)
+__all__ = ["ControllerCore", "DriftCorrector", "TickInfo", "correct_drift", "run_lockstep"]
 
 
 def _deadband(x: np.ndarray | float, width: float) -> np.ndarray | float:

@@ -1,6 +1,6 @@
 """The controller as a bus service: Reference + RobotState in, JointCommand out, 50 Hz.
 
-The loop keeps absolute deadlines (:class:`~services.controller.loop.Ticker`); references
+The loop keeps absolute deadlines (:class:`~common.realtime.Ticker`); references
 arrive by Zenoh callback into the core's inbox, the robot state is read with a max age
 (stale → None → the safety machine holds). The heartbeat carries the safety state,
 tracking error, root drift, tick timing and the counts of rejected references.
@@ -19,21 +19,10 @@ from common.bus import Bus
 from common.errors import StaleError
 from common.topics import JOINT_COMMAND, REFERENCE, ROBOT_STATE
 from services.controller.config import ControllerConfig
-from services.controller.loop import ControllerCore, Ticker
+from common.realtime import Ticker, set_rt_priority
+from services.controller.loop import ControllerCore
 
 __all__ = ["run"]
-
-
-def _set_rt_priority(priority: int) -> None:
-    """SCHED_FIFO for this process (the 50 Hz loop must not wait behind the sim or SKR)."""
-    import os
-    import sys
-
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (PermissionError, OSError, AttributeError) as err:
-        print(f"controller: could not set SCHED_FIFO {priority} ({err}); running at normal priority",
-              file=sys.stderr, flush=True)
 
 
 def run(cfg: ControllerConfig, stop: threading.Event | None = None) -> dict:
@@ -51,8 +40,7 @@ def run(cfg: ControllerConfig, stop: threading.Event | None = None) -> dict:
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
         signal.signal(signal.SIGINT, lambda *_: stop.set())
     core = ControllerCore(cfg)
-    if cfg.rt_priority > 0:
-        _set_rt_priority(cfg.rt_priority)
+    set_rt_priority(cfg.rt_priority, "controller")
     log = open(cfg.log_path, "w") if cfg.log_path else None  # noqa: SIM115 - closed below
     joint_err: list[float] = []
     root_err: list[float] = []

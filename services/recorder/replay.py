@@ -52,6 +52,7 @@ from tqdm import tqdm
 
 from common.bus import Bus, BusConfig, RateMeter
 from common.errors import ConfigError
+from common.realtime import set_rt_priority
 from common.topics import RECORDING, QoS, prefix, topic_for_key
 from services.recorder.reader import Recording, iter_recording
 from services.recorder.schema import REJECTED_PREFIX
@@ -161,16 +162,6 @@ def _qos(cfg: ReplayConfig, key: str) -> QoS:
     return QoS(qos.priority, zenoh.CongestionControl.BLOCK, qos.express, zenoh.Reliability.RELIABLE)
 
 
-def _set_rt_priority(priority: int) -> None:
-    if priority <= 0:
-        return
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (OSError, AttributeError) as err:
-        print(f"replay: could not set SCHED_FIFO {priority} ({err}); running at normal priority",
-              file=sys.stderr, flush=True)
-
-
 def _message_count(path: str) -> int | None:
     """Messages in a finalized file (from its summary); None when it has none."""
     try:
@@ -237,7 +228,7 @@ def replay(cfg: ReplayConfig, stop: threading.Event | None = None) -> ReplayResu
     put_max = 0.0
     rate = RateMeter()
     total = _message_count(cfg.file)
-    _set_rt_priority(cfg.rt_priority)
+    set_rt_priority(cfg.rt_priority, "replay")
     switch = sys.getswitchinterval()
     sys.setswitchinterval(_SWITCH_INTERVAL_S)
     gc_was_enabled = gc.isenabled()

@@ -25,7 +25,6 @@ from __future__ import annotations
 import collections
 import gc
 import json
-import os
 import queue
 import re
 import signal

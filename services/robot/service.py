@@ -20,6 +20,7 @@ import numpy as np
 from common.bus import Bus, BusConfig
 from common.errors import ConfigError
 from common.messages import JointCommand, now_ns
+from common.realtime import set_rt_priority
 from common.topics import JOINT_COMMAND, ROBOT_STATE
 from services.robot.base import make_robot
 from services.robot.mujoco_sim import SimConfig
@@ -54,17 +55,6 @@ class RobotServiceConfig:
     rt_priority: int = 0
 
 
-def _set_rt_priority(priority: int) -> None:
-    import os
-    import sys
-
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (PermissionError, OSError, AttributeError) as err:
-        print(f"robot: could not set SCHED_FIFO {priority} ({err}); running at normal priority",
-              file=sys.stderr, flush=True)
-
-
 def _p99(values) -> float:
     v = list(values)  # a copy: the command callback appends from Zenoh's thread
     return float(np.percentile(v, 99)) if v else 0.0
@@ -78,8 +68,7 @@ def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
         signal.signal(signal.SIGINT, lambda *_: stop.set())
-    if cfg.rt_priority > 0:
-        _set_rt_priority(cfg.rt_priority)  # before any thread starts: they inherit it
+    set_rt_priority(cfg.rt_priority, "robot")  # before any thread starts: they inherit it
     kwargs = {"config": replace(cfg.sim, mode="realtime")} if cfg.backend == "mujoco" else {}
     robot = make_robot(cfg.backend, **kwargs)
     counts = {"commands": 0, "states": 0, "command_errors": 0}
