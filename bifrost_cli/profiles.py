@@ -85,13 +85,18 @@ class Program:
 
 
 PROGRAMS: dict[str, Program] = {p.name: p for p in (
-    Program("router", "common.router", None, ("--listen", "{LISTEN}", "--config", "{ZENOH_ROUTER}"),
+    # SCHED_FIFO priorities of the control path (controller > robot bridge > router > SKR): on a
+    # loaded 2-core host the 50 Hz tick misses its 2 ms jitter budget without them
+    # (benchmarks/controller_timing.py). Without the privilege a service warns and runs normally.
+    Program("router", "common.router", None,
+            ("--listen", "{LISTEN}", "--config", "{ZENOH_ROUTER}", "--rt-priority", "40"),
             bus=False, priority=10, startsecs=1),
     Program("robot", "services.robot", "services.robot.service:RobotServiceConfig",
-            ("--backend", "{ROBOT_BACKEND}"), priority=20),
-    Program("controller", "services.controller", "services.controller.config:ControllerConfig", priority=30,
-            zenoh="ZENOH_CONTROLLER"),
-    Program("retarget", "services.retarget", "services.retarget.service:RetargetConfig", priority=40),
+            ("--backend", "{ROBOT_BACKEND}", "--rt-priority", "45"), priority=20),
+    Program("controller", "services.controller", "services.controller.config:ControllerConfig",
+            ("--rt-priority", "50"), priority=30, zenoh="ZENOH_CONTROLLER"),
+    Program("retarget", "services.retarget", "services.retarget.service:RetargetConfig",
+            ("--rt-priority", "30"), priority=40),
     Program("capture", "services.capture", "services.capture.service:CaptureConfig",
             ("--sources", "sim"), priority=50),
     Program("recorder", "services.recorder", "services.recorder.service:RecorderConfig",

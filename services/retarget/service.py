@@ -35,6 +35,7 @@ from common.bus import Bus, BusConfig
 from common.errors import BifrostError, ConfigError
 from common.geometry import mat_from_quat, transform
 from common.messages import ActionChunk, KeypointFrame, LowerBody, Reference, now_ns
+from common.realtime import set_rt_priority
 from common.topics import ACTION_CHUNK, KEYPOINTS, LOWER_BODY, REFERENCE
 from services.retarget.base import HumanKeypoints, RetargetResult, make_retargeter
 from services.retarget.gmr import GmrConfig
@@ -64,6 +65,7 @@ class RetargetConfig:
         idle_after_s: No input for this long reports the state "idle" [s].
         heartbeat_period_s: Heartbeat period [s].
         service_name: Name on the bus (liveliness, heartbeat).
+        rt_priority: SCHED_FIFO priority (1-99) of the process; 0 keeps normal scheduling.
     """
 
     bus: BusConfig = field(default_factory=BusConfig)
@@ -75,6 +77,7 @@ class RetargetConfig:
     idle_after_s: float = 1.0
     heartbeat_period_s: float = 0.5
     service_name: str = "retarget"
+    rt_priority: int = 0
 
     def __post_init__(self) -> None:
         if self.mode not in _MODES:
@@ -219,6 +222,7 @@ def run(cfg: RetargetConfig, stop: threading.Event | None = None) -> None:
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
         signal.signal(signal.SIGINT, lambda *_: stop.set())
+    set_rt_priority(cfg.rt_priority, "retarget")  # before Zenoh starts its threads: they inherit it
     with Bus(cfg.bus, cfg.service_name) as bus:
         service = RetargetService(cfg, bus)
         log.info("retarget (%s, %s, K%d) up", cfg.mode, cfg.retargeter, cfg.num_keypoints)
