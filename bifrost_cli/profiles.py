@@ -146,7 +146,10 @@ class Profile:
 
 PROFILES: dict[str, Profile] = {p.name: p for p in (
     Profile("sim", "everything on one host with the MuJoCo G1 and the simulated demonstrator",
-            ("router", "capture", "retarget", "robot", "controller", "recorder", "status")),
+            ("router", "capture", "retarget", "robot", "controller", "recorder", "status"),
+            # λ_leg is the operator's calibration (paper: leg-length difference to the G1): the
+            # simulated operator's pelvis stands at 0.95 m, the G1's at ~0.75 m (TWIST2's default).
+            args={"retarget": ("--skr.leg-scale", "0.82")}),
     Profile("robot", "router, SKR, 50 Hz controller, recorder and status next to a real G1",
             ("router", "retarget", "robot", "controller", "recorder", "status"),
             settings={"LISTEN": "tcp/0.0.0.0:7447", "ROBOT_BACKEND": "unitree",

@@ -30,7 +30,7 @@ from common.topics import HEARTBEAT, topic_for_key
 
 __all__ = ["DemoConfig", "main", "summarize"]
 
-FALLEN_BELOW_M = 0.45  # a pelvis lower than this means the G1 is on the floor [m]
+FALLEN_BELOW_M = 0.30  # a pelvis lower than this means the G1 is on the floor (the crouch goes to ~0.5 m) [m]
 
 
 @dataclass(frozen=True)
