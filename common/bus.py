@@ -183,17 +183,22 @@ class Subscriber(Generic[M]):
 
     Args:
         callback: Called from Zenoh's thread with each valid message (optional).
-        maxlen: Queue bound for non-newest-only topics (oldest dropped, counted).
+        maxlen: Queue bound for queued subscribers (oldest dropped, counted).
+        newest_only: Keep only the newest sample (no queue); None takes the topic's own
+            setting. A reader of a recording topic that only wants the latest (a viewer,
+            the policy's images) passes True.
     """
 
     def __init__(self, session: zenoh.Session, topic: Topic, key: str, errors: ErrorCounter,
-                 callback: Callable[[M], None] | None = None, maxlen: int = 10_000):
+                 callback: Callable[[M], None] | None = None, maxlen: int = 10_000,
+                 newest_only: bool | None = None):
         self.topic = topic
         self.key = key
+        self.newest_only = topic.newest_only if newest_only is None else newest_only
         self.errors = ErrorCounter()
         self._bus_errors = errors
         self._callback = callback
-        self._slot: _Slot[M] = _Slot(queue=collections.deque(maxlen=None if topic.newest_only else maxlen))
+        self._slot: _Slot[M] = _Slot(queue=collections.deque())
         self._maxlen = maxlen
         self._cond = threading.Condition()
         self.received = 0
@@ -210,7 +215,7 @@ class Subscriber(Generic[M]):
         now = time.monotonic()
         with self._cond:
             self._slot.msg, self._slot.received = msg, now
-            if not self.topic.newest_only:
+            if not self.newest_only:
                 if len(self._slot.queue) == self._maxlen:
                     self.errors.add("QueueOverflow", self.topic.name)
                     self._bus_errors.add("QueueOverflow", self.topic.name)
@@ -253,7 +258,7 @@ class Subscriber(Generic[M]):
         """
         with self._cond:
             n = self.received
-            if self.topic.newest_only:
+            if self.newest_only:
                 return self._cond.wait_for(lambda: self.received > n, timeout=timeout_s)
             return self._cond.wait_for(lambda: bool(self._slot.queue), timeout=timeout_s)
 
@@ -294,8 +299,8 @@ class Bus:
         return pub
 
     def subscriber(self, topic: Topic, callback: Callable[[Message], None] | None = None,
-                   maxlen: int = 10_000, **fields: str) -> Subscriber:
-        sub = Subscriber(self.session, topic, self.key(topic, **fields), self.errors, callback, maxlen)
+                   maxlen: int = 10_000, newest_only: bool | None = None, **fields: str) -> Subscriber:
+        sub = Subscriber(self.session, topic, self.key(topic, **fields), self.errors, callback, maxlen, newest_only)
         self._closeables.append(sub)
         return sub
 

@@ -116,3 +116,16 @@ def test_topic_table_is_consistent():
     assert all(t.newest_only == (t.qos.congestion_control == zenoh.CongestionControl.DROP) for t in TOPICS)
     with pytest.raises(ConfigError, match="side"):
         TOPICS[2].key("g1")
+
+
+def test_newest_only_reader_of_a_recording_topic_keeps_no_queue(bus_config):
+    with Bus(bus_config, "pub") as a, Bus(bus_config, "sub") as b:
+        sub = b.subscriber(KEYPOINTS, newest_only=True, maxlen=2)
+        pub = a.publisher(KEYPOINTS)
+        time.sleep(0.2)
+        for _ in range(10):
+            pub.put(KeypointFrame(stamp_ns=now_ns(), pos_m=np.zeros((5, 3)), quat=np.tile(IDENT, (5, 1)),
+                                  valid=np.ones(5, bool)))
+        settle(sub, 10)
+        assert sub.latest(max_age_s=1.0).seq == 10
+        assert sub.drain() == [] and b.errors.snapshot() == {}

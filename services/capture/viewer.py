@@ -112,7 +112,7 @@ class OperatorView:
         self.robot = _Robot() if cfg.robot else None
         self.bus = Bus(cfg.bus, SERVICE)
         try:
-            self.keypoints = self.bus.subscriber(KEYPOINTS, maxlen=1)
+            self.keypoints = self.bus.subscriber(KEYPOINTS, newest_only=True)
             self.reference = self.bus.subscriber(REFERENCE)
         except Exception:
             self.bus.close()

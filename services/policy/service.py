@@ -147,8 +147,11 @@ class PolicyService:
         cfg = self.cfg
         period = cfg.executed_steps * self.pcfg.step_dt_s
         with Bus(cfg.bus, cfg.service) as bus:
-            left_sub = bus.subscriber(ROBOT_CAMERA, side="left")
-            right_sub = bus.subscriber(ROBOT_CAMERA, side="right")
+            # Right frames are kept a few deep so the left frame gets its own pair's partner:
+            # reading both "latest" separately can straddle the arrival of a new pair.
+            right_frames: collections.deque[CameraFrame] = collections.deque(maxlen=8)
+            left_sub = bus.subscriber(ROBOT_CAMERA, newest_only=True, side="left")
+            right_sub = bus.subscriber(ROBOT_CAMERA, callback=right_frames.append, newest_only=True, side="right")
             state_sub = bus.subscriber(ROBOT_STATE, callback=self.on_state)
             pub = bus.publisher(ACTION_CHUNK)
             errors: collections.Counter[str] = collections.Counter()
@@ -157,7 +160,8 @@ class PolicyService:
             while not stop.is_set():
                 try:
                     left = left_sub.latest(cfg.max_obs_age_s)
-                    right = right_sub.latest(cfg.max_obs_age_s)
+                    right_sub.latest(cfg.max_obs_age_s)  # raises StaleError when the right camera is silent
+                    right = min(list(right_frames), key=lambda f: abs(f.stamp_ns - left.stamp_ns))
                     state = state_sub.latest(cfg.max_obs_age_s)
                     chunk = self.predict(left, right, state)
                     pub.put(chunk)
