@@ -61,6 +61,7 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=60.0, help="publishing time [s]")
     parser.add_argument("--rate", type=float, default=90.0, help="keypoint rate [Hz]")
     args = parser.parse_args()
+    sys.setswitchinterval(0.0005)  # this process also receives in Zenoh's thread: keep its GIL waits short
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))

@@ -31,7 +31,7 @@ from common.messages import (
 )
 
 __all__ = [
-    "ACTION_CHUNK", "CONTROL", "GRIPPER", "HEARTBEAT", "JOINT_COMMAND", "KEYPOINTS",
+    "ACTION_CHUNK", "CONTROL", "GRIPPER", "HEARTBEAT", "INPUT", "JOINT_COMMAND", "KEYPOINTS",
     "LOWER_BODY", "QoS", "RECORDING", "REFERENCE", "ROBOT_CAMERA", "ROBOT_STATE", "TOPICS",
     "Topic", "WRIST_CAMERA", "alive_key", "prefix", "recorder_control_key", "topic_for_key",
 ]
@@ -57,6 +57,10 @@ class QoS:
 
 CONTROL = QoS(zenoh.Priority.REAL_TIME, zenoh.CongestionControl.DROP, True, zenoh.Reliability.BEST_EFFORT)
 RECORDING = QoS(zenoh.Priority.DATA, zenoh.CongestionControl.BLOCK, False, zenoh.Reliability.RELIABLE)
+# Operator inputs that SKR turns into references at once: reliable like a recording topic,
+# but express (Zenoh batches other samples for up to 1 ms at the publisher and again at
+# the router, which alone spent 2 of the 5 ms keypoint → reference budget).
+INPUT = QoS(zenoh.Priority.DATA_HIGH, zenoh.CongestionControl.BLOCK, True, zenoh.Reliability.RELIABLE)
 
 
 @dataclass(frozen=True)
@@ -86,8 +90,8 @@ class Topic:
         return f"{prefix(robot_id)}/{suffix}"
 
 
-KEYPOINTS = Topic("keypoints", "capture/keypoints", KeypointFrame, RECORDING, False)
-GRIPPER = Topic("gripper", "capture/gripper", GripperState, RECORDING, False)
+KEYPOINTS = Topic("keypoints", "capture/keypoints", KeypointFrame, INPUT, False)
+GRIPPER = Topic("gripper", "capture/gripper", GripperState, INPUT, False)
 WRIST_CAMERA = Topic("wrist_camera", "capture/camera/{side}", CameraFrame, RECORDING, False)
 REFERENCE = Topic("reference", "retarget/reference", Reference, CONTROL, True)
 LOWER_BODY = Topic("q_low", "retarget/q_low", LowerBody, RECORDING, False)

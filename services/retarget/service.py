@@ -24,6 +24,7 @@ from __future__ import annotations
 import collections
 import logging
 import signal
+import sys
 import threading
 import time
 import traceback
@@ -99,8 +100,11 @@ class RetargetService:
         self.retargeter = make_retargeter(cfg.retargeter, getattr(cfg, cfg.retargeter))
         self.ref_pub = bus.publisher(REFERENCE)
         self.low_pub = bus.publisher(LOWER_BODY)
+        self._lock = threading.Lock()  # the keypoint callback (Zenoh's thread) vs. the heartbeat
         if cfg.mode == "collection":
-            self.inputs = bus.subscriber(KEYPOINTS)
+            # Frames are retargeted in Zenoh's callback thread as they arrive (in order, one
+            # link): no hand-over to another thread on the keypoint → reference path.
+            self.inputs = bus.subscriber(KEYPOINTS, callback=self._on_keypoints, newest_only=True)
         else:
             self.inputs = bus.subscriber(ACTION_CHUNK)
         self.errors: collections.Counter[str] = collections.Counter()
@@ -115,6 +119,7 @@ class RetargetService:
         self._last_input = 0.0  # monotonic [s]
         self._chunk: ActionChunk | None = None
         self._next_step = 0
+        self._next_beat = 0.0  # monotonic [s]
 
     # ------------------------------------------------------------------ one frame
     def _flag(self, err: Exception, what: str) -> None:
@@ -141,6 +146,10 @@ class RetargetService:
                 f"IK residuals beyond the acceptance bounds (max {1e3 * result.pos_residual_m[worst]:.1f} mm at "
                 f"{result.keypoints[worst].value}, {np.degrees(float(np.max(result.rot_residual_rad))):.1f} deg); "
                 "reference published flagged"), what)
+
+    def _on_keypoints(self, msg: KeypointFrame) -> None:
+        with self._lock:
+            self.handle_keypoints(msg)
 
     def handle_keypoints(self, msg: KeypointFrame) -> None:
         now = time.monotonic()
@@ -180,9 +189,7 @@ class RetargetService:
 
     def spin_once(self, timeout_s: float = 0.05) -> None:
         if self.cfg.mode == "collection":
-            if self.inputs.wait(timeout_s):
-                for msg in self.inputs.drain():
-                    self.handle_keypoints(msg)
+            time.sleep(timeout_s)  # keypoints are handled in the subscriber's callback
         else:
             try:
                 chunk = self.inputs.latest(max_age_s=float("inf"))
@@ -196,12 +203,20 @@ class RetargetService:
 
     # ------------------------------------------------------------------ health
     def heartbeat(self) -> None:
+        now = time.monotonic()
+        if now < self._next_beat:
+            return
+        self._next_beat = now + self.cfg.heartbeat_period_s
+        with self._lock:
+            self._heartbeat()
+
+    def _heartbeat(self) -> None:
         idle = not self._last_input or time.monotonic() - self._last_input > self.cfg.idle_after_s
         solve = np.asarray(self.solve_ms) if self.solve_ms else np.zeros(1)
         lat = np.asarray(self.latency_ms) if self.latency_ms else np.zeros(1)
         self.bus.heartbeat(
             "idle" if idle else "running",
-            period_s=self.cfg.heartbeat_period_s,
+            force=True,
             rates_hz={"input": self.inputs.rate.rate_hz(), "reference": self.ref_pub.rate.rate_hz()},
             latencies_ms={"solve_p50": float(np.percentile(solve, 50)), "solve_p99": float(np.percentile(solve, 99)),
                           "input_to_reference_p99": float(np.percentile(lat, 99))},
@@ -223,6 +238,9 @@ def run(cfg: RetargetConfig, stop: threading.Event | None = None) -> None:
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
         signal.signal(signal.SIGINT, lambda *_: stop.set())
     set_rt_priority(cfg.rt_priority, "retarget")  # before Zenoh starts its threads: they inherit it
+    # Frames are decoded in Zenoh's callback thread and solved in this one: a 0.5 ms GIL
+    # switch interval (Python's default is 5 ms) bounds how long either waits for the other.
+    sys.setswitchinterval(0.0005)
     with Bus(cfg.bus, cfg.service_name) as bus:
         service = RetargetService(cfg, bus)
         log.info("retarget (%s, %s, K%d) up", cfg.mode, cfg.retargeter, cfg.num_keypoints)
