@@ -145,31 +145,27 @@ def test_capture_sim_and_retarget_into_recorder(bus_config, router_endpoint, tmp
     ``BIFROST_ACCEPTANCE_S=60`` runs the full-length version.
     """
     duration = float(os.environ.get("BIFROST_ACCEPTANCE_S", "5"))
-    with_retarget = (ROOT / "services" / "retarget" / "service.py").exists()
     seen: list[tuple[str, bytes]] = []
-    retarget = None
     with Bus(bus_config, "observer") as bus:
         sub = collect(bus.session, "bifrost/test/capture/**", seen)
         sub_r = collect(bus.session, "bifrost/test/retarget/**", seen)
         with RecorderThread(RecorderConfig(bus=bus_config, out_dir=str(tmp_path), autostart=True,
                                            task="acceptance")) as rt:
-            if with_retarget:
-                retarget = subprocess.Popen(
-                    [sys.executable, "-m", "services.retarget", "--bus.robot-id", "test", "--bus.connect",
-                     router_endpoint], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-                deadline = time.monotonic() + 60
-                while time.monotonic() < deadline:
-                    names = [str(r.ok.key_expr) for r in bus.session.liveliness().get(alive_key("test", "*"),
-                                                                                      timeout=1.0) if r.ok]
-                    if any(n.endswith("/retarget") for n in names):
-                        break
-                    assert retarget.poll() is None, retarget.stderr.read()
-                    time.sleep(0.2)
+            retarget = subprocess.Popen(
+                [sys.executable, "-m", "services.retarget", "--bus.robot-id", "test", "--bus.connect",
+                 router_endpoint], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline:
+                names = [str(r.ok.key_expr) for r in bus.session.liveliness().get(alive_key("test", "*"),
+                                                                                  timeout=1.0) if r.ok]
+                if any(n.endswith("/retarget") for n in names):
+                    break
+                assert retarget.poll() is None, retarget.stderr.read()
+                time.sleep(0.2)
             counts = run(CaptureConfig(bus=bus_config, duration_s=duration, sim=SimConfig(camera_hz=30)))
             time.sleep(1.0)  # let the last references through
-            if retarget is not None:
-                retarget.terminate()
-                retarget.wait(timeout=20)
+            retarget.terminate()
+            retarget.wait(timeout=20)
             want = len(seen)
             assert wait_for(lambda: rt.recorder.written >= want, 10)
         sub.undeclare()
@@ -178,8 +174,7 @@ def test_capture_sim_and_retarget_into_recorder(bus_config, router_endpoint, tmp
     rec = read_recording(path)
     keys = sorted({k for k, _ in seen})
     assert KEYPOINTS.key("test") in keys and WRIST_CAMERA.key("test", side="left") in keys
-    if with_retarget:
-        assert REFERENCE.key("test") in keys and LOWER_BODY.key("test") in keys
+    assert REFERENCE.key("test") in keys and LOWER_BODY.key("test") in keys
     for key in keys:
         sent = [p for k, p in seen if k == key]
         got = rec.by_topic(key)
@@ -189,6 +184,8 @@ def test_capture_sim_and_retarget_into_recorder(bus_config, router_endpoint, tmp
         if key in counts:
             assert seqs[0] == 1 and seqs[-1] == counts[key], f"{key}: publisher sent {counts[key]}"
     assert counts[KEYPOINTS.key("test")] > 0  # rates are benchmarks' business, not a test's
+    print(f"\nacceptance {duration:.0f} s, every message in the file, in order, byte-identical, no seq gaps: "
+          + ", ".join(f"{k.split('/test/')[1]}={len(rec.by_topic(k))}" for k in keys))
     for m in rec.by_topic(WRIST_CAMERA.key("test", side="right"))[:3]:
         assert decode(m.data).side == "right"
 
