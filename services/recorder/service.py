@@ -1,8 +1,14 @@
 """The recorder service: everything under ``bifrost/<robot_id>/`` into mcap files.
 
-One raw Zenoh subscriber on ``bifrost/<robot_id>/**`` feeds a queue (receive time taken
-in the Zenoh callback); the service's own loop decodes, writes, flushes, rotates, answers
-episode commands (see :mod:`services.recorder.control`) and sends heartbeats.
+One raw Zenoh subscriber on ``bifrost/<robot_id>/**`` feeds a queue; the service's own
+loop decodes, writes, flushes, rotates, answers episode commands (see
+:mod:`services.recorder.control`) and sends heartbeats.
+
+Receive time is the Zenoh router's timestamp of the sample (the HLC a router stamps on
+every sample it forwards, taken in Rust when the sample arrives there); without one (no
+router on the path) it is the wall clock in the callback. A Python callback waits for the
+GIL behind the writer, which put up to 26 ms of jitter into receive stamps taken there;
+the router's stamp is ~0.2 ms before the callback and has none of it.
 
 File layout: ``<out_dir>/<episode>_<part>.mcap``, one channel per Zenoh key (topic = the
 key), one schema per message type (see :mod:`services.recorder.schema`), message data =
@@ -175,7 +181,8 @@ class Recorder:
 
     # ------------------------------------------------------------------ Zenoh callbacks
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        t_ns = time.time_ns()
+        stamp = sample.timestamp  # the router's arrival time (module docstring)
+        t_ns = time.time_ns() if stamp is None else stamp.get_time_as_ntp64().as_nanos()
         if self._queue.qsize() >= self.cfg.max_queue:
             self.overflow += 1
             self.errors.add("QueueOverflow", str(sample.key_expr))
