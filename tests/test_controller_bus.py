@@ -91,7 +91,9 @@ def test_bus_in_the_loop_sigstop_and_garbage(bus_config, tmp_path):
     assert rejected.get("DecodeError") == 1
     # The garbage never reached the tracker: no non-finite fault, no fall, until the retarget stopped.
     k_last_ref = max(i for i, t in enumerate(ticks) if t["ref_age_ticks"] == 0)
-    assert not any({"nonfinite", "fall"} & set(t["faults"]) for t in ticks[:k_last_ref + 1])
+    bad = [(i, t["mode"], t["faults"], t["ref_age_ticks"])
+           for i, t in enumerate(ticks[:k_last_ref + 1]) if {"nonfinite", "fall"} & set(t["faults"])]
+    assert not bad, bad[:5]
     assert modes[k_last_ref] in ("active", "ramp")
     k_hold = next(i for i in range(k_last_ref, len(ticks)) if modes[i] == "hold")
     assert k_hold - k_last_ref <= 3
