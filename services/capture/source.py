@@ -10,10 +10,11 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any, Callable, ClassVar, TypeVar
+from typing import Any, ClassVar
 
-from common.errors import BifrostError, ConfigError
+from common.errors import BifrostError
 from common.messages import Message
+from common.registry import Registry
 from common.topics import Topic
 
 __all__ = [
@@ -21,8 +22,6 @@ __all__ = [
     "make_source", "register_source",
 ]
 
-_REGISTRY: dict[str, Callable[..., Source]] = {}
-S = TypeVar("S", bound=type)
 
 
 class DeviceError(BifrostError):
@@ -46,40 +45,17 @@ class Emission:
     fields: dict[str, str] = field(default_factory=dict)
 
 
-def register_source(name: str) -> Callable[[S], S]:
-    """Class decorator: make a backend constructible as ``make_source(name, ...)``."""
-
-    def deco(cls: S) -> S:
-        _REGISTRY[name] = cls
-        cls.name = name  # type: ignore[attr-defined]
-        return cls
-
-    return deco
-
-
 def _load_builtin() -> None:
     # Imported lazily: `import services.capture` stays light (no MuJoCo, no OpenCV, no SDK).
     from services.capture import camera, gripper, pico, sim  # noqa: F401
 
 
-def available_sources() -> tuple[str, ...]:
-    _load_builtin()
-    return tuple(sorted(_REGISTRY))
-
-
-def make_source(name: str, **kwargs: Any) -> Source:
-    """Build the source registered as ``name``.
-
-    Raises:
-        ConfigError: no such source; the message lists the registered ones.
-    """
-    _load_builtin()
-    try:
-        factory = _REGISTRY[name]
-    except KeyError:
-        raise ConfigError(f"capture source {name!r} does not exist; available sources: "
-                          f"{', '.join(sorted(_REGISTRY))}") from None
-    return factory(**kwargs)
+_SOURCES: Registry[Source] = Registry(("capture source", "sources"), _load_builtin)
+#: Class decorator: make a source constructible as ``make_source(name, ...)``.
+register_source = _SOURCES.register
+available_sources = _SOURCES.available
+#: Build the source registered as ``name``; ConfigError lists the registered ones.
+make_source = _SOURCES.make
 
 
 class Source(ABC):

@@ -3,53 +3,25 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Any, Callable, TypeVar
 
 import numpy as np
 
-from common.errors import ConfigError
 from common.messages import RobotState
+from common.registry import Registry
 from services.controller.reference import ReferenceTarget
 
 __all__ = ["Tracker", "available_trackers", "make_tracker", "register_tracker"]
-
-_REGISTRY: dict[str, Callable[..., Tracker]] = {}
-T = TypeVar("T", bound=type)
-
-
-def register_tracker(name: str) -> Callable[[T], T]:
-    """Class decorator: make a tracker constructible as ``make_tracker(name, ...)``."""
-
-    def deco(cls: T) -> T:
-        _REGISTRY[name] = cls
-        cls.name = name  # type: ignore[attr-defined]
-        return cls
-
-    return deco
-
 
 def _load_builtin() -> None:
     from services.controller import mjlab_onnx, pd, twist2  # noqa: F401
 
 
-def available_trackers() -> tuple[str, ...]:
-    _load_builtin()
-    return tuple(sorted(_REGISTRY))
-
-
-def make_tracker(name: str, **kwargs: Any) -> Tracker:
-    """Build the tracker registered as ``name`` (``"twist2"``, ``"mjlab"``, ``"pd"``).
-
-    Raises:
-        ConfigError: unknown name (the message lists the valid ones) or bad arguments.
-    """
-    _load_builtin()
-    try:
-        factory = _REGISTRY[name]
-    except KeyError:
-        raise ConfigError(f"tracker {name!r} does not exist; available trackers: "
-                          f"{', '.join(sorted(_REGISTRY))}") from None
-    return factory(**kwargs)
+_TRACKERS: Registry[Tracker] = Registry(("tracker", "trackers"), _load_builtin)
+#: Class decorator: make a tracker constructible as ``make_tracker(name, ...)``.
+register_tracker = _TRACKERS.register
+available_trackers = _TRACKERS.available
+#: Build the tracker registered as ``name`` (``"twist2"``, ``"mjlab"``, ``"pd"``); ConfigError lists the valid ones.
+make_tracker = _TRACKERS.make
 
 
 class Tracker(ABC):

@@ -8,47 +8,12 @@ and the controller never know which they drive.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Any, Callable, ClassVar, TypeVar
+from typing import ClassVar
 
-from common.errors import ConfigError
 from common.messages import JointCommand, RobotState
+from common.registry import Registry
 
 __all__ = ["Robot", "available_robots", "make_robot", "register_robot"]
-
-_REGISTRY: dict[str, Callable[..., Robot]] = {}
-R = TypeVar("R", bound=type)
-
-
-def register_robot(name: str) -> Callable[[R], R]:
-    """Class decorator: make a backend constructible as ``make_robot(name, ...)``."""
-
-    def deco(cls: R) -> R:
-        _REGISTRY[name] = cls
-        cls.name = name  # type: ignore[attr-defined]
-        return cls
-
-    return deco
-
-
-def available_robots() -> tuple[str, ...]:
-    _load_builtin_backends()
-    return tuple(sorted(_REGISTRY))
-
-
-def make_robot(name: str, **kwargs: Any) -> Robot:
-    """Build the backend registered as ``name`` (``"mujoco"``, ``"unitree"``).
-
-    Raises:
-        ConfigError: no such backend; the message lists the registered ones.
-    """
-    _load_builtin_backends()
-    try:
-        factory = _REGISTRY[name]
-    except KeyError:
-        raise ConfigError(f"robot backend {name!r} does not exist; available backends: "
-                          f"{', '.join(sorted(_REGISTRY))}") from None
-    return factory(**kwargs)
-
 
 def _load_builtin_backends() -> None:
     # Imported lazily so that `import services.robot` stays light (no MuJoCo, no DDS).
@@ -57,6 +22,14 @@ def _load_builtin_backends() -> None:
         from services.robot import unitree  # noqa: F401
     except ImportError:  # the DDS extra is optional
         pass
+
+
+_ROBOTS: Registry[Robot] = Registry(("robot backend", "backends"), _load_builtin_backends)
+#: Class decorator: make a backend constructible as ``make_robot(name, ...)``.
+register_robot = _ROBOTS.register
+available_robots = _ROBOTS.available
+#: Build the backend registered as ``name`` (``"mujoco"``, ``"unitree"``); ConfigError lists the valid ones.
+make_robot = _ROBOTS.make
 
 
 class Robot(ABC):
