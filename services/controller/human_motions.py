@@ -183,6 +183,7 @@ def publish(name: str, bus_cfg, rate_hz: float = 90.0, num_keypoints: int = 5, s
 
     from common.bus import Bus
     from common.messages import KeypointFrame, now_ns
+    from common.realtime import Ticker
     from common.topics import KEYPOINTS
 
     mo = HumanMotion(name, num_keypoints)
@@ -190,9 +191,8 @@ def publish(name: str, bus_cfg, rate_hz: float = 90.0, num_keypoints: int = 5, s
     n = 0
     with Bus(bus_cfg, "capture") as bus:
         pub = bus.publisher(KEYPOINTS)
-        dt = 1.0 / rate_hz
+        ticker = Ticker(1.0 / rate_hz)
         t0 = time.perf_counter()
-        next_t = t0
         while not stop.is_set():
             t = time.perf_counter() - t0
             if t > mo.duration_s:
@@ -202,12 +202,7 @@ def publish(name: str, bus_cfg, rate_hz: float = 90.0, num_keypoints: int = 5, s
                                   valid=np.ones(len(pose.pos_m), bool)))
             n += 1
             bus.heartbeat("running", rates_hz={"keypoints": pub.rate.rate_hz()}, info={"motion": name, "t": t})
-            next_t += dt
-            delay = next_t - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-            elif delay < -0.5:
-                next_t = time.perf_counter()
+            ticker.wait()
     return n
 
 

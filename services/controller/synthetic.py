@@ -204,6 +204,7 @@ def publish(name: str, bus_cfg, rate_hz: float = 50.0, duration_s: float | None 
 
     from common.bus import Bus
     from common.messages import now_ns
+    from common.realtime import Ticker
     from common.topics import REFERENCE
 
     mo = motion(name, loop=loop)
@@ -212,9 +213,8 @@ def publish(name: str, bus_cfg, rate_hz: float = 50.0, duration_s: float | None 
     n = 0
     with Bus(bus_cfg, "retarget") as bus:
         pub = bus.publisher(REFERENCE)
-        dt = 1.0 / rate_hz
+        ticker = Ticker(1.0 / rate_hz)
         t0 = time.perf_counter()
-        next_t = t0
         while not stop.is_set():
             t = time.perf_counter() - t0
             if t > duration:
@@ -223,10 +223,7 @@ def publish(name: str, bus_cfg, rate_hz: float = 50.0, duration_s: float | None 
                 pub.put(mo.at(t, stamp_ns=now_ns()))
                 n += 1
             bus.heartbeat("running", rates_hz={"reference": pub.rate.rate_hz()}, info={"motion": name, "t": t})
-            next_t += dt
-            delay = next_t - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
+            ticker.wait()
     return n
 
 
