@@ -12,14 +12,18 @@ keypoints, grippers, references and q_low at 90 Hz), and the replayer
    order), and the inter-message timing error |Δt_copy − Δt_orig| of consecutive
    messages on each key, from the recorder's receive times (``log_time``).
 
-The recorder stamps ``log_time`` in its Zenoh callback; that stamping jitter is in the
-original and in the copy alike, so the timing error bounds replay error plus twice the
-recorder's stamping jitter; that jitter is printed too (``recorder_stamp_latency_ms``:
-publish → receive stamp of the original), as is the replayer's own send lateness
-(actual − due). Machine load (``os.getloadavg``) is printed before and after, and so are other users'
-SCHED_FIFO/RR processes (a real-time rig of someone else's preempts this one whatever
-the load average says): on a shared 2-core box the figures are the box's as much as
-the code's.
+The recorder stamps ``log_time`` with the router's arrival time of each sample, so the
+timing error is exactly the change, from one message to the next, of its delay
+(router arrival − due time). The replayer logs each send (``--send-log``), which splits
+that delay into the replayer's wake-up lateness, its ``put`` and the transit to the router.
+A stall probe (``benchmarks/stall_probe.py``: one SCHED_FIFO 99 thread per CPU waking
+every millisecond) runs during the replay; each interval error over 5 ms is counted as
+"in a stall" when the probe saw a CPU not run during either message's flight. On this
+project's 2-vCPU VM such stalls of 5-9 ms come several times a minute on an idle
+machine, whatever runs on it. Machine load (``os.getloadavg``) is printed before and
+after, and so are other users' SCHED_FIFO/RR processes (a real-time rig of someone
+else's preempts this one whatever the load average says): on a shared 2-core box the
+figures are the box's as much as the code's.
 
 Prints one line per measurement; the last line is JSON.
 """
@@ -41,6 +45,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.recorder_load import ROBOT, Streams, free_port, start_recorder  # noqa: E402
+from benchmarks.stall_probe import StallProbe  # noqa: E402
 from common.bus import Bus, BusConfig, open_session  # noqa: E402
 from services.recorder.control import recorder_command  # noqa: E402
 from services.recorder.reader import read_recording  # noqa: E402
@@ -84,6 +89,13 @@ def data_messages(path: str) -> dict[str, list]:
     return out
 
 
+def send_order(messages: dict[str, list]) -> list:
+    """The replayer's send order: receive time, file order among equals."""
+    flat = [m for v in messages.values() for m in v]
+    flat.sort(key=lambda m: m.log_time_ns)  # stable: groups are in file order, sort keeps it per key
+    return flat
+
+
 def compare(orig: dict[str, list], copy: dict[str, list]) -> dict:
     """Per-key comparison of two recordings of the same streams."""
     per_key, errs = {}, []
@@ -113,10 +125,6 @@ def compare(orig: dict[str, list], copy: dict[str, list]) -> dict:
                          interval_err_ms_max=round(float(e.max()), 3))
         per_key[key.rsplit("/", 2)[-1] if "camera" not in key else "camera/" + key.rsplit("/", 1)[-1]] = stats
     err = np.concatenate(errs) if errs else np.zeros(1)
-    # The recorder's own stamping jitter, seen in the original: publish (stamp_ns, taken right before
-    # the put) to the recorder's receive stamp. It is in both recordings, so it bounds what this measures.
-    lat = np.array([(m.log_time_ns - m.publish_time_ns) * 1e-6 for v in orig.values() for m in v]) \
-        if orig else np.zeros(1)
     return {
         "messages": sum(len(v) for v in orig.values()), "replayed": sum(len(v) for v in copy.values()),
         "missing": missing, "extra": extra, "payloads_equal": equal,
@@ -124,10 +132,42 @@ def compare(orig: dict[str, list], copy: dict[str, list]) -> dict:
         "timing_err_ms_p99": round(float(np.percentile(err, 99)), 3),
         "timing_err_ms_max": round(float(err.max()), 3),
         "within_5ms_fraction": round(float(np.mean(err <= 5.0)), 5),
-        "recorder_stamp_latency_ms_p99": round(float(np.percentile(lat, 99)), 3),
-        "recorder_stamp_latency_ms_max": round(float(lat.max()), 3),
         "per_key": per_key,
     }
+
+
+def delays(orig: dict[str, list], copy: dict[str, list], sends: dict, probe: StallProbe) -> dict:
+    """Where each message's delay (router arrival − due) went, and which big errors met a stall."""
+    order = send_order(orig)
+    if len(order) != len(sends["due_ns"]):
+        return {}  # the replayer sent something else (a filter): no one-to-one split
+    arrival = {m.data: m.log_time_ns for v in copy.values() for m in v}
+    arr = np.array([arrival.get(m.data, -1) for m in order], dtype=np.int64)
+    due, put0, put1 = sends["due_ns"], sends["put_start_ns"], sends["put_end_ns"]
+    ok = arr >= 0
+    stalled = probe.overlaps(due, np.where(ok, arr, due))
+    delay_ms = (arr - due) * 1e-6
+    over, in_stall, outside = 0, 0, [0.0]
+    topics = np.array([m.topic for m in order])
+    for key in set(topics):
+        idx = np.where((topics == key) & ok)[0]
+        e = np.abs(np.diff(delay_ms[idx]))
+        hit = stalled[idx[:-1]] | stalled[idx[1:]]
+        over += int((e > 5.0).sum())
+        in_stall += int(((e > 5.0) & hit).sum())
+        outside.append(float(e[~hit].max()) if (~hit).any() else 0.0)
+
+    def pct(v: np.ndarray) -> tuple[float, float]:
+        v = v[ok] * 1e-6
+        return round(float(np.percentile(v, 99)), 3), round(float(v.max()), 3)
+
+    (w99, wmax), (p99, pmax), (t99, tmax) = pct(put0 - due), pct(put1 - put0), pct(arr - put1)
+    return {"replay_wake_ms_p99": w99, "replay_wake_ms_max": wmax, "replay_put_ms_p99": p99,
+            "replay_put_ms_max": pmax, "transit_ms_p99": t99, "transit_ms_max": tmax,
+            "timing_err_over_5ms": over, "timing_err_over_5ms_in_stalls": in_stall,
+            "timing_err_ms_max_outside_stalls": round(max(outside), 3),
+            # The base rate: how many of all messages were in flight during a stall (chance overlap).
+            "messages_in_stalls_fraction": round(float(stalled[ok].mean()), 4)}
 
 
 def run_replay(endpoint: str, path: str, extra: list[str]) -> dict:
@@ -174,8 +214,11 @@ def main() -> None:
                                           "achieved_s": round(streams.achieved_s, 2)}), flush=True)
             recorder_command(bus.session, ROBOT, "start", task="replayed")
             time.sleep(0.3)
-            rep = run_replay(endpoint, orig_file, args.replay_arg)
+            send_log = os.path.join(out_dir, "sends.npz")
+            with StallProbe() as probe:
+                rep = run_replay(endpoint, orig_file, [*args.replay_arg, "--send-log", send_log])
             print("replayer", json.dumps(rep), flush=True)
+            print("stalls", json.dumps(probe.summary()), flush=True)
             wait_drained(bus)
             copy_file = recorder_command(bus.session, ROBOT, "stop", timeout_s=30)["files"][0]
     finally:
@@ -185,17 +228,20 @@ def main() -> None:
         except subprocess.TimeoutExpired:
             rec.kill()
         router.close()
-    result = compare(data_messages(orig_file), data_messages(copy_file))
+    orig, copy = data_messages(orig_file), data_messages(copy_file)
+    result = compare(orig, copy)
     print("per_key", json.dumps(result.pop("per_key")), flush=True)
+    with np.load(send_log) as z:
+        split = delays(orig, copy, {k: z[k] for k in z.files}, probe)
+    print("delay split", json.dumps(split), flush=True)
     load_after = os.getloadavg()
     rt_after = [p for p in foreign_rt_processes() if p not in rt_before]
     for p in sorted(set(rt_before + rt_after)):
         print(f"foreign real-time process: {p}", flush=True)
     print(f"load average after: {load_after[0]:.2f} {load_after[1]:.2f} {load_after[2]:.2f}", flush=True)
     print(json.dumps({"bench": "record_replay", "duration_s": args.duration_s, "rt_priority": args.rt_priority,
-                      **result,
-                      "replay_late_ms_p99": rep.get("late_ms_p99"), "replay_late_ms_max": rep.get("late_ms_max"),
-                      "replay_put_ms_max": rep.get("put_ms_max"),
+                      **result, **split, **{f"probe_{k}" if not k.startswith("probe") else k: v
+                                            for k, v in probe.summary().items()},
                       "loadavg_1m_before": round(load_before[0], 2), "loadavg_1m_after": round(load_after[0], 2),
                       "cores": os.cpu_count(),
                       "foreign_rt_processes": len(set(rt_before + rt_after))}), flush=True)

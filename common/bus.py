@@ -58,6 +58,10 @@ class BusConfig:
             (Zenoh default 2, maximum 16). Express control samples are one batch each, so
             the default drops the third sample published while the transmit task is
             starved of CPU; 16 absorbs such bursts without delaying anything when idle.
+        shared_memory: Zenoh's shared-memory transport for payloads over 3 KiB to
+            sessions on this host: ``lazy`` (Zenoh's default: its 16 MiB pool is created
+            and mlocked at the first large ``put``, which stalls that put ~6 ms),
+            ``init`` (at session open instead), ``off``; None keeps the profile's setting.
     """
 
     robot_id: str = "g1"
@@ -68,12 +72,18 @@ class BusConfig:
     lease_ms: int | None = 1000
     drop_wait_us: int | None = 5000
     realtime_queue_batches: int | None = 16
+    shared_memory: str | None = None
+
+
+_SHARED_MEMORY = ("lazy", "init", "off")
 
 
 def zenoh_config(cfg: BusConfig) -> zenoh.Config:
     """A Zenoh config: the profile file if any, then explicit endpoints, multicast off."""
     if cfg.mode not in ("client", "peer", "router"):
         raise ConfigError(f"bus mode {cfg.mode!r} is not valid; valid modes: client, peer, router")
+    if cfg.shared_memory is not None and cfg.shared_memory not in _SHARED_MEMORY:
+        raise ConfigError(f"shared_memory {cfg.shared_memory!r} is not valid; valid: {', '.join(_SHARED_MEMORY)}")
     if cfg.config_file:
         path = Path(cfg.config_file)
         if not path.is_file():
@@ -93,6 +103,10 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
         conf.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(int(cfg.drop_wait_us)))
     if cfg.realtime_queue_batches is not None:
         conf.insert_json5("transport/link/tx/queue/size/real_time", str(int(cfg.realtime_queue_batches)))
+    if cfg.shared_memory is not None:
+        conf.insert_json5("transport/shared_memory/enabled", json.dumps(cfg.shared_memory != "off"))
+        if cfg.shared_memory != "off":
+            conf.insert_json5("transport/shared_memory/mode", json.dumps(cfg.shared_memory))
     return conf
 
 

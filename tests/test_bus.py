@@ -34,6 +34,17 @@ def test_config_has_multicast_off_and_explicit_endpoints():
         zenoh_config(BusConfig(mode="satellite"))
 
 
+def test_shared_memory_setting_reaches_zenoh():
+    default = zenoh_config(BusConfig())
+    assert default.get_json("transport/shared_memory/mode") == '"lazy"'  # Zenoh's own default is kept
+    init = zenoh_config(BusConfig(shared_memory="init"))
+    assert init.get_json("transport/shared_memory/mode") == '"init"'
+    assert init.get_json("transport/shared_memory/enabled") == "true"
+    assert zenoh_config(BusConfig(shared_memory="off")).get_json("transport/shared_memory/enabled") == "false"
+    with pytest.raises(ConfigError, match="valid: lazy, init, off"):
+        zenoh_config(BusConfig(shared_memory="eager"))
+
+
 def test_control_topic_keeps_newest_and_reports_staleness(bus_config):
     with Bus(bus_config, "pub") as a, Bus(bus_config, "sub") as b:
         sub = b.subscriber(REFERENCE)

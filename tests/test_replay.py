@@ -58,9 +58,14 @@ def test_record_replay_record_gives_the_same_messages(bus_config, tmp_path):
             time.sleep(0.01)
     again = read_recording(rt.files[0])
     a, b = data_topics(original), data_topics(again)
-    assert [(m.topic, m.data) for m in a] == [(m.topic, m.data) for m in b]  # payloads and stamps equal
-    assert [m.publish_time_ns for m in a] == [m.publish_time_ns for m in b]
-    assert [m.sequence for m in a] == [m.sequence for m in b]
+    assert len(a) == len(b)
+    for topic in original.topics():  # each key in order; across keys the bus's priorities may reorder
+        if "/heartbeat/" in topic:
+            continue
+        ka, kb = original.by_topic(topic), again.by_topic(topic)
+        assert [m.data for m in ka] == [m.data for m in kb], topic  # payloads (stamps, seq) equal
+        assert [m.publish_time_ns for m in ka] == [m.publish_time_ns for m in kb]
+        assert [m.sequence for m in ka] == [m.sequence for m in kb]
 
 
 def test_replay_filters_offsets_and_speed(bus_config, tmp_path):
@@ -111,7 +116,7 @@ def test_control_topics_replay_lossless_with_a_small_lookahead_and_loop(bus_conf
     assert len(want) == 40
     with RecorderThread(RecorderConfig(bus=bus_config, out_dir=str(tmp_path / "b"), autostart=True)) as rt:
         time.sleep(0.3)
-        result = replay(ReplayConfig(file=str(original.path), bus=bus_config, progress=False, lookahead=1,
+        result = replay(ReplayConfig(file=str(original.path), bus=bus_config, progress=False, lookahead_s=0.05,
                                      speed=4.0, loop=True, max_passes=2, keys=(REFERENCE.key("test"),)))
         deadline = time.monotonic() + 5
         while rt.recorder.written < result.published and time.monotonic() < deadline:
@@ -128,8 +133,8 @@ def test_replay_config_names_valid_choices(tmp_path):
         ReplayConfig(file=str(path), qos="fast")
     with pytest.raises(ConfigError, match="rt_priority"):
         ReplayConfig(file=str(path), rt_priority=100)
-    with pytest.raises(ConfigError, match="lookahead"):
-        ReplayConfig(file=str(path), lookahead=0)
+    with pytest.raises(ConfigError, match="lookahead_s"):
+        ReplayConfig(file=str(path), lookahead_s=0.0)
 
 
 def test_stop_ends_a_replay_inside_a_long_pause(bus_config, tmp_path):
@@ -152,3 +157,42 @@ def test_stop_ends_a_replay_inside_a_long_pause(bus_config, tmp_path):
     stop.set()
     th.join(timeout=10)
     assert not th.is_alive() and out["r"].published == 1
+
+
+def test_replay_sends_in_receive_time_order_and_logs_each_send(bus_config, tmp_path):
+    # The file holds messages in arrival order, which the bus's priorities reorder by up to a
+    # millisecond; the replay goes by log_time, and every key keeps its own order.
+    from common.messages import encode
+    from services.recorder.mcap_file import McapFile
+    f = McapFile(tmp_path / "shuffled.mcap")
+    kp_ch, gr_ch = f.channel(KEYPOINTS.key("test"), KeypointFrame.SCHEMA), f.channel(GRIPPER.key("test"),
+                                                                                     GripperState.SCHEMA)
+    t0 = now_ns()
+    rows = [(kp_ch, 1, 0.000), (kp_ch, 2, 0.020), (gr_ch, 1, 0.010), (gr_ch, 2, 0.030), (kp_ch, 3, 0.025)]
+    for ch, seq, at_s in rows:  # file order: kp1 kp2 gr1 gr2 kp3; time order: kp1 gr1 kp2 kp3 gr2
+        msg = KeypointFrame(stamp_ns=t0, pos_m=np.zeros((5, 3)), quat=IDENT, valid=np.ones(5, bool)) \
+            if ch == kp_ch else GripperState(stamp_ns=t0, width_m=[0.02, 0.04], valid=[True, True])
+        f.write(ch, encode(msg, seq=seq, source="capture"), log_time_ns=t0 + int(at_s * 1e9), publish_time_ns=t0,
+                sequence=seq)
+    path = f.close()
+    got = []
+    with Bus(bus_config, "listener") as bus:
+        sub = bus.session.declare_subscriber("bifrost/test/capture/*",
+                                             lambda s: got.append((str(s.key_expr).rsplit("/", 1)[-1],
+                                                                   s.payload.to_bytes())))
+        time.sleep(0.3)
+        log = tmp_path / "sends.npz"
+        result = replay(ReplayConfig(file=str(path), bus=bus_config, progress=False, send_log=str(log)))
+        deadline = time.monotonic() + 5
+        while len(got) < 5 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        sub.undeclare()
+    from common.messages import decode
+    order = [(key, decode(data).seq) for key, data in got]
+    assert result.published == 5
+    assert order == [("keypoints", 1), ("gripper", 1), ("keypoints", 2), ("keypoints", 3), ("gripper", 2)]
+    with np.load(log) as z:
+        due, start, end = z["due_ns"], z["put_start_ns"], z["put_end_ns"]
+        assert len(due) == 5 and np.all(start <= end) and np.all(np.diff(due) >= 0)
+        assert np.allclose((due - due[0]) * 1e-9, [0.0, 0.010, 0.020, 0.025, 0.030], atol=1e-6)
+        assert abs(int(z["wall_minus_perf_counter_ns"]) + time.perf_counter_ns() - time.time_ns()) < 50_000_000

@@ -4,10 +4,10 @@
 [--start-offset-s 10] [--rt-priority 50]``, or :func:`replay` from Python.
 
 Payloads go out byte for byte as recorded (``seq``, ``source`` and ``stamp_ns`` included),
-on their original keys; message i leaves at ``t0 + (log_time_i − log_time_first) / speed``
-on an absolute deadline, so errors do not accumulate. Rejected payloads (``_rejected/…``)
-are never replayed; heartbeats only on request (a replayed heartbeat would impersonate a
-live service).
+on their original keys, in receive-time (``log_time``) order; message i leaves at
+``t0 + (log_time_i − log_time_first) / speed`` on an absolute deadline, so errors do not
+accumulate. Rejected payloads (``_rejected/…``) are never replayed; heartbeats only on
+request (a replayed heartbeat would impersonate a live service).
 
 Fidelity (record → replay → record gives the same messages, timing within a few ms):
 
@@ -16,13 +16,17 @@ Fidelity (record → replay → record gives the same messages, timing within a 
   The table's control QoS (best effort, drop on congestion) is right for a live
   controller but lets a replay silently lose references when the machine is busy;
   ``qos="topic"`` restores the table's QoS exactly.
-- **Reading ahead.** A reader thread parses the file (chunk decoding is pure Python and
-  comes in bursts of a whole chunk) into a bounded queue while the sender sleeps; all
-  publishers of the look-ahead window are declared before the clock starts, so the
-  first message is not late by a declaration.
-- **GIL hand-over.** While replaying, the interpreter's switch interval is cut to
-  0.5 ms so that the sender, woken at its deadline, gets the GIL from the reader
-  without waiting out the default 5 ms.
+- **One thread.** The sender reads the file itself, in the slack before each deadline
+  (``lookahead_s`` ahead; ~10 µs a message, ~1.5 ms at a chunk boundary), so no other
+  Python thread ever holds the GIL when a deadline comes. A reader thread had made the
+  sender wait for the GIL behind it, and for the OS to schedule it, up to 10 ms.
+- **Order.** Messages are sent in ``log_time`` order (stable, so each key keeps its
+  order): the file holds them in the recorder's arrival order, which the bus's
+  priorities reorder by up to a millisecond.
+- **Warm start.** The first ``lookahead_s`` is read and its publishers are declared
+  before the clock starts, so the first messages are not late by a declaration; the
+  session creates Zenoh's shared-memory pool when it opens (``bus.shared_memory``
+  ``init`` unless set), not at the first camera frame, whose ``put`` it stalled ~6 ms.
 - **No collector pauses.** The garbage collector is frozen and off while replaying (the
   send loop makes no reference cycles); a full collection of a process that imported
   numpy, Zenoh and tyro can stall tens of milliseconds on a busy core.
@@ -35,10 +39,9 @@ from __future__ import annotations
 
 import dataclasses
 import gc
+import heapq
 import json
 import os
-import queue
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -52,16 +55,16 @@ from tqdm import tqdm
 
 from common.bus import Bus, BusConfig, RateMeter
 from common.errors import ConfigError
-from common.realtime import set_rt_priority
+from common.realtime import set_rt_priority, sleep_until
 from common.topics import RECORDING, QoS, prefix, topic_for_key
 from services.recorder.reader import Recording, iter_recording
 from services.recorder.schema import REJECTED_PREFIX
 
 __all__ = ["ReplayConfig", "ReplayResult", "replay"]
 
-_SWITCH_INTERVAL_S = 0.0005
 _SETTLE_S = 0.1
-_END = object()
+_READ_MARGIN_S = 0.003  # stop reading this long before a deadline (one read step is <= ~1.5 ms)
+_REORDER_S = 0.05  # before a message is sent, the file is read at least this far past it
 
 
 @dataclass(frozen=True)
@@ -82,7 +85,9 @@ class ReplayConfig:
             kept); ``topic``: the topic table's QoS as live publishers use it.
         rt_priority: SCHED_FIFO priority of the replay process (1-99; 0 leaves the
             default scheduler). Needs CAP_SYS_NICE/root; without it a warning is printed.
-        lookahead: Messages read ahead of the sender (bounds memory).
+        lookahead_s: Recording time read ahead of the sender [s] (bounds memory).
+        send_log: Write each send's due, start and end times (wall clock [ns], comparable
+            with ``log_time``) and payload size to this ``.npz`` (diagnosis of timing).
         progress: Show a tqdm progress bar.
         json: Print the result as one JSON line (``__main__`` only).
     """
@@ -98,7 +103,8 @@ class ReplayConfig:
     remap_robot_id: bool = False
     qos: Literal["lossless", "topic"] = "lossless"
     rt_priority: int = 0
-    lookahead: int = 4096
+    lookahead_s: float = 1.0
+    send_log: str = ""
     progress: bool = True
     json: bool = False
 
@@ -113,16 +119,16 @@ class ReplayConfig:
             raise ConfigError(f"rt_priority must be in 0..99, got {self.rt_priority}")
         if self.max_passes < 0:
             raise ConfigError(f"max_passes must be non-negative, got {self.max_passes}")
-        if self.lookahead < 1:
-            raise ConfigError(f"lookahead must be at least 1, got {self.lookahead}")
+        if not self.lookahead_s >= _REORDER_S:
+            raise ConfigError(f"lookahead_s must be at least {_REORDER_S} s, got {self.lookahead_s}")
         if not os.path.isfile(self.file):
             raise ConfigError(f"recording {self.file!r} does not exist")
 
 
 @dataclass
 class ReplayResult:
-    """What a replay did: messages sent, passes, how late sends were (actual − due) [ms], and the
-    longest single ``put`` [ms] (long puts mean back-pressure from the bus, not a late wake-up).
+    """What a replay did: messages sent, passes, how late sends started (``put`` − due) [ms], and
+    the longest single ``put`` [ms] (long puts mean back-pressure from the bus, not a late wake-up).
     ``duration_s`` is playback time: first pass's clock start to the last send [s]."""
 
     published: int = 0
@@ -173,50 +179,68 @@ def _message_count(path: str) -> int | None:
         return None
 
 
-class _Reader(threading.Thread):
-    """Reads one pass of the file ahead of the sender: (offset_s, publisher, data) items."""
+class _Pass:
+    """One pass of the file in send order, read by the sender itself between deadlines.
 
-    def __init__(self, cfg: ReplayConfig, session: zenoh.Session, pubs: dict[str, zenoh.Publisher],
-                 stop: threading.Event):
-        super().__init__(name="replay-reader", daemon=True)
-        self.cfg, self.session, self.pubs, self.stop = cfg, session, pubs, stop
-        self.items: queue.Queue = queue.Queue(maxsize=cfg.lookahead)
-        self.primed = threading.Event()  # the queue is full, or the file ended
+    A heap of (offset_s, file index, publisher, payload) holds what is read and not yet
+    sent; the file index keeps the sort stable, so each key keeps its order.
+    """
+
+    def __init__(self, cfg: ReplayConfig, session: zenoh.Session, pubs: dict[str, zenoh.Publisher]):
+        self.cfg, self.session, self.pubs = cfg, session, pubs
+        self._filters = [zenoh.KeyExpr(k) for k in cfg.keys]
+        self._messages = iter_recording(Recording(path=Path(cfg.file)))
+        self._heap: list[tuple[float, int, zenoh.Publisher, bytes]] = []
+        self._first_ns: int | None = None
+        self._read = 0
+        self.read_s = float("-inf")  # offset of the latest message read
+        self.ended = False
         self.skipped = 0
-        self.error: BaseException | None = None
 
-    def _put(self, item) -> bool:
-        while not self.stop.is_set():
-            try:
-                self.items.put(item, timeout=0.1)
-                return True
-            except queue.Full:
-                self.primed.set()
-        return False
+    def _read_one(self) -> None:
+        msg = next(self._messages, None)
+        if msg is None:
+            self.ended = True
+            return
+        if self._first_ns is None:
+            self._first_ns = msg.log_time_ns
+        offset_s = (msg.log_time_ns - self._first_ns) * 1e-9
+        if offset_s < self.cfg.start_offset_s or not _selected(self.cfg, msg.topic, self._filters):
+            self.skipped += 1
+            return
+        key = _target_key(self.cfg, msg.topic)
+        pub = self.pubs.get(key)
+        if pub is None:
+            pub = self.pubs[key] = self.session.declare_publisher(key, **_qos(self.cfg, key).publisher_kwargs())
+        offset_s -= self.cfg.start_offset_s
+        self._read += 1
+        heapq.heappush(self._heap, (offset_s, self._read, pub, msg.data))
+        self.read_s = max(self.read_s, offset_s)
 
-    def run(self) -> None:
-        cfg = self.cfg
-        filters = [zenoh.KeyExpr(k) for k in cfg.keys]
-        try:
-            first_ns: int | None = None
-            for msg in iter_recording(Recording(path=Path(cfg.file))):
-                if first_ns is None:
-                    first_ns = msg.log_time_ns
-                offset_s = (msg.log_time_ns - first_ns) * 1e-9
-                if offset_s < cfg.start_offset_s or not _selected(cfg, msg.topic, filters):
-                    self.skipped += 1
-                    continue
-                key = _target_key(cfg, msg.topic)
-                pub = self.pubs.get(key)
-                if pub is None:
-                    pub = self.pubs[key] = self.session.declare_publisher(key, **_qos(cfg, key).publisher_kwargs())
-                if not self._put((offset_s - cfg.start_offset_s, pub, msg.data)):
-                    return
-        except BaseException as err:  # surfaced by the sender
-            self.error = err
-        finally:
-            self._put(_END)
-            self.primed.set()
+    def read_ahead(self, ahead_s: float, until: float = float("inf")) -> None:
+        """Read until ``ahead_s`` past the next message is in (or the file ended), but stop at
+        ``until`` (``time.perf_counter``)."""
+        while not self.ended and (not self._heap or self.read_s < self._heap[0][0] + ahead_s):
+            if time.perf_counter() >= until:
+                return
+            self._read_one()
+
+    def pop(self) -> tuple[float, zenoh.Publisher, bytes] | None:
+        """The next message to send (None at the end); reads on if the file is not read
+        ``_REORDER_S`` past it, so nothing earlier is still in the file."""
+        self.read_ahead(_REORDER_S)
+        if not self._heap:
+            return None
+        offset_s, _, pub, data = heapq.heappop(self._heap)
+        return offset_s, pub, data
+
+
+def _save_send_log(path: str, sends: list[tuple[float, float, float, int]]) -> None:
+    wall_minus_perf_ns = time.time_ns() - time.perf_counter_ns()
+    arr = np.asarray(sends, dtype=np.float64).reshape(-1, 4)
+    as_wall = (arr[:, :3] * 1e9).astype(np.int64) + wall_minus_perf_ns
+    np.savez(path, due_ns=as_wall[:, 0], put_start_ns=as_wall[:, 1], put_end_ns=as_wall[:, 2],
+             size_bytes=arr[:, 3].astype(np.int64), wall_minus_perf_counter_ns=wall_minus_perf_ns)
 
 
 def replay(cfg: ReplayConfig, stop: threading.Event | None = None) -> ReplayResult:
@@ -224,13 +248,11 @@ def replay(cfg: ReplayConfig, stop: threading.Event | None = None) -> ReplayResu
     stop = stop or threading.Event()
     result = ReplayResult(qos=cfg.qos, rt_priority=cfg.rt_priority)
     late: list[float] = []
-    late_max = 0.0
-    put_max = 0.0
+    sends: list[tuple[float, float, float, int]] = []  # (due, put start, put end, bytes) with send_log
+    late_max = put_max = 0.0
     rate = RateMeter()
     total = _message_count(cfg.file)
     set_rt_priority(cfg.rt_priority, "replay")
-    switch = sys.getswitchinterval()
-    sys.setswitchinterval(_SWITCH_INTERVAL_S)
     gc_was_enabled = gc.isenabled()
     gc.collect()
     gc.freeze()  # what exists now is never scanned again
@@ -238,71 +260,66 @@ def replay(cfg: ReplayConfig, stop: threading.Event | None = None) -> ReplayResu
     t_start: float | None = None  # the first pass's clock start: duration_s is playback time
     t_end = 0.0
     try:
-        with Bus(cfg.bus, "replay") as bus:
+        bus_cfg = dataclasses.replace(cfg.bus, shared_memory=cfg.bus.shared_memory or "init")
+        with Bus(bus_cfg, "replay") as bus:
             pubs: dict[str, zenoh.Publisher] = {}
             while not stop.is_set():
-                reader = _Reader(cfg, bus.session, pubs, stop)
-                reader.start()
-                reader.primed.wait()
+                source = _Pass(cfg, bus.session, pubs)
+                source.read_ahead(cfg.lookahead_s)
                 if result.passes == 0:
                     time.sleep(_SETTLE_S)  # let the new publishers' declarations reach the router
                 bar = tqdm(desc=f"replay {os.path.basename(cfg.file)} pass {result.passes + 1}", unit="msg",
                            total=total, disable=not cfg.progress, mininterval=0.5)
-                t0 = time.monotonic()
+                t0 = time.perf_counter()
                 t_start = t0 if t_start is None else t_start
                 sent = 0
                 next_beat = 0.0
                 while not stop.is_set():
-                    try:
-                        item = reader.items.get(timeout=0.1)
-                    except queue.Empty:
-                        continue  # the reader is behind (or stopping): check stop, wait again
-                    if item is _END:
+                    item = source.pop()
+                    if item is None:
                         break
                     offset_s, pub, data = item
                     due = t0 + offset_s / cfg.speed
-                    delay = due - time.monotonic()
-                    if delay > 0.25 and stop.wait(delay - 0.05):  # long pause in the recording: stay stoppable
-                        break
-                    delay = due - time.monotonic()
-                    if delay > 0:
-                        time.sleep(delay)
-                    t_put = time.monotonic()
-                    pub.put(data)
-                    t_done = time.monotonic()
-                    put_max = max(put_max, t_done - t_put)
-                    late_ms = (t_done - due) * 1e3
-                    t_end = t_done
-                    late_max = max(late_max, late_ms)
-                    if len(late) < 2_000_000:
-                        late.append(late_ms)
-                    sent += 1
-                    rate.tick()
-                    bar.update(1)
+                    source.read_ahead(cfg.lookahead_s, until=due - _READ_MARGIN_S)
                     if due >= next_beat:  # the heartbeat's arguments cost; build them twice a second
                         next_beat = due + 0.5
                         bus.heartbeat("replaying", rates_hz={"published": rate.rate_hz()},
                                       latencies_ms={"late_max": late_max},
                                       info={"file": cfg.file, "pass": result.passes + 1,
                                             "published": result.published + sent})
+                    delay = due - time.perf_counter()
+                    if delay > 0.25 and stop.wait(delay - 0.05):  # long pause in the recording: stay stoppable
+                        break
+                    sleep_until(due)
+                    t_put = time.perf_counter()
+                    pub.put(data)
+                    t_end = time.perf_counter()
+                    put_max = max(put_max, t_end - t_put)
+                    late_ms = (t_put - due) * 1e3
+                    late_max = max(late_max, late_ms)
+                    if len(late) < 2_000_000:
+                        late.append(late_ms)
+                        if cfg.send_log:
+                            sends.append((due, t_put, t_end, len(data)))
+                    sent += 1
+                    rate.tick()
+                    bar.update(1)
                 stop_pass = stop.is_set()
-                reader.join(timeout=5)
-                bar.update(reader.skipped)
+                bar.update(source.skipped)
                 bar.close()
-                if reader.error is not None:
-                    raise reader.error
                 result.published += sent
-                result.skipped += reader.skipped
+                result.skipped += source.skipped
                 result.passes += 1
                 if stop_pass or not cfg.loop or sent == 0 or result.passes == cfg.max_passes:
                     break
             for pub in pubs.values():
                 pub.undeclare()
     finally:
-        sys.setswitchinterval(switch)
         gc.unfreeze()
         if gc_was_enabled:
             gc.enable()
+    if cfg.send_log:
+        _save_send_log(cfg.send_log, sends)
     if late:
         arr = np.maximum(np.asarray(late), 0.0)
         result.late_ms_max = float(arr.max())
