@@ -185,7 +185,9 @@ def main() -> None:
     ap.add_argument("--replay-arg", action="append", default=[], help="extra argument for the replayer")
     ap.add_argument("--rt-priority", type=int, default=0,
                     help="SCHED_FIFO priority for the whole rig (router, publisher, recorder and replayer inherit "
-                         "it); 0: normal scheduling. Needs root/CAP_SYS_NICE")
+                         "it); 0: normal scheduling. Needs root/CAP_SYS_NICE. On the 2-vCPU development VM this "
+                         "makes the maximum worse: the stall probe (itself at 99) then sees 74-108 ms stalls, the "
+                         "kernel taking the CPUs from real-time tasks for its other work")
     args = ap.parse_args()
     if args.rt_priority:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
