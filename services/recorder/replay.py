@@ -17,9 +17,10 @@ Fidelity (record → replay → record gives the same messages, timing within a 
   controller but lets a replay silently lose references when the machine is busy;
   ``qos="topic"`` restores the table's QoS exactly.
 - **One thread.** The sender reads the file itself, in the slack before each deadline
-  (``lookahead_s`` ahead; ~10 µs a message, ~1.5 ms at a chunk boundary), so no other
-  Python thread ever holds the GIL when a deadline comes. A reader thread had made the
-  sender wait for the GIL behind it, and for the OS to schedule it, up to 10 ms.
+  (``lookahead_s`` ahead; ~10 µs a message, ~1.5 ms at a chunk boundary), so no reader
+  thread of the replay holds the GIL when a deadline comes (the ``replay`` CLI process
+  has no other Python thread at all). A reader thread had made the sender wait for the
+  GIL behind it, and for the OS to schedule it, up to 10 ms.
 - **Order.** Messages are sent in ``log_time`` order (stable, so each key keeps its
   order): the file holds them in the recorder's arrival order, which the bus's
   priorities reorder by up to a millisecond.
