@@ -242,8 +242,7 @@ def main() -> None:
         print(f"foreign real-time process: {p}", flush=True)
     print(f"load average after: {load_after[0]:.2f} {load_after[1]:.2f} {load_after[2]:.2f}", flush=True)
     print(json.dumps({"bench": "record_replay", "duration_s": args.duration_s, "rt_priority": args.rt_priority,
-                      **result, **split, **{f"probe_{k}" if not k.startswith("probe") else k: v
-                                            for k, v in probe.summary().items()},
+                      **result, **split, **{f"probe_{k}": v for k, v in probe.summary().items()},
                       "loadavg_1m_before": round(load_before[0], 2), "loadavg_1m_after": round(load_after[0], 2),
                       "cores": os.cpu_count(),
                       "foreign_rt_processes": len(set(rt_before + rt_after))}), flush=True)

@@ -115,7 +115,7 @@ class StallProbe:
         ms = (self.stalls[:, 1] - self.stalls[:, 0]) * 1e-6 if len(self.stalls) else np.zeros(0)
         return {"stalls": int(len(ms)), "stalls_over_5ms": int((ms > 5).sum()),
                 "stall_ms_max": round(float(ms.max()), 3) if len(ms) else 0.0,
-                "probe_rt": self.rt, "probe_threshold_ms": self.threshold_ms}
+                "rt": self.rt, "threshold_ms": self.threshold_ms}
 
 
 def main() -> None:
