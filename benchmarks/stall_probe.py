@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -30,8 +31,8 @@ ROOT = Path(__file__).resolve().parents[1]
 _PERIOD_S = 0.001
 
 
-def probe(cpu: int, out: str, threshold_ms: float, duration_s: float) -> None:
-    """Run on ``cpu`` until SIGTERM (or ``duration_s``); write stalls to ``out`` (.npy, int64 ns)."""
+def probe(cpu: int, out: str, threshold_ms: float) -> None:
+    """Run on ``cpu`` until SIGTERM; write stalls to ``out`` (.npy, int64 ns)."""
     os.sched_setaffinity(0, {cpu})
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(99))
@@ -48,9 +49,8 @@ def probe(cpu: int, out: str, threshold_ms: float, duration_s: float) -> None:
     wall_minus_mono = time.time_ns() - time.monotonic_ns()
     threshold_ns = int(threshold_ms * 1e6)
     period_ns = int(_PERIOD_S * 1e9)
-    end_ns = time.monotonic_ns() + int(duration_s * 1e9) if duration_s > 0 else None
     due = time.monotonic_ns()
-    while not stop and (end_ns is None or due < end_ns):
+    while not stop:
         due += period_ns
         delay = due - time.monotonic_ns()
         if delay > 0:
@@ -70,30 +70,30 @@ class StallProbe:
         self.stalls = np.zeros((0, 2), dtype=np.int64)  # (start, end) wall clock [ns]
         self.rt = False
         self._dir = tempfile.mkdtemp(prefix="bifrost_stall_probe_")
-        self._procs: list[subprocess.Popen] = []
+        self._procs: list[tuple[subprocess.Popen, str]] = []  # (probe, its output file)
 
     def __enter__(self) -> "StallProbe":
         for cpu in sorted(os.sched_getaffinity(0)):
             out = os.path.join(self._dir, f"cpu{cpu}.npy")
-            self._procs.append(subprocess.Popen(
+            self._procs.append((subprocess.Popen(
                 [sys.executable, __file__, "--child-cpu", str(cpu), "--child-out", out,
-                 "--threshold-ms", str(self.threshold_ms)], cwd=ROOT))
+                 "--threshold-ms", str(self.threshold_ms)], cwd=ROOT), out))
         time.sleep(0.2)  # started and pinned before the measured work begins
         try:
-            self.rt = os.sched_getscheduler(self._procs[0].pid) == os.SCHED_FIFO
+            self.rt = os.sched_getscheduler(self._procs[0][0].pid) == os.SCHED_FIFO
         except OSError:
             self.rt = False
         return self
 
     def __exit__(self, *exc) -> None:
-        for p in self._procs:
+        for p, _ in self._procs:
             p.terminate()
         found = []
-        for cpu, p in zip(sorted(os.sched_getaffinity(0)), self._procs):
+        for p, out in self._procs:
             p.wait(timeout=10)
-            path = os.path.join(self._dir, f"cpu{cpu}.npy")
-            if os.path.exists(path):
-                found.append(np.load(path))
+            if os.path.exists(out):
+                found.append(np.load(out))
+        shutil.rmtree(self._dir, ignore_errors=True)
         if found:
             all_stalls = np.concatenate(found)
             self.stalls = all_stalls[np.argsort(all_stalls[:, 0])]
@@ -126,7 +126,7 @@ def main() -> None:
     ap.add_argument("--child-out", default="", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child_cpu >= 0:
-        probe(args.child_cpu, args.child_out, args.threshold_ms, 0.0)
+        probe(args.child_cpu, args.child_out, args.threshold_ms)
         return
     with StallProbe(args.threshold_ms) as sp:
         time.sleep(args.duration_s)
