@@ -36,6 +36,7 @@ __all__ = [
     "Reference",
     "RobotState",
     "SCHEMAS",
+    "SafetyCommand",
     "decode",
     "encode",
     "now_ns",
@@ -309,6 +310,31 @@ class JointCommand(Message):
     def validate(self) -> None:
         if np.any(self.kp < 0) or np.any(self.kd < 0):
             raise ShapeError(f"{self.SCHEMA} gains must be non-negative")
+
+
+@dataclass(frozen=True, kw_only=True)
+class SafetyCommand(Message):
+    """An operator's e-stop or re-arm, for every robot-side service of one robot id.
+
+    ``estop`` latches damping in the robot bridge (and the controller) until a
+    ``rearm``; the bridge acts on it whatever the controller does. ``source`` names the
+    sender (who may send it is the secured profile's ACL).
+
+    Attributes:
+        action: ``estop`` or ``rearm``.
+        reason: Free text for the logs and the status ("operator", "test", ...).
+    """
+
+    SCHEMA: ClassVar[str] = "bifrost.SafetyCommand"
+    ACTIONS: ClassVar[tuple[str, ...]] = ("estop", "rearm")
+    action: str
+    reason: str = ""
+
+    def validate(self) -> None:
+        if self.action not in self.ACTIONS:
+            raise ShapeError(f"{self.SCHEMA}.action is {self.action!r}; valid actions: {', '.join(self.ACTIONS)}")
+        if not isinstance(self.reason, str):
+            raise ShapeError(f"{self.SCHEMA}.reason must be a str")
 
 
 @dataclass(frozen=True, kw_only=True)

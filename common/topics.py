@@ -28,12 +28,13 @@ from common.messages import (
     Message,
     Reference,
     RobotState,
+    SafetyCommand,
 )
 
 __all__ = [
     "ACTION_CHUNK", "CONTROL", "GRIPPER", "HEARTBEAT", "INPUT", "JOINT_COMMAND", "KEYPOINTS",
     "LOWER_BODY", "QoS", "RECORDING", "REFERENCE", "ROBOT_CAMERA", "ROBOT_STATE", "TOPICS",
-    "Topic", "WRIST_CAMERA", "alive_key", "prefix", "recorder_control_key", "topic_for_key",
+    "SAFETY", "SAFETY_QOS", "Topic", "WRIST_CAMERA", "alive_key", "prefix", "recorder_control_key", "topic_for_key",
 ]
 
 
@@ -61,6 +62,9 @@ RECORDING = QoS(zenoh.Priority.DATA, zenoh.CongestionControl.BLOCK, False, zenoh
 # but express (Zenoh batches other samples for up to 1 ms at the publisher and again at
 # the router, which alone spent 2 of the 5 ms keypoint → reference budget).
 INPUT = QoS(zenoh.Priority.DATA_HIGH, zenoh.CongestionControl.BLOCK, True, zenoh.Reliability.RELIABLE)
+# E-stop and re-arm: the highest priority and express like control, but reliable and never
+# dropped (an e-stop lost to congestion, or a re-arm overtaking it, is worse than a late one).
+SAFETY_QOS = QoS(zenoh.Priority.REAL_TIME, zenoh.CongestionControl.BLOCK, True, zenoh.Reliability.RELIABLE)
 
 
 @dataclass(frozen=True)
@@ -100,10 +104,11 @@ ROBOT_CAMERA = Topic("robot_camera", "robot/camera/{side}", CameraFrame, RECORDI
 JOINT_COMMAND = Topic("joint_command", "controller/command", JointCommand, CONTROL, True)
 ACTION_CHUNK = Topic("action_chunk", "policy/action", ActionChunk, CONTROL, True)
 HEARTBEAT = Topic("heartbeat", "heartbeat/{service}", Heartbeat, RECORDING, False)
+SAFETY = Topic("safety", "safety/command", SafetyCommand, SAFETY_QOS, False)
 
 TOPICS: tuple[Topic, ...] = (
     KEYPOINTS, GRIPPER, WRIST_CAMERA, REFERENCE, LOWER_BODY, ROBOT_STATE, ROBOT_CAMERA,
-    JOINT_COMMAND, ACTION_CHUNK, HEARTBEAT,
+    JOINT_COMMAND, ACTION_CHUNK, HEARTBEAT, SAFETY,
 )
 
 

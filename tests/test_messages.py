@@ -8,7 +8,7 @@ import pytest
 
 from common.errors import DecodeError, MessageError, NonFiniteError, QuaternionError, SchemaError, ShapeError
 from common.messages import (
-    SCHEMAS, ActionChunk, CameraFrame, GripperState, Heartbeat, JointCommand, KeypointFrame, LowerBody,
+    SCHEMAS, ActionChunk, SafetyCommand, CameraFrame, GripperState, Heartbeat, JointCommand, KeypointFrame, LowerBody,
     Reference, RobotState, decode, encode,
 )
 
@@ -30,6 +30,7 @@ def samples():
                     gripper_width_m=np.zeros((48, 2)), step_stamps_ns=np.arange(48) * 20_000_000 + 8,
                     pelvis_pos_m=np.zeros(3), pelvis_quat=IDENT),
         Heartbeat(stamp_ns=9, service="retarget", rates_hz={"keypoints": 90.0}, errors={"ShapeError": 2}),
+        SafetyCommand(stamp_ns=10, action="estop", reason="operator"),
     ]
 
 
@@ -136,3 +137,8 @@ def test_decoded_arrays_are_read_only():
     ref = decode(encode(samples()[3]))
     with pytest.raises(ValueError):
         ref.joint_pos[0] = 1.0
+
+
+def test_safety_command_rejects_unknown_actions():
+    with pytest.raises(ShapeError, match="valid actions: estop, rearm"):
+        SafetyCommand(stamp_ns=1, action="stop")
