@@ -58,12 +58,13 @@ class Handover:
 
 
 def run_handover(robot: MujocoSimRobot, name: str, stop_at_s: float, standby: Standby, standby_s: float,
-                 base_pose: bool = True, core: ControllerCore | None = None) -> Handover:
+                 base_pose: bool = True, core: ControllerCore | None = None, warm: bool = True) -> Handover:
     """Controller drives motion ``name`` until ``stop_at_s``, then the standby for ``standby_s`` [s].
 
     The bridge side as the standby sees it: ``observe`` each tick while commands arrive,
     ``engage`` once none arrived for ``HOLD_TIMEOUT_S``, then ``step`` each tick.
-    ``base_pose`` False hides the base pose from the standby (the real G1 has none).
+    ``base_pose`` False hides the base pose from the standby (the real G1 has none);
+    ``warm`` False skips ``observe`` (a standby started cold at the takeover).
     """
     mo = motion(name)
     core = core or ControllerCore(ControllerConfig())
@@ -84,8 +85,9 @@ def run_handover(robot: MujocoSimRobot, name: str, stop_at_s: float, standby: St
             if cmd is not None:
                 robot.send_command(cmd)
                 last, k_last = cmd, k
-            standby.observe(seen, last)
-            observe_s.append(standby.step_s)
+            if warm:
+                standby.observe(seen, last)
+                observe_s.append(standby.step_s)
         elif (k - k_last) * DT_S >= HOLD_TIMEOUT_S - 1e-9:
             if not standby.engaged:
                 standby.engage(seen, last.q_des)
