@@ -136,6 +136,17 @@ def test_standby_keeps_the_g1_standing_after_the_controller_stops(standby, name,
     np.testing.assert_array_equal(first.kp, standby.tracker.kp)
 
 
+def test_observe_keeps_the_tracker_warm_so_the_takeover_is_smoother(standby):
+    steps = {}
+    for warm in (True, False):
+        standby.disengage()
+        standby.tracker.reset()
+        with MujocoSimRobot(SimConfig(mode="lockstep", table=False)) as robot:
+            h = run_handover(robot, "reach", 2.5, standby, 0.1, warm=warm)
+        steps[warm] = np.abs(h.standby_cmds[0].q_des - h.last_controller.q_des).max()
+    assert steps[True] < steps[False]
+
+
 def test_a_restarted_controller_ramps_in_from_the_standby_pose(standby):
     standby.disengage()
     standby.tracker.reset()

@@ -14,10 +14,10 @@ same tracker checkpoint as the controller (TWIST2), run in the bridge process at
   command over ``handover_s`` (no jump at the takeover), is clamped into the joint limits
   and to ``max_step_rad`` per tick, and carries the tracker's gains.
 - ``step`` returns None, and keeps returning None until the next ``engage``, when the
-  standby cannot hold: disabled, a tracker that raises or returns a
-  non-finite target, inference slower than ``max_step_s`` for ``slow_ticks`` ticks in a
-  row, or a robot already falling (tilt above ``fall_tilt_rad``, or base height below
-  ``fall_height_m`` where the backend reports a base pose). The bridge then damps.
+  standby cannot hold: disabled, a tracker that raises or returns a non-finite target,
+  inference slower than ``max_step_s`` for ``slow_ticks`` ticks in a row, or a robot
+  already falling (tilt above ``fall_tilt_rad``, or base height below ``fall_height_m``
+  where the backend reports a base pose). The bridge then damps.
 
 This module imports the controller's tracker code (``services.controller``) on purpose:
 the standby must run the very checkpoint and observation the controller runs. That
