@@ -21,37 +21,6 @@ from common.errors import ConfigError
 
 __all__ = ["PROFILES", "PROGRAMS", "SECURE_SETTINGS", "SETTINGS", "Profile", "Program", "get_profile", "render_supervisor"]
 
-#: Settings of ``bifrost up --secure``: TLS + user/password + ACL with the secrets of
-#: ``deploy/make_certs.sh`` (the router's certificate must name the CONNECT host).
-SECURE_SETTINGS: dict[str, str] = {
-    "LISTEN": "tls/127.0.0.1:7447",
-    "CONNECT": "tls/localhost:7447",
-    "ZENOH_ROUTER": "deploy/zenoh/secure_router.json5",
-    "ZENOH_CLIENT": "deploy/certs/client_bifrost.json5",
-    "ZENOH_CONTROLLER": "deploy/certs/client_controller.json5",
-}
-
-#: Settings every profile provides (name → default). ``ROOT``, ``PYTHON`` and ``RUN_DIR``
-#: are filled by ``bifrost up``; profiles override the others; the command line wins.
-SETTINGS: dict[str, str] = {
-    "ROOT": "",
-    "PYTHON": "",
-    "RUN_DIR": "",
-    "ROBOT_ID": "g1",
-    "LISTEN": "tcp/127.0.0.1:7447",
-    "CONNECT": "tcp/127.0.0.1:7447",
-    "ZENOH_ROUTER": "deploy/zenoh/single_host_router.json5",
-    "ZENOH_CLIENT": "deploy/zenoh/single_host_client.json5",
-    "ZENOH_CONTROLLER": "deploy/zenoh/single_host_client.json5",
-    "STATUS_HOST": "127.0.0.1",
-    "STATUS_PORT": "8080",
-    "RECORDINGS": "recordings",
-    "RECORDER_AUTOSTART": "--no-autostart",
-    "ROBOT_BACKEND": "mujoco",
-    "POLICY_CHECKPOINT": "runs/policy/last.pt",
-}
-
-
 @dataclass(frozen=True)
 class Program:
     """One supervised process.
@@ -65,8 +34,6 @@ class Program:
         bus: Takes the common ``--bus.*`` arguments (client of the profile's router).
         priority: supervisord start order (lower first) and reverse stop order.
         startsecs: Seconds a process must stay up to count as started [s].
-        zenoh: The setting naming its Zenoh client profile; the controller has its own
-            (the secured profile's only identity allowed to publish joint commands).
     """
 
     name: str
@@ -76,7 +43,11 @@ class Program:
     bus: bool = True
     priority: int = 100
     startsecs: int = 2
-    zenoh: str = "ZENOH_CLIENT"
+
+    @property
+    def zenoh(self) -> str:
+        """The setting naming its Zenoh profile, ``ZENOH_<NAME>`` (the router's: its config)."""
+        return f"ZENOH_{self.name.upper()}"
 
     def argv(self) -> tuple[str, ...]:
         common = ("--bus.robot-id", "{ROBOT_ID}", "--bus.connect", "{CONNECT}",
@@ -94,7 +65,7 @@ PROGRAMS: dict[str, Program] = {p.name: p for p in (
     Program("robot", "services.robot", "services.robot.service:RobotServiceConfig",
             ("--backend", "{ROBOT_BACKEND}", "--rt-priority", "45"), priority=20),
     Program("controller", "services.controller", "services.controller.config:ControllerConfig",
-            ("--rt-priority", "50"), priority=30, zenoh="ZENOH_CONTROLLER"),
+            ("--rt-priority", "50"), priority=30),
     Program("retarget", "services.retarget", "services.retarget.service:RetargetConfig",
             ("--rt-priority", "30"), priority=40),
     Program("capture", "services.capture", "services.capture.service:CaptureConfig",
@@ -108,6 +79,41 @@ PROGRAMS: dict[str, Program] = {p.name: p for p in (
              "--uds", "{RUN_DIR}/status.sock", "--supervisor-url", "unix://{RUN_DIR}/supervisor.sock"),
             priority=90),
 )}
+
+
+#: Settings every profile provides (name → default). ``ROOT``, ``PYTHON`` and ``RUN_DIR``
+#: are filled by ``bifrost up``; profiles override the others; the command line wins.
+#: Each bus program reads its Zenoh client profile from its own ``ZENOH_<NAME>`` setting
+#: (:attr:`Program.zenoh`); empty, it is ``ZENOH_CLIENT`` (one file for every service).
+SETTINGS: dict[str, str] = {
+    "ROOT": "",
+    "PYTHON": "",
+    "RUN_DIR": "",
+    "ROBOT_ID": "g1",
+    "LISTEN": "tcp/127.0.0.1:7447",
+    "CONNECT": "tcp/127.0.0.1:7447",
+    "ZENOH_ROUTER": "deploy/zenoh/single_host_router.json5",
+    "ZENOH_CLIENT": "deploy/zenoh/single_host_client.json5",
+    **{p.zenoh: "" for p in PROGRAMS.values() if p.bus},
+    "STATUS_HOST": "127.0.0.1",
+    "STATUS_PORT": "8080",
+    "RECORDINGS": "recordings",
+    "RECORDER_AUTOSTART": "--no-autostart",
+    "ROBOT_BACKEND": "mujoco",
+    "POLICY_CHECKPOINT": "runs/policy/last.pt",
+}
+
+#: Settings of ``bifrost up --secure``: TLS + user/password + ACL with the secrets of
+#: ``deploy/make_certs.sh`` (the router's certificate must name the CONNECT host). Every bus
+#: program connects as its own identity (``deploy/certs/client_<name>.json5``), which the
+#: router's ACL lets publish only its own keys; ``ZENOH_CLIENT`` is the operator's.
+SECURE_SETTINGS: dict[str, str] = {
+    "LISTEN": "tls/127.0.0.1:7447",
+    "CONNECT": "tls/localhost:7447",
+    "ZENOH_ROUTER": "deploy/zenoh/secure_router.json5",
+    "ZENOH_CLIENT": "deploy/certs/client_operator.json5",
+    **{p.zenoh: f"deploy/certs/client_{p.name}.json5" for p in PROGRAMS.values() if p.bus},
+}
 
 
 @dataclass(frozen=True)
@@ -137,6 +143,9 @@ class Profile:
 
     def resolved(self, overrides: dict[str, str] | None = None) -> dict[str, str]:
         values = {**SETTINGS, **self.settings, **{k: v for k, v in (overrides or {}).items() if v is not None}}
+        for program in PROGRAMS.values():
+            if program.bus and not values[program.zenoh]:
+                values[program.zenoh] = values["ZENOH_CLIENT"]
         missing = [k for k in self.required if not values.get(k)]
         if missing:
             raise ConfigError(f"profile {self.name!r} needs {', '.join(missing)}: "
@@ -154,12 +163,10 @@ PROFILES: dict[str, Profile] = {p.name: p for p in (
             ("router", "retarget", "robot", "controller", "recorder", "status"),
             settings={"LISTEN": "tcp/0.0.0.0:7447", "ROBOT_BACKEND": "unitree",
                       "ZENOH_ROUTER": "deploy/zenoh/multi_host_router.json5",
-                      "ZENOH_CLIENT": "deploy/zenoh/multi_host_client.json5",
-                      "ZENOH_CONTROLLER": "deploy/zenoh/multi_host_client.json5"}),
+                      "ZENOH_CLIENT": "deploy/zenoh/multi_host_client.json5"}),
     Profile("gpu", "the diffusion policy on a GPU host, a client of the robot's router",
             ("policy",),
-            settings={"CONNECT": "", "ZENOH_CLIENT": "deploy/zenoh/multi_host_client.json5",
-                      "ZENOH_CONTROLLER": "deploy/zenoh/multi_host_client.json5"},
+            settings={"CONNECT": "", "ZENOH_CLIENT": "deploy/zenoh/multi_host_client.json5"},
             required=("CONNECT",)),
 )}
 

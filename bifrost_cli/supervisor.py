@@ -131,10 +131,11 @@ def up(profile_name: str | Profile = "sim", run_dir: str | os.PathLike = "run", 
     root = repo_root()
     values = profile.resolved({**(overrides or {}), "ROOT": str(root), "PYTHON": sys.executable,
                                "RUN_DIR": str(run.path)})
-    for key in ("ZENOH_ROUTER", "ZENOH_CLIENT", "ZENOH_CONTROLLER", "RECORDINGS", "POLICY_CHECKPOINT"):
+    zenoh_profiles = [key for key in values if key.startswith("ZENOH_")]
+    for key in (*zenoh_profiles, "RECORDINGS", "POLICY_CHECKPOINT"):
         if values[key] and not os.path.isabs(values[key]):
             values[key] = str(root / values[key])
-    for key in ("ZENOH_ROUTER", "ZENOH_CLIENT", "ZENOH_CONTROLLER"):
+    for key in zenoh_profiles:
         if values[key] and not os.path.isfile(values[key]):
             hint = " (make it with deploy/make_certs.sh)" if "/certs/" in values[key] else ""
             raise ConfigError(f"Zenoh profile {values[key]} ({key}) does not exist{hint}")
