@@ -21,6 +21,7 @@ from common.errors import ConfigError
 
 __all__ = ["PROFILES", "PROGRAMS", "SECURE_SETTINGS", "SETTINGS", "Profile", "Program", "get_profile", "render_supervisor"]
 
+
 @dataclass(frozen=True)
 class Program:
     """One supervised process.
@@ -46,7 +47,7 @@ class Program:
 
     @property
     def zenoh(self) -> str:
-        """The setting naming its Zenoh profile, ``ZENOH_<NAME>`` (the router's: its config)."""
+        """The setting naming its Zenoh client profile (bus programs): ``ZENOH_<NAME>``."""
         return f"ZENOH_{self.name.upper()}"
 
     def argv(self) -> tuple[str, ...]:
