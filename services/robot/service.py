@@ -5,6 +5,23 @@ this loop publishes its state at ``state_rate_hz`` with absolute deadlines, appl
 every command the moment it arrives (Zenoh callback), and publishes a heartbeat with the
 sim's real-time factor and counters. The real G1 (``backend="unitree"``) plugs in the
 same way.
+
+Every command passes the :class:`~services.robot.guard.CommandGuard` before the
+backend's ``send_command`` (one place, every backend). The bridge also acts on its own:
+
+- **e-stop**: a ``SafetyCommand`` ``estop`` latches at once, in its Zenoh callback: the
+  backend gets a damping command (kp = 0, kd = ``guard.damping_kd``, q_des = measured q)
+  and every JointCommand is refused (counted ``estop``) until ``rearm``. Nothing of it
+  waits for the controller, so it works while the controller is hung.
+- **command timeout**: once commands have flowed, no accepted command for
+  ``guard.hold_timeout_s`` hands the robot to :meth:`_Bridge.on_command_timeout` (today:
+  damping); the next accepted command takes over again. Before the first command the
+  backend holds its start pose by itself (the sim's hold gains, a real G1's gantry) and
+  the bridge leaves it alone.
+
+While the bridge damps (either reason) it re-sends its damping command every state
+period with the newest measured q, which is also where the guard limits the next
+command's step from.
 """
 
 from __future__ import annotations
@@ -17,13 +34,16 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from common.bus import Bus, BusConfig
+from common.bus import Bus, BusConfig, RateMeter
 from common.errors import ConfigError
-from common.messages import JointCommand, now_ns
+from common.g1 import NUM_JOINTS
+from common.messages import JointCommand, RobotState, SafetyCommand, now_ns
 from common.realtime import set_rt_priority
-from common.topics import JOINT_COMMAND, ROBOT_STATE
-from services.robot.base import make_robot
+from common.topics import JOINT_COMMAND, ROBOT_STATE, SAFETY
+from services.robot.base import Robot, make_robot
+from services.robot.guard import CommandGuard, GuardConfig
 from services.robot.mujoco_sim import SimConfig
+from services.robot.unitree import UnitreeConfig
 
 __all__ = ["RobotServiceConfig", "run"]
 
@@ -35,7 +55,10 @@ class RobotServiceConfig:
     Attributes:
         backend: Registered robot backend (``mujoco``, ``unitree``).
         sim: Simulator settings (``mujoco`` only; the mode is forced to realtime).
-        state_rate_hz: RobotState publish rate [Hz].
+        unitree: DDS settings (``unitree`` only).
+        guard: The command guard's limits, the damping command and the command timeout.
+        state_rate_hz: RobotState publish rate [Hz]; also the period the e-stop and the
+            command timeout act within.
         bus: How to reach the bus.
         duration_s: Stop after this long [s]; None runs until SIGINT/SIGTERM.
         service: Service name.
@@ -48,6 +71,8 @@ class RobotServiceConfig:
 
     backend: str = "mujoco"
     sim: SimConfig = field(default_factory=lambda: SimConfig(mode="realtime"))
+    unitree: UnitreeConfig = field(default_factory=UnitreeConfig)
+    guard: GuardConfig = field(default_factory=GuardConfig)
     state_rate_hz: float = 200.0
     bus: BusConfig = field(default_factory=BusConfig)
     duration_s: float | None = None
@@ -60,6 +85,103 @@ def _p99(values) -> float:
     return float(np.percentile(v, 99)) if v else 0.0
 
 
+class _Bridge:
+    """Guard, e-stop latch and command timeout around one backend; called from Zenoh's
+    threads (commands, safety) and the state loop, serialised by one lock so that no
+    command passes the guard before a latch and reaches the backend after it."""
+
+    def __init__(self, robot: Robot, cfg: GuardConfig):
+        self.robot = robot
+        self.cfg = cfg
+        self.guard = CommandGuard(cfg)
+        self.lock = threading.Lock()
+        self.applied = 0
+        self.rate = RateMeter()
+        self.source = ""
+        self.mode = "none"
+        self.damping = False  # the bridge's own damping command is what the backend applies
+        self.timeouts = 0
+        self.estops = 0
+        self.latency_ms: collections.deque[float] = collections.deque(maxlen=3000)  # stamp → applied
+        self.estop_latency_ms: float | None = None  # SafetyCommand stamp → damping applied, last latch
+        self._last_accept_mono: float | None = None  # None: no command accepted yet
+        self._q_meas = np.asarray(robot.read_state().q, float)
+        self.guard.set_reference(self._q_meas)
+
+    # ------------------------------------------------------------ Zenoh callbacks
+    def on_command(self, cmd: JointCommand) -> None:
+        with self.lock:
+            out = self.guard.check(cmd, now_ns())
+            if out is None:
+                return
+            self.robot.send_command(out)
+            self.damping = False
+            self._last_accept_mono = time.monotonic()
+            self.applied += 1
+            self.source, self.mode = out.source, out.mode
+        self.rate.tick()
+        self.latency_ms.append((now_ns() - cmd.stamp_ns) * 1e-6)
+
+    def on_safety(self, msg: SafetyCommand) -> None:
+        with self.lock:
+            if msg.action == "estop":
+                self.guard.estop = True
+                self._damp()
+                self.estop_latency_ms = (now_ns() - msg.stamp_ns) * 1e-6
+                self.estops += 1
+            else:  # rearm: the bridge damps on until the controller's next accepted command
+                self.guard.estop = False
+
+    # ------------------------------------------------------------ state loop
+    def on_state(self, state: RobotState) -> None:
+        """Once per state period, with the newest measured state."""
+        with self.lock:
+            self._q_meas = np.asarray(state.q, float)
+            if self.damping:
+                self._damp()
+            elif self._last_accept_mono is None:  # the backend holds its start pose by itself
+                self.guard.set_reference(self._q_meas)
+            elif time.monotonic() - self._last_accept_mono > self.cfg.hold_timeout_s:
+                self.timeouts += 1
+                self.on_command_timeout(state)
+
+    def on_command_timeout(self, state: RobotState) -> None:
+        """No accepted command for ``hold_timeout_s`` (after commands had flowed).
+
+        The seam of the standby standing policy: it is to run first and drive the robot
+        (its commands applied like :meth:`_damp`'s, through the backend, with
+        ``info.standby`` True), the bridge damping only if it fails. Until then: damp.
+        Called under :attr:`lock`.
+        """
+        self._damp()
+
+    def _damp(self) -> None:
+        """Send the bridge's damping command: kp = 0, kd = ``damping_kd``, q_des = measured q.
+
+        ``damping`` is set first: if the backend refuses (a stale Unitree LowState), the
+        state loop sends it again next period.
+        """
+        self.damping = True
+        q = self._q_meas
+        self.guard.set_reference(q)
+        self.robot.send_command(JointCommand(
+            stamp_ns=now_ns(), source="robot", mode="damping", q_des=q, kp=np.zeros(NUM_JOINTS),
+            kd=np.full(NUM_JOINTS, self.cfg.damping_kd)))
+
+    def heartbeat_fields(self) -> dict:
+        """``errors`` and ``info`` of the bridge heartbeat (the status service reads them)."""
+        g = self.guard
+        with self.lock:
+            errors = {f"guard_{r}": n for r, n in g.rejected.items() if n}
+            info = {"commands": self.applied, "command_mode": self.mode, "command_source": self.source,
+                    "guard_rejected": sum(g.rejected.values()), "guard_clamped": g.clamped,
+                    "guard_clamps": g.clamps_text(), "estop": g.estop, "standby": False,
+                    "damping": self.damping, "command_timeouts": self.timeouts, "estops": self.estops}
+            if self.estop_latency_ms is not None:
+                info["estop_latency_ms"] = self.estop_latency_ms
+        return {"errors": errors, "info": info}
+
+
 def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
     """Run the bridge until ``stop`` is set, ``duration_s`` passes or a signal arrives."""
     if cfg.state_rate_hz <= 0:
@@ -69,47 +191,44 @@ def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
         signal.signal(signal.SIGINT, lambda *_: stop.set())
     set_rt_priority(cfg.rt_priority, "robot")  # before any thread starts: they inherit it
-    kwargs = {"config": replace(cfg.sim, mode="realtime")} if cfg.backend == "mujoco" else {}
-    robot = make_robot(cfg.backend, **kwargs)
-    counts = {"commands": 0, "states": 0, "command_errors": 0}
-    last_mode = {"mode": "none"}
-    latency_ms: collections.deque[float] = collections.deque(maxlen=3000)  # command stamp → applied
+    backend_cfg = {"mujoco": replace(cfg.sim, mode="realtime"), "unitree": cfg.unitree}.get(cfg.backend)
+    robot = make_robot(cfg.backend, **({"config": backend_cfg} if backend_cfg is not None else {}))
+    states = 0
 
     with robot, Bus(cfg.bus, cfg.service) as bus:
-        def on_command(cmd: JointCommand) -> None:
-            robot.send_command(cmd)
-            latency_ms.append((now_ns() - cmd.stamp_ns) * 1e-6)
-            counts["commands"] += 1
-            last_mode["mode"] = cmd.mode
-
-        bus.subscriber(JOINT_COMMAND, callback=on_command)
+        bridge = _Bridge(robot, cfg.guard)
+        bus.subscriber(SAFETY, callback=bridge.on_safety)
+        bus.subscriber(JOINT_COMMAND, callback=bridge.on_command)
         pub = bus.publisher(ROBOT_STATE)
         dt = 1.0 / cfg.state_rate_hz
         t_end = None if cfg.duration_s is None else time.perf_counter() + cfg.duration_s
         next_t = time.perf_counter()
         lat_p99 = 0.0
         while not stop.is_set() and (t_end is None or time.perf_counter() < t_end):
-            pub.put(robot.read_state())
-            counts["states"] += 1
-            info = {"commands": counts["commands"], "command_mode": last_mode["mode"]}
+            state = robot.read_state()
+            pub.put(state)
+            bridge.on_state(state)
+            states += 1
+            fields = bridge.heartbeat_fields()
             if hasattr(robot, "real_time_factor"):
-                info["sim_rtf"] = robot.real_time_factor()
-                info["sim_time_s"] = robot.sim_time_s
-            if counts["states"] % 100 == 1:
-                lat_p99 = _p99(latency_ms)
-            bus.heartbeat("running", rates_hz={"state": pub.rate.rate_hz()}, info=info,
-                          latencies_ms={"command_p99": lat_p99})
+                fields["info"]["sim_rtf"] = robot.real_time_factor()
+                fields["info"]["sim_time_s"] = robot.sim_time_s
+            if states % 100 == 1:
+                lat_p99 = _p99(bridge.latency_ms)
+            bus.heartbeat("running", rates_hz={"state": pub.rate.rate_hz(), "command": bridge.rate.rate_hz()},
+                          latencies_ms={"command_p99": lat_p99}, **fields)
             next_t += dt
             delay = next_t - time.perf_counter()
             if delay > 0:
                 time.sleep(delay)
             elif delay < -0.5:
                 next_t = time.perf_counter()
-        result = dict(counts)
-        if latency_ms:
-            result["command_latency_p50_ms"] = float(np.percentile(list(latency_ms), 50))
-            result["command_latency_p99_ms"] = _p99(latency_ms)
+        fields = bridge.heartbeat_fields()
+        result = {"states": states, **fields["info"], **fields["errors"]}
+        if bridge.latency_ms:
+            result["command_latency_p50_ms"] = float(np.percentile(list(bridge.latency_ms), 50))
+            result["command_latency_p99_ms"] = _p99(bridge.latency_ms)
         if hasattr(robot, "real_time_factor"):
             result["sim_rtf"] = robot.real_time_factor()
-        bus.heartbeat("stopped", force=True, info=result)
+        bus.heartbeat("stopped", force=True, errors=fields["errors"], info=result)
     return result

@@ -1,0 +1,144 @@
+"""The robot bridge's command guard: unit tests on constructed commands, then the bridge
+on a real bus with the simulated G1 and the live controller while a second publisher
+sends bad commands, and the e-stop latch."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from common.bus import Bus
+from common.errors import ConfigError
+from common.g1 import NUM_JOINTS, POS_LOWER, POS_UPPER
+from common.messages import Heartbeat, JointCommand, RobotState, SafetyCommand, decode, encode, now_ns
+from common.topics import HEARTBEAT, JOINT_COMMAND, ROBOT_STATE, SAFETY
+from services.controller import ControllerConfig, SafetyConfig
+from services.controller import synthetic
+from services.controller.service import run as run_controller
+from services.controller.twist2 import TWIST2_DEFAULT_POS, TWIST2_KD, TWIST2_KP
+from services.robot.guard import CommandGuard, GuardConfig
+from services.robot.mujoco_sim import SimConfig
+from services.robot.service import RobotServiceConfig
+from services.robot.service import run as run_robot
+
+MS = 1_000_000
+
+
+def cmd(seq: int, stamp_ns: int, q=TWIST2_DEFAULT_POS, kp=TWIST2_KP, kd=TWIST2_KD, source: str = "controller"):
+    return JointCommand(stamp_ns=stamp_ns, seq=seq, source=source, q_des=np.array(q, float),
+                        kp=np.array(kp, float), kd=np.array(kd, float))
+
+
+def step_1rad(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """q moved by 1 rad on every joint whose limits leave room for it (and that mask)."""
+    up, down = q + 1.0 < POS_UPPER, q - 1.0 > POS_LOWER
+    return np.where(up, q + 1.0, np.where(down, q - 1.0, q)), up | down
+
+
+# ============================================================================ unit tests
+
+
+def test_legitimate_commands_pass_unchanged():
+    guard = CommandGuard()
+    t = 10**18
+    damping = cmd(1, t, kp=np.zeros(NUM_JOINTS), kd=np.full(NUM_JOINTS, SafetyConfig().damping_kd))
+    assert guard.check(damping, t) is damping
+    for k in range(2, 6):  # tracker gains, moving 0.05 rad per command
+        c = cmd(k, t + k * 20 * MS, q=TWIST2_DEFAULT_POS + 0.05 * k)
+        assert guard.check(c, t + k * 20 * MS + 3 * MS) is c
+    assert guard.accepted == 5 and not guard.rejected and guard.clamped == 0
+    # The caps sit above every gain a legitimate controller sends (TWIST2, the sim's hold gains).
+    cfg = GuardConfig()
+    assert np.all(np.asarray(cfg.kp_max) >= 1.5 * TWIST2_KP)
+    assert np.all(np.asarray(cfg.kd_max) >= np.maximum(1.5 * TWIST2_KD, SafetyConfig().damping_kd))
+    assert np.all(np.asarray(cfg.kp_max) >= SimConfig().hold_kp) and np.all(np.asarray(cfg.kd_max) >= SimConfig().hold_kd)
+
+
+@pytest.mark.parametrize("reason, make", [
+    ("stale", lambda t: cmd(2, t - 51 * MS)),
+    ("stale", lambda t: cmd(2, t - 20 * 60 * 1000 * MS)),  # a 20-minute-old replayed command
+    ("future", lambda t: cmd(2, t + 21 * MS)),
+    ("future", lambda t: cmd(2, t + 3600 * 1000 * MS)),  # a laptop clock an hour ahead
+    ("foreign", lambda t: cmd(2, t, source="replay")),
+    ("foreign", lambda t: cmd(2, t, source="")),
+    ("sequence", lambda t: cmd(1, t)),
+    ("sequence", lambda t: cmd(0, t)),
+])
+def test_each_rejection_is_counted_and_not_applied(reason, make):
+    guard = CommandGuard()
+    t = 10**18
+    first = cmd(1, t - 10 * MS)
+    assert guard.check(first, t - 5 * MS) is first
+    assert guard.check(make(t), t) is None
+    assert dict(guard.rejected) == {reason: 1} and guard.accepted == 1
+    nxt = cmd(2, t + 20 * MS)  # the guard's state was not moved by the rejected command
+    assert guard.check(nxt, t + 21 * MS) is nxt
+
+
+def test_estop_refuses_everything_until_cleared():
+    guard = CommandGuard()
+    t = 10**18
+    guard.estop = True
+    assert guard.check(cmd(1, t), t) is None and guard.check(cmd(2, t, source="x"), t) is None
+    assert dict(guard.rejected) == {"estop": 2}
+    guard.estop = False
+    assert guard.check(cmd(3, t), t) is not None
+
+
+def test_sequence_restart_only_after_a_gap():
+    cfg = GuardConfig(seq_reset_s=0.5)
+    guard = CommandGuard(cfg)
+    t = 10**18
+    for k in range(1, 101):
+        assert guard.check(cmd(k, t + k * 20 * MS), t + k * 20 * MS) is not None
+    t_last = t + 100 * 20 * MS
+    # A restarted controller (seq 1 again) is refused while commands were accepted within 0.5 s ...
+    assert guard.check(cmd(1, t_last + 400 * MS), t_last + 400 * MS) is None
+    assert guard.rejected["sequence"] == 1
+    # ... and taken once nothing was accepted for seq_reset_s; its seq then counts from there.
+    assert guard.check(cmd(1, t_last + 510 * MS), t_last + 510 * MS) is not None
+    assert guard.check(cmd(2, t_last + 530 * MS), t_last + 530 * MS) is not None
+    assert guard.check(cmd(100, t_last + 540 * MS), t_last + 540 * MS) is not None
+    assert guard.check(cmd(3, t_last + 560 * MS), t_last + 560 * MS) is None
+
+
+def test_clamps_limits_gains_and_step():
+    cfg = GuardConfig(max_step_rad=0.25)
+    guard = CommandGuard(cfg)
+    t = 10**18
+    q0 = np.array(TWIST2_DEFAULT_POS)
+    guard.set_reference(q0)
+    # Out of the joint limits on every joint: into the limits, then at most one step from q0.
+    out = guard.check(cmd(1, t, q=POS_UPPER + 1.0), t)
+    assert out is not None and guard.clamps["q_limit"] == 1 and guard.clamps["step"] == 1
+    np.testing.assert_allclose(out.q_des, np.minimum(POS_UPPER, q0 + 0.25))
+    assert np.all(out.q_des <= POS_UPPER) and np.all(np.abs(out.q_des - q0) <= 0.25 + 1e-12)
+    # 10x gains: capped per joint.
+    q1 = out.q_des
+    out = guard.check(cmd(2, t, q=q1, kp=10 * TWIST2_KP, kd=10 * TWIST2_KD), t)
+    np.testing.assert_array_equal(out.kp, cfg.kp_max)
+    np.testing.assert_array_equal(out.kd, np.minimum(10 * TWIST2_KD, cfg.kd_max))
+    assert np.all(out.kp < 10 * TWIST2_KP) and guard.clamps["kp"] == 1 and guard.clamps["kd"] == 1
+    np.testing.assert_array_equal(out.q_des, q1)
+    # A 1 rad step from the last applied q_des on every joint with room for it: 0.25 rad of it.
+    q_step, room = step_1rad(q1)
+    assert room.sum() >= 20
+    out = guard.check(cmd(3, t, q=q_step), t)
+    np.testing.assert_allclose(np.abs(out.q_des - q1), np.where(room, 0.25, 0.0))
+    assert guard.clamps["step"] == 2 and guard.clamped == 3
+    assert guard.clamps_text() == "q_limit=1,kp=1,kd=1,step=2"
+    assert not guard.rejected
+
+
+def test_bad_config_is_a_clear_error():
+    with pytest.raises(ConfigError, match="kp_max"):
+        GuardConfig(kp_max=(1.0,) * 3)
+    with pytest.raises(ConfigError, match="damping_kd"):
+        GuardConfig(damping_kd=50.0)
+    with pytest.raises(ConfigError, match="max_age_s"):
+        GuardConfig(max_age_s=0)
