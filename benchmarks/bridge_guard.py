@@ -53,27 +53,27 @@ KINDS = ("stale", "future", "foreign", "sequence", "limit", "gains", "step")
 
 
 class Rig:
-    """Router, bridge, controller, reference and a monitor on one loopback bus."""
+    """Router, bridge, controller, reference and a monitor on one loopback bus.
 
-    def __init__(self, tmp: Path, motion: str = "stand"):
-        with socket.socket() as sock:  # a free loopback port
-            sock.bind(("127.0.0.1", 0))
-            endpoint = f"tcp/127.0.0.1:{sock.getsockname()[1]}"
-        self.router = open_session(BusConfig(mode="router", listen=(endpoint,), connect=()))
+    Args:
+        tmp: Where the controller's tick log goes.
+        motion: The synthetic reference (looped).
+        endpoint: An existing router; None starts one on a free loopback port.
+    """
+
+    def __init__(self, tmp: Path, motion: str = "stand", endpoint: str | None = None):
+        self.router = None
+        if endpoint is None:
+            with socket.socket() as sock:  # a free loopback port
+                sock.bind(("127.0.0.1", 0))
+                endpoint = f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+            self.router = open_session(BusConfig(mode="router", listen=(endpoint,), connect=()))
         self.bus_cfg = BusConfig(robot_id="bench", connect=(endpoint,))
         self.log = tmp / "ticks.jsonl"
         self.stop = threading.Event()
         self.out: dict = {}
         ccfg = ControllerConfig(bus=self.bus_cfg, log_path=str(self.log), safety=SafetyConfig(ramp_s=0.5))
         rcfg = RobotServiceConfig(bus=self.bus_cfg, sim=SimConfig(mode="realtime", table=False))
-        self.threads = [
-            threading.Thread(target=lambda: self.out.setdefault("robot", run_robot(rcfg, self.stop))),
-            threading.Thread(target=lambda: self.out.setdefault("controller", run_controller(ccfg, self.stop))),
-            threading.Thread(target=lambda: synthetic.publish(motion, self.bus_cfg, duration_s=3600, loop=True,
-                                                              stop=self.stop)),
-        ]
-        for t in self.threads:
-            t.start()
         self.lock = threading.Lock()
         self.beats: dict[str, dict] = {}
         self.live: JointCommand | None = None
@@ -87,6 +87,14 @@ class Rig:
         self.rogue = self.mon.session.declare_publisher(self.mon.key(JOINT_COMMAND),
                                                         **JOINT_COMMAND.qos.publisher_kwargs())
         self.safety = self.mon.publisher(SAFETY)
+        self.threads = [
+            threading.Thread(target=lambda: self.out.setdefault("robot", run_robot(rcfg, self.stop))),
+            threading.Thread(target=lambda: self.out.setdefault("controller", run_controller(ccfg, self.stop))),
+            threading.Thread(target=lambda: synthetic.publish(motion, self.bus_cfg, duration_s=3600, loop=True,
+                                                              stop=self.stop)),
+        ]
+        for t in self.threads:
+            t.start()
 
     def _on_beat(self, hb) -> None:
         with self.lock:
@@ -185,7 +193,8 @@ class Rig:
         finally:
             for t in self.threads:
                 t.join(20)
-            self.router.close()
+            if self.router is not None:
+                self.router.close()
 
     def ticks(self) -> list[dict]:
         return [json.loads(line) for line in self.log.read_text().splitlines()]

@@ -4,27 +4,19 @@ sends bad commands, and the e-stop latch."""
 
 from __future__ import annotations
 
-import json
-import threading
 import time
 
 import numpy as np
 import pytest
-import zenoh
 
-from common.bus import Bus
+from benchmarks.bridge_guard import KINDS, Rig, counters, delta, modes
 from common.errors import ConfigError
 from common.g1 import NUM_JOINTS, POS_LOWER, POS_UPPER
-from common.messages import Heartbeat, JointCommand, RobotState, SafetyCommand, decode, encode, now_ns
-from common.topics import HEARTBEAT, JOINT_COMMAND, ROBOT_STATE, SAFETY
-from services.controller import ControllerConfig, SafetyConfig
-from services.controller import synthetic
-from services.controller.service import run as run_controller
+from common.messages import JointCommand, SafetyCommand, now_ns
+from services.controller import SafetyConfig
 from services.controller.twist2 import TWIST2_DEFAULT_POS, TWIST2_KD, TWIST2_KP
 from services.robot.guard import CommandGuard, GuardConfig
 from services.robot.mujoco_sim import SimConfig
-from services.robot.service import RobotServiceConfig
-from services.robot.service import run as run_robot
 
 MS = 1_000_000
 
@@ -142,3 +134,57 @@ def test_bad_config_is_a_clear_error():
         GuardConfig(damping_kd=50.0)
     with pytest.raises(ConfigError, match="max_age_s"):
         GuardConfig(max_age_s=0)
+
+
+# ============================================================================ on the bus
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    """Bridge (sim) + TWIST2 controller + standing reference, active, and a monitor."""
+    rig = Rig(tmp_path_factory.mktemp("guard"))
+    try:
+        rig.wait_active()
+        yield rig
+    finally:
+        rig.close()
+
+
+def test_second_publisher_is_never_applied_as_sent(live):
+    """Acceptance 1: stale, future, foreign, out-of-sequence commands rejected by reason;
+    out-of-limit, 10x-gain and 1 rad-step commands (spoofing the controller's source and
+    its next seq) applied only clamped; the robot stands and the live commands flow."""
+    n = 5
+    t0 = time.perf_counter()
+    c0 = counters(live.beat("robot", after=t0))
+    for kind in KINDS:
+        live.send_bad(kind, n, rate_hz=10.0)
+    t1 = time.perf_counter()
+    beat = live.beat("robot", after=t1 + 0.05)
+    d = delta(c0, counters(beat))
+    ctrl = live.beat("controller", after=t1)
+    ticks = live.ticks()
+    assert d["rejected_foreign"] == n and d["rejected_future"] == n
+    assert d["rejected_stale"] >= n
+    assert d["rejected_sequence"] >= n + 3 * n  # the spoofed seqs also cost the live controller one each
+    assert d["clamp_kp"] == n and d["clamp_kd"] == n and d["clamp_q_limit"] == n
+    assert d["clamp_step"] >= 2 * n and d["clamped"] >= 3 * n
+    assert beat["info"]["command_source"] == "controller" and beat["rates_hz"]["command"] > 40
+    assert ctrl["state"] == "active" and modes(ticks, t0, t1) == {"active": 1.0}
+    assert live.min_z(t0, t1) > 0.5
+    assert not beat["info"]["estop"] and not beat["info"]["damping"]
+
+
+def test_estop_latches_damping_and_refuses_commands_until_rearm(live):
+    t0 = time.perf_counter()
+    live.safety.put(SafetyCommand(stamp_ns=now_ns(), action="estop", reason="test"))
+    first = live.beat("robot", after=t0 + 0.05)
+    later = live.beat("robot", after=time.perf_counter() + 0.3)
+    assert first["info"]["estop"] and first["info"]["damping"] and "estop_latency_ms" in first["info"]
+    assert later["info"]["commands"] == first["info"]["commands"]  # nothing applied while latched
+    assert later["errors"]["guard_estop"] > first["errors"].get("guard_estop", 0)  # the live commands refused
+    t1 = time.perf_counter()
+    live.safety.put(SafetyCommand(stamp_ns=now_ns(), action="rearm", reason="test"))
+    after = live.beat("robot", after=t1 + 0.3)
+    assert not after["info"]["estop"] and not after["info"]["damping"]
+    assert after["info"]["commands"] > later["info"]["commands"]
