@@ -88,7 +88,10 @@ def fake_robot_main(domain: int, mode_machine: int, initial_mode: str, rate_hz: 
 
     lock = threading.Lock()
     rec = {"cmds": 0, "bad": [], "cmds_before_release": 0, "checks": 0, "releases": 0, "last": None,
-           "states": 0, "mode": initial_mode, "paused": False}
+           "states": 0, "mode": initial_mode, "paused": False,
+           # Over every LowCmd, per motor: the extremes of q, kp, kd, the largest |q| change
+           # from the previous LowCmd, and the distinct kp of motor 0 (values as float32).
+           "q_min": None, "q_max": None, "kp_max": None, "kd_max": None, "step_max": None, "kp0": []}
 
     def on_cmd(reader) -> None:
         for cmd in reader.take(64):
@@ -112,7 +115,16 @@ def fake_robot_main(domain: int, mode_machine: int, initial_mode: str, rate_hz: 
                     rec["cmds_before_release"] += 1
                 if problems:
                     rec["bad"].append(problems)
-                rec["last"] = {k: [getattr(m, k) for m in cmd.motor_cmd] for k in ("q", "kp", "kd")}
+                last = {k: [getattr(m, k) for m in cmd.motor_cmd] for k in ("q", "kp", "kd")}
+                if rec["last"] is not None:
+                    step = [abs(a - b) for a, b in zip(last["q"], rec["last"]["q"])]
+                    rec["step_max"] = step if rec["step_max"] is None else list(map(max, rec["step_max"], step))
+                for key, k, fn in (("q_min", "q", min), ("q_max", "q", max), ("kp_max", "kp", max),
+                                   ("kd_max", "kd", max)):
+                    rec[key] = last[k] if rec[key] is None else list(map(fn, rec[key], last[k]))
+                if last["kp"][0] not in rec["kp0"]:
+                    rec["kp0"].append(last["kp"][0])
+                rec["last"] = last
 
     def on_request(reader) -> None:
         for req in reader.take(16):
@@ -290,6 +302,112 @@ def test_bridge_against_fake_g1(fake_robot):
     assert last["kp"][NUM_JOINTS:] == [0.0] * (HG_MOTORS - NUM_JOINTS)
     assert rate > 100, f"bridge took LowState at only {rate:.0f} Hz"
     print(f"LowState taken at {rate:.0f} Hz; fake robot published at its 500 Hz target")
+
+
+def test_bridge_guard_against_fake_g1(fake_robot, bus_config):
+    """Acceptance 6: the bridge's guard and e-stop with the unitree backend.
+
+    A controller publishes at 50 Hz; a second publisher sends stale, future, foreign and
+    out-of-sequence commands (kp 33 on motor 0: a value nothing else sends) and, with the
+    controller's source and its next seq, out-of-limit, 10x-gain and 1 rad-step commands.
+    Over every LowCmd the fake G1 received, nothing rejected arrived and nothing exceeded
+    the limits, the gain caps or the step bound; an e-stop reaches it as damping.
+    """
+    from common.bus import Bus
+    from common.g1 import POS_LOWER, POS_UPPER
+    from common.messages import Heartbeat, JointCommand, SafetyCommand, decode, encode, now_ns
+    from common.topics import HEARTBEAT, JOINT_COMMAND, SAFETY
+    from services.controller.twist2 import TWIST2_KD, TWIST2_KP
+    from services.robot.guard import GuardConfig
+    from services.robot.service import RobotServiceConfig, run
+    from services.robot.unitree import UnitreeConfig
+
+    guard = GuardConfig()
+    q0 = np.array(STATE_Q[:NUM_JOINTS])
+    cfg = RobotServiceConfig(backend="unitree", bus=bus_config,
+                             unitree=UnitreeConfig(domain_id=fake_robot.domain, release_wait_s=0.05))
+    stop = threading.Event()
+    out: dict = {}
+    bridge = threading.Thread(target=lambda: out.setdefault("robot", run(cfg, stop)))
+    beats: list = []
+    bridge.start()
+    try:
+        with Bus(bus_config, "controller") as ctrl, Bus(bus_config, "rogue") as rogue_bus:
+            rogue_bus.session.declare_subscriber(rogue_bus.key(HEARTBEAT, service="robot"),
+                                                 lambda s: beats.append(decode(s.payload.to_bytes(), Heartbeat)))
+            pub = ctrl.publisher(JOINT_COMMAND)
+            rogue = rogue_bus.session.declare_publisher(rogue_bus.key(JOINT_COMMAND),
+                                                        **JOINT_COMMAND.qos.publisher_kwargs())
+            safety = rogue_bus.publisher(SAFETY)
+
+            def legit() -> None:
+                pub.put(JointCommand(stamp_ns=now_ns(), q_des=q0, kp=TWIST2_KP, kd=TWIST2_KD))
+                time.sleep(0.02)
+
+            def spoof(stamp_ns, seq, source="controller", q=q0, kp=None, kd=TWIST2_KD) -> None:
+                if kp is None:
+                    kp = np.r_[33.0, TWIST2_KP[1:]]
+                rogue.put(encode(JointCommand(stamp_ns=stamp_ns, seq=seq, source=source, q_des=np.asarray(q, float),
+                                              kp=np.asarray(kp, float), kd=np.asarray(kd, float))))
+
+            up, down = q0 + 1.0 < POS_UPPER, q0 - 1.0 > POS_LOWER
+            q_step = np.where(up, q0 + 1.0, np.where(down, q0 - 1.0, q0))
+            deadline = time.monotonic() + 20
+            while not beats and time.monotonic() < deadline:  # the bridge is up (DDS connect, release)
+                legit()
+            n = 5
+            for _ in range(n):
+                for bad in (lambda: spoof(now_ns() - int(1e9), pub.seq + 1),  # stale
+                            lambda: spoof(now_ns() + int(3600e9), pub.seq + 1),  # future
+                            lambda: spoof(now_ns(), pub.seq + 1, source="replay"),  # foreign
+                            lambda: spoof(now_ns(), pub.seq - 3),  # sequence
+                            lambda: spoof(now_ns(), pub.seq + 1, q=POS_UPPER + 1.0, kp=TWIST2_KP),  # limit
+                            lambda: spoof(now_ns(), pub.seq + 1, kp=10 * TWIST2_KP, kd=10 * TWIST2_KD),  # gains
+                            lambda: spoof(now_ns(), pub.seq + 1, q=q_step, kp=TWIST2_KP)):  # 1 rad step
+                    bad()
+                    legit()
+                    legit()
+            time.sleep(0.6)
+            guarded = beats[-1]
+            rec = fake_robot.snapshot()
+            safety.put(SafetyCommand(stamp_ns=now_ns(), action="estop", reason="test"))
+            for _ in range(10):
+                legit()  # refused while latched
+            estopped = fake_robot.snapshot()
+            time.sleep(0.6)
+            latched = beats[-1]
+            safety.put(SafetyCommand(stamp_ns=now_ns(), action="rearm", reason="test"))
+            deadline = time.monotonic() + 3  # a LowState gap on a loaded host can refuse a few (StaleError)
+            while time.monotonic() < deadline:
+                legit()
+                rearmed = fake_robot.snapshot()
+                if rearmed["last"]["kp"][0] > 0:
+                    break
+    finally:
+        stop.set()
+        bridge.join(20)
+
+    err, info = guarded.errors, guarded.info
+    assert err.get("guard_future") == n and err.get("guard_foreign") == n
+    assert err.get("guard_stale", 0) >= n  # plus controller commands delayed > max_age_s on a loaded host
+    assert err.get("guard_sequence", 0) >= n  # plus the controller commands that followed a spoof
+    assert info["guard_clamped"] >= 3 * n and info["command_source"] == "controller"
+    assert rec["bad"] == [] and rec["cmds"] > 50
+    assert 33.0 not in rec["kp0"]  # no rejected command reached the robot
+    m = slice(0, NUM_JOINTS)
+    assert np.all(np.array(rec["kp_max"][m]) <= np.array(guard.kp_max) + 1e-3)
+    assert np.all(np.array(rec["kd_max"][m]) <= np.array(guard.kd_max) + 1e-4)
+    assert np.all(np.array(rec["q_max"][m]) <= POS_UPPER + 1e-5) and np.all(np.array(rec["q_min"][m]) >= POS_LOWER - 1e-5)
+    assert max(rec["step_max"][m]) <= guard.max_step_rad + 1e-5
+    assert max(rec["step_max"][m]) > 0.2  # the clamped spoofs did arrive, bounded
+    # E-stop: damping at once (kp 0, kd = damping_kd, q = measured), commands refused until rearm.
+    last = estopped["last"]
+    assert last["kp"][m] == [0.0] * NUM_JOINTS
+    np.testing.assert_allclose(last["kd"][m], guard.damping_kd, atol=1e-6)
+    np.testing.assert_allclose(last["q"][m], q0, atol=1e-6)
+    assert latched.info["estop"] and latched.info["damping"] and latched.errors.get("guard_estop", 0) >= 5
+    np.testing.assert_allclose(rearmed["last"]["kp"][m], TWIST2_KP, atol=1e-4)
+    assert out["robot"]["estop"] is False and out["robot"]["estops"] == 1
 
 
 def test_stale_lowstate_raises_and_sends_nothing(fake_robot):

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from common.bus import Bus, BusConfig, RateMeter
-from common.errors import ConfigError
+from common.errors import ConfigError, StaleError
 from common.g1 import NUM_JOINTS
 from common.messages import JointCommand, RobotState, SafetyCommand, now_ns
 from common.realtime import set_rt_priority
@@ -205,10 +205,13 @@ def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
         next_t = time.perf_counter()
         lat_p99 = 0.0
         while not stop.is_set() and (t_end is None or time.perf_counter() < t_end):
-            state = robot.read_state()
-            pub.put(state)
-            bridge.on_state(state)
-            states += 1
+            try:
+                state = robot.read_state()
+                pub.put(state)
+                bridge.on_state(state)
+                states += 1
+            except StaleError as err:  # a Unitree LowState gap: nothing to publish, nothing sent
+                bus.errors.add(err, "robot state")
             fields = bridge.heartbeat_fields()
             if hasattr(robot, "real_time_factor"):
                 fields["info"]["sim_rtf"] = robot.real_time_factor()
