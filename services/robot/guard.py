@@ -80,7 +80,7 @@ class GuardConfig:
     seq_reset_s: float = 0.5
     kp_max: tuple[float, ...] = _KP_MAX
     kd_max: tuple[float, ...] = _KD_MAX
-    max_step_rad: float = 0.25
+    max_step_rad: float = 0.5
     damping_kd: float = 2.0
     hold_timeout_s: float = 0.1
 
