@@ -13,15 +13,19 @@ backend's ``send_command`` (one place, every backend). The bridge also acts on i
   backend gets a damping command (kp = 0, kd = ``guard.damping_kd``, q_des = measured q)
   and every JointCommand is refused (counted ``estop``) until ``rearm``. Nothing of it
   waits for the controller, so it works while the controller is hung.
-- **command timeout**: once commands have flowed, no accepted command for
-  ``guard.hold_timeout_s`` hands the robot to :meth:`_Bridge.on_command_timeout` (today:
-  damping); the next accepted command takes over again. Before the first command the
-  backend holds its start pose by itself (the sim's hold gains, a real G1's gantry) and
-  the bridge leaves it alone.
+- **command timeout → standby**: once commands have flowed, no accepted command for
+  ``guard.hold_timeout_s`` hands the robot to the :class:`~services.robot.standby.Standby`
+  (the controller's tracker, kept warm in this process, holding a standing reference
+  from the current pose) at the tracker's 50 Hz. The bridge damps on its own only when
+  the standby cannot hold (disabled, failed, or the robot already falling). The next
+  accepted command takes over again, its step from the standby's last q_des limited by
+  the guard (a restarted controller also ramps in by itself). Before the first command
+  the backend holds its start pose by itself (the sim's hold gains, a real G1's gantry)
+  and the bridge leaves it alone.
 
-While the bridge damps (either reason) it re-sends its damping command every state
-period with the newest measured q, which is also where the guard limits the next
-command's step from.
+While the bridge damps (e-stop, or a standby that cannot hold) it re-sends its damping
+command every state period with the newest measured q, which is also where the guard
+limits the next command's step from.
 """
 
 from __future__ import annotations
@@ -43,6 +47,7 @@ from common.topics import JOINT_COMMAND, ROBOT_STATE, SAFETY
 from services.robot.base import Robot, make_robot
 from services.robot.guard import CommandGuard, GuardConfig
 from services.robot.mujoco_sim import SimConfig
+from services.robot.standby import Standby, StandbyConfig
 from services.robot.unitree import UnitreeConfig
 
 __all__ = ["RobotServiceConfig", "run"]
@@ -57,6 +62,7 @@ class RobotServiceConfig:
         sim: Simulator settings (``mujoco`` only; the mode is forced to realtime).
         unitree: DDS settings (``unitree`` only).
         guard: The command guard's limits, the damping command and the command timeout.
+        standby: The standby standing policy that holds the robot when commands stop.
         state_rate_hz: RobotState publish rate [Hz]; also the period the e-stop and the
             command timeout act within.
         bus: How to reach the bus.
@@ -73,6 +79,7 @@ class RobotServiceConfig:
     sim: SimConfig = field(default_factory=lambda: SimConfig(mode="realtime"))
     unitree: UnitreeConfig = field(default_factory=UnitreeConfig)
     guard: GuardConfig = field(default_factory=GuardConfig)
+    standby: StandbyConfig = field(default_factory=StandbyConfig)
     state_rate_hz: float = 200.0
     bus: BusConfig = field(default_factory=BusConfig)
     duration_s: float | None = None
@@ -90,10 +97,14 @@ class _Bridge:
     threads (commands, safety) and the state loop, serialised by one lock so that no
     command passes the guard before a latch and reaches the backend after it."""
 
-    def __init__(self, robot: Robot, cfg: GuardConfig):
+    def __init__(self, robot: Robot, cfg: GuardConfig, standby: Standby, ticks_per_step: int):
         self.robot = robot
         self.cfg = cfg
         self.guard = CommandGuard(cfg)
+        self.standby = standby
+        self.ticks_per_step = ticks_per_step  # state periods per standby (tracker) tick
+        self._k = 0  # state periods seen
+        self._last_cmd: JointCommand | None = None  # the last accepted command
         self.lock = threading.Lock()
         self.applied = 0
         self.rate = RateMeter()
@@ -116,6 +127,9 @@ class _Bridge:
                 return
             self.robot.send_command(out)
             self.damping = False
+            if self.standby.engaged:
+                self.standby.disengage()
+            self._last_cmd = out
             self._last_accept_mono = time.monotonic()
             self.applied += 1
             self.source, self.mode = out.source, out.mode
@@ -126,6 +140,7 @@ class _Bridge:
         with self.lock:
             if msg.action == "estop":
                 self.guard.estop = True
+                self.standby.disengage()
                 self._damp()
                 self.estop_latency_ms = (now_ns() - msg.stamp_ns) * 1e-6
                 self.estops += 1
@@ -137,23 +152,35 @@ class _Bridge:
         """Once per state period, with the newest measured state."""
         with self.lock:
             self._q_meas = np.asarray(state.q, float)
+            tracker_tick = self._k % self.ticks_per_step == 0
+            self._k += 1
             if self.damping:
                 self._damp()
             elif self._last_accept_mono is None:  # the backend holds its start pose by itself
                 self.guard.set_reference(self._q_meas)
             elif time.monotonic() - self._last_accept_mono > self.cfg.hold_timeout_s:
-                self.timeouts += 1
-                self.on_command_timeout(state)
+                self.on_command_timeout(state, tracker_tick)
+            elif tracker_tick:
+                self.standby.observe(state, self._last_cmd)
 
-    def on_command_timeout(self, state: RobotState) -> None:
+    def on_command_timeout(self, state: RobotState, tracker_tick: bool) -> None:
         """No accepted command for ``hold_timeout_s`` (after commands had flowed).
 
-        The seam of the standby standing policy: it is to run first and drive the robot
-        (its commands applied like :meth:`_damp`'s, through the backend, with
-        ``info.standby`` True), the bridge damping only if it fails. Until then: damp.
-        Called under :attr:`lock`.
+        The standby takes over at once (blending from the last applied q_des) and then
+        steps at the tracker's rate; when it cannot hold, the bridge damps. Called under
+        :attr:`lock`.
         """
-        self._damp()
+        if not self.standby.engaged:
+            self.timeouts += 1
+            self.standby.engage(state, None if self._last_cmd is None else self._last_cmd.q_des)
+        elif not tracker_tick:
+            return
+        cmd = self.standby.step(state)
+        if cmd is None:
+            self._damp()
+            return
+        self.robot.send_command(cmd)
+        self.guard.set_reference(np.asarray(cmd.q_des, float))
 
     def _damp(self) -> None:
         """Send the bridge's damping command: kp = 0, kd = ``damping_kd``, q_des = measured q.
@@ -175,8 +202,9 @@ class _Bridge:
             errors = {f"guard_{r}": n for r, n in g.rejected.items() if n}
             info = {"commands": self.applied, "command_mode": self.mode, "command_source": self.source,
                     "guard_rejected": sum(g.rejected.values()), "guard_clamped": g.clamped,
-                    "guard_clamps": g.clamps_text(), "estop": g.estop, "standby": False,
-                    "damping": self.damping, "command_timeouts": self.timeouts, "estops": self.estops}
+                    "guard_clamps": g.clamps_text(), "estop": g.estop,
+                    "standby": self.standby.engaged and self.standby.fault is None,
+                    "standby_fault": self.standby.fault or "", "damping": self.damping, "command_timeouts": self.timeouts, "estops": self.estops}
             if self.estop_latency_ms is not None:
                 info["estop_latency_ms"] = self.estop_latency_ms
         return {"errors": errors, "info": info}
@@ -193,10 +221,11 @@ def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
     set_rt_priority(cfg.rt_priority, "robot")  # before any thread starts: they inherit it
     backend_cfg = {"mujoco": replace(cfg.sim, mode="realtime"), "unitree": cfg.unitree}.get(cfg.backend)
     robot = make_robot(cfg.backend, **({"config": backend_cfg} if backend_cfg is not None else {}))
+    standby = Standby(cfg.standby)  # before the robot connects: a missing checkpoint fails here
     states = 0
 
     with robot, Bus(cfg.bus, cfg.service) as bus:
-        bridge = _Bridge(robot, cfg.guard)
+        bridge = _Bridge(robot, cfg.guard, standby, max(1, round(cfg.state_rate_hz * standby.dt_s)))
         bus.subscriber(SAFETY, callback=bridge.on_safety)
         bus.subscriber(JOINT_COMMAND, callback=bridge.on_command)
         pub = bus.publisher(ROBOT_STATE)
