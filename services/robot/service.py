@@ -113,6 +113,7 @@ class _Bridge:
         self.damping = False  # the bridge's own damping command is what the backend applies
         self.timeouts = 0
         self.estops = 0
+        self.takeover_ms: float | None = None  # last accepted command → standby engaged, last timeout
         self.latency_ms: collections.deque[float] = collections.deque(maxlen=3000)  # stamp → applied
         self.estop_latency_ms: float | None = None  # SafetyCommand stamp → damping applied, last latch
         self._last_accept_mono: float | None = None  # None: no command accepted yet
@@ -172,6 +173,7 @@ class _Bridge:
         """
         if not self.standby.engaged:
             self.timeouts += 1
+            self.takeover_ms = (time.monotonic() - self._last_accept_mono) * 1e3
             self.standby.engage(state, None if self._last_cmd is None else self._last_cmd.q_des)
         elif not tracker_tick:
             return
@@ -205,6 +207,8 @@ class _Bridge:
                     "guard_clamps": g.clamps_text(), "estop": g.estop,
                     "standby": self.standby.engaged and self.standby.fault is None,
                     "standby_fault": self.standby.fault or "", "damping": self.damping, "command_timeouts": self.timeouts, "estops": self.estops}
+            if self.takeover_ms is not None:
+                info["takeover_ms"] = self.takeover_ms
             if self.estop_latency_ms is not None:
                 info["estop_latency_ms"] = self.estop_latency_ms
         return {"errors": errors, "info": info}
