@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 import time
@@ -12,8 +13,10 @@ import pytest
 
 from common.bus import Bus
 from common.errors import ConfigError
-from common.messages import CameraFrame, GripperState, KeypointFrame, Reference, now_ns
-from common.topics import GRIPPER, KEYPOINTS, REFERENCE, WRIST_CAMERA
+from common.messages import (CameraFrame, GripperState, Heartbeat, JointCommand, KeypointFrame, LowerBody, Reference,
+                             RobotState, decode, encode, now_ns)
+from common.topics import (GRIPPER, HEARTBEAT, JOINT_COMMAND, KEYPOINTS, LOWER_BODY, REFERENCE, ROBOT_STATE,
+                           WRIST_CAMERA)
 from services.recorder.background import RecorderThread
 from services.recorder.reader import read_recording
 from services.recorder.replay import ReplayConfig, replay
@@ -117,7 +120,8 @@ def test_control_topics_replay_lossless_with_a_small_lookahead_and_loop(bus_conf
     with RecorderThread(RecorderConfig(bus=bus_config, out_dir=str(tmp_path / "b"), autostart=True)) as rt:
         time.sleep(0.3)
         result = replay(ReplayConfig(file=str(original.path), bus=bus_config, progress=False, lookahead_s=0.05,
-                                     speed=4.0, loop=True, max_passes=2, keys=(REFERENCE.key("test"),)))
+                                     speed=4.0, loop=True, max_passes=2, keys=(REFERENCE.key("test"),),
+                                     control=True, force=True))
         deadline = time.monotonic() + 5
         while rt.recorder.written < result.published and time.monotonic() < deadline:
             time.sleep(0.01)
@@ -196,3 +200,106 @@ def test_replay_sends_in_receive_time_order_and_logs_each_send(bus_config, tmp_p
         assert len(due) == 5 and np.all(start <= end) and np.all(np.diff(due) >= 0)
         assert np.allclose((due - due[0]) * 1e-9, [0.0, 0.010, 0.020, 0.025, 0.030], atol=1e-6)
         assert abs(int(z["wall_minus_perf_counter_ns"]) + time.perf_counter_ns() - time.time_ns()) < 50_000_000
+
+
+def mixed_recording(path: Path, robot_id: str = "test", n: int = 10) -> tuple[Path, dict[str, int]]:
+    """An mcap holding capture, q_low, reference, joint command, robot state and a heartbeat; key → count."""
+    from services.recorder.mcap_file import McapFile
+    f = McapFile(path)
+    z29 = np.zeros(29)
+    messages = {
+        KEYPOINTS.key(robot_id): KeypointFrame(stamp_ns=0, pos_m=np.zeros((5, 3)), quat=IDENT, valid=np.ones(5, bool)),
+        GRIPPER.key(robot_id): GripperState(stamp_ns=0, width_m=[0.02, 0.04], valid=[True, True]),
+        WRIST_CAMERA.key(robot_id, side="left"): CameraFrame(stamp_ns=0, side="left", data=b"x" * 100),
+        LOWER_BODY.key(robot_id): LowerBody(stamp_ns=0, joint_pos=np.zeros(15)),
+        REFERENCE.key(robot_id): Reference(stamp_ns=0, root_pos_m=[0, 0, 0.79], root_quat=[1, 0, 0, 0],
+                                           joint_pos=z29),
+        JOINT_COMMAND.key(robot_id): JointCommand(stamp_ns=0, q_des=z29, kp=z29, kd=z29),
+        ROBOT_STATE.key(robot_id): RobotState(stamp_ns=0, q=z29, dq=z29, tau=z29, imu_quat=[1, 0, 0, 0],
+                                              imu_gyro=np.zeros(3), imu_acc=np.zeros(3)),
+        HEARTBEAT.key(robot_id, service="controller"): Heartbeat(stamp_ns=0, service="controller", state="active"),
+    }
+    channels = {key: f.channel(key, type(msg).SCHEMA) for key, msg in messages.items()}
+    t0 = now_ns() - 600 * 10**9  # recorded ten minutes ago
+    for i in range(n):
+        for j, (key, msg) in enumerate(messages.items()):
+            t = t0 + i * 10_000_000 + j * 1000
+            f.write(channels[key], encode(dataclasses.replace(msg, stamp_ns=t), seq=i + 1, source="recorded"),
+                    log_time_ns=t, publish_time_ns=t, sequence=i + 1)
+    return f.close(), {key: n for key in messages}
+
+
+def listen(bus_config, key_expr: str, got: list):
+    bus = Bus(bus_config, "listener")
+    bus.session.declare_subscriber(key_expr, lambda s: got.append(str(s.key_expr)))
+    time.sleep(0.3)
+    return bus
+
+
+def wait_count(got: list, n: int, timeout_s: float = 5.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while len(got) < n and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.2)  # anything beyond n would arrive now
+
+
+def test_default_replay_sends_only_capture_and_q_low(bus_config, tmp_path):
+    path, counts = mixed_recording(tmp_path / "mixed.mcap")
+    replayed = {KEYPOINTS.key("test"), GRIPPER.key("test"), WRIST_CAMERA.key("test", side="left"),
+                LOWER_BODY.key("test")}
+    got: list[str] = []
+    with listen(bus_config, "bifrost/test/**", got):
+        result = replay(ReplayConfig(file=str(path), bus=bus_config, progress=False, speed=5.0))
+        wait_count(got, sum(counts[k] for k in replayed))
+    data = [k for k in got if "/heartbeat/replay" not in k]  # the replay's own heartbeat is live, not recorded
+    assert set(data) == replayed and len(data) == sum(counts[k] for k in replayed)
+    assert result.published == len(data)
+    assert result.skipped_by_topic == {"reference": 10, "joint_command": 10, "robot_state": 10, "heartbeat": 10}
+    assert result.skipped == 40
+
+    # --keys still narrows (intersection): control keys stay out even when they match.
+    got.clear()
+    with listen(bus_config, "bifrost/test/**", got):
+        result = replay(ReplayConfig(file=str(path), bus=bus_config, progress=False, speed=5.0,
+                                     keys=("bifrost/test/retarget/**",)))
+        wait_count(got, 10)
+    assert [k for k in got if "/heartbeat/" not in k] == [LOWER_BODY.key("test")] * 10
+    assert result.skipped_by_topic["reference"] == 10 and result.skipped_by_topic["keys"] == 30
+
+
+def test_control_replay_needs_another_robot_id_or_force(bus_config, router_endpoint, tmp_path):
+    path, counts = mixed_recording(tmp_path / "mixed.mcap")
+    with pytest.raises(ConfigError, match="--remap-robot-id.*--force"):
+        replay(ReplayConfig(file=str(path), bus=bus_config, progress=False, control=True))
+    with pytest.raises(ConfigError, match="force only applies with control"):
+        ReplayConfig(file=str(path), force=True)
+    out = subprocess.run([sys.executable, "-m", "services.recorder.replay", str(path), "--bus.robot-id", "test",
+                          "--bus.connect", router_endpoint, "--control", "--no-progress"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode != 0 and "--force" in out.stderr and "Traceback" not in out.stderr
+
+    # Onto another robot id: everything goes out there, nothing on the recorded id.
+    other = dataclasses.replace(bus_config, robot_id="bench")
+    got: list[str] = []
+    with listen(bus_config, "bifrost/*/**", got):
+        result = replay(ReplayConfig(file=str(path), bus=other, progress=False, speed=5.0, control=True,
+                                     remap_robot_id=True))
+        wait_count(got, sum(counts.values()))
+    data = [k for k in got if "/heartbeat/replay" not in k]
+    assert len(data) == sum(counts.values()) and all(k.startswith("bifrost/bench/") for k in data)
+    assert result.skipped == 0 and result.published == len(data)
+
+
+def test_control_force_replays_onto_the_recorded_robot(bus_config, tmp_path):
+    path, counts = mixed_recording(tmp_path / "mixed.mcap")
+    got: list[bytes] = []
+    with Bus(bus_config, "listener") as bus:
+        bus.session.declare_subscriber(JOINT_COMMAND.key("test"), lambda s: got.append(s.payload.to_bytes()))
+        time.sleep(0.3)
+        result = replay(ReplayConfig(file=str(path), bus=bus_config, progress=False, speed=5.0, control=True,
+                                     force=True))
+        wait_count(got, counts[JOINT_COMMAND.key("test")])
+    commands = [decode(b, JointCommand) for b in got]
+    assert len(commands) == 10 and {c.source for c in commands} == {"recorded"}
+    assert [c.seq for c in commands] == list(range(1, 11))
+    assert result.published == sum(counts.values()) and result.skipped == 0

@@ -1,13 +1,24 @@
 """Replay a recording onto the bus with its original timing.
 
 ``python -m services.recorder.replay FILE [--speed 2] [--loop] [--keys 'bifrost/g1/capture/**']
-[--start-offset-s 10] [--rt-priority 50]``, or :func:`replay` from Python.
+[--start-offset-s 10] [--rt-priority 50] [--control [--force]]``, or :func:`replay` from Python.
 
 Payloads go out byte for byte as recorded (``seq``, ``source`` and ``stamp_ns`` included),
 on their original keys, in receive-time (``log_time``) order; message i leaves at
 ``t0 + (log_time_i − log_time_first) / speed`` on an absolute deadline, so errors do not
-accumulate. Rejected payloads (``_rejected/…``) are never replayed; heartbeats only on
-request (a replayed heartbeat would impersonate a live service).
+accumulate. Rejected payloads (``_rejected/…``) are never replayed.
+
+A replay never drives a robot by default. Only the topics of :data:`REPLAYED_BY_DEFAULT`
+go out: the capture streams (keypoints, grippers, wrist cameras) and the recorded q_low,
+which is what a live retarget/controller would consume as a new demonstration. Every
+other key (references, robot state, joint commands, action chunks, robot cameras, safety
+commands, heartbeats, keys outside the topic table) is a *control* stream: a replayed
+heartbeat impersonates a live service, a replayed command or state fights the live
+controller. ``control=True`` adds them, and only onto a robot id other than the recorded
+one (``bus.robot_id`` + ``remap_robot_id``), unless ``force=True`` as well (the robot
+bridge's command guard still rejects replayed commands: they are stale and foreign).
+``keys`` narrows the selection further (intersection). What was left out is counted per
+topic in :attr:`ReplayResult.skipped_by_topic`.
 
 Fidelity (record → replay → record gives the same messages, timing within a few ms):
 
@@ -38,6 +49,7 @@ Fidelity (record → replay → record gives the same messages, timing within a 
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import gc
 import heapq
@@ -57,11 +69,17 @@ from tqdm import tqdm
 from common.bus import Bus, BusConfig, RateMeter
 from common.errors import ConfigError
 from common.realtime import set_rt_priority, sleep_until
-from common.topics import RECORDING, QoS, prefix, topic_for_key
+from common.topics import (GRIPPER, KEYPOINTS, LOWER_BODY, RECORDING, TOPICS, WRIST_CAMERA, QoS, Topic, prefix,
+                           topic_for_key)
 from services.recorder.reader import Recording, iter_recording
 from services.recorder.schema import REJECTED_PREFIX
 
-__all__ = ["ReplayConfig", "ReplayResult", "replay"]
+__all__ = ["REPLAYED_BY_DEFAULT", "ReplayConfig", "ReplayResult", "replay"]
+
+#: Topics a replay publishes without ``control``: the capture and recording streams.
+REPLAYED_BY_DEFAULT: tuple[Topic, ...] = (KEYPOINTS, GRIPPER, WRIST_CAMERA, LOWER_BODY)
+#: Everything else in the table goes out only with ``control``.
+_CONTROL_TOPICS: tuple[Topic, ...] = tuple(t for t in TOPICS if t not in REPLAYED_BY_DEFAULT)
 
 _SETTLE_S = 0.1
 _READ_MARGIN_S = 0.003  # stop reading this long before a deadline (one read step is <= ~1.5 ms)
@@ -70,7 +88,8 @@ _REORDER_S = 0.05  # before a message is sent, the file is read at least this fa
 
 @dataclass(frozen=True)
 class ReplayConfig:
-    """Replay settings.
+    """Replay settings. By default only capture streams (keypoints, grippers, wrist cameras)
+    and q_low are replayed; control streams need ``--control`` and another robot id, or ``--force``.
 
     Attributes:
         file: The mcap recording to replay.
@@ -78,9 +97,14 @@ class ReplayConfig:
         speed: Time scale: 2 plays twice as fast, 0.5 half as fast.
         loop: Start over at the end, until stopped (or ``max_passes``).
         max_passes: With ``loop``, stop after this many passes (0: until stopped).
-        keys: Zenoh key expressions to replay (e.g. ``bifrost/g1/capture/**``); empty: all.
+        keys: Zenoh key expressions (recorded keys, e.g. ``bifrost/g1/capture/**``); only
+            matching keys of the selected topics are replayed; empty: all selected topics.
         start_offset_s: Skip this much of the recording's beginning [s].
-        heartbeats: Replay recorded heartbeats too.
+        control: Also replay the control streams (reference, robot state, joint command,
+            action chunk, robot camera, safety, heartbeats, keys outside the topic table);
+            only onto another robot id (``bus.robot_id`` with ``remap_robot_id``) unless ``force``.
+        force: With ``control``, allow replaying control streams onto the robot id they
+            were recorded under, i.e. onto a live robot's keys.
         remap_robot_id: Replay keys recorded under another robot id onto ``bus.robot_id``.
         qos: ``lossless``: reliable + blocking on every key (topic priority and express
             kept); ``topic``: the topic table's QoS as live publishers use it.
@@ -100,7 +124,8 @@ class ReplayConfig:
     max_passes: int = 0
     keys: tuple[str, ...] = ()
     start_offset_s: float = 0.0
-    heartbeats: bool = False
+    control: bool = False
+    force: bool = False
     remap_robot_id: bool = False
     qos: Literal["lossless", "topic"] = "lossless"
     rt_priority: int = 0
@@ -124,17 +149,23 @@ class ReplayConfig:
             raise ConfigError(f"lookahead_s must be at least {_REORDER_S} s, got {self.lookahead_s}")
         if not os.path.isfile(self.file):
             raise ConfigError(f"recording {self.file!r} does not exist")
+        if self.force and not self.control:
+            raise ConfigError("force only applies with control (--control --force)")
 
 
 @dataclass
 class ReplayResult:
     """What a replay did: messages sent, passes, how late sends started (``put`` − due) [ms], and
     the longest single ``put`` [ms] (long puts mean back-pressure from the bus, not a late wake-up).
-    ``duration_s`` is playback time: first pass's clock start to the last send [s]."""
+    ``duration_s`` is playback time: first pass's clock start to the last send [s].
+    ``skipped_by_topic`` counts the messages left out by reason: a topic name (or
+    ``other`` for keys outside the table) for the control streams not selected,
+    ``keys`` for the ``keys`` filter, ``start_offset`` and ``rejected``."""
 
     published: int = 0
     passes: int = 0
     skipped: int = 0
+    skipped_by_topic: dict[str, int] = field(default_factory=dict)
     late_ms_max: float = 0.0
     late_ms_mean: float = 0.0
     late_ms_p99: float = 0.0
@@ -144,12 +175,51 @@ class ReplayResult:
     rt_priority: int = 0
 
 
-def _selected(cfg: ReplayConfig, topic: str, filters: list[zenoh.KeyExpr]) -> bool:
-    if topic.startswith(REJECTED_PREFIX) or topic.startswith("?"):
-        return False
-    if not cfg.heartbeats and "/heartbeat/" in topic:
-        return False
-    return not filters or any(f.intersects(zenoh.KeyExpr(topic)) for f in filters)
+def _recorded_topic(key: str) -> Topic | None:
+    """The table's topic of a recorded key, whatever robot id it was recorded under."""
+    parts = key.split("/", 2)
+    if len(parts) < 3 or parts[0] != "bifrost":
+        return None
+    try:
+        return topic_for_key(parts[1], key)
+    except ConfigError:  # not a valid robot id chunk: not a bifrost key
+        return None
+
+
+def _skip_reason(cfg: ReplayConfig, key: str, filters: list[zenoh.KeyExpr]) -> str | None:
+    """Why a recorded key is not replayed (None: it is)."""
+    if key.startswith(REJECTED_PREFIX) or key.startswith("?"):
+        return "rejected"
+    topic = _recorded_topic(key)
+    if topic not in REPLAYED_BY_DEFAULT and not cfg.control:
+        return topic.name if topic is not None else "other"
+    if filters and not any(f.intersects(zenoh.KeyExpr(key)) for f in filters):
+        return "keys"
+    return None
+
+
+def _check_control_target(cfg: ReplayConfig) -> None:
+    """With ``control``, refuse to replay control streams onto their recorded robot id unless forced.
+
+    Raises:
+        ConfigError: the file holds control keys that would land on their own robot id.
+    """
+    if not cfg.control or cfg.force:
+        return
+    from mcap.reader import make_reader
+    with open(cfg.file, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    if summary is None:  # an unfinalized file: no channel table; take the keys from the messages
+        keys = {m.topic for m in iter_recording(Recording(path=Path(cfg.file)))}
+    else:
+        keys = {ch.topic for ch in summary.channels.values()}
+    landing = sorted(k for k in keys if _recorded_topic(k) in _CONTROL_TOPICS and _target_key(cfg, k) == k)
+    if landing:
+        raise ConfigError(
+            f"--control would replay {len(landing)} control key(s) onto the robot they were recorded from "
+            f"(e.g. {landing[0]}), where a live controller and robot bridge may run. Replay them onto another "
+            "robot id (--bus.robot-id OTHER --remap-robot-id), leave out --control (capture and q_low only), "
+            "or add --force to send them anyway (the robot bridge's guard rejects stale, foreign commands)")
 
 
 def _target_key(cfg: ReplayConfig, topic: str) -> str:
@@ -196,7 +266,7 @@ class _Pass:
         self._read = 0
         self.read_s = float("-inf")  # offset of the latest message read
         self.ended = False
-        self.skipped = 0
+        self.skipped: collections.Counter[str] = collections.Counter()
 
     def _read_one(self) -> None:
         msg = next(self._messages, None)
@@ -206,8 +276,10 @@ class _Pass:
         if self._first_ns is None:
             self._first_ns = msg.log_time_ns
         offset_s = (msg.log_time_ns - self._first_ns) * 1e-9
-        if offset_s < self.cfg.start_offset_s or not _selected(self.cfg, msg.topic, self._filters):
-            self.skipped += 1
+        reason = "start_offset" if offset_s < self.cfg.start_offset_s else _skip_reason(self.cfg, msg.topic,
+                                                                                          self._filters)
+        if reason is not None:
+            self.skipped[reason] += 1
             return
         key = _target_key(self.cfg, msg.topic)
         pub = self.pubs.get(key)
@@ -247,6 +319,8 @@ def _save_send_log(path: str, sends: list[tuple[float, float, float, int]]) -> N
 def replay(cfg: ReplayConfig, stop: threading.Event | None = None) -> ReplayResult:
     """Publish the recording's messages with their original timing; returns figures."""
     stop = stop or threading.Event()
+    _check_control_target(cfg)
+    skipped: collections.Counter[str] = collections.Counter()
     result = ReplayResult(qos=cfg.qos, rt_priority=cfg.rt_priority)
     late: list[float] = []
     sends: list[tuple[float, float, float, int]] = []  # (due, put start, put end, bytes) with send_log
@@ -306,10 +380,10 @@ def replay(cfg: ReplayConfig, stop: threading.Event | None = None) -> ReplayResu
                     rate.tick()
                     bar.update(1)
                 stop_pass = stop.is_set()
-                bar.update(source.skipped)
+                bar.update(source.skipped.total())
                 bar.close()
                 result.published += sent
-                result.skipped += source.skipped
+                skipped.update(source.skipped)
                 result.passes += 1
                 if stop_pass or not cfg.loop or sent == 0 or result.passes == cfg.max_passes:
                     break
@@ -326,16 +400,23 @@ def replay(cfg: ReplayConfig, stop: threading.Event | None = None) -> ReplayResu
         result.late_ms_max = float(arr.max())
         result.late_ms_mean = float(arr.mean())
         result.late_ms_p99 = float(np.percentile(arr, 99))
+    result.skipped = skipped.total()
+    result.skipped_by_topic = dict(sorted(skipped.items()))
     result.put_ms_max = put_max * 1e3
     result.duration_s = max(0.0, t_end - t_start) if t_start is not None else 0.0
     return result
 
 
 if __name__ == "__main__":
-    cfg = tyro.cli(ReplayConfig)
-    out = replay(cfg)
+    try:
+        cfg = tyro.cli(ReplayConfig)
+        out = replay(cfg)
+    except ConfigError as err:
+        raise SystemExit(f"replay: {err}") from None
     if cfg.json:
         print(json.dumps(dataclasses.asdict(out)), flush=True)
     else:
+        left_out = ", ".join(f"{k}={v}" for k, v in out.skipped_by_topic.items()) or "none"
         print(f"replayed {out.published} messages in {out.passes} pass(es), {out.duration_s:.1f} s; "
-              f"late p99 {out.late_ms_p99:.2f} ms, max {out.late_ms_max:.2f} ms", flush=True)
+              f"late p99 {out.late_ms_p99:.2f} ms, max {out.late_ms_max:.2f} ms; skipped {out.skipped} "
+              f"({left_out}){'' if cfg.control else '; control streams need --control'}", flush=True)
