@@ -93,7 +93,7 @@ def fetch_status(url: str, timeout_s: float = 5.0) -> dict:
 
 
 def format_status(body: dict) -> str:
-    """The status document as a fixed-width table."""
+    """The status document as a fixed-width table, the robot's safety line and the verdict."""
     rows = [("SERVICE", "UP", "STATE", "HB AGE", "SUPERVISOR", "RATES [Hz]", "ERRORS", "WHY")]
     for name, s in body["services"].items():
         rates = " ".join(f"{k}={v:.0f}" for k, v in list(s["rates_hz"].items())[:3])
@@ -104,7 +104,26 @@ def format_status(body: dict) -> str:
                      str(errors), "; ".join(s["why"])[:90] or "ok"))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]) - 1)]
     lines = ["  ".join(c.ljust(w) for c, w in zip(r[:-1], widths)) + "  " + r[-1] for r in rows]
-    lines.append(f"robot {body['robot_id']}: {'all ok' if body['ok'] else 'NOT ok'}")
+    robot = body.get("robot") or {}
+    why = list(robot.get("why", []))
+    if robot:
+        guard = robot["guard"]
+        recent = ", ".join(f"{k}={v}" for k, v in sorted(guard["recent_by_reason"].items()))
+        lines.append(
+            f"safety: controller {robot['controller_state'] or '-'}, "
+            f"e-stop {'LATCHED (' + ', '.join(robot['estop_by']) + ')' if robot['estop'] else 'clear'}, "
+            f"standby {'DRIVING' if robot['standby'] else 'idle'}, bridge damping {'ON' if robot['damping'] else 'off'}, "
+            f"guard rejected {guard['rejected']} ({guard['recent_rejected']} in the last {guard['window_s']:g} s"
+            + (f": {recent}" if recent else "") + f"), clamped {guard['clamped']}"
+            + "".join(f"; {note}" for note in robot["notes"]))
+        for key, k in robot["control_keys"].items():
+            if k["second_publisher"]:
+                lines.append(f"  {k['why']}")
+    bad = [name for name, s in body["services"].items() if not s["ok"] and (set(s["why"]) - set(why) or not s["why"])]
+    if bad:  # services failing for their own reasons, not (only) the robot's
+        why.append(f"not ok: {', '.join(bad)}")
+    verdict = "all ok" if body["ok"] else f"NOT ok ({'; '.join(why)})" if why else "NOT ok"
+    lines.append(f"robot {body['robot_id']}: {verdict}")
     return "\n".join(lines)
 
 

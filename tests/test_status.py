@@ -11,8 +11,8 @@ import urllib.request
 import pytest
 import uvicorn
 
-from common.bus import Bus
-from common.messages import JointCommand, now_ns
+from common.bus import Bus, open_session
+from common.messages import JointCommand, encode, now_ns
 from common.topics import JOINT_COMMAND, recorder_control_key
 from services.status import Monitor, StatusConfig, create_app
 from tests.conftest import free_port
@@ -138,3 +138,150 @@ def test_read_only_without_token(status_server, monkeypatch):
     base = status_server()
     code, body = get(f"{base}/recording/stop", token="anything", method="POST")
     assert code == 403 and "BIFROST_STATUS_TOKEN" in body["detail"]
+
+
+def robot_doc(base: str, pred, timeout_s: float = 5.0) -> dict:
+    """Poll /status until ``pred(doc)`` holds; returns the last document either way."""
+    doc = {}
+
+    def check():
+        nonlocal doc
+        doc = get(f"{base}/status")[1]
+        return pred(doc)
+
+    wait_for(check, timeout_s)
+    return doc
+
+
+def test_robot_not_ok_for_controller_mode_estop_standby_and_damping(status_server, bus_config):
+    from bifrost_cli.cli import format_status
+    base = status_server(expected=("robot", "controller"), inputs=())
+    with Bus(bus_config, "robot") as robot, Bus(bus_config, "controller") as ctrl:
+        def beat(ctrl_state="active", ctrl_info=None, **robot_info):
+            ctrl.heartbeat(ctrl_state, force=True, info={"estop": False, **(ctrl_info or {})})
+            robot.heartbeat("running", force=True, info={"estop": False, "standby": False, "damping": False,
+                                                         "guard_rejected": 0, **robot_info})
+
+        beat()
+        doc = robot_doc(base, lambda d: d["ok"])
+        assert doc["ok"] and doc["robot"]["ok"] and doc["robot"]["controller_state"] == "active"
+        assert format_status(doc).splitlines()[-1] == "robot test: all ok"
+
+        beat("ramp")
+        doc = robot_doc(base, lambda d: d["robot"]["controller_state"] == "ramp")
+        assert doc["ok"] and doc["robot"]["notes"] == ["controller ramping in"]
+
+        for mode in ("hold", "damping"):
+            beat(mode)
+            doc = robot_doc(base, lambda d, m=mode: d["robot"]["controller_state"] == m)
+            assert not doc["ok"] and doc["robot"]["why"] == [f"controller in {mode}"]
+            assert doc["services"]["controller"]["why"] == [f"controller in {mode}"]
+            assert not doc["services"]["controller"]["ok"] and doc["services"]["robot"]["ok"]
+            assert format_status(doc).splitlines()[-1] == f"robot test: NOT ok (controller in {mode})"
+
+        beat("damping", estop=True)
+        doc = robot_doc(base, lambda d: d["robot"]["estop"])
+        assert not doc["ok"] and doc["robot"]["estop_by"] == ["robot bridge"]
+        assert any(w.startswith("e-stop latched (robot bridge)") for w in doc["services"]["robot"]["why"])
+        last = format_status(doc).splitlines()[-1]
+        assert last.startswith("robot test: NOT ok (controller in damping; e-stop latched (robot bridge)")
+        assert "e-stop LATCHED (robot bridge)" in format_status(doc)
+
+        beat("damping", ctrl_info={"estop": True})
+        doc = robot_doc(base, lambda d: d["robot"]["estop_by"] == ["controller"])
+        assert not doc["ok"] and any("e-stop latched (controller)" in w for w in doc["services"]["controller"]["why"])
+
+        beat("hold", standby=True)
+        doc = robot_doc(base, lambda d: d["robot"]["standby"])
+        assert "controller commands stopped; standby holding the robot" in doc["robot"]["why"]
+        assert "controller commands stopped; standby holding the robot" in doc["services"]["robot"]["why"]
+
+        beat("damping", damping=True)
+        doc = robot_doc(base, lambda d: d["robot"]["damping"])
+        assert any("robot bridge damping on its own" in w for w in doc["robot"]["why"])
+
+        beat()
+        doc = robot_doc(base, lambda d: d["ok"])
+        assert doc["ok"] and doc["robot"]["why"] == []
+
+
+def test_guard_rejections_make_the_robot_not_ok_while_they_rise(status_server, bus_config):
+    from bifrost_cli.cli import format_status
+    base = status_server(expected=("robot",), inputs=(), guard_window_s=1.0)
+    with Bus(bus_config, "robot") as robot:
+        def beat(errors: dict, rejected: int):
+            robot.heartbeat("running", force=True, errors=errors,
+                            info={"guard_rejected": rejected, "guard_clamped": 4, "guard_clamps": "q_limit=4,kp=0,kd=0,step=0",
+                                  "estop": False, "standby": False, "damping": False})
+
+        beat({}, 0)
+        assert robot_doc(base, lambda d: d["services"].get("robot", {}).get("heartbeats"))["ok"]
+        beat({"guard_stale": 3, "guard_foreign": 2}, 5)
+        doc = robot_doc(base, lambda d: d["robot"]["guard"]["rejected"] == 5)
+        assert not doc["ok"]
+        assert doc["robot"]["why"] == ["robot bridge rejected 5 commands in the last 1 s: foreign=2, stale=3"]
+        assert doc["robot"]["guard"]["by_reason"] == {"stale": 3, "foreign": 2}
+        assert doc["robot"]["guard"]["clamped"] == 4
+        assert "guard rejected 5 (5 in the last 1 s: foreign=2, stale=3), clamped 4" in format_status(doc)
+        # No new rejections: after the window the old totals no longer make the robot not ok.
+        doc = robot_doc(base, lambda d: (robot.heartbeat("running", force=True, errors={"guard_stale": 3, "guard_foreign": 2},
+                                                         info={"guard_rejected": 5}) or True) and d["ok"])
+        assert doc["ok"] and doc["robot"]["guard"]["rejected"] == 5 and doc["robot"]["guard"]["recent_rejected"] == 0
+
+
+def command(i: int) -> JointCommand:
+    z = np.zeros(29)
+    return JointCommand(stamp_ns=now_ns(), q_des=z + 0.001 * i, kp=z, kd=z)
+
+
+def raw_sender(session, key: str, source: str, first_seq: int):
+    """Publish JointCommands with a chosen source and seq on a bare session (as a replay does: no token)."""
+    pub, seqs = session.declare_publisher(key), iter(range(first_seq, 10**9))
+    return lambda: pub.put(encode(command(1), seq=next(seqs), source=source))
+
+
+def test_second_publisher_on_a_control_key(status_server, bus_config):
+    from bifrost_cli.cli import format_status
+    base = status_server(expected=("controller", "robot"), inputs=("robot:joint_command",), publisher_window_s=1.0)
+    key = JOINT_COMMAND.key(bus_config.robot_id)
+    with Bus(bus_config, "controller") as ctrl, Bus(bus_config, "robot") as robot:
+        live = ctrl.publisher(JOINT_COMMAND)
+
+        def tick(*senders):
+            live.put(command(0))
+            for send in senders:
+                send()
+            ctrl.heartbeat("active", force=True, period_s=0.2)
+            robot.heartbeat("running", period_s=0.2)
+            time.sleep(0.02)
+
+        doc = robot_doc(base, lambda d: (tick() or True) and d["ok"] and key in d["robot"]["control_keys"])
+        assert doc["ok"] and list(doc["robot"]["control_keys"][key]["sources"]) == ["controller"]
+
+        # A second sender under its own name.
+        session = open_session(bus_config)
+        try:
+            intruder = raw_sender(session, key, "replay", 1)
+            doc = robot_doc(base, lambda d: (tick(intruder) or True) and not d["ok"])
+        finally:
+            session.close()
+        sources = doc["robot"]["control_keys"][key]["sources"]
+        assert set(sources) == {"controller", "replay"}
+        assert not doc["ok"] and doc["robot"]["why"][0].startswith(f"second publisher on {key}: sources 'controller'")
+        assert any(w.startswith(f"second publisher on {key}") for w in doc["services"]["robot"]["why"])
+        assert f"second publisher on {key}" in format_status(doc).splitlines()[-1]
+
+        # Once it stops, the window empties and the robot is ok again.
+        doc = robot_doc(base, lambda d: (tick() or True) and d["ok"])
+        assert doc["ok"], doc["robot"]["why"]
+
+        # A second sender that borrows the live one's name: its seq interleaves with the live one's.
+        session = open_session(bus_config)
+        try:
+            impostor = raw_sender(session, key, "controller", 100_000)
+            doc = robot_doc(base, lambda d: (tick(impostor) or True) and not d["ok"])
+        finally:
+            session.close()
+        why = doc["robot"]["control_keys"][key]["why"]
+        assert why.startswith(f"second publisher on {key}: source 'controller' sends interleaved seq"), why
+        assert list(doc["robot"]["control_keys"][key]["sources"]) == ["controller"]

@@ -90,13 +90,17 @@ def create_app(monitor: Monitor) -> FastAPI:
 
     @app.get("/status")
     def status() -> dict[str, Any]:
-        """Every service: up/down (liveliness and supervisor), heartbeat age, state, rates, errors, why."""
-        services = monitor.services()
+        """Every service (up/down, heartbeat age, state, rates, errors, why) and the robot: ``ok``
+        only while no service is failing, the controller is not in hold or damping, no e-stop
+        is latched, the bridge neither damps nor runs its standby nor rejects commands, and
+        every control key has one publisher; ``robot.why`` names each that holds."""
+        doc = monitor.status()
         return {
             "robot_id": cfg.bus.robot_id,
-            "ok": all(s["ok"] for s in services.values()),
+            "ok": doc["ok"],
             "stale_after_s": cfg.stale_after_s,
-            "services": services,
+            "robot": doc["robot"],
+            "services": doc["services"],
         }
 
     @app.get("/services/{name}")

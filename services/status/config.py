@@ -41,6 +41,15 @@ class StatusConfig:
         token_env: Environment variable holding the token.
         heartbeat_period_s: Period of the service's own heartbeat [s].
         recorder_timeout_s: How long a recorder command waits for the reply [s].
+        robot_service: Name of the robot bridge's service (its heartbeat carries the
+            guard counters and the e-stop, standby and damping flags).
+        controller_service: Name of the controller's service (its heartbeat state is its
+            safety mode).
+        publisher_window_s: Window over which the control keys' senders are compared: more
+            than one ``source``, or one source whose ``seq`` drops back twice, within it is a
+            second publisher [s].
+        guard_window_s: Guard rejections of the robot bridge within this window make the
+            robot not ok [s].
     """
 
     bus: BusConfig = field(default_factory=BusConfig)
@@ -57,3 +66,7 @@ class StatusConfig:
     token_env: str = "BIFROST_STATUS_TOKEN"
     heartbeat_period_s: float = 0.5
     recorder_timeout_s: float = 5.0
+    robot_service: str = "robot"
+    controller_service: str = "controller"
+    publisher_window_s: float = 2.0
+    guard_window_s: float = 5.0

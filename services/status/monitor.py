@@ -3,8 +3,23 @@
 The monitor holds one Zenoh session (a :class:`~common.bus.Bus`, so the status service
 has its own token and heartbeat), a liveliness subscriber with history on
 ``bifrost/<robot_id>/alive/*`` and one subscriber on ``bifrost/<robot_id>/**`` that
-counts samples per key and decodes heartbeats. Supervisor state, when a supervisord
-socket is configured, is read on request over its XML-RPC interface.
+counts samples per key, decodes heartbeats and reads the ``source`` and ``seq`` of every
+control message (:data:`CONTROL_TOPICS`). Supervisor state, when a supervisord socket is
+configured, is read on request over its XML-RPC interface.
+
+The robot is ok only if every service is and none of these holds (each is named in
+``why`` of the ``robot`` section and of the service it concerns):
+
+- the controller's heartbeat state (its safety mode) is ``hold`` or ``damping``
+  (``ramp`` is fine and noted);
+- an e-stop is latched (``info.estop`` of the robot bridge or of the controller);
+- the robot bridge damps on its own (``info.damping``) or its standby drives
+  (``info.standby``);
+- the robot bridge's guard rejected commands within ``guard_window_s`` (the rise of
+  ``info.guard_rejected`` and of the ``errors["guard_<reason>"]`` counters);
+- a control key has a second publisher: within ``publisher_window_s``, more than one
+  ``source``, or one source whose ``seq`` drops back more than once (two senders that
+  share a name interleave their counters; a restart drops back once).
 
 All ages are measured on this host's monotonic clock from when a sample *arrived*, so
 clock offsets between hosts never make a service look fresh or stale.
@@ -12,6 +27,7 @@ clock offsets between hosts never make a service look fresh or stale.
 
 from __future__ import annotations
 
+import collections
 import threading
 import time
 import xmlrpc.client
@@ -23,11 +39,17 @@ import zenoh
 from common.bus import Bus, RateMeter
 from common.errors import MessageError
 from common.messages import Heartbeat, decode
-from common.topics import HEARTBEAT, prefix, topic_for_key
+from common.topics import ACTION_CHUNK, HEARTBEAT, JOINT_COMMAND, REFERENCE, ROBOT_STATE, Topic, prefix, topic_for_key
 
 from services.status.config import StatusConfig
 
-__all__ = ["Monitor", "ServiceRecord", "SupervisorClient"]
+__all__ = ["CONTROL_TOPICS", "Monitor", "SenderRecord", "ServiceRecord", "SupervisorClient"]
+
+#: Keys with one legitimate publisher each; a second one fights it for the robot.
+CONTROL_TOPICS: tuple[Topic, ...] = (REFERENCE, ROBOT_STATE, JOINT_COMMAND, ACTION_CHUNK)
+_UNSAFE_MODES = ("hold", "damping")  # controller safety modes in which the robot is not ok
+_GUARD_PREFIX = "guard_"  # the robot bridge's rejection counters: errors["guard_<reason>"]
+_MAX_SOURCES = 64  # per key; a flood of made-up sources cannot grow the monitor
 
 
 @dataclass
@@ -42,6 +64,82 @@ class ServiceRecord:
     heartbeats: int = 0
     pids: list[int] = field(default_factory=list)  # distinct pids seen, in order (restarts)
     decode_errors: int = 0
+
+
+@dataclass
+class SenderRecord:
+    """Who sent on one control key lately: (arrival [s], source) and seq drop-backs."""
+
+    key: str
+    seen: collections.deque = field(default_factory=collections.deque)  # (monotonic [s], source)
+    drops: collections.deque = field(default_factory=collections.deque)  # (monotonic [s], source)
+    last_seq: dict[str, int] = field(default_factory=dict)
+    decode_errors: int = 0
+
+    def add(self, now: float, source: str, seq: int, window_s: float) -> None:
+        self.seen.append((now, source))
+        last = self.last_seq.get(source)
+        if last is not None and seq <= last:
+            self.drops.append((now, source))
+        self.last_seq[source] = seq
+        self.trim(now, window_s)
+
+    def trim(self, now: float, window_s: float) -> None:
+        for dq in (self.seen, self.drops):
+            while dq and now - dq[0][0] > window_s:
+                dq.popleft()
+        if len(self.last_seq) > _MAX_SOURCES:
+            recent = {src for _, src in self.seen}
+            self.last_seq = {k: v for k, v in self.last_seq.items() if k in recent}
+
+    def describe(self, now: float, window_s: float) -> dict[str, Any]:
+        """Sources in the window and, when there is one, why this is a second publisher."""
+        self.trim(now, window_s)
+        sources = collections.Counter(src for _, src in self.seen)
+        drops = collections.Counter(src for _, src in self.drops)
+        why = ""
+        if len(sources) > 1:
+            why = (f"second publisher on {self.key}: sources "
+                   + ", ".join(f"{src!r} ({n})" for src, n in sorted(sources.items()))
+                   + f" in the last {window_s:g} s")
+        elif any(n > 1 for n in drops.values()):
+            src, n = drops.most_common(1)[0]
+            why = (f"second publisher on {self.key}: source {src!r} sends interleaved seq "
+                   f"({n} drops back in the last {window_s:g} s)")
+        return {"sources": dict(sorted(sources.items())), "seq_drops": dict(drops),
+                "decode_errors": self.decode_errors, "second_publisher": bool(why), "why": why}
+
+
+@dataclass
+class GuardHistory:
+    """The robot bridge's guard counters over time, to tell a recent rise from old totals."""
+
+    entries: collections.deque = field(default_factory=collections.deque)  # (monotonic [s], {name: count})
+
+    def add(self, now: float, counts: dict[str, int], window_s: float) -> None:
+        self.entries.append((now, counts))
+        while len(self.entries) > 1 and now - self.entries[1][0] >= window_s:
+            self.entries.popleft()
+
+    def rise(self, now: float, window_s: float) -> dict[str, int]:
+        """Counter increase since the newest entry at least ``window_s`` old (else the oldest)."""
+        if not self.entries:
+            return {}
+        base = self.entries[0][1]
+        for t, counts in self.entries:
+            if now - t >= window_s:
+                base = counts
+        latest = self.entries[-1][1]
+        return {k: v - base.get(k, 0) for k, v in latest.items() if v - base.get(k, 0) > 0}
+
+
+def _guard_counts(beat: Heartbeat) -> dict[str, int]:
+    """``rejected`` (total) and one count per reason (``stale``, ``foreign``...) from a bridge heartbeat."""
+    counts = {name[len(_GUARD_PREFIX):]: int(n) for name, n in beat.errors.items()
+              if name.startswith(_GUARD_PREFIX) and isinstance(n, (int, float))}
+    total = beat.info.get("guard_rejected")
+    counts["rejected"] = int(total) if isinstance(total, (int, float)) else sum(counts.values())
+    return counts
 
 
 @dataclass
@@ -90,6 +188,8 @@ class Monitor:
         self._lock = threading.Lock()
         self._services: dict[str, ServiceRecord] = {name: ServiceRecord(name) for name in cfg.expected}
         self._keys: dict[str, KeyRecord] = {}
+        self._senders: dict[str, SenderRecord] = {}
+        self._guard = GuardHistory()
         self._inputs: dict[str, tuple[str, ...]] = {}
         for item in cfg.inputs:
             service, _, topic = item.partition(":")
@@ -129,7 +229,11 @@ class Monitor:
             rec.bytes += len(payload)
             rec.received = now
         rec.rate.tick(now)
-        if topic_for_key(self.cfg.bus.robot_id, key) is not HEARTBEAT:
+        topic = topic_for_key(self.cfg.bus.robot_id, key)
+        if topic in CONTROL_TOPICS:
+            self._on_control(key, topic, payload, now)
+            return
+        if topic is not HEARTBEAT:
             return
         service = key.rsplit("/", 1)[-1]
         try:
@@ -145,6 +249,23 @@ class Monitor:
             srv.heartbeats += 1
             if beat.pid and (not srv.pids or srv.pids[-1] != beat.pid):
                 srv.pids.append(beat.pid)
+                if service == self.cfg.robot_service and len(srv.pids) > 1:  # a restarted bridge counts from 0
+                    self._guard.entries.clear()
+                    self._guard.add(now, {}, self.cfg.guard_window_s)
+            if service == self.cfg.robot_service:
+                self._guard.add(now, _guard_counts(beat), self.cfg.guard_window_s)
+
+    def _on_control(self, key: str, topic: Topic, payload: bytes, now: float) -> None:
+        try:
+            msg = decode(payload, topic.msg_type)
+        except MessageError as err:  # garbage on a control key: counted; its consumers reject it too
+            self.bus.errors.add(err, key)
+            with self._lock:
+                self._senders.setdefault(key, SenderRecord(key)).decode_errors += 1
+            return
+        with self._lock:
+            self._senders.setdefault(key, SenderRecord(key)).add(now, msg.source, msg.seq,
+                                                                 self.cfg.publisher_window_s)
 
     # ------------------------------------------------------------------ snapshots
 
@@ -180,21 +301,93 @@ class Monitor:
         except (OSError, xmlrpc.client.Error) as err:
             return None, f"supervisor at {self.cfg.supervisor_url} unreachable: {err}"
 
-    def services(self) -> dict[str, dict[str, Any]]:
-        """Every known service (expected, seen on the bus or run by supervisord)."""
+    def status(self) -> dict[str, Any]:
+        """The whole document: ``ok`` (every service and the robot), ``robot``, ``services``."""
         procs, sup_error = self.supervisor_state()
         now = time.monotonic()
         with self._lock:
+            robot, by_service = self._robot(now)
             names = set(self._services) | set(procs or ())
-            out = {name: self._describe(name, procs, sup_error, now) for name in sorted(names)}
-        return out
+            services = {name: self._describe(name, procs, sup_error, now, by_service.get(name, []))
+                        for name in sorted(names)}
+        return {"ok": robot["ok"] and all(s["ok"] for s in services.values()), "robot": robot,
+                "services": services}
+
+    def services(self) -> dict[str, dict[str, Any]]:
+        """Every known service (expected, seen on the bus or run by supervisord)."""
+        return self.status()["services"]
+
+    def _robot(self, now: float) -> tuple[dict[str, Any], dict[str, list[str]]]:
+        """The robot section and the reasons that concern each service; lock held."""
+        cfg = self.cfg
+        bridge = (self._services.get(cfg.robot_service) or ServiceRecord(cfg.robot_service)).heartbeat
+        ctrl = (self._services.get(cfg.controller_service) or ServiceRecord(cfg.controller_service)).heartbeat
+        by_service: dict[str, list[str]] = collections.defaultdict(list)
+        notes: list[str] = []
+        mode = ctrl.state if ctrl is not None else None
+        if mode in _UNSAFE_MODES:
+            by_service[cfg.controller_service].append(f"controller in {mode}")
+        elif mode == "ramp":
+            notes.append("controller ramping in")
+        estop_by = [who for who, beat in (("robot bridge", bridge), ("controller", ctrl))
+                    if beat is not None and beat.info.get("estop") is True]
+        if estop_by:
+            reason = f"e-stop latched ({', '.join(estop_by)}); `bifrost rearm` clears it"
+            for who in estop_by:
+                by_service[cfg.robot_service if who == "robot bridge" else cfg.controller_service].append(reason)
+        info = bridge.info if bridge is not None else {}
+        if info.get("damping") is True:
+            by_service[cfg.robot_service].append("robot bridge damping on its own (standby failed or robot falling)")
+        if info.get("standby") is True:
+            by_service[cfg.robot_service].append("controller commands stopped; standby holding the robot")
+        totals = _guard_counts(bridge) if bridge is not None else {}
+        recent = self._guard.rise(now, cfg.guard_window_s)
+        recent_n = recent.pop("rejected", 0) or sum(recent.values())
+        if recent_n:
+            detail = ", ".join(f"{k}={v}" for k, v in sorted(recent.items()))
+            by_service[cfg.robot_service].append(f"robot bridge rejected {recent_n} commands in the last "
+                                                 f"{cfg.guard_window_s:g} s" + (f": {detail}" if detail else ""))
+        keys = {key: rec.describe(now, cfg.publisher_window_s) for key, rec in sorted(self._senders.items())}
+        conflicts = [k["why"] for k in keys.values() if k["second_publisher"]]
+        for key, k in keys.items():
+            topic = topic_for_key(cfg.bus.robot_id, key)
+            for service, inputs in self._inputs.items():
+                if k["second_publisher"] and topic is not None and topic.name in inputs:
+                    by_service[service].append(k["why"])
+        why: list[str] = []
+        for reason in [r for rs in by_service.values() for r in rs] + conflicts:
+            if reason not in why:
+                why.append(reason)
+        robot = {
+            "ok": not why,
+            "why": why,
+            "notes": notes,
+            "controller_state": mode,
+            "estop": bool(estop_by),
+            "estop_by": estop_by,
+            "standby": info.get("standby") is True,
+            "damping": info.get("damping") is True,
+            "command_source": info.get("command_source", ""),
+            "guard": {
+                "rejected": totals.get("rejected", 0),
+                "by_reason": {k: v for k, v in totals.items() if k != "rejected"},
+                "recent_rejected": recent_n,
+                "recent_by_reason": recent,
+                "window_s": cfg.guard_window_s,
+                "clamped": info.get("guard_clamped", 0),
+                "clamps": info.get("guard_clamps", ""),
+            },
+            "control_keys": keys,
+        }
+        return robot, by_service
 
     def names(self) -> list[str]:
         procs, _ = self.supervisor_state()
         with self._lock:
             return sorted(set(self._services) | set(procs or ()))
 
-    def _describe(self, name: str, procs: dict | None, sup_error: str, now: float) -> dict[str, Any]:
+    def _describe(self, name: str, procs: dict | None, sup_error: str, now: float,
+                  robot_why: list[str]) -> dict[str, Any]:
         rec = self._services.get(name) or ServiceRecord(name)
         proc = procs.get(name) if procs is not None else None
         why: list[str] = []
@@ -231,6 +424,7 @@ class Monitor:
             for topic in beat.info["stale_inputs"]:
                 if topic not in stale_inputs:
                     stale_inputs.append(str(topic))
+        why.extend(robot_why)
         if on_bus:
             up = bool(rec.alive) and (proc is None or proc["state"] in ("RUNNING", "STARTING"))
         else:
@@ -239,7 +433,7 @@ class Monitor:
             "name": name,
             "up": up,
             "stale": stale,
-            "ok": up and not stale and not stale_inputs,
+            "ok": up and not stale and not stale_inputs and not robot_why,
             "why": why,
             "liveliness": {None: "never seen", True: "alive", False: "gone"}[rec.alive],
             "liveliness_changed_s_ago": round(now - rec.alive_changed, 3) if rec.alive is not None else None,
@@ -259,16 +453,18 @@ class Monitor:
         }
 
     def summary(self) -> dict[str, Any]:
-        services = self.services()
+        doc = self.status()
+        services = doc["services"]
         bad = [name for name, s in services.items() if not s["ok"]]
-        return {"up": sum(s["up"] for s in services.values()), "total": len(services), "not_ok": bad}
+        return {"up": sum(s["up"] for s in services.values()), "total": len(services), "not_ok": bad,
+                "robot_ok": doc["robot"]["ok"], "robot_why": doc["robot"]["why"]}
 
     def heartbeat(self, requests: int) -> None:
         s = self.summary()
-        self.bus.heartbeat("running" if not s["not_ok"] else "degraded",
+        self.bus.heartbeat("running" if not s["not_ok"] and s["robot_ok"] else "degraded",
                            rates_hz={"keys": float(len(self._keys))},
                            info={"services_up": s["up"], "services": s["total"], "http_requests": requests,
-                                 "not_ok": ",".join(s["not_ok"])})
+                                 "not_ok": ",".join(s["not_ok"]), "robot_why": "; ".join(s["robot_why"])})
 
     def close(self) -> None:
         for sub in (self._data_sub, self._alive_sub):
