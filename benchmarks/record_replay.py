@@ -172,7 +172,8 @@ def delays(orig: dict[str, list], copy: dict[str, list], sends: dict, probe: Sta
 
 def run_replay(endpoint: str, path: str, extra: list[str]) -> dict:
     out = subprocess.run([sys.executable, "-m", "services.recorder.replay", path, "--bus.robot-id", ROBOT,
-                          "--bus.connect", endpoint, "--no-progress", "--json", *extra], cwd=ROOT,
+                          "--bus.connect", endpoint, "--no-progress", "--json", "--control", "--force",  # references too
+                          *extra], cwd=ROOT,
                          capture_output=True, text=True, timeout=600)
     if out.returncode != 0:
         raise RuntimeError(f"replay failed: {out.stderr[-2000:]}")

@@ -166,7 +166,7 @@ def replay_timing(bus_cfg: BusConfig, bus: Bus, path: str) -> dict:
     from benchmarks.record_replay import compare, data_messages, wait_drained
     recorder_command(bus.session, ROBOT, "start", task="replayed")
     time.sleep(0.3)
-    rep = replay(ReplayConfig(file=path, bus=bus_cfg, progress=False))
+    rep = replay(ReplayConfig(file=path, bus=bus_cfg, progress=False, control=True, force=True))  # references too
     wait_drained(bus)
     stop = recorder_command(bus.session, ROBOT, "stop", timeout_s=30)
     result = compare(data_messages(path), data_messages(stop["files"][0]))

@@ -5,6 +5,7 @@
     bifrost status                 table from the REST status endpoint
     bifrost logs SERVICE           a service's log
     bifrost record start|stop      recording episodes (through the status service)
+    bifrost estop / rearm          latch / clear the robot bridge's e-stop over the bus
     bifrost replay FILE ...        replay an mcap recording onto the bus
     bifrost export ...             mcap recordings → the policy's training store
     bifrost render                 rewrite deploy/supervisor/*.conf from the profile table
@@ -25,9 +26,15 @@ import urllib.request
 from pathlib import Path
 from typing import Literal
 
+import dataclasses
+import threading
+
 import tyro
 
+from common.bus import BusConfig, ErrorCounter, Publisher, Subscriber, open_session
 from common.errors import BifrostError
+from common.messages import Heartbeat, SafetyCommand, now_ns
+from common.topics import HEARTBEAT, SAFETY
 
 from bifrost_cli.profiles import PROFILES, PROGRAMS, SECURE_SETTINGS, render_supervisor
 from bifrost_cli.supervisor import RunDir, SupervisorError, down as sup_down, repo_root, up as sup_up
@@ -274,6 +281,127 @@ def record(action: Positional[Literal["start", "stop"]], url: str | None = None,
     print(json.dumps(replies[0] if len(replies) == 1 else replies))
 
 
+def bus_from_run_dir(bus: BusConfig, run_dir: str) -> BusConfig:
+    """``bus`` where given; the fields left at their defaults come from the run directory's
+    settings (``ROBOT_ID``, ``CONNECT``, ``ZENOH_CLIENT`` of `bifrost up`), when it has them."""
+    settings = RunDir.at(run_dir).settings()
+    if not settings:
+        return bus
+    profile = settings.get("ZENOH_CLIENT") or None
+    if profile and not Path(profile).is_absolute():
+        profile = str(repo_root() / profile)
+    base = BusConfig(robot_id=settings.get("ROBOT_ID") or BusConfig.robot_id,
+                     connect=(settings["CONNECT"],) if settings.get("CONNECT") else BusConfig.connect,
+                     config_file=profile if profile and Path(profile).is_file() else None)
+    default = BusConfig()
+    given = {f.name: getattr(bus, f.name) for f in dataclasses.fields(bus)
+             if getattr(bus, f.name) != getattr(default, f.name)}
+    return dataclasses.replace(base, **given)
+
+
+def safety_command(action: Literal["estop", "rearm"], bus: BusConfig, reason: str = "operator",
+                   timeout_s: float = 3.0, repeats: int = 3, repeat_period_s: float = 0.025,
+                   robot_service: str = "robot") -> dict:
+    """Publish a :class:`~common.messages.SafetyCommand` and wait for the robot bridge to confirm it.
+
+    The same command (one ``stamp_ns``) goes out ``repeats`` times, ``repeat_period_s`` [s]
+    apart, on :data:`~common.topics.SAFETY` (reliable, real-time priority). Confirmation is
+    a heartbeat of ``robot_service`` received after the first send whose ``info.estop`` is
+    True (estop) or False (rearm). The session holds no liveliness token: a CLI is not a
+    service of the stack.
+
+    Returns:
+        ``confirmed``, ``confirm_ms`` (first send → confirming heartbeat), ``sent``,
+        ``heartbeats`` (seen after the first send), ``estop`` (the last one's flag),
+        ``controller_state`` (last seen, None if no controller heartbeat came), ``key``.
+
+    Raises:
+        ConfigError: the bus cannot be reached.
+    """
+    want = action == "estop"
+    session = open_session(bus)
+    seen = {"n": 0, "estop": None, "controller": None}
+    done = threading.Event()
+    t_first = [float("inf")]
+    confirm_ms = [None]
+
+    def on_beat(beat: Heartbeat) -> None:
+        if time.monotonic() < t_first[0]:
+            return
+        if beat.service == "controller":
+            seen["controller"] = beat.state
+        if beat.service != robot_service:
+            return
+        seen["n"] += 1
+        seen["estop"] = beat.info.get("estop")
+        if seen["estop"] is want and not done.is_set():
+            confirm_ms[0] = (time.monotonic() - t_first[0]) * 1e3
+            done.set()
+
+    try:
+        beats = Subscriber(session, HEARTBEAT, HEARTBEAT.key(bus.robot_id, service="*"), ErrorCounter(),
+                           callback=on_beat, newest_only=True)
+        pub = Publisher(session, SAFETY, SAFETY.key(bus.robot_id), "bifrost-cli")
+        msg = SafetyCommand(stamp_ns=now_ns(), action=action, reason=reason)
+        t_first[0] = time.monotonic()
+        for i in range(repeats):
+            pub.put(msg)
+            if i + 1 < repeats:
+                time.sleep(repeat_period_s)
+        done.wait(timeout_s)
+        beats.close()
+        pub.close()
+    finally:
+        session.close()
+    return {"confirmed": done.is_set(), "confirm_ms": confirm_ms[0], "sent": repeats, "heartbeats": seen["n"],
+            "estop": seen["estop"], "controller_state": seen["controller"], "key": SAFETY.key(bus.robot_id)}
+
+
+def _safety(action: Literal["estop", "rearm"], bus: BusConfig, run_dir: str, reason: str, timeout_s: float) -> None:
+    cfg = bus_from_run_dir(bus, run_dir)
+    out = safety_command(action, cfg, reason, timeout_s)
+    what = "e-stop latched" if action == "estop" else "e-stop cleared"
+    hb_key = HEARTBEAT.key(cfg.robot_id, service="robot")
+    if not out["confirmed"]:
+        if out["heartbeats"]:
+            raise SystemExit(f"bifrost {action}: sent {out['sent']}x on {out['key']}, but the robot bridge did not "
+                             f"confirm within {timeout_s:g} s: its {out['heartbeats']} heartbeat(s) on {hb_key} "
+                             f"still say estop={out['estop']} (does this bridge handle safety commands?)")
+        raise SystemExit(f"bifrost {action}: sent {out['sent']}x on {out['key']}, but no robot bridge confirmed "
+                         f"within {timeout_s:g} s: no heartbeat on {hb_key} (is the stack up and reachable at "
+                         f"{', '.join(cfg.connect) or cfg.config_file}?)")
+    ctrl = f"; controller {out['controller_state']}" if out["controller_state"] else ""
+    print(f"robot {cfg.robot_id}: {what} (robot bridge confirmed after {out['confirm_ms']:.0f} ms){ctrl}")
+
+
+def estop(bus: BusConfig = BusConfig(), run_dir: str = "run", reason: str = "operator", timeout_s: float = 3.0) -> None:
+    """Latch the e-stop: the robot bridge damps, whatever the controller does; from any host on the bus.
+
+    Exits non-zero unless the robot bridge's heartbeat confirms the latch within ``timeout_s``.
+
+    Args:
+        bus: How to reach the bus (fields left at their defaults come from the run directory's settings).
+        run_dir: Run directory given to `bifrost up` (its bus settings are the defaults here).
+        reason: Text for the logs and the status.
+        timeout_s: How long to wait for the robot bridge's confirmation [s].
+    """
+    _safety("estop", bus, run_dir, reason, timeout_s)
+
+
+def rearm(bus: BusConfig = BusConfig(), run_dir: str = "run", reason: str = "operator", timeout_s: float = 3.0) -> None:
+    """Clear the e-stop; the controller ramps back in from the robot's pose.
+
+    Exits non-zero unless the robot bridge's heartbeat confirms the clear within ``timeout_s``.
+
+    Args:
+        bus: How to reach the bus (fields left at their defaults come from the run directory's settings).
+        run_dir: Run directory given to `bifrost up` (its bus settings are the defaults here).
+        reason: Text for the logs and the status.
+        timeout_s: How long to wait for the robot bridge's confirmation [s].
+    """
+    _safety("rearm", bus, run_dir, reason, timeout_s)
+
+
 def render(out_dir: str | None = None, check: bool = False) -> None:
     """Rewrite deploy/supervisor/<profile>.conf from the profile table.
 
@@ -317,7 +445,8 @@ def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in FORWARD:
         raise SystemExit(_forward(argv[0], argv[1:]))
-    commands = {"up": up, "down": down, "status": status, "logs": logs, "record": record, "render": render}
+    commands = {"up": up, "down": down, "status": status, "logs": logs, "record": record, "estop": estop,
+                "rearm": rearm, "render": render}
     # Forwarded commands appear in --help as stubs; their own --help is the tool's.
     for name, (module, doc) in FORWARD.items():
         def stub(args: Positional[tuple[str, ...]] = (), _name=name) -> None:

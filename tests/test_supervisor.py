@@ -60,7 +60,7 @@ def test_every_profile_program_is_defined_once():
 
 
 def test_cli_help():
-    for cmd in ("up", "down", "status", "logs", "record", "render", "replay", "export"):
+    for cmd in ("up", "down", "status", "logs", "record", "estop", "rearm", "render", "replay", "export"):
         out = subprocess.run([sys.executable, "-m", "bifrost_cli", cmd, "--help"], cwd=ROOT,
                              capture_output=True, text=True, timeout=60)
         assert out.returncode == 0 or "not installed" in out.stderr, (cmd, out.stderr)
