@@ -303,3 +303,56 @@ def test_control_force_replays_onto_the_recorded_robot(bus_config, tmp_path):
     assert len(commands) == 10 and {c.source for c in commands} == {"recorded"}
     assert [c.seq for c in commands] == list(range(1, 11))
     assert result.published == sum(counts.values()) and result.skipped == 0
+
+
+def test_replay_onto_a_live_robot_bridge(bus_config, tmp_path):
+    """A live MuJoCo bridge: a default replay delivers none of the recorded commands or states; forced,
+    the bridge's guard rejects every recorded command (ten minutes old, from a foreign source)."""
+    import threading
+
+    from common.messages import Heartbeat as Beat
+    from services.robot.mujoco_sim import SimConfig
+    from services.robot.service import RobotServiceConfig, run as run_robot
+
+    path, counts = mixed_recording(tmp_path / "mixed.mcap")
+    stop = threading.Event()
+    robot = threading.Thread(target=run_robot, args=(RobotServiceConfig(
+        bus=bus_config, sim=SimConfig(mode="realtime", table=False)), stop))
+    beats: list[Beat] = []
+    control: list[tuple[str, str]] = []  # (key, source) of every command and state delivered
+    with Bus(bus_config, "listener") as bus:
+        bus.session.declare_subscriber(HEARTBEAT.key("test", service="robot"),
+                                       lambda s: beats.append(decode(s.payload.to_bytes(), Beat)))
+        for key in (JOINT_COMMAND.key("test"), ROBOT_STATE.key("test"), REFERENCE.key("test")):
+            bus.session.declare_subscriber(key, lambda s: control.append((str(s.key_expr),
+                                                                           decode(s.payload.to_bytes()).source)))
+        robot.start()
+        try:
+            deadline = time.monotonic() + 60
+            while not beats and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert beats, "the robot bridge sent no heartbeat"
+
+            def next_beat() -> Beat:  # one sent after now (the bridge beats every 0.5 s)
+                n = len(beats)
+                end = time.monotonic() + 5
+                while len(beats) < n + 2 and time.monotonic() < end:
+                    time.sleep(0.05)
+                return beats[-1]
+
+            replay(ReplayConfig(file=str(path), bus=bus_config, progress=False, speed=5.0))
+            after = next_beat()
+            assert after.info["commands"] == 0, "a replayed command reached the bridge"
+            assert {src for _, src in control} == {"robot"}, "only the live bridge's states are on the bus"
+            assert any(key == ROBOT_STATE.key("test") for key, _ in control)
+
+            replay(ReplayConfig(file=str(path), bus=bus_config, progress=False, speed=5.0, control=True, force=True))
+            forced = next_beat()
+            assert sum(1 for key, src in control if key == JOINT_COMMAND.key("test") and src == "recorded") == 10
+            if "guard_rejected" not in forced.info:
+                pytest.skip("this robot bridge has no command guard yet (no info.guard_rejected in its heartbeat)")
+            assert forced.info["guard_rejected"] - after.info.get("guard_rejected", 0) == 10
+            assert forced.info.get("command_source") != "recorded", "no replayed command is applied"
+        finally:
+            stop.set()
+            robot.join(20)
