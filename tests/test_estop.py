@@ -3,14 +3,21 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import pytest
 
-from common.bus import Bus
+from common.bus import Bus, BusConfig
 from common.messages import SafetyCommand
 from common.topics import SAFETY
 from bifrost_cli.cli import main
+from tests.test_multihost import PORT, ROBOT_IP, hosts  # noqa: F401 - the two-namespace fixture
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 class Bridge:
@@ -91,3 +98,42 @@ def test_estop_without_a_confirming_bridge_exits_non_zero(bridge, router_endpoin
         cli("estop", *bus, "--timeout-s", "0.5")
     assert "still say estop=False" in str(not_latched.value.code)
     assert deaf.received and deaf.received[0].action == "estop"
+
+
+@pytest.mark.slow
+def test_estop_and_rearm_from_another_network_namespace(hosts, tmp_path):  # noqa: F811 - the fixture
+    """The multi-host layout: the router in the robot host's namespace, `bifrost estop` in the GPU host's,
+    across the veth link. The bridge's side (the contract emulator) reaches the same router through a
+    unix socket, which crosses network namespaces."""
+    sock = Path(tempfile.mkdtemp(prefix="bf")) / "router.sock"  # short: unix socket paths are <= 107 bytes
+    endpoint = f"tcp/{ROBOT_IP}:{PORT}"
+    router = subprocess.Popen(["ip", "netns", "exec", hosts["robot"], sys.executable, "-m", "common.router",
+                               "--listen", endpoint, "--listen", f"unixsock-stream/{sock}"], cwd=ROOT)
+    bridge = None
+    try:
+        deadline = time.monotonic() + 20
+        while not sock.exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        bridge = Bridge(BusConfig(robot_id="g1", connect=(f"unixsock-stream/{sock}",)))
+        time.sleep(0.3)
+
+        def cli_in_gpu_host(action: str) -> subprocess.CompletedProcess:
+            return subprocess.run(["ip", "netns", "exec", hosts["gpu"], sys.executable, "-m", "bifrost_cli", action,
+                                   "--bus.connect", endpoint, "--bus.config-file",
+                                   "deploy/zenoh/multi_host_client.json5", "--run-dir", str(tmp_path)],
+                                  cwd=ROOT, capture_output=True, text=True, timeout=60)
+
+        out = cli_in_gpu_host("estop")
+        assert out.returncode == 0, out.stderr
+        assert "robot g1: e-stop latched (robot bridge confirmed" in out.stdout and bridge.estop
+        assert bridge.received and bridge.received[0].action == "estop"
+        out = cli_in_gpu_host("rearm")
+        assert out.returncode == 0 and "e-stop cleared" in out.stdout, out.stderr
+        assert not bridge.estop and bridge.received[-1].action == "rearm"
+    finally:
+        if bridge is not None:
+            bridge.close()
+        router.terminate()
+        router.wait(10)
+        sock.unlink(missing_ok=True)
+        sock.parent.rmdir()
