@@ -258,6 +258,16 @@ def test_second_publisher_on_a_control_key(status_server, bus_config):
         doc = robot_doc(base, lambda d: (tick() or True) and d["ok"] and key in d["robot"]["control_keys"])
         assert doc["ok"] and list(doc["robot"]["control_keys"][key]["sources"]) == ["controller"]
 
+        # Garbage on the key is counted; it names no sender, so it is no second publisher.
+        session = open_session(bus_config)
+        try:
+            session.put(key, b"\x00not msgpack")
+            session.put(key, b"\x91" * 50_000 + b"\xc0")  # 50,000-deep nesting
+            doc = robot_doc(base, lambda d: (tick() or True) and d["robot"]["control_keys"][key]["decode_errors"] == 2)
+        finally:
+            session.close()
+        assert doc["robot"]["control_keys"][key]["decode_errors"] == 2 and doc["ok"]
+
         # A second sender under its own name.
         session = open_session(bus_config)
         try:

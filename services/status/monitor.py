@@ -3,8 +3,8 @@
 The monitor holds one Zenoh session (a :class:`~common.bus.Bus`, so the status service
 has its own token and heartbeat), a liveliness subscriber with history on
 ``bifrost/<robot_id>/alive/*`` and one subscriber on ``bifrost/<robot_id>/**`` that
-counts samples per key, decodes heartbeats and reads the ``source`` and ``seq`` of every
-control message (:data:`CONTROL_TOPICS`). Supervisor state, when a supervisord socket is
+counts samples per key, decodes heartbeats and reads the ``source`` and ``seq`` from the
+header of every control message (:data:`CONTROL_TOPICS`). Supervisor state, when a supervisord socket is
 configured, is read on request over its XML-RPC interface.
 
 The robot is ok only if every service is and none of these holds (each is named in
@@ -34,10 +34,11 @@ import xmlrpc.client
 from dataclasses import dataclass, field
 from typing import Any
 
+import msgpack
 import zenoh
 
 from common.bus import Bus, RateMeter
-from common.errors import MessageError
+from common.errors import DecodeError, MessageError
 from common.messages import Heartbeat, decode
 from common.topics import ACTION_CHUNK, HEARTBEAT, JOINT_COMMAND, REFERENCE, ROBOT_STATE, Topic, prefix, topic_for_key
 
@@ -131,6 +132,22 @@ class GuardHistory:
                 base = counts
         latest = self.entries[-1][1]
         return {k: v - base.get(k, 0) for k, v in latest.items() if v - base.get(k, 0) > 0}
+
+
+def _sender(payload: bytes) -> tuple[str, int]:
+    """``(source, seq)`` from a message's wire header; the fields are not validated (consumers do
+    that), which keeps this ~10 µs where a full decode of a robot state takes ~150 µs.
+
+    Raises:
+        DecodeError: not msgpack, not a map, or no string ``source`` and integer ``seq``.
+    """
+    try:
+        body = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as err:  # msgpack raises several unrelated types on garbage
+        raise DecodeError(f"payload is not msgpack: {type(err).__name__}") from None
+    if not isinstance(body, dict) or not isinstance(body.get("source"), str) or not isinstance(body.get("seq"), int):
+        raise DecodeError("payload is not a message: no string source and integer seq")
+    return body["source"], body["seq"]
 
 
 def _guard_counts(beat: Heartbeat) -> dict[str, int]:
@@ -231,7 +248,7 @@ class Monitor:
         rec.rate.tick(now)
         topic = topic_for_key(self.cfg.bus.robot_id, key)
         if topic in CONTROL_TOPICS:
-            self._on_control(key, topic, payload, now)
+            self._on_control(key, payload, now)
             return
         if topic is not HEARTBEAT:
             return
@@ -255,17 +272,16 @@ class Monitor:
             if service == self.cfg.robot_service:
                 self._guard.add(now, _guard_counts(beat), self.cfg.guard_window_s)
 
-    def _on_control(self, key: str, topic: Topic, payload: bytes, now: float) -> None:
+    def _on_control(self, key: str, payload: bytes, now: float) -> None:
         try:
-            msg = decode(payload, topic.msg_type)
-        except MessageError as err:  # garbage on a control key: counted; its consumers reject it too
+            source, seq = _sender(payload)
+        except DecodeError as err:  # garbage on a control key: counted; its consumers reject it too
             self.bus.errors.add(err, key)
             with self._lock:
                 self._senders.setdefault(key, SenderRecord(key)).decode_errors += 1
             return
         with self._lock:
-            self._senders.setdefault(key, SenderRecord(key)).add(now, msg.source, msg.seq,
-                                                                 self.cfg.publisher_window_s)
+            self._senders.setdefault(key, SenderRecord(key)).add(now, source, seq, self.cfg.publisher_window_s)
 
     # ------------------------------------------------------------------ snapshots
 
