@@ -20,7 +20,13 @@
    is rejected. A bridge without the guard has no ``guard_rejected`` in its heartbeat:
    ``guard_present`` is then False and the forced part can only report what reached it.
 
-    python benchmarks/replay_live.py [--record-s 20] [--speed 1] [--skip-forced]
+In every phase the status service's monitor (in this process) reports the fraction of
+its polls that found the robot ok and the reasons it gave.
+
+    python benchmarks/replay_live.py [--record-s 20] [--speed 1] [--skip-forced] [--keep-logs]
+
+``default.pass`` is None when the stack is active less than 80 % of the recording phase
+(no replay): on an overloaded host the comparison decides nothing.
 
 Prints one JSON line at the end.
 """
@@ -31,6 +37,7 @@ import argparse
 import collections
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -146,7 +153,7 @@ def active_fraction(log: Path, t0: float, t1: float) -> tuple[float, dict[str, i
     return (modes["active"] / n if n else float("nan")), dict(modes)
 
 
-def phase(watcher: Watcher, recorded: dict[str, set], log: Path, t0: float, t1: float,
+def phase(watcher: Watcher, probe: StatusProbe, recorded: dict[str, set], log: Path, t0: float, t1: float,
           before: Heartbeat | None) -> dict:
     """What reached the live keys in [t0, t1], the bridge's counters over it and the controller's modes."""
     samples = watcher.window(t0, t1)
@@ -174,7 +181,38 @@ def phase(watcher: Watcher, recorded: dict[str, set], log: Path, t0: float, t1: 
         "controller_active_fraction": round(frac, 4),
         "controller_modes": modes,
         "pelvis_z_min_m": round(min(live_z), 3) if live_z else None,
+        "status": probe.window(t0, t1),
     }
+
+
+class StatusProbe:
+    """The status service's monitor, in this process: its robot verdict every ``period_s`` [s]."""
+
+    def __init__(self, endpoint: str, period_s: float = 0.5):
+        from services.status import Monitor, StatusConfig
+        self.monitor = Monitor(StatusConfig(bus=BusConfig(robot_id=ROBOT, connect=(endpoint,)), name="probe",
+                                            expected=("robot", "controller", "retarget")))
+        self.seen: list[tuple[float, bool, list[str]]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._poll, args=(period_s,), daemon=True)
+        self._thread.start()
+
+    def _poll(self, period_s: float) -> None:
+        while not self._stop.wait(period_s):
+            robot = self.monitor.status()["robot"]
+            self.seen.append((time.perf_counter(), robot["ok"], robot["why"]))
+
+    def window(self, t0: float, t1: float) -> dict:
+        """Fraction of polls with the robot ok, and each reason given (its text up to ':'), with its count."""
+        polls = [p for p in self.seen if t0 <= p[0] <= t1]
+        reasons = collections.Counter(w.split(":")[0] for _, _, why in polls for w in why)
+        return {"robot_ok_fraction": round(sum(ok for _, ok, _ in polls) / len(polls), 3) if polls else None,
+                "why": dict(reasons.most_common())}
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.monitor.close()
 
 
 def run_replay(endpoint: str, path: str, extra: list[str], speed: float) -> tuple[dict, str]:
@@ -201,6 +239,7 @@ def main() -> None:
     ap.add_argument("--speed", type=float, default=1.0, help="replay speed")
     ap.add_argument("--skip-forced", action="store_true", help="only the default replay")
     ap.add_argument("--startup-timeout-s", type=float, default=120.0)
+    ap.add_argument("--keep-logs", action="store_true", help="keep the services' logs, tick log and recording")
     args = ap.parse_args()
 
     tmp = Path(tempfile.mkdtemp(prefix="bifrost_replay_live_"))
@@ -226,7 +265,7 @@ def main() -> None:
                 p.wait(5)
 
     result: dict = {"load_before": open("/proc/loadavg").read().split()[:3]}
-    watcher = None
+    watcher = probe = None
     try:
         start("router", "common.router", "--listen", endpoint)
         time.sleep(1.0)
@@ -236,6 +275,7 @@ def main() -> None:
         start("human", "services.controller.human_motions", "--motion", "stand", "--connect", endpoint,
               "--robot-id", ROBOT)
         watcher = Watcher(endpoint)
+        probe = StatusProbe(endpoint)
         t_up = time.perf_counter()
         if not wait_active(log, args.startup_timeout_s):
             raise RuntimeError(f"the controller was not active within {args.startup_timeout_s} s; logs in {tmp}")
@@ -247,7 +287,8 @@ def main() -> None:
         t_rec = time.perf_counter()
         time.sleep(args.record_s)
         frac, modes = active_fraction(log, t_rec, time.perf_counter())
-        result["baseline"] = {"controller_active_fraction": round(frac, 4), "controller_modes": modes}
+        result["baseline"] = {"controller_active_fraction": round(frac, 4), "controller_modes": modes,
+                              "status": probe.window(t_rec, time.perf_counter())}
         stop("recorder")
         (path,) = sorted((tmp / "rec").glob("*.mcap"))
         recorded = recorded_ids(str(path))
@@ -265,11 +306,13 @@ def main() -> None:
         oldest_s = (time.time_ns() - min(s for s, _, _ in recorded[KEYPOINTS_KEY])) * 1e-9
         result["default"] = {"published": rep["published"], "skipped_by_topic": rep["skipped_by_topic"],
                              "keypoint_age_at_end_s": round(oldest_s, 1),
-                             **phase(watcher, recorded, log, t0, t1, before)}
+                             **phase(watcher, probe, recorded, log, t0, t1, before)}
         d = result["default"]
-        # "Stays active": no worse than the same stack without a replay (the recording phase), on this machine.
+        # "Stays active": no worse than the same stack without a replay (the recording phase), on this
+        # machine; a stack that is not active most of the time without a replay decides nothing (None).
+        base_frac = result["baseline"]["controller_active_fraction"]
         d["pass"] = (not any(d["recorded_delivered"].values()) and not d["bridge_counter_rise"].get("rejected", 0)
-                     and d["controller_active_fraction"] >= result["baseline"]["controller_active_fraction"] - 0.05)
+                     and d["controller_active_fraction"] >= base_frac - 0.05) if base_frac >= 0.8 else None
 
         # 3. Control streams forced onto the live robot id.
         if not args.skip_forced:
@@ -279,32 +322,37 @@ def main() -> None:
             time.sleep(1.5)  # two bridge heartbeats after the last replayed command
             t1 = time.perf_counter()
             f = {"published": rep["published"], "commands_in_file": len(recorded[CONTROL["joint_command"]]),
-                 **phase(watcher, recorded, log, t0, t1, before)}
+                 **phase(watcher, probe, recorded, log, t0, t1, before)}
             sent = f["recorded_delivered"]["joint_command"]
             rejected = f["bridge_counter_rise"].get("rejected", 0)
             f["commands_delivered_vs_rejected"] = f"{sent} delivered, {rejected} rejected by the guard"
             f["pass"] = f["guard_present"] and sent > 0 and rejected >= sent
             result["forced"] = f
     finally:
+        if probe is not None:
+            probe.close()
         if watcher is not None:
             watcher.close()
         for name in reversed(list(procs)):
             stop(name)
     result["load_after"] = open("/proc/loadavg").read().split()[:3]
-    result["logs"] = str(tmp)
+    if args.keep_logs:
+        result["logs"] = str(tmp)
+    else:
+        shutil.rmtree(tmp, ignore_errors=True)
     d = result["default"]
     print(f"baseline (recording, no replay): controller active {result['baseline']['controller_active_fraction']:.1%} "
-          f"{result['baseline']['controller_modes']}")
+          f"{result['baseline']['controller_modes']}; status {result['baseline']['status']}")
     print(f"default replay: {d['published']} published, skipped {d['skipped_by_topic']}; recorded control samples "
           f"delivered {d['recorded_delivered']}; recorded keypoints delivered {d['recorded_keypoints_delivered']} "
           f"(up to {d['keypoint_age_at_end_s']} s old); bridge counters {d['bridge_counter_rise']}; controller "
           f"active {d['controller_active_fraction']:.1%} {d['controller_modes']}; live rates {d['live_hz']} Hz; "
-          f"pelvis min {d['pelvis_z_min_m']} m")
+          f"pelvis min {d['pelvis_z_min_m']} m; status {d['status']}")
     if "forced" in result:
         f = result["forced"]
         print(f"forced replay: {f['commands_delivered_vs_rejected']} (guard present: {f['guard_present']}); "
               f"bridge counters {f['bridge_counter_rise']}; controller active {f['controller_active_fraction']:.1%} "
-              f"{f['controller_modes']}; pelvis min {f['pelvis_z_min_m']} m")
+              f"{f['controller_modes']}; pelvis min {f['pelvis_z_min_m']} m; status {f['status']}")
     print(json.dumps(result), flush=True)
 
 
