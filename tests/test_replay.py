@@ -273,6 +273,10 @@ def test_control_replay_needs_another_robot_id_or_force(bus_config, router_endpo
         replay(ReplayConfig(file=str(path), bus=bus_config, progress=False, control=True))
     with pytest.raises(ConfigError, match="force only applies with control"):
         ReplayConfig(file=str(path), force=True)
+    # --keys that select no control key: nothing lands on the robot, nothing to refuse.
+    result = replay(ReplayConfig(file=str(path), bus=bus_config, progress=False, speed=5.0, control=True,
+                                 keys=("bifrost/test/capture/**",)))
+    assert result.published == 30 and result.skipped_by_topic == {"keys": 50}
     out = subprocess.run([sys.executable, "-m", "services.recorder.replay", str(path), "--bus.robot-id", "test",
                           "--bus.connect", router_endpoint, "--control", "--no-progress"], cwd=ROOT,
                          capture_output=True, text=True, timeout=60)

@@ -69,17 +69,15 @@ from tqdm import tqdm
 from common.bus import Bus, BusConfig, RateMeter
 from common.errors import ConfigError
 from common.realtime import set_rt_priority, sleep_until
-from common.topics import (GRIPPER, KEYPOINTS, LOWER_BODY, RECORDING, TOPICS, WRIST_CAMERA, QoS, Topic, prefix,
-                           topic_for_key)
+from common.topics import GRIPPER, KEYPOINTS, LOWER_BODY, RECORDING, WRIST_CAMERA, QoS, Topic, prefix, topic_for_key
 from services.recorder.reader import Recording, iter_recording
 from services.recorder.schema import REJECTED_PREFIX
 
 __all__ = ["REPLAYED_BY_DEFAULT", "ReplayConfig", "ReplayResult", "replay"]
 
-#: Topics a replay publishes without ``control``: the capture and recording streams.
+#: Topics a replay publishes without ``control``: the capture and recording streams; every
+#: other key (the rest of :data:`~common.topics.TOPICS` and keys outside it) needs ``control``.
 REPLAYED_BY_DEFAULT: tuple[Topic, ...] = (KEYPOINTS, GRIPPER, WRIST_CAMERA, LOWER_BODY)
-#: Everything else in the table goes out only with ``control``.
-_CONTROL_TOPICS: tuple[Topic, ...] = tuple(t for t in TOPICS if t not in REPLAYED_BY_DEFAULT)
 
 _SETTLE_S = 0.1
 _READ_MARGIN_S = 0.003  # stop reading this long before a deadline (one read step is <= ~1.5 ms)
@@ -202,7 +200,8 @@ def _check_control_target(cfg: ReplayConfig) -> None:
     """With ``control``, refuse to replay control streams onto their recorded robot id unless forced.
 
     Raises:
-        ConfigError: the file holds control keys that would land on their own robot id.
+        ConfigError: the file holds control keys, selected by ``keys``, that would land on their
+            own robot id.
     """
     if not cfg.control or cfg.force:
         return
@@ -213,7 +212,9 @@ def _check_control_target(cfg: ReplayConfig) -> None:
         keys = {m.topic for m in iter_recording(Recording(path=Path(cfg.file)))}
     else:
         keys = {ch.topic for ch in summary.channels.values()}
-    landing = sorted(k for k in keys if _recorded_topic(k) in _CONTROL_TOPICS and _target_key(cfg, k) == k)
+    filters = [zenoh.KeyExpr(k) for k in cfg.keys]
+    landing = sorted(k for k in keys if _skip_reason(cfg, k, filters) is None and _target_key(cfg, k) == k
+                     and _recorded_topic(k) not in REPLAYED_BY_DEFAULT)
     if landing:
         raise ConfigError(
             f"--control would replay {len(landing)} control key(s) onto the robot they were recorded from "
