@@ -234,10 +234,10 @@ def command(i: int) -> JointCommand:
     return JointCommand(stamp_ns=now_ns(), q_des=z + 0.001 * i, kp=z, kd=z)
 
 
-def raw_sender(session, key: str, source: str, first_seq: int):
-    """Publish JointCommands with a chosen source and seq on a bare session (as a replay does: no token)."""
+def raw_sender(session, key: str, source: str, first_seq: int, msg=None):
+    """Publish ``msg`` (a JointCommand) with a chosen source and seq on a bare session (as a replay does)."""
     pub, seqs = session.declare_publisher(key), iter(range(first_seq, 10**9))
-    return lambda: pub.put(encode(command(1), seq=next(seqs), source=source))
+    return lambda: pub.put(encode(msg or command(1), seq=next(seqs), source=source))
 
 
 def test_second_publisher_on_a_control_key(status_server, bus_config):
@@ -295,3 +295,31 @@ def test_second_publisher_on_a_control_key(status_server, bus_config):
         why = doc["robot"]["control_keys"][key]["why"]
         assert why.startswith(f"second publisher on {key}: source 'controller' sends interleaved seq"), why
         assert list(doc["robot"]["control_keys"][key]["sources"]) == ["controller"]
+
+
+def test_second_keypoint_stream_is_named(status_server, bus_config):
+    """A replay's keypoints beside the live capture's: retarget would interleave old and new references."""
+    from common.messages import KeypointFrame
+    from common.topics import KEYPOINTS
+    base = status_server(expected=("retarget",), inputs=("retarget:keypoints",), publisher_window_s=1.0)
+    key = KEYPOINTS.key(bus_config.robot_id)
+    frame = KeypointFrame(stamp_ns=now_ns(), pos_m=np.zeros((5, 3)), quat=np.tile([1.0, 0, 0, 0], (5, 1)),
+                          valid=np.ones(5, bool))
+    session = open_session(bus_config)
+    try:
+        with Bus(bus_config, "retarget") as retarget:
+            live = raw_sender(session, key, "capture", 1, frame)
+            replayed = raw_sender(session, key, "capture", 5_000, frame)  # the recording's seq, same name
+
+            def tick(*senders):
+                for send in (live, *senders):
+                    send()
+                retarget.heartbeat("running", period_s=0.2)
+                time.sleep(0.01)
+
+            assert robot_doc(base, lambda d: (tick() or True) and d["ok"] and key in d["robot"]["control_keys"])["ok"]
+            doc = robot_doc(base, lambda d: (tick(replayed) or True) and not d["ok"])
+    finally:
+        session.close()
+    why = f"second publisher on {key}: source 'capture' sends interleaved seq"
+    assert doc["robot"]["why"][0].startswith(why) and doc["services"]["retarget"]["why"][0].startswith(why)

@@ -4,7 +4,7 @@ The monitor holds one Zenoh session (a :class:`~common.bus.Bus`, so the status s
 has its own token and heartbeat), a liveliness subscriber with history on
 ``bifrost/<robot_id>/alive/*`` and one subscriber on ``bifrost/<robot_id>/**`` that
 counts samples per key, decodes heartbeats and reads the ``source`` and ``seq`` from the
-header of every control message (:data:`CONTROL_TOPICS`). Supervisor state, when a supervisord socket is
+header of every message on a key that has one publisher (:data:`ONE_PUBLISHER_TOPICS`). Supervisor state, when a supervisord socket is
 configured, is read on request over its XML-RPC interface.
 
 The robot is ok only if every service is and none of these holds (each is named in
@@ -17,7 +17,8 @@ The robot is ok only if every service is and none of these holds (each is named 
   (``info.standby``);
 - the robot bridge's guard rejected commands within ``guard_window_s`` (the rise of
   ``info.guard_rejected`` and of the ``errors["guard_<reason>"]`` counters);
-- a control key has a second publisher: within ``publisher_window_s``, more than one
+- a control key (or the keypoint key, which retarget turns into references frame by
+  frame) has a second publisher: within ``publisher_window_s``, more than one
   ``source``, or one source whose ``seq`` drops back more than once (two senders that
   share a name interleave their counters; a restart drops back once).
 
@@ -40,14 +41,16 @@ import zenoh
 from common.bus import Bus, RateMeter
 from common.errors import DecodeError, MessageError
 from common.messages import Heartbeat, decode
-from common.topics import ACTION_CHUNK, HEARTBEAT, JOINT_COMMAND, REFERENCE, ROBOT_STATE, Topic, prefix, topic_for_key
+from common.topics import (ACTION_CHUNK, HEARTBEAT, JOINT_COMMAND, KEYPOINTS, REFERENCE, ROBOT_STATE, Topic, prefix,
+                           topic_for_key)
 
 from services.status.config import StatusConfig
 
-__all__ = ["CONTROL_TOPICS", "Monitor", "SenderRecord", "ServiceRecord", "SupervisorClient"]
+__all__ = ["ONE_PUBLISHER_TOPICS", "Monitor", "SenderRecord", "ServiceRecord", "SupervisorClient"]
 
-#: Keys with one legitimate publisher each; a second one fights it for the robot.
-CONTROL_TOPICS: tuple[Topic, ...] = (REFERENCE, ROBOT_STATE, JOINT_COMMAND, ACTION_CHUNK)
+#: Keys with one legitimate publisher each; a second one fights it for the robot (a second
+#: keypoint stream, a replay's say, interleaves old and new references out of retarget).
+ONE_PUBLISHER_TOPICS: tuple[Topic, ...] = (KEYPOINTS, REFERENCE, ROBOT_STATE, JOINT_COMMAND, ACTION_CHUNK)
 _UNSAFE_MODES = ("hold", "damping")  # controller safety modes in which the robot is not ok
 _GUARD_PREFIX = "guard_"  # the robot bridge's rejection counters: errors["guard_<reason>"]
 _MAX_SOURCES = 64  # per key; a flood of made-up sources cannot grow the monitor
@@ -247,7 +250,7 @@ class Monitor:
             rec.received = now
         rec.rate.tick(now)
         topic = topic_for_key(self.cfg.bus.robot_id, key)
-        if topic in CONTROL_TOPICS:
+        if topic in ONE_PUBLISHER_TOPICS:
             self._on_control(key, payload, now)
             return
         if topic is not HEARTBEAT:
