@@ -179,8 +179,9 @@ def test_robot_not_ok_for_controller_mode_estop_standby_and_damping(status_serve
             assert not doc["services"]["controller"]["ok"] and doc["services"]["robot"]["ok"]
             assert format_status(doc).splitlines()[-1] == f"robot test: NOT ok (controller in {mode})"
 
-        beat("damping", estop=True)
+        beat("damping", estop=True, damping=True)  # the bridge damps while e-stopped: that is the e-stop
         doc = robot_doc(base, lambda d: d["robot"]["estop"])
+        assert not any("damping on its own" in w for w in doc["robot"]["why"])
         assert not doc["ok"] and doc["robot"]["estop_by"] == ["robot bridge"]
         assert any(w.startswith("e-stop latched (robot bridge)") for w in doc["services"]["robot"]["why"])
         last = format_status(doc).splitlines()[-1]

@@ -13,8 +13,8 @@ The robot is ok only if every service is and none of these holds (each is named 
 - the controller's heartbeat state (its safety mode) is ``hold`` or ``damping``
   (``ramp`` is fine and noted);
 - an e-stop is latched (``info.estop`` of the robot bridge or of the controller);
-- the robot bridge damps on its own (``info.damping``) or its standby drives
-  (``info.standby``);
+- the robot bridge damps on its own (``info.damping`` without ``info.estop``) or its
+  standby drives (``info.standby``);
 - the robot bridge's guard rejected commands within ``guard_window_s`` (the rise of
   ``info.guard_rejected`` and of the ``errors["guard_<reason>"]`` counters);
 - a control key (or the keypoint key, which retarget turns into references frame by
@@ -355,7 +355,7 @@ class Monitor:
             for who in estop_by:
                 by_service[cfg.robot_service if who == "robot bridge" else cfg.controller_service].append(reason)
         info = bridge.info if bridge is not None else {}
-        if info.get("damping") is True:
+        if info.get("damping") is True and info.get("estop") is not True:  # an e-stop's damping is said above
             by_service[cfg.robot_service].append("robot bridge damping on its own (standby failed or robot falling)")
         if info.get("standby") is True:
             by_service[cfg.robot_service].append("controller commands stopped; standby holding the robot")
