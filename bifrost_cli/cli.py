@@ -312,7 +312,7 @@ def safety_command(action: Literal["estop", "rearm"], bus: BusConfig, reason: st
 
     Returns:
         ``confirmed``, ``confirm_ms`` (first send → confirming heartbeat), ``sent``,
-        ``heartbeats`` (seen after the first send), ``estop`` (the last one's flag),
+        ``heartbeats`` (seen after the first send), ``estop`` and ``damping`` (the last one's flags),
         ``controller_state`` (last seen, None if no controller heartbeat came), ``key``.
 
     Raises:
@@ -320,7 +320,7 @@ def safety_command(action: Literal["estop", "rearm"], bus: BusConfig, reason: st
     """
     want = action == "estop"
     session = open_session(bus)
-    seen = {"n": 0, "estop": None, "controller": None}
+    seen = {"n": 0, "estop": None, "damping": None, "controller": None}
     done = threading.Event()
     t_first = [float("inf")]
     confirm_ms = [None]
@@ -333,7 +333,7 @@ def safety_command(action: Literal["estop", "rearm"], bus: BusConfig, reason: st
         if beat.service != robot_service:
             return
         seen["n"] += 1
-        seen["estop"] = beat.info.get("estop")
+        seen["estop"], seen["damping"] = beat.info.get("estop"), beat.info.get("damping")
         if seen["estop"] is want and not done.is_set():
             confirm_ms[0] = (time.monotonic() - t_first[0]) * 1e3
             done.set()
@@ -354,7 +354,8 @@ def safety_command(action: Literal["estop", "rearm"], bus: BusConfig, reason: st
     finally:
         session.close()
     return {"confirmed": done.is_set(), "confirm_ms": confirm_ms[0], "sent": repeats, "heartbeats": seen["n"],
-            "estop": seen["estop"], "controller_state": seen["controller"], "key": SAFETY.key(bus.robot_id)}
+            "estop": seen["estop"], "damping": seen["damping"], "controller_state": seen["controller"],
+            "key": SAFETY.key(bus.robot_id)}
 
 
 def _safety(action: Literal["estop", "rearm"], bus: BusConfig, run_dir: str, reason: str, timeout_s: float) -> None:
@@ -371,7 +372,8 @@ def _safety(action: Literal["estop", "rearm"], bus: BusConfig, run_dir: str, rea
                          f"within {timeout_s:g} s: no heartbeat on {hb_key} (is the stack up and reachable at "
                          f"{', '.join(cfg.connect) or cfg.config_file}?)")
     ctrl = f"; controller {out['controller_state']}" if out["controller_state"] else ""
-    print(f"robot {cfg.robot_id}: {what} (robot bridge confirmed after {out['confirm_ms']:.0f} ms){ctrl}")
+    damping = {True: "; bridge damping", False: "; bridge not damping"}.get(out["damping"], "")
+    print(f"robot {cfg.robot_id}: {what} (robot bridge confirmed after {out['confirm_ms']:.0f} ms){damping}{ctrl}")
 
 
 def estop(bus: BusConfig = BusConfig(), run_dir: str = "run", reason: str = "operator", timeout_s: float = 3.0) -> None:

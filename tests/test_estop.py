@@ -5,13 +5,12 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import pytest
 
-from common.bus import Bus, BusConfig
+from common.bus import Bus
 from common.messages import SafetyCommand
 from common.topics import SAFETY
 from bifrost_cli.cli import main
@@ -102,38 +101,42 @@ def test_estop_without_a_confirming_bridge_exits_non_zero(bridge, router_endpoin
 
 @pytest.mark.slow
 def test_estop_and_rearm_from_another_network_namespace(hosts, tmp_path):  # noqa: F811 - the fixture
-    """The multi-host layout: the router in the robot host's namespace, `bifrost estop` in the GPU host's,
-    across the veth link. The bridge's side (the contract emulator) reaches the same router through a
-    unix socket, which crosses network namespaces."""
-    sock = Path(tempfile.mkdtemp(prefix="bf")) / "router.sock"  # short: unix socket paths are <= 107 bytes
+    """The multi-host layout: router and the real robot bridge (MuJoCo) in the robot host's namespace,
+    `bifrost estop` / `bifrost rearm` in the GPU host's, across the veth link."""
     endpoint = f"tcp/{ROBOT_IP}:{PORT}"
-    router = subprocess.Popen(["ip", "netns", "exec", hosts["robot"], sys.executable, "-m", "common.router",
-                               "--listen", endpoint, "--listen", f"unixsock-stream/{sock}"], cwd=ROOT)
-    bridge = None
+    profile = ("--bus.config-file", "deploy/zenoh/multi_host_client.json5")
+    robot_ns = ("ip", "netns", "exec", hosts["robot"], sys.executable, "-m")
+    log = open(tmp_path / "robot.log", "wb")
+    procs = [subprocess.Popen([*robot_ns, "common.router", "--listen", endpoint], cwd=ROOT)]
     try:
-        deadline = time.monotonic() + 20
-        while not sock.exists() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        bridge = Bridge(BusConfig(robot_id="g1", connect=(f"unixsock-stream/{sock}",)))
-        time.sleep(0.3)
+        time.sleep(1.0)
+        procs.append(subprocess.Popen([*robot_ns, "services.robot", "--bus.connect", endpoint, *profile,
+                                       "--sim.no-table"], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT))
 
-        def cli_in_gpu_host(action: str) -> subprocess.CompletedProcess:
+        def cli_in_gpu_host(action: str, timeout_s: float) -> subprocess.CompletedProcess:
             return subprocess.run(["ip", "netns", "exec", hosts["gpu"], sys.executable, "-m", "bifrost_cli", action,
-                                   "--bus.connect", endpoint, "--bus.config-file",
-                                   "deploy/zenoh/multi_host_client.json5", "--run-dir", str(tmp_path)],
-                                  cwd=ROOT, capture_output=True, text=True, timeout=60)
+                                   "--bus.connect", endpoint, *profile, "--run-dir", str(tmp_path),
+                                   "--timeout-s", str(timeout_s)], cwd=ROOT, capture_output=True, text=True, timeout=90)
 
-        out = cli_in_gpu_host("estop")
+        deadline = time.monotonic() + 60  # the bridge loads MuJoCo and its standby policy first
+        out = cli_in_gpu_host("rearm", 2.0)  # a no-op on a fresh bridge; confirms once it beats
+        while out.returncode != 0 and time.monotonic() < deadline and procs[-1].poll() is None:
+            out = cli_in_gpu_host("rearm", 2.0)
+        assert out.returncode == 0, out.stderr + (tmp_path / "robot.log").read_text()[-2000:]
+
+        out = cli_in_gpu_host("estop", 3.0)
         assert out.returncode == 0, out.stderr
-        assert "robot g1: e-stop latched (robot bridge confirmed" in out.stdout and bridge.estop
-        assert bridge.received and bridge.received[0].action == "estop"
-        out = cli_in_gpu_host("rearm")
-        assert out.returncode == 0 and "e-stop cleared" in out.stdout, out.stderr
-        assert not bridge.estop and bridge.received[-1].action == "rearm"
+        assert "robot g1: e-stop latched (robot bridge confirmed after" in out.stdout
+        assert "; bridge damping" in out.stdout, out.stdout  # the real bridge damps at once
+        print(f"\n{out.stdout.strip()}")
+        out = cli_in_gpu_host("rearm", 3.0)
+        assert out.returncode == 0 and "robot g1: e-stop cleared" in out.stdout, out.stderr
+        print(f"\n{out.stdout.strip()}")
     finally:
-        if bridge is not None:
-            bridge.close()
-        router.terminate()
-        router.wait(10)
-        sock.unlink(missing_ok=True)
-        sock.parent.rmdir()
+        for p in reversed(procs):
+            p.terminate()
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        log.close()
