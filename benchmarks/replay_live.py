@@ -2,7 +2,8 @@
 
 1. **Record.** The sim stack runs as processes on a private router (robot id ``g1``):
    robot bridge (MuJoCo), controller (TWIST2), retarget (SKR), ``human_motions`` (a
-   standing human at 90 Hz) and the recorder. Once the controller is active, the
+   standing human at 90 Hz) and the recorder; router, bridge, controller and retarget at
+   the sim profile's SCHED_FIFO priorities. Once the controller is active, the
    recorder records ``--record-s`` seconds, then stops (its file is finalized).
 2. **Default replay.** ``python -m services.recorder.replay FILE`` (default options,
    as an operator would run it) while the stack stays live. A watcher subscribed to
@@ -37,6 +38,7 @@ import argparse
 import collections
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -52,6 +54,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bifrost_cli.profiles import PROGRAMS  # noqa: E402
 from common.bus import BusConfig, open_session  # noqa: E402
 from common.errors import MessageError  # noqa: E402
 from common.messages import Heartbeat, RobotState, decode  # noqa: E402
@@ -203,9 +206,10 @@ class StatusProbe:
             self.seen.append((time.perf_counter(), robot["ok"], robot["why"]))
 
     def window(self, t0: float, t1: float) -> dict:
-        """Fraction of polls with the robot ok, and each reason given (its text up to ':'), with its count."""
+        """Fraction of polls with the robot ok, and each reason given (its text up to ':', numbers as N),
+        with the number of polls that gave it."""
         polls = [p for p in self.seen if t0 <= p[0] <= t1]
-        reasons = collections.Counter(w.split(":")[0] for _, _, why in polls for w in why)
+        reasons = collections.Counter(re.sub(r"\b\d+\b", "N", w.split(":")[0]) for _, _, why in polls for w in why)
         return {"robot_ok_fraction": round(sum(ok for _, ok, _ in polls) / len(polls), 3) if polls else None,
                 "why": dict(reasons.most_common())}
 
@@ -222,6 +226,13 @@ def run_replay(endpoint: str, path: str, extra: list[str], speed: float) -> tupl
     if out.returncode != 0:
         raise RuntimeError(f"replay failed: {out.stderr[-2000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1]), out.stderr
+
+
+def rt_priority(program: str) -> list[str]:
+    """``--rt-priority N`` as the sim profile runs ``program`` (SCHED_FIFO; needs root, else a warning)."""
+    args = PROGRAMS[program].args
+    i = args.index("--rt-priority")
+    return list(args[i:i + 2])
 
 
 def wait_active(log: Path, timeout_s: float) -> bool:
@@ -267,11 +278,11 @@ def main() -> None:
     result: dict = {"load_before": open("/proc/loadavg").read().split()[:3]}
     watcher = probe = None
     try:
-        start("router", "common.router", "--listen", endpoint)
+        start("router", "common.router", "--listen", endpoint, *rt_priority("router"))
         time.sleep(1.0)
-        start("robot", "services.robot", *bus)
-        start("controller", "services.controller", *bus, "--log-path", str(log))
-        start("retarget", "services.retarget", *bus)
+        start("robot", "services.robot", *bus, *rt_priority("robot"))
+        start("controller", "services.controller", *bus, "--log-path", str(log), *rt_priority("controller"))
+        start("retarget", "services.retarget", *bus, *rt_priority("retarget"))
         start("human", "services.controller.human_motions", "--motion", "stand", "--connect", endpoint,
               "--robot-id", ROBOT)
         watcher = Watcher(endpoint)
