@@ -119,7 +119,8 @@ def format_status(body: dict) -> str:
         lines.append(
             f"safety: controller {robot['controller_state'] or '-'}, "
             f"e-stop {'LATCHED (' + ', '.join(robot['estop_by']) + ')' if robot['estop'] else 'clear'}, "
-            f"standby {'DRIVING' if robot['standby'] else 'idle'}, bridge damping {'ON' if robot['damping'] else 'off'}, "
+            f"standby {'DRIVING' if robot['standby'] else 'idle'}, "
+            f"bridge damping {'ON' if robot['damping'] else 'off'}, "
             f"guard rejected {guard['rejected']} ({guard['recent_rejected']} in the last {guard['window_s']:g} s"
             + (f": {recent}" if recent else "") + f"), clamped {guard['clamped']}"
             + "".join(f"; {note}" for note in robot["notes"]))

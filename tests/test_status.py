@@ -212,7 +212,8 @@ def test_guard_rejections_make_the_robot_not_ok_while_they_rise(status_server, b
     with Bus(bus_config, "robot") as robot:
         def beat(errors: dict, rejected: int):
             robot.heartbeat("running", force=True, errors=errors,
-                            info={"guard_rejected": rejected, "guard_clamped": 4, "guard_clamps": "q_limit=4,kp=0,kd=0,step=0",
+                            info={"guard_rejected": rejected, "guard_clamped": 4,
+                                  "guard_clamps": "q_limit=4,kp=0,kd=0,step=0",
                                   "estop": False, "standby": False, "damping": False})
 
         beat({}, 0)
@@ -225,8 +226,7 @@ def test_guard_rejections_make_the_robot_not_ok_while_they_rise(status_server, b
         assert doc["robot"]["guard"]["clamped"] == 4
         assert "guard rejected 5 (5 in the last 1 s: foreign=2, stale=3), clamped 4" in format_status(doc)
         # No new rejections: after the window the old totals no longer make the robot not ok.
-        doc = robot_doc(base, lambda d: (robot.heartbeat("running", force=True, errors={"guard_stale": 3, "guard_foreign": 2},
-                                                         info={"guard_rejected": 5}) or True) and d["ok"])
+        doc = robot_doc(base, lambda d: (beat({"guard_stale": 3, "guard_foreign": 2}, 5) or True) and d["ok"])
         assert doc["ok"] and doc["robot"]["guard"]["rejected"] == 5 and doc["robot"]["guard"]["recent_rejected"] == 0
 
 

@@ -4,8 +4,9 @@ The monitor holds one Zenoh session (a :class:`~common.bus.Bus`, so the status s
 has its own token and heartbeat), a liveliness subscriber with history on
 ``bifrost/<robot_id>/alive/*`` and one subscriber on ``bifrost/<robot_id>/**`` that
 counts samples per key, decodes heartbeats and reads the ``source`` and ``seq`` from the
-header of every message on a key that has one publisher (:data:`ONE_PUBLISHER_TOPICS`). Supervisor state, when a supervisord socket is
-configured, is read on request over its XML-RPC interface.
+header of every message on a key that has one publisher (:data:`ONE_PUBLISHER_TOPICS`).
+Supervisor state, when a supervisord socket is configured, is read on request over its
+XML-RPC interface.
 
 The robot is ok only if every service is and none of these holds (each is named in
 ``why`` of the ``robot`` section and of the service it concerns):
