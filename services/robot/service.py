@@ -115,7 +115,7 @@ class _Bridge:
         self.estops = 0
         self.takeover_ms: float | None = None  # last accepted command → standby engaged, last timeout
         self.latency_ms: collections.deque[float] = collections.deque(maxlen=3000)  # stamp → applied
-        self.estop_latency_ms: float | None = None  # SafetyCommand stamp → damping applied, last latch
+        self.estop_latency_ms: float | None = None  # SafetyCommand stamp → damping applied, last latch (not repeats)
         self._last_accept_mono: float | None = None  # None: no command accepted yet
         self._q_meas = np.asarray(robot.read_state().q, float)
         self.guard.set_reference(self._q_meas)
@@ -140,11 +140,13 @@ class _Bridge:
     def on_safety(self, msg: SafetyCommand) -> None:
         with self.lock:
             if msg.action == "estop":
+                first = not self.guard.estop  # a repeat of a latched e-stop changes nothing
                 self.guard.estop = True
                 self.standby.disengage()
                 self._damp()
-                self.estop_latency_ms = (now_ns() - msg.stamp_ns) * 1e-6
-                self.estops += 1
+                if first:
+                    self.estop_latency_ms = (now_ns() - msg.stamp_ns) * 1e-6
+                    self.estops += 1
             else:  # rearm: the bridge damps on until the controller's next accepted command
                 self.guard.estop = False
 
