@@ -85,3 +85,31 @@ def test_armature_stops_pd_chatter():
     z_no, dq_no = _stand(False, 4.0)
     assert z_arm > 0.7 and dq_arm < 10.0
     assert dq_no > 5 * dq_arm
+
+
+def _tilt_cos(quat: np.ndarray) -> float:
+    w, x, y, z = quat
+    return float(w * w - x * x - y * y + z * z)  # R[2, 2]: cos of the pelvis tilt
+
+
+@pytest.mark.parametrize("gantry", [False, True])
+def test_gantry_rope_holds_a_damped_robot_and_is_slack_while_it_stands(gantry):
+    robot = MujocoSimRobot(SimConfig(mode="lockstep", table=False, gantry=gantry))
+    with robot:
+        z0 = float(robot.read_state().base_pos_m[2])
+        if gantry:  # standing in the initial pose, the rope is slack
+            rope = robot.model.tendon("gantry_rope").id
+            assert robot.data.ten_length[rope] < robot.model.tendon_range[rope][1] - 0.05
+        q = robot.read_state().q
+        robot.send_command(JointCommand(stamp_ns=1, q_des=q, kp=np.zeros(29), kd=np.full(29, 2.0)))  # damping
+        robot.advance(3.0)
+        s = robot.read_state()
+    if gantry:
+        assert z0 - 0.1 - 0.02 < s.base_pos_m[2] < z0 - 0.05 and _tilt_cos(s.base_quat) > 0.95
+    else:
+        assert s.base_pos_m[2] < 0.3
+
+
+def test_gantry_slack_must_be_positive():
+    with pytest.raises(ConfigError, match="gantry_slack_m"):
+        SimConfig(gantry=True, gantry_slack_m=0.0)

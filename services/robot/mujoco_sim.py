@@ -69,6 +69,12 @@ class SimConfig:
         hold_kp, hold_kd: Gains holding the initial pose until the first command.
         freeze_until_command: In realtime mode, keep the physics still until the first
             command arrives (the gantry a real G1 hangs on while the stack starts).
+        gantry: Hang the pelvis on a rope from a point 1 m above its standing height, as a
+            real G1 hangs on a gantry for e-stop and bring-up tests: a spatial tendon with
+            an upper length limit, slack while the robot stands (``gantry_slack_m``), taut
+            once the pelvis sags that far below its initial height. Off by default.
+        gantry_slack_m: How far the pelvis may drop below its initial height before the
+            rope holds it [m].
     """
 
     mjcf_path: str | None = None
@@ -86,6 +92,8 @@ class SimConfig:
     hold_kp: tuple[float, ...] = _HOLD_KP
     hold_kd: tuple[float, ...] = _HOLD_KD
     freeze_until_command: bool = True
+    gantry: bool = False
+    gantry_slack_m: float = 0.1
 
     def __post_init__(self) -> None:
         if self.mode not in _MODES:
@@ -96,6 +104,8 @@ class SimConfig:
             raise ConfigError(f"init_joint_pos needs {NUM_JOINTS} angles, got {len(self.init_joint_pos)}")
         if self.realtime_factor <= 0 or self.realtime_chunk_s < self.physics_dt_s:
             raise ConfigError("realtime_factor must be > 0 and realtime_chunk_s >= physics_dt_s")
+        if self.gantry_slack_m <= 0:
+            raise ConfigError(f"gantry_slack_m must be > 0, got {self.gantry_slack_m}")
 
 
 def build_model(cfg: SimConfig) -> mujoco.MjModel:
@@ -131,6 +141,8 @@ def build_model(cfg: SimConfig) -> mujoco.MjModel:
                            size=[0.025, 0.025, (top - 0.04) / 2],
                            pos=[dx * (sx / 2 - 0.04), dy * (sy / 2 - 0.04), (top - 0.04) / 2],
                            rgba=[0.4, 0.3, 0.2, 1])
+    if cfg.gantry:
+        _add_gantry(spec, cfg)
     for i, name in enumerate(JOINT_NAMES):
         act = spec.add_actuator()
         act.name = name.removesuffix("_joint") + "_pd"
@@ -142,6 +154,24 @@ def build_model(cfg: SimConfig) -> mujoco.MjModel:
         act.forcelimited = 1
         act.forcerange = [-float(EFFORT_LIMIT[i]), float(EFFORT_LIMIT[i])]
     return spec.compile()
+
+
+_GANTRY_DROP_M = 1.0  # rope anchor above the pelvis's initial height [m]
+_PELVIS_STAND_Z_M = 0.793  # the pelvis height of DEFAULT_POSE with the feet on the floor [m]
+_HARNESS_M = 0.5  # the rope holds the pelvis frame this far above its origin: it hangs upright [m]
+
+
+def _add_gantry(spec: mujoco.MjSpec, cfg: SimConfig) -> None:
+    """A rope (spatial tendon with an upper length limit) from a fixed anchor to the pelvis."""
+    x, y, _ = cfg.init_base_xy_yaw
+    anchor = spec.worldbody.add_site(name="gantry_anchor", pos=[x, y, _PELVIS_STAND_Z_M + _HARNESS_M + _GANTRY_DROP_M])
+    pelvis = spec.body("pelvis").add_site(name="gantry_attach", pos=[0, 0, _HARNESS_M])
+    rope = spec.add_tendon()
+    rope.name = "gantry_rope"
+    rope.limited = 1
+    rope.range = [0.0, _GANTRY_DROP_M + cfg.gantry_slack_m]
+    rope.wrap_site(anchor.name)
+    rope.wrap_site(pelvis.name)
 
 
 @register_robot("mujoco")
