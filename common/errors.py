@@ -13,13 +13,16 @@ __all__ = [
     "ConfigError",
     "DecodeError",
     "FrameError",
+    "FutureStampError",
     "MessageError",
     "NonFiniteError",
+    "OutOfOrderError",
     "QuaternionError",
     "RetargetError",
     "SchemaError",
     "ShapeError",
     "StaleError",
+    "StaleStampError",
 ]
 
 
@@ -75,3 +78,15 @@ class StaleError(BifrostError):
         self.what = what
         self.age_s = age_s
         self.max_age_s = max_age_s
+
+
+class FutureStampError(MessageError):
+    """A message is stamped ahead of the receiver's clock by more than the tolerance (a skewed sender clock)."""
+
+
+class StaleStampError(StaleError):
+    """A message's own stamp is older than the receiver's max age (a replay, a sender clock behind)."""
+
+
+class OutOfOrderError(MessageError):
+    """A message is not newer than the last one accepted from its stream."""

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 from common.bus import BusConfig
 from common.errors import ConfigError
+from services.controller.reference import ReferenceLimits
 from services.controller.safety import SafetyConfig
 from services.controller.twist2 import DEFAULT_TWIST2_POLICY
 
@@ -110,6 +111,8 @@ class ControllerConfig:
         bus: How to reach the bus.
         reference_window: References kept for finite differences.
         reference_span: Samples the backward differences span.
+        reference_limits: Bounds of the reference velocities the tracker receives, and of
+            reference stamps against the controller's clock.
         start_blend_s: On the ramp out of damping, the reference the tracker sees starts at
             the robot's measured joints and pelvis height and blends into the real
             reference over this long [s], so the tracker balances through the transition
@@ -132,6 +135,7 @@ class ControllerConfig:
     bus: BusConfig = field(default_factory=BusConfig)
     reference_window: int = 8
     reference_span: int = 2
+    reference_limits: ReferenceLimits = field(default_factory=ReferenceLimits)
     start_blend_s: float = 2.0
     duration_s: float | None = None
     heartbeat_period_s: float = 0.5

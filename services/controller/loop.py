@@ -8,6 +8,7 @@ the safety state machine. The bus service (``service.py``) and the lockstep eval
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import threading
 import time
@@ -19,13 +20,14 @@ import numpy as np
 
 from common.g1 import POS_LOWER, POS_UPPER
 from common.geometry import mat_from_quat
-from common.messages import JointCommand, Reference, RobotState, now_ns
+from common.errors import BifrostError, OutOfOrderError
+from common.messages import JointCommand, Reference, RobotState, SafetyCommand, now_ns
 from services.controller.config import ControllerConfig, DriftConfig
-from services.controller.reference import ReferenceTarget, ReferenceWindow, rpy_from_quat, wrap_angle
+from services.controller.reference import ReferenceTarget, ReferenceWindow, check_stamp, rpy_from_quat, wrap_angle
 from services.controller.safety import Fault, Mode, SafetySupervisor
 from services.controller.tracker import Tracker, make_tracker
 
-__all__ = ["ControllerCore", "DriftCorrector", "TickInfo", "correct_drift", "run_lockstep"]
+__all__ = ["LOCKSTEP_T0_NS", "ControllerCore", "DriftCorrector", "TickInfo", "correct_drift", "run_lockstep"]
 
 
 def _deadband(x: np.ndarray | float, width: float) -> np.ndarray | float:
@@ -120,28 +122,34 @@ class TickInfo:
 @dataclass
 class _Counters:
     references: int = 0
-    out_of_order: int = 0
     commands: int = 0
     faults: dict[str, int] = field(default_factory=dict)
+    rejected: collections.Counter[str] = field(default_factory=collections.Counter)  # by error class
+    last_rejection: str = ""
 
 
 class ControllerCore:
     """Reference window + tracker + safety: one :meth:`tick` per control period.
 
-    Thread-safe :meth:`push_reference` (Zenoh callbacks call it); :meth:`tick` from the
-    loop's own thread.
+    Thread-safe :meth:`push_reference` and :meth:`push_safety` (Zenoh callbacks call
+    them); :meth:`tick` from the loop's own thread. A reference stamped beyond
+    ``cfg.reference_limits`` around the tick's clock, or not newer than the newest in the
+    window, is rejected and counted by error class (``counters.rejected``): it never
+    enters the window, so a far-future stamp cannot make later references look out of
+    order. Safety commands are applied at the start of the next tick.
     """
 
     def __init__(self, cfg: ControllerConfig, tracker: Tracker | None = None):
         self.cfg = cfg
         self.tracker = tracker or make_tracker(cfg.tracker.name, **cfg.tracker.kwargs())
         self.safety = SafetySupervisor(cfg.safety, cfg.dt_s)
-        self.window = ReferenceWindow(cfg.reference_window, cfg.reference_span)
+        self.window = ReferenceWindow(cfg.reference_window, cfg.reference_span, limits=cfg.reference_limits)
         self.drift = DriftCorrector(cfg.drift, cfg.dt_s)
         self._blend_from: tuple[np.ndarray, float | None] | None = None
         self._blend_k = 0
         self.counters = _Counters()
         self._inbox: deque[Reference] = deque(maxlen=64)
+        self._safety_inbox: deque[SafetyCommand] = deque(maxlen=64)
         self._lock = threading.Lock()
         self._ticks_without_ref = 10**9
         self._was_running = False
@@ -151,16 +159,35 @@ class ControllerCore:
         with self._lock:
             self._inbox.append(ref)
 
-    def _drain(self) -> int:
+    def push_safety(self, cmd: SafetyCommand) -> None:
+        with self._lock:
+            self._safety_inbox.append(cmd)
+
+    def _reject(self, err: BifrostError) -> None:
+        self.counters.rejected[type(err).__name__] += 1
+        self.counters.last_rejection = f"{type(err).__name__}: {err}"
+
+    def _drain(self, now: int) -> int:
         with self._lock:
             refs = list(self._inbox)
             self._inbox.clear()
+            safety = list(self._safety_inbox)
+            self._safety_inbox.clear()
+        for cmd in safety:
+            if cmd.action == "estop":
+                self.safety.estop(f"estop: {cmd.reason}" if cmd.reason else "estop")
+            else:
+                self.safety.rearm()
         new = 0
         for r in refs:
-            if self.window.push(r):
+            try:
+                check_stamp(r, now, self.cfg.reference_limits)
+                if not self.window.push(r):
+                    newest = self.window.newest
+                    raise OutOfOrderError(f"reference seq {r.seq} is not newer than the newest, seq {newest.seq}")
                 new += 1
-            else:
-                self.counters.out_of_order += 1
+            except BifrostError as err:
+                self._reject(err)
         self.counters.references += new
         return new
 
@@ -211,10 +238,12 @@ class ControllerCore:
 
         Args:
             state: The newest robot state, or None when it is missing/stale.
-            stamp_ns: Stamp of the command (default: now).
+            stamp_ns: Stamp of the command (default: now); also the clock that reference
+                stamps are checked against.
         """
         t0 = time.perf_counter()
-        new = self._drain()
+        stamp_ns = now_ns() if stamp_ns is None else stamp_ns
+        new = self._drain(stamp_ns)
         self._ticks_without_ref = 0 if new else self._ticks_without_ref + 1
         faults = self.faults_of(state)
         target = self.window.target()
@@ -256,7 +285,7 @@ class ControllerCore:
                                                           - rpy_from_quat(state.base_quat)[2])))
         cmd = None
         if out.q_des is not None:
-            cmd = JointCommand(stamp_ns=now_ns() if stamp_ns is None else stamp_ns, source=self.source,
+            cmd = JointCommand(stamp_ns=stamp_ns, source=self.source,
                                q_des=out.q_des, kp=out.kp, kd=out.kd, mode=out.mode.value)
             self.counters.commands += 1
         info.compute_s = time.perf_counter() - t0
@@ -298,9 +327,13 @@ class LockstepResult:
         }
 
 
+LOCKSTEP_T0_NS = 10**9  # the lockstep clock at t = 0 [ns]
+
+
 def run_lockstep(robot, reference_at: Callable[[float], Reference | None], duration_s: float,
                  cfg: ControllerConfig, core: ControllerCore | None = None,
-                 on_tick: Callable[[int, JointCommand | None, TickInfo], None] | None = None) -> LockstepResult:
+                 on_tick: Callable[[int, JointCommand | None, TickInfo], None] | None = None,
+                 t0_ns: int = LOCKSTEP_T0_NS) -> LockstepResult:
     """Run controller and a lockstep sim together for ``duration_s`` of sim time.
 
     Args:
@@ -310,10 +343,11 @@ def run_lockstep(robot, reference_at: Callable[[float], Reference | None], durat
         cfg: Controller configuration.
         core: An existing core (default: built from ``cfg``).
         on_tick: Called after every tick (fault injection, logging).
+        t0_ns: The lockstep clock at t = 0 [ns]: tick k is stamped (and checks reference
+            stamps against) t0_ns + k·dt, so references are stamped t0_ns + t·1e9.
     """
     core = core or ControllerCore(cfg)
     n = int(round(duration_s / cfg.dt_s))
-    t0_ns = now_ns()
     rec = {k: [] for k in ("j", "r", "y", "h", "t", "p")}
     modes: list[str] = []
     fell = False

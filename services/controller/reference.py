@@ -3,7 +3,11 @@
 SKR publishes poses only (root position, root orientation, 29 joints). TWIST2's "mimic"
 observation wants the reference root's linear velocity and yaw rate as well; they come
 from finite differences over the window of the last few references (backward
-differences, spanning ``span`` samples to keep the noise of per-frame IK down).
+differences, spanning ``span`` samples to keep the noise of per-frame IK down), clipped
+to the bounds of :class:`ReferenceLimits`: a reference that jumps (a glitch that got
+through, a re-calibration) must not hand the tracker a root velocity of metres per
+second. The same limits bound the references' stamps against the receiver's clock
+(checked by the controller core before a reference enters the window).
 """
 
 from __future__ import annotations
@@ -13,10 +17,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.errors import ConfigError, FutureStampError, StaleStampError
 from common.geometry import mat_from_quat, quat_conj, quat_mul
 from common.messages import Reference
 
-__all__ = ["ReferenceTarget", "ReferenceWindow", "rpy_from_quat", "yaw_from_quat", "wrap_angle"]
+__all__ = ["ReferenceLimits", "ReferenceTarget", "ReferenceWindow", "check_stamp", "rpy_from_quat", "yaw_from_quat", "wrap_angle"]
 
 
 def rpy_from_quat(q: np.ndarray) -> np.ndarray:
@@ -68,6 +73,56 @@ class ReferenceTarget:
                                z3, z3, self.stamp_ns, self.seq)
 
 
+@dataclass(frozen=True)
+class ReferenceLimits:
+    """Bounds of what the tracker receives, and of reference stamps.
+
+    Velocity bounds: the G1's top walking speed is 2 m/s (Unitree's figure) and a person
+    turns on the spot at up to ~3 rad/s; a human joint rarely exceeds ~10 rad/s outside
+    throwing. The finite differences are clipped to them (linear velocity and angular
+    velocity by their norm, joints per joint).
+
+    Attributes:
+        max_root_speed_m_s: Largest root linear speed handed to the tracker [m/s].
+        max_root_rate_rad_s: Largest root angular speed handed to the tracker [rad/s].
+        max_joint_speed_rad_s: Largest joint speed handed to the tracker [rad/s].
+        future_tolerance_s: A reference may be stamped this far ahead of the
+            controller's clock [s]; later ones are rejected (FutureStampError).
+        max_age_s: A reference stamped longer ago than this is rejected (StaleStampError) [s].
+    """
+
+    max_root_speed_m_s: float = 2.0
+    max_root_rate_rad_s: float = 3.0
+    max_joint_speed_rad_s: float = 10.0
+    future_tolerance_s: float = 0.2
+    max_age_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        if min(self.max_root_speed_m_s, self.max_root_rate_rad_s, self.max_joint_speed_rad_s,
+               self.future_tolerance_s, self.max_age_s) < 0:
+            raise ConfigError("reference limits must be >= 0")
+
+
+def check_stamp(ref: Reference, now_ns: int, limits: ReferenceLimits) -> None:
+    """Raise if ``ref`` is stamped beyond the limits around the receiver's clock ``now_ns`` [ns].
+
+    Raises:
+        FutureStampError: stamp − now > ``future_tolerance_s``.
+        StaleStampError: now − stamp > ``max_age_s``.
+    """
+    lead_s = (ref.stamp_ns - now_ns) * 1e-9
+    if lead_s > limits.future_tolerance_s:
+        raise FutureStampError(f"reference seq {ref.seq} stamped {lead_s:.3f} s ahead of the controller's clock "
+                               f"(tolerance {limits.future_tolerance_s} s); rejected")
+    if -lead_s > limits.max_age_s:
+        raise StaleStampError(f"reference seq {ref.seq} (by its stamp)", -lead_s, limits.max_age_s)
+
+
+def _clip_norm(v: np.ndarray, bound: float) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    return v * (bound / n) if n > bound else v
+
+
 class ReferenceWindow:
     """The last ``size`` distinct references, oldest first.
 
@@ -75,12 +130,16 @@ class ReferenceWindow:
         size: How many references to keep.
         span: Samples the backward differences span (1 = newest minus previous).
         max_dt_s: Differences over a longer gap than this are not trusted (velocity 0).
+        limits: Bounds of the velocities :meth:`target` hands out.
     """
 
-    def __init__(self, size: int = 8, span: int = 2, max_dt_s: float = 0.25):
+    def __init__(self, size: int = 8, span: int = 2, max_dt_s: float = 0.25,
+                 limits: ReferenceLimits = ReferenceLimits()):
         self._buf: deque[Reference] = deque(maxlen=max(size, span + 1))
         self.span = span
         self.max_dt_s = max_dt_s
+        self.limits = limits
+        self.clipped = 0  # targets whose velocities were clipped
 
     def __len__(self) -> int:
         return len(self._buf)
@@ -118,6 +177,12 @@ class ReferenceWindow:
             s = np.linalg.norm(dq[1:])
             angle = 2 * np.arctan2(s, dq[0])
             ang = (dq[1:] / s * angle / dt) if s > 1e-12 else np.zeros(3)
+            lim = self.limits
+            raw = (lin, ang, jv)
+            lin = _clip_norm(lin, lim.max_root_speed_m_s)
+            ang = _clip_norm(ang, lim.max_root_rate_rad_s)
+            jv = np.clip(jv, -lim.max_joint_speed_rad_s, lim.max_joint_speed_rad_s)
+            self.clipped += not all(np.array_equal(a, b) for a, b in zip(raw, (lin, ang, jv), strict=True))
         return ReferenceTarget(
             root_pos_m=np.array(new.root_pos_m), root_quat=np.array(new.root_quat),
             joint_pos=np.array(new.joint_pos), joint_vel=jv, root_lin_vel_w=lin, root_ang_vel_w=ang,

@@ -19,6 +19,10 @@ the joint limits, and moves at most ``max_step_rad`` per tick from the last comm
   fault, not a non-finite output: a 60 ms bus stall must not latch the robot into
   damping (measured: it did, with the robot collapsing in the middle of a stand).
 - Damping entered from a fault is latched until :meth:`SafetySupervisor.rearm`.
+- An operator's e-stop (:meth:`SafetySupervisor.estop`) goes to damping from any mode,
+  latched, and damping commands are sent from then on (a live sender for the robot
+  bridge's guard); :meth:`SafetySupervisor.rearm` clears it, and the robot ramps back in
+  through the normal start (``start_ticks`` of fresh inputs, then ``ramp_s``).
 """
 
 from __future__ import annotations
@@ -133,6 +137,7 @@ class SafetySupervisor:
         self.mode = Mode.DAMPING
         self.started = False
         self.latched = False
+        self.estopped = False
         self.last_q_des: np.ndarray | None = None
         self.hold_faults: frozenset[Fault] = frozenset()
         self.transitions: list[tuple[int, Mode, Mode, str]] = []
@@ -150,8 +155,17 @@ class SafetySupervisor:
         return self.tick - self._mode_since
 
     def rearm(self) -> None:
-        """Allow a ramp out of a fault-latched damping."""
+        """Allow a ramp out of a latched damping (a fault's or an e-stop's)."""
         self.latched = False
+        self.estopped = False
+        self._ready_ticks = 0
+
+    def estop(self, why: str = "estop") -> None:
+        """Damping now, latched until :meth:`rearm`; damping commands are sent meanwhile."""
+        self.latched = True
+        self.estopped = True
+        self.started = True
+        self._go(Mode.DAMPING, why)
 
     def _go(self, mode: Mode, why: str) -> None:
         if mode != self.mode:

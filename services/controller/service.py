@@ -2,8 +2,11 @@
 
 The loop keeps absolute deadlines (:class:`~common.realtime.Ticker`); references
 arrive by Zenoh callback into the core's inbox, the robot state is read with a max age
-(stale → None → the safety machine holds). The heartbeat carries the safety state,
-tracking error, root drift, tick timing and the counts of rejected references.
+(stale → None → the safety machine holds). Operator e-stops and re-arms
+(``safety/command``, queued) go into the core's safety inbox and apply at the next tick.
+The heartbeat carries the safety state, ``info.estop``, tracking error, root drift, tick
+timing and the counts of rejected references by error class (decode errors and the
+core's stamp/order rejections).
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import numpy as np
 
 from common.bus import Bus
 from common.errors import StaleError
-from common.topics import JOINT_COMMAND, REFERENCE, ROBOT_STATE
+from common.topics import JOINT_COMMAND, REFERENCE, ROBOT_STATE, SAFETY
 from services.controller.config import ControllerConfig
 from common.realtime import Ticker, set_rt_priority
 from services.controller.loop import ControllerCore
@@ -50,6 +53,7 @@ def run(cfg: ControllerConfig, stop: threading.Event | None = None) -> dict:
         with Bus(cfg.bus, cfg.service) as bus:
             ref_sub = bus.subscriber(REFERENCE, callback=core.push_reference)
             state_sub = bus.subscriber(ROBOT_STATE)
+            bus.subscriber(SAFETY, callback=core.push_safety)
             pub = bus.publisher(JOINT_COMMAND)
             ticker = Ticker(cfg.dt_s)
             t_end = None if cfg.duration_s is None else time.perf_counter() + cfg.duration_s
@@ -94,12 +98,15 @@ def run(cfg: ControllerConfig, stop: threading.Event | None = None) -> dict:
                     latencies_ms={"tick_jitter_p99": ticker.jitter_ms(99), "compute_mean":
                                   float(np.mean(compute[-100:]) * 1e3),
                                   "policy_mean": float(np.mean(policy[-100:]) * 1e3) if policy else 0.0},
-                    errors={**core.counters.faults, "overrun": ticker.overruns},
+                    errors={**core.counters.faults, **core.counters.rejected, "overrun": ticker.overruns},
+                    last_error=core.counters.last_rejection,
                     info={"joint_error_rad": info.joint_error_rad, "root_error_m": info.root_error_m,
                           "yaw_error_rad": info.yaw_error_rad, "reference_age_ticks": info.reference_age_ticks,
                           "faults": ",".join(sorted(f.value for f in info.faults)),
                           "references": core.counters.references, "commands": core.counters.commands,
-                          "rejected_references": sum(ref_sub.errors.snapshot().values())},
+                          "rejected_references": sum(ref_sub.errors.snapshot().values())
+                          + sum(core.counters.rejected.values()),
+                          "estop": core.safety.estopped, "velocity_clipped": core.window.clipped},
                 )
                 rest_ms = (time.perf_counter() - t_core) * 1e3
             summary = {
@@ -111,7 +118,7 @@ def run(cfg: ControllerConfig, stop: threading.Event | None = None) -> dict:
                 "mean_joint_error_rad": float(np.mean(joint_err)) if joint_err else float("nan"),
                 "mean_root_error_m": float(np.mean(root_err)) if root_err else float("nan"),
                 "final_root_error_m": root_err[-1] if root_err else float("nan"),
-                "rejected_references": ref_sub.errors.snapshot(),
+                "rejected_references": {**ref_sub.errors.snapshot(), **core.counters.rejected},
                 "faults": dict(core.counters.faults),
             }
             bus.heartbeat(core.safety.mode.value, force=True,

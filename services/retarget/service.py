@@ -11,12 +11,27 @@ in the query-time pelvis frame (already decoded against the robot's forward kine
 eq. rel_decode); its steps are solved and published when they fall due, steps already in
 the past are dropped, and a newer chunk replaces the rest of the old one.
 
+Collection mode gates every frame before SKR (:mod:`services.retarget.gate`): a frame
+stamped ahead of this host's clock, too old, out of order, or whose keypoints moved
+faster than a human can since the last accepted frame is dropped and counted under its
+own error class; a jump that persists for the gate's confirmation is a new demonstration
+segment (SKR re-aligns).
+
+Deployment mode bounds each step's targets before the solve, with the same per-keypoint
+speeds: p ← p_prev + d · min(1, b / ‖d‖), d = p − p_prev, b = min(v_k Δt + slack,
+``max_step_lead_m``), and the orientation likewise by ``max_turn_rad_s`` (counted as
+``limited``). p_prev is the last published (accepted) solve's targets: an accepted solve
+meets its residual bounds, so these are the robot keypoints of the reference the
+controller tracks (its current pose), without a subscription to the robot state. A solve
+that is still flagged is not executed: the last accepted reference is re-published with
+the step's stamp (counted as ``held``), and the next solve warm-starts from it.
+
 Bad input (NaN, zero quaternion, a missing keypoint, a target metres away) never produces
 a reference: the frame is dropped, counted by error class and named in the heartbeat's
-``last_error``. A solve whose residuals exceed the acceptance bounds (a target beyond the
-G1's reach) is still a feasible configuration inside the joint limits: it is published
-flagged (``Reference.ok`` False) and counted as a :class:`ResidualError`. Nothing ends the
-loop but a stop request.
+``last_error``. In collection mode a solve whose residuals exceed the acceptance bounds
+(a target beyond the G1's reach) is still a feasible configuration inside the joint
+limits: it is published flagged (``Reference.ok`` False) and counted as a
+:class:`ResidualError`. Nothing ends the loop but a stop request.
 """
 
 from __future__ import annotations
@@ -34,11 +49,12 @@ import numpy as np
 
 from common.bus import Bus, BusConfig
 from common.errors import BifrostError, ConfigError
-from common.geometry import mat_from_quat, transform
+from common.geometry import mat_from_quat, quat_conj, quat_from_mat, quat_mul, transform
 from common.messages import ActionChunk, KeypointFrame, LowerBody, Reference, now_ns
 from common.realtime import set_rt_priority
 from common.topics import ACTION_CHUNK, KEYPOINTS, LOWER_BODY, REFERENCE
-from services.retarget.base import HumanKeypoints, RetargetResult, make_retargeter
+from services.retarget.base import HumanKeypoints, RetargetResult, make_retargeter, validate_keypoints
+from services.retarget.gate import GateConfig, KeypointGate
 from services.retarget.gmr import GmrConfig
 from services.retarget.skr import SkrConfig
 
@@ -62,6 +78,11 @@ class RetargetConfig:
         retargeter: Backend name: "skr" (the paper's) or "gmr" (the ablation baseline).
         skr: SKR settings (layout, λ_leg, weights, calibration, iteration caps).
         gmr: Settings of the GMR-style baseline, used when ``retargeter`` is "gmr".
+        gate: Stamp and speed bounds of keypoint frames (collection) and chunk steps (deployment).
+        max_step_lead_m: Deployment: a step's keypoint target moves at most this far from
+            the last accepted solve's [m].
+        max_turn_rad_s: Deployment: orientation speed bound of a keypoint target [rad/s]
+            (a wrist turns at up to ~10 rad/s).
         reset_after_gap_s: A keypoint gap longer than this starts a new demonstration [s].
         idle_after_s: No input for this long reports the state "idle" [s].
         heartbeat_period_s: Heartbeat period [s].
@@ -74,6 +95,9 @@ class RetargetConfig:
     retargeter: str = "skr"
     skr: SkrConfig = field(default_factory=SkrConfig)
     gmr: GmrConfig = field(default_factory=GmrConfig)
+    gate: GateConfig = field(default_factory=GateConfig)
+    max_step_lead_m: float = 0.3
+    max_turn_rad_s: float = 10.0
     reset_after_gap_s: float = 2.0
     idle_after_s: float = 1.0
     heartbeat_period_s: float = 0.5
@@ -107,6 +131,7 @@ class RetargetService:
             self.inputs = bus.subscriber(KEYPOINTS, callback=self._on_keypoints, newest_only=True)
         else:
             self.inputs = bus.subscriber(ACTION_CHUNK)
+        self.gate = KeypointGate(cfg.gate, cfg.num_keypoints)
         self.errors: collections.Counter[str] = collections.Counter()
         self.last_error = ""
         self.solve_ms: collections.deque[float] = collections.deque(maxlen=500)
@@ -116,6 +141,10 @@ class RetargetService:
         self.not_converged = 0
         self.flagged = 0
         self.published = 0
+        self.limited = 0  # deployment: steps whose targets were moved onto the bounds
+        self.held = 0  # deployment: flagged solves replaced by the last accepted reference
+        self._good: tuple[np.ndarray, RetargetResult] | None = None  # deployment: (targets, result) accepted last
+        self._good_stamp_ns = 0
         self._last_input = 0.0  # monotonic [s]
         self._chunk: ActionChunk | None = None
         self._next_step = 0
@@ -159,6 +188,10 @@ class RetargetService:
         self._last_input = now
         try:
             frame = HumanKeypoints(msg.pos_m, msg.quat, msg.valid, msg.stamp_ns)
+            validate_keypoints(frame, self.gate.keypoints)  # lost keypoints carry no position to gate
+            if self.cfg.gate.enabled and self.gate.check(msg, now_ns()):
+                log.info("keypoints jumped and stayed for %.1f s: new demonstration segment", self.cfg.gate.confirm_s)
+                self.retargeter.reset()
             self._publish(msg.stamp_ns, self.retargeter.retarget(frame), f"keypoints seq {msg.seq}")
         except BifrostError as err:
             self._flag(err, f"keypoints seq {msg.seq}")
@@ -181,11 +214,57 @@ class RetargetService:
             self.errors["StepDropped"] += due - self._next_step - 1
         h = due - 1
         self._next_step = due
+        what = f"chunk seq {chunk.seq} step {h}"
+        stamp = int(stamps[h])
         try:
-            self._publish(int(stamps[h]), self.retargeter.solve(self._step_targets(chunk, h)),
-                          f"chunk seq {chunk.seq} step {h}")
+            targets = self._bounded(self._step_targets(chunk, h), stamp)
+            good = self._good
+            result = self.retargeter.solve(targets, q_init=None if good is None else good[1].q)
         except BifrostError as err:
-            self._flag(err, f"chunk seq {chunk.seq} step {h}")
+            self._flag(err, what)
+            return
+        if result.ok:
+            self._good, self._good_stamp_ns = (targets, result), stamp
+            self._publish(stamp, result, what)
+            return
+        self.flagged += 1
+        self.held += 1
+        worst = int(np.argmax(result.pos_residual_m))
+        self._flag(ResidualError(
+            f"IK residuals beyond the acceptance bounds (max {1e3 * result.pos_residual_m[worst]:.1f} mm at "
+            f"{result.keypoints[worst].value}, {np.degrees(float(np.max(result.rot_residual_rad))):.1f} deg); "
+            "not executed, the last accepted reference is held"), what)
+        if good is not None:
+            self._publish(stamp, good[1], what)
+
+    def _bounded(self, targets: np.ndarray, stamp_ns: int) -> np.ndarray:
+        """The step's targets (K, 4, 4) moved onto the speed/lead bounds around the last accepted ones."""
+        if self._good is None:
+            return targets
+        prev = self._good[0]
+        dt = max(stamp_ns - self._good_stamp_ns, 0) * 1e-9
+        gate = self.cfg.gate
+        bound = np.minimum(self.gate.speeds_m_s * dt + gate.slack_m, self.cfg.max_step_lead_m)
+        d = targets[:, :3, 3] - prev[:, :3, 3]
+        dist = np.linalg.norm(d, axis=1)
+        scale = np.minimum(1.0, bound / np.maximum(dist, 1e-12))
+        q_prev, q_new = quat_from_mat(prev[:, :3, :3]), quat_from_mat(targets[:, :3, :3])
+        rel = quat_mul(quat_conj(q_prev), q_new)
+        rel *= np.where(rel[:, :1] < 0, -1.0, 1.0)
+        s = np.linalg.norm(rel[:, 1:], axis=1)
+        angle = 2 * np.arctan2(s, rel[:, 0])
+        max_angle = self.cfg.max_turn_rad_s * dt
+        turn = angle > max_angle
+        if not (scale < 1.0).any() and not turn.any():
+            return targets
+        self.limited += 1
+        out = targets.copy()
+        out[:, :3, 3] = prev[:, :3, 3] + d * scale[:, None]
+        for k in np.flatnonzero(turn):
+            half = 0.5 * max_angle
+            axis = rel[k, 1:] / s[k]
+            out[k, :3, :3] = mat_from_quat(quat_mul(q_prev[k], np.r_[np.cos(half), np.sin(half) * axis]))
+        return out
 
     def spin_once(self, timeout_s: float = 0.05) -> None:
         if self.cfg.mode == "collection":
@@ -225,6 +304,7 @@ class RetargetService:
             info={
                 "mode": self.cfg.mode, "retargeter": self.cfg.retargeter, "keypoints": self.cfg.num_keypoints,
                 "published": self.published, "flagged": self.flagged, "not_converged": self.not_converged,
+                "limited": self.limited, "held": self.held, "segments": self.gate.segments,
                 "residual_max_mm_p99": float(np.percentile(self.residual_mm, 99)) if self.residual_mm else 0.0,
                 "iterations_mean": float(np.mean(self.iterations)) if self.iterations else 0.0,
             },
