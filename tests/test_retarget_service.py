@@ -12,8 +12,8 @@ from common.bus import Bus
 from common.g1 import K5
 from common.geometry import quat_from_mat
 from common.kinematics import G1Kinematics
-from common.messages import KeypointFrame, now_ns
-from common.topics import HEARTBEAT, KEYPOINTS, LOWER_BODY, REFERENCE
+from common.messages import ActionChunk, KeypointFrame, now_ns
+from common.topics import ACTION_CHUNK, HEARTBEAT, KEYPOINTS, LOWER_BODY, REFERENCE
 from services.retarget.service import RetargetConfig, run
 
 
@@ -123,3 +123,88 @@ def test_out_of_reach_target_gives_a_flagged_reference(service, bus_config, huma
         last = []
         assert wait_for(lambda: last.extend(beats.drain()) or (last and "ResidualError" in last[-1].errors))
         assert "left_tcp" in last[-1].last_error
+
+
+def test_glitch_and_skewed_frames_are_rejected_by_class_and_good_frames_keep_flowing(service, bus_config, human_pose):
+    pos, quat = human_pose
+    with Bus(bus_config, "operator") as bus:
+        got = []  # the reference topic keeps only the newest sample: collect every one
+        refs = bus.subscriber(REFERENCE, callback=got.append)
+        beats = bus.subscriber(HEARTBEAT, service="retarget")
+        pub = bus.publisher(KEYPOINTS)
+        time.sleep(0.5)
+        bad = {"KeypointJumpError": 0, "FutureStampError": 0, "StaleStampError": 0}
+        good = []
+        for i in range(60):
+            if i % 6 == 2:
+                pub.put(frame(pos + [5.0, 0.0, 0.0], quat))  # the whole body 5 m away
+                bad["KeypointJumpError"] += 1
+            elif i % 6 == 4:
+                msg = frame(pos, quat)
+                skew = 3600 * 10**9 if i % 12 == 4 else -1200 * 10**9  # an hour ahead; a 20-minute-old replay
+                pub.put(KeypointFrame(stamp_ns=msg.stamp_ns + skew, pos_m=pos, quat=quat, valid=msg.valid))
+                bad["FutureStampError" if skew > 0 else "StaleStampError"] += 1
+            else:
+                good.append(frame(pos, quat))
+                pub.put(good[-1])
+            time.sleep(0.011)
+        assert wait_for(lambda: refs.received >= len(good))
+        time.sleep(0.2)
+        assert [r.stamp_ns for r in got] == [m.stamp_ns for m in good]
+        assert all(abs(r.root_pos_m[0] - got[0].root_pos_m[0]) < 0.01 for r in got)
+        last = []
+
+        def counted():
+            last.extend(beats.drain())
+            return last and all(last[-1].errors.get(k) == n for k, n in bad.items())
+        assert wait_for(counted), (bad, last[-1].errors if last else "no heartbeat")
+        assert last[-1].info["segments"] == 0
+        assert service.is_alive()
+
+
+@pytest.fixture
+def deployment(bus_config):
+    stop = threading.Event()
+    cfg = RetargetConfig(bus=bus_config, mode="deployment", heartbeat_period_s=0.1)
+    thread = threading.Thread(target=run, args=(cfg, stop))
+    thread.start()
+    yield cfg
+    stop.set()
+    thread.join(timeout=10)
+    assert not thread.is_alive()
+
+
+def test_deployment_bounds_wild_chunk_steps_and_holds_flagged_solves(deployment, bus_config):
+    kin = G1Kinematics()
+    q0 = kin.standing_configuration()
+    poses = kin.keypoint_poses(q0, K5)
+    rel = np.linalg.inv(poses[0]) @ poses  # targets in the query-time pelvis frame
+    h_steps, dt_ns = 12, 33_333_333
+    pos = np.repeat(rel[None, :, :3, 3], h_steps, axis=0)
+    pos[3:, 3] += [5.0, 0.0, 0.0]  # from step 3 on, the left TCP target is 5 m ahead
+    quat = np.repeat(quat_from_mat(rel[:, :3, :3])[None], h_steps, axis=0)
+    with Bus(bus_config, "policy") as bus:
+        got = []
+        refs = bus.subscriber(REFERENCE, callback=got.append)
+        beats = bus.subscriber(HEARTBEAT, service="retarget")
+        pub = bus.publisher(ACTION_CHUNK)
+        time.sleep(0.5)
+        t0 = now_ns() + 200_000_000
+        stamps = t0 + dt_ns * np.arange(h_steps)
+        pub.put(ActionChunk(stamp_ns=now_ns(), pos_m=pos, quat=quat, gripper_width_m=np.zeros((h_steps, 2)),
+                            step_stamps_ns=stamps, pelvis_pos_m=poses[0, :3, 3],
+                            pelvis_quat=quat_from_mat(poses[0, :3, :3])))
+        assert wait_for(lambda: refs.received >= h_steps - 2 and now_ns() > stamps[-1] + 200_000_000)
+        # One reference per step on the step's stamp (a step that fell due with a later one is dropped).
+        assert set(r.stamp_ns for r in got) <= set(stamps) and len(got) >= h_steps - 2
+        assert all(r.ok for r in got), "no flagged solve is published"
+        tcp = np.array([kin.keypoint_poses(np.r_[r.root_pos_m, r.root_quat, r.joint_pos], K5)[3, :3, 3] for r in got])
+        step = np.linalg.norm(np.diff(tcp, axis=0), axis=1)
+        assert step.max() <= deployment.max_step_lead_m + 0.02, step  # the hand never jumps towards 5 m
+        last = []
+
+        def counted():
+            last.extend(beats.drain())
+            return last and last[-1].info["limited"] >= h_steps - 3 and last[-1].info["held"] >= 1
+        assert wait_for(counted), last[-1].info if last else "no heartbeat"
+        assert "held" in last[-1].last_error or last[-1].errors.get("ResidualError", 0) >= 1
