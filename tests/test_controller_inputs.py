@@ -1,0 +1,144 @@
+"""The controller against bad reference stamps and jumps, and operator e-stop / re-arm.
+
+Lockstep with the real MuJoCo G1 and TWIST2 (``run_lockstep``), and the controller
+service on a real Zenoh bus for the safety/command subscription.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from common.bus import Bus
+from common.messages import Reference, SafetyCommand, now_ns
+from common.topics import HEARTBEAT, SAFETY
+from services.controller import ControllerConfig, SafetyConfig
+from services.controller.loop import LOCKSTEP_T0_NS, ControllerCore, run_lockstep
+from services.controller.reference import ReferenceLimits, ReferenceWindow
+from services.controller.safety import Fault, Mode
+from services.controller.service import run as run_controller
+from services.controller.synthetic import motion
+from services.robot.mujoco_sim import MujocoSimRobot
+
+HOUR_NS = 3600 * 10**9
+
+
+def _stand(t0_ns: int = LOCKSTEP_T0_NS):
+    mo = motion("stand")
+    return lambda t: mo.at(t, stamp_ns=t0_ns + int(t * 1e9), seq=int(round(t * 50)))
+
+
+def test_reference_velocities_are_clipped_to_the_limits():
+    limits = ReferenceLimits()
+    w = ReferenceWindow(span=1, limits=limits)
+    ref = motion("stand").at(0.0, stamp_ns=LOCKSTEP_T0_NS)
+    w.push(ref)
+    yaw = 1.0  # 1 rad of yaw and 5 m in one 20 ms step: 50 rad/s and 250 m/s
+    jumped = Reference(stamp_ns=ref.stamp_ns + 20_000_000, root_pos_m=ref.root_pos_m + [5.0, 0, 0],
+                       root_quat=[np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)], joint_pos=ref.joint_pos + 1.0)
+    w.push(jumped)
+    tgt = w.target()
+    assert np.linalg.norm(tgt.root_lin_vel_w) == pytest.approx(limits.max_root_speed_m_s)
+    assert tgt.root_lin_vel_w[0] > 0  # clipped by its norm: the direction is kept
+    assert np.linalg.norm(tgt.root_ang_vel_w) == pytest.approx(limits.max_root_rate_rad_s)
+    np.testing.assert_allclose(tgt.joint_vel, limits.max_joint_speed_rad_s)
+    assert w.clipped == 1
+    np.testing.assert_allclose(tgt.root_pos_m, jumped.root_pos_m)  # the pose itself is the reference's
+
+
+def test_far_future_and_stale_references_are_rejected_and_never_wedge_the_window():
+    """Once a second, a reference stamped an hour ahead, and one 20 minutes old: counted, never used."""
+    cfg = ControllerConfig()
+    core = ControllerCore(cfg)
+    t0_ns = now_ns()  # a wall-clock time base, so that 20 minutes before it is a valid stamp
+    good = _stand(t0_ns)
+    sent = {"FutureStampError": 0, "StaleStampError": 0}
+
+    def reference_at(t: float):
+        k = int(round(t / cfg.dt_s))
+        if k % 50 == 10:
+            sent["FutureStampError"] += 1
+            ref = good(t)
+            return Reference(stamp_ns=ref.stamp_ns + HOUR_NS, root_pos_m=ref.root_pos_m + [5.0, 0, 0],
+                             root_quat=ref.root_quat, joint_pos=ref.joint_pos)
+        if k % 50 == 30:
+            sent["StaleStampError"] += 1
+            ref = good(t)
+            return Reference(stamp_ns=ref.stamp_ns - HOUR_NS // 3, root_pos_m=ref.root_pos_m,
+                             root_quat=ref.root_quat, joint_pos=ref.joint_pos)
+        return good(t)
+
+    with MujocoSimRobot(table=False) as robot:
+        r = run_lockstep(robot, reference_at, 6.0, cfg, core=core, t0_ns=t0_ns)
+    assert not r.fell
+    k_active = r.modes.index("active")
+    assert all(m == "active" for m in r.modes[k_active:]), sorted(set(r.modes[k_active:]))
+    assert sent["FutureStampError"] >= 5
+    assert {k: core.counters.rejected[k] for k in sent} == sent
+    assert core.counters.rejected["OutOfOrderError"] == 0
+    assert core.counters.faults.get(Fault.REFERENCE_STALE.value, 0) < 10  # only before the first reference
+    assert core.window.newest.stamp_ns < t0_ns + int(6.0 * 1e9)
+
+
+def test_estop_damps_latched_while_commands_flow_and_rearm_ramps_back_in():
+    cfg = ControllerConfig(safety=SafetyConfig(ramp_s=0.5))
+    core = ControllerCore(cfg)
+    k_estop, k_rearm = 150, 158  # short: a damped G1 collapses within ~0.6 s, and a fallen one never starts
+    log: list[tuple[int, str, object]] = []
+
+    def on_tick(k, cmd, info):
+        log.append((k, info.mode.value, cmd))
+        if k == k_estop:
+            core.push_safety(SafetyCommand(stamp_ns=now_ns(), action="estop", reason="test"))
+        elif k == k_rearm:
+            core.push_safety(SafetyCommand(stamp_ns=now_ns(), action="rearm"))
+
+    with MujocoSimRobot(table=False) as robot:
+        r = run_lockstep(robot, _stand(), 7.0, cfg, core=core, on_tick=on_tick)
+    assert r.modes[k_estop] == "active"
+    estopped = log[k_estop + 1:k_rearm + 1]
+    assert all(m == "damping" for _, m, _ in estopped)
+    assert all(c is not None and not np.any(c.kp) and np.all(c.kd > 0) for _, _, c in estopped), \
+        "damping commands keep flowing while e-stopped"
+    after = r.modes[k_rearm + 1:]
+    k_ramp = after.index("ramp")
+    assert k_ramp >= cfg.safety.start_ticks - 1  # the normal start: fresh inputs for start_ticks first
+    assert "active" in after[k_ramp:] and after[-1] == "active"
+    whys = [why for _, _, _, why in core.safety.transitions]
+    assert whys.count("estop: test") == 1 and whys[whys.index("estop: test") + 1] == "start"
+    assert not core.safety.estopped and core.safety.mode is Mode.ACTIVE
+    assert not r.fell
+
+
+def test_estop_and_rearm_over_the_bus_show_in_the_heartbeat(bus_config):
+    stop = threading.Event()
+    cfg = ControllerConfig(bus=bus_config, heartbeat_period_s=0.1)
+    thread = threading.Thread(target=run_controller, args=(cfg, stop))
+    thread.start()
+    try:
+        with Bus(bus_config, "operator") as bus:
+            beats = bus.subscriber(HEARTBEAT, service="controller")
+            pub = bus.publisher(SAFETY)
+            seen: list = []
+
+            def beat(pred) -> bool:
+                deadline = time.monotonic() + 20
+                while time.monotonic() < deadline:
+                    seen.extend(beats.drain())
+                    if seen and pred(seen[-1]):
+                        return True
+                    time.sleep(0.05)
+                return False
+
+            assert beat(lambda b: b.info.get("estop") is False)
+            pub.put(SafetyCommand(stamp_ns=now_ns(), action="estop", reason="test"))
+            assert beat(lambda b: b.info.get("estop") is True and b.state == "damping")
+            pub.put(SafetyCommand(stamp_ns=now_ns(), action="rearm", reason="test"))
+            assert beat(lambda b: b.info.get("estop") is False)
+    finally:
+        stop.set()
+        thread.join(timeout=20)
+    assert not thread.is_alive()
