@@ -96,6 +96,8 @@ def test_future_stale_and_out_of_order_stamps_are_rejected():
     assert gate.check(frame(stamp_ns=T0 + int(0.5 * cfg.future_tolerance_s * 1e9)), T0) is False
     with pytest.raises(OutOfOrderError):
         gate.check(frame(stamp_ns=T0), T0 + DT)
+    with pytest.raises(KeypointJumpError):  # out of order and 5 m away: a glitch, counted as such
+        gate.check(frame(POS + [5.0, 0, 0], stamp_ns=T0), T0 + DT)
     # None of the rejected frames moved the track: the next in-order frame passes.
     t = T0 + int(cfg.future_tolerance_s * 1e9)
     assert gate.check(frame(stamp_ns=t), t) is False

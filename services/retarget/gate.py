@@ -3,14 +3,16 @@
 A frame passes when its stamp is plausible and no keypoint moved faster than a human
 can since the last accepted frame:
 
-- stamp − t_recv ≤ ``future_tolerance_s`` (else :class:`~common.errors.FutureStampError`),
-  t_recv − stamp ≤ ``max_age_s`` (else :class:`~common.errors.StaleStampError`), and the
-  stamp is newer than the last accepted frame's (else :class:`~common.errors.OutOfOrderError`);
+- stamp − t_recv ≤ ``future_tolerance_s`` (else :class:`~common.errors.FutureStampError`)
+  and t_recv − stamp ≤ ``max_age_s`` (else :class:`~common.errors.StaleStampError`);
 - ‖p_k − p_k,last‖ ≤ v_k · Δt + ``slack_m`` for every keypoint k (else
   :class:`KeypointJumpError`), with Δt = min(max(Δstamp, Δt_recv), Δt_recv +
   ``future_tolerance_s``): taken from the stamps, but never shorter than the receive-time
   difference and never longer than it by more than the stamp tolerance, so a skewed
-  stamp can neither shrink nor stretch the bound.
+  stamp can neither shrink nor stretch the bound;
+- the stamp is newer than the last accepted frame's (else
+  :class:`~common.errors.OutOfOrderError`). A frame that both jumped and is out of order
+  (a second sender racing the good one) counts as the jump.
 
 A jump that persists is a re-calibration or a tracker re-centring, not a glitch: frames
 that all fail against the last accepted one but pass against each other, consecutively
@@ -127,12 +129,13 @@ class KeypointGate:
                                    f"(tolerance {cfg.future_tolerance_s} s); is the sender's clock synchronised?")
         if -lead_s > cfg.max_age_s:
             raise StaleStampError("keypoint frame (by its stamp)", -lead_s, cfg.max_age_s)
-        if self._last is not None and frame.stamp_ns <= self._last.stamp_ns:
-            raise OutOfOrderError(f"keypoint frame stamped {(self._last.stamp_ns - frame.stamp_ns) * 1e-6:.1f} ms "
-                                  "before the last accepted one")
         new = _Sample(np.asarray(frame.pos_m, dtype=float), int(frame.stamp_ns), int(recv_ns))
-        why = "" if self._last is None else self._jump(self._last, new)
+        last = self._last
+        why = "" if last is None else self._jump(last, new)
         if not why:
+            if last is not None and new.stamp_ns <= last.stamp_ns:
+                raise OutOfOrderError(f"keypoint frame stamped {(last.stamp_ns - new.stamp_ns) * 1e-6:.1f} ms "
+                                      "before the last accepted one")
             self._last = new
             self._run.clear()
             return False
@@ -140,7 +143,8 @@ class KeypointGate:
             self._run.clear()
         self._run.append(new)
         run = self._run
-        if len(run) >= cfg.confirm_frames and (run[-1].stamp_ns - run[0].stamp_ns) * 1e-9 >= cfg.confirm_s:
+        if (len(run) >= cfg.confirm_frames and (run[-1].stamp_ns - run[0].stamp_ns) * 1e-9 >= cfg.confirm_s
+                and new.stamp_ns > last.stamp_ns):
             self._last = new
             self._run = []
             self.segments += 1
