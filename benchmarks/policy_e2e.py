@@ -12,7 +12,12 @@ deployment mode, TWIST2 controller), run for ``--duration-s`` after the first ch
 - the controller's modes and reference rate; whether the robot stayed up (pelvis height
   of every chunk's query-time pelvis, the controller's fall fault).
 
-Run: ``python benchmarks/policy_e2e.py [--duration-s 30]``; the last line is JSON.
+Priorities (``--rt``, default on, as in ``benchmarks/controller_tracking.py``): controller
+SCHED_FIFO 50, robot bridge 45, retarget and policy 30, cameras 20 (``chrt -f``): on 2
+cores shared with other work a process at normal priority is starved for seconds, and the
+G1 then falls for want of references or state, whatever the chain's logic does.
+
+Run: ``python benchmarks/policy_e2e.py [--duration-s 30] [--no-rt]``; the last line is JSON.
 """
 
 from __future__ import annotations
@@ -36,6 +41,9 @@ from tests.conftest import free_port  # noqa: E402
 from tests.test_policy_e2e import Chain, Observer, step_stamp_match, write_gentle_checkpoint  # noqa: E402
 
 
+PRIO = {"controller": 50, "robot": 45, "retarget": 30, "policy": 30, "cameras": 20}
+
+
 def pct(values, q: float) -> float:
     return round(float(np.percentile(values, q)), 2) if len(values) else float("nan")
 
@@ -45,6 +53,7 @@ def main() -> None:
     parser.add_argument("--duration-s", type=float, default=30.0)
     parser.add_argument("--camera-rate-hz", type=float, default=15.0)
     parser.add_argument("--executed-steps", type=int, default=16)
+    parser.add_argument("--no-rt", action="store_true", help="every process at normal priority")
     args = parser.parse_args()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = open_session(BusConfig(mode="router", listen=(endpoint,), connect=()))
@@ -53,6 +62,9 @@ def main() -> None:
         ckpt = write_gentle_checkpoint(Path(tmp) / "gentle.pt")
         obs = Observer(bus)
         chain = Chain(bus, Path(tmp), ckpt, camera_rate_hz=args.camera_rate_hz, executed_steps=args.executed_steps)
+        if not args.no_rt:
+            for name, prio in PRIO.items():
+                chain.commands[name] = ["chrt", "-f", str(prio), *chain.commands[name]]
         t_start = time.monotonic()
         chain.start()
         try:
@@ -105,6 +117,8 @@ def main() -> None:
         "step_to_reference_ms_p50": pct(step_to_ref, 50), "step_to_reference_ms_p99": pct(step_to_ref, 99),
         "retarget_errors": retarget[-1].errors if retarget else None,
         "retarget_last_error": next((b.last_error for b in reversed(retarget) if b.last_error), ""),
+        "retarget_flagged_limited_held": [retarget[-1].info.get(k) for k in ("flagged", "limited", "held")]
+        if retarget else None,
         "retarget_flagged_share": round(retarget[-1].info.get("flagged", 0)
                                         / max(retarget[-1].info.get("published", 1), 1), 3) if retarget else None,
         "controller_modes": ctl_modes, "controller_final_mode": ctl[-1].state if ctl else None,
@@ -116,6 +130,8 @@ def main() -> None:
         "pelvis_z_min_m": round(min(pelvis_z), 3) if pelvis_z else None,
         "pelvis_z_first_last_m": [round(pelvis_z[0], 3), round(pelvis_z[-1], 3)] if pelvis_z else None,
         "robot_stayed_up": bool(pelvis_z) and min(pelvis_z) > 0.5 and not falls,
+        "controller_overruns": ctl[-1].errors.get("overrun") if ctl else None,
+        "rt": not args.no_rt,
         "load_avg_1min": round(os.getloadavg()[0], 2),
     }
     for key, value in result.items():

@@ -18,8 +18,9 @@ own error class; a jump that persists for the gate's confirmation is a new demon
 segment (SKR re-aligns).
 
 Deployment mode bounds each step's targets before the solve, with the same per-keypoint
-speeds: p ← p_prev + d · min(1, b / ‖d‖), d = p − p_prev, b = min(v_k Δt + slack,
-``max_step_lead_m``), and the orientation likewise by ``max_turn_rad_s`` (counted as
+speeds: the whole body moves the fraction α = min(1, min_k b_k / ‖p_k − p_prev,k‖, min_k
+(ω_k Δt + slack) / θ_k) of the way from the previous targets, with b_k = min(v_k Δt + slack,
+``max_step_lead_m``) and θ_k the keypoint's turn (each limited step counted as
 ``limited``). p_prev is the last published (accepted) solve's targets: an accepted solve
 meets its residual bounds, so these are the robot keypoints of the reference the
 controller tracks (its current pose), without a subscription to the robot state. A solve
@@ -49,6 +50,7 @@ import numpy as np
 
 from common.bus import Bus, BusConfig
 from common.errors import BifrostError, ConfigError
+from common.g1 import Keypoint
 from common.geometry import mat_from_quat, quat_conj, quat_from_mat, quat_mul, transform
 from common.messages import ActionChunk, KeypointFrame, LowerBody, Reference, now_ns
 from common.realtime import set_rt_priority
@@ -81,8 +83,10 @@ class RetargetConfig:
         gate: Stamp and speed bounds of keypoint frames (collection) and chunk steps (deployment).
         max_step_lead_m: Deployment: a step's keypoint target moves at most this far from
             the last accepted solve's [m].
-        max_turn_rad_s: Deployment: orientation speed bound of a keypoint target [rad/s]
-            (a wrist turns at up to ~10 rad/s).
+        max_turn_rad_s: Deployment: orientation speed bounds of the keypoint targets
+            (pelvis, feet and knees, TCPs) [rad/s]: a person turns on the spot at up to
+            ~3 rad/s, a foot rolls through a step at ~6, a wrist turns at up to ~10.
+        turn_slack_rad: Added to every orientation bound: tracking and IK noise [rad].
         reset_after_gap_s: A keypoint gap longer than this starts a new demonstration [s].
         idle_after_s: No input for this long reports the state "idle" [s].
         heartbeat_period_s: Heartbeat period [s].
@@ -97,7 +101,8 @@ class RetargetConfig:
     gmr: GmrConfig = field(default_factory=GmrConfig)
     gate: GateConfig = field(default_factory=GateConfig)
     max_step_lead_m: float = 0.3
-    max_turn_rad_s: float = 10.0
+    max_turn_rad_s: tuple[float, float, float] = (3.0, 6.0, 10.0)
+    turn_slack_rad: float = 0.05
     reset_after_gap_s: float = 2.0
     idle_after_s: float = 1.0
     heartbeat_period_s: float = 0.5
@@ -132,6 +137,9 @@ class RetargetService:
         else:
             self.inputs = bus.subscriber(ACTION_CHUNK)
         self.gate = KeypointGate(cfg.gate, cfg.num_keypoints)
+        pelvis, legs, hands = cfg.max_turn_rad_s
+        self._turn_rad_s = np.array([pelvis if kp is Keypoint.PELVIS else hands if kp.value.endswith("_tcp") else legs
+                                     for kp in self.gate.keypoints])
         self.errors: collections.Counter[str] = collections.Counter()
         self.last_error = ""
         self.solve_ms: collections.deque[float] = collections.deque(maxlen=500)
@@ -145,6 +153,7 @@ class RetargetService:
         self.held = 0  # deployment: flagged solves replaced by the last accepted reference
         self._good: tuple[np.ndarray, RetargetResult] | None = None  # deployment: (targets, result) accepted last
         self._good_stamp_ns = 0
+        self._step_stamp_ns = 0  # deployment: stamp of the last step handled [ns]
         self._last_input = 0.0  # monotonic [s]
         self._chunk: ActionChunk | None = None
         self._next_step = 0
@@ -216,6 +225,10 @@ class RetargetService:
         self._next_step = due
         what = f"chunk seq {chunk.seq} step {h}"
         stamp = int(stamps[h])
+        if stamp <= self._step_stamp_ns:  # a newer chunk's step due before the last one published
+            self.errors["StepDropped"] += 1
+            return
+        self._step_stamp_ns = stamp
         try:
             targets = self._bounded(self._step_targets(chunk, h), stamp)
             good = self._good
@@ -238,32 +251,36 @@ class RetargetService:
             self._publish(stamp, good[1], what)
 
     def _bounded(self, targets: np.ndarray, stamp_ns: int) -> np.ndarray:
-        """The step's targets (K, 4, 4) moved onto the speed/lead bounds around the last accepted ones."""
+        """The step's targets (K, 4, 4), moved toward the last accepted ones onto the bounds.
+
+        One fraction α ∈ (0, 1] for the whole body, the largest that keeps every keypoint
+        within its bounds: positions p_prev + α (p − p_prev), orientations slerp(R_prev, R, α).
+        A blend of two whole-body poses is a pose the IK can meet; clipping each keypoint on
+        its own would hand it an inconsistent set (a foot turned, the pelvis not).
+        """
         if self._good is None:
             return targets
         prev = self._good[0]
         dt = max(stamp_ns - self._good_stamp_ns, 0) * 1e-9
-        gate = self.cfg.gate
-        bound = np.minimum(self.gate.speeds_m_s * dt + gate.slack_m, self.cfg.max_step_lead_m)
+        bound = np.minimum(self.gate.speeds_m_s * dt + self.cfg.gate.slack_m, self.cfg.max_step_lead_m)
         d = targets[:, :3, 3] - prev[:, :3, 3]
         dist = np.linalg.norm(d, axis=1)
-        scale = np.minimum(1.0, bound / np.maximum(dist, 1e-12))
-        q_prev, q_new = quat_from_mat(prev[:, :3, :3]), quat_from_mat(targets[:, :3, :3])
-        rel = quat_mul(quat_conj(q_prev), q_new)
+        q_prev = quat_from_mat(prev[:, :3, :3])
+        rel = quat_mul(quat_conj(q_prev), quat_from_mat(targets[:, :3, :3]))
         rel *= np.where(rel[:, :1] < 0, -1.0, 1.0)
         s = np.linalg.norm(rel[:, 1:], axis=1)
         angle = 2 * np.arctan2(s, rel[:, 0])
-        max_angle = self.cfg.max_turn_rad_s * dt
-        turn = angle > max_angle
-        if not (scale < 1.0).any() and not turn.any():
+        max_angle = self._turn_rad_s * dt + self.cfg.turn_slack_rad
+        alpha = min(1.0, float(np.min(bound / np.maximum(dist, 1e-12))),
+                    float(np.min(max_angle / np.maximum(angle, 1e-12))))
+        if alpha >= 1.0:
             return targets
         self.limited += 1
         out = targets.copy()
-        out[:, :3, 3] = prev[:, :3, 3] + d * scale[:, None]
-        for k in np.flatnonzero(turn):
-            half = 0.5 * max_angle
-            axis = rel[k, 1:] / s[k]
-            out[k, :3, :3] = mat_from_quat(quat_mul(q_prev[k], np.r_[np.cos(half), np.sin(half) * axis]))
+        out[:, :3, 3] = prev[:, :3, 3] + alpha * d
+        half = 0.5 * alpha * angle
+        axis = rel[:, 1:] / np.maximum(s, 1e-12)[:, None]
+        out[:, :3, :3] = mat_from_quat(quat_mul(q_prev, np.c_[np.cos(half), np.sin(half)[:, None] * axis]))
         return out
 
     def spin_once(self, timeout_s: float = 0.05) -> None:
