@@ -110,7 +110,7 @@ def run(cfg: ControllerConfig, stop: threading.Event | None = None) -> dict:
                 )
                 rest_ms = (time.perf_counter() - t_core) * 1e3
             summary = {
-                "ticks": k, "final_mode": core.safety.mode.value,
+                "ticks": k, "final_mode": core.safety.mode.value, "estop": core.safety.estopped,
                 "transitions": [(t, a.value, b.value, why) for t, a, b, why in core.safety.transitions],
                 "jitter_p99_ms": ticker.jitter_ms(99), "overruns": ticker.overruns,
                 "compute_ms_mean": float(np.mean(compute) * 1e3) if compute else 0.0,
