@@ -11,12 +11,28 @@ in the query-time pelvis frame (already decoded against the robot's forward kine
 eq. rel_decode); its steps are solved and published when they fall due, steps already in
 the past are dropped, and a newer chunk replaces the rest of the old one.
 
+Collection mode gates every frame before SKR (:mod:`services.retarget.gate`): a frame
+stamped ahead of this host's clock, too old, out of order, or whose keypoints moved
+faster than a human can since the last accepted frame is dropped and counted under its
+own error class; a jump that persists for the gate's confirmation is a new demonstration
+segment (SKR re-aligns).
+
+Deployment mode bounds each step's targets before the solve, with the same per-keypoint
+speeds: the whole body moves the fraction α = min(1, min_k b_k / ‖p_k − p_prev,k‖, min_k
+(ω_k Δt + slack) / θ_k) of the way from the previous targets, with b_k = min(v_k Δt + slack,
+``max_step_lead_m``) and θ_k the keypoint's turn (each limited step counted as
+``limited``). p_prev is the last published (accepted) solve's targets: an accepted solve
+meets its residual bounds, so these are the robot keypoints of the reference the
+controller tracks (its current pose), without a subscription to the robot state. A solve
+that is still flagged is not executed: the last accepted reference is re-published with
+the step's stamp (counted as ``held``), and the next solve warm-starts from it.
+
 Bad input (NaN, zero quaternion, a missing keypoint, a target metres away) never produces
 a reference: the frame is dropped, counted by error class and named in the heartbeat's
-``last_error``. A solve whose residuals exceed the acceptance bounds (a target beyond the
-G1's reach) is still a feasible configuration inside the joint limits: it is published
-flagged (``Reference.ok`` False) and counted as a :class:`ResidualError`. Nothing ends the
-loop but a stop request.
+``last_error``. In collection mode a solve whose residuals exceed the acceptance bounds
+(a target beyond the G1's reach) is still a feasible configuration inside the joint
+limits: it is published flagged (``Reference.ok`` False) and counted as a
+:class:`ResidualError`. Nothing ends the loop but a stop request.
 """
 
 from __future__ import annotations
@@ -34,11 +50,13 @@ import numpy as np
 
 from common.bus import Bus, BusConfig
 from common.errors import BifrostError, ConfigError
-from common.geometry import mat_from_quat, transform
+from common.g1 import Keypoint
+from common.geometry import mat_from_quat, quat_conj, quat_from_mat, quat_mul, transform
 from common.messages import ActionChunk, KeypointFrame, LowerBody, Reference, now_ns
 from common.realtime import set_rt_priority
 from common.topics import ACTION_CHUNK, KEYPOINTS, LOWER_BODY, REFERENCE
-from services.retarget.base import HumanKeypoints, RetargetResult, make_retargeter
+from services.retarget.base import HumanKeypoints, RetargetResult, make_retargeter, validate_keypoints
+from services.retarget.gate import GateConfig, KeypointGate
 from services.retarget.gmr import GmrConfig
 from services.retarget.skr import SkrConfig
 
@@ -62,6 +80,13 @@ class RetargetConfig:
         retargeter: Backend name: "skr" (the paper's) or "gmr" (the ablation baseline).
         skr: SKR settings (layout, λ_leg, weights, calibration, iteration caps).
         gmr: Settings of the GMR-style baseline, used when ``retargeter`` is "gmr".
+        gate: Stamp and speed bounds of keypoint frames (collection) and chunk steps (deployment).
+        max_step_lead_m: Deployment: a step's keypoint target moves at most this far from
+            the last accepted solve's [m].
+        max_turn_rad_s: Deployment: orientation speed bounds of the keypoint targets
+            (pelvis, feet and knees, TCPs) [rad/s]: a person turns on the spot at up to
+            ~3 rad/s, a foot rolls through a step at ~6, a wrist turns at up to ~10.
+        turn_slack_rad: Added to every orientation bound: tracking and IK noise [rad].
         reset_after_gap_s: A keypoint gap longer than this starts a new demonstration [s].
         idle_after_s: No input for this long reports the state "idle" [s].
         heartbeat_period_s: Heartbeat period [s].
@@ -74,6 +99,10 @@ class RetargetConfig:
     retargeter: str = "skr"
     skr: SkrConfig = field(default_factory=SkrConfig)
     gmr: GmrConfig = field(default_factory=GmrConfig)
+    gate: GateConfig = field(default_factory=GateConfig)
+    max_step_lead_m: float = 0.3
+    max_turn_rad_s: tuple[float, float, float] = (3.0, 6.0, 10.0)
+    turn_slack_rad: float = 0.05
     reset_after_gap_s: float = 2.0
     idle_after_s: float = 1.0
     heartbeat_period_s: float = 0.5
@@ -107,6 +136,10 @@ class RetargetService:
             self.inputs = bus.subscriber(KEYPOINTS, callback=self._on_keypoints, newest_only=True)
         else:
             self.inputs = bus.subscriber(ACTION_CHUNK)
+        self.gate = KeypointGate(cfg.gate, cfg.num_keypoints)
+        pelvis, legs, hands = cfg.max_turn_rad_s
+        self._turn_rad_s = np.array([pelvis if kp is Keypoint.PELVIS else hands if kp.value.endswith("_tcp") else legs
+                                     for kp in self.gate.keypoints])
         self.errors: collections.Counter[str] = collections.Counter()
         self.last_error = ""
         self.solve_ms: collections.deque[float] = collections.deque(maxlen=500)
@@ -116,6 +149,11 @@ class RetargetService:
         self.not_converged = 0
         self.flagged = 0
         self.published = 0
+        self.limited = 0  # deployment: steps whose targets were moved onto the bounds
+        self.held = 0  # deployment: flagged solves replaced by the last accepted reference
+        self._good: tuple[np.ndarray, RetargetResult] | None = None  # deployment: (targets, result) accepted last
+        self._good_stamp_ns = 0
+        self._step_stamp_ns = 0  # deployment: stamp of the last step handled [ns]
         self._last_input = 0.0  # monotonic [s]
         self._chunk: ActionChunk | None = None
         self._next_step = 0
@@ -159,6 +197,10 @@ class RetargetService:
         self._last_input = now
         try:
             frame = HumanKeypoints(msg.pos_m, msg.quat, msg.valid, msg.stamp_ns)
+            validate_keypoints(frame, self.gate.keypoints)  # lost keypoints carry no position to gate
+            if self.cfg.gate.enabled and self.gate.check(msg, now_ns()):
+                log.info("keypoints jumped and stayed for %.1f s: new demonstration segment", self.cfg.gate.confirm_s)
+                self.retargeter.reset()
             self._publish(msg.stamp_ns, self.retargeter.retarget(frame), f"keypoints seq {msg.seq}")
         except BifrostError as err:
             self._flag(err, f"keypoints seq {msg.seq}")
@@ -181,11 +223,65 @@ class RetargetService:
             self.errors["StepDropped"] += due - self._next_step - 1
         h = due - 1
         self._next_step = due
+        what = f"chunk seq {chunk.seq} step {h}"
+        stamp = int(stamps[h])
+        if stamp <= self._step_stamp_ns:  # a newer chunk's step due before the last one published
+            self.errors["StepDropped"] += 1
+            return
+        self._step_stamp_ns = stamp
         try:
-            self._publish(int(stamps[h]), self.retargeter.solve(self._step_targets(chunk, h)),
-                          f"chunk seq {chunk.seq} step {h}")
+            targets = self._bounded(self._step_targets(chunk, h), stamp)
+            good = self._good
+            result = self.retargeter.solve(targets, q_init=None if good is None else good[1].q)
         except BifrostError as err:
-            self._flag(err, f"chunk seq {chunk.seq} step {h}")
+            self._flag(err, what)
+            return
+        if result.ok:
+            self._good, self._good_stamp_ns = (targets, result), stamp
+            self._publish(stamp, result, what)
+            return
+        self.flagged += 1
+        self.held += 1
+        worst = int(np.argmax(result.pos_residual_m))
+        self._flag(ResidualError(
+            f"IK residuals beyond the acceptance bounds (max {1e3 * result.pos_residual_m[worst]:.1f} mm at "
+            f"{result.keypoints[worst].value}, {np.degrees(float(np.max(result.rot_residual_rad))):.1f} deg); "
+            "not executed, the last accepted reference is held"), what)
+        if good is not None:
+            self._publish(stamp, good[1], what)
+
+    def _bounded(self, targets: np.ndarray, stamp_ns: int) -> np.ndarray:
+        """The step's targets (K, 4, 4), moved toward the last accepted ones onto the bounds.
+
+        One fraction α ∈ (0, 1] for the whole body, the largest that keeps every keypoint
+        within its bounds: positions p_prev + α (p − p_prev), orientations slerp(R_prev, R, α).
+        A blend of two whole-body poses is a pose the IK can meet; clipping each keypoint on
+        its own would hand it an inconsistent set (a foot turned, the pelvis not).
+        """
+        if self._good is None:
+            return targets
+        prev = self._good[0]
+        dt = max(stamp_ns - self._good_stamp_ns, 0) * 1e-9
+        bound = np.minimum(self.gate.speeds_m_s * dt + self.cfg.gate.slack_m, self.cfg.max_step_lead_m)
+        d = targets[:, :3, 3] - prev[:, :3, 3]
+        dist = np.linalg.norm(d, axis=1)
+        q_prev = quat_from_mat(prev[:, :3, :3])
+        rel = quat_mul(quat_conj(q_prev), quat_from_mat(targets[:, :3, :3]))
+        rel *= np.where(rel[:, :1] < 0, -1.0, 1.0)
+        s = np.linalg.norm(rel[:, 1:], axis=1)
+        angle = 2 * np.arctan2(s, rel[:, 0])
+        max_angle = self._turn_rad_s * dt + self.cfg.turn_slack_rad
+        alpha = min(1.0, float(np.min(bound / np.maximum(dist, 1e-12))),
+                    float(np.min(max_angle / np.maximum(angle, 1e-12))))
+        if alpha >= 1.0:
+            return targets
+        self.limited += 1
+        out = targets.copy()
+        out[:, :3, 3] = prev[:, :3, 3] + alpha * d
+        half = 0.5 * alpha * angle
+        axis = rel[:, 1:] / np.maximum(s, 1e-12)[:, None]
+        out[:, :3, :3] = mat_from_quat(quat_mul(q_prev, np.c_[np.cos(half), np.sin(half)[:, None] * axis]))
+        return out
 
     def spin_once(self, timeout_s: float = 0.05) -> None:
         if self.cfg.mode == "collection":
@@ -225,6 +321,7 @@ class RetargetService:
             info={
                 "mode": self.cfg.mode, "retargeter": self.cfg.retargeter, "keypoints": self.cfg.num_keypoints,
                 "published": self.published, "flagged": self.flagged, "not_converged": self.not_converged,
+                "limited": self.limited, "held": self.held, "segments": self.gate.segments,
                 "residual_max_mm_p99": float(np.percentile(self.residual_mm, 99)) if self.residual_mm else 0.0,
                 "iterations_mean": float(np.mean(self.iterations)) if self.iterations else 0.0,
             },
