@@ -12,6 +12,7 @@ __all__ = [
     "BifrostError",
     "ConfigError",
     "DecodeError",
+    "ForeignSourceError",
     "FrameError",
     "FutureStampError",
     "MessageError",
@@ -86,6 +87,10 @@ class FutureStampError(MessageError):
 
 class StaleStampError(StaleError):
     """A message's own stamp is older than the receiver's max age (a replay, a sender clock behind)."""
+
+
+class ForeignSourceError(MessageError):
+    """A message on a control key comes from a sender other than the one the receiver trusts."""
 
 
 class OutOfOrderError(MessageError):

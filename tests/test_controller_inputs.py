@@ -13,15 +13,17 @@ import numpy as np
 import pytest
 
 from common.bus import Bus
-from common.messages import Reference, SafetyCommand, now_ns
-from common.topics import HEARTBEAT, SAFETY
+from common.messages import Reference, RobotState, SafetyCommand, now_ns
+from common.topics import HEARTBEAT, ROBOT_STATE, SAFETY
 from services.controller import ControllerConfig, SafetyConfig
-from services.controller.loop import LOCKSTEP_T0_NS, ControllerCore, run_lockstep
+from services.controller.loop import LOCKSTEP_T0_NS, ControllerCore, StateGate, run_lockstep
 from services.controller.reference import ReferenceLimits, ReferenceWindow
 from services.controller.safety import Fault, Mode
 from services.controller.service import run as run_controller
 from services.controller.synthetic import motion
-from services.robot.mujoco_sim import MujocoSimRobot
+from services.robot.mujoco_sim import MujocoSimRobot, SimConfig
+from services.robot.service import RobotServiceConfig
+from services.robot.service import run as run_robot
 
 HOUR_NS = 3600 * 10**9
 
@@ -142,3 +144,55 @@ def test_estop_and_rearm_over_the_bus_show_in_the_heartbeat(bus_config):
         stop.set()
         thread.join(timeout=20)
     assert not thread.is_alive()
+
+
+def _state(seq: int, stamp_ns: int, source: str = "robot") -> RobotState:
+    z29 = np.zeros(29)
+    return RobotState(stamp_ns=stamp_ns, seq=seq, source=source, q=z29, dq=z29, tau=z29, imu_quat=[1, 0, 0, 0],
+                      imu_gyro=np.zeros(3), imu_acc=[0, 0, 9.81])
+
+
+def test_state_gate_takes_only_the_bridges_fresh_in_sequence_states():
+    gate = StateGate("robot", ReferenceLimits(), seq_reset_s=0.2)
+    t = now_ns()
+    gate.push(_state(10, t))
+    replayed = [_state(3, t - 20 * 60 * 10**9),  # a recording's state, 20 minutes old
+                _state(11, t + HOUR_NS),  # a sender clock an hour ahead
+                _state(12, t, source="replay"),  # another sender
+                _state(9, t)]  # behind the live sequence
+    for s in replayed:
+        gate.push(s)
+    assert gate.latest(1.0).seq == 10
+    assert gate.rejected == {"state_StaleStampError": 1, "state_FutureStampError": 1,
+                             "state_ForeignSourceError": 1, "state_OutOfOrderError": 1}
+    assert gate.latest(0.0) is None  # older than the max age by receipt
+    time.sleep(0.25)  # a restarted bridge starts its sequence again once the old one went quiet
+    gate.push(_state(1, now_ns()))
+    assert gate.latest(1.0).seq == 1
+
+
+def test_replayed_robot_states_on_the_bus_never_reach_the_controller(bus_config):
+    """A second publisher of recorded (old-stamped) and foreign robot states beside the live
+    sim: the controller counts them and keeps ticking on the live states."""
+    stop = threading.Event()
+    out: dict = {}
+    threads = [threading.Thread(target=lambda: out.setdefault("robot", run_robot(
+                   RobotServiceConfig(bus=bus_config, sim=SimConfig(mode="realtime", table=False)), stop))),
+               threading.Thread(target=lambda: out.setdefault("controller", run_controller(
+                   ControllerConfig(bus=bus_config), stop)))]
+    for th in threads:
+        th.start()
+    try:
+        with Bus(bus_config, "robot") as rogue:  # claims the bridge's name: its stamps and seq betray it
+            pub = rogue.publisher(ROBOT_STATE)
+            old = now_ns() - 20 * 60 * 10**9
+            time.sleep(1.0)
+            for k in range(50):
+                pub.put(_state(k, old + k * 5_000_000))
+                time.sleep(0.01)
+    finally:
+        stop.set()
+        for th in threads:
+            th.join(20)
+    rejected = out["controller"]["rejected_states"]
+    assert rejected.get("state_StaleStampError", 0) == 50, rejected

@@ -112,7 +112,9 @@ class ControllerConfig:
         reference_window: References kept for finite differences.
         reference_span: Samples the backward differences span.
         reference_limits: Bounds of the reference velocities the tracker receives, and of
-            reference stamps against the controller's clock.
+            reference and robot-state stamps against the controller's clock.
+        robot_source: The robot bridge's ``source`` (its service name); robot states from
+            any other sender are rejected.
         start_blend_s: On the ramp out of damping, the reference the tracker sees starts at
             the robot's measured joints and pelvis height and blends into the real
             reference over this long [s], so the tracker balances through the transition
@@ -136,6 +138,7 @@ class ControllerConfig:
     reference_window: int = 8
     reference_span: int = 2
     reference_limits: ReferenceLimits = field(default_factory=ReferenceLimits)
+    robot_source: str = "robot"
     start_blend_s: float = 2.0
     duration_s: float | None = None
     heartbeat_period_s: float = 0.5

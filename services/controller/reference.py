@@ -19,7 +19,7 @@ import numpy as np
 
 from common.errors import ConfigError, FutureStampError, StaleStampError
 from common.geometry import mat_from_quat, quat_conj, quat_mul
-from common.messages import Reference
+from common.messages import Message, Reference
 
 __all__ = ["ReferenceLimits", "ReferenceTarget", "ReferenceWindow", "check_stamp", "rpy_from_quat", "yaw_from_quat", "wrap_angle"]
 
@@ -75,7 +75,7 @@ class ReferenceTarget:
 
 @dataclass(frozen=True)
 class ReferenceLimits:
-    """Bounds of what the tracker receives, and of reference stamps.
+    """Bounds of what the tracker receives, and of reference and robot-state stamps.
 
     Velocity bounds: the G1's top walking speed is 2 m/s (Unitree's figure) and a person
     turns on the spot at up to ~3 rad/s; a human joint rarely exceeds ~10 rad/s outside
@@ -86,9 +86,10 @@ class ReferenceLimits:
         max_root_speed_m_s: Largest root linear speed handed to the tracker [m/s].
         max_root_rate_rad_s: Largest root angular speed handed to the tracker [rad/s].
         max_joint_speed_rad_s: Largest joint speed handed to the tracker [rad/s].
-        future_tolerance_s: A reference may be stamped this far ahead of the
-            controller's clock [s]; later ones are rejected (FutureStampError).
-        max_age_s: A reference stamped longer ago than this is rejected (StaleStampError) [s].
+        future_tolerance_s: A reference or robot state may be stamped this far ahead of
+            the controller's clock [s]; later ones are rejected (FutureStampError).
+        max_age_s: A reference or robot state stamped longer ago than this is rejected
+            (StaleStampError) [s].
     """
 
     max_root_speed_m_s: float = 2.0
@@ -103,19 +104,21 @@ class ReferenceLimits:
             raise ConfigError("reference limits must be >= 0")
 
 
-def check_stamp(ref: Reference, now_ns: int, limits: ReferenceLimits) -> None:
-    """Raise if ``ref`` is stamped beyond the limits around the receiver's clock ``now_ns`` [ns].
+def check_stamp(msg: Message, now_ns: int, limits: ReferenceLimits) -> None:
+    """Raise if ``msg`` (a reference or a robot state) is stamped beyond the limits around
+    the receiver's clock ``now_ns`` [ns].
 
     Raises:
         FutureStampError: stamp − now > ``future_tolerance_s``.
         StaleStampError: now − stamp > ``max_age_s``.
     """
-    lead_s = (ref.stamp_ns - now_ns) * 1e-9
+    what = "reference" if isinstance(msg, Reference) else "robot state"
+    lead_s = (msg.stamp_ns - now_ns) * 1e-9
     if lead_s > limits.future_tolerance_s:
-        raise FutureStampError(f"reference seq {ref.seq} stamped {lead_s:.3f} s ahead of the controller's clock "
+        raise FutureStampError(f"{what} seq {msg.seq} stamped {lead_s:.3f} s ahead of the controller's clock "
                                f"(tolerance {limits.future_tolerance_s} s); rejected")
     if -lead_s > limits.max_age_s:
-        raise StaleStampError(f"reference seq {ref.seq} (by its stamp)", -lead_s, limits.max_age_s)
+        raise StaleStampError(f"{what} seq {msg.seq} (by its stamp)", -lead_s, limits.max_age_s)
 
 
 def _clip_norm(v: np.ndarray, bound: float) -> np.ndarray:

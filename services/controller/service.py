@@ -2,7 +2,9 @@
 
 The loop keeps absolute deadlines (:class:`~common.realtime.Ticker`); references
 arrive by Zenoh callback into the core's inbox, the robot state is read with a max age
-(stale → None → the safety machine holds). Operator e-stops and re-arms
+(stale → None → the safety machine holds) through a :class:`StateGate`
+that takes only the robot bridge's fresh, in-sequence states (a replayed or foreign
+state is counted, never used). Operator e-stops and re-arms
 (``safety/command``, queued) go into the core's safety inbox and apply at the next tick.
 The heartbeat carries the safety state, ``info.estop``, tracking error, root drift, tick
 timing and the counts of rejected references by error class (decode errors and the
@@ -19,11 +21,10 @@ import time
 import numpy as np
 
 from common.bus import Bus
-from common.errors import StaleError
 from common.topics import JOINT_COMMAND, REFERENCE, ROBOT_STATE, SAFETY
 from services.controller.config import ControllerConfig
 from common.realtime import Ticker, set_rt_priority
-from services.controller.loop import ControllerCore
+from services.controller.loop import ControllerCore, StateGate
 
 __all__ = ["run"]
 
@@ -52,7 +53,8 @@ def run(cfg: ControllerConfig, stop: threading.Event | None = None) -> dict:
     try:
         with Bus(cfg.bus, cfg.service) as bus:
             ref_sub = bus.subscriber(REFERENCE, callback=core.push_reference)
-            state_sub = bus.subscriber(ROBOT_STATE)
+            states = StateGate(cfg.robot_source, cfg.reference_limits)
+            state_sub = bus.subscriber(ROBOT_STATE, callback=states.push)
             bus.subscriber(SAFETY, callback=core.push_safety)
             pub = bus.publisher(JOINT_COMMAND)
             ticker = Ticker(cfg.dt_s)
@@ -62,10 +64,7 @@ def run(cfg: ControllerConfig, stop: threading.Event | None = None) -> dict:
             while not stop.is_set() and (t_end is None or time.perf_counter() < t_end):
                 woke = ticker.wait()
                 late_ms = (woke - ticker.next) * 1e3
-                try:
-                    state = state_sub.latest(cfg.safety.stale_state_s)
-                except StaleError:
-                    state = None
+                state = states.latest(cfg.safety.stale_state_s)
                 cmd, info = core.tick(state)
                 t_core = time.perf_counter()
                 if cmd is not None:
@@ -87,7 +86,7 @@ def run(cfg: ControllerConfig, stop: threading.Event | None = None) -> dict:
                         "base_z": float(state.base_pos_m[2]) if state is not None and state.base_pos_m is not None
                         else None,
                         "state_seq": state.seq if state is not None else None,
-                        "state_age_ms": state_sub.age_s() * 1e3, "ref_age_ms": ref_sub.age_s() * 1e3,
+                        "state_age_ms": states.age_s() * 1e3, "ref_age_ms": ref_sub.age_s() * 1e3,
                         "drift_gate": round(info.drift_gate, 3), "drift_yaw_gate": round(info.drift_yaw_gate, 3),
                         "late_ms": late_ms, "prev_rest_ms": rest_ms,
                     }) + "\n")
@@ -98,8 +97,9 @@ def run(cfg: ControllerConfig, stop: threading.Event | None = None) -> dict:
                     latencies_ms={"tick_jitter_p99": ticker.jitter_ms(99), "compute_mean":
                                   float(np.mean(compute[-100:]) * 1e3),
                                   "policy_mean": float(np.mean(policy[-100:]) * 1e3) if policy else 0.0},
-                    errors={**core.counters.faults, **core.counters.rejected, "overrun": ticker.overruns},
-                    last_error=core.counters.last_rejection,
+                    errors={**core.counters.faults, **core.counters.rejected, **states.rejected,
+                            "overrun": ticker.overruns},
+                    last_error=core.counters.last_rejection or states.last_rejection,
                     info={"joint_error_rad": info.joint_error_rad, "root_error_m": info.root_error_m,
                           "yaw_error_rad": info.yaw_error_rad, "reference_age_ticks": info.reference_age_ticks,
                           "faults": ",".join(sorted(f.value for f in info.faults)),
@@ -119,6 +119,7 @@ def run(cfg: ControllerConfig, stop: threading.Event | None = None) -> dict:
                 "mean_root_error_m": float(np.mean(root_err)) if root_err else float("nan"),
                 "final_root_error_m": root_err[-1] if root_err else float("nan"),
                 "rejected_references": {**ref_sub.errors.snapshot(), **core.counters.rejected},
+                "rejected_states": {**state_sub.errors.snapshot(), **states.rejected},
                 "faults": dict(core.counters.faults),
             }
             bus.heartbeat(core.safety.mode.value, force=True,
