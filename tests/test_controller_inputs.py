@@ -196,3 +196,28 @@ def test_replayed_robot_states_on_the_bus_never_reach_the_controller(bus_config)
             th.join(20)
     rejected = out["controller"]["rejected_states"]
     assert rejected.get("state_StaleStampError", 0) == 50, rejected
+
+
+def test_controller_follows_the_bridges_latch_when_it_missed_the_safety_commands():
+    """A controller that missed e-stops (stopped past its Zenoh lease) latches from the bridge's
+    heartbeat; a heartbeat older than the last safety command it applied is not followed."""
+    from common.messages import Heartbeat
+    from services.controller.config import TrackerConfig
+    from services.controller.loop import BRIDGE_SYNC_S
+
+    core = ControllerCore(ControllerConfig(tracker=TrackerConfig(name="pd")))
+    t = now_ns()
+    beat = lambda estop, stamp: Heartbeat(stamp_ns=stamp, service="robot", info={"estop": estop})  # noqa: E731
+    core.push_bridge_heartbeat(beat(True, t))
+    core.tick(None, stamp_ns=t)
+    assert core.safety.estopped and core.safety.mode is Mode.DAMPING
+    core.push_safety(SafetyCommand(stamp_ns=t, action="rearm"))
+    t_rearm = t + 10**9
+    core.tick(None, stamp_ns=t_rearm)
+    assert not core.safety.estopped
+    core.push_bridge_heartbeat(beat(True, t_rearm + 10**8))  # sent before the bridge saw the re-arm
+    core.tick(None, stamp_ns=t_rearm + 2 * 10**8)
+    assert not core.safety.estopped
+    core.push_bridge_heartbeat(beat(False, t_rearm + int(2 * BRIDGE_SYNC_S * 1e9)))
+    core.tick(None, stamp_ns=t_rearm + int(2 * BRIDGE_SYNC_S * 1e9))
+    assert not core.safety.estopped

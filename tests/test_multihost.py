@@ -10,6 +10,7 @@ any process restarting. Only addresses inside the namespaces made here are used.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import os
 import shutil
@@ -54,11 +55,9 @@ def sh(*args: str) -> None:
     subprocess.run(args, check=True, capture_output=True, text=True)
 
 
-@pytest.fixture
-def hosts():
-    reason = _netns_reason()
-    if reason:
-        pytest.skip(reason)
+@contextlib.contextmanager
+def two_hosts():
+    """The robot host and the GPU host: two network namespaces joined by a veth pair."""
     tag = str(os.getpid() % 100000)
     robot, gpu, va, vb = f"bfrobot{tag}", f"bfgpu{tag}", f"bfa{tag}", f"bfb{tag}"
     sh("ip", "netns", "add", robot)
@@ -76,6 +75,15 @@ def hosts():
     finally:
         subprocess.run(["ip", "netns", "del", robot], capture_output=True)
         subprocess.run(["ip", "netns", "del", gpu], capture_output=True)
+
+
+@pytest.fixture
+def hosts():
+    reason = _netns_reason()
+    if reason:
+        pytest.skip(reason)
+    with two_hosts() as h:
+        yield h
 
 
 def poll(url: str, pred, timeout_s: float, period_s: float = 0.1):

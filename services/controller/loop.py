@@ -21,7 +21,7 @@ import numpy as np
 from common.g1 import POS_LOWER, POS_UPPER
 from common.geometry import mat_from_quat
 from common.errors import BifrostError, ForeignSourceError, OutOfOrderError
-from common.messages import JointCommand, Reference, RobotState, SafetyCommand, now_ns
+from common.messages import Heartbeat, JointCommand, Reference, RobotState, SafetyCommand, now_ns
 from services.controller.config import ControllerConfig, DriftConfig
 from services.controller.reference import (
     ReferenceLimits, ReferenceTarget, ReferenceWindow, check_stamp, rpy_from_quat, wrap_angle,
@@ -130,6 +130,11 @@ class _Counters:
     last_rejection: str = ""
 
 
+#: A robot-bridge heartbeat this long after the last applied safety command sets the
+#: controller's e-stop latch to the bridge's [s] (the heartbeat then reflects a settled latch).
+BRIDGE_SYNC_S = 1.0
+
+
 class StateGate:
     """The robot states the controller trusts: the bus service reads its state through it.
 
@@ -209,6 +214,8 @@ class ControllerCore:
         self.counters = _Counters()
         self._inbox: deque[Reference] = deque(maxlen=64)
         self._safety_inbox: deque[SafetyCommand] = deque(maxlen=64)
+        self._bridge_estop: tuple[bool, int] | None = None  # (latched, stamp_ns) of the newest bridge heartbeat
+        self._last_safety_ns = 0  # this host's clock when the last safety command was applied [ns]
         self._lock = threading.Lock()
         self._ticks_without_ref = 10**9
         self._was_running = False
@@ -222,6 +229,19 @@ class ControllerCore:
         with self._lock:
             self._safety_inbox.append(cmd)
 
+    def push_bridge_heartbeat(self, beat: Heartbeat) -> None:
+        """The robot bridge's heartbeat: its e-stop latch is the truth the controller follows.
+
+        A safety command can be missed (a controller that was stopped for longer than its
+        Zenoh lease lost its session meanwhile); a bridge heartbeat stamped more than
+        ``BRIDGE_SYNC_S`` after the last safety command this core applied makes the
+        controller's e-stop latch agree with the bridge's (latch, or re-arm).
+        """
+        estop = beat.info.get("estop")
+        if isinstance(estop, bool):
+            with self._lock:
+                self._bridge_estop = (estop, beat.stamp_ns)
+
     def _reject(self, err: BifrostError) -> None:
         self.counters.rejected[type(err).__name__] += 1
         self.counters.last_rejection = f"{type(err).__name__}: {err}"
@@ -232,6 +252,15 @@ class ControllerCore:
             self._inbox.clear()
             safety = list(self._safety_inbox)
             self._safety_inbox.clear()
+            bridge, self._bridge_estop = self._bridge_estop, None
+        if safety:
+            self._last_safety_ns = now
+        elif bridge is not None and bridge[1] - self._last_safety_ns > BRIDGE_SYNC_S * 1e9 \
+                and bridge[0] != self.safety.estopped:
+            if bridge[0]:
+                self.safety.estop("estop: the robot bridge's latch (a missed safety command)")
+            else:
+                self.safety.rearm()
         for cmd in safety:
             if cmd.action == "estop":
                 self.safety.estop(f"estop: {cmd.reason}" if cmd.reason else "estop")

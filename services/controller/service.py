@@ -21,7 +21,7 @@ import time
 import numpy as np
 
 from common.bus import Bus
-from common.topics import JOINT_COMMAND, REFERENCE, ROBOT_STATE, SAFETY
+from common.topics import HEARTBEAT, JOINT_COMMAND, REFERENCE, ROBOT_STATE, SAFETY
 from services.controller.config import ControllerConfig
 from common.realtime import Ticker, set_rt_priority
 from services.controller.loop import ControllerCore, StateGate
@@ -56,6 +56,7 @@ def run(cfg: ControllerConfig, stop: threading.Event | None = None) -> dict:
             states = StateGate(cfg.robot_source, cfg.reference_limits)
             state_sub = bus.subscriber(ROBOT_STATE, callback=states.push)
             bus.subscriber(SAFETY, callback=core.push_safety)
+            bus.subscriber(HEARTBEAT, callback=core.push_bridge_heartbeat, service=cfg.robot_source)
             pub = bus.publisher(JOINT_COMMAND)
             ticker = Ticker(cfg.dt_s)
             t_end = None if cfg.duration_s is None else time.perf_counter() + cfg.duration_s

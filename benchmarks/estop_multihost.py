@@ -1,0 +1,214 @@
+"""Acceptance 4 of issue 10: e-stop across hosts with the controller stopped, and re-arm.
+
+The multi-host layout of ``tests/test_multihost.py``: two network namespaces joined by a
+veth pair. The robot host runs the router, the MuJoCo G1 bridge (on its gantry, so the
+damped robot hangs instead of falling), the TWIST2 controller and a synthetic standing
+reference. This script re-runs itself in the GPU host's namespace as the client, which:
+
+1. waits until the controller drives the robot;
+2. SIGSTOPs the controller (the bridge's standby takes over) and sends ``--estops``
+   e-stops, each re-armed once the bridge confirmed it. Per e-stop: the bridge's
+   ``info.estop_latency_ms`` (the SafetyCommand's stamp → the bridge's damping command
+   applied; the namespaces share one clock), printed against the 2-state-period bound;
+3. runs the real ``bifrost estop`` from the GPU host, SIGCONTs the controller (it sees
+   the queued e-stops and latches damping), then runs ``bifrost rearm``: the controller
+   must ramp back in (damping → ramp → active) and the bridge apply its commands again.
+   Printed: the controller's modes after the re-arm, the time to active, the pelvis
+   height while hanging and after the ramp.
+
+Needs root (network namespaces). Last line: one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from common.bus import Bus, BusConfig  # noqa: E402
+from common.messages import SafetyCommand, now_ns  # noqa: E402
+from common.topics import HEARTBEAT, ROBOT_STATE, SAFETY  # noqa: E402
+from tests.test_multihost import PORT, ROBOT_IP, _netns_reason, two_hosts  # noqa: E402
+
+STATE_RATE_HZ = 200.0
+PROFILE = ("--bus.config-file", "deploy/zenoh/multi_host_client.json5")
+
+
+class Client:
+    """The GPU host's view: heartbeats of the bridge and the controller, pelvis heights."""
+
+    def __init__(self, endpoint: str):
+        self.bus = Bus(BusConfig(connect=(endpoint,), config_file=PROFILE[1]), "operator")
+        self.safety = self.bus.publisher(SAFETY)
+        self.lock = threading.Lock()
+        self.beats: dict[str, tuple[float, object]] = {}
+        self.modes: list[tuple[float, str]] = []  # (monotonic, controller mode)
+        self.z: list[tuple[float, float]] = []
+        for svc in ("robot", "controller"):
+            self.bus.subscriber(HEARTBEAT, callback=self._on_beat, service=svc)
+        self.bus.subscriber(ROBOT_STATE, callback=self._on_state)
+
+    def _on_beat(self, hb) -> None:
+        now = time.monotonic()
+        with self.lock:
+            self.beats[hb.service] = (now, hb)
+            if hb.service == "controller":
+                self.modes.append((now, hb.state))
+
+    def _on_state(self, s) -> None:
+        with self.lock:
+            self.z.append((time.monotonic(), float(s.base_pos_m[2])))
+
+    def beat(self, service: str, after: float = 0.0):
+        with self.lock:
+            t, hb = self.beats.get(service, (0.0, None))
+        return hb if t > after else None
+
+    def wait(self, pred, timeout_s: float) -> float | None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if pred():
+                return time.monotonic()
+            time.sleep(0.02)
+        return None
+
+    def driving(self, after: float = 0.0) -> bool:
+        ctl, rob = self.beat("controller", after), self.beat("robot", after)
+        return (ctl is not None and ctl.state == "active" and rob is not None
+                and rob.info.get("command_source") == "controller" and not rob.info.get("damping")
+                and not rob.info.get("standby"))
+
+    def z_between(self, t0: float, t1: float) -> np.ndarray:
+        with self.lock:
+            return np.array([z for t, z in self.z if t0 <= t <= t1])
+
+
+def cli(action: str, endpoint: str) -> str:
+    out = subprocess.run([sys.executable, "-m", "bifrost_cli", action, "--bus.connect", endpoint, *PROFILE,
+                          "--run-dir", "/nonexistent", "--reason", "estop_multihost", "--timeout-s", "5"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    if out.returncode != 0:
+        raise SystemExit(f"bifrost {action} failed: {out.stdout}{out.stderr}")
+    return out.stdout.strip()
+
+
+def client(endpoint: str, controller_pid: int, n_estops: int) -> dict:
+    c = Client(endpoint)
+    try:
+        if c.wait(c.driving, 120) is None:
+            raise SystemExit("the controller never drove the robot")
+        time.sleep(2.0)
+        os.kill(controller_pid, signal.SIGSTOP)
+        t_stop = time.monotonic()
+        standby = c.wait(lambda: (b := c.beat("robot", t_stop)) is not None and bool(b.info.get("standby")), 3)
+        latencies = []
+        for i in range(n_estops):
+            before = c.beat("robot").info.get("estops", 0)
+            t0 = time.monotonic()
+            c.safety.put(SafetyCommand(stamp_ns=now_ns(), action="estop", reason=f"series {i}"))
+            if c.wait(lambda: (b := c.beat("robot", t0)) is not None and b.info.get("estops", 0) > before, 5) is None:
+                raise SystemExit(f"e-stop {i} was not confirmed by the bridge")
+            latencies.append(float(c.beat("robot").info["estop_latency_ms"]))
+            c.safety.put(SafetyCommand(stamp_ns=now_ns(), action="rearm", reason=f"series {i}"))
+            t1 = time.monotonic()
+            c.wait(lambda: (b := c.beat("robot", t1)) is not None and not b.info.get("estop"), 5)
+        lat = np.array(latencies)
+        bound_ms = 2e3 / STATE_RATE_HZ
+        print(f"e-stops with the controller SIGSTOPped (standby engaged first: {standby is not None}): "
+              f"latency stamp -> damping applied p50 {np.median(lat):.2f} ms, max {lat.max():.2f} ms, "
+              f"{int((lat <= bound_ms).sum())}/{lat.size} within 2 state periods ({bound_ms:.0f} ms)", flush=True)
+
+        print(cli("estop", endpoint), flush=True)
+        time.sleep(1.0)
+        t_hang = time.monotonic()
+        os.kill(controller_pid, signal.SIGCONT)
+        latched = c.wait(lambda: (b := c.beat("controller", t_hang)) is not None and b.state == "damping"
+                         and b.info.get("estop"), 10)
+        z_hang = c.z_between(t_hang - 1.0, t_hang)
+        t_rearm = time.monotonic()
+        print(cli("rearm", endpoint), flush=True)
+        t_active = c.wait(lambda: c.driving(t_rearm), 30)
+        time.sleep(3.0)
+        with c.lock:
+            modes = [m for t, m in c.modes if t >= t_rearm]
+        seq = [m for i, m in enumerate(modes) if i == 0 or m != modes[i - 1]]
+        z_after = c.z_between(t_active or t_rearm, time.monotonic())
+        row = {
+            "estops": int(lat.size), "estop_latency_ms_p50": float(np.median(lat)),
+            "estop_latency_ms_max": float(lat.max()), "within_2_periods": int((lat <= bound_ms).sum()),
+            "controller_latched_after_sigcont": latched is not None,
+            "rearm_modes": seq, "rearm_to_active_s": None if t_active is None else round(t_active - t_rearm, 2),
+            "pelvis_hanging_m": float(z_hang.mean()) if z_hang.size else None,
+            "pelvis_after_rearm_m_min": float(z_after.min()) if z_after.size else None,
+            "pelvis_after_rearm_m_last": float(z_after[-1]) if z_after.size else None,
+        }
+        print(f"controller after SIGCONT latched in damping: {row['controller_latched_after_sigcont']}; after "
+              f"`bifrost rearm`: {' -> '.join(seq)}, active after {row['rearm_to_active_s']} s; pelvis hanging "
+              f"{row['pelvis_hanging_m']:.3f} m, after the ramp {row['pelvis_after_rearm_m_last']:.3f} m", flush=True)
+        return row
+    finally:
+        try:
+            os.kill(controller_pid, signal.SIGCONT)
+        except ProcessLookupError:
+            pass
+        c.bus.close()
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--estops", type=int, default=10, help="e-stops in the series")
+    p.add_argument("--client", default="", help=argparse.SUPPRESS)  # endpoint: run as the GPU host's client
+    p.add_argument("--controller-pid", type=int, default=0, help=argparse.SUPPRESS)
+    a = p.parse_args()
+    if a.client:
+        print(json.dumps(client(a.client, a.controller_pid, a.estops)))
+        return
+    reason = _netns_reason()
+    if reason:
+        raise SystemExit(f"estop_multihost: {reason}")
+    endpoint = f"tcp/{ROBOT_IP}:{PORT}"
+    with two_hosts() as hosts:
+        robot_ns = ("ip", "netns", "exec", hosts["robot"], sys.executable, "-m")
+        bus = ("--bus.connect", endpoint, *PROFILE)
+        log_path = Path(tempfile.mkdtemp(prefix="estop_multihost_")) / "robot_host.log"
+        logs = open(log_path, "wb")  # noqa: SIM115 - closed below
+        out = {"stdout": logs, "stderr": subprocess.STDOUT}
+        procs = [subprocess.Popen([*robot_ns, "common.router", "--listen", endpoint], cwd=ROOT, **out)]
+        try:
+            time.sleep(1.0)
+            procs.append(subprocess.Popen([*robot_ns, "services.robot", *bus, "--sim.no-table", "--sim.gantry"],
+                                          cwd=ROOT, **out))
+            procs.append(subprocess.Popen([*robot_ns, "services.controller", *bus], cwd=ROOT, **out))
+            procs.append(subprocess.Popen([*robot_ns, "services.controller.synthetic", "--motion", "stand", "--loop",
+                                           "--duration-s", "3600", "--connect", endpoint], cwd=ROOT, **out))
+            res = subprocess.run(["ip", "netns", "exec", hosts["gpu"], sys.executable, str(Path(__file__).resolve()),
+                                  "--client", endpoint, "--controller-pid", str(procs[2].pid),
+                                  "--estops", str(a.estops)], cwd=ROOT, capture_output=True, text=True, timeout=400)
+            sys.stdout.write(res.stdout)
+            if res.returncode != 0:
+                raise SystemExit(f"the client failed:\n{res.stderr[-3000:]}\nrobot host log: {log_path}")
+        finally:
+            for proc in reversed(procs):
+                proc.send_signal(signal.SIGCONT)
+                proc.terminate()
+                try:
+                    proc.wait(10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+            logs.close()
+
+
+if __name__ == "__main__":
+    main()
