@@ -208,3 +208,30 @@ def test_deployment_bounds_wild_chunk_steps_and_holds_flagged_solves(deployment,
             return last and last[-1].info["limited"] >= h_steps - 3 and last[-1].info["held"] >= 1
         assert wait_for(counted), last[-1].info if last else "no heartbeat"
         assert "held" in last[-1].last_error or last[-1].errors.get("ResidualError", 0) >= 1
+
+
+def test_deployment_places_each_chunk_at_the_last_accepted_pelvis(deployment, bus_config):
+    """A second chunk measured 0.1 m away (the robot slid): the reference root does not jump."""
+    kin = G1Kinematics()
+    poses = kin.keypoint_poses(kin.standing_configuration(), K5)
+    rel = np.linalg.inv(poses[0]) @ poses
+    h_steps, dt_ns = 8, 33_333_333
+    pos = np.repeat(rel[None, :, :3, 3], h_steps, axis=0)
+    quat = np.repeat(quat_from_mat(rel[:, :3, :3])[None], h_steps, axis=0)
+    with Bus(bus_config, "policy") as bus:
+        got = []
+        refs = bus.subscriber(REFERENCE, callback=got.append)
+        pub = bus.publisher(ACTION_CHUNK)
+        time.sleep(0.5)
+        shift = np.array([0.1, 0.0, 0.0])
+        for k in range(2):
+            t0 = now_ns() + 100_000_000
+            stamps = t0 + dt_ns * np.arange(h_steps)
+            pub.put(ActionChunk(stamp_ns=now_ns(), pos_m=pos, quat=quat, gripper_width_m=np.zeros((h_steps, 2)),
+                                step_stamps_ns=stamps, pelvis_pos_m=poses[0, :3, 3] + k * shift,
+                                pelvis_quat=quat_from_mat(poses[0, :3, :3])))
+            n = len(got)
+            assert wait_for(lambda n=n, s=stamps: refs.received >= n + 2 and now_ns() > s[-1] + 100_000_000, 10.0)
+        roots = np.array([r.root_pos_m for r in got])
+        assert len(roots) >= 4 and all(r.ok for r in got)
+        assert np.abs(roots - poses[0, :3, 3]).max() < 0.01, roots  # the 0.1 m of the second chunk is not taken

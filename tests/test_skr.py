@@ -190,3 +190,33 @@ def test_gmr_baseline_same_interface(kin, stance):
     nan[0, 0] = np.nan
     with pytest.raises(InvalidKeypointError):
         gmr.retarget(HumanKeypoints(nan, _human(kin, stance).quats_wxyz))
+
+
+def test_deployment_reg_weight_holds_a_stretched_knee_under_millimetre_jitter(kin):
+    """Policy targets: the robot's own keypoints ±5 mm per step, knees nearly straight.
+
+    With the collection λ_q the pelvis–foot jitter swings the knee past straight onto its
+    lower limit, where a shorter leg is out of the IK's reach (flagged solves); the
+    deployment λ_q keeps every solve within the bounds and the knee near the robot's.
+    """
+    from services.retarget.service import RetargetConfig
+
+    q0 = kin.standing_configuration(knee_rad=0.1)
+    pel = kin.keypoint_poses_in_pelvis(q0, K5)
+    base = kin.keypoint_poses(q0, (Keypoint.PELVIS,))[0]
+    figures = {}
+    for reg in (SkrConfig().reg_weight, RetargetConfig().deployment_reg_weight):
+        rng = np.random.default_rng(0)
+        skr = SkrRetargeter(SkrConfig(height_mode="none", reg_weight=reg), kin)
+        skr.reset(q0)
+        knees, flags = [], 0
+        for _ in range(100):
+            t = pel.copy()
+            t[:, :3, 3] += rng.uniform(-0.005, 0.005, (5, 3))
+            r = skr.solve(base @ t)
+            flags += not r.ok
+            knees.append(r.q[7 + 3])
+        figures[reg] = flags, float(np.abs(np.diff(knees)).max())
+    (flags_c, jump_c), (flags_d, jump_d) = figures.values()
+    assert flags_d == 0 and flags_c > 0, figures
+    assert jump_d < 0.5 * jump_c, figures

@@ -9,7 +9,19 @@ demonstration (SKR re-aligns on the next pelvis).
 Deployment mode: each :class:`~common.messages.ActionChunk` from the policy holds targets
 in the query-time pelvis frame (already decoded against the robot's forward kinematics,
 eq. rel_decode); its steps are solved and published when they fall due, steps already in
-the past are dropped, and a newer chunk replaces the rest of the old one.
+the past are dropped, and a newer chunk replaces the rest of the old one. The chunk's
+pelvis frame is placed in the world at the pelvis of the last accepted solve (the
+reference the controller tracks), and only the first chunk at the chunk's own measured
+``pelvis_pos_m``/``pelvis_quat``: placing every chunk at the measured pelvis makes each
+chunk boundary jump by the controller's tracking error (a root velocity spike in the
+direction the robot already drifts), turns every lean, turn and slide of the robot into
+the next reference, and cancels the controller's drift correction, so a policy that
+asks to stand still walks, spins and tips the G1 over. SKR runs with
+``deployment_reg_weight`` as λ_q: the policy's targets sit within millimetres of the
+robot's own keypoints, and with the collection-mode λ_q (1e-4 against foot weights of
+100) millimetre jitter of the pelvis–foot distance near a stretched knee (1–6 cm/rad)
+swings the knee by tenths of a radian per step and traps it at its lower limit, past
+straight, where the IK cannot reach a shorter leg (flagged solves).
 
 Collection mode gates every frame before SKR (:mod:`services.retarget.gate`): a frame
 stamped ahead of this host's clock, too old, out of order, or whose keypoints moved
@@ -38,6 +50,7 @@ limits: it is published flagged (``Reference.ok`` False) and counted as a
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import signal
 import sys
@@ -87,6 +100,8 @@ class RetargetConfig:
             (pelvis, feet and knees, TCPs) [rad/s]: a person turns on the spot at up to
             ~3 rad/s, a foot rolls through a step at ~6, a wrist turns at up to ~10.
         turn_slack_rad: Added to every orientation bound: tracking and IK noise [rad].
+        deployment_reg_weight: Deployment: SKR's λ_q (pull towards the previous solution)
+            [1/rad²]; replaces ``skr.reg_weight`` in deployment mode.
         reset_after_gap_s: A keypoint gap longer than this starts a new demonstration [s].
         idle_after_s: No input for this long reports the state "idle" [s].
         heartbeat_period_s: Heartbeat period [s].
@@ -103,6 +118,7 @@ class RetargetConfig:
     max_step_lead_m: float = 0.3
     max_turn_rad_s: tuple[float, float, float] = (3.0, 6.0, 10.0)
     turn_slack_rad: float = 0.05
+    deployment_reg_weight: float = 0.1
     reset_after_gap_s: float = 2.0
     idle_after_s: float = 1.0
     heartbeat_period_s: float = 0.5
@@ -126,7 +142,10 @@ class RetargetService:
     def __init__(self, cfg: RetargetConfig, bus: Bus):
         self.cfg = cfg
         self.bus = bus
-        self.retargeter = make_retargeter(cfg.retargeter, getattr(cfg, cfg.retargeter))
+        backend = getattr(cfg, cfg.retargeter)
+        if cfg.mode == "deployment" and cfg.retargeter == "skr":
+            backend = dataclasses.replace(backend, reg_weight=cfg.deployment_reg_weight)
+        self.retargeter = make_retargeter(cfg.retargeter, backend)
         self.ref_pub = bus.publisher(REFERENCE)
         self.low_pub = bus.publisher(LOWER_BODY)
         self._lock = threading.Lock()  # the keypoint callback (Zenoh's thread) vs. the heartbeat
@@ -156,6 +175,7 @@ class RetargetService:
         self._step_stamp_ns = 0  # deployment: stamp of the last step handled [ns]
         self._last_input = 0.0  # monotonic [s]
         self._chunk: ActionChunk | None = None
+        self._anchor = np.eye(4)  # deployment: world pose of the current chunk's pelvis frame
         self._next_step = 0
         self._next_beat = 0.0  # monotonic [s]
 
@@ -205,9 +225,16 @@ class RetargetService:
         except BifrostError as err:
             self._flag(err, f"keypoints seq {msg.seq}")
 
+    def _new_chunk(self, chunk: ActionChunk) -> None:
+        """Deployment: execute ``chunk`` from now on, its pelvis frame at the last accepted pelvis target."""
+        self._chunk, self._next_step = chunk, 0
+        if self._good is None:
+            self._anchor = transform(chunk.pelvis_pos_m, mat_from_quat(chunk.pelvis_quat))
+        else:
+            self._anchor = self._good[0][self.gate.keypoints.index(Keypoint.PELVIS)].copy()
+
     def _step_targets(self, chunk: ActionChunk, h: int) -> np.ndarray:
-        pelvis = transform(chunk.pelvis_pos_m, mat_from_quat(chunk.pelvis_quat))
-        return pelvis @ transform(chunk.pos_m[h], mat_from_quat(chunk.quat[h]))
+        return self._anchor @ transform(chunk.pos_m[h], mat_from_quat(chunk.quat[h]))
 
     def handle_due_steps(self) -> None:
         """Deployment: solve and publish the chunk steps that fell due; drop past ones."""
@@ -292,7 +319,7 @@ class RetargetService:
             except BifrostError:
                 chunk = None
             if chunk is not None and chunk is not self._chunk:
-                self._chunk, self._next_step = chunk, 0
+                self._new_chunk(chunk)
                 self._last_input = time.monotonic()
             self.handle_due_steps()
             time.sleep(0.002)
