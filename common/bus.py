@@ -12,6 +12,14 @@ hosts cannot make fresh data look stale or stale data fresh; the message's own
 
 Decode failures never escape a Zenoh callback: they are counted per error class in
 :attr:`Bus.errors` (and the subscriber's own counter) and the sample is dropped.
+
+Shutdown: zenoh-python runs each Python callback in a thread of its own (a non-daemon
+``threading.Thread`` named ``pyo3-closure``) fed by a 256-sample channel, and that thread
+drains whatever is still queued after the subscriber is undeclared and the session
+closed; the interpreter waits for it at exit. :meth:`Bus.close` therefore first marks
+every subscriber closing (a queued sample is then dropped at once, never handed to the
+callback), undeclares them, and waits a bounded time for the callback in flight to
+return, before it closes the session.
 """
 
 from __future__ import annotations
@@ -19,6 +27,7 @@ from __future__ import annotations
 import collections
 import json
 import os
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -217,9 +226,15 @@ class Subscriber(Generic[M]):
         self._cond = threading.Condition()
         self.received = 0
         self.rate = RateMeter()
+        self._closing = False
+        self._thread: threading.Thread | None = None  # Zenoh's callback thread, once seen
         self._sub = session.declare_subscriber(key, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        if self._closing:
+            return
+        if self._thread is None:
+            self._thread = threading.current_thread()
         try:
             msg = decode(sample.payload.to_bytes(), self.topic.msg_type)
         except MessageError as err:
@@ -283,14 +298,29 @@ class Subscriber(Generic[M]):
             self._slot.queue.clear()
         return out
 
-    def close(self) -> None:
+    def quiesce(self) -> None:
+        """From now on samples are dropped on arrival; the callback is not called again."""
+        self._closing = True
+
+    def close(self, timeout_s: float = 1.0) -> bool:
+        """Quiesce, undeclare, and wait up to ``timeout_s`` [s] for the callback in flight.
+
+        Returns whether Zenoh's callback thread has ended (True if it never ran).
+        """
+        self.quiesce()
         self._sub.undeclare()
+        thread = self._thread
+        if thread is None or thread is threading.current_thread():
+            return True
+        thread.join(timeout_s)
+        return not thread.is_alive()
 
 
 class Bus:
     """A service's connection to the bus: session, liveliness token, heartbeat.
 
-    Use as a context manager; closing undeclares everything.
+    Use as a context manager; closing quiesces the callbacks, then undeclares everything
+    and closes the session (see the module docstring).
     """
 
     def __init__(self, cfg: BusConfig, service: str):
@@ -303,6 +333,7 @@ class Bus:
         self._started = time.monotonic()
         self._last_beat = 0.0
         self._closeables: list[Publisher | Subscriber] = []
+        self._closed = False
 
     def key(self, topic: Topic, **fields: str) -> str:
         return topic.key(self.cfg.robot_id, **fields)
@@ -339,15 +370,45 @@ class Bus:
         ))
         return True
 
-    def close(self) -> None:
-        for item in self._closeables:
+    def close(self, timeout_s: float = 1.0) -> None:
+        """Quiesce every callback, undeclare everything, close the session; idempotent.
+
+        Waits at most ``timeout_s`` [s] in all for callbacks in flight. A callback still
+        running then, or a session close that Zenoh times out (router unreachable), is
+        reported on stderr; the session is closed either way.
+        """
+        if self._closed:
+            return
+        self._closed = True
+        subscribers = [item for item in self._closeables if isinstance(item, Subscriber)]
+        for sub in subscribers:
+            sub.quiesce()
+        deadline = time.monotonic() + timeout_s
+        stuck = []
+        for sub in subscribers:
             try:
-                item.close()
+                if not sub.close(max(0.0, deadline - time.monotonic())):
+                    stuck.append(sub.topic.name)
             except zenoh.ZError:
                 pass
+        if stuck:
+            print(f"{self.service}: callbacks of {', '.join(stuck)} still running {timeout_s:.1f} s into close",
+                  file=sys.stderr, flush=True)
+        for item in self._closeables:
+            if isinstance(item, Publisher):
+                try:
+                    item.close()
+                except zenoh.ZError:
+                    pass
         self._closeables.clear()
-        self._token.undeclare()
-        self.session.close()
+        try:
+            self._token.undeclare()
+        except zenoh.ZError:
+            pass
+        try:
+            self.session.close()
+        except zenoh.ZError as err:
+            print(f"{self.service}: closing the Zenoh session: {err}", file=sys.stderr, flush=True)
 
     def __enter__(self) -> Bus:
         return self

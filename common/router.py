@@ -9,10 +9,9 @@ next to the robot and remote services (the policy on a GPU host) connect to it.
 from __future__ import annotations
 
 import argparse
-import signal
-import threading
 
 from common.bus import DEFAULT_ENDPOINT, BusConfig, open_session
+from common.lifecycle import bounded_exit, stop_on_signals
 from common.realtime import set_rt_priority
 
 __all__ = ["main"]
@@ -29,9 +28,7 @@ def main(argv: list[str] | None = None) -> None:
     cfg = BusConfig(mode="router", listen=tuple(args.listen or [DEFAULT_ENDPOINT]),
                     connect=tuple(args.connect), config_file=args.config)
     set_rt_priority(args.rt_priority, "router")  # before Zenoh starts its threads: they inherit it
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop = stop_on_signals()
     session = open_session(cfg)
     print(f"zenoh router {session.zid()} listening on {', '.join(cfg.listen)}", flush=True)
     stop.wait()
@@ -39,4 +36,5 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with bounded_exit():
+        main()

@@ -6,8 +6,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is first imported: he
 
 import tyro  # noqa: E402
 
+from common.lifecycle import bounded_exit  # noqa: E402
 from services.capture.service import CaptureConfig, run  # noqa: E402
 
 if __name__ == "__main__":
-    counts = run(tyro.cli(CaptureConfig))
-    print("capture: published " + ", ".join(f"{k.rsplit('/', 2)[-2:]}={v}" for k, v in counts.items()), flush=True)
+    with bounded_exit():
+        counts = run(tyro.cli(CaptureConfig))
+        print("capture: published " + ", ".join(f"{k.rsplit('/', 2)[-2:]}={v}" for k, v in counts.items()), flush=True)

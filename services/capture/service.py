@@ -8,13 +8,13 @@ and sends the heartbeat (rates per stream, source states, rejected-sample counte
 
 from __future__ import annotations
 
-import signal
 import threading
 import time
 from dataclasses import dataclass, field
 
 from common.bus import Bus, BusConfig, Publisher
 from common.errors import BifrostError, ConfigError
+from common.lifecycle import stop_on_signals
 from common.messages import now_ns
 from services.capture.camera import CameraConfig
 from services.capture.gripper import GripperConfig
@@ -61,10 +61,7 @@ class CaptureConfig:
 
 def run(cfg: CaptureConfig, stop: threading.Event | None = None) -> dict[str, int]:
     """Run until ``stop``, a signal, or ``duration_s``; returns the messages published per key."""
-    stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals(stop)
     sources: list[Source] = [make_source(name, cfg=getattr(cfg, name)) for name in cfg.sources]
     with Bus(cfg.bus, SERVICE) as bus:
         pubs: dict[tuple, Publisher] = {}

@@ -7,8 +7,10 @@ import json
 
 import tyro
 
+from common.lifecycle import bounded_exit
 from services.controller.config import ControllerConfig
 from services.controller.service import run
 
 if __name__ == "__main__":
-    print(json.dumps(run(tyro.cli(ControllerConfig))), flush=True)
+    with bounded_exit():
+        print(json.dumps(run(tyro.cli(ControllerConfig))), flush=True)

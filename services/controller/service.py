@@ -9,7 +9,6 @@ tracking error, root drift, tick timing and the counts of rejected references.
 from __future__ import annotations
 
 import json
-import signal
 import threading
 import time
 
@@ -17,6 +16,7 @@ import numpy as np
 
 from common.bus import Bus
 from common.errors import StaleError
+from common.lifecycle import stop_on_signals
 from common.topics import JOINT_COMMAND, REFERENCE, ROBOT_STATE
 from services.controller.config import ControllerConfig
 from common.realtime import Ticker, set_rt_priority
@@ -35,10 +35,7 @@ def run(cfg: ControllerConfig, stop: threading.Event | None = None) -> dict:
     Returns:
         Summary figures of the run (also sent in the last heartbeat).
     """
-    stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, lambda *_: stop.set())
-        signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop = stop_on_signals(stop)
     core = ControllerCore(cfg)
     set_rt_priority(cfg.rt_priority, "controller")
     log = open(cfg.log_path, "w") if cfg.log_path else None  # noqa: SIM115 - closed below

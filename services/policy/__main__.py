@@ -2,8 +2,10 @@
 
 import tyro
 
+from common.lifecycle import bounded_exit
 from services.policy.config import ServiceConfig
 from services.policy.service import run
 
 if __name__ == "__main__":
-    run(tyro.cli(ServiceConfig))
+    with bounded_exit():
+        run(tyro.cli(ServiceConfig))

@@ -28,6 +28,7 @@ from common.bus import Bus
 from common.errors import BifrostError, StaleError
 from common.g1 import LOWER_BODY_INDICES, layout
 from common.geometry import quat_from_mat
+from common.lifecycle import stop_on_signals
 from common.messages import ActionChunk, CameraFrame, RobotState, now_ns
 from common.topics import ACTION_CHUNK, ROBOT_CAMERA, ROBOT_STATE
 from services.policy.action import decode_chunk
@@ -143,7 +144,7 @@ class PolicyService:
 
     # ------------------------------------------------------------------ loop
     def run(self, stop: threading.Event | None = None, max_chunks: int | None = None) -> None:
-        stop = stop or threading.Event()
+        stop = stop_on_signals(stop)
         cfg = self.cfg
         period = cfg.executed_steps * self.pcfg.step_dt_s
         with Bus(cfg.bus, cfg.service) as bus:

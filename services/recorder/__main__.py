@@ -2,7 +2,9 @@
 
 import tyro
 
+from common.lifecycle import bounded_exit
 from services.recorder.service import RecorderConfig, run
 
 if __name__ == "__main__":
-    run(tyro.cli(RecorderConfig))
+    with bounded_exit():
+        run(tyro.cli(RecorderConfig))

@@ -33,7 +33,6 @@ import gc
 import json
 import queue
 import re
-import signal
 import subprocess
 import sys
 import threading
@@ -46,6 +45,7 @@ import zenoh
 
 from common.bus import Bus, BusConfig, ErrorCounter, RateMeter
 from common.errors import ConfigError, MessageError
+from common.lifecycle import stop_on_signals
 from common.messages import decode
 from common.topics import prefix, recorder_control_key, topic_for_key
 from services.recorder.control import COMMANDS
@@ -409,10 +409,7 @@ class Recorder:
 
 def run(cfg: RecorderConfig, stop: threading.Event | None = None) -> dict:
     """Run the recorder until ``stop`` is set, SIGINT/SIGTERM, or ``cfg.duration_s``; returns its status."""
-    stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals(stop)
     t_end = None if cfg.duration_s is None else time.monotonic() + cfg.duration_s
     # Receive stamps are taken in Zenoh's callback thread, which waits for the GIL while the
     # main loop writes: a 0.5 ms switch interval (Python's default is 5 ms) bounds that wait,

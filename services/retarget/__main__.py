@@ -4,7 +4,9 @@ import logging
 
 import tyro
 
+from common.lifecycle import bounded_exit
 from services.retarget.service import RetargetConfig, run
 
 logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-run(tyro.cli(RetargetConfig, description=__doc__))
+with bounded_exit():
+    run(tyro.cli(RetargetConfig, description=__doc__))

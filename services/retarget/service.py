@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import collections
 import logging
-import signal
 import sys
 import threading
 import time
@@ -35,6 +34,7 @@ import numpy as np
 from common.bus import Bus, BusConfig
 from common.errors import BifrostError, ConfigError
 from common.geometry import mat_from_quat, transform
+from common.lifecycle import stop_on_signals
 from common.messages import ActionChunk, KeypointFrame, LowerBody, Reference, now_ns
 from common.realtime import set_rt_priority
 from common.topics import ACTION_CHUNK, KEYPOINTS, LOWER_BODY, REFERENCE
@@ -233,10 +233,7 @@ class RetargetService:
 
 def run(cfg: RetargetConfig, stop: threading.Event | None = None) -> None:
     """Run the service until ``stop`` is set (or SIGTERM/SIGINT in the main thread)."""
-    stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, lambda *_: stop.set())
-        signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop = stop_on_signals(stop)
     set_rt_priority(cfg.rt_priority, "retarget")  # before Zenoh starts its threads: they inherit it
     # Frames are decoded in Zenoh's callback thread and solved in this one: a 0.5 ms GIL
     # switch interval (Python's default is 5 ms) bounds how long either waits for the other.

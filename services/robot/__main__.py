@@ -4,7 +4,9 @@ import json
 
 import tyro
 
+from common.lifecycle import bounded_exit
 from services.robot.service import RobotServiceConfig, run
 
 if __name__ == "__main__":
-    print(json.dumps(run(tyro.cli(RobotServiceConfig))), flush=True)
+    with bounded_exit():
+        print(json.dumps(run(tyro.cli(RobotServiceConfig))), flush=True)

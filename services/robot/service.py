@@ -10,7 +10,6 @@ same way.
 from __future__ import annotations
 
 import collections
-import signal
 import threading
 import time
 from dataclasses import dataclass, field, replace
@@ -19,6 +18,7 @@ import numpy as np
 
 from common.bus import Bus, BusConfig
 from common.errors import ConfigError
+from common.lifecycle import stop_on_signals
 from common.messages import JointCommand, now_ns
 from common.realtime import set_rt_priority
 from common.topics import JOINT_COMMAND, ROBOT_STATE
@@ -64,10 +64,7 @@ def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
     """Run the bridge until ``stop`` is set, ``duration_s`` passes or a signal arrives."""
     if cfg.state_rate_hz <= 0:
         raise ConfigError(f"state_rate_hz must be > 0, got {cfg.state_rate_hz}")
-    stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, lambda *_: stop.set())
-        signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop = stop_on_signals(stop)
     set_rt_priority(cfg.rt_priority, "robot")  # before any thread starts: they inherit it
     kwargs = {"config": replace(cfg.sim, mode="realtime")} if cfg.backend == "mujoco" else {}
     robot = make_robot(cfg.backend, **kwargs)

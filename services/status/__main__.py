@@ -1,6 +1,8 @@
 import tyro
 
+from common.lifecycle import bounded_exit
 from services.status import StatusConfig, run
 
 if __name__ == "__main__":
-    run(tyro.cli(StatusConfig))
+    with bounded_exit():
+        run(tyro.cli(StatusConfig))

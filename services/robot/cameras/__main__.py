@@ -7,7 +7,9 @@ import json
 
 import tyro
 
+from common.lifecycle import bounded_exit
 from services.robot.cameras import CamerasConfig, run
 
 if __name__ == "__main__":
-    print(json.dumps(run(tyro.cli(CamerasConfig))), flush=True)
+    with bounded_exit():
+        print(json.dumps(run(tyro.cli(CamerasConfig))), flush=True)

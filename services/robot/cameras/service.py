@@ -15,7 +15,6 @@ downstream changes.
 from __future__ import annotations
 
 import collections
-import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -24,6 +23,7 @@ import numpy as np
 
 from common.bus import Bus, BusConfig
 from common.errors import ConfigError, StaleError
+from common.lifecycle import stop_on_signals
 from common.messages import CameraFrame, now_ns
 from common.topics import ROBOT_CAMERA, ROBOT_STATE
 from services.robot.cameras.scene import SIDES, SceneConfig, WristCameraScene
@@ -75,10 +75,7 @@ def run(cfg: CamerasConfig, stop: threading.Event | None = None) -> dict:
     """
     import cv2
 
-    stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, lambda *_: stop.set())
-        signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop = stop_on_signals(stop)
     scene = WristCameraScene(cfg.scene)
     size = cfg.scene.size_px
     encode_args = [cv2.IMWRITE_JPEG_QUALITY, int(cfg.jpeg_quality)]
