@@ -9,16 +9,14 @@ the call in :func:`bounded_exit`::
 
 Contract: the first SIGTERM or SIGINT sets ``stop`` (the service leaves its loop and
 closes its bus); a second one ends the process at once (the default action), wherever the
-main thread is blocked. After ``run`` returns, threads other than daemons get
-``join_timeout_s`` to end; a thread that does not (a Zenoh callback thread stuck in a
-blocking ``put``, say) would otherwise keep the interpreter from exiting for good, so the
-process then flushes its output and leaves with ``os._exit``.
+main thread is blocked. After ``run`` returns the process ends within a bounded time
+(see :func:`bounded_exit`), even with a Zenoh callback thread stuck in a blocking ``put``.
 """
 
 from __future__ import annotations
 
+import atexit
 import contextlib
-import logging
 import os
 import signal
 import sys
@@ -52,45 +50,45 @@ def stop_on_signals(stop: threading.Event | None = None) -> threading.Event:
     return stop
 
 
-def _exit_code(exc: BaseException | None) -> int:
-    if exc is None:
-        return 0
-    if isinstance(exc, SystemExit):
-        code = exc.code
-        return code if isinstance(code, int) else (0 if code is None else 1)
-    return 1
-
-
 @contextlib.contextmanager
 def bounded_exit(join_timeout_s: float = 1.0) -> Iterator[None]:
-    """Run the body, then make sure the process ends within ``join_timeout_s`` [s].
+    """Run the body (the service's ``run``), then end the process within ``join_timeout_s`` [s].
 
-    Exit code: 0, the code of a ``SystemExit`` raised in the body, or 1 for any other
-    exception (whose traceback goes to stderr as usual). If a non-daemon thread is still
-    alive at the deadline it is named on stderr and the process ends with ``os._exit``
-    (atexit handlers do not run; logging and stdio are flushed first).
+    Once ``run`` has returned, the service has closed its bus and its files; what is left
+    of an ordinary interpreter exit is a join of the remaining non-daemon threads, which
+    never returns if one of them is stuck, and the teardown of every module with a full
+    collection of the heap, which takes seconds on a loaded host. So the remaining
+    threads get ``join_timeout_s`` (a stuck one is named on stderr), the atexit handlers
+    run (logging is flushed), stdio is flushed, and the process ends with ``os._exit``.
+
+    Exit code: 0; the code of a ``SystemExit`` raised in the body (its message, if any, on
+    stderr); 1 for any other exception, whose traceback goes to stderr.
     """
-    exc: BaseException | None = None
+    code = 0
     try:
         yield
-    except BaseException as err:  # noqa: BLE001 - re-raised below unless a thread is stuck
-        exc = err
+    except SystemExit as err:
+        if isinstance(err.code, int) or err.code is None:
+            code = err.code or 0
+        else:
+            print(err.code, file=sys.stderr)
+            code = 1
+    except BaseException as err:  # noqa: BLE001 - reported as the interpreter would
+        traceback.print_exception(err)
+        code = 1
     deadline = time.monotonic() + join_timeout_s
     for thread in threading.enumerate():
         if thread is not threading.current_thread() and not thread.daemon:
             thread.join(max(0.0, deadline - time.monotonic()))
     stuck = [t.name for t in threading.enumerate()
              if t is not threading.current_thread() and not t.daemon and t.is_alive()]
-    if not stuck:
-        if exc is not None:
-            raise exc
-        return
-    code = _exit_code(exc)
-    if exc is not None and not isinstance(exc, SystemExit):
-        traceback.print_exception(exc)
-    print(f"{os.path.basename(sys.argv[0])}: threads {', '.join(stuck)} still running {join_timeout_s:.1f} s "
-          f"after the service stopped; exiting with {code}", file=sys.stderr, flush=True)
-    logging.shutdown()
-    sys.stdout.flush()
-    sys.stderr.flush()
+    if stuck:
+        print(f"{os.path.basename(sys.argv[0])}: threads {', '.join(stuck)} still running {join_timeout_s:.1f} s "
+              f"after the service stopped; exiting with {code}", file=sys.stderr, flush=True)
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
     os._exit(code)

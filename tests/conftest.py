@@ -1,9 +1,21 @@
-"""Shared fixtures: a real Zenoh router on a free loopback port, multicast scouting off."""
+"""Shared fixtures: a real Zenoh router on a free loopback port, multicast scouting off.
+
+Teardown safety net (issue 10 item 7): each test's child processes still alive after it
+are killed and the test errors; at the end of the session, threads that did not stop are
+named and the run exits anyway instead of hanging in the interpreter's thread join.
+"""
 
 from __future__ import annotations
 
 import os
+import signal
 import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterable
+from pathlib import Path
 
 # MuJoCo picks its OpenGL backend when it is first imported; headless rendering needs EGL.
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -11,6 +23,87 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import pytest
 
 from common.bus import BusConfig, open_session
+
+
+def _children() -> set[int]:
+    """Pids of this process's live children (from /proc)."""
+    pids: set[int] = set()
+    for task in Path("/proc/self/task").iterdir():
+        try:
+            pids.update(int(p) for p in (task / "children").read_text().split())
+        except OSError:
+            continue
+    return pids
+
+
+def _is_zombie(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except (OSError, IndexError):
+        return True
+
+
+def stop_processes(procs: Iterable[subprocess.Popen], timeout_s: float = 10.0) -> list[str]:
+    """SIGCONT and SIGTERM each live process, wait up to ``timeout_s`` [s], SIGKILL the rest.
+
+    Returns the command lines of those that had to be killed (a test asserts it is empty).
+    """
+    procs = [p for p in procs if p is not None]
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGCONT)
+            p.terminate()
+    deadline = time.monotonic() + timeout_s
+    killed = []
+    for p in procs:
+        try:
+            p.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            killed.append(" ".join(map(str, p.args)))
+            p.kill()
+            p.wait()
+    return killed
+
+
+@pytest.fixture(autouse=True)
+def _no_leftover_children():
+    """A test must stop its children; any still running after it is killed and reported."""
+    before = _children()
+    yield
+    left = {pid for pid in _children() - before if not _is_zombie(pid)}
+    if not left:
+        return
+    deadline = time.monotonic() + 2.0
+    while left and time.monotonic() < deadline:
+        time.sleep(0.05)
+        left = {pid for pid in left if not _is_zombie(pid) and pid in _children()}
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    if left:
+        pytest.fail(f"the test left child processes running: pids {sorted(left)} (killed)", pytrace=False)
+
+
+_exit_status = 0
+
+
+def pytest_sessionfinish(session, exitstatus):
+    global _exit_status
+    _exit_status = int(exitstatus)
+
+
+def pytest_unconfigure(config):
+    """Never hang in the interpreter's join of threads a test left running: exit after 10 s."""
+    deadline = time.monotonic() + 10.0
+    for thread in threading.enumerate():
+        if thread is not threading.current_thread() and not thread.daemon:
+            thread.join(max(0.0, deadline - time.monotonic()))
+    stuck = [t.name for t in threading.enumerate()
+             if t is not threading.current_thread() and not t.daemon and t.is_alive()]
+    if stuck:
+        print(f"\nconftest: threads still running at the end of the session: {', '.join(stuck)}; exiting",
+              file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        os._exit(_exit_status or 1)
 
 
 def free_port() -> int:

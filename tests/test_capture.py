@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from conftest import stop_processes
 from common.bus import Bus
 from common.errors import ConfigError
 from common.g1 import Keypoint
@@ -154,18 +155,20 @@ def test_capture_sim_and_retarget_into_recorder(bus_config, router_endpoint, tmp
             retarget = subprocess.Popen(
                 [sys.executable, "-m", "services.retarget", "--bus.robot-id", "test", "--bus.connect",
                  router_endpoint], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-            deadline = time.monotonic() + 60
-            while time.monotonic() < deadline:
-                names = [str(r.ok.key_expr) for r in bus.session.liveliness().get(alive_key("test", "*"),
-                                                                                  timeout=1.0) if r.ok]
-                if any(n.endswith("/retarget") for n in names):
-                    break
-                assert retarget.poll() is None, retarget.stderr.read()
-                time.sleep(0.2)
-            counts = run(CaptureConfig(bus=bus_config, duration_s=duration, sim=SimConfig(camera_hz=30)))
-            time.sleep(1.0)  # let the last references through
-            retarget.terminate()
-            retarget.wait(timeout=20)
+            try:
+                deadline = time.monotonic() + 60
+                while time.monotonic() < deadline:
+                    names = [str(r.ok.key_expr) for r in bus.session.liveliness().get(alive_key("test", "*"),
+                                                                                      timeout=1.0) if r.ok]
+                    if any(n.endswith("/retarget") for n in names):
+                        break
+                    assert retarget.poll() is None, retarget.stderr.read()
+                    time.sleep(0.2)
+                counts = run(CaptureConfig(bus=bus_config, duration_s=duration, sim=SimConfig(camera_hz=30)))
+                time.sleep(1.0)  # let the last references through
+            finally:
+                killed = stop_processes([retarget], timeout_s=20)
+            assert not killed, killed
             want = len(seen)
             assert wait_for(lambda: rt.recorder.written >= want, 10)
         sub.undeclare()

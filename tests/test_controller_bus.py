@@ -20,6 +20,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
+from conftest import stop_processes
 from common.bus import Bus
 from common.messages import Reference, encode
 from common.topics import REFERENCE
@@ -50,8 +51,8 @@ def test_bus_in_the_loop_sigstop_and_garbage(bus_config, tmp_path):
                             safety=SafetyConfig(ramp_s=0.5, hold_timeout_s=0.5))
     rcfg = RobotServiceConfig(bus=bus_config, sim=SimConfig(mode="realtime", table=False))
     out: dict = {}
-    threads = [threading.Thread(target=lambda: out.setdefault("robot", run_robot(rcfg, stop))),
-               threading.Thread(target=lambda: out.setdefault("controller", run_controller(ccfg, stop)))]
+    threads = [threading.Thread(target=lambda: out.setdefault("robot", run_robot(rcfg, stop)), daemon=True),
+               threading.Thread(target=lambda: out.setdefault("controller", run_controller(ccfg, stop)), daemon=True)]
     for t in threads:
         t.start()
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -75,13 +76,13 @@ def test_bus_in_the_loop_sigstop_and_garbage(bus_config, tmp_path):
         retarget.send_signal(signal.SIGSTOP)
         time.sleep(1.5)
     finally:
-        for p in (retarget, human):
-            p.send_signal(signal.SIGCONT)
-            p.terminate()
-            p.wait(10)
-        stop.set()
-        for t in threads:
-            t.join(20)
+        try:
+            killed = stop_processes((retarget, human), timeout_s=10)
+        finally:
+            stop.set()
+            for t in threads:
+                t.join(20)
+    assert not killed, f"did not exit within 10 s of SIGTERM: {killed}"
     ticks = [json.loads(line) for line in log.read_text().splitlines()]
     modes = [t["mode"] for t in ticks]
     assert "active" in modes

@@ -50,8 +50,8 @@ def status_server(bus_config):
         server = uvicorn.Server(uvicorn.Config(create_app(monitor), host="127.0.0.1", port=port, log_level="warning"))
         thread = threading.Thread(target=server.run, daemon=True)
         thread.start()
+        servers.append((server, thread, monitor))  # stopped in teardown even if the start fails
         assert wait_for(lambda: server.started, 10), "uvicorn did not start"
-        servers.append((server, thread, monitor))
         return f"http://127.0.0.1:{port}"
 
     yield start

@@ -215,9 +215,14 @@ class FakeRobot:
     def close(self) -> dict:
         if self.proc.poll() is not None:
             return {}
-        self.send("quit")
-        out = self.proc.stdout.readline()
-        self.proc.wait(timeout=10)
+        try:
+            self.send("quit")
+            out = self.proc.stdout.readline()
+            self.proc.wait(timeout=10)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait()
         return json.loads(out) if out else {}
 
 

@@ -38,11 +38,13 @@ def served(bus_config):
     deadline = time.monotonic() + 10
     while not server.started and time.monotonic() < deadline:
         time.sleep(0.02)
-    assert server.started
-    yield view, f"127.0.0.1:{port}"
-    server.should_exit = True
-    thread.join(5)
-    view.close()
+    try:
+        assert server.started
+        yield view, f"127.0.0.1:{port}"
+    finally:
+        server.should_exit = True
+        thread.join(5)
+        view.close()
 
 
 def get(url: str):
