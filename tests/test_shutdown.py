@@ -1,0 +1,116 @@
+"""Clean shutdown (issue 10 item 7): quiesced callbacks, signals, a bounded exit, every service.
+
+The exit-time budget (2 s) is checked by ``benchmarks/shutdown_stress.py``; here every
+service is started twice with its inputs flowing (once SIGSTOPped and SIGCONTed just
+before the SIGTERM) and must exit by itself with status 0, the recorder with its file
+finalized.
+"""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from benchmarks.shutdown_stress import SERVICES, stress
+from common.bus import Bus
+from common.messages import KeypointFrame, now_ns
+from common.topics import KEYPOINTS
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def frame() -> KeypointFrame:
+    return KeypointFrame(stamp_ns=now_ns(), pos_m=np.zeros((5, 3)), quat=np.tile([1.0, 0, 0, 0], (5, 1)),
+                         valid=np.ones(5, bool))
+
+
+def test_close_drops_the_queued_samples_and_ends_the_callback_thread(bus_config):
+    """A slow callback with a full Zenoh channel: nothing is handed to it after close."""
+    calls, threads, started = [], [], threading.Event()
+
+    def slow(msg: KeypointFrame) -> None:
+        threads.append(threading.current_thread())
+        started.set()
+        calls.append(msg.seq)
+        time.sleep(0.05)
+
+    rx, tx = Bus(bus_config, "rx"), Bus(bus_config, "tx")
+    try:
+        rx.subscriber(KEYPOINTS, callback=slow)
+        pub = tx.publisher(KEYPOINTS)
+        time.sleep(0.5)
+        for _ in range(300):  # more than Zenoh's 256-sample callback channel holds
+            pub.put(frame())
+        assert started.wait(10)
+    finally:
+        rx.close()
+        n_at_close = len(calls)
+        time.sleep(0.5)
+        tx.close()
+    assert len(calls) == n_at_close < 300
+    assert not threads[0].is_alive(), "Zenoh's callback thread outlived Bus.close"
+
+
+def run_script(body: str, timeout_s: float = 60.0) -> subprocess.Popen:
+    script = "import sys, threading, time\nfrom common.lifecycle import bounded_exit, stop_on_signals\n" + \
+        textwrap.dedent(body)
+    return subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def test_first_signal_sets_stop_and_the_second_kills():
+    proc = run_script("""
+        stop = stop_on_signals()
+        print("ready", flush=True)
+        stop.wait()
+        print("stop", flush=True)
+        while True:  # a service stuck on its way out
+            time.sleep(0.1)
+    """)
+    try:
+        assert proc.stdout.readline() == "ready\n"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.stdout.readline() == "stop\n"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == -signal.SIGTERM
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.mark.parametrize(("raise_", "code"), [("", 0), ("raise SystemExit(3)", 3), ("raise ValueError('x')", 1)])
+def test_bounded_exit_ends_the_process_despite_a_stuck_thread(raise_, code):
+    proc = run_script(f"""
+        with bounded_exit(join_timeout_s=0.2):
+            threading.Thread(target=threading.Event().wait, name="stuck").start()  # never ends, not a daemon
+            print("body ran", flush=True)
+            {raise_}
+    """)
+    try:
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == code, err
+    assert out == "body ran\n" and "stuck" in err
+    if code == 1:
+        assert "ValueError: x" in err
+
+
+@pytest.mark.parametrize("service", SERVICES)
+def test_service_exits_cleanly_on_sigterm_with_inputs_flowing(service, tmp_path):
+    """Two cycles: SIGSTOP/SIGCONT then SIGTERM, and SIGTERM alone; exit 0 within 10 s, by itself."""
+    results = stress([service], cycles=2, workdir=tmp_path, log=lambda _: None)
+    summary = results[service].summary(budget_s=float("inf"))
+    logs = "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-1500:]}" for p in (tmp_path / service).glob("*.log"))
+    assert summary["cycles"] == 2 and not summary["problems"], f"{summary}\n{logs}"
