@@ -288,6 +288,7 @@ def stress(services: list[str], cycles: int, stop_s: float = 1.0, start_timeout_
     results: dict[str, Result] = {}
     with tempfile.TemporaryDirectory(prefix="shutdown_stress_") as tmp:
         workdir = Path(workdir or tmp)
+        workdir.mkdir(parents=True, exist_ok=True)
         checkpoint = None
         if "policy" in services:
             from tests.test_policy_e2e import write_gentle_checkpoint

@@ -1,7 +1,7 @@
 """Shared fixtures: a real Zenoh router on a free loopback port, multicast scouting off.
 
-Teardown safety net (issue 10 item 7): each test's child processes still alive after it
-are killed and the test errors; at the end of the session, threads that did not stop are
+Teardown safety net (issue 10 item 7): child processes a test body started and left
+running after its teardown are killed and the test errors; at the end of the session, threads that did not stop are
 named and the run exits anyway instead of hanging in the interpreter's thread join.
 """
 
@@ -23,6 +23,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import pytest
 
 from common.bus import BusConfig, open_session
+
+
+_STARTED = pytest.StashKey[set]()
 
 
 def _children() -> set[int]:
@@ -65,22 +68,30 @@ def stop_processes(procs: Iterable[subprocess.Popen], timeout_s: float = 10.0) -
     return killed
 
 
-@pytest.fixture(autouse=True)
-def _no_leftover_children():
-    """A test must stop its children; any still running after it is killed and reported."""
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_call(item):
+    """Note the child processes the test body starts (fixtures may keep theirs longer)."""
     before = _children()
-    yield
-    left = {pid for pid in _children() - before if not _is_zombie(pid)}
-    if not left:
-        return
+    try:
+        return (yield)
+    finally:
+        item.stash[_STARTED] = _children() - before
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_teardown(item):
+    """A test must stop its children: any still running after teardown is killed and reported."""
+    result = yield
+    left = {pid for pid in item.stash.get(_STARTED, set()) if pid in _children() and not _is_zombie(pid)}
     deadline = time.monotonic() + 2.0
     while left and time.monotonic() < deadline:
         time.sleep(0.05)
-        left = {pid for pid in left if not _is_zombie(pid) and pid in _children()}
+        left = {pid for pid in left if pid in _children() and not _is_zombie(pid)}
     for pid in left:
         os.kill(pid, signal.SIGKILL)
     if left:
-        pytest.fail(f"the test left child processes running: pids {sorted(left)} (killed)", pytrace=False)
+        raise RuntimeError(f"{item.nodeid} left child processes running: pids {sorted(left)} (killed)")
+    return result
 
 
 _exit_status = 0
