@@ -152,6 +152,14 @@ class Stack:
         self.procs.append(proc)
         return proc
 
+    def stop(self, proc: subprocess.Popen) -> None:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
     def close(self) -> None:
         if hasattr(self, "beats"):
             self.beats.close()
@@ -174,6 +182,7 @@ FEEDERS: dict[str, tuple[str, ...]] = {
     "cameras": ("robot",),
 }
 FEEDER_BEAT = {"human": "capture"}  # human_motions publishes as the capture would
+FEEDER_LIFETIME_S = {"human": 40.0}  # the scripted stand motion ends after about a minute: restart it before
 
 
 def wait_until(pred, timeout_s: float, period_s: float = 0.05) -> bool:
@@ -297,13 +306,20 @@ def stress(services: list[str], cycles: int, stop_s: float = 1.0, start_timeout_
             (workdir / service).mkdir(parents=True)
             stack = Stack(workdir / service, checkpoint)
             result = results[service] = Result(service)
+            feeders: dict[str, subprocess.Popen] = {}
+            started: dict[str, float] = {}  # monotonic [s]
             try:
-                for feeder in FEEDERS[service]:
-                    stack.spawn(feeder)
-                for feeder in FEEDERS[service]:
-                    if not wait_until(lambda f=feeder: stack.beats.any_of(FEEDER_BEAT.get(f, f)), start_timeout_s):
-                        log(f"{service}: feeder {feeder} sent no heartbeat within {start_timeout_s:.0f} s")
                 for i in range(cycles):
+                    for feeder in FEEDERS[service]:
+                        old = feeders.get(feeder)
+                        if old is None or old.poll() is not None or \
+                                time.monotonic() - started[feeder] > FEEDER_LIFETIME_S.get(feeder, float("inf")):
+                            if old is not None:
+                                stack.stop(old)
+                            feeders[feeder], started[feeder] = stack.spawn(feeder), time.monotonic()
+                            if not wait_until(lambda f=feeder: stack.beats.state(FEEDER_BEAT.get(f, f),
+                                                                                 feeders[f].pid), start_timeout_s):
+                                log(f"{service}: feeder {feeder} sent no heartbeat within {start_timeout_s:.0f} s")
                     cycle = one_cycle(stack, service, i % 2 == 0, stop_s, start_timeout_s, kill_after_s)
                     result.cycles.append(cycle)
                     log(f"{service} {i + 1}/{cycles}{' after SIGSTOP' if cycle.stopped else ''}: "
