@@ -341,6 +341,7 @@ def main() -> int:
     unknown = sorted(set(services) - set(SERVICES))
     if unknown:
         parser.error(f"unknown services {unknown}; available: {', '.join(SERVICES)}")
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))  # unwind: the finally blocks stop every child
     load_start = os.getloadavg()
     t0 = time.monotonic()
     results = stress(services, args.cycles, args.stop_s, workdir=args.logs)
