@@ -1,0 +1,94 @@
+"""Process lifecycle of a service: stop on SIGTERM/SIGINT, and an exit that cannot hang.
+
+A service's ``run(cfg, stop)`` calls :func:`stop_on_signals` first; its ``__main__`` wraps
+the call in :func:`bounded_exit`::
+
+    if __name__ == "__main__":
+        with bounded_exit():
+            run(tyro.cli(MyConfig))
+
+Contract: the first SIGTERM or SIGINT sets ``stop`` (the service leaves its loop and
+closes its bus); a second one ends the process at once (the default action), wherever the
+main thread is blocked. After ``run`` returns the process ends within a bounded time
+(see :func:`bounded_exit`), even with a Zenoh callback thread stuck in a blocking ``put``.
+"""
+
+from __future__ import annotations
+
+import atexit
+import contextlib
+import os
+import signal
+import sys
+import threading
+import time
+import traceback
+from collections.abc import Iterator
+
+__all__ = ["bounded_exit", "stop_on_signals"]
+
+_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+
+def stop_on_signals(stop: threading.Event | None = None) -> threading.Event:
+    """``stop`` (a new event if None), set by the first SIGTERM/SIGINT; a second one kills.
+
+    Handlers are installed only from the main thread (Python's rule); from another
+    thread (a test driving ``run`` with its own ``stop``) this only returns the event.
+    """
+    stop = stop or threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        return stop
+
+    def on_signal(signum: int, _frame) -> None:
+        for sig in _SIGNALS:  # the next one takes the default action: the process ends at once
+            signal.signal(sig, signal.SIG_DFL)
+        stop.set()
+
+    for sig in _SIGNALS:
+        signal.signal(sig, on_signal)
+    return stop
+
+
+@contextlib.contextmanager
+def bounded_exit(join_timeout_s: float = 1.0) -> Iterator[None]:
+    """Run the body (the service's ``run``), then end the process within ``join_timeout_s`` [s].
+
+    Once ``run`` has returned, the service has closed its bus and its files; what is left
+    of an ordinary interpreter exit is a join of the remaining non-daemon threads, which
+    never returns if one of them is stuck, and the teardown of every module with a full
+    collection of the heap, which takes seconds on a loaded host. So the remaining
+    threads get ``join_timeout_s`` (a stuck one is named on stderr), the atexit handlers
+    run (logging is flushed), stdio is flushed, and the process ends with ``os._exit``.
+
+    Exit code: 0; the code of a ``SystemExit`` raised in the body (its message, if any, on
+    stderr); 1 for any other exception, whose traceback goes to stderr.
+    """
+    code = 0
+    try:
+        yield
+    except SystemExit as err:
+        if isinstance(err.code, int) or err.code is None:
+            code = err.code or 0
+        else:
+            print(err.code, file=sys.stderr)
+            code = 1
+    except BaseException as err:  # noqa: BLE001 - reported as the interpreter would
+        traceback.print_exception(err)
+        code = 1
+    deadline = time.monotonic() + join_timeout_s
+    for thread in threading.enumerate():
+        if thread is not threading.current_thread() and not thread.daemon:
+            thread.join(max(0.0, deadline - time.monotonic()))
+    stuck = [t.name for t in threading.enumerate()
+             if t is not threading.current_thread() and not t.daemon and t.is_alive()]
+    if stuck:
+        print(f"{os.path.basename(sys.argv[0])}: threads {', '.join(stuck)} still running {join_timeout_s:.1f} s "
+              f"after the service stopped; exiting with {code}", file=sys.stderr, flush=True)
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
