@@ -12,7 +12,11 @@ reference (50 Hz) run in this process on loopback. Once the controller is active
    source with the seq after the live controller's last (the strongest spoofer without
    the secured profile's ACL): ``limit`` (every q_des 1 rad beyond its upper limit),
    ``gains`` (10x kp and kd), ``step`` (1 rad from the live q_des on every joint with
-   room). Per kind: sent, rejected by reason, clamped by kind, from the bridge heartbeat;
+   room). Per kind: sent, rejected by reason, clamped by kind, from the bridge heartbeat.
+   ``sequence`` and the spoofs make the guard see two senders on the controller's
+   identity: the first spoof may be applied (clamped), then both are refused
+   (``contested``) for the guard's ``contest_s`` while the bridge's standby holds the
+   robot; ``RECOVER_S`` after each phase the live controller must be applied again;
 3. ``--estops`` e-stops, each re-armed 30 ms later: the latency from the SafetyCommand's
    stamp to the bridge's damping command returning from the backend (the bridge's
    ``info.estop_latency_ms``, same host clock).
@@ -50,6 +54,7 @@ from services.robot.service import RobotServiceConfig  # noqa: E402
 from services.robot.service import run as run_robot  # noqa: E402
 
 KINDS = ("stale", "future", "foreign", "sequence", "limit", "gains", "step")
+RECOVER_S = 3.0  # after each phase: the guard's contest_s (1 s) and the 2 s window of the applied-rate meter
 
 
 class Rig:
@@ -180,11 +185,6 @@ class Rig:
             z = [h for t, h in self.z if t0 <= t <= t1]
         return min(z) if z else float("nan")
 
-    def max_live_step(self, t0: float, t1: float) -> float:
-        with self.lock:
-            s = [d for t, d in self.live_steps if t0 <= t <= t1]
-        return max(s) if s else float("nan")
-
     def close(self) -> None:
         self.stop.set()
         try:
@@ -204,9 +204,9 @@ def counters(beat: dict) -> dict:
     info, err = beat["info"], beat["errors"]
     clamps = dict(kv.split("=") for kv in info["guard_clamps"].split(","))
     return {**{f"rejected_{r}": err.get(f"guard_{r}", 0) for r in ("stale", "future", "foreign", "sequence",
-                                                                   "estop")},
+                                                                   "contested", "estop")},
             **{f"clamp_{k}": int(v) for k, v in clamps.items()}, "clamped": info["guard_clamped"],
-            "applied": info["commands"]}
+            "applied": info["commands"], "standby_takeovers": info["command_timeouts"]}
 
 
 def delta(a: dict, b: dict) -> dict:
@@ -247,8 +247,13 @@ def main() -> None:
                 rig.send_bad(kind, n, a.rate_hz)
                 tb = time.perf_counter()
                 bb = rig.beat("robot", after=tb + 0.05)
+                time.sleep(RECOVER_S)  # a contested identity is trusted again contest_s after the spoofer's last
+                br = rig.beat("robot", after=time.perf_counter())
                 phases[kind] = {"t": (ta, tb), "sent": n, "guard": delta(ca, counters(bb)),
-                                "command_hz": bb["rates_hz"]["command"]}
+                                "command_hz": bb["rates_hz"]["command"],
+                                "recovered": br["info"]["command_source"] == "controller"
+                                and not br["info"]["standby"] and br["rates_hz"]["command"] > 40,
+                                "t_after": (tb, time.perf_counter())}
             t_bad_end = time.perf_counter()
             latencies = []
             for i in range(a.estops):
@@ -275,8 +280,8 @@ def main() -> None:
     for kind in KINDS:
         ph = phases[kind]
         print(f"{kind:9s} sent {ph['sent']:3d}  guard {ph['guard']}  applied {ph['command_hz']:.1f} Hz  "
-              f"modes {modes(ticks, *ph['t'])}  lowest pelvis {rig.min_z(*ph['t']):.3f} m  "
-              f"live max |dq_des| {rig.max_live_step(*ph['t']):.3f} rad")
+              f"modes {modes(ticks, *ph['t'])}  lowest pelvis {rig.min_z(ph['t'][0], ph['t_after'][1]):.3f} m  "
+              f"live controller applied again {RECOVER_S:.1f} s after: {ph['recovered']}")
     lat = np.array(latencies)
     print(f"e-stop publish -> damping applied: n={lat.size}, p50 {np.median(lat):.2f} ms, "
           f"max {lat.max():.2f} ms (state period 5 ms)")
@@ -286,8 +291,8 @@ def main() -> None:
         "motion": a.motion, "live_max_step_rad": float(steps.max()), "live_step_p99_rad": float(np.percentile(steps, 99)),
         "clean_guard": phases["clean"]["guard"],
         "kinds": {k: {"sent": phases[k]["sent"], **phases[k]["guard"], "command_hz": phases[k]["command_hz"],
-                      "min_pelvis_m": rig.min_z(*phases[k]["t"]), "modes": modes(ticks, *phases[k]["t"]),
-                      "live_max_step_rad": rig.max_live_step(*phases[k]["t"])}
+                      "min_pelvis_m": rig.min_z(phases[k]["t"][0], phases[k]["t_after"][1]),
+                      "modes": modes(ticks, *phases[k]["t"]), "recovered": phases[k]["recovered"]}
                   for k in KINDS},
         "min_pelvis_m_bad_phases": rig.min_z(t0, t_bad_end), "min_pelvis_m_estops": rig.min_z(t_bad_end, t_end),
         "modes_bad_phases": modes(ticks, t0, t_bad_end), "controller_state_end": ctrl_state,

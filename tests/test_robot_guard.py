@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from benchmarks.bridge_guard import KINDS, Rig, counters, delta, modes
+from benchmarks.bridge_guard import Rig, counters, delta, modes
 from common.errors import ConfigError
 from common.g1 import NUM_JOINTS, POS_LOWER, POS_UPPER
 from common.messages import JointCommand, SafetyCommand, now_ns
@@ -68,6 +68,10 @@ def test_each_rejection_is_counted_and_not_applied(reason, make):
     assert guard.check(first, t - 5 * MS) is first
     assert guard.check(make(t), t) is None
     assert dict(guard.rejected) == {reason: 1} and guard.accepted == 1
+    if reason == "sequence":  # two senders claim the controller: neither is trusted for contest_s
+        assert guard.contested(t + 21 * MS) and guard.check(cmd(2, t + 20 * MS), t + 21 * MS) is None
+        assert guard.rejected["contested"] == 1
+        t += int(GuardConfig().contest_s * 1e9)
     nxt = cmd(2, t + 20 * MS)  # the guard's state was not moved by the rejected command
     assert guard.check(nxt, t + 21 * MS) is nxt
 
@@ -82,21 +86,33 @@ def test_estop_refuses_everything_until_cleared():
     assert guard.check(cmd(3, t), t) is not None
 
 
-def test_sequence_restart_only_after_a_gap():
+def test_sequence_restart_only_after_a_quiet_gap():
     cfg = GuardConfig(seq_reset_s=0.5)
     guard = CommandGuard(cfg)
     t = 10**18
     for k in range(1, 101):
         assert guard.check(cmd(k, t + k * 20 * MS), t + k * 20 * MS) is not None
     t_last = t + 100 * 20 * MS
-    # A restarted controller (seq 1 again) is refused while commands were accepted within 0.5 s ...
+    # A seq 1 while the stream is live is a second sender: refused, the identity contested ...
     assert guard.check(cmd(1, t_last + 400 * MS), t_last + 400 * MS) is None
     assert guard.rejected["sequence"] == 1
-    # ... and taken once nothing was accepted for seq_reset_s; its seq then counts from there.
-    assert guard.check(cmd(1, t_last + 510 * MS), t_last + 510 * MS) is not None
-    assert guard.check(cmd(2, t_last + 530 * MS), t_last + 530 * MS) is not None
-    assert guard.check(cmd(100, t_last + 540 * MS), t_last + 540 * MS) is not None
-    assert guard.check(cmd(3, t_last + 560 * MS), t_last + 560 * MS) is None
+    assert guard.check(cmd(1, t_last + 510 * MS), t_last + 510 * MS) is None
+    assert guard.rejected["contested"] == 1
+    # ... and, with commands still arriving through the contest, a lower seq after it is
+    # contested again: an interleaving spoofer never looks like a restart.
+    t_c, contest_end = t_last + 510 * MS, t_last + 400 * MS + int(cfg.contest_s * 1e9)
+    while t_c + 20 * MS < contest_end:
+        t_c += 20 * MS
+        assert guard.check(cmd(101, t_c), t_c) is None
+    t_c = contest_end + 10 * MS
+    assert guard.check(cmd(50, t_c), t_c) is None and guard.rejected["sequence"] == 2
+    # A restarted controller (seq 1 after the stream was quiet for seq_reset_s) is taken; its
+    # seq then counts from there.
+    t_r = t_c + int(cfg.contest_s * 1e9) + 510 * MS
+    assert guard.check(cmd(1, t_r), t_r) is not None
+    assert guard.check(cmd(2, t_r + 20 * MS), t_r + 20 * MS) is not None
+    assert guard.check(cmd(100, t_r + 30 * MS), t_r + 30 * MS) is not None
+    assert guard.check(cmd(3, t_r + 50 * MS), t_r + 50 * MS) is None
 
 
 def test_clamps_limits_gains_and_step():
@@ -151,30 +167,42 @@ def live(tmp_path_factory):
 
 
 def test_second_publisher_is_never_applied_as_sent(live):
-    """Acceptance 1: stale, future, foreign, out-of-sequence commands rejected by reason;
-    out-of-limit, 10x-gain and 1 rad-step commands (spoofing the controller's source and
-    its next seq) applied only clamped; the robot stands and the live commands flow."""
+    """Acceptance 1: stale, future and foreign commands are rejected by reason while the live
+    controller's commands keep being applied; a second sender on the controller's identity
+    (a seq behind it, or out-of-limit, 10x-gain and 1 rad-step commands spoofing its next
+    seq) gets at most its first command applied, clamped, then the identity is contested:
+    both refused, the standby holds the robot, and the live controller is applied again
+    once the spoofer has been quiet for contest_s."""
     n = 5
     t0 = time.perf_counter()
     c0 = counters(live.beat("robot", after=t0))
-    for kind in KINDS:
+    for kind in ("stale", "future", "foreign"):
         live.send_bad(kind, n, rate_hz=10.0)
     t1 = time.perf_counter()
     beat = live.beat("robot", after=t1 + 0.05)
     d = delta(c0, counters(beat))
-    ctrl = live.beat("controller", after=t1)
-    ticks = live.ticks()
-    assert d["rejected_foreign"] == n and d["rejected_future"] == n
-    assert d["rejected_stale"] >= n
-    assert d["rejected_sequence"] >= n + 3 * n  # the spoofed seqs also cost the live controller one each
-    assert d["clamp_kp"] == n and d["clamp_kd"] == n and d["clamp_q_limit"] == n
-    assert d["clamp_step"] >= 2 * n and d["clamped"] >= 3 * n
+    assert d["rejected_foreign"] == n and d["rejected_future"] == n and d["rejected_stale"] >= n
+    assert "rejected_sequence" not in d and "rejected_contested" not in d and "clamped" not in d
     assert beat["info"]["command_source"] == "controller" and beat["rates_hz"]["command"] > 40
     # The controller's own faults on a loaded 2-core host (a late state or reference) may
     # hold it for a few ticks; what the rogue commands must never do is stop it.
-    m = modes(ticks, t0, t1)
-    assert ctrl["state"] == "active" and m.get("active", 0.0) >= 0.8 and "damping" not in m, m
-    assert live.min_z(t0, t1) > 0.5
+    m = modes(live.ticks(), t0, t1)
+    assert m.get("active", 0.0) >= 0.8 and "damping" not in m, m
+
+    for kind in ("sequence", "limit", "gains", "step"):
+        c1 = counters(live.beat("robot", after=time.perf_counter()))
+        t2 = time.perf_counter()
+        live.send_bad(kind, n, rate_hz=10.0)
+        t3 = time.perf_counter()
+        d = delta(c1, counters(live.beat("robot", after=t3 + 0.05)))
+        assert d.get("rejected_sequence", 0) >= 1 and d.get("rejected_contested", 0) >= n - 1, (kind, d)
+        assert d.get("clamped", 0) <= 2, (kind, d)  # the spoofs before the first repeated seq, each clamped
+        assert d.get("standby_takeovers", 0) >= 1, (kind, d)
+        time.sleep(GuardConfig().contest_s + 0.5)
+        after = live.beat("robot", after=time.perf_counter())
+        assert after["info"]["command_source"] == "controller" and not after["info"]["standby"], (kind, after)
+        assert live.min_z(t2, time.perf_counter()) > 0.5, kind
+    assert live.beat("controller")["state"] == "active"
     assert not beat["info"]["estop"] and not beat["info"]["damping"]
 
 

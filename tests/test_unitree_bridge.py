@@ -312,11 +312,13 @@ def test_bridge_against_fake_g1(fake_robot):
 def test_bridge_guard_against_fake_g1(fake_robot, bus_config):
     """Acceptance 6: the bridge's guard and e-stop with the unitree backend.
 
-    A controller publishes at 50 Hz; a second publisher sends stale, future, foreign and
-    out-of-sequence commands (kp 33 on motor 0: a value nothing else sends) and, with the
-    controller's source and its next seq, out-of-limit, 10x-gain and 1 rad-step commands.
-    Over every LowCmd the fake G1 received, nothing rejected arrived and nothing exceeded
-    the limits, the gain caps or the step bound; an e-stop reaches it as damping.
+    A controller publishes at 50 Hz; a second publisher sends stale, future and foreign
+    commands (kp 33 on motor 0: a value nothing else sends), refused while the
+    controller's are applied; then, on the controller's identity, out-of-sequence commands
+    and, with its next seq, out-of-limit, 10x-gain and 1 rad-step commands: the identity
+    is contested (the standby holds) and trusted again once the spoofer is quiet. Over
+    every LowCmd the fake G1 received, nothing rejected arrived and nothing exceeded the
+    limits, the gain caps or the step bound; an e-stop reaches it as damping.
     """
     from common.bus import Bus
     from common.g1 import POS_LOWER, POS_UPPER
@@ -361,18 +363,32 @@ def test_bridge_guard_against_fake_g1(fake_robot, bus_config):
             while not beats and time.monotonic() < deadline:  # the bridge is up (DDS connect, release)
                 legit()
             n = 5
-            for _ in range(n):
+            for _ in range(n):  # other senders: refused, the controller's commands applied throughout
                 for bad in (lambda: spoof(now_ns() - int(1e9), pub.seq + 1),  # stale
                             lambda: spoof(now_ns() + int(3600e9), pub.seq + 1),  # future
-                            lambda: spoof(now_ns(), pub.seq + 1, source="replay"),  # foreign
-                            lambda: spoof(now_ns(), pub.seq - 3),  # sequence
+                            lambda: spoof(now_ns(), pub.seq + 1, source="replay")):  # foreign
+                    bad()
+                    legit()
+                    legit()
+            n_beats = len(beats)
+            while len(beats) == n_beats:  # the controller keeps driving (a quiet stream would be a restart)
+                legit()
+            refused = beats[-1]
+            for _ in range(n):  # a second sender on the controller's identity: contested
+                for bad in (lambda: spoof(now_ns(), pub.seq - 3),  # sequence
                             lambda: spoof(now_ns(), pub.seq + 1, q=POS_UPPER + 1.0, kp=TWIST2_KP),  # limit
                             lambda: spoof(now_ns(), pub.seq + 1, kp=10 * TWIST2_KP, kd=10 * TWIST2_KD),  # gains
                             lambda: spoof(now_ns(), pub.seq + 1, q=q_step, kp=TWIST2_KP)):  # 1 rad step
                     bad()
                     legit()
                     legit()
-            time.sleep(0.6)
+            contested = beats[-1]
+            deadline = time.monotonic() + guard.contest_s + 0.6  # the spoofer went quiet: trusted again
+            while time.monotonic() < deadline:
+                legit()
+            n_beats = len(beats)
+            while len(beats) == n_beats and time.monotonic() < deadline + 2:  # a heartbeat while it drives
+                legit()
             guarded = beats[-1]
             rec = fake_robot.snapshot()
             safety.put(SafetyCommand(stamp_ns=now_ns(), action="estop", reason="test"))
@@ -392,11 +408,14 @@ def test_bridge_guard_against_fake_g1(fake_robot, bus_config):
         stop.set()
         bridge.join(20)
 
-    err, info = guarded.errors, guarded.info
+    err = refused.errors
     assert err.get("guard_future") == n and err.get("guard_foreign") == n
     assert err.get("guard_stale", 0) >= n  # plus controller commands delayed > max_age_s on a loaded host
-    assert err.get("guard_sequence", 0) >= n  # plus the controller commands that followed a spoof
-    assert info["guard_clamped"] >= 3 * n and info["command_source"] == "controller"
+    assert "guard_sequence" not in err and "guard_contested" not in err and refused.info["guard_clamped"] == 0
+    err = contested.errors
+    assert err.get("guard_sequence", 0) >= 1 and err.get("guard_contested", 0) >= n
+    assert contested.info["command_timeouts"] >= 1  # the standby held the robot meanwhile
+    assert guarded.info["command_source"] == "controller" and not guarded.info["standby"]
     assert rec["bad"] == [] and rec["cmds"] > 50
     assert 33.0 not in rec["kp0"]  # no rejected command reached the robot
     m = slice(0, NUM_JOINTS)
@@ -404,7 +423,6 @@ def test_bridge_guard_against_fake_g1(fake_robot, bus_config):
     assert np.all(np.array(rec["kd_max"][m]) <= np.array(guard.kd_max) + 1e-4)
     assert np.all(np.array(rec["q_max"][m]) <= POS_UPPER + 1e-5) and np.all(np.array(rec["q_min"][m]) >= POS_LOWER - 1e-5)
     assert max(rec["step_max"][m]) <= guard.max_step_rad + 1e-5
-    assert max(rec["step_max"][m]) > 0.2  # the clamped spoofs did arrive, bounded
     # E-stop: damping at once (kp 0, kd = damping_kd, q = measured), commands refused until rearm.
     last = estopped["last"]
     assert last["kp"][m] == [0.0] * NUM_JOINTS

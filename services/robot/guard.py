@@ -7,8 +7,9 @@ is counted) or returns the command to apply, clamped:
   ``estop`` (an e-stop is latched), ``foreign`` (``source`` is not
   ``controller_source``), ``stale`` (``now − stamp_ns > max_age_s``), ``future``
   (``stamp_ns − now > max_future_s``), ``sequence`` (``seq`` not greater than the last
-  accepted one; a controller that restarts at seq 1 is taken only once no command was
-  accepted for ``seq_reset_s``);
+  accepted one; a controller that restarts at seq 1 is taken only once no fresh command
+  of ``controller_source`` arrived for ``seq_reset_s``), ``contested`` (within ``contest_s`` of a ``sequence``
+  rejection, every command of ``controller_source`` is refused);
 - **clamped**, counted by kind: ``q_limit`` (q_des into ``[POS_LOWER, POS_UPPER]``),
   ``kp``/``kd`` (capped per joint at ``kp_max``/``kd_max``), ``step`` (every
   ``|q_des − q_prev| ≤ max_step_rad``, q_prev the previously applied q_des, or the
@@ -16,12 +17,15 @@ is counted) or returns the command to apply, clamped:
 
 What the source and sequence checks can and cannot do: ``source`` and ``seq`` are
 whatever the sender writes, so they stop replays, recordings and other services, not a
-sender that deliberately claims ``controller_source``. Such a spoofer with a lower seq
-than the live controller is rejected (``sequence``); one that writes a higher seq gets
-its commands applied, but only inside the clamps (limits, gains, step), and every one
-of them costs the live controller a command (its next seq is then not greater). In the
-secured profile the router's ACL is what keeps anyone but the controller's identity
-off the command key.
+sender that deliberately claims ``controller_source``. A fresh command of that source
+whose seq does not increase means two senders share the identity (one sender never
+repeats a seq): it is rejected (``sequence``) and the identity is **contested** for
+``contest_s``, during which the bridge trusts neither sender and its standby holds the
+robot (:meth:`CommandGuard.contested`). A spoofer that writes the seq after the live
+controller's gets that one command applied, inside the clamps (limits, gains, step),
+before the live controller's repeat of the seq gives it away; after that at most one
+per ``contest_s``. In the secured profile the router's ACL is what keeps anyone but the
+controller's identity off the command key.
 
 Stamps are the sender's wall clock (``time.time_ns()``), compared with the bridge's; the
 controller host sits next to the robot. No bus in here: the bridge owns the
@@ -41,7 +45,7 @@ from common.messages import JointCommand
 
 __all__ = ["CLAMP_KINDS", "CommandGuard", "GuardConfig", "REJECT_REASONS"]
 
-REJECT_REASONS = ("estop", "foreign", "stale", "future", "sequence")
+REJECT_REASONS = ("estop", "foreign", "stale", "future", "sequence", "contested")
 CLAMP_KINDS = ("q_limit", "kp", "kd", "step")
 
 # Twice the TWIST2 tracker's gains (the sim's hold gains are the same); kd at least the
@@ -60,7 +64,10 @@ class GuardConfig:
         max_future_s: A command stamped further ahead of the bridge's clock than this is
             rejected [s] (clock offset and jitter between the controller host and the bridge).
         seq_reset_s: A seq that does not increase is taken as a controller restart only
-            after no command was accepted for this long [s].
+            after no fresh command of ``controller_source`` (accepted or not) arrived for
+            this long [s]: two senders interleaving never look like a restart.
+        contest_s: After a ``sequence`` rejection (two senders claim the controller's
+            identity), refuse every command of that identity for this long [s].
         kp_max: Stiffness cap per joint, SDK order [N m/rad]; the defaults are twice the
             TWIST2 tracker's gains (an mjlab-convention checkpoint with stiffer joints
             needs its own caps).
@@ -78,6 +85,7 @@ class GuardConfig:
     max_age_s: float = 0.05
     max_future_s: float = 0.02
     seq_reset_s: float = 0.5
+    contest_s: float = 1.0
     kp_max: tuple[float, ...] = _KP_MAX
     kd_max: tuple[float, ...] = _KD_MAX
     max_step_rad: float = 0.5
@@ -90,8 +98,10 @@ class GuardConfig:
                               f"got {len(self.kp_max)} and {len(self.kd_max)}")
         if min(self.kp_max) < 0 or min(self.kd_max) < 0:
             raise ConfigError("kp_max and kd_max must be >= 0")
-        if min(self.max_age_s, self.max_future_s, self.seq_reset_s, self.max_step_rad, self.hold_timeout_s) <= 0:
-            raise ConfigError("max_age_s, max_future_s, seq_reset_s, max_step_rad and hold_timeout_s must be > 0")
+        if min(self.max_age_s, self.max_future_s, self.seq_reset_s, self.max_step_rad, self.hold_timeout_s,
+               self.contest_s) <= 0:
+            raise ConfigError("max_age_s, max_future_s, seq_reset_s, contest_s, max_step_rad and hold_timeout_s "
+                              "must be > 0")
         if not 0 <= self.damping_kd <= min(self.kd_max):
             raise ConfigError(f"damping_kd must be in [0, min(kd_max) = {min(self.kd_max)}], got {self.damping_kd}")
 
@@ -116,7 +126,8 @@ class CommandGuard:
         self.clamped = 0
         self.accepted = 0
         self._last_seq: int | None = None
-        self._last_accept_ns = 0
+        self._last_seen_ns = 0  # the last fresh command of controller_source, accepted or not
+        self._contested_until_ns = 0
         self._q_prev: np.ndarray | None = None
 
     def set_reference(self, q: np.ndarray) -> None:
@@ -158,7 +169,6 @@ class CommandGuard:
             if np.any(q_out != q_lim):
                 kinds.append("step")
         self._last_seq = cmd.seq
-        self._last_accept_ns = now_ns
         self._q_prev = q_out
         self.accepted += 1
         if not kinds:
@@ -178,10 +188,18 @@ class CommandGuard:
             return "stale"
         if -age_s > cfg.max_future_s:
             return "future"
-        if (self._last_seq is not None and cmd.seq <= self._last_seq
-                and (now_ns - self._last_accept_ns) * 1e-9 < cfg.seq_reset_s):
+        quiet = (now_ns - self._last_seen_ns) * 1e-9 >= cfg.seq_reset_s
+        self._last_seen_ns = now_ns
+        if now_ns < self._contested_until_ns:
+            return "contested"
+        if self._last_seq is not None and cmd.seq <= self._last_seq and not quiet:
+            self._contested_until_ns = now_ns + int(cfg.contest_s * 1e9)
             return "sequence"
         return None
+
+    def contested(self, now_ns: int) -> bool:
+        """Two senders claimed the controller's identity less than ``contest_s`` ago."""
+        return now_ns < self._contested_until_ns
 
     def clamps_text(self) -> str:
         """``"q_limit=N,kp=N,kd=N,step=N"`` for the heartbeat."""

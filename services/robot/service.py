@@ -14,7 +14,8 @@ backend's ``send_command`` (one place, every backend). The bridge also acts on i
   and every JointCommand is refused (counted ``estop``) until ``rearm``. Nothing of it
   waits for the controller, so it works while the controller is hung.
 - **command timeout → standby**: once commands have flowed, no accepted command for
-  ``guard.hold_timeout_s`` hands the robot to the :class:`~services.robot.standby.Standby`
+  ``guard.hold_timeout_s`` (or a controller identity contested by a second sender, see
+  the guard) hands the robot to the :class:`~services.robot.standby.Standby`
   (the controller's tracker, kept warm in this process, holding a standing reference
   from the current pose) at the tracker's 50 Hz. The bridge damps on its own only when
   the standby cannot hold (disabled, failed, or the robot already falling). The next
@@ -163,20 +164,25 @@ class _Bridge:
                 self.guard.set_reference(self._q_meas)
             elif time.monotonic() - self._last_accept_mono > self.cfg.hold_timeout_s:
                 self.on_command_timeout(state, tracker_tick)
+            elif self.guard.contested(now_ns()):  # two senders claim the controller: trust neither
+                self.on_command_timeout(state, tracker_tick, from_measured=True)
             elif tracker_tick:
                 self.standby.observe(state, self._last_cmd)
 
-    def on_command_timeout(self, state: RobotState, tracker_tick: bool) -> None:
-        """No accepted command for ``hold_timeout_s`` (after commands had flowed).
+    def on_command_timeout(self, state: RobotState, tracker_tick: bool, from_measured: bool = False) -> None:
+        """No accepted command for ``hold_timeout_s`` (after commands had flowed), or the
+        controller's identity is contested.
 
-        The standby takes over at once (blending from the last applied q_des) and then
-        steps at the tracker's rate; when it cannot hold, the bridge damps. Called under
-        :attr:`lock`.
+        The standby takes over at once, blending from the last applied q_des (or, when
+        contested, from the measured pose: the last applied command may be the
+        spoofer's), and then steps at the tracker's rate; when it cannot hold, the bridge
+        damps. Called under :attr:`lock`.
         """
         if not self.standby.engaged:
             self.timeouts += 1
             self.takeover_ms = (time.monotonic() - self._last_accept_mono) * 1e3
-            self.standby.engage(state, None if self._last_cmd is None else self._last_cmd.q_des)
+            q_from = state.q if from_measured or self._last_cmd is None else self._last_cmd.q_des
+            self.standby.engage(state, np.asarray(q_from, float))
         elif not tracker_tick:
             return
         cmd = self.standby.step(state)
