@@ -40,6 +40,7 @@ sys.path.insert(0, str(ROOT))
 from common.bus import Bus, BusConfig  # noqa: E402
 from common.messages import SafetyCommand, now_ns  # noqa: E402
 from common.topics import HEARTBEAT, ROBOT_STATE, SAFETY  # noqa: E402
+from tests.conftest import stop_processes  # noqa: E402
 from tests.test_multihost import PORT, ROBOT_IP, _netns_reason, two_hosts  # noqa: E402
 
 STATE_RATE_HZ = 200.0
@@ -200,13 +201,7 @@ def main() -> None:
             if res.returncode != 0:
                 raise SystemExit(f"the client failed:\n{res.stderr[-3000:]}\nrobot host log: {log_path}")
         finally:
-            for proc in reversed(procs):
-                proc.send_signal(signal.SIGCONT)
-                proc.terminate()
-                try:
-                    proc.wait(10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+            stop_processes(reversed(procs))
             logs.close()
 
 

@@ -39,6 +39,7 @@ sys.path.insert(0, str(ROOT))
 
 from common.bus import Bus, BusConfig, open_session  # noqa: E402
 from common.topics import HEARTBEAT  # noqa: E402
+from tests.conftest import stop_processes  # noqa: E402
 
 ROBOT_ID = "stress"
 SERVICES = ("router", "robot", "controller", "retarget", "capture", "recorder", "status", "policy", "cameras")
@@ -153,12 +154,7 @@ class Stack:
         return proc
 
     def stop(self, proc: subprocess.Popen) -> None:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop_processes([proc])
 
     def close(self) -> None:
         if hasattr(self, "beats"):

@@ -25,7 +25,7 @@ import time
 import traceback
 from collections.abc import Iterator
 
-__all__ = ["bounded_exit", "stop_on_signals"]
+__all__ = ["bounded_exit", "join_threads", "stop_on_signals"]
 
 _SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
@@ -48,6 +48,16 @@ def stop_on_signals(stop: threading.Event | None = None) -> threading.Event:
     for sig in _SIGNALS:
         signal.signal(sig, on_signal)
     return stop
+
+
+def join_threads(timeout_s: float) -> list[str]:
+    """Join every other non-daemon thread within ``timeout_s`` [s] in all; the names of those still alive."""
+    deadline = time.monotonic() + timeout_s
+    for thread in threading.enumerate():
+        if thread is not threading.current_thread() and not thread.daemon:
+            thread.join(max(0.0, deadline - time.monotonic()))
+    return [t.name for t in threading.enumerate()
+            if t is not threading.current_thread() and not t.daemon and t.is_alive()]
 
 
 @contextlib.contextmanager
@@ -76,12 +86,7 @@ def bounded_exit(join_timeout_s: float = 1.0) -> Iterator[None]:
     except BaseException as err:  # noqa: BLE001 - reported as the interpreter would
         traceback.print_exception(err)
         code = 1
-    deadline = time.monotonic() + join_timeout_s
-    for thread in threading.enumerate():
-        if thread is not threading.current_thread() and not thread.daemon:
-            thread.join(max(0.0, deadline - time.monotonic()))
-    stuck = [t.name for t in threading.enumerate()
-             if t is not threading.current_thread() and not t.daemon and t.is_alive()]
+    stuck = join_threads(join_timeout_s)
     if stuck:
         print(f"{os.path.basename(sys.argv[0])}: threads {', '.join(stuck)} still running {join_timeout_s:.1f} s "
               f"after the service stopped; exiting with {code}", file=sys.stderr, flush=True)

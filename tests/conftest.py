@@ -12,7 +12,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterable
 from pathlib import Path
@@ -23,6 +22,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import pytest
 
 from common.bus import BusConfig, open_session
+from common.lifecycle import join_threads
 
 
 _STARTED = pytest.StashKey[set]()
@@ -104,12 +104,7 @@ def pytest_sessionfinish(session, exitstatus):
 
 def pytest_unconfigure(config):
     """Never hang in the interpreter's join of threads a test left running: exit after 10 s."""
-    deadline = time.monotonic() + 10.0
-    for thread in threading.enumerate():
-        if thread is not threading.current_thread() and not thread.daemon:
-            thread.join(max(0.0, deadline - time.monotonic()))
-    stuck = [t.name for t in threading.enumerate()
-             if t is not threading.current_thread() and not t.daemon and t.is_alive()]
+    stuck = join_threads(10.0)
     if stuck:
         print(f"\nconftest: threads still running at the end of the session: {', '.join(stuck)}; exiting",
               file=sys.stderr, flush=True)

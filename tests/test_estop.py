@@ -14,6 +14,7 @@ from common.bus import Bus
 from common.messages import SafetyCommand
 from common.topics import SAFETY
 from bifrost_cli.cli import main
+from tests.conftest import stop_processes
 from tests.test_multihost import PORT, ROBOT_IP, hosts  # noqa: F401 - the two-namespace fixture
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -133,10 +134,5 @@ def test_estop_and_rearm_from_another_network_namespace(hosts, tmp_path):  # noq
         assert out.returncode == 0 and "robot g1: e-stop cleared" in out.stdout, out.stderr
         print(f"\n{out.stdout.strip()}")
     finally:
-        for p in reversed(procs):
-            p.terminate()
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_processes(reversed(procs))
         log.close()

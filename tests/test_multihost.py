@@ -24,6 +24,7 @@ import pytest
 from bifrost_cli.cli import fetch_json, fetch_status, format_status
 from bifrost_cli.profiles import Profile
 from bifrost_cli.supervisor import down, up
+from tests.conftest import stop_processes
 
 ROOT = Path(__file__).resolve().parents[1]
 NEEDED = ("capture", "retarget", "robot", "controller")
@@ -165,11 +166,6 @@ def test_cut_and_restore_link(hosts, tmp_path):
               f"restore → inputs fresh again after {t_back - t_restore:.2f} s, no restarts, "
               f"controller now {body['services']['controller']['state']}")
     finally:
-        if capture is not None:
-            capture.terminate()
-            try:
-                capture.wait(10)
-            except subprocess.TimeoutExpired:
-                capture.kill()
+        stop_processes([capture])
         log.close()
         down(run.path)
