@@ -78,7 +78,7 @@ class GuardConfig:
         damping_kd: Joint damping of the bridge's own damping command (e-stop, command
             timeout), kp = 0 [N m s/rad].
         hold_timeout_s: With commands flowing, no accepted command for this long hands
-            the robot to the bridge's fallback (damping) [s].
+            the robot to the bridge's standby (damping where it cannot hold) [s].
     """
 
     controller_source: str = "controller"
