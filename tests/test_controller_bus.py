@@ -93,8 +93,9 @@ def test_bus_in_the_loop_sigstop_and_garbage(bus_config, tmp_path):
     assert rejected.get("DecodeError") == 1
     # The garbage never reached the tracker: no non-finite fault, no fall, until the retarget stopped.
     # (After its SIGCONT at teardown the retarget may still publish a few references from its
-    # backlog before it exits: the last fresh reference that counts is the one before the SIGSTOP.)
-    k_last_ref = max(i for i, t in enumerate(ticks) if t["ref_age_ticks"] == 0 and t["t"] < t_stop)
+    # backlog before it exits: the last fresh reference that counts is the one before the SIGSTOP,
+    # or in flight at it.)
+    k_last_ref = max(i for i, t in enumerate(ticks) if t["ref_age_ticks"] == 0 and t["t"] < t_stop + 0.2)
     bad = [(i, t["mode"], t["faults"], t["ref_age_ticks"])
            for i, t in enumerate(ticks[:k_last_ref + 1]) if {"nonfinite", "fall"} & set(t["faults"])]
     assert not bad, bad[:5]
