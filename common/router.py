@@ -9,6 +9,7 @@ next to the robot and remote services (the policy on a GPU host) connect to it.
 from __future__ import annotations
 
 import argparse
+import threading
 
 from common.bus import DEFAULT_ENDPOINT, BusConfig, open_session
 from common.lifecycle import bounded_exit, stop_on_signals
@@ -32,7 +33,12 @@ def main(argv: list[str] | None = None) -> None:
     session = open_session(cfg)
     print(f"zenoh router {session.zid()} listening on {', '.join(cfg.listen)}", flush=True)
     stop.wait()
-    session.close()
+    # A router's close waits on its links; after a SIGSTOP its clients may be mid-reconnect and
+    # Zenoh drags the close out for seconds (seen: > 10 s once in 2 x 9 stress cycles). The
+    # process is ending: give the close a second, then let bounded_exit end it.
+    closer = threading.Thread(target=session.close, name="router-close", daemon=True)
+    closer.start()
+    closer.join(1.0)
 
 
 if __name__ == "__main__":
