@@ -9,7 +9,6 @@ next to the robot and remote services (the policy on a GPU host) connect to it.
 from __future__ import annotations
 
 import argparse
-import threading
 
 from common.bus import DEFAULT_ENDPOINT, BusConfig, open_session
 from common.lifecycle import bounded_exit, stop_on_signals
@@ -32,13 +31,12 @@ def main(argv: list[str] | None = None) -> None:
     stop = stop_on_signals()
     session = open_session(cfg)
     print(f"zenoh router {session.zid()} listening on {', '.join(cfg.listen)}", flush=True)
-    stop.wait()
-    # A router's close waits on its links; after a SIGSTOP its clients may be mid-reconnect and
-    # Zenoh drags the close out for seconds (seen: > 10 s once in 2 x 9 stress cycles). The
-    # process is ending: give the close a second, then let bounded_exit end it.
-    closer = threading.Thread(target=session.close, name="router-close", daemon=True)
-    closer.start()
-    closer.join(1.0)
+    # Never an unbounded wait: a process-directed SIGTERM may be delivered to one of Zenoh's
+    # threads, and then only a main thread that returns to the interpreter runs the handler
+    # (seen: a router blocked in stop.wait() ignored SIGTERM after a SIGSTOP/SIGCONT).
+    while not stop.wait(0.2):
+        pass
+    session.close()
 
 
 if __name__ == "__main__":
