@@ -83,6 +83,15 @@ class ResidualError(BifrostError):
     """The IK finished but its residuals exceed the acceptance bounds; the reference is flagged."""
 
 
+def _residual_error(result: RetargetResult, consequence: str) -> ResidualError:
+    """The ResidualError of a solve beyond the acceptance bounds, naming its worst keypoint."""
+    worst = int(np.argmax(result.pos_residual_m))
+    return ResidualError(
+        f"IK residuals beyond the acceptance bounds (max {1e3 * result.pos_residual_m[worst]:.1f} mm at "
+        f"{result.keypoints[worst].value}, {np.degrees(float(np.max(result.rot_residual_rad))):.1f} deg); "
+        f"{consequence}")
+
+
 @dataclass(frozen=True)
 class RetargetConfig:
     """Settings of the retarget service.
@@ -199,11 +208,7 @@ class RetargetService:
         self.not_converged += not result.converged
         if not result.ok:
             self.flagged += 1
-            worst = int(np.argmax(result.pos_residual_m))
-            self._flag(ResidualError(
-                f"IK residuals beyond the acceptance bounds (max {1e3 * result.pos_residual_m[worst]:.1f} mm at "
-                f"{result.keypoints[worst].value}, {np.degrees(float(np.max(result.rot_residual_rad))):.1f} deg); "
-                "reference published flagged"), what)
+            self._flag(_residual_error(result, "reference published flagged"), what)
 
     def _on_keypoints(self, msg: KeypointFrame) -> None:
         with self._lock:
@@ -269,11 +274,7 @@ class RetargetService:
             return
         self.flagged += 1
         self.held += 1
-        worst = int(np.argmax(result.pos_residual_m))
-        self._flag(ResidualError(
-            f"IK residuals beyond the acceptance bounds (max {1e3 * result.pos_residual_m[worst]:.1f} mm at "
-            f"{result.keypoints[worst].value}, {np.degrees(float(np.max(result.rot_residual_rad))):.1f} deg); "
-            "not executed, the last accepted reference is held"), what)
+        self._flag(_residual_error(result, "not executed, the last accepted reference is held"), what)
         if good is not None:
             self._publish(stamp, good[1], what)
 
