@@ -46,8 +46,11 @@ from common.bus import Bus, BusConfig, open_session  # noqa: E402
 from common.g1 import POS_LOWER, POS_UPPER  # noqa: E402
 from common.messages import JointCommand, SafetyCommand, encode, now_ns  # noqa: E402
 from common.topics import HEARTBEAT, JOINT_COMMAND, ROBOT_STATE, SAFETY  # noqa: E402
-from services.controller import ControllerConfig, SafetyConfig  # noqa: E402
-from services.controller import synthetic  # noqa: E402
+from services.controller import (  # noqa: E402
+    ControllerConfig,
+    SafetyConfig,
+    synthetic,  # noqa: E402
+)
 from services.controller.service import run as run_controller  # noqa: E402
 from services.robot.mujoco_sim import SimConfig  # noqa: E402
 from services.robot.service import RobotServiceConfig  # noqa: E402
@@ -77,34 +80,51 @@ class Rig:
         self.log = tmp / "ticks.jsonl"
         self.stop = threading.Event()
         self.out: dict = {}
-        ccfg = ControllerConfig(bus=self.bus_cfg, log_path=str(self.log), safety=SafetyConfig(ramp_s=0.5))
+        ccfg = ControllerConfig(
+            bus=self.bus_cfg, log_path=str(self.log), safety=SafetyConfig(ramp_s=0.5)
+        )
         rcfg = RobotServiceConfig(bus=self.bus_cfg, sim=SimConfig(mode="realtime", table=False))
         self.lock = threading.Lock()
         self.beats: dict[str, dict] = {}
         self.live: JointCommand | None = None
-        self.live_steps: list[tuple[float, float]] = []  # (perf_counter, max |dq_des|) of consecutive live commands
+        self.live_steps: list[
+            tuple[float, float]
+        ] = []  # (perf_counter, max |dq_des|) of consecutive live commands
         self.z: list[tuple[float, float]] = []  # (perf_counter, pelvis height)
         self.mon = Bus(self.bus_cfg, "monitor")
         for svc in ("robot", "controller"):
             self.mon.subscriber(HEARTBEAT, callback=self._on_beat, service=svc)
         self.mon.subscriber(ROBOT_STATE, callback=self._on_state)
         self.mon.subscriber(JOINT_COMMAND, callback=self._on_command)
-        self.rogue = self.mon.session.declare_publisher(self.mon.key(JOINT_COMMAND),
-                                                        **JOINT_COMMAND.qos.publisher_kwargs())
+        self.rogue = self.mon.session.declare_publisher(
+            self.mon.key(JOINT_COMMAND), **JOINT_COMMAND.qos.publisher_kwargs()
+        )
         self.safety = self.mon.publisher(SAFETY)
         self.threads = [
-            threading.Thread(target=lambda: self.out.setdefault("robot", run_robot(rcfg, self.stop))),
-            threading.Thread(target=lambda: self.out.setdefault("controller", run_controller(ccfg, self.stop))),
-            threading.Thread(target=lambda: synthetic.publish(motion, self.bus_cfg, duration_s=3600, loop=True,
-                                                              stop=self.stop)),
+            threading.Thread(
+                target=lambda: self.out.setdefault("robot", run_robot(rcfg, self.stop))
+            ),
+            threading.Thread(
+                target=lambda: self.out.setdefault("controller", run_controller(ccfg, self.stop))
+            ),
+            threading.Thread(
+                target=lambda: synthetic.publish(
+                    motion, self.bus_cfg, duration_s=3600, loop=True, stop=self.stop
+                )
+            ),
         ]
         for t in self.threads:
             t.start()
 
     def _on_beat(self, hb) -> None:
         with self.lock:
-            self.beats[hb.service] = {"state": hb.state, "errors": dict(hb.errors), "info": dict(hb.info),
-                                      "rates_hz": dict(hb.rates_hz), "t": time.perf_counter()}
+            self.beats[hb.service] = {
+                "state": hb.state,
+                "errors": dict(hb.errors),
+                "info": dict(hb.info),
+                "rates_hz": dict(hb.rates_hz),
+                "t": time.perf_counter(),
+            }
 
     def _on_state(self, s) -> None:
         with self.lock:
@@ -114,8 +134,14 @@ class Rig:
         if c.mode == "rogue":
             return
         with self.lock:
-            if self.live is not None and c.seq == self.live.seq + 1 and c.mode == self.live.mode == "active":
-                self.live_steps.append((time.perf_counter(), float(np.max(np.abs(c.q_des - self.live.q_des)))))
+            if (
+                self.live is not None
+                and c.seq == self.live.seq + 1
+                and c.mode == self.live.mode == "active"
+            ):
+                self.live_steps.append(
+                    (time.perf_counter(), float(np.max(np.abs(c.q_des - self.live.q_des))))
+                )
             self.live = c
 
     def beat(self, service: str, after: float | None = None, timeout_s: float = 3.0) -> dict:
@@ -203,10 +229,16 @@ class Rig:
 def counters(beat: dict) -> dict:
     info, err = beat["info"], beat["errors"]
     clamps = dict(kv.split("=") for kv in info["guard_clamps"].split(","))
-    return {**{f"rejected_{r}": err.get(f"guard_{r}", 0) for r in ("stale", "future", "foreign", "sequence",
-                                                                   "contested", "estop")},
-            **{f"clamp_{k}": int(v) for k, v in clamps.items()}, "clamped": info["guard_clamped"],
-            "applied": info["commands"], "standby_takeovers": info["command_timeouts"]}
+    return {
+        **{
+            f"rejected_{r}": err.get(f"guard_{r}", 0)
+            for r in ("stale", "future", "foreign", "sequence", "contested", "estop")
+        },
+        **{f"clamp_{k}": int(v) for k, v in clamps.items()},
+        "clamped": info["guard_clamped"],
+        "applied": info["commands"],
+        "standby_takeovers": info["command_timeouts"],
+    }
 
 
 def delta(a: dict, b: dict) -> dict:
@@ -224,8 +256,12 @@ def main() -> None:
     p.add_argument("--phase-s", type=float, default=3.0)
     p.add_argument("--rate-hz", type=float, default=10.0)
     p.add_argument("--estops", type=int, default=20)
-    p.add_argument("--motion", default="stand", choices=sorted(synthetic.MOTIONS),
-                   help="the live reference (synthetic, looped); tour measures the live steps of walking")
+    p.add_argument(
+        "--motion",
+        default="stand",
+        choices=sorted(synthetic.MOTIONS),
+        help="the live reference (synthetic, looped); tour measures the live steps of walking",
+    )
     a = p.parse_args()
     load0 = [round(x, 2) for x in os.getloadavg()]
     with tempfile.TemporaryDirectory() as tmp:
@@ -238,7 +274,13 @@ def main() -> None:
             t1 = time.perf_counter()
             b1 = rig.beat("robot", after=t1)
             c1 = counters(b1)
-            phases = {"clean": {"t": (t0, t1), "guard": delta(c0, c1), "command_hz": b1["rates_hz"]["command"]}}
+            phases = {
+                "clean": {
+                    "t": (t0, t1),
+                    "guard": delta(c0, c1),
+                    "command_hz": b1["rates_hz"]["command"],
+                }
+            }
             steps = np.array([d for t, d in rig.live_steps if t0 <= t <= t1])
             n = max(1, int(a.phase_s * a.rate_hz))
             for kind in KINDS:
@@ -247,13 +289,20 @@ def main() -> None:
                 rig.send_bad(kind, n, a.rate_hz)
                 tb = time.perf_counter()
                 bb = rig.beat("robot", after=tb + 0.05)
-                time.sleep(RECOVER_S)  # a contested identity is trusted again contest_s after the spoofer's last
+                time.sleep(
+                    RECOVER_S
+                )  # a contested identity is trusted again contest_s after the spoofer's last
                 br = rig.beat("robot", after=time.perf_counter())
-                phases[kind] = {"t": (ta, tb), "sent": n, "guard": delta(ca, counters(bb)),
-                                "command_hz": bb["rates_hz"]["command"],
-                                "recovered": br["info"]["command_source"] == "controller"
-                                and not br["info"]["standby"] and br["rates_hz"]["command"] > 40,
-                                "t_after": (tb, time.perf_counter())}
+                phases[kind] = {
+                    "t": (ta, tb),
+                    "sent": n,
+                    "guard": delta(ca, counters(bb)),
+                    "command_hz": bb["rates_hz"]["command"],
+                    "recovered": br["info"]["command_source"] == "controller"
+                    and not br["info"]["standby"]
+                    and br["rates_hz"]["command"] > 40,
+                    "t_after": (tb, time.perf_counter()),
+                }
             t_bad_end = time.perf_counter()
             latencies = []
             for i in range(a.estops):
@@ -273,34 +322,66 @@ def main() -> None:
             rig.close()
         ticks = rig.ticks()
     robot = rig.out.get("robot", {})
-    print(f"live controller alone ({a.clean_s:.0f} s, {a.motion}): max |dq_des| between consecutive active commands "
-          f"{steps.max():.4f} rad (p99 {np.percentile(steps, 99):.4f}, n={steps.size}); guard "
-          f"{phases['clean']['guard']}; applied {phases['clean']['command_hz']:.1f} Hz; modes "
-          f"{modes(ticks, t0, t1)}; lowest pelvis {rig.min_z(t0, t1):.3f} m")
+    print(
+        f"live controller alone ({a.clean_s:.0f} s, {a.motion}): max |dq_des| between consecutive active commands "
+        f"{steps.max():.4f} rad (p99 {np.percentile(steps, 99):.4f}, n={steps.size}); guard "
+        f"{phases['clean']['guard']}; applied {phases['clean']['command_hz']:.1f} Hz; modes "
+        f"{modes(ticks, t0, t1)}; lowest pelvis {rig.min_z(t0, t1):.3f} m"
+    )
     for kind in KINDS:
         ph = phases[kind]
-        print(f"{kind:9s} sent {ph['sent']:3d}  guard {ph['guard']}  applied {ph['command_hz']:.1f} Hz  "
-              f"modes {modes(ticks, *ph['t'])}  lowest pelvis {rig.min_z(ph['t'][0], ph['t_after'][1]):.3f} m  "
-              f"live controller applied again {RECOVER_S:.1f} s after: {ph['recovered']}")
+        print(
+            f"{kind:9s} sent {ph['sent']:3d}  guard {ph['guard']}  applied {ph['command_hz']:.1f} Hz  "
+            f"modes {modes(ticks, *ph['t'])}  lowest pelvis {rig.min_z(ph['t'][0], ph['t_after'][1]):.3f} m  "
+            f"live controller applied again {RECOVER_S:.1f} s after: {ph['recovered']}"
+        )
     lat = np.array(latencies)
-    print(f"e-stop publish -> damping applied: n={lat.size}, p50 {np.median(lat):.2f} ms, "
-          f"max {lat.max():.2f} ms (state period 5 ms)")
+    print(
+        f"e-stop publish -> damping applied: n={lat.size}, p50 {np.median(lat):.2f} ms, "
+        f"max {lat.max():.2f} ms (state period 5 ms)"
+    )
     load1 = [round(x, 2) for x in os.getloadavg()]
     print(f"load average before {load0}, after {load1}")
     summary = {
-        "motion": a.motion, "live_max_step_rad": float(steps.max()), "live_step_p99_rad": float(np.percentile(steps, 99)),
+        "motion": a.motion,
+        "live_max_step_rad": float(steps.max()),
+        "live_step_p99_rad": float(np.percentile(steps, 99)),
         "clean_guard": phases["clean"]["guard"],
-        "kinds": {k: {"sent": phases[k]["sent"], **phases[k]["guard"], "command_hz": phases[k]["command_hz"],
-                      "min_pelvis_m": rig.min_z(phases[k]["t"][0], phases[k]["t_after"][1]),
-                      "modes": modes(ticks, *phases[k]["t"]), "recovered": phases[k]["recovered"]}
-                  for k in KINDS},
-        "min_pelvis_m_bad_phases": rig.min_z(t0, t_bad_end), "min_pelvis_m_estops": rig.min_z(t_bad_end, t_end),
-        "modes_bad_phases": modes(ticks, t0, t_bad_end), "controller_state_end": ctrl_state,
-        "estop_latency_ms": {"n": int(lat.size), "p50": float(np.median(lat)), "max": float(lat.max()),
-                             "all": [round(x, 3) for x in latencies]},
-        "bridge": {k: robot.get(k) for k in ("commands", "guard_rejected", "guard_clamped", "guard_clamps",
-                                             "command_timeouts", "sim_rtf", "command_latency_p99_ms")},
-        "load_avg_before": load0, "load_avg_after": load1,
+        "kinds": {
+            k: {
+                "sent": phases[k]["sent"],
+                **phases[k]["guard"],
+                "command_hz": phases[k]["command_hz"],
+                "min_pelvis_m": rig.min_z(phases[k]["t"][0], phases[k]["t_after"][1]),
+                "modes": modes(ticks, *phases[k]["t"]),
+                "recovered": phases[k]["recovered"],
+            }
+            for k in KINDS
+        },
+        "min_pelvis_m_bad_phases": rig.min_z(t0, t_bad_end),
+        "min_pelvis_m_estops": rig.min_z(t_bad_end, t_end),
+        "modes_bad_phases": modes(ticks, t0, t_bad_end),
+        "controller_state_end": ctrl_state,
+        "estop_latency_ms": {
+            "n": int(lat.size),
+            "p50": float(np.median(lat)),
+            "max": float(lat.max()),
+            "all": [round(x, 3) for x in latencies],
+        },
+        "bridge": {
+            k: robot.get(k)
+            for k in (
+                "commands",
+                "guard_rejected",
+                "guard_clamped",
+                "guard_clamps",
+                "command_timeouts",
+                "sim_rtf",
+                "command_latency_p99_ms",
+            )
+        },
+        "load_avg_before": load0,
+        "load_avg_after": load1,
     }
     print(json.dumps(summary))
 

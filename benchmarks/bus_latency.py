@@ -61,15 +61,37 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=60.0, help="publishing time [s]")
     parser.add_argument("--rate", type=float, default=90.0, help="keypoint rate [Hz]")
     args = parser.parse_args()
-    sys.setswitchinterval(0.0005)  # this process also receives in Zenoh's thread: keep its GIL waits short
+    sys.setswitchinterval(
+        0.0005
+    )  # this process also receives in Zenoh's thread: keep its GIL waits short
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
-    procs = [subprocess.Popen([sys.executable, "-m", "common.router", "--listen", endpoint], env=env, cwd=ROOT,
-                              stdout=subprocess.DEVNULL)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "common.router", "--listen", endpoint],
+            env=env,
+            cwd=ROOT,
+            stdout=subprocess.DEVNULL,
+        )
+    ]
     time.sleep(0.5)
-    procs.append(subprocess.Popen([sys.executable, "-m", "services.retarget", "--bus.connect", endpoint,
-                                   "--bus.robot-id", "bench"], env=env, cwd=ROOT, stderr=subprocess.DEVNULL))
+    procs.append(
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "services.retarget",
+                "--bus.connect",
+                endpoint,
+                "--bus.robot-id",
+                "bench",
+            ],
+            env=env,
+            cwd=ROOT,
+            stderr=subprocess.DEVNULL,
+        )
+    )
     n = int(args.duration * args.rate)
     pos, quat = human_trajectory(n, args.rate)
     sent_at: dict[int, int] = {}
@@ -115,21 +137,35 @@ def main() -> None:
     idx = np.asarray(index)
     slow = idx[lat > 5.0]
     if len(slow):
-        print(f"frames over 5 ms: {len(slow)} at t = {np.round(slow[:20] / args.rate, 2).tolist()} s")
+        print(
+            f"frames over 5 ms: {len(slow)} at t = {np.round(slow[:20] / args.rate, 2).tolist()} s"
+        )
     received = len(lat)
     print(f"keypoints sent {n}, references received {received}, dropped {n - received}")
     if received:
-        print(f"latency  median {np.median(lat):.2f} ms   p99 {np.percentile(lat, 99):.2f} ms   "
-              f"max {lat.max():.2f} ms   (budget p99 <= 5 ms)")
+        print(
+            f"latency  median {np.median(lat):.2f} ms   p99 {np.percentile(lat, 99):.2f} ms   "
+            f"max {lat.max():.2f} ms   (budget p99 <= 5 ms)"
+        )
     if beat is not None:
-        print(f"service errors {beat.errors}  solve p50 {beat.latencies_ms.get('solve_p50', 0):.2f} ms")
-    print(json.dumps({
-        "bench": "bus_latency", "sent": n, "received": received, "dropped": n - received,
-        "median_ms": round(float(np.median(lat)), 3) if received else None,
-        "p99_ms": round(float(np.percentile(lat, 99)), 3) if received else None,
-        "max_ms": round(float(lat.max()), 3) if received else None,
-        "rate_hz": args.rate, "duration_s": args.duration,
-    }))
+        print(
+            f"service errors {beat.errors}  solve p50 {beat.latencies_ms.get('solve_p50', 0):.2f} ms"
+        )
+    print(
+        json.dumps(
+            {
+                "bench": "bus_latency",
+                "sent": n,
+                "received": received,
+                "dropped": n - received,
+                "median_ms": round(float(np.median(lat)), 3) if received else None,
+                "p99_ms": round(float(np.percentile(lat, 99)), 3) if received else None,
+                "max_ms": round(float(lat.max()), 3) if received else None,
+                "rate_hz": args.rate,
+                "duration_s": args.duration,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -60,7 +60,8 @@ def bus_run(seconds: float, rt: bool) -> dict:
     policy = np.array([x["policy_ms"] for x in ticks if x["policy_ms"] > 0])
     compute = np.array([x["compute_ms"] for x in ticks])
     return {
-        "rt": rt, "ticks": len(ticks),
+        "rt": rt,
+        "ticks": len(ticks),
         "jitter_p50_ms": float(np.percentile(jitter, 50)),
         "jitter_p99_ms": float(np.percentile(jitter, 99)),
         "jitter_max_ms": float(jitter.max()),
@@ -76,7 +77,8 @@ def bus_run(seconds: float, rt: bool) -> dict:
         "modes": sorted({x["mode"] for x in ticks}),
         "late_wakeup_p99_ms": float(np.percentile([x.get("late_ms", 0.0) for x in ticks[50:]], 99)),
         "steal_s": round(steal_s() - steal0, 2),
-        "load_avg_before": load0, "load_avg_after": [round(x, 2) for x in os.getloadavg()],
+        "load_avg_before": load0,
+        "load_avg_after": [round(x, 2) for x in os.getloadavg()],
     }
 
 
@@ -89,17 +91,26 @@ def lockstep_peer(seconds: float = 5.0) -> dict:
     mo = motion("walk", loop=True)
     with MujocoSimRobot(table=False) as robot:
         t0 = time.perf_counter()
-        r = run_lockstep(robot, lambda t: mo.at(t, stamp_ns=int(1e9 + t * 1e9)), seconds, ControllerConfig())
+        r = run_lockstep(
+            robot, lambda t: mo.at(t, stamp_ns=int(1e9 + t * 1e9)), seconds, ControllerConfig()
+        )
         wall = time.perf_counter() - t0
-    return {"lockstep_rtf": seconds / wall, "lockstep_tick_ms": wall / r.ticks * 1e3,
-            "lockstep_policy_ms": float(np.mean(r.policy_s[r.policy_s > 0]) * 1e3)}
+    return {
+        "lockstep_rtf": seconds / wall,
+        "lockstep_tick_ms": wall / r.ticks * 1e3,
+        "lockstep_policy_ms": float(np.mean(r.policy_s[r.policy_s > 0]) * 1e3),
+    }
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=30.0)
-    ap.add_argument("--rt", choices=["both", "on", "off"], default="both",
-                    help="real-time priorities: run with them, without them, or both")
+    ap.add_argument(
+        "--rt",
+        choices=["both", "on", "off"],
+        default="both",
+        help="real-time priorities: run with them, without them, or both",
+    )
     a = ap.parse_args()
     runs = []
     for rt in {"both": (True, False), "on": (True,), "off": (False,)}[a.rt]:
@@ -107,8 +118,20 @@ def main() -> None:
         print(json.dumps(r), flush=True)
         runs.append(r)
     head = runs[0]
-    out = {k: head[k] for k in ("jitter_p99_ms", "jitter_max_ms", "policy_ms", "policy_p99_ms", "compute_ms_mean",
-                                "sim_rtf", "rt", "fell", "steal_s")}
+    out = {
+        k: head[k]
+        for k in (
+            "jitter_p99_ms",
+            "jitter_max_ms",
+            "policy_ms",
+            "policy_p99_ms",
+            "compute_ms_mean",
+            "sim_rtf",
+            "rt",
+            "fell",
+            "steal_s",
+        )
+    }
     out["budget_jitter_p99_ms"] = 2.0
     out["runs"] = runs
     out.update(lockstep_peer())

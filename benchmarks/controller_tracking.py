@@ -52,7 +52,9 @@ def _spawn(args: list[str], log: Path, rt_priority: int = 0) -> subprocess.Popen
     """A Python subprocess; ``rt_priority`` > 0 starts it under ``chrt -f`` (all its threads FIFO)."""
     env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
     prefix = ["chrt", "-f", str(rt_priority)] if rt_priority > 0 else []
-    return subprocess.Popen([*prefix, PY, *args], cwd=ROOT, env=env, stdout=log.open("w"), stderr=subprocess.STDOUT)
+    return subprocess.Popen(
+        [*prefix, PY, *args], cwd=ROOT, env=env, stdout=log.open("w"), stderr=subprocess.STDOUT
+    )
 
 
 def _stop(p: subprocess.Popen, timeout: float = 10.0) -> None:
@@ -69,8 +71,15 @@ def _stop(p: subprocess.Popen, timeout: float = 10.0) -> None:
 class Stack:
     """Router + robot + controller (+ retarget for SKR) as subprocesses; the caller starts the source."""
 
-    def __init__(self, workdir: Path, controller_args: list[str] = (), robot_args: list[str] = (),
-                 robot_id: str = "acc", rt: bool = True, source: str = "skr"):
+    def __init__(
+        self,
+        workdir: Path,
+        controller_args: list[str] = (),
+        robot_args: list[str] = (),
+        robot_id: str = "acc",
+        rt: bool = True,
+        source: str = "skr",
+    ):
         self.dir = workdir
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.robot_id = robot_id
@@ -79,16 +88,34 @@ class Stack:
         self.controller_log = workdir / "controller_ticks.jsonl"
         bus = ["--bus.robot-id", robot_id, "--bus.connect", self.endpoint]
         prio = PRIO if rt else dict.fromkeys(PRIO, 0)
-        self.router = _spawn(["-m", "common.router", "--listen", self.endpoint], workdir / "router.log",
-                             prio["router"])
+        self.router = _spawn(
+            ["-m", "common.router", "--listen", self.endpoint],
+            workdir / "router.log",
+            prio["router"],
+        )
         time.sleep(0.8)
-        self.robot = _spawn(["-m", "services.robot", *bus, "--rt-priority", str(prio["robot"]), *robot_args],
-                            workdir / "robot.log")
-        self.controller = _spawn(["-m", "services.controller", *bus, "--log-path", str(self.controller_log),
-                                  "--rt-priority", str(prio["controller"]), *controller_args],
-                                 workdir / "controller.log")
-        self.retarget = (_spawn(["-m", "services.retarget", *bus], workdir / "retarget.log", prio["pipeline"])
-                         if source == "skr" else None)
+        self.robot = _spawn(
+            ["-m", "services.robot", *bus, "--rt-priority", str(prio["robot"]), *robot_args],
+            workdir / "robot.log",
+        )
+        self.controller = _spawn(
+            [
+                "-m",
+                "services.controller",
+                *bus,
+                "--log-path",
+                str(self.controller_log),
+                "--rt-priority",
+                str(prio["controller"]),
+                *controller_args,
+            ],
+            workdir / "controller.log",
+        )
+        self.retarget = (
+            _spawn(["-m", "services.retarget", *bus], workdir / "retarget.log", prio["pipeline"])
+            if source == "skr"
+            else None
+        )
         self.publisher: subprocess.Popen | None = None
         self._wait_ready()
 
@@ -104,7 +131,9 @@ class Stack:
         while time.time() < t_end:
             for p, name in self._procs():
                 if p.poll() is not None:
-                    raise RuntimeError(f"{name} exited early:\n{(self.dir / f'{name}.log').read_text()[-3000:]}")
+                    raise RuntimeError(
+                        f"{name} exited early:\n{(self.dir / f'{name}.log').read_text()[-3000:]}"
+                    )
             ticking = self.controller_log.exists() and self.controller_log.stat().st_size > 0
             up = self.retarget is None or " up" in (self.dir / "retarget.log").read_text()
             if ticking and up:
@@ -115,10 +144,26 @@ class Stack:
 
     def publish(self, motion: str, *extra: str) -> subprocess.Popen:
         """Start the reference source: human keypoints (SKR) or the synthetic joint-space publisher."""
-        module = "services.controller.human_motions" if self.source == "skr" else "services.controller.synthetic"
-        self.publisher = _spawn(["-m", module, "--motion", motion, "--connect", self.endpoint,
-                                 "--robot-id", self.robot_id, *extra], self.dir / "publisher.log",
-                                PRIO["pipeline"] if self.rt else 0)
+        module = (
+            "services.controller.human_motions"
+            if self.source == "skr"
+            else "services.controller.synthetic"
+        )
+        self.publisher = _spawn(
+            [
+                "-m",
+                module,
+                "--motion",
+                motion,
+                "--connect",
+                self.endpoint,
+                "--robot-id",
+                self.robot_id,
+                *extra,
+            ],
+            self.dir / "publisher.log",
+            PRIO["pipeline"] if self.rt else 0,
+        )
         return self.publisher
 
     def close(self) -> dict:
@@ -136,7 +181,11 @@ class Stack:
         return out
 
     def ticks(self) -> list[dict]:
-        return [json.loads(line) for line in self.controller_log.read_text().splitlines() if line.strip()]
+        return [
+            json.loads(line)
+            for line in self.controller_log.read_text().splitlines()
+            if line.strip()
+        ]
 
 
 def _load() -> list[float]:
@@ -153,21 +202,32 @@ def _figures(ticks: list[dict]) -> dict:
     je, re, ye = arr("joint_err", active), arr("root_err", active), arr("yaw_err", active)
     z = arr("base_z", ticks)
     return {
-        "fell": any("fall" in t["faults"] for t in ticks), "active_s": round(len(active) * 0.02, 2),
+        "fell": any("fall" in t["faults"] for t in ticks),
+        "active_s": round(len(active) * 0.02, 2),
         "final_mode": ticks[-1]["mode"] if ticks else None,
-        "holds": sum(1 for a, b in zip(ticks, ticks[1:]) if a["mode"] != "hold" and b["mode"] == "hold"),
+        "holds": sum(
+            1 for a, b in zip(ticks, ticks[1:]) if a["mode"] != "hold" and b["mode"] == "hold"
+        ),
         "mean_joint_error_rad": float(je.mean()) if je.size else None,
         "mean_root_drift_m": float(re.mean()) if re.size else None,
         "final_root_drift_m": float(re[-1]) if re.size else None,
         "max_root_drift_m": float(re.max()) if re.size else None,
         "final_yaw_error_rad": float(ye[-1]) if ye.size else None,
         "min_pelvis_height_m": float(z.min()) if z.size else None,
-        "state_age_p99_ms": float(np.percentile(arr("state_age_ms", active), 99)) if active else None,
+        "state_age_p99_ms": float(np.percentile(arr("state_age_ms", active), 99))
+        if active
+        else None,
     }
 
 
-def tracking_run(motion: str, drift: bool, workdir: Path, tail_s: float = 1.0, rt: bool = True,
-                 source: str = "skr") -> dict:
+def tracking_run(
+    motion: str,
+    drift: bool,
+    workdir: Path,
+    tail_s: float = 1.0,
+    rt: bool = True,
+    source: str = "skr",
+) -> dict:
     """One motion on the bus; figures over the ticks while active."""
     args = ["--drift.enabled" if drift else "--drift.no-enabled"]
     load0 = _load()
@@ -180,12 +240,17 @@ def tracking_run(motion: str, drift: bool, workdir: Path, tail_s: float = 1.0, r
     finally:
         result = stack.close()
     return {
-        "motion": motion, "source": source, "drift_correction": drift, "rt": rt, **_figures(ticks),
+        "motion": motion,
+        "source": source,
+        "drift_correction": drift,
+        "rt": rt,
+        **_figures(ticks),
         "jitter_p99_ms": result["controller"].get("jitter_p99_ms"),
         "transitions": result["controller"].get("transitions"),
         "sim_rtf": result["robot"].get("sim_rtf"),
         "command_latency_p99_ms": result["robot"].get("command_latency_p99_ms"),
-        "load_avg_before": load0, "load_avg_after": _load(),
+        "load_avg_before": load0,
+        "load_avg_after": _load(),
     }
 
 
@@ -198,13 +263,26 @@ def lockstep_run(motion: str, drift: bool, tail_s: float = 2.0) -> dict:
 
     track = SkrTrack(motion)
     with MujocoSimRobot(table=False) as robot:
-        r = run_lockstep(robot, lambda t: track.reference_at(t, stamp_ns=int(1e9 + t * 1e9), seq=int(round(t * 50))),
-                         track.duration_s + tail_s, ControllerConfig(drift=DriftConfig(enabled=drift)))
+        r = run_lockstep(
+            robot,
+            lambda t: track.reference_at(t, stamp_ns=int(1e9 + t * 1e9), seq=int(round(t * 50))),
+            track.duration_s + tail_s,
+            ControllerConfig(drift=DriftConfig(enabled=drift)),
+        )
     s = r.summary()
-    return {"motion": motion, "source": "skr", "drift_correction": drift, "lockstep": True, "fell": s["fell"],
-            "mean_joint_error_rad": s["mean_joint_error_rad"], "mean_root_drift_m": s["mean_root_error_m"],
-            "final_root_drift_m": s["final_root_error_m"], "max_root_drift_m": s["max_root_error_m"],
-            "final_yaw_error_rad": s["final_yaw_error_rad"], "min_pelvis_height_m": s["min_base_height_m"]}
+    return {
+        "motion": motion,
+        "source": "skr",
+        "drift_correction": drift,
+        "lockstep": True,
+        "fell": s["fell"],
+        "mean_joint_error_rad": s["mean_joint_error_rad"],
+        "mean_root_drift_m": s["mean_root_error_m"],
+        "final_root_drift_m": s["final_root_error_m"],
+        "max_root_drift_m": s["max_root_error_m"],
+        "final_yaw_error_rad": s["final_yaw_error_rad"],
+        "min_pelvis_height_m": s["min_base_height_m"],
+    }
 
 
 def fault_run(kind: str, workdir: Path, hold_timeout_s: float = 1.0, rt: bool = True) -> dict:
@@ -227,12 +305,25 @@ def fault_run(kind: str, workdir: Path, hold_timeout_s: float = 1.0, rt: bool = 
     finally:
         result = stack.close()
     last_ref = max((i for i, t in enumerate(ticks) if t["ref_age_ticks"] == 0), default=None)
-    first_hold = next((i for i, t in enumerate(ticks) if last_ref is not None and i > last_ref
-                       and t["mode"] == "hold"), None)
-    first_damp = next((i for i, t in enumerate(ticks) if first_hold is not None and i > first_hold
-                       and t["mode"] == "damping"), None)
+    first_hold = next(
+        (
+            i
+            for i, t in enumerate(ticks)
+            if last_ref is not None and i > last_ref and t["mode"] == "hold"
+        ),
+        None,
+    )
+    first_damp = next(
+        (
+            i
+            for i, t in enumerate(ticks)
+            if first_hold is not None and i > first_hold and t["mode"] == "damping"
+        ),
+        None,
+    )
     return {
-        "fault": kind, "was_active": any(t["mode"] == "active" for t in ticks),
+        "fault": kind,
+        "was_active": any(t["mode"] == "active" for t in ticks),
         "ticks_to_hold": None if first_hold is None else first_hold - last_ref,
         "s_hold_to_damping": None if first_damp is None else (first_damp - first_hold) * 0.02,
         "final_mode": ticks[-1]["mode"] if ticks else None,
@@ -253,16 +344,23 @@ def main() -> None:
     rt = not a.no_rt
     drifts = {"both": (False, True), "on": (True,), "off": (False,)}[a.drift]
     motions = a.motions or (["walk"] if a.quick else ["stand", "walk", "turn", "crouch", "reach"])
-    out: dict = {"runs": [], "lockstep": [], "faults": [], "load_avg_start": _load(), "rt": rt, "source": a.source}
+    out: dict = {
+        "runs": [],
+        "lockstep": [],
+        "faults": [],
+        "load_avg_start": _load(),
+        "rt": rt,
+        "source": a.source,
+    }
     if not a.no_lockstep and a.source == "skr":
         for m in motions:
-            for drift in ((False,) if m == "stand" else drifts):
+            for drift in (False,) if m == "stand" else drifts:
                 r = lockstep_run(m, drift)
                 print(json.dumps(r), flush=True)
                 out["lockstep"].append(r)
     with tempfile.TemporaryDirectory() as tmp:
         for m in motions:
-            for drift in ((False,) if m == "stand" else drifts):
+            for drift in (False,) if m == "stand" else drifts:
                 d = Path(tmp) / f"{m}_{int(drift)}"
                 d.mkdir()
                 r = tracking_run(m, drift, d, rt=rt, source=a.source)

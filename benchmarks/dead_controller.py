@@ -74,7 +74,9 @@ class Monitor:
         self.lock = threading.Lock()
         self.z: list[tuple[float, float]] = []  # (monotonic, pelvis height [m])
         self.beats: dict[str, tuple[float, object]] = {}
-        self.standby_seen: list[float] = []  # monotonic times of bridge heartbeats with standby True
+        self.standby_seen: list[
+            float
+        ] = []  # monotonic times of bridge heartbeats with standby True
         self.bus.subscriber(ROBOT_STATE, callback=self._on_state)
         for svc in ("robot", "controller"):
             self.bus.subscriber(HEARTBEAT, callback=self._on_beat, service=svc)
@@ -112,9 +114,16 @@ class Monitor:
     def controller_driving(self, pid: int | None = None) -> bool:
         """The controller is active (a new pid when given) and the bridge applies its commands."""
         (_, ctl), (tb, rob) = self.beat("controller"), self.beat("robot")
-        return (ctl is not None and ctl.state == "active" and (pid is None or ctl.pid != pid)
-                and rob is not None and rob.info.get("command_source") == "controller"
-                and not rob.info.get("standby") and not rob.info.get("damping") and time.monotonic() - tb < 1.0)
+        return (
+            ctl is not None
+            and ctl.state == "active"
+            and (pid is None or ctl.pid != pid)
+            and rob is not None
+            and rob.info.get("command_source") == "controller"
+            and not rob.info.get("standby")
+            and not rob.info.get("damping")
+            and time.monotonic() - tb < 1.0
+        )
 
     def close(self) -> None:
         self.bus.close()
@@ -124,7 +133,9 @@ def controller_pid(run) -> int:
     return {p["name"]: p["pid"] for p in run.processes()}["controller"]
 
 
-def fault_case(mon: Monitor, run, how: str, stop_s: float, after_s: float, timeout_s: float) -> dict:
+def fault_case(
+    mon: Monitor, run, how: str, stop_s: float, after_s: float, timeout_s: float
+) -> dict:
     pid = controller_pid(run)
     takeovers0 = mon.beat("robot")[1].info.get("command_timeouts", 0)
     t0 = time.monotonic()
@@ -154,10 +165,13 @@ def fault_case(mon: Monitor, run, how: str, stop_s: float, after_s: float, timeo
         "standby_fault": rob.info.get("standby_fault", ""),
         "fell": mon.min_z(t0, t_end) < FALL_M,
     }
-    print(f"  {how:8s} takeover {row['takeover_ms'] and round(row['takeover_ms'], 1)} ms "
-          f"({row['takeover_ticks']} ticks), standby seen for {row['standby_seen_s']} s, controller driving again "
-          f"after {row['controller_back_s']} s, lowest pelvis {row['min_pelvis_standby_m']} m until then and "
-          f"{row['min_pelvis_after_m']} m in the {after_s:.0f} s after, fell {row['fell']}", flush=True)
+    print(
+        f"  {how:8s} takeover {row['takeover_ms'] and round(row['takeover_ms'], 1)} ms "
+        f"({row['takeover_ticks']} ticks), standby seen for {row['standby_seen_s']} s, controller driving again "
+        f"after {row['controller_back_s']} s, lowest pelvis {row['min_pelvis_standby_m']} m until then and "
+        f"{row['min_pelvis_after_m']} m in the {after_s:.0f} s after, fell {row['fell']}",
+        flush=True,
+    )
     return row
 
 
@@ -167,12 +181,20 @@ def no_standby_case(tmp: Path, run_s: float) -> dict:
     router = open_session(BusConfig(mode="router", listen=(endpoint,), connect=()))
     bus_cfg = BusConfig(robot_id="nostandby", connect=(endpoint,))
     stop_all, stop_ctl = threading.Event(), threading.Event()
-    rcfg = RobotServiceConfig(bus=bus_cfg, sim=SimConfig(mode="realtime", table=False),
-                              standby=StandbyConfig(enabled=False))
-    threads = [threading.Thread(target=run_robot, args=(rcfg, stop_all)),
-               threading.Thread(target=run_controller, args=(ControllerConfig(bus=bus_cfg), stop_ctl)),
-               threading.Thread(target=lambda: synthetic.publish("stand", bus_cfg, duration_s=3600, loop=True,
-                                                                 stop=stop_all))]
+    rcfg = RobotServiceConfig(
+        bus=bus_cfg,
+        sim=SimConfig(mode="realtime", table=False),
+        standby=StandbyConfig(enabled=False),
+    )
+    threads = [
+        threading.Thread(target=run_robot, args=(rcfg, stop_all)),
+        threading.Thread(target=run_controller, args=(ControllerConfig(bus=bus_cfg), stop_ctl)),
+        threading.Thread(
+            target=lambda: synthetic.publish(
+                "stand", bus_cfg, duration_s=3600, loop=True, stop=stop_all
+            )
+        ),
+    ]
     for t in threads:
         t.start()
     mon = Monitor(bus_cfg)
@@ -186,12 +208,19 @@ def no_standby_case(tmp: Path, run_s: float) -> dict:
         t_damp = mon.wait(lambda: bool((mon.beat("robot")[1] or object()).info.get("damping")), 5)
         time.sleep(2.0)
         rob = mon.beat("robot")[1]
-        row = {"case": "no_standby", "damping_after_s": None if t_damp is None else round(t_damp - t0, 2),
-               "takeover_ms": rob.info.get("takeover_ms"), "standby_fault": rob.info.get("standby_fault", ""),
-               "min_pelvis_m": round(mon.min_z(t0, time.monotonic()), 3)}
-        print(f"  no standby: bridge damping {row['damping_after_s']} s after the controller stopped "
-              f"(heartbeat-resolved; command timeout after {row['takeover_ms'] and round(row['takeover_ms'], 1)} ms, "
-              f"standby fault {row['standby_fault']!r}), lowest pelvis {row['min_pelvis_m']} m", flush=True)
+        row = {
+            "case": "no_standby",
+            "damping_after_s": None if t_damp is None else round(t_damp - t0, 2),
+            "takeover_ms": rob.info.get("takeover_ms"),
+            "standby_fault": rob.info.get("standby_fault", ""),
+            "min_pelvis_m": round(mon.min_z(t0, time.monotonic()), 3),
+        }
+        print(
+            f"  no standby: bridge damping {row['damping_after_s']} s after the controller stopped "
+            f"(heartbeat-resolved; command timeout after {row['takeover_ms'] and round(row['takeover_ms'], 1)} ms, "
+            f"standby fault {row['standby_fault']!r}), lowest pelvis {row['min_pelvis_m']} m",
+            flush=True,
+        )
         return row
     finally:
         stop_ctl.set()
@@ -204,18 +233,43 @@ def no_standby_case(tmp: Path, run_s: float) -> dict:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--settle-s", type=float, default=5.0, help="controller active this long before each fault [s]")
+    p.add_argument(
+        "--settle-s",
+        type=float,
+        default=5.0,
+        help="controller active this long before each fault [s]",
+    )
     p.add_argument("--stop-s", type=float, default=5.0, help="SIGSTOP duration [s]")
-    p.add_argument("--after-s", type=float, default=5.0, help="watch this long after the controller is back [s]")
-    p.add_argument("--timeout-s", type=float, default=30.0, help="give up waiting for the controller's return [s]")
-    p.add_argument("--no-standby", action="store_true", help="also run the case with the standby disabled")
+    p.add_argument(
+        "--after-s",
+        type=float,
+        default=5.0,
+        help="watch this long after the controller is back [s]",
+    )
+    p.add_argument(
+        "--timeout-s",
+        type=float,
+        default=30.0,
+        help="give up waiting for the controller's return [s]",
+    )
+    p.add_argument(
+        "--no-standby", action="store_true", help="also run the case with the standby disabled"
+    )
     args = p.parse_args()
 
     tmp = Path(tempfile.mkdtemp(prefix="dead_controller_"))
     port, http = free_port(), free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    run = up("sim", tmp / "run", overrides={"LISTEN": endpoint, "CONNECT": endpoint, "STATUS_PORT": str(http),
-                                           "RECORDINGS": str(tmp / "recordings")})
+    run = up(
+        "sim",
+        tmp / "run",
+        overrides={
+            "LISTEN": endpoint,
+            "CONNECT": endpoint,
+            "STATUS_PORT": str(http),
+            "RECORDINGS": str(tmp / "recordings"),
+        },
+    )
     rows = []
     mon = None
     try:

@@ -87,9 +87,14 @@ class Client:
 
     def driving(self, after: float = 0.0) -> bool:
         ctl, rob = self.beat("controller", after), self.beat("robot", after)
-        return (ctl is not None and ctl.state == "active" and rob is not None
-                and rob.info.get("command_source") == "controller" and not rob.info.get("damping")
-                and not rob.info.get("standby"))
+        return (
+            ctl is not None
+            and ctl.state == "active"
+            and rob is not None
+            and rob.info.get("command_source") == "controller"
+            and not rob.info.get("damping")
+            and not rob.info.get("standby")
+        )
 
     def z_between(self, t0: float, t1: float) -> np.ndarray:
         with self.lock:
@@ -97,9 +102,27 @@ class Client:
 
 
 def cli(action: str, endpoint: str) -> str:
-    out = subprocess.run([sys.executable, "-m", "bifrost_cli", action, "--bus.connect", endpoint, *PROFILE,
-                          "--run-dir", "/nonexistent", "--reason", "estop_multihost", "--timeout-s", "5"],
-                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "bifrost_cli",
+            action,
+            "--bus.connect",
+            endpoint,
+            *PROFILE,
+            "--run-dir",
+            "/nonexistent",
+            "--reason",
+            "estop_multihost",
+            "--timeout-s",
+            "5",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     if out.returncode != 0:
         raise SystemExit(f"bifrost {action} failed: {out.stdout}{out.stderr}")
     return out.stdout.strip()
@@ -113,13 +136,23 @@ def client(endpoint: str, controller_pid: int, n_estops: int) -> dict:
         time.sleep(2.0)
         os.kill(controller_pid, signal.SIGSTOP)
         t_stop = time.monotonic()
-        standby = c.wait(lambda: (b := c.beat("robot", t_stop)) is not None and bool(b.info.get("standby")), 3)
+        standby = c.wait(
+            lambda: (b := c.beat("robot", t_stop)) is not None and bool(b.info.get("standby")), 3
+        )
         latencies = []
         for i in range(n_estops):
             before = c.beat("robot").info.get("estops", 0)
             t0 = time.monotonic()
             c.safety.put(SafetyCommand(stamp_ns=now_ns(), action="estop", reason=f"series {i}"))
-            if c.wait(lambda: (b := c.beat("robot", t0)) is not None and b.info.get("estops", 0) > before, 5) is None:
+            if (
+                c.wait(
+                    lambda: (
+                        (b := c.beat("robot", t0)) is not None and b.info.get("estops", 0) > before
+                    ),
+                    5,
+                )
+                is None
+            ):
                 raise SystemExit(f"e-stop {i} was not confirmed by the bridge")
             latencies.append(float(c.beat("robot").info["estop_latency_ms"]))
             c.safety.put(SafetyCommand(stamp_ns=now_ns(), action="rearm", reason=f"series {i}"))
@@ -127,16 +160,25 @@ def client(endpoint: str, controller_pid: int, n_estops: int) -> dict:
             c.wait(lambda: (b := c.beat("robot", t1)) is not None and not b.info.get("estop"), 5)
         lat = np.array(latencies)
         bound_ms = 2e3 / STATE_RATE_HZ
-        print(f"e-stops with the controller SIGSTOPped (standby engaged first: {standby is not None}): "
-              f"latency stamp -> damping applied p50 {np.median(lat):.2f} ms, max {lat.max():.2f} ms, "
-              f"{int((lat <= bound_ms).sum())}/{lat.size} within 2 state periods ({bound_ms:.0f} ms)", flush=True)
+        print(
+            f"e-stops with the controller SIGSTOPped (standby engaged first: {standby is not None}): "
+            f"latency stamp -> damping applied p50 {np.median(lat):.2f} ms, max {lat.max():.2f} ms, "
+            f"{int((lat <= bound_ms).sum())}/{lat.size} within 2 state periods ({bound_ms:.0f} ms)",
+            flush=True,
+        )
 
         print(cli("estop", endpoint), flush=True)
         time.sleep(1.0)
         t_hang = time.monotonic()
         os.kill(controller_pid, signal.SIGCONT)
-        latched = c.wait(lambda: (b := c.beat("controller", t_hang)) is not None and b.state == "damping"
-                         and b.info.get("estop"), 10)
+        latched = c.wait(
+            lambda: (
+                (b := c.beat("controller", t_hang)) is not None
+                and b.state == "damping"
+                and b.info.get("estop")
+            ),
+            10,
+        )
         z_hang = c.z_between(t_hang - 1.0, t_hang)
         t_rearm = time.monotonic()
         print(cli("rearm", endpoint), flush=True)
@@ -147,17 +189,23 @@ def client(endpoint: str, controller_pid: int, n_estops: int) -> dict:
         seq = [m for i, m in enumerate(modes) if i == 0 or m != modes[i - 1]]
         z_after = c.z_between(t_active or t_rearm, time.monotonic())
         row = {
-            "estops": int(lat.size), "estop_latency_ms_p50": float(np.median(lat)),
-            "estop_latency_ms_max": float(lat.max()), "within_2_periods": int((lat <= bound_ms).sum()),
+            "estops": int(lat.size),
+            "estop_latency_ms_p50": float(np.median(lat)),
+            "estop_latency_ms_max": float(lat.max()),
+            "within_2_periods": int((lat <= bound_ms).sum()),
             "controller_latched_after_sigcont": latched is not None,
-            "rearm_modes": seq, "rearm_to_active_s": None if t_active is None else round(t_active - t_rearm, 2),
+            "rearm_modes": seq,
+            "rearm_to_active_s": None if t_active is None else round(t_active - t_rearm, 2),
             "pelvis_hanging_m": float(z_hang.mean()) if z_hang.size else None,
             "pelvis_after_rearm_m_min": float(z_after.min()) if z_after.size else None,
             "pelvis_after_rearm_m_last": float(z_after[-1]) if z_after.size else None,
         }
-        print(f"controller after SIGCONT latched in damping: {row['controller_latched_after_sigcont']}; after "
-              f"`bifrost rearm`: {' -> '.join(seq)}, active after {row['rearm_to_active_s']} s; pelvis hanging "
-              f"{row['pelvis_hanging_m']:.3f} m, after the ramp {row['pelvis_after_rearm_m_last']:.3f} m", flush=True)
+        print(
+            f"controller after SIGCONT latched in damping: {row['controller_latched_after_sigcont']}; after "
+            f"`bifrost rearm`: {' -> '.join(seq)}, active after {row['rearm_to_active_s']} s; pelvis hanging "
+            f"{row['pelvis_hanging_m']:.3f} m, after the ramp {row['pelvis_after_rearm_m_last']:.3f} m",
+            flush=True,
+        )
         return row
     finally:
         try:
@@ -170,7 +218,9 @@ def client(endpoint: str, controller_pid: int, n_estops: int) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--estops", type=int, default=10, help="e-stops in the series")
-    p.add_argument("--client", default="", help=argparse.SUPPRESS)  # endpoint: run as the GPU host's client
+    p.add_argument(
+        "--client", default="", help=argparse.SUPPRESS
+    )  # endpoint: run as the GPU host's client
     p.add_argument("--controller-pid", type=int, default=0, help=argparse.SUPPRESS)
     a = p.parse_args()
     if a.client:
@@ -186,20 +236,63 @@ def main() -> None:
         log_path = Path(tempfile.mkdtemp(prefix="estop_multihost_")) / "robot_host.log"
         logs = open(log_path, "wb")  # noqa: SIM115 - closed below
         out = {"stdout": logs, "stderr": subprocess.STDOUT}
-        procs = [subprocess.Popen([*robot_ns, "common.router", "--listen", endpoint], cwd=ROOT, **out)]
+        procs = [
+            subprocess.Popen([*robot_ns, "common.router", "--listen", endpoint], cwd=ROOT, **out)
+        ]
         try:
             time.sleep(1.0)
-            procs.append(subprocess.Popen([*robot_ns, "services.robot", *bus, "--sim.no-table", "--sim.gantry"],
-                                          cwd=ROOT, **out))
-            procs.append(subprocess.Popen([*robot_ns, "services.controller", *bus], cwd=ROOT, **out))
-            procs.append(subprocess.Popen([*robot_ns, "services.controller.synthetic", "--motion", "stand", "--loop",
-                                           "--duration-s", "3600", "--connect", endpoint], cwd=ROOT, **out))
-            res = subprocess.run(["ip", "netns", "exec", hosts["gpu"], sys.executable, str(Path(__file__).resolve()),
-                                  "--client", endpoint, "--controller-pid", str(procs[2].pid),
-                                  "--estops", str(a.estops)], cwd=ROOT, capture_output=True, text=True, timeout=400)
+            procs.append(
+                subprocess.Popen(
+                    [*robot_ns, "services.robot", *bus, "--sim.no-table", "--sim.gantry"],
+                    cwd=ROOT,
+                    **out,
+                )
+            )
+            procs.append(
+                subprocess.Popen([*robot_ns, "services.controller", *bus], cwd=ROOT, **out)
+            )
+            procs.append(
+                subprocess.Popen(
+                    [
+                        *robot_ns,
+                        "services.controller.synthetic",
+                        "--motion",
+                        "stand",
+                        "--loop",
+                        "--duration-s",
+                        "3600",
+                        "--connect",
+                        endpoint,
+                    ],
+                    cwd=ROOT,
+                    **out,
+                )
+            )
+            res = subprocess.run(
+                [
+                    "ip",
+                    "netns",
+                    "exec",
+                    hosts["gpu"],
+                    sys.executable,
+                    str(Path(__file__).resolve()),
+                    "--client",
+                    endpoint,
+                    "--controller-pid",
+                    str(procs[2].pid),
+                    "--estops",
+                    str(a.estops),
+                ],
+                cwd=ROOT,
+                capture_output=True,
+                text=True,
+                timeout=400,
+            )
             sys.stdout.write(res.stdout)
             if res.returncode != 0:
-                raise SystemExit(f"the client failed:\n{res.stderr[-3000:]}\nrobot host log: {log_path}")
+                raise SystemExit(
+                    f"the client failed:\n{res.stderr[-3000:]}\nrobot host log: {log_path}"
+                )
         finally:
             stop_processes(reversed(procs))
             logs.close()

@@ -56,7 +56,9 @@ def _load() -> list[float]:
 def bad_frame(case: str, pose) -> KeypointFrame:
     valid = np.ones(len(pose.pos_m), bool)
     if case == "glitch":
-        return KeypointFrame(stamp_ns=now_ns(), pos_m=pose.pos_m + [5.0, 0.0, 0.0], quat=pose.quat, valid=valid)
+        return KeypointFrame(
+            stamp_ns=now_ns(), pos_m=pose.pos_m + [5.0, 0.0, 0.0], quat=pose.quat, valid=valid
+        )
     return KeypointFrame(stamp_ns=now_ns() + HOUR_NS, pos_m=pose.pos_m, quat=pose.quat, valid=valid)
 
 
@@ -85,7 +87,9 @@ def run_case(case: str, workdir: Path, bad_s: float, rt: bool) -> dict:
     try:
         with Bus(bus_cfg, "bench") as bus:
             for name in ("retarget", "controller"):
-                bus.subscriber(HEARTBEAT, callback=lambda b, n=name: beats.__setitem__(n, b), service=name)
+                bus.subscriber(
+                    HEARTBEAT, callback=lambda b, n=name: beats.__setitem__(n, b), service=name
+                )
             stack.publish("stand")
             t_end = time.time() + 40
             while time.time() < t_end and sum(t["mode"] == "active" for t in stack.ticks()) < 100:
@@ -107,15 +111,23 @@ def run_case(case: str, workdir: Path, bad_s: float, rt: bool) -> dict:
     counted = r_errors.get(error_class, 0) - errors0.get(error_class, 0)
     summary = result["controller"]
     return {
-        "case": case, "bad_rate_hz": CASES[case][0], "bad_s": round(t1 - t0, 1),
-        "was_active_before": bool(ticks) and any(t["mode"] == "active" for t in ticks if t["t"] < t0),
+        "case": case,
+        "bad_rate_hz": CASES[case][0],
+        "bad_s": round(t1 - t0, 1),
+        "was_active_before": bool(ticks)
+        and any(t["mode"] == "active" for t in ticks if t["t"] < t0),
         "fell": any("fall" in t["faults"] for t in window),
         "min_pelvis_height_m": round(float(z.min()), 3) if z.size else None,
         "active_share": round(sum(t["mode"] == "active" for t in window) / max(len(window), 1), 3),
-        "holds": sum(1 for a, b in zip(window, window[1:]) if a["mode"] != "hold" and b["mode"] == "hold"),
+        "holds": sum(
+            1 for a, b in zip(window, window[1:]) if a["mode"] != "hold" and b["mode"] == "hold"
+        ),
         "reference_stale_ticks": sum("reference_stale" in t["faults"] for t in window),
-        "bad_sent": sent, "error_class": error_class, "bad_counted": counted,
-        "retarget_errors": r_errors, "retarget_last_error": getattr(retarget, "last_error", ""),
+        "bad_sent": sent,
+        "error_class": error_class,
+        "bad_counted": counted,
+        "retarget_errors": r_errors,
+        "retarget_last_error": getattr(retarget, "last_error", ""),
         "retarget_segments": getattr(retarget, "info", {}).get("segments"),
         "controller_rejected": summary.get("rejected_references"),
         "controller_late_ms_p99": round(float(np.percentile(late, 99)), 2) if late.size else None,
@@ -123,7 +135,8 @@ def run_case(case: str, workdir: Path, bad_s: float, rt: bool) -> dict:
         "controller_overruns": summary.get("overruns"),
         "controller_heartbeat_errors": dict(getattr(controller, "errors", {})),
         "transitions": summary.get("transitions"),
-        "load_avg_before": load0, "load_avg_after": _load(),
+        "load_avg_before": load0,
+        "load_avg_after": _load(),
     }
 
 

@@ -40,7 +40,6 @@ from common.bus import BusConfig, open_session  # noqa: E402
 from tests.conftest import free_port  # noqa: E402
 from tests.test_policy_e2e import Chain, Observer, step_stamp_match, write_gentle_checkpoint  # noqa: E402
 
-
 PRIO = {"controller": 50, "robot": 45, "retarget": 30, "policy": 30, "cameras": 20}
 
 
@@ -61,7 +60,13 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         ckpt = write_gentle_checkpoint(Path(tmp) / "gentle.pt")
         obs = Observer(bus)
-        chain = Chain(bus, Path(tmp), ckpt, camera_rate_hz=args.camera_rate_hz, executed_steps=args.executed_steps)
+        chain = Chain(
+            bus,
+            Path(tmp),
+            ckpt,
+            camera_rate_hz=args.camera_rate_hz,
+            executed_steps=args.executed_steps,
+        )
         if not args.no_rt:
             for name, prio in PRIO.items():
                 chain.commands[name] = ["chrt", "-f", str(prio), *chain.commands[name]]
@@ -99,36 +104,62 @@ def main() -> None:
     robot = [b for b in beats.get("robot", []) if b.state == "running"]
     ctl_active = [b for b in ctl if b.state == "active"]
     result = {
-        "duration_s": round(span_s, 1), "startup_s": round(t_up, 1), "services_died": dead,
-        "camera_pair_rate_hz": round(float(np.median([b.rates_hz.get("pairs", 0) for b in cams[2:]] or [0])), 1),
-        "camera_render_pair_ms_p50": round(cams[-1].latencies_ms.get("render_pair_p50", float("nan")), 1)
-        if cams else None,
-        "camera_state_to_publish_ms_p50": round(cams[-1].latencies_ms.get("state_to_publish_p50", float("nan")), 1)
-        if cams else None,
-        "chunks": len(chunks), "chunk_rate_hz": round(len(chunks) / span_s, 2),
+        "duration_s": round(span_s, 1),
+        "startup_s": round(t_up, 1),
+        "services_died": dead,
+        "camera_pair_rate_hz": round(
+            float(np.median([b.rates_hz.get("pairs", 0) for b in cams[2:]] or [0])), 1
+        ),
+        "camera_render_pair_ms_p50": round(
+            cams[-1].latencies_ms.get("render_pair_p50", float("nan")), 1
+        )
+        if cams
+        else None,
+        "camera_state_to_publish_ms_p50": round(
+            cams[-1].latencies_ms.get("state_to_publish_p50", float("nan")), 1
+        )
+        if cams
+        else None,
+        "chunks": len(chunks),
+        "chunk_rate_hz": round(len(chunks) / span_s, 2),
         "executed_horizon_hz": round(30.0 / args.executed_steps, 2),
-        "obs_to_chunk_ms_p50": pct(obs_to_chunk, 50), "obs_to_chunk_ms_p99": pct(obs_to_chunk, 99),
-        "policy_inference_ms": round(policy[-1].latencies_ms.get("inference", float("nan")), 1) if policy else None,
+        "obs_to_chunk_ms_p50": pct(obs_to_chunk, 50),
+        "obs_to_chunk_ms_p99": pct(obs_to_chunk, 99),
+        "policy_inference_ms": round(policy[-1].latencies_ms.get("inference", float("nan")), 1)
+        if policy
+        else None,
         "policy_refused": policy[-1].info.get("refused") if policy else None,
         "policy_refusals": policy[-1].errors if policy else None,
         "steps_kept_per_chunk_p50": pct(kept, 50),
-        "references": len(refs), "reference_rate_hz": round(len(refs) / span_s, 1),
+        "references": len(refs),
+        "reference_rate_hz": round(len(refs) / span_s, 1),
         "references_on_step_stamps": round(matched / total, 3) if total else 0.0,
-        "step_to_reference_ms_p50": pct(step_to_ref, 50), "step_to_reference_ms_p99": pct(step_to_ref, 99),
+        "step_to_reference_ms_p50": pct(step_to_ref, 50),
+        "step_to_reference_ms_p99": pct(step_to_ref, 99),
         "retarget_errors": retarget[-1].errors if retarget else None,
         "retarget_last_error": next((b.last_error for b in reversed(retarget) if b.last_error), ""),
-        "retarget_flagged_limited_held": [retarget[-1].info.get(k) for k in ("flagged", "limited", "held")]
-        if retarget else None,
-        "retarget_flagged_share": round(retarget[-1].info.get("flagged", 0)
-                                        / max(retarget[-1].info.get("published", 1), 1), 3) if retarget else None,
-        "controller_modes": ctl_modes, "controller_final_mode": ctl[-1].state if ctl else None,
+        "retarget_flagged_limited_held": [
+            retarget[-1].info.get(k) for k in ("flagged", "limited", "held")
+        ]
+        if retarget
+        else None,
+        "retarget_flagged_share": round(
+            retarget[-1].info.get("flagged", 0) / max(retarget[-1].info.get("published", 1), 1), 3
+        )
+        if retarget
+        else None,
+        "controller_modes": ctl_modes,
+        "controller_final_mode": ctl[-1].state if ctl else None,
         "controller_active_share": round(len(ctl_active) / len(ctl), 2) if ctl else 0.0,
-        "controller_reference_rate_hz": round(float(np.median([b.rates_hz.get("reference", 0) for b in ctl_active]
-                                                             or [0])), 1),
+        "controller_reference_rate_hz": round(
+            float(np.median([b.rates_hz.get("reference", 0) for b in ctl_active] or [0])), 1
+        ),
         "controller_faults": ctl[-1].errors if ctl else None,
         "sim_rtf": round(robot[-1].info.get("sim_rtf", float("nan")), 3) if robot else None,
         "pelvis_z_min_m": round(min(pelvis_z), 3) if pelvis_z else None,
-        "pelvis_z_first_last_m": [round(pelvis_z[0], 3), round(pelvis_z[-1], 3)] if pelvis_z else None,
+        "pelvis_z_first_last_m": [round(pelvis_z[0], 3), round(pelvis_z[-1], 3)]
+        if pelvis_z
+        else None,
         "robot_stayed_up": bool(pelvis_z) and min(pelvis_z) > 0.5 and not falls,
         "controller_overruns": ctl[-1].errors.get("overrun") if ctl else None,
         "rt": not args.no_rt,

@@ -26,7 +26,11 @@ from services.policy.diffusion import DiffusionPolicy
 
 def time_policy(encoder: str, steps: int, repeats: int, down_dims=None) -> float:
     torch.manual_seed(0)
-    cfg = PolicyConfig(encoder=encoder) if down_dims is None else PolicyConfig(encoder=encoder, down_dims=down_dims)
+    cfg = (
+        PolicyConfig(encoder=encoder)
+        if down_dims is None
+        else PolicyConfig(encoder=encoder, down_dims=down_dims)
+    )
     policy = DiffusionPolicy(cfg).eval()
     images = torch.randint(0, 256, (1, 2, 3, 224, 224), dtype=torch.uint8)
     q_low = torch.zeros(1, 3, 15)
@@ -54,22 +58,39 @@ def main() -> None:
     for enc, tag in (("cnn", "cnn"), ("dinov2_vits14", "dinov2s")):
         for steps in (16, 8):
             res[f"{tag}_ddim{steps}_ms"] = round(time_policy(enc, steps, args.repeats), 1)
-            print(f"{enc:>14} DDIM {steps:2d}: {res[f'{tag}_ddim{steps}_ms']:8.1f} ms (median of {args.repeats})")
+            print(
+                f"{enc:>14} DDIM {steps:2d}: {res[f'{tag}_ddim{steps}_ms']:8.1f} ms (median of {args.repeats})"
+            )
     for enc, tag in (("cnn", "cnn"), ("dinov2_vits14", "dinov2s")):
         key = f"{tag}_ddim16_unet1024_ms"
         res[key] = round(time_policy(enc, 16, max(1, args.repeats // 2), (256, 512, 1024)), 1)
         print(f"{enc:>14} DDIM 16, Diffusion Policy's U-Net (256, 512, 1024): {res[key]:8.1f} ms")
     tag = "cnn" if pol.encoder == "cnn" else "dinov2s"
     default_ms = res[f"{tag}_ddim{pol.inference_steps}_ms"]
-    print(f"executed horizon: {svc.executed_steps} steps at {rate_hz:.0f} Hz = {executed_ms:.1f} ms; "
-          f"default ({pol.encoder}, DDIM {pol.inference_steps}) {default_ms:.1f} ms -> "
-          f"{'fits' if default_ms < executed_ms else 'DOES NOT FIT'}")
-    print(f"threads {torch.get_num_threads()}, 1-min load average at start {load:.2f} "
-          "(other work on this machine inflates these figures)")
-    print(json.dumps({**res, "default_ms": default_ms, "executed_horizon_ms": round(executed_ms, 1),
-                      "default": f"{pol.encoder}_ddim{pol.inference_steps}", "executed_steps": svc.executed_steps,
-                      "keypoint_rate_hz": round(rate_hz, 2), "fits": default_ms < executed_ms,
-                      "threads": torch.get_num_threads(), "load_avg_1min": round(load, 2)}))
+    print(
+        f"executed horizon: {svc.executed_steps} steps at {rate_hz:.0f} Hz = {executed_ms:.1f} ms; "
+        f"default ({pol.encoder}, DDIM {pol.inference_steps}) {default_ms:.1f} ms -> "
+        f"{'fits' if default_ms < executed_ms else 'DOES NOT FIT'}"
+    )
+    print(
+        f"threads {torch.get_num_threads()}, 1-min load average at start {load:.2f} "
+        "(other work on this machine inflates these figures)"
+    )
+    print(
+        json.dumps(
+            {
+                **res,
+                "default_ms": default_ms,
+                "executed_horizon_ms": round(executed_ms, 1),
+                "default": f"{pol.encoder}_ddim{pol.inference_steps}",
+                "executed_steps": svc.executed_steps,
+                "keypoint_rate_hz": round(rate_hz, 2),
+                "fits": default_ms < executed_ms,
+                "threads": torch.get_num_threads(),
+                "load_avg_1min": round(load, 2),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -32,13 +32,24 @@ def main() -> None:
     torch.set_num_threads(threads)
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory() as tmp:
-        res = learning_check(tmp, steps=args.steps, horizon=args.horizon, image_size=args.image_size,
-                             prediction_type=args.prediction_type, num_threads=threads, progress=True)
+        res = learning_check(
+            tmp,
+            steps=args.steps,
+            horizon=args.horizon,
+            image_size=args.image_size,
+            prediction_type=args.prediction_type,
+            num_threads=threads,
+            progress=True,
+        )
     res["wall_s"] = round(time.monotonic() - t0, 1)
-    print(f"denoising loss {res['loss_first']:.4f} -> {res['loss_final']:.5f} ({res['loss_drop_ratio']:.1f}x)")
-    print(f"held-out translation error: policy {res['policy_err_m'] * 1e3:.2f} mm, "
-          f"mean-action baseline {res['mean_baseline_err_m'] * 1e3:.2f} mm "
-          f"(left TCP: {res['policy_left_tcp_err_m'] * 1e3:.2f} vs {res['mean_baseline_left_tcp_err_m'] * 1e3:.2f} mm)")
+    print(
+        f"denoising loss {res['loss_first']:.4f} -> {res['loss_final']:.5f} ({res['loss_drop_ratio']:.1f}x)"
+    )
+    print(
+        f"held-out translation error: policy {res['policy_err_m'] * 1e3:.2f} mm, "
+        f"mean-action baseline {res['mean_baseline_err_m'] * 1e3:.2f} mm "
+        f"(left TCP: {res['policy_left_tcp_err_m'] * 1e3:.2f} vs {res['mean_baseline_left_tcp_err_m'] * 1e3:.2f} mm)"
+    )
     print(json.dumps(res))
 
 

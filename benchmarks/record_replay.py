@@ -57,7 +57,10 @@ def foreign_rt_processes() -> list[str]:
     out = []
     for pid in filter(str.isdigit, os.listdir("/proc")):
         try:
-            if int(pid) in mine or os.sched_getscheduler(int(pid)) not in (os.SCHED_FIFO, os.SCHED_RR):
+            if int(pid) in mine or os.sched_getscheduler(int(pid)) not in (
+                os.SCHED_FIFO,
+                os.SCHED_RR,
+            ):
                 continue
             with open(f"/proc/{pid}/cmdline", "rb") as f:
                 cmd = f.read().replace(b"\0", b" ").decode(errors="replace").strip()
@@ -92,7 +95,9 @@ def data_messages(path: str) -> dict[str, list]:
 def send_order(messages: dict[str, list]) -> list:
     """The replayer's send order: receive time, file order among equals."""
     flat = [m for v in messages.values() for m in v]
-    flat.sort(key=lambda m: m.log_time_ns)  # stable: groups are in file order, sort keeps it per key
+    flat.sort(
+        key=lambda m: m.log_time_ns
+    )  # stable: groups are in file order, sort keeps it per key
     return flat
 
 
@@ -113,21 +118,36 @@ def compare(orig: dict[str, list], copy: dict[str, list]) -> dict:
         ext = sum(1 for d in db if d not in sa)
         missing += len(miss)
         extra += ext
-        stats = {"orig": len(a), "copy": len(b), "missing": len(miss), "extra": ext, "payloads_equal": same}
+        stats = {
+            "orig": len(a),
+            "copy": len(b),
+            "missing": len(miss),
+            "extra": ext,
+            "payloads_equal": same,
+        }
         if miss:
-            stats["missing_at"] = [round(i / max(1, len(a) - 1), 3) for i in miss[:8]]  # where in the stream
+            stats["missing_at"] = [
+                round(i / max(1, len(a) - 1), 3) for i in miss[:8]
+            ]  # where in the stream
         if same and len(a) > 1:
             ta = np.array([m.log_time_ns for m in a], dtype=np.int64)
             tb = np.array([m.log_time_ns for m in b], dtype=np.int64)
             e = np.abs(np.diff(tb) - np.diff(ta)) * 1e-6
             errs.append(e)
-            stats.update(interval_err_ms_p99=round(float(np.percentile(e, 99)), 3),
-                         interval_err_ms_max=round(float(e.max()), 3))
-        per_key[key.rsplit("/", 2)[-1] if "camera" not in key else "camera/" + key.rsplit("/", 1)[-1]] = stats
+            stats.update(
+                interval_err_ms_p99=round(float(np.percentile(e, 99)), 3),
+                interval_err_ms_max=round(float(e.max()), 3),
+            )
+        per_key[
+            key.rsplit("/", 2)[-1] if "camera" not in key else "camera/" + key.rsplit("/", 1)[-1]
+        ] = stats
     err = np.concatenate(errs) if errs else np.zeros(1)
     return {
-        "messages": sum(len(v) for v in orig.values()), "replayed": sum(len(v) for v in copy.values()),
-        "missing": missing, "extra": extra, "payloads_equal": equal,
+        "messages": sum(len(v) for v in orig.values()),
+        "replayed": sum(len(v) for v in copy.values()),
+        "missing": missing,
+        "extra": extra,
+        "payloads_equal": equal,
         "timing_err_ms_p50": round(float(np.percentile(err, 50)), 3),
         "timing_err_ms_p99": round(float(np.percentile(err, 99)), 3),
         "timing_err_ms_max": round(float(err.max()), 3),
@@ -162,19 +182,43 @@ def delays(orig: dict[str, list], copy: dict[str, list], sends: dict, probe: Sta
         return round(float(np.percentile(v, 99)), 3), round(float(v.max()), 3)
 
     (w99, wmax), (p99, pmax), (t99, tmax) = pct(put0 - due), pct(put1 - put0), pct(arr - put1)
-    return {"replay_wake_ms_p99": w99, "replay_wake_ms_max": wmax, "replay_put_ms_p99": p99,
-            "replay_put_ms_max": pmax, "transit_ms_p99": t99, "transit_ms_max": tmax,
-            "timing_err_over_5ms": over, "timing_err_over_5ms_in_stalls": in_stall,
-            "timing_err_ms_max_outside_stalls": round(max(outside), 3),
-            # The base rate: how many of all messages were in flight during a stall (chance overlap).
-            "messages_in_stalls_fraction": round(float(stalled[ok].mean()), 4)}
+    return {
+        "replay_wake_ms_p99": w99,
+        "replay_wake_ms_max": wmax,
+        "replay_put_ms_p99": p99,
+        "replay_put_ms_max": pmax,
+        "transit_ms_p99": t99,
+        "transit_ms_max": tmax,
+        "timing_err_over_5ms": over,
+        "timing_err_over_5ms_in_stalls": in_stall,
+        "timing_err_ms_max_outside_stalls": round(max(outside), 3),
+        # The base rate: how many of all messages were in flight during a stall (chance overlap).
+        "messages_in_stalls_fraction": round(float(stalled[ok].mean()), 4),
+    }
 
 
 def run_replay(endpoint: str, path: str, extra: list[str]) -> dict:
-    out = subprocess.run([sys.executable, "-m", "services.recorder.replay", path, "--bus.robot-id", ROBOT,
-                          "--bus.connect", endpoint, "--no-progress", "--json", "--control", "--force",  # references too
-                          *extra], cwd=ROOT,
-                         capture_output=True, text=True, timeout=600)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "services.recorder.replay",
+            path,
+            "--bus.robot-id",
+            ROBOT,
+            "--bus.connect",
+            endpoint,
+            "--no-progress",
+            "--json",
+            "--control",
+            "--force",  # references too
+            *extra,
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     if out.returncode != 0:
         raise RuntimeError(f"replay failed: {out.stderr[-2000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -182,13 +226,21 @@ def run_replay(endpoint: str, path: str, extra: list[str]) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--duration-s", type=float, default=20.0, help="length of the original recording [s]")
-    ap.add_argument("--replay-arg", action="append", default=[], help="extra argument for the replayer")
-    ap.add_argument("--rt-priority", type=int, default=0,
-                    help="SCHED_FIFO priority for the whole rig (router, publisher, recorder and replayer inherit "
-                         "it); 0: normal scheduling. Needs root/CAP_SYS_NICE. On the 2-vCPU development VM this "
-                         "makes the maximum worse: the stall probe (itself at 99) then sees 74-108 ms stalls, the "
-                         "kernel taking the CPUs from real-time tasks for its other work")
+    ap.add_argument(
+        "--duration-s", type=float, default=20.0, help="length of the original recording [s]"
+    )
+    ap.add_argument(
+        "--replay-arg", action="append", default=[], help="extra argument for the replayer"
+    )
+    ap.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        help="SCHED_FIFO priority for the whole rig (router, publisher, recorder and replayer inherit "
+        "it); 0: normal scheduling. Needs root/CAP_SYS_NICE. On the 2-vCPU development VM this "
+        "makes the maximum worse: the stall probe (itself at 99) then sees 74-108 ms stalls, the "
+        "kernel taking the CPUs from real-time tasks for its other work",
+    )
     args = ap.parse_args()
     if args.rt_priority:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
@@ -198,8 +250,11 @@ def main() -> None:
 
     rt_before = foreign_rt_processes()
     load_before = os.getloadavg()
-    print(f"load average before: {load_before[0]:.2f} {load_before[1]:.2f} {load_before[2]:.2f} "
-          f"on {os.cpu_count()} cores", flush=True)
+    print(
+        f"load average before: {load_before[0]:.2f} {load_before[1]:.2f} {load_before[2]:.2f} "
+        f"on {os.cpu_count()} cores",
+        flush=True,
+    )
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = open_session(BusConfig(mode="router", listen=(endpoint,), connect=()))
     bus_cfg = BusConfig(robot_id=ROBOT, connect=(endpoint,))
@@ -213,8 +268,17 @@ def main() -> None:
             sent = streams.run(args.duration_s, 1.0)
             wait_drained(bus)
             orig_file = recorder_command(bus.session, ROBOT, "stop", timeout_s=30)["files"][0]
-            print("original", json.dumps({"file": orig_file, "sent": sum(sent.values()),
-                                          "achieved_s": round(streams.achieved_s, 2)}), flush=True)
+            print(
+                "original",
+                json.dumps(
+                    {
+                        "file": orig_file,
+                        "sent": sum(sent.values()),
+                        "achieved_s": round(streams.achieved_s, 2),
+                    }
+                ),
+                flush=True,
+            )
             recorder_command(bus.session, ROBOT, "start", task="replayed")
             time.sleep(0.3)
             send_log = os.path.join(out_dir, "sends.npz")
@@ -241,12 +305,27 @@ def main() -> None:
     rt_after = [p for p in foreign_rt_processes() if p not in rt_before]
     for p in sorted(set(rt_before + rt_after)):
         print(f"foreign real-time process: {p}", flush=True)
-    print(f"load average after: {load_after[0]:.2f} {load_after[1]:.2f} {load_after[2]:.2f}", flush=True)
-    print(json.dumps({"bench": "record_replay", "duration_s": args.duration_s, "rt_priority": args.rt_priority,
-                      **result, **split, **{f"probe_{k}": v for k, v in probe.summary().items()},
-                      "loadavg_1m_before": round(load_before[0], 2), "loadavg_1m_after": round(load_after[0], 2),
-                      "cores": os.cpu_count(),
-                      "foreign_rt_processes": len(set(rt_before + rt_after))}), flush=True)
+    print(
+        f"load average after: {load_after[0]:.2f} {load_after[1]:.2f} {load_after[2]:.2f}",
+        flush=True,
+    )
+    print(
+        json.dumps(
+            {
+                "bench": "record_replay",
+                "duration_s": args.duration_s,
+                "rt_priority": args.rt_priority,
+                **result,
+                **split,
+                **{f"probe_{k}": v for k, v in probe.summary().items()},
+                "loadavg_1m_before": round(load_before[0], 2),
+                "loadavg_1m_after": round(load_after[0], 2),
+                "cores": os.cpu_count(),
+                "foreign_rt_processes": len(set(rt_before + rt_after)),
+            }
+        ),
+        flush=True,
+    )
 
 
 if __name__ == "__main__":

@@ -31,7 +31,12 @@ sys.path.insert(0, str(ROOT))
 
 from common.bus import Bus, BusConfig, open_session  # noqa: E402
 from common.messages import (  # noqa: E402
-    CameraFrame, GripperState, KeypointFrame, LowerBody, Reference, now_ns,
+    CameraFrame,
+    GripperState,
+    KeypointFrame,
+    LowerBody,
+    Reference,
+    now_ns,
 )
 from common.topics import GRIPPER, KEYPOINTS, LOWER_BODY, REFERENCE, WRIST_CAMERA  # noqa: E402
 from services.recorder.control import recorder_command  # noqa: E402
@@ -80,11 +85,15 @@ class Streams:
             side = name.split("_")[1]
             return CameraFrame(stamp_ns=t, side=side, data=self.images[self.i % len(self.images)])
         if name == "keypoints":
-            return KeypointFrame(stamp_ns=t, pos_m=np.full((5, 3), 0.5), quat=IDENT5, valid=np.ones(5, bool))
+            return KeypointFrame(
+                stamp_ns=t, pos_m=np.full((5, 3), 0.5), quat=IDENT5, valid=np.ones(5, bool)
+            )
         if name == "gripper":
             return GripperState(stamp_ns=t, width_m=[0.03, 0.05], valid=[True, True])
         if name == "reference":
-            return Reference(stamp_ns=t, root_pos_m=[0, 0, 0.79], root_quat=[1, 0, 0, 0], joint_pos=np.zeros(29))
+            return Reference(
+                stamp_ns=t, root_pos_m=[0, 0, 0.79], root_quat=[1, 0, 0, 0], joint_pos=np.zeros(29)
+            )
         return LowerBody(stamp_ns=t, joint_pos=np.zeros(15))
 
     def run(self, duration_s: float, scale: float) -> dict[str, int]:
@@ -121,9 +130,24 @@ def count_recorded(path: str, keys) -> dict[str, int]:
 
 
 def start_recorder(endpoint: str, out_dir: str, *extra: str) -> subprocess.Popen:
-    proc = subprocess.Popen([sys.executable, "-m", "services.recorder", "--bus.robot-id", ROBOT, "--bus.connect",
-                             endpoint, "--out-dir", out_dir, *extra], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "services.recorder",
+            "--bus.robot-id",
+            ROBOT,
+            "--bus.connect",
+            endpoint,
+            "--out-dir",
+            out_dir,
+            *extra,
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     while True:
         line = proc.stdout.readline()
         if not line:
@@ -153,27 +177,39 @@ def episode(bus: Bus, streams: Streams, duration_s: float, scale: float, pid: in
         for k, n in count_recorded(f, sent).items():
             got[k] += n
     total = sum(sent.values())
-    return {"scale": scale, "target_msgs_per_s": round(sum(hz for _, hz in streams.pubs.values()) * scale, 1),
-            "achieved_msgs_per_s": round(total / streams.achieved_s, 1), "sent": total,
-            "lost": total - sum(got.values()),
-            "lost_by_key": {k.rsplit("/", 2)[-1]: sent[k] - got[k] for k in sent if sent[k] != got[k]},
-            "recorder_cpu_percent": round(cpu, 1), "file": reply["file"],
-            "files": stop["files"]}
+    return {
+        "scale": scale,
+        "target_msgs_per_s": round(sum(hz for _, hz in streams.pubs.values()) * scale, 1),
+        "achieved_msgs_per_s": round(total / streams.achieved_s, 1),
+        "sent": total,
+        "lost": total - sum(got.values()),
+        "lost_by_key": {k.rsplit("/", 2)[-1]: sent[k] - got[k] for k in sent if sent[k] != got[k]},
+        "recorder_cpu_percent": round(cpu, 1),
+        "file": reply["file"],
+        "files": stop["files"],
+    }
 
 
 def replay_timing(bus_cfg: BusConfig, bus: Bus, path: str) -> dict:
     """Replay the nominal file into a new episode and compare (see benchmarks/record_replay.py)."""
     from benchmarks.record_replay import compare, data_messages, wait_drained
+
     recorder_command(bus.session, ROBOT, "start", task="replayed")
     time.sleep(0.3)
-    rep = replay(ReplayConfig(file=path, bus=bus_cfg, progress=False, control=True, force=True))  # references too
+    rep = replay(
+        ReplayConfig(file=path, bus=bus_cfg, progress=False, control=True, force=True)
+    )  # references too
     wait_drained(bus)
     stop = recorder_command(bus.session, ROBOT, "stop", timeout_s=30)
     result = compare(data_messages(path), data_messages(stop["files"][0]))
     result.pop("per_key")
-    return {**result, "identical_per_key": result["payloads_equal"] and result["missing"] == 0,
-            "interval_err_ms_p99": result["timing_err_ms_p99"], "interval_err_ms_max": result["timing_err_ms_max"],
-            "replay_late_ms_p99": round(rep.late_ms_p99, 3)}
+    return {
+        **result,
+        "identical_per_key": result["payloads_equal"] and result["missing"] == 0,
+        "interval_err_ms_p99": result["timing_err_ms_p99"],
+        "interval_err_ms_max": result["timing_err_ms_max"],
+        "replay_late_ms_p99": round(rep.late_ms_p99, 3),
+    }
 
 
 def sigkill_window(endpoint: str, bus: Bus, out_dir: str) -> dict:
@@ -181,26 +217,48 @@ def sigkill_window(endpoint: str, bus: Bus, out_dir: str) -> dict:
     pub = bus.publisher(KEYPOINTS)
     sent = []
     for i in range(300):
-        sent.append((time.monotonic(), pub.put(KeypointFrame(stamp_ns=now_ns(), pos_m=np.full((5, 3), i * 1e-3),
-                                                             quat=IDENT5, valid=np.ones(5, bool)))))
+        sent.append(
+            (
+                time.monotonic(),
+                pub.put(
+                    KeypointFrame(
+                        stamp_ns=now_ns(),
+                        pos_m=np.full((5, 3), i * 1e-3),
+                        quat=IDENT5,
+                        valid=np.ones(5, bool),
+                    )
+                ),
+            )
+        )
         time.sleep(1 / 90)
     t_kill = time.monotonic()
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     part = next(Path(out_dir).glob("*.mcap.part"))
     got = [m.data for m in read_recording(part).by_topic(KEYPOINTS.key(ROBOT))]
-    prefix_ok = got == [p for _, p in sent[:len(got)]]
+    prefix_ok = got == [p for _, p in sent[: len(got)]]
     lost = len(sent) - len(got)
     window = t_kill - sent[len(got)][0] if lost else 0.0
-    js = subprocess.run(["node", str(ROOT / "tests/js/read_mcap.cjs"), str(part)], capture_output=True, text=True)
-    js_count = (sum(1 for m in json.loads(js.stdout)["messages"] if m["topic"] == KEYPOINTS.key(ROBOT))
-                if js.returncode == 0 else None)
+    js = subprocess.run(
+        ["node", str(ROOT / "tests/js/read_mcap.cjs"), str(part)], capture_output=True, text=True
+    )
+    js_count = (
+        sum(1 for m in json.loads(js.stdout)["messages"] if m["topic"] == KEYPOINTS.key(ROBOT))
+        if js.returncode == 0
+        else None
+    )
     restart = start_recorder(endpoint, out_dir, "--duration-s", "0.2")
     restart.wait(timeout=60)
     recovered = read_recording(part.with_name(part.name.removesuffix(".part")))
-    return {"sent": len(sent), "in_file": len(got), "prefix_identical": prefix_ok, "lost_window_s": round(window, 3),
-            "independent_reader_count": js_count, "recovered_finalized": recovered.finalized,
-            "recovered_count": len(recovered.by_topic(KEYPOINTS.key(ROBOT)))}
+    return {
+        "sent": len(sent),
+        "in_file": len(got),
+        "prefix_identical": prefix_ok,
+        "lost_window_s": round(window, 3),
+        "independent_reader_count": js_count,
+        "recovered_finalized": recovered.finalized,
+        "recovered_count": len(recovered.by_topic(KEYPOINTS.key(ROBOT))),
+    }
 
 
 def main() -> None:
@@ -214,17 +272,27 @@ def main() -> None:
         with Bus(bus_cfg, "bench") as bus:
             streams = Streams(bus)
             nominal = episode(bus, streams, 10.0, 1.0, rec.pid)
-            print("nominal", json.dumps({k: v for k, v in nominal.items() if k != "files"}), flush=True)
+            print(
+                "nominal",
+                json.dumps({k: v for k, v in nominal.items() if k != "files"}),
+                flush=True,
+            )
             best = nominal["achieved_msgs_per_s"] if nominal["lost"] == 0 else 0.0
             scale = 2.0
             while scale <= 64:
                 step = episode(bus, streams, 4.0, scale, rec.pid)
-                print("ramp", json.dumps({k: v for k, v in step.items() if k not in ("files", "file")}), flush=True)
+                print(
+                    "ramp",
+                    json.dumps({k: v for k, v in step.items() if k not in ("files", "file")}),
+                    flush=True,
+                )
                 publisher_limited = step["achieved_msgs_per_s"] < 0.9 * step["target_msgs_per_s"]
                 if step["lost"] == 0:
                     best = max(best, step["achieved_msgs_per_s"])
                 if step["lost"] or publisher_limited:
-                    result["ramp_stopped_by"] = "loss" if step["lost"] else "publisher (this process) at its limit"
+                    result["ramp_stopped_by"] = (
+                        "loss" if step["lost"] else "publisher (this process) at its limit"
+                    )
                     break
                 scale *= 2
             timing = replay_timing(bus_cfg, bus, nominal["files"][0])
@@ -238,17 +306,20 @@ def main() -> None:
         if rec.poll() is None:
             rec.kill()
         router.close()
-    result.update({
-        "max_lossless_msgs_per_s": best,
-        "nominal_msgs_per_s": nominal["achieved_msgs_per_s"],
-        "nominal_lost": nominal["lost"],
-        "nominal_cpu_percent": nominal["recorder_cpu_percent"],
-        "replay_interval_err_ms_p99": timing["interval_err_ms_p99"],
-        "replay_interval_err_ms_max": timing["interval_err_ms_max"],
-        "replay_identical_per_key": timing["identical_per_key"],
-        "sigkill_lost_window_s": kill["lost_window_s"],
-        "sigkill_recovered": kill["recovered_finalized"] and kill["recovered_count"] == kill["in_file"],
-    })
+    result.update(
+        {
+            "max_lossless_msgs_per_s": best,
+            "nominal_msgs_per_s": nominal["achieved_msgs_per_s"],
+            "nominal_lost": nominal["lost"],
+            "nominal_cpu_percent": nominal["recorder_cpu_percent"],
+            "replay_interval_err_ms_p99": timing["interval_err_ms_p99"],
+            "replay_interval_err_ms_max": timing["interval_err_ms_max"],
+            "replay_identical_per_key": timing["identical_per_key"],
+            "sigkill_lost_window_s": kill["lost_window_s"],
+            "sigkill_recovered": kill["recovered_finalized"]
+            and kill["recovered_count"] == kill["in_file"],
+        }
+    )
     print(json.dumps(result), flush=True)
 
 

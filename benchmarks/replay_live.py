@@ -156,8 +156,15 @@ def active_fraction(log: Path, t0: float, t1: float) -> tuple[float, dict[str, i
     return (modes["active"] / n if n else float("nan")), dict(modes)
 
 
-def phase(watcher: Watcher, probe: StatusProbe, recorded: dict[str, set], log: Path, t0: float, t1: float,
-          before: Heartbeat | None) -> dict:
+def phase(
+    watcher: Watcher,
+    probe: StatusProbe,
+    recorded: dict[str, set],
+    log: Path,
+    t0: float,
+    t1: float,
+    before: Heartbeat | None,
+) -> dict:
     """What reached the live keys in [t0, t1], the bridge's counters over it and the controller's modes."""
     samples = watcher.window(t0, t1)
     delivered = collections.Counter()
@@ -166,20 +173,39 @@ def phase(watcher: Watcher, probe: StatusProbe, recorded: dict[str, set], log: P
             delivered[key] += 1
     beats = bridge_beats(samples, recorded)
     ctrl_key = HEARTBEAT.key(ROBOT, service="controller")
-    ctrl = [s[5] for s in samples if s[1] == ctrl_key and (s[2], s[3], s[4]) not in recorded.get(ctrl_key, ())]
-    live = collections.Counter(s[1] for s in samples if (s[2], s[3], s[4]) not in recorded.get(s[1], ()))
+    ctrl = [
+        s[5]
+        for s in samples
+        if s[1] == ctrl_key and (s[2], s[3], s[4]) not in recorded.get(ctrl_key, ())
+    ]
+    live = collections.Counter(
+        s[1] for s in samples if (s[2], s[3], s[4]) not in recorded.get(s[1], ())
+    )
     frac, modes = active_fraction(log, t0, t1)
-    live_z = [s[5] for s in samples if s[1] == CONTROL["robot_state"] and s[5] is not None
-              and (s[2], s[3], s[4]) not in recorded.get(s[1], ())]
+    live_z = [
+        s[5]
+        for s in samples
+        if s[1] == CONTROL["robot_state"]
+        and s[5] is not None
+        and (s[2], s[3], s[4]) not in recorded.get(s[1], ())
+    ]
     return {
         "recorded_delivered": {name: delivered[key] for name, key in CONTROL.items()},
         "recorded_keypoints_delivered": delivered[KEYPOINTS_KEY],
-        "recorded_other_delivered": {k.split(f"bifrost/{ROBOT}/", 1)[-1]: n for k, n in delivered.items()
-                                     if k not in CONTROL.values() and k != KEYPOINTS_KEY},
+        "recorded_other_delivered": {
+            k.split(f"bifrost/{ROBOT}/", 1)[-1]: n
+            for k, n in delivered.items()
+            if k not in CONTROL.values() and k != KEYPOINTS_KEY
+        },
         "live_hz": {name: round(live[key] / (t1 - t0), 1) for name, key in CONTROL.items()},
-        "bridge_counter_rise": rise(guard_counts(before), guard_counts(beats[-1] if beats else before)),
-        "live_controller_commands": (int(ctrl[-1].info.get("commands", 0)) - int(ctrl[0].info.get("commands", 0))
-                                     if len(ctrl) > 1 else None),
+        "bridge_counter_rise": rise(
+            guard_counts(before), guard_counts(beats[-1] if beats else before)
+        ),
+        "live_controller_commands": (
+            int(ctrl[-1].info.get("commands", 0)) - int(ctrl[0].info.get("commands", 0))
+            if len(ctrl) > 1
+            else None
+        ),
         "guard_present": any("guard_rejected" in b.info for b in beats),
         "controller_active_fraction": round(frac, 4),
         "controller_modes": modes,
@@ -193,8 +219,14 @@ class StatusProbe:
 
     def __init__(self, endpoint: str, period_s: float = 0.5):
         from services.status import Monitor, StatusConfig
-        self.monitor = Monitor(StatusConfig(bus=BusConfig(robot_id=ROBOT, connect=(endpoint,)), name="probe",
-                                            expected=("robot", "controller", "retarget")))
+
+        self.monitor = Monitor(
+            StatusConfig(
+                bus=BusConfig(robot_id=ROBOT, connect=(endpoint,)),
+                name="probe",
+                expected=("robot", "controller", "retarget"),
+            )
+        )
         self.seen: list[tuple[float, bool, list[str]]] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._poll, args=(period_s,), daemon=True)
@@ -209,9 +241,15 @@ class StatusProbe:
         """Fraction of polls with the robot ok, and each reason given (its text up to ':', numbers as N),
         with the number of polls that gave it."""
         polls = [p for p in self.seen if t0 <= p[0] <= t1]
-        reasons = collections.Counter(re.sub(r"\b\d+\b", "N", w.split(":")[0]) for _, _, why in polls for w in why)
-        return {"robot_ok_fraction": round(sum(ok for _, ok, _ in polls) / len(polls), 3) if polls else None,
-                "why": dict(reasons.most_common())}
+        reasons = collections.Counter(
+            re.sub(r"\b\d+\b", "N", w.split(":")[0]) for _, _, why in polls for w in why
+        )
+        return {
+            "robot_ok_fraction": round(sum(ok for _, ok, _ in polls) / len(polls), 3)
+            if polls
+            else None,
+            "why": dict(reasons.most_common()),
+        }
 
     def close(self) -> None:
         self._stop.set()
@@ -220,9 +258,27 @@ class StatusProbe:
 
 
 def run_replay(endpoint: str, path: str, extra: list[str], speed: float) -> tuple[dict, str]:
-    out = subprocess.run([sys.executable, "-m", "services.recorder.replay", path, "--bus.robot-id", ROBOT,
-                          "--bus.connect", endpoint, "--no-progress", "--json", "--speed", str(speed), *extra],
-                         cwd=ROOT, capture_output=True, text=True, timeout=600)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "services.recorder.replay",
+            path,
+            "--bus.robot-id",
+            ROBOT,
+            "--bus.connect",
+            endpoint,
+            "--no-progress",
+            "--json",
+            "--speed",
+            str(speed),
+            *extra,
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     if out.returncode != 0:
         raise RuntimeError(f"replay failed: {out.stderr[-2000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1]), out.stderr
@@ -232,7 +288,7 @@ def rt_priority(program: str) -> list[str]:
     """``--rt-priority N`` as the sim profile runs ``program`` (SCHED_FIFO; needs root, else a warning)."""
     args = PROGRAMS[program].args
     i = args.index("--rt-priority")
-    return list(args[i:i + 2])
+    return list(args[i : i + 2])
 
 
 def wait_active(log: Path, timeout_s: float) -> bool:
@@ -250,7 +306,9 @@ def main() -> None:
     ap.add_argument("--speed", type=float, default=1.0, help="replay speed")
     ap.add_argument("--skip-forced", action="store_true", help="only the default replay")
     ap.add_argument("--startup-timeout-s", type=float, default=120.0)
-    ap.add_argument("--keep-logs", action="store_true", help="keep the services' logs, tick log and recording")
+    ap.add_argument(
+        "--keep-logs", action="store_true", help="keep the services' logs, tick log and recording"
+    )
     args = ap.parse_args()
 
     tmp = Path(tempfile.mkdtemp(prefix="bifrost_replay_live_"))
@@ -262,8 +320,14 @@ def main() -> None:
 
     def start(name: str, *argv: str) -> None:
         with open(tmp / f"{name}.log", "w") as out:  # the child holds its own descriptor
-            procs[name] = subprocess.Popen([sys.executable, "-m", *argv], cwd=ROOT, env=env, start_new_session=True,
-                                           stdout=out, stderr=subprocess.STDOUT)
+            procs[name] = subprocess.Popen(
+                [sys.executable, "-m", *argv],
+                cwd=ROOT,
+                env=env,
+                start_new_session=True,
+                stdout=out,
+                stderr=subprocess.STDOUT,
+            )
 
     def stop(name: str) -> None:
         p = procs.pop(name)
@@ -281,31 +345,64 @@ def main() -> None:
         start("router", "common.router", "--listen", endpoint, *rt_priority("router"))
         time.sleep(1.0)
         start("robot", "services.robot", *bus, *rt_priority("robot"))
-        start("controller", "services.controller", *bus, "--log-path", str(log), *rt_priority("controller"))
+        start(
+            "controller",
+            "services.controller",
+            *bus,
+            "--log-path",
+            str(log),
+            *rt_priority("controller"),
+        )
         start("retarget", "services.retarget", *bus, *rt_priority("retarget"))
-        start("human", "services.controller.human_motions", "--motion", "stand", "--connect", endpoint,
-              "--robot-id", ROBOT)
+        start(
+            "human",
+            "services.controller.human_motions",
+            "--motion",
+            "stand",
+            "--connect",
+            endpoint,
+            "--robot-id",
+            ROBOT,
+        )
         watcher = Watcher(endpoint)
         probe = StatusProbe(endpoint)
         t_up = time.perf_counter()
         if not wait_active(log, args.startup_timeout_s):
-            raise RuntimeError(f"the controller was not active within {args.startup_timeout_s} s; logs in {tmp}")
+            raise RuntimeError(
+                f"the controller was not active within {args.startup_timeout_s} s; logs in {tmp}"
+            )
         result["startup_s"] = round(time.perf_counter() - t_up, 1)
 
         # 1. Record the live stack.
-        start("recorder", "services.recorder", *bus, "--out-dir", str(tmp / "rec"), "--autostart", "--task", "live")
+        start(
+            "recorder",
+            "services.recorder",
+            *bus,
+            "--out-dir",
+            str(tmp / "rec"),
+            "--autostart",
+            "--task",
+            "live",
+        )
         time.sleep(2.0)  # the recorder's start-up
         t_rec = time.perf_counter()
         time.sleep(args.record_s)
         frac, modes = active_fraction(log, t_rec, time.perf_counter())
-        result["baseline"] = {"controller_active_fraction": round(frac, 4), "controller_modes": modes,
-                              "status": probe.window(t_rec, time.perf_counter())}
+        result["baseline"] = {
+            "controller_active_fraction": round(frac, 4),
+            "controller_modes": modes,
+            "status": probe.window(t_rec, time.perf_counter()),
+        }
         stop("recorder")
         (path,) = sorted((tmp / "rec").glob("*.mcap"))
         recorded = recorded_ids(str(path))
-        result["recording"] = {"file": str(path), "messages": sum(len(v) for v in recorded.values()),
-                               "by_topic": {k.split(f"bifrost/{ROBOT}/", 1)[-1]: len(v)
-                                            for k, v in sorted(recorded.items())}}
+        result["recording"] = {
+            "file": str(path),
+            "messages": sum(len(v) for v in recorded.values()),
+            "by_topic": {
+                k.split(f"bifrost/{ROBOT}/", 1)[-1]: len(v) for k, v in sorted(recorded.items())
+            },
+        }
         time.sleep(1.0)
 
         # 2. Default replay onto the live stack.
@@ -315,15 +412,25 @@ def main() -> None:
         time.sleep(1.0)
         t1 = time.perf_counter()
         oldest_s = (time.time_ns() - min(s for s, _, _ in recorded[KEYPOINTS_KEY])) * 1e-9
-        result["default"] = {"published": rep["published"], "skipped_by_topic": rep["skipped_by_topic"],
-                             "keypoint_age_at_end_s": round(oldest_s, 1),
-                             **phase(watcher, probe, recorded, log, t0, t1, before)}
+        result["default"] = {
+            "published": rep["published"],
+            "skipped_by_topic": rep["skipped_by_topic"],
+            "keypoint_age_at_end_s": round(oldest_s, 1),
+            **phase(watcher, probe, recorded, log, t0, t1, before),
+        }
         d = result["default"]
         # "Stays active": no worse than the same stack without a replay (the recording phase), on this
         # machine; a stack that is not active most of the time without a replay decides nothing (None).
         base_frac = result["baseline"]["controller_active_fraction"]
-        d["pass"] = (not any(d["recorded_delivered"].values()) and not d["bridge_counter_rise"].get("rejected", 0)
-                     and d["controller_active_fraction"] >= base_frac - 0.05) if base_frac >= 0.8 else None
+        d["pass"] = (
+            (
+                not any(d["recorded_delivered"].values())
+                and not d["bridge_counter_rise"].get("rejected", 0)
+                and d["controller_active_fraction"] >= base_frac - 0.05
+            )
+            if base_frac >= 0.8
+            else None
+        )
 
         # 3. Control streams forced onto the live robot id.
         if not args.skip_forced:
@@ -332,11 +439,16 @@ def main() -> None:
             rep, _ = run_replay(endpoint, str(path), ["--control", "--force"], args.speed)
             time.sleep(1.5)  # two bridge heartbeats after the last replayed command
             t1 = time.perf_counter()
-            f = {"published": rep["published"], "commands_in_file": len(recorded[CONTROL["joint_command"]]),
-                 **phase(watcher, probe, recorded, log, t0, t1, before)}
+            f = {
+                "published": rep["published"],
+                "commands_in_file": len(recorded[CONTROL["joint_command"]]),
+                **phase(watcher, probe, recorded, log, t0, t1, before),
+            }
             sent = f["recorded_delivered"]["joint_command"]
             rejected = f["bridge_counter_rise"].get("rejected", 0)
-            f["commands_delivered_vs_rejected"] = f"{sent} delivered, {rejected} rejected by the guard"
+            f["commands_delivered_vs_rejected"] = (
+                f"{sent} delivered, {rejected} rejected by the guard"
+            )
             f["pass"] = f["guard_present"] and sent > 0 and rejected >= sent
             result["forced"] = f
     finally:
@@ -352,18 +464,24 @@ def main() -> None:
     else:
         shutil.rmtree(tmp, ignore_errors=True)
     d = result["default"]
-    print(f"baseline (recording, no replay): controller active {result['baseline']['controller_active_fraction']:.1%} "
-          f"{result['baseline']['controller_modes']}; status {result['baseline']['status']}")
-    print(f"default replay: {d['published']} published, skipped {d['skipped_by_topic']}; recorded control samples "
-          f"delivered {d['recorded_delivered']}; recorded keypoints delivered {d['recorded_keypoints_delivered']} "
-          f"(up to {d['keypoint_age_at_end_s']} s old); bridge counters {d['bridge_counter_rise']}; controller "
-          f"active {d['controller_active_fraction']:.1%} {d['controller_modes']}; live rates {d['live_hz']} Hz; "
-          f"pelvis min {d['pelvis_z_min_m']} m; status {d['status']}")
+    print(
+        f"baseline (recording, no replay): controller active {result['baseline']['controller_active_fraction']:.1%} "
+        f"{result['baseline']['controller_modes']}; status {result['baseline']['status']}"
+    )
+    print(
+        f"default replay: {d['published']} published, skipped {d['skipped_by_topic']}; recorded control samples "
+        f"delivered {d['recorded_delivered']}; recorded keypoints delivered {d['recorded_keypoints_delivered']} "
+        f"(up to {d['keypoint_age_at_end_s']} s old); bridge counters {d['bridge_counter_rise']}; controller "
+        f"active {d['controller_active_fraction']:.1%} {d['controller_modes']}; live rates {d['live_hz']} Hz; "
+        f"pelvis min {d['pelvis_z_min_m']} m; status {d['status']}"
+    )
     if "forced" in result:
         f = result["forced"]
-        print(f"forced replay: {f['commands_delivered_vs_rejected']} (guard present: {f['guard_present']}); "
-              f"bridge counters {f['bridge_counter_rise']}; controller active {f['controller_active_fraction']:.1%} "
-              f"{f['controller_modes']}; pelvis min {f['pelvis_z_min_m']} m; status {f['status']}")
+        print(
+            f"forced replay: {f['commands_delivered_vs_rejected']} (guard present: {f['guard_present']}); "
+            f"bridge counters {f['bridge_counter_rise']}; controller active {f['controller_active_fraction']:.1%} "
+            f"{f['controller_modes']}; pelvis min {f['pelvis_z_min_m']} m; status {f['status']}"
+        )
     print(json.dumps(result), flush=True)
 
 

@@ -42,7 +42,17 @@ from common.topics import HEARTBEAT  # noqa: E402
 from tests.conftest import stop_processes  # noqa: E402
 
 ROBOT_ID = "stress"
-SERVICES = ("router", "robot", "controller", "retarget", "capture", "recorder", "status", "policy", "cameras")
+SERVICES = (
+    "router",
+    "robot",
+    "controller",
+    "retarget",
+    "capture",
+    "recorder",
+    "status",
+    "policy",
+    "cameras",
+)
 
 
 def free_port() -> int:
@@ -76,11 +86,17 @@ class Result:
 
     def summary(self, budget_s: float) -> dict:
         t = np.array([c.exit_s for c in self.cycles]) if self.cycles else np.zeros(1)
-        problems = [c.problem for c in self.cycles if c.problem] + \
-                   [f"exit took {c.exit_s:.2f} s" for c in self.cycles if c.exit_s > budget_s]
+        problems = [c.problem for c in self.cycles if c.problem] + [
+            f"exit took {c.exit_s:.2f} s" for c in self.cycles if c.exit_s > budget_s
+        ]
         stopped = [c.exit_s for c in self.cycles if c.stopped]
-        return {"cycles": len(self.cycles), "p50_s": round(float(np.median(t)), 3), "max_s": round(float(t.max()), 3),
-                "max_after_sigstop_s": round(max(stopped), 3) if stopped else None, "problems": problems}
+        return {
+            "cycles": len(self.cycles),
+            "p50_s": round(float(np.median(t)), 3),
+            "max_s": round(float(t.max()), 3),
+            "max_after_sigstop_s": round(max(stopped), 3) if stopped else None,
+            "problems": problems,
+        }
 
 
 class Heartbeats:
@@ -115,11 +131,18 @@ class Stack:
         self.workdir = workdir
         self.checkpoint = checkpoint
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        self.env = {**os.environ, "PYTHONPATH": str(ROOT), "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
+        self.env = {
+            **os.environ,
+            "PYTHONPATH": str(ROOT),
+            "MUJOCO_GL": "egl",
+            "OMP_NUM_THREADS": "1",
+        }
         self.procs: list[subprocess.Popen] = []
         self.router = self.spawn("router", ["common.router", "--listen", self.endpoint])
-        if not wait_until(lambda: listening(self.endpoint) or self.router.poll() is not None, 30) \
-                or self.router.poll() is not None:
+        if (
+            not wait_until(lambda: listening(self.endpoint) or self.router.poll() is not None, 30)
+            or self.router.poll() is not None
+        ):
             self.close()
             raise RuntimeError(f"the router did not start; see {workdir / 'router.log'}")
         self.beats = Heartbeats(self.endpoint)
@@ -132,23 +155,58 @@ class Stack:
         """``python -m`` arguments of service ``name`` on this stack's router."""
         out = self.workdir / "recordings"
         return {
-            "human": ["services.controller.human_motions", "--motion", "stand", "--connect", self.endpoint,
-                      "--robot-id", ROBOT_ID],
+            "human": [
+                "services.controller.human_motions",
+                "--motion",
+                "stand",
+                "--connect",
+                self.endpoint,
+                "--robot-id",
+                ROBOT_ID,
+            ],
             "robot": ["services.robot", *self.bus],
             "controller": ["services.controller", *self.bus],
             "retarget": ["services.retarget", *self.bus],
             "capture": ["services.capture", "--sources", "sim", *self.bus],
-            "recorder": ["services.recorder", *self.bus, "--out-dir", str(out), "--autostart", "--task", "stress"],
-            "status": ["services.status", *self.bus, "--host", "127.0.0.1", "--port", str(free_port())],
-            "policy": ["services.policy", *self.bus, "--checkpoint", str(self.checkpoint), "--device", "cpu",
-                       "--num-threads", "1"],
+            "recorder": [
+                "services.recorder",
+                *self.bus,
+                "--out-dir",
+                str(out),
+                "--autostart",
+                "--task",
+                "stress",
+            ],
+            "status": [
+                "services.status",
+                *self.bus,
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(free_port()),
+            ],
+            "policy": [
+                "services.policy",
+                *self.bus,
+                "--checkpoint",
+                str(self.checkpoint),
+                "--device",
+                "cpu",
+                "--num-threads",
+                "1",
+            ],
             "cameras": ["services.robot.cameras", *self.bus, "--rate-hz", "15"],
         }[name]
 
     def spawn(self, name: str, args: list[str] | None = None) -> subprocess.Popen:
         log = open(self.workdir / f"{name}.log", "ab")  # noqa: SIM115 - the child keeps its own copy
-        proc = subprocess.Popen([sys.executable, "-m", *(args or self.command(name))], cwd=ROOT, env=self.env,
-                                stdout=log, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", *(args or self.command(name))],
+            cwd=ROOT,
+            env=self.env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
         log.close()
         self.procs.append(proc)
         return proc
@@ -173,12 +231,20 @@ class Stack:
 
 # Processes started once per service under test, and heartbeat names to wait for.
 FEEDERS: dict[str, tuple[str, ...]] = {
-    "router": (), "robot": ("controller",), "controller": ("robot", "human", "retarget"), "retarget": ("human",),
-    "capture": (), "recorder": ("capture",), "status": ("human",), "policy": ("robot", "cameras"),
+    "router": (),
+    "robot": ("controller",),
+    "controller": ("robot", "human", "retarget"),
+    "retarget": ("human",),
+    "capture": (),
+    "recorder": ("capture",),
+    "status": ("human",),
+    "policy": ("robot", "cameras"),
     "cameras": ("robot",),
 }
 FEEDER_BEAT = {"human": "capture"}  # human_motions publishes as the capture would
-FEEDER_LIFETIME_S = {"human": 40.0}  # the scripted stand motion ends after about a minute: restart it before
+FEEDER_LIFETIME_S = {
+    "human": 40.0
+}  # the scripted stand motion ends after about a minute: restart it before
 
 
 def wait_until(pred, timeout_s: float, period_s: float = 0.05) -> bool:
@@ -218,22 +284,33 @@ class RouterTraffic:
             session.close()
 
 
-def start_and_wait(stack: Stack, service: str, start_timeout_s: float) -> tuple[subprocess.Popen, object, str]:
+def start_and_wait(
+    stack: Stack, service: str, start_timeout_s: float
+) -> tuple[subprocess.Popen, object, str]:
     """Start ``service``; returns (process, router traffic or None, problem text)."""
     if service == "router":
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         proc = stack.spawn("router_under_test", ["common.router", "--listen", endpoint])
-        if not wait_until(lambda: listening(endpoint) or proc.poll() is not None, start_timeout_s) \
-                or proc.poll() is not None:
+        if (
+            not wait_until(lambda: listening(endpoint) or proc.poll() is not None, start_timeout_s)
+            or proc.poll() is not None
+        ):
             return proc, None, "router did not start"
         traffic = RouterTraffic(endpoint)
         ok = wait_until(lambda: traffic.received > 20, start_timeout_s)
         return proc, traffic, "" if ok else "no traffic through the router"
     proc = stack.spawn(service)
     want_running = service in ("retarget", "controller", "robot")  # states that say its inputs flow
-    ok = wait_until(lambda: proc.poll() is not None or (
-        (state := stack.beats.state(service, proc.pid)) is not None
-        and (not want_running or state not in ("idle", "starting"))), start_timeout_s)
+    ok = wait_until(
+        lambda: (
+            proc.poll() is not None
+            or (
+                (state := stack.beats.state(service, proc.pid)) is not None
+                and (not want_running or state not in ("idle", "starting"))
+            )
+        ),
+        start_timeout_s,
+    )
     if proc.poll() is not None:
         return proc, None, f"exited during start-up with {proc.returncode}"
     time.sleep(0.5)  # inputs flow into the running service
@@ -255,8 +332,14 @@ def recording_problem(out_dir: Path) -> str:
     return ""
 
 
-def one_cycle(stack: Stack, service: str, stopped: bool, stop_s: float, start_timeout_s: float,
-              kill_after_s: float) -> Cycle:
+def one_cycle(
+    stack: Stack,
+    service: str,
+    stopped: bool,
+    stop_s: float,
+    start_timeout_s: float,
+    kill_after_s: float,
+) -> Cycle:
     proc, traffic, problem = start_and_wait(stack, service, start_timeout_s)
     try:
         if proc.poll() is None and stopped:
@@ -284,8 +367,15 @@ def one_cycle(stack: Stack, service: str, stopped: bool, stop_s: float, start_ti
     return Cycle(exit_s, rc, stopped, problem)
 
 
-def stress(services: list[str], cycles: int, stop_s: float = 1.0, start_timeout_s: float = 90.0,
-           kill_after_s: float = 10.0, log=print, workdir: Path | None = None) -> dict[str, Result]:
+def stress(
+    services: list[str],
+    cycles: int,
+    stop_s: float = 1.0,
+    start_timeout_s: float = 90.0,
+    kill_after_s: float = 10.0,
+    log=print,
+    workdir: Path | None = None,
+) -> dict[str, Result]:
     """Run the cycles; returns each service's exit times. Cycles 0, 2, 4... are SIGSTOPped first.
 
     Logs (one per process name) go under ``workdir``, a temporary directory if None.
@@ -297,6 +387,7 @@ def stress(services: list[str], cycles: int, stop_s: float = 1.0, start_timeout_
         checkpoint = None
         if "policy" in services:
             from tests.test_policy_e2e import write_gentle_checkpoint
+
             checkpoint = write_gentle_checkpoint(workdir / "gentle.pt")
         for service in services:
             (workdir / service).mkdir(parents=True)
@@ -308,18 +399,32 @@ def stress(services: list[str], cycles: int, stop_s: float = 1.0, start_timeout_
                 for i in range(cycles):
                     for feeder in FEEDERS[service]:
                         old = feeders.get(feeder)
-                        if old is None or old.poll() is not None or \
-                                time.monotonic() - started[feeder] > FEEDER_LIFETIME_S.get(feeder, float("inf")):
+                        if (
+                            old is None
+                            or old.poll() is not None
+                            or time.monotonic() - started[feeder]
+                            > FEEDER_LIFETIME_S.get(feeder, float("inf"))
+                        ):
                             if old is not None:
                                 stack.stop(old)
                             feeders[feeder], started[feeder] = stack.spawn(feeder), time.monotonic()
-                            if not wait_until(lambda f=feeder: stack.beats.state(FEEDER_BEAT.get(f, f),
-                                                                                 feeders[f].pid), start_timeout_s):
-                                log(f"{service}: feeder {feeder} sent no heartbeat within {start_timeout_s:.0f} s")
-                    cycle = one_cycle(stack, service, i % 2 == 0, stop_s, start_timeout_s, kill_after_s)
+                            if not wait_until(
+                                lambda f=feeder: stack.beats.state(
+                                    FEEDER_BEAT.get(f, f), feeders[f].pid
+                                ),
+                                start_timeout_s,
+                            ):
+                                log(
+                                    f"{service}: feeder {feeder} sent no heartbeat within {start_timeout_s:.0f} s"
+                                )
+                    cycle = one_cycle(
+                        stack, service, i % 2 == 0, stop_s, start_timeout_s, kill_after_s
+                    )
                     result.cycles.append(cycle)
-                    log(f"{service} {i + 1}/{cycles}{' after SIGSTOP' if cycle.stopped else ''}: "
-                        f"exit {cycle.exit_s:.3f} s, status {cycle.rc}{'; ' + cycle.problem if cycle.problem else ''}")
+                    log(
+                        f"{service} {i + 1}/{cycles}{' after SIGSTOP' if cycle.stopped else ''}: "
+                        f"exit {cycle.exit_s:.3f} s, status {cycle.rc}{'; ' + cycle.problem if cycle.problem else ''}"
+                    )
             finally:
                 stack.close()
     return results
@@ -328,29 +433,51 @@ def stress(services: list[str], cycles: int, stop_s: float = 1.0, start_timeout_
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--cycles", type=int, default=30)
-    parser.add_argument("--services", default=",".join(SERVICES), help=f"comma-separated, of {', '.join(SERVICES)}")
-    parser.add_argument("--budget-s", type=float, default=2.0, help="the longest acceptable exit [s]")
+    parser.add_argument(
+        "--services", default=",".join(SERVICES), help=f"comma-separated, of {', '.join(SERVICES)}"
+    )
+    parser.add_argument(
+        "--budget-s", type=float, default=2.0, help="the longest acceptable exit [s]"
+    )
     parser.add_argument("--stop-s", type=float, default=1.0, help="how long a SIGSTOP lasts [s]")
-    parser.add_argument("--logs", type=Path, help="keep the processes' logs in this (new) directory")
+    parser.add_argument(
+        "--logs", type=Path, help="keep the processes' logs in this (new) directory"
+    )
     args = parser.parse_args()
     services = [s for s in args.services.split(",") if s]
     unknown = sorted(set(services) - set(SERVICES))
     if unknown:
         parser.error(f"unknown services {unknown}; available: {', '.join(SERVICES)}")
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))  # unwind: the finally blocks stop every child
+    signal.signal(
+        signal.SIGTERM, lambda *_: sys.exit(1)
+    )  # unwind: the finally blocks stop every child
     load_start = os.getloadavg()
     t0 = time.monotonic()
     results = stress(services, args.cycles, args.stop_s, workdir=args.logs)
     summary = {name: r.summary(args.budget_s) for name, r in results.items()}
-    print(f"\n{'service':<12}{'cycles':>7}{'p50 [s]':>9}{'max [s]':>9}{'max after SIGSTOP [s]':>23}")
+    print(
+        f"\n{'service':<12}{'cycles':>7}{'p50 [s]':>9}{'max [s]':>9}{'max after SIGSTOP [s]':>23}"
+    )
     for name, s in summary.items():
-        print(f"{name:<12}{s['cycles']:>7}{s['p50_s']:>9.3f}{s['max_s']:>9.3f}{s['max_after_sigstop_s'] or 0:>23.3f}")
+        print(
+            f"{name:<12}{s['cycles']:>7}{s['p50_s']:>9.3f}{s['max_s']:>9.3f}{s['max_after_sigstop_s'] or 0:>23.3f}"
+        )
     failed = {name: s["problems"] for name, s in summary.items() if s["problems"]}
     for name, problems in failed.items():
         print(f"FAIL {name}: {'; '.join(problems)}", file=sys.stderr)
-    print(json.dumps({"budget_s": args.budget_s, "cycles": args.cycles, "ok": not failed,
-                      "loadavg_start": load_start, "loadavg_end": os.getloadavg(),
-                      "wall_s": round(time.monotonic() - t0, 1), "services": summary}))
+    print(
+        json.dumps(
+            {
+                "budget_s": args.budget_s,
+                "cycles": args.cycles,
+                "ok": not failed,
+                "loadavg_start": load_start,
+                "loadavg_end": os.getloadavg(),
+                "wall_s": round(time.monotonic() - t0, 1),
+                "services": summary,
+            }
+        )
+    )
     return 1 if failed else 0
 
 

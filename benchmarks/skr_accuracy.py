@@ -61,9 +61,18 @@ def evaluate(retargeter, stances, truths, kin) -> dict:
         j = r.q[7:]
         violations += int(np.any(j < POS_LOWER - 1e-9) or np.any(j > POS_UPPER + 1e-9))
         iters.append(sum(r.iterations))
-    out = {"n": len(stances), "limit_violations": violations, "iters": float(np.mean(iters)),
-           "ms": float(np.median(times) * 1e3)}
-    for name, v in (("pelvis_mm", pelvis), ("feet_mm", feet), ("tcp_mm", tcp), ("tcp_deg", tcp_deg)):
+    out = {
+        "n": len(stances),
+        "limit_violations": violations,
+        "iters": float(np.mean(iters)),
+        "ms": float(np.median(times) * 1e3),
+    }
+    for name, v in (
+        ("pelvis_mm", pelvis),
+        ("feet_mm", feet),
+        ("tcp_mm", tcp),
+        ("tcp_deg", tcp_deg),
+    ):
         out[name] = float(np.median(v))
         out[name + "_p90"] = float(np.percentile(v, 90))
     return out
@@ -77,28 +86,56 @@ def main() -> None:
     truths = [kin.keypoint_poses(q, K5) for q in stances]
     heights = np.array([q[2] for q in stances])
     skr = evaluate(SkrRetargeter(SkrConfig(max_iters=(30, 100)), kin), stances, truths, kin)
-    base = evaluate(GmrRetargeter(GmrConfig(max_iter=100), kin), stances[:N_BASELINE], truths[:N_BASELINE], kin)
-    print(f"{N_FRAMES} random stances (pelvis height {heights.min():.2f}-{heights.max():.2f} m), cold start each; "
-          f"baseline on the first {N_BASELINE}")
-    print(f"{'retargeter':<20}{'n':>6}{'pelvis mm':>11}{'feet mm':>9}{'TCP mm':>9}{'TCP deg':>9}"
-          f"{'(p90 TCP mm)':>14}{'limit viol':>11}{'iters':>7}{'ms':>7}")
+    base = evaluate(
+        GmrRetargeter(GmrConfig(max_iter=100), kin), stances[:N_BASELINE], truths[:N_BASELINE], kin
+    )
+    print(
+        f"{N_FRAMES} random stances (pelvis height {heights.min():.2f}-{heights.max():.2f} m), cold start each; "
+        f"baseline on the first {N_BASELINE}"
+    )
+    print(
+        f"{'retargeter':<20}{'n':>6}{'pelvis mm':>11}{'feet mm':>9}{'TCP mm':>9}{'TCP deg':>9}"
+        f"{'(p90 TCP mm)':>14}{'limit viol':>11}{'iters':>7}{'ms':>7}"
+    )
     for name, r in (("SKR K5", skr), ("GMR-style (mink)", base)):
-        print(f"{name:<20}{r['n']:>6}{r['pelvis_mm']:>11.3f}{r['feet_mm']:>9.3f}{r['tcp_mm']:>9.3f}"
-              f"{r['tcp_deg']:>9.3f}{r['tcp_mm_p90']:>14.2f}{r['limit_violations']:>11}{r['iters']:>7.1f}"
-              f"{r['ms']:>7.2f}")
-    checks = {"pelvis": skr["pelvis_mm"] <= 5, "feet": skr["feet_mm"] <= 5, "tcp": skr["tcp_mm"] <= 10,
-              "tcp_deg": skr["tcp_deg"] <= 5, "limits": skr["limit_violations"] == 0}
-    print("acceptance: " + ", ".join(f"{k} {'ok' if v else 'MISSED'}" for k, v in checks.items())
-          + f"; runtime {time.perf_counter() - t0:.0f} s")
-    print(json.dumps({
-        "pelvis_mm": round(skr["pelvis_mm"], 4), "feet_mm": round(skr["feet_mm"], 4),
-        "tcp_mm": round(skr["tcp_mm"], 4), "tcp_deg": round(skr["tcp_deg"], 4),
-        "tcp_mm_p90": round(skr["tcp_mm_p90"], 3), "pelvis_mm_p90": round(skr["pelvis_mm_p90"], 3),
-        "limit_violations": skr["limit_violations"], "baseline_pelvis_mm": round(base["pelvis_mm"], 3),
-        "baseline_feet_mm": round(base["feet_mm"], 3), "baseline_tcp_mm": round(base["tcp_mm"], 3),
-        "baseline_tcp_deg": round(base["tcp_deg"], 3), "baseline_limit_violations": base["limit_violations"],
-        "n_frames": N_FRAMES, "n_baseline_frames": N_BASELINE, "accepted": all(checks.values()),
-    }))
+        print(
+            f"{name:<20}{r['n']:>6}{r['pelvis_mm']:>11.3f}{r['feet_mm']:>9.3f}{r['tcp_mm']:>9.3f}"
+            f"{r['tcp_deg']:>9.3f}{r['tcp_mm_p90']:>14.2f}{r['limit_violations']:>11}{r['iters']:>7.1f}"
+            f"{r['ms']:>7.2f}"
+        )
+    checks = {
+        "pelvis": skr["pelvis_mm"] <= 5,
+        "feet": skr["feet_mm"] <= 5,
+        "tcp": skr["tcp_mm"] <= 10,
+        "tcp_deg": skr["tcp_deg"] <= 5,
+        "limits": skr["limit_violations"] == 0,
+    }
+    print(
+        "acceptance: "
+        + ", ".join(f"{k} {'ok' if v else 'MISSED'}" for k, v in checks.items())
+        + f"; runtime {time.perf_counter() - t0:.0f} s"
+    )
+    print(
+        json.dumps(
+            {
+                "pelvis_mm": round(skr["pelvis_mm"], 4),
+                "feet_mm": round(skr["feet_mm"], 4),
+                "tcp_mm": round(skr["tcp_mm"], 4),
+                "tcp_deg": round(skr["tcp_deg"], 4),
+                "tcp_mm_p90": round(skr["tcp_mm_p90"], 3),
+                "pelvis_mm_p90": round(skr["pelvis_mm_p90"], 3),
+                "limit_violations": skr["limit_violations"],
+                "baseline_pelvis_mm": round(base["pelvis_mm"], 3),
+                "baseline_feet_mm": round(base["feet_mm"], 3),
+                "baseline_tcp_mm": round(base["tcp_mm"], 3),
+                "baseline_tcp_deg": round(base["tcp_deg"], 3),
+                "baseline_limit_violations": base["limit_violations"],
+                "n_frames": N_FRAMES,
+                "n_baseline_frames": N_BASELINE,
+                "accepted": all(checks.values()),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

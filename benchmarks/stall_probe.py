@@ -72,12 +72,27 @@ class StallProbe:
         self._dir = tempfile.mkdtemp(prefix="bifrost_stall_probe_")
         self._procs: list[tuple[subprocess.Popen, str]] = []  # (probe, its output file)
 
-    def __enter__(self) -> "StallProbe":
+    def __enter__(self) -> StallProbe:
         for cpu in sorted(os.sched_getaffinity(0)):
             out = os.path.join(self._dir, f"cpu{cpu}.npy")
-            self._procs.append((subprocess.Popen(
-                [sys.executable, __file__, "--child-cpu", str(cpu), "--child-out", out,
-                 "--threshold-ms", str(self.threshold_ms)], cwd=ROOT), out))
+            self._procs.append(
+                (
+                    subprocess.Popen(
+                        [
+                            sys.executable,
+                            __file__,
+                            "--child-cpu",
+                            str(cpu),
+                            "--child-out",
+                            out,
+                            "--threshold-ms",
+                            str(self.threshold_ms),
+                        ],
+                        cwd=ROOT,
+                    ),
+                    out,
+                )
+            )
         time.sleep(0.2)  # started and pinned before the measured work begins
         try:
             self.rt = os.sched_getscheduler(self._procs[0][0].pid) == os.SCHED_FIFO
@@ -98,7 +113,9 @@ class StallProbe:
             all_stalls = np.concatenate(found)
             self.stalls = all_stalls[np.argsort(all_stalls[:, 0])]
 
-    def overlaps(self, start_ns: np.ndarray, end_ns: np.ndarray, slack_ns: int = 500_000) -> np.ndarray:
+    def overlaps(
+        self, start_ns: np.ndarray, end_ns: np.ndarray, slack_ns: int = 500_000
+    ) -> np.ndarray:
         """For each window [start, end], whether a stall overlapped it (± ``slack_ns``)."""
         if len(self.stalls) == 0:
             return np.zeros(len(start_ns), dtype=bool)
@@ -113,15 +130,21 @@ class StallProbe:
 
     def summary(self) -> dict:
         ms = (self.stalls[:, 1] - self.stalls[:, 0]) * 1e-6 if len(self.stalls) else np.zeros(0)
-        return {"stalls": int(len(ms)), "stalls_over_5ms": int((ms > 5).sum()),
-                "stall_ms_max": round(float(ms.max()), 3) if len(ms) else 0.0,
-                "rt": self.rt, "threshold_ms": self.threshold_ms}
+        return {
+            "stalls": int(len(ms)),
+            "stalls_over_5ms": int((ms > 5).sum()),
+            "stall_ms_max": round(float(ms.max()), 3) if len(ms) else 0.0,
+            "rt": self.rt,
+            "threshold_ms": self.threshold_ms,
+        }
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--duration-s", type=float, default=30.0, help="how long to watch [s]")
-    ap.add_argument("--threshold-ms", type=float, default=1.5, help="a wake-up this late is a stall [ms]")
+    ap.add_argument(
+        "--threshold-ms", type=float, default=1.5, help="a wake-up this late is a stall [ms]"
+    )
     ap.add_argument("--child-cpu", type=int, default=-1, help=argparse.SUPPRESS)
     ap.add_argument("--child-out", default="", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -131,11 +154,23 @@ def main() -> None:
     with StallProbe(args.threshold_ms) as sp:
         time.sleep(args.duration_s)
     ms = (sp.stalls[:, 1] - sp.stalls[:, 0]) * 1e-6
-    print(f"{len(ms)} stalls over {args.threshold_ms} ms in {args.duration_s:.0f} s on "
-          f"{len(os.sched_getaffinity(0))} CPUs (SCHED_FIFO 99: {sp.rt}); longest {ms.max() if len(ms) else 0:.2f} ms; "
-          f"{(ms > 5).sum()} over 5 ms", flush=True)
-    print(json.dumps({"bench": "stall_probe", "duration_s": args.duration_s, **sp.summary(),
-                      "loadavg_1m": round(os.getloadavg()[0], 2)}), flush=True)
+    print(
+        f"{len(ms)} stalls over {args.threshold_ms} ms in {args.duration_s:.0f} s on "
+        f"{len(os.sched_getaffinity(0))} CPUs (SCHED_FIFO 99: {sp.rt}); longest {ms.max() if len(ms) else 0:.2f} ms; "
+        f"{(ms > 5).sum()} over 5 ms",
+        flush=True,
+    )
+    print(
+        json.dumps(
+            {
+                "bench": "stall_probe",
+                "duration_s": args.duration_s,
+                **sp.summary(),
+                "loadavg_1m": round(os.getloadavg()[0], 2),
+            }
+        ),
+        flush=True,
+    )
 
 
 if __name__ == "__main__":

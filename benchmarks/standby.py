@@ -41,15 +41,22 @@ def one(standby: Standby, name: str, stop_at_s: float, seconds: float, warm: boo
     standby.tracker.reset()
     with MujocoSimRobot(SimConfig(mode="lockstep", table=False)) as robot:
         h = run_handover(robot, name, stop_at_s, standby, seconds, warm=warm)
-    first = np.abs(h.standby_cmds[0].q_des - h.last_controller.q_des).max() if h.standby_cmds else float("nan")
+    first = (
+        np.abs(h.standby_cmds[0].q_des - h.last_controller.q_des).max()
+        if h.standby_cmds
+        else float("nan")
+    )
     n1 = round(1.0 / DT_S)
     return {
         # held: no fault for the whole hold, never below the standby's fall height, standing at the end
-        "held": h.fault is None and len(h.standby_cmds) == round(seconds / DT_S)
+        "held": h.fault is None
+        and len(h.standby_cmds) == round(seconds / DT_S)
         and bool(h.height_m.min() > standby.cfg.fall_height_m and h.height_m[-1] > 0.7),
-        "fault": h.fault, "ticks_to_standby": h.ticks_to_standby,
+        "fault": h.fault,
+        "ticks_to_standby": h.ticks_to_standby,
         "min_height_handover_m": round(float(h.height_m[:n1].min()), 4),
-        "min_height_m": round(float(h.height_m.min()), 4), "max_tilt_rad": round(float(h.tilt_rad.max()), 4),
+        "min_height_m": round(float(h.height_m.min()), 4),
+        "max_tilt_rad": round(float(h.tilt_rad.max()), 4),
         "first_step_rad": round(float(first), 4),
         "observe_ms_p50": round(float(np.percentile(h.observe_s, 50)) * 1e3, 3) if warm else None,
         "observe_ms_p99": round(float(np.percentile(h.observe_s, 99)) * 1e3, 3) if warm else None,
@@ -60,7 +67,9 @@ def one(standby: Standby, name: str, stop_at_s: float, seconds: float, warm: boo
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=5.0, help="standby hold per motion [s of sim time]")
+    ap.add_argument(
+        "--seconds", type=float, default=5.0, help="standby hold per motion [s of sim time]"
+    )
     args = ap.parse_args()
     load0 = [round(x, 2) for x in os.getloadavg()]
     standby = Standby()
@@ -69,10 +78,13 @@ def main() -> None:
         r = one(standby, name, stop_at_s, args.seconds, warm=True)
         r["cold_first_step_rad"] = one(standby, name, stop_at_s, 0.1, warm=False)["first_step_rad"]
         runs[name] = r
-        print(f"{name:7s} stop {stop_at_s:.1f} s: held {r['held']} ticks {r['ticks_to_standby']} "
-              f"min h {r['min_height_m']:.3f} m (1st s {r['min_height_handover_m']:.3f}) tilt {r['max_tilt_rad']:.3f} "
-              f"first step {r['first_step_rad']:.3f} rad (cold {r['cold_first_step_rad']:.3f}) "
-              f"observe p99 {r['observe_ms_p99']:.2f} ms step p99 {r['step_ms_p99']:.2f} ms", flush=True)
+        print(
+            f"{name:7s} stop {stop_at_s:.1f} s: held {r['held']} ticks {r['ticks_to_standby']} "
+            f"min h {r['min_height_m']:.3f} m (1st s {r['min_height_handover_m']:.3f}) tilt {r['max_tilt_rad']:.3f} "
+            f"first step {r['first_step_rad']:.3f} rad (cold {r['cold_first_step_rad']:.3f}) "
+            f"observe p99 {r['observe_ms_p99']:.2f} ms step p99 {r['step_ms_p99']:.2f} ms",
+            flush=True,
+        )
     out = {
         "held": f"{sum(r['held'] for r in runs.values())}/{len(runs)}",
         "ticks_to_standby": max(r["ticks_to_standby"] for r in runs.values()),
@@ -80,7 +92,9 @@ def main() -> None:
         "max_first_step_rad": max(r["first_step_rad"] for r in runs.values()),
         "observe_ms_p99": max(r["observe_ms_p99"] for r in runs.values()),
         "step_ms_p99": max(r["step_ms_p99"] for r in runs.values()),
-        "load_before": load0, "load_after": [round(x, 2) for x in os.getloadavg()], "runs": runs,
+        "load_before": load0,
+        "load_after": [round(x, 2) for x in os.getloadavg()],
+        "runs": runs,
     }
     print(json.dumps(out))
 

@@ -1,43 +1,51 @@
 """The ``bifrost`` command: run profiles under supervisord and talk to the status service.
 
-    bifrost up [sim|robot|gpu]     start a profile (supervisord, a log per service)
-    bifrost down                   stop it
-    bifrost status                 table from the REST status endpoint
-    bifrost logs SERVICE           a service's log
-    bifrost record start|stop      recording episodes (through the status service)
-    bifrost estop / rearm          latch / clear the robot bridge's e-stop over the bus
-    bifrost replay FILE ...        replay an mcap recording onto the bus
-    bifrost export ...             mcap recordings → the policy's training store
-    bifrost render                 rewrite deploy/supervisor/*.conf from the profile table
+bifrost up [sim|robot|gpu]     start a profile (supervisord, a log per service)
+bifrost down                   stop it
+bifrost status                 table from the REST status endpoint
+bifrost logs SERVICE           a service's log
+bifrost record start|stop      recording episodes (through the status service)
+bifrost estop / rearm          latch / clear the robot bridge's e-stop over the bus
+bifrost replay FILE ...        replay an mcap recording onto the bus
+bifrost export ...             mcap recordings → the policy's training store
+bifrost render                 rewrite deploy/supervisor/*.conf from the profile table
 """
 
 from __future__ import annotations
 
+import dataclasses
 import http.client
 import importlib.util
 import json
-import socket
 import os
+import socket
 import subprocess
 import sys
+import threading
 import time
 import urllib.error
 import urllib.request
 from pathlib import Path
 from typing import Literal
 
-import dataclasses
-import threading
-
 import tyro
 
+from bifrost_cli.profiles import PROFILES, PROGRAMS, SECURE_SETTINGS, render_supervisor
+from bifrost_cli.supervisor import (
+    RunDir,
+    SupervisorError,
+    repo_root,
+)
+from bifrost_cli.supervisor import (
+    down as sup_down,
+)
+from bifrost_cli.supervisor import (
+    up as sup_up,
+)
 from common.bus import BusConfig, ErrorCounter, Publisher, Subscriber, open_session
 from common.errors import BifrostError
 from common.messages import Heartbeat, SafetyCommand, now_ns
 from common.topics import HEARTBEAT, SAFETY
-
-from bifrost_cli.profiles import PROFILES, PROGRAMS, SECURE_SETTINGS, render_supervisor
-from bifrost_cli.supervisor import RunDir, SupervisorError, down as sup_down, repo_root, up as sup_up
 
 __all__ = ["main"]
 
@@ -56,11 +64,13 @@ class _UnixConnection(http.client.HTTPConnection):
         self.sock.connect(self._path)
 
 
-def _http(method: str, url: str, token: str | None = None, timeout_s: float = 10.0) -> tuple[int, dict]:
+def _http(
+    method: str, url: str, token: str | None = None, timeout_s: float = 10.0
+) -> tuple[int, dict]:
     """JSON over HTTP; ``url`` is ``http://host:port/path`` or ``unix:///socket/path`` + ``/path``."""
     headers = {"Authorization": f"Bearer {token}"} if token else {}
     if url.startswith("unix://"):
-        sock_path, _, rest = url[len("unix://"):].partition(".sock")
+        sock_path, _, rest = url[len("unix://") :].partition(".sock")
         conn = _UnixConnection(sock_path + ".sock", timeout_s)
         try:
             conn.request(method, rest or "/", headers=headers)
@@ -88,7 +98,9 @@ def fetch_json(url: str, path: str = "/status", timeout_s: float = 5.0) -> dict:
     try:
         code, body = _http("GET", f"{url}{path}", timeout_s=timeout_s)
     except OSError as err:
-        raise BifrostError(f"no status service at {url} ({err}); is a profile up (`bifrost up`)?") from None
+        raise BifrostError(
+            f"no status service at {url} ({err}); is a profile up (`bifrost up`)?"
+        ) from None
     if code != 200:
         raise BifrostError(f"{url}{path} answered {code}: {body}")
     return body
@@ -107,8 +119,18 @@ def format_status(body: dict) -> str:
         errors = sum(s["errors"].values()) if s["errors"] else 0
         age = "-" if s["heartbeat_age_s"] is None else f"{s['heartbeat_age_s']:.2f}s"
         sup = (s["supervisor"] or {}).get("state", "-")
-        rows.append((name, "up" if s["up"] else "DOWN", s["state"] or "-", age, sup, rates or "-",
-                     str(errors), "; ".join(s["why"])[:90] or "ok"))
+        rows.append(
+            (
+                name,
+                "up" if s["up"] else "DOWN",
+                s["state"] or "-",
+                age,
+                sup,
+                rates or "-",
+                str(errors),
+                "; ".join(s["why"])[:90] or "ok",
+            )
+        )
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]) - 1)]
     lines = ["  ".join(c.ljust(w) for c, w in zip(r[:-1], widths)) + "  " + r[-1] for r in rows]
     robot = body.get("robot") or {}
@@ -122,12 +144,18 @@ def format_status(body: dict) -> str:
             f"standby {'DRIVING' if robot['standby'] else 'idle'}, "
             f"bridge damping {'ON' if robot['damping'] else 'off'}, "
             f"guard rejected {guard['rejected']} ({guard['recent_rejected']} in the last {guard['window_s']:g} s"
-            + (f": {recent}" if recent else "") + f"), clamped {guard['clamped']}"
-            + "".join(f"; {note}" for note in robot["notes"]))
+            + (f": {recent}" if recent else "")
+            + f"), clamped {guard['clamped']}"
+            + "".join(f"; {note}" for note in robot["notes"])
+        )
         for key, k in robot["control_keys"].items():
             if k["second_publisher"]:
                 lines.append(f"  {k['why']}")
-    bad = [name for name, s in body["services"].items() if not s["ok"] and (set(s["why"]) - set(why) or not s["why"])]
+    bad = [
+        name
+        for name, s in body["services"].items()
+        if not s["ok"] and (set(s["why"]) - set(why) or not s["why"])
+    ]
     if bad:  # services failing for their own reasons, not (only) the robot's
         why.append(f"not ok: {', '.join(bad)}")
     verdict = "all ok" if body["ok"] else f"NOT ok ({'; '.join(why)})" if why else "NOT ok"
@@ -150,11 +178,23 @@ def wait_ok(url: str, timeout_s: float) -> dict | None:
     return body
 
 
-def up(profile: Positional[ProfileName] = "sim", run_dir: str = "run", robot_id: str | None = None,
-       connect: str | None = None, listen: str | None = None, status_port: int | None = None,
-       zenoh_client: str | None = None, zenoh_router: str | None = None, zenoh_controller: str | None = None,
-       robot_backend: str | None = None, policy_checkpoint: str | None = None, secure: bool = False,
-       record: bool = False, wait_s: float = 0.0, foreground: bool = False) -> None:
+def up(
+    profile: Positional[ProfileName] = "sim",
+    run_dir: str = "run",
+    robot_id: str | None = None,
+    connect: str | None = None,
+    listen: str | None = None,
+    status_port: int | None = None,
+    zenoh_client: str | None = None,
+    zenoh_router: str | None = None,
+    zenoh_controller: str | None = None,
+    robot_backend: str | None = None,
+    policy_checkpoint: str | None = None,
+    secure: bool = False,
+    record: bool = False,
+    wait_s: float = 0.0,
+    foreground: bool = False,
+) -> None:
     """Start a profile under supervisord (restarts with backoff, a log per service).
 
     Args:
@@ -174,11 +214,22 @@ def up(profile: Positional[ProfileName] = "sim", run_dir: str = "run", robot_id:
         wait_s: Wait up to this long for every service to be ok and print the table [s].
         foreground: Keep supervisord in the foreground (Ctrl-C stops everything).
     """
-    given = {"ROBOT_ID": robot_id, "CONNECT": connect, "LISTEN": listen,
-             "STATUS_PORT": None if status_port is None else str(status_port),
-             "ZENOH_CLIENT": zenoh_client, "ZENOH_ROUTER": zenoh_router, "ZENOH_CONTROLLER": zenoh_controller,
-             "ROBOT_BACKEND": robot_backend, "POLICY_CHECKPOINT": policy_checkpoint, "RECORDER_AUTOSTART": "--autostart" if record else None}
-    overrides = {**(SECURE_SETTINGS if secure else {}), **{k: v for k, v in given.items() if v is not None}}
+    given = {
+        "ROBOT_ID": robot_id,
+        "CONNECT": connect,
+        "LISTEN": listen,
+        "STATUS_PORT": None if status_port is None else str(status_port),
+        "ZENOH_CLIENT": zenoh_client,
+        "ZENOH_ROUTER": zenoh_router,
+        "ZENOH_CONTROLLER": zenoh_controller,
+        "ROBOT_BACKEND": robot_backend,
+        "POLICY_CHECKPOINT": policy_checkpoint,
+        "RECORDER_AUTOSTART": "--autostart" if record else None,
+    }
+    overrides = {
+        **(SECURE_SETTINGS if secure else {}),
+        **{k: v for k, v in given.items() if v is not None},
+    }
     run = sup_up(profile, run_dir, foreground=foreground, overrides=overrides)
     print(f"bifrost {profile} up: supervisord {run.pid()} in {run.path}; logs in {run.logs}")
     if wait_s > 0 and "status" in PROFILES[profile].programs:
@@ -186,7 +237,9 @@ def up(profile: Positional[ProfileName] = "sim", run_dir: str = "run", robot_id:
         if body is not None:
             print(format_status(body))
         if body is None or not body["ok"]:
-            raise SystemExit(f"not every service was ok within {wait_s} s; `bifrost logs SERVICE` tells why")
+            raise SystemExit(
+                f"not every service was ok within {wait_s} s; `bifrost logs SERVICE` tells why"
+            )
 
 
 def down(run_dir: str = "run") -> None:
@@ -216,7 +269,9 @@ def status(url: str | None = None, run_dir: str = "run", json_out: bool = False)
         raise SystemExit(1)
 
 
-def logs(service: Positional[str], run_dir: str = "run", lines: int = 50, follow: bool = False) -> None:
+def logs(
+    service: Positional[str], run_dir: str = "run", lines: int = 50, follow: bool = False
+) -> None:
     """Show a service's log.
 
     Args:
@@ -229,8 +284,10 @@ def logs(service: Positional[str], run_dir: str = "run", lines: int = 50, follow
     path = run.log(service)
     if not path.exists():
         present = sorted(p.stem for p in run.logs.glob("*.log")) if run.logs.is_dir() else []
-        raise SystemExit(f"no log for {service!r} in {run.logs}; logs there: {', '.join(present) or 'none'} "
-                         f"(programs: {', '.join(PROGRAMS)})")
+        raise SystemExit(
+            f"no log for {service!r} in {run.logs}; logs there: {', '.join(present) or 'none'} "
+            f"(programs: {', '.join(PROGRAMS)})"
+        )
     with open(path, "rb") as f:
         tail = f.readlines()[-lines:] if lines > 0 else []
         sys.stdout.write(b"".join(tail).decode(errors="replace"))
@@ -244,7 +301,9 @@ def logs(service: Positional[str], run_dir: str = "run", lines: int = 50, follow
                 time.sleep(0.2)
 
 
-def recording_command(action: str, run_dir: str = "run", url: str | None = None, task: str | None = None) -> list[dict]:
+def recording_command(
+    action: str, run_dir: str = "run", url: str | None = None, task: str | None = None
+) -> list[dict]:
     """Send ``start``/``stop`` to the recorder(s) through the status service; returns their replies.
 
     Raises:
@@ -262,8 +321,12 @@ def recording_command(action: str, run_dir: str = "run", url: str | None = None,
     return body["replies"]
 
 
-def record(action: Positional[Literal["start", "stop"]], url: str | None = None, run_dir: str = "run",
-           task: str | None = None) -> None:
+def record(
+    action: Positional[Literal["start", "stop"]],
+    url: str | None = None,
+    run_dir: str = "run",
+    task: str | None = None,
+) -> None:
     """Start or stop a recording episode through the status service (needs its control token).
 
     The token comes from $BIFROST_STATUS_TOKEN, else the run directory's ``token`` file
@@ -291,18 +354,29 @@ def bus_from_run_dir(bus: BusConfig, run_dir: str) -> BusConfig:
     profile = settings.get("ZENOH_CLIENT") or None
     if profile and not Path(profile).is_absolute():
         profile = str(repo_root() / profile)
-    base = BusConfig(robot_id=settings.get("ROBOT_ID") or BusConfig.robot_id,
-                     connect=(settings["CONNECT"],) if settings.get("CONNECT") else BusConfig.connect,
-                     config_file=profile if profile and Path(profile).is_file() else None)
+    base = BusConfig(
+        robot_id=settings.get("ROBOT_ID") or BusConfig.robot_id,
+        connect=(settings["CONNECT"],) if settings.get("CONNECT") else BusConfig.connect,
+        config_file=profile if profile and Path(profile).is_file() else None,
+    )
     default = BusConfig()
-    given = {f.name: getattr(bus, f.name) for f in dataclasses.fields(bus)
-             if getattr(bus, f.name) != getattr(default, f.name)}
+    given = {
+        f.name: getattr(bus, f.name)
+        for f in dataclasses.fields(bus)
+        if getattr(bus, f.name) != getattr(default, f.name)
+    }
     return dataclasses.replace(base, **given)
 
 
-def safety_command(action: Literal["estop", "rearm"], bus: BusConfig, reason: str = "operator",
-                   timeout_s: float = 3.0, repeats: int = 3, repeat_period_s: float = 0.025,
-                   robot_service: str = "robot") -> dict:
+def safety_command(
+    action: Literal["estop", "rearm"],
+    bus: BusConfig,
+    reason: str = "operator",
+    timeout_s: float = 3.0,
+    repeats: int = 3,
+    repeat_period_s: float = 0.025,
+    robot_service: str = "robot",
+) -> dict:
     """Publish a :class:`~common.messages.SafetyCommand` and wait for the robot bridge to confirm it.
 
     The same command (one ``stamp_ns``) goes out ``repeats`` times, ``repeat_period_s`` [s]
@@ -340,8 +414,14 @@ def safety_command(action: Literal["estop", "rearm"], bus: BusConfig, reason: st
             done.set()
 
     try:
-        beats = Subscriber(session, HEARTBEAT, HEARTBEAT.key(bus.robot_id, service="*"), ErrorCounter(),
-                           callback=on_beat, newest_only=True)
+        beats = Subscriber(
+            session,
+            HEARTBEAT,
+            HEARTBEAT.key(bus.robot_id, service="*"),
+            ErrorCounter(),
+            callback=on_beat,
+            newest_only=True,
+        )
         pub = Publisher(session, SAFETY, SAFETY.key(bus.robot_id), "bifrost-cli")
         msg = SafetyCommand(stamp_ns=now_ns(), action=action, reason=reason)
         t_first[0] = time.monotonic()
@@ -354,30 +434,50 @@ def safety_command(action: Literal["estop", "rearm"], bus: BusConfig, reason: st
         pub.close()
     finally:
         session.close()
-    return {"confirmed": done.is_set(), "confirm_ms": confirm_ms[0], "sent": repeats, "heartbeats": seen["n"],
-            "estop": seen["estop"], "damping": seen["damping"], "controller_state": seen["controller"],
-            "key": SAFETY.key(bus.robot_id)}
+    return {
+        "confirmed": done.is_set(),
+        "confirm_ms": confirm_ms[0],
+        "sent": repeats,
+        "heartbeats": seen["n"],
+        "estop": seen["estop"],
+        "damping": seen["damping"],
+        "controller_state": seen["controller"],
+        "key": SAFETY.key(bus.robot_id),
+    }
 
 
-def _safety(action: Literal["estop", "rearm"], bus: BusConfig, run_dir: str, reason: str, timeout_s: float) -> None:
+def _safety(
+    action: Literal["estop", "rearm"], bus: BusConfig, run_dir: str, reason: str, timeout_s: float
+) -> None:
     cfg = bus_from_run_dir(bus, run_dir)
     out = safety_command(action, cfg, reason, timeout_s)
     what = "e-stop latched" if action == "estop" else "e-stop cleared"
     hb_key = HEARTBEAT.key(cfg.robot_id, service="robot")
     if not out["confirmed"]:
         if out["heartbeats"]:
-            raise SystemExit(f"bifrost {action}: sent {out['sent']}x on {out['key']}, but the robot bridge did not "
-                             f"confirm within {timeout_s:g} s: its {out['heartbeats']} heartbeat(s) on {hb_key} "
-                             f"still say estop={out['estop']} (does this bridge handle safety commands?)")
-        raise SystemExit(f"bifrost {action}: sent {out['sent']}x on {out['key']}, but no robot bridge confirmed "
-                         f"within {timeout_s:g} s: no heartbeat on {hb_key} (is the stack up and reachable at "
-                         f"{', '.join(cfg.connect) or cfg.config_file}?)")
+            raise SystemExit(
+                f"bifrost {action}: sent {out['sent']}x on {out['key']}, but the robot bridge did not "
+                f"confirm within {timeout_s:g} s: its {out['heartbeats']} heartbeat(s) on {hb_key} "
+                f"still say estop={out['estop']} (does this bridge handle safety commands?)"
+            )
+        raise SystemExit(
+            f"bifrost {action}: sent {out['sent']}x on {out['key']}, but no robot bridge confirmed "
+            f"within {timeout_s:g} s: no heartbeat on {hb_key} (is the stack up and reachable at "
+            f"{', '.join(cfg.connect) or cfg.config_file}?)"
+        )
     ctrl = f"; controller {out['controller_state']}" if out["controller_state"] else ""
     damping = {True: "; bridge damping", False: "; bridge not damping"}.get(out["damping"], "")
-    print(f"robot {cfg.robot_id}: {what} (robot bridge confirmed after {out['confirm_ms']:.0f} ms){damping}{ctrl}")
+    print(
+        f"robot {cfg.robot_id}: {what} (robot bridge confirmed after {out['confirm_ms']:.0f} ms){damping}{ctrl}"
+    )
 
 
-def estop(bus: BusConfig = BusConfig(), run_dir: str = "run", reason: str = "operator", timeout_s: float = 3.0) -> None:
+def estop(
+    bus: BusConfig = BusConfig(),
+    run_dir: str = "run",
+    reason: str = "operator",
+    timeout_s: float = 3.0,
+) -> None:
     """Latch the e-stop: the robot bridge damps, whatever the controller does; from any host on the bus.
 
     Exits non-zero unless the robot bridge's heartbeat confirms the latch within ``timeout_s``.
@@ -391,7 +491,12 @@ def estop(bus: BusConfig = BusConfig(), run_dir: str = "run", reason: str = "ope
     _safety("estop", bus, run_dir, reason, timeout_s)
 
 
-def rearm(bus: BusConfig = BusConfig(), run_dir: str = "run", reason: str = "operator", timeout_s: float = 3.0) -> None:
+def rearm(
+    bus: BusConfig = BusConfig(),
+    run_dir: str = "run",
+    reason: str = "operator",
+    timeout_s: float = 3.0,
+) -> None:
     """Clear the e-stop; the controller ramps back in from the robot's pose.
 
     Exits non-zero unless the robot bridge's heartbeat confirms the clear within ``timeout_s``.
@@ -429,17 +534,24 @@ def render(out_dir: str | None = None, check: bool = False) -> None:
 
 #: Subcommands that hand their arguments to a service's own tool (its --help is the tool's).
 FORWARD = {
-    "replay": ("services.recorder.replay", "Replay an mcap recording onto the bus (services.recorder.replay)."),
-    "export": ("services.policy.dataset", "Export mcap recordings to the policy's training store "
-                                          "(services.policy.dataset)."),
+    "replay": (
+        "services.recorder.replay",
+        "Replay an mcap recording onto the bus (services.recorder.replay).",
+    ),
+    "export": (
+        "services.policy.dataset",
+        "Export mcap recordings to the policy's training store (services.policy.dataset).",
+    ),
 }
 
 
 def _forward(name: str, argv: list[str]) -> int:
     module, _ = FORWARD[name]
     if importlib.util.find_spec(module) is None:
-        print(f"`bifrost {name}` runs `python -m {module}`, which is not installed in this checkout",
-              file=sys.stderr)
+        print(
+            f"`bifrost {name}` runs `python -m {module}`, which is not installed in this checkout",
+            file=sys.stderr,
+        )
         return 2
     return subprocess.call([sys.executable, "-m", module, *argv], cwd=os.getcwd())
 
@@ -448,17 +560,28 @@ def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in FORWARD:
         raise SystemExit(_forward(argv[0], argv[1:]))
-    commands = {"up": up, "down": down, "status": status, "logs": logs, "record": record, "estop": estop,
-                "rearm": rearm, "render": render}
+    commands = {
+        "up": up,
+        "down": down,
+        "status": status,
+        "logs": logs,
+        "record": record,
+        "estop": estop,
+        "rearm": rearm,
+        "render": render,
+    }
     # Forwarded commands appear in --help as stubs; their own --help is the tool's.
     for name, (module, doc) in FORWARD.items():
+
         def stub(args: Positional[tuple[str, ...]] = (), _name=name) -> None:
             raise SystemExit(_forward(_name, list(args)))
+
         stub.__doc__ = f"{doc} Arguments are passed through; `bifrost {name} --help` shows them."
         commands[name] = stub
     try:
-        tyro.extras.subcommand_cli_from_dict(commands, prog="bifrost", args=argv,
-                                             description=__doc__.split("\n\n")[0])
+        tyro.extras.subcommand_cli_from_dict(
+            commands, prog="bifrost", args=argv, description=__doc__.split("\n\n")[0]
+        )
     except (BifrostError, SupervisorError) as err:
         raise SystemExit(f"bifrost: {err}") from None
 

@@ -19,7 +19,16 @@ from dataclasses import dataclass, field
 
 from common.errors import ConfigError
 
-__all__ = ["PROFILES", "PROGRAMS", "SECURE_SETTINGS", "SETTINGS", "Profile", "Program", "get_profile", "render_supervisor"]
+__all__ = [
+    "PROFILES",
+    "PROGRAMS",
+    "SECURE_SETTINGS",
+    "SETTINGS",
+    "Profile",
+    "Program",
+    "get_profile",
+    "render_supervisor",
+]
 
 
 @dataclass(frozen=True)
@@ -51,35 +60,96 @@ class Program:
         return f"ZENOH_{self.name.upper()}"
 
     def argv(self) -> tuple[str, ...]:
-        common = ("--bus.robot-id", "{ROBOT_ID}", "--bus.connect", "{CONNECT}",
-                  "--bus.config-file", "{" + self.zenoh + "}") if self.bus else ()
+        common = (
+            (
+                "--bus.robot-id",
+                "{ROBOT_ID}",
+                "--bus.connect",
+                "{CONNECT}",
+                "--bus.config-file",
+                "{" + self.zenoh + "}",
+            )
+            if self.bus
+            else ()
+        )
         return common + self.args
 
 
-PROGRAMS: dict[str, Program] = {p.name: p for p in (
-    # SCHED_FIFO priorities of the control path (controller > robot bridge > router > SKR): on a
-    # loaded 2-core host the 50 Hz tick misses its 2 ms jitter budget without them
-    # (benchmarks/controller_timing.py). Without the privilege a service warns and runs normally.
-    Program("router", "common.router", None,
+PROGRAMS: dict[str, Program] = {
+    p.name: p
+    for p in (
+        # SCHED_FIFO priorities of the control path (controller > robot bridge > router > SKR): on a
+        # loaded 2-core host the 50 Hz tick misses its 2 ms jitter budget without them
+        # (benchmarks/controller_timing.py). Without the privilege a service warns and runs normally.
+        Program(
+            "router",
+            "common.router",
+            None,
             ("--listen", "{LISTEN}", "--config", "{ZENOH_ROUTER}", "--rt-priority", "40"),
-            bus=False, priority=10, startsecs=1),
-    Program("robot", "services.robot", "services.robot.service:RobotServiceConfig",
-            ("--backend", "{ROBOT_BACKEND}", "--rt-priority", "45"), priority=20),
-    Program("controller", "services.controller", "services.controller.config:ControllerConfig",
-            ("--rt-priority", "50"), priority=30),
-    Program("retarget", "services.retarget", "services.retarget.service:RetargetConfig",
-            ("--rt-priority", "30"), priority=40),
-    Program("capture", "services.capture", "services.capture.service:CaptureConfig",
-            ("--sources", "sim"), priority=50),
-    Program("recorder", "services.recorder", "services.recorder.service:RecorderConfig",
-            ("--out-dir", "{RECORDINGS}", "{RECORDER_AUTOSTART}"), priority=60),
-    Program("policy", "services.policy", "services.policy.config:ServiceConfig",
-            ("--checkpoint", "{POLICY_CHECKPOINT}"), priority=70),
-    Program("status", "services.status", "services.status.config:StatusConfig",
-            ("--host", "{STATUS_HOST}", "--port", "{STATUS_PORT}",
-             "--uds", "{RUN_DIR}/status.sock", "--supervisor-url", "unix://{RUN_DIR}/supervisor.sock"),
-            priority=90),
-)}
+            bus=False,
+            priority=10,
+            startsecs=1,
+        ),
+        Program(
+            "robot",
+            "services.robot",
+            "services.robot.service:RobotServiceConfig",
+            ("--backend", "{ROBOT_BACKEND}", "--rt-priority", "45"),
+            priority=20,
+        ),
+        Program(
+            "controller",
+            "services.controller",
+            "services.controller.config:ControllerConfig",
+            ("--rt-priority", "50"),
+            priority=30,
+        ),
+        Program(
+            "retarget",
+            "services.retarget",
+            "services.retarget.service:RetargetConfig",
+            ("--rt-priority", "30"),
+            priority=40,
+        ),
+        Program(
+            "capture",
+            "services.capture",
+            "services.capture.service:CaptureConfig",
+            ("--sources", "sim"),
+            priority=50,
+        ),
+        Program(
+            "recorder",
+            "services.recorder",
+            "services.recorder.service:RecorderConfig",
+            ("--out-dir", "{RECORDINGS}", "{RECORDER_AUTOSTART}"),
+            priority=60,
+        ),
+        Program(
+            "policy",
+            "services.policy",
+            "services.policy.config:ServiceConfig",
+            ("--checkpoint", "{POLICY_CHECKPOINT}"),
+            priority=70,
+        ),
+        Program(
+            "status",
+            "services.status",
+            "services.status.config:StatusConfig",
+            (
+                "--host",
+                "{STATUS_HOST}",
+                "--port",
+                "{STATUS_PORT}",
+                "--uds",
+                "{RUN_DIR}/status.sock",
+                "--supervisor-url",
+                "unix://{RUN_DIR}/supervisor.sock",
+            ),
+            priority=90,
+        ),
+    )
+}
 
 
 #: Settings every profile provides (name → default). ``ROOT``, ``PYTHON`` and ``RUN_DIR``
@@ -143,40 +213,63 @@ class Profile:
         return tuple(p for p in self.programs if PROGRAMS[p].bus and p != "status")
 
     def resolved(self, overrides: dict[str, str] | None = None) -> dict[str, str]:
-        values = {**SETTINGS, **self.settings, **{k: v for k, v in (overrides or {}).items() if v is not None}}
+        values = {
+            **SETTINGS,
+            **self.settings,
+            **{k: v for k, v in (overrides or {}).items() if v is not None},
+        }
         for program in PROGRAMS.values():
             if program.bus and not values[program.zenoh]:
                 values[program.zenoh] = values["ZENOH_CLIENT"]
         missing = [k for k in self.required if not values.get(k)]
         if missing:
-            raise ConfigError(f"profile {self.name!r} needs {', '.join(missing)}: "
-                              + ", ".join(f"--{k.lower().replace('_', '-')}" for k in missing))
+            raise ConfigError(
+                f"profile {self.name!r} needs {', '.join(missing)}: "
+                + ", ".join(f"--{k.lower().replace('_', '-')}" for k in missing)
+            )
         return values
 
 
-PROFILES: dict[str, Profile] = {p.name: p for p in (
-    Profile("sim", "everything on one host with the MuJoCo G1 and the simulated demonstrator",
+PROFILES: dict[str, Profile] = {
+    p.name: p
+    for p in (
+        Profile(
+            "sim",
+            "everything on one host with the MuJoCo G1 and the simulated demonstrator",
             ("router", "capture", "retarget", "robot", "controller", "recorder", "status"),
             # λ_leg is the operator's calibration (paper: leg-length difference to the G1): the
             # simulated operator's pelvis stands at 0.95 m, the G1's at ~0.75 m (TWIST2's default).
-            args={"retarget": ("--skr.leg-scale", "0.82")}),
-    Profile("robot", "router, SKR, 50 Hz controller, recorder and status next to a real G1",
+            args={"retarget": ("--skr.leg-scale", "0.82")},
+        ),
+        Profile(
+            "robot",
+            "router, SKR, 50 Hz controller, recorder and status next to a real G1",
             ("router", "retarget", "robot", "controller", "recorder", "status"),
-            settings={"LISTEN": "tcp/0.0.0.0:7447", "ROBOT_BACKEND": "unitree",
-                      "ZENOH_ROUTER": "deploy/zenoh/multi_host_router.json5",
-                      "ZENOH_CLIENT": "deploy/zenoh/multi_host_client.json5"}),
-    Profile("gpu", "the diffusion policy on a GPU host, a client of the robot's router",
+            settings={
+                "LISTEN": "tcp/0.0.0.0:7447",
+                "ROBOT_BACKEND": "unitree",
+                "ZENOH_ROUTER": "deploy/zenoh/multi_host_router.json5",
+                "ZENOH_CLIENT": "deploy/zenoh/multi_host_client.json5",
+            },
+        ),
+        Profile(
+            "gpu",
+            "the diffusion policy on a GPU host, a client of the robot's router",
             ("policy",),
             settings={"CONNECT": "", "ZENOH_CLIENT": "deploy/zenoh/multi_host_client.json5"},
-            required=("CONNECT",)),
-)}
+            required=("CONNECT",),
+        ),
+    )
+}
 
 
 def get_profile(name: str) -> Profile:
     try:
         return PROFILES[name]
     except KeyError:
-        raise ConfigError(f"profile {name!r} does not exist; profiles: {', '.join(PROFILES)}") from None
+        raise ConfigError(
+            f"profile {name!r} does not exist; profiles: {', '.join(PROFILES)}"
+        ) from None
 
 
 _SETTING = re.compile(r"\{([A-Z_]+)\}")
@@ -184,11 +277,13 @@ _SETTING = re.compile(r"\{([A-Z_]+)\}")
 
 def expand(text: str, values: dict[str, str] | None = None) -> str:
     """``{NAME}`` → the value (when given) or supervisord's ``%(ENV_BIFROST_NAME)s``."""
+
     def sub(m: re.Match) -> str:
         name = m.group(1)
         if name not in SETTINGS:
             raise ConfigError(f"setting {name!r} is unknown; settings: {', '.join(SETTINGS)}")
         return values[name] if values is not None else f"%(ENV_BIFROST_{name})s"
+
     return _SETTING.sub(sub, text)
 
 

@@ -19,9 +19,8 @@ import xmlrpc.client
 from dataclasses import dataclass
 from pathlib import Path
 
-from common.errors import BifrostError, ConfigError
-
 from bifrost_cli.profiles import PROGRAMS, Profile, get_profile, render_supervisor
+from common.errors import BifrostError, ConfigError
 
 __all__ = ["RunDir", "SupervisorError", "down", "repo_root", "up"]
 
@@ -40,8 +39,10 @@ def repo_root() -> Path:
     cwd = Path.cwd()
     if (cwd / "deploy").is_dir():
         return cwd
-    raise ConfigError(f"cannot find the bifrost checkout (a directory with deploy/) at {here} or {cwd}; "
-                      "run bifrost from the repository root")
+    raise ConfigError(
+        f"cannot find the bifrost checkout (a directory with deploy/) at {here} or {cwd}; "
+        "run bifrost from the repository root"
+    )
 
 
 @dataclass(frozen=True)
@@ -106,9 +107,15 @@ class RunDir:
         return self.rpc().supervisor.getAllProcessInfo()
 
 
-def up(profile_name: str | Profile = "sim", run_dir: str | os.PathLike = "run", *, foreground: bool = False,
-       overrides: dict[str, str] | None = None, timeout_s: float = 20.0,
-       launcher: tuple[str, ...] = ()) -> RunDir:
+def up(
+    profile_name: str | Profile = "sim",
+    run_dir: str | os.PathLike = "run",
+    *,
+    foreground: bool = False,
+    overrides: dict[str, str] | None = None,
+    timeout_s: float = 20.0,
+    launcher: tuple[str, ...] = (),
+) -> RunDir:
     """Start supervisord with a profile; returns once it answers on its socket.
 
     Args:
@@ -126,11 +133,14 @@ def up(profile_name: str | Profile = "sim", run_dir: str | os.PathLike = "run", 
     profile = profile_name if isinstance(profile_name, Profile) else get_profile(profile_name)
     run = RunDir.at(run_dir)
     if (pid := run.pid()) is not None:
-        raise SupervisorError(f"bifrost already runs in {run.path} (supervisord pid {pid}); "
-                              f"`bifrost down --run-dir {run_dir}` first")
+        raise SupervisorError(
+            f"bifrost already runs in {run.path} (supervisord pid {pid}); "
+            f"`bifrost down --run-dir {run_dir}` first"
+        )
     root = repo_root()
-    values = profile.resolved({**(overrides or {}), "ROOT": str(root), "PYTHON": sys.executable,
-                               "RUN_DIR": str(run.path)})
+    values = profile.resolved(
+        {**(overrides or {}), "ROOT": str(root), "PYTHON": sys.executable, "RUN_DIR": str(run.path)}
+    )
     zenoh_profiles = [key for key in values if key.startswith("ZENOH_")]
     for key in (*zenoh_profiles, "RECORDINGS", "POLICY_CHECKPOINT"):
         if values[key] and not os.path.isabs(values[key]):
@@ -153,8 +163,10 @@ def up(profile_name: str | Profile = "sim", run_dir: str | os.PathLike = "run", 
         os.execvpe(cmd[0], cmd + ["-n"], env)
     out = subprocess.run(cmd, env=env, cwd=root, capture_output=True, text=True, timeout=timeout_s)
     if out.returncode != 0:
-        raise SupervisorError(f"supervisord did not start (exit {out.returncode}): {out.stderr.strip() or out.stdout.strip()}"
-                              f"; see {run.logs / 'supervisord.log'}")
+        raise SupervisorError(
+            f"supervisord did not start (exit {out.returncode}): {out.stderr.strip() or out.stdout.strip()}"
+            f"; see {run.logs / 'supervisord.log'}"
+        )
     deadline = time.monotonic() + timeout_s
     while True:
         try:
@@ -163,8 +175,10 @@ def up(profile_name: str | Profile = "sim", run_dir: str | os.PathLike = "run", 
         except (OSError, xmlrpc.client.Error):
             pass
         if time.monotonic() > deadline:
-            raise SupervisorError(f"supervisord did not answer on {run.sock} within {timeout_s} s; "
-                                  f"see {run.logs / 'supervisord.log'}")
+            raise SupervisorError(
+                f"supervisord did not answer on {run.sock} within {timeout_s} s; "
+                f"see {run.logs / 'supervisord.log'}"
+            )
         time.sleep(0.1)
 
 
@@ -182,7 +196,9 @@ def down(run_dir: str | os.PathLike = "run", timeout_s: float = 30.0) -> bool:
     while run.pid() is not None:
         if time.monotonic() > deadline:
             os.kill(pid, signal.SIGKILL)
-            raise SupervisorError(f"supervisord (pid {pid}) did not stop within {timeout_s} s; killed it")
+            raise SupervisorError(
+                f"supervisord (pid {pid}) did not stop within {timeout_s} s; killed it"
+            )
         time.sleep(0.1)
     return True
 

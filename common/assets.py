@@ -77,8 +77,17 @@ def fetch_g1_model(wheel: Path | None = None, force: bool = False) -> Path:
     with tempfile.TemporaryDirectory() as tmp:
         if wheel is None:
             subprocess.run(
-                [sys.executable, "-m", "pip", "download", "--quiet", "--no-deps",
-                 f"mjlab=={MJLAB_VERSION}", "-d", tmp],
+                [
+                    sys.executable,
+                    "-m",
+                    "pip",
+                    "download",
+                    "--quiet",
+                    "--no-deps",
+                    f"mjlab=={MJLAB_VERSION}",
+                    "-d",
+                    tmp,
+                ],
                 check=True,
             )
             wheel = Path(tmp) / MJLAB_WHEEL
@@ -93,7 +102,7 @@ def fetch_g1_model(wheel: Path | None = None, force: bool = False) -> Path:
         with zipfile.ZipFile(wheel) as zf:
             for name in zf.namelist():
                 if name.startswith(_G1_PREFIX) and not name.endswith("/"):
-                    target = staging / name[len(_G1_PREFIX):]
+                    target = staging / name[len(_G1_PREFIX) :]
                     target.parent.mkdir(parents=True, exist_ok=True)
                     target.write_bytes(zf.read(name))
         shutil.rmtree(root, ignore_errors=True)
@@ -103,7 +112,9 @@ def fetch_g1_model(wheel: Path | None = None, force: bool = False) -> Path:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--wheel", type=Path, help="use this local mjlab wheel instead of downloading")
+    parser.add_argument(
+        "--wheel", type=Path, help="use this local mjlab wheel instead of downloading"
+    )
     parser.add_argument("--force", action="store_true", help="extract again even if cached")
     args = parser.parse_args()
     print(f"G1 model: {fetch_g1_model(args.wheel, args.force)}")

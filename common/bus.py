@@ -30,9 +30,10 @@ import os
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Generic, TypeVar
+from typing import Generic, TypeVar
 
 import zenoh
 
@@ -40,7 +41,15 @@ from common.errors import ConfigError, MessageError, StaleError
 from common.messages import Heartbeat, Message, decode, encode, now_ns
 from common.topics import HEARTBEAT, Topic, alive_key
 
-__all__ = ["Bus", "BusConfig", "Publisher", "RateMeter", "Subscriber", "open_session", "zenoh_config"]
+__all__ = [
+    "Bus",
+    "BusConfig",
+    "Publisher",
+    "RateMeter",
+    "Subscriber",
+    "open_session",
+    "zenoh_config",
+]
 
 M = TypeVar("M", bound=Message)
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -92,11 +101,15 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
     if cfg.mode not in ("client", "peer", "router"):
         raise ConfigError(f"bus mode {cfg.mode!r} is not valid; valid modes: client, peer, router")
     if cfg.shared_memory is not None and cfg.shared_memory not in _SHARED_MEMORY:
-        raise ConfigError(f"shared_memory {cfg.shared_memory!r} is not valid; valid: {', '.join(_SHARED_MEMORY)}")
+        raise ConfigError(
+            f"shared_memory {cfg.shared_memory!r} is not valid; valid: {', '.join(_SHARED_MEMORY)}"
+        )
     if cfg.config_file:
         path = Path(cfg.config_file)
         if not path.is_file():
-            raise ConfigError(f"Zenoh profile {path} does not exist; profiles live in deploy/zenoh/")
+            raise ConfigError(
+                f"Zenoh profile {path} does not exist; profiles live in deploy/zenoh/"
+            )
         conf = zenoh.Config.from_file(str(path))
     else:
         conf = zenoh.Config()
@@ -109,9 +122,14 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
     if cfg.lease_ms is not None:
         conf.insert_json5("transport/link/tx/lease", str(int(cfg.lease_ms)))
     if cfg.drop_wait_us is not None:
-        conf.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(int(cfg.drop_wait_us)))
+        conf.insert_json5(
+            "transport/link/tx/queue/congestion_control/drop/wait_before_drop",
+            str(int(cfg.drop_wait_us)),
+        )
     if cfg.realtime_queue_batches is not None:
-        conf.insert_json5("transport/link/tx/queue/size/real_time", str(int(cfg.realtime_queue_batches)))
+        conf.insert_json5(
+            "transport/link/tx/queue/size/real_time", str(int(cfg.realtime_queue_batches))
+        )
     if cfg.shared_memory is not None:
         conf.insert_json5("transport/shared_memory/enabled", json.dumps(cfg.shared_memory != "off"))
         if cfg.shared_memory != "off":
@@ -182,8 +200,10 @@ class Publisher(Generic[M]):
     def put(self, msg: M) -> bytes:
         """Publish a message; returns the exact payload bytes sent."""
         if not isinstance(msg, self.topic.msg_type):
-            raise ConfigError(f"topic {self.topic.name!r} carries {self.topic.msg_type.__name__}, "
-                              f"not {type(msg).__name__}")
+            raise ConfigError(
+                f"topic {self.topic.name!r} carries {self.topic.msg_type.__name__}, "
+                f"not {type(msg).__name__}"
+            )
         self.seq += 1
         payload = encode(msg, seq=self.seq, source=self._source)
         self._pub.put(payload)
@@ -212,9 +232,16 @@ class Subscriber(Generic[M]):
             the policy's images) passes True.
     """
 
-    def __init__(self, session: zenoh.Session, topic: Topic, key: str, errors: ErrorCounter,
-                 callback: Callable[[M], None] | None = None, maxlen: int = 10_000,
-                 newest_only: bool | None = None):
+    def __init__(
+        self,
+        session: zenoh.Session,
+        topic: Topic,
+        key: str,
+        errors: ErrorCounter,
+        callback: Callable[[M], None] | None = None,
+        maxlen: int = 10_000,
+        newest_only: bool | None = None,
+    ):
         self.topic = topic
         self.key = key
         self.newest_only = topic.newest_only if newest_only is None else newest_only
@@ -277,7 +304,9 @@ class Subscriber(Generic[M]):
     def age_s(self) -> float:
         """Seconds since the newest sample arrived (inf if none)."""
         with self._cond:
-            return float("inf") if self._slot.msg is None else time.monotonic() - self._slot.received
+            return (
+                float("inf") if self._slot.msg is None else time.monotonic() - self._slot.received
+            )
 
     def wait(self, timeout_s: float) -> bool:
         """Block until there is something to read or ``timeout_s`` [s] passes.
@@ -329,7 +358,9 @@ class Bus:
         self.session = open_session(cfg)
         self.errors = ErrorCounter()
         self._token = self.session.liveliness().declare_token(alive_key(cfg.robot_id, service))
-        self._heartbeat = Publisher(self.session, HEARTBEAT, HEARTBEAT.key(cfg.robot_id, service=service), service)
+        self._heartbeat = Publisher(
+            self.session, HEARTBEAT, HEARTBEAT.key(cfg.robot_id, service=service), service
+        )
         self._started = time.monotonic()
         self._last_beat = 0.0
         self._closeables: list[Publisher | Subscriber] = []
@@ -343,14 +374,29 @@ class Bus:
         self._closeables.append(pub)
         return pub
 
-    def subscriber(self, topic: Topic, callback: Callable[[Message], None] | None = None,
-                   maxlen: int = 10_000, newest_only: bool | None = None, **fields: str) -> Subscriber:
-        sub = Subscriber(self.session, topic, self.key(topic, **fields), self.errors, callback, maxlen, newest_only)
+    def subscriber(
+        self,
+        topic: Topic,
+        callback: Callable[[Message], None] | None = None,
+        maxlen: int = 10_000,
+        newest_only: bool | None = None,
+        **fields: str,
+    ) -> Subscriber:
+        sub = Subscriber(
+            self.session,
+            topic,
+            self.key(topic, **fields),
+            self.errors,
+            callback,
+            maxlen,
+            newest_only,
+        )
         self._closeables.append(sub)
         return sub
 
-    def heartbeat(self, state: str = "running", *, period_s: float = 0.5, force: bool = False,
-                  **kwargs) -> bool:
+    def heartbeat(
+        self, state: str = "running", *, period_s: float = 0.5, force: bool = False, **kwargs
+    ) -> bool:
         """Publish a heartbeat if ``period_s`` [s] passed since the last; call it from the main loop.
 
         Keyword arguments are :class:`~common.messages.Heartbeat` fields (rates_hz,
@@ -364,10 +410,18 @@ class Bus:
         errors = self.errors.snapshot()
         errors.update(kwargs.pop("errors", {}))
         last_error = kwargs.pop("last_error", "") or self.errors.last
-        self._heartbeat.put(Heartbeat(
-            stamp_ns=now_ns(), service=self.service, state=state, pid=os.getpid(),
-            uptime_s=now - self._started, errors=errors, last_error=last_error, **kwargs,
-        ))
+        self._heartbeat.put(
+            Heartbeat(
+                stamp_ns=now_ns(),
+                service=self.service,
+                state=state,
+                pid=os.getpid(),
+                uptime_s=now - self._started,
+                errors=errors,
+                last_error=last_error,
+                **kwargs,
+            )
+        )
         return True
 
     def close(self, timeout_s: float = 1.0) -> None:
@@ -392,8 +446,11 @@ class Bus:
             except zenoh.ZError:
                 pass
         if stuck:
-            print(f"{self.service}: callbacks of {', '.join(stuck)} still running {timeout_s:.1f} s into close",
-                  file=sys.stderr, flush=True)
+            print(
+                f"{self.service}: callbacks of {', '.join(stuck)} still running {timeout_s:.1f} s into close",
+                file=sys.stderr,
+                flush=True,
+            )
         for item in self._closeables:
             if isinstance(item, Publisher):
                 try:

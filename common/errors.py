@@ -75,7 +75,9 @@ class StaleError(BifrostError):
     """The newest sample is older than the reader's max age."""
 
     def __init__(self, what: str, age_s: float, max_age_s: float):
-        super().__init__(f"{what} is stale: {age_s * 1e3:.1f} ms old, max age {max_age_s * 1e3:.1f} ms")
+        super().__init__(
+            f"{what} is stale: {age_s * 1e3:.1f} ms old, max age {max_age_s * 1e3:.1f} ms"
+        )
         self.what = what
         self.age_s = age_s
         self.max_age_s = max_age_s

@@ -50,17 +50,26 @@ class G1Kinematics:
         model = pin.buildModelFromMJCF(path)
         names = tuple(model.names[i] for i in range(2, model.njoints))
         if model.nq != NQ or names != JOINT_NAMES:
-            raise FrameError(f"{path} is not the 29-DoF G1 in SDK order (nq={model.nq}, joints={names})")
+            raise FrameError(
+                f"{path} is not the 29-DoF G1 in SDK order (nq={model.nq}, joints={names})"
+            )
         self._frame_ids: dict[Keypoint, int] = {}
         for kp in K7:
             parent_name = frames.parent[kp]
             if not model.existFrame(parent_name):
                 available = ", ".join(f.name for f in model.frames)
-                raise FrameError(f"keypoint {kp.value!r}: frame {parent_name!r} does not exist; available: {available}")
+                raise FrameError(
+                    f"keypoint {kp.value!r}: frame {parent_name!r} does not exist; available: {available}"
+                )
             parent = model.frames[model.getFrameId(parent_name)]
             offset = pin.SE3(np.eye(3), frames.offset(kp))
-            frame = pin.Frame(f"kp_{kp.value}", parent.parentJoint, model.getFrameId(parent_name),
-                              parent.placement * offset, pin.FrameType.OP_FRAME)
+            frame = pin.Frame(
+                f"kp_{kp.value}",
+                parent.parentJoint,
+                model.getFrameId(parent_name),
+                parent.placement * offset,
+                pin.FrameType.OP_FRAME,
+            )
             self._frame_ids[kp] = model.addFrame(frame, False)
         self.model = model
         self.data = model.createData()
@@ -94,7 +103,9 @@ class G1Kinematics:
         try:
             return self._frame_ids[Keypoint(kp)]
         except (KeyError, ValueError):
-            raise FrameError(f"unknown keypoint {kp!r}; available: {', '.join(k.value for k in K7)}") from None
+            raise FrameError(
+                f"unknown keypoint {kp!r}; available: {', '.join(k.value for k in K7)}"
+            ) from None
 
     def frame_ids(self, keypoints: Sequence[Keypoint]) -> tuple[int, ...]:
         return tuple(self.frame_id(kp) for kp in keypoints)
@@ -107,7 +118,9 @@ class G1Kinematics:
         pin.framesForwardKinematics(self.model, self.data, q_pin)
         return np.stack([self.data.oMf[self.frame_id(kp)].homogeneous for kp in keypoints])
 
-    def keypoint_poses_in_pelvis(self, q: np.ndarray, keypoints: Sequence[Keypoint] = K7) -> np.ndarray:
+    def keypoint_poses_in_pelvis(
+        self, q: np.ndarray, keypoints: Sequence[Keypoint] = K7
+    ) -> np.ndarray:
         """Poses (K, 4, 4) of ``keypoints`` in the current pelvis frame (eq. rel_decode's T^pel)."""
         poses = self.keypoint_poses(q, (Keypoint.PELVIS, *keypoints))
         return transform_inv(poses[0]) @ poses[1:]
@@ -125,8 +138,14 @@ class G1Kinematics:
         return np.array(out)
 
     # ------------------------------------------------------------------ IK inner loop (Pinocchio order)
-    def linearize(self, q_pin: np.ndarray, frame_ids: Sequence[int], pos_out: np.ndarray,
-                  rot_out: np.ndarray, jac_out: np.ndarray) -> None:
+    def linearize(
+        self,
+        q_pin: np.ndarray,
+        frame_ids: Sequence[int],
+        pos_out: np.ndarray,
+        rot_out: np.ndarray,
+        jac_out: np.ndarray,
+    ) -> None:
         """Poses and Jacobians of frames at ``q_pin`` (Pinocchio order), into preallocated arrays.
 
         Args:
@@ -146,10 +165,11 @@ class G1Kinematics:
             m = oMf[fid]
             pos_out[k] = m.translation
             rot_out[k] = m.rotation
-            jac_out[6 * k:6 * k + 6] = pin.getFrameJacobian(model, data, fid, _LWA)
+            jac_out[6 * k : 6 * k + 6] = pin.getFrameJacobian(model, data, fid, _LWA)
 
-    def forward(self, q_pin: np.ndarray, frame_ids: Sequence[int], pos_out: np.ndarray,
-                rot_out: np.ndarray) -> None:
+    def forward(
+        self, q_pin: np.ndarray, frame_ids: Sequence[int], pos_out: np.ndarray, rot_out: np.ndarray
+    ) -> None:
         """Poses of frames at ``q_pin`` (Pinocchio order), no Jacobians."""
         pin.framesForwardKinematics(self.model, self.data, q_pin)
         oMf = self.data.oMf
@@ -172,11 +192,20 @@ class G1Kinematics:
         return pin.log3(rot)
 
     # ------------------------------------------------------------------ configurations
-    def configuration(self, joints: np.ndarray, root_pos: np.ndarray = (0.0, 0.0, 0.0),
-                      root_quat_wxyz: np.ndarray = (1.0, 0.0, 0.0, 0.0)) -> np.ndarray:
+    def configuration(
+        self,
+        joints: np.ndarray,
+        root_pos: np.ndarray = (0.0, 0.0, 0.0),
+        root_quat_wxyz: np.ndarray = (1.0, 0.0, 0.0, 0.0),
+    ) -> np.ndarray:
         """Assemble a 36-D configuration (project convention)."""
-        return np.concatenate([np.asarray(root_pos, float), np.asarray(root_quat_wxyz, float),
-                               np.asarray(joints, float)])
+        return np.concatenate(
+            [
+                np.asarray(root_pos, float),
+                np.asarray(root_quat_wxyz, float),
+                np.asarray(joints, float),
+            ]
+        )
 
     def place_on_floor(self, q: np.ndarray, floor_z_m: float = 0.0) -> np.ndarray:
         """Shift the root vertically so that the lower foot keypoint sits at ``floor_z_m``."""
@@ -206,8 +235,9 @@ def _rotz(yaw: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def random_stance(kin: G1Kinematics, rng: np.random.Generator, crouch: float | None = None,
-                  max_tries: int = 50) -> np.ndarray:
+def random_stance(
+    kin: G1Kinematics, rng: np.random.Generator, crouch: float | None = None, max_tries: int = 50
+) -> np.ndarray:
     """A random kinematically feasible G1 configuration with both feet flat on z = 0.
 
     For tests and benchmarks (no self-collision check). The crouch depth is drawn in
@@ -233,7 +263,14 @@ def random_stance(kin: G1Kinematics, rng: np.random.Generator, crouch: float | N
         ankle = np.clip(-0.8 * c + rng.normal(0, 0.1), -0.8, 0.4)
         lean = rng.uniform(-0.3, 0.4)  # root pitch forward
         hip = -(knee + ankle) - lean
-        j[0:6] = (hip, rng.uniform(-0.1, 0.3), rng.uniform(-0.3, 0.3), knee, ankle, rng.uniform(-0.15, 0.15))
+        j[0:6] = (
+            hip,
+            rng.uniform(-0.1, 0.3),
+            rng.uniform(-0.3, 0.3),
+            knee,
+            ankle,
+            rng.uniform(-0.15, 0.15),
+        )
         j[6:12] = j[0:6] * (1, -1, -1, 1, 1, -1) + rng.normal(0, 0.03, 6)
         mid, half = (lo[12:] + hi[12:]) / 2, (hi[12:] - lo[12:]) / 2
         j[12:] = mid + rng.uniform(-0.9, 0.9, NUM_JOINTS - 12) * half
@@ -275,7 +312,9 @@ def random_stance(kin: G1Kinematics, rng: np.random.Generator, crouch: float | N
     raise FrameError(f"no feasible stance found in {max_tries} draws")
 
 
-def smooth_stance_trajectory(kin: G1Kinematics, n: int, dt_s: float = 1 / 90, seed: int = 0) -> np.ndarray:
+def smooth_stance_trajectory(
+    kin: G1Kinematics, n: int, dt_s: float = 1 / 90, seed: int = 0
+) -> np.ndarray:
     """A smooth, kinematically feasible trajectory (n, 36) with both feet flat on z = 0.
 
     For tests and benchmarks. The legs are mirror-symmetric and move in pitch only (hip,
@@ -297,16 +336,19 @@ def smooth_stance_trajectory(kin: G1Kinematics, n: int, dt_s: float = 1 / 90, se
         ankle = -0.1 - 0.6 * c
         lean = 0.25 * c
         hip = -(knee + ankle) - lean
-        j = mid + 0.7 * half * 0.5 * (np.sin(2 * np.pi * freq[0] * ti + phase[0])
-                                      + np.sin(2 * np.pi * freq[1] * ti + phase[1]))
+        j = mid + 0.7 * half * 0.5 * (
+            np.sin(2 * np.pi * freq[0] * ti + phase[0])
+            + np.sin(2 * np.pi * freq[1] * ti + phase[1])
+        )
         j[12:15] *= 0.5
         j[0:12] = 0.0
         j[[0, 6]] = hip
         j[[3, 9]] = knee
         j[[4, 10]] = ankle
         yaw = 0.3 * np.sin(2 * np.pi * 0.05 * ti)
-        r_root = _rotz(yaw) @ np.array([[np.cos(lean), 0, np.sin(lean)], [0, 1, 0], [-np.sin(lean), 0, np.cos(lean)]])
+        r_root = _rotz(yaw) @ np.array(
+            [[np.cos(lean), 0, np.sin(lean)], [0, 1, 0], [-np.sin(lean), 0, np.cos(lean)]]
+        )
         root = (0.1 * np.sin(2 * np.pi * 0.07 * ti), 0.05 * np.sin(2 * np.pi * 0.05 * ti), 0.8)
         out[i] = kin.place_on_floor(kin.configuration(j, root, quat_from_mat(r_root)))
     return out
-

@@ -56,8 +56,11 @@ def join_threads(timeout_s: float) -> list[str]:
     for thread in threading.enumerate():
         if thread is not threading.current_thread() and not thread.daemon:
             thread.join(max(0.0, deadline - time.monotonic()))
-    return [t.name for t in threading.enumerate()
-            if t is not threading.current_thread() and not t.daemon and t.is_alive()]
+    return [
+        t.name
+        for t in threading.enumerate()
+        if t is not threading.current_thread() and not t.daemon and t.is_alive()
+    ]
 
 
 @contextlib.contextmanager
@@ -88,8 +91,12 @@ def bounded_exit(join_timeout_s: float = 1.0) -> Iterator[None]:
         code = 1
     stuck = join_threads(join_timeout_s)
     if stuck:
-        print(f"{os.path.basename(sys.argv[0])}: threads {', '.join(stuck)} still running {join_timeout_s:.1f} s "
-              f"after the service stopped; exiting with {code}", file=sys.stderr, flush=True)
+        print(
+            f"{os.path.basename(sys.argv[0])}: threads {', '.join(stuck)} still running {join_timeout_s:.1f} s "
+            f"after the service stopped; exiting with {code}",
+            file=sys.stderr,
+            flush=True,
+        )
     atexit._run_exitfuncs()
     for stream in (sys.stdout, sys.stderr):
         try:

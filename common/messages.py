@@ -108,7 +108,9 @@ class Message:
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
         if not isinstance(self.stamp_ns, int) or self.stamp_ns < 0:
-            raise ShapeError(f"{self.SCHEMA}.stamp_ns must be a non-negative int, got {self.stamp_ns!r}")
+            raise ShapeError(
+                f"{self.SCHEMA}.stamp_ns must be a non-negative int, got {self.stamp_ns!r}"
+            )
         if not isinstance(self.seq, int) or not isinstance(self.source, str):
             raise ShapeError(f"{self.SCHEMA}: seq must be an int and source a str")
         self.validate()
@@ -146,7 +148,9 @@ def _as_array(schema: str, name: str, value: Any, spec: ArraySpec) -> np.ndarray
     return np.array(arr, dtype=target)  # an owned copy, frozen by the caller
 
 
-def _check_shape(schema: str, name: str, arr: np.ndarray, spec: ArraySpec, dims: dict[str, int]) -> None:
+def _check_shape(
+    schema: str, name: str, arr: np.ndarray, spec: ArraySpec, dims: dict[str, int]
+) -> None:
     expected = tuple(dims.get(d, -1) if isinstance(d, str) else d for d in spec.shape)
     ok = arr.ndim == len(spec.shape)
     if ok:
@@ -186,7 +190,9 @@ class KeypointFrame(Message):
 
     def validate(self) -> None:
         if len(self.pos_m) not in (5, 7):
-            raise ShapeError(f"{self.SCHEMA} carries {len(self.pos_m)} keypoints; valid layouts: 5 (K5), 7 (K7)")
+            raise ShapeError(
+                f"{self.SCHEMA} carries {len(self.pos_m)} keypoints; valid layouts: 5 (K5), 7 (K7)"
+            )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -217,7 +223,9 @@ class CameraFrame(Message):
         if self.side not in ("left", "right"):
             raise ShapeError(f"{self.SCHEMA}.side is {self.side!r}; valid sides: left, right")
         if self.encoding not in ("jpeg", "png"):
-            raise ShapeError(f"{self.SCHEMA}.encoding is {self.encoding!r}; valid encodings: jpeg, png")
+            raise ShapeError(
+                f"{self.SCHEMA}.encoding is {self.encoding!r}; valid encodings: jpeg, png"
+            )
         if not isinstance(self.data, bytes) or not self.data:
             raise ShapeError(f"{self.SCHEMA}.data must be non-empty bytes")
 
@@ -332,7 +340,9 @@ class SafetyCommand(Message):
 
     def validate(self) -> None:
         if self.action not in self.ACTIONS:
-            raise ShapeError(f"{self.SCHEMA}.action is {self.action!r}; valid actions: {', '.join(self.ACTIONS)}")
+            raise ShapeError(
+                f"{self.SCHEMA}.action is {self.action!r}; valid actions: {', '.join(self.ACTIONS)}"
+            )
         if not isinstance(self.reason, str):
             raise ShapeError(f"{self.SCHEMA}.reason must be a str")
 
@@ -364,7 +374,9 @@ class ActionChunk(Message):
 
     def validate(self) -> None:
         if self.pos_m.shape[1] not in (5, 7):
-            raise ShapeError(f"{self.SCHEMA} carries {self.pos_m.shape[1]} keypoints; valid layouts: 5, 7")
+            raise ShapeError(
+                f"{self.SCHEMA} carries {self.pos_m.shape[1]} keypoints; valid layouts: 5, 7"
+            )
         if np.any(np.diff(self.step_stamps_ns) <= 0):
             raise ShapeError(f"{self.SCHEMA}.step_stamps_ns must increase strictly")
 
@@ -440,8 +452,10 @@ def _unpack_array(schema: str, name: str, raw: Any, spec: ArraySpec) -> np.ndarr
         raise ShapeError(f"{schema}.{name} has invalid shape {shape!r}")
     data = raw["data"]
     if not isinstance(data, bytes) or len(data) != dtype.itemsize * int(np.prod(shape)):
-        raise ShapeError(f"{schema}.{name}: {len(data) if isinstance(data, bytes) else '?'} bytes "
-                         f"do not fill shape {shape} of {dtype}")
+        raise ShapeError(
+            f"{schema}.{name}: {len(data) if isinstance(data, bytes) else '?'} bytes "
+            f"do not fill shape {shape} of {dtype}"
+        )
     return np.frombuffer(data, dtype=dtype).reshape(shape)
 
 
@@ -468,7 +482,9 @@ def decode(data: bytes, expected: type[M] | None = None) -> M:
     if cls is None:
         raise SchemaError(f"unknown schema {name!r}; known schemas: {', '.join(sorted(SCHEMAS))}")
     if version != cls.VERSION:
-        raise SchemaError(f"{name} version {version!r} is not supported; this build speaks version {cls.VERSION}")
+        raise SchemaError(
+            f"{name} version {version!r} is not supported; this build speaks version {cls.VERSION}"
+        )
     if expected is not None and cls is not expected:
         raise SchemaError(f"expected {expected.SCHEMA}, got {name}")
     names = {f.name for f in dataclasses.fields(cls)}

@@ -28,8 +28,11 @@ def set_rt_priority(priority: int, who: str) -> bool:
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except (OSError, AttributeError) as err:
-        print(f"{who}: could not set SCHED_FIFO {priority} ({err}); running at normal priority",
-              file=sys.stderr, flush=True)
+        print(
+            f"{who}: could not set SCHED_FIFO {priority} ({err}); running at normal priority",
+            file=sys.stderr,
+            flush=True,
+        )
         return False
     return True
 

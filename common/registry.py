@@ -6,7 +6,8 @@ imported on first use (``load_builtins``) so that importing a package stays ligh
 
 from __future__ import annotations
 
-from typing import Any, Callable, Generic, TypeVar
+from collections.abc import Callable
+from typing import Any, Generic, TypeVar
 
 from common.errors import ConfigError
 
@@ -54,6 +55,8 @@ class Registry(Generic[T]):
         try:
             factory = self._entries[name]
         except KeyError:
-            raise ConfigError(f"{self._kind} {name!r} does not exist; available {self._plural}: "
-                              f"{', '.join(sorted(self._entries))}") from None
+            raise ConfigError(
+                f"{self._kind} {name!r} does not exist; available {self._plural}: "
+                f"{', '.join(sorted(self._entries))}"
+            ) from None
         return factory(**kwargs)

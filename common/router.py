@@ -19,14 +19,26 @@ __all__ = ["main"]
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="Run a Zenoh router for the bifrost bus.")
-    parser.add_argument("--listen", action="append", help=f"endpoint to listen on (default {DEFAULT_ENDPOINT})")
-    parser.add_argument("--connect", action="append", default=[], help="another router to connect to")
+    parser.add_argument(
+        "--listen", action="append", help=f"endpoint to listen on (default {DEFAULT_ENDPOINT})"
+    )
+    parser.add_argument(
+        "--connect", action="append", default=[], help="another router to connect to"
+    )
     parser.add_argument("--config", help="Zenoh JSON5 profile (deploy/zenoh/*.json5)")
-    parser.add_argument("--rt-priority", type=int, default=0,
-                        help="SCHED_FIFO priority (1-99) for the router; 0 keeps normal scheduling")
+    parser.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        help="SCHED_FIFO priority (1-99) for the router; 0 keeps normal scheduling",
+    )
     args = parser.parse_args(argv)
-    cfg = BusConfig(mode="router", listen=tuple(args.listen or [DEFAULT_ENDPOINT]),
-                    connect=tuple(args.connect), config_file=args.config)
+    cfg = BusConfig(
+        mode="router",
+        listen=tuple(args.listen or [DEFAULT_ENDPOINT]),
+        connect=tuple(args.connect),
+        config_file=args.config,
+    )
     set_rt_priority(args.rt_priority, "router")  # before Zenoh starts its threads: they inherit it
     stop = stop_on_signals()
     session = open_session(cfg)

@@ -32,9 +32,28 @@ from common.messages import (
 )
 
 __all__ = [
-    "ACTION_CHUNK", "CONTROL", "GRIPPER", "HEARTBEAT", "INPUT", "JOINT_COMMAND", "KEYPOINTS",
-    "LOWER_BODY", "QoS", "RECORDING", "REFERENCE", "ROBOT_CAMERA", "ROBOT_STATE", "TOPICS",
-    "SAFETY", "SAFETY_QOS", "Topic", "WRIST_CAMERA", "alive_key", "prefix", "recorder_control_key", "topic_for_key",
+    "ACTION_CHUNK",
+    "CONTROL",
+    "GRIPPER",
+    "HEARTBEAT",
+    "INPUT",
+    "JOINT_COMMAND",
+    "KEYPOINTS",
+    "LOWER_BODY",
+    "QoS",
+    "RECORDING",
+    "REFERENCE",
+    "ROBOT_CAMERA",
+    "ROBOT_STATE",
+    "TOPICS",
+    "SAFETY",
+    "SAFETY_QOS",
+    "Topic",
+    "WRIST_CAMERA",
+    "alive_key",
+    "prefix",
+    "recorder_control_key",
+    "topic_for_key",
 ]
 
 
@@ -56,15 +75,23 @@ class QoS:
         }
 
 
-CONTROL = QoS(zenoh.Priority.REAL_TIME, zenoh.CongestionControl.DROP, True, zenoh.Reliability.BEST_EFFORT)
-RECORDING = QoS(zenoh.Priority.DATA, zenoh.CongestionControl.BLOCK, False, zenoh.Reliability.RELIABLE)
+CONTROL = QoS(
+    zenoh.Priority.REAL_TIME, zenoh.CongestionControl.DROP, True, zenoh.Reliability.BEST_EFFORT
+)
+RECORDING = QoS(
+    zenoh.Priority.DATA, zenoh.CongestionControl.BLOCK, False, zenoh.Reliability.RELIABLE
+)
 # Operator inputs that SKR turns into references at once: reliable like a recording topic,
 # but express (Zenoh batches other samples for up to 1 ms at the publisher and again at
 # the router, which alone spent 2 of the 5 ms keypoint → reference budget).
-INPUT = QoS(zenoh.Priority.DATA_HIGH, zenoh.CongestionControl.BLOCK, True, zenoh.Reliability.RELIABLE)
+INPUT = QoS(
+    zenoh.Priority.DATA_HIGH, zenoh.CongestionControl.BLOCK, True, zenoh.Reliability.RELIABLE
+)
 # E-stop and re-arm: the highest priority and express like control, but reliable and never
 # dropped (an e-stop lost to congestion, or a re-arm overtaking it, is worse than a late one).
-SAFETY_QOS = QoS(zenoh.Priority.REAL_TIME, zenoh.CongestionControl.BLOCK, True, zenoh.Reliability.RELIABLE)
+SAFETY_QOS = QoS(
+    zenoh.Priority.REAL_TIME, zenoh.CongestionControl.BLOCK, True, zenoh.Reliability.RELIABLE
+)
 
 
 @dataclass(frozen=True)
@@ -90,7 +117,9 @@ class Topic:
         try:
             suffix = self.suffix.format(**fields)
         except KeyError as err:
-            raise ConfigError(f"topic {self.name!r} needs the key field {err.args[0]!r} ({self.suffix})") from None
+            raise ConfigError(
+                f"topic {self.name!r} needs the key field {err.args[0]!r} ({self.suffix})"
+            ) from None
         return f"{prefix(robot_id)}/{suffix}"
 
 
@@ -107,8 +136,17 @@ HEARTBEAT = Topic("heartbeat", "heartbeat/{service}", Heartbeat, RECORDING, Fals
 SAFETY = Topic("safety", "safety/command", SafetyCommand, SAFETY_QOS, False)
 
 TOPICS: tuple[Topic, ...] = (
-    KEYPOINTS, GRIPPER, WRIST_CAMERA, REFERENCE, LOWER_BODY, ROBOT_STATE, ROBOT_CAMERA,
-    JOINT_COMMAND, ACTION_CHUNK, HEARTBEAT, SAFETY,
+    KEYPOINTS,
+    GRIPPER,
+    WRIST_CAMERA,
+    REFERENCE,
+    LOWER_BODY,
+    ROBOT_STATE,
+    ROBOT_CAMERA,
+    JOINT_COMMAND,
+    ACTION_CHUNK,
+    HEARTBEAT,
+    SAFETY,
 )
 
 
@@ -133,9 +171,11 @@ def topic_for_key(robot_id: str, key: str) -> Topic | None:
     base = prefix(robot_id) + "/"
     if not key.startswith(base):
         return None
-    parts = key[len(base):].split("/")
+    parts = key[len(base) :].split("/")
     for topic in TOPICS:
         pattern = topic.suffix.split("/")
-        if len(pattern) == len(parts) and all(p.startswith("{") or p == s for p, s in zip(pattern, parts)):
+        if len(pattern) == len(parts) and all(
+            p.startswith("{") or p == s for p, s in zip(pattern, parts)
+        ):
             return topic
     return None

@@ -22,7 +22,15 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from bifrost_cli import down, fetch_json, fetch_status, format_status, recording_command, up, wait_ok
+from bifrost_cli import (
+    down,
+    fetch_json,
+    fetch_status,
+    format_status,
+    recording_command,
+    up,
+    wait_ok,
+)
 from bifrost_cli.supervisor import RunDir
 from common.errors import BifrostError, MessageError
 from common.messages import Heartbeat, RobotState, decode
@@ -30,7 +38,9 @@ from common.topics import HEARTBEAT, topic_for_key
 
 __all__ = ["DemoConfig", "main", "summarize"]
 
-FALLEN_BELOW_M = 0.30  # a pelvis lower than this means the G1 is on the floor (the crouch goes to ~0.5 m) [m]
+FALLEN_BELOW_M = (
+    0.30  # a pelvis lower than this means the G1 is on the floor (the crouch goes to ~0.5 m) [m]
+)
 
 
 @dataclass(frozen=True)
@@ -79,10 +89,17 @@ def summarize(paths: list[Path], robot_id: str) -> dict:
                     joint_err.append(float(beat.info["joint_error_rad"]))
         except MessageError:
             counts["undecodable"] += 1
-    rates = {k: (counts[k] - 1) / ((last[k] - first[k]) * 1e-9) for k in counts if k in first and last[k] > first[k]}
+    rates = {
+        k: (counts[k] - 1) / ((last[k] - first[k]) * 1e-9)
+        for k in counts
+        if k in first and last[k] > first[k]
+    }
     return {
-        "paths": [str(p) for p in paths], "finalized": all(r.finalized for r in recs), "messages": sum(counts.values()),
-        "per_topic": dict(sorted(counts.items())), "rates_hz": {k: round(v, 1) for k, v in sorted(rates.items())},
+        "paths": [str(p) for p in paths],
+        "finalized": all(r.finalized for r in recs),
+        "messages": sum(counts.values()),
+        "per_topic": dict(sorted(counts.items())),
+        "rates_hz": {k: round(v, 1) for k, v in sorted(rates.items())},
         "mean_joint_error_rad": float(np.mean(joint_err)) if joint_err else None,
         "min_pelvis_height_m": min(base_z) if base_z else None,
         "stayed_up": bool(base_z) and min(base_z) > FALLEN_BELOW_M,
@@ -97,9 +114,13 @@ def _print_summary(s: dict) -> None:
         rate = s["rates_hz"].get(topic)
         print(f"  {topic.ljust(width)}  {n:7d}  {'' if rate is None else f'{rate:6.1f} Hz'}")
     err = s["mean_joint_error_rad"]
-    print(f"controller mean joint tracking error (active): {'n/a' if err is None else f'{err:.3f} rad'}")
+    print(
+        f"controller mean joint tracking error (active): {'n/a' if err is None else f'{err:.3f} rad'}"
+    )
     z = s["min_pelvis_height_m"]
-    print(f"robot stayed up: {'yes' if s['stayed_up'] else 'NO'} (lowest pelvis {'n/a' if z is None else f'{z:.2f} m'})")
+    print(
+        f"robot stayed up: {'yes' if s['stayed_up'] else 'NO'} (lowest pelvis {'n/a' if z is None else f'{z:.2f} m'})"
+    )
     for path in s["paths"]:
         print(f"\nreplay it onto the bus with:  .venv/bin/bifrost replay {path}")
 
@@ -116,20 +137,35 @@ def main(cfg: DemoConfig) -> int:
     try:
         body = wait_ok(url, cfg.up_timeout_s)
         if body is None or not body["ok"]:
-            print(format_status(body) if body else "the status service never answered", file=sys.stderr)
-            print(f"services did not all come up within {cfg.up_timeout_s:.0f} s; logs: {RunDir.at(cfg.run_dir).logs}",
-                  file=sys.stderr)
+            print(
+                format_status(body) if body else "the status service never answered",
+                file=sys.stderr,
+            )
+            print(
+                f"services did not all come up within {cfg.up_timeout_s:.0f} s; logs: {RunDir.at(cfg.run_dir).logs}",
+                file=sys.stderr,
+            )
             return 1
         print(format_status(body), flush=True)
         started = recording_command("start", cfg.run_dir, task=cfg.task)[0]
-        print(f"\nrecording episode {started.get('episode', '')} -> {started.get('file', '')}", flush=True)
+        print(
+            f"\nrecording episode {started.get('episode', '')} -> {started.get('file', '')}",
+            flush=True,
+        )
         t0 = time.monotonic()
         while not stop.is_set() and (cfg.forever or time.monotonic() - t0 < cfg.duration_s):
-            stop.wait(min(10.0, max(0.1, cfg.duration_s - (time.monotonic() - t0))) if not cfg.forever else 10.0)
+            stop.wait(
+                min(10.0, max(0.1, cfg.duration_s - (time.monotonic() - t0)))
+                if not cfg.forever
+                else 10.0
+            )
             ctl = fetch_json(url, "/services/controller")
             err = ctl.get("info", {}).get("joint_error_rad")
-            print(f"  {time.monotonic() - t0:5.0f} s  controller {ctl.get('state') or '-':8s} "
-                  f"joint error {'n/a' if err is None else f'{err:.3f} rad'}", flush=True)
+            print(
+                f"  {time.monotonic() - t0:5.0f} s  controller {ctl.get('state') or '-':8s} "
+                f"joint error {'n/a' if err is None else f'{err:.3f} rad'}",
+                flush=True,
+            )
         stopped = recording_command("stop", cfg.run_dir)[0]
         paths = [Path(p) for p in stopped["files"]]
         print()

@@ -24,7 +24,6 @@ import pytest
 from common.bus import BusConfig, open_session
 from common.lifecycle import join_threads
 
-
 _STARTED = pytest.StashKey[set]()
 
 
@@ -82,7 +81,9 @@ def pytest_runtest_call(item):
 def pytest_runtest_teardown(item):
     """A test must stop its children: any still running after teardown is killed and reported."""
     result = yield
-    left = {pid for pid in item.stash.get(_STARTED, set()) if pid in _children() and not _is_zombie(pid)}
+    left = {
+        pid for pid in item.stash.get(_STARTED, set()) if pid in _children() and not _is_zombie(pid)
+    }
     deadline = time.monotonic() + 2.0
     while left and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -90,7 +91,9 @@ def pytest_runtest_teardown(item):
     for pid in left:
         os.kill(pid, signal.SIGKILL)
     if left:
-        raise RuntimeError(f"{item.nodeid} left child processes running: pids {sorted(left)} (killed)")
+        raise RuntimeError(
+            f"{item.nodeid} left child processes running: pids {sorted(left)} (killed)"
+        )
     return result
 
 
@@ -106,8 +109,11 @@ def pytest_unconfigure(config):
     """Never hang in the interpreter's join of threads a test left running: exit after 10 s."""
     stuck = join_threads(10.0)
     if stuck:
-        print(f"\nconftest: threads still running at the end of the session: {', '.join(stuck)}; exiting",
-              file=sys.stderr, flush=True)
+        print(
+            f"\nconftest: threads still running at the end of the session: {', '.join(stuck)}; exiting",
+            file=sys.stderr,
+            flush=True,
+        )
         sys.stdout.flush()
         os._exit(_exit_status or 1)
 

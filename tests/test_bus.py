@@ -17,7 +17,9 @@ IDENT = np.array([1.0, 0.0, 0.0, 0.0])
 
 
 def reference(z: float = 0.79) -> Reference:
-    return Reference(stamp_ns=now_ns(), root_pos_m=[0, 0, z], root_quat=IDENT, joint_pos=np.zeros(29))
+    return Reference(
+        stamp_ns=now_ns(), root_pos_m=[0, 0, z], root_quat=IDENT, joint_pos=np.zeros(29)
+    )
 
 
 def settle(sub, n, timeout=2.0):
@@ -36,11 +38,16 @@ def test_config_has_multicast_off_and_explicit_endpoints():
 
 def test_shared_memory_setting_reaches_zenoh():
     default = zenoh_config(BusConfig())
-    assert default.get_json("transport/shared_memory/mode") == '"lazy"'  # Zenoh's own default is kept
+    assert (
+        default.get_json("transport/shared_memory/mode") == '"lazy"'
+    )  # Zenoh's own default is kept
     init = zenoh_config(BusConfig(shared_memory="init"))
     assert init.get_json("transport/shared_memory/mode") == '"init"'
     assert init.get_json("transport/shared_memory/enabled") == "true"
-    assert zenoh_config(BusConfig(shared_memory="off")).get_json("transport/shared_memory/enabled") == "false"
+    assert (
+        zenoh_config(BusConfig(shared_memory="off")).get_json("transport/shared_memory/enabled")
+        == "false"
+    )
     with pytest.raises(ConfigError, match="valid: lazy, init, off"):
         zenoh_config(BusConfig(shared_memory="eager"))
 
@@ -70,8 +77,12 @@ def test_recording_topic_queues_every_message_in_order(bus_config):
         time.sleep(0.2)
         sent = []
         for _ in range(200):
-            frame = KeypointFrame(stamp_ns=now_ns(), pos_m=np.random.rand(5, 3), quat=np.tile(IDENT, (5, 1)),
-                                  valid=np.ones(5, bool))
+            frame = KeypointFrame(
+                stamp_ns=now_ns(),
+                pos_m=np.random.rand(5, 3),
+                quat=np.tile(IDENT, (5, 1)),
+                valid=np.ones(5, bool),
+            )
             sent.append(pub.put(frame))
         settle(sub, 200)
         got = sub.drain()
@@ -84,7 +95,9 @@ def test_garbage_is_counted_not_raised(bus_config):
         sub = b.subscriber(REFERENCE)
         time.sleep(0.2)
         a.session.put(b.key(REFERENCE), b"\x93garbage")
-        a.session.put(b.key(REFERENCE), Heartbeat(stamp_ns=1, service="x").__class__.__name__.encode())
+        a.session.put(
+            b.key(REFERENCE), Heartbeat(stamp_ns=1, service="x").__class__.__name__.encode()
+        )
         pub = a.publisher(REFERENCE)
         time.sleep(0.1)
         pub.put(reference())
@@ -124,7 +137,9 @@ def test_topic_table_is_consistent():
     assert len(keys) == len(TOPICS)
     assert topic_for_key("g1", "bifrost/g1/capture/camera/left").name == "wrist_camera"
     assert topic_for_key("g1", "bifrost/g1/nowhere") is None
-    assert all(t.newest_only == (t.qos.congestion_control == zenoh.CongestionControl.DROP) for t in TOPICS)
+    assert all(
+        t.newest_only == (t.qos.congestion_control == zenoh.CongestionControl.DROP) for t in TOPICS
+    )
     with pytest.raises(ConfigError, match="side"):
         TOPICS[2].key("g1")
 
@@ -135,8 +150,14 @@ def test_newest_only_reader_of_a_recording_topic_keeps_no_queue(bus_config):
         pub = a.publisher(KEYPOINTS)
         time.sleep(0.2)
         for _ in range(10):
-            pub.put(KeypointFrame(stamp_ns=now_ns(), pos_m=np.zeros((5, 3)), quat=np.tile(IDENT, (5, 1)),
-                                  valid=np.ones(5, bool)))
+            pub.put(
+                KeypointFrame(
+                    stamp_ns=now_ns(),
+                    pos_m=np.zeros((5, 3)),
+                    quat=np.tile(IDENT, (5, 1)),
+                    valid=np.ones(5, bool),
+                )
+            )
         settle(sub, 10)
         assert sub.latest(max_age_s=1.0).seq == 10
         assert sub.drain() == [] and b.errors.snapshot() == {}

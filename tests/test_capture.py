@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-
 from conftest import stop_processes
+
 from common.bus import Bus
 from common.errors import ConfigError
 from common.g1 import Keypoint
@@ -22,7 +22,11 @@ from common.topics import GRIPPER, KEYPOINTS, LOWER_BODY, REFERENCE, WRIST_CAMER
 from services.capture.camera import CameraConfig, CameraSource
 from services.capture.demonstrator import FOOT_HEIGHT_M, Demonstrator
 from services.capture.gripper import (
-    GripperConfig, GripperSource, SerialGripperDriver, format_line, parse_line,
+    GripperConfig,
+    GripperSource,
+    SerialGripperDriver,
+    format_line,
+    parse_line,
 )
 from services.capture.service import CaptureConfig, run
 from services.capture.sim import SimConfig
@@ -56,7 +60,9 @@ def test_demonstrator_is_human_sized_and_smooth(k):
     speeds = np.linalg.norm(np.diff(pos, axis=0), axis=-1) * 90
     assert speeds.max() < 1.5  # m/s: no jumps
     assert np.abs(pos[0] - demo.pose_at(demo.period_s - 1e-9).pos_m).max() < 1e-6  # loops
-    yaw = [np.arctan2(mat_from_quat(p.quat[0])[1, 0], mat_from_quat(p.quat[0])[0, 0]) for p in poses]
+    yaw = [
+        np.arctan2(mat_from_quat(p.quat[0])[1, 0], mat_from_quat(p.quat[0])[0, 0]) for p in poses
+    ]
     assert max(yaw) > np.pi / 2 - 0.05  # turns 90°
     grips = np.array([p.grip_m for p in poses])
     assert grips.min() < 0.02 and grips.max() > 0.07  # opens and closes both
@@ -88,13 +94,20 @@ def test_serial_gripper_over_a_pty():
         left = SerialGripperDriver(os.ttyname(slave))
         left.open()
         assert left.read() is None
-        os.write(master, format_line(1, 30_000) + b"$GRW,2,1,0*00\r\n" + format_line(4, 50_000) +
-                 format_line(5, 60_000, status=2))
+        os.write(
+            master,
+            format_line(1, 30_000)
+            + b"$GRW,2,1,0*00\r\n"
+            + format_line(4, 50_000)
+            + format_line(5, 60_000, status=2),
+        )
         time.sleep(0.05)
         width, _ = left.read()
         assert width == pytest.approx(0.05)  # newest good line; bad checksum and fault skipped
         assert left.bad_lines == 1 and left.faults == 1 and left.lost_lines == 2
-        src = GripperSource(GripperConfig(left=f"serial:{os.ttyname(slave)}", right="sim", max_age_s=1.0))
+        src = GripperSource(
+            GripperConfig(left=f"serial:{os.ttyname(slave)}", right="sim", max_age_s=1.0)
+        )
         src.connect()
         os.write(master, format_line(6, 20_000))
         time.sleep(0.05)
@@ -102,7 +115,9 @@ def test_serial_gripper_over_a_pty():
         assert em.topic is GRIPPER and em.msg.valid.tolist() == [True, True]
         assert em.msg.width_m[0] == pytest.approx(0.02)
         time.sleep(0.05)
-        src.cfg = GripperConfig(max_age_s=0.01)  # the serial side goes silent: invalid, not stale data
+        src.cfg = GripperConfig(
+            max_age_s=0.01
+        )  # the serial side goes silent: invalid, not stale data
         (em,) = src.poll(time.time_ns())
         assert em.msg.valid.tolist() == [False, True] and src.state == "no device"
         src.disconnect()
@@ -137,7 +152,9 @@ def test_camera_from_a_video_file(tmp_path):
 
 
 def collect(session: zenoh.Session, key: str, out: list) -> zenoh.Subscriber:
-    return session.declare_subscriber(key, lambda s: out.append((str(s.key_expr), s.payload.to_bytes())))
+    return session.declare_subscriber(
+        key, lambda s: out.append((str(s.key_expr), s.payload.to_bytes()))
+    )
 
 
 def test_capture_sim_and_retarget_into_recorder(bus_config, router_endpoint, tmp_path):
@@ -150,21 +167,39 @@ def test_capture_sim_and_retarget_into_recorder(bus_config, router_endpoint, tmp
     with Bus(bus_config, "observer") as bus:
         sub = collect(bus.session, "bifrost/test/capture/**", seen)
         sub_r = collect(bus.session, "bifrost/test/retarget/**", seen)
-        with RecorderThread(RecorderConfig(bus=bus_config, out_dir=str(tmp_path), autostart=True,
-                                           task="acceptance")) as rt:
+        with RecorderThread(
+            RecorderConfig(bus=bus_config, out_dir=str(tmp_path), autostart=True, task="acceptance")
+        ) as rt:
             retarget = subprocess.Popen(
-                [sys.executable, "-m", "services.retarget", "--bus.robot-id", "test", "--bus.connect",
-                 router_endpoint], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                [
+                    sys.executable,
+                    "-m",
+                    "services.retarget",
+                    "--bus.robot-id",
+                    "test",
+                    "--bus.connect",
+                    router_endpoint,
+                ],
+                cwd=ROOT,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
             try:
                 deadline = time.monotonic() + 60
                 while time.monotonic() < deadline:
-                    names = [str(r.ok.key_expr) for r in bus.session.liveliness().get(alive_key("test", "*"),
-                                                                                      timeout=1.0) if r.ok]
+                    names = [
+                        str(r.ok.key_expr)
+                        for r in bus.session.liveliness().get(alive_key("test", "*"), timeout=1.0)
+                        if r.ok
+                    ]
                     if any(n.endswith("/retarget") for n in names):
                         break
                     assert retarget.poll() is None, retarget.stderr.read()
                     time.sleep(0.2)
-                counts = run(CaptureConfig(bus=bus_config, duration_s=duration, sim=SimConfig(camera_hz=30)))
+                counts = run(
+                    CaptureConfig(bus=bus_config, duration_s=duration, sim=SimConfig(camera_hz=30))
+                )
                 time.sleep(1.0)  # let the last references through
             finally:
                 killed = stop_processes([retarget], timeout_s=20)
@@ -187,8 +222,10 @@ def test_capture_sim_and_retarget_into_recorder(bus_config, router_endpoint, tmp
         if key in counts:
             assert seqs[0] == 1 and seqs[-1] == counts[key], f"{key}: publisher sent {counts[key]}"
     assert counts[KEYPOINTS.key("test")] > 0  # rates are benchmarks' business, not a test's
-    print(f"\nacceptance {duration:.0f} s, every message in the file, in order, byte-identical, no seq gaps: "
-          + ", ".join(f"{k.split('/test/')[1]}={len(rec.by_topic(k))}" for k in keys))
+    print(
+        f"\nacceptance {duration:.0f} s, every message in the file, in order, byte-identical, no seq gaps: "
+        + ", ".join(f"{k.split('/test/')[1]}={len(rec.by_topic(k))}" for k in keys)
+    )
     for m in rec.by_topic(WRIST_CAMERA.key("test", side="right"))[:3]:
         assert decode(m.data).side == "right"
 

@@ -25,15 +25,23 @@ def test_reference_window_finite_differences():
     for k in range(3):
         t = 0.02 * k
         yaw = yaw_rate * t
-        w.push(Reference(stamp_ns=int(1e9 + t * 1e9), root_pos_m=[v * t, 0, 0.78],
-                         root_quat=[np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)], joint_pos=np.zeros(29)))
+        w.push(
+            Reference(
+                stamp_ns=int(1e9 + t * 1e9),
+                root_pos_m=[v * t, 0, 0.78],
+                root_quat=[np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)],
+                joint_pos=np.zeros(29),
+            )
+        )
     tgt = w.target()
     np.testing.assert_allclose(tgt.root_lin_vel_w, [v, 0, 0], atol=1e-9)
     np.testing.assert_allclose(tgt.root_ang_vel_w, [0, 0, yaw_rate], atol=1e-9)
     m = mimic_obs(tgt)
     assert m.shape == (35,)
     assert m[2] == pytest.approx(0.78) and m[5] == pytest.approx(yaw_rate)
-    np.testing.assert_allclose(m[:2], [v * np.cos(yaw), -v * np.sin(yaw)], atol=1e-9)  # in the root frame
+    np.testing.assert_allclose(
+        m[:2], [v * np.cos(yaw), -v * np.sin(yaw)], atol=1e-9
+    )  # in the root frame
 
 
 def test_twist2_observation_layout():
@@ -45,8 +53,10 @@ def test_twist2_observation_layout():
         obs1 = tr.observation(s, tgt.target())
         obs2 = tr.observation(s, tgt.target())
     assert obs1.shape == (OBS_DIM,) == (1432,)
-    np.testing.assert_array_equal(obs1[127:127 * 10], 0)  # history: zeros at start
-    np.testing.assert_array_equal(obs2[127 * 10:127 * 11], obs1[:127])  # newest history slot = last obs
+    np.testing.assert_array_equal(obs1[127 : 127 * 10], 0)  # history: zeros at start
+    np.testing.assert_array_equal(
+        obs2[127 * 10 : 127 * 11], obs1[:127]
+    )  # newest history slot = last obs
     np.testing.assert_array_equal(obs1[-35:], obs1[:35])  # mimic(t) appended
 
 
@@ -77,7 +87,9 @@ def test_twist2_walks_2m_lockstep_and_drift_correction_helps():
 def test_twist2_crouches_to_pelvis_height_near_055():
     mo = motion("crouch")
     with MujocoSimRobot(table=False) as robot:
-        r = run_lockstep(robot, _ref_fn(mo), mo.duration_s, ControllerConfig(drift=DriftConfig(enabled=True)))
+        r = run_lockstep(
+            robot, _ref_fn(mo), mo.duration_s, ControllerConfig(drift=DriftConfig(enabled=True))
+        )
     s = r.summary()
     assert not s["fell"] and s["min_base_height_m"] < 0.62
 
@@ -87,8 +99,13 @@ def test_pd_passthrough_baseline_sends_the_reference_and_has_no_balance():
     mo = motion("stand")
     sent = []
     with MujocoSimRobot(table=False) as robot:
-        r = run_lockstep(robot, _ref_fn(mo), 6.0, ControllerConfig(tracker=TrackerConfig(name="pd"), start_blend_s=0.0),
-                         on_tick=lambda k, cmd, info: sent.append((info.mode.value, cmd)))
+        r = run_lockstep(
+            robot,
+            _ref_fn(mo),
+            6.0,
+            ControllerConfig(tracker=TrackerConfig(name="pd"), start_blend_s=0.0),
+            on_tick=lambda k, cmd, info: sent.append((info.mode.value, cmd)),
+        )
     active = [c for m, c in sent if m == "active"]
     assert active
     np.testing.assert_allclose(active[0].q_des, mo.sample(0.0)[2], atol=1e-9)
@@ -102,7 +119,9 @@ def test_stale_reference_holds_within_3_ticks_then_damps():
     stop_at = 1.5
     with MujocoSimRobot(table=False) as robot:
         core = ControllerCore(cfg)
-        r = run_lockstep(robot, lambda t: _ref_fn(mo)(t) if t < stop_at else None, 2.5, cfg, core=core)
+        r = run_lockstep(
+            robot, lambda t: _ref_fn(mo)(t) if t < stop_at else None, 2.5, cfg, core=core
+        )
     k_last = int(round(stop_at / cfg.dt_s)) - 1
     k_hold = next(k for k, m in enumerate(r.modes) if k > k_last and m == "hold")
     assert k_hold - k_last <= 3

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import msgpack
 import numpy as np
-
 from conftest import stop_processes
+
 from common.bus import Bus
 from common.messages import Reference, encode
 from common.topics import REFERENCE
@@ -34,8 +34,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _garbage_payloads() -> list[bytes]:
-    good = Reference(stamp_ns=time.time_ns(), root_pos_m=[0, 0, 0.78], root_quat=[1, 0, 0, 0],
-                     joint_pos=np.zeros(29))
+    good = Reference(
+        stamp_ns=time.time_ns(),
+        root_pos_m=[0, 0, 0.78],
+        root_quat=[1, 0, 0, 0],
+        joint_pos=np.zeros(29),
+    )
     body = msgpack.unpackb(encode(good))
     nan = dict(body)
     nan["joint_pos"] = {"dtype": "<f8", "shape": [29], "data": np.full(29, np.nan).tobytes()}
@@ -47,20 +51,41 @@ def _garbage_payloads() -> list[bytes]:
 def test_bus_in_the_loop_sigstop_and_garbage(bus_config, tmp_path):
     log = tmp_path / "ticks.jsonl"
     stop = threading.Event()
-    ccfg = ControllerConfig(bus=bus_config, log_path=str(log),
-                            safety=SafetyConfig(ramp_s=0.5, hold_timeout_s=0.5))
+    ccfg = ControllerConfig(
+        bus=bus_config, log_path=str(log), safety=SafetyConfig(ramp_s=0.5, hold_timeout_s=0.5)
+    )
     rcfg = RobotServiceConfig(bus=bus_config, sim=SimConfig(mode="realtime", table=False))
     out: dict = {}
-    threads = [threading.Thread(target=lambda: out.setdefault("robot", run_robot(rcfg, stop)), daemon=True),
-               threading.Thread(target=lambda: out.setdefault("controller", run_controller(ccfg, stop)), daemon=True)]
+    threads = [
+        threading.Thread(
+            target=lambda: out.setdefault("robot", run_robot(rcfg, stop)), daemon=True
+        ),
+        threading.Thread(
+            target=lambda: out.setdefault("controller", run_controller(ccfg, stop)), daemon=True
+        ),
+    ]
     for t in threads:
         t.start()
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     bus_args = ["--bus.connect", bus_config.connect[0], "--bus.robot-id", bus_config.robot_id]
-    retarget = subprocess.Popen([sys.executable, "-m", "services.retarget", *bus_args], cwd=ROOT, env=env)
-    human = subprocess.Popen([sys.executable, "-m", "services.controller.human_motions", "--motion", "stand",
-                              "--connect", bus_config.connect[0], "--robot-id", bus_config.robot_id],
-                             cwd=ROOT, env=env)
+    retarget = subprocess.Popen(
+        [sys.executable, "-m", "services.retarget", *bus_args], cwd=ROOT, env=env
+    )
+    human = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "services.controller.human_motions",
+            "--motion",
+            "stand",
+            "--connect",
+            bus_config.connect[0],
+            "--robot-id",
+            bus_config.robot_id,
+        ],
+        cwd=ROOT,
+        env=env,
+    )
     try:
         deadline = time.time() + 40
         while time.time() < deadline:  # wait until the controller is active
@@ -95,9 +120,14 @@ def test_bus_in_the_loop_sigstop_and_garbage(bus_config, tmp_path):
     # (After its SIGCONT at teardown the retarget may still publish a few references from its
     # backlog before it exits: the last fresh reference that counts is the one before the SIGSTOP,
     # or in flight at it.)
-    k_last_ref = max(i for i, t in enumerate(ticks) if t["ref_age_ticks"] == 0 and t["t"] < t_stop + 0.2)
-    bad = [(i, t["mode"], t["faults"], t["ref_age_ticks"])
-           for i, t in enumerate(ticks[:k_last_ref + 1]) if {"nonfinite", "fall"} & set(t["faults"])]
+    k_last_ref = max(
+        i for i, t in enumerate(ticks) if t["ref_age_ticks"] == 0 and t["t"] < t_stop + 0.2
+    )
+    bad = [
+        (i, t["mode"], t["faults"], t["ref_age_ticks"])
+        for i, t in enumerate(ticks[: k_last_ref + 1])
+        if {"nonfinite", "fall"} & set(t["faults"])
+    ]
     assert not bad, bad[:5]
     assert modes[k_last_ref] in ("active", "ramp")
     k_hold = next(i for i in range(k_last_ref, len(ticks)) if modes[i] == "hold")

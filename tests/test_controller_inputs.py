@@ -39,8 +39,12 @@ def test_reference_velocities_are_clipped_to_the_limits():
     ref = motion("stand").at(0.0, stamp_ns=LOCKSTEP_T0_NS)
     w.push(ref)
     yaw = 1.0  # 1 rad of yaw and 5 m in one 20 ms step: 50 rad/s and 250 m/s
-    jumped = Reference(stamp_ns=ref.stamp_ns + 20_000_000, root_pos_m=ref.root_pos_m + [5.0, 0, 0],
-                       root_quat=[np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)], joint_pos=ref.joint_pos + 1.0)
+    jumped = Reference(
+        stamp_ns=ref.stamp_ns + 20_000_000,
+        root_pos_m=ref.root_pos_m + [5.0, 0, 0],
+        root_quat=[np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)],
+        joint_pos=ref.joint_pos + 1.0,
+    )
     w.push(jumped)
     tgt = w.target()
     assert np.linalg.norm(tgt.root_lin_vel_w) == pytest.approx(limits.max_root_speed_m_s)
@@ -48,7 +52,9 @@ def test_reference_velocities_are_clipped_to_the_limits():
     assert np.linalg.norm(tgt.root_ang_vel_w) == pytest.approx(limits.max_root_rate_rad_s)
     np.testing.assert_allclose(tgt.joint_vel, limits.max_joint_speed_rad_s)
     assert w.clipped == 1
-    np.testing.assert_allclose(tgt.root_pos_m, jumped.root_pos_m)  # the pose itself is the reference's
+    np.testing.assert_allclose(
+        tgt.root_pos_m, jumped.root_pos_m
+    )  # the pose itself is the reference's
 
 
 def test_far_future_and_stale_references_are_rejected_and_never_wedge_the_window():
@@ -64,13 +70,21 @@ def test_far_future_and_stale_references_are_rejected_and_never_wedge_the_window
         if k % 50 == 10:
             sent["FutureStampError"] += 1
             ref = good(t)
-            return Reference(stamp_ns=ref.stamp_ns + HOUR_NS, root_pos_m=ref.root_pos_m + [5.0, 0, 0],
-                             root_quat=ref.root_quat, joint_pos=ref.joint_pos)
+            return Reference(
+                stamp_ns=ref.stamp_ns + HOUR_NS,
+                root_pos_m=ref.root_pos_m + [5.0, 0, 0],
+                root_quat=ref.root_quat,
+                joint_pos=ref.joint_pos,
+            )
         if k % 50 == 30:
             sent["StaleStampError"] += 1
             ref = good(t)
-            return Reference(stamp_ns=ref.stamp_ns - HOUR_NS // 3, root_pos_m=ref.root_pos_m,
-                             root_quat=ref.root_quat, joint_pos=ref.joint_pos)
+            return Reference(
+                stamp_ns=ref.stamp_ns - HOUR_NS // 3,
+                root_pos_m=ref.root_pos_m,
+                root_quat=ref.root_quat,
+                joint_pos=ref.joint_pos,
+            )
         return good(t)
 
     with MujocoSimRobot(table=False) as robot:
@@ -81,14 +95,19 @@ def test_far_future_and_stale_references_are_rejected_and_never_wedge_the_window
     assert sent["FutureStampError"] >= 5
     assert {k: core.counters.rejected[k] for k in sent} == sent
     assert core.counters.rejected["OutOfOrderError"] == 0
-    assert core.counters.faults.get(Fault.REFERENCE_STALE.value, 0) < 10  # only before the first reference
+    assert (
+        core.counters.faults.get(Fault.REFERENCE_STALE.value, 0) < 10
+    )  # only before the first reference
     assert core.window.newest.stamp_ns < t0_ns + int(6.0 * 1e9)
 
 
 def test_estop_damps_latched_while_commands_flow_and_rearm_ramps_back_in():
     cfg = ControllerConfig(safety=SafetyConfig(ramp_s=0.5))
     core = ControllerCore(cfg)
-    k_estop, k_rearm = 150, 158  # short: a damped G1 collapses within ~0.6 s, and a fallen one never starts
+    k_estop, k_rearm = (
+        150,
+        158,
+    )  # short: a damped G1 collapses within ~0.6 s, and a fallen one never starts
     log: list[tuple[int, str, object]] = []
 
     def on_tick(k, cmd, info):
@@ -101,13 +120,16 @@ def test_estop_damps_latched_while_commands_flow_and_rearm_ramps_back_in():
     with MujocoSimRobot(table=False) as robot:
         r = run_lockstep(robot, _stand(), 7.0, cfg, core=core, on_tick=on_tick)
     assert r.modes[k_estop] == "active"
-    estopped = log[k_estop + 1:k_rearm + 1]
+    estopped = log[k_estop + 1 : k_rearm + 1]
     assert all(m == "damping" for _, m, _ in estopped)
-    assert all(c is not None and not np.any(c.kp) and np.all(c.kd > 0) for _, _, c in estopped), \
+    assert all(c is not None and not np.any(c.kp) and np.all(c.kd > 0) for _, _, c in estopped), (
         "damping commands keep flowing while e-stopped"
-    after = r.modes[k_rearm + 1:]
+    )
+    after = r.modes[k_rearm + 1 :]
     k_ramp = after.index("ramp")
-    assert k_ramp >= cfg.safety.start_ticks - 1  # the normal start: fresh inputs for start_ticks first
+    assert (
+        k_ramp >= cfg.safety.start_ticks - 1
+    )  # the normal start: fresh inputs for start_ticks first
     assert "active" in after[k_ramp:] and after[-1] == "active"
     whys = [why for _, _, _, why in core.safety.transitions]
     assert whys.count("estop: test") == 1 and whys[whys.index("estop: test") + 1] == "start"
@@ -148,23 +170,38 @@ def test_estop_and_rearm_over_the_bus_show_in_the_heartbeat(bus_config):
 
 def _state(seq: int, stamp_ns: int, source: str = "robot") -> RobotState:
     z29 = np.zeros(29)
-    return RobotState(stamp_ns=stamp_ns, seq=seq, source=source, q=z29, dq=z29, tau=z29, imu_quat=[1, 0, 0, 0],
-                      imu_gyro=np.zeros(3), imu_acc=[0, 0, 9.81])
+    return RobotState(
+        stamp_ns=stamp_ns,
+        seq=seq,
+        source=source,
+        q=z29,
+        dq=z29,
+        tau=z29,
+        imu_quat=[1, 0, 0, 0],
+        imu_gyro=np.zeros(3),
+        imu_acc=[0, 0, 9.81],
+    )
 
 
 def test_state_gate_takes_only_the_bridges_fresh_in_sequence_states():
     gate = StateGate("robot", ReferenceLimits(), seq_reset_s=0.2)
     t = now_ns()
     gate.push(_state(10, t))
-    replayed = [_state(3, t - 20 * 60 * 10**9),  # a recording's state, 20 minutes old
-                _state(11, t + HOUR_NS),  # a sender clock an hour ahead
-                _state(12, t, source="replay"),  # another sender
-                _state(9, t)]  # behind the live sequence
+    replayed = [
+        _state(3, t - 20 * 60 * 10**9),  # a recording's state, 20 minutes old
+        _state(11, t + HOUR_NS),  # a sender clock an hour ahead
+        _state(12, t, source="replay"),  # another sender
+        _state(9, t),
+    ]  # behind the live sequence
     for s in replayed:
         gate.push(s)
     assert gate.latest(1.0).seq == 10
-    assert gate.rejected == {"state_StaleStampError": 1, "state_FutureStampError": 1,
-                             "state_ForeignSourceError": 1, "state_OutOfOrderError": 1}
+    assert gate.rejected == {
+        "state_StaleStampError": 1,
+        "state_FutureStampError": 1,
+        "state_ForeignSourceError": 1,
+        "state_OutOfOrderError": 1,
+    }
     assert gate.latest(0.0) is None  # older than the max age by receipt
     time.sleep(0.25)  # a restarted bridge starts its sequence again once the old one went quiet
     gate.push(_state(1, now_ns()))
@@ -176,14 +213,28 @@ def test_replayed_robot_states_on_the_bus_never_reach_the_controller(bus_config)
     sim: the controller counts them and keeps ticking on the live states."""
     stop = threading.Event()
     out: dict = {}
-    threads = [threading.Thread(target=lambda: out.setdefault("robot", run_robot(
-                   RobotServiceConfig(bus=bus_config, sim=SimConfig(mode="realtime", table=False)), stop))),
-               threading.Thread(target=lambda: out.setdefault("controller", run_controller(
-                   ControllerConfig(bus=bus_config), stop)))]
+    threads = [
+        threading.Thread(
+            target=lambda: out.setdefault(
+                "robot",
+                run_robot(
+                    RobotServiceConfig(bus=bus_config, sim=SimConfig(mode="realtime", table=False)),
+                    stop,
+                ),
+            )
+        ),
+        threading.Thread(
+            target=lambda: out.setdefault(
+                "controller", run_controller(ControllerConfig(bus=bus_config), stop)
+            )
+        ),
+    ]
     for th in threads:
         th.start()
     try:
-        with Bus(bus_config, "robot") as rogue:  # claims the bridge's name: its stamps and seq betray it
+        with Bus(
+            bus_config, "robot"
+        ) as rogue:  # claims the bridge's name: its stamps and seq betray it
             pub = rogue.publisher(ROBOT_STATE)
             old = now_ns() - 20 * 60 * 10**9
             time.sleep(1.0)

@@ -14,8 +14,16 @@ from services.controller.loop import run_lockstep
 from services.controller.synthetic import motion
 from services.robot.mujoco_sim import MujocoSimRobot
 
-OBS = ["command", "motion_anchor_pos_b", "motion_anchor_ori_b", "base_lin_vel", "base_ang_vel",
-       "joint_pos", "joint_vel", "actions"]
+OBS = [
+    "command",
+    "motion_anchor_pos_b",
+    "motion_anchor_ori_b",
+    "base_lin_vel",
+    "base_ang_vel",
+    "joint_pos",
+    "joint_vel",
+    "actions",
+]
 OBS_DIM = 58 + 3 + 6 + 3 + 3 + 29 * 3
 
 
@@ -23,27 +31,44 @@ def _csv(values) -> str:
     return ",".join(f"{v:.3f}" if isinstance(v, float) else str(v) for v in values)
 
 
-def export(path, *, joint_names=JOINT_NAMES, drop: str | None = None, obs=OBS, obs_dim=OBS_DIM,
-           stiffness=None) -> dict:
+def export(
+    path,
+    *,
+    joint_names=JOINT_NAMES,
+    drop: str | None = None,
+    obs=OBS,
+    obs_dim=OBS_DIM,
+    stiffness=None,
+) -> dict:
     """A small random MLP exported the way mjlab's exporter does (inputs obs, time_step)."""
     torch.manual_seed(0)
 
     class Policy(torch.nn.Module):
         def __init__(self):
             super().__init__()
-            self.actor = torch.nn.Sequential(torch.nn.Linear(obs_dim, 32), torch.nn.ELU(), torch.nn.Linear(32, 29))
+            self.actor = torch.nn.Sequential(
+                torch.nn.Linear(obs_dim, 32), torch.nn.ELU(), torch.nn.Linear(32, 29)
+            )
 
         def forward(self, x, time_step):
             return self.actor(x) * 0.01, time_step * 0
 
-    torch.onnx.export(Policy(), (torch.zeros(1, obs_dim), torch.zeros(1, 1)), str(path),
-                      input_names=["obs", "time_step"], output_names=["actions", "t"], opset_version=17,
-                      dynamo=False)
+    torch.onnx.export(
+        Policy(),
+        (torch.zeros(1, obs_dim), torch.zeros(1, 1)),
+        str(path),
+        input_names=["obs", "time_step"],
+        output_names=["actions", "t"],
+        opset_version=17,
+        dynamo=False,
+    )
     rng = np.random.default_rng(0)
     meta = {
         "joint_names": _csv(joint_names),
         "default_joint_pos": _csv([float(x) for x in rng.uniform(-0.2, 0.2, 29)]),
-        "joint_stiffness": _csv([float(x) for x in (stiffness if stiffness is not None else rng.uniform(20, 150, 29))]),
+        "joint_stiffness": _csv(
+            [float(x) for x in (stiffness if stiffness is not None else rng.uniform(20, 150, 29))]
+        ),
         "joint_damping": _csv([float(x) for x in rng.uniform(1, 5, 29)]),
         "action_scale": _csv([float(x) for x in rng.uniform(0.1, 0.5, 29)]),
         "observation_names": _csv(obs),
@@ -75,8 +100,13 @@ def test_metadata_drives_gains_defaults_scales(tmp_path):
     cfg = ControllerConfig(tracker=TrackerConfig(name="mjlab", policy_path=str(path)))
     sent = []
     with MujocoSimRobot(table=False) as robot:
-        run_lockstep(robot, lambda t: mo.at(t, stamp_ns=int(1e9 + t * 1e9)), 0.3, cfg,
-                     on_tick=lambda k, c, i: sent.append(c))
+        run_lockstep(
+            robot,
+            lambda t: mo.at(t, stamp_ns=int(1e9 + t * 1e9)),
+            0.3,
+            cfg,
+            on_tick=lambda k, c, i: sent.append(c),
+        )
     cmds = [c for c in sent if c is not None]
     assert cmds
     np.testing.assert_allclose(cmds[-1].kp, tr.kp, rtol=1e-6)  # the metadata gains reach the robot
@@ -94,7 +124,9 @@ def test_reordered_joints_are_refused_or_permuted(tmp_path):
     assert tr.kp[0] == pytest.approx(16.0) and tr.kp[6] == pytest.approx(10.0)
 
 
-@pytest.mark.parametrize("drop", ["joint_names", "joint_stiffness", "action_scale", "observation_names"])
+@pytest.mark.parametrize(
+    "drop", ["joint_names", "joint_stiffness", "action_scale", "observation_names"]
+)
 def test_missing_metadata_key_is_a_clear_error(tmp_path, drop):
     path = tmp_path / "policy.onnx"
     export(path, drop=drop)

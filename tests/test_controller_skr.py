@@ -43,8 +43,13 @@ def _run(track: SkrTrack, drift: bool, heights: list, xs: list) -> dict:
         xs.append(s.base_pos_m[0])
 
     with MujocoSimRobot(table=False) as robot:
-        r = run_lockstep(robot, lambda t: track.reference_at(t, stamp_ns=int(1e9 + t * 1e9), seq=int(round(t * 50))),
-                         track.duration_s + 1.0, ControllerConfig(drift=DriftConfig(enabled=drift)), on_tick=on_tick)
+        r = run_lockstep(
+            robot,
+            lambda t: track.reference_at(t, stamp_ns=int(1e9 + t * 1e9), seq=int(round(t * 50))),
+            track.duration_s + 1.0,
+            ControllerConfig(drift=DriftConfig(enabled=drift)),
+            on_tick=on_tick,
+        )
     return r.summary()
 
 
@@ -74,32 +79,57 @@ def test_walk_drift_corrected():
 
 
 def _target(v=(0.0, 0.0, 0.0), w=(0.0, 0.0, 0.0)) -> ReferenceTarget:
-    return ReferenceTarget(np.array([1.0, 0.0, 0.75]), np.array([1.0, 0, 0, 0]), np.zeros(29), np.zeros(29),
-                           np.array(v, float), np.array(w, float))
+    return ReferenceTarget(
+        np.array([1.0, 0.0, 0.75]),
+        np.array([1.0, 0, 0, 0]),
+        np.zeros(29),
+        np.zeros(29),
+        np.array(v, float),
+        np.array(w, float),
+    )
 
 
 def test_drift_correction_is_gated_by_reference_motion_and_bounded():
     from common.messages import RobotState
 
     cfg = DriftConfig(enabled=True)
-    state = RobotState(stamp_ns=1, q=np.zeros(29), dq=np.zeros(29), tau=np.zeros(29), imu_quat=[1, 0, 0, 0],
-                       imu_gyro=np.zeros(3), imu_acc=np.zeros(3), base_pos_m=[0.0, 0.0, 0.75],
-                       base_quat=[np.cos(0.25), 0, 0, np.sin(0.25)], base_lin_vel=np.zeros(3))
+    state = RobotState(
+        stamp_ns=1,
+        q=np.zeros(29),
+        dq=np.zeros(29),
+        tau=np.zeros(29),
+        imu_quat=[1, 0, 0, 0],
+        imu_gyro=np.zeros(3),
+        imu_acc=np.zeros(3),
+        base_pos_m=[0.0, 0.0, 0.75],
+        base_quat=[np.cos(0.25), 0, 0, np.sin(0.25)],
+        base_lin_vel=np.zeros(3),
+    )
     corr = DriftCorrector(cfg, 0.02)
     still = corr(_target(), state)  # a standing reference: no correction at all
     np.testing.assert_array_equal(still.root_lin_vel_w, 0)
     np.testing.assert_array_equal(still.root_ang_vel_w, 0)
-    sway = [corr(_target(v=(0.0, 0.15 * (-1) ** (k // 35), 0)), state) for k in range(140)]  # foot to foot
+    sway = [
+        corr(_target(v=(0.0, 0.15 * (-1) ** (k // 35), 0)), state) for k in range(140)
+    ]  # foot to foot
     assert corr.gate == 0.0 and np.linalg.norm(sway[-1].root_lin_vel_w) == pytest.approx(0.15)
     for _ in range(200):  # 1 m behind, walking: corrected, within the limits
         walking = corr(_target(v=(0.3, 0, 0)), state)
     assert corr.gate == 1.0
-    assert 0.3 < np.linalg.norm(walking.root_lin_vel_w[:2]) <= 0.3 + cfg.max_correction_m_s * np.sqrt(2) + 1e-9
-    assert walking.root_ang_vel_w[2] == pytest.approx(-cfg.max_yaw_correction_rad_s)  # yaw error 0.5 rad, clipped
+    assert (
+        0.3
+        < np.linalg.norm(walking.root_lin_vel_w[:2])
+        <= 0.3 + cfg.max_correction_m_s * np.sqrt(2) + 1e-9
+    )
+    assert walking.root_ang_vel_w[2] == pytest.approx(
+        -cfg.max_yaw_correction_rad_s
+    )  # yaw error 0.5 rad, clipped
     for _ in range(500):  # the reference stops: the gate closes
         after = corr(_target(), state)
     assert corr.gate == 0.0 and np.linalg.norm(after.root_lin_vel_w) < 1e-12
     # Inside the deadband nothing changes even fully gated.
-    near = dataclasses.replace(state, base_pos_m=np.array([0.99, 0.0, 0.75]), base_quat=np.array([1.0, 0, 0, 0]))
+    near = dataclasses.replace(
+        state, base_pos_m=np.array([0.99, 0.0, 0.75]), base_quat=np.array([1.0, 0, 0, 0])
+    )
     out = correct_drift(_target(), near, cfg, gate=1.0)
     np.testing.assert_allclose(out.root_lin_vel_w, 0, atol=1e-12)

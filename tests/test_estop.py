@@ -10,10 +10,10 @@ from pathlib import Path
 
 import pytest
 
+from bifrost_cli.cli import main
 from common.bus import Bus
 from common.messages import SafetyCommand
 from common.topics import SAFETY
-from bifrost_cli.cli import main
 from tests.conftest import stop_processes
 from tests.test_multihost import PORT, ROBOT_IP, hosts  # noqa: F401 - the two-namespace fixture
 
@@ -70,7 +70,9 @@ def test_estop_and_rearm_are_confirmed_by_the_bridge(bridge, router_endpoint, tm
     out = capsys.readouterr().out
     assert robot.estop and "robot test: e-stop latched (robot bridge confirmed after" in out
     assert robot.received and {c.action for c in robot.received} == {"estop"}
-    assert len({c.stamp_ns for c in robot.received}) == 1, "repeats carry one stamp: the same command"
+    assert len({c.stamp_ns for c in robot.received}) == 1, (
+        "repeats carry one stamp: the same command"
+    )
     assert robot.received[0].reason == "test" and robot.received[0].source == "bifrost-cli"
     assert [c.seq for c in robot.received] == list(range(1, len(robot.received) + 1))
 
@@ -81,7 +83,9 @@ def test_estop_and_rearm_are_confirmed_by_the_bridge(bridge, router_endpoint, tm
 
 def test_defaults_come_from_the_run_dir(bridge, router_endpoint, tmp_path, capsys):
     robot = bridge()
-    (tmp_path / "settings.json").write_text(json.dumps({"ROBOT_ID": "test", "CONNECT": router_endpoint}))
+    (tmp_path / "settings.json").write_text(
+        json.dumps({"ROBOT_ID": "test", "CONNECT": router_endpoint})
+    )
     cli("estop", "--run-dir", str(tmp_path))
     assert robot.estop and "robot test: e-stop latched" in capsys.readouterr().out
 
@@ -111,13 +115,46 @@ def test_estop_and_rearm_from_another_network_namespace(hosts, tmp_path):  # noq
     procs = [subprocess.Popen([*robot_ns, "common.router", "--listen", endpoint], cwd=ROOT)]
     try:
         time.sleep(1.0)
-        procs.append(subprocess.Popen([*robot_ns, "services.robot", "--bus.connect", endpoint, *profile,
-                                       "--sim.no-table"], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT))
+        procs.append(
+            subprocess.Popen(
+                [
+                    *robot_ns,
+                    "services.robot",
+                    "--bus.connect",
+                    endpoint,
+                    *profile,
+                    "--sim.no-table",
+                ],
+                cwd=ROOT,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+            )
+        )
 
         def cli_in_gpu_host(action: str, timeout_s: float) -> subprocess.CompletedProcess:
-            return subprocess.run(["ip", "netns", "exec", hosts["gpu"], sys.executable, "-m", "bifrost_cli", action,
-                                   "--bus.connect", endpoint, *profile, "--run-dir", str(tmp_path),
-                                   "--timeout-s", str(timeout_s)], cwd=ROOT, capture_output=True, text=True, timeout=90)
+            return subprocess.run(
+                [
+                    "ip",
+                    "netns",
+                    "exec",
+                    hosts["gpu"],
+                    sys.executable,
+                    "-m",
+                    "bifrost_cli",
+                    action,
+                    "--bus.connect",
+                    endpoint,
+                    *profile,
+                    "--run-dir",
+                    str(tmp_path),
+                    "--timeout-s",
+                    str(timeout_s),
+                ],
+                cwd=ROOT,
+                capture_output=True,
+                text=True,
+                timeout=90,
+            )
 
         deadline = time.monotonic() + 60  # the bridge loads MuJoCo and its standby policy first
         out = cli_in_gpu_host("rearm", 2.0)  # a no-op on a fresh bridge; confirms once it beats

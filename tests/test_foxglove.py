@@ -24,7 +24,12 @@ from common.messages import CameraFrame, GripperState, KeypointFrame, Reference,
 from common.topics import GRIPPER, KEYPOINTS, REFERENCE, WRIST_CAMERA
 from services.capture.demonstrator import Demonstrator
 from services.recorder.background import RecorderThread
-from services.recorder.foxglove import FOXGLOVE_SCHEMAS, FOXGLOVE_SCHEMAS_VERSION, FoxgloveConfig, export
+from services.recorder.foxglove import (
+    FOXGLOVE_SCHEMAS,
+    FOXGLOVE_SCHEMAS_VERSION,
+    FoxgloveConfig,
+    export,
+)
 from services.recorder.service import RecorderConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,16 +42,34 @@ def published_schemas() -> dict[str, dict]:
     if shutil.which("node") is None:
         pytest.skip("node is not installed")
     if not SCHEMAS_JS.is_dir():
-        subprocess.run(["npm", "install", "--no-audit", "--no-fund"], cwd=ROOT, check=True, timeout=300,
-                       capture_output=True)
-    out = subprocess.run(["node", "-e", "const s = require('@foxglove/schemas/jsonschema');"
-                          "const v = require('@foxglove/schemas/package.json').version;"
-                          "process.stdout.write(JSON.stringify({version: v, FrameTransforms: s.FrameTransforms,"
-                          " CompressedImage: s.CompressedImage}))"], cwd=ROOT, capture_output=True, text=True,
-                         check=True, timeout=60)
+        subprocess.run(
+            ["npm", "install", "--no-audit", "--no-fund"],
+            cwd=ROOT,
+            check=True,
+            timeout=300,
+            capture_output=True,
+        )
+    out = subprocess.run(
+        [
+            "node",
+            "-e",
+            "const s = require('@foxglove/schemas/jsonschema');"
+            "const v = require('@foxglove/schemas/package.json').version;"
+            "process.stdout.write(JSON.stringify({version: v, FrameTransforms: s.FrameTransforms,"
+            " CompressedImage: s.CompressedImage}))",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=60,
+    )
     doc = json.loads(out.stdout)
-    return {"version": doc["version"], "foxglove.FrameTransforms": doc["FrameTransforms"],
-            "foxglove.CompressedImage": doc["CompressedImage"]}
+    return {
+        "version": doc["version"],
+        "foxglove.FrameTransforms": doc["FrameTransforms"],
+        "foxglove.CompressedImage": doc["CompressedImage"],
+    }
 
 
 @pytest.fixture(scope="module")
@@ -62,8 +85,12 @@ def recording(tmp_path_factory) -> Path:
     demo = Demonstrator(7)
     img = cv2.imencode(".jpg", np.full((224, 224, 3), 128, np.uint8))[1].tobytes()
     try:
-        with RecorderThread(RecorderConfig(bus=cfg, out_dir=str(out), autostart=True, layout="K7")) as rt, \
-                Bus(cfg, "capture") as bus:
+        with (
+            RecorderThread(
+                RecorderConfig(bus=cfg, out_dir=str(out), autostart=True, layout="K7")
+            ) as rt,
+            Bus(cfg, "capture") as bus,
+        ):
             kp, ref = bus.publisher(KEYPOINTS), bus.publisher(REFERENCE)
             grip, cam = bus.publisher(GRIPPER), bus.publisher(WRIST_CAMERA, side="left")
             joints = np.zeros(29)
@@ -74,8 +101,15 @@ def recording(tmp_path_factory) -> Path:
                 t = now_ns()
                 kp.put(KeypointFrame(stamp_ns=t, pos_m=pose.pos_m, quat=pose.quat, valid=valid))
                 joints[18] = 0.3 + 0.01 * i  # left elbow bends
-                ref.put(Reference(stamp_ns=t, root_pos_m=[0.1, 0, 0.79], root_quat=[1, 0, 0, 0], joint_pos=joints,
-                                  residual_m=np.zeros(7)))
+                ref.put(
+                    Reference(
+                        stamp_ns=t,
+                        root_pos_m=[0.1, 0, 0.79],
+                        root_quat=[1, 0, 0, 0],
+                        joint_pos=joints,
+                        residual_m=np.zeros(7),
+                    )
+                )
                 grip.put(GripperState(stamp_ns=t, width_m=pose.grip_m, valid=[True, i != 5]))
                 if i % 3 == 0:
                     cam.put(CameraFrame(stamp_ns=t, side="left", data=img))
@@ -99,8 +133,10 @@ def read_export(path: Path) -> list[tuple[str, str, bytes, dict]]:
     """(topic, schema name, schema data, message) of every message, read with the mcap package's reader."""
     with open(path, "rb") as fh:
         reader = make_reader(fh)
-        return [(ch.topic, schema.name, schema.data, json.loads(msg.data))
-                for schema, ch, msg in reader.iter_messages(log_time_order=False)]
+        return [
+            (ch.topic, schema.name, schema.data, json.loads(msg.data))
+            for schema, ch, msg in reader.iter_messages(log_time_order=False)
+        ]
 
 
 def test_embedded_schemas_are_the_published_ones(published_schemas):
@@ -112,17 +148,25 @@ def test_embedded_schemas_are_the_published_ones(published_schemas):
 def test_export_validates_against_the_published_schemas(recording, published_schemas, tmp_path):
     out = tmp_path / "fox.mcap"
     result = export(FoxgloveConfig(input=str(recording), output=str(out), progress=False))
-    assert result.written == {"/capture/keypoints": 30, "/retarget/reference": 30, "/capture/gripper": 30,
-                              "/capture/camera/left": 10}
+    assert result.written == {
+        "/capture/keypoints": 30,
+        "/retarget/reference": 30,
+        "/capture/gripper": 30,
+        "/capture/camera/left": 10,
+    }
     rows = read_export(out)
-    validators = {name: jsonschema.Draft202012Validator(published_schemas[name])
-                  for name in ("foxglove.FrameTransforms", "foxglove.CompressedImage")}
+    validators = {
+        name: jsonschema.Draft202012Validator(published_schemas[name])
+        for name in ("foxglove.FrameTransforms", "foxglove.CompressedImage")
+    }
     for v in validators.values():
         v.check_schema(v.schema)
     seen = set()
     for topic, schema_name, schema_data, doc in rows:
         if schema_name in validators:
-            assert json.loads(schema_data) == published_schemas[schema_name]  # the file carries the schema
+            assert (
+                json.loads(schema_data) == published_schemas[schema_name]
+            )  # the file carries the schema
             validators[schema_name].validate(doc)
             seen.add(schema_name)
     assert seen == set(validators)
@@ -141,6 +185,7 @@ def test_export_validates_against_the_published_schemas(recording, published_sch
 
 def test_robot_links_follow_the_reference_kinematics(recording, tmp_path):
     from common.kinematics import G1Kinematics
+
     out = tmp_path / "fox.mcap"
     export(FoxgloveConfig(input=str(recording), output=str(out), progress=False, robot_every=10))
     robot = [d for t, _, _, d in read_export(out) if t == "/retarget/reference"]
@@ -160,12 +205,30 @@ def test_robot_links_follow_the_reference_kinematics(recording, tmp_path):
 
 def test_cli_reads_back_with_the_independent_reader(recording, tmp_path):
     out = tmp_path / "cli.mcap"
-    run = subprocess.run([sys.executable, "-m", "services.recorder.foxglove", str(recording), str(out),
-                          "--no-robot", "--compression", "none"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "services.recorder.foxglove",
+            str(recording),
+            str(out),
+            "--no-robot",
+            "--compression",
+            "none",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert run.returncode == 0, run.stderr
     assert "wrote 70 messages" in run.stdout and "export" in run.stderr  # tqdm bar on stderr
-    js = subprocess.run(["node", str(ROOT / "tests/js/read_mcap.cjs"), str(out)], capture_output=True, text=True,
-                        timeout=60)
+    js = subprocess.run(
+        ["node", str(ROOT / "tests/js/read_mcap.cjs"), str(out)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     doc = json.loads(js.stdout)
     assert doc["error"] is None and doc["done"]
     assert {m["encoding"] for m in doc["messages"]} == {"json"}

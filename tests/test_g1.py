@@ -45,8 +45,10 @@ def test_keypoint_parent_frames_exist(mj_model):
     frames = g1.KeypointFrames()
     for kp in g1.K7:
         parent = frames.parent[kp]
-        assert mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SITE, parent) >= 0 or \
-            mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, parent) >= 0, parent
+        assert (
+            mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SITE, parent) >= 0
+            or mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, parent) >= 0
+        ), parent
 
 
 def test_armature_matches_mjlab_values():
@@ -54,7 +56,9 @@ def test_armature_matches_mjlab_values():
     assert g1.ARMATURE[g1.joint_index("left_elbow_joint")] == pytest.approx(0.003609725, rel=1e-6)
     assert g1.ARMATURE[g1.joint_index("left_knee_joint")] == pytest.approx(0.025101925, rel=1e-6)
     assert g1.ARMATURE[g1.joint_index("left_wrist_yaw_joint")] == pytest.approx(0.00425, rel=1e-6)
-    assert g1.ARMATURE[g1.joint_index("left_ankle_pitch_joint")] == pytest.approx(2 * 0.003609725, rel=1e-6)
+    assert g1.ARMATURE[g1.joint_index("left_ankle_pitch_joint")] == pytest.approx(
+        2 * 0.003609725, rel=1e-6
+    )
     assert g1.EFFORT_LIMIT[g1.joint_index("right_hip_roll_joint")] == 139.0
 
 

@@ -44,8 +44,11 @@ def test_rot6d_round_trip(q):
     np.testing.assert_allclose(geo.mat_from_rot6d(geo.rot6d_from_mat(r)), r, atol=1e-9)
 
 
-@given(arrays(np.float64, 6, elements=finite).filter(
-    lambda v: np.linalg.norm(v[:3]) > 0.1 and np.linalg.norm(np.cross(v[:3], v[3:])) > 0.1))
+@given(
+    arrays(np.float64, 6, elements=finite).filter(
+        lambda v: np.linalg.norm(v[:3]) > 0.1 and np.linalg.norm(np.cross(v[:3], v[3:])) > 0.1
+    )
+)
 def test_any_6d_vector_decodes_to_a_rotation(v):
     r = geo.mat_from_rot6d(v)
     np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-9)

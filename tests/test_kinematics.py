@@ -101,8 +101,10 @@ def test_jacobians_match_finite_differences(kin):
         p2, r2 = np.zeros((7, 3)), np.zeros((7, 3, 3))
         kin.forward(kin.integrate(q_pin, dq), fids, p2, r2)
         for k in range(7):
-            np.testing.assert_allclose((p2[k] - pos[k]) / eps, jac[6 * k:6 * k + 3, i], atol=1e-4)
-            np.testing.assert_allclose(kin.log3(r2[k] @ rot[k].T) / eps, jac[6 * k + 3:6 * k + 6, i], atol=1e-4)
+            np.testing.assert_allclose((p2[k] - pos[k]) / eps, jac[6 * k : 6 * k + 3, i], atol=1e-4)
+            np.testing.assert_allclose(
+                kin.log3(r2[k] @ rot[k].T) / eps, jac[6 * k + 3 : 6 * k + 6, i], atol=1e-4
+            )
 
 
 def test_bad_configuration_and_keypoint_raise(kin):

@@ -7,7 +7,12 @@ import numpy as np
 import pytest
 
 from common.errors import ConfigError
-from services.policy.calibrate import decode_timecode, estimate_camera_latency, estimate_delay, timecode_image
+from services.policy.calibrate import (
+    decode_timecode,
+    estimate_camera_latency,
+    estimate_delay,
+    timecode_image,
+)
 from services.policy.latency import LatencyCalibration, history_stamps_ns, schedule_steps
 
 
@@ -17,7 +22,10 @@ def gripper_like(rng, delay_s, duration_s=20.0):
     levels = rng.uniform(0.0, 0.09, int(duration_s / 0.7) + 2)
     cmd = levels[(t_cmd / 0.7).astype(int)]
     cmd = np.convolve(cmd, np.ones(5) / 5, mode="same")  # the gripper's rate limit
-    t_meas = np.sort(np.arange(0, duration_s, 0.01) + rng.normal(0, 0.001, int(duration_s / 0.01 + 0.5))[: len(np.arange(0, duration_s, 0.01))])
+    t_meas = np.sort(
+        np.arange(0, duration_s, 0.01)
+        + rng.normal(0, 0.001, int(duration_s / 0.01 + 0.5))[: len(np.arange(0, duration_s, 0.01))]
+    )
     meas = np.interp(t_meas - delay_s, t_cmd, cmd) + rng.normal(0, 2e-4, len(t_meas))
     return t_cmd, cmd, t_meas, np.round(meas / 1e-4) * 1e-4
 
@@ -53,13 +61,19 @@ def test_timecode_round_trip_and_camera_latency():
         shown = t0_ms * 1e-3 + np.floor((t_cap - t0_ms * 1e-3) / refresh) * refresh  # refresh start
         img = timecode_image(int(round(shown * 1000)))
         dst = src + rng.uniform(-40, 40, (4, 2)).astype(np.float32) + np.float32([80, 40])
-        cam = cv2.warpPerspective(img, cv2.getPerspectiveTransform(src, dst), (640, 560), borderValue=30)
-        cam = cv2.GaussianBlur(cam, (5, 5), 1.2).astype(float) * rng.uniform(0.6, 1.0) + rng.normal(0, 6, cam.shape)
+        cam = cv2.warpPerspective(
+            img, cv2.getPerspectiveTransform(src, dst), (640, 560), borderValue=30
+        )
+        cam = cv2.GaussianBlur(cam, (5, 5), 1.2).astype(float) * rng.uniform(0.6, 1.0) + rng.normal(
+            0, 6, cam.shape
+        )
         cam = cv2.cvtColor(np.clip(cam, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR)
         ok, jpg = cv2.imencode(".jpg", cam, [cv2.IMWRITE_JPEG_QUALITY, 70])
         frames.append((int((t_cap + true_latency) * 1e9), cv2.imdecode(jpg, cv2.IMREAD_COLOR)))
     est, n = estimate_camera_latency(frames, refresh)
-    print(f"camera latency {est * 1e3:.2f} ms (true {true_latency * 1e3:.1f} ms), {n}/60 frames decoded")
+    print(
+        f"camera latency {est * 1e3:.2f} ms (true {true_latency * 1e3:.1f} ms), {n}/60 frames decoded"
+    )
     assert n >= 50
     assert abs(est - true_latency) <= 0.005, est
 
@@ -67,7 +81,9 @@ def test_timecode_round_trip_and_camera_latency():
 def test_schedule_drops_past_steps_and_leads_by_robot_latency():
     t_obs, dt = 1_000_000_000, 1 / 30
     # Chunk ready 100 ms after the observation; the robot needs 50 ms to act.
-    sched = schedule_steps(t_obs, 48, dt, now_ns=t_obs + 100_000_000, robot_action_s=0.05, max_steps=8)
+    sched = schedule_steps(
+        t_obs, 48, dt, now_ns=t_obs + 100_000_000, robot_action_s=0.05, max_steps=8
+    )
     due = t_obs + (np.arange(48) + 1) * dt * 1e9
     send = due - 50_000_000
     expect = np.flatnonzero(send > t_obs + 100_000_000)

@@ -6,10 +6,28 @@ import msgpack
 import numpy as np
 import pytest
 
-from common.errors import DecodeError, MessageError, NonFiniteError, QuaternionError, SchemaError, ShapeError
+from common.errors import (
+    DecodeError,
+    MessageError,
+    NonFiniteError,
+    QuaternionError,
+    SchemaError,
+    ShapeError,
+)
 from common.messages import (
-    SCHEMAS, ActionChunk, SafetyCommand, CameraFrame, GripperState, Heartbeat, JointCommand, KeypointFrame, LowerBody,
-    Reference, RobotState, decode, encode,
+    SCHEMAS,
+    ActionChunk,
+    CameraFrame,
+    GripperState,
+    Heartbeat,
+    JointCommand,
+    KeypointFrame,
+    LowerBody,
+    Reference,
+    RobotState,
+    SafetyCommand,
+    decode,
+    encode,
 )
 
 IDENT = np.array([1.0, 0.0, 0.0, 0.0])
@@ -18,18 +36,41 @@ IDENT = np.array([1.0, 0.0, 0.0, 0.0])
 def samples():
     k = 5
     return [
-        KeypointFrame(stamp_ns=1, pos_m=np.random.rand(k, 3), quat=np.tile(IDENT, (k, 1)), valid=np.ones(k, bool)),
+        KeypointFrame(
+            stamp_ns=1,
+            pos_m=np.random.rand(k, 3),
+            quat=np.tile(IDENT, (k, 1)),
+            valid=np.ones(k, bool),
+        ),
         GripperState(stamp_ns=2, width_m=[0.05, 0.08], valid=[True, False]),
         CameraFrame(stamp_ns=3, side="left", data=b"\xff\xd8jpeg"),
-        Reference(stamp_ns=4, root_pos_m=[0, 0, 0.79], root_quat=IDENT, joint_pos=np.random.rand(29)),
+        Reference(
+            stamp_ns=4, root_pos_m=[0, 0, 0.79], root_quat=IDENT, joint_pos=np.random.rand(29)
+        ),
         LowerBody(stamp_ns=5, joint_pos=np.zeros(15)),
-        RobotState(stamp_ns=6, q=np.zeros(29), dq=np.zeros(29), tau=np.zeros(29), imu_quat=IDENT,
-                   imu_gyro=np.zeros(3), imu_acc=[0, 0, 9.81], base_pos_m=[0, 0, 0.79]),
+        RobotState(
+            stamp_ns=6,
+            q=np.zeros(29),
+            dq=np.zeros(29),
+            tau=np.zeros(29),
+            imu_quat=IDENT,
+            imu_gyro=np.zeros(3),
+            imu_acc=[0, 0, 9.81],
+            base_pos_m=[0, 0, 0.79],
+        ),
         JointCommand(stamp_ns=7, q_des=np.zeros(29), kp=np.full(29, 40.0), kd=np.ones(29)),
-        ActionChunk(stamp_ns=8, pos_m=np.zeros((48, 5, 3)), quat=np.tile(IDENT, (48, 5, 1)),
-                    gripper_width_m=np.zeros((48, 2)), step_stamps_ns=np.arange(48) * 20_000_000 + 8,
-                    pelvis_pos_m=np.zeros(3), pelvis_quat=IDENT),
-        Heartbeat(stamp_ns=9, service="retarget", rates_hz={"keypoints": 90.0}, errors={"ShapeError": 2}),
+        ActionChunk(
+            stamp_ns=8,
+            pos_m=np.zeros((48, 5, 3)),
+            quat=np.tile(IDENT, (48, 5, 1)),
+            gripper_width_m=np.zeros((48, 2)),
+            step_stamps_ns=np.arange(48) * 20_000_000 + 8,
+            pelvis_pos_m=np.zeros(3),
+            pelvis_quat=IDENT,
+        ),
+        Heartbeat(
+            stamp_ns=9, service="retarget", rates_hz={"keypoints": 90.0}, errors={"ShapeError": 2}
+        ),
         SafetyCommand(stamp_ns=10, action="estop", reason="operator"),
     ]
 
@@ -77,9 +118,13 @@ def test_wrong_shape_is_rejected():
     with pytest.raises(ShapeError, match=r"expected \(29,\)"):
         decode(tamper(samples()[3], joint_pos=arr(np.zeros(28))))
     with pytest.raises(ShapeError, match="valid layouts"):
-        KeypointFrame(stamp_ns=1, pos_m=np.zeros((4, 3)), quat=np.tile(IDENT, (4, 1)), valid=np.ones(4, bool))
+        KeypointFrame(
+            stamp_ns=1, pos_m=np.zeros((4, 3)), quat=np.tile(IDENT, (4, 1)), valid=np.ones(4, bool)
+        )
     with pytest.raises(ShapeError):  # K must agree across fields
-        KeypointFrame(stamp_ns=1, pos_m=np.zeros((5, 3)), quat=np.tile(IDENT, (7, 1)), valid=np.ones(5, bool))
+        KeypointFrame(
+            stamp_ns=1, pos_m=np.zeros((5, 3)), quat=np.tile(IDENT, (7, 1)), valid=np.ones(5, bool)
+        )
 
 
 def test_bytes_that_do_not_fill_the_shape_are_rejected():
@@ -113,16 +158,33 @@ def test_zero_and_non_unit_quaternions_are_rejected():
 def test_invalid_keypoints_skip_the_quaternion_check():
     quat = np.tile(IDENT, (5, 1))
     quat[2] = 0.0
-    frame = KeypointFrame(stamp_ns=1, pos_m=np.zeros((5, 3)), quat=quat, valid=[True, True, False, True, True])
+    frame = KeypointFrame(
+        stamp_ns=1, pos_m=np.zeros((5, 3)), quat=quat, valid=[True, True, False, True, True]
+    )
     assert not frame.valid[2]
     with pytest.raises(QuaternionError):
         KeypointFrame(stamp_ns=1, pos_m=np.zeros((5, 3)), quat=quat, valid=np.ones(5, bool))
 
 
-@pytest.mark.parametrize("payload", [b"", b"\x00\x01garbage", msgpack.packb([1, 2, 3]),
-                                     msgpack.packb({"schema": "bifrost.Reference", "v": 1}),
-                                     msgpack.packb({"schema": "bifrost.Reference", "v": 1, "stamp_ns": 1,
-                                                    "root_pos_m": "x", "root_quat": 1, "joint_pos": None})])
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b"",
+        b"\x00\x01garbage",
+        msgpack.packb([1, 2, 3]),
+        msgpack.packb({"schema": "bifrost.Reference", "v": 1}),
+        msgpack.packb(
+            {
+                "schema": "bifrost.Reference",
+                "v": 1,
+                "stamp_ns": 1,
+                "root_pos_m": "x",
+                "root_quat": 1,
+                "joint_pos": None,
+            }
+        ),
+    ],
+)
 def test_garbage_raises_a_message_error(payload):
     with pytest.raises(MessageError):
         decode(payload)

@@ -28,7 +28,9 @@ from tests.conftest import stop_processes
 
 ROOT = Path(__file__).resolve().parents[1]
 NEEDED = ("capture", "retarget", "robot", "controller")
-MISSING = [f"services.{n}" for n in NEEDED if importlib.util.find_spec(f"services.{n}.__main__") is None]
+MISSING = [
+    f"services.{n}" for n in NEEDED if importlib.util.find_spec(f"services.{n}.__main__") is None
+]
 ROBOT_IP, GPU_IP, PORT = "10.77.0.1", "10.77.0.2", 7447
 SAFE = {"hold", "damping"}
 
@@ -48,7 +50,9 @@ def _netns_reason() -> str | None:
 
 pytestmark = [
     pytest.mark.slow,
-    pytest.mark.skipif(bool(MISSING), reason=f"multi-host test needs {', '.join(MISSING)} (not landed yet)"),
+    pytest.mark.skipif(
+        bool(MISSING), reason=f"multi-host test needs {', '.join(MISSING)} (not landed yet)"
+    ),
 ]
 
 
@@ -104,37 +108,75 @@ def test_cut_and_restore_link(hosts, tmp_path):
     endpoint = f"tcp/{ROBOT_IP}:{PORT}"
     # The controller's hold timeout is raised so that a cut of a few seconds can show hold →
     # active (with the default 2 s, a longer cut latches damping until re-armed).
-    profile = Profile("robot-netns", "robot host of the multi-host test",
-                      ("router", "retarget", "robot", "controller", "status"),
-                      settings={"ZENOH_ROUTER": "deploy/zenoh/multi_host_router.json5",
-                                "ZENOH_CLIENT": "deploy/zenoh/multi_host_client.json5",
-                                "ZENOH_CONTROLLER": "deploy/zenoh/multi_host_client.json5"},
-                      args={"controller": ("--safety.hold-timeout-s", "30")})
-    run = up(profile, tmp_path / "run", launcher=("ip", "netns", "exec", hosts["robot"]),
-             overrides={"LISTEN": endpoint, "CONNECT": endpoint, "RECORDINGS": str(tmp_path / "rec")})
+    profile = Profile(
+        "robot-netns",
+        "robot host of the multi-host test",
+        ("router", "retarget", "robot", "controller", "status"),
+        settings={
+            "ZENOH_ROUTER": "deploy/zenoh/multi_host_router.json5",
+            "ZENOH_CLIENT": "deploy/zenoh/multi_host_client.json5",
+            "ZENOH_CONTROLLER": "deploy/zenoh/multi_host_client.json5",
+        },
+        args={"controller": ("--safety.hold-timeout-s", "30")},
+    )
+    run = up(
+        profile,
+        tmp_path / "run",
+        launcher=("ip", "netns", "exec", hosts["robot"]),
+        overrides={"LISTEN": endpoint, "CONNECT": endpoint, "RECORDINGS": str(tmp_path / "rec")},
+    )
     log = open(tmp_path / "capture.log", "wb")
     capture = None
     try:
         url = f"unix://{run.path / 'status.sock'}"
-        body, _ = poll(url, lambda b: all(b["services"].get(n, {}).get("up") for n in ("router", "retarget")), 60)
+        body, _ = poll(
+            url,
+            lambda b: all(b["services"].get(n, {}).get("up") for n in ("router", "retarget")),
+            60,
+        )
         assert body is not None, "robot host did not come up"
         # The GPU host: its keypoint publisher connects to the robot's router across the veth.
         capture = subprocess.Popen(
-            ["ip", "netns", "exec", hosts["gpu"], sys.executable, "-m", "services.capture", "--bus.connect",
-             endpoint, "--bus.config-file", "deploy/zenoh/multi_host_client.json5", "--sources", "sim"],
-            cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+            [
+                "ip",
+                "netns",
+                "exec",
+                hosts["gpu"],
+                sys.executable,
+                "-m",
+                "services.capture",
+                "--bus.connect",
+                endpoint,
+                "--bus.config-file",
+                "deploy/zenoh/multi_host_client.json5",
+                "--sources",
+                "sim",
+            ],
+            cwd=ROOT,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
 
         def flowing(b):
             s = b["services"]
-            return (all(s.get(n, {}).get("up") for n in NEEDED) and not s["controller"]["stale_inputs"]
-                    and not s["retarget"]["stale_inputs"] and s["controller"]["rates_hz"].get("reference", 0) > 10)
+            return (
+                all(s.get(n, {}).get("up") for n in NEEDED)
+                and not s["controller"]["stale_inputs"]
+                and not s["retarget"]["stale_inputs"]
+                and s["controller"]["rates_hz"].get("reference", 0) > 10
+            )
 
         body, _ = poll(url, lambda b: flowing(b) or capture.poll() is not None, 90)
         body = body if body and capture.poll() is None else None
-        assert body is not None, "stack did not come up flowing:\n" + format_status(fetch_status(url)) + \
-            (tmp_path / "capture.log").read_text()[-2000:]
+        assert body is not None, (
+            "stack did not come up flowing:\n"
+            + format_status(fetch_status(url))
+            + (tmp_path / "capture.log").read_text()[-2000:]
+        )
         topics = fetch_json(url, "/topics")["topics"]
-        assert topics["bifrost/g1/capture/keypoints"]["rate_hz"] > 10, "keypoints do not cross the router"
+        assert topics["bifrost/g1/capture/keypoints"]["rate_hz"] > 10, (
+            "keypoints do not cross the router"
+        )
         pids = {p["name"]: p["pid"] for p in run.processes()}
         capture_pid = body["services"]["capture"]["pid"]
 
@@ -143,8 +185,12 @@ def test_cut_and_restore_link(hosts, tmp_path):
 
         def held(b):
             s = b["services"]
-            return (s["controller"]["state"] in SAFE and "reference" in s["controller"]["stale_inputs"]
-                    and "keypoints" in s["retarget"]["stale_inputs"] and not s["capture"]["up"])
+            return (
+                s["controller"]["state"] in SAFE
+                and "reference" in s["controller"]["stale_inputs"]
+                and "keypoints" in s["retarget"]["stale_inputs"]
+                and not s["capture"]["up"]
+            )
 
         body, t_held = poll(url, held, 10)
         assert body is not None, "cut link not reported:\n" + format_status(fetch_status(url))
@@ -156,15 +202,23 @@ def test_cut_and_restore_link(hosts, tmp_path):
         sh("ip", "-n", hosts["gpu"], "link", "set", hosts["gpu_dev"], "up")
         t_restore = time.monotonic()
         body, t_back = poll(url, flowing, 30)
-        assert body is not None, "did not recover after the link came back:\n" + format_status(fetch_status(url))
-        assert {p["name"]: p["pid"] for p in run.processes()} == pids, "a robot-host process restarted"
-        assert capture.poll() is None and body["services"]["capture"]["pid"] == capture_pid, "capture restarted"
+        assert body is not None, "did not recover after the link came back:\n" + format_status(
+            fetch_status(url)
+        )
+        assert {p["name"]: p["pid"] for p in run.processes()} == pids, (
+            "a robot-host process restarted"
+        )
+        assert capture.poll() is None and body["services"]["capture"]["pid"] == capture_pid, (
+            "capture restarted"
+        )
         # Whether the controller ramps back to active is its safety policy's call (a fall or
         # a hold longer than its timeout latches damping); the bus and every process recover.
-        print(f"\ncut → controller {controller['state']}, stale inputs named after {t_held - t_cut:.2f} s "
-              f"(controller {controller['stale_inputs']}, retarget {body_cut['services']['retarget']['stale_inputs']}); "
-              f"restore → inputs fresh again after {t_back - t_restore:.2f} s, no restarts, "
-              f"controller now {body['services']['controller']['state']}")
+        print(
+            f"\ncut → controller {controller['state']}, stale inputs named after {t_held - t_cut:.2f} s "
+            f"(controller {controller['stale_inputs']}, retarget {body_cut['services']['retarget']['stale_inputs']}); "
+            f"restore → inputs fresh again after {t_back - t_restore:.2f} s, no restarts, "
+            f"controller now {body['services']['controller']['state']}"
+        )
     finally:
         stop_processes([capture])
         log.close()

@@ -7,7 +7,13 @@ import pytest
 
 from common.g1 import K5, K7
 from services.capture.pico_convert import (
-    HEADSET_TO_WORLD, PicoCalibration, PicoGate, PicoSample, SMPL_JOINTS, keypoints_from_sample, pose_to_world,
+    HEADSET_TO_WORLD,
+    SMPL_JOINTS,
+    PicoCalibration,
+    PicoGate,
+    PicoSample,
+    keypoints_from_sample,
+    pose_to_world,
 )
 from services.capture.source import NoDeviceError, StaleSampleError
 
@@ -21,7 +27,7 @@ def raw(pos, q_xyzw=IDENT):
 
 def test_axes_map_right_up_back_to_minus_y_z_minus_x():
     assert np.allclose(HEADSET_TO_WORLD @ [1, 0, 0], [0, -1, 0])  # right → −y (y is left)
-    assert np.allclose(HEADSET_TO_WORLD @ [0, 1, 0], [0, 0, 1])   # up → z
+    assert np.allclose(HEADSET_TO_WORLD @ [0, 1, 0], [0, 0, 1])  # up → z
     assert np.allclose(HEADSET_TO_WORLD @ [0, 0, 1], [-1, 0, 0])  # back → −x
     assert np.isclose(np.linalg.det(HEADSET_TO_WORLD), 1.0)
 
@@ -52,8 +58,15 @@ def test_roll_by_hand():
     assert np.allclose(quat, [S, -S, 0, 0])
 
 
-@pytest.mark.parametrize("bad", [np.zeros(7), raw([0, 0, 0], [0, 0, 0, 0]), raw([1, 1, 1], [0, 0, 0, 0.5]),
-                                 raw([np.nan, 0, 0])])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        np.zeros(7),
+        raw([0, 0, 0], [0, 0, 0, 0]),
+        raw([1, 1, 1], [0, 0, 0, 0.5]),
+        raw([np.nan, 0, 0]),
+    ],
+)
 def test_zero_or_invalid_pose_is_no_device(bad):
     with pytest.raises(NoDeviceError, match="no device"):
         pose_to_world(bad)
@@ -63,7 +76,7 @@ def body(pelvis=(0.0, 0.95, 0.0)):
     b = np.zeros((24, 7))
     b[:, 6] = 1.0
     b[SMPL_JOINTS["pelvis"], :3] = pelvis
-    b[SMPL_JOINTS["left_foot"], :3] = (-0.1, 0.05, -0.05)   # left is −x_h
+    b[SMPL_JOINTS["left_foot"], :3] = (-0.1, 0.05, -0.05)  # left is −x_h
     b[SMPL_JOINTS["right_foot"], :3] = (0.1, 0.05, -0.05)
     b[SMPL_JOINTS["left_knee"], :3] = (-0.1, 0.5, -0.1)
     b[SMPL_JOINTS["right_knee"], :3] = (0.1, 0.5, -0.1)
@@ -71,19 +84,22 @@ def body(pelvis=(0.0, 0.95, 0.0)):
 
 
 def sample(ts=1, left=None, right=None, b="default"):
-    return PicoSample(left_controller=raw([-0.2, 1.1, -0.4]) if left is None else left,
-                      right_controller=raw([0.2, 1.1, -0.4]) if right is None else right,
-                      body=body() if isinstance(b, str) else b, timestamp_ns=ts)
+    return PicoSample(
+        left_controller=raw([-0.2, 1.1, -0.4]) if left is None else left,
+        right_controller=raw([0.2, 1.1, -0.4]) if right is None else right,
+        body=body() if isinstance(b, str) else b,
+        timestamp_ns=ts,
+    )
 
 
 def test_keypoints_by_hand_k5_and_k7():
     calib = PicoCalibration(origin_height_m=0.0, tcp_offset_m=(0.1, 0.0, 0.0))
     pos, quat = keypoints_from_sample(sample(), 5, calib)
     assert pos.shape == (len(K5), 3) and np.allclose(quat, [1, 0, 0, 0])
-    assert np.allclose(pos[0], [0.0, 0.0, 0.95])             # pelvis
-    assert np.allclose(pos[1], [0.05, 0.1, 0.05])            # left foot: forward 5 cm, left 10 cm
+    assert np.allclose(pos[0], [0.0, 0.0, 0.95])  # pelvis
+    assert np.allclose(pos[1], [0.05, 0.1, 0.05])  # left foot: forward 5 cm, left 10 cm
     assert np.allclose(pos[2], [0.05, -0.1, 0.05])
-    assert np.allclose(pos[3], [0.4 + 0.1, 0.2, 1.1])         # left TCP: controller + 10 cm forward
+    assert np.allclose(pos[3], [0.4 + 0.1, 0.2, 1.1])  # left TCP: controller + 10 cm forward
     assert np.allclose(pos[4], [0.5, -0.2, 1.1])
     pos7, _ = keypoints_from_sample(sample(), 7, calib)
     assert pos7.shape == (len(K7), 3)
@@ -93,7 +109,9 @@ def test_keypoints_by_hand_k5_and_k7():
 def test_tcp_offset_turns_with_the_controller():
     # Controller yawed +90° (left): the 10 cm forward mount offset points to +y.
     left = raw([0, 1.0, 0], [0.0, S, 0.0, S])
-    pos, _ = keypoints_from_sample(sample(left=left), 5, PicoCalibration(tcp_offset_m=(0.1, 0.0, 0.0)))
+    pos, _ = keypoints_from_sample(
+        sample(left=left), 5, PicoCalibration(tcp_offset_m=(0.1, 0.0, 0.0))
+    )
     assert np.allclose(pos[3], [0.0, 0.1, 1.0])
 
 

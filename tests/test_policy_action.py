@@ -41,12 +41,17 @@ def test_normalizer_inverts_and_ranges():
     x = norm.normalize(data)
     scaled = lay.scaled_mask.copy()
     scaled[lay.gripper_idx[0]] = False
-    assert np.allclose(x[..., scaled].min(axis=(0, 1)), -1) and np.allclose(x[..., scaled].max(axis=(0, 1)), 1)
-    assert np.array_equal(x[..., lay.rotation_idx], data[..., lay.rotation_idx])  # rotations unscaled
+    assert np.allclose(x[..., scaled].min(axis=(0, 1)), -1) and np.allclose(
+        x[..., scaled].max(axis=(0, 1)), 1
+    )
+    assert np.array_equal(
+        x[..., lay.rotation_idx], data[..., lay.rotation_idx]
+    )  # rotations unscaled
     assert np.abs(norm.unnormalize(x) - data).max() <= 1e-12
     again = Normalizer.from_state_dict(norm.state_dict())
     assert np.array_equal(again.scale, norm.scale) and np.array_equal(again.offset, norm.offset)
     import torch
+
     xt = norm.normalize(torch.from_numpy(data))
     assert torch.allclose(norm.unnormalize(xt), torch.from_numpy(data), atol=1e-12)
 

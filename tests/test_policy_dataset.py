@@ -28,7 +28,9 @@ def pelvis_pos(t):
 
 def left_tcp_world(t):
     t = np.atleast_1d(t)
-    return np.stack([rz(0.3 * ti) @ (np.array([0.3, 0.2, 0.1]) + VEL * ti) + pelvis_pos(ti) for ti in t])
+    return np.stack(
+        [rz(0.3 * ti) @ (np.array([0.3, 0.2, 0.1]) + VEL * ti) + pelvis_pos(ti) for ti in t]
+    )
 
 
 def write_episode(path, duration_s=2.0, with_gripper=True, robot_id="g1"):
@@ -41,30 +43,59 @@ def write_episode(path, duration_s=2.0, with_gripper=True, robot_id="g1"):
 
         def put(key, msg):
             if key not in chans:
-                sid = w.register_schema(name=msg.SCHEMA, encoding="bifrost.msgpack-json", data=b"{}")
-                chans[key] = w.register_channel(topic=key, message_encoding="msgpack", schema_id=sid)
-            w.add_message(channel_id=chans[key], log_time=msg.stamp_ns, publish_time=msg.stamp_ns, data=encode(msg))
+                sid = w.register_schema(
+                    name=msg.SCHEMA, encoding="bifrost.msgpack-json", data=b"{}"
+                )
+                chans[key] = w.register_channel(
+                    topic=key, message_encoding="msgpack", schema_id=sid
+                )
+            w.add_message(
+                channel_id=chans[key],
+                log_time=msg.stamp_ns,
+                publish_time=msg.stamp_ns,
+                data=encode(msg),
+            )
 
         for t in np.arange(0, duration_s, 1 / 90):  # keypoints and q_low at 90 Hz
             stamp = T0 + int(t * 1e9)
             pel_r = rz(0.3 * t)
             pel_p = np.array([0.1 * t, 0.0, 0.8])
-            local = np.array([[0, 0, 0], [0, 0.1, -0.75], [0, -0.1, -0.75], [0.3, 0.2, 0.1], [0.3, -0.2, 0.1]], float)
+            local = np.array(
+                [[0, 0, 0], [0, 0.1, -0.75], [0, -0.1, -0.75], [0.3, 0.2, 0.1], [0.3, -0.2, 0.1]],
+                float,
+            )
             local[3] += VEL * t
             pos = local @ pel_r.T + pel_p
             quat = np.tile(quat_from_mat(pel_r), (5, 1))
-            put(KEYPOINTS.key(robot_id), KeypointFrame(stamp_ns=stamp, pos_m=pos, quat=quat, valid=np.ones(5, bool)))
+            put(
+                KEYPOINTS.key(robot_id),
+                KeypointFrame(stamp_ns=stamp, pos_m=pos, quat=quat, valid=np.ones(5, bool)),
+            )
             put(LOWER_BODY.key(robot_id), LowerBody(stamp_ns=stamp, joint_pos=np.full(15, t)))
         for i, t in enumerate(np.arange(0, duration_s, 1 / 30)):
             stamp = T0 + int(t * 1e9)
             if with_gripper:
-                put(GRIPPER.key(robot_id), GripperState(stamp_ns=stamp, width_m=np.array([0.01 + 0.02 * t, 0.05]),
-                                                        valid=np.ones(2, bool)))
+                put(
+                    GRIPPER.key(robot_id),
+                    GripperState(
+                        stamp_ns=stamp,
+                        width_m=np.array([0.01 + 0.02 * t, 0.05]),
+                        valid=np.ones(2, bool),
+                    ),
+                )
             for side, skew in (("left", 0), ("right", 3_000_000)):
                 img = np.full((240, 320, 3), (i * 5) % 255, np.uint8)
                 ok, jpg = cv2.imencode(".jpg", img)
-                put(WRIST_CAMERA.key(robot_id, side=side),
-                    CameraFrame(stamp_ns=stamp + 5_000_000 + skew, side=side, width=320, height=240, data=jpg.tobytes()))
+                put(
+                    WRIST_CAMERA.key(robot_id, side=side),
+                    CameraFrame(
+                        stamp_ns=stamp + 5_000_000 + skew,
+                        side=side,
+                        width=320,
+                        height=240,
+                        data=jpg.tobytes(),
+                    ),
+                )
         w.finish()
 
 
@@ -73,12 +104,16 @@ def test_export_and_samples(tmp_path):
     write_episode(good)
     write_episode(bad, with_gripper=False)
     out = tmp_path / "store"
-    report = export_recordings(ExportConfig(recordings=(str(good), str(bad)), out=str(out)), progress=False)
+    report = export_recordings(
+        ExportConfig(recordings=(str(good), str(bad)), out=str(out)), progress=False
+    )
     assert report["kept"] == [str(good)] and "gripper" in report["skipped"][str(bad)]
     store = Store(out)
     assert store.arrays["img_left"] == (np.dtype("uint8"), (224, 224, 3))
     t_img = (store.all("stamp_ns") - T0) * 1e-9
-    assert np.allclose(store.all("q_low")[:, 0], t_img, atol=1e-9)  # q_low interpolated to the image stamp
+    assert np.allclose(
+        store.all("q_low")[:, 0], t_img, atol=1e-9
+    )  # q_low interpolated to the image stamp
     assert np.allclose(store.all("gripper")[:, 0], 0.01 + 0.02 * t_img, atol=1e-9)
 
     cfg = PolicyConfig(horizon=16)
@@ -101,4 +136,7 @@ def test_export_and_samples(tmp_path):
     assert np.allclose(poses[:, 3, :3, 3], (world(tf) - pelvis_pos(tq)) @ rz(0.3 * tq), atol=1e-4)
     an, qn = fit_normalizers(ds)
     x = an.normalize(ds.actions)
-    assert x[..., ds.layout.translation_idx].min() >= -1 - 1e-9 and x[..., ds.layout.translation_idx].max() <= 1 + 1e-9
+    assert (
+        x[..., ds.layout.translation_idx].min() >= -1 - 1e-9
+        and x[..., ds.layout.translation_idx].max() <= 1 + 1e-9
+    )

@@ -49,8 +49,14 @@ def write_gentle_checkpoint(path: Path, span_m: float = 0.01) -> Path:
     from services.policy.normalizer import Normalizer
     from services.policy.train import CKPT_FORMAT
 
-    pcfg = PolicyConfig(image_size=32, cnn_channels=(8, 8, 8), feature_dim=16, down_dims=(32, 64, 128),
-                        step_embed_dim=16, inference_steps=4)
+    pcfg = PolicyConfig(
+        image_size=32,
+        cnn_channels=(8, 8, 8),
+        feature_dim=16,
+        down_dims=(32, 64, 128),
+        step_embed_dim=16,
+        inference_steps=4,
+    )
     rng = np.random.default_rng(0)
     k, h = pcfg.num_keypoints, pcfg.horizon
     query = np.tile(np.eye(4), (k, 1, 1))
@@ -59,12 +65,23 @@ def write_gentle_checkpoint(path: Path, span_m: float = 0.01) -> Path:
         future = np.tile(np.eye(4), (h, k, 1, 1))
         future[..., :3, 3] = rng.uniform(-span_m / 2, span_m / 2, (h, k, 3))
         chunks.append(encode_chunk(query, future, rng.uniform(0.03, 0.07, (h, 2))))
-    action_norm = Normalizer.fit(np.stack(chunks), range_eps=1e-3, pin_narrow=True)  # every dim, rotations pinned
+    action_norm = Normalizer.fit(
+        np.stack(chunks), range_eps=1e-3, pin_narrow=True
+    )  # every dim, rotations pinned
     torch.manual_seed(0)
     model = DiffusionPolicy(pcfg, action_norm, Normalizer.identity(15))
-    state = {"format": CKPT_FORMAT, "config": dataclasses.asdict(TrainConfig(policy=pcfg)), "step": 0,
-             "model": model.state_dict(), "ema": EMA(model).state_dict(), "optimizer": {},
-             "normalizers": {"action": action_norm.state_dict(), "q_low": Normalizer.identity(15).state_dict()}}
+    state = {
+        "format": CKPT_FORMAT,
+        "config": dataclasses.asdict(TrainConfig(policy=pcfg)),
+        "step": 0,
+        "model": model.state_dict(),
+        "ema": EMA(model).state_dict(),
+        "optimizer": {},
+        "normalizers": {
+            "action": action_norm.state_dict(),
+            "q_low": Normalizer.identity(15).state_dict(),
+        },
+    }
     torch.save(state, path)
     return path
 
@@ -80,11 +97,18 @@ class Observer:
         self.frames: list[tuple[int, int]] = []  # (receive ns, stamp ns), left camera
         self.beats: dict[str, list] = defaultdict(list)
         self.bus.subscriber(ACTION_CHUNK, callback=lambda m: self._add(self.chunks, (now_ns(), m)))
-        self.bus.subscriber(REFERENCE, callback=lambda m: self._add(self.references, (now_ns(), m.stamp_ns)))
-        self.bus.subscriber(ROBOT_CAMERA, side="left",
-                            callback=lambda m: self._add(self.frames, (now_ns(), m.stamp_ns)))
+        self.bus.subscriber(
+            REFERENCE, callback=lambda m: self._add(self.references, (now_ns(), m.stamp_ns))
+        )
+        self.bus.subscriber(
+            ROBOT_CAMERA,
+            side="left",
+            callback=lambda m: self._add(self.frames, (now_ns(), m.stamp_ns)),
+        )
         for service in ("robot", "cameras", "policy", "retarget", "controller"):
-            self.bus.subscriber(HEARTBEAT, service=service, callback=lambda m: self._add(self.beats[m.service], m))
+            self.bus.subscriber(
+                HEARTBEAT, service=service, callback=lambda m: self._add(self.beats[m.service], m)
+            )
 
     def _add(self, where: list, item) -> None:
         with self.lock:
@@ -112,8 +136,15 @@ class Observer:
 class Chain:
     """The deployment services as subprocesses on one router; logs under ``workdir``."""
 
-    def __init__(self, bus_config: BusConfig, workdir: Path, checkpoint: Path, camera_rate_hz: float = 15.0,
-                 executed_steps: int = 16, max_obs_age_s: float = 0.5):
+    def __init__(
+        self,
+        bus_config: BusConfig,
+        workdir: Path,
+        checkpoint: Path,
+        camera_rate_hz: float = 15.0,
+        executed_steps: int = 16,
+        max_obs_age_s: float = 0.5,
+    ):
         bus = ["--bus.connect", *bus_config.connect, "--bus.robot-id", bus_config.robot_id]
         py = [sys.executable, "-m"]
         self.commands = {
@@ -121,9 +152,21 @@ class Chain:
             "cameras": py + ["services.robot.cameras", *bus, "--rate-hz", str(camera_rate_hz)],
             "controller": py + ["services.controller", *bus],
             "retarget": py + ["services.retarget", *bus, "--mode", "deployment"],
-            "policy": py + ["services.policy", *bus, "--checkpoint", str(checkpoint), "--device", "cpu",
-                            "--num-threads", "1", "--executed-steps", str(executed_steps),
-                            "--max-obs-age-s", str(max_obs_age_s)],
+            "policy": py
+            + [
+                "services.policy",
+                *bus,
+                "--checkpoint",
+                str(checkpoint),
+                "--device",
+                "cpu",
+                "--num-threads",
+                "1",
+                "--executed-steps",
+                str(executed_steps),
+                "--max-obs-age-s",
+                str(max_obs_age_s),
+            ],
         }
         self.workdir = workdir
         self.procs: dict[str, subprocess.Popen] = {}
@@ -132,7 +175,9 @@ class Chain:
         env = {**os.environ, "PYTHONPATH": str(ROOT), "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
         for name, cmd in self.commands.items():
             log = open(self.workdir / f"{name}.log", "w")  # noqa: SIM115 - closed with the process
-            self.procs[name] = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+            self.procs[name] = subprocess.Popen(
+                cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT
+            )
             log.close()
 
     def stop(self, name: str, timeout_s: float = 10.0) -> int | None:
@@ -155,10 +200,14 @@ class Chain:
 
     def log_tail(self, name: str, n: int = 15) -> str:
         path = self.workdir / f"{name}.log"
-        return "\n".join(path.read_text(errors="replace").splitlines()[-n:]) if path.exists() else ""
+        return (
+            "\n".join(path.read_text(errors="replace").splitlines()[-n:]) if path.exists() else ""
+        )
 
     def logs(self) -> str:
-        return "\n".join(f"--- {n} (rc {p.poll()}):\n{self.log_tail(n)}" for n, p in self.procs.items())
+        return "\n".join(
+            f"--- {n} (rc {p.poll()}):\n{self.log_tail(n)}" for n, p in self.procs.items()
+        )
 
 
 def step_stamp_match(obs: Observer) -> tuple[int, int]:
@@ -177,36 +226,52 @@ def test_policy_drives_sim_through_skr_and_controller_then_refuses_stale(bus_con
     chain.start()
     try:
         # 1. The cameras render the simulated robot and the policy publishes chunks.
-        assert obs.wait(lambda: len(obs.chunks) >= 3 or chain.dead(), START_S), \
+        assert obs.wait(lambda: len(obs.chunks) >= 3 or chain.dead(), START_S), (
             f"no chunks: policy {getattr(obs.last_beat('policy'), 'last_error', None)!r}\n{chain.logs()}"
+        )
         assert not chain.dead(), chain.logs()
         assert obs.frames, "no camera frames"
         chunk = obs.chunks[-1][1]
         n = chunk.pos_m.shape[0]
-        assert chunk.pos_m.shape == (n, 5, 3) and chunk.step_stamps_ns.shape == (n,) and np.isfinite(chunk.pos_m).all()
+        assert (
+            chunk.pos_m.shape == (n, 5, 3)
+            and chunk.step_stamps_ns.shape == (n,)
+            and np.isfinite(chunk.pos_m).all()
+        )
         # Chunks are decoded against the simulated robot: targets near its standing keypoints.
         assert 0.7 < float(chunk.pelvis_pos_m[2]) < 0.9, chunk.pelvis_pos_m
-        assert np.all(np.abs(chunk.pos_m[:, 0]) < 0.02), "pelvis target far from the query-time pelvis"
+        assert np.all(np.abs(chunk.pos_m[:, 0]) < 0.02), (
+            "pelvis target far from the query-time pelvis"
+        )
 
         # 2. SKR turns chunk steps into references stamped with the steps' stamps, and the
         # controller consumes them: its reference counter rises and it leaves damping.
         def controller_engaged() -> bool:
             beats = obs.beats.get("controller", [])
-            return bool(beats) and beats[-1].info.get("references", 0) >= 30 and \
-                any(b.state in ("ramp", "active") for b in beats)
-        assert obs.wait(controller_engaged, 30.0), \
-            f"controller: {[(b.state, b.info.get('references')) for b in obs.beats.get('controller', [])][-5:]}\n" \
+            return (
+                bool(beats)
+                and beats[-1].info.get("references", 0) >= 30
+                and any(b.state in ("ramp", "active") for b in beats)
+            )
+
+        assert obs.wait(controller_engaged, 30.0), (
+            f"controller: {[(b.state, b.info.get('references')) for b in obs.beats.get('controller', [])][-5:]}\n"
             f"retarget: {getattr(obs.last_beat('retarget'), 'last_error', None)!r}\n{chain.logs()}"
+        )
         with obs.lock:
             matched, total = step_stamp_match(obs)
             modes = [b.state for b in obs.beats["controller"]]
             ref_rate = obs.beats["controller"][-1].rates_hz.get("reference", 0.0)
-        assert total >= 30 and matched >= 0.9 * total, f"{matched} of {total} reference stamps are chunk step stamps"
+        assert total >= 30 and matched >= 0.9 * total, (
+            f"{matched} of {total} reference stamps are chunk step stamps"
+        )
         assert not chain.dead(), chain.logs()
-        print(f"\nchunks {len(obs.chunks)}, references {total} ({matched} on step stamps), "
-              f"controller reference rate {ref_rate:.1f} Hz, modes seen {sorted(set(modes))}, "
-              f"camera pairs {obs.last_beat('cameras').info.get('pairs')} at "
-              f"{obs.last_beat('cameras').rates_hz.get('pairs', 0):.1f} Hz")
+        print(
+            f"\nchunks {len(obs.chunks)}, references {total} ({matched} on step stamps), "
+            f"controller reference rate {ref_rate:.1f} Hz, modes seen {sorted(set(modes))}, "
+            f"camera pairs {obs.last_beat('cameras').info.get('pairs')} at "
+            f"{obs.last_beat('cameras').rates_hz.get('pairs', 0):.1f} Hz"
+        )
 
         # 3. Cameras gone: the policy refuses the stale observation, with the reason.
         chunks_before = len(obs.chunks)
@@ -215,7 +280,10 @@ def test_policy_drives_sim_through_skr_and_controller_then_refuses_stale(bus_con
         def refused() -> bool:
             b = obs.beats.get("policy", [])
             return bool(b) and b[-1].state == "stale" and "robot_camera" in b[-1].last_error
-        assert obs.wait(refused, 10.0), f"policy: {[(b.state, b.last_error) for b in obs.beats['policy']][-3:]}"
+
+        assert obs.wait(refused, 10.0), (
+            f"policy: {[(b.state, b.last_error) for b in obs.beats['policy']][-3:]}"
+        )
         beat = obs.last_beat("policy")
         assert beat.last_error.startswith("observation refused") and "stale" in beat.last_error
         assert beat.errors.get("StaleError", 0) >= 1 and beat.info["refused"] >= 1

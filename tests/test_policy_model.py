@@ -18,22 +18,34 @@ def official_vits14_state_dict() -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(0)
     d, hidden = 384, 1536
     shapes = {
-        "cls_token": (1, 1, d), "pos_embed": (1, 1 + 37 * 37, d), "mask_token": (1, d),
-        "patch_embed.proj.weight": (d, 3, 14, 14), "patch_embed.proj.bias": (d,),
-        "norm.weight": (d,), "norm.bias": (d,),
+        "cls_token": (1, 1, d),
+        "pos_embed": (1, 1 + 37 * 37, d),
+        "mask_token": (1, d),
+        "patch_embed.proj.weight": (d, 3, 14, 14),
+        "patch_embed.proj.bias": (d,),
+        "norm.weight": (d,),
+        "norm.bias": (d,),
     }
     for i in range(12):
         p = f"blocks.{i}."
-        shapes.update({
-            p + "norm1.weight": (d,), p + "norm1.bias": (d,),
-            p + "attn.qkv.weight": (3 * d, d), p + "attn.qkv.bias": (3 * d,),
-            p + "attn.proj.weight": (d, d), p + "attn.proj.bias": (d,),
-            p + "ls1.gamma": (d,),
-            p + "norm2.weight": (d,), p + "norm2.bias": (d,),
-            p + "mlp.fc1.weight": (hidden, d), p + "mlp.fc1.bias": (hidden,),
-            p + "mlp.fc2.weight": (d, hidden), p + "mlp.fc2.bias": (d,),
-            p + "ls2.gamma": (d,),
-        })
+        shapes.update(
+            {
+                p + "norm1.weight": (d,),
+                p + "norm1.bias": (d,),
+                p + "attn.qkv.weight": (3 * d, d),
+                p + "attn.qkv.bias": (3 * d,),
+                p + "attn.proj.weight": (d, d),
+                p + "attn.proj.bias": (d,),
+                p + "ls1.gamma": (d,),
+                p + "norm2.weight": (d,),
+                p + "norm2.bias": (d,),
+                p + "mlp.fc1.weight": (hidden, d),
+                p + "mlp.fc1.bias": (hidden,),
+                p + "mlp.fc2.weight": (d, hidden),
+                p + "mlp.fc2.bias": (d,),
+                p + "ls2.gamma": (d,),
+            }
+        )
     return {k: torch.randn(s, generator=g) * 0.02 for k, s in shapes.items()}
 
 

@@ -22,8 +22,14 @@ torch.set_num_threads(1)
 
 def tiny_policy() -> DiffusionPolicy:
     torch.manual_seed(0)
-    cfg = PolicyConfig(image_size=32, cnn_channels=(8, 8, 8), feature_dim=16, down_dims=(32, 64, 128),
-                       step_embed_dim=16, inference_steps=4)
+    cfg = PolicyConfig(
+        image_size=32,
+        cnn_channels=(8, 8, 8),
+        feature_dim=16,
+        down_dims=(32, 64, 128),
+        step_embed_dim=16,
+        inference_steps=4,
+    )
     return DiffusionPolicy(cfg).eval()
 
 
@@ -45,12 +51,24 @@ class FakeRobot(threading.Thread):
         ok, jpg = cv2.imencode(".jpg", np.full((64, 64, 3), 128, np.uint8))
         while not self.stop.is_set():
             t = now_ns()
-            state_pub.put(RobotState(stamp_ns=t, q=self.q[7:], dq=np.zeros(29), tau=np.zeros(29),
-                                     imu_quat=self.q[3:7], imu_gyro=np.zeros(3), imu_acc=np.zeros(3),
-                                     base_pos_m=self.q[:3], base_quat=self.q[3:7]))
+            state_pub.put(
+                RobotState(
+                    stamp_ns=t,
+                    q=self.q[7:],
+                    dq=np.zeros(29),
+                    tau=np.zeros(29),
+                    imu_quat=self.q[3:7],
+                    imu_gyro=np.zeros(3),
+                    imu_acc=np.zeros(3),
+                    base_pos_m=self.q[:3],
+                    base_quat=self.q[3:7],
+                )
+            )
             stamp = t - int(self.image_age_s * 1e9)
             for side, pub in pubs.items():
-                pub.put(CameraFrame(stamp_ns=stamp, side=side, width=64, height=64, data=jpg.tobytes()))
+                pub.put(
+                    CameraFrame(stamp_ns=stamp, side=side, width=64, height=64, data=jpg.tobytes())
+                )
             self.stop.wait(0.02)
         self.bus.close()
 
@@ -63,11 +81,13 @@ def fk():
 def run_service(bus_config, fk, image_age_s, wait_for):
     robot = FakeRobot(bus_config, image_age_s)
     cfg = ServiceConfig(bus=bus_config, executed_steps=4, max_obs_age_s=0.5)
-    service = PolicyService(cfg, policy=tiny_policy(), fk=fk,
-                            calibration=LatencyCalibration(robot_action_s=0.05))
+    service = PolicyService(
+        cfg, policy=tiny_policy(), fk=fk, calibration=LatencyCalibration(robot_action_s=0.05)
+    )
     got = {"chunks": [], "beats": []}
     done = threading.Event()
     with Bus(bus_config, "observer") as obs:
+
         def on_chunk(m):
             got["chunks"].append(m)
             done.set() if wait_for == "chunk" else None
@@ -105,7 +125,9 @@ def test_service_publishes_decoded_scheduled_chunks(bus_config, fk):
     assert np.allclose(chunk.step_stamps_ns, chunk.stamp_ns + (h + 1) * dt - 50_000_000, atol=2)
     from common.kinematics import G1Kinematics
 
-    assert np.allclose(chunk.pelvis_pos_m, G1Kinematics().standing_configuration()[:3])  # the sim's base
+    assert np.allclose(
+        chunk.pelvis_pos_m, G1Kinematics().standing_configuration()[:3]
+    )  # the sim's base
     assert np.isfinite(chunk.pos_m).all()
 
 

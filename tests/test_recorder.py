@@ -46,14 +46,25 @@ def mcap_js():
         npm = shutil.which("npm")
         if npm is None:
             pytest.skip("npm is not installed; cannot fetch @mcap/core")
-        proc = subprocess.run([npm, "install", "--no-audit", "--no-fund"], cwd=ROOT, capture_output=True,
-                              text=True, timeout=300)
+        proc = subprocess.run(
+            [npm, "install", "--no-audit", "--no-fund"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         if proc.returncode != 0:
             pytest.skip(f"npm registry unreachable, @mcap/core not installed: {proc.stderr[-300:]}")
 
     def read(path: Path) -> dict:
-        out = subprocess.run([node, str(ROOT / "tests" / "js" / "read_mcap.cjs"), str(path)], cwd=ROOT,
-                             capture_output=True, text=True, timeout=120, check=True)
+        out = subprocess.run(
+            [node, str(ROOT / "tests" / "js" / "read_mcap.cjs"), str(path)],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=120,
+            check=True,
+        )
         return json.loads(out.stdout)
 
     return read
@@ -74,6 +85,7 @@ def wait_until(pred, timeout_s=5.0):
 
 def sha1(data: bytes) -> str:
     import hashlib
+
     return hashlib.sha1(data).hexdigest()
 
 
@@ -84,18 +96,36 @@ def test_episode_roundtrip_byte_identical_in_order(bus_config, tmp_path, mcap_js
     cfg = RecorderConfig(bus=bus_config, out_dir=str(tmp_path))
     sent: dict[str, list[bytes]] = {}
     with RecorderThread(cfg) as rt, Bus(bus_config, "capture") as bus:
-        reply = recorder_command(bus.session, "test", "start", task="pick bread", operator="ana", layout="K5",
-                                 calibration={"camera_latency_s": 0.09})
+        reply = recorder_command(
+            bus.session,
+            "test",
+            "start",
+            task="pick bread",
+            operator="ana",
+            layout="K5",
+            calibration={"camera_latency_s": 0.09},
+        )
         assert reply["ok"] and reply["episode"].endswith("pick-bread")
-        pubs = {"kp": bus.publisher(KEYPOINTS), "gr": bus.publisher(GRIPPER),
-                "cam": bus.publisher(WRIST_CAMERA, side="left")}
+        pubs = {
+            "kp": bus.publisher(KEYPOINTS),
+            "gr": bus.publisher(GRIPPER),
+            "cam": bus.publisher(WRIST_CAMERA, side="left"),
+        }
         for i in range(60):
             sent.setdefault(pubs["kp"].key, []).append(pubs["kp"].put(keypoints(i)))
-            sent.setdefault(pubs["gr"].key, []).append(pubs["gr"].put(
-                GripperState(stamp_ns=now_ns(), width_m=[0.01 * (i % 8), 0.05], valid=[True, True])))
+            sent.setdefault(pubs["gr"].key, []).append(
+                pubs["gr"].put(
+                    GripperState(
+                        stamp_ns=now_ns(), width_m=[0.01 * (i % 8), 0.05], valid=[True, True]
+                    )
+                )
+            )
             if i % 3 == 0:
-                sent.setdefault(pubs["cam"].key, []).append(pubs["cam"].put(
-                    CameraFrame(stamp_ns=now_ns(), side="left", data=bytes([i]) * 5000)))
+                sent.setdefault(pubs["cam"].key, []).append(
+                    pubs["cam"].put(
+                        CameraFrame(stamp_ns=now_ns(), side="left", data=bytes([i]) * 5000)
+                    )
+                )
             time.sleep(0.002)
         n_sent = sum(len(v) for v in sent.values())
         assert wait_until(lambda: rt.recorder.written >= n_sent)
@@ -120,7 +150,9 @@ def test_episode_roundtrip_byte_identical_in_order(bus_config, tmp_path, mcap_js
     assert ep["task"] == "pick bread" and ep["operator"] == "ana" and ep["layout"] == "K5"
     assert ep["calibration"] == {"camera_latency_s": 0.09} and ep["software_version"]
     assert rec.metadata_named("bifrost.episode_end")[0]["reason"] == "stop"
-    schema = json.loads(next(s for s in rec.schemas.values() if s.name == "bifrost.KeypointFrame").data)
+    schema = json.loads(
+        next(s for s in rec.schemas.values() if s.name == "bifrost.KeypointFrame").data
+    )
     assert schema["fields"]["pos_m"]["shape"] == ["K", 3]
 
     js = mcap_js(path)
@@ -134,10 +166,20 @@ def test_episode_roundtrip_byte_identical_in_order(bus_config, tmp_path, mcap_js
 def test_garbage_and_unknown_schemas_are_counted_and_kept_raw(bus_config, tmp_path):
     cfg = RecorderConfig(bus=bus_config, out_dir=str(tmp_path), autostart=True, task="garbage")
     key = KEYPOINTS.key("test")
-    unknown = msgpack.packb({"schema": "bifrost.Nope", "v": 1, "stamp_ns": 1, "seq": 1, "source": "x"})
-    wrong = msgpack.packb({"schema": "bifrost.GripperState", "v": 1, "stamp_ns": 1, "seq": 1, "source": "x",
-                           "width_m": {"dtype": "<f8", "shape": [2], "data": b"\0" * 16},
-                           "valid": {"dtype": "|b1", "shape": [2], "data": b"\1\1"}})
+    unknown = msgpack.packb(
+        {"schema": "bifrost.Nope", "v": 1, "stamp_ns": 1, "seq": 1, "source": "x"}
+    )
+    wrong = msgpack.packb(
+        {
+            "schema": "bifrost.GripperState",
+            "v": 1,
+            "stamp_ns": 1,
+            "seq": 1,
+            "source": "x",
+            "width_m": {"dtype": "<f8", "shape": [2], "data": b"\0" * 16},
+            "valid": {"dtype": "|b1", "shape": [2], "data": b"\1\1"},
+        }
+    )
     with RecorderThread(cfg) as rt, Bus(bus_config, "capture") as bus:
         pub = bus.publisher(KEYPOINTS)
         good = [pub.put(keypoints(0))]
@@ -156,11 +198,20 @@ def test_garbage_and_unknown_schemas_are_counted_and_kept_raw(bus_config, tmp_pa
 
 
 def test_rotation_by_size_keeps_every_message(bus_config, tmp_path):
-    cfg = RecorderConfig(bus=bus_config, out_dir=str(tmp_path), autostart=True, task="rot",
-                         rotate_size_mb=0.05, flush_period_s=0.05)
+    cfg = RecorderConfig(
+        bus=bus_config,
+        out_dir=str(tmp_path),
+        autostart=True,
+        task="rot",
+        rotate_size_mb=0.05,
+        flush_period_s=0.05,
+    )
     with RecorderThread(cfg) as rt, Bus(bus_config, "capture") as bus:
         pub = bus.publisher(WRIST_CAMERA, side="right")
-        sent = [pub.put(CameraFrame(stamp_ns=now_ns(), side="right", data=os.urandom(8000))) for _ in range(40)]
+        sent = [
+            pub.put(CameraFrame(stamp_ns=now_ns(), side="right", data=os.urandom(8000)))
+            for _ in range(40)
+        ]
         for _ in range(40):
             time.sleep(0.005)
         assert wait_until(lambda: rt.recorder.written >= 40)
@@ -175,13 +226,19 @@ def test_rotation_by_size_keeps_every_message(bus_config, tmp_path):
 
 
 def test_bad_commands_get_clear_errors(bus_config, tmp_path):
-    with RecorderThread(RecorderConfig(bus=bus_config, out_dir=str(tmp_path))), Bus(bus_config, "op") as bus:
+    with (
+        RecorderThread(RecorderConfig(bus=bus_config, out_dir=str(tmp_path))),
+        Bus(bus_config, "op") as bus,
+    ):
         with pytest.raises(RecorderCommandError, match="valid commands: start, stop, status"):
             recorder_command(bus.session, "test", "pause")
         with pytest.raises(RecorderCommandError, match="valid layouts: K5, K7"):
             recorder_command(bus.session, "test", "start", layout="K9")
         assert recorder_command(bus.session, "test", "status")["recording"] is False
-    with Bus(bus_config, "op") as bus, pytest.raises(RecorderCommandError, match="no recorder answered"):
+    with (
+        Bus(bus_config, "op") as bus,
+        pytest.raises(RecorderCommandError, match="no recorder answered"),
+    ):
         recorder_command(bus.session, "test", "status", timeout_s=0.5)
 
 
@@ -208,15 +265,34 @@ def test_recover_rewrites_truncated_file(tmp_path, mcap_js):
     final = recover(part)
     rec = read_recording(final)
     assert rec.finalized and [m.data for m in rec.messages] == payloads[:20]
-    assert rec.episode()["task"] == "t" and rec.metadata_named("bifrost.recovered")[0]["messages"] == "20"
+    assert (
+        rec.episode()["task"] == "t"
+        and rec.metadata_named("bifrost.recovered")[0]["messages"] == "20"
+    )
     assert mcap_js(final)["done"] and not part.exists()
 
 
-def test_sigkill_loses_at_most_a_second_and_restart_recovers(bus_config, router_endpoint, tmp_path, mcap_js):
+def test_sigkill_loses_at_most_a_second_and_restart_recovers(
+    bus_config, router_endpoint, tmp_path, mcap_js
+):
     """Acceptance 3: SIGKILL mid-episode; the file reads to ≤ 1 s before the kill; restart recovers."""
-    cmd = [sys.executable, "-m", "services.recorder", "--bus.robot-id", "test", "--bus.connect", router_endpoint,
-           "--out-dir", str(tmp_path), "--autostart", "--task", "kill"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    cmd = [
+        sys.executable,
+        "-m",
+        "services.recorder",
+        "--bus.robot-id",
+        "test",
+        "--bus.connect",
+        router_endpoint,
+        "--out-dir",
+        str(tmp_path),
+        "--autostart",
+        "--task",
+        "kill",
+    ]
+    proc = subprocess.Popen(
+        cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
     try:
         assert "listening" in proc.stdout.readline()
         sent: list[tuple[float, bytes]] = []
@@ -238,15 +314,16 @@ def test_sigkill_loses_at_most_a_second_and_restart_recovers(bus_config, router_
     key = KEYPOINTS.key("test")
     torn = read_recording(part)
     got = [m.data for m in torn.by_topic(key)]
-    assert got == [p for _, p in sent[:len(got)]]  # a prefix, in order, byte-identical
+    assert got == [p for _, p in sent[: len(got)]]  # a prefix, in order, byte-identical
     lost_window_s = t_kill - sent[len(got)][0] if len(got) < len(sent) else 0.0
     assert lost_window_s <= 1.0, f"SIGKILL lost {lost_window_s:.2f} s"
     js = mcap_js(part)
     assert js["error"] is None and not js["done"]
     assert [m["sha1"] for m in js["messages"] if m["topic"] == key] == [sha1(p) for p in got]
 
-    restart = subprocess.run(cmd[:-3] + ["--duration-s", "0.5"], cwd=ROOT, capture_output=True, text=True,
-                             timeout=60)
+    restart = subprocess.run(
+        cmd[:-3] + ["--duration-s", "0.5"], cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
     assert restart.returncode == 0, restart.stdout + restart.stderr
     assert "recovered" in restart.stdout
     assert not find_unfinished(tmp_path)

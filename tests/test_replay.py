@@ -13,10 +13,29 @@ import pytest
 
 from common.bus import Bus
 from common.errors import ConfigError
-from common.messages import (CameraFrame, GripperState, Heartbeat, JointCommand, KeypointFrame, LowerBody, Reference,
-                             RobotState, decode, encode, now_ns)
-from common.topics import (GRIPPER, HEARTBEAT, JOINT_COMMAND, KEYPOINTS, LOWER_BODY, REFERENCE, ROBOT_STATE,
-                           WRIST_CAMERA)
+from common.messages import (
+    CameraFrame,
+    GripperState,
+    Heartbeat,
+    JointCommand,
+    KeypointFrame,
+    LowerBody,
+    Reference,
+    RobotState,
+    decode,
+    encode,
+    now_ns,
+)
+from common.topics import (
+    GRIPPER,
+    HEARTBEAT,
+    JOINT_COMMAND,
+    KEYPOINTS,
+    LOWER_BODY,
+    REFERENCE,
+    ROBOT_STATE,
+    WRIST_CAMERA,
+)
 from services.recorder.background import RecorderThread
 from services.recorder.reader import read_recording
 from services.recorder.replay import ReplayConfig, replay
@@ -27,12 +46,26 @@ IDENT = np.tile([1.0, 0.0, 0.0, 0.0], (5, 1))
 
 
 def record_some(bus_config, out_dir: Path, n: int = 90) -> Path:
-    with RecorderThread(RecorderConfig(bus=bus_config, out_dir=str(out_dir), autostart=True, task="orig")) as rt, \
-            Bus(bus_config, "capture") as bus:
-        kp, gr, cam = bus.publisher(KEYPOINTS), bus.publisher(GRIPPER), bus.publisher(WRIST_CAMERA, side="left")
+    with (
+        RecorderThread(
+            RecorderConfig(bus=bus_config, out_dir=str(out_dir), autostart=True, task="orig")
+        ) as rt,
+        Bus(bus_config, "capture") as bus,
+    ):
+        kp, gr, cam = (
+            bus.publisher(KEYPOINTS),
+            bus.publisher(GRIPPER),
+            bus.publisher(WRIST_CAMERA, side="left"),
+        )
         for i in range(n):
-            kp.put(KeypointFrame(stamp_ns=now_ns(), pos_m=np.full((5, 3), 0.01 * i), quat=IDENT,
-                                 valid=np.ones(5, bool)))
+            kp.put(
+                KeypointFrame(
+                    stamp_ns=now_ns(),
+                    pos_m=np.full((5, 3), 0.01 * i),
+                    quat=IDENT,
+                    valid=np.ones(5, bool),
+                )
+            )
             gr.put(GripperState(stamp_ns=now_ns(), width_m=[0.02, 0.04], valid=[True, True]))
             if i % 3 == 0:
                 cam.put(CameraFrame(stamp_ns=now_ns(), side="left", data=bytes([i % 256]) * 3000))
@@ -50,8 +83,9 @@ def data_topics(rec):
 
 def test_record_replay_record_gives_the_same_messages(bus_config, tmp_path):
     original = read_recording(record_some(bus_config, tmp_path / "a"))
-    with RecorderThread(RecorderConfig(bus=bus_config, out_dir=str(tmp_path / "b"), autostart=True,
-                                       task="replayed")) as rt:
+    with RecorderThread(
+        RecorderConfig(bus=bus_config, out_dir=str(tmp_path / "b"), autostart=True, task="replayed")
+    ) as rt:
         time.sleep(0.3)
         result = replay(ReplayConfig(file=str(original.path), bus=bus_config, progress=False))
         n = len(data_topics(original))
@@ -62,7 +96,9 @@ def test_record_replay_record_gives_the_same_messages(bus_config, tmp_path):
     again = read_recording(rt.files[0])
     a, b = data_topics(original), data_topics(again)
     assert len(a) == len(b)
-    for topic in original.topics():  # each key in order; across keys the bus's priorities may reorder
+    for (
+        topic
+    ) in original.topics():  # each key in order; across keys the bus's priorities may reorder
         if "/heartbeat/" in topic:
             continue
         ka, kb = original.by_topic(topic), again.by_topic(topic)
@@ -73,10 +109,20 @@ def test_record_replay_record_gives_the_same_messages(bus_config, tmp_path):
 
 def test_replay_filters_offsets_and_speed(bus_config, tmp_path):
     original = read_recording(record_some(bus_config, tmp_path / "a", n=60))
-    with RecorderThread(RecorderConfig(bus=bus_config, out_dir=str(tmp_path / "b"), autostart=True)) as rt:
+    with RecorderThread(
+        RecorderConfig(bus=bus_config, out_dir=str(tmp_path / "b"), autostart=True)
+    ) as rt:
         time.sleep(0.3)
-        result = replay(ReplayConfig(file=str(original.path), bus=bus_config, speed=4.0, progress=False,
-                                     keys=("bifrost/test/capture/keypoints",), start_offset_s=0.3))
+        result = replay(
+            ReplayConfig(
+                file=str(original.path),
+                bus=bus_config,
+                speed=4.0,
+                progress=False,
+                keys=("bifrost/test/capture/keypoints",),
+                start_offset_s=0.3,
+            )
+        )
         deadline = time.monotonic() + 5
         while rt.recorder.written < result.published and time.monotonic() < deadline:
             time.sleep(0.01)
@@ -91,9 +137,24 @@ def test_replay_filters_offsets_and_speed(bus_config, tmp_path):
 
 def test_replay_cli_and_errors(bus_config, router_endpoint, tmp_path):
     path = record_some(bus_config, tmp_path, n=20)
-    out = subprocess.run([sys.executable, "-m", "services.recorder.replay", str(path), "--bus.robot-id", "test",
-                          "--bus.connect", router_endpoint, "--speed", "10"], cwd=ROOT, capture_output=True,
-                         text=True, timeout=60)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "services.recorder.replay",
+            str(path),
+            "--bus.robot-id",
+            "test",
+            "--bus.connect",
+            router_endpoint,
+            "--speed",
+            "10",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 0, out.stderr
     assert "replayed" in out.stdout and "replay" in out.stderr  # the tqdm bar goes to stderr
     with pytest.raises(ConfigError, match="does not exist"):
@@ -104,12 +165,22 @@ def test_replay_cli_and_errors(bus_config, router_endpoint, tmp_path):
 
 def test_control_topics_replay_lossless_with_a_small_lookahead_and_loop(bus_config, tmp_path):
     # References travel best effort / drop-on-congestion live; a replay must not lose them.
-    with RecorderThread(RecorderConfig(bus=bus_config, out_dir=str(tmp_path / "a"), autostart=True)) as rt, \
-            Bus(bus_config, "retarget") as bus:
+    with (
+        RecorderThread(
+            RecorderConfig(bus=bus_config, out_dir=str(tmp_path / "a"), autostart=True)
+        ) as rt,
+        Bus(bus_config, "retarget") as bus,
+    ):
         ref = bus.publisher(REFERENCE)
         for i in range(40):
-            ref.put(Reference(stamp_ns=now_ns(), root_pos_m=[0, 0, 0.79], root_quat=[1, 0, 0, 0],
-                              joint_pos=np.full(29, 0.01 * i)))
+            ref.put(
+                Reference(
+                    stamp_ns=now_ns(),
+                    root_pos_m=[0, 0, 0.79],
+                    root_quat=[1, 0, 0, 0],
+                    joint_pos=np.full(29, 0.01 * i),
+                )
+            )
             time.sleep(1 / 90)
         deadline = time.monotonic() + 5
         while rt.recorder.written < 40 and time.monotonic() < deadline:
@@ -117,11 +188,24 @@ def test_control_topics_replay_lossless_with_a_small_lookahead_and_loop(bus_conf
     original = read_recording(rt.files[0])
     want = [m.data for m in original.by_topic(REFERENCE.key("test"))]
     assert len(want) == 40
-    with RecorderThread(RecorderConfig(bus=bus_config, out_dir=str(tmp_path / "b"), autostart=True)) as rt:
+    with RecorderThread(
+        RecorderConfig(bus=bus_config, out_dir=str(tmp_path / "b"), autostart=True)
+    ) as rt:
         time.sleep(0.3)
-        result = replay(ReplayConfig(file=str(original.path), bus=bus_config, progress=False, lookahead_s=0.05,
-                                     speed=4.0, loop=True, max_passes=2, keys=(REFERENCE.key("test"),),
-                                     control=True, force=True))
+        result = replay(
+            ReplayConfig(
+                file=str(original.path),
+                bus=bus_config,
+                progress=False,
+                lookahead_s=0.05,
+                speed=4.0,
+                loop=True,
+                max_passes=2,
+                keys=(REFERENCE.key("test"),),
+                control=True,
+                force=True,
+            )
+        )
         deadline = time.monotonic() + 5
         while rt.recorder.written < result.published and time.monotonic() < deadline:
             time.sleep(0.01)
@@ -144,18 +228,28 @@ def test_replay_config_names_valid_choices(tmp_path):
 def test_stop_ends_a_replay_inside_a_long_pause(bus_config, tmp_path):
     from common.messages import encode
     from services.recorder.mcap_file import McapFile
+
     f = McapFile(tmp_path / "pause.mcap")
     cid = f.channel(KEYPOINTS.key("test"), KeypointFrame.SCHEMA)
     t0 = now_ns()
     for i, dt_s in enumerate((0.0, 60.0)):  # two frames a minute apart
         msg = KeypointFrame(stamp_ns=t0, pos_m=np.zeros((5, 3)), quat=IDENT, valid=np.ones(5, bool))
-        f.write(cid, encode(msg, seq=i + 1, source="capture"), log_time_ns=t0 + int(dt_s * 1e9), publish_time_ns=t0,
-                sequence=i + 1)
+        f.write(
+            cid,
+            encode(msg, seq=i + 1, source="capture"),
+            log_time_ns=t0 + int(dt_s * 1e9),
+            publish_time_ns=t0,
+            sequence=i + 1,
+        )
     path = f.close()
     import threading
+
     stop, out = threading.Event(), {}
-    th = threading.Thread(target=lambda: out.update(r=replay(ReplayConfig(file=str(path), bus=bus_config,
-                                                                          progress=False), stop=stop)))
+    th = threading.Thread(
+        target=lambda: out.update(
+            r=replay(ReplayConfig(file=str(path), bus=bus_config, progress=False), stop=stop)
+        )
+    )
     th.start()
     time.sleep(0.5)
     stop.set()
@@ -168,64 +262,114 @@ def test_replay_sends_in_receive_time_order_and_logs_each_send(bus_config, tmp_p
     # millisecond; the replay goes by log_time, and every key keeps its own order.
     from common.messages import encode
     from services.recorder.mcap_file import McapFile
+
     f = McapFile(tmp_path / "shuffled.mcap")
-    kp_ch, gr_ch = f.channel(KEYPOINTS.key("test"), KeypointFrame.SCHEMA), f.channel(GRIPPER.key("test"),
-                                                                                     GripperState.SCHEMA)
+    kp_ch, gr_ch = (
+        f.channel(KEYPOINTS.key("test"), KeypointFrame.SCHEMA),
+        f.channel(GRIPPER.key("test"), GripperState.SCHEMA),
+    )
     t0 = now_ns()
-    rows = [(kp_ch, 1, 0.000), (kp_ch, 2, 0.020), (gr_ch, 1, 0.010), (gr_ch, 2, 0.030), (kp_ch, 3, 0.025)]
+    rows = [
+        (kp_ch, 1, 0.000),
+        (kp_ch, 2, 0.020),
+        (gr_ch, 1, 0.010),
+        (gr_ch, 2, 0.030),
+        (kp_ch, 3, 0.025),
+    ]
     for ch, seq, at_s in rows:  # file order: kp1 kp2 gr1 gr2 kp3; time order: kp1 gr1 kp2 kp3 gr2
-        msg = KeypointFrame(stamp_ns=t0, pos_m=np.zeros((5, 3)), quat=IDENT, valid=np.ones(5, bool)) \
-            if ch == kp_ch else GripperState(stamp_ns=t0, width_m=[0.02, 0.04], valid=[True, True])
-        f.write(ch, encode(msg, seq=seq, source="capture"), log_time_ns=t0 + int(at_s * 1e9), publish_time_ns=t0,
-                sequence=seq)
+        msg = (
+            KeypointFrame(stamp_ns=t0, pos_m=np.zeros((5, 3)), quat=IDENT, valid=np.ones(5, bool))
+            if ch == kp_ch
+            else GripperState(stamp_ns=t0, width_m=[0.02, 0.04], valid=[True, True])
+        )
+        f.write(
+            ch,
+            encode(msg, seq=seq, source="capture"),
+            log_time_ns=t0 + int(at_s * 1e9),
+            publish_time_ns=t0,
+            sequence=seq,
+        )
     path = f.close()
     got = []
     with Bus(bus_config, "listener") as bus:
-        sub = bus.session.declare_subscriber("bifrost/test/capture/*",
-                                             lambda s: got.append((str(s.key_expr).rsplit("/", 1)[-1],
-                                                                   s.payload.to_bytes())))
+        sub = bus.session.declare_subscriber(
+            "bifrost/test/capture/*",
+            lambda s: got.append((str(s.key_expr).rsplit("/", 1)[-1], s.payload.to_bytes())),
+        )
         time.sleep(0.3)
         log = tmp_path / "sends.npz"
-        result = replay(ReplayConfig(file=str(path), bus=bus_config, progress=False, send_log=str(log)))
+        result = replay(
+            ReplayConfig(file=str(path), bus=bus_config, progress=False, send_log=str(log))
+        )
         deadline = time.monotonic() + 5
         while len(got) < 5 and time.monotonic() < deadline:
             time.sleep(0.01)
         sub.undeclare()
     from common.messages import decode
+
     order = [(key, decode(data).seq) for key, data in got]
     assert result.published == 5
-    assert order == [("keypoints", 1), ("gripper", 1), ("keypoints", 2), ("keypoints", 3), ("gripper", 2)]
+    assert order == [
+        ("keypoints", 1),
+        ("gripper", 1),
+        ("keypoints", 2),
+        ("keypoints", 3),
+        ("gripper", 2),
+    ]
     with np.load(log) as z:
         due, start, end = z["due_ns"], z["put_start_ns"], z["put_end_ns"]
         assert len(due) == 5 and np.all(start <= end) and np.all(np.diff(due) >= 0)
         assert np.allclose((due - due[0]) * 1e-9, [0.0, 0.010, 0.020, 0.025, 0.030], atol=1e-6)
-        assert abs(int(z["wall_minus_perf_counter_ns"]) + time.perf_counter_ns() - time.time_ns()) < 50_000_000
+        assert (
+            abs(int(z["wall_minus_perf_counter_ns"]) + time.perf_counter_ns() - time.time_ns())
+            < 50_000_000
+        )
 
 
 def mixed_recording(path: Path, robot_id: str = "test", n: int = 10) -> tuple[Path, dict[str, int]]:
     """An mcap holding capture, q_low, reference, joint command, robot state and a heartbeat; key → count."""
     from services.recorder.mcap_file import McapFile
+
     f = McapFile(path)
     z29 = np.zeros(29)
     messages = {
-        KEYPOINTS.key(robot_id): KeypointFrame(stamp_ns=0, pos_m=np.zeros((5, 3)), quat=IDENT, valid=np.ones(5, bool)),
+        KEYPOINTS.key(robot_id): KeypointFrame(
+            stamp_ns=0, pos_m=np.zeros((5, 3)), quat=IDENT, valid=np.ones(5, bool)
+        ),
         GRIPPER.key(robot_id): GripperState(stamp_ns=0, width_m=[0.02, 0.04], valid=[True, True]),
-        WRIST_CAMERA.key(robot_id, side="left"): CameraFrame(stamp_ns=0, side="left", data=b"x" * 100),
+        WRIST_CAMERA.key(robot_id, side="left"): CameraFrame(
+            stamp_ns=0, side="left", data=b"x" * 100
+        ),
         LOWER_BODY.key(robot_id): LowerBody(stamp_ns=0, joint_pos=np.zeros(15)),
-        REFERENCE.key(robot_id): Reference(stamp_ns=0, root_pos_m=[0, 0, 0.79], root_quat=[1, 0, 0, 0],
-                                           joint_pos=z29),
+        REFERENCE.key(robot_id): Reference(
+            stamp_ns=0, root_pos_m=[0, 0, 0.79], root_quat=[1, 0, 0, 0], joint_pos=z29
+        ),
         JOINT_COMMAND.key(robot_id): JointCommand(stamp_ns=0, q_des=z29, kp=z29, kd=z29),
-        ROBOT_STATE.key(robot_id): RobotState(stamp_ns=0, q=z29, dq=z29, tau=z29, imu_quat=[1, 0, 0, 0],
-                                              imu_gyro=np.zeros(3), imu_acc=np.zeros(3)),
-        HEARTBEAT.key(robot_id, service="controller"): Heartbeat(stamp_ns=0, service="controller", state="active"),
+        ROBOT_STATE.key(robot_id): RobotState(
+            stamp_ns=0,
+            q=z29,
+            dq=z29,
+            tau=z29,
+            imu_quat=[1, 0, 0, 0],
+            imu_gyro=np.zeros(3),
+            imu_acc=np.zeros(3),
+        ),
+        HEARTBEAT.key(robot_id, service="controller"): Heartbeat(
+            stamp_ns=0, service="controller", state="active"
+        ),
     }
     channels = {key: f.channel(key, type(msg).SCHEMA) for key, msg in messages.items()}
     t0 = now_ns() - 600 * 10**9  # recorded ten minutes ago
     for i in range(n):
         for j, (key, msg) in enumerate(messages.items()):
             t = t0 + i * 10_000_000 + j * 1000
-            f.write(channels[key], encode(dataclasses.replace(msg, stamp_ns=t), seq=i + 1, source="recorded"),
-                    log_time_ns=t, publish_time_ns=t, sequence=i + 1)
+            f.write(
+                channels[key],
+                encode(dataclasses.replace(msg, stamp_ns=t), seq=i + 1, source="recorded"),
+                log_time_ns=t,
+                publish_time_ns=t,
+                sequence=i + 1,
+            )
     return f.close(), {key: n for key in messages}
 
 
@@ -245,23 +389,41 @@ def wait_count(got: list, n: int, timeout_s: float = 5.0) -> None:
 
 def test_default_replay_sends_only_capture_and_q_low(bus_config, tmp_path):
     path, counts = mixed_recording(tmp_path / "mixed.mcap")
-    replayed = {KEYPOINTS.key("test"), GRIPPER.key("test"), WRIST_CAMERA.key("test", side="left"),
-                LOWER_BODY.key("test")}
+    replayed = {
+        KEYPOINTS.key("test"),
+        GRIPPER.key("test"),
+        WRIST_CAMERA.key("test", side="left"),
+        LOWER_BODY.key("test"),
+    }
     got: list[str] = []
     with listen(bus_config, "bifrost/test/**", got):
         result = replay(ReplayConfig(file=str(path), bus=bus_config, progress=False, speed=5.0))
         wait_count(got, sum(counts[k] for k in replayed))
-    data = [k for k in got if "/heartbeat/replay" not in k]  # the replay's own heartbeat is live, not recorded
+    data = [
+        k for k in got if "/heartbeat/replay" not in k
+    ]  # the replay's own heartbeat is live, not recorded
     assert set(data) == replayed and len(data) == sum(counts[k] for k in replayed)
     assert result.published == len(data)
-    assert result.skipped_by_topic == {"reference": 10, "joint_command": 10, "robot_state": 10, "heartbeat": 10}
+    assert result.skipped_by_topic == {
+        "reference": 10,
+        "joint_command": 10,
+        "robot_state": 10,
+        "heartbeat": 10,
+    }
     assert result.skipped == 40
 
     # --keys still narrows (intersection): control keys stay out even when they match.
     got.clear()
     with listen(bus_config, "bifrost/test/**", got):
-        result = replay(ReplayConfig(file=str(path), bus=bus_config, progress=False, speed=5.0,
-                                     keys=("bifrost/test/retarget/**",)))
+        result = replay(
+            ReplayConfig(
+                file=str(path),
+                bus=bus_config,
+                progress=False,
+                speed=5.0,
+                keys=("bifrost/test/retarget/**",),
+            )
+        )
         wait_count(got, 10)
     assert [k for k in got if "/heartbeat/" not in k] == [LOWER_BODY.key("test")] * 10
     assert result.skipped_by_topic["reference"] == 10 and result.skipped_by_topic["keys"] == 30
@@ -274,20 +436,51 @@ def test_control_replay_needs_another_robot_id_or_force(bus_config, router_endpo
     with pytest.raises(ConfigError, match="force only applies with control"):
         ReplayConfig(file=str(path), force=True)
     # --keys that select no control key: nothing lands on the robot, nothing to refuse.
-    result = replay(ReplayConfig(file=str(path), bus=bus_config, progress=False, speed=5.0, control=True,
-                                 keys=("bifrost/test/capture/**",)))
+    result = replay(
+        ReplayConfig(
+            file=str(path),
+            bus=bus_config,
+            progress=False,
+            speed=5.0,
+            control=True,
+            keys=("bifrost/test/capture/**",),
+        )
+    )
     assert result.published == 30 and result.skipped_by_topic == {"keys": 50}
-    out = subprocess.run([sys.executable, "-m", "services.recorder.replay", str(path), "--bus.robot-id", "test",
-                          "--bus.connect", router_endpoint, "--control", "--no-progress"], cwd=ROOT,
-                         capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "services.recorder.replay",
+            str(path),
+            "--bus.robot-id",
+            "test",
+            "--bus.connect",
+            router_endpoint,
+            "--control",
+            "--no-progress",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode != 0 and "--force" in out.stderr and "Traceback" not in out.stderr
 
     # Onto another robot id: everything goes out there, nothing on the recorded id.
     other = dataclasses.replace(bus_config, robot_id="bench")
     got: list[str] = []
     with listen(bus_config, "bifrost/*/**", got):
-        result = replay(ReplayConfig(file=str(path), bus=other, progress=False, speed=5.0, control=True,
-                                     remap_robot_id=True))
+        result = replay(
+            ReplayConfig(
+                file=str(path),
+                bus=other,
+                progress=False,
+                speed=5.0,
+                control=True,
+                remap_robot_id=True,
+            )
+        )
         wait_count(got, sum(counts.values()))
     data = [k for k in got if "/heartbeat/replay" not in k]
     assert len(data) == sum(counts.values()) and all(k.startswith("bifrost/bench/") for k in data)
@@ -298,10 +491,15 @@ def test_control_force_replays_onto_the_recorded_robot(bus_config, tmp_path):
     path, counts = mixed_recording(tmp_path / "mixed.mcap")
     got: list[bytes] = []
     with Bus(bus_config, "listener") as bus:
-        bus.session.declare_subscriber(JOINT_COMMAND.key("test"), lambda s: got.append(s.payload.to_bytes()))
+        bus.session.declare_subscriber(
+            JOINT_COMMAND.key("test"), lambda s: got.append(s.payload.to_bytes())
+        )
         time.sleep(0.3)
-        result = replay(ReplayConfig(file=str(path), bus=bus_config, progress=False, speed=5.0, control=True,
-                                     force=True))
+        result = replay(
+            ReplayConfig(
+                file=str(path), bus=bus_config, progress=False, speed=5.0, control=True, force=True
+            )
+        )
         wait_count(got, counts[JOINT_COMMAND.key("test")])
     commands = [decode(b, JointCommand) for b in got]
     assert len(commands) == 10 and {c.source for c in commands} == {"recorded"}
@@ -316,20 +514,30 @@ def test_replay_onto_a_live_robot_bridge(bus_config, tmp_path):
 
     from common.messages import Heartbeat as Beat
     from services.robot.mujoco_sim import SimConfig
-    from services.robot.service import RobotServiceConfig, run as run_robot
+    from services.robot.service import RobotServiceConfig
+    from services.robot.service import run as run_robot
 
     path, counts = mixed_recording(tmp_path / "mixed.mcap")
     stop = threading.Event()
-    robot = threading.Thread(target=run_robot, args=(RobotServiceConfig(
-        bus=bus_config, sim=SimConfig(mode="realtime", table=False)), stop))
+    robot = threading.Thread(
+        target=run_robot,
+        args=(
+            RobotServiceConfig(bus=bus_config, sim=SimConfig(mode="realtime", table=False)),
+            stop,
+        ),
+    )
     beats: list[Beat] = []
     control: list[tuple[str, str]] = []  # (key, source) of every command and state delivered
     with Bus(bus_config, "listener") as bus:
-        bus.session.declare_subscriber(HEARTBEAT.key("test", service="robot"),
-                                       lambda s: beats.append(decode(s.payload.to_bytes(), Beat)))
+        bus.session.declare_subscriber(
+            HEARTBEAT.key("test", service="robot"),
+            lambda s: beats.append(decode(s.payload.to_bytes(), Beat)),
+        )
         for key in (JOINT_COMMAND.key("test"), ROBOT_STATE.key("test"), REFERENCE.key("test")):
-            bus.session.declare_subscriber(key, lambda s: control.append((str(s.key_expr),
-                                                                           decode(s.payload.to_bytes()).source)))
+            bus.session.declare_subscriber(
+                key,
+                lambda s: control.append((str(s.key_expr), decode(s.payload.to_bytes()).source)),
+            )
         robot.start()
         try:
             deadline = time.monotonic() + 60
@@ -347,14 +555,34 @@ def test_replay_onto_a_live_robot_bridge(bus_config, tmp_path):
             replay(ReplayConfig(file=str(path), bus=bus_config, progress=False, speed=5.0))
             after = next_beat()
             assert after.info["commands"] == 0, "a replayed command reached the bridge"
-            assert {src for _, src in control} == {"robot"}, "only the live bridge's states are on the bus"
+            assert {src for _, src in control} == {"robot"}, (
+                "only the live bridge's states are on the bus"
+            )
             assert any(key == ROBOT_STATE.key("test") for key, _ in control)
 
-            replay(ReplayConfig(file=str(path), bus=bus_config, progress=False, speed=5.0, control=True, force=True))
+            replay(
+                ReplayConfig(
+                    file=str(path),
+                    bus=bus_config,
+                    progress=False,
+                    speed=5.0,
+                    control=True,
+                    force=True,
+                )
+            )
             forced = next_beat()
-            assert sum(1 for key, src in control if key == JOINT_COMMAND.key("test") and src == "recorded") == 10
+            assert (
+                sum(
+                    1
+                    for key, src in control
+                    if key == JOINT_COMMAND.key("test") and src == "recorded"
+                )
+                == 10
+            )
             if "guard_rejected" not in forced.info:
-                pytest.skip("this robot bridge has no command guard yet (no info.guard_rejected in its heartbeat)")
+                pytest.skip(
+                    "this robot bridge has no command guard yet (no info.guard_rejected in its heartbeat)"
+                )
             assert forced.info["guard_rejected"] - after.info.get("guard_rejected", 0) == 10
             assert forced.info.get("command_source") != "recorded", "no replayed command is applied"
         finally:

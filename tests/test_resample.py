@@ -38,7 +38,9 @@ def test_slerp_takes_shorter_arc_and_stays_unit():
     b = -yaw_quat(0.4)  # same rotation as yaw 0.4, other hemisphere
     mid = slerp(a, b, 0.5)
     np.testing.assert_allclose(np.abs(mid), np.abs(yaw_quat(0.2)), atol=1e-12)
-    qs = slerp(np.tile(a, (5, 1)), np.tile(quat_mul(yaw_quat(1.0), a), (5, 1)), np.linspace(0, 1, 5))
+    qs = slerp(
+        np.tile(a, (5, 1)), np.tile(quat_mul(yaw_quat(1.0), a), (5, 1)), np.linspace(0, 1, 5)
+    )
     np.testing.assert_allclose(np.linalg.norm(qs, axis=1), 1.0)
 
 
@@ -78,7 +80,9 @@ def test_window_on_the_50hz_grid_and_staleness():
     np.testing.assert_allclose(w, [ref(t0 * 1e-9 + 0.02 * i) for i in range(3)], atol=1e-9)
     with pytest.raises(StaleError):
         r.sample(int(stamps[-1]) + 100_000_000, max_age_s=0.05)
-    np.testing.assert_allclose(r.sample(int(stamps[-1]), max_age_s=0.05), ref(stamps[-1] * 1e-9), atol=1e-12)
+    np.testing.assert_allclose(
+        r.sample(int(stamps[-1]), max_age_s=0.05), ref(stamps[-1] * 1e-9), atol=1e-12
+    )
 
 
 def test_bad_reference_rejected():

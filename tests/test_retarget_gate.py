@@ -39,7 +39,9 @@ def test_human_motion_passes_and_a_5m_glitch_is_a_jump():
 def test_a_skewed_stamp_neither_shrinks_nor_stretches_the_time_base():
     cfg = GateConfig()
     gate = KeypointGate(cfg, 5)
-    gate.check(frame(stamp_ns=T0 - 900_000_000), T0)  # a sender clock 0.9 s behind (inside max_age_s)
+    gate.check(
+        frame(stamp_ns=T0 - 900_000_000), T0
+    )  # a sender clock 0.9 s behind (inside max_age_s)
     # The next frame is stamped on time, 0.91 s "later" by the stamps, but was received one
     # frame later: dt is capped at the receive-time step plus the stamp tolerance.
     far = POS + [3 * (DT * 1e-9 + cfg.future_tolerance_s) + cfg.slack_m + 0.05, 0, 0]

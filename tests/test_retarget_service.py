@@ -30,14 +30,20 @@ def human_pose():
 
 
 def frame(pos, quat, valid=None) -> KeypointFrame:
-    return KeypointFrame(stamp_ns=now_ns(), pos_m=pos, quat=quat,
-                         valid=np.ones(len(pos), bool) if valid is None else valid)
+    return KeypointFrame(
+        stamp_ns=now_ns(),
+        pos_m=pos,
+        quat=quat,
+        valid=np.ones(len(pos), bool) if valid is None else valid,
+    )
 
 
 @pytest.fixture
 def service(bus_config):
     stop = threading.Event()
-    thread = threading.Thread(target=run, args=(RetargetConfig(bus=bus_config, heartbeat_period_s=0.1), stop))
+    thread = threading.Thread(
+        target=run, args=(RetargetConfig(bus=bus_config, heartbeat_period_s=0.1), stop)
+    )
     thread.start()
     yield thread
     stop.set()
@@ -88,6 +94,7 @@ def test_bad_input_is_flagged_and_the_service_keeps_running(service, bus_config,
         pub.put(frame(pos, quat, valid=missing))
         # NaN and a zero quaternion cannot even be built as messages; send them raw.
         from common.messages import encode
+
         good = encode(frame(pos, quat))
         bus.session.put(bus.key(KEYPOINTS), good.replace(pos[1].tobytes(), nan[1].tobytes()))
         zero = quat.copy()
@@ -98,12 +105,18 @@ def test_bad_input_is_flagged_and_the_service_keeps_running(service, bus_config,
         pub.put(frame(pos, quat))
         assert wait_for(lambda: refs.received == 1)
 
-        expected = {"UnreachableKeypointError", "MissingKeypointError", "NonFiniteError", "QuaternionError"}
+        expected = {
+            "UnreachableKeypointError",
+            "MissingKeypointError",
+            "NonFiniteError",
+            "QuaternionError",
+        }
         last = []
 
         def flagged():
             last.extend(beats.drain())
             return last and expected <= set(last[-1].errors) and last[-1].last_error
+
         assert wait_for(flagged), last[-1].errors if last else "no heartbeat"
         assert service.is_alive()
 
@@ -121,11 +134,15 @@ def test_out_of_reach_target_gives_a_flagged_reference(service, bus_config, huma
         ref = refs.latest(max_age_s=2.0)
         assert not ref.ok and ref.residual_m[3] > 0.05
         last = []
-        assert wait_for(lambda: last.extend(beats.drain()) or (last and "ResidualError" in last[-1].errors))
+        assert wait_for(
+            lambda: last.extend(beats.drain()) or (last and "ResidualError" in last[-1].errors)
+        )
         assert "left_tcp" in last[-1].last_error
 
 
-def test_glitch_and_skewed_frames_are_rejected_by_class_and_good_frames_keep_flowing(service, bus_config, human_pose):
+def test_glitch_and_skewed_frames_are_rejected_by_class_and_good_frames_keep_flowing(
+    service, bus_config, human_pose
+):
     pos, quat = human_pose
     with Bus(bus_config, "operator") as bus:
         got = []  # the reference topic keeps only the newest sample: collect every one
@@ -141,8 +158,14 @@ def test_glitch_and_skewed_frames_are_rejected_by_class_and_good_frames_keep_flo
                 bad["KeypointJumpError"] += 1
             elif i % 6 == 4:
                 msg = frame(pos, quat)
-                skew = 3600 * 10**9 if i % 12 == 4 else -1200 * 10**9  # an hour ahead; a 20-minute-old replay
-                pub.put(KeypointFrame(stamp_ns=msg.stamp_ns + skew, pos_m=pos, quat=quat, valid=msg.valid))
+                skew = (
+                    3600 * 10**9 if i % 12 == 4 else -1200 * 10**9
+                )  # an hour ahead; a 20-minute-old replay
+                pub.put(
+                    KeypointFrame(
+                        stamp_ns=msg.stamp_ns + skew, pos_m=pos, quat=quat, valid=msg.valid
+                    )
+                )
                 bad["FutureStampError" if skew > 0 else "StaleStampError"] += 1
             else:
                 good.append(frame(pos, quat))
@@ -157,6 +180,7 @@ def test_glitch_and_skewed_frames_are_rejected_by_class_and_good_frames_keep_flo
         def counted():
             last.extend(beats.drain())
             return last and all(last[-1].errors.get(k) == n for k, n in bad.items())
+
         assert wait_for(counted), (bad, last[-1].errors if last else "no heartbeat")
         assert last[-1].info["segments"] == 0
         assert service.is_alive()
@@ -191,21 +215,39 @@ def test_deployment_bounds_wild_chunk_steps_and_holds_flagged_solves(deployment,
         time.sleep(0.5)
         t0 = now_ns() + 200_000_000
         stamps = t0 + dt_ns * np.arange(h_steps)
-        pub.put(ActionChunk(stamp_ns=now_ns(), pos_m=pos, quat=quat, gripper_width_m=np.zeros((h_steps, 2)),
-                            step_stamps_ns=stamps, pelvis_pos_m=poses[0, :3, 3],
-                            pelvis_quat=quat_from_mat(poses[0, :3, :3])))
-        assert wait_for(lambda: refs.received >= h_steps - 2 and now_ns() > stamps[-1] + 200_000_000)
+        pub.put(
+            ActionChunk(
+                stamp_ns=now_ns(),
+                pos_m=pos,
+                quat=quat,
+                gripper_width_m=np.zeros((h_steps, 2)),
+                step_stamps_ns=stamps,
+                pelvis_pos_m=poses[0, :3, 3],
+                pelvis_quat=quat_from_mat(poses[0, :3, :3]),
+            )
+        )
+        assert wait_for(
+            lambda: refs.received >= h_steps - 2 and now_ns() > stamps[-1] + 200_000_000
+        )
         # One reference per step on the step's stamp (a step that fell due with a later one is dropped).
         assert set(r.stamp_ns for r in got) <= set(stamps) and len(got) >= h_steps - 2
         assert all(r.ok for r in got), "no flagged solve is published"
-        tcp = np.array([kin.keypoint_poses(np.r_[r.root_pos_m, r.root_quat, r.joint_pos], K5)[3, :3, 3] for r in got])
+        tcp = np.array(
+            [
+                kin.keypoint_poses(np.r_[r.root_pos_m, r.root_quat, r.joint_pos], K5)[3, :3, 3]
+                for r in got
+            ]
+        )
         step = np.linalg.norm(np.diff(tcp, axis=0), axis=1)
-        assert step.max() <= deployment.max_step_lead_m + 0.02, step  # the hand never jumps towards 5 m
+        assert step.max() <= deployment.max_step_lead_m + 0.02, (
+            step
+        )  # the hand never jumps towards 5 m
         last = []
 
         def counted():
             last.extend(beats.drain())
             return last and last[-1].info["limited"] >= h_steps - 3 and last[-1].info["held"] >= 1
+
         assert wait_for(counted), last[-1].info if last else "no heartbeat"
         assert "held" in last[-1].last_error or last[-1].errors.get("ResidualError", 0) >= 1
 
@@ -227,11 +269,24 @@ def test_deployment_places_each_chunk_at_the_last_accepted_pelvis(deployment, bu
         for k in range(2):
             t0 = now_ns() + 100_000_000
             stamps = t0 + dt_ns * np.arange(h_steps)
-            pub.put(ActionChunk(stamp_ns=now_ns(), pos_m=pos, quat=quat, gripper_width_m=np.zeros((h_steps, 2)),
-                                step_stamps_ns=stamps, pelvis_pos_m=poses[0, :3, 3] + k * shift,
-                                pelvis_quat=quat_from_mat(poses[0, :3, :3])))
+            pub.put(
+                ActionChunk(
+                    stamp_ns=now_ns(),
+                    pos_m=pos,
+                    quat=quat,
+                    gripper_width_m=np.zeros((h_steps, 2)),
+                    step_stamps_ns=stamps,
+                    pelvis_pos_m=poses[0, :3, 3] + k * shift,
+                    pelvis_quat=quat_from_mat(poses[0, :3, :3]),
+                )
+            )
             n = len(got)
-            assert wait_for(lambda n=n, s=stamps: refs.received >= n + 2 and now_ns() > s[-1] + 100_000_000, 10.0)
+            assert wait_for(
+                lambda n=n, s=stamps: refs.received >= n + 2 and now_ns() > s[-1] + 100_000_000,
+                10.0,
+            )
         roots = np.array([r.root_pos_m for r in got])
         assert len(roots) >= 4 and all(r.ok for r in got)
-        assert np.abs(roots - poses[0, :3, 3]).max() < 0.01, roots  # the 0.1 m of the second chunk is not taken
+        assert np.abs(roots - poses[0, :3, 3]).max() < 0.01, (
+            roots
+        )  # the 0.1 m of the second chunk is not taken

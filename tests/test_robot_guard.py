@@ -21,9 +21,22 @@ from services.robot.mujoco_sim import SimConfig
 MS = 1_000_000
 
 
-def cmd(seq: int, stamp_ns: int, q=TWIST2_DEFAULT_POS, kp=TWIST2_KP, kd=TWIST2_KD, source: str = "controller"):
-    return JointCommand(stamp_ns=stamp_ns, seq=seq, source=source, q_des=np.array(q, float),
-                        kp=np.array(kp, float), kd=np.array(kd, float))
+def cmd(
+    seq: int,
+    stamp_ns: int,
+    q=TWIST2_DEFAULT_POS,
+    kp=TWIST2_KP,
+    kd=TWIST2_KD,
+    source: str = "controller",
+):
+    return JointCommand(
+        stamp_ns=stamp_ns,
+        seq=seq,
+        source=source,
+        q_des=np.array(q, float),
+        kp=np.array(kp, float),
+        kd=np.array(kd, float),
+    )
 
 
 def step_1rad(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -48,19 +61,24 @@ def test_legitimate_commands_pass_unchanged():
     cfg = GuardConfig()
     assert np.all(np.asarray(cfg.kp_max) >= 1.5 * TWIST2_KP)
     assert np.all(np.asarray(cfg.kd_max) >= np.maximum(1.5 * TWIST2_KD, SafetyConfig().damping_kd))
-    assert np.all(np.asarray(cfg.kp_max) >= SimConfig().hold_kp) and np.all(np.asarray(cfg.kd_max) >= SimConfig().hold_kd)
+    assert np.all(np.asarray(cfg.kp_max) >= SimConfig().hold_kp) and np.all(
+        np.asarray(cfg.kd_max) >= SimConfig().hold_kd
+    )
 
 
-@pytest.mark.parametrize("reason, make", [
-    ("stale", lambda t: cmd(2, t - 51 * MS)),
-    ("stale", lambda t: cmd(2, t - 20 * 60 * 1000 * MS)),  # a 20-minute-old replayed command
-    ("future", lambda t: cmd(2, t + 21 * MS)),
-    ("future", lambda t: cmd(2, t + 3600 * 1000 * MS)),  # a laptop clock an hour ahead
-    ("foreign", lambda t: cmd(2, t, source="replay")),
-    ("foreign", lambda t: cmd(2, t, source="")),
-    ("sequence", lambda t: cmd(1, t)),
-    ("sequence", lambda t: cmd(0, t)),
-])
+@pytest.mark.parametrize(
+    "reason, make",
+    [
+        ("stale", lambda t: cmd(2, t - 51 * MS)),
+        ("stale", lambda t: cmd(2, t - 20 * 60 * 1000 * MS)),  # a 20-minute-old replayed command
+        ("future", lambda t: cmd(2, t + 21 * MS)),
+        ("future", lambda t: cmd(2, t + 3600 * 1000 * MS)),  # a laptop clock an hour ahead
+        ("foreign", lambda t: cmd(2, t, source="replay")),
+        ("foreign", lambda t: cmd(2, t, source="")),
+        ("sequence", lambda t: cmd(1, t)),
+        ("sequence", lambda t: cmd(0, t)),
+    ],
+)
 def test_each_rejection_is_counted_and_not_applied(reason, make):
     guard = CommandGuard()
     t = 10**18
@@ -69,7 +87,9 @@ def test_each_rejection_is_counted_and_not_applied(reason, make):
     assert guard.check(make(t), t) is None
     assert dict(guard.rejected) == {reason: 1} and guard.accepted == 1
     if reason == "sequence":  # two senders claim the controller: neither is trusted for contest_s
-        assert guard.contested(t + 21 * MS) and guard.check(cmd(2, t + 20 * MS), t + 21 * MS) is None
+        assert (
+            guard.contested(t + 21 * MS) and guard.check(cmd(2, t + 20 * MS), t + 21 * MS) is None
+        )
         assert guard.rejected["contested"] == 1
         t += int(GuardConfig().contest_s * 1e9)
     nxt = cmd(2, t + 20 * MS)  # the guard's state was not moved by the rejected command
@@ -195,12 +215,21 @@ def test_second_publisher_is_never_applied_as_sent(live):
         live.send_bad(kind, n, rate_hz=10.0)
         t3 = time.perf_counter()
         d = delta(c1, counters(live.beat("robot", after=t3 + 0.05)))
-        assert d.get("rejected_sequence", 0) >= 1 and d.get("rejected_contested", 0) >= n - 1, (kind, d)
-        assert d.get("clamped", 0) <= 2, (kind, d)  # the spoofs before the first repeated seq, each clamped
+        assert d.get("rejected_sequence", 0) >= 1 and d.get("rejected_contested", 0) >= n - 1, (
+            kind,
+            d,
+        )
+        assert d.get("clamped", 0) <= 2, (
+            kind,
+            d,
+        )  # the spoofs before the first repeated seq, each clamped
         assert d.get("standby_takeovers", 0) >= 1, (kind, d)
         time.sleep(GuardConfig().contest_s + 0.5)
         after = live.beat("robot", after=time.perf_counter())
-        assert after["info"]["command_source"] == "controller" and not after["info"]["standby"], (kind, after)
+        assert after["info"]["command_source"] == "controller" and not after["info"]["standby"], (
+            kind,
+            after,
+        )
         assert live.min_z(t2, time.perf_counter()) > 0.5, kind
     assert live.beat("controller")["state"] == "active"
     assert not beat["info"]["estop"] and not beat["info"]["damping"]
@@ -211,9 +240,13 @@ def test_estop_latches_damping_and_refuses_commands_until_rearm(live):
     live.safety.put(SafetyCommand(stamp_ns=now_ns(), action="estop", reason="test"))
     first = live.beat("robot", after=t0 + 0.05)
     later = live.beat("robot", after=time.perf_counter() + 0.3)
-    assert first["info"]["estop"] and first["info"]["damping"] and "estop_latency_ms" in first["info"]
+    assert (
+        first["info"]["estop"] and first["info"]["damping"] and "estop_latency_ms" in first["info"]
+    )
     assert later["info"]["commands"] == first["info"]["commands"]  # nothing applied while latched
-    assert later["errors"]["guard_estop"] > first["errors"].get("guard_estop", 0)  # the live commands refused
+    assert later["errors"]["guard_estop"] > first["errors"].get(
+        "guard_estop", 0
+    )  # the live commands refused
     t1 = time.perf_counter()
     live.safety.put(SafetyCommand(stamp_ns=now_ns(), action="rearm", reason="test"))
     after = live.beat("robot", after=t1 + 0.3)

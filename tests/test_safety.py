@@ -25,7 +25,9 @@ def test_start_ramp_active_hold_damping():
     out = sup.update({Fault.REFERENCE_STALE}, None, Q0, TWIST2_KP, TWIST2_KD, inputs_ready=False)
     assert out.mode is Mode.DAMPING and out.q_des is None  # nothing sent before the first ramp
     out = _run(sup, 2)
-    assert out.mode is Mode.DAMPING and out.q_des is None  # inputs fresh, but not for start_ticks yet
+    assert (
+        out.mode is Mode.DAMPING and out.q_des is None
+    )  # inputs fresh, but not for start_ticks yet
     out = _run(sup, 1)
     assert out.mode is Mode.RAMP
     out = _run(sup, 10)
@@ -53,14 +55,21 @@ def test_transient_stale_state_during_ramp_recovers():
     """Measured on the bus: a 60-80 ms stall of state and reference mid-ramp used to be
     read as a non-finite tracker output (the tracker could not run), latched, and the G1
     collapsed in damping. A stale input is recoverable; the held pose is the last command."""
-    sup = SafetySupervisor(SafetyConfig(ramp_s=1.0, hold_timeout_s=2.0, start_ticks=1, recover_ticks=3),
-                           dt_s=0.02)
+    sup = SafetySupervisor(
+        SafetyConfig(ramp_s=1.0, hold_timeout_s=2.0, start_ticks=1, recover_ticks=3), dt_s=0.02
+    )
     _run(sup, 10)
     assert sup.mode is Mode.RAMP
     held = sup.last_q_des.copy()
     for _ in range(4):  # the tracker cannot run: no state, no reference
-        out = sup.update({Fault.STATE_STALE, Fault.REFERENCE_STALE}, None, None, TWIST2_KP, TWIST2_KD,
-                         inputs_ready=False)
+        out = sup.update(
+            {Fault.STATE_STALE, Fault.REFERENCE_STALE},
+            None,
+            None,
+            TWIST2_KP,
+            TWIST2_KD,
+            inputs_ready=False,
+        )
         assert out.mode is Mode.HOLD
         np.testing.assert_array_equal(out.q_des, held)
         assert np.all(out.kp > 0)  # held stiffly, not damped
@@ -80,7 +89,9 @@ def test_tracker_without_output_and_without_cause_is_a_fault():
 
 
 def test_stale_reference_recovers_other_faults_do_not():
-    sup = SafetySupervisor(SafetyConfig(ramp_s=0.02, hold_timeout_s=10, recover_ticks=3, start_ticks=1), dt_s=0.02)
+    sup = SafetySupervisor(
+        SafetyConfig(ramp_s=0.02, hold_timeout_s=10, recover_ticks=3, start_ticks=1), dt_s=0.02
+    )
     _run(sup, 3)
     assert sup.mode is Mode.ACTIVE
     _run(sup, 1, {Fault.REFERENCE_STALE})
@@ -108,18 +119,28 @@ def test_ramp_is_gradual_and_step_bounded():
 
 garbage = st.one_of(
     st.none(),
-    st.lists(st.floats(allow_nan=True, allow_infinity=True, width=64), min_size=NUM_JOINTS, max_size=NUM_JOINTS),
+    st.lists(
+        st.floats(allow_nan=True, allow_infinity=True, width=64),
+        min_size=NUM_JOINTS,
+        max_size=NUM_JOINTS,
+    ),
     st.lists(st.floats(-1e6, 1e6), min_size=0, max_size=40),
 )
 faults = st.sets(st.sampled_from(list(Fault)), max_size=3)
 
 
 @settings(max_examples=150, deadline=None)
-@given(steps=st.lists(st.tuples(garbage, faults), min_size=1, max_size=60),
-       max_step=st.floats(0.01, 1.0))
+@given(
+    steps=st.lists(st.tuples(garbage, faults), min_size=1, max_size=60),
+    max_step=st.floats(0.01, 1.0),
+)
 def test_every_command_inside_limits_and_step_bounds(steps, max_step):
-    sup = SafetySupervisor(SafetyConfig(ramp_s=0.1, hold_timeout_s=0.2, max_step_rad=max_step,
-                                        publish_before_start=True), dt_s=0.02)
+    sup = SafetySupervisor(
+        SafetyConfig(
+            ramp_s=0.1, hold_timeout_s=0.2, max_step_rad=max_step, publish_before_start=True
+        ),
+        dt_s=0.02,
+    )
     prev = None
     for q_raw, fs in steps:
         q = None if q_raw is None else np.asarray(q_raw, dtype=float)

@@ -51,13 +51,17 @@ from tests.conftest import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT_ID = "sec"
-pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is needed to make certificates")
+pytestmark = pytest.mark.skipif(
+    shutil.which("openssl") is None, reason="openssl is needed to make certificates"
+)
 
 
 @pytest.fixture(scope="module")
 def certs(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("certs")
-    subprocess.run([str(ROOT / "deploy" / "make_certs.sh"), str(out)], check=True, capture_output=True)
+    subprocess.run(
+        [str(ROOT / "deploy" / "make_certs.sh"), str(out)], check=True, capture_output=True
+    )
     return out
 
 
@@ -65,16 +69,24 @@ def secure_router(certs: Path, profile: str) -> tuple[zenoh.Session, int]:
     port = free_port()
     conf = zenoh.Config.from_file(str(ROOT / "deploy" / "zenoh" / profile))
     conf.insert_json5("listen/endpoints", json.dumps([f"tls/127.0.0.1:{port}"]))
-    for key, name in (("listen_private_key", "router.key"), ("listen_certificate", "router.pem"),
-                      ("root_ca_certificate", "ca.pem")):
+    for key, name in (
+        ("listen_private_key", "router.key"),
+        ("listen_certificate", "router.pem"),
+        ("root_ca_certificate", "ca.pem"),
+    ):
         conf.insert_json5(f"transport/link/tls/{key}", json.dumps(str(certs / name)))
-    conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(certs / "usrpwd.txt")))
+    conf.insert_json5(
+        "transport/auth/usrpwd/dictionary_file", json.dumps(str(certs / "usrpwd.txt"))
+    )
     return zenoh.open(conf), port
 
 
 def client_cfg(certs: Path, port: int, identity: str) -> BusConfig:
-    return BusConfig(robot_id=ROBOT_ID, connect=(f"tls/localhost:{port}",),
-                     config_file=str(certs / f"client_{identity}.json5"))
+    return BusConfig(
+        robot_id=ROBOT_ID,
+        connect=(f"tls/localhost:{port}",),
+        config_file=str(certs / f"client_{identity}.json5"),
+    )
 
 
 def command() -> JointCommand:
@@ -104,7 +116,10 @@ def test_no_or_wrong_credentials_cannot_connect(router, certs, tmp_path):
     wrong = tmp_path / "wrong.json5"
     wrong.write_text(text.replace(password, "0" * len(password)))
     with pytest.raises(ConfigError, match="cannot open"):
-        Bus(BusConfig(robot_id="sec", connect=(f"tls/localhost:{router}",), config_file=str(wrong)), "intruder")
+        Bus(
+            BusConfig(robot_id="sec", connect=(f"tls/localhost:{router}",), config_file=str(wrong)),
+            "intruder",
+        )
     # Plain TCP is not offered at all.
     with pytest.raises(ConfigError):
         Bus(BusConfig(robot_id="sec", connect=(f"tcp/127.0.0.1:{router}",)), "plain")
@@ -114,19 +129,36 @@ def test_no_or_wrong_credentials_cannot_connect(router, certs, tmp_path):
 #: least-privilege table of deploy/zenoh/secure*_router.json5, written out on its own here.
 #: The services an identity holds heartbeats for are also the liveliness tokens it may hold.
 MAY_PUBLISH: dict[str, set[str]] = {
-    "robot": {"robot/state", "robot/camera/left", "heartbeat/robot", "heartbeat/cameras", "safety/command"},
+    "robot": {
+        "robot/state",
+        "robot/camera/left",
+        "heartbeat/robot",
+        "heartbeat/cameras",
+        "safety/command",
+    },
     "controller": {"controller/command", "heartbeat/controller", "safety/command"},
     "retarget": {"retarget/reference", "retarget/q_low", "heartbeat/retarget"},
     "capture": {"capture/keypoints", "capture/gripper", "capture/camera/left", "heartbeat/capture"},
     "policy": {"policy/action", "heartbeat/policy"},
     "recorder": {"heartbeat/recorder"},
     "status": {"heartbeat/status"},
-    "replay": {"capture/keypoints", "capture/gripper", "capture/camera/left", "retarget/q_low", "heartbeat/replay"},
+    "replay": {
+        "capture/keypoints",
+        "capture/gripper",
+        "capture/camera/left",
+        "retarget/q_low",
+        "heartbeat/replay",
+    },
     "operator": {"safety/command", "heartbeat/operator"},
 }
-SERVICES = sorted({k.split("/")[1] for keys in MAY_PUBLISH.values() for k in keys if k.startswith("heartbeat/")})
+SERVICES = sorted(
+    {k.split("/")[1] for keys in MAY_PUBLISH.values() for k in keys if k.startswith("heartbeat/")}
+)
 #: Every key a sender tries: each topic of the table (every service's heartbeat) and the recorder's control key.
-PROBES = sorted({t.suffix.format(side="left", service=s) for t in TOPICS for s in SERVICES} | {"recorder/control"})
+PROBES = sorted(
+    {t.suffix.format(side="left", service=s) for t in TOPICS for s in SERVICES}
+    | {"recorder/control"}
+)
 
 
 def alive_services(identity: str) -> set[str]:
@@ -161,61 +193,110 @@ def test_identity_publishes_only_its_own_keys(tls_router, certs, identity):
     """Through the router, a put is delivered only on the sender's own keys; so is a liveliness token."""
     base = f"bifrost/{ROBOT_ID}/"
     delivered: Counter[str] = Counter()
-    with open_session(client_cfg(certs, tls_router, "status")) as listener, \
-            Bus(client_cfg(certs, tls_router, identity), identity) as sender:
-        listener.declare_subscriber(base + "**", lambda s: delivered.update([str(s.key_expr).removeprefix(base)]))
-        tokens = [sender.session.liveliness().declare_token(alive_key(ROBOT_ID, s))
-                  for s in SERVICES if s != identity]
+    with (
+        open_session(client_cfg(certs, tls_router, "status")) as listener,
+        Bus(client_cfg(certs, tls_router, identity), identity) as sender,
+    ):
+        listener.declare_subscriber(
+            base + "**", lambda s: delivered.update([str(s.key_expr).removeprefix(base)])
+        )
+        tokens = [
+            sender.session.liveliness().declare_token(alive_key(ROBOT_ID, s))
+            for s in SERVICES
+            if s != identity
+        ]
         time.sleep(0.5)  # declarations reach the router
         for _ in range(3):
             for suffix in PROBES:
                 sender.session.put(base + suffix, b"probe")
         time.sleep(0.5)
-        alive = {str(r.ok.key_expr).removeprefix(base + "alive/")
-                 for r in listener.liveliness().get(base + "alive/*", timeout=2) if r.ok is not None}
+        alive = {
+            str(r.ok.key_expr).removeprefix(base + "alive/")
+            for r in listener.liveliness().get(base + "alive/*", timeout=2)
+            if r.ok is not None
+        }
         for token in tokens:
             token.undeclare()
     foreign = sorted(set(delivered) - MAY_PUBLISH[identity])
     missing = sorted(MAY_PUBLISH[identity] - set(delivered))
     assert not foreign, f"the ACL let {identity!r} publish on {foreign}"
     assert not missing, f"the ACL kept {identity!r} from its own keys {missing}"
-    assert alive == alive_services(identity), f"{identity!r} holds liveliness tokens {sorted(alive)}"
+    assert alive == alive_services(identity), (
+        f"{identity!r} holds liveliness tokens {sorted(alive)}"
+    )
 
 
 def test_estop_and_rearm_only_from_operator_controller_robot(tls_router, certs):
     """The robot bridge receives SafetyCommands from the operator, the controller and the robot identity only."""
     with Bus(client_cfg(certs, tls_router, "robot"), "robot") as robot:
         sub = robot.subscriber(SAFETY)
-        senders = [Bus(client_cfg(certs, tls_router, identity), identity) for identity in sorted(MAY_PUBLISH)]
+        senders = [
+            Bus(client_cfg(certs, tls_router, identity), identity)
+            for identity in sorted(MAY_PUBLISH)
+        ]
         try:
             pubs = [bus.publisher(SAFETY) for bus in senders]
             time.sleep(0.5)
             for pub in pubs:
                 pub.put(SafetyCommand(stamp_ns=now_ns(), action="estop", reason="test"))
-            pubs[[b.service for b in senders].index("operator")].put(SafetyCommand(stamp_ns=now_ns(), action="rearm"))
+            pubs[[b.service for b in senders].index("operator")].put(
+                SafetyCommand(stamp_ns=now_ns(), action="rearm")
+            )
             time.sleep(0.5)
         finally:
             for bus in senders:
                 bus.close()
         got = [(m.source, m.action) for m in sub.drain()]
-    assert sorted(got) == [("controller", "estop"), ("operator", "estop"), ("operator", "rearm"), ("robot", "estop")]
+    assert sorted(got) == [
+        ("controller", "estop"),
+        ("operator", "estop"),
+        ("operator", "rearm"),
+        ("robot", "estop"),
+    ]
 
 
 def test_replay_identity_never_drives_a_robot(tls_router, certs):
     """A replay's keypoints and q_low are delivered; its references, commands, state and re-arm are not."""
     z29 = np.zeros(NUM_JOINTS)
     sent = [
-        (KEYPOINTS, KeypointFrame(stamp_ns=0, pos_m=np.zeros((5, 3)), quat=np.tile([1.0, 0, 0, 0], (5, 1)),
-                                  valid=np.ones(5, bool))),
+        (
+            KEYPOINTS,
+            KeypointFrame(
+                stamp_ns=0,
+                pos_m=np.zeros((5, 3)),
+                quat=np.tile([1.0, 0, 0, 0], (5, 1)),
+                valid=np.ones(5, bool),
+            ),
+        ),
         (LOWER_BODY, LowerBody(stamp_ns=0, joint_pos=np.zeros(15))),
-        (REFERENCE, Reference(stamp_ns=0, root_pos_m=np.zeros(3), root_quat=np.array([1.0, 0, 0, 0]), joint_pos=z29)),
+        (
+            REFERENCE,
+            Reference(
+                stamp_ns=0,
+                root_pos_m=np.zeros(3),
+                root_quat=np.array([1.0, 0, 0, 0]),
+                joint_pos=z29,
+            ),
+        ),
         (JOINT_COMMAND, JointCommand(stamp_ns=0, q_des=z29, kp=z29, kd=z29)),
-        (ROBOT_STATE, RobotState(stamp_ns=0, q=z29, dq=z29, tau=z29, imu_quat=np.array([1.0, 0, 0, 0]),
-                                 imu_gyro=np.zeros(3), imu_acc=np.zeros(3))),
+        (
+            ROBOT_STATE,
+            RobotState(
+                stamp_ns=0,
+                q=z29,
+                dq=z29,
+                tau=z29,
+                imu_quat=np.array([1.0, 0, 0, 0]),
+                imu_gyro=np.zeros(3),
+                imu_acc=np.zeros(3),
+            ),
+        ),
         (SAFETY, SafetyCommand(stamp_ns=0, action="rearm")),
     ]
-    with Bus(client_cfg(certs, tls_router, "controller"), "controller") as live, \
-            Bus(client_cfg(certs, tls_router, "replay"), "replay") as replay:
+    with (
+        Bus(client_cfg(certs, tls_router, "controller"), "controller") as live,
+        Bus(client_cfg(certs, tls_router, "replay"), "replay") as replay,
+    ):
         subs = {topic.name: live.subscriber(topic, newest_only=False) for topic, _ in sent}
         pubs = {topic.name: replay.publisher(topic) for topic, _ in sent}
         time.sleep(0.5)
@@ -225,14 +306,23 @@ def test_replay_identity_never_drives_a_robot(tls_router, certs):
             time.sleep(0.01)
         time.sleep(0.5)
         received = {name: sub.received for name, sub in subs.items()}
-    assert received == {"keypoints": 10, "q_low": 10, "reference": 0, "joint_command": 0, "robot_state": 0,
-                        "safety": 0}
+    assert received == {
+        "keypoints": 10,
+        "q_low": 10,
+        "reference": 0,
+        "joint_command": 0,
+        "robot_state": 0,
+        "safety": 0,
+    }
 
 
 def test_only_the_recorder_answers_and_only_status_and_operator_ask(tls_router, certs):
     """Episode control: an impostor's queryable gets no query, and only status and operator reach the recorder."""
     key = recorder_control_key(ROBOT_ID)
-    cfgs = {i: client_cfg(certs, tls_router, i) for i in ("recorder", "capture", "status", "operator", "replay", "retarget")}
+    cfgs = {
+        i: client_cfg(certs, tls_router, i)
+        for i in ("recorder", "capture", "status", "operator", "replay", "retarget")
+    }
     with open_session(cfgs["recorder"]) as recorder, open_session(cfgs["capture"]) as impostor:
         recorder.declare_queryable(key, lambda q: q.reply(q.key_expr, b"recorder"))
         impostor.declare_queryable(key, lambda q: q.reply(q.key_expr, b"impostor"))
@@ -240,26 +330,48 @@ def test_only_the_recorder_answers_and_only_status_and_operator_ask(tls_router, 
         answers = {}
         for asker in ("status", "operator", "replay", "retarget"):
             with open_session(cfgs[asker]) as session:
-                answers[asker] = [r.ok.payload.to_bytes() for r in session.get(key, timeout=2) if r.ok is not None]
-    assert answers == {"status": [b"recorder"], "operator": [b"recorder"], "replay": [], "retarget": []}
+                answers[asker] = [
+                    r.ok.payload.to_bytes() for r in session.get(key, timeout=2) if r.ok is not None
+                ]
+    assert answers == {
+        "status": [b"recorder"],
+        "operator": [b"recorder"],
+        "replay": [],
+        "retarget": [],
+    }
 
 
 def test_mtls_router_has_the_same_rules(certs):
     """The mTLS router differs only in asking for client certificates, whose common name must match the user."""
+
     def acl(profile: str) -> dict:
-        return json.loads(zenoh.Config.from_file(str(ROOT / "deploy" / "zenoh" / profile)).get_json("access_control"))
+        return json.loads(
+            zenoh.Config.from_file(str(ROOT / "deploy" / "zenoh" / profile)).get_json(
+                "access_control"
+            )
+        )
+
     plain, mtls = acl("secure_router.json5"), acl("secure_mtls_router.json5")
-    assert mtls["subjects"] == [{**s, "cert_common_names": s["usernames"]} for s in plain["subjects"]]
-    assert {k: v for k, v in mtls.items() if k != "subjects"} == {k: v for k, v in plain.items() if k != "subjects"}
+    assert mtls["subjects"] == [
+        {**s, "cert_common_names": s["usernames"]} for s in plain["subjects"]
+    ]
+    assert {k: v for k, v in mtls.items() if k != "subjects"} == {
+        k: v for k, v in plain.items() if k != "subjects"
+    }
     assert {s["id"] for s in plain["subjects"]} == set(MAY_PUBLISH)
 
 
 def test_mtls_replay_cannot_command(certs):
     session, port = secure_router(certs, "secure_mtls_router.json5")
     try:
-        with Bus(client_cfg(certs, port, "robot"), "robot") as robot, \
-                Bus(client_cfg(certs, port, "replay"), "replay") as replay:
-            sub, heard = robot.subscriber(JOINT_COMMAND), robot.subscriber(HEARTBEAT, service="replay")
+        with (
+            Bus(client_cfg(certs, port, "robot"), "robot") as robot,
+            Bus(client_cfg(certs, port, "replay"), "replay") as replay,
+        ):
+            sub, heard = (
+                robot.subscriber(JOINT_COMMAND),
+                robot.subscriber(HEARTBEAT, service="replay"),
+            )
             time.sleep(0.5)
             pub = replay.publisher(JOINT_COMMAND)
             for _ in range(10):
@@ -271,16 +383,24 @@ def test_mtls_replay_cannot_command(certs):
     finally:
         session.close()
 
+
 def test_mtls_stolen_password_without_certificate(certs, tmp_path):
     """Under mTLS the controller identity needs its certificate too, not only its password."""
     session, port = secure_router(certs, "secure_mtls_router.json5")
     try:
         stolen = tmp_path / "stolen.json5"
         text = (certs / "client_capture.json5").read_text()
-        stolen.write_text(text.replace('user: "capture"', 'user: "controller"').replace(
-            (certs / "password_capture").read_text().strip(), (certs / "password_controller").read_text().strip()))
+        stolen.write_text(
+            text.replace('user: "capture"', 'user: "controller"').replace(
+                (certs / "password_capture").read_text().strip(),
+                (certs / "password_controller").read_text().strip(),
+            )
+        )
         cfg = BusConfig(robot_id="sec", connect=(f"tls/localhost:{port}",), config_file=str(stolen))
-        with Bus(client_cfg(certs, port, "recorder"), "recorder") as listener, Bus(cfg, "thief") as thief:
+        with (
+            Bus(client_cfg(certs, port, "recorder"), "recorder") as listener,
+            Bus(cfg, "thief") as thief,
+        ):
             sub = listener.subscriber(JOINT_COMMAND)
             time.sleep(0.5)
             pub = thief.publisher(JOINT_COMMAND)
@@ -293,8 +413,11 @@ def test_mtls_stolen_password_without_certificate(certs, tmp_path):
         session.close()
 
 
-SIM_MISSING = [m for m in ("capture", "retarget", "robot", "controller", "recorder")
-               if importlib.util.find_spec(f"services.{m}.__main__") is None]
+SIM_MISSING = [
+    m
+    for m in ("capture", "retarget", "robot", "controller", "recorder")
+    if importlib.util.find_spec(f"services.{m}.__main__") is None
+]
 
 
 @pytest.mark.slow
@@ -309,13 +432,24 @@ def test_bifrost_up_sim_secure(certs, tmp_path):
     from bifrost_cli.supervisor import down, up
 
     router = tmp_path / "router.json5"
-    router.write_text((ROOT / SECURE_SETTINGS["ZENOH_ROUTER"]).read_text().replace("deploy/certs/", f"{certs}/"))
+    router.write_text(
+        (ROOT / SECURE_SETTINGS["ZENOH_ROUTER"]).read_text().replace("deploy/certs/", f"{certs}/")
+    )
     port, http = free_port(), free_port()
     overrides = {k: v.replace("deploy/certs/", f"{certs}/") for k, v in SECURE_SETTINGS.items()}
     t0 = time.monotonic()
-    run = up("sim", tmp_path / "run", overrides={
-        **overrides, "ZENOH_ROUTER": str(router), "LISTEN": f"tls/127.0.0.1:{port}",
-        "CONNECT": f"tls/localhost:{port}", "STATUS_PORT": str(http), "RECORDINGS": str(tmp_path / "rec")})
+    run = up(
+        "sim",
+        tmp_path / "run",
+        overrides={
+            **overrides,
+            "ZENOH_ROUTER": str(router),
+            "LISTEN": f"tls/127.0.0.1:{port}",
+            "CONNECT": f"tls/localhost:{port}",
+            "STATUS_PORT": str(http),
+            "RECORDINGS": str(tmp_path / "rec"),
+        },
+    )
     try:
         settings = run.settings()
         for name in PROFILES["sim"].bus_services() + ("status",):
@@ -325,16 +459,21 @@ def test_bifrost_up_sim_secure(certs, tmp_path):
             try:
                 body = fetch_status(run.status_url(), timeout_s=1.0)
                 topics = fetch_json(run.status_url(), "/topics")["topics"]
-                if body["ok"] and body["services"]["controller"]["state"] == "active" \
-                        and topics.get("bifrost/g1/controller/command", {}).get("rate_hz", 0) > 5 \
-                        and body["services"]["robot"]["rates_hz"].get("state", 0) > 5:
+                if (
+                    body["ok"]
+                    and body["services"]["controller"]["state"] == "active"
+                    and topics.get("bifrost/g1/controller/command", {}).get("rate_hz", 0) > 5
+                    and body["services"]["robot"]["rates_hz"].get("state", 0) > 5
+                ):
                     break
             except Exception:
                 pass
             time.sleep(0.5)
         else:
             raise AssertionError(f"secured sim profile did not run: {body and format_status(body)}")
-        print(f"\nsecured sim profile ok, controller active, {time.monotonic() - t0:.1f} s after up\n"
-              + format_status(body))
+        print(
+            f"\nsecured sim profile ok, controller active, {time.monotonic() - t0:.1f} s after up\n"
+            + format_status(body)
+        )
     finally:
         down(run.path)

@@ -28,8 +28,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def frame() -> KeypointFrame:
-    return KeypointFrame(stamp_ns=now_ns(), pos_m=np.zeros((5, 3)), quat=np.tile([1.0, 0, 0, 0], (5, 1)),
-                         valid=np.ones(5, bool))
+    return KeypointFrame(
+        stamp_ns=now_ns(),
+        pos_m=np.zeros((5, 3)),
+        quat=np.tile([1.0, 0, 0, 0], (5, 1)),
+        valid=np.ones(5, bool),
+    )
 
 
 def test_close_drops_the_queued_samples_and_ends_the_callback_thread(bus_config):
@@ -60,10 +64,17 @@ def test_close_drops_the_queued_samples_and_ends_the_callback_thread(bus_config)
 
 
 def run_script(body: str, timeout_s: float = 60.0) -> subprocess.Popen:
-    script = "import sys, threading, time\nfrom common.lifecycle import bounded_exit, stop_on_signals\n" + \
-        textwrap.dedent(body)
-    return subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    script = (
+        "import sys, threading, time\nfrom common.lifecycle import bounded_exit, stop_on_signals\n"
+        + textwrap.dedent(body)
+    )
+    return subprocess.Popen(
+        [sys.executable, "-c", script],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def test_first_signal_sets_stop_and_the_second_kills():
@@ -87,7 +98,9 @@ def test_first_signal_sets_stop_and_the_second_kills():
             proc.wait()
 
 
-@pytest.mark.parametrize(("raise_", "code"), [("", 0), ("raise SystemExit(3)", 3), ("raise ValueError('x')", 1)])
+@pytest.mark.parametrize(
+    ("raise_", "code"), [("", 0), ("raise SystemExit(3)", 3), ("raise ValueError('x')", 1)]
+)
 def test_bounded_exit_ends_the_process_despite_a_stuck_thread(raise_, code):
     proc = run_script(f"""
         with bounded_exit(join_timeout_s=0.2):
@@ -112,5 +125,8 @@ def test_service_exits_cleanly_on_sigterm_with_inputs_flowing(service, tmp_path)
     """Two cycles: SIGSTOP/SIGCONT then SIGTERM, and SIGTERM alone; exit 0 within 10 s, by itself."""
     results = stress([service], cycles=2, workdir=tmp_path, log=lambda _: None)
     summary = results[service].summary(budget_s=float("inf"))
-    logs = "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-1500:]}" for p in (tmp_path / service).glob("*.log"))
+    logs = "\n".join(
+        f"--- {p.name}\n{p.read_text(errors='replace')[-1500:]}"
+        for p in (tmp_path / service).glob("*.log")
+    )
     assert summary["cycles"] == 2 and not summary["problems"], f"{summary}\n{logs}"

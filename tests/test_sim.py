@@ -43,7 +43,9 @@ def test_state_and_pd_torque_is_clipped():
         np.testing.assert_allclose(s.q, DEFAULT_POSE, atol=1e-9)
         assert 0.7 < s.base_pos_m[2] < 0.85 and np.isclose(np.linalg.norm(s.imu_quat), 1)
         q_des = np.array(DEFAULT_POSE) + 2.0  # far away: every torque saturates
-        robot.send_command(JointCommand(stamp_ns=0, q_des=q_des, kp=np.full(29, 500.0), kd=np.zeros(29)))
+        robot.send_command(
+            JointCommand(stamp_ns=0, q_des=q_des, kp=np.full(29, 500.0), kd=np.zeros(29))
+        )
         robot.advance(0.001)
         tau = robot.read_state().tau
         assert np.all(np.abs(tau) <= EFFORT_LIMIT + 1e-9)
@@ -67,12 +69,20 @@ def _stand(armature: bool, seconds: float) -> tuple[float, float]:
     tracker = Twist2Tracker()
     with MujocoSimRobot(armature=armature, table=False) as robot:
         s = robot.read_state()
-        tgt = ReferenceTarget(s.base_pos_m.copy(), np.array([1.0, 0, 0, 0]), np.array(DEFAULT_POSE),
-                              np.zeros(29), np.zeros(3), np.zeros(3))
+        tgt = ReferenceTarget(
+            s.base_pos_m.copy(),
+            np.array([1.0, 0, 0, 0]),
+            np.array(DEFAULT_POSE),
+            np.zeros(29),
+            np.zeros(3),
+            np.zeros(3),
+        )
         max_dq = 0.0
         for _ in range(int(seconds * 50)):
             s = robot.read_state()
-            robot.send_command(JointCommand(stamp_ns=0, q_des=tracker.step(s, tgt), kp=tracker.kp, kd=tracker.kd))
+            robot.send_command(
+                JointCommand(stamp_ns=0, q_des=tracker.step(s, tgt), kp=tracker.kp, kd=tracker.kd)
+            )
             robot.advance(0.02)
             max_dq = max(max_dq, float(np.abs(s.dq).max()))
         return float(robot.read_state().base_pos_m[2]), max_dq
@@ -101,7 +111,9 @@ def test_gantry_rope_holds_a_damped_robot_and_is_slack_while_it_stands(gantry):
             rope = robot.model.tendon("gantry_rope").id
             assert robot.data.ten_length[rope] < robot.model.tendon_range[rope][1] - 0.05
         q = robot.read_state().q
-        robot.send_command(JointCommand(stamp_ns=1, q_des=q, kp=np.zeros(29), kd=np.full(29, 2.0)))  # damping
+        robot.send_command(
+            JointCommand(stamp_ns=1, q_des=q, kp=np.zeros(29), kd=np.full(29, 2.0))
+        )  # damping
         robot.advance(3.0)
         s = robot.read_state()
     if gantry:

@@ -54,19 +54,27 @@ def test_leg_scaling_touches_only_foot_and_knee_z(kin, stance):
         if kp in (Keypoint.LEFT_FOOT, Keypoint.RIGHT_FOOT, Keypoint.LEFT_KNEE, Keypoint.RIGHT_KNEE):
             expected[2] = pelvis_z + 0.75 * (expected[2] - pelvis_z)
         np.testing.assert_allclose(targets[i, :3, 3], expected, atol=1e-12)
-    np.testing.assert_allclose(targets[:, :3, :3], kin.keypoint_poses(stance, K7)[:, :3, :3], atol=1e-12)
+    np.testing.assert_allclose(
+        targets[:, :3, :3], kin.keypoint_poses(stance, K7)[:, :3, :3], atol=1e-12
+    )
 
 
 def test_floor_and_xy_alignment_put_the_feet_on_the_floor(kin, stance):
     skr = SkrRetargeter(kinematics=kin)
     skr.reset()
     human = human_from_robot_poses(kin.keypoint_poses(stance, K5))
-    moved = HumanKeypoints(human.positions_m + (3.0, -2.0, 0.4), human.quats_wxyz)  # tracking origin elsewhere
+    moved = HumanKeypoints(
+        human.positions_m + (3.0, -2.0, 0.4), human.quats_wxyz
+    )  # tracking origin elsewhere
     targets = skr.adjust(moved)
     assert min(targets[1, 2, 3], targets[2, 2, 3]) == pytest.approx(0.0, abs=1e-12)
-    np.testing.assert_allclose(targets[0, :2, 3], skr.q[:2], atol=1e-12)  # pelvis on the reset pelvis (x, y)
+    np.testing.assert_allclose(
+        targets[0, :2, 3], skr.q[:2], atol=1e-12
+    )  # pelvis on the reset pelvis (x, y)
     robot = kin.keypoint_poses(stance, K5)
-    np.testing.assert_allclose(targets[:, :3, 3] - targets[0, :3, 3], robot[:, :3, 3] - robot[0, :3, 3], atol=1e-12)
+    np.testing.assert_allclose(
+        targets[:, :3, 3] - targets[0, :3, 3], robot[:, :3, 3] - robot[0, :3, 3], atol=1e-12
+    )
 
 
 def test_recovers_fk_targets_of_random_stances(kin):
@@ -78,7 +86,11 @@ def test_recovers_fk_targets_of_random_stances(kin):
         q = random_stance(kin, rng)
         skr.reset()
         result = skr.solve(kin.keypoint_poses(q, K5))
-        assert isinstance(result, RetargetResult) and result.q.shape == (36,) and result.q_low.shape == (15,)
+        assert (
+            isinstance(result, RetargetResult)
+            and result.q.shape == (36,)
+            and result.q_low.shape == (15,)
+        )
         assert len(result.iterations) == 2
         base_mm.append(1e3 * result.pos_residual_m[:3].max())  # pelvis and feet
         assert kin.within_limits(result.q)
@@ -100,7 +112,9 @@ def test_human_pipeline_recovers_robot_pose(kin, stance):
 
 
 def test_k7_layout_and_q_low(kin, stance):
-    skr = SkrRetargeter(SkrConfig(num_keypoints=7, max_iters=(30, 100), height_mode="none", align_xy=False), kin)
+    skr = SkrRetargeter(
+        SkrConfig(num_keypoints=7, max_iters=(30, 100), height_mode="none", align_xy=False), kin
+    )
     result = skr.solve(kin.keypoint_poses(stance, K7))
     assert result.keypoints == K7 and result.pos_residual_m.shape == (7,)
     assert result.pos_residual_m.max() < 10e-3
@@ -138,7 +152,9 @@ def test_bad_input_raises_typed_errors(kin, skr):
     with pytest.raises(UnreachableKeypointError, match="right_tcp"):
         skr.retarget(HumanKeypoints(far, good.quats_wxyz))
     with pytest.raises(MissingKeypointError, match="right_foot"):
-        skr.retarget(HumanKeypoints(good.positions_m, good.quats_wxyz, np.array([1, 1, 0, 1, 1], bool)))
+        skr.retarget(
+            HumanKeypoints(good.positions_m, good.quats_wxyz, np.array([1, 1, 0, 1, 1], bool))
+        )
     with pytest.raises(MissingKeypointError):
         skr.retarget(HumanKeypoints(good.positions_m[:4], good.quats_wxyz[:4]))
     bad_targets = kin.keypoint_poses(kin.standing_configuration(), K5)
@@ -166,7 +182,9 @@ def test_smooth_trajectory_has_no_joint_jumps(kin):
 
 def test_deployment_targets_from_pelvis_frame(kin, stance):
     rel = kin.keypoint_poses_in_pelvis(stance, K5)
-    np.testing.assert_allclose(targets_from_pelvis_frame(kin, stance, rel), kin.keypoint_poses(stance, K5), atol=1e-12)
+    np.testing.assert_allclose(
+        targets_from_pelvis_frame(kin, stance, rel), kin.keypoint_poses(stance, K5), atol=1e-12
+    )
 
 
 def test_config_validation_and_registry():

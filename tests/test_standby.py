@@ -57,8 +57,16 @@ class Handover:
     fault: str | None
 
 
-def run_handover(robot: MujocoSimRobot, name: str, stop_at_s: float, standby: Standby, standby_s: float,
-                 base_pose: bool = True, core: ControllerCore | None = None, warm: bool = True) -> Handover:
+def run_handover(
+    robot: MujocoSimRobot,
+    name: str,
+    stop_at_s: float,
+    standby: Standby,
+    standby_s: float,
+    base_pose: bool = True,
+    core: ControllerCore | None = None,
+    warm: bool = True,
+) -> Handover:
     """Controller drives motion ``name`` until ``stop_at_s``, then the standby for ``standby_s`` [s].
 
     The bridge side as the standby sees it: ``observe`` each tick while commands arrive,
@@ -105,8 +113,16 @@ def run_handover(robot: MujocoSimRobot, name: str, stop_at_s: float, standby: St
             tilt.append(_tilt(after))
         if len(cmds) == n_standby:
             break
-    return Handover(last, cmds, -1 if k_first is None else k_first - k_last, np.array(height), np.array(tilt),
-                    np.array(observe_s), np.array(step_s), standby.fault)
+    return Handover(
+        last,
+        cmds,
+        -1 if k_first is None else k_first - k_last,
+        np.array(height),
+        np.array(tilt),
+        np.array(observe_s),
+        np.array(step_s),
+        standby.fault,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -114,12 +130,17 @@ def standby() -> Standby:
     return Standby(StandbyConfig())
 
 
-@pytest.mark.parametrize("name, stop_at_s, base_pose", [
-    ("stand", 4.0, True),
-    ("walk", 3.0, False),  # mid-stride, without a base pose (the real G1's case)
-    ("reach", 2.5, True),  # mid-way through the left reach
-])
-def test_standby_keeps_the_g1_standing_after_the_controller_stops(standby, name, stop_at_s, base_pose):
+@pytest.mark.parametrize(
+    "name, stop_at_s, base_pose",
+    [
+        ("stand", 4.0, True),
+        ("walk", 3.0, False),  # mid-stride, without a base pose (the real G1's case)
+        ("reach", 2.5, True),  # mid-way through the left reach
+    ],
+)
+def test_standby_keeps_the_g1_standing_after_the_controller_stops(
+    standby, name, stop_at_s, base_pose
+):
     standby.disengage()
     standby.tracker.reset()
     with MujocoSimRobot(SimConfig(mode="lockstep", table=False)) as robot:
@@ -127,7 +148,9 @@ def test_standby_keeps_the_g1_standing_after_the_controller_stops(standby, name,
     assert h.last_controller.mode == "active"
     assert h.fault is None and len(h.standby_cmds) == round(10.0 / DT_S)
     assert h.ticks_to_standby == round(HOLD_TIMEOUT_S / DT_S)
-    assert h.height_m.min() > 0.6 and h.tilt_rad[-50:].max() < 0.2  # standing at the end, never fell
+    assert (
+        h.height_m.min() > 0.6 and h.tilt_rad[-50:].max() < 0.2
+    )  # standing at the end, never fell
     first = h.standby_cmds[0]
     assert first.source == first.mode == STANDBY_SOURCE
     assert np.abs(first.q_des - h.last_controller.q_des).max() < 0.15  # no jump at the takeover
@@ -161,7 +184,9 @@ def test_a_restarted_controller_ramps_in_from_the_standby_pose(standby):
             state = robot.read_state()
             core.push_reference(mo.at(t, stamp_ns=_stamp(t), seq=k))
             cmd, info = core.tick(state, stamp_ns=_stamp(t))
-            if cmd is not None and standby.engaged:  # the bridge hands back on the first accepted command
+            if (
+                cmd is not None and standby.engaged
+            ):  # the bridge hands back on the first accepted command
                 standby.disengage()
                 first = (cmd, np.array(state.q))
             if standby.engaged:
@@ -185,12 +210,16 @@ def _broken_policy(path, kind: str) -> str:
     out = helper.make_tensor_value_info("action", TensorProto.FLOAT, [1, n])
     take = helper.make_node("Slice", ["obs", "starts", "ends", "axes"], ["head"])
     nodes = [take, helper.make_node("Mul", ["head", "nan"], ["action"])]
-    inits = [helper.make_tensor("starts", TensorProto.INT64, [1], [0]),
-             helper.make_tensor("ends", TensorProto.INT64, [1], [n]),
-             helper.make_tensor("axes", TensorProto.INT64, [1], [1]),
-             helper.make_tensor("nan", TensorProto.FLOAT, [1], [float("nan") if kind == "nan" else 1.0])]
-    model = helper.make_model(helper.make_graph(nodes, "broken", [obs], [out], inits),
-                              opset_imports=[helper.make_opsetid("", 17)])
+    inits = [
+        helper.make_tensor("starts", TensorProto.INT64, [1], [0]),
+        helper.make_tensor("ends", TensorProto.INT64, [1], [n]),
+        helper.make_tensor("axes", TensorProto.INT64, [1], [1]),
+        helper.make_tensor("nan", TensorProto.FLOAT, [1], [float("nan") if kind == "nan" else 1.0]),
+    ]
+    model = helper.make_model(
+        helper.make_graph(nodes, "broken", [obs], [out], inits),
+        opset_imports=[helper.make_opsetid("", 17)],
+    )
     onnx.save(model, str(path))
     return str(path)
 
@@ -209,7 +238,9 @@ def test_step_returns_none_so_the_bridge_damps(standby, tmp_path):
 
     # the robot is already falling: tilted, or the pelvis low
     pitch = 1.2
-    tilted = dataclasses.replace(state, imu_quat=np.array([np.cos(pitch / 2), 0, np.sin(pitch / 2), 0]))
+    tilted = dataclasses.replace(
+        state, imu_quat=np.array([np.cos(pitch / 2), 0, np.sin(pitch / 2), 0])
+    )
     low = dataclasses.replace(state, base_pos_m=np.array([0.0, 0.0, 0.25]))
     for fallen in (tilted, _without_base(tilted), low):
         standby.engage(fallen, q_des)
@@ -231,7 +262,11 @@ def test_step_returns_none_so_the_bridge_damps(standby, tmp_path):
     # inference too slow, tick after tick
     slow = Standby(StandbyConfig(max_step_s=1e-9, slow_ticks=3))
     slow.engage(state, q_des)
-    assert [slow.step(state) is None for _ in range(3)] == [False, False, True] and slow.fault == "slow"
+    assert [slow.step(state) is None for _ in range(3)] == [
+        False,
+        False,
+        True,
+    ] and slow.fault == "slow"
 
 
 def test_config_errors_name_the_valid_range():

@@ -25,10 +25,17 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_committed_configs_are_current():
     for name, profile in PROFILES.items():
         path = ROOT / "deploy" / "supervisor" / f"{name}.conf"
-        assert path.read_text() == render_supervisor(profile), f"{path} is stale: run `bifrost render`"
+        assert path.read_text() == render_supervisor(profile), (
+            f"{path} is stale: run `bifrost render`"
+        )
 
 
-SAMPLE = {"ROOT": str(ROOT), "PYTHON": sys.executable, "RUN_DIR": "/srv/run", "CONNECT": "tcp/127.0.0.1:7447"}
+SAMPLE = {
+    "ROOT": str(ROOT),
+    "PYTHON": sys.executable,
+    "RUN_DIR": "/srv/run",
+    "CONNECT": "tcp/127.0.0.1:7447",
+}
 
 
 @pytest.mark.parametrize("name", [n for n, p in PROGRAMS.items() if p.config])
@@ -36,7 +43,10 @@ def test_program_args_map_onto_config_dataclass(name):
     """Every rendered command line parses with tyro against the service's config dataclass."""
     program = PROGRAMS[name]
     module, cls_name = program.config.split(":")
-    if importlib.util.find_spec(module.rsplit(".", 1)[0]) is None or importlib.util.find_spec(module) is None:
+    if (
+        importlib.util.find_spec(module.rsplit(".", 1)[0]) is None
+        or importlib.util.find_spec(module) is None
+    ):
         pytest.skip(f"{module} does not exist yet (the {name} service has not landed)")
     cls = getattr(importlib.import_module(module), cls_name)
     for profile in PROFILES.values():
@@ -47,22 +57,47 @@ def test_program_args_map_onto_config_dataclass(name):
         assert cfg.bus.robot_id == values["ROBOT_ID"]
         assert cfg.bus.connect == (values["CONNECT"],)
         assert cfg.bus.config_file == values[program.zenoh]
-        assert getattr(cfg, "service", getattr(cfg, "name", name)) == name, "program name must be the service name"
+        assert getattr(cfg, "service", getattr(cfg, "name", name)) == name, (
+            "program name must be the service name"
+        )
     spec = importlib.util.find_spec(program.module)
-    if spec.submodule_search_locations is not None and importlib.util.find_spec(program.module + ".__main__") is None:
-        pytest.skip(f"{program.module}.__main__ does not exist yet (`python -m {program.module}` cannot run)")
+    if (
+        spec.submodule_search_locations is not None
+        and importlib.util.find_spec(program.module + ".__main__") is None
+    ):
+        pytest.skip(
+            f"{program.module}.__main__ does not exist yet (`python -m {program.module}` cannot run)"
+        )
 
 
 def test_every_profile_program_is_defined_once():
     for profile in PROFILES.values():
-        assert set(profile.programs) <= set(PROGRAMS) and len(set(profile.programs)) == len(profile.programs)
+        assert set(profile.programs) <= set(PROGRAMS) and len(set(profile.programs)) == len(
+            profile.programs
+        )
     assert PROFILES["gpu"].required == ("CONNECT",)
 
 
 def test_cli_help():
-    for cmd in ("up", "down", "status", "logs", "record", "estop", "rearm", "render", "replay", "export"):
-        out = subprocess.run([sys.executable, "-m", "bifrost_cli", cmd, "--help"], cwd=ROOT,
-                             capture_output=True, text=True, timeout=60)
+    for cmd in (
+        "up",
+        "down",
+        "status",
+        "logs",
+        "record",
+        "estop",
+        "rearm",
+        "render",
+        "replay",
+        "export",
+    ):
+        out = subprocess.run(
+            [sys.executable, "-m", "bifrost_cli", cmd, "--help"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert out.returncode == 0 or "not installed" in out.stderr, (cmd, out.stderr)
 
 
@@ -70,8 +105,15 @@ def test_up_status_restart_down(tmp_path):
     """Router + status under supervisord: status sees the router via supervisor; kill -9 restarts."""
     profile = Profile("ops-test", "router and status only", ("router", "status"))
     bus_port, http_port = free_port(), free_port()
-    run = up(profile, tmp_path / "run", overrides={
-        "LISTEN": f"tcp/127.0.0.1:{bus_port}", "CONNECT": f"tcp/127.0.0.1:{bus_port}", "STATUS_PORT": str(http_port)})
+    run = up(
+        profile,
+        tmp_path / "run",
+        overrides={
+            "LISTEN": f"tcp/127.0.0.1:{bus_port}",
+            "CONNECT": f"tcp/127.0.0.1:{bus_port}",
+            "STATUS_PORT": str(http_port),
+        },
+    )
     try:
         url = run.status_url()
         assert url.startswith("unix://") or url == f"http://127.0.0.1:{http_port}"
@@ -80,7 +122,9 @@ def test_up_status_restart_down(tmp_path):
         while time.monotonic() < deadline:
             try:
                 body = fetch_status(url, timeout_s=1)
-                if body["services"].get("router", {}).get("up") and body["services"].get("status", {}).get("ok"):
+                if body["services"].get("router", {}).get("up") and body["services"].get(
+                    "status", {}
+                ).get("ok"):
                     break
             except Exception:
                 pass
@@ -96,25 +140,41 @@ def test_up_status_restart_down(tmp_path):
         t0 = time.monotonic()
         while time.monotonic() - t0 < 10:
             procs = {p["name"]: p for p in run.processes()}
-            if procs["router"]["statename"] == "RUNNING" and procs["router"]["pid"] != old["router"]:
+            if (
+                procs["router"]["statename"] == "RUNNING"
+                and procs["router"]["pid"] != old["router"]
+            ):
                 break
             time.sleep(0.1)
         assert procs["router"]["pid"] != old["router"]
         while time.monotonic() - t0 < 10:
             try:
                 body = fetch_status(url, timeout_s=1)
-                if body["services"]["status"]["ok"] and body["services"]["status"]["heartbeat_age_s"] < 1:
+                if (
+                    body["services"]["status"]["ok"]
+                    and body["services"]["status"]["heartbeat_age_s"] < 1
+                ):
                     break
             except Exception:
                 pass
             time.sleep(0.2)
         assert body["services"]["status"]["ok"], body["services"]["status"]
 
-        out = subprocess.run([sys.executable, "-m", "bifrost_cli", "status", "--run-dir", str(run.path)],
-                             cwd=ROOT, capture_output=True, text=True, timeout=30)
+        out = subprocess.run(
+            [sys.executable, "-m", "bifrost_cli", "status", "--run-dir", str(run.path)],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
         assert "router" in out.stdout and "status" in out.stdout, out.stderr
-        out = subprocess.run([sys.executable, "-m", "bifrost_cli", "logs", "nope", "--run-dir", str(run.path)],
-                             cwd=ROOT, capture_output=True, text=True, timeout=30)
+        out = subprocess.run(
+            [sys.executable, "-m", "bifrost_cli", "logs", "nope", "--run-dir", str(run.path)],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
         assert out.returncode != 0 and "router" in out.stderr
     finally:
         assert down(run.path)

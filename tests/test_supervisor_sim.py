@@ -27,10 +27,14 @@ from tests.conftest import free_port
 ROOT = Path(__file__).resolve().parents[1]
 SIM = PROFILES["sim"]
 SERVICES = SIM.bus_services()  # capture, retarget, robot, controller, recorder
-MISSING = [f"services.{n}" for n in SERVICES if importlib.util.find_spec(f"services.{n}.__main__") is None]
+MISSING = [
+    f"services.{n}" for n in SERVICES if importlib.util.find_spec(f"services.{n}.__main__") is None
+]
 pytestmark = [
     pytest.mark.slow,
-    pytest.mark.skipif(bool(MISSING), reason=f"sim profile needs {', '.join(MISSING)} (not landed yet)"),
+    pytest.mark.skipif(
+        bool(MISSING), reason=f"sim profile needs {', '.join(MISSING)} (not landed yet)"
+    ),
 ]
 SAFE = {"hold", "damping"}
 DOWN_S, UP_S = 2.0, 10.0  # acceptance bounds
@@ -54,9 +58,16 @@ def poll(url: str, pred, timeout_s: float, period_s: float = 0.1):
 def sim(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("sim")
     port, http = free_port(), free_port()
-    run = up("sim", tmp / "run", overrides={
-        "LISTEN": f"tcp/127.0.0.1:{port}", "CONNECT": f"tcp/127.0.0.1:{port}", "STATUS_PORT": str(http),
-        "RECORDINGS": str(tmp / "recordings")})
+    run = up(
+        "sim",
+        tmp / "run",
+        overrides={
+            "LISTEN": f"tcp/127.0.0.1:{port}",
+            "CONNECT": f"tcp/127.0.0.1:{port}",
+            "STATUS_PORT": str(http),
+            "RECORDINGS": str(tmp / "recordings"),
+        },
+    )
     try:
         yield run
     finally:
@@ -65,9 +76,21 @@ def sim(tmp_path_factory):
 
 def test_sim_profile_all_up_then_kill9_each(sim):
     url = sim.status_url()
-    body = poll(url, lambda b: b["ok"] and all(s["heartbeat_age_s"] is not None and s["heartbeat_age_s"] < 1.0
-                                               for n, s in b["services"].items() if n != "router"), 90)
-    assert body is not None, f"not every service came up with fresh heartbeats:\n{format_status(fetch_status(url))}"
+    body = poll(
+        url,
+        lambda b: (
+            b["ok"]
+            and all(
+                s["heartbeat_age_s"] is not None and s["heartbeat_age_s"] < 1.0
+                for n, s in b["services"].items()
+                if n != "router"
+            )
+        ),
+        90,
+    )
+    assert body is not None, (
+        f"not every service came up with fresh heartbeats:\n{format_status(fetch_status(url))}"
+    )
     assert set(SERVICES) | {"router", "status"} <= set(body["services"])
     print("\n" + format_status(body))
 
@@ -94,16 +117,25 @@ def test_sim_profile_all_up_then_kill9_each(sim):
             if name != "controller" and ctl["up"] and ctl["stale_inputs"]:
                 states.add(ctl["state"])
                 stale_seen.update(ctl["stale_inputs"])
-            if t_down is not None and me["up"] and me["pid"] not in (None, pid) and \
-                    me["heartbeat_age_s"] is not None and me["heartbeat_age_s"] < 1.0:
+            if (
+                t_down is not None
+                and me["up"]
+                and me["pid"] not in (None, pid)
+                and me["heartbeat_age_s"] is not None
+                and me["heartbeat_age_s"] < 1.0
+            ):
                 t_up = t
                 break
             time.sleep(0.1)
         figures[name] = (t_down, t_up, sorted(states), sorted(stale_seen))
         assert t_down is not None and t_down <= DOWN_S, f"{name}: down after {t_down} s"
         assert t_up is not None and t_up <= UP_S, f"{name}: up again after {t_up} s"
-        assert states <= SAFE, f"controller was {states - SAFE} while its inputs {stale_seen} were stale ({name} killed)"
-    print("kill -9 → down [s], up again [s], controller states while its inputs were stale, stale inputs:")
+        assert states <= SAFE, (
+            f"controller was {states - SAFE} while its inputs {stale_seen} were stale ({name} killed)"
+        )
+    print(
+        "kill -9 → down [s], up again [s], controller states while its inputs were stale, stale inputs:"
+    )
     for name, row in figures.items():
         print(f"  {name:11s} {row[0]:.2f} {row[1]:.2f} {row[2]} {row[3]}")
     # Killing an input provider of the controller made its inputs stale and it held or damped.
@@ -116,20 +148,46 @@ def test_record_and_replay_through_cli(sim, tmp_path):
     url = sim.status_url()
     assert poll(url, lambda b: b["services"]["recorder"]["ok"], 30) is not None
     cli = [sys.executable, "-m", "bifrost_cli"]
-    out = subprocess.run(cli + ["record", "start", "--run-dir", str(sim.path), "--task", "ops-test"],
-                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        cli + ["record", "start", "--run-dir", str(sim.path), "--task", "ops-test"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["ok"]
     time.sleep(2.0)
-    out = subprocess.run(cli + ["record", "stop", "--run-dir", str(sim.path)],
-                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        cli + ["record", "stop", "--run-dir", str(sim.path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 0, out.stderr
     stopped = json.loads(out.stdout)
     files = stopped["files"]
     assert files and all(Path(f).exists() for f in files), stopped
     # Replay onto another robot id (the live stack is untouched).
     connect = json.loads(sim.settings_file.read_text())["CONNECT"]
-    out = subprocess.run(cli + ["replay", files[0], "--bus.connect", connect, "--bus.robot-id", "replayed",
-                                "--remap-robot-id", "--speed", "4", "--no-progress"],
-                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        cli
+        + [
+            "replay",
+            files[0],
+            "--bus.connect",
+            connect,
+            "--bus.robot-id",
+            "replayed",
+            "--remap-robot-id",
+            "--speed",
+            "4",
+            "--no-progress",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 0 and "replayed" in out.stdout, out.stdout + out.stderr

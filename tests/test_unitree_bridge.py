@@ -63,15 +63,17 @@ def sdk_lowcmd_crc(cmd) -> int:
         values += [m.mode, m.q, m.dq, m.tau, m.kp, m.kd, m.reserve]
     values += list(cmd.reserve) + [cmd.crc]
     packed = struct.pack(SDK_HG_LOWCMD_FMT, *values)
-    words = [int.from_bytes(packed[i:i + 4], "little") for i in range(0, len(packed) - 4, 4)]
+    words = [int.from_bytes(packed[i : i + 4], "little") for i in range(0, len(packed) - 4, 4)]
     return sdk_crc_words(words)
 
 
 def loopback_uri() -> str:
-    return ("<CycloneDDS><Domain Id='any'><General><Interfaces><NetworkInterface name='lo'/></Interfaces>"
-            "<AllowMulticast>false</AllowMulticast></General><Discovery>"
-            "<ParticipantIndex>auto</ParticipantIndex><MaxAutoParticipantIndex>30</MaxAutoParticipantIndex>"
-            "<Peers><Peer Address='127.0.0.1'/></Peers></Discovery></Domain></CycloneDDS>")
+    return (
+        "<CycloneDDS><Domain Id='any'><General><Interfaces><NetworkInterface name='lo'/></Interfaces>"
+        "<AllowMulticast>false</AllowMulticast></General><Discovery>"
+        "<ParticipantIndex>auto</ParticipantIndex><MaxAutoParticipantIndex>30</MaxAutoParticipantIndex>"
+        "<Peers><Peer Address='127.0.0.1'/></Peers></Discovery></Domain></CycloneDDS>"
+    )
 
 
 # ============================================================================ the fake G1
@@ -87,11 +89,25 @@ def fake_robot_main(domain: int, mode_machine: int, initial_mode: str, rate_hz: 
     from services.robot import unitree_idl as idl
 
     lock = threading.Lock()
-    rec = {"cmds": 0, "bad": [], "cmds_before_release": 0, "checks": 0, "releases": 0, "last": None,
-           "states": 0, "mode": initial_mode, "paused": False,
-           # Over every LowCmd, per motor: the extremes of q, kp, kd, the largest |q| change
-           # from the previous LowCmd, and the distinct kp of motor 0 (values as float32).
-           "q_min": None, "q_max": None, "kp_max": None, "kd_max": None, "step_max": None, "kp0": []}
+    rec = {
+        "cmds": 0,
+        "bad": [],
+        "cmds_before_release": 0,
+        "checks": 0,
+        "releases": 0,
+        "last": None,
+        "states": 0,
+        "mode": initial_mode,
+        "paused": False,
+        # Over every LowCmd, per motor: the extremes of q, kp, kd, the largest |q| change
+        # from the previous LowCmd, and the distinct kp of motor 0 (values as float32).
+        "q_min": None,
+        "q_max": None,
+        "kp_max": None,
+        "kd_max": None,
+        "step_max": None,
+        "kp0": [],
+    }
 
     def on_cmd(reader) -> None:
         for cmd in reader.take(64):
@@ -118,9 +134,15 @@ def fake_robot_main(domain: int, mode_machine: int, initial_mode: str, rate_hz: 
                 last = {k: [getattr(m, k) for m in cmd.motor_cmd] for k in ("q", "kp", "kd")}
                 if rec["last"] is not None:
                     step = [abs(a - b) for a, b in zip(last["q"], rec["last"]["q"])]
-                    rec["step_max"] = step if rec["step_max"] is None else list(map(max, rec["step_max"], step))
-                for key, k, fn in (("q_min", "q", min), ("q_max", "q", max), ("kp_max", "kp", max),
-                                   ("kd_max", "kd", max)):
+                    rec["step_max"] = (
+                        step if rec["step_max"] is None else list(map(max, rec["step_max"], step))
+                    )
+                for key, k, fn in (
+                    ("q_min", "q", min),
+                    ("q_max", "q", max),
+                    ("kp_max", "kp", max),
+                    ("kd_max", "kd", max),
+                ):
                     rec[key] = last[k] if rec[key] is None else list(map(fn, rec[key], last[k]))
                 if last["kp"][0] not in rec["kp0"]:
                     rec["kp0"].append(last["kp"][0])
@@ -139,18 +161,29 @@ def fake_robot_main(domain: int, mode_machine: int, initial_mode: str, rate_hz: 
                 else:  # CheckMode
                     rec["checks"] += 1
                     data = json.dumps({"form": "0", "name": rec["mode"]})
-            resp_writer.write(idl.Response_(
-                header=idl.ResponseHeader_(identity=idl.RequestIdentity_(id=req.header.identity.id, api_id=api),
-                                           status=idl.ResponseStatus_(code=0 if api in (1001, 1003) else 3203)),
-                data=data, binary=[]))
+            resp_writer.write(
+                idl.Response_(
+                    header=idl.ResponseHeader_(
+                        identity=idl.RequestIdentity_(id=req.header.identity.id, api_id=api),
+                        status=idl.ResponseStatus_(code=0 if api in (1001, 1003) else 3203),
+                    ),
+                    data=data,
+                    binary=[],
+                )
+            )
 
     dp = DomainParticipant(domain)
     state_writer = DataWriter(dp, Topic(dp, "rt/lowstate", idl.LowState_))
     resp_writer = DataWriter(dp, Topic(dp, "rt/api/motion_switcher/response", idl.Response_))
     readers = [  # kept referenced: a collected DataReader is deleted
-        DataReader(dp, Topic(dp, "rt/lowcmd", idl.LowCmd_), listener=Listener(on_data_available=on_cmd)),
-        DataReader(dp, Topic(dp, "rt/api/motion_switcher/request", idl.Request_),
-                   listener=Listener(on_data_available=on_request)),
+        DataReader(
+            dp, Topic(dp, "rt/lowcmd", idl.LowCmd_), listener=Listener(on_data_available=on_cmd)
+        ),
+        DataReader(
+            dp,
+            Topic(dp, "rt/api/motion_switcher/request", idl.Request_),
+            listener=Listener(on_data_available=on_request),
+        ),
     ]
 
     state = idl.default_lowstate()
@@ -172,8 +205,12 @@ def fake_robot_main(domain: int, mode_machine: int, initial_mode: str, rate_hz: 
                 elif word == "resume":
                     rec["paused"] = False
                 elif word == "snapshot":
-                    print(json.dumps({k: v for k, v in rec.items() if k != "last"} | {"last": rec["last"]}),
-                          flush=True)
+                    print(
+                        json.dumps(
+                            {k: v for k, v in rec.items() if k != "last"} | {"last": rec["last"]}
+                        ),
+                        flush=True,
+                    )
             if word == "quit":
                 break
         stop.set()
@@ -211,8 +248,21 @@ class FakeRobot:
     def __init__(self, domain: int, mode_machine: int, initial_mode: str = "ai"):
         env = {**os.environ, "CYCLONEDDS_URI": loopback_uri(), "PYTHONPATH": str(REPO)}
         self.proc = subprocess.Popen(
-            [sys.executable, __file__, "fake-robot", str(domain), str(mode_machine), initial_mode, "500"],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env, cwd=REPO)
+            [
+                sys.executable,
+                __file__,
+                "fake-robot",
+                str(domain),
+                str(mode_machine),
+                initial_mode,
+                "500",
+            ],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            env=env,
+            cwd=REPO,
+        )
         line = self.proc.stdout.readline()
         assert line and json.loads(line).get("ready"), f"fake robot did not start: {line!r}"
 
@@ -258,8 +308,12 @@ def fake_robot(dds_env):
 def command(q, kp, kd):
     from common.messages import JointCommand, now_ns
 
-    return JointCommand(stamp_ns=now_ns(), q_des=np.asarray(q, float), kp=np.asarray(kp, float),
-                        kd=np.asarray(kd, float))
+    return JointCommand(
+        stamp_ns=now_ns(),
+        q_des=np.asarray(q, float),
+        kp=np.asarray(kp, float),
+        kd=np.asarray(kd, float),
+    )
 
 
 # ============================================================================ tests
@@ -297,7 +351,9 @@ def test_bridge_against_fake_g1(fake_robot):
     assert rec["releases"] >= 1 and rec["checks"] >= 2
     assert rec["cmds_before_release"] == 0
     assert rec["bad"] == []
-    assert rec["cmds"] >= 20, rec["cmds"]  # reliable writer; a few may coalesce in the fake's KeepLast(1)
+    assert rec["cmds"] >= 20, rec[
+        "cmds"
+    ]  # reliable writer; a few may coalesce in the fake's KeepLast(1)
     q, kp, kd = sent[-1]
     last = rec["last"]
     np.testing.assert_allclose(last["q"][:NUM_JOINTS], q, atol=1e-6)
@@ -331,8 +387,11 @@ def test_bridge_guard_against_fake_g1(fake_robot, bus_config):
 
     guard = GuardConfig()
     q0 = np.array(STATE_Q[:NUM_JOINTS])
-    cfg = RobotServiceConfig(backend="unitree", bus=bus_config,
-                             unitree=UnitreeConfig(domain_id=fake_robot.domain, release_wait_s=0.05))
+    cfg = RobotServiceConfig(
+        backend="unitree",
+        bus=bus_config,
+        unitree=UnitreeConfig(domain_id=fake_robot.domain, release_wait_s=0.05),
+    )
     stop = threading.Event()
     out: dict = {}
     bridge = threading.Thread(target=lambda: out.setdefault("robot", run(cfg, stop)))
@@ -340,11 +399,14 @@ def test_bridge_guard_against_fake_g1(fake_robot, bus_config):
     bridge.start()
     try:
         with Bus(bus_config, "controller") as ctrl, Bus(bus_config, "rogue") as rogue_bus:
-            rogue_bus.session.declare_subscriber(rogue_bus.key(HEARTBEAT, service="robot"),
-                                                 lambda s: beats.append(decode(s.payload.to_bytes(), Heartbeat)))
+            rogue_bus.session.declare_subscriber(
+                rogue_bus.key(HEARTBEAT, service="robot"),
+                lambda s: beats.append(decode(s.payload.to_bytes(), Heartbeat)),
+            )
             pub = ctrl.publisher(JOINT_COMMAND)
-            rogue = rogue_bus.session.declare_publisher(rogue_bus.key(JOINT_COMMAND),
-                                                        **JOINT_COMMAND.qos.publisher_kwargs())
+            rogue = rogue_bus.session.declare_publisher(
+                rogue_bus.key(JOINT_COMMAND), **JOINT_COMMAND.qos.publisher_kwargs()
+            )
             safety = rogue_bus.publisher(SAFETY)
 
             def legit() -> None:
@@ -354,40 +416,66 @@ def test_bridge_guard_against_fake_g1(fake_robot, bus_config):
             def spoof(stamp_ns, seq, source="controller", q=q0, kp=None, kd=TWIST2_KD) -> None:
                 if kp is None:
                     kp = np.r_[33.0, TWIST2_KP[1:]]
-                rogue.put(encode(JointCommand(stamp_ns=stamp_ns, seq=seq, source=source, q_des=np.asarray(q, float),
-                                              kp=np.asarray(kp, float), kd=np.asarray(kd, float))))
+                rogue.put(
+                    encode(
+                        JointCommand(
+                            stamp_ns=stamp_ns,
+                            seq=seq,
+                            source=source,
+                            q_des=np.asarray(q, float),
+                            kp=np.asarray(kp, float),
+                            kd=np.asarray(kd, float),
+                        )
+                    )
+                )
 
             up, down = q0 + 1.0 < POS_UPPER, q0 - 1.0 > POS_LOWER
             q_step = np.where(up, q0 + 1.0, np.where(down, q0 - 1.0, q0))
             deadline = time.monotonic() + 20
-            while not beats and time.monotonic() < deadline:  # the bridge is up (DDS connect, release)
+            while (
+                not beats and time.monotonic() < deadline
+            ):  # the bridge is up (DDS connect, release)
                 legit()
             n = 5
-            for _ in range(n):  # other senders: refused, the controller's commands applied throughout
-                for bad in (lambda: spoof(now_ns() - int(1e9), pub.seq + 1),  # stale
-                            lambda: spoof(now_ns() + int(3600e9), pub.seq + 1),  # future
-                            lambda: spoof(now_ns(), pub.seq + 1, source="replay")):  # foreign
+            for _ in range(
+                n
+            ):  # other senders: refused, the controller's commands applied throughout
+                for bad in (
+                    lambda: spoof(now_ns() - int(1e9), pub.seq + 1),  # stale
+                    lambda: spoof(now_ns() + int(3600e9), pub.seq + 1),  # future
+                    lambda: spoof(now_ns(), pub.seq + 1, source="replay"),
+                ):  # foreign
                     bad()
                     legit()
                     legit()
             n_beats = len(beats)
-            while len(beats) == n_beats:  # the controller keeps driving (a quiet stream would be a restart)
+            while (
+                len(beats) == n_beats
+            ):  # the controller keeps driving (a quiet stream would be a restart)
                 legit()
             refused = beats[-1]
             for _ in range(n):  # a second sender on the controller's identity: contested
-                for bad in (lambda: spoof(now_ns(), pub.seq - 3),  # sequence
-                            lambda: spoof(now_ns(), pub.seq + 1, q=POS_UPPER + 1.0, kp=TWIST2_KP),  # limit
-                            lambda: spoof(now_ns(), pub.seq + 1, kp=10 * TWIST2_KP, kd=10 * TWIST2_KD),  # gains
-                            lambda: spoof(now_ns(), pub.seq + 1, q=q_step, kp=TWIST2_KP)):  # 1 rad step
+                for bad in (
+                    lambda: spoof(now_ns(), pub.seq - 3),  # sequence
+                    lambda: spoof(now_ns(), pub.seq + 1, q=POS_UPPER + 1.0, kp=TWIST2_KP),  # limit
+                    lambda: spoof(
+                        now_ns(), pub.seq + 1, kp=10 * TWIST2_KP, kd=10 * TWIST2_KD
+                    ),  # gains
+                    lambda: spoof(now_ns(), pub.seq + 1, q=q_step, kp=TWIST2_KP),
+                ):  # 1 rad step
                     bad()
                     legit()
                     legit()
             contested = beats[-1]
-            deadline = time.monotonic() + guard.contest_s + 0.6  # the spoofer went quiet: trusted again
+            deadline = (
+                time.monotonic() + guard.contest_s + 0.6
+            )  # the spoofer went quiet: trusted again
             while time.monotonic() < deadline:
                 legit()
             n_beats = len(beats)
-            while len(beats) == n_beats and time.monotonic() < deadline + 2:  # a heartbeat while it drives
+            while (
+                len(beats) == n_beats and time.monotonic() < deadline + 2
+            ):  # a heartbeat while it drives
                 legit()
             guarded = beats[-1]
             rec = fake_robot.snapshot()
@@ -398,7 +486,9 @@ def test_bridge_guard_against_fake_g1(fake_robot, bus_config):
             time.sleep(0.6)
             latched = beats[-1]
             safety.put(SafetyCommand(stamp_ns=now_ns(), action="rearm", reason="test"))
-            deadline = time.monotonic() + 3  # a LowState gap on a loaded host can refuse a few (StaleError)
+            deadline = (
+                time.monotonic() + 3
+            )  # a LowState gap on a loaded host can refuse a few (StaleError)
             while time.monotonic() < deadline:
                 legit()
                 rearmed = fake_robot.snapshot()
@@ -410,8 +500,14 @@ def test_bridge_guard_against_fake_g1(fake_robot, bus_config):
 
     err = refused.errors
     assert err.get("guard_future") == n and err.get("guard_foreign") == n
-    assert err.get("guard_stale", 0) >= n  # plus controller commands delayed > max_age_s on a loaded host
-    assert "guard_sequence" not in err and "guard_contested" not in err and refused.info["guard_clamped"] == 0
+    assert (
+        err.get("guard_stale", 0) >= n
+    )  # plus controller commands delayed > max_age_s on a loaded host
+    assert (
+        "guard_sequence" not in err
+        and "guard_contested" not in err
+        and refused.info["guard_clamped"] == 0
+    )
     err = contested.errors
     assert err.get("guard_sequence", 0) >= 1 and err.get("guard_contested", 0) >= n
     assert contested.info["command_timeouts"] >= 1  # the standby held the robot meanwhile
@@ -421,14 +517,20 @@ def test_bridge_guard_against_fake_g1(fake_robot, bus_config):
     m = slice(0, NUM_JOINTS)
     assert np.all(np.array(rec["kp_max"][m]) <= np.array(guard.kp_max) + 1e-3)
     assert np.all(np.array(rec["kd_max"][m]) <= np.array(guard.kd_max) + 1e-4)
-    assert np.all(np.array(rec["q_max"][m]) <= POS_UPPER + 1e-5) and np.all(np.array(rec["q_min"][m]) >= POS_LOWER - 1e-5)
+    assert np.all(np.array(rec["q_max"][m]) <= POS_UPPER + 1e-5) and np.all(
+        np.array(rec["q_min"][m]) >= POS_LOWER - 1e-5
+    )
     assert max(rec["step_max"][m]) <= guard.max_step_rad + 1e-5
     # E-stop: damping at once (kp 0, kd = damping_kd, q = measured), commands refused until rearm.
     last = estopped["last"]
     assert last["kp"][m] == [0.0] * NUM_JOINTS
     np.testing.assert_allclose(last["kd"][m], guard.damping_kd, atol=1e-6)
     np.testing.assert_allclose(last["q"][m], q0, atol=1e-6)
-    assert latched.info["estop"] and latched.info["damping"] and latched.errors.get("guard_estop", 0) >= 5
+    assert (
+        latched.info["estop"]
+        and latched.info["damping"]
+        and latched.errors.get("guard_estop", 0) >= 5
+    )
     np.testing.assert_allclose(rearmed["last"]["kp"][m], TWIST2_KP, atol=1e-4)
     assert out["robot"]["estop"] is False and out["robot"]["estops"] == 1
 
@@ -438,7 +540,9 @@ def test_stale_lowstate_raises_and_sends_nothing(fake_robot):
     from services.robot import make_robot
 
     zeros = [0.0] * NUM_JOINTS
-    with make_robot("unitree", domain_id=fake_robot.domain, release_wait_s=0.05, max_state_age_s=0.05) as robot:
+    with make_robot(
+        "unitree", domain_id=fake_robot.domain, release_wait_s=0.05, max_state_age_s=0.05
+    ) as robot:
         robot.send_command(command(zeros, zeros, zeros))
         time.sleep(0.1)
         before = fake_robot.snapshot()["cmds"]
@@ -463,8 +567,12 @@ def test_bad_command_never_reaches_the_robot(fake_robot):
 
     with make_robot("unitree", domain_id=fake_robot.domain, release_wait_s=0.05) as robot:
         bad = JointCommand.__new__(JointCommand)  # bypass the message's own validation
-        for name, value in (("stamp_ns", now_ns()), ("q_des", np.full(NUM_JOINTS, np.nan)),
-                            ("kp", np.zeros(NUM_JOINTS)), ("kd", np.zeros(NUM_JOINTS))):
+        for name, value in (
+            ("stamp_ns", now_ns()),
+            ("q_des", np.full(NUM_JOINTS, np.nan)),
+            ("kp", np.zeros(NUM_JOINTS)),
+            ("kd", np.zeros(NUM_JOINTS)),
+        ):
             object.__setattr__(bad, name, value)
         with pytest.raises(NonFiniteError):
             robot.send_command(bad)
@@ -483,7 +591,9 @@ def test_no_robot_is_a_clear_error(dds_env):
     with pytest.raises(UnitreeLinkError, match="MotionSwitcher"):
         robot.connect()
     assert not robot.is_connected
-    robot = make_robot("unitree", domain_id=dds_env, release_motion_service=False, connect_timeout_s=0.3)
+    robot = make_robot(
+        "unitree", domain_id=dds_env, release_motion_service=False, connect_timeout_s=0.3
+    )
     with pytest.raises(UnitreeLinkError, match="no LowState"):
         robot.connect()
 
@@ -502,8 +612,9 @@ def test_lowcmd_wire_layout_and_crc():
     cmd.mode_pr, cmd.mode_machine = 1, rng.randint(0, 255)
     for m in cmd.motor_cmd:
         m.mode, m.reserve = rng.randint(0, 255), rng.randint(0, 2**32 - 1)
-        m.q, m.dq, m.tau, m.kp, m.kd = (struct.unpack("<f", struct.pack("<f", rng.uniform(-5, 5)))[0]
-                                        for _ in range(5))
+        m.q, m.dq, m.tau, m.kp, m.kd = (
+            struct.unpack("<f", struct.pack("<f", rng.uniform(-5, 5)))[0] for _ in range(5)
+        )
     cmd.reserve = [rng.randint(0, 2**32 - 1) for _ in range(4)]
     cmd.crc = 0xDEADBEEF  # the crc field itself does not enter the CRC
     assert idl.lowcmd_crc(cmd) == sdk_lowcmd_crc(cmd)
@@ -522,12 +633,20 @@ def test_lowcmd_wire_layout_and_crc():
 
 
 def test_missing_cyclonedds_names_the_install_script():
-    code = ("import sys; sys.modules['cyclonedds'] = None\n"
-            "from services.robot import make_robot, available_robots\n"
-            "assert 'unitree' in available_robots()\n"
-            "try:\n    make_robot('unitree')\nexcept ImportError as e:\n    print(e)\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO,
-                         env={**os.environ, "PYTHONPATH": str(REPO)}, timeout=60)
+    code = (
+        "import sys; sys.modules['cyclonedds'] = None\n"
+        "from services.robot import make_robot, available_robots\n"
+        "assert 'unitree' in available_robots()\n"
+        "try:\n    make_robot('unitree')\nexcept ImportError as e:\n    print(e)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        timeout=60,
+    )
     assert out.returncode == 0, out.stderr
     assert INSTALL in out.stdout
 

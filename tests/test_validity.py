@@ -39,15 +39,32 @@ def frames(t_from_s: float = 11.0, duration_s: float = 6.0, k: int = 5):
         yield t, pose.pos_m.copy(), pose.quat
 
 
-def write_episode(path: Path, *, fault=None, start_ns: int = T0_NS, duration_s: float = 6.0,
-                  task: str = "pick", operator: str = "ana", parts: int = 1) -> list[Path]:
+def write_episode(
+    path: Path,
+    *,
+    fault=None,
+    start_ns: int = T0_NS,
+    duration_s: float = 6.0,
+    task: str = "pick",
+    operator: str = "ana",
+    parts: int = 1,
+) -> list[Path]:
     """An episode written with the recorder's own writer; ``fault(i, t, pos, valid, ref)`` edits frames."""
     files = []
     writers = []
     for p in range(parts):
         f = McapFile(path.with_name(f"{path.stem}_{p:03d}.mcap"))
-        f.metadata("bifrost.episode", {"episode": path.stem, "part": p, "task": task, "operator": operator,
-                                       "layout": "K5", "started_ns": start_ns})
+        f.metadata(
+            "bifrost.episode",
+            {
+                "episode": path.stem,
+                "part": p,
+                "task": task,
+                "operator": operator,
+                "layout": "K5",
+                "started_ns": start_ns,
+            },
+        )
         writers.append(f)
     n = int(duration_s * RATE_HZ)
     for i, (t, pos, quat) in enumerate(frames(duration_s=duration_s)):
@@ -61,16 +78,38 @@ def write_episode(path: Path, *, fault=None, start_ns: int = T0_NS, duration_s: 
         if drop:
             continue
         kp = KeypointFrame(stamp_ns=stamp, pos_m=pos, quat=quat, valid=valid)
-        f.write(f.channel(KEYPOINTS.key("test"), KeypointFrame.SCHEMA), encode(kp, seq=i + 1, source="capture"),
-                log_time_ns=stamp + 1_000_000, publish_time_ns=stamp, sequence=i + 1)
-        r = Reference(stamp_ns=stamp, root_pos_m=[pos[0, 0], pos[0, 1], 0.79], root_quat=[1, 0, 0, 0],
-                      joint_pos=ref["joint_pos"], residual_m=ref["residual_m"], converged=ref["converged"])
-        f.write(f.channel(REFERENCE.key("test"), Reference.SCHEMA), encode(r, seq=i + 1, source="retarget"),
-                log_time_ns=stamp + 3_000_000, publish_time_ns=stamp, sequence=i + 1)
+        f.write(
+            f.channel(KEYPOINTS.key("test"), KeypointFrame.SCHEMA),
+            encode(kp, seq=i + 1, source="capture"),
+            log_time_ns=stamp + 1_000_000,
+            publish_time_ns=stamp,
+            sequence=i + 1,
+        )
+        r = Reference(
+            stamp_ns=stamp,
+            root_pos_m=[pos[0, 0], pos[0, 1], 0.79],
+            root_quat=[1, 0, 0, 0],
+            joint_pos=ref["joint_pos"],
+            residual_m=ref["residual_m"],
+            converged=ref["converged"],
+        )
+        f.write(
+            f.channel(REFERENCE.key("test"), Reference.SCHEMA),
+            encode(r, seq=i + 1, source="retarget"),
+            log_time_ns=stamp + 3_000_000,
+            publish_time_ns=stamp,
+            sequence=i + 1,
+        )
     for p, f in enumerate(writers):
         if p == parts - 1:
-            f.metadata("bifrost.episode_end", {"episode": path.stem, "part": p,
-                                               "stopped_ns": start_ns + int((duration_s + 0.5) * 1e9)})
+            f.metadata(
+                "bifrost.episode_end",
+                {
+                    "episode": path.stem,
+                    "part": p,
+                    "stopped_ns": start_ns + int((duration_s + 0.5) * 1e9),
+                },
+            )
         files.append(f.close())
     return files
 
@@ -94,6 +133,7 @@ def test_clean_demonstration_is_valid_across_parts(tmp_path):
 def test_tracking_gap_and_invalid_keypoints(tmp_path):
     def gap(i, t, pos, valid, ref):
         return not 2.0 <= t < 2.5  # half a second of nothing
+
     ep = one(tmp_path / "gap", fault=gap)
     assert not ep.valid and ep.tracking["gaps"] == 1
     assert any("tracking gap of 0.5" in r for r in ep.reasons), ep.reasons
@@ -101,15 +141,19 @@ def test_tracking_gap_and_invalid_keypoints(tmp_path):
     def lost(i, t, pos, valid, ref):
         if 3.0 <= t < 3.6:
             valid[4] = False  # the right controller lost for 0.6 s
+
     ep = one(tmp_path / "lost", fault=lost)
     assert ep.tracking["invalid_by_keypoint"] == {"right_tcp": 54}
-    assert any("tracking gap" in r for r in ep.reasons) and any("invalid keypoints" in r for r in ep.reasons)
+    assert any("tracking gap" in r for r in ep.reasons) and any(
+        "invalid keypoints" in r for r in ep.reasons
+    )
 
 
 def test_keypoint_jump(tmp_path):
     def glitch(i, t, pos, valid, ref):
         if i == 200:
             pos[3] += [0.0, 0.0, 0.4]  # left TCP teleports 0.4 m for one frame
+
     ep = one(tmp_path / "jump", fault=glitch)
     assert ep.jumps["count"] == 2 and ep.jumps["by_keypoint"] == {"left_tcp": 2}  # out and back
     assert ep.jumps["worst"]["keypoint"] == "left_tcp"
@@ -119,16 +163,24 @@ def test_keypoint_jump(tmp_path):
 def test_skr_residuals_and_joint_limits(tmp_path):
     def bad_skr(i, t, pos, valid, ref):
         if i % 5 == 0:
-            ref["residual_m"] = np.array([0.01, 0.01, 0.01, 0.12, 0.01])  # unreachable reach, 20% of frames
+            ref["residual_m"] = np.array(
+                [0.01, 0.01, 0.01, 0.12, 0.01]
+            )  # unreachable reach, 20% of frames
+
     ep = one(tmp_path / "skr", fault=bad_skr)
-    assert ep.skr["residual_m_max"] == pytest.approx(0.12) and ep.skr["bad_fraction"] == pytest.approx(0.2)
+    assert ep.skr["residual_m_max"] == pytest.approx(0.12) and ep.skr[
+        "bad_fraction"
+    ] == pytest.approx(0.2)
     assert [r for r in ep.reasons if "SKR residual" in r] and len(ep.reasons) == 1
 
     knee = joint_index("left_knee_joint")
 
     def at_limit(i, t, pos, valid, ref):
         if t < 2.0:
-            ref["joint_pos"][knee] = POS_UPPER[knee] - 0.005  # the human kneels deeper than the G1 can
+            ref["joint_pos"][knee] = (
+                POS_UPPER[knee] - 0.005
+            )  # the human kneels deeper than the G1 can
+
     ep = one(tmp_path / "limit", fault=at_limit)
     assert ep.joint_limits["min_margin_rad"] == pytest.approx(0.005, abs=1e-6)
     assert ep.joint_limits["at_limit_by_joint"]["left_knee_joint"] == pytest.approx(1 / 3, abs=0.01)
@@ -141,6 +193,7 @@ def test_foot_sliding_in_support(tmp_path):
             pos[1, 0] += 0.10 * t  # left foot creeps 10 cm/s while planted, for the first second
         else:
             pos[1, 0] += 0.10
+
     ep = one(tmp_path / "slide", fault=slide)
     assert ep.foot_sliding["max_drift_m"] > 0.08
     assert ep.foot_sliding["worst"]["keypoint"] == "left_foot"
@@ -165,18 +218,33 @@ def test_table_one_counts_valid_demonstrations_per_ten_minutes(tmp_path):
 
 def test_recorded_by_the_real_recorder_and_cli(bus_config, tmp_path):
     demo = list(frames(duration_s=1.5))
-    with RecorderThread(RecorderConfig(bus=bus_config, out_dir=str(tmp_path), autostart=True, task="live",
-                                       operator="cli")) as rt, Bus(bus_config, "capture") as bus:
+    with (
+        RecorderThread(
+            RecorderConfig(
+                bus=bus_config, out_dir=str(tmp_path), autostart=True, task="live", operator="cli"
+            )
+        ) as rt,
+        Bus(bus_config, "capture") as bus,
+    ):
         kp, ref = bus.publisher(KEYPOINTS), bus.publisher(REFERENCE)
         t_start = time.time_ns()
         for i, (t, pos, quat) in enumerate(demo):
-            stamp = t_start + int(t * 1e9)  # capture stamps: the stream's own clock, not send jitter
+            stamp = t_start + int(
+                t * 1e9
+            )  # capture stamps: the stream's own clock, not send jitter
             valid = np.ones(5, bool)
             if i == 60:
                 pos[0] += [1.0, 0.0, 0.0]  # pelvis glitch
             kp.put(KeypointFrame(stamp_ns=stamp, pos_m=pos, quat=quat, valid=valid))
-            ref.put(Reference(stamp_ns=stamp, root_pos_m=[0, 0, 0.79], root_quat=[1, 0, 0, 0], joint_pos=STAND,
-                              residual_m=np.full(5, 0.01)))
+            ref.put(
+                Reference(
+                    stamp_ns=stamp,
+                    root_pos_m=[0, 0, 0.79],
+                    root_quat=[1, 0, 0, 0],
+                    joint_pos=STAND,
+                    residual_m=np.full(5, 0.01),
+                )
+            )
             time.sleep(1 / 180)
         deadline = time.monotonic() + 5
         while rt.recorder.written < 2 * len(demo) * 0.9 and time.monotonic() < deadline:
@@ -186,11 +254,32 @@ def test_recorded_by_the_real_recorder_and_cli(bus_config, tmp_path):
     ep = check_episode([rec], ValidityConfig(require_reference=False))
     assert ep.operator == "cli" and ep.keypoint_frames == len(rec.by_topic(KEYPOINTS.key("test")))
     assert ep.jumps["by_keypoint"] == {"pelvis": 2}
-    out = subprocess.run([sys.executable, "-m", "services.recorder.validity", str(path), "--json",
-                          "--no-require-reference"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "services.recorder.validity",
+            str(path),
+            "--json",
+            "--no-require-reference",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 1, out.stderr  # 1: an invalid episode
     doc = json.loads(out.stdout)
-    assert doc["total"] == 1 and doc["valid"] == 0 and "keypoint jump" in doc["episodes"][0]["reasons"][0]
-    out = subprocess.run([sys.executable, "-m", "services.recorder.validity", str(path), "--max-jumps", "2"],
-                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert (
+        doc["total"] == 1
+        and doc["valid"] == 0
+        and "keypoint jump" in doc["episodes"][0]["reasons"][0]
+    )
+    out = subprocess.run(
+        [sys.executable, "-m", "services.recorder.validity", str(path), "--max-jumps", "2"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert "no SKR references" not in out.stdout and "per 10 min" in out.stdout

@@ -32,7 +32,9 @@ def free_port() -> int:
 def served(bus_config):
     port = free_port()
     view = OperatorView(ViewerConfig(bus=bus_config, port=port, rate_hz=20, max_age_s=2.0))
-    server = uvicorn.Server(uvicorn.Config(create_app(view), host="127.0.0.1", port=port, log_level="warning"))
+    server = uvicorn.Server(
+        uvicorn.Config(create_app(view), host="127.0.0.1", port=port, log_level="warning")
+    )
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
     deadline = time.monotonic() + 10
@@ -57,7 +59,10 @@ def test_human_and_robot_stream_to_the_browser(served, bus_config):
     view, host = served
     assert "<canvas" in get(f"http://{host}/") and "/ws" in get(f"http://{host}/")
     state = get(f"http://{host}/state")
-    assert state["stale"] == {"keypoints": True, "reference": True}  # nothing published yet: stale, not old data
+    assert state["stale"] == {
+        "keypoints": True,
+        "reference": True,
+    }  # nothing published yet: stale, not old data
 
     joints = np.zeros(29)
     joints[18] = 0.5  # left elbow
@@ -67,13 +72,22 @@ def test_human_and_robot_stream_to_the_browser(served, bus_config):
         kp, ref = bus.publisher(KEYPOINTS), bus.publisher(REFERENCE)
         scene = json.loads(ws.recv(timeout=10))
         assert scene["type"] == "scene" and scene["keypoints"] == [k.value for k in K5]
-        assert len(scene["links"]) == 30 and len(scene["link_edges"]) == 29  # a tree over the G1's bodies
+        assert (
+            len(scene["links"]) == 30 and len(scene["link_edges"]) == 29
+        )  # a tree over the G1's bodies
         snap = None
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline:
             kp.put(KeypointFrame(stamp_ns=now_ns(), pos_m=pose.pos_m, quat=pose.quat, valid=valid))
-            ref.put(Reference(stamp_ns=now_ns(), root_pos_m=[0.2, 0.0, 0.79], root_quat=[1, 0, 0, 0],
-                              joint_pos=joints, residual_m=np.full(5, 0.02)))
+            ref.put(
+                Reference(
+                    stamp_ns=now_ns(),
+                    root_pos_m=[0.2, 0.0, 0.79],
+                    root_quat=[1, 0, 0, 0],
+                    joint_pos=joints,
+                    residual_m=np.full(5, 0.02),
+                )
+            )
             msg = json.loads(ws.recv(timeout=10))
             if msg["type"] == "state" and msg["human"] and msg["robot"]:
                 snap = msg
@@ -81,7 +95,9 @@ def test_human_and_robot_stream_to_the_browser(served, bus_config):
         assert snap is not None, "no live state reached the browser"
     np.testing.assert_allclose(snap["human"]["pos_m"], pose.pos_m, atol=1e-4)
     assert snap["human"]["valid"] == valid.tolist() and snap["robot"]["residual_m"] == [0.02] * 5
-    want = view.robot.kin.keypoint_poses(view.robot.kin.configuration(joints, (0.2, 0.0, 0.79)), K7)[:, :3, 3]
+    want = view.robot.kin.keypoint_poses(
+        view.robot.kin.configuration(joints, (0.2, 0.0, 0.79)), K7
+    )[:, :3, 3]
     np.testing.assert_allclose(snap["robot"]["keypoints_m"], want, atol=1e-4)
     pelvis = snap["robot"]["links_m"][scene["links"].index("pelvis")]
     np.testing.assert_allclose(pelvis, [0.2, 0.0, 0.79], atol=1e-4)
@@ -101,6 +117,7 @@ def test_page_script_parses(tmp_path):
     import subprocess
 
     from services.capture.viewer import PAGE
+
     if shutil.which("node") is None:
         pytest.skip("node is not installed")
     script = re.search(r"<script>(.*)</script>", PAGE, re.S).group(1)
@@ -109,13 +126,32 @@ def test_page_script_parses(tmp_path):
     out = subprocess.run(["node", "--check", str(path)], capture_output=True, text=True, timeout=30)
     assert out.returncode == 0, out.stderr
     # Run it against a stub DOM: one scene and one state through the websocket, three frames drawn.
-    scene = {"type": "scene", "robot_id": "g1", "keypoints": [k.value for k in K5],
-             "human_edges": human_edges([k.value for k in K5]), "links": ["pelvis", "a"], "link_edges": [[0, 1]],
-             "robot_keypoints": [k.value for k in K7]}
-    state = {"type": "state", "human": {"pos_m": [[0, 0, 0.9]] * 5, "valid": [True] * 4 + [False],
-                                        "keypoints": scene["keypoints"], "age_s": 0.01},
-             "robot": {"root_pos_m": [0, 0, 0.8], "residual_m": [0.01] * 5, "converged": True, "age_s": 0.02,
-                       "links_m": [[0, 0, 0.8], [0, 0, 1.0]], "keypoints_m": [[0, 0, 0.5]] * 7}}
+    scene = {
+        "type": "scene",
+        "robot_id": "g1",
+        "keypoints": [k.value for k in K5],
+        "human_edges": human_edges([k.value for k in K5]),
+        "links": ["pelvis", "a"],
+        "link_edges": [[0, 1]],
+        "robot_keypoints": [k.value for k in K7],
+    }
+    state = {
+        "type": "state",
+        "human": {
+            "pos_m": [[0, 0, 0.9]] * 5,
+            "valid": [True] * 4 + [False],
+            "keypoints": scene["keypoints"],
+            "age_s": 0.01,
+        },
+        "robot": {
+            "root_pos_m": [0, 0, 0.8],
+            "residual_m": [0.01] * 5,
+            "converged": True,
+            "age_s": 0.02,
+            "links_m": [[0, 0, 0.8], [0, 0, 1.0]],
+            "keypoints_m": [[0, 0, 0.5]] * 7,
+        },
+    }
     harness = """
 const ctx = new Proxy({}, {get: () => () => {}, set: () => true});
 const HUD = {textContent: "", className: ""};

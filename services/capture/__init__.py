@@ -16,6 +16,12 @@ from services.capture.source import (
 )
 
 __all__ = [
-    "DeviceError", "Emission", "NoDeviceError", "Source", "StaleSampleError", "available_sources",
-    "make_source", "register_source",
+    "DeviceError",
+    "Emission",
+    "NoDeviceError",
+    "Source",
+    "StaleSampleError",
+    "available_sources",
+    "make_source",
+    "register_source",
 ]

@@ -12,4 +12,8 @@ from services.capture.service import CaptureConfig, run  # noqa: E402
 if __name__ == "__main__":
     with bounded_exit():
         counts = run(tyro.cli(CaptureConfig))
-        print("capture: published " + ", ".join(f"{k.rsplit('/', 2)[-2:]}={v}" for k, v in counts.items()), flush=True)
+        print(
+            "capture: published "
+            + ", ".join(f"{k.rsplit('/', 2)[-2:]}={v}" for k, v in counts.items()),
+            flush=True,
+        )

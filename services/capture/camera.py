@@ -32,7 +32,7 @@ def square_resize(bgr: np.ndarray, size: int) -> np.ndarray:
     h, w = bgr.shape[:2]
     side = min(h, w)
     y0, x0 = (h - side) // 2, (w - side) // 2
-    crop = bgr[y0:y0 + side, x0:x0 + side]
+    crop = bgr[y0 : y0 + side, x0 : x0 + side]
     return cv2.resize(crop, (size, size), interpolation=cv2.INTER_AREA)
 
 
@@ -73,7 +73,9 @@ class _Camera:
         src: int | str = int(self.spec) if self.spec.isdigit() else self.spec
         cap = cv2.VideoCapture(src)
         if not cap.isOpened():
-            raise DeviceError(f"{self.side} camera {self.spec!r} cannot be opened (device index, file or URL)")
+            raise DeviceError(
+                f"{self.side} camera {self.spec!r} cannot be opened (device index, file or URL)"
+            )
         self._cap = cap
         self._is_file = isinstance(src, str) and "://" not in src
         self._thread = threading.Thread(target=self._loop, name=f"camera-{self.side}", daemon=True)
@@ -108,8 +110,15 @@ class _Camera:
             ok, jpg = cv2.imencode(".jpg", img, params)
             if ok:
                 stamp = max(0, grabbed - int(self.cfg.latency_s * 1e9))
-                self.out.append(CameraFrame(stamp_ns=stamp, side=self.side, width=self.cfg.size,
-                                            height=self.cfg.size, data=jpg.tobytes()))
+                self.out.append(
+                    CameraFrame(
+                        stamp_ns=stamp,
+                        side=self.side,
+                        width=self.cfg.size,
+                        height=self.cfg.size,
+                        data=jpg.tobytes(),
+                    )
+                )
                 self.frames += 1
             if period:
                 deadline += period
@@ -126,8 +135,11 @@ class CameraSource(Source):
         if not (self.cfg.left or self.cfg.right):
             raise ConfigError("camera source without cameras: set camera.left and/or camera.right")
         self._frames: collections.deque[CameraFrame] = collections.deque(maxlen=64)
-        self.cameras = [_Camera(side, spec, self.cfg, self._frames)
-                        for side, spec in zip(SIDES, (self.cfg.left, self.cfg.right)) if spec]
+        self.cameras = [
+            _Camera(side, spec, self.cfg, self._frames)
+            for side, spec in zip(SIDES, (self.cfg.left, self.cfg.right))
+            if spec
+        ]
 
     def connect(self) -> None:
         try:

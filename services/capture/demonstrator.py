@@ -48,8 +48,19 @@ class BodyState:
     grip: tuple[float, float] = (GRIP_OPEN_M, GRIP_OPEN_M)
 
     def vector(self) -> np.ndarray:
-        return np.array([*self.pelvis_xy, self.yaw, self.pelvis_h, self.bend, *self.lfoot, *self.rfoot,
-                         *self.lhand, *self.rhand, *self.grip])
+        return np.array(
+            [
+                *self.pelvis_xy,
+                self.yaw,
+                self.pelvis_h,
+                self.bend,
+                *self.lfoot,
+                *self.rfoot,
+                *self.lhand,
+                *self.rhand,
+                *self.grip,
+            ]
+        )
 
 
 @dataclass(frozen=True)
@@ -89,20 +100,34 @@ class _Script:
     def hold(self, duration_s: float, phase: str = "stand") -> None:
         self.go(duration_s, phase)
 
-    def step(self, foot: str, forward_m: float, left_m: float = 0.0, turn_rad: float = 0.0, *,
-             duration_s: float = 0.7, phase: str = "step") -> None:
+    def step(
+        self,
+        foot: str,
+        forward_m: float,
+        left_m: float = 0.0,
+        turn_rad: float = 0.0,
+        *,
+        duration_s: float = 0.7,
+        phase: str = "step",
+    ) -> None:
         s = self.state
         yaw = s.yaw + turn_rad
         heading = _rz(yaw)
         side = 0.11 if foot == "left" else -0.11
         other = s.rfoot if foot == "left" else s.lfoot
         # The new foot lands beside/ahead of the stance foot, in the new heading.
-        base = np.array([other[0], other[1], 0.0]) + heading @ np.array([forward_m, side * 2 + left_m, 0.0])
+        base = np.array([other[0], other[1], 0.0]) + heading @ np.array(
+            [forward_m, side * 2 + left_m, 0.0]
+        )
         target = (float(base[0]), float(base[1]), yaw)
         mid = (np.array(target[:2]) + np.array(other[:2])) / 2
         key = "lfoot" if foot == "left" else "rfoot"
-        self.go(duration_s, phase, swing=foot, **{key: target, "pelvis_xy": (float(mid[0]), float(mid[1])),
-                                                   "yaw": yaw})
+        self.go(
+            duration_s,
+            phase,
+            swing=foot,
+            **{key: target, "pelvis_xy": (float(mid[0]), float(mid[1])), "yaw": yaw},
+        )
 
 
 def _build_script() -> _Script:
@@ -128,10 +153,19 @@ def _build_script() -> _Script:
     for foot in ("left", "right", "left"):
         sc.step(foot, 0.0, turn_rad=np.pi / 6, phase="turn_left")
     sc.step("right", 0.0, phase="turn_left")
-    sc.go(1.5, "crouch", pelvis_h=0.62, bend=0.35, lhand=(0.40, 0.18, -0.55), rhand=(0.40, -0.18, -0.55))
+    sc.go(
+        1.5,
+        "crouch",
+        pelvis_h=0.62,
+        bend=0.35,
+        lhand=(0.40, 0.18, -0.55),
+        rhand=(0.40, -0.18, -0.55),
+    )
     sc.go(0.6, "crouch_grasp", grip=(GRIP_CLOSED_M, GRIP_CLOSED_M))
     sc.go(1.5, "stand_up", pelvis_h=0.95, bend=0.0, lhand=rest_l, rhand=rest_r)
-    sc.go(1.5, "bend", bend=0.75, lhand=(0.35, 0.18, -0.45), rhand=(0.35, -0.18, -0.45), pelvis_h=0.90)
+    sc.go(
+        1.5, "bend", bend=0.75, lhand=(0.35, 0.18, -0.45), rhand=(0.35, -0.18, -0.45), pelvis_h=0.90
+    )
     sc.go(0.6, "bend_release", grip=(GRIP_OPEN_M, GRIP_OPEN_M))
     sc.go(1.5, "unbend", bend=0.0, lhand=rest_l, rhand=rest_r, pelvis_h=0.95)
     for foot in ("right", "left", "right"):
@@ -141,7 +175,9 @@ def _build_script() -> _Script:
         sc.step(foot, 0.125 if foot == "left" else 0.0, phase="step_forward")
     sc.hold(1.0)
     # Close the loop exactly (numerical drift of the step geometry).
-    sc.go(0.5, "stand", **{k: getattr(BodyState(), k) for k in ("pelvis_xy", "yaw", "lfoot", "rfoot")})
+    sc.go(
+        0.5, "stand", **{k: getattr(BodyState(), k) for k in ("pelvis_xy", "yaw", "lfoot", "rfoot")}
+    )
     return sc
 
 
@@ -193,7 +229,9 @@ class Demonstrator:
         for side, sign in (("left", 1.0), ("right", -1.0)):
             hip = pelvis + heading @ np.array([0.0, sign * HIP_HALF_WIDTH_M, -HIP_DROP_M])
             frames[Keypoint.LEFT_KNEE if side == "left" else Keypoint.RIGHT_KNEE] = (
-                _knee(hip, feet[side][0], heading[:, 0]), heading)
+                _knee(hip, feet[side][0], heading[:, 0]),
+                heading,
+            )
         pos = np.array([frames[k][0] for k in self.layout])
         quat = quat_from_mat(np.array([frames[k][1] for k in self.layout]))
         return Pose(pos_m=pos, quat=quat, grip_m=np.asarray(grip, dtype=float), phase=phase)
@@ -207,4 +245,4 @@ def _knee(hip: np.ndarray, foot: np.ndarray, forward: np.ndarray) -> np.ndarray:
     half = min(dist / 2, THIGH_M * 0.999)
     out = forward - axis * float(forward @ axis)
     out /= np.linalg.norm(out)
-    return hip + axis * half + out * np.sqrt(THIGH_M ** 2 - half ** 2)
+    return hip + axis * half + out * np.sqrt(THIGH_M**2 - half**2)

@@ -32,8 +32,16 @@ from common.messages import GripperState
 from common.topics import GRIPPER
 from services.capture.source import DeviceError, Emission, Source, register_source
 
-__all__ = ["GripperConfig", "GripperDriver", "GripperSource", "SerialGripperDriver", "SimGripperDriver",
-           "checksum", "format_line", "parse_line"]
+__all__ = [
+    "GripperConfig",
+    "GripperDriver",
+    "GripperSource",
+    "SerialGripperDriver",
+    "SimGripperDriver",
+    "checksum",
+    "format_line",
+    "parse_line",
+]
 
 
 def checksum(body: bytes) -> int:
@@ -57,14 +65,18 @@ def parse_line(line: bytes) -> tuple[int, float, int]:
     """
     line = line.strip()
     if not line.startswith(b"$") or b"*" not in line:
-        raise DeviceError(f"gripper line {line[:40]!r} is not of the form $GRW,seq,width_um,status*CS")
+        raise DeviceError(
+            f"gripper line {line[:40]!r} is not of the form $GRW,seq,width_um,status*CS"
+        )
     body, _, cs = line[1:].rpartition(b"*")
     try:
         want = int(cs, 16)
     except ValueError:
         raise DeviceError(f"gripper line {line[:40]!r} has a non-hex checksum") from None
     if checksum(body) != want:
-        raise DeviceError(f"gripper line {line[:40]!r} fails its checksum ({checksum(body):02X} != {want:02X})")
+        raise DeviceError(
+            f"gripper line {line[:40]!r} fails its checksum ({checksum(body):02X} != {want:02X})"
+        )
     parts = body.split(b",")
     if len(parts) != 4 or parts[0] != b"GRW":
         raise DeviceError(f"gripper line {line[:40]!r}: expected 4 fields GRW,seq,width_um,status")
@@ -185,9 +197,11 @@ def make_driver(spec: str, index: int) -> GripperDriver:
     if spec == "sim":
         return SimGripperDriver(phase=0.25 * index)
     if spec.startswith("serial:"):
-        port, _, baud = spec[len("serial:"):].partition("@")
+        port, _, baud = spec[len("serial:") :].partition("@")
         return SerialGripperDriver(port, int(baud) if baud else 115200)
-    raise ConfigError(f"gripper driver {spec!r} is not valid; valid: sim, serial:/dev/ttyXXX[@baud]")
+    raise ConfigError(
+        f"gripper driver {spec!r} is not valid; valid: sim, serial:/dev/ttyXXX[@baud]"
+    )
 
 
 @dataclass(frozen=True)

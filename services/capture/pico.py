@@ -15,7 +15,14 @@ from common.errors import ConfigError
 from common.messages import KeypointFrame
 from common.topics import KEYPOINTS
 from services.capture.pico_convert import PicoCalibration, PicoGate, PicoSample
-from services.capture.source import DeviceError, Emission, NoDeviceError, Source, StaleSampleError, register_source
+from services.capture.source import (
+    DeviceError,
+    Emission,
+    NoDeviceError,
+    Source,
+    StaleSampleError,
+    register_source,
+)
 
 __all__ = ["PicoConfig", "PicoSource"]
 
@@ -51,13 +58,17 @@ class PicoSource(Source):
         try:
             import xrobotoolkit_sdk as xrt
         except ImportError:
-            raise ConfigError("the pico source needs the optional package xrobotoolkit-sdk "
-                              "(pip install xrobotoolkit-sdk; manylinux_2_34 x86_64/aarch64) and the "
-                              "XRoboToolkit PC service") from None
+            raise ConfigError(
+                "the pico source needs the optional package xrobotoolkit-sdk "
+                "(pip install xrobotoolkit-sdk; manylinux_2_34 x86_64/aarch64) and the "
+                "XRoboToolkit PC service"
+            ) from None
         try:
             xrt.init()
         except Exception as err:
-            raise DeviceError(f"XRoboToolkit SDK init failed: {err}; is the PC service running?") from None
+            raise DeviceError(
+                f"XRoboToolkit SDK init failed: {err}; is the PC service running?"
+            ) from None
         self._xrt = xrt
         self.state = "no device"
 
@@ -71,10 +82,17 @@ class PicoSource(Source):
 
     def read_sample(self) -> PicoSample:
         xrt = self._xrt
-        body = np.asarray(xrt.get_body_joints_pose(), dtype=float) if xrt.is_body_data_available() else None
-        return PicoSample(left_controller=np.asarray(xrt.get_left_controller_pose(), dtype=float),
-                          right_controller=np.asarray(xrt.get_right_controller_pose(), dtype=float),
-                          body=body, timestamp_ns=int(xrt.get_time_stamp_ns()))
+        body = (
+            np.asarray(xrt.get_body_joints_pose(), dtype=float)
+            if xrt.is_body_data_available()
+            else None
+        )
+        return PicoSample(
+            left_controller=np.asarray(xrt.get_left_controller_pose(), dtype=float),
+            right_controller=np.asarray(xrt.get_right_controller_pose(), dtype=float),
+            body=body,
+            timestamp_ns=int(xrt.get_time_stamp_ns()),
+        )
 
     def poll(self, now_ns: int) -> list[Emission]:
         try:
@@ -88,5 +106,11 @@ class PicoSource(Source):
             self.count_error(err)
             return []
         self.state = "running"
-        return [Emission(KEYPOINTS, KeypointFrame(stamp_ns=stamp, pos_m=pos, quat=quat,
-                                                  valid=np.ones(len(pos), dtype=bool)))]
+        return [
+            Emission(
+                KEYPOINTS,
+                KeypointFrame(
+                    stamp_ns=stamp, pos_m=pos, quat=quat, valid=np.ones(len(pos), dtype=bool)
+                ),
+            )
+        ]

@@ -31,23 +31,50 @@ from common.geometry import mat_from_quat, quat_from_mat
 from services.capture.source import NoDeviceError, StaleSampleError
 
 __all__ = [
-    "HEADSET_TO_WORLD", "PicoCalibration", "PicoGate", "PicoSample", "SMPL_JOINTS", "keypoints_from_sample",
+    "HEADSET_TO_WORLD",
+    "PicoCalibration",
+    "PicoGate",
+    "PicoSample",
+    "SMPL_JOINTS",
+    "keypoints_from_sample",
     "pose_to_world",
 ]
 
-HEADSET_TO_WORLD = np.array([
-    [0.0, 0.0, -1.0],   # x_world (forward) = −z_headset
-    [-1.0, 0.0, 0.0],   # y_world (left)    = −x_headset
-    [0.0, 1.0, 0.0],    # z_world (up)      = +y_headset
-])
+HEADSET_TO_WORLD = np.array(
+    [
+        [0.0, 0.0, -1.0],  # x_world (forward) = −z_headset
+        [-1.0, 0.0, 0.0],  # y_world (left)    = −x_headset
+        [0.0, 1.0, 0.0],  # z_world (up)      = +y_headset
+    ]
+)
 HEADSET_TO_WORLD.setflags(write=False)
 
 #: SMPL body joints of XRoboToolkit's 24-joint body stream (index by name).
 SMPL_JOINTS = {
-    "pelvis": 0, "left_hip": 1, "right_hip": 2, "spine1": 3, "left_knee": 4, "right_knee": 5, "spine2": 6,
-    "left_ankle": 7, "right_ankle": 8, "spine3": 9, "left_foot": 10, "right_foot": 11, "neck": 12,
-    "left_collar": 13, "right_collar": 14, "head": 15, "left_shoulder": 16, "right_shoulder": 17,
-    "left_elbow": 18, "right_elbow": 19, "left_wrist": 20, "right_wrist": 21, "left_hand": 22, "right_hand": 23,
+    "pelvis": 0,
+    "left_hip": 1,
+    "right_hip": 2,
+    "spine1": 3,
+    "left_knee": 4,
+    "right_knee": 5,
+    "spine2": 6,
+    "left_ankle": 7,
+    "right_ankle": 8,
+    "spine3": 9,
+    "left_foot": 10,
+    "right_foot": 11,
+    "neck": 12,
+    "left_collar": 13,
+    "right_collar": 14,
+    "head": 15,
+    "left_shoulder": 16,
+    "right_shoulder": 17,
+    "left_elbow": 18,
+    "right_elbow": 19,
+    "left_wrist": 20,
+    "right_wrist": 21,
+    "left_hand": 22,
+    "right_hand": 23,
 }
 QUAT_NORM_TOL = 0.05
 
@@ -85,7 +112,9 @@ class PicoSample:
     timestamp_ns: int
 
 
-def pose_to_world(raw: np.ndarray, origin_height_m: float = 0.0, what: str = "pose") -> tuple[np.ndarray, np.ndarray]:
+def pose_to_world(
+    raw: np.ndarray, origin_height_m: float = 0.0, what: str = "pose"
+) -> tuple[np.ndarray, np.ndarray]:
     """World position [m] and (w, x, y, z) quaternion of one SDK pose.
 
     Raises:
@@ -110,8 +139,9 @@ def pose_to_world(raw: np.ndarray, origin_height_m: float = 0.0, what: str = "po
     return pos, quat
 
 
-def keypoints_from_sample(sample: PicoSample, num_keypoints: int, calib: PicoCalibration = PicoCalibration()
-                          ) -> tuple[np.ndarray, np.ndarray]:
+def keypoints_from_sample(
+    sample: PicoSample, num_keypoints: int, calib: PicoCalibration = PicoCalibration()
+) -> tuple[np.ndarray, np.ndarray]:
     """(K×3 positions [m], K×4 wxyz quaternions) in the bifrost world frame.
 
     Raises:
@@ -127,13 +157,19 @@ def keypoints_from_sample(sample: PicoSample, num_keypoints: int, calib: PicoCal
         raise ValueError(f"foot_joint {calib.foot_joint!r} is not valid; valid: foot, ankle")
     frames: dict[Keypoint, tuple[np.ndarray, np.ndarray]] = {}
     offset = np.asarray(calib.tcp_offset_m, dtype=float)
-    for kp, raw, name in ((Keypoint.LEFT_TCP, sample.left_controller, "left controller"),
-                          (Keypoint.RIGHT_TCP, sample.right_controller, "right controller")):
+    for kp, raw, name in (
+        (Keypoint.LEFT_TCP, sample.left_controller, "left controller"),
+        (Keypoint.RIGHT_TCP, sample.right_controller, "right controller"),
+    ):
         pos, quat = pose_to_world(raw, h, name)
         frames[kp] = (pos + mat_from_quat(quat) @ offset, quat)
-    joints = {Keypoint.PELVIS: "pelvis",
-              Keypoint.LEFT_FOOT: f"left_{calib.foot_joint}", Keypoint.RIGHT_FOOT: f"right_{calib.foot_joint}",
-              Keypoint.LEFT_KNEE: "left_knee", Keypoint.RIGHT_KNEE: "right_knee"}
+    joints = {
+        Keypoint.PELVIS: "pelvis",
+        Keypoint.LEFT_FOOT: f"left_{calib.foot_joint}",
+        Keypoint.RIGHT_FOOT: f"right_{calib.foot_joint}",
+        Keypoint.LEFT_KNEE: "left_knee",
+        Keypoint.RIGHT_KNEE: "right_knee",
+    }
     kps = layout(num_keypoints)
     for kp, joint in joints.items():
         if kp in kps:
@@ -170,9 +206,13 @@ class PicoGate:
         if ts <= 0:
             raise NoDeviceError(f"SDK timestamp is {ts}: no device")
         if ts <= self.last_timestamp_ns:
-            raise StaleSampleError(f"SDK timestamp {ts} did not advance (last {self.last_timestamp_ns}): stale sample")
+            raise StaleSampleError(
+                f"SDK timestamp {ts} did not advance (last {self.last_timestamp_ns}): stale sample"
+            )
         same_clock = abs(now_ns - ts) < 3600 * 10**9
         if same_clock and (now_ns - ts) * 1e-9 > self.max_age_s:
-            raise StaleSampleError(f"sample is {(now_ns - ts) * 1e-6:.0f} ms old (max {self.max_age_s * 1e3:.0f} ms)")
+            raise StaleSampleError(
+                f"sample is {(now_ns - ts) * 1e-6:.0f} ms old (max {self.max_age_s * 1e3:.0f} ms)"
+            )
         self.last_timestamp_ns = ts
         return pos, quat, ts if same_clock else now_ns

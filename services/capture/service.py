@@ -54,7 +54,9 @@ class CaptureConfig:
 
     def __post_init__(self) -> None:
         if not self.sources:
-            raise ConfigError(f"no capture source given; available sources: {', '.join(available_sources())}")
+            raise ConfigError(
+                f"no capture source given; available sources: {', '.join(available_sources())}"
+            )
         if self.rate_hz <= 0:
             raise ConfigError("rate_hz must be positive")
 
@@ -74,8 +76,10 @@ def run(cfg: CaptureConfig, stop: threading.Event | None = None) -> dict[str, in
                 for s in sources:
                     s.disconnect()
                 raise
-        print(f"capture: {', '.join(cfg.sources)} at {cfg.rate_hz:g} Hz on bifrost/{cfg.bus.robot_id}/capture/",
-              flush=True)
+        print(
+            f"capture: {', '.join(cfg.sources)} at {cfg.rate_hz:g} Hz on bifrost/{cfg.bus.robot_id}/capture/",
+            flush=True,
+        )
         period = 1.0 / cfg.rate_hz
         t_start = time.monotonic()
         deadline = t_start
@@ -105,11 +109,17 @@ def run(cfg: CaptureConfig, stop: threading.Event | None = None) -> dict[str, in
                         errors[k] = errors.get(k, 0) + v
                     info.update({f"{s.name}.{k}": v for k, v in s.info().items()})
                     info[f"{s.name}.state"] = s.state
-                bus.heartbeat("running" if all(v == "running" for v in states.values()) else
-                              next(v for v in states.values() if v != "running"),
-                              rates_hz={p.key.rsplit("/capture/", 1)[-1]: p.rate.rate_hz() for p in pubs.values()},
-                              errors=errors, info=info,
-                              last_error=next((s.last_error for s in sources if s.last_error), ""))
+                bus.heartbeat(
+                    "running"
+                    if all(v == "running" for v in states.values())
+                    else next(v for v in states.values() if v != "running"),
+                    rates_hz={
+                        p.key.rsplit("/capture/", 1)[-1]: p.rate.rate_hz() for p in pubs.values()
+                    },
+                    errors=errors,
+                    info=info,
+                    last_error=next((s.last_error for s in sources if s.last_error), ""),
+                )
                 deadline += period
                 delay = deadline - time.monotonic()
                 if delay > 0:

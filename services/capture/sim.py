@@ -49,7 +49,9 @@ class SimConfig:
 
     def __post_init__(self) -> None:
         if self.num_keypoints not in (5, 7):
-            raise ConfigError(f"num_keypoints {self.num_keypoints} is not valid; valid: 5 (K5), 7 (K7)")
+            raise ConfigError(
+                f"num_keypoints {self.num_keypoints} is not valid; valid: 5 (K5), 7 (K7)"
+            )
         if self.camera_hz <= 0:
             raise ConfigError("camera_hz must be positive")
 
@@ -81,12 +83,16 @@ class SimSource(Source):
         self._stop.clear()
         if self.cfg.cameras:
             ready = threading.Event()
-            self._thread = threading.Thread(target=self._render_loop, args=(ready,), name="sim-render", daemon=True)
+            self._thread = threading.Thread(
+                target=self._render_loop, args=(ready,), name="sim-render", daemon=True
+            )
             self._thread.start()
             ready.wait(30.0)
             if self.render_error:
-                raise ConfigError(f"wrist-camera rendering failed: {self.render_error}; rendering needs "
-                                  f"MUJOCO_GL=egl (or osmesa) on a headless machine, or set sim.cameras=False")
+                raise ConfigError(
+                    f"wrist-camera rendering failed: {self.render_error}; rendering needs "
+                    f"MUJOCO_GL=egl (or osmesa) on a headless machine, or set sim.cameras=False"
+                )
         self.state = "running"
 
     def disconnect(self) -> None:
@@ -100,9 +106,16 @@ class SimSource(Source):
         pose = self.demo.pose_at(self.demo_time_s(now_ns))
         k = len(pose.pos_m)
         out = [
-            Emission(KEYPOINTS, KeypointFrame(stamp_ns=now_ns, pos_m=pose.pos_m, quat=pose.quat,
-                                              valid=np.ones(k, dtype=bool))),
-            Emission(GRIPPER, GripperState(stamp_ns=now_ns, width_m=pose.grip_m, valid=np.ones(2, dtype=bool))),
+            Emission(
+                KEYPOINTS,
+                KeypointFrame(
+                    stamp_ns=now_ns, pos_m=pose.pos_m, quat=pose.quat, valid=np.ones(k, dtype=bool)
+                ),
+            ),
+            Emission(
+                GRIPPER,
+                GripperState(stamp_ns=now_ns, width_m=pose.grip_m, valid=np.ones(2, dtype=bool)),
+            ),
         ]
         while self._frames:
             frame = self._frames.popleft()
@@ -116,8 +129,11 @@ class SimSource(Source):
 
     def info(self) -> dict:
         ms = sorted(self.render_ms)
-        return {"camera_hz": round(self.camera_rate_hz(), 2), "rendered": self.rendered,
-                "render_ms_median": ms[len(ms) // 2] if ms else 0.0}
+        return {
+            "camera_hz": round(self.camera_rate_hz(), 2),
+            "rendered": self.rendered,
+            "render_ms_median": ms[len(ms) // 2] if ms else 0.0,
+        }
 
     def _render_loop(self, ready: threading.Event) -> None:
         import cv2
@@ -142,13 +158,22 @@ class SimSource(Source):
                 idx = {kp.value: i for i, kp in enumerate(self.demo.layout)}
                 for side in ("left", "right"):
                     i = idx[f"{side}_tcp"]
-                    scene.set_gripper(side, pose.pos_m[i], pose.quat[i], pose.grip_m[0 if side == "left" else 1])
+                    scene.set_gripper(
+                        side, pose.pos_m[i], pose.quat[i], pose.grip_m[0 if side == "left" else 1]
+                    )
                 for side in ("left", "right"):
                     rgb = scene.render(side)
                     ok, jpg = cv2.imencode(".jpg", rgb[:, :, ::-1], params)
                     if ok:
-                        self._frames.append(CameraFrame(stamp_ns=stamp, side=side, width=rgb.shape[1],
-                                                        height=rgb.shape[0], data=jpg.tobytes()))
+                        self._frames.append(
+                            CameraFrame(
+                                stamp_ns=stamp,
+                                side=side,
+                                width=rgb.shape[1],
+                                height=rgb.shape[0],
+                                data=jpg.tobytes(),
+                            )
+                        )
                 self.rendered += 1
                 self.render_ms.append((time.perf_counter() - t_render) * 1e3)
                 self._render_times.append(time.monotonic())

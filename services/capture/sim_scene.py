@@ -87,14 +87,20 @@ class WristScene:
         self._mj = mujoco
         self.model = mujoco.MjModel.from_xml_string(SCENE_XML)
         self.data = mujoco.MjData(self.model)
-        self._mocap = {s: self.model.body_mocapid[self.model.body(f"{s}_gripper").id] for s in self.SIDES}
-        self._fingers = {s: (self.model.geom(f"{s}_finger_a").id, self.model.geom(f"{s}_finger_b").id)
-                         for s in self.SIDES}
+        self._mocap = {
+            s: self.model.body_mocapid[self.model.body(f"{s}_gripper").id] for s in self.SIDES
+        }
+        self._fingers = {
+            s: (self.model.geom(f"{s}_finger_a").id, self.model.geom(f"{s}_finger_b").id)
+            for s in self.SIDES
+        }
         self._renderer = mujoco.Renderer(self.model, height=size, width=size)
         self._opt = mujoco.MjvOption()
         mujoco.mj_forward(self.model, self.data)
 
-    def set_gripper(self, side: str, pos_m: np.ndarray, quat_wxyz: np.ndarray, width_m: float) -> None:
+    def set_gripper(
+        self, side: str, pos_m: np.ndarray, quat_wxyz: np.ndarray, width_m: float
+    ) -> None:
         mid = self._mocap[side]
         self.data.mocap_pos[mid] = pos_m
         self.data.mocap_quat[mid] = quat_wxyz

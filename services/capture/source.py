@@ -18,10 +18,15 @@ from common.registry import Registry
 from common.topics import Topic
 
 __all__ = [
-    "DeviceError", "Emission", "NoDeviceError", "Source", "StaleSampleError", "available_sources",
-    "make_source", "register_source",
+    "DeviceError",
+    "Emission",
+    "NoDeviceError",
+    "Source",
+    "StaleSampleError",
+    "available_sources",
+    "make_source",
+    "register_source",
 ]
-
 
 
 class DeviceError(BifrostError):

@@ -83,6 +83,7 @@ class _Robot:
 
     def __init__(self) -> None:
         from common.kinematics import G1Kinematics
+
         self.kin = G1Kinematics()
         model = self.kin.model
         bodies = [(i, f) for i, f in enumerate(model.frames) if str(f.type) == "BODY"]
@@ -125,9 +126,12 @@ class OperatorView:
     def scene(self, num_keypoints: int = 5) -> dict:
         names = [k.value for k in layout(num_keypoints)]
         return {
-            "type": "scene", "robot_id": self.cfg.bus.robot_id, "keypoints": names,
+            "type": "scene",
+            "robot_id": self.cfg.bus.robot_id,
+            "keypoints": names,
             "human_edges": human_edges(names),
-            "links": self.robot.links if self.robot else [], "link_edges": self.robot.edges if self.robot else [],
+            "links": self.robot.links if self.robot else [],
+            "link_edges": self.robot.edges if self.robot else [],
             "robot_keypoints": [k.value for k in K7],
         }
 
@@ -136,21 +140,34 @@ class OperatorView:
         out: dict = {"type": "state", "t_ns": time.time_ns(), "human": None, "robot": None}
         try:
             kp = self.keypoints.latest(self.cfg.max_age_s)
-            out["human"] = {"pos_m": np.round(kp.pos_m, 4).tolist(), "valid": kp.valid.tolist(),
-                            "keypoints": [k.value for k in layout(len(kp.pos_m))], "seq": kp.seq,
-                            "age_s": round(self.keypoints.age_s(), 4)}
+            out["human"] = {
+                "pos_m": np.round(kp.pos_m, 4).tolist(),
+                "valid": kp.valid.tolist(),
+                "keypoints": [k.value for k in layout(len(kp.pos_m))],
+                "seq": kp.seq,
+                "age_s": round(self.keypoints.age_s(), 4),
+            }
         except StaleError:
             pass
         try:
             ref = self.reference.latest(self.cfg.max_age_s)
-            robot = {"root_pos_m": ref.root_pos_m.tolist(), "residual_m": np.round(ref.residual_m, 4).tolist(),
-                     "converged": bool(ref.converged), "seq": ref.seq, "age_s": round(self.reference.age_s(), 4)}
+            robot = {
+                "root_pos_m": ref.root_pos_m.tolist(),
+                "residual_m": np.round(ref.residual_m, 4).tolist(),
+                "converged": bool(ref.converged),
+                "seq": ref.seq,
+                "age_s": round(self.reference.age_s(), 4),
+            }
             if self.robot is not None:
                 key = (ref.seq, ref.stamp_ns)
                 with self._lock:  # several browsers share one FK per reference
                     if self._fk_cache is None or self._fk_cache[:2] != key:
                         links, kps = self.robot.pose(ref.as_vector())
-                        self._fk_cache = (*key, np.round(links, 4).tolist(), np.round(kps, 4).tolist())
+                        self._fk_cache = (
+                            *key,
+                            np.round(links, 4).tolist(),
+                            np.round(kps, 4).tolist(),
+                        )
                     robot["links_m"], robot["keypoints_m"] = self._fk_cache[2], self._fk_cache[3]
             out["robot"] = robot
         except StaleError:
@@ -160,11 +177,19 @@ class OperatorView:
         return out
 
     def heartbeat(self) -> None:
-        stale = [name for name, sub in (("keypoints", self.keypoints), ("reference", self.reference))
-                 if sub.age_s() > self.cfg.max_age_s]
-        self.bus.heartbeat("running" if not stale else "waiting", rates_hz={
-            "keypoints": self.keypoints.rate.rate_hz(), "reference": self.reference.rate.rate_hz()},
-            info={"clients": self.clients, "stale": stale, "snapshots": self.snapshots})
+        stale = [
+            name
+            for name, sub in (("keypoints", self.keypoints), ("reference", self.reference))
+            if sub.age_s() > self.cfg.max_age_s
+        ]
+        self.bus.heartbeat(
+            "running" if not stale else "waiting",
+            rates_hz={
+                "keypoints": self.keypoints.rate.rate_hz(),
+                "reference": self.reference.rate.rate_hz(),
+            },
+            info={"clients": self.clients, "stale": stale, "snapshots": self.snapshots},
+        )
 
     def close(self) -> None:
         self.bus.close()
@@ -180,6 +205,7 @@ def create_app(view: OperatorView) -> FastAPI:
             while True:
                 view.heartbeat()
                 await asyncio.sleep(0.5)
+
         task = asyncio.create_task(beat())
         try:
             yield
@@ -228,9 +254,19 @@ def create_app(view: OperatorView) -> FastAPI:
 def run(cfg: ViewerConfig) -> None:
     view = OperatorView(cfg)
     try:
-        print(f"bifrost operator view on http://{cfg.host}:{cfg.port} (robot {cfg.bus.robot_id})", flush=True)
-        uvicorn.Server(uvicorn.Config(create_app(view), host=cfg.host, port=cfg.port, log_level="warning",
-                                      access_log=False)).run()
+        print(
+            f"bifrost operator view on http://{cfg.host}:{cfg.port} (robot {cfg.bus.robot_id})",
+            flush=True,
+        )
+        uvicorn.Server(
+            uvicorn.Config(
+                create_app(view),
+                host=cfg.host,
+                port=cfg.port,
+                log_level="warning",
+                access_log=False,
+            )
+        ).run()
     finally:
         view.close()
 

@@ -8,6 +8,15 @@ from services.controller.safety import Fault, Mode, SafetyConfig, SafetySupervis
 from services.controller.tracker import Tracker, available_trackers, make_tracker, register_tracker
 
 __all__ = [
-    "ControllerConfig", "DriftConfig", "Fault", "Mode", "SafetyConfig", "SafetySupervisor", "TrackerConfig",
-    "Tracker", "available_trackers", "make_tracker", "register_tracker",
+    "ControllerConfig",
+    "DriftConfig",
+    "Fault",
+    "Mode",
+    "SafetyConfig",
+    "SafetySupervisor",
+    "TrackerConfig",
+    "Tracker",
+    "available_trackers",
+    "make_tracker",
+    "register_tracker",
 ]

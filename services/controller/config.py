@@ -33,7 +33,11 @@ class TrackerConfig:
         if self.name == "twist2":
             return {"policy_path": self.policy_path, "threads": self.threads}
         if self.name == "mjlab":
-            return {"policy_path": self.policy_path, "allow_reorder": self.allow_reorder, "threads": self.threads}
+            return {
+                "policy_path": self.policy_path,
+                "allow_reorder": self.allow_reorder,
+                "threads": self.threads,
+            }
         return {}
 
 
@@ -94,8 +98,18 @@ class DriftConfig:
 
     def __post_init__(self) -> None:
         if min(self.gate_speed_m_s, self.gate_yaw_rate_rad_s) <= 0 or self.gate_decay_s < 0:
-            raise ConfigError("gate_speed_m_s and gate_yaw_rate_rad_s must be > 0, gate_decay_s >= 0")
-        if min(self.max_correction_m_s, self.max_yaw_correction_rad_s, self.deadband_m, self.deadband_rad) < 0:
+            raise ConfigError(
+                "gate_speed_m_s and gate_yaw_rate_rad_s must be > 0, gate_decay_s >= 0"
+            )
+        if (
+            min(
+                self.max_correction_m_s,
+                self.max_yaw_correction_rad_s,
+                self.deadband_m,
+                self.deadband_rad,
+            )
+            < 0
+        ):
             raise ConfigError("correction limits and deadbands must be >= 0")
 
 

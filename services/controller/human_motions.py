@@ -32,7 +32,14 @@ import numpy as np
 from common.errors import ConfigError
 from services.capture.demonstrator import FOOT_HEIGHT_M, BodyState, Demonstrator, _Script
 
-__all__ = ["CROUCH_PELVIS_H_M", "HUMAN_MOTIONS", "HumanMotion", "STAND_PELVIS_H_M", "SkrTrack", "robot_pelvis_height_m"]
+__all__ = [
+    "CROUCH_PELVIS_H_M",
+    "HUMAN_MOTIONS",
+    "HumanMotion",
+    "STAND_PELVIS_H_M",
+    "SkrTrack",
+    "robot_pelvis_height_m",
+]
 
 STAND_PELVIS_H_M = 1.04
 CROUCH_PELVIS_H_M = 0.76
@@ -48,21 +55,35 @@ def _walk(sc: _Script, distance_m: float, step_m: float = 0.25, step_s: float = 
     n = max(1, int(round(distance_m / step_m)))
     for i in range(n):
         sc.step("left" if i % 2 == 0 else "right", step_m, duration_s=step_s, phase="walk")
-    sc.step("left" if n % 2 == 0 else "right", 0.0, duration_s=step_s, phase="walk")  # feet together
+    sc.step(
+        "left" if n % 2 == 0 else "right", 0.0, duration_s=step_s, phase="walk"
+    )  # feet together
 
 
 def _turn(sc: _Script, angle_rad: float, steps: int = 3, step_s: float = 0.7) -> None:
     first = "left" if angle_rad > 0 else "right"
     other = "right" if first == "left" else "left"
     for i in range(steps):
-        sc.step(first if i % 2 == 0 else other, 0.0, turn_rad=angle_rad / steps, duration_s=step_s, phase="turn")
+        sc.step(
+            first if i % 2 == 0 else other,
+            0.0,
+            turn_rad=angle_rad / steps,
+            duration_s=step_s,
+            phase="turn",
+        )
     sc.step(other if steps % 2 == 1 else first, 0.0, duration_s=step_s, phase="turn")
 
 
 def _crouch(sc: _Script, down_s: float = 2.0, hold_s: float = 2.0) -> None:
     up = sc.state
-    sc.go(down_s, "crouch", pelvis_h=CROUCH_PELVIS_H_M, bend=0.3, lhand=(0.40, 0.18, -0.50),
-          rhand=(0.40, -0.18, -0.50))
+    sc.go(
+        down_s,
+        "crouch",
+        pelvis_h=CROUCH_PELVIS_H_M,
+        bend=0.3,
+        lhand=(0.40, 0.18, -0.50),
+        rhand=(0.40, -0.18, -0.50),
+    )
     sc.hold(hold_s, "crouch")
     sc.go(down_s, "stand_up", pelvis_h=up.pelvis_h, bend=up.bend, lhand=up.lhand, rhand=up.rhand)
 
@@ -71,7 +92,9 @@ def _reach(sc: _Script, side: str, move_s: float = 1.5, hold_s: float = 1.0) -> 
     rest = sc.state
     key = "lhand" if side == "left" else "rhand"
     y = 0.15 if side == "left" else -0.15
-    sc.go(move_s, f"reach_{side}", **{key: (0.40, y, -0.25)})  # forward, table height (see module doc)
+    sc.go(
+        move_s, f"reach_{side}", **{key: (0.40, y, -0.25)}
+    )  # forward, table height (see module doc)
     sc.hold(hold_s, f"reach_{side}")
     sc.go(move_s, f"reach_{side}", **{key: getattr(rest, key)})
 
@@ -116,9 +139,13 @@ class HumanMotion(Demonstrator):
         stand_pelvis_h_m: Standing pelvis height of the operator [m].
     """
 
-    def __init__(self, name: str, num_keypoints: int = 5, stand_pelvis_h_m: float = STAND_PELVIS_H_M):
+    def __init__(
+        self, name: str, num_keypoints: int = 5, stand_pelvis_h_m: float = STAND_PELVIS_H_M
+    ):
         if name not in HUMAN_MOTIONS:
-            raise ConfigError(f"human motion {name!r} does not exist; available: {', '.join(HUMAN_MOTIONS)}")
+            raise ConfigError(
+                f"human motion {name!r} does not exist; available: {', '.join(HUMAN_MOTIONS)}"
+            )
         super().__init__(num_keypoints)
         self.name = name
         self._segments = _script(name, stand_pelvis_h_m).segments
@@ -165,15 +192,23 @@ class SkrTrack:
     def q_at(self, t_s: float) -> np.ndarray:
         from services.retarget.resample import interpolate_references
 
-        return interpolate_references((self.t_s * 1e9).astype(np.int64), self.q, np.array([int(t_s * 1e9)]))[0]
+        return interpolate_references(
+            (self.t_s * 1e9).astype(np.int64), self.q, np.array([int(t_s * 1e9)])
+        )[0]
 
     def reference_at(self, t_s: float, stamp_ns: int, seq: int = 0):
         """The :class:`~common.messages.Reference` at time ``t_s`` [s] of the motion."""
         from common.messages import Reference
 
         q = self.q_at(t_s)
-        return Reference(stamp_ns=stamp_ns, seq=seq, source="skr", root_pos_m=q[0:3], root_quat=q[3:7],
-                         joint_pos=q[7:])
+        return Reference(
+            stamp_ns=stamp_ns,
+            seq=seq,
+            source="skr",
+            root_pos_m=q[0:3],
+            root_quat=q[3:7],
+            joint_pos=q[7:],
+        )
 
 
 def publish(name: str, bus_cfg, rate_hz: float = 90.0, num_keypoints: int = 5, stop=None) -> int:
@@ -198,10 +233,18 @@ def publish(name: str, bus_cfg, rate_hz: float = 90.0, num_keypoints: int = 5, s
             if t > mo.duration_s:
                 break
             pose = mo.pose_at(t)
-            pub.put(KeypointFrame(stamp_ns=now_ns(), pos_m=pose.pos_m, quat=pose.quat,
-                                  valid=np.ones(len(pose.pos_m), bool)))
+            pub.put(
+                KeypointFrame(
+                    stamp_ns=now_ns(),
+                    pos_m=pose.pos_m,
+                    quat=pose.quat,
+                    valid=np.ones(len(pose.pos_m), bool),
+                )
+            )
             n += 1
-            bus.heartbeat("running", rates_hz={"keypoints": pub.rate.rate_hz()}, info={"motion": name, "t": t})
+            bus.heartbeat(
+                "running", rates_hz={"keypoints": pub.rate.rate_hz()}, info={"motion": name, "t": t}
+            )
             ticker.wait()
     return n
 
@@ -213,7 +256,9 @@ def main() -> None:
 
     from common.bus import BusConfig
 
-    p = argparse.ArgumentParser(description="Publish a synthetic human keypoint motion on the bus (90 Hz).")
+    p = argparse.ArgumentParser(
+        description="Publish a synthetic human keypoint motion on the bus (90 Hz)."
+    )
     p.add_argument("--motion", default="stand", choices=HUMAN_MOTIONS)
     p.add_argument("--connect", default="tcp/127.0.0.1:7447")
     p.add_argument("--robot-id", default="g1")
@@ -223,7 +268,9 @@ def main() -> None:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    n = publish(a.motion, BusConfig(robot_id=a.robot_id, connect=(a.connect,)), a.rate_hz, a.keypoints, stop)
+    n = publish(
+        a.motion, BusConfig(robot_id=a.robot_id, connect=(a.connect,)), a.rate_hz, a.keypoints, stop
+    )
     print(f'{{"published": {n}}}', flush=True)
 
 

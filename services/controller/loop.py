@@ -13,31 +13,48 @@ import dataclasses
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
+from common.errors import BifrostError, ForeignSourceError, OutOfOrderError
 from common.g1 import POS_LOWER, POS_UPPER
 from common.geometry import mat_from_quat
-from common.errors import BifrostError, ForeignSourceError, OutOfOrderError
 from common.messages import Heartbeat, JointCommand, Reference, RobotState, SafetyCommand, now_ns
 from services.controller.config import ControllerConfig, DriftConfig
 from services.controller.reference import (
-    ReferenceLimits, ReferenceTarget, ReferenceWindow, check_stamp, rpy_from_quat, wrap_angle,
+    ReferenceLimits,
+    ReferenceTarget,
+    ReferenceWindow,
+    check_stamp,
+    rpy_from_quat,
+    wrap_angle,
 )
 from services.controller.safety import Fault, Mode, SafetySupervisor
 from services.controller.tracker import Tracker, make_tracker
 
-__all__ = ["LOCKSTEP_T0_NS", "ControllerCore", "DriftCorrector", "TickInfo", "correct_drift", "run_lockstep"]
+__all__ = [
+    "LOCKSTEP_T0_NS",
+    "ControllerCore",
+    "DriftCorrector",
+    "TickInfo",
+    "correct_drift",
+    "run_lockstep",
+]
 
 
 def _deadband(x: np.ndarray | float, width: float) -> np.ndarray | float:
     return np.sign(x) * np.maximum(np.abs(x) - width, 0.0)
 
 
-def correct_drift(target: ReferenceTarget, state: RobotState, cfg: DriftConfig, gate: float = 1.0,
-                  yaw_gate: float | None = None) -> ReferenceTarget:
+def correct_drift(
+    target: ReferenceTarget,
+    state: RobotState,
+    cfg: DriftConfig,
+    gate: float = 1.0,
+    yaw_gate: float | None = None,
+) -> ReferenceTarget:
     """The target with root velocities corrected from the root position/yaw error.
 
     The corrected world velocity v_cmd is re-expressed so that the tracker, which reads
@@ -55,8 +72,13 @@ def correct_drift(target: ReferenceTarget, state: RobotState, cfg: DriftConfig, 
     yaw_ref = rpy_from_quat(target.root_quat)[2]
     yaw = rpy_from_quat(state.base_quat)[2]
     dyaw = float(wrap_angle(yaw_ref - yaw))
-    dw = (gate if yaw_gate is None else yaw_gate) * float(np.clip(cfg.kp_yaw * _deadband(dyaw, cfg.deadband_rad),
-                              -cfg.max_yaw_correction_rad_s, cfg.max_yaw_correction_rad_s))
+    dw = (gate if yaw_gate is None else yaw_gate) * float(
+        np.clip(
+            cfg.kp_yaw * _deadband(dyaw, cfg.deadband_rad),
+            -cfg.max_yaw_correction_rad_s,
+            cfg.max_yaw_correction_rad_s,
+        )
+    )
     v_cmd = np.array(target.root_lin_vel_w, dtype=float)
     v_cmd[:2] += dv
     c, s = np.cos(dyaw), np.sin(dyaw)
@@ -64,8 +86,16 @@ def correct_drift(target: ReferenceTarget, state: RobotState, cfg: DriftConfig, 
     v_new[0], v_new[1] = c * v_cmd[0] - s * v_cmd[1], s * v_cmd[0] + c * v_cmd[1]
     w_new = np.array(target.root_ang_vel_w, dtype=float)
     w_new += mat_from_quat(target.root_quat)[:, 2] * dw  # about the reference root's z axis
-    return ReferenceTarget(target.root_pos_m, target.root_quat, target.joint_pos, target.joint_vel,
-                           v_new, w_new, target.stamp_ns, target.seq)
+    return ReferenceTarget(
+        target.root_pos_m,
+        target.root_quat,
+        target.joint_pos,
+        target.joint_vel,
+        v_new,
+        w_new,
+        target.stamp_ns,
+        target.seq,
+    )
 
 
 def _ramp01(x: float, lo: float, hi: float) -> float:
@@ -126,7 +156,9 @@ class _Counters:
     references: int = 0
     commands: int = 0
     faults: dict[str, int] = field(default_factory=dict)
-    rejected: collections.Counter[str] = field(default_factory=collections.Counter)  # by error class
+    rejected: collections.Counter[str] = field(
+        default_factory=collections.Counter
+    )  # by error class
     last_rejection: str = ""
 
 
@@ -166,13 +198,17 @@ class StateGate:
         now = time.monotonic()
         try:
             if state.source != self.robot_source:
-                raise ForeignSourceError(f"robot state from {state.source!r}, not the robot bridge "
-                                         f"{self.robot_source!r}; rejected")
+                raise ForeignSourceError(
+                    f"robot state from {state.source!r}, not the robot bridge "
+                    f"{self.robot_source!r}; rejected"
+                )
             check_stamp(state, now_ns(), self.limits)
             with self._lock:
                 last, fresh = self._state, now - self._received < self.seq_reset_s
                 if last is not None and fresh and state.seq <= last.seq:
-                    raise OutOfOrderError(f"robot state seq {state.seq} is not newer than seq {last.seq}")
+                    raise OutOfOrderError(
+                        f"robot state seq {state.seq} is not newer than seq {last.seq}"
+                    )
                 self._state, self._received = state, now
         except BifrostError as err:
             with self._lock:
@@ -207,14 +243,18 @@ class ControllerCore:
         self.cfg = cfg
         self.tracker = tracker or make_tracker(cfg.tracker.name, **cfg.tracker.kwargs())
         self.safety = SafetySupervisor(cfg.safety, cfg.dt_s)
-        self.window = ReferenceWindow(cfg.reference_window, cfg.reference_span, limits=cfg.reference_limits)
+        self.window = ReferenceWindow(
+            cfg.reference_window, cfg.reference_span, limits=cfg.reference_limits
+        )
         self.drift = DriftCorrector(cfg.drift, cfg.dt_s)
         self._blend_from: tuple[np.ndarray, float | None] | None = None
         self._blend_k = 0
         self.counters = _Counters()
         self._inbox: deque[Reference] = deque(maxlen=64)
         self._safety_inbox: deque[SafetyCommand] = deque(maxlen=64)
-        self._bridge_estop: tuple[bool, int] | None = None  # (latched, stamp_ns) of the newest bridge heartbeat
+        self._bridge_estop: tuple[bool, int] | None = (
+            None  # (latched, stamp_ns) of the newest bridge heartbeat
+        )
         self._last_safety_ns = 0  # this host's clock when the last safety command was applied [ns]
         self._lock = threading.Lock()
         self._ticks_without_ref = 10**9
@@ -255,8 +295,11 @@ class ControllerCore:
             bridge, self._bridge_estop = self._bridge_estop, None
         if safety:
             self._last_safety_ns = now
-        elif bridge is not None and bridge[1] - self._last_safety_ns > BRIDGE_SYNC_S * 1e9 \
-                and bridge[0] != self.safety.estopped:
+        elif (
+            bridge is not None
+            and bridge[1] - self._last_safety_ns > BRIDGE_SYNC_S * 1e9
+            and bridge[0] != self.safety.estopped
+        ):
             if bridge[0]:
                 self.safety.estop("estop: the robot bridge's latch (a missed safety command)")
             else:
@@ -272,7 +315,9 @@ class ControllerCore:
                 check_stamp(r, now, self.cfg.reference_limits)
                 if not self.window.push(r):
                     newest = self.window.newest
-                    raise OutOfOrderError(f"reference seq {r.seq} is not newer than the newest, seq {newest.seq}")
+                    raise OutOfOrderError(
+                        f"reference seq {r.seq} is not newer than the newest, seq {newest.seq}"
+                    )
                 new += 1
             except BifrostError as err:
                 self._reject(err)
@@ -298,11 +343,16 @@ class ControllerCore:
         pos = np.array(tgt.root_pos_m, dtype=float)
         if z0 is not None:
             pos[2] = (1 - a) * z0 + a * pos[2]
-        return dataclasses.replace(tgt, root_pos_m=pos, joint_pos=(1 - a) * q0 + a * np.asarray(tgt.joint_pos))
+        return dataclasses.replace(
+            tgt, root_pos_m=pos, joint_pos=(1 - a) * q0 + a * np.asarray(tgt.joint_pos)
+        )
 
     def faults_of(self, state: RobotState | None) -> set[Fault]:
         faults: set[Fault] = set()
-        if self._ticks_without_ref >= self.cfg.safety.stale_reference_ticks or self.window.newest is None:
+        if (
+            self._ticks_without_ref >= self.cfg.safety.stale_reference_ticks
+            or self.window.newest is None
+        ):
             faults.add(Fault.REFERENCE_STALE)
         if state is None:
             faults.add(Fault.STATE_STALE)
@@ -321,7 +371,9 @@ class ControllerCore:
             faults.add(Fault.FALL)
         return faults
 
-    def tick(self, state: RobotState | None, stamp_ns: int | None = None) -> tuple[JointCommand | None, TickInfo]:
+    def tick(
+        self, state: RobotState | None, stamp_ns: int | None = None
+    ) -> tuple[JointCommand | None, TickInfo]:
         """One control tick.
 
         Args:
@@ -339,8 +391,13 @@ class ControllerCore:
         q_track = None
         policy_s = 0.0
         state_ok = state is not None and not (faults & {Fault.STATE_STALE, Fault.NONFINITE})
-        run_tracker = state_ok and target is not None and (
-            mode in (Mode.RAMP, Mode.ACTIVE, Mode.HOLD) or (mode is Mode.DAMPING and not faults))
+        run_tracker = (
+            state_ok
+            and target is not None
+            and (
+                mode in (Mode.RAMP, Mode.ACTIVE, Mode.HOLD) or (mode is Mode.DAMPING and not faults)
+            )
+        )
         if run_tracker and mode is Mode.DAMPING and not self._was_running:
             self.tracker.reset()
         if run_tracker:
@@ -356,25 +413,48 @@ class ControllerCore:
             policy_s = self.tracker.last_inference_s
         self._was_running = run_tracker and mode is not Mode.DAMPING
         out = self.safety.update(
-            faults, q_track, None if state is None else np.asarray(state.q),
-            self.tracker.kp, self.tracker.kd,
-            inputs_ready=state_ok and target is not None)
+            faults,
+            q_track,
+            None if state is None else np.asarray(state.q),
+            self.tracker.kp,
+            self.tracker.kd,
+            inputs_ready=state_ok and target is not None,
+        )
         if self.safety.mode is Mode.DAMPING:
             self._was_running = False
         for f in out.faults:
             self.counters.faults[f.value] = self.counters.faults.get(f.value, 0) + 1
-        info = TickInfo(out.mode, out.faults, policy_s=policy_s, reference_age_ticks=self._ticks_without_ref,
-                        drift_gate=self.drift.gate, drift_yaw_gate=self.drift.yaw_gate)
+        info = TickInfo(
+            out.mode,
+            out.faults,
+            policy_s=policy_s,
+            reference_age_ticks=self._ticks_without_ref,
+            drift_gate=self.drift.gate,
+            drift_yaw_gate=self.drift.yaw_gate,
+        )
         if state is not None and target is not None:
             info.joint_error_rad = float(np.mean(np.abs(np.asarray(state.q) - target.joint_pos)))
             if state.base_pos_m is not None and state.base_quat is not None:
-                info.root_error_m = float(np.linalg.norm(target.root_pos_m[:2] - state.base_pos_m[:2]))
-                info.yaw_error_rad = float(abs(wrap_angle(rpy_from_quat(target.root_quat)[2]
-                                                          - rpy_from_quat(state.base_quat)[2])))
+                info.root_error_m = float(
+                    np.linalg.norm(target.root_pos_m[:2] - state.base_pos_m[:2])
+                )
+                info.yaw_error_rad = float(
+                    abs(
+                        wrap_angle(
+                            rpy_from_quat(target.root_quat)[2] - rpy_from_quat(state.base_quat)[2]
+                        )
+                    )
+                )
         cmd = None
         if out.q_des is not None:
-            cmd = JointCommand(stamp_ns=stamp_ns, source=self.source,
-                               q_des=out.q_des, kp=out.kp, kd=out.kd, mode=out.mode.value)
+            cmd = JointCommand(
+                stamp_ns=stamp_ns,
+                source=self.source,
+                q_des=out.q_des,
+                kp=out.kp,
+                kd=out.kd,
+                mode=out.mode.value,
+            )
             self.counters.commands += 1
         info.compute_s = time.perf_counter() - t0
         return cmd, info
@@ -404,12 +484,19 @@ class LockstepResult:
             return float(a[-1]) if a.size else float("nan")
 
         return {
-            "ticks": self.ticks, "fell": self.fell, "final_mode": self.modes[-1] if self.modes else "",
-            "mean_joint_error_rad": m(self.joint_error_rad), "mean_root_error_m": m(self.root_error_m),
-            "final_root_error_m": last(self.root_error_m), "max_root_error_m": float(np.nanmax(self.root_error_m))
-            if np.isfinite(self.root_error_m).any() else float("nan"),
+            "ticks": self.ticks,
+            "fell": self.fell,
+            "final_mode": self.modes[-1] if self.modes else "",
+            "mean_joint_error_rad": m(self.joint_error_rad),
+            "mean_root_error_m": m(self.root_error_m),
+            "final_root_error_m": last(self.root_error_m),
+            "max_root_error_m": float(np.nanmax(self.root_error_m))
+            if np.isfinite(self.root_error_m).any()
+            else float("nan"),
             "final_yaw_error_rad": last(self.yaw_error_rad),
-            "min_base_height_m": float(self.base_height_m.min()) if self.base_height_m.size else float("nan"),
+            "min_base_height_m": float(self.base_height_m.min())
+            if self.base_height_m.size
+            else float("nan"),
             "tick_ms_mean": float(self.tick_s.mean() * 1e3) if self.tick_s.size else 0.0,
             "policy_ms_mean": float(self.policy_s.mean() * 1e3) if self.policy_s.size else 0.0,
         }
@@ -418,10 +505,15 @@ class LockstepResult:
 LOCKSTEP_T0_NS = 10**9  # the lockstep clock at t = 0 [ns]
 
 
-def run_lockstep(robot, reference_at: Callable[[float], Reference | None], duration_s: float,
-                 cfg: ControllerConfig, core: ControllerCore | None = None,
-                 on_tick: Callable[[int, JointCommand | None, TickInfo], None] | None = None,
-                 t0_ns: int = LOCKSTEP_T0_NS) -> LockstepResult:
+def run_lockstep(
+    robot,
+    reference_at: Callable[[float], Reference | None],
+    duration_s: float,
+    cfg: ControllerConfig,
+    core: ControllerCore | None = None,
+    on_tick: Callable[[int, JointCommand | None, TickInfo], None] | None = None,
+    t0_ns: int = LOCKSTEP_T0_NS,
+) -> LockstepResult:
     """Run controller and a lockstep sim together for ``duration_s`` of sim time.
 
     Args:

@@ -18,8 +18,8 @@ Observation terms understood here (per-joint terms in the policy's joint order):
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -33,8 +33,14 @@ from services.controller.twist2 import load_onnx
 
 __all__ = ["REQUIRED_METADATA", "MjlabOnnxTracker", "read_metadata"]
 
-REQUIRED_METADATA = ("joint_names", "default_joint_pos", "joint_stiffness", "joint_damping",
-                     "action_scale", "observation_names")
+REQUIRED_METADATA = (
+    "joint_names",
+    "default_joint_pos",
+    "joint_stiffness",
+    "joint_damping",
+    "action_scale",
+    "observation_names",
+)
 
 
 def read_metadata(path: str | Path) -> dict[str, str]:
@@ -47,7 +53,9 @@ def _floats(meta: dict[str, str], key: str, n: int, path: object) -> np.ndarray:
     try:
         vals = np.array([float(v) for v in meta[key].split(",")])
     except ValueError as err:
-        raise ConfigError(f"{path}: metadata {key!r} is not a comma-separated list of numbers ({err})") from None
+        raise ConfigError(
+            f"{path}: metadata {key!r} is not a comma-separated list of numbers ({err})"
+        ) from None
     if vals.size == 1:
         vals = np.full(n, vals[0])
     if vals.size != n or not np.all(np.isfinite(vals)):
@@ -76,7 +84,9 @@ class _Terms:
 
     def base_lin_vel(self, s: RobotState, r: ReferenceTarget) -> np.ndarray:
         if s.base_lin_vel is None:
-            raise ConfigError("observation 'base_lin_vel' needs a base velocity estimate; this robot state has none")
+            raise ConfigError(
+                "observation 'base_lin_vel' needs a base velocity estimate; this robot state has none"
+            )
         return mat_from_quat(s.imu_quat).T @ s.base_lin_vel
 
     def base_ang_vel(self, s: RobotState, r: ReferenceTarget) -> np.ndarray:
@@ -95,8 +105,17 @@ class _Terms:
         return self.t.last_action.astype(float)
 
 
-KNOWN_TERMS = ("command", "motion_anchor_pos_b", "motion_anchor_ori_b", "base_lin_vel", "base_ang_vel",
-               "projected_gravity", "joint_pos", "joint_vel", "actions")
+KNOWN_TERMS = (
+    "command",
+    "motion_anchor_pos_b",
+    "motion_anchor_ori_b",
+    "base_lin_vel",
+    "base_ang_vel",
+    "projected_gravity",
+    "joint_pos",
+    "joint_vel",
+    "actions",
+)
 
 
 @register_tracker("mjlab")
@@ -121,17 +140,23 @@ class MjlabOnnxTracker(Tracker):
         meta = dict(self.session.get_modelmeta().custom_metadata_map)
         missing = [k for k in REQUIRED_METADATA if k not in meta]
         if missing:
-            raise ConfigError(f"{policy_path} lacks ONNX metadata {missing}; an mjlab-convention policy carries "
-                              f"{', '.join(REQUIRED_METADATA)}")
+            raise ConfigError(
+                f"{policy_path} lacks ONNX metadata {missing}; an mjlab-convention policy carries "
+                f"{', '.join(REQUIRED_METADATA)}"
+            )
         names = [n.strip() for n in meta["joint_names"].split(",")]
         unknown = [n for n in names if n not in JOINT_NAMES]
         if unknown or len(set(names)) != NUM_JOINTS or len(names) != NUM_JOINTS:
-            raise ConfigError(f"{policy_path}: joint_names must be the G1's {NUM_JOINTS} joints once each; "
-                              f"unknown {unknown}, got {len(names)} names; valid joints: {', '.join(JOINT_NAMES)}")
+            raise ConfigError(
+                f"{policy_path}: joint_names must be the G1's {NUM_JOINTS} joints once each; "
+                f"unknown {unknown}, got {len(names)} names; valid joints: {', '.join(JOINT_NAMES)}"
+            )
         if tuple(names) != JOINT_NAMES and not allow_reorder:
             i = next(k for k, (a, b) in enumerate(zip(names, JOINT_NAMES)) if a != b)
-            raise ConfigError(f"{policy_path}: joint {i} is {names[i]!r} where the Unitree SDK order has "
-                              f"{JOINT_NAMES[i]!r}; export in SDK order or pass allow_reorder=True to permute")
+            raise ConfigError(
+                f"{policy_path}: joint {i} is {names[i]!r} where the Unitree SDK order has "
+                f"{JOINT_NAMES[i]!r}; export in SDK order or pass allow_reorder=True to permute"
+            )
         #: perm[k] = SDK index of the policy's k-th joint.
         self.perm = np.array([JOINT_NAMES.index(n) for n in names])
         n = NUM_JOINTS
@@ -142,24 +167,43 @@ class MjlabOnnxTracker(Tracker):
         self.kp = _floats(meta, "joint_stiffness", n, policy_path)[self._to_sdk]
         self.kd = _floats(meta, "joint_damping", n, policy_path)[self._to_sdk]
         self.action_scale = _floats(meta, "action_scale", n, policy_path)[self._to_sdk]
-        self.observation_names = [t.strip() for t in meta["observation_names"].split(",") if t.strip()]
+        self.observation_names = [
+            t.strip() for t in meta["observation_names"].split(",") if t.strip()
+        ]
         terms = _Terms(self)
         bad = [t for t in self.observation_names if t not in KNOWN_TERMS]
         if bad:
-            raise ConfigError(f"{policy_path}: unknown observation terms {bad}; known terms: {', '.join(KNOWN_TERMS)}")
+            raise ConfigError(
+                f"{policy_path}: unknown observation terms {bad}; known terms: {', '.join(KNOWN_TERMS)}"
+            )
         self._terms: list[Callable[[RobotState, ReferenceTarget], np.ndarray]] = [
-            getattr(terms, t) for t in self.observation_names]
-        sizes = {"command": 2 * n, "motion_anchor_pos_b": 3, "motion_anchor_ori_b": 6, "base_lin_vel": 3,
-                 "base_ang_vel": 3, "projected_gravity": 3, "joint_pos": n, "joint_vel": n, "actions": n}
+            getattr(terms, t) for t in self.observation_names
+        ]
+        sizes = {
+            "command": 2 * n,
+            "motion_anchor_pos_b": 3,
+            "motion_anchor_ori_b": 6,
+            "base_lin_vel": 3,
+            "base_ang_vel": 3,
+            "projected_gravity": 3,
+            "joint_pos": n,
+            "joint_vel": n,
+            "actions": n,
+        }
         self.obs_dim = sum(sizes[t] for t in self.observation_names)
         inputs = {i.name: i for i in self.session.get_inputs()}
         self._obs_name = "obs" if "obs" in inputs else next(iter(inputs))
         want = inputs[self._obs_name].shape[-1]
         if isinstance(want, int) and want != self.obs_dim:
-            raise ConfigError(f"{policy_path}: observation terms {self.observation_names} make {self.obs_dim} "
-                              f"inputs but the model takes {want}")
-        self._extra = {k: np.zeros([d if isinstance(d, int) else 1 for d in v.shape], np.float32)
-                       for k, v in inputs.items() if k != self._obs_name}  # e.g. time_step
+            raise ConfigError(
+                f"{policy_path}: observation terms {self.observation_names} make {self.obs_dim} "
+                f"inputs but the model takes {want}"
+            )
+        self._extra = {
+            k: np.zeros([d if isinstance(d, int) else 1 for d in v.shape], np.float32)
+            for k, v in inputs.items()
+            if k != self._obs_name
+        }  # e.g. time_step
         outputs = [o.name for o in self.session.get_outputs()]
         self._out = "actions" if "actions" in outputs else outputs[0]
         self.control_dt_s = 0.02

@@ -20,7 +20,9 @@ __all__ = ["PassThroughTracker"]
 class PassThroughTracker(Tracker):
     """q_des = reference joints; gains default to TWIST2's."""
 
-    def __init__(self, kp: np.ndarray | None = None, kd: np.ndarray | None = None, control_dt_s: float = 0.02):
+    def __init__(
+        self, kp: np.ndarray | None = None, kd: np.ndarray | None = None, control_dt_s: float = 0.02
+    ):
         self.default_joint_pos = TWIST2_DEFAULT_POS.copy()
         self.kp = np.array(TWIST2_KP if kp is None else kp, dtype=float)
         self.kd = np.array(TWIST2_KD if kd is None else kd, dtype=float)

@@ -21,7 +21,15 @@ from common.errors import ConfigError, FutureStampError, StaleStampError
 from common.geometry import mat_from_quat, quat_conj, quat_mul
 from common.messages import Message, Reference
 
-__all__ = ["ReferenceLimits", "ReferenceTarget", "ReferenceWindow", "check_stamp", "rpy_from_quat", "yaw_from_quat", "wrap_angle"]
+__all__ = [
+    "ReferenceLimits",
+    "ReferenceTarget",
+    "ReferenceWindow",
+    "check_stamp",
+    "rpy_from_quat",
+    "yaw_from_quat",
+    "wrap_angle",
+]
 
 
 def rpy_from_quat(q: np.ndarray) -> np.ndarray:
@@ -69,8 +77,16 @@ class ReferenceTarget:
     def held(self) -> ReferenceTarget:
         """The same pose with all velocities zero (what HOLD tracks)."""
         z3 = np.zeros(3)
-        return ReferenceTarget(self.root_pos_m, self.root_quat, self.joint_pos, np.zeros_like(self.joint_vel),
-                               z3, z3, self.stamp_ns, self.seq)
+        return ReferenceTarget(
+            self.root_pos_m,
+            self.root_quat,
+            self.joint_pos,
+            np.zeros_like(self.joint_vel),
+            z3,
+            z3,
+            self.stamp_ns,
+            self.seq,
+        )
 
 
 @dataclass(frozen=True)
@@ -99,8 +115,16 @@ class ReferenceLimits:
     max_age_s: float = 1.0
 
     def __post_init__(self) -> None:
-        if min(self.max_root_speed_m_s, self.max_root_rate_rad_s, self.max_joint_speed_rad_s,
-               self.future_tolerance_s, self.max_age_s) < 0:
+        if (
+            min(
+                self.max_root_speed_m_s,
+                self.max_root_rate_rad_s,
+                self.max_joint_speed_rad_s,
+                self.future_tolerance_s,
+                self.max_age_s,
+            )
+            < 0
+        ):
             raise ConfigError("reference limits must be >= 0")
 
 
@@ -115,8 +139,10 @@ def check_stamp(msg: Message, now_ns: int, limits: ReferenceLimits) -> None:
     what = "reference" if isinstance(msg, Reference) else "robot state"
     lead_s = (msg.stamp_ns - now_ns) * 1e-9
     if lead_s > limits.future_tolerance_s:
-        raise FutureStampError(f"{what} seq {msg.seq} stamped {lead_s:.3f} s ahead of the controller's clock "
-                               f"(tolerance {limits.future_tolerance_s} s); rejected")
+        raise FutureStampError(
+            f"{what} seq {msg.seq} stamped {lead_s:.3f} s ahead of the controller's clock "
+            f"(tolerance {limits.future_tolerance_s} s); rejected"
+        )
     if -lead_s > limits.max_age_s:
         raise StaleStampError(f"{what} seq {msg.seq} (by its stamp)", -lead_s, limits.max_age_s)
 
@@ -136,8 +162,13 @@ class ReferenceWindow:
         limits: Bounds of the velocities :meth:`target` hands out.
     """
 
-    def __init__(self, size: int = 8, span: int = 2, max_dt_s: float = 0.25,
-                 limits: ReferenceLimits = ReferenceLimits()):
+    def __init__(
+        self,
+        size: int = 8,
+        span: int = 2,
+        max_dt_s: float = 0.25,
+        limits: ReferenceLimits = ReferenceLimits(),
+    ):
         self._buf: deque[Reference] = deque(maxlen=max(size, span + 1))
         self.span = span
         self.max_dt_s = max_dt_s
@@ -185,11 +216,18 @@ class ReferenceWindow:
             lin = _clip_norm(lin, lim.max_root_speed_m_s)
             ang = _clip_norm(ang, lim.max_root_rate_rad_s)
             jv = np.clip(jv, -lim.max_joint_speed_rad_s, lim.max_joint_speed_rad_s)
-            self.clipped += not all(np.array_equal(a, b) for a, b in zip(raw, (lin, ang, jv), strict=True))
+            self.clipped += not all(
+                np.array_equal(a, b) for a, b in zip(raw, (lin, ang, jv), strict=True)
+            )
         return ReferenceTarget(
-            root_pos_m=np.array(new.root_pos_m), root_quat=np.array(new.root_quat),
-            joint_pos=np.array(new.joint_pos), joint_vel=jv, root_lin_vel_w=lin, root_ang_vel_w=ang,
-            stamp_ns=new.stamp_ns, seq=new.seq,
+            root_pos_m=np.array(new.root_pos_m),
+            root_quat=np.array(new.root_quat),
+            joint_pos=np.array(new.joint_pos),
+            joint_vel=jv,
+            root_lin_vel_w=lin,
+            root_ang_vel_w=ang,
+            stamp_ns=new.stamp_ns,
+            seq=new.seq,
         )
 
 

@@ -100,10 +100,19 @@ class SafetyConfig:
     publish_before_start: bool = False
 
     def __post_init__(self) -> None:
-        if (self.stale_reference_ticks < 1 or self.max_step_rad <= 0 or self.ramp_s < 0 or self.hold_timeout_s < 0
-                or self.recover_ramp_s < 0 or self.start_ticks < 1 or self.recover_ticks < 1):
-            raise ConfigError("stale_reference_ticks >= 1, start_ticks >= 1, recover_ticks >= 1, max_step_rad > 0, "
-                              "ramp_s >= 0, recover_ramp_s >= 0 and hold_timeout_s >= 0 are required")
+        if (
+            self.stale_reference_ticks < 1
+            or self.max_step_rad <= 0
+            or self.ramp_s < 0
+            or self.hold_timeout_s < 0
+            or self.recover_ramp_s < 0
+            or self.start_ticks < 1
+            or self.recover_ticks < 1
+        ):
+            raise ConfigError(
+                "stale_reference_ticks >= 1, start_ticks >= 1, recover_ticks >= 1, max_step_rad > 0, "
+                "ramp_s >= 0, recover_ramp_s >= 0 and hold_timeout_s >= 0 are required"
+            )
 
 
 @dataclass(frozen=True)
@@ -126,8 +135,13 @@ class SafetySupervisor:
         lower, upper: Joint position limits, SDK order [rad].
     """
 
-    def __init__(self, config: SafetyConfig = SafetyConfig(), dt_s: float = 0.02,
-                 lower: np.ndarray = POS_LOWER, upper: np.ndarray = POS_UPPER):
+    def __init__(
+        self,
+        config: SafetyConfig = SafetyConfig(),
+        dt_s: float = 0.02,
+        lower: np.ndarray = POS_LOWER,
+        upper: np.ndarray = POS_UPPER,
+    ):
         self.cfg = config
         self.dt_s = dt_s
         self.lower = np.asarray(lower, float) + config.limit_margin_rad
@@ -180,8 +194,11 @@ class SafetySupervisor:
             q = np.full(NUM_JOINTS, np.nan)
         prev = self.last_q_des
         if prev is None:
-            prev = np.clip(q_meas, self.lower, self.upper) if q_meas is not None and np.all(np.isfinite(q_meas)) \
+            prev = (
+                np.clip(q_meas, self.lower, self.upper)
+                if q_meas is not None and np.all(np.isfinite(q_meas))
                 else np.clip(np.zeros(NUM_JOINTS), self.lower, self.upper)
+            )
         q = np.where(np.isfinite(q), q, prev)
         q = np.clip(q, self.lower, self.upper)
         step = self.cfg.max_step_rad
@@ -189,9 +206,15 @@ class SafetySupervisor:
         return np.clip(q, self.lower, self.upper)
 
     # ------------------------------------------------------------------ the machine
-    def update(self, faults: set[Fault] | frozenset[Fault], q_track: np.ndarray | None,
-               q_meas: np.ndarray | None, kp: np.ndarray, kd: np.ndarray,
-               inputs_ready: bool = True) -> SafetyOutput:
+    def update(
+        self,
+        faults: set[Fault] | frozenset[Fault],
+        q_track: np.ndarray | None,
+        q_meas: np.ndarray | None,
+        kp: np.ndarray,
+        kd: np.ndarray,
+        inputs_ready: bool = True,
+    ) -> SafetyOutput:
         """Advance one tick.
 
         Args:
@@ -205,11 +228,15 @@ class SafetySupervisor:
         faults = frozenset(faults)
         if q_track is not None:
             q_track = np.asarray(q_track, dtype=float)
-        if q_track is not None and (q_track.shape != (NUM_JOINTS,) or not np.all(np.isfinite(q_track))):
+        if q_track is not None and (
+            q_track.shape != (NUM_JOINTS,) or not np.all(np.isfinite(q_track))
+        ):
             faults |= {Fault.NONFINITE}
             q_track = None
         if q_track is None and self.mode in (Mode.RAMP, Mode.ACTIVE) and not faults:
-            faults |= {Fault.NONFINITE}  # the tracker produced no target, and no stale input explains it
+            faults |= {
+                Fault.NONFINITE
+            }  # the tracker produced no target, and no stale input explains it
         kp = np.asarray(kp, float)
         kd = np.asarray(kd, float)
         if self.mode in (Mode.RAMP, Mode.ACTIVE) and faults:
@@ -225,19 +252,29 @@ class SafetySupervisor:
             if self.ticks_in_mode() * self.dt_s >= self.cfg.hold_timeout_s:
                 self.latched = True
                 self._go(Mode.DAMPING, "hold timeout")
-            elif (not faults and self.hold_faults <= RECOVERABLE and self._clear_ticks >= self.cfg.recover_ticks
-                  and q_track is not None):
+            elif (
+                not faults
+                and self.hold_faults <= RECOVERABLE
+                and self._clear_ticks >= self.cfg.recover_ticks
+                and q_track is not None
+            ):
                 self._start_ramp("recovered", self.cfg.recover_ramp_s)
         elif self.mode is Mode.DAMPING:
             ready = not faults and inputs_ready and q_track is not None and q_meas is not None
             self._ready_ticks = self._ready_ticks + 1 if ready else 0
-            if self.cfg.auto_start and not self.latched and self._ready_ticks >= self.cfg.start_ticks:
+            if (
+                self.cfg.auto_start
+                and not self.latched
+                and self._ready_ticks >= self.cfg.start_ticks
+            ):
                 self.started = True
                 self._start_ramp("start", self.cfg.ramp_s)
 
         if self.mode is Mode.RAMP:
             if self._ramp_from is None:
-                self._ramp_from = self.last_q_des if self.last_q_des is not None else np.asarray(q_meas, float)
+                self._ramp_from = (
+                    self.last_q_des if self.last_q_des is not None else np.asarray(q_meas, float)
+                )
             self._ramp_ticks += 1
             n_ramp = max(1, int(round(self._ramp_s / self.dt_s)))
             self._alpha = min(1.0, self._ramp_ticks / n_ramp)
@@ -254,10 +291,17 @@ class SafetySupervisor:
             return self._emit(target if target is not None else q_meas, q_meas, kp, kd, faults)
         # DAMPING
         if not self.started and not self.cfg.publish_before_start:
-            return SafetyOutput(Mode.DAMPING, None, np.zeros(NUM_JOINTS), np.zeros(NUM_JOINTS), faults)
+            return SafetyOutput(
+                Mode.DAMPING, None, np.zeros(NUM_JOINTS), np.zeros(NUM_JOINTS), faults
+            )
         target = q_meas if q_meas is not None else self.last_q_des
-        return self._emit(target if target is not None else np.zeros(NUM_JOINTS), q_meas,
-                          np.zeros(NUM_JOINTS), np.full(NUM_JOINTS, self.cfg.damping_kd), faults)
+        return self._emit(
+            target if target is not None else np.zeros(NUM_JOINTS),
+            q_meas,
+            np.zeros(NUM_JOINTS),
+            np.full(NUM_JOINTS, self.cfg.damping_kd),
+            faults,
+        )
 
     def _start_ramp(self, why: str, ramp_s: float) -> None:
         self._ramp_s = ramp_s
@@ -267,8 +311,14 @@ class SafetySupervisor:
         self._ramp_from = None
         self._go(Mode.RAMP, why)
 
-    def _emit(self, target: np.ndarray, q_meas: np.ndarray | None, kp: np.ndarray, kd: np.ndarray,
-              faults: frozenset[Fault]) -> SafetyOutput:
+    def _emit(
+        self,
+        target: np.ndarray,
+        q_meas: np.ndarray | None,
+        kp: np.ndarray,
+        kd: np.ndarray,
+        faults: frozenset[Fault],
+    ) -> SafetyOutput:
         q = self.clamp(target, q_meas)
         self.last_q_des = q
         kp = np.where(np.isfinite(kp), np.clip(kp, 0, None), 0.0)

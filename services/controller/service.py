@@ -20,10 +20,10 @@ import time
 import numpy as np
 
 from common.bus import Bus
-from common.topics import HEARTBEAT, JOINT_COMMAND, REFERENCE, ROBOT_STATE, SAFETY
 from common.lifecycle import stop_on_signals
-from services.controller.config import ControllerConfig
 from common.realtime import Ticker, set_rt_priority
+from common.topics import HEARTBEAT, JOINT_COMMAND, REFERENCE, ROBOT_STATE, SAFETY
+from services.controller.config import ControllerConfig
 from services.controller.loop import ControllerCore, StateGate
 
 __all__ = ["run"]
@@ -76,41 +76,77 @@ def run(cfg: ControllerConfig, stop: threading.Event | None = None) -> dict:
                 if np.isfinite(info.root_error_m) and info.mode.value == "active":
                     root_err.append(info.root_error_m)
                 if log is not None:
-                    log.write(json.dumps({
-                        "k": k, "t": woke, "mode": info.mode.value, "faults": sorted(f.value for f in info.faults),
-                        "joint_err": info.joint_error_rad, "root_err": info.root_error_m,
-                        "yaw_err": info.yaw_error_rad, "compute_ms": info.compute_s * 1e3,
-                        "policy_ms": info.policy_s * 1e3, "ref_age_ticks": info.reference_age_ticks,
-                        "base_z": float(state.base_pos_m[2]) if state is not None and state.base_pos_m is not None
-                        else None,
-                        "state_seq": state.seq if state is not None else None,
-                        "state_age_ms": states.age_s() * 1e3, "ref_age_ms": ref_sub.age_s() * 1e3,
-                        "drift_gate": round(info.drift_gate, 3), "drift_yaw_gate": round(info.drift_yaw_gate, 3),
-                        "late_ms": late_ms, "prev_rest_ms": rest_ms,
-                    }) + "\n")
+                    log.write(
+                        json.dumps(
+                            {
+                                "k": k,
+                                "t": woke,
+                                "mode": info.mode.value,
+                                "faults": sorted(f.value for f in info.faults),
+                                "joint_err": info.joint_error_rad,
+                                "root_err": info.root_error_m,
+                                "yaw_err": info.yaw_error_rad,
+                                "compute_ms": info.compute_s * 1e3,
+                                "policy_ms": info.policy_s * 1e3,
+                                "ref_age_ticks": info.reference_age_ticks,
+                                "base_z": float(state.base_pos_m[2])
+                                if state is not None and state.base_pos_m is not None
+                                else None,
+                                "state_seq": state.seq if state is not None else None,
+                                "state_age_ms": states.age_s() * 1e3,
+                                "ref_age_ms": ref_sub.age_s() * 1e3,
+                                "drift_gate": round(info.drift_gate, 3),
+                                "drift_yaw_gate": round(info.drift_yaw_gate, 3),
+                                "late_ms": late_ms,
+                                "prev_rest_ms": rest_ms,
+                            }
+                        )
+                        + "\n"
+                    )
                 bus.heartbeat(
-                    info.mode.value, period_s=cfg.heartbeat_period_s,
-                    rates_hz={"reference": ref_sub.rate.rate_hz(), "state": state_sub.rate.rate_hz(),
-                              "command": pub.rate.rate_hz()},
-                    latencies_ms={"tick_jitter_p99": ticker.jitter_ms(99), "compute_mean":
-                                  float(np.mean(compute[-100:]) * 1e3),
-                                  "policy_mean": float(np.mean(policy[-100:]) * 1e3) if policy else 0.0},
-                    errors={**core.counters.faults, **core.counters.rejected, **states.rejected,
-                            "overrun": ticker.overruns},
+                    info.mode.value,
+                    period_s=cfg.heartbeat_period_s,
+                    rates_hz={
+                        "reference": ref_sub.rate.rate_hz(),
+                        "state": state_sub.rate.rate_hz(),
+                        "command": pub.rate.rate_hz(),
+                    },
+                    latencies_ms={
+                        "tick_jitter_p99": ticker.jitter_ms(99),
+                        "compute_mean": float(np.mean(compute[-100:]) * 1e3),
+                        "policy_mean": float(np.mean(policy[-100:]) * 1e3) if policy else 0.0,
+                    },
+                    errors={
+                        **core.counters.faults,
+                        **core.counters.rejected,
+                        **states.rejected,
+                        "overrun": ticker.overruns,
+                    },
                     last_error=core.counters.last_rejection or states.last_rejection,
-                    info={"joint_error_rad": info.joint_error_rad, "root_error_m": info.root_error_m,
-                          "yaw_error_rad": info.yaw_error_rad, "reference_age_ticks": info.reference_age_ticks,
-                          "faults": ",".join(sorted(f.value for f in info.faults)),
-                          "references": core.counters.references, "commands": core.counters.commands,
-                          "rejected_references": sum(ref_sub.errors.snapshot().values())
-                          + sum(core.counters.rejected.values()),
-                          "estop": core.safety.estopped, "velocity_clipped": core.window.clipped},
+                    info={
+                        "joint_error_rad": info.joint_error_rad,
+                        "root_error_m": info.root_error_m,
+                        "yaw_error_rad": info.yaw_error_rad,
+                        "reference_age_ticks": info.reference_age_ticks,
+                        "faults": ",".join(sorted(f.value for f in info.faults)),
+                        "references": core.counters.references,
+                        "commands": core.counters.commands,
+                        "rejected_references": sum(ref_sub.errors.snapshot().values())
+                        + sum(core.counters.rejected.values()),
+                        "estop": core.safety.estopped,
+                        "velocity_clipped": core.window.clipped,
+                    },
                 )
                 rest_ms = (time.perf_counter() - t_core) * 1e3
             summary = {
-                "ticks": k, "final_mode": core.safety.mode.value, "estop": core.safety.estopped,
-                "transitions": [(t, a.value, b.value, why) for t, a, b, why in core.safety.transitions],
-                "jitter_p99_ms": ticker.jitter_ms(99), "overruns": ticker.overruns,
+                "ticks": k,
+                "final_mode": core.safety.mode.value,
+                "estop": core.safety.estopped,
+                "transitions": [
+                    (t, a.value, b.value, why) for t, a, b, why in core.safety.transitions
+                ],
+                "jitter_p99_ms": ticker.jitter_ms(99),
+                "overruns": ticker.overruns,
                 "compute_ms_mean": float(np.mean(compute) * 1e3) if compute else 0.0,
                 "policy_ms_mean": float(np.mean(policy) * 1e3) if policy else 0.0,
                 "mean_joint_error_rad": float(np.mean(joint_err)) if joint_err else float("nan"),
@@ -120,8 +156,11 @@ def run(cfg: ControllerConfig, stop: threading.Event | None = None) -> dict:
                 "rejected_states": {**state_sub.errors.snapshot(), **states.rejected},
                 "faults": dict(core.counters.faults),
             }
-            bus.heartbeat(core.safety.mode.value, force=True,
-                          info={k2: v for k2, v in summary.items() if isinstance(v, (int, float, str))})
+            bus.heartbeat(
+                core.safety.mode.value,
+                force=True,
+                info={k2: v for k2, v in summary.items() if isinstance(v, (int, float, str))},
+            )
     finally:
         if log is not None:
             log.close()

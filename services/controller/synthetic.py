@@ -8,8 +8,8 @@ human keypoints (``services.controller.human_motions``).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -101,7 +101,9 @@ def _turn(angle_rad: float, rate_rad_s: float = 0.5, step_hz: float = 1.6) -> Se
     return Segment("turn", duration, fn)
 
 
-def _crouch(depth_theta: float = 0.86, height_m: float = 0.53, down_s: float = 2.0, hold_s: float = 2.0) -> Segment:
+def _crouch(
+    depth_theta: float = 0.86, height_m: float = 0.53, down_s: float = 2.0, hold_s: float = 2.0
+) -> Segment:
     """Hips, knees and ankles fold (θ, 2θ, θ) with the feet flat: pelvis to ``height_m``."""
     duration = 2 * down_s + hold_s
 
@@ -118,7 +120,11 @@ def _crouch(depth_theta: float = 0.86, height_m: float = 0.53, down_s: float = 2
 
 def _reach(side: str, duration_s: float = 3.0) -> Segment:
     """One arm reaches forward and up (shoulder pitch −1.3 rad, elbow nearly straight), and back."""
-    sp, roll, el = (_L_SH_PITCH, _L_SH_ROLL, _L_ELBOW) if side == "left" else (_R_SH_PITCH, _R_SH_ROLL, _R_ELBOW)
+    sp, roll, el = (
+        (_L_SH_PITCH, _L_SH_ROLL, _L_ELBOW)
+        if side == "left"
+        else (_R_SH_PITCH, _R_SH_ROLL, _R_ELBOW)
+    )
 
     def fn(t: float, s: _Pose):
         a = _smooth(t / (duration_s / 3)) * _smooth((duration_s - t) / (duration_s / 3))
@@ -137,8 +143,18 @@ MOTIONS: dict[str, Callable[[], list[Segment]]] = {
     "turn": lambda: [_stand(1.0), _turn(np.pi / 2), _stand(2.0)],
     "crouch": lambda: [_stand(1.0), _crouch(), _stand(2.0)],
     "reach": lambda: [_stand(1.0), _reach("left"), _reach("right"), _stand(1.0)],
-    "tour": lambda: [_stand(2.0), _walk(2.0), _stand(1.0), _turn(np.pi / 2), _stand(1.0), _crouch(),
-                     _stand(1.0), _reach("left"), _reach("right"), _stand(2.0)],
+    "tour": lambda: [
+        _stand(2.0),
+        _walk(2.0),
+        _stand(1.0),
+        _turn(np.pi / 2),
+        _stand(1.0),
+        _crouch(),
+        _stand(1.0),
+        _reach("left"),
+        _reach("right"),
+        _stand(2.0),
+    ],
 }
 
 
@@ -151,11 +167,18 @@ class motion:  # noqa: N801 - reads as a function: motion("walk")(t)
         loop: Repeat after the end (else the last pose holds).
     """
 
-    def __init__(self, name: str, start_xy_yaw: tuple[float, float, float] = (0.0, 0.0, 0.0), loop: bool = False):
+    def __init__(
+        self,
+        name: str,
+        start_xy_yaw: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        loop: bool = False,
+    ):
         from common.errors import ConfigError
 
         if name not in MOTIONS:
-            raise ConfigError(f"motion {name!r} does not exist; available motions: {', '.join(MOTIONS)}")
+            raise ConfigError(
+                f"motion {name!r} does not exist; available motions: {', '.join(MOTIONS)}"
+            )
         self.name = name
         self.segments = MOTIONS[name]()
         self.loop = loop
@@ -183,15 +206,24 @@ class motion:  # noqa: N801 - reads as a function: motion("walk")(t)
 
     def at(self, t: float, stamp_ns: int, seq: int = 0, source: str = "synthetic") -> Reference:
         pos, quat, q, _ = self.sample(t)
-        return Reference(stamp_ns=stamp_ns, seq=seq, source=source, root_pos_m=pos, root_quat=quat, joint_pos=q)
+        return Reference(
+            stamp_ns=stamp_ns, seq=seq, source=source, root_pos_m=pos, root_quat=quat, joint_pos=q
+        )
 
 
 def tour() -> motion:
     return motion("tour")
 
 
-def publish(name: str, bus_cfg, rate_hz: float = 50.0, duration_s: float | None = None,
-            stop_after_s: float | None = None, loop: bool = False, stop=None) -> int:
+def publish(
+    name: str,
+    bus_cfg,
+    rate_hz: float = 50.0,
+    duration_s: float | None = None,
+    stop_after_s: float | None = None,
+    loop: bool = False,
+    stop=None,
+) -> int:
     """Publish motion ``name`` as References at ``rate_hz`` with absolute deadlines.
 
     Args:
@@ -222,7 +254,9 @@ def publish(name: str, bus_cfg, rate_hz: float = 50.0, duration_s: float | None 
             if stop_after_s is None or t < stop_after_s:
                 pub.put(mo.at(t, stamp_ns=now_ns()))
                 n += 1
-            bus.heartbeat("running", rates_hz={"reference": pub.rate.rate_hz()}, info={"motion": name, "t": t})
+            bus.heartbeat(
+                "running", rates_hz={"reference": pub.rate.rate_hz()}, info={"motion": name, "t": t}
+            )
             ticker.wait()
     return n
 
@@ -234,7 +268,9 @@ def main() -> None:
 
     from common.bus import BusConfig
 
-    p = argparse.ArgumentParser(description="Publish a synthetic whole-body reference on the bus (50 Hz).")
+    p = argparse.ArgumentParser(
+        description="Publish a synthetic whole-body reference on the bus (50 Hz)."
+    )
     p.add_argument("--motion", default="stand", choices=sorted(MOTIONS))
     p.add_argument("--connect", default="tcp/127.0.0.1:7447")
     p.add_argument("--robot-id", default="g1")
@@ -246,8 +282,15 @@ def main() -> None:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    n = publish(a.motion, BusConfig(robot_id=a.robot_id, connect=(a.connect,)), a.rate_hz, a.duration_s,
-                a.stop_after_s, a.loop, stop)
+    n = publish(
+        a.motion,
+        BusConfig(robot_id=a.robot_id, connect=(a.connect,)),
+        a.rate_hz,
+        a.duration_s,
+        a.stop_after_s,
+        a.loop,
+        stop,
+    )
     print(f'{{"published": {n}}}', flush=True)
 
 

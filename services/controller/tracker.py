@@ -12,6 +12,7 @@ from services.controller.reference import ReferenceTarget
 
 __all__ = ["Tracker", "available_trackers", "make_tracker", "register_tracker"]
 
+
 def _load_builtin() -> None:
     from services.controller import mjlab_onnx, pd, twist2  # noqa: F401
 

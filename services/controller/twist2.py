@@ -23,20 +23,57 @@ from common.messages import RobotState
 from services.controller.reference import ReferenceTarget, root_frame_velocity, rpy_from_quat
 from services.controller.tracker import Tracker, register_tracker
 
-__all__ = ["DEFAULT_TWIST2_POLICY", "TWIST2_DEFAULT_POS", "TWIST2_KD", "TWIST2_KP", "Twist2Tracker", "mimic_obs"]
+__all__ = [
+    "DEFAULT_TWIST2_POLICY",
+    "TWIST2_DEFAULT_POS",
+    "TWIST2_KD",
+    "TWIST2_KP",
+    "Twist2Tracker",
+    "mimic_obs",
+]
 
 _REPO_ROOT = Path(__file__).resolve().parents[2]
 #: Relative to the repository root (or the working directory).
 DEFAULT_TWIST2_POLICY = "../shared/third_party/twist2/twist2_1017_25k.onnx"
-TWIST2_DEFAULT_POS = np.array([
-    -0.2, 0.0, 0.0, 0.4, -0.2, 0.0,
-    -0.2, 0.0, 0.0, 0.4, -0.2, 0.0,
-    0.0, 0.0, 0.0,
-    0.0, 0.4, 0.0, 1.2, 0.0, 0.0, 0.0,
-    0.0, -0.4, 0.0, 1.2, 0.0, 0.0, 0.0,
-])
-TWIST2_KP = np.array([100, 100, 100, 150, 40, 40] * 2 + [150] * 3 + [40, 40, 40, 40, 4, 4, 4] * 2, dtype=float)
-TWIST2_KD = np.array([2, 2, 2, 4, 2, 2] * 2 + [4] * 3 + [5, 5, 5, 5, 0.2, 0.2, 0.2] * 2, dtype=float)
+TWIST2_DEFAULT_POS = np.array(
+    [
+        -0.2,
+        0.0,
+        0.0,
+        0.4,
+        -0.2,
+        0.0,
+        -0.2,
+        0.0,
+        0.0,
+        0.4,
+        -0.2,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.4,
+        0.0,
+        1.2,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        -0.4,
+        0.0,
+        1.2,
+        0.0,
+        0.0,
+        0.0,
+    ]
+)
+TWIST2_KP = np.array(
+    [100, 100, 100, 150, 40, 40] * 2 + [150] * 3 + [40, 40, 40, 40, 4, 4, 4] * 2, dtype=float
+)
+TWIST2_KD = np.array(
+    [2, 2, 2, 4, 2, 2] * 2 + [4] * 3 + [5, 5, 5, 5, 0.2, 0.2, 0.2] * 2, dtype=float
+)
 for _a in (TWIST2_DEFAULT_POS, TWIST2_KP, TWIST2_KD):
     _a.setflags(write=False)
 
@@ -49,7 +86,9 @@ def mimic_obs(target: ReferenceTarget) -> np.ndarray:
     """TWIST2's 35-D mimic observation of a reference target."""
     v_local, w_local = root_frame_velocity(target)
     rpy = rpy_from_quat(target.root_quat)
-    return np.concatenate([v_local[:2], target.root_pos_m[2:3], rpy[:2], w_local[2:3], target.joint_pos])
+    return np.concatenate(
+        [v_local[:2], target.root_pos_m[2:3], rpy[:2], w_local[2:3], target.joint_pos]
+    )
 
 
 def load_onnx(path: str | Path, threads: int = 1):
@@ -60,8 +99,10 @@ def load_onnx(path: str | Path, threads: int = 1):
     if not p.is_file() and not p.is_absolute():
         p = _REPO_ROOT / p  # relative paths also resolve against the repository root
     if not p.is_file():
-        raise AssetError(f"policy file {p} not found (absolute: {p.resolve()}); point the tracker's "
-                         "policy_path at a copy of the ONNX file")
+        raise AssetError(
+            f"policy file {p} not found (absolute: {p.resolve()}); point the tracker's "
+            "policy_path at a copy of the ONNX file"
+        )
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = threads
     opts.inter_op_num_threads = 1
@@ -81,7 +122,9 @@ class Twist2Tracker(Tracker):
         self.session = load_onnx(policy_path, threads)
         inp = self.session.get_inputs()[0]
         if inp.shape[-1] != OBS_DIM:
-            raise ConfigError(f"{policy_path} takes {inp.shape[-1]} inputs; a TWIST2 policy takes {OBS_DIM}")
+            raise ConfigError(
+                f"{policy_path} takes {inp.shape[-1]} inputs; a TWIST2 policy takes {OBS_DIM}"
+            )
         self._input = inp.name
         self.default_joint_pos = TWIST2_DEFAULT_POS.copy()
         self.kp = TWIST2_KP.copy()
@@ -94,20 +137,23 @@ class Twist2Tracker(Tracker):
 
     def reset(self) -> None:
         self._history: deque[np.ndarray] = deque(
-            [np.zeros(N_OBS, np.float32) for _ in range(HISTORY)], maxlen=HISTORY)
+            [np.zeros(N_OBS, np.float32) for _ in range(HISTORY)], maxlen=HISTORY
+        )
         self.last_action = np.zeros(29, np.float32)
 
     def observation(self, state: RobotState, target: ReferenceTarget) -> np.ndarray:
         """The 1432-D observation; pushes obs(t) into the history."""
         dq = np.array(state.dq, dtype=float)
         dq[_ANKLES] = 0.0
-        proprio = np.concatenate([
-            np.asarray(state.imu_gyro) * 0.25,
-            rpy_from_quat(state.imu_quat)[:2],
-            np.asarray(state.q) - self.default_joint_pos,
-            dq * 0.05,
-            self.last_action,
-        ])
+        proprio = np.concatenate(
+            [
+                np.asarray(state.imu_gyro) * 0.25,
+                rpy_from_quat(state.imu_quat)[:2],
+                np.asarray(state.q) - self.default_joint_pos,
+                dq * 0.05,
+                self.last_action,
+            ]
+        )
         mimic = mimic_obs(target)
         obs_t = np.concatenate([mimic, proprio]).astype(np.float32)
         full = np.concatenate([obs_t, np.concatenate(self._history), mimic.astype(np.float32)])
@@ -120,8 +166,9 @@ class Twist2Tracker(Tracker):
         action = self.session.run(None, {self._input: obs[None, :]})[0][0]
         self._infer_s = time.perf_counter() - t0
         self.last_action = action.astype(np.float32)
-        return self.default_joint_pos + self.action_scale * np.clip(action.astype(float), -self.action_clip,
-                                                                     self.action_clip)
+        return self.default_joint_pos + self.action_scale * np.clip(
+            action.astype(float), -self.action_clip, self.action_clip
+        )
 
     @property
     def last_inference_s(self) -> float:

@@ -12,8 +12,15 @@ from services.policy.config import PolicyConfig, ServiceConfig, TrainConfig
 from services.policy.normalizer import Normalizer
 
 __all__ = [
-    "ActionLayout", "DiffusionPolicy", "Normalizer", "PolicyConfig", "ServiceConfig", "TrainConfig",
-    "decode_chunk", "encode_chunk", "in_pelvis_frame",
+    "ActionLayout",
+    "DiffusionPolicy",
+    "Normalizer",
+    "PolicyConfig",
+    "ServiceConfig",
+    "TrainConfig",
+    "decode_chunk",
+    "encode_chunk",
+    "in_pelvis_frame",
 ]
 
 

@@ -14,7 +14,13 @@ import numpy as np
 
 from common.errors import ShapeError
 from common.g1 import layout
-from common.geometry import pose9_from_transform, rel_action, rel_decode, transform_from_pose9, transform_inv
+from common.geometry import (
+    pose9_from_transform,
+    rel_action,
+    rel_decode,
+    transform_from_pose9,
+    transform_inv,
+)
 
 __all__ = ["ActionLayout", "decode_chunk", "encode_chunk", "in_pelvis_frame"]
 
@@ -77,10 +83,14 @@ def encode_chunk(query_pel: np.ndarray, future_pel: np.ndarray, widths_m: np.nda
     query_pel, future_pel = np.asarray(query_pel, float), np.asarray(future_pel, float)
     h, k = future_pel.shape[:2]
     if query_pel.shape != (k, 4, 4) or np.shape(widths_m) != (h, 2):
-        raise ShapeError(f"encode_chunk: query {query_pel.shape}, future {future_pel.shape}, "
-                         f"widths {np.shape(widths_m)} do not agree; expected (K,4,4), (H,K,4,4), (H,2)")
+        raise ShapeError(
+            f"encode_chunk: query {query_pel.shape}, future {future_pel.shape}, "
+            f"widths {np.shape(widths_m)} do not agree; expected (K,4,4), (H,K,4,4), (H,2)"
+        )
     rel = rel_action(query_pel[None], future_pel)
-    return np.concatenate([pose9_from_transform(rel).reshape(h, k * 9), np.asarray(widths_m, float)], axis=-1)
+    return np.concatenate(
+        [pose9_from_transform(rel).reshape(h, k * 9), np.asarray(widths_m, float)], axis=-1
+    )
 
 
 def decode_chunk(current_pel: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -96,8 +106,10 @@ def decode_chunk(current_pel: np.ndarray, actions: np.ndarray) -> tuple[np.ndarr
     current_pel, actions = np.asarray(current_pel, float), np.asarray(actions, float)
     k = current_pel.shape[0]
     if actions.ndim != 2 or actions.shape[1] != 9 * k + 2 or current_pel.shape != (k, 4, 4):
-        raise ShapeError(f"decode_chunk: actions {actions.shape} do not fit {k} keypoints "
-                         f"(expected (H, {9 * k + 2}))")
+        raise ShapeError(
+            f"decode_chunk: actions {actions.shape} do not fit {k} keypoints "
+            f"(expected (H, {9 * k + 2}))"
+        )
     h = actions.shape[0]
     rel = transform_from_pose9(actions[:, : 9 * k].reshape(h, k, 9))
-    return rel_decode(current_pel[None], rel), actions[:, 9 * k:].copy()
+    return rel_decode(current_pel[None], rel), actions[:, 9 * k :].copy()

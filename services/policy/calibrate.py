@@ -29,7 +29,13 @@ import numpy as np
 from common.errors import ConfigError
 from services.policy.latency import LatencyCalibration
 
-__all__ = ["DelayEstimate", "decode_timecode", "estimate_camera_latency", "estimate_delay", "timecode_image"]
+__all__ = [
+    "DelayEstimate",
+    "decode_timecode",
+    "estimate_camera_latency",
+    "estimate_delay",
+    "timecode_image",
+]
 
 GRID = 6
 DATA_BITS = 32
@@ -53,8 +59,15 @@ class DelayEstimate:
     peak: float
 
 
-def estimate_delay(t_cmd_s: np.ndarray, cmd: np.ndarray, t_meas_s: np.ndarray, meas: np.ndarray,
-                   max_lag_s: float = 0.5, dt_s: float = 0.001, derivative: bool = True) -> DelayEstimate:
+def estimate_delay(
+    t_cmd_s: np.ndarray,
+    cmd: np.ndarray,
+    t_meas_s: np.ndarray,
+    meas: np.ndarray,
+    max_lag_s: float = 0.5,
+    dt_s: float = 0.001,
+    derivative: bool = True,
+) -> DelayEstimate:
     """Delay of ``meas`` behind ``cmd`` by cross-correlation (each sampled at its own stamps).
 
     Args:
@@ -69,8 +82,10 @@ def estimate_delay(t_cmd_s: np.ndarray, cmd: np.ndarray, t_meas_s: np.ndarray, m
     t_meas_s, meas = np.asarray(t_meas_s, float), np.asarray(meas, float)
     start, stop = max(t_cmd_s[0], t_meas_s[0]), min(t_cmd_s[-1], t_meas_s[-1])
     if stop - start < 4 * max_lag_s:
-        raise ConfigError(f"signals overlap for {stop - start:.2f} s; need at least {4 * max_lag_s:.2f} s "
-                          f"(4 x max_lag_s) for a delay estimate")
+        raise ConfigError(
+            f"signals overlap for {stop - start:.2f} s; need at least {4 * max_lag_s:.2f} s "
+            f"(4 x max_lag_s) for a delay estimate"
+        )
     grid = np.arange(start, stop, dt_s)
     a, b = np.interp(grid, t_cmd_s, cmd), np.interp(grid, t_meas_s, meas)
     if derivative:
@@ -81,7 +96,9 @@ def estimate_delay(t_cmd_s: np.ndarray, cmd: np.ndarray, t_meas_s: np.ndarray, m
         raise ConfigError("a signal is constant; command something that moves")
     n = len(grid)
     size = 1 << int(np.ceil(np.log2(2 * n)))
-    corr = np.fft.irfft(np.conj(np.fft.rfft(a, size)) * np.fft.rfft(b, size), size)  # corr[k] = sum a[i] b[i+k]
+    corr = np.fft.irfft(
+        np.conj(np.fft.rfft(a, size)) * np.fft.rfft(b, size), size
+    )  # corr[k] = sum a[i] b[i+k]
     max_k = int(round(max_lag_s / dt_s))
     lags = np.arange(-max_k, max_k + 1)
     vals = corr[lags % size] / (na * nb)
@@ -122,21 +139,23 @@ def timecode_image(t_ms: int, size_px: int = 480, margin_px: int = 40) -> np.nda
     img = np.zeros((size_px, size_px), np.uint8)
     o = margin_px
     side = cell * (GRID + 2)
-    img[o:o + side, o:o + side] = 255
-    img[o + cell:o + side - cell, o + cell:o + side - cell] = 0
+    img[o : o + side, o : o + side] = 255
+    img[o + cell : o + side - cell, o + cell : o + side - cell] = 0
     values = dict(_CORNERS)
     values.update(zip(_DATA_CELLS, bits))
     pad = max(cell // 10, 1)
     for (r, c), v in values.items():
         if v:
             y, x = o + cell * (r + 1), o + cell * (c + 1)
-            img[y + pad:y + cell - pad, x + pad:x + cell - pad] = 255
+            img[y + pad : y + cell - pad, x + pad : x + cell - pad] = 255
     return img
 
 
 def _order_corners(pts: np.ndarray) -> np.ndarray:
     s, d = pts.sum(axis=1), np.diff(pts, axis=1).ravel()
-    return np.array([pts[np.argmin(s)], pts[np.argmin(d)], pts[np.argmax(s)], pts[np.argmax(d)]], np.float32)
+    return np.array(
+        [pts[np.argmin(s)], pts[np.argmin(d)], pts[np.argmax(s)], pts[np.argmax(d)]], np.float32
+    )
 
 
 def decode_timecode(image: np.ndarray) -> int | None:
@@ -158,7 +177,12 @@ def decode_timecode(image: np.ndarray) -> int | None:
     warped = cv2.warpPerspective(gray, h, (n * cell, n * cell)).astype(float)
     centers = (np.arange(GRID) + 1.5) * cell
     q = cell // 4
-    levels = np.array([[warped[int(y) - q:int(y) + q, int(x) - q:int(x) + q].mean() for x in centers] for y in centers])
+    levels = np.array(
+        [
+            [warped[int(y) - q : int(y) + q, int(x) - q : int(x) + q].mean() for x in centers]
+            for y in centers
+        ]
+    )
     for _ in range(4):  # orientation: find the rotation whose corners read W W / W B
         white = np.mean([levels[0, 0], levels[0, -1], levels[-1, 0]])
         black = levels[-1, -1]
@@ -177,8 +201,9 @@ def unwrap_ms(code_ms: int, near_ms: int) -> int:
     return near_ms - ((near_ms - code_ms + m // 2) % m - m // 2)
 
 
-def estimate_camera_latency(frames: list[tuple[int, np.ndarray]], display_period_s: float = 1 / 60,
-                            min_frames: int = 10) -> tuple[float, int]:
+def estimate_camera_latency(
+    frames: list[tuple[int, np.ndarray]], display_period_s: float = 1 / 60, min_frames: int = 10
+) -> tuple[float, int]:
     """Camera latency [s] from (frame stamp [ns], image) pairs of the filmed pattern.
 
     Returns:
@@ -193,8 +218,10 @@ def estimate_camera_latency(frames: list[tuple[int, np.ndarray]], display_period
         shown_ms = unwrap_ms(code, stamp_ms)
         lat.append((stamp_ns - shown_ms * 1_000_000) * 1e-9)
     if len(lat) < min_frames:
-        raise ConfigError(f"only {len(lat)} of {len(frames)} frames show a readable time code "
-                          f"(need {min_frames}); fill more of the view with the screen, keep it in focus")
+        raise ConfigError(
+            f"only {len(lat)} of {len(frames)} frames show a readable time code "
+            f"(need {min_frames}); fill more of the view with the screen, keep it in focus"
+        )
     return float(np.median(lat) - display_period_s / 2), len(lat)
 
 
@@ -278,7 +305,15 @@ def main(argv=None) -> None:
     if isinstance(cmd, Signals):
         d = np.load(cmd.npz)
         est = estimate_delay(d["t_cmd_s"], d["cmd"], d["t_meas_s"], d["meas"], cmd.max_lag_s)
-        print(json.dumps({cmd.field: est.delay_s, "peak": est.peak, "file": _update(cmd.calibration, cmd.field, est.delay_s)}))
+        print(
+            json.dumps(
+                {
+                    cmd.field: est.delay_s,
+                    "peak": est.peak,
+                    "file": _update(cmd.calibration, cmd.field, est.delay_s),
+                }
+            )
+        )
         return
     from mcap.reader import make_reader
 
@@ -289,19 +324,44 @@ def main(argv=None) -> None:
         states = [decode(d) for k, d in msgs if k.endswith("robot/state")]
         cmds = [c for c in cmds if isinstance(c, JointCommand)]
         states = [s for s in states if isinstance(s, RobotState)]
-        est = estimate_delay([c.stamp_ns * 1e-9 for c in cmds], [c.q_des[cmd.joint] for c in cmds],
-                             [s.stamp_ns * 1e-9 for s in states], [s.q[cmd.joint] for s in states], cmd.max_lag_s)
-        print(json.dumps({"robot_action_s": est.delay_s, "peak": est.peak,
-                          "file": _update(cmd.calibration, "robot_action_s", est.delay_s)}))
+        est = estimate_delay(
+            [c.stamp_ns * 1e-9 for c in cmds],
+            [c.q_des[cmd.joint] for c in cmds],
+            [s.stamp_ns * 1e-9 for s in states],
+            [s.q[cmd.joint] for s in states],
+            cmd.max_lag_s,
+        )
+        print(
+            json.dumps(
+                {
+                    "robot_action_s": est.delay_s,
+                    "peak": est.peak,
+                    "file": _update(cmd.calibration, "robot_action_s", est.delay_s),
+                }
+            )
+        )
         return
     frames = []
     for k, d in msgs:
         if k.endswith(f"camera/{cmd.side}"):
             f = decode(d)
             if isinstance(f, CameraFrame):
-                frames.append((f.stamp_ns, cv2.imdecode(np.frombuffer(f.data, np.uint8), cv2.IMREAD_GRAYSCALE)))
+                frames.append(
+                    (
+                        f.stamp_ns,
+                        cv2.imdecode(np.frombuffer(f.data, np.uint8), cv2.IMREAD_GRAYSCALE),
+                    )
+                )
     lat, n = estimate_camera_latency(frames, cmd.display_period_s)
-    print(json.dumps({"camera_s": lat, "frames_decoded": n, "file": _update(cmd.calibration, "camera_s", lat)}))
+    print(
+        json.dumps(
+            {
+                "camera_s": lat,
+                "frames_decoded": n,
+                "file": _update(cmd.calibration, "camera_s", lat),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -66,13 +66,21 @@ class PolicyConfig:
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
-            raise ConfigError(f"encoder {self.encoder!r} is unknown; valid encoders: {', '.join(ENCODERS)}")
+            raise ConfigError(
+                f"encoder {self.encoder!r} is unknown; valid encoders: {', '.join(ENCODERS)}"
+            )
         if self.prediction_type not in ("epsilon", "sample"):
-            raise ConfigError(f"prediction_type {self.prediction_type!r} is unknown; valid: epsilon, sample")
+            raise ConfigError(
+                f"prediction_type {self.prediction_type!r} is unknown; valid: epsilon, sample"
+            )
         if self.num_keypoints not in (5, 7):
-            raise ConfigError(f"num_keypoints is {self.num_keypoints}; valid layouts: 5 (K5), 7 (K7)")
+            raise ConfigError(
+                f"num_keypoints is {self.num_keypoints}; valid layouts: 5 (K5), 7 (K7)"
+            )
         if self.horizon % 2 ** (len(self.down_dims) - 1):
-            raise ConfigError(f"horizon {self.horizon} must be divisible by 2**{len(self.down_dims) - 1}")
+            raise ConfigError(
+                f"horizon {self.horizon} must be divisible by 2**{len(self.down_dims) - 1}"
+            )
         if not 1 <= self.inference_steps <= self.train_timesteps:
             raise ConfigError(f"inference_steps must be in [1, {self.train_timesteps}]")
 
@@ -163,7 +171,9 @@ def from_dict(cls: type, data: dict[str, Any]):
         if f.name not in data:
             continue
         value = data[f.name]
-        if dataclasses.is_dataclass(f.default_factory() if f.default_factory is not dataclasses.MISSING else None):
+        if dataclasses.is_dataclass(
+            f.default_factory() if f.default_factory is not dataclasses.MISSING else None
+        ):
             value = from_dict(type(f.default_factory()), value)
         elif isinstance(value, list):
             value = tuple(value)

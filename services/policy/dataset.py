@@ -38,8 +38,15 @@ from services.policy.latency import LatencyCalibration
 from services.policy.normalizer import Normalizer
 from services.policy.store import Store, StoreWriter
 
-__all__ = ["ExportConfig", "PolicyDataset", "decode_image", "export_recordings", "fit_normalizers",
-           "interp_linear", "interp_quat"]
+__all__ = [
+    "ExportConfig",
+    "PolicyDataset",
+    "decode_image",
+    "export_recordings",
+    "fit_normalizers",
+    "interp_linear",
+    "interp_quat",
+]
 
 
 # ---------------------------------------------------------------------------- interpolation
@@ -50,7 +57,11 @@ def interp_linear(t_src: np.ndarray, v_src: np.ndarray, t: np.ndarray) -> np.nda
     t_src = np.asarray(t_src, dtype=np.float64)
     v_src = np.asarray(v_src, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64)
-    hi = np.clip(np.searchsorted(t_src, t), 1, len(t_src) - 1) if len(t_src) > 1 else np.zeros(len(t), int)
+    hi = (
+        np.clip(np.searchsorted(t_src, t), 1, len(t_src) - 1)
+        if len(t_src) > 1
+        else np.zeros(len(t), int)
+    )
     if len(t_src) == 1:
         return np.repeat(v_src[:1], len(t), axis=0)
     lo = hi - 1
@@ -88,7 +99,9 @@ def decode_image(frame: CameraFrame, size: int) -> np.ndarray:
     """RGB uint8 (size, size, 3) of a JPEG/PNG camera frame."""
     img = cv2.imdecode(np.frombuffer(frame.data, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
-        raise ConfigError(f"camera frame {frame.seq} ({frame.side}) does not decode as {frame.encoding}")
+        raise ConfigError(
+            f"camera frame {frame.seq} ({frame.side}) does not decode as {frame.encoding}"
+        )
     if img.shape[:2] != (size, size):
         img = cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
@@ -153,8 +166,9 @@ def _read_mcap(path: Path) -> dict[str, list]:
     return streams
 
 
-def _episode_arrays(streams: dict[str, list], cfg: ExportConfig,
-                    cal: LatencyCalibration) -> tuple[dict[str, np.ndarray] | None, str]:
+def _episode_arrays(
+    streams: dict[str, list], cfg: ExportConfig, cal: LatencyCalibration
+) -> tuple[dict[str, np.ndarray] | None, str]:
     """Time-aligned arrays of one episode, or None and the reason it is not valid."""
     cam = (WRIST_CAMERA if cfg.camera == "wrist" else ROBOT_CAMERA).name
     need = {f"{cam}_left", f"{cam}_right", KEYPOINTS.name, GRIPPER.name, LOWER_BODY.name}
@@ -185,10 +199,15 @@ def _episode_arrays(streams: dict[str, list], cfg: ExportConfig,
     if len(inside) == 0:
         return None, "streams do not overlap in time"
     j = np.clip(np.searchsorted(t_right, t_left[inside]), 1, len(t_right) - 1)
-    j = np.where(np.abs(t_right[j - 1] - t_left[inside]) <= np.abs(t_right[j] - t_left[inside]), j - 1, j)
+    j = np.where(
+        np.abs(t_right[j - 1] - t_left[inside]) <= np.abs(t_right[j] - t_left[inside]), j - 1, j
+    )
     paired = np.abs(t_right[j] - t_left[inside]) <= cfg.max_pair_skew_s * 1e9
     if paired.mean() < cfg.min_pair_fraction or paired.sum() < cfg.min_frames:
-        return None, f"only {paired.sum()} of {len(inside)} image pairs within {cfg.max_pair_skew_s * 1e3:.0f} ms"
+        return (
+            None,
+            f"only {paired.sum()} of {len(inside)} image pairs within {cfg.max_pair_skew_s * 1e3:.0f} ms",
+        )
     rows, rj = inside[paired], j[paired]
     t = t_left[rows]
     origin = t[0]
@@ -211,8 +230,12 @@ def export_recordings(cfg: ExportConfig, progress: bool = True) -> dict:
         raise ConfigError(f"camera {cfg.camera!r} is not valid; valid cameras: wrist, robot")
     cal = LatencyCalibration.load(cfg.calibration) if cfg.calibration else LatencyCalibration()
     report = {"kept": [], "skipped": {}}
-    attrs = {"num_keypoints": cfg.num_keypoints, "image_size": cfg.image_size, "camera": cfg.camera,
-             "calibration": cal.to_dict()}
+    attrs = {
+        "num_keypoints": cfg.num_keypoints,
+        "image_size": cfg.image_size,
+        "camera": cfg.camera,
+        "calibration": cal.to_dict(),
+    }
     writer = StoreWriter(cfg.out, cfg.chunk_len, overwrite=cfg.overwrite, attrs=attrs)
     for path in tqdm(cfg.recordings, desc="export", unit="episode", disable=not progress):
         streams = _read_mcap(Path(path))
@@ -240,18 +263,25 @@ class PolicyDataset(torch.utils.data.Dataset):
         episodes: Episode indices to draw from (all by default).
     """
 
-    def __init__(self, store: Store | str | Path, cfg: PolicyConfig, episodes: Sequence[int] | None = None):
+    def __init__(
+        self, store: Store | str | Path, cfg: PolicyConfig, episodes: Sequence[int] | None = None
+    ):
         self.store = store if isinstance(store, Store) else Store(store)
         self.cfg = cfg
         self.layout = ActionLayout(cfg.num_keypoints, cfg.horizon)
         k_store = self.store.arrays["kp_pos"][1][0]
         if k_store < cfg.num_keypoints:
-            raise ConfigError(f"store holds {k_store} keypoints, the policy wants {cfg.num_keypoints}")
+            raise ConfigError(
+                f"store holds {k_store} keypoints, the policy wants {cfg.num_keypoints}"
+            )
         n_ep = len(self.store.episode_ends)
         self.episodes = list(range(n_ep)) if episodes is None else list(episodes)
         starts, ends = self.store.episode_starts, self.store.episode_ends
-        self._rows = np.concatenate([np.arange(starts[e], ends[e]) for e in self.episodes]) \
-            if self.episodes else np.zeros(0, np.int64)
+        self._rows = (
+            np.concatenate([np.arange(starts[e], ends[e]) for e in self.episodes])
+            if self.episodes
+            else np.zeros(0, np.int64)
+        )
         ep_of_row = np.searchsorted(ends, np.arange(len(self.store)), side="right")
         self._start, self._end = starts[ep_of_row], ends[ep_of_row]
         k = cfg.num_keypoints
@@ -259,8 +289,11 @@ class PolicyDataset(torch.utils.data.Dataset):
         self._poses = transform(pos, mat_from_quat(quat))
         self._q_low = self.store.all("q_low").astype(np.float32)
         self._gripper = self.store.all("gripper")
-        self._actions = np.stack([self._action(int(r)) for r in self._rows]).astype(np.float32) \
-            if len(self._rows) else np.zeros((0, cfg.horizon, self.layout.dim), np.float32)
+        self._actions = (
+            np.stack([self._action(int(r)) for r in self._rows]).astype(np.float32)
+            if len(self._rows)
+            else np.zeros((0, cfg.horizon, self.layout.dim), np.float32)
+        )
 
     def _action(self, row: int) -> np.ndarray:
         fut = np.minimum(np.arange(row + 1, row + 1 + self.cfg.horizon), self._end[row] - 1)
@@ -294,8 +327,10 @@ class PolicyDataset(torch.utils.data.Dataset):
 
 def fit_normalizers(dataset: PolicyDataset) -> tuple[Normalizer, Normalizer]:
     """Action normalizer (translations and widths to [-1, 1], rotations unscaled) and q_low's."""
-    return (Normalizer.fit(dataset.actions, dataset.layout.scaled_mask, pin_narrow=True),
-            Normalizer.fit(dataset.q_low_rows()))
+    return (
+        Normalizer.fit(dataset.actions, dataset.layout.scaled_mask, pin_narrow=True),
+        Normalizer.fit(dataset.q_low_rows()),
+    )
 
 
 def split_episodes(n_episodes: int, val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
@@ -316,8 +351,16 @@ def main(argv: Iterable[str] | None = None) -> None:
         raise SystemExit(f"error: {err}") from None
     for path, reason in report["skipped"].items():
         print(f"skipped {path}: {reason}")
-    print(json.dumps({"kept": len(report["kept"]), "skipped": len(report["skipped"]), "rows": report["rows"],
-                      "out": cfg.out}))
+    print(
+        json.dumps(
+            {
+                "kept": len(report["kept"]),
+                "skipped": len(report["skipped"]),
+                "rows": report["rows"],
+                "out": cfg.out,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -20,7 +20,12 @@ from torch import nn
 from services.policy.action import ActionLayout
 from services.policy.config import PolicyConfig
 from services.policy.model.cnn import SmallCNN
-from services.policy.model.dinov2 import IMAGENET_MEAN, IMAGENET_STD, dinov2_vits14, load_dinov2_state_dict
+from services.policy.model.dinov2 import (
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    dinov2_vits14,
+    load_dinov2_state_dict,
+)
 from services.policy.model.unet import ConditionalUnet1D
 from services.policy.normalizer import Normalizer
 
@@ -32,11 +37,14 @@ Q_LOW_DIM = 15
 
 def cosine_alphas_cumprod(steps: int, max_beta: float = 0.999) -> torch.Tensor:
     """Cumulative alphas of the squared-cosine schedule (Nichol & Dhariwal; diffusers' squaredcos_cap_v2)."""
+
     def f(t: float) -> float:
         return math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
 
-    betas = torch.tensor([min(1 - f((i + 1) / steps) / f(i / steps), max_beta) for i in range(steps)],
-                         dtype=torch.float64)
+    betas = torch.tensor(
+        [min(1 - f((i + 1) / steps) / f(i / steps), max_beta) for i in range(steps)],
+        dtype=torch.float64,
+    )
     return torch.cumprod(1.0 - betas, dim=0)
 
 
@@ -55,8 +63,12 @@ class DiffusionPolicy(nn.Module):
         q_low_norm: Normalizer of the 15-D q_low.
     """
 
-    def __init__(self, cfg: PolicyConfig, action_norm: Normalizer | None = None,
-                 q_low_norm: Normalizer | None = None):
+    def __init__(
+        self,
+        cfg: PolicyConfig,
+        action_norm: Normalizer | None = None,
+        q_low_norm: Normalizer | None = None,
+    ):
         super().__init__()
         self.cfg = cfg
         self.layout = ActionLayout(cfg.num_keypoints, cfg.horizon)
@@ -76,16 +88,26 @@ class DiffusionPolicy(nn.Module):
         self.register_buffer("image_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1))
         self.register_buffer("image_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1))
         global_dim = NUM_CAMERAS * self.encoder.out_dim + cfg.q_low_history * Q_LOW_DIM
-        self.unet = ConditionalUnet1D(cfg.action_dim, global_dim, cfg.step_embed_dim, cfg.down_dims,
-                                      cfg.kernel_size, cfg.n_groups)
+        self.unet = ConditionalUnet1D(
+            cfg.action_dim,
+            global_dim,
+            cfg.step_embed_dim,
+            cfg.down_dims,
+            cfg.kernel_size,
+            cfg.n_groups,
+        )
         self.register_buffer("alphas_cumprod", cosine_alphas_cumprod(cfg.train_timesteps).float())
 
     # ------------------------------------------------------------------ normalizers
     def action_normalizer(self) -> Normalizer:
-        return Normalizer(self.action_scale.double().cpu().numpy(), self.action_offset.double().cpu().numpy())
+        return Normalizer(
+            self.action_scale.double().cpu().numpy(), self.action_offset.double().cpu().numpy()
+        )
 
     def q_low_normalizer(self) -> Normalizer:
-        return Normalizer(self.q_low_scale.double().cpu().numpy(), self.q_low_offset.double().cpu().numpy())
+        return Normalizer(
+            self.q_low_scale.double().cpu().numpy(), self.q_low_offset.double().cpu().numpy()
+        )
 
     # ------------------------------------------------------------------ observation
     def encode_obs(self, images: torch.Tensor, q_low: torch.Tensor) -> torch.Tensor:
@@ -103,14 +125,21 @@ class DiffusionPolicy(nn.Module):
         return torch.cat([feats, q.reshape(b, -1)], dim=-1)
 
     # ------------------------------------------------------------------ training
-    def loss(self, images: torch.Tensor, q_low: torch.Tensor, actions: torch.Tensor,
-             generator: torch.Generator | None = None) -> torch.Tensor:
+    def loss(
+        self,
+        images: torch.Tensor,
+        q_low: torch.Tensor,
+        actions: torch.Tensor,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
         """DDPM denoising loss on normalized actions (B, H, D): MSE of the predicted noise
         (``epsilon``) or of the predicted clean chunk (``sample``)."""
         cond = self.encode_obs(images, q_low)
         x0 = actions.float() * self.action_scale + self.action_offset
         noise = torch.randn(x0.shape, generator=generator, device=x0.device)
-        t = torch.randint(0, self.cfg.train_timesteps, (x0.shape[0],), generator=generator, device=x0.device)
+        t = torch.randint(
+            0, self.cfg.train_timesteps, (x0.shape[0],), generator=generator, device=x0.device
+        )
         a = self.alphas_cumprod[t].view(-1, 1, 1)
         noisy = a.sqrt() * x0 + (1 - a).sqrt() * noise
         target = noise if self.cfg.prediction_type == "epsilon" else x0
@@ -118,20 +147,31 @@ class DiffusionPolicy(nn.Module):
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
-    def sample(self, images: torch.Tensor, q_low: torch.Tensor, steps: int | None = None,
-               generator: torch.Generator | None = None) -> torch.Tensor:
+    def sample(
+        self,
+        images: torch.Tensor,
+        q_low: torch.Tensor,
+        steps: int | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
         """Denoised, unnormalized action chunks (B, H, D) by DDIM with ``steps`` steps."""
         steps = steps or self.cfg.inference_steps
         cond = self.encode_obs(images, q_low)
         b = cond.shape[0]
-        x = torch.randn((b, self.cfg.horizon, self.cfg.action_dim), generator=generator, device=cond.device)
+        x = torch.randn(
+            (b, self.cfg.horizon, self.cfg.action_dim), generator=generator, device=cond.device
+        )
         ts = ddim_timesteps(self.cfg.train_timesteps, steps)
         ac = self.alphas_cumprod
         for i, t in enumerate(ts):
             out = self.unet(x, torch.full((b,), t, device=x.device, dtype=torch.long), cond)
             a_t = ac[t]
             a_prev = ac[ts[i + 1]] if i + 1 < len(ts) else torch.ones((), device=x.device)
-            x0 = (x - (1 - a_t).sqrt() * out) / a_t.sqrt() if self.cfg.prediction_type == "epsilon" else out
+            x0 = (
+                (x - (1 - a_t).sqrt() * out) / a_t.sqrt()
+                if self.cfg.prediction_type == "epsilon"
+                else out
+            )
             x0 = x0.clamp(-1.0, 1.0)
             eps = (x - a_t.sqrt() * x0) / (1 - a_t).sqrt()
             x = a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * eps

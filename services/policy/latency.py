@@ -57,13 +57,17 @@ class LatencyCalibration:
     def load(cls, path: str | Path) -> LatencyCalibration:
         path = Path(path)
         if not path.is_file():
-            raise ConfigError(f"latency calibration {path} does not exist; write one with "
-                              "`python -m services.policy.calibrate`")
+            raise ConfigError(
+                f"latency calibration {path} does not exist; write one with "
+                "`python -m services.policy.calibrate`"
+            )
         data = json.loads(path.read_text())
         known = {f.name for f in fields(cls)}
         unknown = set(data) - known - {"notes"}
         if unknown:
-            raise ConfigError(f"{path}: unknown latencies {sorted(unknown)}; valid: {', '.join(sorted(known))}")
+            raise ConfigError(
+                f"{path}: unknown latencies {sorted(unknown)}; valid: {', '.join(sorted(known))}"
+            )
         return cls(**{k: float(v) for k, v in data.items() if k in known})
 
     def save(self, path: str | Path, notes: str = "") -> Path:
@@ -95,8 +99,15 @@ class ScheduledChunk:
     dropped: int
 
 
-def schedule_steps(t_obs_ns: int, horizon: int, dt_s: float, now_ns: int, robot_action_s: float,
-                   max_steps: int | None = None, exec_margin_s: float = 0.0) -> ScheduledChunk:
+def schedule_steps(
+    t_obs_ns: int,
+    horizon: int,
+    dt_s: float,
+    now_ns: int,
+    robot_action_s: float,
+    max_steps: int | None = None,
+    exec_margin_s: float = 0.0,
+) -> ScheduledChunk:
     """Latency-matched schedule of a chunk (see the module docstring).
 
     Args:

@@ -28,13 +28,20 @@ class Normalizer:
         self.scale = np.asarray(scale, dtype=np.float64)
         self.offset = np.asarray(offset, dtype=np.float64)
         if self.scale.shape != self.offset.shape or self.scale.ndim != 1:
-            raise ConfigError(f"normalizer scale {self.scale.shape} and offset {self.offset.shape} must be equal 1-D")
+            raise ConfigError(
+                f"normalizer scale {self.scale.shape} and offset {self.offset.shape} must be equal 1-D"
+            )
         if np.any(self.scale == 0) or not np.all(np.isfinite(self.scale)):
             raise ConfigError("normalizer scale must be finite and non-zero")
 
     @classmethod
-    def fit(cls, data: np.ndarray, mask: np.ndarray | None = None, range_eps: float = 1e-4,
-            pin_narrow: bool = False) -> Normalizer:
+    def fit(
+        cls,
+        data: np.ndarray,
+        mask: np.ndarray | None = None,
+        range_eps: float = 1e-4,
+        pin_narrow: bool = False,
+    ) -> Normalizer:
         """Fit on samples (..., D): masked dims map [min, max] to [-1, 1].
 
         A dim whose range is below ``range_eps`` is centred and, by default, left unscaled
@@ -48,7 +55,9 @@ class Normalizer:
         lo, hi = flat.min(axis=0), flat.max(axis=0)
         span = hi - lo
         wide = span >= range_eps
-        scale = np.where(wide, 2.0 / np.where(wide, span, 1.0), 2.0 / range_eps if pin_narrow else 1.0)
+        scale = np.where(
+            wide, 2.0 / np.where(wide, span, 1.0), 2.0 / range_eps if pin_narrow else 1.0
+        )
         offset = np.where(wide, -1.0 - lo * scale, -(lo + hi) / 2.0 * scale)
         return cls(np.where(mask, scale, 1.0), np.where(mask, offset, 0.0))
 
@@ -63,18 +72,23 @@ class Normalizer:
     def normalize(self, x):
         """Works on numpy arrays and torch tensors (..., D)."""
         if isinstance(x, torch.Tensor):
-            return x * torch.as_tensor(self.scale, dtype=x.dtype, device=x.device) + \
-                torch.as_tensor(self.offset, dtype=x.dtype, device=x.device)
+            return x * torch.as_tensor(
+                self.scale, dtype=x.dtype, device=x.device
+            ) + torch.as_tensor(self.offset, dtype=x.dtype, device=x.device)
         return np.asarray(x, dtype=np.float64) * self.scale + self.offset
 
     def unnormalize(self, x):
         if isinstance(x, torch.Tensor):
-            return (x - torch.as_tensor(self.offset, dtype=x.dtype, device=x.device)) / \
-                torch.as_tensor(self.scale, dtype=x.dtype, device=x.device)
+            return (
+                x - torch.as_tensor(self.offset, dtype=x.dtype, device=x.device)
+            ) / torch.as_tensor(self.scale, dtype=x.dtype, device=x.device)
         return (np.asarray(x, dtype=np.float64) - self.offset) / self.scale
 
     def state_dict(self) -> dict[str, torch.Tensor]:
-        return {"scale": torch.from_numpy(self.scale.copy()), "offset": torch.from_numpy(self.offset.copy())}
+        return {
+            "scale": torch.from_numpy(self.scale.copy()),
+            "offset": torch.from_numpy(self.offset.copy()),
+        }
 
     @classmethod
     def from_state_dict(cls, state: dict[str, torch.Tensor]) -> Normalizer:

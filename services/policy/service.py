@@ -78,8 +78,13 @@ class PolicyService:
         calibration: Latencies (default: ``cfg.calibration`` or zeros).
     """
 
-    def __init__(self, cfg: ServiceConfig, policy=None, fk: FK | None = None,
-                 calibration: LatencyCalibration | None = None):
+    def __init__(
+        self,
+        cfg: ServiceConfig,
+        policy=None,
+        fk: FK | None = None,
+        calibration: LatencyCalibration | None = None,
+    ):
         from services.policy.train import load_policy, resolve_device
 
         self.cfg = cfg
@@ -89,7 +94,9 @@ class PolicyService:
         self.policy = (policy or load_policy(cfg.checkpoint, self.device)).eval()
         self.pcfg = self.policy.cfg
         self.fk = fk or robot_fk(self.pcfg.num_keypoints)
-        self.cal = calibration or (LatencyCalibration.load(cfg.calibration) if cfg.calibration else LatencyCalibration())
+        self.cal = calibration or (
+            LatencyCalibration.load(cfg.calibration) if cfg.calibration else LatencyCalibration()
+        )
         self.steps = cfg.inference_steps or self.pcfg.inference_steps
         self.gen = torch.Generator(device=self.device).manual_seed(cfg.seed)
         self._states: collections.deque[RobotState] = collections.deque(maxlen=400)
@@ -105,41 +112,72 @@ class PolicyService:
     def predict(self, left: CameraFrame, right: CameraFrame, state: RobotState) -> ActionChunk:
         """One chunk from an observation (raises StaleError / ObservationError to refuse)."""
         now = now_ns()
-        t_obs = left.stamp_ns - int(self.cal.camera_s * 1e9) if self.cfg.correct_camera_stamps else left.stamp_ns
-        for what, stamp in (("left image", t_obs), ("right image", right.stamp_ns), ("robot state", state.stamp_ns)):
+        t_obs = (
+            left.stamp_ns - int(self.cal.camera_s * 1e9)
+            if self.cfg.correct_camera_stamps
+            else left.stamp_ns
+        )
+        for what, stamp in (
+            ("left image", t_obs),
+            ("right image", right.stamp_ns),
+            ("robot state", state.stamp_ns),
+        ):
             age = (now - stamp) * 1e-9
             if age > self.cfg.max_obs_age_s:
                 raise StaleError(f"{what} (by stamp)", age, self.cfg.max_obs_age_s)
         skew = abs(left.stamp_ns - right.stamp_ns) * 1e-9
         if skew > self.cfg.max_pair_skew_s:
-            raise ObservationError(f"left/right images are {skew * 1e3:.1f} ms apart "
-                                   f"(max {self.cfg.max_pair_skew_s * 1e3:.1f} ms); not a synchronized pair")
+            raise ObservationError(
+                f"left/right images are {skew * 1e3:.1f} ms apart "
+                f"(max {self.cfg.max_pair_skew_s * 1e3:.1f} ms); not a synchronized pair"
+            )
         with self._lock:
             states = list(self._states) or [state]
         t_hist = history_stamps_ns(t_obs, self.pcfg.q_low_history, self.pcfg.step_dt_s)
         stamps = np.array([s.stamp_ns for s in states], np.int64)
         q_low = np.stack([np.asarray(s.q)[list(LOWER_BODY_INDICES)] for s in states])
         order = np.argsort(stamps, kind="stable")
-        q_hist = interp_linear((stamps[order] - t_obs) * 1e-9, q_low[order], (t_hist - t_obs) * 1e-9)
+        q_hist = interp_linear(
+            (stamps[order] - t_obs) * 1e-9, q_low[order], (t_hist - t_obs) * 1e-9
+        )
         size = self.pcfg.image_size
-        images = np.stack([decode_image(left, size), decode_image(right, size)]).transpose(0, 3, 1, 2)
+        images = np.stack([decode_image(left, size), decode_image(right, size)]).transpose(
+            0, 3, 1, 2
+        )
         t0 = time.perf_counter()
-        actions = self.policy.sample(torch.from_numpy(np.ascontiguousarray(images))[None].to(self.device),
-                                     torch.from_numpy(q_hist).float()[None].to(self.device),
-                                     steps=self.steps, generator=self.gen)[0].double().cpu().numpy()
+        actions = (
+            self.policy.sample(
+                torch.from_numpy(np.ascontiguousarray(images))[None].to(self.device),
+                torch.from_numpy(q_hist).float()[None].to(self.device),
+                steps=self.steps,
+                generator=self.gen,
+            )[0]
+            .double()
+            .cpu()
+            .numpy()
+        )
         self.last_inference_ms = (time.perf_counter() - t0) * 1e3
         current = self.fk(state)
         targets, widths = decode_chunk(current, actions)
-        sched = schedule_steps(t_obs, self.pcfg.horizon, self.pcfg.step_dt_s, now_ns(), self.cal.robot_action_s)
+        sched = schedule_steps(
+            t_obs, self.pcfg.horizon, self.pcfg.step_dt_s, now_ns(), self.cal.robot_action_s
+        )
         self.stats["dropped_steps"] += sched.dropped
         if len(sched.keep) == 0:
-            raise ObservationError(f"chunk ready after all {self.pcfg.horizon} steps were due "
-                                   f"(inference {self.last_inference_ms:.0f} ms); lower inference_steps")
+            raise ObservationError(
+                f"chunk ready after all {self.pcfg.horizon} steps were due "
+                f"(inference {self.last_inference_ms:.0f} ms); lower inference_steps"
+            )
         keep = sched.keep
         pel_pos, pel_quat = pelvis_world(state)
         return ActionChunk(
-            stamp_ns=t_obs, pos_m=targets[keep, :, :3, 3], quat=quat_from_mat(targets[keep, :, :3, :3]),
-            gripper_width_m=widths[keep], step_stamps_ns=sched.send_ns, pelvis_pos_m=pel_pos, pelvis_quat=pel_quat,
+            stamp_ns=t_obs,
+            pos_m=targets[keep, :, :3, 3],
+            quat=quat_from_mat(targets[keep, :, :3, :3]),
+            gripper_width_m=widths[keep],
+            step_stamps_ns=sched.send_ns,
+            pelvis_pos_m=pel_pos,
+            pelvis_quat=pel_quat,
         )
 
     # ------------------------------------------------------------------ loop
@@ -152,7 +190,9 @@ class PolicyService:
             # reading both "latest" separately can straddle the arrival of a new pair.
             right_frames: collections.deque[CameraFrame] = collections.deque(maxlen=8)
             left_sub = bus.subscriber(ROBOT_CAMERA, newest_only=True, side="left")
-            right_sub = bus.subscriber(ROBOT_CAMERA, callback=right_frames.append, newest_only=True, side="right")
+            right_sub = bus.subscriber(
+                ROBOT_CAMERA, callback=right_frames.append, newest_only=True, side="right"
+            )
             state_sub = bus.subscriber(ROBOT_STATE, callback=self.on_state)
             pub = bus.publisher(ACTION_CHUNK)
             errors: collections.Counter[str] = collections.Counter()
@@ -161,7 +201,9 @@ class PolicyService:
             while not stop.is_set():
                 try:
                     left = left_sub.latest(cfg.max_obs_age_s)
-                    right_sub.latest(cfg.max_obs_age_s)  # raises StaleError when the right camera is silent
+                    right_sub.latest(
+                        cfg.max_obs_age_s
+                    )  # raises StaleError when the right camera is silent
                     right = min(list(right_frames), key=lambda f: abs(f.stamp_ns - left.stamp_ns))
                     state = state_sub.latest(cfg.max_obs_age_s)
                     chunk = self.predict(left, right, state)
@@ -177,11 +219,21 @@ class PolicyService:
                     errors[type(err).__name__] += 1
                     self.stats["refused"] += 1
                 bus.heartbeat(
-                    state_name, force=True, last_error=last_error, errors=dict(errors),
-                    rates_hz={"chunks": pub.rate.rate_hz(), "robot_state": state_sub.rate.rate_hz(),
-                              "camera_left": left_sub.rate.rate_hz()},
+                    state_name,
+                    force=True,
+                    last_error=last_error,
+                    errors=dict(errors),
+                    rates_hz={
+                        "chunks": pub.rate.rate_hz(),
+                        "robot_state": state_sub.rate.rate_hz(),
+                        "camera_left": left_sub.rate.rate_hz(),
+                    },
                     latencies_ms={"inference": self.last_inference_ms},
-                    info={**self.stats, "executed_steps": cfg.executed_steps, "ddim_steps": self.steps},
+                    info={
+                        **self.stats,
+                        "executed_steps": cfg.executed_steps,
+                        "ddim_steps": self.steps,
+                    },
                 )
                 if max_chunks is not None and self.stats["chunks"] >= max_chunks:
                     break

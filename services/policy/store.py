@@ -35,10 +35,18 @@ class StoreWriter:
         chunk_len: Rows per chunk file.
     """
 
-    def __init__(self, path: str | Path, chunk_len: int = 64, overwrite: bool = False, attrs: dict | None = None):
+    def __init__(
+        self,
+        path: str | Path,
+        chunk_len: int = 64,
+        overwrite: bool = False,
+        attrs: dict | None = None,
+    ):
         self.path = Path(path)
         if (self.path / "meta.json").exists() and not overwrite:
-            raise ConfigError(f"{self.path} already holds a store; pass overwrite=True or choose another path")
+            raise ConfigError(
+                f"{self.path} already holds a store; pass overwrite=True or choose another path"
+            )
         self.path.mkdir(parents=True, exist_ok=True)
         self.chunk_len = chunk_len
         self.attrs = dict(attrs or {})
@@ -52,9 +60,13 @@ class StoreWriter:
         """Append one episode: arrays with the same number of rows (timesteps)."""
         lengths = {len(a) for a in arrays.values()}
         if len(lengths) != 1:
-            raise ConfigError(f"episode arrays differ in length: { {k: len(v) for k, v in arrays.items()} }")
+            raise ConfigError(
+                f"episode arrays differ in length: { {k: len(v) for k, v in arrays.items()} }"
+            )
         if self._specs and set(arrays) != set(self._specs):
-            raise ConfigError(f"episode arrays {sorted(arrays)} differ from the store's {sorted(self._specs)}")
+            raise ConfigError(
+                f"episode arrays {sorted(arrays)} differ from the store's {sorted(self._specs)}"
+            )
         for name, arr in arrays.items():
             arr = np.ascontiguousarray(arr)
             spec = {"dtype": arr.dtype.str, "shape": list(arr.shape[1:])}
@@ -73,8 +85,8 @@ class StoreWriter:
             n_full = len(buf) // self.chunk_len
             (self.path / name).mkdir(exist_ok=True)
             for i in range(n_full):
-                self._write(name, buf[i * self.chunk_len:(i + 1) * self.chunk_len])
-            rest = buf[n_full * self.chunk_len:]
+                self._write(name, buf[i * self.chunk_len : (i + 1) * self.chunk_len])
+            rest = buf[n_full * self.chunk_len :]
             if final and len(rest):
                 self._write(name, rest)
                 rest = rest[:0]
@@ -87,8 +99,14 @@ class StoreWriter:
 
     def close(self) -> Path:
         self._flush(final=True)
-        meta = {"format": FORMAT, "version": 1, "chunk_len": self.chunk_len, "episode_ends": self.episode_ends,
-                "arrays": self._specs, "attrs": self.attrs}
+        meta = {
+            "format": FORMAT,
+            "version": 1,
+            "chunk_len": self.chunk_len,
+            "episode_ends": self.episode_ends,
+            "arrays": self._specs,
+            "attrs": self.attrs,
+        }
         (self.path / "meta.json").write_text(json.dumps(meta, indent=1))
         return self.path
 
@@ -107,14 +125,18 @@ class Store:
         self.path = Path(path)
         meta_path = self.path / "meta.json"
         if not meta_path.is_file():
-            raise ConfigError(f"{self.path} is not a store (no meta.json); export one with "
-                              "`python -m services.policy.dataset`")
+            raise ConfigError(
+                f"{self.path} is not a store (no meta.json); export one with "
+                "`python -m services.policy.dataset`"
+            )
         meta = json.loads(meta_path.read_text())
         if meta.get("format") != FORMAT:
             raise ConfigError(f"{meta_path} has format {meta.get('format')!r}, expected {FORMAT!r}")
         self.chunk_len = int(meta["chunk_len"])
         self.episode_ends = np.asarray(meta["episode_ends"], dtype=np.int64)
-        self.arrays = {k: (np.dtype(v["dtype"]), tuple(v["shape"])) for k, v in meta["arrays"].items()}
+        self.arrays = {
+            k: (np.dtype(v["dtype"]), tuple(v["shape"])) for k, v in meta["arrays"].items()
+        }
         self.attrs = meta.get("attrs", {})
         self._cache: OrderedDict[tuple[str, int], np.ndarray] = OrderedDict()
         self._cache_chunks = cache_chunks
@@ -139,10 +161,18 @@ class Store:
 
     def get(self, name: str, rows) -> np.ndarray:
         if name not in self.arrays:
-            raise ConfigError(f"array {name!r} is not in {self.path}; arrays: {', '.join(sorted(self.arrays))}")
+            raise ConfigError(
+                f"array {name!r} is not in {self.path}; arrays: {', '.join(sorted(self.arrays))}"
+            )
         if isinstance(rows, (int, np.integer)):
-            return np.array(self._chunk(name, int(rows) // self.chunk_len)[int(rows) % self.chunk_len])
-        idx = np.arange(len(self))[rows] if isinstance(rows, slice) else np.asarray(rows, dtype=np.int64)
+            return np.array(
+                self._chunk(name, int(rows) // self.chunk_len)[int(rows) % self.chunk_len]
+            )
+        idx = (
+            np.arange(len(self))[rows]
+            if isinstance(rows, slice)
+            else np.asarray(rows, dtype=np.int64)
+        )
         dtype, shape = self.arrays[name]
         out = np.empty((len(idx), *shape), dtype=dtype)
         for i, r in enumerate(idx):
@@ -152,5 +182,8 @@ class Store:
     def all(self, name: str) -> np.ndarray:
         """A whole (small) array in memory, e.g. keypoints or q_low."""
         n_chunks = -(-len(self) // self.chunk_len)
-        return np.concatenate([np.asarray(self._chunk(name, i)) for i in range(n_chunks)]) if len(self) else \
-            np.empty((0, *self.arrays[name][1]), self.arrays[name][0])
+        return (
+            np.concatenate([np.asarray(self._chunk(name, i)) for i in range(n_chunks)])
+            if len(self)
+            else np.empty((0, *self.arrays[name][1]), self.arrays[name][0])
+        )

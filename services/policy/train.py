@@ -35,31 +35,47 @@ def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(f"device {name!r} asked for but CUDA is not available; valid here: cpu, auto")
+        raise ConfigError(
+            f"device {name!r} asked for but CUDA is not available; valid here: cpu, auto"
+        )
     return torch.device(name)
 
 
-def collate(samples: list[dict[str, torch.Tensor]], device: torch.device) -> dict[str, torch.Tensor]:
-    return {k: torch.stack([s[k] for s in samples]).to(device, non_blocking=True) for k in samples[0]}
+def collate(
+    samples: list[dict[str, torch.Tensor]], device: torch.device
+) -> dict[str, torch.Tensor]:
+    return {
+        k: torch.stack([s[k] for s in samples]).to(device, non_blocking=True) for k in samples[0]
+    }
 
 
 def load_checkpoint(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():
-        raise ConfigError(f"checkpoint {path} does not exist; train one with `python -m services.policy.train`")
+        raise ConfigError(
+            f"checkpoint {path} does not exist; train one with `python -m services.policy.train`"
+        )
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
     if ckpt.get("format") != CKPT_FORMAT:
-        raise ConfigError(f"{path} is not a policy checkpoint (format {ckpt.get('format')!r}, expected {CKPT_FORMAT})")
+        raise ConfigError(
+            f"{path} is not a policy checkpoint (format {ckpt.get('format')!r}, expected {CKPT_FORMAT})"
+        )
     return ckpt
 
 
-def load_policy(path: str | Path, device: str | torch.device = "cpu", use_ema: bool = True) -> DiffusionPolicy:
+def load_policy(
+    path: str | Path, device: str | torch.device = "cpu", use_ema: bool = True
+) -> DiffusionPolicy:
     """The trained policy (EMA weights by default) in eval mode."""
     ckpt = load_checkpoint(path)
     pcfg = from_dict(PolicyConfig, ckpt["config"]["policy"])
     pcfg = dataclasses.replace(pcfg, dinov2_weights=None)  # the checkpoint holds every weight
     norms = ckpt["normalizers"]
-    model = DiffusionPolicy(pcfg, Normalizer.from_state_dict(norms["action"]), Normalizer.from_state_dict(norms["q_low"]))
+    model = DiffusionPolicy(
+        pcfg,
+        Normalizer.from_state_dict(norms["action"]),
+        Normalizer.from_state_dict(norms["q_low"]),
+    )
     model.load_state_dict(ckpt["ema"]["model"] if use_ema else ckpt["model"])
     return model.to(resolve_device(str(device)) if isinstance(device, str) else device).eval()
 
@@ -111,8 +127,12 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     enc = [p for p in model.encoder.parameters() if p.requires_grad]
     enc_ids = {id(p) for p in enc}
     rest = [p for p in model.parameters() if p.requires_grad and id(p) not in enc_ids]
-    enc_scale = cfg.encoder_lr_scale if cfg.policy.encoder != "cnn" else 1.0  # the CNN trains from scratch
-    groups = [{"params": rest, "lr_scale": 1.0}] + ([{"params": enc, "lr_scale": enc_scale}] if enc else [])
+    enc_scale = (
+        cfg.encoder_lr_scale if cfg.policy.encoder != "cnn" else 1.0
+    )  # the CNN trains from scratch
+    groups = [{"params": rest, "lr_scale": 1.0}] + (
+        [{"params": enc, "lr_scale": enc_scale}] if enc else []
+    )
     opt = torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.95, 0.999), weight_decay=cfg.weight_decay)
     step = 0
     if ckpt is not None:
@@ -124,13 +144,22 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     cfg_dict = dataclasses.asdict(cfg)
 
     def checkpoint(at: int) -> None:
-        state = {"format": CKPT_FORMAT, "config": cfg_dict, "step": at, "model": model.state_dict(),
-                 "ema": ema.state_dict(), "optimizer": opt.state_dict(), "normalizers": norms}
+        state = {
+            "format": CKPT_FORMAT,
+            "config": cfg_dict,
+            "step": at,
+            "model": model.state_dict(),
+            "ema": ema.state_dict(),
+            "optimizer": opt.state_dict(),
+            "normalizers": norms,
+        }
         _save(last, state)
 
     val_batch = None
     if val_ds is not None and len(val_ds):
-        idx = torch.randperm(len(val_ds), generator=torch.Generator().manual_seed(cfg.seed))[: cfg.batch_size]
+        idx = torch.randperm(len(val_ds), generator=torch.Generator().manual_seed(cfg.seed))[
+            : cfg.batch_size
+        ]
         val_batch = collate([val_ds[int(i)] for i in idx], device)
     metrics_path = out / "metrics.jsonl"
     n = len(train_ds)
@@ -143,7 +172,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     while step < cfg.steps:
         epoch, k = divmod(step, per_epoch)
         order = _epoch_order(n, cfg.seed, epoch)
-        idx = order[k * cfg.batch_size:(k + 1) * cfg.batch_size]
+        idx = order[k * cfg.batch_size : (k + 1) * cfg.batch_size]
         batch = collate([train_ds[int(i)] for i in idx], device)
         gen = torch.Generator(device=device).manual_seed(cfg.seed * 1_000_003 + step)
         factor = _lr_factor(step, cfg.steps, cfg.warmup_steps)
@@ -160,13 +189,23 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             first_losses.append(float(loss.detach()))
         bar.update(1)
         if step % cfg.log_every == 0 or step == cfg.steps:
-            rec = {"step": step, "loss": float(np.mean(losses[-cfg.log_every:])), "lr": cfg.lr * factor,
-                   "elapsed_s": round(time.monotonic() - t0, 2)}
+            rec = {
+                "step": step,
+                "loss": float(np.mean(losses[-cfg.log_every :])),
+                "lr": cfg.lr * factor,
+                "elapsed_s": round(time.monotonic() - t0, 2),
+            }
             if val_batch is not None:
                 with torch.no_grad():
                     vg = torch.Generator(device=device).manual_seed(cfg.seed)
-                    rec["val_loss"] = float(ema.model.loss(val_batch["images"], val_batch["q_low"],
-                                                           val_batch["action"], generator=vg))
+                    rec["val_loss"] = float(
+                        ema.model.loss(
+                            val_batch["images"],
+                            val_batch["q_low"],
+                            val_batch["action"],
+                            generator=vg,
+                        )
+                    )
             bar.set_postfix(loss=f"{rec['loss']:.4f}")
             with open(metrics_path, "a") as fh:
                 fh.write(json.dumps(rec) + "\n")
@@ -175,10 +214,12 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     bar.close()
     window = max(1, min(50, len(losses) // 4)) if losses else 1
     return {
-        "steps": step, "checkpoint": str(last),
+        "steps": step,
+        "checkpoint": str(last),
         "first_loss": float(np.mean(first_losses)) if first_losses else float("nan"),
         "final_loss": float(np.mean(losses[-window:])) if losses else float("nan"),
-        "train_samples": n, "val_samples": len(val_ds) if val_ds is not None else 0,
+        "train_samples": n,
+        "val_samples": len(val_ds) if val_ds is not None else 0,
     }
 
 

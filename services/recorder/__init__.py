@@ -9,25 +9,56 @@ import importlib
 from typing import Any
 
 __all__ = [
-    "EpisodeReport", "ExportResult", "FoxgloveConfig", "RecordedMessage", "Recorder", "RecorderCommandError",
-    "RecorderConfig", "Recording", "ReplayConfig", "ReplayResult", "ValidityConfig", "ValidityReport",
-    "check_episode", "check_files", "export_foxglove", "read_recording", "recorder_command", "recover", "replay",
+    "EpisodeReport",
+    "ExportResult",
+    "FoxgloveConfig",
+    "RecordedMessage",
+    "Recorder",
+    "RecorderCommandError",
+    "RecorderConfig",
+    "Recording",
+    "ReplayConfig",
+    "ReplayResult",
+    "ValidityConfig",
+    "ValidityReport",
+    "check_episode",
+    "check_files",
+    "export_foxglove",
+    "read_recording",
+    "recorder_command",
+    "recover",
+    "replay",
     "run",
 ]
 
 _WHERE = {
-    "RecordedMessage": "reader", "Recording": "reader", "read_recording": "reader",
-    "Recorder": "service", "RecorderConfig": "service", "run": "service",
-    "RecorderCommandError": "control", "recorder_command": "control",
-    "recover": "recovery", "ReplayConfig": "replay", "ReplayResult": "replay", "replay": "replay",
-    "EpisodeReport": "validity", "ValidityConfig": "validity", "ValidityReport": "validity",
-    "check_episode": "validity", "check_files": "validity",
-    "ExportResult": "foxglove", "FoxgloveConfig": "foxglove", "export_foxglove": "foxglove",
+    "RecordedMessage": "reader",
+    "Recording": "reader",
+    "read_recording": "reader",
+    "Recorder": "service",
+    "RecorderConfig": "service",
+    "run": "service",
+    "RecorderCommandError": "control",
+    "recorder_command": "control",
+    "recover": "recovery",
+    "ReplayConfig": "replay",
+    "ReplayResult": "replay",
+    "replay": "replay",
+    "EpisodeReport": "validity",
+    "ValidityConfig": "validity",
+    "ValidityReport": "validity",
+    "check_episode": "validity",
+    "check_files": "validity",
+    "ExportResult": "foxglove",
+    "FoxgloveConfig": "foxglove",
+    "export_foxglove": "foxglove",
 }
 _RENAMED = {"export_foxglove": "export"}
 
 
 def __getattr__(name: str) -> Any:
     if name in _WHERE:
-        return getattr(importlib.import_module(f"services.recorder.{_WHERE[name]}"), _RENAMED.get(name, name))
+        return getattr(
+            importlib.import_module(f"services.recorder.{_WHERE[name]}"), _RENAMED.get(name, name)
+        )
     raise AttributeError(f"module 'services.recorder' has no attribute {name!r}")

@@ -30,8 +30,9 @@ class RecorderCommandError(BifrostError):
     """The recorder refused a command, or did not answer."""
 
 
-def recorder_command(session: zenoh.Session, robot_id: str, cmd: str, *, timeout_s: float = 5.0,
-                     **fields: Any) -> dict:
+def recorder_command(
+    session: zenoh.Session, robot_id: str, cmd: str, *, timeout_s: float = 5.0, **fields: Any
+) -> dict:
     """Send one command to the recorder of ``robot_id`` and return its JSON reply.
 
     Raises:
@@ -39,16 +40,24 @@ def recorder_command(session: zenoh.Session, robot_id: str, cmd: str, *, timeout
             or the recorder replied with an error.
     """
     if cmd not in COMMANDS:
-        raise RecorderCommandError(f"recorder command {cmd!r} does not exist; valid commands: {', '.join(COMMANDS)}")
+        raise RecorderCommandError(
+            f"recorder command {cmd!r} does not exist; valid commands: {', '.join(COMMANDS)}"
+        )
     key = recorder_control_key(robot_id)
     payload = json.dumps({"cmd": cmd, **fields})
     replies = session.get(key, payload=payload, timeout=timeout_s)
     for reply in replies:
         if reply.ok is None:
-            raise RecorderCommandError(f"recorder at {key} answered an error: {reply.err.payload.to_string()}")
+            raise RecorderCommandError(
+                f"recorder at {key} answered an error: {reply.err.payload.to_string()}"
+            )
         answer = json.loads(reply.ok.payload.to_string())
         if not answer.get("ok"):
-            raise RecorderCommandError(f"recorder refused {cmd!r}: {answer.get('error', 'no reason given')}")
+            raise RecorderCommandError(
+                f"recorder refused {cmd!r}: {answer.get('error', 'no reason given')}"
+            )
         return answer
-    raise RecorderCommandError(f"no recorder answered at {key} within {timeout_s} s; is `python -m services.recorder` "
-                               f"running with robot_id={robot_id!r}?")
+    raise RecorderCommandError(
+        f"no recorder answered at {key} within {timeout_s} s; is `python -m services.recorder` "
+        f"running with robot_id={robot_id!r}?"
+    )

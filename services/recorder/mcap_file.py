@@ -22,7 +22,11 @@ from services.recorder.schema import MESSAGE_ENCODING, SCHEMA_ENCODING, schema_d
 __all__ = ["COMPRESSIONS", "McapFile", "PART_SUFFIX"]
 
 PART_SUFFIX = ".part"
-COMPRESSIONS = {"none": CompressionType.NONE, "zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}
+COMPRESSIONS = {
+    "none": CompressionType.NONE,
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+}
 
 
 class McapFile:
@@ -36,15 +40,27 @@ class McapFile:
         fsync: Also ``fsync`` at each flush (survives power loss, costs disk latency).
     """
 
-    def __init__(self, path: str | os.PathLike, *, chunk_size: int = 256 * 1024, compression: str = "none",
-                 fsync: bool = False, profile: str = "bifrost", library: str = "bifrost-recorder"):
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        *,
+        chunk_size: int = 256 * 1024,
+        compression: str = "none",
+        fsync: bool = False,
+        profile: str = "bifrost",
+        library: str = "bifrost-recorder",
+    ):
         if compression not in COMPRESSIONS:
-            raise ConfigError(f"compression {compression!r} is not valid; valid: {', '.join(COMPRESSIONS)}")
+            raise ConfigError(
+                f"compression {compression!r} is not valid; valid: {', '.join(COMPRESSIONS)}"
+            )
         self.path = Path(path)
         self.part_path = self.path.with_name(self.path.name + PART_SUFFIX)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._fh = open(self.part_path, "wb", buffering=1024 * 1024)
-        self._writer = Writer(self._fh, chunk_size=chunk_size, compression=COMPRESSIONS[compression])
+        self._writer = Writer(
+            self._fh, chunk_size=chunk_size, compression=COMPRESSIONS[compression]
+        )
         self._writer.start(profile=profile, library=library)
         self._fsync = fsync
         self._schemas: dict[str, int] = {}
@@ -60,7 +76,9 @@ class McapFile:
         sid = self._schemas.get(name)
         if sid is None:
             if name:
-                sid = self._writer.register_schema(name=name, encoding=SCHEMA_ENCODING, data=schema_data(name))
+                sid = self._writer.register_schema(
+                    name=name, encoding=SCHEMA_ENCODING, data=schema_data(name)
+                )
             else:
                 sid = 0  # rejected payloads: no schema
             self._schemas[name] = sid
@@ -71,15 +89,26 @@ class McapFile:
         cid = self._channels.get(topic)
         if cid is None:
             encoding = MESSAGE_ENCODING if schema else "application/octet-stream"
-            cid = self._writer.register_channel(topic=topic, message_encoding=encoding,
-                                                schema_id=self._schema_id(schema), metadata=metadata or {})
+            cid = self._writer.register_channel(
+                topic=topic,
+                message_encoding=encoding,
+                schema_id=self._schema_id(schema),
+                metadata=metadata or {},
+            )
             self._channels[topic] = cid
         return cid
 
     # ------------------------------------------------------------------ data
-    def write(self, channel_id: int, data: bytes, *, log_time_ns: int, publish_time_ns: int, sequence: int) -> None:
-        self._writer.add_message(channel_id=channel_id, log_time=log_time_ns, data=data,
-                                 publish_time=publish_time_ns, sequence=sequence & 0xFFFFFFFF)
+    def write(
+        self, channel_id: int, data: bytes, *, log_time_ns: int, publish_time_ns: int, sequence: int
+    ) -> None:
+        self._writer.add_message(
+            channel_id=channel_id,
+            log_time=log_time_ns,
+            data=data,
+            publish_time=publish_time_ns,
+            sequence=sequence & 0xFFFFFFFF,
+        )
         self.messages += 1
         self.data_bytes += len(data) + 31  # message record overhead
         if self.first_log_ns is None:

@@ -13,9 +13,9 @@ import json
 import mmap
 import os
 import struct
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
 
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
@@ -26,8 +26,13 @@ __all__ = ["RecordedMessage", "Recording", "iter_recording", "read_recording"]
 
 MAGIC = b"\x89MCAP0\r\n"
 _PARSERS = {
-    Opcode.HEADER: Header, Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.CHUNK: Chunk,
-    Opcode.METADATA: Metadata, Opcode.DATA_END: DataEnd, Opcode.FOOTER: Footer,
+    Opcode.HEADER: Header,
+    Opcode.SCHEMA: Schema,
+    Opcode.CHANNEL: Channel,
+    Opcode.CHUNK: Chunk,
+    Opcode.METADATA: Metadata,
+    Opcode.DATA_END: DataEnd,
+    Opcode.FOOTER: Footer,
 }
 
 
@@ -111,15 +116,23 @@ def _records(buf: memoryview, start: int, rec: Recording) -> Iterator[tuple[int,
         (length,) = struct.unpack_from("<Q", buf, off + 1)
         end = off + 9 + length
         if end > size:
-            rec.stop_reason = f"record (opcode {opcode:#x}, {length} bytes) at byte {off} is cut off"
+            rec.stop_reason = (
+                f"record (opcode {opcode:#x}, {length} bytes) at byte {off} is cut off"
+            )
             return
         parser = _PARSERS.get(opcode)
         if parser is not None or opcode == Opcode.MESSAGE:
-            stream = ReadDataStream(io.BytesIO(bytes(buf[off + 9:end])))
+            stream = ReadDataStream(io.BytesIO(bytes(buf[off + 9 : end])))
             try:
-                record = Message.read(stream, length) if opcode == Opcode.MESSAGE else parser.read(stream)
+                record = (
+                    Message.read(stream, length)
+                    if opcode == Opcode.MESSAGE
+                    else parser.read(stream)
+                )
             except Exception as err:  # a torn record body: stop here, keep the prefix
-                rec.stop_reason = f"record at byte {off} does not parse: {type(err).__name__}: {err}"
+                rec.stop_reason = (
+                    f"record at byte {off} does not parse: {type(err).__name__}: {err}"
+                )
                 return
             yield opcode, record
         rec.readable_bytes = end
@@ -143,7 +156,9 @@ def read_recording(path: str | os.PathLike, *, with_messages: bool = True) -> Re
     return rec
 
 
-def iter_recording(rec: Recording | str | os.PathLike, *, with_messages: bool = True) -> Iterator[RecordedMessage]:
+def iter_recording(
+    rec: Recording | str | os.PathLike, *, with_messages: bool = True
+) -> Iterator[RecordedMessage]:
     """Messages of a recording in file order, one at a time (memory stays flat).
 
     ``rec`` may be a path or a :class:`Recording` whose channels, metadata and flags are
@@ -192,8 +207,10 @@ def _take(rec: Recording, record: object, with_messages: bool) -> Iterator[Recor
             yield RecordedMessage(
                 topic=ch.topic if ch else f"?channel {record.channel_id}",
                 schema=schema.name if schema else "",
-                log_time_ns=record.log_time, publish_time_ns=record.publish_time,
-                sequence=record.sequence, data=bytes(record.data),
+                log_time_ns=record.log_time,
+                publish_time_ns=record.publish_time,
+                sequence=record.sequence,
+                data=bytes(record.data),
             )
     elif isinstance(record, Channel):
         rec.channels[record.id] = record

@@ -45,19 +45,22 @@ def recover(part_path: str | os.PathLike) -> Path:
     tmp = final.with_name(final.name + ".recovering")
     out = McapFile(tmp)  # writes tmp.part, renamed to tmp on close
     count = 0
-    for m in ([first] if first is not None else []):
+    for m in [first] if first is not None else []:
         count += _copy(out, rec, m)
     for m in messages:
         count += _copy(out, rec, m)
     for name, data in rec.metadata:
         out.metadata(name, data)
-    out.metadata("bifrost.recovered", {
-        "from": part_path.name,
-        "messages": str(count),
-        "readable_bytes": str(rec.readable_bytes),
-        "lost_bytes": str(rec.size_bytes - rec.readable_bytes),
-        "reason": rec.stop_reason or "no footer",
-    })
+    out.metadata(
+        "bifrost.recovered",
+        {
+            "from": part_path.name,
+            "messages": str(count),
+            "readable_bytes": str(rec.readable_bytes),
+            "lost_bytes": str(rec.size_bytes - rec.readable_bytes),
+            "reason": rec.stop_reason or "no footer",
+        },
+    )
     out.close()
     os.replace(tmp, final)
     part_path.unlink()
@@ -67,5 +70,11 @@ def recover(part_path: str | os.PathLike) -> Path:
 def _copy(out: McapFile, rec: Recording, m) -> int:
     meta = next((dict(ch.metadata) for ch in rec.channels.values() if ch.topic == m.topic), None)
     cid = out.channel(m.topic, m.schema, meta)
-    out.write(cid, m.data, log_time_ns=m.log_time_ns, publish_time_ns=m.publish_time_ns, sequence=m.sequence)
+    out.write(
+        cid,
+        m.data,
+        log_time_ns=m.log_time_ns,
+        publish_time_ns=m.publish_time_ns,
+        sequence=m.sequence,
+    )
     return 1

@@ -69,7 +69,17 @@ from tqdm import tqdm
 from common.bus import Bus, BusConfig, RateMeter
 from common.errors import ConfigError
 from common.realtime import set_rt_priority, sleep_until
-from common.topics import GRIPPER, KEYPOINTS, LOWER_BODY, RECORDING, WRIST_CAMERA, QoS, Topic, prefix, topic_for_key
+from common.topics import (
+    GRIPPER,
+    KEYPOINTS,
+    LOWER_BODY,
+    RECORDING,
+    WRIST_CAMERA,
+    QoS,
+    Topic,
+    prefix,
+    topic_for_key,
+)
 from services.recorder.reader import Recording, iter_recording
 from services.recorder.schema import REJECTED_PREFIX
 
@@ -144,7 +154,9 @@ class ReplayConfig:
         if self.max_passes < 0:
             raise ConfigError(f"max_passes must be non-negative, got {self.max_passes}")
         if not self.lookahead_s >= _REORDER_S:
-            raise ConfigError(f"lookahead_s must be at least {_REORDER_S} s, got {self.lookahead_s}")
+            raise ConfigError(
+                f"lookahead_s must be at least {_REORDER_S} s, got {self.lookahead_s}"
+            )
         if not os.path.isfile(self.file):
             raise ConfigError(f"recording {self.file!r} does not exist")
         if self.force and not self.control:
@@ -206,6 +218,7 @@ def _check_control_target(cfg: ReplayConfig) -> None:
     if not cfg.control or cfg.force:
         return
     from mcap.reader import make_reader
+
     with open(cfg.file, "rb") as fh:
         summary = make_reader(fh).get_summary()
     if summary is None:  # an unfinalized file: no channel table; take the keys from the messages
@@ -213,14 +226,20 @@ def _check_control_target(cfg: ReplayConfig) -> None:
     else:
         keys = {ch.topic for ch in summary.channels.values()}
     filters = [zenoh.KeyExpr(k) for k in cfg.keys]
-    landing = sorted(k for k in keys if _skip_reason(cfg, k, filters) is None and _target_key(cfg, k) == k
-                     and _recorded_topic(k) not in REPLAYED_BY_DEFAULT)
+    landing = sorted(
+        k
+        for k in keys
+        if _skip_reason(cfg, k, filters) is None
+        and _target_key(cfg, k) == k
+        and _recorded_topic(k) not in REPLAYED_BY_DEFAULT
+    )
     if landing:
         raise ConfigError(
             f"--control would replay {len(landing)} control key(s) onto the robot they were recorded from "
             f"(e.g. {landing[0]}), where a live controller and robot bridge may run. Replay them onto another "
             "robot id (--bus.robot-id OTHER --remap-robot-id), leave out --control (capture and q_low only), "
-            "or add --force to send them anyway (the robot bridge's guard rejects stale, foreign commands)")
+            "or add --force to send them anyway (the robot bridge's guard rejects stale, foreign commands)"
+        )
 
 
 def _target_key(cfg: ReplayConfig, topic: str) -> str:
@@ -244,6 +263,7 @@ def _message_count(path: str) -> int | None:
     """Messages in a finalized file (from its summary); None when it has none."""
     try:
         from mcap.reader import make_reader
+
         with open(path, "rb") as fh:
             summary = make_reader(fh).get_summary()
         return summary.statistics.message_count if summary and summary.statistics else None
@@ -277,15 +297,20 @@ class _Pass:
         if self._first_ns is None:
             self._first_ns = msg.log_time_ns
         offset_s = (msg.log_time_ns - self._first_ns) * 1e-9
-        reason = "start_offset" if offset_s < self.cfg.start_offset_s else _skip_reason(self.cfg, msg.topic,
-                                                                                          self._filters)
+        reason = (
+            "start_offset"
+            if offset_s < self.cfg.start_offset_s
+            else _skip_reason(self.cfg, msg.topic, self._filters)
+        )
         if reason is not None:
             self.skipped[reason] += 1
             return
         key = _target_key(self.cfg, msg.topic)
         pub = self.pubs.get(key)
         if pub is None:
-            pub = self.pubs[key] = self.session.declare_publisher(key, **_qos(self.cfg, key).publisher_kwargs())
+            pub = self.pubs[key] = self.session.declare_publisher(
+                key, **_qos(self.cfg, key).publisher_kwargs()
+            )
         offset_s -= self.cfg.start_offset_s
         self._read += 1
         heapq.heappush(self._heap, (offset_s, self._read, pub, msg.data))
@@ -313,8 +338,14 @@ def _save_send_log(path: str, sends: list[tuple[float, float, float, int]]) -> N
     wall_minus_perf_ns = time.time_ns() - time.perf_counter_ns()
     arr = np.asarray(sends, dtype=np.float64).reshape(-1, 4)
     as_wall = (arr[:, :3] * 1e9).astype(np.int64) + wall_minus_perf_ns
-    np.savez(path, due_ns=as_wall[:, 0], put_start_ns=as_wall[:, 1], put_end_ns=as_wall[:, 2],
-             size_bytes=arr[:, 3].astype(np.int64), wall_minus_perf_counter_ns=wall_minus_perf_ns)
+    np.savez(
+        path,
+        due_ns=as_wall[:, 0],
+        put_start_ns=as_wall[:, 1],
+        put_end_ns=as_wall[:, 2],
+        size_bytes=arr[:, 3].astype(np.int64),
+        wall_minus_perf_counter_ns=wall_minus_perf_ns,
+    )
 
 
 def replay(cfg: ReplayConfig, stop: threading.Event | None = None) -> ReplayResult:
@@ -324,7 +355,9 @@ def replay(cfg: ReplayConfig, stop: threading.Event | None = None) -> ReplayResu
     skipped: collections.Counter[str] = collections.Counter()
     result = ReplayResult(qos=cfg.qos, rt_priority=cfg.rt_priority)
     late: list[float] = []
-    sends: list[tuple[float, float, float, int]] = []  # (due, put start, put end, bytes) with send_log
+    sends: list[
+        tuple[float, float, float, int]
+    ] = []  # (due, put start, put end, bytes) with send_log
     late_max = put_max = 0.0
     rate = RateMeter()
     total = _message_count(cfg.file)
@@ -344,8 +377,13 @@ def replay(cfg: ReplayConfig, stop: threading.Event | None = None) -> ReplayResu
                 source.read_ahead(cfg.lookahead_s)
                 if result.passes == 0:
                     time.sleep(_SETTLE_S)  # let the new publishers' declarations reach the router
-                bar = tqdm(desc=f"replay {os.path.basename(cfg.file)} pass {result.passes + 1}", unit="msg",
-                           total=total, disable=not cfg.progress, mininterval=0.5)
+                bar = tqdm(
+                    desc=f"replay {os.path.basename(cfg.file)} pass {result.passes + 1}",
+                    unit="msg",
+                    total=total,
+                    disable=not cfg.progress,
+                    mininterval=0.5,
+                )
                 t0 = time.perf_counter()
                 t_start = t0 if t_start is None else t_start
                 sent = 0
@@ -357,14 +395,24 @@ def replay(cfg: ReplayConfig, stop: threading.Event | None = None) -> ReplayResu
                     offset_s, pub, data = item
                     due = t0 + offset_s / cfg.speed
                     source.read_ahead(cfg.lookahead_s, until=due - _READ_MARGIN_S)
-                    if due >= next_beat:  # the heartbeat's arguments cost; build them twice a second
+                    if (
+                        due >= next_beat
+                    ):  # the heartbeat's arguments cost; build them twice a second
                         next_beat = due + 0.5
-                        bus.heartbeat("replaying", rates_hz={"published": rate.rate_hz()},
-                                      latencies_ms={"late_max": late_max},
-                                      info={"file": cfg.file, "pass": result.passes + 1,
-                                            "published": result.published + sent})
+                        bus.heartbeat(
+                            "replaying",
+                            rates_hz={"published": rate.rate_hz()},
+                            latencies_ms={"late_max": late_max},
+                            info={
+                                "file": cfg.file,
+                                "pass": result.passes + 1,
+                                "published": result.published + sent,
+                            },
+                        )
                     delay = due - time.perf_counter()
-                    if delay > 0.25 and stop.wait(delay - 0.05):  # long pause in the recording: stay stoppable
+                    if delay > 0.25 and stop.wait(
+                        delay - 0.05
+                    ):  # long pause in the recording: stay stoppable
                         break
                     sleep_until(due)
                     t_put = time.perf_counter()
@@ -418,6 +466,9 @@ if __name__ == "__main__":
         print(json.dumps(dataclasses.asdict(out)), flush=True)
     else:
         left_out = ", ".join(f"{k}={v}" for k, v in out.skipped_by_topic.items()) or "none"
-        print(f"replayed {out.published} messages in {out.passes} pass(es), {out.duration_s:.1f} s; "
-              f"late p99 {out.late_ms_p99:.2f} ms, max {out.late_ms_max:.2f} ms; skipped {out.skipped} "
-              f"({left_out}){'' if cfg.control else '; control streams need --control'}", flush=True)
+        print(
+            f"replayed {out.published} messages in {out.passes} pass(es), {out.duration_s:.1f} s; "
+            f"late p99 {out.late_ms_p99:.2f} ms, max {out.late_ms_max:.2f} ms; skipped {out.skipped} "
+            f"({left_out}){'' if cfg.control else '; control streams need --control'}",
+            flush=True,
+        )

@@ -32,8 +32,12 @@ def describe(cls: type[Message]) -> dict:
         spec = cls.ARRAYS.get(f.name)
         if spec is not None:
             fields[f.name] = {
-                "kind": "array", "dtype": spec.dtype, "shape": list(spec.shape),
-                "quat_wxyz": spec.quat, "finite": spec.finite, "optional": spec.optional,
+                "kind": "array",
+                "dtype": spec.dtype,
+                "shape": list(spec.shape),
+                "quat_wxyz": spec.quat,
+                "finite": spec.finite,
+                "optional": spec.optional,
                 "wire": "map {dtype: str, shape: [int], data: bin (raw, C order)}",
             }
         else:

@@ -103,24 +103,35 @@ class RecorderConfig:
 
     def __post_init__(self) -> None:
         if self.layout not in LAYOUTS:
-            raise ConfigError(f"layout {self.layout!r} is not valid; valid layouts: {', '.join(LAYOUTS)}")
+            raise ConfigError(
+                f"layout {self.layout!r} is not valid; valid layouts: {', '.join(LAYOUTS)}"
+            )
         if self.compression not in COMPRESSIONS:
-            raise ConfigError(f"compression {self.compression!r} is not valid; valid: {', '.join(COMPRESSIONS)}")
+            raise ConfigError(
+                f"compression {self.compression!r} is not valid; valid: {', '.join(COMPRESSIONS)}"
+            )
         if self.flush_period_s <= 0 or self.rotate_duration_s <= 0 or self.rotate_size_mb <= 0:
-            raise ConfigError("flush_period_s, rotate_duration_s and rotate_size_mb must be positive")
+            raise ConfigError(
+                "flush_period_s, rotate_duration_s and rotate_size_mb must be positive"
+            )
 
 
 def software_version() -> str:
     """bifrost's package version and, when run from a git checkout, the commit."""
     try:
         from importlib.metadata import version
+
         ver = version("bifrost")
     except Exception:
         ver = "0.1.0"
     try:
         root = Path(__file__).resolve().parents[2]
-        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True, timeout=2).stdout.strip()
+        commit = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=2,
+        ).stdout.strip()
         if commit:
             ver += f"+g{commit}"
     except (OSError, subprocess.SubprocessError):
@@ -171,8 +182,9 @@ class Recorder:
         self.bus = Bus(cfg.bus, SERVICE)
         try:
             self._sub = self.bus.session.declare_subscriber(self._prefix + "**", self._on_sample)
-            self._queryable = self.bus.session.declare_queryable(recorder_control_key(cfg.bus.robot_id),
-                                                                 self._on_query)
+            self._queryable = self.bus.session.declare_queryable(
+                recorder_control_key(cfg.bus.robot_id), self._on_query
+            )
         except Exception:
             self.bus.close()
             raise
@@ -208,7 +220,9 @@ class Recorder:
             self.stop_episode("restarted")
         layout = str(fields.get("layout", self.cfg.layout))
         if layout not in LAYOUTS:
-            raise ConfigError(f"layout {layout!r} is not valid; valid layouts: {', '.join(LAYOUTS)}")
+            raise ConfigError(
+                f"layout {layout!r} is not valid; valid layouts: {', '.join(LAYOUTS)}"
+            )
         task = str(fields.get("task", self.cfg.task))
         base = f"{time.strftime('%Y%m%d-%H%M%S')}_{_slug(task)}"
         episode_id, n = base, 1
@@ -234,19 +248,30 @@ class Recorder:
     def _open_part(self) -> None:
         ep = self._episode
         path = self.out_dir / f"{ep.episode_id}_{ep.part:03d}.mcap"
-        ep.file = McapFile(path, chunk_size=self.cfg.chunk_size_kb * 1024, compression=self.cfg.compression,
-                           fsync=self.cfg.fsync)
+        ep.file = McapFile(
+            path,
+            chunk_size=self.cfg.chunk_size_kb * 1024,
+            compression=self.cfg.compression,
+            fsync=self.cfg.fsync,
+        )
         ep.file.metadata("bifrost.episode", {**ep.meta, "part": str(ep.part)})
         ep.file.flush()
 
     def _close_part(self, reason: str) -> None:
         ep = self._episode
         f = ep.file
-        f.metadata("bifrost.episode_end", {
-            "episode": ep.episode_id, "part": str(ep.part), "reason": reason, "stopped_ns": str(time.time_ns()),
-            "messages": str(f.messages), "errors": json.dumps(self.errors.snapshot(), sort_keys=True),
-            "seq_gaps": json.dumps(dict(self.seq_gaps), sort_keys=True),
-        })
+        f.metadata(
+            "bifrost.episode_end",
+            {
+                "episode": ep.episode_id,
+                "part": str(ep.part),
+                "reason": reason,
+                "stopped_ns": str(time.time_ns()),
+                "messages": str(f.messages),
+                "errors": json.dumps(self.errors.snapshot(), sort_keys=True),
+                "seq_gaps": json.dumps(dict(self.seq_gaps), sort_keys=True),
+            },
+        )
         ep.files.append(str(f.close()))
         ep.file = None
 
@@ -261,9 +286,14 @@ class Recorder:
     def status(self) -> dict:
         ep = self._episode
         return {
-            "ok": True, "recording": ep is not None, "episode": ep.episode_id if ep else "",
-            "file": str(ep.file.path) if ep and ep.file else "", "messages": ep.messages if ep else 0,
-            "received": self.received, "written": self.written, "rejected": self.rejected,
+            "ok": True,
+            "recording": ep is not None,
+            "episode": ep.episode_id if ep else "",
+            "file": str(ep.file.path) if ep and ep.file else "",
+            "messages": ep.messages if ep else 0,
+            "received": self.received,
+            "written": self.written,
+            "rejected": self.rejected,
             "errors": self.errors.snapshot(),
         }
 
@@ -304,7 +334,9 @@ class Recorder:
             self.errors.add(err, key)
             if ep is not None and self.cfg.keep_rejected:
                 self._maybe_rotate(len(payload))
-                cid = ep.file.channel(REJECTED_PREFIX + key, "", {"first_error": type(err).__name__})
+                cid = ep.file.channel(
+                    REJECTED_PREFIX + key, "", {"first_error": type(err).__name__}
+                )
                 ep.file.write(cid, payload, log_time_ns=t_ns, publish_time_ns=t_ns, sequence=0)
                 ep.messages += 1
             return
@@ -314,7 +346,9 @@ class Recorder:
             return
         self._maybe_rotate(len(payload))
         cid = ep.file.channel(key, msg.SCHEMA, {"source": msg.source})
-        ep.file.write(cid, payload, log_time_ns=t_ns, publish_time_ns=msg.stamp_ns, sequence=msg.seq)
+        ep.file.write(
+            cid, payload, log_time_ns=t_ns, publish_time_ns=msg.stamp_ns, sequence=msg.seq
+        )
         ep.messages += 1
         self.written += 1
         self._rate_out.tick()
@@ -333,8 +367,11 @@ class Recorder:
                 if not isinstance(request, dict):
                     raise ValueError("the payload must be a JSON object")
             except ValueError as err:
-                answer = {"ok": False, "error": f"bad command payload ({err}); send JSON like "
-                                                '{"cmd": "start", "task": "pick"}'}
+                answer = {
+                    "ok": False,
+                    "error": f"bad command payload ({err}); send JSON like "
+                    '{"cmd": "start", "task": "pick"}',
+                }
             else:
                 cmd = request.pop("cmd", None)
                 if cmd == "start":
@@ -344,8 +381,11 @@ class Recorder:
                 elif cmd == "status":
                     answer = self.status()
                 else:
-                    answer = {"ok": False, "error": f"command {cmd!r} does not exist; valid commands: "
-                                                    f"{', '.join(COMMANDS)}"}
+                    answer = {
+                        "ok": False,
+                        "error": f"command {cmd!r} does not exist; valid commands: "
+                        f"{', '.join(COMMANDS)}",
+                    }
         except Exception as err:  # a command must never kill the recorder
             self.errors.add(err, "command")
             answer = {"ok": False, "error": f"{type(err).__name__}: {err}"}
@@ -359,8 +399,10 @@ class Recorder:
     def _maybe_rotate(self, incoming_bytes: int = 0) -> None:
         ep = self._episode
         f = ep.file
-        if f.messages and (f.data_bytes + incoming_bytes > self.cfg.rotate_size_mb * 2**20
-                           or f.age_s() > self.cfg.rotate_duration_s):
+        if f.messages and (
+            f.data_bytes + incoming_bytes > self.cfg.rotate_size_mb * 2**20
+            or f.age_s() > self.cfg.rotate_duration_s
+        ):
             self._close_part("rotation")
             ep.part += 1
             self._open_part()
@@ -380,10 +422,16 @@ class Recorder:
             errors=self.errors.snapshot(),
             last_error=self.errors.last,
             info={
-                "episode": ep.episode_id if ep else "", "file": str(ep.file.path) if ep and ep.file else "",
-                "messages": ep.messages if ep else 0, "queue": self._queue.qsize(), "received": self.received,
-                "written": self.written, "rejected": self.rejected, "idle_dropped": self.idle_dropped,
-                "overflow": self.overflow, "seq_gaps": int(sum(self.seq_gaps.values())),
+                "episode": ep.episode_id if ep else "",
+                "file": str(ep.file.path) if ep and ep.file else "",
+                "messages": ep.messages if ep else 0,
+                "queue": self._queue.qsize(),
+                "received": self.received,
+                "written": self.written,
+                "rejected": self.rejected,
+                "idle_dropped": self.idle_dropped,
+                "overflow": self.overflow,
+                "seq_gaps": int(sum(self.seq_gaps.values())),
             },
         )
 
@@ -419,8 +467,11 @@ def run(cfg: RecorderConfig, stop: threading.Event | None = None) -> dict:
         gc.freeze()
         for path in rec.recovered:
             print(f"recorder: recovered {path}", flush=True)
-        print(f"recorder: listening on {rec._prefix}** ; control at {recorder_control_key(cfg.bus.robot_id)}; "
-              f"files in {rec.out_dir}", flush=True)
+        print(
+            f"recorder: listening on {rec._prefix}** ; control at {recorder_control_key(cfg.bus.robot_id)}; "
+            f"files in {rec.out_dir}",
+            flush=True,
+        )
         while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
             rec.step(0.05)
         status = rec.status()

@@ -45,17 +45,28 @@ from common.g1 import JOINT_NAMES, POS_LOWER, POS_UPPER, Keypoint, layout
 from common.messages import KeypointFrame, Reference, decode
 from services.recorder.reader import read_recording
 
-__all__ = ["EpisodeReport", "GroupReport", "ValidityConfig", "ValidityReport", "check_episode", "check_files",
-           "main"]
+__all__ = [
+    "EpisodeReport",
+    "GroupReport",
+    "ValidityConfig",
+    "ValidityReport",
+    "check_episode",
+    "check_files",
+    "main",
+]
 
 TABLE_WINDOW_S = 600.0  # Table I: valid trajectories within 10 minutes
 
 #: Speed bounds [m/s] per keypoint: well above a person's (a hand throwing a ball peaks
 #: near 8 m/s, a swing foot in brisk walking near 5 m/s, the pelvis near 2 m/s).
 DEFAULT_SPEED_BOUNDS = {
-    Keypoint.PELVIS.value: 3.0, Keypoint.LEFT_FOOT.value: 7.0, Keypoint.RIGHT_FOOT.value: 7.0,
-    Keypoint.LEFT_TCP.value: 12.0, Keypoint.RIGHT_TCP.value: 12.0,
-    Keypoint.LEFT_KNEE.value: 7.0, Keypoint.RIGHT_KNEE.value: 7.0,
+    Keypoint.PELVIS.value: 3.0,
+    Keypoint.LEFT_FOOT.value: 7.0,
+    Keypoint.RIGHT_FOOT.value: 7.0,
+    Keypoint.LEFT_TCP.value: 12.0,
+    Keypoint.RIGHT_TCP.value: 12.0,
+    Keypoint.LEFT_KNEE.value: 7.0,
+    Keypoint.RIGHT_KNEE.value: 7.0,
 }
 
 
@@ -154,8 +165,12 @@ class ValidityReport:
     groups: list[GroupReport]
 
     def as_dict(self) -> dict:
-        return {"episodes": [e.as_dict() for e in self.episodes], "groups": [dataclasses.asdict(g) for g in self.groups],
-                "valid": sum(e.valid for e in self.episodes), "total": len(self.episodes)}
+        return {
+            "episodes": [e.as_dict() for e in self.episodes],
+            "groups": [dataclasses.asdict(g) for g in self.groups],
+            "valid": sum(e.valid for e in self.episodes),
+            "total": len(self.episodes),
+        }
 
 
 # ---------------------------------------------------------------------------- checks
@@ -179,19 +194,27 @@ def _tracking(t: np.ndarray, valid: np.ndarray, cfg: ValidityConfig) -> dict:
         t1 = t[b] if b < len(t) else t[b - 1]
         invalid_runs.append(float(t1 - t0))
     longest = max(gaps + invalid_runs, default=0.0)
-    return {"gaps": len(gaps), "longest_gap_s": round(longest, 4), "invalid_frames": int((~all_valid).sum()),
-            "invalid_fraction": round(float((~all_valid).mean()) if len(t) else 0.0, 5),
-            "invalid_by_keypoint": {}}
+    return {
+        "gaps": len(gaps),
+        "longest_gap_s": round(longest, 4),
+        "invalid_frames": int((~all_valid).sum()),
+        "invalid_fraction": round(float((~all_valid).mean()) if len(t) else 0.0, 5),
+        "invalid_by_keypoint": {},
+    }
 
 
-def _jumps(t: np.ndarray, pos: np.ndarray, valid: np.ndarray, names: list[str], cfg: ValidityConfig) -> dict:
+def _jumps(
+    t: np.ndarray, pos: np.ndarray, valid: np.ndarray, names: list[str], cfg: ValidityConfig
+) -> dict:
     out: dict = {"count": 0, "by_keypoint": {}, "worst": None}
     if len(t) < 2:
         return out
     dt = np.diff(t)[:, None]
     step = np.linalg.norm(np.diff(pos, axis=0), axis=2)  # (N-1, K)
     both = valid[1:] & valid[:-1]
-    bound = np.array([cfg.speed_bounds_m_s.get(n, 10.0) for n in names])[None, :] * dt + cfg.jump_tol_m
+    bound = (
+        np.array([cfg.speed_bounds_m_s.get(n, 10.0) for n in names])[None, :] * dt + cfg.jump_tol_m
+    )
     jump = both & (step > bound)
     out["count"] = int(jump.sum())
     for k, n in enumerate(names):
@@ -199,8 +222,12 @@ def _jumps(t: np.ndarray, pos: np.ndarray, valid: np.ndarray, names: list[str], 
             out["by_keypoint"][n] = int(jump[:, k].sum())
     if out["count"]:
         i, k = np.unravel_index(np.argmax(np.where(jump, step - bound, -np.inf)), jump.shape)
-        out["worst"] = {"keypoint": names[k], "at_s": round(float(t[i + 1] - t[0]), 3),
-                        "step_m": round(float(step[i, k]), 4), "bound_m": round(float(bound[i, k]), 4)}
+        out["worst"] = {
+            "keypoint": names[k],
+            "at_s": round(float(t[i + 1] - t[0]), 3),
+            "step_m": round(float(step[i, k]), 4),
+            "bound_m": round(float(bound[i, k]), 4),
+        }
     return out
 
 
@@ -209,28 +236,44 @@ def _skr(residual: np.ndarray, converged: np.ndarray, cfg: ValidityConfig) -> di
         return {"frames": 0}
     worst = residual.max(axis=1)
     bad = (worst > cfg.residual_bound_m) | ~converged
-    return {"frames": int(len(worst)), "residual_m_p50": round(float(np.percentile(worst, 50)), 5),
-            "residual_m_p95": round(float(np.percentile(worst, 95)), 5), "residual_m_max": round(float(worst.max()), 5),
-            "unconverged": int((~converged).sum()), "bad_fraction": round(float(bad.mean()), 5)}
+    return {
+        "frames": int(len(worst)),
+        "residual_m_p50": round(float(np.percentile(worst, 50)), 5),
+        "residual_m_p95": round(float(np.percentile(worst, 95)), 5),
+        "residual_m_max": round(float(worst.max()), 5),
+        "unconverged": int((~converged).sum()),
+        "bad_fraction": round(float(bad.mean()), 5),
+    }
 
 
 def _limits(joints: np.ndarray, cfg: ValidityConfig) -> dict:
     if not len(joints):
         return {"frames": 0}
-    margin = np.minimum(joints - POS_LOWER, POS_UPPER - joints)  # (N, 29) [rad]; < 0 beyond the limit
+    margin = np.minimum(
+        joints - POS_LOWER, POS_UPPER - joints
+    )  # (N, 29) [rad]; < 0 beyond the limit
     per_joint = margin.min(axis=0)
     at_limit = margin < cfg.limit_margin_rad
     worst = np.argsort(per_joint)[:3]
-    return {"frames": int(len(joints)), "min_margin_rad": round(float(per_joint.min()), 5),
-            "worst_joints": {JOINT_NAMES[j]: round(float(per_joint[j]), 5) for j in worst},
-            "at_limit_fraction": round(float(at_limit.any(axis=1).mean()), 5),
-            "at_limit_by_joint": {JOINT_NAMES[j]: round(float(at_limit[:, j].mean()), 5)
-                                  for j in np.flatnonzero(at_limit.any(axis=0))},
-            "beyond_limit_frames": int((margin < 0).any(axis=1).sum())}
+    return {
+        "frames": int(len(joints)),
+        "min_margin_rad": round(float(per_joint.min()), 5),
+        "worst_joints": {JOINT_NAMES[j]: round(float(per_joint[j]), 5) for j in worst},
+        "at_limit_fraction": round(float(at_limit.any(axis=1).mean()), 5),
+        "at_limit_by_joint": {
+            JOINT_NAMES[j]: round(float(at_limit[:, j].mean()), 5)
+            for j in np.flatnonzero(at_limit.any(axis=0))
+        },
+        "beyond_limit_frames": int((margin < 0).any(axis=1).sum()),
+    }
 
 
-def _foot_sliding(t: np.ndarray, pos: np.ndarray, valid: np.ndarray, names: list[str], cfg: ValidityConfig) -> dict:
-    feet = [k for k, n in enumerate(names) if n in (Keypoint.LEFT_FOOT.value, Keypoint.RIGHT_FOOT.value)]
+def _foot_sliding(
+    t: np.ndarray, pos: np.ndarray, valid: np.ndarray, names: list[str], cfg: ValidityConfig
+) -> dict:
+    feet = [
+        k for k, n in enumerate(names) if n in (Keypoint.LEFT_FOOT.value, Keypoint.RIGHT_FOOT.value)
+    ]
     out: dict = {"phases": 0, "max_drift_m": 0.0, "worst": None, "floor_z_m": None}
     if len(t) < 3 or not feet:
         return out
@@ -243,7 +286,11 @@ def _foot_sliding(t: np.ndarray, pos: np.ndarray, valid: np.ndarray, names: list
     for k in feet:
         xy = pos[:, k, :2]
         speed = np.linalg.norm(np.gradient(xy, axis=0), axis=1) / dt
-        support = valid[:, k] & (pos[:, k, 2] - floor < cfg.support_height_m) & (speed < cfg.support_speed_m_s)
+        support = (
+            valid[:, k]
+            & (pos[:, k, 2] - floor < cfg.support_height_m)
+            & (speed < cfg.support_speed_m_s)
+        )
         for a, b in _runs(support):
             if t[b - 1] - t[a] < cfg.min_support_s:
                 continue
@@ -251,8 +298,11 @@ def _foot_sliding(t: np.ndarray, pos: np.ndarray, valid: np.ndarray, names: list
             drift = float(np.linalg.norm(xy[a:b] - xy[a], axis=1).max())
             if drift > out["max_drift_m"]:
                 out["max_drift_m"] = round(drift, 4)
-                out["worst"] = {"keypoint": names[k], "from_s": round(float(t[a] - t[0]), 3),
-                                "to_s": round(float(t[b - 1] - t[0]), 3)}
+                out["worst"] = {
+                    "keypoint": names[k],
+                    "from_s": round(float(t[a] - t[0]), 3),
+                    "to_s": round(float(t[b - 1] - t[0]), 3),
+                }
     return out
 
 
@@ -295,7 +345,11 @@ def check_episode(rec_parts: list, cfg: ValidityConfig = ValidityConfig()) -> Ep
     if kp_pos and len({len(p) for p in kp_pos}) > 1:
         reasons.append("keypoint frames of different layouts in one episode")
         keep = [i for i, p in enumerate(kp_pos) if len(p) == n_kp]
-        kp_t, kp_pos, kp_valid = [kp_t[i] for i in keep], [kp_pos[i] for i in keep], [kp_valid[i] for i in keep]
+        kp_t, kp_pos, kp_valid = (
+            [kp_t[i] for i in keep],
+            [kp_pos[i] for i in keep],
+            [kp_valid[i] for i in keep],
+        )
     order = np.argsort(np.asarray(kp_t, dtype=np.int64), kind="stable")
     t = (np.asarray(kp_t, dtype=np.int64)[order] * 1e-9) if kp_t else np.zeros(0)
     pos = np.asarray(kp_pos, dtype=float)[order] if kp_pos else np.zeros((0, n_kp, 3))
@@ -303,11 +357,16 @@ def check_episode(rec_parts: list, cfg: ValidityConfig = ValidityConfig()) -> Ep
 
     tracking = _tracking(t, valid, cfg)
     if len(valid):
-        tracking["invalid_by_keypoint"] = {n: int((~valid[:, k]).sum()) for k, n in enumerate(names)
-                                           if (~valid[:, k]).any()}
+        tracking["invalid_by_keypoint"] = {
+            n: int((~valid[:, k]).sum()) for k, n in enumerate(names) if (~valid[:, k]).any()
+        }
     tracking["undecodable"] = undecodable
     jumps = _jumps(t, pos, valid, names, cfg)
-    res = np.asarray([np.max(r) if len(r) else 0.0 for r in ref_res], dtype=float)[:, None] if ref_res else np.zeros((0, 1))
+    res = (
+        np.asarray([np.max(r) if len(r) else 0.0 for r in ref_res], dtype=float)[:, None]
+        if ref_res
+        else np.zeros((0, 1))
+    )
     skr = _skr(res, np.asarray(ref_conv, dtype=bool), cfg)
     limits = _limits(np.asarray(ref_q, dtype=float).reshape(-1, len(JOINT_NAMES)), cfg)
     sliding = _foot_sliding(t, pos, valid, names, cfg)
@@ -320,38 +379,61 @@ def check_episode(rec_parts: list, cfg: ValidityConfig = ValidityConfig()) -> Ep
     if tracking["longest_gap_s"] > cfg.max_gap_s:
         reasons.append(f"tracking gap of {tracking['longest_gap_s']:.3f} s > {cfg.max_gap_s} s")
     if tracking["invalid_fraction"] > cfg.max_invalid_fraction:
-        reasons.append(f"invalid keypoints in {100 * tracking['invalid_fraction']:.1f}% of frames "
-                       f"> {100 * cfg.max_invalid_fraction:.1f}% ({tracking['invalid_by_keypoint']})")
+        reasons.append(
+            f"invalid keypoints in {100 * tracking['invalid_fraction']:.1f}% of frames "
+            f"> {100 * cfg.max_invalid_fraction:.1f}% ({tracking['invalid_by_keypoint']})"
+        )
     if jumps["count"] > cfg.max_jumps:
         w = jumps["worst"]
-        reasons.append(f"{jumps['count']} keypoint jump(s) > {cfg.max_jumps}; worst: {w['keypoint']} moved "
-                       f"{w['step_m']:.3f} m in one frame at {w['at_s']:.2f} s (bound {w['bound_m']:.3f} m)")
+        reasons.append(
+            f"{jumps['count']} keypoint jump(s) > {cfg.max_jumps}; worst: {w['keypoint']} moved "
+            f"{w['step_m']:.3f} m in one frame at {w['at_s']:.2f} s (bound {w['bound_m']:.3f} m)"
+        )
     if not ref_q:
         if cfg.require_reference:
             reasons.append("no SKR references recorded (was the retarget service running?)")
     else:
         if skr["bad_fraction"] > cfg.max_residual_fraction:
-            reasons.append(f"SKR residual > {cfg.residual_bound_m} m or unconverged in "
-                           f"{100 * skr['bad_fraction']:.1f}% of frames > {100 * cfg.max_residual_fraction:.1f}% "
-                           f"(p95 {skr['residual_m_p95']:.3f} m, max {skr['residual_m_max']:.3f} m)")
+            reasons.append(
+                f"SKR residual > {cfg.residual_bound_m} m or unconverged in "
+                f"{100 * skr['bad_fraction']:.1f}% of frames > {100 * cfg.max_residual_fraction:.1f}% "
+                f"(p95 {skr['residual_m_p95']:.3f} m, max {skr['residual_m_max']:.3f} m)"
+            )
         if limits["beyond_limit_frames"]:
-            reasons.append(f"reference beyond a joint limit in {limits['beyond_limit_frames']} frame(s) "
-                           f"({next(iter(limits['worst_joints']))})")
+            reasons.append(
+                f"reference beyond a joint limit in {limits['beyond_limit_frames']} frame(s) "
+                f"({next(iter(limits['worst_joints']))})"
+            )
         if limits["at_limit_fraction"] > cfg.max_limit_fraction:
             top = max(limits["at_limit_by_joint"].items(), key=lambda kv: kv[1])
-            reasons.append(f"a joint within {cfg.limit_margin_rad} rad of its limit in "
-                           f"{100 * limits['at_limit_fraction']:.1f}% of frames > {100 * cfg.max_limit_fraction:.1f}% "
-                           f"(mostly {top[0]}: {100 * top[1]:.1f}%)")
+            reasons.append(
+                f"a joint within {cfg.limit_margin_rad} rad of its limit in "
+                f"{100 * limits['at_limit_fraction']:.1f}% of frames > {100 * cfg.max_limit_fraction:.1f}% "
+                f"(mostly {top[0]}: {100 * top[1]:.1f}%)"
+            )
     if sliding["max_drift_m"] > cfg.max_slide_m:
         w = sliding["worst"]
-        reasons.append(f"foot sliding in support: {w['keypoint']} drifted {sliding['max_drift_m']:.3f} m "
-                       f"between {w['from_s']:.2f} s and {w['to_s']:.2f} s (> {cfg.max_slide_m} m)")
+        reasons.append(
+            f"foot sliding in support: {w['keypoint']} drifted {sliding['max_drift_m']:.3f} m "
+            f"between {w['from_s']:.2f} s and {w['to_s']:.2f} s (> {cfg.max_slide_m} m)"
+        )
     return EpisodeReport(
-        episode=meta.get("episode", rec_parts[0].path.stem if rec_parts else ""), task=meta.get("task", ""),
-        operator=meta.get("operator", ""), layout=lay or f"K{n_kp}", files=[str(r.path) for r in rec_parts],
-        start_ns=start_ns, end_ns=end_ns, duration_s=round(duration, 3), keypoint_frames=int(len(t)),
-        reference_frames=len(ref_q), tracking=tracking, jumps=jumps, skr=skr, joint_limits=limits,
-        foot_sliding=sliding, reasons=reasons,
+        episode=meta.get("episode", rec_parts[0].path.stem if rec_parts else ""),
+        task=meta.get("task", ""),
+        operator=meta.get("operator", ""),
+        layout=lay or f"K{n_kp}",
+        files=[str(r.path) for r in rec_parts],
+        start_ns=start_ns,
+        end_ns=end_ns,
+        duration_s=round(duration, 3),
+        keypoint_frames=int(len(t)),
+        reference_frames=len(ref_q),
+        tracking=tracking,
+        jumps=jumps,
+        skr=skr,
+        joint_limits=limits,
+        foot_sliding=sliding,
+        reasons=reasons,
     )
 
 
@@ -365,20 +447,34 @@ def _groups(episodes: list[EpisodeReport]) -> list[GroupReport]:
         span = max(1e-9, (max(e.end_ns for e in eps) - start) * 1e-9)
         valid = sum(e.valid for e in eps)
         first = sum(e.valid and (e.end_ns - start) * 1e-9 <= TABLE_WINDOW_S for e in eps)
-        out.append(GroupReport(operator=operator, task=task, episodes=len(eps), valid=valid, span_s=round(span, 2),
-                               valid_per_10min=round(valid * TABLE_WINDOW_S / span, 2), valid_in_first_10min=first))
+        out.append(
+            GroupReport(
+                operator=operator,
+                task=task,
+                episodes=len(eps),
+                valid=valid,
+                span_s=round(span, 2),
+                valid_per_10min=round(valid * TABLE_WINDOW_S / span, 2),
+                valid_in_first_10min=first,
+            )
+        )
     return out
 
 
-def check_files(files: list[str] | tuple[str, ...], cfg: ValidityConfig = ValidityConfig(),
-                progress: bool = False) -> ValidityReport:
+def check_files(
+    files: list[str] | tuple[str, ...],
+    cfg: ValidityConfig = ValidityConfig(),
+    progress: bool = False,
+) -> ValidityReport:
     """Read the files, join the parts of each episode, check every episode."""
     parts: dict[str, list] = defaultdict(list)
     for f in tqdm(files, desc="reading", unit="file", disable=not progress):
         rec = read_recording(f)
         meta = rec.episode()
         parts[meta.get("episode", rec.path.stem)].append((int(meta.get("part", 0) or 0), rec))
-    episodes = [check_episode([r for _, r in sorted(p, key=lambda x: x[0])], cfg) for p in parts.values()]
+    episodes = [
+        check_episode([r for _, r in sorted(p, key=lambda x: x[0])], cfg) for p in parts.values()
+    ]
     episodes.sort(key=lambda e: e.start_ns)
     return ValidityReport(episodes=episodes, groups=_groups(episodes))
 
@@ -387,27 +483,38 @@ def format_report(report: ValidityReport) -> str:
     lines = []
     for e in report.episodes:
         state = "VALID  " if e.valid else "INVALID"
-        lines.append(f"{state} {e.episode}  task={e.task!r} operator={e.operator!r} {e.layout} "
-                     f"{e.duration_s:.1f} s, {e.keypoint_frames} keypoint / {e.reference_frames} reference frames")
-        lines.append(f"        gaps {e.tracking['gaps']} (longest {e.tracking['longest_gap_s']:.3f} s), invalid "
-                     f"{100 * e.tracking['invalid_fraction']:.1f}%, jumps {e.jumps['count']}, SKR residual p95 "
-                     f"{e.skr.get('residual_m_p95', float('nan')):.3f} m, min joint margin "
-                     f"{e.joint_limits.get('min_margin_rad', float('nan')):.3f} rad, support phases "
-                     f"{e.foot_sliding['phases']} (max drift {e.foot_sliding['max_drift_m']:.3f} m)")
+        lines.append(
+            f"{state} {e.episode}  task={e.task!r} operator={e.operator!r} {e.layout} "
+            f"{e.duration_s:.1f} s, {e.keypoint_frames} keypoint / {e.reference_frames} reference frames"
+        )
+        lines.append(
+            f"        gaps {e.tracking['gaps']} (longest {e.tracking['longest_gap_s']:.3f} s), invalid "
+            f"{100 * e.tracking['invalid_fraction']:.1f}%, jumps {e.jumps['count']}, SKR residual p95 "
+            f"{e.skr.get('residual_m_p95', float('nan')):.3f} m, min joint margin "
+            f"{e.joint_limits.get('min_margin_rad', float('nan')):.3f} rad, support phases "
+            f"{e.foot_sliding['phases']} (max drift {e.foot_sliding['max_drift_m']:.3f} m)"
+        )
         for r in e.reasons:
             lines.append(f"        - {r}")
     lines.append("")
-    lines.append("operator / task: valid / episodes over the span -> valid per 10 min (Table I); valid in first 10 min")
+    lines.append(
+        "operator / task: valid / episodes over the span -> valid per 10 min (Table I); valid in first 10 min"
+    )
     for g in report.groups:
-        lines.append(f"  {g.operator or '-'} / {g.task}: {g.valid}/{g.episodes} over {g.span_s:.0f} s -> "
-                     f"{g.valid_per_10min:.1f} per 10 min; {g.valid_in_first_10min} in the first 10 min")
+        lines.append(
+            f"  {g.operator or '-'} / {g.task}: {g.valid}/{g.episodes} over {g.span_s:.0f} s -> "
+            f"{g.valid_per_10min:.1f} per 10 min; {g.valid_in_first_10min} in the first 10 min"
+        )
     return "\n".join(lines)
 
 
 def main(cfg: ValidityConfig) -> int:
     """CLI: print the report; exit status 0 if every episode is valid, 1 otherwise."""
     if not cfg.files:
-        print("give one or more recordings: python -m services.recorder.validity FILE...", file=sys.stderr)
+        print(
+            "give one or more recordings: python -m services.recorder.validity FILE...",
+            file=sys.stderr,
+        )
         return 2
     missing = [f for f in cfg.files if not Path(f).is_file()]
     if missing:

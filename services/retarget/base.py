@@ -66,7 +66,9 @@ class HumanKeypoints:
         return layout(int(np.shape(self.positions_m)[0]))
 
     @classmethod
-    def from_poses(cls, poses: np.ndarray, valid: np.ndarray | None = None, stamp_ns: int = 0) -> HumanKeypoints:
+    def from_poses(
+        cls, poses: np.ndarray, valid: np.ndarray | None = None, stamp_ns: int = 0
+    ) -> HumanKeypoints:
         """Build from (K, 4, 4) homogeneous poses."""
         from common.geometry import quat_from_mat  # light, but keep module import minimal
 
@@ -120,7 +122,9 @@ class RetargetResult:
         return self.q[7:]
 
 
-def validate_keypoints(frame: HumanKeypoints, keypoints: tuple[Keypoint, ...], quat_norm_tol: float = 1e-2) -> None:
+def validate_keypoints(
+    frame: HumanKeypoints, keypoints: tuple[Keypoint, ...], quat_norm_tol: float = 1e-2
+) -> None:
     """Raise a typed :class:`RetargetError` if ``frame`` cannot be retargeted onto ``keypoints``.
 
     Missing keypoints (wrong count or ``valid`` False), NaN/inf and quaternions whose norm
@@ -131,7 +135,8 @@ def validate_keypoints(frame: HumanKeypoints, keypoints: tuple[Keypoint, ...], q
     if pos.shape != (k, 3) or quat.shape != (k, 4):
         raise MissingKeypointError(
             f"layout K{k} needs positions ({k}, 3) and quaternions ({k}, 4), got {pos.shape} and {quat.shape}; "
-            f"order: {', '.join(kp.value for kp in keypoints)}")
+            f"order: {', '.join(kp.value for kp in keypoints)}"
+        )
     if frame.valid is not None:
         valid = np.asarray(frame.valid, dtype=bool).reshape(-1)
         if valid.shape != (k,):
@@ -140,13 +145,19 @@ def validate_keypoints(frame: HumanKeypoints, keypoints: tuple[Keypoint, ...], q
             missing = [kp.value for kp, v in zip(keypoints, valid, strict=True) if not v]
             raise MissingKeypointError(f"keypoints missing: {', '.join(missing)}")
     if not (np.isfinite(pos).all() and np.isfinite(quat).all()):
-        bad = [kp.value for kp, p, r in zip(keypoints, pos, quat, strict=True)
-               if not (np.isfinite(p).all() and np.isfinite(r).all())]
+        bad = [
+            kp.value
+            for kp, p, r in zip(keypoints, pos, quat, strict=True)
+            if not (np.isfinite(p).all() and np.isfinite(r).all())
+        ]
         raise InvalidKeypointError(f"keypoints hold NaN/inf: {', '.join(bad)}")
     norms = np.sqrt(np.einsum("ij,ij->i", quat, quat))
     if np.any(np.abs(norms - 1.0) > quat_norm_tol):
-        bad = [f"{kp.value} (|q|={n:.3g})" for kp, n in zip(keypoints, norms, strict=True)
-               if abs(n - 1.0) > quat_norm_tol]
+        bad = [
+            f"{kp.value} (|q|={n:.3g})"
+            for kp, n in zip(keypoints, norms, strict=True)
+            if abs(n - 1.0) > quat_norm_tol
+        ]
         raise InvalidKeypointError(f"quaternions are not of unit norm: {', '.join(bad)}")
 
 
@@ -191,6 +202,8 @@ def make_retargeter(name: str, config: Any = None, **kwargs: Any) -> Retargeter:
     try:
         module_name, cls_name = _REGISTRY[name].split(":")
     except KeyError:
-        raise ConfigError(f"unknown retargeter {name!r}; available: {', '.join(available_retargeters())}") from None
+        raise ConfigError(
+            f"unknown retargeter {name!r}; available: {', '.join(available_retargeters())}"
+        ) from None
     cls = getattr(importlib.import_module(module_name), cls_name)
     return cls(config, **kwargs) if config is not None else cls(**kwargs)

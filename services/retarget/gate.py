@@ -27,7 +27,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.errors import ConfigError, FutureStampError, OutOfOrderError, RetargetError, StaleStampError
+from common.errors import (
+    ConfigError,
+    FutureStampError,
+    OutOfOrderError,
+    RetargetError,
+    StaleStampError,
+)
 from common.g1 import Keypoint, layout
 from common.messages import KeypointFrame
 
@@ -71,15 +77,34 @@ class GateConfig:
     confirm_frames: int = 5
 
     def __post_init__(self) -> None:
-        if min(self.future_tolerance_s, self.max_age_s, self.pelvis_speed_m_s, self.leg_speed_m_s,
-               self.hand_speed_m_s, self.slack_m, self.confirm_s) < 0 or self.confirm_frames < 1:
+        if (
+            min(
+                self.future_tolerance_s,
+                self.max_age_s,
+                self.pelvis_speed_m_s,
+                self.leg_speed_m_s,
+                self.hand_speed_m_s,
+                self.slack_m,
+                self.confirm_s,
+            )
+            < 0
+            or self.confirm_frames < 1
+        ):
             raise ConfigError("gate bounds must be >= 0 and confirm_frames >= 1")
 
     def speeds_m_s(self, keypoints: tuple[Keypoint, ...]) -> np.ndarray:
         """(K,) speed bound of each keypoint of a layout [m/s]."""
         hands = (Keypoint.LEFT_TCP, Keypoint.RIGHT_TCP)
-        return np.array([self.pelvis_speed_m_s if kp is Keypoint.PELVIS else
-                         self.hand_speed_m_s if kp in hands else self.leg_speed_m_s for kp in keypoints])
+        return np.array(
+            [
+                self.pelvis_speed_m_s
+                if kp is Keypoint.PELVIS
+                else self.hand_speed_m_s
+                if kp in hands
+                else self.leg_speed_m_s
+                for kp in keypoints
+            ]
+        )
 
 
 @dataclass(frozen=True)
@@ -103,14 +128,19 @@ class KeypointGate:
     def _jump(self, ref: _Sample, new: _Sample) -> str:
         """'' when ``new`` is within the speed bounds of ``ref``; else what moved too fast."""
         recv_dt = max(new.recv_ns - ref.recv_ns, 0) * 1e-9
-        dt = min(max((new.stamp_ns - ref.stamp_ns) * 1e-9, recv_dt), recv_dt + self.cfg.future_tolerance_s)
+        dt = min(
+            max((new.stamp_ns - ref.stamp_ns) * 1e-9, recv_dt),
+            recv_dt + self.cfg.future_tolerance_s,
+        )
         dist = np.linalg.norm(new.pos_m - ref.pos_m, axis=1)
         over = dist > self.speeds_m_s * dt + self.cfg.slack_m
         if not over.any():
             return ""
         k = int(np.argmax(np.where(over, dist, -1.0)))
-        return (f"{self.keypoints[k].value} moved {dist[k]:.2f} m in {dt * 1e3:.1f} ms "
-                f"(bound {self.speeds_m_s[k]:.1f} m/s + {self.cfg.slack_m * 1e3:.0f} mm)")
+        return (
+            f"{self.keypoints[k].value} moved {dist[k]:.2f} m in {dt * 1e3:.1f} ms "
+            f"(bound {self.speeds_m_s[k]:.1f} m/s + {self.cfg.slack_m * 1e3:.0f} mm)"
+        )
 
     def check(self, frame: KeypointFrame, recv_ns: int) -> bool:
         """Accept ``frame`` received at ``recv_ns`` (the receiver's clock) [ns], or raise.
@@ -125,8 +155,10 @@ class KeypointGate:
         cfg = self.cfg
         lead_s = (frame.stamp_ns - recv_ns) * 1e-9
         if lead_s > cfg.future_tolerance_s:
-            raise FutureStampError(f"keypoint frame stamped {lead_s:.3f} s ahead of the receiver's clock "
-                                   f"(tolerance {cfg.future_tolerance_s} s); is the sender's clock synchronised?")
+            raise FutureStampError(
+                f"keypoint frame stamped {lead_s:.3f} s ahead of the receiver's clock "
+                f"(tolerance {cfg.future_tolerance_s} s); is the sender's clock synchronised?"
+            )
         if -lead_s > cfg.max_age_s:
             raise StaleStampError("keypoint frame (by its stamp)", -lead_s, cfg.max_age_s)
         new = _Sample(np.asarray(frame.pos_m, dtype=float), int(frame.stamp_ns), int(recv_ns))
@@ -134,8 +166,10 @@ class KeypointGate:
         why = "" if last is None else self._jump(last, new)
         if not why:
             if last is not None and new.stamp_ns <= last.stamp_ns:
-                raise OutOfOrderError(f"keypoint frame stamped {(last.stamp_ns - new.stamp_ns) * 1e-6:.1f} ms "
-                                      "before the last accepted one")
+                raise OutOfOrderError(
+                    f"keypoint frame stamped {(last.stamp_ns - new.stamp_ns) * 1e-6:.1f} ms "
+                    "before the last accepted one"
+                )
             self._last = new
             self._run.clear()
             return False
@@ -143,8 +177,11 @@ class KeypointGate:
             self._run.clear()
         self._run.append(new)
         run = self._run
-        if (len(run) >= cfg.confirm_frames and (run[-1].stamp_ns - run[0].stamp_ns) * 1e-9 >= cfg.confirm_s
-                and new.stamp_ns > last.stamp_ns):
+        if (
+            len(run) >= cfg.confirm_frames
+            and (run[-1].stamp_ns - run[0].stamp_ns) * 1e-9 >= cfg.confirm_s
+            and new.stamp_ns > last.stamp_ns
+        ):
             self._last = new
             self._run = []
             self.segments += 1

@@ -32,13 +32,18 @@ from common.errors import ConfigError, FrameError
 from common.g1 import JOINT_NAMES, Keypoint, KeypointFrames, layout
 from common.geometry import mat_from_quat, quat_from_mat
 from common.kinematics import G1Kinematics
-from services.retarget.base import HumanKeypoints, RetargetResult, Retargeter, validate_keypoints
+from services.retarget.base import HumanKeypoints, Retargeter, RetargetResult, validate_keypoints
 
 __all__ = ["GmrConfig", "GmrRetargeter", "build_mujoco_model"]
 
 _P, _LF, _RF, _LT, _RT, _LK, _RK = (
-    Keypoint.PELVIS, Keypoint.LEFT_FOOT, Keypoint.RIGHT_FOOT, Keypoint.LEFT_TCP, Keypoint.RIGHT_TCP,
-    Keypoint.LEFT_KNEE, Keypoint.RIGHT_KNEE,
+    Keypoint.PELVIS,
+    Keypoint.LEFT_FOOT,
+    Keypoint.RIGHT_FOOT,
+    Keypoint.LEFT_TCP,
+    Keypoint.RIGHT_TCP,
+    Keypoint.LEFT_KNEE,
+    Keypoint.RIGHT_KNEE,
 )
 
 
@@ -47,8 +52,15 @@ def _table1() -> dict[Keypoint, tuple[float, float]]:
 
 
 def _table2() -> dict[Keypoint, tuple[float, float]]:
-    return {_P: (100.0, 10.0), _LF: (100.0, 10.0), _RF: (100.0, 10.0),
-            _LT: (100.0, 10.0), _RT: (100.0, 10.0), _LK: (10.0, 0.0), _RK: (10.0, 0.0)}
+    return {
+        _P: (100.0, 10.0),
+        _LF: (100.0, 10.0),
+        _RF: (100.0, 10.0),
+        _LT: (100.0, 10.0),
+        _RT: (100.0, 10.0),
+        _LK: (10.0, 0.0),
+        _RK: (10.0, 0.0),
+    }
 
 
 @dataclass(frozen=True)
@@ -89,7 +101,9 @@ class GmrConfig:
             raise ConfigError(f"max_iter must be >= 0, got {self.max_iter}")
 
 
-def build_mujoco_model(frames: KeypointFrames | None = None, mjcf_path: str | None = None) -> mujoco.MjModel:
+def build_mujoco_model(
+    frames: KeypointFrames | None = None, mjcf_path: str | None = None
+) -> mujoco.MjModel:
     """The G1 MuJoCo model with one site ``kp_<keypoint>`` per keypoint (same frames as SKR)."""
     frames = frames or KeypointFrames()
     spec = mujoco.MjSpec.from_file(str(mjcf_path or g1_mjcf_path()))
@@ -100,7 +114,10 @@ def build_mujoco_model(frames: KeypointFrames | None = None, mjcf_path: str | No
         if site is not None:
             body = site.parent
             rot = mat_from_quat(np.asarray(site.quat, dtype=float))
-            pos, quat = np.asarray(site.pos, dtype=float) + rot @ offset, np.asarray(site.quat, dtype=float)
+            pos, quat = (
+                np.asarray(site.pos, dtype=float) + rot @ offset,
+                np.asarray(site.quat, dtype=float),
+            )
         else:
             body = spec.body(parent)
             if body is None:
@@ -132,13 +149,25 @@ class GmrRetargeter(Retargeter):
         self.configuration = mink.Configuration(self.model)
         self.limits = [mink.ConfigurationLimit(self.model)]
 
-        def tasks(table: Mapping[Keypoint, tuple[float, float]]) -> list[tuple[int, mink.FrameTask]]:
+        def tasks(
+            table: Mapping[Keypoint, tuple[float, float]],
+        ) -> list[tuple[int, mink.FrameTask]]:
             out = []
             for i, kp in enumerate(self.keypoints):
                 if kp in table and max(table[kp]) > 0:
                     wp, wr = table[kp]
-                    out.append((i, mink.FrameTask(f"kp_{kp.value}", "site", position_cost=wp,
-                                                  orientation_cost=wr, lm_damping=1.0)))
+                    out.append(
+                        (
+                            i,
+                            mink.FrameTask(
+                                f"kp_{kp.value}",
+                                "site",
+                                position_cost=wp,
+                                orientation_cost=wr,
+                                lm_damping=1.0,
+                            ),
+                        )
+                    )
             return out
 
         self._tasks = (tasks(cfg.table1), tasks(cfg.table2))
@@ -197,13 +226,17 @@ class GmrRetargeter(Retargeter):
                 return float(np.linalg.norm(np.concatenate([t.compute_error(conf) for t in tasks])))
 
             curr = error()
-            vel = mink.solve_ik(conf, tasks, dt, cfg.solver, damping=cfg.damping, limits=self.limits)
+            vel = mink.solve_ik(
+                conf, tasks, dt, cfg.solver, damping=cfg.damping, limits=self.limits
+            )
             conf.integrate_inplace(vel, dt)
             nxt = error()
             n = 1
             while curr - nxt > cfg.error_drop and n <= cfg.max_iter:
                 curr = nxt
-                vel = mink.solve_ik(conf, tasks, dt, cfg.solver, damping=cfg.damping, limits=self.limits)
+                vel = mink.solve_ik(
+                    conf, tasks, dt, cfg.solver, damping=cfg.damping, limits=self.limits
+                )
                 conf.integrate_inplace(vel, dt)
                 nxt = error()
                 n += 1
@@ -216,5 +249,14 @@ class GmrRetargeter(Retargeter):
         rot_res = np.arccos(np.clip(cos, -1.0, 1.0))
         ok = bool(pos_res.max() <= cfg.accept_pos_m and rot_res.max() <= cfg.accept_rot_rad)
         converged = all(n <= cfg.max_iter for n in iters)
-        return RetargetResult(q, self.keypoints, targets, pos_res, rot_res, tuple(iters), converged, ok,
-                              time.perf_counter() - t0)
+        return RetargetResult(
+            q,
+            self.keypoints,
+            targets,
+            pos_res,
+            rot_res,
+            tuple(iters),
+            converged,
+            ok,
+            time.perf_counter() - t0,
+        )

@@ -14,7 +14,13 @@ import numpy as np
 from common.errors import RetargetError, StaleError
 from common.kinematics import NQ
 
-__all__ = ["CONTROL_DT_S", "ReferenceResampler", "StampOrderError", "interpolate_references", "slerp"]
+__all__ = [
+    "CONTROL_DT_S",
+    "ReferenceResampler",
+    "StampOrderError",
+    "interpolate_references",
+    "slerp",
+]
 
 CONTROL_DT_S = 0.02  #: the controller's period [s] (50 Hz)
 
@@ -53,7 +59,8 @@ def _check_stamps(stamps_ns: np.ndarray) -> None:
         kind = "duplicate" if steps[i] == 0 else "out-of-order"
         raise StampOrderError(
             f"{kind} reference stamp: {int(stamps_ns[i + 1])} ns after {int(stamps_ns[i])} ns; "
-            "stamps must increase strictly (drop or re-stamp the late sample)")
+            "stamps must increase strictly (drop or re-stamp the late sample)"
+        )
 
 
 def interpolate_references(stamps_ns: np.ndarray, qs: np.ndarray, t_ns: np.ndarray) -> np.ndarray:
@@ -67,7 +74,9 @@ def interpolate_references(stamps_ns: np.ndarray, qs: np.ndarray, t_ns: np.ndarr
     qs = np.asarray(qs, dtype=float)
     t_ns = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
     if qs.ndim != 2 or qs.shape[1] != NQ or qs.shape[0] != stamps_ns.shape[0]:
-        raise RetargetError(f"references must be (N, {NQ}) with N stamps, got {qs.shape} and {stamps_ns.shape}")
+        raise RetargetError(
+            f"references must be (N, {NQ}) with N stamps, got {qs.shape} and {stamps_ns.shape}"
+        )
     if stamps_ns.shape[0] == 0:
         raise RetargetError("no reference to resample yet")
     _check_stamps(stamps_ns)
@@ -120,7 +129,8 @@ class ReferenceResampler:
         if self._n and stamp_ns <= self._stamps[self._n - 1]:
             kind = "duplicate" if stamp_ns == self._stamps[self._n - 1] else "out-of-order"
             raise StampOrderError(
-                f"{kind} reference stamp {stamp_ns} ns, newest is {int(self._stamps[self._n - 1])} ns")
+                f"{kind} reference stamp {stamp_ns} ns, newest is {int(self._stamps[self._n - 1])} ns"
+            )
         if self._n == self.capacity:
             self._stamps[:-1] = self._stamps[1:]
             self._qs[:-1] = self._qs[1:]
@@ -133,7 +143,9 @@ class ReferenceResampler:
         """The reference (36,) at ``t_ns``."""
         return self.window(t_ns, 1, CONTROL_DT_S, max_age_s)[0]
 
-    def window(self, t_ns: int, n: int, dt_s: float = CONTROL_DT_S, max_age_s: float | None = None) -> np.ndarray:
+    def window(
+        self, t_ns: int, n: int, dt_s: float = CONTROL_DT_S, max_age_s: float | None = None
+    ) -> np.ndarray:
         """References (n, 36) at t_ns, t_ns + dt_s, ... on the controller's grid.
 
         Args:
@@ -150,4 +162,4 @@ class ReferenceResampler:
             if age_s > max_age_s:
                 raise StaleError("reference", age_s, max_age_s)
         grid = t_ns + np.round(np.arange(n) * dt_s * 1e9).astype(np.int64)
-        return interpolate_references(self._stamps[:self._n], self._qs[:self._n], grid)
+        return interpolate_references(self._stamps[: self._n], self._qs[: self._n], grid)

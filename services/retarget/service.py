@@ -68,7 +68,12 @@ from common.lifecycle import stop_on_signals
 from common.messages import ActionChunk, KeypointFrame, LowerBody, Reference, now_ns
 from common.realtime import set_rt_priority
 from common.topics import ACTION_CHUNK, KEYPOINTS, LOWER_BODY, REFERENCE
-from services.retarget.base import HumanKeypoints, RetargetResult, make_retargeter, validate_keypoints
+from services.retarget.base import (
+    HumanKeypoints,
+    RetargetResult,
+    make_retargeter,
+    validate_keypoints,
+)
 from services.retarget.gate import GateConfig, KeypointGate
 from services.retarget.gmr import GmrConfig
 from services.retarget.skr import SkrConfig
@@ -89,7 +94,8 @@ def _residual_error(result: RetargetResult, consequence: str) -> ResidualError:
     return ResidualError(
         f"IK residuals beyond the acceptance bounds (max {1e3 * result.pos_residual_m[worst]:.1f} mm at "
         f"{result.keypoints[worst].value}, {np.degrees(float(np.max(result.rot_residual_rad))):.1f} deg); "
-        f"{consequence}")
+        f"{consequence}"
+    )
 
 
 @dataclass(frozen=True)
@@ -136,7 +142,9 @@ class RetargetConfig:
 
     def __post_init__(self) -> None:
         if self.mode not in _MODES:
-            raise ConfigError(f"retarget mode {self.mode!r} is not valid; valid modes: {', '.join(_MODES)}")
+            raise ConfigError(
+                f"retarget mode {self.mode!r} is not valid; valid modes: {', '.join(_MODES)}"
+            )
         if self.retargeter not in ("skr", "gmr"):
             raise ConfigError(f"unknown retargeter {self.retargeter!r}; available: gmr, skr")
 
@@ -166,8 +174,12 @@ class RetargetService:
             self.inputs = bus.subscriber(ACTION_CHUNK)
         self.gate = KeypointGate(cfg.gate, cfg.num_keypoints)
         pelvis, legs, hands = cfg.max_turn_rad_s
-        self._turn_rad_s = np.array([pelvis if kp is Keypoint.PELVIS else hands if kp.value.endswith("_tcp") else legs
-                                     for kp in self.gate.keypoints])
+        self._turn_rad_s = np.array(
+            [
+                pelvis if kp is Keypoint.PELVIS else hands if kp.value.endswith("_tcp") else legs
+                for kp in self.gate.keypoints
+            ]
+        )
         self.errors: collections.Counter[str] = collections.Counter()
         self.last_error = ""
         self.solve_ms: collections.deque[float] = collections.deque(maxlen=500)
@@ -179,7 +191,9 @@ class RetargetService:
         self.published = 0
         self.limited = 0  # deployment: steps whose targets were moved onto the bounds
         self.held = 0  # deployment: flagged solves replaced by the last accepted reference
-        self._good: tuple[np.ndarray, RetargetResult] | None = None  # deployment: (targets, result) accepted last
+        self._good: tuple[np.ndarray, RetargetResult] | None = (
+            None  # deployment: (targets, result) accepted last
+        )
         self._good_stamp_ns = 0
         self._step_stamp_ns = 0  # deployment: stamp of the last step handled [ns]
         self._last_input = 0.0  # monotonic [s]
@@ -194,11 +208,17 @@ class RetargetService:
         self.last_error = f"{what}: {type(err).__name__}: {err}"
 
     def _publish(self, stamp_ns: int, result: RetargetResult, what: str) -> None:
-        self.ref_pub.put(Reference(
-            stamp_ns=stamp_ns, root_pos_m=result.root_pos_m, root_quat=result.root_quat_wxyz,
-            joint_pos=result.joints_rad, residual_m=result.pos_residual_m, converged=result.converged,
-            ok=result.ok,
-        ))
+        self.ref_pub.put(
+            Reference(
+                stamp_ns=stamp_ns,
+                root_pos_m=result.root_pos_m,
+                root_quat=result.root_quat_wxyz,
+                joint_pos=result.joints_rad,
+                residual_m=result.pos_residual_m,
+                converged=result.converged,
+                ok=result.ok,
+            )
+        )
         self.low_pub.put(LowerBody(stamp_ns=stamp_ns, joint_pos=result.q_low))
         self.published += 1
         self.solve_ms.append(result.solve_time_s * 1e3)
@@ -222,9 +242,14 @@ class RetargetService:
         self._last_input = now
         try:
             frame = HumanKeypoints(msg.pos_m, msg.quat, msg.valid, msg.stamp_ns)
-            validate_keypoints(frame, self.gate.keypoints)  # lost keypoints carry no position to gate
+            validate_keypoints(
+                frame, self.gate.keypoints
+            )  # lost keypoints carry no position to gate
             if self.cfg.gate.enabled and self.gate.check(msg, now_ns()):
-                log.info("keypoints jumped and stayed for %.1f s: new demonstration segment", self.cfg.gate.confirm_s)
+                log.info(
+                    "keypoints jumped and stayed for %.1f s: new demonstration segment",
+                    self.cfg.gate.confirm_s,
+                )
                 self.retargeter.reset()
             self._publish(msg.stamp_ns, self.retargeter.retarget(frame), f"keypoints seq {msg.seq}")
         except BifrostError as err:
@@ -274,7 +299,9 @@ class RetargetService:
             return
         self.flagged += 1
         self.held += 1
-        self._flag(_residual_error(result, "not executed, the last accepted reference is held"), what)
+        self._flag(
+            _residual_error(result, "not executed, the last accepted reference is held"), what
+        )
         if good is not None:
             self._publish(stamp, good[1], what)
 
@@ -290,7 +317,9 @@ class RetargetService:
             return targets
         prev = self._good[0]
         dt = max(stamp_ns - self._good_stamp_ns, 0) * 1e-9
-        bound = np.minimum(self.gate.speeds_m_s * dt + self.cfg.gate.slack_m, self.cfg.max_step_lead_m)
+        bound = np.minimum(
+            self.gate.speeds_m_s * dt + self.cfg.gate.slack_m, self.cfg.max_step_lead_m
+        )
         d = targets[:, :3, 3] - prev[:, :3, 3]
         dist = np.linalg.norm(d, axis=1)
         q_prev = quat_from_mat(prev[:, :3, :3])
@@ -299,8 +328,11 @@ class RetargetService:
         s = np.linalg.norm(rel[:, 1:], axis=1)
         angle = 2 * np.arctan2(s, rel[:, 0])
         max_angle = self._turn_rad_s * dt + self.cfg.turn_slack_rad
-        alpha = min(1.0, float(np.min(bound / np.maximum(dist, 1e-12))),
-                    float(np.min(max_angle / np.maximum(angle, 1e-12))))
+        alpha = min(
+            1.0,
+            float(np.min(bound / np.maximum(dist, 1e-12))),
+            float(np.min(max_angle / np.maximum(angle, 1e-12))),
+        )
         if alpha >= 1.0:
             return targets
         self.limited += 1
@@ -308,7 +340,9 @@ class RetargetService:
         out[:, :3, 3] = prev[:, :3, 3] + alpha * d
         half = 0.5 * alpha * angle
         axis = rel[:, 1:] / np.maximum(s, 1e-12)[:, None]
-        out[:, :3, :3] = mat_from_quat(quat_mul(q_prev, np.c_[np.cos(half), np.sin(half)[:, None] * axis]))
+        out[:, :3, :3] = mat_from_quat(
+            quat_mul(q_prev, np.c_[np.cos(half), np.sin(half)[:, None] * axis])
+        )
         return out
 
     def spin_once(self, timeout_s: float = 0.05) -> None:
@@ -341,16 +375,30 @@ class RetargetService:
         self.bus.heartbeat(
             "idle" if idle else "running",
             force=True,
-            rates_hz={"input": self.inputs.rate.rate_hz(), "reference": self.ref_pub.rate.rate_hz()},
-            latencies_ms={"solve_p50": float(np.percentile(solve, 50)), "solve_p99": float(np.percentile(solve, 99)),
-                          "input_to_reference_p99": float(np.percentile(lat, 99))},
+            rates_hz={
+                "input": self.inputs.rate.rate_hz(),
+                "reference": self.ref_pub.rate.rate_hz(),
+            },
+            latencies_ms={
+                "solve_p50": float(np.percentile(solve, 50)),
+                "solve_p99": float(np.percentile(solve, 99)),
+                "input_to_reference_p99": float(np.percentile(lat, 99)),
+            },
             errors=dict(self.errors),
             last_error=self.last_error,
             info={
-                "mode": self.cfg.mode, "retargeter": self.cfg.retargeter, "keypoints": self.cfg.num_keypoints,
-                "published": self.published, "flagged": self.flagged, "not_converged": self.not_converged,
-                "limited": self.limited, "held": self.held, "segments": self.gate.segments,
-                "residual_max_mm_p99": float(np.percentile(self.residual_mm, 99)) if self.residual_mm else 0.0,
+                "mode": self.cfg.mode,
+                "retargeter": self.cfg.retargeter,
+                "keypoints": self.cfg.num_keypoints,
+                "published": self.published,
+                "flagged": self.flagged,
+                "not_converged": self.not_converged,
+                "limited": self.limited,
+                "held": self.held,
+                "segments": self.gate.segments,
+                "residual_max_mm_p99": float(np.percentile(self.residual_mm, 99))
+                if self.residual_mm
+                else 0.0,
                 "iterations_mean": float(np.mean(self.iterations)) if self.iterations else 0.0,
             },
         )
@@ -369,7 +417,9 @@ def run(cfg: RetargetConfig, stop: threading.Event | None = None) -> None:
         while not stop.is_set():
             try:
                 service.spin_once()
-            except Exception as err:  # a bug must not take the service down; it is counted and logged
+            except (
+                Exception
+            ) as err:  # a bug must not take the service down; it is counted and logged
                 service._flag(err, "internal")
                 log.error("internal error:\n%s", traceback.format_exc())
             service.heartbeat()

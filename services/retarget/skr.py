@@ -57,17 +57,28 @@ from services.retarget.base import (
     HumanKeypoints,
     InvalidKeypointError,
     MissingKeypointError,
-    RetargetResult,
     Retargeter,
+    RetargetResult,
     UnreachableKeypointError,
     validate_keypoints,
 )
 
-__all__ = ["KeypointOffset", "SkrConfig", "SkrRetargeter", "human_from_robot_poses", "targets_from_pelvis_frame"]
+__all__ = [
+    "KeypointOffset",
+    "SkrConfig",
+    "SkrRetargeter",
+    "human_from_robot_poses",
+    "targets_from_pelvis_frame",
+]
 
 _P, _LF, _RF, _LT, _RT, _LK, _RK = (
-    Keypoint.PELVIS, Keypoint.LEFT_FOOT, Keypoint.RIGHT_FOOT, Keypoint.LEFT_TCP, Keypoint.RIGHT_TCP,
-    Keypoint.LEFT_KNEE, Keypoint.RIGHT_KNEE,
+    Keypoint.PELVIS,
+    Keypoint.LEFT_FOOT,
+    Keypoint.RIGHT_FOOT,
+    Keypoint.LEFT_TCP,
+    Keypoint.RIGHT_TCP,
+    Keypoint.LEFT_KNEE,
+    Keypoint.RIGHT_KNEE,
 )
 _LEG = (_LF, _RF, _LK, _RK)
 _HEIGHT_MODES = ("floor", "initial", "none")
@@ -78,12 +89,30 @@ def _quat_tensor() -> np.ndarray:
     t = np.zeros((4, 4, 3, 3))
     w, x, y, z = range(4)
     for (a, b), (i, j), c in (
-        ((w, w), (0, 0), 1), ((x, x), (0, 0), 1), ((y, y), (0, 0), -1), ((z, z), (0, 0), -1),
-        ((w, w), (1, 1), 1), ((x, x), (1, 1), -1), ((y, y), (1, 1), 1), ((z, z), (1, 1), -1),
-        ((w, w), (2, 2), 1), ((x, x), (2, 2), -1), ((y, y), (2, 2), -1), ((z, z), (2, 2), 1),
-        ((x, y), (0, 1), 2), ((w, z), (0, 1), -2), ((x, z), (0, 2), 2), ((w, y), (0, 2), 2),
-        ((x, y), (1, 0), 2), ((w, z), (1, 0), 2), ((y, z), (1, 2), 2), ((w, x), (1, 2), -2),
-        ((x, z), (2, 0), 2), ((w, y), (2, 0), -2), ((y, z), (2, 1), 2), ((w, x), (2, 1), 2),
+        ((w, w), (0, 0), 1),
+        ((x, x), (0, 0), 1),
+        ((y, y), (0, 0), -1),
+        ((z, z), (0, 0), -1),
+        ((w, w), (1, 1), 1),
+        ((x, x), (1, 1), -1),
+        ((y, y), (1, 1), 1),
+        ((z, z), (1, 1), -1),
+        ((w, w), (2, 2), 1),
+        ((x, x), (2, 2), -1),
+        ((y, y), (2, 2), -1),
+        ((z, z), (2, 2), 1),
+        ((x, y), (0, 1), 2),
+        ((w, z), (0, 1), -2),
+        ((x, z), (0, 2), 2),
+        ((w, y), (0, 2), 2),
+        ((x, y), (1, 0), 2),
+        ((w, z), (1, 0), 2),
+        ((y, z), (1, 2), 2),
+        ((w, x), (1, 2), -2),
+        ((x, z), (2, 0), 2),
+        ((w, y), (2, 0), -2),
+        ((y, z), (2, 1), 2),
+        ((w, x), (2, 1), 2),
     ):
         t[a, b, i, j] += c
     return t.reshape(16, 9)
@@ -110,8 +139,15 @@ def _stage1() -> dict[Keypoint, tuple[float, float]]:
 
 
 def _stage2() -> dict[Keypoint, tuple[float, float]]:
-    return {_LF: (100.0, 10.0), _RF: (100.0, 10.0), _P: (100.0, 1.0),
-            _LT: (30.0, 1.0), _RT: (30.0, 1.0), _LK: (5.0, 0.0), _RK: (5.0, 0.0)}
+    return {
+        _LF: (100.0, 10.0),
+        _RF: (100.0, 10.0),
+        _P: (100.0, 1.0),
+        _LT: (30.0, 1.0),
+        _RT: (30.0, 1.0),
+        _LK: (5.0, 0.0),
+        _RK: (5.0, 0.0),
+    }
 
 
 @dataclass(frozen=True)
@@ -178,9 +214,13 @@ class SkrConfig:
         if not 0.0 < self.leg_scale <= 2.0:
             raise ConfigError(f"leg_scale must be in (0, 2], got {self.leg_scale}")
         if self.height_mode not in _HEIGHT_MODES:
-            raise ConfigError(f"unknown height_mode {self.height_mode!r}; valid: {', '.join(_HEIGHT_MODES)}")
+            raise ConfigError(
+                f"unknown height_mode {self.height_mode!r}; valid: {', '.join(_HEIGHT_MODES)}"
+            )
         if len(self.max_iters) != 2 or min(self.max_iters) < 1:
-            raise ConfigError(f"max_iters must be two positive caps (stage 1, stage 2), got {self.max_iters}")
+            raise ConfigError(
+                f"max_iters must be two positive caps (stage 1, stage 2), got {self.max_iters}"
+            )
         if self.reg_weight < 0 or self.damping < 0 or self.reg_weight + self.damping <= 0:
             raise ConfigError("reg_weight and damping must be >= 0 and not both 0")
 
@@ -188,8 +228,15 @@ class SkrConfig:
 class _Stage:
     """Preallocated buffers of one IK stage: its frames, row weights, tolerances and targets."""
 
-    def __init__(self, kin: G1Kinematics, kps: tuple[Keypoint, ...], weights: Mapping[Keypoint, tuple[float, float]],
-                 max_iters: int, pos_tol: float, rot_tol: float):
+    def __init__(
+        self,
+        kin: G1Kinematics,
+        kps: tuple[Keypoint, ...],
+        weights: Mapping[Keypoint, tuple[float, float]],
+        max_iters: int,
+        pos_tol: float,
+        rot_tol: float,
+    ):
         used = [i for i, kp in enumerate(kps) if kp in weights and max(weights[kp]) > 0]
         self.index = np.array(used, dtype=int)  # into the layout
         self.covers_layout = len(used) == len(kps)
@@ -251,7 +298,9 @@ def _box_solve(h: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> 
     return x
 
 
-def targets_from_pelvis_frame(kin: G1Kinematics, q_current: np.ndarray, targets_pel: np.ndarray) -> np.ndarray:
+def targets_from_pelvis_frame(
+    kin: G1Kinematics, q_current: np.ndarray, targets_pel: np.ndarray
+) -> np.ndarray:
     """World targets (K, 4, 4) from targets expressed in the current pelvis frame (eq. rel_decode).
 
     Args:
@@ -263,8 +312,9 @@ def targets_from_pelvis_frame(kin: G1Kinematics, q_current: np.ndarray, targets_
     return pelvis @ np.asarray(targets_pel, dtype=float)
 
 
-def human_from_robot_poses(poses: np.ndarray, leg_scale: float = 0.75, floor_z_m: float = 0.0,
-                           stamp_ns: int = 0) -> HumanKeypoints:
+def human_from_robot_poses(
+    poses: np.ndarray, leg_scale: float = 0.75, floor_z_m: float = 0.0, stamp_ns: int = 0
+) -> HumanKeypoints:
     """A synthetic human frame whose SKR targets are ``poses``: the inverse of eq. leg_scaling.
 
     The z of each pelvis→foot/knee displacement is divided by λ_leg (the human's legs are
@@ -301,8 +351,10 @@ class SkrRetargeter(Retargeter):
         self.keypoints = layout(cfg.num_keypoints)
         k = len(self.keypoints)
         self._fids = kin.frame_ids(self.keypoints)
-        self._stages = tuple(_Stage(kin, self.keypoints, w, n, cfg.pos_tol_m, cfg.rot_tol_rad)
-                             for w, n in ((cfg.stage1, cfg.max_iters[0]), (cfg.stage2, cfg.max_iters[1])))
+        self._stages = tuple(
+            _Stage(kin, self.keypoints, w, n, cfg.pos_tol_m, cfg.rot_tol_rad)
+            for w, n in ((cfg.stage1, cfg.max_iters[0]), (cfg.stage2, cfg.max_iters[1]))
+        )
         self._lam = cfg.reg_weight
         # Constant part of the normal matrix: λ_q + damping on every DoF, + posture on the upper body.
         diag = np.full(NV, cfg.reg_weight + cfg.damping)
@@ -322,9 +374,11 @@ class SkrRetargeter(Retargeter):
         self._off_pos = np.array([o.pos_m for o in off], dtype=float)
         self._off_rot = mat_from_quat(np.array([o.quat_wxyz for o in off], dtype=float))
         self._has_offsets = bool(cfg.offsets)
-        self._has_world = not (np.allclose(self._world_rot, np.eye(3)) and not self._world_pos.any())
+        self._has_world = not (
+            np.allclose(self._world_rot, np.eye(3)) and not self._world_pos.any()
+        )
         self._nominal = kin.standing_configuration()
-        self._nominal_upper = self._nominal[7 + 12:].copy()
+        self._nominal_upper = self._nominal[7 + 12 :].copy()
         self._posture_grad = np.zeros(NV - 18)
         self.reset()
 
@@ -363,12 +417,20 @@ class SkrRetargeter(Retargeter):
         pos = np.array(frame.positions_m, dtype=float)
         quat = np.asarray(frame.quats_wxyz, dtype=float)
         # Fast path of validate(): the full check (and its message) runs only if something is off.
-        if pos.shape != (k, 3) or quat.shape != (k, 4) or frame.valid is not None and not np.all(frame.valid):
+        if (
+            pos.shape != (k, 3)
+            or quat.shape != (k, 4)
+            or frame.valid is not None
+            and not np.all(frame.valid)
+        ):
             self.validate(frame)
         qq = (quat[:, :, None] * quat[:, None, :]).reshape(k, 16)
         n2 = qq[:, 0] + qq[:, 5] + qq[:, 10] + qq[:, 15]
-        if not (np.isfinite(pos).all() and np.isfinite(n2).all()
-                and (np.abs(np.sqrt(n2) - 1.0) <= cfg.quat_norm_tol).all()):
+        if not (
+            np.isfinite(pos).all()
+            and np.isfinite(n2).all()
+            and (np.abs(np.sqrt(n2) - 1.0) <= cfg.quat_norm_tol).all()
+        ):
             self.validate(frame)
         rot = (qq @ _QUAT_T).reshape(k, 3, 3) / n2[:, None, None]
         if self._has_world:
@@ -400,11 +462,12 @@ class SkrRetargeter(Retargeter):
 
     def _check_reach(self, pos: np.ndarray) -> None:
         d = pos - pos[self._pelvis_idx]
-        far = np.einsum("ki,ki->k", d, d) > self.cfg.max_reach_m ** 2
+        far = np.einsum("ki,ki->k", d, d) > self.cfg.max_reach_m**2
         if far.any():
             names = [kp.value for kp, f in zip(self.keypoints, far, strict=True) if f]
             raise UnreachableKeypointError(
-                f"targets farther than max_reach_m={self.cfg.max_reach_m} m from the pelvis: {', '.join(names)}")
+                f"targets farther than max_reach_m={self.cfg.max_reach_m} m from the pelvis: {', '.join(names)}"
+            )
 
     def retarget(self, frame: HumanKeypoints) -> RetargetResult:
         """Human keypoints → reference: adjust, then IK warm-started from the last solution."""
@@ -424,7 +487,9 @@ class SkrRetargeter(Retargeter):
         targets = np.asarray(targets, dtype=float)
         k = len(self.keypoints)
         if targets.shape != (k, 4, 4):
-            raise MissingKeypointError(f"layout K{k} needs targets ({k}, 4, 4), got {targets.shape}")
+            raise MissingKeypointError(
+                f"layout K{k} needs targets ({k}, 4, 4), got {targets.shape}"
+            )
         if not np.isfinite(targets).all():
             raise InvalidKeypointError("targets hold NaN/inf")
         self._check_reach(targets[:, :3, 3])
@@ -440,7 +505,12 @@ class SkrRetargeter(Retargeter):
         converged = True
         lam, diag, step_tol, max_step = self._lam, self._diag, self.cfg.step_tol, self.cfg.max_step
         posture, pgrad, nominal = self._posture, self._posture_grad, self._nominal_upper
-        log3, linearize, integrate, difference = kin.log3, kin.linearize, kin.integrate, kin.difference
+        log3, linearize, integrate, difference = (
+            kin.log3,
+            kin.linearize,
+            kin.integrate,
+            kin.difference,
+        )
         dot, multiply = np.dot, np.multiply
         fresh = False  # the last stage's pos/rot buffers are at the final q
         first = self._stages[0]
@@ -498,6 +568,17 @@ class SkrRetargeter(Retargeter):
         pos_res = np.sqrt(np.einsum("ki,ki->k", d, d))
         cos = (np.einsum("kij,kij->k", targets[:, :3, :3], rot) - 1.0) / 2.0
         rot_res = np.arccos(np.clip(cos, -1.0, 1.0))
-        ok = bool(pos_res.max() <= self.cfg.accept_pos_m and rot_res.max() <= self.cfg.accept_rot_rad)
-        return RetargetResult(kin.from_pin(q), self.keypoints, targets, pos_res, rot_res, tuple(iters),
-                              bool(converged), ok, time.perf_counter() - t0)
+        ok = bool(
+            pos_res.max() <= self.cfg.accept_pos_m and rot_res.max() <= self.cfg.accept_rot_rad
+        )
+        return RetargetResult(
+            kin.from_pin(q),
+            self.keypoints,
+            targets,
+            pos_res,
+            rot_res,
+            tuple(iters),
+            bool(converged),
+            ok,
+            time.perf_counter() - t0,
+        )

@@ -5,7 +5,14 @@ Nothing heavy at import time: the MuJoCo and DDS backends load on first use.
 
 from services.robot.base import Robot, available_robots, make_robot, register_robot
 
-__all__ = ["MujocoSimRobot", "Robot", "SimConfig", "available_robots", "make_robot", "register_robot"]
+__all__ = [
+    "MujocoSimRobot",
+    "Robot",
+    "SimConfig",
+    "available_robots",
+    "make_robot",
+    "register_robot",
+]
 
 
 def __getattr__(name: str):

@@ -15,9 +15,11 @@ from common.registry import Registry
 
 __all__ = ["Robot", "available_robots", "make_robot", "register_robot"]
 
+
 def _load_builtin_backends() -> None:
     # Imported lazily so that `import services.robot` stays light (no MuJoCo, no DDS).
     from services.robot import mujoco_sim  # noqa: F401
+
     try:
         from services.robot import unitree  # noqa: F401
     except ImportError:  # the DDS extra is optional

@@ -94,16 +94,31 @@ class GuardConfig:
 
     def __post_init__(self) -> None:
         if len(self.kp_max) != NUM_JOINTS or len(self.kd_max) != NUM_JOINTS:
-            raise ConfigError(f"kp_max and kd_max need {NUM_JOINTS} values (SDK order), "
-                              f"got {len(self.kp_max)} and {len(self.kd_max)}")
+            raise ConfigError(
+                f"kp_max and kd_max need {NUM_JOINTS} values (SDK order), "
+                f"got {len(self.kp_max)} and {len(self.kd_max)}"
+            )
         if min(self.kp_max) < 0 or min(self.kd_max) < 0:
             raise ConfigError("kp_max and kd_max must be >= 0")
-        if min(self.max_age_s, self.max_future_s, self.seq_reset_s, self.max_step_rad, self.hold_timeout_s,
-               self.contest_s) <= 0:
-            raise ConfigError("max_age_s, max_future_s, seq_reset_s, contest_s, max_step_rad and hold_timeout_s "
-                              "must be > 0")
+        if (
+            min(
+                self.max_age_s,
+                self.max_future_s,
+                self.seq_reset_s,
+                self.max_step_rad,
+                self.hold_timeout_s,
+                self.contest_s,
+            )
+            <= 0
+        ):
+            raise ConfigError(
+                "max_age_s, max_future_s, seq_reset_s, contest_s, max_step_rad and hold_timeout_s "
+                "must be > 0"
+            )
         if not 0 <= self.damping_kd <= min(self.kd_max):
-            raise ConfigError(f"damping_kd must be in [0, min(kd_max) = {min(self.kd_max)}], got {self.damping_kd}")
+            raise ConfigError(
+                f"damping_kd must be in [0, min(kd_max) = {min(self.kd_max)}], got {self.damping_kd}"
+            )
 
 
 class CommandGuard:

@@ -35,11 +35,35 @@ __all__ = ["DEFAULT_POSE", "MujocoSimRobot", "SimConfig", "build_model"]
 
 #: TWIST2's default pose (SDK order) [rad]; the sim starts standing in it.
 DEFAULT_POSE: tuple[float, ...] = (
-    -0.2, 0.0, 0.0, 0.4, -0.2, 0.0,
-    -0.2, 0.0, 0.0, 0.4, -0.2, 0.0,
-    0.0, 0.0, 0.0,
-    0.0, 0.4, 0.0, 1.2, 0.0, 0.0, 0.0,
-    0.0, -0.4, 0.0, 1.2, 0.0, 0.0, 0.0,
+    -0.2,
+    0.0,
+    0.0,
+    0.4,
+    -0.2,
+    0.0,
+    -0.2,
+    0.0,
+    0.0,
+    0.4,
+    -0.2,
+    0.0,
+    0.0,
+    0.0,
+    0.0,
+    0.0,
+    0.4,
+    0.0,
+    1.2,
+    0.0,
+    0.0,
+    0.0,
+    0.0,
+    -0.4,
+    0.0,
+    1.2,
+    0.0,
+    0.0,
+    0.0,
 )
 _HOLD_KP = (100, 100, 100, 150, 40, 40) * 2 + (150,) * 3 + (40, 40, 40, 40, 4, 4, 4) * 2
 _HOLD_KD = (2, 2, 2, 4, 2, 2) * 2 + (4,) * 3 + (5, 5, 5, 5, 0.2, 0.2, 0.2) * 2
@@ -97,11 +121,15 @@ class SimConfig:
 
     def __post_init__(self) -> None:
         if self.mode not in _MODES:
-            raise ConfigError(f"sim mode {self.mode!r} does not exist; valid modes: {', '.join(_MODES)}")
+            raise ConfigError(
+                f"sim mode {self.mode!r} does not exist; valid modes: {', '.join(_MODES)}"
+            )
         if not 0 < self.physics_dt_s <= 0.01:
             raise ConfigError(f"physics_dt_s must be in (0, 0.01] s, got {self.physics_dt_s}")
         if len(self.init_joint_pos) != NUM_JOINTS:
-            raise ConfigError(f"init_joint_pos needs {NUM_JOINTS} angles, got {len(self.init_joint_pos)}")
+            raise ConfigError(
+                f"init_joint_pos needs {NUM_JOINTS} angles, got {len(self.init_joint_pos)}"
+            )
         if self.realtime_factor <= 0 or self.realtime_chunk_s < self.physics_dt_s:
             raise ConfigError("realtime_factor must be > 0 and realtime_chunk_s >= physics_dt_s")
         if self.gantry_slack_m <= 0:
@@ -128,19 +156,33 @@ def build_model(cfg: SimConfig) -> mujoco.MjModel:
                 g.friction = [cfg.foot_friction, 0.005, 0.0001]
     world = spec.worldbody
     world.add_light(pos=[0, 0, 3], dir=[0, 0, -1])
-    world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 0.05],
-                   rgba=[0.5, 0.55, 0.6, 1], condim=3, friction=[1.0, 0.005, 0.0001])
+    world.add_geom(
+        name="floor",
+        type=mujoco.mjtGeom.mjGEOM_PLANE,
+        size=[0, 0, 0.05],
+        rgba=[0.5, 0.55, 0.6, 1],
+        condim=3,
+        friction=[1.0, 0.005, 0.0001],
+    )
     if cfg.table:
         x, y, top = cfg.table_pos_m
         sx, sy = cfg.table_size_m
         table = world.add_body(name="table", pos=[x, y, 0])
-        table.add_geom(name="table_top", type=mujoco.mjtGeom.mjGEOM_BOX,
-                       size=[sx / 2, sy / 2, 0.02], pos=[0, 0, top - 0.02], rgba=[0.6, 0.4, 0.25, 1])
+        table.add_geom(
+            name="table_top",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[sx / 2, sy / 2, 0.02],
+            pos=[0, 0, top - 0.02],
+            rgba=[0.6, 0.4, 0.25, 1],
+        )
         for k, (dx, dy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))):
-            table.add_geom(name=f"table_leg{k}", type=mujoco.mjtGeom.mjGEOM_BOX,
-                           size=[0.025, 0.025, (top - 0.04) / 2],
-                           pos=[dx * (sx / 2 - 0.04), dy * (sy / 2 - 0.04), (top - 0.04) / 2],
-                           rgba=[0.4, 0.3, 0.2, 1])
+            table.add_geom(
+                name=f"table_leg{k}",
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                size=[0.025, 0.025, (top - 0.04) / 2],
+                pos=[dx * (sx / 2 - 0.04), dy * (sy / 2 - 0.04), (top - 0.04) / 2],
+                rgba=[0.4, 0.3, 0.2, 1],
+            )
     if cfg.gantry:
         _add_gantry(spec, cfg)
     for i, name in enumerate(JOINT_NAMES):
@@ -164,7 +206,9 @@ _HARNESS_M = 0.5  # the rope holds the pelvis frame this far above its origin: i
 def _add_gantry(spec: mujoco.MjSpec, cfg: SimConfig) -> None:
     """A rope (spatial tendon with an upper length limit) from a fixed anchor to the pelvis."""
     x, y, _ = cfg.init_base_xy_yaw
-    anchor = spec.worldbody.add_site(name="gantry_anchor", pos=[x, y, _PELVIS_STAND_Z_M + _HARNESS_M + _GANTRY_DROP_M])
+    anchor = spec.worldbody.add_site(
+        name="gantry_anchor", pos=[x, y, _PELVIS_STAND_Z_M + _HARNESS_M + _GANTRY_DROP_M]
+    )
     pelvis = spec.body("pelvis").add_site(name="gantry_attach", pos=[0, 0, _HARNESS_M])
     rope = spec.add_tendon()
     rope.name = "gantry_rope"
@@ -217,7 +261,9 @@ class MujocoSimRobot(Robot):
         self.reset()
         if self.config.mode == "realtime":
             self._stop.clear()
-            self._thread = threading.Thread(target=self._run_realtime, name="mujoco-sim", daemon=True)
+            self._thread = threading.Thread(
+                target=self._run_realtime, name="mujoco-sim", daemon=True
+            )
             self._thread.start()
 
     def disconnect(self) -> None:
@@ -243,15 +289,20 @@ class MujocoSimRobot(Robot):
             lowest = min(d.geom_xpos[g][2] - m.geom_size[g][0] for g in feet)
             d.qpos[2] -= lowest
             mujoco.mj_forward(m, d)
-            self._set_command(np.asarray(self.config.init_joint_pos, float),
-                              np.asarray(self.config.hold_kp, float), np.asarray(self.config.hold_kd, float))
+            self._set_command(
+                np.asarray(self.config.init_joint_pos, float),
+                np.asarray(self.config.hold_kp, float),
+                np.asarray(self.config.hold_kd, float),
+            )
             self._commands = 0
 
     # ---------------------------------------------------------------- robot interface
     def send_command(self, cmd: JointCommand) -> None:
         self._require()
         with self._lock:
-            self._set_command(np.asarray(cmd.q_des, float), np.asarray(cmd.kp, float), np.asarray(cmd.kd, float))
+            self._set_command(
+                np.asarray(cmd.q_des, float), np.asarray(cmd.kp, float), np.asarray(cmd.kd, float)
+            )
             self._commands += 1
 
     def read_state(self) -> RobotState:
@@ -266,9 +317,10 @@ class MujocoSimRobot(Robot):
                 q=d.qpos[self._qadr].copy(),
                 dq=d.qvel[self._dadr].copy(),
                 tau=d.actuator_force.copy(),
-                imu_quat=pelvis_quat / np.linalg.norm(pelvis_quat),  # the IMU site is aligned with the pelvis
-                imu_gyro=d.sensordata[self._gyro_adr:self._gyro_adr + 3].copy(),
-                imu_acc=d.sensordata[self._acc_adr:self._acc_adr + 3].copy(),
+                imu_quat=pelvis_quat
+                / np.linalg.norm(pelvis_quat),  # the IMU site is aligned with the pelvis
+                imu_gyro=d.sensordata[self._gyro_adr : self._gyro_adr + 3].copy(),
+                imu_acc=d.sensordata[self._acc_adr : self._acc_adr + 3].copy(),
                 base_pos_m=d.qpos[0:3].copy(),
                 base_quat=d.qpos[3:7] / np.linalg.norm(d.qpos[3:7]),
                 base_lin_vel=d.qvel[0:3].copy(),
@@ -286,7 +338,9 @@ class MujocoSimRobot(Robot):
     def advance(self, dt_s: float) -> None:
         """Step the physics by ``dt_s`` (rounded to whole physics steps); lockstep mode."""
         if self.config.mode != "lockstep":
-            raise ConfigError("advance() is for lockstep mode; in realtime mode the sim thread steps itself")
+            raise ConfigError(
+                "advance() is for lockstep mode; in realtime mode the sim thread steps itself"
+            )
         self._step(max(1, round(dt_s / self.config.physics_dt_s)))
 
     def _step(self, n: int) -> None:
@@ -332,5 +386,7 @@ class MujocoSimRobot(Robot):
 
     def _require(self) -> tuple[mujoco.MjModel, mujoco.MjData]:
         if self.model is None or self.data is None:
-            raise ConfigError("the simulated robot is not connected; call connect() or use it as a context manager")
+            raise ConfigError(
+                "the simulated robot is not connected; call connect() or use it as a context manager"
+            )
         return self.model, self.data

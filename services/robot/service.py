@@ -114,9 +114,15 @@ class _Bridge:
         self.damping = False  # the bridge's own damping command is what the backend applies
         self.timeouts = 0
         self.estops = 0
-        self.takeover_ms: float | None = None  # last accepted command → standby engaged, last timeout
-        self.latency_ms: collections.deque[float] = collections.deque(maxlen=3000)  # stamp → applied
-        self.estop_latency_ms: float | None = None  # SafetyCommand stamp → damping applied, last latch (not repeats)
+        self.takeover_ms: float | None = (
+            None  # last accepted command → standby engaged, last timeout
+        )
+        self.latency_ms: collections.deque[float] = collections.deque(
+            maxlen=3000
+        )  # stamp → applied
+        self.estop_latency_ms: float | None = (
+            None  # SafetyCommand stamp → damping applied, last latch (not repeats)
+        )
         self._last_accept_mono: float | None = None  # None: no command accepted yet
         self._q_meas = np.asarray(robot.read_state().q, float)
         self.guard.set_reference(self._q_meas)
@@ -169,7 +175,9 @@ class _Bridge:
             elif tracker_tick:
                 self.standby.observe(state, self._last_cmd)
 
-    def on_command_timeout(self, state: RobotState, tracker_tick: bool, from_measured: bool = False) -> None:
+    def on_command_timeout(
+        self, state: RobotState, tracker_tick: bool, from_measured: bool = False
+    ) -> None:
         """No accepted command for ``hold_timeout_s`` (after commands had flowed), or the
         controller's identity is contested.
 
@@ -201,20 +209,36 @@ class _Bridge:
         self.damping = True
         q = self._q_meas
         self.guard.set_reference(q)
-        self.robot.send_command(JointCommand(
-            stamp_ns=now_ns(), source="robot", mode="damping", q_des=q, kp=np.zeros(NUM_JOINTS),
-            kd=np.full(NUM_JOINTS, self.cfg.damping_kd)))
+        self.robot.send_command(
+            JointCommand(
+                stamp_ns=now_ns(),
+                source="robot",
+                mode="damping",
+                q_des=q,
+                kp=np.zeros(NUM_JOINTS),
+                kd=np.full(NUM_JOINTS, self.cfg.damping_kd),
+            )
+        )
 
     def heartbeat_fields(self) -> dict:
         """``errors`` and ``info`` of the bridge heartbeat (the status service reads them)."""
         g = self.guard
         with self.lock:
             errors = {f"guard_{r}": n for r, n in g.rejected.items() if n}
-            info = {"commands": self.applied, "command_mode": self.mode, "command_source": self.source,
-                    "guard_rejected": sum(g.rejected.values()), "guard_clamped": g.clamped,
-                    "guard_clamps": g.clamps_text(), "estop": g.estop,
-                    "standby": self.standby.engaged and self.standby.fault is None,
-                    "standby_fault": self.standby.fault or "", "damping": self.damping, "command_timeouts": self.timeouts, "estops": self.estops}
+            info = {
+                "commands": self.applied,
+                "command_mode": self.mode,
+                "command_source": self.source,
+                "guard_rejected": sum(g.rejected.values()),
+                "guard_clamped": g.clamped,
+                "guard_clamps": g.clamps_text(),
+                "estop": g.estop,
+                "standby": self.standby.engaged and self.standby.fault is None,
+                "standby_fault": self.standby.fault or "",
+                "damping": self.damping,
+                "command_timeouts": self.timeouts,
+                "estops": self.estops,
+            }
             if self.takeover_ms is not None:
                 info["takeover_ms"] = self.takeover_ms
             if self.estop_latency_ms is not None:
@@ -228,7 +252,9 @@ def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
         raise ConfigError(f"state_rate_hz must be > 0, got {cfg.state_rate_hz}")
     stop = stop_on_signals(stop)
     set_rt_priority(cfg.rt_priority, "robot")  # before any thread starts: they inherit it
-    backend_cfg = {"mujoco": replace(cfg.sim, mode="realtime"), "unitree": cfg.unitree}.get(cfg.backend)
+    backend_cfg = {"mujoco": replace(cfg.sim, mode="realtime"), "unitree": cfg.unitree}.get(
+        cfg.backend
+    )
     robot = make_robot(cfg.backend, **({"config": backend_cfg} if backend_cfg is not None else {}))
     standby = Standby(cfg.standby)  # before the robot connects: a missing checkpoint fails here
     states = 0
@@ -256,8 +282,12 @@ def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
                 fields["info"]["sim_time_s"] = robot.sim_time_s
             if states % 100 == 1:
                 lat_p99 = _p99(bridge.latency_ms)
-            bus.heartbeat("running", rates_hz={"state": pub.rate.rate_hz(), "command": bridge.rate.rate_hz()},
-                          latencies_ms={"command_p99": lat_p99}, **fields)
+            bus.heartbeat(
+                "running",
+                rates_hz={"state": pub.rate.rate_hz(), "command": bridge.rate.rate_hz()},
+                latencies_ms={"command_p99": lat_p99},
+                **fields,
+            )
             next_t += dt
             delay = next_t - time.perf_counter()
             if delay > 0:

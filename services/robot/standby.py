@@ -80,10 +80,17 @@ class StandbyConfig:
     slow_ticks: int = 3
 
     def __post_init__(self) -> None:
-        if min(self.handover_s, self.settle_s) < 0 or min(self.max_step_rad, self.max_step_s, self.stand_height_m) <= 0:
-            raise ConfigError("handover_s and settle_s must be >= 0; max_step_rad, max_step_s and stand_height_m > 0")
+        if (
+            min(self.handover_s, self.settle_s) < 0
+            or min(self.max_step_rad, self.max_step_s, self.stand_height_m) <= 0
+        ):
+            raise ConfigError(
+                "handover_s and settle_s must be >= 0; max_step_rad, max_step_s and stand_height_m > 0"
+            )
         if self.slow_ticks < 1 or not 0 < self.fall_tilt_rad < np.pi or self.fall_height_m < 0:
-            raise ConfigError("slow_ticks must be >= 1, fall_tilt_rad in (0, pi) rad and fall_height_m >= 0")
+            raise ConfigError(
+                "slow_ticks must be >= 1, fall_tilt_rad in (0, pi) rad and fall_height_m >= 0"
+            )
 
 
 def _tilt_rad(state: RobotState) -> float:
@@ -110,7 +117,10 @@ class Standby:
         self.cfg = cfg
         self.dt_s = dt_s
         self.tracker: Tracker | None = (
-            make_tracker("twist2", policy_path=cfg.policy_path, threads=cfg.threads) if cfg.enabled else None)
+            make_tracker("twist2", policy_path=cfg.policy_path, threads=cfg.threads)
+            if cfg.enabled
+            else None
+        )
         self.engaged = False
         self.fault: str | None = None
         self.step_s = 0.0
@@ -190,7 +200,8 @@ class Standby:
         if not self.engaged or self.fault is not None:
             return None
         if _tilt_rad(state) > self.cfg.fall_tilt_rad or (
-                state.base_pos_m is not None and state.base_pos_m[2] < self.cfg.fall_height_m):
+            state.base_pos_m is not None and state.base_pos_m[2] < self.cfg.fall_height_m
+        ):
             self.fault = "fall"
             return None
         n_settle = max(1, round(self.cfg.settle_s / self.dt_s))
@@ -216,8 +227,14 @@ class Standby:
         q = np.clip(np.clip(q, self._q_prev - s, self._q_prev + s), POS_LOWER, POS_UPPER)
         self._q_prev = q
         self._k += 1
-        return JointCommand(stamp_ns=now_ns(), source=STANDBY_SOURCE, q_des=q, kp=self.tracker.kp.copy(),
-                            kd=self.tracker.kd.copy(), mode=STANDBY_SOURCE)
+        return JointCommand(
+            stamp_ns=now_ns(),
+            source=STANDBY_SOURCE,
+            q_des=q,
+            kp=self.tracker.kp.copy(),
+            kd=self.tracker.kd.copy(),
+            mode=STANDBY_SOURCE,
+        )
 
     def disengage(self) -> None:
         """The controller is back: stop driving; ``observe`` keeps the tracker warm again."""

@@ -40,7 +40,14 @@ from typing import Any
 
 import numpy as np
 
-from common.errors import BifrostError, ConfigError, NonFiniteError, QuaternionError, ShapeError, StaleError
+from common.errors import (
+    BifrostError,
+    ConfigError,
+    NonFiniteError,
+    QuaternionError,
+    ShapeError,
+    StaleError,
+)
 from common.g1 import NUM_JOINTS
 from common.messages import JointCommand, RobotState, now_ns
 from services.robot.base import Robot, register_robot
@@ -85,7 +92,14 @@ def motion_switcher_topics() -> tuple[str, str]:
 def _dds() -> dict[str, Any]:
     """Import CycloneDDS and the IDL types on first use (the backend is an optional extra)."""
     try:
-        from cyclonedds.core import Listener, ReadCondition, SampleState, ViewState, InstanceState, WaitSet
+        from cyclonedds.core import (
+            InstanceState,
+            Listener,
+            ReadCondition,
+            SampleState,
+            ViewState,
+            WaitSet,
+        )
         from cyclonedds.domain import Domain, DomainParticipant
         from cyclonedds.pub import DataWriter
         from cyclonedds.qos import Policy, Qos
@@ -95,11 +109,26 @@ def _dds() -> dict[str, Any]:
 
         from services.robot import unitree_idl
     except (ImportError, OSError) as err:  # OSError: the binding is there but libddsc is not
-        raise DDSUnavailableError(f"the unitree backend needs CycloneDDS ({err}); {INSTALL_HINT}") from err
-    return dict(Listener=Listener, ReadCondition=ReadCondition, SampleState=SampleState, ViewState=ViewState,
-                InstanceState=InstanceState, WaitSet=WaitSet, Domain=Domain, DomainParticipant=DomainParticipant,
-                DataWriter=DataWriter, DataReader=DataReader, Policy=Policy, Qos=Qos, Topic=Topic,
-                duration=duration, idl=unitree_idl)
+        raise DDSUnavailableError(
+            f"the unitree backend needs CycloneDDS ({err}); {INSTALL_HINT}"
+        ) from err
+    return dict(
+        Listener=Listener,
+        ReadCondition=ReadCondition,
+        SampleState=SampleState,
+        ViewState=ViewState,
+        InstanceState=InstanceState,
+        WaitSet=WaitSet,
+        Domain=Domain,
+        DomainParticipant=DomainParticipant,
+        DataWriter=DataWriter,
+        DataReader=DataReader,
+        Policy=Policy,
+        Qos=Qos,
+        Topic=Topic,
+        duration=duration,
+        idl=unitree_idl,
+    )
 
 
 _INTERFACE_XML = """<?xml version="1.0" encoding="UTF-8" ?>
@@ -169,11 +198,15 @@ class _MotionSwitcherClient:
         self._matched = {"writer": 0, "reader": 0}
         req_name, resp_name = motion_switcher_topics()
         listener_w = dds["Listener"](on_publication_matched=self._on_pub_matched)
-        listener_r = dds["Listener"](on_data_available=self._on_response, on_subscription_matched=self._on_sub_matched)
-        self._writer = dds["DataWriter"](participant, dds["Topic"](participant, req_name, idl.Request_),
-                                         listener=listener_w)
-        self._reader = dds["DataReader"](participant, dds["Topic"](participant, resp_name, idl.Response_),
-                                         listener=listener_r)
+        listener_r = dds["Listener"](
+            on_data_available=self._on_response, on_subscription_matched=self._on_sub_matched
+        )
+        self._writer = dds["DataWriter"](
+            participant, dds["Topic"](participant, req_name, idl.Request_), listener=listener_w
+        )
+        self._reader = dds["DataReader"](
+            participant, dds["Topic"](participant, resp_name, idl.Response_), listener=listener_r
+        )
 
     def _on_pub_matched(self, _writer: Any, status: Any) -> None:
         with self._cond:
@@ -189,7 +222,9 @@ class _MotionSwitcherClient:
         for sample in reader.take(16):
             if isinstance(sample, self._idl.Response_):
                 with self._cond:
-                    if sample.header.identity.id in self._pending:  # answers to others' calls are ignored
+                    if (
+                        sample.header.identity.id in self._pending
+                    ):  # answers to others' calls are ignored
                         self._responses[sample.header.identity.id] = sample
                         self._cond.notify_all()
 
@@ -198,17 +233,24 @@ class _MotionSwitcherClient:
         idl = self._idl
         deadline = time.monotonic() + self._timeout_s
         with self._cond:  # like the SDK's Write(timeout): wait until the service is matched
-            if not self._cond.wait_for(lambda: self._matched["writer"] > 0 and self._matched["reader"] > 0,
-                                       timeout=max(0.0, deadline - time.monotonic())):
+            if not self._cond.wait_for(
+                lambda: self._matched["writer"] > 0 and self._matched["reader"] > 0,
+                timeout=max(0.0, deadline - time.monotonic()),
+            ):
                 raise UnitreeLinkError(
                     f"no MotionSwitcher service on {motion_switcher_topics()[0]} within {self._timeout_s:.1f} s; "
-                    "is the G1 on and network_interface the one facing it?")
+                    "is the G1 on and network_interface the one facing it?"
+                )
         rid = time.monotonic_ns()
         request = idl.Request_(
-            header=idl.RequestHeader_(identity=idl.RequestIdentity_(id=rid, api_id=api_id),
-                                      lease=idl.RequestLease_(id=0),
-                                      policy=idl.RequestPolicy_(priority=0, noreply=False)),
-            parameter=json.dumps(parameter or {}), binary=[])
+            header=idl.RequestHeader_(
+                identity=idl.RequestIdentity_(id=rid, api_id=api_id),
+                lease=idl.RequestLease_(id=0),
+                policy=idl.RequestPolicy_(priority=0, noreply=False),
+            ),
+            parameter=json.dumps(parameter or {}),
+            binary=[],
+        )
         # Matching is not symmetric in time: the service's reader may not know our writer
         # yet and drop the first request. Re-send (same id) until answered; CheckMode and
         # ReleaseMode are both idempotent.
@@ -224,13 +266,16 @@ class _MotionSwitcherClient:
                         break
                 if time.monotonic() >= deadline:
                     raise UnitreeLinkError(
-                        f"MotionSwitcher api {api_id} did not answer within {self._timeout_s:.1f} s")
+                        f"MotionSwitcher api {api_id} did not answer within {self._timeout_s:.1f} s"
+                    )
         finally:
             with self._cond:
                 self._pending.discard(rid)
                 self._responses.pop(rid, None)
         if response.header.identity.api_id != api_id:
-            raise UnitreeLinkError(f"MotionSwitcher answered api {response.header.identity.api_id} to api {api_id}")
+            raise UnitreeLinkError(
+                f"MotionSwitcher answered api {response.header.identity.api_id} to api {api_id}"
+            )
         return response.header.status.code, response.data
 
     def check_mode(self) -> str:
@@ -241,7 +286,9 @@ class _MotionSwitcherClient:
         try:
             return str(json.loads(data).get("name", ""))
         except (ValueError, AttributeError):
-            raise MotionServiceError(f"MotionSwitcher CheckMode returned unparseable data {data!r}") from None
+            raise MotionServiceError(
+                f"MotionSwitcher CheckMode returned unparseable data {data!r}"
+            ) from None
 
     def release_mode(self) -> int:
         return self.call(MOTION_SWITCHER_API["release_mode"])[0]
@@ -291,7 +338,9 @@ class UnitreeRobot(Robot):
         dds, cfg = self._dds, self.config
         try:
             if cfg.network_interface:
-                self._domain = dds["Domain"](cfg.domain_id, _INTERFACE_XML.format(name=cfg.network_interface))
+                self._domain = dds["Domain"](
+                    cfg.domain_id, _INTERFACE_XML.format(name=cfg.network_interface)
+                )
             self._participant = dds["DomainParticipant"](cfg.domain_id)
             if cfg.release_motion_service:
                 self._release_motion_service()
@@ -327,10 +376,14 @@ class UnitreeRobot(Robot):
                 matched.set()
 
         topic = dds["Topic"](self._participant, cfg.lowcmd_topic, self._idl.LowCmd_)
-        writer = dds["DataWriter"](self._participant, topic, listener=dds["Listener"](on_publication_matched=on_matched))
+        writer = dds["DataWriter"](
+            self._participant, topic, listener=dds["Listener"](on_publication_matched=on_matched)
+        )
         if not matched.wait(cfg.connect_timeout_s):
-            raise UnitreeLinkError(f"nothing subscribes to {cfg.lowcmd_topic!r} (domain {cfg.domain_id}) within "
-                                   f"{cfg.connect_timeout_s:.1f} s although LowState arrives")
+            raise UnitreeLinkError(
+                f"nothing subscribes to {cfg.lowcmd_topic!r} (domain {cfg.domain_id}) within "
+                f"{cfg.connect_timeout_s:.1f} s although LowState arrives"
+            )
         with self._lock:
             self._writer = writer
 
@@ -344,7 +397,8 @@ class UnitreeRobot(Robot):
             if attempts >= cfg.release_attempts:
                 raise MotionServiceError(
                     f"built-in motion service still in mode {name!r} after {attempts} ReleaseMode calls; "
-                    "put the G1 in damping mode with the remote and retry")
+                    "put the G1 in damping mode with the remote and retry"
+                )
             client.release_mode()
             attempts += 1
             time.sleep(cfg.release_wait_s)
@@ -354,16 +408,21 @@ class UnitreeRobot(Robot):
         dds, cfg = self._dds, self.config
         Policy = dds["Policy"]
         topic = dds["Topic"](self._participant, cfg.lowstate_topic, self._idl.LowState_)
-        reader = dds["DataReader"](self._participant, topic, qos=dds["Qos"](Policy.History.KeepLast(1)))
+        reader = dds["DataReader"](
+            self._participant, topic, qos=dds["Qos"](Policy.History.KeepLast(1))
+        )
         self._stop.clear()
-        self._thread = threading.Thread(target=self._read_states, args=(reader,), name="unitree-lowstate",
-                                        daemon=True)
+        self._thread = threading.Thread(
+            target=self._read_states, args=(reader,), name="unitree-lowstate", daemon=True
+        )
         self._thread.start()
 
     def _read_states(self, reader: Any) -> None:
         """Take LowStates as they arrive; under load, newer samples overwrite older ones."""
         dds = self._dds
-        cond = dds["ReadCondition"](reader, dds["SampleState"].Any | dds["ViewState"].Any | dds["InstanceState"].Alive)
+        cond = dds["ReadCondition"](
+            reader, dds["SampleState"].Any | dds["ViewState"].Any | dds["InstanceState"].Alive
+        )
         waitset = dds["WaitSet"](self._participant)
         waitset.attach(cond)
         LowState_ = self._idl.LowState_
@@ -388,7 +447,8 @@ class UnitreeRobot(Robot):
             time.sleep(0.005)
         raise UnitreeLinkError(
             f"no LowState on {self.config.lowstate_topic!r} (domain {self.config.domain_id}) within "
-            f"{self.config.connect_timeout_s:.1f} s; is the G1 on and network_interface the one facing it?")
+            f"{self.config.connect_timeout_s:.1f} s; is the G1 on and network_interface the one facing it?"
+        )
 
     def _fresh_state(self) -> tuple[Any, int]:
         """The newest LowState and its arrival wall time, or StaleError."""
@@ -410,7 +470,9 @@ class UnitreeRobot(Robot):
         quat = np.asarray(imu.quaternion, dtype=float)  # (w, x, y, z), as our interfaces
         norm = float(np.linalg.norm(quat))
         if not 0.5 < norm < 1.5:
-            raise QuaternionError(f"unitree LowState IMU quaternion {quat.tolist()} is not a rotation")
+            raise QuaternionError(
+                f"unitree LowState IMU quaternion {quat.tolist()} is not a rotation"
+            )
         self._seq += 1
         return RobotState(
             stamp_ns=wall_ns,
@@ -436,7 +498,9 @@ class UnitreeRobot(Robot):
         kd = np.asarray(cmd.kd, dtype=float)
         for name, arr in (("q_des", q), ("kp", kp), ("kd", kd)):
             if arr.shape != (NUM_JOINTS,):
-                raise ShapeError(f"JointCommand.{name} has shape {arr.shape}, expected ({NUM_JOINTS},)")
+                raise ShapeError(
+                    f"JointCommand.{name} has shape {arr.shape}, expected ({NUM_JOINTS},)"
+                )
             if not np.all(np.isfinite(arr)):
                 raise NonFiniteError(f"JointCommand.{name} holds NaN or inf; not sent to the G1")
         if np.any(kp < 0) or np.any(kd < 0):
@@ -450,7 +514,14 @@ class UnitreeRobot(Robot):
             msg.mode_machine = int(low.mode_machine)
             for i, m in enumerate(msg.motor_cmd):
                 if i < NUM_JOINTS:
-                    m.mode, m.q, m.dq, m.tau, m.kp, m.kd = MOTOR_ENABLE, float(q[i]), 0.0, 0.0, float(kp[i]), float(kd[i])
+                    m.mode, m.q, m.dq, m.tau, m.kp, m.kd = (
+                        MOTOR_ENABLE,
+                        float(q[i]),
+                        0.0,
+                        0.0,
+                        float(kp[i]),
+                        float(kd[i]),
+                    )
                 else:
                     m.mode, m.q, m.dq, m.tau, m.kp, m.kd = 0, 0.0, 0.0, 0.0, 0.0, 0.0
                 m.reserve = 0
@@ -469,6 +540,9 @@ class UnitreeRobot(Robot):
         """Counters for the bridge's heartbeat."""
         with self._lock:
             age = time.monotonic() - self._latest_mono if self._latest is not None else None
-            return {"lowstates": self._states_received, "lowcmds": self._commands_sent,
-                    "lowstate_age_ms": None if age is None else round(age * 1e3, 2),
-                    "mode_machine": None if self._latest is None else int(self._latest.mode_machine)}
+            return {
+                "lowstates": self._states_received,
+                "lowcmds": self._commands_sent,
+                "lowstate_age_ms": None if age is None else round(age * 1e3, 2),
+                "mode_machine": None if self._latest is None else int(self._latest.mode_machine),
+            }

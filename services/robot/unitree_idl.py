@@ -120,23 +120,49 @@ class LowState_(idl.IdlStruct, typename="unitree_hg.msg.dds_.LowState_"):
 def default_lowcmd() -> LowCmd_:
     """An all-zero LowCmd (as ``unitree_sdk2py.idl.default.unitree_hg_msg_dds__LowCmd_``)."""
     return LowCmd_(
-        mode_pr=0, mode_machine=0,
-        motor_cmd=[MotorCmd_(mode=0, q=0.0, dq=0.0, tau=0.0, kp=0.0, kd=0.0, reserve=0)
-                   for _ in range(HG_NUM_MOTORS)],
-        reserve=[0, 0, 0, 0], crc=0,
+        mode_pr=0,
+        mode_machine=0,
+        motor_cmd=[
+            MotorCmd_(mode=0, q=0.0, dq=0.0, tau=0.0, kp=0.0, kd=0.0, reserve=0)
+            for _ in range(HG_NUM_MOTORS)
+        ],
+        reserve=[0, 0, 0, 0],
+        crc=0,
     )
 
 
 def default_lowstate() -> LowState_:
     """An all-zero LowState with an identity IMU quaternion (for tests and fakes)."""
     return LowState_(
-        version=[0, 0], mode_pr=0, mode_machine=0, tick=0,
-        imu_state=IMUState_(quaternion=[1.0, 0.0, 0.0, 0.0], gyroscope=[0.0] * 3,
-                            accelerometer=[0.0] * 3, rpy=[0.0] * 3, temperature=0),
-        motor_state=[MotorState_(mode=0, q=0.0, dq=0.0, ddq=0.0, tau_est=0.0, temperature=[0, 0],
-                                 vol=0.0, sensor=[0, 0], motorstate=0, reserve=[0, 0, 0, 0])
-                     for _ in range(HG_NUM_MOTORS)],
-        wireless_remote=[0] * 40, reserve=[0, 0, 0, 0], crc=0,
+        version=[0, 0],
+        mode_pr=0,
+        mode_machine=0,
+        tick=0,
+        imu_state=IMUState_(
+            quaternion=[1.0, 0.0, 0.0, 0.0],
+            gyroscope=[0.0] * 3,
+            accelerometer=[0.0] * 3,
+            rpy=[0.0] * 3,
+            temperature=0,
+        ),
+        motor_state=[
+            MotorState_(
+                mode=0,
+                q=0.0,
+                dq=0.0,
+                ddq=0.0,
+                tau_est=0.0,
+                temperature=[0, 0],
+                vol=0.0,
+                sensor=[0, 0],
+                motorstate=0,
+                reserve=[0, 0, 0, 0],
+            )
+            for _ in range(HG_NUM_MOTORS)
+        ],
+        wireless_remote=[0] * 40,
+        reserve=[0, 0, 0, 0],
+        crc=0,
     )
 
 

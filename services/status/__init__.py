@@ -1,6 +1,6 @@
 """REST status service: what runs, what is stale and why.
 
-    python -m services.status --port 8080 --expected retarget controller
+python -m services.status --port 8080 --expected retarget controller
 """
 
 from services.status.app import create_app, recorder_command

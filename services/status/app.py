@@ -19,7 +19,6 @@ from fastapi import Depends, FastAPI, HTTPException, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from common.topics import recorder_control_key
-
 from services.status.monitor import Monitor
 
 __all__ = ["create_app", "recorder_command"]
@@ -27,8 +26,13 @@ __all__ = ["create_app", "recorder_command"]
 _bearer = HTTPBearer(auto_error=False)
 
 
-def recorder_command(session: zenoh.Session, robot_id: str, command: str, timeout_s: float,
-                     params: dict[str, str] | None = None) -> list[Any]:
+def recorder_command(
+    session: zenoh.Session,
+    robot_id: str,
+    command: str,
+    timeout_s: float,
+    params: dict[str, str] | None = None,
+) -> list[Any]:
     """Send ``command`` (start/stop/...) to the recorder's queryable; returns its replies.
 
     The query carries ``cmd=<command>`` (plus ``params``) as selector parameters and the
@@ -36,8 +40,11 @@ def recorder_command(session: zenoh.Session, robot_id: str, command: str, timeou
     """
     body = {"cmd": command, **(params or {})}
     parameters = ";".join(f"{k}={v}" for k, v in body.items())
-    replies = session.get(zenoh.Selector(recorder_control_key(robot_id), parameters),
-                          payload=json.dumps(body).encode(), timeout=timeout_s)
+    replies = session.get(
+        zenoh.Selector(recorder_control_key(robot_id), parameters),
+        payload=json.dumps(body).encode(),
+        timeout=timeout_s,
+    )
     out: list[Any] = []
     for reply in replies:
         if reply.ok is not None:
@@ -67,9 +74,12 @@ def create_app(monitor: Monitor) -> FastAPI:
         yield
         task.cancel()
 
-    app = FastAPI(title="bifrost status", version="1",
-                  description="What runs, what is stale and why. Read-only unless a control token is set.",
-                  lifespan=lifespan)
+    app = FastAPI(
+        title="bifrost status",
+        version="1",
+        description="What runs, what is stale and why. Read-only unless a control token is set.",
+        lifespan=lifespan,
+    )
 
     @app.middleware("http")
     async def count(request: Request, call_next):
@@ -78,10 +88,15 @@ def create_app(monitor: Monitor) -> FastAPI:
 
     def authorize(creds: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> None:
         if token is None:
-            raise HTTPException(403, f"control endpoints are disabled; set {cfg.token_env} (or --token) "
-                                     "on the status service to enable them")
+            raise HTTPException(
+                403,
+                f"control endpoints are disabled; set {cfg.token_env} (or --token) "
+                "on the status service to enable them",
+            )
         if creds is None or not hmac.compare_digest(creds.credentials.encode(), token.encode()):
-            raise HTTPException(401, "missing or wrong bearer token", headers={"WWW-Authenticate": "Bearer"})
+            raise HTTPException(
+                401, "missing or wrong bearer token", headers={"WWW-Authenticate": "Bearer"}
+            )
 
     @app.get("/health")
     def health() -> dict[str, Any]:
@@ -108,7 +123,9 @@ def create_app(monitor: Monitor) -> FastAPI:
         """One service; 404 names the known services."""
         services = monitor.services()
         if name not in services:
-            raise HTTPException(404, f"service {name!r} is unknown; known services: {', '.join(services) or 'none'}")
+            raise HTTPException(
+                404, f"service {name!r} is unknown; known services: {', '.join(services) or 'none'}"
+            )
         return services[name]
 
     @app.get("/topics")
@@ -120,12 +137,22 @@ def create_app(monitor: Monitor) -> FastAPI:
     def recording(command: str, task: str | None = None) -> dict[str, Any]:
         """Start or stop a recording episode (needs the bearer token)."""
         if command not in ("start", "stop"):
-            raise HTTPException(404, f"recording command {command!r} is unknown; commands: start, stop")
-        replies = recorder_command(monitor.bus.session, cfg.bus.robot_id, command, cfg.recorder_timeout_s,
-                                   {"task": task} if task and command == "start" else None)
+            raise HTTPException(
+                404, f"recording command {command!r} is unknown; commands: start, stop"
+            )
+        replies = recorder_command(
+            monitor.bus.session,
+            cfg.bus.robot_id,
+            command,
+            cfg.recorder_timeout_s,
+            {"task": task} if task and command == "start" else None,
+        )
         if not replies:
-            raise HTTPException(503, f"no recorder answered on {recorder_control_key(cfg.bus.robot_id)} "
-                                     f"within {cfg.recorder_timeout_s} s; is the recorder running?")
+            raise HTTPException(
+                503,
+                f"no recorder answered on {recorder_control_key(cfg.bus.robot_id)} "
+                f"within {cfg.recorder_timeout_s} s; is the recorder running?",
+            )
         return {"command": command, "replies": replies}
 
     return app

@@ -42,16 +42,30 @@ import zenoh
 from common.bus import Bus, RateMeter
 from common.errors import DecodeError, MessageError
 from common.messages import Heartbeat, decode
-from common.topics import (ACTION_CHUNK, HEARTBEAT, JOINT_COMMAND, KEYPOINTS, REFERENCE, ROBOT_STATE, Topic, prefix,
-                           topic_for_key)
-
+from common.topics import (
+    ACTION_CHUNK,
+    HEARTBEAT,
+    JOINT_COMMAND,
+    KEYPOINTS,
+    REFERENCE,
+    ROBOT_STATE,
+    Topic,
+    prefix,
+    topic_for_key,
+)
 from services.status.config import StatusConfig
 
 __all__ = ["ONE_PUBLISHER_TOPICS", "Monitor", "SenderRecord", "ServiceRecord", "SupervisorClient"]
 
 #: Keys with one legitimate publisher each; a second one fights it for the robot (a second
 #: keypoint stream, a replay's say, interleaves old and new references out of retarget).
-ONE_PUBLISHER_TOPICS: tuple[Topic, ...] = (KEYPOINTS, REFERENCE, ROBOT_STATE, JOINT_COMMAND, ACTION_CHUNK)
+ONE_PUBLISHER_TOPICS: tuple[Topic, ...] = (
+    KEYPOINTS,
+    REFERENCE,
+    ROBOT_STATE,
+    JOINT_COMMAND,
+    ACTION_CHUNK,
+)
 _UNSAFE_MODES = ("hold", "damping")  # controller safety modes in which the robot is not ok
 _GUARD_PREFIX = "guard_"  # the robot bridge's rejection counters: errors["guard_<reason>"]
 _MAX_SOURCES = 64  # per key; a flood of made-up sources cannot grow the monitor
@@ -104,22 +118,33 @@ class SenderRecord:
         drops = collections.Counter(src for _, src in self.drops)
         why = ""
         if len(sources) > 1:
-            why = (f"second publisher on {self.key}: sources "
-                   + ", ".join(f"{src!r} ({n})" for src, n in sorted(sources.items()))
-                   + f" in the last {window_s:g} s")
+            why = (
+                f"second publisher on {self.key}: sources "
+                + ", ".join(f"{src!r} ({n})" for src, n in sorted(sources.items()))
+                + f" in the last {window_s:g} s"
+            )
         elif any(n > 1 for n in drops.values()):
             src, n = drops.most_common(1)[0]
-            why = (f"second publisher on {self.key}: source {src!r} sends interleaved seq "
-                   f"({n} drops back in the last {window_s:g} s)")
-        return {"sources": dict(sorted(sources.items())), "seq_drops": dict(drops),
-                "decode_errors": self.decode_errors, "second_publisher": bool(why), "why": why}
+            why = (
+                f"second publisher on {self.key}: source {src!r} sends interleaved seq "
+                f"({n} drops back in the last {window_s:g} s)"
+            )
+        return {
+            "sources": dict(sorted(sources.items())),
+            "seq_drops": dict(drops),
+            "decode_errors": self.decode_errors,
+            "second_publisher": bool(why),
+            "why": why,
+        }
 
 
 @dataclass
 class GuardHistory:
     """The robot bridge's guard counters over time, to tell a recent rise from old totals."""
 
-    entries: collections.deque = field(default_factory=collections.deque)  # (monotonic [s], {name: count})
+    entries: collections.deque = field(
+        default_factory=collections.deque
+    )  # (monotonic [s], {name: count})
 
     def add(self, now: float, counts: dict[str, int], window_s: float) -> None:
         self.entries.append((now, counts))
@@ -149,15 +174,22 @@ def _sender(payload: bytes) -> tuple[str, int]:
         body = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as err:  # msgpack raises several unrelated types on garbage
         raise DecodeError(f"payload is not msgpack: {type(err).__name__}") from None
-    if not isinstance(body, dict) or not isinstance(body.get("source"), str) or not isinstance(body.get("seq"), int):
+    if (
+        not isinstance(body, dict)
+        or not isinstance(body.get("source"), str)
+        or not isinstance(body.get("seq"), int)
+    ):
         raise DecodeError("payload is not a message: no string source and integer seq")
     return body["source"], body["seq"]
 
 
 def _guard_counts(beat: Heartbeat) -> dict[str, int]:
     """``rejected`` (total) and one count per reason (``stale``, ``foreign``...) from a bridge heartbeat."""
-    counts = {name[len(_GUARD_PREFIX):]: int(n) for name, n in beat.errors.items()
-              if name.startswith(_GUARD_PREFIX) and isinstance(n, (int, float))}
+    counts = {
+        name[len(_GUARD_PREFIX) :]: int(n)
+        for name, n in beat.errors.items()
+        if name.startswith(_GUARD_PREFIX) and isinstance(n, (int, float))
+    }
     total = beat.info.get("guard_rejected")
     counts["rejected"] = int(total) if isinstance(total, (int, float)) else sum(counts.values())
     return counts
@@ -207,7 +239,9 @@ class Monitor:
         self.cfg = cfg
         self._prefix = prefix(cfg.bus.robot_id)
         self._lock = threading.Lock()
-        self._services: dict[str, ServiceRecord] = {name: ServiceRecord(name) for name in cfg.expected}
+        self._services: dict[str, ServiceRecord] = {
+            name: ServiceRecord(name) for name in cfg.expected
+        }
         self._keys: dict[str, KeyRecord] = {}
         self._senders: dict[str, SenderRecord] = {}
         self._guard = GuardHistory()
@@ -221,7 +255,8 @@ class Monitor:
         session = self.bus.session
         self._data_sub = session.declare_subscriber(f"{self._prefix}/**", self._on_sample)
         self._alive_sub = session.liveliness().declare_subscriber(
-            f"{self._prefix}/alive/*", self._on_alive, history=True)
+            f"{self._prefix}/alive/*", self._on_alive, history=True
+        )
 
     # ------------------------------------------------------------------ Zenoh callbacks
 
@@ -270,7 +305,9 @@ class Monitor:
             srv.heartbeats += 1
             if beat.pid and (not srv.pids or srv.pids[-1] != beat.pid):
                 srv.pids.append(beat.pid)
-                if service == self.cfg.robot_service and len(srv.pids) > 1:  # a restarted bridge counts from 0
+                if (
+                    service == self.cfg.robot_service and len(srv.pids) > 1
+                ):  # a restarted bridge counts from 0
                     self._guard.entries.clear()
                     self._guard.add(now, {}, self.cfg.guard_window_s)
             if service == self.cfg.robot_service:
@@ -285,7 +322,9 @@ class Monitor:
                 self._senders.setdefault(key, SenderRecord(key)).decode_errors += 1
             return
         with self._lock:
-            self._senders.setdefault(key, SenderRecord(key)).add(now, source, seq, self.cfg.publisher_window_s)
+            self._senders.setdefault(key, SenderRecord(key)).add(
+                now, source, seq, self.cfg.publisher_window_s
+            )
 
     # ------------------------------------------------------------------ snapshots
 
@@ -309,8 +348,12 @@ class Monitor:
 
     def _topic_age(self, topic_name: str, now: float) -> float:
         """Age [s] of the newest sample of any key of a topic (inf if never seen); lock held."""
-        ages = [now - rec.received for rec in self._keys.values()
-                if (t := topic_for_key(self.cfg.bus.robot_id, rec.key)) is not None and t.name == topic_name]
+        ages = [
+            now - rec.received
+            for rec in self._keys.values()
+            if (t := topic_for_key(self.cfg.bus.robot_id, rec.key)) is not None
+            and t.name == topic_name
+        ]
         return min(ages) if ages else float("inf")
 
     def supervisor_state(self) -> tuple[dict[str, dict[str, Any]] | None, str]:
@@ -328,10 +371,15 @@ class Monitor:
         with self._lock:
             robot, by_service = self._robot(now)
             names = set(self._services) | set(procs or ())
-            services = {name: self._describe(name, procs, sup_error, now, by_service.get(name, []))
-                        for name in sorted(names)}
-        return {"ok": robot["ok"] and all(s["ok"] for s in services.values()), "robot": robot,
-                "services": services}
+            services = {
+                name: self._describe(name, procs, sup_error, now, by_service.get(name, []))
+                for name in sorted(names)
+            }
+        return {
+            "ok": robot["ok"] and all(s["ok"] for s in services.values()),
+            "robot": robot,
+            "services": services,
+        }
 
     def services(self) -> dict[str, dict[str, Any]]:
         """Every known service (expected, seen on the bus or run by supervisord)."""
@@ -340,8 +388,12 @@ class Monitor:
     def _robot(self, now: float) -> tuple[dict[str, Any], dict[str, list[str]]]:
         """The robot section and the reasons that concern each service; lock held."""
         cfg = self.cfg
-        bridge = (self._services.get(cfg.robot_service) or ServiceRecord(cfg.robot_service)).heartbeat
-        ctrl = (self._services.get(cfg.controller_service) or ServiceRecord(cfg.controller_service)).heartbeat
+        bridge = (
+            self._services.get(cfg.robot_service) or ServiceRecord(cfg.robot_service)
+        ).heartbeat
+        ctrl = (
+            self._services.get(cfg.controller_service) or ServiceRecord(cfg.controller_service)
+        ).heartbeat
         by_service: dict[str, list[str]] = collections.defaultdict(list)
         notes: list[str] = []
         mode = ctrl.state if ctrl is not None else None
@@ -349,25 +401,41 @@ class Monitor:
             by_service[cfg.controller_service].append(f"controller in {mode}")
         elif mode == "ramp":
             notes.append("controller ramping in")
-        estop_by = [who for who, beat in (("robot bridge", bridge), ("controller", ctrl))
-                    if beat is not None and beat.info.get("estop") is True]
+        estop_by = [
+            who
+            for who, beat in (("robot bridge", bridge), ("controller", ctrl))
+            if beat is not None and beat.info.get("estop") is True
+        ]
         if estop_by:
             reason = f"e-stop latched ({', '.join(estop_by)}); `bifrost rearm` clears it"
             for who in estop_by:
-                by_service[cfg.robot_service if who == "robot bridge" else cfg.controller_service].append(reason)
+                by_service[
+                    cfg.robot_service if who == "robot bridge" else cfg.controller_service
+                ].append(reason)
         info = bridge.info if bridge is not None else {}
-        if info.get("damping") is True and info.get("estop") is not True:  # an e-stop's damping is said above
-            by_service[cfg.robot_service].append("robot bridge damping on its own (standby failed or robot falling)")
+        if (
+            info.get("damping") is True and info.get("estop") is not True
+        ):  # an e-stop's damping is said above
+            by_service[cfg.robot_service].append(
+                "robot bridge damping on its own (standby failed or robot falling)"
+            )
         if info.get("standby") is True:
-            by_service[cfg.robot_service].append("controller commands stopped; standby holding the robot")
+            by_service[cfg.robot_service].append(
+                "controller commands stopped; standby holding the robot"
+            )
         totals = _guard_counts(bridge) if bridge is not None else {}
         recent = self._guard.rise(now, cfg.guard_window_s)
         recent_n = recent.pop("rejected", 0) or sum(recent.values())
         if recent_n:
             detail = ", ".join(f"{k}={v}" for k, v in sorted(recent.items()))
-            by_service[cfg.robot_service].append(f"robot bridge rejected {recent_n} commands in the last "
-                                                 f"{cfg.guard_window_s:g} s" + (f": {detail}" if detail else ""))
-        keys = {key: rec.describe(now, cfg.publisher_window_s) for key, rec in sorted(self._senders.items())}
+            by_service[cfg.robot_service].append(
+                f"robot bridge rejected {recent_n} commands in the last "
+                f"{cfg.guard_window_s:g} s" + (f": {detail}" if detail else "")
+            )
+        keys = {
+            key: rec.describe(now, cfg.publisher_window_s)
+            for key, rec in sorted(self._senders.items())
+        }
         conflicts = [k["why"] for k in keys.values() if k["second_publisher"]]
         for key, k in keys.items():
             topic = topic_for_key(cfg.bus.robot_id, key)
@@ -406,20 +474,27 @@ class Monitor:
         with self._lock:
             return sorted(set(self._services) | set(procs or ()))
 
-    def _describe(self, name: str, procs: dict | None, sup_error: str, now: float,
-                  robot_why: list[str]) -> dict[str, Any]:
+    def _describe(
+        self, name: str, procs: dict | None, sup_error: str, now: float, robot_why: list[str]
+    ) -> dict[str, Any]:
         rec = self._services.get(name) or ServiceRecord(name)
         proc = procs.get(name) if procs is not None else None
         why: list[str] = []
-        on_bus = name in self._services or name not in (procs or {})  # programs like the router hold no token
+        on_bus = name in self._services or name not in (
+            procs or {}
+        )  # programs like the router hold no token
         if on_bus:
             if rec.alive is None:
                 why.append("never seen on the bus (no liveliness token)")
             elif not rec.alive:
-                why.append(f"liveliness token gone {now - rec.alive_changed:.1f} s ago "
-                           "(process died or its link to the router is cut)")
+                why.append(
+                    f"liveliness token gone {now - rec.alive_changed:.1f} s ago "
+                    "(process died or its link to the router is cut)"
+                )
         if proc is not None and proc["state"] not in ("RUNNING",):
-            why.append(f"supervisor: {proc['state']} {proc['description'] or proc['spawnerr']}".rstrip())
+            why.append(
+                f"supervisor: {proc['state']} {proc['description'] or proc['spawnerr']}".rstrip()
+            )
         elif procs is None and sup_error:
             why.append(sup_error)
         beat = rec.heartbeat
@@ -431,15 +506,23 @@ class Monitor:
                 why.append("no heartbeat received yet")
             elif age > self.cfg.stale_after_s:
                 stale = True
-                why.append(f"heartbeat {age:.1f} s old (max {self.cfg.stale_after_s:.1f} s): "
-                           "main loop hung, process gone or link cut")
+                why.append(
+                    f"heartbeat {age:.1f} s old (max {self.cfg.stale_after_s:.1f} s): "
+                    "main loop hung, process gone or link cut"
+                )
         stale_inputs = []
         for topic in self._inputs.get(name, ()):
             t_age = self._topic_age(topic, now)
             if t_age > self.cfg.topic_stale_after_s:
                 stale_inputs.append(topic)
-                why.append(f"input {topic} " + ("never received" if t_age == float("inf")
-                                                 else f"stale: last sample {t_age:.1f} s ago"))
+                why.append(
+                    f"input {topic} "
+                    + (
+                        "never received"
+                        if t_age == float("inf")
+                        else f"stale: last sample {t_age:.1f} s ago"
+                    )
+                )
         if beat is not None and isinstance(beat.info.get("stale_inputs"), (list, tuple)):
             for topic in beat.info["stale_inputs"]:
                 if topic not in stale_inputs:
@@ -456,7 +539,9 @@ class Monitor:
             "ok": up and not stale and not stale_inputs and not robot_why,
             "why": why,
             "liveliness": {None: "never seen", True: "alive", False: "gone"}[rec.alive],
-            "liveliness_changed_s_ago": round(now - rec.alive_changed, 3) if rec.alive is not None else None,
+            "liveliness_changed_s_ago": round(now - rec.alive_changed, 3)
+            if rec.alive is not None
+            else None,
             "supervisor": proc,
             "heartbeat_age_s": round(age, 3) if age is not None else None,
             "state": beat.state if beat else None,
@@ -476,15 +561,27 @@ class Monitor:
         doc = self.status()
         services = doc["services"]
         bad = [name for name, s in services.items() if not s["ok"]]
-        return {"up": sum(s["up"] for s in services.values()), "total": len(services), "not_ok": bad,
-                "robot_ok": doc["robot"]["ok"], "robot_why": doc["robot"]["why"]}
+        return {
+            "up": sum(s["up"] for s in services.values()),
+            "total": len(services),
+            "not_ok": bad,
+            "robot_ok": doc["robot"]["ok"],
+            "robot_why": doc["robot"]["why"],
+        }
 
     def heartbeat(self, requests: int) -> None:
         s = self.summary()
-        self.bus.heartbeat("running" if not s["not_ok"] and s["robot_ok"] else "degraded",
-                           rates_hz={"keys": float(len(self._keys))},
-                           info={"services_up": s["up"], "services": s["total"], "http_requests": requests,
-                                 "not_ok": ",".join(s["not_ok"]), "robot_why": "; ".join(s["robot_why"])})
+        self.bus.heartbeat(
+            "running" if not s["not_ok"] and s["robot_ok"] else "degraded",
+            rates_hz={"keys": float(len(self._keys))},
+            info={
+                "services_up": s["up"],
+                "services": s["total"],
+                "http_requests": requests,
+                "not_ok": ",".join(s["not_ok"]),
+                "robot_why": "; ".join(s["robot_why"]),
+            },
+        )
 
     def close(self) -> None:
         for sub in (self._data_sub, self._alive_sub):

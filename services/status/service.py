@@ -32,7 +32,9 @@ def _sockets(cfg: StatusConfig) -> list[socket.socket]:
 def run(cfg: StatusConfig) -> None:
     monitor = Monitor(cfg)
     try:
-        server = uvicorn.Server(uvicorn.Config(create_app(monitor), log_level="warning", access_log=False))
+        server = uvicorn.Server(
+            uvicorn.Config(create_app(monitor), log_level="warning", access_log=False)
+        )
         where = f"http://{cfg.host}:{cfg.port}" + (f" and unix:{cfg.uds}" if cfg.uds else "")
         print(f"bifrost status on {where} (robot {cfg.bus.robot_id})", flush=True)
         server.run(sockets=_sockets(cfg))

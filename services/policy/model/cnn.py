@@ -24,19 +24,32 @@ class SmallCNN(nn.Module):
         out_dim: Feature width.
     """
 
-    def __init__(self, image_size: int = 224, channels: Sequence[int] = (16, 32, 32, 64, 64), out_dim: int = 128):
+    def __init__(
+        self,
+        image_size: int = 224,
+        channels: Sequence[int] = (16, 32, 32, 64, 64),
+        out_dim: int = 128,
+    ):
         super().__init__()
         layers: list[nn.Module] = []
         c_in = 3
         for c in channels:
-            layers += [nn.Conv2d(c_in, c, 3, 2, 1), nn.GroupNorm(min(8, c), c), nn.ReLU(inplace=True)]
+            layers += [
+                nn.Conv2d(c_in, c, 3, 2, 1),
+                nn.GroupNorm(min(8, c), c),
+                nn.ReLU(inplace=True),
+            ]
             c_in = c
         self.body = nn.Sequential(*layers)
         side = image_size // 2 ** len(channels)
         if side < 1 or image_size % 2 ** len(channels):
             raise ValueError(f"image_size {image_size} must be divisible by {2 ** len(channels)}")
-        self.head = nn.Sequential(nn.Flatten(), nn.Linear(c_in * side * side, out_dim), nn.ReLU(inplace=True),
-                                  nn.Linear(out_dim, out_dim))
+        self.head = nn.Sequential(
+            nn.Flatten(),
+            nn.Linear(c_in * side * side, out_dim),
+            nn.ReLU(inplace=True),
+            nn.Linear(out_dim, out_dim),
+        )
         self.out_dim = out_dim
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

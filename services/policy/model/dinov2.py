@@ -45,7 +45,9 @@ class Attention(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, n, c = x.shape
-        qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, c // self.num_heads).permute(2, 0, 3, 1, 4)
+        qkv = (
+            self.qkv(x).reshape(b, n, 3, self.num_heads, c // self.num_heads).permute(2, 0, 3, 1, 4)
+        )
         out = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2])
         return self.proj(out.transpose(1, 2).reshape(b, n, c))
 
@@ -94,8 +96,15 @@ class DinoV2(nn.Module):
         pretrain_size: Image size the positional embedding was trained for (518).
     """
 
-    def __init__(self, patch_size: int = 14, embed_dim: int = 384, depth: int = 12, num_heads: int = 6,
-                 mlp_ratio: float = 4.0, pretrain_size: int = 518):
+    def __init__(
+        self,
+        patch_size: int = 14,
+        embed_dim: int = 384,
+        depth: int = 12,
+        num_heads: int = 6,
+        mlp_ratio: float = 4.0,
+        pretrain_size: int = 518,
+    ):
         super().__init__()
         self.patch_size = patch_size
         self.embed_dim = self.out_dim = embed_dim
@@ -120,7 +129,9 @@ class DinoV2(nn.Module):
             return self._pos_cache[(h_patches, w_patches)]
         pos = self.pos_embed.float()
         patch = pos[:, 1:].reshape(1, m, m, -1).permute(0, 3, 1, 2)
-        patch = F.interpolate(patch, scale_factor=((h_patches + 0.1) / m, (w_patches + 0.1) / m), mode="bicubic")
+        patch = F.interpolate(
+            patch, scale_factor=((h_patches + 0.1) / m, (w_patches + 0.1) / m), mode="bicubic"
+        )
         patch = patch.permute(0, 2, 3, 1).reshape(1, h_patches * w_patches, -1)
         out = torch.cat([pos[:, :1], patch], dim=1).to(self.pos_embed.dtype)
         if not self.training and not torch.is_grad_enabled():
@@ -162,8 +173,10 @@ def load_dinov2_state_dict(model: DinoV2, path: str | Path) -> None:
     """
     path = Path(path)
     if not path.is_file():
-        raise AssetError(f"DINOv2 weights {path} do not exist; download dinov2_vits14_pretrain.pth "
-                         "once and pass its local path (nothing downloads at run time)")
+        raise AssetError(
+            f"DINOv2 weights {path} do not exist; download dinov2_vits14_pretrain.pth "
+            "once and pass its local path (nothing downloads at run time)"
+        )
     state = torch.load(path, map_location="cpu", weights_only=True)
     if "model" in state and isinstance(state["model"], dict):
         state = state["model"]

@@ -46,12 +46,16 @@ class Conv1dBlock(nn.Sequential):
 class ConditionalResidualBlock1D(nn.Module):
     """Two conv blocks, FiLM between them, 1x1 residual projection when channels change."""
 
-    def __init__(self, c_in: int, c_out: int, cond_dim: int, kernel_size: int = 5, n_groups: int = 8):
+    def __init__(
+        self, c_in: int, c_out: int, cond_dim: int, kernel_size: int = 5, n_groups: int = 8
+    ):
         super().__init__()
-        self.blocks = nn.ModuleList([
-            Conv1dBlock(c_in, c_out, kernel_size, n_groups),
-            Conv1dBlock(c_out, c_out, kernel_size, n_groups),
-        ])
+        self.blocks = nn.ModuleList(
+            [
+                Conv1dBlock(c_in, c_out, kernel_size, n_groups),
+                Conv1dBlock(c_out, c_out, kernel_size, n_groups),
+            ]
+        )
         self.out_channels = c_out
         self.cond_encoder = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
         self.residual_conv = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
@@ -77,13 +81,23 @@ class ConditionalUnet1D(nn.Module):
         n_groups: GroupNorm groups (divides every entry of down_dims).
     """
 
-    def __init__(self, input_dim: int, global_cond_dim: int, diffusion_step_embed_dim: int = 128,
-                 down_dims: Sequence[int] = (256, 512, 1024), kernel_size: int = 5, n_groups: int = 8):
+    def __init__(
+        self,
+        input_dim: int,
+        global_cond_dim: int,
+        diffusion_step_embed_dim: int = 128,
+        down_dims: Sequence[int] = (256, 512, 1024),
+        kernel_size: int = 5,
+        n_groups: int = 8,
+    ):
         super().__init__()
         dims = [input_dim, *down_dims]
         dsed = diffusion_step_embed_dim
         self.diffusion_step_encoder = nn.Sequential(
-            SinusoidalPosEmb(dsed), nn.Linear(dsed, dsed * 4), nn.Mish(), nn.Linear(dsed * 4, dsed),
+            SinusoidalPosEmb(dsed),
+            nn.Linear(dsed, dsed * 4),
+            nn.Mish(),
+            nn.Linear(dsed * 4, dsed),
         )
         cond_dim = dsed + global_cond_dim
         in_out = list(zip(dims[:-1], dims[1:]))
@@ -94,21 +108,37 @@ class ConditionalUnet1D(nn.Module):
         self.down_modules = nn.ModuleList()
         for i, (a, b) in enumerate(in_out):
             last = i == len(in_out) - 1
-            self.down_modules.append(nn.ModuleList([
-                block(a, b), block(b, b), nn.Conv1d(b, b, 3, 2, 1) if not last else nn.Identity(),
-            ]))
+            self.down_modules.append(
+                nn.ModuleList(
+                    [
+                        block(a, b),
+                        block(b, b),
+                        nn.Conv1d(b, b, 3, 2, 1) if not last else nn.Identity(),
+                    ]
+                )
+            )
         mid = dims[-1]
         self.mid_modules = nn.ModuleList([block(mid, mid), block(mid, mid)])
         self.up_modules = nn.ModuleList()
         for a, b in reversed(in_out[1:]):
-            self.up_modules.append(nn.ModuleList([
-                block(2 * b, a), block(a, a), nn.ConvTranspose1d(a, a, 4, 2, 1),
-            ]))
+            self.up_modules.append(
+                nn.ModuleList(
+                    [
+                        block(2 * b, a),
+                        block(a, a),
+                        nn.ConvTranspose1d(a, a, 4, 2, 1),
+                    ]
+                )
+            )
         start = down_dims[0]
-        self.final_conv = nn.Sequential(Conv1dBlock(start, start, kernel_size, n_groups), nn.Conv1d(start, input_dim, 1))
+        self.final_conv = nn.Sequential(
+            Conv1dBlock(start, start, kernel_size, n_groups), nn.Conv1d(start, input_dim, 1)
+        )
         self.down_factor = 2 ** (len(down_dims) - 1)
 
-    def forward(self, sample: torch.Tensor, timestep: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, sample: torch.Tensor, timestep: torch.Tensor, global_cond: torch.Tensor
+    ) -> torch.Tensor:
         """sample (B, H, D), timestep (B,) or scalar, global_cond (B, G) -> (B, H, D)."""
         if sample.shape[1] % self.down_factor:
             raise ValueError(f"horizon {sample.shape[1]} is not divisible by {self.down_factor}")

@@ -93,7 +93,9 @@ def _camera_quat(pitch_deg: float) -> list[float]:
     return [float(v) for v in quat_from_mat(rot)]
 
 
-def _cluster_vertices(vert: np.ndarray, face: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.ndarray]:
+def _cluster_vertices(
+    vert: np.ndarray, face: np.ndarray, cell_m: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Vertex clustering: vertices in one grid cell merge at their mean; collapsed faces go."""
     _, inv = np.unique(np.floor(vert / cell_m).astype(np.int64), axis=0, return_inverse=True)
     inv = inv.ravel()
@@ -115,11 +117,19 @@ def _simplify_meshes(spec, path: Path, cell_m: float) -> None:
     ref = mujoco.MjSpec.from_file(str(path)).compile()  # the meshes as MuJoCo loads them
     for mesh in spec.meshes:
         i = ref.mesh(mesh.name).id
-        va, vn, fa, fn = ref.mesh_vertadr[i], ref.mesh_vertnum[i], ref.mesh_faceadr[i], ref.mesh_facenum[i]
+        va, vn, fa, fn = (
+            ref.mesh_vertadr[i],
+            ref.mesh_vertnum[i],
+            ref.mesh_faceadr[i],
+            ref.mesh_facenum[i],
+        )
         # The compiler re-centres vertices on the mesh's inertial frame; undo it so the
         # simplified mesh is re-centred the same way and lands where the original was.
-        vert = ref.mesh_vert[va:va + vn].astype(float) @ mat_from_quat(ref.mesh_quat[i]).T + ref.mesh_pos[i]
-        vert, face = _cluster_vertices(vert, ref.mesh_face[fa:fa + fn], cell_m)
+        vert = (
+            ref.mesh_vert[va : va + vn].astype(float) @ mat_from_quat(ref.mesh_quat[i]).T
+            + ref.mesh_pos[i]
+        )
+        vert, face = _cluster_vertices(vert, ref.mesh_face[fa : fa + fn], cell_m)
         mesh.file = ""
         mesh.uservert = vert.ravel().tolist()
         mesh.userface = face.ravel().tolist()
@@ -146,35 +156,66 @@ def build_scene(cfg: SceneConfig):
     for side in SIDES:
         link = bodies.get(f"{side}_wrist_yaw_link")
         if link is None:
-            raise ConfigError(f"MJCF {path} has no body {side}_wrist_yaw_link; it must be a 29-DoF G1")
-        link.add_camera(name=f"{side}_wrist", pos=list(cfg.camera_pos_m), quat=_camera_quat(cfg.camera_pitch_deg),
-                        fovy=cfg.fovy_deg)
+            raise ConfigError(
+                f"MJCF {path} has no body {side}_wrist_yaw_link; it must be a 29-DoF G1"
+            )
+        link.add_camera(
+            name=f"{side}_wrist",
+            pos=list(cfg.camera_pos_m),
+            quat=_camera_quat(cfg.camera_pitch_deg),
+            fovy=cfg.fovy_deg,
+        )
     world = spec.worldbody
     world.add_light(pos=[0, 0, 3], dir=[0, 0, -1], castshadow=False)
     if cfg.table:
         x, y, top = cfg.table_pos_m
         world.add_light(pos=[x, y, top + 2.0], dir=[0, 0, -1], castshadow=False)
-    grid = spec.add_texture(name="grid", type=mujoco.mjtTexture.mjTEXTURE_2D,
-                            builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER, width=256, height=256,
-                            rgb1=[0.55, 0.55, 0.58], rgb2=[0.35, 0.35, 0.4])
+    grid = spec.add_texture(
+        name="grid",
+        type=mujoco.mjtTexture.mjTEXTURE_2D,
+        builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
+        width=256,
+        height=256,
+        rgb1=[0.55, 0.55, 0.58],
+        rgb2=[0.35, 0.35, 0.4],
+    )
     floor = spec.add_material(name="floor", texrepeat=[8, 8])
     floor.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = grid.name
-    world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[10, 10, 0.05], material="floor")
+    world.add_geom(
+        name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[10, 10, 0.05], material="floor"
+    )
     if cfg.table:
         x, y, top = cfg.table_pos_m
         sx, sy = cfg.table_size_m
         table = world.add_body(name="table", pos=[x, y, 0])
-        table.add_geom(name="table_top", type=mujoco.mjtGeom.mjGEOM_BOX, size=[sx / 2, sy / 2, 0.02],
-                       pos=[0, 0, top - 0.02], rgba=[0.6, 0.4, 0.25, 1])
+        table.add_geom(
+            name="table_top",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[sx / 2, sy / 2, 0.02],
+            pos=[0, 0, top - 0.02],
+            rgba=[0.6, 0.4, 0.25, 1],
+        )
         for k, (dx, dy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))):
-            table.add_geom(name=f"table_leg{k}", type=mujoco.mjtGeom.mjGEOM_BOX,
-                           size=[0.025, 0.025, (top - 0.04) / 2],
-                           pos=[dx * (sx / 2 - 0.04), dy * (sy / 2 - 0.04), (top - 0.04) / 2],
-                           rgba=[0.4, 0.3, 0.2, 1])
-        kinds = {"box": mujoco.mjtGeom.mjGEOM_BOX, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
-                 "sphere": mujoco.mjtGeom.mjGEOM_SPHERE}
+            table.add_geom(
+                name=f"table_leg{k}",
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                size=[0.025, 0.025, (top - 0.04) / 2],
+                pos=[dx * (sx / 2 - 0.04), dy * (sy / 2 - 0.04), (top - 0.04) / 2],
+                rgba=[0.4, 0.3, 0.2, 1],
+            )
+        kinds = {
+            "box": mujoco.mjtGeom.mjGEOM_BOX,
+            "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
+            "sphere": mujoco.mjtGeom.mjGEOM_SPHERE,
+        }
         for name, kind, size, (ox, oy, oz), rgba in _OBJECTS:
-            table.add_geom(name=name, type=kinds[kind], size=list(size), pos=[ox, oy, top + oz], rgba=list(rgba))
+            table.add_geom(
+                name=name,
+                type=kinds[kind],
+                size=list(size),
+                pos=[ox, oy, top + oz],
+                rgba=list(rgba),
+            )
     return spec.compile()
 
 
@@ -203,7 +244,9 @@ class WristCameraScene:
             self.data.qpos[self._base_adr + 2] = 0.79  # standing height until the first state
         mujoco.mj_kinematics(m, self.data)
 
-    def set_state(self, q: np.ndarray, base_pos_m: np.ndarray | None, base_quat: np.ndarray | None) -> None:
+    def set_state(
+        self, q: np.ndarray, base_pos_m: np.ndarray | None, base_quat: np.ndarray | None
+    ) -> None:
         """Pose the robot: 29 joints (SDK order) [rad] and the base pose in the world (w, x, y, z).
 
         Without a base pose (a real robot's state) the base stays where it last was.
@@ -214,15 +257,17 @@ class WristCameraScene:
         d = self.data
         d.qpos[self._qadr] = q
         if self._base_adr is not None and base_pos_m is not None and base_quat is not None:
-            d.qpos[self._base_adr:self._base_adr + 3] = base_pos_m
-            d.qpos[self._base_adr + 3:self._base_adr + 7] = base_quat
+            d.qpos[self._base_adr : self._base_adr + 3] = base_pos_m
+            d.qpos[self._base_adr + 3 : self._base_adr + 7] = base_quat
         self._mj.mj_kinematics(self.model, d)
         self._mj.mj_camlight(self.model, d)
 
     def render(self, side: str) -> np.ndarray:
         """RGB image (size, size, 3) uint8 of the ``side`` wrist camera at the current pose."""
         if side not in SIDES:
-            raise ConfigError(f"camera side {side!r} does not exist; valid sides: {', '.join(SIDES)}")
+            raise ConfigError(
+                f"camera side {side!r} does not exist; valid sides: {', '.join(SIDES)}"
+            )
         self._renderer.update_scene(self.data, camera=f"{side}_wrist", scene_option=self._opt)
         return self._renderer.render()
 

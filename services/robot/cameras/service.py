@@ -81,7 +81,9 @@ def run(cfg: CamerasConfig, stop: threading.Event | None = None) -> dict:
     encode_args = [cv2.IMWRITE_JPEG_QUALITY, int(cfg.jpeg_quality)]
     render_ms: collections.deque[float] = collections.deque(maxlen=300)  # both cameras
     encode_ms: collections.deque[float] = collections.deque(maxlen=300)
-    latency_ms: collections.deque[float] = collections.deque(maxlen=300)  # state stamp → pair published
+    latency_ms: collections.deque[float] = collections.deque(
+        maxlen=300
+    )  # state stamp → pair published
     errors: collections.Counter[str] = collections.Counter()
     pairs, overruns = 0, 0
     t_first = None
@@ -97,8 +99,11 @@ def run(cfg: CamerasConfig, stop: threading.Event | None = None) -> dict:
                 try:
                     state = state_sub.latest(cfg.max_state_age_s)
                     if state.seq == last_seq:
-                        raise StaleError("robot_state (no new sample since the last pair)",
-                                         state_sub.age_s(), cfg.max_state_age_s)
+                        raise StaleError(
+                            "robot_state (no new sample since the last pair)",
+                            state_sub.age_s(),
+                            cfg.max_state_age_s,
+                        )
                     last_seq = state.seq
                     t0 = time.perf_counter()
                     scene.set_state(state.q, state.base_pos_m, state.base_quat)
@@ -106,14 +111,23 @@ def run(cfg: CamerasConfig, stop: threading.Event | None = None) -> dict:
                     t1 = time.perf_counter()
                     jpegs = {}
                     for side, rgb in images.items():
-                        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), encode_args)
+                        ok, buf = cv2.imencode(
+                            ".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), encode_args
+                        )
                         if not ok:
                             raise ConfigError(f"OpenCV could not JPEG-encode the {side} image")
                         jpegs[side] = buf.tobytes()
                     t2 = time.perf_counter()
                     for side in SIDES:
-                        pubs[side].put(CameraFrame(stamp_ns=state.stamp_ns, side=side, width=size, height=size,
-                                                   data=jpegs[side]))
+                        pubs[side].put(
+                            CameraFrame(
+                                stamp_ns=state.stamp_ns,
+                                side=side,
+                                width=size,
+                                height=size,
+                                data=jpegs[side],
+                            )
+                        )
                     render_ms.append((t1 - t0) * 1e3)
                     encode_ms.append((t2 - t1) * 1e3)
                     latency_ms.append((now_ns() - state.stamp_ns) * 1e-6)
@@ -127,12 +141,26 @@ def run(cfg: CamerasConfig, stop: threading.Event | None = None) -> dict:
                     errors[type(err).__name__] += 1
                     state_name, last_error = "error", f"not rendering: {err}"
                 bus.heartbeat(
-                    state_name, period_s=cfg.heartbeat_period_s, last_error=last_error, errors=dict(errors),
-                    rates_hz={"pairs": pubs["left"].rate.rate_hz(), "robot_state": state_sub.rate.rate_hz()},
-                    latencies_ms={"render_pair_p50": _p(render_ms, 50), "encode_pair_p50": _p(encode_ms, 50),
-                                  "state_to_publish_p50": _p(latency_ms, 50),
-                                  "state_to_publish_p99": _p(latency_ms, 99)},
-                    info={"pairs": pairs, "overruns": overruns, "target_rate_hz": cfg.rate_hz, "size_px": size},
+                    state_name,
+                    period_s=cfg.heartbeat_period_s,
+                    last_error=last_error,
+                    errors=dict(errors),
+                    rates_hz={
+                        "pairs": pubs["left"].rate.rate_hz(),
+                        "robot_state": state_sub.rate.rate_hz(),
+                    },
+                    latencies_ms={
+                        "render_pair_p50": _p(render_ms, 50),
+                        "encode_pair_p50": _p(encode_ms, 50),
+                        "state_to_publish_p50": _p(latency_ms, 50),
+                        "state_to_publish_p99": _p(latency_ms, 99),
+                    },
+                    info={
+                        "pairs": pairs,
+                        "overruns": overruns,
+                        "target_rate_hz": cfg.rate_hz,
+                        "size_px": size,
+                    },
                 )
                 deadline += period
                 delay = deadline - time.monotonic()
@@ -143,14 +171,22 @@ def run(cfg: CamerasConfig, stop: threading.Event | None = None) -> dict:
                     deadline = time.monotonic()
             elapsed = time.monotonic() - t_first if t_first else 0.0
             summary = {
-                "pairs": pairs, "pair_rate_hz": (pairs - 1) / elapsed if elapsed > 0 else 0.0,
-                "target_rate_hz": cfg.rate_hz, "overruns": overruns,
-                "render_pair_ms_p50": _p(render_ms, 50), "render_pair_ms_p99": _p(render_ms, 99),
+                "pairs": pairs,
+                "pair_rate_hz": (pairs - 1) / elapsed if elapsed > 0 else 0.0,
+                "target_rate_hz": cfg.rate_hz,
+                "overruns": overruns,
+                "render_pair_ms_p50": _p(render_ms, 50),
+                "render_pair_ms_p99": _p(render_ms, 99),
                 "encode_pair_ms_p50": _p(encode_ms, 50),
-                "state_to_publish_ms_p50": _p(latency_ms, 50), "state_to_publish_ms_p99": _p(latency_ms, 99),
+                "state_to_publish_ms_p50": _p(latency_ms, 50),
+                "state_to_publish_ms_p99": _p(latency_ms, 99),
                 "errors": dict(errors),
             }
-            bus.heartbeat("stopped", force=True, info={k: v for k, v in summary.items() if not isinstance(v, dict)})
+            bus.heartbeat(
+                "stopped",
+                force=True,
+                info={k: v for k, v in summary.items() if not isinstance(v, dict)},
+            )
     finally:
         scene.close()
     return summary
