@@ -201,7 +201,8 @@ class Stack:
     def spawn(self, name: str, args: list[str] | None = None) -> subprocess.Popen:
         log = open(self.workdir / f"{name}.log", "ab")  # noqa: SIM115 - the child keeps its own copy
         proc = subprocess.Popen(
-            [sys.executable, "-m", *(args or self.command(name))],
+            # -X faulthandler: a SIGABRT dumps every thread's stack into the log (see one_cycle).
+            [sys.executable, "-X", "faulthandler", "-m", *(args or self.command(name))],
             cwd=ROOT,
             env=self.env,
             stdout=log,
@@ -352,8 +353,12 @@ def one_cycle(
         try:
             rc = proc.wait(kill_after_s)
         except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+            proc.send_signal(signal.SIGABRT)  # faulthandler writes where each thread is stuck
+            try:
+                proc.wait(5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
             rc = None
             problem = problem or f"no exit within {kill_after_s:.0f} s of SIGTERM (killed)"
         exit_s = time.monotonic() - t0

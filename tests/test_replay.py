@@ -250,10 +250,15 @@ def test_stop_ends_a_replay_inside_a_long_pause(bus_config, tmp_path):
             r=replay(ReplayConfig(file=str(path), bus=bus_config, progress=False), stop=stop)
         )
     )
-    th.start()
-    time.sleep(0.5)
-    stop.set()
-    th.join(timeout=10)
+    with Bus(bus_config, "rx") as bus:
+        first = threading.Event()
+        bus.subscriber(KEYPOINTS, callback=lambda _msg: first.set())
+        time.sleep(0.3)  # the subscription reaches the router
+        th.start()
+        assert first.wait(30), "the first frame was never replayed"
+        time.sleep(0.3)  # the replay is inside the minute-long pause
+        stop.set()
+        th.join(timeout=10)
     assert not th.is_alive() and out["r"].published == 1
 
 
