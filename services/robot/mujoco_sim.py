@@ -30,6 +30,7 @@ from common.errors import ConfigError
 from common.g1 import ARMATURE, EFFORT_LIMIT, JOINT_NAMES, NUM_JOINTS
 from common.messages import JointCommand, RobotState, now_ns
 from services.robot.base import Robot, register_robot
+from world import Table, add_room
 
 __all__ = ["DEFAULT_POSE", "MujocoSimRobot", "SimConfig", "build_model"]
 
@@ -80,7 +81,7 @@ class SimConfig:
         physics_dt_s: Physics time step [s] (1 kHz, the PD rate of the G1's drivers).
         armature: Add mjlab's reflected rotor inertias as joint armature. Without them
             the 1 kHz explicit PD chatters (kept switchable to show exactly that).
-        table: Put a static table in the scene.
+        table: Put a static table with its props in the scene (:func:`world.add_room`).
         table_pos_m: Centre of the table top in the world (x, y, z of the top surface) [m].
         table_size_m: Full extent of the table top (x, y) [m].
         foot_friction: Sliding friction of the foot capsules (mjlab's 0.6).
@@ -137,7 +138,7 @@ class SimConfig:
 
 
 def build_model(cfg: SimConfig) -> mujoco.MjModel:
-    """Compile the scene: robot (with armature), floor, table, one PD actuator per joint."""
+    """Compile the scene: robot (with armature), the shared room, one PD actuator per joint."""
     path = Path(cfg.mjcf_path) if cfg.mjcf_path else g1_mjcf_path()
     spec = mujoco.MjSpec.from_file(str(path))
     spec.option.timestep = cfg.physics_dt_s
@@ -154,35 +155,7 @@ def build_model(cfg: SimConfig) -> mujoco.MjModel:
             g.condim = 3 if foot else 1
             if foot:
                 g.friction = [cfg.foot_friction, 0.005, 0.0001]
-    world = spec.worldbody
-    world.add_light(pos=[0, 0, 3], dir=[0, 0, -1])
-    world.add_geom(
-        name="floor",
-        type=mujoco.mjtGeom.mjGEOM_PLANE,
-        size=[0, 0, 0.05],
-        rgba=[0.5, 0.55, 0.6, 1],
-        condim=3,
-        friction=[1.0, 0.005, 0.0001],
-    )
-    if cfg.table:
-        x, y, top = cfg.table_pos_m
-        sx, sy = cfg.table_size_m
-        table = world.add_body(name="table", pos=[x, y, 0])
-        table.add_geom(
-            name="table_top",
-            type=mujoco.mjtGeom.mjGEOM_BOX,
-            size=[sx / 2, sy / 2, 0.02],
-            pos=[0, 0, top - 0.02],
-            rgba=[0.6, 0.4, 0.25, 1],
-        )
-        for k, (dx, dy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))):
-            table.add_geom(
-                name=f"table_leg{k}",
-                type=mujoco.mjtGeom.mjGEOM_BOX,
-                size=[0.025, 0.025, (top - 0.04) / 2],
-                pos=[dx * (sx / 2 - 0.04), dy * (sy / 2 - 0.04), (top - 0.04) / 2],
-                rgba=[0.4, 0.3, 0.2, 1],
-            )
+    add_room(spec, Table(pos_m=cfg.table_pos_m, size_m=cfg.table_size_m) if cfg.table else None)
     if cfg.gantry:
         _add_gantry(spec, cfg)
     for i, name in enumerate(JOINT_NAMES):

@@ -1,9 +1,9 @@
-"""The scene the simulated wrist cameras see: the G1, a floor, a table with objects.
+"""The scene the simulated wrist cameras see: the G1 in the shared room (:mod:`world`).
 
 A render-only copy of the robot: its joints and free base are set from each RobotState
 (no physics runs here), so the images show the pose the simulator reported. The floor and
-table match the simulator's (:class:`~services.robot.mujoco_sim.SimConfig` defaults) and
-the table carries a few coloured objects. Each wrist yaw link carries a camera looking
+table are the simulator's (:func:`world.add_room`, :class:`~services.robot.mujoco_sim.SimConfig`
+defaults), props included. Each wrist yaw link carries a camera looking
 along the gripper (the link's +x axis), lifted above the hand and pitched down so the
 hand and what it reaches for are in view, as a wrist camera on a G1 is mounted.
 
@@ -26,14 +26,6 @@ __all__ = ["SIDES", "SceneConfig", "WristCameraScene", "ensure_gl"]
 
 SIDES = ("left", "right")
 
-#: Objects on the table: (name, type, half-sizes [m], position from the table-top centre [m], rgba).
-_OBJECTS = (
-    ("red_cube", "box", (0.03, 0.03, 0.03), (-0.15, 0.15, 0.03), (0.9, 0.15, 0.15, 1)),
-    ("blue_cup", "cylinder", (0.035, 0.05, 0.0), (-0.1, -0.15, 0.05), (0.2, 0.35, 0.9, 1)),
-    ("green_ball", "sphere", (0.04, 0.0, 0.0), (0.05, 0.0, 0.04), (0.2, 0.75, 0.25, 1)),
-    ("yellow_plate", "cylinder", (0.09, 0.008, 0.0), (0.1, 0.3, 0.008), (0.95, 0.85, 0.2, 1)),
-)
-
 
 def ensure_gl() -> None:
     """Select EGL (headless) rendering unless the user chose a backend."""
@@ -46,7 +38,7 @@ class SceneConfig:
 
     Attributes:
         mjcf_path: Robot MJCF; None means the cached mjlab G1 (``common.assets``).
-        table: Put the table and its objects in the scene.
+        table: Put the table and its props in the scene.
         table_pos_m: Centre of the table top (x, y, z of the top surface) [m]; the
             simulator's default, so that the cameras see the table the physics has.
         table_size_m: Full extent of the table top (x, y) [m].
@@ -141,17 +133,13 @@ def build_scene(cfg: SceneConfig):
     import mujoco
 
     from common.assets import g1_mjcf_path
+    from world import Table, add_room, configure_rendering
 
     path = Path(cfg.mjcf_path) if cfg.mjcf_path else g1_mjcf_path()
     spec = mujoco.MjSpec.from_file(str(path))
     if cfg.mesh_cell_m > 0:
         _simplify_meshes(spec, path, cfg.mesh_cell_m)
-    spec.visual.global_.offwidth = max(cfg.size_px, 640)
-    spec.visual.global_.offheight = max(cfg.size_px, 640)
-    spec.visual.quality.shadowsize = 0
-    spec.visual.quality.offsamples = 0  # no multisampling: software GL renders ~2x faster
-    spec.visual.headlight.ambient = [0.45, 0.45, 0.45]
-    spec.visual.headlight.diffuse = [0.5, 0.5, 0.5]
+    configure_rendering(spec, cfg.size_px)
     bodies = {b.name: b for b in spec.bodies}
     for side in SIDES:
         link = bodies.get(f"{side}_wrist_yaw_link")
@@ -165,57 +153,7 @@ def build_scene(cfg: SceneConfig):
             quat=_camera_quat(cfg.camera_pitch_deg),
             fovy=cfg.fovy_deg,
         )
-    world = spec.worldbody
-    world.add_light(pos=[0, 0, 3], dir=[0, 0, -1], castshadow=False)
-    if cfg.table:
-        x, y, top = cfg.table_pos_m
-        world.add_light(pos=[x, y, top + 2.0], dir=[0, 0, -1], castshadow=False)
-    grid = spec.add_texture(
-        name="grid",
-        type=mujoco.mjtTexture.mjTEXTURE_2D,
-        builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
-        width=256,
-        height=256,
-        rgb1=[0.55, 0.55, 0.58],
-        rgb2=[0.35, 0.35, 0.4],
-    )
-    floor = spec.add_material(name="floor", texrepeat=[8, 8])
-    floor.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = grid.name
-    world.add_geom(
-        name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[10, 10, 0.05], material="floor"
-    )
-    if cfg.table:
-        x, y, top = cfg.table_pos_m
-        sx, sy = cfg.table_size_m
-        table = world.add_body(name="table", pos=[x, y, 0])
-        table.add_geom(
-            name="table_top",
-            type=mujoco.mjtGeom.mjGEOM_BOX,
-            size=[sx / 2, sy / 2, 0.02],
-            pos=[0, 0, top - 0.02],
-            rgba=[0.6, 0.4, 0.25, 1],
-        )
-        for k, (dx, dy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))):
-            table.add_geom(
-                name=f"table_leg{k}",
-                type=mujoco.mjtGeom.mjGEOM_BOX,
-                size=[0.025, 0.025, (top - 0.04) / 2],
-                pos=[dx * (sx / 2 - 0.04), dy * (sy / 2 - 0.04), (top - 0.04) / 2],
-                rgba=[0.4, 0.3, 0.2, 1],
-            )
-        kinds = {
-            "box": mujoco.mjtGeom.mjGEOM_BOX,
-            "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
-            "sphere": mujoco.mjtGeom.mjGEOM_SPHERE,
-        }
-        for name, kind, size, (ox, oy, oz), rgba in _OBJECTS:
-            table.add_geom(
-                name=name,
-                type=kinds[kind],
-                size=list(size),
-                pos=[ox, oy, top + oz],
-                rgba=list(rgba),
-            )
+    add_room(spec, Table(pos_m=cfg.table_pos_m, size_m=cfg.table_size_m) if cfg.table else None)
     return spec.compile()
 
 

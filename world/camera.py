@@ -1,0 +1,64 @@
+"""Rendering a gripper's wrist camera through its fisheye lens.
+
+Needs an OpenGL context: on a headless machine set ``MUJOCO_GL=egl`` before MuJoCo is
+first imported (:func:`ensure_gl`, called by the services' packages at import).
+"""
+
+from __future__ import annotations
+
+import os
+
+import mujoco
+import numpy as np
+
+from common.errors import ConfigError
+from world.fisheye import FisheyeLens
+
+__all__ = ["WristCamera", "ensure_gl"]
+
+
+def ensure_gl() -> None:
+    """Select EGL (headless) rendering unless the user chose a backend."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+class WristCamera:
+    """Fisheye images of the ``{side}_wrist`` cameras of a compiled model.
+
+    Args:
+        model: A model with gripper cameras (:func:`world.gripper.add_gripper`).
+        lens: The lens model; its ``render_fovy_deg`` must be the cameras' ``fovy``.
+    """
+
+    def __init__(self, model: mujoco.MjModel, lens: FisheyeLens | None = None):
+        self.lens = lens or FisheyeLens()
+        self.model = model
+        cams = [model.camera(i).name for i in range(model.ncam)]
+        for name in cams:
+            fovy = float(model.cam_fovy[model.camera(name).id])
+            if name.endswith("_wrist") and abs(fovy - self.lens.render_fovy_deg) > 1e-6:
+                raise ConfigError(
+                    f"camera {name!r} has fovy {fovy} but the lens expects "
+                    f"{self.lens.render_fovy_deg}"
+                )
+        self._cameras = tuple(cams)
+        px = self.lens.render_px
+        self._renderer = mujoco.Renderer(model, height=px, width=px)
+        self._opt = mujoco.MjvOption()
+
+    def render(self, data: mujoco.MjData, side: str) -> np.ndarray:
+        """RGB fisheye image (size, size, 3) uint8 of the ``side`` wrist camera.
+
+        The caller runs kinematics (``mj_forward`` or ``mj_kinematics`` + ``mj_camlight``)
+        after posing ``data``.
+        """
+        name = f"{side}_wrist"
+        if name not in self._cameras:
+            raise ConfigError(
+                f"camera {name!r} does not exist; available cameras: {', '.join(self._cameras)}"
+            )
+        self._renderer.update_scene(data, camera=name, scene_option=self._opt)
+        return self.lens.remap(self._renderer.render())
+
+    def close(self) -> None:
+        self._renderer.close()
