@@ -25,7 +25,7 @@ Geometry [m]: pads 0.06 long (x from -0.04 to +0.02), 0.024 high, 0.008 thick; a
 block behind them (x from -0.09 to -0.04, 0.13 wide, 0.04 high); the camera housing on
 top of the palm. Mass: palm 0.26 kg, fingers 0.02 kg each.
 
-Camera ``{side}_wrist``: at (-0.10, 0, 0.06), looking along +x pitched 20° down, so the
+Camera ``{side}_wrist``: at (-0.06, 0, 0.045), looking along +x pitched 20° down, so the
 fingertips sit in the lower part of the view, as the GoPro over a UMI gripper. Its lens
 model is :class:`world.fisheye.FisheyeLens` (a wide pinhole render remapped to an
 equidistant fisheye).
@@ -54,7 +54,7 @@ STROKE_M = 0.09  #: largest jaw opening [m]
 GRIP_FORCE_N = 30.0  #: actuator force limit per finger [N]
 GRIP_KP_N_PER_M = 2000.0  #: servo stiffness on the width error [N/m]
 FINGER_DAMPING_NS_PER_M = 20.0  #: joint damping of each finger [N s/m]
-CAMERA_POS_M = (-0.10, 0.0, 0.06)  #: wrist camera in the gripper frame [m]
+CAMERA_POS_M = (-0.06, 0.0, 0.045)  #: wrist camera in the gripper frame [m]
 CAMERA_PITCH_DEG = 20.0  #: downward tilt of the camera from the gripper's +x [deg]
 CAMERA_FOVY_DEG = 140.0  #: the wide pinhole render the fisheye is remapped from [deg]
 
@@ -64,6 +64,7 @@ _PALM_HALF_M = (0.025, 0.065, 0.02)
 _PALM_X_M = -0.065
 _HOUSING_HALF_M = (0.03, 0.025, 0.02)
 _PALM_MASS_KG, _FINGER_MASS_KG = 0.26, 0.02
+_HIDDEN = 4  # a site group the renderer does not draw by default (it draws 0-2)
 _DARK, _PAD = (0.15, 0.15, 0.15, 1.0), (0.9, 0.8, 0.1, 1.0)
 
 
@@ -154,7 +155,7 @@ def add_gripper(
         quat=_camera_quat(CAMERA_PITCH_DEG),
         fovy=CAMERA_FOVY_DEG,
     )
-    body.add_site(name=f"{side}_tcp", pos=[0.0, 0.0, 0.0], size=[0.005, 0.005, 0.005])
+    body.add_site(name=f"{side}_tcp", pos=[0.0, 0.0, 0.0], size=[0.005] * 3, group=_HIDDEN)
     for finger, sign in (("a", 1.0), ("b", -1.0)):
         f = body.add_body(name=f"{side}_finger_{finger}", gravcomp=1.0 if free else 0.0)
         f.add_joint(
@@ -176,7 +177,9 @@ def add_gripper(
             friction=[1.2, 0.02, 0.0001],
             **col,
         )
-        f.add_site(name=f"{side}_fingertip_{finger}", pos=[0.0, 0.0, 0.0], size=[0.003] * 3)
+        f.add_site(
+            name=f"{side}_fingertip_{finger}", pos=[0.0, 0.0, 0.0], size=[0.003] * 3, group=_HIDDEN
+        )
     spec.add_equality(
         type=mujoco.mjtEq.mjEQ_JOINT,
         name=f"{side}_finger_coupling",
@@ -221,6 +224,8 @@ class Gripper:
                 "tip_a": m.site(f"{s}_fingertip_a").id,
                 "tip_b": m.site(f"{s}_fingertip_b").id,
             }
+            free = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"{s}_gripper_free")
+            ids["free"] = int(m.jnt_qposadr[free]) if free >= 0 else -1
         except KeyError:
             raise ConfigError(
                 f"the model has no {s} gripper; build it with world.gripper.add_gripper"
@@ -242,6 +247,16 @@ class Gripper:
         data.qpos[self._ids["qa"]] = q
         data.qpos[self._ids["qb"]] = q
         self.command(data, 2 * q)
+
+    def place(self, data: mujoco.MjData, pos_m: np.ndarray, quat_wxyz: np.ndarray) -> None:
+        """Put a free gripper and its target at a TCP pose in the world (no physics step)."""
+        i = self._ids
+        if i["free"] < 0:
+            raise ConfigError(f"the {self.side} gripper is mounted, not free-floating")
+        data.qpos[i["free"] : i["free"] + 3] = pos_m
+        data.qpos[i["free"] + 3 : i["free"] + 7] = quat_wxyz
+        data.mocap_pos[self.mocap_id] = pos_m
+        data.mocap_quat[self.mocap_id] = quat_wxyz
 
     def fingertip_midpoint_m(self, data: mujoco.MjData) -> np.ndarray:
         """World position of the point between the fingertip sites [m] (after kinematics)."""
