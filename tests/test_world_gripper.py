@@ -72,7 +72,7 @@ def hold_trial(obj: ObjectSpec, lift_m: float = 0.2, hold_s: float = 5.0) -> tup
     Returns:
         (how far the object rose [m], its slip relative to the TCP during lift and hold [m]).
     """
-    tcp_z = max(obj.half_height_m, 0.025)  # fingertips 2 cm beyond the TCP clear the floor
+    tcp_z = max(obj.half_height_m, 0.025)  # the pad tips, 2 cm beyond the TCP, clear the floor
     m, d = _free_gripper_scene(obj, tcp_z)
     g = Gripper(m, "right")
     body, mocap = m.body(obj.name).id, g.mocap_id

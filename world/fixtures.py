@@ -77,13 +77,13 @@ def configure_rendering(spec: mujoco.MjSpec, size_px: int) -> None:
 def configure_grasping(spec: mujoco.MjSpec) -> None:
     """Contact settings under which a squeezed object does not creep out of the fingers.
 
-    Elliptic friction cones with ``impratio`` 10 (MuJoCo's advice for grasping) and 3
-    no-slip iterations: with the default pyramidal cones, ``impratio`` 1 and no no-slip
-    pass, the soft friction lets a squeezed object creep out of the fingers over seconds.
+    Elliptic friction cones with ``impratio`` 10 (MuJoCo's advice for grasping): with the
+    default pyramidal cones and ``impratio`` 1 the soft friction lets a squeezed object
+    creep out of the fingers over seconds. (No-slip iterations would hold still better
+    but double the G1's physics step.)
     """
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     spec.option.impratio = 10.0
-    spec.option.noslip_iterations = 3
 
 
 def add_lights(spec: mujoco.MjSpec, over_m: tuple[tuple[float, float], ...] = ()) -> None:

@@ -175,6 +175,8 @@ def add_gripper(
             mass=_FINGER_MASS_KG,
             condim=4,
             friction=[1.2, 0.02, 0.0001],
+            solref=[0.005, 1.0],  # stiffer than MuJoCo's default 0.02: less creep in a hold
+            solimp=[0.95, 0.99, 0.001, 0.5, 2.0],
             **col,
         )
         f.add_site(

@@ -30,7 +30,9 @@ from common.errors import ConfigError
 from common.g1 import ARMATURE, EFFORT_LIMIT, JOINT_NAMES, NUM_JOINTS
 from common.messages import JointCommand, RobotState, now_ns
 from services.robot.base import Robot, register_robot
-from world import Table, add_room
+from world import Table, add_room, configure_grasping
+from world.gripper import STROKE_M, Gripper
+from world.mount import SIDES, mount_grippers
 
 __all__ = ["DEFAULT_POSE", "MujocoSimRobot", "SimConfig", "build_model"]
 
@@ -100,6 +102,11 @@ class SimConfig:
             once the pelvis sags that far below its initial height. Off by default.
         gantry_slack_m: How far the pelvis may drop below its initial height before the
             rope holds it [m].
+        grippers: Replace the rubber hands by the UMI grippers of :mod:`world`
+            (:func:`world.mount.mount_grippers`: TCP keypoint at the fingertip midpoint,
+            actuators ``left_gripper``/``right_gripper`` after the 29 PD actuators, see
+            :meth:`MujocoSimRobot.command_grippers`), with the grasping contact settings
+            (:func:`world.configure_grasping`). Off by default.
     """
 
     mjcf_path: str | None = None
@@ -119,6 +126,7 @@ class SimConfig:
     freeze_until_command: bool = True
     gantry: bool = False
     gantry_slack_m: float = 0.1
+    grippers: bool = False
 
     def __post_init__(self) -> None:
         if self.mode not in _MODES:
@@ -168,6 +176,9 @@ def build_model(cfg: SimConfig) -> mujoco.MjModel:
         act.ctrllimited = 0
         act.forcelimited = 1
         act.forcerange = [-float(EFFORT_LIMIT[i]), float(EFFORT_LIMIT[i])]
+    if cfg.grippers:  # after the PD actuators: those keep indices 0..28
+        mount_grippers(spec)
+        configure_grasping(spec)
     return spec.compile()
 
 
@@ -231,6 +242,7 @@ class MujocoSimRobot(Robot):
         self._imu_site = m.site("imu_in_pelvis").id
         self._gyro_adr = m.sensor_adr[m.sensor("imu_ang_vel").id]
         self._acc_adr = m.sensor_adr[m.sensor("imu_lin_acc").id]
+        self.grippers = tuple(Gripper(m, s) for s in SIDES) if self.config.grippers else ()
         self.reset()
         if self.config.mode == "realtime":
             self._stop.clear()
@@ -248,7 +260,10 @@ class MujocoSimRobot(Robot):
         self.data = None
 
     def reset(self) -> None:
-        """Back to the initial pose, feet on the floor, holding it with the hold gains."""
+        """Back to the initial pose, feet on the floor, holding it with the hold gains.
+
+        Grippers (if any) start open.
+        """
         m, d = self._require()
         with self._lock:
             mujoco.mj_resetData(m, d)
@@ -256,6 +271,8 @@ class MujocoSimRobot(Robot):
             d.qpos[0:3] = (x, y, 1.0)
             d.qpos[3:7] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
             d.qpos[self._qadr] = self.config.init_joint_pos
+            for g in self.grippers:  # open
+                g.set_width(d, STROKE_M)
             mujoco.mj_kinematics(m, d)
             # Lower the robot until its lowest collision geom touches the floor.
             feet = [g for g in range(m.ngeom) if "_foot" in (m.geom(g).name or "")]
@@ -289,7 +306,7 @@ class MujocoSimRobot(Robot):
                 source="sim",
                 q=d.qpos[self._qadr].copy(),
                 dq=d.qvel[self._dadr].copy(),
-                tau=d.actuator_force.copy(),
+                tau=d.actuator_force[:NUM_JOINTS].copy(),
                 imu_quat=pelvis_quat
                 / np.linalg.norm(pelvis_quat),  # the IMU site is aligned with the pelvis
                 imu_gyro=d.sensordata[self._gyro_adr : self._gyro_adr + 3].copy(),
@@ -298,6 +315,21 @@ class MujocoSimRobot(Robot):
                 base_quat=d.qpos[3:7] / np.linalg.norm(d.qpos[3:7]),
                 base_lin_vel=d.qvel[0:3].copy(),
             )
+
+    def command_grippers(self, width_m: np.ndarray) -> None:
+        """Target jaw openings (left, right) [m], clipped to the stroke; needs ``grippers``."""
+        self._require()
+        if not self.grippers:
+            raise ConfigError("this sim has no grippers; build it with SimConfig(grippers=True)")
+        with self._lock:
+            for g, w in zip(self.grippers, np.asarray(width_m, float), strict=True):
+                g.command(self.data, float(w))
+
+    def gripper_widths_m(self) -> np.ndarray:
+        """Measured jaw openings (left, right) [m]; empty without grippers."""
+        _, d = self._require()
+        with self._lock:
+            return np.array([g.width_m(d) for g in self.grippers])
 
     # ---------------------------------------------------------------- simulation
     @property
@@ -346,11 +378,11 @@ class MujocoSimRobot(Robot):
 
     def _set_command(self, q_des: np.ndarray, kp: np.ndarray, kd: np.ndarray) -> None:
         m, d = self.model, self.data
-        m.actuator_gainprm[:, 0] = kp
-        m.actuator_biasprm[:, 0] = 0.0
-        m.actuator_biasprm[:, 1] = -kp
-        m.actuator_biasprm[:, 2] = -kd
-        d.ctrl[:] = q_des
+        m.actuator_gainprm[:NUM_JOINTS, 0] = kp
+        m.actuator_biasprm[:NUM_JOINTS, 0] = 0.0
+        m.actuator_biasprm[:NUM_JOINTS, 1] = -kp
+        m.actuator_biasprm[:NUM_JOINTS, 2] = -kd
+        d.ctrl[:NUM_JOINTS] = q_des
 
     def _stamp_ns(self) -> int:
         # In lockstep the sim clock is the truth; stamps follow sim time from a wall origin

@@ -1,0 +1,104 @@
+"""The UMI grippers on the simulated G1's wrists: TCP frame, actuation, standing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.errors import ConfigError
+from common.g1 import NUM_JOINTS, Keypoint
+from common.kinematics import random_stance
+from common.messages import JointCommand
+from services.retarget.skr import SkrRetargeter
+from services.robot.mujoco_sim import DEFAULT_POSE, MujocoSimRobot, SimConfig, build_model
+
+
+@pytest.fixture(scope="module")
+def skr_kin():
+    return SkrRetargeter().kin
+
+
+def test_skr_tcp_is_the_fingertip_midpoint(skr_kin):
+    """SKR's TCP keypoint (Pinocchio, no gripper in its model) lands between the fingertips
+    of the gripper MuJoCo simulates, with the gripper's orientation, in any configuration."""
+    import mujoco
+
+    from world.gripper import Gripper
+
+    m = build_model(SimConfig(grippers=True))
+    d = mujoco.MjData(m)
+    qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in skr_kin.model.names[2:]])
+    grippers = {"left": Gripper(m, "left"), "right": Gripper(m, "right")}
+    rng = np.random.default_rng(7)
+    for _ in range(10):
+        q = random_stance(skr_kin, rng)
+        d.qpos[0:7] = q[0:7]
+        d.qpos[qadr] = q[7:]
+        for g in grippers.values():
+            g.set_width(d, rng.uniform(0.0, 0.09))
+        mujoco.mj_kinematics(m, d)
+        poses = skr_kin.keypoint_poses(q, (Keypoint.LEFT_TCP, Keypoint.RIGHT_TCP))
+        for pose, (side, g) in zip(poses, grippers.items(), strict=True):
+            np.testing.assert_allclose(g.fingertip_midpoint_m(d), pose[:3, 3], atol=1e-6)
+            rot = d.xmat[m.body(f"{side}_gripper").id].reshape(3, 3)
+            np.testing.assert_allclose(rot, pose[:3, :3], atol=1e-6)
+
+
+def test_grippers_replace_the_rubber_hands():
+    m = build_model(SimConfig(grippers=True))
+    names = [m.geom(i).name for i in range(m.ngeom)]
+    meshes = [m.mesh(m.geom_dataid[i]).name for i in range(m.ngeom) if m.geom_dataid[i] >= 0]
+    assert not any("hand_collision" in n for n in names)
+    assert not any("rubber_hand" in n for n in meshes)
+    assert m.nu == NUM_JOINTS + 2 and m.actuator(NUM_JOINTS).name == "left_gripper"
+    assert build_model(SimConfig()).nu == NUM_JOINTS  # off by default
+
+
+def test_gripper_commands_move_the_fingers_and_joint_commands_leave_them_alone():
+    with MujocoSimRobot(SimConfig(grippers=True, table=False)) as robot:
+        np.testing.assert_allclose(robot.gripper_widths_m(), [0.09, 0.09], atol=1e-9)  # open
+        kp = robot.model.actuator_gainprm[NUM_JOINTS:, 0].copy()
+        robot.send_command(
+            JointCommand(
+                stamp_ns=0, q_des=np.array(DEFAULT_POSE), kp=np.full(29, 80.0), kd=np.ones(29)
+            )
+        )
+        np.testing.assert_array_equal(robot.model.actuator_gainprm[NUM_JOINTS:, 0], kp)
+        robot.command_grippers(np.array([0.02, 0.06]))
+        robot.advance(0.5)
+        np.testing.assert_allclose(robot.gripper_widths_m(), [0.02, 0.06], atol=1e-3)
+        assert robot.read_state().tau.shape == (NUM_JOINTS,)
+        with pytest.raises(ValueError):
+            robot.command_grippers(np.array([0.02]))
+    with (
+        MujocoSimRobot(SimConfig(table=False)) as robot,
+        pytest.raises(ConfigError, match="no grippers"),
+    ):
+        robot.command_grippers(np.zeros(2))
+
+
+def test_twist2_stands_with_grippers():
+    from services.controller.reference import ReferenceTarget
+    from services.controller.twist2 import Twist2Tracker
+
+    tracker = Twist2Tracker()
+    with MujocoSimRobot(SimConfig(grippers=True, table=False)) as robot:
+        s = robot.read_state()
+        tgt = ReferenceTarget(
+            s.base_pos_m.copy(),
+            np.array([1.0, 0, 0, 0]),
+            np.array(DEFAULT_POSE),
+            np.zeros(29),
+            np.zeros(3),
+            np.zeros(3),
+        )
+        max_dq = 0.0
+        for _ in range(200):  # 4 s at 50 Hz
+            s = robot.read_state()
+            robot.send_command(
+                JointCommand(stamp_ns=0, q_des=tracker.step(s, tgt), kp=tracker.kp, kd=tracker.kd)
+            )
+            robot.advance(0.02)
+            max_dq = max(max_dq, float(np.abs(s.dq).max()))
+        z = float(robot.read_state().base_pos_m[2])
+    assert z > 0.7 and max_dq < 10.0, f"pelvis at {z:.3f} m, max joint speed {max_dq:.1f} rad/s"
