@@ -15,6 +15,7 @@ from world import ObjectSpec, add_floor, add_lights, add_object, configure_grasp
 from world.camera import WristCamera  # noqa: E402
 from world.fisheye import FisheyeLens  # noqa: E402
 from world.gripper import STROKE_M, Gripper, add_gripper  # noqa: E402
+from world.tasks import available_tasks, make_task  # noqa: E402
 
 #: The gripper pointing down: its x (approach) along the world's -z, jaws along y.
 DOWN = (np.cos(np.pi / 4), 0.0, np.sin(np.pi / 4), 0.0)
@@ -93,16 +94,17 @@ def hold_trial(obj: ObjectSpec, lift_m: float = 0.2, hold_s: float = 5.0) -> tup
     return float(d.xpos[body][2] - z0), float(np.linalg.norm(rel1 - rel0))
 
 
-@pytest.mark.parametrize(
-    "obj",
-    [
-        ObjectSpec("block", "box", (0.03, 0.025, 0.03), (0.8, 0.2, 0.2, 1), mass_kg=0.2),
-        ObjectSpec("can", "cylinder", (0.03, 0.05), (0.2, 0.2, 0.8, 1), mass_kg=0.3),
-        ObjectSpec("ball", "sphere", (0.035,), (0.2, 0.8, 0.2, 1), mass_kg=0.1),
-    ],
-    ids=lambda o: o.name,
+_PRIMITIVES = (
+    ObjectSpec("block", "box", (0.03, 0.025, 0.03), (0.8, 0.2, 0.2, 1), mass_kg=0.2),
+    ObjectSpec("can", "cylinder", (0.03, 0.05), (0.2, 0.2, 0.8, 1), mass_kg=0.3),
+    ObjectSpec("ball", "sphere", (0.035,), (0.2, 0.8, 0.2, 1), mass_kg=0.1),
 )
+_TASK_OBJECTS = tuple(o for t in available_tasks() for o in make_task(t).objects)
+
+
+@pytest.mark.parametrize("obj", _PRIMITIVES + _TASK_OBJECTS, ids=lambda o: o.name)
 def test_free_gripper_lifts_and_holds(obj):
+    """Every free object of every task, and one of each primitive shape."""
     rose, slip = hold_trial(obj)
     assert rose > 0.19 and slip < 0.01, f"{obj.name}: rose {rose:.3f} m, slipped {slip:.4f} m"
 

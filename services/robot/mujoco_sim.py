@@ -33,6 +33,7 @@ from services.robot.base import Robot, register_robot
 from world import Table, add_room, configure_grasping
 from world.gripper import STROKE_M, Gripper
 from world.mount import SIDES, mount_grippers
+from world.tasks import make_task
 
 __all__ = ["DEFAULT_POSE", "MujocoSimRobot", "SimConfig", "build_model"]
 
@@ -107,6 +108,9 @@ class SimConfig:
             actuators ``left_gripper``/``right_gripper`` after the 29 PD actuators, see
             :meth:`MujocoSimRobot.command_grippers`), with the grasping contact settings
             (:func:`world.configure_grasping`). Off by default.
+        task: Build this task's world (:func:`world.tasks.make_task`: tables, fixtures,
+            free objects) instead of the room with ``table``; "" for none.
+        task_seed: Seed of the task's instance (object poses).
     """
 
     mjcf_path: str | None = None
@@ -127,6 +131,8 @@ class SimConfig:
     gantry: bool = False
     gantry_slack_m: float = 0.1
     grippers: bool = False
+    task: str = ""
+    task_seed: int = 0
 
     def __post_init__(self) -> None:
         if self.mode not in _MODES:
@@ -163,7 +169,11 @@ def build_model(cfg: SimConfig) -> mujoco.MjModel:
             g.condim = 3 if foot else 1
             if foot:
                 g.friction = [cfg.foot_friction, 0.005, 0.0001]
-    add_room(spec, Table(pos_m=cfg.table_pos_m, size_m=cfg.table_size_m) if cfg.table else None)
+    if cfg.task:
+        task = make_task(cfg.task)
+        task.build(spec, task.sample(cfg.task_seed))
+    else:
+        add_room(spec, Table(pos_m=cfg.table_pos_m, size_m=cfg.table_size_m) if cfg.table else None)
     if cfg.gantry:
         _add_gantry(spec, cfg)
     for i, name in enumerate(JOINT_NAMES):

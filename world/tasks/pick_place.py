@@ -1,0 +1,58 @@
+"""``pick_place``: put the bread on the plate, among four distractors on one table.
+
+The table stands 0.5 m ahead of the start (top 0.72 m high, 0.4 × 0.8 m), within the
+G1's reach from where it starts. The plate (a static fixture) is scattered on the left
+half, the bread on the right half, the distractors anywhere on the top.
+
+Success: the bread rests on the plate, released: its centre is over the plate (horizontal
+distance below the plate's radius), it touches the plate, no gripper touches it, and it
+moves slower than 0.05 m/s.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from world.fixtures import Table
+from world.objects import ObjectSpec
+from world.tasks.base import Region, Task, is_gripper_geom, register_task, speed_m_s, touching
+
+__all__ = ["PickPlace"]
+
+TABLE = Table("table", pos_m=(0.5, 0.0, 0.72), size_m=(0.4, 0.8))
+PLATE = ObjectSpec("plate", "cylinder", (0.1, 0.008), (0.95, 0.95, 0.95, 1), mass_kg=0.3)
+BREAD = ObjectSpec("bread", "box", (0.05, 0.035, 0.03), (0.85, 0.6, 0.3, 1), mass_kg=0.1)
+DISTRACTORS = (
+    ObjectSpec("apple", "sphere", (0.035,), (0.8, 0.1, 0.1, 1), mass_kg=0.15),
+    ObjectSpec("cup", "cylinder", (0.035, 0.05), (0.2, 0.4, 0.85, 1), mass_kg=0.1),
+    ObjectSpec("banana", "capsule", (0.018, 0.05), (0.95, 0.85, 0.2, 1), mass_kg=0.12),
+    ObjectSpec("juice", "box", (0.03, 0.025, 0.05), (0.9, 0.9, 0.85, 1), mass_kg=0.15),
+)
+_MAX_REST_SPEED_M_S = 0.05
+_TOP = Region("table", (0.38, 0.62), (-0.32, 0.32))
+
+
+@register_task("pick_place")
+class PickPlace(Task):
+    """Bread onto the plate; see the module docstring for the predicate."""
+
+    tables = (TABLE,)
+    fixtures = (PLATE,)
+    objects = (BREAD, *DISTRACTORS)
+    regions = {
+        "plate": Region("table", (0.42, 0.58), (0.12, 0.28)),
+        "bread": Region("table", (0.38, 0.62), (-0.3, -0.06)),
+        **{d.name: _TOP for d in DISTRACTORS},
+    }
+
+    def success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
+        bread = data.xpos[model.body("bread").id]
+        plate = data.xpos[model.body("plate").id]
+        contacts = touching(model, data, "bread")
+        return bool(
+            np.hypot(*(bread[:2] - plate[:2])) < PLATE.size_m[0]
+            and "plate" in contacts
+            and not any(is_gripper_geom(n) for n in contacts)
+            and speed_m_s(model, data, "bread") < _MAX_REST_SPEED_M_S
+        )
