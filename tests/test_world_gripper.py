@@ -99,7 +99,7 @@ _PRIMITIVES = (
     ObjectSpec("can", "cylinder", (0.03, 0.05), (0.2, 0.2, 0.8, 1), mass_kg=0.3),
     ObjectSpec("ball", "sphere", (0.035,), (0.2, 0.8, 0.2, 1), mass_kg=0.1),
 )
-_TASK_OBJECTS = tuple(o for t in available_tasks() for o in make_task(t).objects)
+_TASK_OBJECTS = tuple(dict.fromkeys(o for t in available_tasks() for o in make_task(t).objects))
 
 
 @pytest.mark.parametrize("obj", _PRIMITIVES + _TASK_OBJECTS, ids=lambda o: o.name)

@@ -34,7 +34,14 @@ def test_registry_lists_tasks_and_rejects_unknown():
         make_task("juggle")
 
 
-@pytest.mark.parametrize("name", ["pick_place"])
+TASKS = ("bimanual", "deliver", "pick_place", "throw", "under_table")
+
+
+def test_all_five_tasks_are_registered():
+    assert available_tasks() == TASKS
+
+
+@pytest.mark.parametrize("name", TASKS)
 def test_same_seed_same_instance_in_both_worlds(name):
     task = make_task(name)
     a, b, c = task.sample(3), task.sample(3), task.sample(4)
@@ -51,7 +58,7 @@ def test_same_seed_same_instance_in_both_worlds(name):
         np.testing.assert_allclose(d.xpos[m.body(p.name).id], p.pos_m, atol=1e-12)
 
 
-@pytest.mark.parametrize("name", ["pick_place"])
+@pytest.mark.parametrize("name", TASKS)
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_instance_rests_on_its_table_and_is_not_yet_solved(name, seed):
     task, m, d = _demo(name, seed)
@@ -107,3 +114,67 @@ def test_pick_place_predicate_on_constructed_states():
     g.command(d, STROKE_M)  # let go: placed
     mujoco.mj_step(m, d, nstep=250)
     assert task.success(m, d)
+
+
+def _settle(m, d, body: str, pos, quat=(1.0, 0.0, 0.0, 0.0), seconds: float = 0.6) -> None:
+    """Put a free object at a pose, at rest, and let the physics settle it."""
+    _set_free(m, d, body, pos, quat)
+    mujoco.mj_step(m, d, nstep=int(seconds / m.opt.timestep))
+
+
+def _yaw_quat(yaw: float) -> tuple[float, float, float, float]:
+    return (float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2)))
+
+
+def _box_frame(task, name: str, seed: int = 0):
+    """Centre of a container's floor (world) and its yaw, from the instance."""
+    p = task.sample(seed).placement(name)
+    box = next(f for f in task.fixtures if f.name == name)
+    c, s = np.cos(p.yaw_rad), np.sin(p.yaw_rad)
+    floor = np.array(p.pos_m) - [0.0, 0.0, box.half_height_m - box.wall_m]
+    return floor, p.yaw_rad, np.array([[c, -s], [s, c]])
+
+
+def test_bimanual_predicate():
+    task, m, d = _demo("bimanual", 0)
+    floor, yaw, rot = _box_frame(task, "basket")
+    q = _yaw_quat(yaw)  # the capsules along the basket's x
+    _settle(m, d, "eggplant", floor + [*(rot @ [0.0, -0.05]), 0.03], q)
+    assert not task.success(m, d)  # the cucumber is still on the table
+    _settle(m, d, "cucumber", floor + [*(rot @ [0.0, 0.05]), 0.03], q)
+    assert task.success(m, d)
+    _settle(m, d, "eggplant", floor + [*(rot @ [0.0, 0.3]), 0.0])  # back on the table
+    assert not task.success(m, d)
+
+
+def test_throw_predicate():
+    task, m, d = _demo("throw", 0)
+    floor, _, _ = _box_frame(task, "target")
+    _settle(m, d, "ball", floor + [0.0, 0.0, 0.04])
+    assert task.success(m, d)
+    _settle(m, d, "ball", floor + [0.0, 0.4, 0.03])  # on the floor beside it
+    assert not task.success(m, d)
+
+
+def test_under_table_predicate():
+    task, m, d = _demo("under_table", 0)
+    floor, _, _ = _box_frame(task, "bin")
+    _settle(m, d, "paper_ball", floor + [0.0, 0.0, 0.035])
+    assert task.success(m, d)
+    _settle(m, d, "paper_ball", [0.45, -0.2, 0.72 + 0.031])  # still on the table
+    assert not task.success(m, d)
+
+
+def test_deliver_predicate():
+    from world.tasks.deliver import CUP, TABLE_A, TABLE_B
+
+    task, m, d = _demo("deliver", 0)
+    x, y, top = TABLE_B.pos_m
+    _settle(m, d, "cup", [x, y, top + CUP.half_height_m + 0.002])
+    assert task.success(m, d)
+    side = (np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0)  # lying on its side
+    _settle(m, d, "cup", [x, y, top + CUP.size_m[0] + 0.002], side)
+    assert not task.success(m, d)
+    xa, ya, top_a = TABLE_A.pos_m
+    _settle(m, d, "cup", [xa, ya, top_a + CUP.half_height_m + 0.002])
+    assert not task.success(m, d)

@@ -1,8 +1,8 @@
 """Primitive objects that a gripper can hold, and how they enter a scene.
 
-Every object is one primitive geom (render cost: a scene of primitives draws a 224×224
-frame in a few ms under software GL, a mesh robot in ~70 ms). Free objects get a free
-joint; static ones (props, fixtures) are welded to their parent body.
+Every object is one primitive geom, every container five boxes (render cost: a scene of
+primitives draws a 224×224 frame in a few ms under software GL, a mesh robot in ~70 ms).
+Free objects get a free joint; static ones (props, fixtures) are welded to their parent.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import numpy as np
 from common.errors import ConfigError
 from world.fixtures import WORLD_GROUP
 
-__all__ = ["SHAPES", "ObjectSpec", "add_object"]
+__all__ = ["SHAPES", "Container", "ObjectSpec", "add_container", "add_object"]
 
 SHAPES = ("box", "cylinder", "sphere", "capsule")
 _GEOM = {
@@ -115,3 +115,76 @@ def add_object(
         contype=WORLD_GROUP,
         conaffinity=WORLD_GROUP,
     )
+
+
+@dataclass(frozen=True)
+class Container:
+    """An open box (a basket, a bin, a throwing target): a floor and four walls, static.
+
+    Attributes:
+        name: Body name; the geoms are ``{name}_floor`` and ``{name}_wall0..3``.
+        inner_half_m: Half-extent of the inside (x, y) [m].
+        height_m: Outside height, floor included [m].
+        rgba: Colour.
+        wall_m: Wall and floor thickness [m].
+    """
+
+    name: str
+    inner_half_m: tuple[float, float]
+    height_m: float
+    rgba: tuple[float, float, float, float]
+    wall_m: float = 0.01
+
+    @property
+    def half_height_m(self) -> float:
+        return self.height_m / 2
+
+    @property
+    def footprint_radius_m(self) -> float:
+        return float(np.hypot(*(np.asarray(self.inner_half_m) + self.wall_m)))
+
+    def holds(self, data_pos_m: np.ndarray, origin_m: np.ndarray, yaw_rad: float) -> bool:
+        """Whether a point (an object's centre, world) is inside, below the rim.
+
+        Args:
+            data_pos_m: The point [m].
+            origin_m: The container's centre (its body position) [m].
+            yaw_rad: The container's yaw [rad].
+        """
+        c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+        d = np.asarray(data_pos_m, float) - np.asarray(origin_m, float)
+        x, y = c * d[0] + s * d[1], -s * d[0] + c * d[1]
+        hx, hy = self.inner_half_m
+        return bool(abs(x) < hx and abs(y) < hy and -self.half_height_m < d[2] < self.half_height_m)
+
+
+def add_container(
+    parent: mujoco.MjsBody,
+    box: Container,
+    pos_m: tuple[float, float, float] | np.ndarray,
+    yaw_rad: float = 0.0,
+) -> None:
+    """Add the static open box ``box`` centred at ``pos_m`` in ``parent``, turned by yaw."""
+    quat = [float(np.cos(yaw_rad / 2)), 0.0, 0.0, float(np.sin(yaw_rad / 2))]
+    body = parent.add_body(name=box.name, pos=[float(v) for v in pos_m], quat=quat)
+    hx, hy = box.inner_half_m
+    w, hz = box.wall_m, box.half_height_m
+    col = {"contype": WORLD_GROUP, "conaffinity": WORLD_GROUP, "rgba": list(box.rgba)}
+    box_type = mujoco.mjtGeom.mjGEOM_BOX
+    body.add_geom(
+        name=f"{box.name}_floor",
+        type=box_type,
+        size=[hx + w, hy + w, w / 2],
+        pos=[0, 0, -hz + w / 2],
+        **col,
+    )
+    walls = (
+        ((hx + w / 2, 0.0), (w / 2, hy + w)),
+        ((-hx - w / 2, 0.0), (w / 2, hy + w)),
+        ((0.0, hy + w / 2), (hx, w / 2)),
+        ((0.0, -hy - w / 2), (hx, w / 2)),
+    )
+    for k, ((x, y), (sx, sy)) in enumerate(walls):
+        body.add_geom(
+            name=f"{box.name}_wall{k}", type=box_type, size=[sx, sy, hz], pos=[x, y, 0.0], **col
+        )

@@ -19,13 +19,16 @@ import numpy as np
 from common.errors import ConfigError
 from common.registry import Registry
 from world.fixtures import Table, add_floor, add_lights, add_table
-from world.objects import ObjectSpec, add_object
+from world.objects import Container, ObjectSpec, add_container, add_object
 
 __all__ = [
+    "FLOOR",
+    "MAX_REST_SPEED_M_S",
     "Placement",
     "Region",
     "Task",
     "TaskInstance",
+    "at_rest_in",
     "available_tasks",
     "make_task",
     "is_gripper_geom",
@@ -62,15 +65,22 @@ class TaskInstance:
         )
 
 
+#: The region name of the floor (a table's name otherwise).
+FLOOR = "floor"
+
+
 @dataclass(frozen=True)
 class Region:
-    """A rectangle on a table's top where objects are scattered (world x, y bounds) [m]."""
+    """A rectangle on a table's top (or on the floor, ``FLOOR``) where objects are
+    scattered (world x, y bounds) [m]."""
 
     table: str
     x_m: tuple[float, float]
     y_m: tuple[float, float]
 
 
+#: An object slower than this is at rest [m/s].
+MAX_REST_SPEED_M_S = 0.05
 _MAX_TRIES = 200
 _GAP_M = 0.02  # free space kept between scattered objects [m]
 
@@ -81,35 +91,35 @@ class Task(ABC):
     Attributes:
         name: Registry name (set by :func:`register_task`).
         tables: The static tables.
-        fixtures: Static objects placed on a table per seed (a plate, a basket, a bin).
+        fixtures: Static objects and containers placed per seed (a plate, a basket, a bin).
         objects: Free objects (free joints), placed per seed.
         regions: Where each fixture and object is scattered, by name.
     """
 
     name: ClassVar[str]
     tables: ClassVar[tuple[Table, ...]]
-    fixtures: ClassVar[tuple[ObjectSpec, ...]] = ()
+    fixtures: ClassVar[tuple[ObjectSpec | Container, ...]] = ()
     objects: ClassVar[tuple[ObjectSpec, ...]]
     regions: ClassVar[dict[str, Region]]
 
     def sample(self, seed: int) -> TaskInstance:
-        """Scatter fixtures then objects in their regions, yaw uniform, none overlapping.
+        """Scatter fixtures then objects in their regions, yaw uniform; on one surface
+        (a table top, the floor) their footprint circles stay 2 cm apart.
 
         Raises:
             ConfigError: a region is too small for what it must hold (after 200 draws).
         """
         rng = np.random.default_rng(seed)
-        tables = {t.name: t for t in self.tables}
-        placed: list[tuple[Placement, float]] = []
+        tops = {t.name: t.top_z_m for t in self.tables} | {FLOOR: 0.0}
+        placed: list[tuple[Placement, float, str]] = []
         for obj in (*self.fixtures, *self.objects):
             reg = self.regions[obj.name]
-            top = tables[reg.table].top_z_m
+            top = tops[reg.table]
             r = obj.footprint_radius_m
+            others = [(p.pos_m, pr) for p, pr, surface in placed if surface == reg.table]
             for _ in range(_MAX_TRIES):
                 x, y = rng.uniform(*reg.x_m), rng.uniform(*reg.y_m)
-                if all(
-                    np.hypot(x - p.pos_m[0], y - p.pos_m[1]) > r + pr + _GAP_M for p, pr in placed
-                ):
+                if all(np.hypot(x - p[0], y - p[1]) > r + pr + _GAP_M for p, pr in others):
                     break
             else:
                 raise ConfigError(
@@ -118,8 +128,8 @@ class Task(ABC):
                 )
             yaw = float(rng.uniform(-np.pi, np.pi))
             pos = (float(x), float(y), top + obj.half_height_m)  # resting on the top
-            placed.append((Placement(obj.name, pos, yaw), r))
-        return TaskInstance(self.name, seed, tuple(p for p, _ in placed))
+            placed.append((Placement(obj.name, pos, yaw), r, reg.table))
+        return TaskInstance(self.name, seed, tuple(p for p, _, _ in placed))
 
     def build(self, spec: mujoco.MjSpec, instance: TaskInstance) -> None:
         """Add lights, floor, tables, fixtures and free objects of ``instance`` to ``spec``."""
@@ -129,9 +139,12 @@ class Task(ABC):
         add_floor(spec)
         for t in self.tables:
             add_table(spec, t)
-        for obj in self.fixtures:
-            p = instance.placement(obj.name)
-            add_object(spec.worldbody, obj, p.pos_m, p.yaw_rad, free=False)
+        for fix in self.fixtures:
+            p = instance.placement(fix.name)
+            if isinstance(fix, Container):
+                add_container(spec.worldbody, fix, p.pos_m, p.yaw_rad)
+            else:
+                add_object(spec.worldbody, fix, p.pos_m, p.yaw_rad, free=False)
         for obj in self.objects:
             p = instance.placement(obj.name)
             add_object(spec.worldbody, obj, p.pos_m, p.yaw_rad, free=True)
@@ -163,8 +176,30 @@ def speed_m_s(model: mujoco.MjModel, data: mujoco.MjData, body: str) -> float:
     return float(np.linalg.norm(data.qvel[adr : adr + 3]))
 
 
+def at_rest_in(
+    task: Task, model: mujoco.MjModel, data: mujoco.MjData, obj: str, box: Container
+) -> bool:
+    """Whether ``obj`` lies in the container ``box`` (a fixture of ``task``), released,
+    slower than 0.05 m/s."""
+    yaw = _yaw(data.xquat[model.body(box.name).id])
+    return (
+        box.holds(data.xpos[model.body(obj).id], data.xpos[model.body(box.name).id], yaw)
+        and not any(is_gripper_geom(n) for n in touching(model, data, obj))
+        and speed_m_s(model, data, obj) < MAX_REST_SPEED_M_S
+    )
+
+
+def _yaw(quat_wxyz: np.ndarray) -> float:
+    w, x, y, z = quat_wxyz
+    return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+
 def _load_builtin() -> None:
+    import world.tasks.bimanual  # noqa: F401
+    import world.tasks.deliver  # noqa: F401
     import world.tasks.pick_place  # noqa: F401
+    import world.tasks.throw  # noqa: F401
+    import world.tasks.under_table  # noqa: F401
 
 
 _TASKS: Registry[Task] = Registry(("task", "tasks"), _load_builtin)

@@ -16,7 +16,15 @@ import numpy as np
 
 from world.fixtures import Table
 from world.objects import ObjectSpec
-from world.tasks.base import Region, Task, is_gripper_geom, register_task, speed_m_s, touching
+from world.tasks.base import (
+    MAX_REST_SPEED_M_S,
+    Region,
+    Task,
+    is_gripper_geom,
+    register_task,
+    speed_m_s,
+    touching,
+)
 
 __all__ = ["PickPlace"]
 
@@ -29,7 +37,6 @@ DISTRACTORS = (
     ObjectSpec("banana", "capsule", (0.018, 0.05), (0.95, 0.85, 0.2, 1), mass_kg=0.12),
     ObjectSpec("juice", "box", (0.03, 0.025, 0.05), (0.9, 0.9, 0.85, 1), mass_kg=0.15),
 )
-_MAX_REST_SPEED_M_S = 0.05
 _TOP = Region("table", (0.38, 0.62), (-0.32, 0.32))
 
 
@@ -54,5 +61,5 @@ class PickPlace(Task):
             np.hypot(*(bread[:2] - plate[:2])) < PLATE.size_m[0]
             and "plate" in contacts
             and not any(is_gripper_geom(n) for n in contacts)
-            and speed_m_s(model, data, "bread") < _MAX_REST_SPEED_M_S
+            and speed_m_s(model, data, "bread") < MAX_REST_SPEED_M_S
         )

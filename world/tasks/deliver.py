@@ -1,0 +1,48 @@
+"""``deliver``: pick the cup from table A, walk at least 2 m, put it on table B.
+
+Table A stands 0.5 m ahead of the start, table B 2.6 m to its left (both 0.4 × 0.8 m, top
+0.72 m), so the cup travels at least 2 m. Success: the cup stands upright on table B's
+top (its axis within 18° of vertical), released, at rest.
+"""
+
+from __future__ import annotations
+
+import mujoco
+
+from world.fixtures import Table
+from world.objects import ObjectSpec
+from world.tasks.base import (
+    MAX_REST_SPEED_M_S,
+    Region,
+    Task,
+    is_gripper_geom,
+    register_task,
+    speed_m_s,
+    touching,
+)
+
+__all__ = ["Deliver"]
+
+TABLE_A = Table("table_a", pos_m=(0.5, 0.0, 0.72), size_m=(0.4, 0.8))
+TABLE_B = Table("table_b", pos_m=(0.5, 2.6, 0.72), size_m=(0.4, 0.8))
+CUP = ObjectSpec("cup", "cylinder", (0.035, 0.05), (0.2, 0.4, 0.85, 1), mass_kg=0.1)
+_UPRIGHT_COS = 0.95
+
+
+@register_task("deliver")
+class Deliver(Task):
+    """The cup from table A to table B."""
+
+    tables = (TABLE_A, TABLE_B)
+    objects = (CUP,)
+    regions = {"cup": Region("table_a", (0.4, 0.6), (-0.2, 0.2))}
+
+    def success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
+        contacts = touching(model, data, "cup")
+        axis_z = data.xmat[model.body("cup").id][8]  # the cup's z axis, world z component
+        return bool(
+            "table_b_top" in contacts
+            and axis_z > _UPRIGHT_COS
+            and not any(is_gripper_geom(n) for n in contacts)
+            and speed_m_s(model, data, "cup") < MAX_REST_SPEED_M_S
+        )
