@@ -38,6 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from common.bus import Bus, BusConfig, open_session  # noqa: E402
+from common.lifecycle import EXIT_DEADLINE_CODE, EXIT_DEADLINE_S  # noqa: E402
 from common.topics import HEARTBEAT  # noqa: E402
 from tests.conftest import stop_processes  # noqa: E402
 
@@ -365,7 +366,9 @@ def one_cycle(
     finally:
         if traffic is not None:
             traffic.close()
-    if rc not in (0, None) and not problem:
+    if rc == EXIT_DEADLINE_CODE and not problem:
+        problem = f"still running at its {EXIT_DEADLINE_S:.1f} s exit deadline (stacks in its log)"
+    elif rc not in (0, None) and not problem:
         problem = f"exit status {rc}"
     if service == "recorder" and not problem:
         problem = recording_problem(stack.workdir / "recordings")

@@ -8,26 +8,49 @@ the call in :func:`bounded_exit`::
             run(tyro.cli(MyConfig))
 
 Contract: the first SIGTERM or SIGINT sets ``stop`` (the service leaves its loop and
-closes its bus); a second one ends the process at once (the default action), wherever the
-main thread is blocked. After ``run`` returns the process ends within a bounded time
-(see :func:`bounded_exit`), even with a Zenoh callback thread stuck in a blocking ``put``.
+closes its bus); a second one ends the process at once, wherever the main thread is
+blocked (or, if that thread is stuck in a C call and never runs the handler, at the
+deadline below). After ``run`` returns the process ends within a bounded time (see
+:func:`bounded_exit`), even with a Zenoh callback thread stuck in a blocking ``put``.
+Whatever happens in between, the process ends at most :data:`EXIT_DEADLINE_S` after the
+first signal: if it is still running then, every thread's stack goes to stderr and it
+exits with :data:`EXIT_DEADLINE_CODE`.
+
+Python runs a signal handler only in the main thread and only between bytecodes, so a
+main thread blocked in a C call (a Zenoh ``put`` waiting on a congested link, a GL call)
+would postpone it indefinitely. The C-level handler does write the signal number to
+``signal.set_wakeup_fd`` at once, whatever the main thread does; a watcher thread reading
+that socket sets ``stop`` and enforces the deadline.
 """
 
 from __future__ import annotations
 
 import atexit
 import contextlib
+import faulthandler
 import os
 import signal
+import socket
 import sys
 import threading
 import time
 import traceback
 from collections.abc import Iterator
 
-__all__ = ["bounded_exit", "join_threads", "stop_on_signals"]
+__all__ = [
+    "EXIT_DEADLINE_CODE",
+    "EXIT_DEADLINE_S",
+    "bounded_exit",
+    "join_threads",
+    "stop_on_signals",
+]
 
 _SIGNALS = (signal.SIGTERM, signal.SIGINT)
+EXIT_DEADLINE_S = 1.9
+"""The longest a service may take from its first SIGTERM/SIGINT to its exit [s]."""
+EXIT_DEADLINE_CODE = 70
+"""Exit status of a process that was still running at its exit deadline (EX_SOFTWARE)."""
+_stops: list[threading.Event] = []  # set by the signal watcher; one watcher a process
 
 
 def stop_on_signals(stop: threading.Event | None = None) -> threading.Event:
@@ -47,7 +70,39 @@ def stop_on_signals(stop: threading.Event | None = None) -> threading.Event:
 
     for sig in _SIGNALS:
         signal.signal(sig, on_signal)
+    if not _stops:
+        reader, writer = socket.socketpair()
+        writer.setblocking(False)
+        signal.set_wakeup_fd(writer.fileno(), warn_on_full_buffer=False)
+        threading.Thread(
+            target=_watch_signals, args=(reader, writer), name="signal-watch", daemon=True
+        ).start()
+    _stops.append(stop)
     return stop
+
+
+def _watch_signals(reader: socket.socket, _writer: socket.socket) -> None:
+    """Wait for the first SIGTERM/SIGINT, set every stop, then hold the exit deadline."""
+    first = _next_signal(reader)
+    for stop in _stops:
+        stop.set()
+    time.sleep(EXIT_DEADLINE_S)
+    print(
+        f"{os.path.basename(sys.argv[0])}: still running {EXIT_DEADLINE_S:.1f} s after "
+        f"{signal.Signals(first).name}; where each thread is:",
+        file=sys.stderr,
+        flush=True,
+    )
+    faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+    os._exit(EXIT_DEADLINE_CODE)
+
+
+def _next_signal(reader: socket.socket) -> int:
+    """The number of the next SIGTERM/SIGINT that the wakeup fd reports."""
+    while True:
+        for signum in reader.recv(64):
+            if signum in _SIGNALS:
+                return signum
 
 
 def join_threads(timeout_s: float) -> list[str]:

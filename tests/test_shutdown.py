@@ -21,6 +21,7 @@ import pytest
 
 from benchmarks.shutdown_stress import SERVICES, stress
 from common.bus import Bus
+from common.lifecycle import EXIT_DEADLINE_CODE
 from common.messages import KeypointFrame, now_ns
 from common.topics import KEYPOINTS
 
@@ -77,7 +78,9 @@ def run_script(body: str, timeout_s: float = 60.0) -> subprocess.Popen:
     )
 
 
-def test_first_signal_sets_stop_and_the_second_kills():
+@pytest.mark.parametrize("second_signal", [True, False])
+def test_first_signal_sets_stop_the_second_kills_and_the_deadline_ends_it(second_signal):
+    """A service stuck on its way out dies at the second signal, or at its exit deadline."""
     proc = run_script("""
         stop = stop_on_signals()
         print("ready", flush=True)
@@ -90,8 +93,38 @@ def test_first_signal_sets_stop_and_the_second_kills():
         assert proc.stdout.readline() == "ready\n"
         proc.send_signal(signal.SIGTERM)
         assert proc.stdout.readline() == "stop\n"
+        if second_signal:
+            proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(30)
+        err = proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    if second_signal:
+        assert rc == -signal.SIGTERM, err
+    else:
+        assert rc == EXIT_DEADLINE_CODE, err
+        assert "after SIGTERM; where each thread is" in err and 'File "<string>"' in err, (
+            err
+        )  # the stuck main thread
+
+
+def test_a_signal_delivered_to_another_thread_still_sets_stop():
+    """The main thread cannot take SIGTERM (as when the kernel picks a Zenoh thread): stop is set."""
+    proc = run_script("""
+        import signal
+        stop = stop_on_signals()
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
+        print("ready", flush=True)
+        stop.wait()  # unbounded: Python's handler can never run in this thread
+        print("stop", flush=True)
+    """)
+    try:
+        assert proc.stdout.readline() == "ready\n"
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(30) == -signal.SIGTERM
+        assert proc.wait(30) == 0, proc.stderr.read()
+        assert proc.stdout.read() == "stop\n"
     finally:
         if proc.poll() is None:
             proc.kill()
