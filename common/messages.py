@@ -27,6 +27,7 @@ __all__ = [
     "ActionChunk",
     "ArraySpec",
     "CameraFrame",
+    "GripperCommand",
     "GripperState",
     "Heartbeat",
     "JointCommand",
@@ -209,6 +210,20 @@ class GripperState(Message):
 
 
 @dataclass(frozen=True, kw_only=True)
+class GripperCommand(Message):
+    """Target jaw openings of the robot's left and right gripper [m], due at ``stamp_ns``.
+
+    Like a :class:`Reference`, ``stamp_ns`` is when the widths are due (a policy chunk
+    step's time, or the capture time of the recorded widths); the robot bridge refuses a
+    command stamped too far from its clock and clamps the widths to the stroke.
+    """
+
+    SCHEMA: ClassVar[str] = "bifrost.GripperCommand"
+    ARRAYS: ClassVar[dict[str, ArraySpec]] = {"width_m": ArraySpec("<f8", (2,))}
+    width_m: np.ndarray
+
+
+@dataclass(frozen=True, kw_only=True)
 class CameraFrame(Message):
     """One wrist-camera image; ``stamp_ns`` is capture time minus calibrated latency."""
 
@@ -275,6 +290,8 @@ class RobotState(Message):
     """Proprioception of the G1 (29 joints, SDK order) and its pelvis IMU.
 
     The ``base_*`` fields are the true base pose and velocity; only a simulator has them.
+    ``gripper_width_m`` holds the measured jaw openings (left, right) [m] of a robot with
+    grippers, None without.
     """
 
     SCHEMA: ClassVar[str] = "bifrost.RobotState"
@@ -288,6 +305,7 @@ class RobotState(Message):
         "base_pos_m": ArraySpec("<f8", (3,), optional=True),
         "base_quat": ArraySpec("<f8", (4,), quat=True, optional=True),
         "base_lin_vel": ArraySpec("<f8", (3,), optional=True),
+        "gripper_width_m": ArraySpec("<f8", (2,), optional=True),
     }
     q: np.ndarray
     dq: np.ndarray
@@ -298,6 +316,7 @@ class RobotState(Message):
     base_pos_m: np.ndarray | None = None
     base_quat: np.ndarray | None = None
     base_lin_vel: np.ndarray | None = None
+    gripper_width_m: np.ndarray | None = None
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -3,7 +3,7 @@
 Every key lives under ``bifrost/<robot_id>/``. Services import a :class:`Topic` from
 here and never spell a key or a QoS themselves.
 
-Control topics (reference, robot state, joint command, action chunk) are real-time
+Control topics (reference, gripper command, robot state, joint command, action chunk) are real-time
 priority, express, drop-on-congestion, and their subscribers keep only the newest
 sample. Recording topics are reliable and use ``BLOCK`` congestion control so that
 nothing is dropped on the way to the recorder; at nominal load the transmit queue never
@@ -20,6 +20,7 @@ from common.errors import ConfigError
 from common.messages import (
     ActionChunk,
     CameraFrame,
+    GripperCommand,
     GripperState,
     Heartbeat,
     JointCommand,
@@ -35,6 +36,7 @@ __all__ = [
     "ACTION_CHUNK",
     "CONTROL",
     "GRIPPER",
+    "GRIPPER_COMMAND",
     "HEARTBEAT",
     "INPUT",
     "JOINT_COMMAND",
@@ -127,6 +129,7 @@ KEYPOINTS = Topic("keypoints", "capture/keypoints", KeypointFrame, INPUT, False)
 GRIPPER = Topic("gripper", "capture/gripper", GripperState, INPUT, False)
 WRIST_CAMERA = Topic("wrist_camera", "capture/camera/{side}", CameraFrame, RECORDING, False)
 REFERENCE = Topic("reference", "retarget/reference", Reference, CONTROL, True)
+GRIPPER_COMMAND = Topic("gripper_command", "retarget/gripper", GripperCommand, CONTROL, True)
 LOWER_BODY = Topic("q_low", "retarget/q_low", LowerBody, RECORDING, False)
 ROBOT_STATE = Topic("robot_state", "robot/state", RobotState, CONTROL, True)
 ROBOT_CAMERA = Topic("robot_camera", "robot/camera/{side}", CameraFrame, RECORDING, False)
@@ -140,6 +143,7 @@ TOPICS: tuple[Topic, ...] = (
     GRIPPER,
     WRIST_CAMERA,
     REFERENCE,
+    GRIPPER_COMMAND,
     LOWER_BODY,
     ROBOT_STATE,
     ROBOT_CAMERA,

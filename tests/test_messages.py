@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import msgpack
 import numpy as np
 import pytest
@@ -18,6 +20,7 @@ from common.messages import (
     SCHEMAS,
     ActionChunk,
     CameraFrame,
+    GripperCommand,
     GripperState,
     Heartbeat,
     JointCommand,
@@ -57,6 +60,7 @@ def samples():
             imu_gyro=np.zeros(3),
             imu_acc=[0, 0, 9.81],
             base_pos_m=[0, 0, 0.79],
+            gripper_width_m=[0.09, 0.03],
         ),
         JointCommand(stamp_ns=7, q_des=np.zeros(29), kp=np.full(29, 40.0), kd=np.ones(29)),
         ActionChunk(
@@ -72,6 +76,7 @@ def samples():
             stamp_ns=9, service="retarget", rates_hz={"keypoints": 90.0}, errors={"ShapeError": 2}
         ),
         SafetyCommand(stamp_ns=10, action="estop", reason="operator"),
+        GripperCommand(stamp_ns=11, width_m=[0.09, 0.0]),
     ]
 
 
@@ -132,6 +137,25 @@ def test_bytes_that_do_not_fill_the_shape_are_rejected():
     bad["data"] = bad["data"][:-8]
     with pytest.raises(ShapeError, match="do not fill"):
         decode(tamper(samples()[3], joint_pos=bad))
+
+
+def test_gripper_command_rejects_nan_and_wrong_shapes():
+    cmd = samples()[-1]
+    with pytest.raises(NonFiniteError):
+        decode(tamper(cmd, width_m=arr([np.nan, 0.05])), GripperCommand)
+    with pytest.raises(ShapeError, match=r"expected \(2,\)"):
+        decode(tamper(cmd, width_m=arr([0.05])), GripperCommand)
+    with pytest.raises(ShapeError, match="required"):
+        GripperCommand(stamp_ns=1, width_m=None)
+
+
+def test_robot_state_gripper_widths_are_optional_and_checked():
+    state = samples()[5]
+    without = decode(encode(dataclasses.replace(state, gripper_width_m=None)), RobotState)
+    assert without.gripper_width_m is None
+    np.testing.assert_array_equal(decode(encode(state)).gripper_width_m, [0.09, 0.03])
+    with pytest.raises(NonFiniteError):
+        decode(tamper(state, gripper_width_m=arr([np.inf, 0.0])))
 
 
 def test_wrong_dtype_is_rejected():

@@ -12,8 +12,16 @@ from common.bus import Bus
 from common.g1 import K5
 from common.geometry import quat_from_mat
 from common.kinematics import G1Kinematics
-from common.messages import ActionChunk, KeypointFrame, now_ns
-from common.topics import ACTION_CHUNK, HEARTBEAT, KEYPOINTS, LOWER_BODY, REFERENCE
+from common.messages import ActionChunk, GripperState, KeypointFrame, now_ns
+from common.topics import (
+    ACTION_CHUNK,
+    GRIPPER,
+    GRIPPER_COMMAND,
+    HEARTBEAT,
+    KEYPOINTS,
+    LOWER_BODY,
+    REFERENCE,
+)
 from services.retarget.service import RetargetConfig, run
 
 
@@ -77,6 +85,29 @@ def test_keypoints_in_reference_and_q_low_out(service, bus_config, human_pose):
         assert np.max(ref.residual_m) < 0.005
         q_low = lows.drain()[-1].joint_pos
         np.testing.assert_allclose(q_low, ref.joint_pos[:15])
+
+
+def test_gripper_widths_become_gripper_commands_with_their_stamps(service, bus_config):
+    """Collection: each GripperState becomes a command on its stamp; a silent side keeps its
+    last valid width, and nothing goes out before both sides had one."""
+    with Bus(bus_config, "capture") as bus:
+        got = []
+        bus.subscriber(GRIPPER_COMMAND, callback=got.append)
+        pub = bus.publisher(GRIPPER)
+        time.sleep(0.5)
+        sent = [
+            GripperState(stamp_ns=now_ns(), width_m=[0.05, 0.0], valid=[True, False]),
+            GripperState(stamp_ns=now_ns() + 1, width_m=[0.04, 0.08], valid=[True, True]),
+            GripperState(stamp_ns=now_ns() + 2, width_m=[0.03, 0.0], valid=[True, False]),
+        ]
+        for msg in sent:
+            pub.put(msg)
+            time.sleep(0.02)
+        assert wait_for(lambda: len(got) >= 2)
+        time.sleep(0.2)
+    assert [c.stamp_ns for c in got] == [sent[1].stamp_ns, sent[2].stamp_ns]
+    np.testing.assert_array_equal(got[0].width_m, [0.04, 0.08])
+    np.testing.assert_array_equal(got[1].width_m, [0.03, 0.08])
 
 
 def test_bad_input_is_flagged_and_the_service_keeps_running(service, bus_config, human_pose):
@@ -207,9 +238,11 @@ def test_deployment_bounds_wild_chunk_steps_and_holds_flagged_solves(deployment,
     pos = np.repeat(rel[None, :, :3, 3], h_steps, axis=0)
     pos[3:, 3] += [5.0, 0.0, 0.0]  # from step 3 on, the left TCP target is 5 m ahead
     quat = np.repeat(quat_from_mat(rel[:, :3, :3])[None], h_steps, axis=0)
+    widths = np.c_[np.linspace(0.09, 0.0, h_steps), np.linspace(0.0, 0.09, h_steps)]
     with Bus(bus_config, "policy") as bus:
-        got = []
+        got, grips = [], []
         refs = bus.subscriber(REFERENCE, callback=got.append)
+        bus.subscriber(GRIPPER_COMMAND, callback=grips.append)
         beats = bus.subscriber(HEARTBEAT, service="retarget")
         pub = bus.publisher(ACTION_CHUNK)
         time.sleep(0.5)
@@ -220,7 +253,7 @@ def test_deployment_bounds_wild_chunk_steps_and_holds_flagged_solves(deployment,
                 stamp_ns=now_ns(),
                 pos_m=pos,
                 quat=quat,
-                gripper_width_m=np.zeros((h_steps, 2)),
+                gripper_width_m=widths,
                 step_stamps_ns=stamps,
                 pelvis_pos_m=poses[0, :3, 3],
                 pelvis_quat=quat_from_mat(poses[0, :3, :3]),
@@ -229,6 +262,12 @@ def test_deployment_bounds_wild_chunk_steps_and_holds_flagged_solves(deployment,
         assert wait_for(
             lambda: refs.received >= h_steps - 2 and now_ns() > stamps[-1] + 200_000_000
         )
+        # Each executed step's widths go out on its stamp, flagged (held) steps included.
+        step_of = {int(t): h for h, t in enumerate(stamps)}
+        assert {r.stamp_ns for r in got} <= {c.stamp_ns for c in grips}
+        assert len(grips) >= h_steps - 2
+        for c in grips:
+            np.testing.assert_array_equal(c.width_m, widths[step_of[c.stamp_ns]])
         # One reference per step on the step's stamp (a step that fell due with a later one is dropped).
         assert set(r.stamp_ns for r in got) <= set(stamps) and len(got) >= h_steps - 2
         assert all(r.ok for r in got), "no flagged solve is published"

@@ -137,7 +137,12 @@ MAY_PUBLISH: dict[str, set[str]] = {
         "safety/command",
     },
     "controller": {"controller/command", "heartbeat/controller", "safety/command"},
-    "retarget": {"retarget/reference", "retarget/q_low", "heartbeat/retarget"},
+    "retarget": {
+        "retarget/reference",
+        "retarget/gripper",
+        "retarget/q_low",
+        "heartbeat/retarget",
+    },
     "capture": {"capture/keypoints", "capture/gripper", "capture/camera/left", "heartbeat/capture"},
     "policy": {"policy/action", "heartbeat/policy"},
     "recorder": {"heartbeat/recorder"},

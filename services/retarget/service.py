@@ -6,6 +6,15 @@ plus the lower-body joints :class:`~common.messages.LowerBody` (q_low), both sta
 the keypoint frame's stamp. A gap longer than ``reset_after_gap_s`` starts a new
 demonstration (SKR re-aligns on the next pelvis).
 
+Gripper widths travel beside the keypoints as :class:`~common.messages.GripperCommand`
+on ``retarget/gripper``, due at the keypoints' times: in collection mode each
+:class:`~common.messages.GripperState` on ``capture/gripper`` (live or replayed) becomes
+one with its own stamp; in deployment mode each chunk step that falls due publishes its
+``gripper_width_m`` with the step's stamp, the same moment and stamp as its reference
+(and also when the step's solve is flagged or fails: the fingers need no IK). This
+service is where chunk steps become due, so the widths share that schedule, its dropped
+past steps and its newer-chunk-replaces rule, with no second scheduler.
+
 Deployment mode: each :class:`~common.messages.ActionChunk` from the policy holds targets
 in the query-time pelvis frame (already decoded against the robot's forward kinematics,
 eq. rel_decode); its steps are solved and published when they fall due, steps already in
@@ -65,9 +74,24 @@ from common.errors import BifrostError, ConfigError
 from common.g1 import Keypoint
 from common.geometry import mat_from_quat, quat_conj, quat_from_mat, quat_mul, transform
 from common.lifecycle import stop_on_signals
-from common.messages import ActionChunk, KeypointFrame, LowerBody, Reference, now_ns
+from common.messages import (
+    ActionChunk,
+    GripperCommand,
+    GripperState,
+    KeypointFrame,
+    LowerBody,
+    Reference,
+    now_ns,
+)
 from common.realtime import set_rt_priority
-from common.topics import ACTION_CHUNK, KEYPOINTS, LOWER_BODY, REFERENCE
+from common.topics import (
+    ACTION_CHUNK,
+    GRIPPER,
+    GRIPPER_COMMAND,
+    KEYPOINTS,
+    LOWER_BODY,
+    REFERENCE,
+)
 from services.retarget.base import (
     HumanKeypoints,
     RetargetResult,
@@ -165,11 +189,14 @@ class RetargetService:
         self.retargeter = make_retargeter(cfg.retargeter, backend)
         self.ref_pub = bus.publisher(REFERENCE)
         self.low_pub = bus.publisher(LOWER_BODY)
+        self.grip_pub = bus.publisher(GRIPPER_COMMAND)
+        self._grip_width_m = np.full(2, np.nan)  # collection: last valid width per side [m]
         self._lock = threading.Lock()  # the keypoint callback (Zenoh's thread) vs. the heartbeat
         if cfg.mode == "collection":
             # Frames are retargeted in Zenoh's callback thread as they arrive (in order, one
             # link): no hand-over to another thread on the keypoint → reference path.
             self.inputs = bus.subscriber(KEYPOINTS, callback=self._on_keypoints, newest_only=True)
+            self.grippers = bus.subscriber(GRIPPER, callback=self.handle_gripper)
         else:
             self.inputs = bus.subscriber(ACTION_CHUNK)
         self.gate = KeypointGate(cfg.gate, cfg.num_keypoints)
@@ -255,6 +282,17 @@ class RetargetService:
         except BifrostError as err:
             self._flag(err, f"keypoints seq {msg.seq}")
 
+    def handle_gripper(self, msg: GripperState) -> None:
+        """Collection: recorded or live widths become a gripper command with their stamp.
+
+        A side whose driver is silent (``valid`` False) keeps its last valid width; nothing
+        is published before both sides have had one.
+        """
+        valid = np.asarray(msg.valid, bool)
+        self._grip_width_m[valid] = np.asarray(msg.width_m)[valid]
+        if np.all(np.isfinite(self._grip_width_m)):
+            self.grip_pub.put(GripperCommand(stamp_ns=msg.stamp_ns, width_m=self._grip_width_m))
+
     def _new_chunk(self, chunk: ActionChunk) -> None:
         """Deployment: execute ``chunk`` from now on, its pelvis frame at the last accepted pelvis target."""
         self._chunk, self._next_step = chunk, 0
@@ -286,6 +324,8 @@ class RetargetService:
             self.errors["StepDropped"] += 1
             return
         self._step_stamp_ns = stamp
+        # The step's widths go out whatever its solve gives: the fingers need no IK.
+        self.grip_pub.put(GripperCommand(stamp_ns=stamp, width_m=chunk.gripper_width_m[h]))
         try:
             targets = self._bounded(self._step_targets(chunk, h), stamp)
             good = self._good

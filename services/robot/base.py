@@ -10,6 +10,8 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from typing import ClassVar
 
+import numpy as np
+
 from common.messages import JointCommand, RobotState
 from common.registry import Registry
 
@@ -62,6 +64,17 @@ class Robot(ABC):
     @abstractmethod
     def send_command(self, cmd: JointCommand) -> None:
         """Set the PD targets and gains the robot applies from now on."""
+
+    @abstractmethod
+    def command_grippers(self, width_m: np.ndarray) -> None:
+        """Set the jaw openings (left, right) [m] the grippers servo to from now on.
+
+        The measured openings come back in ``RobotState.gripper_width_m``.
+
+        Raises:
+            BifrostError: the robot has no grippers, or no driver for them (a typed
+                subclass naming which); nothing is moved.
+        """
 
     def __enter__(self) -> Robot:
         self.connect()

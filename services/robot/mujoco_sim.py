@@ -324,6 +324,9 @@ class MujocoSimRobot(Robot):
                 base_pos_m=d.qpos[0:3].copy(),
                 base_quat=d.qpos[3:7] / np.linalg.norm(d.qpos[3:7]),
                 base_lin_vel=d.qvel[0:3].copy(),
+                gripper_width_m=np.array([g.width_m(d) for g in self.grippers])
+                if self.grippers
+                else None,
             )
 
     def command_grippers(self, width_m: np.ndarray) -> None:

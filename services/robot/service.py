@@ -27,6 +27,13 @@ backend's ``send_command`` (one place, every backend). The bridge also acts on i
 While the bridge damps (e-stop, or a standby that cannot hold) it re-sends its damping
 command every state period with the newest measured q, which is also where the guard
 limits the next command's step from.
+
+Gripper commands (``retarget/gripper``) pass the
+:class:`~services.robot.gripper_guard.GripperGuard` (refused while the e-stop is latched,
+foreign, stale or future; widths clamped to the stroke) and go to the backend's
+``command_grippers`` the moment they arrive; a backend without grippers or without a
+driver for them raises a typed error, counted as ``gripper_<error class>``. The measured
+widths come back in ``RobotState.gripper_width_m``.
 """
 
 from __future__ import annotations
@@ -39,13 +46,14 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from common.bus import Bus, BusConfig, RateMeter
-from common.errors import ConfigError, StaleError
+from common.errors import BifrostError, ConfigError, StaleError
 from common.g1 import NUM_JOINTS
 from common.lifecycle import stop_on_signals
-from common.messages import JointCommand, RobotState, SafetyCommand, now_ns
+from common.messages import GripperCommand, JointCommand, RobotState, SafetyCommand, now_ns
 from common.realtime import set_rt_priority
-from common.topics import JOINT_COMMAND, ROBOT_STATE, SAFETY
+from common.topics import GRIPPER_COMMAND, JOINT_COMMAND, ROBOT_STATE, SAFETY
 from services.robot.base import Robot, make_robot
+from services.robot.gripper_guard import GripperGuard, GripperGuardConfig
 from services.robot.guard import CommandGuard, GuardConfig
 from services.robot.mujoco_sim import SimConfig
 from services.robot.standby import Standby, StandbyConfig
@@ -63,6 +71,7 @@ class RobotServiceConfig:
         sim: Simulator settings (``mujoco`` only; the mode is forced to realtime).
         unitree: DDS settings (``unitree`` only).
         guard: The command guard's limits, the damping command and the command timeout.
+        gripper_guard: The gripper guard's sender and stamp limits.
         standby: The standby standing policy that holds the robot when commands stop.
         state_rate_hz: RobotState publish rate [Hz]; also the period the e-stop and the
             command timeout act within.
@@ -80,6 +89,7 @@ class RobotServiceConfig:
     sim: SimConfig = field(default_factory=lambda: SimConfig(mode="realtime"))
     unitree: UnitreeConfig = field(default_factory=UnitreeConfig)
     guard: GuardConfig = field(default_factory=GuardConfig)
+    gripper_guard: GripperGuardConfig = field(default_factory=GripperGuardConfig)
     standby: StandbyConfig = field(default_factory=StandbyConfig)
     state_rate_hz: float = 200.0
     bus: BusConfig = field(default_factory=BusConfig)
@@ -98,10 +108,20 @@ class _Bridge:
     threads (commands, safety) and the state loop, serialised by one lock so that no
     command passes the guard before a latch and reaches the backend after it."""
 
-    def __init__(self, robot: Robot, cfg: GuardConfig, standby: Standby, ticks_per_step: int):
+    def __init__(
+        self,
+        robot: Robot,
+        cfg: GuardConfig,
+        standby: Standby,
+        ticks_per_step: int,
+        gripper_cfg: GripperGuardConfig | None = None,
+    ):
         self.robot = robot
         self.cfg = cfg
         self.guard = CommandGuard(cfg)
+        self.gripper_guard = GripperGuard(gripper_cfg)
+        self.gripper_applied = 0
+        self.gripper_errors: collections.Counter[str] = collections.Counter()  # by backend error
         self.standby = standby
         self.ticks_per_step = ticks_per_step  # state periods per standby (tracker) tick
         self._k = 0  # state periods seen
@@ -143,6 +163,18 @@ class _Bridge:
             self.source, self.mode = out.source, out.mode
         self.rate.tick()
         self.latency_ms.append((now_ns() - cmd.stamp_ns) * 1e-6)
+
+    def on_gripper(self, cmd: GripperCommand) -> None:
+        with self.lock:
+            width = self.gripper_guard.check(cmd, now_ns(), self.guard.estop)
+            if width is None:
+                return
+            try:
+                self.robot.command_grippers(width)
+            except BifrostError as err:  # no grippers, or no driver for them: nothing moved
+                self.gripper_errors[type(err).__name__] += 1
+                return
+            self.gripper_applied += 1
 
     def on_safety(self, msg: SafetyCommand) -> None:
         with self.lock:
@@ -225,6 +257,9 @@ class _Bridge:
         g = self.guard
         with self.lock:
             errors = {f"guard_{r}": n for r, n in g.rejected.items() if n}
+            gg = self.gripper_guard
+            errors |= {f"gripper_{r}": n for r, n in gg.rejected.items() if n}
+            errors |= {f"gripper_{e}": n for e, n in self.gripper_errors.items()}
             info = {
                 "commands": self.applied,
                 "command_mode": self.mode,
@@ -238,6 +273,8 @@ class _Bridge:
                 "damping": self.damping,
                 "command_timeouts": self.timeouts,
                 "estops": self.estops,
+                "gripper_commands": self.gripper_applied,
+                "gripper_clamped": gg.clamped,
             }
             if self.takeover_ms is not None:
                 info["takeover_ms"] = self.takeover_ms
@@ -260,9 +297,16 @@ def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
     states = 0
 
     with robot, Bus(cfg.bus, cfg.service) as bus:
-        bridge = _Bridge(robot, cfg.guard, standby, max(1, round(cfg.state_rate_hz * standby.dt_s)))
+        bridge = _Bridge(
+            robot,
+            cfg.guard,
+            standby,
+            max(1, round(cfg.state_rate_hz * standby.dt_s)),
+            cfg.gripper_guard,
+        )
         bus.subscriber(SAFETY, callback=bridge.on_safety)
         bus.subscriber(JOINT_COMMAND, callback=bridge.on_command)
+        bus.subscriber(GRIPPER_COMMAND, callback=bridge.on_gripper)
         pub = bus.publisher(ROBOT_STATE)
         dt = 1.0 / cfg.state_rate_hz
         t_end = None if cfg.duration_s is None else time.perf_counter() + cfg.duration_s

@@ -54,6 +54,7 @@ from services.robot.base import Robot, register_robot
 
 __all__ = [
     "DDSUnavailableError",
+    "GripperDriverError",
     "MOTION_SWITCHER_API",
     "MotionServiceError",
     "UnitreeConfig",
@@ -81,6 +82,10 @@ class UnitreeLinkError(BifrostError):
 
 class MotionServiceError(UnitreeLinkError):
     """The built-in motion service could not be released."""
+
+
+class GripperDriverError(BifrostError):
+    """The real G1 has no gripper driver yet (the robot-side issue fills it)."""
 
 
 def motion_switcher_topics() -> tuple[str, str]:
@@ -529,6 +534,17 @@ class UnitreeRobot(Robot):
             msg.crc = self._idl.lowcmd_crc(msg)
             self._writer.write(msg)
             self._commands_sent += 1
+
+    def command_grippers(self, width_m: np.ndarray) -> None:
+        """The grippers' driver interface; no driver is there yet, so nothing moves.
+
+        Raises:
+            GripperDriverError: always, until the real rig's gripper driver fills this.
+        """
+        raise GripperDriverError(
+            "the unitree backend has no gripper driver yet; gripper commands are not applied "
+            "and RobotState.gripper_width_m stays empty"
+        )
 
     # ---------------------------------------------------------------- introspection
     @property

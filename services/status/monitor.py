@@ -44,6 +44,7 @@ from common.errors import DecodeError, MessageError
 from common.messages import Heartbeat, decode
 from common.topics import (
     ACTION_CHUNK,
+    GRIPPER_COMMAND,
     HEARTBEAT,
     JOINT_COMMAND,
     KEYPOINTS,
@@ -62,6 +63,7 @@ __all__ = ["ONE_PUBLISHER_TOPICS", "Monitor", "SenderRecord", "ServiceRecord", "
 ONE_PUBLISHER_TOPICS: tuple[Topic, ...] = (
     KEYPOINTS,
     REFERENCE,
+    GRIPPER_COMMAND,
     ROBOT_STATE,
     JOINT_COMMAND,
     ACTION_CHUNK,
