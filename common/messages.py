@@ -291,7 +291,8 @@ class RobotState(Message):
 
     The ``base_*`` fields are the true base pose and velocity; only a simulator has them.
     ``gripper_width_m`` holds the measured jaw openings (left, right) [m] of a robot with
-    grippers, None without.
+    grippers, None without. ``sim_qpos`` is a simulator's whole MuJoCo ``qpos`` (robot,
+    fingers and free objects), what its simulated wrist cameras render; None elsewhere.
     """
 
     SCHEMA: ClassVar[str] = "bifrost.RobotState"
@@ -306,6 +307,7 @@ class RobotState(Message):
         "base_quat": ArraySpec("<f8", (4,), quat=True, optional=True),
         "base_lin_vel": ArraySpec("<f8", (3,), optional=True),
         "gripper_width_m": ArraySpec("<f8", (2,), optional=True),
+        "sim_qpos": ArraySpec("<f8", ("N",), optional=True),
     }
     q: np.ndarray
     dq: np.ndarray
@@ -317,6 +319,7 @@ class RobotState(Message):
     base_quat: np.ndarray | None = None
     base_lin_vel: np.ndarray | None = None
     gripper_width_m: np.ndarray | None = None
+    sim_qpos: np.ndarray | None = None
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -61,6 +61,7 @@ def samples():
             imu_acc=[0, 0, 9.81],
             base_pos_m=[0, 0, 0.79],
             gripper_width_m=[0.09, 0.03],
+            sim_qpos=np.zeros(40),
         ),
         JointCommand(stamp_ns=7, q_des=np.zeros(29), kp=np.full(29, 40.0), kd=np.ones(29)),
         ActionChunk(

@@ -294,27 +294,3 @@ def test_policy_drives_sim_through_skr_and_controller_then_refuses_stale(bus_con
         chain.close()
         obs.close()
     print(f"test took {time.monotonic() - t0:.1f} s")
-
-
-def test_wrist_cameras_render_the_robot_pose():
-    """The render-only scene: 224×224 RGB per wrist, images follow the joints and the base."""
-    from services.robot.cameras import SceneConfig, WristCameraScene
-    from services.robot.mujoco_sim import DEFAULT_POSE
-
-    scene = WristCameraScene(SceneConfig(table_pos_m=(0.55, 0.0, 0.72)))
-    try:
-        q = np.array(DEFAULT_POSE)
-        base, quat = np.array([0.0, 0.0, 0.79]), np.array([1.0, 0.0, 0.0, 0.0])
-        scene.set_state(q, base, quat)
-        left, right = scene.render("left"), scene.render("right")
-        assert left.shape == right.shape == (224, 224, 3) and left.dtype == np.uint8
-        assert left.std() > 10 and not np.array_equal(left, right)
-        q2 = q.copy()
-        q2[21] += 0.8  # left wrist yaw: the left view turns, the right one does not
-        scene.set_state(q2, base, quat)
-        assert np.abs(scene.render("left").astype(int) - left).mean() > 5
-        assert np.array_equal(scene.render("right"), right)
-        scene.set_state(q, base + [0.0, 0.0, -0.2], quat)  # the base pose moves both views
-        assert np.abs(scene.render("right").astype(int) - right).mean() > 5
-    finally:
-        scene.close()

@@ -19,11 +19,11 @@ def test_model_carries_armature_floor_table_and_pd_actuators():
     assert m.opt.timestep == pytest.approx(0.001)
     for i, name in enumerate(JOINT_NAMES):
         assert m.dof_armature[m.jnt_dofadr[m.joint(name).id]] == pytest.approx(ARMATURE[i])
-    assert m.nu == 29
-    np.testing.assert_allclose(m.actuator_forcerange[:, 1], EFFORT_LIMIT)
+    assert m.nu == 29 + 2  # the PD actuators, then the two gripper servos
+    np.testing.assert_allclose(m.actuator_forcerange[:29, 1], EFFORT_LIMIT)
     m.geom("floor"), m.geom("table_top")  # noqa: B018 - raise if missing
     m0 = build_model(SimConfig(armature=False, table=False))
-    assert np.all(m0.dof_armature[6:] == 0)
+    assert all(m0.dof_armature[m0.jnt_dofadr[m0.joint(n).id]] == 0 for n in JOINT_NAMES)
 
 
 def test_registry_and_errors():

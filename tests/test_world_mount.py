@@ -51,7 +51,7 @@ def test_grippers_replace_the_rubber_hands():
     assert not any("hand_collision" in n for n in names)
     assert not any("rubber_hand" in n for n in meshes)
     assert m.nu == NUM_JOINTS + 2 and m.actuator(NUM_JOINTS).name == "left_gripper"
-    assert build_model(SimConfig()).nu == NUM_JOINTS  # off by default
+    assert build_model(SimConfig(grippers=False)).nu == NUM_JOINTS  # the rubber hands
 
 
 def test_gripper_commands_move_the_fingers_and_joint_commands_leave_them_alone():
@@ -71,7 +71,7 @@ def test_gripper_commands_move_the_fingers_and_joint_commands_leave_them_alone()
         with pytest.raises(ValueError):
             robot.command_grippers(np.array([0.02]))
     with (
-        MujocoSimRobot(SimConfig(table=False)) as robot,
+        MujocoSimRobot(SimConfig(table=False, grippers=False)) as robot,
         pytest.raises(ConfigError, match="no grippers"),
     ):
         robot.command_grippers(np.zeros(2))

@@ -14,7 +14,7 @@ import numpy as np
 from common.errors import ConfigError
 from world.fisheye import FisheyeLens
 
-__all__ = ["WristCamera", "ensure_gl"]
+__all__ = ["ROBOT_VISUAL_GROUP", "WristCamera", "ensure_gl"]
 
 
 def ensure_gl() -> None:
@@ -22,15 +22,28 @@ def ensure_gl() -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
 
 
+#: Geom group of the G1's visual meshes in the mjlab MJCF (its collision geoms are in 3,
+#: which MuJoCo does not draw by default; grippers, floor, tables and objects are in 0).
+ROBOT_VISUAL_GROUP = 2
+
+
 class WristCamera:
     """Fisheye images of the ``{side}_wrist`` cameras of a compiled model.
+
+    Views are cheap: no shadows, no multisampling (the model's off-screen quality is set so
+    before the renderer's context is made; visual fields only, physics is untouched), and
+    by default without the G1's visual meshes: what a wrist camera sees of the robot is
+    its own gripper, and the meshes' 393k faces cost several times the rest of a frame.
 
     Args:
         model: A model with gripper cameras (:func:`world.gripper.add_gripper`).
         lens: The lens model; its ``render_fovy_deg`` must be the cameras' ``fovy``.
+        robot_visual: Draw the G1's visual meshes (geom group :data:`ROBOT_VISUAL_GROUP`).
     """
 
-    def __init__(self, model: mujoco.MjModel, lens: FisheyeLens | None = None):
+    def __init__(
+        self, model: mujoco.MjModel, lens: FisheyeLens | None = None, robot_visual: bool = False
+    ):
         self.lens = lens or FisheyeLens()
         self.model = model
         cams = [model.camera(i).name for i in range(model.ncam)]
@@ -43,8 +56,14 @@ class WristCamera:
                 )
         self._cameras = tuple(cams)
         px = self.lens.render_px
+        model.vis.quality.shadowsize = 0
+        model.vis.quality.offsamples = 0
+        model.vis.global_.offwidth = max(model.vis.global_.offwidth, px)
+        model.vis.global_.offheight = max(model.vis.global_.offheight, px)
         self._renderer = mujoco.Renderer(model, height=px, width=px)
+        self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
         self._opt = mujoco.MjvOption()
+        self._opt.geomgroup[ROBOT_VISUAL_GROUP] = robot_visual
 
     def render(self, data: mujoco.MjData, side: str) -> np.ndarray:
         """RGB fisheye image (size, size, 3) uint8 of the ``side`` wrist camera.

@@ -95,7 +95,12 @@ def add_lights(spec: mujoco.MjSpec, over_m: tuple[tuple[float, float], ...] = ()
 
 
 def add_floor(spec: mujoco.MjSpec) -> None:
-    """A checkered ground plane ``floor`` (sliding friction 1.0, condim 3)."""
+    """A checkered ground plane ``floor`` (sliding friction 1.0, condim 3).
+
+    Its rendering grid (the plane's third size) is 0.5 m: MuJoCo draws a plane as quads of
+    that spacing, and 0.05 m quads made the floor most of a wrist frame's cost under
+    software GL; the checker texture is drawn per pixel either way.
+    """
     grid = spec.add_texture(
         name="grid",
         type=mujoco.mjtTexture.mjTEXTURE_2D,
@@ -110,7 +115,7 @@ def add_floor(spec: mujoco.MjSpec) -> None:
     spec.worldbody.add_geom(
         name="floor",
         type=mujoco.mjtGeom.mjGEOM_PLANE,
-        size=[10, 10, 0.05],
+        size=[10, 10, 0.5],
         material="floor",
         condim=3,
         friction=[1.0, 0.005, 0.0001],

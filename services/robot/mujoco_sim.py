@@ -107,7 +107,8 @@ class SimConfig:
             (:func:`world.mount.mount_grippers`: TCP keypoint at the fingertip midpoint,
             actuators ``left_gripper``/``right_gripper`` after the 29 PD actuators, see
             :meth:`MujocoSimRobot.command_grippers`), with the grasping contact settings
-            (:func:`world.configure_grasping`). Off by default.
+            (:func:`world.configure_grasping`). On by default; off gives the mjlab G1
+            with its rubber hands and 29 actuators.
         task: Build this task's world (:func:`world.tasks.make_task`: tables, fixtures,
             free objects) instead of the room with ``table``; "" for none.
         task_seed: Seed of the task's instance (object poses).
@@ -130,7 +131,7 @@ class SimConfig:
     freeze_until_command: bool = True
     gantry: bool = False
     gantry_slack_m: float = 0.1
-    grippers: bool = False
+    grippers: bool = True
     task: str = ""
     task_seed: int = 0
 
@@ -327,6 +328,7 @@ class MujocoSimRobot(Robot):
                 gripper_width_m=np.array([g.width_m(d) for g in self.grippers])
                 if self.grippers
                 else None,
+                sim_qpos=d.qpos.copy(),
             )
 
     def command_grippers(self, width_m: np.ndarray) -> None:

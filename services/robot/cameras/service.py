@@ -1,12 +1,13 @@
 """The simulated wrist cameras: RobotState in, left/right CameraFrames out, on the bus.
 
 Each tick (absolute deadlines at ``rate_hz``) takes the newest robot state younger than
-``max_state_age_s``, poses the render-only G1 scene from its joints and true base pose,
-renders both wrist cameras, JPEG-encodes them and publishes them on
-``robot/camera/{left,right}`` stamped with the robot state's stamp: the image shows the
-robot exactly as it was at that instant, so the pair is synchronized by construction
-and an observation built from it is time-aligned with the proprioception. A stale or
-missing state publishes nothing; the reason is in the heartbeat.
+``max_state_age_s``, poses the simulator's scene from its ``sim_qpos`` (robot, fingers,
+objects: :mod:`services.robot.cameras.scene`), renders both grippers' wrist cameras,
+JPEG-encodes them and publishes them on ``robot/camera/{left,right}`` stamped with the
+robot state's stamp: the image shows the world exactly as it was at that instant, so the
+pair is synchronized by construction and an observation built from it is time-aligned
+with the proprioception. A stale or missing state publishes nothing; the reason is in
+the heartbeat.
 
 On a real G1 the capture ``camera`` source publishes the same keys instead; nothing
 downstream changes.
@@ -37,9 +38,9 @@ class CamerasConfig:
 
     Attributes:
         bus: How to reach the bus.
-        scene: The render scene and the camera mounts.
-        rate_hz: Target image-pair rate [Hz]; a pair takes about 2 × 14 ms to render here
-            (software GL), so the CPU, not this, may set the rate.
+        scene: The render scene: the robot bridge's sim settings, the image size.
+        rate_hz: Target image-pair rate [Hz]; under software GL the CPU, not this, may set
+            the rate (``benchmarks/task_sim_speed.py`` measures a frame).
         max_state_age_s: A robot state older than this (since it arrived) is not rendered [s].
         jpeg_quality: OpenCV JPEG quality (0-100).
         duration_s: Stop after this long [s]; None runs until SIGINT/SIGTERM.
@@ -106,7 +107,7 @@ def run(cfg: CamerasConfig, stop: threading.Event | None = None) -> dict:
                         )
                     last_seq = state.seq
                     t0 = time.perf_counter()
-                    scene.set_state(state.q, state.base_pos_m, state.base_quat)
+                    scene.set_state(state)
                     images = {side: scene.render(side) for side in SIDES}
                     t1 = time.perf_counter()
                     jpegs = {}
@@ -137,7 +138,7 @@ def run(cfg: CamerasConfig, stop: threading.Event | None = None) -> dict:
                 except StaleError as err:
                     errors["StaleError"] += 1
                     state_name, last_error = "stale", f"not rendering: {err}"
-                except ConfigError as err:  # a state the scene cannot take (wrong shape)
+                except ConfigError as err:  # a state the scene cannot take (not its model)
                     errors[type(err).__name__] += 1
                     state_name, last_error = "error", f"not rendering: {err}"
                 bus.heartbeat(
