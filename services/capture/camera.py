@@ -17,6 +17,7 @@ import numpy as np
 
 from common.errors import ConfigError
 from common.messages import CameraFrame
+from common.realtime import Ticker
 from common.topics import WRIST_CAMERA
 from services.capture.source import DeviceError, Emission, Source, register_source
 
@@ -92,8 +93,7 @@ class _Camera:
         import cv2
 
         fps = self.cfg.file_fps or (self._cap.get(cv2.CAP_PROP_FPS) or 30.0)
-        period = 1.0 / fps if self._is_file else 0.0
-        deadline = time.monotonic()
+        ticker = Ticker(1.0 / fps, spin_s=0.0) if self._is_file else None  # a file plays at fps
         params = [int(cv2.IMWRITE_JPEG_QUALITY), int(self.cfg.jpeg_quality)]
         while not self._stop.is_set():
             ok = self._cap.grab()
@@ -120,9 +120,8 @@ class _Camera:
                     )
                 )
                 self.frames += 1
-            if period:
-                deadline += period
-                self._stop.wait(max(0.0, deadline - time.monotonic()))
+            if ticker is not None:
+                ticker.wait(self._stop)
 
 
 @register_source("camera")

@@ -16,6 +16,7 @@ from common.bus import Bus, BusConfig, Publisher
 from common.errors import BifrostError, ConfigError
 from common.lifecycle import stop_on_signals
 from common.messages import now_ns
+from common.realtime import Ticker
 from services.capture.camera import CameraConfig
 from services.capture.gripper import GripperConfig
 from services.capture.pico import PicoConfig
@@ -80,10 +81,9 @@ def run(cfg: CaptureConfig, stop: threading.Event | None = None) -> dict[str, in
             f"capture: {', '.join(cfg.sources)} at {cfg.rate_hz:g} Hz on bifrost/{cfg.bus.robot_id}/capture/",
             flush=True,
         )
-        period = 1.0 / cfg.rate_hz
         t_start = time.monotonic()
-        deadline = t_start
-        overruns = 0
+        # Late ticks count as overruns; far behind, the deadline skips ahead (no burst).
+        ticker = Ticker(1.0 / cfg.rate_hz, max_lag_s=0.1, spin_s=0.0)
         try:
             while not stop.is_set():
                 if cfg.duration_s is not None and time.monotonic() - t_start >= cfg.duration_s:
@@ -103,7 +103,7 @@ def run(cfg: CaptureConfig, stop: threading.Event | None = None) -> dict[str, in
                         pub.put(em.msg)
                 states = {s.name: s.state for s in sources}
                 errors: dict[str, int] = {}
-                info: dict = {"overruns": overruns}
+                info: dict = {"overruns": ticker.late}
                 for s in sources:
                     for k, v in s.errors.items():
                         errors[k] = errors.get(k, 0) + v
@@ -120,14 +120,7 @@ def run(cfg: CaptureConfig, stop: threading.Event | None = None) -> dict[str, in
                     info=info,
                     last_error=next((s.last_error for s in sources if s.last_error), ""),
                 )
-                deadline += period
-                delay = deadline - time.monotonic()
-                if delay > 0:
-                    stop.wait(delay)
-                else:
-                    overruns += 1
-                    if delay < -0.1:
-                        deadline = time.monotonic()  # far behind: do not burst to catch up
+                ticker.wait(stop)
         finally:
             for s in sources:
                 s.disconnect()

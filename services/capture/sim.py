@@ -20,6 +20,7 @@ import numpy as np
 
 from common.errors import ConfigError
 from common.messages import CameraFrame, GripperState, KeypointFrame
+from common.realtime import Ticker
 from common.topics import GRIPPER, KEYPOINTS, WRIST_CAMERA
 from services.capture.demonstrator import Demonstrator
 from services.capture.source import Emission, Source, register_source
@@ -147,8 +148,8 @@ class SimSource(Source):
             ready.set()
             return
         ready.set()
-        period = 1.0 / self.cfg.camera_hz
-        deadline = time.monotonic()
+        # Behind: render as fast as possible, without a burst to catch up.
+        ticker = Ticker(1.0 / self.cfg.camera_hz, max_lag_s=0.0, spin_s=0.0)
         params = [int(cv2.IMWRITE_JPEG_QUALITY), int(self.cfg.jpeg_quality)]
         try:
             while not self._stop.is_set():
@@ -177,11 +178,6 @@ class SimSource(Source):
                 self.rendered += 1
                 self.render_ms.append((time.perf_counter() - t_render) * 1e3)
                 self._render_times.append(time.monotonic())
-                deadline += period
-                delay = deadline - time.monotonic()
-                if delay > 0:
-                    self._stop.wait(delay)
-                else:
-                    deadline = time.monotonic()  # behind: render as fast as possible, no burst
+                ticker.wait(self._stop)
         finally:
             scene.close()

@@ -32,6 +32,7 @@ from fastapi.responses import HTMLResponse
 from common.bus import Bus, BusConfig
 from common.errors import ConfigError, StaleError
 from common.g1 import K7, layout
+from common.realtime import Ticker
 from common.topics import KEYPOINTS, REFERENCE
 
 __all__ = ["OperatorView", "ViewerConfig", "create_app", "run"]
@@ -233,7 +234,7 @@ def create_app(view: OperatorView) -> FastAPI:
         try:
             layout_k = 5
             await ws.send_json(view.scene(layout_k))
-            next_t = time.monotonic()
+            ticker = Ticker(period, spin_s=0.0)
             while True:
                 snap = await asyncio.to_thread(view.snapshot)
                 human = snap["human"]
@@ -241,8 +242,7 @@ def create_app(view: OperatorView) -> FastAPI:
                     layout_k = len(human["keypoints"])
                     await ws.send_json(view.scene(layout_k))
                 await ws.send_json(snap)
-                next_t += period  # absolute deadlines: no drift
-                await asyncio.sleep(max(0.0, next_t - time.monotonic()))
+                await asyncio.sleep(ticker.advance())
         except (WebSocketDisconnect, RuntimeError):
             pass
         finally:

@@ -245,16 +245,15 @@ def publish(name: str, bus_cfg, rate_hz: float = 90.0, num_keypoints: int = 5, s
             bus.heartbeat(
                 "running", rates_hz={"keypoints": pub.rate.rate_hz()}, info={"motion": name, "t": t}
             )
-            ticker.wait()
+            ticker.wait(stop)
     return n
 
 
 def main() -> None:
     import argparse
-    import signal
-    import threading
 
     from common.bus import BusConfig
+    from common.lifecycle import stop_on_signals
 
     p = argparse.ArgumentParser(
         description="Publish a synthetic human keypoint motion on the bus (90 Hz)."
@@ -265,9 +264,7 @@ def main() -> None:
     p.add_argument("--rate-hz", type=float, default=90.0)
     p.add_argument("--keypoints", type=int, default=5, choices=(5, 7))
     a = p.parse_args()
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop = stop_on_signals()
     n = publish(
         a.motion, BusConfig(robot_id=a.robot_id, connect=(a.connect,)), a.rate_hz, a.keypoints, stop
     )

@@ -257,16 +257,15 @@ def publish(
             bus.heartbeat(
                 "running", rates_hz={"reference": pub.rate.rate_hz()}, info={"motion": name, "t": t}
             )
-            ticker.wait()
+            ticker.wait(stop)
     return n
 
 
 def main() -> None:
     import argparse
-    import signal
-    import threading
 
     from common.bus import BusConfig
+    from common.lifecycle import stop_on_signals
 
     p = argparse.ArgumentParser(
         description="Publish a synthetic whole-body reference on the bus (50 Hz)."
@@ -279,9 +278,7 @@ def main() -> None:
     p.add_argument("--stop-after-s", type=float, default=None, help="go silent after this long")
     p.add_argument("--loop", action="store_true")
     a = p.parse_args()
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop = stop_on_signals()
     n = publish(
         a.motion,
         BusConfig(robot_id=a.robot_id, connect=(a.connect,)),

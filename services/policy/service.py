@@ -30,6 +30,7 @@ from common.g1 import LOWER_BODY_INDICES, layout
 from common.geometry import quat_from_mat
 from common.lifecycle import stop_on_signals
 from common.messages import ActionChunk, CameraFrame, RobotState, now_ns
+from common.realtime import Ticker
 from common.topics import ACTION_CHUNK, ROBOT_CAMERA, ROBOT_STATE
 from services.policy.action import decode_chunk
 from services.policy.config import ServiceConfig
@@ -184,7 +185,6 @@ class PolicyService:
     def run(self, stop: threading.Event | None = None, max_chunks: int | None = None) -> None:
         stop = stop_on_signals(stop)
         cfg = self.cfg
-        period = cfg.executed_steps * self.pcfg.step_dt_s
         with Bus(cfg.bus, cfg.service) as bus:
             # Right frames are kept a few deep so the left frame gets its own pair's partner:
             # reading both "latest" separately can straddle the arrival of a new pair.
@@ -197,7 +197,8 @@ class PolicyService:
             pub = bus.publisher(ACTION_CHUNK)
             errors: collections.Counter[str] = collections.Counter()
             last_error, state_name = "", "starting"
-            deadline = time.monotonic()
+            # An inference that overran the period re-anchors the deadline.
+            ticker = Ticker(cfg.executed_steps * self.pcfg.step_dt_s, max_lag_s=0.0, spin_s=0.0)
             while not stop.is_set():
                 try:
                     left = left_sub.latest(cfg.max_obs_age_s)
@@ -237,12 +238,7 @@ class PolicyService:
                 )
                 if max_chunks is not None and self.stats["chunks"] >= max_chunks:
                     break
-                deadline += period
-                delay = deadline - time.monotonic()
-                if delay > 0:
-                    stop.wait(delay)
-                else:
-                    deadline = time.monotonic()  # inference overran the period: re-anchor
+                ticker.wait(stop)
 
 
 def run(cfg: ServiceConfig) -> None:

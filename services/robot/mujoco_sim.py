@@ -29,6 +29,7 @@ from common.assets import g1_mjcf_path
 from common.errors import ConfigError
 from common.g1 import ARMATURE, EFFORT_LIMIT, JOINT_NAMES, NUM_JOINTS
 from common.messages import JointCommand, RobotState, now_ns
+from common.realtime import Ticker
 from services.robot.base import Robot, register_robot
 
 __all__ = ["DEFAULT_POSE", "MujocoSimRobot", "SimConfig", "build_model"]
@@ -351,20 +352,15 @@ class MujocoSimRobot(Robot):
     def _run_realtime(self) -> None:
         cfg = self.config
         n = max(1, round(cfg.realtime_chunk_s / cfg.physics_dt_s))
-        period = n * cfg.physics_dt_s / cfg.realtime_factor
-        next_t = time.perf_counter()
-        self._wall_start, self._sim_start = next_t, self.sim_time_s
+        # Far behind (the CPU is saturated): skip ahead rather than try to catch up.
+        ticker = Ticker(n * cfg.physics_dt_s / cfg.realtime_factor, max_lag_s=0.25, spin_s=0.0)
+        self._wall_start, self._sim_start = ticker.next, self.sim_time_s
         while not self._stop.is_set():
             if self._commands or not cfg.freeze_until_command:
                 self._step(n)
             else:
                 self._sim_start, self._wall_start = self.sim_time_s, time.perf_counter()
-            next_t += period
-            delay = next_t - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-            elif delay < -0.25:  # far behind (the CPU is saturated): do not try to catch up
-                next_t = time.perf_counter()
+            ticker.wait(self._stop)
 
     def real_time_factor(self) -> float:
         """Sim seconds per wall second since the realtime thread started."""

@@ -43,7 +43,7 @@ from common.errors import ConfigError, StaleError
 from common.g1 import NUM_JOINTS
 from common.lifecycle import stop_on_signals
 from common.messages import JointCommand, RobotState, SafetyCommand, now_ns
-from common.realtime import set_rt_priority
+from common.realtime import Ticker, set_rt_priority
 from common.topics import JOINT_COMMAND, ROBOT_STATE, SAFETY
 from services.robot.base import Robot, make_robot
 from services.robot.guard import CommandGuard, GuardConfig
@@ -264,9 +264,8 @@ def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
         bus.subscriber(SAFETY, callback=bridge.on_safety)
         bus.subscriber(JOINT_COMMAND, callback=bridge.on_command)
         pub = bus.publisher(ROBOT_STATE)
-        dt = 1.0 / cfg.state_rate_hz
         t_end = None if cfg.duration_s is None else time.perf_counter() + cfg.duration_s
-        next_t = time.perf_counter()
+        ticker = Ticker(1.0 / cfg.state_rate_hz, max_lag_s=0.5, spin_s=0.0)
         lat_p99 = 0.0
         while not stop.is_set() and (t_end is None or time.perf_counter() < t_end):
             try:
@@ -288,12 +287,7 @@ def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
                 latencies_ms={"command_p99": lat_p99},
                 **fields,
             )
-            next_t += dt
-            delay = next_t - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-            elif delay < -0.5:
-                next_t = time.perf_counter()
+            ticker.wait(stop)
         fields = bridge.heartbeat_fields()
         result = {"states": states, **fields["info"], **fields["errors"]}
         if bridge.latency_ms:

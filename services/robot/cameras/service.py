@@ -25,6 +25,7 @@ from common.bus import Bus, BusConfig
 from common.errors import ConfigError, StaleError
 from common.lifecycle import stop_on_signals
 from common.messages import CameraFrame, now_ns
+from common.realtime import Ticker
 from common.topics import ROBOT_CAMERA, ROBOT_STATE
 from services.robot.cameras.scene import SIDES, SceneConfig, WristCameraScene
 
@@ -85,15 +86,15 @@ def run(cfg: CamerasConfig, stop: threading.Event | None = None) -> dict:
         maxlen=300
     )  # state stamp → pair published
     errors: collections.Counter[str] = collections.Counter()
-    pairs, overruns = 0, 0
+    pairs = 0
     t_first = None
     try:
         with Bus(cfg.bus, cfg.service) as bus:
             state_sub = bus.subscriber(ROBOT_STATE)
             pubs = {side: bus.publisher(ROBOT_CAMERA, side=side) for side in SIDES}
-            period = 1.0 / cfg.rate_hz
             t_end = None if cfg.duration_s is None else time.monotonic() + cfg.duration_s
-            deadline = time.monotonic()
+            # A render that overran the period re-anchors the deadline rather than burst.
+            ticker = Ticker(1.0 / cfg.rate_hz, max_lag_s=0.0, spin_s=0.0)
             last_seq, state_name, last_error = None, "starting", ""
             while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
                 try:
@@ -157,24 +158,18 @@ def run(cfg: CamerasConfig, stop: threading.Event | None = None) -> dict:
                     },
                     info={
                         "pairs": pairs,
-                        "overruns": overruns,
+                        "overruns": ticker.overruns,
                         "target_rate_hz": cfg.rate_hz,
                         "size_px": size,
                     },
                 )
-                deadline += period
-                delay = deadline - time.monotonic()
-                if delay > 0:
-                    stop.wait(delay)
-                else:  # rendering overran the period: re-anchor rather than burst
-                    overruns += 1
-                    deadline = time.monotonic()
+                ticker.wait(stop)
             elapsed = time.monotonic() - t_first if t_first else 0.0
             summary = {
                 "pairs": pairs,
                 "pair_rate_hz": (pairs - 1) / elapsed if elapsed > 0 else 0.0,
                 "target_rate_hz": cfg.rate_hz,
-                "overruns": overruns,
+                "overruns": ticker.overruns,
                 "render_pair_ms_p50": _p(render_ms, 50),
                 "render_pair_ms_p99": _p(render_ms, 99),
                 "encode_pair_ms_p50": _p(encode_ms, 50),
