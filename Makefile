@@ -29,7 +29,8 @@ test: setup node_modules/.installed
 	$(PY) -m pytest -q tests
 
 bench: setup
-	@for b in benchmarks/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+	@for b in $(filter-out __init__ harness,$(basename $(notdir $(wildcard benchmarks/*.py)))); do \
+		echo "== benchmarks.$$b"; $(PY) -m benchmarks.$$b || exit 1; done
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis node_modules

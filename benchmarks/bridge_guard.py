@@ -29,10 +29,9 @@ line: one JSON object.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
-import socket
-import sys
 import tempfile
 import threading
 import time
@@ -40,21 +39,20 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from common.bus import Bus, BusConfig, open_session  # noqa: E402
-from common.g1 import POS_LOWER, POS_UPPER  # noqa: E402
-from common.messages import JointCommand, SafetyCommand, encode, now_ns  # noqa: E402
-from common.topics import HEARTBEAT, JOINT_COMMAND, ROBOT_STATE, SAFETY  # noqa: E402
-from services.controller import (  # noqa: E402
+from benchmarks.harness import router
+from common.bus import Bus, BusConfig
+from common.g1 import POS_LOWER, POS_UPPER
+from common.messages import JointCommand, SafetyCommand, encode, now_ns
+from common.topics import HEARTBEAT, JOINT_COMMAND, ROBOT_STATE, SAFETY
+from services.controller import (
     ControllerConfig,
     SafetyConfig,
-    synthetic,  # noqa: E402
+    synthetic,
 )
-from services.controller.service import run as run_controller  # noqa: E402
-from services.robot.mujoco_sim import SimConfig  # noqa: E402
-from services.robot.service import RobotServiceConfig  # noqa: E402
-from services.robot.service import run as run_robot  # noqa: E402
+from services.controller.service import run as run_controller
+from services.robot.mujoco_sim import SimConfig
+from services.robot.service import RobotServiceConfig
+from services.robot.service import run as run_robot
 
 KINDS = ("stale", "future", "foreign", "sequence", "limit", "gains", "step")
 RECOVER_S = 3.0  # after each phase: the guard's contest_s (1 s) and the 2 s window of the applied-rate meter
@@ -70,12 +68,9 @@ class Rig:
     """
 
     def __init__(self, tmp: Path, motion: str = "stand", endpoint: str | None = None):
-        self.router = None
+        self._router = contextlib.ExitStack()
         if endpoint is None:
-            with socket.socket() as sock:  # a free loopback port
-                sock.bind(("127.0.0.1", 0))
-                endpoint = f"tcp/127.0.0.1:{sock.getsockname()[1]}"
-            self.router = open_session(BusConfig(mode="router", listen=(endpoint,), connect=()))
+            endpoint = self._router.enter_context(router())
         self.bus_cfg = BusConfig(robot_id="bench", connect=(endpoint,))
         self.log = tmp / "ticks.jsonl"
         self.stop = threading.Event()
@@ -219,8 +214,7 @@ class Rig:
         finally:
             for t in self.threads:
                 t.join(20)
-            if self.router is not None:
-                self.router.close()
+            self._router.close()
 
     def ticks(self) -> list[dict]:
         return [json.loads(line) for line in self.log.read_text().splitlines()]

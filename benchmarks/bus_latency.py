@@ -6,38 +6,26 @@ Three processes on loopback: a Zenoh router, the retarget service
 matches them to the frames by ``stamp_ns`` (the service stamps a reference with its
 keypoint frame's stamp). Latency = receive wall time − send wall time, same host.
 
-    .venv/bin/python benchmarks/bus_latency.py [--duration 60] [--rate 90]
+    .venv/bin/python -m benchmarks.bus_latency [--duration 60] [--rate 90]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
-import socket
-import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from common.bus import Bus, BusConfig  # noqa: E402
-from common.g1 import K5  # noqa: E402
-from common.geometry import quat_from_mat  # noqa: E402
-from common.kinematics import G1Kinematics  # noqa: E402
-from common.messages import KeypointFrame, Reference, now_ns  # noqa: E402
-from common.topics import HEARTBEAT, KEYPOINTS, REFERENCE  # noqa: E402
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from benchmarks.harness import loopback_endpoint, spawn, start_router, stop_processes
+from common.bus import Bus, BusConfig
+from common.g1 import K5
+from common.geometry import quat_from_mat
+from common.kinematics import G1Kinematics
+from common.messages import KeypointFrame, Reference, now_ns
+from common.topics import HEARTBEAT, KEYPOINTS, REFERENCE
 
 
 def human_trajectory(n: int, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
@@ -65,31 +53,17 @@ def main() -> None:
         0.0005
     )  # this process also receives in Zenoh's thread: keep its GIL waits short
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
-    procs = [
-        subprocess.Popen(
-            [sys.executable, "-m", "common.router", "--listen", endpoint],
-            env=env,
-            cwd=ROOT,
-            stdout=subprocess.DEVNULL,
-        )
-    ]
-    time.sleep(0.5)
+    endpoint = loopback_endpoint()
+    procs = [start_router(endpoint)]
     procs.append(
-        subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "services.retarget",
-                "--bus.connect",
-                endpoint,
-                "--bus.robot-id",
-                "bench",
-            ],
-            env=env,
-            cwd=ROOT,
-            stderr=subprocess.DEVNULL,
+        spawn(
+            "services.retarget",
+            "--bus.connect",
+            endpoint,
+            "--bus.robot-id",
+            "bench",
+            env={"OMP_NUM_THREADS": "1"},
+            stdout=None,
         )
     )
     n = int(args.duration * args.rate)
@@ -129,9 +103,7 @@ def main() -> None:
             time.sleep(1.0)
             beat = beats.drain()[-1] if beats.received else None
     finally:
-        for p in reversed(procs):
-            p.terminate()
-            p.wait(timeout=10)
+        stop_processes(reversed(procs))
 
     lat = np.asarray(latencies_ms)
     idx = np.asarray(index)

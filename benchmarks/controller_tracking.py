@@ -15,7 +15,7 @@ Priorities (``--rt``, default on): controller SCHED_FIFO 50, robot bridge 45, ro
 priority can be starved for seconds (measured here at load 9: a reference gap of 2.3 s,
 so hold → damping, as designed).
 
-    .venv/bin/python benchmarks/controller_tracking.py [--quick] [--no-rt] [--motions walk turn]
+    .venv/bin/python -m benchmarks.controller_tracking [--quick] [--no-rt] [--motions walk turn]
 
 Last line: one JSON object with all figures.
 """
@@ -26,46 +26,16 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-PY = sys.executable
-sys.path.insert(0, str(ROOT))
+from benchmarks.harness import loopback_endpoint, spawn, start_router, stop_processes
 
 PRIO = {"controller": 50, "robot": 45, "router": 40, "pipeline": 30}
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _spawn(args: list[str], log: Path, rt_priority: int = 0) -> subprocess.Popen:
-    """A Python subprocess; ``rt_priority`` > 0 starts it under ``chrt -f`` (all its threads FIFO)."""
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
-    prefix = ["chrt", "-f", str(rt_priority)] if rt_priority > 0 else []
-    return subprocess.Popen(
-        [*prefix, PY, *args], cwd=ROOT, env=env, stdout=log.open("w"), stderr=subprocess.STDOUT
-    )
-
-
-def _stop(p: subprocess.Popen, timeout: float = 10.0) -> None:
-    if p.poll() is None:
-        p.send_signal(signal.SIGCONT)
-        p.terminate()
-        try:
-            p.wait(timeout)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
 
 
 class Stack:
@@ -81,38 +51,39 @@ class Stack:
         source: str = "skr",
     ):
         self.dir = workdir
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.endpoint = loopback_endpoint()
         self.robot_id = robot_id
         self.rt = rt
         self.source = source
         self.controller_log = workdir / "controller_ticks.jsonl"
         bus = ["--bus.robot-id", robot_id, "--bus.connect", self.endpoint]
         prio = PRIO if rt else dict.fromkeys(PRIO, 0)
-        self.router = _spawn(
-            ["-m", "common.router", "--listen", self.endpoint],
-            workdir / "router.log",
-            prio["router"],
+        self.router = start_router(self.endpoint, workdir / "router.log", prio["router"])
+        self.robot = spawn(
+            "services.robot",
+            *bus,
+            "--rt-priority",
+            str(prio["robot"]),
+            *robot_args,
+            log=workdir / "robot.log",
         )
-        time.sleep(0.8)
-        self.robot = _spawn(
-            ["-m", "services.robot", *bus, "--rt-priority", str(prio["robot"]), *robot_args],
-            workdir / "robot.log",
-        )
-        self.controller = _spawn(
-            [
-                "-m",
-                "services.controller",
-                *bus,
-                "--log-path",
-                str(self.controller_log),
-                "--rt-priority",
-                str(prio["controller"]),
-                *controller_args,
-            ],
-            workdir / "controller.log",
+        self.controller = spawn(
+            "services.controller",
+            *bus,
+            "--log-path",
+            str(self.controller_log),
+            "--rt-priority",
+            str(prio["controller"]),
+            *controller_args,
+            log=workdir / "controller.log",
         )
         self.retarget = (
-            _spawn(["-m", "services.retarget", *bus], workdir / "retarget.log", prio["pipeline"])
+            spawn(
+                "services.retarget",
+                *bus,
+                log=workdir / "retarget.log",
+                rt_priority=prio["pipeline"],
+            )
             if source == "skr"
             else None
         )
@@ -149,28 +120,23 @@ class Stack:
             if self.source == "skr"
             else "services.controller.synthetic"
         )
-        self.publisher = _spawn(
-            [
-                "-m",
-                module,
-                "--motion",
-                motion,
-                "--connect",
-                self.endpoint,
-                "--robot-id",
-                self.robot_id,
-                *extra,
-            ],
-            self.dir / "publisher.log",
-            PRIO["pipeline"] if self.rt else 0,
+        self.publisher = spawn(
+            module,
+            "--motion",
+            motion,
+            "--connect",
+            self.endpoint,
+            "--robot-id",
+            self.robot_id,
+            *extra,
+            log=self.dir / "publisher.log",
+            rt_priority=PRIO["pipeline"] if self.rt else 0,
         )
         return self.publisher
 
     def close(self) -> dict:
-        for p in (self.publisher, self.retarget, self.controller, self.robot):
-            if p is not None:
-                _stop(p)
-        _stop(self.router)
+        for p in (self.publisher, self.retarget, self.controller, self.robot, self.router):
+            stop_processes([p])
         out = {}
         for name in ("controller", "robot"):
             lines = (self.dir / f"{name}.log").read_text().strip().splitlines()

@@ -28,34 +28,25 @@ import argparse
 import json
 import os
 import signal
-import socket
-import sys
 import tempfile
 import threading
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from bifrost_cli.supervisor import down, up  # noqa: E402
-from common.bus import Bus, BusConfig, open_session  # noqa: E402
-from common.errors import ConfigError  # noqa: E402
-from common.topics import HEARTBEAT, ROBOT_STATE  # noqa: E402
-from services.controller import ControllerConfig, synthetic  # noqa: E402
-from services.controller.service import run as run_controller  # noqa: E402
-from services.robot.mujoco_sim import SimConfig  # noqa: E402
-from services.robot.service import RobotServiceConfig  # noqa: E402
-from services.robot.service import run as run_robot  # noqa: E402
-from services.robot.standby import StandbyConfig  # noqa: E402
+from benchmarks.harness import free_port, router
+from bifrost_cli.supervisor import down, up
+from common.bus import Bus, BusConfig
+from common.errors import ConfigError
+from common.topics import HEARTBEAT, ROBOT_STATE
+from services.controller import ControllerConfig, synthetic
+from services.controller.service import run as run_controller
+from services.robot.mujoco_sim import SimConfig
+from services.robot.service import RobotServiceConfig
+from services.robot.service import run as run_robot
+from services.robot.standby import StandbyConfig
 
 TICK_MS = 20.0  # the controller's (and the standby's) period
 FALL_M = 0.30  # pelvis below this is a fall (the simulated operator's crouch takes it to ~0.49 m)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Monitor:
@@ -177,58 +168,58 @@ def fault_case(
 
 def no_standby_case(tmp: Path, run_s: float) -> dict:
     """Bridge with the standby disabled and a controller in this process; the controller stops."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(BusConfig(mode="router", listen=(endpoint,), connect=()))
-    bus_cfg = BusConfig(robot_id="nostandby", connect=(endpoint,))
-    stop_all, stop_ctl = threading.Event(), threading.Event()
-    rcfg = RobotServiceConfig(
-        bus=bus_cfg,
-        sim=SimConfig(mode="realtime", table=False),
-        standby=StandbyConfig(enabled=False),
-    )
-    threads = [
-        threading.Thread(target=run_robot, args=(rcfg, stop_all)),
-        threading.Thread(target=run_controller, args=(ControllerConfig(bus=bus_cfg), stop_ctl)),
-        threading.Thread(
-            target=lambda: synthetic.publish(
-                "stand", bus_cfg, duration_s=3600, loop=True, stop=stop_all
-            )
-        ),
-    ]
-    for t in threads:
-        t.start()
-    mon = Monitor(bus_cfg)
-    try:
-        t_active = mon.wait(lambda: mon.controller_driving(), 60)
-        if t_active is None:
-            raise SystemExit("no-standby case: the controller never became active")
-        time.sleep(run_s)
-        t0 = time.monotonic()
-        stop_ctl.set()
-        t_damp = mon.wait(lambda: bool((mon.beat("robot")[1] or object()).info.get("damping")), 5)
-        time.sleep(2.0)
-        rob = mon.beat("robot")[1]
-        row = {
-            "case": "no_standby",
-            "damping_after_s": None if t_damp is None else round(t_damp - t0, 2),
-            "takeover_ms": rob.info.get("takeover_ms"),
-            "standby_fault": rob.info.get("standby_fault", ""),
-            "min_pelvis_m": round(mon.min_z(t0, time.monotonic()), 3),
-        }
-        print(
-            f"  no standby: bridge damping {row['damping_after_s']} s after the controller stopped "
-            f"(heartbeat-resolved; command timeout after {row['takeover_ms'] and round(row['takeover_ms'], 1)} ms, "
-            f"standby fault {row['standby_fault']!r}), lowest pelvis {row['min_pelvis_m']} m",
-            flush=True,
+    with router() as endpoint:
+        bus_cfg = BusConfig(robot_id="nostandby", connect=(endpoint,))
+        stop_all, stop_ctl = threading.Event(), threading.Event()
+        rcfg = RobotServiceConfig(
+            bus=bus_cfg,
+            sim=SimConfig(mode="realtime", table=False),
+            standby=StandbyConfig(enabled=False),
         )
-        return row
-    finally:
-        stop_ctl.set()
-        stop_all.set()
-        mon.close()
+        threads = [
+            threading.Thread(target=run_robot, args=(rcfg, stop_all)),
+            threading.Thread(target=run_controller, args=(ControllerConfig(bus=bus_cfg), stop_ctl)),
+            threading.Thread(
+                target=lambda: synthetic.publish(
+                    "stand", bus_cfg, duration_s=3600, loop=True, stop=stop_all
+                )
+            ),
+        ]
         for t in threads:
-            t.join(10)
-        router.close()
+            t.start()
+        mon = Monitor(bus_cfg)
+        try:
+            t_active = mon.wait(lambda: mon.controller_driving(), 60)
+            if t_active is None:
+                raise SystemExit("no-standby case: the controller never became active")
+            time.sleep(run_s)
+            t0 = time.monotonic()
+            stop_ctl.set()
+            t_damp = mon.wait(
+                lambda: bool((mon.beat("robot")[1] or object()).info.get("damping")), 5
+            )
+            time.sleep(2.0)
+            rob = mon.beat("robot")[1]
+            row = {
+                "case": "no_standby",
+                "damping_after_s": None if t_damp is None else round(t_damp - t0, 2),
+                "takeover_ms": rob.info.get("takeover_ms"),
+                "standby_fault": rob.info.get("standby_fault", ""),
+                "min_pelvis_m": round(mon.min_z(t0, time.monotonic()), 3),
+            }
+            print(
+                f"  no standby: bridge damping {row['damping_after_s']} s after the controller stopped "
+                f"(heartbeat-resolved; command timeout after {row['takeover_ms'] and round(row['takeover_ms'], 1)} ms, "
+                f"standby fault {row['standby_fault']!r}), lowest pelvis {row['min_pelvis_m']} m",
+                flush=True,
+            )
+            return row
+        finally:
+            stop_ctl.set()
+            stop_all.set()
+            mon.close()
+            for t in threads:
+                t.join(10)
 
 
 def main() -> None:

@@ -34,14 +34,11 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from common.bus import Bus, BusConfig  # noqa: E402
-from common.messages import SafetyCommand, now_ns  # noqa: E402
-from common.topics import HEARTBEAT, ROBOT_STATE, SAFETY  # noqa: E402
-from tests.conftest import stop_processes  # noqa: E402
-from tests.test_multihost import PORT, ROBOT_IP, _netns_reason, two_hosts  # noqa: E402
+from benchmarks.harness import ROOT, stop_processes
+from common.bus import Bus, BusConfig
+from common.messages import SafetyCommand, now_ns
+from common.topics import HEARTBEAT, ROBOT_STATE, SAFETY
+from tests.test_multihost import PORT, ROBOT_IP, _netns_reason, two_hosts
 
 STATE_RATE_HZ = 200.0
 PROFILE = ("--bus.config-file", "deploy/zenoh/multi_host_client.json5")
@@ -275,7 +272,8 @@ def main() -> None:
                     "exec",
                     hosts["gpu"],
                     sys.executable,
-                    str(Path(__file__).resolve()),
+                    "-m",
+                    "benchmarks.estop_multihost",
                     "--client",
                     endpoint,
                     "--controller-pid",

@@ -15,7 +15,7 @@ counted by the retarget service under their error class, what reached the contro
 (its rejected references by class), the controller's tick lateness and overruns (to
 tell CPU starvation from logic), and the load average.
 
-    .venv/bin/python benchmarks/glitch_skew.py [--cases glitch skew] [--bad-s 30] [--no-rt]
+    .venv/bin/python -m benchmarks.glitch_skew [--cases glitch skew] [--bad-s 30] [--no-rt]
 
 Last line: one JSON object with all figures.
 """
@@ -25,22 +25,18 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from benchmarks.controller_tracking import Stack  # noqa: E402
-from common.bus import Bus, BusConfig  # noqa: E402
-from common.messages import KeypointFrame, now_ns  # noqa: E402
-from common.realtime import Ticker  # noqa: E402
-from common.topics import HEARTBEAT, KEYPOINTS  # noqa: E402
-from services.controller.human_motions import HumanMotion  # noqa: E402
+from benchmarks.controller_tracking import Stack
+from common.bus import Bus, BusConfig
+from common.messages import KeypointFrame, now_ns
+from common.realtime import Ticker
+from common.topics import HEARTBEAT, KEYPOINTS
+from services.controller.human_motions import HumanMotion
 
 HOUR_NS = 3600 * 10**9
 CASES = {  # name: (rate of bad frames [Hz], the error class that must count them)

@@ -30,14 +30,12 @@ import tempfile
 import time
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is imported
 
 import numpy as np  # noqa: E402
 
-from common.bus import BusConfig, open_session  # noqa: E402
-from tests.conftest import free_port  # noqa: E402
+from benchmarks.harness import router  # noqa: E402
+from common.bus import BusConfig  # noqa: E402
 from tests.test_policy_e2e import Chain, Observer, step_stamp_match, write_gentle_checkpoint  # noqa: E402
 
 PRIO = {"controller": 50, "robot": 45, "retarget": 30, "policy": 30, "cameras": 20}
@@ -54,10 +52,8 @@ def main() -> None:
     parser.add_argument("--executed-steps", type=int, default=16)
     parser.add_argument("--no-rt", action="store_true", help="every process at normal priority")
     args = parser.parse_args()
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(BusConfig(mode="router", listen=(endpoint,), connect=()))
-    bus = BusConfig(robot_id="bench", connect=(endpoint,))
-    with tempfile.TemporaryDirectory() as tmp:
+    with router() as endpoint, tempfile.TemporaryDirectory() as tmp:
+        bus = BusConfig(robot_id="bench", connect=(endpoint,))
         ckpt = write_gentle_checkpoint(Path(tmp) / "gentle.pt")
         obs = Observer(bus)
         chain = Chain(
@@ -89,7 +85,6 @@ def main() -> None:
             chain.close()
             obs.close()
             logs = chain.logs()
-    router.close()
     span_s = (t1_ns - t0_ns) * 1e-9
     obs_to_chunk = [(r - c.stamp_ns) * 1e-6 for r, c in chunks]
     step_to_ref = [(r - s) * 1e-6 for r, s in refs]

@@ -7,7 +7,7 @@ cost does not depend on their values) with DDIM 16 and 8 steps, on the default U
 default configuration (the service's defaults) must finish inside it, or the robot would
 run out of steps before the next chunk arrives.
 
-Run: ``python benchmarks/policy_latency.py``; the last line is JSON.
+Run: ``python -m benchmarks.policy_latency``; the last line is JSON.
 """
 
 from __future__ import annotations

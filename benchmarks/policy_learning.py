@@ -4,7 +4,7 @@ The blob task (``services/policy/synthetic.py``): a red blob's place in the wris
 sets the left TCP's motion and gripper width. Prints the denoising-loss drop and the
 held-out chunk errors of the policy and of the mean-action baseline; last line JSON.
 
-Run: ``python benchmarks/policy_learning.py [--steps 800] [--prediction-type sample]``.
+Run: ``python -m benchmarks.policy_learning [--steps 800] [--prediction-type sample]``.
 """
 
 from __future__ import annotations

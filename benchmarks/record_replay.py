@@ -37,18 +37,24 @@ import subprocess
 import sys
 import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from benchmarks.harness import (
+    ROOT,
+    Streams,
+    compare,
+    data_messages,
+    router,
+    start_recorder,
+    stop_processes,
+    wait_drained,
+)
+from benchmarks.stall_probe import StallProbe
+from common.bus import Bus, BusConfig
+from services.recorder.control import recorder_command
 
-from benchmarks.recorder_load import ROBOT, Streams, free_port, start_recorder  # noqa: E402
-from benchmarks.stall_probe import StallProbe  # noqa: E402
-from common.bus import Bus, BusConfig, open_session  # noqa: E402
-from services.recorder.control import recorder_command  # noqa: E402
-from services.recorder.reader import read_recording  # noqa: E402
+ROBOT = "bench"
 
 
 def foreign_rt_processes() -> list[str]:
@@ -71,27 +77,6 @@ def foreign_rt_processes() -> list[str]:
     return out
 
 
-def wait_drained(bus: Bus, quiet_s: float = 0.6, timeout_s: float = 60.0) -> None:
-    """Until the recorder receives no more than heartbeats (a few per ``quiet_s``)."""
-    deadline = time.monotonic() + timeout_s
-    last = -1
-    while time.monotonic() < deadline:
-        st = recorder_command(bus.session, ROBOT, "status", timeout_s=30)
-        if last >= 0 and st["received"] - last <= 10:
-            return
-        last = st["received"]
-        time.sleep(quiet_s)
-
-
-def data_messages(path: str) -> dict[str, list]:
-    out: dict[str, list] = {}
-    for m in read_recording(path).messages:
-        if "/heartbeat/" in m.topic or m.topic.startswith("_rejected/"):
-            continue
-        out.setdefault(m.topic, []).append(m)
-    return out
-
-
 def send_order(messages: dict[str, list]) -> list:
     """The replayer's send order: receive time, file order among equals."""
     flat = [m for v in messages.values() for m in v]
@@ -99,61 +84,6 @@ def send_order(messages: dict[str, list]) -> list:
         key=lambda m: m.log_time_ns
     )  # stable: groups are in file order, sort keeps it per key
     return flat
-
-
-def compare(orig: dict[str, list], copy: dict[str, list]) -> dict:
-    """Per-key comparison of two recordings of the same streams."""
-    per_key, errs = {}, []
-    missing = extra = 0
-    equal = True
-    for key in sorted(set(orig) | set(copy)):
-        a, b = orig.get(key, []), copy.get(key, [])
-        da, db = [m.data for m in a], [m.data for m in b]
-        same = da == db
-        equal &= same
-        # Missing = in the original, not in the copy (by payload; payloads carry seq).
-        sb = set(db)
-        miss = [i for i, d in enumerate(da) if d not in sb]
-        sa = set(da)
-        ext = sum(1 for d in db if d not in sa)
-        missing += len(miss)
-        extra += ext
-        stats = {
-            "orig": len(a),
-            "copy": len(b),
-            "missing": len(miss),
-            "extra": ext,
-            "payloads_equal": same,
-        }
-        if miss:
-            stats["missing_at"] = [
-                round(i / max(1, len(a) - 1), 3) for i in miss[:8]
-            ]  # where in the stream
-        if same and len(a) > 1:
-            ta = np.array([m.log_time_ns for m in a], dtype=np.int64)
-            tb = np.array([m.log_time_ns for m in b], dtype=np.int64)
-            e = np.abs(np.diff(tb) - np.diff(ta)) * 1e-6
-            errs.append(e)
-            stats.update(
-                interval_err_ms_p99=round(float(np.percentile(e, 99)), 3),
-                interval_err_ms_max=round(float(e.max()), 3),
-            )
-        per_key[
-            key.rsplit("/", 2)[-1] if "camera" not in key else "camera/" + key.rsplit("/", 1)[-1]
-        ] = stats
-    err = np.concatenate(errs) if errs else np.zeros(1)
-    return {
-        "messages": sum(len(v) for v in orig.values()),
-        "replayed": sum(len(v) for v in copy.values()),
-        "missing": missing,
-        "extra": extra,
-        "payloads_equal": equal,
-        "timing_err_ms_p50": round(float(np.percentile(err, 50)), 3),
-        "timing_err_ms_p99": round(float(np.percentile(err, 99)), 3),
-        "timing_err_ms_max": round(float(err.max()), 3),
-        "within_5ms_fraction": round(float(np.mean(err <= 5.0)), 5),
-        "per_key": per_key,
-    }
 
 
 def delays(orig: dict[str, list], copy: dict[str, list], sends: dict, probe: StallProbe) -> dict:
@@ -255,46 +185,42 @@ def main() -> None:
         f"on {os.cpu_count()} cores",
         flush=True,
     )
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(BusConfig(mode="router", listen=(endpoint,), connect=()))
-    bus_cfg = BusConfig(robot_id=ROBOT, connect=(endpoint,))
-    out_dir = tempfile.mkdtemp(prefix="bifrost_record_replay_")
-    rec = start_recorder(endpoint, out_dir)
-    try:
-        with Bus(bus_cfg, "bench") as bus:
-            streams = Streams(bus)
-            recorder_command(bus.session, ROBOT, "start", task="original")
-            time.sleep(0.3)
-            sent = streams.run(args.duration_s, 1.0)
-            wait_drained(bus)
-            orig_file = recorder_command(bus.session, ROBOT, "stop", timeout_s=30)["files"][0]
-            print(
-                "original",
-                json.dumps(
-                    {
-                        "file": orig_file,
-                        "sent": sum(sent.values()),
-                        "achieved_s": round(streams.achieved_s, 2),
-                    }
-                ),
-                flush=True,
-            )
-            recorder_command(bus.session, ROBOT, "start", task="replayed")
-            time.sleep(0.3)
-            send_log = os.path.join(out_dir, "sends.npz")
-            with StallProbe() as probe:
-                rep = run_replay(endpoint, orig_file, [*args.replay_arg, "--send-log", send_log])
-            print("replayer", json.dumps(rep), flush=True)
-            print("stalls", json.dumps(probe.summary()), flush=True)
-            wait_drained(bus)
-            copy_file = recorder_command(bus.session, ROBOT, "stop", timeout_s=30)["files"][0]
-    finally:
-        rec.terminate()
+    with router() as endpoint:
+        bus_cfg = BusConfig(robot_id=ROBOT, connect=(endpoint,))
+        out_dir = tempfile.mkdtemp(prefix="bifrost_record_replay_")
+        rec = start_recorder(endpoint, out_dir, ROBOT)
         try:
-            rec.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            rec.kill()
-        router.close()
+            with Bus(bus_cfg, "bench") as bus:
+                streams = Streams(bus)
+                recorder_command(bus.session, ROBOT, "start", task="original")
+                time.sleep(0.3)
+                sent = streams.run(args.duration_s, 1.0)
+                wait_drained(bus, ROBOT)
+                orig_file = recorder_command(bus.session, ROBOT, "stop", timeout_s=30)["files"][0]
+                print(
+                    "original",
+                    json.dumps(
+                        {
+                            "file": orig_file,
+                            "sent": sum(sent.values()),
+                            "achieved_s": round(streams.achieved_s, 2),
+                        }
+                    ),
+                    flush=True,
+                )
+                recorder_command(bus.session, ROBOT, "start", task="replayed")
+                time.sleep(0.3)
+                send_log = os.path.join(out_dir, "sends.npz")
+                with StallProbe() as probe:
+                    rep = run_replay(
+                        endpoint, orig_file, [*args.replay_arg, "--send-log", send_log]
+                    )
+                print("replayer", json.dumps(rep), flush=True)
+                print("stalls", json.dumps(probe.summary()), flush=True)
+                wait_drained(bus, ROBOT)
+                copy_file = recorder_command(bus.session, ROBOT, "stop", timeout_s=30)["files"][0]
+        finally:
+            stop_processes([rec], timeout_s=30)
     orig, copy = data_messages(orig_file), data_messages(copy_file)
     result = compare(orig, copy)
     print("per_key", json.dumps(result.pop("per_key")), flush=True)

@@ -16,106 +16,23 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from common.bus import Bus, BusConfig, open_session  # noqa: E402
-from common.messages import (  # noqa: E402
-    CameraFrame,
-    GripperState,
-    KeypointFrame,
-    LowerBody,
-    Reference,
-    now_ns,
-)
-from common.topics import GRIPPER, KEYPOINTS, LOWER_BODY, REFERENCE, WRIST_CAMERA  # noqa: E402
-from services.recorder.control import recorder_command  # noqa: E402
-from services.recorder.reader import read_recording  # noqa: E402
-from services.recorder.replay import ReplayConfig, replay  # noqa: E402
+from benchmarks import harness
+from common.bus import Bus, BusConfig
+from common.messages import KeypointFrame, now_ns
+from common.topics import KEYPOINTS
+from services.recorder.control import recorder_command
+from services.recorder.reader import read_recording
+from services.recorder.replay import ReplayConfig, replay
 
 ROBOT = "bench"
 IDENT5 = np.tile([1.0, 0.0, 0.0, 0.0], (5, 1))
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def jpegs(n: int = 8) -> list[bytes]:
-    rng = np.random.default_rng(0)
-    out = []
-    for i in range(n):
-        img = cv2.GaussianBlur(rng.integers(0, 255, (224, 224, 3), dtype=np.uint8), (7, 7), 0)
-        cv2.putText(img, str(i), (60, 140), cv2.FONT_HERSHEY_SIMPLEX, 3, (255, 255, 255), 5)
-        out.append(cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes())
-    return out
-
-
-class Streams:
-    """Synthetic capture + retarget streams through the topic table."""
-
-    def __init__(self, bus: Bus):
-        self.images = jpegs()
-        self.pubs = {
-            "cam_left": (bus.publisher(WRIST_CAMERA, side="left"), 30.0),
-            "cam_right": (bus.publisher(WRIST_CAMERA, side="right"), 30.0),
-            "keypoints": (bus.publisher(KEYPOINTS), 90.0),
-            "gripper": (bus.publisher(GRIPPER), 90.0),
-            "reference": (bus.publisher(REFERENCE), 90.0),
-            "q_low": (bus.publisher(LOWER_BODY), 90.0),
-        }
-        self.i = 0
-
-    def message(self, name: str):
-        self.i += 1
-        t = now_ns()
-        if name.startswith("cam"):
-            side = name.split("_")[1]
-            return CameraFrame(stamp_ns=t, side=side, data=self.images[self.i % len(self.images)])
-        if name == "keypoints":
-            return KeypointFrame(
-                stamp_ns=t, pos_m=np.full((5, 3), 0.5), quat=IDENT5, valid=np.ones(5, bool)
-            )
-        if name == "gripper":
-            return GripperState(stamp_ns=t, width_m=[0.03, 0.05], valid=[True, True])
-        if name == "reference":
-            return Reference(
-                stamp_ns=t, root_pos_m=[0, 0, 0.79], root_quat=[1, 0, 0, 0], joint_pos=np.zeros(29)
-            )
-        return LowerBody(stamp_ns=t, joint_pos=np.zeros(15))
-
-    def run(self, duration_s: float, scale: float) -> dict[str, int]:
-        """Publish every stream at ``scale`` × nominal for ``duration_s``; returns counts per key."""
-        sent = {p.key: 0 for p, _ in self.pubs.values()}
-        start = time.monotonic()
-        due = {name: start for name in self.pubs}
-        period = {name: 1.0 / (hz * scale) for name, (_, hz) in self.pubs.items()}
-        while True:
-            name = min(due, key=due.get)
-            t = due[name]
-            if t - start >= duration_s:
-                break
-            delay = t - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            pub = self.pubs[name][0]
-            pub.put(self.message(name))
-            sent[pub.key] += 1
-            due[name] = t + period[name]
-        self.achieved_s = time.monotonic() - start
-        return sent
 
 
 def cpu_seconds(pid: int) -> float:
@@ -129,34 +46,7 @@ def count_recorded(path: str, keys) -> dict[str, int]:
     return {k: len(rec.by_topic(k)) for k in keys}
 
 
-def start_recorder(endpoint: str, out_dir: str, *extra: str) -> subprocess.Popen:
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "services.recorder",
-            "--bus.robot-id",
-            ROBOT,
-            "--bus.connect",
-            endpoint,
-            "--out-dir",
-            out_dir,
-            *extra,
-        ],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    while True:
-        line = proc.stdout.readline()
-        if not line:
-            raise RuntimeError("recorder exited at start-up")
-        if "listening" in line:
-            return proc
-
-
-def episode(bus: Bus, streams: Streams, duration_s: float, scale: float, pid: int) -> dict:
+def episode(bus: Bus, streams: harness.Streams, duration_s: float, scale: float, pid: int) -> dict:
     reply = recorder_command(bus.session, ROBOT, "start", task=f"load x{scale:g}")
     time.sleep(0.2)
     c0, t0 = cpu_seconds(pid), time.monotonic()
@@ -191,17 +81,15 @@ def episode(bus: Bus, streams: Streams, duration_s: float, scale: float, pid: in
 
 
 def replay_timing(bus_cfg: BusConfig, bus: Bus, path: str) -> dict:
-    """Replay the nominal file into a new episode and compare (see benchmarks/record_replay.py)."""
-    from benchmarks.record_replay import compare, data_messages, wait_drained
-
+    """Replay the nominal file into a new episode and compare (as record_replay.py does)."""
     recorder_command(bus.session, ROBOT, "start", task="replayed")
     time.sleep(0.3)
     rep = replay(
         ReplayConfig(file=path, bus=bus_cfg, progress=False, control=True, force=True)
     )  # references too
-    wait_drained(bus)
+    harness.wait_drained(bus, ROBOT)
     stop = recorder_command(bus.session, ROBOT, "stop", timeout_s=30)
-    result = compare(data_messages(path), data_messages(stop["files"][0]))
+    result = harness.compare(harness.data_messages(path), harness.data_messages(stop["files"][0]))
     result.pop("per_key")
     return {
         **result,
@@ -213,7 +101,7 @@ def replay_timing(bus_cfg: BusConfig, bus: Bus, path: str) -> dict:
 
 
 def sigkill_window(endpoint: str, bus: Bus, out_dir: str) -> dict:
-    proc = start_recorder(endpoint, out_dir, "--autostart", "--task", "kill")
+    proc = harness.start_recorder(endpoint, out_dir, ROBOT, "--autostart", "--task", "kill")
     pub = bus.publisher(KEYPOINTS)
     sent = []
     for i in range(300):
@@ -240,14 +128,16 @@ def sigkill_window(endpoint: str, bus: Bus, out_dir: str) -> dict:
     lost = len(sent) - len(got)
     window = t_kill - sent[len(got)][0] if lost else 0.0
     js = subprocess.run(
-        ["node", str(ROOT / "tests/js/read_mcap.cjs"), str(part)], capture_output=True, text=True
+        ["node", str(harness.ROOT / "tests/js/read_mcap.cjs"), str(part)],
+        capture_output=True,
+        text=True,
     )
     js_count = (
         sum(1 for m in json.loads(js.stdout)["messages"] if m["topic"] == KEYPOINTS.key(ROBOT))
         if js.returncode == 0
         else None
     )
-    restart = start_recorder(endpoint, out_dir, "--duration-s", "0.2")
+    restart = harness.start_recorder(endpoint, out_dir, ROBOT, "--duration-s", "0.2")
     restart.wait(timeout=60)
     recovered = read_recording(part.with_name(part.name.removesuffix(".part")))
     return {
@@ -262,50 +152,50 @@ def sigkill_window(endpoint: str, bus: Bus, out_dir: str) -> dict:
 
 
 def main() -> None:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(BusConfig(mode="router", listen=(endpoint,), connect=()))
-    bus_cfg = BusConfig(robot_id=ROBOT, connect=(endpoint,))
-    out = tempfile.mkdtemp(prefix="bifrost_recorder_load_")
-    rec = start_recorder(endpoint, out)
-    result: dict = {}
-    try:
-        with Bus(bus_cfg, "bench") as bus:
-            streams = Streams(bus)
-            nominal = episode(bus, streams, 10.0, 1.0, rec.pid)
-            print(
-                "nominal",
-                json.dumps({k: v for k, v in nominal.items() if k != "files"}),
-                flush=True,
-            )
-            best = nominal["achieved_msgs_per_s"] if nominal["lost"] == 0 else 0.0
-            scale = 2.0
-            while scale <= 64:
-                step = episode(bus, streams, 4.0, scale, rec.pid)
+    with harness.router() as endpoint:
+        bus_cfg = BusConfig(robot_id=ROBOT, connect=(endpoint,))
+        out = tempfile.mkdtemp(prefix="bifrost_recorder_load_")
+        rec = harness.start_recorder(endpoint, out, ROBOT)
+        result: dict = {}
+        try:
+            with Bus(bus_cfg, "bench") as bus:
+                streams = harness.Streams(bus)
+                nominal = episode(bus, streams, 10.0, 1.0, rec.pid)
                 print(
-                    "ramp",
-                    json.dumps({k: v for k, v in step.items() if k not in ("files", "file")}),
+                    "nominal",
+                    json.dumps({k: v for k, v in nominal.items() if k != "files"}),
                     flush=True,
                 )
-                publisher_limited = step["achieved_msgs_per_s"] < 0.9 * step["target_msgs_per_s"]
-                if step["lost"] == 0:
-                    best = max(best, step["achieved_msgs_per_s"])
-                if step["lost"] or publisher_limited:
-                    result["ramp_stopped_by"] = (
-                        "loss" if step["lost"] else "publisher (this process) at its limit"
+                best = nominal["achieved_msgs_per_s"] if nominal["lost"] == 0 else 0.0
+                scale = 2.0
+                while scale <= 64:
+                    step = episode(bus, streams, 4.0, scale, rec.pid)
+                    print(
+                        "ramp",
+                        json.dumps({k: v for k, v in step.items() if k not in ("files", "file")}),
+                        flush=True,
                     )
-                    break
-                scale *= 2
-            timing = replay_timing(bus_cfg, bus, nominal["files"][0])
-            print("replay", json.dumps(timing), flush=True)
-        rec.send_signal(signal.SIGTERM)
-        rec.wait(timeout=30)
-        with Bus(bus_cfg, "bench-kill") as bus:
-            kill = sigkill_window(endpoint, bus, tempfile.mkdtemp(prefix="bifrost_kill_"))
-        print("sigkill", json.dumps(kill), flush=True)
-    finally:
-        if rec.poll() is None:
-            rec.kill()
-        router.close()
+                    publisher_limited = (
+                        step["achieved_msgs_per_s"] < 0.9 * step["target_msgs_per_s"]
+                    )
+                    if step["lost"] == 0:
+                        best = max(best, step["achieved_msgs_per_s"])
+                    if step["lost"] or publisher_limited:
+                        result["ramp_stopped_by"] = (
+                            "loss" if step["lost"] else "publisher (this process) at its limit"
+                        )
+                        break
+                    scale *= 2
+                timing = replay_timing(bus_cfg, bus, nominal["files"][0])
+                print("replay", json.dumps(timing), flush=True)
+            rec.send_signal(signal.SIGTERM)
+            rec.wait(timeout=30)
+            with Bus(bus_cfg, "bench-kill") as bus:
+                kill = sigkill_window(endpoint, bus, tempfile.mkdtemp(prefix="bifrost_kill_"))
+            print("sigkill", json.dumps(kill), flush=True)
+        finally:
+            if rec.poll() is None:
+                rec.kill()
     result.update(
         {
             "max_lossless_msgs_per_s": best,

@@ -24,7 +24,7 @@
 In every phase the status service's monitor (in this process) reports the fraction of
 its polls that found the robot ok and the reasons it gave.
 
-    python benchmarks/replay_live.py [--record-s 20] [--speed 1] [--skip-forced] [--keep-logs]
+    python -m benchmarks.replay_live [--record-s 20] [--speed 1] [--skip-forced] [--keep-logs]
 
 ``default.pass`` is None when the stack is active less than 80 % of the recording phase
 (no replay): on an overloaded host the comparison decides nothing.
@@ -37,10 +37,8 @@ from __future__ import annotations
 import argparse
 import collections
 import json
-import os
 import re
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
@@ -51,16 +49,13 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from bifrost_cli.profiles import PROGRAMS  # noqa: E402
-from common.bus import BusConfig, open_session  # noqa: E402
-from common.errors import MessageError  # noqa: E402
-from common.messages import Heartbeat, RobotState, decode  # noqa: E402
-from common.topics import HEARTBEAT, JOINT_COMMAND, KEYPOINTS, REFERENCE, ROBOT_STATE  # noqa: E402
-from services.recorder.reader import read_recording  # noqa: E402
-from tests.conftest import free_port  # noqa: E402
+from benchmarks.harness import ROOT, loopback_endpoint, spawn, stop_processes
+from bifrost_cli.profiles import PROGRAMS
+from common.bus import BusConfig, open_session
+from common.errors import MessageError
+from common.messages import Heartbeat, RobotState, decode
+from common.topics import HEARTBEAT, JOINT_COMMAND, KEYPOINTS, REFERENCE, ROBOT_STATE
+from services.recorder.reader import read_recording
 
 ROBOT = "g1"
 CONTROL = {t.name: t.key(ROBOT) for t in (REFERENCE, ROBOT_STATE, JOINT_COMMAND)}
@@ -312,32 +307,16 @@ def main() -> None:
     args = ap.parse_args()
 
     tmp = Path(tempfile.mkdtemp(prefix="bifrost_replay_live_"))
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = loopback_endpoint()
     log = tmp / "ticks.jsonl"
     bus = ["--bus.connect", endpoint, "--bus.robot-id", ROBOT]
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     procs: dict[str, subprocess.Popen] = {}
 
-    def start(name: str, *argv: str) -> None:
-        with open(tmp / f"{name}.log", "w") as out:  # the child holds its own descriptor
-            procs[name] = subprocess.Popen(
-                [sys.executable, "-m", *argv],
-                cwd=ROOT,
-                env=env,
-                start_new_session=True,
-                stdout=out,
-                stderr=subprocess.STDOUT,
-            )
+    def start(name: str, module: str, *argv: str) -> None:
+        procs[name] = spawn(module, *argv, log=tmp / f"{name}.log", start_new_session=True)
 
     def stop(name: str) -> None:
-        p = procs.pop(name)
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
+        stop_processes([procs.pop(name)])
 
     result: dict = {"load_before": open("/proc/loadavg").read().split()[:3]}
     watcher = probe = None

@@ -13,8 +13,8 @@ must be 0, and the recorder must leave no unfinished ``.mcap.part``.
 Prints per service the exit times p50/max [s] and fails (exit status 1) if any exit took
 longer than ``--budget-s`` or failed; the last line is one JSON object.
 
-    python benchmarks/shutdown_stress.py                       # 30 cycles of each service
-    python benchmarks/shutdown_stress.py --cycles 3 --services retarget,recorder
+    python -m benchmarks.shutdown_stress                       # 30 cycles of each service
+    python -m benchmarks.shutdown_stress --cycles 3 --services retarget,recorder
 """
 
 from __future__ import annotations
@@ -23,7 +23,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -34,12 +33,17 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from common.bus import Bus, BusConfig, open_session  # noqa: E402
-from common.topics import HEARTBEAT  # noqa: E402
-from tests.conftest import stop_processes  # noqa: E402
+from benchmarks.harness import (
+    free_port,
+    listening,
+    loopback_endpoint,
+    spawn,
+    start_router,
+    stop_processes,
+    wait_until,
+)
+from common.bus import Bus, BusConfig, open_session
+from common.topics import HEARTBEAT
 
 ROBOT_ID = "stress"
 SERVICES = (
@@ -53,22 +57,6 @@ SERVICES = (
     "policy",
     "cameras",
 )
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def listening(endpoint: str) -> bool:
-    """Whether a ``tcp/host:port`` endpoint accepts connections."""
-    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
-    try:
-        socket.create_connection((host, int(port)), timeout=0.2).close()
-        return True
-    except OSError:
-        return False
 
 
 @dataclass
@@ -130,21 +118,10 @@ class Stack:
     def __init__(self, workdir: Path, checkpoint: Path | None):
         self.workdir = workdir
         self.checkpoint = checkpoint
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        self.env = {
-            **os.environ,
-            "PYTHONPATH": str(ROOT),
-            "MUJOCO_GL": "egl",
-            "OMP_NUM_THREADS": "1",
-        }
+        self.endpoint = loopback_endpoint()
         self.procs: list[subprocess.Popen] = []
-        self.router = self.spawn("router", ["common.router", "--listen", self.endpoint])
-        if (
-            not wait_until(lambda: listening(self.endpoint) or self.router.poll() is not None, 30)
-            or self.router.poll() is not None
-        ):
-            self.close()
-            raise RuntimeError(f"the router did not start; see {workdir / 'router.log'}")
+        self.router = start_router(self.endpoint, workdir / "router.log")
+        self.procs.append(self.router)
         self.beats = Heartbeats(self.endpoint)
 
     @property
@@ -199,15 +176,14 @@ class Stack:
         }[name]
 
     def spawn(self, name: str, args: list[str] | None = None) -> subprocess.Popen:
-        log = open(self.workdir / f"{name}.log", "ab")  # noqa: SIM115 - the child keeps its own copy
-        proc = subprocess.Popen(
-            [sys.executable, "-m", *(args or self.command(name))],
-            cwd=ROOT,
-            env=self.env,
-            stdout=log,
-            stderr=subprocess.STDOUT,
+        module, *rest = args or self.command(name)
+        proc = spawn(
+            module,
+            *rest,
+            log=self.workdir / f"{name}.log",
+            append=True,
+            env={"OMP_NUM_THREADS": "1"},
         )
-        log.close()
         self.procs.append(proc)
         return proc
 
@@ -215,18 +191,8 @@ class Stack:
         stop_processes([proc])
 
     def close(self) -> None:
-        if hasattr(self, "beats"):
-            self.beats.close()
-        for proc in reversed(self.procs):
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGCONT)
-                proc.terminate()
-        for proc in self.procs:
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        self.beats.close()
+        stop_processes(reversed(self.procs))
 
 
 # Processes started once per service under test, and heartbeat names to wait for.
@@ -245,15 +211,6 @@ FEEDER_BEAT = {"human": "capture"}  # human_motions publishes as the capture wou
 FEEDER_LIFETIME_S = {
     "human": 40.0
 }  # the scripted stand motion ends after about a minute: restart it before
-
-
-def wait_until(pred, timeout_s: float, period_s: float = 0.05) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(period_s)
-    return bool(pred())
 
 
 class RouterTraffic:
@@ -289,7 +246,7 @@ def start_and_wait(
 ) -> tuple[subprocess.Popen, object, str]:
     """Start ``service``; returns (process, router traffic or None, problem text)."""
     if service == "router":
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        endpoint = loopback_endpoint()
         proc = stack.spawn("router_under_test", ["common.router", "--listen", endpoint])
         if (
             not wait_until(lambda: listening(endpoint) or proc.poll() is not None, start_timeout_s)

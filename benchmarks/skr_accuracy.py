@@ -15,7 +15,7 @@ baseline gets the same human keypoints, its own isotropic scaling (0.75 for ever
 and GMR's loop with its iteration cap raised to 100 for the cold start; it runs on the
 first 200 frames only to keep the run short.
 
-Run: ``.venv/bin/python benchmarks/skr_accuracy.py`` (prints a table, then one JSON line).
+Run: ``.venv/bin/python -m benchmarks.skr_accuracy`` (prints a table, then one JSON line).
 """
 
 from __future__ import annotations
@@ -26,11 +26,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
 import json  # noqa: E402
-import sys  # noqa: E402
 import time  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 

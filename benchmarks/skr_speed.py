@@ -10,7 +10,7 @@ inverse leg scaling; each frame goes through the whole ``retarget()`` (validatio
 scaling, alignment, two IK stages), warm-started from the previous frame. Garbage
 collection stays on, as in the service.
 
-Run: ``.venv/bin/python benchmarks/skr_speed.py`` (prints a table, then one JSON line).
+Run: ``.venv/bin/python -m benchmarks.skr_speed`` (prints a table, then one JSON line).
 """
 
 from __future__ import annotations
@@ -21,11 +21,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
 import json  # noqa: E402
-import sys  # noqa: E402
 import time  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 

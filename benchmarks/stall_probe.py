@@ -7,7 +7,7 @@ clock [ns], comparable with the recorder's ``log_time``. What it catches is the
 machine's, not a program's: the vCPU not being run by the hypervisor (steal),
 interrupts, or, without SCHED_FIFO, other processes on that CPU.
 
-``python benchmarks/stall_probe.py --duration-s 30`` prints the stalls of a quiet
+``python -m benchmarks.stall_probe --duration-s 30`` prints the stalls of a quiet
 machine (the floor any timing figure here stands on) and ends with one JSON line;
 :class:`StallProbe` runs the probes beside another benchmark.
 """
@@ -80,7 +80,8 @@ class StallProbe:
                     subprocess.Popen(
                         [
                             sys.executable,
-                            __file__,
+                            "-m",
+                            "benchmarks.stall_probe",
                             "--child-cpu",
                             str(cpu),
                             "--child-out",

@@ -21,16 +21,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
-from pathlib import Path
 
 import numpy as np
 
-sys.path[:0] = [str(Path(__file__).resolve().parents[1])]
-
-from services.robot.mujoco_sim import MujocoSimRobot, SimConfig  # noqa: E402
-from services.robot.standby import Standby  # noqa: E402
-from tests.test_standby import DT_S, run_handover  # noqa: E402
+from services.robot.mujoco_sim import MujocoSimRobot, SimConfig
+from services.robot.standby import Standby
+from tests.test_standby import DT_S, run_handover
 
 #: (motion, controller stop time [s]): a stand, mid-stride, mid-turn, mid-crouch, mid-reach.
 CASES = (("stand", 4.0), ("walk", 3.0), ("turn", 3.5), ("crouch", 4.5), ("reach", 2.5))

@@ -1,4 +1,5 @@
-"""Shared fixtures: a real Zenoh router on a free loopback port, multicast scouting off.
+"""Shared fixtures: a real Zenoh router on a free loopback port, multicast scouting off
+(from :mod:`benchmarks.harness`, with the rest of what tests and benchmarks share).
 
 Teardown safety net (issue 10 item 7): child processes a test body started and left
 running after its teardown are killed and the test errors; at the end of the session, threads that did not stop are
@@ -9,11 +10,8 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
-import subprocess
 import sys
 import time
-from collections.abc import Iterable
 from pathlib import Path
 
 # MuJoCo picks its OpenGL backend when it is first imported; headless rendering needs EGL.
@@ -21,7 +19,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest
 
-from common.bus import BusConfig, open_session
+from benchmarks.harness import router
+from common.bus import BusConfig
 from common.lifecycle import join_threads
 
 _STARTED = pytest.StashKey[set]()
@@ -43,28 +42,6 @@ def _is_zombie(pid: int) -> bool:
         return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
     except (OSError, IndexError):
         return True
-
-
-def stop_processes(procs: Iterable[subprocess.Popen], timeout_s: float = 10.0) -> list[str]:
-    """SIGCONT and SIGTERM each live process, wait up to ``timeout_s`` [s], SIGKILL the rest.
-
-    Returns the command lines of those that had to be killed (a test asserts it is empty).
-    """
-    procs = [p for p in procs if p is not None]
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGCONT)
-            p.terminate()
-    deadline = time.monotonic() + timeout_s
-    killed = []
-    for p in procs:
-        try:
-            p.wait(max(0.0, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            killed.append(" ".join(map(str, p.args)))
-            p.kill()
-            p.wait()
-    return killed
 
 
 @pytest.hookimpl(wrapper=True)
@@ -118,19 +95,11 @@ def pytest_unconfigure(config):
         os._exit(_exit_status or 1)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
 def router_endpoint():
     """Endpoint of a router session living for one test."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(BusConfig(mode="router", listen=(endpoint,), connect=()))
-    yield endpoint
-    router.close()
+    with router() as endpoint:
+        yield endpoint
 
 
 @pytest.fixture

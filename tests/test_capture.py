@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from conftest import stop_processes
 
+from benchmarks.harness import stop_processes
 from common.bus import Bus
 from common.errors import ConfigError
 from common.g1 import Keypoint

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import msgpack
 import numpy as np
-from conftest import stop_processes
 
+from benchmarks.harness import stop_processes
 from common.bus import Bus
 from common.messages import Reference, encode
 from common.topics import REFERENCE

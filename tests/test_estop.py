@@ -10,11 +10,11 @@ from pathlib import Path
 
 import pytest
 
+from benchmarks.harness import stop_processes
 from bifrost_cli.cli import main
 from common.bus import Bus
 from common.messages import SafetyCommand
 from common.topics import SAFETY
-from tests.conftest import stop_processes
 from tests.test_multihost import PORT, ROBOT_IP, hosts  # noqa: F401 - the two-namespace fixture
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -5,7 +5,6 @@ from __future__ import annotations
 import base64
 import json
 import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -17,7 +16,8 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from common.bus import Bus, BusConfig, open_session
+from benchmarks.harness import router
+from common.bus import Bus, BusConfig
 from common.errors import ConfigError
 from common.g1 import K7
 from common.messages import CameraFrame, GripperState, KeypointFrame, Reference, now_ns
@@ -78,13 +78,11 @@ def recording(tmp_path_factory) -> Path:
 
     Module-scoped (the tests only read it), so it opens its own loopback router.
     """
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(BusConfig(mode="router", listen=(endpoint,), connect=()))
-    cfg = BusConfig(robot_id="test", connect=(endpoint,))
-    out = tmp_path_factory.mktemp("rec")
-    demo = Demonstrator(7)
-    img = cv2.imencode(".jpg", np.full((224, 224, 3), 128, np.uint8))[1].tobytes()
-    try:
+    with router() as endpoint:
+        cfg = BusConfig(robot_id="test", connect=(endpoint,))
+        out = tmp_path_factory.mktemp("rec")
+        demo = Demonstrator(7)
+        img = cv2.imencode(".jpg", np.full((224, 224, 3), 128, np.uint8))[1].tobytes()
         with (
             RecorderThread(
                 RecorderConfig(bus=cfg, out_dir=str(out), autostart=True, layout="K7")
@@ -117,16 +115,8 @@ def recording(tmp_path_factory) -> Path:
             deadline = time.monotonic() + 5
             while rt.recorder.written < 100 and time.monotonic() < deadline:
                 time.sleep(0.01)
-    finally:
-        router.close()
     (path,) = rt.files
     return path
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def read_export(path: Path) -> list[tuple[str, str, bytes, dict]]:

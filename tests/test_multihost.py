@@ -21,10 +21,10 @@ from pathlib import Path
 
 import pytest
 
+from benchmarks.harness import stop_processes
 from bifrost_cli.cli import fetch_json, fetch_status, format_status
 from bifrost_cli.profiles import Profile
 from bifrost_cli.supervisor import down, up
-from tests.conftest import stop_processes
 
 ROOT = Path(__file__).resolve().parents[1]
 NEEDED = ("capture", "retarget", "robot", "controller")

@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from benchmarks.harness import free_port
 from bifrost_cli.profiles import PROFILES, PROGRAMS, SECURE_SETTINGS
 from common.bus import Bus, BusConfig, open_session
 from common.errors import ConfigError
@@ -47,7 +48,6 @@ from common.topics import (
     alive_key,
     recorder_control_key,
 )
-from tests.conftest import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT_ID = "sec"

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 import uvicorn
 
+from benchmarks.harness import free_port
 from common.bus import Bus, open_session
 from common.messages import JointCommand, encode, now_ns
 from common.topics import JOINT_COMMAND, recorder_control_key
 from services.status import Monitor, StatusConfig, create_app
-from tests.conftest import free_port
 
 
 def get(url: str, token: str | None = None, method: str = "GET") -> tuple[int, dict]:

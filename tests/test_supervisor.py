@@ -14,10 +14,10 @@ from pathlib import Path
 import pytest
 import tyro
 
+from benchmarks.harness import free_port
 from bifrost_cli.cli import fetch_status
 from bifrost_cli.profiles import PROFILES, PROGRAMS, Profile, program_argv, render_supervisor
 from bifrost_cli.supervisor import RunDir, down, up
-from tests.conftest import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 

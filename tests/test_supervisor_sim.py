@@ -19,10 +19,10 @@ from pathlib import Path
 
 import pytest
 
+from benchmarks.harness import free_port
 from bifrost_cli.cli import fetch_status, format_status
 from bifrost_cli.profiles import PROFILES
 from bifrost_cli.supervisor import down, up
-from tests.conftest import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = PROFILES["sim"]

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import socket
 import threading
 import time
 import urllib.request
@@ -13,6 +12,7 @@ import pytest
 import uvicorn
 from websockets.sync.client import connect
 
+from benchmarks.harness import free_port
 from common.bus import Bus
 from common.errors import ConfigError
 from common.g1 import K5, K7
@@ -20,12 +20,6 @@ from common.messages import KeypointFrame, Reference, now_ns
 from common.topics import KEYPOINTS, REFERENCE
 from services.capture.demonstrator import Demonstrator
 from services.capture.viewer import OperatorView, ViewerConfig, create_app, human_edges
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture
