@@ -43,6 +43,7 @@ from benchmarks.harness import (
     wait_until,
 )
 from common.bus import Bus, BusConfig, open_session
+from common.lifecycle import EXIT_DEADLINE_CODE, EXIT_DEADLINE_S
 from common.topics import HEARTBEAT
 
 ROBOT_ID = "stress"
@@ -182,7 +183,8 @@ class Stack:
             *rest,
             log=self.workdir / f"{name}.log",
             append=True,
-            env={"OMP_NUM_THREADS": "1"},
+            # PYTHONFAULTHANDLER: a SIGABRT dumps every thread's stack into the log (see one_cycle).
+            env={"OMP_NUM_THREADS": "1", "PYTHONFAULTHANDLER": "1"},
         )
         self.procs.append(proc)
         return proc
@@ -309,15 +311,21 @@ def one_cycle(
         try:
             rc = proc.wait(kill_after_s)
         except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+            proc.send_signal(signal.SIGABRT)  # faulthandler writes where each thread is stuck
+            try:
+                proc.wait(5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
             rc = None
             problem = problem or f"no exit within {kill_after_s:.0f} s of SIGTERM (killed)"
         exit_s = time.monotonic() - t0
     finally:
         if traffic is not None:
             traffic.close()
-    if rc not in (0, None) and not problem:
+    if rc == EXIT_DEADLINE_CODE and not problem:
+        problem = f"still running at its {EXIT_DEADLINE_S:.1f} s exit deadline (stacks in its log)"
+    elif rc not in (0, None) and not problem:
         problem = f"exit status {rc}"
     if service == "recorder" and not problem:
         problem = recording_problem(stack.workdir / "recordings")
