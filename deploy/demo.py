@@ -12,7 +12,9 @@ error and whether the robot stayed up.
 from __future__ import annotations
 
 import collections
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,7 +33,6 @@ from bifrost_cli import (
 )
 from bifrost_cli.supervisor import RunDir
 from common.errors import BifrostError, MessageError
-from common.lifecycle import stop_on_signals
 from common.messages import Heartbeat, RobotState, decode
 from common.topics import HEARTBEAT, topic_for_key
 
@@ -125,7 +126,9 @@ def _print_summary(s: dict) -> None:
 
 
 def main(cfg: DemoConfig) -> int:
-    stop = stop_on_signals()
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
     print(f"starting the sim profile (run dir {cfg.run_dir}) ...", flush=True)
     run = up("sim", cfg.run_dir)
     robot_id = run.settings()["ROBOT_ID"]
