@@ -47,8 +47,9 @@ SLICE_S = 0.2
 """The longest single sleep of :func:`sleep_until` [s].
 
 A signal sent to the process may be delivered to any of its threads (Zenoh's among them);
-Python runs the handler on the main thread only when that thread next runs bytecode, so
-a main thread sleeping in one long call would not see the signal until the call returns.
+Python runs its handler on the main thread only when that thread next runs bytecode, so
+a main thread in one long sleep would not run the handler until the sleep ends.
+(:func:`common.lifecycle.stop_on_signals` also sets its stop event from a watcher thread.)
 """
 
 

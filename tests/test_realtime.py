@@ -60,15 +60,15 @@ def test_wait_returns_false_once_stop_is_set():
     assert not sleep_until(time.perf_counter() + 3600.0, stop)  # already set: at once
 
 
-def test_sigterm_delivered_to_another_thread_ends_the_main_threads_wait():
-    """The handler runs on the main thread only once it wakes: waits come in bounded slices."""
+def test_a_signal_handled_on_the_main_thread_ends_its_wait():
+    """SIGTERM delivered to another thread: the handler runs once the main thread wakes."""
     script = textwrap.dedent(
         """
         import signal, threading
-        from common.lifecycle import stop_on_signals
         from common.realtime import Ticker
 
-        stop = stop_on_signals()
+        stop = threading.Event()
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
         def kill_via_me():
             signal.pthread_kill(threading.get_ident(), signal.SIGTERM)
         threading.Timer(0.5, kill_via_me).start()
