@@ -1,4 +1,4 @@
-"""Acceptance 1 of issue 10: the robot bridge's guard against a second command publisher.
+"""The robot bridge's guard against a second command publisher.
 
 Router, simulated G1 bridge (realtime), TWIST2 controller and a synthetic standing
 reference (50 Hz) run in this process on loopback. Once the controller is active:

@@ -1,4 +1,4 @@
-"""Acceptance runs of the controller with the bus in the loop (issue #3, items 1 and 3).
+"""Acceptance runs of the controller with the bus in the loop: tracking, root drift, faults.
 
 Router, simulated G1 (realtime), TWIST2 controller and the reference pipeline run as
 separate processes on loopback. The reference pipeline (``--source skr``, the default)
@@ -12,8 +12,8 @@ retarget process SIGSTOPped).
 
 Priorities (``--rt``, default on): controller SCHED_FIFO 50, robot bridge 45, router
 40, capture and retarget 30 — on 2 cores shared with other work, a process at normal
-priority can be starved for seconds (measured here at load 9: a reference gap of 2.3 s,
-so hold → damping, as designed).
+priority can be starved for seconds (a reference gap that long goes hold → damping, as
+designed).
 
     .venv/bin/python -m benchmarks.controller_tracking [--quick] [--no-rt] [--motions walk turn]
 

@@ -1,4 +1,4 @@
-"""Acceptance 2 of issue 10: a dead controller under ``bifrost up sim``, and the standby.
+"""A dead controller under ``bifrost up sim``, and the standby.
 
 The ``sim`` profile runs under supervisord in a temporary run directory (router,
 simulated operator, SKR, MuJoCo G1 bridge, TWIST2 controller, recorder, status). Once

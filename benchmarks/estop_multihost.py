@@ -1,4 +1,4 @@
-"""Acceptance 4 of issue 10: e-stop across hosts with the controller stopped, and re-arm.
+"""E-stop across hosts with the controller stopped, and re-arm.
 
 The multi-host layout of ``tests/test_multihost.py``: two network namespaces joined by a
 veth pair. The robot host runs the router, the MuJoCo G1 bridge (on its gantry, so the

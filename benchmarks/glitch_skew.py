@@ -1,4 +1,4 @@
-"""Acceptance 5 of issue #10: keypoint glitches and clock skew on the live bus stack.
+"""Keypoint glitches and clock skew on the live bus stack.
 
 Router, simulated G1 (realtime), TWIST2 controller and the retarget service (SKR,
 collection mode) run as processes on loopback (``benchmarks/controller_tracking.Stack``),

@@ -1,9 +1,9 @@
 """Record → replay → record again: are the messages, payloads and timing the same?
 
-Acceptance #4 of issue 4. Three processes on loopback behind a Zenoh router (in this
-process): the recorder (``python -m services.recorder``), this publisher of synthetic
-nominal streams through the real topic table (two 224×224 JPEG wrist cameras at 30 Hz,
-keypoints, grippers, references and q_low at 90 Hz), and the replayer
+Three processes on loopback behind a Zenoh router (in this process): the recorder
+(``python -m services.recorder``), this publisher of synthetic nominal streams through
+the real topic table (two 224×224 JPEG wrist cameras at 30 Hz, keypoints, grippers,
+references and q_low at 90 Hz), and the replayer
 (``python -m services.recorder.replay``), run as its own process like an operator would.
 
 1. record ``--duration-s`` of the synthetic streams (the original);
@@ -15,15 +15,14 @@ keypoints, grippers, references and q_low at 90 Hz), and the replayer
 The recorder stamps ``log_time`` with the router's arrival time of each sample, so the
 timing error is exactly the change, from one message to the next, of its delay
 (router arrival − due time). The replayer logs each send (``--send-log``), which splits
-that delay into the replayer's wake-up lateness, its ``put`` and the transit to the router.
-A stall probe (``benchmarks/stall_probe.py``: one SCHED_FIFO 99 thread per CPU waking
-every millisecond) runs during the replay; each interval error over 5 ms is counted as
-"in a stall" when the probe saw a CPU not run during either message's flight. On this
-project's 2-vCPU VM such stalls of 5-9 ms come several times a minute on an idle
-machine, whatever runs on it. Machine load (``os.getloadavg``) is printed before and
-after, and so are other users' SCHED_FIFO/RR processes (a real-time rig of someone
-else's preempts this one whatever the load average says): on a shared 2-core box the
-figures are the box's as much as the code's.
+that delay into the replayer's wake-up lateness, its ``put`` and the transit to the
+router. A stall probe (``benchmarks/stall_probe.py``: one SCHED_FIFO 99 thread per CPU
+waking every millisecond) runs during the replay; each interval error over 5 ms is
+counted as "in a stall" when the probe saw a CPU not run during either message's flight
+(on a virtual machine such stalls come whatever runs on it). Machine load
+(``os.getloadavg``) is printed before and after, and so are other users' SCHED_FIFO/RR
+processes (a real-time rig of someone else's preempts this one whatever the load average
+says): on a shared 2-core box the figures are the box's as much as the code's.
 
 Prints one line per measurement; the last line is JSON.
 """
@@ -166,10 +165,9 @@ def main() -> None:
         "--rt-priority",
         type=int,
         default=0,
-        help="SCHED_FIFO priority for the whole rig (router, publisher, recorder and replayer inherit "
-        "it); 0: normal scheduling. Needs root/CAP_SYS_NICE. On the 2-vCPU development VM this "
-        "makes the maximum worse: the stall probe (itself at 99) then sees 74-108 ms stalls, the "
-        "kernel taking the CPUs from real-time tasks for its other work",
+        help="SCHED_FIFO priority for the whole rig (router, publisher, recorder and replayer "
+        "inherit it); 0: normal scheduling. Needs root/CAP_SYS_NICE. On a small VM this can make "
+        "the maximum worse: the kernel then takes the CPUs from real-time tasks for its other work",
     )
     args = ap.parse_args()
     if args.rt_priority:

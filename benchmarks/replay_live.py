@@ -1,4 +1,4 @@
-"""Acceptance 3 of issue 10: a replay onto a live sim stack never drives the robot.
+"""A replay onto a live sim stack never drives the robot.
 
 1. **Record.** The sim stack runs as processes on a private router (robot id ``g1``):
    robot bridge (MuJoCo), controller (TWIST2), retarget (SKR), ``human_motions`` (a

@@ -1,14 +1,14 @@
 """Shutdown stress: each service started N times with its inputs flowing, then SIGTERM.
 
-Acceptance 7 of issue 10. Every service (router, robot bridge with the sim, controller,
-retarget, capture, recorder, status, policy with a gentle random checkpoint, robot
-cameras) is started ``--cycles`` times as ``python -m ...`` on its own router, with the
-processes that feed it running (e.g. the retarget gets 90 Hz keypoints, the controller
-robot states and references, the recorder the capture's sim streams). Once the service's
-own heartbeat (its pid) is on the bus it is sent SIGTERM; every other cycle it is first
-SIGSTOPped for ``--stop-s`` and SIGCONTed, so its input backlog arrives at once, just
-before the SIGTERM. The exit time is from SIGTERM to the process's exit; the exit status
-must be 0, and the recorder must leave no unfinished ``.mcap.part``.
+Every service (router, robot bridge with the sim, controller, retarget, capture,
+recorder, status, policy with a gentle random checkpoint, robot cameras) is started
+``--cycles`` times as ``python -m ...`` on its own router, with the processes that feed
+it running (e.g. the retarget gets 90 Hz keypoints, the controller robot states and
+references, the recorder the capture's sim streams). Once the service's own heartbeat
+(its pid) is on the bus it is sent SIGTERM; every other cycle it is first SIGSTOPped for
+``--stop-s`` and SIGCONTed, so its input backlog arrives at once, just before the
+SIGTERM. The exit time is from SIGTERM to the process's exit; the exit status must be 0,
+and the recorder must leave no unfinished ``.mcap.part``.
 
 Prints per service the exit times p50/max [s] and fails (exit status 1) if any exit took
 longer than ``--budget-s`` or failed; the last line is one JSON object.

@@ -1,6 +1,6 @@
 """SKR accuracy on forward-kinematics targets of random feasible G1 stances, with the GMR-style baseline.
 
-Acceptance (issue #2): targets from FK of >= 1,000 random feasible configurations (both
+Acceptance: targets from FK of >= 1,000 random feasible configurations (both
 feet flat on z = 0, standing to deep crouch, random waist and arms; see
 :func:`common.kinematics.random_stance`), turned into human keypoints by the inverse leg
 scaling (:func:`services.retarget.human_from_robot_poses`: the human's legs are 1/λ_leg

@@ -1,6 +1,6 @@
 """SKR per-frame solve time along a continuous trajectory, one thread, with the GMR-style baseline.
 
-Budget (ARCHITECTURE.md, issue #2): SKR K5 <= 0.5 ms median and <= 1.5 ms p99 per frame;
+Budget (ARCHITECTURE.md): SKR K5 <= 0.5 ms median and <= 1.5 ms p99 per frame;
 the mink GMR-style baseline, timed in the same run, must be >= 3x slower. Also reports
 temporal consistency: the largest joint step between consecutive frames.
 

@@ -1,6 +1,5 @@
-"""The secured Zenoh profile (TLS, mTLS, user/password, deny-by-default ACL): issue 10's
-acceptance 8, least privilege (each identity publishes only its own keys), and
-``bifrost up sim --secure``.
+"""The secured Zenoh profile (TLS, mTLS, user/password, deny-by-default ACL), least
+privilege (each identity publishes only its own keys), and ``bifrost up sim --secure``.
 
 Certificates and credentials come from ``deploy/make_certs.sh`` (openssl) into a temporary
 directory; the router runs the committed ``deploy/zenoh/secure*_router.json5`` with only

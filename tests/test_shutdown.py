@@ -1,4 +1,4 @@
-"""Clean shutdown (issue 10 item 7): quiesced callbacks, signals, a bounded exit, every service.
+"""Clean shutdown: quiesced callbacks, signals, a bounded exit, every service.
 
 The exit-time budget (2 s) is checked by ``benchmarks/shutdown_stress.py``; here every
 service is started twice with its inputs flowing (once SIGSTOPped and SIGCONTed just

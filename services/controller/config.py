@@ -133,8 +133,7 @@ class ControllerConfig:
             the robot's measured joints and pelvis height and blends into the real
             reference over this long [s], so the tracker balances through the transition
             instead of being handed a distant pose at once (the safety ramp still blends
-            its output). Measured (lockstep, SKR stand whose torso leans back 0.37 rad):
-            without it the G1 stepped 0.33 m forward while ramping in.
+            its output).
         duration_s: Stop after this long [s]; None runs until SIGINT/SIGTERM.
         heartbeat_period_s: Heartbeat period [s].
         service: Service name (liveliness token, heartbeat key).

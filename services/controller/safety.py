@@ -17,7 +17,7 @@ the joint limits, and moves at most ``max_step_rad`` per tick from the last comm
   back to active (over ``recover_ramp_s``); other faults do not recover by themselves.
   A tick on which the tracker could not run *because* an input was stale is that
   fault, not a non-finite output: a 60 ms bus stall must not latch the robot into
-  damping (measured: it did, with the robot collapsing in the middle of a stand).
+  damping.
 - Damping entered from a fault is latched until :meth:`SafetySupervisor.rearm`.
 - An operator's e-stop (:meth:`SafetySupervisor.estop`) goes to damping from any mode,
   latched, and damping commands are sent from then on (a live sender for the robot

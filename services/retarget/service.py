@@ -405,11 +405,16 @@ class RetargetService:
 
 
 def run(cfg: RetargetConfig, stop: threading.Event | None = None) -> None:
-    """Run the service until ``stop`` is set (or SIGTERM/SIGINT in the main thread)."""
+    """Run the service until ``stop`` is set (or SIGTERM/SIGINT in the main thread).
+
+    Collection mode: each keypoint frame is decoded, gated, solved and published in
+    Zenoh's callback thread as it arrives; this thread only sends the heartbeats.
+    Deployment mode: chunks are decoded in Zenoh's thread and their steps solved in this
+    one as they fall due. Either way two threads share the GIL; a 0.5 ms switch interval
+    (Python's default is 5 ms) bounds how long the solving one waits for the other.
+    """
     stop = stop_on_signals(stop)
     set_rt_priority(cfg.rt_priority, "retarget")  # before Zenoh starts its threads: they inherit it
-    # Frames are decoded in Zenoh's callback thread and solved in this one: a 0.5 ms GIL
-    # switch interval (Python's default is 5 ms) bounds how long either waits for the other.
     sys.setswitchinterval(0.0005)
     with Bus(cfg.bus, cfg.service_name) as bus:
         service = RetargetService(cfg, bus)

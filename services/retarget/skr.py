@@ -30,8 +30,8 @@ One frame of human keypoints (K5 or K7, eq. keypoint_layout) becomes a 36-D G1 r
    joint limits, warm-started from q_{t−1}, solved by damped Gauss–Newton steps whose
    box-constrained normal equations are solved with LAPACK ``dposv`` and an active set on
    the violated bounds. Two stages: 1) foot support (foot position and orientation) and
-   pelvis orientation; 2) pelvis position, TCP positions (+ TCP orientation, weighted lower,
-   since issue #2 also asks TCP orientation), knees in K7, with the stage-1 tasks kept.
+   pelvis orientation; 2) pelvis position, TCP positions and orientations (orientation
+   weighted lower), knees in K7, with the stage-1 tasks kept.
    Iterations are capped per stage; every solve reports residuals and convergence.
 
 Deployment (eq. rel_decode): the policy's relative keypoints are decoded against the
