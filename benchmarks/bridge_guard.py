@@ -299,7 +299,7 @@ def main() -> None:
                 }
             t_bad_end = time.perf_counter()
             latencies = []
-            for i in range(a.estops):
+            for _ in range(a.estops):
                 before = rig.beat("robot")["info"].get("estops", 0)
                 rig.estop_pulse()
                 deadline = time.perf_counter() + 3.0

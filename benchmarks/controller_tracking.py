@@ -23,6 +23,7 @@ Last line: one JSON object with all figures.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import signal
@@ -172,7 +173,7 @@ def _figures(ticks: list[dict]) -> dict:
         "active_s": round(len(active) * 0.02, 2),
         "final_mode": ticks[-1]["mode"] if ticks else None,
         "holds": sum(
-            1 for a, b in zip(ticks, ticks[1:]) if a["mode"] != "hold" and b["mode"] == "hold"
+            1 for a, b in itertools.pairwise(ticks) if a["mode"] != "hold" and b["mode"] == "hold"
         ),
         "mean_joint_error_rad": float(je.mean()) if je.size else None,
         "mean_root_drift_m": float(re.mean()) if re.size else None,

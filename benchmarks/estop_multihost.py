@@ -143,7 +143,7 @@ def client(endpoint: str, controller_pid: int, n_estops: int) -> dict:
             c.safety.put(SafetyCommand(stamp_ns=now_ns(), action="estop", reason=f"series {i}"))
             if (
                 c.wait(
-                    lambda: (
+                    lambda t0=t0, before=before: (
                         (b := c.beat("robot", t0)) is not None and b.info.get("estops", 0) > before
                     ),
                     5,
@@ -154,7 +154,9 @@ def client(endpoint: str, controller_pid: int, n_estops: int) -> dict:
             latencies.append(float(c.beat("robot").info["estop_latency_ms"]))
             c.safety.put(SafetyCommand(stamp_ns=now_ns(), action="rearm", reason=f"series {i}"))
             t1 = time.monotonic()
-            c.wait(lambda: (b := c.beat("robot", t1)) is not None and not b.info.get("estop"), 5)
+            c.wait(
+                lambda t1=t1: (b := c.beat("robot", t1)) is not None and not b.info.get("estop"), 5
+            )
         lat = np.array(latencies)
         bound_ms = 2e3 / STATE_RATE_HZ
         print(

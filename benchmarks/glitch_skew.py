@@ -23,6 +23,7 @@ Last line: one JSON object with all figures.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import tempfile
@@ -116,7 +117,7 @@ def run_case(case: str, workdir: Path, bad_s: float, rt: bool) -> dict:
         "min_pelvis_height_m": round(float(z.min()), 3) if z.size else None,
         "active_share": round(sum(t["mode"] == "active" for t in window) / max(len(window), 1), 3),
         "holds": sum(
-            1 for a, b in zip(window, window[1:]) if a["mode"] != "hold" and b["mode"] == "hold"
+            1 for a, b in itertools.pairwise(window) if a["mode"] != "hold" and b["mode"] == "hold"
         ),
         "reference_stale_ticks": sum("reference_stale" in t["faults"] for t in window),
         "bad_sent": sent,

@@ -374,8 +374,8 @@ def stress(
                                 stack.stop(old)
                             feeders[feeder], started[feeder] = stack.spawn(feeder), time.monotonic()
                             if not wait_until(
-                                lambda f=feeder: stack.beats.state(
-                                    FEEDER_BEAT.get(f, f), feeders[f].pid
+                                lambda f=feeder, s=stack, procs=feeders: s.beats.state(
+                                    FEEDER_BEAT.get(f, f), procs[f].pid
                                 ),
                                 start_timeout_s,
                             ):

@@ -41,9 +41,9 @@ N_BASELINE = 200
 SEED = 2024
 
 
-def evaluate(retargeter, stances, truths, kin) -> dict:
+def evaluate(retargeter, truths, kin) -> dict:
     pelvis, feet, tcp, tcp_deg, violations, iters, times = [], [], [], [], 0, [], []
-    for q_true, truth in zip(stances, truths, strict=True):
+    for truth in truths:
         retargeter.reset()
         t = time.perf_counter()
         r = retargeter.retarget(human_from_robot_poses(truth))
@@ -58,7 +58,7 @@ def evaluate(retargeter, stances, truths, kin) -> dict:
         violations += int(np.any(j < POS_LOWER - 1e-9) or np.any(j > POS_UPPER + 1e-9))
         iters.append(sum(r.iterations))
     out = {
-        "n": len(stances),
+        "n": len(truths),
         "limit_violations": violations,
         "iters": float(np.mean(iters)),
         "ms": float(np.median(times) * 1e3),
@@ -81,10 +81,8 @@ def main() -> None:
     stances = [random_stance(kin, rng) for _ in range(N_FRAMES)]
     truths = [kin.keypoint_poses(q, K5) for q in stances]
     heights = np.array([q[2] for q in stances])
-    skr = evaluate(SkrRetargeter(SkrConfig(max_iters=(30, 100)), kin), stances, truths, kin)
-    base = evaluate(
-        GmrRetargeter(GmrConfig(max_iter=100), kin), stances[:N_BASELINE], truths[:N_BASELINE], kin
-    )
+    skr = evaluate(SkrRetargeter(SkrConfig(max_iters=(30, 100)), kin), truths, kin)
+    base = evaluate(GmrRetargeter(GmrConfig(max_iter=100), kin), truths[:N_BASELINE], kin)
     print(
         f"{N_FRAMES} random stances (pelvis height {heights.min():.2f}-{heights.max():.2f} m), cold start each; "
         f"baseline on the first {N_BASELINE}"

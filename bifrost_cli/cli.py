@@ -132,7 +132,10 @@ def format_status(body: dict) -> str:
             )
         )
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]) - 1)]
-    lines = ["  ".join(c.ljust(w) for c, w in zip(r[:-1], widths)) + "  " + r[-1] for r in rows]
+    lines = [
+        "  ".join(c.ljust(w) for c, w in zip(r[:-1], widths, strict=True)) + "  " + r[-1]
+        for r in rows
+    ]
     robot = body.get("robot") or {}
     why = list(robot.get("why", []))
     if robot:
@@ -148,7 +151,7 @@ def format_status(body: dict) -> str:
             + f"), clamped {guard['clamped']}"
             + "".join(f"; {note}" for note in robot["notes"])
         )
-        for key, k in robot["control_keys"].items():
+        for k in robot["control_keys"].values():
             if k["second_publisher"]:
                 lines.append(f"  {k['why']}")
     bad = [
@@ -571,7 +574,7 @@ def main(argv: list[str] | None = None) -> None:
         "render": render,
     }
     # Forwarded commands appear in --help as stubs; their own --help is the tool's.
-    for name, (module, doc) in FORWARD.items():
+    for name, (_module, doc) in FORWARD.items():
 
         def stub(args: Positional[tuple[str, ...]] = (), _name=name) -> None:
             raise SystemExit(_forward(_name, list(args)))

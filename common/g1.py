@@ -8,7 +8,7 @@ used as joint armature) are those of mjlab's ``g1_constants.py`` in the same whe
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 
@@ -188,7 +188,7 @@ def joint_index(name: str) -> int:
         ) from None
 
 
-class Keypoint(str, Enum):
+class Keypoint(StrEnum):
     """The semantic keypoints of the paper (eq. keypoint_layout)."""
 
     PELVIS = "pelvis"

@@ -154,7 +154,7 @@ def _check_shape(
     expected = tuple(dims.get(d, -1) if isinstance(d, str) else d for d in spec.shape)
     ok = arr.ndim == len(spec.shape)
     if ok:
-        for d, want, got in zip(spec.shape, expected, arr.shape):
+        for d, want, got in zip(spec.shape, expected, arr.shape, strict=True):
             if want == -1:
                 dims[d] = got  # first use binds a named dimension
             elif want != got:

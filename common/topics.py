@@ -175,7 +175,7 @@ def topic_for_key(robot_id: str, key: str) -> Topic | None:
     for topic in TOPICS:
         pattern = topic.suffix.split("/")
         if len(pattern) == len(parts) and all(
-            p.startswith("{") or p == s for p, s in zip(pattern, parts)
+            p.startswith("{") or p == s for p, s in zip(pattern, parts, strict=True)
         ):
             return topic
     return None

@@ -152,7 +152,7 @@ def test_export_validates_against_the_published_schemas(recording, published_sch
     for v in validators.values():
         v.check_schema(v.schema)
     seen = set()
-    for topic, schema_name, schema_data, doc in rows:
+    for _topic, schema_name, schema_data, doc in rows:
         if schema_name in validators:
             assert (
                 json.loads(schema_data) == published_schemas[schema_name]
@@ -186,7 +186,7 @@ def test_robot_links_follow_the_reference_kinematics(recording, tmp_path):
     q = kin.configuration(joints, (0.1, 0.0, 0.79))
     want = kin.keypoint_poses(q, K7)
     got = {tf["child_frame_id"]: tf for tf in robot[1]["transforms"]}
-    for k, pose in zip(K7, want):
+    for k, pose in zip(K7, want, strict=True):
         tr = got[f"g1/kp/{k.value}"]["translation"]
         np.testing.assert_allclose([tr["x"], tr["y"], tr["z"]], pose[:3, 3], atol=1e-9)
     pelvis = got["g1/pelvis"]

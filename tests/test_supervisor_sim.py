@@ -97,7 +97,7 @@ def test_sim_profile_all_up_then_kill9_each(sim):
     figures = {}
     # Input providers first (their loss must put the controller in a safe state), the controller last.
     for name in ("capture", "retarget", "recorder", "robot", "controller"):
-        poll(url, lambda b: b["services"][name]["ok"], 15)
+        poll(url, lambda b, name=name: b["services"][name]["ok"], 15)
         pid = {p["name"]: p["pid"] for p in sim.processes()}[name]
         os.kill(pid, signal.SIGKILL)
         t0 = time.monotonic()

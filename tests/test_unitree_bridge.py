@@ -133,7 +133,7 @@ def fake_robot_main(domain: int, mode_machine: int, initial_mode: str, rate_hz: 
                     rec["bad"].append(problems)
                 last = {k: [getattr(m, k) for m in cmd.motor_cmd] for k in ("q", "kp", "kd")}
                 if rec["last"] is not None:
-                    step = [abs(a - b) for a, b in zip(last["q"], rec["last"]["q"])]
+                    step = [abs(a - b) for a, b in zip(last["q"], rec["last"]["q"], strict=True)]
                     rec["step_max"] = (
                         step if rec["step_max"] is None else list(map(max, rec["step_max"], step))
                     )

@@ -136,7 +136,7 @@ class CameraSource(Source):
         self._frames: collections.deque[CameraFrame] = collections.deque(maxlen=64)
         self.cameras = [
             _Camera(side, spec, self.cfg, self._frames)
-            for side, spec in zip(SIDES, (self.cfg.left, self.cfg.right))
+            for side, spec in zip(SIDES, (self.cfg.left, self.cfg.right), strict=True)
             if spec
         ]
 

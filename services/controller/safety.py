@@ -28,7 +28,7 @@ the joint limits, and moves at most ``max_step_rad`` per tick from the last comm
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 
@@ -38,14 +38,14 @@ from common.g1 import NUM_JOINTS, POS_LOWER, POS_UPPER
 __all__ = ["Fault", "Mode", "SafetyConfig", "SafetyOutput", "SafetySupervisor", "RECOVERABLE"]
 
 
-class Mode(str, Enum):
+class Mode(StrEnum):
     DAMPING = "damping"
     RAMP = "ramp"
     ACTIVE = "active"
     HOLD = "hold"
 
 
-class Fault(str, Enum):
+class Fault(StrEnum):
     REFERENCE_STALE = "reference_stale"
     STATE_STALE = "state_stale"
     NONFINITE = "nonfinite"

@@ -142,7 +142,7 @@ def timecode_image(t_ms: int, size_px: int = 480, margin_px: int = 40) -> np.nda
     img[o : o + side, o : o + side] = 255
     img[o + cell : o + side - cell, o + cell : o + side - cell] = 0
     values = dict(_CORNERS)
-    values.update(zip(_DATA_CELLS, bits))
+    values.update(zip(_DATA_CELLS, bits, strict=True))
     pad = max(cell // 10, 1)
     for (r, c), v in values.items():
         if v:

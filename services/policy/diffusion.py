@@ -196,12 +196,12 @@ class EMA:
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
         d = self.decay()
-        for e, p in zip(self.model.parameters(), model.parameters()):
+        for e, p in zip(self.model.parameters(), model.parameters(), strict=True):
             if p.requires_grad:
                 e.mul_(d).add_(p.detach(), alpha=1.0 - d)
             else:
                 e.copy_(p.detach())
-        for e, b in zip(self.model.buffers(), model.buffers()):
+        for e, b in zip(self.model.buffers(), model.buffers(), strict=True):
             e.copy_(b)
         self.step += 1
 

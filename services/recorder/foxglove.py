@@ -198,7 +198,7 @@ class _RobotLinks:
         pos = np.stack([oMf[i].translation for i in self.link_ids] + [p[:3, 3] for p in kp])
         quat = quat_from_mat(rot)
         names = [f"g1/{n}" for n in self.links] + [f"g1/kp/{k.value}" for k in K7]
-        return [_transform(stamp, n, p, q) for n, p, q in zip(names, pos, quat)]
+        return [_transform(stamp, n, p, q) for n, p, q in zip(names, pos, quat, strict=True)]
 
 
 def _suffix(topic: str) -> str:
@@ -286,7 +286,7 @@ def export(cfg: FoxgloveConfig) -> ExportResult:
                 names = layout(len(msg.pos_m))
                 tfs = [
                     _transform(stamp, f"human/{k.value}", p, q)
-                    for k, p, q, ok in zip(names, msg.pos_m, msg.quat, msg.valid)
+                    for k, p, q, ok in zip(names, msg.pos_m, msg.quat, msg.valid, strict=True)
                     if ok
                 ]
                 write(

@@ -180,7 +180,8 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """[start, end) index runs where ``mask`` is True."""
     m = np.concatenate([[False], np.asarray(mask, bool), [False]])
     d = np.diff(m.astype(np.int8))
-    return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist()))
+    rises, falls = np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist()
+    return list(zip(rises, falls, strict=True))
 
 
 def _tracking(t: np.ndarray, valid: np.ndarray, cfg: ValidityConfig) -> dict:

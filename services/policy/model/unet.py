@@ -9,6 +9,7 @@ connections between the two paths.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 
@@ -100,7 +101,7 @@ class ConditionalUnet1D(nn.Module):
             nn.Linear(dsed * 4, dsed),
         )
         cond_dim = dsed + global_cond_dim
-        in_out = list(zip(dims[:-1], dims[1:]))
+        in_out = list(itertools.pairwise(dims))
 
         def block(a: int, b: int) -> ConditionalResidualBlock1D:
             return ConditionalResidualBlock1D(a, b, cond_dim, kernel_size, n_groups)
