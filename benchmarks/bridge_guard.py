@@ -55,7 +55,8 @@ from services.robot.service import RobotServiceConfig
 from services.robot.service import run as run_robot
 
 KINDS = ("stale", "future", "foreign", "sequence", "limit", "gains", "step")
-RECOVER_S = 3.0  # after each phase: the guard's contest_s (1 s) and the 2 s window of the applied-rate meter
+# after each phase: the guard's contest_s (1 s) and the 2 s window of the applied-rate meter
+RECOVER_S = 3.0
 
 
 class Rig:

@@ -1,10 +1,10 @@
 """Policy inference latency on this machine beside the executed horizon's duration.
 
-Times one chunk (batch 1: a 224 x 224 left/right image pair and a 3-frame q_low history
--> H = 48 x 47-D) for the small CNN and the DINOv2 ViT-S/14 encoder (random weights: the
-cost does not depend on their values) with DDIM 16 and 8 steps, on the default U-Net
-(down_dims 64, 128, 256), and for reference with Diffusion Policy's 256, 512, 1024. The executed horizon is executed_steps / keypoint rate; the
-default configuration (the service's defaults) must finish inside it, or the robot would
+Times one chunk (batch 1: a 224 x 224 left/right image pair and a 3-frame q_low history -> H = 48 x
+47-D) for the small CNN and the DINOv2 ViT-S/14 encoder (random weights: the cost does not depend on
+their values) with DDIM 16 and 8 steps, on the default U-Net (down_dims 64, 128, 256), and for
+reference with Diffusion Policy's 256, 512, 1024. The executed horizon is executed_steps / keypoint
+rate; the default configuration (the service's defaults) must finish inside it, or the robot would
 run out of steps before the next chunk arrives.
 
 Run: ``python -m benchmarks.policy_latency``; the last line is JSON.

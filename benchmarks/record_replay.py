@@ -172,8 +172,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.rt_priority:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
-        # The replayer above the rest: equal SCHED_FIFO priorities do not preempt each other, and the
-        # recorder works in bursts of up to 50 ms.
+        # The replayer above the rest: equal SCHED_FIFO priorities do not preempt each other, and
+        # the recorder works in bursts of up to 50 ms.
         args.replay_arg += ["--rt-priority", str(min(99, args.rt_priority + 10))]
 
     rt_before = foreign_rt_processes()

@@ -398,8 +398,9 @@ def main() -> None:
             **phase(watcher, probe, recorded, log, t0, t1, before),
         }
         d = result["default"]
-        # "Stays active": no worse than the same stack without a replay (the recording phase), on this
-        # machine; a stack that is not active most of the time without a replay decides nothing (None).
+        # "Stays active": no worse than the same stack without a replay (the recording phase), on
+        # this machine; a stack that is not active most of the time without a replay decides nothing
+        # (None).
         base_frac = result["baseline"]["controller_active_fraction"]
         d["pass"] = (
             (

@@ -9,11 +9,11 @@ command, and the standby's tracker cost per tick (observe while the controller d
 step while engaged). Peer figure from the same run: the first-command step of a cold
 standby (no ``observe`` before the takeover).
 
-A motion is held when the standby ran the whole hold without a fault, the pelvis never
-went below the standby's fall height and stands above 0.7 m at the end (a stop
-mid-crouch starts at ~0.57 m). Last line: JSON with ``held`` (motions held / run), ``ticks_to_standby``,
-``min_height_m``, ``max_first_step_rad``, ``observe_ms_p99``, ``step_ms_p99``, the load
-average and the same figures per motion under ``runs``.
+A motion is held when the standby ran the whole hold without a fault, the pelvis never went below
+the standby's fall height and stands above 0.7 m at the end (a stop mid-crouch starts at ~0.57 m).
+Last line: JSON with ``held`` (motions held / run), ``ticks_to_standby``, ``min_height_m``,
+``max_first_step_rad``, ``observe_ms_p99``, ``step_ms_p99``, the load average and the same figures
+per motion under ``runs``.
 """
 
 from __future__ import annotations
@@ -44,7 +44,8 @@ def one(standby: Standby, name: str, stop_at_s: float, seconds: float, warm: boo
     )
     n1 = round(1.0 / DT_S)
     return {
-        # held: no fault for the whole hold, never below the standby's fall height, standing at the end
+        # held: no fault for the whole hold, never below the standby's fall height, standing at the
+        # end
         "held": h.fault is None
         and len(h.standby_cmds) == round(seconds / DT_S)
         and bool(h.height_m.min() > standby.cfg.fall_height_m and h.height_m[-1] > 0.7),

@@ -204,7 +204,8 @@ def up(
         profile: sim (all on one host, MuJoCo G1), robot (next to a real G1), gpu (policy host).
         run_dir: Run directory: supervisord socket, pidfile, logs, control token.
         robot_id: The robot's key prefix (default g1).
-        connect: Router endpoint the services connect to (gpu: the robot's router, e.g. tcp/10.0.0.2:7447).
+        connect: Router endpoint the services connect to (gpu: the robot's router, e.g.
+            tcp/10.0.0.2:7447).
         listen: Endpoint the router listens on.
         status_port: HTTP port of the status service.
         zenoh_client: Zenoh JSON5 profile of the services (deploy/zenoh/*.json5).
@@ -278,7 +279,8 @@ def logs(
     """Show a service's log.
 
     Args:
-        service: Program name (router, capture, retarget, robot, controller, recorder, policy, status, supervisord).
+        service: Program name (router, capture, retarget, robot, controller, recorder, policy,
+            status, supervisord).
         run_dir: Run directory given to `bifrost up`.
         lines: Lines from the end to show.
         follow: Keep printing new lines (Ctrl-C stops).
@@ -389,8 +391,8 @@ def safety_command(
     service of the stack.
 
     Returns:
-        ``confirmed``, ``confirm_ms`` (first send → confirming heartbeat), ``sent``,
-        ``heartbeats`` (seen after the first send), ``estop`` and ``damping`` (the last one's flags),
+        ``confirmed``, ``confirm_ms`` (first send → confirming heartbeat), ``sent``, ``heartbeats``
+        (seen after the first send), ``estop`` and ``damping`` (the last one's flags),
         ``controller_state`` (last seen, None if no controller heartbeat came), ``key``.
 
     Raises:
@@ -486,7 +488,8 @@ def estop(
     Exits non-zero unless the robot bridge's heartbeat confirms the latch within ``timeout_s``.
 
     Args:
-        bus: How to reach the bus (fields left at their defaults come from the run directory's settings).
+        bus: How to reach the bus (fields left at their defaults come from the run directory's
+            settings).
         run_dir: Run directory given to `bifrost up` (its bus settings are the defaults here).
         reason: Text for the logs and the status.
         timeout_s: How long to wait for the robot bridge's confirmation [s].
@@ -505,7 +508,8 @@ def rearm(
     Exits non-zero unless the robot bridge's heartbeat confirms the clear within ``timeout_s``.
 
     Args:
-        bus: How to reach the bus (fields left at their defaults come from the run directory's settings).
+        bus: How to reach the bus (fields left at their defaults come from the run directory's
+            settings).
         run_dir: Run directory given to `bifrost up` (its bus settings are the defaults here).
         reason: Text for the logs and the status.
         timeout_s: How long to wait for the robot bridge's confirmation [s].

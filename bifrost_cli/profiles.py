@@ -80,7 +80,8 @@ PROGRAMS: dict[str, Program] = {
     for p in (
         # SCHED_FIFO priorities of the control path (controller > robot bridge > router > SKR): on a
         # loaded 2-core host the 50 Hz tick misses its 2 ms jitter budget without them
-        # (benchmarks/controller_timing.py). Without the privilege a service warns and runs normally.
+        # (benchmarks/controller_timing.py). Without the privilege a service warns and runs
+        # normally.
         Program(
             "router",
             "common.router",

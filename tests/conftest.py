@@ -1,9 +1,9 @@
 """Shared fixtures: a real Zenoh router on a free loopback port, multicast scouting off
 (from :mod:`benchmarks.harness`, with the rest of what tests and benchmarks share).
 
-Teardown safety net: child processes a test body started and left
-running after its teardown are killed and the test errors; at the end of the session, threads that did not stop are
-named and the run exits anyway instead of hanging in the interpreter's thread join.
+Teardown safety net: child processes a test body started and left running after its teardown are
+killed and the test errors; at the end of the session, threads that did not stop are named and the
+run exits anyway instead of hanging in the interpreter's thread join.
 """
 
 from __future__ import annotations

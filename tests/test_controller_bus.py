@@ -116,10 +116,10 @@ def test_bus_in_the_loop_sigstop_and_garbage(bus_config, tmp_path):
     rejected = summary["rejected_references"]
     assert rejected.get("NonFiniteError") == 1 and rejected.get("ShapeError") == 1
     assert rejected.get("DecodeError") == 1
-    # The garbage never reached the tracker: no non-finite fault, no fall, until the retarget stopped.
-    # (After its SIGCONT at teardown the retarget may still publish a few references from its
-    # backlog before it exits: the last fresh reference that counts is the one before the SIGSTOP,
-    # or in flight at it.)
+    # The garbage never reached the tracker: no non-finite fault, no fall, until the retarget
+    # stopped. (After its SIGCONT at teardown the retarget may still publish a few references from
+    # its backlog before it exits: the last fresh reference that counts is the one before the
+    # SIGSTOP, or in flight at it.)
     k_last_ref = max(
         i for i, t in enumerate(ticks) if t["ref_age_ticks"] == 0 and t["t"] < t_stop + 0.2
     )

@@ -119,7 +119,8 @@ def test_service_publishes_decoded_scheduled_chunks(bus_config, fk):
     assert 1 <= n <= 48 and chunk.pos_m.shape == (n, 5, 3) and chunk.quat.shape == (n, 5, 4)
     assert chunk.gripper_width_m.shape == (n, 2)
     dt = 1e9 / 30
-    # Step stamps: due times t_obs + (h+1) dt, sent 50 ms early (robot action latency); past ones dropped.
+    # Step stamps: due times t_obs + (h+1) dt, sent 50 ms early (robot action latency); past ones
+    # dropped.
     h = np.round((chunk.step_stamps_ns - chunk.stamp_ns + 50_000_000) / dt) - 1
     assert np.all(np.diff(h) == 1) and h[-1] == 47
     assert np.allclose(chunk.step_stamps_ns, chunk.stamp_ns + (h + 1) * dt - 50_000_000, atol=2)

@@ -229,7 +229,8 @@ def test_deployment_bounds_wild_chunk_steps_and_holds_flagged_solves(deployment,
         assert wait_for(
             lambda: refs.received >= h_steps - 2 and now_ns() > stamps[-1] + 200_000_000
         )
-        # One reference per step on the step's stamp (a step that fell due with a later one is dropped).
+        # One reference per step on the step's stamp (a step that fell due with a later one is
+        # dropped).
         assert set(r.stamp_ns for r in got) <= set(stamps) and len(got) >= h_steps - 2
         assert all(r.ok for r in got), "no flagged solve is published"
         tcp = np.array(

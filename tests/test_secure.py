@@ -153,7 +153,8 @@ MAY_PUBLISH: dict[str, set[str]] = {
 SERVICES = sorted(
     {k.split("/")[1] for keys in MAY_PUBLISH.values() for k in keys if k.startswith("heartbeat/")}
 )
-#: Every key a sender tries: each topic of the table (every service's heartbeat) and the recorder's control key.
+#: Every key a sender tries: each topic of the table (every service's heartbeat) and the recorder's
+#: control key.
 PROBES = sorted(
     {t.suffix.format(side="left", service=s) for t in TOPICS for s in SERVICES}
     | {"recorder/control"}

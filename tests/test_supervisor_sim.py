@@ -95,7 +95,8 @@ def test_sim_profile_all_up_then_kill9_each(sim):
     print("\n" + format_status(body))
 
     figures = {}
-    # Input providers first (their loss must put the controller in a safe state), the controller last.
+    # Input providers first (their loss must put the controller in a safe state), the controller
+    # last.
     for name in ("capture", "retarget", "recorder", "robot", "controller"):
         poll(url, lambda b, name=name: b["services"][name]["ok"], 15)
         pid = {p["name"]: p["pid"] for p in sim.processes()}[name]

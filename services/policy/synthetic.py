@@ -19,7 +19,8 @@ from services.policy.store import StoreWriter
 
 __all__ = ["blob_image", "write_synthetic_store"]
 
-# Keypoint rest positions in the pelvis frame [m]: pelvis, left foot, right foot, left TCP, right TCP.
+# Keypoint rest positions in the pelvis frame [m]: pelvis, left foot, right foot, left TCP, right
+# TCP.
 REST_M = np.array(
     [[0, 0, 0], [0, 0.1, -0.75], [0, -0.1, -0.75], [0.3, 0.2, 0.1], [0.3, -0.2, 0.1]], float
 )

@@ -356,7 +356,8 @@ class SkrRetargeter(Retargeter):
             for w, n in ((cfg.stage1, cfg.max_iters[0]), (cfg.stage2, cfg.max_iters[1]))
         )
         self._lam = cfg.reg_weight
-        # Constant part of the normal matrix: λ_q + damping on every DoF, + posture on the upper body.
+        # Constant part of the normal matrix: λ_q + damping on every DoF, + posture on the upper
+        # body.
         diag = np.full(NV, cfg.reg_weight + cfg.damping)
         posture = np.zeros(NV)
         posture[18:21] = cfg.posture_weight[0]

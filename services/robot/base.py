@@ -30,7 +30,8 @@ _ROBOTS: Registry[Robot] = Registry(("robot backend", "backends"), _load_builtin
 #: Class decorator: make a backend constructible as ``make_robot(name, ...)``.
 register_robot = _ROBOTS.register
 available_robots = _ROBOTS.available
-#: Build the backend registered as ``name`` (``"mujoco"``, ``"unitree"``); ConfigError lists the valid ones.
+#: Build the backend registered as ``name`` (``"mujoco"``, ``"unitree"``); ConfigError lists the
+#: valid ones.
 make_robot = _ROBOTS.make
 
 

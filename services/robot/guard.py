@@ -4,12 +4,11 @@
 is counted) or returns the command to apply, clamped:
 
 - **rejected**, checked in this order, the first failing reason counted:
-  ``estop`` (an e-stop is latched), ``foreign`` (``source`` is not
-  ``controller_source``), ``stale`` (``now − stamp_ns > max_age_s``), ``future``
-  (``stamp_ns − now > max_future_s``), ``sequence`` (``seq`` not greater than the last
-  accepted one; a controller that restarts at seq 1 is taken only once no fresh command
-  of ``controller_source`` arrived for ``seq_reset_s``), ``contested`` (within ``contest_s`` of a ``sequence``
-  rejection, every command of ``controller_source`` is refused);
+  ``estop`` (an e-stop is latched), ``foreign`` (``source`` is not ``controller_source``), ``stale``
+  (``now − stamp_ns > max_age_s``), ``future`` (``stamp_ns − now > max_future_s``), ``sequence``
+  (``seq`` not greater than the last accepted one; a controller that restarts at seq 1 is taken only
+  once no fresh command of ``controller_source`` arrived for ``seq_reset_s``), ``contested`` (within
+  ``contest_s`` of a ``sequence`` rejection, every command of ``controller_source`` is refused);
 - **clamped**, counted by kind: ``q_limit`` (q_des into ``[POS_LOWER, POS_UPPER]``),
   ``kp``/``kd`` (capped per joint at ``kp_max``/``kd_max``), ``step`` (every
   ``|q_des − q_prev| ≤ max_step_rad``, q_prev the previously applied q_des, or the

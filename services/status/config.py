@@ -45,9 +45,9 @@ class StatusConfig:
             guard counters and the e-stop, standby and damping flags).
         controller_service: Name of the controller's service (its heartbeat state is its
             safety mode).
-        publisher_window_s: Window over which the senders of the control and keypoint keys are compared: more
-            than one ``source``, or one source whose ``seq`` drops back twice, within it is a
-            second publisher [s].
+        publisher_window_s: Window over which the senders of the control and keypoint keys are
+            compared: more than one ``source``, or one source whose ``seq`` drops back twice, within
+            it is a second publisher [s].
         guard_window_s: Guard rejections of the robot bridge within this window make the
             robot not ok [s].
     """
