@@ -318,17 +318,19 @@ def main() -> None:
         ticks = rig.ticks()
     robot = rig.out.get("robot", {})
     print(
-        f"live controller alone ({a.clean_s:.0f} s, {a.motion}): max |dq_des| between consecutive active commands "
-        f"{steps.max():.4f} rad (p99 {np.percentile(steps, 99):.4f}, n={steps.size}); guard "
-        f"{phases['clean']['guard']}; applied {phases['clean']['command_hz']:.1f} Hz; modes "
-        f"{modes(ticks, t0, t1)}; lowest pelvis {rig.min_z(t0, t1):.3f} m"
+        f"live controller alone ({a.clean_s:.0f} s, {a.motion}): max |dq_des| between consecutive"
+        f" active commands {steps.max():.4f} rad (p99 {np.percentile(steps, 99):.4f},"
+        f" n={steps.size}); guard {phases['clean']['guard']}; applied"
+        f" {phases['clean']['command_hz']:.1f} Hz; modes {modes(ticks, t0, t1)}; lowest pelvis"
+        f" {rig.min_z(t0, t1):.3f} m"
     )
     for kind in KINDS:
         ph = phases[kind]
         print(
-            f"{kind:9s} sent {ph['sent']:3d}  guard {ph['guard']}  applied {ph['command_hz']:.1f} Hz  "
-            f"modes {modes(ticks, *ph['t'])}  lowest pelvis {rig.min_z(ph['t'][0], ph['t_after'][1]):.3f} m  "
-            f"live controller applied again {RECOVER_S:.1f} s after: {ph['recovered']}"
+            f"{kind:9s} sent {ph['sent']:3d}  guard {ph['guard']}  applied {ph['command_hz']:.1f}"
+            f" Hz  modes {modes(ticks, *ph['t'])}  lowest pelvis"
+            f" {rig.min_z(ph['t'][0], ph['t_after'][1]):.3f} m  live controller applied again"
+            f" {RECOVER_S:.1f} s after: {ph['recovered']}"
         )
     lat = np.array(latencies)
     print(

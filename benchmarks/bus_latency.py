@@ -121,7 +121,8 @@ def main() -> None:
         )
     if beat is not None:
         print(
-            f"service errors {beat.errors}  solve p50 {beat.latencies_ms.get('solve_p50', 0):.2f} ms"
+            f"service errors {beat.errors}  solve p50"
+            f" {beat.latencies_ms.get('solve_p50', 0):.2f} ms"
         )
     print(
         json.dumps(

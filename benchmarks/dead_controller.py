@@ -157,10 +157,11 @@ def fault_case(
         "fell": mon.min_z(t0, t_end) < FALL_M,
     }
     print(
-        f"  {how:8s} takeover {row['takeover_ms'] and round(row['takeover_ms'], 1)} ms "
-        f"({row['takeover_ticks']} ticks), standby seen for {row['standby_seen_s']} s, controller driving again "
-        f"after {row['controller_back_s']} s, lowest pelvis {row['min_pelvis_standby_m']} m until then and "
-        f"{row['min_pelvis_after_m']} m in the {after_s:.0f} s after, fell {row['fell']}",
+        f"  {how:8s} takeover {row['takeover_ms'] and round(row['takeover_ms'], 1)} ms"
+        f" ({row['takeover_ticks']} ticks), standby seen for {row['standby_seen_s']} s, controller"
+        f" driving again after {row['controller_back_s']} s, lowest pelvis"
+        f" {row['min_pelvis_standby_m']} m until then and {row['min_pelvis_after_m']} m in the"
+        f" {after_s:.0f} s after, fell {row['fell']}",
         flush=True,
     )
     return row
@@ -208,9 +209,10 @@ def no_standby_case(tmp: Path, run_s: float) -> dict:
                 "min_pelvis_m": round(mon.min_z(t0, time.monotonic()), 3),
             }
             print(
-                f"  no standby: bridge damping {row['damping_after_s']} s after the controller stopped "
-                f"(heartbeat-resolved; command timeout after {row['takeover_ms'] and round(row['takeover_ms'], 1)} ms, "
-                f"standby fault {row['standby_fault']!r}), lowest pelvis {row['min_pelvis_m']} m",
+                f"  no standby: bridge damping {row['damping_after_s']} s after the controller"
+                " stopped (heartbeat-resolved; command timeout after"
+                f" {row['takeover_ms'] and round(row['takeover_ms'], 1)} ms, standby fault"
+                f" {row['standby_fault']!r}), lowest pelvis {row['min_pelvis_m']} m",
                 flush=True,
             )
             return row

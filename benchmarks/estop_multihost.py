@@ -160,9 +160,10 @@ def client(endpoint: str, controller_pid: int, n_estops: int) -> dict:
         lat = np.array(latencies)
         bound_ms = 2e3 / STATE_RATE_HZ
         print(
-            f"e-stops with the controller SIGSTOPped (standby engaged first: {standby is not None}): "
-            f"latency stamp -> damping applied p50 {np.median(lat):.2f} ms, max {lat.max():.2f} ms, "
-            f"{int((lat <= bound_ms).sum())}/{lat.size} within 2 state periods ({bound_ms:.0f} ms)",
+            "e-stops with the controller SIGSTOPped (standby engaged first:"
+            f" {standby is not None}): latency stamp -> damping applied p50 {np.median(lat):.2f}"
+            f" ms, max {lat.max():.2f} ms, {int((lat <= bound_ms).sum())}/{lat.size} within 2 state"
+            f" periods ({bound_ms:.0f} ms)",
             flush=True,
         )
 
@@ -200,9 +201,11 @@ def client(endpoint: str, controller_pid: int, n_estops: int) -> dict:
             "pelvis_after_rearm_m_last": float(z_after[-1]) if z_after.size else None,
         }
         print(
-            f"controller after SIGCONT latched in damping: {row['controller_latched_after_sigcont']}; after "
-            f"`bifrost rearm`: {' -> '.join(seq)}, active after {row['rearm_to_active_s']} s; pelvis hanging "
-            f"{row['pelvis_hanging_m']:.3f} m, after the ramp {row['pelvis_after_rearm_m_last']:.3f} m",
+            "controller after SIGCONT latched in damping:"
+            f" {row['controller_latched_after_sigcont']}; after `bifrost rearm`:"
+            f" {' -> '.join(seq)}, active after {row['rearm_to_active_s']} s; pelvis hanging"
+            f" {row['pelvis_hanging_m']:.3f} m, after the ramp"
+            f" {row['pelvis_after_rearm_m_last']:.3f} m",
             flush=True,
         )
         return row

@@ -59,7 +59,8 @@ def main() -> None:
         for steps in (16, 8):
             res[f"{tag}_ddim{steps}_ms"] = round(time_policy(enc, steps, args.repeats), 1)
             print(
-                f"{enc:>14} DDIM {steps:2d}: {res[f'{tag}_ddim{steps}_ms']:8.1f} ms (median of {args.repeats})"
+                f"{enc:>14} DDIM {steps:2d}: {res[f'{tag}_ddim{steps}_ms']:8.1f} ms (median of"
+                f" {args.repeats})"
             )
     for enc, tag in (("cnn", "cnn"), ("dinov2_vits14", "dinov2s")):
         key = f"{tag}_ddim16_unet1024_ms"

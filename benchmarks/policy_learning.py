@@ -43,12 +43,14 @@ def main() -> None:
         )
     res["wall_s"] = round(time.monotonic() - t0, 1)
     print(
-        f"denoising loss {res['loss_first']:.4f} -> {res['loss_final']:.5f} ({res['loss_drop_ratio']:.1f}x)"
+        f"denoising loss {res['loss_first']:.4f} -> {res['loss_final']:.5f}"
+        f" ({res['loss_drop_ratio']:.1f}x)"
     )
     print(
-        f"held-out translation error: policy {res['policy_err_m'] * 1e3:.2f} mm, "
-        f"mean-action baseline {res['mean_baseline_err_m'] * 1e3:.2f} mm "
-        f"(left TCP: {res['policy_left_tcp_err_m'] * 1e3:.2f} vs {res['mean_baseline_left_tcp_err_m'] * 1e3:.2f} mm)"
+        f"held-out translation error: policy {res['policy_err_m'] * 1e3:.2f} mm, mean-action"
+        f" baseline {res['mean_baseline_err_m'] * 1e3:.2f} mm (left TCP:"
+        f" {res['policy_left_tcp_err_m'] * 1e3:.2f} vs"
+        f" {res['mean_baseline_left_tcp_err_m'] * 1e3:.2f} mm)"
     )
     print(json.dumps(res))
 

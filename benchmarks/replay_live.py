@@ -445,22 +445,25 @@ def main() -> None:
         shutil.rmtree(tmp, ignore_errors=True)
     d = result["default"]
     print(
-        f"baseline (recording, no replay): controller active {result['baseline']['controller_active_fraction']:.1%} "
-        f"{result['baseline']['controller_modes']}; status {result['baseline']['status']}"
+        "baseline (recording, no replay): controller active"
+        f" {result['baseline']['controller_active_fraction']:.1%}"
+        f" {result['baseline']['controller_modes']}; status {result['baseline']['status']}"
     )
     print(
-        f"default replay: {d['published']} published, skipped {d['skipped_by_topic']}; recorded control samples "
-        f"delivered {d['recorded_delivered']}; recorded keypoints delivered {d['recorded_keypoints_delivered']} "
-        f"(up to {d['keypoint_age_at_end_s']} s old); bridge counters {d['bridge_counter_rise']}; controller "
-        f"active {d['controller_active_fraction']:.1%} {d['controller_modes']}; live rates {d['live_hz']} Hz; "
-        f"pelvis min {d['pelvis_z_min_m']} m; status {d['status']}"
+        f"default replay: {d['published']} published, skipped {d['skipped_by_topic']}; recorded"
+        f" control samples delivered {d['recorded_delivered']}; recorded keypoints delivered"
+        f" {d['recorded_keypoints_delivered']} (up to {d['keypoint_age_at_end_s']} s old); bridge"
+        f" counters {d['bridge_counter_rise']}; controller active"
+        f" {d['controller_active_fraction']:.1%} {d['controller_modes']}; live rates {d['live_hz']}"
+        f" Hz; pelvis min {d['pelvis_z_min_m']} m; status {d['status']}"
     )
     if "forced" in result:
         f = result["forced"]
         print(
-            f"forced replay: {f['commands_delivered_vs_rejected']} (guard present: {f['guard_present']}); "
-            f"bridge counters {f['bridge_counter_rise']}; controller active {f['controller_active_fraction']:.1%} "
-            f"{f['controller_modes']}; pelvis min {f['pelvis_z_min_m']} m; status {f['status']}"
+            f"forced replay: {f['commands_delivered_vs_rejected']} (guard present:"
+            f" {f['guard_present']}); bridge counters {f['bridge_counter_rise']}; controller active"
+            f" {f['controller_active_fraction']:.1%} {f['controller_modes']}; pelvis min"
+            f" {f['pelvis_z_min_m']} m; status {f['status']}"
         )
     print(json.dumps(result), flush=True)
 

@@ -380,15 +380,17 @@ def stress(
                                 start_timeout_s,
                             ):
                                 log(
-                                    f"{service}: feeder {feeder} sent no heartbeat within {start_timeout_s:.0f} s"
+                                    f"{service}: feeder {feeder} sent no heartbeat within"
+                                    f" {start_timeout_s:.0f} s"
                                 )
                     cycle = one_cycle(
                         stack, service, i % 2 == 0, stop_s, start_timeout_s, kill_after_s
                     )
                     result.cycles.append(cycle)
                     log(
-                        f"{service} {i + 1}/{cycles}{' after SIGSTOP' if cycle.stopped else ''}: "
-                        f"exit {cycle.exit_s:.3f} s, status {cycle.rc}{'; ' + cycle.problem if cycle.problem else ''}"
+                        f"{service} {i + 1}/{cycles}{' after SIGSTOP' if cycle.stopped else ''}:"
+                        f" exit {cycle.exit_s:.3f} s, status"
+                        f" {cycle.rc}{'; ' + cycle.problem if cycle.problem else ''}"
                     )
             finally:
                 stack.close()

@@ -84,8 +84,8 @@ def main() -> None:
     skr = evaluate(SkrRetargeter(SkrConfig(max_iters=(30, 100)), kin), truths, kin)
     base = evaluate(GmrRetargeter(GmrConfig(max_iter=100), kin), truths[:N_BASELINE], kin)
     print(
-        f"{N_FRAMES} random stances (pelvis height {heights.min():.2f}-{heights.max():.2f} m), cold start each; "
-        f"baseline on the first {N_BASELINE}"
+        f"{N_FRAMES} random stances (pelvis height {heights.min():.2f}-{heights.max():.2f} m), cold"
+        f" start each; baseline on the first {N_BASELINE}"
     )
     print(
         f"{'retargeter':<20}{'n':>6}{'pelvis mm':>11}{'feet mm':>9}{'TCP mm':>9}{'TCP deg':>9}"

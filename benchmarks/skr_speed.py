@@ -89,8 +89,8 @@ def main() -> None:
     input_step = float(np.abs(np.diff(traj[:, 7:], axis=0)).max())
     print(f"{N_FRAMES} frames at 90 Hz, warm start, one thread, first {WARMUP} frames not timed")
     print(
-        f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores (other processes inflate wall time; "
-        "CPU time of this thread shown too)"
+        f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores (other processes inflate"
+        " wall time; CPU time of this thread shown too)"
     )
     print(
         f"{'retargeter':<22}{'median ms':>10}{'p99 ms':>9}{'max ms':>9}{'cpu med':>9}{'cpu p99':>9}{'iters':>7}"
@@ -105,8 +105,8 @@ def main() -> None:
     k5, k7, base = rows["SKR K5"], rows["SKR K7"], rows["GMR-style (mink) K5"]
     speedup = base["median_ms"] / k5["median_ms"]
     print(
-        f"baseline / SKR K5 median: {speedup:.1f}x (needs >= 3x); input's own max joint step {input_step:.3f} rad, "
-        f"bound {MAX_JOINT_STEP_RAD} rad"
+        f"baseline / SKR K5 median: {speedup:.1f}x (needs >= 3x); input's own max joint step"
+        f" {input_step:.3f} rad, bound {MAX_JOINT_STEP_RAD} rad"
     )
     checks = {
         "k5_median": k5["median_ms"] <= 0.5,

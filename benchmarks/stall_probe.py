@@ -156,9 +156,9 @@ def main() -> None:
         time.sleep(args.duration_s)
     ms = (sp.stalls[:, 1] - sp.stalls[:, 0]) * 1e-6
     print(
-        f"{len(ms)} stalls over {args.threshold_ms} ms in {args.duration_s:.0f} s on "
-        f"{len(os.sched_getaffinity(0))} CPUs (SCHED_FIFO 99: {sp.rt}); longest {ms.max() if len(ms) else 0:.2f} ms; "
-        f"{(ms > 5).sum()} over 5 ms",
+        f"{len(ms)} stalls over {args.threshold_ms} ms in {args.duration_s:.0f} s on"
+        f" {len(os.sched_getaffinity(0))} CPUs (SCHED_FIFO 99: {sp.rt}); longest"
+        f" {ms.max() if len(ms) else 0:.2f} ms; {(ms > 5).sum()} over 5 ms",
         flush=True,
     )
     print(

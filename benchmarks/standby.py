@@ -76,10 +76,11 @@ def main() -> None:
         r["cold_first_step_rad"] = one(standby, name, stop_at_s, 0.1, warm=False)["first_step_rad"]
         runs[name] = r
         print(
-            f"{name:7s} stop {stop_at_s:.1f} s: held {r['held']} ticks {r['ticks_to_standby']} "
-            f"min h {r['min_height_m']:.3f} m (1st s {r['min_height_handover_m']:.3f}) tilt {r['max_tilt_rad']:.3f} "
-            f"first step {r['first_step_rad']:.3f} rad (cold {r['cold_first_step_rad']:.3f}) "
-            f"observe p99 {r['observe_ms_p99']:.2f} ms step p99 {r['step_ms_p99']:.2f} ms",
+            f"{name:7s} stop {stop_at_s:.1f} s: held {r['held']} ticks {r['ticks_to_standby']} min"
+            f" h {r['min_height_m']:.3f} m (1st s {r['min_height_handover_m']:.3f}) tilt"
+            f" {r['max_tilt_rad']:.3f} first step {r['first_step_rad']:.3f} rad (cold"
+            f" {r['cold_first_step_rad']:.3f}) observe p99 {r['observe_ms_p99']:.2f} ms step p99"
+            f" {r['step_ms_p99']:.2f} ms",
             flush=True,
         )
     out = {

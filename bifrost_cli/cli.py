@@ -142,11 +142,11 @@ def format_status(body: dict) -> str:
         guard = robot["guard"]
         recent = ", ".join(f"{k}={v}" for k, v in sorted(guard["recent_by_reason"].items()))
         lines.append(
-            f"safety: controller {robot['controller_state'] or '-'}, "
-            f"e-stop {'LATCHED (' + ', '.join(robot['estop_by']) + ')' if robot['estop'] else 'clear'}, "
-            f"standby {'DRIVING' if robot['standby'] else 'idle'}, "
-            f"bridge damping {'ON' if robot['damping'] else 'off'}, "
-            f"guard rejected {guard['rejected']} ({guard['recent_rejected']} in the last {guard['window_s']:g} s"
+            f"safety: controller {robot['controller_state'] or '-'}, e-stop"
+            f" {'LATCHED (' + ', '.join(robot['estop_by']) + ')' if robot['estop'] else 'clear'},"
+            f" standby {'DRIVING' if robot['standby'] else 'idle'}, bridge damping"
+            f" {'ON' if robot['damping'] else 'off'}, guard rejected {guard['rejected']}"
+            f" ({guard['recent_rejected']} in the last {guard['window_s']:g} s"
             + (f": {recent}" if recent else "")
             + f"), clamped {guard['clamped']}"
             + "".join(f"; {note}" for note in robot["notes"])
@@ -461,9 +461,10 @@ def _safety(
     if not out["confirmed"]:
         if out["heartbeats"]:
             raise SystemExit(
-                f"bifrost {action}: sent {out['sent']}x on {out['key']}, but the robot bridge did not "
-                f"confirm within {timeout_s:g} s: its {out['heartbeats']} heartbeat(s) on {hb_key} "
-                f"still say estop={out['estop']} (does this bridge handle safety commands?)"
+                f"bifrost {action}: sent {out['sent']}x on {out['key']}, but the robot bridge did"
+                f" not confirm within {timeout_s:g} s: its {out['heartbeats']} heartbeat(s) on"
+                f" {hb_key} still say estop={out['estop']} (does this bridge handle safety"
+                " commands?)"
             )
         raise SystemExit(
             f"bifrost {action}: sent {out['sent']}x on {out['key']}, but no robot bridge confirmed "
@@ -473,7 +474,8 @@ def _safety(
     ctrl = f"; controller {out['controller_state']}" if out["controller_state"] else ""
     damping = {True: "; bridge damping", False: "; bridge not damping"}.get(out["damping"], "")
     print(
-        f"robot {cfg.robot_id}: {what} (robot bridge confirmed after {out['confirm_ms']:.0f} ms){damping}{ctrl}"
+        f"robot {cfg.robot_id}: {what} (robot bridge confirmed after {out['confirm_ms']:.0f}"
+        f" ms){damping}{ctrl}"
     )
 
 

@@ -164,8 +164,8 @@ def up(
     out = subprocess.run(cmd, env=env, cwd=root, capture_output=True, text=True, timeout=timeout_s)
     if out.returncode != 0:
         raise SupervisorError(
-            f"supervisord did not start (exit {out.returncode}): {out.stderr.strip() or out.stdout.strip()}"
-            f"; see {run.logs / 'supervisord.log'}"
+            f"supervisord did not start (exit {out.returncode}):"
+            f" {out.stderr.strip() or out.stdout.strip()}; see {run.logs / 'supervisord.log'}"
         )
     deadline = time.monotonic() + timeout_s
     while True:

@@ -142,8 +142,9 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
         return zenoh.open(zenoh_config(cfg))
     except zenoh.ZError as err:
         raise ConfigError(
-            f"cannot open a Zenoh {cfg.mode} session (connect={list(cfg.connect)}, listen={list(cfg.listen)}): "
-            f"{err}; is the router running (`python -m common.router`)?"
+            f"cannot open a Zenoh {cfg.mode} session (connect={list(cfg.connect)},"
+            f" listen={list(cfg.listen)}): {err}; is the router running (`python -m"
+            " common.router`)?"
         ) from None
 
 
@@ -447,7 +448,8 @@ class Bus:
                 pass
         if stuck:
             print(
-                f"{self.service}: callbacks of {', '.join(stuck)} still running {timeout_s:.1f} s into close",
+                f"{self.service}: callbacks of {', '.join(stuck)} still running {timeout_s:.1f} s"
+                " into close",
                 file=sys.stderr,
                 flush=True,
             )

@@ -59,7 +59,8 @@ class G1Kinematics:
             if not model.existFrame(parent_name):
                 available = ", ".join(f.name for f in model.frames)
                 raise FrameError(
-                    f"keypoint {kp.value!r}: frame {parent_name!r} does not exist; available: {available}"
+                    f"keypoint {kp.value!r}: frame {parent_name!r} does not exist; available:"
+                    f" {available}"
                 )
             parent = model.frames[model.getFrameId(parent_name)]
             offset = pin.SE3(np.eye(3), frames.offset(kp))

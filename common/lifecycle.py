@@ -147,8 +147,8 @@ def bounded_exit(join_timeout_s: float = 1.0) -> Iterator[None]:
     stuck = join_threads(join_timeout_s)
     if stuck:
         print(
-            f"{os.path.basename(sys.argv[0])}: threads {', '.join(stuck)} still running {join_timeout_s:.1f} s "
-            f"after the service stopped; exiting with {code}",
+            f"{os.path.basename(sys.argv[0])}: threads {', '.join(stuck)} still running"
+            f" {join_timeout_s:.1f} s after the service stopped; exiting with {code}",
             file=sys.stderr,
             flush=True,
         )

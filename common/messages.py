@@ -123,7 +123,8 @@ class Message:
             bad &= mask
         if np.any(bad):
             raise QuaternionError(
-                f"{self.SCHEMA}.{name} has non-unit quaternions (norms {np.round(norms[bad], 4).tolist()})"
+                f"{self.SCHEMA}.{name} has non-unit quaternions (norms"
+                f" {np.round(norms[bad], 4).tolist()})"
             )
 
     def quat_mask(self, name: str) -> np.ndarray | None:

@@ -115,11 +115,13 @@ def _print_summary(s: dict) -> None:
         print(f"  {topic.ljust(width)}  {n:7d}  {'' if rate is None else f'{rate:6.1f} Hz'}")
     err = s["mean_joint_error_rad"]
     print(
-        f"controller mean joint tracking error (active): {'n/a' if err is None else f'{err:.3f} rad'}"
+        "controller mean joint tracking error (active):"
+        f" {'n/a' if err is None else f'{err:.3f} rad'}"
     )
     z = s["min_pelvis_height_m"]
     print(
-        f"robot stayed up: {'yes' if s['stayed_up'] else 'NO'} (lowest pelvis {'n/a' if z is None else f'{z:.2f} m'})"
+        f"robot stayed up: {'yes' if s['stayed_up'] else 'NO'} (lowest pelvis"
+        f" {'n/a' if z is None else f'{z:.2f} m'})"
     )
     for path in s["paths"]:
         print(f"\nreplay it onto the bus with:  .venv/bin/bifrost replay {path}")
@@ -142,7 +144,8 @@ def main(cfg: DemoConfig) -> int:
                 file=sys.stderr,
             )
             print(
-                f"services did not all come up within {cfg.up_timeout_s:.0f} s; logs: {RunDir.at(cfg.run_dir).logs}",
+                f"services did not all come up within {cfg.up_timeout_s:.0f} s; logs:"
+                f" {RunDir.at(cfg.run_dir).logs}",
                 file=sys.stderr,
             )
             return 1

@@ -87,7 +87,8 @@ def pytest_unconfigure(config):
     stuck = join_threads(10.0)
     if stuck:
         print(
-            f"\nconftest: threads still running at the end of the session: {', '.join(stuck)}; exiting",
+            f"\nconftest: threads still running at the end of the session: {', '.join(stuck)};"
+            " exiting",
             file=sys.stderr,
             flush=True,
         )

@@ -223,8 +223,8 @@ def test_capture_sim_and_retarget_into_recorder(bus_config, router_endpoint, tmp
             assert seqs[0] == 1 and seqs[-1] == counts[key], f"{key}: publisher sent {counts[key]}"
     assert counts[KEYPOINTS.key("test")] > 0  # rates are benchmarks' business, not a test's
     print(
-        f"\nacceptance {duration:.0f} s, every message in the file, in order, byte-identical, no seq gaps: "
-        + ", ".join(f"{k.split('/test/')[1]}={len(rec.by_topic(k))}" for k in keys)
+        f"\nacceptance {duration:.0f} s, every message in the file, in order, byte-identical, no"
+        " seq gaps: " + ", ".join(f"{k.split('/test/')[1]}={len(rec.by_topic(k))}" for k in keys)
     )
     for m in rec.by_topic(WRIST_CAMERA.key("test", side="right"))[:3]:
         assert decode(m.data).side == "right"

@@ -72,7 +72,8 @@ def test_timecode_round_trip_and_camera_latency():
         frames.append((int((t_cap + true_latency) * 1e9), cv2.imdecode(jpg, cv2.IMREAD_COLOR)))
     est, n = estimate_camera_latency(frames, refresh)
     print(
-        f"camera latency {est * 1e3:.2f} ms (true {true_latency * 1e3:.1f} ms), {n}/60 frames decoded"
+        f"camera latency {est * 1e3:.2f} ms (true {true_latency * 1e3:.1f} ms), {n}/60 frames"
+        " decoded"
     )
     assert n >= 50
     assert abs(est - true_latency) <= 0.005, est

@@ -214,10 +214,11 @@ def test_cut_and_restore_link(hosts, tmp_path):
         # Whether the controller ramps back to active is its safety policy's call (a fall or
         # a hold longer than its timeout latches damping); the bus and every process recover.
         print(
-            f"\ncut → controller {controller['state']}, stale inputs named after {t_held - t_cut:.2f} s "
-            f"(controller {controller['stale_inputs']}, retarget {body_cut['services']['retarget']['stale_inputs']}); "
-            f"restore → inputs fresh again after {t_back - t_restore:.2f} s, no restarts, "
-            f"controller now {body['services']['controller']['state']}"
+            f"\ncut → controller {controller['state']}, stale inputs named after"
+            f" {t_held - t_cut:.2f} s (controller {controller['stale_inputs']}, retarget"
+            f" {body_cut['services']['retarget']['stale_inputs']}); restore → inputs fresh again"
+            f" after {t_back - t_restore:.2f} s, no restarts, controller now"
+            f" {body['services']['controller']['state']}"
         )
     finally:
         stop_processes([capture])

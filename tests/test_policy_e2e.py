@@ -227,7 +227,8 @@ def test_policy_drives_sim_through_skr_and_controller_then_refuses_stale(bus_con
     try:
         # 1. The cameras render the simulated robot and the policy publishes chunks.
         assert obs.wait(lambda: len(obs.chunks) >= 3 or chain.dead(), START_S), (
-            f"no chunks: policy {getattr(obs.last_beat('policy'), 'last_error', None)!r}\n{chain.logs()}"
+            "no chunks: policy"
+            f" {getattr(obs.last_beat('policy'), 'last_error', None)!r}\n{chain.logs()}"
         )
         assert not chain.dead(), chain.logs()
         assert obs.frames, "no camera frames"
@@ -255,8 +256,9 @@ def test_policy_drives_sim_through_skr_and_controller_then_refuses_stale(bus_con
             )
 
         assert obs.wait(controller_engaged, 30.0), (
-            f"controller: {[(b.state, b.info.get('references')) for b in obs.beats.get('controller', [])][-5:]}\n"
-            f"retarget: {getattr(obs.last_beat('retarget'), 'last_error', None)!r}\n{chain.logs()}"
+            "controller:"
+            f" {[(b.state, b.info.get('references')) for b in obs.beats.get('controller', [])][-5:]}\nretarget:"
+            f" {getattr(obs.last_beat('retarget'), 'last_error', None)!r}\n{chain.logs()}"
         )
         with obs.lock:
             matched, total = step_stamp_match(obs)

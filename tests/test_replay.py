@@ -586,7 +586,8 @@ def test_replay_onto_a_live_robot_bridge(bus_config, tmp_path):
             )
             if "guard_rejected" not in forced.info:
                 pytest.skip(
-                    "this robot bridge has no command guard yet (no info.guard_rejected in its heartbeat)"
+                    "this robot bridge has no command guard yet (no info.guard_rejected in its"
+                    " heartbeat)"
                 )
             assert forced.info["guard_rejected"] - after.info.get("guard_rejected", 0) == 10
             assert forced.info.get("command_source") != "recorded", "no replayed command is applied"

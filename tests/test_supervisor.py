@@ -66,7 +66,8 @@ def test_program_args_map_onto_config_dataclass(name):
         and importlib.util.find_spec(program.module + ".__main__") is None
     ):
         pytest.skip(
-            f"{program.module}.__main__ does not exist yet (`python -m {program.module}` cannot run)"
+            f"{program.module}.__main__ does not exist yet (`python -m {program.module}` cannot"
+            " run)"
         )
 
 

@@ -132,10 +132,12 @@ def test_sim_profile_all_up_then_kill9_each(sim):
         assert t_down is not None and t_down <= DOWN_S, f"{name}: down after {t_down} s"
         assert t_up is not None and t_up <= UP_S, f"{name}: up again after {t_up} s"
         assert states <= SAFE, (
-            f"controller was {states - SAFE} while its inputs {stale_seen} were stale ({name} killed)"
+            f"controller was {states - SAFE} while its inputs {stale_seen} were stale ({name}"
+            " killed)"
         )
     print(
-        "kill -9 → down [s], up again [s], controller states while its inputs were stale, stale inputs:"
+        "kill -9 → down [s], up again [s], controller states while its inputs were stale, stale"
+        " inputs:"
     )
     for name, row in figures.items():
         print(f"  {name:11s} {row[0]:.2f} {row[1]:.2f} {row[2]} {row[3]}")

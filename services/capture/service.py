@@ -78,7 +78,8 @@ def run(cfg: CaptureConfig, stop: threading.Event | None = None) -> dict[str, in
                     s.disconnect()
                 raise
         print(
-            f"capture: {', '.join(cfg.sources)} at {cfg.rate_hz:g} Hz on bifrost/{cfg.bus.robot_id}/capture/",
+            f"capture: {', '.join(cfg.sources)} at {cfg.rate_hz:g} Hz on"
+            f" bifrost/{cfg.bus.robot_id}/capture/",
             flush=True,
         )
         t_start = time.monotonic()

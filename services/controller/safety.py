@@ -110,8 +110,8 @@ class SafetyConfig:
             or self.recover_ticks < 1
         ):
             raise ConfigError(
-                "stale_reference_ticks >= 1, start_ticks >= 1, recover_ticks >= 1, max_step_rad > 0, "
-                "ramp_s >= 0, recover_ramp_s >= 0 and hold_timeout_s >= 0 are required"
+                "stale_reference_ticks >= 1, start_ticks >= 1, recover_ticks >= 1, max_step_rad >"
+                " 0, ramp_s >= 0, recover_ramp_s >= 0 and hold_timeout_s >= 0 are required"
             )
 
 

@@ -206,7 +206,10 @@ def _episode_arrays(
     if paired.mean() < cfg.min_pair_fraction or paired.sum() < cfg.min_frames:
         return (
             None,
-            f"only {paired.sum()} of {len(inside)} image pairs within {cfg.max_pair_skew_s * 1e3:.0f} ms",
+            (
+                f"only {paired.sum()} of {len(inside)} image pairs within"
+                f" {cfg.max_pair_skew_s * 1e3:.0f} ms"
+            ),
         )
     rows, rj = inside[paired], j[paired]
     t = t_left[rows]

@@ -29,7 +29,8 @@ class Normalizer:
         self.offset = np.asarray(offset, dtype=np.float64)
         if self.scale.shape != self.offset.shape or self.scale.ndim != 1:
             raise ConfigError(
-                f"normalizer scale {self.scale.shape} and offset {self.offset.shape} must be equal 1-D"
+                f"normalizer scale {self.scale.shape} and offset {self.offset.shape} must be"
+                " equal 1-D"
             )
         if np.any(self.scale == 0) or not np.all(np.isfinite(self.scale)):
             raise ConfigError("normalizer scale must be finite and non-zero")

@@ -58,7 +58,8 @@ def load_checkpoint(path: str | Path) -> dict:
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
     if ckpt.get("format") != CKPT_FORMAT:
         raise ConfigError(
-            f"{path} is not a policy checkpoint (format {ckpt.get('format')!r}, expected {CKPT_FORMAT})"
+            f"{path} is not a policy checkpoint (format {ckpt.get('format')!r}, expected"
+            f" {CKPT_FORMAT})"
         )
     return ckpt
 

@@ -235,10 +235,11 @@ def _check_control_target(cfg: ReplayConfig) -> None:
     )
     if landing:
         raise ConfigError(
-            f"--control would replay {len(landing)} control key(s) onto the robot they were recorded from "
-            f"(e.g. {landing[0]}), where a live controller and robot bridge may run. Replay them onto another "
-            "robot id (--bus.robot-id OTHER --remap-robot-id), leave out --control (capture and q_low only), "
-            "or add --force to send them anyway (the robot bridge's guard rejects stale, foreign commands)"
+            f"--control would replay {len(landing)} control key(s) onto the robot they were"
+            f" recorded from (e.g. {landing[0]}), where a live controller and robot bridge may run."
+            " Replay them onto another robot id (--bus.robot-id OTHER --remap-robot-id), leave out"
+            " --control (capture and q_low only), or add --force to send them anyway (the robot"
+            " bridge's guard rejects stale, foreign commands)"
         )
 
 
@@ -467,8 +468,9 @@ if __name__ == "__main__":
     else:
         left_out = ", ".join(f"{k}={v}" for k, v in out.skipped_by_topic.items()) or "none"
         print(
-            f"replayed {out.published} messages in {out.passes} pass(es), {out.duration_s:.1f} s; "
-            f"late p99 {out.late_ms_p99:.2f} ms, max {out.late_ms_max:.2f} ms; skipped {out.skipped} "
-            f"({left_out}){'' if cfg.control else '; control streams need --control'}",
+            f"replayed {out.published} messages in {out.passes} pass(es), {out.duration_s:.1f} s;"
+            f" late p99 {out.late_ms_p99:.2f} ms, max {out.late_ms_max:.2f} ms; skipped"
+            f" {out.skipped}"
+            f" ({left_out}){'' if cfg.control else '; control streams need --control'}",
             flush=True,
         )

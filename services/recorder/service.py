@@ -468,8 +468,8 @@ def run(cfg: RecorderConfig, stop: threading.Event | None = None) -> dict:
         for path in rec.recovered:
             print(f"recorder: recovered {path}", flush=True)
         print(
-            f"recorder: listening on {rec._prefix}** ; control at {recorder_control_key(cfg.bus.robot_id)}; "
-            f"files in {rec.out_dir}",
+            f"recorder: listening on {rec._prefix}** ; control at"
+            f" {recorder_control_key(cfg.bus.robot_id)}; files in {rec.out_dir}",
             flush=True,
         )
         while not stop.is_set() and (t_end is None or time.monotonic() < t_end):

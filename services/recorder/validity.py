@@ -396,9 +396,10 @@ def check_episode(rec_parts: list, cfg: ValidityConfig = ValidityConfig()) -> Ep
     else:
         if skr["bad_fraction"] > cfg.max_residual_fraction:
             reasons.append(
-                f"SKR residual > {cfg.residual_bound_m} m or unconverged in "
-                f"{100 * skr['bad_fraction']:.1f}% of frames > {100 * cfg.max_residual_fraction:.1f}% "
-                f"(p95 {skr['residual_m_p95']:.3f} m, max {skr['residual_m_max']:.3f} m)"
+                f"SKR residual > {cfg.residual_bound_m} m or unconverged in"
+                f" {100 * skr['bad_fraction']:.1f}% of frames >"
+                f" {100 * cfg.max_residual_fraction:.1f}% (p95 {skr['residual_m_p95']:.3f} m, max"
+                f" {skr['residual_m_max']:.3f} m)"
             )
         if limits["beyond_limit_frames"]:
             reasons.append(
@@ -408,9 +409,9 @@ def check_episode(rec_parts: list, cfg: ValidityConfig = ValidityConfig()) -> Ep
         if limits["at_limit_fraction"] > cfg.max_limit_fraction:
             top = max(limits["at_limit_by_joint"].items(), key=lambda kv: kv[1])
             reasons.append(
-                f"a joint within {cfg.limit_margin_rad} rad of its limit in "
-                f"{100 * limits['at_limit_fraction']:.1f}% of frames > {100 * cfg.max_limit_fraction:.1f}% "
-                f"(mostly {top[0]}: {100 * top[1]:.1f}%)"
+                f"a joint within {cfg.limit_margin_rad} rad of its limit in"
+                f" {100 * limits['at_limit_fraction']:.1f}% of frames >"
+                f" {100 * cfg.max_limit_fraction:.1f}% (mostly {top[0]}: {100 * top[1]:.1f}%)"
             )
     if sliding["max_drift_m"] > cfg.max_slide_m:
         w = sliding["worst"]
@@ -485,21 +486,23 @@ def format_report(report: ValidityReport) -> str:
     for e in report.episodes:
         state = "VALID  " if e.valid else "INVALID"
         lines.append(
-            f"{state} {e.episode}  task={e.task!r} operator={e.operator!r} {e.layout} "
-            f"{e.duration_s:.1f} s, {e.keypoint_frames} keypoint / {e.reference_frames} reference frames"
+            f"{state} {e.episode}  task={e.task!r} operator={e.operator!r} {e.layout}"
+            f" {e.duration_s:.1f} s, {e.keypoint_frames} keypoint / {e.reference_frames} reference"
+            " frames"
         )
         lines.append(
-            f"        gaps {e.tracking['gaps']} (longest {e.tracking['longest_gap_s']:.3f} s), invalid "
-            f"{100 * e.tracking['invalid_fraction']:.1f}%, jumps {e.jumps['count']}, SKR residual p95 "
-            f"{e.skr.get('residual_m_p95', float('nan')):.3f} m, min joint margin "
-            f"{e.joint_limits.get('min_margin_rad', float('nan')):.3f} rad, support phases "
-            f"{e.foot_sliding['phases']} (max drift {e.foot_sliding['max_drift_m']:.3f} m)"
+            f"        gaps {e.tracking['gaps']} (longest {e.tracking['longest_gap_s']:.3f} s),"
+            f" invalid {100 * e.tracking['invalid_fraction']:.1f}%, jumps {e.jumps['count']}, SKR"
+            f" residual p95 {e.skr.get('residual_m_p95', float('nan')):.3f} m, min joint margin"
+            f" {e.joint_limits.get('min_margin_rad', float('nan')):.3f} rad, support phases"
+            f" {e.foot_sliding['phases']} (max drift {e.foot_sliding['max_drift_m']:.3f} m)"
         )
         for r in e.reasons:
             lines.append(f"        - {r}")
     lines.append("")
     lines.append(
-        "operator / task: valid / episodes over the span -> valid per 10 min (Table I); valid in first 10 min"
+        "operator / task: valid / episodes over the span -> valid per 10 min (Table I); valid in"
+        " first 10 min"
     )
     for g in report.groups:
         lines.append(

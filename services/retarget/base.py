@@ -134,8 +134,8 @@ def validate_keypoints(
     pos, quat = np.asarray(frame.positions_m), np.asarray(frame.quats_wxyz)
     if pos.shape != (k, 3) or quat.shape != (k, 4):
         raise MissingKeypointError(
-            f"layout K{k} needs positions ({k}, 3) and quaternions ({k}, 4), got {pos.shape} and {quat.shape}; "
-            f"order: {', '.join(kp.value for kp in keypoints)}"
+            f"layout K{k} needs positions ({k}, 3) and quaternions ({k}, 4), got {pos.shape} and"
+            f" {quat.shape}; order: {', '.join(kp.value for kp in keypoints)}"
         )
     if frame.valid is not None:
         valid = np.asarray(frame.valid, dtype=bool).reshape(-1)

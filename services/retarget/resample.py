@@ -129,7 +129,8 @@ class ReferenceResampler:
         if self._n and stamp_ns <= self._stamps[self._n - 1]:
             kind = "duplicate" if stamp_ns == self._stamps[self._n - 1] else "out-of-order"
             raise StampOrderError(
-                f"{kind} reference stamp {stamp_ns} ns, newest is {int(self._stamps[self._n - 1])} ns"
+                f"{kind} reference stamp {stamp_ns} ns, newest is"
+                f" {int(self._stamps[self._n - 1])} ns"
             )
         if self._n == self.capacity:
             self._stamps[:-1] = self._stamps[1:]

@@ -92,9 +92,9 @@ def _residual_error(result: RetargetResult, consequence: str) -> ResidualError:
     """The ResidualError of a solve beyond the acceptance bounds, naming its worst keypoint."""
     worst = int(np.argmax(result.pos_residual_m))
     return ResidualError(
-        f"IK residuals beyond the acceptance bounds (max {1e3 * result.pos_residual_m[worst]:.1f} mm at "
-        f"{result.keypoints[worst].value}, {np.degrees(float(np.max(result.rot_residual_rad))):.1f} deg); "
-        f"{consequence}"
+        f"IK residuals beyond the acceptance bounds (max {1e3 * result.pos_residual_m[worst]:.1f}"
+        f" mm at {result.keypoints[worst].value},"
+        f" {np.degrees(float(np.max(result.rot_residual_rad))):.1f} deg); {consequence}"
     )
 
 

@@ -467,7 +467,8 @@ class SkrRetargeter(Retargeter):
         if far.any():
             names = [kp.value for kp, f in zip(self.keypoints, far, strict=True) if f]
             raise UnreachableKeypointError(
-                f"targets farther than max_reach_m={self.cfg.max_reach_m} m from the pelvis: {', '.join(names)}"
+                f"targets farther than max_reach_m={self.cfg.max_reach_m} m from the pelvis:"
+                f" {', '.join(names)}"
             )
 
     def retarget(self, frame: HumanKeypoints) -> RetargetResult:

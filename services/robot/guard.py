@@ -116,7 +116,8 @@ class GuardConfig:
             )
         if not 0 <= self.damping_kd <= min(self.kd_max):
             raise ConfigError(
-                f"damping_kd must be in [0, min(kd_max) = {min(self.kd_max)}], got {self.damping_kd}"
+                f"damping_kd must be in [0, min(kd_max) = {min(self.kd_max)}], got"
+                f" {self.damping_kd}"
             )
 
 

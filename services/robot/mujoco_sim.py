@@ -383,6 +383,7 @@ class MujocoSimRobot(Robot):
     def _require(self) -> tuple[mujoco.MjModel, mujoco.MjData]:
         if self.model is None or self.data is None:
             raise ConfigError(
-                "the simulated robot is not connected; call connect() or use it as a context manager"
+                "the simulated robot is not connected; call connect() or use it as a context"
+                " manager"
             )
         return self.model, self.data

@@ -85,7 +85,8 @@ class StandbyConfig:
             or min(self.max_step_rad, self.max_step_s, self.stand_height_m) <= 0
         ):
             raise ConfigError(
-                "handover_s and settle_s must be >= 0; max_step_rad, max_step_s and stand_height_m > 0"
+                "handover_s and settle_s must be >= 0; max_step_rad, max_step_s and"
+                " stand_height_m > 0"
             )
         if self.slow_ticks < 1 or not 0 < self.fall_tilt_rad < np.pi or self.fall_height_m < 0:
             raise ConfigError(

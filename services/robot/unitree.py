@@ -62,7 +62,10 @@ __all__ = [
     "motion_switcher_topics",
 ]
 
-INSTALL_HINT = "run deploy/install_cyclonedds.sh [VENV] (CycloneDDS 0.10.2: Debian's cyclonedds-dev + the Python binding)"
+INSTALL_HINT = (
+    "run deploy/install_cyclonedds.sh [VENV] (CycloneDDS 0.10.2: Debian's cyclonedds-dev + the"
+    " Python binding)"
+)
 
 #: MotionSwitcher RPC (unitree_sdk2py/comm/motion_switcher/motion_switcher_api.py).
 MOTION_SWITCHER_SERVICE = "motion_switcher"
@@ -238,8 +241,9 @@ class _MotionSwitcherClient:
                 timeout=max(0.0, deadline - time.monotonic()),
             ):
                 raise UnitreeLinkError(
-                    f"no MotionSwitcher service on {motion_switcher_topics()[0]} within {self._timeout_s:.1f} s; "
-                    "is the G1 on and network_interface the one facing it?"
+                    f"no MotionSwitcher service on {motion_switcher_topics()[0]} within"
+                    f" {self._timeout_s:.1f} s; is the G1 on and network_interface the one"
+                    " facing it?"
                 )
         rid = time.monotonic_ns()
         request = idl.Request_(
@@ -396,8 +400,8 @@ class UnitreeRobot(Robot):
         while name:
             if attempts >= cfg.release_attempts:
                 raise MotionServiceError(
-                    f"built-in motion service still in mode {name!r} after {attempts} ReleaseMode calls; "
-                    "put the G1 in damping mode with the remote and retry"
+                    f"built-in motion service still in mode {name!r} after {attempts} ReleaseMode"
+                    " calls; put the G1 in damping mode with the remote and retry"
                 )
             client.release_mode()
             attempts += 1
@@ -446,8 +450,9 @@ class UnitreeRobot(Robot):
                     return
             time.sleep(0.005)
         raise UnitreeLinkError(
-            f"no LowState on {self.config.lowstate_topic!r} (domain {self.config.domain_id}) within "
-            f"{self.config.connect_timeout_s:.1f} s; is the G1 on and network_interface the one facing it?"
+            f"no LowState on {self.config.lowstate_topic!r} (domain {self.config.domain_id}) within"
+            f" {self.config.connect_timeout_s:.1f} s; is the G1 on and network_interface the one"
+            " facing it?"
         )
 
     def _fresh_state(self) -> tuple[Any, int]:
