@@ -29,7 +29,8 @@ from common.topics import HEARTBEAT, KEYPOINTS, REFERENCE
 
 
 def human_trajectory(n: int, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
-    """(n, 5, 3) positions and (n, 5, 4) quats: standing, swaying the pelvis, reaching with both hands."""
+    """(n, 5, 3) positions and (n, 5, 4) quats: standing, swaying the pelvis, reaching with both
+    hands."""
     kin = G1Kinematics()
     poses = kin.keypoint_poses(kin.standing_configuration(), K5)
     base = poses[:, :3, 3].copy()

@@ -40,7 +40,8 @@ PRIO = {"controller": 50, "robot": 45, "router": 40, "pipeline": 30}
 
 
 class Stack:
-    """Router + robot + controller (+ retarget for SKR) as subprocesses; the caller starts the source."""
+    """Router + robot + controller (+ retarget for SKR) as subprocesses; the caller starts the
+    source."""
 
     def __init__(
         self,
@@ -115,7 +116,7 @@ class Stack:
         raise RuntimeError("controller or retarget did not start")
 
     def publish(self, motion: str, *extra: str) -> subprocess.Popen:
-        """Start the reference source: human keypoints (SKR) or the synthetic joint-space publisher."""
+        """Start the reference source: human keypoints (SKR) or synthetic joint-space references."""
         module = (
             "services.controller.human_motions"
             if self.source == "skr"
@@ -222,7 +223,8 @@ def tracking_run(
 
 
 def lockstep_run(motion: str, drift: bool, tail_s: float = 2.0) -> dict:
-    """The same SKR references without the bus (the controller and the sim in lockstep): the peer figure."""
+    """The same SKR references without the bus (the controller and the sim in lockstep): the peer
+    figure."""
     from services.controller import ControllerConfig, DriftConfig
     from services.controller.human_motions import SkrTrack
     from services.controller.loop import run_lockstep

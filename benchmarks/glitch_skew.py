@@ -60,7 +60,7 @@ def bad_frame(case: str, pose) -> KeypointFrame:
 
 
 def publish_bad(case: str, bus_cfg: BusConfig, duration_s: float) -> int:
-    """Publish the case's bad frames at its rate for ``duration_s`` [s]; returns how many were sent."""
+    """Publish the case's bad frames at its rate for ``duration_s`` [s]; returns the count sent."""
     rate_hz, _ = CASES[case]
     pose = HumanMotion("stand").pose_at(0.0)  # the stand holds one pose: the good stream's
     sent = 0

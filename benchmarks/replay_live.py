@@ -63,7 +63,8 @@ KEYPOINTS_KEY = KEYPOINTS.key(ROBOT)
 
 
 class Watcher:
-    """Every sample under the robot's prefix: (perf_counter [s], key, stamp_ns, seq, source, extra); extra is
+    """Every sample under the robot's prefix: (perf_counter [s], key, stamp_ns, seq, source, extra);
+    extra is
     the Heartbeat of a heartbeat, the pelvis height [m] of a robot state, else None."""
 
     def __init__(self, endpoint: str):
@@ -138,7 +139,8 @@ def rise(before: dict[str, int], after: dict[str, int]) -> dict[str, int]:
 
 
 def active_fraction(log: Path, t0: float, t1: float) -> tuple[float, dict[str, int]]:
-    """Fraction of the controller's ticks in ``active`` within [t0, t1] (perf_counter, same clock), and modes."""
+    """Fraction of the controller's ticks in ``active`` within [t0, t1] (perf_counter, same clock),
+    and modes."""
     modes: collections.Counter[str] = collections.Counter()
     for line in log.read_text().splitlines():
         try:
@@ -160,7 +162,8 @@ def phase(
     t1: float,
     before: Heartbeat | None,
 ) -> dict:
-    """What reached the live keys in [t0, t1], the bridge's counters over it and the controller's modes."""
+    """What reached the live keys in [t0, t1], the bridge's counters over it and the controller's
+    modes."""
     samples = watcher.window(t0, t1)
     delivered = collections.Counter()
     for _, key, stamp, seq, source, _ in samples:
@@ -233,7 +236,8 @@ class StatusProbe:
             self.seen.append((time.perf_counter(), robot["ok"], robot["why"]))
 
     def window(self, t0: float, t1: float) -> dict:
-        """Fraction of polls with the robot ok, and each reason given (its text up to ':', numbers as N),
+        """Fraction of polls with the robot ok, and each reason given (its text up to ':', numbers
+        as N),
         with the number of polls that gave it."""
         polls = [p for p in self.seen if t0 <= p[0] <= t1]
         reasons = collections.Counter(
@@ -280,7 +284,8 @@ def run_replay(endpoint: str, path: str, extra: list[str], speed: float) -> tupl
 
 
 def rt_priority(program: str) -> list[str]:
-    """``--rt-priority N`` as the sim profile runs ``program`` (SCHED_FIFO; needs root, else a warning)."""
+    """``--rt-priority N`` as the sim profile runs ``program`` (SCHED_FIFO; needs root, else a
+    warning)."""
     args = PROGRAMS[program].args
     i = args.index("--rt-priority")
     return list(args[i : i + 2])

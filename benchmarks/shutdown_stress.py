@@ -427,7 +427,8 @@ def main() -> int:
     )
     for name, s in summary.items():
         print(
-            f"{name:<12}{s['cycles']:>7}{s['p50_s']:>9.3f}{s['max_s']:>9.3f}{s['max_after_sigstop_s'] or 0:>23.3f}"
+            f"{name:<12}{s['cycles']:>7}{s['p50_s']:>9.3f}{s['max_s']:>9.3f}"
+            f"{s['max_after_sigstop_s'] or 0:>23.3f}"
         )
     failed = {name: s["problems"] for name, s in summary.items() if s["problems"]}
     for name, problems in failed.items():

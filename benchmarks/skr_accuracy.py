@@ -1,4 +1,5 @@
-"""SKR accuracy on forward-kinematics targets of random feasible G1 stances, with the GMR-style baseline.
+"""SKR accuracy on forward-kinematics targets of random feasible G1 stances, with the GMR-style
+baseline.
 
 Acceptance: targets from FK of >= 1,000 random feasible configurations (both
 feet flat on z = 0, standing to deep crouch, random waist and arms; see

@@ -93,7 +93,8 @@ def main() -> None:
         " wall time; CPU time of this thread shown too)"
     )
     print(
-        f"{'retargeter':<22}{'median ms':>10}{'p99 ms':>9}{'max ms':>9}{'cpu med':>9}{'cpu p99':>9}{'iters':>7}"
+        f"{'retargeter':<22}{'median ms':>10}{'p99 ms':>9}{'max ms':>9}{'cpu med':>9}"
+        f"{'cpu p99':>9}{'iters':>7}"
         f"{'res med mm':>11}{'res max mm':>11}{'max step rad':>13}"
     )
     for name, r in rows.items():

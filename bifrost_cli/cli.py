@@ -67,7 +67,7 @@ class _UnixConnection(http.client.HTTPConnection):
 def _http(
     method: str, url: str, token: str | None = None, timeout_s: float = 10.0
 ) -> tuple[int, dict]:
-    """JSON over HTTP; ``url`` is ``http://host:port/path`` or ``unix:///socket/path`` + ``/path``."""
+    """JSON over HTTP from ``url`` (``http://host:port/path``, ``unix:///sock`` + ``/path``)."""
     headers = {"Authorization": f"Bearer {token}"} if token else {}
     if url.startswith("unix://"):
         sock_path, _, rest = url[len("unix://") :].partition(".sock")
@@ -94,7 +94,8 @@ def _http(
 
 
 def fetch_json(url: str, path: str = "/status", timeout_s: float = 5.0) -> dict:
-    """``GET <url><path>`` of the status service; raises BifrostError naming the URL when nothing answers."""
+    """``GET <url><path>`` of the status service; raises BifrostError naming the URL when nothing
+    answers."""
     try:
         code, body = _http("GET", f"{url}{path}", timeout_s=timeout_s)
     except OSError as err:
@@ -167,7 +168,8 @@ def format_status(body: dict) -> str:
 
 
 def wait_ok(url: str, timeout_s: float) -> dict | None:
-    """Poll ``/status`` until every service is ok; returns the last document (None if none answered)."""
+    """Poll ``/status`` until every service is ok; returns the last document (None if none
+    answered)."""
     deadline = time.monotonic() + timeout_s
     body = None
     while time.monotonic() < deadline:
@@ -382,7 +384,8 @@ def safety_command(
     repeat_period_s: float = 0.025,
     robot_service: str = "robot",
 ) -> dict:
-    """Publish a :class:`~common.messages.SafetyCommand` and wait for the robot bridge to confirm it.
+    """Publish a :class:`~common.messages.SafetyCommand` and wait for the robot bridge to confirm
+    it.
 
     The same command (one ``stamp_ns``) goes out ``repeats`` times, ``repeat_period_s`` [s]
     apart, on :data:`~common.topics.SAFETY` (reliable, real-time priority). Confirmation is
@@ -485,7 +488,8 @@ def estop(
     reason: str = "operator",
     timeout_s: float = 3.0,
 ) -> None:
-    """Latch the e-stop: the robot bridge damps, whatever the controller does; from any host on the bus.
+    """Latch the e-stop: the robot bridge damps, whatever the controller does; from any host on the
+    bus.
 
     Exits non-zero unless the robot bridge's heartbeat confirms the latch within ``timeout_s``.
 

@@ -75,7 +75,8 @@ class RunDir:
             return f"unix://{self.path / 'status.sock'}"
         s = self.settings()
         host = s.get("STATUS_HOST", "127.0.0.1")
-        return f"http://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{s.get('STATUS_PORT', '8080')}"
+        host = "127.0.0.1" if host in ("0.0.0.0", "") else host
+        return f"http://{host}:{s.get('STATUS_PORT', '8080')}"
 
     def token(self) -> str | None:
         if os.environ.get(TOKEN_ENV):

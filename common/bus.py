@@ -398,7 +398,8 @@ class Bus:
     def heartbeat(
         self, state: str = "running", *, period_s: float = 0.5, force: bool = False, **kwargs
     ) -> bool:
-        """Publish a heartbeat if ``period_s`` [s] passed since the last; call it from the main loop.
+        """Publish a heartbeat if ``period_s`` [s] passed since the last; call it from the main
+        loop.
 
         Keyword arguments are :class:`~common.messages.Heartbeat` fields (rates_hz,
         latencies_ms, info, ...); bus decode errors are merged into ``errors``.

@@ -84,11 +84,12 @@ class StaleError(BifrostError):
 
 
 class FutureStampError(MessageError):
-    """A message is stamped ahead of the receiver's clock by more than the tolerance (a skewed sender clock)."""
+    """A message is stamped ahead of the receiver's clock by more than the tolerance (a skewed
+    sender clock)."""
 
 
 class StaleStampError(StaleError):
-    """A message's own stamp is older than the receiver's max age (a replay, a sender clock behind)."""
+    """A message's own stamp is older than the receiver's max age (a replay, a clock behind)."""
 
 
 class ForeignSourceError(MessageError):

@@ -138,7 +138,7 @@ class G1Kinematics:
             out.append(self.data.oMf[self.model.getFrameId(name)].translation.copy())
         return np.array(out)
 
-    # ------------------------------------------------------------------ IK inner loop (Pinocchio order)
+    # ---------------------------------------------------------- IK inner loop (Pinocchio order)
     def linearize(
         self,
         q_pin: np.ndarray,

@@ -106,7 +106,8 @@ def _next_signal(reader: socket.socket) -> int:
 
 
 def join_threads(timeout_s: float) -> list[str]:
-    """Join every other non-daemon thread within ``timeout_s`` [s] in all; the names of those still alive."""
+    """Join every other non-daemon thread within ``timeout_s`` [s] in all; the names of those still
+    alive."""
     deadline = time.monotonic() + timeout_s
     for thread in threading.enumerate():
         if thread is not threading.current_thread() and not thread.daemon:

@@ -63,7 +63,8 @@ class DemoConfig:
 
 
 def summarize(paths: list[Path], robot_id: str) -> dict:
-    """Messages and rates per topic, tracking error and whether the robot stayed up, over an episode's files."""
+    """Messages and rates per topic, tracking error and whether the robot stayed up, over an
+    episode's files."""
     from services.recorder import read_recording
 
     recs = [read_recording(p) for p in paths]

@@ -158,7 +158,8 @@ def collect(session: zenoh.Session, key: str, out: list) -> zenoh.Subscriber:
 
 
 def test_capture_sim_and_retarget_into_recorder(bus_config, router_endpoint, tmp_path):
-    """Acceptance 1, short: every published message is in the file, in order, byte-identical, no seq gaps.
+    """Acceptance 1, short: every published message is in the file, in order, byte-identical, no seq
+    gaps.
 
     ``BIFROST_ACCEPTANCE_S=60`` runs the full-length version.
     """

@@ -1,4 +1,5 @@
-"""Controller in lockstep with the real MuJoCo G1: TWIST2 stands and walks, PD baseline, drift correction."""
+"""Controller in lockstep with the real MuJoCo G1: TWIST2 stands and walks, PD baseline, drift
+correction."""
 
 from __future__ import annotations
 

@@ -58,7 +58,8 @@ def test_reference_velocities_are_clipped_to_the_limits():
 
 
 def test_far_future_and_stale_references_are_rejected_and_never_wedge_the_window():
-    """Once a second, a reference stamped an hour ahead, and one 20 minutes old: counted, never used."""
+    """Once a second, a reference stamped an hour ahead, and one 20 minutes old: counted, never
+    used."""
     cfg = ControllerConfig()
     core = ControllerCore(cfg)
     t0_ns = now_ns()  # a wall-clock time base, so that 20 minutes before it is a valid stamp

@@ -1,4 +1,5 @@
-"""``bifrost estop`` / ``bifrost rearm``: a real SafetyCommand on a real bus, confirmed by a bridge's heartbeat."""
+"""``bifrost estop`` / ``bifrost rearm``: a real SafetyCommand on a real bus, confirmed by a
+bridge's heartbeat."""
 
 from __future__ import annotations
 
@@ -21,7 +22,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 class Bridge:
-    """The robot bridge's side of the contract: latches on ``estop``, clears on ``rearm``, says so in
+    """The robot bridge's side of the contract: latches on ``estop``, clears on ``rearm``, says so
+    in
     ``info.estop`` of its heartbeat (``answer=False``: receives but never changes its flag)."""
 
     def __init__(self, bus_config, answer: bool = True):
@@ -106,7 +108,8 @@ def test_estop_without_a_confirming_bridge_exits_non_zero(bridge, router_endpoin
 
 @pytest.mark.slow
 def test_estop_and_rearm_from_another_network_namespace(hosts, tmp_path):  # noqa: F811 - the fixture
-    """The multi-host layout: router and the real robot bridge (MuJoCo) in the robot host's namespace,
+    """The multi-host layout: router and the real robot bridge (MuJoCo) in the robot host's
+    namespace,
     `bifrost estop` / `bifrost rearm` in the GPU host's, across the veth link."""
     endpoint = f"tcp/{ROBOT_IP}:{PORT}"
     profile = ("--bus.config-file", "deploy/zenoh/multi_host_client.json5")

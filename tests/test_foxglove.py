@@ -1,4 +1,4 @@
-"""Foxglove export: a real recording in, every exported message valid against the published schemas."""
+"""Foxglove export: a real recording in, each exported message valid against the schemas."""
 
 from __future__ import annotations
 
@@ -74,7 +74,8 @@ def published_schemas() -> dict[str, dict]:
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory) -> Path:
-    """A recording from the real recorder: K7 keypoints (one frame with a lost TCP), references, gripper, images.
+    """A recording from the real recorder: K7 keypoints (one frame with a lost TCP), references,
+    gripper, images.
 
     Module-scoped (the tests only read it), so it opens its own loopback router.
     """
@@ -120,7 +121,8 @@ def recording(tmp_path_factory) -> Path:
 
 
 def read_export(path: Path) -> list[tuple[str, str, bytes, dict]]:
-    """(topic, schema name, schema data, message) of every message, read with the mcap package's reader."""
+    """(topic, schema name, schema data, message) of every message, read with the mcap package's
+    reader."""
     with open(path, "rb") as fh:
         reader = make_reader(fh)
         return [

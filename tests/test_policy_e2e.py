@@ -257,7 +257,8 @@ def test_policy_drives_sim_through_skr_and_controller_then_refuses_stale(bus_con
 
         assert obs.wait(controller_engaged, 30.0), (
             "controller:"
-            f" {[(b.state, b.info.get('references')) for b in obs.beats.get('controller', [])][-5:]}\nretarget:"
+            f" {[(b.state, b.info.get('references')) for b in obs.beats.get('controller', [])][-5:]}"  # noqa: E501
+            "\nretarget:"
             f" {getattr(obs.last_beat('retarget'), 'last_error', None)!r}\n{chain.logs()}"
         )
         with obs.lock:

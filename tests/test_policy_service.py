@@ -1,4 +1,4 @@
-"""The inference service over a real Zenoh router: published chunks, stale refusal in the heartbeat."""
+"""The inference service over a real Zenoh router: chunks published, stale refusal."""
 
 from __future__ import annotations
 

@@ -275,7 +275,7 @@ def test_recover_rewrites_truncated_file(tmp_path, mcap_js):
 def test_sigkill_loses_at_most_a_second_and_restart_recovers(
     bus_config, router_endpoint, tmp_path, mcap_js
 ):
-    """Acceptance 3: SIGKILL mid-episode; the file reads to ≤ 1 s before the kill; restart recovers."""
+    """Acceptance 3: SIGKILL mid-episode; the file reads to ≤ 1 s before it; restart recovers."""
     cmd = [
         sys.executable,
         "-m",

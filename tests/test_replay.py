@@ -332,7 +332,8 @@ def test_replay_sends_in_receive_time_order_and_logs_each_send(bus_config, tmp_p
 
 
 def mixed_recording(path: Path, robot_id: str = "test", n: int = 10) -> tuple[Path, dict[str, int]]:
-    """An mcap holding capture, q_low, reference, joint command, robot state and a heartbeat; key → count."""
+    """An mcap holding capture, q_low, reference, joint command, robot state and a heartbeat; key →
+    count."""
     from services.recorder.mcap_file import McapFile
 
     f = McapFile(path)
@@ -513,7 +514,8 @@ def test_control_force_replays_onto_the_recorded_robot(bus_config, tmp_path):
 
 
 def test_replay_onto_a_live_robot_bridge(bus_config, tmp_path):
-    """A live MuJoCo bridge: a default replay delivers none of the recorded commands or states; forced,
+    """A live MuJoCo bridge: a default replay delivers none of the recorded commands or states;
+    forced,
     the bridge's guard rejects every recorded command (ten minutes old, from a foreign source)."""
     import threading
 

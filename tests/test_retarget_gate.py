@@ -75,7 +75,7 @@ def test_a_persistent_jump_is_a_new_segment_after_the_confirmation():
 
 
 def test_interleaved_glitches_never_confirm_a_segment():
-    """10 glitch frames/s at one far place agree with each other, but good frames break every run."""
+    """10 glitch frames/s at one far place agree with each other; good frames break every run."""
     gate = KeypointGate(GateConfig(), 5)
     jumps = 0
     for i in range(900):  # 10 s at 90 Hz

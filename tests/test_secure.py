@@ -173,7 +173,8 @@ def tls_router(certs):
 
 
 def test_every_program_has_its_own_identity(certs):
-    """``bifrost up --secure`` gives each bus program its own client profile, all made by make_certs.sh."""
+    """``bifrost up --secure`` gives each bus program its own client profile, all made by
+    make_certs.sh."""
     users = {line.split(":")[0] for line in (certs / "usrpwd.txt").read_text().splitlines()}
     assert users == set(MAY_PUBLISH)
     bus_programs = [p for p in PROGRAMS.values() if p.bus]
@@ -190,7 +191,8 @@ def test_every_program_has_its_own_identity(certs):
 
 @pytest.mark.parametrize("identity", sorted(MAY_PUBLISH))
 def test_identity_publishes_only_its_own_keys(tls_router, certs, identity):
-    """Through the router, a put is delivered only on the sender's own keys; so is a liveliness token."""
+    """Through the router, a put is delivered only on the sender's own keys; so is a liveliness
+    token."""
     base = f"bifrost/{ROBOT_ID}/"
     delivered: Counter[str] = Counter()
     with (
@@ -227,7 +229,8 @@ def test_identity_publishes_only_its_own_keys(tls_router, certs, identity):
 
 
 def test_estop_and_rearm_only_from_operator_controller_robot(tls_router, certs):
-    """The robot bridge receives SafetyCommands from the operator, the controller and the robot identity only."""
+    """The robot bridge receives SafetyCommands from the operator, the controller and the robot
+    identity only."""
     with Bus(client_cfg(certs, tls_router, "robot"), "robot") as robot:
         sub = robot.subscriber(SAFETY)
         senders = [
@@ -256,7 +259,8 @@ def test_estop_and_rearm_only_from_operator_controller_robot(tls_router, certs):
 
 
 def test_replay_identity_never_drives_a_robot(tls_router, certs):
-    """A replay's keypoints and q_low are delivered; its references, commands, state and re-arm are not."""
+    """A replay's keypoints and q_low are delivered; its references, commands, state and re-arm are
+    not."""
     z29 = np.zeros(NUM_JOINTS)
     sent = [
         (
@@ -317,7 +321,8 @@ def test_replay_identity_never_drives_a_robot(tls_router, certs):
 
 
 def test_only_the_recorder_answers_and_only_status_and_operator_ask(tls_router, certs):
-    """Episode control: an impostor's queryable gets no query, and only status and operator reach the recorder."""
+    """Episode control: an impostor's queryable gets no query, and only status and operator reach
+    the recorder."""
     key = recorder_control_key(ROBOT_ID)
     cfgs = {
         i: client_cfg(certs, tls_router, i)
@@ -342,7 +347,8 @@ def test_only_the_recorder_answers_and_only_status_and_operator_ask(tls_router, 
 
 
 def test_mtls_router_has_the_same_rules(certs):
-    """The mTLS router differs only in asking for client certificates, whose common name must match the user."""
+    """The mTLS router differs only in asking for client certificates, whose common name must match
+    the user."""
 
     def acl(profile: str) -> dict:
         return json.loads(

@@ -111,7 +111,7 @@ def test_first_signal_sets_stop_the_second_kills_and_the_deadline_ends_it(second
 
 
 def test_a_signal_delivered_to_another_thread_still_sets_stop():
-    """The main thread cannot take SIGTERM (as when the kernel picks a Zenoh thread): stop is set."""
+    """The main thread cannot take SIGTERM (the kernel picked a Zenoh thread): stop is set."""
     proc = run_script("""
         import signal
         stop = stop_on_signals()
@@ -137,7 +137,8 @@ def test_a_signal_delivered_to_another_thread_still_sets_stop():
 def test_bounded_exit_ends_the_process_despite_a_stuck_thread(raise_, code):
     proc = run_script(f"""
         with bounded_exit(join_timeout_s=0.2):
-            threading.Thread(target=threading.Event().wait, name="stuck").start()  # never ends, not a daemon
+            # never ends, not a daemon
+            threading.Thread(target=threading.Event().wait, name="stuck").start()
             print("body ran", flush=True)
             {raise_}
     """)
@@ -155,7 +156,7 @@ def test_bounded_exit_ends_the_process_despite_a_stuck_thread(raise_, code):
 
 @pytest.mark.parametrize("service", SERVICES)
 def test_service_exits_cleanly_on_sigterm_with_inputs_flowing(service, tmp_path):
-    """Two cycles: SIGSTOP/SIGCONT then SIGTERM, and SIGTERM alone; exit 0 within 10 s, by itself."""
+    """Two cycles: SIGSTOP/SIGCONT then SIGTERM, and SIGTERM alone; exit 0 within 10 s by itself."""
     results = stress([service], cycles=2, workdir=tmp_path, log=lambda _: None)
     summary = results[service].summary(budget_s=float("inf"))
     logs = "\n".join(

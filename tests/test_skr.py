@@ -1,4 +1,5 @@
-"""SKR on the real G1 model: leg scaling, recovery of FK targets, limits, bad input, temporal consistency."""
+"""SKR on the real G1 model: leg scaling, recovery of FK targets, limits, bad input, temporal
+consistency."""
 
 from __future__ import annotations
 

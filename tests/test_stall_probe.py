@@ -1,4 +1,5 @@
-"""The stall probe that benchmarks/record_replay.py uses to tell the machine's stalls from the code's."""
+"""The stall probe that benchmarks/record_replay.py uses to tell the machine's stalls from the
+code's."""
 
 from __future__ import annotations
 

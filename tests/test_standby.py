@@ -67,7 +67,8 @@ def run_handover(
     core: ControllerCore | None = None,
     warm: bool = True,
 ) -> Handover:
-    """Controller drives motion ``name`` until ``stop_at_s``, then the standby for ``standby_s`` [s].
+    """Controller drives motion ``name`` until ``stop_at_s``, then the standby for ``standby_s``
+    [s].
 
     The bridge side as the standby sees it: ``observe`` each tick while commands arrive,
     ``engage`` once none arrived for ``HOLD_TIMEOUT_S``, then ``step`` each tick.
@@ -204,7 +205,7 @@ def test_a_restarted_controller_ramps_in_from_the_standby_pose(standby):
 
 
 def _broken_policy(path, kind: str) -> str:
-    """A TWIST2-shaped ONNX file (1432 inputs) whose output is NaN, or has 5 values instead of 29."""
+    """A TWIST2-shaped ONNX file (1432 inputs) whose output is NaN or has 5 values, not 29."""
     obs = helper.make_tensor_value_info("obs", TensorProto.FLOAT, [1, OBS_DIM])
     n = 29 if kind == "nan" else 5
     out = helper.make_tensor_value_info("action", TensorProto.FLOAT, [1, n])

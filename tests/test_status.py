@@ -303,7 +303,8 @@ def command(i: int) -> JointCommand:
 
 
 def raw_sender(session, key: str, source: str, first_seq: int, msg=None):
-    """Publish ``msg`` (a JointCommand) with a chosen source and seq on a bare session (as a replay does)."""
+    """Publish ``msg`` (a JointCommand) with a chosen source and seq on a bare session (as a replay
+    does)."""
     pub, seqs = session.declare_publisher(key), iter(range(first_seq, 10**9))
     return lambda: pub.put(encode(msg or command(1), seq=next(seqs), source=source))
 
@@ -382,7 +383,8 @@ def test_second_publisher_on_a_control_key(status_server, bus_config):
 
 
 def test_second_keypoint_stream_is_named(status_server, bus_config):
-    """A replay's keypoints beside the live capture's: retarget would interleave old and new references."""
+    """A replay's keypoints beside the live capture's: retarget would interleave old and new
+    references."""
     from common.messages import KeypointFrame
     from common.topics import KEYPOINTS
 

@@ -103,7 +103,7 @@ def test_cli_help():
 
 
 def test_up_status_restart_down(tmp_path):
-    """Router + status under supervisord: status sees the router via supervisor; kill -9 restarts."""
+    """Router + status under supervisord: status sees the router through supervisor; restarts."""
     profile = Profile("ops-test", "router and status only", ("router", "status"))
     bus_port, http_port = free_port(), free_port()
     run = up(

@@ -69,9 +69,11 @@ def sdk_lowcmd_crc(cmd) -> int:
 
 def loopback_uri() -> str:
     return (
-        "<CycloneDDS><Domain Id='any'><General><Interfaces><NetworkInterface"
-        " name='lo'/></Interfaces><AllowMulticast>false</AllowMulticast></General><Discovery><ParticipantIndex>auto</ParticipantIndex><MaxAutoParticipantIndex>30</MaxAutoParticipantIndex><Peers><Peer"
-        " Address='127.0.0.1'/></Peers></Discovery></Domain></CycloneDDS>"
+        "<CycloneDDS><Domain Id='any'><General><Interfaces><NetworkInterface name='lo'/>"
+        "</Interfaces><AllowMulticast>false</AllowMulticast></General><Discovery>"
+        "<ParticipantIndex>auto</ParticipantIndex><MaxAutoParticipantIndex>30"
+        "</MaxAutoParticipantIndex><Peers><Peer Address='127.0.0.1'/></Peers></Discovery>"
+        "</Domain></CycloneDDS>"
     )
 
 

@@ -1,4 +1,5 @@
-"""Episode validity report on real mcap files (the project's writer and the real recorder), faults injected."""
+"""Episode validity report on real mcap files (the project's writer and the real recorder), faults
+injected."""
 
 from __future__ import annotations
 
@@ -49,7 +50,8 @@ def write_episode(
     operator: str = "ana",
     parts: int = 1,
 ) -> list[Path]:
-    """An episode written with the recorder's own writer; ``fault(i, t, pos, valid, ref)`` edits frames."""
+    """An episode written with the recorder's own writer; ``fault(i, t, pos, valid, ref)`` edits
+    frames."""
     files = []
     writers = []
     for p in range(parts):

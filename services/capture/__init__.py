@@ -1,4 +1,5 @@
-"""Capture: robot-free demonstration sources (PICO, grippers, wrist cameras, a simulated demonstrator).
+"""Capture: robot-free demonstration sources (PICO, grippers, wrist cameras, a simulated
+demonstrator).
 
 Sources sit behind one interface (:class:`~services.capture.source.Source`) and are
 built by name with :func:`make_source`; nothing heavy is imported here.

@@ -104,7 +104,8 @@ def _ramp01(x: float, lo: float, hi: float) -> float:
 
 
 class DriftCorrector:
-    """:func:`correct_drift` with the motion gates of :class:`~services.controller.config.DriftConfig`.
+    """:func:`correct_drift` with the motion gates of
+    :class:`~services.controller.config.DriftConfig`.
 
     The gates follow the reference's *sustained* root motion: its world velocity and yaw
     rate low-passed with the time constant ``gate_decay_s``, so that the sway of the
@@ -325,7 +326,7 @@ class ControllerCore:
         return new
 
     def _start_blend(self, tgt: ReferenceTarget, state: RobotState, mode: Mode) -> ReferenceTarget:
-        """Blend the reference from the measured pose on the way out of damping (``start_blend_s``)."""
+        """Blend the reference from the measured pose when leaving damping (``start_blend_s``)."""
         n = int(round(self.cfg.start_blend_s / self.cfg.dt_s))
         if n <= 0:
             return tgt

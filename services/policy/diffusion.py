@@ -36,7 +36,8 @@ Q_LOW_DIM = 15
 
 
 def cosine_alphas_cumprod(steps: int, max_beta: float = 0.999) -> torch.Tensor:
-    """Cumulative alphas of the squared-cosine schedule (Nichol & Dhariwal; diffusers' squaredcos_cap_v2)."""
+    """Cumulative alphas of the squared-cosine schedule (Nichol & Dhariwal; diffusers'
+    squaredcos_cap_v2)."""
 
     def f(t: float) -> float:
         return math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2

@@ -3,7 +3,8 @@
 Layout of a store directory::
 
     meta.json                 {"format": "bifrost.store", "version": 1, "chunk_len": L,
-                               "episode_ends": [...], "arrays": {name: {dtype, shape}}, "attrs": {...}}
+                               "episode_ends": [...], "arrays": {name: {dtype, shape}},
+                               "attrs": {...}}
     <name>/000000.npy         rows [0, L) of array <name>, then 000001.npy, ...
 
 Rows are timesteps, appended episode by episode (Diffusion Policy's ReplayBuffer layout:

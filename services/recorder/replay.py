@@ -209,7 +209,8 @@ def _skip_reason(cfg: ReplayConfig, key: str, filters: list[zenoh.KeyExpr]) -> s
 
 
 def _check_control_target(cfg: ReplayConfig) -> None:
-    """With ``control``, refuse to replay control streams onto their recorded robot id unless forced.
+    """With ``control``, refuse to replay control streams onto their recorded robot id unless
+    forced.
 
     Raises:
         ConfigError: the file holds control keys, selected by ``keys``, that would land on their

@@ -456,7 +456,8 @@ class Recorder:
 
 
 def run(cfg: RecorderConfig, stop: threading.Event | None = None) -> dict:
-    """Run the recorder until ``stop`` is set, SIGINT/SIGTERM, or ``cfg.duration_s``; returns its status."""
+    """Run the recorder until ``stop`` is set, SIGINT/SIGTERM, or ``cfg.duration_s``; returns its
+    status."""
     stop = stop_on_signals(stop)
     t_end = None if cfg.duration_s is None else time.monotonic() + cfg.duration_s
     # Receive stamps are taken in Zenoh's callback thread, which waits for the GIL while the

@@ -168,7 +168,8 @@ class Retargeter(ABC):
 
     @abstractmethod
     def reset(self, q: np.ndarray | None = None) -> None:
-        """Start a new demonstration: forget the alignment, warm-start from ``q`` (36-D) or a nominal pose."""
+        """Start a new demonstration: forget the alignment, warm-start from ``q`` (36-D) or a
+        nominal pose."""
 
     @abstractmethod
     def retarget(self, frame: HumanKeypoints) -> RetargetResult:

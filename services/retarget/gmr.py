@@ -205,7 +205,7 @@ class GmrRetargeter(Retargeter):
         return self._solve(self.adjust(frame), t0)
 
     def solve(self, targets: np.ndarray, q_init: np.ndarray | None = None) -> RetargetResult:
-        """IK on robot-frame targets (K, 4, 4), warm-started from ``q_init`` or the last solution."""
+        """IK on robot-frame targets (K, 4, 4), warm-started from ``q_init`` or the last one."""
         t0 = time.perf_counter()
         if q_init is not None:
             self.reset(q_init)

@@ -1,4 +1,5 @@
-"""Temporal resampling of 36-D references onto the controller's 50 Hz grid (paper: "temporally resampled").
+"""Temporal resampling of 36-D references onto the controller's 50 Hz grid (paper: "temporally
+resampled").
 
 References arrive at the keypoint rate (≤ 90 Hz, jittery); the controller samples them on
 its own grid. Root position and joints are interpolated linearly, the root quaternion

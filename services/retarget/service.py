@@ -256,7 +256,8 @@ class RetargetService:
             self._flag(err, f"keypoints seq {msg.seq}")
 
     def _new_chunk(self, chunk: ActionChunk) -> None:
-        """Deployment: execute ``chunk`` from now on, its pelvis frame at the last accepted pelvis target."""
+        """Deployment: execute ``chunk`` from now on, its pelvis frame at the last accepted pelvis
+        target."""
         self._chunk, self._next_step = chunk, 0
         if self._good is None:
             self._anchor = transform(chunk.pelvis_pos_m, mat_from_quat(chunk.pelvis_quat))

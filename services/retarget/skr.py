@@ -85,7 +85,8 @@ _HEIGHT_MODES = ("floor", "initial", "none")
 
 
 def _quat_tensor() -> np.ndarray:
-    """T (16, 9) with R(q).ravel() = (q qᵀ).ravel() @ T / |q|² for q = (w, x, y, z) (homogeneous form)."""
+    """T (16, 9) with R(q).ravel() = (q qᵀ).ravel() @ T / |q|² for q = (w, x, y, z) (homogeneous
+    form)."""
     t = np.zeros((4, 4, 3, 3))
     w, x, y, z = range(4)
     for (a, b), (i, j), c in (
@@ -385,7 +386,8 @@ class SkrRetargeter(Retargeter):
 
     # ------------------------------------------------------------------ state
     def reset(self, q: np.ndarray | None = None) -> None:
-        """Start a new demonstration: re-arm the alignment, warm-start from ``q`` or the nominal pose."""
+        """Start a new demonstration: re-arm the alignment, warm-start from ``q`` or the nominal
+        pose."""
         q = self._nominal if q is None else np.asarray(q, dtype=float)
         q_pin = self.kin.to_pin(q)
         if not np.all(np.isfinite(q_pin)):

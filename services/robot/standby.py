@@ -138,7 +138,8 @@ class Standby:
         return ReferenceTarget(np.array([0.0, 0.0, z_m]), quat, q_ref, np.zeros(NUM_JOINTS), z3, z3)
 
     def _upright(self, state: RobotState) -> tuple[float, np.ndarray]:
-        """(pelvis height [m], upright quaternion at the current yaw) from the base pose, else the IMU."""
+        """(pelvis height [m], upright quaternion at the current yaw) from the base pose, else the
+        IMU."""
         quat = state.base_quat if state.base_quat is not None else state.imu_quat
         yaw = yaw_from_quat(quat)
         z = float(state.base_pos_m[2]) if state.base_pos_m is not None else self.cfg.stand_height_m
@@ -170,7 +171,8 @@ class Standby:
             self.tracker.reset()
 
     def engage(self, state: RobotState, last_q_des: np.ndarray | None) -> None:
-        """Take over: freeze the standing reference from the current pose (keeps the tracker's history).
+        """Take over: freeze the standing reference from the current pose (keeps the tracker's
+        history).
 
         Args:
             state: The newest robot state.

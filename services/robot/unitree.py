@@ -371,7 +371,8 @@ class UnitreeRobot(Robot):
             self._latest = None
 
     def _open_command_writer(self) -> None:
-        """The LowCmd writer, once the robot's reader has matched it (else the first commands vanish)."""
+        """The LowCmd writer, once the robot's reader has matched it (else the first commands
+        vanish)."""
         dds, cfg = self._dds, self.config
         matched = threading.Event()
 

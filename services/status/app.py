@@ -108,7 +108,8 @@ def create_app(monitor: Monitor) -> FastAPI:
         """Every service (up/down, heartbeat age, state, rates, errors, why) and the robot: ``ok``
         only while no service is failing, the controller is not in hold or damping, no e-stop
         is latched, the bridge neither damps nor runs its standby nor rejects commands, and
-        every control key (and the keypoint key) has one publisher; ``robot.why`` names each that holds.
+        every control key (and the keypoint key) has one publisher; ``robot.why`` names each
+        that holds.
         """
         doc = monitor.status()
         return {

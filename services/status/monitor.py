@@ -184,7 +184,8 @@ def _sender(payload: bytes) -> tuple[str, int]:
 
 
 def _guard_counts(beat: Heartbeat) -> dict[str, int]:
-    """``rejected`` (total) and one count per reason (``stale``, ``foreign``...) from a bridge heartbeat."""
+    """``rejected`` (total) and one count per reason (``stale``, ``foreign``...) from a bridge
+    heartbeat."""
     counts = {
         name[len(_GUARD_PREFIX) :]: int(n)
         for name, n in beat.errors.items()
