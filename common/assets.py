@@ -111,7 +111,7 @@ def fetch_g1_model(wheel: Path | None = None, force: bool = False) -> Path:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     parser.add_argument(
         "--wheel", type=Path, help="use this local mjlab wheel instead of downloading"
     )

@@ -189,7 +189,7 @@ class ErrorCounter:
 class Publisher(Generic[M]):
     """Typed publisher of one topic; stamps ``seq`` and ``source`` on the wire."""
 
-    def __init__(self, session: zenoh.Session, topic: Topic, key: str, source: str):
+    def __init__(self, session: zenoh.Session, topic: Topic[M], key: str, source: str):
         self.topic = topic
         self.key = key
         self._source = source
@@ -235,7 +235,7 @@ class Subscriber(Generic[M]):
     def __init__(
         self,
         session: zenoh.Session,
-        topic: Topic,
+        topic: Topic[M],
         key: str,
         errors: ErrorCounter,
         callback: Callable[[M], None] | None = None,
@@ -369,19 +369,19 @@ class Bus:
     def key(self, topic: Topic, **fields: str) -> str:
         return topic.key(self.cfg.robot_id, **fields)
 
-    def publisher(self, topic: Topic, **fields: str) -> Publisher:
+    def publisher(self, topic: Topic[M], **fields: str) -> Publisher[M]:
         pub = Publisher(self.session, topic, self.key(topic, **fields), self.service)
         self._closeables.append(pub)
         return pub
 
     def subscriber(
         self,
-        topic: Topic,
-        callback: Callable[[Message], None] | None = None,
+        topic: Topic[M],
+        callback: Callable[[M], None] | None = None,
         maxlen: int = 10_000,
         newest_only: bool | None = None,
         **fields: str,
-    ) -> Subscriber:
+    ) -> Subscriber[M]:
         sub = Subscriber(
             self.session,
             topic,

@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+import numpy.typing as npt
 import pinocchio as pin
 
 from common.assets import g1_mjcf_path
@@ -194,9 +195,9 @@ class G1Kinematics:
     # ------------------------------------------------------------------ configurations
     def configuration(
         self,
-        joints: np.ndarray,
-        root_pos: np.ndarray = (0.0, 0.0, 0.0),
-        root_quat_wxyz: np.ndarray = (1.0, 0.0, 0.0, 0.0),
+        joints: npt.ArrayLike,
+        root_pos: npt.ArrayLike = (0.0, 0.0, 0.0),
+        root_quat_wxyz: npt.ArrayLike = (1.0, 0.0, 0.0, 0.0),
     ) -> np.ndarray:
         """Assemble a 36-D configuration (project convention)."""
         return np.concatenate(

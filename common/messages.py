@@ -155,7 +155,7 @@ def _check_shape(
     ok = arr.ndim == len(spec.shape)
     if ok:
         for d, want, got in zip(spec.shape, expected, arr.shape):
-            if want == -1:
+            if isinstance(d, str) and want == -1:
                 dims[d] = got  # first use binds a named dimension
             elif want != got:
                 ok = False
@@ -435,7 +435,9 @@ def encode(msg: Message, *, seq: int | None = None, source: str | None = None) -
         body["seq"] = seq
     if source is not None:
         body["source"] = source
-    return msgpack.packb(body, use_bin_type=True)
+    payload = msgpack.packb(body, use_bin_type=True)
+    assert payload is not None  # packb resets its packer after each object: always bytes
+    return payload
 
 
 def _unpack_array(schema: str, name: str, raw: Any, spec: ArraySpec) -> np.ndarray:

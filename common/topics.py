@@ -13,6 +13,7 @@ fills, so the publisher does not block in practice (``benchmarks/recorder_load.p
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Generic, TypeVar
 
 import zenoh
 
@@ -56,6 +57,8 @@ __all__ = [
     "topic_for_key",
 ]
 
+M = TypeVar("M", bound=Message, covariant=True)  # the message class a Topic carries
+
 
 @dataclass(frozen=True)
 class QoS:
@@ -95,7 +98,7 @@ SAFETY_QOS = QoS(
 
 
 @dataclass(frozen=True)
-class Topic:
+class Topic(Generic[M]):
     """One stream of the bus.
 
     Attributes:
@@ -109,7 +112,7 @@ class Topic:
 
     name: str
     suffix: str
-    msg_type: type[Message]
+    msg_type: type[M]
     qos: QoS
     newest_only: bool
 
