@@ -21,7 +21,8 @@ def test_model_carries_armature_floor_table_and_pd_actuators():
         assert m.dof_armature[m.jnt_dofadr[m.joint(name).id]] == pytest.approx(ARMATURE[i])
     assert m.nu == 29
     np.testing.assert_allclose(m.actuator_forcerange[:, 1], EFFORT_LIMIT)
-    m.geom("floor"), m.geom("table_top")  # noqa: B018 - raise if missing
+    m.geom("floor")  # raises if missing
+    m.geom("table_top")
     m0 = build_model(SimConfig(armature=False, table=False))
     assert np.all(m0.dof_armature[6:] == 0)
 

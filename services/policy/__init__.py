@@ -7,9 +7,14 @@ the latency tools. Entry points: ``python -m services.policy`` (inference servic
 ``python -m services.policy.calibrate``. Nothing heavy happens at import time.
 """
 
+from typing import TYPE_CHECKING
+
 from services.policy.action import ActionLayout, decode_chunk, encode_chunk, in_pelvis_frame
 from services.policy.config import PolicyConfig, ServiceConfig, TrainConfig
 from services.policy.normalizer import Normalizer
+
+if TYPE_CHECKING:  # the name type checkers see; at run time __getattr__ loads it
+    from services.policy.diffusion import DiffusionPolicy
 
 __all__ = [
     "ActionLayout",

@@ -6,7 +6,23 @@ Heavy modules (Zenoh, mcap) load on first use of the names below, not at import.
 from __future__ import annotations
 
 import importlib
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # the names type checkers see; at run time __getattr__ loads them
+    from services.recorder.control import RecorderCommandError, recorder_command
+    from services.recorder.foxglove import ExportResult, FoxgloveConfig
+    from services.recorder.foxglove import export as export_foxglove
+    from services.recorder.reader import RecordedMessage, Recording, read_recording
+    from services.recorder.recovery import recover
+    from services.recorder.replay import ReplayConfig, ReplayResult, replay
+    from services.recorder.service import Recorder, RecorderConfig, run
+    from services.recorder.validity import (
+        EpisodeReport,
+        ValidityConfig,
+        ValidityReport,
+        check_episode,
+        check_files,
+    )
 
 __all__ = [
     "EpisodeReport",

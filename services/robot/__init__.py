@@ -3,7 +3,12 @@
 Nothing heavy at import time: the MuJoCo and DDS backends load on first use.
 """
 
+from typing import TYPE_CHECKING
+
 from services.robot.base import Robot, available_robots, make_robot, register_robot
+
+if TYPE_CHECKING:  # the names type checkers see; at run time __getattr__ loads them
+    from services.robot.mujoco_sim import MujocoSimRobot, SimConfig
 
 __all__ = [
     "MujocoSimRobot",
