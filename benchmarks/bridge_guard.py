@@ -251,7 +251,7 @@ def modes(ticks: list[dict], t0: float, t1: float) -> dict:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     p.add_argument("--clean-s", type=float, default=5.0)
     p.add_argument("--phase-s", type=float, default=3.0)
     p.add_argument("--rate-hz", type=float, default=10.0)

@@ -57,7 +57,7 @@ def human_trajectory(n: int, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     parser.add_argument("--duration", type=float, default=60.0, help="publishing time [s]")
     parser.add_argument("--rate", type=float, default=90.0, help="keypoint rate [Hz]")
     args = parser.parse_args()

@@ -103,7 +103,7 @@ def lockstep_peer(seconds: float = 5.0) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument(
         "--rt",

@@ -332,7 +332,7 @@ def fault_run(kind: str, workdir: Path, hold_timeout_s: float = 1.0, rt: bool = 
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     ap.add_argument("--quick", action="store_true", help="walk only, no 60 s stand, no faults")
     ap.add_argument("--motions", nargs="*", default=None)
     ap.add_argument("--drift", choices=["both", "on", "off"], default="both")

@@ -232,7 +232,7 @@ def no_standby_case(tmp: Path, run_s: float) -> dict:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     p.add_argument(
         "--settle-s",
         type=float,

@@ -216,7 +216,7 @@ def client(endpoint: str, controller_pid: int, n_estops: int) -> dict:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     p.add_argument("--estops", type=int, default=10, help="e-stops in the series")
     p.add_argument(
         "--client", default="", help=argparse.SUPPRESS

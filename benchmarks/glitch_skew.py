@@ -141,7 +141,7 @@ def run_case(case: str, workdir: Path, bad_s: float, rt: bool) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     ap.add_argument("--cases", nargs="*", default=list(CASES), choices=list(CASES))
     ap.add_argument("--bad-s", type=float, default=30.0, help="how long the bad frames flow [s]")
     ap.add_argument("--no-rt", action="store_true", help="every process at normal priority")

@@ -48,7 +48,7 @@ def pct(values, q: float) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     parser.add_argument("--duration-s", type=float, default=30.0)
     parser.add_argument("--camera-rate-hz", type=float, default=15.0)
     parser.add_argument("--executed-steps", type=int, default=16)

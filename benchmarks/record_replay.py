@@ -225,7 +225,7 @@ def run_replay(endpoint: str, path: str, extra: list[str]) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     ap.add_argument(
         "--duration-s", type=float, default=20.0, help="length of the original recording [s]"
     )

@@ -301,7 +301,7 @@ def wait_active(log: Path, timeout_s: float) -> bool:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     ap.add_argument("--record-s", type=float, default=20.0, help="length of the live recording [s]")
     ap.add_argument("--speed", type=float, default=1.0, help="replay speed")
     ap.add_argument("--skip-forced", action="store_true", help="only the default replay")

@@ -431,7 +431,7 @@ def stress(
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     parser.add_argument("--cycles", type=int, default=30)
     parser.add_argument(
         "--services", default=",".join(SERVICES), help=f"comma-separated, of {', '.join(SERVICES)}"

@@ -140,7 +140,7 @@ class StallProbe:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     ap.add_argument("--duration-s", type=float, default=30.0, help="how long to watch [s]")
     ap.add_argument(
         "--threshold-ms", type=float, default=1.5, help="a wake-up this late is a stall [ms]"

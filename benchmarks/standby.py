@@ -66,7 +66,7 @@ def one(standby: Standby, name: str, stop_at_s: float, seconds: float, warm: boo
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     ap.add_argument(
         "--seconds", type=float, default=5.0, help="standby hold per motion [s of sim time]"
     )
