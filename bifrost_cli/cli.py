@@ -24,6 +24,7 @@ import sys
 import threading
 import time
 import urllib.error
+import urllib.parse
 import urllib.request
 from pathlib import Path
 from typing import Literal
@@ -311,7 +312,7 @@ def recording_command(
     """
     run = RunDir.at(run_dir)
     base = url or run.status_url()
-    query = f"?task={urllib.request.quote(task)}" if task else ""
+    query = f"?task={urllib.parse.quote(task)}" if task else ""
     try:
         code, body = _http("POST", f"{base}/recording/{action}{query}", token=run.token())
     except OSError as err:
@@ -398,7 +399,7 @@ def safety_command(
     seen = {"n": 0, "estop": None, "damping": None, "controller": None}
     done = threading.Event()
     t_first = [float("inf")]
-    confirm_ms = [None]
+    confirm_ms: list[float | None] = [None]
 
     def on_beat(beat: Heartbeat) -> None:
         if time.monotonic() < t_first[0]:
@@ -580,7 +581,7 @@ def main(argv: list[str] | None = None) -> None:
         commands[name] = stub
     try:
         tyro.extras.subcommand_cli_from_dict(
-            commands, prog="bifrost", args=argv, description=__doc__.split("\n\n")[0]
+            commands, prog="bifrost", args=argv, description=(__doc__ or "").split("\n\n")[0]
         )
     except (BifrostError, SupervisorError) as err:
         raise SystemExit(f"bifrost: {err}") from None

@@ -18,6 +18,7 @@ import time
 import xmlrpc.client
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 from bifrost_cli.profiles import PROGRAMS, Profile, get_profile, render_supervisor
 from common.errors import BifrostError, ConfigError
@@ -100,11 +101,12 @@ class RunDir:
         from supervisor.xmlrpc import SupervisorTransport
 
         transport = SupervisorTransport(None, None, f"unix://{self.sock}")
-        transport.timeout = timeout_s
+        # NB: SupervisorTransport never reads a timeout attribute (supervisor 4.3.0).
+        transport.timeout = timeout_s  # pyright: ignore[reportAttributeAccessIssue]
         return xmlrpc.client.ServerProxy("http://127.0.0.1", transport=transport)
 
     def processes(self) -> list[dict]:
-        return self.rpc().supervisor.getAllProcessInfo()
+        return cast(list[dict], self.rpc().supervisor.getAllProcessInfo())  # XML-RPC: untyped
 
 
 def up(
@@ -170,7 +172,8 @@ def up(
     deadline = time.monotonic() + timeout_s
     while True:
         try:
-            if run.rpc().supervisor.getState()["statename"] == "RUNNING":
+            state = cast(dict, run.rpc().supervisor.getState())  # XML-RPC: untyped
+            if state["statename"] == "RUNNING":
                 return run
         except (OSError, xmlrpc.client.Error):
             pass
