@@ -91,18 +91,20 @@ class _Camera:
     def _loop(self) -> None:
         import cv2
 
-        fps = self.cfg.file_fps or (self._cap.get(cv2.CAP_PROP_FPS) or 30.0)
+        cap = self._cap
+        assert cap is not None  # open() sets it before it starts this thread
+        fps = self.cfg.file_fps or (cap.get(cv2.CAP_PROP_FPS) or 30.0)
         period = 1.0 / fps if self._is_file else 0.0
         deadline = time.monotonic()
         params = [int(cv2.IMWRITE_JPEG_QUALITY), int(self.cfg.jpeg_quality)]
         while not self._stop.is_set():
-            ok = self._cap.grab()
+            ok = cap.grab()
             grabbed = time.time_ns()
             if not ok and self._is_file:
-                self._cap.set(cv2.CAP_PROP_POS_FRAMES, 0)  # loop the file
+                cap.set(cv2.CAP_PROP_POS_FRAMES, 0)  # loop the file
                 continue
-            ok, frame = self._cap.retrieve() if ok else (False, None)
-            if not ok:
+            ok, frame = cap.retrieve() if ok else (False, None)
+            if not ok or frame is None:
                 self.error = f"{self.side} camera {self.spec!r} delivered no frame"
                 self._stop.wait(0.1)
                 continue

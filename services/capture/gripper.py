@@ -157,14 +157,19 @@ class SerialGripperDriver(GripperDriver):
             os.close(self._fd)
             self._fd = None
 
+    def _open_fd(self) -> int:
+        if self._fd is None:
+            raise DeviceError(f"gripper port {self.port} is not open")
+        return self._fd
+
     def zero(self) -> None:
         """Ask the board to zero its encoder (jaws closed)."""
-        os.write(self._fd, b"$GRZ*" + f"{checksum(b'GRZ'):02X}".encode() + b"\r\n")
+        os.write(self._open_fd(), b"$GRZ*" + f"{checksum(b'GRZ'):02X}".encode() + b"\r\n")
 
     def read(self) -> tuple[float, int] | None:
         while True:
             try:
-                chunk = os.read(self._fd, 4096)
+                chunk = os.read(self._open_fd(), 4096)
             except BlockingIOError:
                 break
             except OSError as err:

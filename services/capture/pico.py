@@ -56,7 +56,8 @@ class PicoSource(Source):
         if self._xrt is not None:
             return
         try:
-            import xrobotoolkit_sdk as xrt
+            # The optional extra "pico", absent where type checks run.
+            import xrobotoolkit_sdk as xrt  # pyright: ignore[reportMissingImports]
         except ImportError:
             raise ConfigError(
                 "the pico source needs the optional package xrobotoolkit-sdk "
@@ -82,6 +83,8 @@ class PicoSource(Source):
 
     def read_sample(self) -> PicoSample:
         xrt = self._xrt
+        if xrt is None:
+            raise DeviceError("the pico source is not connected")
         body = (
             np.asarray(xrt.get_body_joints_pose(), dtype=float)
             if xrt.is_body_data_available()
