@@ -315,6 +315,7 @@ class ControllerCore:
                 check_stamp(r, now, self.cfg.reference_limits)
                 if not self.window.push(r):
                     newest = self.window.newest
+                    assert newest is not None  # push refuses a reference only against one
                     raise OutOfOrderError(
                         f"reference seq {r.seq} is not newer than the newest, seq {newest.seq}"
                     )
@@ -401,6 +402,7 @@ class ControllerCore:
         if run_tracker and mode is Mode.DAMPING and not self._was_running:
             self.tracker.reset()
         if run_tracker:
+            assert state is not None and target is not None  # run_tracker checked both
             tgt = target.held() if Fault.REFERENCE_STALE in faults else target
             tgt = self._start_blend(tgt, state, mode)
             if self.cfg.drift.enabled:

@@ -187,8 +187,11 @@ class SafetySupervisor:
             self.mode = mode
             self._mode_since = self.tick
 
-    def clamp(self, q: np.ndarray, q_meas: np.ndarray | None) -> np.ndarray:
-        """Finite, inside the limits, and within ``max_step_rad`` of the last command."""
+    def clamp(self, q: np.ndarray | None, q_meas: np.ndarray | None) -> np.ndarray:
+        """Finite, inside the limits, and within ``max_step_rad`` of the last command.
+
+        A None or misshapen ``q`` (no target) holds the previous command.
+        """
         q = np.array(q, dtype=float).reshape(-1)
         if q.shape != (NUM_JOINTS,):
             q = np.full(NUM_JOINTS, np.nan)
@@ -313,7 +316,7 @@ class SafetySupervisor:
 
     def _emit(
         self,
-        target: np.ndarray,
+        target: np.ndarray | None,
         q_meas: np.ndarray | None,
         kp: np.ndarray,
         kd: np.ndarray,
