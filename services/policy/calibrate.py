@@ -25,6 +25,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 
 from common.errors import ConfigError
 from services.policy.latency import LatencyCalibration
@@ -60,10 +61,10 @@ class DelayEstimate:
 
 
 def estimate_delay(
-    t_cmd_s: np.ndarray,
-    cmd: np.ndarray,
-    t_meas_s: np.ndarray,
-    meas: np.ndarray,
+    t_cmd_s: npt.ArrayLike,
+    cmd: npt.ArrayLike,
+    t_meas_s: npt.ArrayLike,
+    meas: npt.ArrayLike,
     max_lag_s: float = 0.5,
     dt_s: float = 0.001,
     derivative: bool = True,

@@ -171,10 +171,10 @@ def from_dict(cls: type, data: dict[str, Any]):
         if f.name not in data:
             continue
         value = data[f.name]
-        if dataclasses.is_dataclass(
-            f.default_factory() if f.default_factory is not dataclasses.MISSING else None
-        ):
-            value = from_dict(type(f.default_factory()), value)
+        factory = f.default_factory
+        default = factory() if factory is not dataclasses.MISSING else None
+        if dataclasses.is_dataclass(default):
+            value = from_dict(type(default), value)
         elif isinstance(value, list):
             value = tuple(value)
         kwargs[f.name] = value

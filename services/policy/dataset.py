@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import json
 from collections import defaultdict
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -341,7 +341,7 @@ def split_episodes(n_episodes: int, val_fraction: float, seed: int) -> tuple[lis
     return sorted(order[n_val:]), sorted(order[:n_val])
 
 
-def main(argv: Iterable[str] | None = None) -> None:
+def main(argv: Sequence[str] | None = None) -> None:
     import tyro
 
     cfg = tyro.cli(ExportConfig, args=argv)

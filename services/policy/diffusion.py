@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import math
+from typing import Generic, TypeVar
 
 import torch
 from torch import nn
@@ -62,6 +63,15 @@ class DiffusionPolicy(nn.Module):
         action_norm: Action normalizer (translations and widths scaled, rotations not).
         q_low_norm: Normalizer of the 15-D q_low.
     """
+
+    # Buffers (register_buffer in __init__), declared for type checkers.
+    action_scale: torch.Tensor
+    action_offset: torch.Tensor
+    q_low_scale: torch.Tensor
+    q_low_offset: torch.Tensor
+    image_mean: torch.Tensor
+    image_std: torch.Tensor
+    alphas_cumprod: torch.Tensor
 
     def __init__(
         self,
@@ -178,15 +188,18 @@ class DiffusionPolicy(nn.Module):
         return (x - self.action_offset) / self.action_scale
 
 
-class EMA:
+ModelT = TypeVar("ModelT", bound=nn.Module)
+
+
+class EMA(Generic[ModelT]):
     """Exponential moving average of a model's weights (Diffusion Policy's EMAModel).
 
     decay = 1 - (1 + step) ** -power, clipped to [0, max_value]: a short memory early in
     training, 0.9999 late.
     """
 
-    def __init__(self, model: nn.Module, power: float = 0.75, max_value: float = 0.9999):
-        self.model = copy.deepcopy(model).eval().requires_grad_(False)
+    def __init__(self, model: ModelT, power: float = 0.75, max_value: float = 0.9999):
+        self.model: ModelT = copy.deepcopy(model).eval().requires_grad_(False)
         self.power, self.max_value = power, max_value
         self.step = 0
 

@@ -72,7 +72,7 @@ class LatencyCalibration:
 
     def save(self, path: str | Path, notes: str = "") -> Path:
         path = Path(path)
-        data = self.to_dict()
+        data: dict[str, float | str] = dict(self.to_dict())
         if notes:
             data["notes"] = notes
         path.write_text(json.dumps(data, indent=1) + "\n")

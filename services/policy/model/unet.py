@@ -148,13 +148,14 @@ class ConditionalUnet1D(nn.Module):
         cond = torch.cat([self.diffusion_step_encoder(timestep), global_cond], dim=-1)
         x = sample.transpose(1, 2)
         skips = []
-        for res1, res2, down in self.down_modules:
+        # Each level is a ModuleList of three (torch types its entries as Module).
+        for res1, res2, down in self.down_modules:  # pyright: ignore[reportGeneralTypeIssues]
             x = res2(res1(x, cond), cond)
             skips.append(x)
             x = down(x)
         for m in self.mid_modules:
             x = m(x, cond)
-        for res1, res2, up in self.up_modules:
+        for res1, res2, up in self.up_modules:  # pyright: ignore[reportGeneralTypeIssues]
             x = torch.cat([x, skips.pop()], dim=1)
             x = up(res2(res1(x, cond), cond))
         return self.final_conv(x).transpose(1, 2)
