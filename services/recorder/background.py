@@ -35,14 +35,17 @@ class RecorderThread:
         return self
 
     def _loop(self) -> None:
+        recorder = self.recorder
+        assert recorder is not None  # __enter__ makes it before it starts this thread
         try:
             while not self._stop.is_set():
-                self.recorder.step(0.02)
+                recorder.step(0.02)
         except BaseException as err:  # surfaced on exit
             self._error = err
 
     def __exit__(self, *exc) -> None:
         self._stop.set()
+        assert self._thread is not None and self.recorder is not None  # set by __enter__
         self._thread.join(timeout=10)
         self.recorder.close()
         self.files = sorted(self.recorder.out_dir.glob("*.mcap"))

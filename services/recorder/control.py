@@ -48,6 +48,7 @@ def recorder_command(
     replies = session.get(key, payload=payload, timeout=timeout_s)
     for reply in replies:
         if reply.ok is None:
+            assert reply.err is not None  # a reply is a sample or an error
             raise RecorderCommandError(
                 f"recorder at {key} answered an error: {reply.err.payload.to_string()}"
             )

@@ -282,7 +282,7 @@ def export(cfg: FoxgloveConfig) -> ExportResult:
                 continue
             stamp = _stamp(msg.stamp_ns)
             topic = _suffix(m.topic)
-            if kind is KeypointFrame:
+            if isinstance(msg, KeypointFrame):
                 names = layout(len(msg.pos_m))
                 tfs = [
                     _transform(stamp, f"human/{k.value}", p, q)
@@ -296,7 +296,8 @@ def export(cfg: FoxgloveConfig) -> ExportResult:
                     m.log_time_ns,
                     msg.stamp_ns,
                 )
-            elif kind is Reference:
+            elif isinstance(msg, Reference):
+                assert robot is not None  # references were skipped above without a robot
                 refs_seen += 1
                 if (refs_seen - 1) % cfg.robot_every:
                     result.skipped += 1
@@ -308,7 +309,7 @@ def export(cfg: FoxgloveConfig) -> ExportResult:
                     m.log_time_ns,
                     msg.stamp_ns,
                 )
-            elif kind is CameraFrame:
+            elif isinstance(msg, CameraFrame):
                 frame = (
                     f"robot_{msg.side}_camera"
                     if "/robot/" in m.topic
@@ -326,7 +327,7 @@ def export(cfg: FoxgloveConfig) -> ExportResult:
                     m.log_time_ns,
                     msg.stamp_ns,
                 )
-            else:
+            elif isinstance(msg, GripperState):
                 write(
                     topic,
                     "bifrost.GripperWidths",

@@ -25,7 +25,7 @@ from mcap.stream_reader import breakup_chunk
 __all__ = ["RecordedMessage", "Recording", "iter_recording", "read_recording"]
 
 MAGIC = b"\x89MCAP0\r\n"
-_PARSERS = {
+_PARSERS: dict[int, type[Header | Schema | Channel | Chunk | Metadata | DataEnd | Footer]] = {
     Opcode.HEADER: Header,
     Opcode.SCHEMA: Schema,
     Opcode.CHANNEL: Channel,
@@ -124,11 +124,7 @@ def _records(buf: memoryview, start: int, rec: Recording) -> Iterator[tuple[int,
         if parser is not None or opcode == Opcode.MESSAGE:
             stream = ReadDataStream(io.BytesIO(bytes(buf[off + 9 : end])))
             try:
-                record = (
-                    Message.read(stream, length)
-                    if opcode == Opcode.MESSAGE
-                    else parser.read(stream)
-                )
+                record = Message.read(stream, length) if parser is None else parser.read(stream)
             except Exception as err:  # a torn record body: stop here, keep the prefix
                 rec.stop_reason = (
                     f"record at byte {off} does not parse: {type(err).__name__}: {err}"

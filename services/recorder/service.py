@@ -242,11 +242,13 @@ class Recorder:
             "started_ns": str(time.time_ns()),
         }
         self._episode = _Episode(episode_id, meta)
-        self._open_part()
-        return {"ok": True, "episode": episode_id, "file": str(self._episode.file.path)}
+        part = self._open_part()
+        return {"ok": True, "episode": episode_id, "file": str(part.path)}
 
-    def _open_part(self) -> None:
+    def _open_part(self) -> McapFile:
+        """Open the episode's next part file; returns it."""
         ep = self._episode
+        assert ep is not None  # called while an episode is recorded
         path = self.out_dir / f"{ep.episode_id}_{ep.part:03d}.mcap"
         ep.file = McapFile(
             path,
@@ -256,9 +258,11 @@ class Recorder:
         )
         ep.file.metadata("bifrost.episode", {**ep.meta, "part": str(ep.part)})
         ep.file.flush()
+        return ep.file
 
     def _close_part(self, reason: str) -> None:
         ep = self._episode
+        assert ep is not None and ep.file is not None  # an episode has a part open
         f = ep.file
         f.metadata(
             "bifrost.episode_end",
@@ -333,22 +337,18 @@ class Recorder:
             self.rejected += 1
             self.errors.add(err, key)
             if ep is not None and self.cfg.keep_rejected:
-                self._maybe_rotate(len(payload))
-                cid = ep.file.channel(
-                    REJECTED_PREFIX + key, "", {"first_error": type(err).__name__}
-                )
-                ep.file.write(cid, payload, log_time_ns=t_ns, publish_time_ns=t_ns, sequence=0)
+                part = self._maybe_rotate(len(payload))
+                cid = part.channel(REJECTED_PREFIX + key, "", {"first_error": type(err).__name__})
+                part.write(cid, payload, log_time_ns=t_ns, publish_time_ns=t_ns, sequence=0)
                 ep.messages += 1
             return
         self._track_seq(key, msg.source, msg.seq)
         if ep is None:
             self.idle_dropped += 1
             return
-        self._maybe_rotate(len(payload))
-        cid = ep.file.channel(key, msg.SCHEMA, {"source": msg.source})
-        ep.file.write(
-            cid, payload, log_time_ns=t_ns, publish_time_ns=msg.stamp_ns, sequence=msg.seq
-        )
+        part = self._maybe_rotate(len(payload))
+        cid = part.channel(key, msg.SCHEMA, {"source": msg.source})
+        part.write(cid, payload, log_time_ns=t_ns, publish_time_ns=msg.stamp_ns, sequence=msg.seq)
         ep.messages += 1
         self.written += 1
         self._rate_out.tick()
@@ -396,8 +396,10 @@ class Recorder:
         finally:
             query.drop()
 
-    def _maybe_rotate(self, incoming_bytes: int = 0) -> None:
+    def _maybe_rotate(self, incoming_bytes: int = 0) -> McapFile:
+        """Start the next part when the open one is full or old; returns the open part."""
         ep = self._episode
+        assert ep is not None and ep.file is not None  # an episode has a part open
         f = ep.file
         if f.messages and (
             f.data_bytes + incoming_bytes > self.cfg.rotate_size_mb * 2**20
@@ -405,7 +407,8 @@ class Recorder:
         ):
             self._close_part("rotation")
             ep.part += 1
-            self._open_part()
+            return self._open_part()
+        return f
 
     def _housekeeping(self) -> None:
         ep = self._episode

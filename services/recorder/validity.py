@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 import tyro
 from tqdm import tqdm
 
@@ -176,7 +177,7 @@ class ValidityReport:
 # ---------------------------------------------------------------------------- checks
 
 
-def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+def _runs(mask: npt.ArrayLike) -> list[tuple[int, int]]:
     """[start, end) index runs where ``mask`` is True."""
     m = np.concatenate([[False], np.asarray(mask, bool), [False]])
     d = np.diff(m.astype(np.int8))
