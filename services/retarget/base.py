@@ -174,6 +174,13 @@ class Retargeter(ABC):
     def retarget(self, frame: HumanKeypoints) -> RetargetResult:
         """Retarget one frame. Raises a :class:`RetargetError` subclass on bad input."""
 
+    @abstractmethod
+    def solve(self, targets: np.ndarray, q_init: np.ndarray | None = None) -> RetargetResult:
+        """IK on robot-frame targets (K, 4, 4) in layout order (deployment).
+
+        Warm-started from ``q_init`` (36-D), or from the last solution when None.
+        """
+
 
 # name -> "module:Class"; imported on first use so that picking SKR never imports mink.
 _REGISTRY: dict[str, str] = {

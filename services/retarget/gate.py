@@ -177,6 +177,7 @@ class KeypointGate:
             self._run.clear()
         self._run.append(new)
         run = self._run
+        assert last is not None  # a jump is only measured against a last frame
         if (
             len(run) >= cfg.confirm_frames
             and (run[-1].stamp_ns - run[0].stamp_ns) * 1e-9 >= cfg.confirm_s

@@ -353,7 +353,7 @@ class RetargetService:
                 chunk = self.inputs.latest(max_age_s=float("inf"))
             except BifrostError:
                 chunk = None
-            if chunk is not None and chunk is not self._chunk:
+            if isinstance(chunk, ActionChunk) and chunk is not self._chunk:
                 self._new_chunk(chunk)
                 self._last_input = time.monotonic()
             self.handle_due_steps()
