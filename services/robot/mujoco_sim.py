@@ -249,9 +249,8 @@ class MujocoSimRobot(Robot):
     def connect(self) -> None:
         if self.model is not None:
             return
-        self.model = build_model(self.config)
-        self.data = mujoco.MjData(self.model)
-        m = self.model
+        m = self.model = build_model(self.config)
+        self.data = mujoco.MjData(m)
         self._qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in JOINT_NAMES])
         self._dadr = np.array([m.jnt_dofadr[m.joint(n).id] for n in JOINT_NAMES])
         self._pelvis = m.body("pelvis").id
@@ -372,7 +371,7 @@ class MujocoSimRobot(Robot):
         return (self.sim_time_s - self._sim_start) / wall if wall > 0 else 0.0
 
     def _set_command(self, q_des: np.ndarray, kp: np.ndarray, kd: np.ndarray) -> None:
-        m, d = self.model, self.data
+        m, d = self._require()
         m.actuator_gainprm[:, 0] = kp
         m.actuator_biasprm[:, 0] = 0.0
         m.actuator_biasprm[:, 1] = -kp

@@ -144,6 +144,7 @@ class Standby:
         return z, np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
 
     def _run(self, state: RobotState, target: ReferenceTarget) -> np.ndarray:
+        assert self.tracker is not None  # observe() and step() run only with a tracker
         t0 = time.perf_counter()
         try:
             return self.tracker.step(state, target)
@@ -199,6 +200,7 @@ class Standby:
         """
         if not self.engaged or self.fault is not None:
             return None
+        assert self.tracker is not None  # engage() set the fault "disabled" without one
         if _tilt_rad(state) > self.cfg.fall_tilt_rad or (
             state.base_pos_m is not None and state.base_pos_m[2] < self.cfg.fall_height_m
         ):

@@ -14,6 +14,11 @@ Importing this module needs ``cyclonedds`` (``deploy/install_cyclonedds.sh``).
 """
 
 # No `from __future__ import annotations`: cyclonedds resolves the member types at run time.
+# cyclonedds' types.array/sequence are Annotated Sequences at run time, which pyright reads
+# as instances of the marker classes (cyclonedds ships a plugin for mypy, none for pyright):
+# the list values and the iteration of those fields cannot be checked here.
+# pyright: reportArgumentType=false, reportAssignmentType=false, reportGeneralTypeIssues=false
+
 import struct
 import zlib
 from dataclasses import dataclass, field
