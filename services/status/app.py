@@ -54,6 +54,7 @@ def recorder_command(
             except ValueError:
                 out.append(raw.decode(errors="replace"))
         else:
+            assert reply.err is not None  # a reply is a sample or an error
             out.append({"error": reply.err.payload.to_bytes().decode(errors="replace")})
     return out
 

@@ -34,7 +34,7 @@ import threading
 import time
 import xmlrpc.client
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import msgpack
 import zenoh
@@ -212,14 +212,15 @@ class SupervisorClient:
 
         self.url = url
         transport = SupervisorTransport(None, None, url)
-        transport.timeout = timeout_s
+        # NB: SupervisorTransport never reads a timeout attribute (supervisor 4.3.0).
+        transport.timeout = timeout_s  # pyright: ignore[reportAttributeAccessIssue]
         self._proxy = xmlrpc.client.ServerProxy("http://127.0.0.1", transport=transport)
         self._lock = threading.Lock()
 
     def processes(self) -> dict[str, dict[str, Any]]:
         """Program name → {state, pid, description, ...}; raises OSError when unreachable."""
         with self._lock:
-            infos = self._proxy.supervisor.getAllProcessInfo()
+            infos = cast(list[dict], self._proxy.supervisor.getAllProcessInfo())  # XML-RPC
         return {
             info["name"]: {
                 "state": info["statename"],
@@ -504,7 +505,7 @@ class Monitor:
             if beat is None:
                 stale = True
                 why.append("no heartbeat received yet")
-            elif age > self.cfg.stale_after_s:
+            elif age is not None and age > self.cfg.stale_after_s:
                 stale = True
                 why.append(
                     f"heartbeat {age:.1f} s old (max {self.cfg.stale_after_s:.1f} s): "
