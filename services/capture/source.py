@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Self
 
 from common.errors import BifrostError
 from common.messages import Message
@@ -103,7 +103,7 @@ class Source(ABC):
         self.errors[name] = self.errors.get(name, 0) + 1
         self.last_error = str(err)
 
-    def __enter__(self) -> Source:
+    def __enter__(self) -> Self:
         self.connect()
         return self
 

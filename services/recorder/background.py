@@ -22,7 +22,7 @@ class RecorderThread:
 
     def __init__(self, cfg: RecorderConfig):
         self.cfg = cfg
-        self.recorder: Recorder | None = None
+        self.recorder: Recorder  # made by __enter__
         self.files: list[Path] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -35,17 +35,15 @@ class RecorderThread:
         return self
 
     def _loop(self) -> None:
-        recorder = self.recorder
-        assert recorder is not None  # __enter__ makes it before it starts this thread
         try:
             while not self._stop.is_set():
-                recorder.step(0.02)
+                self.recorder.step(0.02)
         except BaseException as err:  # surfaced on exit
             self._error = err
 
     def __exit__(self, *exc) -> None:
         self._stop.set()
-        assert self._thread is not None and self.recorder is not None  # set by __enter__
+        assert self._thread is not None  # started by __enter__
         self._thread.join(timeout=10)
         self.recorder.close()
         self.files = sorted(self.recorder.out_dir.glob("*.mcap"))

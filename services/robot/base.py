@@ -8,7 +8,7 @@ and the controller never know which they drive.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import ClassVar
+from typing import ClassVar, Self
 
 from common.messages import JointCommand, RobotState
 from common.registry import Registry
@@ -63,7 +63,7 @@ class Robot(ABC):
     def send_command(self, cmd: JointCommand) -> None:
         """Set the PD targets and gains the robot applies from now on."""
 
-    def __enter__(self) -> Robot:
+    def __enter__(self) -> Self:
         self.connect()
         return self
 
