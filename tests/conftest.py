@@ -61,7 +61,8 @@ def stop_processes(procs: Iterable[subprocess.Popen], timeout_s: float = 10.0) -
         try:
             p.wait(max(0.0, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
-            killed.append(" ".join(map(str, p.args)))
+            args = p.args if isinstance(p.args, list | tuple) else [p.args]
+            killed.append(" ".join(map(str, args)))
             p.kill()
             p.wait()
     return killed

@@ -18,7 +18,7 @@ IDENT = np.array([1.0, 0.0, 0.0, 0.0])
 
 def reference(z: float = 0.79) -> Reference:
     return Reference(
-        stamp_ns=now_ns(), root_pos_m=[0, 0, z], root_quat=IDENT, joint_pos=np.zeros(29)
+        stamp_ns=now_ns(), root_pos_m=np.array([0, 0, z]), root_quat=IDENT, joint_pos=np.zeros(29)
     )
 
 
@@ -110,7 +110,7 @@ def test_garbage_is_counted_not_raised(bus_config):
 def test_publisher_refuses_the_wrong_type(bus_config):
     with Bus(bus_config, "pub") as a:
         with pytest.raises(ConfigError, match="carries Reference"):
-            a.publisher(REFERENCE).put(Heartbeat(stamp_ns=1, service="x"))
+            a.publisher(REFERENCE).put(Heartbeat(stamp_ns=1, service="x"))  # pyright: ignore[reportArgumentType]
 
 
 def test_liveliness_and_heartbeat(bus_config):
@@ -135,7 +135,8 @@ def test_liveliness_and_heartbeat(bus_config):
 def test_topic_table_is_consistent():
     keys = {t.suffix for t in TOPICS}
     assert len(keys) == len(TOPICS)
-    assert topic_for_key("g1", "bifrost/g1/capture/camera/left").name == "wrist_camera"
+    wrist = topic_for_key("g1", "bifrost/g1/capture/camera/left")
+    assert wrist is not None and wrist.name == "wrist_camera"
     assert topic_for_key("g1", "bifrost/g1/nowhere") is None
     assert all(
         t.newest_only == (t.qos.congestion_control == zenoh.CongestionControl.DROP) for t in TOPICS

@@ -131,7 +131,7 @@ def test_camera_from_a_video_file(tmp_path):
     import cv2
 
     path = str(tmp_path / "wrist.avi")
-    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 30, (320, 240))
+    writer = cv2.VideoWriter(path, cv2.VideoWriter.fourcc(*"MJPG"), 30, (320, 240))
     for i in range(10):
         frame = np.full((240, 320, 3), i * 20, np.uint8)
         writer.write(frame)
@@ -145,6 +145,7 @@ def test_camera_from_a_video_file(tmp_path):
             time.sleep(0.01)
     assert len(frames) >= 5
     img = cv2.imdecode(np.frombuffer(frames[0].msg.data, np.uint8), cv2.IMREAD_COLOR)
+    assert img is not None
     assert img.shape == (224, 224, 3) and frames[0].fields == {"side": "left"}
     assert frames[0].msg.stamp_ns < time.time_ns() - 50_000_000  # latency subtracted
     with pytest.raises(DeviceError, match="cannot be opened"):
@@ -195,7 +196,7 @@ def test_capture_sim_and_retarget_into_recorder(bus_config, router_endpoint, tmp
                     ]
                     if any(n.endswith("/retarget") for n in names):
                         break
-                    assert retarget.poll() is None, retarget.stderr.read()
+                    assert retarget.poll() is None, retarget.stderr and retarget.stderr.read()
                     time.sleep(0.2)
                 counts = run(
                     CaptureConfig(bus=bus_config, duration_s=duration, sim=SimConfig(camera_hz=30))

@@ -28,12 +28,13 @@ def test_reference_window_finite_differences():
         w.push(
             Reference(
                 stamp_ns=int(1e9 + t * 1e9),
-                root_pos_m=[v * t, 0, 0.78],
-                root_quat=[np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)],
+                root_pos_m=np.array([v * t, 0, 0.78]),
+                root_quat=np.array([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]),
                 joint_pos=np.zeros(29),
             )
         )
     tgt = w.target()
+    assert tgt is not None
     np.testing.assert_allclose(tgt.root_lin_vel_w, [v, 0, 0], atol=1e-9)
     np.testing.assert_allclose(tgt.root_ang_vel_w, [0, 0, yaw_rate], atol=1e-9)
     m = mimic_obs(tgt)
@@ -74,7 +75,9 @@ def test_twist2_walks_2m_lockstep_and_drift_correction_helps():
         cfg = ControllerConfig(drift=DriftConfig(enabled=drift))
         with MujocoSimRobot(table=False) as robot:
             r = run_lockstep(robot, _ref_fn(mo), mo.duration_s + 0.5, cfg)
-            final_x = robot.read_state().base_pos_m[0]
+            final_pos = robot.read_state().base_pos_m
+            assert final_pos is not None
+            final_x = final_pos[0]
         s = r.summary()
         assert not s["fell"] and s["final_mode"] == "active"
         assert s["mean_joint_error_rad"] < 0.1

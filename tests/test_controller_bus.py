@@ -36,8 +36,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def _garbage_payloads() -> list[bytes]:
     good = Reference(
         stamp_ns=time.time_ns(),
-        root_pos_m=[0, 0, 0.78],
-        root_quat=[1, 0, 0, 0],
+        root_pos_m=np.array([0, 0, 0.78]),
+        root_quat=np.array([1, 0, 0, 0]),
         joint_pos=np.zeros(29),
     )
     body = msgpack.unpackb(encode(good))
@@ -45,7 +45,9 @@ def _garbage_payloads() -> list[bytes]:
     nan["joint_pos"] = {"dtype": "<f8", "shape": [29], "data": np.full(29, np.nan).tobytes()}
     short = dict(body)
     short["joint_pos"] = {"dtype": "<f8", "shape": [12], "data": np.zeros(12).tobytes()}
-    return [msgpack.packb(nan), msgpack.packb(short), b"\x00not msgpack"]
+    packed = [msgpack.packb(nan), msgpack.packb(short)]
+    assert None not in packed
+    return [*packed, b"\x00not msgpack"]
 
 
 def test_bus_in_the_loop_sigstop_and_garbage(bus_config, tmp_path):

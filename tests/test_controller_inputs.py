@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from common.bus import Bus
-from common.messages import Reference, RobotState, SafetyCommand, now_ns
+from common.messages import JointCommand, Reference, RobotState, SafetyCommand, now_ns
 from common.topics import HEARTBEAT, ROBOT_STATE, SAFETY
 from services.controller import ControllerConfig, SafetyConfig
 from services.controller.loop import LOCKSTEP_T0_NS, ControllerCore, StateGate, run_lockstep
@@ -42,11 +42,12 @@ def test_reference_velocities_are_clipped_to_the_limits():
     jumped = Reference(
         stamp_ns=ref.stamp_ns + 20_000_000,
         root_pos_m=ref.root_pos_m + [5.0, 0, 0],
-        root_quat=[np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)],
+        root_quat=np.array([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]),
         joint_pos=ref.joint_pos + 1.0,
     )
     w.push(jumped)
     tgt = w.target()
+    assert tgt is not None
     assert np.linalg.norm(tgt.root_lin_vel_w) == pytest.approx(limits.max_root_speed_m_s)
     assert tgt.root_lin_vel_w[0] > 0  # clipped by its norm: the direction is kept
     assert np.linalg.norm(tgt.root_ang_vel_w) == pytest.approx(limits.max_root_rate_rad_s)
@@ -98,7 +99,8 @@ def test_far_future_and_stale_references_are_rejected_and_never_wedge_the_window
     assert (
         core.counters.faults.get(Fault.REFERENCE_STALE.value, 0) < 10
     )  # only before the first reference
-    assert core.window.newest.stamp_ns < t0_ns + int(6.0 * 1e9)
+    newest = core.window.newest
+    assert newest is not None and newest.stamp_ns < t0_ns + int(6.0 * 1e9)
 
 
 def test_estop_damps_latched_while_commands_flow_and_rearm_ramps_back_in():
@@ -108,7 +110,7 @@ def test_estop_damps_latched_while_commands_flow_and_rearm_ramps_back_in():
         150,
         158,
     )  # short: a damped G1 collapses within ~0.6 s, and a fallen one never starts
-    log: list[tuple[int, str, object]] = []
+    log: list[tuple[int, str, JointCommand | None]] = []
 
     def on_tick(k, cmd, info):
         log.append((k, info.mode.value, cmd))
@@ -177,9 +179,9 @@ def _state(seq: int, stamp_ns: int, source: str = "robot") -> RobotState:
         q=z29,
         dq=z29,
         tau=z29,
-        imu_quat=[1, 0, 0, 0],
+        imu_quat=np.array([1, 0, 0, 0]),
         imu_gyro=np.zeros(3),
-        imu_acc=[0, 0, 9.81],
+        imu_acc=np.array([0, 0, 9.81]),
     )
 
 
@@ -195,7 +197,8 @@ def test_state_gate_takes_only_the_bridges_fresh_in_sequence_states():
     ]  # behind the live sequence
     for s in replayed:
         gate.push(s)
-    assert gate.latest(1.0).seq == 10
+    latest = gate.latest(1.0)
+    assert latest is not None and latest.seq == 10
     assert gate.rejected == {
         "state_StaleStampError": 1,
         "state_FutureStampError": 1,
@@ -205,7 +208,8 @@ def test_state_gate_takes_only_the_bridges_fresh_in_sequence_states():
     assert gate.latest(0.0) is None  # older than the max age by receipt
     time.sleep(0.25)  # a restarted bridge starts its sequence again once the old one went quiet
     gate.push(_state(1, now_ns()))
-    assert gate.latest(1.0).seq == 1
+    latest = gate.latest(1.0)
+    assert latest is not None and latest.seq == 1
 
 
 def test_replayed_robot_states_on_the_bus_never_reach_the_controller(bus_config):

@@ -39,6 +39,7 @@ def test_human_motions_through_skr(tour):
 def _run(track: SkrTrack, drift: bool, heights: list, xs: list) -> dict:
     def on_tick(k, cmd, info):
         s = robot.read_state()
+        assert s.base_pos_m is not None
         heights.append(s.base_pos_m[2])
         xs.append(s.base_pos_m[0])
 
@@ -98,11 +99,11 @@ def test_drift_correction_is_gated_by_reference_motion_and_bounded():
         q=np.zeros(29),
         dq=np.zeros(29),
         tau=np.zeros(29),
-        imu_quat=[1, 0, 0, 0],
+        imu_quat=np.array([1, 0, 0, 0]),
         imu_gyro=np.zeros(3),
         imu_acc=np.zeros(3),
-        base_pos_m=[0.0, 0.0, 0.75],
-        base_quat=[np.cos(0.25), 0, 0, np.sin(0.25)],
+        base_pos_m=np.array([0.0, 0.0, 0.75]),
+        base_quat=np.array([np.cos(0.25), 0, 0, np.sin(0.25)]),
         base_lin_vel=np.zeros(3),
     )
     corr = DriftCorrector(cfg, 0.02)

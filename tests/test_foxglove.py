@@ -104,13 +104,15 @@ def recording(tmp_path_factory) -> Path:
                 ref.put(
                     Reference(
                         stamp_ns=t,
-                        root_pos_m=[0.1, 0, 0.79],
-                        root_quat=[1, 0, 0, 0],
+                        root_pos_m=np.array([0.1, 0, 0.79]),
+                        root_quat=np.array([1, 0, 0, 0]),
                         joint_pos=joints,
                         residual_m=np.zeros(7),
                     )
                 )
-                grip.put(GripperState(stamp_ns=t, width_m=pose.grip_m, valid=[True, i != 5]))
+                grip.put(
+                    GripperState(stamp_ns=t, width_m=pose.grip_m, valid=np.array([True, i != 5]))
+                )
                 if i % 3 == 0:
                     cam.put(CameraFrame(stamp_ns=t, side="left", data=img))
                 time.sleep(1 / 90)

@@ -42,10 +42,13 @@ def samples():
             quat=np.tile(IDENT, (k, 1)),
             valid=np.ones(k, bool),
         ),
-        GripperState(stamp_ns=2, width_m=[0.05, 0.08], valid=[True, False]),
+        GripperState(stamp_ns=2, width_m=np.array([0.05, 0.08]), valid=np.array([True, False])),
         CameraFrame(stamp_ns=3, side="left", data=b"\xff\xd8jpeg"),
         Reference(
-            stamp_ns=4, root_pos_m=[0, 0, 0.79], root_quat=IDENT, joint_pos=np.random.rand(29)
+            stamp_ns=4,
+            root_pos_m=np.array([0, 0, 0.79]),
+            root_quat=IDENT,
+            joint_pos=np.random.rand(29),
         ),
         LowerBody(stamp_ns=5, joint_pos=np.zeros(15)),
         RobotState(
@@ -55,8 +58,8 @@ def samples():
             tau=np.zeros(29),
             imu_quat=IDENT,
             imu_gyro=np.zeros(3),
-            imu_acc=[0, 0, 9.81],
-            base_pos_m=[0, 0, 0.79],
+            imu_acc=np.array([0, 0, 9.81]),
+            base_pos_m=np.array([0, 0, 0.79]),
         ),
         JointCommand(stamp_ns=7, q_des=np.zeros(29), kp=np.full(29, 40.0), kd=np.ones(29)),
         ActionChunk(
@@ -96,7 +99,9 @@ def test_arrays_travel_as_raw_bytes_dtype_shape():
 def tamper(msg, **changes) -> bytes:
     body = msgpack.unpackb(encode(msg))
     body.update(changes)
-    return msgpack.packb(body, use_bin_type=True)
+    payload = msgpack.packb(body, use_bin_type=True)
+    assert payload is not None
+    return payload
 
 
 def arr(a):
@@ -111,7 +116,9 @@ def test_nan_is_rejected():
     with pytest.raises(NonFiniteError):
         decode(tamper(ref, joint_pos=arr(bad)))
     with pytest.raises(NonFiniteError):
-        Reference(stamp_ns=1, root_pos_m=[0, 0, np.inf], root_quat=IDENT, joint_pos=np.zeros(29))
+        Reference(
+            stamp_ns=1, root_pos_m=np.array([0, 0, np.inf]), root_quat=IDENT, joint_pos=np.zeros(29)
+        )
 
 
 def test_wrong_shape_is_rejected():
@@ -159,7 +166,10 @@ def test_invalid_keypoints_skip_the_quaternion_check():
     quat = np.tile(IDENT, (5, 1))
     quat[2] = 0.0
     frame = KeypointFrame(
-        stamp_ns=1, pos_m=np.zeros((5, 3)), quat=quat, valid=[True, True, False, True, True]
+        stamp_ns=1,
+        pos_m=np.zeros((5, 3)),
+        quat=quat,
+        valid=np.array([True, True, False, True, True]),
     )
     assert not frame.valid[2]
     with pytest.raises(QuaternionError):

@@ -83,7 +83,7 @@ def body(pelvis=(0.0, 0.95, 0.0)):
     return b
 
 
-def sample(ts=1, left=None, right=None, b="default"):
+def sample(ts=1, left=None, right=None, b: str | None = "default"):
     return PicoSample(
         left_controller=raw([-0.2, 1.1, -0.4]) if left is None else left,
         right_controller=raw([0.2, 1.1, -0.4]) if right is None else right,

@@ -116,7 +116,9 @@ def test_episode_roundtrip_byte_identical_in_order(bus_config, tmp_path, mcap_js
             sent.setdefault(pubs["gr"].key, []).append(
                 pubs["gr"].put(
                     GripperState(
-                        stamp_ns=now_ns(), width_m=[0.01 * (i % 8), 0.05], valid=[True, True]
+                        stamp_ns=now_ns(),
+                        width_m=np.array([0.01 * (i % 8), 0.05]),
+                        valid=np.array([True, True]),
                     )
                 )
             )
@@ -294,6 +296,7 @@ def test_sigkill_loses_at_most_a_second_and_restart_recovers(
         cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
     )
     try:
+        assert proc.stdout is not None
         assert "listening" in proc.stdout.readline()
         sent: list[tuple[float, bytes]] = []
         with Bus(bus_config, "capture") as bus:

@@ -66,7 +66,11 @@ def record_some(bus_config, out_dir: Path, n: int = 90) -> Path:
                     valid=np.ones(5, bool),
                 )
             )
-            gr.put(GripperState(stamp_ns=now_ns(), width_m=[0.02, 0.04], valid=[True, True]))
+            gr.put(
+                GripperState(
+                    stamp_ns=now_ns(), width_m=np.array([0.02, 0.04]), valid=np.array([True, True])
+                )
+            )
             if i % 3 == 0:
                 cam.put(CameraFrame(stamp_ns=now_ns(), side="left", data=bytes([i % 256]) * 3000))
             time.sleep(1 / 90)
@@ -176,8 +180,8 @@ def test_control_topics_replay_lossless_with_a_small_lookahead_and_loop(bus_conf
             ref.put(
                 Reference(
                     stamp_ns=now_ns(),
-                    root_pos_m=[0, 0, 0.79],
-                    root_quat=[1, 0, 0, 0],
+                    root_pos_m=np.array([0, 0, 0.79]),
+                    root_quat=np.array([1, 0, 0, 0]),
                     joint_pos=np.full(29, 0.01 * i),
                 )
             )
@@ -218,7 +222,7 @@ def test_replay_config_names_valid_choices(tmp_path):
     path = tmp_path / "x.mcap"
     path.write_bytes(b"")
     with pytest.raises(ConfigError, match="valid: lossless, topic"):
-        ReplayConfig(file=str(path), qos="fast")
+        ReplayConfig(file=str(path), qos="fast")  # pyright: ignore[reportArgumentType]
     with pytest.raises(ConfigError, match="rt_priority"):
         ReplayConfig(file=str(path), rt_priority=100)
     with pytest.raises(ConfigError, match="lookahead_s"):
@@ -280,7 +284,9 @@ def test_replay_sends_in_receive_time_order_and_logs_each_send(bus_config, tmp_p
         msg = (
             KeypointFrame(stamp_ns=t0, pos_m=np.zeros((5, 3)), quat=IDENT, valid=np.ones(5, bool))
             if ch == kp_ch
-            else GripperState(stamp_ns=t0, width_m=[0.02, 0.04], valid=[True, True])
+            else GripperState(
+                stamp_ns=t0, width_m=np.array([0.02, 0.04]), valid=np.array([True, True])
+            )
         )
         f.write(
             ch,
@@ -336,13 +342,18 @@ def mixed_recording(path: Path, robot_id: str = "test", n: int = 10) -> tuple[Pa
         KEYPOINTS.key(robot_id): KeypointFrame(
             stamp_ns=0, pos_m=np.zeros((5, 3)), quat=IDENT, valid=np.ones(5, bool)
         ),
-        GRIPPER.key(robot_id): GripperState(stamp_ns=0, width_m=[0.02, 0.04], valid=[True, True]),
+        GRIPPER.key(robot_id): GripperState(
+            stamp_ns=0, width_m=np.array([0.02, 0.04]), valid=np.array([True, True])
+        ),
         WRIST_CAMERA.key(robot_id, side="left"): CameraFrame(
             stamp_ns=0, side="left", data=b"x" * 100
         ),
         LOWER_BODY.key(robot_id): LowerBody(stamp_ns=0, joint_pos=np.zeros(15)),
         REFERENCE.key(robot_id): Reference(
-            stamp_ns=0, root_pos_m=[0, 0, 0.79], root_quat=[1, 0, 0, 0], joint_pos=z29
+            stamp_ns=0,
+            root_pos_m=np.array([0, 0, 0.79]),
+            root_quat=np.array([1, 0, 0, 0]),
+            joint_pos=z29,
         ),
         JOINT_COMMAND.key(robot_id): JointCommand(stamp_ns=0, q_des=z29, kp=z29, kd=z29),
         ROBOT_STATE.key(robot_id): RobotState(
@@ -350,7 +361,7 @@ def mixed_recording(path: Path, robot_id: str = "test", n: int = 10) -> tuple[Pa
             q=z29,
             dq=z29,
             tau=z29,
-            imu_quat=[1, 0, 0, 0],
+            imu_quat=np.array([1, 0, 0, 0]),
             imu_gyro=np.zeros(3),
             imu_acc=np.zeros(3),
         ),

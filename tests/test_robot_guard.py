@@ -149,6 +149,7 @@ def test_clamps_limits_gains_and_step():
     # 10x gains: capped per joint.
     q1 = out.q_des
     out = guard.check(cmd(2, t, q=q1, kp=10 * TWIST2_KP, kd=10 * TWIST2_KD), t)
+    assert out is not None
     np.testing.assert_array_equal(out.kp, cfg.kp_max)
     np.testing.assert_array_equal(out.kd, np.minimum(10 * TWIST2_KD, cfg.kd_max))
     assert np.all(out.kp < 10 * TWIST2_KP) and guard.clamps["kp"] == 1 and guard.clamps["kd"] == 1
@@ -157,6 +158,7 @@ def test_clamps_limits_gains_and_step():
     q_step, room = step_1rad(q1)
     assert room.sum() >= 20
     out = guard.check(cmd(3, t, q=q_step), t)
+    assert out is not None
     np.testing.assert_allclose(np.abs(out.q_des - q1), np.where(room, 0.25, 0.0))
     assert guard.clamps["step"] == 2 and guard.clamped == 3
     assert guard.clamps_text() == "q_limit=1,kp=1,kd=1,step=2"

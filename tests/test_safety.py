@@ -7,16 +7,19 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from common.g1 import NUM_JOINTS, POS_LOWER, POS_UPPER
-from services.controller.safety import Fault, Mode, SafetyConfig, SafetySupervisor
+from services.controller.safety import Fault, Mode, SafetyConfig, SafetyOutput, SafetySupervisor
 from services.controller.twist2 import TWIST2_DEFAULT_POS, TWIST2_KD, TWIST2_KP
 
 Q0 = np.asarray(TWIST2_DEFAULT_POS)
 
 
-def _run(sup: SafetySupervisor, n: int, faults=frozenset(), q=Q0):
+def _run(
+    sup: SafetySupervisor, n: int, faults: set[Fault] | frozenset[Fault] = frozenset(), q=Q0
+) -> SafetyOutput:
     out = None
     for _ in range(n):
         out = sup.update(faults, q, Q0, TWIST2_KP, TWIST2_KD)
+    assert out is not None  # n >= 1
     return out
 
 
@@ -60,6 +63,7 @@ def test_transient_stale_state_during_ramp_recovers():
     )
     _run(sup, 10)
     assert sup.mode is Mode.RAMP
+    assert sup.last_q_des is not None
     held = sup.last_q_des.copy()
     for _ in range(4):  # the tracker cannot run: no state, no reference
         out = sup.update(
@@ -112,6 +116,7 @@ def test_ramp_is_gradual_and_step_bounded():
     prev = start
     for _ in range(60):
         out = sup.update(set(), target, start, TWIST2_KP, TWIST2_KD)
+        assert out.q_des is not None
         assert np.all(np.abs(out.q_des - prev) <= cfg.max_step_rad + 1e-12)
         prev = out.q_des
     np.testing.assert_allclose(prev, target, atol=1e-9)

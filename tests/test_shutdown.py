@@ -87,6 +87,7 @@ def test_first_signal_sets_stop_and_the_second_kills():
             time.sleep(0.1)
     """)
     try:
+        assert proc.stdout is not None
         assert proc.stdout.readline() == "ready\n"
         proc.send_signal(signal.SIGTERM)
         assert proc.stdout.readline() == "stop\n"

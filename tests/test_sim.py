@@ -42,6 +42,7 @@ def test_state_and_pd_torque_is_clipped():
     with MujocoSimRobot() as robot:
         s = robot.read_state()
         np.testing.assert_allclose(s.q, DEFAULT_POSE, atol=1e-9)
+        assert s.base_pos_m is not None
         assert 0.7 < s.base_pos_m[2] < 0.85 and np.isclose(np.linalg.norm(s.imu_quat), 1)
         q_des = np.array(DEFAULT_POSE) + 2.0  # far away: every torque saturates
         robot.send_command(
@@ -70,6 +71,7 @@ def _stand(armature: bool, seconds: float) -> tuple[float, float]:
     tracker = Twist2Tracker()
     with MujocoSimRobot(armature=armature, table=False) as robot:
         s = robot.read_state()
+        assert s.base_pos_m is not None and s.base_quat is not None
         tgt = ReferenceTarget(
             s.base_pos_m.copy(),
             np.array([1.0, 0, 0, 0]),
@@ -86,7 +88,9 @@ def _stand(armature: bool, seconds: float) -> tuple[float, float]:
             )
             robot.advance(0.02)
             max_dq = max(max_dq, float(np.abs(s.dq).max()))
-        return float(robot.read_state().base_pos_m[2]), max_dq
+        end = robot.read_state().base_pos_m
+        assert end is not None
+        return float(end[2]), max_dq
 
 
 def test_armature_stops_pd_chatter():
@@ -107,7 +111,9 @@ def _tilt_cos(quat: np.ndarray) -> float:
 def test_gantry_rope_holds_a_damped_robot_and_is_slack_while_it_stands(gantry):
     robot = MujocoSimRobot(SimConfig(mode="lockstep", table=False, gantry=gantry))
     with robot:
-        z0 = float(robot.read_state().base_pos_m[2])
+        start = robot.read_state().base_pos_m
+        assert start is not None and robot.model is not None and robot.data is not None
+        z0 = float(start[2])
         if gantry:  # standing in the initial pose, the rope is slack
             rope = robot.model.tendon("gantry_rope").id
             assert robot.data.ten_length[rope] < robot.model.tendon_range[rope][1] - 0.05
@@ -117,6 +123,7 @@ def test_gantry_rope_holds_a_damped_robot_and_is_slack_while_it_stands(gantry):
         )  # damping
         robot.advance(3.0)
         s = robot.read_state()
+    assert s.base_pos_m is not None and s.base_quat is not None
     if gantry:
         assert z0 - 0.1 - 0.02 < s.base_pos_m[2] < z0 - 0.05 and _tilt_cos(s.base_quat) > 0.95
     else:

@@ -97,6 +97,7 @@ def run_handover(
                 standby.observe(seen, last)
                 observe_s.append(standby.step_s)
         elif (k - k_last) * DT_S >= HOLD_TIMEOUT_S - 1e-9:
+            assert last is not None  # the controller commanded before k_stop
             if not standby.engaged:
                 standby.engage(seen, last.q_des)
             cmd = standby.step(seen)
@@ -109,10 +110,12 @@ def run_handover(
         robot.advance(DT_S)
         if k >= k_stop:
             after = robot.read_state()
+            assert after.base_pos_m is not None
             height.append(float(after.base_pos_m[2]))
             tilt.append(_tilt(after))
         if len(cmds) == n_standby:
             break
+    assert last is not None
     return Handover(
         last,
         cmds,
@@ -194,10 +197,13 @@ def test_a_restarted_controller_ramps_in_from_the_standby_pose(standby):
                 assert cmd is not None
             else:
                 standby.observe(state, cmd)
+            assert cmd is not None
             robot.send_command(cmd)
             robot.advance(DT_S)
             modes.append(info.mode.value)
-            heights.append(float(robot.read_state().base_pos_m[2]))
+            base = robot.read_state().base_pos_m
+            assert base is not None
+            heights.append(float(base[2]))
     assert first is not None and first[0].mode == "ramp"
     assert np.abs(first[0].q_des - first[1]).max() < 0.05  # the ramp starts at the measured pose
     assert modes[-1] == "active" and min(heights) > 0.6

@@ -42,6 +42,7 @@ SAMPLE = {
 def test_program_args_map_onto_config_dataclass(name):
     """Every rendered command line parses with tyro against the service's config dataclass."""
     program = PROGRAMS[name]
+    assert program.config is not None
     module, cls_name = program.config.split(":")
     if (
         importlib.util.find_spec(module.rsplit(".", 1)[0]) is None
@@ -61,6 +62,7 @@ def test_program_args_map_onto_config_dataclass(name):
             "program name must be the service name"
         )
     spec = importlib.util.find_spec(program.module)
+    assert spec is not None
     if (
         spec.submodule_search_locations is not None
         and importlib.util.find_spec(program.module + ".__main__") is None

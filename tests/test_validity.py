@@ -87,8 +87,8 @@ def write_episode(
         )
         r = Reference(
             stamp_ns=stamp,
-            root_pos_m=[pos[0, 0], pos[0, 1], 0.79],
-            root_quat=[1, 0, 0, 0],
+            root_pos_m=np.array([pos[0, 0], pos[0, 1], 0.79]),
+            root_quat=np.array([1, 0, 0, 0]),
             joint_pos=ref["joint_pos"],
             residual_m=ref["residual_m"],
             converged=ref["converged"],
@@ -239,8 +239,8 @@ def test_recorded_by_the_real_recorder_and_cli(bus_config, tmp_path):
             ref.put(
                 Reference(
                     stamp_ns=stamp,
-                    root_pos_m=[0, 0, 0.79],
-                    root_quat=[1, 0, 0, 0],
+                    root_pos_m=np.array([0, 0, 0.79]),
+                    root_quat=np.array([1, 0, 0, 0]),
                     joint_pos=STAND,
                     residual_m=np.full(5, 0.01),
                 )

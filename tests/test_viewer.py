@@ -82,8 +82,8 @@ def test_human_and_robot_stream_to_the_browser(served, bus_config):
             ref.put(
                 Reference(
                     stamp_ns=now_ns(),
-                    root_pos_m=[0.2, 0.0, 0.79],
-                    root_quat=[1, 0, 0, 0],
+                    root_pos_m=np.array([0.2, 0.0, 0.79]),
+                    root_quat=np.array([1, 0, 0, 0]),
                     joint_pos=joints,
                     residual_m=np.full(5, 0.02),
                 )
