@@ -89,10 +89,15 @@ class Streams:
                 stamp_ns=t, pos_m=np.full((5, 3), 0.5), quat=IDENT5, valid=np.ones(5, bool)
             )
         if name == "gripper":
-            return GripperState(stamp_ns=t, width_m=[0.03, 0.05], valid=[True, True])
+            return GripperState(
+                stamp_ns=t, width_m=np.array([0.03, 0.05]), valid=np.array([True, True])
+            )
         if name == "reference":
             return Reference(
-                stamp_ns=t, root_pos_m=[0, 0, 0.79], root_quat=[1, 0, 0, 0], joint_pos=np.zeros(29)
+                stamp_ns=t,
+                root_pos_m=np.array([0, 0, 0.79]),
+                root_quat=np.array([1, 0, 0, 0]),
+                joint_pos=np.zeros(29),
             )
         return LowerBody(stamp_ns=t, joint_pos=np.zeros(15))
 
