@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 export PYTHONUNBUFFERED := 1
 
-.PHONY: setup model demo test bench clean
+.PHONY: setup model demo test typecheck lint bench clean
 
 setup: $(VENV)/.installed model
 
@@ -20,13 +20,21 @@ model: $(VENV)/.installed
 demo: setup
 	$(PY) -m deploy.demo $(DEMO_ARGS)
 
-# The independent mcap reader (@mcap/core) and the Foxglove JSON schemas the tests check against.
+# The independent mcap reader (@mcap/core) and the Foxglove JSON schemas the tests check against,
+# and pyright.
 node_modules/.installed: package.json package-lock.json
 	npm ci --no-audit --no-fund --silent
 	touch $@
 
 test: setup node_modules/.installed
 	$(PY) -m pytest -q tests
+
+# pyright in basic mode ([tool.pyright] in pyproject.toml) over the whole tree.
+typecheck: setup node_modules/.installed
+	node_modules/.bin/pyright
+
+lint: typecheck
+	$(VENV)/bin/ruff check .
 
 bench: setup
 	@for b in benchmarks/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
