@@ -17,7 +17,7 @@ from common.bus import Bus
 from common.errors import ConfigError
 from common.g1 import Keypoint
 from common.geometry import mat_from_quat
-from common.messages import decode
+from common.messages import GripperState, decode
 from common.topics import GRIPPER, KEYPOINTS, LOWER_BODY, REFERENCE, WRIST_CAMERA, alive_key
 from services.capture.camera import CameraConfig, CameraSource
 from services.capture.demonstrator import FOOT_HEIGHT_M, Demonstrator
@@ -102,7 +102,9 @@ def test_serial_gripper_over_a_pty():
             + format_line(5, 60_000, status=2),
         )
         time.sleep(0.05)
-        width, _ = left.read()
+        reading = left.read()
+        assert reading is not None
+        width, _ = reading
         assert width == pytest.approx(0.05)  # newest good line; bad checksum and fault skipped
         assert left.bad_lines == 1 and left.faults == 1 and left.lost_lines == 2
         src = GripperSource(
@@ -112,6 +114,7 @@ def test_serial_gripper_over_a_pty():
         os.write(master, format_line(6, 20_000))
         time.sleep(0.05)
         (em,) = src.poll(time.time_ns())
+        assert isinstance(em.msg, GripperState)
         assert em.topic is GRIPPER and em.msg.valid.tolist() == [True, True]
         assert em.msg.width_m[0] == pytest.approx(0.02)
         time.sleep(0.05)
@@ -119,6 +122,7 @@ def test_serial_gripper_over_a_pty():
             max_age_s=0.01
         )  # the serial side goes silent: invalid, not stale data
         (em,) = src.poll(time.time_ns())
+        assert isinstance(em.msg, GripperState)
         assert em.msg.valid.tolist() == [False, True] and src.state == "no device"
         src.disconnect()
         left.close()

@@ -51,8 +51,10 @@ def test_twist2_observation_layout():
         s = robot.read_state()
         tgt = ReferenceWindow()
         tgt.push(motion("stand").at(0.0, stamp_ns=1))
-        obs1 = tr.observation(s, tgt.target())
-        obs2 = tr.observation(s, tgt.target())
+        target = tgt.target()
+        assert target is not None
+        obs1 = tr.observation(s, target)
+        obs2 = tr.observation(s, target)
     assert obs1.shape == (OBS_DIM,) == (1432,)
     np.testing.assert_array_equal(obs1[127 : 127 * 10], 0)  # history: zeros at start
     np.testing.assert_array_equal(

@@ -220,6 +220,7 @@ def test_cut_and_restore_link(hosts, tmp_path):
             f"controller now {body['services']['controller']['state']}"
         )
     finally:
-        stop_processes([capture])
+        if capture is not None:
+            stop_processes([capture])
         log.close()
         down(run.path)

@@ -120,7 +120,9 @@ def test_page_script_parses(tmp_path):
 
     if shutil.which("node") is None:
         pytest.skip("node is not installed")
-    script = re.search(r"<script>(.*)</script>", PAGE, re.S).group(1)
+    found = re.search(r"<script>(.*)</script>", PAGE, re.S)
+    assert found is not None
+    script = found.group(1)
     path = tmp_path / "page.js"
     path.write_text(script)
     out = subprocess.run(["node", "--check", str(path)], capture_output=True, text=True, timeout=30)
