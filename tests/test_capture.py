@@ -17,7 +17,7 @@ from common.bus import Bus
 from common.errors import ConfigError
 from common.g1 import Keypoint
 from common.geometry import mat_from_quat
-from common.messages import decode
+from common.messages import GripperState, decode
 from common.topics import GRIPPER, KEYPOINTS, LOWER_BODY, REFERENCE, WRIST_CAMERA, alive_key
 from services.capture.camera import CameraConfig, CameraSource
 from services.capture.demonstrator import FOOT_HEIGHT_M, Demonstrator
@@ -102,7 +102,9 @@ def test_serial_gripper_over_a_pty():
             + format_line(5, 60_000, status=2),
         )
         time.sleep(0.05)
-        width, _ = left.read()
+        reading = left.read()
+        assert reading is not None
+        width, _ = reading
         assert width == pytest.approx(0.05)  # newest good line; bad checksum and fault skipped
         assert left.bad_lines == 1 and left.faults == 1 and left.lost_lines == 2
         src = GripperSource(
@@ -112,6 +114,7 @@ def test_serial_gripper_over_a_pty():
         os.write(master, format_line(6, 20_000))
         time.sleep(0.05)
         (em,) = src.poll(time.time_ns())
+        assert isinstance(em.msg, GripperState)
         assert em.topic is GRIPPER and em.msg.valid.tolist() == [True, True]
         assert em.msg.width_m[0] == pytest.approx(0.02)
         time.sleep(0.05)
@@ -119,6 +122,7 @@ def test_serial_gripper_over_a_pty():
             max_age_s=0.01
         )  # the serial side goes silent: invalid, not stale data
         (em,) = src.poll(time.time_ns())
+        assert isinstance(em.msg, GripperState)
         assert em.msg.valid.tolist() == [False, True] and src.state == "no device"
         src.disconnect()
         left.close()
@@ -131,7 +135,7 @@ def test_camera_from_a_video_file(tmp_path):
     import cv2
 
     path = str(tmp_path / "wrist.avi")
-    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 30, (320, 240))
+    writer = cv2.VideoWriter(path, cv2.VideoWriter.fourcc(*"MJPG"), 30, (320, 240))
     for i in range(10):
         frame = np.full((240, 320, 3), i * 20, np.uint8)
         writer.write(frame)
@@ -145,6 +149,7 @@ def test_camera_from_a_video_file(tmp_path):
             time.sleep(0.01)
     assert len(frames) >= 5
     img = cv2.imdecode(np.frombuffer(frames[0].msg.data, np.uint8), cv2.IMREAD_COLOR)
+    assert img is not None
     assert img.shape == (224, 224, 3) and frames[0].fields == {"side": "left"}
     assert frames[0].msg.stamp_ns < time.time_ns() - 50_000_000  # latency subtracted
     with pytest.raises(DeviceError, match="cannot be opened"):
@@ -196,7 +201,7 @@ def test_capture_sim_and_retarget_into_recorder(bus_config, router_endpoint, tmp
                     ]
                     if any(n.endswith("/retarget") for n in names):
                         break
-                    assert retarget.poll() is None, retarget.stderr.read()
+                    assert retarget.poll() is None, retarget.stderr and retarget.stderr.read()
                     time.sleep(0.2)
                 counts = run(
                     CaptureConfig(bus=bus_config, duration_s=duration, sim=SimConfig(camera_hz=30))

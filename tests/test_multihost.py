@@ -221,6 +221,7 @@ def test_cut_and_restore_link(hosts, tmp_path):
             f" {body['services']['controller']['state']}"
         )
     finally:
-        stop_processes([capture])
+        if capture is not None:
+            stop_processes([capture])
         log.close()
         down(run.path)

@@ -90,6 +90,7 @@ def test_first_signal_sets_stop_the_second_kills_and_the_deadline_ends_it(second
             time.sleep(0.1)
     """)
     try:
+        assert proc.stdout is not None
         assert proc.stdout.readline() == "ready\n"
         proc.send_signal(signal.SIGTERM)
         assert proc.stdout.readline() == "stop\n"

@@ -22,7 +22,7 @@ class RecorderThread:
 
     def __init__(self, cfg: RecorderConfig):
         self.cfg = cfg
-        self.recorder: Recorder | None = None
+        self.recorder: Recorder  # made by __enter__
         self.files: list[Path] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -43,6 +43,7 @@ class RecorderThread:
 
     def __exit__(self, *exc) -> None:
         self._stop.set()
+        assert self._thread is not None  # started by __enter__
         self._thread.join(timeout=10)
         self.recorder.close()
         self.files = sorted(self.recorder.out_dir.glob("*.mcap"))

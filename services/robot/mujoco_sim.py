@@ -31,6 +31,10 @@ from common.g1 import ARMATURE, EFFORT_LIMIT, JOINT_NAMES, NUM_JOINTS
 from common.messages import JointCommand, RobotState, now_ns
 from common.realtime import Ticker
 from services.robot.base import Robot, register_robot
+from world import Table, add_room, configure_grasping
+from world.gripper import STROKE_M, Gripper
+from world.mount import SIDES, mount_grippers
+from world.tasks import make_task
 
 __all__ = ["DEFAULT_POSE", "MujocoSimRobot", "SimConfig", "build_model"]
 
@@ -81,7 +85,7 @@ class SimConfig:
         physics_dt_s: Physics time step [s] (1 kHz, the PD rate of the G1's drivers).
         armature: Add mjlab's reflected rotor inertias as joint armature. Without them
             the 1 kHz explicit PD chatters (kept switchable to show exactly that).
-        table: Put a static table in the scene.
+        table: Put a static table with its props in the scene (:func:`world.add_room`).
         table_pos_m: Centre of the table top in the world (x, y, z of the top surface) [m].
         table_size_m: Full extent of the table top (x, y) [m].
         foot_friction: Sliding friction of the foot capsules (mjlab's 0.6).
@@ -100,6 +104,14 @@ class SimConfig:
             once the pelvis sags that far below its initial height. Off by default.
         gantry_slack_m: How far the pelvis may drop below its initial height before the
             rope holds it [m].
+        grippers: Replace the rubber hands by the UMI grippers of :mod:`world`
+            (:func:`world.mount.mount_grippers`: TCP keypoint at the fingertip midpoint,
+            actuators ``left_gripper``/``right_gripper`` after the 29 PD actuators, see
+            :meth:`MujocoSimRobot.command_grippers`), with the grasping contact settings
+            (:func:`world.configure_grasping`). Off by default.
+        task: Build this task's world (:func:`world.tasks.make_task`: tables, fixtures,
+            free objects) instead of the room with ``table``; "" for none.
+        task_seed: Seed of the task's instance (object poses).
     """
 
     mjcf_path: str | None = None
@@ -119,6 +131,9 @@ class SimConfig:
     freeze_until_command: bool = True
     gantry: bool = False
     gantry_slack_m: float = 0.1
+    grippers: bool = False
+    task: str = ""
+    task_seed: int = 0
 
     def __post_init__(self) -> None:
         if self.mode not in _MODES:
@@ -138,7 +153,7 @@ class SimConfig:
 
 
 def build_model(cfg: SimConfig) -> mujoco.MjModel:
-    """Compile the scene: robot (with armature), floor, table, one PD actuator per joint."""
+    """Compile the scene: robot (with armature), the shared room, one PD actuator per joint."""
     path = Path(cfg.mjcf_path) if cfg.mjcf_path else g1_mjcf_path()
     spec = mujoco.MjSpec.from_file(str(path))
     spec.option.timestep = cfg.physics_dt_s
@@ -155,35 +170,11 @@ def build_model(cfg: SimConfig) -> mujoco.MjModel:
             g.condim = 3 if foot else 1
             if foot:
                 g.friction = [cfg.foot_friction, 0.005, 0.0001]
-    world = spec.worldbody
-    world.add_light(pos=[0, 0, 3], dir=[0, 0, -1])
-    world.add_geom(
-        name="floor",
-        type=mujoco.mjtGeom.mjGEOM_PLANE,
-        size=[0, 0, 0.05],
-        rgba=[0.5, 0.55, 0.6, 1],
-        condim=3,
-        friction=[1.0, 0.005, 0.0001],
-    )
-    if cfg.table:
-        x, y, top = cfg.table_pos_m
-        sx, sy = cfg.table_size_m
-        table = world.add_body(name="table", pos=[x, y, 0])
-        table.add_geom(
-            name="table_top",
-            type=mujoco.mjtGeom.mjGEOM_BOX,
-            size=[sx / 2, sy / 2, 0.02],
-            pos=[0, 0, top - 0.02],
-            rgba=[0.6, 0.4, 0.25, 1],
-        )
-        for k, (dx, dy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))):
-            table.add_geom(
-                name=f"table_leg{k}",
-                type=mujoco.mjtGeom.mjGEOM_BOX,
-                size=[0.025, 0.025, (top - 0.04) / 2],
-                pos=[dx * (sx / 2 - 0.04), dy * (sy / 2 - 0.04), (top - 0.04) / 2],
-                rgba=[0.4, 0.3, 0.2, 1],
-            )
+    if cfg.task:
+        task = make_task(cfg.task)
+        task.build(spec, task.sample(cfg.task_seed))
+    else:
+        add_room(spec, Table(pos_m=cfg.table_pos_m, size_m=cfg.table_size_m) if cfg.table else None)
     if cfg.gantry:
         _add_gantry(spec, cfg)
     for i, name in enumerate(JOINT_NAMES):
@@ -196,6 +187,9 @@ def build_model(cfg: SimConfig) -> mujoco.MjModel:
         act.ctrllimited = 0
         act.forcelimited = 1
         act.forcerange = [-float(EFFORT_LIMIT[i]), float(EFFORT_LIMIT[i])]
+    if cfg.grippers:  # after the PD actuators: those keep indices 0..28
+        mount_grippers(spec)
+        configure_grasping(spec)
     return spec.compile()
 
 
@@ -250,15 +244,15 @@ class MujocoSimRobot(Robot):
     def connect(self) -> None:
         if self.model is not None:
             return
-        self.model = build_model(self.config)
-        self.data = mujoco.MjData(self.model)
-        m = self.model
+        m = self.model = build_model(self.config)
+        self.data = mujoco.MjData(m)
         self._qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in JOINT_NAMES])
         self._dadr = np.array([m.jnt_dofadr[m.joint(n).id] for n in JOINT_NAMES])
         self._pelvis = m.body("pelvis").id
         self._imu_site = m.site("imu_in_pelvis").id
         self._gyro_adr = m.sensor_adr[m.sensor("imu_ang_vel").id]
         self._acc_adr = m.sensor_adr[m.sensor("imu_lin_acc").id]
+        self.grippers = tuple(Gripper(m, s) for s in SIDES) if self.config.grippers else ()
         self.reset()
         if self.config.mode == "realtime":
             self._stop.clear()
@@ -276,7 +270,10 @@ class MujocoSimRobot(Robot):
         self.data = None
 
     def reset(self) -> None:
-        """Back to the initial pose, feet on the floor, holding it with the hold gains."""
+        """Back to the initial pose, feet on the floor, holding it with the hold gains.
+
+        Grippers (if any) start open.
+        """
         m, d = self._require()
         with self._lock:
             mujoco.mj_resetData(m, d)
@@ -284,6 +281,8 @@ class MujocoSimRobot(Robot):
             d.qpos[0:3] = (x, y, 1.0)
             d.qpos[3:7] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
             d.qpos[self._qadr] = self.config.init_joint_pos
+            for g in self.grippers:  # open
+                g.set_width(d, STROKE_M)
             mujoco.mj_kinematics(m, d)
             # Lower the robot until its lowest collision geom touches the floor.
             feet = [g for g in range(m.ngeom) if "_foot" in (m.geom(g).name or "")]
@@ -317,7 +316,7 @@ class MujocoSimRobot(Robot):
                 source="sim",
                 q=d.qpos[self._qadr].copy(),
                 dq=d.qvel[self._dadr].copy(),
-                tau=d.actuator_force.copy(),
+                tau=d.actuator_force[:NUM_JOINTS].copy(),
                 imu_quat=pelvis_quat
                 / np.linalg.norm(pelvis_quat),  # the IMU site is aligned with the pelvis
                 imu_gyro=d.sensordata[self._gyro_adr : self._gyro_adr + 3].copy(),
@@ -326,6 +325,21 @@ class MujocoSimRobot(Robot):
                 base_quat=d.qpos[3:7] / np.linalg.norm(d.qpos[3:7]),
                 base_lin_vel=d.qvel[0:3].copy(),
             )
+
+    def command_grippers(self, width_m: np.ndarray) -> None:
+        """Target jaw openings (left, right) [m], clipped to the stroke; needs ``grippers``."""
+        self._require()
+        if not self.grippers:
+            raise ConfigError("this sim has no grippers; build it with SimConfig(grippers=True)")
+        with self._lock:
+            for g, w in zip(self.grippers, np.asarray(width_m, float), strict=True):
+                g.command(self.data, float(w))
+
+    def gripper_widths_m(self) -> np.ndarray:
+        """Measured jaw openings (left, right) [m]; empty without grippers."""
+        _, d = self._require()
+        with self._lock:
+            return np.array([g.width_m(d) for g in self.grippers])
 
     # ---------------------------------------------------------------- simulation
     @property
@@ -368,12 +382,12 @@ class MujocoSimRobot(Robot):
         return (self.sim_time_s - self._sim_start) / wall if wall > 0 else 0.0
 
     def _set_command(self, q_des: np.ndarray, kp: np.ndarray, kd: np.ndarray) -> None:
-        m, d = self.model, self.data
-        m.actuator_gainprm[:, 0] = kp
-        m.actuator_biasprm[:, 0] = 0.0
-        m.actuator_biasprm[:, 1] = -kp
-        m.actuator_biasprm[:, 2] = -kd
-        d.ctrl[:] = q_des
+        m, d = self._require()
+        m.actuator_gainprm[:NUM_JOINTS, 0] = kp
+        m.actuator_biasprm[:NUM_JOINTS, 0] = 0.0
+        m.actuator_biasprm[:NUM_JOINTS, 1] = -kp
+        m.actuator_biasprm[:NUM_JOINTS, 2] = -kd
+        d.ctrl[:NUM_JOINTS] = q_des
 
     def _stamp_ns(self) -> int:
         # In lockstep the sim clock is the truth; stamps follow sim time from a wall origin
