@@ -9,10 +9,10 @@ from common.errors import AssetError, ConfigError
 from common.messages import Reference
 from services.controller import ControllerConfig, DriftConfig, TrackerConfig, make_tracker
 from services.controller.loop import ControllerCore, run_lockstep
-from services.controller.reference import ReferenceWindow
 from services.controller.synthetic import motion
-from services.controller.twist2 import OBS_DIM, Twist2Tracker, mimic_obs
 from services.robot.mujoco_sim import MujocoSimRobot
+from tracking.reference import ReferenceWindow
+from tracking.twist2 import OBS_DIM, Twist2Tracker, mimic_obs
 
 
 def _ref_fn(mo):

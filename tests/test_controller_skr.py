@@ -16,8 +16,8 @@ from common.errors import ConfigError
 from services.controller import ControllerConfig, DriftConfig
 from services.controller.human_motions import HumanMotion, SkrTrack
 from services.controller.loop import DriftCorrector, correct_drift, run_lockstep
-from services.controller.reference import ReferenceTarget, yaw_from_quat
 from services.robot.mujoco_sim import MujocoSimRobot
+from tracking.reference import ReferenceTarget, yaw_from_quat
 
 
 @pytest.fixture(scope="module")

@@ -14,9 +14,9 @@ from common.errors import ConfigError
 from common.g1 import NUM_JOINTS, POS_LOWER, POS_UPPER
 from common.messages import JointCommand, SafetyCommand, now_ns
 from services.controller import SafetyConfig
-from services.controller.twist2 import TWIST2_DEFAULT_POS, TWIST2_KD, TWIST2_KP
 from services.robot.guard import CommandGuard, GuardConfig
 from services.robot.mujoco_sim import SimConfig
+from tracking.twist2 import TWIST2_DEFAULT_POS, TWIST2_KD, TWIST2_KP
 
 MS = 1_000_000
 

@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 
 from common.g1 import NUM_JOINTS, POS_LOWER, POS_UPPER
 from services.controller.safety import Fault, Mode, SafetyConfig, SafetySupervisor
-from services.controller.twist2 import TWIST2_DEFAULT_POS, TWIST2_KD, TWIST2_KP
+from tracking.twist2 import TWIST2_DEFAULT_POS, TWIST2_KD, TWIST2_KP
 
 Q0 = np.asarray(TWIST2_DEFAULT_POS)
 

@@ -63,8 +63,8 @@ def test_realtime_mode_paces_to_wall_clock():
 
 
 def _stand(armature: bool, seconds: float) -> tuple[float, float]:
-    from services.controller.reference import ReferenceTarget
-    from services.controller.twist2 import Twist2Tracker
+    from tracking.reference import ReferenceTarget
+    from tracking.twist2 import Twist2Tracker
 
     tracker = Twist2Tracker()
     with MujocoSimRobot(armature=armature, table=False) as robot:

@@ -22,9 +22,9 @@ from common.messages import JointCommand, RobotState
 from services.controller import ControllerConfig
 from services.controller.loop import ControllerCore
 from services.controller.synthetic import motion
-from services.controller.twist2 import OBS_DIM
 from services.robot.mujoco_sim import MujocoSimRobot, SimConfig
 from services.robot.standby import STANDBY_SOURCE, Standby, StandbyConfig
+from tracking.twist2 import OBS_DIM
 
 DT_S = 0.02
 HOLD_TIMEOUT_S = 0.1  # the bridge watchdog's: no accepted command for this long → standby

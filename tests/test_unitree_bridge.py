@@ -380,10 +380,10 @@ def test_bridge_guard_against_fake_g1(fake_robot, bus_config):
     from common.g1 import POS_LOWER, POS_UPPER
     from common.messages import Heartbeat, JointCommand, SafetyCommand, decode, encode, now_ns
     from common.topics import HEARTBEAT, JOINT_COMMAND, SAFETY
-    from services.controller.twist2 import TWIST2_KD, TWIST2_KP
     from services.robot.guard import GuardConfig
     from services.robot.service import RobotServiceConfig, run
     from services.robot.unitree import UnitreeConfig
+    from tracking.twist2 import TWIST2_KD, TWIST2_KP
 
     guard = GuardConfig()
     q0 = np.array(STATE_Q[:NUM_JOINTS])

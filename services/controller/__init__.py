@@ -5,7 +5,7 @@
 
 from services.controller.config import ControllerConfig, DriftConfig, TrackerConfig
 from services.controller.safety import Fault, Mode, SafetyConfig, SafetySupervisor
-from services.controller.tracker import Tracker, available_trackers, make_tracker, register_tracker
+from tracking.tracker import Tracker, available_trackers, make_tracker, register_tracker
 
 __all__ = [
     "ControllerConfig",

@@ -6,9 +6,9 @@ from dataclasses import dataclass, field
 
 from common.bus import BusConfig
 from common.errors import ConfigError
-from services.controller.reference import ReferenceLimits
 from services.controller.safety import SafetyConfig
-from services.controller.twist2 import DEFAULT_TWIST2_POLICY
+from tracking.reference import ReferenceLimits
+from tracking.twist2 import DEFAULT_TWIST2_POLICY
 
 __all__ = ["ControllerConfig", "DriftConfig", "TrackerConfig"]
 

@@ -23,7 +23,8 @@ from common.g1 import POS_LOWER, POS_UPPER
 from common.geometry import mat_from_quat
 from common.messages import Heartbeat, JointCommand, Reference, RobotState, SafetyCommand, now_ns
 from services.controller.config import ControllerConfig, DriftConfig
-from services.controller.reference import (
+from services.controller.safety import Fault, Mode, SafetySupervisor
+from tracking.reference import (
     ReferenceLimits,
     ReferenceTarget,
     ReferenceWindow,
@@ -31,8 +32,7 @@ from services.controller.reference import (
     rpy_from_quat,
     wrap_angle,
 )
-from services.controller.safety import Fault, Mode, SafetySupervisor
-from services.controller.tracker import Tracker, make_tracker
+from tracking.tracker import Tracker, make_tracker
 
 __all__ = [
     "LOCKSTEP_T0_NS",

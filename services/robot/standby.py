@@ -35,9 +35,9 @@ from common.errors import ConfigError
 from common.g1 import NUM_JOINTS, POS_LOWER, POS_UPPER
 from common.geometry import mat_from_quat
 from common.messages import JointCommand, RobotState, now_ns
-from services.controller.reference import ReferenceTarget, yaw_from_quat
-from services.controller.tracker import Tracker, make_tracker
-from services.controller.twist2 import DEFAULT_TWIST2_POLICY
+from tracking.reference import ReferenceTarget, yaw_from_quat
+from tracking.tracker import Tracker, make_tracker
+from tracking.twist2 import DEFAULT_TWIST2_POLICY
 
 __all__ = ["STANDBY_SOURCE", "Standby", "StandbyConfig"]
 

@@ -20,8 +20,8 @@ import numpy as np
 
 from common.errors import AssetError, ConfigError
 from common.messages import RobotState
-from services.controller.reference import ReferenceTarget, root_frame_velocity, rpy_from_quat
-from services.controller.tracker import Tracker, register_tracker
+from tracking.reference import ReferenceTarget, root_frame_velocity, rpy_from_quat
+from tracking.tracker import Tracker, register_tracker
 
 __all__ = [
     "DEFAULT_TWIST2_POLICY",
@@ -32,7 +32,7 @@ __all__ = [
     "mimic_obs",
 ]
 
-_REPO_ROOT = Path(__file__).resolve().parents[2]
+_REPO_ROOT = Path(__file__).resolve().parents[1]
 #: Relative to the repository root (or the working directory).
 DEFAULT_TWIST2_POLICY = "../shared/third_party/twist2/twist2_1017_25k.onnx"
 TWIST2_DEFAULT_POS = np.array(

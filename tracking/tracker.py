@@ -8,13 +8,13 @@ import numpy as np
 
 from common.messages import RobotState
 from common.registry import Registry
-from services.controller.reference import ReferenceTarget
+from tracking.reference import ReferenceTarget
 
 __all__ = ["Tracker", "available_trackers", "make_tracker", "register_tracker"]
 
 
 def _load_builtin() -> None:
-    from services.controller import mjlab_onnx, pd, twist2  # noqa: F401
+    from tracking import mjlab_onnx, pd, twist2  # noqa: F401
 
 
 _TRACKERS: Registry[Tracker] = Registry(("tracker", "trackers"), _load_builtin)

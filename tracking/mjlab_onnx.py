@@ -27,9 +27,9 @@ from common.errors import ConfigError
 from common.g1 import JOINT_NAMES, NUM_JOINTS
 from common.geometry import mat_from_quat
 from common.messages import RobotState
-from services.controller.reference import ReferenceTarget
-from services.controller.tracker import Tracker, register_tracker
-from services.controller.twist2 import load_onnx
+from tracking.reference import ReferenceTarget
+from tracking.tracker import Tracker, register_tracker
+from tracking.twist2 import load_onnx
 
 __all__ = ["REQUIRED_METADATA", "MjlabOnnxTracker", "read_metadata"]
 

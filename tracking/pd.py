@@ -9,9 +9,9 @@ from __future__ import annotations
 import numpy as np
 
 from common.messages import RobotState
-from services.controller.reference import ReferenceTarget
-from services.controller.tracker import Tracker, register_tracker
-from services.controller.twist2 import TWIST2_DEFAULT_POS, TWIST2_KD, TWIST2_KP
+from tracking.reference import ReferenceTarget
+from tracking.tracker import Tracker, register_tracker
+from tracking.twist2 import TWIST2_DEFAULT_POS, TWIST2_KD, TWIST2_KP
 
 __all__ = ["PassThroughTracker"]
 
