@@ -46,11 +46,8 @@ from common.bus import Bus, BusConfig, open_session  # noqa: E402
 from common.g1 import POS_LOWER, POS_UPPER  # noqa: E402
 from common.messages import JointCommand, SafetyCommand, encode, now_ns  # noqa: E402
 from common.topics import HEARTBEAT, JOINT_COMMAND, ROBOT_STATE, SAFETY  # noqa: E402
-from services.controller import (  # noqa: E402
-    ControllerConfig,
-    SafetyConfig,
-    synthetic,  # noqa: E402
-)
+from services.capture import synthetic  # noqa: E402
+from services.controller import ControllerConfig, SafetyConfig  # noqa: E402
 from services.controller.service import run as run_controller  # noqa: E402
 from services.robot.mujoco_sim import SimConfig  # noqa: E402
 from services.robot.service import RobotServiceConfig  # noqa: E402

@@ -83,9 +83,9 @@ def bus_run(seconds: float, rt: bool) -> dict:
 
 
 def lockstep_peer(seconds: float = 5.0) -> dict:
+    from services.capture.synthetic import motion
     from services.controller import ControllerConfig
     from services.controller.loop import run_lockstep
-    from services.controller.synthetic import motion
     from services.robot.mujoco_sim import MujocoSimRobot
 
     mo = motion("walk", loop=True)

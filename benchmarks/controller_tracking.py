@@ -2,7 +2,7 @@
 
 Router, simulated G1 (realtime), TWIST2 controller and the reference pipeline run as
 separate processes on loopback. The reference pipeline (``--source skr``, the default)
-is the real one: a scripted human (``services.controller.human_motions``, K5 keypoints
+is the real one: a scripted human (``services.capture.human_motions``, K5 keypoints
 at 90 Hz) → ``python -m services.retarget`` (SKR) → references; ``--source synthetic``
 publishes the older joint-space motions instead. For each motion the script reports
 whether the robot fell, the mean joint tracking error while active, the root drift with
@@ -145,9 +145,9 @@ class Stack:
     def publish(self, motion: str, *extra: str) -> subprocess.Popen:
         """Start the reference source: human keypoints (SKR) or the synthetic joint-space publisher."""
         module = (
-            "services.controller.human_motions"
+            "services.capture.human_motions"
             if self.source == "skr"
-            else "services.controller.synthetic"
+            else "services.capture.synthetic"
         )
         self.publisher = _spawn(
             [
@@ -256,12 +256,13 @@ def tracking_run(
 
 def lockstep_run(motion: str, drift: bool, tail_s: float = 2.0) -> dict:
     """The same SKR references without the bus (the controller and the sim in lockstep): the peer figure."""
+    from services.capture.human_motions import HumanMotion
     from services.controller import ControllerConfig, DriftConfig
-    from services.controller.human_motions import SkrTrack
     from services.controller.loop import run_lockstep
+    from services.retarget.offline import SkrTrack
     from services.robot.mujoco_sim import MujocoSimRobot
 
-    track = SkrTrack(motion)
+    track = SkrTrack(HumanMotion(motion).frames())
     with MujocoSimRobot(table=False) as robot:
         r = run_lockstep(
             robot,

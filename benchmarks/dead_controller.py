@@ -41,7 +41,8 @@ from bifrost_cli.supervisor import down, up  # noqa: E402
 from common.bus import Bus, BusConfig, open_session  # noqa: E402
 from common.errors import ConfigError  # noqa: E402
 from common.topics import HEARTBEAT, ROBOT_STATE  # noqa: E402
-from services.controller import ControllerConfig, synthetic  # noqa: E402
+from services.capture import synthetic  # noqa: E402
+from services.controller import ControllerConfig  # noqa: E402
 from services.controller.service import run as run_controller  # noqa: E402
 from services.robot.mujoco_sim import SimConfig  # noqa: E402
 from services.robot.service import RobotServiceConfig  # noqa: E402

@@ -255,7 +255,7 @@ def main() -> None:
                 subprocess.Popen(
                     [
                         *robot_ns,
-                        "services.controller.synthetic",
+                        "services.capture.synthetic",
                         "--motion",
                         "stand",
                         "--loop",

@@ -2,7 +2,7 @@
 
 Router, simulated G1 (realtime), TWIST2 controller and the retarget service (SKR,
 collection mode) run as processes on loopback (``benchmarks/controller_tracking.Stack``),
-fed by the scripted standing human at 90 Hz (``services.controller.human_motions --motion
+fed by the scripted standing human at 90 Hz (``services.capture.human_motions --motion
 stand``). Once the controller is active, a *second publisher* on the keypoint key (a
 thread of this script, its own Zenoh session) adds bad frames for ``--bad-s`` seconds:
 
@@ -40,7 +40,7 @@ from common.bus import Bus, BusConfig  # noqa: E402
 from common.messages import KeypointFrame, now_ns  # noqa: E402
 from common.realtime import Ticker  # noqa: E402
 from common.topics import HEARTBEAT, KEYPOINTS  # noqa: E402
-from services.controller.human_motions import HumanMotion  # noqa: E402
+from services.capture.human_motions import HumanMotion  # noqa: E402
 
 HOUR_NS = 3600 * 10**9
 CASES = {  # name: (rate of bad frames [Hz], the error class that must count them)

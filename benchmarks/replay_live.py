@@ -356,7 +356,7 @@ def main() -> None:
         start("retarget", "services.retarget", *bus, *rt_priority("retarget"))
         start(
             "human",
-            "services.controller.human_motions",
+            "services.capture.human_motions",
             "--motion",
             "stand",
             "--connect",

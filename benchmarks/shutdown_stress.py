@@ -156,7 +156,7 @@ class Stack:
         out = self.workdir / "recordings"
         return {
             "human": [
-                "services.controller.human_motions",
+                "services.capture.human_motions",
                 "--motion",
                 "stand",
                 "--connect",

@@ -16,6 +16,7 @@ from common.errors import FrameError
 
 __all__ = [
     "ARMATURE",
+    "DEFAULT_JOINT_POS",
     "EFFORT_LIMIT",
     "JOINT_NAMES",
     "K5",
@@ -136,6 +137,18 @@ POS_UPPER = np.array(
 )
 POS_LOWER.setflags(write=False)
 POS_UPPER.setflags(write=False)
+
+#: TWIST2's default pose, SDK order [rad]: q0 of its action q_des = q0 + 0.5 · clip(a, −10, 10),
+#: the simulator's start pose and the standby's standing legs. Each leg (hip pitch, roll, yaw,
+#: knee, ankle pitch, roll) −0.2, 0, 0, 0.4, −0.2, 0; the waist 0; each arm (shoulder pitch,
+#: roll, yaw, elbow, wrist roll, pitch, yaw) 0, ±0.4, 0, 1.2, 0, 0, 0.
+DEFAULT_JOINT_POS = np.array(
+    [-0.2, 0.0, 0.0, 0.4, -0.2, 0.0] * 2
+    + [0.0] * 3
+    + [0.0, 0.4, 0.0, 1.2, 0.0, 0.0, 0.0]
+    + [0.0, -0.4, 0.0, 1.2, 0.0, 0.0, 0.0]
+)
+DEFAULT_JOINT_POS.setflags(write=False)
 
 
 def _reflected_inertia(

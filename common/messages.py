@@ -185,6 +185,19 @@ class KeypointFrame(Message):
     quat: np.ndarray
     valid: np.ndarray
 
+    @classmethod
+    def from_poses(cls, poses: np.ndarray, stamp_ns: int = 0) -> KeypointFrame:
+        """A frame of valid keypoints from (K, 4, 4) homogeneous poses [m]."""
+        from common.geometry import quat_from_mat
+
+        poses = np.asarray(poses, dtype=float)
+        return cls(
+            stamp_ns=stamp_ns,
+            pos_m=poses[:, :3, 3],
+            quat=quat_from_mat(poses[:, :3, :3]),
+            valid=np.ones(len(poses), bool),
+        )
+
     def quat_mask(self, name: str) -> np.ndarray | None:
         return np.asarray(self.valid, dtype=bool)
 

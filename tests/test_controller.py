@@ -7,9 +7,9 @@ import pytest
 
 from common.errors import AssetError, ConfigError
 from common.messages import Reference
+from services.capture.synthetic import motion
 from services.controller import ControllerConfig, DriftConfig, TrackerConfig, make_tracker
 from services.controller.loop import ControllerCore, run_lockstep
-from services.controller.synthetic import motion
 from services.robot.mujoco_sim import MujocoSimRobot
 from tracking.reference import ReferenceWindow
 from tracking.twist2 import OBS_DIM, Twist2Tracker, mimic_obs

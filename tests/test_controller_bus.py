@@ -75,7 +75,7 @@ def test_bus_in_the_loop_sigstop_and_garbage(bus_config, tmp_path):
         [
             sys.executable,
             "-m",
-            "services.controller.human_motions",
+            "services.capture.human_motions",
             "--motion",
             "stand",
             "--connect",

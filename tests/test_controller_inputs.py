@@ -15,11 +15,11 @@ import pytest
 from common.bus import Bus
 from common.messages import Reference, RobotState, SafetyCommand, now_ns
 from common.topics import HEARTBEAT, ROBOT_STATE, SAFETY
+from services.capture.synthetic import motion
 from services.controller import ControllerConfig, SafetyConfig
 from services.controller.loop import LOCKSTEP_T0_NS, ControllerCore, StateGate, run_lockstep
 from services.controller.safety import Fault, Mode
 from services.controller.service import run as run_controller
-from services.controller.synthetic import motion
 from services.robot.mujoco_sim import MujocoSimRobot, SimConfig
 from services.robot.service import RobotServiceConfig
 from services.robot.service import run as run_robot

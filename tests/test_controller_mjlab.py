@@ -9,9 +9,9 @@ import torch
 
 from common.errors import ConfigError
 from common.g1 import JOINT_NAMES
+from services.capture.synthetic import motion
 from services.controller import ControllerConfig, TrackerConfig, make_tracker
 from services.controller.loop import run_lockstep
-from services.controller.synthetic import motion
 from services.robot.mujoco_sim import MujocoSimRobot
 
 OBS = [

@@ -13,16 +13,17 @@ import numpy as np
 import pytest
 
 from common.errors import ConfigError
+from services.capture.human_motions import HumanMotion
 from services.controller import ControllerConfig, DriftConfig
-from services.controller.human_motions import HumanMotion, SkrTrack
 from services.controller.loop import DriftCorrector, correct_drift, run_lockstep
+from services.retarget.offline import SkrTrack
 from services.robot.mujoco_sim import MujocoSimRobot
 from tracking.reference import ReferenceTarget, yaw_from_quat
 
 
 @pytest.fixture(scope="module")
 def tour() -> SkrTrack:
-    return SkrTrack("tour")
+    return SkrTrack(HumanMotion("tour").frames())
 
 
 def test_human_motions_through_skr(tour):
@@ -71,7 +72,7 @@ def test_skr_tour_tracked_without_falling_and_correction_bounded(tour):
 
 
 def test_walk_drift_corrected():
-    walk = SkrTrack("walk")
+    walk = SkrTrack(HumanMotion("walk").frames())
     res = {drift: _run(walk, drift, [], []) for drift in (False, True)}
     assert not res[True]["fell"] and not res[False]["fell"]
     assert res[True]["final_root_error_m"] < 0.6 * res[False]["final_root_error_m"]

@@ -68,3 +68,31 @@ def test_layouts_and_bad_names():
         g1.layout(6)
     with pytest.raises(g1.FrameError, match="available joints"):
         g1.joint_index("tail_joint")
+
+
+def test_default_pose_is_the_twist2_checkpoints():
+    """TWIST2's ONNX file carries no metadata_props; its q_default is stated in the README
+    that ships beside it (from TWIST2's deploy code). The sim and the tracker use this one."""
+    import re
+    from pathlib import Path
+
+    from services.robot.mujoco_sim import SimConfig
+    from tracking.mjlab_onnx import read_metadata
+    from tracking.twist2 import DEFAULT_TWIST2_POLICY, Twist2Tracker
+
+    root = Path(__file__).resolve().parents[1]
+    policy = root / DEFAULT_TWIST2_POLICY
+    assert "default_joint_pos" not in read_metadata(policy)
+    text = " ".join((policy.parent / "README.md").read_text().split())
+    m = re.search(
+        r"q_default: legs \[([^\]]+)\] each, waist (\S+), left arm \[([^\]]+)\], "
+        r"right arm \[([^\]]+)\]",
+        text,
+    )
+    assert m, "the README states q_default"
+    leg, waist, left, right = (np.array(g.split(","), dtype=float) for g in m.groups())
+    want = np.concatenate([leg, leg, np.full(3, float(waist[0])), left, right])
+    np.testing.assert_array_equal(g1.DEFAULT_JOINT_POS, want)
+    assert not g1.DEFAULT_JOINT_POS.flags.writeable
+    np.testing.assert_array_equal(SimConfig().init_joint_pos, g1.DEFAULT_JOINT_POS)
+    np.testing.assert_array_equal(Twist2Tracker().default_joint_pos, g1.DEFAULT_JOINT_POS)

@@ -298,12 +298,12 @@ def test_policy_drives_sim_through_skr_and_controller_then_refuses_stale(bus_con
 
 def test_wrist_cameras_render_the_robot_pose():
     """The render-only scene: 224×224 RGB per wrist, images follow the joints and the base."""
+    from common.g1 import DEFAULT_JOINT_POS
     from services.robot.cameras import SceneConfig, WristCameraScene
-    from services.robot.mujoco_sim import DEFAULT_POSE
 
     scene = WristCameraScene(SceneConfig(table_pos_m=(0.55, 0.0, 0.72)))
     try:
-        q = np.array(DEFAULT_POSE)
+        q = np.array(DEFAULT_JOINT_POS)
         base, quat = np.array([0.0, 0.0, 0.79]), np.array([1.0, 0.0, 0.0, 0.0])
         scene.set_state(q, base, quat)
         left, right = scene.render("left"), scene.render("right")

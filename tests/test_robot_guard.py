@@ -11,12 +11,12 @@ import pytest
 
 from benchmarks.bridge_guard import Rig, counters, delta, modes
 from common.errors import ConfigError
-from common.g1 import NUM_JOINTS, POS_LOWER, POS_UPPER
+from common.g1 import DEFAULT_JOINT_POS, NUM_JOINTS, POS_LOWER, POS_UPPER
 from common.messages import JointCommand, SafetyCommand, now_ns
 from services.controller import SafetyConfig
 from services.robot.guard import CommandGuard, GuardConfig
 from services.robot.mujoco_sim import SimConfig
-from tracking.twist2 import TWIST2_DEFAULT_POS, TWIST2_KD, TWIST2_KP
+from tracking.twist2 import TWIST2_KD, TWIST2_KP
 
 MS = 1_000_000
 
@@ -24,7 +24,7 @@ MS = 1_000_000
 def cmd(
     seq: int,
     stamp_ns: int,
-    q=TWIST2_DEFAULT_POS,
+    q=DEFAULT_JOINT_POS,
     kp=TWIST2_KP,
     kd=TWIST2_KD,
     source: str = "controller",
@@ -54,7 +54,7 @@ def test_legitimate_commands_pass_unchanged():
     damping = cmd(1, t, kp=np.zeros(NUM_JOINTS), kd=np.full(NUM_JOINTS, SafetyConfig().damping_kd))
     assert guard.check(damping, t) is damping
     for k in range(2, 6):  # tracker gains, moving 0.05 rad per command
-        c = cmd(k, t + k * 20 * MS, q=TWIST2_DEFAULT_POS + 0.05 * k)
+        c = cmd(k, t + k * 20 * MS, q=DEFAULT_JOINT_POS + 0.05 * k)
         assert guard.check(c, t + k * 20 * MS + 3 * MS) is c
     assert guard.accepted == 5 and not guard.rejected and guard.clamped == 0
     # The caps sit above every gain a legitimate controller sends (TWIST2, the sim's hold gains).
@@ -139,7 +139,7 @@ def test_clamps_limits_gains_and_step():
     cfg = GuardConfig(max_step_rad=0.25)
     guard = CommandGuard(cfg)
     t = 10**18
-    q0 = np.array(TWIST2_DEFAULT_POS)
+    q0 = np.array(DEFAULT_JOINT_POS)
     guard.set_reference(q0)
     # Out of the joint limits on every joint: into the limits, then at most one step from q0.
     out = guard.check(cmd(1, t, q=POS_UPPER + 1.0), t)

@@ -6,11 +6,11 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.g1 import NUM_JOINTS, POS_LOWER, POS_UPPER
+from common.g1 import DEFAULT_JOINT_POS, NUM_JOINTS, POS_LOWER, POS_UPPER
 from services.controller.safety import Fault, Mode, SafetyConfig, SafetySupervisor
-from tracking.twist2 import TWIST2_DEFAULT_POS, TWIST2_KD, TWIST2_KP
+from tracking.twist2 import TWIST2_KD, TWIST2_KP
 
-Q0 = np.asarray(TWIST2_DEFAULT_POS)
+Q0 = np.asarray(DEFAULT_JOINT_POS)
 
 
 def _run(sup: SafetySupervisor, n: int, faults=frozenset(), q=Q0):

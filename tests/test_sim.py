@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from common.errors import ConfigError
-from common.g1 import ARMATURE, EFFORT_LIMIT, JOINT_NAMES
+from common.g1 import ARMATURE, DEFAULT_JOINT_POS, EFFORT_LIMIT, JOINT_NAMES
 from common.messages import JointCommand
 from services.robot import make_robot
-from services.robot.mujoco_sim import DEFAULT_POSE, MujocoSimRobot, SimConfig, build_model
+from services.robot.mujoco_sim import MujocoSimRobot, SimConfig, build_model
 
 
 def test_model_carries_armature_floor_table_and_pd_actuators():
@@ -40,9 +40,9 @@ def test_registry_and_errors():
 def test_state_and_pd_torque_is_clipped():
     with MujocoSimRobot() as robot:
         s = robot.read_state()
-        np.testing.assert_allclose(s.q, DEFAULT_POSE, atol=1e-9)
+        np.testing.assert_allclose(s.q, DEFAULT_JOINT_POS, atol=1e-9)
         assert 0.7 < s.base_pos_m[2] < 0.85 and np.isclose(np.linalg.norm(s.imu_quat), 1)
-        q_des = np.array(DEFAULT_POSE) + 2.0  # far away: every torque saturates
+        q_des = np.array(DEFAULT_JOINT_POS) + 2.0  # far away: every torque saturates
         robot.send_command(
             JointCommand(stamp_ns=0, q_des=q_des, kp=np.full(29, 500.0), kd=np.zeros(29))
         )
@@ -72,7 +72,7 @@ def _stand(armature: bool, seconds: float) -> tuple[float, float]:
         tgt = ReferenceTarget(
             s.base_pos_m.copy(),
             np.array([1.0, 0, 0, 0]),
-            np.array(DEFAULT_POSE),
+            np.array(DEFAULT_JOINT_POS),
             np.zeros(29),
             np.zeros(3),
             np.zeros(3),

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.errors import ConfigError, RetargetError
+from common.errors import ConfigError, NonFiniteError, QuaternionError, RetargetError, ShapeError
 from common.g1 import K5, K7, Keypoint
 from common.kinematics import G1Kinematics, random_stance, smooth_stance_trajectory
+from common.messages import KeypointFrame
 from services.retarget import (
-    HumanKeypoints,
     InvalidKeypointError,
     MissingKeypointError,
     RetargetResult,
@@ -44,13 +44,18 @@ def stance(kin) -> np.ndarray:
     return random_stance(kin, np.random.default_rng(7), crouch=0.5)
 
 
+def _frame(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray | None = None) -> KeypointFrame:
+    valid = np.ones(len(pos), bool) if valid is None else valid
+    return KeypointFrame(stamp_ns=0, pos_m=pos, quat=quat, valid=valid)
+
+
 def test_leg_scaling_touches_only_foot_and_knee_z(kin, stance):
     skr = SkrRetargeter(SkrConfig(num_keypoints=7, height_mode="none", align_xy=False), kin)
-    human = HumanKeypoints.from_poses(kin.keypoint_poses(stance, K7))
+    human = KeypointFrame.from_poses(kin.keypoint_poses(stance, K7))
     targets = skr.adjust(human)
-    pelvis_z = human.positions_m[0, 2]
+    pelvis_z = human.pos_m[0, 2]
     for i, kp in enumerate(K7):
-        expected = human.positions_m[i].copy()
+        expected = human.pos_m[i].copy()
         if kp in (Keypoint.LEFT_FOOT, Keypoint.RIGHT_FOOT, Keypoint.LEFT_KNEE, Keypoint.RIGHT_KNEE):
             expected[2] = pelvis_z + 0.75 * (expected[2] - pelvis_z)
         np.testing.assert_allclose(targets[i, :3, 3], expected, atol=1e-12)
@@ -63,9 +68,7 @@ def test_floor_and_xy_alignment_put_the_feet_on_the_floor(kin, stance):
     skr = SkrRetargeter(kinematics=kin)
     skr.reset()
     human = human_from_robot_poses(kin.keypoint_poses(stance, K5))
-    moved = HumanKeypoints(
-        human.positions_m + (3.0, -2.0, 0.4), human.quats_wxyz
-    )  # tracking origin elsewhere
+    moved = _frame(human.pos_m + (3.0, -2.0, 0.4), human.quat)  # tracking origin elsewhere
     targets = skr.adjust(moved)
     assert min(targets[1, 2, 3], targets[2, 2, 3]) == pytest.approx(0.0, abs=1e-12)
     np.testing.assert_allclose(
@@ -131,7 +134,7 @@ def test_unreachable_target_respects_limits_and_is_flagged(kin, skr):
     assert not result.ok and result.pos_residual_m[3] > 0.05
 
 
-def _human(kin, q) -> HumanKeypoints:
+def _human(kin, q) -> KeypointFrame:
     return human_from_robot_poses(kin.keypoint_poses(q, K5))
 
 
@@ -139,24 +142,26 @@ def test_bad_input_raises_typed_errors(kin, skr):
     good = _human(kin, kin.standing_configuration())
     skr.reset()
     skr.retarget(good)
-    nan = good.positions_m.copy()
+    # NaN, a zero quaternion or a layout that is neither K5 nor K7 never make a frame.
+    nan = good.pos_m.copy()
     nan[3, 1] = np.nan
-    with pytest.raises(InvalidKeypointError, match="left_tcp"):
-        skr.retarget(HumanKeypoints(nan, good.quats_wxyz))
-    zero = good.quats_wxyz.copy()
+    with pytest.raises(NonFiniteError):
+        _frame(nan, good.quat)
+    zero = good.quat.copy()
     zero[1] = 0.0
-    with pytest.raises(InvalidKeypointError, match="unit norm"):
-        skr.retarget(HumanKeypoints(good.positions_m, zero))
-    far = good.positions_m.copy()
+    with pytest.raises(QuaternionError):
+        _frame(good.pos_m, zero)
+    with pytest.raises(ShapeError):
+        _frame(good.pos_m[:4], good.quat[:4])
+    far = good.pos_m.copy()
     far[4] += (5.0, 0.0, 0.0)
     with pytest.raises(UnreachableKeypointError, match="right_tcp"):
-        skr.retarget(HumanKeypoints(far, good.quats_wxyz))
+        skr.retarget(_frame(far, good.quat))
     with pytest.raises(MissingKeypointError, match="right_foot"):
-        skr.retarget(
-            HumanKeypoints(good.positions_m, good.quats_wxyz, np.array([1, 1, 0, 1, 1], bool))
-        )
-    with pytest.raises(MissingKeypointError):
-        skr.retarget(HumanKeypoints(good.positions_m[:4], good.quats_wxyz[:4]))
+        skr.retarget(_frame(good.pos_m, good.quat, np.array([1, 1, 0, 1, 1], bool)))
+    k7 = human_from_robot_poses(kin.keypoint_poses(kin.standing_configuration(), K7))
+    with pytest.raises(MissingKeypointError, match="K5"):
+        skr.retarget(k7)
     bad_targets = kin.keypoint_poses(kin.standing_configuration(), K5)
     bad_targets[2, 0, 3] = np.inf
     with pytest.raises(InvalidKeypointError):
@@ -204,10 +209,9 @@ def test_gmr_baseline_same_interface(kin, stance):
     assert isinstance(result, RetargetResult)
     assert result.q.shape == (36,) and result.q_low.shape == (15,) and len(result.iterations) == 2
     assert np.all(np.isfinite(result.pos_residual_m))
-    nan = _human(kin, stance).positions_m.copy()
-    nan[0, 0] = np.nan
-    with pytest.raises(InvalidKeypointError):
-        gmr.retarget(HumanKeypoints(nan, _human(kin, stance).quats_wxyz))
+    human = _human(kin, stance)
+    with pytest.raises(MissingKeypointError, match="pelvis"):
+        gmr.retarget(_frame(human.pos_m, human.quat, np.array([0, 1, 1, 1, 1], bool)))
 
 
 def test_deployment_reg_weight_holds_a_stretched_knee_under_millimetre_jitter(kin):

@@ -19,9 +19,9 @@ from onnx import TensorProto, helper
 from common.errors import ConfigError
 from common.geometry import mat_from_quat
 from common.messages import JointCommand, RobotState
+from services.capture.synthetic import motion
 from services.controller import ControllerConfig
 from services.controller.loop import ControllerCore
-from services.controller.synthetic import motion
 from services.robot.mujoco_sim import MujocoSimRobot, SimConfig
 from services.robot.standby import STANDBY_SOURCE, Standby, StandbyConfig
 from tracking.twist2 import OBS_DIM

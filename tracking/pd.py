@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from common.g1 import DEFAULT_JOINT_POS
 from common.messages import RobotState
 from tracking.reference import ReferenceTarget
 from tracking.tracker import Tracker, register_tracker
-from tracking.twist2 import TWIST2_DEFAULT_POS, TWIST2_KD, TWIST2_KP
+from tracking.twist2 import TWIST2_KD, TWIST2_KP
 
 __all__ = ["PassThroughTracker"]
 
@@ -23,7 +24,7 @@ class PassThroughTracker(Tracker):
     def __init__(
         self, kp: np.ndarray | None = None, kd: np.ndarray | None = None, control_dt_s: float = 0.02
     ):
-        self.default_joint_pos = TWIST2_DEFAULT_POS.copy()
+        self.default_joint_pos = DEFAULT_JOINT_POS.copy()
         self.kp = np.array(TWIST2_KP if kp is None else kp, dtype=float)
         self.kd = np.array(TWIST2_KD if kd is None else kd, dtype=float)
         self.control_dt_s = control_dt_s

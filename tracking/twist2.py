@@ -19,13 +19,13 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import AssetError, ConfigError
+from common.g1 import DEFAULT_JOINT_POS
 from common.messages import RobotState
 from tracking.reference import ReferenceTarget, root_frame_velocity, rpy_from_quat
 from tracking.tracker import Tracker, register_tracker
 
 __all__ = [
     "DEFAULT_TWIST2_POLICY",
-    "TWIST2_DEFAULT_POS",
     "TWIST2_KD",
     "TWIST2_KP",
     "Twist2Tracker",
@@ -35,46 +35,13 @@ __all__ = [
 _REPO_ROOT = Path(__file__).resolve().parents[1]
 #: Relative to the repository root (or the working directory).
 DEFAULT_TWIST2_POLICY = "../shared/third_party/twist2/twist2_1017_25k.onnx"
-TWIST2_DEFAULT_POS = np.array(
-    [
-        -0.2,
-        0.0,
-        0.0,
-        0.4,
-        -0.2,
-        0.0,
-        -0.2,
-        0.0,
-        0.0,
-        0.4,
-        -0.2,
-        0.0,
-        0.0,
-        0.0,
-        0.0,
-        0.0,
-        0.4,
-        0.0,
-        1.2,
-        0.0,
-        0.0,
-        0.0,
-        0.0,
-        -0.4,
-        0.0,
-        1.2,
-        0.0,
-        0.0,
-        0.0,
-    ]
-)
 TWIST2_KP = np.array(
     [100, 100, 100, 150, 40, 40] * 2 + [150] * 3 + [40, 40, 40, 40, 4, 4, 4] * 2, dtype=float
 )
 TWIST2_KD = np.array(
     [2, 2, 2, 4, 2, 2] * 2 + [4] * 3 + [5, 5, 5, 5, 0.2, 0.2, 0.2] * 2, dtype=float
 )
-for _a in (TWIST2_DEFAULT_POS, TWIST2_KP, TWIST2_KD):
+for _a in (TWIST2_KP, TWIST2_KD):
     _a.setflags(write=False)
 
 _ANKLES = [4, 5, 10, 11]
@@ -126,7 +93,7 @@ class Twist2Tracker(Tracker):
                 f"{policy_path} takes {inp.shape[-1]} inputs; a TWIST2 policy takes {OBS_DIM}"
             )
         self._input = inp.name
-        self.default_joint_pos = TWIST2_DEFAULT_POS.copy()
+        self.default_joint_pos = DEFAULT_JOINT_POS.copy()
         self.kp = TWIST2_KP.copy()
         self.kd = TWIST2_KD.copy()
         self.action_scale = 0.5

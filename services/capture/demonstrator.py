@@ -22,7 +22,7 @@ import numpy as np
 from common.g1 import Keypoint, layout
 from common.geometry import quat_from_mat
 
-__all__ = ["FOOT_HEIGHT_M", "BodyState", "Demonstrator", "Pose"]
+__all__ = ["FOOT_HEIGHT_M", "BodyState", "Demonstrator", "Pose", "Script"]
 
 FOOT_HEIGHT_M = 0.04  # foot keypoint above the floor in stance [m]
 STEP_LIFT_M = 0.10  # swing foot apex [m]
@@ -87,17 +87,29 @@ def _min_jerk(s: float) -> float:
     return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 
 
-class _Script:
-    def __init__(self) -> None:
-        self.state = BodyState()
+class Script:
+    """A demonstration being written: keyframed body states joined by minimum-jerk segments.
+
+    Each call appends one segment from the current state to a new one; ``state`` is where
+    the script stands after its last segment.
+
+    Args:
+        start: The body state the script starts from (default: standing at the origin).
+    """
+
+    def __init__(self, start: BodyState | None = None) -> None:
+        self.state = start or BodyState()
         self.segments: list[tuple[float, np.ndarray, np.ndarray, str | None, str]] = []
 
     def go(self, duration_s: float, phase: str, swing: str | None = None, **changes) -> None:
+        """Move to the current state with ``changes`` (BodyState fields) over ``duration_s`` [s];
+        ``swing`` names the foot that lifts on the way ("left", "right")."""
         new = replace(self.state, **changes)
         self.segments.append((duration_s, self.state.vector(), new.vector(), swing, phase))
         self.state = new
 
     def hold(self, duration_s: float, phase: str = "stand") -> None:
+        """Keep the current state for ``duration_s`` [s]."""
         self.go(duration_s, phase)
 
     def step(
@@ -110,6 +122,9 @@ class _Script:
         duration_s: float = 0.7,
         phase: str = "step",
     ) -> None:
+        """One step of ``foot``: it lands ``forward_m`` ahead of and ``left_m`` beside its
+        place next to the stance foot, in the heading turned by ``turn_rad`` [m, rad]; the
+        pelvis moves to between the feet."""
         s = self.state
         yaw = s.yaw + turn_rad
         heading = _rz(yaw)
@@ -130,8 +145,8 @@ class _Script:
         )
 
 
-def _build_script() -> _Script:
-    sc = _Script()
+def _build_script() -> Script:
+    sc = Script()
     rest_l, rest_r = sc.state.lhand, sc.state.rhand
     sc.hold(1.5)
     # Right hand: reach to the table, grasp, lift, put down, release, back.
@@ -187,18 +202,27 @@ class Demonstrator:
     Args:
         num_keypoints: 5 (K5) or 7 (K7, knees added).
         origin_xy: Where the demonstrator's start pelvis stands on the floor [m].
+        script: What it does (default: the capture loop of the module doc).
+        loop: Repeat the script; otherwise its last state holds after ``period_s``.
     """
 
-    def __init__(self, num_keypoints: int = 5, origin_xy: tuple[float, float] = (0.0, 0.0)):
+    def __init__(
+        self,
+        num_keypoints: int = 5,
+        origin_xy: tuple[float, float] = (0.0, 0.0),
+        script: Script | None = None,
+        loop: bool = True,
+    ):
         self.layout = layout(num_keypoints)
         self.origin = np.array([origin_xy[0], origin_xy[1], 0.0])
-        script = _build_script()
-        self._segments = script.segments
+        self.loop = loop
+        self._segments = (script or _build_script()).segments
         self._starts = np.cumsum([0.0] + [s[0] for s in self._segments])
         self.period_s = float(self._starts[-1])
 
     def state_at(self, t_s: float) -> tuple[np.ndarray, str | None, float, str]:
-        t = t_s % self.period_s
+        """(BodyState vector, swinging foot, segment progress in [0, 1], phase) at ``t_s`` [s]."""
+        t = t_s % self.period_s if self.loop else min(max(t_s, 0.0), self.period_s * (1 - 1e-9))
         i = int(np.searchsorted(self._starts, t, side="right") - 1)
         i = min(i, len(self._segments) - 1)
         dur, a, b, swing, phase = self._segments[i]

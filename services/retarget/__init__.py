@@ -5,7 +5,6 @@ the GMR baseline (mink, MuJoCo) is imported only when asked for by name.
 """
 
 from services.retarget.base import (
-    HumanKeypoints,
     InvalidKeypointError,
     MissingKeypointError,
     Retargeter,
@@ -33,7 +32,6 @@ from services.retarget.skr import (
 
 __all__ = [
     "CONTROL_DT_S",
-    "HumanKeypoints",
     "InvalidKeypointError",
     "KeypointOffset",
     "MissingKeypointError",

@@ -1,7 +1,7 @@
 """The retargeter interface shared by SKR and the GMR-style baseline, and their registry.
 
-A retargeter turns one frame of human keypoints (:class:`HumanKeypoints`, layout K5 or
-K7 in the order of :mod:`common.g1`) into a :class:`RetargetResult`: the 36-D robot
+A retargeter turns one frame of human keypoints (a :class:`~common.messages.KeypointFrame`,
+layout K5 or K7 in the order of :mod:`common.g1`) into a :class:`RetargetResult`: the 36-D robot
 reference, q_low and per-keypoint residuals. It keeps the previous solution as its warm
 start; :meth:`Retargeter.reset` starts a new demonstration. Backends are picked by name
 (:func:`make_retargeter`), never by an if/elif chain in a service.
@@ -17,10 +17,10 @@ from typing import Any
 import numpy as np
 
 from common.errors import ConfigError, RetargetError
-from common.g1 import LOWER_BODY_INDICES, Keypoint, layout
+from common.g1 import LOWER_BODY_INDICES, Keypoint
+from common.messages import KeypointFrame
 
 __all__ = [
-    "HumanKeypoints",
     "InvalidKeypointError",
     "MissingKeypointError",
     "RetargetResult",
@@ -43,37 +43,6 @@ class InvalidKeypointError(RetargetError):
 
 class UnreachableKeypointError(RetargetError):
     """A keypoint target is absurdly far from the pelvis (tracking glitch, bad calibration)."""
-
-
-@dataclass(frozen=True)
-class HumanKeypoints:
-    """One frame of tracked human keypoints in the tracking (human) world frame.
-
-    Attributes:
-        positions_m: (K, 3) positions [m], K = 5 (K5) or 7 (K7), layout order of common.g1.
-        quats_wxyz: (K, 4) orientations, unit quaternions (w, x, y, z).
-        valid: (K,) bool, False where the tracker lost the keypoint; all valid when None.
-        stamp_ns: When the frame was captured [ns].
-    """
-
-    positions_m: np.ndarray
-    quats_wxyz: np.ndarray
-    valid: np.ndarray | None = None
-    stamp_ns: int = 0
-
-    @property
-    def keypoints(self) -> tuple[Keypoint, ...]:
-        return layout(int(np.shape(self.positions_m)[0]))
-
-    @classmethod
-    def from_poses(
-        cls, poses: np.ndarray, valid: np.ndarray | None = None, stamp_ns: int = 0
-    ) -> HumanKeypoints:
-        """Build from (K, 4, 4) homogeneous poses."""
-        from common.geometry import quat_from_mat  # light, but keep module import minimal
-
-        poses = np.asarray(poses, dtype=float)
-        return cls(poses[:, :3, 3].copy(), quat_from_mat(poses[:, :3, :3]), valid, stamp_ns)
 
 
 @dataclass(frozen=True)
@@ -123,7 +92,7 @@ class RetargetResult:
 
 
 def validate_keypoints(
-    frame: HumanKeypoints, keypoints: tuple[Keypoint, ...], quat_norm_tol: float = 1e-2
+    frame: KeypointFrame, keypoints: tuple[Keypoint, ...], quat_norm_tol: float = 1e-2
 ) -> None:
     """Raise a typed :class:`RetargetError` if ``frame`` cannot be retargeted onto ``keypoints``.
 
@@ -131,7 +100,7 @@ def validate_keypoints(
     is off 1 by more than ``quat_norm_tol`` (zero quaternions included) are rejected.
     """
     k = len(keypoints)
-    pos, quat = np.asarray(frame.positions_m), np.asarray(frame.quats_wxyz)
+    pos, quat = np.asarray(frame.pos_m), np.asarray(frame.quat)
     if pos.shape != (k, 3) or quat.shape != (k, 4):
         raise MissingKeypointError(
             f"layout K{k} needs positions ({k}, 3) and quaternions ({k}, 4), got {pos.shape} and {quat.shape}; "
@@ -171,7 +140,7 @@ class Retargeter(ABC):
         """Start a new demonstration: forget the alignment, warm-start from ``q`` (36-D) or a nominal pose."""
 
     @abstractmethod
-    def retarget(self, frame: HumanKeypoints) -> RetargetResult:
+    def retarget(self, frame: KeypointFrame) -> RetargetResult:
         """Retarget one frame. Raises a :class:`RetargetError` subclass on bad input."""
 
 

@@ -32,7 +32,8 @@ from common.errors import ConfigError, FrameError
 from common.g1 import JOINT_NAMES, Keypoint, KeypointFrames, layout
 from common.geometry import mat_from_quat, quat_from_mat
 from common.kinematics import G1Kinematics
-from services.retarget.base import HumanKeypoints, Retargeter, RetargetResult, validate_keypoints
+from common.messages import KeypointFrame
+from services.retarget.base import Retargeter, RetargetResult, validate_keypoints
 
 __all__ = ["GmrConfig", "GmrRetargeter", "build_mujoco_model"]
 
@@ -185,11 +186,11 @@ class GmrRetargeter(Retargeter):
     def q(self) -> np.ndarray:
         return self.configuration.q.copy()
 
-    def adjust(self, frame: HumanKeypoints) -> np.ndarray:
+    def adjust(self, frame: KeypointFrame) -> np.ndarray:
         """GMR's scaling (+ ground offset) of a human frame: robot-frame targets (K, 4, 4)."""
         validate_keypoints(frame, self.keypoints)
-        pos = np.asarray(frame.positions_m, dtype=float)
-        rot = mat_from_quat(np.asarray(frame.quats_wxyz, dtype=float))
+        pos = np.asarray(frame.pos_m, dtype=float)
+        rot = mat_from_quat(np.asarray(frame.quat, dtype=float))
         root = pos[self._pelvis] * self._scale[self._pelvis]
         pos = root + (pos - pos[self._pelvis]) * self._scale[:, None]
         if self.cfg.offset_to_ground:
@@ -200,7 +201,7 @@ class GmrRetargeter(Retargeter):
         out[:, 3, 3] = 1.0
         return out
 
-    def retarget(self, frame: HumanKeypoints) -> RetargetResult:
+    def retarget(self, frame: KeypointFrame) -> RetargetResult:
         t0 = time.perf_counter()
         return self._solve(self.adjust(frame), t0)
 

@@ -69,7 +69,6 @@ from common.messages import ActionChunk, KeypointFrame, LowerBody, Reference, no
 from common.realtime import set_rt_priority
 from common.topics import ACTION_CHUNK, KEYPOINTS, LOWER_BODY, REFERENCE
 from services.retarget.base import (
-    HumanKeypoints,
     RetargetResult,
     make_retargeter,
     validate_keypoints,
@@ -241,17 +240,14 @@ class RetargetService:
             self.retargeter.reset()
         self._last_input = now
         try:
-            frame = HumanKeypoints(msg.pos_m, msg.quat, msg.valid, msg.stamp_ns)
-            validate_keypoints(
-                frame, self.gate.keypoints
-            )  # lost keypoints carry no position to gate
+            validate_keypoints(msg, self.gate.keypoints)  # lost keypoints carry no position to gate
             if self.cfg.gate.enabled and self.gate.check(msg, now_ns()):
                 log.info(
                     "keypoints jumped and stayed for %.1f s: new demonstration segment",
                     self.cfg.gate.confirm_s,
                 )
                 self.retargeter.reset()
-            self._publish(msg.stamp_ns, self.retargeter.retarget(frame), f"keypoints seq {msg.seq}")
+            self._publish(msg.stamp_ns, self.retargeter.retarget(msg), f"keypoints seq {msg.seq}")
         except BifrostError as err:
             self._flag(err, f"keypoints seq {msg.seq}")
 

@@ -53,8 +53,8 @@ from common.errors import ConfigError
 from common.g1 import POS_LOWER, POS_UPPER, Keypoint, layout
 from common.geometry import mat_from_quat
 from common.kinematics import NV, G1Kinematics
+from common.messages import KeypointFrame
 from services.retarget.base import (
-    HumanKeypoints,
     InvalidKeypointError,
     MissingKeypointError,
     Retargeter,
@@ -314,7 +314,7 @@ def targets_from_pelvis_frame(
 
 def human_from_robot_poses(
     poses: np.ndarray, leg_scale: float = 0.75, floor_z_m: float = 0.0, stamp_ns: int = 0
-) -> HumanKeypoints:
+) -> KeypointFrame:
     """A synthetic human frame whose SKR targets are ``poses``: the inverse of eq. leg_scaling.
 
     The z of each pelvis→foot/knee displacement is divided by λ_leg (the human's legs are
@@ -332,7 +332,7 @@ def human_from_robot_poses(
     pelvis_z = pos[kps.index(_P), 2]
     pos[leg, 2] = pelvis_z + (pos[leg, 2] - pelvis_z) / leg_scale
     pos[:, 2] += floor_z_m - pos[[kps.index(_LF), kps.index(_RF)], 2].min()
-    return HumanKeypoints.from_poses(poses, stamp_ns=stamp_ns)
+    return KeypointFrame.from_poses(poses, stamp_ns=stamp_ns)
 
 
 class SkrRetargeter(Retargeter):
@@ -401,11 +401,11 @@ class SkrRetargeter(Retargeter):
         return self.kin.from_pin(self._q)
 
     # ------------------------------------------------------------------ human → robot targets
-    def validate(self, frame: HumanKeypoints) -> None:
+    def validate(self, frame: KeypointFrame) -> None:
         """Raise a typed :class:`RetargetError` if the frame cannot be retargeted."""
         validate_keypoints(frame, self.keypoints, self.cfg.quat_norm_tol)
 
-    def adjust(self, frame: HumanKeypoints) -> np.ndarray:
+    def adjust(self, frame: KeypointFrame) -> np.ndarray:
         """Robot-frame targets (K, 4, 4) of a human frame: steps 1–4 of the module docstring.
 
         Stateful: the first frame after :meth:`reset` fixes the alignment. Raises the typed
@@ -414,8 +414,8 @@ class SkrRetargeter(Retargeter):
         """
         cfg = self.cfg
         k = len(self.keypoints)
-        pos = np.array(frame.positions_m, dtype=float)
-        quat = np.asarray(frame.quats_wxyz, dtype=float)
+        pos = np.array(frame.pos_m, dtype=float)
+        quat = np.asarray(frame.quat, dtype=float)
         # Fast path of validate(): the full check (and its message) runs only if something is off.
         if (
             pos.shape != (k, 3)
@@ -469,7 +469,7 @@ class SkrRetargeter(Retargeter):
                 f"targets farther than max_reach_m={self.cfg.max_reach_m} m from the pelvis: {', '.join(names)}"
             )
 
-    def retarget(self, frame: HumanKeypoints) -> RetargetResult:
+    def retarget(self, frame: KeypointFrame) -> RetargetResult:
         """Human keypoints → reference: adjust, then IK warm-started from the last solution."""
         t0 = time.perf_counter()
         targets = self.adjust(frame)

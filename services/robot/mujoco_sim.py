@@ -27,44 +27,12 @@ import numpy as np
 
 from common.assets import g1_mjcf_path
 from common.errors import ConfigError
-from common.g1 import ARMATURE, EFFORT_LIMIT, JOINT_NAMES, NUM_JOINTS
+from common.g1 import ARMATURE, DEFAULT_JOINT_POS, EFFORT_LIMIT, JOINT_NAMES, NUM_JOINTS
 from common.messages import JointCommand, RobotState, now_ns
 from services.robot.base import Robot, register_robot
 
-__all__ = ["DEFAULT_POSE", "MujocoSimRobot", "SimConfig", "build_model"]
+__all__ = ["MujocoSimRobot", "SimConfig", "build_model"]
 
-#: TWIST2's default pose (SDK order) [rad]; the sim starts standing in it.
-DEFAULT_POSE: tuple[float, ...] = (
-    -0.2,
-    0.0,
-    0.0,
-    0.4,
-    -0.2,
-    0.0,
-    -0.2,
-    0.0,
-    0.0,
-    0.4,
-    -0.2,
-    0.0,
-    0.0,
-    0.0,
-    0.0,
-    0.0,
-    0.4,
-    0.0,
-    1.2,
-    0.0,
-    0.0,
-    0.0,
-    0.0,
-    -0.4,
-    0.0,
-    1.2,
-    0.0,
-    0.0,
-    0.0,
-)
 _HOLD_KP = (100, 100, 100, 150, 40, 40) * 2 + (150,) * 3 + (40, 40, 40, 40, 4, 4, 4) * 2
 _HOLD_KD = (2, 2, 2, 4, 2, 2) * 2 + (4,) * 3 + (5, 5, 5, 5, 0.2, 0.2, 0.2) * 2
 _MODES = ("lockstep", "realtime")
@@ -111,7 +79,7 @@ class SimConfig:
     foot_friction: float = 0.6
     realtime_factor: float = 1.0
     realtime_chunk_s: float = 0.002
-    init_joint_pos: tuple[float, ...] = DEFAULT_POSE
+    init_joint_pos: tuple[float, ...] = tuple(DEFAULT_JOINT_POS.tolist())
     init_base_xy_yaw: tuple[float, float, float] = (0.0, 0.0, 0.0)
     hold_kp: tuple[float, ...] = _HOLD_KP
     hold_kd: tuple[float, ...] = _HOLD_KD
@@ -199,7 +167,7 @@ def build_model(cfg: SimConfig) -> mujoco.MjModel:
 
 
 _GANTRY_DROP_M = 1.0  # rope anchor above the pelvis's initial height [m]
-_PELVIS_STAND_Z_M = 0.793  # the pelvis height of DEFAULT_POSE with the feet on the floor [m]
+_PELVIS_STAND_Z_M = 0.793  # the pelvis height of DEFAULT_JOINT_POS with the feet on the floor [m]
 _HARNESS_M = 0.5  # the rope holds the pelvis frame this far above its origin: it hangs upright [m]
 
 

@@ -19,9 +19,8 @@ same tracker checkpoint as the controller (TWIST2), run in the bridge process at
   already falling (tilt above ``fall_tilt_rad``, or base height below ``fall_height_m``
   where the backend reports a base pose). The bridge then damps.
 
-This module imports the controller's tracker code (``services.controller``) on purpose:
-the standby must run the very checkpoint and observation the controller runs. That
-shared tracker code is to move to a shared package later.
+The tracker code is the controller's own (the shared :mod:`tracking` package): the
+standby runs the very checkpoint and observation the controller runs.
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ shorter than the operator's, SKR raises the shoulder pitch to −1.05 with the e
 straight) made the G1 step forward ~0.8–1.1 m while it held the pose; at 0.25 m below
 the chest it stays within 0.06 m.
 
-``python -m services.controller.human_motions --motion walk`` publishes the keypoints at
+``python -m services.capture.human_motions --motion walk`` publishes the keypoints at
 90 Hz on ``capture/keypoints`` for ``python -m services.retarget`` to turn into
 references.
 """
@@ -30,14 +30,14 @@ from dataclasses import replace
 import numpy as np
 
 from common.errors import ConfigError
-from services.capture.demonstrator import FOOT_HEIGHT_M, BodyState, Demonstrator, _Script
+from common.messages import KeypointFrame
+from services.capture.demonstrator import FOOT_HEIGHT_M, BodyState, Demonstrator, Script
 
 __all__ = [
     "CROUCH_PELVIS_H_M",
     "HUMAN_MOTIONS",
     "HumanMotion",
     "STAND_PELVIS_H_M",
-    "SkrTrack",
     "robot_pelvis_height_m",
 ]
 
@@ -51,7 +51,7 @@ def robot_pelvis_height_m(human_pelvis_h_m: float, leg_scale: float = LEG_SCALE)
     return leg_scale * (human_pelvis_h_m - FOOT_HEIGHT_M)
 
 
-def _walk(sc: _Script, distance_m: float, step_m: float = 0.25, step_s: float = 0.65) -> None:
+def _walk(sc: Script, distance_m: float, step_m: float = 0.25, step_s: float = 0.65) -> None:
     n = max(1, int(round(distance_m / step_m)))
     for i in range(n):
         sc.step("left" if i % 2 == 0 else "right", step_m, duration_s=step_s, phase="walk")
@@ -60,7 +60,7 @@ def _walk(sc: _Script, distance_m: float, step_m: float = 0.25, step_s: float = 
     )  # feet together
 
 
-def _turn(sc: _Script, angle_rad: float, steps: int = 3, step_s: float = 0.7) -> None:
+def _turn(sc: Script, angle_rad: float, steps: int = 3, step_s: float = 0.7) -> None:
     first = "left" if angle_rad > 0 else "right"
     other = "right" if first == "left" else "left"
     for i in range(steps):
@@ -74,7 +74,7 @@ def _turn(sc: _Script, angle_rad: float, steps: int = 3, step_s: float = 0.7) ->
     sc.step(other if steps % 2 == 1 else first, 0.0, duration_s=step_s, phase="turn")
 
 
-def _crouch(sc: _Script, down_s: float = 2.0, hold_s: float = 2.0) -> None:
+def _crouch(sc: Script, down_s: float = 2.0, hold_s: float = 2.0) -> None:
     up = sc.state
     sc.go(
         down_s,
@@ -88,7 +88,7 @@ def _crouch(sc: _Script, down_s: float = 2.0, hold_s: float = 2.0) -> None:
     sc.go(down_s, "stand_up", pelvis_h=up.pelvis_h, bend=up.bend, lhand=up.lhand, rhand=up.rhand)
 
 
-def _reach(sc: _Script, side: str, move_s: float = 1.5, hold_s: float = 1.0) -> None:
+def _reach(sc: Script, side: str, move_s: float = 1.5, hold_s: float = 1.0) -> None:
     rest = sc.state
     key = "lhand" if side == "left" else "rhand"
     y = 0.15 if side == "left" else -0.15
@@ -99,9 +99,8 @@ def _reach(sc: _Script, side: str, move_s: float = 1.5, hold_s: float = 1.0) -> 
     sc.go(move_s, f"reach_{side}", **{key: getattr(rest, key)})
 
 
-def _script(name: str, stand_h: float) -> _Script:
-    sc = _Script()
-    sc.state = replace(BodyState(), pelvis_h=stand_h)
+def _script(name: str, stand_h: float) -> Script:
+    sc = Script(replace(BodyState(), pelvis_h=stand_h))
     sc.hold(1.5)
     if name == "stand":
         sc.hold(58.5)
@@ -146,69 +145,26 @@ class HumanMotion(Demonstrator):
             raise ConfigError(
                 f"human motion {name!r} does not exist; available: {', '.join(HUMAN_MOTIONS)}"
             )
-        super().__init__(num_keypoints)
+        super().__init__(num_keypoints, script=_script(name, stand_pelvis_h_m), loop=False)
         self.name = name
-        self._segments = _script(name, stand_pelvis_h_m).segments
-        self._starts = np.cumsum([0.0] + [s[0] for s in self._segments])
-        self.period_s = float(self._starts[-1])
 
     @property
     def duration_s(self) -> float:
         return self.period_s
 
-    def state_at(self, t_s: float):
-        return super().state_at(min(max(t_s, 0.0), self.period_s * (1 - 1e-9)))
-
-
-class SkrTrack:
-    """A human motion through SKR offline, as the retarget service would see it.
-
-    The keypoints are sampled at ``rate_hz`` (the capture rate), retargeted frame by
-    frame with warm start, and resampled onto any time (root and joints linearly, the
-    root quaternion by slerp: ``services.retarget.resample``).
-
-    Args:
-        name: One of :data:`HUMAN_MOTIONS`.
-        rate_hz: Keypoint rate [Hz].
-        skr: SKR settings (default :class:`~services.retarget.skr.SkrConfig`).
-    """
-
-    def __init__(self, name: str, rate_hz: float = 90.0, skr=None, num_keypoints: int = 5):
-        from services.retarget.base import HumanKeypoints
-        from services.retarget.skr import SkrConfig, SkrRetargeter
-
-        self.motion = HumanMotion(name, num_keypoints)
-        retargeter = SkrRetargeter(skr or SkrConfig(num_keypoints=num_keypoints))
-        n = int(np.floor(self.motion.duration_s * rate_hz)) + 1
-        self.t_s = np.arange(n) / rate_hz
-        self.q = np.empty((n, 36))
-        self.ok = np.empty(n, bool)
-        for i, t in enumerate(self.t_s):
-            pose = self.motion.pose_at(float(t))
-            r = retargeter.retarget(HumanKeypoints(pose.pos_m, pose.quat, None, 0))
-            self.q[i], self.ok[i] = r.q, r.ok
-        self.duration_s = float(self.t_s[-1])
-
-    def q_at(self, t_s: float) -> np.ndarray:
-        from services.retarget.resample import interpolate_references
-
-        return interpolate_references(
-            (self.t_s * 1e9).astype(np.int64), self.q, np.array([int(t_s * 1e9)])
-        )[0]
-
-    def reference_at(self, t_s: float, stamp_ns: int, seq: int = 0):
-        """The :class:`~common.messages.Reference` at time ``t_s`` [s] of the motion."""
-        from common.messages import Reference
-
-        q = self.q_at(t_s)
-        return Reference(
-            stamp_ns=stamp_ns,
-            seq=seq,
-            source="skr",
-            root_pos_m=q[0:3],
-            root_quat=q[3:7],
-            joint_pos=q[7:],
-        )
+    def frames(self, rate_hz: float = 90.0) -> list[KeypointFrame]:
+        """The motion sampled at ``rate_hz`` [Hz] from t = 0 to its end, stamped t [ns]."""
+        ts = np.arange(int(np.floor(self.duration_s * rate_hz)) + 1) / rate_hz
+        poses = [self.pose_at(float(t)) for t in ts]
+        return [
+            KeypointFrame(
+                stamp_ns=int(round(t * 1e9)),
+                pos_m=p.pos_m,
+                quat=p.quat,
+                valid=np.ones(len(p.pos_m), bool),
+            )
+            for t, p in zip(ts, poses, strict=True)
+        ]
 
 
 def publish(name: str, bus_cfg, rate_hz: float = 90.0, num_keypoints: int = 5, stop=None) -> int:
@@ -217,7 +173,7 @@ def publish(name: str, bus_cfg, rate_hz: float = 90.0, num_keypoints: int = 5, s
     import time
 
     from common.bus import Bus
-    from common.messages import KeypointFrame, now_ns
+    from common.messages import now_ns
     from common.realtime import Ticker
     from common.topics import KEYPOINTS
 

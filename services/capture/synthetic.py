@@ -3,7 +3,7 @@
 Joint-space trajectories written directly (no human keypoints, no SKR), on the 50 Hz
 grid, with the reference root moving in the world as a human pelvis would. They exist
 to exercise the controller in isolation; the acceptance runs use SKR output of scripted
-human keypoints (``services.controller.human_motions``).
+human keypoints (``services.capture.human_motions``).
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.g1 import DEFAULT_JOINT_POS
 from common.messages import Reference
-from services.robot.mujoco_sim import DEFAULT_POSE
 
 __all__ = ["MOTIONS", "Segment", "motion", "tour"]
 
@@ -50,7 +50,9 @@ class Segment:
 
 
 def _stand(duration_s: float) -> Segment:
-    return Segment("stand", duration_s, lambda t, s: (np.array(DEFAULT_POSE), s.x, s.y, s.yaw, s.z))
+    return Segment(
+        "stand", duration_s, lambda t, s: (np.array(DEFAULT_JOINT_POS), s.x, s.y, s.yaw, s.z)
+    )
 
 
 def _gait(q: np.ndarray, phase: float, amp: float) -> np.ndarray:
@@ -83,7 +85,7 @@ def _walk(distance_m: float, speed_m_s: float = 0.4, step_hz: float = 1.6) -> Se
             u = t - ramp - cruise
             d = speed_m_s * (ramp / 2 + cruise + (u + ramp / np.pi * np.sin(np.pi * u / ramp)) / 2)
         env = _smooth(t / 0.5) * _smooth((duration - t) / 0.5)
-        q = _gait(np.array(DEFAULT_POSE), 2 * np.pi * step_hz * t, 0.25 * env)
+        q = _gait(np.array(DEFAULT_JOINT_POS), 2 * np.pi * step_hz * t, 0.25 * env)
         return q, s.x + d * np.cos(s.yaw), s.y + d * np.sin(s.yaw), s.yaw, s.z
 
     return Segment("walk", duration, fn)
@@ -95,7 +97,7 @@ def _turn(angle_rad: float, rate_rad_s: float = 0.5, step_hz: float = 1.6) -> Se
     def fn(t: float, s: _Pose):
         a = angle_rad * _smooth(t / duration)
         env = _smooth(t / 0.5) * _smooth((duration - t) / 0.5)
-        q = _gait(np.array(DEFAULT_POSE), 2 * np.pi * step_hz * t, 0.15 * env)
+        q = _gait(np.array(DEFAULT_JOINT_POS), 2 * np.pi * step_hz * t, 0.15 * env)
         return q, s.x, s.y, s.yaw + a, s.z
 
     return Segment("turn", duration, fn)
@@ -109,7 +111,7 @@ def _crouch(
 
     def fn(t: float, s: _Pose):
         a = _smooth(t / down_s) if t < down_s + hold_s else _smooth((duration - t) / down_s)
-        q = np.array(DEFAULT_POSE)
+        q = np.array(DEFAULT_JOINT_POS)
         th = 0.2 + a * (depth_theta - 0.2)
         for hip, knee, ank in ((_L_HIP, _L_KNEE, _L_ANK), (_R_HIP, _R_KNEE, _R_ANK)):
             q[hip], q[knee], q[ank] = -th, 2 * th, -th
@@ -128,7 +130,7 @@ def _reach(side: str, duration_s: float = 3.0) -> Segment:
 
     def fn(t: float, s: _Pose):
         a = _smooth(t / (duration_s / 3)) * _smooth((duration_s - t) / (duration_s / 3))
-        q = np.array(DEFAULT_POSE)
+        q = np.array(DEFAULT_JOINT_POS)
         q[sp] += a * -1.3
         q[roll] += a * (-0.3 if side == "left" else 0.3)
         q[el] += a * (0.3 - q[el])
