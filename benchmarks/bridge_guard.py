@@ -80,7 +80,7 @@ class Rig:
         ccfg = ControllerConfig(
             bus=self.bus_cfg, log_path=str(self.log), safety=SafetyConfig(ramp_s=0.5)
         )
-        rcfg = RobotServiceConfig(bus=self.bus_cfg, sim=SimConfig(mode="realtime", table=False))
+        rcfg = RobotServiceConfig(bus=self.bus_cfg, robot=SimConfig(mode="realtime", table=False))
         self.lock = threading.Lock()
         self.beats: dict[str, dict] = {}
         self.live: JointCommand | None = None

@@ -184,7 +184,7 @@ def no_standby_case(tmp: Path, run_s: float) -> dict:
     stop_all, stop_ctl = threading.Event(), threading.Event()
     rcfg = RobotServiceConfig(
         bus=bus_cfg,
-        sim=SimConfig(mode="realtime", table=False),
+        robot=SimConfig(mode="realtime", table=False),
         standby=StandbyConfig(enabled=False),
     )
     threads = [

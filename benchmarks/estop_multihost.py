@@ -243,7 +243,7 @@ def main() -> None:
             time.sleep(1.0)
             procs.append(
                 subprocess.Popen(
-                    [*robot_ns, "services.robot", *bus, "--sim.no-table", "--sim.gantry"],
+                    [*robot_ns, "services.robot", *bus, "--robot.no-table", "--robot.gantry"],
                     cwd=ROOT,
                     **out,
                 )

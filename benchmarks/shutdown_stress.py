@@ -167,7 +167,7 @@ class Stack:
             "robot": ["services.robot", *self.bus],
             "controller": ["services.controller", *self.bus],
             "retarget": ["services.retarget", *self.bus],
-            "capture": ["services.capture", "--sources", "sim", *self.bus],
+            "capture": ["services.capture", "source:sim", *self.bus],
             "recorder": [
                 "services.recorder",
                 *self.bus,

@@ -188,7 +188,7 @@ def up(
     zenoh_client: str | None = None,
     zenoh_router: str | None = None,
     zenoh_controller: str | None = None,
-    robot_backend: str | None = None,
+    network_interface: str | None = None,
     policy_checkpoint: str | None = None,
     secure: bool = False,
     record: bool = False,
@@ -208,7 +208,7 @@ def up(
         zenoh_router: Zenoh JSON5 profile of the router.
         zenoh_controller: Zenoh JSON5 profile of the controller (its own identity when secured).
         secure: Secured bus: TLS, user/password, ACL (secrets from deploy/make_certs.sh).
-        robot_backend: Robot backend (mujoco, unitree).
+        network_interface: The NIC facing the G1 (robot profile), e.g. enp3s0.
         policy_checkpoint: The policy's trained checkpoint (gpu profile).
         record: Let the recorder start an episode at launch.
         wait_s: Wait up to this long for every service to be ok and print the table [s].
@@ -222,7 +222,7 @@ def up(
         "ZENOH_CLIENT": zenoh_client,
         "ZENOH_ROUTER": zenoh_router,
         "ZENOH_CONTROLLER": zenoh_controller,
-        "ROBOT_BACKEND": robot_backend,
+        "NETWORK_INTERFACE": network_interface,
         "POLICY_CHECKPOINT": policy_checkpoint,
         "RECORDER_AUTOSTART": "--autostart" if record else None,
     }

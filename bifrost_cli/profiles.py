@@ -94,7 +94,7 @@ PROGRAMS: dict[str, Program] = {
             "robot",
             "services.robot",
             "services.robot.service:RobotServiceConfig",
-            ("--backend", "{ROBOT_BACKEND}", "--rt-priority", "45"),
+            ("--rt-priority", "45"),
             priority=20,
         ),
         Program(
@@ -115,7 +115,7 @@ PROGRAMS: dict[str, Program] = {
             "capture",
             "services.capture",
             "services.capture.service:CaptureConfig",
-            ("--sources", "sim"),
+            ("source:sim",),
             priority=50,
         ),
         Program(
@@ -170,7 +170,9 @@ SETTINGS: dict[str, str] = {
     "STATUS_PORT": "8080",
     "RECORDINGS": "recordings",
     "RECORDER_AUTOSTART": "--no-autostart",
-    "ROBOT_BACKEND": "mujoco",
+    # The NIC facing the G1 (robot profile, ``--robot.network-interface``); None leaves the
+    # choice to CYCLONEDDS_URI / CycloneDDS's defaults.
+    "NETWORK_INTERFACE": "None",
     "POLICY_CHECKPOINT": "runs/policy/last.pt",
 }
 
@@ -239,7 +241,10 @@ PROFILES: dict[str, Profile] = {
             ("router", "capture", "retarget", "robot", "controller", "recorder", "status"),
             # λ_leg is the operator's calibration (paper: leg-length difference to the G1): the
             # simulated operator's pelvis stands at 0.95 m, the G1's at ~0.75 m (TWIST2's default).
-            args={"retarget": ("--skr.leg-scale", "0.82")},
+            args={
+                "robot": ("robot:mujoco",),
+                "retarget": ("retargeter:skr", "--retargeter.leg-scale", "0.82"),
+            },
         ),
         Profile(
             "robot",
@@ -247,10 +252,10 @@ PROFILES: dict[str, Profile] = {
             ("router", "retarget", "robot", "controller", "recorder", "status"),
             settings={
                 "LISTEN": "tcp/0.0.0.0:7447",
-                "ROBOT_BACKEND": "unitree",
                 "ZENOH_ROUTER": "deploy/zenoh/multi_host_router.json5",
                 "ZENOH_CLIENT": "deploy/zenoh/multi_host_client.json5",
             },
+            args={"robot": ("robot:unitree", "--robot.network-interface", "{NETWORK_INTERFACE}")},
         ),
         Profile(
             "gpu",

@@ -1,7 +1,13 @@
-"""Backends chosen by name: one small registry type for robots, trackers and sources.
+"""Backends chosen by their config's type: one small registry for robots, trackers,
+retargeters and capture sources.
 
-A backend module registers its class with the decorator; the built-in modules are
-imported on first use (``load_builtins``) so that importing a package stays light.
+Each backend has a frozen config dataclass; a service's config holds a union of them,
+which tyro turns into subcommands (``robot:mujoco``, ``robot:unitree``), so every
+backend's settings are reachable from the command line and the deploy profiles. The
+backend class registers itself for its config type with the decorator, and
+``make(config)`` builds the backend of ``type(config)``: no name lookup, no if/elif.
+The built-in modules are imported on first use (``load_builtins``) so that importing a
+package stays light.
 """
 
 from __future__ import annotations
@@ -18,7 +24,7 @@ C = TypeVar("C", bound=type)
 
 
 class Registry(Generic[T]):
-    """Name → factory.
+    """Config type → backend class.
 
     Args:
         kind: What the entries are, singular and plural ("robot backend", "backends"),
@@ -29,34 +35,39 @@ class Registry(Generic[T]):
     def __init__(self, kind: tuple[str, str], load_builtins: Callable[[], None]):
         self._kind, self._plural = kind
         self._load = load_builtins
-        self._entries: dict[str, Callable[..., T]] = {}
+        self._entries: dict[type, Any] = {}
 
-    def register(self, name: str) -> Callable[[C], C]:
-        """Class decorator: make a class constructible as ``make(name, ...)``; sets ``cls.name``."""
+    def register(self, name: str, config_type: type) -> Callable[[C], C]:
+        """Class decorator: ``make(config)`` builds the class for a ``config_type`` config;
+        sets ``cls.name`` (the backend's name in subcommands, heartbeats and logs)."""
 
         def deco(cls: C) -> C:
-            self._entries[name] = cls
+            self._entries[config_type] = cls
             cls.name = name  # type: ignore[attr-defined]
             return cls
 
         return deco
 
     def available(self) -> tuple[str, ...]:
+        """The registered backends' names, sorted."""
         self._load()
-        return tuple(sorted(self._entries))
+        return tuple(sorted(cls.name for cls in self._entries.values()))
 
-    def make(self, name: str, **kwargs: Any) -> T:
-        """Build the entry registered as ``name``.
+    def make(self, config: Any, **kwargs: Any) -> T:
+        """Build the backend registered for ``type(config)``: ``cls(config, **kwargs)``.
 
         Raises:
-            ConfigError: no such entry; the message lists the registered ones.
+            ConfigError: no backend takes this config type; the message lists the
+                registered backends and their config types.
         """
         self._load()
         try:
-            factory = self._entries[name]
+            cls = self._entries[type(config)]
         except KeyError:
+            entries = sorted(self._entries.items(), key=lambda e: e[1].name)
+            valid = ", ".join(f"{cls.name} ({cfg.__name__})" for cfg, cls in entries)
             raise ConfigError(
-                f"{self._kind} {name!r} does not exist; available {self._plural}: "
-                f"{', '.join(sorted(self._entries))}"
+                f"no {self._kind} takes a {type(config).__name__}; "
+                f"available {self._plural}: {valid}"
             ) from None
-        return factory(**kwargs)
+        return cls(config, **kwargs)

@@ -40,8 +40,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_registry_lists_sources_and_rejects_unknown():
     assert set(available_sources()) >= {"sim", "camera", "gripper", "pico"}
-    with pytest.raises(ConfigError, match="available sources: camera, gripper, pico, sim"):
-        make_source("kinect")
+    with pytest.raises(ConfigError, match=r"available sources: camera \(CameraConfig\), gripper"):
+        make_source(CaptureConfig())
+    assert make_source(GripperConfig()).name == "gripper"
 
 
 @pytest.mark.parametrize("k", [5, 7])
@@ -198,7 +199,9 @@ def test_capture_sim_and_retarget_into_recorder(bus_config, router_endpoint, tmp
                     assert retarget.poll() is None, retarget.stderr.read()
                     time.sleep(0.2)
                 counts = run(
-                    CaptureConfig(bus=bus_config, duration_s=duration, sim=SimConfig(camera_hz=30))
+                    CaptureConfig(
+                        bus=bus_config, duration_s=duration, source=SimConfig(camera_hz=30)
+                    )
                 )
                 time.sleep(1.0)  # let the last references through
             finally:

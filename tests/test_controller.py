@@ -8,9 +8,10 @@ import pytest
 from common.errors import AssetError, ConfigError
 from common.messages import Reference
 from services.capture.synthetic import motion
-from services.controller import ControllerConfig, DriftConfig, TrackerConfig, make_tracker
+from services.controller import ControllerConfig, DriftConfig
 from services.controller.loop import ControllerCore, run_lockstep
 from services.robot.mujoco_sim import MujocoSimRobot
+from tracking import PassThroughConfig, Twist2Config, make_tracker
 from tracking.reference import ReferenceWindow
 from tracking.twist2 import OBS_DIM, Twist2Tracker, mimic_obs
 
@@ -61,10 +62,11 @@ def test_twist2_observation_layout():
 
 
 def test_tracker_registry_errors():
-    with pytest.raises(ConfigError, match="available trackers"):
-        make_tracker("nope")
+    with pytest.raises(ConfigError, match=r"available trackers: mjlab \(MjlabConfig\), pd"):
+        make_tracker(ControllerConfig())
     with pytest.raises(AssetError, match="not found"):
-        make_tracker("twist2", policy_path="/nonexistent.onnx")
+        make_tracker(Twist2Config(policy_path="/nonexistent.onnx"))
+    assert make_tracker(PassThroughConfig()).name == "pd"
 
 
 def test_twist2_walks_2m_lockstep_and_drift_correction_helps():
@@ -103,7 +105,7 @@ def test_pd_passthrough_baseline_sends_the_reference_and_has_no_balance():
             robot,
             _ref_fn(mo),
             6.0,
-            ControllerConfig(tracker=TrackerConfig(name="pd"), start_blend_s=0.0),
+            ControllerConfig(tracker=PassThroughConfig(), start_blend_s=0.0),
             on_tick=lambda k, cmd, info: sent.append((info.mode.value, cmd)),
         )
     active = [c for m, c in sent if m == "active"]

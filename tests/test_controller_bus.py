@@ -54,7 +54,7 @@ def test_bus_in_the_loop_sigstop_and_garbage(bus_config, tmp_path):
     ccfg = ControllerConfig(
         bus=bus_config, log_path=str(log), safety=SafetyConfig(ramp_s=0.5, hold_timeout_s=0.5)
     )
-    rcfg = RobotServiceConfig(bus=bus_config, sim=SimConfig(mode="realtime", table=False))
+    rcfg = RobotServiceConfig(bus=bus_config, robot=SimConfig(mode="realtime", table=False))
     out: dict = {}
     threads = [
         threading.Thread(

@@ -218,7 +218,9 @@ def test_replayed_robot_states_on_the_bus_never_reach_the_controller(bus_config)
             target=lambda: out.setdefault(
                 "robot",
                 run_robot(
-                    RobotServiceConfig(bus=bus_config, sim=SimConfig(mode="realtime", table=False)),
+                    RobotServiceConfig(
+                        bus=bus_config, robot=SimConfig(mode="realtime", table=False)
+                    ),
                     stop,
                 ),
             )
@@ -253,10 +255,10 @@ def test_controller_follows_the_bridges_latch_when_it_missed_the_safety_commands
     """A controller that missed e-stops (stopped past its Zenoh lease) latches from the bridge's
     heartbeat; a heartbeat older than the last safety command it applied is not followed."""
     from common.messages import Heartbeat
-    from services.controller.config import TrackerConfig
     from services.controller.loop import BRIDGE_SYNC_S
+    from tracking.pd import PassThroughConfig
 
-    core = ControllerCore(ControllerConfig(tracker=TrackerConfig(name="pd")))
+    core = ControllerCore(ControllerConfig(tracker=PassThroughConfig()))
     t = now_ns()
     beat = lambda estop, stamp: Heartbeat(stamp_ns=stamp, service="robot", info={"estop": estop})  # noqa: E731
     core.push_bridge_heartbeat(beat(True, t))

@@ -10,9 +10,10 @@ import torch
 from common.errors import ConfigError
 from common.g1 import JOINT_NAMES
 from services.capture.synthetic import motion
-from services.controller import ControllerConfig, TrackerConfig, make_tracker
+from services.controller import ControllerConfig
 from services.controller.loop import run_lockstep
 from services.robot.mujoco_sim import MujocoSimRobot
+from tracking import MjlabConfig, make_tracker
 
 OBS = [
     "command",
@@ -90,14 +91,14 @@ def _parse(s: str) -> np.ndarray:
 def test_metadata_drives_gains_defaults_scales(tmp_path):
     path = tmp_path / "policy.onnx"
     meta = export(path)
-    tr = make_tracker("mjlab", policy_path=str(path))
+    tr = make_tracker(MjlabConfig(str(path)))
     np.testing.assert_allclose(tr.kp, _parse(meta["joint_stiffness"]))
     np.testing.assert_allclose(tr.kd, _parse(meta["joint_damping"]))
     np.testing.assert_allclose(tr.default_joint_pos, _parse(meta["default_joint_pos"]))
     np.testing.assert_allclose(tr.action_scale, _parse(meta["action_scale"]))
     assert tr.obs_dim == OBS_DIM
     mo = motion("stand")
-    cfg = ControllerConfig(tracker=TrackerConfig(name="mjlab", policy_path=str(path)))
+    cfg = ControllerConfig(tracker=MjlabConfig(str(path)))
     sent = []
     with MujocoSimRobot(table=False) as robot:
         run_lockstep(
@@ -119,8 +120,8 @@ def test_reordered_joints_are_refused_or_permuted(tmp_path):
     stiffness = np.arange(29, dtype=float) + 10
     export(path, joint_names=names, stiffness=stiffness)
     with pytest.raises(ConfigError, match="SDK order has 'left_hip_pitch_joint'"):
-        make_tracker("mjlab", policy_path=str(path))
-    tr = make_tracker("mjlab", policy_path=str(path), allow_reorder=True)
+        make_tracker(MjlabConfig(str(path)))
+    tr = make_tracker(MjlabConfig(str(path), allow_reorder=True))
     assert tr.kp[0] == pytest.approx(16.0) and tr.kp[6] == pytest.approx(10.0)
 
 
@@ -131,17 +132,17 @@ def test_missing_metadata_key_is_a_clear_error(tmp_path, drop):
     path = tmp_path / "policy.onnx"
     export(path, drop=drop)
     with pytest.raises(ConfigError, match=f"lacks ONNX metadata \\['{drop}'\\]"):
-        make_tracker("mjlab", policy_path=str(path))
+        make_tracker(MjlabConfig(str(path)))
 
 
 def test_unknown_joint_or_term_or_size_mismatch(tmp_path):
     path = tmp_path / "a.onnx"
     export(path, joint_names=["foo_joint"] + list(JOINT_NAMES[1:]))
     with pytest.raises(ConfigError, match="unknown \\['foo_joint'\\]"):
-        make_tracker("mjlab", policy_path=str(path))
+        make_tracker(MjlabConfig(str(path)))
     export(path, obs=OBS + ["height_scan"])
     with pytest.raises(ConfigError, match="unknown observation terms"):
-        make_tracker("mjlab", policy_path=str(path))
+        make_tracker(MjlabConfig(str(path)))
     export(path, obs=OBS[:-1])
     with pytest.raises(ConfigError, match="model takes"):
-        make_tracker("mjlab", policy_path=str(path))
+        make_tracker(MjlabConfig(str(path)))

@@ -522,7 +522,7 @@ def test_replay_onto_a_live_robot_bridge(bus_config, tmp_path):
     robot = threading.Thread(
         target=run_robot,
         args=(
-            RobotServiceConfig(bus=bus_config, sim=SimConfig(mode="realtime", table=False)),
+            RobotServiceConfig(bus=bus_config, robot=SimConfig(mode="realtime", table=False)),
             stop,
         ),
     )

@@ -27,10 +27,10 @@ def test_model_carries_armature_floor_table_and_pd_actuators():
 
 
 def test_registry_and_errors():
-    robot = make_robot("mujoco")
-    assert isinstance(robot, MujocoSimRobot)
-    with pytest.raises(ConfigError, match="available backends"):
-        make_robot("nope")
+    robot = make_robot(SimConfig())
+    assert isinstance(robot, MujocoSimRobot) and robot.name == "mujoco"
+    with pytest.raises(ConfigError, match=r"available backends: mujoco \(SimConfig\), unitree"):
+        make_robot(SimConfig)  # the type, not a config
     with pytest.raises(ConfigError, match="valid modes"):
         SimConfig(mode="fast")
     with pytest.raises(ConfigError, match="not connected"):

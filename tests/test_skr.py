@@ -198,12 +198,15 @@ def test_config_validation_and_registry():
     with pytest.raises(RetargetError.__mro__[1]):  # FrameError lists the valid layouts
         SkrConfig(num_keypoints=6)
     assert set(available_retargeters()) >= {"skr", "gmr"}
-    with pytest.raises(ConfigError, match="available"):
-        make_retargeter("nope")
+    with pytest.raises(ConfigError, match=r"available retargeters: gmr \(GmrConfig\), skr"):
+        make_retargeter(COLD.__class__)  # the type, not a config
 
 
 def test_gmr_baseline_same_interface(kin, stance):
-    gmr = make_retargeter("gmr", kinematics=kin)
+    from services.retarget.gmr import GmrConfig
+
+    gmr = make_retargeter(GmrConfig(), kinematics=kin)
+    assert gmr.name == "gmr"
     gmr.reset(kin.standing_configuration())
     result = gmr.retarget(_human(kin, stance))
     assert isinstance(result, RetargetResult)

@@ -179,3 +179,22 @@ def test_up_status_restart_down(tmp_path):
     finally:
         assert down(run.path)
     assert RunDir.at(run.path).pid() is None
+
+
+def test_profile_sets_the_robot_backend_and_unitree_network_interface():
+    from services.robot.mujoco_sim import SimConfig
+    from services.robot.service import RobotServiceConfig
+    from services.robot.unitree import UnitreeConfig
+
+    robot = PROFILES["robot"]
+    for given, want in ((None, None), ("enp3s0", "enp3s0")):
+        values = robot.resolved({**SAMPLE, "NETWORK_INTERFACE": given})
+        cfg = tyro.cli(RobotServiceConfig, args=program_argv(robot, "robot", values))
+        assert isinstance(cfg.robot, UnitreeConfig) and cfg.robot.network_interface == want
+    sim = PROFILES["sim"]
+    cfg = tyro.cli(RobotServiceConfig, args=program_argv(sim, "robot", sim.resolved(SAMPLE)))
+    assert isinstance(cfg.robot, SimConfig)
+    # The rendered supervisord line takes the interface from bifrost up's environment.
+    assert "robot:unitree --robot.network-interface %(ENV_BIFROST_NETWORK_INTERFACE)s" in (
+        render_supervisor(robot)
+    )

@@ -322,8 +322,9 @@ def command(q, kp, kd):
 def test_bridge_against_fake_g1(fake_robot):
     """Acceptance 4: release first, LowState → RobotState, JointCommand → LowCmd with CRC."""
     from services.robot import make_robot
+    from services.robot.unitree import UnitreeConfig
 
-    with make_robot("unitree", domain_id=fake_robot.domain, release_wait_s=0.05) as robot:
+    with make_robot(UnitreeConfig(domain_id=fake_robot.domain, release_wait_s=0.05)) as robot:
         assert robot.released_mode == "ai"
         state = robot.read_state()
         np.testing.assert_allclose(state.q, STATE_Q[:NUM_JOINTS], atol=1e-6)
@@ -388,9 +389,7 @@ def test_bridge_guard_against_fake_g1(fake_robot, bus_config):
     guard = GuardConfig()
     q0 = np.array(STATE_Q[:NUM_JOINTS])
     cfg = RobotServiceConfig(
-        backend="unitree",
-        bus=bus_config,
-        unitree=UnitreeConfig(domain_id=fake_robot.domain, release_wait_s=0.05),
+        robot=UnitreeConfig(domain_id=fake_robot.domain, release_wait_s=0.05), bus=bus_config
     )
     stop = threading.Event()
     out: dict = {}
@@ -538,10 +537,11 @@ def test_bridge_guard_against_fake_g1(fake_robot, bus_config):
 def test_stale_lowstate_raises_and_sends_nothing(fake_robot):
     from common.errors import StaleError
     from services.robot import make_robot
+    from services.robot.unitree import UnitreeConfig
 
     zeros = [0.0] * NUM_JOINTS
     with make_robot(
-        "unitree", domain_id=fake_robot.domain, release_wait_s=0.05, max_state_age_s=0.05
+        UnitreeConfig(domain_id=fake_robot.domain, release_wait_s=0.05, max_state_age_s=0.05)
     ) as robot:
         robot.send_command(command(zeros, zeros, zeros))
         time.sleep(0.1)
@@ -564,8 +564,9 @@ def test_bad_command_never_reaches_the_robot(fake_robot):
     from common.errors import NonFiniteError, ShapeError
     from common.messages import JointCommand, now_ns
     from services.robot import make_robot
+    from services.robot.unitree import UnitreeConfig
 
-    with make_robot("unitree", domain_id=fake_robot.domain, release_wait_s=0.05) as robot:
+    with make_robot(UnitreeConfig(domain_id=fake_robot.domain, release_wait_s=0.05)) as robot:
         bad = JointCommand.__new__(JointCommand)  # bypass the message's own validation
         for name, value in (
             ("stamp_ns", now_ns()),
@@ -585,14 +586,14 @@ def test_bad_command_never_reaches_the_robot(fake_robot):
 
 def test_no_robot_is_a_clear_error(dds_env):
     from services.robot import make_robot
-    from services.robot.unitree import UnitreeLinkError
+    from services.robot.unitree import UnitreeConfig, UnitreeLinkError
 
-    robot = make_robot("unitree", domain_id=dds_env, rpc_timeout_s=0.5)
+    robot = make_robot(UnitreeConfig(domain_id=dds_env, rpc_timeout_s=0.5))
     with pytest.raises(UnitreeLinkError, match="MotionSwitcher"):
         robot.connect()
     assert not robot.is_connected
     robot = make_robot(
-        "unitree", domain_id=dds_env, release_motion_service=False, connect_timeout_s=0.3
+        UnitreeConfig(domain_id=dds_env, release_motion_service=False, connect_timeout_s=0.3)
     )
     with pytest.raises(UnitreeLinkError, match="no LowState"):
         robot.connect()
@@ -636,8 +637,9 @@ def test_missing_cyclonedds_names_the_install_script():
     code = (
         "import sys; sys.modules['cyclonedds'] = None\n"
         "from services.robot import make_robot, available_robots\n"
+        "from services.robot.unitree import UnitreeConfig\n"
         "assert 'unitree' in available_robots()\n"
-        "try:\n    make_robot('unitree')\nexcept ImportError as e:\n    print(e)\n"
+        "try:\n    make_robot(UnitreeConfig())\nexcept ImportError as e:\n    print(e)\n"
     )
     out = subprocess.run(
         [sys.executable, "-c", code],

@@ -4,10 +4,23 @@ A :class:`~tracking.tracker.Tracker` turns the robot state and a
 :class:`~tracking.reference.ReferenceTarget` into joint position targets at the control
 rate: TWIST2 (:mod:`tracking.twist2`), mjlab/BeyondMimic-convention ONNX policies
 (:mod:`tracking.mjlab_onnx`) and a joint-space PD pass-through (:mod:`tracking.pd`).
-Nothing heavy happens at import: onnxruntime loads when a policy is.
+Each tracker has a config dataclass and is built from it (:func:`make_tracker`). Nothing
+heavy happens at import: onnxruntime loads when a policy is.
 """
 
+from tracking.mjlab_onnx import MjlabConfig
+from tracking.pd import PassThroughConfig
 from tracking.reference import ReferenceTarget
 from tracking.tracker import Tracker, available_trackers, make_tracker, register_tracker
+from tracking.twist2 import Twist2Config
 
-__all__ = ["ReferenceTarget", "Tracker", "available_trackers", "make_tracker", "register_tracker"]
+__all__ = [
+    "MjlabConfig",
+    "PassThroughConfig",
+    "ReferenceTarget",
+    "Tracker",
+    "Twist2Config",
+    "available_trackers",
+    "make_tracker",
+    "register_tracker",
+]

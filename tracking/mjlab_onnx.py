@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +32,7 @@ from tracking.reference import ReferenceTarget
 from tracking.tracker import Tracker, register_tracker
 from tracking.twist2 import load_onnx
 
-__all__ = ["REQUIRED_METADATA", "MjlabOnnxTracker", "read_metadata"]
+__all__ = ["REQUIRED_METADATA", "MjlabConfig", "MjlabOnnxTracker", "read_metadata"]
 
 REQUIRED_METADATA = (
     "joint_names",
@@ -118,16 +119,29 @@ KNOWN_TERMS = (
 )
 
 
-@register_tracker("mjlab")
-class MjlabOnnxTracker(Tracker):
-    """A BeyondMimic-style tracking policy whose ONNX metadata drives the controller.
+@dataclass(frozen=True)
+class MjlabConfig:
+    """A tracking policy exported in the mjlab / BeyondMimic convention (ONNX metadata).
 
-    Args:
+    Attributes:
         policy_path: The exported ONNX file.
         allow_reorder: Accept a policy whose ``joint_names`` are the G1's joints in
             another order and permute; by default another order is refused, so a model
             exported for a different joint convention is never run by accident.
         threads: onnxruntime intra-op threads.
+    """
+
+    policy_path: str
+    allow_reorder: bool = False
+    threads: int = 1
+
+
+@register_tracker("mjlab", MjlabConfig)
+class MjlabOnnxTracker(Tracker):
+    """A BeyondMimic-style tracking policy whose ONNX metadata drives the controller.
+
+    Args:
+        config: Its settings.
 
     Raises:
         ConfigError: a metadata key is missing or malformed, the joints are not the
@@ -135,8 +149,9 @@ class MjlabOnnxTracker(Tracker):
             is unknown, or the terms do not add up to the model's input size.
     """
 
-    def __init__(self, policy_path: str | Path, allow_reorder: bool = False, threads: int = 1):
-        self.session = load_onnx(policy_path, threads)
+    def __init__(self, config: MjlabConfig):
+        policy_path, allow_reorder = config.policy_path, config.allow_reorder
+        self.session = load_onnx(policy_path, config.threads)
         meta = dict(self.session.get_modelmeta().custom_metadata_map)
         missing = [k for k in REQUIRED_METADATA if k not in meta]
         if missing:

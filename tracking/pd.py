@@ -6,6 +6,8 @@ root reference: it shows what a learned tracker adds.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from common.g1 import DEFAULT_JOINT_POS
@@ -14,15 +16,24 @@ from tracking.reference import ReferenceTarget
 from tracking.tracker import Tracker, register_tracker
 from tracking.twist2 import TWIST2_KD, TWIST2_KP
 
-__all__ = ["PassThroughTracker"]
+__all__ = ["PassThroughConfig", "PassThroughTracker"]
 
 
-@register_tracker("pd")
+@dataclass(frozen=True)
+class PassThroughConfig:
+    """The joint-space PD pass-through of the reference (no settings: TWIST2's gains)."""
+
+
+@register_tracker("pd", PassThroughConfig)
 class PassThroughTracker(Tracker):
     """q_des = reference joints; gains default to TWIST2's."""
 
     def __init__(
-        self, kp: np.ndarray | None = None, kd: np.ndarray | None = None, control_dt_s: float = 0.02
+        self,
+        config: PassThroughConfig | None = None,
+        kp: np.ndarray | None = None,
+        kd: np.ndarray | None = None,
+        control_dt_s: float = 0.02,
     ):
         self.default_joint_pos = DEFAULT_JOINT_POS.copy()
         self.kp = np.array(TWIST2_KP if kp is None else kp, dtype=float)

@@ -1,4 +1,4 @@
-"""The tracker interface: reference + robot state in, PD targets out. Registry by name."""
+"""The tracker interface: reference + robot state in, PD targets out; registry by config type."""
 
 from __future__ import annotations
 
@@ -18,10 +18,11 @@ def _load_builtin() -> None:
 
 
 _TRACKERS: Registry[Tracker] = Registry(("tracker", "trackers"), _load_builtin)
-#: Class decorator: make a tracker constructible as ``make_tracker(name, ...)``.
+#: Class decorator ``@register_tracker(name, ConfigType)``: ``make_tracker(config)`` builds it.
 register_tracker = _TRACKERS.register
 available_trackers = _TRACKERS.available
-#: Build the tracker registered as ``name`` (``"twist2"``, ``"mjlab"``, ``"pd"``); ConfigError lists the valid ones.
+#: Build the tracker of a config (Twist2Config, MjlabConfig, PassThroughConfig); ConfigError
+#: lists the valid ones.
 make_tracker = _TRACKERS.make
 
 

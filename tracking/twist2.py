@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +29,7 @@ __all__ = [
     "DEFAULT_TWIST2_POLICY",
     "TWIST2_KD",
     "TWIST2_KP",
+    "Twist2Config",
     "Twist2Tracker",
     "mimic_obs",
 ]
@@ -76,17 +78,32 @@ def load_onnx(path: str | Path, threads: int = 1):
     return ort.InferenceSession(str(p), sess_options=opts, providers=["CPUExecutionProvider"])
 
 
-@register_tracker("twist2")
+@dataclass(frozen=True)
+class Twist2Config:
+    """TWIST2, the general motion tracker (the default).
+
+    Attributes:
+        policy_path: The ONNX file (default: the shared third-party copy); a relative path
+            also resolves against the repository root.
+        threads: onnxruntime intra-op threads (1 keeps the 50 Hz loop predictable).
+    """
+
+    policy_path: str = DEFAULT_TWIST2_POLICY
+    threads: int = 1
+
+
+@register_tracker("twist2", Twist2Config)
 class Twist2Tracker(Tracker):
     """TWIST2 in onnxruntime.
 
     Args:
-        policy_path: The ONNX file (default: the shared third-party copy).
-        threads: onnxruntime intra-op threads (1 keeps the 50 Hz loop predictable).
+        config: Its settings (default: :class:`Twist2Config`).
     """
 
-    def __init__(self, policy_path: str | Path = DEFAULT_TWIST2_POLICY, threads: int = 1):
-        self.session = load_onnx(policy_path, threads)
+    def __init__(self, config: Twist2Config | None = None):
+        cfg = config or Twist2Config()
+        policy_path = cfg.policy_path
+        self.session = load_onnx(policy_path, cfg.threads)
         inp = self.session.get_inputs()[0]
         if inp.shape[-1] != OBS_DIM:
             raise ConfigError(

@@ -1,4 +1,4 @@
-"""``python -m services.capture --sources sim [--sim.num-keypoints 7]``."""
+"""``python -m services.capture [source:sim [--source.num-keypoints 7] | source:rig]``."""
 
 import os
 

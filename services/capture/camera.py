@@ -125,7 +125,7 @@ class _Camera:
                 self._stop.wait(max(0.0, deadline - time.monotonic()))
 
 
-@register_source("camera")
+@register_source("camera", CameraConfig)
 class CameraSource(Source):
     """The two wrist cameras."""
 

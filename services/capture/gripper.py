@@ -221,7 +221,7 @@ class GripperConfig:
     max_age_s: float = 0.1
 
 
-@register_source("gripper")
+@register_source("gripper", GripperConfig)
 class GripperSource(Source):
     """Both grippers' widths as one GripperState per poll."""
 

@@ -42,7 +42,7 @@ class PicoConfig:
     max_age_s: float = 0.1
 
 
-@register_source("pico")
+@register_source("pico", PicoConfig)
 class PicoSource(Source):
     """Keypoints from the PICO headset, controllers and body trackers."""
 

@@ -1,9 +1,10 @@
 """The capture service: sources → keypoint, gripper and wrist-image topics.
 
-``python -m services.capture --sources sim`` runs the scripted demonstrator;
-``--sources pico gripper camera`` the real rig. The loop runs at ``rate_hz`` (90, the
-keypoint rate) on absolute deadlines, polls every source, publishes what they produced
-and sends the heartbeat (rates per stream, source states, rejected-sample counters).
+``python -m services.capture source:sim`` (the default) runs the scripted demonstrator,
+``python -m services.capture source:rig`` the real rig (PICO, grippers, wrist cameras).
+The loop runs at ``rate_hz`` (90, the keypoint rate) on absolute deadlines, polls every
+source, publishes what they produced and sends the heartbeat (rates per stream, source
+states, rejected-sample counters).
 """
 
 from __future__ import annotations
@@ -11,6 +12,9 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import Annotated
+
+import tyro
 
 from common.bus import Bus, BusConfig, Publisher
 from common.errors import BifrostError, ConfigError
@@ -20,51 +24,69 @@ from services.capture.camera import CameraConfig
 from services.capture.gripper import GripperConfig
 from services.capture.pico import PicoConfig
 from services.capture.sim import SimConfig
-from services.capture.source import Source, available_sources, make_source
+from services.capture.source import Source, make_source
 
-__all__ = ["CaptureConfig", "run"]
+__all__ = ["CaptureConfig", "RigConfig", "SourceConfig", "run"]
 
 SERVICE = "capture"
 
 
+@dataclass(frozen=True)
+class RigConfig:
+    """The real rig: the PICO headset and body trackers, the gripper encoders, the wrist
+    cameras (three sources).
+
+    Attributes:
+        pico: Settings of the ``pico`` source (keypoints).
+        gripper: Settings of the ``gripper`` source (gripper widths).
+        camera: Settings of the ``camera`` source (wrist images).
+    """
+
+    pico: PicoConfig = field(default_factory=PicoConfig)
+    gripper: GripperConfig = field(default_factory=GripperConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+
+
+#: What captures: a subcommand per rig (``source:sim``, the scripted demonstrator with
+#: rendered wrist cameras; ``source:rig``, the real devices), each with its settings.
+SourceConfig = (
+    Annotated[SimConfig, tyro.conf.subcommand("sim")]
+    | Annotated[RigConfig, tyro.conf.subcommand("rig")]
+)
+
+
+@tyro.conf.configure(tyro.conf.CascadeSubcommandArgs)
 @dataclass(frozen=True)
 class CaptureConfig:
     """Capture settings.
 
     Attributes:
         bus: How to reach the bus.
-        sources: Source names (see ``available_sources()``): ``sim``, or ``pico``,
-            ``gripper`` and ``camera`` for the real rig.
+        source: What captures, with its settings: ``source:sim`` or ``source:rig``.
         rate_hz: Loop (keypoint) rate [Hz].
         duration_s: Stop after this long [s] (None: until SIGINT/SIGTERM).
-        sim: Settings of the ``sim`` source.
-        pico: Settings of the ``pico`` source.
-        gripper: Settings of the ``gripper`` source.
-        camera: Settings of the ``camera`` source.
     """
 
     bus: BusConfig = field(default_factory=BusConfig)
-    sources: tuple[str, ...] = ("sim",)
+    source: SourceConfig = field(default_factory=SimConfig)
     rate_hz: float = 90.0
     duration_s: float | None = None
-    sim: SimConfig = field(default_factory=SimConfig)
-    pico: PicoConfig = field(default_factory=PicoConfig)
-    gripper: GripperConfig = field(default_factory=GripperConfig)
-    camera: CameraConfig = field(default_factory=CameraConfig)
 
     def __post_init__(self) -> None:
-        if not self.sources:
-            raise ConfigError(
-                f"no capture source given; available sources: {', '.join(available_sources())}"
-            )
         if self.rate_hz <= 0:
             raise ConfigError("rate_hz must be positive")
+
+    @property
+    def sources(self) -> tuple[SimConfig | PicoConfig | GripperConfig | CameraConfig, ...]:
+        """The config of each source that runs: the sim, or the rig's three devices."""
+        src = self.source
+        return (src.pico, src.gripper, src.camera) if isinstance(src, RigConfig) else (src,)
 
 
 def run(cfg: CaptureConfig, stop: threading.Event | None = None) -> dict[str, int]:
     """Run until ``stop``, a signal, or ``duration_s``; returns the messages published per key."""
     stop = stop_on_signals(stop)
-    sources: list[Source] = [make_source(name, cfg=getattr(cfg, name)) for name in cfg.sources]
+    sources: list[Source] = [make_source(c) for c in cfg.sources]
     with Bus(cfg.bus, SERVICE) as bus:
         pubs: dict[tuple, Publisher] = {}
         for src in sources:
@@ -77,7 +99,8 @@ def run(cfg: CaptureConfig, stop: threading.Event | None = None) -> dict[str, in
                     s.disconnect()
                 raise
         print(
-            f"capture: {', '.join(cfg.sources)} at {cfg.rate_hz:g} Hz on bifrost/{cfg.bus.robot_id}/capture/",
+            f"capture: {', '.join(s.name for s in sources)} at {cfg.rate_hz:g} Hz "
+            f"on bifrost/{cfg.bus.robot_id}/capture/",
             flush=True,
         )
         period = 1.0 / cfg.rate_hz

@@ -56,7 +56,7 @@ class SimConfig:
             raise ConfigError("camera_hz must be positive")
 
 
-@register_source("sim")
+@register_source("sim", SimConfig)
 class SimSource(Source):
     """The scripted demonstrator (keypoints, grippers, rendered wrist images)."""
 

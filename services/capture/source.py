@@ -1,4 +1,4 @@
-"""The capture source interface: one ABC, backends chosen from a registry by name.
+"""The capture source interface: one ABC, backends built from their config by a registry.
 
 A source turns some device (a PICO headset, a gripper encoder, a wrist camera, or a
 scripted demonstrator) into bus messages. The capture service calls :meth:`Source.poll`
@@ -56,10 +56,11 @@ def _load_builtin() -> None:
 
 
 _SOURCES: Registry[Source] = Registry(("capture source", "sources"), _load_builtin)
-#: Class decorator: make a source constructible as ``make_source(name, ...)``.
+#: Class decorator ``@register_source(name, ConfigType)``: ``make_source(config)`` builds it.
 register_source = _SOURCES.register
 available_sources = _SOURCES.available
-#: Build the source registered as ``name``; ConfigError lists the registered ones.
+#: Build the source of a config (SimConfig, PicoConfig, GripperConfig, CameraConfig);
+#: ConfigError lists the registered ones.
 make_source = _SOURCES.make
 
 

@@ -1,4 +1,4 @@
-"""``python -m services.controller --tracker.name twist2 --bus.connect tcp/127.0.0.1:7447``.
+"""``python -m services.controller [tracker:twist2 | tracker:mjlab --tracker.policy-path P]``.
 
 Prints the run's summary as one JSON line on exit.
 """

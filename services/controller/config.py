@@ -3,42 +3,28 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Annotated
+
+import tyro
 
 from common.bus import BusConfig
 from common.errors import ConfigError
 from services.controller.safety import SafetyConfig
+from tracking.mjlab_onnx import MjlabConfig
+from tracking.pd import PassThroughConfig
 from tracking.reference import ReferenceLimits
-from tracking.twist2 import DEFAULT_TWIST2_POLICY
+from tracking.twist2 import Twist2Config
 
 __all__ = ["ControllerConfig", "DriftConfig", "TrackerConfig"]
 
 
-@dataclass(frozen=True)
-class TrackerConfig:
-    """Which tracker runs.
-
-    Attributes:
-        name: ``twist2``, ``mjlab`` (BeyondMimic-convention ONNX) or ``pd`` (pass-through).
-        policy_path: The ONNX file (twist2, mjlab).
-        allow_reorder: mjlab only: permute a policy exported in another joint order.
-        threads: onnxruntime intra-op threads.
-    """
-
-    name: str = "twist2"
-    policy_path: str = DEFAULT_TWIST2_POLICY
-    allow_reorder: bool = False
-    threads: int = 1
-
-    def kwargs(self) -> dict:
-        if self.name == "twist2":
-            return {"policy_path": self.policy_path, "threads": self.threads}
-        if self.name == "mjlab":
-            return {
-                "policy_path": self.policy_path,
-                "allow_reorder": self.allow_reorder,
-                "threads": self.threads,
-            }
-        return {}
+#: Which tracker runs: a subcommand per tracker (``tracker:twist2``, ``tracker:mjlab``,
+#: ``tracker:pd``), each with its own settings.
+TrackerConfig = (
+    Annotated[Twist2Config, tyro.conf.subcommand("twist2")]
+    | Annotated[MjlabConfig, tyro.conf.subcommand("mjlab")]
+    | Annotated[PassThroughConfig, tyro.conf.subcommand("pd")]
+)
 
 
 @dataclass(frozen=True)
@@ -113,13 +99,14 @@ class DriftConfig:
             raise ConfigError("correction limits and deadbands must be >= 0")
 
 
+@tyro.conf.configure(tyro.conf.CascadeSubcommandArgs)
 @dataclass(frozen=True)
 class ControllerConfig:
     """The 50 Hz whole-body controller.
 
     Attributes:
         rate_hz: Control rate [Hz] (TWIST2 was trained at 50 Hz; 100 Hz makes it fall).
-        tracker: Which tracker runs.
+        tracker: Which tracker runs, with its settings.
         safety: The safety state machine's limits and timings.
         drift: Root-drift correction.
         bus: How to reach the bus.
@@ -145,7 +132,7 @@ class ControllerConfig:
     """
 
     rate_hz: float = 50.0
-    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    tracker: TrackerConfig = field(default_factory=Twist2Config)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     drift: DriftConfig = field(default_factory=DriftConfig)
     bus: BusConfig = field(default_factory=BusConfig)

@@ -241,7 +241,7 @@ class ControllerCore:
 
     def __init__(self, cfg: ControllerConfig, tracker: Tracker | None = None):
         self.cfg = cfg
-        self.tracker = tracker or make_tracker(cfg.tracker.name, **cfg.tracker.kwargs())
+        self.tracker = tracker or make_tracker(cfg.tracker)
         self.safety = SafetySupervisor(cfg.safety, cfg.dt_s)
         self.window = ReferenceWindow(
             cfg.reference_window, cfg.reference_span, limits=cfg.reference_limits

@@ -3,22 +3,21 @@
 A retargeter turns one frame of human keypoints (a :class:`~common.messages.KeypointFrame`,
 layout K5 or K7 in the order of :mod:`common.g1`) into a :class:`RetargetResult`: the 36-D robot
 reference, q_low and per-keypoint residuals. It keeps the previous solution as its warm
-start; :meth:`Retargeter.reset` starts a new demonstration. Backends are picked by name
-(:func:`make_retargeter`), never by an if/elif chain in a service.
+start; :meth:`Retargeter.reset` starts a new demonstration. A backend is built from its
+config (:func:`make_retargeter`), never by an if/elif chain in a service.
 """
 
 from __future__ import annotations
 
-import importlib
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
-from common.errors import ConfigError, RetargetError
+from common.errors import RetargetError
 from common.g1 import LOWER_BODY_INDICES, Keypoint
 from common.messages import KeypointFrame
+from common.registry import Registry
 
 __all__ = [
     "InvalidKeypointError",
@@ -144,35 +143,16 @@ class Retargeter(ABC):
         """Retarget one frame. Raises a :class:`RetargetError` subclass on bad input."""
 
 
-# name -> "module:Class"; imported on first use so that picking SKR never imports mink.
-_REGISTRY: dict[str, str] = {
-    "skr": "services.retarget.skr:SkrRetargeter",
-    "gmr": "services.retarget.gmr:GmrRetargeter",
-}
+def _load_builtin() -> None:
+    # Imported on first use: ``import services.retarget`` stays light (no Pinocchio, no mink).
+    from services.retarget import gmr, skr  # noqa: F401
 
 
-def register_retargeter(name: str, target: str) -> None:
-    """Register a backend as ``"package.module:ClassName"`` under ``name``."""
-    if ":" not in target:
-        raise ConfigError(f"retargeter target must read 'module:Class', got {target!r}")
-    _REGISTRY[name] = target
-
-
-def available_retargeters() -> tuple[str, ...]:
-    return tuple(sorted(_REGISTRY))
-
-
-def make_retargeter(name: str, config: Any = None, **kwargs: Any) -> Retargeter:
-    """Instantiate a registered retargeter by name, passing its config (or its defaults).
-
-    Raises:
-        ConfigError: no backend of that name; the message lists the valid names.
-    """
-    try:
-        module_name, cls_name = _REGISTRY[name].split(":")
-    except KeyError:
-        raise ConfigError(
-            f"unknown retargeter {name!r}; available: {', '.join(available_retargeters())}"
-        ) from None
-    cls = getattr(importlib.import_module(module_name), cls_name)
-    return cls(config, **kwargs) if config is not None else cls(**kwargs)
+_RETARGETERS: Registry[Retargeter] = Registry(("retargeter", "retargeters"), _load_builtin)
+#: Class decorator ``@register_retargeter(name, ConfigType)``: ``make_retargeter(config)``
+#: builds it.
+register_retargeter = _RETARGETERS.register
+available_retargeters = _RETARGETERS.available
+#: Build the retargeter of a config (SkrConfig, GmrConfig), passing ``kwargs`` on
+#: (``kinematics``); ConfigError lists the valid ones.
+make_retargeter = _RETARGETERS.make

@@ -33,7 +33,12 @@ from common.g1 import JOINT_NAMES, Keypoint, KeypointFrames, layout
 from common.geometry import mat_from_quat, quat_from_mat
 from common.kinematics import G1Kinematics
 from common.messages import KeypointFrame
-from services.retarget.base import Retargeter, RetargetResult, validate_keypoints
+from services.retarget.base import (
+    Retargeter,
+    RetargetResult,
+    register_retargeter,
+    validate_keypoints,
+)
 
 __all__ = ["GmrConfig", "GmrRetargeter", "build_mujoco_model"]
 
@@ -132,6 +137,7 @@ def build_mujoco_model(
     return model
 
 
+@register_retargeter("gmr", GmrConfig)
 class GmrRetargeter(Retargeter):
     """The GMR-style baseline behind the :class:`Retargeter` interface.
 
@@ -139,8 +145,6 @@ class GmrRetargeter(Retargeter):
         config: Settings; :class:`GmrConfig` () by default.
         kinematics: Pinocchio kinematics used only to report residuals exactly as SKR does.
     """
-
-    name = "gmr"
 
     def __init__(self, config: GmrConfig | None = None, kinematics: G1Kinematics | None = None):
         self.cfg = cfg = config or GmrConfig()

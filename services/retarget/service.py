@@ -57,8 +57,10 @@ import threading
 import time
 import traceback
 from dataclasses import dataclass, field
+from typing import Annotated
 
 import numpy as np
+import tyro
 
 from common.bus import Bus, BusConfig
 from common.errors import BifrostError, ConfigError
@@ -77,7 +79,7 @@ from services.retarget.gate import GateConfig, KeypointGate
 from services.retarget.gmr import GmrConfig
 from services.retarget.skr import SkrConfig
 
-__all__ = ["ResidualError", "RetargetConfig", "RetargetService", "run"]
+__all__ = ["ResidualError", "RetargetConfig", "RetargetService", "RetargeterConfig", "run"]
 
 log = logging.getLogger("bifrost.retarget")
 _MODES = ("collection", "deployment")
@@ -97,6 +99,15 @@ def _residual_error(result: RetargetResult, consequence: str) -> ResidualError:
     )
 
 
+#: The retargeter: a subcommand per backend (``retargeter:skr``, the paper's, or
+#: ``retargeter:gmr``, the ablation baseline), each with its own settings.
+RetargeterConfig = (
+    Annotated[SkrConfig, tyro.conf.subcommand("skr")]
+    | Annotated[GmrConfig, tyro.conf.subcommand("gmr")]
+)
+
+
+@tyro.conf.configure(tyro.conf.CascadeSubcommandArgs)
 @dataclass(frozen=True)
 class RetargetConfig:
     """Settings of the retarget service.
@@ -104,9 +115,9 @@ class RetargetConfig:
     Attributes:
         bus: How to reach the bus.
         mode: "collection" (human keypoints in) or "deployment" (policy chunks in).
-        retargeter: Backend name: "skr" (the paper's) or "gmr" (the ablation baseline).
-        skr: SKR settings (layout, λ_leg, weights, calibration, iteration caps).
-        gmr: Settings of the GMR-style baseline, used when ``retargeter`` is "gmr".
+        retargeter: The backend and its settings: SKR (``retargeter:skr``: layout, λ_leg,
+            weights, calibration, iteration caps) or the GMR-style baseline
+            (``retargeter:gmr``).
         gate: Stamp and speed bounds of keypoint frames (collection) and chunk steps (deployment).
         max_step_lead_m: Deployment: a step's keypoint target moves at most this far from
             the last accepted solve's [m].
@@ -115,7 +126,7 @@ class RetargetConfig:
             ~3 rad/s, a foot rolls through a step at ~6, a wrist turns at up to ~10.
         turn_slack_rad: Added to every orientation bound: tracking and IK noise [rad].
         deployment_reg_weight: Deployment: SKR's λ_q (pull towards the previous solution)
-            [1/rad²]; replaces ``skr.reg_weight`` in deployment mode.
+            [1/rad²]; replaces ``retargeter.reg_weight`` of SKR in deployment mode.
         reset_after_gap_s: A keypoint gap longer than this starts a new demonstration [s].
         idle_after_s: No input for this long reports the state "idle" [s].
         heartbeat_period_s: Heartbeat period [s].
@@ -125,9 +136,7 @@ class RetargetConfig:
 
     bus: BusConfig = field(default_factory=BusConfig)
     mode: str = "collection"
-    retargeter: str = "skr"
-    skr: SkrConfig = field(default_factory=SkrConfig)
-    gmr: GmrConfig = field(default_factory=GmrConfig)
+    retargeter: RetargeterConfig = field(default_factory=SkrConfig)
     gate: GateConfig = field(default_factory=GateConfig)
     max_step_lead_m: float = 0.3
     max_turn_rad_s: tuple[float, float, float] = (3.0, 6.0, 10.0)
@@ -144,12 +153,10 @@ class RetargetConfig:
             raise ConfigError(
                 f"retarget mode {self.mode!r} is not valid; valid modes: {', '.join(_MODES)}"
             )
-        if self.retargeter not in ("skr", "gmr"):
-            raise ConfigError(f"unknown retargeter {self.retargeter!r}; available: gmr, skr")
 
     @property
     def num_keypoints(self) -> int:
-        return getattr(self, self.retargeter).num_keypoints
+        return self.retargeter.num_keypoints
 
 
 class RetargetService:
@@ -158,10 +165,10 @@ class RetargetService:
     def __init__(self, cfg: RetargetConfig, bus: Bus):
         self.cfg = cfg
         self.bus = bus
-        backend = getattr(cfg, cfg.retargeter)
-        if cfg.mode == "deployment" and cfg.retargeter == "skr":
+        backend = cfg.retargeter
+        if cfg.mode == "deployment" and isinstance(backend, SkrConfig):
             backend = dataclasses.replace(backend, reg_weight=cfg.deployment_reg_weight)
-        self.retargeter = make_retargeter(cfg.retargeter, backend)
+        self.retargeter = make_retargeter(backend)
         self.ref_pub = bus.publisher(REFERENCE)
         self.low_pub = bus.publisher(LOWER_BODY)
         self._lock = threading.Lock()  # the keypoint callback (Zenoh's thread) vs. the heartbeat
@@ -384,7 +391,7 @@ class RetargetService:
             last_error=self.last_error,
             info={
                 "mode": self.cfg.mode,
-                "retargeter": self.cfg.retargeter,
+                "retargeter": self.retargeter.name,
                 "keypoints": self.cfg.num_keypoints,
                 "published": self.published,
                 "flagged": self.flagged,
@@ -409,7 +416,7 @@ def run(cfg: RetargetConfig, stop: threading.Event | None = None) -> None:
     sys.setswitchinterval(0.0005)
     with Bus(cfg.bus, cfg.service_name) as bus:
         service = RetargetService(cfg, bus)
-        log.info("retarget (%s, %s, K%d) up", cfg.mode, cfg.retargeter, cfg.num_keypoints)
+        log.info("retarget (%s, %s, K%d) up", cfg.mode, service.retargeter.name, cfg.num_keypoints)
         while not stop.is_set():
             try:
                 service.spin_once()

@@ -60,6 +60,7 @@ from services.retarget.base import (
     Retargeter,
     RetargetResult,
     UnreachableKeypointError,
+    register_retargeter,
     validate_keypoints,
 )
 
@@ -335,6 +336,7 @@ def human_from_robot_poses(
     return KeypointFrame.from_poses(poses, stamp_ns=stamp_ns)
 
 
+@register_retargeter("skr", SkrConfig)
 class SkrRetargeter(Retargeter):
     """Spatial Keypoint Retargeting with warm start (module docstring).
 
@@ -342,8 +344,6 @@ class SkrRetargeter(Retargeter):
         config: The settings; defaults to :class:`SkrConfig` ().
         kinematics: A shared :class:`G1Kinematics` (built once when None).
     """
-
-    name = "skr"
 
     def __init__(self, config: SkrConfig | None = None, kinematics: G1Kinematics | None = None):
         self.cfg = cfg = config or SkrConfig()

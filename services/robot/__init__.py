@@ -1,4 +1,4 @@
-"""Robot backends behind one interface: ``make_robot("mujoco" | "unitree", ...)``.
+"""Robot backends behind one interface: ``make_robot(SimConfig() | UnitreeConfig())``.
 
 Nothing heavy at import time: the MuJoCo and DDS backends load on first use.
 """

@@ -1,4 +1,4 @@
-"""``python -m services.robot --backend mujoco --bus.connect tcp/127.0.0.1:7447``."""
+"""``python -m services.robot [robot:mujoco | robot:unitree --robot.network-interface enp3s0]``."""
 
 import json
 

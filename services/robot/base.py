@@ -1,4 +1,4 @@
-"""The robot interface: one ABC, backends chosen from a registry by name.
+"""The robot interface: one ABC, backends built from their config by a registry.
 
 Modelled on lerobot's ``Robot`` (``connect``/``disconnect``/context manager): the
 simulated G1 and the real one sit behind the same three calls, so the bridge process
@@ -27,10 +27,10 @@ def _load_builtin_backends() -> None:
 
 
 _ROBOTS: Registry[Robot] = Registry(("robot backend", "backends"), _load_builtin_backends)
-#: Class decorator: make a backend constructible as ``make_robot(name, ...)``.
+#: Class decorator ``@register_robot(name, ConfigType)``: ``make_robot(config)`` builds it.
 register_robot = _ROBOTS.register
 available_robots = _ROBOTS.available
-#: Build the backend registered as ``name`` (``"mujoco"``, ``"unitree"``); ConfigError lists the valid ones.
+#: Build the backend of a config (SimConfig, UnitreeConfig); ConfigError lists the valid ones.
 make_robot = _ROBOTS.make
 
 
@@ -62,6 +62,10 @@ class Robot(ABC):
     @abstractmethod
     def send_command(self, cmd: JointCommand) -> None:
         """Set the PD targets and gains the robot applies from now on."""
+
+    def info(self) -> dict[str, float]:
+        """Backend figures for the bridge's heartbeat (e.g. the sim's real-time factor)."""
+        return {}
 
     def __enter__(self) -> Robot:
         self.connect()

@@ -186,7 +186,7 @@ def _add_gantry(spec: mujoco.MjSpec, cfg: SimConfig) -> None:
     rope.wrap_site(pelvis.name)
 
 
-@register_robot("mujoco")
+@register_robot("mujoco", SimConfig)
 class MujocoSimRobot(Robot):
     """The G1 in MuJoCo behind the :class:`~services.robot.base.Robot` interface.
 
@@ -333,6 +333,10 @@ class MujocoSimRobot(Robot):
                 time.sleep(delay)
             elif delay < -0.25:  # far behind (the CPU is saturated): do not try to catch up
                 next_t = time.perf_counter()
+
+    def info(self) -> dict[str, float]:
+        """``sim_rtf`` (:meth:`real_time_factor`) and ``sim_time_s``."""
+        return {"sim_rtf": self.real_time_factor(), "sim_time_s": self.sim_time_s}
 
     def real_time_factor(self) -> float:
         """Sim seconds per wall second since the realtime thread started."""

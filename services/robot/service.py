@@ -3,8 +3,8 @@
 The simulated G1 runs in realtime mode (its own physics thread paced to the wall clock);
 this loop publishes its state at ``state_rate_hz`` with absolute deadlines, applies
 every command the moment it arrives (Zenoh callback), and publishes a heartbeat with the
-sim's real-time factor and counters. The real G1 (``backend="unitree"``) plugs in the
-same way.
+sim's real-time factor and counters. The backend is a subcommand with its own settings:
+``robot:mujoco`` (the default) or ``robot:unitree`` (the real G1 over DDS).
 
 Every command passes the :class:`~services.robot.guard.CommandGuard` before the
 backend's ``send_command`` (one place, every backend). The bridge also acts on its own:
@@ -34,9 +34,11 @@ from __future__ import annotations
 import collections
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
+from typing import Annotated
 
 import numpy as np
+import tyro
 
 from common.bus import Bus, BusConfig, RateMeter
 from common.errors import ConfigError, StaleError
@@ -51,17 +53,24 @@ from services.robot.mujoco_sim import SimConfig
 from services.robot.standby import Standby, StandbyConfig
 from services.robot.unitree import UnitreeConfig
 
-__all__ = ["RobotServiceConfig", "run"]
+__all__ = ["RobotBackendConfig", "RobotServiceConfig", "run"]
+
+#: The robot backend: a subcommand per backend (``robot:mujoco``, ``robot:unitree``), each
+#: with its own settings.
+RobotBackendConfig = (
+    Annotated[SimConfig, tyro.conf.subcommand("mujoco")]
+    | Annotated[UnitreeConfig, tyro.conf.subcommand("unitree")]
+)
 
 
+@tyro.conf.configure(tyro.conf.CascadeSubcommandArgs)
 @dataclass(frozen=True)
 class RobotServiceConfig:
     """The robot bridge.
 
     Attributes:
-        backend: Registered robot backend (``mujoco``, ``unitree``).
-        sim: Simulator settings (``mujoco`` only; the mode is forced to realtime).
-        unitree: DDS settings (``unitree`` only).
+        robot: The backend and its settings: the simulated G1 (``robot:mujoco``, in
+            realtime mode) or the real one over DDS (``robot:unitree``).
         guard: The command guard's limits, the damping command and the command timeout.
         standby: The standby standing policy that holds the robot when commands stop.
         state_rate_hz: RobotState publish rate [Hz]; also the period the e-stop and the
@@ -76,9 +85,7 @@ class RobotServiceConfig:
             warning is printed and the bridge runs at normal priority.
     """
 
-    backend: str = "mujoco"
-    sim: SimConfig = field(default_factory=lambda: SimConfig(mode="realtime"))
-    unitree: UnitreeConfig = field(default_factory=UnitreeConfig)
+    robot: RobotBackendConfig = field(default_factory=lambda: SimConfig(mode="realtime"))
     guard: GuardConfig = field(default_factory=GuardConfig)
     standby: StandbyConfig = field(default_factory=StandbyConfig)
     state_rate_hz: float = 200.0
@@ -86,6 +93,15 @@ class RobotServiceConfig:
     duration_s: float | None = None
     service: str = "robot"
     rt_priority: int = 0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.robot, SimConfig) and self.robot.mode != "realtime":
+            raise ConfigError(
+                f"the bridge runs the simulator in realtime mode, got mode {self.robot.mode!r} "
+                "(lockstep is for in-process evaluation)"
+            )
+        if self.state_rate_hz <= 0:
+            raise ConfigError(f"state_rate_hz must be > 0, got {self.state_rate_hz}")
 
 
 def _p99(values) -> float:
@@ -248,14 +264,9 @@ class _Bridge:
 
 def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
     """Run the bridge until ``stop`` is set, ``duration_s`` passes or a signal arrives."""
-    if cfg.state_rate_hz <= 0:
-        raise ConfigError(f"state_rate_hz must be > 0, got {cfg.state_rate_hz}")
     stop = stop_on_signals(stop)
     set_rt_priority(cfg.rt_priority, "robot")  # before any thread starts: they inherit it
-    backend_cfg = {"mujoco": replace(cfg.sim, mode="realtime"), "unitree": cfg.unitree}.get(
-        cfg.backend
-    )
-    robot = make_robot(cfg.backend, **({"config": backend_cfg} if backend_cfg is not None else {}))
+    robot = make_robot(cfg.robot)
     standby = Standby(cfg.standby)  # before the robot connects: a missing checkpoint fails here
     states = 0
 
@@ -277,9 +288,7 @@ def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
             except StaleError as err:  # a Unitree LowState gap: nothing to publish, nothing sent
                 bus.errors.add(err, "robot state")
             fields = bridge.heartbeat_fields()
-            if hasattr(robot, "real_time_factor"):
-                fields["info"]["sim_rtf"] = robot.real_time_factor()
-                fields["info"]["sim_time_s"] = robot.sim_time_s
+            fields["info"].update(robot.info())
             if states % 100 == 1:
                 lat_p99 = _p99(bridge.latency_ms)
             bus.heartbeat(
@@ -299,7 +308,6 @@ def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
         if bridge.latency_ms:
             result["command_latency_p50_ms"] = float(np.percentile(list(bridge.latency_ms), 50))
             result["command_latency_p99_ms"] = _p99(bridge.latency_ms)
-        if hasattr(robot, "real_time_factor"):
-            result["sim_rtf"] = robot.real_time_factor()
+        result.update(robot.info())
         bus.heartbeat("stopped", force=True, errors=fields["errors"], info=result)
     return result

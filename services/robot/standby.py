@@ -35,8 +35,8 @@ from common.g1 import NUM_JOINTS, POS_LOWER, POS_UPPER
 from common.geometry import mat_from_quat
 from common.messages import JointCommand, RobotState, now_ns
 from tracking.reference import ReferenceTarget, yaw_from_quat
-from tracking.tracker import Tracker, make_tracker
-from tracking.twist2 import DEFAULT_TWIST2_POLICY
+from tracking.tracker import Tracker
+from tracking.twist2 import DEFAULT_TWIST2_POLICY, Twist2Config, Twist2Tracker
 
 __all__ = ["STANDBY_SOURCE", "Standby", "StandbyConfig"]
 
@@ -116,7 +116,7 @@ class Standby:
         self.cfg = cfg
         self.dt_s = dt_s
         self.tracker: Tracker | None = (
-            make_tracker("twist2", policy_path=cfg.policy_path, threads=cfg.threads)
+            Twist2Tracker(Twist2Config(policy_path=cfg.policy_path, threads=cfg.threads))
             if cfg.enabled
             else None
         )

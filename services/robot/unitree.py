@@ -294,7 +294,7 @@ class _MotionSwitcherClient:
         return self.call(MOTION_SWITCHER_API["release_mode"])[0]
 
 
-@register_robot("unitree")
+@register_robot("unitree", UnitreeConfig)
 class UnitreeRobot(Robot):
     """The real G1 behind the :class:`~services.robot.base.Robot` interface.
 
