@@ -38,6 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from common.bus import Bus, BusConfig, open_session  # noqa: E402
+from common.lifecycle import EXIT_DEADLINE_CODE, EXIT_DEADLINE_S  # noqa: E402
 from common.topics import HEARTBEAT  # noqa: E402
 from tests.conftest import stop_processes  # noqa: E402
 
@@ -201,7 +202,8 @@ class Stack:
     def spawn(self, name: str, args: list[str] | None = None) -> subprocess.Popen:
         log = open(self.workdir / f"{name}.log", "ab")  # noqa: SIM115 - the child keeps its own copy
         proc = subprocess.Popen(
-            [sys.executable, "-m", *(args or self.command(name))],
+            # -X faulthandler: a SIGABRT dumps every thread's stack into the log (see one_cycle).
+            [sys.executable, "-X", "faulthandler", "-m", *(args or self.command(name))],
             cwd=ROOT,
             env=self.env,
             stdout=log,
@@ -352,15 +354,21 @@ def one_cycle(
         try:
             rc = proc.wait(kill_after_s)
         except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+            proc.send_signal(signal.SIGABRT)  # faulthandler writes where each thread is stuck
+            try:
+                proc.wait(5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
             rc = None
             problem = problem or f"no exit within {kill_after_s:.0f} s of SIGTERM (killed)"
         exit_s = time.monotonic() - t0
     finally:
         if traffic is not None:
             traffic.close()
-    if rc not in (0, None) and not problem:
+    if rc == EXIT_DEADLINE_CODE and not problem:
+        problem = f"still running at its {EXIT_DEADLINE_S:.1f} s exit deadline (stacks in its log)"
+    elif rc not in (0, None) and not problem:
         problem = f"exit status {rc}"
     if service == "recorder" and not problem:
         problem = recording_problem(stack.workdir / "recordings")
