@@ -243,7 +243,14 @@ def main() -> None:
             time.sleep(1.0)
             procs.append(
                 subprocess.Popen(
-                    [*robot_ns, "services.robot", *bus, "--robot.no-table", "--robot.gantry"],
+                    [
+                        *robot_ns,
+                        "services.robot",
+                        *bus,
+                        "robot:mujoco",
+                        "--robot.no-table",
+                        "--robot.gantry",
+                    ],
                     cwd=ROOT,
                     **out,
                 )

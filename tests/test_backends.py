@@ -100,9 +100,11 @@ def test_subcommand_settings_reach_the_backend_config():
         args=["robot:unitree", "--robot.network-interface", "enp3s0", "--rt-priority", "45"],
     )
     assert cfg.robot.network_interface == "enp3s0" and cfg.rt_priority == 45
-    # An option of the default backend selects it; the bridge's sim runs in realtime mode.
-    cfg = tyro.cli(RobotServiceConfig, args=["--robot.gantry"])
-    assert cfg.robot.gantry and cfg.robot.mode == "realtime"
+    # Parent options may follow the subcommand; the bridge's sim runs in realtime mode.
+    cfg = tyro.cli(
+        RobotServiceConfig, args=["robot:mujoco", "--robot.no-table", "--rt-priority", "9"]
+    )
+    assert not cfg.robot.table and cfg.robot.mode == "realtime" and cfg.rt_priority == 9
     cfg = tyro.cli(ControllerConfig, args=["tracker:mjlab", "--tracker.policy-path", "p.onnx"])
     assert cfg.tracker.policy_path == "p.onnx" and type(cfg.tracker).__name__ == "MjlabConfig"
     cfg = tyro.cli(RetargetConfig, args=["retargeter:gmr", "--retargeter.num-keypoints", "7"])

@@ -123,6 +123,7 @@ def test_estop_and_rearm_from_another_network_namespace(hosts, tmp_path):  # noq
                     "--bus.connect",
                     endpoint,
                     *profile,
+                    "robot:mujoco",
                     "--robot.no-table",
                 ],
                 cwd=ROOT,
