@@ -57,7 +57,7 @@ def _help(cls: type, args: list[str], capsys) -> str:
 
 
 def test_every_registered_backend_is_a_subcommand():
-    for module, (_, field, union, names) in SERVICES.items():
+    for module, (_, _field, union, names) in SERVICES.items():
         assert sorted(_choices(union)) == sorted(names()), module
     # Capture's rig runs three registered sources; with the sim they are all of them.
     rig = {f.name for f in dataclasses.fields(_choices(SourceConfig)["rig"])}
