@@ -46,11 +46,8 @@ from common.bus import Bus, BusConfig, open_session  # noqa: E402
 from common.g1 import POS_LOWER, POS_UPPER  # noqa: E402
 from common.messages import JointCommand, SafetyCommand, encode, now_ns  # noqa: E402
 from common.topics import HEARTBEAT, JOINT_COMMAND, ROBOT_STATE, SAFETY  # noqa: E402
-from services.controller import (  # noqa: E402
-    ControllerConfig,
-    SafetyConfig,
-    synthetic,  # noqa: E402
-)
+from services.capture import synthetic  # noqa: E402
+from services.controller import ControllerConfig, SafetyConfig  # noqa: E402
 from services.controller.service import run as run_controller  # noqa: E402
 from services.robot.mujoco_sim import SimConfig  # noqa: E402
 from services.robot.service import RobotServiceConfig  # noqa: E402
@@ -83,7 +80,7 @@ class Rig:
         ccfg = ControllerConfig(
             bus=self.bus_cfg, log_path=str(self.log), safety=SafetyConfig(ramp_s=0.5)
         )
-        rcfg = RobotServiceConfig(bus=self.bus_cfg, sim=SimConfig(mode="realtime", table=False))
+        rcfg = RobotServiceConfig(bus=self.bus_cfg, robot=SimConfig(mode="realtime", table=False))
         self.lock = threading.Lock()
         self.beats: dict[str, dict] = {}
         self.live: JointCommand | None = None

@@ -157,7 +157,7 @@ class Stack:
         out = self.workdir / "recordings"
         return {
             "human": [
-                "services.controller.human_motions",
+                "services.capture.human_motions",
                 "--motion",
                 "stand",
                 "--connect",
@@ -168,7 +168,7 @@ class Stack:
             "robot": ["services.robot", *self.bus],
             "controller": ["services.controller", *self.bus],
             "retarget": ["services.retarget", *self.bus],
-            "capture": ["services.capture", "--sources", "sim", *self.bus],
+            "capture": ["services.capture", "source:sim", *self.bus],
             "recorder": [
                 "services.recorder",
                 *self.bus,

@@ -15,15 +15,15 @@ import pytest
 from common.bus import Bus
 from common.messages import JointCommand, Reference, RobotState, SafetyCommand, now_ns
 from common.topics import HEARTBEAT, ROBOT_STATE, SAFETY
+from services.capture.synthetic import motion
 from services.controller import ControllerConfig, SafetyConfig
 from services.controller.loop import LOCKSTEP_T0_NS, ControllerCore, StateGate, run_lockstep
-from services.controller.reference import ReferenceLimits, ReferenceWindow
 from services.controller.safety import Fault, Mode
 from services.controller.service import run as run_controller
-from services.controller.synthetic import motion
 from services.robot.mujoco_sim import MujocoSimRobot, SimConfig
 from services.robot.service import RobotServiceConfig
 from services.robot.service import run as run_robot
+from tracking.reference import ReferenceLimits, ReferenceWindow
 
 HOUR_NS = 3600 * 10**9
 
@@ -222,7 +222,9 @@ def test_replayed_robot_states_on_the_bus_never_reach_the_controller(bus_config)
             target=lambda: out.setdefault(
                 "robot",
                 run_robot(
-                    RobotServiceConfig(bus=bus_config, sim=SimConfig(mode="realtime", table=False)),
+                    RobotServiceConfig(
+                        bus=bus_config, robot=SimConfig(mode="realtime", table=False)
+                    ),
                     stop,
                 ),
             )
@@ -257,10 +259,10 @@ def test_controller_follows_the_bridges_latch_when_it_missed_the_safety_commands
     """A controller that missed e-stops (stopped past its Zenoh lease) latches from the bridge's
     heartbeat; a heartbeat older than the last safety command it applied is not followed."""
     from common.messages import Heartbeat
-    from services.controller.config import TrackerConfig
     from services.controller.loop import BRIDGE_SYNC_S
+    from tracking.pd import PassThroughConfig
 
-    core = ControllerCore(ControllerConfig(tracker=TrackerConfig(name="pd")))
+    core = ControllerCore(ControllerConfig(tracker=PassThroughConfig()))
     t = now_ns()
     beat = lambda estop, stamp: Heartbeat(stamp_ns=stamp, service="robot", info={"estop": estop})  # noqa: E731
     core.push_bridge_heartbeat(beat(True, t))
