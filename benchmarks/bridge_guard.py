@@ -44,11 +44,8 @@ from common.bus import Bus, BusConfig
 from common.g1 import POS_LOWER, POS_UPPER
 from common.messages import JointCommand, SafetyCommand, encode, now_ns
 from common.topics import HEARTBEAT, JOINT_COMMAND, ROBOT_STATE, SAFETY
-from services.controller import (
-    ControllerConfig,
-    SafetyConfig,
-    synthetic,
-)
+from services.capture import synthetic
+from services.controller import ControllerConfig, SafetyConfig
 from services.controller.service import run as run_controller
 from services.robot.mujoco_sim import SimConfig
 from services.robot.service import RobotServiceConfig
@@ -79,7 +76,7 @@ class Rig:
         ccfg = ControllerConfig(
             bus=self.bus_cfg, log_path=str(self.log), safety=SafetyConfig(ramp_s=0.5)
         )
-        rcfg = RobotServiceConfig(bus=self.bus_cfg, sim=SimConfig(mode="realtime", table=False))
+        rcfg = RobotServiceConfig(bus=self.bus_cfg, robot=SimConfig(mode="realtime", table=False))
         self.lock = threading.Lock()
         self.beats: dict[str, dict] = {}
         self.live: JointCommand | None = None

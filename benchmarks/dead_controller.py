@@ -38,7 +38,8 @@ from bifrost_cli.supervisor import down, up
 from common.bus import Bus, BusConfig
 from common.errors import ConfigError
 from common.topics import HEARTBEAT, ROBOT_STATE
-from services.controller import ControllerConfig, synthetic
+from services.capture import synthetic
+from services.controller import ControllerConfig
 from services.controller.service import run as run_controller
 from services.robot.mujoco_sim import SimConfig
 from services.robot.service import RobotServiceConfig
@@ -174,7 +175,7 @@ def no_standby_case(tmp: Path, run_s: float) -> dict:
         stop_all, stop_ctl = threading.Event(), threading.Event()
         rcfg = RobotServiceConfig(
             bus=bus_cfg,
-            sim=SimConfig(mode="realtime", table=False),
+            robot=SimConfig(mode="realtime", table=False),
             standby=StandbyConfig(enabled=False),
         )
         threads = [

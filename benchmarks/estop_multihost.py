@@ -245,7 +245,14 @@ def main() -> None:
             time.sleep(1.0)
             procs.append(
                 subprocess.Popen(
-                    [*robot_ns, "services.robot", *bus, "--sim.no-table", "--sim.gantry"],
+                    [
+                        *robot_ns,
+                        "services.robot",
+                        *bus,
+                        "robot:mujoco",
+                        "--robot.no-table",
+                        "--robot.gantry",
+                    ],
                     cwd=ROOT,
                     **out,
                 )
@@ -257,7 +264,7 @@ def main() -> None:
                 subprocess.Popen(
                     [
                         *robot_ns,
-                        "services.controller.synthetic",
+                        "services.capture.synthetic",
                         "--motion",
                         "stand",
                         "--loop",

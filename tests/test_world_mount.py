@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from common.errors import ConfigError
-from common.g1 import NUM_JOINTS, Keypoint
+from common.g1 import DEFAULT_JOINT_POS, NUM_JOINTS, Keypoint
 from common.kinematics import random_stance
 from common.messages import JointCommand
 from services.retarget.skr import SkrRetargeter
-from services.robot.mujoco_sim import DEFAULT_POSE, MujocoSimRobot, SimConfig, build_model
+from services.robot.mujoco_sim import MujocoSimRobot, SimConfig, build_model
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +60,7 @@ def test_gripper_commands_move_the_fingers_and_joint_commands_leave_them_alone()
         kp = robot.model.actuator_gainprm[NUM_JOINTS:, 0].copy()
         robot.send_command(
             JointCommand(
-                stamp_ns=0, q_des=np.array(DEFAULT_POSE), kp=np.full(29, 80.0), kd=np.ones(29)
+                stamp_ns=0, q_des=np.array(DEFAULT_JOINT_POS), kp=np.full(29, 80.0), kd=np.ones(29)
             )
         )
         np.testing.assert_array_equal(robot.model.actuator_gainprm[NUM_JOINTS:, 0], kp)
@@ -78,8 +78,8 @@ def test_gripper_commands_move_the_fingers_and_joint_commands_leave_them_alone()
 
 
 def test_twist2_stands_with_grippers():
-    from services.controller.reference import ReferenceTarget
-    from services.controller.twist2 import Twist2Tracker
+    from tracking.reference import ReferenceTarget
+    from tracking.twist2 import Twist2Tracker
 
     tracker = Twist2Tracker()
     with MujocoSimRobot(SimConfig(grippers=True, table=False)) as robot:
@@ -87,7 +87,7 @@ def test_twist2_stands_with_grippers():
         tgt = ReferenceTarget(
             s.base_pos_m.copy(),
             np.array([1.0, 0, 0, 0]),
-            np.array(DEFAULT_POSE),
+            np.array(DEFAULT_JOINT_POS),
             np.zeros(29),
             np.zeros(3),
             np.zeros(3),

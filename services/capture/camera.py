@@ -126,7 +126,7 @@ class _Camera:
                 ticker.wait(self._stop)
 
 
-@register_source("camera")
+@register_source("camera", CameraConfig)
 class CameraSource(Source):
     """The two wrist cameras."""
 

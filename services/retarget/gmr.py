@@ -32,7 +32,13 @@ from common.errors import ConfigError, FrameError
 from common.g1 import JOINT_NAMES, Keypoint, KeypointFrames, layout
 from common.geometry import mat_from_quat, quat_from_mat
 from common.kinematics import G1Kinematics
-from services.retarget.base import HumanKeypoints, Retargeter, RetargetResult, validate_keypoints
+from common.messages import KeypointFrame
+from services.retarget.base import (
+    Retargeter,
+    RetargetResult,
+    register_retargeter,
+    validate_keypoints,
+)
 
 __all__ = ["GmrConfig", "GmrRetargeter", "build_mujoco_model"]
 
@@ -131,6 +137,7 @@ def build_mujoco_model(
     return model
 
 
+@register_retargeter("gmr", GmrConfig)
 class GmrRetargeter(Retargeter):
     """The GMR-style baseline behind the :class:`Retargeter` interface.
 
@@ -138,8 +145,6 @@ class GmrRetargeter(Retargeter):
         config: Settings; :class:`GmrConfig` () by default.
         kinematics: Pinocchio kinematics used only to report residuals exactly as SKR does.
     """
-
-    name = "gmr"
 
     def __init__(self, config: GmrConfig | None = None, kinematics: G1Kinematics | None = None):
         self.cfg = cfg = config or GmrConfig()
@@ -185,11 +190,11 @@ class GmrRetargeter(Retargeter):
     def q(self) -> np.ndarray:
         return self.configuration.q.copy()
 
-    def adjust(self, frame: HumanKeypoints) -> np.ndarray:
+    def adjust(self, frame: KeypointFrame) -> np.ndarray:
         """GMR's scaling (+ ground offset) of a human frame: robot-frame targets (K, 4, 4)."""
         validate_keypoints(frame, self.keypoints)
-        pos = np.asarray(frame.positions_m, dtype=float)
-        rot = mat_from_quat(np.asarray(frame.quats_wxyz, dtype=float))
+        pos = np.asarray(frame.pos_m, dtype=float)
+        rot = mat_from_quat(np.asarray(frame.quat, dtype=float))
         root = pos[self._pelvis] * self._scale[self._pelvis]
         pos = root + (pos - pos[self._pelvis]) * self._scale[:, None]
         if self.cfg.offset_to_ground:
@@ -200,7 +205,7 @@ class GmrRetargeter(Retargeter):
         out[:, 3, 3] = 1.0
         return out
 
-    def retarget(self, frame: HumanKeypoints) -> RetargetResult:
+    def retarget(self, frame: KeypointFrame) -> RetargetResult:
         t0 = time.perf_counter()
         return self._solve(self.adjust(frame), t0)
 

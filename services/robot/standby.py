@@ -19,9 +19,8 @@ same tracker checkpoint as the controller (TWIST2), run in the bridge process at
   already falling (tilt above ``fall_tilt_rad``, or base height below ``fall_height_m``
   where the backend reports a base pose). The bridge then damps.
 
-This module imports the controller's tracker code (``services.controller``) on purpose:
-the standby must run the very checkpoint and observation the controller runs. That
-shared tracker code is to move to a shared package later.
+The tracker code is the controller's own (the shared :mod:`tracking` package): the
+standby runs the very checkpoint and observation the controller runs.
 """
 
 from __future__ import annotations
@@ -35,9 +34,9 @@ from common.errors import ConfigError
 from common.g1 import NUM_JOINTS, POS_LOWER, POS_UPPER
 from common.geometry import mat_from_quat
 from common.messages import JointCommand, RobotState, now_ns
-from services.controller.reference import ReferenceTarget, yaw_from_quat
-from services.controller.tracker import Tracker, make_tracker
-from services.controller.twist2 import DEFAULT_TWIST2_POLICY
+from tracking.reference import ReferenceTarget, yaw_from_quat
+from tracking.tracker import Tracker
+from tracking.twist2 import DEFAULT_TWIST2_POLICY, Twist2Config, Twist2Tracker
 
 __all__ = ["STANDBY_SOURCE", "Standby", "StandbyConfig"]
 
@@ -118,7 +117,7 @@ class Standby:
         self.cfg = cfg
         self.dt_s = dt_s
         self.tracker: Tracker | None = (
-            make_tracker("twist2", policy_path=cfg.policy_path, threads=cfg.threads)
+            Twist2Tracker(Twist2Config(policy_path=cfg.policy_path, threads=cfg.threads))
             if cfg.enabled
             else None
         )
