@@ -1,4 +1,4 @@
-"""Acceptance 4 of issue 10: e-stop across hosts with the controller stopped, and re-arm.
+"""E-stop across hosts with the controller stopped, and re-arm.
 
 The multi-host layout of ``tests/test_multihost.py``: two network namespaces joined by a
 veth pair. The robot host runs the router, the MuJoCo G1 bridge (on its gantry, so the
@@ -34,14 +34,11 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from common.bus import Bus, BusConfig  # noqa: E402
-from common.messages import SafetyCommand, now_ns  # noqa: E402
-from common.topics import HEARTBEAT, ROBOT_STATE, SAFETY  # noqa: E402
-from tests.conftest import stop_processes  # noqa: E402
-from tests.test_multihost import PORT, ROBOT_IP, _netns_reason, two_hosts  # noqa: E402
+from benchmarks.harness import ROOT, stop_processes
+from common.bus import Bus, BusConfig
+from common.messages import SafetyCommand, now_ns
+from common.topics import HEARTBEAT, ROBOT_STATE, SAFETY
+from tests.test_multihost import PORT, ROBOT_IP, _netns_reason, two_hosts
 
 STATE_RATE_HZ = 200.0
 PROFILE = ("--bus.config-file", "deploy/zenoh/multi_host_client.json5")
@@ -146,7 +143,7 @@ def client(endpoint: str, controller_pid: int, n_estops: int) -> dict:
             c.safety.put(SafetyCommand(stamp_ns=now_ns(), action="estop", reason=f"series {i}"))
             if (
                 c.wait(
-                    lambda: (
+                    lambda t0=t0, before=before: (
                         (b := c.beat("robot", t0)) is not None and b.info.get("estops", 0) > before
                     ),
                     5,
@@ -157,13 +154,16 @@ def client(endpoint: str, controller_pid: int, n_estops: int) -> dict:
             latencies.append(float(c.beat("robot").info["estop_latency_ms"]))
             c.safety.put(SafetyCommand(stamp_ns=now_ns(), action="rearm", reason=f"series {i}"))
             t1 = time.monotonic()
-            c.wait(lambda: (b := c.beat("robot", t1)) is not None and not b.info.get("estop"), 5)
+            c.wait(
+                lambda t1=t1: (b := c.beat("robot", t1)) is not None and not b.info.get("estop"), 5
+            )
         lat = np.array(latencies)
         bound_ms = 2e3 / STATE_RATE_HZ
         print(
-            f"e-stops with the controller SIGSTOPped (standby engaged first: {standby is not None}): "
-            f"latency stamp -> damping applied p50 {np.median(lat):.2f} ms, max {lat.max():.2f} ms, "
-            f"{int((lat <= bound_ms).sum())}/{lat.size} within 2 state periods ({bound_ms:.0f} ms)",
+            "e-stops with the controller SIGSTOPped (standby engaged first:"
+            f" {standby is not None}): latency stamp -> damping applied p50 {np.median(lat):.2f}"
+            f" ms, max {lat.max():.2f} ms, {int((lat <= bound_ms).sum())}/{lat.size} within 2 state"
+            f" periods ({bound_ms:.0f} ms)",
             flush=True,
         )
 
@@ -201,9 +201,11 @@ def client(endpoint: str, controller_pid: int, n_estops: int) -> dict:
             "pelvis_after_rearm_m_last": float(z_after[-1]) if z_after.size else None,
         }
         print(
-            f"controller after SIGCONT latched in damping: {row['controller_latched_after_sigcont']}; after "
-            f"`bifrost rearm`: {' -> '.join(seq)}, active after {row['rearm_to_active_s']} s; pelvis hanging "
-            f"{row['pelvis_hanging_m']:.3f} m, after the ramp {row['pelvis_after_rearm_m_last']:.3f} m",
+            "controller after SIGCONT latched in damping:"
+            f" {row['controller_latched_after_sigcont']}; after `bifrost rearm`:"
+            f" {' -> '.join(seq)}, active after {row['rearm_to_active_s']} s; pelvis hanging"
+            f" {row['pelvis_hanging_m']:.3f} m, after the ramp"
+            f" {row['pelvis_after_rearm_m_last']:.3f} m",
             flush=True,
         )
         return row
@@ -282,7 +284,8 @@ def main() -> None:
                     "exec",
                     hosts["gpu"],
                     sys.executable,
-                    str(Path(__file__).resolve()),
+                    "-m",
+                    "benchmarks.estop_multihost",
                     "--client",
                     endpoint,
                     "--controller-pid",

@@ -4,7 +4,7 @@ The blob task (``services/policy/synthetic.py``): a red blob's place in the wris
 sets the left TCP's motion and gripper width. Prints the denoising-loss drop and the
 held-out chunk errors of the policy and of the mean-action baseline; last line JSON.
 
-Run: ``python benchmarks/policy_learning.py [--steps 800] [--prediction-type sample]``.
+Run: ``python -m benchmarks.policy_learning [--steps 800] [--prediction-type sample]``.
 """
 
 from __future__ import annotations
@@ -43,12 +43,14 @@ def main() -> None:
         )
     res["wall_s"] = round(time.monotonic() - t0, 1)
     print(
-        f"denoising loss {res['loss_first']:.4f} -> {res['loss_final']:.5f} ({res['loss_drop_ratio']:.1f}x)"
+        f"denoising loss {res['loss_first']:.4f} -> {res['loss_final']:.5f}"
+        f" ({res['loss_drop_ratio']:.1f}x)"
     )
     print(
-        f"held-out translation error: policy {res['policy_err_m'] * 1e3:.2f} mm, "
-        f"mean-action baseline {res['mean_baseline_err_m'] * 1e3:.2f} mm "
-        f"(left TCP: {res['policy_left_tcp_err_m'] * 1e3:.2f} vs {res['mean_baseline_left_tcp_err_m'] * 1e3:.2f} mm)"
+        f"held-out translation error: policy {res['policy_err_m'] * 1e3:.2f} mm, mean-action"
+        f" baseline {res['mean_baseline_err_m'] * 1e3:.2f} mm (left TCP:"
+        f" {res['policy_left_tcp_err_m'] * 1e3:.2f} vs"
+        f" {res['mean_baseline_left_tcp_err_m'] * 1e3:.2f} mm)"
     )
     print(json.dumps(res))
 

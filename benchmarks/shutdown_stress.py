@@ -1,20 +1,20 @@
 """Shutdown stress: each service started N times with its inputs flowing, then SIGTERM.
 
-Acceptance 7 of issue 10. Every service (router, robot bridge with the sim, controller,
-retarget, capture, recorder, status, policy with a gentle random checkpoint, robot
-cameras) is started ``--cycles`` times as ``python -m ...`` on its own router, with the
-processes that feed it running (e.g. the retarget gets 90 Hz keypoints, the controller
-robot states and references, the recorder the capture's sim streams). Once the service's
-own heartbeat (its pid) is on the bus it is sent SIGTERM; every other cycle it is first
-SIGSTOPped for ``--stop-s`` and SIGCONTed, so its input backlog arrives at once, just
-before the SIGTERM. The exit time is from SIGTERM to the process's exit; the exit status
-must be 0, and the recorder must leave no unfinished ``.mcap.part``.
+Every service (router, robot bridge with the sim, controller, retarget, capture,
+recorder, status, policy with a gentle random checkpoint, robot cameras) is started
+``--cycles`` times as ``python -m ...`` on its own router, with the processes that feed
+it running (e.g. the retarget gets 90 Hz keypoints, the controller robot states and
+references, the recorder the capture's sim streams). Once the service's own heartbeat
+(its pid) is on the bus it is sent SIGTERM; every other cycle it is first SIGSTOPped for
+``--stop-s`` and SIGCONTed, so its input backlog arrives at once, just before the
+SIGTERM. The exit time is from SIGTERM to the process's exit; the exit status must be 0,
+and the recorder must leave no unfinished ``.mcap.part``.
 
 Prints per service the exit times p50/max [s] and fails (exit status 1) if any exit took
 longer than ``--budget-s`` or failed; the last line is one JSON object.
 
-    python benchmarks/shutdown_stress.py                       # 30 cycles of each service
-    python benchmarks/shutdown_stress.py --cycles 3 --services retarget,recorder
+    python -m benchmarks.shutdown_stress                       # 30 cycles of each service
+    python -m benchmarks.shutdown_stress --cycles 3 --services retarget,recorder
 """
 
 from __future__ import annotations
@@ -23,7 +23,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -34,13 +33,18 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from common.bus import Bus, BusConfig, open_session  # noqa: E402
-from common.lifecycle import EXIT_DEADLINE_CODE, EXIT_DEADLINE_S  # noqa: E402
-from common.topics import HEARTBEAT  # noqa: E402
-from tests.conftest import stop_processes  # noqa: E402
+from benchmarks.harness import (
+    free_port,
+    listening,
+    loopback_endpoint,
+    spawn,
+    start_router,
+    stop_processes,
+    wait_until,
+)
+from common.bus import Bus, BusConfig, open_session
+from common.lifecycle import EXIT_DEADLINE_CODE, EXIT_DEADLINE_S
+from common.topics import HEARTBEAT
 
 ROBOT_ID = "stress"
 SERVICES = (
@@ -54,22 +58,6 @@ SERVICES = (
     "policy",
     "cameras",
 )
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def listening(endpoint: str) -> bool:
-    """Whether a ``tcp/host:port`` endpoint accepts connections."""
-    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
-    try:
-        socket.create_connection((host, int(port)), timeout=0.2).close()
-        return True
-    except OSError:
-        return False
 
 
 @dataclass
@@ -131,21 +119,10 @@ class Stack:
     def __init__(self, workdir: Path, checkpoint: Path | None):
         self.workdir = workdir
         self.checkpoint = checkpoint
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        self.env = {
-            **os.environ,
-            "PYTHONPATH": str(ROOT),
-            "MUJOCO_GL": "egl",
-            "OMP_NUM_THREADS": "1",
-        }
+        self.endpoint = loopback_endpoint()
         self.procs: list[subprocess.Popen] = []
-        self.router = self.spawn("router", ["common.router", "--listen", self.endpoint])
-        if (
-            not wait_until(lambda: listening(self.endpoint) or self.router.poll() is not None, 30)
-            or self.router.poll() is not None
-        ):
-            self.close()
-            raise RuntimeError(f"the router did not start; see {workdir / 'router.log'}")
+        self.router = start_router(self.endpoint, workdir / "router.log")
+        self.procs.append(self.router)
         self.beats = Heartbeats(self.endpoint)
 
     @property
@@ -200,16 +177,15 @@ class Stack:
         }[name]
 
     def spawn(self, name: str, args: list[str] | None = None) -> subprocess.Popen:
-        log = open(self.workdir / f"{name}.log", "ab")  # noqa: SIM115 - the child keeps its own copy
-        proc = subprocess.Popen(
-            # -X faulthandler: a SIGABRT dumps every thread's stack into the log (see one_cycle).
-            [sys.executable, "-X", "faulthandler", "-m", *(args or self.command(name))],
-            cwd=ROOT,
-            env=self.env,
-            stdout=log,
-            stderr=subprocess.STDOUT,
+        module, *rest = args or self.command(name)
+        proc = spawn(
+            module,
+            *rest,
+            log=self.workdir / f"{name}.log",
+            append=True,
+            # PYTHONFAULTHANDLER: a SIGABRT dumps every thread's stack into the log (see one_cycle).
+            env={"OMP_NUM_THREADS": "1", "PYTHONFAULTHANDLER": "1"},
         )
-        log.close()
         self.procs.append(proc)
         return proc
 
@@ -217,18 +193,8 @@ class Stack:
         stop_processes([proc])
 
     def close(self) -> None:
-        if hasattr(self, "beats"):
-            self.beats.close()
-        for proc in reversed(self.procs):
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGCONT)
-                proc.terminate()
-        for proc in self.procs:
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        self.beats.close()
+        stop_processes(reversed(self.procs))
 
 
 # Processes started once per service under test, and heartbeat names to wait for.
@@ -247,15 +213,6 @@ FEEDER_BEAT = {"human": "capture"}  # human_motions publishes as the capture wou
 FEEDER_LIFETIME_S = {
     "human": 40.0
 }  # the scripted stand motion ends after about a minute: restart it before
-
-
-def wait_until(pred, timeout_s: float, period_s: float = 0.05) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(period_s)
-    return bool(pred())
 
 
 class RouterTraffic:
@@ -291,7 +248,7 @@ def start_and_wait(
 ) -> tuple[subprocess.Popen, object, str]:
     """Start ``service``; returns (process, router traffic or None, problem text)."""
     if service == "router":
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        endpoint = loopback_endpoint()
         proc = stack.spawn("router_under_test", ["common.router", "--listen", endpoint])
         if (
             not wait_until(lambda: listening(endpoint) or proc.poll() is not None, start_timeout_s)
@@ -417,21 +374,23 @@ def stress(
                                 stack.stop(old)
                             feeders[feeder], started[feeder] = stack.spawn(feeder), time.monotonic()
                             if not wait_until(
-                                lambda f=feeder: stack.beats.state(
-                                    FEEDER_BEAT.get(f, f), feeders[f].pid
+                                lambda f=feeder, s=stack, procs=feeders: s.beats.state(
+                                    FEEDER_BEAT.get(f, f), procs[f].pid
                                 ),
                                 start_timeout_s,
                             ):
                                 log(
-                                    f"{service}: feeder {feeder} sent no heartbeat within {start_timeout_s:.0f} s"
+                                    f"{service}: feeder {feeder} sent no heartbeat within"
+                                    f" {start_timeout_s:.0f} s"
                                 )
                     cycle = one_cycle(
                         stack, service, i % 2 == 0, stop_s, start_timeout_s, kill_after_s
                     )
                     result.cycles.append(cycle)
                     log(
-                        f"{service} {i + 1}/{cycles}{' after SIGSTOP' if cycle.stopped else ''}: "
-                        f"exit {cycle.exit_s:.3f} s, status {cycle.rc}{'; ' + cycle.problem if cycle.problem else ''}"
+                        f"{service} {i + 1}/{cycles}{' after SIGSTOP' if cycle.stopped else ''}:"
+                        f" exit {cycle.exit_s:.3f} s, status"
+                        f" {cycle.rc}{'; ' + cycle.problem if cycle.problem else ''}"
                     )
             finally:
                 stack.close()
@@ -468,7 +427,8 @@ def main() -> int:
     )
     for name, s in summary.items():
         print(
-            f"{name:<12}{s['cycles']:>7}{s['p50_s']:>9.3f}{s['max_s']:>9.3f}{s['max_after_sigstop_s'] or 0:>23.3f}"
+            f"{name:<12}{s['cycles']:>7}{s['p50_s']:>9.3f}{s['max_s']:>9.3f}"
+            f"{s['max_after_sigstop_s'] or 0:>23.3f}"
         )
     failed = {name: s["problems"] for name, s in summary.items() if s["problems"]}
     for name, problems in failed.items():

@@ -1,6 +1,7 @@
-"""SKR accuracy on forward-kinematics targets of random feasible G1 stances, with the GMR-style baseline.
+"""SKR accuracy on forward-kinematics targets of random feasible G1 stances, with the GMR-style
+baseline.
 
-Acceptance (issue #2): targets from FK of >= 1,000 random feasible configurations (both
+Acceptance: targets from FK of >= 1,000 random feasible configurations (both
 feet flat on z = 0, standing to deep crouch, random waist and arms; see
 :func:`common.kinematics.random_stance`), turned into human keypoints by the inverse leg
 scaling (:func:`services.retarget.human_from_robot_poses`: the human's legs are 1/λ_leg
@@ -15,7 +16,7 @@ baseline gets the same human keypoints, its own isotropic scaling (0.75 for ever
 and GMR's loop with its iteration cap raised to 100 for the cold start; it runs on the
 first 200 frames only to keep the run short.
 
-Run: ``.venv/bin/python benchmarks/skr_accuracy.py`` (prints a table, then one JSON line).
+Run: ``.venv/bin/python -m benchmarks.skr_accuracy`` (prints a table, then one JSON line).
 """
 
 from __future__ import annotations
@@ -26,11 +27,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
 import json  # noqa: E402
-import sys  # noqa: E402
 import time  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
@@ -45,9 +42,9 @@ N_BASELINE = 200
 SEED = 2024
 
 
-def evaluate(retargeter, stances, truths, kin) -> dict:
+def evaluate(retargeter, truths, kin) -> dict:
     pelvis, feet, tcp, tcp_deg, violations, iters, times = [], [], [], [], 0, [], []
-    for q_true, truth in zip(stances, truths, strict=True):
+    for truth in truths:
         retargeter.reset()
         t = time.perf_counter()
         r = retargeter.retarget(human_from_robot_poses(truth))
@@ -62,7 +59,7 @@ def evaluate(retargeter, stances, truths, kin) -> dict:
         violations += int(np.any(j < POS_LOWER - 1e-9) or np.any(j > POS_UPPER + 1e-9))
         iters.append(sum(r.iterations))
     out = {
-        "n": len(stances),
+        "n": len(truths),
         "limit_violations": violations,
         "iters": float(np.mean(iters)),
         "ms": float(np.median(times) * 1e3),
@@ -85,13 +82,11 @@ def main() -> None:
     stances = [random_stance(kin, rng) for _ in range(N_FRAMES)]
     truths = [kin.keypoint_poses(q, K5) for q in stances]
     heights = np.array([q[2] for q in stances])
-    skr = evaluate(SkrRetargeter(SkrConfig(max_iters=(30, 100)), kin), stances, truths, kin)
-    base = evaluate(
-        GmrRetargeter(GmrConfig(max_iter=100), kin), stances[:N_BASELINE], truths[:N_BASELINE], kin
-    )
+    skr = evaluate(SkrRetargeter(SkrConfig(max_iters=(30, 100)), kin), truths, kin)
+    base = evaluate(GmrRetargeter(GmrConfig(max_iter=100), kin), truths[:N_BASELINE], kin)
     print(
-        f"{N_FRAMES} random stances (pelvis height {heights.min():.2f}-{heights.max():.2f} m), cold start each; "
-        f"baseline on the first {N_BASELINE}"
+        f"{N_FRAMES} random stances (pelvis height {heights.min():.2f}-{heights.max():.2f} m), cold"
+        f" start each; baseline on the first {N_BASELINE}"
     )
     print(
         f"{'retargeter':<20}{'n':>6}{'pelvis mm':>11}{'feet mm':>9}{'TCP mm':>9}{'TCP deg':>9}"

@@ -7,7 +7,7 @@ clock [ns], comparable with the recorder's ``log_time``. What it catches is the
 machine's, not a program's: the vCPU not being run by the hypervisor (steal),
 interrupts, or, without SCHED_FIFO, other processes on that CPU.
 
-``python benchmarks/stall_probe.py --duration-s 30`` prints the stalls of a quiet
+``python -m benchmarks.stall_probe --duration-s 30`` prints the stalls of a quiet
 machine (the floor any timing figure here stands on) and ends with one JSON line;
 :class:`StallProbe` runs the probes beside another benchmark.
 """
@@ -80,7 +80,8 @@ class StallProbe:
                     subprocess.Popen(
                         [
                             sys.executable,
-                            __file__,
+                            "-m",
+                            "benchmarks.stall_probe",
                             "--child-cpu",
                             str(cpu),
                             "--child-out",
@@ -155,9 +156,9 @@ def main() -> None:
         time.sleep(args.duration_s)
     ms = (sp.stalls[:, 1] - sp.stalls[:, 0]) * 1e-6
     print(
-        f"{len(ms)} stalls over {args.threshold_ms} ms in {args.duration_s:.0f} s on "
-        f"{len(os.sched_getaffinity(0))} CPUs (SCHED_FIFO 99: {sp.rt}); longest {ms.max() if len(ms) else 0:.2f} ms; "
-        f"{(ms > 5).sum()} over 5 ms",
+        f"{len(ms)} stalls over {args.threshold_ms} ms in {args.duration_s:.0f} s on"
+        f" {len(os.sched_getaffinity(0))} CPUs (SCHED_FIFO 99: {sp.rt}); longest"
+        f" {ms.max() if len(ms) else 0:.2f} ms; {(ms > 5).sum()} over 5 ms",
         flush=True,
     )
     print(

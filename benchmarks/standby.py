@@ -9,11 +9,11 @@ command, and the standby's tracker cost per tick (observe while the controller d
 step while engaged). Peer figure from the same run: the first-command step of a cold
 standby (no ``observe`` before the takeover).
 
-A motion is held when the standby ran the whole hold without a fault, the pelvis never
-went below the standby's fall height and stands above 0.7 m at the end (a stop
-mid-crouch starts at ~0.57 m). Last line: JSON with ``held`` (motions held / run), ``ticks_to_standby``,
-``min_height_m``, ``max_first_step_rad``, ``observe_ms_p99``, ``step_ms_p99``, the load
-average and the same figures per motion under ``runs``.
+A motion is held when the standby ran the whole hold without a fault, the pelvis never went below
+the standby's fall height and stands above 0.7 m at the end (a stop mid-crouch starts at ~0.57 m).
+Last line: JSON with ``held`` (motions held / run), ``ticks_to_standby``, ``min_height_m``,
+``max_first_step_rad``, ``observe_ms_p99``, ``step_ms_p99``, the load average and the same figures
+per motion under ``runs``.
 """
 
 from __future__ import annotations
@@ -21,16 +21,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
-from pathlib import Path
 
 import numpy as np
 
-sys.path[:0] = [str(Path(__file__).resolve().parents[1])]
-
-from services.robot.mujoco_sim import MujocoSimRobot, SimConfig  # noqa: E402
-from services.robot.standby import Standby  # noqa: E402
-from tests.test_standby import DT_S, run_handover  # noqa: E402
+from services.robot.mujoco_sim import MujocoSimRobot, SimConfig
+from services.robot.standby import Standby
+from tests.test_standby import DT_S, run_handover
 
 #: (motion, controller stop time [s]): a stand, mid-stride, mid-turn, mid-crouch, mid-reach.
 CASES = (("stand", 4.0), ("walk", 3.0), ("turn", 3.5), ("crouch", 4.5), ("reach", 2.5))
@@ -48,7 +44,8 @@ def one(standby: Standby, name: str, stop_at_s: float, seconds: float, warm: boo
     )
     n1 = round(1.0 / DT_S)
     return {
-        # held: no fault for the whole hold, never below the standby's fall height, standing at the end
+        # held: no fault for the whole hold, never below the standby's fall height, standing at the
+        # end
         "held": h.fault is None
         and len(h.standby_cmds) == round(seconds / DT_S)
         and bool(h.height_m.min() > standby.cfg.fall_height_m and h.height_m[-1] > 0.7),
@@ -79,10 +76,11 @@ def main() -> None:
         r["cold_first_step_rad"] = one(standby, name, stop_at_s, 0.1, warm=False)["first_step_rad"]
         runs[name] = r
         print(
-            f"{name:7s} stop {stop_at_s:.1f} s: held {r['held']} ticks {r['ticks_to_standby']} "
-            f"min h {r['min_height_m']:.3f} m (1st s {r['min_height_handover_m']:.3f}) tilt {r['max_tilt_rad']:.3f} "
-            f"first step {r['first_step_rad']:.3f} rad (cold {r['cold_first_step_rad']:.3f}) "
-            f"observe p99 {r['observe_ms_p99']:.2f} ms step p99 {r['step_ms_p99']:.2f} ms",
+            f"{name:7s} stop {stop_at_s:.1f} s: held {r['held']} ticks {r['ticks_to_standby']} min"
+            f" h {r['min_height_m']:.3f} m (1st s {r['min_height_handover_m']:.3f}) tilt"
+            f" {r['max_tilt_rad']:.3f} first step {r['first_step_rad']:.3f} rad (cold"
+            f" {r['cold_first_step_rad']:.3f}) observe p99 {r['observe_ms_p99']:.2f} ms step p99"
+            f" {r['step_ms_p99']:.2f} ms",
             flush=True,
         )
     out = {

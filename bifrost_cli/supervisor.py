@@ -76,7 +76,8 @@ class RunDir:
             return f"unix://{self.path / 'status.sock'}"
         s = self.settings()
         host = s.get("STATUS_HOST", "127.0.0.1")
-        return f"http://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{s.get('STATUS_PORT', '8080')}"
+        host = "127.0.0.1" if host in ("0.0.0.0", "") else host
+        return f"http://{host}:{s.get('STATUS_PORT', '8080')}"
 
     def token(self) -> str | None:
         if os.environ.get(TOKEN_ENV):
@@ -166,8 +167,8 @@ def up(
     out = subprocess.run(cmd, env=env, cwd=root, capture_output=True, text=True, timeout=timeout_s)
     if out.returncode != 0:
         raise SupervisorError(
-            f"supervisord did not start (exit {out.returncode}): {out.stderr.strip() or out.stdout.strip()}"
-            f"; see {run.logs / 'supervisord.log'}"
+            f"supervisord did not start (exit {out.returncode}):"
+            f" {out.stderr.strip() or out.stdout.strip()}; see {run.logs / 'supervisord.log'}"
         )
     deadline = time.monotonic() + timeout_s
     while True:

@@ -142,8 +142,9 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
         return zenoh.open(zenoh_config(cfg))
     except zenoh.ZError as err:
         raise ConfigError(
-            f"cannot open a Zenoh {cfg.mode} session (connect={list(cfg.connect)}, listen={list(cfg.listen)}): "
-            f"{err}; is the router running (`python -m common.router`)?"
+            f"cannot open a Zenoh {cfg.mode} session (connect={list(cfg.connect)},"
+            f" listen={list(cfg.listen)}): {err}; is the router running (`python -m"
+            " common.router`)?"
         ) from None
 
 
@@ -397,7 +398,8 @@ class Bus:
     def heartbeat(
         self, state: str = "running", *, period_s: float = 0.5, force: bool = False, **kwargs
     ) -> bool:
-        """Publish a heartbeat if ``period_s`` [s] passed since the last; call it from the main loop.
+        """Publish a heartbeat if ``period_s`` [s] passed since the last; call it from the main
+        loop.
 
         Keyword arguments are :class:`~common.messages.Heartbeat` fields (rates_hz,
         latencies_ms, info, ...); bus decode errors are merged into ``errors``.
@@ -447,7 +449,8 @@ class Bus:
                 pass
         if stuck:
             print(
-                f"{self.service}: callbacks of {', '.join(stuck)} still running {timeout_s:.1f} s into close",
+                f"{self.service}: callbacks of {', '.join(stuck)} still running {timeout_s:.1f} s"
+                " into close",
                 file=sys.stderr,
                 flush=True,
             )

@@ -123,7 +123,8 @@ class Message:
             bad &= mask
         if np.any(bad):
             raise QuaternionError(
-                f"{self.SCHEMA}.{name} has non-unit quaternions (norms {np.round(norms[bad], 4).tolist()})"
+                f"{self.SCHEMA}.{name} has non-unit quaternions (norms"
+                f" {np.round(norms[bad], 4).tolist()})"
             )
 
     def quat_mask(self, name: str) -> np.ndarray | None:
@@ -154,7 +155,7 @@ def _check_shape(
     expected = tuple(dims.get(d, -1) if isinstance(d, str) else d for d in spec.shape)
     ok = arr.ndim == len(spec.shape)
     if ok:
-        for d, want, got in zip(spec.shape, expected, arr.shape):
+        for d, want, got in zip(spec.shape, expected, arr.shape, strict=True):
             if isinstance(d, str) and want == -1:
                 dims[d] = got  # first use binds a named dimension
             elif want != got:

@@ -14,10 +14,10 @@ from pathlib import Path
 import pytest
 import tyro
 
+from benchmarks.harness import free_port
 from bifrost_cli.cli import fetch_status
 from bifrost_cli.profiles import PROFILES, PROGRAMS, Profile, program_argv, render_supervisor
 from bifrost_cli.supervisor import RunDir, down, up
-from tests.conftest import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -68,7 +68,8 @@ def test_program_args_map_onto_config_dataclass(name):
         and importlib.util.find_spec(program.module + ".__main__") is None
     ):
         pytest.skip(
-            f"{program.module}.__main__ does not exist yet (`python -m {program.module}` cannot run)"
+            f"{program.module}.__main__ does not exist yet (`python -m {program.module}` cannot"
+            " run)"
         )
 
 
@@ -104,7 +105,7 @@ def test_cli_help():
 
 
 def test_up_status_restart_down(tmp_path):
-    """Router + status under supervisord: status sees the router via supervisor; kill -9 restarts."""
+    """Router + status under supervisord: status sees the router through supervisor; restarts."""
     profile = Profile("ops-test", "router and status only", ("router", "status"))
     bus_port, http_port = free_port(), free_port()
     run = up(

@@ -86,7 +86,8 @@ class _Terms:
     def base_lin_vel(self, s: RobotState, r: ReferenceTarget) -> np.ndarray:
         if s.base_lin_vel is None:
             raise ConfigError(
-                "observation 'base_lin_vel' needs a base velocity estimate; this robot state has none"
+                "observation 'base_lin_vel' needs a base velocity estimate; this robot state has"
+                " none"
             )
         return mat_from_quat(s.imu_quat).T @ s.base_lin_vel
 
@@ -167,7 +168,8 @@ class MjlabOnnxTracker(Tracker):
                 f"unknown {unknown}, got {len(names)} names; valid joints: {', '.join(JOINT_NAMES)}"
             )
         if tuple(names) != JOINT_NAMES and not allow_reorder:
-            i = next(k for k, (a, b) in enumerate(zip(names, JOINT_NAMES)) if a != b)
+            # the first difference (the lengths may differ too)
+            i = next(k for k, (a, b) in enumerate(zip(names, JOINT_NAMES, strict=False)) if a != b)
             raise ConfigError(
                 f"{policy_path}: joint {i} is {names[i]!r} where the Unitree SDK order has "
                 f"{JOINT_NAMES[i]!r}; export in SDK order or pass allow_reorder=True to permute"
@@ -189,7 +191,8 @@ class MjlabOnnxTracker(Tracker):
         bad = [t for t in self.observation_names if t not in KNOWN_TERMS]
         if bad:
             raise ConfigError(
-                f"{policy_path}: unknown observation terms {bad}; known terms: {', '.join(KNOWN_TERMS)}"
+                f"{policy_path}: unknown observation terms {bad}; known terms:"
+                f" {', '.join(KNOWN_TERMS)}"
             )
         self._terms: list[Callable[[RobotState, ReferenceTarget], np.ndarray]] = [
             getattr(terms, t) for t in self.observation_names

@@ -37,7 +37,8 @@ Q_LOW_DIM = 15
 
 
 def cosine_alphas_cumprod(steps: int, max_beta: float = 0.999) -> torch.Tensor:
-    """Cumulative alphas of the squared-cosine schedule (Nichol & Dhariwal; diffusers' squaredcos_cap_v2)."""
+    """Cumulative alphas of the squared-cosine schedule (Nichol & Dhariwal; diffusers'
+    squaredcos_cap_v2)."""
 
     def f(t: float) -> float:
         return math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
@@ -209,12 +210,12 @@ class EMA(Generic[ModelT]):
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
         d = self.decay()
-        for e, p in zip(self.model.parameters(), model.parameters()):
+        for e, p in zip(self.model.parameters(), model.parameters(), strict=True):
             if p.requires_grad:
                 e.mul_(d).add_(p.detach(), alpha=1.0 - d)
             else:
                 e.copy_(p.detach())
-        for e, b in zip(self.model.buffers(), model.buffers()):
+        for e, b in zip(self.model.buffers(), model.buffers(), strict=True):
             e.copy_(b)
         self.step += 1
 

@@ -459,7 +459,8 @@ class Recorder:
 
 
 def run(cfg: RecorderConfig, stop: threading.Event | None = None) -> dict:
-    """Run the recorder until ``stop`` is set, SIGINT/SIGTERM, or ``cfg.duration_s``; returns its status."""
+    """Run the recorder until ``stop`` is set, SIGINT/SIGTERM, or ``cfg.duration_s``; returns its
+    status."""
     stop = stop_on_signals(stop)
     t_end = None if cfg.duration_s is None else time.monotonic() + cfg.duration_s
     # Receive stamps are taken in Zenoh's callback thread, which waits for the GIL while the
@@ -471,8 +472,8 @@ def run(cfg: RecorderConfig, stop: threading.Event | None = None) -> dict:
         for path in rec.recovered:
             print(f"recorder: recovered {path}", flush=True)
         print(
-            f"recorder: listening on {rec._prefix}** ; control at {recorder_control_key(cfg.bus.robot_id)}; "
-            f"files in {rec.out_dir}",
+            f"recorder: listening on {rec._prefix}** ; control at"
+            f" {recorder_control_key(cfg.bus.robot_id)}; files in {rec.out_dir}",
             flush=True,
         )
         while not stop.is_set() and (t_end is None or time.monotonic() < t_end):

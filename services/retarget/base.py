@@ -102,8 +102,8 @@ def validate_keypoints(
     pos, quat = np.asarray(frame.pos_m), np.asarray(frame.quat)
     if pos.shape != (k, 3) or quat.shape != (k, 4):
         raise MissingKeypointError(
-            f"layout K{k} needs positions ({k}, 3) and quaternions ({k}, 4), got {pos.shape} and {quat.shape}; "
-            f"order: {', '.join(kp.value for kp in keypoints)}"
+            f"layout K{k} needs positions ({k}, 3) and quaternions ({k}, 4), got {pos.shape} and"
+            f" {quat.shape}; order: {', '.join(kp.value for kp in keypoints)}"
         )
     if frame.valid is not None:
         valid = np.asarray(frame.valid, dtype=bool).reshape(-1)
@@ -136,7 +136,8 @@ class Retargeter(ABC):
 
     @abstractmethod
     def reset(self, q: np.ndarray | None = None) -> None:
-        """Start a new demonstration: forget the alignment, warm-start from ``q`` (36-D) or a nominal pose."""
+        """Start a new demonstration: forget the alignment, warm-start from ``q`` (36-D) or a
+        nominal pose."""
 
     @abstractmethod
     def retarget(self, frame: KeypointFrame) -> RetargetResult:

@@ -1,4 +1,5 @@
-"""Temporal resampling of 36-D references onto the controller's 50 Hz grid (paper: "temporally resampled").
+"""Temporal resampling of 36-D references onto the controller's 50 Hz grid (paper: "temporally
+resampled").
 
 References arrive at the keypoint rate (≤ 90 Hz, jittery); the controller samples them on
 its own grid. Root position and joints are interpolated linearly, the root quaternion
@@ -129,7 +130,8 @@ class ReferenceResampler:
         if self._n and stamp_ns <= self._stamps[self._n - 1]:
             kind = "duplicate" if stamp_ns == self._stamps[self._n - 1] else "out-of-order"
             raise StampOrderError(
-                f"{kind} reference stamp {stamp_ns} ns, newest is {int(self._stamps[self._n - 1])} ns"
+                f"{kind} reference stamp {stamp_ns} ns, newest is"
+                f" {int(self._stamps[self._n - 1])} ns"
             )
         if self._n == self.capacity:
             self._stamps[:-1] = self._stamps[1:]

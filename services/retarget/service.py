@@ -93,9 +93,9 @@ def _residual_error(result: RetargetResult, consequence: str) -> ResidualError:
     """The ResidualError of a solve beyond the acceptance bounds, naming its worst keypoint."""
     worst = int(np.argmax(result.pos_residual_m))
     return ResidualError(
-        f"IK residuals beyond the acceptance bounds (max {1e3 * result.pos_residual_m[worst]:.1f} mm at "
-        f"{result.keypoints[worst].value}, {np.degrees(float(np.max(result.rot_residual_rad))):.1f} deg); "
-        f"{consequence}"
+        f"IK residuals beyond the acceptance bounds (max {1e3 * result.pos_residual_m[worst]:.1f}"
+        f" mm at {result.keypoints[worst].value},"
+        f" {np.degrees(float(np.max(result.rot_residual_rad))):.1f} deg); {consequence}"
     )
 
 
@@ -259,7 +259,8 @@ class RetargetService:
             self._flag(err, f"keypoints seq {msg.seq}")
 
     def _new_chunk(self, chunk: ActionChunk) -> None:
-        """Deployment: execute ``chunk`` from now on, its pelvis frame at the last accepted pelvis target."""
+        """Deployment: execute ``chunk`` from now on, its pelvis frame at the last accepted pelvis
+        target."""
         self._chunk, self._next_step = chunk, 0
         if self._good is None:
             self._anchor = transform(chunk.pelvis_pos_m, mat_from_quat(chunk.pelvis_quat))
@@ -408,11 +409,16 @@ class RetargetService:
 
 
 def run(cfg: RetargetConfig, stop: threading.Event | None = None) -> None:
-    """Run the service until ``stop`` is set (or SIGTERM/SIGINT in the main thread)."""
+    """Run the service until ``stop`` is set (or SIGTERM/SIGINT in the main thread).
+
+    Collection mode: each keypoint frame is decoded, gated, solved and published in
+    Zenoh's callback thread as it arrives; this thread only sends the heartbeats.
+    Deployment mode: chunks are decoded in Zenoh's thread and their steps solved in this
+    one as they fall due. Either way two threads share the GIL; a 0.5 ms switch interval
+    (Python's default is 5 ms) bounds how long the solving one waits for the other.
+    """
     stop = stop_on_signals(stop)
     set_rt_priority(cfg.rt_priority, "retarget")  # before Zenoh starts its threads: they inherit it
-    # Frames are decoded in Zenoh's callback thread and solved in this one: a 0.5 ms GIL
-    # switch interval (Python's default is 5 ms) bounds how long either waits for the other.
     sys.setswitchinterval(0.0005)
     with Bus(cfg.bus, cfg.service_name) as bus:
         service = RetargetService(cfg, bus)

@@ -30,8 +30,8 @@ One frame of human keypoints (K5 or K7, eq. keypoint_layout) becomes a 36-D G1 r
    joint limits, warm-started from q_{t−1}, solved by damped Gauss–Newton steps whose
    box-constrained normal equations are solved with LAPACK ``dposv`` and an active set on
    the violated bounds. Two stages: 1) foot support (foot position and orientation) and
-   pelvis orientation; 2) pelvis position, TCP positions (+ TCP orientation, weighted lower,
-   since issue #2 also asks TCP orientation), knees in K7, with the stage-1 tasks kept.
+   pelvis orientation; 2) pelvis position, TCP positions and orientations (orientation
+   weighted lower), knees in K7, with the stage-1 tasks kept.
    Iterations are capped per stage; every solve reports residuals and convergence.
 
 Deployment (eq. rel_decode): the policy's relative keypoints are decoded against the
@@ -86,7 +86,8 @@ _HEIGHT_MODES = ("floor", "initial", "none")
 
 
 def _quat_tensor() -> np.ndarray:
-    """T (16, 9) with R(q).ravel() = (q qᵀ).ravel() @ T / |q|² for q = (w, x, y, z) (homogeneous form)."""
+    """T (16, 9) with R(q).ravel() = (q qᵀ).ravel() @ T / |q|² for q = (w, x, y, z) (homogeneous
+    form)."""
     t = np.zeros((4, 4, 3, 3))
     w, x, y, z = range(4)
     for (a, b), (i, j), c in (
@@ -356,7 +357,8 @@ class SkrRetargeter(Retargeter):
             for w, n in ((cfg.stage1, cfg.max_iters[0]), (cfg.stage2, cfg.max_iters[1]))
         )
         self._lam = cfg.reg_weight
-        # Constant part of the normal matrix: λ_q + damping on every DoF, + posture on the upper body.
+        # Constant part of the normal matrix: λ_q + damping on every DoF, + posture on the upper
+        # body.
         diag = np.full(NV, cfg.reg_weight + cfg.damping)
         posture = np.zeros(NV)
         posture[18:21] = cfg.posture_weight[0]
@@ -384,7 +386,8 @@ class SkrRetargeter(Retargeter):
 
     # ------------------------------------------------------------------ state
     def reset(self, q: np.ndarray | None = None) -> None:
-        """Start a new demonstration: re-arm the alignment, warm-start from ``q`` or the nominal pose."""
+        """Start a new demonstration: re-arm the alignment, warm-start from ``q`` or the nominal
+        pose."""
         q = self._nominal if q is None else np.asarray(q, dtype=float)
         q_pin = self.kin.to_pin(q)
         if not np.all(np.isfinite(q_pin)):
@@ -466,7 +469,8 @@ class SkrRetargeter(Retargeter):
         if far.any():
             names = [kp.value for kp, f in zip(self.keypoints, far, strict=True) if f]
             raise UnreachableKeypointError(
-                f"targets farther than max_reach_m={self.cfg.max_reach_m} m from the pelvis: {', '.join(names)}"
+                f"targets farther than max_reach_m={self.cfg.max_reach_m} m from the pelvis:"
+                f" {', '.join(names)}"
             )
 
     def retarget(self, frame: KeypointFrame) -> RetargetResult:
