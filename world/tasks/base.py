@@ -10,14 +10,14 @@ poses, velocities and contacts.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import ClassVar, TypeVar
 
 import mujoco
 import numpy as np
 
 from common.errors import ConfigError
-from common.registry import Registry
 from world.fixtures import Table, add_floor, add_lights, add_table
 from world.objects import Container, ObjectSpec, add_container, add_object
 
@@ -202,14 +202,33 @@ def _load_builtin() -> None:
     import world.tasks.under_table  # noqa: F401
 
 
-_TASKS: Registry[Task] = Registry(("task", "tasks"), _load_builtin)
-register_task = _TASKS.register
+T = TypeVar("T", bound="Task")
+_TASKS: dict[str, type[Task]] = {}  # name → task class; tasks are chosen by name (``--task``)
+
+
+def register_task(name: str) -> Callable[[type[T]], type[T]]:
+    """Class decorator: ``make_task(name)`` builds this task; sets ``cls.name``."""
+
+    def deco(cls: type[T]) -> type[T]:
+        _TASKS[name] = cls
+        cls.name = name
+        return cls
+
+    return deco
 
 
 def make_task(name: str) -> Task:
     """The task registered as ``name``; ConfigError lists the valid names."""
-    return _TASKS.make(name)
+    _load_builtin()
+    try:
+        return _TASKS[name]()
+    except KeyError:
+        raise ConfigError(
+            f"unknown task {name!r}; available tasks: {', '.join(available_tasks())}"
+        ) from None
 
 
 def available_tasks() -> tuple[str, ...]:
-    return _TASKS.available()
+    """The registered tasks' names, sorted."""
+    _load_builtin()
+    return tuple(sorted(_TASKS))
