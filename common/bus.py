@@ -395,6 +395,11 @@ class Bus:
         self._closeables.append(sub)
         return sub
 
+    def heartbeat_due(self, period_s: float = 0.5) -> bool:
+        """Whether :meth:`heartbeat` with this ``period_s`` [s] would publish now; a fast loop
+        builds its heartbeat fields only then."""
+        return time.monotonic() - self._last_beat >= period_s
+
     def heartbeat(
         self, state: str = "running", *, period_s: float = 0.5, force: bool = False, **kwargs
     ) -> bool:

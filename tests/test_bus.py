@@ -120,8 +120,10 @@ def test_liveliness_and_heartbeat(bus_config):
         beats = w.subscriber(HEARTBEAT, service="svc")
         svc = Bus(bus_config, "svc")
         time.sleep(0.3)
+        assert svc.heartbeat_due()  # none sent yet
         assert svc.heartbeat("running", rates_hz={"x": 1.0}, force=True)
-        assert not svc.heartbeat("running")  # rate-limited by period_s
+        assert not svc.heartbeat_due() and not svc.heartbeat("running")  # rate-limited
+        assert svc.heartbeat_due(period_s=0.0)
         settle(beats, 1)
         beat = beats.drain()[0]
         assert beat.service == "svc" and beat.state == "running" and beat.pid > 0

@@ -124,25 +124,27 @@ def run(cfg: CaptureConfig, stop: threading.Event | None = None) -> dict[str, in
                         if pub is None:
                             pub = pubs[key] = bus.publisher(em.topic, **em.fields)
                         pub.put(em.msg)
-                states = {s.name: s.state for s in sources}
-                errors: dict[str, int] = {}
-                info: dict = {"overruns": ticker.late}
-                for s in sources:
-                    for k, v in s.errors.items():
-                        errors[k] = errors.get(k, 0) + v
-                    info.update({f"{s.name}.{k}": v for k, v in s.info().items()})
-                    info[f"{s.name}.state"] = s.state
-                bus.heartbeat(
-                    "running"
-                    if all(v == "running" for v in states.values())
-                    else next(v for v in states.values() if v != "running"),
-                    rates_hz={
-                        p.key.rsplit("/capture/", 1)[-1]: p.rate.rate_hz() for p in pubs.values()
-                    },
-                    errors=errors,
-                    info=info,
-                    last_error=next((s.last_error for s in sources if s.last_error), ""),
-                )
+                if bus.heartbeat_due():  # the sources' figures only when a beat goes out
+                    states = {s.name: s.state for s in sources}
+                    errors: dict[str, int] = {}
+                    info: dict = {"overruns": ticker.late}
+                    for s in sources:
+                        for k, v in s.errors.items():
+                            errors[k] = errors.get(k, 0) + v
+                        info.update({f"{s.name}.{k}": v for k, v in s.info().items()})
+                        info[f"{s.name}.state"] = s.state
+                    bus.heartbeat(
+                        "running"
+                        if all(v == "running" for v in states.values())
+                        else next(v for v in states.values() if v != "running"),
+                        rates_hz={
+                            p.key.rsplit("/capture/", 1)[-1]: p.rate.rate_hz()
+                            for p in pubs.values()
+                        },
+                        errors=errors,
+                        info=info,
+                        last_error=next((s.last_error for s in sources if s.last_error), ""),
+                    )
                 ticker.wait(stop)
         finally:
             for s in sources:

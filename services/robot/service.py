@@ -277,7 +277,6 @@ def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
         pub = bus.publisher(ROBOT_STATE)
         t_end = None if cfg.duration_s is None else time.perf_counter() + cfg.duration_s
         ticker = Ticker(1.0 / cfg.state_rate_hz, max_lag_s=0.5, spin_s=0.0)
-        lat_p99 = 0.0
         while not stop.is_set() and (t_end is None or time.perf_counter() < t_end):
             try:
                 state = robot.read_state()
@@ -286,16 +285,15 @@ def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
                 states += 1
             except StaleError as err:  # a Unitree LowState gap: nothing to publish, nothing sent
                 bus.errors.add(err, "robot state")
-            fields = bridge.heartbeat_fields()
-            fields["info"].update(robot.info())
-            if states % 100 == 1:
-                lat_p99 = _p99(bridge.latency_ms)
-            bus.heartbeat(
-                "running",
-                rates_hz={"state": pub.rate.rate_hz(), "command": bridge.rate.rate_hz()},
-                latencies_ms={"command_p99": lat_p99},
-                **fields,
-            )
+            if bus.heartbeat_due():  # the fields take the bridge's lock: not at every state
+                fields = bridge.heartbeat_fields()
+                fields["info"].update(robot.info())
+                bus.heartbeat(
+                    "running",
+                    rates_hz={"state": pub.rate.rate_hz(), "command": bridge.rate.rate_hz()},
+                    latencies_ms={"command_p99": _p99(bridge.latency_ms)},
+                    **fields,
+                )
             ticker.wait(stop)
         fields = bridge.heartbeat_fields()
         result = {"states": states, **fields["info"], **fields["errors"]}
