@@ -1,4 +1,4 @@
-"""Acceptance 1 of issue 10: the robot bridge's guard against a second command publisher.
+"""The robot bridge's guard against a second command publisher.
 
 Router, simulated G1 bridge (realtime), TWIST2 controller and a synthetic standing
 reference (50 Hz) run in this process on loopback. Once the controller is active:
@@ -29,10 +29,9 @@ line: one JSON object.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
-import socket
-import sys
 import tempfile
 import threading
 import time
@@ -40,24 +39,21 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from common.bus import Bus, BusConfig, open_session  # noqa: E402
-from common.g1 import POS_LOWER, POS_UPPER  # noqa: E402
-from common.messages import JointCommand, SafetyCommand, encode, now_ns  # noqa: E402
-from common.topics import HEARTBEAT, JOINT_COMMAND, ROBOT_STATE, SAFETY  # noqa: E402
-from services.controller import (  # noqa: E402
-    ControllerConfig,
-    SafetyConfig,
-    synthetic,  # noqa: E402
-)
-from services.controller.service import run as run_controller  # noqa: E402
-from services.robot.mujoco_sim import SimConfig  # noqa: E402
-from services.robot.service import RobotServiceConfig  # noqa: E402
-from services.robot.service import run as run_robot  # noqa: E402
+from benchmarks.harness import router
+from common.bus import Bus, BusConfig
+from common.g1 import POS_LOWER, POS_UPPER
+from common.messages import JointCommand, SafetyCommand, encode, now_ns
+from common.topics import HEARTBEAT, JOINT_COMMAND, ROBOT_STATE, SAFETY
+from services.capture import synthetic
+from services.controller import ControllerConfig, SafetyConfig
+from services.controller.service import run as run_controller
+from services.robot.mujoco_sim import SimConfig
+from services.robot.service import RobotServiceConfig
+from services.robot.service import run as run_robot
 
 KINDS = ("stale", "future", "foreign", "sequence", "limit", "gains", "step")
-RECOVER_S = 3.0  # after each phase: the guard's contest_s (1 s) and the 2 s window of the applied-rate meter
+# after each phase: the guard's contest_s (1 s) and the 2 s window of the applied-rate meter
+RECOVER_S = 3.0
 
 
 class Rig:
@@ -70,12 +66,9 @@ class Rig:
     """
 
     def __init__(self, tmp: Path, motion: str = "stand", endpoint: str | None = None):
-        self.router = None
+        self._router = contextlib.ExitStack()
         if endpoint is None:
-            with socket.socket() as sock:  # a free loopback port
-                sock.bind(("127.0.0.1", 0))
-                endpoint = f"tcp/127.0.0.1:{sock.getsockname()[1]}"
-            self.router = open_session(BusConfig(mode="router", listen=(endpoint,), connect=()))
+            endpoint = self._router.enter_context(router())
         self.bus_cfg = BusConfig(robot_id="bench", connect=(endpoint,))
         self.log = tmp / "ticks.jsonl"
         self.stop = threading.Event()
@@ -83,7 +76,7 @@ class Rig:
         ccfg = ControllerConfig(
             bus=self.bus_cfg, log_path=str(self.log), safety=SafetyConfig(ramp_s=0.5)
         )
-        rcfg = RobotServiceConfig(bus=self.bus_cfg, sim=SimConfig(mode="realtime", table=False))
+        rcfg = RobotServiceConfig(bus=self.bus_cfg, robot=SimConfig(mode="realtime", table=False))
         self.lock = threading.Lock()
         self.beats: dict[str, dict] = {}
         self.live: JointCommand | None = None
@@ -219,8 +212,7 @@ class Rig:
         finally:
             for t in self.threads:
                 t.join(20)
-            if self.router is not None:
-                self.router.close()
+            self._router.close()
 
     def ticks(self) -> list[dict]:
         return [json.loads(line) for line in self.log.read_text().splitlines()]
@@ -251,7 +243,7 @@ def modes(ticks: list[dict], t0: float, t1: float) -> dict:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     p.add_argument("--clean-s", type=float, default=5.0)
     p.add_argument("--phase-s", type=float, default=3.0)
     p.add_argument("--rate-hz", type=float, default=10.0)
@@ -305,7 +297,7 @@ def main() -> None:
                 }
             t_bad_end = time.perf_counter()
             latencies = []
-            for i in range(a.estops):
+            for _ in range(a.estops):
                 before = rig.beat("robot")["info"].get("estops", 0)
                 rig.estop_pulse()
                 deadline = time.perf_counter() + 3.0
@@ -323,17 +315,19 @@ def main() -> None:
         ticks = rig.ticks()
     robot = rig.out.get("robot", {})
     print(
-        f"live controller alone ({a.clean_s:.0f} s, {a.motion}): max |dq_des| between consecutive active commands "
-        f"{steps.max():.4f} rad (p99 {np.percentile(steps, 99):.4f}, n={steps.size}); guard "
-        f"{phases['clean']['guard']}; applied {phases['clean']['command_hz']:.1f} Hz; modes "
-        f"{modes(ticks, t0, t1)}; lowest pelvis {rig.min_z(t0, t1):.3f} m"
+        f"live controller alone ({a.clean_s:.0f} s, {a.motion}): max |dq_des| between consecutive"
+        f" active commands {steps.max():.4f} rad (p99 {np.percentile(steps, 99):.4f},"
+        f" n={steps.size}); guard {phases['clean']['guard']}; applied"
+        f" {phases['clean']['command_hz']:.1f} Hz; modes {modes(ticks, t0, t1)}; lowest pelvis"
+        f" {rig.min_z(t0, t1):.3f} m"
     )
     for kind in KINDS:
         ph = phases[kind]
         print(
-            f"{kind:9s} sent {ph['sent']:3d}  guard {ph['guard']}  applied {ph['command_hz']:.1f} Hz  "
-            f"modes {modes(ticks, *ph['t'])}  lowest pelvis {rig.min_z(ph['t'][0], ph['t_after'][1]):.3f} m  "
-            f"live controller applied again {RECOVER_S:.1f} s after: {ph['recovered']}"
+            f"{kind:9s} sent {ph['sent']:3d}  guard {ph['guard']}  applied {ph['command_hz']:.1f}"
+            f" Hz  modes {modes(ticks, *ph['t'])}  lowest pelvis"
+            f" {rig.min_z(ph['t'][0], ph['t_after'][1]):.3f} m  live controller applied again"
+            f" {RECOVER_S:.1f} s after: {ph['recovered']}"
         )
     lat = np.array(latencies)
     print(

@@ -18,16 +18,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parents[1])]
-
-from controller_tracking import Stack  # noqa: E402
+from benchmarks.controller_tracking import Stack
 
 
 def steal_s() -> float:
@@ -83,9 +80,9 @@ def bus_run(seconds: float, rt: bool) -> dict:
 
 
 def lockstep_peer(seconds: float = 5.0) -> dict:
+    from services.capture.synthetic import motion
     from services.controller import ControllerConfig
     from services.controller.loop import run_lockstep
-    from services.controller.synthetic import motion
     from services.robot.mujoco_sim import MujocoSimRobot
 
     mo = motion("walk", loop=True)
@@ -103,7 +100,7 @@ def lockstep_peer(seconds: float = 5.0) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument(
         "--rt",

@@ -1,8 +1,8 @@
-"""Acceptance 5 of issue #10: keypoint glitches and clock skew on the live bus stack.
+"""Keypoint glitches and clock skew on the live bus stack.
 
 Router, simulated G1 (realtime), TWIST2 controller and the retarget service (SKR,
 collection mode) run as processes on loopback (``benchmarks/controller_tracking.Stack``),
-fed by the scripted standing human at 90 Hz (``services.controller.human_motions --motion
+fed by the scripted standing human at 90 Hz (``services.capture.human_motions --motion
 stand``). Once the controller is active, a *second publisher* on the keypoint key (a
 thread of this script, its own Zenoh session) adds bad frames for ``--bad-s`` seconds:
 
@@ -15,7 +15,7 @@ counted by the retarget service under their error class, what reached the contro
 (its rejected references by class), the controller's tick lateness and overruns (to
 tell CPU starvation from logic), and the load average.
 
-    .venv/bin/python benchmarks/glitch_skew.py [--cases glitch skew] [--bad-s 30] [--no-rt]
+    .venv/bin/python -m benchmarks.glitch_skew [--cases glitch skew] [--bad-s 30] [--no-rt]
 
 Last line: one JSON object with all figures.
 """
@@ -23,24 +23,21 @@ Last line: one JSON object with all figures.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from benchmarks.controller_tracking import Stack  # noqa: E402
-from common.bus import Bus, BusConfig  # noqa: E402
-from common.messages import KeypointFrame, now_ns  # noqa: E402
-from common.realtime import Ticker  # noqa: E402
-from common.topics import HEARTBEAT, KEYPOINTS  # noqa: E402
-from services.controller.human_motions import HumanMotion  # noqa: E402
+from benchmarks.controller_tracking import Stack
+from common.bus import Bus, BusConfig
+from common.messages import KeypointFrame, now_ns
+from common.realtime import Ticker
+from common.topics import HEARTBEAT, KEYPOINTS
+from services.capture.human_motions import HumanMotion
 
 HOUR_NS = 3600 * 10**9
 CASES = {  # name: (rate of bad frames [Hz], the error class that must count them)
@@ -63,7 +60,7 @@ def bad_frame(case: str, pose) -> KeypointFrame:
 
 
 def publish_bad(case: str, bus_cfg: BusConfig, duration_s: float) -> int:
-    """Publish the case's bad frames at its rate for ``duration_s`` [s]; returns how many were sent."""
+    """Publish the case's bad frames at its rate for ``duration_s`` [s]; returns the count sent."""
     rate_hz, _ = CASES[case]
     pose = HumanMotion("stand").pose_at(0.0)  # the stand holds one pose: the good stream's
     sent = 0
@@ -120,7 +117,7 @@ def run_case(case: str, workdir: Path, bad_s: float, rt: bool) -> dict:
         "min_pelvis_height_m": round(float(z.min()), 3) if z.size else None,
         "active_share": round(sum(t["mode"] == "active" for t in window) / max(len(window), 1), 3),
         "holds": sum(
-            1 for a, b in zip(window, window[1:]) if a["mode"] != "hold" and b["mode"] == "hold"
+            1 for a, b in itertools.pairwise(window) if a["mode"] != "hold" and b["mode"] == "hold"
         ),
         "reference_stale_ticks": sum("reference_stale" in t["faults"] for t in window),
         "bad_sent": sent,
@@ -141,7 +138,7 @@ def run_case(case: str, workdir: Path, bad_s: float, rt: bool) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     ap.add_argument("--cases", nargs="*", default=list(CASES), choices=list(CASES))
     ap.add_argument("--bad-s", type=float, default=30.0, help="how long the bad frames flow [s]")
     ap.add_argument("--no-rt", action="store_true", help="every process at normal priority")

@@ -15,7 +15,7 @@ On one task instance (``--task``, ``--seed``) of the robot simulator with its gr
 Targets: ≤ 5 ms per 224×224 frame, lockstep factor ≥ 2. Print the load with the figures:
 the machine is shared.
 
-    MUJOCO_GL=egl .venv/bin/python benchmarks/task_sim_speed.py [--task pick_place] [--seed 0]
+    .venv/bin/python -m benchmarks.task_sim_speed [--task pick_place] [--seed 0]
 
 Last line: one JSON object with ``render_ms``, ``render_ms_p99``, ``lockstep_rtf`` and the
 rest of the figures.
@@ -26,12 +26,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is first imported
 
 import numpy as np  # noqa: E402
 

@@ -18,6 +18,7 @@ import time
 import xmlrpc.client
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 from bifrost_cli.profiles import PROGRAMS, Profile, get_profile, render_supervisor
 from common.errors import BifrostError, ConfigError
@@ -75,7 +76,8 @@ class RunDir:
             return f"unix://{self.path / 'status.sock'}"
         s = self.settings()
         host = s.get("STATUS_HOST", "127.0.0.1")
-        return f"http://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{s.get('STATUS_PORT', '8080')}"
+        host = "127.0.0.1" if host in ("0.0.0.0", "") else host
+        return f"http://{host}:{s.get('STATUS_PORT', '8080')}"
 
     def token(self) -> str | None:
         if os.environ.get(TOKEN_ENV):
@@ -100,11 +102,12 @@ class RunDir:
         from supervisor.xmlrpc import SupervisorTransport
 
         transport = SupervisorTransport(None, None, f"unix://{self.sock}")
-        transport.timeout = timeout_s
+        # NB: SupervisorTransport never reads a timeout attribute (supervisor 4.3.0).
+        transport.timeout = timeout_s  # pyright: ignore[reportAttributeAccessIssue]
         return xmlrpc.client.ServerProxy("http://127.0.0.1", transport=transport)
 
     def processes(self) -> list[dict]:
-        return self.rpc().supervisor.getAllProcessInfo()
+        return cast(list[dict], self.rpc().supervisor.getAllProcessInfo())  # XML-RPC: untyped
 
 
 def up(
@@ -164,13 +167,14 @@ def up(
     out = subprocess.run(cmd, env=env, cwd=root, capture_output=True, text=True, timeout=timeout_s)
     if out.returncode != 0:
         raise SupervisorError(
-            f"supervisord did not start (exit {out.returncode}): {out.stderr.strip() or out.stdout.strip()}"
-            f"; see {run.logs / 'supervisord.log'}"
+            f"supervisord did not start (exit {out.returncode}):"
+            f" {out.stderr.strip() or out.stdout.strip()}; see {run.logs / 'supervisord.log'}"
         )
     deadline = time.monotonic() + timeout_s
     while True:
         try:
-            if run.rpc().supervisor.getState()["statename"] == "RUNNING":
+            state = cast(dict, run.rpc().supervisor.getState())  # XML-RPC: untyped
+            if state["statename"] == "RUNNING":
                 return run
         except (OSError, xmlrpc.client.Error):
             pass

@@ -106,7 +106,8 @@ def _next_signal(reader: socket.socket) -> int:
 
 
 def join_threads(timeout_s: float) -> list[str]:
-    """Join every other non-daemon thread within ``timeout_s`` [s] in all; the names of those still alive."""
+    """Join every other non-daemon thread within ``timeout_s`` [s] in all; the names of those still
+    alive."""
     deadline = time.monotonic() + timeout_s
     for thread in threading.enumerate():
         if thread is not threading.current_thread() and not thread.daemon:
@@ -147,8 +148,8 @@ def bounded_exit(join_timeout_s: float = 1.0) -> Iterator[None]:
     stuck = join_threads(join_timeout_s)
     if stuck:
         print(
-            f"{os.path.basename(sys.argv[0])}: threads {', '.join(stuck)} still running {join_timeout_s:.1f} s "
-            f"after the service stopped; exiting with {code}",
+            f"{os.path.basename(sys.argv[0])}: threads {', '.join(stuck)} still running"
+            f" {join_timeout_s:.1f} s after the service stopped; exiting with {code}",
             file=sys.stderr,
             flush=True,
         )

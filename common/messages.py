@@ -124,7 +124,8 @@ class Message:
             bad &= mask
         if np.any(bad):
             raise QuaternionError(
-                f"{self.SCHEMA}.{name} has non-unit quaternions (norms {np.round(norms[bad], 4).tolist()})"
+                f"{self.SCHEMA}.{name} has non-unit quaternions (norms"
+                f" {np.round(norms[bad], 4).tolist()})"
             )
 
     def quat_mask(self, name: str) -> np.ndarray | None:
@@ -155,8 +156,8 @@ def _check_shape(
     expected = tuple(dims.get(d, -1) if isinstance(d, str) else d for d in spec.shape)
     ok = arr.ndim == len(spec.shape)
     if ok:
-        for d, want, got in zip(spec.shape, expected, arr.shape):
-            if want == -1:
+        for d, want, got in zip(spec.shape, expected, arr.shape, strict=True):
+            if isinstance(d, str) and want == -1:
                 dims[d] = got  # first use binds a named dimension
             elif want != got:
                 ok = False
@@ -185,6 +186,19 @@ class KeypointFrame(Message):
     pos_m: np.ndarray
     quat: np.ndarray
     valid: np.ndarray
+
+    @classmethod
+    def from_poses(cls, poses: np.ndarray, stamp_ns: int = 0) -> KeypointFrame:
+        """A frame of valid keypoints from (K, 4, 4) homogeneous poses [m]."""
+        from common.geometry import quat_from_mat
+
+        poses = np.asarray(poses, dtype=float)
+        return cls(
+            stamp_ns=stamp_ns,
+            pos_m=poses[:, :3, 3],
+            quat=quat_from_mat(poses[:, :3, :3]),
+            valid=np.ones(len(poses), bool),
+        )
 
     def quat_mask(self, name: str) -> np.ndarray | None:
         return np.asarray(self.valid, dtype=bool)
@@ -457,7 +471,9 @@ def encode(msg: Message, *, seq: int | None = None, source: str | None = None) -
         body["seq"] = seq
     if source is not None:
         body["source"] = source
-    return msgpack.packb(body, use_bin_type=True)
+    payload = msgpack.packb(body, use_bin_type=True)
+    assert payload is not None  # packb resets its packer after each object: always bytes
+    return payload
 
 
 def _unpack_array(schema: str, name: str, raw: Any, spec: ArraySpec) -> np.ndarray:

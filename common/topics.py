@@ -13,6 +13,7 @@ fills, so the publisher does not block in practice (``benchmarks/recorder_load.p
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Generic, TypeVar
 
 import zenoh
 
@@ -58,6 +59,8 @@ __all__ = [
     "topic_for_key",
 ]
 
+M = TypeVar("M", bound=Message, covariant=True)  # the message class a Topic carries
+
 
 @dataclass(frozen=True)
 class QoS:
@@ -97,7 +100,7 @@ SAFETY_QOS = QoS(
 
 
 @dataclass(frozen=True)
-class Topic:
+class Topic(Generic[M]):
     """One stream of the bus.
 
     Attributes:
@@ -111,7 +114,7 @@ class Topic:
 
     name: str
     suffix: str
-    msg_type: type[Message]
+    msg_type: type[M]
     qos: QoS
     newest_only: bool
 
@@ -179,7 +182,7 @@ def topic_for_key(robot_id: str, key: str) -> Topic | None:
     for topic in TOPICS:
         pattern = topic.suffix.split("/")
         if len(pattern) == len(parts) and all(
-            p.startswith("{") or p == s for p, s in zip(pattern, parts)
+            p.startswith("{") or p == s for p, s in zip(pattern, parts, strict=True)
         ):
             return topic
     return None

@@ -1,4 +1,5 @@
-"""``bifrost estop`` / ``bifrost rearm``: a real SafetyCommand on a real bus, confirmed by a bridge's heartbeat."""
+"""``bifrost estop`` / ``bifrost rearm``: a real SafetyCommand on a real bus, confirmed by a
+bridge's heartbeat."""
 
 from __future__ import annotations
 
@@ -10,18 +11,19 @@ from pathlib import Path
 
 import pytest
 
+from benchmarks.harness import stop_processes
 from bifrost_cli.cli import main
 from common.bus import Bus
 from common.messages import SafetyCommand
 from common.topics import SAFETY
-from tests.conftest import stop_processes
 from tests.test_multihost import PORT, ROBOT_IP, hosts  # noqa: F401 - the two-namespace fixture
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 class Bridge:
-    """The robot bridge's side of the contract: latches on ``estop``, clears on ``rearm``, says so in
+    """The robot bridge's side of the contract: latches on ``estop``, clears on ``rearm``, says so
+    in
     ``info.estop`` of its heartbeat (``answer=False``: receives but never changes its flag)."""
 
     def __init__(self, bus_config, answer: bool = True):
@@ -106,7 +108,8 @@ def test_estop_without_a_confirming_bridge_exits_non_zero(bridge, router_endpoin
 
 @pytest.mark.slow
 def test_estop_and_rearm_from_another_network_namespace(hosts, tmp_path):  # noqa: F811 - the fixture
-    """The multi-host layout: router and the real robot bridge (MuJoCo) in the robot host's namespace,
+    """The multi-host layout: router and the real robot bridge (MuJoCo) in the robot host's
+    namespace,
     `bifrost estop` / `bifrost rearm` in the GPU host's, across the veth link."""
     endpoint = f"tcp/{ROBOT_IP}:{PORT}"
     profile = ("--bus.config-file", "deploy/zenoh/multi_host_client.json5")
@@ -123,7 +126,8 @@ def test_estop_and_rearm_from_another_network_namespace(hosts, tmp_path):  # noq
                     "--bus.connect",
                     endpoint,
                     *profile,
-                    "--sim.no-table",
+                    "robot:mujoco",
+                    "--robot.no-table",
                 ],
                 cwd=ROOT,
                 stdout=log,

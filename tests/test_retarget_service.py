@@ -268,7 +268,8 @@ def test_deployment_bounds_wild_chunk_steps_and_holds_flagged_solves(deployment,
         assert len(grips) >= h_steps - 2
         for c in grips:
             np.testing.assert_array_equal(c.width_m, widths[step_of[c.stamp_ns]])
-        # One reference per step on the step's stamp (a step that fell due with a later one is dropped).
+        # One reference per step on the step's stamp (a step that fell due with a later one is
+        # dropped).
         assert set(r.stamp_ns for r in got) <= set(stamps) and len(got) >= h_steps - 2
         assert all(r.ok for r in got), "no flagged solve is published"
         tcp = np.array(

@@ -66,7 +66,7 @@ def test_views_follow_the_objects_and_fingers_of_the_physics_state(scene):
 def test_states_of_another_model_or_without_sim_qpos_are_refused(scene):
     with MujocoSimRobot(SimConfig(table=False)) as robot:  # another world: another qpos size
         state = robot.read_state()
-    with pytest.raises(ConfigError, match="--sim settings"):
+    with pytest.raises(ConfigError, match="simulator settings"):
         scene.set_state(state)
     with pytest.raises(ConfigError, match="no sim_qpos"):
         scene.set_state(dataclasses.replace(state, sim_qpos=None))
@@ -83,7 +83,7 @@ def test_cameras_publish_the_bridges_world_on_its_state_stamps(bus_config):
                 "robot",
                 run_robot(
                     RobotServiceConfig(
-                        bus=bus_config, sim=dataclasses.replace(SIM, mode="realtime")
+                        bus=bus_config, robot=dataclasses.replace(SIM, mode="realtime")
                     ),
                     stop,
                 ),

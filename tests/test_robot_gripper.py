@@ -68,7 +68,7 @@ def test_gripper_commands_reach_the_sim_grippers_and_are_recorded(bus_config, tm
     sim = SimConfig(mode="realtime", grippers=True, table=False, freeze_until_command=False)
     robot = threading.Thread(
         target=lambda: out.setdefault(
-            "robot", run_robot(RobotServiceConfig(bus=bus_config, sim=sim), stop)
+            "robot", run_robot(RobotServiceConfig(bus=bus_config, robot=sim), stop)
         )
     )
     robot.start()
@@ -154,7 +154,7 @@ def test_a_bridge_without_grippers_counts_the_commands_it_cannot_apply(bus_confi
     sim = SimConfig(mode="realtime", grippers=False, table=False)
     robot = threading.Thread(
         target=lambda: out.setdefault(
-            "robot", run_robot(RobotServiceConfig(bus=bus_config, sim=sim), stop)
+            "robot", run_robot(RobotServiceConfig(bus=bus_config, robot=sim), stop)
         )
     )
     robot.start()

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import pytest
 
+from benchmarks.harness import free_port
 from bifrost_cli.cli import fetch_status, format_status
 from bifrost_cli.profiles import PROFILES
 from bifrost_cli.supervisor import down, up
-from tests.conftest import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = PROFILES["sim"]
@@ -95,9 +95,10 @@ def test_sim_profile_all_up_then_kill9_each(sim):
     print("\n" + format_status(body))
 
     figures = {}
-    # Input providers first (their loss must put the controller in a safe state), the controller last.
+    # Input providers first (their loss must put the controller in a safe state), the controller
+    # last.
     for name in ("capture", "retarget", "recorder", "robot", "controller"):
-        poll(url, lambda b: b["services"][name]["ok"], 15)
+        poll(url, lambda b, name=name: b["services"][name]["ok"], 15)
         pid = {p["name"]: p["pid"] for p in sim.processes()}[name]
         os.kill(pid, signal.SIGKILL)
         t0 = time.monotonic()
@@ -131,10 +132,12 @@ def test_sim_profile_all_up_then_kill9_each(sim):
         assert t_down is not None and t_down <= DOWN_S, f"{name}: down after {t_down} s"
         assert t_up is not None and t_up <= UP_S, f"{name}: up again after {t_up} s"
         assert states <= SAFE, (
-            f"controller was {states - SAFE} while its inputs {stale_seen} were stale ({name} killed)"
+            f"controller was {states - SAFE} while its inputs {stale_seen} were stale ({name}"
+            " killed)"
         )
     print(
-        "kill -9 → down [s], up again [s], controller states while its inputs were stale, stale inputs:"
+        "kill -9 → down [s], up again [s], controller states while its inputs were stale, stale"
+        " inputs:"
     )
     for name, row in figures.items():
         print(f"  {name:11s} {row[0]:.2f} {row[1]:.2f} {row[2]} {row[3]}")

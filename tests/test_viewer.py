@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import socket
 import threading
 import time
 import urllib.request
@@ -13,6 +12,7 @@ import pytest
 import uvicorn
 from websockets.sync.client import connect
 
+from benchmarks.harness import free_port
 from common.bus import Bus
 from common.errors import ConfigError
 from common.g1 import K5, K7
@@ -20,12 +20,6 @@ from common.messages import KeypointFrame, Reference, now_ns
 from common.topics import KEYPOINTS, REFERENCE
 from services.capture.demonstrator import Demonstrator
 from services.capture.viewer import OperatorView, ViewerConfig, create_app, human_edges
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture
@@ -82,8 +76,8 @@ def test_human_and_robot_stream_to_the_browser(served, bus_config):
             ref.put(
                 Reference(
                     stamp_ns=now_ns(),
-                    root_pos_m=[0.2, 0.0, 0.79],
-                    root_quat=[1, 0, 0, 0],
+                    root_pos_m=np.array([0.2, 0.0, 0.79]),
+                    root_quat=np.array([1, 0, 0, 0]),
                     joint_pos=joints,
                     residual_m=np.full(5, 0.02),
                 )
@@ -120,7 +114,9 @@ def test_page_script_parses(tmp_path):
 
     if shutil.which("node") is None:
         pytest.skip("node is not installed")
-    script = re.search(r"<script>(.*)</script>", PAGE, re.S).group(1)
+    found = re.search(r"<script>(.*)</script>", PAGE, re.S)
+    assert found is not None
+    script = found.group(1)
     path = tmp_path / "page.js"
     path.write_text(script)
     out = subprocess.run(["node", "--check", str(path)], capture_output=True, text=True, timeout=30)

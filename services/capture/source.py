@@ -1,4 +1,4 @@
-"""The capture source interface: one ABC, backends chosen from a registry by name.
+"""The capture source interface: one ABC, backends built from their config by a registry.
 
 A source turns some device (a PICO headset, a gripper encoder, a wrist camera, or a
 scripted demonstrator) into bus messages. The capture service calls :meth:`Source.poll`
@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Self
 
 from common.errors import BifrostError
 from common.messages import Message
@@ -56,10 +56,11 @@ def _load_builtin() -> None:
 
 
 _SOURCES: Registry[Source] = Registry(("capture source", "sources"), _load_builtin)
-#: Class decorator: make a source constructible as ``make_source(name, ...)``.
+#: Class decorator ``@register_source(name, ConfigType)``: ``make_source(config)`` builds it.
 register_source = _SOURCES.register
 available_sources = _SOURCES.available
-#: Build the source registered as ``name``; ConfigError lists the registered ones.
+#: Build the source of a config (SimConfig, PicoConfig, GripperConfig, CameraConfig);
+#: ConfigError lists the registered ones.
 make_source = _SOURCES.make
 
 
@@ -103,7 +104,7 @@ class Source(ABC):
         self.errors[name] = self.errors.get(name, 0) + 1
         self.last_error = str(err)
 
-    def __enter__(self) -> Source:
+    def __enter__(self) -> Self:
         self.connect()
         return self
 

@@ -23,7 +23,8 @@ from common.g1 import POS_LOWER, POS_UPPER
 from common.geometry import mat_from_quat
 from common.messages import Heartbeat, JointCommand, Reference, RobotState, SafetyCommand, now_ns
 from services.controller.config import ControllerConfig, DriftConfig
-from services.controller.reference import (
+from services.controller.safety import Fault, Mode, SafetySupervisor
+from tracking.reference import (
     ReferenceLimits,
     ReferenceTarget,
     ReferenceWindow,
@@ -31,8 +32,7 @@ from services.controller.reference import (
     rpy_from_quat,
     wrap_angle,
 )
-from services.controller.safety import Fault, Mode, SafetySupervisor
-from services.controller.tracker import Tracker, make_tracker
+from tracking.tracker import Tracker, make_tracker
 
 __all__ = [
     "LOCKSTEP_T0_NS",
@@ -104,7 +104,8 @@ def _ramp01(x: float, lo: float, hi: float) -> float:
 
 
 class DriftCorrector:
-    """:func:`correct_drift` with the motion gates of :class:`~services.controller.config.DriftConfig`.
+    """:func:`correct_drift` with the motion gates of
+    :class:`~services.controller.config.DriftConfig`.
 
     The gates follow the reference's *sustained* root motion: its world velocity and yaw
     rate low-passed with the time constant ``gate_decay_s``, so that the sway of the
@@ -241,7 +242,7 @@ class ControllerCore:
 
     def __init__(self, cfg: ControllerConfig, tracker: Tracker | None = None):
         self.cfg = cfg
-        self.tracker = tracker or make_tracker(cfg.tracker.name, **cfg.tracker.kwargs())
+        self.tracker = tracker or make_tracker(cfg.tracker)
         self.safety = SafetySupervisor(cfg.safety, cfg.dt_s)
         self.window = ReferenceWindow(
             cfg.reference_window, cfg.reference_span, limits=cfg.reference_limits
@@ -315,6 +316,7 @@ class ControllerCore:
                 check_stamp(r, now, self.cfg.reference_limits)
                 if not self.window.push(r):
                     newest = self.window.newest
+                    assert newest is not None  # push refuses a reference only against one
                     raise OutOfOrderError(
                         f"reference seq {r.seq} is not newer than the newest, seq {newest.seq}"
                     )
@@ -325,7 +327,7 @@ class ControllerCore:
         return new
 
     def _start_blend(self, tgt: ReferenceTarget, state: RobotState, mode: Mode) -> ReferenceTarget:
-        """Blend the reference from the measured pose on the way out of damping (``start_blend_s``)."""
+        """Blend the reference from the measured pose when leaving damping (``start_blend_s``)."""
         n = int(round(self.cfg.start_blend_s / self.cfg.dt_s))
         if n <= 0:
             return tgt
@@ -401,6 +403,7 @@ class ControllerCore:
         if run_tracker and mode is Mode.DAMPING and not self._was_running:
             self.tracker.reset()
         if run_tracker:
+            assert state is not None and target is not None  # run_tracker checked both
             tgt = target.held() if Fault.REFERENCE_STALE in faults else target
             tgt = self._start_blend(tgt, state, mode)
             if self.cfg.drift.enabled:

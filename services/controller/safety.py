@@ -17,7 +17,7 @@ the joint limits, and moves at most ``max_step_rad`` per tick from the last comm
   back to active (over ``recover_ramp_s``); other faults do not recover by themselves.
   A tick on which the tracker could not run *because* an input was stale is that
   fault, not a non-finite output: a 60 ms bus stall must not latch the robot into
-  damping (measured: it did, with the robot collapsing in the middle of a stand).
+  damping.
 - Damping entered from a fault is latched until :meth:`SafetySupervisor.rearm`.
 - An operator's e-stop (:meth:`SafetySupervisor.estop`) goes to damping from any mode,
   latched, and damping commands are sent from then on (a live sender for the robot
@@ -28,7 +28,7 @@ the joint limits, and moves at most ``max_step_rad`` per tick from the last comm
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 
@@ -38,14 +38,14 @@ from common.g1 import NUM_JOINTS, POS_LOWER, POS_UPPER
 __all__ = ["Fault", "Mode", "SafetyConfig", "SafetyOutput", "SafetySupervisor", "RECOVERABLE"]
 
 
-class Mode(str, Enum):
+class Mode(StrEnum):
     DAMPING = "damping"
     RAMP = "ramp"
     ACTIVE = "active"
     HOLD = "hold"
 
 
-class Fault(str, Enum):
+class Fault(StrEnum):
     REFERENCE_STALE = "reference_stale"
     STATE_STALE = "state_stale"
     NONFINITE = "nonfinite"
@@ -110,8 +110,8 @@ class SafetyConfig:
             or self.recover_ticks < 1
         ):
             raise ConfigError(
-                "stale_reference_ticks >= 1, start_ticks >= 1, recover_ticks >= 1, max_step_rad > 0, "
-                "ramp_s >= 0, recover_ramp_s >= 0 and hold_timeout_s >= 0 are required"
+                "stale_reference_ticks >= 1, start_ticks >= 1, recover_ticks >= 1, max_step_rad >"
+                " 0, ramp_s >= 0, recover_ramp_s >= 0 and hold_timeout_s >= 0 are required"
             )
 
 
@@ -187,8 +187,11 @@ class SafetySupervisor:
             self.mode = mode
             self._mode_since = self.tick
 
-    def clamp(self, q: np.ndarray, q_meas: np.ndarray | None) -> np.ndarray:
-        """Finite, inside the limits, and within ``max_step_rad`` of the last command."""
+    def clamp(self, q: np.ndarray | None, q_meas: np.ndarray | None) -> np.ndarray:
+        """Finite, inside the limits, and within ``max_step_rad`` of the last command.
+
+        A None or misshapen ``q`` (no target) holds the previous command.
+        """
         q = np.array(q, dtype=float).reshape(-1)
         if q.shape != (NUM_JOINTS,):
             q = np.full(NUM_JOINTS, np.nan)
@@ -313,7 +316,7 @@ class SafetySupervisor:
 
     def _emit(
         self,
-        target: np.ndarray,
+        target: np.ndarray | None,
         q_meas: np.ndarray | None,
         kp: np.ndarray,
         kd: np.ndarray,

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import json
 from collections import defaultdict
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -206,7 +206,10 @@ def _episode_arrays(
     if paired.mean() < cfg.min_pair_fraction or paired.sum() < cfg.min_frames:
         return (
             None,
-            f"only {paired.sum()} of {len(inside)} image pairs within {cfg.max_pair_skew_s * 1e3:.0f} ms",
+            (
+                f"only {paired.sum()} of {len(inside)} image pairs within"
+                f" {cfg.max_pair_skew_s * 1e3:.0f} ms"
+            ),
         )
     rows, rj = inside[paired], j[paired]
     t = t_left[rows]
@@ -341,7 +344,7 @@ def split_episodes(n_episodes: int, val_fraction: float, seed: int) -> tuple[lis
     return sorted(order[n_val:]), sorted(order[:n_val])
 
 
-def main(argv: Iterable[str] | None = None) -> None:
+def main(argv: Sequence[str] | None = None) -> None:
     import tyro
 
     cfg = tyro.cli(ExportConfig, args=argv)

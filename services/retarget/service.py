@@ -66,8 +66,10 @@ import threading
 import time
 import traceback
 from dataclasses import dataclass, field
+from typing import Annotated
 
 import numpy as np
+import tyro
 
 from common.bus import Bus, BusConfig
 from common.errors import BifrostError, ConfigError
@@ -93,7 +95,6 @@ from common.topics import (
     REFERENCE,
 )
 from services.retarget.base import (
-    HumanKeypoints,
     RetargetResult,
     make_retargeter,
     validate_keypoints,
@@ -102,7 +103,7 @@ from services.retarget.gate import GateConfig, KeypointGate
 from services.retarget.gmr import GmrConfig
 from services.retarget.skr import SkrConfig
 
-__all__ = ["ResidualError", "RetargetConfig", "RetargetService", "run"]
+__all__ = ["ResidualError", "RetargetConfig", "RetargetService", "RetargeterConfig", "run"]
 
 log = logging.getLogger("bifrost.retarget")
 _MODES = ("collection", "deployment")
@@ -116,12 +117,21 @@ def _residual_error(result: RetargetResult, consequence: str) -> ResidualError:
     """The ResidualError of a solve beyond the acceptance bounds, naming its worst keypoint."""
     worst = int(np.argmax(result.pos_residual_m))
     return ResidualError(
-        f"IK residuals beyond the acceptance bounds (max {1e3 * result.pos_residual_m[worst]:.1f} mm at "
-        f"{result.keypoints[worst].value}, {np.degrees(float(np.max(result.rot_residual_rad))):.1f} deg); "
-        f"{consequence}"
+        f"IK residuals beyond the acceptance bounds (max {1e3 * result.pos_residual_m[worst]:.1f}"
+        f" mm at {result.keypoints[worst].value},"
+        f" {np.degrees(float(np.max(result.rot_residual_rad))):.1f} deg); {consequence}"
     )
 
 
+#: The retargeter: a subcommand per backend (``retargeter:skr``, the paper's, or
+#: ``retargeter:gmr``, the ablation baseline), each with its own settings.
+RetargeterConfig = (
+    Annotated[SkrConfig, tyro.conf.subcommand("skr")]
+    | Annotated[GmrConfig, tyro.conf.subcommand("gmr")]
+)
+
+
+@tyro.conf.configure(tyro.conf.CascadeSubcommandArgs)
 @dataclass(frozen=True)
 class RetargetConfig:
     """Settings of the retarget service.
@@ -129,9 +139,9 @@ class RetargetConfig:
     Attributes:
         bus: How to reach the bus.
         mode: "collection" (human keypoints in) or "deployment" (policy chunks in).
-        retargeter: Backend name: "skr" (the paper's) or "gmr" (the ablation baseline).
-        skr: SKR settings (layout, λ_leg, weights, calibration, iteration caps).
-        gmr: Settings of the GMR-style baseline, used when ``retargeter`` is "gmr".
+        retargeter: The backend and its settings: SKR (``retargeter:skr``: layout, λ_leg,
+            weights, calibration, iteration caps) or the GMR-style baseline
+            (``retargeter:gmr``).
         gate: Stamp and speed bounds of keypoint frames (collection) and chunk steps (deployment).
         max_step_lead_m: Deployment: a step's keypoint target moves at most this far from
             the last accepted solve's [m].
@@ -140,7 +150,7 @@ class RetargetConfig:
             ~3 rad/s, a foot rolls through a step at ~6, a wrist turns at up to ~10.
         turn_slack_rad: Added to every orientation bound: tracking and IK noise [rad].
         deployment_reg_weight: Deployment: SKR's λ_q (pull towards the previous solution)
-            [1/rad²]; replaces ``skr.reg_weight`` in deployment mode.
+            [1/rad²]; replaces ``retargeter.reg_weight`` of SKR in deployment mode.
         reset_after_gap_s: A keypoint gap longer than this starts a new demonstration [s].
         idle_after_s: No input for this long reports the state "idle" [s].
         heartbeat_period_s: Heartbeat period [s].
@@ -150,9 +160,7 @@ class RetargetConfig:
 
     bus: BusConfig = field(default_factory=BusConfig)
     mode: str = "collection"
-    retargeter: str = "skr"
-    skr: SkrConfig = field(default_factory=SkrConfig)
-    gmr: GmrConfig = field(default_factory=GmrConfig)
+    retargeter: RetargeterConfig = field(default_factory=SkrConfig)
     gate: GateConfig = field(default_factory=GateConfig)
     max_step_lead_m: float = 0.3
     max_turn_rad_s: tuple[float, float, float] = (3.0, 6.0, 10.0)
@@ -169,12 +177,10 @@ class RetargetConfig:
             raise ConfigError(
                 f"retarget mode {self.mode!r} is not valid; valid modes: {', '.join(_MODES)}"
             )
-        if self.retargeter not in ("skr", "gmr"):
-            raise ConfigError(f"unknown retargeter {self.retargeter!r}; available: gmr, skr")
 
     @property
     def num_keypoints(self) -> int:
-        return getattr(self, self.retargeter).num_keypoints
+        return self.retargeter.num_keypoints
 
 
 class RetargetService:
@@ -183,10 +189,10 @@ class RetargetService:
     def __init__(self, cfg: RetargetConfig, bus: Bus):
         self.cfg = cfg
         self.bus = bus
-        backend = getattr(cfg, cfg.retargeter)
-        if cfg.mode == "deployment" and cfg.retargeter == "skr":
+        backend = cfg.retargeter
+        if cfg.mode == "deployment" and isinstance(backend, SkrConfig):
             backend = dataclasses.replace(backend, reg_weight=cfg.deployment_reg_weight)
-        self.retargeter = make_retargeter(cfg.retargeter, backend)
+        self.retargeter = make_retargeter(backend)
         self.ref_pub = bus.publisher(REFERENCE)
         self.low_pub = bus.publisher(LOWER_BODY)
         self.grip_pub = bus.publisher(GRIPPER_COMMAND)
@@ -268,17 +274,14 @@ class RetargetService:
             self.retargeter.reset()
         self._last_input = now
         try:
-            frame = HumanKeypoints(msg.pos_m, msg.quat, msg.valid, msg.stamp_ns)
-            validate_keypoints(
-                frame, self.gate.keypoints
-            )  # lost keypoints carry no position to gate
+            validate_keypoints(msg, self.gate.keypoints)  # lost keypoints carry no position to gate
             if self.cfg.gate.enabled and self.gate.check(msg, now_ns()):
                 log.info(
                     "keypoints jumped and stayed for %.1f s: new demonstration segment",
                     self.cfg.gate.confirm_s,
                 )
                 self.retargeter.reset()
-            self._publish(msg.stamp_ns, self.retargeter.retarget(frame), f"keypoints seq {msg.seq}")
+            self._publish(msg.stamp_ns, self.retargeter.retarget(msg), f"keypoints seq {msg.seq}")
         except BifrostError as err:
             self._flag(err, f"keypoints seq {msg.seq}")
 
@@ -294,7 +297,8 @@ class RetargetService:
             self.grip_pub.put(GripperCommand(stamp_ns=msg.stamp_ns, width_m=self._grip_width_m))
 
     def _new_chunk(self, chunk: ActionChunk) -> None:
-        """Deployment: execute ``chunk`` from now on, its pelvis frame at the last accepted pelvis target."""
+        """Deployment: execute ``chunk`` from now on, its pelvis frame at the last accepted pelvis
+        target."""
         self._chunk, self._next_step = chunk, 0
         if self._good is None:
             self._anchor = transform(chunk.pelvis_pos_m, mat_from_quat(chunk.pelvis_quat))
@@ -393,7 +397,7 @@ class RetargetService:
                 chunk = self.inputs.latest(max_age_s=float("inf"))
             except BifrostError:
                 chunk = None
-            if chunk is not None and chunk is not self._chunk:
+            if isinstance(chunk, ActionChunk) and chunk is not self._chunk:
                 self._new_chunk(chunk)
                 self._last_input = time.monotonic()
             self.handle_due_steps()
@@ -428,7 +432,7 @@ class RetargetService:
             last_error=self.last_error,
             info={
                 "mode": self.cfg.mode,
-                "retargeter": self.cfg.retargeter,
+                "retargeter": self.retargeter.name,
                 "keypoints": self.cfg.num_keypoints,
                 "published": self.published,
                 "flagged": self.flagged,
@@ -445,15 +449,20 @@ class RetargetService:
 
 
 def run(cfg: RetargetConfig, stop: threading.Event | None = None) -> None:
-    """Run the service until ``stop`` is set (or SIGTERM/SIGINT in the main thread)."""
+    """Run the service until ``stop`` is set (or SIGTERM/SIGINT in the main thread).
+
+    Collection mode: each keypoint frame is decoded, gated, solved and published in
+    Zenoh's callback thread as it arrives; this thread only sends the heartbeats.
+    Deployment mode: chunks are decoded in Zenoh's thread and their steps solved in this
+    one as they fall due. Either way two threads share the GIL; a 0.5 ms switch interval
+    (Python's default is 5 ms) bounds how long the solving one waits for the other.
+    """
     stop = stop_on_signals(stop)
     set_rt_priority(cfg.rt_priority, "retarget")  # before Zenoh starts its threads: they inherit it
-    # Frames are decoded in Zenoh's callback thread and solved in this one: a 0.5 ms GIL
-    # switch interval (Python's default is 5 ms) bounds how long either waits for the other.
     sys.setswitchinterval(0.0005)
     with Bus(cfg.bus, cfg.service_name) as bus:
         service = RetargetService(cfg, bus)
-        log.info("retarget (%s, %s, K%d) up", cfg.mode, cfg.retargeter, cfg.num_keypoints)
+        log.info("retarget (%s, %s, K%d) up", cfg.mode, service.retargeter.name, cfg.num_keypoints)
         while not stop.is_set():
             try:
                 service.spin_once()

@@ -30,8 +30,8 @@ One frame of human keypoints (K5 or K7, eq. keypoint_layout) becomes a 36-D G1 r
    joint limits, warm-started from q_{t−1}, solved by damped Gauss–Newton steps whose
    box-constrained normal equations are solved with LAPACK ``dposv`` and an active set on
    the violated bounds. Two stages: 1) foot support (foot position and orientation) and
-   pelvis orientation; 2) pelvis position, TCP positions (+ TCP orientation, weighted lower,
-   since issue #2 also asks TCP orientation), knees in K7, with the stage-1 tasks kept.
+   pelvis orientation; 2) pelvis position, TCP positions and orientations (orientation
+   weighted lower), knees in K7, with the stage-1 tasks kept.
    Iterations are capped per stage; every solve reports residuals and convergence.
 
 Deployment (eq. rel_decode): the policy's relative keypoints are decoded against the
@@ -47,19 +47,20 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg.lapack import dposv
+from scipy.linalg.lapack import dposv  # pyright: ignore[reportAttributeAccessIssue]
 
 from common.errors import ConfigError
 from common.g1 import POS_LOWER, POS_UPPER, Keypoint, layout
 from common.geometry import mat_from_quat
 from common.kinematics import NV, G1Kinematics
+from common.messages import KeypointFrame
 from services.retarget.base import (
-    HumanKeypoints,
     InvalidKeypointError,
     MissingKeypointError,
     Retargeter,
     RetargetResult,
     UnreachableKeypointError,
+    register_retargeter,
     validate_keypoints,
 )
 
@@ -85,7 +86,8 @@ _HEIGHT_MODES = ("floor", "initial", "none")
 
 
 def _quat_tensor() -> np.ndarray:
-    """T (16, 9) with R(q).ravel() = (q qᵀ).ravel() @ T / |q|² for q = (w, x, y, z) (homogeneous form)."""
+    """T (16, 9) with R(q).ravel() = (q qᵀ).ravel() @ T / |q|² for q = (w, x, y, z) (homogeneous
+    form)."""
     t = np.zeros((4, 4, 3, 3))
     w, x, y, z = range(4)
     for (a, b), (i, j), c in (
@@ -314,7 +316,7 @@ def targets_from_pelvis_frame(
 
 def human_from_robot_poses(
     poses: np.ndarray, leg_scale: float = 0.75, floor_z_m: float = 0.0, stamp_ns: int = 0
-) -> HumanKeypoints:
+) -> KeypointFrame:
     """A synthetic human frame whose SKR targets are ``poses``: the inverse of eq. leg_scaling.
 
     The z of each pelvis→foot/knee displacement is divided by λ_leg (the human's legs are
@@ -332,9 +334,10 @@ def human_from_robot_poses(
     pelvis_z = pos[kps.index(_P), 2]
     pos[leg, 2] = pelvis_z + (pos[leg, 2] - pelvis_z) / leg_scale
     pos[:, 2] += floor_z_m - pos[[kps.index(_LF), kps.index(_RF)], 2].min()
-    return HumanKeypoints.from_poses(poses, stamp_ns=stamp_ns)
+    return KeypointFrame.from_poses(poses, stamp_ns=stamp_ns)
 
 
+@register_retargeter("skr", SkrConfig)
 class SkrRetargeter(Retargeter):
     """Spatial Keypoint Retargeting with warm start (module docstring).
 
@@ -342,8 +345,6 @@ class SkrRetargeter(Retargeter):
         config: The settings; defaults to :class:`SkrConfig` ().
         kinematics: A shared :class:`G1Kinematics` (built once when None).
     """
-
-    name = "skr"
 
     def __init__(self, config: SkrConfig | None = None, kinematics: G1Kinematics | None = None):
         self.cfg = cfg = config or SkrConfig()
@@ -356,7 +357,8 @@ class SkrRetargeter(Retargeter):
             for w, n in ((cfg.stage1, cfg.max_iters[0]), (cfg.stage2, cfg.max_iters[1]))
         )
         self._lam = cfg.reg_weight
-        # Constant part of the normal matrix: λ_q + damping on every DoF, + posture on the upper body.
+        # Constant part of the normal matrix: λ_q + damping on every DoF, + posture on the upper
+        # body.
         diag = np.full(NV, cfg.reg_weight + cfg.damping)
         posture = np.zeros(NV)
         posture[18:21] = cfg.posture_weight[0]
@@ -384,7 +386,8 @@ class SkrRetargeter(Retargeter):
 
     # ------------------------------------------------------------------ state
     def reset(self, q: np.ndarray | None = None) -> None:
-        """Start a new demonstration: re-arm the alignment, warm-start from ``q`` or the nominal pose."""
+        """Start a new demonstration: re-arm the alignment, warm-start from ``q`` or the nominal
+        pose."""
         q = self._nominal if q is None else np.asarray(q, dtype=float)
         q_pin = self.kin.to_pin(q)
         if not np.all(np.isfinite(q_pin)):
@@ -401,11 +404,11 @@ class SkrRetargeter(Retargeter):
         return self.kin.from_pin(self._q)
 
     # ------------------------------------------------------------------ human → robot targets
-    def validate(self, frame: HumanKeypoints) -> None:
+    def validate(self, frame: KeypointFrame) -> None:
         """Raise a typed :class:`RetargetError` if the frame cannot be retargeted."""
         validate_keypoints(frame, self.keypoints, self.cfg.quat_norm_tol)
 
-    def adjust(self, frame: HumanKeypoints) -> np.ndarray:
+    def adjust(self, frame: KeypointFrame) -> np.ndarray:
         """Robot-frame targets (K, 4, 4) of a human frame: steps 1–4 of the module docstring.
 
         Stateful: the first frame after :meth:`reset` fixes the alignment. Raises the typed
@@ -414,8 +417,8 @@ class SkrRetargeter(Retargeter):
         """
         cfg = self.cfg
         k = len(self.keypoints)
-        pos = np.array(frame.positions_m, dtype=float)
-        quat = np.asarray(frame.quats_wxyz, dtype=float)
+        pos = np.array(frame.pos_m, dtype=float)
+        quat = np.asarray(frame.quat, dtype=float)
         # Fast path of validate(): the full check (and its message) runs only if something is off.
         if (
             pos.shape != (k, 3)
@@ -466,10 +469,11 @@ class SkrRetargeter(Retargeter):
         if far.any():
             names = [kp.value for kp, f in zip(self.keypoints, far, strict=True) if f]
             raise UnreachableKeypointError(
-                f"targets farther than max_reach_m={self.cfg.max_reach_m} m from the pelvis: {', '.join(names)}"
+                f"targets farther than max_reach_m={self.cfg.max_reach_m} m from the pelvis:"
+                f" {', '.join(names)}"
             )
 
-    def retarget(self, frame: HumanKeypoints) -> RetargetResult:
+    def retarget(self, frame: KeypointFrame) -> RetargetResult:
         """Human keypoints → reference: adjust, then IK warm-started from the last solution."""
         t0 = time.perf_counter()
         targets = self.adjust(frame)

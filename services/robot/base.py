@@ -1,4 +1,4 @@
-"""The robot interface: one ABC, backends chosen from a registry by name.
+"""The robot interface: one ABC, backends built from their config by a registry.
 
 Modelled on lerobot's ``Robot`` (``connect``/``disconnect``/context manager): the
 simulated G1 and the real one sit behind the same three calls, so the bridge process
@@ -8,7 +8,7 @@ and the controller never know which they drive.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import ClassVar
+from typing import ClassVar, Self
 
 import numpy as np
 
@@ -29,10 +29,10 @@ def _load_builtin_backends() -> None:
 
 
 _ROBOTS: Registry[Robot] = Registry(("robot backend", "backends"), _load_builtin_backends)
-#: Class decorator: make a backend constructible as ``make_robot(name, ...)``.
+#: Class decorator ``@register_robot(name, ConfigType)``: ``make_robot(config)`` builds it.
 register_robot = _ROBOTS.register
 available_robots = _ROBOTS.available
-#: Build the backend registered as ``name`` (``"mujoco"``, ``"unitree"``); ConfigError lists the valid ones.
+#: Build the backend of a config (SimConfig, UnitreeConfig); ConfigError lists the valid ones.
 make_robot = _ROBOTS.make
 
 
@@ -76,7 +76,11 @@ class Robot(ABC):
                 subclass naming which); nothing is moved.
         """
 
-    def __enter__(self) -> Robot:
+    def info(self) -> dict[str, float]:
+        """Backend figures for the bridge's heartbeat (e.g. the sim's real-time factor)."""
+        return {}
+
+    def __enter__(self) -> Self:
         self.connect()
         return self
 

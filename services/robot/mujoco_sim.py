@@ -27,48 +27,17 @@ import numpy as np
 
 from common.assets import g1_mjcf_path
 from common.errors import ConfigError
-from common.g1 import ARMATURE, EFFORT_LIMIT, JOINT_NAMES, NUM_JOINTS
+from common.g1 import ARMATURE, DEFAULT_JOINT_POS, EFFORT_LIMIT, JOINT_NAMES, NUM_JOINTS
 from common.messages import JointCommand, RobotState, now_ns
+from common.realtime import Ticker
 from services.robot.base import Robot, register_robot
 from world import Table, add_room, configure_grasping
 from world.gripper import STROKE_M, Gripper
 from world.mount import SIDES, mount_grippers
 from world.tasks import make_task
 
-__all__ = ["DEFAULT_POSE", "MujocoSimRobot", "SimConfig", "build_model"]
+__all__ = ["MujocoSimRobot", "SimConfig", "build_model"]
 
-#: TWIST2's default pose (SDK order) [rad]; the sim starts standing in it.
-DEFAULT_POSE: tuple[float, ...] = (
-    -0.2,
-    0.0,
-    0.0,
-    0.4,
-    -0.2,
-    0.0,
-    -0.2,
-    0.0,
-    0.0,
-    0.4,
-    -0.2,
-    0.0,
-    0.0,
-    0.0,
-    0.0,
-    0.0,
-    0.4,
-    0.0,
-    1.2,
-    0.0,
-    0.0,
-    0.0,
-    0.0,
-    -0.4,
-    0.0,
-    1.2,
-    0.0,
-    0.0,
-    0.0,
-)
 _HOLD_KP = (100, 100, 100, 150, 40, 40) * 2 + (150,) * 3 + (40, 40, 40, 40, 4, 4, 4) * 2
 _HOLD_KD = (2, 2, 2, 4, 2, 2) * 2 + (4,) * 3 + (5, 5, 5, 5, 0.2, 0.2, 0.2) * 2
 _MODES = ("lockstep", "realtime")
@@ -124,7 +93,7 @@ class SimConfig:
     foot_friction: float = 0.6
     realtime_factor: float = 1.0
     realtime_chunk_s: float = 0.002
-    init_joint_pos: tuple[float, ...] = DEFAULT_POSE
+    init_joint_pos: tuple[float, ...] = tuple(DEFAULT_JOINT_POS.tolist())
     init_base_xy_yaw: tuple[float, float, float] = (0.0, 0.0, 0.0)
     hold_kp: tuple[float, ...] = _HOLD_KP
     hold_kd: tuple[float, ...] = _HOLD_KD
@@ -194,7 +163,7 @@ def build_model(cfg: SimConfig) -> mujoco.MjModel:
 
 
 _GANTRY_DROP_M = 1.0  # rope anchor above the pelvis's initial height [m]
-_PELVIS_STAND_Z_M = 0.793  # the pelvis height of DEFAULT_POSE with the feet on the floor [m]
+_PELVIS_STAND_Z_M = 0.793  # the pelvis height of DEFAULT_JOINT_POS with the feet on the floor [m]
 _HARNESS_M = 0.5  # the rope holds the pelvis frame this far above its origin: it hangs upright [m]
 
 
@@ -213,7 +182,7 @@ def _add_gantry(spec: mujoco.MjSpec, cfg: SimConfig) -> None:
     rope.wrap_site(pelvis.name)
 
 
-@register_robot("mujoco")
+@register_robot("mujoco", SimConfig)
 class MujocoSimRobot(Robot):
     """The G1 in MuJoCo behind the :class:`~services.robot.base.Robot` interface.
 
@@ -244,9 +213,8 @@ class MujocoSimRobot(Robot):
     def connect(self) -> None:
         if self.model is not None:
             return
-        self.model = build_model(self.config)
-        self.data = mujoco.MjData(self.model)
-        m = self.model
+        m = self.model = build_model(self.config)
+        self.data = mujoco.MjData(m)
         self._qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in JOINT_NAMES])
         self._dadr = np.array([m.jnt_dofadr[m.joint(n).id] for n in JOINT_NAMES])
         self._pelvis = m.body("pelvis").id
@@ -371,20 +339,19 @@ class MujocoSimRobot(Robot):
     def _run_realtime(self) -> None:
         cfg = self.config
         n = max(1, round(cfg.realtime_chunk_s / cfg.physics_dt_s))
-        period = n * cfg.physics_dt_s / cfg.realtime_factor
-        next_t = time.perf_counter()
-        self._wall_start, self._sim_start = next_t, self.sim_time_s
+        # Far behind (the CPU is saturated): skip ahead rather than try to catch up.
+        ticker = Ticker(n * cfg.physics_dt_s / cfg.realtime_factor, max_lag_s=0.25, spin_s=0.0)
+        self._wall_start, self._sim_start = ticker.next, self.sim_time_s
         while not self._stop.is_set():
             if self._commands or not cfg.freeze_until_command:
                 self._step(n)
             else:
                 self._sim_start, self._wall_start = self.sim_time_s, time.perf_counter()
-            next_t += period
-            delay = next_t - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-            elif delay < -0.25:  # far behind (the CPU is saturated): do not try to catch up
-                next_t = time.perf_counter()
+            ticker.wait(self._stop)
+
+    def info(self) -> dict[str, float]:
+        """``sim_rtf`` (:meth:`real_time_factor`) and ``sim_time_s``."""
+        return {"sim_rtf": self.real_time_factor(), "sim_time_s": self.sim_time_s}
 
     def real_time_factor(self) -> float:
         """Sim seconds per wall second since the realtime thread started."""
@@ -392,7 +359,7 @@ class MujocoSimRobot(Robot):
         return (self.sim_time_s - self._sim_start) / wall if wall > 0 else 0.0
 
     def _set_command(self, q_des: np.ndarray, kp: np.ndarray, kd: np.ndarray) -> None:
-        m, d = self.model, self.data
+        m, d = self._require()
         m.actuator_gainprm[:NUM_JOINTS, 0] = kp
         m.actuator_biasprm[:NUM_JOINTS, 0] = 0.0
         m.actuator_biasprm[:NUM_JOINTS, 1] = -kp
@@ -407,6 +374,7 @@ class MujocoSimRobot(Robot):
     def _require(self) -> tuple[mujoco.MjModel, mujoco.MjData]:
         if self.model is None or self.data is None:
             raise ConfigError(
-                "the simulated robot is not connected; call connect() or use it as a context manager"
+                "the simulated robot is not connected; call connect() or use it as a context"
+                " manager"
             )
         return self.model, self.data

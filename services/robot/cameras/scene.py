@@ -39,8 +39,8 @@ class SceneConfig:
     """What the wrist cameras see.
 
     Attributes:
-        sim: The robot simulator's settings, the bridge's ``--sim.*`` (the scene must be
-            its model: a state whose ``sim_qpos`` does not fit is refused). Needs
+        sim: The robot simulator's settings, the bridge's ``robot:mujoco`` ones (the scene
+            must be its model: a state whose ``sim_qpos`` does not fit is refused). Needs
             ``grippers``: the cameras are the grippers'.
         size_px: Image width and height [px] (the policy's 224).
         robot_visual: Also draw the G1's visual meshes (several times the cost of a frame).
@@ -85,7 +85,7 @@ class WristCameraScene:
 
         Raises:
             ConfigError: the state carries no ``sim_qpos`` (not a simulator's), or one of
-                another model (the bridge's sim settings differ from ``cfg.sim``).
+                another model (the bridge's simulator settings differ from ``cfg.sim``).
         """
         qpos = state.sim_qpos
         if qpos is None:
@@ -96,7 +96,7 @@ class WristCameraScene:
         if len(qpos) != self.model.nq:
             raise ConfigError(
                 f"robot state sim_qpos has {len(qpos)} values, this scene's model {self.model.nq}: "
-                "give the cameras the robot bridge's --sim settings"
+                "give the cameras the robot bridge's simulator settings"
             )
         d = self.data
         d.qpos[:] = qpos

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,11 +28,11 @@ from common.errors import ConfigError
 from common.g1 import JOINT_NAMES, NUM_JOINTS
 from common.geometry import mat_from_quat
 from common.messages import RobotState
-from services.controller.reference import ReferenceTarget
-from services.controller.tracker import Tracker, register_tracker
-from services.controller.twist2 import load_onnx
+from tracking.reference import ReferenceTarget
+from tracking.tracker import Tracker, register_tracker
+from tracking.twist2 import load_onnx
 
-__all__ = ["REQUIRED_METADATA", "MjlabOnnxTracker", "read_metadata"]
+__all__ = ["REQUIRED_METADATA", "MjlabConfig", "MjlabOnnxTracker", "read_metadata"]
 
 REQUIRED_METADATA = (
     "joint_names",
@@ -85,7 +86,8 @@ class _Terms:
     def base_lin_vel(self, s: RobotState, r: ReferenceTarget) -> np.ndarray:
         if s.base_lin_vel is None:
             raise ConfigError(
-                "observation 'base_lin_vel' needs a base velocity estimate; this robot state has none"
+                "observation 'base_lin_vel' needs a base velocity estimate; this robot state has"
+                " none"
             )
         return mat_from_quat(s.imu_quat).T @ s.base_lin_vel
 
@@ -118,16 +120,29 @@ KNOWN_TERMS = (
 )
 
 
-@register_tracker("mjlab")
-class MjlabOnnxTracker(Tracker):
-    """A BeyondMimic-style tracking policy whose ONNX metadata drives the controller.
+@dataclass(frozen=True)
+class MjlabConfig:
+    """A tracking policy exported in the mjlab / BeyondMimic convention (ONNX metadata).
 
-    Args:
+    Attributes:
         policy_path: The exported ONNX file.
         allow_reorder: Accept a policy whose ``joint_names`` are the G1's joints in
             another order and permute; by default another order is refused, so a model
             exported for a different joint convention is never run by accident.
         threads: onnxruntime intra-op threads.
+    """
+
+    policy_path: str
+    allow_reorder: bool = False
+    threads: int = 1
+
+
+@register_tracker("mjlab", MjlabConfig)
+class MjlabOnnxTracker(Tracker):
+    """A BeyondMimic-style tracking policy whose ONNX metadata drives the controller.
+
+    Args:
+        config: Its settings.
 
     Raises:
         ConfigError: a metadata key is missing or malformed, the joints are not the
@@ -135,8 +150,9 @@ class MjlabOnnxTracker(Tracker):
             is unknown, or the terms do not add up to the model's input size.
     """
 
-    def __init__(self, policy_path: str | Path, allow_reorder: bool = False, threads: int = 1):
-        self.session = load_onnx(policy_path, threads)
+    def __init__(self, config: MjlabConfig):
+        policy_path, allow_reorder = config.policy_path, config.allow_reorder
+        self.session = load_onnx(policy_path, config.threads)
         meta = dict(self.session.get_modelmeta().custom_metadata_map)
         missing = [k for k in REQUIRED_METADATA if k not in meta]
         if missing:
@@ -152,7 +168,8 @@ class MjlabOnnxTracker(Tracker):
                 f"unknown {unknown}, got {len(names)} names; valid joints: {', '.join(JOINT_NAMES)}"
             )
         if tuple(names) != JOINT_NAMES and not allow_reorder:
-            i = next(k for k, (a, b) in enumerate(zip(names, JOINT_NAMES)) if a != b)
+            # the first difference (the lengths may differ too)
+            i = next(k for k, (a, b) in enumerate(zip(names, JOINT_NAMES, strict=False)) if a != b)
             raise ConfigError(
                 f"{policy_path}: joint {i} is {names[i]!r} where the Unitree SDK order has "
                 f"{JOINT_NAMES[i]!r}; export in SDK order or pass allow_reorder=True to permute"
@@ -174,7 +191,8 @@ class MjlabOnnxTracker(Tracker):
         bad = [t for t in self.observation_names if t not in KNOWN_TERMS]
         if bad:
             raise ConfigError(
-                f"{policy_path}: unknown observation terms {bad}; known terms: {', '.join(KNOWN_TERMS)}"
+                f"{policy_path}: unknown observation terms {bad}; known terms:"
+                f" {', '.join(KNOWN_TERMS)}"
             )
         self._terms: list[Callable[[RobotState, ReferenceTarget], np.ndarray]] = [
             getattr(terms, t) for t in self.observation_names
