@@ -71,9 +71,9 @@ def step_us(sim, steps: int) -> float:
 
 def lockstep_episode(sim, episode_s: float, camera_hz: float) -> dict:
     """TWIST2 standing in ``sim``'s world with both cameras at ``camera_hz``, in lockstep."""
+    from services.capture.synthetic import motion
     from services.controller import ControllerConfig
     from services.controller.loop import LOCKSTEP_T0_NS, run_lockstep
-    from services.controller.synthetic import motion
     from services.robot.cameras import SceneConfig, WristCameraScene
     from services.robot.mujoco_sim import MujocoSimRobot
 
@@ -117,7 +117,7 @@ def main() -> None:
     from services.policy.config import PolicyConfig
     from services.robot.mujoco_sim import SimConfig
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(description="task world sim and render speed (issue #13)")
     ap.add_argument("--task", default="pick_place")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--frames", type=int, default=200, help="frames per render figure")

@@ -46,6 +46,7 @@ def test_views_follow_the_objects_and_fingers_of_the_physics_state(scene):
         assert left.std() > 10 and not np.array_equal(left, right)
         # The bread, put 0.25 m in front of the right camera: only the right view changes.
         m, d = robot.model, robot.data
+        assert m is not None and d is not None
         cam = m.camera("right_wrist").id
         ahead = d.cam_xpos[cam] - 0.25 * d.cam_xmat[cam].reshape(3, 3)[:, 2]
         adr = m.jnt_qposadr[m.joint("bread_joint").id]
@@ -58,7 +59,7 @@ def test_views_follow_the_objects_and_fingers_of_the_physics_state(scene):
         robot.command_grippers(np.array([0.09, 0.0]))
         robot.advance(0.5)
         closed = robot.read_state()
-        assert closed.gripper_width_m[1] < 0.01
+        assert closed.gripper_width_m is not None and closed.gripper_width_m[1] < 0.01
         scene.set_state(closed)
         assert _changed(scene.render("right"), right) > 0.005
 

@@ -143,6 +143,7 @@ def test_gripper_commands_reach_the_sim_grippers_and_are_recorded(bus_config, tm
     assert len(commands) >= 13 and commands[-1].width_m.tolist() == bad_widths
     widths = [decode(m.data, RobotState).gripper_width_m for m in rec.by_topic(states.key)]
     assert widths and all(w is not None for w in widths)
+    widths = [np.asarray(w) for w in widths]
     assert any(np.allclose(w, [0.02, STROKE_M], atol=2e-3) for w in widths)
     assert any(np.allclose(w, [0.06, 0.04], atol=2e-3) for w in widths)
     assert rec.by_topic("_rejected/" + pub.key), "the NaN payload is kept as rejected"
