@@ -10,6 +10,10 @@ where it starts, so it loops without a jump.
 Sizes are an adult's: pelvis 0.95 m high when standing, 0.62 m in the crouch, feet on
 the floor (foot keypoint ``FOOT_HEIGHT_M`` above it) except during a swing (≤ 0.10 m),
 thigh and shank 0.45 m each (knees of K7 from two-link leg geometry).
+
+TCP orientation: R = R_z(yaw) · R_z(wrist yaw) · R_y(0.25 + 0.6 · bend + wrist pitch), the
+gripper's approach axis (x) pitched down from the heading; a wrist pitch making the total
+π/2 points the gripper straight down (a top-down grasp), the wrist yaw then turns its jaws.
 World frame: z up, x forward at the start, origin on the floor under the start pelvis.
 """
 
@@ -22,7 +26,17 @@ import numpy as np
 from common.g1 import Keypoint, layout
 from common.geometry import quat_from_mat
 
-__all__ = ["FOOT_HEIGHT_M", "BodyState", "Demonstrator", "Pose", "Script"]
+__all__ = [
+    "FOOT_HEIGHT_M",
+    "GRIP_CLOSED_M",
+    "GRIP_OPEN_M",
+    "BodyState",
+    "Demonstrator",
+    "Pose",
+    "Script",
+    "chest_m",
+    "tcp_rotation",
+]
 
 FOOT_HEIGHT_M = 0.04  # foot keypoint above the floor in stance [m]
 STEP_LIFT_M = 0.10  # swing foot apex [m]
@@ -31,6 +45,8 @@ HIP_HALF_WIDTH_M = 0.09
 HIP_DROP_M = 0.08
 TORSO_M = 0.45  # pelvis to shoulder centre [m]
 GRIP_OPEN_M, GRIP_CLOSED_M = 0.08, 0.015
+TCP_PITCH_RAD = 0.25  # TCP pitch below the heading, standing upright [rad]
+TCP_PITCH_PER_BEND = 0.6  # TCP pitch added per radian of torso bend
 
 
 @dataclass(frozen=True)
@@ -46,6 +62,8 @@ class BodyState:
     lhand: tuple[float, float, float] = (0.30, 0.20, -0.35)  # from the chest, heading frame [m]
     rhand: tuple[float, float, float] = (0.30, -0.20, -0.35)
     grip: tuple[float, float] = (GRIP_OPEN_M, GRIP_OPEN_M)
+    lwrist: tuple[float, float] = (0.0, 0.0)  # TCP pitch, yaw added to the default [rad]
+    rwrist: tuple[float, float] = (0.0, 0.0)
 
     def vector(self) -> np.ndarray:
         return np.array(
@@ -59,8 +77,33 @@ class BodyState:
                 *self.lhand,
                 *self.rhand,
                 *self.grip,
+                *self.lwrist,
+                *self.rwrist,
             ]
         )
+
+    @classmethod
+    def from_vector(cls, v: np.ndarray) -> BodyState:
+        """The state whose :meth:`vector` is ``v``."""
+        f = [float(x) for x in v]
+        return cls(
+            (f[0], f[1]), f[2], f[3], f[4], (f[5], f[6], f[7]), (f[8], f[9], f[10]),
+            (f[11], f[12], f[13]), (f[14], f[15], f[16]), (f[17], f[18]), (f[19], f[20]),
+            (f[21], f[22]),
+        )  # fmt: skip
+
+
+def chest_m(s: BodyState) -> np.ndarray:
+    """Shoulder centre of ``s`` relative to the demonstrator's origin [m]: the hands' frame
+    origin (hand offsets are in the heading frame from here)."""
+    pelvis = np.array([s.pelvis_xy[0], s.pelvis_xy[1], s.pelvis_h])
+    return pelvis + _rz(s.yaw) @ _ry(s.bend) @ np.array([0.0, 0.0, TORSO_M])
+
+
+def tcp_rotation(s: BodyState, side: str) -> np.ndarray:
+    """World rotation of the ``side`` TCP in state ``s`` (module docstring)."""
+    pitch, yaw = s.lwrist if side == "left" else s.rwrist
+    return _rz(s.yaw + yaw) @ _ry(TCP_PITCH_RAD + TCP_PITCH_PER_BEND * s.bend + pitch)
 
 
 @dataclass(frozen=True)
@@ -83,6 +126,9 @@ def _ry(a: float) -> np.ndarray:
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
+_GRIP = slice(17, 19)  # the gripper widths in BodyState.vector()
+
+
 def _min_jerk(s: float) -> float:
     return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 
@@ -99,13 +145,30 @@ class Script:
 
     def __init__(self, start: BodyState | None = None) -> None:
         self.state = start or BodyState()
-        self.segments: list[tuple[float, np.ndarray, np.ndarray, str | None, str]] = []
+        self.segments: list[_Segment] = []
 
-    def go(self, duration_s: float, phase: str, swing: str | None = None, **changes) -> None:
-        """Move to the current state with ``changes`` (BodyState fields) over ``duration_s`` [s];
-        ``swing`` names the foot that lifts on the way ("left", "right")."""
+    def go(
+        self,
+        duration_s: float,
+        phase: str,
+        swing: str | None = None,
+        grip_switch: float | None = None,
+        **changes,
+    ) -> None:
+        """Move to the current state with ``changes`` (BodyState fields) over ``duration_s`` [s].
+
+        Args:
+            duration_s: Segment duration [s].
+            phase: Name of the segment.
+            swing: The foot that lifts on the way ("left", "right").
+            grip_switch: The gripper widths jump to their new values at this fraction of the
+                segment (a throw's release) instead of following the minimum-jerk blend.
+            **changes: BodyState fields of the segment's end.
+        """
         new = replace(self.state, **changes)
-        self.segments.append((duration_s, self.state.vector(), new.vector(), swing, phase))
+        self.segments.append(
+            _Segment(duration_s, self.state.vector(), new.vector(), swing, phase, grip_switch)
+        )
         self.state = new
 
     def hold(self, duration_s: float, phase: str = "stand") -> None:
@@ -143,6 +206,35 @@ class Script:
             swing=foot,
             **{key: target, "pelvis_xy": (float(mid[0]), float(mid[1])), "yaw": yaw},
         )
+
+    def walk(self, distance_m: float, step_m: float = 0.25, step_s: float = 0.65) -> None:
+        """Walk ``distance_m`` [m] straight ahead in steps of at most ``step_m``, left foot
+        first, ending with the feet together."""
+        n = max(1, int(round(distance_m / step_m)))
+        for i in range(n):
+            self.step("left" if i % 2 == 0 else "right", distance_m / n, duration_s=step_s,
+                      phase="walk")  # fmt: skip
+        self.step("left" if n % 2 == 0 else "right", 0.0, duration_s=step_s, phase="walk")
+
+    def turn(self, angle_rad: float, steps: int = 3, step_s: float = 0.7) -> None:
+        """Turn on the spot by ``angle_rad`` [rad] (positive: left) in ``steps`` steps, the
+        foot on the turn's side first, ending with the feet together."""
+        first = "left" if angle_rad > 0 else "right"
+        other = "right" if first == "left" else "left"
+        for i in range(steps):
+            self.step(first if i % 2 == 0 else other, 0.0, turn_rad=angle_rad / steps,
+                      duration_s=step_s, phase="turn")  # fmt: skip
+        self.step(other if steps % 2 == 1 else first, 0.0, duration_s=step_s, phase="turn")
+
+
+@dataclass(frozen=True)
+class _Segment:
+    duration_s: float
+    start: np.ndarray  # BodyState vectors
+    end: np.ndarray
+    swing: str | None
+    phase: str
+    grip_switch: float | None
 
 
 def _build_script() -> Script:
@@ -217,7 +309,7 @@ class Demonstrator:
         self.origin = np.array([origin_xy[0], origin_xy[1], 0.0])
         self.loop = loop
         self._segments = (script or _build_script()).segments
-        self._starts = np.cumsum([0.0] + [s[0] for s in self._segments])
+        self._starts = np.cumsum([0.0] + [s.duration_s for s in self._segments])
         self.period_s = float(self._starts[-1])
 
     def state_at(self, t_s: float) -> tuple[np.ndarray, str | None, float, str]:
@@ -225,30 +317,41 @@ class Demonstrator:
         t = t_s % self.period_s if self.loop else min(max(t_s, 0.0), self.period_s * (1 - 1e-9))
         i = int(np.searchsorted(self._starts, t, side="right") - 1)
         i = min(i, len(self._segments) - 1)
-        dur, a, b, swing, phase = self._segments[i]
-        s = (t - self._starts[i]) / dur
-        return a + (b - a) * _min_jerk(s), swing, s, phase
+        seg = self._segments[i]
+        a, b = seg.start, seg.end
+        s = (t - self._starts[i]) / seg.duration_s
+        v = a + (b - a) * _min_jerk(s)
+        if seg.grip_switch is not None:
+            v[_GRIP] = b[_GRIP] if s >= seg.grip_switch else a[_GRIP]
+        return v, seg.swing, s, seg.phase
+
+    def tcp_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The TCPs only (what drives the grippers), cheaper than :meth:`pose_at`: positions
+        (2, 3) [m], quaternions (2, 4) (w, x, y, z), widths (2,) [m], left then right."""
+        st = BodyState.from_vector(self.state_at(t_s)[0])
+        chest = self.origin + chest_m(st)
+        heading = _rz(st.yaw)
+        pos = np.array([chest + heading @ np.array(st.lhand), chest + heading @ np.array(st.rhand)])
+        quat = quat_from_mat(np.array([tcp_rotation(st, "left"), tcp_rotation(st, "right")]))
+        return pos, quat, np.asarray(st.grip, dtype=float)
 
     def pose_at(self, t_s: float) -> Pose:
         v, swing, s, phase = self.state_at(t_s)
-        px, py, yaw, h, bend = v[0:5]
-        lf, rf, lh, rh, grip = v[5:8], v[8:11], v[11:14], v[14:17], v[17:19]
-        heading = _rz(yaw)
-        pelvis = self.origin + np.array([px, py, h])
-        chest = pelvis + heading @ _ry(bend) @ np.array([0.0, 0.0, TORSO_M])
+        st = BodyState.from_vector(v)
+        heading = _rz(st.yaw)
+        pelvis = self.origin + np.array([*st.pelvis_xy, st.pelvis_h])
+        chest = self.origin + chest_m(st)
         lift = STEP_LIFT_M * np.sin(np.pi * s)
         feet = {}
-        for name, f in (("left", lf), ("right", rf)):
+        for name, f in (("left", st.lfoot), ("right", st.rfoot)):
             z = FOOT_HEIGHT_M + (lift if swing == name else 0.0)
             feet[name] = (self.origin + np.array([f[0], f[1], z]), _rz(f[2]))
-        pitch = 0.25 + 0.6 * bend
-        tcp_rot = heading @ _ry(pitch)
         frames = {
-            Keypoint.PELVIS: (pelvis, heading @ _ry(0.5 * bend)),
+            Keypoint.PELVIS: (pelvis, heading @ _ry(0.5 * st.bend)),
             Keypoint.LEFT_FOOT: feet["left"],
             Keypoint.RIGHT_FOOT: feet["right"],
-            Keypoint.LEFT_TCP: (chest + heading @ lh, tcp_rot),
-            Keypoint.RIGHT_TCP: (chest + heading @ rh, tcp_rot),
+            Keypoint.LEFT_TCP: (chest + heading @ np.array(st.lhand), tcp_rotation(st, "left")),
+            Keypoint.RIGHT_TCP: (chest + heading @ np.array(st.rhand), tcp_rotation(st, "right")),
         }
         for side, sign in (("left", 1.0), ("right", -1.0)):
             hip = pelvis + heading @ np.array([0.0, sign * HIP_HALF_WIDTH_M, -HIP_DROP_M])
@@ -258,7 +361,7 @@ class Demonstrator:
             )
         pos = np.array([frames[k][0] for k in self.layout])
         quat = quat_from_mat(np.array([frames[k][1] for k in self.layout]))
-        return Pose(pos_m=pos, quat=quat, grip_m=np.asarray(grip, dtype=float), phase=phase)
+        return Pose(pos_m=pos, quat=quat, grip_m=np.asarray(st.grip, dtype=float), phase=phase)
 
 
 def _knee(hip: np.ndarray, foot: np.ndarray, forward: np.ndarray) -> np.ndarray:

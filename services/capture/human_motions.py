@@ -51,29 +51,6 @@ def robot_pelvis_height_m(human_pelvis_h_m: float, leg_scale: float = LEG_SCALE)
     return leg_scale * (human_pelvis_h_m - FOOT_HEIGHT_M)
 
 
-def _walk(sc: Script, distance_m: float, step_m: float = 0.25, step_s: float = 0.65) -> None:
-    n = max(1, int(round(distance_m / step_m)))
-    for i in range(n):
-        sc.step("left" if i % 2 == 0 else "right", step_m, duration_s=step_s, phase="walk")
-    sc.step(
-        "left" if n % 2 == 0 else "right", 0.0, duration_s=step_s, phase="walk"
-    )  # feet together
-
-
-def _turn(sc: Script, angle_rad: float, steps: int = 3, step_s: float = 0.7) -> None:
-    first = "left" if angle_rad > 0 else "right"
-    other = "right" if first == "left" else "left"
-    for i in range(steps):
-        sc.step(
-            first if i % 2 == 0 else other,
-            0.0,
-            turn_rad=angle_rad / steps,
-            duration_s=step_s,
-            phase="turn",
-        )
-    sc.step(other if steps % 2 == 1 else first, 0.0, duration_s=step_s, phase="turn")
-
-
 def _crouch(sc: Script, down_s: float = 2.0, hold_s: float = 2.0) -> None:
     up = sc.state
     sc.go(
@@ -105,18 +82,18 @@ def _script(name: str, stand_h: float) -> Script:
     if name == "stand":
         sc.hold(58.5)
     elif name == "walk":
-        _walk(sc, 2.0)
+        sc.walk(2.0)
     elif name == "turn":
-        _turn(sc, np.pi / 2)
+        sc.turn(np.pi / 2)
     elif name == "crouch":
         _crouch(sc)
     elif name == "reach":
         _reach(sc, "left")
         _reach(sc, "right")
     elif name == "tour":
-        _walk(sc, 2.0)
+        sc.walk(2.0)
         sc.hold(1.0)
-        _turn(sc, np.pi / 2)
+        sc.turn(np.pi / 2)
         sc.hold(1.0)
         _crouch(sc)
         sc.hold(1.0)
