@@ -1,6 +1,9 @@
 """The capture service: sources → keypoint, gripper and wrist-image topics.
 
 ``python -m services.capture source:sim`` (the default) runs the scripted demonstrator,
+``python -m services.capture source:task --source.task pick_place --source.seed 3`` one
+physical demonstration of a task instance (one recorder episode: the service starts it
+before the first message and stops it with the demonstrator's success, then exits),
 ``python -m services.capture source:rig`` the real rig (PICO, grippers, wrist cameras).
 The loop runs at ``rate_hz`` (90, the keypoint rate) on absolute deadlines, polls every
 source, publishes what they produced and sends the heartbeat (rates per stream, source
@@ -21,11 +24,13 @@ from common.errors import BifrostError, ConfigError
 from common.lifecycle import stop_on_signals
 from common.messages import now_ns
 from common.realtime import Ticker
+from common.recording import recorder_command
 from services.capture.camera import CameraConfig
 from services.capture.gripper import GripperConfig
 from services.capture.pico import PicoConfig
 from services.capture.sim import SimConfig
 from services.capture.source import Source, make_source
+from services.capture.task import TaskConfig
 
 __all__ = ["CaptureConfig", "RigConfig", "SourceConfig", "run"]
 
@@ -49,9 +54,11 @@ class RigConfig:
 
 
 #: What captures: a subcommand per rig (``source:sim``, the scripted demonstrator with
-#: rendered wrist cameras; ``source:rig``, the real devices), each with its settings.
+#: rendered wrist cameras; ``source:task``, its physical demonstration of one task
+#: instance; ``source:rig``, the real devices), each with its settings.
 SourceConfig = (
     Annotated[SimConfig, tyro.conf.subcommand("sim")]
+    | Annotated[TaskConfig, tyro.conf.subcommand("task")]
     | Annotated[RigConfig, tyro.conf.subcommand("rig")]
 )
 
@@ -63,7 +70,8 @@ class CaptureConfig:
 
     Attributes:
         bus: How to reach the bus.
-        source: What captures, with its settings: ``source:sim`` or ``source:rig``.
+        source: What captures, with its settings: ``source:sim``, ``source:task`` or
+            ``source:rig``.
         rate_hz: Loop (keypoint) rate [Hz].
         duration_s: Stop after this long [s] (None: until SIGINT/SIGTERM).
     """
@@ -78,14 +86,21 @@ class CaptureConfig:
             raise ConfigError("rate_hz must be positive")
 
     @property
-    def sources(self) -> tuple[SimConfig | PicoConfig | GripperConfig | CameraConfig, ...]:
-        """The config of each source that runs: the sim, or the rig's three devices."""
+    def sources(
+        self,
+    ) -> tuple[SimConfig | TaskConfig | PicoConfig | GripperConfig | CameraConfig, ...]:
+        """The config of each source that runs: the sim, the task, or the rig's three devices."""
         src = self.source
         return (src.pico, src.gripper, src.camera) if isinstance(src, RigConfig) else (src,)
 
 
 def run(cfg: CaptureConfig, stop: threading.Event | None = None) -> dict[str, int]:
-    """Run until ``stop``, a signal, or ``duration_s``; returns the messages published per key."""
+    """Run until ``stop``, a signal, ``duration_s``, or the end of a source's episode;
+    returns the messages published per key.
+
+    Raises:
+        RecorderCommandError: a source's episode could not be started (no recorder).
+    """
     stop = stop_on_signals(stop)
     sources: list[Source] = [make_source(c) for c in cfg.sources]
     with Bus(cfg.bus, SERVICE) as bus:
@@ -104,6 +119,15 @@ def run(cfg: CaptureConfig, stop: threading.Event | None = None) -> dict[str, in
             f"on bifrost/{cfg.bus.robot_id}/capture/",
             flush=True,
         )
+        episodes = [s for s in sources if s.episode() is not None]
+        for src in episodes:
+            try:
+                fields = src.episode() or {}
+                recorder_command(bus.session, cfg.bus.robot_id, "start", **fields)
+            except BifrostError:
+                for s in sources:
+                    s.disconnect()
+                raise
         t_start = time.monotonic()
         # Late ticks count as overruns; far behind, the deadline skips ahead (no burst).
         ticker = Ticker(1.0 / cfg.rate_hz, max_lag_s=0.1, spin_s=0.0)
@@ -124,6 +148,11 @@ def run(cfg: CaptureConfig, stop: threading.Event | None = None) -> dict[str, in
                         if pub is None:
                             pub = pubs[key] = bus.publisher(em.topic, **em.fields)
                         pub.put(em.msg)
+                outcomes = [s.outcome() for s in episodes]
+                if episodes and all(o is not None for o in outcomes):
+                    for o in outcomes:
+                        recorder_command(bus.session, cfg.bus.robot_id, "stop", **(o or {}))
+                    break
                 if bus.heartbeat_due():  # the sources' figures only when a beat goes out
                     states = {s.name: s.state for s in sources}
                     errors: dict[str, int] = {}

@@ -52,14 +52,14 @@ class Emission:
 
 def _load_builtin() -> None:
     # Imported lazily: `import services.capture` stays light (no MuJoCo, no OpenCV, no SDK).
-    from services.capture import camera, gripper, pico, sim  # noqa: F401
+    from services.capture import camera, gripper, pico, sim, task  # noqa: F401
 
 
 _SOURCES: Registry[Source] = Registry(("capture source", "sources"), _load_builtin)
 #: Class decorator ``@register_source(name, ConfigType)``: ``make_source(config)`` builds it.
 register_source = _SOURCES.register
 available_sources = _SOURCES.available
-#: Build the source of a config (SimConfig, PicoConfig, GripperConfig, CameraConfig);
+#: Build the source of a config (SimConfig, TaskConfig, PicoConfig, GripperConfig, CameraConfig);
 #: ConfigError lists the registered ones.
 make_source = _SOURCES.make
 
@@ -98,6 +98,17 @@ class Source(ABC):
     def info(self) -> dict[str, Any]:
         """Scalar figures for the heartbeat (rates, counts)."""
         return {}
+
+    def episode(self) -> dict[str, Any] | None:
+        """Fields of the recorder's ``start`` command (:mod:`common.recording`) when this
+        source's run is one recorded episode (a scripted task demonstration); None
+        (default): the operator starts and stops episodes."""
+        return None
+
+    def outcome(self) -> dict[str, Any] | None:
+        """Once this source's episode is over, the fields of the recorder's ``stop``
+        command (its result); None while it runs, and for sources without an episode."""
+        return None
 
     def count_error(self, err: Exception) -> None:
         name = type(err).__name__

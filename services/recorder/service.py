@@ -15,7 +15,8 @@ key), one schema per message type (see :mod:`services.recorder.schema`), message
 the payload bytes as received, ``log_time`` = receive time, ``publish_time`` = the
 message's ``stamp_ns``, ``sequence`` = its ``seq``. Every part opens with a
 ``bifrost.episode`` metadata record (episode, part, task, operator, layout, calibration,
-software version, robot id, start time) and closes with ``bifrost.episode_end``.
+notes, seed, software version, robot id, start time) and closes with
+``bifrost.episode_end`` (reason, counts, and ``demo_success`` of a scripted demonstration).
 
 Bad payloads (not msgpack, unknown schema, wrong schema for the key, failed validation)
 are counted per error class in the heartbeat and — with ``keep_rejected`` (default) —
@@ -237,6 +238,7 @@ class Recorder:
             "layout": layout,
             "calibration": json.dumps(calibration, sort_keys=True),
             "notes": str(fields.get("notes", "")),
+            "seed": str(fields.get("seed", "")),
             "software_version": self.version,
             "robot_id": self.cfg.bus.robot_id,
             "started_ns": str(time.time_ns()),
@@ -260,7 +262,7 @@ class Recorder:
         ep.file.flush()
         return ep.file
 
-    def _close_part(self, reason: str) -> None:
+    def _close_part(self, reason: str, demo_success: bool | None = None) -> None:
         ep = self._episode
         assert ep is not None and ep.file is not None  # an episode has a part open
         f = ep.file
@@ -274,16 +276,17 @@ class Recorder:
                 "messages": str(f.messages),
                 "errors": json.dumps(self.errors.snapshot(), sort_keys=True),
                 "seq_gaps": json.dumps(dict(self.seq_gaps), sort_keys=True),
+                "demo_success": "" if demo_success is None else str(bool(demo_success)).lower(),
             },
         )
         ep.files.append(str(f.close()))
         ep.file = None
 
-    def stop_episode(self, reason: str = "stop") -> dict:
+    def stop_episode(self, reason: str = "stop", demo_success: bool | None = None) -> dict:
         ep = self._episode
         if ep is None:
             return {"ok": False, "error": "no episode is being recorded"}
-        self._close_part(reason)
+        self._close_part(reason, demo_success)
         self._episode = None
         return {"ok": True, "episode": ep.episode_id, "files": ep.files, "messages": ep.messages}
 
@@ -377,7 +380,7 @@ class Recorder:
                 if cmd == "start":
                     answer = self.start_episode(request)
                 elif cmd == "stop":
-                    answer = self.stop_episode()
+                    answer = self.stop_episode(demo_success=request.get("demo_success"))
                 elif cmd == "status":
                     answer = self.status()
                 else:

@@ -1,0 +1,68 @@
+"""Episode control of the recorder (``python -m services.recorder``): a Zenoh queryable at
+``recorder_control_key(robot_id)``, and the client any service or tool commands it with.
+
+Protocol: the query payload is a JSON object ``{"cmd": ..., <fields>}``; the reply is a
+JSON object with ``"ok"`` and, on failure, ``"error"``. Commands:
+
+- ``start``: begin an episode. Fields (all optional): ``task``, ``operator``,
+  ``layout`` (``"K5"`` or ``"K7"``), ``calibration`` (any JSON object: latencies,
+  gripper mount offsets, ...), ``notes``, ``seed`` (the task instance's seed of a
+  scripted demonstration). A running episode is stopped first.
+  Reply: ``episode`` (id) and ``file`` (path of the first part).
+- ``stop``: end the episode. Field (optional): ``demo_success`` (bool: whether a scripted
+  demonstration did its task; recorded in ``bifrost.episode_end``). Reply: ``episode``,
+  ``files``, ``messages``.
+- ``status``: Reply: ``recording`` (bool), ``episode``, ``file``, ``messages``, ``errors``.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import zenoh
+
+from common.errors import BifrostError
+from common.topics import recorder_control_key
+
+__all__ = ["COMMANDS", "RecorderCommandError", "recorder_command"]
+
+COMMANDS = ("start", "stop", "status")
+
+
+class RecorderCommandError(BifrostError):
+    """The recorder refused a command, or did not answer."""
+
+
+def recorder_command(
+    session: zenoh.Session, robot_id: str, cmd: str, *, timeout_s: float = 5.0, **fields: Any
+) -> dict:
+    """Send one command to the recorder of ``robot_id`` and return its JSON reply.
+
+    Raises:
+        RecorderCommandError: unknown command, no recorder answered within ``timeout_s``,
+            or the recorder replied with an error.
+    """
+    if cmd not in COMMANDS:
+        raise RecorderCommandError(
+            f"recorder command {cmd!r} does not exist; valid commands: {', '.join(COMMANDS)}"
+        )
+    key = recorder_control_key(robot_id)
+    payload = json.dumps({"cmd": cmd, **fields})
+    replies = session.get(key, payload=payload, timeout=timeout_s)
+    for reply in replies:
+        if reply.ok is None:
+            assert reply.err is not None  # a reply is a sample or an error
+            raise RecorderCommandError(
+                f"recorder at {key} answered an error: {reply.err.payload.to_string()}"
+            )
+        answer = json.loads(reply.ok.payload.to_string())
+        if not answer.get("ok"):
+            raise RecorderCommandError(
+                f"recorder refused {cmd!r}: {answer.get('error', 'no reason given')}"
+            )
+        return answer
+    raise RecorderCommandError(
+        f"no recorder answered at {key} within {timeout_s} s; is `python -m services.recorder` "
+        f"running with robot_id={robot_id!r}?"
+    )

@@ -1,0 +1,116 @@
+"""The robot-free task demonstrator: physical demonstrations in the demonstrator's world, and
+the ``task`` capture source over a real bus, through SKR, into the recorder."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from benchmarks.harness import ROOT, stop_processes
+from common.bus import Bus
+from common.errors import ConfigError
+from common.messages import decode
+from common.topics import GRIPPER, KEYPOINTS, REFERENCE, WRIST_CAMERA, alive_key
+from services.capture.demonstrator import GRIP_OPEN_M
+from services.capture.service import CaptureConfig, run
+from services.capture.task import TaskConfig, TaskDemo
+from services.recorder.background import RecorderThread
+from services.recorder.reader import read_recording
+from services.recorder.service import RecorderConfig
+from world.tasks import available_tasks
+
+
+@pytest.mark.parametrize("task", available_tasks())
+def test_demonstrator_does_each_task(task):
+    """Two seeds per task, lockstep: the predicate is false before and true after."""
+    for seed in (0, 1):
+        demo = TaskDemo(task, seed, 7)
+        assert not demo.success(), f"{task} seed {seed}: done before the demonstration"
+        assert demo.run(), f"{task} seed {seed}: the demonstrator failed"
+
+
+def test_the_held_object_moves_with_the_gripper_and_an_open_one_leaves_it():
+    """The success is the grasp's: the bread rises with the closed gripper, and a script
+    whose gripper never closes leaves it on the table (predicate false)."""
+    demo = TaskDemo("pick_place", 3)
+    bread = demo.model.body("bread").id
+    z0 = float(demo.data.xpos[bread][2])
+    lift_end = next(
+        demo.demo._starts[i + 1]
+        for i, s in enumerate(demo.demo._segments)
+        if s.phase == "lift_right"
+    )
+    demo.step_to(lift_end)
+    assert demo.data.xpos[bread][2] > z0 + 0.15
+    assert demo.widths_m()[1] < GRIP_OPEN_M - 0.005  # the jaws rest on the bread
+
+    open_hand = TaskDemo("pick_place", 3)
+    for seg in open_hand.demo._segments:  # the same script, the gripper never closing
+        seg.start[17:19] = seg.end[17:19] = GRIP_OPEN_M
+    assert not open_hand.run()
+    assert abs(open_hand.data.xpos[bread][2] - z0) < 0.01
+
+
+def test_task_config_errors():
+    with pytest.raises(ConfigError, match="available tasks"):
+        TaskConfig(task="juggle")
+    with pytest.raises(ConfigError, match="K7"):
+        TaskDemo("under_table", 0, 5)
+    assert TaskConfig(task="under_table").layout_size == 7
+
+
+def test_task_source_through_skr_into_the_recorder(bus_config, router_endpoint, tmp_path):
+    """One pick_place demonstration as a capture source: the capture service starts and stops
+    the recorder's episode itself; the file holds keypoints, measured widths, both wrist
+    images and SKR's references, and its metadata the task, seed, layout and the
+    demonstrator's success, which equals a lockstep run of the same seed."""
+    seed = 2
+    with Bus(bus_config, "observer") as bus:
+        with RecorderThread(RecorderConfig(bus=bus_config, out_dir=str(tmp_path))) as rt:
+            retarget = subprocess.Popen(
+                [sys.executable, "-m", "services.retarget", "--bus.robot-id", "test",
+                 "--bus.connect", router_endpoint],
+                cwd=ROOT,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                text=True,
+            )  # fmt: skip
+            try:
+                deadline = time.monotonic() + 60
+                while time.monotonic() < deadline:
+                    names = [
+                        str(r.ok.key_expr)
+                        for r in bus.session.liveliness().get(alive_key("test", "*"), timeout=1.0)
+                        if r.ok
+                    ]
+                    if any(n.endswith("/retarget") for n in names):
+                        break
+                    assert retarget.poll() is None, retarget.stderr and retarget.stderr.read()
+                    time.sleep(0.2)
+                source = TaskConfig(task="pick_place", seed=seed, camera_hz=10, time_scale=2.0)
+                counts = run(CaptureConfig(bus=bus_config, source=source, duration_s=60))
+            finally:
+                killed = stop_processes([retarget], timeout_s=20)
+            assert not killed, killed
+            deadline = time.monotonic() + 10
+            while rt.recorder.recording and time.monotonic() < deadline:
+                time.sleep(0.05)
+    (path,) = rt.files
+    rec = read_recording(path)
+    meta = rec.metadata_named("bifrost.episode")[0]
+    assert (meta["task"], meta["seed"], meta["layout"]) == ("pick_place", str(seed), "K5")
+    (end,) = rec.metadata_named("bifrost.episode_end")
+    want = TaskDemo("pick_place", seed).run()
+    assert end["demo_success"] == json.dumps(want)
+    kp = rec.by_topic(KEYPOINTS.key("test"))
+    assert len(kp) == counts[KEYPOINTS.key("test")]  # the whole demonstration, from its start
+    widths = np.array([decode(m.data).width_m for m in rec.by_topic(GRIPPER.key("test"))])
+    assert widths[:, 1].min() < GRIP_OPEN_M - 0.005  # measured: the right jaws held the bread
+    for side in ("left", "right"):
+        assert rec.by_topic(WRIST_CAMERA.key("test", side=side))
+    assert rec.by_topic(REFERENCE.key("test"))
