@@ -1,4 +1,5 @@
-"""SKR offline over a keypoint stream: the references the retarget service would publish.
+"""SKR (or any retargeter) offline over a keypoint stream: the references the retarget
+service would publish.
 
 The frames are retargeted one by one with warm start, as the service does in collection
 mode, and the solves are resampled onto any time (root and joints linearly, the root
@@ -12,6 +13,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from common.messages import KeypointFrame, Reference
+from services.retarget.base import Retargeter
 from services.retarget.resample import interpolate_references
 from services.retarget.skr import SkrConfig, SkrRetargeter
 
@@ -25,16 +27,25 @@ class SkrTrack:
         frames: The keypoint frames in stamp order; t = 0 is the first frame's stamp.
         skr: SKR settings (default: :class:`~services.retarget.skr.SkrConfig` for the
             frames' layout).
+        retargeter: Solve with this retargeter instead of SKR (the GMR-style baseline).
 
     Attributes:
         t_s: (N,) time of each frame since the first [s].
         q: (N, 36) the solves [root_pos m, root_quat wxyz, joints rad].
-        ok: (N,) each solve met SKR's acceptance bounds.
+        ok: (N,) each solve met its retargeter's acceptance bounds.
+        source: The retargeter's name (the references' ``source``).
         duration_s: Time of the last frame [s].
     """
 
-    def __init__(self, frames: Sequence[KeypointFrame], skr: SkrConfig | None = None):
-        retargeter = SkrRetargeter(skr or SkrConfig(num_keypoints=len(frames[0].pos_m)))
+    def __init__(
+        self,
+        frames: Sequence[KeypointFrame],
+        skr: SkrConfig | None = None,
+        retargeter: Retargeter | None = None,
+    ):
+        if retargeter is None:
+            retargeter = SkrRetargeter(skr or SkrConfig(num_keypoints=len(frames[0].pos_m)))
+        self.source = retargeter.name
         stamps = np.array([f.stamp_ns for f in frames], dtype=np.int64)
         self._stamps_ns = stamps - stamps[0]
         self.t_s = self._stamps_ns * 1e-9
@@ -55,7 +66,7 @@ class SkrTrack:
         return Reference(
             stamp_ns=stamp_ns,
             seq=seq,
-            source="skr",
+            source=self.source,
             root_pos_m=q[0:3],
             root_quat=q[3:7],
             joint_pos=q[7:],
