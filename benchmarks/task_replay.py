@@ -3,11 +3,14 @@
 
 For each task and seed: the robot-free demonstration (:class:`services.capture.task.TaskDemo`,
 lockstep: the keypoints at 90 Hz and the measured jaw widths a ``source:task`` capture
-records), its keypoints through SKR or through the GMR-style baseline
-(:class:`services.retarget.offline.SkrTrack`, warm-started frame by frame as the retarget
-service solves), then TWIST2 (the controller core) on the simulated G1 with grippers in
-the same task instance (``SimConfig(task=, task_seed=)``), in lockstep; the recorded
-widths are the gripper commands, due at their recorded times. After the demonstration
+records), its keypoints through a retargeter (:class:`services.retarget.offline.SkrTrack`,
+warm-started frame by frame as the retarget service solves): ``skr`` (SKR with
+``tcp_world_height``: the TCPs keep the world height the objects are at),
+``skr_pelvis_height`` (SKR's default floor shift, which lowers the TCPs with the pelvis)
+or ``gmr`` (the GMR-style baseline: isotropic scaling), then TWIST2 (the controller
+core) on the simulated G1 with grippers in the same task instance
+(``SimConfig(task=, task_seed=)``), in lockstep; the recorded widths are the gripper
+commands, due at their recorded times. After the demonstration
 and ``--tail-s`` the task's predicate decides success.
 
 Failure causes, first that applies: ``fall`` (the controller's fall fault), ``out of
@@ -18,8 +21,9 @@ where the predicate wants it).
 
     .venv/bin/python -m benchmarks.task_replay [--seeds 20] [--tasks pick_place deliver]
 
-Last line: one JSON object, per task ``skr_success``, ``gmr_success``, ``falls`` (both
-retargeters' replays), ``n``, and the failure causes per retargeter.
+Last line: one JSON object, per task ``skr_success``, ``gmr_success``,
+``skr_pelvis_height_success``, ``falls`` (all replays), ``n``, and the failure causes per
+retargeter.
 """
 
 from __future__ import annotations
@@ -143,13 +147,18 @@ def replay(task: str, seed: int, demo: Demonstration, track, tail_s: float) -> d
 def measure(task: str, seeds: int, tail_s: float) -> dict:
     from services.retarget.gmr import GmrConfig, GmrRetargeter
     from services.retarget.offline import SkrTrack
+    from services.retarget.skr import SkrConfig, SkrRetargeter
 
-    runs: dict[str, list[dict]] = {"skr": [], "gmr": []}
+    runs: dict[str, list[dict]] = {"skr": [], "skr_pelvis_height": [], "gmr": []}
     for seed in range(seeds):
         demo = demonstrate(task, seed)
         k = len(demo.frames[0].pos_m)
         for name in runs:
-            retargeter = None if name == "skr" else GmrRetargeter(GmrConfig(num_keypoints=k))
+            if name == "gmr":
+                retargeter = GmrRetargeter(GmrConfig(num_keypoints=k))
+            else:
+                world = name == "skr"
+                retargeter = SkrRetargeter(SkrConfig(num_keypoints=k, tcp_world_height=world))
             track = SkrTrack(demo.frames, retargeter=retargeter)
             res = replay(task, seed, demo, track, tail_s)
             res["seed"], res["demo_success"] = seed, demo.success
@@ -175,8 +184,9 @@ def main() -> None:
     for task in a.tasks:
         out[task] = r = measure(task, a.seeds, a.tail_s)
         print(
-            f"{task:12s} SKR {r['skr_success']:.0%} {r['skr_causes']}, GMR "
-            f"{r['gmr_success']:.0%} {r['gmr_causes']}, falls {r['falls']} of {2 * a.seeds}",
+            f"{task:12s} SKR {r['skr_success']:.0%} {r['skr_causes']}, SKR (pelvis height) "
+            f"{r['skr_pelvis_height_success']:.0%} {r['skr_pelvis_height_causes']}, GMR "
+            f"{r['gmr_success']:.0%} {r['gmr_causes']}, falls {r['falls']} of {3 * a.seeds}",
             flush=True,
         )
     with open("/proc/loadavg") as f:

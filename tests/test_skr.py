@@ -81,6 +81,18 @@ def test_floor_and_xy_alignment_put_the_feet_on_the_floor(kin, stance):
     )
 
 
+def test_tcp_world_height_keeps_the_tcps_where_the_human_put_them(kin, stance):
+    """In a shared task world the floor shift moves pelvis and feet, not the TCPs."""
+    human = human_from_robot_poses(kin.keypoint_poses(stance, K5))
+    pelvis_kept = SkrRetargeter(kinematics=kin).adjust(human)
+    world = SkrRetargeter(SkrConfig(tcp_world_height=True), kin).adjust(human)
+    tcps = [K5.index(Keypoint.LEFT_TCP), K5.index(Keypoint.RIGHT_TCP)]
+    others = [i for i in range(len(K5)) if i not in tcps]
+    np.testing.assert_allclose(world[tcps, 2, 3], human.pos_m[tcps, 2], atol=1e-12)
+    np.testing.assert_allclose(world[others, :3, 3], pelvis_kept[others, :3, 3], atol=1e-12)
+    assert abs(pelvis_kept[tcps[0], 2, 3] - human.pos_m[tcps[0], 2]) > 0.05  # a real shift
+
+
 def test_recovers_fk_targets_of_random_stances(kin):
     """Cold start from the nominal pose (the hard case; a local minimum can cost the odd mm)."""
     skr = SkrRetargeter(COLD, kin)

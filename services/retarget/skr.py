@@ -25,7 +25,10 @@ One frame of human keypoints (K5 or K7, eq. keypoint_layout) becomes a 36-D G1 r
    foot lifted by the operator is lifted on the robot by the same height above the other
    foot. ``"initial"``: the same shift is computed on the first frame only and then
    kept (a human jump would then lift the robot). ``"none"``: no vertical shift
-   (targets already robot-native, e.g. in tests).
+   (targets already robot-native, e.g. in tests). With ``tcp_world_height`` the shift
+   leaves the TCPs at their world height: in a task world shared by demonstrator and
+   robot the objects sit at world heights, and the pelvis-preserving shift would put a
+   grasp (1 − λ_leg) × the leg length (~0.27 m for a 0.95 m pelvis) under its object.
 5. **Weighted IK** (eq. skr_ik): min Σ w_i ‖e_i(q)‖² + λ_q ‖q − q_{t−1}‖² subject to the
    joint limits, warm-started from q_{t−1}, solved by damped Gauss–Newton steps whose
    box-constrained normal equations are solved with LAPACK ``dposv`` and an active set on
@@ -186,6 +189,8 @@ class SkrConfig:
         accept_pos_m: A result whose largest position residual exceeds this is not ok [m].
         accept_rot_rad: A result whose largest rotation residual exceeds this is not ok [rad].
         quat_norm_tol: Allowed deviation of an input quaternion's norm from 1.
+        tcp_world_height: The vertical shift of ``height_mode`` moves every keypoint but
+            the TCPs (module docstring, step 4).
     """
 
     num_keypoints: int = 5
@@ -210,6 +215,7 @@ class SkrConfig:
     accept_pos_m: float = 0.05
     accept_rot_rad: float = 0.35
     quat_norm_tol: float = 1e-2
+    tcp_world_height: bool = False
 
     def __post_init__(self) -> None:
         layout(self.num_keypoints)  # raises FrameError listing the valid layouts
@@ -370,6 +376,9 @@ class SkrRetargeter(Retargeter):
         self._leg_mask = np.array([kp in _LEG for kp in self.keypoints])
         self._foot_idx = np.array([self.keypoints.index(_LF), self.keypoints.index(_RF)])
         self._pelvis_idx = self.keypoints.index(_P)
+        self._tcp_mask = np.array(
+            [kp in (Keypoint.LEFT_TCP, Keypoint.RIGHT_TCP) for kp in self.keypoints]
+        )
         self._world_rot = mat_from_quat(np.asarray(cfg.world_from_human_quat_wxyz, float))
         self._world_pos = np.asarray(cfg.world_from_human_pos_m, float)
         off = [cfg.offsets.get(kp, KeypointOffset()) for kp in self.keypoints]
@@ -456,6 +465,8 @@ class SkrRetargeter(Retargeter):
                 shift[2] = cfg.floor_z_m - pos[self._foot_idx, 2].min()
             self._align = shift
         pos += self._align
+        if cfg.tcp_world_height:
+            pos[self._tcp_mask, 2] -= self._align[2]
         self._check_reach(pos)
         out = np.empty((k, 4, 4))
         out[:, :3, :3] = rot
