@@ -104,13 +104,30 @@ class Task(ABC):
 
     def sample(self, seed: int) -> TaskInstance:
         """Scatter fixtures then objects in their regions, yaw uniform; on one surface
-        (a table top, the floor) their footprint circles stay 2 cm apart.
+        (a table top, the floor) their footprint circles stay 2 cm apart. An object with
+        no free spot after 200 draws restarts the whole scatter (same generator), up to
+        200 times.
 
         Raises:
-            ConfigError: a region is too small for what it must hold (after 200 draws).
+            ConfigError: a region is too small for what it must hold.
         """
         rng = np.random.default_rng(seed)
         tops = {t.name: t.top_z_m for t in self.tables} | {FLOOR: 0.0}
+        stuck = ""
+        for _ in range(_MAX_TRIES):
+            placed, stuck = self._scatter(rng, tops)
+            if not stuck:
+                return TaskInstance(self.name, seed, placed)
+        raise ConfigError(
+            f"task {self.name!r}: no free spot for {stuck!r} in its region after "
+            f"{_MAX_TRIES} scatters of {_MAX_TRIES} draws (seed {seed}); enlarge the region"
+        )
+
+    def _scatter(
+        self, rng: np.random.Generator, tops: dict[str, float]
+    ) -> tuple[tuple[Placement, ...], str]:
+        """One scatter: the placements, and the name of the object that found no spot
+        ("" when all did)."""
         placed: list[tuple[Placement, float, str]] = []
         for obj in (*self.fixtures, *self.objects):
             reg = self.regions[obj.name]
@@ -122,14 +139,11 @@ class Task(ABC):
                 if all(np.hypot(x - p[0], y - p[1]) > r + pr + _GAP_M for p, pr in others):
                     break
             else:
-                raise ConfigError(
-                    f"task {self.name!r}: no free spot for {obj.name!r} in its region after "
-                    f"{_MAX_TRIES} draws (seed {seed}); enlarge the region"
-                )
+                return (), obj.name
             yaw = float(rng.uniform(-np.pi, np.pi))
             pos = (float(x), float(y), top + obj.half_height_m)  # resting on the top
             placed.append((Placement(obj.name, pos, yaw), r, reg.table))
-        return TaskInstance(self.name, seed, tuple(p for p, _, _ in placed))
+        return tuple(p for p, _, _ in placed), ""
 
     def build(self, spec: mujoco.MjSpec, instance: TaskInstance) -> None:
         """Add lights, floor, tables, fixtures and free objects of ``instance`` to ``spec``."""
