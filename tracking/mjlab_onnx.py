@@ -30,7 +30,7 @@ from common.geometry import mat_from_quat
 from common.messages import RobotState
 from tracking.reference import ReferenceTarget
 from tracking.tracker import Tracker, register_tracker
-from tracking.twist2 import load_onnx
+from tracking.twist2 import load_onnx, run_onnx
 
 __all__ = ["REQUIRED_METADATA", "MjlabConfig", "MjlabOnnxTracker", "read_metadata"]
 
@@ -241,7 +241,7 @@ class MjlabOnnxTracker(Tracker):
     def step(self, state: RobotState, target: ReferenceTarget) -> np.ndarray:
         obs = self.observation(state, target)
         t0 = time.perf_counter()
-        out = self.session.run([self._out], {self._obs_name: obs[None, :], **self._extra})[0][0]
+        out = run_onnx(self.session, self._out, {self._obs_name: obs[None, :], **self._extra})[0]
         self._infer_s = time.perf_counter() - t0
         self.last_action = out.astype(np.float32)
         return self.default_joint_pos + self.action_scale * out.astype(float)[self._to_sdk]

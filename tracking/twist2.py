@@ -78,6 +78,20 @@ def load_onnx(path: str | Path, threads: int = 1):
     return ort.InferenceSession(str(p), sess_options=opts, providers=["CPUExecutionProvider"])
 
 
+def run_onnx(session, output: str | None, feed: dict[str, np.ndarray]) -> np.ndarray:
+    """The output named ``output`` (the first when None) of one ``session.run`` on ``feed``.
+
+    Raises:
+        AssetError: The model's output is not a dense tensor (a sparse tensor, sequence or map).
+    """
+    out = session.run(None if output is None else [output], feed)[0]
+    if not isinstance(out, np.ndarray):
+        raise AssetError(
+            f"the policy's output {output or 0} is a {type(out).__name__}, not a tensor"
+        )
+    return out
+
+
 @dataclass(frozen=True)
 class Twist2Config:
     """TWIST2, the general motion tracker (the default).
@@ -147,7 +161,7 @@ class Twist2Tracker(Tracker):
     def step(self, state: RobotState, target: ReferenceTarget) -> np.ndarray:
         obs = self.observation(state, target)
         t0 = time.perf_counter()
-        action = self.session.run(None, {self._input: obs[None, :]})[0][0]
+        action = run_onnx(self.session, None, {self._input: obs[None, :]})[0]
         self._infer_s = time.perf_counter() - t0
         self.last_action = action.astype(np.float32)
         return self.default_joint_pos + self.action_scale * np.clip(

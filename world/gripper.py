@@ -33,7 +33,7 @@ equidistant fisheye).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
@@ -214,6 +214,7 @@ class Gripper:
 
     model: mujoco.MjModel
     side: str
+    _ids: dict[str, int] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         m, s = self.model, self.side

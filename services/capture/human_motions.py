@@ -92,11 +92,11 @@ def _reach(sc: Script, side: str, move_s: float = 1.5, hold_s: float = 1.0) -> N
     rest = sc.state
     key = "lhand" if side == "left" else "rhand"
     y = 0.15 if side == "left" else -0.15
-    sc.go(
-        move_s, f"reach_{side}", **{key: (0.40, y, -0.25)}
-    )  # forward, table height (see module doc)
+    # Only the hand moves (swing=None: both feet stay planted); forward, table height (see
+    # module doc).
+    sc.go(move_s, f"reach_{side}", swing=None, **{key: (0.40, y, -0.25)})
     sc.hold(hold_s, f"reach_{side}")
-    sc.go(move_s, f"reach_{side}", **{key: getattr(rest, key)})
+    sc.go(move_s, f"reach_{side}", swing=None, **{key: getattr(rest, key)})
 
 
 def _script(name: str, stand_h: float) -> Script:

@@ -52,7 +52,7 @@ class ControllerMetrics:
         self.ticks = 0
         self._recent_compute_s: collections.deque[float] = collections.deque(maxlen=self.window)
         self._recent_policy_s: collections.deque[float] = collections.deque(maxlen=self.window)
-        self._sum: collections.Counter[str] = collections.Counter()
+        self._sum: collections.defaultdict[str, float] = collections.defaultdict(float)
         self._count: collections.Counter[str] = collections.Counter()
         self._final_root_error_m = float("nan")
         self._t_core_s = 0.0

@@ -204,6 +204,8 @@ class _Bridge:
         """
         if not self.standby.engaged:
             self.timeouts += 1
+            # on_state calls this only once a command has been accepted
+            assert self._last_accept_mono is not None
             self.takeover_ms = (time.monotonic() - self._last_accept_mono) * 1e3
             q_from = state.q if from_measured or self._last_cmd is None else self._last_cmd.q_des
             self.standby.engage(state, np.asarray(q_from, float))
