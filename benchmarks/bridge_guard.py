@@ -156,10 +156,17 @@ class Rig:
             time.sleep(0.1)
         raise TimeoutError("the controller did not become active")
 
-    def bad_command(self, kind: str) -> JointCommand:
-        """One bad command of ``kind``, built from the newest live command."""
+    def newest_live(self) -> JointCommand:
+        """The newest live (not rogue) command; RuntimeError before the first."""
         with self.lock:
             live = self.live
+        if live is None:
+            raise RuntimeError("no live command from the controller yet")
+        return live
+
+    def bad_command(self, kind: str) -> JointCommand:
+        """One bad command of ``kind``, built from the newest live command."""
+        live = self.newest_live()
         t = now_ns()
         seq, src, q, kp, kd = live.seq + 1, "controller", live.q_des, live.kp, live.kd
         if kind == "stale":
@@ -182,13 +189,11 @@ class Rig:
     def send_bad(self, kind: str, n: int, rate_hz: float) -> None:
         """``n`` bad commands, each 5 ms after a live command (so a spoofed seq is the next one)."""
         for _ in range(n):
-            with self.lock:
-                seq0 = self.live.seq
+            seq0 = self.newest_live().seq
             deadline = time.perf_counter() + 0.2
             while time.perf_counter() < deadline:
-                with self.lock:
-                    if self.live.seq != seq0:
-                        break
+                if self.newest_live().seq != seq0:
+                    break
                 time.sleep(0.001)
             time.sleep(0.005)
             self.rogue.put(encode(self.bad_command(kind)))

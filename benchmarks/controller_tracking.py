@@ -30,6 +30,7 @@ import signal
 import subprocess
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -46,8 +47,8 @@ class Stack:
     def __init__(
         self,
         workdir: Path,
-        controller_args: list[str] = (),
-        robot_args: list[str] = (),
+        controller_args: Sequence[str] = (),
+        robot_args: Sequence[str] = (),
         robot_id: str = "acc",
         rt: bool = True,
         source: str = "skr",
@@ -269,6 +270,7 @@ def fault_run(kind: str, workdir: Path, hold_timeout_s: float = 1.0, rt: bool = 
         if kind == "stop":
             pub.terminate()  # the keypoint stream ends; the retarget process stays up, silent
         else:
+            assert stack.retarget is not None  # the stack's source is SKR (the default)
             stack.retarget.send_signal(signal.SIGSTOP)
         time.sleep(hold_timeout_s + 1.5)
         ticks = stack.ticks()
@@ -294,8 +296,10 @@ def fault_run(kind: str, workdir: Path, hold_timeout_s: float = 1.0, rt: bool = 
     return {
         "fault": kind,
         "was_active": any(t["mode"] == "active" for t in ticks),
-        "ticks_to_hold": None if first_hold is None else first_hold - last_ref,
-        "s_hold_to_damping": None if first_damp is None else (first_damp - first_hold) * 0.02,
+        "ticks_to_hold": None if first_hold is None or last_ref is None else first_hold - last_ref,
+        "s_hold_to_damping": (
+            None if first_damp is None or first_hold is None else (first_damp - first_hold) * 0.02
+        ),
         "final_mode": ticks[-1]["mode"] if ticks else None,
         "transitions": result["controller"].get("transitions"),
     }

@@ -37,6 +37,7 @@ from benchmarks.harness import free_port, router
 from bifrost_cli.supervisor import down, up
 from common.bus import Bus, BusConfig
 from common.errors import ConfigError
+from common.messages import Heartbeat
 from common.topics import HEARTBEAT, ROBOT_STATE
 from services.capture import synthetic
 from services.controller import ControllerConfig
@@ -65,7 +66,7 @@ class Monitor:
                 time.sleep(0.5)
         self.lock = threading.Lock()
         self.z: list[tuple[float, float]] = []  # (monotonic, pelvis height [m])
-        self.beats: dict[str, tuple[float, object]] = {}
+        self.beats: dict[str, tuple[float, Heartbeat]] = {}
         self.standby_seen: list[
             float
         ] = []  # monotonic times of bridge heartbeats with standby True
@@ -78,16 +79,25 @@ class Monitor:
             with self.lock:
                 self.z.append((time.monotonic(), float(s.base_pos_m[2])))
 
-    def _on_beat(self, hb) -> None:
+    def _on_beat(self, hb: Heartbeat) -> None:
         now = time.monotonic()
         with self.lock:
             self.beats[hb.service] = (now, hb)
             if hb.service == "robot" and hb.info.get("standby"):
                 self.standby_seen.append(now)
 
-    def beat(self, service: str):
+    def beat(self, service: str) -> tuple[float, Heartbeat | None]:
+        """(monotonic receive time, heartbeat) of the newest heartbeat of ``service``;
+        (0.0, None) before the first."""
         with self.lock:
             return self.beats.get(service, (0.0, None))
+
+    def newest(self, service: str) -> Heartbeat:
+        """The newest heartbeat of ``service``; SystemExit if none came yet."""
+        hb = self.beat(service)[1]
+        if hb is None:
+            raise SystemExit(f"no heartbeat from the {service} yet")
+        return hb
 
     def min_z(self, t0: float, t1: float) -> float:
         with self.lock:
@@ -129,7 +139,7 @@ def fault_case(
     mon: Monitor, run, how: str, stop_s: float, after_s: float, timeout_s: float
 ) -> dict:
     pid = controller_pid(run)
-    takeovers0 = mon.beat("robot")[1].info.get("command_timeouts", 0)
+    takeovers0 = mon.newest("robot").info.get("command_timeouts", 0)
     t0 = time.monotonic()
     if how == "sigkill":
         os.kill(pid, signal.SIGKILL)
@@ -142,7 +152,7 @@ def fault_case(
     t_back = mon.wait(lambda: mon.controller_driving(back_pid), timeout_s)
     t_end = (t_back or time.monotonic()) + after_s
     time.sleep(max(0.0, t_end - time.monotonic()))
-    rob = mon.beat("robot")[1]
+    rob = mon.newest("robot")
     standby_times = [t for t in mon.standby_seen if t >= t0]
     takeover_ms = rob.info.get("takeover_ms")
     row = {
@@ -197,11 +207,9 @@ def no_standby_case(tmp: Path, run_s: float) -> dict:
             time.sleep(run_s)
             t0 = time.monotonic()
             stop_ctl.set()
-            t_damp = mon.wait(
-                lambda: bool((mon.beat("robot")[1] or object()).info.get("damping")), 5
-            )
+            t_damp = mon.wait(lambda: bool(mon.newest("robot").info.get("damping")), 5)
             time.sleep(2.0)
-            rob = mon.beat("robot")[1]
+            rob = mon.newest("robot")
             row = {
                 "case": "no_standby",
                 "damping_after_s": None if t_damp is None else round(t_damp - t0, 2),

@@ -36,7 +36,7 @@ import numpy as np
 
 from benchmarks.harness import ROOT, stop_processes
 from common.bus import Bus, BusConfig
-from common.messages import SafetyCommand, now_ns
+from common.messages import Heartbeat, SafetyCommand, now_ns
 from common.topics import HEARTBEAT, ROBOT_STATE, SAFETY
 from tests.test_multihost import PORT, ROBOT_IP, _netns_reason, two_hosts
 
@@ -51,14 +51,14 @@ class Client:
         self.bus = Bus(BusConfig(connect=(endpoint,), config_file=PROFILE[1]), "operator")
         self.safety = self.bus.publisher(SAFETY)
         self.lock = threading.Lock()
-        self.beats: dict[str, tuple[float, object]] = {}
+        self.beats: dict[str, tuple[float, Heartbeat]] = {}
         self.modes: list[tuple[float, str]] = []  # (monotonic, controller mode)
         self.z: list[tuple[float, float]] = []
         for svc in ("robot", "controller"):
             self.bus.subscriber(HEARTBEAT, callback=self._on_beat, service=svc)
         self.bus.subscriber(ROBOT_STATE, callback=self._on_state)
 
-    def _on_beat(self, hb) -> None:
+    def _on_beat(self, hb: Heartbeat) -> None:
         now = time.monotonic()
         with self.lock:
             self.beats[hb.service] = (now, hb)
@@ -69,10 +69,18 @@ class Client:
         with self.lock:
             self.z.append((time.monotonic(), float(s.base_pos_m[2])))
 
-    def beat(self, service: str, after: float = 0.0):
+    def beat(self, service: str, after: float = 0.0) -> Heartbeat | None:
+        """The newest heartbeat of ``service`` if it came after ``after`` (monotonic), else None."""
         with self.lock:
             t, hb = self.beats.get(service, (0.0, None))
         return hb if t > after else None
+
+    def newest(self, service: str) -> Heartbeat:
+        """The newest heartbeat of ``service``; SystemExit if none came yet."""
+        hb = self.beat(service)
+        if hb is None:
+            raise SystemExit(f"no heartbeat from the {service} yet")
+        return hb
 
     def wait(self, pred, timeout_s: float) -> float | None:
         deadline = time.monotonic() + timeout_s
@@ -138,7 +146,7 @@ def client(endpoint: str, controller_pid: int, n_estops: int) -> dict:
         )
         latencies = []
         for i in range(n_estops):
-            before = c.beat("robot").info.get("estops", 0)
+            before = c.newest("robot").info.get("estops", 0)
             t0 = time.monotonic()
             c.safety.put(SafetyCommand(stamp_ns=now_ns(), action="estop", reason=f"series {i}"))
             if (
@@ -151,7 +159,7 @@ def client(endpoint: str, controller_pid: int, n_estops: int) -> dict:
                 is None
             ):
                 raise SystemExit(f"e-stop {i} was not confirmed by the bridge")
-            latencies.append(float(c.beat("robot").info["estop_latency_ms"]))
+            latencies.append(float(c.newest("robot").info["estop_latency_ms"]))
             c.safety.put(SafetyCommand(stamp_ns=now_ns(), action="rearm", reason=f"series {i}"))
             t1 = time.monotonic()
             c.wait(

@@ -245,7 +245,7 @@ class RouterTraffic:
 
 def start_and_wait(
     stack: Stack, service: str, start_timeout_s: float
-) -> tuple[subprocess.Popen, object, str]:
+) -> tuple[subprocess.Popen, RouterTraffic | None, str]:
     """Start ``service``; returns (process, router traffic or None, problem text)."""
     if service == "router":
         endpoint = loopback_endpoint()

@@ -34,6 +34,7 @@ CASES = (("stand", 4.0), ("walk", 3.0), ("turn", 3.5), ("crouch", 4.5), ("reach"
 
 def one(standby: Standby, name: str, stop_at_s: float, seconds: float, warm: bool) -> dict:
     standby.disengage()
+    assert standby.tracker is not None  # main() builds the default, enabled standby
     standby.tracker.reset()
     with MujocoSimRobot(SimConfig(mode="lockstep", table=False)) as robot:
         h = run_handover(robot, name, stop_at_s, standby, seconds, warm=warm)

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from common.bus import Bus, BusConfig
-from common.messages import now_ns
+from common.messages import ActionChunk, Heartbeat, now_ns
 from common.topics import ACTION_CHUNK, HEARTBEAT, REFERENCE, ROBOT_CAMERA
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -92,10 +92,10 @@ class Observer:
     def __init__(self, bus_config: BusConfig):
         self.bus = Bus(bus_config, "e2e_observer")
         self.lock = threading.Lock()
-        self.chunks: list[tuple[int, object]] = []  # (receive ns, chunk)
+        self.chunks: list[tuple[int, ActionChunk]] = []  # (receive ns, chunk)
         self.references: list[tuple[int, int]] = []  # (receive ns, stamp ns)
         self.frames: list[tuple[int, int]] = []  # (receive ns, stamp ns), left camera
-        self.beats: dict[str, list] = defaultdict(list)
+        self.beats: dict[str, list[Heartbeat]] = defaultdict(list)
         self.bus.subscriber(ACTION_CHUNK, callback=lambda m: self._add(self.chunks, (now_ns(), m)))
         self.bus.subscriber(
             REFERENCE, callback=lambda m: self._add(self.references, (now_ns(), m.stamp_ns))
@@ -114,10 +114,10 @@ class Observer:
         with self.lock:
             where.append(item)
 
-    def last_beat(self, service: str):
+    def last_beat(self, service: str) -> Heartbeat | None:
         with self.lock:
-            beats = self.beats.get(service) or [None]
-            return beats[-1]
+            beats = self.beats.get(service)
+            return beats[-1] if beats else None
 
     def wait(self, pred, timeout_s: float, period_s: float = 0.1) -> bool:
         deadline = time.monotonic() + timeout_s
@@ -269,11 +269,12 @@ def test_policy_drives_sim_through_skr_and_controller_then_refuses_stale(bus_con
             f"{matched} of {total} reference stamps are chunk step stamps"
         )
         assert not chain.dead(), chain.logs()
+        cams = obs.last_beat("cameras")
+        assert cams is not None, "no heartbeat from the cameras"
         print(
             f"\nchunks {len(obs.chunks)}, references {total} ({matched} on step stamps), "
             f"controller reference rate {ref_rate:.1f} Hz, modes seen {sorted(set(modes))}, "
-            f"camera pairs {obs.last_beat('cameras').info.get('pairs')} at "
-            f"{obs.last_beat('cameras').rates_hz.get('pairs', 0):.1f} Hz"
+            f"camera pairs {cams.info.get('pairs')} at {cams.rates_hz.get('pairs', 0):.1f} Hz"
         )
 
         # 3. Cameras gone: the policy refuses the stale observation, with the reason.
@@ -288,6 +289,7 @@ def test_policy_drives_sim_through_skr_and_controller_then_refuses_stale(bus_con
             f"policy: {[(b.state, b.last_error) for b in obs.beats['policy']][-3:]}"
         )
         beat = obs.last_beat("policy")
+        assert beat is not None  # refused() saw it
         assert beat.last_error.startswith("observation refused") and "stale" in beat.last_error
         assert beat.errors.get("StaleError", 0) >= 1 and beat.info["refused"] >= 1
         time.sleep(1.0)
