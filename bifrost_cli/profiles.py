@@ -15,6 +15,7 @@ into the run directory and starts supervisord on it.
 from __future__ import annotations
 
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 from common.errors import ConfigError
@@ -215,7 +216,7 @@ class Profile:
         """Programs that hold a liveliness token (what the status service expects)."""
         return tuple(p for p in self.programs if PROGRAMS[p].bus and p != "status")
 
-    def resolved(self, overrides: dict[str, str] | None = None) -> dict[str, str]:
+    def resolved(self, overrides: Mapping[str, str | None] | None = None) -> dict[str, str]:
         values = {
             **SETTINGS,
             **self.settings,

@@ -17,13 +17,17 @@ from pathlib import Path
 import pytest
 import tyro
 
+from services.capture.camera import CameraConfig
 from services.capture.service import CaptureConfig, SourceConfig
 from services.capture.source import available_sources
 from services.controller.config import ControllerConfig, TrackerConfig
 from services.retarget.base import available_retargeters
 from services.retarget.service import RetargetConfig, RetargeterConfig
 from services.robot.base import available_robots
+from services.robot.mujoco_sim import SimConfig
 from services.robot.service import RobotBackendConfig, RobotServiceConfig
+from services.robot.unitree import UnitreeConfig
+from tracking.mjlab_onnx import MjlabConfig
 from tracking.tracker import available_trackers
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -99,14 +103,16 @@ def test_subcommand_settings_reach_the_backend_config():
         RobotServiceConfig,
         args=["robot:unitree", "--robot.network-interface", "enp3s0", "--rt-priority", "45"],
     )
+    assert isinstance(cfg.robot, UnitreeConfig)
     assert cfg.robot.network_interface == "enp3s0" and cfg.rt_priority == 45
     # Parent options may follow the subcommand; the bridge's sim runs in realtime mode.
     cfg = tyro.cli(
         RobotServiceConfig, args=["robot:mujoco", "--robot.no-table", "--rt-priority", "9"]
     )
+    assert isinstance(cfg.robot, SimConfig)
     assert not cfg.robot.table and cfg.robot.mode == "realtime" and cfg.rt_priority == 9
     cfg = tyro.cli(ControllerConfig, args=["tracker:mjlab", "--tracker.policy-path", "p.onnx"])
-    assert cfg.tracker.policy_path == "p.onnx" and type(cfg.tracker).__name__ == "MjlabConfig"
+    assert isinstance(cfg.tracker, MjlabConfig) and cfg.tracker.policy_path == "p.onnx"
     cfg = tyro.cli(RetargetConfig, args=["retargeter:gmr", "--retargeter.num-keypoints", "7"])
     assert cfg.num_keypoints == 7 and type(cfg.retargeter).__name__ == "GmrConfig"
     cfg = tyro.cli(CaptureConfig, args=["source:rig", "--source.camera.size", "112"])
@@ -115,4 +121,4 @@ def test_subcommand_settings_reach_the_backend_config():
         "GripperConfig",
         "CameraConfig",
     ]
-    assert cfg.sources[2].size == 112
+    assert isinstance(cfg.sources[2], CameraConfig) and cfg.sources[2].size == 112

@@ -45,9 +45,9 @@ def _garbage_payloads() -> list[bytes]:
     nan["joint_pos"] = {"dtype": "<f8", "shape": [29], "data": np.full(29, np.nan).tobytes()}
     short = dict(body)
     short["joint_pos"] = {"dtype": "<f8", "shape": [12], "data": np.zeros(12).tobytes()}
-    packed = [msgpack.packb(nan), msgpack.packb(short)]
-    assert None not in packed
-    return [*packed, b"\x00not msgpack"]
+    nan_b, short_b = msgpack.packb(nan), msgpack.packb(short)
+    assert nan_b is not None and short_b is not None
+    return [nan_b, short_b, b"\x00not msgpack"]
 
 
 def test_bus_in_the_loop_sigstop_and_garbage(bus_config, tmp_path):

@@ -14,6 +14,7 @@ from services.controller import ControllerConfig
 from services.controller.loop import run_lockstep
 from services.robot.mujoco_sim import MujocoSimRobot
 from tracking import MjlabConfig, make_tracker
+from tracking.mjlab_onnx import MjlabOnnxTracker
 
 OBS = [
     "command",
@@ -92,6 +93,7 @@ def test_metadata_drives_gains_defaults_scales(tmp_path):
     path = tmp_path / "policy.onnx"
     meta = export(path)
     tr = make_tracker(MjlabConfig(str(path)))
+    assert isinstance(tr, MjlabOnnxTracker)
     np.testing.assert_allclose(tr.kp, _parse(meta["joint_stiffness"]))
     np.testing.assert_allclose(tr.kd, _parse(meta["joint_damping"]))
     np.testing.assert_allclose(tr.default_joint_pos, _parse(meta["default_joint_pos"]))

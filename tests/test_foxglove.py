@@ -125,12 +125,12 @@ def recording(tmp_path_factory) -> Path:
 def read_export(path: Path) -> list[tuple[str, str, bytes, dict]]:
     """(topic, schema name, schema data, message) of every message, read with the mcap package's
     reader."""
+    out = []
     with open(path, "rb") as fh:
-        reader = make_reader(fh)
-        return [
-            (ch.topic, schema.name, schema.data, json.loads(msg.data))
-            for schema, ch, msg in reader.iter_messages(log_time_order=False)
-        ]
+        for schema, ch, msg in make_reader(fh).iter_messages(log_time_order=False):
+            assert schema is not None, f"channel {ch.topic} has no schema"
+            out.append((ch.topic, schema.name, schema.data, json.loads(msg.data)))
+    return out
 
 
 def test_embedded_schemas_are_the_published_ones(published_schemas):

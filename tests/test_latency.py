@@ -53,14 +53,14 @@ def test_timecode_round_trip_and_camera_latency():
     for t in (0, 1, 12345, 2**31 + 7, 1_700_000_000_123):
         assert decode_timecode(timecode_image(t)) == t % 2**32
     true_latency, refresh = 0.0734, 1 / 60
-    src = np.float32([[0, 0], [480, 0], [480, 480], [0, 480]])
+    src = np.array([[0, 0], [480, 0], [480, 480], [0, 480]], np.float32)
     frames = []
     t0_ms = 1_700_000_000_000
     for i in range(60):
         t_cap = t0_ms * 1e-3 + i / 30 + rng.uniform(0, 1 / 30)  # when the camera exposes [s]
         shown = t0_ms * 1e-3 + np.floor((t_cap - t0_ms * 1e-3) / refresh) * refresh  # refresh start
         img = timecode_image(int(round(shown * 1000)))
-        dst = src + rng.uniform(-40, 40, (4, 2)).astype(np.float32) + np.float32([80, 40])
+        dst = src + rng.uniform(-40, 40, (4, 2)).astype(np.float32) + np.array([80, 40], np.float32)
         cam = cv2.warpPerspective(
             img, cv2.getPerspectiveTransform(src, dst), (640, 560), borderValue=30
         )

@@ -39,6 +39,7 @@ def test_normalizer_inverts_and_ranges():
     data[..., lay.gripper_idx[0]] = 0.04  # a constant dim stays finite
     norm = Normalizer.fit(data, lay.scaled_mask)
     x = norm.normalize(data)
+    assert isinstance(x, np.ndarray)  # numpy in, numpy out
     scaled = lay.scaled_mask.copy()
     scaled[lay.gripper_idx[0]] = False
     assert np.allclose(x[..., scaled].min(axis=(0, 1)), -1) and np.allclose(
@@ -52,8 +53,9 @@ def test_normalizer_inverts_and_ranges():
     assert np.array_equal(again.scale, norm.scale) and np.array_equal(again.offset, norm.offset)
     import torch
 
-    xt = norm.normalize(torch.from_numpy(data))
-    assert torch.allclose(norm.unnormalize(xt), torch.from_numpy(data), atol=1e-12)
+    back = norm.unnormalize(norm.normalize(torch.from_numpy(data)))
+    assert isinstance(back, torch.Tensor)  # torch in, torch out
+    assert torch.allclose(back, torch.from_numpy(data), atol=1e-12)
 
 
 def test_decoded_rotations_are_valid_for_noisy_6d():

@@ -56,7 +56,7 @@ def test_dinov2_loads_official_format_strictly(tmp_path):
     model = dinov2_vits14().eval()
     load_dinov2_state_dict(model, path)
     assert torch.equal(model.pos_embed, state["pos_embed"])
-    assert torch.equal(model.blocks[11].ls2.gamma, state["blocks.11.ls2.gamma"])
+    assert torch.equal(model.get_parameter("blocks.11.ls2.gamma"), state["blocks.11.ls2.gamma"])
     x = torch.randn(1, 3, 224, 224)
     with torch.no_grad():
         tokens = model.forward_tokens(x)

@@ -90,7 +90,7 @@ def test_first_signal_sets_stop_the_second_kills_and_the_deadline_ends_it(second
             time.sleep(0.1)
     """)
     try:
-        assert proc.stdout is not None
+        assert proc.stdout is not None and proc.stderr is not None  # run_script pipes both
         assert proc.stdout.readline() == "ready\n"
         proc.send_signal(signal.SIGTERM)
         assert proc.stdout.readline() == "stop\n"
@@ -122,6 +122,7 @@ def test_a_signal_delivered_to_another_thread_still_sets_stop():
         print("stop", flush=True)
     """)
     try:
+        assert proc.stdout is not None and proc.stderr is not None  # run_script pipes both
         assert proc.stdout.readline() == "ready\n"
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(30) == 0, proc.stderr.read()

@@ -40,6 +40,10 @@ STATE_QUAT = [0.9, 0.1, 0.2, 0.3]  # (w, x, y, z), deliberately not normalized (
 STATE_GYRO = [0.1, -0.2, 0.3]
 STATE_ACC = [0.05, -0.04, 9.81]
 
+# cyclonedds' types.array/sequence fields are Sequences at run time, which pyright reads as the
+# marker classes (see services/robot/unitree_idl.py): the lines that iterate or assign them carry
+# a pyright ignore ("cyclonedds array").
+
 # The SDK's C layout of a unitree_hg LowCmd for the CRC (unitree_sdk2py/utils/crc.py).
 SDK_HG_LOWCMD_FMT = "<2B2x" + "B3x5fI" * 35 + "5I"
 
@@ -121,10 +125,11 @@ def fake_robot_main(domain: int, mode_machine: int, initial_mode: str, rate_hz: 
                 problems.append(f"mode_pr {cmd.mode_pr}")
             if cmd.mode_machine != mode_machine:
                 problems.append(f"mode_machine {cmd.mode_machine} != {mode_machine}")
-            modes = [m.mode for m in cmd.motor_cmd]
+            motors = list(cmd.motor_cmd)  # pyright: ignore[reportArgumentType]  # cyclonedds array
+            modes = [m.mode for m in motors]
             if modes != [1] * NUM_JOINTS + [0] * (HG_MOTORS - NUM_JOINTS):
                 problems.append(f"motor modes {modes}")
-            if any(m.dq != 0 or m.tau != 0 for m in cmd.motor_cmd):
+            if any(m.dq != 0 or m.tau != 0 for m in motors):
                 problems.append("dq/tau not zero")
             with lock:
                 rec["cmds"] += 1
@@ -132,7 +137,7 @@ def fake_robot_main(domain: int, mode_machine: int, initial_mode: str, rate_hz: 
                     rec["cmds_before_release"] += 1
                 if problems:
                     rec["bad"].append(problems)
-                last = {k: [getattr(m, k) for m in cmd.motor_cmd] for k in ("q", "kp", "kd")}
+                last = {k: [getattr(m, k) for m in motors] for k in ("q", "kp", "kd")}
                 if rec["last"] is not None:
                     step = [abs(a - b) for a, b in zip(last["q"], rec["last"]["q"], strict=True)]
                     rec["step_max"] = (
@@ -169,7 +174,7 @@ def fake_robot_main(domain: int, mode_machine: int, initial_mode: str, rate_hz: 
                         status=idl.ResponseStatus_(code=0 if api in (1001, 1003) else 3203),
                     ),
                     data=data,
-                    binary=[],
+                    binary=[],  # pyright: ignore[reportArgumentType]  # cyclonedds array
                 )
             )
 
@@ -189,11 +194,11 @@ def fake_robot_main(domain: int, mode_machine: int, initial_mode: str, rate_hz: 
 
     state = idl.default_lowstate()
     state.mode_machine = mode_machine
-    for i, m in enumerate(state.motor_state):
+    for i, m in enumerate(state.motor_state):  # pyright: ignore[reportArgumentType]  # cyclonedds array
         m.q, m.dq, m.tau_est, m.mode = STATE_Q[i], STATE_DQ[i], STATE_TAU[i], 1
-    state.imu_state.quaternion = list(STATE_QUAT)
-    state.imu_state.gyroscope = list(STATE_GYRO)
-    state.imu_state.accelerometer = list(STATE_ACC)
+    state.imu_state.quaternion = list(STATE_QUAT)  # pyright: ignore[reportAttributeAccessIssue]  # cyclonedds array
+    state.imu_state.gyroscope = list(STATE_GYRO)  # pyright: ignore[reportAttributeAccessIssue]  # cyclonedds array
+    state.imu_state.accelerometer = list(STATE_ACC)  # pyright: ignore[reportAttributeAccessIssue]  # cyclonedds array
 
     stop = threading.Event()
 
@@ -247,6 +252,7 @@ class FakeRobot:
     """The fake G1 subprocess; ``snapshot()`` and ``close()`` return its record."""
 
     def __init__(self, domain: int, mode_machine: int, initial_mode: str = "ai"):
+        self.domain, self.mode_machine = domain, mode_machine
         env = {**os.environ, "CYCLONEDDS_URI": loopback_uri(), "PYTHONPATH": str(REPO)}
         self.proc = subprocess.Popen(
             [
@@ -264,23 +270,25 @@ class FakeRobot:
             env=env,
             cwd=REPO,
         )
-        line = self.proc.stdout.readline()
+        assert self.proc.stdin is not None and self.proc.stdout is not None  # both piped
+        self._stdin, self._stdout = self.proc.stdin, self.proc.stdout
+        line = self._stdout.readline()
         assert line and json.loads(line).get("ready"), f"fake robot did not start: {line!r}"
 
     def send(self, word: str) -> None:
-        self.proc.stdin.write(word + "\n")
-        self.proc.stdin.flush()
+        self._stdin.write(word + "\n")
+        self._stdin.flush()
 
     def snapshot(self) -> dict:
         self.send("snapshot")
-        return json.loads(self.proc.stdout.readline())
+        return json.loads(self._stdout.readline())
 
     def close(self) -> dict:
         if self.proc.poll() is not None:
             return {}
         try:
             self.send("quit")
-            out = self.proc.stdout.readline()
+            out = self._stdout.readline()
             self.proc.wait(timeout=10)
         finally:
             if self.proc.poll() is None:
@@ -298,10 +306,7 @@ def dds_env(monkeypatch):
 
 @pytest.fixture
 def fake_robot(dds_env):
-    mode_machine = random.randint(1, 200)
-    robot = FakeRobot(dds_env, mode_machine)
-    robot.mode_machine = mode_machine
-    robot.domain = dds_env
+    robot = FakeRobot(dds_env, random.randint(1, 200))
     yield robot
     robot.close()
 
@@ -323,9 +328,10 @@ def command(q, kp, kd):
 def test_bridge_against_fake_g1(fake_robot):
     """Acceptance 4: release first, LowState → RobotState, JointCommand → LowCmd with CRC."""
     from services.robot import make_robot
-    from services.robot.unitree import UnitreeConfig
+    from services.robot.unitree import UnitreeConfig, UnitreeRobot
 
     with make_robot(UnitreeConfig(domain_id=fake_robot.domain, release_wait_s=0.05)) as robot:
+        assert isinstance(robot, UnitreeRobot)
         assert robot.released_mode == "ai"
         state = robot.read_state()
         np.testing.assert_allclose(state.q, STATE_Q[:NUM_JOINTS], atol=1e-6)
@@ -612,12 +618,12 @@ def test_lowcmd_wire_layout_and_crc():
     rng = random.Random(0)
     cmd = idl.default_lowcmd()
     cmd.mode_pr, cmd.mode_machine = 1, rng.randint(0, 255)
-    for m in cmd.motor_cmd:
+    for m in cmd.motor_cmd:  # pyright: ignore[reportGeneralTypeIssues]  # cyclonedds array
         m.mode, m.reserve = rng.randint(0, 255), rng.randint(0, 2**32 - 1)
         m.q, m.dq, m.tau, m.kp, m.kd = (
             struct.unpack("<f", struct.pack("<f", rng.uniform(-5, 5)))[0] for _ in range(5)
         )
-    cmd.reserve = [rng.randint(0, 2**32 - 1) for _ in range(4)]
+    cmd.reserve = [rng.randint(0, 2**32 - 1) for _ in range(4)]  # pyright: ignore[reportAttributeAccessIssue]  # cyclonedds array
     cmd.crc = 0xDEADBEEF  # the crc field itself does not enter the CRC
     assert idl.lowcmd_crc(cmd) == sdk_lowcmd_crc(cmd)
 
@@ -625,9 +631,9 @@ def test_lowcmd_wire_layout_and_crc():
     # (natural alignment from the start of the payload), uint32[4], uint32.
     fmt = "<2B" + "Bx5fI" + "B3x5fI" * 34 + "5I"
     values = [cmd.mode_pr, cmd.mode_machine]
-    for m in cmd.motor_cmd:
+    for m in cmd.motor_cmd:  # pyright: ignore[reportGeneralTypeIssues]  # cyclonedds array
         values += [m.mode, m.q, m.dq, m.tau, m.kp, m.kd, m.reserve]
-    values += list(cmd.reserve) + [cmd.crc]
+    values += list(cmd.reserve) + [cmd.crc]  # pyright: ignore[reportArgumentType]  # cyclonedds array
     wire = cmd.serialize()
     assert wire[:2] == b"\x00\x01"  # CDR little-endian encapsulation
     assert wire[4:] == struct.pack(fmt, *values)

@@ -57,13 +57,15 @@ def test_grippers_replace_the_rubber_hands():
 def test_gripper_commands_move_the_fingers_and_joint_commands_leave_them_alone():
     with MujocoSimRobot(SimConfig(grippers=True, table=False)) as robot:
         np.testing.assert_allclose(robot.gripper_widths_m(), [0.09, 0.09], atol=1e-9)  # open
-        kp = robot.model.actuator_gainprm[NUM_JOINTS:, 0].copy()
+        model = robot.model
+        assert model is not None  # connected by the with
+        kp = model.actuator_gainprm[NUM_JOINTS:, 0].copy()
         robot.send_command(
             JointCommand(
                 stamp_ns=0, q_des=np.array(DEFAULT_JOINT_POS), kp=np.full(29, 80.0), kd=np.ones(29)
             )
         )
-        np.testing.assert_array_equal(robot.model.actuator_gainprm[NUM_JOINTS:, 0], kp)
+        np.testing.assert_array_equal(model.actuator_gainprm[NUM_JOINTS:, 0], kp)
         robot.command_grippers(np.array([0.02, 0.06]))
         robot.advance(0.5)
         np.testing.assert_allclose(robot.gripper_widths_m(), [0.02, 0.06], atol=1e-3)
@@ -84,6 +86,7 @@ def test_twist2_stands_with_grippers():
     tracker = Twist2Tracker()
     with MujocoSimRobot(SimConfig(grippers=True, table=False)) as robot:
         s = robot.read_state()
+        assert s.base_pos_m is not None  # the simulator measures its base
         tgt = ReferenceTarget(
             s.base_pos_m.copy(),
             np.array([1.0, 0, 0, 0]),
@@ -100,5 +103,7 @@ def test_twist2_stands_with_grippers():
             )
             robot.advance(0.02)
             max_dq = max(max_dq, float(np.abs(s.dq).max()))
-        z = float(robot.read_state().base_pos_m[2])
+        pelvis = robot.read_state().base_pos_m
+        assert pelvis is not None
+        z = float(pelvis[2])
     assert z > 0.7 and max_dq < 10.0, f"pelvis at {z:.3f} m, max joint speed {max_dq:.1f} rad/s"

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Mapping
 from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
@@ -114,7 +115,7 @@ class McapFile:
         if self.first_log_ns is None:
             self.first_log_ns = log_time_ns
 
-    def metadata(self, name: str, data: dict[str, str]) -> None:
+    def metadata(self, name: str, data: Mapping[str, object]) -> None:
         self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
 
     def flush(self) -> None:

@@ -30,7 +30,7 @@ class StampOrderError(RetargetError):
     """A reference stamp is not strictly newer than the previous one (out of order or duplicate)."""
 
 
-def slerp(q0: np.ndarray, q1: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+def slerp(q0: np.ndarray, q1: np.ndarray, alpha: np.ndarray | float) -> np.ndarray:
     """Spherical interpolation of (w, x, y, z) quaternions, shorter arc; broadcasts over rows.
 
     Args:
