@@ -80,7 +80,7 @@ def samples():
             stamp_ns=9, service="retarget", rates_hz={"keypoints": 90.0}, errors={"ShapeError": 2}
         ),
         SafetyCommand(stamp_ns=10, action="estop", reason="operator"),
-        GripperCommand(stamp_ns=11, width_m=[0.09, 0.0]),
+        GripperCommand(stamp_ns=11, width_m=np.array([0.09, 0.0])),
     ]
 
 
@@ -154,7 +154,7 @@ def test_gripper_command_rejects_nan_and_wrong_shapes():
     with pytest.raises(ShapeError, match=r"expected \(2,\)"):
         decode(tamper(cmd, width_m=arr([0.05])), GripperCommand)
     with pytest.raises(ShapeError, match="required"):
-        GripperCommand(stamp_ns=1, width_m=None)
+        GripperCommand(stamp_ns=1, width_m=None)  # pyright: ignore[reportArgumentType]  # the bad input
 
 
 def test_robot_state_gripper_widths_are_optional_and_checked():

@@ -96,9 +96,15 @@ def test_gripper_widths_become_gripper_commands_with_their_stamps(service, bus_c
         pub = bus.publisher(GRIPPER)
         time.sleep(0.5)
         sent = [
-            GripperState(stamp_ns=now_ns(), width_m=[0.05, 0.0], valid=[True, False]),
-            GripperState(stamp_ns=now_ns() + 1, width_m=[0.04, 0.08], valid=[True, True]),
-            GripperState(stamp_ns=now_ns() + 2, width_m=[0.03, 0.0], valid=[True, False]),
+            GripperState(
+                stamp_ns=now_ns(), width_m=np.array([0.05, 0.0]), valid=np.array([True, False])
+            ),
+            GripperState(
+                stamp_ns=now_ns() + 1, width_m=np.array([0.04, 0.08]), valid=np.array([True, True])
+            ),
+            GripperState(
+                stamp_ns=now_ns() + 2, width_m=np.array([0.03, 0.0]), valid=np.array([True, False])
+            ),
         ]
         for msg in sent:
             pub.put(msg)
