@@ -71,9 +71,9 @@ def _reach(sc: Script, side: str, move_s: float = 1.5, hold_s: float = 1.0) -> N
     y = 0.15 if side == "left" else -0.15
     # Only the hand moves (swing=None: both feet stay planted); forward, table height (see
     # module doc).
-    sc.go(move_s, f"reach_{side}", swing=None, **{key: (0.40, y, -0.25)})
+    sc.go(move_s, f"reach_{side}", swing=None, grip_switch=None, **{key: (0.40, y, -0.25)})
     sc.hold(hold_s, f"reach_{side}")
-    sc.go(move_s, f"reach_{side}", swing=None, **{key: getattr(rest, key)})
+    sc.go(move_s, f"reach_{side}", swing=None, grip_switch=None, **{key: getattr(rest, key)})
 
 
 def _script(name: str, stand_h: float) -> Script:

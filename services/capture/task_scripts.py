@@ -16,7 +16,7 @@ The demonstrator starts standing at the world origin facing +x (the robot's star
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 
 import numpy as np
@@ -63,7 +63,7 @@ class _Writer:
         side: str,
         duration_s: float,
         phase: str,
-        tcp_m: np.ndarray | None = None,
+        tcp_m: np.ndarray | Sequence[float] | None = None,
         jaw_yaw: float | None = None,
         width_m: float | None = None,
         grip_switch: float | None = None,
