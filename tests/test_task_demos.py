@@ -19,6 +19,7 @@ from common.topics import GRIPPER, KEYPOINTS, REFERENCE, WRIST_CAMERA, alive_key
 from services.capture.demonstrator import GRIP_OPEN_M
 from services.capture.service import CaptureConfig, run
 from services.capture.task import TaskConfig, TaskDemo
+from services.capture.task_scripts import script_for
 from services.recorder.background import RecorderThread
 from services.recorder.reader import read_recording
 from services.recorder.service import RecorderConfig
@@ -35,23 +36,20 @@ def test_demonstrator_does_each_task(task):
 
 
 def test_the_held_object_moves_with_the_gripper_and_an_open_one_leaves_it():
-    """The success is the grasp's: the bread rises with the closed gripper, and a script
-    whose gripper never closes leaves it on the table (predicate false)."""
+    """The success is the grasp's: the bread rises with the closed gripper, and the same
+    script with a gripper that never closes leaves it on the table (predicate false)."""
     demo = TaskDemo("pick_place", 3)
     bread = demo.model.body("bread").id
     z0 = float(demo.data.xpos[bread][2])
-    lift_end = next(
-        demo.demo._starts[i + 1]
-        for i, s in enumerate(demo.demo._segments)
-        if s.phase == "lift_right"
-    )
-    demo.step_to(lift_end)
+    demo.step_to(demo.demo.phase_span_s("lift_right")[1])
     assert demo.data.xpos[bread][2] > z0 + 0.15
     assert demo.widths_m()[1] < GRIP_OPEN_M - 0.005  # the jaws rest on the bread
 
-    open_hand = TaskDemo("pick_place", 3)
-    for seg in open_hand.demo._segments:  # the same script, the gripper never closing
-        seg.start[17:19] = seg.end[17:19] = GRIP_OPEN_M
+    script = script_for(demo.task, demo.instance)
+    grip = slice(17, 19)  # BodyState.vector(): the widths
+    for seg in script.segments:
+        seg.start[grip] = seg.end[grip] = GRIP_OPEN_M
+    open_hand = TaskDemo("pick_place", 3, script=script)
     assert not open_hand.run()
     assert abs(open_hand.data.xpos[bread][2] - z0) < 0.01
 

@@ -23,6 +23,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from common.errors import ConfigError
 from common.g1 import Keypoint, layout
 from common.geometry import quat_from_mat
 
@@ -324,6 +325,16 @@ class Demonstrator:
         if seg.grip_switch is not None:
             v[_GRIP] = b[_GRIP] if s >= seg.grip_switch else a[_GRIP]
         return v, seg.swing, s, seg.phase
+
+    def phase_span_s(self, phase: str) -> tuple[float, float]:
+        """Start and end [s] of the first segment named ``phase``."""
+        for i, seg in enumerate(self._segments):
+            if seg.phase == phase:
+                return float(self._starts[i]), float(self._starts[i + 1])
+        raise ConfigError(
+            f"the script has no phase {phase!r}; phases: "
+            f"{', '.join(dict.fromkeys(s.phase for s in self._segments))}"
+        )
 
     def tcp_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The TCPs only (what drives the grippers), cheaper than :meth:`pose_at`: positions

@@ -30,7 +30,7 @@ import numpy as np
 from common.errors import ConfigError
 from common.messages import CameraFrame, GripperState, KeypointFrame
 from common.topics import GRIPPER, KEYPOINTS, WRIST_CAMERA
-from services.capture.demonstrator import Demonstrator, Pose
+from services.capture.demonstrator import Demonstrator, Pose, Script
 from services.capture.source import Emission, Source, register_source
 
 __all__ = ["TaskConfig", "TaskDemo", "TaskSource"]
@@ -46,13 +46,22 @@ class TaskDemo:
         seed: Instance seed (:meth:`world.tasks.Task.sample`).
         num_keypoints: 5 (K5) or 7 (K7).
         image_size: Wrist image side that may be rendered [px].
+        script: What the demonstrator does (default: the task's script for the instance,
+            :func:`~services.capture.task_scripts.script_for`).
 
     Raises:
         ConfigError: unknown task, or a layout the task cannot be demonstrated in
             (``under_table`` needs K7: the knees).
     """
 
-    def __init__(self, task: str, seed: int, num_keypoints: int = 5, image_size: int = 224):
+    def __init__(
+        self,
+        task: str,
+        seed: int,
+        num_keypoints: int = 5,
+        image_size: int = 224,
+        script: Script | None = None,
+    ):
         import mujoco
 
         from services.capture.task_scripts import script_for
@@ -66,7 +75,7 @@ class TaskDemo:
         self.task = make_task(task)
         self.instance = self.task.sample(seed)
         self.demo = Demonstrator(
-            num_keypoints, script=script_for(self.task, self.instance), loop=False
+            num_keypoints, script=script or script_for(self.task, self.instance), loop=False
         )
         self.duration_s = self.demo.period_s
         self.model = demo_scene(self.task, self.instance, image_size).compile()
@@ -184,6 +193,7 @@ class TaskSource(Source):
         self._next_image_s = 0.0
         self._success: bool | None = None
         self.rendered = 0
+        self.render_ms = 0.0  # the last image pair's render and encode time [ms]
 
     def connect(self) -> None:
         if self.demo is not None:
@@ -256,11 +266,12 @@ class TaskSource(Source):
 
     def _images(self, stamp_ns: int) -> list[Emission]:
         import cv2
+        import mujoco
 
         assert self.demo is not None and self._camera is not None  # connected, with cameras
-        mj, m, d = self.demo._mj, self.demo.model, self.demo.data
-        mj.mj_kinematics(m, d)
-        mj.mj_camlight(m, d)
+        m, d = self.demo.model, self.demo.data
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_camlight(m, d)
         params = [int(cv2.IMWRITE_JPEG_QUALITY), int(self.cfg.jpeg_quality)]
         out = []
         t = time.perf_counter()
@@ -287,4 +298,5 @@ class TaskSource(Source):
             "seed": self.cfg.seed,
             "t_s": round(d.time_s, 3) if d else 0.0,
             "rendered": self.rendered,
+            "render_ms": round(self.render_ms, 2),
         }

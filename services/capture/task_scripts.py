@@ -91,10 +91,10 @@ class _Writer:
 
     def pick(
         self, side: str, obj: ObjectSpec, pos_m: tuple, yaw_rad: float, jaw: float | None = None
-    ) -> None:
+    ) -> float:
         """Reach above the object, descend, close, lift to the carry height; the jaws along
         world yaw ``jaw`` [rad] (default: across the object's narrow axis, or the heading's
-        y for round objects)."""
+        y for round objects). Returns the TCP's height above the object's centre [m]."""
         if jaw is None:
             jaw = yaw_rad if obj.shape in ("box", "capsule") else self.sc.state.yaw
         z = _grasp_z(obj, pos_m[2])
@@ -103,18 +103,20 @@ class _Writer:
         self.hand(side, 0.8, f"descend_{side}", above - [0, 0, _ABOVE_M])
         self.hand(side, 0.5, f"grasp_{side}", width_m=GRIP_CLOSED_M)
         self.hand(side, 1.0, f"lift_{side}", [pos_m[0], pos_m[1], _CARRY_Z_M])
+        return z - pos_m[2]
 
-    def place(self, side: str, rest_m: np.ndarray, jaw_yaw: float | None = None) -> None:
+    def place(
+        self, side: str, rest_m: np.ndarray, held_m: float, jaw_yaw: float | None = None
+    ) -> None:
         """Carry over ``rest_m`` (where the held object's centre will rest) [m], lower it to
-        just above, open, retreat upwards."""
-        z = float(rest_m[2]) + _DROP_M + self.grasp_offset_m
+        just above, open, retreat upwards; ``held_m``: the TCP's height above the held
+        object's centre (:meth:`pick`) [m]."""
+        z = float(rest_m[2]) + _DROP_M + held_m
         over = np.array([rest_m[0], rest_m[1], max(_CARRY_Z_M, z + _ABOVE_M)])
         self.hand(side, 1.5, f"carry_{side}", over, jaw_yaw)
         self.hand(side, 0.9, f"lower_{side}", [rest_m[0], rest_m[1], z])
         self.hand(side, 0.4, f"release_{side}", width_m=GRIP_OPEN_M)
         self.hand(side, 0.8, f"retreat_{side}", [rest_m[0], rest_m[1], z + _ABOVE_M])
-
-    grasp_offset_m = 0.0  # TCP above the held object's centre [m] (set by the task script)
 
     def rest(self, side: str, duration_s: float = 1.2, **body) -> None:
         """Bring the hand back to its rest pose beside the body (heading frame)."""
@@ -148,20 +150,19 @@ def _end(sc: Script) -> Script:
     return sc
 
 
-def _pick_place(task: Task, inst: TaskInstance) -> Script:
+def _pick_place(inst: TaskInstance) -> Script:
     from world.tasks.pick_place import BREAD, PLATE
 
     sc, w = _begin()
     bread, plate = inst.placement("bread"), inst.placement("plate")
-    w.pick("right", BREAD, bread.pos_m, bread.yaw_rad)
-    w.grasp_offset_m = _grasp_z(BREAD, bread.pos_m[2]) - bread.pos_m[2]
+    held = w.pick("right", BREAD, bread.pos_m, bread.yaw_rad)
     top = plate.pos_m[2] + PLATE.half_height_m + BREAD.half_height_m
-    w.place("right", np.array([plate.pos_m[0], plate.pos_m[1], top]))
+    w.place("right", np.array([plate.pos_m[0], plate.pos_m[1], top]), held)
     w.rest("right", bend=0.0)
     return _end(sc)
 
 
-def _bimanual(task: Task, inst: TaskInstance) -> Script:
+def _bimanual(inst: TaskInstance) -> Script:
     from world.tasks.bimanual import BASKET, CUCUMBER, EGGPLANT
 
     sc, w = _begin()
@@ -172,22 +173,20 @@ def _bimanual(task: Task, inst: TaskInstance) -> Script:
     floor = basket.pos_m[2] - BASKET.half_height_m + BASKET.wall_m
     for side, obj, sign in (("right", EGGPLANT, 1.0), ("left", CUCUMBER, -1.0)):
         p = inst.placement(obj.name)
-        w.pick(side, obj, p.pos_m, p.yaw_rad)
-        w.grasp_offset_m = _grasp_z(obj, p.pos_m[2]) - p.pos_m[2]
+        held = w.pick(side, obj, p.pos_m, p.yaw_rad)
         spot = np.asarray(basket.pos_m) + sign * 0.055 * bx
         spot[2] = floor + obj.size_m[0]
-        w.place(side, spot, jaw_yaw=float(np.arctan2(-bx[0], bx[1])))
+        w.place(side, spot, held, jaw_yaw=float(np.arctan2(-bx[0], bx[1])))
         w.rest(side, bend=0.0 if side == "left" else _BEND)
     return _end(sc)
 
 
-def _deliver(task: Task, inst: TaskInstance) -> Script:
+def _deliver(inst: TaskInstance) -> Script:
     from world.tasks.deliver import CUP, TABLE_B
 
     sc, w = _begin()
     cup = inst.placement("cup")
-    w.pick("right", CUP, cup.pos_m, cup.yaw_rad)
-    w.grasp_offset_m = _grasp_z(CUP, cup.pos_m[2]) - cup.pos_m[2]
+    held = w.pick("right", CUP, cup.pos_m, cup.yaw_rad)
     # Carried in front of the chest, high enough to clear both tables.
     w.hand("right", 1.2, "carry", [0.3, -0.15, _CARRY_Z_M], bend=0.0)
     sc.turn(np.pi / 2)
@@ -196,12 +195,12 @@ def _deliver(task: Task, inst: TaskInstance) -> Script:
     y = float(np.clip(sc.state.pelvis_xy[1] - 0.1, TABLE_B.pos_m[1] - 0.2, TABLE_B.pos_m[1] + 0.2))
     rest = np.array([TABLE_B.pos_m[0] - 0.05, y, TABLE_B.top_z_m + CUP.half_height_m])
     w.hand("right", 0.8, "reach_b", bend=_BEND)
-    w.place("right", rest)
+    w.place("right", rest, held)
     w.rest("right", bend=0.0)
     return _end(sc)
 
 
-def _throw(task: Task, inst: TaskInstance) -> Script:
+def _throw(inst: TaskInstance) -> Script:
     from world.tasks.throw import BALL, TARGET
 
     sc, w = _begin()
@@ -231,7 +230,7 @@ def _throw(task: Task, inst: TaskInstance) -> Script:
     return _end(sc)
 
 
-def _under_table(task: Task, inst: TaskInstance) -> Script:
+def _under_table(inst: TaskInstance) -> Script:
     from world.tasks.under_table import PAPER
 
     sc, w = _begin()
@@ -239,7 +238,6 @@ def _under_table(task: Task, inst: TaskInstance) -> Script:
     # The left hand held at the side, low and back, clear of the table in the crouch.
     sc.go(0.8, "left_aside", lhand=(0.0, 0.28, -0.45))
     w.pick("right", PAPER, ball.pos_m, ball.yaw_rad)
-    w.grasp_offset_m = 0.0
     w.hand("right", 1.0, "lift_clear", [0.18, ball.pos_m[1], _CARRY_Z_M], bend=0.0)
     for foot in ("right", "left"):
         sc.step(foot, -0.12 if foot == "right" else 0.0, phase="step_back")
@@ -255,7 +253,7 @@ def _under_table(task: Task, inst: TaskInstance) -> Script:
 
 
 #: Task name → the script of its demonstration from an instance.
-SCRIPTS: dict[str, Callable[[Task, TaskInstance], Script]] = {
+SCRIPTS: dict[str, Callable[[TaskInstance], Script]] = {
     "pick_place": _pick_place,
     "bimanual": _bimanual,
     "deliver": _deliver,
@@ -266,4 +264,4 @@ SCRIPTS: dict[str, Callable[[Task, TaskInstance], Script]] = {
 
 def script_for(task: Task, instance: TaskInstance) -> Script:
     """The scripted demonstration of ``instance`` (a sample of ``task``)."""
-    return SCRIPTS[task.name](task, instance)
+    return SCRIPTS[task.name](instance)
