@@ -278,7 +278,6 @@ def test_policy_drives_sim_through_skr_and_controller_then_refuses_stale(bus_con
         )
 
         # 3. Cameras gone: the policy refuses the stale observation, with the reason.
-        chunks_before = len(obs.chunks)
         assert chain.stop("cameras") == 0, chain.log_tail("cameras")
 
         def refused() -> bool:
@@ -292,6 +291,7 @@ def test_policy_drives_sim_through_skr_and_controller_then_refuses_stale(bus_con
         assert beat is not None  # refused() saw it
         assert beat.last_error.startswith("observation refused") and "stale" in beat.last_error
         assert beat.errors.get("StaleError", 0) >= 1 and beat.info["refused"] >= 1
+        chunks_before = len(obs.chunks)  # since the refusal (a slow policy was still in flight)
         time.sleep(1.0)
         assert len(obs.chunks) <= chunks_before + 1, "chunks kept coming without camera frames"
         print(f"policy after the cameras stopped: {beat.state}: {beat.last_error}")
