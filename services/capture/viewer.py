@@ -1,43 +1,51 @@
-"""Operator view: the human keypoints and the retargeted G1, live in a browser.
+"""Operator view: the G1 with its meshes, the task's objects, the keypoints and both wrist images.
 
-``python -m services.capture.viewer [--port 8090] [--bus.robot-id g1]`` then open
-``http://127.0.0.1:8090``: the paper's online retargeting preview. The page draws, in a
-3-D view you orbit with the mouse (drag: rotate, wheel: zoom), the newest keypoint frame
-(orange, with the body's edges; a lost keypoint is drawn hollow) and the G1 posed by the
-newest reference (grey links from forward kinematics, blue robot keypoints), with the
-SKR residual and the age of each stream; a stream older than ``max_age_s`` is marked
-stale rather than shown as if live.
+``python -m services.capture.viewer [--port 8090] [--sim.task pick_place --sim.task-seed 3]``
+then open ``http://127.0.0.1:8090``. The page is viser's (a 3-D web viewer that streams
+meshes and images over a websocket; orbit with the mouse): the robot simulator's scene
+(:class:`~services.robot.cameras.scene.SimScene`, built from the same
+:class:`~services.robot.mujoco_sim.SimConfig` as the robot bridge's, so the G1 with its
+grippers, the task's tables, fixtures and objects) posed by the newest
+:class:`~common.messages.RobotState` (``sim_qpos``, the whole simulator state with every free
+object; a state without it, a real robot's, poses the G1 from its base pose and joints), the
+newest keypoint frame (orange; a lost keypoint is left out), the robot keypoints of the
+newest SKR reference (blue), and the two wrist camera images (``cameras``: the robot's or
+the handheld grippers'). A status panel gives each stream's age, the SKR residual and the
+lost keypoints; a stream older than ``max_age_s`` is marked STALE there (its element has the
+``stale`` class), its keypoints are hidden and its wrist image is dimmed, rather than shown
+as if live.
 
-Plain FastAPI + a websocket + a canvas (no JavaScript dependencies, nothing fetched at
-run time): ``GET /`` the page, ``GET /scene`` the static description (keypoint names,
-link names, skeleton edges), ``GET /state`` one snapshot, ``WS /ws`` the scene then
-snapshots at ``rate_hz``. viser (PyPI) would have been the richer choice, but its
-current release pins an older ``websockets`` than this environment's.
+Geoms drawn are MuJoCo's default-visible groups 0–2 (the G1's visual meshes, grippers,
+tables, objects); the floor plane is viser's grid.
 """
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
+import html
 import threading
-import time
 from dataclasses import dataclass, field
+from typing import Literal
 
+import cv2
 import numpy as np
 import tyro
-import uvicorn
-from fastapi import FastAPI, WebSocket, WebSocketDisconnect
-from fastapi.responses import HTMLResponse
 
 from common.bus import Bus, BusConfig
-from common.errors import ConfigError, StaleError
-from common.g1 import K7, layout
+from common.errors import ConfigError, MessageError, StaleError
+from common.g1 import JOINT_NAMES, K7, layout
+from common.lifecycle import stop_on_signals
+from common.messages import CameraFrame, RobotState
 from common.realtime import Ticker
-from common.topics import KEYPOINTS, REFERENCE
+from common.topics import KEYPOINTS, REFERENCE, ROBOT_CAMERA, ROBOT_STATE, WRIST_CAMERA
+from services.robot.cameras.scene import SIDES, SimScene
+from services.robot.mujoco_sim import SimConfig
 
-__all__ = ["OperatorView", "ViewerConfig", "create_app", "run"]
+__all__ = ["OperatorView", "ViewerConfig", "geom_mesh", "human_edges", "run"]
 
 SERVICE = "viewer"
+STREAMS = ("keypoints", "reference", "robot_state", "left_camera", "right_camera")
+_HUMAN_RGB = (255, 150, 50)
+_ROBOT_KP_RGB = (60, 160, 255)
 
 
 @dataclass(frozen=True)
@@ -46,11 +54,14 @@ class ViewerConfig:
 
     Attributes:
         bus: How to reach the bus.
-        host: Address the HTTP server binds.
+        host: Address the viewer's HTTP/websocket server binds.
         port: Its port.
-        rate_hz: Snapshots per second pushed to each browser [Hz].
+        rate_hz: Scene and panel updates per second [Hz].
         max_age_s: A stream older than this is shown as stale [s].
-        robot: Draw the retargeted G1 (loads the robot model).
+        sim: The robot bridge's simulator settings (``robot:mujoco``; task and seed
+            included): the scene drawn is their model, whose ``sim_qpos`` the states carry.
+        cameras: Whose wrist images to show: the robot's (``robot/camera/{side}``) or the
+            handheld grippers' (``capture/camera/{side}``).
     """
 
     bus: BusConfig = field(default_factory=BusConfig)
@@ -58,7 +69,8 @@ class ViewerConfig:
     port: int = 8090
     rate_hz: float = 30.0
     max_age_s: float = 0.5
-    robot: bool = True
+    sim: SimConfig = field(default_factory=SimConfig)
+    cameras: Literal["robot", "capture"] = "robot"
 
     def __post_init__(self) -> None:
         if not 0 < self.rate_hz <= 120:
@@ -79,267 +91,305 @@ def human_edges(names: list[str]) -> list[tuple[int, int]]:
     return [(idx[a], idx[b]) for a, b in pairs if a in idx and b in idx]
 
 
-class _Robot:
-    """G1 link positions from a 36-D reference (forward kinematics of every body)."""
+def geom_mesh(model, geom: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """Triangle mesh of one MuJoCo geom in its own frame: (vertices (V, 3) [m], faces (F, 3)).
 
-    def __init__(self) -> None:
-        from common.kinematics import G1Kinematics
+    Meshes are the model's (compiled vertices are in the geom frame); spheres, capsules,
+    cylinders, ellipsoids and boxes are tessellated from ``geom_size`` (MuJoCo's half-sizes;
+    capsules and cylinders along z). Planes and height fields give None.
+    """
+    import mujoco
+    import trimesh
 
-        self.kin = G1Kinematics()
-        model = self.kin.model
-        bodies = [(i, f) for i, f in enumerate(model.frames) if str(f.type) == "BODY"]
-        self.links = [f.name for _, f in bodies]
-        self.ids = [i for i, _ in bodies]
-        body_of_joint = {}
-        for k, (_, f) in enumerate(bodies):
-            body_of_joint.setdefault(f.parentJoint, k)
-        self.edges = []
-        for k, (_, f) in enumerate(bodies):
-            parent = body_of_joint.get(model.parents[f.parentJoint])
-            if parent is not None and parent != k:
-                self.edges.append((parent, k))
+    t = mujoco.mjtGeom
+    kind, size = int(model.geom_type[geom]), model.geom_size[geom]
+    if kind == t.mjGEOM_MESH:
+        m = int(model.geom_dataid[geom])
+        v0, nv = int(model.mesh_vertadr[m]), int(model.mesh_vertnum[m])
+        f0, nf = int(model.mesh_faceadr[m]), int(model.mesh_facenum[m])
+        return model.mesh_vert[v0 : v0 + nv].copy(), model.mesh_face[f0 : f0 + nf].copy()
+    if kind == t.mjGEOM_SPHERE:
+        mesh = trimesh.creation.icosphere(subdivisions=2, radius=size[0])
+    elif kind == t.mjGEOM_ELLIPSOID:
+        mesh = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+        mesh.vertices *= size[:3]
+    elif kind == t.mjGEOM_CAPSULE:
+        mesh = trimesh.creation.capsule(height=2 * size[1], radius=size[0], count=(12, 12))
+    elif kind == t.mjGEOM_CYLINDER:
+        mesh = trimesh.creation.cylinder(radius=size[0], height=2 * size[1], sections=24)
+    elif kind == t.mjGEOM_BOX:
+        mesh = trimesh.creation.box(extents=2 * size[:3])
+    else:
+        return None
+    return np.asarray(mesh.vertices), np.asarray(mesh.faces)
 
-    def pose(self, q36: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(links (L, 3), robot keypoints (7, 3)) world positions [m]."""
-        kp = self.kin.keypoint_poses(q36, K7)  # runs the FK of every frame
-        links = np.array([self.kin.data.oMf[i].translation for i in self.ids])
-        return links, kp[:, :3, 3]
+
+def _rgba(model, geom: int) -> np.ndarray:
+    mat = int(model.geom_matid[geom])
+    return model.mat_rgba[mat] if mat >= 0 else model.geom_rgba[geom]
 
 
 class OperatorView:
-    """The bus side of the view: newest keypoints and reference, and their robot pose."""
+    """The bus side and the viser scene of the view; :meth:`update` draws the newest state.
+
+    Args:
+        cfg: Viewer settings.
+    """
 
     def __init__(self, cfg: ViewerConfig):
+        import viser
+
+        from common.kinematics import G1Kinematics
+
         self.cfg = cfg
-        self.robot = _Robot() if cfg.robot else None
+        self.scene = SimScene(cfg.sim)
+        self.kin = G1Kinematics()
         self.bus = Bus(cfg.bus, SERVICE)
         try:
-            self.keypoints = self.bus.subscriber(KEYPOINTS, newest_only=True)
-            self.reference = self.bus.subscriber(REFERENCE)
+            camera = ROBOT_CAMERA if cfg.cameras == "robot" else WRIST_CAMERA
+            self.subs = {
+                "keypoints": self.bus.subscriber(KEYPOINTS, newest_only=True),
+                "reference": self.bus.subscriber(REFERENCE),
+                "robot_state": self.bus.subscriber(ROBOT_STATE),
+                **{
+                    f"{side}_camera": self.bus.subscriber(camera, newest_only=True, side=side)
+                    for side in SIDES
+                },
+            }
+            self.server = viser.ViserServer(host=cfg.host, port=cfg.port, verbose=False)
         except Exception:
             self.bus.close()
             raise
-        self.clients = 0
-        self.snapshots = 0
-        self._lock = threading.Lock()
-        self._fk_cache: tuple[int, int, list, list] | None = None
+        self.updates = 0
+        self.errors: dict[str, int] = {}
+        self._seen: dict[str, tuple[int, int]] = {}
+        self._images: dict[str, np.ndarray] = {}
+        self._status = ""
+        self._build()
 
-    def scene(self, num_keypoints: int = 5) -> dict:
-        names = [k.value for k in layout(num_keypoints)]
-        return {
-            "type": "scene",
-            "robot_id": self.cfg.bus.robot_id,
-            "keypoints": names,
-            "human_edges": human_edges(names),
-            "links": self.robot.links if self.robot else [],
-            "link_edges": self.robot.edges if self.robot else [],
-            "robot_keypoints": [k.value for k in K7],
+    # ------------------------------------------------------------------ scene
+    def _build(self) -> None:
+        m, sc = self.scene.model, self.server.scene
+        sc.set_up_direction("+z")
+        cam = self.server.initial_camera  # in front of the G1, to its left, the table in view
+        cam.position, cam.look_at = (2.2, 1.6, 1.6), (0.3, 0.0, 0.7)
+        sc.add_grid("/floor", width=10.0, height=10.0, cell_size=0.5, plane="xy")
+        pelvis_root = int(m.body_rootid[m.body("pelvis").id])
+        self._robot_bodies: list[int] = []
+        self.frames = {}
+        for g in range(m.ngeom):
+            if m.geom_group[g] > 2 or _rgba(m, g)[3] == 0:
+                continue
+            tri = geom_mesh(m, g)
+            if tri is None:
+                continue
+            b = int(m.geom_bodyid[g])
+            if b not in self.frames:
+                group = "robot" if m.body_rootid[b] == pelvis_root else "world"
+                name = m.body(b).name or f"body{b}"
+                self.frames[b] = sc.add_frame(f"/{group}/{name}", show_axes=False)
+                if group == "robot":
+                    self._robot_bodies.append(b)
+            rgba = _rgba(m, g)
+            sc.add_mesh_simple(
+                f"{self.frames[b].name}/geom{g}",
+                tri[0],
+                tri[1],
+                color=tuple(int(c * 255) for c in rgba[:3]),
+                opacity=float(rgba[3]) if rgba[3] < 1 else None,
+                position=m.geom_pos[g],
+                wxyz=m.geom_quat[g],
+            )
+        self._pose_frames(self.frames)  # the model at qpos0 until the first state
+        self._base_qpos = int(m.jnt_qposadr[m.body("pelvis").jntadr[0]])
+        self._joint_qpos = np.array([m.joint(n).qposadr[0] for n in JOINT_NAMES])
+        self.human = sc.add_point_cloud(
+            "/human/keypoints",
+            np.zeros((1, 3)),
+            colors=_HUMAN_RGB,
+            point_size=0.05,
+            point_shape="circle",
+            precision="float32",
+            visible=False,
+        )
+        self.bones = sc.add_line_segments(
+            "/human/bones", np.zeros((1, 2, 3)), colors=_HUMAN_RGB, thickness=0.01, visible=False
+        )
+        self.targets = sc.add_point_cloud(
+            "/reference/keypoints",
+            np.zeros((1, 3)),
+            colors=_ROBOT_KP_RGB,
+            point_size=0.04,
+            point_shape="circle",
+            precision="float32",
+            visible=False,
+        )
+        gui = self.server.gui
+        self.panel = gui.add_html(self._status_html({}))
+        blank = np.full((224, 224, 3), 40, np.uint8)
+        self.image_handles = {
+            side: gui.add_image(blank, label=f"{side} wrist ({self.cfg.cameras})", format="png")
+            for side in SIDES
         }
 
-    def snapshot(self) -> dict:
-        """The newest state, each stream with its age and a stale flag."""
-        out: dict = {"type": "state", "t_ns": time.time_ns(), "human": None, "robot": None}
+    def _pose_frames(self, frames: dict) -> None:
+        d = self.scene.data
+        for b, frame in frames.items():
+            frame.position = d.xpos[b]
+            frame.wxyz = d.xquat[b]
+
+    def _set_robot_state(self, state: RobotState) -> None:
+        """Pose the scene from a state: its ``sim_qpos``, else its base pose and joints."""
+        if state.sim_qpos is not None:
+            self.scene.set_state(state)  # ConfigError for another model's state
+            self._pose_frames(self.frames)  # objects move too
+            return
+        import mujoco
+
+        d = self.scene.data
+        if state.base_pos_m is not None:
+            d.qpos[self._base_qpos : self._base_qpos + 3] = state.base_pos_m
+        quat = state.base_quat if state.base_quat is not None else state.imu_quat
+        d.qpos[self._base_qpos + 3 : self._base_qpos + 7] = quat
+        d.qpos[self._joint_qpos] = state.q
+        mujoco.mj_kinematics(self.scene.model, d)
+        self._pose_frames({b: self.frames[b] for b in self._robot_bodies})
+
+    # ------------------------------------------------------------------ updates
+    def _fresh(self, name: str):
+        """The newest message of a stream and whether it is new; None when stale."""
+        sub = self.subs[name]
         try:
-            kp = self.keypoints.latest(self.cfg.max_age_s)
-            out["human"] = {
-                "pos_m": np.round(kp.pos_m, 4).tolist(),
-                "valid": kp.valid.tolist(),
-                "keypoints": [k.value for k in layout(len(kp.pos_m))],
-                "seq": kp.seq,
-                "age_s": round(self.keypoints.age_s(), 4),
-            }
+            msg = sub.latest(self.cfg.max_age_s)
         except StaleError:
-            pass
-        try:
-            ref = self.reference.latest(self.cfg.max_age_s)
-            robot = {
-                "root_pos_m": ref.root_pos_m.tolist(),
-                "residual_m": np.round(ref.residual_m, 4).tolist(),
-                "converged": bool(ref.converged),
-                "seq": ref.seq,
-                "age_s": round(self.reference.age_s(), 4),
-            }
-            if self.robot is not None:
-                key = (ref.seq, ref.stamp_ns)
-                with self._lock:  # several browsers share one FK per reference
-                    if self._fk_cache is None or self._fk_cache[:2] != key:
-                        links, kps = self.robot.pose(ref.as_vector())
-                        self._fk_cache = (
-                            *key,
-                            np.round(links, 4).tolist(),
-                            np.round(kps, 4).tolist(),
-                        )
-                    robot["links_m"], robot["keypoints_m"] = self._fk_cache[2], self._fk_cache[3]
-            out["robot"] = robot
-        except StaleError:
-            pass
-        out["stale"] = {"keypoints": out["human"] is None, "reference": out["robot"] is None}
-        self.snapshots += 1
-        return out
+            return None, False
+        key = (msg.seq, msg.stamp_ns)
+        new = self._seen.get(name) != key
+        self._seen[name] = key
+        return msg, new
+
+    def _count(self, err: Exception) -> None:
+        name = type(err).__name__
+        self.errors[name] = self.errors.get(name, 0) + 1
+
+    def update(self) -> dict:
+        """Draw the newest state of every stream; returns each stream's line of the panel."""
+        lines: dict[str, str] = {}
+        with self.server.atomic():
+            kp, new = self._fresh("keypoints")
+            self.human.visible = self.bones.visible = kp is not None
+            if kp is not None:
+                names = [k.value for k in layout(len(kp.pos_m))]
+                if new:
+                    self.human.points = kp.pos_m[kp.valid].astype(np.float32)
+                    edges = [(a, b) for a, b in human_edges(names) if kp.valid[a] and kp.valid[b]]
+                    self.bones.points = (
+                        kp.pos_m[np.array(edges)].astype(np.float32)
+                        if edges
+                        else np.zeros((1, 2, 3), np.float32)
+                    )
+                lost = [n for n, v in zip(names, kp.valid, strict=True) if not v]
+                lines["keypoints"] = f"lost: {', '.join(lost) or 'none'}"
+            ref, new = self._fresh("reference")
+            self.targets.visible = ref is not None
+            if ref is not None:
+                if new:
+                    self.targets.points = self.kin.keypoint_poses(ref.as_vector(), K7)[
+                        :, :3, 3
+                    ].astype(np.float32)
+                lines["reference"] = f"SKR residual max {ref.residual_m.max() * 100:.1f} cm" + (
+                    "" if ref.converged else ", NOT CONVERGED"
+                )
+            state, new = self._fresh("robot_state")
+            if state is not None:
+                if new:
+                    try:
+                        self._set_robot_state(state)
+                    except ConfigError as err:
+                        self._count(err)
+                lines["robot_state"] = f"source {state.source}" + (
+                    "" if state.sim_qpos is not None else ", no objects"
+                )
+            for side in SIDES:
+                name = f"{side}_camera"
+                frame, new = self._fresh(name)
+                if frame is not None and new:
+                    try:
+                        self._images[side] = _decode(frame)
+                    except MessageError as err:
+                        self._count(err)
+                if side in self._images:
+                    img = self._images[side]
+                    self.image_handles[side].image = img if frame is not None else img // 3
+                if frame is not None:
+                    lines[name] = f"{frame.width}x{frame.height}"
+            html_text = self._status_html(lines)
+            if html_text != self._status:
+                self.panel.content = self._status = html_text
+        self.updates += 1
+        return lines
+
+    def _status_html(self, lines: dict[str, str]) -> str:
+        rows = []
+        for name in STREAMS:
+            label = name.replace("_", " ")
+            if name in lines:
+                age_ms = self.subs[name].age_s() * 1e3
+                text, cls, style = f"{label}: {age_ms:.0f} ms, {lines[name]}", "live", "#283"
+            else:
+                text, cls, style = f"{label}: STALE", "stale", "#d22"
+            rows.append(
+                f'<div class="stream {cls}" data-stream="{name}" style="color:{style}">'
+                f"{html.escape(text)}</div>"
+            )
+        return (
+            f'<div id="bifrost-status" style="font:12px monospace;padding:0 8px">'
+            f"<b>robot {html.escape(self.cfg.bus.robot_id)}</b>{''.join(rows)}</div>"
+        )
 
     def heartbeat(self) -> None:
-        stale = [
-            name
-            for name, sub in (("keypoints", self.keypoints), ("reference", self.reference))
-            if sub.age_s() > self.cfg.max_age_s
-        ]
+        stale = [n for n, s in self.subs.items() if s.age_s() > self.cfg.max_age_s]
         self.bus.heartbeat(
             "running" if not stale else "waiting",
-            rates_hz={
-                "keypoints": self.keypoints.rate.rate_hz(),
-                "reference": self.reference.rate.rate_hz(),
+            rates_hz={n: s.rate.rate_hz() for n, s in self.subs.items()},
+            info={
+                "clients": len(self.server.get_clients()),
+                "stale": stale,
+                "updates": self.updates,
             },
-            info={"clients": self.clients, "stale": stale, "snapshots": self.snapshots},
+            errors=dict(self.errors),
         )
 
     def close(self) -> None:
+        self.server.stop()
         self.bus.close()
 
 
-def create_app(view: OperatorView) -> FastAPI:
-    """The page, the scene, snapshots and the websocket stream of one :class:`OperatorView`."""
-    period = 1.0 / view.cfg.rate_hz
-
-    @contextlib.asynccontextmanager
-    async def lifespan(app: FastAPI):
-        async def beat() -> None:
-            while True:
-                view.heartbeat()
-                await asyncio.sleep(0.5)
-
-        task = asyncio.create_task(beat())
-        try:
-            yield
-        finally:
-            task.cancel()
-
-    app = FastAPI(title="bifrost operator view", lifespan=lifespan)
-
-    @app.get("/", response_class=HTMLResponse)
-    def page() -> str:
-        return PAGE
-
-    @app.get("/scene")
-    def scene() -> dict:
-        return view.scene()
-
-    @app.get("/state")
-    def state() -> dict:
-        return view.snapshot()
-
-    @app.websocket("/ws")
-    async def stream(ws: WebSocket) -> None:
-        await ws.accept()
-        view.clients += 1
-        try:
-            layout_k = 5
-            await ws.send_json(view.scene(layout_k))
-            ticker = Ticker(period, spin_s=0.0)
-            while True:
-                snap = await asyncio.to_thread(view.snapshot)
-                human = snap["human"]
-                if human is not None and len(human["keypoints"]) != layout_k:  # K5 <-> K7 switch
-                    layout_k = len(human["keypoints"])
-                    await ws.send_json(view.scene(layout_k))
-                await ws.send_json(snap)
-                await asyncio.sleep(ticker.advance())
-        except (WebSocketDisconnect, RuntimeError):
-            pass
-        finally:
-            view.clients -= 1
-
-    return app
+def _decode(frame: CameraFrame) -> np.ndarray:
+    """RGB image (H, W, 3) uint8 of a camera frame; MessageError if it does not decode."""
+    img = cv2.imdecode(np.frombuffer(frame.data, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise MessageError(f"{frame.side} camera frame ({frame.encoding}) does not decode")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def run(cfg: ViewerConfig) -> None:
+def run(cfg: ViewerConfig, stop: threading.Event | None = None) -> None:
+    """Serve the view and update it at ``rate_hz`` until ``stop`` is set or a signal arrives."""
+    stop = stop_on_signals(stop)
     view = OperatorView(cfg)
     try:
         print(
-            f"bifrost operator view on http://{cfg.host}:{cfg.port} (robot {cfg.bus.robot_id})",
+            f"bifrost operator view on http://{cfg.host}:{view.server.get_port()} "
+            f"(robot {cfg.bus.robot_id})",
             flush=True,
         )
-        uvicorn.Server(
-            uvicorn.Config(
-                create_app(view),
-                host=cfg.host,
-                port=cfg.port,
-                log_level="warning",
-                access_log=False,
-            )
-        ).run()
+        ticker = Ticker(1.0 / cfg.rate_hz, spin_s=0.0)
+        while ticker.wait(stop):
+            view.update()
+            if view.bus.heartbeat_due():
+                view.heartbeat()
     finally:
         view.close()
-
-
-PAGE = """<!doctype html>
-<html><head><meta charset="utf-8"><title>bifrost operator view</title>
-<style>body{margin:0;background:#111;color:#ddd;font:13px monospace}canvas{display:block}
-#hud{position:absolute;left:8px;top:6px;white-space:pre}.stale{color:#f55}</style></head>
-<body><div id="hud">connecting…</div><canvas id="c"></canvas>
-<script>
-"use strict";
-const cv = document.getElementById("c"), g = cv.getContext("2d"), hud = document.getElementById("hud");
-let scene = null, state = null, yaw = -0.6, pitch = 0.35, zoom = 1.0, drag = null;
-function resize() { cv.width = innerWidth; cv.height = innerHeight; }
-addEventListener("resize", resize); resize();
-cv.onmousedown = e => drag = [e.clientX, e.clientY];
-onmouseup = () => drag = null;
-onmousemove = e => { if (!drag) return; yaw += (e.clientX - drag[0]) * 0.01;
-  pitch = Math.max(-1.5, Math.min(1.5, pitch + (e.clientY - drag[1]) * 0.01)); drag = [e.clientX, e.clientY]; };
-cv.onwheel = e => { zoom *= e.deltaY > 0 ? 0.9 : 1.1; e.preventDefault(); };
-function centre() {  // follow the operator: orbit around the pelvis (or the robot root)
-  if (state && state.human) return state.human.pos_m[0];
-  if (state && state.robot) return state.robot.root_pos_m;
-  return [0, 0, 0.8];
-}
-function project(p, c) {  // orbit camera, orthographic, z up
-  const x = p[0] - c[0], y = p[1] - c[1], z = p[2] - c[2];
-  const cy = Math.cos(yaw), sy = Math.sin(yaw), cp = Math.cos(pitch), sp = Math.sin(pitch);
-  const u = -sy * x + cy * y, d = cy * x + sy * y, v = z * cp - d * sp;
-  const s = Math.min(cv.width, cv.height) * 0.4 * zoom;
-  return [cv.width / 2 - u * s, cv.height / 2 - v * s];
-}
-function line(a, b, c) { const p = project(a, c), q = project(b, c);
-  g.beginPath(); g.moveTo(p[0], p[1]); g.lineTo(q[0], q[1]); g.stroke(); }
-function dot(p, c, r, fill) { const q = project(p, c); g.beginPath(); g.arc(q[0], q[1], r, 0, 7);
-  fill ? g.fill() : g.stroke(); }
-function draw() {
-  requestAnimationFrame(draw);
-  g.clearRect(0, 0, cv.width, cv.height);
-  const c = centre();
-  g.strokeStyle = "#333"; g.lineWidth = 1;
-  const gx = Math.round(c[0]), gy = Math.round(c[1]);
-  for (let i = -2; i <= 2; i++) { line([gx + i, gy - 2, 0], [gx + i, gy + 2, 0], c); line([gx - 2, gy + i, 0], [gx + 2, gy + i, 0], c); }
-  if (!scene || !state) return;
-  const r = state.robot, h = state.human;
-  if (r && r.links_m) {
-    g.strokeStyle = "#999"; g.lineWidth = 3;
-    for (const [a, b] of scene.link_edges) line(r.links_m[a], r.links_m[b], c);
-    g.fillStyle = "#4af"; for (const p of r.keypoints_m) dot(p, c, 4, true);
-  }
-  if (h) {
-    g.strokeStyle = "#f93"; g.lineWidth = 2;
-    for (const [a, b] of scene.human_edges) if (h.valid[a] && h.valid[b]) line(h.pos_m[a], h.pos_m[b], c);
-    g.fillStyle = "#f93"; h.pos_m.forEach((p, i) => dot(p, c, 6, h.valid[i]));
-  }
-}
-function text() {
-  if (!state) return;
-  const r = state.robot, h = state.human, lines = ["robot " + (scene ? scene.robot_id : "")];
-  lines.push(h ? `keypoints  age ${(h.age_s * 1e3).toFixed(0)} ms  lost: ${h.keypoints.filter((_, i) => !h.valid[i]).join(", ") || "none"}`
-               : "keypoints  STALE");
-  lines.push(r ? `reference  age ${(r.age_s * 1e3).toFixed(0)} ms  SKR residual max ${(Math.max(...r.residual_m) * 100).toFixed(1)} cm${r.converged ? "" : "  NOT CONVERGED"}`
-               : "reference  STALE");
-  hud.textContent = lines.join("\\n"); hud.className = (!h || !r) ? "stale" : "";
-}
-function connect() {
-  const ws = new WebSocket((location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/ws");
-  ws.onmessage = e => { const m = JSON.parse(e.data); if (m.type === "scene") scene = m; else { state = m; text(); } };
-  ws.onclose = () => { hud.textContent = "disconnected; retrying"; hud.className = "stale"; setTimeout(connect, 1000); };
-}
-connect(); draw();
-</script></body></html>
-"""
 
 
 if __name__ == "__main__":

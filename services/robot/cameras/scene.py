@@ -24,7 +24,7 @@ from common.errors import ConfigError
 from common.messages import RobotState
 from services.robot.mujoco_sim import SimConfig
 
-__all__ = ["SIDES", "SceneConfig", "WristCameraScene", "ensure_gl"]
+__all__ = ["SIDES", "SceneConfig", "SimScene", "WristCameraScene", "ensure_gl"]
 
 SIDES = ("left", "right")
 
@@ -57,7 +57,46 @@ class SceneConfig:
             raise ConfigError("the wrist cameras are the grippers': set sim.grippers")
 
 
-class WristCameraScene:
+class SimScene:
+    """The simulator's model and data, posed by :meth:`set_state`; no physics runs.
+
+    Args:
+        sim: The robot bridge's simulator settings (task, seed and grippers included): the
+            model is :func:`~services.robot.mujoco_sim.build_model` of them.
+    """
+
+    def __init__(self, sim: SimConfig):
+        import mujoco
+
+        from services.robot.mujoco_sim import build_model
+
+        self._mj = mujoco
+        self.model = build_model(sim)
+        self.data = mujoco.MjData(self.model)
+
+    def set_state(self, state: RobotState) -> None:
+        """Pose the whole scene from a simulator's state (``state.sim_qpos``; forward kinematics).
+
+        Raises:
+            ConfigError: the state carries no ``sim_qpos`` (not a simulator's), or one of
+                another model (the bridge's simulator settings differ from this scene's).
+        """
+        qpos = state.sim_qpos
+        if qpos is None:
+            raise ConfigError(
+                f"robot state from {state.source!r} has no sim_qpos; the simulated scene "
+                "is posed only from a simulator's state"
+            )
+        if len(qpos) != self.model.nq:
+            raise ConfigError(
+                f"robot state sim_qpos has {len(qpos)} values, this scene's model {self.model.nq}: "
+                "give the scene the robot bridge's simulator settings"
+            )
+        self.data.qpos[:] = qpos
+        self._mj.mj_kinematics(self.model, self.data)
+
+
+class WristCameraScene(SimScene):
     """The simulator's scene; :meth:`set_state` poses it, :meth:`render` draws one camera.
 
     Args:
@@ -66,42 +105,19 @@ class WristCameraScene:
 
     def __init__(self, cfg: SceneConfig = SceneConfig()):
         ensure_gl()
-        import mujoco
-
-        from services.robot.mujoco_sim import build_model
         from world.camera import WristCamera
         from world.fisheye import FisheyeLens
 
-        self._mj = mujoco
+        super().__init__(cfg.sim)
         self.cfg = cfg
-        self.model = build_model(cfg.sim)
-        self.data = mujoco.MjData(self.model)
         self._camera = WristCamera(
             self.model, FisheyeLens(size_px=cfg.size_px), robot_visual=cfg.robot_visual
         )
 
     def set_state(self, state: RobotState) -> None:
-        """Pose the whole scene from a simulator's state (``state.sim_qpos``).
-
-        Raises:
-            ConfigError: the state carries no ``sim_qpos`` (not a simulator's), or one of
-                another model (the bridge's simulator settings differ from ``cfg.sim``).
-        """
-        qpos = state.sim_qpos
-        if qpos is None:
-            raise ConfigError(
-                f"robot state from {state.source!r} has no sim_qpos; the simulated cameras "
-                "render only a simulator's state"
-            )
-        if len(qpos) != self.model.nq:
-            raise ConfigError(
-                f"robot state sim_qpos has {len(qpos)} values, this scene's model {self.model.nq}: "
-                "give the cameras the robot bridge's simulator settings"
-            )
-        d = self.data
-        d.qpos[:] = qpos
-        self._mj.mj_kinematics(self.model, d)
-        self._mj.mj_camlight(self.model, d)
+        """Pose the scene (:meth:`SimScene.set_state`) and its camera-attached lights."""
+        super().set_state(state)
+        self._mj.mj_camlight(self.model, self.data)
 
     def render(self, side: str) -> np.ndarray:
         """RGB fisheye image (size, size, 3) uint8 of the ``side`` wrist camera."""
