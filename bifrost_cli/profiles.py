@@ -134,6 +134,13 @@ PROGRAMS: dict[str, Program] = {
             priority=70,
         ),
         Program(
+            "viewer",
+            "services.capture.viewer",
+            "services.capture.viewer:ViewerConfig",
+            ("--host", "{VIEWER_HOST}", "--port", "{VIEWER_PORT}"),
+            priority=80,
+        ),
+        Program(
             "status",
             "services.status",
             "services.status.config:StatusConfig",
@@ -169,6 +176,9 @@ SETTINGS: dict[str, str] = {
     **{p.zenoh: "" for p in PROGRAMS.values() if p.bus},
     "STATUS_HOST": "127.0.0.1",
     "STATUS_PORT": "8080",
+    # The operator view (services.capture.viewer) in a browser.
+    "VIEWER_HOST": "127.0.0.1",
+    "VIEWER_PORT": "8090",
     "RECORDINGS": "recordings",
     "RECORDER_AUTOSTART": "--no-autostart",
     # The NIC facing the G1 (robot profile, ``--robot.network-interface``); None leaves the
@@ -239,7 +249,16 @@ PROFILES: dict[str, Profile] = {
         Profile(
             "sim",
             "everything on one host with the MuJoCo G1 and the simulated demonstrator",
-            ("router", "capture", "retarget", "robot", "controller", "recorder", "status"),
+            (
+                "router",
+                "capture",
+                "retarget",
+                "robot",
+                "controller",
+                "recorder",
+                "viewer",
+                "status",
+            ),
             # λ_leg is the operator's calibration (paper: leg-length difference to the G1): the
             # simulated operator's pelvis stands at 0.95 m, the G1's at ~0.75 m (TWIST2's default).
             args={

@@ -151,6 +151,8 @@ def main(cfg: DemoConfig) -> int:
             )
             return 1
         print(format_status(body), flush=True)
+        s = run.settings()
+        print(f"operator view: http://{s['VIEWER_HOST']}:{s['VIEWER_PORT']}", flush=True)
         started = recording_command("start", cfg.run_dir, task=cfg.task)[0]
         print(
             f"\nrecording episode {started.get('episode', '')} -> {started.get('file', '')}",

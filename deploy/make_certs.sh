@@ -8,7 +8,7 @@
 #   ROUTER_ENDPOINT=tls/robot.local:7447 deploy/make_certs.sh
 #
 # Identities: one per service of bifrost_cli/profiles.py (robot, controller, retarget,
-# capture, policy, recorder, status), "replay" (bifrost replay) and "operator" (the bifrost
+# capture, policy, recorder, status, viewer), "replay" (bifrost replay) and "operator" (the bifrost
 # CLI: e-stop, re-arm). The router's ACL (deploy/zenoh/secure*_router.json5) lets each
 # publish only its own keys. Existing files are kept (delete OUT_DIR to rotate); a new
 # identity is added to an existing OUT_DIR.
@@ -19,7 +19,7 @@ OUT="${1:-$(dirname "$0")/certs}"
 DAYS="${DAYS:-825}"
 ROUTER_SANS="${ROUTER_SANS:-DNS:localhost,IP:127.0.0.1}"
 ROUTER_ENDPOINT="${ROUTER_ENDPOINT:-tls/localhost:7447}"
-IDENTITIES=(robot controller retarget capture policy recorder status replay operator)
+IDENTITIES=(robot controller retarget capture policy recorder status viewer replay operator)
 
 mkdir -p "$OUT"
 chmod 700 "$OUT"

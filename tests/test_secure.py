@@ -146,6 +146,7 @@ MAY_PUBLISH: dict[str, set[str]] = {
     "policy": {"policy/action", "heartbeat/policy"},
     "recorder": {"heartbeat/recorder"},
     "status": {"heartbeat/status"},
+    "viewer": {"heartbeat/viewer"},
     "replay": {
         "capture/keypoints",
         "capture/gripper",

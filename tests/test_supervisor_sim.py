@@ -21,14 +21,14 @@ import pytest
 
 from benchmarks.harness import free_port
 from bifrost_cli.cli import fetch_status, format_status
-from bifrost_cli.profiles import PROFILES
+from bifrost_cli.profiles import PROFILES, PROGRAMS
 from bifrost_cli.supervisor import down, up
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = PROFILES["sim"]
-SERVICES = SIM.bus_services()  # capture, retarget, robot, controller, recorder
+SERVICES = SIM.bus_services()  # capture, retarget, robot, controller, recorder, viewer
 MISSING = [
-    f"services.{n}" for n in SERVICES if importlib.util.find_spec(f"services.{n}.__main__") is None
+    PROGRAMS[n].module for n in SERVICES if importlib.util.find_spec(PROGRAMS[n].module) is None
 ]
 pytestmark = [
     pytest.mark.slow,
@@ -57,7 +57,7 @@ def poll(url: str, pred, timeout_s: float, period_s: float = 0.1):
 @pytest.fixture(scope="module")
 def sim(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("sim")
-    port, http = free_port(), free_port()
+    port, http, viewer = free_port(), free_port(), free_port()
     run = up(
         "sim",
         tmp / "run",
@@ -65,6 +65,7 @@ def sim(tmp_path_factory):
             "LISTEN": f"tcp/127.0.0.1:{port}",
             "CONNECT": f"tcp/127.0.0.1:{port}",
             "STATUS_PORT": str(http),
+            "VIEWER_PORT": str(viewer),
             "RECORDINGS": str(tmp / "recordings"),
         },
     )
