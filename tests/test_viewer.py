@@ -55,10 +55,14 @@ def test_geom_meshes_span_the_geoms():
     half_extents = {1: (0.1, 0.2, 0.3), 2: (0.05,) * 3, 3: (0.02, 0.02, 0.12), 4: (0.03, 0.03, 0.2)}
     half_extents[5] = (0.1, 0.2, 0.3)
     for g, half in half_extents.items():
-        verts, faces = geom_mesh(model, g)
+        tri = geom_mesh(model, g)
+        assert tri is not None
+        verts, faces = tri
         assert faces.shape[1] == 3 and faces.max() < len(verts)
         np.testing.assert_allclose(np.abs(verts).max(axis=0), half, rtol=0.02, err_msg=f"geom {g}")
-    verts, faces = geom_mesh(model, 6)
+    tri = geom_mesh(model, 6)
+    assert tri is not None
+    verts, faces = tri
     assert len(verts) == model.mesh_vertnum[0] and len(faces) == model.mesh_facenum[0]
 
 
@@ -138,7 +142,8 @@ def test_view_poses_robot_and_objects_from_the_bus(bus_config):
                     )
                 )
 
-            lines = _until(lambda: len(view.update()) == 4 and view.update(), step=publish)
+            assert _until(lambda: len(view.update()) == 4, step=publish)
+            lines = view.update()
             assert set(lines) == {"keypoints", "reference", "robot_state", "left_camera"}, lines
             assert lines["keypoints"] == "lost: right_tcp"
             assert lines["reference"] == "SKR residual max 2.0 cm"
@@ -159,8 +164,12 @@ def test_view_poses_robot_and_objects_from_the_bus(bus_config):
             elbow = bodies["left_elbow_link"]
             before = view.frames[elbow].wxyz.copy()
             state.put(_state(None, joints))
-            _until(lambda: not np.allclose(view.update() and view.frames[elbow].wxyz, before))
-            assert not np.allclose(view.frames[elbow].wxyz, before)
+
+            def elbow_moved() -> bool:
+                view.update()
+                return not np.allclose(view.frames[elbow].wxyz, before)
+
+            assert _until(elbow_moved)
             np.testing.assert_allclose(view.frames[bodies["bread"]].position, (0.6, -0.2, 1.1))
 
             # Another model's state and an image that does not decode: counted, nothing drawn.
@@ -188,12 +197,8 @@ class _Browser:
 
     def __init__(self):
         node, chromium = shutil.which("node"), shutil.which("chromium") or "/usr/bin/chromium"
-        ready = (
-            node is not None
-            and Path(chromium).exists()
-            and (ROOT / "node_modules" / "playwright-core").is_dir()
-        )
-        if not ready:
+        ready = Path(chromium).exists() and (ROOT / "node_modules" / "playwright-core").is_dir()
+        if node is None or not ready:
             why = (
                 "needs node, Debian's chromium and playwright-core (npm ci; .ci/run installs them)"
             )
@@ -218,7 +223,9 @@ class _Browser:
 
     def shot(self, path: Path) -> np.ndarray:
         self(op="shot", path=str(path))
-        return cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB).astype(int)
+        img = cv2.imread(str(path))
+        assert img is not None, path
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB).astype(int)
 
     def close(self):
         assert self.proc.stdin is not None
@@ -295,6 +302,7 @@ def test_operator_view_in_headless_chromium(bus_config, tmp_path):
 
         robot_px = changed("no_robot", "pelvis")
         objects_px = sum(changed(f"no_{b}", b) for b in ("bread", "apple", "cup"))
+        print(f"3-D view pixels changed: G1 {robot_px}, three objects {objects_px}")
         assert robot_px > 3000, robot_px  # the G1's meshes cover that much of the view
         assert objects_px > 300, objects_px
 

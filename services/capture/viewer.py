@@ -29,6 +29,7 @@ from typing import Literal
 import cv2
 import numpy as np
 import tyro
+import viser
 
 from common.bus import Bus, BusConfig
 from common.errors import ConfigError, MessageError, StaleError
@@ -137,8 +138,6 @@ class OperatorView:
     """
 
     def __init__(self, cfg: ViewerConfig):
-        import viser
-
         from common.kinematics import G1Kinematics
 
         self.cfg = cfg
@@ -164,6 +163,7 @@ class OperatorView:
         self.errors: dict[str, int] = {}
         self._seen: dict[str, tuple[int, int]] = {}
         self._images: dict[str, np.ndarray] = {}
+        self._dimmed: dict[str, bool] = {}
         self._status = ""
         self._build()
 
@@ -176,7 +176,7 @@ class OperatorView:
         sc.add_grid("/floor", width=10.0, height=10.0, cell_size=0.5, plane="xy")
         pelvis_root = int(m.body_rootid[m.body("pelvis").id])
         self._robot_bodies: list[int] = []
-        self.frames = {}
+        self.frames: dict[int, viser.FrameHandle] = {}
         for g in range(m.ngeom):
             if m.geom_group[g] > 2 or _rgba(m, g)[3] == 0:
                 continue
@@ -195,7 +195,7 @@ class OperatorView:
                 f"{self.frames[b].name}/geom{g}",
                 tri[0],
                 tri[1],
-                color=tuple(int(c * 255) for c in rgba[:3]),
+                color=np.round(rgba[:3] * 255).astype(np.uint8),
                 opacity=float(rgba[3]) if rgba[3] < 1 else None,
                 position=m.geom_pos[g],
                 wxyz=m.geom_quat[g],
@@ -228,8 +228,7 @@ class OperatorView:
         self.panel = gui.add_html(self._status_html({}))
         blank = np.full((224, 224, 3), 40, np.uint8)
         self.image_handles = {
-            side: gui.add_image(blank, label=f"{side} wrist ({self.cfg.cameras})", format="png")
-            for side in SIDES
+            side: gui.add_image(blank, label=f"{side} wrist ({self.cfg.cameras})") for side in SIDES
         }
 
     def _pose_frames(self, frames: dict) -> None:
@@ -318,9 +317,11 @@ class OperatorView:
                         self._images[side] = _decode(frame)
                     except MessageError as err:
                         self._count(err)
-                if side in self._images:
+                dim = frame is None  # re-sent only when new or when it turns stale or live
+                if side in self._images and (new or self._dimmed.get(side) != dim):
                     img = self._images[side]
-                    self.image_handles[side].image = img if frame is not None else img // 3
+                    self.image_handles[side].image = img // 3 if dim else img
+                    self._dimmed[side] = dim
                 if frame is not None:
                     lines[name] = f"{frame.width}x{frame.height}"
             html_text = self._status_html(lines)
