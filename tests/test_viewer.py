@@ -227,10 +227,29 @@ class _Browser:
         assert img is not None, path
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB).astype(int)
 
+    def settled(self, path: Path, cols: int, timeout_s: float = 60.0) -> np.ndarray:
+        """A screenshot once the 3-D view (its first ``cols`` columns) stopped changing
+        (viser fades the scene in; a pose update takes a few frames of software WebGL): two
+        in a row that differ in < 50 px."""
+        last = self.shot(path)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            time.sleep(0.5)
+            img = self.shot(path)
+            if int(_changed(img, last)[:, :cols].sum()) < 50:
+                return img
+            last = img
+        raise AssertionError(f"the page kept changing for {timeout_s} s ({path.name})")
+
     def close(self):
         assert self.proc.stdin is not None
         self.proc.stdin.close()
         self.proc.wait(30)
+
+
+def _changed(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pixels where two screenshots differ by more than 40 in some channel."""
+    return np.abs(a - b).max(axis=2) > 40
 
 
 STATUS = "document.getElementById('bifrost-status')?.innerText ?? ''"
@@ -280,31 +299,31 @@ def test_operator_view_in_headless_chromium(bus_config, tmp_path):
             30,
         )
         assert status, browser(op="eval", js=STATUS)
-        time.sleep(3)  # the page fades the scene in
-        full = browser.shot(tmp_path / "full.png")
-        boxes = browser(op="eval", js=IMAGES)
-        assert len(boxes) == 2, boxes
+        boxes = _until(lambda: len(b := browser(op="eval", js=IMAGES)) == 2 and b, 30)
+        assert boxes, browser(op="eval", js=IMAGES)
+        canvas_w = int(min(x for x, *_ in boxes)) - 20  # the 3-D view left of the panel
+        full = browser.settled(tmp_path / "full.png", canvas_w)
+        boxes = browser(op="eval", js=IMAGES)  # where the panel's images are now
         for (x, y, w, h), side in zip(boxes, ("left", "right"), strict=True):
             region = full[int(y) + 10 : int(y + h) - 10, int(x) + 10 : int(x + w) - 10]
             np.testing.assert_allclose(region.mean(axis=(0, 1)), COLOURS[side], atol=25)
-        canvas_w = int(min(x for x, *_ in boxes)) - 20  # the 3-D view left of the panel
 
         def changed(name: str, body: str) -> int:
             """Pixels of the 3-D view that change when ``body`` is moved out of sight."""
             a = free[body]
             saved = qpos[a : a + 3].copy()
             qpos[a : a + 3] = (0.0, 300.0, 0.5)
-            time.sleep(1.5)
-            moved = browser.shot(tmp_path / f"{name}.png")
+            moved = browser.settled(tmp_path / f"{name}.png", canvas_w)
             qpos[a : a + 3] = saved
-            diff = np.abs(moved - full)[:, :canvas_w].max(axis=2) > 40
-            return int(diff.sum())
+            back = browser.settled(tmp_path / f"{name}_back.png", canvas_w)
+            assert _changed(back, full)[:, :canvas_w].sum() < 50, f"{name}: not back in place"
+            return int(_changed(moved, full)[:, :canvas_w].sum())
 
         robot_px = changed("no_robot", "pelvis")
-        objects_px = sum(changed(f"no_{b}", b) for b in ("bread", "apple", "cup"))
-        print(f"3-D view pixels changed: G1 {robot_px}, three objects {objects_px}")
+        objects_px = {b: changed(f"no_{b}", b) for b in ("bread", "apple", "cup")}
+        print(f"3-D view pixels changed: G1 {robot_px}, objects {objects_px}")
         assert robot_px > 3000, robot_px  # the G1's meshes cover that much of the view
-        assert objects_px > 300, objects_px
+        assert min(objects_px.values()) > 50, objects_px  # each object is drawn where it is
 
         # The left camera stops: marked stale in the page, its image dimmed; the right stays live.
         sides.discard("left")
@@ -317,8 +336,7 @@ def test_operator_view_in_headless_chromium(bus_config, tmp_path):
         )
         assert dict(classes)["left_camera"] == "stream stale", classes
         assert dict(classes)["right_camera"] == "stream live", classes
-        time.sleep(1.0)
-        stale = browser.shot(tmp_path / "stale.png")
+        stale = browser.settled(tmp_path / "stale.png", canvas_w)
         means = [
             stale[int(y) + 10 : int(y + h) - 10, int(x) + 10 : int(x + w) - 10].mean(axis=(0, 1))
             for x, y, w, h in boxes

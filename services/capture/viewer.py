@@ -47,6 +47,7 @@ SERVICE = "viewer"
 STREAMS = ("keypoints", "reference", "robot_state", "left_camera", "right_camera")
 _HUMAN_RGB = (255, 150, 50)
 _ROBOT_KP_RGB = (60, 160, 255)
+_POSE_TOL = 5e-4  # a body's pose is re-sent once it moved this much: [m] and quaternion units
 
 
 @dataclass(frozen=True)
@@ -200,7 +201,8 @@ class OperatorView:
                 position=m.geom_pos[g],
                 wxyz=m.geom_quat[g],
             )
-        self._pose_frames(self.frames)  # the model at qpos0 until the first state
+        self._sent = np.full((m.nbody, 7), np.inf)  # last pose sent per body: xpos, xquat
+        self._pose_frames(list(self.frames))  # the model at qpos0 until the first state
         self._base_qpos = int(m.jnt_qposadr[m.body("pelvis").jntadr[0]])
         self._joint_qpos = np.array([m.joint(n).qposadr[0] for n in JOINT_NAMES])
         self.human = sc.add_point_cloud(
@@ -231,17 +233,25 @@ class OperatorView:
             side: gui.add_image(blank, label=f"{side} wrist ({self.cfg.cameras})") for side in SIDES
         }
 
-    def _pose_frames(self, frames: dict) -> None:
+    def _pose_frames(self, bodies: list[int]) -> None:
+        """Send the pose of each of ``bodies`` that moved more than :data:`_POSE_TOL` since
+        it was last sent (a sent pose is re-checked by viser, which costs more than this)."""
         d = self.scene.data
-        for b, frame in frames.items():
-            frame.position = d.xpos[b]
-            frame.wxyz = d.xquat[b]
+        idx = np.asarray(bodies)
+        pos, quat = d.xpos[idx], d.xquat[idx]
+        moved = (np.abs(pos - self._sent[idx, :3]).max(axis=1) > _POSE_TOL) | (
+            np.abs(quat - self._sent[idx, 3:]).max(axis=1) > _POSE_TOL
+        )
+        for k in np.flatnonzero(moved):
+            b = int(idx[k])
+            self.frames[b].position, self.frames[b].wxyz = pos[k], quat[k]
+            self._sent[b] = np.concatenate([pos[k], quat[k]])
 
     def _set_robot_state(self, state: RobotState) -> None:
         """Pose the scene from a state: its ``sim_qpos``, else its base pose and joints."""
         if state.sim_qpos is not None:
             self.scene.set_state(state)  # ConfigError for another model's state
-            self._pose_frames(self.frames)  # objects move too
+            self._pose_frames(list(self.frames))  # objects move too
             return
         import mujoco
 
@@ -252,7 +262,7 @@ class OperatorView:
         d.qpos[self._base_qpos + 3 : self._base_qpos + 7] = quat
         d.qpos[self._joint_qpos] = state.q
         mujoco.mj_kinematics(self.scene.model, d)
-        self._pose_frames({b: self.frames[b] for b in self._robot_bodies})
+        self._pose_frames(self._robot_bodies)
 
     # ------------------------------------------------------------------ updates
     def _fresh(self, name: str):
