@@ -47,9 +47,9 @@ from common.topics import HEARTBEAT, JOINT_COMMAND, ROBOT_STATE, SAFETY
 from services.capture import synthetic
 from services.controller import ControllerConfig, SafetyConfig
 from services.controller.service import run as run_controller
-from services.robot.mujoco_sim import SimConfig
 from services.robot.service import RobotServiceConfig
 from services.robot.service import run as run_robot
+from world.g1_sim import SimConfig
 
 KINDS = ("stale", "future", "foreign", "sequence", "limit", "gains", "step")
 # after each phase: the guard's contest_s (1 s) and the 2 s window of the applied-rate meter

@@ -42,10 +42,10 @@ from common.topics import HEARTBEAT, ROBOT_STATE
 from services.capture import synthetic
 from services.controller import ControllerConfig
 from services.controller.service import run as run_controller
-from services.robot.mujoco_sim import SimConfig
 from services.robot.service import RobotServiceConfig
 from services.robot.service import run as run_robot
 from services.robot.standby import StandbyConfig
+from world.g1_sim import SimConfig
 
 TICK_MS = 20.0  # the controller's (and the standby's) period
 FALL_M = 0.30  # pelvis below this is a fall (the simulated operator's crouch takes it to ~0.49 m)

@@ -24,9 +24,10 @@ import os
 
 import numpy as np
 
-from services.robot.mujoco_sim import MujocoSimRobot, SimConfig
+from services.robot.mujoco_sim import MujocoSimRobot
 from services.robot.standby import Standby
 from tests.test_standby import DT_S, run_handover
+from world.g1_sim import SimConfig
 
 #: (motion, controller stop time [s]): a stand, mid-stride, mid-turn, mid-crouch, mid-reach.
 CASES = (("stand", 4.0), ("walk", 3.0), ("turn", 3.5), ("crouch", 4.5), ("reach", 2.5))

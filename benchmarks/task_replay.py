@@ -88,7 +88,8 @@ def replay(task: str, seed: int, demo: Demonstration, track, tail_s: float) -> d
 
     from services.controller import ControllerConfig
     from services.controller.loop import LOCKSTEP_T0_NS, run_lockstep
-    from services.robot.mujoco_sim import MujocoSimRobot, SimConfig
+    from services.robot.mujoco_sim import MujocoSimRobot
+    from world.g1_sim import SimConfig
     from world.gripper import Gripper
     from world.tasks import make_task
 

@@ -115,7 +115,7 @@ def lockstep_episode(sim, episode_s: float, camera_hz: float) -> dict:
 
 def main() -> None:
     from services.policy.config import PolicyConfig
-    from services.robot.mujoco_sim import SimConfig
+    from world.g1_sim import SimConfig
 
     ap = argparse.ArgumentParser(description="task world sim and render speed (issue #13)")
     ap.add_argument("--task", default="pick_place")

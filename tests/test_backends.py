@@ -24,11 +24,11 @@ from services.controller.config import ControllerConfig, TrackerConfig
 from services.retarget.base import available_retargeters
 from services.retarget.service import RetargetConfig, RetargeterConfig
 from services.robot.base import available_robots
-from services.robot.mujoco_sim import SimConfig
 from services.robot.service import RobotBackendConfig, RobotServiceConfig
 from services.robot.unitree import UnitreeConfig
 from tracking.mjlab_onnx import MjlabConfig
 from tracking.tracker import available_trackers
+from world.g1_sim import SimConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 #: Settings tyro cannot put on a command line (set in code): SKR's calibrated per-keypoint
@@ -40,7 +40,7 @@ SERVICES = {
     "services.robot": (RobotServiceConfig, "robot", RobotBackendConfig, available_robots),
     "services.controller": (ControllerConfig, "tracker", TrackerConfig, available_trackers),
     "services.retarget": (RetargetConfig, "retargeter", RetargeterConfig, available_retargeters),
-    "services.capture": (CaptureConfig, "source", SourceConfig, lambda: ("rig", "sim")),
+    "services.capture": (CaptureConfig, "source", SourceConfig, lambda: ("rig", "sim", "task")),
 }
 
 
@@ -63,9 +63,9 @@ def _help(cls: type, args: list[str], capsys) -> str:
 def test_every_registered_backend_is_a_subcommand():
     for module, (_, _field, union, names) in SERVICES.items():
         assert sorted(_choices(union)) == sorted(names()), module
-    # Capture's rig runs three registered sources; with the sim they are all of them.
+    # Capture's rig runs three registered sources; with the sim and the task they are all.
     rig = {f.name for f in dataclasses.fields(_choices(SourceConfig)["rig"])}
-    assert rig | {"sim"} == set(available_sources())
+    assert rig | {"sim", "task"} == set(available_sources())
 
 
 @pytest.mark.parametrize("module", sorted(SERVICES))

@@ -26,9 +26,9 @@ from common.messages import Reference, encode
 from common.topics import REFERENCE
 from services.controller import ControllerConfig, SafetyConfig
 from services.controller.service import run as run_controller
-from services.robot.mujoco_sim import SimConfig
 from services.robot.service import RobotServiceConfig
 from services.robot.service import run as run_robot
+from world.g1_sim import SimConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 

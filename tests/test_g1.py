@@ -76,9 +76,9 @@ def test_default_pose_is_the_twist2_checkpoints():
     import re
     from pathlib import Path
 
-    from services.robot.mujoco_sim import SimConfig
     from tracking.mjlab_onnx import read_metadata
     from tracking.twist2 import DEFAULT_TWIST2_POLICY, Twist2Tracker
+    from world.g1_sim import SimConfig
 
     root = Path(__file__).resolve().parents[1]
     policy = root / DEFAULT_TWIST2_POLICY

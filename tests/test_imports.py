@@ -1,7 +1,7 @@
 """Package layering, read from every module's imports (ast): no service imports another.
 
 What two services share lives in ``common/`` or in a shared package beside it
-(``tracking/``); those packages import no service.
+(``tracking/``, ``world/``); those packages import no service.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ("common", "tracking")
+SHARED = ("common", "tracking", "world")
 
 
 def imported_modules(path: Path, root: Path) -> list[tuple[int, str]]:
@@ -78,4 +78,4 @@ def test_checker_finds_absolute_relative_and_nested_imports(tmp_path):
 
 def test_no_service_imports_another_service():
     found = crossings(ROOT)
-    assert not found, "shared code belongs in common/ or tracking/:\n" + "\n".join(found)
+    assert not found, "shared code belongs in common/, tracking/ or world/:\n" + "\n".join(found)

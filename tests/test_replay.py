@@ -531,9 +531,9 @@ def test_replay_onto_a_live_robot_bridge(bus_config, tmp_path):
     import threading
 
     from common.messages import Heartbeat as Beat
-    from services.robot.mujoco_sim import SimConfig
     from services.robot.service import RobotServiceConfig
     from services.robot.service import run as run_robot
+    from world.g1_sim import SimConfig
 
     path, counts = mixed_recording(tmp_path / "mixed.mcap")
     stop = threading.Event()

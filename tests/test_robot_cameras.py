@@ -18,9 +18,10 @@ from common.errors import ConfigError
 from common.topics import ROBOT_CAMERA, ROBOT_STATE
 from services.robot.cameras import CamerasConfig, SceneConfig, WristCameraScene
 from services.robot.cameras import run as run_cameras
-from services.robot.mujoco_sim import MujocoSimRobot, SimConfig
+from services.robot.mujoco_sim import MujocoSimRobot
 from services.robot.service import RobotServiceConfig
 from services.robot.service import run as run_robot
+from world.g1_sim import SimConfig
 
 SIM = SimConfig(task="pick_place", task_seed=3)
 

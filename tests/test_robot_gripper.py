@@ -20,9 +20,9 @@ from services.recorder.control import recorder_command
 from services.recorder.reader import read_recording
 from services.recorder.service import RecorderConfig
 from services.robot.gripper_guard import GripperGuard, GripperGuardConfig
-from services.robot.mujoco_sim import SimConfig
 from services.robot.service import RobotServiceConfig
 from services.robot.service import run as run_robot
+from world.g1_sim import SimConfig
 from world.gripper import STROKE_M
 
 MS = 1_000_000

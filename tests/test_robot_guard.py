@@ -15,8 +15,8 @@ from common.g1 import DEFAULT_JOINT_POS, NUM_JOINTS, POS_LOWER, POS_UPPER
 from common.messages import JointCommand, SafetyCommand, now_ns
 from services.controller import SafetyConfig
 from services.robot.guard import CommandGuard, GuardConfig
-from services.robot.mujoco_sim import SimConfig
 from tracking.twist2 import TWIST2_KD, TWIST2_KP
+from world.g1_sim import SimConfig
 
 MS = 1_000_000
 

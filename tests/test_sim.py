@@ -11,7 +11,8 @@ from common.errors import ConfigError
 from common.g1 import ARMATURE, DEFAULT_JOINT_POS, EFFORT_LIMIT, JOINT_NAMES
 from common.messages import JointCommand
 from services.robot import make_robot
-from services.robot.mujoco_sim import MujocoSimRobot, SimConfig, build_model
+from services.robot.mujoco_sim import MujocoSimRobot
+from world.g1_sim import SimConfig, build_model
 
 
 def test_model_carries_armature_floor_table_and_pd_actuators():

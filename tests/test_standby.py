@@ -22,9 +22,10 @@ from common.messages import JointCommand, RobotState
 from services.capture.synthetic import motion
 from services.controller import ControllerConfig
 from services.controller.loop import ControllerCore
-from services.robot.mujoco_sim import MujocoSimRobot, SimConfig
+from services.robot.mujoco_sim import MujocoSimRobot
 from services.robot.standby import STANDBY_SOURCE, Standby, StandbyConfig
 from tracking.twist2 import OBS_DIM
+from world.g1_sim import SimConfig
 
 DT_S = 0.02
 HOLD_TIMEOUT_S = 0.1  # the bridge watchdog's: no accepted command for this long → standby

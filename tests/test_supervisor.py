@@ -185,9 +185,9 @@ def test_up_status_restart_down(tmp_path):
 
 
 def test_profile_sets_the_robot_backend_and_unitree_network_interface():
-    from services.robot.mujoco_sim import SimConfig
     from services.robot.service import RobotServiceConfig
     from services.robot.unitree import UnitreeConfig
+    from world.g1_sim import SimConfig
 
     robot = PROFILES["robot"]
     for given, want in ((None, None), ("enp3s0", "enp3s0")):

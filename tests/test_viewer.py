@@ -24,8 +24,7 @@ from common.messages import CameraFrame, KeypointFrame, Reference, RobotState, n
 from common.topics import KEYPOINTS, REFERENCE, ROBOT_CAMERA, ROBOT_STATE
 from services.capture.demonstrator import Demonstrator
 from services.capture.viewer import OperatorView, ViewerConfig, geom_mesh, human_edges, run
-from services.robot.cameras.scene import SimScene
-from services.robot.mujoco_sim import SimConfig
+from world.g1_sim import SimConfig, SimScene
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = SimConfig(task="pick_place")

@@ -10,7 +10,8 @@ from common.g1 import DEFAULT_JOINT_POS, NUM_JOINTS, Keypoint
 from common.kinematics import random_stance
 from common.messages import JointCommand
 from services.retarget.skr import SkrRetargeter
-from services.robot.mujoco_sim import MujocoSimRobot, SimConfig, build_model
+from services.robot.mujoco_sim import MujocoSimRobot
+from world.g1_sim import SimConfig, build_model
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from common.errors import ConfigError
-from services.robot.mujoco_sim import SimConfig, build_model
+from world.g1_sim import SimConfig, build_model
 from world.gripper import STROKE_M, Gripper
 from world.scene import demo_scene
 from world.tasks import available_tasks, make_task

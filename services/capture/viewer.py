@@ -4,7 +4,7 @@
 then open ``http://127.0.0.1:8090``. The page is viser's (a 3-D web viewer that streams
 meshes and images over a websocket; orbit with the mouse): the robot simulator's scene
 (:class:`~services.robot.cameras.scene.SimScene`, built from the same
-:class:`~services.robot.mujoco_sim.SimConfig` as the robot bridge's, so the G1 with its
+:class:`~world.g1_sim.SimConfig` as the robot bridge's, so the G1 with its
 grippers, the task's tables, fixtures and objects) posed by the newest
 :class:`~common.messages.RobotState` (``sim_qpos``, the whole simulator state with every free
 object; a state without it, a real robot's, poses the G1 from its base pose and joints), the
@@ -38,8 +38,8 @@ from common.lifecycle import stop_on_signals
 from common.messages import CameraFrame, RobotState
 from common.realtime import Ticker
 from common.topics import KEYPOINTS, REFERENCE, ROBOT_CAMERA, ROBOT_STATE, WRIST_CAMERA
-from services.robot.cameras.scene import SIDES, SimScene
-from services.robot.mujoco_sim import SimConfig
+from world.g1_sim import SimConfig, SimScene
+from world.mount import SIDES
 
 __all__ = ["OperatorView", "ViewerConfig", "geom_mesh", "human_edges", "run"]
 

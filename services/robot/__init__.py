@@ -8,7 +8,8 @@ from typing import TYPE_CHECKING
 from services.robot.base import Robot, available_robots, make_robot, register_robot
 
 if TYPE_CHECKING:  # the names type checkers see; at run time __getattr__ loads them
-    from services.robot.mujoco_sim import MujocoSimRobot, SimConfig
+    from services.robot.mujoco_sim import MujocoSimRobot
+    from world.g1_sim import SimConfig
 
 __all__ = [
     "MujocoSimRobot",
@@ -21,8 +22,12 @@ __all__ = [
 
 
 def __getattr__(name: str):
-    if name in ("MujocoSimRobot", "SimConfig"):
-        from services.robot import mujoco_sim
+    if name == "MujocoSimRobot":
+        from services.robot.mujoco_sim import MujocoSimRobot
 
-        return getattr(mujoco_sim, name)
+        return MujocoSimRobot
+    if name == "SimConfig":
+        from world.g1_sim import SimConfig
+
+        return SimConfig
     raise AttributeError(name)

@@ -57,9 +57,9 @@ from common.topics import GRIPPER_COMMAND, JOINT_COMMAND, ROBOT_STATE, SAFETY
 from services.robot.base import Robot, make_robot
 from services.robot.gripper_guard import GripperGuard, GripperGuardConfig
 from services.robot.guard import CommandGuard, GuardConfig
-from services.robot.mujoco_sim import SimConfig
 from services.robot.standby import Standby, StandbyConfig
 from services.robot.unitree import UnitreeConfig
+from world.g1_sim import SimConfig
 
 __all__ = ["RobotBackendConfig", "RobotServiceConfig", "run"]
 

@@ -10,7 +10,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is first imported (ensure_gl's rule)
 
-from services.robot.cameras.scene import SIDES, SceneConfig, WristCameraScene, ensure_gl  # noqa: E402
+from services.robot.cameras.scene import SceneConfig, WristCameraScene, ensure_gl  # noqa: E402
 from services.robot.cameras.service import CamerasConfig, run  # noqa: E402
 
-__all__ = ["SIDES", "CamerasConfig", "SceneConfig", "WristCameraScene", "ensure_gl", "run"]
+__all__ = ["CamerasConfig", "SceneConfig", "WristCameraScene", "ensure_gl", "run"]

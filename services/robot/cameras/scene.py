@@ -1,7 +1,7 @@
 """The world the simulated wrist cameras see: the robot simulator's own scene.
 
 The scene is the simulator's model, built from the same
-:class:`~services.robot.mujoco_sim.SimConfig` as the robot bridge's (task, seed and
+:class:`~world.g1_sim.SimConfig` as the robot bridge's (task, seed and
 grippers included), and posed from the simulator's whole ``qpos`` that each
 :class:`~common.messages.RobotState` carries (``sim_qpos``): robot, fingers and every free
 object, so objects the robot pushes or grasps move in the images as in the physics. No
@@ -22,11 +22,10 @@ import numpy as np
 
 from common.errors import ConfigError
 from common.messages import RobotState
-from services.robot.mujoco_sim import SimConfig
+from world.g1_sim import SimConfig, SimScene
+from world.mount import SIDES
 
-__all__ = ["SIDES", "SceneConfig", "SimScene", "WristCameraScene", "ensure_gl"]
-
-SIDES = ("left", "right")
+__all__ = ["SceneConfig", "WristCameraScene", "ensure_gl"]
 
 
 def ensure_gl() -> None:
@@ -55,45 +54,6 @@ class SceneConfig:
             raise ConfigError(f"size_px must be in [16, 2048], got {self.size_px}")
         if not self.sim.grippers:
             raise ConfigError("the wrist cameras are the grippers': set sim.grippers")
-
-
-class SimScene:
-    """The simulator's model and data, posed by :meth:`set_state`; no physics runs.
-
-    Args:
-        sim: The robot bridge's simulator settings (task, seed and grippers included): the
-            model is :func:`~services.robot.mujoco_sim.build_model` of them.
-    """
-
-    def __init__(self, sim: SimConfig):
-        import mujoco
-
-        from services.robot.mujoco_sim import build_model
-
-        self._mj = mujoco
-        self.model = build_model(sim)
-        self.data = mujoco.MjData(self.model)
-
-    def set_state(self, state: RobotState) -> None:
-        """Pose the whole scene from a simulator's state (``state.sim_qpos``; forward kinematics).
-
-        Raises:
-            ConfigError: the state carries no ``sim_qpos`` (not a simulator's), or one of
-                another model (the bridge's simulator settings differ from this scene's).
-        """
-        qpos = state.sim_qpos
-        if qpos is None:
-            raise ConfigError(
-                f"robot state from {state.source!r} has no sim_qpos; the simulated scene "
-                "is posed only from a simulator's state"
-            )
-        if len(qpos) != self.model.nq:
-            raise ConfigError(
-                f"robot state sim_qpos has {len(qpos)} values, this scene's model {self.model.nq}: "
-                "give the scene the robot bridge's simulator settings"
-            )
-        self.data.qpos[:] = qpos
-        self._mj.mj_kinematics(self.model, self.data)
 
 
 class WristCameraScene(SimScene):

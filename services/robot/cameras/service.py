@@ -28,7 +28,8 @@ from common.lifecycle import stop_on_signals
 from common.messages import CameraFrame, now_ns
 from common.realtime import Ticker
 from common.topics import ROBOT_CAMERA, ROBOT_STATE
-from services.robot.cameras.scene import SIDES, SceneConfig, WristCameraScene
+from services.robot.cameras.scene import SceneConfig, WristCameraScene
+from world.mount import SIDES
 
 __all__ = ["CamerasConfig", "run"]
 
