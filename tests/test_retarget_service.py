@@ -10,10 +10,10 @@ import pytest
 
 from common.bus import Bus
 from common.g1 import K5
-from common.geometry import quat_from_mat
+from common.geometry import mat_from_quat, quat_from_mat, quat_mul
 from common.kinematics import G1Kinematics
-from common.messages import ActionChunk, KeypointFrame, now_ns
-from common.topics import ACTION_CHUNK, HEARTBEAT, KEYPOINTS, LOWER_BODY, REFERENCE
+from common.messages import ActionChunk, KeypointFrame, RobotState, now_ns
+from common.topics import ACTION_CHUNK, HEARTBEAT, KEYPOINTS, LOWER_BODY, REFERENCE, ROBOT_STATE
 from services.retarget.service import RetargetConfig, run
 
 
@@ -77,6 +77,43 @@ def test_keypoints_in_reference_and_q_low_out(service, bus_config, human_pose):
         assert np.max(ref.residual_m) < 0.005
         q_low = lows.drain()[-1].joint_pos
         np.testing.assert_allclose(q_low, ref.joint_pos[:15])
+
+
+def test_a_demonstration_starts_where_and_as_the_robot_stands(service, bus_config, human_pose):
+    """The operator stands 2 m away facing 130 deg, the robot at (0.5, -0.3) facing -20 deg:
+    the references start at the robot's measured pelvis position and heading."""
+    pos, quat = human_pose
+    psi = np.radians(130.0)
+    turn = np.array([np.cos(psi / 2), 0.0, 0.0, np.sin(psi / 2)])
+    op_pos = pos @ mat_from_quat(turn).T + (2.0, 1.0, 0.0)
+    op_quat = quat_mul(np.broadcast_to(turn, quat.shape), quat)
+    robot_yaw = np.radians(-20.0)
+    state = RobotState(
+        stamp_ns=now_ns(),
+        source="robot",
+        q=G1Kinematics().standing_configuration()[7:],
+        dq=np.zeros(29),
+        tau=np.zeros(29),
+        imu_quat=np.array([1.0, 0.0, 0.0, 0.0]),
+        imu_gyro=np.zeros(3),
+        imu_acc=np.zeros(3),
+        base_pos_m=np.array([0.5, -0.3, 0.75]),
+        base_quat=np.array([np.cos(robot_yaw / 2), 0.0, 0.0, np.sin(robot_yaw / 2)]),
+    )
+    with Bus(bus_config, "operator") as bus:
+        refs = bus.subscriber(REFERENCE, newest_only=False)  # every reference, the first too
+        pub, states = bus.publisher(KEYPOINTS), bus.publisher(ROBOT_STATE)
+        time.sleep(0.5)
+        states.put(state)
+        time.sleep(0.1)
+        for _ in range(5):
+            pub.put(frame(op_pos, op_quat))
+            time.sleep(0.011)
+        assert wait_for(lambda: refs.received >= 5)
+        first = refs.drain()[0]
+    np.testing.assert_allclose(first.root_pos_m[:2], (0.5, -0.3), atol=0.005)
+    r = mat_from_quat(first.root_quat)
+    assert np.degrees(np.arctan2(r[1, 0], r[0, 0])) == pytest.approx(-20.0, abs=1.0)
 
 
 def test_bad_input_is_flagged_and_the_service_keeps_running(service, bus_config, human_pose):

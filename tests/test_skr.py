@@ -8,6 +8,7 @@ import pytest
 from common.errors import ConfigError, RetargetError
 from common.g1 import K5, K7, Keypoint
 from common.kinematics import G1Kinematics, random_stance, smooth_stance_trajectory
+from common.walks import load_walk
 from services.retarget import (
     HumanKeypoints,
     InvalidKeypointError,
@@ -26,7 +27,7 @@ from services.retarget import (
 #: below every G1 actuator's velocity limit (20-37 rad/s) and far below a jump to another
 #: IK branch (an elbow or wrist flip is >= 1 rad); the input itself moves <= 0.035 rad/frame.
 MAX_JOINT_STEP_RAD = 0.15
-COLD = SkrConfig(max_iters=(30, 100), height_mode="none", align_xy=False)
+COLD = SkrConfig(max_iters=(30, 100), height_mode="none", align_xy=False, align_yaw=False)
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +46,9 @@ def stance(kin) -> np.ndarray:
 
 
 def test_leg_scaling_touches_only_foot_and_knee_z(kin, stance):
-    skr = SkrRetargeter(SkrConfig(num_keypoints=7, height_mode="none", align_xy=False), kin)
+    skr = SkrRetargeter(
+        SkrConfig(num_keypoints=7, height_mode="none", align_xy=False, align_yaw=False), kin
+    )
     human = HumanKeypoints.from_poses(kin.keypoint_poses(stance, K7))
     targets = skr.adjust(human)
     pelvis_z = human.positions_m[0, 2]
@@ -60,7 +63,7 @@ def test_leg_scaling_touches_only_foot_and_knee_z(kin, stance):
 
 
 def test_floor_and_xy_alignment_put_the_feet_on_the_floor(kin, stance):
-    skr = SkrRetargeter(kinematics=kin)
+    skr = SkrRetargeter(SkrConfig(align_yaw=False), kin)
     skr.reset()
     human = human_from_robot_poses(kin.keypoint_poses(stance, K5))
     moved = HumanKeypoints(
@@ -75,6 +78,82 @@ def test_floor_and_xy_alignment_put_the_feet_on_the_floor(kin, stance):
     np.testing.assert_allclose(
         targets[:, :3, 3] - targets[0, :3, 3], robot[:, :3, 3] - robot[0, :3, 3], atol=1e-12
     )
+
+
+def _heading(rot: np.ndarray) -> float:
+    return float(np.arctan2(rot[1, 0], rot[0, 0]))
+
+
+def _at(q: np.ndarray, x: float, y: float, yaw: float) -> np.ndarray:
+    """``q`` with its root at (x, y) and heading ``yaw`` [rad] (an upright root)."""
+    q = q.copy()
+    q[0:2] = x, y
+    q[3:7] = np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)
+    return q
+
+
+def test_heading_alignment_turns_a_demonstration_that_starts_130_deg_off(kin):
+    """The operator faces 130 deg, the robot -20 deg: the reference starts as the robot stands.
+
+    Then the operator steps 0.3 m forward and turns 15 deg: the reference does the same in
+    the robot's heading frame. With ``align_yaw`` off the reference faces the operator's way.
+    """
+    stand = kin.standing_configuration()
+    robot = _at(stand, 0.5, -0.3, np.radians(-20))
+    human0 = _at(stand, 2.0, 1.0, np.radians(130))
+    fwd = np.array([np.cos(np.radians(130)), np.sin(np.radians(130))])
+    human1 = _at(stand, *(human0[:2] + 0.3 * fwd), np.radians(145))
+    skr = SkrRetargeter(SkrConfig(num_keypoints=7, max_iters=(30, 100)), kin)
+    skr.reset(robot)
+    frames = [human_from_robot_poses(kin.keypoint_poses(q, K7)) for q in (human0, human1)]
+    first, second = (skr.retarget(f) for f in frames)
+    start = kin.keypoint_poses(first.q, K7)
+    assert np.degrees(_heading(start[0, :3, :3])) == pytest.approx(-20.0, abs=0.2)
+    np.testing.assert_allclose(start[0, :2, 3], robot[:2], atol=2e-3)
+    np.testing.assert_allclose(  # the whole body as the operator's, in the pelvis frame
+        kin.keypoint_poses_in_pelvis(first.q, K7)[:, :3, 3],
+        kin.keypoint_poses_in_pelvis(human0, K7)[:, :3, 3],
+        atol=5e-3,
+    )
+    end = kin.keypoint_poses(second.q, K7)
+    assert np.degrees(_heading(end[0, :3, :3])) == pytest.approx(-5.0, abs=0.2)
+    robot_fwd = np.array([np.cos(np.radians(-20)), np.sin(np.radians(-20))])
+    np.testing.assert_allclose(end[0, :2, 3] - start[0, :2, 3], 0.3 * robot_fwd, atol=2e-3)
+
+    unaligned = SkrRetargeter(SkrConfig(num_keypoints=7, max_iters=(30, 100), align_yaw=False), kin)
+    unaligned.reset(robot)
+    kept = kin.keypoint_poses(unaligned.retarget(frames[0]).q, (Keypoint.PELVIS,))[0]
+    assert np.degrees(_heading(kept[:3, :3])) == pytest.approx(130.0, abs=0.2)
+    np.testing.assert_allclose(kept[:2, 3], robot[:2], atol=2e-3)
+
+
+def test_real_walk_survives_the_round_trip_through_skr(kin):
+    """A recorded walk (6 m, turns, starting 76 deg off the robot) as K7 human keypoints.
+
+    The reference's keypoints in its pelvis frame are the walk's within a few mm, and its
+    path is the walk's path turned onto the robot's start (heading alignment).
+    """
+    walk = load_walk("0807_yanjie_walk_003")
+    frames = walk.q[: int(8 * 30)]  # 8 s at the recording's 30 fps
+    skr = SkrRetargeter(SkrConfig(num_keypoints=7), kin)
+    skr.reset()  # the robot at the origin, heading 0
+    pel_err, root = [], []
+    for q in frames:
+        result = skr.retarget(human_from_robot_poses(kin.keypoint_poses(q, K7)))
+        d = kin.keypoint_poses_in_pelvis(result.q, K7) - kin.keypoint_poses_in_pelvis(q, K7)
+        pel_err.append(np.linalg.norm(d[:, :3, 3], axis=1))
+        root.append(result.q[:2])
+    pel_err = np.array(pel_err) * 1e3
+    assert np.percentile(pel_err, 99) < 2.0 and pel_err.max() < 5.0, (
+        np.percentile(pel_err, 99),
+        pel_err.max(),
+    )
+    psi = -_heading(kin.keypoint_poses(frames[0], (Keypoint.PELVIS,))[0][:3, :3])
+    rz = np.array([[np.cos(psi), -np.sin(psi)], [np.sin(psi), np.cos(psi)]])
+    expected = (frames[:, :2] - frames[0, :2]) @ rz.T
+    path_m = np.linalg.norm(np.diff(frames[:, :2], axis=0), axis=1).sum()
+    assert path_m > 3.0  # the excerpt walks
+    np.testing.assert_allclose(np.array(root) - root[0], expected, atol=0.01)
 
 
 def test_recovers_fk_targets_of_random_stances(kin):
@@ -102,8 +181,8 @@ def test_recovers_fk_targets_of_random_stances(kin):
 
 
 def test_human_pipeline_recovers_robot_pose(kin, stance):
-    skr = SkrRetargeter(SkrConfig(max_iters=(30, 100)), kin)
-    skr.reset()  # nominal pose, pelvis (x, y) = (0, 0) as the stance's
+    skr = SkrRetargeter(SkrConfig(max_iters=(30, 100), align_yaw=False), kin)
+    skr.reset()  # nominal pose, pelvis (x, y) = (0, 0) as the stance's; the stance's heading kept
     result = skr.retarget(human_from_robot_poses(kin.keypoint_poses(stance, K5)))
     robot = kin.keypoint_poses(result.q, K5)
     truth = kin.keypoint_poses(stance, K5)
@@ -113,7 +192,14 @@ def test_human_pipeline_recovers_robot_pose(kin, stance):
 
 def test_k7_layout_and_q_low(kin, stance):
     skr = SkrRetargeter(
-        SkrConfig(num_keypoints=7, max_iters=(30, 100), height_mode="none", align_xy=False), kin
+        SkrConfig(
+            num_keypoints=7,
+            max_iters=(30, 100),
+            height_mode="none",
+            align_xy=False,
+            align_yaw=False,
+        ),
+        kin,
     )
     result = skr.solve(kin.keypoint_poses(stance, K7))
     assert result.keypoints == K7 and result.pos_residual_m.shape == (7,)

@@ -3,8 +3,11 @@
 Collection mode: every :class:`~common.messages.KeypointFrame` on ``capture/keypoints``
 is retargeted (SKR by default) and published as a :class:`~common.messages.Reference`
 plus the lower-body joints :class:`~common.messages.LowerBody` (q_low), both stamped with
-the keypoint frame's stamp. A gap longer than ``reset_after_gap_s`` starts a new
-demonstration (SKR re-aligns on the next pelvis).
+the keypoint frame's stamp. The first frame, and the first after a gap longer than
+``reset_after_gap_s``, starts a new demonstration: the retargeter is reset at the robot's
+measured pose (base pose and joints of the newest :class:`~common.messages.RobotState`),
+so that SKR aligns the demonstration's first pelvis position and heading on where the
+robot stands, and the references and q_low start there.
 
 Deployment mode: each :class:`~common.messages.ActionChunk` from the policy holds targets
 in the query-time pelvis frame (already decoded against the robot's forward kinematics,
@@ -67,7 +70,7 @@ from common.geometry import mat_from_quat, quat_conj, quat_from_mat, quat_mul, t
 from common.lifecycle import stop_on_signals
 from common.messages import ActionChunk, KeypointFrame, LowerBody, Reference, now_ns
 from common.realtime import set_rt_priority
-from common.topics import ACTION_CHUNK, KEYPOINTS, LOWER_BODY, REFERENCE
+from common.topics import ACTION_CHUNK, KEYPOINTS, LOWER_BODY, REFERENCE, ROBOT_STATE
 from services.retarget.base import (
     HumanKeypoints,
     RetargetResult,
@@ -118,6 +121,9 @@ class RetargetConfig:
         deployment_reg_weight: Deployment: SKR's λ_q (pull towards the previous solution)
             [1/rad²]; replaces ``skr.reg_weight`` in deployment mode.
         reset_after_gap_s: A keypoint gap longer than this starts a new demonstration [s].
+        robot_state_max_age_s: Collection: a new demonstration starts at the pose of the
+            newest robot state if it arrived less than this ago [s]; otherwise at the
+            retargeter's nominal standing pose at the origin.
         idle_after_s: No input for this long reports the state "idle" [s].
         heartbeat_period_s: Heartbeat period [s].
         service_name: Name on the bus (liveliness, heartbeat).
@@ -135,6 +141,7 @@ class RetargetConfig:
     turn_slack_rad: float = 0.05
     deployment_reg_weight: float = 0.1
     reset_after_gap_s: float = 2.0
+    robot_state_max_age_s: float = 0.5
     idle_after_s: float = 1.0
     heartbeat_period_s: float = 0.5
     service_name: str = "retarget"
@@ -170,6 +177,7 @@ class RetargetService:
             # Frames are retargeted in Zenoh's callback thread as they arrive (in order, one
             # link): no hand-over to another thread on the keypoint → reference path.
             self.inputs = bus.subscriber(KEYPOINTS, callback=self._on_keypoints, newest_only=True)
+            self.robot_states = bus.subscriber(ROBOT_STATE)
         else:
             self.inputs = bus.subscriber(ACTION_CHUNK)
         self.gate = KeypointGate(cfg.gate, cfg.num_keypoints)
@@ -234,13 +242,26 @@ class RetargetService:
         with self._lock:
             self.handle_keypoints(msg)
 
+    def _new_demonstration(self) -> None:
+        """Reset the retargeter at the robot's measured pose (nominal without a fresh state)."""
+        try:
+            state = self.robot_states.latest(max_age_s=self.cfg.robot_state_max_age_s)
+        except BifrostError:
+            state = None
+        if state is None or state.base_pos_m is None or state.base_quat is None:
+            self.retargeter.reset()
+        else:
+            self.retargeter.reset(np.concatenate([state.base_pos_m, state.base_quat, state.q]))
+
     def handle_keypoints(self, msg: KeypointFrame) -> None:
         now = time.monotonic()
-        if self._last_input and now - self._last_input > self.cfg.reset_after_gap_s:
-            log.info("keypoint gap of %.1f s: new demonstration", now - self._last_input)
-            self.retargeter.reset()
+        gap = now - self._last_input if self._last_input else None
         self._last_input = now
         try:
+            if gap is None or gap > self.cfg.reset_after_gap_s:
+                if gap is not None:
+                    log.info("keypoint gap of %.1f s: new demonstration", gap)
+                self._new_demonstration()
             frame = HumanKeypoints(msg.pos_m, msg.quat, msg.valid, msg.stamp_ns)
             validate_keypoints(
                 frame, self.gate.keypoints
@@ -250,7 +271,7 @@ class RetargetService:
                     "keypoints jumped and stayed for %.1f s: new demonstration segment",
                     self.cfg.gate.confirm_s,
                 )
-                self.retargeter.reset()
+                self._new_demonstration()
             self._publish(msg.stamp_ns, self.retargeter.retarget(frame), f"keypoints seq {msg.seq}")
         except BifrostError as err:
             self._flag(err, f"keypoints seq {msg.seq}")

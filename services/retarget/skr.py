@@ -14,8 +14,13 @@ One frame of human keypoints (K5 or K7, eq. keypoint_layout) becomes a 36-D G1 r
    accounts for where the tracker sits relative to the robot frame.
 4. **Alignment on the initial pelvis** (paper: "aligns the demonstration according to the
    initial pelvis position"). On the first frame after :meth:`SkrRetargeter.reset`, a
-   horizontal translation is fixed that puts the human pelvis on the robot's pelvis
-   (x, y) of the reset configuration; it is kept for the whole demonstration.
+   rigid motion of the horizontal plane is fixed and kept for the whole demonstration:
+   a rotation about the vertical through the human pelvis by ψ_0 = ψ_robot − ψ_human
+   (``align_yaw``; ψ the pelvis heading, atan2(R₁₀, R₀₀)), then the translation that
+   puts the human pelvis on the robot's pelvis (x, y) (``align_xy``), both of the reset
+   configuration: p ↦ Rz(ψ_0) (p − c) + c', R ↦ Rz(ψ_0) R with c the first human pelvis
+   and c' the robot's. The demonstration then starts where and as the robot stands,
+   whichever way the operator faced.
    **Height** (``height_mode``): the human floor is not observed and a human pelvis is
    ~1/λ_leg times higher than the robot's, so the vertical offset is what makes the feet
    land on the floor. ``"floor"`` (default): every frame, all keypoints are shifted
@@ -172,6 +177,8 @@ class SkrConfig:
         world_from_human_pos_m: Translation of the human tracking frame in the robot world [m].
         world_from_human_quat_wxyz: Rotation of the human tracking frame in the robot world.
         align_xy: Align the first frame's pelvis (x, y) on the reset configuration's pelvis.
+        align_yaw: Rotate the demonstration about the vertical so that the first frame's
+            pelvis heading is the reset configuration's.
         height_mode: "floor", "initial" or "none" (module docstring).
         floor_z_m: Height of the floor for the foot keypoints [m].
         max_iters: Gauss–Newton iteration cap per stage.
@@ -197,6 +204,7 @@ class SkrConfig:
     world_from_human_pos_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     world_from_human_quat_wxyz: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
     align_xy: bool = True
+    align_yaw: bool = True
     height_mode: str = "floor"
     floor_z_m: float = 0.0
     max_iters: tuple[int, int] = (2, 10)
@@ -223,6 +231,11 @@ class SkrConfig:
             )
         if self.reg_weight < 0 or self.damping < 0 or self.reg_weight + self.damping <= 0:
             raise ConfigError("reg_weight and damping must be >= 0 and not both 0")
+
+
+def _rot_z(angle_rad: float) -> np.ndarray:
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 class _Stage:
@@ -393,7 +406,12 @@ class SkrRetargeter(Retargeter):
         q_pin[7:] = np.clip(q_pin[7:], POS_LOWER, POS_UPPER)
         self._q = q_pin
         self._align: np.ndarray | None = None  # world translation fixed on the first frame
+        self._align_rot: np.ndarray | None = (
+            None  # Rz(ψ_0) fixed on the first frame (None: identity)
+        )
         self._start_xy = q_pin[:2].copy()
+        r = mat_from_quat(q_pin[[6, 3, 4, 5]])  # xyzw → wxyz
+        self._start_yaw = float(np.arctan2(r[1, 0], r[0, 0]))
 
     @property
     def q(self) -> np.ndarray:
@@ -443,12 +461,22 @@ class SkrRetargeter(Retargeter):
         if self._has_offsets:
             pos = pos + np.einsum("kij,kj->ki", rot, self._off_pos)
             rot = rot @ self._off_rot
+        human_xy = pelvis[:2].copy()  # what the alignment puts on the robot's pelvis
+        if self._align is None and cfg.align_yaw:
+            r = rot[self._pelvis_idx]
+            self._align_rot = _rot_z(self._start_yaw - float(np.arctan2(r[1, 0], r[0, 0])))
+        if self._align_rot is not None:  # about the world origin; the shift below recentres it
+            pos = pos @ self._align_rot.T
+            rot = self._align_rot @ rot
         if self._align is None or cfg.height_mode == "floor":
             shift = np.zeros(3)
             if self._align is not None:
                 shift[:2] = self._align[:2]
-            elif cfg.align_xy:
-                shift[:2] = self._start_xy - pelvis[:2]
+            else:
+                turned_xy = (
+                    human_xy if self._align_rot is None else self._align_rot[:2, :2] @ human_xy
+                )
+                shift[:2] = (self._start_xy if cfg.align_xy else human_xy) - turned_xy
             if cfg.height_mode != "none":
                 shift[2] = cfg.floor_z_m - pos[self._foot_idx, 2].min()
             self._align = shift
