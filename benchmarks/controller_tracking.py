@@ -76,6 +76,7 @@ class Stack:
         workdir: Path,
         controller_args: list[str] = (),
         robot_args: list[str] = (),
+        retarget_args: list[str] = (),
         robot_id: str = "acc",
         rt: bool = True,
         source: str = "skr",
@@ -112,7 +113,11 @@ class Stack:
             workdir / "controller.log",
         )
         self.retarget = (
-            _spawn(["-m", "services.retarget", *bus], workdir / "retarget.log", prio["pipeline"])
+            _spawn(
+                ["-m", "services.retarget", *bus, *retarget_args],
+                workdir / "retarget.log",
+                prio["pipeline"],
+            )
             if source == "skr"
             else None
         )

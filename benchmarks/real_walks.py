@@ -1,0 +1,352 @@
+"""Real human walks through the whole stack: keypoints → SKR → TWIST2 → simulated G1.
+
+The five recorded walks of ``common.walks`` (a person's motion capture retargeted to the
+G1, up to 6 m with turns, starting at arbitrary headings) become human keypoint streams:
+forward kinematics of each recorded configuration gives the K7 robot keypoints, the leg
+keypoints' pelvis-relative height is divided by λ_leg (``human_from_robot_poses``), and
+this process publishes them at 90 Hz on ``capture/keypoints``. Router, simulated G1
+(realtime, no table), controller (TWIST2) and retarget (SKR K7) run as separate
+processes on loopback (``controller_tracking.Stack``). The first frame is held for
+``--lead-s`` (the controller ramps in), then the walk plays, then its last frame is held
+for ``--tail-s``.
+
+Per walk, from the robot states (200 Hz, resampled at 50 Hz) against the recording at the
+lag that minimises the median TCP error (searched in 0-0.6 s):
+- ``fell``: the controller reported a fall;
+- ``joint_err_rad``: mean over time of the mean |q − q_ref| over the 29 joints, q_ref the
+  reference the controller received (SKR's, same lag); against the recording's joints as
+  ``joint_err_vs_recording_rad`` (SKR meets the keypoints, not the recording's joints);
+- ``tcp_err_mm``, ``foot_err_mm``: median over time of the hands' and feet's position
+  error in the pelvis frame, robot forward kinematics against the recording's;
+- ``end_err_m``: horizontal distance between the robot's pelvis and the reference root
+  (the last reference SKR published, in the world) at the end of the tail;
+- ``yaw_err_deg``: |heading of the robot − heading of that reference| at the end;
+- ``foot_slide_mm``: median over stance phases (a foot's sole within ``STANCE_Z_M`` of
+  its lowest (5th percentile) height for at least ``MIN_STANCE_S``) of the foot's horizontal path length; the
+  recording's own figure (its feet slide too) as ``ref_foot_slide_mm``;
+- ``path_ratio``, ``turn_ratio``: the robot's horizontal path length and total |Δheading|
+  (both smoothed over 0.5 s) over the recording's: how much of the commanded motion
+  TWIST2 produces.
+
+    .venv/bin/python benchmarks/real_walks.py [--walks 0807_yanjie_walk_001 ...]
+        [--drift on|off] [--no-align] [--controller-args ...]
+
+Last line: one JSON object: ``falls`` (count), ``joint_err_rad`` and ``tcp_err_mm`` (worst
+walk), ``end_err_m_median``, ``end_err_m_max``, ``yaw_err_deg_max``, ``foot_slide_mm``
+(median over walks), ``walks`` (per-walk figures) and the load averages.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.controller_tracking import PRIO, Stack, _figures, _load  # noqa: E402
+from common.bus import Bus, BusConfig  # noqa: E402
+from common.g1 import K7, Keypoint  # noqa: E402
+from common.kinematics import G1Kinematics  # noqa: E402
+from common.messages import KeypointFrame, now_ns  # noqa: E402
+from common.realtime import Ticker, set_rt_priority  # noqa: E402
+from common.topics import KEYPOINTS, REFERENCE, ROBOT_STATE  # noqa: E402
+from common.walks import WALK_NAMES, load_walk  # noqa: E402
+from services.retarget import human_from_robot_poses  # noqa: E402
+from services.retarget.resample import interpolate_references  # noqa: E402
+
+RATE_HZ = 90.0
+GRID_S = 0.02
+LEG_SCALE = 0.75  # SKR's default λ_leg
+STANCE_Z_M = 0.01
+MIN_STANCE_S = 0.2
+_TCP, _FEET = (
+    [K7.index(Keypoint.LEFT_TCP), K7.index(Keypoint.RIGHT_TCP)],
+    [
+        K7.index(Keypoint.LEFT_FOOT),
+        K7.index(Keypoint.RIGHT_FOOT),
+    ],
+)
+
+
+def _heading(rot: np.ndarray) -> np.ndarray:
+    return np.arctan2(rot[..., 1, 0], rot[..., 0, 0])
+
+
+def _wrap(a: np.ndarray | float) -> np.ndarray:
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def _keypoints(kin: G1Kinematics, qs: np.ndarray) -> np.ndarray:
+    """World poses (N, 7, 4, 4) of the K7 keypoints of configurations (N, 36)."""
+    return np.stack([kin.keypoint_poses(q, K7) for q in qs])
+
+
+def _in_pelvis(poses: np.ndarray) -> np.ndarray:
+    """Keypoint positions (N, 7, 3) in the pelvis frame of each sample."""
+    pel = poses[:, 0]
+    rel = poses[:, :, :3, 3] - pel[:, None, :3, 3]
+    return np.einsum("nji,nkj->nki", pel[:, :3, :3], rel)
+
+
+def _stance_slides_mm(feet_xyz: np.ndarray, dt_s: float) -> list[float]:
+    """Horizontal path length [mm] of each foot over each stance phase; feet_xyz (N, 2, 3)."""
+    out = []
+    for f in range(feet_xyz.shape[1]):
+        z = feet_xyz[:, f, 2]
+        down = z < np.percentile(z, 5) + STANCE_Z_M
+        edges = np.flatnonzero(np.diff(np.r_[0, down.astype(int), 0]))
+        for a, b in zip(edges[::2], edges[1::2], strict=True):
+            if (b - a) * dt_s >= MIN_STANCE_S:
+                steps = np.diff(feet_xyz[a:b, f, :2], axis=0)
+                out.append(1e3 * float(np.linalg.norm(steps, axis=1).sum()))
+    return out
+
+
+def _smooth(x: np.ndarray, window_s: float = 0.5) -> np.ndarray:
+    """Centred moving average over ``window_s`` (the foot-to-foot sway of the pelvis out)."""
+    n = max(1, int(round(window_s / GRID_S)))
+    pad = np.concatenate([np.repeat(x[:1], n // 2, 0), x, np.repeat(x[-1:], n - 1 - n // 2, 0)])
+    c = np.cumsum(np.concatenate([np.zeros_like(x[:1]), pad]), axis=0)
+    return (c[n:] - c[:-n]) / n
+
+
+def _path_m(xy: np.ndarray) -> float:
+    """Horizontal path length [m] of the smoothed trajectory."""
+    return float(np.linalg.norm(np.diff(_smooth(xy), axis=0), axis=1).sum())
+
+
+class Recorder:
+    """Robot states and references from the bus, kept in arrival order."""
+
+    def __init__(self, bus: Bus):
+        self.lock = threading.Lock()
+        self.states: list[tuple[int, np.ndarray]] = []
+        self.refs: list[tuple[int, np.ndarray]] = []
+        bus.subscriber(ROBOT_STATE, callback=self._on_state)
+        bus.subscriber(REFERENCE, callback=self._on_ref)
+
+    def _on_state(self, s) -> None:
+        if s.base_pos_m is not None and s.base_quat is not None:
+            q = np.concatenate([s.base_pos_m, s.base_quat, s.q])
+            with self.lock:
+                self.states.append((s.stamp_ns, q))
+
+    def _on_ref(self, r) -> None:
+        q = np.concatenate([r.root_pos_m, r.root_quat, r.joint_pos])
+        with self.lock:
+            self.refs.append((r.stamp_ns, q))
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        with self.lock:
+            s, r = list(self.states), list(self.refs)
+        return (
+            np.array([t for t, _ in s], np.int64),
+            np.array([q for _, q in s]),
+            np.array([t for t, _ in r], np.int64),
+            np.array([q for _, q in r]),
+        )
+
+
+def _dedupe(stamps: np.ndarray, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    order = np.argsort(stamps, kind="stable")
+    stamps, qs = stamps[order], qs[order]
+    keep = np.r_[True, np.diff(stamps) > 0]
+    return stamps[keep], qs[keep]
+
+
+def evaluate(
+    kin: G1Kinematics,
+    walk,
+    t0_ns: int,
+    lead_s: float,
+    tail_s: float,
+    states: tuple[np.ndarray, np.ndarray],
+    refs: tuple[np.ndarray, np.ndarray],
+) -> dict:
+    """Figures of one run; ``t0_ns`` is the stamp of the first published frame."""
+    s_ns, s_q = _dedupe(*states)
+    r_ns, r_q = _dedupe(*refs)
+    walk_ns = (walk.t_s * 1e9).astype(np.int64)
+    grid = np.arange(0.0, walk.duration_s + tail_s, GRID_S)  # motion time τ [s]
+    t_start = t0_ns + int(lead_s * 1e9)
+    ref_q = interpolate_references(walk_ns, walk.q, (grid * 1e9).astype(np.int64))
+    ref_kp = _keypoints(kin, ref_q)
+    ref_pel = _in_pelvis(ref_kp)
+    best = None
+    for lag_s in np.arange(0.0, 0.62, 0.04):
+        q = interpolate_references(s_ns, s_q, t_start + ((grid + lag_s) * 1e9).astype(np.int64))
+        kp = _keypoints(kin, q)
+        pel = _in_pelvis(kp)
+        tcp = np.linalg.norm(pel[:, _TCP] - ref_pel[:, _TCP], axis=2)
+        if best is None or np.median(tcp) < best[0]:
+            best = (float(np.median(tcp)), lag_s, q, kp, pel)
+    tcp_med, lag_s, q, kp, pel = best
+    foot = np.linalg.norm(pel[:, _FEET] - ref_pel[:, _FEET], axis=2)
+    end_robot = s_q[-1]
+    end_ref = r_q[-1]
+    rob_rot = kp[:, 0, :3, :3]
+    start_ref = interpolate_references(r_ns, r_q, np.array([t_start]))[0]
+    start_rob = interpolate_references(s_ns, s_q, np.array([t_start]))[0]
+
+    def rot_of(qq: np.ndarray) -> np.ndarray:
+        return kin.keypoint_poses(qq, (Keypoint.PELVIS,))[0][:3, :3]
+
+    ref_path, rob_path = (_path_m(x[:, :2]) for x in (ref_q, q))
+    ref_turn, rob_turn = (
+        np.abs(np.diff(_smooth(np.unwrap(_heading(r))))).sum()
+        for r in (ref_kp[:, 0, :3, :3], rob_rot)
+    )
+    # Joint tracking against the references the controller received (SKR's), same lag.
+    q_cmd = interpolate_references(r_ns, r_q, t_start + (grid * 1e9).astype(np.int64))
+    joint_err = float(np.mean(np.abs(q[:, 7:] - q_cmd[:, 7:])))
+    slides = _stance_slides_mm(kp[:, _FEET][:, :, :3, 3], GRID_S)
+    ref_slides = _stance_slides_mm(ref_kp[:, _FEET][:, :, :3, 3], GRID_S)
+    return {
+        "lag_s": round(float(lag_s), 3),
+        "joint_err_rad": joint_err,
+        "joint_err_vs_recording_rad": float(np.mean(np.abs(q[:, 7:] - ref_q[:, 7:]))),
+        "tcp_err_mm": 1e3 * tcp_med,
+        "foot_err_mm": 1e3 * float(np.median(foot)),
+        "end_err_m": float(np.linalg.norm(end_robot[:2] - end_ref[:2])),
+        "yaw_err_deg": float(
+            np.degrees(abs(_wrap(_heading(rot_of(end_robot)) - _heading(rot_of(end_ref)))))
+        ),
+        "start_offset_m": float(np.linalg.norm(start_ref[:2] - start_rob[:2])),
+        "start_yaw_offset_deg": float(
+            np.degrees(abs(_wrap(_heading(rot_of(start_ref)) - _heading(rot_of(start_rob)))))
+        ),
+        "ref_path_m": float(ref_path),
+        "path_ratio": float(rob_path / ref_path),
+        "ref_turn_deg": float(np.degrees(ref_turn)),
+        "turn_ratio": float(rob_turn / ref_turn),
+        "foot_slide_mm": float(np.median(slides)) if slides else None,
+        "stance_phases": len(slides),
+        "ref_foot_slide_mm": float(np.median(ref_slides)) if ref_slides else None,
+    }
+
+
+def run_walk(
+    name: str,
+    workdir: Path,
+    kin: G1Kinematics,
+    controller_args: list[str],
+    retarget_args: list[str],
+    lead_s: float,
+    tail_s: float,
+    rt: bool,
+) -> dict:
+    walk = load_walk(name)
+    t = np.arange(0.0, walk.duration_s, 1.0 / RATE_HZ)
+    qs = interpolate_references(
+        (walk.t_s * 1e9).astype(np.int64), walk.q, (t * 1e9).astype(np.int64)
+    )
+    frames = [human_from_robot_poses(kin.keypoint_poses(q, K7), LEG_SCALE) for q in qs]
+    load0 = _load()
+    stack = Stack(
+        workdir,
+        controller_args,
+        robot_args=["--sim.no-table"],
+        retarget_args=["--skr.num-keypoints", "7", *retarget_args],
+        rt=rt,
+    )
+    try:
+        with Bus(BusConfig(robot_id=stack.robot_id, connect=(stack.endpoint,)), "capture") as bus:
+            rec = Recorder(bus)
+            pub = bus.publisher(KEYPOINTS)
+            time.sleep(0.5)
+            n_lead, n_tail = int(lead_s * RATE_HZ), int(tail_s * RATE_HZ)
+            schedule = [frames[0]] * n_lead + frames + [frames[-1]] * n_tail
+            ticker = Ticker(1.0 / RATE_HZ)
+            t0_ns = None
+            for f in schedule:
+                stamp = now_ns()
+                t0_ns = t0_ns or stamp
+                pub.put(
+                    KeypointFrame(
+                        stamp_ns=stamp,
+                        pos_m=f.positions_m,
+                        quat=f.quats_wxyz,
+                        valid=np.ones(len(K7), bool),
+                    )
+                )
+                ticker.wait()
+            time.sleep(0.3)
+            s_ns, s_q, r_ns, r_q = rec.arrays()
+        ticks = stack.ticks()
+    finally:
+        result = stack.close()
+    # The walk starts after the lead: motion time τ = stamp − t0 − lead_s.
+    fig = evaluate(kin, walk, t0_ns, lead_s, tail_s, (s_ns, s_q), (r_ns, r_q))
+    tick_fig = _figures(ticks)
+    return {
+        "walk": name,
+        "fell": tick_fig["fell"],
+        "holds": tick_fig["holds"],
+        "duration_s": round(walk.duration_s, 2),
+        **{k: round(v, 4) if isinstance(v, float) else v for k, v in fig.items()},
+        "controller_joint_err_rad": tick_fig["mean_joint_error_rad"],
+        "jitter_p99_ms": result["controller"].get("jitter_p99_ms"),
+        "sim_rtf": result["robot"].get("sim_rtf"),
+        "load_avg_before": load0,
+        "load_avg_after": _load(),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--walks", nargs="*", default=list(WALK_NAMES))
+    ap.add_argument("--drift", choices=["on", "off", "default"], default="default")
+    ap.add_argument("--no-align", action="store_true", help="SKR keeps the operator's heading")
+    ap.add_argument("--controller-args", nargs="*", default=[], help="passed to the controller")
+    ap.add_argument("--lead-s", type=float, default=4.0)
+    ap.add_argument("--tail-s", type=float, default=2.0)
+    ap.add_argument("--no-rt", action="store_true", help="every process at normal priority")
+    a = ap.parse_args()
+    rt = not a.no_rt
+    if rt:  # the keypoint publisher is the capture side of the pipeline
+        set_rt_priority(PRIO["pipeline"], "real_walks")
+    controller_args = {
+        "on": ["--drift.enabled"],
+        "off": ["--drift.no-enabled"],
+        "default": [],
+    }[a.drift] + list(a.controller_args)
+    retarget_args = ["--skr.no-align-yaw"] if a.no_align else []
+    kin = G1Kinematics()
+    out: dict = {"load_avg_start": _load(), "drift": a.drift, "align_yaw": not a.no_align}
+    runs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in a.walks:
+            d = Path(tmp) / name
+            d.mkdir()
+            r = run_walk(name, d, kin, controller_args, retarget_args, a.lead_s, a.tail_s, rt)
+            print(json.dumps(r), flush=True)
+            runs.append(r)
+    end = [r["end_err_m"] for r in runs]
+    slides = [r["foot_slide_mm"] for r in runs if r["foot_slide_mm"] is not None]
+    out.update(
+        falls=sum(r["fell"] for r in runs),
+        joint_err_rad=max(r["joint_err_rad"] for r in runs),
+        tcp_err_mm=max(r["tcp_err_mm"] for r in runs),
+        foot_err_mm=max(r["foot_err_mm"] for r in runs),
+        end_err_m_median=float(np.median(end)),
+        end_err_m_max=max(end),
+        yaw_err_deg_max=max(r["yaw_err_deg"] for r in runs),
+        foot_slide_mm=float(np.median(slides)) if slides else None,
+        walks=runs,
+        load_avg_end=_load(),
+        cpus=os.cpu_count(),
+    )
+    print(json.dumps(out), flush=True)
+
+
+if __name__ == "__main__":
+    main()
