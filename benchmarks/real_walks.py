@@ -22,14 +22,19 @@ lag that minimises the median TCP error (searched in 0-0.6 s):
   (the last reference SKR published, in the world) at the end of the tail;
 - ``yaw_err_deg``: |heading of the robot − heading of that reference| at the end;
 - ``foot_slide_mm``: median over stance phases (a foot's sole within ``STANCE_Z_M`` of
-  its lowest (5th percentile) height for at least ``MIN_STANCE_S``) of the foot's horizontal path length; the
-  recording's own figure (its feet slide too) as ``ref_foot_slide_mm``;
+  its lowest (5th percentile) height for at least ``MIN_STANCE_S``) of the foot's
+  horizontal path length; the recording's own figure (its feet slide too) as
+  ``ref_foot_slide_mm``;
 - ``path_ratio``, ``turn_ratio``: the robot's horizontal path length and total |Δheading|
   (both smoothed over 0.5 s) over the recording's: how much of the commanded motion
   TWIST2 produces.
 
+With ``--peers``, two peer figures per walk come first: the same pipeline without the bus
+(SKR, controller core and sim in lockstep), and TWIST2 fed the recording directly as its
+own motion server does (``oracle_walk``: what the tracker reaches at best).
+
     .venv/bin/python benchmarks/real_walks.py [--walks 0807_yanjie_walk_001 ...]
-        [--drift on|off] [--no-align] [--controller-args ...]
+        [--drift on|off] [--no-align] [--controller-args="..."] [--oracle]
 
 Last line: one JSON object: ``falls`` (count), ``joint_err_rad`` and ``tcp_err_mm`` (worst
 walk), ``end_err_m_median``, ``end_err_m_max``, ``yaw_err_deg_max``, ``foot_slide_mm``
@@ -39,8 +44,10 @@ walk), ``end_err_m_median``, ``end_err_m_max``, ``yaw_err_deg_max``, ``foot_slid
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
+import shlex
 import sys
 import tempfile
 import threading
@@ -48,6 +55,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -56,7 +64,7 @@ from benchmarks.controller_tracking import PRIO, Stack, _figures, _load  # noqa:
 from common.bus import Bus, BusConfig  # noqa: E402
 from common.g1 import K7, Keypoint  # noqa: E402
 from common.kinematics import G1Kinematics  # noqa: E402
-from common.messages import KeypointFrame, now_ns  # noqa: E402
+from common.messages import KeypointFrame, Reference, now_ns  # noqa: E402
 from common.realtime import Ticker, set_rt_priority  # noqa: E402
 from common.topics import KEYPOINTS, REFERENCE, ROBOT_STATE  # noqa: E402
 from common.walks import WALK_NAMES, load_walk  # noqa: E402
@@ -111,12 +119,16 @@ def _stance_slides_mm(feet_xyz: np.ndarray, dt_s: float) -> list[float]:
     return out
 
 
-def _smooth(x: np.ndarray, window_s: float = 0.5) -> np.ndarray:
-    """Centred moving average over ``window_s`` (the foot-to-foot sway of the pelvis out)."""
-    n = max(1, int(round(window_s / GRID_S)))
+def _box(x: np.ndarray, n: int) -> np.ndarray:
+    """Centred moving average over ``n`` samples, edges held (TWIST2's motion-lib smoothing)."""
     pad = np.concatenate([np.repeat(x[:1], n // 2, 0), x, np.repeat(x[-1:], n - 1 - n // 2, 0)])
     c = np.cumsum(np.concatenate([np.zeros_like(x[:1]), pad]), axis=0)
     return (c[n:] - c[:-n]) / n
+
+
+def _smooth(x: np.ndarray, window_s: float = 0.5) -> np.ndarray:
+    """Centred moving average over ``window_s`` on the grid (the foot-to-foot sway out)."""
+    return _box(x, max(1, int(round(window_s / GRID_S))))
 
 
 def _path_m(xy: np.ndarray) -> float:
@@ -234,6 +246,154 @@ def evaluate(
     }
 
 
+def _human_frames(kin: G1Kinematics, walk) -> list:
+    """The walk as K7 human keypoint frames at ``RATE_HZ``."""
+    t = np.arange(0.0, walk.duration_s, 1.0 / RATE_HZ)
+    qs = interpolate_references(
+        (walk.t_s * 1e9).astype(np.int64), walk.q, (t * 1e9).astype(np.int64)
+    )
+    return [human_from_robot_poses(kin.keypoint_poses(q, K7), LEG_SCALE) for q in qs]
+
+
+def lockstep_walk(name: str, kin: G1Kinematics, cfg, lead_s: float, tail_s: float, skr_cfg) -> dict:
+    """The same walk without the bus: SKR, controller core and sim in lockstep (the peer figure).
+
+    SKR is reset at the sim's initial pose, as the retarget service resets at the robot's
+    measured pose, and every 90 Hz reference stamped up to a tick is handed to the core.
+    """
+    from services.controller.loop import LOCKSTEP_T0_NS, ControllerCore
+    from services.controller.safety import Fault
+    from services.retarget import SkrRetargeter
+    from services.robot.mujoco_sim import MujocoSimRobot
+
+    walk = load_walk(name)
+    frames = _human_frames(kin, walk)
+    schedule = [frames[0]] * int(lead_s * RATE_HZ) + frames + [frames[-1]] * int(tail_s * RATE_HZ)
+    stamps = LOCKSTEP_T0_NS + (np.arange(len(schedule)) / RATE_HZ * 1e9).astype(np.int64)
+    core = ControllerCore(cfg)
+    skr = SkrRetargeter(skr_cfg, kin)
+    s_ns, s_q, r_q, fell = [], [], [], False
+    with MujocoSimRobot(table=False) as robot:
+        st = robot.read_state()
+        skr.reset(np.concatenate([st.base_pos_m, st.base_quat, st.q]))
+        for f in schedule:
+            r_q.append(skr.retarget(f).q)
+        i = 0
+        for k in range(int((len(schedule) / RATE_HZ + 0.3) / cfg.dt_s)):
+            t_ns = LOCKSTEP_T0_NS + int(k * cfg.dt_s * 1e9)
+            while i < len(schedule) and stamps[i] <= t_ns:
+                q = r_q[i]
+                core.push_reference(
+                    Reference(
+                        stamp_ns=int(stamps[i]),
+                        seq=i,
+                        root_pos_m=q[:3],
+                        root_quat=q[3:7],
+                        joint_pos=q[7:],
+                    )
+                )
+                i += 1
+            state = robot.read_state()
+            s_ns.append(t_ns)
+            s_q.append(np.concatenate([state.base_pos_m, state.base_quat, state.q]))
+            cmd, info = core.tick(state, stamp_ns=t_ns)
+            fell = fell or Fault.FALL in info.faults
+            if cmd is not None:
+                robot.send_command(cmd)
+            robot.advance(cfg.dt_s)
+    fig = evaluate(
+        kin,
+        walk,
+        LOCKSTEP_T0_NS,
+        lead_s,
+        tail_s,
+        (np.array(s_ns, np.int64), np.array(s_q)),
+        (stamps, np.array(r_q)),
+    )
+    return {"walk": name, "lockstep": True, "fell": fell, **_rounded(fig)}
+
+
+def oracle_walk(name: str, kin: G1Kinematics, cfg, lead_s: float, tail_s: float) -> dict:
+    """TWIST2 fed the recording itself, as TWIST2's motion server feeds it: the tracker's floor.
+
+    No keypoints, no SKR, no drift correction: at every tick the tracker gets the recording
+    one control step ahead, with the root velocity and angular velocity of TWIST2's motion
+    library (forward differences at the recording's rate, then a centred 19-frame box
+    filter: zero lag, no foot-to-foot sway). The sim starts at the recording's first pose.
+    """
+    from common.geometry import quat_conj, quat_mul
+    from services.controller.loop import LOCKSTEP_T0_NS, ControllerCore
+    from services.controller.reference import ReferenceTarget
+    from services.controller.safety import Fault
+    from services.robot.mujoco_sim import MujocoSimRobot
+
+    cfg = dataclasses.replace(cfg, drift=dataclasses.replace(cfg.drift, enabled=False))
+    walk = load_walk(name)
+    fps = 1.0 / float(np.mean(np.diff(walk.t_s)))
+    q = walk.q
+    vel = np.zeros((len(q), 3))
+    vel[:-1] = np.diff(q[:, :3], axis=0) * fps
+    dq = quat_mul(q[1:, 3:7], quat_conj(q[:-1, 3:7]))
+    dq *= np.where(dq[:, :1] < 0, -1.0, 1.0)
+    s = np.linalg.norm(dq[:, 1:], axis=1, keepdims=True)
+    ang = np.zeros((len(q), 3))
+    ang[:-1] = dq[:, 1:] / np.maximum(s, 1e-12) * 2 * np.arctan2(s, dq[:, :1]) * fps
+    vel[-1], ang[-1] = vel[-2], ang[-2]
+    vel, ang = _box(vel, 19), _box(ang, 19)
+    walk_ns = (walk.t_s * 1e9).astype(np.int64)
+    yaw0 = float(_heading(kin.keypoint_poses(q[0], (Keypoint.PELVIS,))[0][:3, :3]))
+    n = int((lead_s + walk.duration_s + tail_s) / cfg.dt_s)
+    core = ControllerCore(cfg)
+    s_ns, s_q, r_q, fell = [], [], [], False
+    with MujocoSimRobot(table=False, init_base_xy_yaw=(q[0, 0], q[0, 1], yaw0)) as robot:
+        for k in range(n):
+            t_ns = LOCKSTEP_T0_NS + int(k * cfg.dt_s * 1e9)
+            tau = k * cfg.dt_s - lead_s + cfg.dt_s  # one control step ahead
+            moving = 0.0 <= tau <= walk.duration_s
+            tau = min(max(tau, 0.0), walk.duration_s)
+            qr = interpolate_references(walk_ns, q, np.array([int(tau * 1e9)]))[0]
+            i = min(int(tau * fps), len(q) - 1)
+            target = ReferenceTarget(
+                qr[:3],
+                qr[3:7],
+                qr[7:],
+                np.zeros(29),
+                vel[i] if moving else np.zeros(3),
+                ang[i] if moving else np.zeros(3),
+                t_ns,
+                k,
+            )
+            core.window.target = lambda target=target: target  # the oracle replaces the window
+            core.push_reference(
+                Reference(
+                    stamp_ns=t_ns, seq=k, root_pos_m=qr[:3], root_quat=qr[3:7], joint_pos=qr[7:]
+                )
+            )
+            state = robot.read_state()
+            s_ns.append(t_ns)
+            s_q.append(np.concatenate([state.base_pos_m, state.base_quat, state.q]))
+            r_q.append(qr)
+            cmd, info = core.tick(state, stamp_ns=t_ns)
+            fell = fell or Fault.FALL in info.faults
+            if cmd is not None:
+                robot.send_command(cmd)
+            robot.advance(cfg.dt_s)
+    fig = evaluate(
+        kin,
+        walk,
+        LOCKSTEP_T0_NS,
+        lead_s,
+        tail_s,
+        (np.array(s_ns, np.int64), np.array(s_q)),
+        (np.array(s_ns, np.int64), np.array(r_q)),
+    )
+    return {"walk": name, "oracle": True, "fell": fell, **_rounded(fig)}
+
+
+def _rounded(fig: dict) -> dict:
+    return {k: round(v, 4) if isinstance(v, float) else v for k, v in fig.items()}
+
+
 def run_walk(
     name: str,
     workdir: Path,
@@ -245,11 +405,7 @@ def run_walk(
     rt: bool,
 ) -> dict:
     walk = load_walk(name)
-    t = np.arange(0.0, walk.duration_s, 1.0 / RATE_HZ)
-    qs = interpolate_references(
-        (walk.t_s * 1e9).astype(np.int64), walk.q, (t * 1e9).astype(np.int64)
-    )
-    frames = [human_from_robot_poses(kin.keypoint_poses(q, K7), LEG_SCALE) for q in qs]
+    frames = _human_frames(kin, walk)
     load0 = _load()
     stack = Stack(
         workdir,
@@ -292,7 +448,7 @@ def run_walk(
         "fell": tick_fig["fell"],
         "holds": tick_fig["holds"],
         "duration_s": round(walk.duration_s, 2),
-        **{k: round(v, 4) if isinstance(v, float) else v for k, v in fig.items()},
+        **_rounded(fig),
         "controller_joint_err_rad": tick_fig["mean_joint_error_rad"],
         "jitter_p99_ms": result["controller"].get("jitter_p99_ms"),
         "sim_rtf": result["robot"].get("sim_rtf"),
@@ -306,10 +462,15 @@ def main() -> None:
     ap.add_argument("--walks", nargs="*", default=list(WALK_NAMES))
     ap.add_argument("--drift", choices=["on", "off", "default"], default="default")
     ap.add_argument("--no-align", action="store_true", help="SKR keeps the operator's heading")
-    ap.add_argument("--controller-args", nargs="*", default=[], help="passed to the controller")
+    ap.add_argument(
+        "--controller-args",
+        default="",
+        help='extra controller flags, one string: --controller-args="--drift.kp-pos 2"',
+    )
     ap.add_argument("--lead-s", type=float, default=4.0)
     ap.add_argument("--tail-s", type=float, default=2.0)
     ap.add_argument("--no-rt", action="store_true", help="every process at normal priority")
+    ap.add_argument("--peers", action="store_true", help="also run lockstep and oracle peers")
     a = ap.parse_args()
     rt = not a.no_rt
     if rt:  # the keypoint publisher is the capture side of the pipeline
@@ -318,10 +479,23 @@ def main() -> None:
         "on": ["--drift.enabled"],
         "off": ["--drift.no-enabled"],
         "default": [],
-    }[a.drift] + list(a.controller_args)
+    }[a.drift] + shlex.split(a.controller_args)
     retarget_args = ["--skr.no-align-yaw"] if a.no_align else []
     kin = G1Kinematics()
     out: dict = {"load_avg_start": _load(), "drift": a.drift, "align_yaw": not a.no_align}
+    if a.peers:  # the same walks without the bus, and TWIST2 fed the recordings directly
+        from services.controller.config import ControllerConfig
+        from services.retarget import SkrConfig
+
+        ccfg = tyro.cli(ControllerConfig, args=controller_args)
+        skr = SkrConfig(num_keypoints=7, align_yaw=not a.no_align)
+        for key, fn in (
+            ("lockstep", lambda n: lockstep_walk(n, kin, ccfg, a.lead_s, a.tail_s, skr)),
+            ("oracle", lambda n: oracle_walk(n, kin, ccfg, a.lead_s, a.tail_s)),
+        ):
+            out[key] = [fn(n) for n in a.walks]
+            for r in out[key]:
+                print(json.dumps(r), flush=True)
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in a.walks:

@@ -43,50 +43,45 @@ class TrackerConfig:
 
 @dataclass(frozen=True)
 class DriftConfig:
-    """Closed-loop correction of the commanded root velocity from root position/yaw error.
+    """Closed-loop correction of the commanded root velocity from the root position/yaw error.
 
-    TWIST2's command carries root velocities only, so the robot drifts from where the
-    reference walks. With ``enabled``: v_cmd = v_ref + g · clip(kp_pos (p_ref − p)) in the
-    plane, yaw rate ω_cmd = ω_ref + g · clip(kp_yaw wrap(ψ_ref − ψ)), and the velocity is
-    expressed in the robot's own heading. p and ψ come from the true base pose (sim) or
-    a state estimate (the ``base_*`` fields of RobotState).
+    TWIST2's command carries root velocities, not positions, so open-loop tracking drifts
+    in the plane. With ``enabled``, every tick (p, ψ: the robot's base position and
+    heading from the state's ``base_pos_m``/``base_quat``; nothing is corrected without):
 
-    The gate g ∈ [0, 1] is how much the reference itself moves its root, from its
-    velocity and yaw rate low-passed with ``gate_decay_s`` (so the foot-to-foot sway of
-    the pelvis does not count): for the position |v̄_ref,xy| ramped from 0 at
-    ``gate_speed_min_m_s`` to 1 at ``gate_speed_m_s``, for the yaw the larger of that
-    and |ω̄_ref,z| ramped from ``gate_yaw_rate_min_rad_s`` to ``gate_yaw_rate_rad_s``. TWIST2 is a motion tracker, not a
-    velocity-command walker: a root velocity that the reference's legs do not step for
-    is an inconsistent command. Measured (lockstep, SKR references): an ungated
-    correction at standstill made the G1 walk *away* from the target (reach: final
-    drift 1.03 → 1.73 m; crouch 0.29 → 0.53 m). Gated, a standing, crouching or reaching
-    reference gets no correction (the drift is then the tracker's own), a walk gets it
-    while the legs step and for about ``gate_decay_s`` after, a turn on the spot gets the
-    yaw correction only (measured on the bus: the position correction during a turn on
-    the spot added drift, 0.25 → 0.32 m and 0.27 → 0.35 m, although it helped in lockstep).
+        e = shrink(p_ref,xy − p_xy, deadband_m)          (by its norm, world frame)
+        v_cmd = v_ref + g · clip(kp_pos · e, ±max_correction_m_s)           (per axis)
+        ω_cmd = ω_ref + g_ψ · clip(kp_yaw · shrink(wrap(ψ_ref − ψ), deadband_rad),
+                                   ±max_yaw_correction_rad_s)   (about the ref. root's z)
+
+    and the tracker is handed v' = Rz(ψ_ref − ψ) v_cmd, so that it reads v_cmd in the
+    robot's own heading. The gates g, g_ψ ∈ [0, 1] follow the reference's sustained motion,
+    v̄ and ω̄ (its horizontal velocity and yaw rate low-passed with time constant
+    ``gate_decay_s``): g = ramp(|v̄|, gate_speed_min_m_s, gate_speed_m_s) and
+    g_ψ = max(g, ramp(|ω̄|, gate_yaw_rate_min_rad_s, gate_yaw_rate_rad_s)), with
+    ramp(x, a, b) = clip((x − a) / (b − a), 0, 1). A reference that stands, or sways from
+    foot to foot, gets no correction: TWIST2 tracks motions, and a root velocity that the
+    reference's legs do not step for is an inconsistent command.
 
     Attributes:
-        enabled: Apply the correction (needs ``base_pos_m``/``base_quat`` in the state).
+        enabled: Apply the correction.
         kp_pos: Position gain [1/s].
         kp_yaw: Yaw gain [1/s].
-        max_correction_m_s: Largest velocity correction [m/s].
+        max_correction_m_s: Largest velocity correction per horizontal axis [m/s].
         max_yaw_correction_rad_s: Largest yaw-rate correction [rad/s].
-        gate_speed_min_m_s: Sustained reference root speed below which the correction is off
-            [m/s] (a turn on the spot sways the pelvis at ≤ 0.05 m/s, low-passed).
-        gate_speed_m_s: Reference root speed at which the correction is fully on [m/s].
-        gate_yaw_rate_min_rad_s: Sustained reference yaw rate below which the yaw
-            correction is off (unless the reference walks) [rad/s].
-        gate_yaw_rate_rad_s: Reference yaw rate at which the correction is fully on [rad/s].
-        gate_decay_s: Time constant of the low-pass on the reference's velocity and yaw
-            rate that the gates read [s].
-        deadband_m: Position errors below this are not corrected [m].
-        deadband_rad: Yaw errors below this are not corrected [rad].
+        gate_speed_min_m_s: |v̄| at and below which g = 0 [m/s].
+        gate_speed_m_s: |v̄| at and above which g = 1 [m/s].
+        gate_yaw_rate_min_rad_s: |ω̄| at and below which the turn gate is 0 [rad/s].
+        gate_yaw_rate_rad_s: |ω̄| at and above which the turn gate is 1 [rad/s].
+        gate_decay_s: Time constant of the low-pass giving v̄ and ω̄ [s] (0: none).
+        deadband_m: Position errors up to this norm are not corrected [m].
+        deadband_rad: Yaw errors up to this are not corrected [rad].
     """
 
-    enabled: bool = False
+    enabled: bool = True
     kp_pos: float = 1.0
     kp_yaw: float = 1.0
-    max_correction_m_s: float = 0.3
+    max_correction_m_s: float = 0.6
     max_yaw_correction_rad_s: float = 0.4
     gate_speed_min_m_s: float = 0.08
     gate_speed_m_s: float = 0.2
