@@ -4,10 +4,12 @@ Collection mode: every :class:`~common.messages.KeypointFrame` on ``capture/keyp
 is retargeted (SKR by default) and published as a :class:`~common.messages.Reference`
 plus the lower-body joints :class:`~common.messages.LowerBody` (q_low), both stamped with
 the keypoint frame's stamp. The first frame, and the first after a gap longer than
-``reset_after_gap_s``, starts a new demonstration: the retargeter is reset at the robot's
-measured pose (base pose and joints of the newest :class:`~common.messages.RobotState`),
-so that SKR aligns the demonstration's first pelvis position and heading on where the
-robot stands, and the references and q_low start there.
+``reset_after_gap_s``, starts a new demonstration: the retargeter is reset to its nominal
+standing pose placed at the robot's measured pelvis x, y and heading (the base pose of the
+newest :class:`~common.messages.RobotState`), so that SKR aligns the demonstration's first
+pelvis position and heading on where the robot stands, and the references and q_low
+start there. The warm start keeps the nominal joints: the IK's null space (K5 leaves the
+knees free) then does not depend on the robot's posture.
 
 Deployment mode: each :class:`~common.messages.ActionChunk` from the policy holds targets
 in the query-time pelvis frame (already decoded against the robot's forward kinematics,
@@ -121,9 +123,9 @@ class RetargetConfig:
         deployment_reg_weight: Deployment: SKR's λ_q (pull towards the previous solution)
             [1/rad²]; replaces ``skr.reg_weight`` in deployment mode.
         reset_after_gap_s: A keypoint gap longer than this starts a new demonstration [s].
-        robot_state_max_age_s: Collection: a new demonstration starts at the pose of the
-            newest robot state if it arrived less than this ago [s]; otherwise at the
-            retargeter's nominal standing pose at the origin.
+        robot_state_max_age_s: Collection: a new demonstration starts at the pelvis x, y
+            and heading of the newest robot state if it arrived less than this ago [s];
+            otherwise at the retargeter's nominal pose (the origin, heading 0).
         idle_after_s: No input for this long reports the state "idle" [s].
         heartbeat_period_s: Heartbeat period [s].
         service_name: Name on the bus (liveliness, heartbeat).
@@ -170,6 +172,7 @@ class RetargetService:
         if cfg.mode == "deployment" and cfg.retargeter == "skr":
             backend = dataclasses.replace(backend, reg_weight=cfg.deployment_reg_weight)
         self.retargeter = make_retargeter(cfg.retargeter, backend)
+        self._nominal = self.retargeter.q  # its warm start after a plain reset (36-D)
         self.ref_pub = bus.publisher(REFERENCE)
         self.low_pub = bus.publisher(LOWER_BODY)
         self._lock = threading.Lock()  # the keypoint callback (Zenoh's thread) vs. the heartbeat
@@ -243,15 +246,20 @@ class RetargetService:
             self.handle_keypoints(msg)
 
     def _new_demonstration(self) -> None:
-        """Reset the retargeter at the robot's measured pose (nominal without a fresh state)."""
+        """Reset the retargeter: its nominal pose at the measured pelvis x, y and heading."""
         try:
             state = self.robot_states.latest(max_age_s=self.cfg.robot_state_max_age_s)
         except BifrostError:
             state = None
         if state is None or state.base_pos_m is None or state.base_quat is None:
             self.retargeter.reset()
-        else:
-            self.retargeter.reset(np.concatenate([state.base_pos_m, state.base_quat, state.q]))
+            return
+        r = mat_from_quat(state.base_quat)
+        yaw = float(np.arctan2(r[1, 0], r[0, 0]))
+        q = self._nominal.copy()
+        q[0:2] = state.base_pos_m[:2]
+        q[3:7] = np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)
+        self.retargeter.reset(q)
 
     def handle_keypoints(self, msg: KeypointFrame) -> None:
         now = time.monotonic()
