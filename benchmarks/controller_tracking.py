@@ -1,8 +1,8 @@
-"""Acceptance runs of the controller with the bus in the loop (issue #3, items 1 and 3).
+"""Acceptance runs of the controller with the bus in the loop: tracking, root drift, faults.
 
 Router, simulated G1 (realtime), TWIST2 controller and the reference pipeline run as
 separate processes on loopback. The reference pipeline (``--source skr``, the default)
-is the real one: a scripted human (``services.controller.human_motions``, K5 keypoints
+is the real one: a scripted human (``services.capture.human_motions``, K5 keypoints
 at 90 Hz) → ``python -m services.retarget`` (SKR) → references; ``--source synthetic``
 publishes the older joint-space motions instead. For each motion the script reports
 whether the robot fell, the mean joint tracking error while active, the root drift with
@@ -12,10 +12,10 @@ retarget process SIGSTOPped).
 
 Priorities (``--rt``, default on): controller SCHED_FIFO 50, robot bridge 45, router
 40, capture and retarget 30 — on 2 cores shared with other work, a process at normal
-priority can be starved for seconds (measured here at load 9: a reference gap of 2.3 s,
-so hold → damping, as designed).
+priority can be starved for seconds (a reference gap that long goes hold → damping, as
+designed).
 
-    .venv/bin/python benchmarks/controller_tracking.py [--quick] [--no-rt] [--motions walk turn]
+    .venv/bin/python -m benchmarks.controller_tracking [--quick] [--no-rt] [--motions walk turn]
 
 Last line: one JSON object with all figures.
 """
@@ -23,53 +23,25 @@ Last line: one JSON object with all figures.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import signal
-import socket
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-PY = sys.executable
-sys.path.insert(0, str(ROOT))
+from benchmarks.harness import loopback_endpoint, spawn, start_router, stop_processes
 
 PRIO = {"controller": 50, "robot": 45, "router": 40, "pipeline": 30}
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _spawn(args: list[str], log: Path, rt_priority: int = 0) -> subprocess.Popen:
-    """A Python subprocess; ``rt_priority`` > 0 starts it under ``chrt -f`` (all its threads FIFO)."""
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
-    prefix = ["chrt", "-f", str(rt_priority)] if rt_priority > 0 else []
-    return subprocess.Popen(
-        [*prefix, PY, *args], cwd=ROOT, env=env, stdout=log.open("w"), stderr=subprocess.STDOUT
-    )
-
-
-def _stop(p: subprocess.Popen, timeout: float = 10.0) -> None:
-    if p.poll() is None:
-        p.send_signal(signal.SIGCONT)
-        p.terminate()
-        try:
-            p.wait(timeout)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
-
-
 class Stack:
-    """Router + robot + controller (+ retarget for SKR) as subprocesses; the caller starts the source."""
+    """Router + robot + controller (+ retarget for SKR) as subprocesses; the caller starts the
+    source."""
 
     def __init__(
         self,
@@ -82,41 +54,39 @@ class Stack:
         source: str = "skr",
     ):
         self.dir = workdir
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.endpoint = loopback_endpoint()
         self.robot_id = robot_id
         self.rt = rt
         self.source = source
         self.controller_log = workdir / "controller_ticks.jsonl"
         bus = ["--bus.robot-id", robot_id, "--bus.connect", self.endpoint]
         prio = PRIO if rt else dict.fromkeys(PRIO, 0)
-        self.router = _spawn(
-            ["-m", "common.router", "--listen", self.endpoint],
-            workdir / "router.log",
-            prio["router"],
+        self.router = start_router(self.endpoint, workdir / "router.log", prio["router"])
+        self.robot = spawn(
+            "services.robot",
+            *bus,
+            "--rt-priority",
+            str(prio["robot"]),
+            *robot_args,
+            log=workdir / "robot.log",
         )
-        time.sleep(0.8)
-        self.robot = _spawn(
-            ["-m", "services.robot", *bus, "--rt-priority", str(prio["robot"]), *robot_args],
-            workdir / "robot.log",
-        )
-        self.controller = _spawn(
-            [
-                "-m",
-                "services.controller",
-                *bus,
-                "--log-path",
-                str(self.controller_log),
-                "--rt-priority",
-                str(prio["controller"]),
-                *controller_args,
-            ],
-            workdir / "controller.log",
+        self.controller = spawn(
+            "services.controller",
+            *bus,
+            "--log-path",
+            str(self.controller_log),
+            "--rt-priority",
+            str(prio["controller"]),
+            *controller_args,
+            log=workdir / "controller.log",
         )
         self.retarget = (
-            _spawn(
-                ["-m", "services.retarget", *bus, *retarget_args],
-                workdir / "retarget.log",
-                prio["pipeline"],
+            spawn(
+                "services.retarget",
+                *bus,
+                *retarget_args,
+                log=workdir / "retarget.log",
+                rt_priority=prio["pipeline"],
             )
             if source == "skr"
             else None
@@ -148,34 +118,29 @@ class Stack:
         raise RuntimeError("controller or retarget did not start")
 
     def publish(self, motion: str, *extra: str) -> subprocess.Popen:
-        """Start the reference source: human keypoints (SKR) or the synthetic joint-space publisher."""
+        """Start the reference source: human keypoints (SKR) or synthetic joint-space references."""
         module = (
-            "services.controller.human_motions"
+            "services.capture.human_motions"
             if self.source == "skr"
-            else "services.controller.synthetic"
+            else "services.capture.synthetic"
         )
-        self.publisher = _spawn(
-            [
-                "-m",
-                module,
-                "--motion",
-                motion,
-                "--connect",
-                self.endpoint,
-                "--robot-id",
-                self.robot_id,
-                *extra,
-            ],
-            self.dir / "publisher.log",
-            PRIO["pipeline"] if self.rt else 0,
+        self.publisher = spawn(
+            module,
+            "--motion",
+            motion,
+            "--connect",
+            self.endpoint,
+            "--robot-id",
+            self.robot_id,
+            *extra,
+            log=self.dir / "publisher.log",
+            rt_priority=PRIO["pipeline"] if self.rt else 0,
         )
         return self.publisher
 
     def close(self) -> dict:
-        for p in (self.publisher, self.retarget, self.controller, self.robot):
-            if p is not None:
-                _stop(p)
-        _stop(self.router)
+        for p in (self.publisher, self.retarget, self.controller, self.robot, self.router):
+            stop_processes([p])
         out = {}
         for name in ("controller", "robot"):
             lines = (self.dir / f"{name}.log").read_text().strip().splitlines()
@@ -211,7 +176,7 @@ def _figures(ticks: list[dict]) -> dict:
         "active_s": round(len(active) * 0.02, 2),
         "final_mode": ticks[-1]["mode"] if ticks else None,
         "holds": sum(
-            1 for a, b in zip(ticks, ticks[1:]) if a["mode"] != "hold" and b["mode"] == "hold"
+            1 for a, b in itertools.pairwise(ticks) if a["mode"] != "hold" and b["mode"] == "hold"
         ),
         "mean_joint_error_rad": float(je.mean()) if je.size else None,
         "mean_root_drift_m": float(re.mean()) if re.size else None,
@@ -260,13 +225,15 @@ def tracking_run(
 
 
 def lockstep_run(motion: str, drift: bool, tail_s: float = 2.0) -> dict:
-    """The same SKR references without the bus (the controller and the sim in lockstep): the peer figure."""
+    """The same SKR references without the bus (the controller and the sim in lockstep): the peer
+    figure."""
+    from services.capture.human_motions import HumanMotion
     from services.controller import ControllerConfig, DriftConfig
-    from services.controller.human_motions import SkrTrack
     from services.controller.loop import run_lockstep
+    from services.retarget.offline import SkrTrack
     from services.robot.mujoco_sim import MujocoSimRobot
 
-    track = SkrTrack(motion)
+    track = SkrTrack(HumanMotion(motion).frames())
     with MujocoSimRobot(table=False) as robot:
         r = run_lockstep(
             robot,
@@ -337,7 +304,7 @@ def fault_run(kind: str, workdir: Path, hold_timeout_s: float = 1.0, rt: bool = 
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     ap.add_argument("--quick", action="store_true", help="walk only, no 60 s stand, no faults")
     ap.add_argument("--motions", nargs="*", default=None)
     ap.add_argument("--drift", choices=["both", "on", "off"], default="both")

@@ -33,7 +33,7 @@ With ``--peers``, two peer figures per walk come first: the same pipeline withou
 (SKR, controller core and sim in lockstep), and TWIST2 fed the recording directly as its
 own motion server does (``oracle_walk``: what the tracker reaches at best).
 
-    .venv/bin/python benchmarks/real_walks.py [--walks 0807_yanjie_walk_001 ...]
+    .venv/bin/python -m benchmarks.real_walks [--walks 0807_yanjie_walk_001 ...]
         [--drift on|off] [--no-align] [--controller-args="..."] [--oracle]
 
 Last line: one JSON object: ``falls`` (count), ``joint_err_rad`` and ``tcp_err_mm`` (worst
@@ -48,7 +48,6 @@ import dataclasses
 import json
 import os
 import shlex
-import sys
 import tempfile
 import threading
 import time
@@ -57,19 +56,16 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from benchmarks.controller_tracking import PRIO, Stack, _figures, _load  # noqa: E402
-from common.bus import Bus, BusConfig  # noqa: E402
-from common.g1 import K7, Keypoint  # noqa: E402
-from common.kinematics import G1Kinematics  # noqa: E402
-from common.messages import KeypointFrame, Reference, now_ns  # noqa: E402
-from common.realtime import Ticker, set_rt_priority  # noqa: E402
-from common.topics import KEYPOINTS, REFERENCE, ROBOT_STATE  # noqa: E402
-from common.walks import WALK_NAMES, load_walk  # noqa: E402
-from services.retarget import human_from_robot_poses  # noqa: E402
-from services.retarget.resample import interpolate_references  # noqa: E402
+from benchmarks.controller_tracking import PRIO, Stack, _figures, _load
+from common.bus import Bus, BusConfig
+from common.g1 import K7, Keypoint
+from common.kinematics import G1Kinematics
+from common.messages import Reference, now_ns
+from common.realtime import Ticker, set_rt_priority
+from common.topics import KEYPOINTS, REFERENCE, ROBOT_STATE
+from common.walks import WALK_NAMES, load_walk
+from services.retarget import human_from_robot_poses
+from services.retarget.resample import interpolate_references
 
 RATE_HZ = 90.0
 GRID_S = 0.02
@@ -323,9 +319,9 @@ def oracle_walk(name: str, kin: G1Kinematics, cfg, lead_s: float, tail_s: float)
     """
     from common.geometry import quat_conj, quat_mul
     from services.controller.loop import LOCKSTEP_T0_NS, ControllerCore
-    from services.controller.reference import ReferenceTarget
     from services.controller.safety import Fault
     from services.robot.mujoco_sim import MujocoSimRobot
+    from tracking.reference import ReferenceTarget
 
     cfg = dataclasses.replace(cfg, drift=dataclasses.replace(cfg.drift, enabled=False))
     walk = load_walk(name)
@@ -410,8 +406,8 @@ def run_walk(
     stack = Stack(
         workdir,
         controller_args,
-        robot_args=["--sim.no-table"],
-        retarget_args=["--skr.num-keypoints", "7", *retarget_args],
+        robot_args=["robot:mujoco", "--robot.no-table"],
+        retarget_args=["retargeter:skr", "--retargeter.num-keypoints", "7", *retarget_args],
         rt=rt,
     )
     try:
@@ -426,14 +422,7 @@ def run_walk(
             for f in schedule:
                 stamp = now_ns()
                 t0_ns = t0_ns or stamp
-                pub.put(
-                    KeypointFrame(
-                        stamp_ns=stamp,
-                        pos_m=f.positions_m,
-                        quat=f.quats_wxyz,
-                        valid=np.ones(len(K7), bool),
-                    )
-                )
+                pub.put(dataclasses.replace(f, stamp_ns=stamp))
                 ticker.wait()
             time.sleep(0.3)
             s_ns, s_q, r_ns, r_q = rec.arrays()
@@ -480,7 +469,7 @@ def main() -> None:
         "off": ["--drift.no-enabled"],
         "default": [],
     }[a.drift] + shlex.split(a.controller_args)
-    retarget_args = ["--skr.no-align-yaw"] if a.no_align else []
+    retarget_args = ["--retargeter.no-align-yaw"] if a.no_align else []
     kin = G1Kinematics()
     out: dict = {"load_avg_start": _load(), "drift": a.drift, "align_yaw": not a.no_align}
     if a.peers:  # the same walks without the bus, and TWIST2 fed the recordings directly

@@ -1,9 +1,9 @@
 """Record → replay → record again: are the messages, payloads and timing the same?
 
-Acceptance #4 of issue 4. Three processes on loopback behind a Zenoh router (in this
-process): the recorder (``python -m services.recorder``), this publisher of synthetic
-nominal streams through the real topic table (two 224×224 JPEG wrist cameras at 30 Hz,
-keypoints, grippers, references and q_low at 90 Hz), and the replayer
+Three processes on loopback behind a Zenoh router (in this process): the recorder
+(``python -m services.recorder``), this publisher of synthetic nominal streams through
+the real topic table (two 224×224 JPEG wrist cameras at 30 Hz, keypoints, grippers,
+references and q_low at 90 Hz), and the replayer
 (``python -m services.recorder.replay``), run as its own process like an operator would.
 
 1. record ``--duration-s`` of the synthetic streams (the original);
@@ -15,15 +15,14 @@ keypoints, grippers, references and q_low at 90 Hz), and the replayer
 The recorder stamps ``log_time`` with the router's arrival time of each sample, so the
 timing error is exactly the change, from one message to the next, of its delay
 (router arrival − due time). The replayer logs each send (``--send-log``), which splits
-that delay into the replayer's wake-up lateness, its ``put`` and the transit to the router.
-A stall probe (``benchmarks/stall_probe.py``: one SCHED_FIFO 99 thread per CPU waking
-every millisecond) runs during the replay; each interval error over 5 ms is counted as
-"in a stall" when the probe saw a CPU not run during either message's flight. On this
-project's 2-vCPU VM such stalls of 5-9 ms come several times a minute on an idle
-machine, whatever runs on it. Machine load (``os.getloadavg``) is printed before and
-after, and so are other users' SCHED_FIFO/RR processes (a real-time rig of someone
-else's preempts this one whatever the load average says): on a shared 2-core box the
-figures are the box's as much as the code's.
+that delay into the replayer's wake-up lateness, its ``put`` and the transit to the
+router. A stall probe (``benchmarks/stall_probe.py``: one SCHED_FIFO 99 thread per CPU
+waking every millisecond) runs during the replay; each interval error over 5 ms is
+counted as "in a stall" when the probe saw a CPU not run during either message's flight
+(on a virtual machine such stalls come whatever runs on it). Machine load
+(``os.getloadavg``) is printed before and after, and so are other users' SCHED_FIFO/RR
+processes (a real-time rig of someone else's preempts this one whatever the load average
+says): on a shared 2-core box the figures are the box's as much as the code's.
 
 Prints one line per measurement; the last line is JSON.
 """
@@ -37,18 +36,24 @@ import subprocess
 import sys
 import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from benchmarks.harness import (
+    ROOT,
+    Streams,
+    compare,
+    data_messages,
+    router,
+    start_recorder,
+    stop_processes,
+    wait_drained,
+)
+from benchmarks.stall_probe import StallProbe
+from common.bus import Bus, BusConfig
+from services.recorder.control import recorder_command
 
-from benchmarks.recorder_load import ROBOT, Streams, free_port, start_recorder  # noqa: E402
-from benchmarks.stall_probe import StallProbe  # noqa: E402
-from common.bus import Bus, BusConfig, open_session  # noqa: E402
-from services.recorder.control import recorder_command  # noqa: E402
-from services.recorder.reader import read_recording  # noqa: E402
+ROBOT = "bench"
 
 
 def foreign_rt_processes() -> list[str]:
@@ -71,27 +76,6 @@ def foreign_rt_processes() -> list[str]:
     return out
 
 
-def wait_drained(bus: Bus, quiet_s: float = 0.6, timeout_s: float = 60.0) -> None:
-    """Until the recorder receives no more than heartbeats (a few per ``quiet_s``)."""
-    deadline = time.monotonic() + timeout_s
-    last = -1
-    while time.monotonic() < deadline:
-        st = recorder_command(bus.session, ROBOT, "status", timeout_s=30)
-        if last >= 0 and st["received"] - last <= 10:
-            return
-        last = st["received"]
-        time.sleep(quiet_s)
-
-
-def data_messages(path: str) -> dict[str, list]:
-    out: dict[str, list] = {}
-    for m in read_recording(path).messages:
-        if "/heartbeat/" in m.topic or m.topic.startswith("_rejected/"):
-            continue
-        out.setdefault(m.topic, []).append(m)
-    return out
-
-
 def send_order(messages: dict[str, list]) -> list:
     """The replayer's send order: receive time, file order among equals."""
     flat = [m for v in messages.values() for m in v]
@@ -99,61 +83,6 @@ def send_order(messages: dict[str, list]) -> list:
         key=lambda m: m.log_time_ns
     )  # stable: groups are in file order, sort keeps it per key
     return flat
-
-
-def compare(orig: dict[str, list], copy: dict[str, list]) -> dict:
-    """Per-key comparison of two recordings of the same streams."""
-    per_key, errs = {}, []
-    missing = extra = 0
-    equal = True
-    for key in sorted(set(orig) | set(copy)):
-        a, b = orig.get(key, []), copy.get(key, [])
-        da, db = [m.data for m in a], [m.data for m in b]
-        same = da == db
-        equal &= same
-        # Missing = in the original, not in the copy (by payload; payloads carry seq).
-        sb = set(db)
-        miss = [i for i, d in enumerate(da) if d not in sb]
-        sa = set(da)
-        ext = sum(1 for d in db if d not in sa)
-        missing += len(miss)
-        extra += ext
-        stats = {
-            "orig": len(a),
-            "copy": len(b),
-            "missing": len(miss),
-            "extra": ext,
-            "payloads_equal": same,
-        }
-        if miss:
-            stats["missing_at"] = [
-                round(i / max(1, len(a) - 1), 3) for i in miss[:8]
-            ]  # where in the stream
-        if same and len(a) > 1:
-            ta = np.array([m.log_time_ns for m in a], dtype=np.int64)
-            tb = np.array([m.log_time_ns for m in b], dtype=np.int64)
-            e = np.abs(np.diff(tb) - np.diff(ta)) * 1e-6
-            errs.append(e)
-            stats.update(
-                interval_err_ms_p99=round(float(np.percentile(e, 99)), 3),
-                interval_err_ms_max=round(float(e.max()), 3),
-            )
-        per_key[
-            key.rsplit("/", 2)[-1] if "camera" not in key else "camera/" + key.rsplit("/", 1)[-1]
-        ] = stats
-    err = np.concatenate(errs) if errs else np.zeros(1)
-    return {
-        "messages": sum(len(v) for v in orig.values()),
-        "replayed": sum(len(v) for v in copy.values()),
-        "missing": missing,
-        "extra": extra,
-        "payloads_equal": equal,
-        "timing_err_ms_p50": round(float(np.percentile(err, 50)), 3),
-        "timing_err_ms_p99": round(float(np.percentile(err, 99)), 3),
-        "timing_err_ms_max": round(float(err.max()), 3),
-        "within_5ms_fraction": round(float(np.mean(err <= 5.0)), 5),
-        "per_key": per_key,
-    }
 
 
 def delays(orig: dict[str, list], copy: dict[str, list], sends: dict, probe: StallProbe) -> dict:
@@ -225,7 +154,7 @@ def run_replay(endpoint: str, path: str, extra: list[str]) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     ap.add_argument(
         "--duration-s", type=float, default=20.0, help="length of the original recording [s]"
     )
@@ -236,16 +165,15 @@ def main() -> None:
         "--rt-priority",
         type=int,
         default=0,
-        help="SCHED_FIFO priority for the whole rig (router, publisher, recorder and replayer inherit "
-        "it); 0: normal scheduling. Needs root/CAP_SYS_NICE. On the 2-vCPU development VM this "
-        "makes the maximum worse: the stall probe (itself at 99) then sees 74-108 ms stalls, the "
-        "kernel taking the CPUs from real-time tasks for its other work",
+        help="SCHED_FIFO priority for the whole rig (router, publisher, recorder and replayer "
+        "inherit it); 0: normal scheduling. Needs root/CAP_SYS_NICE. On a small VM this can make "
+        "the maximum worse: the kernel then takes the CPUs from real-time tasks for its other work",
     )
     args = ap.parse_args()
     if args.rt_priority:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
-        # The replayer above the rest: equal SCHED_FIFO priorities do not preempt each other, and the
-        # recorder works in bursts of up to 50 ms.
+        # The replayer above the rest: equal SCHED_FIFO priorities do not preempt each other, and
+        # the recorder works in bursts of up to 50 ms.
         args.replay_arg += ["--rt-priority", str(min(99, args.rt_priority + 10))]
 
     rt_before = foreign_rt_processes()
@@ -255,46 +183,42 @@ def main() -> None:
         f"on {os.cpu_count()} cores",
         flush=True,
     )
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(BusConfig(mode="router", listen=(endpoint,), connect=()))
-    bus_cfg = BusConfig(robot_id=ROBOT, connect=(endpoint,))
-    out_dir = tempfile.mkdtemp(prefix="bifrost_record_replay_")
-    rec = start_recorder(endpoint, out_dir)
-    try:
-        with Bus(bus_cfg, "bench") as bus:
-            streams = Streams(bus)
-            recorder_command(bus.session, ROBOT, "start", task="original")
-            time.sleep(0.3)
-            sent = streams.run(args.duration_s, 1.0)
-            wait_drained(bus)
-            orig_file = recorder_command(bus.session, ROBOT, "stop", timeout_s=30)["files"][0]
-            print(
-                "original",
-                json.dumps(
-                    {
-                        "file": orig_file,
-                        "sent": sum(sent.values()),
-                        "achieved_s": round(streams.achieved_s, 2),
-                    }
-                ),
-                flush=True,
-            )
-            recorder_command(bus.session, ROBOT, "start", task="replayed")
-            time.sleep(0.3)
-            send_log = os.path.join(out_dir, "sends.npz")
-            with StallProbe() as probe:
-                rep = run_replay(endpoint, orig_file, [*args.replay_arg, "--send-log", send_log])
-            print("replayer", json.dumps(rep), flush=True)
-            print("stalls", json.dumps(probe.summary()), flush=True)
-            wait_drained(bus)
-            copy_file = recorder_command(bus.session, ROBOT, "stop", timeout_s=30)["files"][0]
-    finally:
-        rec.terminate()
+    with router() as endpoint:
+        bus_cfg = BusConfig(robot_id=ROBOT, connect=(endpoint,))
+        out_dir = tempfile.mkdtemp(prefix="bifrost_record_replay_")
+        rec = start_recorder(endpoint, out_dir, ROBOT)
         try:
-            rec.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            rec.kill()
-        router.close()
+            with Bus(bus_cfg, "bench") as bus:
+                streams = Streams(bus)
+                recorder_command(bus.session, ROBOT, "start", task="original")
+                time.sleep(0.3)
+                sent = streams.run(args.duration_s, 1.0)
+                wait_drained(bus, ROBOT)
+                orig_file = recorder_command(bus.session, ROBOT, "stop", timeout_s=30)["files"][0]
+                print(
+                    "original",
+                    json.dumps(
+                        {
+                            "file": orig_file,
+                            "sent": sum(sent.values()),
+                            "achieved_s": round(streams.achieved_s, 2),
+                        }
+                    ),
+                    flush=True,
+                )
+                recorder_command(bus.session, ROBOT, "start", task="replayed")
+                time.sleep(0.3)
+                send_log = os.path.join(out_dir, "sends.npz")
+                with StallProbe() as probe:
+                    rep = run_replay(
+                        endpoint, orig_file, [*args.replay_arg, "--send-log", send_log]
+                    )
+                print("replayer", json.dumps(rep), flush=True)
+                print("stalls", json.dumps(probe.summary()), flush=True)
+                wait_drained(bus, ROBOT)
+                copy_file = recorder_command(bus.session, ROBOT, "stop", timeout_s=30)["files"][0]
+        finally:
+            stop_processes([rec], timeout_s=30)
     orig, copy = data_messages(orig_file), data_messages(copy_file)
     result = compare(orig, copy)
     print("per_key", json.dumps(result.pop("per_key")), flush=True)

@@ -1,4 +1,4 @@
-"""Acceptance 3 of issue 10: a replay onto a live sim stack never drives the robot.
+"""A replay onto a live sim stack never drives the robot.
 
 1. **Record.** The sim stack runs as processes on a private router (robot id ``g1``):
    robot bridge (MuJoCo), controller (TWIST2), retarget (SKR), ``human_motions`` (a
@@ -24,7 +24,7 @@
 In every phase the status service's monitor (in this process) reports the fraction of
 its polls that found the robot ok and the reasons it gave.
 
-    python benchmarks/replay_live.py [--record-s 20] [--speed 1] [--skip-forced] [--keep-logs]
+    python -m benchmarks.replay_live [--record-s 20] [--speed 1] [--skip-forced] [--keep-logs]
 
 ``default.pass`` is None when the stack is active less than 80 % of the recording phase
 (no replay): on an overloaded host the comparison decides nothing.
@@ -37,10 +37,8 @@ from __future__ import annotations
 import argparse
 import collections
 import json
-import os
 import re
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
@@ -51,16 +49,13 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from bifrost_cli.profiles import PROGRAMS  # noqa: E402
-from common.bus import BusConfig, open_session  # noqa: E402
-from common.errors import MessageError  # noqa: E402
-from common.messages import Heartbeat, RobotState, decode  # noqa: E402
-from common.topics import HEARTBEAT, JOINT_COMMAND, KEYPOINTS, REFERENCE, ROBOT_STATE  # noqa: E402
-from services.recorder.reader import read_recording  # noqa: E402
-from tests.conftest import free_port  # noqa: E402
+from benchmarks.harness import ROOT, loopback_endpoint, spawn, stop_processes
+from bifrost_cli.profiles import PROGRAMS
+from common.bus import BusConfig, open_session
+from common.errors import MessageError
+from common.messages import Heartbeat, RobotState, decode
+from common.topics import HEARTBEAT, JOINT_COMMAND, KEYPOINTS, REFERENCE, ROBOT_STATE
+from services.recorder.reader import read_recording
 
 ROBOT = "g1"
 CONTROL = {t.name: t.key(ROBOT) for t in (REFERENCE, ROBOT_STATE, JOINT_COMMAND)}
@@ -68,7 +63,8 @@ KEYPOINTS_KEY = KEYPOINTS.key(ROBOT)
 
 
 class Watcher:
-    """Every sample under the robot's prefix: (perf_counter [s], key, stamp_ns, seq, source, extra); extra is
+    """Every sample under the robot's prefix: (perf_counter [s], key, stamp_ns, seq, source, extra);
+    extra is
     the Heartbeat of a heartbeat, the pelvis height [m] of a robot state, else None."""
 
     def __init__(self, endpoint: str):
@@ -143,7 +139,8 @@ def rise(before: dict[str, int], after: dict[str, int]) -> dict[str, int]:
 
 
 def active_fraction(log: Path, t0: float, t1: float) -> tuple[float, dict[str, int]]:
-    """Fraction of the controller's ticks in ``active`` within [t0, t1] (perf_counter, same clock), and modes."""
+    """Fraction of the controller's ticks in ``active`` within [t0, t1] (perf_counter, same clock),
+    and modes."""
     modes: collections.Counter[str] = collections.Counter()
     for line in log.read_text().splitlines():
         try:
@@ -165,7 +162,8 @@ def phase(
     t1: float,
     before: Heartbeat | None,
 ) -> dict:
-    """What reached the live keys in [t0, t1], the bridge's counters over it and the controller's modes."""
+    """What reached the live keys in [t0, t1], the bridge's counters over it and the controller's
+    modes."""
     samples = watcher.window(t0, t1)
     delivered = collections.Counter()
     for _, key, stamp, seq, source, _ in samples:
@@ -238,7 +236,8 @@ class StatusProbe:
             self.seen.append((time.perf_counter(), robot["ok"], robot["why"]))
 
     def window(self, t0: float, t1: float) -> dict:
-        """Fraction of polls with the robot ok, and each reason given (its text up to ':', numbers as N),
+        """Fraction of polls with the robot ok, and each reason given (its text up to ':', numbers
+        as N),
         with the number of polls that gave it."""
         polls = [p for p in self.seen if t0 <= p[0] <= t1]
         reasons = collections.Counter(
@@ -285,7 +284,8 @@ def run_replay(endpoint: str, path: str, extra: list[str], speed: float) -> tupl
 
 
 def rt_priority(program: str) -> list[str]:
-    """``--rt-priority N`` as the sim profile runs ``program`` (SCHED_FIFO; needs root, else a warning)."""
+    """``--rt-priority N`` as the sim profile runs ``program`` (SCHED_FIFO; needs root, else a
+    warning)."""
     args = PROGRAMS[program].args
     i = args.index("--rt-priority")
     return list(args[i : i + 2])
@@ -301,7 +301,7 @@ def wait_active(log: Path, timeout_s: float) -> bool:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     ap.add_argument("--record-s", type=float, default=20.0, help="length of the live recording [s]")
     ap.add_argument("--speed", type=float, default=1.0, help="replay speed")
     ap.add_argument("--skip-forced", action="store_true", help="only the default replay")
@@ -312,32 +312,16 @@ def main() -> None:
     args = ap.parse_args()
 
     tmp = Path(tempfile.mkdtemp(prefix="bifrost_replay_live_"))
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = loopback_endpoint()
     log = tmp / "ticks.jsonl"
     bus = ["--bus.connect", endpoint, "--bus.robot-id", ROBOT]
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     procs: dict[str, subprocess.Popen] = {}
 
-    def start(name: str, *argv: str) -> None:
-        with open(tmp / f"{name}.log", "w") as out:  # the child holds its own descriptor
-            procs[name] = subprocess.Popen(
-                [sys.executable, "-m", *argv],
-                cwd=ROOT,
-                env=env,
-                start_new_session=True,
-                stdout=out,
-                stderr=subprocess.STDOUT,
-            )
+    def start(name: str, module: str, *argv: str) -> None:
+        procs[name] = spawn(module, *argv, log=tmp / f"{name}.log", start_new_session=True)
 
     def stop(name: str) -> None:
-        p = procs.pop(name)
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
+        stop_processes([procs.pop(name)])
 
     result: dict = {"load_before": open("/proc/loadavg").read().split()[:3]}
     watcher = probe = None
@@ -356,7 +340,7 @@ def main() -> None:
         start("retarget", "services.retarget", *bus, *rt_priority("retarget"))
         start(
             "human",
-            "services.controller.human_motions",
+            "services.capture.human_motions",
             "--motion",
             "stand",
             "--connect",
@@ -419,8 +403,9 @@ def main() -> None:
             **phase(watcher, probe, recorded, log, t0, t1, before),
         }
         d = result["default"]
-        # "Stays active": no worse than the same stack without a replay (the recording phase), on this
-        # machine; a stack that is not active most of the time without a replay decides nothing (None).
+        # "Stays active": no worse than the same stack without a replay (the recording phase), on
+        # this machine; a stack that is not active most of the time without a replay decides nothing
+        # (None).
         base_frac = result["baseline"]["controller_active_fraction"]
         d["pass"] = (
             (
@@ -465,22 +450,25 @@ def main() -> None:
         shutil.rmtree(tmp, ignore_errors=True)
     d = result["default"]
     print(
-        f"baseline (recording, no replay): controller active {result['baseline']['controller_active_fraction']:.1%} "
-        f"{result['baseline']['controller_modes']}; status {result['baseline']['status']}"
+        "baseline (recording, no replay): controller active"
+        f" {result['baseline']['controller_active_fraction']:.1%}"
+        f" {result['baseline']['controller_modes']}; status {result['baseline']['status']}"
     )
     print(
-        f"default replay: {d['published']} published, skipped {d['skipped_by_topic']}; recorded control samples "
-        f"delivered {d['recorded_delivered']}; recorded keypoints delivered {d['recorded_keypoints_delivered']} "
-        f"(up to {d['keypoint_age_at_end_s']} s old); bridge counters {d['bridge_counter_rise']}; controller "
-        f"active {d['controller_active_fraction']:.1%} {d['controller_modes']}; live rates {d['live_hz']} Hz; "
-        f"pelvis min {d['pelvis_z_min_m']} m; status {d['status']}"
+        f"default replay: {d['published']} published, skipped {d['skipped_by_topic']}; recorded"
+        f" control samples delivered {d['recorded_delivered']}; recorded keypoints delivered"
+        f" {d['recorded_keypoints_delivered']} (up to {d['keypoint_age_at_end_s']} s old); bridge"
+        f" counters {d['bridge_counter_rise']}; controller active"
+        f" {d['controller_active_fraction']:.1%} {d['controller_modes']}; live rates {d['live_hz']}"
+        f" Hz; pelvis min {d['pelvis_z_min_m']} m; status {d['status']}"
     )
     if "forced" in result:
         f = result["forced"]
         print(
-            f"forced replay: {f['commands_delivered_vs_rejected']} (guard present: {f['guard_present']}); "
-            f"bridge counters {f['bridge_counter_rise']}; controller active {f['controller_active_fraction']:.1%} "
-            f"{f['controller_modes']}; pelvis min {f['pelvis_z_min_m']} m; status {f['status']}"
+            f"forced replay: {f['commands_delivered_vs_rejected']} (guard present:"
+            f" {f['guard_present']}); bridge counters {f['bridge_counter_rise']}; controller active"
+            f" {f['controller_active_fraction']:.1%} {f['controller_modes']}; pelvis min"
+            f" {f['pelvis_z_min_m']} m; status {f['status']}"
         )
     print(json.dumps(result), flush=True)
 

@@ -1,6 +1,6 @@
 """SKR per-frame solve time along a continuous trajectory, one thread, with the GMR-style baseline.
 
-Budget (ARCHITECTURE.md, issue #2): SKR K5 <= 0.5 ms median and <= 1.5 ms p99 per frame;
+Budget (ARCHITECTURE.md): SKR K5 <= 0.5 ms median and <= 1.5 ms p99 per frame;
 the mink GMR-style baseline, timed in the same run, must be >= 3x slower. Also reports
 temporal consistency: the largest joint step between consecutive frames.
 
@@ -10,7 +10,7 @@ inverse leg scaling; each frame goes through the whole ``retarget()`` (validatio
 scaling, alignment, two IK stages), warm-started from the previous frame. Garbage
 collection stays on, as in the service.
 
-Run: ``.venv/bin/python benchmarks/skr_speed.py`` (prints a table, then one JSON line).
+Run: ``.venv/bin/python -m benchmarks.skr_speed`` (prints a table, then one JSON line).
 """
 
 from __future__ import annotations
@@ -21,11 +21,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
 import json  # noqa: E402
-import sys  # noqa: E402
 import time  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
@@ -93,11 +89,12 @@ def main() -> None:
     input_step = float(np.abs(np.diff(traj[:, 7:], axis=0)).max())
     print(f"{N_FRAMES} frames at 90 Hz, warm start, one thread, first {WARMUP} frames not timed")
     print(
-        f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores (other processes inflate wall time; "
-        "CPU time of this thread shown too)"
+        f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores (other processes inflate"
+        " wall time; CPU time of this thread shown too)"
     )
     print(
-        f"{'retargeter':<22}{'median ms':>10}{'p99 ms':>9}{'max ms':>9}{'cpu med':>9}{'cpu p99':>9}{'iters':>7}"
+        f"{'retargeter':<22}{'median ms':>10}{'p99 ms':>9}{'max ms':>9}{'cpu med':>9}"
+        f"{'cpu p99':>9}{'iters':>7}"
         f"{'res med mm':>11}{'res max mm':>11}{'max step rad':>13}"
     )
     for name, r in rows.items():
@@ -109,8 +106,8 @@ def main() -> None:
     k5, k7, base = rows["SKR K5"], rows["SKR K7"], rows["GMR-style (mink) K5"]
     speedup = base["median_ms"] / k5["median_ms"]
     print(
-        f"baseline / SKR K5 median: {speedup:.1f}x (needs >= 3x); input's own max joint step {input_step:.3f} rad, "
-        f"bound {MAX_JOINT_STEP_RAD} rad"
+        f"baseline / SKR K5 median: {speedup:.1f}x (needs >= 3x); input's own max joint step"
+        f" {input_step:.3f} rad, bound {MAX_JOINT_STEP_RAD} rad"
     )
     checks = {
         "k5_median": k5["median_ms"] <= 0.5,

@@ -24,6 +24,7 @@ import sys
 import threading
 import time
 import urllib.error
+import urllib.parse
 import urllib.request
 from pathlib import Path
 from typing import Literal
@@ -67,7 +68,7 @@ class _UnixConnection(http.client.HTTPConnection):
 def _http(
     method: str, url: str, token: str | None = None, timeout_s: float = 10.0
 ) -> tuple[int, dict]:
-    """JSON over HTTP; ``url`` is ``http://host:port/path`` or ``unix:///socket/path`` + ``/path``."""
+    """JSON over HTTP from ``url`` (``http://host:port/path``, ``unix:///sock`` + ``/path``)."""
     headers = {"Authorization": f"Bearer {token}"} if token else {}
     if url.startswith("unix://"):
         sock_path, _, rest = url[len("unix://") :].partition(".sock")
@@ -94,7 +95,8 @@ def _http(
 
 
 def fetch_json(url: str, path: str = "/status", timeout_s: float = 5.0) -> dict:
-    """``GET <url><path>`` of the status service; raises BifrostError naming the URL when nothing answers."""
+    """``GET <url><path>`` of the status service; raises BifrostError naming the URL when nothing
+    answers."""
     try:
         code, body = _http("GET", f"{url}{path}", timeout_s=timeout_s)
     except OSError as err:
@@ -132,23 +134,26 @@ def format_status(body: dict) -> str:
             )
         )
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]) - 1)]
-    lines = ["  ".join(c.ljust(w) for c, w in zip(r[:-1], widths)) + "  " + r[-1] for r in rows]
+    lines = [
+        "  ".join(c.ljust(w) for c, w in zip(r[:-1], widths, strict=True)) + "  " + r[-1]
+        for r in rows
+    ]
     robot = body.get("robot") or {}
     why = list(robot.get("why", []))
     if robot:
         guard = robot["guard"]
         recent = ", ".join(f"{k}={v}" for k, v in sorted(guard["recent_by_reason"].items()))
         lines.append(
-            f"safety: controller {robot['controller_state'] or '-'}, "
-            f"e-stop {'LATCHED (' + ', '.join(robot['estop_by']) + ')' if robot['estop'] else 'clear'}, "
-            f"standby {'DRIVING' if robot['standby'] else 'idle'}, "
-            f"bridge damping {'ON' if robot['damping'] else 'off'}, "
-            f"guard rejected {guard['rejected']} ({guard['recent_rejected']} in the last {guard['window_s']:g} s"
+            f"safety: controller {robot['controller_state'] or '-'}, e-stop"
+            f" {'LATCHED (' + ', '.join(robot['estop_by']) + ')' if robot['estop'] else 'clear'},"
+            f" standby {'DRIVING' if robot['standby'] else 'idle'}, bridge damping"
+            f" {'ON' if robot['damping'] else 'off'}, guard rejected {guard['rejected']}"
+            f" ({guard['recent_rejected']} in the last {guard['window_s']:g} s"
             + (f": {recent}" if recent else "")
             + f"), clamped {guard['clamped']}"
             + "".join(f"; {note}" for note in robot["notes"])
         )
-        for key, k in robot["control_keys"].items():
+        for k in robot["control_keys"].values():
             if k["second_publisher"]:
                 lines.append(f"  {k['why']}")
     bad = [
@@ -164,7 +169,8 @@ def format_status(body: dict) -> str:
 
 
 def wait_ok(url: str, timeout_s: float) -> dict | None:
-    """Poll ``/status`` until every service is ok; returns the last document (None if none answered)."""
+    """Poll ``/status`` until every service is ok; returns the last document (None if none
+    answered)."""
     deadline = time.monotonic() + timeout_s
     body = None
     while time.monotonic() < deadline:
@@ -188,7 +194,7 @@ def up(
     zenoh_client: str | None = None,
     zenoh_router: str | None = None,
     zenoh_controller: str | None = None,
-    robot_backend: str | None = None,
+    network_interface: str | None = None,
     policy_checkpoint: str | None = None,
     secure: bool = False,
     record: bool = False,
@@ -201,14 +207,15 @@ def up(
         profile: sim (all on one host, MuJoCo G1), robot (next to a real G1), gpu (policy host).
         run_dir: Run directory: supervisord socket, pidfile, logs, control token.
         robot_id: The robot's key prefix (default g1).
-        connect: Router endpoint the services connect to (gpu: the robot's router, e.g. tcp/10.0.0.2:7447).
+        connect: Router endpoint the services connect to (gpu: the robot's router, e.g.
+            tcp/10.0.0.2:7447).
         listen: Endpoint the router listens on.
         status_port: HTTP port of the status service.
         zenoh_client: Zenoh JSON5 profile of the services (deploy/zenoh/*.json5).
         zenoh_router: Zenoh JSON5 profile of the router.
         zenoh_controller: Zenoh JSON5 profile of the controller (its own identity when secured).
         secure: Secured bus: TLS, user/password, ACL (secrets from deploy/make_certs.sh).
-        robot_backend: Robot backend (mujoco, unitree).
+        network_interface: The NIC facing the G1 (robot profile), e.g. enp3s0.
         policy_checkpoint: The policy's trained checkpoint (gpu profile).
         record: Let the recorder start an episode at launch.
         wait_s: Wait up to this long for every service to be ok and print the table [s].
@@ -222,7 +229,7 @@ def up(
         "ZENOH_CLIENT": zenoh_client,
         "ZENOH_ROUTER": zenoh_router,
         "ZENOH_CONTROLLER": zenoh_controller,
-        "ROBOT_BACKEND": robot_backend,
+        "NETWORK_INTERFACE": network_interface,
         "POLICY_CHECKPOINT": policy_checkpoint,
         "RECORDER_AUTOSTART": "--autostart" if record else None,
     }
@@ -275,7 +282,8 @@ def logs(
     """Show a service's log.
 
     Args:
-        service: Program name (router, capture, retarget, robot, controller, recorder, policy, status, supervisord).
+        service: Program name (router, capture, retarget, robot, controller, recorder, policy,
+            status, supervisord).
         run_dir: Run directory given to `bifrost up`.
         lines: Lines from the end to show.
         follow: Keep printing new lines (Ctrl-C stops).
@@ -311,7 +319,7 @@ def recording_command(
     """
     run = RunDir.at(run_dir)
     base = url or run.status_url()
-    query = f"?task={urllib.request.quote(task)}" if task else ""
+    query = f"?task={urllib.parse.quote(task)}" if task else ""
     try:
         code, body = _http("POST", f"{base}/recording/{action}{query}", token=run.token())
     except OSError as err:
@@ -377,7 +385,8 @@ def safety_command(
     repeat_period_s: float = 0.025,
     robot_service: str = "robot",
 ) -> dict:
-    """Publish a :class:`~common.messages.SafetyCommand` and wait for the robot bridge to confirm it.
+    """Publish a :class:`~common.messages.SafetyCommand` and wait for the robot bridge to confirm
+    it.
 
     The same command (one ``stamp_ns``) goes out ``repeats`` times, ``repeat_period_s`` [s]
     apart, on :data:`~common.topics.SAFETY` (reliable, real-time priority). Confirmation is
@@ -386,8 +395,8 @@ def safety_command(
     service of the stack.
 
     Returns:
-        ``confirmed``, ``confirm_ms`` (first send → confirming heartbeat), ``sent``,
-        ``heartbeats`` (seen after the first send), ``estop`` and ``damping`` (the last one's flags),
+        ``confirmed``, ``confirm_ms`` (first send → confirming heartbeat), ``sent``, ``heartbeats``
+        (seen after the first send), ``estop`` and ``damping`` (the last one's flags),
         ``controller_state`` (last seen, None if no controller heartbeat came), ``key``.
 
     Raises:
@@ -398,7 +407,7 @@ def safety_command(
     seen = {"n": 0, "estop": None, "damping": None, "controller": None}
     done = threading.Event()
     t_first = [float("inf")]
-    confirm_ms = [None]
+    confirm_ms: list[float | None] = [None]
 
     def on_beat(beat: Heartbeat) -> None:
         if time.monotonic() < t_first[0]:
@@ -456,9 +465,10 @@ def _safety(
     if not out["confirmed"]:
         if out["heartbeats"]:
             raise SystemExit(
-                f"bifrost {action}: sent {out['sent']}x on {out['key']}, but the robot bridge did not "
-                f"confirm within {timeout_s:g} s: its {out['heartbeats']} heartbeat(s) on {hb_key} "
-                f"still say estop={out['estop']} (does this bridge handle safety commands?)"
+                f"bifrost {action}: sent {out['sent']}x on {out['key']}, but the robot bridge did"
+                f" not confirm within {timeout_s:g} s: its {out['heartbeats']} heartbeat(s) on"
+                f" {hb_key} still say estop={out['estop']} (does this bridge handle safety"
+                " commands?)"
             )
         raise SystemExit(
             f"bifrost {action}: sent {out['sent']}x on {out['key']}, but no robot bridge confirmed "
@@ -468,7 +478,8 @@ def _safety(
     ctrl = f"; controller {out['controller_state']}" if out["controller_state"] else ""
     damping = {True: "; bridge damping", False: "; bridge not damping"}.get(out["damping"], "")
     print(
-        f"robot {cfg.robot_id}: {what} (robot bridge confirmed after {out['confirm_ms']:.0f} ms){damping}{ctrl}"
+        f"robot {cfg.robot_id}: {what} (robot bridge confirmed after {out['confirm_ms']:.0f}"
+        f" ms){damping}{ctrl}"
     )
 
 
@@ -478,12 +489,14 @@ def estop(
     reason: str = "operator",
     timeout_s: float = 3.0,
 ) -> None:
-    """Latch the e-stop: the robot bridge damps, whatever the controller does; from any host on the bus.
+    """Latch the e-stop: the robot bridge damps, whatever the controller does; from any host on the
+    bus.
 
     Exits non-zero unless the robot bridge's heartbeat confirms the latch within ``timeout_s``.
 
     Args:
-        bus: How to reach the bus (fields left at their defaults come from the run directory's settings).
+        bus: How to reach the bus (fields left at their defaults come from the run directory's
+            settings).
         run_dir: Run directory given to `bifrost up` (its bus settings are the defaults here).
         reason: Text for the logs and the status.
         timeout_s: How long to wait for the robot bridge's confirmation [s].
@@ -502,7 +515,8 @@ def rearm(
     Exits non-zero unless the robot bridge's heartbeat confirms the clear within ``timeout_s``.
 
     Args:
-        bus: How to reach the bus (fields left at their defaults come from the run directory's settings).
+        bus: How to reach the bus (fields left at their defaults come from the run directory's
+            settings).
         run_dir: Run directory given to `bifrost up` (its bus settings are the defaults here).
         reason: Text for the logs and the status.
         timeout_s: How long to wait for the robot bridge's confirmation [s].
@@ -571,7 +585,7 @@ def main(argv: list[str] | None = None) -> None:
         "render": render,
     }
     # Forwarded commands appear in --help as stubs; their own --help is the tool's.
-    for name, (module, doc) in FORWARD.items():
+    for name, (_module, doc) in FORWARD.items():
 
         def stub(args: Positional[tuple[str, ...]] = (), _name=name) -> None:
             raise SystemExit(_forward(_name, list(args)))
@@ -580,7 +594,7 @@ def main(argv: list[str] | None = None) -> None:
         commands[name] = stub
     try:
         tyro.extras.subcommand_cli_from_dict(
-            commands, prog="bifrost", args=argv, description=__doc__.split("\n\n")[0]
+            commands, prog="bifrost", args=argv, description=(__doc__ or "").split("\n\n")[0]
         )
     except (BifrostError, SupervisorError) as err:
         raise SystemExit(f"bifrost: {err}") from None

@@ -142,8 +142,9 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
         return zenoh.open(zenoh_config(cfg))
     except zenoh.ZError as err:
         raise ConfigError(
-            f"cannot open a Zenoh {cfg.mode} session (connect={list(cfg.connect)}, listen={list(cfg.listen)}): "
-            f"{err}; is the router running (`python -m common.router`)?"
+            f"cannot open a Zenoh {cfg.mode} session (connect={list(cfg.connect)},"
+            f" listen={list(cfg.listen)}): {err}; is the router running (`python -m"
+            " common.router`)?"
         ) from None
 
 
@@ -189,7 +190,7 @@ class ErrorCounter:
 class Publisher(Generic[M]):
     """Typed publisher of one topic; stamps ``seq`` and ``source`` on the wire."""
 
-    def __init__(self, session: zenoh.Session, topic: Topic, key: str, source: str):
+    def __init__(self, session: zenoh.Session, topic: Topic[M], key: str, source: str):
         self.topic = topic
         self.key = key
         self._source = source
@@ -235,7 +236,7 @@ class Subscriber(Generic[M]):
     def __init__(
         self,
         session: zenoh.Session,
-        topic: Topic,
+        topic: Topic[M],
         key: str,
         errors: ErrorCounter,
         callback: Callable[[M], None] | None = None,
@@ -369,19 +370,19 @@ class Bus:
     def key(self, topic: Topic, **fields: str) -> str:
         return topic.key(self.cfg.robot_id, **fields)
 
-    def publisher(self, topic: Topic, **fields: str) -> Publisher:
+    def publisher(self, topic: Topic[M], **fields: str) -> Publisher[M]:
         pub = Publisher(self.session, topic, self.key(topic, **fields), self.service)
         self._closeables.append(pub)
         return pub
 
     def subscriber(
         self,
-        topic: Topic,
-        callback: Callable[[Message], None] | None = None,
+        topic: Topic[M],
+        callback: Callable[[M], None] | None = None,
         maxlen: int = 10_000,
         newest_only: bool | None = None,
         **fields: str,
-    ) -> Subscriber:
+    ) -> Subscriber[M]:
         sub = Subscriber(
             self.session,
             topic,
@@ -394,10 +395,16 @@ class Bus:
         self._closeables.append(sub)
         return sub
 
+    def heartbeat_due(self, period_s: float = 0.5) -> bool:
+        """Whether :meth:`heartbeat` with this ``period_s`` [s] would publish now; a fast loop
+        builds its heartbeat fields only then."""
+        return time.monotonic() - self._last_beat >= period_s
+
     def heartbeat(
         self, state: str = "running", *, period_s: float = 0.5, force: bool = False, **kwargs
     ) -> bool:
-        """Publish a heartbeat if ``period_s`` [s] passed since the last; call it from the main loop.
+        """Publish a heartbeat if ``period_s`` [s] passed since the last; call it from the main
+        loop.
 
         Keyword arguments are :class:`~common.messages.Heartbeat` fields (rates_hz,
         latencies_ms, info, ...); bus decode errors are merged into ``errors``.
@@ -447,7 +454,8 @@ class Bus:
                 pass
         if stuck:
             print(
-                f"{self.service}: callbacks of {', '.join(stuck)} still running {timeout_s:.1f} s into close",
+                f"{self.service}: callbacks of {', '.join(stuck)} still running {timeout_s:.1f} s"
+                " into close",
                 file=sys.stderr,
                 flush=True,
             )

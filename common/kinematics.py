@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+import numpy.typing as npt
 import pinocchio as pin
 
 from common.assets import g1_mjcf_path
@@ -59,7 +60,8 @@ class G1Kinematics:
             if not model.existFrame(parent_name):
                 available = ", ".join(f.name for f in model.frames)
                 raise FrameError(
-                    f"keypoint {kp.value!r}: frame {parent_name!r} does not exist; available: {available}"
+                    f"keypoint {kp.value!r}: frame {parent_name!r} does not exist; available:"
+                    f" {available}"
                 )
             parent = model.frames[model.getFrameId(parent_name)]
             offset = pin.SE3(np.eye(3), frames.offset(kp))
@@ -137,7 +139,7 @@ class G1Kinematics:
             out.append(self.data.oMf[self.model.getFrameId(name)].translation.copy())
         return np.array(out)
 
-    # ------------------------------------------------------------------ IK inner loop (Pinocchio order)
+    # ---------------------------------------------------------- IK inner loop (Pinocchio order)
     def linearize(
         self,
         q_pin: np.ndarray,
@@ -194,9 +196,9 @@ class G1Kinematics:
     # ------------------------------------------------------------------ configurations
     def configuration(
         self,
-        joints: np.ndarray,
-        root_pos: np.ndarray = (0.0, 0.0, 0.0),
-        root_quat_wxyz: np.ndarray = (1.0, 0.0, 0.0, 0.0),
+        joints: npt.ArrayLike,
+        root_pos: npt.ArrayLike = (0.0, 0.0, 0.0),
+        root_quat_wxyz: npt.ArrayLike = (1.0, 0.0, 0.0, 0.0),
     ) -> np.ndarray:
         """Assemble a 36-D configuration (project convention)."""
         return np.concatenate(

@@ -1,4 +1,5 @@
-"""Controller in lockstep with the real MuJoCo G1: TWIST2 stands and walks, PD baseline, drift correction."""
+"""Controller in lockstep with the real MuJoCo G1: TWIST2 stands and walks, PD baseline, drift
+correction."""
 
 from __future__ import annotations
 
@@ -7,12 +8,13 @@ import pytest
 
 from common.errors import AssetError, ConfigError
 from common.messages import Reference
-from services.controller import ControllerConfig, DriftConfig, TrackerConfig, make_tracker
+from services.capture.synthetic import motion
+from services.controller import ControllerConfig, DriftConfig
 from services.controller.loop import ControllerCore, run_lockstep
-from services.controller.reference import ReferenceWindow
-from services.controller.synthetic import motion
-from services.controller.twist2 import OBS_DIM, Twist2Tracker, mimic_obs
 from services.robot.mujoco_sim import MujocoSimRobot
+from tracking import PassThroughConfig, Twist2Config, make_tracker
+from tracking.reference import ReferenceWindow
+from tracking.twist2 import OBS_DIM, Twist2Tracker, mimic_obs
 
 
 def _ref_fn(mo):
@@ -28,12 +30,13 @@ def test_reference_window_finite_differences():
         w.push(
             Reference(
                 stamp_ns=int(1e9 + t * 1e9),
-                root_pos_m=[v * t, 0, 0.78],
-                root_quat=[np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)],
+                root_pos_m=np.array([v * t, 0, 0.78]),
+                root_quat=np.array([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]),
                 joint_pos=np.zeros(29),
             )
         )
     tgt = w.target()
+    assert tgt is not None
     np.testing.assert_allclose(tgt.root_lin_vel_w, [v, 0, 0], atol=1e-9)
     np.testing.assert_allclose(tgt.root_ang_vel_w, [0, 0, yaw_rate], atol=1e-9)
     m = mimic_obs(tgt)
@@ -50,8 +53,10 @@ def test_twist2_observation_layout():
         s = robot.read_state()
         tgt = ReferenceWindow()
         tgt.push(motion("stand").at(0.0, stamp_ns=1))
-        obs1 = tr.observation(s, tgt.target())
-        obs2 = tr.observation(s, tgt.target())
+        target = tgt.target()
+        assert target is not None
+        obs1 = tr.observation(s, target)
+        obs2 = tr.observation(s, target)
     assert obs1.shape == (OBS_DIM,) == (1432,)
     np.testing.assert_array_equal(obs1[127 : 127 * 10], 0)  # history: zeros at start
     np.testing.assert_array_equal(
@@ -61,10 +66,11 @@ def test_twist2_observation_layout():
 
 
 def test_tracker_registry_errors():
-    with pytest.raises(ConfigError, match="available trackers"):
-        make_tracker("nope")
+    with pytest.raises(ConfigError, match=r"available trackers: mjlab \(MjlabConfig\), pd"):
+        make_tracker(ControllerConfig())
     with pytest.raises(AssetError, match="not found"):
-        make_tracker("twist2", policy_path="/nonexistent.onnx")
+        make_tracker(Twist2Config(policy_path="/nonexistent.onnx"))
+    assert make_tracker(PassThroughConfig()).name == "pd"
 
 
 def test_twist2_walks_2m_lockstep_and_drift_correction_helps():
@@ -74,7 +80,9 @@ def test_twist2_walks_2m_lockstep_and_drift_correction_helps():
         cfg = ControllerConfig(drift=DriftConfig(enabled=drift))
         with MujocoSimRobot(table=False) as robot:
             r = run_lockstep(robot, _ref_fn(mo), mo.duration_s + 0.5, cfg)
-            final_x = robot.read_state().base_pos_m[0]
+            final_pos = robot.read_state().base_pos_m
+            assert final_pos is not None
+            final_x = final_pos[0]
         s = r.summary()
         assert not s["fell"] and s["final_mode"] == "active"
         assert s["mean_joint_error_rad"] < 0.1
@@ -103,7 +111,7 @@ def test_pd_passthrough_baseline_sends_the_reference_and_has_no_balance():
             robot,
             _ref_fn(mo),
             6.0,
-            ControllerConfig(tracker=TrackerConfig(name="pd"), start_blend_s=0.0),
+            ControllerConfig(tracker=PassThroughConfig(), start_blend_s=0.0),
             on_tick=lambda k, cmd, info: sent.append((info.mode.value, cmd)),
         )
     active = [c for m, c in sent if m == "active"]

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import msgpack
 import numpy as np
-from conftest import stop_processes
 
+from benchmarks.harness import stop_processes
 from common.bus import Bus
 from common.messages import Reference, encode
 from common.topics import REFERENCE
@@ -36,8 +36,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def _garbage_payloads() -> list[bytes]:
     good = Reference(
         stamp_ns=time.time_ns(),
-        root_pos_m=[0, 0, 0.78],
-        root_quat=[1, 0, 0, 0],
+        root_pos_m=np.array([0, 0, 0.78]),
+        root_quat=np.array([1, 0, 0, 0]),
         joint_pos=np.zeros(29),
     )
     body = msgpack.unpackb(encode(good))
@@ -45,7 +45,9 @@ def _garbage_payloads() -> list[bytes]:
     nan["joint_pos"] = {"dtype": "<f8", "shape": [29], "data": np.full(29, np.nan).tobytes()}
     short = dict(body)
     short["joint_pos"] = {"dtype": "<f8", "shape": [12], "data": np.zeros(12).tobytes()}
-    return [msgpack.packb(nan), msgpack.packb(short), b"\x00not msgpack"]
+    packed = [msgpack.packb(nan), msgpack.packb(short)]
+    assert None not in packed
+    return [*packed, b"\x00not msgpack"]
 
 
 def test_bus_in_the_loop_sigstop_and_garbage(bus_config, tmp_path):
@@ -54,7 +56,7 @@ def test_bus_in_the_loop_sigstop_and_garbage(bus_config, tmp_path):
     ccfg = ControllerConfig(
         bus=bus_config, log_path=str(log), safety=SafetyConfig(ramp_s=0.5, hold_timeout_s=0.5)
     )
-    rcfg = RobotServiceConfig(bus=bus_config, sim=SimConfig(mode="realtime", table=False))
+    rcfg = RobotServiceConfig(bus=bus_config, robot=SimConfig(mode="realtime", table=False))
     out: dict = {}
     threads = [
         threading.Thread(
@@ -75,7 +77,7 @@ def test_bus_in_the_loop_sigstop_and_garbage(bus_config, tmp_path):
         [
             sys.executable,
             "-m",
-            "services.controller.human_motions",
+            "services.capture.human_motions",
             "--motion",
             "stand",
             "--connect",
@@ -116,10 +118,10 @@ def test_bus_in_the_loop_sigstop_and_garbage(bus_config, tmp_path):
     rejected = summary["rejected_references"]
     assert rejected.get("NonFiniteError") == 1 and rejected.get("ShapeError") == 1
     assert rejected.get("DecodeError") == 1
-    # The garbage never reached the tracker: no non-finite fault, no fall, until the retarget stopped.
-    # (After its SIGCONT at teardown the retarget may still publish a few references from its
-    # backlog before it exits: the last fresh reference that counts is the one before the SIGSTOP,
-    # or in flight at it.)
+    # The garbage never reached the tracker: no non-finite fault, no fall, until the retarget
+    # stopped. (After its SIGCONT at teardown the retarget may still publish a few references from
+    # its backlog before it exits: the last fresh reference that counts is the one before the
+    # SIGSTOP, or in flight at it.)
     k_last_ref = max(
         i for i, t in enumerate(ticks) if t["ref_age_ticks"] == 0 and t["t"] < t_stop + 0.2
     )

@@ -13,16 +13,17 @@ import numpy as np
 import pytest
 
 from common.errors import ConfigError
+from services.capture.human_motions import HumanMotion
 from services.controller import ControllerConfig, DriftConfig
-from services.controller.human_motions import HumanMotion, SkrTrack
 from services.controller.loop import DriftCorrector, correct_drift, run_lockstep
-from services.controller.reference import ReferenceTarget, yaw_from_quat
+from services.retarget.offline import SkrTrack
 from services.robot.mujoco_sim import MujocoSimRobot
+from tracking.reference import ReferenceTarget, yaw_from_quat
 
 
 @pytest.fixture(scope="module")
 def tour() -> SkrTrack:
-    return SkrTrack("tour")
+    return SkrTrack(HumanMotion("tour").frames())
 
 
 def test_human_motions_through_skr(tour):
@@ -39,6 +40,7 @@ def test_human_motions_through_skr(tour):
 def _run(track: SkrTrack, drift: bool, heights: list, xs: list) -> dict:
     def on_tick(k, cmd, info):
         s = robot.read_state()
+        assert s.base_pos_m is not None
         heights.append(s.base_pos_m[2])
         xs.append(s.base_pos_m[0])
 
@@ -71,7 +73,7 @@ def test_skr_tour_tracked_without_falling_and_correction_bounded(tour):
 
 
 def test_walk_drift_corrected():
-    walk = SkrTrack("walk")
+    walk = SkrTrack(HumanMotion("walk").frames())
     res = {drift: _run(walk, drift, [], []) for drift in (False, True)}
     assert not res[True]["fell"] and not res[False]["fell"]
     assert res[True]["final_root_error_m"] < 0.6 * res[False]["final_root_error_m"]
@@ -98,11 +100,11 @@ def test_drift_correction_is_gated_by_reference_motion_and_bounded():
         q=np.zeros(29),
         dq=np.zeros(29),
         tau=np.zeros(29),
-        imu_quat=[1, 0, 0, 0],
+        imu_quat=np.array([1, 0, 0, 0]),
         imu_gyro=np.zeros(3),
         imu_acc=np.zeros(3),
-        base_pos_m=[0.0, 0.0, 0.75],
-        base_quat=[np.cos(0.25), 0, 0, np.sin(0.25)],
+        base_pos_m=np.array([0.0, 0.0, 0.75]),
+        base_quat=np.array([np.cos(0.25), 0, 0, np.sin(0.25)]),
         base_lin_vel=np.zeros(3),
     )
     corr = DriftCorrector(cfg, 0.02)

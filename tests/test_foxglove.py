@@ -1,11 +1,10 @@
-"""Foxglove export: a real recording in, every exported message valid against the published schemas."""
+"""Foxglove export: a real recording in, each exported message valid against the schemas."""
 
 from __future__ import annotations
 
 import base64
 import json
 import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -17,7 +16,8 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from common.bus import Bus, BusConfig, open_session
+from benchmarks.harness import router
+from common.bus import Bus, BusConfig
 from common.errors import ConfigError
 from common.g1 import K7
 from common.messages import CameraFrame, GripperState, KeypointFrame, Reference, now_ns
@@ -74,17 +74,16 @@ def published_schemas() -> dict[str, dict]:
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory) -> Path:
-    """A recording from the real recorder: K7 keypoints (one frame with a lost TCP), references, gripper, images.
+    """A recording from the real recorder: K7 keypoints (one frame with a lost TCP), references,
+    gripper, images.
 
     Module-scoped (the tests only read it), so it opens its own loopback router.
     """
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(BusConfig(mode="router", listen=(endpoint,), connect=()))
-    cfg = BusConfig(robot_id="test", connect=(endpoint,))
-    out = tmp_path_factory.mktemp("rec")
-    demo = Demonstrator(7)
-    img = cv2.imencode(".jpg", np.full((224, 224, 3), 128, np.uint8))[1].tobytes()
-    try:
+    with router() as endpoint:
+        cfg = BusConfig(robot_id="test", connect=(endpoint,))
+        out = tmp_path_factory.mktemp("rec")
+        demo = Demonstrator(7)
+        img = cv2.imencode(".jpg", np.full((224, 224, 3), 128, np.uint8))[1].tobytes()
         with (
             RecorderThread(
                 RecorderConfig(bus=cfg, out_dir=str(out), autostart=True, layout="K7")
@@ -104,33 +103,28 @@ def recording(tmp_path_factory) -> Path:
                 ref.put(
                     Reference(
                         stamp_ns=t,
-                        root_pos_m=[0.1, 0, 0.79],
-                        root_quat=[1, 0, 0, 0],
+                        root_pos_m=np.array([0.1, 0, 0.79]),
+                        root_quat=np.array([1, 0, 0, 0]),
                         joint_pos=joints,
                         residual_m=np.zeros(7),
                     )
                 )
-                grip.put(GripperState(stamp_ns=t, width_m=pose.grip_m, valid=[True, i != 5]))
+                grip.put(
+                    GripperState(stamp_ns=t, width_m=pose.grip_m, valid=np.array([True, i != 5]))
+                )
                 if i % 3 == 0:
                     cam.put(CameraFrame(stamp_ns=t, side="left", data=img))
                 time.sleep(1 / 90)
             deadline = time.monotonic() + 5
             while rt.recorder.written < 100 and time.monotonic() < deadline:
                 time.sleep(0.01)
-    finally:
-        router.close()
     (path,) = rt.files
     return path
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def read_export(path: Path) -> list[tuple[str, str, bytes, dict]]:
-    """(topic, schema name, schema data, message) of every message, read with the mcap package's reader."""
+    """(topic, schema name, schema data, message) of every message, read with the mcap package's
+    reader."""
     with open(path, "rb") as fh:
         reader = make_reader(fh)
         return [
@@ -162,7 +156,7 @@ def test_export_validates_against_the_published_schemas(recording, published_sch
     for v in validators.values():
         v.check_schema(v.schema)
     seen = set()
-    for topic, schema_name, schema_data, doc in rows:
+    for _topic, schema_name, schema_data, doc in rows:
         if schema_name in validators:
             assert (
                 json.loads(schema_data) == published_schemas[schema_name]
@@ -196,7 +190,7 @@ def test_robot_links_follow_the_reference_kinematics(recording, tmp_path):
     q = kin.configuration(joints, (0.1, 0.0, 0.79))
     want = kin.keypoint_poses(q, K7)
     got = {tf["child_frame_id"]: tf for tf in robot[1]["transforms"]}
-    for k, pose in zip(K7, want):
+    for k, pose in zip(K7, want, strict=True):
         tr = got[f"g1/kp/{k.value}"]["translation"]
         np.testing.assert_allclose([tr["x"], tr["y"], tr["z"]], pose[:3, 3], atol=1e-9)
     pelvis = got["g1/pelvis"]

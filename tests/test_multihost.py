@@ -21,10 +21,10 @@ from pathlib import Path
 
 import pytest
 
+from benchmarks.harness import stop_processes
 from bifrost_cli.cli import fetch_json, fetch_status, format_status
 from bifrost_cli.profiles import Profile
 from bifrost_cli.supervisor import down, up
-from tests.conftest import stop_processes
 
 ROOT = Path(__file__).resolve().parents[1]
 NEEDED = ("capture", "retarget", "robot", "controller")
@@ -149,8 +149,7 @@ def test_cut_and_restore_link(hosts, tmp_path):
                 endpoint,
                 "--bus.config-file",
                 "deploy/zenoh/multi_host_client.json5",
-                "--sources",
-                "sim",
+                "source:sim",
             ],
             cwd=ROOT,
             stdout=log,
@@ -214,12 +213,14 @@ def test_cut_and_restore_link(hosts, tmp_path):
         # Whether the controller ramps back to active is its safety policy's call (a fall or
         # a hold longer than its timeout latches damping); the bus and every process recover.
         print(
-            f"\ncut → controller {controller['state']}, stale inputs named after {t_held - t_cut:.2f} s "
-            f"(controller {controller['stale_inputs']}, retarget {body_cut['services']['retarget']['stale_inputs']}); "
-            f"restore → inputs fresh again after {t_back - t_restore:.2f} s, no restarts, "
-            f"controller now {body['services']['controller']['state']}"
+            f"\ncut → controller {controller['state']}, stale inputs named after"
+            f" {t_held - t_cut:.2f} s (controller {controller['stale_inputs']}, retarget"
+            f" {body_cut['services']['retarget']['stale_inputs']}); restore → inputs fresh again"
+            f" after {t_back - t_restore:.2f} s, no restarts, controller now"
+            f" {body['services']['controller']['state']}"
         )
     finally:
-        stop_processes([capture])
+        if capture is not None:
+            stop_processes([capture])
         log.close()
         down(run.path)

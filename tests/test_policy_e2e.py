@@ -227,7 +227,8 @@ def test_policy_drives_sim_through_skr_and_controller_then_refuses_stale(bus_con
     try:
         # 1. The cameras render the simulated robot and the policy publishes chunks.
         assert obs.wait(lambda: len(obs.chunks) >= 3 or chain.dead(), START_S), (
-            f"no chunks: policy {getattr(obs.last_beat('policy'), 'last_error', None)!r}\n{chain.logs()}"
+            "no chunks: policy"
+            f" {getattr(obs.last_beat('policy'), 'last_error', None)!r}\n{chain.logs()}"
         )
         assert not chain.dead(), chain.logs()
         assert obs.frames, "no camera frames"
@@ -255,8 +256,10 @@ def test_policy_drives_sim_through_skr_and_controller_then_refuses_stale(bus_con
             )
 
         assert obs.wait(controller_engaged, 30.0), (
-            f"controller: {[(b.state, b.info.get('references')) for b in obs.beats.get('controller', [])][-5:]}\n"
-            f"retarget: {getattr(obs.last_beat('retarget'), 'last_error', None)!r}\n{chain.logs()}"
+            "controller:"
+            f" {[(b.state, b.info.get('references')) for b in obs.beats.get('controller', [])][-5:]}"  # noqa: E501
+            "\nretarget:"
+            f" {getattr(obs.last_beat('retarget'), 'last_error', None)!r}\n{chain.logs()}"
         )
         with obs.lock:
             matched, total = step_stamp_match(obs)
@@ -298,12 +301,12 @@ def test_policy_drives_sim_through_skr_and_controller_then_refuses_stale(bus_con
 
 def test_wrist_cameras_render_the_robot_pose():
     """The render-only scene: 224×224 RGB per wrist, images follow the joints and the base."""
+    from common.g1 import DEFAULT_JOINT_POS
     from services.robot.cameras import SceneConfig, WristCameraScene
-    from services.robot.mujoco_sim import DEFAULT_POSE
 
     scene = WristCameraScene(SceneConfig(table_pos_m=(0.55, 0.0, 0.72)))
     try:
-        q = np.array(DEFAULT_POSE)
+        q = np.array(DEFAULT_JOINT_POS)
         base, quat = np.array([0.0, 0.0, 0.79]), np.array([1.0, 0.0, 0.0, 0.0])
         scene.set_state(q, base, quat)
         left, right = scene.render("left"), scene.render("right")

@@ -1,4 +1,4 @@
-"""Clean shutdown (issue 10 item 7): quiesced callbacks, signals, a bounded exit, every service.
+"""Clean shutdown: quiesced callbacks, signals, a bounded exit, every service.
 
 The exit-time budget (2 s) is checked by ``benchmarks/shutdown_stress.py``; here every
 service is started twice with its inputs flowing (once SIGSTOPped and SIGCONTed just
@@ -21,6 +21,7 @@ import pytest
 
 from benchmarks.shutdown_stress import SERVICES, stress
 from common.bus import Bus
+from common.lifecycle import EXIT_DEADLINE_CODE
 from common.messages import KeypointFrame, now_ns
 from common.topics import KEYPOINTS
 
@@ -77,7 +78,9 @@ def run_script(body: str, timeout_s: float = 60.0) -> subprocess.Popen:
     )
 
 
-def test_first_signal_sets_stop_and_the_second_kills():
+@pytest.mark.parametrize("second_signal", [True, False])
+def test_first_signal_sets_stop_the_second_kills_and_the_deadline_ends_it(second_signal):
+    """A service stuck on its way out dies at the second signal, or at its exit deadline."""
     proc = run_script("""
         stop = stop_on_signals()
         print("ready", flush=True)
@@ -87,11 +90,42 @@ def test_first_signal_sets_stop_and_the_second_kills():
             time.sleep(0.1)
     """)
     try:
+        assert proc.stdout is not None
         assert proc.stdout.readline() == "ready\n"
         proc.send_signal(signal.SIGTERM)
         assert proc.stdout.readline() == "stop\n"
+        if second_signal:
+            proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(30)
+        err = proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    if second_signal:
+        assert rc == -signal.SIGTERM, err
+    else:
+        assert rc == EXIT_DEADLINE_CODE, err
+        assert "after SIGTERM; where each thread is" in err and 'File "<string>"' in err, (
+            err
+        )  # the stuck main thread
+
+
+def test_a_signal_delivered_to_another_thread_still_sets_stop():
+    """The main thread cannot take SIGTERM (the kernel picked a Zenoh thread): stop is set."""
+    proc = run_script("""
+        import signal
+        stop = stop_on_signals()
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
+        print("ready", flush=True)
+        stop.wait()  # unbounded: Python's handler can never run in this thread
+        print("stop", flush=True)
+    """)
+    try:
+        assert proc.stdout.readline() == "ready\n"
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(30) == -signal.SIGTERM
+        assert proc.wait(30) == 0, proc.stderr.read()
+        assert proc.stdout.read() == "stop\n"
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -104,7 +138,8 @@ def test_first_signal_sets_stop_and_the_second_kills():
 def test_bounded_exit_ends_the_process_despite_a_stuck_thread(raise_, code):
     proc = run_script(f"""
         with bounded_exit(join_timeout_s=0.2):
-            threading.Thread(target=threading.Event().wait, name="stuck").start()  # never ends, not a daemon
+            # never ends, not a daemon
+            threading.Thread(target=threading.Event().wait, name="stuck").start()
             print("body ran", flush=True)
             {raise_}
     """)
@@ -122,7 +157,7 @@ def test_bounded_exit_ends_the_process_despite_a_stuck_thread(raise_, code):
 
 @pytest.mark.parametrize("service", SERVICES)
 def test_service_exits_cleanly_on_sigterm_with_inputs_flowing(service, tmp_path):
-    """Two cycles: SIGSTOP/SIGCONT then SIGTERM, and SIGTERM alone; exit 0 within 10 s, by itself."""
+    """Two cycles: SIGSTOP/SIGCONT then SIGTERM, and SIGTERM alone; exit 0 within 10 s by itself."""
     results = stress([service], cycles=2, workdir=tmp_path, log=lambda _: None)
     summary = results[service].summary(budget_s=float("inf"))
     logs = "\n".join(

@@ -19,12 +19,12 @@ from onnx import TensorProto, helper
 from common.errors import ConfigError
 from common.geometry import mat_from_quat
 from common.messages import JointCommand, RobotState
+from services.capture.synthetic import motion
 from services.controller import ControllerConfig
 from services.controller.loop import ControllerCore
-from services.controller.synthetic import motion
-from services.controller.twist2 import OBS_DIM
 from services.robot.mujoco_sim import MujocoSimRobot, SimConfig
 from services.robot.standby import STANDBY_SOURCE, Standby, StandbyConfig
+from tracking.twist2 import OBS_DIM
 
 DT_S = 0.02
 HOLD_TIMEOUT_S = 0.1  # the bridge watchdog's: no accepted command for this long → standby
@@ -67,7 +67,8 @@ def run_handover(
     core: ControllerCore | None = None,
     warm: bool = True,
 ) -> Handover:
-    """Controller drives motion ``name`` until ``stop_at_s``, then the standby for ``standby_s`` [s].
+    """Controller drives motion ``name`` until ``stop_at_s``, then the standby for ``standby_s``
+    [s].
 
     The bridge side as the standby sees it: ``observe`` each tick while commands arrive,
     ``engage`` once none arrived for ``HOLD_TIMEOUT_S``, then ``step`` each tick.
@@ -97,6 +98,7 @@ def run_handover(
                 standby.observe(seen, last)
                 observe_s.append(standby.step_s)
         elif (k - k_last) * DT_S >= HOLD_TIMEOUT_S - 1e-9:
+            assert last is not None  # the controller commanded before k_stop
             if not standby.engaged:
                 standby.engage(seen, last.q_des)
             cmd = standby.step(seen)
@@ -109,10 +111,12 @@ def run_handover(
         robot.advance(DT_S)
         if k >= k_stop:
             after = robot.read_state()
+            assert after.base_pos_m is not None
             height.append(float(after.base_pos_m[2]))
             tilt.append(_tilt(after))
         if len(cmds) == n_standby:
             break
+    assert last is not None
     return Handover(
         last,
         cmds,
@@ -194,17 +198,20 @@ def test_a_restarted_controller_ramps_in_from_the_standby_pose(standby):
                 assert cmd is not None
             else:
                 standby.observe(state, cmd)
+            assert cmd is not None
             robot.send_command(cmd)
             robot.advance(DT_S)
             modes.append(info.mode.value)
-            heights.append(float(robot.read_state().base_pos_m[2]))
+            base = robot.read_state().base_pos_m
+            assert base is not None
+            heights.append(float(base[2]))
     assert first is not None and first[0].mode == "ramp"
     assert np.abs(first[0].q_des - first[1]).max() < 0.05  # the ramp starts at the measured pose
     assert modes[-1] == "active" and min(heights) > 0.6
 
 
 def _broken_policy(path, kind: str) -> str:
-    """A TWIST2-shaped ONNX file (1432 inputs) whose output is NaN, or has 5 values instead of 29."""
+    """A TWIST2-shaped ONNX file (1432 inputs) whose output is NaN or has 5 values, not 29."""
     obs = helper.make_tensor_value_info("obs", TensorProto.FLOAT, [1, OBS_DIM])
     n = 29 if kind == "nan" else 5
     out = helper.make_tensor_value_info("action", TensorProto.FLOAT, [1, n])

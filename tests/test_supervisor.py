@@ -14,10 +14,10 @@ from pathlib import Path
 import pytest
 import tyro
 
+from benchmarks.harness import free_port
 from bifrost_cli.cli import fetch_status
 from bifrost_cli.profiles import PROFILES, PROGRAMS, Profile, program_argv, render_supervisor
 from bifrost_cli.supervisor import RunDir, down, up
-from tests.conftest import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -42,6 +42,7 @@ SAMPLE = {
 def test_program_args_map_onto_config_dataclass(name):
     """Every rendered command line parses with tyro against the service's config dataclass."""
     program = PROGRAMS[name]
+    assert program.config is not None
     module, cls_name = program.config.split(":")
     if (
         importlib.util.find_spec(module.rsplit(".", 1)[0]) is None
@@ -61,12 +62,14 @@ def test_program_args_map_onto_config_dataclass(name):
             "program name must be the service name"
         )
     spec = importlib.util.find_spec(program.module)
+    assert spec is not None
     if (
         spec.submodule_search_locations is not None
         and importlib.util.find_spec(program.module + ".__main__") is None
     ):
         pytest.skip(
-            f"{program.module}.__main__ does not exist yet (`python -m {program.module}` cannot run)"
+            f"{program.module}.__main__ does not exist yet (`python -m {program.module}` cannot"
+            " run)"
         )
 
 
@@ -102,7 +105,7 @@ def test_cli_help():
 
 
 def test_up_status_restart_down(tmp_path):
-    """Router + status under supervisord: status sees the router via supervisor; kill -9 restarts."""
+    """Router + status under supervisord: status sees the router through supervisor; restarts."""
     profile = Profile("ops-test", "router and status only", ("router", "status"))
     bus_port, http_port = free_port(), free_port()
     run = up(
@@ -179,3 +182,22 @@ def test_up_status_restart_down(tmp_path):
     finally:
         assert down(run.path)
     assert RunDir.at(run.path).pid() is None
+
+
+def test_profile_sets_the_robot_backend_and_unitree_network_interface():
+    from services.robot.mujoco_sim import SimConfig
+    from services.robot.service import RobotServiceConfig
+    from services.robot.unitree import UnitreeConfig
+
+    robot = PROFILES["robot"]
+    for given, want in ((None, None), ("enp3s0", "enp3s0")):
+        values = robot.resolved({**SAMPLE, "NETWORK_INTERFACE": given})
+        cfg = tyro.cli(RobotServiceConfig, args=program_argv(robot, "robot", values))
+        assert isinstance(cfg.robot, UnitreeConfig) and cfg.robot.network_interface == want
+    sim = PROFILES["sim"]
+    cfg = tyro.cli(RobotServiceConfig, args=program_argv(sim, "robot", sim.resolved(SAMPLE)))
+    assert isinstance(cfg.robot, SimConfig)
+    # The rendered supervisord line takes the interface from bifrost up's environment.
+    assert "robot:unitree --robot.network-interface %(ENV_BIFROST_NETWORK_INTERFACE)s" in (
+        render_supervisor(robot)
+    )

@@ -17,6 +17,7 @@ import numpy as np
 
 from common.errors import ConfigError
 from common.messages import CameraFrame
+from common.realtime import Ticker
 from common.topics import WRIST_CAMERA
 from services.capture.source import DeviceError, Emission, Source, register_source
 
@@ -91,18 +92,19 @@ class _Camera:
     def _loop(self) -> None:
         import cv2
 
-        fps = self.cfg.file_fps or (self._cap.get(cv2.CAP_PROP_FPS) or 30.0)
-        period = 1.0 / fps if self._is_file else 0.0
-        deadline = time.monotonic()
+        cap = self._cap
+        assert cap is not None  # open() sets it before it starts this thread
+        fps = self.cfg.file_fps or (cap.get(cv2.CAP_PROP_FPS) or 30.0)
+        ticker = Ticker(1.0 / fps, spin_s=0.0) if self._is_file else None  # a file plays at fps
         params = [int(cv2.IMWRITE_JPEG_QUALITY), int(self.cfg.jpeg_quality)]
         while not self._stop.is_set():
-            ok = self._cap.grab()
+            ok = cap.grab()
             grabbed = time.time_ns()
             if not ok and self._is_file:
-                self._cap.set(cv2.CAP_PROP_POS_FRAMES, 0)  # loop the file
+                cap.set(cv2.CAP_PROP_POS_FRAMES, 0)  # loop the file
                 continue
-            ok, frame = self._cap.retrieve() if ok else (False, None)
-            if not ok:
+            ok, frame = cap.retrieve() if ok else (False, None)
+            if not ok or frame is None:
                 self.error = f"{self.side} camera {self.spec!r} delivered no frame"
                 self._stop.wait(0.1)
                 continue
@@ -120,12 +122,11 @@ class _Camera:
                     )
                 )
                 self.frames += 1
-            if period:
-                deadline += period
-                self._stop.wait(max(0.0, deadline - time.monotonic()))
+            if ticker is not None:
+                ticker.wait(self._stop)
 
 
-@register_source("camera")
+@register_source("camera", CameraConfig)
 class CameraSource(Source):
     """The two wrist cameras."""
 
@@ -137,7 +138,7 @@ class CameraSource(Source):
         self._frames: collections.deque[CameraFrame] = collections.deque(maxlen=64)
         self.cameras = [
             _Camera(side, spec, self.cfg, self._frames)
-            for side, spec in zip(SIDES, (self.cfg.left, self.cfg.right))
+            for side, spec in zip(SIDES, (self.cfg.left, self.cfg.right), strict=True)
             if spec
         ]
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import math
+from typing import Generic, TypeVar
 
 import torch
 from torch import nn
@@ -36,7 +37,8 @@ Q_LOW_DIM = 15
 
 
 def cosine_alphas_cumprod(steps: int, max_beta: float = 0.999) -> torch.Tensor:
-    """Cumulative alphas of the squared-cosine schedule (Nichol & Dhariwal; diffusers' squaredcos_cap_v2)."""
+    """Cumulative alphas of the squared-cosine schedule (Nichol & Dhariwal; diffusers'
+    squaredcos_cap_v2)."""
 
     def f(t: float) -> float:
         return math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
@@ -62,6 +64,15 @@ class DiffusionPolicy(nn.Module):
         action_norm: Action normalizer (translations and widths scaled, rotations not).
         q_low_norm: Normalizer of the 15-D q_low.
     """
+
+    # Buffers (register_buffer in __init__), declared for type checkers.
+    action_scale: torch.Tensor
+    action_offset: torch.Tensor
+    q_low_scale: torch.Tensor
+    q_low_offset: torch.Tensor
+    image_mean: torch.Tensor
+    image_std: torch.Tensor
+    alphas_cumprod: torch.Tensor
 
     def __init__(
         self,
@@ -178,15 +189,18 @@ class DiffusionPolicy(nn.Module):
         return (x - self.action_offset) / self.action_scale
 
 
-class EMA:
+ModelT = TypeVar("ModelT", bound=nn.Module)
+
+
+class EMA(Generic[ModelT]):
     """Exponential moving average of a model's weights (Diffusion Policy's EMAModel).
 
     decay = 1 - (1 + step) ** -power, clipped to [0, max_value]: a short memory early in
     training, 0.9999 late.
     """
 
-    def __init__(self, model: nn.Module, power: float = 0.75, max_value: float = 0.9999):
-        self.model = copy.deepcopy(model).eval().requires_grad_(False)
+    def __init__(self, model: ModelT, power: float = 0.75, max_value: float = 0.9999):
+        self.model: ModelT = copy.deepcopy(model).eval().requires_grad_(False)
         self.power, self.max_value = power, max_value
         self.step = 0
 
@@ -196,12 +210,12 @@ class EMA:
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
         d = self.decay()
-        for e, p in zip(self.model.parameters(), model.parameters()):
+        for e, p in zip(self.model.parameters(), model.parameters(), strict=True):
             if p.requires_grad:
                 e.mul_(d).add_(p.detach(), alpha=1.0 - d)
             else:
                 e.copy_(p.detach())
-        for e, b in zip(self.model.buffers(), model.buffers()):
+        for e, b in zip(self.model.buffers(), model.buffers(), strict=True):
             e.copy_(b)
         self.step += 1
 

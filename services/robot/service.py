@@ -3,8 +3,8 @@
 The simulated G1 runs in realtime mode (its own physics thread paced to the wall clock);
 this loop publishes its state at ``state_rate_hz`` with absolute deadlines, applies
 every command the moment it arrives (Zenoh callback), and publishes a heartbeat with the
-sim's real-time factor and counters. The real G1 (``backend="unitree"``) plugs in the
-same way.
+sim's real-time factor and counters. The backend is a subcommand with its own settings:
+``robot:mujoco`` (the default) or ``robot:unitree`` (the real G1 over DDS).
 
 Every command passes the :class:`~services.robot.guard.CommandGuard` before the
 backend's ``send_command`` (one place, every backend). The bridge also acts on its own:
@@ -34,16 +34,18 @@ from __future__ import annotations
 import collections
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
+from typing import Annotated
 
 import numpy as np
+import tyro
 
 from common.bus import Bus, BusConfig, RateMeter
 from common.errors import ConfigError, StaleError
 from common.g1 import NUM_JOINTS
 from common.lifecycle import stop_on_signals
 from common.messages import JointCommand, RobotState, SafetyCommand, now_ns
-from common.realtime import set_rt_priority
+from common.realtime import Ticker, set_rt_priority
 from common.topics import JOINT_COMMAND, ROBOT_STATE, SAFETY
 from services.robot.base import Robot, make_robot
 from services.robot.guard import CommandGuard, GuardConfig
@@ -51,17 +53,24 @@ from services.robot.mujoco_sim import SimConfig
 from services.robot.standby import Standby, StandbyConfig
 from services.robot.unitree import UnitreeConfig
 
-__all__ = ["RobotServiceConfig", "run"]
+__all__ = ["RobotBackendConfig", "RobotServiceConfig", "run"]
+
+#: The robot backend: a subcommand per backend (``robot:mujoco``, ``robot:unitree``), each
+#: with its own settings.
+RobotBackendConfig = (
+    Annotated[SimConfig, tyro.conf.subcommand("mujoco")]
+    | Annotated[UnitreeConfig, tyro.conf.subcommand("unitree")]
+)
 
 
+@tyro.conf.configure(tyro.conf.CascadeSubcommandArgs)
 @dataclass(frozen=True)
 class RobotServiceConfig:
     """The robot bridge.
 
     Attributes:
-        backend: Registered robot backend (``mujoco``, ``unitree``).
-        sim: Simulator settings (``mujoco`` only; the mode is forced to realtime).
-        unitree: DDS settings (``unitree`` only).
+        robot: The backend and its settings: the simulated G1 (``robot:mujoco``, in
+            realtime mode) or the real one over DDS (``robot:unitree``).
         guard: The command guard's limits, the damping command and the command timeout.
         standby: The standby standing policy that holds the robot when commands stop.
         state_rate_hz: RobotState publish rate [Hz]; also the period the e-stop and the
@@ -76,9 +85,7 @@ class RobotServiceConfig:
             warning is printed and the bridge runs at normal priority.
     """
 
-    backend: str = "mujoco"
-    sim: SimConfig = field(default_factory=lambda: SimConfig(mode="realtime"))
-    unitree: UnitreeConfig = field(default_factory=UnitreeConfig)
+    robot: RobotBackendConfig = field(default_factory=lambda: SimConfig(mode="realtime"))
     guard: GuardConfig = field(default_factory=GuardConfig)
     standby: StandbyConfig = field(default_factory=StandbyConfig)
     state_rate_hz: float = 200.0
@@ -86,6 +93,15 @@ class RobotServiceConfig:
     duration_s: float | None = None
     service: str = "robot"
     rt_priority: int = 0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.robot, SimConfig) and self.robot.mode != "realtime":
+            raise ConfigError(
+                f"the bridge runs the simulator in realtime mode, got mode {self.robot.mode!r} "
+                "(lockstep is for in-process evaluation)"
+            )
+        if self.state_rate_hz <= 0:
+            raise ConfigError(f"state_rate_hz must be > 0, got {self.state_rate_hz}")
 
 
 def _p99(values) -> float:
@@ -248,14 +264,9 @@ class _Bridge:
 
 def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
     """Run the bridge until ``stop`` is set, ``duration_s`` passes or a signal arrives."""
-    if cfg.state_rate_hz <= 0:
-        raise ConfigError(f"state_rate_hz must be > 0, got {cfg.state_rate_hz}")
     stop = stop_on_signals(stop)
     set_rt_priority(cfg.rt_priority, "robot")  # before any thread starts: they inherit it
-    backend_cfg = {"mujoco": replace(cfg.sim, mode="realtime"), "unitree": cfg.unitree}.get(
-        cfg.backend
-    )
-    robot = make_robot(cfg.backend, **({"config": backend_cfg} if backend_cfg is not None else {}))
+    robot = make_robot(cfg.robot)
     standby = Standby(cfg.standby)  # before the robot connects: a missing checkpoint fails here
     states = 0
 
@@ -264,10 +275,8 @@ def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
         bus.subscriber(SAFETY, callback=bridge.on_safety)
         bus.subscriber(JOINT_COMMAND, callback=bridge.on_command)
         pub = bus.publisher(ROBOT_STATE)
-        dt = 1.0 / cfg.state_rate_hz
         t_end = None if cfg.duration_s is None else time.perf_counter() + cfg.duration_s
-        next_t = time.perf_counter()
-        lat_p99 = 0.0
+        ticker = Ticker(1.0 / cfg.state_rate_hz, max_lag_s=0.5, spin_s=0.0)
         while not stop.is_set() and (t_end is None or time.perf_counter() < t_end):
             try:
                 state = robot.read_state()
@@ -276,30 +285,21 @@ def run(cfg: RobotServiceConfig, stop: threading.Event | None = None) -> dict:
                 states += 1
             except StaleError as err:  # a Unitree LowState gap: nothing to publish, nothing sent
                 bus.errors.add(err, "robot state")
-            fields = bridge.heartbeat_fields()
-            if hasattr(robot, "real_time_factor"):
-                fields["info"]["sim_rtf"] = robot.real_time_factor()
-                fields["info"]["sim_time_s"] = robot.sim_time_s
-            if states % 100 == 1:
-                lat_p99 = _p99(bridge.latency_ms)
-            bus.heartbeat(
-                "running",
-                rates_hz={"state": pub.rate.rate_hz(), "command": bridge.rate.rate_hz()},
-                latencies_ms={"command_p99": lat_p99},
-                **fields,
-            )
-            next_t += dt
-            delay = next_t - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-            elif delay < -0.5:
-                next_t = time.perf_counter()
+            if bus.heartbeat_due():  # the fields take the bridge's lock: not at every state
+                fields = bridge.heartbeat_fields()
+                fields["info"].update(robot.info())
+                bus.heartbeat(
+                    "running",
+                    rates_hz={"state": pub.rate.rate_hz(), "command": bridge.rate.rate_hz()},
+                    latencies_ms={"command_p99": _p99(bridge.latency_ms)},
+                    **fields,
+                )
+            ticker.wait(stop)
         fields = bridge.heartbeat_fields()
         result = {"states": states, **fields["info"], **fields["errors"]}
         if bridge.latency_ms:
             result["command_latency_p50_ms"] = float(np.percentile(list(bridge.latency_ms), 50))
             result["command_latency_p99_ms"] = _p99(bridge.latency_ms)
-        if hasattr(robot, "real_time_factor"):
-            result["sim_rtf"] = robot.real_time_factor()
+        result.update(robot.info())
         bus.heartbeat("stopped", force=True, errors=fields["errors"], info=result)
     return result

@@ -19,9 +19,8 @@ same tracker checkpoint as the controller (TWIST2), run in the bridge process at
   already falling (tilt above ``fall_tilt_rad``, or base height below ``fall_height_m``
   where the backend reports a base pose). The bridge then damps.
 
-This module imports the controller's tracker code (``services.controller``) on purpose:
-the standby must run the very checkpoint and observation the controller runs. That
-shared tracker code is to move to a shared package later.
+The tracker code is the controller's own (the shared :mod:`tracking` package): the
+standby runs the very checkpoint and observation the controller runs.
 """
 
 from __future__ import annotations
@@ -35,9 +34,9 @@ from common.errors import ConfigError
 from common.g1 import NUM_JOINTS, POS_LOWER, POS_UPPER
 from common.geometry import mat_from_quat
 from common.messages import JointCommand, RobotState, now_ns
-from services.controller.reference import ReferenceTarget, yaw_from_quat
-from services.controller.tracker import Tracker, make_tracker
-from services.controller.twist2 import DEFAULT_TWIST2_POLICY
+from tracking.reference import ReferenceTarget, yaw_from_quat
+from tracking.tracker import Tracker
+from tracking.twist2 import DEFAULT_TWIST2_POLICY, Twist2Config, Twist2Tracker
 
 __all__ = ["STANDBY_SOURCE", "Standby", "StandbyConfig"]
 
@@ -85,7 +84,8 @@ class StandbyConfig:
             or min(self.max_step_rad, self.max_step_s, self.stand_height_m) <= 0
         ):
             raise ConfigError(
-                "handover_s and settle_s must be >= 0; max_step_rad, max_step_s and stand_height_m > 0"
+                "handover_s and settle_s must be >= 0; max_step_rad, max_step_s and"
+                " stand_height_m > 0"
             )
         if self.slow_ticks < 1 or not 0 < self.fall_tilt_rad < np.pi or self.fall_height_m < 0:
             raise ConfigError(
@@ -117,7 +117,7 @@ class Standby:
         self.cfg = cfg
         self.dt_s = dt_s
         self.tracker: Tracker | None = (
-            make_tracker("twist2", policy_path=cfg.policy_path, threads=cfg.threads)
+            Twist2Tracker(Twist2Config(policy_path=cfg.policy_path, threads=cfg.threads))
             if cfg.enabled
             else None
         )
@@ -137,13 +137,15 @@ class Standby:
         return ReferenceTarget(np.array([0.0, 0.0, z_m]), quat, q_ref, np.zeros(NUM_JOINTS), z3, z3)
 
     def _upright(self, state: RobotState) -> tuple[float, np.ndarray]:
-        """(pelvis height [m], upright quaternion at the current yaw) from the base pose, else the IMU."""
+        """(pelvis height [m], upright quaternion at the current yaw) from the base pose, else the
+        IMU."""
         quat = state.base_quat if state.base_quat is not None else state.imu_quat
         yaw = yaw_from_quat(quat)
         z = float(state.base_pos_m[2]) if state.base_pos_m is not None else self.cfg.stand_height_m
         return z, np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
 
     def _run(self, state: RobotState, target: ReferenceTarget) -> np.ndarray:
+        assert self.tracker is not None  # observe() and step() run only with a tracker
         t0 = time.perf_counter()
         try:
             return self.tracker.step(state, target)
@@ -169,7 +171,8 @@ class Standby:
             self.tracker.reset()
 
     def engage(self, state: RobotState, last_q_des: np.ndarray | None) -> None:
-        """Take over: freeze the standing reference from the current pose (keeps the tracker's history).
+        """Take over: freeze the standing reference from the current pose (keeps the tracker's
+        history).
 
         Args:
             state: The newest robot state.
@@ -199,6 +202,7 @@ class Standby:
         """
         if not self.engaged or self.fault is not None:
             return None
+        assert self.tracker is not None  # engage() set the fault "disabled" without one
         if _tilt_rad(state) > self.cfg.fall_tilt_rad or (
             state.base_pos_m is not None and state.base_pos_m[2] < self.cfg.fall_height_m
         ):

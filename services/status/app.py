@@ -54,6 +54,7 @@ def recorder_command(
             except ValueError:
                 out.append(raw.decode(errors="replace"))
         else:
+            assert reply.err is not None  # a reply is a sample or an error
             out.append({"error": reply.err.payload.to_bytes().decode(errors="replace")})
     return out
 
@@ -108,7 +109,9 @@ def create_app(monitor: Monitor) -> FastAPI:
         """Every service (up/down, heartbeat age, state, rates, errors, why) and the robot: ``ok``
         only while no service is failing, the controller is not in hold or damping, no e-stop
         is latched, the bridge neither damps nor runs its standby nor rejects commands, and
-        every control key (and the keypoint key) has one publisher; ``robot.why`` names each that holds."""
+        every control key (and the keypoint key) has one publisher; ``robot.why`` names each
+        that holds.
+        """
         doc = monitor.status()
         return {
             "robot_id": cfg.bus.robot_id,

@@ -9,6 +9,7 @@ connections between the two paths.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 
@@ -100,7 +101,7 @@ class ConditionalUnet1D(nn.Module):
             nn.Linear(dsed * 4, dsed),
         )
         cond_dim = dsed + global_cond_dim
-        in_out = list(zip(dims[:-1], dims[1:]))
+        in_out = list(itertools.pairwise(dims))
 
         def block(a: int, b: int) -> ConditionalResidualBlock1D:
             return ConditionalResidualBlock1D(a, b, cond_dim, kernel_size, n_groups)
@@ -148,13 +149,14 @@ class ConditionalUnet1D(nn.Module):
         cond = torch.cat([self.diffusion_step_encoder(timestep), global_cond], dim=-1)
         x = sample.transpose(1, 2)
         skips = []
-        for res1, res2, down in self.down_modules:
+        # Each level is a ModuleList of three (torch types its entries as Module).
+        for res1, res2, down in self.down_modules:  # pyright: ignore[reportGeneralTypeIssues]
             x = res2(res1(x, cond), cond)
             skips.append(x)
             x = down(x)
         for m in self.mid_modules:
             x = m(x, cond)
-        for res1, res2, up in self.up_modules:
+        for res1, res2, up in self.up_modules:  # pyright: ignore[reportGeneralTypeIssues]
             x = torch.cat([x, skips.pop()], dim=1)
             x = up(res2(res1(x, cond), cond))
         return self.final_conv(x).transpose(1, 2)

@@ -14,67 +14,36 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from common.errors import AssetError, ConfigError
+from common.g1 import DEFAULT_JOINT_POS
 from common.messages import RobotState
-from services.controller.reference import ReferenceTarget, root_frame_velocity, rpy_from_quat
-from services.controller.tracker import Tracker, register_tracker
+from tracking.reference import ReferenceTarget, root_frame_velocity, rpy_from_quat
+from tracking.tracker import Tracker, register_tracker
 
 __all__ = [
     "DEFAULT_TWIST2_POLICY",
-    "TWIST2_DEFAULT_POS",
     "TWIST2_KD",
     "TWIST2_KP",
+    "Twist2Config",
     "Twist2Tracker",
     "mimic_obs",
 ]
 
-_REPO_ROOT = Path(__file__).resolve().parents[2]
+_REPO_ROOT = Path(__file__).resolve().parents[1]
 #: Relative to the repository root (or the working directory).
 DEFAULT_TWIST2_POLICY = "../shared/third_party/twist2/twist2_1017_25k.onnx"
-TWIST2_DEFAULT_POS = np.array(
-    [
-        -0.2,
-        0.0,
-        0.0,
-        0.4,
-        -0.2,
-        0.0,
-        -0.2,
-        0.0,
-        0.0,
-        0.4,
-        -0.2,
-        0.0,
-        0.0,
-        0.0,
-        0.0,
-        0.0,
-        0.4,
-        0.0,
-        1.2,
-        0.0,
-        0.0,
-        0.0,
-        0.0,
-        -0.4,
-        0.0,
-        1.2,
-        0.0,
-        0.0,
-        0.0,
-    ]
-)
 TWIST2_KP = np.array(
     [100, 100, 100, 150, 40, 40] * 2 + [150] * 3 + [40, 40, 40, 40, 4, 4, 4] * 2, dtype=float
 )
 TWIST2_KD = np.array(
     [2, 2, 2, 4, 2, 2] * 2 + [4] * 3 + [5, 5, 5, 5, 0.2, 0.2, 0.2] * 2, dtype=float
 )
-for _a in (TWIST2_DEFAULT_POS, TWIST2_KP, TWIST2_KD):
+for _a in (TWIST2_KP, TWIST2_KD):
     _a.setflags(write=False)
 
 _ANKLES = [4, 5, 10, 11]
@@ -109,24 +78,39 @@ def load_onnx(path: str | Path, threads: int = 1):
     return ort.InferenceSession(str(p), sess_options=opts, providers=["CPUExecutionProvider"])
 
 
-@register_tracker("twist2")
+@dataclass(frozen=True)
+class Twist2Config:
+    """TWIST2, the general motion tracker (the default).
+
+    Attributes:
+        policy_path: The ONNX file (default: the shared third-party copy); a relative path
+            also resolves against the repository root.
+        threads: onnxruntime intra-op threads (1 keeps the 50 Hz loop predictable).
+    """
+
+    policy_path: str = DEFAULT_TWIST2_POLICY
+    threads: int = 1
+
+
+@register_tracker("twist2", Twist2Config)
 class Twist2Tracker(Tracker):
     """TWIST2 in onnxruntime.
 
     Args:
-        policy_path: The ONNX file (default: the shared third-party copy).
-        threads: onnxruntime intra-op threads (1 keeps the 50 Hz loop predictable).
+        config: Its settings (default: :class:`Twist2Config`).
     """
 
-    def __init__(self, policy_path: str | Path = DEFAULT_TWIST2_POLICY, threads: int = 1):
-        self.session = load_onnx(policy_path, threads)
+    def __init__(self, config: Twist2Config | None = None):
+        cfg = config or Twist2Config()
+        policy_path = cfg.policy_path
+        self.session = load_onnx(policy_path, cfg.threads)
         inp = self.session.get_inputs()[0]
         if inp.shape[-1] != OBS_DIM:
             raise ConfigError(
                 f"{policy_path} takes {inp.shape[-1]} inputs; a TWIST2 policy takes {OBS_DIM}"
             )
         self._input = inp.name
-        self.default_joint_pos = TWIST2_DEFAULT_POS.copy()
+        self.default_joint_pos = DEFAULT_JOINT_POS.copy()
         self.kp = TWIST2_KP.copy()
         self.kd = TWIST2_KD.copy()
         self.action_scale = 0.5
