@@ -197,6 +197,7 @@ def evaluate(
         tcp = np.linalg.norm(pel[:, _TCP] - ref_pel[:, _TCP], axis=2)
         if best is None or np.median(tcp) < best[0]:
             best = (float(np.median(tcp)), lag_s, q, kp, pel)
+    assert best is not None
     tcp_med, lag_s, q, kp, pel = best
     foot = np.linalg.norm(pel[:, _FEET] - ref_pel[:, _FEET], axis=2)
     end_robot = s_q[-1]
@@ -242,6 +243,12 @@ def evaluate(
     }
 
 
+def _configuration(state) -> np.ndarray:
+    """The 36-D configuration of a simulated robot state (the sim reports its base pose)."""
+    assert state.base_pos_m is not None and state.base_quat is not None
+    return np.concatenate([state.base_pos_m, state.base_quat, state.q])
+
+
 def _human_frames(kin: G1Kinematics, walk) -> list:
     """The walk as K7 human keypoint frames at ``RATE_HZ``."""
     t = np.arange(0.0, walk.duration_s, 1.0 / RATE_HZ)
@@ -271,7 +278,7 @@ def lockstep_walk(name: str, kin: G1Kinematics, cfg, lead_s: float, tail_s: floa
     s_ns, s_q, r_q, fell = [], [], [], False
     with MujocoSimRobot(table=False) as robot:
         st = robot.read_state()
-        skr.reset(np.concatenate([st.base_pos_m, st.base_quat, st.q]))
+        skr.reset(_configuration(st))
         for f in schedule:
             r_q.append(skr.retarget(f).q)
         i = 0
@@ -291,7 +298,7 @@ def lockstep_walk(name: str, kin: G1Kinematics, cfg, lead_s: float, tail_s: floa
                 i += 1
             state = robot.read_state()
             s_ns.append(t_ns)
-            s_q.append(np.concatenate([state.base_pos_m, state.base_quat, state.q]))
+            s_q.append(_configuration(state))
             cmd, info = core.tick(state, stamp_ns=t_ns)
             fell = fell or Fault.FALL in info.faults
             if cmd is not None:
@@ -367,7 +374,7 @@ def oracle_walk(name: str, kin: G1Kinematics, cfg, lead_s: float, tail_s: float)
             )
             state = robot.read_state()
             s_ns.append(t_ns)
-            s_q.append(np.concatenate([state.base_pos_m, state.base_quat, state.q]))
+            s_q.append(_configuration(state))
             r_q.append(qr)
             cmd, info = core.tick(state, stamp_ns=t_ns)
             fell = fell or Fault.FALL in info.faults
@@ -430,6 +437,7 @@ def run_walk(
     finally:
         result = stack.close()
     # The walk starts after the lead: motion time τ = stamp − t0 − lead_s.
+    assert t0_ns is not None  # the schedule is never empty
     fig = evaluate(kin, walk, t0_ns, lead_s, tail_s, (s_ns, s_q), (r_ns, r_q))
     tick_fig = _figures(ticks)
     return {
@@ -447,7 +455,7 @@ def run_walk(
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     ap.add_argument("--walks", nargs="*", default=list(WALK_NAMES))
     ap.add_argument("--drift", choices=["on", "off", "default"], default="default")
     ap.add_argument("--no-align", action="store_true", help="SKR keeps the operator's heading")

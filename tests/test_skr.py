@@ -106,7 +106,8 @@ def test_heading_alignment_turns_a_demonstration_that_starts_130_deg_off(kin):
     robot = _at(stand, 0.5, -0.3, np.radians(-20))
     human0 = _at(stand, 2.0, 1.0, np.radians(130))
     fwd = np.array([np.cos(np.radians(130)), np.sin(np.radians(130))])
-    human1 = _at(stand, *(human0[:2] + 0.3 * fwd), np.radians(145))
+    x1, y1 = human0[:2] + 0.3 * fwd
+    human1 = _at(stand, x1, y1, np.radians(145))
     skr = SkrRetargeter(SkrConfig(num_keypoints=7, max_iters=(30, 100)), kin)
     skr.reset(robot)
     frames = [human_from_robot_poses(kin.keypoint_poses(q, K7)) for q in (human0, human1)]

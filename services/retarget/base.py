@@ -139,6 +139,11 @@ class Retargeter(ABC):
         """Start a new demonstration: forget the alignment, warm-start from ``q`` (36-D) or a
         nominal pose."""
 
+    @property
+    @abstractmethod
+    def q(self) -> np.ndarray:
+        """The warm start of the next solve (36-D, wxyz): the last solution or the reset pose."""
+
     @abstractmethod
     def retarget(self, frame: KeypointFrame) -> RetargetResult:
         """Retarget one frame. Raises a :class:`RetargetError` subclass on bad input."""
