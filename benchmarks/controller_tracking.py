@@ -49,6 +49,7 @@ class Stack:
         workdir: Path,
         controller_args: Sequence[str] = (),
         robot_args: Sequence[str] = (),
+        retarget_args: Sequence[str] = (),
         robot_id: str = "acc",
         rt: bool = True,
         source: str = "skr",
@@ -84,6 +85,7 @@ class Stack:
             spawn(
                 "services.retarget",
                 *bus,
+                *retarget_args,
                 log=workdir / "retarget.log",
                 rt_priority=prio["pipeline"],
             )

@@ -3,8 +3,13 @@
 Collection mode: every :class:`~common.messages.KeypointFrame` on ``capture/keypoints``
 is retargeted (SKR by default) and published as a :class:`~common.messages.Reference`
 plus the lower-body joints :class:`~common.messages.LowerBody` (q_low), both stamped with
-the keypoint frame's stamp. A gap longer than ``reset_after_gap_s`` starts a new
-demonstration (SKR re-aligns on the next pelvis).
+the keypoint frame's stamp. The first frame, and the first after a gap longer than
+``reset_after_gap_s``, starts a new demonstration: the retargeter is reset to its nominal
+standing pose placed at the robot's measured pelvis x, y and heading (the base pose of the
+newest :class:`~common.messages.RobotState`), so that SKR aligns the demonstration's first
+pelvis position and heading on where the robot stands, and the references and q_low
+start there. The warm start keeps the nominal joints: the IK's null space (K5 leaves the
+knees free) then does not depend on the robot's posture.
 
 Gripper widths travel beside the keypoints as :class:`~common.messages.GripperCommand`
 on ``retarget/gripper``, due at the keypoints' times: in collection mode each
@@ -93,6 +98,7 @@ from common.topics import (
     KEYPOINTS,
     LOWER_BODY,
     REFERENCE,
+    ROBOT_STATE,
 )
 from services.retarget.base import (
     RetargetResult,
@@ -152,6 +158,9 @@ class RetargetConfig:
         deployment_reg_weight: Deployment: SKR's λ_q (pull towards the previous solution)
             [1/rad²]; replaces ``retargeter.reg_weight`` of SKR in deployment mode.
         reset_after_gap_s: A keypoint gap longer than this starts a new demonstration [s].
+        robot_state_max_age_s: Collection: a new demonstration starts at the pelvis x, y
+            and heading of the newest robot state if it arrived less than this ago [s];
+            otherwise at the retargeter's nominal pose (the origin, heading 0).
         idle_after_s: No input for this long reports the state "idle" [s].
         heartbeat_period_s: Heartbeat period [s].
         service_name: Name on the bus (liveliness, heartbeat).
@@ -167,6 +176,7 @@ class RetargetConfig:
     turn_slack_rad: float = 0.05
     deployment_reg_weight: float = 0.1
     reset_after_gap_s: float = 2.0
+    robot_state_max_age_s: float = 0.5
     idle_after_s: float = 1.0
     heartbeat_period_s: float = 0.5
     service_name: str = "retarget"
@@ -193,6 +203,7 @@ class RetargetService:
         if cfg.mode == "deployment" and isinstance(backend, SkrConfig):
             backend = dataclasses.replace(backend, reg_weight=cfg.deployment_reg_weight)
         self.retargeter = make_retargeter(backend)
+        self._nominal = self.retargeter.q  # its warm start after a plain reset (36-D)
         self.ref_pub = bus.publisher(REFERENCE)
         self.low_pub = bus.publisher(LOWER_BODY)
         self.grip_pub = bus.publisher(GRIPPER_COMMAND)
@@ -202,6 +213,7 @@ class RetargetService:
             # Frames are retargeted in Zenoh's callback thread as they arrive (in order, one
             # link): no hand-over to another thread on the keypoint → reference path.
             self.inputs = bus.subscriber(KEYPOINTS, callback=self._on_keypoints, newest_only=True)
+            self.robot_states = bus.subscriber(ROBOT_STATE)
             self.grippers = bus.subscriber(GRIPPER, callback=self.handle_gripper)
         else:
             self.inputs = bus.subscriber(ACTION_CHUNK)
@@ -267,20 +279,38 @@ class RetargetService:
         with self._lock:
             self.handle_keypoints(msg)
 
+    def _new_demonstration(self) -> None:
+        """Reset the retargeter: its nominal pose at the measured pelvis x, y and heading."""
+        try:
+            state = self.robot_states.latest(max_age_s=self.cfg.robot_state_max_age_s)
+        except BifrostError:
+            state = None
+        if state is None or state.base_pos_m is None or state.base_quat is None:
+            self.retargeter.reset()
+            return
+        r = mat_from_quat(state.base_quat)
+        yaw = float(np.arctan2(r[1, 0], r[0, 0]))
+        q = self._nominal.copy()
+        q[0:2] = state.base_pos_m[:2]
+        q[3:7] = np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)
+        self.retargeter.reset(q)
+
     def handle_keypoints(self, msg: KeypointFrame) -> None:
         now = time.monotonic()
-        if self._last_input and now - self._last_input > self.cfg.reset_after_gap_s:
-            log.info("keypoint gap of %.1f s: new demonstration", now - self._last_input)
-            self.retargeter.reset()
+        gap = now - self._last_input if self._last_input else None
         self._last_input = now
         try:
+            if gap is None or gap > self.cfg.reset_after_gap_s:
+                if gap is not None:
+                    log.info("keypoint gap of %.1f s: new demonstration", gap)
+                self._new_demonstration()
             validate_keypoints(msg, self.gate.keypoints)  # lost keypoints carry no position to gate
             if self.cfg.gate.enabled and self.gate.check(msg, now_ns()):
                 log.info(
                     "keypoints jumped and stayed for %.1f s: new demonstration segment",
                     self.cfg.gate.confirm_s,
                 )
-                self.retargeter.reset()
+                self._new_demonstration()
             self._publish(msg.stamp_ns, self.retargeter.retarget(msg), f"keypoints seq {msg.seq}")
         except BifrostError as err:
             self._flag(err, f"keypoints seq {msg.seq}")
