@@ -14,7 +14,8 @@ deadline below). After ``run`` returns the process ends within a bounded time (s
 :func:`bounded_exit`), even with a Zenoh callback thread stuck in a blocking ``put``.
 Whatever happens in between, the process ends at most :data:`EXIT_DEADLINE_S` after the
 first signal: if it is still running then, every thread's stack goes to stderr and it
-exits with :data:`EXIT_DEADLINE_CODE`.
+exits with :data:`EXIT_DEADLINE_CODE`; if a C call holds the GIL so that no Python thread
+can act, faulthandler's own watchdog thread does the same at :data:`BACKSTOP_S`, status 1.
 
 Python runs a signal handler only in the main thread and only between bytecodes, so a
 main thread blocked in a C call (a Zenoh ``put`` waiting on a congested link, a GL call)
@@ -50,7 +51,10 @@ EXIT_DEADLINE_S = 1.9
 """The longest a service may take from its first SIGTERM/SIGINT to its exit [s]."""
 EXIT_DEADLINE_CODE = 70
 """Exit status of a process that was still running at its exit deadline (EX_SOFTWARE)."""
+BACKSTOP_S = EXIT_DEADLINE_S + 0.05
+"""When faulthandler ends a process whose GIL a C call held past the deadline [s] (status 1)."""
 _stops: list[threading.Event] = []  # set by the signal watcher; one watcher a process
+_backstop_armed = False
 
 
 def stop_on_signals(stop: threading.Event | None = None) -> threading.Event:
@@ -66,6 +70,7 @@ def stop_on_signals(stop: threading.Event | None = None) -> threading.Event:
     def on_signal(signum: int, _frame) -> None:
         for sig in _SIGNALS:  # the next one takes the default action: the process ends at once
             signal.signal(sig, signal.SIG_DFL)
+        _arm_backstop()
         stop.set()
 
     for sig in _SIGNALS:
@@ -84,6 +89,7 @@ def stop_on_signals(stop: threading.Event | None = None) -> threading.Event:
 def _watch_signals(reader: socket.socket, _writer: socket.socket) -> None:
     """Wait for the first SIGTERM/SIGINT, set every stop, then hold the exit deadline."""
     first = _next_signal(reader)
+    _arm_backstop()
     for stop in _stops:
         stop.set()
     time.sleep(EXIT_DEADLINE_S)
@@ -95,6 +101,15 @@ def _watch_signals(reader: socket.socket, _writer: socket.socket) -> None:
     )
     faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
     os._exit(EXIT_DEADLINE_CODE)
+
+
+def _arm_backstop() -> None:
+    """Once: faulthandler's watchdog (a C thread, it needs no GIL) dumps every stack and
+    exits with status 1 at ``BACKSTOP_S``, should a C call hold the GIL past the deadline."""
+    global _backstop_armed
+    if not _backstop_armed:
+        _backstop_armed = True
+        faulthandler.dump_traceback_later(BACKSTOP_S, exit=True, file=sys.__stderr__)
 
 
 def _next_signal(reader: socket.socket) -> int:

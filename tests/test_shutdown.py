@@ -111,6 +111,26 @@ def test_first_signal_sets_stop_the_second_kills_and_the_deadline_ends_it(second
         )  # the stuck main thread
 
 
+def test_a_c_call_holding_the_gil_past_the_deadline_still_ends_the_process():
+    """No Python thread can run while ``sum`` loops in C: faulthandler's watchdog ends it."""
+    proc = run_script("""
+        stop = stop_on_signals()
+        print("ready", flush=True)
+        stop.wait()
+        sum(range(10**12))  # holds the GIL for minutes, no bytecode boundary
+    """)
+    try:
+        assert proc.stdout.readline() == "ready\n"
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(30)
+        err = proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert rc == 1 and "Timeout" in err and 'File "<string>"' in err, (rc, err)
+
+
 def test_a_signal_delivered_to_another_thread_still_sets_stop():
     """The main thread cannot take SIGTERM (the kernel picked a Zenoh thread): stop is set."""
     proc = run_script("""
