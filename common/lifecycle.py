@@ -109,7 +109,7 @@ def _arm_backstop() -> None:
     global _backstop_armed
     if not _backstop_armed:
         _backstop_armed = True
-        faulthandler.dump_traceback_later(BACKSTOP_S, exit=True, file=sys.__stderr__)
+        faulthandler.dump_traceback_later(BACKSTOP_S, exit=True, file=sys.stderr)
 
 
 def _next_signal(reader: socket.socket) -> int:

@@ -120,6 +120,7 @@ def test_a_c_call_holding_the_gil_past_the_deadline_still_ends_the_process():
         sum(range(10**12))  # holds the GIL for minutes, no bytecode boundary
     """)
     try:
+        assert proc.stdout is not None and proc.stderr is not None  # run_script pipes both
         assert proc.stdout.readline() == "ready\n"
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(30)
