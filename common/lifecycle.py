@@ -60,6 +60,8 @@ _backstop_armed = False
 def stop_on_signals(stop: threading.Event | None = None) -> threading.Event:
     """``stop`` (a new event if None), set by the first SIGTERM/SIGINT; a second one kills.
 
+    The watcher thread sets ``stop`` (see the module docstring), never the handler.
+
     Handlers are installed only from the main thread (Python's rule); from another
     thread (a test driving ``run`` with its own ``stop``) this only returns the event.
     """
@@ -68,10 +70,12 @@ def stop_on_signals(stop: threading.Event | None = None) -> threading.Event:
         return stop
 
     def on_signal(signum: int, _frame) -> None:
+        # Not stop.set() here: this runs in the main thread between two bytecodes, possibly
+        # inside that thread's own stop.wait() holding the event's lock, and Event.set takes
+        # that same lock (a deadlock seen under shutdown_stress). The watcher thread sets it.
         for sig in _SIGNALS:  # the next one takes the default action: the process ends at once
             signal.signal(sig, signal.SIG_DFL)
         _arm_backstop()
-        stop.set()
 
     for sig in _SIGNALS:
         signal.signal(sig, on_signal)
