@@ -32,6 +32,7 @@ import argparse
 import collections
 import json
 import os
+import time
 from dataclasses import dataclass
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is first imported
@@ -41,6 +42,9 @@ import numpy as np  # noqa: E402
 RATE_HZ = 90.0  # the capture rate of the keypoints and widths
 REACH_M = 0.05
 LIFT_M = 0.03
+LEAD_IN_S = 3.0  # the first reference held before the stream plays (the start blend is 2 s)
+VARIANTS = ("skr", "gmr", "skr_paper")
+SQUEEZE_M = 0.02  # a jaw held on an object is commanded this much narrower [m]
 
 
 @dataclass
@@ -82,6 +86,30 @@ def demonstrate(task: str, seed: int) -> Demonstration:
     return Demonstration(frames, ts, np.array(widths), moved, demo.success())
 
 
+def gripper_commands(widths_m: np.ndarray) -> np.ndarray:
+    """The gripper commands (N, 2) [m] of recorded jaw widths: where the recorded jaw was
+    held short of fully open (on an object) it is commanded ``SQUEEZE_M`` narrower, so that
+    the position servo squeezes with its force limit instead of only touching."""
+    from services.capture.demonstrator import GRIP_OPEN_M
+
+    held = widths_m < GRIP_OPEN_M - 0.005
+    return np.where(held, np.maximum(widths_m - SQUEEZE_M, 0.0), widths_m)
+
+
+def leg_scale_for(frame) -> float:
+    """λ_leg calibrated to the operator: the G1's standing pelvis height over the operator's
+    standing pelvis-to-foot height (the first frame, standing)."""
+    from common.g1 import Keypoint, layout
+    from common.kinematics import G1Kinematics
+
+    kps = layout(len(frame.pos_m))
+    z = np.asarray(frame.pos_m)[:, 2]
+    foot = min(z[kps.index(Keypoint.LEFT_FOOT)], z[kps.index(Keypoint.RIGHT_FOOT)])
+    return float(
+        G1Kinematics().standing_configuration()[2] / (z[kps.index(Keypoint.PELVIS)] - foot)
+    )
+
+
 def replay(task: str, seed: int, demo: Demonstration, track, tail_s: float) -> dict:
     """One open-loop replay of ``track`` (an SkrTrack) on the G1 in the task instance."""
     import mujoco
@@ -103,10 +131,12 @@ def replay(task: str, seed: int, demo: Demonstration, track, tail_s: float) -> d
         reach = dict.fromkeys(bodies, np.inf)
         rise = dict.fromkeys(bodies, 0.0)
 
+        commands = gripper_commands(demo.widths_m)
+
         def on_tick(k: int, cmd, info) -> None:
-            t = (k + 1) * cfg.dt_s  # the widths due at the next tick
-            i = min(int(np.searchsorted(demo.t_s, t)), len(demo.t_s) - 1)
-            robot.command_grippers(demo.widths_m[i])
+            t = (k + 1) * cfg.dt_s - LEAD_IN_S  # the widths due at the next tick
+            i = min(int(np.searchsorted(demo.t_s, max(t, 0.0))), len(demo.t_s) - 1)
+            robot.command_grippers(commands[i])
             for n, b in bodies.items():
                 tips = [g.fingertip_midpoint_m(d) for g in grippers]
                 reach[n] = min(reach[n], *(float(np.linalg.norm(p - d.xpos[b])) for p in tips))
@@ -115,9 +145,10 @@ def replay(task: str, seed: int, demo: Demonstration, track, tail_s: float) -> d
         r = run_lockstep(
             robot,
             lambda t: track.reference_at(
-                min(t, track.duration_s), stamp_ns=LOCKSTEP_T0_NS + int(t * 1e9)
+                float(np.clip(t - LEAD_IN_S, 0.0, track.duration_s)),
+                stamp_ns=LOCKSTEP_T0_NS + int(t * 1e9),
             ),
-            track.duration_s + tail_s,
+            LEAD_IN_S + track.duration_s + tail_s,
             cfg,
             on_tick=on_tick,
         )
@@ -145,26 +176,34 @@ def replay(task: str, seed: int, demo: Demonstration, track, tail_s: float) -> d
     }
 
 
-def measure(task: str, seeds: int, tail_s: float) -> dict:
+def measure(task: str, seeds: int, tail_s: float, variants: list[str], first_seed: int = 0) -> dict:
     from services.retarget.gmr import GmrConfig, GmrRetargeter
     from services.retarget.offline import SkrTrack
     from services.retarget.skr import SkrConfig, SkrRetargeter
 
-    runs: dict[str, list[dict]] = {"skr": [], "skr_pelvis_height": [], "gmr": []}
-    for seed in range(seeds):
+    runs: dict[str, list[dict]] = {v: [] for v in variants}
+    t_start = time.monotonic()
+    for j, seed in enumerate(range(first_seed, first_seed + seeds)):
         demo = demonstrate(task, seed)
         k = len(demo.frames[0].pos_m)
+        leg = leg_scale_for(demo.frames[0])
         for name in runs:
             if name == "gmr":
-                retargeter = GmrRetargeter(GmrConfig(num_keypoints=k))
-            else:
-                world = name == "skr"
-                retargeter = SkrRetargeter(SkrConfig(num_keypoints=k, tcp_world_height=world))
+                retargeter = GmrRetargeter(GmrConfig(num_keypoints=k, leg_scale=leg))
+            elif name == "skr":
+                retargeter = SkrRetargeter(
+                    SkrConfig(num_keypoints=k, leg_scale=leg, tcp_world_height=True)
+                )
+            else:  # skr_paper: the paper's λ_leg and floor shift
+                retargeter = SkrRetargeter(SkrConfig(num_keypoints=k))
             track = SkrTrack(demo.frames, retargeter=retargeter)
             res = replay(task, seed, demo, track, tail_s)
             res["seed"], res["demo_success"] = seed, demo.success
             runs[name].append(res)
             print(f"  {task} seed {seed} {name}: {json.dumps(res)}", flush=True)
+        done = j + 1
+        eta = (time.monotonic() - t_start) / done * (seeds - done)
+        print(f"  {task}: {done}/{seeds} seeds, ETA {eta:.0f} s", flush=True)
     out: dict = {"n": seeds}
     for name, rs in runs.items():
         out[f"{name}_success"] = sum(r["success"] for r in rs) / seeds
@@ -179,17 +218,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description="task replays through SKR and GMR (issue #13)")
     ap.add_argument("--seeds", type=int, default=20, help="demonstrations per task (seeds 0…N-1)")
     ap.add_argument("--tasks", nargs="+", default=list(available_tasks()))
+    ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--tail-s", type=float, default=2.0, help="sim time after the demo [s]")
+    ap.add_argument("--variants", nargs="+", default=["skr", "gmr"], choices=VARIANTS)
     a = ap.parse_args()
     out = {}
     for task in a.tasks:
-        out[task] = r = measure(task, a.seeds, a.tail_s)
-        print(
-            f"{task:12s} SKR {r['skr_success']:.0%} {r['skr_causes']}, SKR (pelvis height) "
-            f"{r['skr_pelvis_height_success']:.0%} {r['skr_pelvis_height_causes']}, GMR "
-            f"{r['gmr_success']:.0%} {r['gmr_causes']}, falls {r['falls']} of {3 * a.seeds}",
-            flush=True,
-        )
+        out[task] = r = measure(task, a.seeds, a.tail_s, a.variants, a.first_seed)
+        rates = ", ".join(f"{v} {r[f'{v}_success']:.0%} {r[f'{v}_causes']}" for v in a.variants)
+        print(f"{task:12s} {rates}, falls {r['falls']} of {len(a.variants) * a.seeds}", flush=True)
     with open("/proc/loadavg") as f:
         out["loadavg"] = f.read().split()[0]
     print(json.dumps(out))

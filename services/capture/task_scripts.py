@@ -37,7 +37,11 @@ __all__ = ["SCRIPTS", "script_for"]
 
 _GRASP_BELOW_TOP_M = 0.035  # the palm's underside is 0.04 m above the TCP
 _ABOVE_M = 0.12  # pre-grasp and retreat height above the grasp or place point [m]
-_CARRY_Z_M = 0.98  # TCP height while carrying over a table [m]
+_CARRY_Z_M = 0.92  # TCP height while carrying over a table [m]
+# Where the hands rest, from the chest (heading frame) [m]: low beside the hips (a standing
+# TCP 0.85 m high, clear of the table), inside the G1's workspace, as a demonstrator told to
+# stay within the robot's reach holds them (UMI's practice).
+_REST_HAND_M = {"left": (0.18, 0.25, -0.55), "right": (0.18, -0.25, -0.55)}
 _DROP_M = 0.012  # an object is let go this far above where it rests [m]
 _BEND = 0.2  # torso bend while working at a table [rad]
 _SETTLE_S = 1.5  # the final hold: the released object comes to rest [s]
@@ -120,12 +124,11 @@ class _Writer:
 
     def rest(self, side: str, duration_s: float = 1.2, **body) -> None:
         """Bring the hand back to its rest pose beside the body (heading frame)."""
-        default = BodyState()
         key = "lhand" if side == "left" else "rhand"
         self.sc.go(
             duration_s,
             f"rest_{side}",
-            **{key: getattr(default, key), f"{key[0]}wrist": (0.0, 0.0)},
+            **{key: _REST_HAND_M[side], f"{key[0]}wrist": (0.0, 0.0)},
             **body,
         )
 
@@ -140,7 +143,7 @@ def _wrap_half_turn(a: float) -> float:
 
 
 def _begin() -> tuple[Script, _Writer]:
-    sc = Script()
+    sc = Script(BodyState(lhand=_REST_HAND_M["left"], rhand=_REST_HAND_M["right"]))
     sc.hold(1.0)
     return sc, _Writer(sc)
 

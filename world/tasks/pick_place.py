@@ -1,8 +1,10 @@
 """``pick_place``: put the bread on the plate, among four distractors on one table.
 
-The table stands 0.5 m ahead of the start (top 0.72 m high, 0.4 × 0.8 m), within the
-G1's reach from where it starts. The plate (a static fixture) is scattered on the left
-half, the bread on the right half, the distractors anywhere on the top.
+The table stands 0.42 m ahead of the start (top 0.72 m high, 0.4 × 0.8 m; its front edge
+0.22 m ahead), and the bread and the plate lie in its near half, within the reach of the
+G1's right hand from where it starts (a top-down grasp at most 0.42 m ahead). The plate (a
+static fixture) is scattered just left of the centre line, the bread on the right, the
+distractors anywhere on the top.
 
 Success: the bread rests on the plate, released: its centre is over the plate (horizontal
 distance below the plate's radius), it touches the plate, no gripper touches it, and it
@@ -28,7 +30,7 @@ from world.tasks.base import (
 
 __all__ = ["PickPlace"]
 
-TABLE = Table("table", pos_m=(0.5, 0.0, 0.72), size_m=(0.4, 0.8))
+TABLE = Table("table", pos_m=(0.42, 0.0, 0.72), size_m=(0.4, 0.8))
 PLATE = ObjectSpec("plate", "cylinder", (0.1, 0.008), (0.95, 0.95, 0.95, 1), mass_kg=0.3)
 BREAD = ObjectSpec("bread", "box", (0.05, 0.035, 0.03), (0.85, 0.6, 0.3, 1), mass_kg=0.1)
 DISTRACTORS = (
@@ -37,7 +39,7 @@ DISTRACTORS = (
     ObjectSpec("banana", "capsule", (0.018, 0.05), (0.95, 0.85, 0.2, 1), mass_kg=0.12),
     ObjectSpec("juice", "box", (0.03, 0.025, 0.05), (0.9, 0.9, 0.85, 1), mass_kg=0.15),
 )
-_TOP = Region("table", (0.38, 0.62), (-0.32, 0.32))
+_TOP = Region("table", (0.28, 0.56), (-0.32, 0.32))
 
 
 @register_task("pick_place")
@@ -48,8 +50,8 @@ class PickPlace(Task):
     fixtures = (PLATE,)
     objects = (BREAD, *DISTRACTORS)
     regions = {
-        "plate": Region("table", (0.42, 0.58), (0.12, 0.28)),
-        "bread": Region("table", (0.38, 0.62), (-0.3, -0.06)),
+        "plate": Region("table", (0.32, 0.42), (0.04, 0.14)),
+        "bread": Region("table", (0.3, 0.42), (-0.28, -0.06)),
         **{d.name: _TOP for d in DISTRACTORS},
     }
 
