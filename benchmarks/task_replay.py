@@ -96,20 +96,6 @@ def gripper_commands(widths_m: np.ndarray) -> np.ndarray:
     return np.where(held, np.maximum(widths_m - SQUEEZE_M, 0.0), widths_m)
 
 
-def leg_scale_for(frame) -> float:
-    """λ_leg calibrated to the operator: the G1's standing pelvis height over the operator's
-    standing pelvis-to-foot height (the first frame, standing)."""
-    from common.g1 import Keypoint, layout
-    from common.kinematics import G1Kinematics
-
-    kps = layout(len(frame.pos_m))
-    z = np.asarray(frame.pos_m)[:, 2]
-    foot = min(z[kps.index(Keypoint.LEFT_FOOT)], z[kps.index(Keypoint.RIGHT_FOOT)])
-    return float(
-        G1Kinematics().standing_configuration()[2] / (z[kps.index(Keypoint.PELVIS)] - foot)
-    )
-
-
 def replay(task: str, seed: int, demo: Demonstration, track, tail_s: float) -> dict:
     """One open-loop replay of ``track`` (an SkrTrack) on the G1 in the task instance."""
     import mujoco
@@ -179,14 +165,14 @@ def replay(task: str, seed: int, demo: Demonstration, track, tail_s: float) -> d
 def measure(task: str, seeds: int, tail_s: float, variants: list[str], first_seed: int = 0) -> dict:
     from services.retarget.gmr import GmrConfig, GmrRetargeter
     from services.retarget.offline import SkrTrack
-    from services.retarget.skr import SkrConfig, SkrRetargeter
+    from services.retarget.skr import SkrConfig, SkrRetargeter, calibrated_leg_scale
 
     runs: dict[str, list[dict]] = {v: [] for v in variants}
     t_start = time.monotonic()
     for j, seed in enumerate(range(first_seed, first_seed + seeds)):
         demo = demonstrate(task, seed)
         k = len(demo.frames[0].pos_m)
-        leg = leg_scale_for(demo.frames[0])
+        leg = calibrated_leg_scale(demo.frames[0])
         for name in runs:
             if name == "gmr":
                 retargeter = GmrRetargeter(GmrConfig(num_keypoints=k, leg_scale=leg))

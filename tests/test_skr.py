@@ -23,6 +23,7 @@ from services.retarget import (
     make_retargeter,
     targets_from_pelvis_frame,
 )
+from services.retarget.skr import calibrated_leg_scale
 
 #: Largest joint step between consecutive 90 Hz frames on a smooth input [rad]: 13.5 rad/s,
 #: below every G1 actuator's velocity limit (20-37 rad/s) and far below a jump to another
@@ -94,6 +95,26 @@ def test_tcp_world_height_keeps_the_tcps_where_the_human_put_them(kin, stance):
     np.testing.assert_allclose(world[tcps, 2, 3], human.pos_m[tcps, 2], atol=1e-12)
     np.testing.assert_allclose(world[others, :3, 3], pelvis_kept[others, :3, 3], atol=1e-12)
     assert abs(pelvis_kept[tcps[0], 2, 3] - human.pos_m[tcps[0], 2]) > 0.05  # a real shift
+
+
+def test_calibrated_leg_scale_makes_the_operators_stance_the_g1s(kin):
+    """The scripted operator (pelvis 0.95 m) standing retargets to the G1's standing pelvis
+    height with the calibrated lambda_leg; the paper's 0.75 (its taller operator) squats it."""
+    from services.capture.demonstrator import Demonstrator
+
+    p = Demonstrator(5).pose_at(0.0)
+    frame = KeypointFrame(stamp_ns=0, pos_m=p.pos_m, quat=p.quat, valid=np.ones(5, bool))
+    lam = calibrated_leg_scale(frame, kin)
+    standing_z = kin.standing_configuration()[2]
+    calibrated = SkrRetargeter(SkrConfig(leg_scale=lam), kin).retarget(frame)
+    paper = SkrRetargeter(SkrConfig(), kin).retarget(frame)
+    assert calibrated.ok and abs(calibrated.q[2] - standing_z) < 0.005
+    assert standing_z - paper.q[2] > 0.05
+    upside_down = p.pos_m.copy()
+    upside_down[K5.index(Keypoint.PELVIS), 2] = 0.0
+    bad = KeypointFrame(stamp_ns=0, pos_m=upside_down, quat=p.quat, valid=np.ones(5, bool))
+    with pytest.raises(RetargetError, match="above its feet"):
+        calibrated_leg_scale(bad, kin)
 
 
 def _heading(rot: np.ndarray) -> float:
