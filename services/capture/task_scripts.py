@@ -38,10 +38,12 @@ __all__ = ["SCRIPTS", "script_for"]
 _GRASP_BELOW_TOP_M = 0.035  # the palm's underside is 0.04 m above the TCP
 _ABOVE_M = 0.12  # pre-grasp and retreat height above the grasp or place point [m]
 _CARRY_Z_M = 0.92  # TCP height while carrying over a table [m]
-# Where the hands rest, from the chest (heading frame) [m]: low beside the hips (a standing
-# TCP 0.85 m high, clear of the table), inside the G1's workspace, as a demonstrator told to
-# stay within the robot's reach holds them (UMI's practice).
-_REST_HAND_M = {"left": (0.18, 0.25, -0.55), "right": (0.18, -0.25, -0.55)}
+# Where the hands rest, from the chest (heading frame) [m], the grippers pointing down: low
+# beside the hips (a standing TCP 0.85 m high), inside the G1's workspace, as a demonstrator
+# told to stay within the robot's reach holds them (UMI's practice); the robot's arms then
+# rest in front of it, and reaching for a top-down grasp only translates the gripper.
+_REST_HAND_M = {"left": (0.25, 0.28, -0.55), "right": (0.25, -0.28, -0.55)}
+_REST_WRIST = (float(np.pi / 2 - TCP_PITCH_RAD), 0.0)  # pitch, yaw [rad]: straight down
 _DROP_M = 0.012  # an object is let go this far above where it rests [m]
 _BEND = 0.2  # torso bend while working at a table [rad]
 _SETTLE_S = 1.5  # the final hold: the released object comes to rest [s]
@@ -128,7 +130,7 @@ class _Writer:
         self.sc.go(
             duration_s,
             f"rest_{side}",
-            **{key: _REST_HAND_M[side], f"{key[0]}wrist": (0.0, 0.0)},
+            **{key: _REST_HAND_M[side], f"{key[0]}wrist": _REST_WRIST},
             **body,
         )
 
@@ -143,7 +145,13 @@ def _wrap_half_turn(a: float) -> float:
 
 
 def _begin() -> tuple[Script, _Writer]:
-    sc = Script(BodyState(lhand=_REST_HAND_M["left"], rhand=_REST_HAND_M["right"]))
+    rest = BodyState(
+        lhand=_REST_HAND_M["left"],
+        rhand=_REST_HAND_M["right"],
+        lwrist=_REST_WRIST,
+        rwrist=_REST_WRIST,
+    )
+    sc = Script(rest)
     sc.hold(1.0)
     return sc, _Writer(sc)
 
