@@ -55,25 +55,34 @@ def measure(task: str, seeds: int) -> dict:
     }
 
 
-def main() -> None:
+def per_task(ap: argparse.ArgumentParser, measure_task, line) -> None:
+    """The task benchmarks' main: ``--tasks`` added to ``ap``; per task, ``measure_task(task,
+    args)`` gives its figures (a dict) and ``line(task, figures, args)`` the line printed;
+    then one JSON line, the figures by task and the load average."""
     from world.tasks import available_tasks
 
-    ap = argparse.ArgumentParser(description="task demonstrator success (issue #13)")
-    ap.add_argument("--seeds", type=int, default=50, help="seeds per task (0 … N-1)")
     ap.add_argument("--tasks", nargs="+", default=list(available_tasks()))
     a = ap.parse_args()
     out = {}
     for task in a.tasks:
-        out[task] = r = measure(task, a.seeds)
-        print(
+        out[task] = r = measure_task(task, a)
+        print(line(task, r, a), flush=True)
+    out["loadavg"] = round(os.getloadavg()[0], 2)
+    print(json.dumps(out))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description="task demonstrator success (issue #13)")
+    ap.add_argument("--seeds", type=int, default=50, help="seeds per task (0 … N-1)")
+    per_task(
+        ap,
+        lambda task, a: measure(task, a.seeds),
+        lambda task, r, a: (
             f"{task:12s} success {r['demo_success']:.0%} ({a.seeds} seeds), "
             f"{r['valid_per_10min']:.1f} valid per 10 min, {r['demo_s']:.1f} s per "
-            f"demonstration, lockstep {r['wall_s']:.2f} s each, failed seeds {r['failed']}",
-            flush=True,
-        )
-    with open("/proc/loadavg") as f:
-        out["loadavg"] = f.read().split()[0]
-    print(json.dumps(out))
+            f"demonstration, lockstep {r['wall_s']:.2f} s each, failed seeds {r['failed']}"
+        ),
+    )
 
 
 if __name__ == "__main__":

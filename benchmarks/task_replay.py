@@ -60,7 +60,6 @@ class Demonstration:
 
 def demonstrate(task: str, seed: int) -> Demonstration:
     """The demonstration of ``task`` seed ``seed`` as a capture records it (lockstep)."""
-    from common.messages import KeypointFrame
     from services.capture.task import TaskConfig, TaskDemo
 
     demo = TaskDemo(task, seed, TaskConfig(task=task).layout_size)
@@ -71,15 +70,7 @@ def demonstrate(task: str, seed: int) -> Demonstration:
     frames, widths = [], []
     for t in ts:
         demo.step_to(float(t))
-        pose = demo.pose_at(float(t))
-        frames.append(
-            KeypointFrame(
-                stamp_ns=int(round(t * 1e9)),
-                pos_m=pose.pos_m,
-                quat=pose.quat,
-                valid=np.ones(len(pose.pos_m), bool),
-            )
-        )
+        frames.append(demo.pose_at(float(t)).keypoint_frame(int(round(t * 1e9))))
         widths.append(demo.widths_m())
     demo.step_to(demo.duration_s)
     moved = [n for n in names if np.linalg.norm(d.xpos[m.body(n).id] - start[n]) > 0.05]
@@ -199,23 +190,22 @@ def measure(task: str, seeds: int, tail_s: float, variants: list[str], first_see
 
 
 def main() -> None:
-    from world.tasks import available_tasks
+    from benchmarks.task_demos import per_task
 
     ap = argparse.ArgumentParser(description="task replays through SKR and GMR (issue #13)")
-    ap.add_argument("--seeds", type=int, default=20, help="demonstrations per task (seeds 0…N-1)")
-    ap.add_argument("--tasks", nargs="+", default=list(available_tasks()))
-    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--seeds", type=int, default=20, help="demonstrations per task")
+    ap.add_argument("--first-seed", type=int, default=0, help="seeds first … first + N - 1")
     ap.add_argument("--tail-s", type=float, default=2.0, help="sim time after the demo [s]")
     ap.add_argument("--variants", nargs="+", default=["skr", "gmr"], choices=VARIANTS)
-    a = ap.parse_args()
-    out = {}
-    for task in a.tasks:
-        out[task] = r = measure(task, a.seeds, a.tail_s, a.variants, a.first_seed)
-        rates = ", ".join(f"{v} {r[f'{v}_success']:.0%} {r[f'{v}_causes']}" for v in a.variants)
-        print(f"{task:12s} {rates}, falls {r['falls']} of {len(a.variants) * a.seeds}", flush=True)
-    with open("/proc/loadavg") as f:
-        out["loadavg"] = f.read().split()[0]
-    print(json.dumps(out))
+    per_task(
+        ap,
+        lambda task, a: measure(task, a.seeds, a.tail_s, a.variants, a.first_seed),
+        lambda task, r, a: (
+            f"{task:12s} "
+            + ", ".join(f"{v} {r[f'{v}_success']:.0%} {r[f'{v}_causes']}" for v in a.variants)
+            + f", falls {r['falls']} of {len(a.variants) * a.seeds}"
+        ),
+    )
 
 
 if __name__ == "__main__":

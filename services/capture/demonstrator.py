@@ -26,6 +26,9 @@ import numpy as np
 from common.errors import ConfigError
 from common.g1 import Keypoint, layout
 from common.geometry import quat_from_mat
+from common.messages import GripperState, KeypointFrame
+from common.topics import GRIPPER, KEYPOINTS
+from services.capture.source import Emission
 
 __all__ = [
     "FOOT_HEIGHT_M",
@@ -36,6 +39,7 @@ __all__ = [
     "Pose",
     "Script",
     "chest_m",
+    "pose_emissions",
     "tcp_rotation",
 ]
 
@@ -115,6 +119,20 @@ class Pose:
     quat: np.ndarray
     grip_m: np.ndarray
     phase: str
+
+    def keypoint_frame(self, stamp_ns: int) -> KeypointFrame:
+        """The pose as a keypoint frame stamped ``stamp_ns`` [ns], every keypoint valid."""
+        valid = np.ones(len(self.pos_m), dtype=bool)
+        return KeypointFrame(stamp_ns=stamp_ns, pos_m=self.pos_m, quat=self.quat, valid=valid)
+
+
+def pose_emissions(pose: Pose, stamp_ns: int, width_m: np.ndarray) -> list[Emission]:
+    """What a scripted capture source emits for one pose: its keypoint frame and the gripper
+    widths ``width_m`` (left, right) [m], both stamped ``stamp_ns`` [ns]."""
+    return [
+        Emission(KEYPOINTS, pose.keypoint_frame(stamp_ns)),
+        Emission(GRIPPER, GripperState(stamp_ns=stamp_ns, width_m=width_m, valid=np.ones(2, bool))),
+    ]
 
 
 def _rz(a: float) -> np.ndarray:

@@ -16,13 +16,11 @@ import threading
 import time
 from dataclasses import dataclass
 
-import numpy as np
-
 from common.errors import ConfigError
-from common.messages import CameraFrame, GripperState, KeypointFrame
+from common.messages import CameraFrame
 from common.realtime import Ticker
-from common.topics import GRIPPER, KEYPOINTS, WRIST_CAMERA
-from services.capture.demonstrator import Demonstrator
+from common.topics import WRIST_CAMERA
+from services.capture.demonstrator import Demonstrator, pose_emissions
 from services.capture.source import Emission, Source, register_source
 
 __all__ = ["SimConfig", "SimSource"]
@@ -105,19 +103,7 @@ class SimSource(Source):
 
     def poll(self, now_ns: int) -> list[Emission]:
         pose = self.demo.pose_at(self.demo_time_s(now_ns))
-        k = len(pose.pos_m)
-        out = [
-            Emission(
-                KEYPOINTS,
-                KeypointFrame(
-                    stamp_ns=now_ns, pos_m=pose.pos_m, quat=pose.quat, valid=np.ones(k, dtype=bool)
-                ),
-            ),
-            Emission(
-                GRIPPER,
-                GripperState(stamp_ns=now_ns, width_m=pose.grip_m, valid=np.ones(2, dtype=bool)),
-            ),
-        ]
+        out = pose_emissions(pose, now_ns, pose.grip_m)
         while self._frames:
             frame = self._frames.popleft()
             out.append(Emission(WRIST_CAMERA, frame, {"side": frame.side}))

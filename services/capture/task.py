@@ -28,9 +28,9 @@ from typing import Any
 import numpy as np
 
 from common.errors import ConfigError
-from common.messages import CameraFrame, GripperState, KeypointFrame
-from common.topics import GRIPPER, KEYPOINTS, WRIST_CAMERA
-from services.capture.demonstrator import Demonstrator, Pose, Script
+from common.messages import CameraFrame
+from common.topics import WRIST_CAMERA
+from services.capture.demonstrator import Demonstrator, Pose, Script, pose_emissions
 from services.capture.source import Emission, Source, register_source
 
 __all__ = ["TaskConfig", "TaskDemo", "TaskSource"]
@@ -242,20 +242,7 @@ class TaskSource(Source):
             self._t0_ns = now_ns  # the demonstration starts at the first poll
         t = (now_ns - self._t0_ns) * 1e-9 * self.cfg.time_scale
         demo.step_to(t)
-        pose = demo.pose_at(demo.time_s)
-        k = len(pose.pos_m)
-        out = [
-            Emission(
-                KEYPOINTS,
-                KeypointFrame(
-                    stamp_ns=now_ns, pos_m=pose.pos_m, quat=pose.quat, valid=np.ones(k, dtype=bool)
-                ),
-            ),
-            Emission(
-                GRIPPER,
-                GripperState(stamp_ns=now_ns, width_m=demo.widths_m(), valid=np.ones(2, bool)),
-            ),
-        ]
+        out = pose_emissions(demo.pose_at(demo.time_s), now_ns, demo.widths_m())
         if self._camera is not None and demo.time_s >= self._next_image_s:
             self._next_image_s = demo.time_s + 1.0 / self.cfg.camera_hz
             out.extend(self._images(now_ns))
