@@ -98,14 +98,14 @@ def test_tcp_world_height_keeps_the_tcps_where_the_human_put_them(kin, stance):
 
 
 def test_calibrated_leg_scale_makes_the_operators_stance_the_g1s(kin):
-    """The scripted operator (pelvis 0.95 m) standing retargets to the G1's standing pelvis
-    height with the calibrated lambda_leg; the paper's 0.75 (its taller operator) squats it."""
+    """The scripted operator (pelvis 0.95 m) standing retargets to the pelvis height of the G1
+    standing with its knees bent 0.6 rad; the paper's 0.75 (its taller operator) squats it."""
     from services.capture.demonstrator import Demonstrator
 
     p = Demonstrator(5).pose_at(0.0)
     frame = KeypointFrame(stamp_ns=0, pos_m=p.pos_m, quat=p.quat, valid=np.ones(5, bool))
     lam = calibrated_leg_scale(frame, kin)
-    standing_z = kin.standing_configuration()[2]
+    standing_z = kin.standing_configuration(0.6)[2]
     calibrated = SkrRetargeter(SkrConfig(leg_scale=lam), kin).retarget(frame)
     paper = SkrRetargeter(SkrConfig(), kin).retarget(frame)
     assert calibrated.ok and abs(calibrated.q[2] - standing_z) < 0.005

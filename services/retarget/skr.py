@@ -334,23 +334,27 @@ def targets_from_pelvis_frame(
     return pelvis @ np.asarray(targets_pel, dtype=float)
 
 
-def calibrated_leg_scale(standing: KeypointFrame, kin: G1Kinematics | None = None) -> float:
-    """λ_leg of eq. leg_scaling calibrated to one operator: the G1's standing pelvis height
-    over the operator's standing pelvis-to-foot height,
+def calibrated_leg_scale(
+    standing: KeypointFrame, kin: G1Kinematics | None = None, knee_rad: float = 0.6
+) -> float:
+    """λ_leg of eq. leg_scaling calibrated to one operator: the pelvis height of the G1
+    standing with its knees bent ``knee_rad`` over the operator's standing pelvis-to-foot
+    height,
 
-        λ_leg = z_pelvis,G1 / (z_pelvis − min(z_left_foot, z_right_foot)),
+        λ_leg = z_pelvis,G1(knee_rad) / (z_pelvis − min(z_left_foot, z_right_foot)),
 
-    with ``standing`` a frame of the operator standing upright (the paper's 0.75 is this
+    with ``standing`` a frame of the operator standing upright (the paper's 0.75 is such a
     ratio for its demonstrator) and z_pelvis,G1 the pelvis height of
-    :meth:`~common.kinematics.G1Kinematics.standing_configuration` [m]. SKR with it keeps
-    the operator's standing pose a G1 standing pose instead of a squat.
+    :meth:`~common.kinematics.G1Kinematics.standing_configuration` [m]. The knee bend leaves
+    the G1's legs the slack to make the operator's steps (horizontal displacements are not
+    scaled); with 0.3 rad they are nearly straight and a 0.25 m step is out of their reach.
     """
     kps = layout(len(standing.pos_m))
     z = np.asarray(standing.pos_m, dtype=float)[:, 2]
     height = z[kps.index(_P)] - min(z[kps.index(_LF)], z[kps.index(_RF)])
     if not height > 0:
         raise InvalidKeypointError(f"the standing frame's pelvis is {height:.3f} m above its feet")
-    return float((kin or G1Kinematics()).standing_configuration()[2] / height)
+    return float((kin or G1Kinematics()).standing_configuration(knee_rad)[2] / height)
 
 
 def human_from_robot_poses(
