@@ -4,14 +4,22 @@
 For each task and seed: the robot-free demonstration (:class:`services.capture.task.TaskDemo`,
 lockstep: the keypoints at 90 Hz and the measured jaw widths a ``source:task`` capture
 records), its keypoints through a retargeter (:class:`services.retarget.offline.SkrTrack`,
-warm-started frame by frame as the retarget service solves): ``skr`` (SKR with
-``tcp_world_height``: the TCPs keep the world height the objects are at),
-``skr_pelvis_height`` (SKR's default floor shift, which lowers the TCPs with the pelvis)
-or ``gmr`` (the GMR-style baseline: isotropic scaling), then TWIST2 (the controller
+warm-started frame by frame as the retarget service solves), then TWIST2 (the controller
 core) on the simulated G1 with grippers in the same task instance
-(``SimConfig(task=, task_seed=)``), in lockstep; the recorded widths are the gripper
-commands, due at their recorded times. After the demonstration
-and ``--tail-s`` the task's predicate decides success.
+(``SimConfig(task=, task_seed=)``), in lockstep. Retargeters (``--variants``):
+
+- ``skr``: SKR with λ_leg calibrated to the operator
+  (:func:`~services.retarget.skr.calibrated_leg_scale`) and ``tcp_world_height`` (the TCPs
+  keep the world height the objects are at);
+- ``gmr``: the GMR-style baseline (isotropic scaling) with the same calibrated factor;
+- ``skr_paper``: SKR as the paper sets it (λ_leg 0.75, the floor shift lowers the TCPs
+  with the pelvis).
+
+The robot holds the first reference for ``LEAD_IN_S`` (the controller's start blend), then
+the stream plays; the gripper commands are the recorded widths at their recorded times,
+``SQUEEZE_M`` narrower while the recorded jaw was held on an object
+(:func:`gripper_commands`). After the demonstration and ``--tail-s`` the task's predicate
+decides success.
 
 Failure causes, first that applies: ``fall`` (the controller's fall fault), ``out of
 reach`` (no fingertip midpoint came within 5 cm of an object the demonstrator moved),
@@ -19,11 +27,11 @@ reach`` (no fingertip midpoint came within 5 cm of an object the demonstrator mo
 ball was carried but did not land in the target), ``dropped object`` (carried, not put
 where the predicate wants it).
 
-    .venv/bin/python -m benchmarks.task_replay [--seeds 20] [--tasks pick_place deliver]
+    .venv/bin/python -m benchmarks.task_replay [--seeds 20] [--first-seed 0]
+        [--tasks pick_place deliver] [--variants skr gmr skr_paper]
 
-Last line: one JSON object, per task ``skr_success``, ``gmr_success``,
-``skr_pelvis_height_success``, ``falls`` (all replays), ``n``, and the failure causes per
-retargeter.
+Last line: one JSON object, per task ``<variant>_success`` (``skr_success``,
+``gmr_success``), ``falls`` (all replays), ``n``, and the failure causes per variant.
 """
 
 from __future__ import annotations
