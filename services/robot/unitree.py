@@ -28,6 +28,13 @@ unitree_sdk2_python sources; none of it has met a real G1 yet. Untested without 
 matching against the robot's own (C++) readers and writers, the robot accepting our CRC,
 the MotionSwitcher's real answers (mode names, codes, how long a release takes), and what
 the G1 does when commands stop (this bridge only stops sending).
+
+Grippers: the G1 has none of its own; the rig's grippers are servos on a serial bus
+(:mod:`common.gripper_driver`), named by ``left_gripper`` / ``right_gripper`` (calibration
+files, or ``sim``). ``connect`` opens them, ``command_grippers`` hands the goal widths to
+their poller thread, and ``read_state`` reports the measured widths in
+``RobotState.gripper_width_m`` while both are valid (None otherwise: a missing port, a silent
+servo or a reading outside the calibrated stroke never becomes a width).
 """
 
 from __future__ import annotations
@@ -49,6 +56,7 @@ from common.errors import (
     StaleError,
 )
 from common.g1 import NUM_JOINTS
+from common.gripper_driver import GripperPoller, make_grippers
 from common.messages import JointCommand, RobotState, now_ns
 from services.robot.base import Robot, register_robot
 
@@ -88,7 +96,7 @@ class MotionServiceError(UnitreeLinkError):
 
 
 class GripperDriverError(BifrostError):
-    """The real G1 has no gripper driver yet (the robot-side issue fills it)."""
+    """No gripper driver is configured, or a configured gripper is not valid now."""
 
 
 def motion_switcher_topics() -> tuple[str, str]:
@@ -161,6 +169,9 @@ class UnitreeConfig:
         release_attempts: ReleaseMode calls before giving up.
         release_wait_s: Pause after each ReleaseMode before checking again [s] (SDK: 1 s).
         mode_pr: LowCmd ``mode_pr`` (0: PR, serial pitch/roll; 1: AB, parallel).
+        left_gripper, right_gripper: The grippers' calibration files (``python -m
+            common.gripper_driver calibrate``), or ``sim``; both empty: no grippers.
+        gripper_max_age_s: A gripper width older than this is not reported [s].
     """
 
     domain_id: int = 0
@@ -174,6 +185,9 @@ class UnitreeConfig:
     release_attempts: int = 10
     release_wait_s: float = 1.0
     mode_pr: int = MODE_PR
+    left_gripper: str = ""
+    right_gripper: str = ""
+    gripper_max_age_s: float = 0.1
 
     def __post_init__(self) -> None:
         if not 0 <= self.domain_id <= 232:
@@ -335,6 +349,7 @@ class UnitreeRobot(Robot):
         self._seq = 0
         self._released_mode = ""
         self._cmd = self._idl.default_lowcmd()
+        self._grippers: GripperPoller | None = None
 
     # ---------------------------------------------------------------- lifecycle
     @property
@@ -356,11 +371,21 @@ class UnitreeRobot(Robot):
             self._start_state_reader()
             self._wait_first_state()
             self._open_command_writer()
+            if cfg.left_gripper or cfg.right_gripper:
+                poller = GripperPoller(
+                    make_grippers([cfg.left_gripper, cfg.right_gripper]),
+                    max_age_s=cfg.gripper_max_age_s,
+                )
+                poller.start()
+                self._grippers = poller
         except BaseException:
             self.disconnect()
             raise
 
     def disconnect(self) -> None:
+        if self._grippers is not None:
+            self._grippers.stop()
+            self._grippers = None
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
@@ -485,6 +510,10 @@ class UnitreeRobot(Robot):
                 f"unitree LowState IMU quaternion {quat.tolist()} is not a rotation"
             )
         self._seq += 1
+        grip = None
+        if self._grippers is not None:
+            reading = self._grippers.latest(now_ns())
+            grip = reading.width_m if reading.valid.all() else None
         return RobotState(
             stamp_ns=wall_ns,
             seq=self._seq,
@@ -495,6 +524,7 @@ class UnitreeRobot(Robot):
             imu_quat=quat / norm,
             imu_gyro=np.asarray(imu.gyroscope, dtype=float),
             imu_acc=np.asarray(imu.accelerometer, dtype=float),
+            gripper_width_m=grip,
         )
 
     def send_command(self, cmd: JointCommand) -> None:
@@ -542,15 +572,28 @@ class UnitreeRobot(Robot):
             self._commands_sent += 1
 
     def command_grippers(self, width_m: np.ndarray) -> None:
-        """The grippers' driver interface; no driver is there yet, so nothing moves.
+        """Goal openings (left, right) [m], clipped to each calibrated stroke, applied by the
+        gripper thread on its next cycle.
 
         Raises:
-            GripperDriverError: always, until the real rig's gripper driver fills this.
+            GripperDriverError: no grippers are configured, or one is not valid now (its
+                last read failed: the message says why); nothing is moved.
+            ShapeError, NonFiniteError: not two finite widths; nothing is moved.
         """
-        raise GripperDriverError(
-            "the unitree backend has no gripper driver yet; gripper commands are not applied "
-            "and RobotState.gripper_width_m stays empty"
-        )
+        poller = self._grippers
+        if poller is None:
+            raise GripperDriverError(
+                "the unitree backend has no grippers: set left_gripper and right_gripper to "
+                "calibration files (python -m common.gripper_driver calibrate)"
+            )
+        reading = poller.latest(now_ns())
+        if not reading.valid.all():
+            bad = [s for s, v in zip(("left", "right"), reading.valid, strict=True) if not v]
+            raise GripperDriverError(
+                f"gripper(s) {bad} not valid ({poller.last_error or 'no reading yet'}); "
+                "goal not applied"
+            )
+        poller.set_goals(width_m)
 
     # ---------------------------------------------------------------- introspection
     @property
@@ -567,4 +610,9 @@ class UnitreeRobot(Robot):
                 "lowcmds": self._commands_sent,
                 "lowstate_age_ms": None if age is None else round(age * 1e3, 2),
                 "mode_machine": None if self._latest is None else int(self._latest.mode_machine),
+                **(
+                    {}
+                    if self._grippers is None
+                    else {"gripper_errors": dict(self._grippers.errors)}
+                ),
             }
