@@ -17,17 +17,11 @@ from common.bus import Bus
 from common.errors import ConfigError
 from common.g1 import Keypoint
 from common.geometry import mat_from_quat
-from common.messages import GripperState, decode
-from common.topics import GRIPPER, KEYPOINTS, LOWER_BODY, REFERENCE, WRIST_CAMERA, alive_key
+from common.messages import decode
+from common.topics import KEYPOINTS, LOWER_BODY, REFERENCE, WRIST_CAMERA, alive_key
 from services.capture.camera import CameraConfig, CameraSource
 from services.capture.demonstrator import FOOT_HEIGHT_M, Demonstrator
-from services.capture.gripper import (
-    GripperConfig,
-    GripperSource,
-    SerialGripperDriver,
-    format_line,
-    parse_line,
-)
+from services.capture.gripper import GripperConfig
 from services.capture.service import CaptureConfig, run
 from services.capture.sim import SimConfig
 from services.capture.source import DeviceError, available_sources, make_source
@@ -77,59 +71,6 @@ def test_demonstrator_is_human_sized_and_smooth(k):
     if k == 7:
         knee = pos[:, 5]
         assert np.all((knee[:, 2] > 0.2) & (knee[:, 2] < pelvis[:, 2]))
-
-
-def test_gripper_line_protocol():
-    line = format_line(7, 42_500)
-    assert line.startswith(b"$GRW,7,42500,0*") and line.endswith(b"\r\n")
-    assert parse_line(line) == (7, pytest.approx(0.0425), 0)
-    with pytest.raises(DeviceError, match="checksum"):
-        parse_line(line.replace(b"42500", b"42501"))
-    with pytest.raises(DeviceError, match="form"):
-        parse_line(b"hello")
-
-
-def test_serial_gripper_over_a_pty():
-    master, slave = os.openpty()
-    try:
-        left = SerialGripperDriver(os.ttyname(slave))
-        left.open()
-        assert left.read() is None
-        os.write(
-            master,
-            format_line(1, 30_000)
-            + b"$GRW,2,1,0*00\r\n"
-            + format_line(4, 50_000)
-            + format_line(5, 60_000, status=2),
-        )
-        time.sleep(0.05)
-        reading = left.read()
-        assert reading is not None
-        width, _ = reading
-        assert width == pytest.approx(0.05)  # newest good line; bad checksum and fault skipped
-        assert left.bad_lines == 1 and left.faults == 1 and left.lost_lines == 2
-        src = GripperSource(
-            GripperConfig(left=f"serial:{os.ttyname(slave)}", right="sim", max_age_s=1.0)
-        )
-        src.connect()
-        os.write(master, format_line(6, 20_000))
-        time.sleep(0.05)
-        (em,) = src.poll(time.time_ns())
-        assert isinstance(em.msg, GripperState)
-        assert em.topic is GRIPPER and em.msg.valid.tolist() == [True, True]
-        assert em.msg.width_m[0] == pytest.approx(0.02)
-        time.sleep(0.05)
-        src.cfg = GripperConfig(
-            max_age_s=0.01
-        )  # the serial side goes silent: invalid, not stale data
-        (em,) = src.poll(time.time_ns())
-        assert isinstance(em.msg, GripperState)
-        assert em.msg.valid.tolist() == [False, True] and src.state == "no device"
-        src.disconnect()
-        left.close()
-    finally:
-        os.close(master)
-        os.close(slave)
 
 
 def test_camera_from_a_video_file(tmp_path):

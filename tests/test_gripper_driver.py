@@ -1,0 +1,301 @@
+"""Gripper servo drivers against an emulated servo on a pty, the real SDKs on the client side
+(dynamixel-sdk for Protocol 2.0, feetech-servo-sdk for STS/SCS): calibration, widths, goal
+widths, and the failures (missing port, silent servo, out-of-range reading, unplugged
+adapter) that must give typed errors and ``valid=False``, never a width."""
+
+from __future__ import annotations
+
+import os
+import select
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.errors import ConfigError, NonFiniteError, ShapeError
+from common.gripper_driver import (
+    GripperCalibration,
+    GripperFaultError,
+    GripperPoller,
+    GripperPortError,
+    GripperRangeError,
+    ServoGripper,
+    calibrate,
+    make_grippers,
+)
+from common.messages import GripperState
+from common.topics import GRIPPER
+from services.capture.gripper import GripperConfig, GripperSource
+from services.capture.source import DeviceError
+from tests.servo_emulator import ServoEmulator
+
+pytest.importorskip("dynamixel_sdk", reason="the grippers extra: pip install -e '.[grippers]'")
+pytest.importorskip("scservo_sdk", reason="the grippers extra: pip install -e '.[grippers]'")
+
+ROOT = Path(__file__).resolve().parents[1]
+KINDS = ["dynamixel", "sts", "scs"]
+BAUD = {"dynamixel": 57600, "sts": 1_000_000, "scs": 1_000_000}
+PITCH_M_PER_REV = 0.0314  # a 10 mm pitch-diameter pinion: π × 10 mm per revolution
+CLOSED, OPEN = 1000, 2600  # ticks
+
+
+def per_tick(racks=2, ticks_per_rev=4096):
+    return racks * PITCH_M_PER_REV / ticks_per_rev
+
+
+@pytest.fixture(params=KINDS)
+def servo(request):
+    em = ServoEmulator(request.param, servo_id=7, model=1060 + KINDS.index(request.param))
+    yield em
+    em.close()
+
+
+def calibrated(servo: ServoEmulator, path: Path) -> GripperCalibration:
+    """Calibrate over the real SDK: the 'hand' closes and opens the emulated jaws."""
+    prompts = []
+
+    def hand(text: str) -> None:
+        prompts.append(text)
+        servo.set_position(CLOSED if len(prompts) == 1 else OPEN)
+
+    calib = calibrate(
+        servo.kind, servo.path, 7, BAUD[servo.kind], PITCH_M_PER_REV, wait=hand, racks=2
+    )
+    assert [p.split(",")[0] for p in prompts] == ["close the jaws fully", "open the jaws fully"]
+    calib.save(path)
+    return calib
+
+
+def test_width_map_by_hand():
+    c = GripperCalibration("sts", "/dev/null", 1_000_000, 1, 777, CLOSED, OPEN, PITCH_M_PER_REV)
+    # 2 racks × 0.0314 m/rev × 1600 ticks / 4096 ticks/rev = 24.53125 mm
+    assert c.open_width_m == pytest.approx(2 * 0.0314 * 1600 / 4096)
+    assert c.width_m(1800) == pytest.approx(2 * 0.0314 * 800 / 4096)
+    assert c.width_m(CLOSED - 5) == 0.0 and c.width_m(OPEN + 5) == c.open_width_m  # tolerance
+    assert c.ticks(c.width_m(2222)) == 2222
+    assert c.ticks(1.0) == OPEN and c.ticks(-1.0) == CLOSED  # goals clip to the stroke
+    for bad in (CLOSED - 9, OPEN + 9, 0, -1000):
+        with pytest.raises(GripperRangeError, match="outside its calibrated stroke"):
+            c.width_m(bad)
+    # Jaws that open towards smaller positions, one rack, a 5 mm closed opening.
+    r = GripperCalibration(
+        "dynamixel", "/dev/null", 57600, 1, 1060, 3000, 1000, 0.02, racks=1, closed_width_m=0.005
+    )
+    assert r.open_width_m == pytest.approx(0.005 + 0.02 * 2000 / 4096)
+    assert r.width_m(2500) == pytest.approx(0.005 + 0.02 * 500 / 4096)
+    assert r.ticks(0.005 + 0.02 * 500 / 4096) == 2500
+    with pytest.raises(ConfigError, match="did the jaws move"):
+        GripperCalibration("sts", "/dev/null", 1_000_000, 1, 777, 1000, 1010, 0.02)
+
+
+def test_calibrate_read_and_goal_widths(servo, tmp_path):
+    calib = calibrated(servo, tmp_path / "left.json")
+    assert (calib.closed_ticks, calib.open_ticks) == (CLOSED, OPEN)
+    assert calib.model_number == servo.model and not servo.torque  # hand-moved: torque off
+    assert GripperCalibration.load(tmp_path / "left.json") == calib
+
+    (driver,) = make_grippers([str(tmp_path / "left.json")])
+    assert isinstance(driver, ServoGripper)
+    driver.open()
+    try:
+        for ticks in (CLOSED, 1333, 2048, OPEN):
+            servo.set_position(ticks)
+            assert driver.width_m() == pytest.approx((ticks - CLOSED) * per_tick())
+        for width in (0.0, 0.01, 0.02):
+            driver.set_goal_m(width)
+            want = CLOSED + round(width / per_tick())
+            assert servo.torque and servo.goal == want  # torque on for goals
+            assert driver.width_m() == pytest.approx((want - CLOSED) * per_tick())
+        driver.set_goal_m(0.5)  # beyond the stroke: clipped to fully open
+        assert servo.goal == OPEN
+    finally:
+        driver.close()
+    assert not servo.torque  # closing releases what the goals enabled
+
+
+def test_wrong_model_on_the_port_is_a_fault(servo, tmp_path):
+    calib = calibrated(servo, tmp_path / "left.json")
+    other = GripperCalibration(**{**calib.__dict__, "model_number": calib.model_number + 1})
+    other.save(tmp_path / "other.json")
+    (driver,) = make_grippers([str(tmp_path / "other.json")])
+    with pytest.raises(GripperFaultError, match="another servo"):
+        driver.open()
+
+
+def test_missing_port_is_a_typed_error(tmp_path):
+    calib = GripperCalibration("dynamixel", "/dev/ttyUSB_gone", 57600, 1, 1060, CLOSED, OPEN, 0.03)
+    calib.save(tmp_path / "left.json")
+    (driver,) = make_grippers([str(tmp_path / "left.json")])
+    with pytest.raises(GripperPortError, match="cannot open gripper port /dev/ttyUSB_gone"):
+        driver.open()
+    src = GripperSource(GripperConfig(left=str(tmp_path / "left.json"), right="sim"))
+    with pytest.raises(DeviceError, match="/dev/ttyUSB_gone"):
+        src.connect()
+    with pytest.raises(ConfigError, match="calibration .* does not exist"):
+        make_grippers([str(tmp_path / "nope.json")])
+
+
+def test_no_driver_named_is_a_config_error():
+    """The default config invents nothing: the simulated gripper runs only by name."""
+    with pytest.raises(ConfigError, match="no gripper driver named"):
+        GripperSource(GripperConfig()).connect()
+
+
+def test_failures_make_the_side_invalid_never_a_width(tmp_path):
+    """A silent servo, a reading outside the stroke and an unplugged adapter each give their
+    typed error, counted, and that side reads valid=False with width 0; the other side and a
+    recovered servo read on."""
+    left = ServoEmulator("dynamixel", servo_id=7, model=1060)
+    right = ServoEmulator("sts", servo_id=7, model=1061)
+    try:
+        files = []
+        for em, name in ((left, "l"), (right, "r")):
+            calibrated(em, tmp_path / f"{name}.json")
+            files.append(str(tmp_path / f"{name}.json"))
+        poller = GripperPoller(make_grippers(files), max_age_s=10.0)
+        for d in poller.drivers:
+            d.open()
+        left.set_position(1800)
+        right.set_position(2000)
+
+        def step():
+            poller.poll_once()
+            return poller.latest(time.time_ns())
+
+        r = step()
+        assert r.valid.tolist() == [True, True]
+        np.testing.assert_allclose(r.width_m, [800 * per_tick(), 1000 * per_tick()])
+        left.silent = True
+        r = step()
+        assert r.valid.tolist() == [False, True] and r.width_m[0] == 0.0
+        assert poller.errors["GripperSilentError"] == 1 and "no status" in poller.last_error
+        left.silent = False
+        assert step().valid.tolist() == [True, True]
+        left.set_position(OPEN + 400)  # the pinion slipped
+        r = step()
+        assert r.valid.tolist() == [False, True] and poller.errors["GripperRangeError"] == 1
+        left.set_position(1800)
+        right.unplug()
+        r = step()
+        assert r.valid.tolist() == [True, False] and r.width_m[1] == 0.0
+        assert poller.errors["GripperPortError"] == 1
+        # Stale: a side not read for longer than max_age_s is not valid either.
+        assert not poller.latest(time.time_ns() + 11 * 10**9).valid.any()
+        with pytest.raises(ShapeError):
+            poller.set_goals(np.zeros(3))
+        with pytest.raises(NonFiniteError):
+            poller.set_goals(np.array([np.nan, 0.01]))
+        poller.stop()
+    finally:
+        left.close()
+        right.close()
+
+
+def wait_for(cond, timeout_s=5.0):
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+def test_gripper_source_publishes_measured_widths_and_nothing_valid_from_a_silent_servo(
+    tmp_path,
+):
+    left = ServoEmulator("dynamixel", servo_id=7, model=1060)
+    right = ServoEmulator("sts", servo_id=7, model=1061)
+    try:
+        for em, name in ((left, "l"), (right, "r")):
+            calibrated(em, tmp_path / f"{name}.json")
+        left.table[64] = 1  # torque left on by an earlier user: the source releases it
+        left.set_position(1500)
+        right.set_position(2100)
+        src = GripperSource(
+            GripperConfig(left=str(tmp_path / "l.json"), right=str(tmp_path / "r.json"))
+        )
+        src.connect()
+        try:
+            assert not left.torque
+            assert wait_for(lambda: len(src.poll(time.time_ns())) == 1)
+            (em,) = src.poll(time.time_ns())
+            assert em.topic is GRIPPER and isinstance(em.msg, GripperState)
+            assert em.msg.valid.tolist() == [True, True] and src.state == "running"
+            np.testing.assert_allclose(em.msg.width_m, [500 * per_tick(), 1100 * per_tick()])
+            left.silent = right.silent = True
+            assert wait_for(lambda: src.poll(time.time_ns()) == [])  # neither valid: no message
+            assert src.state == "no device" and src.errors["GripperSilentError"] > 0
+            right.silent = False
+            assert wait_for(lambda: len(src.poll(time.time_ns())) == 1)
+            (em,) = src.poll(time.time_ns())
+            assert isinstance(em.msg, GripperState)
+            assert em.msg.valid.tolist() == [False, True] and em.msg.width_m[0] == 0.0
+        finally:
+            src.disconnect()
+    finally:
+        left.close()
+        right.close()
+
+
+def test_calibrate_command_line(tmp_path):
+    """``python -m common.gripper_driver calibrate`` prompts, measures and writes the file."""
+    help_ = subprocess.run(
+        [sys.executable, "-m", "common.gripper_driver", "calibrate", "--help"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert help_.returncode == 0 and "--pitch-m-per-rev" in help_.stdout
+    servo = ServoEmulator("sts", servo_id=3, model=777)
+    out = tmp_path / "right.json"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "common.gripper_driver",
+            "calibrate",
+            "--kind",
+            "sts",
+            "--port",
+            servo.path,
+            "--servo-id",
+            "3",
+            "--baud",
+            "1000000",
+            "--pitch-m-per-rev",
+            str(PITCH_M_PER_REV),
+            "--output",
+            str(out),
+        ],
+        cwd=ROOT,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    assert proc.stdin is not None and proc.stdout is not None
+    try:
+        seen = b""
+        for word, ticks in ((b"close the jaws", CLOSED), (b"open the jaws", OPEN)):
+            while word not in seen:
+                ready, _, _ = select.select([proc.stdout], [], [], 30)
+                assert ready, f"no prompt {word!r}; got {seen!r}"
+                chunk = os.read(proc.stdout.fileno(), 4096)
+                assert chunk, f"calibrate exited: {seen!r} {proc.stderr.read()!r}"  # type: ignore[union-attr]
+                seen += chunk
+            servo.set_position(ticks)
+            proc.stdin.write(b"\n")
+            proc.stdin.flush()
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 0, err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        servo.close()
+    calib = GripperCalibration.load(out)
+    assert (calib.kind, calib.servo_id, calib.model_number) == ("sts", 3, 777)
+    assert (calib.closed_ticks, calib.open_ticks) == (CLOSED, OPEN)
