@@ -227,16 +227,18 @@ def _sdk(module: str) -> Any:
 class ServoBus:
     """One serial port and its SDK packet handler, shared by the servos on it; thread-safe.
 
-    Feetech's SDK keeps the byte order in a module global, so STS and SCS servos cannot be
-    open at once in one process (ConfigError at open).
+    A transaction without a good status packet is tried ``retries`` more times before it
+    raises :class:`GripperSilentError` (each wait is the SDK's: 2 × 16 ms USB latency
+    timer + 2 ms + the bytes' time). Feetech's SDK keeps the byte order in a module global,
+    so STS and SCS servos cannot be open at once in one process (ConfigError at open).
     """
 
     _feetech_open: collections.Counter[int] = collections.Counter()  # open buses by order
 
-    def __init__(self, kind: str, port: str, baud: int):
+    def __init__(self, kind: str, port: str, baud: int, retries: int = 2):
         if kind not in SERVO_KINDS:
             raise ConfigError(f"servo kind {kind!r} is not valid; valid: {list(SERVO_KINDS)}")
-        self.kind, self.port, self.baud = kind, port, baud
+        self.kind, self.port, self.baud, self.retries = kind, port, baud, retries
         self.proto = SERVO_KINDS[kind]
         self._feetech, self._order = self.proto.module == "scservo_sdk", int(self.proto.packet_arg)
         self._lock = threading.Lock()
@@ -296,11 +298,14 @@ class ServoBus:
         with self._lock:
             if self._port is None:
                 raise GripperPortError(f"gripper port {self.port} is not open")
-            try:
-                *values, comm, error = fn(self._packet, self._port)
-            except (OSError, ValueError, termios.error) as err:  # SerialException: OSError
-                self._port.is_using = False
-                raise GripperPortError(f"gripper port {self.port} failed: {err}") from None
+            for _ in range(1 + self.retries):
+                try:
+                    *values, comm, error = fn(self._packet, self._port)
+                except (OSError, ValueError, termios.error) as err:  # SerialException: OSError
+                    self._port.is_using = False
+                    raise GripperPortError(f"gripper port {self.port} failed: {err}") from None
+                if comm == self._sdk.COMM_SUCCESS:
+                    break
             name = f"{self.kind} servo {servo_id} on {self.port}"
             if comm != self._sdk.COMM_SUCCESS:
                 raise GripperSilentError(

@@ -214,25 +214,39 @@ def test_gripper_source_publishes_measured_widths_and_nothing_valid_from_a_silen
         left.table[64] = 1  # torque left on by an earlier user: the source releases it
         left.set_position(1500)
         right.set_position(2100)
-        src = GripperSource(
-            GripperConfig(left=str(tmp_path / "l.json"), right=str(tmp_path / "r.json"))
+        cfg = GripperConfig(
+            left=str(tmp_path / "l.json"),
+            right=str(tmp_path / "r.json"),
+            max_age_s=2.0,  # a loaded test machine may starve the gripper thread
         )
+        src = GripperSource(cfg)
         src.connect()
+        msgs: list[GripperState] = []
+
+        def published(valid: list[bool] | None) -> bool:
+            out = src.poll(time.time_ns())
+            for em in out:
+                assert em.topic is GRIPPER and isinstance(em.msg, GripperState)
+                msgs.append(em.msg)
+            return (not out) if valid is None else bool(out and msgs[-1].valid.tolist() == valid)
+
         try:
             assert not left.torque
-            assert wait_for(lambda: len(src.poll(time.time_ns())) == 1)
-            (em,) = src.poll(time.time_ns())
-            assert em.topic is GRIPPER and isinstance(em.msg, GripperState)
-            assert em.msg.valid.tolist() == [True, True] and src.state == "running"
-            np.testing.assert_allclose(em.msg.width_m, [500 * per_tick(), 1100 * per_tick()])
-            left.silent = right.silent = True
-            assert wait_for(lambda: src.poll(time.time_ns()) == [])  # neither valid: no message
-            assert src.state == "no device" and src.errors["GripperSilentError"] > 0
-            right.silent = False
-            assert wait_for(lambda: len(src.poll(time.time_ns())) == 1)
-            (em,) = src.poll(time.time_ns())
-            assert isinstance(em.msg, GripperState)
-            assert em.msg.valid.tolist() == [False, True] and em.msg.width_m[0] == 0.0
+            assert wait_for(lambda: published([True, True])) and src.state == "running"
+            np.testing.assert_allclose(msgs[-1].width_m, [500 * per_tick(), 1100 * per_tick()])
+            left.silent = True
+            assert wait_for(lambda: published([False, True]))
+            assert msgs[-1].width_m[0] == 0.0 and src.state == "no device"
+            assert src.errors["GripperSilentError"] > 0
+            right.silent = True
+            assert wait_for(lambda: published(None))  # neither valid: no message at all
+            n = len(msgs)
+            for _ in range(20):
+                assert published(None)
+            assert len(msgs) == n
+            # Every message while the left servo was silent marked it invalid, width 0.
+            first_bad = next(i for i, m in enumerate(msgs) if not m.valid[0])
+            assert all(not m.valid[0] and m.width_m[0] == 0.0 for m in msgs[first_bad:])
         finally:
             src.disconnect()
     finally:

@@ -1,0 +1,60 @@
+"""The Unitree backend's grippers: goal widths to emulated servos on ptys (the real SDKs),
+measured widths back in RobotState, against the fake G1 on DDS loopback."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tests.servo_emulator import ServoEmulator
+from tests.test_gripper_driver import CLOSED, calibrated, per_tick, wait_for
+from tests.test_unitree_bridge import dds_env, fake_robot  # noqa: F401 - the fake G1 fixtures
+
+
+def widths(robot) -> np.ndarray:
+    w = robot.read_state().gripper_width_m
+    return np.full(2, np.nan) if w is None else w
+
+
+def test_unitree_grippers_follow_goals_and_report_widths(fake_robot, tmp_path):  # noqa: F811
+    from services.robot.unitree import GripperDriverError, UnitreeConfig, UnitreeRobot
+
+    left = ServoEmulator("dynamixel", servo_id=7, model=1060)
+    right = ServoEmulator("sts", servo_id=7, model=1061)
+    try:
+        for em, name in ((left, "l"), (right, "r")):
+            calibrated(em, tmp_path / f"{name}.json")
+        cfg = UnitreeConfig(
+            domain_id=fake_robot.domain,
+            release_wait_s=0.05,
+            left_gripper=str(tmp_path / "l.json"),
+            right_gripper=str(tmp_path / "r.json"),
+            gripper_max_age_s=2.0,  # a loaded test machine may starve the gripper thread
+        )
+        with UnitreeRobot(cfg) as robot:
+            assert wait_for(lambda: robot.read_state().gripper_width_m is not None)
+            goal = np.array([0.01, 0.02])
+            robot.command_grippers(goal)
+            want = CLOSED + np.round(goal / per_tick())
+            assert wait_for(lambda: (left.goal, right.goal) == tuple(want))
+            assert left.torque and right.torque
+            measured = (want - CLOSED) * per_tick()
+            assert wait_for(lambda: np.allclose(widths(robot), measured))
+            right.silent = True  # a silent servo: no width reported, goals refused
+            assert wait_for(lambda: robot.read_state().gripper_width_m is None)
+            with pytest.raises(GripperDriverError, match=r"\['right'\] not valid"):
+                robot.command_grippers(goal)
+            assert robot.stats()["gripper_errors"]["GripperSilentError"] > 0
+        assert not left.torque  # disconnect releases the torque the goals enabled
+    finally:
+        left.close()
+        right.close()
+
+
+def test_unitree_without_grippers_says_so(fake_robot):  # noqa: F811
+    from services.robot.unitree import GripperDriverError, UnitreeConfig, UnitreeRobot
+
+    with UnitreeRobot(UnitreeConfig(domain_id=fake_robot.domain, release_wait_s=0.05)) as robot:
+        assert robot.read_state().gripper_width_m is None
+        with pytest.raises(GripperDriverError, match="set left_gripper and right_gripper"):
+            robot.command_grippers(np.array([0.01, 0.02]))
