@@ -2,6 +2,8 @@
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
+# Extras installed by `make setup` (CI tests the device SDKs: the grippers' and the PICO's).
+EXTRAS ?= test,grippers,pico
 export PYTHONUNBUFFERED := 1
 
 .PHONY: setup model demo test typecheck lint bench clean
@@ -11,7 +13,7 @@ setup: $(VENV)/.installed model
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet -e '.[$(EXTRAS)]'
 	touch $@
 
 model: $(VENV)/.installed
