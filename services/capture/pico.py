@@ -1,12 +1,24 @@
 """``pico`` source: PICO 4 body and controller tracking through XRoboToolkit.
 
-Needs the optional ``xrobotoolkit-sdk`` package (PyPI wheels for manylinux_2_34
-x86_64/aarch64) and the XRoboToolkit PC service running. Conversion and validity
-checks live in :mod:`services.capture.pico_convert` (testable without the SDK).
+Needs the optional extra ``pico`` (``xrobotoolkit-sdk`` 1.1.0, wheels for manylinux_2_34
+x86_64/aarch64) and the XRoboToolkit PC service running. Conversion and validity checks
+live in :mod:`services.capture.pico_convert`.
+
+The binding (module ``xrobotoolkit_sdk``) calls used, as it defines them: ``init()``,
+``close()``, ``get_left_controller_pose()`` / ``get_right_controller_pose()`` (7 floats
+``x y z qx qy qz qw``), ``is_body_data_available()``, ``get_body_joints_pose()`` (24 × 7,
+SMPL joints) and ``get_time_stamp_ns()``. Without a PC service ``init()`` returns at once
+and every pose reads all zeros with timestamp 0, so ``connect`` waits up to
+``require_data_s`` for a stream and raises :class:`NoDeviceError` without one. The SDK
+is process-global, and a process that exits with it open aborts ("terminate called
+without an active exception"): it is closed in every path, ``disconnect``, a failed
+``connect``, and at interpreter exit. One PicoSource per process.
 """
 
 from __future__ import annotations
 
+import atexit
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,11 +47,15 @@ class PicoConfig:
         num_keypoints: 5 (K5) or 7 (K7, SMPL knees added).
         calibration: Frame offsets of the rig.
         max_age_s: Older samples are rejected as stale [s].
+        require_data_s: ``connect`` waits this long for the PC service to stream, then
+            raises NoDeviceError [s]; None: it returns at once and ``poll`` reports
+            "no device" until data arrives.
     """
 
     num_keypoints: int = 5
     calibration: PicoCalibration = field(default_factory=PicoCalibration)
     max_age_s: float = 0.1
+    require_data_s: float | None = 2.0
 
 
 @register_source("pico", PicoConfig)
@@ -53,15 +69,23 @@ class PicoSource(Source):
         self._xrt = None
 
     def connect(self) -> None:
+        """Initialise the SDK and (``require_data_s``) wait for its stream.
+
+        Raises:
+            ConfigError: the ``pico`` extra is not installed.
+            NoDeviceError: nothing streams within ``require_data_s`` (no PC service, or no
+                headset connected to it); the SDK is closed again.
+            DeviceError: ``init()`` failed.
+        """
         if self._xrt is not None:
             return
         try:
-            # The optional extra "pico", absent where type checks run.
+            # The optional extra "pico" (manylinux_2_34 wheels only).
             import xrobotoolkit_sdk as xrt  # pyright: ignore[reportMissingImports]
         except ImportError:
             raise ConfigError(
-                "the pico source needs the optional package xrobotoolkit-sdk "
-                "(pip install xrobotoolkit-sdk; manylinux_2_34 x86_64/aarch64) and the "
+                "the pico source needs the optional extra pico (pip install "
+                "'bifrost[pico]': xrobotoolkit-sdk, manylinux_2_34 x86_64/aarch64) and the "
                 "XRoboToolkit PC service"
             ) from None
         try:
@@ -71,10 +95,24 @@ class PicoSource(Source):
                 f"XRoboToolkit SDK init failed: {err}; is the PC service running?"
             ) from None
         self._xrt = xrt
+        atexit.register(self.disconnect)
         self.state = "no device"
+        if self.cfg.require_data_s is None:
+            return
+        deadline = time.monotonic() + self.cfg.require_data_s
+        while not (xrt.get_time_stamp_ns() > 0 or xrt.is_body_data_available()):
+            if time.monotonic() > deadline:
+                self.disconnect()
+                raise NoDeviceError(
+                    f"no data from the XRoboToolkit PC service within "
+                    f"{self.cfg.require_data_s:g} s (every pose all zeros): no device; is the "
+                    "PC service running and the headset connected to it?"
+                )
+            time.sleep(0.02)
 
     def disconnect(self) -> None:
         if self._xrt is not None:
+            atexit.unregister(self.disconnect)
             try:
                 self._xrt.close()
             finally:

@@ -1,9 +1,16 @@
 """PICO (XRoboToolkit) samples → bifrost keypoints: the pure part, testable without the SDK.
 
-Frames. The XRoboToolkit PC service reports poses in the headset frame: x right, y up,
-z back (towards the operator), origin where the headset was at start, as
-``[x, y, z, qx, qy, qz, qw]``. bifrost's world frame is z up, x forward, y left, on the
-floor. With ``C`` = :data:`HEADSET_TO_WORLD`:
+Frames. The XRoboToolkit SDK (``xrobotoolkit_sdk``) reports poses in the headset's
+tracking frame: X right, Y up, Z back (towards the operator; forward is −Z), origin where
+the headset was at start, as ``[x, y, z, qx, qy, qz, qw]`` [m] (scalar last). bifrost's
+world (the robot's) is X forward, Y left, Z up, on the floor. World coordinates from
+headset coordinates, ``C`` = :data:`HEADSET_TO_WORLD`::
+
+        ⎡ x_w ⎤   ⎡  0  0 −1 ⎤ ⎡ x_h ⎤     forward = −back
+        ⎢ y_w ⎥ = ⎢ −1  0  0 ⎥ ⎢ y_h ⎥     left    = −right
+        ⎣ z_w ⎦   ⎣  0  1  0 ⎦ ⎣ z_h ⎦     up      =  up
+
+(a rotation, det C = +1), and:
 
 - positions: ``p_w = C p_h + (0, 0, origin_height_m)``;
 - orientations: ``R_w = C R_h Cᵀ``, so a device whose axes are the headset's (pointing
