@@ -678,19 +678,22 @@ def _main() -> None:
     import tyro
 
     cfg = tyro.extras.subcommand_cli_from_dict(
-        {"calibrate": CalibrateConfig}, description=__doc__.split("\n\n")[0]
+        {"calibrate": CalibrateConfig}, description=(__doc__ or "").split("\n\n")[0]
     )
-    calib = calibrate(
-        cfg.kind,
-        cfg.port,
-        cfg.servo_id,
-        cfg.baud,
-        cfg.pitch_m_per_rev,
-        wait=lambda text: input(f"{text} "),
-        racks=cfg.racks,
-        ticks_per_rev=cfg.ticks_per_rev,
-        closed_width_m=cfg.closed_width_m,
-    )
+    try:
+        calib = calibrate(
+            cfg.kind,
+            cfg.port,
+            cfg.servo_id,
+            cfg.baud,
+            cfg.pitch_m_per_rev,
+            wait=lambda text: input(f"{text} "),
+            racks=cfg.racks,
+            ticks_per_rev=cfg.ticks_per_rev,
+            closed_width_m=cfg.closed_width_m,
+        )
+    except BifrostError as err:
+        raise SystemExit(f"calibrate: {type(err).__name__}: {err}") from None
     calib.save(cfg.output)
     print(
         f"closed {calib.closed_ticks} ticks, open {calib.open_ticks} ticks: stroke "

@@ -19,6 +19,7 @@ import os
 import select
 import threading
 import tty
+from typing import Literal
 
 from common.gripper_driver import SERVO_KINDS
 
@@ -57,7 +58,7 @@ class ServoEmulator:
     def __init__(self, kind: str, servo_id: int = 1, model: int = 1200, position: int = 2048):
         self.kind, self.servo_id, self.model = kind, servo_id, model
         self.proto = SERVO_KINDS[kind]
-        self.order = "big" if kind == "scs" else "little"
+        self.order: Literal["little", "big"] = "big" if kind == "scs" else "little"
         self.table = bytearray(256)
         if kind != "dynamixel":
             self.table[3:5] = model.to_bytes(2, self.order)
