@@ -12,7 +12,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from common.gripper_driver import GripperError, GripperPoller, make_grippers
+from common.errors import BifrostError
+from common.gripper_driver import GripperError, GripperPoller, ServoGripper, make_grippers
 from common.messages import GripperState
 from common.topics import GRIPPER
 from services.capture.source import DeviceError, Emission, Source, register_source
@@ -69,6 +70,27 @@ class GripperSource(Source):
             raise DeviceError(f"gripper: {err}") from err
         self.poller = poller
         self.state = "running"
+
+    def probe(self) -> list[tuple[str, str]]:
+        """Each side's servo (kind, id, port, baud, file) opened, pinged and closed."""
+        out = []
+        for side, spec in (("left", self.cfg.left), ("right", self.cfg.right)):
+            name = f"{side} gripper {spec!r}"
+            try:
+                (driver,) = make_grippers([spec])
+                if isinstance(driver, ServoGripper):
+                    c = driver.calib
+                    name = (
+                        f"{side} gripper: {c.kind} servo {c.servo_id} on {c.port} at {c.baud} "
+                        f"baud ({spec})"
+                    )
+                driver.open()
+                driver.close()
+            except BifrostError as err:
+                out.append((name, f"{type(err).__name__}: {err}"))
+                continue
+            out.append((name, "ok"))
+        return out
 
     def disconnect(self) -> None:
         if self.poller is not None:

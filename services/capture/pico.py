@@ -110,6 +110,10 @@ class PicoSource(Source):
                 )
             time.sleep(0.02)
 
+    def probe(self) -> list[tuple[str, str]]:
+        name = "pico: the XRoboToolkit PC service on this host (xrobotoolkit_sdk)"
+        return [(name, status) for _, status in super().probe()]
+
     def disconnect(self) -> None:
         if self._xrt is not None:
             atexit.unregister(self.disconnect)

@@ -32,7 +32,7 @@ from services.capture.sim import SimConfig
 from services.capture.source import Source, make_source
 from services.capture.task import TaskConfig
 
-__all__ = ["CaptureConfig", "RigConfig", "SourceConfig", "run"]
+__all__ = ["CaptureConfig", "RigConfig", "SourceConfig", "check_devices", "run"]
 
 SERVICE = "capture"
 
@@ -74,12 +74,15 @@ class CaptureConfig:
             ``source:rig``.
         rate_hz: Loop (keypoint) rate [Hz].
         duration_s: Stop after this long [s] (None: until SIGINT/SIGTERM).
+        dry_run: Only list the devices the sources would open, opening and releasing each,
+            and exit 1 if any is missing (:func:`check_devices`); no bus, nothing published.
     """
 
     bus: BusConfig = field(default_factory=BusConfig)
     source: SourceConfig = field(default_factory=SimConfig)
     rate_hz: float = 90.0
     duration_s: float | None = None
+    dry_run: bool = False
 
     def __post_init__(self) -> None:
         if self.rate_hz <= 0:
@@ -92,6 +95,21 @@ class CaptureConfig:
         """The config of each source that runs: the sim, the task, or the rig's three devices."""
         src = self.source
         return (src.pico, src.gripper, src.camera) if isinstance(src, RigConfig) else (src,)
+
+
+def check_devices(cfg: CaptureConfig) -> bool:
+    """Print each device the sources would open and whether it opened; True if all did."""
+    print("capture --dry-run: the devices it would open", flush=True)
+    ok = True
+    for c in cfg.sources:
+        try:
+            found = make_source(c).probe()
+        except BifrostError as err:  # a config that builds no source
+            found = [(type(c).__name__, f"{type(err).__name__}: {err}")]
+        for device, status in found:
+            ok &= status == "ok"
+            print(f"  {device}: {'ok' if status == 'ok' else 'MISSING: ' + status}", flush=True)
+    return ok
 
 
 def run(cfg: CaptureConfig, stop: threading.Event | None = None) -> dict[str, int]:

@@ -110,6 +110,18 @@ class Source(ABC):
         command (its result); None while it runs, and for sources without an episode."""
         return None
 
+    def probe(self) -> list[tuple[str, str]]:
+        """Each device this source opens and what opening it gave: ``(device, "ok")`` or
+        ``(device, "ErrorClass: message")``; opens and releases them, publishes nothing
+        (``python -m services.capture ... --dry-run``). Default: the whole source, by
+        :meth:`connect` and :meth:`disconnect`."""
+        try:
+            self.connect()
+        except BifrostError as err:
+            return [(self.name, f"{type(err).__name__}: {err}")]
+        self.disconnect()
+        return [(self.name, "ok")]
+
     def count_error(self, err: Exception) -> None:
         name = type(err).__name__
         self.errors[name] = self.errors.get(name, 0) + 1
