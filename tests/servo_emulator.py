@@ -11,15 +11,24 @@ gripper driver tests (the real SDKs talk to it through the pty's device path).
 
 PING, READ and WRITE on a 256-byte control table; a goal position written with the torque
 on moves the present position there at once (an ideal servo).
+
+The servo runs in its own process (``python tests/servo_emulator.py KIND ID MODEL``), as a
+real one runs on its own chip: in the test's process it would wait for the GIL while the
+SDK busy-waits for its reply, and miss the SDK's 34 ms reply timeout on a loaded machine.
+:class:`ServoEmulator` starts it and drives it over its stdin/stdout (one JSON line each).
 """
 
 from __future__ import annotations
 
+import json
 import os
 import select
+import subprocess
+import sys
 import threading
 import tty
-from typing import Literal
+from pathlib import Path
+from typing import Any, Literal
 
 from common.gripper_driver import SERVO_KINDS
 
@@ -46,8 +55,9 @@ def unstuff(payload: bytes) -> bytes:
     return payload.replace(b"\xff\xff\xfd\xfd", b"\xff\xff\xfd")
 
 
-class ServoEmulator:
-    """One servo of ``kind`` (``dynamixel``, ``sts``, ``scs``) on a fresh pty.
+class _Servo:
+    """One servo of ``kind`` (``dynamixel``, ``sts``, ``scs``) on a fresh pty (in the
+    emulator's process).
 
     Attributes:
         path: The pty's device path, what the SDK opens.
@@ -55,7 +65,7 @@ class ServoEmulator:
         error: Error byte put in every status packet (0: none).
     """
 
-    def __init__(self, kind: str, servo_id: int = 1, model: int = 1200, position: int = 2048):
+    def __init__(self, kind: str, servo_id: int, model: int, position: int = 2048):
         self.kind, self.servo_id, self.model = kind, servo_id, model
         self.proto = SERVO_KINDS[kind]
         self.order: Literal["little", "big"] = "big" if kind == "scs" else "little"
@@ -67,7 +77,6 @@ class ServoEmulator:
         self.path = os.ttyname(self.slave)
         self.silent = False
         self.error = 0
-        self.packets = 0
         self.set_position(position)
         self._buf = b""
         self._stop = threading.Event()
@@ -172,7 +181,6 @@ class ServoEmulator:
                 return
             while (packet := self._next_packet()) is not None:
                 sid, inst, params = packet
-                self.packets += 1
                 if sid != self.servo_id or self.silent:
                     continue
                 reply = self._status(self._execute(inst, params))
@@ -185,10 +193,101 @@ class ServoEmulator:
         """The adapter is pulled out: the pty's master side closes."""
         self._stop.set()
         self._thread.join(timeout=2.0)
-        os.close(self.master)
-        self.master = -1
+        if self.master >= 0:
+            os.close(self.master)
+            self.master = -1
+
+
+def _serve(kind: str, servo_id: int, model: int) -> None:
+    """The emulator process: the servo on its thread, commands on stdin."""
+    servo = _Servo(kind, servo_id, model)
+    print(json.dumps({"path": servo.path}), flush=True)
+    for line in sys.stdin:
+        cmd = json.loads(line)
+        op = cmd["op"]
+        if op == "position":
+            servo.set_position(cmd["ticks"])
+        elif op == "silent":
+            servo.silent = cmd["value"]
+        elif op == "poke":
+            servo.table[cmd["addr"]] = cmd["value"]
+        elif op == "unplug":
+            servo.unplug()
+        elif op == "quit":
+            break
+        print(json.dumps({"torque": servo.torque, "goal": servo.goal}), flush=True)
+    servo.unplug()
+    os.close(servo.slave)
+
+
+class ServoEmulator:
+    """Starts and drives one emulated servo process (the test's side).
+
+    Attributes:
+        path: The pty's device path, what the SDK opens.
+    """
+
+    def __init__(self, kind: str, servo_id: int = 1, model: int = 1200):
+        self.kind, self.servo_id, self.model = kind, servo_id, model
+        self.proc = subprocess.Popen(
+            [sys.executable, __file__, kind, str(servo_id), str(model)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            cwd=Path(__file__).resolve().parents[1],
+            env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])},
+        )
+        self.path: str = self._reply()["path"]
+
+    def _reply(self) -> dict[str, Any]:
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        assert line, "the servo emulator exited"
+        return json.loads(line)
+
+    def _send(self, **cmd: Any) -> dict[str, Any]:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(json.dumps(cmd) + "\n")
+        self.proc.stdin.flush()
+        return self._reply()
+
+    def set_position(self, ticks: int) -> None:
+        """Put the jaws at ``ticks`` (moved by hand)."""
+        self._send(op="position", ticks=ticks)
+
+    def set_silent(self, value: bool) -> None:
+        """True: the servo receives but never answers (powered off, say)."""
+        self._send(op="silent", value=value)
+
+    def poke(self, addr: int, value: int) -> None:
+        """Write one control-table byte directly (state an earlier user left)."""
+        self._send(op="poke", addr=addr, value=value)
+
+    @property
+    def torque(self) -> bool:
+        return self._send(op="state")["torque"]
+
+    @property
+    def goal(self) -> int:
+        return self._send(op="state")["goal"]
+
+    def unplug(self) -> None:
+        """The adapter is pulled out: the pty's master side closes."""
+        self._send(op="unplug")
 
     def close(self) -> None:
-        if self.master >= 0:
-            self.unplug()
-        os.close(self.slave)
+        if self.proc.poll() is None:
+            try:
+                assert self.proc.stdin is not None
+                self.proc.stdin.write(json.dumps({"op": "quit"}) + "\n")
+                self.proc.stdin.close()
+                self.proc.wait(timeout=10)
+            except (OSError, subprocess.TimeoutExpired):
+                self.proc.kill()
+                self.proc.wait()
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+
+
+if __name__ == "__main__":
+    _serve(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]))

@@ -168,11 +168,11 @@ def test_failures_make_the_side_invalid_never_a_width(tmp_path):
         r = step()
         assert r.valid.tolist() == [True, True]
         np.testing.assert_allclose(r.width_m, [800 * per_tick(), 1000 * per_tick()])
-        left.silent = True
+        left.set_silent(True)
         r = step()
         assert r.valid.tolist() == [False, True] and r.width_m[0] == 0.0
         assert poller.errors["GripperSilentError"] == 1 and "no status" in poller.last_error
-        left.silent = False
+        left.set_silent(False)
         assert step().valid.tolist() == [True, True]
         left.set_position(OPEN + 400)  # the pinion slipped
         r = step()
@@ -211,7 +211,7 @@ def test_gripper_source_publishes_measured_widths_and_nothing_valid_from_a_silen
     try:
         for em, name in ((left, "l"), (right, "r")):
             calibrated(em, tmp_path / f"{name}.json")
-        left.table[64] = 1  # torque left on by an earlier user: the source releases it
+        left.poke(64, 1)  # torque left on by an earlier user: the source releases it
         left.set_position(1500)
         right.set_position(2100)
         cfg = GripperConfig(
@@ -234,11 +234,11 @@ def test_gripper_source_publishes_measured_widths_and_nothing_valid_from_a_silen
             assert not left.torque
             assert wait_for(lambda: published([True, True])) and src.state == "running"
             np.testing.assert_allclose(msgs[-1].width_m, [500 * per_tick(), 1100 * per_tick()])
-            left.silent = True
+            left.set_silent(True)
             assert wait_for(lambda: published([False, True]))
             assert msgs[-1].width_m[0] == 0.0 and src.state == "no device"
             assert src.errors["GripperSilentError"] > 0
-            right.silent = True
+            right.set_silent(True)
             assert wait_for(lambda: published(None))  # neither valid: no message at all
             n = len(msgs)
             for _ in range(20):

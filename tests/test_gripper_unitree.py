@@ -40,7 +40,7 @@ def test_unitree_grippers_follow_goals_and_report_widths(fake_robot, tmp_path): 
             assert left.torque and right.torque
             measured = (want - CLOSED) * per_tick()
             assert wait_for(lambda: np.allclose(widths(robot), measured))
-            right.silent = True  # a silent servo: no width reported, goals refused
+            right.set_silent(True)  # a silent servo: no width reported, goals refused
             assert wait_for(lambda: robot.read_state().gripper_width_m is None)
             with pytest.raises(GripperDriverError, match=r"\['right'\] not valid"):
                 robot.command_grippers(goal)
