@@ -132,6 +132,9 @@ class GripperCalibration:
         ticks_per_rev: Encoder ticks per revolution (4096: Dynamixel X, Feetech STS).
         closed_width_m: Opening with the jaws closed [m].
         tolerance_ticks: How far past the calibrated stroke a reading may be [ticks].
+        latency_timer_ms: The USB serial adapter's latency timer [ms] (FTDI's default 16;
+            1 after ``echo 1 > /sys/bus/usb-serial/devices/ttyUSB0/latency_timer``); the
+            SDKs wait 2 × this + 2 ms (+ the bytes' time) for a reply.
     """
 
     kind: str
@@ -146,6 +149,7 @@ class GripperCalibration:
     ticks_per_rev: int = 4096
     closed_width_m: float = 0.0
     tolerance_ticks: int = 8
+    latency_timer_ms: int = 16
 
     def __post_init__(self) -> None:
         if self.kind not in SERVO_KINDS:
@@ -228,17 +232,24 @@ class ServoBus:
     """One serial port and its SDK packet handler, shared by the servos on it; thread-safe.
 
     A transaction without a good status packet is tried ``retries`` more times before it
-    raises :class:`GripperSilentError` (each wait is the SDK's: 2 × 16 ms USB latency
-    timer + 2 ms + the bytes' time). Feetech's SDK keeps the byte order in a module global,
-    so STS and SCS servos cannot be open at once in one process (ConfigError at open).
+    raises :class:`GripperSilentError`. Each waits as the SDK does, 2 × its module global
+    ``port_handler.LATENCY_TIMER`` [ms] + 2 ms + the bytes' time; opening a bus raises that
+    global to ``latency_timer_ms`` (process-wide: the largest named wins). Input left over
+    from a reply that came too late is dropped before each transaction (the Feetech SDK
+    does not), so it is never read as the answer to the next. Feetech's SDK keeps the byte
+    order in a module global too, so STS and SCS servos cannot be open at once in one
+    process (ConfigError at open).
     """
 
     _feetech_open: collections.Counter[int] = collections.Counter()  # open buses by order
 
-    def __init__(self, kind: str, port: str, baud: int, retries: int = 2):
+    def __init__(
+        self, kind: str, port: str, baud: int, latency_timer_ms: int = 16, retries: int = 2
+    ):
         if kind not in SERVO_KINDS:
             raise ConfigError(f"servo kind {kind!r} is not valid; valid: {list(SERVO_KINDS)}")
         self.kind, self.port, self.baud, self.retries = kind, port, baud, retries
+        self.latency_timer_ms = latency_timer_ms
         self.proto = SERVO_KINDS[kind]
         self._feetech, self._order = self.proto.module == "scservo_sdk", int(self.proto.packet_arg)
         self._lock = threading.Lock()
@@ -262,6 +273,8 @@ class ServoBus:
             if self._feetech and ServoBus._feetech_open[1 - self._order] > 0:
                 self._users -= 1
                 raise ConfigError("STS and SCS servos cannot be open at once (scservo_sdk)")
+            ph = sdk.port_handler
+            ph.LATENCY_TIMER = max(ph.LATENCY_TIMER, self.latency_timer_ms)
             port = sdk.PortHandler(self.port)
             try:
                 port.openPort()
@@ -298,15 +311,19 @@ class ServoBus:
         with self._lock:
             if self._port is None:
                 raise GripperPortError(f"gripper port {self.port} is not open")
+            name = f"{self.kind} servo {servo_id} on {self.port}"
             for _ in range(1 + self.retries):
                 try:
+                    self._port.ser.reset_input_buffer()
                     *values, comm, error = fn(self._packet, self._port)
                 except (OSError, ValueError, termios.error) as err:  # SerialException: OSError
                     self._port.is_using = False
                     raise GripperPortError(f"gripper port {self.port} failed: {err}") from None
+                except IndexError:  # the SDK indexes a reply shorter than it asked for
+                    self._port.is_using = False
+                    raise GripperSilentError(f"{name} gave a short reply to {what}") from None
                 if comm == self._sdk.COMM_SUCCESS:
                     break
-            name = f"{self.kind} servo {servo_id} on {self.port}"
             if comm != self._sdk.COMM_SUCCESS:
                 raise GripperSilentError(
                     f"{name} gave no status to {what}: {self._packet.getTxRxResult(comm)} "
@@ -472,7 +489,9 @@ def make_grippers(specs: Sequence[str]) -> list[GripperDriver]:
                 "common.gripper_driver calibrate) or 'sim' for the simulated one"
             )
         calib = GripperCalibration.load(spec)
-        bus = buses.setdefault(calib.port, ServoBus(calib.kind, calib.port, calib.baud))
+        bus = buses.setdefault(
+            calib.port, ServoBus(calib.kind, calib.port, calib.baud, calib.latency_timer_ms)
+        )
         if (bus.kind, bus.baud) != (calib.kind, calib.baud):
             raise ConfigError(f"{spec}: port {calib.port} is also named as {bus.kind}@{bus.baud}")
         drivers.append(ServoGripper(calib, bus))
@@ -611,6 +630,7 @@ def calibrate(
     racks: int = 2,
     ticks_per_rev: int = 4096,
     closed_width_m: float = 0.0,
+    latency_timer_ms: int = 16,
 ) -> GripperCalibration:
     """Measure the closed and open positions with the torque off (moved by hand).
 
@@ -621,7 +641,7 @@ def calibrate(
     Raises:
         GripperError: the servo is not there; ConfigError: the jaws did not move.
     """
-    bus = ServoBus(kind, port, baud)
+    bus = ServoBus(kind, port, baud, latency_timer_ms)
     bus.open()
     try:
         model = bus.ping(servo_id)
@@ -644,6 +664,7 @@ def calibrate(
         racks=racks,
         ticks_per_rev=ticks_per_rev,
         closed_width_m=closed_width_m,
+        latency_timer_ms=latency_timer_ms,
     )
 
 
@@ -660,6 +681,7 @@ class CalibrateConfig:
         racks: Racks the pinion drives (2: both jaws move, 1: one jaw).
         ticks_per_rev: Encoder ticks per revolution.
         closed_width_m: Opening with the jaws closed [m].
+        latency_timer_ms: The USB serial adapter's latency timer [ms].
         output: Calibration file to write.
     """
 
@@ -672,6 +694,7 @@ class CalibrateConfig:
     racks: int = 2
     ticks_per_rev: int = 4096
     closed_width_m: float = 0.0
+    latency_timer_ms: int = 16
 
 
 def _main() -> None:
@@ -691,6 +714,7 @@ def _main() -> None:
             racks=cfg.racks,
             ticks_per_rev=cfg.ticks_per_rev,
             closed_width_m=cfg.closed_width_m,
+            latency_timer_ms=cfg.latency_timer_ms,
         )
     except BifrostError as err:
         raise SystemExit(f"calibrate: {type(err).__name__}: {err}") from None

@@ -40,6 +40,9 @@ KINDS = ["dynamixel", "sts", "scs"]
 BAUD = {"dynamixel": 57600, "sts": 1_000_000, "scs": 1_000_000}
 PITCH_M_PER_REV = 0.0314  # a 10 mm pitch-diameter pinion: π × 10 mm per revolution
 CLOSED, OPEN = 1000, 2600  # ticks
+# The SDKs wait 2 × latency timer + 2 ms for a reply: 34 ms at the adapters' default 16 ms,
+# which a test on a loaded machine can miss; 100 ms gives the emulator 202 ms.
+LATENCY_TIMER_MS = 100
 
 
 def per_tick(racks=2, ticks_per_rev=4096):
@@ -62,7 +65,14 @@ def calibrated(servo: ServoEmulator, path: Path) -> GripperCalibration:
         servo.set_position(CLOSED if len(prompts) == 1 else OPEN)
 
     calib = calibrate(
-        servo.kind, servo.path, 7, BAUD[servo.kind], PITCH_M_PER_REV, wait=hand, racks=2
+        servo.kind,
+        servo.path,
+        7,
+        BAUD[servo.kind],
+        PITCH_M_PER_REV,
+        wait=hand,
+        racks=2,
+        latency_timer_ms=LATENCY_TIMER_MS,
     )
     assert [p.split(",")[0] for p in prompts] == ["close the jaws fully", "open the jaws fully"]
     calib.save(path)
@@ -282,6 +292,8 @@ def test_calibrate_command_line(tmp_path):
             "1000000",
             "--pitch-m-per-rev",
             str(PITCH_M_PER_REV),
+            "--latency-timer-ms",
+            str(LATENCY_TIMER_MS),
             "--output",
             str(out),
         ],

@@ -6,13 +6,24 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from common.errors import StaleError
 from tests.servo_emulator import ServoEmulator
 from tests.test_gripper_driver import CLOSED, calibrated, per_tick, wait_for
 from tests.test_unitree_bridge import dds_env, fake_robot  # noqa: F401 - the fake G1 fixtures
 
 
+def fresh_state(robot):
+    """The newest RobotState, None while the fake G1's LowState is late (a loaded machine)."""
+    try:
+        return robot.read_state()
+    except StaleError:
+        return None
+
+
 def widths(robot) -> np.ndarray:
-    w = robot.read_state().gripper_width_m
+    """The measured widths, NaN while there are none (or no fresh state)."""
+    state = fresh_state(robot)
+    w = None if state is None else state.gripper_width_m
     return np.full(2, np.nan) if w is None else w
 
 
@@ -32,7 +43,7 @@ def test_unitree_grippers_follow_goals_and_report_widths(fake_robot, tmp_path): 
             gripper_max_age_s=2.0,  # a loaded test machine may starve the gripper thread
         )
         with UnitreeRobot(cfg) as robot:
-            assert wait_for(lambda: robot.read_state().gripper_width_m is not None)
+            assert wait_for(lambda: np.isfinite(widths(robot)).all())
             goal = np.array([0.01, 0.02])
             robot.command_grippers(goal)
             want = CLOSED + np.round(goal / per_tick())
@@ -41,7 +52,7 @@ def test_unitree_grippers_follow_goals_and_report_widths(fake_robot, tmp_path): 
             measured = (want - CLOSED) * per_tick()
             assert wait_for(lambda: np.allclose(widths(robot), measured))
             right.set_silent(True)  # a silent servo: no width reported, goals refused
-            assert wait_for(lambda: robot.read_state().gripper_width_m is None)
+            assert wait_for(lambda: np.isnan(widths(robot)).all())
             with pytest.raises(GripperDriverError, match=r"\['right'\] not valid"):
                 robot.command_grippers(goal)
             assert robot.stats()["gripper_errors"]["GripperSilentError"] > 0
@@ -55,6 +66,8 @@ def test_unitree_without_grippers_says_so(fake_robot):  # noqa: F811
     from services.robot.unitree import GripperDriverError, UnitreeConfig, UnitreeRobot
 
     with UnitreeRobot(UnitreeConfig(domain_id=fake_robot.domain, release_wait_s=0.05)) as robot:
-        assert robot.read_state().gripper_width_m is None
+        assert wait_for(
+            lambda: (st := fresh_state(robot)) is not None and st.gripper_width_m is None
+        )
         with pytest.raises(GripperDriverError, match="set left_gripper and right_gripper"):
             robot.command_grippers(np.array([0.01, 0.02]))
