@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common.bus import Bus
 from common.errors import ConfigError, NonFiniteError, ShapeError
 from common.gripper_driver import (
     GripperCalibration,
@@ -26,10 +27,14 @@ from common.gripper_driver import (
     calibrate,
     make_grippers,
 )
-from common.messages import GripperState
+from common.messages import GripperState, decode
 from common.topics import GRIPPER
 from services.capture.gripper import GripperConfig, GripperSource
 from services.capture.source import DeviceError
+from services.recorder.background import RecorderThread
+from services.recorder.control import recorder_command
+from services.recorder.reader import read_recording
+from services.recorder.service import RecorderConfig
 from tests.servo_emulator import ServoEmulator
 
 pytest.importorskip("dynamixel_sdk", reason="the grippers extra: pip install -e '.[grippers]'")
@@ -325,3 +330,59 @@ def test_calibrate_command_line(tmp_path):
     calib = GripperCalibration.load(out)
     assert (calib.kind, calib.servo_id, calib.model_number) == ("sts", 3, 777)
     assert (calib.closed_ticks, calib.open_ticks) == (CLOSED, OPEN)
+
+
+def test_a_silent_servo_is_recorded_invalid_never_as_a_width(bus_config, tmp_path):
+    """Capture → bus → recorder → mcap: once the left servo falls silent, no message in the
+    file marks it valid, and every valid width in the file is the measured one."""
+    left = ServoEmulator("dynamixel", servo_id=7, model=1060)
+    right = ServoEmulator("sts", servo_id=7, model=1061)
+    try:
+        for em, name in ((left, "l"), (right, "r")):
+            calibrated(em, tmp_path / f"{name}.json")
+        left.set_position(1500)
+        right.set_position(2100)
+        src = GripperSource(
+            GripperConfig(
+                left=str(tmp_path / "l.json"), right=str(tmp_path / "r.json"), max_age_s=2.0
+            )
+        )
+        cfg = RecorderConfig(bus=bus_config, out_dir=str(tmp_path), autostart=True, task="grip")
+        with RecorderThread(cfg) as rt, Bus(bus_config, "capture") as bus:
+            pub = bus.publisher(GRIPPER)
+            src.connect()
+            sent, silenced = 0, False
+            deadline = time.monotonic() + 30
+            try:
+                while time.monotonic() < deadline:
+                    for em in src.poll(time.time_ns()):
+                        pub.put(em.msg)
+                        sent += 1
+                        assert isinstance(em.msg, GripperState)
+                        if not silenced and em.msg.valid.all() and sent >= 5:
+                            left.set_silent(True)
+                            silenced = True
+                        elif silenced and not em.msg.valid[0]:
+                            silenced = "seen"
+                    if silenced == "seen" and sent >= 30:
+                        break
+                    time.sleep(0.01)
+            finally:
+                src.disconnect()
+            assert silenced == "seen", f"{sent} messages, left never invalid"
+            assert wait_for(lambda: rt.recorder.written >= sent)
+            stop = recorder_command(bus.session, "test", "stop")
+        (path,) = stop["files"]
+        got = [decode(m.data) for m in read_recording(path).by_topic(pub.key)]
+        assert len(got) == sent
+        grips = [m for m in got if isinstance(m, GripperState)]
+        first_bad = next(i for i, m in enumerate(grips) if not m.valid[0])
+        assert first_bad >= 1 and not any(m.valid[0] for m in grips[first_bad:])
+        assert all(m.width_m[0] == 0.0 for m in grips[first_bad:])
+        for m in grips:  # a valid width is always what the servo measured
+            assert not m.valid[0] or m.width_m[0] == pytest.approx(500 * per_tick())
+            assert not m.valid[1] or m.width_m[1] == pytest.approx(1100 * per_tick())
+        assert grips[-1].valid[1]  # the right servo read on
+    finally:
+        left.close()
+        right.close()
