@@ -356,9 +356,9 @@ def test_a_silent_servo_is_recorded_invalid_never_as_a_width(bus_config, tmp_pat
             try:
                 while time.monotonic() < deadline:
                     for em in src.poll(time.time_ns()):
+                        assert isinstance(em.msg, GripperState)
                         pub.put(em.msg)
                         sent += 1
-                        assert isinstance(em.msg, GripperState)
                         if not silenced and em.msg.valid.all() and sent >= 5:
                             left.set_silent(True)
                             silenced = True
