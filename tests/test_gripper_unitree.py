@@ -71,3 +71,24 @@ def test_unitree_without_grippers_says_so(fake_robot):  # noqa: F811
         )
         with pytest.raises(GripperDriverError, match="set left_gripper and right_gripper"):
             robot.command_grippers(np.array([0.01, 0.02]))
+
+
+def test_a_missing_gripper_fails_connect_before_the_motion_service_is_released(
+    fake_robot,  # noqa: F811
+    tmp_path,
+):
+    from common.gripper_driver import GripperCalibration, GripperPortError
+    from services.robot.unitree import UnitreeConfig, UnitreeRobot
+
+    gone = GripperCalibration("dynamixel", "/dev/ttyUSB_gone", 57600, 1, 1060, 1000, 2600, 0.03)
+    gone.save(tmp_path / "gone.json")
+    cfg = UnitreeConfig(
+        domain_id=fake_robot.domain,
+        release_wait_s=0.05,
+        left_gripper=str(tmp_path / "gone.json"),
+        right_gripper="sim",
+    )
+    with pytest.raises(GripperPortError, match="/dev/ttyUSB_gone"):
+        UnitreeRobot(cfg).connect()
+    snap = fake_robot.snapshot()
+    assert snap["checks"] == 0 and snap["releases"] == 0  # the G1's own controller still runs

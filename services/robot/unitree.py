@@ -361,6 +361,14 @@ class UnitreeRobot(Robot):
             return
         dds, cfg = self._dds, self.config
         try:
+            # Grippers first: a missing one fails connect before the motion service is released.
+            if cfg.left_gripper or cfg.right_gripper:
+                poller = GripperPoller(
+                    make_grippers([cfg.left_gripper, cfg.right_gripper]),
+                    max_age_s=cfg.gripper_max_age_s,
+                )
+                poller.start()
+                self._grippers = poller
             if cfg.network_interface:
                 self._domain = dds["Domain"](
                     cfg.domain_id, _INTERFACE_XML.format(name=cfg.network_interface)
@@ -371,13 +379,6 @@ class UnitreeRobot(Robot):
             self._start_state_reader()
             self._wait_first_state()
             self._open_command_writer()
-            if cfg.left_gripper or cfg.right_gripper:
-                poller = GripperPoller(
-                    make_grippers([cfg.left_gripper, cfg.right_gripper]),
-                    max_age_s=cfg.gripper_max_age_s,
-                )
-                poller.start()
-                self._grippers = poller
         except BaseException:
             self.disconnect()
             raise
