@@ -21,7 +21,8 @@ from common.bus import Bus, BusConfig
 from common.errors import ConfigError
 from common.g1 import K7
 from common.messages import CameraFrame, GripperState, KeypointFrame, Reference, now_ns
-from common.topics import GRIPPER, KEYPOINTS, REFERENCE, WRIST_CAMERA
+from common.recording import recorder_command
+from common.topics import GRIPPER, KEYPOINTS, REFERENCE, ROBOT_STATE, WRIST_CAMERA
 from services.capture.demonstrator import Demonstrator
 from services.recorder.background import RecorderThread
 from services.recorder.foxglove import (
@@ -31,6 +32,9 @@ from services.recorder.foxglove import (
     export,
 )
 from services.recorder.service import RecorderConfig
+from services.robot.mujoco_sim import MujocoSimRobot
+from world.g1_sim import SimConfig
+from world.tasks import make_task
 
 ROOT = Path(__file__).resolve().parents[1]
 SCHEMAS_JS = ROOT / "node_modules" / "@foxglove" / "schemas"
@@ -56,7 +60,7 @@ def published_schemas() -> dict[str, dict]:
             "const s = require('@foxglove/schemas/jsonschema');"
             "const v = require('@foxglove/schemas/package.json').version;"
             "process.stdout.write(JSON.stringify({version: v, FrameTransforms: s.FrameTransforms,"
-            " CompressedImage: s.CompressedImage}))",
+            " CompressedImage: s.CompressedImage, SceneUpdate: s.SceneUpdate}))",
         ],
         cwd=ROOT,
         capture_output=True,
@@ -69,6 +73,7 @@ def published_schemas() -> dict[str, dict]:
         "version": doc["version"],
         "foxglove.FrameTransforms": doc["FrameTransforms"],
         "foxglove.CompressedImage": doc["CompressedImage"],
+        "foxglove.SceneUpdate": doc["SceneUpdate"],
     }
 
 
@@ -231,3 +236,79 @@ def test_cli_reads_back_with_the_independent_reader(recording, tmp_path):
         FoxgloveConfig(input=str(tmp_path / "nope.mcap"), output=str(out))
     with pytest.raises(ConfigError, match="valid: zstd, lz4, none"):
         FoxgloveConfig(input=str(recording), output=str(out), compression="bz2")
+
+
+def test_scene_shows_the_task_world_where_the_physics_moves_it(
+    bus_config, published_schemas, tmp_path
+):
+    """The simulated G1 in pick_place seed 3 (the seed from the episode metadata), the bread
+    lifted 15 cm and let fall onto the table: the exported entities are where MuJoCo had each
+    body when the state was recorded."""
+    seed, lift_m = 3, 0.15
+    instance = make_task("pick_place").sample(seed)
+    bread_at: dict[int, np.ndarray] = {}  # stamp → the bread's position (its free joint's) [m]
+    with (
+        MujocoSimRobot(SimConfig(task="pick_place", task_seed=seed)) as robot,
+        RecorderThread(RecorderConfig(bus=bus_config, out_dir=str(tmp_path))) as rt,
+        Bus(bus_config, "robot") as bus,
+    ):
+        m, d = robot.model, robot.data
+        assert m is not None and d is not None  # connected
+        bread = m.body("bread")
+        adr = m.jnt_qposadr[bread.jntadr[0]]
+        d.qpos[adr + 2] += lift_m
+        recorder_command(bus.session, bus_config.robot_id, "start", task="pick_place", seed=seed)
+        pub = bus.publisher(ROBOT_STATE)
+        for _ in range(60):  # 0.6 s: the fall takes ~0.18 s, then it rests
+            robot.advance(0.01)
+            state = robot.read_state()
+            assert state.sim_qpos is not None
+            bread_at[state.stamp_ns] = state.sim_qpos[adr : adr + 3]
+            pub.put(state)
+            time.sleep(0.002)
+        deadline = time.monotonic() + 5
+        while rt.recorder.written < 60 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        recorder_command(bus.session, bus_config.robot_id, "stop")
+    (path,) = rt.files
+    out = tmp_path / "fox.mcap"
+    result = export(
+        FoxgloveConfig(input=str(path), output=str(out), progress=False, robot=False, scene_hz=1000)
+    )
+    assert result.written == {"/world/scene": 60} and result.errors == {}
+    validator = jsonschema.Draft202012Validator(published_schemas["foxglove.SceneUpdate"])
+    scenes = []
+    for topic, schema_name, schema_data, doc in read_export(out):
+        assert topic == "/world/scene" and schema_name == "foxglove.SceneUpdate"
+        assert json.loads(schema_data) == published_schemas["foxglove.SceneUpdate"]
+        validator.validate(doc)
+        scenes.append({e["id"]: e for e in doc["entities"]})
+    assert set(scenes[0]) == {"table", "plate", "bread", "apple", "cup", "banana", "juice"}
+    z = []
+    for scene in scenes:
+        (cube,) = scene["bread"]["cubes"]
+        stamp = scene["bread"]["timestamp"]
+        want = bread_at[stamp["sec"] * 1_000_000_000 + stamp["nsec"]]
+        assert [cube["pose"]["position"][k] for k in "xyz"] == pytest.approx(want, abs=1e-9)
+        z.append(cube["pose"]["position"]["z"])
+    rest = instance.placement("bread").pos_m[2]
+    assert z[0] > rest + 0.9 * lift_m and z[-1] == pytest.approx(rest, abs=0.005)
+    assert cube["size"] == pytest.approx({"x": 0.1, "y": 0.07, "z": 0.06})
+    (plate,) = scenes[-1]["plate"]["cylinders"]  # seed 3's plate, where it stood throughout
+    assert [plate["pose"]["position"][k] for k in "xyz"] == pytest.approx(
+        instance.placement("plate").pos_m, abs=1e-6
+    )
+    assert scenes[0]["plate"]["cylinders"] == scenes[-1]["plate"]["cylinders"]
+    assert len(scenes[0]["banana"]["cylinders"]) == 1 and len(scenes[0]["banana"]["spheres"]) == 2
+
+    other = export(  # a model the states do not fit: counted, nothing drawn
+        FoxgloveConfig(
+            input=str(path),
+            output=str(tmp_path / "other.mcap"),
+            progress=False,
+            robot=False,
+            sim=SimConfig(task="pick_place", task_seed=seed, grippers=False),
+        )
+    )
+    assert other.written == {} and other.errors == {"ConfigError": 60}
+    assert "sim_qpos has" in other.first_error
