@@ -242,7 +242,7 @@ class _RobotLinks:
         return [_transform(stamp, n, p, q) for n, p, q in zip(names, pos, quat, strict=True)]
 
 
-def _vec(v: np.ndarray) -> dict:
+def _vec(v) -> dict:
     return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
 
 
