@@ -205,33 +205,31 @@ class OperatorView:
         self._pose_frames(list(self.frames))  # the model at qpos0 until the first state
         self._base_qpos = int(m.jnt_qposadr[m.body("pelvis").jntadr[0]])
         self._joint_qpos = np.array([m.joint(n).qposadr[0] for n in JOINT_NAMES])
-        self.human = sc.add_point_cloud(
-            "/human/keypoints",
-            np.zeros((1, 3)),
-            colors=_HUMAN_RGB,
-            point_size=0.05,
-            point_shape="circle",
-            precision="float32",
-            visible=False,
-        )
+        self.human = self._keypoints("/human/keypoints", _HUMAN_RGB, 0.05)
         self.bones = sc.add_line_segments(
             "/human/bones", np.zeros((1, 2, 3)), colors=_HUMAN_RGB, thickness=0.01, visible=False
         )
-        self.targets = sc.add_point_cloud(
-            "/reference/keypoints",
-            np.zeros((1, 3)),
-            colors=_ROBOT_KP_RGB,
-            point_size=0.04,
-            point_shape="circle",
-            precision="float32",
-            visible=False,
-        )
+        self.targets = self._keypoints("/reference/keypoints", _ROBOT_KP_RGB, 0.04)
         gui = self.server.gui
         self.panel = gui.add_html(self._status_html({}))
         blank = np.full((224, 224, 3), 40, np.uint8)
         self.image_handles = {
             side: gui.add_image(blank, label=f"{side} wrist ({self.cfg.cameras})") for side in SIDES
         }
+
+    def _keypoints(
+        self, name: str, rgb: tuple[int, int, int], size_m: float
+    ) -> viser.PointCloudHandle:
+        """A hidden point cloud of keypoints (round points ``size_m`` across [m])."""
+        return self.server.scene.add_point_cloud(
+            name,
+            np.zeros((1, 3)),
+            colors=rgb,
+            point_size=size_m,
+            point_shape="circle",
+            precision="float32",
+            visible=False,
+        )
 
     def _pose_frames(self, bodies: list[int]) -> None:
         """Send the pose of each of ``bodies`` that moved more than :data:`_POSE_TOL` since
