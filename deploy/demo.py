@@ -1,17 +1,38 @@
-"""``make demo``: the whole stack in simulation, recorded, then summarised.
+"""``make demo``: a task demonstrated, then replayed on the simulated G1, recorded, summarised.
 
-Starts the ``sim`` profile under supervisord (router, simulated demonstrator, SKR, MuJoCo
-G1, TWIST2 controller, recorder, REST status), records one episode for ``--duration-s``
-(or until Ctrl-C with ``--forever``), stops everything and prints the status table, the
-recording's path and a summary: messages and rates per topic, the controller's tracking
-error and whether the robot stayed up.
+Starts the ``sim`` profile under supervisord with the robot bridge and the operator view in
+the task's world (``--robot.task``/``--sim.task`` and the seed: the G1 with its grippers,
+the table, the plate, the bread and its distractors) and without the scripted walk
+(``capture``), then:
 
-    python -m deploy.demo [--duration-s 60] [--forever] [--run-dir run/demo]
+1. **Demonstration.** The robot-free demonstrator (capture ``source:task``, run in this
+   process) does one demonstration of the instance in its own world, with its free
+   grippers and wrist cameras; it starts and stops the recorder's episode itself (task,
+   seed, layout, its own success). The live stack retargets it as it comes (SKR, the
+   controller, the bridge): the G1 follows it in the robot's world.
+2. **Replay.** The robot bridge, the controller and retarget are restarted (the G1 and the
+   objects back where the instance starts them), a second episode is recorded, and the
+   demonstration's recording is replayed onto the bus as ``bifrost replay`` does with its
+   defaults: the capture streams only (keypoints, gripper widths, wrist images) and q_low,
+   never a recorded reference, command or state. The live retarget turns the keypoints
+   into references and the widths into gripper commands, the controller and the bridge
+   execute them: the demonstration, done by the robot.
+
+``tail_s`` after each phase's last input the task's predicate is evaluated on the robot's
+world (:func:`robot_success`). Then the stack stops, each recording is exported for
+Foxglove Studio (``<recording>.foxglove.mcap``: keypoints, the robot's links, wrist
+images, widths and the world's objects) and the demo prints where everything went, the
+demonstrator's and the robot's task results, and per recording the messages and rates per
+topic, the controller's tracking error and whether the robot stayed up.
+
+    python -m deploy.demo [--task pick_place] [--seed 0] [--run-dir run/demo] [--no-replay]
 """
 
 from __future__ import annotations
 
 import collections
+import dataclasses
+import os
 import signal
 import sys
 import threading
@@ -19,28 +40,36 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-import tyro
+os.environ.setdefault("MUJOCO_GL", "egl")  # the demonstrator's wrist cameras, headless
 
-from bifrost_cli import (
+import numpy as np  # noqa: E402
+import tyro  # noqa: E402
+
+from bifrost_cli import (  # noqa: E402
     down,
     fetch_json,
-    fetch_status,
     format_status,
-    recording_command,
     up,
     wait_ok,
 )
-from bifrost_cli.supervisor import RunDir
-from common.errors import BifrostError, MessageError
-from common.messages import Heartbeat, RobotState, decode
-from common.topics import HEARTBEAT, topic_for_key
+from bifrost_cli.cli import bus_from_run_dir  # noqa: E402
+from bifrost_cli.profiles import Profile, get_profile  # noqa: E402
+from bifrost_cli.supervisor import RunDir  # noqa: E402
+from common.bus import Bus, BusConfig, Subscriber  # noqa: E402
+from common.errors import BifrostError, ConfigError, MessageError, StaleError  # noqa: E402
+from common.messages import Heartbeat, RobotState, decode  # noqa: E402
+from common.recording import recorder_command  # noqa: E402
+from common.topics import HEARTBEAT, ROBOT_STATE, topic_for_key  # noqa: E402
+from world.g1_sim import SimConfig, SimScene  # noqa: E402
 
-__all__ = ["DemoConfig", "main", "summarize"]
+__all__ = ["DemoConfig", "demo_profile", "main", "robot_success", "summarize"]
 
 FALLEN_BELOW_M = (
     0.30  # a pelvis lower than this means the G1 is on the floor (the crouch goes to ~0.5 m) [m]
 )
+_RESTARTED = ("robot", "controller", "retarget")  # the programs phase 2 restarts, in start order
+_VELOCITY_WINDOW_S = 0.1  # the two states the predicate's velocities come from, this far apart [s]
+_MOVED_M = 0.02  # an object that moved farther than this is listed [m]
 
 
 @dataclass(frozen=True)
@@ -48,18 +77,90 @@ class DemoConfig:
     """Settings of the demo.
 
     Attributes:
-        duration_s: How long to record [s].
-        forever: Record until Ctrl-C instead.
+        task: The task demonstrated (``world.tasks.available_tasks()``).
+        seed: Its instance (object poses), the same in the demonstrator's and the robot's world.
+        replay: Replay the demonstration onto the restarted robot (phase 2).
+        tail_s: Time the robot gets after a phase's last input before its predicate [s].
+        export: Export each recording for Foxglove Studio.
         run_dir: supervisord's run directory (sockets, logs, token).
         up_timeout_s: How long the services may take to report ok [s].
-        task: Task name written into the episode's metadata.
     """
 
-    duration_s: float = 60.0
-    forever: bool = False
+    task: str = "pick_place"
+    seed: int = 0
+    replay: bool = True
+    tail_s: float = 3.0
+    export: bool = True
     run_dir: str = "run/demo"
     up_timeout_s: float = 120.0
-    task: str = "demo"
+
+    def __post_init__(self) -> None:
+        from world.tasks import available_tasks
+
+        if self.task not in available_tasks():
+            raise ConfigError(
+                f"unknown task {self.task!r}; available tasks: {', '.join(available_tasks())}"
+            )
+        if self.tail_s < _VELOCITY_WINDOW_S:
+            raise ConfigError(f"tail_s must be at least {_VELOCITY_WINDOW_S} s, got {self.tail_s}")
+
+
+def demo_profile(task: str, seed: int) -> Profile:
+    """The ``sim`` profile in the task's world, without ``capture`` (the demo runs the
+    demonstrator itself): the robot bridge and the operator view build the instance, the
+    view shows the handheld (demonstrator's, then replayed) wrist images."""
+    sim = get_profile("sim")
+    return dataclasses.replace(
+        sim,
+        description=f"{sim.description}, in the {task} world (seed {seed}), no capture",
+        programs=tuple(p for p in sim.programs if p != "capture"),
+        args={
+            **sim.args,
+            "robot": (*sim.args["robot"], "--robot.task", task, "--robot.task-seed", str(seed)),
+            "viewer": ("--sim.task", task, "--sim.task-seed", str(seed), "--cameras", "capture"),
+        },
+    )
+
+
+def robot_success(
+    scene: SimScene, task: str, before: RobotState, after: RobotState
+) -> tuple[bool, dict[str, float]]:
+    """The task's predicate on the robot's world in ``after``, and how far each free object
+    moved from ``before``'s pose to ``after``'s [m].
+
+    The scene is posed from ``after.sim_qpos``; its velocities are the finite difference to
+    ``before.sim_qpos`` over their stamps (``mj_differentiatePos``), so the predicate's
+    at-rest tests see the objects' motion.
+
+    Raises:
+        ConfigError: a state without ``sim_qpos``, or one of another model than ``scene``'s.
+    """
+    import mujoco
+
+    from world.tasks import make_task
+
+    for s in (before, after):
+        if s.sim_qpos is None or len(s.sim_qpos) != scene.model.nq:
+            raise ConfigError(
+                f"robot state from {s.source!r} holds no sim_qpos of this scene's model "
+                f"({scene.model.nq} values): the predicate needs the simulator's state"
+            )
+    assert before.sim_qpos is not None and after.sim_qpos is not None  # checked above
+    m, d = scene.model, scene.data
+    dt_s = (after.stamp_ns - before.stamp_ns) * 1e-9
+    if dt_s <= 0:
+        raise ConfigError(f"the second state must be the later one (stamps {dt_s:+.3f} s apart)")
+    mujoco.mj_differentiatePos(m, d.qvel, dt_s, before.sim_qpos, after.sim_qpos)
+    d.qpos[:] = after.sim_qpos
+    mujoco.mj_forward(m, d)
+    t = make_task(task)
+    moved = {}
+    for obj in t.objects:
+        adr = int(m.jnt_qposadr[m.body(obj.name).jntadr[0]])
+        moved[obj.name] = float(
+            np.linalg.norm(after.sim_qpos[adr : adr + 3] - before.sim_qpos[adr : adr + 3])
+        )
+    return t.success(m, d), moved
 
 
 def summarize(paths: list[Path], robot_id: str) -> dict:
@@ -95,9 +196,12 @@ def summarize(paths: list[Path], robot_id: str) -> dict:
         for k in counts
         if k in first and last[k] > first[k]
     }
+    ends = [e for rec in recs for e in rec.metadata_named("bifrost.episode_end")]
     return {
         "paths": [str(p) for p in paths],
         "finalized": all(r.finalized for r in recs),
+        "episode": recs[0].episode() if recs else {},
+        "demo_success": next((e["demo_success"] for e in ends if e.get("demo_success")), ""),
         "messages": sum(counts.values()),
         "per_topic": dict(sorted(counts.items())),
         "rates_hz": {k: round(v, 1) for k, v in sorted(rates.items())},
@@ -107,84 +211,248 @@ def summarize(paths: list[Path], robot_id: str) -> dict:
     }
 
 
-def _print_summary(s: dict) -> None:
+def _print_summary(title: str, s: dict) -> None:
     state = "finalized" if s["finalized"] else "NOT finalized"
-    print(f"\nrecording: {', '.join(s['paths'])}  ({state}, {s['messages']} messages)")
-    width = max(len(k) for k in s["per_topic"])
+    print(f"\n{title}: {', '.join(s['paths'])}  ({state}, {s['messages']} messages)")
+    width = max((len(k) for k in s["per_topic"]), default=0)
     for topic, n in s["per_topic"].items():
         rate = s["rates_hz"].get(topic)
         print(f"  {topic.ljust(width)}  {n:7d}  {'' if rate is None else f'{rate:6.1f} Hz'}")
     err = s["mean_joint_error_rad"]
     print(
-        "controller mean joint tracking error (active):"
+        "  controller mean joint tracking error (active):"
         f" {'n/a' if err is None else f'{err:.3f} rad'}"
     )
     z = s["min_pelvis_height_m"]
     print(
-        f"robot stayed up: {'yes' if s['stayed_up'] else 'NO'} (lowest pelvis"
+        f"  robot stayed up: {'yes' if s['stayed_up'] else 'NO'} (lowest pelvis"
         f" {'n/a' if z is None else f'{z:.2f} m'})"
     )
-    for path in s["paths"]:
-        print(f"\nreplay it onto the bus with:  .venv/bin/bifrost replay {path}")
+
+
+class _Phase:
+    """One phase's robot states: the first seen, and the predicate after the tail."""
+
+    def __init__(self, states: Subscriber, scene: SimScene, task: str):
+        self.states, self.scene, self.task = states, scene, task
+        self.start = self._state()
+        self.result: dict = {}
+
+    def _state(self) -> RobotState:
+        return self.states.latest(1.0)  # StaleError: no robot state for a second
+
+    def judge(self) -> dict:
+        before = self._state()
+        time.sleep(_VELOCITY_WINDOW_S)
+        after = self._state()
+        ok, _ = robot_success(self.scene, self.task, before, after)
+        _, moved = robot_success(self.scene, self.task, self.start, after)
+        z = after.base_pos_m[2] if after.base_pos_m is not None else float("nan")
+        self.result = {"success": ok, "moved_m": moved, "pelvis_m": float(z)}
+        return self.result
+
+
+def _in_thread(target, *args) -> tuple[threading.Thread, dict]:
+    """Run ``target(*args)`` on a thread; its return value or exception lands in the dict."""
+    out: dict = {}
+
+    def body() -> None:
+        try:
+            out["result"] = target(*args)
+        except BaseException as err:  # noqa: BLE001 - reported by the caller
+            out["error"] = err
+
+    thread = threading.Thread(target=body, name=getattr(target, "__name__", "phase"), daemon=True)
+    thread.start()
+    return thread, out
+
+
+def _wait(thread: threading.Thread, stop: threading.Event, url: str, label: str) -> None:
+    """Wait for ``thread``, printing the controller's state every 5 s."""
+    t0 = time.monotonic()
+    while thread.is_alive():
+        thread.join(5.0)
+        if thread.is_alive() and not stop.is_set():
+            ctl = fetch_json(url, "/services/controller")
+            err = ctl.get("info", {}).get("joint_error_rad")
+            print(
+                f"  {label} {time.monotonic() - t0:5.0f} s  controller"
+                f" {ctl.get('state') or '-':8s} joint error"
+                f" {'n/a' if err is None else f'{err:.3f} rad'}",
+                flush=True,
+            )
+
+
+def _tail(stop: threading.Event, tail_s: float) -> None:
+    stop.wait(tail_s)
+    if stop.is_set():
+        raise BifrostError("stopped")
+
+
+def _phase_line(name: str, r: dict) -> str:
+    if not r:
+        return f"{name}: not judged"
+    moved = ", ".join(f"{k} {v:.2f} m" for k, v in r["moved_m"].items() if v > _MOVED_M)
+    return (
+        f"{name}: task {'SUCCESS' if r['success'] else 'not done'} on the robot"
+        f" (objects moved: {moved or 'none'}; pelvis at {r['pelvis_m']:.2f} m)"
+    )
+
+
+def _demonstrate(cfg: DemoConfig, bus: BusConfig, stop: threading.Event) -> None:
+    from services.capture.service import CaptureConfig
+    from services.capture.service import run as capture
+    from services.capture.task import TaskConfig
+
+    capture(CaptureConfig(bus=bus, source=TaskConfig(task=cfg.task, seed=cfg.seed)), stop)
+
+
+def _replay(file: str, bus: BusConfig, stop: threading.Event):
+    from services.recorder.replay import ReplayConfig, replay
+
+    return replay(ReplayConfig(file=file, bus=bus, restamp=True, progress=False), stop)
 
 
 def main(cfg: DemoConfig) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    print(f"starting the sim profile (run dir {cfg.run_dir}) ...", flush=True)
-    run = up("sim", cfg.run_dir)
-    robot_id = run.settings()["ROBOT_ID"]
+    t_start = time.monotonic()
+    print(
+        f"starting the sim profile in the {cfg.task} world, seed {cfg.seed}"
+        f" (run dir {cfg.run_dir}) ...",
+        flush=True,
+    )
+    run = up(demo_profile(cfg.task, cfg.seed), cfg.run_dir)
+    settings = run.settings()
+    robot_id = settings["ROBOT_ID"]
     url = run.status_url()
-    paths: list[Path] = []
+    view = f"http://{settings['VIEWER_HOST']}:{settings['VIEWER_PORT']}"
+    bus_cfg = bus_from_run_dir(BusConfig(), cfg.run_dir)
+    scene = SimScene(SimConfig(task=cfg.task, task_seed=cfg.seed))
+    files: dict[str, list[Path]] = {}
+    judged: dict[str, dict] = {}
+    replayed = None
+    viewer: dict = {}
     try:
-        body = wait_ok(url, cfg.up_timeout_s)
-        if body is None or not body["ok"]:
-            print(
-                format_status(body) if body else "the status service never answered",
-                file=sys.stderr,
-            )
-            print(
-                f"services did not all come up within {cfg.up_timeout_s:.0f} s; logs:"
-                f" {RunDir.at(cfg.run_dir).logs}",
-                file=sys.stderr,
-            )
-            return 1
-        print(format_status(body), flush=True)
-        s = run.settings()
-        print(f"operator view: http://{s['VIEWER_HOST']}:{s['VIEWER_PORT']}", flush=True)
-        started = recording_command("start", cfg.run_dir, task=cfg.task)[0]
-        print(
-            f"\nrecording episode {started.get('episode', '')} -> {started.get('file', '')}",
-            flush=True,
-        )
-        t0 = time.monotonic()
-        while not stop.is_set() and (cfg.forever or time.monotonic() - t0 < cfg.duration_s):
-            stop.wait(
-                min(10.0, max(0.1, cfg.duration_s - (time.monotonic() - t0)))
-                if not cfg.forever
-                else 10.0
-            )
-            ctl = fetch_json(url, "/services/controller")
-            err = ctl.get("info", {}).get("joint_error_rad")
-            print(
-                f"  {time.monotonic() - t0:5.0f} s  controller {ctl.get('state') or '-':8s} "
-                f"joint error {'n/a' if err is None else f'{err:.3f} rad'}",
-                flush=True,
-            )
-        stopped = recording_command("stop", cfg.run_dir)[0]
-        paths = [Path(p) for p in stopped["files"]]
-        print()
-        print(format_status(fetch_status(url)), flush=True)
-    except BifrostError as err:
-        print(f"demo failed: {err}", file=sys.stderr)
+        with Bus(bus_cfg, "demo") as bus:
+            states = bus.subscriber(ROBOT_STATE, newest_only=True)
+            body = wait_ok(url, cfg.up_timeout_s)
+            if body is None or not body["ok"]:
+                print(
+                    format_status(body) if body else "the status service never answered",
+                    file=sys.stderr,
+                )
+                print(
+                    f"services did not all come up within {cfg.up_timeout_s:.0f} s; logs:"
+                    f" {RunDir.at(cfg.run_dir).logs}",
+                    file=sys.stderr,
+                )
+                return 1
+            print(format_status(body), flush=True)
+            print(f"\noperator view: {view}  (open it now: the G1, the objects, both wrist images)")
+            print(f"\n1. demonstration: the demonstrator does {cfg.task} seed {cfg.seed} ...")
+            phase = _Phase(states, scene, cfg.task)
+            recordings = Path(settings["RECORDINGS"])
+            before = set(recordings.glob("*.mcap"))
+            thread, out = _in_thread(_demonstrate, cfg, bus_cfg, stop)
+            _wait(thread, stop, url, "demonstration")
+            if "error" in out:
+                raise out["error"]
+            _tail(stop, cfg.tail_s)
+            judged["demonstration"] = phase.judge()
+            files["demonstration"] = sorted(set(recordings.glob("*.mcap")) - before)
+            print(_phase_line("  live, the G1 following the demonstrator", phase.result))
+            if cfg.replay and files["demonstration"]:
+                source = str(files["demonstration"][0])
+                print("\n2. replay: restarting the robot bridge, the controller and retarget ...")
+                rpc = run.rpc(timeout_s=30.0).supervisor
+                for name in reversed(_RESTARTED):
+                    rpc.stopProcess(name)
+                for name in _RESTARTED:
+                    rpc.startProcess(name)
+                body = wait_ok(url, cfg.up_timeout_s)
+                if body is None or not body["ok"]:
+                    raise BifrostError(
+                        f"the restarted services were not ok within {cfg.up_timeout_s:.0f} s"
+                    )
+                phase = _Phase(states, scene, cfg.task)
+                started = recorder_command(
+                    bus.session,
+                    robot_id,
+                    "start",
+                    task=cfg.task,
+                    seed=cfg.seed,
+                    operator="replay",
+                    notes=f"replay of {source} (capture streams and q_low)",
+                )
+                print(f"  recording -> {started['file']}; replaying {source} ...", flush=True)
+                thread, out = _in_thread(_replay, source, bus_cfg, stop)
+                _wait(thread, stop, url, "replay")
+                if "error" in out:
+                    raise out["error"]
+                replayed = out["result"]
+                _tail(stop, cfg.tail_s)
+                judged["replay"] = phase.judge()
+                stopped = recorder_command(bus.session, robot_id, "stop")
+                files["replay"] = [Path(p) for p in stopped["files"]]
+                print(_phase_line("  the G1 replaying the demonstration", phase.result))
+            viewer = fetch_json(url, "/services/viewer")
+    except (BifrostError, StaleError) as err:
+        print(f"demo failed: {type(err).__name__}: {err}", file=sys.stderr)
         return 1
     finally:
         print("\nstopping the stack ...", flush=True)
         down(cfg.run_dir)
-    summary = summarize(paths, robot_id)
-    _print_summary(summary)
-    return 0 if summary["finalized"] and summary["messages"] else 1
+    return _report(cfg, files, judged, replayed, viewer, view, robot_id, t_start)
+
+
+def _report(cfg, files, judged, replayed, viewer, view, robot_id, t_start) -> int:
+    from services.recorder.foxglove import FoxgloveConfig, export
+
+    summaries = {name: summarize(paths, robot_id) for name, paths in files.items() if paths}
+    exports: dict[str, tuple[str, dict]] = {}
+    for name, paths in files.items():
+        if cfg.export and paths:
+            out = str(paths[0]).removesuffix(".mcap") + ".foxglove.mcap"
+            res = export(
+                FoxgloveConfig(input=str(paths[0]), output=out, robot_every=3, progress=False)
+            )
+            exports[name] = (out, res.written)
+    for name, s in summaries.items():
+        _print_summary(f"{name} recording", s)
+    print(f"\n== {cfg.task}, seed {cfg.seed}")
+    demo = summaries.get("demonstration", {}).get("demo_success", "")
+    verdict = {"true": "SUCCESS", "false": "not done"}.get(demo, "n/a")
+    print(f"demonstrator (its own world): {verdict}")
+    print(_phase_line("demonstration, live on the G1", judged.get("demonstration", {})))
+    if cfg.replay:
+        if replayed is not None:
+            left = ", ".join(f"{k} {v}" for k, v in replayed.skipped_by_topic.items()) or "nothing"
+            print(
+                f"replay: {replayed.published} messages published (capture streams and q_low);"
+                f" left out: {left}"
+            )
+        print(_phase_line("replay, executed by the G1", judged.get("replay", {})))
+    errors = viewer.get("errors") or {}
+    print(
+        f"operator view {view}: {viewer.get('info', {}).get('updates', 0)} updates,"
+        f" errors {errors or 'none'}"
+    )
+    for name, paths in files.items():
+        print(f"{name} recording: {', '.join(map(str, paths)) or 'none'}")
+    for name, (out, written) in exports.items():
+        print(f"foxglove export ({name}): {out}  ({written.get('/world/scene', 0)} scene updates)")
+    for paths in files.values():
+        for path in paths:
+            print(f"replay it onto the bus with:  .venv/bin/bifrost replay {path}")
+    print(f"demo took {time.monotonic() - t_start:.0f} s (load {os.getloadavg()[0]:.1f})")
+    ok = (
+        bool(summaries)
+        and all(s["finalized"] and s["messages"] for s in summaries.values())
+        and len(judged) == (2 if cfg.replay else 1)
+    )
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":

@@ -20,6 +20,14 @@ bridge's command guard still rejects replayed commands: they are stale and forei
 ``keys`` narrows the selection further (intersection). What was left out is counted per
 topic in :attr:`ReplayResult.skipped_by_topic`.
 
+Stamps are the recorded ones, so a live retarget's gate drops replayed keypoints older
+than its ``max_age_s`` and the bridge's gripper guard drops stale widths. ``restamp=True``
+replays the capture streams as a new live demonstration instead: every message's
+``stamp_ns`` is shifted by one offset per pass, the pass's start (wall clock) minus the
+recording's first ``log_time``, so that at ``speed`` 1 each message arrives as old as it
+was when it was recorded; then they pass the same gate, SKR, controller and guards as an
+operator's. Not with ``control``: a re-stamped command would pass for a fresh one.
+
 Fidelity (record → replay → record gives the same messages, timing within a few ms):
 
 - **QoS.** By default (``qos="lossless"``) every key is published reliable with
@@ -67,7 +75,8 @@ import zenoh
 from tqdm import tqdm
 
 from common.bus import Bus, BusConfig, RateMeter
-from common.errors import ConfigError
+from common.errors import ConfigError, MessageError
+from common.messages import decode, encode
 from common.realtime import set_rt_priority, sleep_until
 from common.topics import (
     GRIPPER,
@@ -114,6 +123,8 @@ class ReplayConfig:
         force: With ``control``, allow replaying control streams onto the robot id they
             were recorded under, i.e. onto a live robot's keys.
         remap_robot_id: Replay keys recorded under another robot id onto ``bus.robot_id``.
+        restamp: Shift the stamps to the replay's clock (module docstring): the capture
+            streams replayed as a new live demonstration. Not with ``control``.
         qos: ``lossless``: reliable + blocking on every key (topic priority and express
             kept); ``topic``: the topic table's QoS as live publishers use it.
         rt_priority: SCHED_FIFO priority of the replay process (1-99; 0 leaves the
@@ -135,6 +146,7 @@ class ReplayConfig:
     control: bool = False
     force: bool = False
     remap_robot_id: bool = False
+    restamp: bool = False
     qos: Literal["lossless", "topic"] = "lossless"
     rt_priority: int = 0
     lookahead_s: float = 1.0
@@ -161,6 +173,11 @@ class ReplayConfig:
             raise ConfigError(f"recording {self.file!r} does not exist")
         if self.force and not self.control:
             raise ConfigError("force only applies with control (--control --force)")
+        if self.restamp and self.control:
+            raise ConfigError(
+                "restamp applies to the capture streams only; control streams keep their"
+                " recorded stamps (a re-stamped command would pass for a fresh one)"
+            )
 
 
 @dataclass
@@ -170,7 +187,8 @@ class ReplayResult:
     ``duration_s`` is playback time: first pass's clock start to the last send [s].
     ``skipped_by_topic`` counts the messages left out by reason: a topic name (or
     ``other`` for keys outside the table) for the control streams not selected,
-    ``keys`` for the ``keys`` filter, ``start_offset`` and ``rejected``."""
+    ``keys`` for the ``keys`` filter, ``start_offset``, ``rejected``, and with ``restamp``
+    ``undecodable``."""
 
     published: int = 0
     passes: int = 0
@@ -276,20 +294,22 @@ def _message_count(path: str) -> int | None:
 class _Pass:
     """One pass of the file in send order, read by the sender itself between deadlines.
 
-    A heap of (offset_s, file index, publisher, payload) holds what is read and not yet
-    sent; the file index keeps the sort stable, so each key keeps its order.
+    A heap of (offset_s, file index, publisher, payload, topic) holds what is read and not
+    yet sent; the file index keeps the sort stable, so each key keeps its order. Once
+    ``shift_ns`` is set (``restamp``), :meth:`pop` re-stamps each payload by it.
     """
 
     def __init__(self, cfg: ReplayConfig, session: zenoh.Session, pubs: dict[str, zenoh.Publisher]):
         self.cfg, self.session, self.pubs = cfg, session, pubs
         self._filters = [zenoh.KeyExpr(k) for k in cfg.keys]
         self._messages = iter_recording(Recording(path=Path(cfg.file)))
-        self._heap: list[tuple[float, int, zenoh.Publisher, bytes]] = []
+        self._heap: list[tuple[float, int, zenoh.Publisher, bytes, Topic | None]] = []
         self._first_ns: int | None = None
         self._read = 0
         self.read_s = float("-inf")  # offset of the latest message read
         self.ended = False
         self.skipped: collections.Counter[str] = collections.Counter()
+        self.shift_ns: int | None = None
 
     def _read_one(self) -> None:
         msg = next(self._messages, None)
@@ -315,7 +335,9 @@ class _Pass:
             )
         offset_s -= self.cfg.start_offset_s
         self._read += 1
-        heapq.heappush(self._heap, (offset_s, self._read, pub, msg.data))
+        heapq.heappush(
+            self._heap, (offset_s, self._read, pub, msg.data, _recorded_topic(msg.topic))
+        )
         self.read_s = max(self.read_s, offset_s)
 
     def read_ahead(self, ahead_s: float, until: float = float("inf")) -> None:
@@ -326,14 +348,32 @@ class _Pass:
                 return
             self._read_one()
 
+    def start(self, t0_wall_ns: int) -> None:
+        """With ``restamp``: the pass's clock starts at ``t0_wall_ns`` (wall clock [ns])."""
+        if self.cfg.restamp and self._first_ns is not None:
+            self.shift_ns = t0_wall_ns - self._first_ns - int(self.cfg.start_offset_s * 1e9)
+
     def pop(self) -> tuple[float, zenoh.Publisher, bytes] | None:
         """The next message to send (None at the end); reads on if the file is not read
-        ``_REORDER_S`` past it, so nothing earlier is still in the file."""
-        self.read_ahead(_REORDER_S)
-        if not self._heap:
-            return None
-        offset_s, _, pub, data = heapq.heappop(self._heap)
-        return offset_s, pub, data
+        ``_REORDER_S`` past it, so nothing earlier is still in the file. Re-stamped once
+        ``shift_ns`` is set; a payload that does not decode then is skipped (``undecodable``)."""
+        while True:
+            self.read_ahead(_REORDER_S)
+            if not self._heap:
+                return None
+            offset_s, _, pub, data, topic = heapq.heappop(self._heap)
+            if self.shift_ns is None or topic is None:
+                return offset_s, pub, data
+            try:
+                msg = decode(data, topic.msg_type)
+            except MessageError:
+                self.skipped["undecodable"] += 1
+                continue
+            return (
+                offset_s,
+                pub,
+                encode(dataclasses.replace(msg, stamp_ns=msg.stamp_ns + self.shift_ns)),
+            )
 
 
 def _save_send_log(path: str, sends: list[tuple[float, float, float, int]]) -> None:
@@ -387,6 +427,7 @@ def replay(cfg: ReplayConfig, stop: threading.Event | None = None) -> ReplayResu
                     mininterval=0.5,
                 )
                 t0 = time.perf_counter()
+                source.start(time.time_ns())
                 t_start = t0 if t_start is None else t_start
                 sent = 0
                 next_beat = 0.0
