@@ -12,18 +12,22 @@ the table, the plate, the bread and its distractors) and without the scripted wa
    controller, the bridge): the G1 follows it in the robot's world.
 2. **Replay.** The robot bridge, the controller and retarget are restarted (the G1 and the
    objects back where the instance starts them), a second episode is recorded, and the
-   demonstration's recording is replayed onto the bus as ``bifrost replay`` does with its
-   defaults: the capture streams only (keypoints, gripper widths, wrist images) and q_low,
-   never a recorded reference, command or state. The live retarget turns the keypoints
-   into references and the widths into gripper commands, the controller and the bridge
-   execute them: the demonstration, done by the robot.
+   demonstration's recording is replayed onto the bus (``bifrost replay FILE --restamp
+   --keys 'bifrost/g1/capture/**'``): the capture streams only (keypoints, gripper widths,
+   wrist images), never a recorded reference, command or state, re-stamped to the
+   replay's clock so that they pass the live gate and guards as a new demonstration. The
+   live retarget turns the keypoints into references and the widths into gripper
+   commands, the controller and the bridge execute them: the demonstration, done by the
+   robot.
 
 ``tail_s`` after each phase's last input the task's predicate is evaluated on the robot's
-world (:func:`robot_success`). Then the stack stops, each recording is exported for
-Foxglove Studio (``<recording>.foxglove.mcap``: keypoints, the robot's links, wrist
-images, widths and the world's objects) and the demo prints where everything went, the
-demonstrator's and the robot's task results, and per recording the messages and rates per
-topic, the controller's tracking error and whether the robot stayed up.
+world (:func:`robot_success`), and the phase ends (the recording stops, the robot is
+restarted or the stack stopped) before the controller's hold runs out. Then the stack
+stops, each recording is exported for Foxglove Studio (``<recording>.foxglove.mcap``:
+keypoints, the robot's links, wrist images, widths and the world's objects) and the demo
+prints where everything went, the demonstrator's and the robot's task results, and per
+recording the messages and rates per topic, the controller's tracking error and whether
+the robot stayed up.
 
     python -m deploy.demo [--task pick_place] [--seed 0] [--run-dir run/demo] [--no-replay]
 """
@@ -45,19 +49,14 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # the demonstrator's wrist cameras, h
 import numpy as np  # noqa: E402
 import tyro  # noqa: E402
 
-from bifrost_cli import (  # noqa: E402
-    down,
-    fetch_json,
-    format_status,
-    up,
-    wait_ok,
-)
+from bifrost_cli import down, fetch_json, fetch_status, format_status, up  # noqa: E402
 from bifrost_cli.cli import bus_from_run_dir  # noqa: E402
 from bifrost_cli.profiles import Profile, get_profile  # noqa: E402
 from bifrost_cli.supervisor import RunDir  # noqa: E402
 from common.bus import Bus, BusConfig, Subscriber  # noqa: E402
 from common.errors import BifrostError, ConfigError, MessageError, StaleError  # noqa: E402
 from common.messages import Heartbeat, RobotState, decode  # noqa: E402
+from common.realtime import set_rt_priority  # noqa: E402
 from common.recording import recorder_command  # noqa: E402
 from common.topics import HEARTBEAT, ROBOT_STATE, topic_for_key  # noqa: E402
 from world.g1_sim import SimConfig, SimScene  # noqa: E402
@@ -70,6 +69,10 @@ FALLEN_BELOW_M = (
 _RESTARTED = ("robot", "controller", "retarget")  # the programs phase 2 restarts, in start order
 _VELOCITY_WINDOW_S = 0.1  # the two states the predicate's velocities come from, this far apart [s]
 _MOVED_M = 0.02  # an object that moved farther than this is listed [m]
+# SCHED_FIFO priority of the demonstrator and of the replay (threads of this process): the
+# control path's input, below SKR's 30 (bifrost_cli/profiles.py); at normal priority a loaded
+# 2-core host starved the 90 Hz keypoints for seconds and the G1 fell.
+_INPUT_PRIORITY = 25
 
 
 @dataclass(frozen=True)
@@ -80,7 +83,9 @@ class DemoConfig:
         task: The task demonstrated (``world.tasks.available_tasks()``).
         seed: Its instance (object poses), the same in the demonstrator's and the robot's world.
         replay: Replay the demonstration onto the restarted robot (phase 2).
-        tail_s: Time the robot gets after a phase's last input before its predicate [s].
+        tail_s: Time the robot gets after a phase's last input before its predicate [s];
+            less than the controller's ``hold_timeout_s`` (2 s): with no reference the
+            controller holds the last pose that long, then damps and the G1 sinks.
         export: Export each recording for Foxglove Studio.
         run_dir: supervisord's run directory (sockets, logs, token).
         up_timeout_s: How long the services may take to report ok [s].
@@ -89,7 +94,7 @@ class DemoConfig:
     task: str = "pick_place"
     seed: int = 0
     replay: bool = True
-    tail_s: float = 3.0
+    tail_s: float = 1.0
     export: bool = True
     run_dir: str = "run/demo"
     up_timeout_s: float = 120.0
@@ -252,6 +257,31 @@ class _Phase:
         return self.result
 
 
+def _wait_up(url: str, timeout_s: float, run_dir: str, programs: tuple[str, ...]) -> dict:
+    """The status document once each of ``programs`` is up (the robot
+    is not ok yet: the controller damps, sending nothing, until references come).
+
+    Raises:
+        BifrostError: not so within ``timeout_s`` [s] (the last table and the logs named).
+    """
+    deadline = time.monotonic() + timeout_s
+    body: dict = {}
+    while time.monotonic() < deadline:
+        try:
+            body = fetch_status(url, timeout_s=2.0)
+        except BifrostError:
+            body = {}
+        services = body.get("services", {})
+        if all(p in services and services[p]["up"] for p in programs):
+            return body
+        time.sleep(0.5)
+    table = format_status(body) if body else "the status service never answered"
+    raise BifrostError(
+        f"services did not all come up within {timeout_s:.0f} s:\n{table}\nlogs:"
+        f" {RunDir.at(run_dir).logs}"
+    )
+
+
 def _in_thread(target, *args) -> tuple[threading.Thread, dict]:
     """Run ``target(*args)`` on a thread; its return value or exception lands in the dict."""
     out: dict = {}
@@ -304,13 +334,22 @@ def _demonstrate(cfg: DemoConfig, bus: BusConfig, stop: threading.Event) -> None
     from services.capture.service import run as capture
     from services.capture.task import TaskConfig
 
+    set_rt_priority(_INPUT_PRIORITY, "demo")  # this thread, and the Zenoh threads it starts
     capture(CaptureConfig(bus=bus, source=TaskConfig(task=cfg.task, seed=cfg.seed)), stop)
 
 
 def _replay(file: str, bus: BusConfig, stop: threading.Event):
     from services.recorder.replay import ReplayConfig, replay
 
-    return replay(ReplayConfig(file=file, bus=bus, restamp=True, progress=False), stop)
+    cfg = ReplayConfig(
+        file=file,
+        bus=bus,
+        keys=(f"bifrost/{bus.robot_id}/capture/**",),  # not q_low: the live retarget makes it
+        restamp=True,
+        rt_priority=_INPUT_PRIORITY,
+        progress=False,
+    )
+    return replay(cfg, stop)
 
 
 def main(cfg: DemoConfig) -> int:
@@ -323,7 +362,8 @@ def main(cfg: DemoConfig) -> int:
         f" (run dir {cfg.run_dir}) ...",
         flush=True,
     )
-    run = up(demo_profile(cfg.task, cfg.seed), cfg.run_dir)
+    profile = demo_profile(cfg.task, cfg.seed)
+    run = up(profile, cfg.run_dir)
     settings = run.settings()
     robot_id = settings["ROBOT_ID"]
     url = run.status_url()
@@ -335,21 +375,12 @@ def main(cfg: DemoConfig) -> int:
     replayed = None
     viewer: dict = {}
     try:
+        body = _wait_up(url, cfg.up_timeout_s, cfg.run_dir, profile.programs)
+        print(format_status(body), flush=True)
         with Bus(bus_cfg, "demo") as bus:
             states = bus.subscriber(ROBOT_STATE, newest_only=True)
-            body = wait_ok(url, cfg.up_timeout_s)
-            if body is None or not body["ok"]:
-                print(
-                    format_status(body) if body else "the status service never answered",
-                    file=sys.stderr,
-                )
-                print(
-                    f"services did not all come up within {cfg.up_timeout_s:.0f} s; logs:"
-                    f" {RunDir.at(cfg.run_dir).logs}",
-                    file=sys.stderr,
-                )
-                return 1
-            print(format_status(body), flush=True)
+            if not states.wait(5.0):
+                raise BifrostError("no robot state within 5 s of the services being ok")
             print(f"\noperator view: {view}  (open it now: the G1, the objects, both wrist images)")
             print(f"\n1. demonstration: the demonstrator does {cfg.task} seed {cfg.seed} ...")
             phase = _Phase(states, scene, cfg.task)
@@ -371,11 +402,7 @@ def main(cfg: DemoConfig) -> int:
                     rpc.stopProcess(name)
                 for name in _RESTARTED:
                     rpc.startProcess(name)
-                body = wait_ok(url, cfg.up_timeout_s)
-                if body is None or not body["ok"]:
-                    raise BifrostError(
-                        f"the restarted services were not ok within {cfg.up_timeout_s:.0f} s"
-                    )
+                _wait_up(url, cfg.up_timeout_s, cfg.run_dir, _RESTARTED)
                 phase = _Phase(states, scene, cfg.task)
                 started = recorder_command(
                     bus.session,
