@@ -1,4 +1,4 @@
-# bifrost: `make demo` runs the whole stack in simulation, `make test` runs the suite.
+# bifrost: `make demo` demonstrates and replays a task on the simulated G1, `make test` runs the suite.
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
