@@ -411,7 +411,7 @@ def main(cfg: DemoConfig) -> int:
                     task=cfg.task,
                     seed=cfg.seed,
                     operator="replay",
-                    notes=f"replay of {source} (capture streams and q_low)",
+                    notes=f"replay of {source} (capture streams, re-stamped)",
                 )
                 print(f"  recording -> {started['file']}; replaying {source} ...", flush=True)
                 thread, out = _in_thread(_replay, source, bus_cfg, stop)
@@ -457,7 +457,7 @@ def _report(cfg, files, judged, replayed, viewer, view, robot_id, t_start) -> in
         if replayed is not None:
             left = ", ".join(f"{k} {v}" for k, v in replayed.skipped_by_topic.items()) or "nothing"
             print(
-                f"replay: {replayed.published} messages published (capture streams and q_low);"
+                f"replay: {replayed.published} messages published (capture streams, re-stamped);"
                 f" left out: {left}"
             )
         print(_phase_line("replay, executed by the G1", judged.get("replay", {})))
