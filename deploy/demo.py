@@ -354,8 +354,10 @@ def _replay(file: str, bus: BusConfig, stop: threading.Event):
 
 def main(cfg: DemoConfig) -> int:
     stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    for sig in (signal.SIGINT, signal.SIGTERM):  # the stack is stopped in order, not killed
+        # Set from a thread: the handler may run inside this thread's own stop.wait(), which
+        # holds the event's lock (common/lifecycle.py).
+        signal.signal(sig, lambda *_: threading.Thread(target=stop.set, daemon=True).start())
     t_start = time.monotonic()
     print(
         f"starting the sim profile in the {cfg.task} world, seed {cfg.seed}"
