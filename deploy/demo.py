@@ -70,8 +70,8 @@ _RESTARTED = ("robot", "controller", "retarget")  # the programs phase 2 restart
 _VELOCITY_WINDOW_S = 0.1  # the two states the predicate's velocities come from, this far apart [s]
 _MOVED_M = 0.02  # an object that moved farther than this is listed [m]
 # SCHED_FIFO priority of the demonstrator and of the replay (threads of this process): the
-# control path's input, below SKR's 30 (bifrost_cli/profiles.py); at normal priority a loaded
-# 2-core host starved the 90 Hz keypoints for seconds and the G1 fell.
+# control path's input, below SKR's 30 (bifrost_cli/profiles.py); at normal priority the
+# 90 Hz keypoints starve behind the FIFO services on a loaded host.
 _INPUT_PRIORITY = 25
 
 
@@ -88,7 +88,7 @@ class DemoConfig:
             controller holds the last pose that long, then damps and the G1 sinks.
         export: Export each recording for Foxglove Studio.
         run_dir: supervisord's run directory (sockets, logs, token).
-        up_timeout_s: How long the services may take to report ok [s].
+        up_timeout_s: How long the services may take to be up [s].
     """
 
     task: str = "pick_place"
