@@ -258,8 +258,8 @@ class _Phase:
 
 
 def _wait_up(url: str, timeout_s: float, run_dir: str, programs: tuple[str, ...]) -> dict:
-    """The status document once each of ``programs`` is up (the robot
-    is not ok yet: the controller damps, sending nothing, until references come).
+    """The status document once each of ``programs`` is up (the robot is not ok yet: the
+    controller damps, sending nothing, until references come).
 
     Raises:
         BifrostError: not so within ``timeout_s`` [s] (the last table and the logs named).
@@ -365,13 +365,13 @@ def main(cfg: DemoConfig) -> int:
         flush=True,
     )
     profile = demo_profile(cfg.task, cfg.seed)
+    scene = SimScene(SimConfig(task=cfg.task, task_seed=cfg.seed))  # the robot's world
     run = up(profile, cfg.run_dir)
     settings = run.settings()
     robot_id = settings["ROBOT_ID"]
     url = run.status_url()
     view = f"http://{settings['VIEWER_HOST']}:{settings['VIEWER_PORT']}"
     bus_cfg = bus_from_run_dir(BusConfig(), cfg.run_dir)
-    scene = SimScene(SimConfig(task=cfg.task, task_seed=cfg.seed))
     files: dict[str, list[Path]] = {}
     judged: dict[str, dict] = {}
     replayed = None
@@ -383,7 +383,7 @@ def main(cfg: DemoConfig) -> int:
             states = bus.subscriber(ROBOT_STATE, newest_only=True)
             if not states.wait(5.0):
                 raise BifrostError("no robot state within 5 s of the services being ok")
-            print(f"\noperator view: {view}  (open it now: the G1, the objects, both wrist images)")
+            print(f"\noperator view: {view}  (the G1, the objects, both wrist images)", flush=True)
             print(f"\n1. demonstration: the demonstrator does {cfg.task} seed {cfg.seed} ...")
             phase = _Phase(states, scene, cfg.task)
             recordings = Path(settings["RECORDINGS"])
@@ -395,10 +395,15 @@ def main(cfg: DemoConfig) -> int:
             _tail(stop, cfg.tail_s)
             judged["demonstration"] = phase.judge()
             files["demonstration"] = sorted(set(recordings.glob("*.mcap")) - before)
-            print(_phase_line("  live, the G1 following the demonstrator", phase.result))
+            print(
+                _phase_line("  live, the G1 following the demonstrator", phase.result), flush=True
+            )
             if cfg.replay and files["demonstration"]:
                 source = str(files["demonstration"][0])
-                print("\n2. replay: restarting the robot bridge, the controller and retarget ...")
+                print(
+                    "\n2. replay: restarting the robot bridge, the controller and retarget ...",
+                    flush=True,
+                )
                 rpc = run.rpc(timeout_s=30.0).supervisor
                 for name in reversed(_RESTARTED):
                     rpc.stopProcess(name)
