@@ -47,7 +47,10 @@ def write_synthetic_store(
     """Write a store of the synthetic task (K5 keypoints, world = pelvis at the origin)."""
     rng = np.random.default_rng(seed)
     writer = StoreWriter(
-        path, chunk_len=64, overwrite=overwrite, attrs={"synthetic": "blob", "num_keypoints": 5}
+        path,
+        chunk_len=64,
+        overwrite=overwrite,
+        attrs={"synthetic": "blob", "num_keypoints": 5, "step_dt_s": dt_s},
     )
     yaw = rng.uniform(-np.pi, np.pi)
     c, s = np.cos(yaw), np.sin(yaw)
@@ -71,6 +74,7 @@ def write_synthetic_store(
         writer.append_episode(
             {
                 "stamp_ns": (t * 1e9).astype(np.int64),
+                "image_ok": np.ones(rows, bool),
                 "img_left": np.stack([blob_image(u, v, image_size, rng) for _ in range(rows)]),
                 "img_right": np.stack([blob_image(1 - u, v, image_size, rng) for _ in range(rows)]),
                 "q_low": q_low,
