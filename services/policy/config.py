@@ -106,7 +106,13 @@ class TrainConfig:
         device: ``cpu``, ``cuda`` or ``auto``.
         num_threads: torch CPU threads (0: leave torch's default).
         resume: Continue from ``out/last.pt`` if it exists.
-        val_fraction: Episodes held out for the validation metrics.
+        val_fraction: Episodes held out for the validation loss.
+        val_batches: Batches of held-out samples (fixed once) the validation loss averages.
+        crop_ratio: Training images are cropped to this share of their side at a random
+            place and resized back (Diffusion Policy, UMI: ~0.9-0.95; 1: off).
+        brightness, contrast, saturation: Colour jitter: each factor is drawn uniformly in
+            [1 - j, 1 + j] per image (UMI: 0.3, 0.4, 0.5).
+        hue: Colour jitter: the chroma turns by up to ±hue·π [rad] (UMI: 0.08).
     """
 
     dataset: str = "data/policy_store"
@@ -127,6 +133,12 @@ class TrainConfig:
     num_threads: int = 0
     resume: bool = True
     val_fraction: float = 0.1
+    val_batches: int = 2
+    crop_ratio: float = 0.95
+    brightness: float = 0.3
+    contrast: float = 0.4
+    saturation: float = 0.5
+    hue: float = 0.08
 
 
 @dataclass(frozen=True)

@@ -1,10 +1,20 @@
 """Training CLI: ``python -m services.policy.train --dataset data/store --out runs/p1``.
 
-Deterministic given the seed: model init, the per-epoch batch order and the per-step
-diffusion noise all derive from it, so a resumed run draws the same batches and noise
-as an uninterrupted one. Checkpoints are plain dicts of tensors and builtins (config,
-model, EMA, optimizer, normalizers, step) written with ``torch.save`` and read back with
-``torch.load(weights_only=True)``: no arbitrary pickle.
+Deterministic given the seed: model init, the per-epoch batch order, the per-step image
+augmentation and the per-step diffusion noise all derive from it, so a resumed run draws
+the same batches, crops and noise as an uninterrupted one (its next loss is the same).
+
+Augmentation (training batches only; validation and deployment see the full frame), as
+Diffusion Policy and UMI do: a random crop of ``crop_ratio`` of the side, resized back,
+then colour jitter (brightness, contrast, saturation factors and a hue rotation drawn per
+image), in torch.
+
+Run directory: ``last.pt`` (every ``ckpt_every`` steps and at the end), ``step_XXXXXX.pt``
+(the same interval, kept), ``best.pt`` (lowest validation loss so far), ``metrics.jsonl``
+(one record per ``log_every`` steps), ``losses.json`` and ``losses.png`` (the train and
+validation loss curves). Checkpoints are plain dicts of tensors and builtins (config,
+model, EMA, optimizer, normalizers, step, loss history) written with ``torch.save`` and
+read back with ``torch.load(weights_only=True)``: no arbitrary pickle.
 """
 
 from __future__ import annotations
@@ -26,7 +36,15 @@ from services.policy.diffusion import EMA, DiffusionPolicy
 from services.policy.normalizer import Normalizer
 from services.policy.store import Store
 
-__all__ = ["collate", "load_checkpoint", "load_policy", "resolve_device", "train"]
+__all__ = [
+    "augment",
+    "collate",
+    "load_checkpoint",
+    "load_policy",
+    "plot_losses",
+    "resolve_device",
+    "train",
+]
 
 CKPT_FORMAT = "bifrost.policy.ckpt/1"
 
@@ -96,8 +114,134 @@ def _save(path: Path, state: dict) -> None:
     tmp.replace(path)
 
 
+def augment(images: torch.Tensor, cfg: TrainConfig, generator: torch.Generator) -> torch.Tensor:
+    """Randomly cropped and colour-jittered copies of a batch of camera images.
+
+    Args:
+        images: (B, C, 3, S, S) uint8 or float RGB in [0, 255].
+        cfg: ``crop_ratio`` (crop side / S; 1: no crop), ``brightness``, ``contrast``,
+            ``saturation`` (each factor drawn uniformly in [1 - j, 1 + j]) and ``hue``
+            (a rotation of the chroma plane by up to ±hue·π [rad]).
+        generator: Draws every random number (a CPU generator).
+
+    Returns:
+        (B, C, 3, S, S) float32 in [0, 255].
+    """
+    b, c, _, size, _ = images.shape
+    x = images.reshape(b * c, 3, size, size).float()
+    n = b * c
+    rand = lambda *shape: torch.rand(*shape, generator=generator).to(x.device)  # noqa: E731
+    crop = max(1, round(cfg.crop_ratio * size))
+    if crop < size:
+        off = (rand(n, 2) * (size - crop + 1)).long().clamp_(max=size - crop)
+        rows = off[:, :1] + torch.arange(crop, device=x.device)  # (n, crop)
+        cols = off[:, 1:] + torch.arange(crop, device=x.device)
+        x = x[
+            torch.arange(n, device=x.device)[:, None, None, None],
+            torch.arange(3, device=x.device)[None, :, None, None],
+            rows[:, None, :, None],
+            cols[:, None, None, :],
+        ]
+        x = torch.nn.functional.interpolate(
+            x, size=(size, size), mode="bilinear", align_corners=False
+        )
+    factor = lambda j: 1.0 + j * (2.0 * rand(n, 1, 1, 1) - 1.0)  # noqa: E731
+    x = x * factor(cfg.brightness)
+    mean = x.mean(dim=(1, 2, 3), keepdim=True)
+    x = (x - mean) * factor(cfg.contrast) + mean
+    gray = (0.299 * x[:, :1] + 0.587 * x[:, 1:2] + 0.114 * x[:, 2:]).expand_as(x)
+    x = gray + (x - gray) * factor(cfg.saturation)
+    if cfg.hue > 0:  # rotate (I, Q) of YIQ: the luma stays, the colour turns
+        angle = (2.0 * rand(n) - 1.0) * cfg.hue * math.pi
+        to_yiq = torch.tensor(
+            [[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]],
+            device=x.device,
+        )
+        rot = torch.zeros(n, 3, 3, device=x.device)
+        rot[:, 0, 0] = 1.0
+        rot[:, 1, 1], rot[:, 1, 2] = torch.cos(angle), -torch.sin(angle)
+        rot[:, 2, 1], rot[:, 2, 2] = torch.sin(angle), torch.cos(angle)
+        m = torch.linalg.inv(to_yiq) @ rot @ to_yiq  # (n, 3, 3)
+        x = torch.einsum("nij,njhw->nihw", m, x)
+    return x.clamp_(0.0, 255.0).reshape(b, c, 3, size, size)
+
+
+def plot_losses(
+    history: list[dict], path: str | Path, size_px: tuple[int, int] = (800, 480)
+) -> None:
+    """The train and validation loss curves (log scale) as a PNG, drawn with OpenCV."""
+    import cv2
+
+    w, h = size_px
+    img = np.full((h, w, 3), 255, np.uint8)
+    left, right, top, bottom = 70, 20, 30, 50
+    series = {
+        "train": [(r["step"], r["loss"]) for r in history if np.isfinite(r.get("loss", np.nan))],
+        "val": [
+            (r["step"], r["val_loss"]) for r in history if np.isfinite(r.get("val_loss", np.nan))
+        ],
+    }
+    points = [p for s in series.values() for p in s if p[1] > 0]
+    cv2.putText(
+        img, "loss (log scale) vs step", (left, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1
+    )
+    cv2.rectangle(img, (left, top), (w - right, h - bottom), (0, 0, 0), 1)
+    if points:
+        steps = np.array([p[0] for p in points], float)
+        logs = np.log10([p[1] for p in points])
+        s0, s1 = steps.min(), max(steps.max(), steps.min() + 1)
+        l0, l1 = logs.min(), max(logs.max(), logs.min() + 1e-3)
+        to_px = lambda st, lg: (  # noqa: E731
+            int(left + (st - s0) / (s1 - s0) * (w - left - right)),
+            int(h - bottom - (lg - l0) / (l1 - l0) * (h - top - bottom)),
+        )
+        for value in (l0, l1):
+            cv2.putText(
+                img,
+                f"{10**value:.3g}",
+                (5, to_px(s0, value)[1] + 5),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.4,
+                (0, 0, 0),
+                1,
+            )
+        for value in (s0, s1):
+            cv2.putText(
+                img,
+                f"{value:.0f}",
+                (to_px(value, l0)[0] - 10, h - bottom + 20),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.4,
+                (0, 0, 0),
+                1,
+            )
+        for (name, pts), colour, y in zip(
+            series.items(), ((200, 80, 0), (0, 0, 220)), (40, 60), strict=True
+        ):
+            pts = [p for p in pts if p[1] > 0]
+            if pts:
+                px = np.array([to_px(st, np.log10(v)) for st, v in pts], np.int32)
+                cv2.polylines(img, [px.reshape(-1, 1, 2)], False, colour, 2)
+                cv2.putText(
+                    img, name, (w - right - 60, y + 10), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 1
+                )
+    cv2.imwrite(str(path), img)
+
+
+def _validation_loss(
+    model: DiffusionPolicy, batches: list[dict], seed: int, device: torch.device
+) -> float:
+    """Mean loss over fixed validation batches with fixed noise (comparable across steps)."""
+    losses = []
+    with torch.no_grad():
+        for i, vb in enumerate(batches):
+            gen = torch.Generator(device=device).manual_seed(seed * 7_919 + i)
+            losses.append(float(model.loss(vb["images"], vb["q_low"], vb["action"], generator=gen)))
+    return float(np.mean(losses))
+
+
 def train(cfg: TrainConfig, progress: bool = True) -> dict:
-    """Train (or resume) a policy; returns a summary (losses, steps, paths)."""
+    """Train (or resume) a policy; returns a summary (losses, steps, paths, timing)."""
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     device = resolve_device(cfg.device)
@@ -136,15 +280,19 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     )
     opt = torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.95, 0.999), weight_decay=cfg.weight_decay)
     step = 0
+    history: list[dict] = []
+    best_val = float("inf")
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         ema.load_state_dict(ckpt["ema"])
         opt.load_state_dict(ckpt["optimizer"])
         step = int(ckpt["step"])
+        history = json.loads(ckpt.get("history", "[]"))
+        best_val = float(ckpt.get("best_val_loss", float("inf")))
     norms = {"action": action_norm.state_dict(), "q_low": q_low_norm.state_dict()}
     cfg_dict = dataclasses.asdict(cfg)
 
-    def checkpoint(at: int) -> None:
+    def checkpoint(at: int, *paths: Path) -> None:
         state = {
             "format": CKPT_FORMAT,
             "config": cfg_dict,
@@ -153,20 +301,26 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             "ema": ema.state_dict(),
             "optimizer": opt.state_dict(),
             "normalizers": norms,
+            "history": json.dumps(history),
+            "best_val_loss": best_val,
         }
-        _save(last, state)
+        for path in paths:
+            _save(path, state)
 
-    val_batch = None
+    val_batches: list[dict] = []
     if val_ds is not None and len(val_ds):
-        idx = torch.randperm(len(val_ds), generator=torch.Generator().manual_seed(cfg.seed))[
-            : cfg.batch_size
+        idx = torch.randperm(len(val_ds), generator=torch.Generator().manual_seed(cfg.seed))
+        idx = idx[: cfg.val_batches * cfg.batch_size]
+        val_batches = [
+            collate([val_ds[int(i)] for i in idx[j : j + cfg.batch_size]], device)
+            for j in range(0, len(idx), cfg.batch_size)
         ]
-        val_batch = collate([val_ds[int(i)] for i in idx], device)
     metrics_path = out / "metrics.jsonl"
     n = len(train_ds)
     per_epoch = max(n // cfg.batch_size, 1)
     losses: list[float] = []
     first_losses: list[float] = []
+    start_step = step
     t0 = time.monotonic()
     bar = tqdm(total=cfg.steps, initial=step, desc="train", unit="step", disable=not progress)
     model.train()
@@ -175,11 +329,13 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         order = _epoch_order(n, cfg.seed, epoch)
         idx = order[k * cfg.batch_size : (k + 1) * cfg.batch_size]
         batch = collate([train_ds[int(i)] for i in idx], device)
+        aug_gen = torch.Generator().manual_seed(cfg.seed * 2_000_003 + step)
+        images = augment(batch["images"], cfg, aug_gen)
         gen = torch.Generator(device=device).manual_seed(cfg.seed * 1_000_003 + step)
         factor = _lr_factor(step, cfg.steps, cfg.warmup_steps)
         for g in opt.param_groups:
             g["lr"] = cfg.lr * factor * g["lr_scale"]
-        loss = model.loss(batch["images"], batch["q_low"], batch["action"], generator=gen)
+        loss = model.loss(images, batch["q_low"], batch["action"], generator=gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -189,38 +345,56 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         if len(first_losses) < 20:
             first_losses.append(float(loss.detach()))
         bar.update(1)
+        improved = False
         if step % cfg.log_every == 0 or step == cfg.steps:
+            elapsed = time.monotonic() - t0
+            step_s = elapsed / (step - start_step)
             rec = {
                 "step": step,
                 "loss": float(np.mean(losses[-cfg.log_every :])),
                 "lr": cfg.lr * factor,
-                "elapsed_s": round(time.monotonic() - t0, 2),
+                "elapsed_s": round(elapsed, 2),
+                "step_s": round(step_s, 4),
+                "eta_s": round(step_s * (cfg.steps - step), 1),
             }
-            if val_batch is not None:
-                with torch.no_grad():
-                    vg = torch.Generator(device=device).manual_seed(cfg.seed)
-                    rec["val_loss"] = float(
-                        ema.model.loss(
-                            val_batch["images"],
-                            val_batch["q_low"],
-                            val_batch["action"],
-                            generator=vg,
-                        )
-                    )
-            bar.set_postfix(loss=f"{rec['loss']:.4f}")
+            if val_batches:
+                rec["val_loss"] = _validation_loss(ema.model, val_batches, cfg.seed, device)
+                improved = rec["val_loss"] < best_val
+                best_val = min(best_val, rec["val_loss"])
+            history.append(rec)
+            bar.set_postfix(
+                loss=f"{rec['loss']:.4f}", val=f"{rec.get('val_loss', float('nan')):.4f}"
+            )
+            if progress:
+                bar.write(
+                    f"step {step}/{cfg.steps} loss {rec['loss']:.4f}"
+                    f" val {rec.get('val_loss', float('nan')):.4f} {step_s:.2f} s/step"
+                    f" ETA {rec['eta_s'] / 60:.1f} min"
+                )
             with open(metrics_path, "a") as fh:
                 fh.write(json.dumps(rec) + "\n")
+            (out / "losses.json").write_text(json.dumps(history))
+            plot_losses(history, out / "losses.png")
         if step % cfg.ckpt_every == 0 or step == cfg.steps:
-            checkpoint(step)
+            checkpoint(
+                step, last, *([out / f"step_{step:06d}.pt"] if step % cfg.ckpt_every == 0 else [])
+            )
+        if improved:
+            checkpoint(step, out / "best.pt")
     bar.close()
     window = max(1, min(50, len(losses) // 4)) if losses else 1
+    elapsed = time.monotonic() - t0
     return {
         "steps": step,
         "checkpoint": str(last),
+        "best": str(out / "best.pt") if (out / "best.pt").exists() else None,
         "first_loss": float(np.mean(first_losses)) if first_losses else float("nan"),
         "final_loss": float(np.mean(losses[-window:])) if losses else float("nan"),
+        "losses": losses,
+        "best_val_loss": best_val if np.isfinite(best_val) else None,
         "train_samples": n,
         "val_samples": len(val_ds) if val_ds is not None else 0,
+        "step_s": elapsed / max(step - start_step, 1),
     }
 
 
@@ -232,6 +406,7 @@ def main(argv=None) -> None:
         summary = train(cfg)
     except BifrostError as err:
         raise SystemExit(f"error: {err}") from None
+    summary.pop("losses")
     print(json.dumps(summary))
 
 

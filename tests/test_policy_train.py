@@ -1,0 +1,119 @@
+"""Training: augmentation, validation loss, loss plot, checkpoints, resume."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from services.policy.config import PolicyConfig, TrainConfig
+from services.policy.synthetic import write_synthetic_store
+from services.policy.train import augment, load_checkpoint, load_policy, train
+
+TINY = PolicyConfig(
+    horizon=8,
+    image_size=32,
+    cnn_channels=(8, 8),
+    feature_dim=16,
+    down_dims=(16, 32),
+    step_embed_dim=16,
+    train_timesteps=20,
+    inference_steps=2,
+)
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    return write_synthetic_store(
+        tmp_path_factory.mktemp("store") / "s", episodes=6, rows=12, image_size=32
+    )
+
+
+def tiny_train(store, out, **kw) -> TrainConfig:
+    base = dict(
+        dataset=str(store),
+        out=str(out),
+        policy=TINY,
+        steps=6,
+        batch_size=4,
+        lr=1e-3,
+        warmup_steps=1,
+        ckpt_every=3,
+        log_every=1,
+        val_fraction=0.34,
+        device="cpu",
+        num_threads=1,
+    )
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_a_resumed_run_has_the_same_next_loss(store, tmp_path):
+    """Resuming from the step-3 checkpoint draws the same batch, crops and noise: the losses
+    of steps 4-6 equal those of the uninterrupted run."""
+    full = train(tiny_train(store, tmp_path / "full"), progress=False)
+    assert len(full["losses"]) == 6
+    resumed_dir = tmp_path / "resumed"
+    resumed_dir.mkdir()
+    shutil.copy(tmp_path / "full" / "step_000003.pt", resumed_dir / "last.pt")
+    resumed = train(tiny_train(store, resumed_dir), progress=False)
+    assert len(resumed["losses"]) == 3
+    assert resumed["losses"] == pytest.approx(full["losses"][3:], rel=1e-5)
+    # The two runs' final weights agree as well.
+    a, b = load_checkpoint(tmp_path / "full" / "last.pt"), load_checkpoint(resumed_dir / "last.pt")
+    for name, value in a["model"].items():
+        assert torch.allclose(value, b["model"][name], atol=1e-6), name
+    # A run that starts afresh draws other noise for the same step: the figure is not trivial.
+    other = train(tiny_train(store, tmp_path / "other", seed=1, steps=4), progress=False)
+    assert other["losses"][3] != pytest.approx(full["losses"][3], rel=1e-5)
+
+
+def test_run_directory_holds_curves_checkpoints_and_the_best(store, tmp_path):
+    out = tmp_path / "run"
+    summary = train(tiny_train(store, out), progress=False)
+    for name in ("last.pt", "step_000003.pt", "step_000006.pt", "best.pt", "losses.png"):
+        assert (out / name).is_file(), name
+    history = json.loads((out / "losses.json").read_text())
+    assert [r["step"] for r in history] == list(range(1, 7))
+    assert all(np.isfinite(r["loss"]) and np.isfinite(r["val_loss"]) for r in history)
+    assert all(r["eta_s"] >= 0 for r in history) and history[-1]["eta_s"] == 0
+    best = load_checkpoint(out / "best.pt")
+    assert best["best_val_loss"] == pytest.approx(min(r["val_loss"] for r in history))
+    assert best["step"] == min(history, key=lambda r: r["val_loss"])["step"]
+    assert summary["val_samples"] > 0 and summary["best_val_loss"] == best["best_val_loss"]
+    png = cv2.imread(str(out / "losses.png"))
+    assert png is not None and png.shape[2] == 3
+    assert (png != 255).any(axis=2).mean() > 0.01  # curves and axes drawn, not a blank page
+    policy = load_policy(out / "best.pt")
+    assert policy.cfg == TINY
+
+
+def test_augment_crops_and_jitters_deterministically():
+    rng = np.random.default_rng(0)
+    images = torch.from_numpy(rng.integers(0, 256, (2, 2, 3, 32, 32), dtype=np.uint8))
+    cfg = tiny_train("s", "o")
+    a = augment(images, cfg, torch.Generator().manual_seed(3))
+    b = augment(images, cfg, torch.Generator().manual_seed(3))
+    c = augment(images, cfg, torch.Generator().manual_seed(4))
+    assert a.shape == images.shape and a.dtype == torch.float32
+    assert torch.equal(a, b) and not torch.equal(a, c)
+    assert float(a.min()) >= 0.0 and float(a.max()) <= 255.0
+    off = dataclasses.replace(
+        cfg, crop_ratio=1.0, brightness=0.0, contrast=0.0, saturation=0.0, hue=0.0
+    )
+    assert torch.allclose(
+        augment(images, off, torch.Generator().manual_seed(3)), images.float(), atol=1e-3
+    )
+    # A crop alone: the image is a resized window, so a flat image stays flat.
+    flat = torch.full((1, 1, 3, 32, 32), 100, dtype=torch.uint8)
+    crop_only = dataclasses.replace(off, crop_ratio=0.8)
+    assert torch.allclose(augment(flat, crop_only, torch.Generator().manual_seed(0)), flat.float())
+    # Brightness alone scales every pixel of an image by one factor within its range.
+    bright = dataclasses.replace(off, brightness=0.3)
+    ratio = augment(flat, bright, torch.Generator().manual_seed(0)) / 100.0
+    assert torch.allclose(ratio, ratio.flatten()[0]) and 0.7 <= float(ratio.flatten()[0]) <= 1.3
