@@ -16,14 +16,14 @@ import time
 
 import cv2
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-import torch
 
 from benchmarks.harness import ROOT, router, stop_processes
 from common.bus import Bus, BusConfig
 from common.errors import ConfigError
-from common.g1 import LOWER_BODY_INDICES, NUM_JOINTS, Keypoint, layout
+from common.g1 import NUM_JOINTS, Keypoint, layout
 from common.geometry import mat_from_quat, quat_from_mat, transform, transform_inv
 from common.kinematics import G1Kinematics
 from common.messages import (
@@ -345,7 +345,6 @@ def test_actions_are_robot_keypoint_frames_and_decode_back(recording, tmp_path):
     )
     foot_r = (transform_inv(r_world[0]) @ r_world[1])[2, 3]
     assert foot_h < foot_r - 0.1
-    assert LOWER_BODY_INDICES  # q_low is the retargeter's lower body (stored as recorded)
 
 
 def test_lerobot_v3_export_reads_back_to_the_spec(recording, tmp_path):
@@ -379,12 +378,12 @@ def test_lerobot_v3_export_reads_back_to_the_spec(recording, tmp_path):
     for key, ft in feats.items():
         if ft["dtype"] == "video":
             continue
-        col = data.column(key)
-        arr = np.asarray(col.to_pylist())
-        assert arr.reshape(n, -1).shape[1] == ft["shape"][0], key
-        assert (
-            str(arr.dtype) == ft["dtype"] or ft["dtype"] in ("float32",) and arr.dtype == np.float64
-        ), key
+        kind = data.schema.field(key).type
+        if ft["shape"] == [1]:
+            assert kind == pa.from_numpy_dtype(np.dtype(ft["dtype"])), key
+        else:
+            assert kind.list_size == ft["shape"][0], key
+            assert kind.value_type == pa.from_numpy_dtype(np.dtype(ft["dtype"])), key
     assert np.allclose(
         np.asarray(data.column("observation.state").to_pylist()), store.all("q_low"), atol=1e-6
     )
@@ -426,4 +425,3 @@ def test_lerobot_v3_export_reads_back_to_the_spec(recording, tmp_path):
         stored = store.all(f"img_{side}")[n // 2]
         decoded = cv2.cvtColor(frames[n // 2], cv2.COLOR_BGR2RGB).astype(float)
         assert np.abs(decoded - stored).mean() < 20
-    assert torch.tensor(0)  # torch is the training side's; the export needs none of it
