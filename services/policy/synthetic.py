@@ -140,6 +140,9 @@ def learning_check(
         val_fraction=0.2,
         seed=seed,
         device="cpu",
+        # The blob's pixel position is the label: a shifting crop would blur it. Colour
+        # jitter keeps it.
+        crop_ratio=1.0,
     )
     summary = train(cfg, progress=progress)
     policy = load_policy(summary["checkpoint"])
