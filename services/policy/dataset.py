@@ -537,7 +537,9 @@ def main(argv: Sequence[str] | None = None) -> None:
                 "kept": len(report["kept"]),
                 "skipped": len(report["skipped"]),
                 "rows": report["rows"],
+                "dropped_image_rows": report["dropped_image_rows"],
                 "out": cfg.out,
+                "lerobot": report.get("lerobot"),
             }
         )
     )
