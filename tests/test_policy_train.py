@@ -5,12 +5,16 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import subprocess
+import sys
 
 import cv2
 import numpy as np
 import pytest
 import torch
 
+from benchmarks.harness import ROOT
+from common.errors import ConfigError
 from services.policy.config import PolicyConfig, TrainConfig
 from services.policy.synthetic import write_synthetic_store
 from services.policy.train import augment, load_checkpoint, load_policy, train
@@ -117,3 +121,36 @@ def test_augment_crops_and_jitters_deterministically():
     bright = dataclasses.replace(off, brightness=0.3)
     ratio = augment(flat, bright, torch.Generator().manual_seed(0)) / 100.0
     assert torch.allclose(ratio, ratio.flatten()[0]) and 0.7 <= float(ratio.flatten()[0]) <= 1.3
+
+
+def test_the_training_command_prints_progress_with_an_eta(store, tmp_path):
+    """``python -m services.policy.train``: a line per logged step with the losses, s/step and
+    the ETA; the loss plot and the summary JSON at the end."""
+    out = tmp_path / "cli"
+    args = [
+        "--dataset", str(store), "--out", str(out), "--steps", "4", "--batch-size", "4",
+        "--log-every", "2", "--ckpt-every", "2", "--val-fraction", "0.34", "--device", "cpu",
+        "--num-threads", "1", "--policy.horizon", "8", "--policy.image-size", "32",
+        "--policy.cnn-channels", "8", "8", "--policy.feature-dim", "16",
+        "--policy.down-dims", "16", "32", "--policy.step-embed-dim", "16",
+        "--policy.train-timesteps", "20", "--policy.inference-steps", "2",
+    ]  # fmt: skip
+    run = subprocess.run(
+        [sys.executable, "-m", "services.policy.train", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert run.returncode == 0, run.stderr[-2000:]
+    lines = [line for line in (run.stdout + run.stderr).splitlines() if line.startswith("step ")]
+    assert [line.split()[1] for line in lines] == ["2/4", "4/4"]
+    assert all("val" in line and "s/step" in line and "ETA" in line for line in lines)
+    summary = json.loads(run.stdout.strip().splitlines()[-1])
+    assert summary["steps"] == 4 and (out / "losses.png").is_file()
+    with pytest.raises(ConfigError, match="dinov2-weights"):
+        train(
+            tiny_train(
+                store, tmp_path / "d", policy=dataclasses.replace(TINY, encoder="dinov2_vits14")
+            )
+        )

@@ -254,6 +254,12 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         if pcfg != cfg.policy:
             print(f"resuming {last}: its policy config replaces the one given")
         cfg = dataclasses.replace(cfg, policy=pcfg)
+    elif cfg.policy.encoder != "cnn" and cfg.policy.dinov2_weights is None:
+        raise ConfigError(
+            f"encoder {cfg.policy.encoder} trains from its pretrained weights: give"
+            " --policy.dinov2-weights PATH (the official dinov2_vits14_pretrain.pth), or keep"
+            " the default --policy.encoder cnn"
+        )
     store = Store(cfg.dataset)
     train_eps, val_eps = split_episodes(len(store.episode_ends), cfg.val_fraction, cfg.seed)
     train_ds = PolicyDataset(store, cfg.policy, train_eps)
