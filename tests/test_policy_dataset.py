@@ -272,7 +272,7 @@ def real_export(recording, out, **kw):
         step_dt_s=0.1,  # the demonstrator's 10 Hz cameras
         # This loaded 2-core host stalls the capture loop for up to ~0.6 s, and the
         # demonstrator's right elbow works near its limit: bounds the test does not check.
-        validity_args=("--max-gap-s", "2.0", "--max-limit-fraction", "1.0"),
+        validity_bounds={"max_gap_s": 2.0, "max_limit_fraction": 1.0},
         max_gap_s=2.0,
         max_dropped_fraction=0.5,
     )

@@ -43,7 +43,7 @@ import subprocess
 import sys
 from collections import defaultdict
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -165,8 +165,8 @@ class ExportConfig:
         min_rows: An episode with fewer rows that keep their images is invalid.
         validity: Run the recorder's validity report on the recordings and leave out the
             episodes it rejects.
-        validity_args: Options passed on to the validity report (its bounds, e.g.
-            ``("--max-limit-fraction", "0.5")``).
+        validity_bounds: Bounds of the validity report to replace, by their
+            ``ValidityConfig`` name (``--validity-bounds max_limit_fraction 0.5``).
         calibration: Latency JSON for recordings whose stamps lack the correction.
         chunk_len: Rows per store chunk.
         overwrite: Replace an existing store at ``out``.
@@ -184,7 +184,7 @@ class ExportConfig:
     max_dropped_fraction: float = 0.1
     min_rows: int = 10
     validity: bool = True
-    validity_args: tuple[str, ...] = ()
+    validity_bounds: dict[str, float] = field(default_factory=dict)
     calibration: str | None = None
     chunk_len: int = 64
     overwrite: bool = False
@@ -332,12 +332,15 @@ def _episode_arrays(
     return out, ""
 
 
-def _validity(recordings: Sequence[str], args: Sequence[str]) -> dict[str, list[str]]:
+def _validity(recordings: Sequence[str], bounds: dict[str, float]) -> dict[str, list[str]]:
     """Reasons the recorder's validity report gives per file (empty list: valid).
 
     Run as the recorder's own tool (``python -m services.recorder.validity --json``): one
     service does not import another's modules.
     """
+    args = [
+        a for name, value in bounds.items() for a in (f"--{name.replace('_', '-')}", str(value))
+    ]
     proc = subprocess.run(
         [sys.executable, "-m", "services.recorder.validity", *recordings, *args, "--json"],
         capture_output=True,
@@ -370,7 +373,7 @@ def export_recordings(cfg: ExportConfig, progress: bool = True) -> dict:
     if missing:
         raise ConfigError(f"no such recording(s): {', '.join(missing)}")
     invalid = (
-        _validity(cfg.recordings, cfg.validity_args) if cfg.validity and cfg.recordings else {}
+        _validity(cfg.recordings, cfg.validity_bounds) if cfg.validity and cfg.recordings else {}
     )
     report: dict = {"kept": [], "skipped": {}, "episodes": []}
     writer = StoreWriter(
@@ -414,7 +417,7 @@ def export_recordings(cfg: ExportConfig, progress: bool = True) -> dict:
     report["rows"] = writer.rows
     report["dropped_image_rows"] = sum(e["dropped_image_rows"] for e in report["episodes"])
     (Path(cfg.out) / "export_report.json").write_text(json.dumps(report, indent=1))
-    if cfg.lerobot is not None:
+    if cfg.lerobot is not None and report["kept"]:
         from services.policy.lerobot import export_lerobot
 
         report["lerobot"] = str(
