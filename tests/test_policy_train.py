@@ -38,8 +38,8 @@ def store(tmp_path_factory):
     )
 
 
-def tiny_train(store, out, **kw) -> TrainConfig:
-    base = dict(
+def tiny_train(store, out, **changes) -> TrainConfig:
+    cfg = TrainConfig(
         dataset=str(store),
         out=str(out),
         policy=TINY,
@@ -53,8 +53,7 @@ def tiny_train(store, out, **kw) -> TrainConfig:
         device="cpu",
         num_threads=1,
     )
-    base.update(kw)
-    return TrainConfig(**base)
+    return dataclasses.replace(cfg, **changes)
 
 
 def test_a_resumed_run_has_the_same_next_loss(store, tmp_path):

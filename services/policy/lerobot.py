@@ -84,7 +84,7 @@ def _image_stats(frames: np.ndarray, max_frames: int = 200) -> dict[str, list]:
 def _write_video(path: Path, frames: np.ndarray, fps: int) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     h, w = frames.shape[1:3]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"mp4v"), fps, (w, h))
     if not writer.isOpened():
         raise ConfigError(f"OpenCV cannot write an MPEG-4 video at {path}")
     for frame in frames:
