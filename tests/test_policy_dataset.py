@@ -177,7 +177,7 @@ def test_known_trajectory_on_the_grid(tmp_path):
     grey = store.all("img_left")[:, 16, 16, 0].astype(int)
     assert np.allclose(grey[ok], (np.flatnonzero(ok) * 5) % 255, atol=3)
 
-    ds = PolicyDataset(store, PolicyConfig(horizon=8))
+    ds = PolicyDataset(store, PolicyConfig(horizon=8, image_size=32))
     assert len(ds) == ok.sum()
     # A sample just before the hole: its chunk spans the dropped rows (their keypoints stay).
     i = int(np.flatnonzero(ds._rows == 9)[0])
@@ -185,7 +185,9 @@ def test_known_trajectory_on_the_grid(tmp_path):
     # The pelvis's chunk: its future positions relative to its row-9 pose, in that pose's frame.
     assert np.allclose(a[:, 0:3], (expect[10:18] - expect[9]) @ rz(YAW_RATE * t[9]), atol=1e-4)
     with pytest.raises(ConfigError, match="step_dt_s"):
-        PolicyDataset(store, PolicyConfig(horizon=8, step_dt_s=0.1))
+        PolicyDataset(store, PolicyConfig(horizon=8, image_size=32, step_dt_s=0.1))
+    with pytest.raises(ConfigError, match="image_size"):
+        PolicyDataset(store, PolicyConfig(horizon=8))  # 224 px
 
 
 # ---------------------------------------------------------------------------- real recording
@@ -313,7 +315,7 @@ def test_actions_are_robot_keypoint_frames_and_decode_back(recording, tmp_path):
     human.sort(key=lambda m: m.stamp_ns)
     t_ref = np.array([m.stamp_ns for m in refs])
     kin, kps = G1Kinematics(), layout(5)
-    cfg = PolicyConfig(horizon=8, step_dt_s=0.1)
+    cfg = PolicyConfig(horizon=8, step_dt_s=0.1, image_size=32)
     ds = PolicyDataset(store, cfg)
     stamps = store.all("stamp_ns")
     checked = 0

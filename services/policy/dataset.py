@@ -455,6 +455,12 @@ class PolicyDataset(torch.utils.data.Dataset):
                 f"store rows are {store_dt_s} s apart, the policy's step_dt_s is"
                 f" {cfg.step_dt_s} s; export with --step-dt-s {cfg.step_dt_s}"
             )
+        store_size = self.store.arrays["img_left"][1][0]
+        if store_size != cfg.image_size:
+            raise ConfigError(
+                f"store images are {store_size} px, the policy's image_size is"
+                f" {cfg.image_size} px; export with --image-size {cfg.image_size}"
+            )
         n_ep = len(self.store.episode_ends)
         self.episodes = list(range(n_ep)) if episodes is None else list(episodes)
         starts, ends = self.store.episode_starts, self.store.episode_ends
