@@ -27,7 +27,7 @@ tool: tracking gaps, keypoint jumps, SKR residuals, joint limits, foot sliding),
 scripted demonstrator's task predicate failed (``demo_success`` false in the episode's
 ``bifrost.episode_end`` metadata, written by the ``source:task`` capture), when a stream
 is missing or holds a hole longer than ``max_gap_s``, when a gripper driver was silent,
-or when too many image rows are dropped.
+when too many image rows are dropped, or when the file is truncated.
 
 Samples (:class:`PolicyDataset`): at each row i whose images are there, observation =
 the image pair at i and q_low at rows i-2, i-1, i (clamped to the episode start); action
@@ -213,8 +213,9 @@ def step_grid_ns(start_ns: int, stop_ns: int, step_dt_s: float) -> np.ndarray:
 
 
 def _read_mcap(path: Path) -> tuple[dict[str, list], dict[str, dict[str, str]]]:
-    """Decoded messages by stream name (``camera_left``, ``reference``, ...) and the file's
-    metadata records by name (``bifrost.episode``, ``bifrost.episode_end``)."""
+    """Decoded messages by stream name (``wrist_camera_left``, ``reference``, ...; the
+    reading error of a truncated file under ``_error``) and the file's metadata records by
+    name (``bifrost.episode``, ``bifrost.episode_end``)."""
     from mcap.reader import make_reader
 
     streams: dict[str, list] = defaultdict(list)
@@ -237,7 +238,7 @@ def _read_mcap(path: Path) -> tuple[dict[str, list], dict[str, dict[str, str]]]:
             fh.seek(0)
             for record in make_reader(fh).iter_metadata():
                 metadata[record.name] = dict(record.metadata)
-        except Exception as err:  # a truncated file: keep what was readable, say so
+        except Exception as err:  # a truncated file: say so (the episode is left out)
             streams["_error"].append(f"{type(err).__name__}: {err}")
     return streams, metadata
 
@@ -248,9 +249,9 @@ def _stamps(msgs: list, shift_s: float = 0.0) -> np.ndarray:
 
 def _nearest(t_src: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Index into sorted ``t_src`` of the stamp nearest to each of ``t``."""
-    j = np.clip(np.searchsorted(t_src, t), 1, max(len(t_src) - 1, 1))
     if len(t_src) == 1:
         return np.zeros(len(t), np.int64)
+    j = np.clip(np.searchsorted(t_src, t), 1, len(t_src) - 1)
     return np.where(np.abs(t_src[j - 1] - t) <= np.abs(t_src[j] - t), j - 1, j)
 
 
