@@ -1,7 +1,9 @@
-# bifrost: `make demo` runs the whole stack in simulation, `make test` runs the suite.
+# bifrost: `make demo` demonstrates and replays a task on the simulated G1, `make test` runs the suite.
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
+# Extras installed by `make setup` (CI tests the device SDKs: the grippers' and the PICO's).
+EXTRAS ?= test,grippers,pico
 export PYTHONUNBUFFERED := 1
 
 .PHONY: setup model demo test typecheck lint bench clean
@@ -11,7 +13,7 @@ setup: $(VENV)/.installed model
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet -e '.[$(EXTRAS)]'
 	touch $@
 
 model: $(VENV)/.installed
