@@ -117,6 +117,25 @@ def test_calibrated_leg_scale_makes_the_operators_stance_the_g1s(kin):
         calibrated_leg_scale(bad, kin)
 
 
+def test_acceptance_ignores_rotations_the_ik_does_not_weight(kin):
+    """K7 knees are weighted by position only: their frame's rotation (the operator's heading,
+    not the G1 knee link's) does not flag a solve; once weighted, it does."""
+    from services.capture.demonstrator import Demonstrator
+
+    p = Demonstrator(7).pose_at(0.0)
+    frame = KeypointFrame(stamp_ns=0, pos_m=p.pos_m, quat=p.quat, valid=np.ones(7, bool))
+    cfg = SkrConfig(num_keypoints=7)
+    knees = [K7.index(Keypoint.LEFT_KNEE), K7.index(Keypoint.RIGHT_KNEE)]
+    r = SkrRetargeter(cfg, kin).retarget(frame)
+    assert r.rot_residual_rad[knees].max() > cfg.accept_rot_rad  # what used to flag it
+    assert r.ok
+    weighted = dict(cfg.stage2) | {
+        Keypoint.LEFT_KNEE: (5.0, 1e-9),
+        Keypoint.RIGHT_KNEE: (5.0, 1e-9),
+    }
+    assert not SkrRetargeter(SkrConfig(num_keypoints=7, stage2=weighted), kin).retarget(frame).ok
+
+
 def _heading(rot: np.ndarray) -> float:
     return float(np.arctan2(rot[1, 0], rot[0, 0]))
 

@@ -195,7 +195,8 @@ class SkrConfig:
         max_step: Largest step component per iteration [rad or m] (trust region).
         max_reach_m: A target farther than this from the pelvis target is rejected [m].
         accept_pos_m: A result whose largest position residual exceeds this is not ok [m].
-        accept_rot_rad: A result whose largest rotation residual exceeds this is not ok [rad].
+        accept_rot_rad: A result whose largest rotation residual exceeds this is not ok [rad];
+            only keypoints whose rotation the last stage weights count (not the knees').
         quat_norm_tol: Allowed deviation of an input quaternion's norm from 1.
         tcp_world_height: The vertical shift of ``height_mode`` moves every keypoint but
             the TCPs (module docstring, step 4).
@@ -413,6 +414,8 @@ class SkrRetargeter(Retargeter):
         self._leg_mask = np.array([kp in _LEG for kp in self.keypoints])
         self._foot_idx = np.array([self.keypoints.index(_LF), self.keypoints.index(_RF)])
         self._pelvis_idx = self.keypoints.index(_P)
+        last = cfg.stage2
+        self._rot_checked = np.array([last.get(kp, (0.0, 0.0))[1] > 0 for kp in self.keypoints])
         self._tcp_mask = np.array(
             [kp in (Keypoint.LEFT_TCP, Keypoint.RIGHT_TCP) for kp in self.keypoints]
         )
@@ -636,7 +639,8 @@ class SkrRetargeter(Retargeter):
         cos = (np.einsum("kij,kij->k", targets[:, :3, :3], rot) - 1.0) / 2.0
         rot_res = np.arccos(np.clip(cos, -1.0, 1.0))
         ok = bool(
-            pos_res.max() <= self.cfg.accept_pos_m and rot_res.max() <= self.cfg.accept_rot_rad
+            pos_res.max() <= self.cfg.accept_pos_m
+            and rot_res[self._rot_checked].max(initial=0.0) <= self.cfg.accept_rot_rad
         )
         return RetargetResult(
             kin.from_pin(q),
