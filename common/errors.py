@@ -12,6 +12,7 @@ __all__ = [
     "BifrostError",
     "ConfigError",
     "DecodeError",
+    "DeviceError",
     "ForeignSourceError",
     "FrameError",
     "FutureStampError",
@@ -37,6 +38,11 @@ class AssetError(BifrostError):
 
 class ConfigError(BifrostError):
     """A configuration value is invalid (unknown name, bad profile, ...)."""
+
+
+class DeviceError(BifrostError):
+    """A device (camera, headset, gripper) failed or delivered a sample that must not become a
+    message."""
 
 
 class FrameError(BifrostError):

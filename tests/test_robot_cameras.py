@@ -1,4 +1,5 @@
-"""The robot's simulated wrist cameras render the simulator's world: its grippers and objects.
+"""The robot's wrist cameras: the simulated ones render the simulator's world (its grippers
+and objects); the real ones (OpenCV devices, here video files) publish the same messages.
 
 Real MuJoCo: a lockstep G1 with grippers in the pick_place task, its states rendered by
 the cameras' scene (built from the same SimConfig), and both over a real Zenoh bus.
@@ -14,8 +15,10 @@ import numpy as np
 import pytest
 
 from common.bus import Bus
-from common.errors import ConfigError
-from common.topics import ROBOT_CAMERA, ROBOT_STATE
+from common.errors import ConfigError, DeviceError
+from common.messages import CameraFrame, Heartbeat, now_ns
+from common.topics import HEARTBEAT, ROBOT_CAMERA, ROBOT_STATE
+from common.wrist_camera import SIDES, CameraConfig, square_resize
 from services.robot.cameras import CamerasConfig, SceneConfig, WristCameraScene
 from services.robot.cameras import run as run_cameras
 from services.robot.mujoco_sim import MujocoSimRobot
@@ -94,7 +97,7 @@ def test_cameras_publish_the_bridges_world_on_its_state_stamps(bus_config):
         threading.Thread(
             target=lambda: out.setdefault(
                 "cameras",
-                run_cameras(CamerasConfig(bus=bus_config, scene=SceneConfig(sim=SIM)), stop),
+                run_cameras(CamerasConfig(bus=bus_config, camera=SceneConfig(sim=SIM)), stop),
             )
         ),
     ]
@@ -118,3 +121,131 @@ def test_cameras_publish_the_bridges_world_on_its_state_stamps(bus_config):
     assert len(left) >= 3 and left == {f.stamp_ns for f in frames["right"]}
     assert left <= set(stamps)  # each pair shows one published robot state
     assert "ConfigError" not in out["cameras"]["errors"], out["cameras"]  # each state fit the scene
+
+
+def _write_video(path, colour: tuple[int, int, int], frames: int = 12) -> np.ndarray:
+    """A 320x240 MJPG file: a ``colour`` centre, red and blue 40 px side bands (outside the
+    centre square, so the crop removes them); returns the frame."""
+    import cv2
+
+    frame = np.full((240, 320, 3), colour, np.uint8)
+    frame[:, :40] = (0, 0, 255)
+    frame[:, 280:] = (255, 0, 0)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"MJPG"), 30, (320, 240))
+    for _ in range(frames):
+        writer.write(frame)
+    writer.release()
+    return frame
+
+
+def _collect(bus: Bus, frames: dict, n: int, timeout_s: float) -> None:
+    for side, got in frames.items():
+        bus.subscriber(
+            ROBOT_CAMERA, callback=lambda f, got=got: got.append((now_ns(), f)), side=side
+        )
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and min(len(f) for f in frames.values()) < n:
+        time.sleep(0.05)
+
+
+def test_real_cameras_publish_what_the_sim_cameras_publish(bus_config, tmp_path):
+    """``camera:opencv`` against video files and ``camera:sim`` against robot states, side by
+    side on one router: the same message on the same keys, of the same size; the real image is
+    the centre square of the frame; its stamp is the grab time less the calibrated latency."""
+    import cv2
+
+    latency_s = 0.05
+    sources = {
+        "left": _write_video(tmp_path / "left.avi", (60, 120, 180)),
+        "right": _write_video(tmp_path / "right.avi", (180, 120, 60)),
+    }
+    real_bus = dataclasses.replace(bus_config, robot_id="real")
+    stop = threading.Event()
+    out: dict = {}
+    real_cfg = CamerasConfig(
+        bus=real_bus,
+        camera=CameraConfig(
+            left=str(tmp_path / "left.avi"),
+            right=str(tmp_path / "right.avi"),
+            latency_s=latency_s,
+            file_fps=30,
+        ),
+    )
+    sim_cfg = CamerasConfig(bus=bus_config, camera=SceneConfig(sim=SIM))
+    threads = [
+        threading.Thread(target=lambda: out.setdefault("real", run_cameras(real_cfg, stop))),
+        threading.Thread(target=lambda: out.setdefault("sim", run_cameras(sim_cfg, stop))),
+    ]
+    with MujocoSimRobot(SIM) as robot:
+        state = robot.read_state()
+    sim_frames: dict[str, list] = {side: [] for side in SIDES}
+    real_frames: dict[str, list] = {side: [] for side in SIDES}
+    stamps: list[int] = []
+    for th in threads:
+        th.start()
+    try:
+        with Bus(bus_config, "robot") as bus, Bus(real_bus, "policy") as real:
+            pub = bus.publisher(ROBOT_STATE)
+
+            def feed() -> None:  # fresh robot states for the sim cameras
+                while not stop.is_set():
+                    s = dataclasses.replace(state, stamp_ns=now_ns())
+                    stamps.append(s.stamp_ns)
+                    pub.put(s)
+                    stop.wait(0.02)
+
+            feeder = threading.Thread(target=feed)
+            feeder.start()
+            try:
+                _collect(real, real_frames, 5, 20)
+                _collect(bus, sim_frames, 3, 30)
+            finally:
+                stop.set()
+                feeder.join(5)
+    finally:
+        stop.set()
+        for th in threads:
+            th.join(20)
+    assert min(len(f) for f in real_frames.values()) >= 5, out.get("real")
+    assert min(len(f) for f in sim_frames.values()) >= 3, out.get("sim")
+    for side in SIDES:
+        sim_msg, real_msg = sim_frames[side][-1][1], real_frames[side][-1][1]
+        assert type(sim_msg) is type(real_msg) is CameraFrame
+        same = ("side", "encoding", "width", "height")
+        assert [getattr(real_msg, k) for k in same] == [getattr(sim_msg, k) for k in same]
+        assert real_msg.side == side and real_msg.encoding == "jpeg"
+        images = [
+            cv2.imdecode(np.frombuffer(m.data, np.uint8), cv2.IMREAD_COLOR)
+            for m in (sim_msg, real_msg)
+        ]
+        assert images[0].shape == images[1].shape == (sim_msg.height, sim_msg.width, 3)
+        # The crop: the centre square of the 320x240 frame, resized (no side bands).
+        want = square_resize(sources[side], real_msg.width).astype(int)
+        assert np.abs(images[1].astype(int) - want).mean() < 8
+        # Stamps: the sim's are the robot states' own; the real ones the grab less the latency.
+        assert all(f.stamp_ns in set(stamps) for _, f in sim_frames[side])
+        assert all(f.stamp_ns <= t - latency_s * 1e9 for t, f in real_frames[side])
+    assert out["real"]["errors"] == {} and out["real"]["left_frames"] >= 5, out["real"]
+
+
+def test_a_missing_real_camera_is_a_device_error_and_publishes_nothing(bus_config, tmp_path):
+    _write_video(tmp_path / "left.avi", (90, 90, 90))
+    cfg = CamerasConfig(
+        bus=bus_config,
+        camera=CameraConfig(left=str(tmp_path / "left.avi"), right=str(tmp_path / "gone.avi")),
+    )
+    frames: list = []
+    beats: list[Heartbeat] = []
+    with Bus(bus_config, "policy") as bus:
+        for side in SIDES:
+            bus.subscriber(ROBOT_CAMERA, callback=frames.append, side=side)
+        bus.subscriber(HEARTBEAT, callback=beats.append, service="cameras")
+        time.sleep(0.3)  # the subscriptions reach the router
+        with pytest.raises(DeviceError, match="right camera .*gone.avi.* cannot be opened"):
+            run_cameras(cfg, threading.Event())
+        deadline = time.monotonic() + 5
+        while not beats and time.monotonic() < deadline:
+            time.sleep(0.05)
+    assert frames == []
+    assert beats and beats[-1].state == "no device" and "gone.avi" in beats[-1].last_error
+    assert beats[-1].errors == {"DeviceError": 1}

@@ -12,7 +12,7 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Self
 
-from common.errors import BifrostError
+from common.errors import BifrostError, DeviceError
 from common.messages import Message
 from common.registry import Registry
 from common.topics import Topic
@@ -27,10 +27,6 @@ __all__ = [
     "make_source",
     "register_source",
 ]
-
-
-class DeviceError(BifrostError):
-    """A capture device failed or delivered a sample that must not become a message."""
 
 
 class NoDeviceError(DeviceError):

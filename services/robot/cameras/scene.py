@@ -42,16 +42,20 @@ class SceneConfig:
             must be its model: a state whose ``sim_qpos`` does not fit is refused). Needs
             ``grippers``: the cameras are the grippers'.
         size_px: Image width and height [px] (the policy's 224).
+        jpeg_quality: JPEG quality of the published images (0-100).
         robot_visual: Also draw the G1's visual meshes (several times the cost of a frame).
     """
 
     sim: SimConfig = field(default_factory=SimConfig)
     size_px: int = 224
+    jpeg_quality: int = 90
     robot_visual: bool = False
 
     def __post_init__(self) -> None:
         if not 16 <= self.size_px <= 2048:
             raise ConfigError(f"size_px must be in [16, 2048], got {self.size_px}")
+        if not 0 <= self.jpeg_quality <= 100:
+            raise ConfigError(f"jpeg_quality must be in [0, 100], got {self.jpeg_quality}")
         if not self.sim.grippers:
             raise ConfigError("the wrist cameras are the grippers': set sim.grippers")
 

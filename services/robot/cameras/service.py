@@ -1,16 +1,27 @@
-"""The simulated wrist cameras: RobotState in, left/right CameraFrames out, on the bus.
+"""The robot's wrist cameras: left/right CameraFrames on ``robot/camera/{left,right}``.
 
-Each tick (absolute deadlines at ``rate_hz``) takes the newest robot state younger than
-``max_state_age_s``, poses the simulator's scene from its ``sim_qpos`` (robot, fingers,
-objects: :mod:`services.robot.cameras.scene`), renders both grippers' wrist cameras,
-JPEG-encodes them and publishes them on ``robot/camera/{left,right}`` stamped with the
-robot state's stamp: the image shows the world exactly as it was at that instant, so the
-pair is synchronized by construction and an observation built from it is time-aligned
-with the proprioception. A stale or missing state publishes nothing; the reason is in
-the heartbeat.
+The backend is a subcommand with its own settings, the way the robot bridge's is:
 
-On a real G1 the capture ``camera`` source publishes the same keys instead; nothing
-downstream changes.
+* ``camera:sim`` (the default): the simulated cameras. Each tick (absolute deadlines at
+  ``rate_hz``) takes the newest robot state younger than ``max_state_age_s``, poses the
+  simulator's scene from its ``sim_qpos`` (robot, fingers, objects:
+  :mod:`services.robot.cameras.scene`), renders both grippers' wrist cameras through the
+  fisheye lens model, JPEG-encodes them and publishes them stamped with the robot
+  state's stamp: the image shows the world exactly as it was at that instant, so the pair
+  is synchronized by construction. A stale or missing state publishes nothing; the
+  reason is in the heartbeat.
+* ``camera:opencv``: the real G1's wrist cameras, OpenCV ``VideoCapture`` devices on the
+  robot host, read and stamped exactly as the handheld cameras are
+  (:mod:`common.wrist_camera`: centre square crop, ``size`` px, JPEG, grab time minus the
+  calibrated latency). Every frame is published as it arrives (the cameras' own rate;
+  ``rate_hz`` and ``max_state_age_s`` do not apply): the two cameras are not
+  synchronized, and the policy pairs the frames by stamp (``max_pair_skew_s``). A camera
+  that cannot be opened raises :class:`~common.errors.DeviceError` (``run`` publishes
+  nothing, the heartbeat says "no device"); one that stops delivering frames publishes
+  nothing and its heartbeat state is "no frames".
+
+Both publish the same message: a JPEG :class:`~common.messages.CameraFrame` of the same
+side, size and crop, stamped at the instant the image shows; nothing downstream changes.
 """
 
 from __future__ import annotations
@@ -19,42 +30,54 @@ import collections
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import Annotated
 
 import numpy as np
+import tyro
 
 from common.bus import Bus, BusConfig
-from common.errors import ConfigError, StaleError
+from common.errors import ConfigError, DeviceError, StaleError
 from common.lifecycle import stop_on_signals
 from common.messages import CameraFrame, now_ns
 from common.realtime import Ticker
 from common.topics import ROBOT_CAMERA, ROBOT_STATE
+from common.wrist_camera import CameraConfig, encode_jpeg, open_cameras
 from services.robot.cameras.scene import SceneConfig, WristCameraScene
 from world.mount import SIDES
 
-__all__ = ["CamerasConfig", "run"]
+__all__ = ["CameraBackendConfig", "CamerasConfig", "run"]
+
+#: The camera backend: a subcommand per backend (``camera:sim``, rendered from the
+#: simulator's state; ``camera:opencv``, the real cameras), each with its own settings.
+CameraBackendConfig = (
+    Annotated[SceneConfig, tyro.conf.subcommand("sim")]
+    | Annotated[CameraConfig, tyro.conf.subcommand("opencv")]
+)
 
 
+@tyro.conf.configure(tyro.conf.CascadeSubcommandArgs)
 @dataclass(frozen=True)
 class CamerasConfig:
-    """The simulated wrist cameras (``python -m services.robot.cameras``).
+    """The robot's wrist cameras (``python -m services.robot.cameras [camera:sim|camera:opencv]``).
 
     Attributes:
         bus: How to reach the bus.
-        scene: The render scene: the robot bridge's sim settings, the image size.
-        rate_hz: Target image-pair rate [Hz]; under software GL the CPU, not this, may set
-            the rate (``benchmarks/task_sim_speed.py`` measures a frame).
-        max_state_age_s: A robot state older than this (since it arrived) is not rendered [s].
-        jpeg_quality: OpenCV JPEG quality (0-100).
+        camera: The backend and its settings: the simulated cameras (``camera:sim``: the
+            robot bridge's sim settings, image size) or the real ones (``camera:opencv``:
+            devices, latency, size).
+        rate_hz: Sim: target image-pair rate [Hz]; under software GL the CPU, not this, may
+            set the rate (``benchmarks/task_sim_speed.py`` measures a frame).
+        max_state_age_s: Sim: a robot state older than this (since it arrived) is not
+            rendered [s].
         duration_s: Stop after this long [s]; None runs until SIGINT/SIGTERM.
         heartbeat_period_s: Heartbeat period [s].
         service: Service name (liveliness token, heartbeat key).
     """
 
     bus: BusConfig = field(default_factory=BusConfig)
-    scene: SceneConfig = field(default_factory=SceneConfig)
+    camera: CameraBackendConfig = field(default_factory=SceneConfig)
     rate_hz: float = 15.0
     max_state_age_s: float = 0.1
-    jpeg_quality: int = 90
     duration_s: float | None = None
     heartbeat_period_s: float = 0.5
     service: str = "cameras"
@@ -62,8 +85,6 @@ class CamerasConfig:
     def __post_init__(self) -> None:
         if not 0 < self.rate_hz <= 120:
             raise ConfigError(f"rate_hz must be in (0, 120] Hz, got {self.rate_hz}")
-        if not 0 <= self.jpeg_quality <= 100:
-            raise ConfigError(f"jpeg_quality must be in [0, 100], got {self.jpeg_quality}")
 
 
 def _p(values, q: float) -> float:
@@ -71,17 +92,74 @@ def _p(values, q: float) -> float:
 
 
 def run(cfg: CamerasConfig, stop: threading.Event | None = None) -> dict:
-    """Render and publish until ``stop`` is set, ``duration_s`` passes or a signal arrives.
+    """Publish until ``stop`` is set, ``duration_s`` passes or a signal arrives.
 
     Returns:
-        Summary figures (pairs published, pair rate, render/encode and state→publish latencies).
-    """
-    import cv2
+        Summary figures (sim: pairs published, pair rate, render/encode and state→publish
+        latencies; opencv: frames per side, grab→publish latencies).
 
+    Raises:
+        DeviceError: ``camera:opencv`` and a camera cannot be opened (nothing published).
+    """
     stop = stop_on_signals(stop)
-    scene = WristCameraScene(cfg.scene)
-    size = cfg.scene.size_px
-    encode_args = [cv2.IMWRITE_JPEG_QUALITY, int(cfg.jpeg_quality)]
+    if isinstance(cfg.camera, CameraConfig):
+        return _run_opencv(cfg, cfg.camera, stop)
+    return _run_sim(cfg, cfg.camera, stop)
+
+
+def _run_opencv(cfg: CamerasConfig, cam_cfg: CameraConfig, stop: threading.Event) -> dict:
+    errors: collections.Counter[str] = collections.Counter()
+    latency_ms: collections.deque[float] = collections.deque(maxlen=300)  # stamp → published
+    with Bus(cfg.bus, cfg.service) as bus:
+        pubs = {side: bus.publisher(ROBOT_CAMERA, side=side) for side in cam_cfg.specs()}
+
+        def on_frame(frame: CameraFrame) -> None:  # each camera's own thread
+            pubs[frame.side].put(frame)
+            latency_ms.append((now_ns() - frame.stamp_ns) * 1e-6)
+
+        try:
+            cams = open_cameras(cam_cfg, on_frame)
+        except (ConfigError, DeviceError) as err:
+            errors[type(err).__name__] += 1
+            bus.heartbeat("no device", force=True, last_error=str(err), errors=dict(errors))
+            raise
+        try:
+            t_end = None if cfg.duration_s is None else time.monotonic() + cfg.duration_s
+            while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
+                why = "; ".join(c.error for c in cams if c.error)
+                bus.heartbeat(
+                    "no frames" if why else "running",
+                    period_s=cfg.heartbeat_period_s,
+                    last_error=why,
+                    errors=dict(errors),
+                    rates_hz={side: p.rate.rate_hz() for side, p in pubs.items()},
+                    latencies_ms={
+                        "stamp_to_publish_p50": _p(latency_ms, 50),
+                        "stamp_to_publish_p99": _p(latency_ms, 99),
+                    },
+                    info={f"{c.side}_frames": c.frames for c in cams} | {"size_px": cam_cfg.size},
+                )
+                stop.wait(min(0.05, cfg.heartbeat_period_s))
+        finally:
+            for cam in cams:
+                cam.close()
+        summary = {
+            **{f"{c.side}_frames": c.frames for c in cams},
+            "stamp_to_publish_ms_p50": _p(latency_ms, 50),
+            "stamp_to_publish_ms_p99": _p(latency_ms, 99),
+            "errors": dict(errors),
+        }
+        bus.heartbeat(
+            "stopped",
+            force=True,
+            info={k: v for k, v in summary.items() if not isinstance(v, dict)},
+        )
+    return summary
+
+
+def _run_sim(cfg: CamerasConfig, scene_cfg: SceneConfig, stop: threading.Event) -> dict:
+    scene = WristCameraScene(scene_cfg)
+    size = scene_cfg.size_px
     render_ms: collections.deque[float] = collections.deque(maxlen=300)  # both cameras
     encode_ms: collections.deque[float] = collections.deque(maxlen=300)
     latency_ms: collections.deque[float] = collections.deque(
@@ -112,14 +190,12 @@ def run(cfg: CamerasConfig, stop: threading.Event | None = None) -> dict:
                     scene.set_state(state)
                     images = {side: scene.render(side) for side in SIDES}
                     t1 = time.perf_counter()
-                    jpegs = {}
-                    for side, rgb in images.items():
-                        ok, buf = cv2.imencode(
-                            ".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), encode_args
+                    jpegs = {
+                        side: encode_jpeg(
+                            np.ascontiguousarray(rgb[..., ::-1]), scene_cfg.jpeg_quality
                         )
-                        if not ok:
-                            raise ConfigError(f"OpenCV could not JPEG-encode the {side} image")
-                        jpegs[side] = buf.tobytes()
+                        for side, rgb in images.items()
+                    }
                     t2 = time.perf_counter()
                     for side in SIDES:
                         pubs[side].put(
