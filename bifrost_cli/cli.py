@@ -1,6 +1,7 @@
 """The ``bifrost`` command: run profiles under supervisord and talk to the status service.
 
-bifrost up [sim|robot|gpu]     start a profile (supervisord, a log per service)
+bifrost up PROFILE             start a profile (supervisord, a log per service); --dry-run
+                               lists what it would start and checks its devices
 bifrost down                   stop it
 bifrost status                 table from the REST status endpoint
 bifrost logs SERVICE           a service's log
@@ -41,6 +42,9 @@ from bifrost_cli.supervisor import (
     down as sup_down,
 )
 from bifrost_cli.supervisor import (
+    dry_run as sup_dry_run,
+)
+from bifrost_cli.supervisor import (
     up as sup_up,
 )
 from common.bus import BusConfig, ErrorCounter, Publisher, Subscriber, open_session
@@ -51,7 +55,7 @@ from common.topics import HEARTBEAT, SAFETY
 __all__ = ["main"]
 
 Positional = tyro.conf.Positional
-ProfileName = Literal["sim", "robot", "gpu"]
+ProfileName = Literal["sim", "sim-deploy", "collect", "robot", "gpu"]
 
 
 class _UnixConnection(http.client.HTTPConnection):
@@ -196,15 +200,24 @@ def up(
     zenoh_controller: str | None = None,
     network_interface: str | None = None,
     policy_checkpoint: str | None = None,
+    mode: Literal["collection", "deployment"] | None = None,
+    left_gripper: str | None = None,
+    right_gripper: str | None = None,
+    left_camera: str | None = None,
+    right_camera: str | None = None,
+    camera_latency_s: float | None = None,
     secure: bool = False,
     record: bool = False,
     wait_s: float = 0.0,
     foreground: bool = False,
+    dry_run: bool = False,
 ) -> None:
     """Start a profile under supervisord (restarts with backoff, a log per service).
 
     Args:
-        profile: sim (all on one host, MuJoCo G1), robot (next to a real G1), gpu (policy host).
+        profile: sim (all on one host, MuJoCo G1, simulated demonstrator), sim-deploy (the
+            policy driving the MuJoCo G1 on one host), collect (a real collection: PICO,
+            gripper servos, wrist cameras), robot (next to a real G1), gpu (policy host).
         run_dir: Run directory: supervisord socket, pidfile, logs, control token.
         robot_id: The robot's key prefix (default g1).
         connect: Router endpoint the services connect to (gpu: the robot's router, e.g.
@@ -216,10 +229,21 @@ def up(
         zenoh_controller: Zenoh JSON5 profile of the controller (its own identity when secured).
         secure: Secured bus: TLS, user/password, ACL (secrets from deploy/make_certs.sh).
         network_interface: The NIC facing the G1 (robot profile), e.g. enp3s0.
-        policy_checkpoint: The policy's trained checkpoint (gpu profile).
+        policy_checkpoint: The policy's trained checkpoint (gpu, sim-deploy).
+        mode: The retarget service's mode: collection (keypoints in) or deployment (the
+            policy's chunks in; `up robot --mode deployment` with `up gpu` closes the loop).
+        left_gripper: Left gripper servo's calibration file (collect: the handheld gripper;
+            robot: the robot's; `python -m common.gripper_driver calibrate`).
+        right_gripper: Right gripper servo's calibration file, likewise.
+        left_camera: Left wrist camera: device index, video file or URL (collect, robot).
+        right_camera: Right wrist camera, likewise.
+        camera_latency_s: The wrist cameras' calibrated latency [s].
         record: Let the recorder start an episode at launch.
         wait_s: Wait up to this long for every service to be ok and print the table [s].
         foreground: Keep supervisord in the foreground (Ctrl-C stops everything).
+        dry_run: Start nothing: print each program's command line and run the device check
+            of those that open devices (collect: the PICO service, each gripper servo, each
+            camera); exit 1 if any device is missing.
     """
     given = {
         "ROBOT_ID": robot_id,
@@ -232,11 +256,19 @@ def up(
         "NETWORK_INTERFACE": network_interface,
         "POLICY_CHECKPOINT": policy_checkpoint,
         "RECORDER_AUTOSTART": "--autostart" if record else None,
+        "RETARGET_MODE": mode,
+        "LEFT_GRIPPER": left_gripper,
+        "RIGHT_GRIPPER": right_gripper,
+        "LEFT_CAMERA": left_camera,
+        "RIGHT_CAMERA": right_camera,
+        "CAMERA_LATENCY_S": None if camera_latency_s is None else str(camera_latency_s),
     }
     overrides = {
         **(SECURE_SETTINGS if secure else {}),
         **{k: v for k, v in given.items() if v is not None},
     }
+    if dry_run:
+        raise SystemExit(0 if sup_dry_run(profile, run_dir, overrides) else 1)
     run = sup_up(profile, run_dir, foreground=foreground, overrides=overrides)
     print(f"bifrost {profile} up: supervisord {run.pid()} in {run.path}; logs in {run.logs}")
     if wait_s > 0 and "status" in PROFILES[profile].programs:

@@ -15,6 +15,7 @@ into the run directory and starts supervisord on it.
 from __future__ import annotations
 
 import re
+import shlex
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
@@ -45,6 +46,9 @@ class Program:
         bus: Takes the common ``--bus.*`` arguments (client of the profile's router).
         priority: supervisord start order (lower first) and reverse stop order.
         startsecs: Seconds a process must stay up to count as started [s].
+        identity: Its identity on a secured bus (``deploy/make_certs.sh``); "" is its name.
+        dry_run: Takes ``--dry-run``: lists the devices it would open, opening and releasing
+            each, and exits 1 if any is missing (``bifrost up PROFILE --dry-run``).
     """
 
     name: str
@@ -54,11 +58,17 @@ class Program:
     bus: bool = True
     priority: int = 100
     startsecs: int = 2
+    identity: str = ""
+    dry_run: bool = False
 
     @property
     def zenoh(self) -> str:
         """The setting naming its Zenoh client profile (bus programs): ``ZENOH_<NAME>``."""
         return f"ZENOH_{self.name.upper()}"
+
+    @property
+    def secure_identity(self) -> str:
+        return self.identity or self.name
 
     def argv(self) -> tuple[str, ...]:
         common = (
@@ -99,6 +109,14 @@ PROGRAMS: dict[str, Program] = {
             ("--rt-priority", "45"),
             priority=20,
         ),
+        # The robot's wrist cameras (simulated or real); the robot's identity on a secured bus.
+        Program(
+            "cameras",
+            "services.robot.cameras",
+            "services.robot.cameras.service:CamerasConfig",
+            priority=25,
+            identity="robot",
+        ),
         Program(
             "controller",
             "services.controller",
@@ -110,15 +128,15 @@ PROGRAMS: dict[str, Program] = {
             "retarget",
             "services.retarget",
             "services.retarget.service:RetargetConfig",
-            ("--rt-priority", "30"),
+            ("--rt-priority", "30", "--mode", "{RETARGET_MODE}"),
             priority=40,
         ),
         Program(
             "capture",
             "services.capture",
             "services.capture.service:CaptureConfig",
-            ("source:sim",),
             priority=50,
+            dry_run=True,
         ),
         Program(
             "recorder",
@@ -186,6 +204,18 @@ SETTINGS: dict[str, str] = {
     # choice to CYCLONEDDS_URI / CycloneDDS's defaults.
     "NETWORK_INTERFACE": "None",
     "POLICY_CHECKPOINT": "runs/policy/last.pt",
+    # The retarget service's mode: collection (human keypoints in) or deployment (the
+    # policy's chunks in).
+    "RETARGET_MODE": "collection",
+    # The gripper servos' calibration files (``python -m common.gripper_driver calibrate``):
+    # the handheld grippers' in ``collect``, the robot's in ``robot`` ("": none there).
+    "LEFT_GRIPPER": "",
+    "RIGHT_GRIPPER": "",
+    # The wrist cameras (device index, file or URL) and their calibrated latency [s]: the
+    # handheld ones in ``collect``, the robot's in ``robot``.
+    "LEFT_CAMERA": "0",
+    "RIGHT_CAMERA": "1",
+    "CAMERA_LATENCY_S": "0.0",
 }
 
 #: Settings of ``bifrost up --secure``: TLS + user/password + ACL with the secrets of
@@ -197,7 +227,11 @@ SECURE_SETTINGS: dict[str, str] = {
     "CONNECT": "tls/localhost:7447",
     "ZENOH_ROUTER": "deploy/zenoh/secure_router.json5",
     "ZENOH_CLIENT": "deploy/certs/client_operator.json5",
-    **{p.zenoh: f"deploy/certs/client_{p.name}.json5" for p in PROGRAMS.values() if p.bus},
+    **{
+        p.zenoh: f"deploy/certs/client_{p.secure_identity}.json5"
+        for p in PROGRAMS.values()
+        if p.bus
+    },
 }
 
 
@@ -264,19 +298,70 @@ PROFILES: dict[str, Profile] = {
             # simulated operator's pelvis stands at 0.95 m, the G1's at ~0.75 m (TWIST2's default).
             args={
                 "robot": ("robot:mujoco",),
+                "capture": ("source:sim",),
                 "retarget": ("retargeter:skr", "--retargeter.leg-scale", "0.82"),
             },
         ),
         Profile(
+            "sim-deploy",
+            "the policy driving the MuJoCo G1 on one host: sim, its wrist cameras, policy, SKR"
+            " in deployment mode, controller",
+            ("router", "robot", "cameras", "policy", "retarget", "controller", "status"),
+            settings={"RETARGET_MODE": "deployment"},
+            args={"robot": ("robot:mujoco",), "cameras": ("camera:sim",)},
+        ),
+        Profile(
+            "collect",
+            "a real collection: PICO, gripper servos and wrist cameras, SKR, viewer, recorder",
+            ("router", "capture", "retarget", "recorder", "viewer", "status"),
+            args={
+                "capture": (
+                    "source:rig",
+                    "--source.gripper.left",
+                    "{LEFT_GRIPPER}",
+                    "--source.gripper.right",
+                    "{RIGHT_GRIPPER}",
+                    "--source.camera.left",
+                    "{LEFT_CAMERA}",
+                    "--source.camera.right",
+                    "{RIGHT_CAMERA}",
+                    "--source.camera.latency-s",
+                    "{CAMERA_LATENCY_S}",
+                ),
+            },
+        ),
+        # ``bifrost up robot --mode deployment`` with ``bifrost up gpu`` on the GPU host closes
+        # the loop: cameras → policy → chunks → SKR → controller → robot.
+        Profile(
             "robot",
-            "router, SKR, 50 Hz controller, recorder and status next to a real G1",
-            ("router", "retarget", "robot", "controller", "recorder", "status"),
+            "router, wrist cameras, SKR (collection or deployment mode), 50 Hz controller,"
+            " recorder and status next to a real G1",
+            ("router", "retarget", "robot", "cameras", "controller", "recorder", "status"),
             settings={
                 "LISTEN": "tcp/0.0.0.0:7447",
                 "ZENOH_ROUTER": "deploy/zenoh/multi_host_router.json5",
                 "ZENOH_CLIENT": "deploy/zenoh/multi_host_client.json5",
             },
-            args={"robot": ("robot:unitree", "--robot.network-interface", "{NETWORK_INTERFACE}")},
+            args={
+                "robot": (
+                    "robot:unitree",
+                    "--robot.network-interface",
+                    "{NETWORK_INTERFACE}",
+                    "--robot.left-gripper",
+                    "{LEFT_GRIPPER}",
+                    "--robot.right-gripper",
+                    "{RIGHT_GRIPPER}",
+                ),
+                "cameras": (
+                    "camera:opencv",
+                    "--camera.left",
+                    "{LEFT_CAMERA}",
+                    "--camera.right",
+                    "{RIGHT_CAMERA}",
+                    "--camera.latency-s",
+                    "{CAMERA_LATENCY_S}",
+                ),
+            },
         ),
         Profile(
             "gpu",
@@ -352,7 +437,10 @@ def render_supervisor(profile: Profile) -> str:
     ]
     for name in sorted(profile.programs, key=lambda n: PROGRAMS[n].priority):
         program = PROGRAMS[name]
-        command = " ".join([env("{PYTHON}"), "-m", program.module, *program_argv(profile, name)])
+        # Quoted: a setting may be empty ("" grippers) or hold spaces, and stays one argument
+        # (supervisord expands %(ENV_...)s, then splits the line with shlex).
+        argv = [env("{PYTHON}"), "-m", program.module, *program_argv(profile, name)]
+        command = " ".join(shlex.quote(a) for a in argv)
         lines += [
             "",
             f"[program:{name}]",

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import secrets
+import shlex
 import signal
 import subprocess
 import sys
@@ -20,10 +21,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import cast
 
-from bifrost_cli.profiles import PROGRAMS, Profile, get_profile, render_supervisor
+from bifrost_cli.profiles import PROGRAMS, Profile, get_profile, program_argv, render_supervisor
 from common.errors import BifrostError, ConfigError
 
-__all__ = ["RunDir", "SupervisorError", "down", "repo_root", "up"]
+__all__ = ["RunDir", "SupervisorError", "down", "dry_run", "repo_root", "resolve", "up"]
 
 TOKEN_ENV = "BIFROST_STATUS_TOKEN"
 
@@ -110,6 +111,63 @@ class RunDir:
         return cast(list[dict], self.rpc().supervisor.getAllProcessInfo())  # XML-RPC: untyped
 
 
+def resolve(
+    profile: Profile, run: RunDir, overrides: dict[str, str] | None = None
+) -> dict[str, str]:
+    """The profile's settings with ``overrides``, for this checkout and run directory;
+    relative paths made absolute.
+
+    Raises:
+        ConfigError: a required setting is missing, or a Zenoh profile file does not exist.
+    """
+    root = repo_root()
+    values = profile.resolved(
+        {**(overrides or {}), "ROOT": str(root), "PYTHON": sys.executable, "RUN_DIR": str(run.path)}
+    )
+    zenoh_profiles = [key for key in values if key.startswith("ZENOH_")]
+    for key in (*zenoh_profiles, "RECORDINGS", "POLICY_CHECKPOINT"):
+        if values[key] and not os.path.isabs(values[key]):
+            values[key] = str(root / values[key])
+    for key in zenoh_profiles:
+        if values[key] and not os.path.isfile(values[key]):
+            hint = " (make it with deploy/make_certs.sh)" if "/certs/" in values[key] else ""
+            raise ConfigError(f"Zenoh profile {values[key]} ({key}) does not exist{hint}")
+    return values
+
+
+def dry_run(
+    profile_name: str | Profile,
+    run_dir: str | os.PathLike = "run",
+    overrides: dict[str, str] | None = None,
+    timeout_s: float = 120.0,
+) -> bool:
+    """Print the command line of each program of a profile, and run the device check of each
+    that opens devices (``--dry-run``, :attr:`~bifrost_cli.profiles.Program.dry_run`: every
+    device listed ok or MISSING with its typed error); starts nothing else.
+
+    Returns:
+        True when every device check passed (or there was none).
+    """
+    profile = profile_name if isinstance(profile_name, Profile) else get_profile(profile_name)
+    values = resolve(profile, RunDir.at(run_dir), overrides)
+    ok = True
+    print(f"bifrost up {profile.name} --dry-run: the programs it would start", flush=True)
+    for name in sorted(profile.programs, key=lambda n: PROGRAMS[n].priority):
+        argv = [sys.executable, "-m", PROGRAMS[name].module, *program_argv(profile, name, values)]
+        print(f"[{name}] python {shlex.join(argv[1:])}", flush=True)
+    for name in profile.programs:
+        program = PROGRAMS[name]
+        if not program.dry_run:
+            continue
+        argv = [sys.executable, "-m", program.module, *program_argv(profile, name, values)]
+        print(f"[{name}] devices:", flush=True)
+        out = subprocess.run([*argv, "--dry-run"], cwd=values["ROOT"], timeout=timeout_s)
+        if out.returncode != 0:
+            print(f"[{name}] devices MISSING (exit {out.returncode})", flush=True)
+            ok = False
+    return ok
+
+
 def up(
     profile_name: str | Profile = "sim",
     run_dir: str | os.PathLike = "run",
@@ -141,17 +199,7 @@ def up(
             f"`bifrost down --run-dir {run_dir}` first"
         )
     root = repo_root()
-    values = profile.resolved(
-        {**(overrides or {}), "ROOT": str(root), "PYTHON": sys.executable, "RUN_DIR": str(run.path)}
-    )
-    zenoh_profiles = [key for key in values if key.startswith("ZENOH_")]
-    for key in (*zenoh_profiles, "RECORDINGS", "POLICY_CHECKPOINT"):
-        if values[key] and not os.path.isabs(values[key]):
-            values[key] = str(root / values[key])
-    for key in zenoh_profiles:
-        if values[key] and not os.path.isfile(values[key]):
-            hint = " (make it with deploy/make_certs.sh)" if "/certs/" in values[key] else ""
-            raise ConfigError(f"Zenoh profile {values[key]} ({key}) does not exist{hint}")
+    values = resolve(profile, run, overrides)
     run.logs.mkdir(parents=True, exist_ok=True)
     run.conf.write_text(render_supervisor(profile))
     run.settings_file.write_text(json.dumps({"profile": profile.name, **values}, indent=1))

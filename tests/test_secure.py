@@ -179,15 +179,15 @@ def tls_router(certs):
 
 
 def test_every_program_has_its_own_identity(certs):
-    """``bifrost up --secure`` gives each bus program its own client profile, all made by
-    make_certs.sh."""
+    """``bifrost up --secure`` gives each bus program its identity's client profile (its own;
+    the robot's for the robot's cameras), all made by make_certs.sh."""
     users = {line.split(":")[0] for line in (certs / "usrpwd.txt").read_text().splitlines()}
     assert users == set(MAY_PUBLISH)
     bus_programs = [p for p in PROGRAMS.values() if p.bus]
-    assert {p.name for p in bus_programs} <= users
+    assert {p.secure_identity for p in bus_programs} <= users
     for p in bus_programs:
-        assert SECURE_SETTINGS[p.zenoh] == f"deploy/certs/client_{p.name}.json5"
-        assert (certs / f"client_{p.name}.json5").is_file()
+        assert SECURE_SETTINGS[p.zenoh] == f"deploy/certs/client_{p.secure_identity}.json5"
+        assert (certs / f"client_{p.secure_identity}.json5").is_file()
     assert SECURE_SETTINGS["ZENOH_CLIENT"] == "deploy/certs/client_operator.json5"
     # The plain profiles keep one client profile for every service.
     for profile in PROFILES.values():

@@ -198,6 +198,150 @@ def test_profile_sets_the_robot_backend_and_unitree_network_interface():
     cfg = tyro.cli(RobotServiceConfig, args=program_argv(sim, "robot", sim.resolved(SAMPLE)))
     assert isinstance(cfg.robot, SimConfig)
     # The rendered supervisord line takes the interface from bifrost up's environment.
-    assert "robot:unitree --robot.network-interface %(ENV_BIFROST_NETWORK_INTERFACE)s" in (
+    assert "robot:unitree --robot.network-interface '%(ENV_BIFROST_NETWORK_INTERFACE)s'" in (
         render_supervisor(robot)
     )
+
+
+def parsed(profile: Profile, name: str, settings: dict[str, str] | None = None):
+    """The config a program of ``profile`` runs with: its command line as supervisord builds it
+    (the rendered line, ``%(ENV_BIFROST_X)s`` expanded, split with shlex), parsed with tyro."""
+    import shlex
+
+    program = PROGRAMS[name]
+    assert program.config is not None
+    module, cls_name = program.config.split(":")
+    values = profile.resolved({**SAMPLE, **(settings or {})})
+    conf = render_supervisor(profile)
+    line = conf.split(f"[program:{name}]\ncommand=", 1)[1].split("\n", 1)[0]
+    argv = shlex.split(line % {f"ENV_BIFROST_{k}": v for k, v in values.items()})
+    assert argv[:3] == [sys.executable, "-m", program.module]
+    assert argv[3:] == program_argv(profile, name, values)
+    return tyro.cli(getattr(importlib.import_module(module), cls_name), args=argv[3:])
+
+
+def test_collect_profile_runs_the_rig_skr_in_collection_viewer_and_recorder():
+    from common.wrist_camera import CameraConfig
+    from services.capture.service import RigConfig
+
+    collect = PROFILES["collect"]
+    assert set(collect.programs) == {
+        "router",
+        "capture",
+        "retarget",
+        "recorder",
+        "viewer",
+        "status",
+    }
+    given = {
+        "LEFT_GRIPPER": "/etc/bifrost/left.json",
+        "RIGHT_GRIPPER": "/etc/bifrost/right.json",
+        "LEFT_CAMERA": "2",
+        "RIGHT_CAMERA": "/dev/video4",
+        "CAMERA_LATENCY_S": "0.083",
+    }
+    rig = parsed(collect, "capture", given).source
+    assert isinstance(rig, RigConfig) and isinstance(rig.camera, CameraConfig)
+    assert (rig.gripper.left, rig.gripper.right) == (
+        "/etc/bifrost/left.json",
+        "/etc/bifrost/right.json",
+    )
+    assert (rig.camera.left, rig.camera.right, rig.camera.latency_s) == ("2", "/dev/video4", 0.083)
+    # Unset grippers reach the capture as "" (named no driver: its dry run says so).
+    rig = parsed(collect, "capture").source
+    assert (rig.gripper.left, rig.gripper.right) == ("", "")
+    assert parsed(collect, "retarget").mode == "collection"
+
+
+def test_sim_deploy_profile_runs_sim_cameras_policy_skr_in_deployment_and_controller():
+    from services.robot.cameras.scene import SceneConfig
+    from world.g1_sim import SimConfig
+
+    deploy = PROFILES["sim-deploy"]
+    assert set(deploy.programs) == {
+        "router",
+        "robot",
+        "cameras",
+        "policy",
+        "retarget",
+        "controller",
+        "status",
+    }
+    assert isinstance(parsed(deploy, "robot").robot, SimConfig)
+    assert isinstance(parsed(deploy, "cameras").camera, SceneConfig)
+    assert parsed(deploy, "retarget").mode == "deployment"
+    policy = parsed(deploy, "policy", {"POLICY_CHECKPOINT": "/ckpt/tiny.pt"})
+    assert policy.checkpoint == "/ckpt/tiny.pt"
+
+
+def test_robot_profile_takes_the_deployment_mode_and_the_grippers_and_gpu_closes_the_loop():
+    from common.wrist_camera import CameraConfig
+    from services.robot.unitree import UnitreeConfig
+
+    robot, gpu = PROFILES["robot"], PROFILES["gpu"]
+    assert parsed(robot, "retarget").mode == "collection"
+    assert parsed(robot, "retarget", {"RETARGET_MODE": "deployment"}).mode == "deployment"
+    bridge = parsed(robot, "robot").robot
+    assert isinstance(bridge, UnitreeConfig) and (bridge.left_gripper, bridge.right_gripper) == (
+        "",
+        "",
+    )
+    bridge = parsed(robot, "robot", {"LEFT_GRIPPER": "/g/l.json", "RIGHT_GRIPPER": "/g/r.json"})
+    assert (bridge.robot.left_gripper, bridge.robot.right_gripper) == ("/g/l.json", "/g/r.json")
+    cams = parsed(robot, "cameras", {"LEFT_CAMERA": "4", "CAMERA_LATENCY_S": "0.1"}).camera
+    assert isinstance(cams, CameraConfig) and (cams.left, cams.latency_s) == ("4", 0.1)
+    # What the policy reads is published on the robot host; what it writes is read there.
+    assert {"robot", "cameras", "retarget", "controller"} <= set(robot.programs)
+    assert gpu.programs == ("policy",)
+    # `bifrost up robot --mode deployment --left-gripper F` sets those settings.
+    out = subprocess.run(
+        [sys.executable, "-m", "bifrost_cli", "up", "--help"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    for flag in ("--mode", "--left-gripper", "--right-gripper", "--left-camera", "--dry-run"):
+        assert flag in out.stdout, flag
+
+
+def test_up_collect_dry_run_lists_each_missing_device_and_fails(tmp_path):
+    """On a host without the rig: every device the collection would open is named, each
+    MISSING with its typed error, and nothing starts."""
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "bifrost_cli",
+            "up",
+            "collect",
+            "--dry-run",
+            "--run-dir",
+            str(tmp_path / "run"),
+            "--left-gripper",
+            str(tmp_path / "left.json"),
+            "--right-gripper",
+            str(tmp_path / "right.json"),
+            "--left-camera",
+            str(tmp_path / "left.mp4"),
+            "--right-camera",
+            str(tmp_path / "right.mp4"),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    assert out.returncode == 1, out.stdout + out.stderr
+    lines = out.stdout.splitlines()
+    for head in ("pico:", "left gripper", "right gripper", "left camera", "right camera"):
+        hits = [ln for ln in lines if head in ln and "MISSING: " in ln]
+        assert len(hits) == 1, (head, out.stdout)
+    assert any("left.json" in ln and "ConfigError" in ln for ln in lines), out.stdout
+    assert any("left.mp4" in ln and "DeviceError" in ln for ln in lines), out.stdout
+    assert "[capture] devices MISSING" in out.stdout
+    # Every program's command line is printed; nothing was started.
+    for name in PROFILES["collect"].programs:
+        assert any(ln.startswith(f"[{name}] python -m {PROGRAMS[name].module}") for ln in lines)
+    assert RunDir.at(tmp_path / "run").pid() is None and not (tmp_path / "run").exists()
+    assert "terminate called" not in out.stderr
