@@ -136,7 +136,7 @@ class VideoCamera:
         return f"{self.side} camera {self.spec!r}"
 
     def open(self) -> None:
-        """Open the device and start reading.
+        """Open the device (:meth:`start` starts reading it).
 
         Raises:
             DeviceError: it cannot be opened (no such device, file or stream).
@@ -150,6 +150,9 @@ class VideoCamera:
             raise DeviceError(f"{self.name} cannot be opened (device index, file or URL)")
         self._cap = cap
         self._is_file = isinstance(src, str) and "://" not in src
+
+    def start(self) -> None:
+        """Read frames on the camera's own thread until :meth:`close`."""
         self._thread = threading.Thread(target=self._loop, name=f"camera-{self.side}", daemon=True)
         self._thread.start()
 
@@ -199,7 +202,8 @@ class VideoCamera:
 
 
 def open_cameras(cfg: CameraConfig, on_frame: Callable[[CameraFrame], None]) -> list[VideoCamera]:
-    """Open every configured camera; all or none.
+    """Open every configured camera, then start reading them: all or none (no frame comes
+    from any until every one is open).
 
     Raises:
         ConfigError: no camera is configured.
@@ -218,6 +222,8 @@ def open_cameras(cfg: CameraConfig, on_frame: Callable[[CameraFrame], None]) -> 
         for cam in cams:
             cam.close()
         raise
+    for cam in cams:
+        cam.start()
     return cams
 
 

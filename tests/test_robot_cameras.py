@@ -214,10 +214,12 @@ def test_real_cameras_publish_what_the_sim_cameras_publish(bus_config, tmp_path)
         same = ("side", "encoding", "width", "height")
         assert [getattr(real_msg, k) for k in same] == [getattr(sim_msg, k) for k in same]
         assert real_msg.side == side and real_msg.encoding == "jpeg"
-        images = [
+        sim_img, real_img = (
             cv2.imdecode(np.frombuffer(m.data, np.uint8), cv2.IMREAD_COLOR)
             for m in (sim_msg, real_msg)
-        ]
+        )
+        assert sim_img is not None and real_img is not None
+        images = [sim_img, real_img]
         assert images[0].shape == images[1].shape == (sim_msg.height, sim_msg.width, 3)
         # The crop: the centre square of the 320x240 frame, resized (no side bands).
         want = square_resize(sources[side], real_msg.width).astype(int)
