@@ -44,10 +44,7 @@ def _run(track: SkrTrack, drift: bool, heights: list, xs: list) -> dict:
         heights.append(s.base_pos_m[2])
         xs.append(s.base_pos_m[0])
 
-    # The G1 as TWIST2 was trained (rubber hands): with the task world's grippers the tour's
-    # reach makes TWIST2 step about 1 m sideways once the walk's drift correction ran before
-    # it (final root error 1.28 m with the correction, 0.11 m without), an open problem.
-    with MujocoSimRobot(table=False, grippers=False) as robot:
+    with MujocoSimRobot(table=False) as robot:  # the G1 with its grippers
         r = run_lockstep(
             robot,
             lambda t: track.reference_at(t, stamp_ns=int(1e9 + t * 1e9), seq=int(round(t * 50))),

@@ -12,6 +12,7 @@ from common.messages import JointCommand
 from services.retarget.skr import SkrRetargeter
 from services.robot.mujoco_sim import MujocoSimRobot
 from world.g1_sim import SimConfig, build_model
+from world.mount import RUBBER_HAND_MASS_KG
 
 
 @pytest.fixture(scope="module")
@@ -53,6 +54,28 @@ def test_grippers_replace_the_rubber_hands():
     assert not any("rubber_hand" in n for n in meshes)
     assert m.nu == NUM_JOINTS + 2 and m.actuator(NUM_JOINTS).name == "left_gripper"
     assert build_model(SimConfig(grippers=False)).nu == NUM_JOINTS  # the rubber hands
+
+
+def test_grippers_replace_the_rubber_hands_mass():
+    """Each hand's end of the arm (the wrist yaw link's subtree) weighs the rubber hand's less
+    the hand plus the gripper; the bare link's centre of mass sits inside the link."""
+    rubber, grip = (build_model(SimConfig(grippers=g)) for g in (False, True))
+    for side in ("left", "right"):
+        gripper = sum(
+            grip.body_mass[b]
+            for b in range(grip.nbody)
+            if grip.body(b).name.startswith((f"{side}_gripper", f"{side}_finger"))
+        )
+        link = f"{side}_wrist_yaw_link"
+        assert grip.body(link).subtreemass[0] == pytest.approx(
+            rubber.body(link).subtreemass[0] - RUBBER_HAND_MASS_KG + gripper
+        )
+        assert grip.body(link).mass[0] == pytest.approx(
+            rubber.body(link).mass[0] - RUBBER_HAND_MASS_KG
+        )
+        # the bare link's centre of mass lies between the joint and the gripper's TCP
+        tcp_x = grip.body(f"{side}_gripper").pos[0]
+        assert 0 < grip.body(link).ipos[0] < rubber.body(link).ipos[0] < tcp_x
 
 
 def test_gripper_commands_move_the_fingers_and_joint_commands_leave_them_alone():

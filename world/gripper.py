@@ -23,7 +23,11 @@ most that force per finger.
 
 Geometry [m]: pads 0.06 long (x from -0.04 to +0.02), 0.024 high, 0.008 thick; a palm
 block behind them (x from -0.09 to -0.04, 0.13 wide, 0.04 high); the camera housing on
-top of the palm. Mass: palm 0.26 kg, fingers 0.02 kg each.
+top of the palm. Mass 0.20 kg: palm 0.16 kg (servo, rack and pinion, a board camera),
+fingers 0.02 kg each; a compact robot-side build (the handheld UMI device, with its GoPro
+and handle, weighs 0.5-0.8 kg). On the G1 it replaces the 0.15 kg rubber hand
+(:mod:`world.mount`) that TWIST2 was trained with: TWIST2 is sensitive to mass added at the
+hands (it steps forward in reaches it stands through with the rubber hands).
 
 Camera ``{side}_wrist``: at (-0.06, 0, 0.045), looking along +x pitched 20° down, so the
 fingertips sit in the lower part of the view, as the GoPro over a UMI gripper. Its lens
@@ -63,7 +67,7 @@ _PAD_X_M = -0.01  # pad centre along x: pads span x in [-0.04, 0.02]
 _PALM_HALF_M = (0.025, 0.065, 0.02)
 _PALM_X_M = -0.065
 _HOUSING_HALF_M = (0.03, 0.025, 0.02)
-_PALM_MASS_KG, _FINGER_MASS_KG = 0.26, 0.02
+_PALM_MASS_KG, _FINGER_MASS_KG = 0.16, 0.02
 _HIDDEN = 4  # a site group the renderer does not draw by default (it draws 0-2)
 _DARK, _PAD = (0.15, 0.15, 0.15, 1.0), (0.9, 0.8, 0.1, 1.0)
 
