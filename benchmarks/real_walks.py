@@ -29,16 +29,24 @@ lag that minimises the median TCP error (searched in 0-0.6 s):
   (both smoothed over 0.5 s) over the recording's: how much of the commanded motion
   TWIST2 produces.
 
-With ``--peers``, two peer figures per walk come first: the same pipeline without the bus
-(SKR, controller core and sim in lockstep), and TWIST2 fed the recording directly as its
-own motion server does (``oracle_walk``: what the tracker reaches at best).
+Beside each walk's figures, unless ``--no-oracle``, TWIST2 fed the recording directly, as its
+own motion server does (``oracle_walk``, no keypoints, no SKR, no correction): its
+``oracle_tcp_err_mm``, ``oracle_foot_err_mm`` and ``oracle_joint_err_rad`` (against the
+recording) are what the tracker reaches at best on that walk. With ``--peers``, the same
+pipeline without the bus (SKR, controller core and sim in lockstep) runs first as the
+lockstep peer. Then the synthetic acceptance motions (``--synthetic``, default walk, turn,
+crouch, reach, tour; scripted human → SKR K5 → TWIST2 over the bus,
+``controller_tracking.tracking_run``) in the same run, under the same drift setting.
 
     .venv/bin/python -m benchmarks.real_walks [--walks 0807_yanjie_walk_001 ...]
-        [--drift on|off] [--no-align] [--controller-args="..."] [--oracle]
+        [--drift on|off] [--no-align] [--controller-args="..."] [--no-oracle] [--peers]
+        [--synthetic [MOTION ...]]
 
 Last line: one JSON object: ``falls`` (count), ``joint_err_rad`` and ``tcp_err_mm`` (worst
 walk), ``end_err_m_median``, ``end_err_m_max``, ``yaw_err_deg_max``, ``foot_slide_mm``
-(median over walks), ``walks`` (per-walk figures) and the load averages.
+(median over walks), ``oracle_joint_err_rad`` and ``oracle_tcp_err_mm`` (worst walk),
+``walks`` (per-walk figures), ``synthetic`` (per motion: fell, mean joint error, final root
+drift and yaw error) and the load averages.
 """
 
 from __future__ import annotations
@@ -56,7 +64,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from benchmarks.controller_tracking import PRIO, Stack, _figures, _load
+from benchmarks.controller_tracking import PRIO, Stack, _figures, _load, tracking_run
 from common.bus import Bus, BusConfig
 from common.g1 import K7, Keypoint
 from common.kinematics import G1Kinematics
@@ -64,7 +72,8 @@ from common.messages import Reference, now_ns
 from common.realtime import Ticker, set_rt_priority
 from common.topics import KEYPOINTS, REFERENCE, ROBOT_STATE
 from common.walks import WALK_NAMES, load_walk
-from services.retarget import human_from_robot_poses
+from services.controller.config import ControllerConfig
+from services.retarget import SkrConfig, human_from_robot_poses
 from services.retarget.resample import interpolate_references
 
 RATE_HZ = 90.0
@@ -72,6 +81,15 @@ GRID_S = 0.02
 LEG_SCALE = 0.75  # SKR's default λ_leg
 STANCE_Z_M = 0.01
 MIN_STANCE_S = 0.2
+SYNTHETIC_MOTIONS = ("walk", "turn", "crouch", "reach", "tour")
+SYNTHETIC_KEYS = (
+    "motion",
+    "fell",
+    "mean_joint_error_rad",
+    "final_root_drift_m",
+    "final_yaw_error_rad",
+    "load_avg_after",
+)
 _TCP, _FEET = (
     [K7.index(Keypoint.LEFT_TCP), K7.index(Keypoint.RIGHT_TCP)],
     [
@@ -258,6 +276,37 @@ def _human_frames(kin: G1Kinematics, walk) -> list:
     return [human_from_robot_poses(kin.keypoint_poses(q, K7), LEG_SCALE) for q in qs]
 
 
+def _drive(robot, core, dt_s: float, n: int, feed) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Tick ``core`` on ``robot`` in lockstep for ``n`` control steps of ``dt_s`` [s].
+
+    ``feed(k, t_ns)`` hands the core its references for tick ``k`` (stamped ``t_ns``) before
+    the tick. Returns the state stamps [ns], the robot's configurations (n, 36) and whether
+    the controller reported a fall.
+    """
+    from services.controller.loop import LOCKSTEP_T0_NS
+    from services.controller.safety import Fault
+
+    s_ns, s_q, fell = [], [], False
+    for k in range(n):
+        t_ns = LOCKSTEP_T0_NS + int(k * dt_s * 1e9)
+        feed(k, t_ns)
+        state = robot.read_state()
+        s_ns.append(t_ns)
+        s_q.append(_configuration(state))
+        cmd, info = core.tick(state, stamp_ns=t_ns)
+        fell = fell or Fault.FALL in info.faults
+        if cmd is not None:
+            robot.send_command(cmd)
+        robot.advance(dt_s)
+    return np.array(s_ns, np.int64), np.array(s_q), fell
+
+
+def _reference(stamp_ns: int, seq: int, q: np.ndarray) -> Reference:
+    return Reference(
+        stamp_ns=stamp_ns, seq=seq, root_pos_m=q[:3], root_quat=q[3:7], joint_pos=q[7:]
+    )
+
+
 def lockstep_walk(name: str, kin: G1Kinematics, cfg, lead_s: float, tail_s: float, skr_cfg) -> dict:
     """The same walk without the bus: SKR, controller core and sim in lockstep (the peer figure).
 
@@ -265,7 +314,6 @@ def lockstep_walk(name: str, kin: G1Kinematics, cfg, lead_s: float, tail_s: floa
     measured pose, and every 90 Hz reference stamped up to a tick is handed to the core.
     """
     from services.controller.loop import LOCKSTEP_T0_NS, ControllerCore
-    from services.controller.safety import Fault
     from services.retarget import SkrRetargeter
     from services.robot.mujoco_sim import MujocoSimRobot
 
@@ -275,44 +323,19 @@ def lockstep_walk(name: str, kin: G1Kinematics, cfg, lead_s: float, tail_s: floa
     stamps = LOCKSTEP_T0_NS + (np.arange(len(schedule)) / RATE_HZ * 1e9).astype(np.int64)
     core = ControllerCore(cfg)
     skr = SkrRetargeter(skr_cfg, kin)
-    s_ns, s_q, r_q, fell = [], [], [], False
     with MujocoSimRobot(table=False) as robot:
-        st = robot.read_state()
-        skr.reset(_configuration(st))
-        for f in schedule:
-            r_q.append(skr.retarget(f).q)
-        i = 0
-        for k in range(int((len(schedule) / RATE_HZ + 0.3) / cfg.dt_s)):
-            t_ns = LOCKSTEP_T0_NS + int(k * cfg.dt_s * 1e9)
-            while i < len(schedule) and stamps[i] <= t_ns:
-                q = r_q[i]
-                core.push_reference(
-                    Reference(
-                        stamp_ns=int(stamps[i]),
-                        seq=i,
-                        root_pos_m=q[:3],
-                        root_quat=q[3:7],
-                        joint_pos=q[7:],
-                    )
-                )
-                i += 1
-            state = robot.read_state()
-            s_ns.append(t_ns)
-            s_q.append(_configuration(state))
-            cmd, info = core.tick(state, stamp_ns=t_ns)
-            fell = fell or Fault.FALL in info.faults
-            if cmd is not None:
-                robot.send_command(cmd)
-            robot.advance(cfg.dt_s)
-    fig = evaluate(
-        kin,
-        walk,
-        LOCKSTEP_T0_NS,
-        lead_s,
-        tail_s,
-        (np.array(s_ns, np.int64), np.array(s_q)),
-        (stamps, np.array(r_q)),
-    )
+        skr.reset(_configuration(robot.read_state()))
+        r_q = [skr.retarget(f).q for f in schedule]
+        sent = [0]
+
+        def feed(k: int, t_ns: int) -> None:
+            while sent[0] < len(schedule) and stamps[sent[0]] <= t_ns:
+                core.push_reference(_reference(int(stamps[sent[0]]), sent[0], r_q[sent[0]]))
+                sent[0] += 1
+
+        n = int((len(schedule) / RATE_HZ + 0.3) / cfg.dt_s)
+        s_ns, s_q, fell = _drive(robot, core, cfg.dt_s, n, feed)
+    fig = evaluate(kin, walk, LOCKSTEP_T0_NS, lead_s, tail_s, (s_ns, s_q), (stamps, np.array(r_q)))
     return {"walk": name, "lockstep": True, "fell": fell, **_rounded(fig)}
 
 
@@ -326,7 +349,6 @@ def oracle_walk(name: str, kin: G1Kinematics, cfg, lead_s: float, tail_s: float)
     """
     from common.geometry import quat_conj, quat_mul
     from services.controller.loop import LOCKSTEP_T0_NS, ControllerCore
-    from services.controller.safety import Fault
     from services.robot.mujoco_sim import MujocoSimRobot
     from tracking.reference import ReferenceTarget
 
@@ -347,49 +369,31 @@ def oracle_walk(name: str, kin: G1Kinematics, cfg, lead_s: float, tail_s: float)
     yaw0 = float(_heading(kin.keypoint_poses(q[0], (Keypoint.PELVIS,))[0][:3, :3]))
     n = int((lead_s + walk.duration_s + tail_s) / cfg.dt_s)
     core = ControllerCore(cfg)
-    s_ns, s_q, r_q, fell = [], [], [], False
+    r_q = []
+
+    def feed(k: int, t_ns: int) -> None:
+        tau = k * cfg.dt_s - lead_s + cfg.dt_s  # one control step ahead
+        moving = 0.0 <= tau <= walk.duration_s
+        tau = min(max(tau, 0.0), walk.duration_s)
+        qr = interpolate_references(walk_ns, q, np.array([int(tau * 1e9)]))[0]
+        i = min(int(tau * fps), len(q) - 1)
+        target = ReferenceTarget(
+            qr[:3],
+            qr[3:7],
+            qr[7:],
+            np.zeros(29),
+            vel[i] if moving else np.zeros(3),
+            ang[i] if moving else np.zeros(3),
+            t_ns,
+            k,
+        )
+        core.window.target = lambda: target  # the oracle replaces the window
+        core.push_reference(_reference(t_ns, k, qr))
+        r_q.append(qr)
+
     with MujocoSimRobot(table=False, init_base_xy_yaw=(q[0, 0], q[0, 1], yaw0)) as robot:
-        for k in range(n):
-            t_ns = LOCKSTEP_T0_NS + int(k * cfg.dt_s * 1e9)
-            tau = k * cfg.dt_s - lead_s + cfg.dt_s  # one control step ahead
-            moving = 0.0 <= tau <= walk.duration_s
-            tau = min(max(tau, 0.0), walk.duration_s)
-            qr = interpolate_references(walk_ns, q, np.array([int(tau * 1e9)]))[0]
-            i = min(int(tau * fps), len(q) - 1)
-            target = ReferenceTarget(
-                qr[:3],
-                qr[3:7],
-                qr[7:],
-                np.zeros(29),
-                vel[i] if moving else np.zeros(3),
-                ang[i] if moving else np.zeros(3),
-                t_ns,
-                k,
-            )
-            core.window.target = lambda target=target: target  # the oracle replaces the window
-            core.push_reference(
-                Reference(
-                    stamp_ns=t_ns, seq=k, root_pos_m=qr[:3], root_quat=qr[3:7], joint_pos=qr[7:]
-                )
-            )
-            state = robot.read_state()
-            s_ns.append(t_ns)
-            s_q.append(_configuration(state))
-            r_q.append(qr)
-            cmd, info = core.tick(state, stamp_ns=t_ns)
-            fell = fell or Fault.FALL in info.faults
-            if cmd is not None:
-                robot.send_command(cmd)
-            robot.advance(cfg.dt_s)
-    fig = evaluate(
-        kin,
-        walk,
-        LOCKSTEP_T0_NS,
-        lead_s,
-        tail_s,
-        (np.array(s_ns, np.int64), np.array(s_q)),
-        (np.array(s_ns, np.int64), np.array(r_q)),
-    )
+        s_ns, s_q, fell = _drive(robot, core, cfg.dt_s, n, feed)
+    fig = evaluate(kin, walk, LOCKSTEP_T0_NS, lead_s, tail_s, (s_ns, s_q), (s_ns, np.array(r_q)))
     return {"walk": name, "oracle": True, "fell": fell, **_rounded(fig)}
 
 
@@ -467,7 +471,14 @@ def main() -> None:
     ap.add_argument("--lead-s", type=float, default=4.0)
     ap.add_argument("--tail-s", type=float, default=2.0)
     ap.add_argument("--no-rt", action="store_true", help="every process at normal priority")
-    ap.add_argument("--peers", action="store_true", help="also run lockstep and oracle peers")
+    ap.add_argument("--peers", action="store_true", help="also run the lockstep peers first")
+    ap.add_argument("--no-oracle", action="store_true", help="no oracle figures beside ours")
+    ap.add_argument(
+        "--synthetic",
+        nargs="*",
+        default=list(SYNTHETIC_MOTIONS),
+        help="synthetic motions run after the walks (none: --synthetic alone)",
+    )
     a = ap.parse_args()
     rt = not a.no_rt
     if rt:  # the keypoint publisher is the capture side of the pipeline
@@ -480,29 +491,38 @@ def main() -> None:
     retarget_args = ["--retargeter.no-align-yaw"] if a.no_align else []
     kin = G1Kinematics()
     out: dict = {"load_avg_start": _load(), "drift": a.drift, "align_yaw": not a.no_align}
-    if a.peers:  # the same walks without the bus, and TWIST2 fed the recordings directly
-        from services.controller.config import ControllerConfig
-        from services.retarget import SkrConfig
-
-        ccfg = tyro.cli(ControllerConfig, args=controller_args)
+    ccfg = tyro.cli(ControllerConfig, args=controller_args)
+    if a.peers:  # the same walks without the bus
         skr = SkrConfig(num_keypoints=7, align_yaw=not a.no_align)
-        for key, fn in (
-            ("lockstep", lambda n: lockstep_walk(n, kin, ccfg, a.lead_s, a.tail_s, skr)),
-            ("oracle", lambda n: oracle_walk(n, kin, ccfg, a.lead_s, a.tail_s)),
-        ):
-            out[key] = [fn(n) for n in a.walks]
-            for r in out[key]:
-                print(json.dumps(r), flush=True)
+        out["lockstep"] = [lockstep_walk(n, kin, ccfg, a.lead_s, a.tail_s, skr) for n in a.walks]
+        for r in out["lockstep"]:
+            print(json.dumps(r), flush=True)
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in a.walks:
             d = Path(tmp) / name
             d.mkdir()
             r = run_walk(name, d, kin, controller_args, retarget_args, a.lead_s, a.tail_s, rt)
+            if not a.no_oracle:  # the tracker's floor on this walk, beside ours
+                o = oracle_walk(name, kin, ccfg, a.lead_s, a.tail_s)
+                r.update(
+                    oracle_fell=o["fell"],
+                    oracle_tcp_err_mm=o["tcp_err_mm"],
+                    oracle_foot_err_mm=o["foot_err_mm"],
+                    oracle_joint_err_rad=o["joint_err_rad"],
+                )
             print(json.dumps(r), flush=True)
             runs.append(r)
+        synthetic = []
+        for motion in a.synthetic:
+            d = Path(tmp) / motion
+            d.mkdir()
+            t = tracking_run(motion, ccfg.drift.enabled, d, rt=rt)
+            synthetic.append({k: t[k] for k in SYNTHETIC_KEYS})
+            print(json.dumps(t), flush=True)
     end = [r["end_err_m"] for r in runs]
     slides = [r["foot_slide_mm"] for r in runs if r["foot_slide_mm"] is not None]
+    oracle = [r for r in runs if "oracle_tcp_err_mm" in r]
     out.update(
         falls=sum(r["fell"] for r in runs),
         joint_err_rad=max(r["joint_err_rad"] for r in runs),
@@ -512,7 +532,10 @@ def main() -> None:
         end_err_m_max=max(end),
         yaw_err_deg_max=max(r["yaw_err_deg"] for r in runs),
         foot_slide_mm=float(np.median(slides)) if slides else None,
+        oracle_joint_err_rad=max((r["oracle_joint_err_rad"] for r in oracle), default=None),
+        oracle_tcp_err_mm=max((r["oracle_tcp_err_mm"] for r in oracle), default=None),
         walks=runs,
+        synthetic=synthetic,
         load_avg_end=_load(),
         cpus=os.cpu_count(),
     )
