@@ -1,4 +1,8 @@
-"""The UMI grippers on the simulated G1's wrists: TCP frame, actuation, standing."""
+"""The UMI grippers on the simulated G1's wrists: TCP frame, mass, actuation.
+
+TWIST2 standing, walking, crouching and reaching with them: tests/test_sim.py and
+tests/test_controller_skr.py (the grippers are on by default).
+"""
 
 from __future__ import annotations
 
@@ -101,33 +105,3 @@ def test_gripper_commands_move_the_fingers_and_joint_commands_leave_them_alone()
         pytest.raises(ConfigError, match="no grippers"),
     ):
         robot.command_grippers(np.zeros(2))
-
-
-def test_twist2_stands_with_grippers():
-    from tracking.reference import ReferenceTarget
-    from tracking.twist2 import Twist2Tracker
-
-    tracker = Twist2Tracker()
-    with MujocoSimRobot(SimConfig(grippers=True, table=False)) as robot:
-        s = robot.read_state()
-        assert s.base_pos_m is not None  # the simulator measures its base
-        tgt = ReferenceTarget(
-            s.base_pos_m.copy(),
-            np.array([1.0, 0, 0, 0]),
-            np.array(DEFAULT_JOINT_POS),
-            np.zeros(29),
-            np.zeros(3),
-            np.zeros(3),
-        )
-        max_dq = 0.0
-        for _ in range(200):  # 4 s at 50 Hz
-            s = robot.read_state()
-            robot.send_command(
-                JointCommand(stamp_ns=0, q_des=tracker.step(s, tgt), kp=tracker.kp, kd=tracker.kd)
-            )
-            robot.advance(0.02)
-            max_dq = max(max_dq, float(np.abs(s.dq).max()))
-        pelvis = robot.read_state().base_pos_m
-        assert pelvis is not None
-        z = float(pelvis[2])
-    assert z > 0.7 and max_dq < 10.0, f"pelvis at {z:.3f} m, max joint speed {max_dq:.1f} rad/s"
