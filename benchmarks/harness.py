@@ -8,6 +8,7 @@ caller stops what it started (:func:`stop_processes`), so that no process outliv
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import socket
@@ -41,7 +42,10 @@ __all__ = [
     "free_port",
     "listening",
     "loopback_endpoint",
+    "replay_cli",
+    "replay_json",
     "router",
+    "run_module",
     "spawn",
     "start_recorder",
     "start_router",
@@ -103,12 +107,28 @@ def router(endpoint: str | None = None) -> Iterator[str]:
 
 
 # ---------------------------------------------------------------------- processes
+def _env(env: dict[str, str] | None) -> dict[str, str]:
+    """This process's environment for a child run from the repository root (see :func:`spawn`)."""
+    full = {"MUJOCO_GL": "egl", **os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
+    full.update(env or {})
+    return full
+
+
+def _command(module: str, args: Iterable[str], rt_priority: int = 0, netns: str = "") -> list[str]:
+    """``[ip netns exec NS] [chrt -f P] python -m module *args``."""
+    prefix = ["ip", "netns", "exec", netns] if netns else []
+    if rt_priority > 0:
+        prefix += ["chrt", "-f", str(rt_priority)]
+    return [*prefix, PY, "-m", module, *args]
+
+
 def spawn(
     module: str,
     *args: str,
     log: Path | None = None,
     append: bool = False,
     rt_priority: int = 0,
+    netns: str = "",
     env: dict[str, str] | None = None,
     **popen,
 ) -> subprocess.Popen:
@@ -120,27 +140,44 @@ def spawn(
             ``popen`` says otherwise).
         append: Append to ``log`` instead of truncating it (a service restarted).
         rt_priority: > 0 starts it under ``chrt -f`` (SCHED_FIFO; all its threads).
+        netns: A network namespace to run it in (``ip netns exec``; needs root), "" for this one.
         env: Variables added to this process's environment (``PYTHONPATH`` is the
             repository root, output is unbuffered and MuJoCo renders with EGL unless
             set).
         popen: Further ``subprocess.Popen`` arguments.
     """
-    full_env = {"MUJOCO_GL": "egl", **os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
-    full_env.update(env or {})
-    prefix = ["chrt", "-f", str(rt_priority)] if rt_priority > 0 else []
+    cmd = _command(module, args, rt_priority, netns)
     if log is None:
         popen.setdefault("stdout", subprocess.DEVNULL)
         popen.setdefault("stderr", subprocess.DEVNULL)
-        return subprocess.Popen([*prefix, PY, "-m", module, *args], cwd=ROOT, env=full_env, **popen)
+        return subprocess.Popen(cmd, cwd=ROOT, env=_env(env), **popen)
     with open(log, "ab" if append else "wb") as out:  # the child keeps its own descriptor
         return subprocess.Popen(
-            [*prefix, PY, "-m", module, *args],
-            cwd=ROOT,
-            env=full_env,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-            **popen,
+            cmd, cwd=ROOT, env=_env(env), stdout=out, stderr=subprocess.STDOUT, **popen
         )
+
+
+def run_module(
+    module: str,
+    *args: str,
+    timeout_s: float = 600.0,
+    netns: str = "",
+    env: dict[str, str] | None = None,
+) -> subprocess.CompletedProcess[str]:
+    """``python -m module *args`` from the repository root, to its end; stdout and stderr as text.
+
+    Args:
+        timeout_s: How long it may run [s] (``subprocess.TimeoutExpired`` past it).
+        netns, env: As :func:`spawn`'s.
+    """
+    return subprocess.run(
+        _command(module, args, netns=netns),
+        cwd=ROOT,
+        env=_env(env),
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+    )
 
 
 def stop_processes(procs: Iterable[subprocess.Popen | None], timeout_s: float = 10.0) -> list[str]:
@@ -308,6 +345,34 @@ class Streams:
             due[name] = t + period[name]
         self.achieved_s = time.monotonic() - start
         return sent
+
+
+def replay_cli(
+    path: str | Path, endpoint: str, robot_id: str, *args: str, timeout_s: float = 600.0
+) -> subprocess.CompletedProcess[str]:
+    """``python -m services.recorder.replay path *args`` on the bus at ``endpoint``, to its end."""
+    return run_module(
+        "services.recorder.replay",
+        str(path),
+        "--bus.robot-id",
+        robot_id,
+        "--bus.connect",
+        endpoint,
+        *args,
+        timeout_s=timeout_s,
+    )
+
+
+def replay_json(path: str | Path, endpoint: str, robot_id: str, *args: str) -> tuple[dict, str]:
+    """:func:`replay_cli` with ``--no-progress --json``: its summary (the last line) and stderr.
+
+    Raises:
+        RuntimeError: The replay failed (the end of its stderr).
+    """
+    out = replay_cli(path, endpoint, robot_id, "--no-progress", "--json", *args)
+    if out.returncode != 0:
+        raise RuntimeError(f"replay failed: {out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1]), out.stderr
 
 
 # ---------------------------------------------------------------------- recordings

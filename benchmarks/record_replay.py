@@ -32,18 +32,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
-import sys
 import tempfile
 import time
 
 import numpy as np
 
 from benchmarks.harness import (
-    ROOT,
     Streams,
     compare,
     data_messages,
+    replay_json,
     router,
     start_recorder,
     stop_processes,
@@ -126,33 +124,6 @@ def delays(orig: dict[str, list], copy: dict[str, list], sends: dict, probe: Sta
     }
 
 
-def run_replay(endpoint: str, path: str, extra: list[str]) -> dict:
-    out = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "services.recorder.replay",
-            path,
-            "--bus.robot-id",
-            ROBOT,
-            "--bus.connect",
-            endpoint,
-            "--no-progress",
-            "--json",
-            "--control",
-            "--force",  # references too
-            *extra,
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    if out.returncode != 0:
-        raise RuntimeError(f"replay failed: {out.stderr[-2000:]}")
-    return json.loads(out.stdout.strip().splitlines()[-1])
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     ap.add_argument(
@@ -210,8 +181,15 @@ def main() -> None:
                 time.sleep(0.3)
                 send_log = os.path.join(out_dir, "sends.npz")
                 with StallProbe() as probe:
-                    rep = run_replay(
-                        endpoint, orig_file, [*args.replay_arg, "--send-log", send_log]
+                    rep, _ = replay_json(
+                        orig_file,
+                        endpoint,
+                        ROBOT,
+                        "--control",
+                        "--force",  # references too
+                        *args.replay_arg,
+                        "--send-log",
+                        send_log,
                     )
                 print("replayer", json.dumps(rep), flush=True)
                 print("stalls", json.dumps(probe.summary()), flush=True)

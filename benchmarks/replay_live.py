@@ -40,7 +40,6 @@ import json
 import re
 import shutil
 import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -49,7 +48,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from benchmarks.harness import ROOT, loopback_endpoint, spawn, stop_processes
+from benchmarks.harness import loopback_endpoint, replay_json, spawn, stop_processes
 from bifrost_cli.profiles import PROGRAMS
 from common.bus import BusConfig, open_session
 from common.errors import MessageError
@@ -256,33 +255,6 @@ class StatusProbe:
         self.monitor.close()
 
 
-def run_replay(endpoint: str, path: str, extra: list[str], speed: float) -> tuple[dict, str]:
-    out = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "services.recorder.replay",
-            path,
-            "--bus.robot-id",
-            ROBOT,
-            "--bus.connect",
-            endpoint,
-            "--no-progress",
-            "--json",
-            "--speed",
-            str(speed),
-            *extra,
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    if out.returncode != 0:
-        raise RuntimeError(f"replay failed: {out.stderr[-2000:]}")
-    return json.loads(out.stdout.strip().splitlines()[-1]), out.stderr
-
-
 def rt_priority(program: str) -> list[str]:
     """``--rt-priority N`` as the sim profile runs ``program`` (SCHED_FIFO; needs root, else a
     warning)."""
@@ -392,7 +364,7 @@ def main() -> None:
         # 2. Default replay onto the live stack.
         before = (bridge_beats(watcher.window(0, time.perf_counter()), recorded) or [None])[-1]
         t0 = time.perf_counter()
-        rep, _ = run_replay(endpoint, str(path), [], args.speed)
+        rep, _ = replay_json(path, endpoint, ROBOT, "--speed", str(args.speed))
         time.sleep(1.0)
         t1 = time.perf_counter()
         oldest_s = (time.time_ns() - min(s for s, _, _ in recorded[KEYPOINTS_KEY])) * 1e-9
@@ -421,7 +393,9 @@ def main() -> None:
         if not args.skip_forced:
             before = (bridge_beats(watcher.window(0, time.perf_counter()), recorded) or [None])[-1]
             t0 = time.perf_counter()
-            rep, _ = run_replay(endpoint, str(path), ["--control", "--force"], args.speed)
+            rep, _ = replay_json(
+                path, endpoint, ROBOT, "--speed", str(args.speed), "--control", "--force"
+            )
             time.sleep(1.5)  # two bridge heartbeats after the last replayed command
             t1 = time.perf_counter()
             f = {

@@ -3,27 +3,21 @@
 from __future__ import annotations
 
 import dataclasses
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from benchmarks.harness import replay_cli, wait_until
 from common.bus import Bus
 from common.errors import ConfigError
 from common.messages import (
     CameraFrame,
-    GripperState,
     Heartbeat,
     JointCommand,
-    KeypointFrame,
     LowerBody,
-    Reference,
-    RobotState,
     decode,
-    encode,
     now_ns,
 )
 from common.topics import (
@@ -40,9 +34,7 @@ from services.recorder.background import RecorderThread
 from services.recorder.reader import read_recording
 from services.recorder.replay import ReplayConfig, replay
 from services.recorder.service import RecorderConfig
-
-ROOT = Path(__file__).resolve().parents[1]
-IDENT = np.tile([1.0, 0.0, 0.0, 0.0], (5, 1))
+from tests.samples import grippers, joint_command, keypoints, reference, robot_state, write_message
 
 
 def record_some(bus_config, out_dir: Path, n: int = 90) -> Path:
@@ -58,27 +50,19 @@ def record_some(bus_config, out_dir: Path, n: int = 90) -> Path:
             bus.publisher(WRIST_CAMERA, side="left"),
         )
         for i in range(n):
-            kp.put(
-                KeypointFrame(
-                    stamp_ns=now_ns(),
-                    pos_m=np.full((5, 3), 0.01 * i),
-                    quat=IDENT,
-                    valid=np.ones(5, bool),
-                )
-            )
-            gr.put(
-                GripperState(
-                    stamp_ns=now_ns(), width_m=np.array([0.02, 0.04]), valid=np.array([True, True])
-                )
-            )
+            kp.put(keypoints(now_ns(), pos_m=0.01 * i))
+            gr.put(grippers(now_ns()))
             if i % 3 == 0:
                 cam.put(CameraFrame(stamp_ns=now_ns(), side="left", data=bytes([i % 256]) * 3000))
             time.sleep(1 / 90)
-        deadline = time.monotonic() + 5
-        while rt.recorder.written < n * 2 + n // 3 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_written(rt, n * 2 + n // 3)
     (path,) = rt.files
     return path
+
+
+def wait_written(rt: RecorderThread, n: int, timeout_s: float = 5.0) -> None:
+    """Until the recorder has written ``n`` messages, for at most ``timeout_s`` [s]."""
+    wait_until(lambda: rt.recorder.written >= n, timeout_s, period_s=0.01)
 
 
 def data_topics(rec):
@@ -94,9 +78,7 @@ def test_record_replay_record_gives_the_same_messages(bus_config, tmp_path):
         result = replay(ReplayConfig(file=str(original.path), bus=bus_config, progress=False))
         n = len(data_topics(original))
         assert result.published == n
-        deadline = time.monotonic() + 5
-        while rt.recorder.written < n and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_written(rt, n)
     again = read_recording(rt.files[0])
     a, b = data_topics(original), data_topics(again)
     assert len(a) == len(b)
@@ -127,9 +109,7 @@ def test_replay_filters_offsets_and_speed(bus_config, tmp_path):
                 start_offset_s=0.3,
             )
         )
-        deadline = time.monotonic() + 5
-        while rt.recorder.written < result.published and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_written(rt, result.published)
     again = read_recording(rt.files[0])
     kp = original.by_topic(KEYPOINTS.key("test"))
     t0 = data_topics(original)[0].log_time_ns
@@ -141,24 +121,7 @@ def test_replay_filters_offsets_and_speed(bus_config, tmp_path):
 
 def test_replay_cli_and_errors(bus_config, router_endpoint, tmp_path):
     path = record_some(bus_config, tmp_path, n=20)
-    out = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "services.recorder.replay",
-            str(path),
-            "--bus.robot-id",
-            "test",
-            "--bus.connect",
-            router_endpoint,
-            "--speed",
-            "10",
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    out = replay_cli(path, router_endpoint, "test", "--speed", "10", timeout_s=60)
     assert out.returncode == 0, out.stderr
     assert "replayed" in out.stdout and "replay" in out.stderr  # the tqdm bar goes to stderr
     with pytest.raises(ConfigError, match="does not exist"):
@@ -177,18 +140,9 @@ def test_control_topics_replay_lossless_with_a_small_lookahead_and_loop(bus_conf
     ):
         ref = bus.publisher(REFERENCE)
         for i in range(40):
-            ref.put(
-                Reference(
-                    stamp_ns=now_ns(),
-                    root_pos_m=np.array([0, 0, 0.79]),
-                    root_quat=np.array([1, 0, 0, 0]),
-                    joint_pos=np.full(29, 0.01 * i),
-                )
-            )
+            ref.put(reference(now_ns(), joint_pos=0.01 * i))
             time.sleep(1 / 90)
-        deadline = time.monotonic() + 5
-        while rt.recorder.written < 40 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_written(rt, 40)
     original = read_recording(rt.files[0])
     want = [m.data for m in original.by_topic(REFERENCE.key("test"))]
     assert len(want) == 40
@@ -210,9 +164,7 @@ def test_control_topics_replay_lossless_with_a_small_lookahead_and_loop(bus_conf
                 force=True,
             )
         )
-        deadline = time.monotonic() + 5
-        while rt.recorder.written < result.published and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_written(rt, result.published)
     assert result.qos == "lossless" and result.passes == 2 and result.published == 80
     got = [m.data for m in read_recording(rt.files[0]).by_topic(REFERENCE.key("test"))]
     assert got == want + want  # two passes, in order, nothing dropped
@@ -230,20 +182,18 @@ def test_replay_config_names_valid_choices(tmp_path):
 
 
 def test_stop_ends_a_replay_inside_a_long_pause(bus_config, tmp_path):
-    from common.messages import encode
     from services.recorder.mcap_file import McapFile
 
     f = McapFile(tmp_path / "pause.mcap")
-    cid = f.channel(KEYPOINTS.key("test"), KeypointFrame.SCHEMA)
     t0 = now_ns()
     for i, dt_s in enumerate((0.0, 60.0)):  # two frames a minute apart
-        msg = KeypointFrame(stamp_ns=t0, pos_m=np.zeros((5, 3)), quat=IDENT, valid=np.ones(5, bool))
-        f.write(
-            cid,
-            encode(msg, seq=i + 1, source="capture"),
+        write_message(
+            f,
+            KEYPOINTS.key("test"),
+            keypoints(t0),
+            seq=i + 1,
+            source="capture",
             log_time_ns=t0 + int(dt_s * 1e9),
-            publish_time_ns=t0,
-            sequence=i + 1,
         )
     path = f.close()
     import threading
@@ -269,37 +219,14 @@ def test_stop_ends_a_replay_inside_a_long_pause(bus_config, tmp_path):
 def test_replay_sends_in_receive_time_order_and_logs_each_send(bus_config, tmp_path):
     # The file holds messages in arrival order, which the bus's priorities reorder by up to a
     # millisecond; the replay goes by log_time, and every key keeps its own order.
-    from common.messages import encode
     from services.recorder.mcap_file import McapFile
 
     f = McapFile(tmp_path / "shuffled.mcap")
-    kp_ch, gr_ch = (
-        f.channel(KEYPOINTS.key("test"), KeypointFrame.SCHEMA),
-        f.channel(GRIPPER.key("test"), GripperState.SCHEMA),
-    )
     t0 = now_ns()
-    rows = [
-        (kp_ch, 1, 0.000),
-        (kp_ch, 2, 0.020),
-        (gr_ch, 1, 0.010),
-        (gr_ch, 2, 0.030),
-        (kp_ch, 3, 0.025),
-    ]
-    for ch, seq, at_s in rows:  # file order: kp1 kp2 gr1 gr2 kp3; time order: kp1 gr1 kp2 kp3 gr2
-        msg = (
-            KeypointFrame(stamp_ns=t0, pos_m=np.zeros((5, 3)), quat=IDENT, valid=np.ones(5, bool))
-            if ch == kp_ch
-            else GripperState(
-                stamp_ns=t0, width_m=np.array([0.02, 0.04]), valid=np.array([True, True])
-            )
-        )
-        f.write(
-            ch,
-            encode(msg, seq=seq, source="capture"),
-            log_time_ns=t0 + int(at_s * 1e9),
-            publish_time_ns=t0,
-            sequence=seq,
-        )
+    kp, gr = (KEYPOINTS.key("test"), keypoints(t0)), (GRIPPER.key("test"), grippers(t0))
+    rows = [(kp, 1, 0.000), (kp, 2, 0.020), (gr, 1, 0.010), (gr, 2, 0.030), (kp, 3, 0.025)]
+    for (key, msg), seq, at_s in rows:  # file order: kp1 kp2 gr1 gr2 kp3; time: kp1 gr1 kp2 kp3 gr2
+        write_message(f, key, msg, seq=seq, source="capture", log_time_ns=t0 + int(at_s * 1e9))
     path = f.close()
     got = []
     with Bus(bus_config, "listener") as bus:
@@ -312,11 +239,8 @@ def test_replay_sends_in_receive_time_order_and_logs_each_send(bus_config, tmp_p
         result = replay(
             ReplayConfig(file=str(path), bus=bus_config, progress=False, send_log=str(log))
         )
-        deadline = time.monotonic() + 5
-        while len(got) < 5 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_until(lambda: len(got) >= 5, 5.0, period_s=0.01)
         sub.undeclare()
-    from common.messages import decode
 
     order = [(key, decode(data).seq) for key, data in got]
     assert result.published == 5
@@ -343,50 +267,26 @@ def mixed_recording(path: Path, robot_id: str = "test", n: int = 10) -> tuple[Pa
     from services.recorder.mcap_file import McapFile
 
     f = McapFile(path)
-    z29 = np.zeros(29)
     messages = {
-        KEYPOINTS.key(robot_id): KeypointFrame(
-            stamp_ns=0, pos_m=np.zeros((5, 3)), quat=IDENT, valid=np.ones(5, bool)
-        ),
-        GRIPPER.key(robot_id): GripperState(
-            stamp_ns=0, width_m=np.array([0.02, 0.04]), valid=np.array([True, True])
-        ),
+        KEYPOINTS.key(robot_id): keypoints(),
+        GRIPPER.key(robot_id): grippers(),
         WRIST_CAMERA.key(robot_id, side="left"): CameraFrame(
             stamp_ns=0, side="left", data=b"x" * 100
         ),
         LOWER_BODY.key(robot_id): LowerBody(stamp_ns=0, joint_pos=np.zeros(15)),
-        REFERENCE.key(robot_id): Reference(
-            stamp_ns=0,
-            root_pos_m=np.array([0, 0, 0.79]),
-            root_quat=np.array([1, 0, 0, 0]),
-            joint_pos=z29,
-        ),
-        JOINT_COMMAND.key(robot_id): JointCommand(stamp_ns=0, q_des=z29, kp=z29, kd=z29),
-        ROBOT_STATE.key(robot_id): RobotState(
-            stamp_ns=0,
-            q=z29,
-            dq=z29,
-            tau=z29,
-            imu_quat=np.array([1, 0, 0, 0]),
-            imu_gyro=np.zeros(3),
-            imu_acc=np.zeros(3),
-        ),
+        REFERENCE.key(robot_id): reference(),
+        JOINT_COMMAND.key(robot_id): joint_command(),
+        ROBOT_STATE.key(robot_id): robot_state(),
         HEARTBEAT.key(robot_id, service="controller"): Heartbeat(
             stamp_ns=0, service="controller", state="active"
         ),
     }
-    channels = {key: f.channel(key, type(msg).SCHEMA) for key, msg in messages.items()}
     t0 = now_ns() - 600 * 10**9  # recorded ten minutes ago
     for i in range(n):
         for j, (key, msg) in enumerate(messages.items()):
             t = t0 + i * 10_000_000 + j * 1000
-            f.write(
-                channels[key],
-                encode(dataclasses.replace(msg, stamp_ns=t), seq=i + 1, source="recorded"),
-                log_time_ns=t,
-                publish_time_ns=t,
-                sequence=i + 1,
-            )
+            msg_t = dataclasses.replace(msg, stamp_ns=t)
+            write_message(f, key, msg_t, seq=i + 1, source="recorded", log_time_ns=t)
     return f.close(), {key: n for key in messages}
 
 
@@ -398,9 +298,7 @@ def listen(bus_config, key_expr: str, got: list):
 
 
 def wait_count(got: list, n: int, timeout_s: float = 5.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while len(got) < n and time.monotonic() < deadline:
-        time.sleep(0.01)
+    wait_until(lambda: len(got) >= n, timeout_s, period_s=0.01)
     time.sleep(0.2)  # anything beyond n would arrive now
 
 
@@ -464,24 +362,7 @@ def test_control_replay_needs_another_robot_id_or_force(bus_config, router_endpo
         )
     )
     assert result.published == 30 and result.skipped_by_topic == {"keys": 50}
-    out = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "services.recorder.replay",
-            str(path),
-            "--bus.robot-id",
-            "test",
-            "--bus.connect",
-            router_endpoint,
-            "--control",
-            "--no-progress",
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    out = replay_cli(path, router_endpoint, "test", "--control", "--no-progress", timeout_s=60)
     assert out.returncode != 0 and "--force" in out.stderr and "Traceback" not in out.stderr
 
     # Onto another robot id: everything goes out there, nothing on the recorded id.
@@ -558,16 +439,11 @@ def test_replay_onto_a_live_robot_bridge(bus_config, tmp_path):
             )
         robot.start()
         try:
-            deadline = time.monotonic() + 60
-            while not beats and time.monotonic() < deadline:
-                time.sleep(0.05)
-            assert beats, "the robot bridge sent no heartbeat"
+            assert wait_until(lambda: beats, 60), "the robot bridge sent no heartbeat"
 
             def next_beat() -> Beat:  # one sent after now (the bridge beats every 0.5 s)
                 n = len(beats)
-                end = time.monotonic() + 5
-                while len(beats) < n + 2 and time.monotonic() < end:
-                    time.sleep(0.05)
+                wait_until(lambda: len(beats) >= n + 2, 5)
                 return beats[-1]
 
             replay(ReplayConfig(file=str(path), bus=bus_config, progress=False, speed=5.0))
