@@ -15,6 +15,7 @@ from common.g1 import DEFAULT_JOINT_POS, NUM_JOINTS, POS_LOWER, POS_UPPER
 from common.messages import JointCommand, SafetyCommand, now_ns
 from services.controller import SafetyConfig
 from services.robot.guard import CommandGuard, GuardConfig
+from tests.samples import joint_command
 from tracking.twist2 import TWIST2_KD, TWIST2_KP
 from world.g1_sim import SimConfig
 
@@ -28,15 +29,8 @@ def cmd(
     kp=TWIST2_KP,
     kd=TWIST2_KD,
     source: str = "controller",
-):
-    return JointCommand(
-        stamp_ns=stamp_ns,
-        seq=seq,
-        source=source,
-        q_des=np.array(q, float),
-        kp=np.array(kp, float),
-        kd=np.array(kd, float),
-    )
+) -> JointCommand:
+    return joint_command(stamp_ns, q, kp, kd, seq=seq, source=source)
 
 
 def step_1rad(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

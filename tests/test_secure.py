@@ -25,13 +25,8 @@ from benchmarks.harness import free_port
 from bifrost_cli.profiles import PROFILES, PROGRAMS, SECURE_SETTINGS
 from common.bus import Bus, BusConfig, open_session
 from common.errors import ConfigError
-from common.g1 import NUM_JOINTS
 from common.messages import (
-    JointCommand,
-    KeypointFrame,
     LowerBody,
-    Reference,
-    RobotState,
     SafetyCommand,
     now_ns,
 )
@@ -47,6 +42,7 @@ from common.topics import (
     alive_key,
     recorder_control_key,
 )
+from tests.samples import joint_command, keypoints, reference, robot_state
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT_ID = "sec"
@@ -86,11 +82,6 @@ def client_cfg(certs: Path, port: int, identity: str) -> BusConfig:
         connect=(f"tls/localhost:{port}",),
         config_file=str(certs / f"client_{identity}.json5"),
     )
-
-
-def command() -> JointCommand:
-    z = np.zeros(29)
-    return JointCommand(stamp_ns=now_ns(), q_des=z, kp=z, kd=z, mode="active")
 
 
 @pytest.fixture(params=["secure_router.json5", "secure_mtls_router.json5"])
@@ -267,40 +258,12 @@ def test_estop_and_rearm_only_from_operator_controller_robot(tls_router, certs):
 def test_replay_identity_never_drives_a_robot(tls_router, certs):
     """A replay's keypoints and q_low are delivered; its references, commands, state and re-arm are
     not."""
-    z29 = np.zeros(NUM_JOINTS)
     sent = [
-        (
-            KEYPOINTS,
-            KeypointFrame(
-                stamp_ns=0,
-                pos_m=np.zeros((5, 3)),
-                quat=np.tile([1.0, 0, 0, 0], (5, 1)),
-                valid=np.ones(5, bool),
-            ),
-        ),
+        (KEYPOINTS, keypoints()),
         (LOWER_BODY, LowerBody(stamp_ns=0, joint_pos=np.zeros(15))),
-        (
-            REFERENCE,
-            Reference(
-                stamp_ns=0,
-                root_pos_m=np.zeros(3),
-                root_quat=np.array([1.0, 0, 0, 0]),
-                joint_pos=z29,
-            ),
-        ),
-        (JOINT_COMMAND, JointCommand(stamp_ns=0, q_des=z29, kp=z29, kd=z29)),
-        (
-            ROBOT_STATE,
-            RobotState(
-                stamp_ns=0,
-                q=z29,
-                dq=z29,
-                tau=z29,
-                imu_quat=np.array([1.0, 0, 0, 0]),
-                imu_gyro=np.zeros(3),
-                imu_acc=np.zeros(3),
-            ),
-        ),
+        (REFERENCE, reference(root_pos_m=(0.0, 0.0, 0.0))),
+        (JOINT_COMMAND, joint_command()),
+        (ROBOT_STATE, robot_state()),
         (SAFETY, SafetyCommand(stamp_ns=0, action="rearm")),
     ]
     with (
@@ -387,7 +350,7 @@ def test_mtls_replay_cannot_command(certs):
             time.sleep(0.5)
             pub = replay.publisher(JOINT_COMMAND)
             for _ in range(10):
-                pub.put(command())
+                pub.put(joint_command(now_ns()))
                 replay.heartbeat(force=True)
                 time.sleep(0.02)
             time.sleep(0.5)
@@ -417,7 +380,7 @@ def test_mtls_stolen_password_without_certificate(certs, tmp_path):
             time.sleep(0.5)
             pub = thief.publisher(JOINT_COMMAND)
             for _ in range(20):
-                pub.put(command())
+                pub.put(joint_command(now_ns()))
                 time.sleep(0.02)
             time.sleep(0.5)
             assert sub.received == 0

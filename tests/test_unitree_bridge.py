@@ -312,14 +312,10 @@ def fake_robot(dds_env):
 
 
 def command(q, kp, kd):
-    from common.messages import JointCommand, now_ns
+    from common.messages import now_ns
+    from tests.samples import joint_command
 
-    return JointCommand(
-        stamp_ns=now_ns(),
-        q_des=np.asarray(q, float),
-        kp=np.asarray(kp, float),
-        kd=np.asarray(kd, float),
-    )
+    return joint_command(now_ns(), q, kp, kd)
 
 
 # ============================================================================ tests
@@ -391,6 +387,7 @@ def test_bridge_guard_against_fake_g1(fake_robot, bus_config):
     from services.robot.guard import GuardConfig
     from services.robot.service import RobotServiceConfig, run
     from services.robot.unitree import UnitreeConfig
+    from tests.samples import joint_command
     from tracking.twist2 import TWIST2_KD, TWIST2_KP
 
     guard = GuardConfig()
@@ -422,18 +419,7 @@ def test_bridge_guard_against_fake_g1(fake_robot, bus_config):
             def spoof(stamp_ns, seq, source="controller", q=q0, kp=None, kd=TWIST2_KD) -> None:
                 if kp is None:
                     kp = np.r_[33.0, TWIST2_KP[1:]]
-                rogue.put(
-                    encode(
-                        JointCommand(
-                            stamp_ns=stamp_ns,
-                            seq=seq,
-                            source=source,
-                            q_des=np.asarray(q, float),
-                            kp=np.asarray(kp, float),
-                            kd=np.asarray(kd, float),
-                        )
-                    )
-                )
+                rogue.put(encode(joint_command(stamp_ns, q, kp, kd, seq=seq, source=source)))
 
             up, down = q0 + 1.0 < POS_UPPER, q0 - 1.0 > POS_LOWER
             q_step = np.where(up, q0 + 1.0, np.where(down, q0 - 1.0, q0))

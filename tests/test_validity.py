@@ -4,17 +4,16 @@ injected."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from benchmarks.harness import run_module, wait_until
 from common.bus import Bus
 from common.g1 import POS_UPPER, joint_index
-from common.messages import KeypointFrame, Reference, encode
+from common.messages import KeypointFrame, Reference
 from common.topics import KEYPOINTS, REFERENCE
 from services.capture.demonstrator import Demonstrator
 from services.recorder.background import RecorderThread
@@ -22,8 +21,8 @@ from services.recorder.mcap_file import McapFile
 from services.recorder.reader import read_recording
 from services.recorder.service import RecorderConfig
 from services.recorder.validity import ValidityConfig, check_episode, check_files
+from tests.samples import write_message
 
-ROOT = Path(__file__).resolve().parents[1]
 RATE_HZ = 90.0
 T0_NS = 1_800_000_000 * 10**9
 STAND = np.zeros(29)
@@ -80,12 +79,8 @@ def write_episode(
         if drop:
             continue
         kp = KeypointFrame(stamp_ns=stamp, pos_m=pos, quat=quat, valid=valid)
-        f.write(
-            f.channel(KEYPOINTS.key("test"), KeypointFrame.SCHEMA),
-            encode(kp, seq=i + 1, source="capture"),
-            log_time_ns=stamp + 1_000_000,
-            publish_time_ns=stamp,
-            sequence=i + 1,
+        write_message(
+            f, KEYPOINTS.key("test"), kp, seq=i + 1, source="capture", log_time_ns=stamp + 1_000_000
         )
         r = Reference(
             stamp_ns=stamp,
@@ -95,12 +90,8 @@ def write_episode(
             residual_m=ref["residual_m"],
             converged=ref["converged"],
         )
-        f.write(
-            f.channel(REFERENCE.key("test"), Reference.SCHEMA),
-            encode(r, seq=i + 1, source="retarget"),
-            log_time_ns=stamp + 3_000_000,
-            publish_time_ns=stamp,
-            sequence=i + 1,
+        write_message(
+            f, REFERENCE.key("test"), r, seq=i + 1, source="retarget", log_time_ns=stamp + 3_000_000
         )
     for p, f in enumerate(writers):
         if p == parts - 1:
@@ -248,27 +239,14 @@ def test_recorded_by_the_real_recorder_and_cli(bus_config, tmp_path):
                 )
             )
             time.sleep(1 / 180)
-        deadline = time.monotonic() + 5
-        while rt.recorder.written < 2 * len(demo) * 0.9 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_until(lambda: rt.recorder.written >= 2 * len(demo) * 0.9, 5.0, period_s=0.01)
     (path,) = rt.files
     rec = read_recording(path)
     ep = check_episode([rec], ValidityConfig(require_reference=False))
     assert ep.operator == "cli" and ep.keypoint_frames == len(rec.by_topic(KEYPOINTS.key("test")))
     assert ep.jumps["by_keypoint"] == {"pelvis": 2}
-    out = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "services.recorder.validity",
-            str(path),
-            "--json",
-            "--no-require-reference",
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
+    out = run_module(
+        "services.recorder.validity", str(path), "--json", "--no-require-reference", timeout_s=60
     )
     assert out.returncode == 1, out.stderr  # 1: an invalid episode
     doc = json.loads(out.stdout)
@@ -277,11 +255,5 @@ def test_recorded_by_the_real_recorder_and_cli(bus_config, tmp_path):
         and doc["valid"] == 0
         and "keypoint jump" in doc["episodes"][0]["reasons"][0]
     )
-    out = subprocess.run(
-        [sys.executable, "-m", "services.recorder.validity", str(path), "--max-jumps", "2"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    out = run_module("services.recorder.validity", str(path), "--max-jumps", "2", timeout_s=60)
     assert "no SKR references" not in out.stdout and "per 10 min" in out.stdout
