@@ -19,6 +19,7 @@ import msgpack
 import numpy as np
 import pytest
 
+from benchmarks.harness import wait_until
 from common.bus import Bus
 from common.messages import CameraFrame, GripperState, KeypointFrame, encode, now_ns
 from common.topics import GRIPPER, KEYPOINTS, WRIST_CAMERA
@@ -76,13 +77,6 @@ def keypoints(i: int = 0) -> KeypointFrame:
     return KeypointFrame(stamp_ns=now_ns(), pos_m=pos, quat=IDENT, valid=np.ones(5, bool))
 
 
-def wait_until(pred, timeout_s=5.0):
-    deadline = time.monotonic() + timeout_s
-    while not pred() and time.monotonic() < deadline:
-        time.sleep(0.01)
-    return pred()
-
-
 def sha1(data: bytes) -> str:
     import hashlib
 
@@ -130,7 +124,7 @@ def test_episode_roundtrip_byte_identical_in_order(bus_config, tmp_path, mcap_js
                 )
             time.sleep(0.002)
         n_sent = sum(len(v) for v in sent.values())
-        assert wait_until(lambda: rt.recorder.written >= n_sent)
+        assert wait_until(lambda: rt.recorder.written >= n_sent, 5.0)
         status = recorder_command(bus.session, "test", "status")
         assert status["recording"]
         stop = recorder_command(bus.session, "test", "stop")
@@ -188,7 +182,7 @@ def test_garbage_and_unknown_schemas_are_counted_and_kept_raw(bus_config, tmp_pa
         for bad in (b"\xc1garbage", b"", unknown, wrong):
             bus.session.put(key, bad)
         good.append(pub.put(keypoints(1)))  # still recording after the garbage
-        assert wait_until(lambda: rt.recorder.written >= 2 and rt.recorder.rejected >= 4)
+        assert wait_until(lambda: rt.recorder.written >= 2 and rt.recorder.rejected >= 4, 5.0)
         errors = rt.recorder.errors.snapshot()
     assert errors["DecodeError"] == 2 and errors["SchemaError"] == 2
     (path,) = rt.files
@@ -216,7 +210,7 @@ def test_rotation_by_size_keeps_every_message(bus_config, tmp_path):
         ]
         for _ in range(40):
             time.sleep(0.005)
-        assert wait_until(lambda: rt.recorder.written >= 40)
+        assert wait_until(lambda: rt.recorder.written >= 40, 5.0)
     assert len(rt.files) >= 3
     got = []
     for path in rt.files:

@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 
+from benchmarks.harness import wait_until
 from common.bus import Bus
 from common.g1 import K5
 from common.geometry import mat_from_quat, quat_from_mat, quat_mul
@@ -60,15 +61,6 @@ def service(bus_config):
     assert not thread.is_alive()
 
 
-def wait_for(pred, timeout=5.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return False
-
-
 def test_keypoints_in_reference_and_q_low_out(service, bus_config, human_pose):
     pos, quat = human_pose
     with Bus(bus_config, "operator") as bus:
@@ -79,7 +71,7 @@ def test_keypoints_in_reference_and_q_low_out(service, bus_config, human_pose):
         for msg in sent:
             pub.put(msg)
             time.sleep(0.011)
-        assert wait_for(lambda: lows.received >= 20)
+        assert wait_until(lambda: lows.received >= 20, 5.0)
         ref = refs.latest(max_age_s=2.0)
         assert ref.stamp_ns == sent[-1].stamp_ns
         assert ref.root_pos_m[2] == pytest.approx(pos[0, 2], abs=0.01)
@@ -118,7 +110,7 @@ def test_a_demonstration_starts_where_and_as_the_robot_stands(service, bus_confi
         for _ in range(5):
             pub.put(frame(op_pos, op_quat))
             time.sleep(0.011)
-        assert wait_for(lambda: refs.received >= 5)
+        assert wait_until(lambda: refs.received >= 5, 5.0)
         first = refs.drain()[0]
     np.testing.assert_allclose(first.root_pos_m[:2], (0.5, -0.3), atol=0.005)
     r = mat_from_quat(first.root_quat)
@@ -147,7 +139,7 @@ def test_gripper_widths_become_gripper_commands_with_their_stamps(service, bus_c
         for msg in sent:
             pub.put(msg)
             time.sleep(0.02)
-        assert wait_for(lambda: len(got) >= 2)
+        assert wait_until(lambda: len(got) >= 2, 5.0)
         time.sleep(0.2)
     assert [c.stamp_ns for c in got] == [sent[1].stamp_ns, sent[2].stamp_ns]
     np.testing.assert_array_equal(got[0].width_m, [0.04, 0.08])
@@ -178,7 +170,7 @@ def test_bad_input_is_flagged_and_the_service_keeps_running(service, bus_config,
         time.sleep(0.5)
         assert refs.received == 0, "no reference may come out of bad input"
         pub.put(frame(pos, quat))
-        assert wait_for(lambda: refs.received == 1)
+        assert wait_until(lambda: refs.received == 1, 5.0)
 
         expected = {
             "UnreachableKeypointError",
@@ -192,7 +184,7 @@ def test_bad_input_is_flagged_and_the_service_keeps_running(service, bus_config,
             last.extend(beats.drain())
             return last and expected <= set(last[-1].errors) and last[-1].last_error
 
-        assert wait_for(flagged), last[-1].errors if last else "no heartbeat"
+        assert wait_until(flagged, 5.0), last[-1].errors if last else "no heartbeat"
         assert service.is_alive()
 
 
@@ -205,12 +197,12 @@ def test_out_of_reach_target_gives_a_flagged_reference(service, bus_config, huma
         reach = pos.copy()
         reach[3] = pos[0] + [1.0, 0.3, 0.1]  # left TCP 1 m ahead of the pelvis: beyond the G1's arm
         pub.put(frame(reach, quat))
-        assert wait_for(lambda: refs.received == 1)
+        assert wait_until(lambda: refs.received == 1, 5.0)
         ref = refs.latest(max_age_s=2.0)
         assert not ref.ok and ref.residual_m[3] > 0.05
         last = []
-        assert wait_for(
-            lambda: last.extend(beats.drain()) or (last and "ResidualError" in last[-1].errors)
+        assert wait_until(
+            lambda: last.extend(beats.drain()) or (last and "ResidualError" in last[-1].errors), 5.0
         )
         assert "left_tcp" in last[-1].last_error
 
@@ -246,7 +238,7 @@ def test_glitch_and_skewed_frames_are_rejected_by_class_and_good_frames_keep_flo
                 good.append(frame(pos, quat))
                 pub.put(good[-1])
             time.sleep(0.011)
-        assert wait_for(lambda: refs.received >= len(good))
+        assert wait_until(lambda: refs.received >= len(good), 5.0)
         time.sleep(0.2)
         assert [r.stamp_ns for r in got] == [m.stamp_ns for m in good]
         assert all(abs(r.root_pos_m[0] - got[0].root_pos_m[0]) < 0.01 for r in got)
@@ -256,7 +248,7 @@ def test_glitch_and_skewed_frames_are_rejected_by_class_and_good_frames_keep_flo
             last.extend(beats.drain())
             return last and all(last[-1].errors.get(k) == n for k, n in bad.items())
 
-        assert wait_for(counted), (bad, last[-1].errors if last else "no heartbeat")
+        assert wait_until(counted, 5.0), (bad, last[-1].errors if last else "no heartbeat")
         assert last[-1].info["segments"] == 0
         assert service.is_alive()
 
@@ -303,8 +295,8 @@ def test_deployment_bounds_wild_chunk_steps_and_holds_flagged_solves(deployment,
                 pelvis_quat=quat_from_mat(poses[0, :3, :3]),
             )
         )
-        assert wait_for(
-            lambda: refs.received >= h_steps - 2 and now_ns() > stamps[-1] + 200_000_000
+        assert wait_until(
+            lambda: refs.received >= h_steps - 2 and now_ns() > stamps[-1] + 200_000_000, 5.0
         )
         # Each executed step's widths go out on its stamp, flagged (held) steps included.
         step_of = {int(t): h for h, t in enumerate(stamps)}
@@ -332,7 +324,7 @@ def test_deployment_bounds_wild_chunk_steps_and_holds_flagged_solves(deployment,
             last.extend(beats.drain())
             return last and last[-1].info["limited"] >= h_steps - 3 and last[-1].info["held"] >= 1
 
-        assert wait_for(counted), last[-1].info if last else "no heartbeat"
+        assert wait_until(counted, 5.0), last[-1].info if last else "no heartbeat"
         assert "held" in last[-1].last_error or last[-1].errors.get("ResidualError", 0) >= 1
 
 
@@ -365,9 +357,10 @@ def test_deployment_places_each_chunk_at_the_last_accepted_pelvis(deployment, bu
                 )
             )
             n = len(got)
-            assert wait_for(
+            assert wait_until(
                 lambda n=n, s=stamps: refs.received >= n + 2 and now_ns() > s[-1] + 100_000_000,
                 10.0,
+                5.0,
             )
         roots = np.array([r.root_pos_m for r in got])
         assert len(roots) >= 4 and all(r.ok for r in got)

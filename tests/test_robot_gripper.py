@@ -12,6 +12,7 @@ import time
 import msgpack
 import numpy as np
 
+from benchmarks.harness import wait_until
 from common.bus import Bus
 from common.messages import GripperCommand, RobotState, SafetyCommand, decode, encode, now_ns
 from common.topics import GRIPPER_COMMAND, HEARTBEAT, ROBOT_STATE, SAFETY
@@ -50,15 +51,6 @@ def test_guard_rejects_by_reason_and_clamps_to_the_stroke():
     assert guard.accepted == 2
 
 
-def _wait(pred, timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
-
-
 def test_gripper_commands_reach_the_sim_grippers_and_are_recorded(bus_config, tmp_path):
     """Over the bus: widths move the fingers (clamped to the stroke), the measured widths come
     back in the robot state, bad commands are refused and counted, never applied; the
@@ -82,7 +74,7 @@ def test_gripper_commands_reach_the_sim_grippers_and_are_recorded(bus_config, tm
             states = bus.subscriber(ROBOT_STATE)
             beats = bus.subscriber(HEARTBEAT, service="robot")
             pub = bus.publisher(GRIPPER_COMMAND)
-            assert _wait(lambda: states.received > 0), "no robot state"
+            assert wait_until(lambda: states.received > 0, 10.0), "no robot state"
             assert recorder_command(bus.session, "test", "start", task="gripper")["ok"]
 
             def measured() -> np.ndarray:
@@ -93,7 +85,9 @@ def test_gripper_commands_reach_the_sim_grippers_and_are_recorded(bus_config, tm
             for _ in range(10):  # the right width is beyond the stroke: clamped, not refused
                 pub.put(_cmd([0.02, 0.5], now_ns()))
                 time.sleep(0.02)
-            assert _wait(lambda: np.allclose(measured(), [0.02, STROKE_M], atol=2e-3)), measured()
+            assert wait_until(lambda: np.allclose(measured(), [0.02, STROKE_M], atol=2e-3), 10.0), (
+                measured()
+            )
             # Refused, each for its reason, and never applied: stale, future, foreign, NaN.
             bad_widths = [0.08, 0.0]
             pub.put(_cmd(bad_widths, now_ns() - 2_000 * MS))
@@ -106,7 +100,9 @@ def test_gripper_commands_reach_the_sim_grippers_and_are_recorded(bus_config, tm
             time.sleep(0.5)
             np.testing.assert_allclose(measured(), [0.02, STROKE_M], atol=2e-3)
             pub.put(_cmd([0.06, 0.04], now_ns()))
-            assert _wait(lambda: np.allclose(measured(), [0.06, 0.04], atol=2e-3)), measured()
+            assert wait_until(lambda: np.allclose(measured(), [0.06, 0.04], atol=2e-3), 10.0), (
+                measured()
+            )
             # E-stop: refused while latched (the damped robot sinks: only the count is checked).
             bus.publisher(SAFETY).put(
                 SafetyCommand(stamp_ns=now_ns(), action="estop", reason="test")
@@ -132,7 +128,7 @@ def test_gripper_commands_reach_the_sim_grippers_and_are_recorded(bus_config, tm
                     and beat[-1].info["gripper_commands"] == 11
                 )
 
-            assert _wait(counted), beat[-1].errors if beat else "no heartbeat"
+            assert wait_until(counted, 10.0), beat[-1].errors if beat else "no heartbeat"
             assert beat[-1].info["gripper_clamped"] == 10
             files = recorder_command(bus.session, "test", "stop")["files"]
     finally:
@@ -162,7 +158,7 @@ def test_a_bridge_without_grippers_counts_the_commands_it_cannot_apply(bus_confi
     try:
         with Bus(bus_config, "retarget") as bus:
             states = bus.subscriber(ROBOT_STATE)
-            assert _wait(lambda: states.received > 0), "no robot state"
+            assert wait_until(lambda: states.received > 0, 10.0), "no robot state"
             assert states.latest(1.0).gripper_width_m is None
             pub = bus.publisher(GRIPPER_COMMAND)
             for _ in range(3):
