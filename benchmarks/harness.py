@@ -14,9 +14,11 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -46,6 +48,7 @@ __all__ = [
     "replay_json",
     "router",
     "run_module",
+    "running",
     "spawn",
     "start_recorder",
     "start_router",
@@ -201,6 +204,39 @@ def stop_processes(procs: Iterable[subprocess.Popen | None], timeout_s: float = 
             p.kill()
             p.wait()
     return killed
+
+
+@contextlib.contextmanager
+def running(
+    join_timeout_s: float = 20.0, **runs: tuple[Callable[[Any, threading.Event], object], object]
+) -> Iterator[dict[str, Any]]:
+    """Services in threads of this process while the block runs: each ``name=(run, cfg)``.
+
+    Every ``run(cfg, stop)`` starts in a thread of its own (in the order given) before the
+    block; on leaving it, ``stop`` is set and each thread joined (up to ``join_timeout_s``
+    [s] each).
+
+    Yields:
+        The dict that gets each run's return value under its name when it returns.
+    """
+    stop = threading.Event()
+    out: dict[str, Any] = {}
+
+    def target(name: str, run: Callable[[Any, threading.Event], object], cfg: object) -> None:
+        out[name] = run(cfg, stop)
+
+    threads = [
+        threading.Thread(target=target, args=(name, run, cfg), name=name)
+        for name, (run, cfg) in runs.items()
+    ]
+    for th in threads:
+        th.start()
+    try:
+        yield out
+    finally:
+        stop.set()
+        for th in threads:
+            th.join(join_timeout_s)
 
 
 def start_router(

@@ -12,6 +12,7 @@ import time
 import numpy as np
 import pytest
 
+from benchmarks.harness import running
 from common.bus import Bus
 from common.messages import JointCommand, Reference, RobotState, SafetyCommand, now_ns
 from common.topics import HEARTBEAT, ROBOT_STATE, SAFETY
@@ -217,42 +218,20 @@ def test_state_gate_takes_only_the_bridges_fresh_in_sequence_states():
 def test_replayed_robot_states_on_the_bus_never_reach_the_controller(bus_config):
     """A second publisher of recorded (old-stamped) and foreign robot states beside the live
     sim: the controller counts them and keeps ticking on the live states."""
-    stop = threading.Event()
-    out: dict = {}
-    threads = [
-        threading.Thread(
-            target=lambda: out.setdefault(
-                "robot",
-                run_robot(
-                    RobotServiceConfig(
-                        bus=bus_config, robot=SimConfig(mode="realtime", table=False)
-                    ),
-                    stop,
-                ),
-            )
-        ),
-        threading.Thread(
-            target=lambda: out.setdefault(
-                "controller", run_controller(ControllerConfig(bus=bus_config), stop)
-            )
-        ),
-    ]
-    for th in threads:
-        th.start()
-    try:
-        with Bus(
-            bus_config, "robot"
-        ) as rogue:  # claims the bridge's name: its stamps and seq betray it
-            pub = rogue.publisher(ROBOT_STATE)
-            old = now_ns() - 20 * 60 * 10**9
-            time.sleep(1.0)
-            for k in range(50):
-                pub.put(_state(k, old + k * 5_000_000))
-                time.sleep(0.01)
-    finally:
-        stop.set()
-        for th in threads:
-            th.join(20)
+    robot_cfg = RobotServiceConfig(bus=bus_config, robot=SimConfig(mode="realtime", table=False))
+    with (
+        running(
+            robot=(run_robot, robot_cfg),
+            controller=(run_controller, ControllerConfig(bus=bus_config)),
+        ) as out,
+        Bus(bus_config, "robot") as rogue,  # claims the bridge's name: its stamps and seq betray it
+    ):
+        pub = rogue.publisher(ROBOT_STATE)
+        old = now_ns() - 20 * 60 * 10**9
+        time.sleep(1.0)
+        for k in range(50):
+            pub.put(_state(k, old + k * 5_000_000))
+            time.sleep(0.01)
     rejected = out["controller"]["rejected_states"]
     assert rejected.get("state_StaleStampError", 0) == 50, rejected
 

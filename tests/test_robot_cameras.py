@@ -7,12 +7,11 @@ the cameras' scene (built from the same SimConfig), and both over a real Zenoh b
 from __future__ import annotations
 
 import dataclasses
-import threading
-import time
 
 import numpy as np
 import pytest
 
+from benchmarks.harness import running, wait_until
 from common.bus import Bus
 from common.errors import ConfigError
 from common.topics import ROBOT_CAMERA, ROBOT_STATE
@@ -77,43 +76,18 @@ def test_states_of_another_model_or_without_sim_qpos_are_refused(scene):
 
 
 def test_cameras_publish_the_bridges_world_on_its_state_stamps(bus_config):
-    stop = threading.Event()
-    out: dict = {}
-    threads = [
-        threading.Thread(
-            target=lambda: out.setdefault(
-                "robot",
-                run_robot(
-                    RobotServiceConfig(
-                        bus=bus_config, robot=dataclasses.replace(SIM, mode="realtime")
-                    ),
-                    stop,
-                ),
-            )
-        ),
-        threading.Thread(
-            target=lambda: out.setdefault(
-                "cameras",
-                run_cameras(CamerasConfig(bus=bus_config, scene=SceneConfig(sim=SIM)), stop),
-            )
-        ),
-    ]
-    for th in threads:
-        th.start()
-    try:
-        with Bus(bus_config, "policy") as bus:
-            stamps: list[int] = []
-            bus.subscriber(ROBOT_STATE, callback=lambda s: stamps.append(s.stamp_ns))
-            frames = {side: [] for side in ("left", "right")}
-            for side, got in frames.items():
-                bus.subscriber(ROBOT_CAMERA, callback=got.append, side=side)
-            deadline = time.monotonic() + 20
-            while time.monotonic() < deadline and min(len(f) for f in frames.values()) < 3:
-                time.sleep(0.05)
-    finally:
-        stop.set()
-        for th in threads:
-            th.join(20)
+    robot_cfg = RobotServiceConfig(bus=bus_config, robot=dataclasses.replace(SIM, mode="realtime"))
+    cameras_cfg = CamerasConfig(bus=bus_config, scene=SceneConfig(sim=SIM))
+    with (
+        running(robot=(run_robot, robot_cfg), cameras=(run_cameras, cameras_cfg)) as out,
+        Bus(bus_config, "policy") as bus,
+    ):
+        stamps: list[int] = []
+        bus.subscriber(ROBOT_STATE, callback=lambda s: stamps.append(s.stamp_ns))
+        frames = {side: [] for side in ("left", "right")}
+        for side, got in frames.items():
+            bus.subscriber(ROBOT_CAMERA, callback=got.append, side=side)
+        wait_until(lambda: min(len(f) for f in frames.values()) >= 3, 20)
     left = {f.stamp_ns for f in frames["left"]}
     assert len(left) >= 3 and left == {f.stamp_ns for f in frames["right"]}
     assert left <= set(stamps)  # each pair shows one published robot state
