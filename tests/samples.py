@@ -1,4 +1,4 @@
-"""Valid messages and hand-written recordings for the tests.
+"""Valid messages, hand-written recordings and a tiny policy for the tests.
 
 Each builder returns a message that ``decode`` accepts: a motionless human (K keypoints,
 identity rotations, all valid) or a still G1 (zero joint angles, velocities and torques,
@@ -21,10 +21,12 @@ from common.messages import (
     RobotState,
     encode,
 )
+from services.policy.config import PolicyConfig
 from services.recorder.mcap_file import McapFile
 
 __all__ = [
     "IDENT_QUAT",
+    "TINY_POLICY",
     "grippers",
     "joint_command",
     "keypoints",
@@ -37,6 +39,16 @@ __all__ = [
 IDENT_QUAT = np.array([1.0, 0.0, 0.0, 0.0])
 
 ArrayLike = float | Sequence[float] | np.ndarray
+
+#: A diffusion policy small enough to build and run in a test (32 px images, a 3-layer CNN).
+TINY_POLICY = PolicyConfig(
+    image_size=32,
+    cnn_channels=(8, 8, 8),
+    feature_dim=16,
+    down_dims=(32, 64, 128),
+    step_embed_dim=16,
+    inference_steps=4,
+)
 
 
 def keypoints(stamp_ns: int = 0, pos_m: ArrayLike = 0.0, k: int = 5) -> KeypointFrame:

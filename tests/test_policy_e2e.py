@@ -31,6 +31,7 @@ import torch
 from common.bus import Bus, BusConfig
 from common.messages import ActionChunk, Heartbeat, now_ns
 from common.topics import ACTION_CHUNK, HEARTBEAT, REFERENCE, ROBOT_CAMERA
+from tests.samples import TINY_POLICY
 
 ROOT = Path(__file__).resolve().parents[1]
 START_S = 60.0  # generous: five Python processes import torch/mujoco/pinocchio on 2 cores
@@ -44,19 +45,12 @@ def write_gentle_checkpoint(path: Path, span_m: float = 0.01) -> Path:
     to [-1, 1] decodes to within millimetres of the query-time keypoints.
     """
     from services.policy.action import encode_chunk
-    from services.policy.config import PolicyConfig, TrainConfig
+    from services.policy.config import TrainConfig
     from services.policy.diffusion import EMA, DiffusionPolicy
     from services.policy.normalizer import Normalizer
     from services.policy.train import CKPT_FORMAT
 
-    pcfg = PolicyConfig(
-        image_size=32,
-        cnn_channels=(8, 8, 8),
-        feature_dim=16,
-        down_dims=(32, 64, 128),
-        step_embed_dim=16,
-        inference_steps=4,
-    )
+    pcfg = TINY_POLICY
     rng = np.random.default_rng(0)
     k, h = pcfg.num_keypoints, pcfg.horizon
     query = np.tile(np.eye(4), (k, 1, 1))

@@ -12,25 +12,18 @@ import torch
 from common.bus import Bus
 from common.messages import CameraFrame, RobotState, now_ns
 from common.topics import ACTION_CHUNK, HEARTBEAT, ROBOT_CAMERA, ROBOT_STATE
-from services.policy.config import PolicyConfig, ServiceConfig
+from services.policy.config import ServiceConfig
 from services.policy.diffusion import DiffusionPolicy
 from services.policy.latency import LatencyCalibration
 from services.policy.service import PolicyService, robot_fk
+from tests.samples import TINY_POLICY
 
 torch.set_num_threads(1)
 
 
 def tiny_policy() -> DiffusionPolicy:
     torch.manual_seed(0)
-    cfg = PolicyConfig(
-        image_size=32,
-        cnn_channels=(8, 8, 8),
-        feature_dim=16,
-        down_dims=(32, 64, 128),
-        step_embed_dim=16,
-        inference_steps=4,
-    )
-    return DiffusionPolicy(cfg).eval()
+    return DiffusionPolicy(TINY_POLICY).eval()
 
 
 class FakeRobot(threading.Thread):
