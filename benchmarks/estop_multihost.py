@@ -34,21 +34,20 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.harness import ROOT, stop_processes
+from benchmarks.harness import run_module, spawn, stop_processes
 from common.bus import Bus, BusConfig
 from common.messages import Heartbeat, SafetyCommand, now_ns
 from common.topics import HEARTBEAT, ROBOT_STATE, SAFETY
-from tests.test_multihost import PORT, ROBOT_IP, _netns_reason, two_hosts
+from tests.test_multihost import CLIENT_CONFIG, PORT, ROBOT_IP, _netns_reason, safety_cli, two_hosts
 
 STATE_RATE_HZ = 200.0
-PROFILE = ("--bus.config-file", "deploy/zenoh/multi_host_client.json5")
 
 
 class Client:
     """The GPU host's view: heartbeats of the bridge and the controller, pelvis heights."""
 
     def __init__(self, endpoint: str):
-        self.bus = Bus(BusConfig(connect=(endpoint,), config_file=PROFILE[1]), "operator")
+        self.bus = Bus(BusConfig(connect=(endpoint,), config_file=CLIENT_CONFIG), "operator")
         self.safety = self.bus.publisher(SAFETY)
         self.lock = threading.Lock()
         self.beats: dict[str, tuple[float, Heartbeat]] = {}
@@ -107,27 +106,7 @@ class Client:
 
 
 def cli(action: str, endpoint: str) -> str:
-    out = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "bifrost_cli",
-            action,
-            "--bus.connect",
-            endpoint,
-            *PROFILE,
-            "--run-dir",
-            "/nonexistent",
-            "--reason",
-            "estop_multihost",
-            "--timeout-s",
-            "5",
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    out = safety_cli(action, endpoint, "/nonexistent", 5.0, "--reason", "estop_multihost")
     if out.returncode != 0:
         raise SystemExit(f"bifrost {action} failed: {out.stdout}{out.stderr}")
     return out.stdout.strip()
@@ -241,70 +220,44 @@ def main() -> None:
         raise SystemExit(f"estop_multihost: {reason}")
     endpoint = f"tcp/{ROBOT_IP}:{PORT}"
     with two_hosts() as hosts:
-        robot_ns = ("ip", "netns", "exec", hosts["robot"], sys.executable, "-m")
-        bus = ("--bus.connect", endpoint, *PROFILE)
+        bus = ("--bus.connect", endpoint, "--bus.config-file", CLIENT_CONFIG)
         log_path = Path(tempfile.mkdtemp(prefix="estop_multihost_")) / "robot_host.log"
-        logs = open(log_path, "wb")  # noqa: SIM115 - closed below
-        out = {"stdout": logs, "stderr": subprocess.STDOUT}
-        procs = [
-            subprocess.Popen([*robot_ns, "common.router", "--listen", endpoint], cwd=ROOT, **out)
-        ]
+        log_path.touch()  # one log, every robot-host process appending to it
+
+        def robot_host(module: str, *args: str) -> subprocess.Popen:
+            return spawn(module, *args, log=log_path, append=True, netns=hosts["robot"])
+
+        procs = [robot_host("common.router", "--listen", endpoint)]
         try:
             time.sleep(1.0)
             procs.append(
-                subprocess.Popen(
-                    [
-                        *robot_ns,
-                        "services.robot",
-                        *bus,
-                        "robot:mujoco",
-                        "--robot.no-table",
-                        "--robot.gantry",
-                    ],
-                    cwd=ROOT,
-                    **out,
+                robot_host(
+                    "services.robot", *bus, "robot:mujoco", "--robot.no-table", "--robot.gantry"
                 )
             )
+            procs.append(robot_host("services.controller", *bus))
             procs.append(
-                subprocess.Popen([*robot_ns, "services.controller", *bus], cwd=ROOT, **out)
-            )
-            procs.append(
-                subprocess.Popen(
-                    [
-                        *robot_ns,
-                        "services.capture.synthetic",
-                        "--motion",
-                        "stand",
-                        "--loop",
-                        "--duration-s",
-                        "3600",
-                        "--connect",
-                        endpoint,
-                    ],
-                    cwd=ROOT,
-                    **out,
-                )
-            )
-            res = subprocess.run(
-                [
-                    "ip",
-                    "netns",
-                    "exec",
-                    hosts["gpu"],
-                    sys.executable,
-                    "-m",
-                    "benchmarks.estop_multihost",
-                    "--client",
+                robot_host(
+                    "services.capture.synthetic",
+                    "--motion",
+                    "stand",
+                    "--loop",
+                    "--duration-s",
+                    "3600",
+                    "--connect",
                     endpoint,
-                    "--controller-pid",
-                    str(procs[2].pid),
-                    "--estops",
-                    str(a.estops),
-                ],
-                cwd=ROOT,
-                capture_output=True,
-                text=True,
-                timeout=400,
+                )
+            )
+            res = run_module(
+                "benchmarks.estop_multihost",
+                "--client",
+                endpoint,
+                "--controller-pid",
+                str(procs[2].pid),
+                "--estops",
+                str(a.estops),
+                netns=hosts["gpu"],
+                timeout_s=400,
             )
             sys.stdout.write(res.stdout)
             if res.returncode != 0:
@@ -313,7 +266,6 @@ def main() -> None:
                 )
         finally:
             stop_processes(reversed(procs))
-            logs.close()
 
 
 if __name__ == "__main__":

@@ -5,20 +5,22 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import pytest
 
-from benchmarks.harness import stop_processes
+from benchmarks.harness import spawn, stop_processes
 from bifrost_cli.cli import main
 from common.bus import Bus
 from common.messages import SafetyCommand
 from common.topics import SAFETY
-from tests.test_multihost import PORT, ROBOT_IP, hosts  # noqa: F401 - the two-namespace fixture
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.test_multihost import (  # noqa: F401 - hosts: the two-namespace fixture
+    CLIENT_CONFIG,
+    PORT,
+    ROBOT_IP,
+    hosts,
+    safety_cli,
+)
 
 
 class Bridge:
@@ -112,53 +114,25 @@ def test_estop_and_rearm_from_another_network_namespace(hosts, tmp_path):  # noq
     namespace,
     `bifrost estop` / `bifrost rearm` in the GPU host's, across the veth link."""
     endpoint = f"tcp/{ROBOT_IP}:{PORT}"
-    profile = ("--bus.config-file", "deploy/zenoh/multi_host_client.json5")
-    robot_ns = ("ip", "netns", "exec", hosts["robot"], sys.executable, "-m")
-    log = open(tmp_path / "robot.log", "wb")
-    procs = [subprocess.Popen([*robot_ns, "common.router", "--listen", endpoint], cwd=ROOT)]
+    procs = [spawn("common.router", "--listen", endpoint, netns=hosts["robot"])]
     try:
         time.sleep(1.0)
         procs.append(
-            subprocess.Popen(
-                [
-                    *robot_ns,
-                    "services.robot",
-                    "--bus.connect",
-                    endpoint,
-                    *profile,
-                    "robot:mujoco",
-                    "--robot.no-table",
-                ],
-                cwd=ROOT,
-                stdout=log,
-                stderr=subprocess.STDOUT,
+            spawn(
+                "services.robot",
+                "--bus.connect",
+                endpoint,
+                "--bus.config-file",
+                CLIENT_CONFIG,
+                "robot:mujoco",
+                "--robot.no-table",
+                log=tmp_path / "robot.log",
+                netns=hosts["robot"],
             )
         )
 
         def cli_in_gpu_host(action: str, timeout_s: float) -> subprocess.CompletedProcess:
-            return subprocess.run(
-                [
-                    "ip",
-                    "netns",
-                    "exec",
-                    hosts["gpu"],
-                    sys.executable,
-                    "-m",
-                    "bifrost_cli",
-                    action,
-                    "--bus.connect",
-                    endpoint,
-                    *profile,
-                    "--run-dir",
-                    str(tmp_path),
-                    "--timeout-s",
-                    str(timeout_s),
-                ],
-                cwd=ROOT,
-                capture_output=True,
-                text=True,
-                timeout=90,
-            )
+            return safety_cli(action, endpoint, str(tmp_path), timeout_s, netns=hosts["gpu"])
 
         deadline = time.monotonic() + 60  # the bridge loads MuJoCo and its standby policy first
         out = cli_in_gpu_host("rearm", 2.0)  # a no-op on a fresh bridge; confirms once it beats
@@ -176,4 +150,3 @@ def test_estop_and_rearm_from_another_network_namespace(hosts, tmp_path):  # noq
         print(f"\n{out.stdout.strip()}")
     finally:
         stop_processes(reversed(procs))
-        log.close()

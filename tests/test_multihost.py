@@ -15,23 +15,22 @@ import importlib.util
 import os
 import shutil
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import pytest
 
-from benchmarks.harness import stop_processes
+from benchmarks.harness import run_module, spawn, stop_processes
 from bifrost_cli.cli import fetch_json, fetch_status, format_status
 from bifrost_cli.profiles import Profile
 from bifrost_cli.supervisor import down, up
 
-ROOT = Path(__file__).resolve().parents[1]
 NEEDED = ("capture", "retarget", "robot", "controller")
 MISSING = [
     f"services.{n}" for n in NEEDED if importlib.util.find_spec(f"services.{n}.__main__") is None
 ]
 ROBOT_IP, GPU_IP, PORT = "10.77.0.1", "10.77.0.2", 7447
+#: The Zenoh client configuration of a service on either host (``--bus.config-file``).
+CLIENT_CONFIG = "deploy/zenoh/multi_host_client.json5"
 SAFE = {"hold", "damping"}
 
 
@@ -91,6 +90,34 @@ def hosts():
         yield h
 
 
+def safety_cli(
+    action: str, endpoint: str, run_dir: str, timeout_s: float, *args: str, netns: str = ""
+) -> subprocess.CompletedProcess[str]:
+    """``bifrost estop`` or ``bifrost rearm`` as a multi-host client of ``endpoint``.
+
+    Args:
+        run_dir: Its ``--run-dir`` (where a local supervisor would be).
+        timeout_s: How long it waits for the robot bridge to confirm [s].
+        args: Further arguments (``--reason``).
+        netns: The network namespace it runs in (a host of :func:`two_hosts`), "" for this one.
+    """
+    return run_module(
+        "bifrost_cli",
+        action,
+        "--bus.connect",
+        endpoint,
+        "--bus.config-file",
+        CLIENT_CONFIG,
+        "--run-dir",
+        run_dir,
+        "--timeout-s",
+        str(timeout_s),
+        *args,
+        netns=netns,
+        timeout_s=90,
+    )
+
+
 def poll(url: str, pred, timeout_s: float, period_s: float = 0.1):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -114,8 +141,8 @@ def test_cut_and_restore_link(hosts, tmp_path):
         ("router", "retarget", "robot", "controller", "status"),
         settings={
             "ZENOH_ROUTER": "deploy/zenoh/multi_host_router.json5",
-            "ZENOH_CLIENT": "deploy/zenoh/multi_host_client.json5",
-            "ZENOH_CONTROLLER": "deploy/zenoh/multi_host_client.json5",
+            "ZENOH_CLIENT": CLIENT_CONFIG,
+            "ZENOH_CONTROLLER": CLIENT_CONFIG,
         },
         args={"controller": ("--safety.hold-timeout-s", "30")},
     )
@@ -125,7 +152,6 @@ def test_cut_and_restore_link(hosts, tmp_path):
         launcher=("ip", "netns", "exec", hosts["robot"]),
         overrides={"LISTEN": endpoint, "CONNECT": endpoint, "RECORDINGS": str(tmp_path / "rec")},
     )
-    log = open(tmp_path / "capture.log", "wb")
     capture = None
     try:
         url = f"unix://{run.path / 'status.sock'}"
@@ -136,24 +162,15 @@ def test_cut_and_restore_link(hosts, tmp_path):
         )
         assert body is not None, "robot host did not come up"
         # The GPU host: its keypoint publisher connects to the robot's router across the veth.
-        capture = subprocess.Popen(
-            [
-                "ip",
-                "netns",
-                "exec",
-                hosts["gpu"],
-                sys.executable,
-                "-m",
-                "services.capture",
-                "--bus.connect",
-                endpoint,
-                "--bus.config-file",
-                "deploy/zenoh/multi_host_client.json5",
-                "source:sim",
-            ],
-            cwd=ROOT,
-            stdout=log,
-            stderr=subprocess.STDOUT,
+        capture = spawn(
+            "services.capture",
+            "--bus.connect",
+            endpoint,
+            "--bus.config-file",
+            CLIENT_CONFIG,
+            "source:sim",
+            log=tmp_path / "capture.log",
+            netns=hosts["gpu"],
         )
 
         def flowing(b):
@@ -222,5 +239,4 @@ def test_cut_and_restore_link(hosts, tmp_path):
     finally:
         if capture is not None:
             stop_processes([capture])
-        log.close()
         down(run.path)
