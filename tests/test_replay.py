@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
 from pathlib import Path
 
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 
 from benchmarks.harness import replay_cli, wait_until
-from common.bus import Bus
+from common.bus import Bus, BusConfig
 from common.errors import ConfigError
 from common.messages import (
     CameraFrame,
@@ -32,7 +33,7 @@ from common.topics import (
 )
 from services.recorder.background import RecorderThread
 from services.recorder.reader import read_recording
-from services.recorder.replay import ReplayConfig, replay
+from services.recorder.replay import ReplayConfig, ReplayResult, replay
 from services.recorder.service import RecorderConfig
 from tests.samples import grippers, joint_command, keypoints, reference, robot_state, write_message
 
@@ -65,6 +66,13 @@ def wait_written(rt: RecorderThread, n: int, timeout_s: float = 5.0) -> None:
     wait_until(lambda: rt.recorder.written >= n, timeout_s, period_s=0.01)
 
 
+def replay_file(
+    path, bus: BusConfig, stop: threading.Event | None = None, **options
+) -> ReplayResult:
+    """``replay`` of the file at ``path`` onto ``bus``, without a progress bar."""
+    return replay(ReplayConfig(file=str(path), bus=bus, progress=False, **options), stop=stop)
+
+
 def data_topics(rec):
     return [m for m in rec.messages if "/heartbeat/" not in m.topic]
 
@@ -75,7 +83,7 @@ def test_record_replay_record_gives_the_same_messages(bus_config, tmp_path):
         RecorderConfig(bus=bus_config, out_dir=str(tmp_path / "b"), autostart=True, task="replayed")
     ) as rt:
         time.sleep(0.3)
-        result = replay(ReplayConfig(file=str(original.path), bus=bus_config, progress=False))
+        result = replay_file(original.path, bus_config)
         n = len(data_topics(original))
         assert result.published == n
         wait_written(rt, n)
@@ -99,15 +107,12 @@ def test_replay_filters_offsets_and_speed(bus_config, tmp_path):
         RecorderConfig(bus=bus_config, out_dir=str(tmp_path / "b"), autostart=True)
     ) as rt:
         time.sleep(0.3)
-        result = replay(
-            ReplayConfig(
-                file=str(original.path),
-                bus=bus_config,
-                speed=4.0,
-                progress=False,
-                keys=("bifrost/test/capture/keypoints",),
-                start_offset_s=0.3,
-            )
+        result = replay_file(
+            original.path,
+            bus_config,
+            speed=4.0,
+            keys=("bifrost/test/capture/keypoints",),
+            start_offset_s=0.3,
         )
         wait_written(rt, result.published)
     again = read_recording(rt.files[0])
@@ -150,19 +155,16 @@ def test_control_topics_replay_lossless_with_a_small_lookahead_and_loop(bus_conf
         RecorderConfig(bus=bus_config, out_dir=str(tmp_path / "b"), autostart=True)
     ) as rt:
         time.sleep(0.3)
-        result = replay(
-            ReplayConfig(
-                file=str(original.path),
-                bus=bus_config,
-                progress=False,
-                lookahead_s=0.05,
-                speed=4.0,
-                loop=True,
-                max_passes=2,
-                keys=(REFERENCE.key("test"),),
-                control=True,
-                force=True,
-            )
+        result = replay_file(
+            original.path,
+            bus_config,
+            lookahead_s=0.05,
+            speed=4.0,
+            loop=True,
+            max_passes=2,
+            keys=(REFERENCE.key("test"),),
+            control=True,
+            force=True,
         )
         wait_written(rt, result.published)
     assert result.qos == "lossless" and result.passes == 2 and result.published == 80
@@ -196,14 +198,9 @@ def test_stop_ends_a_replay_inside_a_long_pause(bus_config, tmp_path):
             log_time_ns=t0 + int(dt_s * 1e9),
         )
     path = f.close()
-    import threading
 
     stop, out = threading.Event(), {}
-    th = threading.Thread(
-        target=lambda: out.update(
-            r=replay(ReplayConfig(file=str(path), bus=bus_config, progress=False), stop=stop)
-        )
-    )
+    th = threading.Thread(target=lambda: out.update(r=replay_file(path, bus_config, stop=stop)))
     with Bus(bus_config, "rx") as bus:
         first = threading.Event()
         bus.subscriber(KEYPOINTS, callback=lambda _msg: first.set())
@@ -236,9 +233,7 @@ def test_replay_sends_in_receive_time_order_and_logs_each_send(bus_config, tmp_p
         )
         time.sleep(0.3)
         log = tmp_path / "sends.npz"
-        result = replay(
-            ReplayConfig(file=str(path), bus=bus_config, progress=False, send_log=str(log))
-        )
+        result = replay_file(path, bus_config, send_log=str(log))
         wait_until(lambda: len(got) >= 5, 5.0, period_s=0.01)
         sub.undeclare()
 
@@ -312,7 +307,7 @@ def test_default_replay_sends_only_capture_and_q_low(bus_config, tmp_path):
     }
     got: list[str] = []
     with listen(bus_config, "bifrost/test/**", got):
-        result = replay(ReplayConfig(file=str(path), bus=bus_config, progress=False, speed=5.0))
+        result = replay_file(path, bus_config, speed=5.0)
         wait_count(got, sum(counts[k] for k in replayed))
     data = [
         k for k in got if "/heartbeat/replay" not in k
@@ -330,15 +325,7 @@ def test_default_replay_sends_only_capture_and_q_low(bus_config, tmp_path):
     # --keys still narrows (intersection): control keys stay out even when they match.
     got.clear()
     with listen(bus_config, "bifrost/test/**", got):
-        result = replay(
-            ReplayConfig(
-                file=str(path),
-                bus=bus_config,
-                progress=False,
-                speed=5.0,
-                keys=("bifrost/test/retarget/**",),
-            )
-        )
+        result = replay_file(path, bus_config, speed=5.0, keys=("bifrost/test/retarget/**",))
         wait_count(got, 10)
     assert [k for k in got if "/heartbeat/" not in k] == [LOWER_BODY.key("test")] * 10
     assert result.skipped_by_topic["reference"] == 10 and result.skipped_by_topic["keys"] == 30
@@ -347,19 +334,12 @@ def test_default_replay_sends_only_capture_and_q_low(bus_config, tmp_path):
 def test_control_replay_needs_another_robot_id_or_force(bus_config, router_endpoint, tmp_path):
     path, counts = mixed_recording(tmp_path / "mixed.mcap")
     with pytest.raises(ConfigError, match="--remap-robot-id.*--force"):
-        replay(ReplayConfig(file=str(path), bus=bus_config, progress=False, control=True))
+        replay_file(path, bus_config, control=True)
     with pytest.raises(ConfigError, match="force only applies with control"):
         ReplayConfig(file=str(path), force=True)
     # --keys that select no control key: nothing lands on the robot, nothing to refuse.
-    result = replay(
-        ReplayConfig(
-            file=str(path),
-            bus=bus_config,
-            progress=False,
-            speed=5.0,
-            control=True,
-            keys=("bifrost/test/capture/**",),
-        )
+    result = replay_file(
+        path, bus_config, speed=5.0, control=True, keys=("bifrost/test/capture/**",)
     )
     assert result.published == 30 and result.skipped_by_topic == {"keys": 50}
     out = replay_cli(path, router_endpoint, "test", "--control", "--no-progress", timeout_s=60)
@@ -369,16 +349,7 @@ def test_control_replay_needs_another_robot_id_or_force(bus_config, router_endpo
     other = dataclasses.replace(bus_config, robot_id="bench")
     got: list[str] = []
     with listen(bus_config, "bifrost/*/**", got):
-        result = replay(
-            ReplayConfig(
-                file=str(path),
-                bus=other,
-                progress=False,
-                speed=5.0,
-                control=True,
-                remap_robot_id=True,
-            )
-        )
+        result = replay_file(path, other, speed=5.0, control=True, remap_robot_id=True)
         wait_count(got, sum(counts.values()))
     data = [k for k in got if "/heartbeat/replay" not in k]
     assert len(data) == sum(counts.values()) and all(k.startswith("bifrost/bench/") for k in data)
@@ -393,11 +364,7 @@ def test_control_force_replays_onto_the_recorded_robot(bus_config, tmp_path):
             JOINT_COMMAND.key("test"), lambda s: got.append(s.payload.to_bytes())
         )
         time.sleep(0.3)
-        result = replay(
-            ReplayConfig(
-                file=str(path), bus=bus_config, progress=False, speed=5.0, control=True, force=True
-            )
-        )
+        result = replay_file(path, bus_config, speed=5.0, control=True, force=True)
         wait_count(got, counts[JOINT_COMMAND.key("test")])
     commands = [decode(b, JointCommand) for b in got]
     assert len(commands) == 10 and {c.source for c in commands} == {"recorded"}
@@ -409,7 +376,6 @@ def test_replay_onto_a_live_robot_bridge(bus_config, tmp_path):
     """A live MuJoCo bridge: a default replay delivers none of the recorded commands or states;
     forced,
     the bridge's guard rejects every recorded command (ten minutes old, from a foreign source)."""
-    import threading
 
     from common.messages import Heartbeat as Beat
     from services.robot.service import RobotServiceConfig
@@ -446,7 +412,7 @@ def test_replay_onto_a_live_robot_bridge(bus_config, tmp_path):
                 wait_until(lambda: len(beats) >= n + 2, 5)
                 return beats[-1]
 
-            replay(ReplayConfig(file=str(path), bus=bus_config, progress=False, speed=5.0))
+            replay_file(path, bus_config, speed=5.0)
             after = next_beat()
             assert after.info["commands"] == 0, "a replayed command reached the bridge"
             assert {src for _, src in control} == {"robot"}, (
@@ -454,16 +420,7 @@ def test_replay_onto_a_live_robot_bridge(bus_config, tmp_path):
             )
             assert any(key == ROBOT_STATE.key("test") for key, _ in control)
 
-            replay(
-                ReplayConfig(
-                    file=str(path),
-                    bus=bus_config,
-                    progress=False,
-                    speed=5.0,
-                    control=True,
-                    force=True,
-                )
-            )
+            replay_file(path, bus_config, speed=5.0, control=True, force=True)
             forced = next_beat()
             assert (
                 sum(
