@@ -146,40 +146,22 @@ class HumanMotion(Demonstrator):
 
 def publish(name: str, bus_cfg, rate_hz: float = 90.0, num_keypoints: int = 5, stop=None) -> int:
     """Publish motion ``name`` as KeypointFrames at ``rate_hz`` (absolute deadlines); the count."""
-    import threading
-    import time
-
-    from common.bus import Bus
     from common.messages import now_ns
-    from common.realtime import Ticker
     from common.topics import KEYPOINTS
+    from services.capture.playback import play
 
     mo = HumanMotion(name, num_keypoints)
-    stop = stop or threading.Event()
-    n = 0
-    with Bus(bus_cfg, "capture") as bus:
-        pub = bus.publisher(KEYPOINTS)
-        ticker = Ticker(1.0 / rate_hz)
-        t0 = time.perf_counter()
-        while not stop.is_set():
-            t = time.perf_counter() - t0
-            if t > mo.duration_s:
-                break
-            pose = mo.pose_at(t)
-            pub.put(
-                KeypointFrame(
-                    stamp_ns=now_ns(),
-                    pos_m=pose.pos_m,
-                    quat=pose.quat,
-                    valid=np.ones(len(pose.pos_m), bool),
-                )
-            )
-            n += 1
-            bus.heartbeat(
-                "running", rates_hz={"keypoints": pub.rate.rate_hz()}, info={"motion": name, "t": t}
-            )
-            ticker.wait(stop)
-    return n
+
+    def frame(t: float) -> KeypointFrame:
+        pose = mo.pose_at(t)
+        return KeypointFrame(
+            stamp_ns=now_ns(),
+            pos_m=pose.pos_m,
+            quat=pose.quat,
+            valid=np.ones(len(pose.pos_m), bool),
+        )
+
+    return play(bus_cfg, "capture", KEYPOINTS, frame, mo.duration_s, rate_hz, name, stop)
 
 
 def main() -> None:

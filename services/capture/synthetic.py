@@ -233,34 +233,17 @@ def publish(
     Returns:
         The number of references published.
     """
-    import threading
-    import time
-
-    from common.bus import Bus
     from common.messages import now_ns
-    from common.realtime import Ticker
     from common.topics import REFERENCE
+    from services.capture.playback import play
 
     mo = motion(name, loop=loop)
-    stop = stop or threading.Event()
+
+    def reference(t: float) -> Reference | None:
+        return mo.at(t, stamp_ns=now_ns()) if stop_after_s is None or t < stop_after_s else None
+
     duration = mo.duration_s if duration_s is None else duration_s
-    n = 0
-    with Bus(bus_cfg, "retarget") as bus:
-        pub = bus.publisher(REFERENCE)
-        ticker = Ticker(1.0 / rate_hz)
-        t0 = time.perf_counter()
-        while not stop.is_set():
-            t = time.perf_counter() - t0
-            if t > duration:
-                break
-            if stop_after_s is None or t < stop_after_s:
-                pub.put(mo.at(t, stamp_ns=now_ns()))
-                n += 1
-            bus.heartbeat(
-                "running", rates_hz={"reference": pub.rate.rate_hz()}, info={"motion": name, "t": t}
-            )
-            ticker.wait(stop)
-    return n
+    return play(bus_cfg, "retarget", REFERENCE, reference, duration, rate_hz, name, stop)
 
 
 def main() -> None:
