@@ -13,7 +13,7 @@ import pytest
 from benchmarks.harness import run_module, wait_until
 from common.bus import Bus
 from common.g1 import POS_UPPER, joint_index
-from common.messages import KeypointFrame, Reference
+from common.messages import KeypointFrame
 from common.topics import KEYPOINTS, REFERENCE
 from services.capture.demonstrator import Demonstrator
 from services.recorder.background import RecorderThread
@@ -21,7 +21,7 @@ from services.recorder.mcap_file import McapFile
 from services.recorder.reader import read_recording
 from services.recorder.service import RecorderConfig
 from services.recorder.validity import ValidityConfig, check_episode, check_files
-from tests.samples import write_message
+from tests.samples import reference, write_message
 
 RATE_HZ = 90.0
 T0_NS = 1_800_000_000 * 10**9
@@ -82,11 +82,10 @@ def write_episode(
         write_message(
             f, KEYPOINTS.key("test"), kp, seq=i + 1, source="capture", log_time_ns=stamp + 1_000_000
         )
-        r = Reference(
-            stamp_ns=stamp,
-            root_pos_m=np.array([pos[0, 0], pos[0, 1], 0.79]),
-            root_quat=np.array([1, 0, 0, 0]),
-            joint_pos=ref["joint_pos"],
+        r = reference(
+            stamp,
+            ref["joint_pos"],
+            (pos[0, 0], pos[0, 1], 0.79),
             residual_m=ref["residual_m"],
             converged=ref["converged"],
         )
@@ -229,15 +228,7 @@ def test_recorded_by_the_real_recorder_and_cli(bus_config, tmp_path):
             if i == 60:
                 pos[0] += [1.0, 0.0, 0.0]  # pelvis glitch
             kp.put(KeypointFrame(stamp_ns=stamp, pos_m=pos, quat=quat, valid=valid))
-            ref.put(
-                Reference(
-                    stamp_ns=stamp,
-                    root_pos_m=np.array([0, 0, 0.79]),
-                    root_quat=np.array([1, 0, 0, 0]),
-                    joint_pos=STAND,
-                    residual_m=np.full(5, 0.01),
-                )
-            )
+            ref.put(reference(stamp, STAND, residual_m=np.full(5, 0.01)))
             time.sleep(1 / 180)
         wait_until(lambda: rt.recorder.written >= 2 * len(demo) * 0.9, 5.0, period_s=0.01)
     (path,) = rt.files
