@@ -32,7 +32,7 @@ from common.topics import (
     WRIST_CAMERA,
 )
 from services.recorder.background import RecorderThread
-from services.recorder.reader import read_recording
+from services.recorder.reader import Recording, read_recording
 from services.recorder.replay import ReplayConfig, ReplayResult, replay
 from services.recorder.service import RecorderConfig
 from tests.samples import grippers, joint_command, keypoints, reference, robot_state, write_message
@@ -73,22 +73,26 @@ def replay_file(
     return replay(ReplayConfig(file=str(path), bus=bus, progress=False, **options), stop=stop)
 
 
+def rerecord(bus_config, out_dir: Path, path, **options) -> tuple[ReplayResult, Recording]:
+    """:func:`replay_file` into a recorder writing to ``out_dir``: the result, the new recording."""
+    with RecorderThread(
+        RecorderConfig(bus=bus_config, out_dir=str(out_dir), autostart=True, task="replayed")
+    ) as rt:
+        time.sleep(0.3)
+        result = replay_file(path, bus_config, **options)
+        wait_written(rt, result.published)
+    return result, read_recording(rt.files[0])
+
+
 def data_topics(rec):
     return [m for m in rec.messages if "/heartbeat/" not in m.topic]
 
 
 def test_record_replay_record_gives_the_same_messages(bus_config, tmp_path):
     original = read_recording(record_some(bus_config, tmp_path / "a"))
-    with RecorderThread(
-        RecorderConfig(bus=bus_config, out_dir=str(tmp_path / "b"), autostart=True, task="replayed")
-    ) as rt:
-        time.sleep(0.3)
-        result = replay_file(original.path, bus_config)
-        n = len(data_topics(original))
-        assert result.published == n
-        wait_written(rt, n)
-    again = read_recording(rt.files[0])
+    result, again = rerecord(bus_config, tmp_path / "b", original.path)
     a, b = data_topics(original), data_topics(again)
+    assert result.published == len(a)
     assert len(a) == len(b)
     for (
         topic
@@ -103,19 +107,14 @@ def test_record_replay_record_gives_the_same_messages(bus_config, tmp_path):
 
 def test_replay_filters_offsets_and_speed(bus_config, tmp_path):
     original = read_recording(record_some(bus_config, tmp_path / "a", n=60))
-    with RecorderThread(
-        RecorderConfig(bus=bus_config, out_dir=str(tmp_path / "b"), autostart=True)
-    ) as rt:
-        time.sleep(0.3)
-        result = replay_file(
-            original.path,
-            bus_config,
-            speed=4.0,
-            keys=("bifrost/test/capture/keypoints",),
-            start_offset_s=0.3,
-        )
-        wait_written(rt, result.published)
-    again = read_recording(rt.files[0])
+    result, again = rerecord(
+        bus_config,
+        tmp_path / "b",
+        original.path,
+        speed=4.0,
+        keys=("bifrost/test/capture/keypoints",),
+        start_offset_s=0.3,
+    )
     kp = original.by_topic(KEYPOINTS.key("test"))
     t0 = data_topics(original)[0].log_time_ns
     want = [m.data for m in kp if m.log_time_ns - t0 >= 0.3e9]
@@ -151,24 +150,20 @@ def test_control_topics_replay_lossless_with_a_small_lookahead_and_loop(bus_conf
     original = read_recording(rt.files[0])
     want = [m.data for m in original.by_topic(REFERENCE.key("test"))]
     assert len(want) == 40
-    with RecorderThread(
-        RecorderConfig(bus=bus_config, out_dir=str(tmp_path / "b"), autostart=True)
-    ) as rt:
-        time.sleep(0.3)
-        result = replay_file(
-            original.path,
-            bus_config,
-            lookahead_s=0.05,
-            speed=4.0,
-            loop=True,
-            max_passes=2,
-            keys=(REFERENCE.key("test"),),
-            control=True,
-            force=True,
-        )
-        wait_written(rt, result.published)
+    result, again = rerecord(
+        bus_config,
+        tmp_path / "b",
+        original.path,
+        lookahead_s=0.05,
+        speed=4.0,
+        loop=True,
+        max_passes=2,
+        keys=(REFERENCE.key("test"),),
+        control=True,
+        force=True,
+    )
     assert result.qos == "lossless" and result.passes == 2 and result.published == 80
-    got = [m.data for m in read_recording(rt.files[0]).by_topic(REFERENCE.key("test"))]
+    got = [m.data for m in again.by_topic(REFERENCE.key("test"))]
     assert got == want + want  # two passes, in order, nothing dropped
 
 
