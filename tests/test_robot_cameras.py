@@ -14,6 +14,7 @@ import time
 import numpy as np
 import pytest
 
+from benchmarks.harness import running, wait_until
 from common.bus import Bus
 from common.errors import ConfigError, DeviceError
 from common.messages import CameraFrame, Heartbeat, now_ns
@@ -80,43 +81,18 @@ def test_states_of_another_model_or_without_sim_qpos_are_refused(scene):
 
 
 def test_cameras_publish_the_bridges_world_on_its_state_stamps(bus_config):
-    stop = threading.Event()
-    out: dict = {}
-    threads = [
-        threading.Thread(
-            target=lambda: out.setdefault(
-                "robot",
-                run_robot(
-                    RobotServiceConfig(
-                        bus=bus_config, robot=dataclasses.replace(SIM, mode="realtime")
-                    ),
-                    stop,
-                ),
-            )
-        ),
-        threading.Thread(
-            target=lambda: out.setdefault(
-                "cameras",
-                run_cameras(CamerasConfig(bus=bus_config, camera=SceneConfig(sim=SIM)), stop),
-            )
-        ),
-    ]
-    for th in threads:
-        th.start()
-    try:
-        with Bus(bus_config, "policy") as bus:
-            stamps: list[int] = []
-            bus.subscriber(ROBOT_STATE, callback=lambda s: stamps.append(s.stamp_ns))
-            frames = {side: [] for side in ("left", "right")}
-            for side, got in frames.items():
-                bus.subscriber(ROBOT_CAMERA, callback=got.append, side=side)
-            deadline = time.monotonic() + 20
-            while time.monotonic() < deadline and min(len(f) for f in frames.values()) < 3:
-                time.sleep(0.05)
-    finally:
-        stop.set()
-        for th in threads:
-            th.join(20)
+    robot_cfg = RobotServiceConfig(bus=bus_config, robot=dataclasses.replace(SIM, mode="realtime"))
+    cameras_cfg = CamerasConfig(bus=bus_config, camera=SceneConfig(sim=SIM))
+    with (
+        running(robot=(run_robot, robot_cfg), cameras=(run_cameras, cameras_cfg)) as out,
+        Bus(bus_config, "policy") as bus,
+    ):
+        stamps: list[int] = []
+        bus.subscriber(ROBOT_STATE, callback=lambda s: stamps.append(s.stamp_ns))
+        frames = {side: [] for side in ("left", "right")}
+        for side, got in frames.items():
+            bus.subscriber(ROBOT_CAMERA, callback=got.append, side=side)
+        wait_until(lambda: min(len(f) for f in frames.values()) >= 3, 20)
     left = {f.stamp_ns for f in frames["left"]}
     assert len(left) >= 3 and left == {f.stamp_ns for f in frames["right"]}
     assert left <= set(stamps)  # each pair shows one published robot state
@@ -143,9 +119,7 @@ def _collect(bus: Bus, frames: dict, n: int, timeout_s: float) -> None:
         bus.subscriber(
             ROBOT_CAMERA, callback=lambda f, got=got: got.append((now_ns(), f)), side=side
         )
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and min(len(f) for f in frames.values()) < n:
-        time.sleep(0.05)
+    wait_until(lambda: min(len(f) for f in frames.values()) >= n, timeout_s)
 
 
 def test_real_cameras_publish_what_the_sim_cameras_publish(bus_config, tmp_path):
@@ -160,8 +134,6 @@ def test_real_cameras_publish_what_the_sim_cameras_publish(bus_config, tmp_path)
         "right": _write_video(tmp_path / "right.avi", (180, 120, 60)),
     }
     real_bus = dataclasses.replace(bus_config, robot_id="real")
-    stop = threading.Event()
-    out: dict = {}
     real_cfg = CamerasConfig(
         bus=real_bus,
         camera=CameraConfig(
@@ -172,40 +144,31 @@ def test_real_cameras_publish_what_the_sim_cameras_publish(bus_config, tmp_path)
         ),
     )
     sim_cfg = CamerasConfig(bus=bus_config, camera=SceneConfig(sim=SIM))
-    threads = [
-        threading.Thread(target=lambda: out.setdefault("real", run_cameras(real_cfg, stop))),
-        threading.Thread(target=lambda: out.setdefault("sim", run_cameras(sim_cfg, stop))),
-    ]
     with MujocoSimRobot(SIM) as robot:
         state = robot.read_state()
     sim_frames: dict[str, list] = {side: [] for side in SIDES}
     real_frames: dict[str, list] = {side: [] for side in SIDES}
     stamps: list[int] = []
-    for th in threads:
-        th.start()
-    try:
-        with Bus(bus_config, "robot") as bus, Bus(real_bus, "policy") as real:
-            pub = bus.publisher(ROBOT_STATE)
+    stop = threading.Event()
+    with Bus(bus_config, "robot") as bus, Bus(real_bus, "policy") as real:
+        pub = bus.publisher(ROBOT_STATE)
 
-            def feed() -> None:  # fresh robot states for the sim cameras
-                while not stop.is_set():
-                    s = dataclasses.replace(state, stamp_ns=now_ns())
-                    stamps.append(s.stamp_ns)
-                    pub.put(s)
-                    stop.wait(0.02)
+        def feed() -> None:  # fresh robot states for the sim cameras
+            while not stop.is_set():
+                s = dataclasses.replace(state, stamp_ns=now_ns())
+                stamps.append(s.stamp_ns)
+                pub.put(s)
+                stop.wait(0.02)
 
-            feeder = threading.Thread(target=feed)
-            feeder.start()
-            try:
+        feeder = threading.Thread(target=feed)
+        feeder.start()
+        try:
+            with running(real=(run_cameras, real_cfg), sim=(run_cameras, sim_cfg)) as out:
                 _collect(real, real_frames, 5, 20)
                 _collect(bus, sim_frames, 3, 30)
-            finally:
-                stop.set()
-                feeder.join(5)
-    finally:
-        stop.set()
-        for th in threads:
-            th.join(20)
+        finally:
+            stop.set()
+            feeder.join(5)
     assert min(len(f) for f in real_frames.values()) >= 5, out.get("real")
     assert min(len(f) for f in sim_frames.values()) >= 3, out.get("sim")
     for side in SIDES:
@@ -245,9 +208,7 @@ def test_a_missing_real_camera_is_a_device_error_and_publishes_nothing(bus_confi
         time.sleep(0.3)  # the subscriptions reach the router
         with pytest.raises(DeviceError, match="right camera .*gone.avi.* cannot be opened"):
             run_cameras(cfg, threading.Event())
-        deadline = time.monotonic() + 5
-        while not beats and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_until(lambda: beats, 5)
     assert frames == []
     assert beats and beats[-1].state == "no device" and "gone.avi" in beats[-1].last_error
     assert beats[-1].errors == {"DeviceError": 1}

@@ -14,7 +14,7 @@ from collections import Counter
 
 import pytest
 
-from benchmarks.harness import free_port
+from benchmarks.harness import free_port, wait_until
 from bifrost_cli.profiles import PROFILES
 from bifrost_cli.supervisor import down, up
 from common.bus import Bus, BusConfig
@@ -79,12 +79,12 @@ def test_sim_deploy_profile_closes_the_loop_under_supervisord(tmp_path, monkeypa
             bus.subscriber(REFERENCE, callback=count("references"))
             bus.subscriber(JOINT_COMMAND, callback=count("commands"))
             want = {"chunks": 3, "references": 30, "commands": 30}
-            deadline = time.monotonic() + START_S
-            while time.monotonic() < deadline:
+
+            def flowed() -> bool:
                 with lock:
-                    if all(seen[k] >= n for k, n in want.items()):
-                        break
-                time.sleep(0.2)
+                    return all(seen[k] >= n for k, n in want.items())
+
+            wait_until(flowed, START_S, period_s=0.2)
             with lock:
                 got = dict(seen)
             states = {p["name"]: p["statename"] for p in run.processes()}
