@@ -8,14 +8,17 @@ caller stops what it started (:func:`stop_processes`), so that no process outliv
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -41,7 +44,11 @@ __all__ = [
     "free_port",
     "listening",
     "loopback_endpoint",
+    "replay_cli",
+    "replay_json",
     "router",
+    "run_module",
+    "running",
     "spawn",
     "start_recorder",
     "start_router",
@@ -103,12 +110,28 @@ def router(endpoint: str | None = None) -> Iterator[str]:
 
 
 # ---------------------------------------------------------------------- processes
+def _env(env: dict[str, str] | None) -> dict[str, str]:
+    """This process's environment for a child run from the repository root (see :func:`spawn`)."""
+    full = {"MUJOCO_GL": "egl", **os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
+    full.update(env or {})
+    return full
+
+
+def _command(module: str, args: Iterable[str], rt_priority: int = 0, netns: str = "") -> list[str]:
+    """``[ip netns exec NS] [chrt -f P] python -m module *args``."""
+    prefix = ["ip", "netns", "exec", netns] if netns else []
+    if rt_priority > 0:
+        prefix += ["chrt", "-f", str(rt_priority)]
+    return [*prefix, PY, "-m", module, *args]
+
+
 def spawn(
     module: str,
     *args: str,
     log: Path | None = None,
     append: bool = False,
     rt_priority: int = 0,
+    netns: str = "",
     env: dict[str, str] | None = None,
     **popen,
 ) -> subprocess.Popen:
@@ -120,27 +143,44 @@ def spawn(
             ``popen`` says otherwise).
         append: Append to ``log`` instead of truncating it (a service restarted).
         rt_priority: > 0 starts it under ``chrt -f`` (SCHED_FIFO; all its threads).
+        netns: A network namespace to run it in (``ip netns exec``; needs root), "" for this one.
         env: Variables added to this process's environment (``PYTHONPATH`` is the
             repository root, output is unbuffered and MuJoCo renders with EGL unless
             set).
         popen: Further ``subprocess.Popen`` arguments.
     """
-    full_env = {"MUJOCO_GL": "egl", **os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
-    full_env.update(env or {})
-    prefix = ["chrt", "-f", str(rt_priority)] if rt_priority > 0 else []
+    cmd = _command(module, args, rt_priority, netns)
     if log is None:
         popen.setdefault("stdout", subprocess.DEVNULL)
         popen.setdefault("stderr", subprocess.DEVNULL)
-        return subprocess.Popen([*prefix, PY, "-m", module, *args], cwd=ROOT, env=full_env, **popen)
+        return subprocess.Popen(cmd, cwd=ROOT, env=_env(env), **popen)
     with open(log, "ab" if append else "wb") as out:  # the child keeps its own descriptor
         return subprocess.Popen(
-            [*prefix, PY, "-m", module, *args],
-            cwd=ROOT,
-            env=full_env,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-            **popen,
+            cmd, cwd=ROOT, env=_env(env), stdout=out, stderr=subprocess.STDOUT, **popen
         )
+
+
+def run_module(
+    module: str,
+    *args: str,
+    timeout_s: float = 600.0,
+    netns: str = "",
+    env: dict[str, str] | None = None,
+) -> subprocess.CompletedProcess[str]:
+    """``python -m module *args`` from the repository root, to its end; stdout and stderr as text.
+
+    Args:
+        timeout_s: How long it may run [s] (``subprocess.TimeoutExpired`` past it).
+        netns, env: As :func:`spawn`'s.
+    """
+    return subprocess.run(
+        _command(module, args, netns=netns),
+        cwd=ROOT,
+        env=_env(env),
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+    )
 
 
 def stop_processes(procs: Iterable[subprocess.Popen | None], timeout_s: float = 10.0) -> list[str]:
@@ -164,6 +204,39 @@ def stop_processes(procs: Iterable[subprocess.Popen | None], timeout_s: float = 
             p.kill()
             p.wait()
     return killed
+
+
+@contextlib.contextmanager
+def running(
+    join_timeout_s: float = 20.0, **runs: tuple[Callable[[Any, threading.Event], object], object]
+) -> Iterator[dict[str, Any]]:
+    """Services in threads of this process while the block runs: each ``name=(run, cfg)``.
+
+    Every ``run(cfg, stop)`` starts in a thread of its own (in the order given) before the
+    block; on leaving it, ``stop`` is set and each thread joined (up to ``join_timeout_s``
+    [s] each).
+
+    Yields:
+        The dict that gets each run's return value under its name when it returns.
+    """
+    stop = threading.Event()
+    out: dict[str, Any] = {}
+
+    def target(name: str, run: Callable[[Any, threading.Event], object], cfg: object) -> None:
+        out[name] = run(cfg, stop)
+
+    threads = [
+        threading.Thread(target=target, args=(name, run, cfg), name=name)
+        for name, (run, cfg) in runs.items()
+    ]
+    for th in threads:
+        th.start()
+    try:
+        yield out
+    finally:
+        stop.set()
+        for th in threads:
+            th.join(join_timeout_s)
 
 
 def start_router(
@@ -308,6 +381,34 @@ class Streams:
             due[name] = t + period[name]
         self.achieved_s = time.monotonic() - start
         return sent
+
+
+def replay_cli(
+    path: str | Path, endpoint: str, robot_id: str, *args: str, timeout_s: float = 600.0
+) -> subprocess.CompletedProcess[str]:
+    """``python -m services.recorder.replay path *args`` on the bus at ``endpoint``, to its end."""
+    return run_module(
+        "services.recorder.replay",
+        str(path),
+        "--bus.robot-id",
+        robot_id,
+        "--bus.connect",
+        endpoint,
+        *args,
+        timeout_s=timeout_s,
+    )
+
+
+def replay_json(path: str | Path, endpoint: str, robot_id: str, *args: str) -> tuple[dict, str]:
+    """:func:`replay_cli` with ``--no-progress --json``: its summary (the last line) and stderr.
+
+    Raises:
+        RuntimeError: The replay failed (the end of its stderr).
+    """
+    out = replay_cli(path, endpoint, robot_id, "--no-progress", "--json", *args)
+    if out.returncode != 0:
+        raise RuntimeError(f"replay failed: {out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1]), out.stderr
 
 
 # ---------------------------------------------------------------------- recordings
