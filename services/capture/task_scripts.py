@@ -50,7 +50,7 @@ _SETTLE_S = 1.5  # the final hold: the released object comes to rest [s]
 _G = 9.81
 # The ball leaves the opening jaws at this fraction of the hand's planned peak speed (the
 # gripper lags its mocap target through the weld); the thrower aims for it.
-_RELEASE_SPEED_RATIO = 0.927
+_RELEASE_SPEED_RATIO = 0.94
 
 
 def _rz(a: float) -> np.ndarray:
