@@ -28,7 +28,7 @@ from services.recorder.control import RecorderCommandError, recorder_command
 from services.recorder.mcap_file import McapFile
 from services.recorder.reader import read_recording
 from services.recorder.recovery import find_unfinished, recover
-from services.recorder.service import RecorderConfig
+from services.recorder.service import Recorder, RecorderConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 IDENT = np.tile([1.0, 0.0, 0.0, 0.0], (5, 1))
@@ -219,6 +219,34 @@ def test_rotation_by_size_keeps_every_message(bus_config, tmp_path):
         assert rec.episode()["part"] == path.stem.rsplit("_", 1)[1].lstrip("0") or "0"
         got += [m.data for m in rec.by_topic(pub.key)]
     assert got == sent
+
+
+@pytest.mark.parametrize("drain_s, written", [(0.0, 0), (10.0, 200)])
+def test_shutdown_drains_the_backlog_within_its_budget_and_counts_the_rest(
+    bus_config, tmp_path, drain_s, written
+):
+    """A backlog at shutdown (the loop never ran): what the drain budget does not write is
+    counted in the end record, and the file is finalized either way."""
+    cfg = RecorderConfig(
+        bus=bus_config, out_dir=str(tmp_path), autostart=True, shutdown_drain_s=drain_s
+    )
+    rec = Recorder(cfg)
+    try:
+        with Bus(bus_config, "capture") as bus:
+            pub = bus.publisher(KEYPOINTS)
+            for i in range(200):
+                pub.put(keypoints(i))
+            assert wait_until(lambda: rec._queue.qsize() >= 200, 5.0)
+    finally:
+        rec.close()
+    (path,) = tmp_path.glob("*.mcap")
+    got = read_recording(path)
+    assert got.finalized
+    end = got.metadata_named("bifrost.episode_end")[0]
+    assert end["reason"] == "shutdown"
+    assert len(got.by_topic(pub.key)) == written
+    assert (int(end["unwritten"]) >= 200) == (written == 0)
+    assert written == 0 or end["unwritten"] == "0"
 
 
 def test_bad_commands_get_clear_errors(bus_config, tmp_path):

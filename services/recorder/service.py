@@ -81,6 +81,10 @@ class RecorderConfig:
         fsync: fsync at every flush as well (power-loss safety; slower).
         keep_rejected: Keep undecodable payloads raw on ``_rejected/<key>`` (else drop them).
         max_queue: Received samples waiting to be written before new ones are dropped.
+        shutdown_drain_s: At shutdown, what is queued is written for at most this long [s];
+            the rest is counted as ``unwritten`` in the episode's end record, so that the file
+            is finalized within the process's exit deadline
+            (:data:`common.lifecycle.EXIT_DEADLINE_S`) even with a backlog under load.
         recover_on_start: Finalize ``.mcap.part`` files left by a crash at start-up.
         duration_s: Stop after this long [s] (None: run until SIGINT/SIGTERM).
     """
@@ -99,6 +103,7 @@ class RecorderConfig:
     fsync: bool = False
     keep_rejected: bool = True
     max_queue: int = 200_000
+    shutdown_drain_s: float = 1.0
     recover_on_start: bool = True
     duration_s: float | None = None
 
@@ -172,6 +177,7 @@ class Recorder:
         self.rejected = 0
         self.idle_dropped = 0
         self.overflow = 0
+        self.unwritten = 0  # queued at shutdown past ``shutdown_drain_s``
         self.seq_gaps: collections.Counter[str] = collections.Counter()
         self._last_seq: dict[str, tuple[str, int]] = {}
         self._rate_in = RateMeter()
@@ -276,6 +282,7 @@ class Recorder:
                 "messages": str(f.messages),
                 "errors": json.dumps(self.errors.snapshot(), sort_keys=True),
                 "seq_gaps": json.dumps(dict(self.seq_gaps), sort_keys=True),
+                "unwritten": str(self.unwritten),
                 "demo_success": "" if demo_success is None else str(bool(demo_success)).lower(),
             },
         )
@@ -442,14 +449,17 @@ class Recorder:
         )
 
     def close(self) -> None:
-        """Write what is queued, finalize the open episode, leave the bus."""
+        """Write what is queued (for at most ``shutdown_drain_s``; the rest is counted in
+        ``unwritten``), finalize the open episode, leave the bus."""
         try:
             self._sub.undeclare()
             self._queryable.undeclare()
         except zenoh.ZError:
             pass
-        while not self._queue.empty():
+        deadline = time.monotonic() + self.cfg.shutdown_drain_s
+        while not self._queue.empty() and time.monotonic() < deadline:
             self.step(0.0)
+        self.unwritten = self._queue.qsize()
         if self._episode is not None:
             self.stop_episode("shutdown")
         self.bus.close()
