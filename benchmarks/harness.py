@@ -31,7 +31,7 @@ from common.messages import (
     Reference,
     now_ns,
 )
-from common.topics import GRIPPER, KEYPOINTS, LOWER_BODY, REFERENCE, WRIST_CAMERA
+from common.topics import GRIPPER, KEYPOINTS, LOWER_BODY, REFERENCE, WRIST_CAMERA, alive_key
 from services.recorder.control import recorder_command
 from services.recorder.reader import read_recording
 
@@ -204,6 +204,47 @@ def stop_processes(procs: Iterable[subprocess.Popen | None], timeout_s: float = 
             p.kill()
             p.wait()
     return killed
+
+
+@contextlib.contextmanager
+def service_on_bus(
+    bus: Bus, module: str, *args: str, timeout_s: float = 60.0
+) -> Iterator[subprocess.Popen]:
+    """``python -m module`` on ``bus``'s robot id and endpoint, for the block, once its
+    liveliness token (``alive_key``) is on the bus; stopped on leaving (see
+    :func:`stop_processes`).
+
+    Raises:
+        RuntimeError: It exited at start-up (its stderr in the message), was not on the
+            bus within ``timeout_s`` [s], or had to be killed on the way out.
+    """
+    cfg = bus.cfg
+    name = module.rsplit(".", 1)[-1]
+    proc = spawn(
+        module,
+        "--bus.robot-id",
+        cfg.robot_id,
+        "--bus.connect",
+        *cfg.connect,
+        *args,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+    def alive() -> bool:
+        if proc.poll() is not None:
+            raise RuntimeError(f"{module} exited at start-up: {proc.stderr and proc.stderr.read()}")
+        replies = bus.session.liveliness().get(alive_key(cfg.robot_id, "*"), timeout=1.0)
+        return any(str(r.ok.key_expr).endswith("/" + name) for r in replies if r.ok)
+
+    try:
+        if not wait_until(alive, timeout_s, period_s=0.2):
+            raise RuntimeError(f"{module} was not on the bus within {timeout_s} s")
+        yield proc
+    finally:
+        killed = stop_processes([proc], timeout_s=20)
+    if killed:
+        raise RuntimeError(f"killed on the way out: {killed}")
 
 
 @contextlib.contextmanager

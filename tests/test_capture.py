@@ -3,22 +3,19 @@
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
 
-from benchmarks.harness import stop_processes
+from benchmarks.harness import service_on_bus
 from common.bus import Bus
 from common.errors import ConfigError
 from common.g1 import Keypoint
 from common.geometry import mat_from_quat
 from common.messages import decode
-from common.topics import KEYPOINTS, LOWER_BODY, REFERENCE, WRIST_CAMERA, alive_key
+from common.topics import KEYPOINTS, LOWER_BODY, REFERENCE, WRIST_CAMERA
 from services.capture.camera import CameraConfig, CameraSource
 from services.capture.demonstrator import FOOT_HEIGHT_M, Demonstrator
 from services.capture.gripper import GripperConfig
@@ -28,8 +25,6 @@ from services.capture.source import DeviceError, available_sources, make_source
 from services.recorder.background import RecorderThread
 from services.recorder.reader import read_recording
 from services.recorder.service import RecorderConfig
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_registry_lists_sources_and_rejects_unknown():
@@ -118,42 +113,13 @@ def test_capture_sim_and_retarget_into_recorder(bus_config, router_endpoint, tmp
         with RecorderThread(
             RecorderConfig(bus=bus_config, out_dir=str(tmp_path), autostart=True, task="acceptance")
         ) as rt:
-            retarget = subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "services.retarget",
-                    "--bus.robot-id",
-                    "test",
-                    "--bus.connect",
-                    router_endpoint,
-                ],
-                cwd=ROOT,
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.PIPE,
-                text=True,
-            )
-            try:
-                deadline = time.monotonic() + 60
-                while time.monotonic() < deadline:
-                    names = [
-                        str(r.ok.key_expr)
-                        for r in bus.session.liveliness().get(alive_key("test", "*"), timeout=1.0)
-                        if r.ok
-                    ]
-                    if any(n.endswith("/retarget") for n in names):
-                        break
-                    assert retarget.poll() is None, retarget.stderr and retarget.stderr.read()
-                    time.sleep(0.2)
+            with service_on_bus(bus, "services.retarget"):
                 counts = run(
                     CaptureConfig(
                         bus=bus_config, duration_s=duration, source=SimConfig(camera_hz=30)
                     )
                 )
                 time.sleep(1.0)  # let the last references through
-            finally:
-                killed = stop_processes([retarget], timeout_s=20)
-            assert not killed, killed
             want = len(seen)
             assert wait_for(lambda: rt.recorder.written >= want, 10)
         sub.undeclare()

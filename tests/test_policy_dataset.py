@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
-import sys
 import time
 
 import cv2
@@ -20,7 +18,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from benchmarks.harness import ROOT, router, stop_processes
+from benchmarks.harness import router, service_on_bus
 from common.bus import Bus, BusConfig
 from common.errors import ConfigError
 from common.g1 import NUM_JOINTS, Keypoint, layout
@@ -35,7 +33,7 @@ from common.messages import (
     decode,
     encode,
 )
-from common.topics import GRIPPER, KEYPOINTS, LOWER_BODY, REFERENCE, WRIST_CAMERA, alive_key
+from common.topics import GRIPPER, KEYPOINTS, LOWER_BODY, REFERENCE, WRIST_CAMERA
 from services.policy.action import decode_chunk
 from services.policy.config import PolicyConfig
 from services.policy.dataset import (
@@ -206,33 +204,9 @@ def recording(tmp_path_factory):
         bus_config = BusConfig(robot_id="test", connect=(endpoint,))
         with Bus(bus_config, "observer") as bus:
             with RecorderThread(RecorderConfig(bus=bus_config, out_dir=str(out))) as rt:
-                retarget = subprocess.Popen(
-                    [sys.executable, "-m", "services.retarget", "--bus.robot-id", "test",
-                     "--bus.connect", endpoint],
-                    cwd=ROOT,
-                    stdout=subprocess.DEVNULL,
-                    stderr=subprocess.PIPE,
-                    text=True,
-                )  # fmt: skip
-                try:
-                    deadline = time.monotonic() + 60
-                    while time.monotonic() < deadline:
-                        names = [
-                            str(r.ok.key_expr)
-                            for r in bus.session.liveliness().get(
-                                alive_key("test", "*"), timeout=1.0
-                            )
-                            if r.ok
-                        ]
-                        if any(n.endswith("/retarget") for n in names):
-                            break
-                        assert retarget.poll() is None, retarget.stderr and retarget.stderr.read()
-                        time.sleep(0.2)
+                with service_on_bus(bus, "services.retarget"):
                     source = TaskConfig(task="pick_place", seed=0, camera_hz=10, image_size=64)
                     run(CaptureConfig(bus=bus_config, source=source, duration_s=60))
-                finally:
-                    killed = stop_processes([retarget], timeout_s=20)
-                assert not killed, killed
                 deadline = time.monotonic() + 10
                 while rt.recorder.recording and time.monotonic() < deadline:
                     time.sleep(0.05)

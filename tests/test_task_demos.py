@@ -4,18 +4,16 @@ the ``task`` capture source over a real bus, through SKR, into the recorder."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import time
 
 import numpy as np
 import pytest
 
-from benchmarks.harness import ROOT, stop_processes
+from benchmarks.harness import service_on_bus
 from common.bus import Bus
 from common.errors import ConfigError
 from common.messages import decode
-from common.topics import GRIPPER, KEYPOINTS, REFERENCE, WRIST_CAMERA, alive_key
+from common.topics import GRIPPER, KEYPOINTS, REFERENCE, WRIST_CAMERA
 from services.capture.demonstrator import GRIP_OPEN_M
 from services.capture.service import CaptureConfig, run
 from services.capture.task import TaskConfig, TaskDemo
@@ -70,31 +68,9 @@ def test_task_source_through_skr_into_the_recorder(bus_config, router_endpoint, 
     seed = 2
     with Bus(bus_config, "observer") as bus:
         with RecorderThread(RecorderConfig(bus=bus_config, out_dir=str(tmp_path))) as rt:
-            retarget = subprocess.Popen(
-                [sys.executable, "-m", "services.retarget", "--bus.robot-id", "test",
-                 "--bus.connect", router_endpoint],
-                cwd=ROOT,
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.PIPE,
-                text=True,
-            )  # fmt: skip
-            try:
-                deadline = time.monotonic() + 60
-                while time.monotonic() < deadline:
-                    names = [
-                        str(r.ok.key_expr)
-                        for r in bus.session.liveliness().get(alive_key("test", "*"), timeout=1.0)
-                        if r.ok
-                    ]
-                    if any(n.endswith("/retarget") for n in names):
-                        break
-                    assert retarget.poll() is None, retarget.stderr and retarget.stderr.read()
-                    time.sleep(0.2)
+            with service_on_bus(bus, "services.retarget"):
                 source = TaskConfig(task="pick_place", seed=seed, camera_hz=10, time_scale=2.0)
                 counts = run(CaptureConfig(bus=bus_config, source=source, duration_s=60))
-            finally:
-                killed = stop_processes([retarget], timeout_s=20)
-            assert not killed, killed
             deadline = time.monotonic() + 10
             while rt.recorder.recording and time.monotonic() < deadline:
                 time.sleep(0.05)
