@@ -18,6 +18,7 @@ JSON object with ``"ok"`` and, on failure, ``"error"``. Commands:
 from __future__ import annotations
 
 import json
+import time
 from typing import Any
 
 import zenoh
@@ -28,6 +29,8 @@ from common.topics import recorder_control_key
 __all__ = ["COMMANDS", "RecorderCommandError", "recorder_command"]
 
 COMMANDS = ("start", "stop", "status")
+RETRY_S = 0.2
+"""How soon a command that got no reply at all is sent again [s]."""
 
 
 class RecorderCommandError(BifrostError):
@@ -39,6 +42,10 @@ def recorder_command(
 ) -> dict:
     """Send one command to the recorder of ``robot_id`` and return its JSON reply.
 
+    A query that got no reply at all (no route to the recorder yet: a session that has just
+    connected, a recorder still starting) is sent again every :data:`RETRY_S` until
+    ``timeout_s`` [s] has passed.
+
     Raises:
         RecorderCommandError: unknown command, no recorder answered within ``timeout_s``,
             or the recorder replied with an error.
@@ -49,19 +56,24 @@ def recorder_command(
         )
     key = recorder_control_key(robot_id)
     payload = json.dumps({"cmd": cmd, **fields})
-    replies = session.get(key, payload=payload, timeout=timeout_s)
-    for reply in replies:
-        if reply.ok is None:
-            assert reply.err is not None  # a reply is a sample or an error
-            raise RecorderCommandError(
-                f"recorder at {key} answered an error: {reply.err.payload.to_string()}"
-            )
-        answer = json.loads(reply.ok.payload.to_string())
-        if not answer.get("ok"):
-            raise RecorderCommandError(
-                f"recorder refused {cmd!r}: {answer.get('error', 'no reason given')}"
-            )
-        return answer
+    deadline = time.monotonic() + timeout_s
+    while True:
+        remaining_s = max(deadline - time.monotonic(), 0.01)
+        for reply in session.get(key, payload=payload, timeout=remaining_s):
+            if reply.ok is None:
+                assert reply.err is not None  # a reply is a sample or an error
+                raise RecorderCommandError(
+                    f"recorder at {key} answered an error: {reply.err.payload.to_string()}"
+                )
+            answer = json.loads(reply.ok.payload.to_string())
+            if not answer.get("ok"):
+                raise RecorderCommandError(
+                    f"recorder refused {cmd!r}: {answer.get('error', 'no reason given')}"
+                )
+            return answer
+        if time.monotonic() + RETRY_S >= deadline:
+            break
+        time.sleep(RETRY_S)
     raise RecorderCommandError(
         f"no recorder answered at {key} within {timeout_s} s; is `python -m services.recorder` "
         f"running with robot_id={robot_id!r}?"
