@@ -80,9 +80,9 @@ def test_up_robot_in_deployment_and_up_gpu_close_the_loop_and_a_cut_holds(
 
         body, _ = poll(url, flowing, 150, period_s=0.5)
         assert body is not None, "the loop did not close:\n" + format_status(fetch_status(url))
-        time.sleep(5.0)  # steady-state rates
-        body = fetch_status(url)
-        assert flowing(body), format_status(body)
+        time.sleep(5.0)  # steady state: the loop is still closed (rates dip between chunks)
+        body, _ = poll(url, flowing, 30, period_s=0.5)
+        assert body is not None, "the loop opened again:\n" + format_status(fetch_status(url))
         topics = fetch_json(url, "/topics")["topics"]
         chunk_hz = topics[CHUNKS]["rate_hz"]
         ref_hz = body["services"]["controller"]["rates_hz"]["reference"]
