@@ -9,9 +9,12 @@ JSON object with ``"ok"`` and, on failure, ``"error"``. Commands:
   gripper mount offsets, ...), ``notes``, ``seed`` (the task instance's seed of a
   scripted demonstration). A running episode is stopped first.
   Reply: ``episode`` (id) and ``file`` (path of the first part).
-- ``stop``: end the episode. Field (optional): ``demo_success`` (bool: whether a scripted
-  demonstration did its task; recorded in ``bifrost.episode_end``). Reply: ``episode``,
-  ``files``, ``messages``.
+- ``stop``: end the episode. Fields (optional): ``demo_success`` (bool: whether a scripted
+  demonstration did its task; recorded in ``bifrost.episode_end``); ``last_seq`` (an object
+  ``{key: seq}``: the sender's last published ``seq`` per key; the recorder closes the
+  episode once it has received each of them, or after ``STOP_WAIT_S``, so that samples
+  still in flight when the stop arrives are not cut off). Reply: ``episode``, ``files``,
+  ``messages``.
 - ``status``: Reply: ``recording`` (bool), ``episode``, ``file``, ``messages``, ``errors``.
 """
 
@@ -26,11 +29,13 @@ import zenoh
 from common.errors import BifrostError
 from common.topics import recorder_control_key
 
-__all__ = ["COMMANDS", "RecorderCommandError", "recorder_command"]
+__all__ = ["COMMANDS", "STOP_WAIT_S", "RecorderCommandError", "recorder_command"]
 
 COMMANDS = ("start", "stop", "status")
 RETRY_S = 0.2
 """How soon a command that got no reply at all is sent again [s]."""
+STOP_WAIT_S = 1.0
+"""How long a ``stop`` with ``last_seq`` waits for those samples at most [s]."""
 
 
 class RecorderCommandError(BifrostError):

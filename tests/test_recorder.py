@@ -12,6 +12,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -24,7 +25,7 @@ from common.bus import Bus
 from common.messages import CameraFrame, GripperState, KeypointFrame, encode, now_ns
 from common.topics import GRIPPER, KEYPOINTS, WRIST_CAMERA
 from services.recorder.background import RecorderThread
-from services.recorder.control import RecorderCommandError, recorder_command
+from services.recorder.control import STOP_WAIT_S, RecorderCommandError, recorder_command
 from services.recorder.mcap_file import McapFile
 from services.recorder.reader import read_recording
 from services.recorder.recovery import find_unfinished, recover
@@ -157,6 +158,35 @@ def test_episode_roundtrip_byte_identical_in_order(bus_config, tmp_path, mcap_js
     theirs = [(m["topic"], m["sequence"], m["logTime"], m["sha1"]) for m in js["messages"]]
     assert ours == theirs
     assert {m["encoding"] for m in js["messages"]} == {"msgpack"}
+
+
+def test_stop_with_last_seq_waits_for_samples_still_in_flight(bus_config, tmp_path):
+    """A ``stop`` that names the sender's last seq closes the episode only once that sample is
+    in; one that names a seq never sent closes it after ``STOP_WAIT_S`` and says what is
+    missing."""
+    cfg = RecorderConfig(bus=bus_config, out_dir=str(tmp_path))
+    with RecorderThread(cfg) as rt, Bus(bus_config, "capture") as bus:
+        recorder_command(bus.session, "test", "start")
+        pub = bus.publisher(KEYPOINTS)
+        for i in range(5):
+            pub.put(keypoints(i))
+        late = threading.Timer(0.3, lambda: [pub.put(keypoints(i)) for i in range(5, 10)])
+        late.start()
+        t0 = time.monotonic()
+        stop = recorder_command(bus.session, "test", "stop", last_seq={pub.key: 10})
+        late.join()
+        assert "not_received" not in stop
+        assert 0.25 < time.monotonic() - t0 < STOP_WAIT_S + 1.0
+        (path,) = stop["files"]
+        assert [m.sequence for m in read_recording(path).by_topic(pub.key)] == list(range(1, 11))
+
+        recorder_command(bus.session, "test", "start")
+        pub.put(keypoints(10))
+        t0 = time.monotonic()
+        stop = recorder_command(bus.session, "test", "stop", last_seq={pub.key: 13})
+        assert time.monotonic() - t0 >= STOP_WAIT_S
+        assert stop["not_received"] == {pub.key: 2}
+        assert not rt.recorder.recording
 
 
 def test_garbage_and_unknown_schemas_are_counted_and_kept_raw(bus_config, tmp_path):

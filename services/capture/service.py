@@ -168,8 +168,11 @@ def run(cfg: CaptureConfig, stop: threading.Event | None = None) -> dict[str, in
                         pub.put(em.msg)
                 outcomes = [s.outcome() for s in episodes]
                 if episodes and all(o is not None for o in outcomes):
+                    last_seq = {p.key: p.seq for p in pubs.values()}
                     for o in outcomes:
-                        recorder_command(bus.session, cfg.bus.robot_id, "stop", **(o or {}))
+                        recorder_command(
+                            bus.session, cfg.bus.robot_id, "stop", last_seq=last_seq, **(o or {})
+                        )
                     break
                 if bus.heartbeat_due():  # the sources' figures only when a beat goes out
                     states = {s.name: s.state for s in sources}

@@ -49,7 +49,7 @@ from common.errors import ConfigError, MessageError
 from common.lifecycle import stop_on_signals
 from common.messages import decode
 from common.topics import prefix, recorder_control_key, topic_for_key
-from services.recorder.control import COMMANDS
+from services.recorder.control import COMMANDS, STOP_WAIT_S
 from services.recorder.mcap_file import COMPRESSIONS, McapFile
 from services.recorder.recovery import find_unfinished, recover
 from services.recorder.schema import REJECTED_PREFIX
@@ -180,6 +180,9 @@ class Recorder:
         self.unwritten = 0  # queued at shutdown past ``shutdown_drain_s``
         self.seq_gaps: collections.Counter[str] = collections.Counter()
         self._last_seq: dict[str, tuple[str, int]] = {}
+        # A ``stop`` waiting for its sender's last samples: (query, {key: seq}, demo_success,
+        # monotonic deadline).
+        self._pending_stop: tuple[zenoh.Query, dict[str, int], Any, float] | None = None
         self._rate_in = RateMeter()
         self._rate_out = RateMeter()
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
@@ -323,6 +326,7 @@ class Recorder:
         while item is not None:
             key, payload, t_ns = item
             if key is None:
+                self._finish_pending_stop(force=True)  # commands apply in arrival order
                 self._handle_query(payload)
             else:
                 self._handle_sample(key, payload, t_ns)
@@ -333,6 +337,7 @@ class Recorder:
                 item = self._queue.get_nowait()
             except queue.Empty:
                 item = None
+        self._finish_pending_stop(force=False)
         self._housekeeping()
         return n
 
@@ -387,7 +392,17 @@ class Recorder:
                 if cmd == "start":
                     answer = self.start_episode(request)
                 elif cmd == "stop":
-                    answer = self.stop_episode(demo_success=request.get("demo_success"))
+                    wanted = request.get("last_seq") or {}
+                    if not isinstance(wanted, dict):
+                        raise ValueError("last_seq must be a JSON object {key: seq}")
+                    self._pending_stop = (
+                        query,
+                        {str(k): int(v) for k, v in wanted.items()},
+                        request.get("demo_success"),
+                        time.monotonic() + STOP_WAIT_S,
+                    )
+                    self._finish_pending_stop(force=False)
+                    return
                 elif cmd == "status":
                     answer = self.status()
                 else:
@@ -399,6 +414,26 @@ class Recorder:
         except Exception as err:  # a command must never kill the recorder
             self.errors.add(err, "command")
             answer = {"ok": False, "error": f"{type(err).__name__}: {err}"}
+        self._reply(query, answer)
+
+    def _finish_pending_stop(self, force: bool) -> None:
+        """Stop the episode of a pending ``stop`` once every ``last_seq`` it names has been
+        received, its wait is over, or ``force`` (another command came, or shutdown)."""
+        if self._pending_stop is None:
+            return
+        query, wanted, demo_success, deadline = self._pending_stop
+        seen = {k: v[1] for k, v in self._last_seq.items()}
+        if not force and time.monotonic() < deadline:
+            if any(seen.get(k, 0) < seq for k, seq in wanted.items()):
+                return
+        self._pending_stop = None
+        missing = {k: seq - seen.get(k, 0) for k, seq in wanted.items() if seen.get(k, 0) < seq}
+        answer = self.stop_episode(demo_success=demo_success)
+        if answer["ok"] and missing:
+            answer["not_received"] = missing
+        self._reply(query, answer)
+
+    def _reply(self, query: zenoh.Query, answer: dict) -> None:
         try:
             query.reply(recorder_control_key(self.cfg.bus.robot_id), json.dumps(answer))
         except zenoh.ZError as err:
@@ -460,6 +495,7 @@ class Recorder:
         while not self._queue.empty() and time.monotonic() < deadline:
             self.step(0.0)
         self.unwritten = self._queue.qsize()
+        self._finish_pending_stop(force=True)
         if self._episode is not None:
             self.stop_episode("shutdown")
         self.bus.close()
