@@ -32,7 +32,9 @@ lag that minimises the median TCP error (searched in 0-0.6 s):
 Beside each walk's figures, unless ``--no-oracle``, TWIST2 fed the recording directly, as its
 own motion server does (``oracle_walk``, no keypoints, no SKR, no correction): its
 ``oracle_tcp_err_mm``, ``oracle_foot_err_mm`` and ``oracle_joint_err_rad`` (against the
-recording) are what the tracker reaches at best on that walk. With ``--peers``, the same
+recording) are what the tracker reaches at best on that walk, and its ``oracle_end_err_m``
+how far TWIST2's velocity interface alone, fed the true smoothed root velocity and yaw
+rate, ends from the recording's end (open loop). With ``--peers``, the same
 pipeline without the bus (SKR, controller core and sim in lockstep) runs first as the
 lockstep peer. Then the synthetic acceptance motions (``--synthetic``, default walk, turn,
 crouch, reach, tour; scripted human → SKR K5 → TWIST2 over the bus,
@@ -45,6 +47,7 @@ crouch, reach, tour; scripted human → SKR K5 → TWIST2 over the bus,
 Last line: one JSON object: ``falls`` (count), ``joint_err_rad`` and ``tcp_err_mm`` (worst
 walk), ``end_err_m_median``, ``end_err_m_max``, ``yaw_err_deg_max``, ``foot_slide_mm``
 (median over walks), ``oracle_joint_err_rad`` and ``oracle_tcp_err_mm`` (worst walk),
+``oracle_end_err_m_median``,
 ``walks`` (per-walk figures), ``synthetic`` (per motion: fell, mean joint error, final root
 drift and yaw error) and the load averages.
 """
@@ -510,6 +513,7 @@ def main() -> None:
                     oracle_tcp_err_mm=o["tcp_err_mm"],
                     oracle_foot_err_mm=o["foot_err_mm"],
                     oracle_joint_err_rad=o["joint_err_rad"],
+                    oracle_end_err_m=o["end_err_m"],
                 )
             print(json.dumps(r), flush=True)
             runs.append(r)
@@ -534,6 +538,9 @@ def main() -> None:
         foot_slide_mm=float(np.median(slides)) if slides else None,
         oracle_joint_err_rad=max((r["oracle_joint_err_rad"] for r in oracle), default=None),
         oracle_tcp_err_mm=max((r["oracle_tcp_err_mm"] for r in oracle), default=None),
+        oracle_end_err_m_median=float(np.median([r["oracle_end_err_m"] for r in oracle]))
+        if oracle
+        else None,
         walks=runs,
         synthetic=synthetic,
         load_avg_end=_load(),
