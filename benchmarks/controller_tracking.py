@@ -12,8 +12,8 @@ retarget process SIGSTOPped).
 
 Priorities (``--rt``, default on): controller SCHED_FIFO 50, robot bridge 45, router
 40, capture and retarget 30 — on 2 cores shared with other work, a process at normal
-priority can be starved for seconds (a reference gap that long goes hold → damping, as
-designed).
+priority can be starved for seconds (a reference gap that long is a hold, in which the
+tracker balances the G1 on the held reference).
 
     .venv/bin/python -m benchmarks.controller_tracking [--quick] [--no-rt] [--motions walk turn]
 
@@ -287,21 +287,15 @@ def fault_run(kind: str, workdir: Path, hold_timeout_s: float = 1.0, rt: bool = 
         ),
         None,
     )
-    first_damp = next(
-        (
-            i
-            for i, t in enumerate(ticks)
-            if first_hold is not None and i > first_hold and t["mode"] == "damping"
-        ),
-        None,
-    )
+    after = ticks[first_hold:] if first_hold is not None else []
+    heights = [t["base_z"] for t in after if t["base_z"] is not None]
     return {
         "fault": kind,
         "was_active": any(t["mode"] == "active" for t in ticks),
         "ticks_to_hold": None if first_hold is None or last_ref is None else first_hold - last_ref,
-        "s_hold_to_damping": (
-            None if first_damp is None or first_hold is None else (first_damp - first_hold) * 0.02
-        ),
+        "s_in_hold": sum(t["mode"] == "hold" for t in after) * 0.02,
+        "damped": any(t["mode"] == "damping" for t in after),
+        "min_pelvis_in_fault_m": min(heights) if heights else None,
         "final_mode": ticks[-1]["mode"] if ticks else None,
         "transitions": result["controller"].get("transitions"),
     }

@@ -120,18 +120,27 @@ def test_pd_passthrough_baseline_sends_the_reference_and_has_no_balance():
     assert r.fell and r.modes[-1] in ("hold", "damping")
 
 
-def test_stale_reference_holds_within_3_ticks_then_damps():
+def test_stale_reference_holds_within_3_ticks_and_stands_until_it_returns():
+    """The reference stops for three hold timeouts: hold within 3 ticks, the tracker keeps
+    the G1 standing on the held reference (no damping, no fall), and the returning
+    reference ramps it back to active."""
     mo = motion("stand")
     cfg = ControllerConfig()
     cfg = ControllerConfig(safety=type(cfg.safety)(ramp_s=0.2, hold_timeout_s=0.5))
-    stop_at = 1.5
+    stop_at, resume_at = 1.5, 3.0
     with MujocoSimRobot(table=False) as robot:
         core = ControllerCore(cfg)
         r = run_lockstep(
-            robot, lambda t: _ref_fn(mo)(t) if t < stop_at else None, 2.5, cfg, core=core
+            robot,
+            lambda t: _ref_fn(mo)(t) if t < stop_at or t >= resume_at else None,
+            4.0,
+            cfg,
+            core=core,
         )
     k_last = int(round(stop_at / cfg.dt_s)) - 1
     k_hold = next(k for k, m in enumerate(r.modes) if k > k_last and m == "hold")
     assert k_hold - k_last <= 3
-    k_damp = next(k for k, m in enumerate(r.modes) if k > k_hold and m == "damping")
-    assert (k_damp - k_hold) * cfg.dt_s == pytest.approx(0.5, abs=0.05)
+    k_resume = int(round(resume_at / cfg.dt_s))
+    assert set(r.modes[k_hold:k_resume]) == {"hold"}  # 1.5 s = 3 timeouts, standing
+    assert "damping" not in r.modes[k_hold:]
+    assert not r.fell and r.modes[-1] == "active"

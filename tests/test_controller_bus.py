@@ -134,6 +134,8 @@ def test_bus_in_the_loop_sigstop_and_garbage(bus_config, tmp_path):
     assert modes[k_last_ref] in ("active", "ramp")
     k_hold = next(i for i in range(k_last_ref, len(ticks)) if modes[i] == "hold")
     assert k_hold - k_last_ref <= 3
-    k_damp = next(i for i in range(k_hold, len(ticks)) if modes[i] == "damping")
-    assert abs((k_damp - k_hold) * 0.02 - 0.5) < 0.1
+    # The robot state stays fresh, so the tracker balances the G1 on the held reference for
+    # the 1.5 s of SIGSTOP (three hold timeouts): no damping.
+    assert "damping" not in modes[k_hold:], modes[k_hold:][::10]
+    assert sum(m == "hold" for m in modes[k_hold:]) >= 60
     assert out["robot"]["commands"] > 50

@@ -31,7 +31,6 @@ MISSING = [
 ROBOT_IP, GPU_IP, PORT = "10.77.0.1", "10.77.0.2", 7447
 #: The Zenoh client configuration of a service on either host (``--bus.config-file``).
 CLIENT_CONFIG = "deploy/zenoh/multi_host_client.json5"
-SAFE = {"hold", "damping"}
 
 
 def _netns_reason() -> str | None:
@@ -133,8 +132,6 @@ def poll(url: str, pred, timeout_s: float, period_s: float = 0.1):
 
 def test_cut_and_restore_link(hosts, tmp_path):
     endpoint = f"tcp/{ROBOT_IP}:{PORT}"
-    # The controller's hold timeout is raised so that a cut of a few seconds can show hold →
-    # active (with the default 2 s, a longer cut latches damping until re-armed).
     profile = Profile(
         "robot-netns",
         "robot host of the multi-host test",
@@ -144,7 +141,6 @@ def test_cut_and_restore_link(hosts, tmp_path):
             "ZENOH_CLIENT": CLIENT_CONFIG,
             "ZENOH_CONTROLLER": CLIENT_CONFIG,
         },
-        args={"controller": ("--safety.hold-timeout-s", "30")},
     )
     run = up(
         profile,
@@ -202,7 +198,7 @@ def test_cut_and_restore_link(hosts, tmp_path):
         def held(b):
             s = b["services"]
             return (
-                s["controller"]["state"] in SAFE
+                s["controller"]["state"] == "hold"
                 and "reference" in s["controller"]["stale_inputs"]
                 and "keypoints" in s["retarget"]["stale_inputs"]
                 and not s["capture"]["up"]
@@ -212,8 +208,8 @@ def test_cut_and_restore_link(hosts, tmp_path):
         assert body is not None, "cut link not reported:\n" + format_status(fetch_status(url))
         controller, body_cut = body["services"]["controller"], body
         assert any("reference" in w for w in controller["why"])
-        time.sleep(1.0)  # stay cut a little longer: still holding, nothing restarted
-        assert fetch_status(url)["services"]["controller"]["state"] in SAFE
+        time.sleep(3.0)  # cut past the hold timeout (2 s): the G1 stands on the held reference
+        assert fetch_status(url)["services"]["controller"]["state"] == "hold"
 
         sh("ip", "-n", hosts["gpu"], "link", "set", hosts["gpu_dev"], "up")
         t_restore = time.monotonic()
@@ -227,8 +223,10 @@ def test_cut_and_restore_link(hosts, tmp_path):
         assert capture.poll() is None and body["services"]["capture"]["pid"] == capture_pid, (
             "capture restarted"
         )
-        # Whether the controller ramps back to active is its safety policy's call (a fall or
-        # a hold longer than its timeout latches damping); the bus and every process recover.
+        body, _ = poll(url, lambda b: b["services"]["controller"]["state"] == "active", 10)
+        assert body is not None, "controller did not ramp back:\n" + format_status(
+            fetch_status(url)
+        )
         print(
             f"\ncut → controller {controller['state']}, stale inputs named after"
             f" {t_held - t_cut:.2f} s (controller {controller['stale_inputs']}, retarget"

@@ -108,6 +108,29 @@ def test_stale_reference_recovers_other_faults_do_not():
     assert sup.mode is Mode.HOLD
 
 
+def test_a_balanced_hold_on_a_stale_reference_does_not_time_out():
+    """Only the reference stale and the tracker running on a fresh state: the hold outlasts
+    its timeout; a stale state (the tracker cannot run) damps after the timeout, counted
+    from its first unbalanced tick."""
+    sup = SafetySupervisor(
+        SafetyConfig(ramp_s=0.02, hold_timeout_s=0.1, recover_ticks=3, start_ticks=1), dt_s=0.02
+    )
+    _run(sup, 3)
+    assert sup.mode is Mode.ACTIVE
+    _run(sup, 50, {Fault.REFERENCE_STALE})  # 1 s, ten timeouts
+    assert sup.mode is Mode.HOLD and not sup.latched
+    for _ in range(4):  # 80 ms without a state: still inside the 0.1 s
+        out = sup.update({Fault.STATE_STALE}, None, None, TWIST2_KP, TWIST2_KD, False)
+    assert out.mode is Mode.HOLD
+    _run(sup, 2, {Fault.REFERENCE_STALE})  # balanced again: the count starts over
+    for _ in range(4):
+        out = sup.update({Fault.STATE_STALE}, None, None, TWIST2_KP, TWIST2_KD, False)
+    assert out.mode is Mode.HOLD
+    out = sup.update({Fault.STATE_STALE}, None, None, TWIST2_KP, TWIST2_KD, False)
+    assert out.mode is Mode.DAMPING and sup.latched
+    assert sup.transitions[-1][3] == "hold timeout"
+
+
 def test_ramp_is_gradual_and_step_bounded():
     cfg = SafetyConfig(ramp_s=1.0, max_step_rad=0.05, start_ticks=1)
     sup = SafetySupervisor(cfg, dt_s=0.02)

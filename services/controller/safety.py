@@ -12,9 +12,14 @@ the joint limits, and moves at most ``max_step_rad`` per tick from the last comm
 - **hold**: any fault (stale reference, stale or non-finite robot state, non-finite
   tracker output, joint limit violation, fall) moves ramp/active to hold: the last pose
   is held with the tracker's gains (the loop keeps the tracker balancing on the frozen
-  reference when only the reference is stale). After ``hold_timeout_s`` → damping.
-  A stale reference or a stale robot state that comes back within the timeout ramps
-  back to active (over ``recover_ramp_s``); other faults do not recover by themselves.
+  reference when only the reference is stale). A hold lasts as long as the tracker keeps
+  balancing the robot: a tick is *balanced* when the tracker ran on a fresh state, only the
+  reference is stale, and no unrecoverable fault was seen in this hold. After
+  ``hold_timeout_s`` of consecutive unbalanced ticks → damping. So a lost operator or a
+  cut link to the reference's host leaves the robot standing on its held reference, while
+  a lost robot state, a fall or a bad tracker output damps.
+  A stale reference or a stale robot state that comes back ramps back to active (over
+  ``recover_ramp_s``); other faults do not recover by themselves.
   A tick on which the tracker could not run *because* an input was stale is that
   fault, not a non-finite output: a 60 ms bus stall must not latch the robot into
   damping.
@@ -66,7 +71,9 @@ class SafetyConfig:
     Attributes:
         stale_reference_ticks: Ticks without a new reference that make it stale (N).
         stale_state_s: Robot state older than this is stale [s].
-        hold_timeout_s: Time in hold before damping [s].
+        hold_timeout_s: Consecutive unbalanced time in hold before damping [s] (module
+            docstring: a hold on a stale reference alone, the tracker balancing, does not
+            time out).
         ramp_s: Duration of the ramp into active [s].
         max_step_rad: Largest change of any q_des between two ticks [rad].
         limit_margin_rad: q_des is kept this far inside the position limits [rad].
@@ -156,18 +163,15 @@ class SafetySupervisor:
         self.hold_faults: frozenset[Fault] = frozenset()
         self.transitions: list[tuple[int, Mode, Mode, str]] = []
         self.tick = 0
-        self._mode_since = 0
         self._alpha = 0.0
         self._ramp_ticks = 0
         self._ramp_from: np.ndarray | None = None
         self._ramp_s = config.ramp_s
         self._clear_ticks = 0
+        self._unbalanced_ticks = 0
         self._ready_ticks = 0
 
     # ------------------------------------------------------------------ helpers
-    def ticks_in_mode(self) -> int:
-        return self.tick - self._mode_since
-
     def rearm(self) -> None:
         """Allow a ramp out of a latched damping (a fault's or an e-stop's)."""
         self.latched = False
@@ -185,7 +189,6 @@ class SafetySupervisor:
         if mode != self.mode:
             self.transitions.append((self.tick, self.mode, mode, why))
             self.mode = mode
-            self._mode_since = self.tick
 
     def clamp(self, q: np.ndarray | None, q_meas: np.ndarray | None) -> np.ndarray:
         """Finite, inside the limits, and within ``max_step_rad`` of the last command.
@@ -245,6 +248,7 @@ class SafetySupervisor:
         if self.mode in (Mode.RAMP, Mode.ACTIVE) and faults:
             self.hold_faults = faults
             self._clear_ticks = 0
+            self._unbalanced_ticks = 0
             self._go(Mode.HOLD, ",".join(sorted(f.value for f in faults)))
         elif self.mode is Mode.HOLD:
             if faults:
@@ -252,7 +256,13 @@ class SafetySupervisor:
                 self._clear_ticks = 0
             else:
                 self._clear_ticks += 1
-            if self.ticks_in_mode() * self.dt_s >= self.cfg.hold_timeout_s:
+            balanced = (
+                q_track is not None
+                and faults <= {Fault.REFERENCE_STALE}
+                and self.hold_faults <= RECOVERABLE
+            )
+            self._unbalanced_ticks = 0 if balanced else self._unbalanced_ticks + 1
+            if self._unbalanced_ticks * self.dt_s >= self.cfg.hold_timeout_s:
                 self.latched = True
                 self._go(Mode.DAMPING, "hold timeout")
             elif (
