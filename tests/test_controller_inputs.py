@@ -18,13 +18,13 @@ from common.messages import JointCommand, Reference, RobotState, SafetyCommand, 
 from common.topics import HEARTBEAT, ROBOT_STATE, SAFETY
 from services.capture.synthetic import motion
 from services.controller import ControllerConfig, SafetyConfig
-from services.controller.loop import LOCKSTEP_T0_NS, ControllerCore, StateGate, run_lockstep
+from services.controller.loop import LOCKSTEP_T0_NS, ControllerCore, run_lockstep
 from services.controller.safety import Fault, Mode
 from services.controller.service import run as run_controller
 from services.robot.mujoco_sim import MujocoSimRobot
 from services.robot.service import RobotServiceConfig
 from services.robot.service import run as run_robot
-from tracking.reference import ReferenceLimits, ReferenceWindow
+from tracking.reference import ReferenceLimits, ReferenceWindow, StateGate
 from world.g1_sim import SimConfig
 
 HOUR_NS = 3600 * 10**9

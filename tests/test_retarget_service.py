@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 
@@ -82,7 +83,8 @@ def test_keypoints_in_reference_and_q_low_out(service, bus_config, human_pose):
 
 def test_a_demonstration_starts_where_and_as_the_robot_stands(service, bus_config, human_pose):
     """The operator stands 2 m away facing 130 deg, the robot at (0.5, -0.3) facing -20 deg:
-    the references start at the robot's measured pelvis position and heading."""
+    the references start at the robot's measured pelvis position and heading. A state from
+    another sender (a replay, a second publisher), sent after the bridge's, is ignored."""
     pos, quat = human_pose
     psi = np.radians(130.0)
     turn = np.array([np.cos(psi / 2), 0.0, 0.0, np.sin(psi / 2)])
@@ -101,11 +103,14 @@ def test_a_demonstration_starts_where_and_as_the_robot_stands(service, bus_confi
         base_pos_m=np.array([0.5, -0.3, 0.75]),
         base_quat=np.array([np.cos(robot_yaw / 2), 0.0, 0.0, np.sin(robot_yaw / 2)]),
     )
-    with Bus(bus_config, "operator") as bus:
+    foreign = dataclasses.replace(state, base_pos_m=np.array([3.0, 3.0, 0.75]))
+    with Bus(bus_config, "operator") as bus, Bus(bus_config, "robot") as robot:
         refs = bus.subscriber(REFERENCE, newest_only=False)  # every reference, the first too
-        pub, states = bus.publisher(KEYPOINTS), bus.publisher(ROBOT_STATE)
+        pub, states = bus.publisher(KEYPOINTS), robot.publisher(ROBOT_STATE)
         time.sleep(0.5)
         states.put(state)
+        time.sleep(0.05)
+        bus.publisher(ROBOT_STATE).put(dataclasses.replace(foreign, stamp_ns=now_ns()))
         time.sleep(0.1)
         for _ in range(5):
             pub.put(frame(op_pos, op_quat))

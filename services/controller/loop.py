@@ -18,14 +18,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.errors import BifrostError, ForeignSourceError, OutOfOrderError
+from common.errors import BifrostError, OutOfOrderError
 from common.g1 import POS_LOWER, POS_UPPER
 from common.geometry import mat_from_quat
 from common.messages import Heartbeat, JointCommand, Reference, RobotState, SafetyCommand, now_ns
 from services.controller.config import ControllerConfig, DriftConfig
 from services.controller.safety import Fault, Mode, SafetySupervisor
 from tracking.reference import (
-    ReferenceLimits,
     ReferenceTarget,
     ReferenceWindow,
     check_stamp,
@@ -166,67 +165,6 @@ class _Counters:
 #: A robot-bridge heartbeat this long after the last applied safety command sets the
 #: controller's e-stop latch to the bridge's [s] (the heartbeat then reflects a settled latch).
 BRIDGE_SYNC_S = 1.0
-
-
-class StateGate:
-    """The robot states the controller trusts: the bus service reads its state through it.
-
-    A state is accepted when its ``source`` is the robot bridge's, its stamp lies within
-    ``limits`` (``future_tolerance_s`` ahead, ``max_age_s`` behind) of this host's clock,
-    and its ``seq`` is newer than the last accepted one; a restarted bridge's new sequence
-    is taken once no state was accepted for ``seq_reset_s``. Anything else (a replayed
-    recording's states, a second publisher) is counted by error class in ``rejected``
-    (keys ``state_<ErrorClass>``) and never displaces the newest accepted state. Thread
-    safe: :meth:`push` from Zenoh's thread, :meth:`latest` from the loop.
-
-    Args:
-        robot_source: The bridge's ``source`` (its service name).
-        limits: Stamp bounds (shared with the references').
-        seq_reset_s: Quiet time after which a lower ``seq`` starts a new sequence [s].
-    """
-
-    def __init__(self, robot_source: str, limits: ReferenceLimits, seq_reset_s: float = 0.5):
-        self.robot_source = robot_source
-        self.limits = limits
-        self.seq_reset_s = seq_reset_s
-        self.rejected: collections.Counter[str] = collections.Counter()
-        self.last_rejection = ""
-        self._lock = threading.Lock()
-        self._state: RobotState | None = None
-        self._received = 0.0  # monotonic [s]
-
-    def push(self, state: RobotState) -> None:
-        now = time.monotonic()
-        try:
-            if state.source != self.robot_source:
-                raise ForeignSourceError(
-                    f"robot state from {state.source!r}, not the robot bridge "
-                    f"{self.robot_source!r}; rejected"
-                )
-            check_stamp(state, now_ns(), self.limits)
-            with self._lock:
-                last, fresh = self._state, now - self._received < self.seq_reset_s
-                if last is not None and fresh and state.seq <= last.seq:
-                    raise OutOfOrderError(
-                        f"robot state seq {state.seq} is not newer than seq {last.seq}"
-                    )
-                self._state, self._received = state, now
-        except BifrostError as err:
-            with self._lock:
-                self.rejected[f"state_{type(err).__name__}"] += 1
-                self.last_rejection = f"{type(err).__name__}: {err}"
-
-    def latest(self, max_age_s: float) -> RobotState | None:
-        """The newest accepted state if it arrived less than ``max_age_s`` [s] ago, else None."""
-        with self._lock:
-            if self._state is None or time.monotonic() - self._received > max_age_s:
-                return None
-            return self._state
-
-    def age_s(self) -> float:
-        """Seconds since the newest accepted state arrived (inf if none)."""
-        with self._lock:
-            return float("inf") if self._state is None else time.monotonic() - self._received
 
 
 class ControllerCore:

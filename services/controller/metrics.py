@@ -16,7 +16,8 @@ from typing import Any
 from common.bus import Publisher, Subscriber
 from common.messages import RobotState
 from common.realtime import Ticker
-from services.controller.loop import ControllerCore, StateGate, TickInfo
+from services.controller.loop import ControllerCore, TickInfo
+from tracking.reference import StateGate
 
 __all__ = ["ControllerMetrics"]
 

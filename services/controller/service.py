@@ -21,8 +21,9 @@ from common.lifecycle import stop_on_signals
 from common.realtime import Ticker, set_rt_priority
 from common.topics import HEARTBEAT, JOINT_COMMAND, REFERENCE, ROBOT_STATE, SAFETY
 from services.controller.config import ControllerConfig
-from services.controller.loop import ControllerCore, StateGate
+from services.controller.loop import ControllerCore
 from services.controller.metrics import ControllerMetrics
+from tracking.reference import StateGate
 
 __all__ = ["run"]
 

@@ -108,6 +108,7 @@ from services.retarget.base import (
 from services.retarget.gate import GateConfig, KeypointGate
 from services.retarget.gmr import GmrConfig
 from services.retarget.skr import SkrConfig
+from tracking.reference import ReferenceLimits, StateGate
 
 __all__ = ["ResidualError", "RetargetConfig", "RetargetService", "RetargeterConfig", "run"]
 
@@ -161,6 +162,9 @@ class RetargetConfig:
         robot_state_max_age_s: Collection: a new demonstration starts at the pelvis x, y
             and heading of the newest robot state if it arrived less than this ago [s];
             otherwise at the retargeter's nominal pose (the origin, heading 0).
+        robot_source: The robot bridge's service name: only its states, fresh and in
+            sequence (:class:`~tracking.reference.StateGate`), place a demonstration; a
+            replayed or foreign state is counted (``state_<ErrorClass>``) and ignored.
         idle_after_s: No input for this long reports the state "idle" [s].
         heartbeat_period_s: Heartbeat period [s].
         service_name: Name on the bus (liveliness, heartbeat).
@@ -177,6 +181,7 @@ class RetargetConfig:
     deployment_reg_weight: float = 0.1
     reset_after_gap_s: float = 2.0
     robot_state_max_age_s: float = 0.5
+    robot_source: str = "robot"
     idle_after_s: float = 1.0
     heartbeat_period_s: float = 0.5
     service_name: str = "retarget"
@@ -209,11 +214,12 @@ class RetargetService:
         self.grip_pub = bus.publisher(GRIPPER_COMMAND)
         self._grip_width_m = np.full(2, np.nan)  # collection: last valid width per side [m]
         self._lock = threading.Lock()  # the keypoint callback (Zenoh's thread) vs. the heartbeat
+        self.robot_states = StateGate(cfg.robot_source, ReferenceLimits())  # collection only
         if cfg.mode == "collection":
             # Frames are retargeted in Zenoh's callback thread as they arrive (in order, one
             # link): no hand-over to another thread on the keypoint → reference path.
             self.inputs = bus.subscriber(KEYPOINTS, callback=self._on_keypoints, newest_only=True)
-            self.robot_states = bus.subscriber(ROBOT_STATE)
+            bus.subscriber(ROBOT_STATE, callback=self.robot_states.push)
             self.grippers = bus.subscriber(GRIPPER, callback=self.handle_gripper)
         else:
             self.inputs = bus.subscriber(ACTION_CHUNK)
@@ -281,10 +287,7 @@ class RetargetService:
 
     def _new_demonstration(self) -> None:
         """Reset the retargeter: its nominal pose at the measured pelvis x, y and heading."""
-        try:
-            state = self.robot_states.latest(max_age_s=self.cfg.robot_state_max_age_s)
-        except BifrostError:
-            state = None
+        state = self.robot_states.latest(max_age_s=self.cfg.robot_state_max_age_s)
         if state is None or state.base_pos_m is None or state.base_quat is None:
             self.retargeter.reset()
             return
@@ -458,7 +461,7 @@ class RetargetService:
                 "solve_p99": float(np.percentile(solve, 99)),
                 "input_to_reference_p99": float(np.percentile(lat, 99)),
             },
-            errors=dict(self.errors),
+            errors={**self.errors, **self.robot_states.rejected},
             last_error=self.last_error,
             info={
                 "mode": self.cfg.mode,
