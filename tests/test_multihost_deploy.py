@@ -17,7 +17,7 @@ import pytest
 from bifrost_cli.cli import fetch_json, fetch_status, format_status
 from bifrost_cli.profiles import PROFILES
 from bifrost_cli.supervisor import down, up
-from tests.test_multihost import ROBOT_IP, SAFE, _netns_reason, poll, sh, two_hosts
+from tests.test_multihost import ROBOT_IP, _netns_reason, poll, sh, two_hosts
 from tests.test_policy_e2e import write_gentle_checkpoint
 
 pytestmark = pytest.mark.slow
@@ -94,7 +94,7 @@ def test_up_robot_in_deployment_and_up_gpu_close_the_loop_and_a_cut_holds(
 
         def held(b) -> bool:
             c = b["services"]["controller"]
-            return c["state"] in SAFE and "reference" in c["stale_inputs"]
+            return c["state"] == "hold" and "reference" in c["stale_inputs"]
 
         body, t_held = poll(url, held, 10)
         assert body is not None, "cut link: no hold\n" + format_status(fetch_status(url))
