@@ -32,14 +32,14 @@ def _sockets(cfg: StatusConfig) -> list[socket.socket]:
 def run(cfg: StatusConfig) -> None:
     monitor = Monitor(cfg)
     try:
-        # Requests still open at SIGTERM get this long [s], so that the monitor's bus closes
+        # Requests still open at SIGTERM get 1 s, so that the monitor's bus closes
         # well inside the process's exit deadline (common.lifecycle.EXIT_DEADLINE_S).
         server = uvicorn.Server(
             uvicorn.Config(
                 create_app(monitor),
                 log_level="warning",
                 access_log=False,
-                timeout_graceful_shutdown=0.5,
+                timeout_graceful_shutdown=1,
             )
         )
         where = f"http://{cfg.host}:{cfg.port}" + (f" and unix:{cfg.uds}" if cfg.uds else "")
