@@ -69,6 +69,9 @@ class SimConfig:
         task: Build this task's world (:func:`world.tasks.make_task`: tables, fixtures,
             free objects) instead of the room with ``table``; "" for none.
         task_seed: Seed of the task's instance (object poses).
+        base_truth: Report the true base pose and velocity in ``RobotState.base_*``. False
+            hides them, as on the real G1: ``read_state`` reports the leg-odometry estimate
+            (:class:`common.base_estimator.BaseEstimator`) instead.
     """
 
     mjcf_path: str | None = None
@@ -91,6 +94,7 @@ class SimConfig:
     grippers: bool = True
     task: str = ""
     task_seed: int = 0
+    base_truth: bool = True
 
     def __post_init__(self) -> None:
         if self.mode not in _MODES:

@@ -13,6 +13,9 @@ Two modes (``SimConfig.mode``):
 
 Before the first command the sim holds its initial pose with ``hold_kp``/``hold_kd``,
 standing in for the gantry a real G1 hangs on while its controller starts.
+
+With ``SimConfig(base_truth=False)`` the state carries no true base pose: the base
+fields hold the leg-odometry estimate (:mod:`common.base_estimator`), timed by sim time.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import time
 import mujoco
 import numpy as np
 
+from common.base_estimator import BaseEstimator, EstimatorConfig
 from common.errors import ConfigError
 from common.g1 import JOINT_NAMES, NUM_JOINTS
 from common.messages import JointCommand, RobotState, now_ns
@@ -57,6 +61,7 @@ class MujocoSimRobot(Robot):
         self._commands = 0
         self._wall_start = 0.0
         self._sim_start = 0.0
+        self._estimator: BaseEstimator | None = None
 
     # ---------------------------------------------------------------- lifecycle
     @property
@@ -75,6 +80,9 @@ class MujocoSimRobot(Robot):
         self._gyro_adr = m.sensor_adr[m.sensor("imu_ang_vel").id]
         self._acc_adr = m.sensor_adr[m.sensor("imu_lin_acc").id]
         self.grippers = tuple(Gripper(m, s) for s in SIDES) if self.config.grippers else ()
+        if not self.config.base_truth:
+            xy = tuple(self.config.init_base_xy_yaw[:2])
+            self._estimator = BaseEstimator(EstimatorConfig(init_xy_m=xy))  # type: ignore[arg-type]
         self.reset()
         if self.config.mode == "realtime":
             self._stop.clear()
@@ -117,6 +125,8 @@ class MujocoSimRobot(Robot):
                 np.asarray(self.config.hold_kd, float),
             )
             self._commands = 0
+            if self._estimator is not None:
+                self._estimator.reset()
 
     # ---------------------------------------------------------------- robot interface
     def send_command(self, cmd: JointCommand) -> None:
@@ -132,7 +142,8 @@ class MujocoSimRobot(Robot):
         with self._lock:
             self._seq += 1
             pelvis_quat = d.xquat[self._pelvis].copy()
-            return RobotState(
+            t_s = float(d.time)
+            state = RobotState(
                 stamp_ns=self._stamp_ns(),
                 seq=self._seq,
                 source="sim",
@@ -151,6 +162,9 @@ class MujocoSimRobot(Robot):
                 else None,
                 sim_qpos=d.qpos.copy(),
             )
+            if self._estimator is None:
+                return state
+            return self._estimator.fill(state, t_s)
 
     def command_grippers(self, width_m: np.ndarray) -> None:
         """Target jaw openings (left, right) [m], clipped to the stroke; needs ``grippers``."""

@@ -35,6 +35,10 @@ files, or ``sim``). ``connect`` opens them, ``command_grippers`` hands the goal 
 their poller thread, and ``read_state`` reports the measured widths in
 ``RobotState.gripper_width_m`` while both are valid (None otherwise: a missing port, a silent
 servo or a reading outside the calibrated stroke never becomes a width).
+
+Base pose: the G1 reports none, so ``read_state`` fills ``RobotState.base_*`` with the
+leg-odometry estimate of :mod:`common.base_estimator` (joints and the IMU quaternion,
+timed by the LowState's arrival), its origin where the robot stood at ``connect``.
 """
 
 from __future__ import annotations
@@ -47,6 +51,7 @@ from typing import Any
 
 import numpy as np
 
+from common.base_estimator import BaseEstimator
 from common.errors import (
     BifrostError,
     ConfigError,
@@ -348,6 +353,7 @@ class UnitreeRobot(Robot):
         self._commands_sent = 0
         self._seq = 0
         self._released_mode = ""
+        self._estimator = BaseEstimator()
         self._cmd = self._idl.default_lowcmd()
         self._grippers: GripperPoller | None = None
 
@@ -359,6 +365,7 @@ class UnitreeRobot(Robot):
     def connect(self) -> None:
         if self._writer is not None:
             return
+        self._estimator.reset()
         dds, cfg = self._dds, self.config
         try:
             # Grippers first: a missing one fails connect before the motion service is released.
@@ -515,7 +522,7 @@ class UnitreeRobot(Robot):
         if self._grippers is not None:
             reading = self._grippers.latest(now_ns())
             grip = reading.width_m if reading.valid.all() else None
-        return RobotState(
+        state = RobotState(
             stamp_ns=wall_ns,
             seq=self._seq,
             source="unitree",
@@ -527,6 +534,7 @@ class UnitreeRobot(Robot):
             imu_acc=np.asarray(imu.accelerometer, dtype=float),
             gripper_width_m=grip,
         )
+        return self._estimator.fill(state, wall_ns * 1e-9)
 
     def send_command(self, cmd: JointCommand) -> None:
         """Write one LowCmd with the PD targets of ``cmd``.
