@@ -131,11 +131,12 @@ class BaseEstimator:
 
     def update(self, q: np.ndarray, imu_quat: np.ndarray, t_s: float) -> BaseEstimate:
         """The estimate at time ``t_s`` [s] from joints ``q`` (29, SDK order) [rad] and the
-        IMU quaternion (w, x, y, z). A repeated ``t_s`` returns the previous estimate.
+        IMU quaternion (w, x, y, z). A ``t_s`` not after the previous update's returns the
+        previous estimate.
 
         Raises:
             NonFiniteError: ``q`` or ``imu_quat`` holds NaN/inf or has the wrong shape
-                (counted in ``rejected``); the state is kept.
+                (counted in ``rejected``); the estimator is left as it was.
         """
         q = np.asarray(q, dtype=float)
         quat = np.asarray(imu_quat, dtype=float)
@@ -171,15 +172,9 @@ class BaseEstimator:
         return self._last
 
     def fill(self, state: RobotState, t_s: float) -> RobotState:
-        """``state`` with its ``base_*`` fields replaced by the estimate at ``t_s`` [s].
-
-        Non-finite joints or IMU leave them None (counted in ``rejected``): readers see no
-        base pose rather than an invented one.
-        """
-        try:
-            est = self.update(state.q, state.imu_quat, t_s)
-        except NonFiniteError:
-            return dataclasses.replace(state, base_pos_m=None, base_quat=None, base_lin_vel=None)
+        """``state`` with its ``base_*`` fields replaced by the estimate at ``t_s`` [s]
+        (a RobotState's joints and IMU quaternion are finite by construction)."""
+        est = self.update(state.q, state.imu_quat, t_s)
         return dataclasses.replace(
             state,
             base_pos_m=est.pos_m.copy(),

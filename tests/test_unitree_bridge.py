@@ -323,6 +323,7 @@ def command(q, kp, kd):
 
 def test_bridge_against_fake_g1(fake_robot):
     """Acceptance 4: release first, LowState → RobotState, JointCommand → LowCmd with CRC."""
+    from common.base_estimator import BaseEstimator
     from services.robot import make_robot
     from services.robot.unitree import UnitreeConfig, UnitreeRobot
 
@@ -337,7 +338,12 @@ def test_bridge_against_fake_g1(fake_robot):
         np.testing.assert_allclose(state.imu_quat, quat, atol=1e-6)
         np.testing.assert_allclose(state.imu_gyro, STATE_GYRO, atol=1e-6)
         np.testing.assert_allclose(state.imu_acc, STATE_ACC, atol=1e-6)
-        assert state.source == "unitree" and state.base_pos_m is None
+        assert state.source == "unitree"
+        # No base pose from the G1: the leg-odometry estimate, its origin where it stood.
+        est = BaseEstimator().update(state.q, state.imu_quat, 0.0)
+        np.testing.assert_allclose(state.base_pos_m, est.pos_m)
+        np.testing.assert_array_equal(state.base_pos_m[:2], 0.0)
+        np.testing.assert_array_equal(state.base_quat, state.imu_quat)
 
         n0, t0 = robot.stats()["lowstates"], time.monotonic()
         sent = []
