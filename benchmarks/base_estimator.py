@@ -68,7 +68,8 @@ def lockstep_figures(track: SkrTrack, base_truth: bool, tail_s: float = 1.0) -> 
     def on_tick(k, cmd, info):
         s = robot.read_state()
         t = robot.sim_time_s
-        true = s.sim_qpos
+        true, d = s.sim_qpos, robot.data
+        assert true is not None and d is not None  # a connected sim
         est = s.base_pos_m if s.base_pos_m is not None else np.full(3, np.nan)
         vel = s.base_lin_vel if s.base_lin_vel is not None else np.full(3, np.nan)
         ref = track.q_at(t)
@@ -78,7 +79,7 @@ def lockstep_figures(track: SkrTrack, base_truth: bool, tail_s: float = 1.0) -> 
                 true[0:3],
                 est,
                 vel,
-                robot.data.qvel[0:3],
+                d.qvel[0:3],
                 ref[0:2],
                 yaw_from_quat(ref[3:7]) - yaw_from_quat(true[3:7]),
             ]
@@ -132,7 +133,7 @@ def lockstep_figures(track: SkrTrack, base_truth: bool, tail_s: float = 1.0) -> 
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     ap.add_argument("--motions", nargs="+", default=["tour", "walk60"])
     ap.add_argument("--walk-s", type=float, default=60.0, help="length of walk60 [s]")
     a = ap.parse_args()

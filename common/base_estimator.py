@@ -89,14 +89,9 @@ class BaseEstimate:
     lin_vel: np.ndarray
     contact: int
 
-    @property
-    def stance(self) -> int:
-        """The stance foot: 0 left, 1 right."""
-        return self.contact // len(SOLE_POINTS_M)
-
 
 class BaseEstimator:
-    """Stance-foot leg odometry (module docstring); one instance per robot, fed in time order.
+    """Contact-point leg odometry (module docstring); one instance per robot, fed in time order.
 
     Args:
         cfg: Settings.
@@ -114,7 +109,7 @@ class BaseEstimator:
 
     def reset(self) -> None:
         """Forget the anchor and the velocity: the next update starts at ``init_xy_m``."""
-        self._t_s: float | None = None
+        self._t_s = -np.inf
         self._anchor = np.zeros(2)
         self._last: BaseEstimate | None = None
 
@@ -151,7 +146,7 @@ class BaseEstimator:
                 f"base estimator: joints {q.shape} and IMU quaternion {quat.shape} must be finite"
                 f" ({NUM_JOINTS},) and (4,), the quaternion a rotation"
             )
-        if self._last is not None and self._t_s is not None and t_s <= self._t_s:
+        if self._last is not None and t_s <= self._t_s:
             return self._last
         quat = quat / np.linalg.norm(quat)
         pts = self.soles(q, quat)
@@ -163,7 +158,7 @@ class BaseEstimator:
             self._anchor += pts[contact, :2] - pts[last.contact, :2]
         pos = np.array([*(self._anchor - pts[contact, :2]), -pts[contact, 2]])
         vel = np.zeros(3)
-        if last is not None and self._t_s is not None:
+        if last is not None:
             dt = t_s - self._t_s
             alpha = dt / (self.cfg.velocity_tau_s + dt)
             vel = last.lin_vel + alpha * ((pos - last.pos_m) / dt - last.lin_vel)

@@ -19,6 +19,7 @@ from services.robot.mujoco_sim import MujocoSimRobot
 def test_sole_points_are_the_mjcf_capsule_ends():
     with MujocoSimRobot(table=False) as robot:
         m, d = robot.model, robot.data
+        assert m is not None and d is not None
         for side in ("left", "right"):
             site = m.site(f"{side}_foot").id
             rot_s, pos_s = d.site_xmat[site].reshape(3, 3), d.site_xpos[site]
@@ -41,13 +42,14 @@ def test_standing_estimate_is_the_truth():
             robot.advance(0.02)
             robot.read_state()
         s = robot.read_state()
-        true = s.sim_qpos
+        true, d = s.sim_qpos, robot.data
         assert s.base_pos_m is not None and s.base_quat is not None and s.base_lin_vel is not None
+        assert true is not None and d is not None
         assert s.base_pos_m[2] == pytest.approx(true[2], abs=0.005)
         np.testing.assert_allclose(s.base_pos_m[:2], true[:2], atol=0.01)
         np.testing.assert_array_equal(s.base_quat, s.imu_quat)  # the IMU's orientation
         np.testing.assert_allclose(mat_from_quat(s.base_quat), mat_from_quat(true[3:7]), atol=1e-3)
-        assert np.linalg.norm(s.base_lin_vel - robot.data.qvel[0:3]) < 0.05
+        assert np.linalg.norm(s.base_lin_vel - d.qvel[0:3]) < 0.05
 
 
 def test_bad_input_is_a_typed_error_and_counted():
@@ -63,7 +65,8 @@ def test_bad_input_is_a_typed_error_and_counted():
             est.update(q, quat, 0.0)
     assert est.rejected == 3
     ok = est.fill(good, 0.02)  # nothing of the bad input was kept
-    assert ok.base_pos_m is not None and abs(ok.base_pos_m[2] - good.base_pos_m[2]) < 0.005
+    assert ok.base_pos_m is not None and good.base_pos_m is not None
+    assert abs(ok.base_pos_m[2] - good.base_pos_m[2]) < 0.005
     np.testing.assert_array_equal(ok.base_pos_m[:2], 0.0)
 
 

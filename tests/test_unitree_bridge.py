@@ -341,6 +341,7 @@ def test_bridge_against_fake_g1(fake_robot):
         assert state.source == "unitree"
         # No base pose from the G1: the leg-odometry estimate, its origin where it stood.
         est = BaseEstimator().update(state.q, state.imu_quat, 0.0)
+        assert state.base_pos_m is not None and state.base_quat is not None
         np.testing.assert_allclose(state.base_pos_m, est.pos_m)
         np.testing.assert_array_equal(state.base_pos_m[:2], 0.0)
         np.testing.assert_array_equal(state.base_quat, state.imu_quat)
