@@ -327,6 +327,7 @@ def test_bridge_against_fake_g1(fake_robot):
     from services.robot import make_robot
     from services.robot.unitree import UnitreeConfig, UnitreeRobot
 
+    reference = BaseEstimator()  # built first: loading the model would stall the DDS reader
     with make_robot(UnitreeConfig(domain_id=fake_robot.domain, release_wait_s=0.05)) as robot:
         assert isinstance(robot, UnitreeRobot)
         assert robot.released_mode == "ai"
@@ -340,7 +341,7 @@ def test_bridge_against_fake_g1(fake_robot):
         np.testing.assert_allclose(state.imu_acc, STATE_ACC, atol=1e-6)
         assert state.source == "unitree"
         # No base pose from the G1: the leg-odometry estimate, its origin where it stood.
-        est = BaseEstimator().update(state.q, state.imu_quat, 0.0)
+        est = reference.update(state.q, state.imu_quat, 0.0)
         assert state.base_pos_m is not None and state.base_quat is not None
         np.testing.assert_allclose(state.base_pos_m, est.pos_m)
         np.testing.assert_array_equal(state.base_pos_m[:2], 0.0)
