@@ -323,9 +323,11 @@ def command(q, kp, kd):
 
 def test_bridge_against_fake_g1(fake_robot):
     """Acceptance 4: release first, LowState → RobotState, JointCommand → LowCmd with CRC."""
+    from common.base_estimator import BaseEstimator
     from services.robot import make_robot
     from services.robot.unitree import UnitreeConfig, UnitreeRobot
 
+    reference = BaseEstimator()  # built first: loading the model would stall the DDS reader
     with make_robot(UnitreeConfig(domain_id=fake_robot.domain, release_wait_s=0.05)) as robot:
         assert isinstance(robot, UnitreeRobot)
         assert robot.released_mode == "ai"
@@ -337,7 +339,13 @@ def test_bridge_against_fake_g1(fake_robot):
         np.testing.assert_allclose(state.imu_quat, quat, atol=1e-6)
         np.testing.assert_allclose(state.imu_gyro, STATE_GYRO, atol=1e-6)
         np.testing.assert_allclose(state.imu_acc, STATE_ACC, atol=1e-6)
-        assert state.source == "unitree" and state.base_pos_m is None
+        assert state.source == "unitree"
+        # No base pose from the G1: the leg-odometry estimate, its origin where it stood.
+        est = reference.update(state.q, state.imu_quat, 0.0)
+        assert state.base_pos_m is not None and state.base_quat is not None
+        np.testing.assert_allclose(state.base_pos_m, est.pos_m)
+        np.testing.assert_array_equal(state.base_pos_m[:2], 0.0)
+        np.testing.assert_array_equal(state.base_quat, state.imu_quat)
 
         n0, t0 = robot.stats()["lowstates"], time.monotonic()
         sent = []
