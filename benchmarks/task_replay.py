@@ -27,6 +27,13 @@ reach`` (no fingertip midpoint came within 5 cm of an object the demonstrator mo
 ball was carried but did not land in the target), ``dropped object`` (carried, not put
 where the predicate wants it).
 
+Where a reach falls short, each replay tells the reference from its tracking: at the tick
+where the reference's fingertip midpoint (the reference pose's forward kinematics on the
+robot model, grippers included) comes nearest each moved object, ``ref_reach_m`` is that
+distance, ``tcp_error_m`` the robot's fingertip midpoint's distance from the reference's,
+``base_error_m`` and ``base_yaw_error_deg`` the robot pelvis' horizontal position and yaw
+error against the reference root's. The JSON carries their medians per variant.
+
     .venv/bin/python -m benchmarks.task_replay [--seeds 20] [--first-seed 0]
         [--tasks pick_place deliver] [--variants skr gmr skr_paper]
 
@@ -99,9 +106,11 @@ def replay(task: str, seed: int, demo: Demonstration, track, tail_s: float) -> d
     """One open-loop replay of ``track`` (an SkrTrack) on the G1 in the task instance."""
     import mujoco
 
+    from common.g1 import JOINT_NAMES
     from services.controller import ControllerConfig
     from services.controller.loop import LOCKSTEP_T0_NS, run_lockstep
     from services.robot.mujoco_sim import MujocoSimRobot
+    from tracking.reference import rpy_from_quat, wrap_angle
     from world.g1_sim import SimConfig
     from world.gripper import Gripper
     from world.tasks import make_task
@@ -115,6 +124,12 @@ def replay(task: str, seed: int, demo: Demonstration, track, tail_s: float) -> d
         z0 = {n: float(d.xpos[b][2]) for n, b in bodies.items()}
         reach = dict.fromkeys(bodies, np.inf)
         rise = dict.fromkeys(bodies, 0.0)
+        # The reference pose on a scratch copy of the robot (forward kinematics only).
+        d_ref = mujoco.MjData(m)
+        root = int(m.jnt_qposadr[m.joint("floating_base_joint").id])
+        qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in JOINT_NAMES])
+        pelvis = m.body("pelvis").id
+        nearest = {n: {"ref_reach_m": np.inf} for n in bodies}
 
         commands = gripper_commands(demo.widths_m)
 
@@ -122,10 +137,25 @@ def replay(task: str, seed: int, demo: Demonstration, track, tail_s: float) -> d
             t = (k + 1) * cfg.dt_s - LEAD_IN_S  # the widths due at the next tick
             i = min(int(np.searchsorted(demo.t_s, max(t, 0.0))), len(demo.t_s) - 1)
             robot.command_grippers(commands[i])
+            q = track.q_at(float(np.clip(k * cfg.dt_s - LEAD_IN_S, 0.0, track.duration_s)))
+            d_ref.qpos[root : root + 7] = q[:7]
+            d_ref.qpos[qadr] = q[7:]
+            mujoco.mj_kinematics(m, d_ref)
+            tips = [g.fingertip_midpoint_m(d) for g in grippers]
+            ref_tips = [g.fingertip_midpoint_m(d_ref) for g in grippers]
             for n, b in bodies.items():
-                tips = [g.fingertip_midpoint_m(d) for g in grippers]
                 reach[n] = min(reach[n], *(float(np.linalg.norm(p - d.xpos[b])) for p in tips))
                 rise[n] = max(rise[n], float(d.xpos[b][2]) - z0[n])
+                gap = [float(np.linalg.norm(p - d.xpos[b])) for p in ref_tips]
+                j = int(np.argmin(gap))
+                if gap[j] < nearest[n]["ref_reach_m"]:
+                    yaw = rpy_from_quat(d.qpos[root + 3 : root + 7])[2] - rpy_from_quat(q[3:7])[2]
+                    nearest[n] = {
+                        "ref_reach_m": gap[j],
+                        "tcp_error_m": float(np.linalg.norm(tips[j] - ref_tips[j])),
+                        "base_error_m": float(np.linalg.norm(d.xpos[pelvis][:2] - q[:2])),
+                        "base_yaw_error_deg": float(np.degrees(abs(wrap_angle(yaw)))),
+                    }
 
         r = run_lockstep(
             robot,
@@ -158,6 +188,7 @@ def replay(task: str, seed: int, demo: Demonstration, track, tail_s: float) -> d
         "reach_m": {n: round(v, 3) for n, v in reach.items()},
         "rise_m": {n: round(v, 3) for n, v in rise.items()},
         "retarget_ok": float(np.mean(track.ok)),
+        "nearest": {n: {k: round(v, 3) for k, v in e.items()} for n, e in nearest.items()},
     }
 
 
@@ -193,6 +224,10 @@ def measure(task: str, seeds: int, tail_s: float, variants: list[str], first_see
     for name, rs in runs.items():
         out[f"{name}_success"] = sum(r["success"] for r in rs) / seeds
         out[f"{name}_causes"] = dict(collections.Counter(r["cause"] for r in rs if r["cause"]))
+        near = [e for r in rs for e in r["nearest"].values()]
+        out[f"{name}_nearest_median"] = (
+            {k: round(float(np.median([e[k] for e in near])), 3) for k in near[0]} if near else {}
+        )
     out["falls"] = sum(r["fell"] for rs in runs.values() for r in rs)
     return out
 
