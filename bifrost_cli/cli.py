@@ -343,8 +343,8 @@ def logs(
 
 def recording_command(
     action: str, run_dir: str = "run", url: str | None = None, task: str | None = None
-) -> list[dict]:
-    """Send ``start``/``stop`` to the recorder(s) through the status service; returns their replies.
+) -> dict:
+    """Send ``start``/``stop`` to the recorder through the status service; returns its reply.
 
     Raises:
         BifrostError: no status service answered, or the command was refused.
@@ -358,7 +358,7 @@ def recording_command(
         raise BifrostError(f"no status service at {base} ({err}); is a profile up?") from None
     if code != 200:
         raise BifrostError(f"recording {action} failed ({code}): {body.get('detail', body)}")
-    return body["replies"]
+    return body["reply"]
 
 
 def record(
@@ -379,10 +379,10 @@ def record(
         task: Task name of the episode (start).
     """
     try:
-        replies = recording_command(action, run_dir, url, task)
+        reply = recording_command(action, run_dir, url, task)
     except BifrostError as err:
         raise SystemExit(str(err)) from None
-    print(json.dumps(replies[0] if len(replies) == 1 else replies))
+    print(json.dumps(reply))
 
 
 def bus_from_run_dir(bus: BusConfig, run_dir: str) -> BusConfig:

@@ -29,7 +29,13 @@ import zenoh
 from common.errors import BifrostError
 from common.topics import recorder_control_key
 
-__all__ = ["COMMANDS", "STOP_WAIT_S", "RecorderCommandError", "recorder_command"]
+__all__ = [
+    "COMMANDS",
+    "STOP_WAIT_S",
+    "RecorderCommandError",
+    "RecorderUnreachableError",
+    "recorder_command",
+]
 
 COMMANDS = ("start", "stop", "status")
 RETRY_S = 0.2
@@ -42,6 +48,10 @@ class RecorderCommandError(BifrostError):
     """The recorder refused a command, or did not answer."""
 
 
+class RecorderUnreachableError(RecorderCommandError):
+    """No recorder answered a command within its timeout."""
+
+
 def recorder_command(
     session: zenoh.Session, robot_id: str, cmd: str, *, timeout_s: float = 5.0, **fields: Any
 ) -> dict:
@@ -52,8 +62,8 @@ def recorder_command(
     ``timeout_s`` [s] has passed.
 
     Raises:
-        RecorderCommandError: unknown command, no recorder answered within ``timeout_s``,
-            or the recorder replied with an error.
+        RecorderUnreachableError: no recorder answered within ``timeout_s``.
+        RecorderCommandError: unknown command, or the recorder replied with an error.
     """
     if cmd not in COMMANDS:
         raise RecorderCommandError(
@@ -79,7 +89,7 @@ def recorder_command(
         if time.monotonic() + RETRY_S >= deadline:
             break
         time.sleep(RETRY_S)
-    raise RecorderCommandError(
+    raise RecorderUnreachableError(
         f"no recorder answered at {key} within {timeout_s} s; is `python -m services.recorder` "
         f"running with robot_id={robot_id!r}?"
     )

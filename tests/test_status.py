@@ -144,14 +144,19 @@ def test_control_needs_token(status_server, bus_config):
     with Bus(bus_config, "recorder") as bus:
 
         def answer(query):
-            seen.append(str(query.parameters))
-            query.reply(query.key_expr, json.dumps({"ok": True, "cmd": "start"}).encode())
+            cmd = json.loads(query.payload.to_string())
+            seen.append(cmd)
+            ok = cmd["cmd"] == "start"
+            doc = {"ok": True, "episode": "e1"} if ok else {"ok": False, "error": "no episode"}
+            query.reply(query.key_expr, json.dumps(doc).encode())
 
         qbl = bus.session.declare_queryable(recorder_control_key(bus_config.robot_id), answer)
-        code, body = get(f"{base}/recording/start", token="s3cret", method="POST")
+        code, body = get(f"{base}/recording/start?task=pick", token="s3cret", method="POST")
+        refused = get(f"{base}/recording/stop", token="s3cret", method="POST")
         qbl.undeclare()
-    assert code == 200 and body["replies"] == [{"ok": True, "cmd": "start"}]
-    assert "cmd=start" in seen[0]
+    assert code == 200 and body["reply"] == {"ok": True, "episode": "e1"}
+    assert seen[0] == {"cmd": "start", "task": "pick"} and seen[1] == {"cmd": "stop"}
+    assert refused[0] == 409 and "no episode" in refused[1]["detail"]
 
 
 def test_read_only_without_token(status_server, monkeypatch):

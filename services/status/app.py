@@ -10,53 +10,18 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hmac
-import json
 import os
 from typing import Any
 
-import zenoh
 from fastapi import Depends, FastAPI, HTTPException, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from common.topics import recorder_control_key
+from common.recording import RecorderCommandError, RecorderUnreachableError, recorder_command
 from services.status.monitor import Monitor
 
-__all__ = ["create_app", "recorder_command"]
+__all__ = ["create_app"]
 
 _bearer = HTTPBearer(auto_error=False)
-
-
-def recorder_command(
-    session: zenoh.Session,
-    robot_id: str,
-    command: str,
-    timeout_s: float,
-    params: dict[str, str] | None = None,
-) -> list[Any]:
-    """Send ``command`` (start/stop/...) to the recorder's queryable; returns its replies.
-
-    The query carries ``cmd=<command>`` (plus ``params``) as selector parameters and the
-    same as a JSON payload; replies are decoded as JSON where they are JSON.
-    """
-    body = {"cmd": command, **(params or {})}
-    parameters = ";".join(f"{k}={v}" for k, v in body.items())
-    replies = session.get(
-        zenoh.Selector(recorder_control_key(robot_id), parameters),
-        payload=json.dumps(body).encode(),
-        timeout=timeout_s,
-    )
-    out: list[Any] = []
-    for reply in replies:
-        if reply.ok is not None:
-            raw = reply.ok.payload.to_bytes()
-            try:
-                out.append(json.loads(raw))
-            except ValueError:
-                out.append(raw.decode(errors="replace"))
-        else:
-            assert reply.err is not None  # a reply is a sample or an error
-            out.append({"error": reply.err.payload.to_bytes().decode(errors="replace")})
-    return out
 
 
 def create_app(monitor: Monitor) -> FastAPI:
@@ -138,24 +103,28 @@ def create_app(monitor: Monitor) -> FastAPI:
 
     @app.post("/recording/{command}", dependencies=[Depends(authorize)])
     def recording(command: str, task: str | None = None) -> dict[str, Any]:
-        """Start or stop a recording episode (needs the bearer token)."""
+        """Start or stop a recording episode (needs the bearer token).
+
+        Returns the recorder's reply; 503 when no recorder answers within
+        ``recorder_timeout_s``, 409 when it refuses (e.g. ``stop`` with no episode).
+        """
         if command not in ("start", "stop"):
             raise HTTPException(
                 404, f"recording command {command!r} is unknown; commands: start, stop"
             )
-        replies = recorder_command(
-            monitor.bus.session,
-            cfg.bus.robot_id,
-            command,
-            cfg.recorder_timeout_s,
-            {"task": task} if task and command == "start" else None,
-        )
-        if not replies:
-            raise HTTPException(
-                503,
-                f"no recorder answered on {recorder_control_key(cfg.bus.robot_id)} "
-                f"within {cfg.recorder_timeout_s} s; is the recorder running?",
+        fields = {"task": task} if task and command == "start" else {}
+        try:
+            reply = recorder_command(
+                monitor.bus.session,
+                cfg.bus.robot_id,
+                command,
+                timeout_s=cfg.recorder_timeout_s,
+                **fields,
             )
-        return {"command": command, "replies": replies}
+        except RecorderUnreachableError as e:
+            raise HTTPException(503, str(e)) from e
+        except RecorderCommandError as e:  # the recorder answered and refused
+            raise HTTPException(409, str(e)) from e
+        return {"command": command, "reply": reply}
 
     return app
