@@ -53,6 +53,7 @@ from typing import Any
 
 import numpy as np
 
+from common.bounds import check_bounds
 from common.errors import BifrostError, ConfigError, NonFiniteError, ShapeError
 
 __all__ = [
@@ -161,8 +162,9 @@ class GripperCalibration:
                 f"open ({self.open_ticks}) and closed ({self.closed_ticks}) positions are "
                 f"within {2 * self.tolerance_ticks} ticks: did the jaws move during calibration?"
             )
-        if not (self.pitch_m_per_rev > 0 and self.ticks_per_rev > 0 and self.racks in (1, 2)):
-            raise ConfigError("pitch_m_per_rev and ticks_per_rev must be > 0 and racks 1 or 2")
+        check_bounds(self, positive=("pitch_m_per_rev", "ticks_per_rev"))
+        if self.racks not in (1, 2):
+            raise ConfigError(f"racks must be 1 or 2, got {self.racks}")
 
     @property
     def _m_per_tick(self) -> float:

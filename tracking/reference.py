@@ -17,7 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.errors import ConfigError, FutureStampError, StaleStampError
+from common.bounds import check_bounds
+from common.errors import FutureStampError, StaleStampError
 from common.geometry import mat_from_quat, quat_conj, quat_mul
 from common.messages import Message, Reference
 
@@ -115,17 +116,16 @@ class ReferenceLimits:
     max_age_s: float = 1.0
 
     def __post_init__(self) -> None:
-        if (
-            min(
-                self.max_root_speed_m_s,
-                self.max_root_rate_rad_s,
-                self.max_joint_speed_rad_s,
-                self.future_tolerance_s,
-                self.max_age_s,
-            )
-            < 0
-        ):
-            raise ConfigError("reference limits must be >= 0")
+        check_bounds(
+            self,
+            nonnegative=(
+                "max_root_speed_m_s",
+                "max_root_rate_rad_s",
+                "max_joint_speed_rad_s",
+                "future_tolerance_s",
+                "max_age_s",
+            ),
+        )
 
 
 def check_stamp(msg: Message, now_ns: int, limits: ReferenceLimits) -> None:

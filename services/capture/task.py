@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from common.bounds import check_bounds
 from common.errors import ConfigError
 from common.messages import CameraFrame
 from common.topics import WRIST_CAMERA
@@ -169,8 +170,7 @@ class TaskConfig:
             raise ConfigError(
                 f"num_keypoints {self.num_keypoints} is not valid; valid: 5 (K5), 7 (K7)"
             )
-        if self.camera_hz <= 0 or self.time_scale <= 0:
-            raise ConfigError("camera_hz and time_scale must be positive")
+        check_bounds(self, positive=("camera_hz", "time_scale"))
 
     @property
     def layout_size(self) -> int:

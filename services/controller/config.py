@@ -7,6 +7,7 @@ from typing import Annotated
 
 import tyro
 
+from common.bounds import check_bounds
 from common.bus import BusConfig
 from common.errors import ConfigError
 from services.controller.safety import SafetyConfig
@@ -78,20 +79,17 @@ class DriftConfig:
     deadband_rad: float = 0.02
 
     def __post_init__(self) -> None:
-        if min(self.gate_speed_m_s, self.gate_yaw_rate_rad_s) <= 0 or self.gate_decay_s < 0:
-            raise ConfigError(
-                "gate_speed_m_s and gate_yaw_rate_rad_s must be > 0, gate_decay_s >= 0"
-            )
-        if (
-            min(
-                self.max_correction_m_s,
-                self.max_yaw_correction_rad_s,
-                self.deadband_m,
-                self.deadband_rad,
-            )
-            < 0
-        ):
-            raise ConfigError("correction limits and deadbands must be >= 0")
+        check_bounds(
+            self,
+            positive=("gate_speed_m_s", "gate_yaw_rate_rad_s"),
+            nonnegative=(
+                "gate_decay_s",
+                "max_correction_m_s",
+                "max_yaw_correction_rad_s",
+                "deadband_m",
+                "deadband_rad",
+            ),
+        )
 
 
 @tyro.conf.configure(tyro.conf.CascadeSubcommandArgs)

@@ -44,6 +44,7 @@ from typing import Any
 
 import zenoh
 
+from common.bounds import check_bounds
 from common.bus import Bus, BusConfig, ErrorCounter, RateMeter
 from common.errors import ConfigError, MessageError
 from common.lifecycle import stop_on_signals
@@ -116,10 +117,7 @@ class RecorderConfig:
             raise ConfigError(
                 f"compression {self.compression!r} is not valid; valid: {', '.join(COMPRESSIONS)}"
             )
-        if self.flush_period_s <= 0 or self.rotate_duration_s <= 0 or self.rotate_size_mb <= 0:
-            raise ConfigError(
-                "flush_period_s, rotate_duration_s and rotate_size_mb must be positive"
-            )
+        check_bounds(self, positive=("flush_period_s", "rotate_duration_s", "rotate_size_mb"))
 
 
 def software_version() -> str:

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.bounds import check_bounds
 from common.errors import (
     ConfigError,
     FutureStampError,
@@ -77,20 +78,20 @@ class GateConfig:
     confirm_frames: int = 5
 
     def __post_init__(self) -> None:
-        if (
-            min(
-                self.future_tolerance_s,
-                self.max_age_s,
-                self.pelvis_speed_m_s,
-                self.leg_speed_m_s,
-                self.hand_speed_m_s,
-                self.slack_m,
-                self.confirm_s,
-            )
-            < 0
-            or self.confirm_frames < 1
-        ):
-            raise ConfigError("gate bounds must be >= 0 and confirm_frames >= 1")
+        check_bounds(
+            self,
+            nonnegative=(
+                "future_tolerance_s",
+                "max_age_s",
+                "pelvis_speed_m_s",
+                "leg_speed_m_s",
+                "hand_speed_m_s",
+                "slack_m",
+                "confirm_s",
+            ),
+        )
+        if self.confirm_frames < 1:
+            raise ConfigError(f"confirm_frames must be >= 1, got {self.confirm_frames}")
 
     def speeds_m_s(self, keypoints: tuple[Keypoint, ...]) -> np.ndarray:
         """(K,) speed bound of each keypoint of a layout [m/s]."""

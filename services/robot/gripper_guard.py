@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.errors import ConfigError
+from common.bounds import check_bounds
 from common.messages import GripperCommand
 from world.gripper import STROKE_M
 
@@ -52,8 +52,7 @@ class GripperGuardConfig:
     max_width_m: float = STROKE_M
 
     def __post_init__(self) -> None:
-        if min(self.max_age_s, self.max_future_s, self.max_width_m) <= 0:
-            raise ConfigError("max_age_s, max_future_s and max_width_m must be > 0")
+        check_bounds(self, positive=("max_age_s", "max_future_s", "max_width_m"))
 
 
 class GripperGuard:

@@ -38,6 +38,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from common.bounds import check_bounds
 from common.errors import ConfigError
 from common.g1 import NUM_JOINTS, POS_LOWER, POS_UPPER
 from common.messages import JointCommand
@@ -97,23 +98,18 @@ class GuardConfig:
                 f"kp_max and kd_max need {NUM_JOINTS} values (SDK order), "
                 f"got {len(self.kp_max)} and {len(self.kd_max)}"
             )
-        if min(self.kp_max) < 0 or min(self.kd_max) < 0:
-            raise ConfigError("kp_max and kd_max must be >= 0")
-        if (
-            min(
-                self.max_age_s,
-                self.max_future_s,
-                self.seq_reset_s,
-                self.max_step_rad,
-                self.hold_timeout_s,
-                self.contest_s,
-            )
-            <= 0
-        ):
-            raise ConfigError(
-                "max_age_s, max_future_s, seq_reset_s, contest_s, max_step_rad and hold_timeout_s "
-                "must be > 0"
-            )
+        check_bounds(
+            self,
+            positive=(
+                "max_age_s",
+                "max_future_s",
+                "seq_reset_s",
+                "contest_s",
+                "max_step_rad",
+                "hold_timeout_s",
+            ),
+            nonnegative=("kp_max", "kd_max"),
+        )
         if not 0 <= self.damping_kd <= min(self.kd_max):
             raise ConfigError(
                 f"damping_kd must be in [0, min(kd_max) = {min(self.kd_max)}], got"

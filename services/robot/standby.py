@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.bounds import check_bounds
 from common.errors import ConfigError
 from common.g1 import NUM_JOINTS, POS_LOWER, POS_UPPER
 from common.geometry import mat_from_quat
@@ -79,14 +80,11 @@ class StandbyConfig:
     slow_ticks: int = 3
 
     def __post_init__(self) -> None:
-        if (
-            min(self.handover_s, self.settle_s) < 0
-            or min(self.max_step_rad, self.max_step_s, self.stand_height_m) <= 0
-        ):
-            raise ConfigError(
-                "handover_s and settle_s must be >= 0; max_step_rad, max_step_s and"
-                " stand_height_m > 0"
-            )
+        check_bounds(
+            self,
+            positive=("max_step_rad", "max_step_s", "stand_height_m"),
+            nonnegative=("handover_s", "settle_s"),
+        )
         if self.slow_ticks < 1 or not 0 < self.fall_tilt_rad < np.pi or self.fall_height_m < 0:
             raise ConfigError(
                 "slow_ticks must be >= 1, fall_tilt_rad in (0, pi) rad and fall_height_m >= 0"

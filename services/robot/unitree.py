@@ -47,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from common.bounds import check_bounds
 from common.errors import (
     BifrostError,
     ConfigError,
@@ -192,10 +193,13 @@ class UnitreeConfig:
     def __post_init__(self) -> None:
         if not 0 <= self.domain_id <= 232:
             raise ConfigError(f"domain_id must be in [0, 232], got {self.domain_id}")
-        if self.max_state_age_s <= 0 or self.connect_timeout_s <= 0 or self.rpc_timeout_s <= 0:
-            raise ConfigError("max_state_age_s, connect_timeout_s and rpc_timeout_s must be > 0")
-        if self.release_attempts < 1 or self.release_wait_s < 0:
-            raise ConfigError("release_attempts must be >= 1 and release_wait_s >= 0")
+        check_bounds(
+            self,
+            positive=("max_state_age_s", "connect_timeout_s", "rpc_timeout_s"),
+            nonnegative=("release_wait_s",),
+        )
+        if self.release_attempts < 1:
+            raise ConfigError(f"release_attempts must be >= 1, got {self.release_attempts}")
         if self.mode_pr not in (0, 1):
             raise ConfigError(f"mode_pr {self.mode_pr!r} does not exist; valid: 0 (PR), 1 (AB)")
 
