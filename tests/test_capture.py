@@ -11,7 +11,7 @@ import zenoh
 
 from benchmarks.harness import service_on_bus
 from common.bus import Bus
-from common.errors import ConfigError
+from common.errors import ConfigError, DeviceError
 from common.g1 import Keypoint
 from common.geometry import mat_from_quat
 from common.messages import decode
@@ -21,7 +21,7 @@ from services.capture.demonstrator import FOOT_HEIGHT_M, Demonstrator
 from services.capture.gripper import GripperConfig
 from services.capture.service import CaptureConfig, run
 from services.capture.sim import SimConfig
-from services.capture.source import DeviceError, available_sources, make_source
+from services.capture.source import available_sources, make_source
 from services.recorder.background import RecorderThread
 from services.recorder.reader import read_recording
 from services.recorder.service import RecorderConfig

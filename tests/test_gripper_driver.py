@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from common.bus import Bus
-from common.errors import ConfigError, NonFiniteError, ShapeError
+from common.errors import ConfigError, DeviceError, NonFiniteError, ShapeError
 from common.gripper_driver import (
     GripperCalibration,
     GripperFaultError,
@@ -30,7 +30,6 @@ from common.gripper_driver import (
 from common.messages import GripperState, decode
 from common.topics import GRIPPER
 from services.capture.gripper import GripperConfig, GripperSource
-from services.capture.source import DeviceError
 from services.recorder.background import RecorderThread
 from services.recorder.control import recorder_command
 from services.recorder.reader import read_recording

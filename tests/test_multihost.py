@@ -61,7 +61,11 @@ def sh(*args: str) -> None:
 
 @contextlib.contextmanager
 def two_hosts():
-    """The robot host and the GPU host: two network namespaces joined by a veth pair."""
+    """The robot host and the GPU host: two network namespaces joined by a veth pair (the
+    test is skipped where namespaces cannot be made)."""
+    reason = _netns_reason()
+    if reason:
+        pytest.skip(reason)
     tag = str(os.getpid() % 100000)
     robot, gpu, va, vb = f"bfrobot{tag}", f"bfgpu{tag}", f"bfa{tag}", f"bfb{tag}"
     sh("ip", "netns", "add", robot)
@@ -83,9 +87,6 @@ def two_hosts():
 
 @pytest.fixture
 def hosts():
-    reason = _netns_reason()
-    if reason:
-        pytest.skip(reason)
     with two_hosts() as h:
         yield h
 

@@ -17,7 +17,7 @@ import pytest
 from bifrost_cli.cli import fetch_json, fetch_status, format_status
 from bifrost_cli.profiles import PROFILES
 from bifrost_cli.supervisor import down, up
-from tests.test_multihost import ROBOT_IP, SAFE, _netns_reason, poll, sh, two_hosts
+from tests.test_multihost import ROBOT_IP, SAFE, poll, sh, two_hosts
 from tests.test_policy_e2e import write_gentle_checkpoint
 
 pytestmark = pytest.mark.slow
@@ -27,9 +27,6 @@ CHUNKS = "bifrost/g1/policy/action"
 
 @pytest.fixture
 def netns():
-    reason = _netns_reason()
-    if reason:
-        pytest.skip(reason)
     with two_hosts() as h:
         yield h
 

@@ -6,7 +6,6 @@ built by name with :func:`make_source`; nothing heavy is imported here.
 """
 
 from services.capture.source import (
-    DeviceError,
     Emission,
     NoDeviceError,
     Source,
@@ -17,7 +16,6 @@ from services.capture.source import (
 )
 
 __all__ = [
-    "DeviceError",
     "Emission",
     "NoDeviceError",
     "Source",

@@ -12,11 +12,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from common.errors import BifrostError
+from common.errors import BifrostError, DeviceError
 from common.gripper_driver import GripperError, GripperPoller, ServoGripper, make_grippers
 from common.messages import GripperState
 from common.topics import GRIPPER
-from services.capture.source import DeviceError, Emission, Source, register_source
+from services.capture.source import Emission, Source, register_source
 
 __all__ = ["GripperConfig", "GripperSource"]
 

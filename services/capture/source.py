@@ -18,7 +18,6 @@ from common.registry import Registry
 from common.topics import Topic
 
 __all__ = [
-    "DeviceError",
     "Emission",
     "NoDeviceError",
     "Source",

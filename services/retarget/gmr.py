@@ -42,30 +42,24 @@ from services.retarget.base import (
 
 __all__ = ["GmrConfig", "GmrRetargeter", "build_mujoco_model"]
 
-_P, _LF, _RF, _LT, _RT, _LK, _RK = (
-    Keypoint.PELVIS,
-    Keypoint.LEFT_FOOT,
-    Keypoint.RIGHT_FOOT,
-    Keypoint.LEFT_TCP,
-    Keypoint.RIGHT_TCP,
-    Keypoint.LEFT_KNEE,
-    Keypoint.RIGHT_KNEE,
-)
-
 
 def _table1() -> dict[Keypoint, tuple[float, float]]:
-    return {_P: (100.0, 10.0), _LF: (100.0, 10.0), _RF: (100.0, 10.0)}
+    return {
+        Keypoint.PELVIS: (100.0, 10.0),
+        Keypoint.LEFT_FOOT: (100.0, 10.0),
+        Keypoint.RIGHT_FOOT: (100.0, 10.0),
+    }
 
 
 def _table2() -> dict[Keypoint, tuple[float, float]]:
     return {
-        _P: (100.0, 10.0),
-        _LF: (100.0, 10.0),
-        _RF: (100.0, 10.0),
-        _LT: (100.0, 10.0),
-        _RT: (100.0, 10.0),
-        _LK: (10.0, 0.0),
-        _RK: (10.0, 0.0),
+        Keypoint.PELVIS: (100.0, 10.0),
+        Keypoint.LEFT_FOOT: (100.0, 10.0),
+        Keypoint.RIGHT_FOOT: (100.0, 10.0),
+        Keypoint.LEFT_TCP: (100.0, 10.0),
+        Keypoint.RIGHT_TCP: (100.0, 10.0),
+        Keypoint.LEFT_KNEE: (10.0, 0.0),
+        Keypoint.RIGHT_KNEE: (10.0, 0.0),
     }
 
 
@@ -177,8 +171,10 @@ class GmrRetargeter(Retargeter):
 
         self._tasks = (tasks(cfg.table1), tasks(cfg.table2))
         self._scale = np.array([cfg.scale.get(kp, cfg.leg_scale) for kp in self.keypoints])
-        self._feet = np.array([self.keypoints.index(_LF), self.keypoints.index(_RF)])
-        self._pelvis = self.keypoints.index(_P)
+        self._feet = np.array(
+            [self.keypoints.index(Keypoint.LEFT_FOOT), self.keypoints.index(Keypoint.RIGHT_FOOT)]
+        )
+        self._pelvis = self.keypoints.index(Keypoint.PELVIS)
         self._nominal = self.kin.standing_configuration()
         self.reset()
 
