@@ -24,6 +24,7 @@ from services.controller.service import run as run_controller
 from services.robot.mujoco_sim import MujocoSimRobot
 from services.robot.service import RobotServiceConfig
 from services.robot.service import run as run_robot
+from tests.samples import robot_state
 from tracking.reference import ReferenceLimits, ReferenceWindow
 from world.g1_sim import SimConfig
 
@@ -174,18 +175,7 @@ def test_estop_and_rearm_over_the_bus_show_in_the_heartbeat(bus_config):
 
 
 def _state(seq: int, stamp_ns: int, source: str = "robot") -> RobotState:
-    z29 = np.zeros(29)
-    return RobotState(
-        stamp_ns=stamp_ns,
-        seq=seq,
-        source=source,
-        q=z29,
-        dq=z29,
-        tau=z29,
-        imu_quat=np.array([1, 0, 0, 0]),
-        imu_gyro=np.zeros(3),
-        imu_acc=np.array([0, 0, 9.81]),
-    )
+    return robot_state(stamp_ns, seq=seq, source=source)
 
 
 def test_state_gate_takes_only_the_bridges_fresh_in_sequence_states():

@@ -22,6 +22,7 @@ from services.recorder.mcap_file import McapFile
 from services.recorder.replay import ReplayConfig, replay
 from services.retarget.gate import GateConfig, KeypointGate
 from services.robot.service import RobotServiceConfig
+from tests.samples import robot_state
 from world.g1_sim import SimConfig, SimScene
 from world.tasks import make_task
 
@@ -43,17 +44,7 @@ def test_demo_profile_puts_the_robot_and_the_view_in_the_task_world():
 
 
 def _state(qpos: np.ndarray, stamp_ns: int) -> RobotState:
-    z = np.zeros(29)
-    return RobotState(
-        stamp_ns=stamp_ns,
-        q=z,
-        dq=z,
-        tau=z,
-        imu_quat=np.array([1.0, 0, 0, 0]),
-        imu_gyro=np.zeros(3),
-        imu_acc=np.zeros(3),
-        sim_qpos=qpos.copy(),
-    )
+    return robot_state(stamp_ns, sim_qpos=qpos.copy())
 
 
 def test_robot_success_is_the_predicate_on_the_robots_world():
