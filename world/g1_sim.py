@@ -51,7 +51,9 @@ class SimConfig:
         init_joint_pos: Initial joint angles, SDK order [rad].
         init_base_xy_yaw: Initial base position x, y [m] and yaw [rad]; the height is
             chosen so the feet touch the floor.
-        hold_kp, hold_kd: Gains holding the initial pose until the first command.
+        hold_kp: Stiffness holding the initial pose until the first command, SDK order
+            [N m/rad].
+        hold_kd: Damping of that hold, SDK order [N m s/rad].
         freeze_until_command: In realtime mode, keep the physics still until the first
             command arrives (the gantry a real G1 hangs on while the stack starts).
         gantry: Hang the pelvis on a rope from a point 1 m above its standing height, as a

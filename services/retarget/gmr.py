@@ -71,14 +71,16 @@ class GmrConfig:
         num_keypoints: 5 (K5) or 7 (K7).
         leg_scale: Isotropic factor for every body without an entry in ``scale``.
         scale: Per-body isotropic factors (GMR's ``human_scale_table``).
-        table1, table2: (position_cost, orientation_cost) per keypoint and stage.
+        table1: (position_cost, orientation_cost) per keypoint, stage 1.
+        table2: (position_cost, orientation_cost) per keypoint, stage 2.
         offset_to_ground: Shift every frame so that the lowest foot is at ``floor_z_m``.
         floor_z_m: Floor height for the foot keypoints [m].
         damping: mink LM damping of the QP (GMR: 0.5).
         max_iter: Extra iterations per stage after the first (GMR: 10).
         error_drop: Continue while the task error drops by more than this (GMR: 1e-3).
         solver: qpsolvers backend (GMR: daqp).
-        accept_pos_m, accept_rot_rad: Residual bounds for ``ok``.
+        accept_pos_m: Position residual bound for ``ok`` [m].
+        accept_rot_rad: Rotation residual bound for ``ok`` [rad].
     """
 
     num_keypoints: int = 5

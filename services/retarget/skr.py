@@ -189,9 +189,10 @@ class SkrConfig:
         floor_z_m: Height of the floor for the foot keypoints [m].
         max_iters: Gauss–Newton iteration cap per stage.
         step_tol: A stage stops when the largest step component is below this [rad or m].
-        pos_tol_m, rot_tol_rad: A stage also stops, before stepping, when every weighted
-            position error is below ``pos_tol_m`` and every weighted rotation error below
-            ``rot_tol_rad`` (per component).
+        pos_tol_m: A stage also stops, before stepping, when every weighted position error
+            is below this and every weighted rotation error below ``rot_tol_rad`` (per
+            component) [m].
+        rot_tol_rad: The rotation bound of that stop [rad].
         max_step: Largest step component per iteration [rad or m] (trust region).
         max_reach_m: A target farther than this from the pelvis target is rejected [m].
         accept_pos_m: A result whose largest position residual exceeds this is not ok [m].

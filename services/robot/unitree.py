@@ -162,7 +162,8 @@ class UnitreeConfig:
         domain_id: DDS domain (the G1 uses 0).
         network_interface: NIC facing the robot (e.g. ``"enp3s0"``, 192.168.123.x); None
             leaves the choice to ``CYCLONEDDS_URI`` / CycloneDDS's defaults.
-        lowstate_topic, lowcmd_topic: The SDK's topic names.
+        lowstate_topic: The SDK's topic of the robot's LowState.
+        lowcmd_topic: The SDK's topic of the LowCmd sent to the robot.
         max_state_age_s: A LowState older than this is stale [s] (the G1 sends at 500 Hz).
         connect_timeout_s: How long ``connect`` waits for the first LowState [s].
         release_motion_service: Release the built-in motion service before commanding.
@@ -170,8 +171,9 @@ class UnitreeConfig:
         release_attempts: ReleaseMode calls before giving up.
         release_wait_s: Pause after each ReleaseMode before checking again [s] (SDK: 1 s).
         mode_pr: LowCmd ``mode_pr`` (0: PR, serial pitch/roll; 1: AB, parallel).
-        left_gripper, right_gripper: The grippers' calibration files (``python -m
+        left_gripper: The left gripper's calibration file (``python -m
             common.gripper_driver calibrate``), or ``sim``; both empty: no grippers.
+        right_gripper: The right gripper's, likewise.
         gripper_max_age_s: A gripper width older than this is not reported [s].
     """
 
