@@ -25,6 +25,7 @@ from common.g1 import K5
 from common.geometry import quat_from_mat
 from common.kinematics import G1Kinematics
 from common.messages import KeypointFrame, Reference, now_ns
+from common.realtime import Ticker
 from common.topics import HEARTBEAT, KEYPOINTS, REFERENCE
 
 
@@ -90,11 +91,9 @@ def main() -> None:
             if not beats.wait(30.0):
                 raise SystemExit("the retarget service did not come up within 30 s")
             valid = np.ones(5, bool)
-            period_ns = int(1e9 / args.rate)
-            start = time.monotonic_ns() + period_ns
+            ticker = Ticker(1.0 / args.rate, spin_s=0.0)
             for i in range(n):
-                while (delay := start + i * period_ns - time.monotonic_ns()) > 0:
-                    time.sleep(delay * 1e-9)
+                ticker.wait()
                 stamp = now_ns()
                 with lock:
                     sent_at[stamp] = i

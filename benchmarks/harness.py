@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import signal
 import socket
@@ -31,6 +32,7 @@ from common.messages import (
     Reference,
     now_ns,
 )
+from common.realtime import Ticker, sleep_until
 from common.topics import GRIPPER, KEYPOINTS, LOWER_BODY, REFERENCE, WRIST_CAMERA, alive_key
 from services.recorder.control import recorder_command
 from services.recorder.reader import read_recording
@@ -402,25 +404,26 @@ class Streams:
     def run(self, duration_s: float, scale: float) -> dict[str, int]:
         """Publish every stream at ``scale`` × nominal for ``duration_s`` [s]; counts per key.
 
-        Each stream keeps its own absolute deadlines; ``achieved_s`` is the wall time taken.
+        Each stream keeps its own absolute deadlines (a :class:`~common.realtime.Ticker`
+        that never skips ahead: a late stream catches up); the earliest due is sent next.
+        ``achieved_s`` is the wall time taken.
         """
         sent = {p.key: 0 for p, _ in self.pubs.values()}
-        start = time.monotonic()
-        due = {name: start for name in self.pubs}
-        period = {name: 1.0 / (hz * scale) for name, (_, hz) in self.pubs.items()}
+        start = time.perf_counter()
+        tickers = {
+            name: Ticker(1.0 / (hz * scale), max_lag_s=math.inf, spin_s=0.0)
+            for name, (_, hz) in self.pubs.items()
+        }
         while True:
-            name = min(due, key=due.__getitem__)
-            t = due[name]
-            if t - start >= duration_s:
+            name = min(tickers, key=lambda n: tickers[n].next)
+            if tickers[name].next - start >= duration_s:
                 break
-            delay = t - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
+            sleep_until(tickers[name].next, spin_s=0.0)
             pub = self.pubs[name][0]
             pub.put(self.message(name))
             sent[pub.key] += 1
-            due[name] = t + period[name]
-        self.achieved_s = time.monotonic() - start
+            tickers[name].advance()
+        self.achieved_s = time.perf_counter() - start
         return sent
 
 

@@ -26,6 +26,7 @@ import numpy as np
 from benchmarks import harness
 from common.bus import Bus, BusConfig
 from common.messages import KeypointFrame, now_ns
+from common.realtime import Ticker
 from common.topics import KEYPOINTS
 from services.recorder.control import recorder_command
 from services.recorder.reader import read_recording
@@ -104,7 +105,9 @@ def sigkill_window(endpoint: str, bus: Bus, out_dir: str) -> dict:
     proc = harness.start_recorder(endpoint, out_dir, ROBOT, "--autostart", "--task", "kill")
     pub = bus.publisher(KEYPOINTS)
     sent = []
+    ticker = Ticker(1 / 90, spin_s=0.0)
     for i in range(300):
+        ticker.wait()
         sent.append(
             (
                 time.monotonic(),
@@ -118,7 +121,6 @@ def sigkill_window(endpoint: str, bus: Bus, out_dir: str) -> dict:
                 ),
             )
         )
-        time.sleep(1 / 90)
     t_kill = time.monotonic()
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()

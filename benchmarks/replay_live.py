@@ -53,6 +53,7 @@ from bifrost_cli.profiles import PROGRAMS
 from common.bus import BusConfig, open_session
 from common.errors import MessageError
 from common.messages import Heartbeat, RobotState, decode
+from common.realtime import Ticker
 from common.topics import HEARTBEAT, JOINT_COMMAND, KEYPOINTS, REFERENCE, ROBOT_STATE
 from services.recorder.reader import read_recording
 
@@ -230,7 +231,8 @@ class StatusProbe:
         self._thread.start()
 
     def _poll(self, period_s: float) -> None:
-        while not self._stop.wait(period_s):
+        ticker = Ticker(period_s, spin_s=0.0)
+        while ticker.wait(self._stop):
             robot = self.monitor.status()["robot"]
             self.seen.append((time.perf_counter(), robot["ok"], robot["why"]))
 

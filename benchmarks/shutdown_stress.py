@@ -44,6 +44,7 @@ from benchmarks.harness import (
 )
 from common.bus import Bus, BusConfig, open_session
 from common.lifecycle import EXIT_DEADLINE_CODE, EXIT_DEADLINE_S
+from common.realtime import Ticker
 from common.topics import HEARTBEAT
 
 ROBOT_ID = "stress"
@@ -233,7 +234,8 @@ class RouterTraffic:
 
     def _publish(self) -> None:
         payload = bytes(600)
-        while not self._stop.wait(1 / 90):
+        ticker = Ticker(1 / 90, spin_s=0.0)
+        while ticker.wait(self._stop):
             self._pub.put(payload)
 
     def close(self) -> None:

@@ -18,7 +18,6 @@ import argparse
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
@@ -26,6 +25,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from common.lifecycle import stop_on_signals
+from common.realtime import Ticker
 
 ROOT = Path(__file__).resolve().parents[1]
 _PERIOD_S = 0.001
@@ -38,28 +40,18 @@ def probe(cpu: int, out: str, threshold_ms: float) -> None:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(99))
     except OSError:
         pass  # normal priority: stalls then include other processes on this CPU
-    stop = False
-
-    def on_term(*_):
-        nonlocal stop
-        stop = True
-
-    signal.signal(signal.SIGTERM, on_term)
-    stalls: list[tuple[int, int]] = []
-    wall_minus_mono = time.time_ns() - time.monotonic_ns()
-    threshold_ns = int(threshold_ms * 1e6)
-    period_ns = int(_PERIOD_S * 1e9)
-    due = time.monotonic_ns()
-    while not stop:
-        due += period_ns
-        delay = due - time.monotonic_ns()
-        if delay > 0:
-            time.sleep(delay * 1e-9)
-        now = time.monotonic_ns()
-        if now - due > threshold_ns:
-            stalls.append((due + wall_minus_mono, now + wall_minus_mono))
-            due = now  # one stall, not a burst of catch-up wake-ups
-    np.save(out, np.asarray(stalls, dtype=np.int64).reshape(-1, 2))
+    stop = stop_on_signals()
+    stalls: list[tuple[float, float]] = []  # (due, woke) on time.perf_counter() [s]
+    wall_minus_perf_ns = time.time_ns() - time.perf_counter_ns()
+    threshold_s = threshold_ms * 1e-3
+    # Slept, never spun (a spin would hide the OS's late wake-ups); a loop further behind
+    # than the threshold skips ahead: one stall, not a burst of catch-up wake-ups.
+    ticker = Ticker(_PERIOD_S, max_lag_s=threshold_s, spin_s=0.0)
+    while ticker.wait(stop):
+        if ticker.woke - ticker.next > threshold_s:
+            stalls.append((ticker.next, ticker.woke))
+    wall_ns = (np.asarray(stalls, dtype=float).reshape(-1, 2) * 1e9).astype(np.int64)
+    np.save(out, wall_ns + wall_minus_perf_ns)
 
 
 class StallProbe:

@@ -50,6 +50,7 @@ from bifrost_cli.supervisor import (
 from common.bus import BusConfig, ErrorCounter, Publisher, Subscriber, open_session
 from common.errors import BifrostError
 from common.messages import Heartbeat, SafetyCommand, now_ns
+from common.realtime import Ticker
 from common.topics import HEARTBEAT, SAFETY
 
 __all__ = ["main"]
@@ -466,10 +467,11 @@ def safety_command(
         pub = Publisher(session, SAFETY, SAFETY.key(bus.robot_id), "bifrost-cli")
         msg = SafetyCommand(stamp_ns=now_ns(), action=action, reason=reason)
         t_first[0] = time.monotonic()
+        ticker = Ticker(repeat_period_s, spin_s=0.0)
         for i in range(repeats):
             pub.put(msg)
             if i + 1 < repeats:
-                time.sleep(repeat_period_s)
+                ticker.wait()
         done.wait(timeout_s)
         beats.close()
         pub.close()

@@ -55,6 +55,7 @@ import numpy as np
 
 from common.bounds import check_bounds
 from common.errors import BifrostError, ConfigError, NonFiniteError, ShapeError
+from common.realtime import Ticker
 
 __all__ = [
     "GripperCalibration",
@@ -603,14 +604,11 @@ class GripperPoller:
 
     def _loop(self) -> None:
         period = 1.0 / self.rate_hz
-        deadline = time.monotonic()
+        # More than a period behind (read timeouts): skip ahead, no burst.
+        ticker = Ticker(period, max_lag_s=period, spin_s=0.0)
         while not self._stop.is_set():
             self.poll_once()
-            deadline += period
-            delay = deadline - time.monotonic()
-            if delay < -period:  # far behind (timeouts): skip ahead, no burst
-                deadline, delay = time.monotonic(), 0.0
-            self._stop.wait(max(0.0, delay))
+            ticker.wait(self._stop)
 
     def stop(self) -> None:
         """Stop the thread and close every driver; idempotent."""

@@ -17,7 +17,13 @@ import pytest
 from bifrost_cli.cli import fetch_json, fetch_status, format_status
 from bifrost_cli.profiles import PROFILES
 from bifrost_cli.supervisor import down, up
-from tests.test_multihost import ROBOT_IP, SAFE, poll, sh, two_hosts
+from tests.test_multihost import (  # noqa: F401 - hosts: the two-namespace fixture
+    ROBOT_IP,
+    SAFE,
+    hosts,
+    poll,
+    sh,
+)
 from tests.test_policy_e2e import write_gentle_checkpoint
 
 pytestmark = pytest.mark.slow
@@ -25,16 +31,11 @@ PORT = 7447
 CHUNKS = "bifrost/g1/policy/action"
 
 
-@pytest.fixture
-def netns():
-    with two_hosts() as h:
-        yield h
-
-
 def test_up_robot_in_deployment_and_up_gpu_close_the_loop_and_a_cut_holds(
-    netns, tmp_path, monkeypatch
+    hosts,  # noqa: F811 - the fixture
+    tmp_path,
+    monkeypatch,
 ):
-    hosts = netns
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     monkeypatch.setenv("MUJOCO_GL", "egl")
     robot = PROFILES["robot"]

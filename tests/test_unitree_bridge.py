@@ -91,6 +91,7 @@ def fake_robot_main(domain: int, mode_machine: int, initial_mode: str, rate_hz: 
     from cyclonedds.sub import DataReader
     from cyclonedds.topic import Topic
 
+    from common.realtime import Ticker
     from services.robot import unitree_idl as idl
 
     lock = threading.Lock()
@@ -223,8 +224,8 @@ def fake_robot_main(domain: int, mode_machine: int, initial_mode: str, rate_hz: 
 
     threading.Thread(target=control, daemon=True).start()
     print(json.dumps({"ready": True}), flush=True)
-    dt, t0 = 1.0 / rate_hz, time.perf_counter()
-    next_t = t0
+    t0 = time.perf_counter()
+    ticker = Ticker(1.0 / rate_hz, max_lag_s=0.5, spin_s=0.0)
     while not stop.is_set():
         with lock:
             paused = rec["paused"]
@@ -233,12 +234,7 @@ def fake_robot_main(domain: int, mode_machine: int, initial_mode: str, rate_hz: 
             state_writer.write(state)
             with lock:
                 rec["states"] += 1
-        next_t += dt
-        delay = next_t - time.perf_counter()
-        if delay > 0:
-            time.sleep(delay)
-        elif delay < -0.5:
-            next_t = time.perf_counter()
+        ticker.wait(stop)
     with lock:
         rec["publish_hz"] = rec["states"] / (time.perf_counter() - t0)
         print(json.dumps(rec), flush=True)

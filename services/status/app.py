@@ -16,6 +16,7 @@ from typing import Any
 from fastapi import Depends, FastAPI, HTTPException, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
+from common.realtime import Ticker
 from common.recording import RecorderCommandError, RecorderUnreachableError, recorder_command
 from services.status.monitor import Monitor
 
@@ -32,9 +33,10 @@ def create_app(monitor: Monitor) -> FastAPI:
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
         async def beat() -> None:  # the event loop is this service's main loop
+            ticker = Ticker(cfg.heartbeat_period_s)
             while True:
                 await asyncio.to_thread(monitor.heartbeat, requests["n"])
-                await asyncio.sleep(cfg.heartbeat_period_s)
+                await asyncio.sleep(ticker.advance())
 
         task = asyncio.create_task(beat())
         yield
