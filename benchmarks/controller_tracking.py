@@ -11,8 +11,8 @@ in lockstep (no bus) as the peer figure; then the fault runs (keypoints stop, th
 retarget process SIGSTOPped).
 
 Priorities (``--rt``, default on): controller SCHED_FIFO 50, robot bridge 45, router
-40, capture and retarget 30 — on 2 cores shared with other work, a process at normal
-priority can be starved for seconds (a reference gap that long goes hold → damping, as
+40, capture and retarget 30 — on a few cores shared with other work, a process at normal
+priority can be starved long enough for its reference gap to go hold → damping (as
 designed).
 
     .venv/bin/python -m benchmarks.controller_tracking [--quick] [--no-rt] [--motions walk turn]

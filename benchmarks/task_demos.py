@@ -1,5 +1,5 @@
 """The robot-free demonstrator per task: its success, and valid demonstrations per 10 minutes
-(issue #13, acceptance 2; the paper's Table I measure).
+(the paper's Table I measure).
 
 For each task and seed, one physical demonstration (:class:`services.capture.task.TaskDemo`:
 the scripted human's grippers acting in the demonstrator's world), run in lockstep (as fast
@@ -72,7 +72,7 @@ def per_task(ap: argparse.ArgumentParser, measure_task, line) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description="task demonstrator success (issue #13)")
+    ap = argparse.ArgumentParser(description="task demonstrator success")
     ap.add_argument("--seeds", type=int, default=50, help="seeds per task (0 … N-1)")
     per_task(
         ap,

@@ -1,5 +1,5 @@
 """The bridge measured on the tasks: demonstrations replayed open loop on the G1 with grippers
-(issue #13, acceptance 3; the paper's SKR-vs-GMR ablation at the bridge).
+(the paper's SKR-vs-GMR ablation at the bridge).
 
 For each task and seed: the robot-free demonstration (:class:`services.capture.task.TaskDemo`,
 lockstep: the keypoints at 90 Hz and the measured jaw widths a ``source:task`` capture
@@ -200,7 +200,7 @@ def measure(task: str, seeds: int, tail_s: float, variants: list[str], first_see
 def main() -> None:
     from benchmarks.task_demos import per_task
 
-    ap = argparse.ArgumentParser(description="task replays through SKR and GMR (issue #13)")
+    ap = argparse.ArgumentParser(description="task replays through SKR and GMR")
     ap.add_argument("--seeds", type=int, default=20, help="demonstrations per task")
     ap.add_argument("--first-seed", type=int, default=0, help="seeds first … first + N - 1")
     ap.add_argument("--tail-s", type=float, default=2.0, help="sim time after the demo [s]")

@@ -1,4 +1,4 @@
-"""How fast the task world simulates and renders (issue #13, acceptance 4).
+"""How fast the task world simulates and renders.
 
 On one task instance (``--task``, ``--seed``) of the robot simulator with its grippers:
 
@@ -117,7 +117,7 @@ def main() -> None:
     from services.policy.config import PolicyConfig
     from world.g1_sim import SimConfig
 
-    ap = argparse.ArgumentParser(description="task world sim and render speed (issue #13)")
+    ap = argparse.ArgumentParser(description="task world sim and render speed")
     ap.add_argument("--task", default="pick_place")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--frames", type=int, default=200, help="frames per render figure")

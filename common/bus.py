@@ -78,7 +78,7 @@ class BusConfig:
             starved of CPU; 16 absorbs such bursts without delaying anything when idle.
         shared_memory: Zenoh's shared-memory transport for payloads over 3 KiB to
             sessions on this host: ``lazy`` (Zenoh's default: its 16 MiB pool is created
-            and mlocked at the first large ``put``, which stalls that put ~6 ms),
+            and mlocked at the first large ``put``, which stalls that put),
             ``init`` (at session open instead), ``off``; None keeps the profile's setting.
     """
 

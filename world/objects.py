@@ -1,7 +1,7 @@
 """Primitive objects that a gripper can hold, and how they enter a scene.
 
-Every object is one primitive geom, every container five boxes (render cost: a scene of
-primitives draws a 224×224 frame in a few ms under software GL, a mesh robot in ~70 ms).
+Every object is one primitive geom, every container five boxes: primitives render far
+faster than meshes under software GL (``benchmarks/task_sim_speed.py`` measures it).
 Free objects get a free joint; static ones (props, fixtures) are welded to their parent.
 """
 

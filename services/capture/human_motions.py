@@ -12,11 +12,9 @@ demonstrator's 0.95 m pelvis stands the robot at 0.68 m with its knees bent 1.2 
 this operator is taller (``STAND_PELVIS_H_M``), so the robot stands near TWIST2's own
 default pose (0.75 m), and crouches to ``CROUCH_PELVIS_H_M`` (robot ~0.57 m).
 
-Reach: the hand goes 0.40 m ahead of the chest and 0.25 m below it. Measured (lockstep,
-TWIST2): a reach to 0.15 m below the chest (the G1's shoulder height; its arms are
-shorter than the operator's, SKR raises the shoulder pitch to −1.05 with the elbow
-straight) made the G1 step forward ~0.8–1.1 m while it held the pose; at 0.25 m below
-the chest it stays within 0.06 m.
+Reach: the hand goes 0.40 m ahead of the chest and 0.25 m below it, not up to the G1's
+shoulder height: the G1's arms are shorter than the operator's, and a reach that high
+straightens the elbow and makes the G1 step forward while it holds the pose.
 
 ``python -m services.capture.human_motions --motion walk`` publishes the keypoints at
 90 Hz on ``capture/keypoints`` for ``python -m services.retarget`` to turn into

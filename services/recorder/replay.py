@@ -36,20 +36,19 @@ Fidelity (record → replay → record gives the same messages, timing within a 
   controller but lets a replay silently lose references when the machine is busy;
   ``qos="topic"`` restores the table's QoS exactly.
 - **One thread.** The sender reads the file itself, in the slack before each deadline
-  (``lookahead_s`` ahead; ~10 µs a message, ~1.5 ms at a chunk boundary), so no reader
-  thread of the replay holds the GIL when a deadline comes (the ``replay`` CLI process
-  has no other Python thread at all). A reader thread had made the sender wait for the
-  GIL behind it, and for the OS to schedule it, up to 10 ms.
+  (``lookahead_s`` ahead), so no reader thread of the replay holds the GIL when a
+  deadline comes (the ``replay`` CLI process has no other Python thread at all): a reader
+  thread would make the sender wait for the GIL behind it, and for the OS to schedule it.
 - **Order.** Messages are sent in ``log_time`` order (stable, so each key keeps its
   order): the file holds them in the recorder's arrival order, which the bus's
   priorities reorder by up to a millisecond.
 - **Warm start.** The first ``lookahead_s`` is read and its publishers are declared
   before the clock starts, so the first messages are not late by a declaration; the
   session creates Zenoh's shared-memory pool when it opens (``bus.shared_memory``
-  ``init`` unless set), not at the first camera frame, whose ``put`` it stalled ~6 ms.
+  ``init`` unless set), not at the first camera frame, whose ``put`` it would stall.
 - **No collector pauses.** The garbage collector is frozen and off while replaying (the
   send loop makes no reference cycles); a full collection of a process that imported
-  numpy, Zenoh and tyro can stall tens of milliseconds on a busy core.
+  numpy, Zenoh and tyro would stall the sender.
 - **Priority.** ``rt_priority`` runs the process under SCHED_FIFO (needs root or
   CAP_SYS_NICE), as the controller does; on a loaded machine that is what keeps the
   sender's wake-ups on time.

@@ -7,8 +7,8 @@ loop decodes, writes, flushes, rotates, answers episode commands (see
 Receive time is the Zenoh router's timestamp of the sample (the HLC a router stamps on
 every sample it forwards, taken in Rust when the sample arrives there); without one (no
 router on the path) it is the wall clock in the callback. A Python callback waits for the
-GIL behind the writer, which put up to 26 ms of jitter into receive stamps taken there;
-the router's stamp is ~0.2 ms before the callback and has none of it.
+GIL behind the writer, and a receive stamp taken there carries that wait; the router's
+stamp, taken before the callback, carries none of it.
 
 File layout: ``<out_dir>/<episode>_<part>.mcap``, one channel per Zenoh key (topic = the
 key), one schema per message type (see :mod:`services.recorder.schema`), message data =

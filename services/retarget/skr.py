@@ -178,7 +178,8 @@ class SkrConfig:
         posture_weight: Weak pull of the (waist, arm) joints towards the nominal standing
             pose [1/rad²]. Not in eq. skr_ik: the K5 tasks leave 5 upper-body DoFs free
             (waist 3, arm swivel 2) and λ_q alone lets them drift over a long demonstration
-            into the joint limits; this prior pins the null space and costs < 0.2 mm.
+            into the joint limits; this prior pins the null space (its cost in keypoint
+            accuracy: ``benchmarks/skr_accuracy.py``).
         offsets: Calibrated offset per keypoint (identity where absent).
         world_from_human_pos_m: Translation of the human tracking frame in the robot world [m].
         world_from_human_quat_wxyz: Rotation of the human tracking frame in the robot world.

@@ -167,7 +167,7 @@ class GuardHistory:
 
 def _sender(payload: bytes) -> tuple[str, int]:
     """``(source, seq)`` from a message's wire header; the fields are not validated (consumers do
-    that), which keeps this ~10 µs where a full decode of a robot state takes ~150 µs.
+    that), which keeps this far cheaper than a full decode of a robot state.
 
     Raises:
         DecodeError: not msgpack, not a map, or no string ``source`` and integer ``seq``.
