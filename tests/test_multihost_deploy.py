@@ -19,7 +19,6 @@ from bifrost_cli.profiles import PROFILES
 from bifrost_cli.supervisor import down, up
 from tests.test_multihost import (  # noqa: F401 - hosts: the two-namespace fixture
     ROBOT_IP,
-    SAFE,
     hosts,
     poll,
     sh,
@@ -92,7 +91,7 @@ def test_up_robot_in_deployment_and_up_gpu_close_the_loop_and_a_cut_holds(
 
         def held(b) -> bool:
             c = b["services"]["controller"]
-            return c["state"] in SAFE and "reference" in c["stale_inputs"]
+            return c["state"] == "hold" and "reference" in c["stale_inputs"]
 
         body, t_held = poll(url, held, 10)
         assert body is not None, "cut link: no hold\n" + format_status(fetch_status(url))
