@@ -50,6 +50,7 @@ from bifrost_cli.supervisor import (
 from common.bus import BusConfig, ErrorCounter, Publisher, Subscriber, open_session
 from common.errors import BifrostError
 from common.messages import Heartbeat, SafetyCommand, now_ns
+from common.realtime import Ticker
 from common.topics import HEARTBEAT, SAFETY
 
 __all__ = ["main"]
@@ -343,8 +344,8 @@ def logs(
 
 def recording_command(
     action: str, run_dir: str = "run", url: str | None = None, task: str | None = None
-) -> list[dict]:
-    """Send ``start``/``stop`` to the recorder(s) through the status service; returns their replies.
+) -> dict:
+    """Send ``start``/``stop`` to the recorder through the status service; returns its reply.
 
     Raises:
         BifrostError: no status service answered, or the command was refused.
@@ -358,7 +359,7 @@ def recording_command(
         raise BifrostError(f"no status service at {base} ({err}); is a profile up?") from None
     if code != 200:
         raise BifrostError(f"recording {action} failed ({code}): {body.get('detail', body)}")
-    return body["replies"]
+    return body["reply"]
 
 
 def record(
@@ -379,10 +380,10 @@ def record(
         task: Task name of the episode (start).
     """
     try:
-        replies = recording_command(action, run_dir, url, task)
+        reply = recording_command(action, run_dir, url, task)
     except BifrostError as err:
         raise SystemExit(str(err)) from None
-    print(json.dumps(replies[0] if len(replies) == 1 else replies))
+    print(json.dumps(reply))
 
 
 def bus_from_run_dir(bus: BusConfig, run_dir: str) -> BusConfig:
@@ -466,10 +467,11 @@ def safety_command(
         pub = Publisher(session, SAFETY, SAFETY.key(bus.robot_id), "bifrost-cli")
         msg = SafetyCommand(stamp_ns=now_ns(), action=action, reason=reason)
         t_first[0] = time.monotonic()
+        ticker = Ticker(repeat_period_s, spin_s=0.0)
         for i in range(repeats):
             pub.put(msg)
             if i + 1 < repeats:
-                time.sleep(repeat_period_s)
+                ticker.wait()
         done.wait(timeout_s)
         beats.close()
         pub.close()

@@ -53,7 +53,9 @@ from typing import Any
 
 import numpy as np
 
+from common.bounds import check_bounds
 from common.errors import BifrostError, ConfigError, NonFiniteError, ShapeError
+from common.realtime import Ticker
 
 __all__ = [
     "GripperCalibration",
@@ -161,8 +163,9 @@ class GripperCalibration:
                 f"open ({self.open_ticks}) and closed ({self.closed_ticks}) positions are "
                 f"within {2 * self.tolerance_ticks} ticks: did the jaws move during calibration?"
             )
-        if not (self.pitch_m_per_rev > 0 and self.ticks_per_rev > 0 and self.racks in (1, 2)):
-            raise ConfigError("pitch_m_per_rev and ticks_per_rev must be > 0 and racks 1 or 2")
+        check_bounds(self, positive=("pitch_m_per_rev", "ticks_per_rev"))
+        if self.racks not in (1, 2):
+            raise ConfigError(f"racks must be 1 or 2, got {self.racks}")
 
     @property
     def _m_per_tick(self) -> float:
@@ -601,14 +604,11 @@ class GripperPoller:
 
     def _loop(self) -> None:
         period = 1.0 / self.rate_hz
-        deadline = time.monotonic()
+        # More than a period behind (read timeouts): skip ahead, no burst.
+        ticker = Ticker(period, max_lag_s=period, spin_s=0.0)
         while not self._stop.is_set():
             self.poll_once()
-            deadline += period
-            delay = deadline - time.monotonic()
-            if delay < -period:  # far behind (timeouts): skip ahead, no burst
-                deadline, delay = time.monotonic(), 0.0
-            self._stop.wait(max(0.0, delay))
+            ticker.wait(self._stop)
 
     def stop(self) -> None:
         """Stop the thread and close every driver; idempotent."""

@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 
 from common.base_estimator import BaseEstimator
+from common.bounds import check_bounds
 from common.errors import (
     BifrostError,
     ConfigError,
@@ -166,7 +167,8 @@ class UnitreeConfig:
         domain_id: DDS domain (the G1 uses 0).
         network_interface: NIC facing the robot (e.g. ``"enp3s0"``, 192.168.123.x); None
             leaves the choice to ``CYCLONEDDS_URI`` / CycloneDDS's defaults.
-        lowstate_topic, lowcmd_topic: The SDK's topic names.
+        lowstate_topic: The SDK's topic of the robot's LowState.
+        lowcmd_topic: The SDK's topic of the LowCmd sent to the robot.
         max_state_age_s: A LowState older than this is stale [s] (the G1 sends at 500 Hz).
         connect_timeout_s: How long ``connect`` waits for the first LowState [s].
         release_motion_service: Release the built-in motion service before commanding.
@@ -174,8 +176,9 @@ class UnitreeConfig:
         release_attempts: ReleaseMode calls before giving up.
         release_wait_s: Pause after each ReleaseMode before checking again [s] (SDK: 1 s).
         mode_pr: LowCmd ``mode_pr`` (0: PR, serial pitch/roll; 1: AB, parallel).
-        left_gripper, right_gripper: The grippers' calibration files (``python -m
+        left_gripper: The left gripper's calibration file (``python -m
             common.gripper_driver calibrate``), or ``sim``; both empty: no grippers.
+        right_gripper: The right gripper's, likewise.
         gripper_max_age_s: A gripper width older than this is not reported [s].
     """
 
@@ -197,10 +200,13 @@ class UnitreeConfig:
     def __post_init__(self) -> None:
         if not 0 <= self.domain_id <= 232:
             raise ConfigError(f"domain_id must be in [0, 232], got {self.domain_id}")
-        if self.max_state_age_s <= 0 or self.connect_timeout_s <= 0 or self.rpc_timeout_s <= 0:
-            raise ConfigError("max_state_age_s, connect_timeout_s and rpc_timeout_s must be > 0")
-        if self.release_attempts < 1 or self.release_wait_s < 0:
-            raise ConfigError("release_attempts must be >= 1 and release_wait_s >= 0")
+        check_bounds(
+            self,
+            positive=("max_state_age_s", "connect_timeout_s", "rpc_timeout_s"),
+            nonnegative=("release_wait_s",),
+        )
+        if self.release_attempts < 1:
+            raise ConfigError(f"release_attempts must be >= 1, got {self.release_attempts}")
         if self.mode_pr not in (0, 1):
             raise ConfigError(f"mode_pr {self.mode_pr!r} does not exist; valid: 0 (PR), 1 (AB)")
 
