@@ -17,7 +17,12 @@ import pytest
 from bifrost_cli.cli import fetch_json, fetch_status, format_status
 from bifrost_cli.profiles import PROFILES
 from bifrost_cli.supervisor import down, up
-from tests.test_multihost import ROBOT_IP, SAFE, _netns_reason, poll, sh, two_hosts
+from tests.test_multihost import (  # noqa: F401 - hosts: the two-namespace fixture
+    ROBOT_IP,
+    hosts,
+    poll,
+    sh,
+)
 from tests.test_policy_e2e import write_gentle_checkpoint
 
 pytestmark = pytest.mark.slow
@@ -25,19 +30,11 @@ PORT = 7447
 CHUNKS = "bifrost/g1/policy/action"
 
 
-@pytest.fixture
-def netns():
-    reason = _netns_reason()
-    if reason:
-        pytest.skip(reason)
-    with two_hosts() as h:
-        yield h
-
-
 def test_up_robot_in_deployment_and_up_gpu_close_the_loop_and_a_cut_holds(
-    netns, tmp_path, monkeypatch
+    hosts,  # noqa: F811 - the fixture
+    tmp_path,
+    monkeypatch,
 ):
-    hosts = netns
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     monkeypatch.setenv("MUJOCO_GL", "egl")
     robot = PROFILES["robot"]
@@ -94,7 +91,7 @@ def test_up_robot_in_deployment_and_up_gpu_close_the_loop_and_a_cut_holds(
 
         def held(b) -> bool:
             c = b["services"]["controller"]
-            return c["state"] in SAFE and "reference" in c["stale_inputs"]
+            return c["state"] == "hold" and "reference" in c["stale_inputs"]
 
         body, t_held = poll(url, held, 10)
         assert body is not None, "cut link: no hold\n" + format_status(fetch_status(url))

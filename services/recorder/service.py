@@ -7,8 +7,8 @@ loop decodes, writes, flushes, rotates, answers episode commands (see
 Receive time is the Zenoh router's timestamp of the sample (the HLC a router stamps on
 every sample it forwards, taken in Rust when the sample arrives there); without one (no
 router on the path) it is the wall clock in the callback. A Python callback waits for the
-GIL behind the writer, which put up to 26 ms of jitter into receive stamps taken there;
-the router's stamp is ~0.2 ms before the callback and has none of it.
+GIL behind the writer, and a receive stamp taken there carries that wait; the router's
+stamp, taken before the callback, carries none of it.
 
 File layout: ``<out_dir>/<episode>_<part>.mcap``, one channel per Zenoh key (topic = the
 key), one schema per message type (see :mod:`services.recorder.schema`), message data =
@@ -44,6 +44,7 @@ from typing import Any
 
 import zenoh
 
+from common.bounds import check_bounds
 from common.bus import Bus, BusConfig, ErrorCounter, RateMeter
 from common.errors import ConfigError, MessageError
 from common.lifecycle import stop_on_signals
@@ -116,10 +117,7 @@ class RecorderConfig:
             raise ConfigError(
                 f"compression {self.compression!r} is not valid; valid: {', '.join(COMPRESSIONS)}"
             )
-        if self.flush_period_s <= 0 or self.rotate_duration_s <= 0 or self.rotate_size_mb <= 0:
-            raise ConfigError(
-                "flush_period_s, rotate_duration_s and rotate_size_mb must be positive"
-            )
+        check_bounds(self, positive=("flush_period_s", "rotate_duration_s", "rotate_size_mb"))
 
 
 def software_version() -> str:

@@ -178,7 +178,8 @@ class SkrConfig:
         posture_weight: Weak pull of the (waist, arm) joints towards the nominal standing
             pose [1/rad²]. Not in eq. skr_ik: the K5 tasks leave 5 upper-body DoFs free
             (waist 3, arm swivel 2) and λ_q alone lets them drift over a long demonstration
-            into the joint limits; this prior pins the null space and costs < 0.2 mm.
+            into the joint limits; this prior pins the null space (its cost in keypoint
+            accuracy: ``benchmarks/skr_accuracy.py``).
         offsets: Calibrated offset per keypoint (identity where absent).
         world_from_human_pos_m: Translation of the human tracking frame in the robot world [m].
         world_from_human_quat_wxyz: Rotation of the human tracking frame in the robot world.
@@ -189,9 +190,10 @@ class SkrConfig:
         floor_z_m: Height of the floor for the foot keypoints [m].
         max_iters: Gauss–Newton iteration cap per stage.
         step_tol: A stage stops when the largest step component is below this [rad or m].
-        pos_tol_m, rot_tol_rad: A stage also stops, before stepping, when every weighted
-            position error is below ``pos_tol_m`` and every weighted rotation error below
-            ``rot_tol_rad`` (per component).
+        pos_tol_m: A stage also stops, before stepping, when every weighted position error
+            is below this and every weighted rotation error below ``rot_tol_rad`` (per
+            component) [m].
+        rot_tol_rad: The rotation bound of that stop [rad].
         max_step: Largest step component per iteration [rad or m] (trust region).
         max_reach_m: A target farther than this from the pelvis target is rejected [m].
         accept_pos_m: A result whose largest position residual exceeds this is not ok [m].

@@ -35,6 +35,10 @@ files, or ``sim``). ``connect`` opens them, ``command_grippers`` hands the goal 
 their poller thread, and ``read_state`` reports the measured widths in
 ``RobotState.gripper_width_m`` while both are valid (None otherwise: a missing port, a silent
 servo or a reading outside the calibrated stroke never becomes a width).
+
+Base pose: the G1 reports none, so ``read_state`` fills ``RobotState.base_*`` with the
+leg-odometry estimate of :mod:`common.base_estimator` (joints and the IMU quaternion,
+timed by the LowState's arrival), its origin where the robot stood at ``connect``.
 """
 
 from __future__ import annotations
@@ -47,6 +51,8 @@ from typing import Any
 
 import numpy as np
 
+from common.base_estimator import BaseEstimator
+from common.bounds import check_bounds
 from common.errors import (
     BifrostError,
     ConfigError,
@@ -161,7 +167,8 @@ class UnitreeConfig:
         domain_id: DDS domain (the G1 uses 0).
         network_interface: NIC facing the robot (e.g. ``"enp3s0"``, 192.168.123.x); None
             leaves the choice to ``CYCLONEDDS_URI`` / CycloneDDS's defaults.
-        lowstate_topic, lowcmd_topic: The SDK's topic names.
+        lowstate_topic: The SDK's topic of the robot's LowState.
+        lowcmd_topic: The SDK's topic of the LowCmd sent to the robot.
         max_state_age_s: A LowState older than this is stale [s] (the G1 sends at 500 Hz).
         connect_timeout_s: How long ``connect`` waits for the first LowState [s].
         release_motion_service: Release the built-in motion service before commanding.
@@ -169,8 +176,9 @@ class UnitreeConfig:
         release_attempts: ReleaseMode calls before giving up.
         release_wait_s: Pause after each ReleaseMode before checking again [s] (SDK: 1 s).
         mode_pr: LowCmd ``mode_pr`` (0: PR, serial pitch/roll; 1: AB, parallel).
-        left_gripper, right_gripper: The grippers' calibration files (``python -m
+        left_gripper: The left gripper's calibration file (``python -m
             common.gripper_driver calibrate``), or ``sim``; both empty: no grippers.
+        right_gripper: The right gripper's, likewise.
         gripper_max_age_s: A gripper width older than this is not reported [s].
     """
 
@@ -192,10 +200,13 @@ class UnitreeConfig:
     def __post_init__(self) -> None:
         if not 0 <= self.domain_id <= 232:
             raise ConfigError(f"domain_id must be in [0, 232], got {self.domain_id}")
-        if self.max_state_age_s <= 0 or self.connect_timeout_s <= 0 or self.rpc_timeout_s <= 0:
-            raise ConfigError("max_state_age_s, connect_timeout_s and rpc_timeout_s must be > 0")
-        if self.release_attempts < 1 or self.release_wait_s < 0:
-            raise ConfigError("release_attempts must be >= 1 and release_wait_s >= 0")
+        check_bounds(
+            self,
+            positive=("max_state_age_s", "connect_timeout_s", "rpc_timeout_s"),
+            nonnegative=("release_wait_s",),
+        )
+        if self.release_attempts < 1:
+            raise ConfigError(f"release_attempts must be >= 1, got {self.release_attempts}")
         if self.mode_pr not in (0, 1):
             raise ConfigError(f"mode_pr {self.mode_pr!r} does not exist; valid: 0 (PR), 1 (AB)")
 
@@ -348,6 +359,7 @@ class UnitreeRobot(Robot):
         self._commands_sent = 0
         self._seq = 0
         self._released_mode = ""
+        self._estimator = BaseEstimator()
         self._cmd = self._idl.default_lowcmd()
         self._grippers: GripperPoller | None = None
 
@@ -359,6 +371,7 @@ class UnitreeRobot(Robot):
     def connect(self) -> None:
         if self._writer is not None:
             return
+        self._estimator.reset()
         dds, cfg = self._dds, self.config
         try:
             # Grippers first: a missing one fails connect before the motion service is released.
@@ -515,7 +528,7 @@ class UnitreeRobot(Robot):
         if self._grippers is not None:
             reading = self._grippers.latest(now_ns())
             grip = reading.width_m if reading.valid.all() else None
-        return RobotState(
+        state = RobotState(
             stamp_ns=wall_ns,
             seq=self._seq,
             source="unitree",
@@ -527,6 +540,7 @@ class UnitreeRobot(Robot):
             imu_acc=np.asarray(imu.accelerometer, dtype=float),
             gripper_width_m=grip,
         )
+        return self._estimator.fill(state, wall_ns * 1e-9)
 
     def send_command(self, cmd: JointCommand) -> None:
         """Write one LowCmd with the PD targets of ``cmd``.
