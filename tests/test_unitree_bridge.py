@@ -445,12 +445,21 @@ def test_bridge_guard_against_fake_g1(fake_robot, bus_config):
                     bad()
                     legit()
                     legit()
-            n_beats = len(beats)
-            while (
-                len(beats) == n_beats
-            ):  # the controller keeps driving (a quiet stream would be a restart)
-                legit()
-            refused = beats[-1]
+
+            def beat_once(pred) -> Heartbeat:
+                """Keep driving (a quiet stream would be a restart) until a heartbeat sent after
+                this call satisfies ``pred`` (its counters caught up with what was sent; on a
+                loaded host the last spoofs may be counted a beat late), or 5 s passed."""
+                n_beats, t_end = len(beats), time.monotonic() + 5
+                while time.monotonic() < t_end and (len(beats) == n_beats or not pred(beats[-1])):
+                    legit()
+                return beats[-1]
+
+            refused = beat_once(
+                lambda b: (
+                    b.errors.get("guard_future", 0) >= n and b.errors.get("guard_foreign", 0) >= n
+                )
+            )
             for _ in range(n):  # a second sender on the controller's identity: contested
                 for bad in (
                     lambda: spoof(now_ns(), pub.seq - 3),  # sequence
@@ -463,18 +472,15 @@ def test_bridge_guard_against_fake_g1(fake_robot, bus_config):
                     bad()
                     legit()
                     legit()
-            contested = beats[-1]
+            contested = beat_once(lambda b: b.errors.get("guard_contested", 0) >= n)
             deadline = (
                 time.monotonic() + guard.contest_s + 0.6
             )  # the spoofer went quiet: trusted again
             while time.monotonic() < deadline:
                 legit()
-            n_beats = len(beats)
-            while (
-                len(beats) == n_beats and time.monotonic() < deadline + 2
-            ):  # a heartbeat while it drives
-                legit()
-            guarded = beats[-1]
+            guarded = beat_once(
+                lambda b: b.info["command_source"] == "controller" and not b.info["standby"]
+            )
             rec = fake_robot.snapshot()
             safety.put(SafetyCommand(stamp_ns=now_ns(), action="estop", reason="test"))
             for _ in range(10):
