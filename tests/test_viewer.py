@@ -226,19 +226,22 @@ class _Browser:
         assert img is not None, path
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB).astype(int)
 
-    def settled(self, path: Path, cols: int, timeout_s: float = 60.0) -> np.ndarray:
+    def settled(
+        self, path: Path, cols: int, until=lambda img: True, timeout_s: float = 60.0
+    ) -> np.ndarray:
         """A screenshot once the 3-D view (its first ``cols`` columns) stopped changing
         (viser fades the scene in; a pose update takes a few frames of software WebGL): two
-        in a row that differ in < 50 px."""
+        in a row that differ in < 50 px, the second satisfying ``until`` (a pose update that
+        has not reached the page yet also looks settled)."""
         last = self.shot(path)
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             time.sleep(0.5)
             img = self.shot(path)
-            if int(_changed(img, last)[:, :cols].sum()) < 50:
+            if int(_changed(img, last)[:, :cols].sum()) < 50 and until(img):
                 return img
             last = img
-        raise AssertionError(f"the page kept changing for {timeout_s} s ({path.name})")
+        raise AssertionError(f"the page did not settle as expected in {timeout_s} s ({path.name})")
 
     def close(self):
         assert self.proc.stdin is not None
@@ -311,12 +314,15 @@ def test_operator_view_in_headless_chromium(bus_config, tmp_path):
             """Pixels of the 3-D view that change when ``body`` is moved out of sight."""
             a = free[body]
             saved = qpos[a : a + 3].copy()
+
+            def px(img: np.ndarray) -> int:
+                return int(_changed(img, full)[:, :canvas_w].sum())
+
             qpos[a : a + 3] = (0.0, 300.0, 0.5)
-            moved = browser.settled(tmp_path / f"{name}.png", canvas_w)
+            moved = browser.settled(tmp_path / f"{name}.png", canvas_w, until=lambda i: px(i) > 50)
             qpos[a : a + 3] = saved
-            back = browser.settled(tmp_path / f"{name}_back.png", canvas_w)
-            assert _changed(back, full)[:, :canvas_w].sum() < 50, f"{name}: not back in place"
-            return int(_changed(moved, full)[:, :canvas_w].sum())
+            browser.settled(tmp_path / f"{name}_back.png", canvas_w, until=lambda i: px(i) < 50)
+            return px(moved)
 
         robot_px = changed("no_robot", "pelvis")
         objects_px = {b: changed(f"no_{b}", b) for b in ("bread", "apple", "cup")}
