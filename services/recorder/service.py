@@ -421,11 +421,10 @@ class Recorder:
             return
         query, wanted, demo_success, deadline = self._pending_stop
         seen = {k: v[1] for k, v in self._last_seq.items()}
-        if not force and time.monotonic() < deadline:
-            if any(seen.get(k, 0) < seq for k, seq in wanted.items()):
-                return
-        self._pending_stop = None
         missing = {k: seq - seen.get(k, 0) for k, seq in wanted.items() if seen.get(k, 0) < seq}
+        if missing and not force and time.monotonic() < deadline:
+            return
+        self._pending_stop = None
         answer = self.stop_episode(demo_success=demo_success)
         if answer["ok"] and missing:
             answer["not_received"] = missing
