@@ -395,6 +395,23 @@ SIM_MISSING = [
 ]
 
 
+UP_BOUND_S = 180.0  # bifrost up → every service ok [s]
+
+
+def log_tails(run_dir: Path, body: dict | None, lines: int = 15) -> str:
+    """The last ``lines`` lines of the log of each service that is not ok (all without a
+    status), and of supervisord's: what a failed start-up leaves to read."""
+    names = [n for n, s in (body or {}).get("services", {}).items() if not s["ok"]] or [
+        p.stem for p in sorted((run_dir / "logs").glob("*.log"))
+    ]
+    out = []
+    for name in [*names, "supervisord"]:
+        log = run_dir / "logs" / f"{name}.log"
+        text = log.read_text(errors="replace").splitlines()[-lines:] if log.exists() else []
+        out.append(f"--- {log}\n" + "\n".join(text))
+    return "\n".join(out)
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(bool(SIM_MISSING), reason=f"needs services {SIM_MISSING} (not landed yet)")
 def test_bifrost_up_sim_secure(certs, tmp_path):
@@ -410,7 +427,7 @@ def test_bifrost_up_sim_secure(certs, tmp_path):
     router.write_text(
         (ROOT / SECURE_SETTINGS["ZENOH_ROUTER"]).read_text().replace("deploy/certs/", f"{certs}/")
     )
-    port, http = free_port(), free_port()
+    port, http, viewer = free_port(), free_port(), free_port()
     overrides = {k: v.replace("deploy/certs/", f"{certs}/") for k, v in SECURE_SETTINGS.items()}
     t0 = time.monotonic()
     run = up(
@@ -422,6 +439,7 @@ def test_bifrost_up_sim_secure(certs, tmp_path):
             "LISTEN": f"tls/127.0.0.1:{port}",
             "CONNECT": f"tls/localhost:{port}",
             "STATUS_PORT": str(http),
+            "VIEWER_PORT": str(viewer),
             "RECORDINGS": str(tmp_path / "rec"),
         },
     )
@@ -429,7 +447,10 @@ def test_bifrost_up_sim_secure(certs, tmp_path):
         settings = run.settings()
         for name in PROFILES["sim"].bus_services() + ("status",):
             assert settings[PROGRAMS[name].zenoh] == str(certs / f"client_{name}.json5")
-        deadline, body = time.monotonic() + 90, None
+        # Nine processes import torch, MuJoCo, Pinocchio and viser at once: on a starved
+        # 2-core host (one core's worth, other jobs beside it) the viewer alone took 47 s
+        # to its first heartbeat, and a CI run went past 90 s.
+        deadline, body = time.monotonic() + UP_BOUND_S, None
         while time.monotonic() < deadline:
             try:
                 body = fetch_status(run.status_url(), timeout_s=1.0)
@@ -445,7 +466,10 @@ def test_bifrost_up_sim_secure(certs, tmp_path):
                 pass
             time.sleep(0.5)
         else:
-            raise AssertionError(f"secured sim profile did not run: {body and format_status(body)}")
+            raise AssertionError(
+                f"secured sim profile did not run in {UP_BOUND_S:.0f} s: "
+                f"{body and format_status(body)}\n{log_tails(run.path, body)}"
+            )
         print(
             f"\nsecured sim profile ok, controller active, {time.monotonic() - t0:.1f} s after up\n"
             + format_status(body)

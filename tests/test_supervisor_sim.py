@@ -87,7 +87,7 @@ def test_sim_profile_all_up_then_kill9_each(sim):
                 if n != "router"
             )
         ),
-        90,
+        180,  # nine processes start at once; a starved host took 47 s to the viewer's first beat
     )
     assert body is not None, (
         f"not every service came up with fresh heartbeats:\n{format_status(fetch_status(url))}"
