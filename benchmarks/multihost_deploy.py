@@ -1,4 +1,4 @@
-"""Deployment across two hosts (#15 acceptance 4): figures of the closed loop and of a cut.
+"""Deployment across two hosts: figures of the closed loop and of a cut.
 
 The layout of ``tests/test_multihost_deploy.py`` (:func:`~tests.test_multihost_deploy.deployment`):
 two network namespaces joined by a veth pair; the robot host runs ``bifrost up robot`` in
