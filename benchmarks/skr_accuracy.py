@@ -11,7 +11,9 @@ floor/xy alignment, two-stage IK) must bring the robot's pelvis and feet within 
 
 Every frame is an independent **cold start** from the nominal standing pose (the hard
 case; online SKR warm-starts from the previous frame), so the iteration caps are raised
-to (30, 100) here; everything else is the default :class:`SkrConfig`. The GMR-style
+to (30, 100) here, and the heading alignment is off (``align_yaw=False``: each stance's
+random heading is part of the target; aligned, every cold start would be turned onto the
+nominal heading); everything else is the default :class:`SkrConfig`. The GMR-style
 baseline gets the same human keypoints, its own isotropic scaling (0.75 for every body)
 and GMR's loop with its iteration cap raised to 100 for the cold start; it runs on the
 first 200 frames only to keep the run short.
@@ -82,7 +84,8 @@ def main() -> None:
     stances = [random_stance(kin, rng) for _ in range(N_FRAMES)]
     truths = [kin.keypoint_poses(q, K5) for q in stances]
     heights = np.array([q[2] for q in stances])
-    skr = evaluate(SkrRetargeter(SkrConfig(max_iters=(30, 100)), kin), truths, kin)
+    skr_config = SkrConfig(max_iters=(30, 100), align_yaw=False)
+    skr = evaluate(SkrRetargeter(skr_config, kin), truths, kin)
     base = evaluate(GmrRetargeter(GmrConfig(max_iter=100), kin), truths[:N_BASELINE], kin)
     print(
         f"{N_FRAMES} random stances (pelvis height {heights.min():.2f}-{heights.max():.2f} m), cold"
