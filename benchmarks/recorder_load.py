@@ -13,6 +13,7 @@ Prints one line per measurement, the last line JSON.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import signal
@@ -154,6 +155,9 @@ def sigkill_window(endpoint: str, bus: Bus, out_dir: str) -> dict:
 
 
 def main() -> None:
+    argparse.ArgumentParser(  # no options: --help prints what it measures
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    ).parse_args()
     with harness.router() as endpoint:
         bus_cfg = BusConfig(robot_id=ROBOT, connect=(endpoint,))
         out = tempfile.mkdtemp(prefix="bifrost_recorder_load_")

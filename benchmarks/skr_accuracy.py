@@ -23,6 +23,7 @@ Run: ``.venv/bin/python -m benchmarks.skr_accuracy`` (prints a table, then one J
 
 from __future__ import annotations
 
+import argparse
 import os
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -78,6 +79,9 @@ def evaluate(retargeter, truths, kin) -> dict:
 
 
 def main() -> None:
+    argparse.ArgumentParser(  # no options: --help prints what it measures
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    ).parse_args()
     t0 = time.perf_counter()
     kin = G1Kinematics()
     rng = np.random.default_rng(SEED)

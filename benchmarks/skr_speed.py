@@ -15,6 +15,7 @@ Run: ``.venv/bin/python -m benchmarks.skr_speed`` (prints a table, then one JSON
 
 from __future__ import annotations
 
+import argparse
 import os
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -66,6 +67,9 @@ def run(retargeter, frames, q0):
 
 
 def main() -> None:
+    argparse.ArgumentParser(  # no options: --help prints what it measures
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    ).parse_args()
     kin = G1Kinematics()
     traj = smooth_stance_trajectory(kin, N_FRAMES)
     frames = {
