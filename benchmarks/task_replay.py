@@ -13,7 +13,13 @@ core) on the simulated G1 with grippers in the same task instance
   keep the world height the objects are at);
 - ``gmr``: the GMR-style baseline (isotropic scaling) with the same calibrated factor;
 - ``skr_paper``: SKR as the paper sets it (λ_leg 0.75, the floor shift lowers the TCPs
-  with the pelvis).
+  with the pelvis);
+- ``skr_hold``: ``skr`` with the controller's drift correction held on while the
+  reference stands (``DriftConfig(gate_floor=1, kp_pos=2, kp_yaw=2)``);
+- ``skr_arm``: ``skr_hold`` with the controller's arm task-space correction on
+  (:mod:`tracking.arm_correction`: the arm joints solved on the measured robot so that its
+  TCPs meet the reference's in the world). Without the held drift correction the robot
+  turns away (30-100° at the grasp) under the corrected arms.
 
 The robot holds the first reference for ``LEAD_IN_S`` (the controller's start blend), then
 the stream plays; the gripper commands are the recorded widths at their recorded times,
@@ -35,10 +41,11 @@ distance, ``tcp_error_m`` the robot's fingertip midpoint's distance from the ref
 error against the reference root's. The JSON carries their medians per variant.
 
     .venv/bin/python -m benchmarks.task_replay [--seeds 20] [--first-seed 0]
-        [--tasks pick_place deliver] [--variants skr gmr skr_paper]
+        [--tasks pick_place deliver] [--variants skr gmr skr_paper skr_hold skr_arm]
 
 Last line: one JSON object, per task ``<variant>_success`` (``skr_success``,
-``gmr_success``), ``falls`` (all replays), ``n``, and the failure causes per variant.
+``gmr_success``), ``falls`` (all replays), ``n``, the failure causes per variant, and
+``skr_arm_arm_us``, the arm correction's mean solve time per tick [µs].
 """
 
 from __future__ import annotations
@@ -58,7 +65,7 @@ RATE_HZ = 90.0  # the capture rate of the keypoints and widths
 REACH_M = 0.05
 LIFT_M = 0.03
 LEAD_IN_S = 3.0  # the first reference held before the stream plays (the start blend is 2 s)
-VARIANTS = ("skr", "gmr", "skr_paper")
+VARIANTS = ("skr", "gmr", "skr_paper", "skr_hold", "skr_arm")
 SQUEEZE_M = 0.02  # a jaw held on an object is commanded this much narrower [m]
 
 
@@ -102,8 +109,23 @@ def gripper_commands(widths_m: np.ndarray) -> np.ndarray:
     return np.where(held, np.maximum(widths_m - SQUEEZE_M, 0.0), widths_m)
 
 
-def replay(task: str, seed: int, demo: Demonstration, track, tail_s: float) -> dict:
-    """One open-loop replay of ``track`` (an SkrTrack) on the G1 in the task instance."""
+def controller_config(variant: str):
+    """The controller's configuration for ``variant`` (the default but for ``skr_hold`` and
+    ``skr_arm``)."""
+    from services.controller import ControllerConfig, DriftConfig
+    from tracking.arm_correction import ArmCorrectionConfig
+
+    if variant not in ("skr_hold", "skr_arm"):
+        return ControllerConfig()
+    return ControllerConfig(
+        drift=DriftConfig(gate_floor=1.0, kp_pos=2.0, kp_yaw=2.0),
+        arm=ArmCorrectionConfig(enabled=variant == "skr_arm"),
+    )
+
+
+def replay(task: str, seed: int, demo: Demonstration, track, tail_s: float, cfg=None) -> dict:
+    """One open-loop replay of ``track`` (an SkrTrack) on the G1 in the task instance, through
+    the controller configured by ``cfg`` (a ControllerConfig; default: the default)."""
     import mujoco
 
     from common.g1 import JOINT_NAMES
@@ -115,7 +137,8 @@ def replay(task: str, seed: int, demo: Demonstration, track, tail_s: float) -> d
     from world.gripper import Gripper
     from world.tasks import make_task
 
-    cfg = ControllerConfig()
+    cfg = cfg or ControllerConfig()
+    arm_s: list[float] = []
     with MujocoSimRobot(SimConfig(task=task, task_seed=seed)) as robot:
         m, d = robot.model, robot.data
         assert m is not None and d is not None  # connected
@@ -134,6 +157,8 @@ def replay(task: str, seed: int, demo: Demonstration, track, tail_s: float) -> d
         commands = gripper_commands(demo.widths_m)
 
         def on_tick(k: int, cmd, info) -> None:
+            if info.arm_s > 0:
+                arm_s.append(info.arm_s)
             t = (k + 1) * cfg.dt_s - LEAD_IN_S  # the widths due at the next tick
             i = min(int(np.searchsorted(demo.t_s, max(t, 0.0))), len(demo.t_s) - 1)
             robot.command_grippers(commands[i])
@@ -188,6 +213,7 @@ def replay(task: str, seed: int, demo: Demonstration, track, tail_s: float) -> d
         "reach_m": {n: round(v, 3) for n, v in reach.items()},
         "rise_m": {n: round(v, 3) for n, v in rise.items()},
         "retarget_ok": float(np.mean(track.ok)),
+        "arm_us": round(float(np.mean(arm_s)) * 1e6, 1) if arm_s else 0.0,
         "nearest": {n: {k: round(v, 3) for k, v in e.items()} for n, e in nearest.items()},
     }
 
@@ -206,14 +232,14 @@ def measure(task: str, seeds: int, tail_s: float, variants: list[str], first_see
         for name in runs:
             if name == "gmr":
                 retargeter = GmrRetargeter(GmrConfig(num_keypoints=k, leg_scale=leg))
-            elif name == "skr":
+            elif name in ("skr", "skr_hold", "skr_arm"):
                 retargeter = SkrRetargeter(
                     SkrConfig(num_keypoints=k, leg_scale=leg, tcp_world_height=True)
                 )
             else:  # skr_paper: the paper's λ_leg and floor shift
                 retargeter = SkrRetargeter(SkrConfig(num_keypoints=k))
             track = SkrTrack(demo.frames, retargeter=retargeter)
-            res = replay(task, seed, demo, track, tail_s)
+            res = replay(task, seed, demo, track, tail_s, controller_config(name))
             res["seed"], res["demo_success"] = seed, demo.success
             runs[name].append(res)
             print(f"  {task} seed {seed} {name}: {json.dumps(res)}", flush=True)
@@ -228,6 +254,8 @@ def measure(task: str, seeds: int, tail_s: float, variants: list[str], first_see
         out[f"{name}_nearest_median"] = (
             {k: round(float(np.median([e[k] for e in near])), 3) for k in near[0]} if near else {}
         )
+        if any(r["arm_us"] for r in rs):  # the arm correction's solve per tick [µs]
+            out[f"{name}_arm_us"] = round(float(np.mean([r["arm_us"] for r in rs])), 1)
     out["falls"] = sum(r["fell"] for rs in runs.values() for r in rs)
     return out
 

@@ -188,6 +188,11 @@ class G1Kinematics:
         """Tangent vector dq with q0 ⊕ dq = q1 (Pinocchio order)."""
         return pin.difference(self.model, q0_pin, q1_pin)
 
+    def gravity(self, q_pin: np.ndarray) -> np.ndarray:
+        """Generalized gravity g(q) (35-D tangent order) at ``q_pin`` (Pinocchio order): the
+        joint torques [N m] (root: wrench) that hold the configuration still."""
+        return pin.computeGeneralizedGravity(self.model, self.data, q_pin)
+
     @staticmethod
     def log3(rot: np.ndarray) -> np.ndarray:
         """Rotation vector [rad] of a rotation matrix."""

@@ -11,6 +11,7 @@ from common.bounds import check_bounds
 from common.bus import BusConfig
 from common.errors import ConfigError
 from services.controller.safety import SafetyConfig
+from tracking.arm_correction import ArmCorrectionConfig
 from tracking.mjlab_onnx import MjlabConfig
 from tracking.pd import PassThroughConfig
 from tracking.reference import ReferenceLimits
@@ -46,9 +47,10 @@ class DriftConfig:
     v̄ and ω̄ (its horizontal velocity and yaw rate low-passed with time constant
     ``gate_decay_s``): g = ramp(|v̄|, gate_speed_min_m_s, gate_speed_m_s) and
     g_ψ = max(g, ramp(|ω̄|, gate_yaw_rate_min_rad_s, gate_yaw_rate_rad_s)), with
-    ramp(x, a, b) = clip((x − a) / (b − a), 0, 1). A reference that stands, or sways from
-    foot to foot, gets no correction: TWIST2 tracks motions, and a root velocity that the
-    reference's legs do not step for is an inconsistent command.
+    ramp(x, a, b) = clip((x − a) / (b − a), 0, 1), each raised to at least ``gate_floor``.
+    A reference that stands, or sways from foot to foot, gets no correction (with the
+    default floor 0): TWIST2 tracks motions, and a root velocity that the reference's legs
+    do not step for is an inconsistent command.
 
     Attributes:
         enabled: Apply the correction.
@@ -63,6 +65,9 @@ class DriftConfig:
         gate_decay_s: Time constant of the low-pass giving v̄ and ω̄ [s] (0: none).
         deadband_m: Position errors up to this norm are not corrected [m].
         deadband_rad: Yaw errors up to this are not corrected [rad].
+        gate_floor: Least value of both gates (1: position and heading are corrected on
+            a standing reference too, which the arm correction's world-anchored hands
+            need: without, the robot turns away under them).
     """
 
     enabled: bool = True
@@ -77,8 +82,11 @@ class DriftConfig:
     gate_decay_s: float = 1.0
     deadband_m: float = 0.02
     deadband_rad: float = 0.02
+    gate_floor: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.gate_floor <= 1.0:
+            raise ConfigError(f"gate_floor must be in [0, 1], got {self.gate_floor}")
         check_bounds(
             self,
             positive=("gate_speed_m_s", "gate_yaw_rate_rad_s"),
@@ -102,6 +110,8 @@ class ControllerConfig:
         tracker: Which tracker runs, with its settings.
         safety: The safety state machine's limits and timings.
         drift: Root-drift correction.
+        arm: Arm task-space correction (off by default): the arm joints are solved so that
+            the robot's TCPs meet the reference's in the world.
         bus: How to reach the bus.
         reference_window: References kept for finite differences.
         reference_span: Samples the backward differences span.
@@ -127,6 +137,7 @@ class ControllerConfig:
     tracker: TrackerConfig = field(default_factory=Twist2Config)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     drift: DriftConfig = field(default_factory=DriftConfig)
+    arm: ArmCorrectionConfig = field(default_factory=ArmCorrectionConfig)
     bus: BusConfig = field(default_factory=BusConfig)
     reference_window: int = 8
     reference_span: int = 2

@@ -24,6 +24,7 @@ from common.geometry import mat_from_quat
 from common.messages import Heartbeat, JointCommand, Reference, RobotState, SafetyCommand, now_ns
 from services.controller.config import ControllerConfig, DriftConfig
 from services.controller.safety import Fault, Mode, SafetySupervisor
+from tracking.arm_correction import ArmCorrector
 from tracking.reference import (
     ReferenceTarget,
     ReferenceWindow,
@@ -111,7 +112,8 @@ class DriftCorrector:
     pelvis from foot to foot (a turn on the spot moves it at up to 0.15 m/s, back and
     forth) opens no position correction, and the gate does not flicker between the
     steps of a walk. Position: |v̄_xy| ramped from 0 at ``gate_speed_min_m_s`` to 1 at
-    ``gate_speed_m_s``; yaw: the larger of that and |ω̄_z| ramped likewise.
+    ``gate_speed_m_s``; yaw: the larger of that and |ω̄_z| ramped likewise; both at least
+    ``gate_floor`` (``speed_gate``: the position gate without the floor).
     """
 
     def __init__(self, cfg: DriftConfig, dt_s: float):
@@ -122,17 +124,22 @@ class DriftCorrector:
     def reset(self) -> None:
         self._v = np.zeros(2)
         self._w = 0.0
-        self.gate = self.yaw_gate = 0.0
+        self.gate = self.yaw_gate = self.speed_gate = 0.0
 
-    def __call__(self, target: ReferenceTarget, state: RobotState) -> ReferenceTarget:
+    def update_gates(self, target: ReferenceTarget) -> None:
+        """Advance the low-passes and set ``gate``, ``yaw_gate`` from ``target``'s motion."""
         cfg = self.cfg
         self._v += self._alpha * (np.asarray(target.root_lin_vel_w[:2], dtype=float) - self._v)
         self._w += self._alpha * (float(target.root_ang_vel_w[2]) - self._w)
         speed = _ramp01(float(np.linalg.norm(self._v)), cfg.gate_speed_min_m_s, cfg.gate_speed_m_s)
         turn = _ramp01(abs(self._w), cfg.gate_yaw_rate_min_rad_s, cfg.gate_yaw_rate_rad_s)
-        self.gate = speed
-        self.yaw_gate = max(speed, turn)
-        return correct_drift(target, state, cfg, self.gate, self.yaw_gate)
+        self.speed_gate = speed
+        self.gate = max(speed, cfg.gate_floor)
+        self.yaw_gate = max(speed, turn, cfg.gate_floor)
+
+    def __call__(self, target: ReferenceTarget, state: RobotState) -> ReferenceTarget:
+        self.update_gates(target)
+        return correct_drift(target, state, self.cfg, self.gate, self.yaw_gate)
 
 
 @dataclass
@@ -149,6 +156,7 @@ class TickInfo:
     reference_age_ticks: int = 0
     drift_gate: float = 0.0
     drift_yaw_gate: float = 0.0
+    arm_s: float = 0.0  # the arm correction's solve, when enabled [s]
 
 
 @dataclass
@@ -186,6 +194,7 @@ class ControllerCore:
             cfg.reference_window, cfg.reference_span, limits=cfg.reference_limits
         )
         self.drift = DriftCorrector(cfg.drift, cfg.dt_s)
+        self.arm = ArmCorrector(cfg.arm) if cfg.arm.enabled else None
         self._blend_from: tuple[np.ndarray, float | None] | None = None
         self._blend_k = 0
         self.counters = _Counters()
@@ -329,7 +338,8 @@ class ControllerCore:
         target = self.window.target()
         mode = self.safety.mode
         q_track = None
-        policy_s = 0.0
+        kp, kd = self.tracker.kp, self.tracker.kd
+        policy_s = arm_s = 0.0
         state_ok = state is not None and not (faults & {Fault.STATE_STALE, Fault.NONFINITE})
         run_tracker = (
             state_ok
@@ -346,19 +356,26 @@ class ControllerCore:
             tgt = self._start_blend(tgt, state, mode)
             if self.cfg.drift.enabled:
                 tgt = self.drift(tgt, state)
+            elif self.arm is not None:
+                self.drift.update_gates(tgt)  # the arm correction's weight follows them
             try:
                 q_track = self.tracker.step(state, tgt)
             except Exception:  # noqa: BLE001 - a failing tracker is a fault, not a crash
                 q_track = None
                 faults.add(Fault.NONFINITE)
             policy_s = self.tracker.last_inference_s
+            if self.arm is not None and q_track is not None:
+                t_arm = time.perf_counter()
+                w = 1.0 - self.drift.speed_gate if self.cfg.arm.off_while_walking else 1.0
+                q_track, kp, kd = self.arm.apply(q_track, kp, kd, state, tgt, w)
+                arm_s = time.perf_counter() - t_arm
         self._was_running = run_tracker and mode is not Mode.DAMPING
         out = self.safety.update(
             faults,
             q_track,
             None if state is None else np.asarray(state.q),
-            self.tracker.kp,
-            self.tracker.kd,
+            kp,
+            kd,
             inputs_ready=state_ok and target is not None,
         )
         if self.safety.mode is Mode.DAMPING:
@@ -372,6 +389,7 @@ class ControllerCore:
             reference_age_ticks=self._ticks_without_ref,
             drift_gate=self.drift.gate,
             drift_yaw_gate=self.drift.yaw_gate,
+            arm_s=arm_s,
         )
         if state is not None and target is not None:
             info.joint_error_rad = float(np.mean(np.abs(np.asarray(state.q) - target.joint_pos)))

@@ -110,6 +110,7 @@ class ControllerMetrics:
             "yaw_err": info.yaw_error_rad,
             "compute_ms": info.compute_s * 1e3,
             "policy_ms": info.policy_s * 1e3,
+            "arm_ms": info.arm_s * 1e3,
             "ref_age_ticks": info.reference_age_ticks,
             "base_z": base_z,
             "state_seq": state.seq if state is not None else None,
@@ -142,6 +143,8 @@ class ControllerMetrics:
                 **core.counters.rejected,
                 **self.states.rejected,
                 "overrun": self.ticker.overruns,
+                # ticks the arm correction (when enabled) skipped: a state without base pose
+                **({"arm_no_base_pose": core.arm.skipped} if core.arm is not None else {}),
             },
             "last_error": core.counters.last_rejection or self.states.last_rejection,
             "info": {
