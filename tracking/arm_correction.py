@@ -66,7 +66,9 @@ class ArmCorrectionConfig:
         iterations: Damped-least-squares iterations per tick and arm.
         damping: λ of the damped least squares [m].
         rot_weight: w_rot, the weight of the orientation error against the position
-            error [m/rad]: 0.1 counts 1 rad of TCP rotation like 10 cm of position.
+            error [m/rad]: 0.03 counts 1 rad of TCP rotation like 3 cm of position, so
+            the position is met first and the orientation as far as the arm then allows
+            (a heavier weight left the hands off where the stance made both conflict).
         kp_scale: The arm joints' stiffness is this times the tracker's. The robot
             bridge's guard caps every gain at 2× TWIST2's by default; 2 is the stiffest
             arm it lets through, which halves what the hand lags behind a moving target
@@ -85,7 +87,7 @@ class ArmCorrectionConfig:
     enabled: bool = False
     iterations: int = 3
     damping: float = 0.02
-    rot_weight: float = 0.1
+    rot_weight: float = 0.03
     kp_scale: float = 2.0
     kd_scale: float = 2.0
     gravity: bool = True
