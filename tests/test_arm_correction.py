@@ -91,9 +91,12 @@ def test_arm_correction_falls_back_without_a_base_pose():
         np.testing.assert_array_equal(kp, TWIST2_KP)
         np.testing.assert_array_equal(kd, TWIST2_KD)
     assert corrector.skipped == 2
-    q, kp, _ = corrector.apply(q_track, TWIST2_KP, TWIST2_KD, state, target, weight=0.0)
-    np.testing.assert_array_equal(q, q_track)  # weight 0 (a walking reference): the tracker's
-    np.testing.assert_array_equal(kp, TWIST2_KP)
+    assert state.base_pos_m is not None  # the simulator has the true base pose
+    far = dataclasses.replace(state, base_pos_m=state.base_pos_m + [0.4, 0.0, 0.0])
+    for st, w in ((state, 0.0), (far, 1.0)):  # a walking reference; a base 0.4 m off
+        q, kp, _ = corrector.apply(q_track, TWIST2_KP, TWIST2_KD, st, target, weight=w)
+        np.testing.assert_array_equal(q, q_track)  # the tracker's arms and gains
+        np.testing.assert_array_equal(kp, TWIST2_KP)
     q, kp, kd = corrector.apply(q_track, TWIST2_KP, TWIST2_KD, state, target)
     legs_waist = [i for i in range(29) if i not in _ARMS]
     np.testing.assert_array_equal(q[legs_waist], q_track[legs_waist])

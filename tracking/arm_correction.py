@@ -80,6 +80,11 @@ class ArmCorrectionConfig:
             correction's speed gate (0 standing, 1 once the reference's root moves at
             ``gate_speed_m_s``): world-anchored hands on a walking robot swing against
             its sway, and made TWIST2 fall on 4 of 5 ``deliver`` replays.
+        base_error_off_m: No correction once the base is this far from the reference
+            root (horizontally) [m]: hands stretched toward a target the stance cannot
+            reach pull the robot after them (a deliver replay walked off at 1.7 m/s).
+        base_error_fade_m: The correction fades out over this much base error before
+            ``base_error_off_m`` [m].
         gravity: Add the static sag of each arm joint, g(q)/kp (g the generalized gravity
             torque at the solution on the measured base), to its target.
     """
@@ -93,12 +98,14 @@ class ArmCorrectionConfig:
     gravity: bool = True
     max_offset_rad: float = 0.5
     off_while_walking: bool = True
+    base_error_off_m: float = 0.3
+    base_error_fade_m: float = 0.1
 
     def __post_init__(self) -> None:
         check_bounds(
             self,
-            positive=("iterations", "damping", "kp_scale", "kd_scale"),
-            nonnegative=("rot_weight", "max_offset_rad"),
+            positive=("iterations", "damping", "kp_scale", "kd_scale", "base_error_fade_m"),
+            nonnegative=("rot_weight", "max_offset_rad", "base_error_off_m"),
         )
         if self.iterations > 50:
             raise ConfigError(f"iterations must be at most 50, got {self.iterations}")
@@ -176,21 +183,27 @@ class ArmCorrector:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(q_des, kp, kd) with both arms corrected, or the inputs unchanged (no base pose).
 
-        ``weight`` w ∈ [0, 1] blends the arms from the tracker's (0) to the correction's
-        (1): q_a = q_track,a + w (q*_a − q_track,a), kp_a = kp_track,a (1 + w (kp_scale − 1)),
-        likewise kd_a; w = 0 solves nothing.
+        The weight w = clip(weight, 0, 1) · clip((base_error_off_m − e) / base_error_fade_m,
+        0, 1), e the base's horizontal distance from the reference root [m], blends the
+        arms from the tracker's (0) to the correction's (1): q_a = q_track,a + w (q*_a −
+        q_track,a), kp_a = kp_track,a (1 + w (kp_scale − 1)), likewise kd_a; w = 0 solves
+        nothing.
         """
+        cfg = self.cfg
         w = float(np.clip(weight, 0.0, 1.0))
+        if state.base_pos_m is not None:
+            e = float(np.linalg.norm(np.asarray(target.root_pos_m[:2]) - state.base_pos_m[:2]))
+            w *= float(np.clip((cfg.base_error_off_m - e) / cfg.base_error_fade_m, 0.0, 1.0))
         if w == 0.0:
             return q_track, kp, kd
         sol = self.solve(state, target)
         if sol is None:
             return q_track, kp, kd
         q_out, kp_out, kd_out = np.array(q_track, float), np.array(kp, float), np.array(kd, float)
-        kp_out[_ARMS] *= 1.0 + w * (self.cfg.kp_scale - 1.0)
-        kd_out[_ARMS] *= 1.0 + w * (self.cfg.kd_scale - 1.0)
+        kp_out[_ARMS] *= 1.0 + w * (cfg.kp_scale - 1.0)
+        kd_out[_ARMS] *= 1.0 + w * (cfg.kd_scale - 1.0)
         q_arm = sol[_ARMS]
-        if self.cfg.gravity:
+        if cfg.gravity:
             q_arm = q_arm + self._gravity[_ARMS + 6] / np.maximum(kp_out[_ARMS], 1e-6)
         q_out[_ARMS] += w * (q_arm - q_out[_ARMS])
         return q_out, kp_out, kd_out
