@@ -96,10 +96,16 @@ def test_sim_profile_all_up_then_kill9_each(sim):
     print("\n" + format_status(body))
 
     figures = {}
+
     # Input providers first (their loss must put the controller in a safe state), the controller
     # last.
+    def stale_counts(body) -> dict[str, int]:
+        """The controller's cumulative stale-input fault counts [ticks], from its heartbeat."""
+        errors = body["services"]["controller"]["errors"] if body else {}
+        return {k: int(errors.get(k, 0)) for k in ("reference_stale", "state_stale")}
+
     for name in ("capture", "retarget", "recorder", "robot", "controller"):
-        poll(url, lambda b, name=name: b["services"][name]["ok"], 15)
+        before = stale_counts(poll(url, lambda b, name=name: b["services"][name]["ok"], 15))
         pid = {p["name"]: p["pid"] for p in sim.processes()}[name]
         os.kill(pid, signal.SIGKILL)
         t0 = time.monotonic()
@@ -129,22 +135,31 @@ def test_sim_profile_all_up_then_kill9_each(sim):
                 t_up = t
                 break
             time.sleep(0.1)
-        figures[name] = (t_down, t_up, sorted(states), sorted(stale_seen))
         assert t_down is not None and t_down <= DOWN_S, f"{name}: down after {t_down} s"
         assert t_up is not None and t_up <= UP_S, f"{name}: up again after {t_up} s"
+        # The controller's heartbeat (2 Hz) that counts the outage may come after the restart.
+        after = stale_counts(
+            poll(url, lambda b, c=before: any(stale_counts(b)[k] > c[k] for k in c), 3)
+            or fetch_status(url)
+        )
+        grew = {k: after[k] - before[k] for k in before}
+        figures[name] = (t_down, t_up, sorted(states), sorted(stale_seen), grew)
         assert states <= SAFE, (
             f"controller was {states - SAFE} while its inputs {stale_seen} were stale ({name}"
             " killed)"
         )
     print(
         "kill -9 → down [s], up again [s], controller states while its inputs were stale, stale"
-        " inputs:"
+        " inputs (both as the status saw them), the controller's stale-input fault ticks:"
     )
     for name, row in figures.items():
-        print(f"  {name:11s} {row[0]:.2f} {row[1]:.2f} {row[2]} {row[3]}")
-    # Killing an input provider of the controller made its inputs stale and it held or damped.
-    assert figures["retarget"][3] == ["reference"] and figures["retarget"][2]
-    assert "robot_state" in figures["robot"][3] and figures["robot"][2]
+        print(f"  {name:11s} {row[0]:.2f} {row[1]:.2f} {row[2]} {row[3]} {row[4]}")
+    # Killing an input provider of the controller made that input stale in the controller,
+    # which held or damped (the state checks above). The status's view is polled, and on a
+    # fast host a killed service is back within 0.3–0.9 s: the status may miss the outage,
+    # the controller's tick counts do not.
+    assert figures["retarget"][4]["reference_stale"] > 0, figures["retarget"]
+    assert figures["robot"][4]["state_stale"] > 0, figures["robot"]
 
 
 def test_record_and_replay_through_cli(sim, tmp_path):
