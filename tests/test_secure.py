@@ -398,15 +398,16 @@ SIM_MISSING = [
 UP_BOUND_S = 180.0  # bifrost up → every service ok [s]
 
 
-def log_tails(run_dir: Path, body: dict | None, lines: int = 15) -> str:
+def log_tails(run, body: dict | None, lines: int = 15) -> str:
     """The last ``lines`` lines of the log of each service that is not ok (all without a
-    status), and of supervisord's: what a failed start-up leaves to read."""
+    status), and of supervisord's, in ``run`` (a :class:`~bifrost_cli.supervisor.RunDir`):
+    what a failed start-up leaves to read."""
     names = [n for n, s in (body or {}).get("services", {}).items() if not s["ok"]] or [
-        p.stem for p in sorted((run_dir / "logs").glob("*.log"))
+        p.stem for p in sorted(run.logs.glob("*.log")) if p.stem != "supervisord"
     ]
     out = []
     for name in [*names, "supervisord"]:
-        log = run_dir / "logs" / f"{name}.log"
+        log = run.log(name)
         text = log.read_text(errors="replace").splitlines()[-lines:] if log.exists() else []
         out.append(f"--- {log}\n" + "\n".join(text))
     return "\n".join(out)
@@ -468,7 +469,7 @@ def test_bifrost_up_sim_secure(certs, tmp_path):
         else:
             raise AssertionError(
                 f"secured sim profile did not run in {UP_BOUND_S:.0f} s: "
-                f"{body and format_status(body)}\n{log_tails(run.path, body)}"
+                f"{body and format_status(body)}\n{log_tails(run, body)}"
             )
         print(
             f"\nsecured sim profile ok, controller active, {time.monotonic() - t0:.1f} s after up\n"
