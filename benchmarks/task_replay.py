@@ -18,8 +18,8 @@ core) on the simulated G1 with grippers in the same task instance
   reference stands (``DriftConfig(gate_floor=1, kp_pos=2, kp_yaw=2)``);
 - ``skr_arm``: ``skr_hold`` with the controller's arm task-space correction on
   (:mod:`tracking.arm_correction`: the arm joints solved on the measured robot so that its
-  TCPs meet the reference's in the world). Without the held drift correction the robot
-  turns away (30-100° at the grasp) under the corrected arms.
+  TCPs meet the reference's in the world), which needs the held drift correction: without
+  it the robot turns away under the corrected arms.
 
 The robot holds the first reference for ``LEAD_IN_S`` (the controller's start blend), then
 the stream plays; the gripper commands are the recorded widths at their recorded times,

@@ -7,7 +7,7 @@ both move the hands away from where the reference puts them in the world. Each t
 (shoulder pitch/roll/yaw, elbow, wrist roll/pitch/yaw) on the *measured* robot, q =
 (measured base pose, measured leg and waist joints, a), by damped least squares from the
 reference's arm joints (each tick afresh: a solution carried over from tick to tick
-wanders, and measured worse on the task replays):
+wanders):
 
     e_s = [p*_s − p_s(q),  w_rot · log3(R*_s R_s(q)ᵀ)]        (world frame; [m], [m])
     a_s ← clip(a_s + J_sᵀ (J_s J_sᵀ + λ² I)⁻¹ e_s,  lo, hi)       (``iterations`` times)
@@ -67,8 +67,7 @@ class ArmCorrectionConfig:
         damping: λ of the damped least squares [m].
         rot_weight: w_rot, the weight of the orientation error against the position
             error [m/rad]: 0.03 counts 1 rad of TCP rotation like 3 cm of position, so
-            the position is met first and the orientation as far as the arm then allows
-            (a heavier weight left the hands off where the stance made both conflict).
+            the position is met first and the orientation as far as the arm then allows.
         kp_scale: The arm joints' stiffness is this times the tracker's. The robot
             bridge's guard caps every gain at 2× TWIST2's by default; 2 is the stiffest
             arm it lets through, which halves what the hand lags behind a moving target
@@ -79,10 +78,10 @@ class ArmCorrectionConfig:
         off_while_walking: Weigh the correction by 1 − g, g the controller's drift
             correction's speed gate (0 standing, 1 once the reference's root moves at
             ``gate_speed_m_s``): world-anchored hands on a walking robot swing against
-            its sway, and made TWIST2 fall on 4 of 5 ``deliver`` replays.
+            its sway and unbalance TWIST2.
         base_error_off_m: No correction once the base is this far from the reference
             root (horizontally) [m]: hands stretched toward a target the stance cannot
-            reach pull the robot after them (a deliver replay walked off at 1.7 m/s).
+            reach pull the robot after them.
         base_error_fade_m: The correction fades out over this much base error before
             ``base_error_off_m`` [m].
         gravity: Add the static sag of each arm joint, g(q)/kp (g the generalized gravity
