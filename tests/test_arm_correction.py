@@ -1,6 +1,6 @@
 """Arm task-space correction on the real MuJoCo G1 (lockstep) with Pinocchio: the hands get
 closer to the reference's world TCPs, a state without a base pose falls back to the
-tracker's arms, damping still damps."""
+tracker's arms, the tracker sees the solved arms as its reference's, damping still damps."""
 
 from __future__ import annotations
 
@@ -81,26 +81,34 @@ def test_arm_correction_falls_back_without_a_base_pose():
     assert target is not None
     with MujocoSimRobot() as robot:
         state = robot.read_state()
-    q_track = np.asarray(target.joint_pos) + 0.1
     for bad in (
         dataclasses.replace(state, base_pos_m=None),
         dataclasses.replace(state, base_quat=None),
     ):
-        q, kp, kd = corrector.apply(q_track, TWIST2_KP, TWIST2_KD, bad, target)
-        np.testing.assert_array_equal(q, q_track)
-        np.testing.assert_array_equal(kp, TWIST2_KP)
-        np.testing.assert_array_equal(kd, TWIST2_KD)
+        assert corrector.plan(bad, target) is None  # the tracker's arms and gains stand
     assert corrector.skipped == 2
     assert state.base_pos_m is not None  # the simulator has the true base pose
     far = dataclasses.replace(state, base_pos_m=state.base_pos_m + [0.4, 0.0, 0.0])
     for st, w in ((state, 0.0), (far, 1.0)):  # a walking reference; a base 0.4 m off
-        q, kp, _ = corrector.apply(q_track, TWIST2_KP, TWIST2_KD, st, target, weight=w)
-        np.testing.assert_array_equal(q, q_track)  # the tracker's arms and gains
-        np.testing.assert_array_equal(kp, TWIST2_KP)
-    q, kp, kd = corrector.apply(q_track, TWIST2_KP, TWIST2_KD, state, target)
+        assert corrector.plan(st, target, weight=w) is None
+    plan = corrector.plan(state, target)
+    assert plan is not None and plan.weight == 1.0
+    assert corrector.skipped == 2 and corrector.last_error_m < 0.01
+    # The tracker is handed the solved arms as its reference's; legs and waist untouched.
     legs_waist = [i for i in range(29) if i not in _ARMS]
+    seen = corrector.reference(target, plan)
+    np.testing.assert_array_equal(seen.joint_pos[_ARMS], plan.arm_pos)
+    np.testing.assert_array_equal(seen.joint_pos[legs_waist], target.joint_pos[legs_waist])
+    np.testing.assert_array_equal(seen.root_pos_m, target.root_pos_m)
+    q_track = np.asarray(target.joint_pos) + 0.1
+    q, kp, kd = corrector.apply(q_track, TWIST2_KP, TWIST2_KD, plan)
     np.testing.assert_array_equal(q[legs_waist], q_track[legs_waist])
     assert not np.allclose(q[_ARMS], q_track[_ARMS])
     np.testing.assert_array_equal(kp[legs_waist], TWIST2_KP[legs_waist])
     np.testing.assert_array_equal(kd[_ARMS], 2 * TWIST2_KD[_ARMS])
-    assert corrector.skipped == 2 and corrector.last_error_m < 0.01
+    # Half the weight: half way from the tracker's arms to the solution, gains 1.5x.
+    half = dataclasses.replace(plan, weight=0.5)
+    q_half, kp_half, _ = corrector.apply(q_track, TWIST2_KP, TWIST2_KD, half)
+    goal = plan.arm_pos + plan.sag / (1.5 * TWIST2_KP[_ARMS])
+    np.testing.assert_allclose(q_half[_ARMS], q_track[_ARMS] + 0.5 * (goal - q_track[_ARMS]))
+    np.testing.assert_allclose(kp_half[_ARMS], 1.5 * TWIST2_KP[_ARMS])

@@ -21,12 +21,14 @@ The solution replaces the tracker's q_des on those 14 joints, with ``kp_scale``/
 ``kd_scale`` times the tracker's arm gains, plus the static sag g_a(q)/kp_a (g the
 generalized gravity of the solved configuration, Pinocchio), so that the PD torque
 kp_a (q_des − q) holds the arm where it was solved: with TWIST2's gains (4 N m/rad at the
-wrists) the hand otherwise sags by centimetres. The controller weighs the correction
+wrists) the hand otherwise sags by centimetres. The tracker is handed the solved arms as
+its reference's (:meth:`ArmCorrector.reference`). The controller weighs the correction
 down while the reference walks (``off_while_walking``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,7 +39,7 @@ from common.g1 import NUM_JOINTS, Keypoint, joint_index
 from common.messages import RobotState
 from tracking.reference import ReferenceTarget
 
-__all__ = ["ARM_INDICES", "ArmCorrectionConfig", "ArmCorrector"]
+__all__ = ["ARM_INDICES", "ArmCorrectionConfig", "ArmCorrector", "ArmPlan"]
 
 _ARM_JOINTS = (
     "shoulder_pitch",
@@ -110,6 +112,22 @@ class ArmCorrectionConfig:
             raise ConfigError(f"iterations must be at most 50, got {self.iterations}")
 
 
+@dataclass(frozen=True)
+class ArmPlan:
+    """One tick's arm correction.
+
+    Attributes:
+        weight: w ∈ (0, 1], how far the arms are moved from the tracker's to the solution.
+        arm_pos: The solution's 14 arm joints (``ARM_INDICES`` order, left then right) [rad].
+        sag: The generalized gravity torque on the 14 arm joints at the solution [N m]
+            (zeros without ``gravity``).
+    """
+
+    weight: float
+    arm_pos: np.ndarray
+    sag: np.ndarray
+
+
 class ArmCorrector:
     """:mod:`tracking.arm_correction`'s solve, on a G1 model built once (Pinocchio).
 
@@ -171,22 +189,14 @@ class ArmCorrector:
         self.last_error_m = float(np.linalg.norm(p_t - self._pos, axis=1).max())
         return np.asarray(q[7 : 7 + NUM_JOINTS], dtype=float)
 
-    def apply(
-        self,
-        q_track: np.ndarray,
-        kp: np.ndarray,
-        kd: np.ndarray,
-        state: RobotState,
-        target: ReferenceTarget,
-        weight: float = 1.0,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(q_des, kp, kd) with both arms corrected, or the inputs unchanged (no base pose).
+    def plan(
+        self, state: RobotState, target: ReferenceTarget, weight: float = 1.0
+    ) -> ArmPlan | None:
+        """This tick's correction, or None where there is none (weight 0, or no base pose).
 
         The weight w = clip(weight, 0, 1) · clip((base_error_off_m − e) / base_error_fade_m,
         0, 1), e the base's horizontal distance from the reference root [m], blends the
-        arms from the tracker's (0) to the correction's (1): q_a = q_track,a + w (q*_a −
-        q_track,a), kp_a = kp_track,a (1 + w (kp_scale − 1)), likewise kd_a; w = 0 solves
-        nothing.
+        arms from the tracker's (0) to the solution's (1); w = 0 solves nothing.
         """
         cfg = self.cfg
         w = float(np.clip(weight, 0.0, 1.0))
@@ -194,15 +204,33 @@ class ArmCorrector:
             e = float(np.linalg.norm(np.asarray(target.root_pos_m[:2]) - state.base_pos_m[:2]))
             w *= float(np.clip((cfg.base_error_off_m - e) / cfg.base_error_fade_m, 0.0, 1.0))
         if w == 0.0:
-            return q_track, kp, kd
+            return None
         sol = self.solve(state, target)
         if sol is None:
-            return q_track, kp, kd
+            return None
+        sag = self._gravity[_ARMS + 6] if cfg.gravity else np.zeros(len(_ARMS))
+        return ArmPlan(w, sol[_ARMS], sag)
+
+    @staticmethod
+    def reference(target: ReferenceTarget, plan: ArmPlan) -> ReferenceTarget:
+        """``target`` with its arms blended toward the solution, q_a + w (q*_a − q_a): the
+        tracker then sees the arms it is made to hold as its reference's (TWIST2 observes
+        its reference's joints beside the measured ones; arms held away from their
+        reference turn it)."""
+        joints = np.array(target.joint_pos, dtype=float)
+        joints[_ARMS] += plan.weight * (plan.arm_pos - joints[_ARMS])
+        return dataclasses.replace(target, joint_pos=joints)
+
+    def apply(
+        self, q_track: np.ndarray, kp: np.ndarray, kd: np.ndarray, plan: ArmPlan
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(q_des, kp, kd) with both arms blended from the tracker's toward the solution with
+        its static sag, q_a ← q_a + w (q*_a + g_a / kp'_a − q_a), and kp'_a = kp_a (1 + w
+        (kp_scale − 1)), likewise kd_a."""
+        cfg = self.cfg
         q_out, kp_out, kd_out = np.array(q_track, float), np.array(kp, float), np.array(kd, float)
-        kp_out[_ARMS] *= 1.0 + w * (cfg.kp_scale - 1.0)
-        kd_out[_ARMS] *= 1.0 + w * (cfg.kd_scale - 1.0)
-        q_arm = sol[_ARMS]
-        if cfg.gravity:
-            q_arm = q_arm + self._gravity[_ARMS + 6] / np.maximum(kp_out[_ARMS], 1e-6)
-        q_out[_ARMS] += w * (q_arm - q_out[_ARMS])
+        kp_out[_ARMS] *= 1.0 + plan.weight * (cfg.kp_scale - 1.0)
+        kd_out[_ARMS] *= 1.0 + plan.weight * (cfg.kd_scale - 1.0)
+        goal = plan.arm_pos + plan.sag / np.maximum(kp_out[_ARMS], 1e-6)
+        q_out[_ARMS] += plan.weight * (goal - q_out[_ARMS])
         return q_out, kp_out, kd_out

@@ -358,17 +358,23 @@ class ControllerCore:
                 tgt = self.drift(tgt, state)
             elif self.arm is not None:
                 self.drift.update_gates(tgt)  # the arm correction's weight follows them
+            plan = None
+            if self.arm is not None:
+                t_arm = time.perf_counter()
+                w = 1.0 - self.drift.speed_gate if self.cfg.arm.off_while_walking else 1.0
+                plan = self.arm.plan(state, tgt, w)
+                if plan is not None:
+                    tgt = self.arm.reference(tgt, plan)
+                arm_s = time.perf_counter() - t_arm
             try:
                 q_track = self.tracker.step(state, tgt)
             except Exception:  # noqa: BLE001 - a failing tracker is a fault, not a crash
                 q_track = None
                 faults.add(Fault.NONFINITE)
             policy_s = self.tracker.last_inference_s
-            if self.arm is not None and q_track is not None:
-                t_arm = time.perf_counter()
-                w = 1.0 - self.drift.speed_gate if self.cfg.arm.off_while_walking else 1.0
-                q_track, kp, kd = self.arm.apply(q_track, kp, kd, state, tgt, w)
-                arm_s = time.perf_counter() - t_arm
+            if plan is not None and q_track is not None:
+                assert self.arm is not None  # a plan comes from the arm correction
+                q_track, kp, kd = self.arm.apply(q_track, kp, kd, plan)
         self._was_running = run_tracker and mode is not Mode.DAMPING
         out = self.safety.update(
             faults,
