@@ -109,7 +109,8 @@ def test_pick_place_predicate_on_constructed_states():
     mujoco.mj_forward(m, d)
     g.command(d, 0.0)
     mujoco.mj_step(m, d, nstep=250)
-    assert g.width_m(d) > 0.05  # squeezing the bread
+    bread_w = 2 * task.objects[0].size_m[1]  # across its narrow axis, along the jaws
+    assert bread_w - 0.005 < g.width_m(d) < bread_w  # squeezing the bread
     assert not task.success(m, d)
     g.command(d, STROKE_M)  # let go: placed
     mujoco.mj_step(m, d, nstep=250)

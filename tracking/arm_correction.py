@@ -76,7 +76,9 @@ class ArmCorrectionConfig:
             and what an unmodelled load (a held object) sags it.
         kd_scale: The arm joints' damping is this times the tracker's.
         max_offset_rad: The solution stays within this of the reference's arm joints
-            (per joint) [rad].
+            (per joint) [rad]: wide enough for the shoulders to make up a base that stands
+            a few centimetres off, narrow enough that a target out of reach does not fold
+            the arm.
         off_while_walking: Weigh the correction by 1 − g, g the controller's drift
             correction's speed gate (0 standing, 1 once the reference's root moves at
             ``gate_speed_m_s``): world-anchored hands on a walking robot swing against
@@ -91,13 +93,13 @@ class ArmCorrectionConfig:
     """
 
     enabled: bool = False
-    iterations: int = 3
+    iterations: int = 5
     damping: float = 0.02
     rot_weight: float = 0.03
     kp_scale: float = 2.0
     kd_scale: float = 2.0
     gravity: bool = True
-    max_offset_rad: float = 0.5
+    max_offset_rad: float = 1.5
     off_while_walking: bool = True
     base_error_off_m: float = 0.3
     base_error_fade_m: float = 0.1

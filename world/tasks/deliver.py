@@ -1,9 +1,11 @@
 """``deliver``: pick the cup from table A, walk at least 2 m, put it on table B.
 
-Table A stands 0.42 m ahead of the start, table B 2.6 m to its left (both 0.4 × 0.8 m, top
-0.72 m), so the cup travels at least 2 m; the cup stands in table A's near right quarter,
-within the reach of the G1's right hand from where it starts. Success: the cup stands
-upright on table B's top (its axis within 18° of vertical), released, at rest.
+Table A stands 0.47 m ahead of the start (its front edge 0.27 m ahead: the G1's hips, at
+the tables' height, clear it as the robot turns on the spot in front of it), table B 2.6 m
+to its left, 0.42 m ahead (both 0.4 × 0.8 m, top 0.72 m), so the cup travels at least
+2 m; the cup stands in table A's near right quarter, within the reach of the G1's right
+hand from where it starts. Success: the cup stands upright on table B's top (its axis
+within 18° of vertical), released, at rest.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from world.tasks.base import (
 
 __all__ = ["Deliver"]
 
-TABLE_A = Table("table_a", pos_m=(0.42, 0.0, 0.72), size_m=(0.4, 0.8))
+TABLE_A = Table("table_a", pos_m=(0.47, 0.0, 0.72), size_m=(0.4, 0.8))
 TABLE_B = Table("table_b", pos_m=(0.42, 2.6, 0.72), size_m=(0.4, 0.8))
 CUP = ObjectSpec("cup", "cylinder", (0.035, 0.05), (0.2, 0.4, 0.85, 1), mass_kg=0.1)
 _UPRIGHT_COS = 0.95
@@ -36,7 +38,7 @@ class Deliver(Task):
 
     tables = (TABLE_A, TABLE_B)
     objects = (CUP,)
-    regions = {"cup": Region("table_a", (0.3, 0.42), (-0.2, 0.02))}
+    regions = {"cup": Region("table_a", (0.32, 0.42), (-0.2, 0.02))}
 
     def success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
         contacts = touching(model, data, "cup")
