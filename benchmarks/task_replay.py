@@ -27,6 +27,26 @@ the stream plays; the gripper commands are the recorded widths at their recorded
 (:func:`gripper_commands`). After the demonstration and ``--tail-s`` the task's predicate
 decides success.
 
+The variants' settings are command-line arguments of the retarget service
+(:func:`retarget_args`: the retargeter, and the gripper commands' squeeze) and of the
+controller (:func:`controller_args`); the lockstep replays parse the same arguments into
+the configurations they run, so both modes run one setting.
+
+``--realtime``: each replay runs live instead, through the real processes on a real Zenoh
+bus in real time (:func:`realtime_replay`): the ``sim`` profile under supervisord in the
+task instance (:func:`deploy.demo.demo_profile`: router, robot bridge with the MuJoCo G1
+in the task world, controller and retarget with the variant's arguments, status), and the
+demonstrator as a ``source:task`` capture in this process (no wrist images, no recorder),
+standing ``LEAD_IN_S`` in its first pose before the script plays. The stack is started
+per replay. The predicate is judged on the robot's world from the robot's states
+(:class:`deploy.demo.Phase`) ``REALTIME_TAIL_S`` after the demonstration, within the
+controller's 2 s hold of its last reference (the lockstep replays keep streaming the
+last reference through ``--tail-s``); reach and rise come from the robot's states (every
+~20 ms), falls from the controller's fall fault count. Where it differs from lockstep: the
+retarget service places the demonstration at the robot's measured pelvis (lockstep: the
+nominal standing pose at the origin), gates the keypoint frames (stamps, speeds), and the
+streams cross the bus with their latencies and the host's scheduling.
+
 Failure causes, first that applies: ``fall`` (the controller's fall fault), ``out of
 reach`` (no fingertip midpoint came within 5 cm of an object the demonstrator moved),
 ``missed grasp`` (reached, but the object never rose 3 cm), ``missed release`` (throw: the
@@ -42,10 +62,12 @@ error against the reference root's. The JSON carries their medians per variant.
 
     .venv/bin/python -m benchmarks.task_replay [--seeds 20] [--first-seed 0]
         [--tasks pick_place deliver] [--variants skr gmr skr_paper skr_hold skr_arm]
+        [--realtime [--run-dir run/task_replay]]
 
 Last line: one JSON object, per task ``<variant>_success`` (``skr_success``,
-``gmr_success``), ``falls`` (all replays), ``n``, the failure causes per variant, and
-``skr_arm_arm_us``, the arm correction's mean solve time per tick [µs].
+``gmr_success``; ``realtime_<variant>_success`` with ``--realtime``), ``falls`` (all
+replays), ``n``, the failure causes per variant, and ``skr_arm_arm_us``, the arm
+correction's mean solve time per tick [µs] (lockstep).
 """
 
 from __future__ import annotations
@@ -67,6 +89,13 @@ LIFT_M = 0.03
 LEAD_IN_S = 3.0  # the first reference held before the stream plays (the start blend is 2 s)
 VARIANTS = ("skr", "gmr", "skr_paper", "skr_hold", "skr_arm")
 SQUEEZE_M = 0.02  # a jaw held on an object is commanded this much narrower [m]
+HELD_MARGIN_M = 0.005  # a jaw this much short of the demonstrator's open width is held [m]
+# The controller's arguments per variant (the rest: defaults).
+_HOLD = ("--drift.gate-floor", "1", "--drift.kp-pos", "2", "--drift.kp-yaw", "2")
+_CONTROLLER_ARGS = {"skr_hold": _HOLD, "skr_arm": (*_HOLD, "--arm.enabled")}
+LOCKSTEP_TAIL_S = 2.0  # the predicate this long after the demonstration [s], lockstep
+REALTIME_TAIL_S = 1.0  # and live
+_COUNTED = ("controller", "retarget", "robot")  # live: the services whose errors are reported
 
 
 @dataclass
@@ -74,6 +103,7 @@ class Demonstration:
     """What a capture of one demonstration records, and what the demonstrator moved."""
 
     frames: list
+    duration_s: float  # the script's [s]
     t_s: np.ndarray  # (N,) [s]
     widths_m: np.ndarray  # (N, 2) measured, left and right [m]
     moved: list[str]  # objects the demonstrator moved more than 5 cm
@@ -96,65 +126,139 @@ def demonstrate(task: str, seed: int) -> Demonstration:
         widths.append(demo.widths_m())
     demo.step_to(demo.duration_s)
     moved = [n for n in names if np.linalg.norm(d.xpos[m.body(n).id] - start[n]) > 0.05]
-    return Demonstration(frames, ts, np.array(widths), moved, demo.success())
+    return Demonstration(frames, demo.duration_s, ts, np.array(widths), moved, demo.success())
 
 
-def gripper_commands(widths_m: np.ndarray) -> np.ndarray:
-    """The gripper commands (N, 2) [m] of recorded jaw widths: where the recorded jaw was
-    held short of fully open (on an object) it is commanded ``SQUEEZE_M`` narrower, so that
-    the position servo squeezes with its force limit instead of only touching."""
+def retarget_args(variant: str, demo: Demonstration) -> tuple[str, ...]:
+    """The retarget service's arguments of ``variant`` for ``demo``'s operator: the
+    retargeter (module docstring; λ_leg :func:`~services.retarget.skr.calibrated_leg_scale`
+    of the first frame) and the gripper commands' squeeze (``SQUEEZE_M`` while a jaw is
+    held ``HELD_MARGIN_M`` short of the demonstrator's open width or more:
+    :func:`~services.retarget.service.squeezed_widths`)."""
     from services.capture.demonstrator import GRIP_OPEN_M
+    from services.retarget.skr import calibrated_leg_scale
 
-    held = widths_m < GRIP_OPEN_M - 0.005
-    return np.where(held, np.maximum(widths_m - SQUEEZE_M, 0.0), widths_m)
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; variants: {', '.join(VARIANTS)}")
+    grip = (
+        "--grip-squeeze-m",
+        repr(SQUEEZE_M),
+        "--grip-held-below-m",
+        repr(GRIP_OPEN_M - HELD_MARGIN_M),
+    )
+    k = ("--retargeter.num-keypoints", str(len(demo.frames[0].pos_m)))
+    leg = ("--retargeter.leg-scale", repr(calibrated_leg_scale(demo.frames[0])))
+    if variant == "gmr":
+        return (*grip, "retargeter:gmr", *k, *leg)
+    if variant == "skr_paper":  # the paper's λ_leg and floor shift
+        return (*grip, "retargeter:skr", *k)
+    return (*grip, "retargeter:skr", *k, *leg, "--retargeter.tcp-world-height")
+
+
+def retarget_config(variant: str, demo: Demonstration):
+    """The RetargetConfig of :func:`retarget_args`."""
+    import tyro
+
+    from services.retarget.service import RetargetConfig
+
+    return tyro.cli(RetargetConfig, args=list(retarget_args(variant, demo)))
+
+
+def controller_args(variant: str) -> tuple[str, ...]:
+    """The controller's arguments of ``variant`` (none but for ``skr_hold`` and ``skr_arm``)."""
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; variants: {', '.join(VARIANTS)}")
+    return _CONTROLLER_ARGS.get(variant, ())
 
 
 def controller_config(variant: str):
-    """The controller's configuration for ``variant`` (the default but for ``skr_hold`` and
-    ``skr_arm``)."""
-    from services.controller import ControllerConfig, DriftConfig
-    from tracking.arm_correction import ArmCorrectionConfig
+    """The ControllerConfig of :func:`controller_args`."""
+    import tyro
 
-    if variant not in ("skr_hold", "skr_arm"):
-        return ControllerConfig()
-    return ControllerConfig(
-        drift=DriftConfig(gate_floor=1.0, kp_pos=2.0, kp_yaw=2.0),
-        arm=ArmCorrectionConfig(enabled=variant == "skr_arm"),
-    )
+    from services.controller import ControllerConfig
+
+    return tyro.cli(ControllerConfig, args=list(controller_args(variant)))
 
 
-def replay(task: str, seed: int, demo: Demonstration, track, tail_s: float, cfg=None) -> dict:
-    """One open-loop replay of ``track`` (an SkrTrack) on the G1 in the task instance, through
-    the controller configured by ``cfg`` (a ControllerConfig; default: the default)."""
+class Reach:
+    """How near the robot's fingertip midpoints came to each object the demonstrator moved
+    (``reach``, [m]) and how far each object rose above its height in the first pose
+    (``rise``, [m]), over the poses :meth:`update` is given.
+
+    Args:
+        m, d: The robot's world and its first pose (after kinematics).
+        moved: The objects the demonstrator moved.
+    """
+
+    def __init__(self, m, d, moved: list[str]):
+        from world.gripper import Gripper
+
+        self.grippers = [Gripper(m, s) for s in ("left", "right")]
+        self.bodies = {n: m.body(n).id for n in moved}
+        self.z0 = {n: float(d.xpos[b][2]) for n, b in self.bodies.items()}
+        self.reach = dict.fromkeys(self.bodies, np.inf)
+        self.rise = dict.fromkeys(self.bodies, 0.0)
+
+    def update(self, d) -> list[np.ndarray]:
+        """Take the pose in ``d`` (after kinematics); the fingertip midpoints (left, right) [m]."""
+        tips = [g.fingertip_midpoint_m(d) for g in self.grippers]
+        for n, b in self.bodies.items():
+            self.reach[n] = min(
+                self.reach[n], *(float(np.linalg.norm(p - d.xpos[b])) for p in tips)
+            )
+            self.rise[n] = max(self.rise[n], float(d.xpos[b][2]) - self.z0[n])
+        return tips
+
+    def cause(self, task: str, success: bool, fell: bool) -> str:
+        """The failure cause (module docstring); "" on success."""
+        if success:
+            return ""
+        if fell:
+            return "fall"
+        if any(v > REACH_M for v in self.reach.values()):
+            return "out of reach"
+        if any(v < LIFT_M for v in self.rise.values()):
+            return "missed grasp"
+        return "missed release" if task == "throw" else "dropped object"
+
+    def figures(self) -> dict:
+        return {
+            "reach_m": {n: round(v, 3) for n, v in self.reach.items()},
+            "rise_m": {n: round(v, 3) for n, v in self.rise.items()},
+        }
+
+
+def replay(task: str, seed: int, demo: Demonstration, variant: str, tail_s: float) -> dict:
+    """One open-loop replay of ``demo`` in lockstep: its keypoints through ``variant``'s
+    retargeter (:class:`~services.retarget.offline.SkrTrack`), its widths as the retarget
+    service commands them, TWIST2 configured as ``variant``'s controller, on the G1 in the
+    task instance."""
     import mujoco
 
     from common.g1 import JOINT_NAMES
-    from services.controller import ControllerConfig
     from services.controller.loop import LOCKSTEP_T0_NS, run_lockstep
+    from services.retarget.base import make_retargeter
+    from services.retarget.offline import SkrTrack
+    from services.retarget.service import squeezed_widths
     from services.robot.mujoco_sim import MujocoSimRobot
     from tracking.reference import rpy_from_quat, wrap_angle
     from world.g1_sim import SimConfig
-    from world.gripper import Gripper
     from world.tasks import make_task
 
-    cfg = cfg or ControllerConfig()
+    rc, cfg = retarget_config(variant, demo), controller_config(variant)
+    track = SkrTrack(demo.frames, retargeter=make_retargeter(rc.retargeter))
+    commands = squeezed_widths(demo.widths_m, rc.grip_held_below_m, rc.grip_squeeze_m)
     arm_s: list[float] = []
     with MujocoSimRobot(SimConfig(task=task, task_seed=seed)) as robot:
         m, d = robot.model, robot.data
         assert m is not None and d is not None  # connected
-        grippers = [Gripper(m, s) for s in ("left", "right")]
-        bodies = {n: m.body(n).id for n in demo.moved}
-        z0 = {n: float(d.xpos[b][2]) for n, b in bodies.items()}
-        reach = dict.fromkeys(bodies, np.inf)
-        rise = dict.fromkeys(bodies, 0.0)
+        reach = Reach(m, d, demo.moved)
         # The reference pose on a scratch copy of the robot (forward kinematics only).
         d_ref = mujoco.MjData(m)
         root = int(m.jnt_qposadr[m.joint("floating_base_joint").id])
         qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in JOINT_NAMES])
         pelvis = m.body("pelvis").id
-        nearest = {n: {"ref_reach_m": np.inf} for n in bodies}
-
-        commands = gripper_commands(demo.widths_m)
+        nearest = {n: {"ref_reach_m": np.inf} for n in reach.bodies}
 
         def on_tick(k: int, cmd, info) -> None:
             if info.arm_s > 0:
@@ -166,11 +270,9 @@ def replay(task: str, seed: int, demo: Demonstration, track, tail_s: float, cfg=
             d_ref.qpos[root : root + 7] = q[:7]
             d_ref.qpos[qadr] = q[7:]
             mujoco.mj_kinematics(m, d_ref)
-            tips = [g.fingertip_midpoint_m(d) for g in grippers]
-            ref_tips = [g.fingertip_midpoint_m(d_ref) for g in grippers]
-            for n, b in bodies.items():
-                reach[n] = min(reach[n], *(float(np.linalg.norm(p - d.xpos[b])) for p in tips))
-                rise[n] = max(rise[n], float(d.xpos[b][2]) - z0[n])
+            tips = reach.update(d)
+            ref_tips = [g.fingertip_midpoint_m(d_ref) for g in reach.grippers]
+            for n, b in reach.bodies.items():
                 gap = [float(np.linalg.norm(p - d.xpos[b])) for p in ref_tips]
                 j = int(np.argmin(gap))
                 if gap[j] < nearest[n]["ref_reach_m"]:
@@ -194,68 +296,151 @@ def replay(task: str, seed: int, demo: Demonstration, track, tail_s: float, cfg=
         )
         mujoco.mj_forward(m, d)
         ok = make_task(task).success(m, d)
-    if ok:
-        cause = ""
-    elif r.fell:
-        cause = "fall"
-    elif any(v > REACH_M for v in reach.values()):
-        cause = "out of reach"
-    elif any(v < LIFT_M for v in rise.values()):
-        cause = "missed grasp"
-    elif task == "throw":
-        cause = "missed release"
-    else:
-        cause = "dropped object"
     return {
         "success": bool(ok),
         "fell": bool(r.fell),
-        "cause": cause,
-        "reach_m": {n: round(v, 3) for n, v in reach.items()},
-        "rise_m": {n: round(v, 3) for n, v in rise.items()},
+        "cause": reach.cause(task, ok, r.fell),
+        **reach.figures(),
         "retarget_ok": float(np.mean(track.ok)),
         "arm_us": round(float(np.mean(arm_s)) * 1e6, 1) if arm_s else 0.0,
         "nearest": {n: {k: round(v, 3) for k, v in e.items()} for n, e in nearest.items()},
     }
 
 
-def measure(task: str, seeds: int, tail_s: float, variants: list[str], first_seed: int = 0) -> dict:
-    from services.retarget.gmr import GmrConfig, GmrRetargeter
-    from services.retarget.offline import SkrTrack
-    from services.retarget.skr import SkrConfig, SkrRetargeter, calibrated_leg_scale
+def realtime_replay(
+    task: str,
+    seed: int,
+    demo: Demonstration,
+    variant: str,
+    run_dir: str,
+    tail_s: float = REALTIME_TAIL_S,
+    up_timeout_s: float = 120.0,
+) -> dict:
+    """One replay of ``demo`` live (module docstring): the stack started in ``run_dir`` on
+    free loopback ports, the demonstrator run in this process, the predicate judged
+    ``tail_s`` [s] after it, the stack stopped.
 
+    Raises:
+        BifrostError: the stack did not come up, or no robot state came.
+        StaleError: the robot's states stopped for a second.
+    """
+    import threading
+
+    from benchmarks.harness import free_port
+    from bifrost_cli import down, fetch_json, up
+    from bifrost_cli.cli import bus_from_run_dir
+    from common.bus import Bus, BusConfig
+    from common.errors import BifrostError
+    from common.topics import ROBOT_STATE
+    from deploy.demo import Phase, demo_profile, in_thread, run_demonstrator, wait_up
+    from services.capture.task import TaskConfig
+    from world.g1_sim import SimConfig, SimScene
+
+    profile = demo_profile(
+        task,
+        seed,
+        without=("capture", "recorder", "viewer"),
+        args={"retarget": retarget_args(variant, demo), "controller": controller_args(variant)},
+    )
+    router = f"tcp/127.0.0.1:{free_port()}"
+    overrides = {"LISTEN": router, "CONNECT": router, "STATUS_PORT": str(free_port())}
+    scene = SimScene(SimConfig(task=task, task_seed=seed))  # the robot's world
+    source = TaskConfig(task=task, seed=seed, cameras=False, record=False, lead_in_s=LEAD_IN_S)
+    stop = threading.Event()
+    run = up(profile, run_dir, overrides=overrides)
+    try:
+        url = run.status_url()
+        wait_up(url, up_timeout_s, run_dir, profile.programs)
+        bus_cfg = bus_from_run_dir(BusConfig(), run_dir)
+        with Bus(bus_cfg, "task_replay") as bus:
+            states = bus.subscriber(ROBOT_STATE, newest_only=True)
+            if not states.wait(5.0):
+                raise BifrostError("no robot state within 5 s of the services being up")
+            t0 = time.monotonic()
+            phase = Phase(states, scene, task)
+            before = {n: fetch_json(url, f"/services/{n}")["errors"] for n in _COUNTED}
+            scene.set_state(phase.start)
+            reach = Reach(scene.model, scene.data, demo.moved)
+            lowest = float("inf")
+            thread, out = in_thread(
+                run_demonstrator, source, bus_cfg, stop, LEAD_IN_S + demo.duration_s + 0.1
+            )
+            t_end = None
+            while t_end is None or time.monotonic() < t_end:
+                state = states.latest(1.0)
+                scene.set_state(state)
+                reach.update(scene.data)
+                if state.base_pos_m is not None:
+                    lowest = min(lowest, float(state.base_pos_m[2]))
+                if t_end is None and not thread.is_alive():
+                    if "error" in out:
+                        raise out["error"]
+                    t_end = time.monotonic() + tail_s
+                time.sleep(0.02)
+            judged = phase.judge()
+            after = {n: fetch_json(url, f"/services/{n}")["errors"] for n in _COUNTED}
+            wall_s = time.monotonic() - t0
+    finally:
+        stop.set()
+        down(run_dir)
+    errors = {  # counted during the replay
+        n: {k: v - before[n].get(k, 0) for k, v in after[n].items() if v > before[n].get(k, 0)}
+        for n in _COUNTED
+    }
+    fell = errors["controller"].get("fall", 0) > 0
+    return {
+        "success": bool(judged["success"]),
+        "fell": bool(fell),
+        "cause": reach.cause(task, judged["success"], fell),
+        **reach.figures(),
+        "lowest_pelvis_m": round(lowest, 3),
+        "errors": errors,
+        "wall_s": round(wall_s, 1),
+        "load": round(os.getloadavg()[0], 2),
+    }
+
+
+def measure(
+    task: str,
+    seeds: int,
+    tail_s: float | None,
+    variants: list[str],
+    first_seed: int = 0,
+    run_dir: str | None = None,
+) -> dict:
+    """The replays of seeds ``first_seed`` … ``first_seed + seeds - 1`` per variant, in
+    lockstep, or live with ``run_dir`` (:func:`realtime_replay`); their figures by variant
+    (``realtime_<variant>`` live). ``tail_s`` None: the mode's default."""
+    prefix = "" if run_dir is None else "realtime_"
     runs: dict[str, list[dict]] = {v: [] for v in variants}
     t_start = time.monotonic()
+    if tail_s is None:
+        tail_s = LOCKSTEP_TAIL_S if run_dir is None else REALTIME_TAIL_S
     for j, seed in enumerate(range(first_seed, first_seed + seeds)):
         demo = demonstrate(task, seed)
-        k = len(demo.frames[0].pos_m)
-        leg = calibrated_leg_scale(demo.frames[0])
         for name in runs:
-            if name == "gmr":
-                retargeter = GmrRetargeter(GmrConfig(num_keypoints=k, leg_scale=leg))
-            elif name in ("skr", "skr_hold", "skr_arm"):
-                retargeter = SkrRetargeter(
-                    SkrConfig(num_keypoints=k, leg_scale=leg, tcp_world_height=True)
-                )
-            else:  # skr_paper: the paper's λ_leg and floor shift
-                retargeter = SkrRetargeter(SkrConfig(num_keypoints=k))
-            track = SkrTrack(demo.frames, retargeter=retargeter)
-            res = replay(task, seed, demo, track, tail_s, controller_config(name))
+            if run_dir is None:
+                res = replay(task, seed, demo, name, tail_s)
+            else:
+                res = realtime_replay(task, seed, demo, name, run_dir, tail_s)
             res["seed"], res["demo_success"] = seed, demo.success
             runs[name].append(res)
-            print(f"  {task} seed {seed} {name}: {json.dumps(res)}", flush=True)
+            print(f"  {task} seed {seed} {prefix}{name}: {json.dumps(res)}", flush=True)
         done = j + 1
         eta = (time.monotonic() - t_start) / done * (seeds - done)
         print(f"  {task}: {done}/{seeds} seeds, ETA {eta:.0f} s", flush=True)
     out: dict = {"n": seeds}
     for name, rs in runs.items():
-        out[f"{name}_success"] = sum(r["success"] for r in rs) / seeds
-        out[f"{name}_causes"] = dict(collections.Counter(r["cause"] for r in rs if r["cause"]))
-        near = [e for r in rs for e in r["nearest"].values()]
-        out[f"{name}_nearest_median"] = (
-            {k: round(float(np.median([e[k] for e in near])), 3) for k in near[0]} if near else {}
-        )
-        if any(r["arm_us"] for r in rs):  # the arm correction's solve per tick [µs]
-            out[f"{name}_arm_us"] = round(float(np.mean([r["arm_us"] for r in rs])), 1)
+        key = prefix + name
+        out[f"{key}_success"] = sum(r["success"] for r in rs) / seeds
+        out[f"{key}_causes"] = dict(collections.Counter(r["cause"] for r in rs if r["cause"]))
+        near = [e for r in rs for e in r.get("nearest", {}).values()]
+        if near:
+            out[f"{key}_nearest_median"] = {
+                k: round(float(np.median([e[k] for e in near])), 3) for k in near[0]
+            }
+        if any(r.get("arm_us") for r in rs):  # the arm correction's solve per tick [µs]
+            out[f"{key}_arm_us"] = round(float(np.mean([r["arm_us"] for r in rs])), 1)
     out["falls"] = sum(r["fell"] for rs in runs.values() for r in rs)
     return out
 
@@ -266,16 +451,31 @@ def main() -> None:
     ap = argparse.ArgumentParser(description="task replays through SKR and GMR")
     ap.add_argument("--seeds", type=int, default=20, help="demonstrations per task")
     ap.add_argument("--first-seed", type=int, default=0, help="seeds first … first + N - 1")
-    ap.add_argument("--tail-s", type=float, default=2.0, help="sim time after the demo [s]")
+    ap.add_argument(
+        "--tail-s",
+        type=float,
+        default=None,
+        help=f"time after the demo [s] (default: {LOCKSTEP_TAIL_S:g}, {REALTIME_TAIL_S:g} live)",
+    )
     ap.add_argument("--variants", nargs="+", default=["skr", "gmr"], choices=VARIANTS)
+    ap.add_argument(
+        "--realtime",
+        action="store_true",
+        help="live: the real processes on a real Zenoh bus in real time (a stack per replay)",
+    )
+    ap.add_argument("--run-dir", default="run/task_replay", help="--realtime: supervisord's")
+
+    def line(task: str, r: dict, a: argparse.Namespace) -> str:
+        keys = [("realtime_" if a.realtime else "") + v for v in a.variants]
+        rates = ", ".join(f"{k} {r[f'{k}_success']:.0%} {r[f'{k}_causes']}" for k in keys)
+        return f"{task:12s} {rates}, falls {r['falls']} of {len(keys) * a.seeds}"
+
     per_task(
         ap,
-        lambda task, a: measure(task, a.seeds, a.tail_s, a.variants, a.first_seed),
-        lambda task, r, a: (
-            f"{task:12s} "
-            + ", ".join(f"{v} {r[f'{v}_success']:.0%} {r[f'{v}_causes']}" for v in a.variants)
-            + f", falls {r['falls']} of {len(a.variants) * a.seeds}"
+        lambda task, a: measure(
+            task, a.seeds, a.tail_s, a.variants, a.first_seed, a.run_dir if a.realtime else None
         ),
+        line,
     )
 
 

@@ -41,6 +41,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -59,9 +60,20 @@ from common.messages import Heartbeat, RobotState, decode  # noqa: E402
 from common.realtime import set_rt_priority  # noqa: E402
 from common.recording import recorder_command  # noqa: E402
 from common.topics import HEARTBEAT, ROBOT_STATE, topic_for_key  # noqa: E402
+from services.capture.task import TaskConfig  # noqa: E402
 from world.g1_sim import SimConfig, SimScene  # noqa: E402
 
-__all__ = ["DemoConfig", "demo_profile", "main", "robot_success", "summarize"]
+__all__ = [
+    "DemoConfig",
+    "Phase",
+    "demo_profile",
+    "in_thread",
+    "main",
+    "robot_success",
+    "run_demonstrator",
+    "summarize",
+    "wait_up",
+]
 
 FALLEN_BELOW_M = (
     0.30  # a pelvis lower than this means the G1 is on the floor (the crouch goes to ~0.5 m) [m]
@@ -110,20 +122,30 @@ class DemoConfig:
             raise ConfigError(f"tail_s must be at least {_VELOCITY_WINDOW_S} s, got {self.tail_s}")
 
 
-def demo_profile(task: str, seed: int) -> Profile:
-    """The ``sim`` profile in the task's world, without ``capture`` (the demo runs the
-    demonstrator itself): the robot bridge and the operator view build the instance, the
-    view shows the handheld (demonstrator's, then replayed) wrist images."""
+def demo_profile(
+    task: str,
+    seed: int,
+    without: tuple[str, ...] = ("capture",),
+    args: Mapping[str, tuple[str, ...]] | None = None,
+) -> Profile:
+    """The ``sim`` profile in the task's world, without the programs ``without`` (the
+    demo's: ``capture``, it runs the demonstrator itself): the robot bridge and the
+    operator view build the instance, the view shows the handheld (demonstrator's, then
+    replayed) wrist images. ``args`` replace the sim profile's arguments of the programs
+    they name (the task world's of the robot and the view are added to them)."""
     sim = get_profile("sim")
+    base = {**sim.args, **(args or {})}
+    world = {
+        "robot": (*base.get("robot", ()), "--robot.task", task, "--robot.task-seed", str(seed)),
+        "viewer": ("--sim.task", task, "--sim.task-seed", str(seed), "--cameras", "capture"),
+    }
+    programs = tuple(p for p in sim.programs if p not in without)
     return dataclasses.replace(
         sim,
-        description=f"{sim.description}, in the {task} world (seed {seed}), no capture",
-        programs=tuple(p for p in sim.programs if p != "capture"),
-        args={
-            **sim.args,
-            "robot": (*sim.args["robot"], "--robot.task", task, "--robot.task-seed", str(seed)),
-            "viewer": ("--sim.task", task, "--sim.task-seed", str(seed), "--cameras", "capture"),
-        },
+        description=f"{sim.description}, in the {task} world (seed {seed}),"
+        f" without {', '.join(without) or 'nothing'}",
+        programs=programs,
+        args={k: v for k, v in {**base, **world}.items() if k in programs},
     )
 
 
@@ -235,7 +257,7 @@ def _print_summary(title: str, s: dict) -> None:
     )
 
 
-class _Phase:
+class Phase:
     """One phase's robot states: the first seen, and the predicate after the tail."""
 
     def __init__(self, states: Subscriber, scene: SimScene, task: str):
@@ -257,7 +279,7 @@ class _Phase:
         return self.result
 
 
-def _wait_up(url: str, timeout_s: float, run_dir: str, programs: tuple[str, ...]) -> dict:
+def wait_up(url: str, timeout_s: float, run_dir: str, programs: tuple[str, ...]) -> dict:
     """The status document once each of ``programs`` is up (the robot is not ok yet: the
     controller damps, sending nothing, until references come).
 
@@ -282,7 +304,7 @@ def _wait_up(url: str, timeout_s: float, run_dir: str, programs: tuple[str, ...]
     )
 
 
-def _in_thread(target, *args) -> tuple[threading.Thread, dict]:
+def in_thread(target, *args) -> tuple[threading.Thread, dict]:
     """Run ``target(*args)`` on a thread; its return value or exception lands in the dict."""
     out: dict = {}
 
@@ -329,13 +351,17 @@ def _phase_line(name: str, r: dict) -> str:
     )
 
 
-def _demonstrate(cfg: DemoConfig, bus: BusConfig, stop: threading.Event) -> None:
+def run_demonstrator(
+    source: TaskConfig, bus: BusConfig, stop: threading.Event, duration_s: float | None = None
+) -> None:
+    """The demonstrator as a capture source (``source:task``) in this thread at SCHED_FIFO
+    ``_INPUT_PRIORITY``, until its episode is over (``source.record``), ``duration_s`` [s]
+    has passed or ``stop`` is set."""
     from services.capture.service import CaptureConfig
     from services.capture.service import run as capture
-    from services.capture.task import TaskConfig
 
     set_rt_priority(_INPUT_PRIORITY, "demo")  # this thread, and the Zenoh threads it starts
-    capture(CaptureConfig(bus=bus, source=TaskConfig(task=cfg.task, seed=cfg.seed)), stop)
+    capture(CaptureConfig(bus=bus, source=source, duration_s=duration_s), stop)
 
 
 def _replay(file: str, bus: BusConfig, stop: threading.Event):
@@ -377,7 +403,7 @@ def main(cfg: DemoConfig) -> int:
     replayed = None
     viewer: dict = {}
     try:
-        body = _wait_up(url, cfg.up_timeout_s, cfg.run_dir, profile.programs)
+        body = wait_up(url, cfg.up_timeout_s, cfg.run_dir, profile.programs)
         print(format_status(body), flush=True)
         with Bus(bus_cfg, "demo") as bus:
             states = bus.subscriber(ROBOT_STATE, newest_only=True)
@@ -385,10 +411,11 @@ def main(cfg: DemoConfig) -> int:
                 raise BifrostError("no robot state within 5 s of the services being ok")
             print(f"\noperator view: {view}  (the G1, the objects, both wrist images)", flush=True)
             print(f"\n1. demonstration: the demonstrator does {cfg.task} seed {cfg.seed} ...")
-            phase = _Phase(states, scene, cfg.task)
+            phase = Phase(states, scene, cfg.task)
             recordings = Path(settings["RECORDINGS"])
             before = set(recordings.glob("*.mcap"))
-            thread, out = _in_thread(_demonstrate, cfg, bus_cfg, stop)
+            source = TaskConfig(task=cfg.task, seed=cfg.seed)
+            thread, out = in_thread(run_demonstrator, source, bus_cfg, stop)
             _wait(thread, stop, url, "demonstration")
             if "error" in out:
                 raise out["error"]
@@ -399,7 +426,7 @@ def main(cfg: DemoConfig) -> int:
                 _phase_line("  live, the G1 following the demonstrator", phase.result), flush=True
             )
             if cfg.replay and files["demonstration"]:
-                source = str(files["demonstration"][0])
+                recorded = str(files["demonstration"][0])
                 print(
                     "\n2. replay: restarting the robot bridge, the controller and retarget ...",
                     flush=True,
@@ -409,8 +436,8 @@ def main(cfg: DemoConfig) -> int:
                     rpc.stopProcess(name)
                 for name in _RESTARTED:
                     rpc.startProcess(name)
-                _wait_up(url, cfg.up_timeout_s, cfg.run_dir, _RESTARTED)
-                phase = _Phase(states, scene, cfg.task)
+                wait_up(url, cfg.up_timeout_s, cfg.run_dir, _RESTARTED)
+                phase = Phase(states, scene, cfg.task)
                 started = recorder_command(
                     bus.session,
                     robot_id,
@@ -418,10 +445,10 @@ def main(cfg: DemoConfig) -> int:
                     task=cfg.task,
                     seed=cfg.seed,
                     operator="replay",
-                    notes=f"replay of {source} (capture streams, re-stamped)",
+                    notes=f"replay of {recorded} (capture streams, re-stamped)",
                 )
-                print(f"  recording -> {started['file']}; replaying {source} ...", flush=True)
-                thread, out = _in_thread(_replay, source, bus_cfg, stop)
+                print(f"  recording -> {started['file']}; replaying {recorded} ...", flush=True)
+                thread, out = in_thread(_replay, recorded, bus_cfg, stop)
                 _wait(thread, stop, url, "replay")
                 if "error" in out:
                     raise out["error"]

@@ -145,6 +145,9 @@ class TaskConfig:
         image_size: Image side [px].
         jpeg_quality: JPEG quality (0-100).
         time_scale: Demonstration speed (1: real time).
+        lead_in_s: The scripted human stands in the script's first pose this long before
+            the demonstration starts (its keypoints and widths stream, physics waits) [s]
+            (wall time).
         record: Make the run one recorder episode (started with task, seed and layout,
             stopped with the demonstrator's success); off: the operator starts episodes.
     """
@@ -157,6 +160,7 @@ class TaskConfig:
     image_size: int = 224
     jpeg_quality: int = 90
     time_scale: float = 1.0
+    lead_in_s: float = 0.0
     record: bool = True
 
     def __post_init__(self) -> None:
@@ -170,7 +174,7 @@ class TaskConfig:
             raise ConfigError(
                 f"num_keypoints {self.num_keypoints} is not valid; valid: 5 (K5), 7 (K7)"
             )
-        check_bounds(self, positive=("camera_hz", "time_scale"))
+        check_bounds(self, positive=("camera_hz", "time_scale"), nonnegative=("lead_in_s",))
 
     @property
     def layout_size(self) -> int:
@@ -240,7 +244,7 @@ class TaskSource(Source):
             return []
         if self._t0_ns is None:
             self._t0_ns = now_ns  # the demonstration starts at the first poll
-        t = (now_ns - self._t0_ns) * 1e-9 * self.cfg.time_scale
+        t = max((now_ns - self._t0_ns) * 1e-9 - self.cfg.lead_in_s, 0.0) * self.cfg.time_scale
         demo.step_to(t)
         out = pose_emissions(demo.pose_at(demo.time_s), now_ns, demo.widths_m())
         if self._camera is not None and demo.time_s >= self._next_image_s:

@@ -14,7 +14,8 @@ knees free) then does not depend on the robot's posture.
 Gripper widths travel beside the keypoints as :class:`~common.messages.GripperCommand`
 on ``retarget/gripper``, due at the keypoints' times: in collection mode each
 :class:`~common.messages.GripperState` on ``capture/gripper`` (live or replayed) becomes
-one with its own stamp; in deployment mode each chunk step that falls due publishes its
+one with its own stamp (held jaws optionally squeezed: :func:`squeezed_widths`); in
+deployment mode each chunk step that falls due publishes its
 ``gripper_width_m`` with the step's stamp, the same moment and stamp as its reference
 (and also when the step's solve is flagged or fails: the fingers need no IK). This
 service is where chunk steps become due, so the widths share that schedule, its dropped
@@ -76,6 +77,7 @@ from typing import Annotated
 import numpy as np
 import tyro
 
+from common.bounds import check_bounds
 from common.bus import Bus, BusConfig
 from common.errors import BifrostError, ConfigError
 from common.g1 import Keypoint
@@ -110,7 +112,14 @@ from services.retarget.gmr import GmrConfig
 from services.retarget.skr import SkrConfig
 from tracking.reference import ReferenceLimits, StateGate
 
-__all__ = ["ResidualError", "RetargetConfig", "RetargetService", "RetargeterConfig", "run"]
+__all__ = [
+    "ResidualError",
+    "RetargetConfig",
+    "RetargetService",
+    "RetargeterConfig",
+    "run",
+    "squeezed_widths",
+]
 
 log = logging.getLogger("bifrost.retarget")
 _MODES = ("collection", "deployment")
@@ -118,6 +127,19 @@ _MODES = ("collection", "deployment")
 
 class ResidualError(BifrostError):
     """The IK finished but its residuals exceed the acceptance bounds; the reference is flagged."""
+
+
+def squeezed_widths(width_m: np.ndarray, held_below_m: float, squeeze_m: float) -> np.ndarray:
+    """The gripper command of measured jaw widths [m]: a jaw narrower than ``held_below_m``
+    (held short of open: on an object) is commanded ``squeeze_m`` narrower, at least 0,
+
+        w_cmd = max(w − squeeze_m, 0)  if w < held_below_m,  else w,
+
+    so that the robot's force-limited position servo squeezes what the operator's gripper
+    holds instead of only touching it (commanded to the object's width, the fingers stop at
+    its faces with no grip force)."""
+    w = np.asarray(width_m, dtype=float)
+    return np.where(w < held_below_m, np.maximum(w - squeeze_m, 0.0), w)
 
 
 def _residual_error(result: RetargetResult, consequence: str) -> ResidualError:
@@ -158,6 +180,11 @@ class RetargetConfig:
         turn_slack_rad: Added to every orientation bound: tracking and IK noise [rad].
         deployment_reg_weight: Deployment: SKR's λ_q (pull towards the previous solution)
             [1/rad²]; replaces ``retargeter.reg_weight`` of SKR in deployment mode.
+        grip_squeeze_m: Collection: a measured width below ``grip_held_below_m`` is
+            commanded this much narrower (:func:`squeezed_widths`) [m]; 0 commands the
+            measured widths.
+        grip_held_below_m: Collection: a measured width below this is a jaw held on an
+            object [m] (the operator's gripper opens to more).
         reset_after_gap_s: A keypoint gap longer than this starts a new demonstration [s].
         robot_state_max_age_s: Collection: a new demonstration starts at the pelvis x, y
             and heading of the newest robot state if it arrived less than this ago [s];
@@ -179,6 +206,8 @@ class RetargetConfig:
     max_turn_rad_s: tuple[float, float, float] = (3.0, 6.0, 10.0)
     turn_slack_rad: float = 0.05
     deployment_reg_weight: float = 0.1
+    grip_squeeze_m: float = 0.0
+    grip_held_below_m: float = 0.075
     reset_after_gap_s: float = 2.0
     robot_state_max_age_s: float = 0.5
     robot_source: str = "robot"
@@ -192,6 +221,7 @@ class RetargetConfig:
             raise ConfigError(
                 f"retarget mode {self.mode!r} is not valid; valid modes: {', '.join(_MODES)}"
             )
+        check_bounds(self, positive=("grip_held_below_m",), nonnegative=("grip_squeeze_m",))
 
     @property
     def num_keypoints(self) -> int:
@@ -327,7 +357,9 @@ class RetargetService:
         valid = np.asarray(msg.valid, bool)
         self._grip_width_m[valid] = np.asarray(msg.width_m)[valid]
         if np.all(np.isfinite(self._grip_width_m)):
-            self.grip_pub.put(GripperCommand(stamp_ns=msg.stamp_ns, width_m=self._grip_width_m))
+            c = self.cfg
+            width = squeezed_widths(self._grip_width_m, c.grip_held_below_m, c.grip_squeeze_m)
+            self.grip_pub.put(GripperCommand(stamp_ns=msg.stamp_ns, width_m=width))
 
     def _new_chunk(self, chunk: ActionChunk) -> None:
         """Deployment: execute ``chunk`` from now on, its pelvis frame at the last accepted pelvis
