@@ -307,6 +307,35 @@ def replay(task: str, seed: int, demo: Demonstration, variant: str, tail_s: floa
     }
 
 
+def _pelvis_pose(state) -> list[float]:
+    """A robot state's pelvis x, y [m] and heading [deg] (where the live retarget places
+    the demonstration; lockstep: 0, 0, 0)."""
+    from tracking.reference import rpy_from_quat
+
+    if state.base_pos_m is None or state.base_quat is None:
+        return []
+    yaw = float(np.degrees(rpy_from_quat(state.base_quat)[2]))
+    return [
+        round(float(state.base_pos_m[0]), 3),
+        round(float(state.base_pos_m[1]), 3),
+        round(yaw, 1),
+    ]
+
+
+def realtime_profile(task: str, seed: int, demo: Demonstration, variant: str):
+    """The supervisor profile of a live replay: the ``sim`` profile in the task instance
+    (:func:`deploy.demo.demo_profile`) without capture, recorder and viewer, the retarget
+    service and the controller with ``variant``'s arguments."""
+    from deploy.demo import demo_profile
+
+    return demo_profile(
+        task,
+        seed,
+        without=("capture", "recorder", "viewer"),
+        args={"retarget": retarget_args(variant, demo), "controller": controller_args(variant)},
+    )
+
+
 def realtime_replay(
     task: str,
     seed: int,
@@ -332,16 +361,11 @@ def realtime_replay(
     from common.bus import Bus, BusConfig
     from common.errors import BifrostError
     from common.topics import ROBOT_STATE
-    from deploy.demo import Phase, demo_profile, in_thread, run_demonstrator, wait_up
+    from deploy.demo import Phase, in_thread, run_demonstrator, wait_up
     from services.capture.task import TaskConfig
     from world.g1_sim import SimConfig, SimScene
 
-    profile = demo_profile(
-        task,
-        seed,
-        without=("capture", "recorder", "viewer"),
-        args={"retarget": retarget_args(variant, demo), "controller": controller_args(variant)},
-    )
+    profile = realtime_profile(task, seed, demo, variant)
     router = f"tcp/127.0.0.1:{free_port()}"
     overrides = {"LISTEN": router, "CONNECT": router, "STATUS_PORT": str(free_port())}
     scene = SimScene(SimConfig(task=task, task_seed=seed))  # the robot's world
@@ -360,6 +384,7 @@ def realtime_replay(
             phase = Phase(states, scene, task)
             before = {n: fetch_json(url, f"/services/{n}")["errors"] for n in _COUNTED}
             scene.set_state(phase.start)
+            start_pelvis = _pelvis_pose(phase.start)
             reach = Reach(scene.model, scene.data, demo.moved)
             lowest = float("inf")
             thread, out = in_thread(
@@ -393,7 +418,9 @@ def realtime_replay(
         "fell": bool(fell),
         "cause": reach.cause(task, judged["success"], fell),
         **reach.figures(),
+        "start_pelvis": start_pelvis,
         "lowest_pelvis_m": round(lowest, 3),
+        "moved_m": {n: round(v, 3) for n, v in judged["moved_m"].items()},
         "errors": errors,
         "wall_s": round(wall_s, 1),
         "load": round(os.getloadavg()[0], 2),

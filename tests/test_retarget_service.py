@@ -11,6 +11,7 @@ import pytest
 
 from benchmarks.harness import wait_until
 from common.bus import Bus
+from common.errors import ConfigError
 from common.g1 import K5
 from common.geometry import mat_from_quat, quat_from_mat, quat_mul
 from common.kinematics import G1Kinematics
@@ -149,6 +150,36 @@ def test_gripper_widths_become_gripper_commands_with_their_stamps(service, bus_c
     assert [c.stamp_ns for c in got] == [sent[1].stamp_ns, sent[2].stamp_ns]
     np.testing.assert_array_equal(got[0].width_m, [0.04, 0.08])
     np.testing.assert_array_equal(got[1].width_m, [0.03, 0.08])
+
+
+def test_held_widths_are_commanded_squeezed(bus_config):
+    """grip_squeeze_m: a width below grip_held_below_m goes out that much narrower (at least
+    0), an open one as measured."""
+    stop = threading.Event()
+    cfg = RetargetConfig(bus=bus_config, grip_squeeze_m=0.02, grip_held_below_m=0.075)
+    thread = threading.Thread(target=run, args=(cfg, stop))
+    thread.start()
+    try:
+        with Bus(bus_config, "capture") as bus:
+            got = []
+            bus.subscriber(GRIPPER_COMMAND, callback=got.append)
+            pub = bus.publisher(GRIPPER)
+            time.sleep(0.5)
+            for widths in ([0.08, 0.03], [0.01, 0.074]):
+                pub.put(
+                    GripperState(
+                        stamp_ns=now_ns(), width_m=np.array(widths), valid=np.ones(2, bool)
+                    )
+                )
+                time.sleep(0.02)
+            assert wait_until(lambda: len(got) >= 2, 5.0)
+    finally:
+        stop.set()
+        thread.join()
+    np.testing.assert_allclose(got[0].width_m, [0.08, 0.01])
+    np.testing.assert_allclose(got[1].width_m, [0.0, 0.054])
+    with pytest.raises(ConfigError, match="grip_squeeze_m"):
+        RetargetConfig(grip_squeeze_m=-0.01)
 
 
 def test_bad_input_is_flagged_and_the_service_keeps_running(service, bus_config, human_pose):

@@ -60,6 +60,23 @@ def test_task_config_errors():
     assert TaskConfig(task="under_table").layout_size == 7
 
 
+def test_the_task_source_stands_in_the_first_pose_through_its_lead_in():
+    from services.capture.task import TaskSource
+
+    src = TaskSource(TaskConfig(cameras=False, record=False, lead_in_s=1.0))
+    src.connect()
+    assert src.demo is not None
+    first = src.demo.pose_at(0.0).keypoint_frame(0)
+    for t_s in (0.0, 0.5, 0.99):  # the lead-in: the first pose, physics waiting
+        kps = src.poll(int(t_s * 1e9))[0].msg
+        np.testing.assert_array_equal(kps.pos_m, first.pos_m)
+        assert src.demo.time_s == 0.0
+    src.poll(int(1.5e9))
+    assert src.demo.time_s == pytest.approx(0.5, abs=0.003)  # then the script plays
+    with pytest.raises(ConfigError, match="lead_in_s"):
+        TaskConfig(lead_in_s=-1.0)
+
+
 def test_task_source_through_skr_into_the_recorder(bus_config, router_endpoint, tmp_path):
     """One pick_place demonstration as a capture source: the capture service starts and stops
     the recorder's episode itself; the file holds keypoints, measured widths, both wrist
