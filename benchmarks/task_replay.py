@@ -24,8 +24,8 @@ core) on the simulated G1 with grippers in the same task instance
 The robot holds the first reference for ``LEAD_IN_S`` (the controller's start blend), then
 the stream plays; the gripper commands are the recorded widths at their recorded times,
 ``SQUEEZE_M`` narrower while the recorded jaw was held on an object
-(:func:`gripper_commands`). After the demonstration and ``--tail-s`` the task's predicate
-decides success.
+(:func:`~services.retarget.service.squeezed_widths`, as the retarget service commands
+them). After the demonstration and ``--tail-s`` the task's predicate decides success.
 
 The variants' settings are command-line arguments of the retarget service
 (:func:`retarget_args`: the retargeter, and the gripper commands' squeeze) and of the
@@ -45,7 +45,12 @@ last reference through ``--tail-s``); reach and rise come from the robot's state
 ~20 ms), falls from the controller's fall fault count. Where it differs from lockstep: the
 retarget service places the demonstration at the robot's measured pelvis (lockstep: the
 nominal standing pose at the origin), gates the keypoint frames (stamps, speeds), and the
-streams cross the bus with their latencies and the host's scheduling.
+streams cross the bus with their latencies and the host's scheduling. Each live replay's
+line also holds ``errors``, each service's error counts during it (the controller's
+``reference_stale`` counts the tail's ticks: no reference comes after the demonstration),
+and ``start_pelvis``, the robot's pelvis x, y [m] and heading [deg] where the retarget
+service placed the demonstration; one whose stack failed (did not come up, the robot's
+states stopped) counts as ``live run failed`` and the replays go on.
 
 Failure causes, first that applies: ``fall`` (the controller's fall fault), ``out of
 reach`` (no fingertip midpoint came within 5 cm of an object the demonstrator moved),
@@ -53,12 +58,12 @@ reach`` (no fingertip midpoint came within 5 cm of an object the demonstrator mo
 ball was carried but did not land in the target), ``dropped object`` (carried, not put
 where the predicate wants it).
 
-Where a reach falls short, each replay tells the reference from its tracking: at the tick
+Where a reach falls short, each lockstep replay tells the reference from its tracking: at the tick
 where the reference's fingertip midpoint (the reference pose's forward kinematics on the
 robot model, grippers included) comes nearest each moved object, ``ref_reach_m`` is that
 distance, ``tcp_error_m`` the robot's fingertip midpoint's distance from the reference's,
 ``base_error_m`` and ``base_yaw_error_deg`` the robot pelvis' horizontal position and yaw
-error against the reference root's. The JSON carries their medians per variant.
+error against the reference root's. The JSON carries their medians per variant (lockstep).
 
     .venv/bin/python -m benchmarks.task_replay [--seeds 20] [--first-seed 0]
         [--tasks pick_place deliver] [--variants skr gmr skr_paper skr_hold skr_arm]
@@ -365,6 +370,7 @@ def realtime_replay(
     from services.capture.task import TaskConfig
     from world.g1_sim import SimConfig, SimScene
 
+    t0 = time.monotonic()
     profile = realtime_profile(task, seed, demo, variant)
     router = f"tcp/127.0.0.1:{free_port()}"
     overrides = {"LISTEN": router, "CONNECT": router, "STATUS_PORT": str(free_port())}
@@ -380,7 +386,6 @@ def realtime_replay(
             states = bus.subscriber(ROBOT_STATE, newest_only=True)
             if not states.wait(5.0):
                 raise BifrostError("no robot state within 5 s of the services being up")
-            t0 = time.monotonic()
             phase = Phase(states, scene, task)
             before = {n: fetch_json(url, f"/services/{n}")["errors"] for n in _COUNTED}
             scene.set_state(phase.start)
@@ -404,10 +409,10 @@ def realtime_replay(
                 time.sleep(0.02)
             judged = phase.judge()
             after = {n: fetch_json(url, f"/services/{n}")["errors"] for n in _COUNTED}
-            wall_s = time.monotonic() - t0
     finally:
         stop.set()
         down(run_dir)
+    wall_s = time.monotonic() - t0
     errors = {  # counted during the replay
         n: {k: v - before[n].get(k, 0) for k, v in after[n].items() if v > before[n].get(k, 0)}
         for n in _COUNTED
@@ -438,6 +443,8 @@ def measure(
     """The replays of seeds ``first_seed`` … ``first_seed + seeds - 1`` per variant, in
     lockstep, or live with ``run_dir`` (:func:`realtime_replay`); their figures by variant
     (``realtime_<variant>`` live). ``tail_s`` None: the mode's default."""
+    from common.errors import BifrostError
+
     prefix = "" if run_dir is None else "realtime_"
     runs: dict[str, list[dict]] = {v: [] for v in variants}
     t_start = time.monotonic()
@@ -449,7 +456,11 @@ def measure(
             if run_dir is None:
                 res = replay(task, seed, demo, name, tail_s)
             else:
-                res = realtime_replay(task, seed, demo, name, run_dir, tail_s)
+                try:
+                    res = realtime_replay(task, seed, demo, name, run_dir, tail_s)
+                except BifrostError as err:  # a stack that failed: counted, the rest goes on
+                    res = {"success": False, "fell": False, "cause": "live run failed"}
+                    res["error"] = f"{type(err).__name__}: {err}"
             res["seed"], res["demo_success"] = seed, demo.success
             runs[name].append(res)
             print(f"  {task} seed {seed} {prefix}{name}: {json.dumps(res)}", flush=True)
