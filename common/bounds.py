@@ -1,46 +1,95 @@
-"""Bounds of numeric configuration fields: the one check behind every config's
-"these must be > 0 / >= 0" in ``__post_init__``."""
+"""Bounds of numeric configuration fields, declared with the field and checked by one
+function.
+
+A dataclass field declares its bound in its annotation::
+
+    @dataclass(frozen=True)
+    class Cfg:
+        rate_hz: Positive[float] = 50.0  # finite and > 0
+        slack_m: NonNegative[float] = 0.05  # finite and >= 0
+        gains: NonNegative[tuple[float, ...]] = (1.0, 2.0)  # every element >= 0
+
+        def __post_init__(self) -> None:
+            check_bounds(self)
+
+``Positive[T]`` is ``Annotated[T, Bound(strict=True)]``: type checkers and tyro see ``T``.
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import typing
 from collections.abc import Iterable
+from typing import Annotated, TypeVar
 
 import numpy as np
 
 from common.errors import ConfigError
 
-__all__ = ["check_bounds"]
+__all__ = ["Bound", "NonNegative", "Positive", "check_bounds"]
+
+T = TypeVar("T")
+
+
+@dataclasses.dataclass(frozen=True)
+class Bound:
+    """A field's lower bound: finite and > 0 (``strict``) or finite and >= 0."""
+
+    strict: bool
+
+    def __str__(self) -> str:
+        return "> 0" if self.strict else ">= 0"
+
+    def holds(self, value: object) -> bool:
+        """Whether ``value`` (a number or a sequence of numbers, every element checked) is
+        finite and within the bound; NaN, infinity and non-numbers fail."""
+        try:
+            a = np.asarray(value, dtype=float)
+        except (TypeError, ValueError):
+            return False
+        return bool(np.all(np.isfinite(a)) and np.all(a > 0 if self.strict else a >= 0))
+
+
+Positive = Annotated[T, Bound(strict=True)]
+NonNegative = Annotated[T, Bound(strict=False)]
 
 
 def check_bounds(
     cfg: object, *, positive: Iterable[str] = (), nonnegative: Iterable[str] = ()
 ) -> None:
-    """Check that the named fields of ``cfg`` are finite and > 0 or >= 0.
+    """Check the fields of ``cfg`` against their bounds.
 
-    A field may hold a number or a sequence of numbers (every element is checked). NaN and
-    infinity fail both bounds.
-
-    Args:
-        cfg: The configuration object (any object with these attributes).
-        positive: Names of the fields that must be finite and > 0.
-        nonnegative: Names of the fields that must be finite and >= 0.
+    The bounds are those the fields of a dataclass ``cfg`` declare (``Positive[...]``,
+    ``NonNegative[...]``), and those of the fields named in ``positive`` and ``nonnegative``
+    (for an object whose fields do not declare them).
 
     Raises:
         ConfigError: naming every field that fails, with its value and its bound.
     """
+    bounds = [
+        *_declared(type(cfg)),
+        *((name, Bound(strict=True)) for name in positive),
+        *((name, Bound(strict=False)) for name in nonnegative),
+    ]
     bad = [
         f"{name} = {getattr(cfg, name)!r} must be finite and {bound}"
-        for names, bound in ((positive, "> 0"), (nonnegative, ">= 0"))
-        for name in names
-        if not _within(getattr(cfg, name), strict=bound == "> 0")
+        for name, bound in bounds
+        if not bound.holds(getattr(cfg, name))
     ]
     if bad:
         raise ConfigError(f"{type(cfg).__name__}: {'; '.join(bad)}")
 
 
-def _within(value: object, *, strict: bool) -> bool:
-    try:
-        a = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        return False
-    return bool(np.all(np.isfinite(a)) and np.all(a > 0 if strict else a >= 0))
+@functools.cache
+def _declared(cls: type) -> tuple[tuple[str, Bound], ...]:
+    """(field name, bound) of every field of the dataclass ``cls`` that declares one."""
+    if not dataclasses.is_dataclass(cls):
+        return ()
+    hints = typing.get_type_hints(cls, include_extras=True)
+    return tuple(
+        (f.name, meta)
+        for f in dataclasses.fields(cls)
+        for meta in getattr(hints[f.name], "__metadata__", ())
+        if isinstance(meta, Bound)
+    )

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.bounds import check_bounds
+from common.bounds import NonNegative, check_bounds
 from common.errors import (
     BifrostError,
     ForeignSourceError,
@@ -119,23 +119,14 @@ class ReferenceLimits:
             (StaleStampError) [s].
     """
 
-    max_root_speed_m_s: float = 2.0
-    max_root_rate_rad_s: float = 3.0
-    max_joint_speed_rad_s: float = 10.0
-    future_tolerance_s: float = 0.2
-    max_age_s: float = 1.0
+    max_root_speed_m_s: NonNegative[float] = 2.0
+    max_root_rate_rad_s: NonNegative[float] = 3.0
+    max_joint_speed_rad_s: NonNegative[float] = 10.0
+    future_tolerance_s: NonNegative[float] = 0.2
+    max_age_s: NonNegative[float] = 1.0
 
     def __post_init__(self) -> None:
-        check_bounds(
-            self,
-            nonnegative=(
-                "max_root_speed_m_s",
-                "max_root_rate_rad_s",
-                "max_joint_speed_rad_s",
-                "future_tolerance_s",
-                "max_age_s",
-            ),
-        )
+        check_bounds(self)
 
 
 def check_stamp(msg: Message, now_ns: int, limits: ReferenceLimits) -> None:

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from common.bounds import check_bounds
+from common.bounds import Positive, check_bounds
 from common.errors import ConfigError
 from common.messages import CameraFrame
 from common.topics import WRIST_CAMERA
@@ -153,10 +153,10 @@ class TaskConfig:
     seed: int = 0
     num_keypoints: int | None = None
     cameras: bool = True
-    camera_hz: float = 30.0
+    camera_hz: Positive[float] = 30.0
     image_size: int = 224
     jpeg_quality: int = 90
-    time_scale: float = 1.0
+    time_scale: Positive[float] = 1.0
     record: bool = True
 
     def __post_init__(self) -> None:
@@ -170,7 +170,7 @@ class TaskConfig:
             raise ConfigError(
                 f"num_keypoints {self.num_keypoints} is not valid; valid: 5 (K5), 7 (K7)"
             )
-        check_bounds(self, positive=("camera_hz", "time_scale"))
+        check_bounds(self)
 
     @property
     def layout_size(self) -> int:

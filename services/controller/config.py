@@ -7,7 +7,7 @@ from typing import Annotated
 
 import tyro
 
-from common.bounds import check_bounds
+from common.bounds import NonNegative, Positive, check_bounds
 from common.bus import BusConfig
 from common.errors import ConfigError
 from services.controller.safety import SafetyConfig
@@ -73,31 +73,21 @@ class DriftConfig:
     enabled: bool = True
     kp_pos: float = 1.0
     kp_yaw: float = 1.0
-    max_correction_m_s: float = 0.6
-    max_yaw_correction_rad_s: float = 0.4
+    max_correction_m_s: NonNegative[float] = 0.6
+    max_yaw_correction_rad_s: NonNegative[float] = 0.4
     gate_speed_min_m_s: float = 0.08
-    gate_speed_m_s: float = 0.2
+    gate_speed_m_s: Positive[float] = 0.2
     gate_yaw_rate_min_rad_s: float = 0.1
-    gate_yaw_rate_rad_s: float = 0.3
-    gate_decay_s: float = 1.0
-    deadband_m: float = 0.02
-    deadband_rad: float = 0.02
+    gate_yaw_rate_rad_s: Positive[float] = 0.3
+    gate_decay_s: NonNegative[float] = 1.0
+    deadband_m: NonNegative[float] = 0.02
+    deadband_rad: NonNegative[float] = 0.02
     gate_floor: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.gate_floor <= 1.0:
             raise ConfigError(f"gate_floor must be in [0, 1], got {self.gate_floor}")
-        check_bounds(
-            self,
-            positive=("gate_speed_m_s", "gate_yaw_rate_rad_s"),
-            nonnegative=(
-                "gate_decay_s",
-                "max_correction_m_s",
-                "max_yaw_correction_rad_s",
-                "deadband_m",
-                "deadband_rad",
-            ),
-        )
+        check_bounds(self)
 
 
 @tyro.conf.configure(tyro.conf.CascadeSubcommandArgs)

@@ -44,7 +44,7 @@ from typing import Any
 
 import zenoh
 
-from common.bounds import check_bounds
+from common.bounds import Positive, check_bounds
 from common.bus import Bus, BusConfig, ErrorCounter, RateMeter
 from common.errors import ConfigError, MessageError
 from common.lifecycle import stop_on_signals
@@ -96,9 +96,9 @@ class RecorderConfig:
     task: str = "unnamed"
     operator: str = ""
     layout: str = "K5"
-    rotate_size_mb: float = 2048.0
-    rotate_duration_s: float = 600.0
-    flush_period_s: float = 0.25
+    rotate_size_mb: Positive[float] = 2048.0
+    rotate_duration_s: Positive[float] = 600.0
+    flush_period_s: Positive[float] = 0.25
     chunk_size_kb: int = 512
     compression: str = "none"
     fsync: bool = False
@@ -117,7 +117,7 @@ class RecorderConfig:
             raise ConfigError(
                 f"compression {self.compression!r} is not valid; valid: {', '.join(COMPRESSIONS)}"
             )
-        check_bounds(self, positive=("flush_period_s", "rotate_duration_s", "rotate_size_mb"))
+        check_bounds(self)
 
 
 def software_version() -> str:

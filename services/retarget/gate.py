@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.bounds import check_bounds
+from common.bounds import NonNegative, check_bounds
 from common.errors import (
     ConfigError,
     FutureStampError,
@@ -68,28 +68,17 @@ class GateConfig:
     """
 
     enabled: bool = True
-    future_tolerance_s: float = 0.2
-    max_age_s: float = 1.0
-    pelvis_speed_m_s: float = 3.0
-    leg_speed_m_s: float = 5.0
-    hand_speed_m_s: float = 10.0
-    slack_m: float = 0.05
-    confirm_s: float = 0.3
+    future_tolerance_s: NonNegative[float] = 0.2
+    max_age_s: NonNegative[float] = 1.0
+    pelvis_speed_m_s: NonNegative[float] = 3.0
+    leg_speed_m_s: NonNegative[float] = 5.0
+    hand_speed_m_s: NonNegative[float] = 10.0
+    slack_m: NonNegative[float] = 0.05
+    confirm_s: NonNegative[float] = 0.3
     confirm_frames: int = 5
 
     def __post_init__(self) -> None:
-        check_bounds(
-            self,
-            nonnegative=(
-                "future_tolerance_s",
-                "max_age_s",
-                "pelvis_speed_m_s",
-                "leg_speed_m_s",
-                "hand_speed_m_s",
-                "slack_m",
-                "confirm_s",
-            ),
-        )
+        check_bounds(self)
         if self.confirm_frames < 1:
             raise ConfigError(f"confirm_frames must be >= 1, got {self.confirm_frames}")
 

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.bounds import check_bounds
+from common.bounds import Positive, check_bounds
 from common.messages import GripperCommand
 from world.gripper import STROKE_M
 
@@ -47,12 +47,12 @@ class GripperGuardConfig:
     """
 
     sender: str = "retarget"
-    max_age_s: float = 0.25
-    max_future_s: float = 0.2
-    max_width_m: float = STROKE_M
+    max_age_s: Positive[float] = 0.25
+    max_future_s: Positive[float] = 0.2
+    max_width_m: Positive[float] = STROKE_M
 
     def __post_init__(self) -> None:
-        check_bounds(self, positive=("max_age_s", "max_future_s", "max_width_m"))
+        check_bounds(self)
 
 
 class GripperGuard:

@@ -38,7 +38,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from common.bounds import check_bounds
+from common.bounds import NonNegative, Positive, check_bounds
 from common.errors import ConfigError
 from common.g1 import NUM_JOINTS, POS_LOWER, POS_UPPER
 from common.messages import JointCommand
@@ -82,15 +82,15 @@ class GuardConfig:
     """
 
     controller_source: str = "controller"
-    max_age_s: float = 0.05
-    max_future_s: float = 0.02
-    seq_reset_s: float = 0.5
-    contest_s: float = 1.0
-    kp_max: tuple[float, ...] = _KP_MAX
-    kd_max: tuple[float, ...] = _KD_MAX
-    max_step_rad: float = 0.5
+    max_age_s: Positive[float] = 0.05
+    max_future_s: Positive[float] = 0.02
+    seq_reset_s: Positive[float] = 0.5
+    contest_s: Positive[float] = 1.0
+    kp_max: NonNegative[tuple[float, ...]] = _KP_MAX
+    kd_max: NonNegative[tuple[float, ...]] = _KD_MAX
+    max_step_rad: Positive[float] = 0.5
     damping_kd: float = 2.0
-    hold_timeout_s: float = 0.1
+    hold_timeout_s: Positive[float] = 0.1
 
     def __post_init__(self) -> None:
         if len(self.kp_max) != NUM_JOINTS or len(self.kd_max) != NUM_JOINTS:
@@ -98,18 +98,7 @@ class GuardConfig:
                 f"kp_max and kd_max need {NUM_JOINTS} values (SDK order), "
                 f"got {len(self.kp_max)} and {len(self.kd_max)}"
             )
-        check_bounds(
-            self,
-            positive=(
-                "max_age_s",
-                "max_future_s",
-                "seq_reset_s",
-                "contest_s",
-                "max_step_rad",
-                "hold_timeout_s",
-            ),
-            nonnegative=("kp_max", "kd_max"),
-        )
+        check_bounds(self)
         if not 0 <= self.damping_kd <= min(self.kd_max):
             raise ConfigError(
                 f"damping_kd must be in [0, min(kd_max) = {min(self.kd_max)}], got"

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.bounds import check_bounds
+from common.bounds import NonNegative, Positive, check_bounds
 from common.errors import ConfigError
 from common.g1 import NUM_JOINTS, POS_LOWER, POS_UPPER
 from common.geometry import mat_from_quat
@@ -70,21 +70,17 @@ class StandbyConfig:
     enabled: bool = True
     policy_path: str = DEFAULT_TWIST2_POLICY
     threads: int = 1
-    handover_s: float = 0.1
-    settle_s: float = 1.0
-    stand_height_m: float = 0.78
-    max_step_rad: float = 0.25
+    handover_s: NonNegative[float] = 0.1
+    settle_s: NonNegative[float] = 1.0
+    stand_height_m: Positive[float] = 0.78
+    max_step_rad: Positive[float] = 0.25
     fall_tilt_rad: float = 0.8
     fall_height_m: float = 0.4
-    max_step_s: float = 0.015
+    max_step_s: Positive[float] = 0.015
     slow_ticks: int = 3
 
     def __post_init__(self) -> None:
-        check_bounds(
-            self,
-            positive=("max_step_rad", "max_step_s", "stand_height_m"),
-            nonnegative=("handover_s", "settle_s"),
-        )
+        check_bounds(self)
         if self.slow_ticks < 1 or not 0 < self.fall_tilt_rad < np.pi or self.fall_height_m < 0:
             raise ConfigError(
                 "slow_ticks must be >= 1, fall_tilt_rad in (0, pi) rad and fall_height_m >= 0"

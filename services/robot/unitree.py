@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 
 from common.base_estimator import BaseEstimator
-from common.bounds import check_bounds
+from common.bounds import NonNegative, Positive, check_bounds
 from common.errors import (
     BifrostError,
     ConfigError,
@@ -186,12 +186,12 @@ class UnitreeConfig:
     network_interface: str | None = None
     lowstate_topic: str = "rt/lowstate"
     lowcmd_topic: str = "rt/lowcmd"
-    max_state_age_s: float = 0.05
-    connect_timeout_s: float = 5.0
+    max_state_age_s: Positive[float] = 0.05
+    connect_timeout_s: Positive[float] = 5.0
     release_motion_service: bool = True
-    rpc_timeout_s: float = 5.0
+    rpc_timeout_s: Positive[float] = 5.0
     release_attempts: int = 10
-    release_wait_s: float = 1.0
+    release_wait_s: NonNegative[float] = 1.0
     mode_pr: int = MODE_PR
     left_gripper: str = ""
     right_gripper: str = ""
@@ -200,11 +200,7 @@ class UnitreeConfig:
     def __post_init__(self) -> None:
         if not 0 <= self.domain_id <= 232:
             raise ConfigError(f"domain_id must be in [0, 232], got {self.domain_id}")
-        check_bounds(
-            self,
-            positive=("max_state_age_s", "connect_timeout_s", "rpc_timeout_s"),
-            nonnegative=("release_wait_s",),
-        )
+        check_bounds(self)
         if self.release_attempts < 1:
             raise ConfigError(f"release_attempts must be >= 1, got {self.release_attempts}")
         if self.mode_pr not in (0, 1):
