@@ -40,6 +40,7 @@ for that side. The simulated driver is chosen only by its name, ``sim``.
 from __future__ import annotations
 
 import collections
+import contextlib
 import json
 import math
 import termios
@@ -53,7 +54,7 @@ from typing import Any
 
 import numpy as np
 
-from common.bounds import check_bounds
+from common.bounds import Positive, check_bounds
 from common.errors import BifrostError, ConfigError, NonFiniteError, ShapeError
 from common.realtime import Ticker
 
@@ -146,9 +147,9 @@ class GripperCalibration:
     model_number: int
     closed_ticks: int
     open_ticks: int
-    pitch_m_per_rev: float
+    pitch_m_per_rev: Positive[float]
     racks: int = 2
-    ticks_per_rev: int = 4096
+    ticks_per_rev: Positive[int] = 4096
     closed_width_m: float = 0.0
     tolerance_ticks: int = 8
     latency_timer_ms: int = 16
@@ -163,7 +164,7 @@ class GripperCalibration:
                 f"open ({self.open_ticks}) and closed ({self.closed_ticks}) positions are "
                 f"within {2 * self.tolerance_ticks} ticks: did the jaws move during calibration?"
             )
-        check_bounds(self, positive=("pitch_m_per_rev", "ticks_per_rev"))
+        check_bounds(self)
         if self.racks not in (1, 2):
             raise ConfigError(f"racks must be 1 or 2, got {self.racks}")
 
@@ -589,15 +590,11 @@ class GripperPoller:
         Raises:
             GripperError: a gripper is not there (the ones opened are closed again).
         """
-        opened: list[GripperDriver] = []
-        try:
+        with contextlib.ExitStack() as opened:  # a failed open closes those already open
             for d in self.drivers:
                 d.open()
-                opened.append(d)
-        except BaseException:
-            for d in opened:
-                d.close()
-            raise
+                opened.callback(d.close)
+            opened.pop_all()
         self._stop.clear()
         self._thread = threading.Thread(target=self._loop, name="gripper-poller", daemon=True)
         self._thread.start()
@@ -618,54 +615,6 @@ class GripperPoller:
             self._thread = None
         for d in self.drivers:
             d.close()
-
-
-def calibrate(
-    kind: str,
-    port: str,
-    servo_id: int,
-    baud: int,
-    pitch_m_per_rev: float,
-    wait: Callable[[str], object],
-    racks: int = 2,
-    ticks_per_rev: int = 4096,
-    closed_width_m: float = 0.0,
-    latency_timer_ms: int = 16,
-) -> GripperCalibration:
-    """Measure the closed and open positions with the torque off (moved by hand).
-
-    Args:
-        wait: Called with an instruction ("close the jaws fully ...") and returns once the
-            operator has done it (``input`` on the command line).
-
-    Raises:
-        GripperError: the servo is not there; ConfigError: the jaws did not move.
-    """
-    bus = ServoBus(kind, port, baud, latency_timer_ms)
-    bus.open()
-    try:
-        model = bus.ping(servo_id)
-        bus.torque(servo_id, False)
-        wait("close the jaws fully, then press Enter")
-        closed = bus.position(servo_id)
-        wait("open the jaws fully, then press Enter")
-        opened = bus.position(servo_id)
-    finally:
-        bus.close()
-    return GripperCalibration(
-        kind=kind,
-        port=port,
-        baud=baud,
-        servo_id=servo_id,
-        model_number=model,
-        closed_ticks=closed,
-        open_ticks=opened,
-        pitch_m_per_rev=pitch_m_per_rev,
-        racks=racks,
-        ticks_per_rev=ticks_per_rev,
-        closed_width_m=closed_width_m,
-        latency_timer_ms=latency_timer_ms,
-    )
 
 
 @dataclass(frozen=True)
@@ -697,6 +646,45 @@ class CalibrateConfig:
     latency_timer_ms: int = 16
 
 
+def calibrate(cfg: CalibrateConfig, wait: Callable[[str], object]) -> GripperCalibration:
+    """Measure the closed and open positions with the torque off (moved by hand).
+
+    Args:
+        cfg: The servo and the gearing (``cfg.output`` is not written here:
+            :meth:`GripperCalibration.save` writes it).
+        wait: Called with an instruction ("close the jaws fully ...") and returns once the
+            operator has done it (``input`` on the command line).
+
+    Raises:
+        GripperError: the servo is not there; ConfigError: the jaws did not move.
+    """
+    bus = ServoBus(cfg.kind, cfg.port, cfg.baud, cfg.latency_timer_ms)
+    bus.open()
+    try:
+        model = bus.ping(cfg.servo_id)
+        bus.torque(cfg.servo_id, False)
+        wait("close the jaws fully, then press Enter")
+        closed = bus.position(cfg.servo_id)
+        wait("open the jaws fully, then press Enter")
+        opened = bus.position(cfg.servo_id)
+    finally:
+        bus.close()
+    return GripperCalibration(
+        kind=cfg.kind,
+        port=cfg.port,
+        baud=cfg.baud,
+        servo_id=cfg.servo_id,
+        model_number=model,
+        closed_ticks=closed,
+        open_ticks=opened,
+        pitch_m_per_rev=cfg.pitch_m_per_rev,
+        racks=cfg.racks,
+        ticks_per_rev=cfg.ticks_per_rev,
+        closed_width_m=cfg.closed_width_m,
+        latency_timer_ms=cfg.latency_timer_ms,
+    )
+
+
 def _main() -> None:
     import tyro
 
@@ -704,18 +692,7 @@ def _main() -> None:
         {"calibrate": CalibrateConfig}, description=(__doc__ or "").split("\n\n")[0]
     )
     try:
-        calib = calibrate(
-            cfg.kind,
-            cfg.port,
-            cfg.servo_id,
-            cfg.baud,
-            cfg.pitch_m_per_rev,
-            wait=lambda text: input(f"{text} "),
-            racks=cfg.racks,
-            ticks_per_rev=cfg.ticks_per_rev,
-            closed_width_m=cfg.closed_width_m,
-            latency_timer_ms=cfg.latency_timer_ms,
-        )
+        calib = calibrate(cfg, wait=lambda text: input(f"{text} "))
     except BifrostError as err:
         raise SystemExit(f"calibrate: {type(err).__name__}: {err}") from None
     calib.save(cfg.output)

@@ -21,6 +21,7 @@ nothing; one that stops delivering frames sets :attr:`VideoCamera.error`.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from collections.abc import Callable
@@ -212,16 +213,12 @@ def open_cameras(cfg: CameraConfig, on_frame: Callable[[CameraFrame], None]) -> 
     specs = cfg.specs()
     if not specs:
         raise ConfigError("no wrist camera configured: set left and/or right")
-    cams: list[VideoCamera] = []
-    try:
-        for side, spec in specs.items():
-            cam = VideoCamera(side, spec, cfg, on_frame)
-            cam.open()
-            cams.append(cam)
-    except DeviceError:
+    cams = [VideoCamera(side, spec, cfg, on_frame) for side, spec in specs.items()]
+    with contextlib.ExitStack() as opened:  # a failed open closes those already open
         for cam in cams:
-            cam.close()
-        raise
+            cam.open()
+            opened.callback(cam.close)
+        opened.pop_all()
     for cam in cams:
         cam.start()
     return cams

@@ -18,6 +18,7 @@ import pytest
 from common.bus import Bus
 from common.errors import ConfigError, DeviceError, NonFiniteError, ShapeError
 from common.gripper_driver import (
+    CalibrateConfig,
     GripperCalibration,
     GripperFaultError,
     GripperPoller,
@@ -68,16 +69,17 @@ def calibrated(servo: ServoEmulator, path: Path) -> GripperCalibration:
         prompts.append(text)
         servo.set_position(CLOSED if len(prompts) == 1 else OPEN)
 
-    calib = calibrate(
+    cfg = CalibrateConfig(
         servo.kind,
         servo.path,
-        7,
-        BAUD[servo.kind],
+        path,
         PITCH_M_PER_REV,
-        wait=hand,
+        servo_id=7,
+        baud=BAUD[servo.kind],
         racks=2,
         latency_timer_ms=LATENCY_TIMER_MS,
     )
+    calib = calibrate(cfg, wait=hand)
     assert [p.split(",")[0] for p in prompts] == ["close the jaws fully", "open the jaws fully"]
     calib.save(path)
     return calib
