@@ -91,6 +91,13 @@ def _p(values, q: float) -> float:
     return float(np.percentile(list(values), q)) if values else 0.0
 
 
+def _heartbeat_stopped(bus: Bus, summary: dict) -> None:
+    """The last heartbeat: state "stopped", the summary's figures (all but its dicts) as info."""
+    bus.heartbeat(
+        "stopped", force=True, info={k: v for k, v in summary.items() if not isinstance(v, dict)}
+    )
+
+
 def run(cfg: CamerasConfig, stop: threading.Event | None = None) -> dict:
     """Publish until ``stop`` is set, ``duration_s`` passes or a signal arrives.
 
@@ -149,11 +156,7 @@ def _run_opencv(cfg: CamerasConfig, cam_cfg: CameraConfig, stop: threading.Event
             "stamp_to_publish_ms_p99": _p(latency_ms, 99),
             "errors": dict(errors),
         }
-        bus.heartbeat(
-            "stopped",
-            force=True,
-            info={k: v for k, v in summary.items() if not isinstance(v, dict)},
-        )
+        _heartbeat_stopped(bus, summary)
     return summary
 
 
@@ -255,11 +258,7 @@ def _run_sim(cfg: CamerasConfig, scene_cfg: SceneConfig, stop: threading.Event) 
                 "state_to_publish_ms_p99": _p(latency_ms, 99),
                 "errors": dict(errors),
             }
-            bus.heartbeat(
-                "stopped",
-                force=True,
-                info={k: v for k, v in summary.items() if not isinstance(v, dict)},
-            )
+            _heartbeat_stopped(bus, summary)
     finally:
         scene.close()
     return summary
