@@ -3,31 +3,6 @@
 Nothing heavy at import time: the MuJoCo and DDS backends load on first use.
 """
 
-from typing import TYPE_CHECKING
-
 from services.robot.base import Robot, available_robots, make_robot, register_robot
 
-if TYPE_CHECKING:  # the names type checkers see; at run time __getattr__ loads them
-    from services.robot.mujoco_sim import MujocoSimRobot
-    from world.g1_sim import SimConfig
-
-__all__ = [
-    "MujocoSimRobot",
-    "Robot",
-    "SimConfig",
-    "available_robots",
-    "make_robot",
-    "register_robot",
-]
-
-
-def __getattr__(name: str):
-    if name == "MujocoSimRobot":
-        from services.robot.mujoco_sim import MujocoSimRobot
-
-        return MujocoSimRobot
-    if name == "SimConfig":
-        from world.g1_sim import SimConfig
-
-        return SimConfig
-    raise AttributeError(name)
+__all__ = ["Robot", "available_robots", "make_robot", "register_robot"]
