@@ -20,7 +20,15 @@ from typing import Any, ClassVar, TypeVar
 import msgpack
 import numpy as np
 
-from common.errors import DecodeError, NonFiniteError, QuaternionError, SchemaError, ShapeError
+from common.errors import (
+    DecodeError,
+    FutureStampError,
+    NonFiniteError,
+    QuaternionError,
+    SchemaError,
+    ShapeError,
+    StaleStampError,
+)
 from common.g1 import NUM_JOINTS
 
 __all__ = [
@@ -38,6 +46,7 @@ __all__ = [
     "RobotState",
     "SCHEMAS",
     "SafetyCommand",
+    "check_stamp_window",
     "decode",
     "encode",
     "now_ns",
@@ -50,6 +59,26 @@ QUAT_TOL = 1e-3  # |‖q‖ − 1| accepted on the wire
 def now_ns() -> int:
     """Wall-clock time [ns], the clock every ``stamp_ns`` uses."""
     return time.time_ns()
+
+
+def check_stamp_window(
+    what: str, stamp_ns: int, now_ns: int, future_tolerance_s: float, max_age_s: float
+) -> None:
+    """Raise unless ``now_ns − max_age_s ≤ stamp_ns ≤ now_ns + future_tolerance_s``: a message's
+    stamp against the receiver's clock ``now_ns`` [ns; the bounds in s].
+
+    Raises:
+        FutureStampError: stamp − now > ``future_tolerance_s`` (the sender's clock runs ahead).
+        StaleStampError: now − stamp > ``max_age_s`` (a replay, or the sender's clock behind).
+    """
+    lead_s = (stamp_ns - now_ns) * 1e-9
+    if lead_s > future_tolerance_s:
+        raise FutureStampError(
+            f"{what} stamped {lead_s:.3f} s ahead of the receiver's clock "
+            f"(tolerance {future_tolerance_s} s); is the sender's clock synchronised?"
+        )
+    if -lead_s > max_age_s:
+        raise StaleStampError(f"{what} (by its stamp)", -lead_s, max_age_s)
 
 
 @dataclass(frozen=True)

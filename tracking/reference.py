@@ -21,15 +21,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.bounds import NonNegative, check_bounds
-from common.errors import (
-    BifrostError,
-    ForeignSourceError,
-    FutureStampError,
-    OutOfOrderError,
-    StaleStampError,
-)
+from common.errors import BifrostError, ForeignSourceError, OutOfOrderError
 from common.geometry import mat_from_quat, quat_conj, quat_mul
-from common.messages import Message, Reference, RobotState, now_ns
+from common.messages import Message, Reference, RobotState, check_stamp_window, now_ns
 
 __all__ = [
     "ReferenceLimits",
@@ -138,14 +132,9 @@ def check_stamp(msg: Message, now_ns: int, limits: ReferenceLimits) -> None:
         StaleStampError: now − stamp > ``max_age_s``.
     """
     what = "reference" if isinstance(msg, Reference) else "robot state"
-    lead_s = (msg.stamp_ns - now_ns) * 1e-9
-    if lead_s > limits.future_tolerance_s:
-        raise FutureStampError(
-            f"{what} seq {msg.seq} stamped {lead_s:.3f} s ahead of the controller's clock "
-            f"(tolerance {limits.future_tolerance_s} s); rejected"
-        )
-    if -lead_s > limits.max_age_s:
-        raise StaleStampError(f"{what} seq {msg.seq} (by its stamp)", -lead_s, limits.max_age_s)
+    check_stamp_window(
+        f"{what} seq {msg.seq}", msg.stamp_ns, now_ns, limits.future_tolerance_s, limits.max_age_s
+    )
 
 
 def _clip_norm(v: np.ndarray, bound: float) -> np.ndarray:

@@ -28,15 +28,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.bounds import NonNegative, check_bounds
-from common.errors import (
-    ConfigError,
-    FutureStampError,
-    OutOfOrderError,
-    RetargetError,
-    StaleStampError,
-)
+from common.errors import ConfigError, OutOfOrderError, RetargetError
 from common.g1 import Keypoint, layout
-from common.messages import KeypointFrame
+from common.messages import KeypointFrame, check_stamp_window
 
 __all__ = ["GateConfig", "KeypointGate", "KeypointJumpError"]
 
@@ -143,14 +137,9 @@ class KeypointGate:
             KeypointJumpError: a keypoint moved faster than its bound (not yet confirmed).
         """
         cfg = self.cfg
-        lead_s = (frame.stamp_ns - recv_ns) * 1e-9
-        if lead_s > cfg.future_tolerance_s:
-            raise FutureStampError(
-                f"keypoint frame stamped {lead_s:.3f} s ahead of the receiver's clock "
-                f"(tolerance {cfg.future_tolerance_s} s); is the sender's clock synchronised?"
-            )
-        if -lead_s > cfg.max_age_s:
-            raise StaleStampError("keypoint frame (by its stamp)", -lead_s, cfg.max_age_s)
+        check_stamp_window(
+            "keypoint frame", frame.stamp_ns, recv_ns, cfg.future_tolerance_s, cfg.max_age_s
+        )
         new = _Sample(np.asarray(frame.pos_m, dtype=float), int(frame.stamp_ns), int(recv_ns))
         last = self._last
         why = "" if last is None else self._jump(last, new)
