@@ -650,8 +650,8 @@ def calibrate(cfg: CalibrateConfig, wait: Callable[[str], object]) -> GripperCal
     """Measure the closed and open positions with the torque off (moved by hand).
 
     Args:
-        cfg: The servo and the gearing (``cfg.output`` is not written here:
-            :meth:`GripperCalibration.save` writes it).
+        cfg: The servo and the gearing; the calibration holds every field but ``output``
+            (:meth:`GripperCalibration.save` writes that file).
         wait: Called with an instruction ("close the jaws fully ...") and returns once the
             operator has done it (``input`` on the command line).
 
@@ -669,20 +669,8 @@ def calibrate(cfg: CalibrateConfig, wait: Callable[[str], object]) -> GripperCal
         opened = bus.position(cfg.servo_id)
     finally:
         bus.close()
-    return GripperCalibration(
-        kind=cfg.kind,
-        port=cfg.port,
-        baud=cfg.baud,
-        servo_id=cfg.servo_id,
-        model_number=model,
-        closed_ticks=closed,
-        open_ticks=opened,
-        pitch_m_per_rev=cfg.pitch_m_per_rev,
-        racks=cfg.racks,
-        ticks_per_rev=cfg.ticks_per_rev,
-        closed_width_m=cfg.closed_width_m,
-        latency_timer_ms=cfg.latency_timer_ms,
-    )
+    given = {k: v for k, v in asdict(cfg).items() if k != "output"}  # every other field
+    return GripperCalibration(**given, model_number=model, closed_ticks=closed, open_ticks=opened)
 
 
 def _main() -> None:
