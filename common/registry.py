@@ -6,12 +6,13 @@ which tyro turns into subcommands (``robot:mujoco``, ``robot:unitree``), so ever
 backend's settings are reachable from the command line and the deploy profiles. The
 backend class registers itself for its config type with the decorator, and
 ``make(config)`` builds the backend of ``type(config)``: no name lookup, no if/elif.
-The built-in modules are imported on first use (``load_builtins``) so that importing a
-package stays light.
+The modules of the built-in backends are named (``builtins``) and imported on first use, so
+that importing a package stays light.
 """
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
 from typing import Any, Generic, TypeVar
 
@@ -29,12 +30,13 @@ class Registry(Generic[T]):
     Args:
         kind: What the entries are, singular and plural ("robot backend", "backends"),
             for error messages that list the valid choices.
-        load_builtins: Imports the modules whose classes register themselves.
+        builtins: The modules whose classes register themselves, imported on the first
+            :meth:`available` or :meth:`make`.
     """
 
-    def __init__(self, kind: tuple[str, str], load_builtins: Callable[[], None]):
+    def __init__(self, kind: tuple[str, str], builtins: tuple[str, ...]):
         self._kind, self._plural = kind
-        self._load = load_builtins
+        self._builtins = builtins
         self._entries: dict[type, Any] = {}
 
     def register(self, name: str, config_type: type) -> Callable[[C], C]:
@@ -48,9 +50,13 @@ class Registry(Generic[T]):
 
         return deco
 
+    def _load_builtins(self) -> None:
+        for module in self._builtins:
+            importlib.import_module(module)
+
     def available(self) -> tuple[str, ...]:
         """The registered backends' names, sorted."""
-        self._load()
+        self._load_builtins()
         return tuple(sorted(cls.name for cls in self._entries.values()))
 
     def make(self, config: Any, **kwargs: Any) -> T:
@@ -60,7 +66,7 @@ class Registry(Generic[T]):
             ConfigError: no backend takes this config type; the message lists the
                 registered backends and their config types.
         """
-        self._load()
+        self._load_builtins()
         try:
             cls = self._entries[type(config)]
         except KeyError:

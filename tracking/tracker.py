@@ -13,11 +13,9 @@ from tracking.reference import ReferenceTarget
 __all__ = ["Tracker", "available_trackers", "make_tracker", "register_tracker"]
 
 
-def _load_builtin() -> None:
-    from tracking import mjlab_onnx, pd, twist2  # noqa: F401
-
-
-_TRACKERS: Registry[Tracker] = Registry(("tracker", "trackers"), _load_builtin)
+_TRACKERS: Registry[Tracker] = Registry(
+    ("tracker", "trackers"), ("tracking.mjlab_onnx", "tracking.pd", "tracking.twist2")
+)
 #: Class decorator ``@register_tracker(name, ConfigType)``: ``make_tracker(config)`` builds it.
 register_tracker = _TRACKERS.register
 available_trackers = _TRACKERS.available

@@ -45,12 +45,17 @@ class Emission:
     fields: dict[str, str] = field(default_factory=dict)
 
 
-def _load_builtin() -> None:
-    # Imported lazily: `import services.capture` stays light (no MuJoCo, no OpenCV, no SDK).
-    from services.capture import camera, gripper, pico, sim, task  # noqa: F401
-
-
-_SOURCES: Registry[Source] = Registry(("capture source", "sources"), _load_builtin)
+# Imported on first use: `import services.capture` stays light (no MuJoCo, no OpenCV, no SDK).
+_SOURCES: Registry[Source] = Registry(
+    ("capture source", "sources"),
+    (
+        "services.capture.camera",
+        "services.capture.gripper",
+        "services.capture.pico",
+        "services.capture.sim",
+        "services.capture.task",
+    ),
+)
 #: Class decorator ``@register_source(name, ConfigType)``: ``make_source(config)`` builds it.
 register_source = _SOURCES.register
 available_sources = _SOURCES.available

@@ -156,12 +156,10 @@ class Retargeter(ABC):
         """
 
 
-def _load_builtin() -> None:
-    # Imported on first use: ``import services.retarget`` stays light (no Pinocchio, no mink).
-    from services.retarget import gmr, skr  # noqa: F401
-
-
-_RETARGETERS: Registry[Retargeter] = Registry(("retargeter", "retargeters"), _load_builtin)
+# Imported on first use: ``import services.retarget`` stays light (no Pinocchio, no mink).
+_RETARGETERS: Registry[Retargeter] = Registry(
+    ("retargeter", "retargeters"), ("services.retarget.gmr", "services.retarget.skr")
+)
 #: Class decorator ``@register_retargeter(name, ConfigType)``: ``make_retargeter(config)``
 #: builds it.
 register_retargeter = _RETARGETERS.register

@@ -18,17 +18,11 @@ from common.registry import Registry
 __all__ = ["Robot", "available_robots", "make_robot", "register_robot"]
 
 
-def _load_builtin_backends() -> None:
-    # Imported lazily so that `import services.robot` stays light (no MuJoCo, no DDS).
-    from services.robot import mujoco_sim  # noqa: F401
-
-    try:
-        from services.robot import unitree  # noqa: F401
-    except ImportError:  # the DDS extra is optional
-        pass
-
-
-_ROBOTS: Registry[Robot] = Registry(("robot backend", "backends"), _load_builtin_backends)
+# Imported on first use: `import services.robot` stays light (no MuJoCo, no DDS; unitree
+# imports CycloneDDS only when it connects).
+_ROBOTS: Registry[Robot] = Registry(
+    ("robot backend", "backends"), ("services.robot.mujoco_sim", "services.robot.unitree")
+)
 #: Class decorator ``@register_robot(name, ConfigType)``: ``make_robot(config)`` builds it.
 register_robot = _ROBOTS.register
 available_robots = _ROBOTS.available
