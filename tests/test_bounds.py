@@ -3,11 +3,12 @@ NaN and infinity fail, the defaults pass."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
 
-from common.bounds import check_bounds
+from common.bounds import Positive, check_bounds
 from common.errors import ConfigError
 from services.controller.config import DriftConfig
 from services.retarget.gate import GateConfig
@@ -44,8 +45,9 @@ def test_every_failing_field_is_named_and_sequences_are_checked_per_element():
 
 
 def test_a_value_that_is_not_a_number_fails():
+    @dataclasses.dataclass(frozen=True)
     class Cfg:
-        rate_hz = "fast"
+        rate_hz: Positive[float] = "fast"  # type: ignore[assignment]
 
     with pytest.raises(ConfigError, match="Cfg: rate_hz = 'fast' must be finite and > 0"):
-        check_bounds(Cfg(), positive=("rate_hz",))
+        check_bounds(Cfg())

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.bounds import check_bounds
+from common.bounds import NonNegative, Positive, check_bounds
 from common.errors import ConfigError
 from common.g1 import NUM_JOINTS, Keypoint, joint_index
 from common.messages import RobotState
@@ -93,23 +93,19 @@ class ArmCorrectionConfig:
     """
 
     enabled: bool = False
-    iterations: int = 5
-    damping: float = 0.02
-    rot_weight: float = 0.03
-    kp_scale: float = 2.0
-    kd_scale: float = 2.0
+    iterations: Positive[int] = 5
+    damping: Positive[float] = 0.02
+    rot_weight: NonNegative[float] = 0.03
+    kp_scale: Positive[float] = 2.0
+    kd_scale: Positive[float] = 2.0
     gravity: bool = True
-    max_offset_rad: float = 1.5
+    max_offset_rad: NonNegative[float] = 1.5
     off_while_walking: bool = True
-    base_error_off_m: float = 0.3
-    base_error_fade_m: float = 0.1
+    base_error_off_m: NonNegative[float] = 0.3
+    base_error_fade_m: Positive[float] = 0.1
 
     def __post_init__(self) -> None:
-        check_bounds(
-            self,
-            positive=("iterations", "damping", "kp_scale", "kd_scale", "base_error_fade_m"),
-            nonnegative=("rot_weight", "max_offset_rad", "base_error_off_m"),
-        )
+        check_bounds(self)
         if self.iterations > 50:
             raise ConfigError(f"iterations must be at most 50, got {self.iterations}")
 

@@ -20,16 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.bounds import check_bounds
-from common.errors import (
-    BifrostError,
-    ForeignSourceError,
-    FutureStampError,
-    OutOfOrderError,
-    StaleStampError,
-)
+from common.bounds import NonNegative, check_bounds
+from common.errors import BifrostError, ForeignSourceError, OutOfOrderError
 from common.geometry import mat_from_quat, quat_conj, quat_mul
-from common.messages import Message, Reference, RobotState, now_ns
+from common.messages import Message, Reference, RobotState, check_stamp_window, now_ns
 
 __all__ = [
     "ReferenceLimits",
@@ -119,23 +113,14 @@ class ReferenceLimits:
             (StaleStampError) [s].
     """
 
-    max_root_speed_m_s: float = 2.0
-    max_root_rate_rad_s: float = 3.0
-    max_joint_speed_rad_s: float = 10.0
-    future_tolerance_s: float = 0.2
-    max_age_s: float = 1.0
+    max_root_speed_m_s: NonNegative[float] = 2.0
+    max_root_rate_rad_s: NonNegative[float] = 3.0
+    max_joint_speed_rad_s: NonNegative[float] = 10.0
+    future_tolerance_s: NonNegative[float] = 0.2
+    max_age_s: NonNegative[float] = 1.0
 
     def __post_init__(self) -> None:
-        check_bounds(
-            self,
-            nonnegative=(
-                "max_root_speed_m_s",
-                "max_root_rate_rad_s",
-                "max_joint_speed_rad_s",
-                "future_tolerance_s",
-                "max_age_s",
-            ),
-        )
+        check_bounds(self)
 
 
 def check_stamp(msg: Message, now_ns: int, limits: ReferenceLimits) -> None:
@@ -147,14 +132,9 @@ def check_stamp(msg: Message, now_ns: int, limits: ReferenceLimits) -> None:
         StaleStampError: now − stamp > ``max_age_s``.
     """
     what = "reference" if isinstance(msg, Reference) else "robot state"
-    lead_s = (msg.stamp_ns - now_ns) * 1e-9
-    if lead_s > limits.future_tolerance_s:
-        raise FutureStampError(
-            f"{what} seq {msg.seq} stamped {lead_s:.3f} s ahead of the controller's clock "
-            f"(tolerance {limits.future_tolerance_s} s); rejected"
-        )
-    if -lead_s > limits.max_age_s:
-        raise StaleStampError(f"{what} seq {msg.seq} (by its stamp)", -lead_s, limits.max_age_s)
+    check_stamp_window(
+        f"{what} seq {msg.seq}", msg.stamp_ns, now_ns, limits.future_tolerance_s, limits.max_age_s
+    )
 
 
 def _clip_norm(v: np.ndarray, bound: float) -> np.ndarray:

@@ -27,16 +27,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.bounds import check_bounds
-from common.errors import (
-    ConfigError,
-    FutureStampError,
-    OutOfOrderError,
-    RetargetError,
-    StaleStampError,
-)
+from common.bounds import NonNegative, check_bounds
+from common.errors import ConfigError, OutOfOrderError, RetargetError
 from common.g1 import Keypoint, layout
-from common.messages import KeypointFrame
+from common.messages import KeypointFrame, check_stamp_window
 
 __all__ = ["GateConfig", "KeypointGate", "KeypointJumpError"]
 
@@ -68,28 +62,17 @@ class GateConfig:
     """
 
     enabled: bool = True
-    future_tolerance_s: float = 0.2
-    max_age_s: float = 1.0
-    pelvis_speed_m_s: float = 3.0
-    leg_speed_m_s: float = 5.0
-    hand_speed_m_s: float = 10.0
-    slack_m: float = 0.05
-    confirm_s: float = 0.3
+    future_tolerance_s: NonNegative[float] = 0.2
+    max_age_s: NonNegative[float] = 1.0
+    pelvis_speed_m_s: NonNegative[float] = 3.0
+    leg_speed_m_s: NonNegative[float] = 5.0
+    hand_speed_m_s: NonNegative[float] = 10.0
+    slack_m: NonNegative[float] = 0.05
+    confirm_s: NonNegative[float] = 0.3
     confirm_frames: int = 5
 
     def __post_init__(self) -> None:
-        check_bounds(
-            self,
-            nonnegative=(
-                "future_tolerance_s",
-                "max_age_s",
-                "pelvis_speed_m_s",
-                "leg_speed_m_s",
-                "hand_speed_m_s",
-                "slack_m",
-                "confirm_s",
-            ),
-        )
+        check_bounds(self)
         if self.confirm_frames < 1:
             raise ConfigError(f"confirm_frames must be >= 1, got {self.confirm_frames}")
 
@@ -154,14 +137,9 @@ class KeypointGate:
             KeypointJumpError: a keypoint moved faster than its bound (not yet confirmed).
         """
         cfg = self.cfg
-        lead_s = (frame.stamp_ns - recv_ns) * 1e-9
-        if lead_s > cfg.future_tolerance_s:
-            raise FutureStampError(
-                f"keypoint frame stamped {lead_s:.3f} s ahead of the receiver's clock "
-                f"(tolerance {cfg.future_tolerance_s} s); is the sender's clock synchronised?"
-            )
-        if -lead_s > cfg.max_age_s:
-            raise StaleStampError("keypoint frame (by its stamp)", -lead_s, cfg.max_age_s)
+        check_stamp_window(
+            "keypoint frame", frame.stamp_ns, recv_ns, cfg.future_tolerance_s, cfg.max_age_s
+        )
         new = _Sample(np.asarray(frame.pos_m, dtype=float), int(frame.stamp_ns), int(recv_ns))
         last = self._last
         why = "" if last is None else self._jump(last, new)

@@ -77,7 +77,7 @@ from typing import Annotated
 import numpy as np
 import tyro
 
-from common.bounds import check_bounds
+from common.bounds import NonNegative, Positive, check_bounds
 from common.bus import Bus, BusConfig
 from common.errors import BifrostError, ConfigError
 from common.g1 import Keypoint
@@ -206,8 +206,8 @@ class RetargetConfig:
     max_turn_rad_s: tuple[float, float, float] = (3.0, 6.0, 10.0)
     turn_slack_rad: float = 0.05
     deployment_reg_weight: float = 0.1
-    grip_squeeze_m: float = 0.0
-    grip_held_below_m: float = 0.075
+    grip_squeeze_m: NonNegative[float] = 0.0
+    grip_held_below_m: Positive[float] = 0.075
     reset_after_gap_s: float = 2.0
     robot_state_max_age_s: float = 0.5
     robot_source: str = "robot"
@@ -221,7 +221,7 @@ class RetargetConfig:
             raise ConfigError(
                 f"retarget mode {self.mode!r} is not valid; valid modes: {', '.join(_MODES)}"
             )
-        check_bounds(self, positive=("grip_held_below_m",), nonnegative=("grip_squeeze_m",))
+        check_bounds(self)
 
     @property
     def num_keypoints(self) -> int:
