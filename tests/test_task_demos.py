@@ -12,7 +12,7 @@ import pytest
 from benchmarks.harness import service_on_bus
 from common.bus import Bus
 from common.errors import ConfigError
-from common.messages import decode
+from common.messages import KeypointFrame, decode
 from common.topics import GRIPPER, KEYPOINTS, REFERENCE, WRIST_CAMERA
 from services.capture.demonstrator import GRIP_OPEN_M
 from services.capture.service import CaptureConfig, run
@@ -69,6 +69,7 @@ def test_the_task_source_stands_in_the_first_pose_through_its_lead_in():
     first = src.demo.pose_at(0.0).keypoint_frame(0)
     for t_s in (0.0, 0.5, 0.99):  # the lead-in: the first pose, physics waiting
         kps = src.poll(int(t_s * 1e9))[0].msg
+        assert isinstance(kps, KeypointFrame)
         np.testing.assert_array_equal(kps.pos_m, first.pos_m)
         assert src.demo.time_s == 0.0
     src.poll(int(1.5e9))
