@@ -35,6 +35,7 @@ from services.recorder.service import RecorderConfig
 from services.robot.mujoco_sim import MujocoSimRobot
 from world.g1_sim import SimConfig
 from world.tasks import make_task
+from world.tasks.pick_place import BREAD
 
 ROOT = Path(__file__).resolve().parents[1]
 SCHEMAS_JS = ROOT / "node_modules" / "@foxglove" / "schemas"
@@ -293,7 +294,8 @@ def test_scene_shows_the_task_world_where_the_physics_moves_it(
         z.append(cube["pose"]["position"]["z"])
     rest = instance.placement("bread").pos_m[2]
     assert z[0] > rest + 0.9 * lift_m and z[-1] == pytest.approx(rest, abs=0.005)
-    assert cube["size"] == pytest.approx({"x": 0.1, "y": 0.07, "z": 0.06})
+    full = dict(zip("xyz", 2 * np.asarray(BREAD.size_m), strict=True))  # half sizes doubled
+    assert cube["size"] == pytest.approx(full)
     (plate,) = scenes[-1]["plate"]["cylinders"]  # seed 3's plate, where it stood throughout
     assert [plate["pose"]["position"][k] for k in "xyz"] == pytest.approx(
         instance.placement("plate").pos_m, abs=1e-6
