@@ -6,31 +6,13 @@ lockstep: the keypoints at 90 Hz and the measured jaw widths a ``source:task`` c
 records), its keypoints through a retargeter (:class:`services.retarget.offline.SkrTrack`,
 warm-started frame by frame as the retarget service solves), then TWIST2 (the controller
 core) on the simulated G1 with grippers in the same task instance
-(``SimConfig(task=, task_seed=)``), in lockstep. Retargeters (``--variants``):
-
-- ``skr``: SKR with λ_leg calibrated to the operator
-  (:func:`~services.retarget.skr.calibrated_leg_scale`) and ``tcp_world_height`` (the TCPs
-  keep the world height the objects are at);
-- ``gmr``: the GMR-style baseline (isotropic scaling) with the same calibrated factor;
-- ``skr_paper``: SKR as the paper sets it (λ_leg 0.75, the floor shift lowers the TCPs
-  with the pelvis);
-- ``skr_hold``: ``skr`` with the controller's drift correction held on while the
-  reference stands (``DriftConfig(gate_floor=1, kp_pos=2, kp_yaw=2)``);
-- ``skr_arm``: ``skr_hold`` with the controller's arm task-space correction on
-  (:mod:`tracking.arm_correction`: the arm joints solved on the measured robot so that its
-  TCPs meet the reference's in the world), which needs the held drift correction: without
-  it the robot turns away under the corrected arms.
+(``SimConfig(task=, task_seed=)``), in lockstep. The bridge's settings (``--variants``:
+``skr``, ``gmr``, ``skr_paper``, ``skr_hold``, ``skr_arm``) are :mod:`deploy.bridge`'s.
 
 The robot holds the first reference for ``LEAD_IN_S`` (the controller's start blend), then
 the stream plays; the gripper commands are the recorded widths at their recorded times,
-``SQUEEZE_M`` narrower while the recorded jaw was held on an object
-(:func:`~services.retarget.service.squeezed_widths`, as the retarget service commands
-them). After the demonstration and ``--tail-s`` the task's predicate decides success.
-
-The variants' settings are command-line arguments of the retarget service
-(:func:`retarget_args`: the retargeter, and the gripper commands' squeeze) and of the
-controller (:func:`controller_args`); the lockstep replays parse the same arguments into
-the configurations they run, so both modes run one setting.
+squeezed as the retarget service squeezes them (:mod:`deploy.bridge`). After the
+demonstration and ``--tail-s`` the task's predicate decides success.
 
 ``--realtime``: each replay runs live instead, through the real processes on a real Zenoh
 bus in real time (:func:`realtime_replay`): the ``sim`` profile under supervisord in the
@@ -88,16 +70,18 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is first imported
 
 import numpy as np  # noqa: E402
 
+from deploy.bridge import (  # noqa: E402
+    LEAD_IN_S,
+    VARIANTS,
+    controller_args,
+    controller_config,
+    retarget_args,
+    retarget_config,
+)
+
 RATE_HZ = 90.0  # the capture rate of the keypoints and widths
 REACH_M = 0.05
 LIFT_M = 0.03
-LEAD_IN_S = 3.0  # the first reference held before the stream plays (the start blend is 2 s)
-VARIANTS = ("skr", "gmr", "skr_paper", "skr_hold", "skr_arm")
-SQUEEZE_M = 0.02  # a jaw held on an object is commanded this much narrower [m]
-HELD_MARGIN_M = 0.005  # a jaw this much short of the demonstrator's open width is held [m]
-# The controller's arguments per variant (the rest: defaults).
-_HOLD = ("--drift.gate-floor", "1", "--drift.kp-pos", "2", "--drift.kp-yaw", "2")
-_CONTROLLER_ARGS = {"skr_hold": _HOLD, "skr_arm": (*_HOLD, "--arm.enabled")}
 LOCKSTEP_TAIL_S = 2.0  # the predicate this long after the demonstration [s], lockstep
 REALTIME_TAIL_S = 1.0  # and live
 _COUNTED = ("controller", "retarget", "robot")  # live: the services whose errors are reported
@@ -132,57 +116,6 @@ def demonstrate(task: str, seed: int) -> Demonstration:
     demo.step_to(demo.duration_s)
     moved = [n for n in names if np.linalg.norm(d.xpos[m.body(n).id] - start[n]) > 0.05]
     return Demonstration(frames, demo.duration_s, ts, np.array(widths), moved, demo.success())
-
-
-def retarget_args(variant: str, demo: Demonstration) -> tuple[str, ...]:
-    """The retarget service's arguments of ``variant`` for ``demo``'s operator: the
-    retargeter (module docstring; λ_leg :func:`~services.retarget.skr.calibrated_leg_scale`
-    of the first frame) and the gripper commands' squeeze (``SQUEEZE_M`` while a jaw is
-    held ``HELD_MARGIN_M`` short of the demonstrator's open width or more:
-    :func:`~services.retarget.service.squeezed_widths`)."""
-    from services.capture.demonstrator import GRIP_OPEN_M
-    from services.retarget.skr import calibrated_leg_scale
-
-    if variant not in VARIANTS:
-        raise ValueError(f"unknown variant {variant!r}; variants: {', '.join(VARIANTS)}")
-    grip = (
-        "--grip-squeeze-m",
-        repr(SQUEEZE_M),
-        "--grip-held-below-m",
-        repr(GRIP_OPEN_M - HELD_MARGIN_M),
-    )
-    k = ("--retargeter.num-keypoints", str(len(demo.frames[0].pos_m)))
-    leg = ("--retargeter.leg-scale", repr(calibrated_leg_scale(demo.frames[0])))
-    if variant == "gmr":
-        return (*grip, "retargeter:gmr", *k, *leg)
-    if variant == "skr_paper":  # the paper's λ_leg and floor shift
-        return (*grip, "retargeter:skr", *k)
-    return (*grip, "retargeter:skr", *k, *leg, "--retargeter.tcp-world-height")
-
-
-def retarget_config(variant: str, demo: Demonstration):
-    """The RetargetConfig of :func:`retarget_args`."""
-    import tyro
-
-    from services.retarget.service import RetargetConfig
-
-    return tyro.cli(RetargetConfig, args=list(retarget_args(variant, demo)))
-
-
-def controller_args(variant: str) -> tuple[str, ...]:
-    """The controller's arguments of ``variant`` (none but for ``skr_hold`` and ``skr_arm``)."""
-    if variant not in VARIANTS:
-        raise ValueError(f"unknown variant {variant!r}; variants: {', '.join(VARIANTS)}")
-    return _CONTROLLER_ARGS.get(variant, ())
-
-
-def controller_config(variant: str):
-    """The ControllerConfig of :func:`controller_args`."""
-    import tyro
-
-    from services.controller import ControllerConfig
-
-    return tyro.cli(ControllerConfig, args=list(controller_args(variant)))
 
 
 class Reach:
@@ -250,7 +183,7 @@ def replay(task: str, seed: int, demo: Demonstration, variant: str, tail_s: floa
     from world.g1_sim import SimConfig
     from world.tasks import make_task
 
-    rc, cfg = retarget_config(variant, demo), controller_config(variant)
+    rc, cfg = retarget_config(variant, demo.frames[0]), controller_config(variant)
     track = SkrTrack(demo.frames, retargeter=make_retargeter(rc.retargeter))
     commands = squeezed_widths(demo.widths_m, rc.grip_held_below_m, rc.grip_squeeze_m)
     arm_s: list[float] = []
@@ -337,7 +270,10 @@ def realtime_profile(task: str, seed: int, demo: Demonstration, variant: str):
         task,
         seed,
         without=("capture", "recorder", "viewer"),
-        args={"retarget": retarget_args(variant, demo), "controller": controller_args(variant)},
+        args={
+            "retarget": retarget_args(variant, demo.frames[0]),
+            "controller": controller_args(variant),
+        },
     )
 
 

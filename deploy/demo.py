@@ -60,7 +60,8 @@ from common.messages import Heartbeat, RobotState, decode  # noqa: E402
 from common.realtime import set_rt_priority  # noqa: E402
 from common.recording import recorder_command  # noqa: E402
 from common.topics import HEARTBEAT, ROBOT_STATE, topic_for_key  # noqa: E402
-from services.capture.task import TaskConfig  # noqa: E402
+from deploy.bridge import LEAD_IN_S, VARIANTS, controller_args, retarget_args  # noqa: E402
+from services.capture.task import TaskConfig, TaskDemo  # noqa: E402
 from world.g1_sim import SimConfig, SimScene  # noqa: E402
 
 __all__ = [
@@ -94,6 +95,9 @@ class DemoConfig:
     Attributes:
         task: The task demonstrated (``world.tasks.available_tasks()``).
         seed: Its instance (object poses), the same in the demonstrator's and the robot's world.
+        bridge: The retargeter's and the controller's settings (:mod:`deploy.bridge`):
+            ``skr_arm``, SKR with the controller's arm correction, does the tasks on the G1
+            that the plain ``skr`` does not.
         replay: Replay the demonstration onto the restarted robot (phase 2).
         tail_s: Time the robot gets after a phase's last input before its predicate [s];
             less than the controller's ``hold_timeout_s`` (2 s): with no reference the
@@ -105,6 +109,7 @@ class DemoConfig:
 
     task: str = "pick_place"
     seed: int = 0
+    bridge: str = "skr_arm"
     replay: bool = True
     tail_s: float = 1.0
     export: bool = True
@@ -118,6 +123,8 @@ class DemoConfig:
             raise ConfigError(
                 f"unknown task {self.task!r}; available tasks: {', '.join(available_tasks())}"
             )
+        if self.bridge not in VARIANTS:
+            raise ConfigError(f"unknown bridge {self.bridge!r}; bridges: {', '.join(VARIANTS)}")
         if self.tail_s < _VELOCITY_WINDOW_S:
             raise ConfigError(f"tail_s must be at least {_VELOCITY_WINDOW_S} s, got {self.tail_s}")
 
@@ -390,7 +397,12 @@ def main(cfg: DemoConfig) -> int:
         f" (run dir {cfg.run_dir}) ...",
         flush=True,
     )
-    profile = demo_profile(cfg.task, cfg.seed)
+    first = TaskDemo(cfg.task, cfg.seed, TaskConfig(task=cfg.task).layout_size).pose_at(0.0)
+    bridge = {
+        "retarget": retarget_args(cfg.bridge, first.keypoint_frame(0)),
+        "controller": controller_args(cfg.bridge),
+    }
+    profile = demo_profile(cfg.task, cfg.seed, args=bridge)
     scene = SimScene(SimConfig(task=cfg.task, task_seed=cfg.seed))  # the robot's world
     run = up(profile, cfg.run_dir)
     settings = run.settings()
@@ -414,7 +426,7 @@ def main(cfg: DemoConfig) -> int:
             phase = Phase(states, scene, cfg.task)
             recordings = Path(settings["RECORDINGS"])
             before = set(recordings.glob("*.mcap"))
-            source = TaskConfig(task=cfg.task, seed=cfg.seed)
+            source = TaskConfig(task=cfg.task, seed=cfg.seed, lead_in_s=LEAD_IN_S)
             thread, out = in_thread(run_demonstrator, source, bus_cfg, stop)
             _wait(thread, stop, url, "demonstration")
             if "error" in out:

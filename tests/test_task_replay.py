@@ -8,15 +8,9 @@ import dataclasses
 import pytest
 import tyro
 
-from benchmarks.task_replay import (
-    VARIANTS,
-    controller_config,
-    demonstrate,
-    realtime_profile,
-    realtime_replay,
-    retarget_config,
-)
+from benchmarks.task_replay import demonstrate, realtime_profile, realtime_replay
 from bifrost_cli.profiles import program_argv
+from deploy.bridge import VARIANTS, controller_config, retarget_config
 from services.controller import ControllerConfig
 from services.retarget.service import RetargetConfig
 from services.retarget.skr import SkrConfig, calibrated_leg_scale
@@ -35,7 +29,7 @@ def test_the_live_services_run_the_lockstep_variants_settings(demo, variant):
     values = profile.resolved({"ROOT": "/r", "PYTHON": "python", "RUN_DIR": "/r/run"})
     retarget = tyro.cli(RetargetConfig, args=program_argv(profile, "retarget", values))
     controller = tyro.cli(ControllerConfig, args=program_argv(profile, "controller", values))
-    lockstep = retarget_config(variant, demo)
+    lockstep = retarget_config(variant, demo.frames[0])
     assert retarget.retargeter == lockstep.retargeter
     assert (retarget.grip_squeeze_m, retarget.grip_held_below_m) == (
         lockstep.grip_squeeze_m,
