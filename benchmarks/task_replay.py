@@ -7,7 +7,8 @@ records), its keypoints through a retargeter (:class:`services.retarget.offline.
 warm-started frame by frame as the retarget service solves), then TWIST2 (the controller
 core) on the simulated G1 with grippers in the same task instance
 (``SimConfig(task=, task_seed=)``), in lockstep. The bridge's settings (``--variants``:
-``skr``, ``gmr``, ``skr_paper``, ``skr_hold``, ``skr_arm``) are :mod:`deploy.bridge`'s.
+``skr``, ``gmr``, ``skr_paper``, ``skr_hold``, ``skr_arm``, ``gmr_arm``) are
+:mod:`deploy.bridge`'s.
 
 The robot holds the first reference for ``LEAD_IN_S`` (the controller's start blend), then
 the stream plays; the gripper commands are the recorded widths at their recorded times,
@@ -48,7 +49,7 @@ distance, ``tcp_error_m`` the robot's fingertip midpoint's distance from the ref
 error against the reference root's. The JSON carries their medians per variant (lockstep).
 
     .venv/bin/python -m benchmarks.task_replay [--seeds 20] [--first-seed 0]
-        [--tasks pick_place deliver] [--variants skr gmr skr_paper skr_hold skr_arm]
+        [--tasks pick_place deliver] [--variants skr gmr skr_paper skr_hold skr_arm gmr_arm]
         [--realtime [--run-dir run/task_replay]]
 
 Last line: one JSON object, per task ``<variant>_success`` (``skr_success``,

@@ -17,7 +17,9 @@ the lockstep runs parse the same arguments into the configurations they run
 - ``skr_arm``: ``skr_hold`` with the controller's arm task-space correction on
   (:mod:`tracking.arm_correction`: the arm joints solved on the measured robot so that its
   TCPs meet the reference's in the world), which needs the held drift correction: without
-  it the robot turns away under the corrected arms. What the demo runs.
+  it the robot turns away under the corrected arms. What the demo runs;
+- ``gmr_arm``: ``gmr`` with the controller of ``skr_arm`` (the retargeters compared under
+  the controller that reaches).
 
 Every variant commands the grippers ``SQUEEZE_M`` narrower than the recorded width while
 the recorded jaw is held ``HELD_MARGIN_M`` or more short of the demonstrator's open width
@@ -40,14 +42,15 @@ __all__ = [
     "retarget_config",
 ]
 
-VARIANTS = ("skr", "gmr", "skr_paper", "skr_hold", "skr_arm")
+VARIANTS = ("skr", "gmr", "skr_paper", "skr_hold", "skr_arm", "gmr_arm")
 SQUEEZE_M = 0.02  # a jaw held on an object is commanded this much narrower [m]
 HELD_MARGIN_M = 0.005  # a jaw this much short of the demonstrator's open width is held [m]
 #: The first reference is held this long before a demonstration plays [s]: the controller's
 #: 2 s start blend, then 1 s to settle.
 LEAD_IN_S = 3.0
 _HOLD = ("--drift.gate-floor", "1", "--drift.kp-pos", "2", "--drift.kp-yaw", "2")
-_CONTROLLER_ARGS = {"skr_hold": _HOLD, "skr_arm": (*_HOLD, "--arm.enabled")}
+_ARM = (*_HOLD, "--arm.enabled")
+_CONTROLLER_ARGS = {"skr_hold": _HOLD, "skr_arm": _ARM, "gmr_arm": _ARM}
 
 
 def _check(variant: str) -> None:
@@ -70,7 +73,7 @@ def retarget_args(variant: str, first: KeypointFrame) -> tuple[str, ...]:
     )
     k = ("--retargeter.num-keypoints", str(len(first.pos_m)))
     leg = ("--retargeter.leg-scale", repr(calibrated_leg_scale(first)))
-    if variant == "gmr":
+    if variant in ("gmr", "gmr_arm"):
         return (*grip, "retargeter:gmr", *k, *leg)
     if variant == "skr_paper":  # the paper's λ_leg and floor shift
         return (*grip, "retargeter:skr", *k)
@@ -87,7 +90,8 @@ def retarget_config(variant: str, first: KeypointFrame):
 
 
 def controller_args(variant: str) -> tuple[str, ...]:
-    """The controller's arguments of ``variant`` (none but for ``skr_hold`` and ``skr_arm``)."""
+    """The controller's arguments of ``variant`` (the defaults but for ``skr_hold``,
+    ``skr_arm`` and ``gmr_arm``)."""
     _check(variant)
     return _CONTROLLER_ARGS.get(variant, ())
 
