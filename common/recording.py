@@ -31,6 +31,7 @@ from common.topics import recorder_control_key
 
 __all__ = [
     "COMMANDS",
+    "STOP_TIMEOUT_S",
     "STOP_WAIT_S",
     "RecorderCommandError",
     "RecorderUnreachableError",
@@ -42,6 +43,9 @@ RETRY_S = 0.2
 """How soon a command that got no reply at all is sent again [s]."""
 STOP_WAIT_S = 1.0
 """How long a ``stop`` with ``last_seq`` waits for those samples at most [s]."""
+STOP_TIMEOUT_S = 30.0
+"""How long a ``stop`` waits for its answer by default [s]: the recorder handles commands
+in order with the samples queued before them, and a loaded host can be seconds behind."""
 
 
 class RecorderCommandError(BifrostError):
@@ -53,33 +57,40 @@ class RecorderUnreachableError(RecorderCommandError):
 
 
 def recorder_command(
-    session: zenoh.Session, robot_id: str, cmd: str, *, timeout_s: float = 5.0, **fields: Any
+    session: zenoh.Session,
+    robot_id: str,
+    cmd: str,
+    *,
+    timeout_s: float | None = None,
+    **fields: Any,
 ) -> dict:
     """Send one command to the recorder of ``robot_id`` and return its JSON reply.
 
-    A query that got no reply at all (no route to the recorder yet: a session that has just
-    connected, a recorder still starting) is sent again every :data:`RETRY_S` until
-    ``timeout_s`` [s] has passed.
+    A query that got no reply (no route to the recorder yet: a session that has just
+    connected, a recorder still starting; or Zenoh's own timeout error, the recorder busy)
+    is sent again every :data:`RETRY_S` until ``timeout_s`` [s] has passed (default
+    :data:`STOP_TIMEOUT_S` for ``stop``, which the recorder answers only after it has
+    written what it had queued before it, else 5 s). The recorder itself answers only with
+    JSON: an error reply is Zenoh's.
 
     Raises:
         RecorderUnreachableError: no recorder answered within ``timeout_s``.
-        RecorderCommandError: unknown command, or the recorder replied with an error.
+        RecorderCommandError: unknown command, or the recorder refused it.
     """
     if cmd not in COMMANDS:
         raise RecorderCommandError(
             f"recorder command {cmd!r} does not exist; valid commands: {', '.join(COMMANDS)}"
         )
+    if timeout_s is None:
+        timeout_s = STOP_TIMEOUT_S if cmd == "stop" else 5.0
     key = recorder_control_key(robot_id)
     payload = json.dumps({"cmd": cmd, **fields})
     deadline = time.monotonic() + timeout_s
     while True:
         remaining_s = max(deadline - time.monotonic(), 0.01)
         for reply in session.get(key, payload=payload, timeout=remaining_s):
-            if reply.ok is None:
-                assert reply.err is not None  # a reply is a sample or an error
-                raise RecorderCommandError(
-                    f"recorder at {key} answered an error: {reply.err.payload.to_string()}"
-                )
+            if reply.ok is None:  # Zenoh's timeout: no answer in time
+                continue
             answer = json.loads(reply.ok.payload.to_string())
             if not answer.get("ok"):
                 raise RecorderCommandError(
@@ -91,5 +102,5 @@ def recorder_command(
         time.sleep(RETRY_S)
     raise RecorderUnreachableError(
         f"no recorder answered at {key} within {timeout_s} s; is `python -m services.recorder` "
-        f"running with robot_id={robot_id!r}?"
+        f"running with robot_id={robot_id!r} (and not starved of CPU)?"
     )

@@ -23,7 +23,8 @@ import pytest
 from benchmarks.harness import wait_until
 from common.bus import Bus
 from common.messages import CameraFrame, GripperState, KeypointFrame, encode, now_ns
-from common.topics import GRIPPER, KEYPOINTS, WRIST_CAMERA
+from common.recording import RecorderUnreachableError
+from common.topics import GRIPPER, KEYPOINTS, WRIST_CAMERA, recorder_control_key
 from services.recorder.background import RecorderThread
 from services.recorder.control import STOP_WAIT_S, RecorderCommandError, recorder_command
 from services.recorder.mcap_file import McapFile
@@ -294,6 +295,29 @@ def test_bad_commands_get_clear_errors(bus_config, tmp_path):
         pytest.raises(RecorderCommandError, match="no recorder answered"),
     ):
         recorder_command(bus.session, "test", "status", timeout_s=0.5)
+
+
+def test_a_busy_recorder_is_waited_for_not_taken_for_an_error(bus_config):
+    """Zenoh answers a query that outlives its timeout with an error reply of its own: that is
+    no answer (RecorderUnreachableError), and a slower answer within the timeout is taken."""
+    delay_s = 1.5
+
+    def answer_late(query) -> None:
+        def reply() -> None:
+            time.sleep(delay_s)
+            query.reply(recorder_control_key("test"), json.dumps({"ok": True, "late": True}))
+            query.drop()
+
+        threading.Thread(target=reply, daemon=True).start()
+
+    with Bus(bus_config, "busy") as rec, Bus(bus_config, "op") as bus:
+        queryable = rec.session.declare_queryable(recorder_control_key("test"), answer_late)
+        try:
+            with pytest.raises(RecorderUnreachableError, match="no recorder answered"):
+                recorder_command(bus.session, "test", "status", timeout_s=0.5)
+            assert recorder_command(bus.session, "test", "status", timeout_s=delay_s + 3.0)["late"]
+        finally:
+            queryable.undeclare()
 
 
 def test_recover_rewrites_truncated_file(tmp_path, mcap_js):
