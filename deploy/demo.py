@@ -41,7 +41,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -59,7 +59,7 @@ from common.errors import BifrostError, ConfigError, MessageError, StaleError  #
 from common.messages import Heartbeat, RobotState, decode  # noqa: E402
 from common.realtime import set_rt_priority  # noqa: E402
 from common.recording import recorder_command  # noqa: E402
-from common.topics import HEARTBEAT, ROBOT_STATE, topic_for_key  # noqa: E402
+from common.topics import HEARTBEAT, REFERENCE, ROBOT_STATE, topic_for_key  # noqa: E402
 from deploy.bridge import LEAD_IN_S, VARIANTS, controller_args, retarget_args  # noqa: E402
 from services.capture.task import TaskConfig, TaskDemo  # noqa: E402
 from world.g1_sim import SimConfig, SimScene  # noqa: E402
@@ -326,12 +326,14 @@ def in_thread(target, *args) -> tuple[threading.Thread, dict]:
     return thread, out
 
 
-def _wait(thread: threading.Thread, stop: threading.Event, url: str, label: str) -> None:
-    """Wait for ``thread``, printing the controller's state every 5 s."""
-    t0 = time.monotonic()
-    while thread.is_alive():
-        thread.join(5.0)
-        if thread.is_alive() and not stop.is_set():
+def _wait(done: Callable[[], bool], stop: threading.Event, url: str, label: str) -> None:
+    """Wait until ``done()`` (polled every 0.1 s) or ``stop``, printing the controller's state
+    every 5 s."""
+    t0 = shown = time.monotonic()
+    while not done() and not stop.is_set():
+        stop.wait(0.1)
+        if time.monotonic() - shown >= 5.0 and not done() and not stop.is_set():
+            shown = time.monotonic()
             ctl = fetch_json(url, "/services/controller")
             err = ctl.get("info", {}).get("joint_error_rad")
             print(
@@ -346,6 +348,22 @@ def _tail(stop: threading.Event, tail_s: float) -> None:
     stop.wait(tail_s)
     if stop.is_set():
         raise BifrostError("stopped")
+
+
+class _StreamEnd:
+    """Whether a subscriber's stream has ended: it received messages since this was made,
+    and none for ``quiet_s`` [s]; ``last`` is when it received the newest [monotonic s]."""
+
+    def __init__(self, sub: Subscriber, quiet_s: float = 1.0):
+        self.sub, self.quiet_s = sub, quiet_s
+        self._count, self.last = sub.received, time.monotonic()
+        self._started = False
+
+    def __call__(self) -> bool:
+        now = time.monotonic()
+        if self.sub.received != self._count:
+            self._count, self.last, self._started = self.sub.received, now, True
+        return self._started and now - self.last >= self.quiet_s
 
 
 def _phase_line(name: str, r: dict) -> str:
@@ -419,6 +437,7 @@ def main(cfg: DemoConfig) -> int:
         print(format_status(body), flush=True)
         with Bus(bus_cfg, "demo") as bus:
             states = bus.subscriber(ROBOT_STATE, newest_only=True)
+            references = bus.subscriber(REFERENCE, newest_only=True)
             if not states.wait(5.0):
                 raise BifrostError("no robot state within 5 s of the services being ok")
             print(f"\noperator view: {view}  (the G1, the objects, both wrist images)", flush=True)
@@ -428,11 +447,16 @@ def main(cfg: DemoConfig) -> int:
             before = set(recordings.glob("*.mcap"))
             source = TaskConfig(task=cfg.task, seed=cfg.seed, lead_in_s=LEAD_IN_S)
             thread, out = in_thread(run_demonstrator, source, bus_cfg, stop)
-            _wait(thread, stop, url, "demonstration")
+            # Judged tail_s after the last reference, within the controller's hold: the
+            # demonstrator's thread ends only once the recorder has closed the episode,
+            # which a loaded host may take seconds to do.
+            ended = _StreamEnd(references)
+            _wait(lambda: ended() or not thread.is_alive(), stop, url, "demonstration")
+            _tail(stop, max(cfg.tail_s - (time.monotonic() - ended.last), 0.0))
+            judged["demonstration"] = phase.judge()
+            _wait(lambda: not thread.is_alive(), stop, url, "demonstration")
             if "error" in out:
                 raise out["error"]
-            _tail(stop, cfg.tail_s)
-            judged["demonstration"] = phase.judge()
             files["demonstration"] = sorted(set(recordings.glob("*.mcap")) - before)
             print(
                 _phase_line("  live, the G1 following the demonstrator", phase.result), flush=True
@@ -461,7 +485,7 @@ def main(cfg: DemoConfig) -> int:
                 )
                 print(f"  recording -> {started['file']}; replaying {recorded} ...", flush=True)
                 thread, out = in_thread(_replay, recorded, bus_cfg, stop)
-                _wait(thread, stop, url, "replay")
+                _wait(lambda: not thread.is_alive(), stop, url, "replay")
                 if "error" in out:
                     raise out["error"]
                 replayed = out["result"]
