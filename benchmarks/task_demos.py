@@ -55,13 +55,16 @@ def measure(task: str, seeds: int) -> dict:
     }
 
 
-def per_task(ap: argparse.ArgumentParser, measure_task, line) -> None:
-    """The task benchmarks' main: ``--tasks`` added to ``ap``; per task, ``measure_task(task,
-    args)`` gives its figures (a dict) and ``line(task, figures, args)`` the line printed;
-    then one JSON line, the figures by task and the load average."""
+def per_task(
+    ap: argparse.ArgumentParser, measure_task, line, tasks: list[str] | None = None
+) -> None:
+    """The task benchmarks' main: ``--tasks`` added to ``ap`` (default ``tasks``, None:
+    every task); per task, ``measure_task(task, args)`` gives its figures (a dict) and
+    ``line(task, figures, args)`` the line printed; then one JSON line, the figures by task
+    and the load average."""
     from world.tasks import available_tasks
 
-    ap.add_argument("--tasks", nargs="+", default=list(available_tasks()))
+    ap.add_argument("--tasks", nargs="+", default=tasks or list(available_tasks()))
     a = ap.parse_args()
     out = {}
     for task in a.tasks:

@@ -134,23 +134,29 @@ def demonstrate(task: str, seed: int) -> Demonstration:
     return Demonstration(frames, demo.duration_s, ts, np.array(widths), moved, demo.success())
 
 
-def retarget_args(variant: str, demo: Demonstration) -> tuple[str, ...]:
-    """The retarget service's arguments of ``variant`` for ``demo``'s operator: the
-    retargeter (module docstring; λ_leg :func:`~services.retarget.skr.calibrated_leg_scale`
-    of the first frame) and the gripper commands' squeeze (``SQUEEZE_M`` while a jaw is
-    held ``HELD_MARGIN_M`` short of the demonstrator's open width or more:
-    :func:`~services.retarget.service.squeezed_widths`)."""
+def grip_args() -> tuple[str, ...]:
+    """The retarget service's gripper-command arguments: ``SQUEEZE_M`` narrower while a
+    jaw is held ``HELD_MARGIN_M`` short of the demonstrator's open width or more
+    (:func:`~services.retarget.service.squeezed_widths`)."""
     from services.capture.demonstrator import GRIP_OPEN_M
-    from services.retarget.skr import calibrated_leg_scale
 
-    if variant not in VARIANTS:
-        raise ValueError(f"unknown variant {variant!r}; variants: {', '.join(VARIANTS)}")
-    grip = (
+    return (
         "--grip-squeeze-m",
         repr(SQUEEZE_M),
         "--grip-held-below-m",
         repr(GRIP_OPEN_M - HELD_MARGIN_M),
     )
+
+
+def retarget_args(variant: str, demo: Demonstration) -> tuple[str, ...]:
+    """The retarget service's arguments of ``variant`` for ``demo``'s operator: the
+    retargeter (module docstring; λ_leg :func:`~services.retarget.skr.calibrated_leg_scale`
+    of the first frame) and the gripper commands' squeeze (:func:`grip_args`)."""
+    from services.retarget.skr import calibrated_leg_scale
+
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; variants: {', '.join(VARIANTS)}")
+    grip = grip_args()
     k = ("--retargeter.num-keypoints", str(len(demo.frames[0].pos_m)))
     leg = ("--retargeter.leg-scale", repr(calibrated_leg_scale(demo.frames[0])))
     if variant == "gmr":

@@ -77,6 +77,9 @@ class PolicyService:
             ``cfg.checkpoint``).
         fk: Keypoint FK (default: :func:`robot_fk`).
         calibration: Latencies (default: ``cfg.calibration`` or zeros).
+        clock: The time [ns] that observation ages and the chunk schedule are taken
+            against (default: the wall clock, :func:`~common.messages.now_ns`; a lockstep
+            evaluation passes the simulator's, advanced by the wall time spent predicting).
     """
 
     def __init__(
@@ -85,10 +88,12 @@ class PolicyService:
         policy=None,
         fk: FK | None = None,
         calibration: LatencyCalibration | None = None,
+        clock: Callable[[], int] = now_ns,
     ):
         from services.policy.train import load_policy, resolve_device
 
         self.cfg = cfg
+        self.clock = clock
         if cfg.num_threads:
             torch.set_num_threads(cfg.num_threads)
         self.device = resolve_device(cfg.device)
@@ -112,7 +117,7 @@ class PolicyService:
     # ------------------------------------------------------------------ one prediction
     def predict(self, left: CameraFrame, right: CameraFrame, state: RobotState) -> ActionChunk:
         """One chunk from an observation (raises StaleError / ObservationError to refuse)."""
-        now = now_ns()
+        now = self.clock()
         t_obs = (
             left.stamp_ns - int(self.cal.camera_s * 1e9)
             if self.cfg.correct_camera_stamps
@@ -161,7 +166,7 @@ class PolicyService:
         current = self.fk(state)
         targets, widths = decode_chunk(current, actions)
         sched = schedule_steps(
-            t_obs, self.pcfg.horizon, self.pcfg.step_dt_s, now_ns(), self.cal.robot_action_s
+            t_obs, self.pcfg.horizon, self.pcfg.step_dt_s, self.clock(), self.cal.robot_action_s
         )
         self.stats["dropped_steps"] += sched.dropped
         if len(sched.keep) == 0:

@@ -16,7 +16,8 @@ on ``retarget/gripper``, due at the keypoints' times: in collection mode each
 :class:`~common.messages.GripperState` on ``capture/gripper`` (live or replayed) becomes
 one with its own stamp (held jaws optionally squeezed: :func:`squeezed_widths`); in
 deployment mode each chunk step that falls due publishes its
-``gripper_width_m`` with the step's stamp, the same moment and stamp as its reference
+``gripper_width_m`` (squeezed alike: the policy predicts the measured widths it learned
+from) with the step's stamp, the same moment and stamp as its reference
 (and also when the step's solve is flagged or fails: the fingers need no IK). This
 service is where chunk steps become due, so the widths share that schedule, its dropped
 past steps and its newer-chunk-replaces rule, with no second scheduler.
@@ -113,10 +114,13 @@ from services.retarget.skr import SkrConfig
 from tracking.reference import ReferenceLimits, StateGate
 
 __all__ = [
+    "ChunkExecutor",
+    "DueStep",
     "ResidualError",
     "RetargetConfig",
     "RetargetService",
     "RetargeterConfig",
+    "reference_of",
     "run",
     "squeezed_widths",
 ]
@@ -180,11 +184,12 @@ class RetargetConfig:
         turn_slack_rad: Added to every orientation bound: tracking and IK noise [rad].
         deployment_reg_weight: Deployment: SKR's λ_q (pull towards the previous solution)
             [1/rad²]; replaces ``retargeter.reg_weight`` of SKR in deployment mode.
-        grip_squeeze_m: Collection: a measured width below ``grip_held_below_m`` is
+        grip_squeeze_m: A measured width (collection) or a chunk step's width (deployment:
+            the measured widths the policy learned) below ``grip_held_below_m`` is
             commanded this much narrower (:func:`squeezed_widths`) [m]; 0 commands the
-            measured widths.
-        grip_held_below_m: Collection: a measured width below this is a jaw held on an
-            object [m] (the operator's gripper opens to more).
+            widths as they are.
+        grip_held_below_m: A width below this is a jaw held on an object [m] (the
+            operator's gripper opens to more).
         reset_after_gap_s: A keypoint gap longer than this starts a new demonstration [s].
         robot_state_max_age_s: Collection: a new demonstration starts at the pelvis x, y
             and heading of the newest robot state if it arrived less than this ago [s];
@@ -228,16 +233,183 @@ class RetargetConfig:
         return self.retargeter.num_keypoints
 
 
+def reference_of(stamp_ns: int, result: RetargetResult) -> Reference:
+    """The :class:`~common.messages.Reference` the service publishes for a solve."""
+    return Reference(
+        stamp_ns=stamp_ns,
+        root_pos_m=result.root_pos_m,
+        root_quat=result.root_quat_wxyz,
+        joint_pos=result.joints_rad,
+        residual_m=result.pos_residual_m,
+        converged=result.converged,
+        ok=result.ok,
+    )
+
+
+@dataclass(frozen=True)
+class DueStep:
+    """One chunk step that fell due (deployment mode).
+
+    Attributes:
+        stamp_ns: The step's stamp (its send time) [ns].
+        width_m: The gripper command (left, right) [m]: the step's widths, squeezed as
+            :func:`squeezed_widths` with the config's ``grip_squeeze_m``.
+        result: The reference to publish: the step's accepted solve, or (``held``) the last
+            accepted one; None: nothing to publish.
+        error: Why the step's own solve is not executed (bad targets, or residuals beyond
+            the bounds); None when it is.
+        held: The solve was flagged and the last accepted reference is re-published.
+        what: The step's name for error reports.
+    """
+
+    stamp_ns: int
+    width_m: np.ndarray
+    result: RetargetResult | None
+    error: BifrostError | None
+    held: bool
+    what: str
+
+
+class ChunkExecutor:
+    """Deployment mode without the bus: chunk steps, as they fall due on the caller's clock,
+    solved into references (the module docstring's anchor, bounds, hold and drop rules).
+
+    The retarget service drives it with the wall clock; a lockstep evaluation with the
+    simulator's.
+
+    Args:
+        cfg: The service's settings (retargeter with ``deployment_reg_weight`` as SKR's
+            λ_q, gate speeds, turn bounds, gripper squeeze).
+
+    Attributes:
+        limited: Steps whose targets were moved onto the bounds.
+        held: Flagged solves replaced by the last accepted reference.
+        dropped: Steps not executed because a later one was already due.
+    """
+
+    def __init__(self, cfg: RetargetConfig):
+        self.cfg = cfg
+        backend = cfg.retargeter
+        if isinstance(backend, SkrConfig):
+            backend = dataclasses.replace(backend, reg_weight=cfg.deployment_reg_weight)
+        self.retargeter = make_retargeter(backend)
+        self.gate = KeypointGate(cfg.gate, cfg.num_keypoints)
+        pelvis, legs, hands = cfg.max_turn_rad_s
+        self._turn_rad_s = np.array(
+            [
+                pelvis if kp is Keypoint.PELVIS else hands if kp.value.endswith("_tcp") else legs
+                for kp in self.gate.keypoints
+            ]
+        )
+        self.limited = 0
+        self.held = 0
+        self.dropped = 0
+        self._good: tuple[np.ndarray, RetargetResult] | None = None  # targets, result accepted last
+        self._good_stamp_ns = 0
+        self._step_stamp_ns = 0  # stamp of the last step handled [ns]
+        self.chunk: ActionChunk | None = None
+        self._anchor = np.eye(4)  # world pose of the current chunk's pelvis frame
+        self._next_step = 0
+
+    def new_chunk(self, chunk: ActionChunk) -> None:
+        """Execute ``chunk`` from now on, its pelvis frame at the last accepted pelvis target
+        (the first chunk: at its measured pelvis)."""
+        self.chunk, self._next_step = chunk, 0
+        if self._good is None:
+            self._anchor = transform(chunk.pelvis_pos_m, mat_from_quat(chunk.pelvis_quat))
+        else:
+            self._anchor = self._good[0][self.gate.keypoints.index(Keypoint.PELVIS)].copy()
+
+    def _step_targets(self, chunk: ActionChunk, h: int) -> np.ndarray:
+        return self._anchor @ transform(chunk.pos_m[h], mat_from_quat(chunk.quat[h]))
+
+    def due_step(self, now_ns: int) -> DueStep | None:
+        """The newest step of the current chunk due by ``now_ns`` [ns] and not yet handled,
+        solved (older due ones are dropped); None when no step fell due."""
+        chunk = self.chunk
+        if chunk is None:
+            return None
+        stamps = chunk.step_stamps_ns
+        due = int(np.searchsorted(stamps, now_ns, side="right"))
+        if due <= self._next_step:
+            return None
+        self.dropped += due - self._next_step - 1  # more than one fell due: the newest matters
+        h = due - 1
+        self._next_step = due
+        what = f"chunk seq {chunk.seq} step {h}"
+        stamp = int(stamps[h])
+        if stamp <= self._step_stamp_ns:  # a newer chunk's step due before the last one handled
+            self.dropped += 1
+            return None
+        self._step_stamp_ns = stamp
+        c = self.cfg
+        # The step's widths go out whatever its solve gives: the fingers need no IK.
+        width = squeezed_widths(chunk.gripper_width_m[h], c.grip_held_below_m, c.grip_squeeze_m)
+        try:
+            targets = self._bounded(self._step_targets(chunk, h), stamp)
+            good = self._good
+            result = self.retargeter.solve(targets, q_init=None if good is None else good[1].q)
+        except BifrostError as err:
+            return DueStep(stamp, width, None, err, False, what)
+        if result.ok:
+            self._good, self._good_stamp_ns = (targets, result), stamp
+            return DueStep(stamp, width, result, None, False, what)
+        self.held += 1
+        err = _residual_error(result, "not executed, the last accepted reference is held")
+        return DueStep(stamp, width, None if good is None else good[1], err, True, what)
+
+    def _bounded(self, targets: np.ndarray, stamp_ns: int) -> np.ndarray:
+        """The step's targets (K, 4, 4), moved toward the last accepted ones onto the bounds.
+
+        One fraction α ∈ (0, 1] for the whole body, the largest that keeps every keypoint
+        within its bounds: positions p_prev + α (p − p_prev), orientations slerp(R_prev, R, α).
+        A blend of two whole-body poses is a pose the IK can meet; clipping each keypoint on
+        its own would hand it an inconsistent set (a foot turned, the pelvis not).
+        """
+        if self._good is None:
+            return targets
+        prev = self._good[0]
+        dt = max(stamp_ns - self._good_stamp_ns, 0) * 1e-9
+        bound = np.minimum(
+            self.gate.speeds_m_s * dt + self.cfg.gate.slack_m, self.cfg.max_step_lead_m
+        )
+        d = targets[:, :3, 3] - prev[:, :3, 3]
+        dist = np.linalg.norm(d, axis=1)
+        q_prev = quat_from_mat(prev[:, :3, :3])
+        rel = quat_mul(quat_conj(q_prev), quat_from_mat(targets[:, :3, :3]))
+        rel *= np.where(rel[:, :1] < 0, -1.0, 1.0)
+        s = np.linalg.norm(rel[:, 1:], axis=1)
+        angle = 2 * np.arctan2(s, rel[:, 0])
+        max_angle = self._turn_rad_s * dt + self.cfg.turn_slack_rad
+        alpha = min(
+            1.0,
+            float(np.min(bound / np.maximum(dist, 1e-12))),
+            float(np.min(max_angle / np.maximum(angle, 1e-12))),
+        )
+        if alpha >= 1.0:
+            return targets
+        self.limited += 1
+        out = targets.copy()
+        out[:, :3, 3] = prev[:, :3, 3] + alpha * d
+        half = 0.5 * alpha * angle
+        axis = rel[:, 1:] / np.maximum(s, 1e-12)[:, None]
+        out[:, :3, :3] = mat_from_quat(
+            quat_mul(q_prev, np.c_[np.cos(half), np.sin(half)[:, None] * axis])
+        )
+        return out
+
+
 class RetargetService:
     """One retargeter on the bus; :meth:`spin_once` is one turn of the main loop."""
 
     def __init__(self, cfg: RetargetConfig, bus: Bus):
         self.cfg = cfg
         self.bus = bus
-        backend = cfg.retargeter
-        if cfg.mode == "deployment" and isinstance(backend, SkrConfig):
-            backend = dataclasses.replace(backend, reg_weight=cfg.deployment_reg_weight)
-        self.retargeter = make_retargeter(backend)
+        # Deployment: the chunk steps' solves (none in collection mode).
+        self.executor = ChunkExecutor(cfg) if cfg.mode == "deployment" else None
+        self.retargeter = (
+            self.executor.retargeter if self.executor else make_retargeter(cfg.retargeter)
+        )
         self._nominal = self.retargeter.q  # its warm start after a plain reset (36-D)
         self.ref_pub = bus.publisher(REFERENCE)
         self.low_pub = bus.publisher(LOWER_BODY)
@@ -253,13 +425,8 @@ class RetargetService:
             self.grippers = bus.subscriber(GRIPPER, callback=self.handle_gripper)
         else:
             self.inputs = bus.subscriber(ACTION_CHUNK)
-        self.gate = KeypointGate(cfg.gate, cfg.num_keypoints)
-        pelvis, legs, hands = cfg.max_turn_rad_s
-        self._turn_rad_s = np.array(
-            [
-                pelvis if kp is Keypoint.PELVIS else hands if kp.value.endswith("_tcp") else legs
-                for kp in self.gate.keypoints
-            ]
+        self.gate = (
+            self.executor.gate if self.executor else KeypointGate(cfg.gate, cfg.num_keypoints)
         )
         self.errors: collections.Counter[str] = collections.Counter()
         self.last_error = ""
@@ -270,17 +437,8 @@ class RetargetService:
         self.not_converged = 0
         self.flagged = 0
         self.published = 0
-        self.limited = 0  # deployment: steps whose targets were moved onto the bounds
-        self.held = 0  # deployment: flagged solves replaced by the last accepted reference
-        self._good: tuple[np.ndarray, RetargetResult] | None = (
-            None  # deployment: (targets, result) accepted last
-        )
-        self._good_stamp_ns = 0
-        self._step_stamp_ns = 0  # deployment: stamp of the last step handled [ns]
+        self._dropped = 0  # deployment: the executor's dropped steps already counted
         self._last_input = 0.0  # monotonic [s]
-        self._chunk: ActionChunk | None = None
-        self._anchor = np.eye(4)  # deployment: world pose of the current chunk's pelvis frame
-        self._next_step = 0
         self._next_beat = 0.0  # monotonic [s]
 
     # ------------------------------------------------------------------ one frame
@@ -289,17 +447,7 @@ class RetargetService:
         self.last_error = f"{what}: {type(err).__name__}: {err}"
 
     def _publish(self, stamp_ns: int, result: RetargetResult, what: str) -> None:
-        self.ref_pub.put(
-            Reference(
-                stamp_ns=stamp_ns,
-                root_pos_m=result.root_pos_m,
-                root_quat=result.root_quat_wxyz,
-                joint_pos=result.joints_rad,
-                residual_m=result.pos_residual_m,
-                converged=result.converged,
-                ok=result.ok,
-            )
-        )
+        self.ref_pub.put(reference_of(stamp_ns, result))
         self.low_pub.put(LowerBody(stamp_ns=stamp_ns, joint_pos=result.q_low))
         self.published += 1
         self.solve_ms.append(result.solve_time_s * 1e3)
@@ -361,98 +509,21 @@ class RetargetService:
             width = squeezed_widths(self._grip_width_m, c.grip_held_below_m, c.grip_squeeze_m)
             self.grip_pub.put(GripperCommand(stamp_ns=msg.stamp_ns, width_m=width))
 
-    def _new_chunk(self, chunk: ActionChunk) -> None:
-        """Deployment: execute ``chunk`` from now on, its pelvis frame at the last accepted pelvis
-        target."""
-        self._chunk, self._next_step = chunk, 0
-        if self._good is None:
-            self._anchor = transform(chunk.pelvis_pos_m, mat_from_quat(chunk.pelvis_quat))
-        else:
-            self._anchor = self._good[0][self.gate.keypoints.index(Keypoint.PELVIS)].copy()
-
-    def _step_targets(self, chunk: ActionChunk, h: int) -> np.ndarray:
-        return self._anchor @ transform(chunk.pos_m[h], mat_from_quat(chunk.quat[h]))
-
     def handle_due_steps(self) -> None:
         """Deployment: solve and publish the chunk steps that fell due; drop past ones."""
-        chunk = self._chunk
-        if chunk is None:
+        assert self.executor is not None  # deployment mode
+        step = self.executor.due_step(now_ns())
+        if self.executor.dropped > self._dropped:
+            self.errors["StepDropped"] += self.executor.dropped - self._dropped
+            self._dropped = self.executor.dropped
+        if step is None:
             return
-        now = now_ns()
-        stamps = chunk.step_stamps_ns
-        due = int(np.searchsorted(stamps, now, side="right"))
-        if due <= self._next_step:
-            return
-        if due - self._next_step > 1:  # more than one step fell due: only the newest matters
-            self.errors["StepDropped"] += due - self._next_step - 1
-        h = due - 1
-        self._next_step = due
-        what = f"chunk seq {chunk.seq} step {h}"
-        stamp = int(stamps[h])
-        if stamp <= self._step_stamp_ns:  # a newer chunk's step due before the last one published
-            self.errors["StepDropped"] += 1
-            return
-        self._step_stamp_ns = stamp
-        # The step's widths go out whatever its solve gives: the fingers need no IK.
-        self.grip_pub.put(GripperCommand(stamp_ns=stamp, width_m=chunk.gripper_width_m[h]))
-        try:
-            targets = self._bounded(self._step_targets(chunk, h), stamp)
-            good = self._good
-            result = self.retargeter.solve(targets, q_init=None if good is None else good[1].q)
-        except BifrostError as err:
-            self._flag(err, what)
-            return
-        if result.ok:
-            self._good, self._good_stamp_ns = (targets, result), stamp
-            self._publish(stamp, result, what)
-            return
-        self.flagged += 1
-        self.held += 1
-        self._flag(
-            _residual_error(result, "not executed, the last accepted reference is held"), what
-        )
-        if good is not None:
-            self._publish(stamp, good[1], what)
-
-    def _bounded(self, targets: np.ndarray, stamp_ns: int) -> np.ndarray:
-        """The step's targets (K, 4, 4), moved toward the last accepted ones onto the bounds.
-
-        One fraction α ∈ (0, 1] for the whole body, the largest that keeps every keypoint
-        within its bounds: positions p_prev + α (p − p_prev), orientations slerp(R_prev, R, α).
-        A blend of two whole-body poses is a pose the IK can meet; clipping each keypoint on
-        its own would hand it an inconsistent set (a foot turned, the pelvis not).
-        """
-        if self._good is None:
-            return targets
-        prev = self._good[0]
-        dt = max(stamp_ns - self._good_stamp_ns, 0) * 1e-9
-        bound = np.minimum(
-            self.gate.speeds_m_s * dt + self.cfg.gate.slack_m, self.cfg.max_step_lead_m
-        )
-        d = targets[:, :3, 3] - prev[:, :3, 3]
-        dist = np.linalg.norm(d, axis=1)
-        q_prev = quat_from_mat(prev[:, :3, :3])
-        rel = quat_mul(quat_conj(q_prev), quat_from_mat(targets[:, :3, :3]))
-        rel *= np.where(rel[:, :1] < 0, -1.0, 1.0)
-        s = np.linalg.norm(rel[:, 1:], axis=1)
-        angle = 2 * np.arctan2(s, rel[:, 0])
-        max_angle = self._turn_rad_s * dt + self.cfg.turn_slack_rad
-        alpha = min(
-            1.0,
-            float(np.min(bound / np.maximum(dist, 1e-12))),
-            float(np.min(max_angle / np.maximum(angle, 1e-12))),
-        )
-        if alpha >= 1.0:
-            return targets
-        self.limited += 1
-        out = targets.copy()
-        out[:, :3, 3] = prev[:, :3, 3] + alpha * d
-        half = 0.5 * alpha * angle
-        axis = rel[:, 1:] / np.maximum(s, 1e-12)[:, None]
-        out[:, :3, :3] = mat_from_quat(
-            quat_mul(q_prev, np.c_[np.cos(half), np.sin(half)[:, None] * axis])
-        )
-        return out
+        self.grip_pub.put(GripperCommand(stamp_ns=step.stamp_ns, width_m=step.width_m))
+        if step.error is not None:
+            self.flagged += step.held
+            self._flag(step.error, step.what)
+        if step.result is not None:
+            self._publish(step.stamp_ns, step.result, step.what)
 
     def spin_once(self, timeout_s: float = 0.05) -> None:
         if self.cfg.mode == "collection":
@@ -462,8 +533,9 @@ class RetargetService:
                 chunk = self.inputs.latest(max_age_s=float("inf"))
             except BifrostError:
                 chunk = None
-            if isinstance(chunk, ActionChunk) and chunk is not self._chunk:
-                self._new_chunk(chunk)
+            assert self.executor is not None  # deployment mode
+            if isinstance(chunk, ActionChunk) and chunk is not self.executor.chunk:
+                self.executor.new_chunk(chunk)
                 self._last_input = time.monotonic()
             self.handle_due_steps()
             time.sleep(0.002)
@@ -502,8 +574,8 @@ class RetargetService:
                 "published": self.published,
                 "flagged": self.flagged,
                 "not_converged": self.not_converged,
-                "limited": self.limited,
-                "held": self.held,
+                "limited": self.executor.limited if self.executor else 0,
+                "held": self.executor.held if self.executor else 0,
                 "segments": self.gate.segments,
                 "residual_max_mm_p99": float(np.percentile(self.residual_mm, 99))
                 if self.residual_mm

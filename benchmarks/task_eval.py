@@ -1,0 +1,384 @@
+"""Closed-loop evaluation of a trained policy on the simulated G1 in the task world.
+
+Each trial, in lockstep (the simulator waits for the policy), on a seed ``--first-seed`` …
+(seeds that no training demonstration used):
+
+- **observation**, as the policy service takes it (:class:`services.policy.service.PolicyService`,
+  in this process, the checkpoint's EMA weights): the robot's left and right wrist images,
+  rendered from the grippers' fisheye wrist cameras in the robot's task world
+  (:class:`world.camera.WristCamera`, the policy's image size, JPEG-encoded and decoded as
+  the cameras and the service do), and the robot states' lower-body joints, the q_low
+  history interpolated at the image stamp;
+- **action**: the chunk decoded against the robot's keypoint forward kinematics
+  (eq. rel_decode), its steps solved into references by the retarget service's deployment
+  path (:class:`services.retarget.service.ChunkExecutor`: anchor, bounds, hold, drop, the
+  gripper squeeze), the references tracked by TWIST2 with the ``skr_arm`` controller
+  settings (:func:`benchmarks.task_replay.controller_config`: the held drift correction
+  and the arm task-space correction), each step's gripper widths commanded to the G1's
+  grippers at the step's time;
+- **latency**: the service's clock runs on the simulator's time, advanced by the wall time
+  spent from the observation (rendering, encoding, inference, decoding) to the chunk: the
+  chunk takes effect that much simulated time after its observation and the steps whose
+  time has passed by then are dropped, as real time on this host would give. The robot's
+  action latency (``robot_action_s``) comes from ``--calibration`` (default 0).
+  Simplified: images are rendered at the observation tick (the real cameras deliver the
+  newest frame of a 30 Hz stream), and a chunk takes effect at the first 50 Hz control tick
+  after it is ready.
+
+The robot stands ``LEAD_IN_S`` on the retargeter's nominal standing pose (the controller's
+start blend), then the policy observes every ``executed_steps`` chunk steps (later when
+a prediction overran). A trial ends when the task's predicate holds (checked every 0.5 s;
+the time to success counts from the first observation), when the controller reports a
+fall, or after ``--max-s`` (default 1.5 times the demonstrator's duration for the seed).
+Failure causes as :class:`benchmarks.task_replay.Reach` gives them (``fall``, ``out of
+reach``, ``missed grasp``, ``missed release``, ``dropped object``), against the objects the
+demonstrator moves in the seed's instance.
+
+``--ablations gmr``: the same seeds with the GMR-style retargeter at deployment
+(``retargeter:gmr``) in place of SKR.
+
+    .venv/bin/python -m benchmarks.task_eval --checkpoint runs/p1/best.pt
+        [--tasks pick_place] [--seeds 20] [--first-seed 0] [--ablations gmr]
+
+Last line: one JSON object, per task ``success`` (rate), ``n``, ``falls``,
+``mean_time_to_success_s``, ``causes``, ``latency_ms`` (observation to chunk, p50 and
+max), ``<ablation>_success`` and ``<ablation>_falls``; and the load average.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import json
+import os
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is first imported
+
+import numpy as np  # noqa: E402
+
+from benchmarks.task_replay import (  # noqa: E402
+    LEAD_IN_S,
+    Demonstration,
+    Reach,
+    controller_config,
+    demonstrate,
+    grip_args,
+)
+
+CONTROLLER_VARIANT = "skr_arm"
+RETARGETERS = ("skr", "gmr")  # the deployment retargeter of the baseline, and the ablation
+SEGMENT_S = 0.5  # the predicate is checked this often [s]
+JPEG_QUALITY = 90  # the simulated wrist cameras' (services.robot.cameras)
+
+
+def deployment_args(retargeter: str, num_keypoints: int) -> tuple[str, ...]:
+    """The retarget service's arguments at deployment: the gripper squeeze of the replays
+    (:func:`~benchmarks.task_replay.grip_args`) and the retargeter for ``num_keypoints``."""
+    if retargeter not in RETARGETERS:
+        raise ValueError(f"unknown retargeter {retargeter!r}; valid: {', '.join(RETARGETERS)}")
+    return (
+        "--mode",
+        "deployment",
+        *grip_args(),
+        f"retargeter:{retargeter}",
+        "--retargeter.num-keypoints",
+        str(num_keypoints),
+    )
+
+
+def trial(
+    task: str,
+    seed: int,
+    policy,
+    demo: Demonstration,
+    retargeter: str = "skr",
+    max_s: float | None = None,
+    executed_steps: int = 16,
+    calibration: str | None = None,
+) -> dict:
+    """One closed-loop trial (module docstring); its figures.
+
+    Args:
+        policy: A loaded :class:`~services.policy.diffusion.DiffusionPolicy` (eval mode).
+        demo: The seed's demonstration (:func:`~benchmarks.task_replay.demonstrate`): the
+            objects it moves (the failure causes) and its duration.
+        retargeter: The deployment retargeter (``skr``; ``gmr`` the ablation).
+        max_s: Trial length after the lead-in [s] (None: 1.5 × the demonstration's).
+        executed_steps: Chunk steps executed before the next observation.
+        calibration: Latency calibration JSON (its ``robot_action_s`` schedules the steps).
+
+    Returns:
+        ``success``, ``fell``, ``cause``, ``time_to_success_s`` (None on failure), reach
+        and rise per moved object, ``chunks``, ``latency_ms`` per chunk (observation to
+        chunk), ``references`` and ``gripper_commands`` (pushed to the controller and the
+        grippers), ``robot_commands`` (joint commands the robot received),
+        ``gripper_command_m`` (the last gripper command) and ``gripper_ctrl_m`` (the
+        grippers' servo targets at the end), ``held``, ``limited``, ``dropped_steps``.
+    """
+    import cv2
+    import mujoco
+    import tyro
+
+    from common.errors import BifrostError
+    from common.messages import CameraFrame, Reference
+    from services.controller.loop import LOCKSTEP_T0_NS, ControllerCore, run_lockstep
+    from services.policy.config import ServiceConfig
+    from services.policy.service import PolicyService
+    from services.retarget.service import ChunkExecutor, RetargetConfig, reference_of
+    from services.robot.mujoco_sim import MujocoSimRobot
+    from world.camera import WristCamera
+    from world.fisheye import FisheyeLens
+    from world.g1_sim import SimConfig
+    from world.tasks import make_task
+
+    pcfg = policy.cfg
+    rc = tyro.cli(RetargetConfig, args=list(deployment_args(retargeter, pcfg.num_keypoints)))
+    cfg = controller_config(CONTROLLER_VARIANT)
+    executor = ChunkExecutor(rc)
+    q0 = executor.retargeter.q  # the retargeter's nominal standing pose (36-D)
+    nominal = Reference(stamp_ns=0, root_pos_m=q0[:3], root_quat=q0[3:7], joint_pos=q0[7:])
+    max_s = 1.5 * demo.duration_s if max_s is None else max_s
+    clock = {"sim_ns": LOCKSTEP_T0_NS, "wall0": None}
+
+    def now() -> int:  # the simulator's clock, advanced by the wall time since wall0
+        wall0 = clock["wall0"]
+        extra = 0 if wall0 is None else int((time.perf_counter() - wall0) * 1e9)
+        return clock["sim_ns"] + extra
+
+    service = PolicyService(
+        ServiceConfig(checkpoint="", calibration=calibration, executed_steps=executed_steps),
+        policy=policy,
+        clock=now,
+    )
+    period_s = executed_steps * pcfg.step_dt_s
+    params = [int(cv2.IMWRITE_JPEG_QUALITY), JPEG_QUALITY]
+    fig = collections.Counter()
+    latency_ms: list[float] = []
+    pending: list = []  # (ready time [s], chunk)
+    next_obs_s = LEAD_IN_S
+    last_grip = np.full(2, np.nan)  # the last gripper command [m]
+    with MujocoSimRobot(SimConfig(task=task, task_seed=seed)) as robot:
+        m, d = robot.model, robot.data
+        assert m is not None and d is not None  # connected
+        reach = Reach(m, d, demo.moved)
+        d_cam = mujoco.MjData(m)
+        camera = WristCamera(m, FisheyeLens(size_px=pcfg.image_size))
+
+        def observe(t_s: float, state) -> None:
+            clock["wall0"] = time.perf_counter()
+            d_cam.qpos[:] = d.qpos
+            mujoco.mj_kinematics(m, d_cam)
+            mujoco.mj_camlight(m, d_cam)
+            frames = []
+            for side in ("left", "right"):
+                rgb = camera.render(d_cam, side)
+                _, jpg = cv2.imencode(".jpg", rgb[:, :, ::-1], params)
+                size = rgb.shape[0]
+                frames.append(
+                    CameraFrame(
+                        stamp_ns=clock["sim_ns"],
+                        side=side,
+                        width=size,
+                        height=size,
+                        data=jpg.tobytes(),
+                    )
+                )
+            try:
+                chunk = service.predict(frames[0], frames[1], state)
+            except BifrostError as err:  # refused (every step late): observed again next period
+                fig[f"refused_{type(err).__name__}"] += 1
+                return
+            finally:
+                ready_ns = now()
+                clock["wall0"] = None
+            latency_ms.append((ready_ns - clock["sim_ns"]) * 1e-6)
+            pending.append(((ready_ns - LOCKSTEP_T0_NS) * 1e-9, chunk))
+
+        def reference_at(t_s: float):
+            nonlocal next_obs_s
+            clock["sim_ns"] = LOCKSTEP_T0_NS + int(round(t_s * 1e9))
+            state = dataclasses.replace(robot.read_state(), stamp_ns=clock["sim_ns"])
+            service.on_state(state)
+            while pending and pending[0][0] <= t_s:
+                executor.new_chunk(pending.pop(0)[1])
+                fig["chunks"] += 1
+            if t_s >= next_obs_s and not pending:
+                observe(t_s, state)
+                next_obs_s = max([t_s + period_s] + [p[0] for p in pending])
+            step = executor.due_step(clock["sim_ns"])
+            if step is not None:
+                robot.command_grippers(step.width_m)
+                fig["gripper_commands"] += 1
+                last_grip[:] = step.width_m
+                if step.result is not None:
+                    fig["references"] += 1
+                    return reference_of(step.stamp_ns, step.result)
+                return None
+            if executor.chunk is None:  # stand until the first chunk takes effect
+                return dataclasses.replace(nominal, stamp_ns=clock["sim_ns"])
+            return None
+
+        def on_tick(k: int, cmd, info) -> None:
+            reach.update(d)
+
+        core = ControllerCore(cfg)
+        task_obj = make_task(task)
+        t, fell, success_s = 0.0, False, None
+        end_s = LEAD_IN_S + max_s
+        while t < end_s - 1e-9:
+            seg = min(SEGMENT_S, end_s - t)
+            t0 = t
+            r = run_lockstep(
+                robot,
+                lambda s, t0=t0: reference_at(t0 + s),
+                seg,
+                cfg,
+                core=core,
+                on_tick=on_tick,
+                t0_ns=LOCKSTEP_T0_NS + int(round(t0 * 1e9)),
+            )
+            t += r.ticks * cfg.dt_s
+            fell = fell or bool(r.fell)
+            mujoco.mj_forward(m, d)
+            if t > LEAD_IN_S and task_obj.success(m, d):
+                success_s = t - LEAD_IN_S
+                break
+            if fell:
+                break
+        camera.close()
+        gripper_ctrl = [
+            round(float(d.ctrl[m.actuator(f"{side}_gripper").id]), 4) for side in ("left", "right")
+        ]
+        commands = robot.commands_received
+    ok = success_s is not None
+    return {
+        "success": ok,
+        "fell": fell,
+        "cause": reach.cause(task, ok, fell),
+        "time_to_success_s": None if success_s is None else round(success_s, 2),
+        **reach.figures(),
+        "chunks": fig["chunks"],
+        "latency_ms": [round(v, 1) for v in latency_ms],
+        "references": fig["references"],
+        "gripper_commands": fig["gripper_commands"],
+        "robot_commands": commands,
+        "gripper_command_m": [round(float(w), 4) for w in last_grip],
+        "gripper_ctrl_m": gripper_ctrl,
+        "held": executor.held,
+        "limited": executor.limited,
+        "dropped_steps": executor.dropped + service.stats["dropped_steps"],
+        "refused": {k[8:]: v for k, v in fig.items() if k.startswith("refused_")},
+        "sim_s": round(t, 2),
+    }
+
+
+def measure(
+    task: str,
+    checkpoint: str,
+    seeds: int,
+    first_seed: int = 0,
+    ablations: tuple[str, ...] = (),
+    max_s: float | None = None,
+    executed_steps: int = 16,
+    calibration: str | None = None,
+) -> dict:
+    """The trials of seeds ``first_seed`` … ``first_seed + seeds - 1`` with SKR at
+    deployment and with each ablation's retargeter; the task's figures (module docstring)."""
+    from services.policy.train import load_policy
+
+    policy = load_policy(checkpoint, "cpu")
+    runs: dict[str, list[dict]] = {name: [] for name in ("skr", *ablations)}
+    t_start = time.monotonic()
+    for j, seed in enumerate(range(first_seed, first_seed + seeds)):
+        demo = demonstrate(task, seed)
+        for name, rs in runs.items():
+            res = trial(task, seed, policy, demo, name, max_s, executed_steps, calibration)
+            res["seed"], res["demo_success"] = seed, demo.success
+            rs.append(res)
+            brief = {k: v for k, v in res.items() if k != "latency_ms"}
+            lat = res["latency_ms"]
+            brief["latency_ms_p50"] = round(float(np.median(lat)), 1) if lat else None
+            print(f"  {task} seed {seed} {name}: {json.dumps(brief)}", flush=True)
+        done = j + 1
+        eta = (time.monotonic() - t_start) / done * (seeds - done)
+        print(f"  {task}: {done}/{seeds} seeds, ETA {eta:.0f} s", flush=True)
+    out: dict = {}
+    for name, rs in runs.items():
+        key = "" if name == "skr" else f"{name}_"
+        out[f"{key}success"] = sum(r["success"] for r in rs) / seeds
+        out[f"{key}falls"] = sum(r["fell"] for r in rs)
+        times = [r["time_to_success_s"] for r in rs if r["success"]]
+        out[f"{key}mean_time_to_success_s"] = round(float(np.mean(times)), 2) if times else None
+        out[f"{key}causes"] = dict(collections.Counter(r["cause"] for r in rs if r["cause"]))
+        lat = [v for r in rs for v in r["latency_ms"]]
+        out[f"{key}latency_ms"] = (
+            {"p50": round(float(np.median(lat)), 1), "max": round(float(np.max(lat)), 1)}
+            if lat
+            else None
+        )
+    out["n"] = seeds
+    out["wall_s"] = round(time.monotonic() - t_start, 1)
+    return out
+
+
+def main() -> None:
+    from benchmarks.task_demos import per_task
+
+    ap = argparse.ArgumentParser(description="closed-loop trials of a trained policy")
+    ap.add_argument(
+        "--checkpoint",
+        nargs="+",
+        required=True,
+        help="policy checkpoint (best.pt); one per task, in --tasks order",
+    )
+    ap.add_argument("--seeds", type=int, default=20, help="trials per task")
+    ap.add_argument(
+        "--first-seed", type=int, default=0, help="seeds first … first + N - 1 (held out)"
+    )
+    ap.add_argument(
+        "--ablations", nargs="*", default=[], choices=RETARGETERS[1:], help="deployment retargeters"
+    )
+    ap.add_argument(
+        "--max-s", type=float, default=None, help="trial length [s] (default 1.5 × the demo's)"
+    )
+    ap.add_argument("--executed-steps", type=int, default=16, help="chunk steps per observation")
+    ap.add_argument("--calibration", default=None, help="latency JSON (robot_action_s)")
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+
+    def run_task(task: str, a: argparse.Namespace) -> dict:
+        import torch
+
+        torch.set_num_threads(a.threads)
+        if len(a.checkpoint) != len(a.tasks):
+            raise SystemExit(
+                f"{len(a.checkpoint)} checkpoints for {len(a.tasks)} tasks: give one per task"
+            )
+        ckpt = a.checkpoint[a.tasks.index(task)]
+        return measure(
+            task,
+            ckpt,
+            a.seeds,
+            a.first_seed,
+            tuple(a.ablations),
+            a.max_s,
+            a.executed_steps,
+            a.calibration,
+        )
+
+    def line(task: str, r: dict, a: argparse.Namespace) -> str:
+        abl = "".join(
+            f", {x} {r[f'{x}_success']:.0%} (falls {r[f'{x}_falls']})" for x in a.ablations
+        )
+        return (
+            f"{task:12s} success {r['success']:.0%} of {r['n']}, falls {r['falls']}, "
+            f"mean time to success {r['mean_time_to_success_s']} s, causes {r['causes']}, "
+            f"latency {r['latency_ms']} ms{abl}"
+        )
+
+    per_task(ap, run_task, line, tasks=["pick_place"])
+
+
+if __name__ == "__main__":
+    main()
