@@ -38,6 +38,7 @@ __all__ = [
     "VARIANTS",
     "controller_args",
     "controller_config",
+    "grip_args",
     "retarget_args",
     "retarget_config",
 ]
@@ -58,19 +59,28 @@ def _check(variant: str) -> None:
         raise ValueError(f"unknown variant {variant!r}; variants: {', '.join(VARIANTS)}")
 
 
-def retarget_args(variant: str, first: KeypointFrame) -> tuple[str, ...]:
-    """The retarget service's arguments of ``variant`` for the operator of the keypoint
-    frame ``first`` (the demonstration's first: λ_leg is calibrated on it)."""
+def grip_args() -> tuple[str, ...]:
+    """The retarget service's gripper-command arguments, every variant's: ``SQUEEZE_M``
+    narrower while a jaw is held ``HELD_MARGIN_M`` short of the demonstrator's open width
+    or more (:func:`~services.retarget.service.squeezed_widths`)."""
     from services.capture.demonstrator import GRIP_OPEN_M
-    from services.retarget.skr import calibrated_leg_scale
 
-    _check(variant)
-    grip = (
+    return (
         "--grip-squeeze-m",
         repr(SQUEEZE_M),
         "--grip-held-below-m",
         repr(GRIP_OPEN_M - HELD_MARGIN_M),
     )
+
+
+def retarget_args(variant: str, first: KeypointFrame) -> tuple[str, ...]:
+    """The retarget service's arguments of ``variant`` for the operator of the keypoint
+    frame ``first`` (the demonstration's first: λ_leg is calibrated on it), with
+    :func:`grip_args`."""
+    from services.retarget.skr import calibrated_leg_scale
+
+    _check(variant)
+    grip = grip_args()
     k = ("--retargeter.num-keypoints", str(len(first.pos_m)))
     leg = ("--retargeter.leg-scale", repr(calibrated_leg_scale(first)))
     if variant in ("gmr", "gmr_arm"):
