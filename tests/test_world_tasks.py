@@ -127,10 +127,11 @@ def _yaw_quat(yaw: float) -> tuple[float, float, float, float]:
     return (float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2)))
 
 
-def _box_frame(task, name: str, seed: int = 0):
-    """Centre of a container's floor (world) and its yaw, from the instance."""
-    p = task.sample(seed).placement(name)
-    box = next(f for f in task.fixtures if f.name == name)
+def _box_frame(task, seed: int = 0):
+    """Centre of the task's container's floor (world), its yaw and its rotation, from the
+    instance."""
+    box = task.container
+    p = task.sample(seed).placement(box.name)
     c, s = np.cos(p.yaw_rad), np.sin(p.yaw_rad)
     floor = np.array(p.pos_m) - [0.0, 0.0, box.half_height_m - box.wall_m]
     return floor, p.yaw_rad, np.array([[c, -s], [s, c]])
@@ -138,7 +139,7 @@ def _box_frame(task, name: str, seed: int = 0):
 
 def test_bimanual_predicate():
     task, m, d = _demo("bimanual", 0)
-    floor, yaw, rot = _box_frame(task, "basket")
+    floor, yaw, rot = _box_frame(task)
     q = _yaw_quat(yaw)  # the capsules along the basket's x
     _settle(m, d, "eggplant", floor + [*(rot @ [0.0, -0.05]), 0.03], q)
     assert not task.success(m, d)  # the cucumber is still on the table
@@ -148,21 +149,23 @@ def test_bimanual_predicate():
     assert not task.success(m, d)
 
 
-def test_throw_predicate():
-    task, m, d = _demo("throw", 0)
-    floor, _, _ = _box_frame(task, "target")
-    _settle(m, d, "ball", floor + [0.0, 0.0, 0.04])
+@pytest.mark.parametrize(
+    "name, inside_z_m, outside",
+    [
+        # Released on the floor beside the target: false.
+        ("throw", 0.04, lambda floor: floor + [0.0, 0.4, 0.03]),
+        # Still on the table: false.
+        ("under_table", 0.035, lambda floor: [0.45, -0.2, 0.72 + 0.031]),
+    ],
+)
+def test_one_object_container_predicate(name, inside_z_m, outside):
+    """The task's one object settled on its container's floor: true; ``outside(floor)``: false."""
+    task, m, d = _demo(name, 0)
+    floor, _, _ = _box_frame(task)
+    (obj,) = task.objects
+    _settle(m, d, obj.name, floor + [0.0, 0.0, inside_z_m])
     assert task.success(m, d)
-    _settle(m, d, "ball", floor + [0.0, 0.4, 0.03])  # on the floor beside it
-    assert not task.success(m, d)
-
-
-def test_under_table_predicate():
-    task, m, d = _demo("under_table", 0)
-    floor, _, _ = _box_frame(task, "bin")
-    _settle(m, d, "paper_ball", floor + [0.0, 0.0, 0.035])
-    assert task.success(m, d)
-    _settle(m, d, "paper_ball", [0.45, -0.2, 0.72 + 0.031])  # still on the table
+    _settle(m, d, obj.name, outside(floor))
     assert not task.success(m, d)
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import ClassVar, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 import mujoco
 import numpy as np
@@ -24,6 +24,7 @@ from world.objects import Container, ObjectSpec, add_container, add_object
 __all__ = [
     "FLOOR",
     "MAX_REST_SPEED_M_S",
+    "ContainerTask",
     "Placement",
     "Region",
     "Task",
@@ -33,6 +34,7 @@ __all__ = [
     "make_task",
     "is_gripper_geom",
     "register_task",
+    "released_at_rest",
     "speed_m_s",
     "touching",
 ]
@@ -168,6 +170,24 @@ class Task(ABC):
         """Whether the task is done in this physics state (``data`` after a step or forward)."""
 
 
+class ContainerTask(Task):
+    """A task done when every free object lies in :attr:`container`, released, at rest
+    (:func:`at_rest_in`, all objects at once: the final state, whatever the order).
+
+    Subclasses set ``container`` instead of ``fixtures``: it is the task's one fixture,
+    scattered in ``regions[container.name]``.
+    """
+
+    container: ClassVar[Container]
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        cls.fixtures = (cls.container,)
+
+    def success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
+        return all(at_rest_in(model, data, o.name, self.container) for o in self.objects)
+
+
 def touching(model: mujoco.MjModel, data: mujoco.MjData, geom: str) -> set[str]:
     """Names of the geoms in contact with ``geom`` (unnamed ones as ``""``)."""
     g = model.geom(geom).id
@@ -190,17 +210,22 @@ def speed_m_s(model: mujoco.MjModel, data: mujoco.MjData, body: str) -> float:
     return float(np.linalg.norm(data.qvel[adr : adr + 3]))
 
 
-def at_rest_in(
-    task: Task, model: mujoco.MjModel, data: mujoco.MjData, obj: str, box: Container
-) -> bool:
-    """Whether ``obj`` lies in the container ``box`` (a fixture of ``task``), released,
-    slower than 0.05 m/s."""
-    yaw = _yaw(data.xquat[model.body(box.name).id])
+def released_at_rest(model: mujoco.MjModel, data: mujoco.MjData, obj: str) -> bool:
+    """Whether the free body ``obj`` (and its geom of that name) touches no gripper geom and
+    moves slower than ``MAX_REST_SPEED_M_S`` (0.05 m/s)."""
     return (
-        box.holds(data.xpos[model.body(obj).id], data.xpos[model.body(box.name).id], yaw)
-        and not any(is_gripper_geom(n) for n in touching(model, data, obj))
+        not any(is_gripper_geom(n) for n in touching(model, data, obj))
         and speed_m_s(model, data, obj) < MAX_REST_SPEED_M_S
     )
+
+
+def at_rest_in(model: mujoco.MjModel, data: mujoco.MjData, obj: str, box: Container) -> bool:
+    """Whether ``obj`` lies in the container ``box`` (a fixture in the model),
+    :func:`released_at_rest`."""
+    yaw = _yaw(data.xquat[model.body(box.name).id])
+    return box.holds(
+        data.xpos[model.body(obj).id], data.xpos[model.body(box.name).id], yaw
+    ) and released_at_rest(model, data, obj)
 
 
 def _yaw(quat_wxyz: np.ndarray) -> float:

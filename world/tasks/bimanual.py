@@ -9,11 +9,9 @@ the predicate judges the state only.
 
 from __future__ import annotations
 
-import mujoco
-
 from world.fixtures import Table
 from world.objects import Container, ObjectSpec
-from world.tasks.base import Region, Task, at_rest_in, register_task
+from world.tasks.base import ContainerTask, Region, register_task
 
 __all__ = ["Bimanual"]
 
@@ -24,17 +22,14 @@ CUCUMBER = ObjectSpec("cucumber", "capsule", (0.02, 0.06), (0.2, 0.55, 0.2, 1), 
 
 
 @register_task("bimanual")
-class Bimanual(Task):
+class Bimanual(ContainerTask):
     """Eggplant (right) then cucumber (left) into the basket."""
 
     tables = (TABLE,)
-    fixtures = (BASKET,)
+    container = BASKET
     objects = (EGGPLANT, CUCUMBER)
     regions = {
         "basket": Region("table", (0.48, 0.52), (-0.02, 0.02)),
         "eggplant": Region("table", (0.4, 0.6), (-0.36, -0.28)),
         "cucumber": Region("table", (0.4, 0.6), (0.28, 0.36)),
     }
-
-    def success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
-        return all(at_rest_in(self, model, data, o.name, BASKET) for o in self.objects)

@@ -14,15 +14,7 @@ import mujoco
 
 from world.fixtures import Table
 from world.objects import ObjectSpec
-from world.tasks.base import (
-    MAX_REST_SPEED_M_S,
-    Region,
-    Task,
-    is_gripper_geom,
-    register_task,
-    speed_m_s,
-    touching,
-)
+from world.tasks.base import Region, Task, register_task, released_at_rest, touching
 
 __all__ = ["Deliver"]
 
@@ -41,11 +33,9 @@ class Deliver(Task):
     regions = {"cup": Region("table_a", (0.32, 0.42), (-0.2, 0.02))}
 
     def success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
-        contacts = touching(model, data, "cup")
         axis_z = data.xmat[model.body("cup").id][8]  # the cup's z axis, world z component
         return bool(
-            "table_b_top" in contacts
+            "table_b_top" in touching(model, data, "cup")
             and axis_z > _UPRIGHT_COS
-            and not any(is_gripper_geom(n) for n in contacts)
-            and speed_m_s(model, data, "cup") < MAX_REST_SPEED_M_S
+            and released_at_rest(model, data, "cup")
         )

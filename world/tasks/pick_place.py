@@ -18,15 +18,7 @@ import numpy as np
 
 from world.fixtures import Table
 from world.objects import ObjectSpec
-from world.tasks.base import (
-    MAX_REST_SPEED_M_S,
-    Region,
-    Task,
-    is_gripper_geom,
-    register_task,
-    speed_m_s,
-    touching,
-)
+from world.tasks.base import Region, Task, register_task, released_at_rest, touching
 
 __all__ = ["PickPlace"]
 
@@ -59,10 +51,8 @@ class PickPlace(Task):
     def success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
         bread = data.xpos[model.body("bread").id]
         plate = data.xpos[model.body("plate").id]
-        contacts = touching(model, data, "bread")
         return bool(
             np.hypot(*(bread[:2] - plate[:2])) < PLATE.size_m[0]
-            and "plate" in contacts
-            and not any(is_gripper_geom(n) for n in contacts)
-            and speed_m_s(model, data, "bread") < MAX_REST_SPEED_M_S
+            and "plate" in touching(model, data, "bread")
+            and released_at_rest(model, data, "bread")
         )

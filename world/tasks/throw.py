@@ -8,11 +8,9 @@ one never released is still touching a gripper).
 
 from __future__ import annotations
 
-import mujoco
-
 from world.fixtures import Table
 from world.objects import Container, ObjectSpec
-from world.tasks.base import FLOOR, Region, Task, at_rest_in, register_task
+from world.tasks.base import FLOOR, ContainerTask, Region, register_task
 
 __all__ = ["Throw"]
 
@@ -22,16 +20,13 @@ BALL = ObjectSpec("ball", "sphere", (0.035,), (0.95, 0.95, 0.2, 1), mass_kg=0.1)
 
 
 @register_task("throw")
-class Throw(Task):
+class Throw(ContainerTask):
     """The ball into the target on the floor."""
 
     tables = (TABLE,)
-    fixtures = (TARGET,)
+    container = TARGET
     objects = (BALL,)
     regions = {
         "target": Region(FLOOR, (2.1, 2.5), (-0.5, 0.5)),
         "ball": Region("table", (0.4, 0.6), (-0.3, -0.1)),
     }
-
-    def success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
-        return at_rest_in(self, model, data, "ball", TARGET)

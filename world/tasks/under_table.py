@@ -8,11 +8,9 @@ Success: the paper ball lies in the bin, released, at rest.
 
 from __future__ import annotations
 
-import mujoco
-
 from world.fixtures import Table
 from world.objects import Container, ObjectSpec
-from world.tasks.base import FLOOR, Region, Task, at_rest_in, register_task
+from world.tasks.base import FLOOR, ContainerTask, Region, register_task
 
 __all__ = ["UnderTable"]
 
@@ -22,16 +20,13 @@ PAPER = ObjectSpec("paper_ball", "sphere", (0.03,), (0.95, 0.95, 0.95, 1), mass_
 
 
 @register_task("under_table")
-class UnderTable(Task):
+class UnderTable(ContainerTask):
     """The paper ball from the table top into the bin under it."""
 
     tables = (TABLE,)
-    fixtures = (BIN,)
+    container = BIN
     objects = (PAPER,)
     regions = {
         "bin": Region(FLOOR, (0.57, 0.63), (-0.15, 0.15)),
         "paper_ball": Region("table", (0.38, 0.5), (-0.3, -0.1)),
     }
-
-    def success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
-        return at_rest_in(self, model, data, "paper_ball", BIN)
