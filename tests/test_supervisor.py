@@ -6,7 +6,6 @@ import importlib
 import importlib.util
 import os
 import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -14,7 +13,7 @@ from pathlib import Path
 import pytest
 import tyro
 
-from benchmarks.harness import free_port
+from benchmarks.harness import free_port, run_module
 from bifrost_cli.cli import fetch_status
 from bifrost_cli.profiles import PROFILES, PROGRAMS, Profile, program_argv, render_supervisor
 from bifrost_cli.supervisor import RunDir, down, up
@@ -94,13 +93,7 @@ def test_cli_help():
         "replay",
         "export",
     ):
-        out = subprocess.run(
-            [sys.executable, "-m", "bifrost_cli", cmd, "--help"],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
+        out = run_module("bifrost_cli", cmd, "--help", timeout_s=60)
         assert out.returncode == 0 or "not installed" in out.stderr, (cmd, out.stderr)
 
 
@@ -163,21 +156,9 @@ def test_up_status_restart_down(tmp_path):
             time.sleep(0.2)
         assert body["services"]["status"]["ok"], body["services"]["status"]
 
-        out = subprocess.run(
-            [sys.executable, "-m", "bifrost_cli", "status", "--run-dir", str(run.path)],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=30,
-        )
+        out = run_module("bifrost_cli", "status", "--run-dir", str(run.path), timeout_s=30)
         assert "router" in out.stdout and "status" in out.stdout, out.stderr
-        out = subprocess.run(
-            [sys.executable, "-m", "bifrost_cli", "logs", "nope", "--run-dir", str(run.path)],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=30,
-        )
+        out = run_module("bifrost_cli", "logs", "nope", "--run-dir", str(run.path), timeout_s=30)
         assert out.returncode != 0 and "router" in out.stderr
     finally:
         assert down(run.path)
@@ -203,6 +184,20 @@ def test_profile_sets_the_robot_backend_and_unitree_network_interface():
     )
 
 
+@pytest.mark.parametrize(
+    "name, programs",
+    [
+        ("collect", {"router", "capture", "retarget", "recorder", "viewer", "status"}),
+        (
+            "sim-deploy",
+            {"router", "robot", "cameras", "policy", "retarget", "controller", "status"},
+        ),
+    ],
+)
+def test_profile_runs_these_programs(name, programs):
+    assert set(PROFILES[name].programs) == programs
+
+
 def parsed(profile: Profile, name: str, settings: dict[str, str] | None = None):
     """The config a program of ``profile`` runs with: its command line as supervisord builds it
     (the rendered line, ``%(ENV_BIFROST_X)s`` expanded, split with shlex), parsed with tyro."""
@@ -225,14 +220,6 @@ def test_collect_profile_runs_the_rig_skr_in_collection_viewer_and_recorder():
     from services.capture.service import RigConfig
 
     collect = PROFILES["collect"]
-    assert set(collect.programs) == {
-        "router",
-        "capture",
-        "retarget",
-        "recorder",
-        "viewer",
-        "status",
-    }
     given = {
         "LEFT_GRIPPER": "/etc/bifrost/left.json",
         "RIGHT_GRIPPER": "/etc/bifrost/right.json",
@@ -258,15 +245,6 @@ def test_sim_deploy_profile_runs_sim_cameras_policy_skr_in_deployment_and_contro
     from world.g1_sim import SimConfig
 
     deploy = PROFILES["sim-deploy"]
-    assert set(deploy.programs) == {
-        "router",
-        "robot",
-        "cameras",
-        "policy",
-        "retarget",
-        "controller",
-        "status",
-    }
     assert isinstance(parsed(deploy, "robot").robot, SimConfig)
     assert isinstance(parsed(deploy, "cameras").camera, SceneConfig)
     assert parsed(deploy, "retarget").mode == "deployment"
@@ -294,13 +272,7 @@ def test_robot_profile_takes_the_deployment_mode_and_the_grippers_and_gpu_closes
     assert {"robot", "cameras", "retarget", "controller"} <= set(robot.programs)
     assert gpu.programs == ("policy",)
     # `bifrost up robot --mode deployment --left-gripper F` sets those settings.
-    out = subprocess.run(
-        [sys.executable, "-m", "bifrost_cli", "up", "--help"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    out = run_module("bifrost_cli", "up", "--help", timeout_s=60)
     for flag in ("--mode", "--left-gripper", "--right-gripper", "--left-camera", "--dry-run"):
         assert flag in out.stdout, flag
 
@@ -308,29 +280,22 @@ def test_robot_profile_takes_the_deployment_mode_and_the_grippers_and_gpu_closes
 def test_up_collect_dry_run_lists_each_missing_device_and_fails(tmp_path):
     """On a host without the rig: every device the collection would open is named, each
     MISSING with its typed error, and nothing starts."""
-    out = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "bifrost_cli",
-            "up",
-            "collect",
-            "--dry-run",
-            "--run-dir",
-            str(tmp_path / "run"),
-            "--left-gripper",
-            str(tmp_path / "left.json"),
-            "--right-gripper",
-            str(tmp_path / "right.json"),
-            "--left-camera",
-            str(tmp_path / "left.mp4"),
-            "--right-camera",
-            str(tmp_path / "right.mp4"),
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=180,
+    out = run_module(
+        "bifrost_cli",
+        "up",
+        "collect",
+        "--dry-run",
+        "--run-dir",
+        str(tmp_path / "run"),
+        "--left-gripper",
+        str(tmp_path / "left.json"),
+        "--right-gripper",
+        str(tmp_path / "right.json"),
+        "--left-camera",
+        str(tmp_path / "left.mp4"),
+        "--right-camera",
+        str(tmp_path / "right.mp4"),
+        timeout_s=180,
     )
     assert out.returncode == 1, out.stdout + out.stderr
     lines = out.stdout.splitlines()
