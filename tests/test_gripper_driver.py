@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from benchmarks.harness import run_module
 from common.bus import Bus
 from common.errors import ConfigError, DeviceError, NonFiniteError, ShapeError
 from common.gripper_driver import (
@@ -272,13 +273,7 @@ def test_gripper_source_publishes_measured_widths_and_nothing_valid_from_a_silen
 
 def test_calibrate_command_line(tmp_path):
     """``python -m common.gripper_driver calibrate`` prompts, measures and writes the file."""
-    help_ = subprocess.run(
-        [sys.executable, "-m", "common.gripper_driver", "calibrate", "--help"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    help_ = run_module("common.gripper_driver", "calibrate", "--help", timeout_s=60)
     assert help_.returncode == 0 and "--pitch-m-per-rev" in help_.stdout
     servo = ServoEmulator("sts", servo_id=3, model=777)
     out = tmp_path / "right.json"
