@@ -27,6 +27,7 @@ import time
 import urllib.error
 import urllib.parse
 import urllib.request
+from collections.abc import Callable
 from pathlib import Path
 from typing import Literal
 
@@ -517,36 +518,24 @@ def _safety(
     )
 
 
-def estop(
-    bus: BusConfig = BusConfig(),
-    run_dir: str = "run",
-    reason: str = "operator",
-    timeout_s: float = 3.0,
-) -> None:
-    """Latch the e-stop: the robot bridge damps, whatever the controller does; from any host on the
-    bus.
+def _safety_subcommand(
+    action: Literal["estop", "rearm"], summary: str, verb: str
+) -> Callable[..., None]:
+    """The ``bifrost <action>`` subcommand (:func:`safety_command` from the command line):
+    ``summary`` heads its help; it exits non-zero unless the robot bridge confirms ``verb``."""
 
-    Exits non-zero unless the robot bridge's heartbeat confirms the latch within ``timeout_s``.
+    def command(
+        bus: BusConfig = BusConfig(),
+        run_dir: str = "run",
+        reason: str = "operator",
+        timeout_s: float = 3.0,
+    ) -> None:
+        _safety(action, bus, run_dir, reason, timeout_s)
 
-    Args:
-        bus: How to reach the bus (fields left at their defaults come from the run directory's
-            settings).
-        run_dir: Run directory given to `bifrost up` (its bus settings are the defaults here).
-        reason: Text for the logs and the status.
-        timeout_s: How long to wait for the robot bridge's confirmation [s].
-    """
-    _safety("estop", bus, run_dir, reason, timeout_s)
+    command.__name__ = command.__qualname__ = action
+    command.__doc__ = f"""{summary}
 
-
-def rearm(
-    bus: BusConfig = BusConfig(),
-    run_dir: str = "run",
-    reason: str = "operator",
-    timeout_s: float = 3.0,
-) -> None:
-    """Clear the e-stop; the controller ramps back in from the robot's pose.
-
-    Exits non-zero unless the robot bridge's heartbeat confirms the clear within ``timeout_s``.
+    Exits non-zero unless the robot bridge's heartbeat confirms the {verb} within ``timeout_s``.
 
     Args:
         bus: How to reach the bus (fields left at their defaults come from the run directory's
@@ -555,7 +544,18 @@ def rearm(
         reason: Text for the logs and the status.
         timeout_s: How long to wait for the robot bridge's confirmation [s].
     """
-    _safety("rearm", bus, run_dir, reason, timeout_s)
+    return command
+
+
+estop = _safety_subcommand(
+    "estop",
+    "Latch the e-stop: the robot bridge damps, whatever the controller does; from any host on"
+    " the bus.",
+    "latch",
+)
+rearm = _safety_subcommand(
+    "rearm", "Clear the e-stop; the controller ramps back in from the robot's pose.", "clear"
+)
 
 
 def render(out_dir: str | None = None, check: bool = False) -> None:
