@@ -43,6 +43,8 @@ from services.retarget.gmr import GmrConfig, GmrRetargeter  # noqa: E402
 N_FRAMES = 1000
 N_BASELINE = 200
 SEED = 2024
+#: The errors reported per retargeter: median (and p90) over the frames' keypoints.
+ERRORS = ("pelvis_mm", "feet_mm", "tcp_mm", "tcp_deg")
 
 
 def evaluate(retargeter, truths, kin) -> dict:
@@ -67,12 +69,7 @@ def evaluate(retargeter, truths, kin) -> dict:
         "iters": float(np.mean(iters)),
         "ms": float(np.median(times) * 1e3),
     }
-    for name, v in (
-        ("pelvis_mm", pelvis),
-        ("feet_mm", feet),
-        ("tcp_mm", tcp),
-        ("tcp_deg", tcp_deg),
-    ):
+    for name, v in zip(ERRORS, (pelvis, feet, tcp, tcp_deg), strict=True):
         out[name] = float(np.median(v))
         out[name + "_p90"] = float(np.percentile(v, 90))
     return out
@@ -120,17 +117,11 @@ def main() -> None:
     print(
         json.dumps(
             {
-                "pelvis_mm": round(skr["pelvis_mm"], 4),
-                "feet_mm": round(skr["feet_mm"], 4),
-                "tcp_mm": round(skr["tcp_mm"], 4),
-                "tcp_deg": round(skr["tcp_deg"], 4),
+                **{k: round(skr[k], 4) for k in ERRORS},
                 "tcp_mm_p90": round(skr["tcp_mm_p90"], 3),
                 "pelvis_mm_p90": round(skr["pelvis_mm_p90"], 3),
                 "limit_violations": skr["limit_violations"],
-                "baseline_pelvis_mm": round(base["pelvis_mm"], 3),
-                "baseline_feet_mm": round(base["feet_mm"], 3),
-                "baseline_tcp_mm": round(base["tcp_mm"], 3),
-                "baseline_tcp_deg": round(base["tcp_deg"], 3),
+                **{f"baseline_{k}": round(base[k], 3) for k in ERRORS},
                 "baseline_limit_violations": base["limit_violations"],
                 "n_frames": N_FRAMES,
                 "n_baseline_frames": N_BASELINE,
