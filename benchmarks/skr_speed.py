@@ -123,12 +123,11 @@ def main() -> None:
     print(
         json.dumps(
             {
-                "k5_median_ms": round(k5["median_ms"], 4),
-                "k5_p99_ms": round(k5["p99_ms"], 4),
-                "k7_median_ms": round(k7["median_ms"], 4),
-                "k7_p99_ms": round(k7["p99_ms"], 4),
-                "baseline_median_ms": round(base["median_ms"], 4),
-                "baseline_p99_ms": round(base["p99_ms"], 4),
+                **{
+                    f"{tag}_{k}": round(r[k], 4)
+                    for tag, r in (("k5", k5), ("k7", k7), ("baseline", base))
+                    for k in ("median_ms", "p99_ms")
+                },
                 "k5_cpu_median_ms": round(k5["cpu_median_ms"], 4),
                 "k5_cpu_p99_ms": round(k5["cpu_p99_ms"], 4),
                 "k7_cpu_median_ms": round(k7["cpu_median_ms"], 4),
