@@ -187,12 +187,11 @@ def observe(endpoint: str, duration_s: float, gpu_ns: str, gpu_dev: str) -> dict
         "obs_to_cmd_ms_p50": pct(lat["obs_to_cmd"], 50),
         "obs_to_cmd_ms_p99": pct(lat["obs_to_cmd"], 99),
         "obs_to_cmd_ms_max": round(max(lat["obs_to_cmd"]), 2) if lat["obs_to_cmd"] else None,
-        "obs_to_chunk_ms_p50": pct(lat["obs_to_chunk"], 50),
-        "obs_to_chunk_ms_p99": pct(lat["obs_to_chunk"], 99),
-        "chunk_to_ref_ms_p50": pct(lat["chunk_to_ref"], 50),
-        "chunk_to_ref_ms_p99": pct(lat["chunk_to_ref"], 99),
-        "ref_to_cmd_ms_p50": pct(lat["ref_to_cmd"], 50),
-        "ref_to_cmd_ms_p99": pct(lat["ref_to_cmd"], 99),
+        **{
+            f"{part}_ms_p{q}": pct(lat[part], q)
+            for part in ("obs_to_chunk", "chunk_to_ref", "ref_to_cmd")
+            for q in (50, 99)
+        },
         "chunks_without_command": missing,
         "policy_inference_ms": round(policy[-1].latencies_ms.get("inference", float("nan")), 1)
         if policy
