@@ -12,12 +12,13 @@ the lockstep runs parse the same arguments into the configurations they run
 - ``gmr``: the GMR-style baseline (isotropic scaling) with the same calibrated factor;
 - ``skr_paper``: SKR as the paper sets it (λ_leg 0.75, the floor shift lowers the TCPs
   with the pelvis);
-- ``skr_hold``: ``skr`` with the controller's drift correction held on while the
-  reference stands (``--drift.gate-floor 1``, gains 2);
+- ``skr_hold``: ``skr`` with the controller's drift correction turning twice as hard
+  (``--drift.kp-yaw 2``);
 - ``skr_arm``: ``skr_hold`` with the controller's arm task-space correction on
   (:mod:`tracking.arm_correction`: the arm joints solved on the measured robot so that its
-  TCPs meet the reference's in the world), which needs the held drift correction: without
-  it the robot turns away under the corrected arms. What the demo runs;
+  TCPs meet the reference's in the world), which needs the drift correction on a
+  standing reference (the default ``--drift.gate-floor 1``): without it the robot turns
+  away under the corrected arms. What the demo runs;
 - ``gmr_arm``: ``gmr`` with the controller of ``skr_arm`` (the retargeters compared under
   the controller that reaches).
 
@@ -49,7 +50,7 @@ HELD_MARGIN_M = 0.005  # a jaw this much short of the demonstrator's open width 
 #: The first reference is held this long before a demonstration plays [s]: the controller's
 #: 2 s start blend, then 1 s to settle.
 LEAD_IN_S = 3.0
-_HOLD = ("--drift.gate-floor", "1", "--drift.kp-pos", "2", "--drift.kp-yaw", "2")
+_HOLD = ("--drift.kp-yaw", "2")
 _ARM = (*_HOLD, "--arm.enabled")
 _CONTROLLER_ARGS = {"skr_hold": _HOLD, "skr_arm": _ARM, "gmr_arm": _ARM}
 

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from common.errors import ConfigError
+from common.messages import RobotState
 from services.capture.human_motions import HumanMotion
 from services.controller import ControllerConfig, DriftConfig
 from services.controller.loop import DriftCorrector, correct_drift, run_lockstep
@@ -66,8 +67,7 @@ def test_skr_tour_tracked_without_falling_and_correction_bounded(tour):
         assert max(xs) > 1.5  # the G1 walked forward most of the 2 m
         assert min(heights) < 0.62  # and crouched
         res[drift] = s
-    # The heading is corrected over the tour; the position is corrected only while the
-    # reference walks (see test_walk_drift_corrected), so elsewhere it adds little.
+    # The heading is corrected over the tour, and the position is no worse for it.
     assert res[True]["final_yaw_error_rad"] < res[False]["final_yaw_error_rad"]
     assert res[True]["final_root_error_m"] < res[False]["final_root_error_m"] + 0.1
 
@@ -91,11 +91,9 @@ def _target(v=(0.0, 0.0, 0.0), w=(0.0, 0.0, 0.0)) -> ReferenceTarget:
     )
 
 
-def test_drift_correction_is_gated_by_reference_motion_and_bounded():
-    from common.messages import RobotState
-
-    cfg = DriftConfig(enabled=True)
-    state = RobotState(
+def _state(base_pos_m, base_quat) -> RobotState:
+    """A robot standing still at ``base_pos_m`` with heading ``base_quat``."""
+    return RobotState(
         stamp_ns=1,
         q=np.zeros(29),
         dq=np.zeros(29),
@@ -103,10 +101,15 @@ def test_drift_correction_is_gated_by_reference_motion_and_bounded():
         imu_quat=np.array([1, 0, 0, 0]),
         imu_gyro=np.zeros(3),
         imu_acc=np.zeros(3),
-        base_pos_m=np.array([0.0, 0.0, 0.75]),
-        base_quat=np.array([np.cos(0.25), 0, 0, np.sin(0.25)]),
+        base_pos_m=np.array(base_pos_m, float),
+        base_quat=np.array(base_quat, float),
         base_lin_vel=np.zeros(3),
     )
+
+
+def test_drift_correction_is_gated_by_reference_motion_and_bounded():
+    cfg = DriftConfig(enabled=True, gate_floor=0.0)  # the motion gates alone
+    state = _state([0.0, 0.0, 0.75], [np.cos(0.25), 0, 0, np.sin(0.25)])
     corr = DriftCorrector(cfg, 0.02)
     still = corr(_target(), state)  # a standing reference: no correction at all
     np.testing.assert_array_equal(still.root_lin_vel_w, 0)
@@ -135,3 +138,12 @@ def test_drift_correction_is_gated_by_reference_motion_and_bounded():
     )
     out = correct_drift(_target(), near, cfg, gate=1.0)
     np.testing.assert_allclose(out.root_lin_vel_w, 0, atol=1e-12)
+
+
+def test_default_correction_holds_a_standing_reference():
+    """By default (gate floor 1) a standing reference 1 m ahead is corrected at full gain."""
+    cfg = DriftConfig(enabled=True)
+    state = _state([0.9, 0.0, 0.75], [1.0, 0, 0, 0])
+    out = DriftCorrector(cfg, 0.02)(_target(), state)  # the reference stands at x = 1
+    expected = cfg.kp_pos * (0.1 - cfg.deadband_m)
+    np.testing.assert_allclose(out.root_lin_vel_w[:2], [expected, 0.0], atol=1e-9)

@@ -48,9 +48,11 @@ class DriftConfig:
     ``gate_decay_s``): g = ramp(|v̄|, gate_speed_min_m_s, gate_speed_m_s) and
     g_ψ = max(g, ramp(|ω̄|, gate_yaw_rate_min_rad_s, gate_yaw_rate_rad_s)), with
     ramp(x, a, b) = clip((x − a) / (b − a), 0, 1), each raised to at least ``gate_floor``.
-    A reference that stands, or sways from foot to foot, gets no correction (with the
-    default floor 0): TWIST2 tracks motions, and a root velocity that the reference's legs
-    do not step for is an inconsistent command.
+    With the default floor 1 the correction acts at every tick, the slow phases of a walk
+    included (its start and stop, turns on the spot) that the motion gates alone leave
+    uncorrected. TWIST2 steps for a root velocity only while its reference's legs step,
+    so on a standing reference the correction moves the robot within its stance and
+    never a step away. Floor 0 corrects only while the reference moves.
 
     Attributes:
         enabled: Apply the correction.
@@ -67,11 +69,12 @@ class DriftConfig:
         deadband_rad: Yaw errors up to this are not corrected [rad].
         gate_floor: Least value of both gates (1: position and heading are corrected on
             a standing reference too, which the arm correction's world-anchored hands
-            need: without, the robot turns away under them).
+            need: without, the robot turns away under them; 0: only while the
+            reference moves).
     """
 
     enabled: bool = True
-    kp_pos: float = 1.0
+    kp_pos: float = 2.0
     kp_yaw: float = 1.0
     max_correction_m_s: NonNegative[float] = 0.6
     max_yaw_correction_rad_s: NonNegative[float] = 0.4
@@ -82,7 +85,7 @@ class DriftConfig:
     gate_decay_s: NonNegative[float] = 1.0
     deadband_m: NonNegative[float] = 0.02
     deadband_rad: NonNegative[float] = 0.02
-    gate_floor: float = 0.0
+    gate_floor: float = 1.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.gate_floor <= 1.0:
