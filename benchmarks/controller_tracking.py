@@ -198,9 +198,11 @@ def tracking_run(
     tail_s: float = 1.0,
     rt: bool = True,
     source: str = "skr",
+    controller_args: Sequence[str] = (),
 ) -> dict:
-    """One motion on the bus; figures over the ticks while active."""
-    args = ["--drift.enabled" if drift else "--drift.no-enabled"]
+    """One motion on the bus; figures over the ticks while active. ``controller_args``
+    follow the drift flag (the later of two settings wins)."""
+    args = ["--drift.enabled" if drift else "--drift.no-enabled", *controller_args]
     load0 = _load()
     stack = Stack(workdir, args, rt=rt, source=source)
     try:

@@ -38,7 +38,8 @@ rate, ends from the recording's end (open loop). With ``--peers``, the same
 pipeline without the bus (SKR, controller core and sim in lockstep) runs first as the
 lockstep peer. Then the synthetic acceptance motions (``--synthetic``, default walk, turn,
 crouch, reach, tour; scripted human → SKR K5 → TWIST2 over the bus,
-``controller_tracking.tracking_run``) in the same run, under the same drift setting.
+``controller_tracking.tracking_run``) in the same run, under the same controller
+arguments.
 
     .venv/bin/python -m benchmarks.real_walks [--walks 0807_yanjie_walk_001 ...]
         [--drift on|off] [--no-align] [--controller-args="..."] [--no-oracle] [--peers]
@@ -521,7 +522,7 @@ def main() -> None:
         for motion in a.synthetic:
             d = Path(tmp) / motion
             d.mkdir()
-            t = tracking_run(motion, ccfg.drift.enabled, d, rt=rt)
+            t = tracking_run(motion, ccfg.drift.enabled, d, rt=rt, controller_args=controller_args)
             synthetic.append({k: t[k] for k in SYNTHETIC_KEYS})
             print(json.dumps(t), flush=True)
     end = [r["end_err_m"] for r in runs]
