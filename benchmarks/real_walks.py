@@ -43,14 +43,15 @@ arguments.
 
     .venv/bin/python -m benchmarks.real_walks [--walks 0807_yanjie_walk_001 ...]
         [--drift on|off] [--no-align] [--controller-args="..."] [--no-oracle] [--peers]
-        [--synthetic [MOTION ...]]
+        [--synthetic [MOTION ...]] [--baseline-args="--drift.kp-pos 1 ..."]
 
 Last line: one JSON object: ``falls`` (count), ``joint_err_rad`` and ``tcp_err_mm`` (worst
 walk), ``end_err_m_median``, ``end_err_m_max``, ``yaw_err_deg_max``, ``foot_slide_mm``
 (median over walks), ``oracle_joint_err_rad`` and ``oracle_tcp_err_mm`` (worst walk),
 ``oracle_end_err_m_median``,
 ``walks`` (per-walk figures), ``synthetic`` (per motion: fell, mean joint error, final root
-drift and yaw error) and the load averages.
+drift and yaw error), with ``--baseline-args`` ``synthetic_baseline`` (the same motions
+under those controller flags, e.g. an earlier default), and the load averages.
 """
 
 from __future__ import annotations
@@ -474,6 +475,12 @@ def main() -> None:
     )
     ap.add_argument("--lead-s", type=float, default=4.0)
     ap.add_argument("--tail-s", type=float, default=2.0)
+    ap.add_argument(
+        "--baseline-args",
+        default=None,
+        help="also run the synthetic motions under these controller flags (one string), "
+        "as the baseline of the same run",
+    )
     ap.add_argument("--no-rt", action="store_true", help="every process at normal priority")
     ap.add_argument("--peers", action="store_true", help="also run the lockstep peers first")
     ap.add_argument("--no-oracle", action="store_true", help="no oracle figures beside ours")
@@ -518,13 +525,17 @@ def main() -> None:
                 )
             print(json.dumps(r), flush=True)
             runs.append(r)
-        synthetic = []
-        for motion in a.synthetic:
-            d = Path(tmp) / motion
-            d.mkdir()
-            t = tracking_run(motion, ccfg.drift.enabled, d, rt=rt, controller_args=controller_args)
-            synthetic.append({k: t[k] for k in SYNTHETIC_KEYS})
-            print(json.dumps(t), flush=True)
+        settings = {"synthetic": controller_args}
+        if a.baseline_args is not None:
+            settings["synthetic_baseline"] = shlex.split(a.baseline_args)
+        for key, args in settings.items():
+            out[key] = []
+            for motion in a.synthetic:
+                d = Path(tmp) / f"{key}_{motion}"
+                d.mkdir()
+                t = tracking_run(motion, ccfg.drift.enabled, d, rt=rt, controller_args=args)
+                out[key].append({k: t[k] for k in SYNTHETIC_KEYS})
+                print(json.dumps({"settings": key, **t}), flush=True)
     end = [r["end_err_m"] for r in runs]
     slides = [r["foot_slide_mm"] for r in runs if r["foot_slide_mm"] is not None]
     oracle = [r for r in runs if "oracle_tcp_err_mm" in r]
@@ -543,7 +554,6 @@ def main() -> None:
         if oracle
         else None,
         walks=runs,
-        synthetic=synthetic,
         load_avg_end=_load(),
         cpus=os.cpu_count(),
     )
