@@ -146,15 +146,16 @@ def test_estop_damps_latched_while_commands_flow_and_rearm_ramps_back_in():
 
 def test_a_base_left_behind_by_its_reference_is_a_fault_that_damps():
     """A reference root that walks off at 1.5 m/s on standing legs: once the base is
-    ``max_root_error_m`` behind, the controller holds, then damps, latched; with the drift
-    correction off (the root position not tracked) it stays active."""
+    ``max_root_error_m`` behind, the controller holds, then damps, latched."""
     mo = motion("stand")
 
     def leaving(t: float) -> Reference:
         r = mo.at(t, stamp_ns=LOCKSTEP_T0_NS + int(t * 1e9), seq=int(round(t * 50)))
         return dataclasses.replace(r, root_pos_m=r.root_pos_m + [1.5 * max(0.0, t - 3.0), 0, 0])
 
-    cfg = ControllerConfig(safety=SafetyConfig(hold_timeout_s=0.5))  # drift correction on
+    cfg = ControllerConfig(
+        drift=DriftConfig(enabled=False), safety=SafetyConfig(hold_timeout_s=0.5)
+    )
     core = ControllerCore(cfg)
     errors: list[float | None] = []
     with MujocoSimRobot(table=False) as robot:
@@ -174,9 +175,6 @@ def test_a_base_left_behind_by_its_reference_is_a_fault_that_damps():
     whys = [why for _, _, _, why in core.safety.transitions]
     assert whys[-2:] == ["diverged", "hold timeout"] and core.safety.latched
     assert core.counters.faults["diverged"] >= 1
-    off = dataclasses.replace(cfg, drift=DriftConfig(enabled=False))
-    with MujocoSimRobot(table=False) as robot:
-        assert set(run_lockstep(robot, leaving, 6.5, off).modes[100:]) == {"active"}
 
 
 def test_estop_and_rearm_over_the_bus_show_in_the_heartbeat(bus_config):

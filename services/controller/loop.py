@@ -346,9 +346,9 @@ class ControllerCore:
         target = self.window.target()
         mode = self.safety.mode
         root_err = _root_error_m(state, target)
-        limit = self.cfg.safety.max_root_error_m if self.cfg.drift.enabled else 0.0
+        limit = self.cfg.safety.max_root_error_m
         if mode in (Mode.RAMP, Mode.ACTIVE) and root_err is not None and 0 < limit < root_err:
-            faults.add(Fault.DIVERGED)  # the position loop lost its reference
+            faults.add(Fault.DIVERGED)  # the base ran away from its reference
         q_track = None
         kp, kd = self.tracker.kp, self.tracker.kd
         policy_s = arm_s = 0.0

@@ -83,9 +83,8 @@ class SafetyConfig:
         fall_tilt_rad: Pelvis tilt from upright that counts as a fall [rad].
         fall_height_m: Base height below which the robot has fallen (needs a base pose) [m].
         max_root_error_m: Horizontal distance from the base to the reference root beyond
-            which the tracker has diverged, while ramping or active. Checked only with the
-            drift correction on (without it the root position is not tracked, and open-loop
-            walking drifts metres) and a base position; 0: not checked [m].
+            which the tracker has diverged, while ramping or active (needs a base pose;
+            0: not checked) [m].
         damping_kd: Joint damping in damping mode [N m s/rad].
         auto_start: Ramp in once state and reference have been fresh for ``start_ticks``.
         start_ticks: Consecutive fault-free ticks with fresh inputs before the first ramp
