@@ -6,7 +6,6 @@ service on a real Zenoh bus for the safety/command subscription.
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 import time
 
@@ -18,7 +17,7 @@ from common.bus import Bus
 from common.messages import JointCommand, Reference, RobotState, SafetyCommand, now_ns
 from common.topics import HEARTBEAT, ROBOT_STATE, SAFETY
 from services.capture.synthetic import motion
-from services.controller import ControllerConfig, DriftConfig, SafetyConfig
+from services.controller import ControllerConfig, SafetyConfig
 from services.controller.loop import LOCKSTEP_T0_NS, ControllerCore, run_lockstep
 from services.controller.safety import Fault, Mode
 from services.controller.service import run as run_controller
@@ -142,39 +141,6 @@ def test_estop_damps_latched_while_commands_flow_and_rearm_ramps_back_in():
     assert whys.count("estop: test") == 1 and whys[whys.index("estop: test") + 1] == "start"
     assert not core.safety.estopped and core.safety.mode is Mode.ACTIVE
     assert not r.fell
-
-
-def test_a_base_left_behind_by_its_reference_is_a_fault_that_damps():
-    """A reference root that walks off at 1.5 m/s on standing legs: once the base is
-    ``max_root_error_m`` behind, the controller holds, then damps, latched."""
-    mo = motion("stand")
-
-    def leaving(t: float) -> Reference:
-        r = mo.at(t, stamp_ns=LOCKSTEP_T0_NS + int(t * 1e9), seq=int(round(t * 50)))
-        return dataclasses.replace(r, root_pos_m=r.root_pos_m + [1.5 * max(0.0, t - 3.0), 0, 0])
-
-    cfg = ControllerConfig(
-        drift=DriftConfig(enabled=False), safety=SafetyConfig(hold_timeout_s=0.5)
-    )
-    core = ControllerCore(cfg)
-    errors: list[float | None] = []
-    with MujocoSimRobot(table=False) as robot:
-        r = run_lockstep(
-            robot,
-            leaving,
-            6.5,
-            cfg,
-            core=core,
-            on_tick=lambda k, c, i: errors.append(i.root_error_m),
-        )
-    k_hold = r.modes.index("hold")
-    assert r.modes[k_hold - 1] == "active" and r.modes[-1] == "damping"
-    err = errors[k_hold]
-    assert err is not None and err > cfg.safety.max_root_error_m
-    assert errors[k_hold - 1] is not None and errors[k_hold - 1] <= cfg.safety.max_root_error_m
-    whys = [why for _, _, _, why in core.safety.transitions]
-    assert whys[-2:] == ["diverged", "hold timeout"] and core.safety.latched
-    assert core.counters.faults["diverged"] >= 1
 
 
 def test_estop_and_rearm_over_the_bus_show_in_the_heartbeat(bus_config):

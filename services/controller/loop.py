@@ -98,14 +98,6 @@ def correct_drift(
     )
 
 
-def _root_error_m(state: RobotState | None, target: ReferenceTarget | None) -> float | None:
-    """Horizontal distance from the base to the reference root [m]; None without a base
-    position (a real robot without a base estimate) or a reference."""
-    if state is None or state.base_pos_m is None or target is None:
-        return None
-    return float(np.linalg.norm(np.asarray(target.root_pos_m[:2]) - state.base_pos_m[:2]))
-
-
 def _ramp01(x: float, lo: float, hi: float) -> float:
     """0 below ``lo``, 1 above ``hi``, linear between."""
     return float(np.clip((x - lo) / (hi - lo), 0.0, 1.0)) if hi > lo else float(x >= hi)
@@ -345,10 +337,6 @@ class ControllerCore:
         faults = self.faults_of(state)
         target = self.window.target()
         mode = self.safety.mode
-        root_err = _root_error_m(state, target)
-        limit = self.cfg.safety.max_root_error_m
-        if mode in (Mode.RAMP, Mode.ACTIVE) and root_err is not None and 0 < limit < root_err:
-            faults.add(Fault.DIVERGED)  # the base ran away from its reference
         q_track = None
         kp, kd = self.tracker.kp, self.tracker.kd
         policy_s = arm_s = 0.0
@@ -411,8 +399,10 @@ class ControllerCore:
         )
         if state is not None and target is not None:
             info.joint_error_rad = float(np.mean(np.abs(np.asarray(state.q) - target.joint_pos)))
-            if root_err is not None and state.base_quat is not None:
-                info.root_error_m = root_err
+            if state.base_pos_m is not None and state.base_quat is not None:
+                info.root_error_m = float(
+                    np.linalg.norm(target.root_pos_m[:2] - state.base_pos_m[:2])
+                )
                 info.yaw_error_rad = float(
                     abs(
                         wrap_angle(

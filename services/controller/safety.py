@@ -10,8 +10,7 @@ the joint limits, and moves at most ``max_step_rad`` per tick from the last comm
 - **ramp**: q_des blends from where the joints were to the tracker's output over
   ``ramp_s``; then **active**.
 - **hold**: any fault (stale reference, stale or non-finite robot state, non-finite
-  tracker output, joint limit violation, fall, a base that has run away from its
-  reference) moves ramp/active to hold: the last pose
+  tracker output, joint limit violation, fall) moves ramp/active to hold: the last pose
   is held with the tracker's gains (the loop keeps the tracker balancing on the frozen
   reference when only the reference is stale). A hold lasts as long as the tracker keeps
   balancing the robot: a tick is *balanced* when the tracker ran on a fresh state, only the
@@ -57,7 +56,6 @@ class Fault(StrEnum):
     NONFINITE = "nonfinite"
     JOINT_LIMIT = "joint_limit"
     FALL = "fall"
-    DIVERGED = "diverged"
 
 
 #: Faults after which the controller may ramp back to active by itself: a late input
@@ -82,9 +80,6 @@ class SafetyConfig:
         limit_tolerance_rad: A measured joint this far beyond its limit is a fault [rad].
         fall_tilt_rad: Pelvis tilt from upright that counts as a fall [rad].
         fall_height_m: Base height below which the robot has fallen (needs a base pose) [m].
-        max_root_error_m: Horizontal distance from the base to the reference root beyond
-            which the tracker has diverged, while ramping or active (needs a base pose;
-            0: not checked) [m].
         damping_kd: Joint damping in damping mode [N m s/rad].
         auto_start: Ramp in once state and reference have been fresh for ``start_ticks``.
         start_ticks: Consecutive fault-free ticks with fresh inputs before the first ramp
@@ -104,7 +99,6 @@ class SafetyConfig:
     limit_tolerance_rad: float = 0.2
     fall_tilt_rad: float = 1.0
     fall_height_m: float = 0.3
-    max_root_error_m: float = 2.0
     damping_kd: float = 2.0
     auto_start: bool = True
     start_ticks: int = 5
@@ -121,12 +115,10 @@ class SafetyConfig:
             or self.recover_ramp_s < 0
             or self.start_ticks < 1
             or self.recover_ticks < 1
-            or self.max_root_error_m < 0
         ):
             raise ConfigError(
                 "stale_reference_ticks >= 1, start_ticks >= 1, recover_ticks >= 1, max_step_rad >"
-                " 0, ramp_s >= 0, recover_ramp_s >= 0, hold_timeout_s >= 0 and"
-                " max_root_error_m >= 0 are required"
+                " 0, ramp_s >= 0, recover_ramp_s >= 0 and hold_timeout_s >= 0 are required"
             )
 
 
