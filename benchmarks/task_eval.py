@@ -9,8 +9,10 @@ Each trial, in lockstep (the simulator waits for the policy), on a seed ``--firs
   (:class:`world.camera.WristCamera`, the policy's image size, JPEG-encoded and decoded as
   the cameras and the service do), and the robot states' lower-body joints, the q_low
   history interpolated at the image stamp;
-- **action**: the chunk decoded against the robot's keypoint forward kinematics
-  (eq. rel_decode), its steps solved into references by the retarget service's deployment
+- **action**: the chunk decoded (eq. rel_decode) against the keypoints of the reference
+  the controller tracked at the observation time (every reference pushed to the controller
+  also goes to the policy service, as the bus's ``retarget/reference`` does), its steps
+  solved into references by the retarget service's deployment
   path (:class:`services.retarget.service.ChunkExecutor`: anchor, bounds, hold, drop, the
   gripper squeeze), the references tracked by TWIST2 with the ``skr_arm`` controller
   settings (:func:`deploy.bridge.controller_config`: the held drift correction
@@ -25,8 +27,11 @@ Each trial, in lockstep (the simulator waits for the policy), on a seed ``--firs
   newest frame of a 30 Hz stream), and a chunk takes effect at the first 50 Hz control tick
   after it is ready.
 
-The robot stands ``LEAD_IN_S`` on the retargeter's nominal standing pose (the controller's
-start blend), then the policy observes every ``executed_steps`` chunk steps (later when
+The robot stands ``LEAD_IN_S`` (the controller's start blend) on the first reference of the
+seed's demonstration as the bridge retargets it (``skr_arm``'s retargeter,
+:func:`deploy.bridge.retarget_config`: the operator standing, where every demonstration
+and every open-loop replay starts; the retarget service's warm start), then the policy
+observes every ``executed_steps`` chunk steps (later when
 a prediction overran). A trial ends when the task's predicate holds (checked every 0.5 s;
 the time to success counts from the first observation), when the controller reports a
 fall, or after ``--max-s`` (default 1.5 times the demonstrator's duration for the seed).
@@ -59,7 +64,12 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is first imported
 import numpy as np  # noqa: E402
 
 from benchmarks.task_replay import Demonstration, Reach, demonstrate  # noqa: E402
-from deploy.bridge import LEAD_IN_S, controller_config, grip_args  # noqa: E402
+from deploy.bridge import (  # noqa: E402
+    LEAD_IN_S,
+    controller_config,
+    grip_args,
+    retarget_config,
+)
 
 CONTROLLER_VARIANT = "skr_arm"
 RETARGETERS = ("skr", "gmr")  # the deployment retargeter of the baseline, and the ablation
@@ -96,8 +106,9 @@ def trial(
 
     Args:
         policy: A loaded :class:`~services.policy.diffusion.DiffusionPolicy` (eval mode).
-        demo: The seed's demonstration (:func:`~benchmarks.task_replay.demonstrate`): the
-            objects it moves (the failure causes) and its duration.
+        demo: The seed's demonstration (:func:`~benchmarks.task_replay.demonstrate`): its
+            first keypoint frame (the standing pose), the objects it moves (the failure
+            causes) and its duration.
         retargeter: The deployment retargeter (``skr``; ``gmr`` the ablation).
         max_s: Trial length after the lead-in [s] (None: 1.5 × the demonstration's).
         executed_steps: Chunk steps executed before the next observation.
@@ -109,7 +120,8 @@ def trial(
         chunk), ``references`` and ``gripper_commands`` (pushed to the controller and the
         grippers), ``robot_commands`` (joint commands the robot received),
         ``gripper_command_m`` (the last gripper command) and ``gripper_ctrl_m`` (the
-        grippers' servo targets at the end), ``held``, ``limited``, ``dropped_steps``.
+        grippers' servo targets at the end), ``held``, ``limited``, ``dropped_steps``,
+        ``measured_frame`` (chunks decoded against the measured keypoints: no reference).
     """
     import cv2
     import mujoco
@@ -120,6 +132,7 @@ def trial(
     from services.controller.loop import LOCKSTEP_T0_NS, ControllerCore, run_lockstep
     from services.policy.config import ServiceConfig
     from services.policy.service import PolicyService
+    from services.retarget.base import make_retargeter
     from services.retarget.service import ChunkExecutor, RetargetConfig, reference_of
     from services.robot.mujoco_sim import MujocoSimRobot
     from world.camera import WristCamera
@@ -131,8 +144,10 @@ def trial(
     rc = tyro.cli(RetargetConfig, args=list(deployment_args(retargeter, pcfg.num_keypoints)))
     cfg = controller_config(CONTROLLER_VARIANT)
     executor = ChunkExecutor(rc)
-    q0 = executor.retargeter.q  # the retargeter's nominal standing pose (36-D)
-    nominal = Reference(stamp_ns=0, root_pos_m=q0[:3], root_quat=q0[3:7], joint_pos=q0[7:])
+    bridge = make_retargeter(retarget_config(CONTROLLER_VARIANT, demo.frames[0]).retargeter)
+    q0 = bridge.retarget(demo.frames[0]).q  # the demonstration's first reference (36-D)
+    executor.retargeter.reset(q0)
+    standing = Reference(stamp_ns=0, root_pos_m=q0[:3], root_quat=q0[3:7], joint_pos=q0[7:])
     max_s = 1.5 * demo.duration_s if max_s is None else max_s
     clock = {"sim_ns": LOCKSTEP_T0_NS, "wall0": None}
 
@@ -208,10 +223,14 @@ def trial(
                 last_grip[:] = step.width_m
                 if step.result is not None:
                     fig["references"] += 1
-                    return reference_of(step.stamp_ns, step.result)
+                    ref = reference_of(step.stamp_ns, step.result)
+                    service.on_reference(ref)
+                    return ref
                 return None
             if executor.chunk is None:  # stand until the first chunk takes effect
-                return dataclasses.replace(nominal, stamp_ns=clock["sim_ns"])
+                ref = dataclasses.replace(standing, stamp_ns=clock["sim_ns"])
+                service.on_reference(ref)
+                return ref
             return None
 
         def on_tick(k: int, cmd, info) -> None:
@@ -263,6 +282,7 @@ def trial(
         "held": executor.held,
         "limited": executor.limited,
         "dropped_steps": executor.dropped + service.stats["dropped_steps"],
+        "measured_frame": service.stats["measured_frame"],
         "refused": {k[8:]: v for k, v in fig.items() if k.startswith("refused_")},
         "sim_s": round(t, 2),
     }

@@ -132,3 +132,70 @@ def test_service_refuses_stale_observation_with_reason(bus_config, fk):
     assert "refused" in stale[-1].last_error and "left image" in stale[-1].last_error
     assert "stale" in stale[-1].last_error and stale[-1].errors.get("StaleError", 0) >= 1
     assert not got["chunks"] and service.stats["chunks"] == 0
+
+
+def _standing_frame(side: str, stamp_ns: int) -> CameraFrame:
+    ok, jpg = cv2.imencode(".jpg", np.full((64, 64, 3), 128, np.uint8))
+    return CameraFrame(stamp_ns=stamp_ns, side=side, width=64, height=64, data=jpg.tobytes())
+
+
+def test_chunks_are_decoded_against_the_tracked_reference(tmp_path, fk):
+    """The robot leans off its reference (hips pitched, pelvis moved): a chunk that asks to
+    stand still targets the reference's keypoints, not the measured ones, and is placed at
+    the reference's root; with no reference in effect, at the measured ones."""
+    from common.g1 import JOINT_NAMES, layout
+    from common.geometry import mat_from_quat, transform
+    from common.kinematics import G1Kinematics
+    from common.messages import Reference
+    from services.policy.train import load_policy
+    from tests.test_policy_e2e import write_gentle_checkpoint
+
+    kin = G1Kinematics()
+    q_ref = kin.standing_configuration()
+    q_meas = q_ref.copy()
+    q_meas[:3] += [0.04, -0.02, -0.01]
+    for side in ("left", "right"):
+        q_meas[7 + JOINT_NAMES.index(f"{side}_hip_pitch_joint")] += 0.12
+    t = 5_000_000_000
+    state = RobotState(
+        stamp_ns=t,
+        q=q_meas[7:],
+        dq=np.zeros(29),
+        tau=np.zeros(29),
+        imu_quat=q_meas[3:7],
+        imu_gyro=np.zeros(3),
+        imu_acc=np.zeros(3),
+        base_pos_m=q_meas[:3],
+        base_quat=q_meas[3:7],
+    )
+    policy = load_policy(write_gentle_checkpoint(tmp_path / "gentle.pt"), "cpu")
+    kps = layout(policy.cfg.num_keypoints)
+
+    def world_targets(chunk):
+        pelvis = transform(chunk.pelvis_pos_m, mat_from_quat(chunk.pelvis_quat))
+        return (pelvis[None, None] @ transform(chunk.pos_m, mat_from_quat(chunk.quat)))[..., :3, 3]
+
+    def predict(service):
+        service.on_state(state)
+        return service.predict(_standing_frame("left", t), _standing_frame("right", t), state)
+
+    cfg = ServiceConfig(executed_steps=4, max_obs_age_s=0.5)
+    service = PolicyService(cfg, policy=policy, fk=fk, clock=lambda: t)
+    service.on_reference(
+        Reference(
+            stamp_ns=t - 20_000_000, root_pos_m=q_ref[:3], root_quat=q_ref[3:7], joint_pos=q_ref[7:]
+        )
+    )
+    chunk = predict(service)
+    ref_kp = kin.keypoint_poses(q_ref, kps)[:, :3, 3]
+    meas_kp = kin.keypoint_poses(q_meas, kps)[:, :3, 3]
+    assert np.abs(meas_kp[1:3] - ref_kp[1:3]).max() > 0.03  # the feet: the robot leans
+    np.testing.assert_allclose(chunk.pelvis_pos_m, q_ref[:3], atol=1e-9)
+    assert np.abs(world_targets(chunk) - ref_kp).max() < 0.01
+    assert service.stats["measured_frame"] == 0
+
+    fresh = PolicyService(cfg, policy=policy, fk=fk, clock=lambda: t)  # no reference yet
+    chunk = predict(fresh)
+    np.testing.assert_allclose(chunk.pelvis_pos_m, q_meas[:3], atol=1e-9)
+    assert np.abs(world_targets(chunk) - meas_kp).max() < 0.01
+    assert fresh.stats["measured_frame"] == 1

@@ -364,8 +364,10 @@ def test_deployment_bounds_wild_chunk_steps_and_holds_flagged_solves(deployment,
         assert "held" in last[-1].last_error or last[-1].errors.get("ResidualError", 0) >= 1
 
 
-def test_deployment_places_each_chunk_at_the_last_accepted_pelvis(deployment, bus_config):
-    """A second chunk measured 0.1 m away (the robot slid): the reference root does not jump."""
+def test_deployment_places_each_chunk_at_its_pelvis(deployment, bus_config):
+    """Each chunk's targets are placed at its own pelvis (the root of the reference it was
+    decoded against): a chunk that asks to stand still, decoded 3 cm further on, moves the
+    reference root there; the first stands where it was decoded."""
     kin = G1Kinematics()
     poses = kin.keypoint_poses(kin.standing_configuration(), K5)
     rel = np.linalg.inv(poses[0]) @ poses
@@ -377,7 +379,7 @@ def test_deployment_places_each_chunk_at_the_last_accepted_pelvis(deployment, bu
         refs = bus.subscriber(REFERENCE, callback=got.append)
         pub = bus.publisher(ACTION_CHUNK)
         time.sleep(0.5)
-        shift = np.array([0.1, 0.0, 0.0])
+        shift = np.array([0.03, 0.0, 0.0])
         for k in range(2):
             t0 = now_ns() + 100_000_000
             stamps = t0 + dt_ns * np.arange(h_steps)
@@ -398,8 +400,9 @@ def test_deployment_places_each_chunk_at_the_last_accepted_pelvis(deployment, bu
                 10.0,
                 5.0,
             )
+            if k == 0:
+                first = len(got)
         roots = np.array([r.root_pos_m for r in got])
         assert len(roots) >= 4 and all(r.ok for r in got)
-        assert np.abs(roots - poses[0, :3, 3]).max() < 0.01, (
-            roots
-        )  # the 0.1 m of the second chunk is not taken
+        assert np.abs(roots[:first] - poses[0, :3, 3]).max() < 0.01, roots
+        assert np.abs(roots[-1] - poses[0, :3, 3] - shift).max() < 0.01, roots

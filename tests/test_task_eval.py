@@ -1,7 +1,9 @@
 """Closed-loop evaluation (benchmarks/task_eval.py): one short lockstep trial of a tiny
 random-weights policy in the pick_place world, through the deployment retarget path,
-TWIST2 and the G1 with grippers and wrist cameras. Asserts a well-formed result and that
-references and gripper commands reached the robot; nothing about success.
+TWIST2 and the G1 with grippers and wrist cameras. Asserts a well-formed result, that
+references and gripper commands reached the robot, and that every chunk was decoded
+against the reference the controller tracked (the standing pose of the lead-in, then the
+chunks' own); nothing about success.
 """
 
 from __future__ import annotations
@@ -9,15 +11,15 @@ from __future__ import annotations
 import numpy as np
 
 from benchmarks.task_eval import trial
-from benchmarks.task_replay import Demonstration
+from benchmarks.task_replay import demonstrate
 from services.policy.train import load_policy
 from tests.test_policy_e2e import write_gentle_checkpoint
 
 
 def test_one_short_trial_reaches_the_robot(tmp_path):
     policy = load_policy(write_gentle_checkpoint(tmp_path / "tiny.pt"), "cpu")
-    demo = Demonstration([], 1.0, np.zeros(1), np.zeros((1, 2)), moved=["bread"], success=True)
-    r = trial("pick_place", 0, policy, demo, max_s=1.2, executed_steps=8)
+    demo = demonstrate("pick_place", 0)
+    r = trial("pick_place", 0, policy, demo, max_s=2.0, executed_steps=8)
     assert isinstance(r["success"], bool) and isinstance(r["fell"], bool)
     assert r["success"] or r["cause"]  # a failure names its cause
     assert set(r["reach_m"]) == {"bread"} and set(r["rise_m"]) == {"bread"}
@@ -26,4 +28,5 @@ def test_one_short_trial_reaches_the_robot(tmp_path):
     # The chunk steps became references the controller tracked and gripper commands.
     assert r["references"] > 0 and r["robot_commands"] > 0
     assert r["gripper_commands"] > 0
+    assert r["measured_frame"] == 0
     np.testing.assert_allclose(r["gripper_ctrl_m"], r["gripper_command_m"], atol=1e-4)

@@ -7,8 +7,18 @@ Loop (absolute deadlines, one prediction every ``executed_steps`` keypoint steps
    heartbeat. The observation time is the left image's stamp.
 2. q_low history: the 15 lower-body joints of the robot state, interpolated to the image
    stamp and the two step periods before it (latency matching: time-aligned observation).
-3. Predict the relative chunk, decode it against the robot's *current* keypoint FK in the
-   current pelvis frame (eq. rel_decode) into pelvis-referenced targets.
+3. Predict the relative chunk and decode it (eq. rel_decode) into pelvis-referenced
+   targets against the keypoints the robot tracks at the observation time: the forward
+   kinematics of the newest :class:`~common.messages.Reference` in effect by then (stamped
+   at or before t_obs − robot_action_s, at most ``max_obs_age_s`` before that), in its
+   pelvis frame, and that reference's root as the chunk's pelvis. This is the frame the
+   training data encodes the actions in (each row's query pose is the forward kinematics
+   of its SKR reference): a chunk decoded against the *measured* keypoints instead would
+   start from the robot's tracking error (a leaning pelvis shifts the feet by centimetres
+   in the pelvis frame) and every chunk boundary would command that error as a step of
+   the feet. With no reference in effect (the first chunk of a run, before the retarget
+   service published one) the chunk is decoded against the robot's measured keypoints
+   and placed at its measured pelvis (counted as ``measured_frame``).
 4. Schedule: step h is due at t_obs + (h+1) dt and sent robot_action_s earlier; steps
    already past when the chunk is ready are dropped. ``step_stamps_ns`` carries the send
    times; a consumer executes a chunk until a newer one arrives.
@@ -27,11 +37,11 @@ import torch
 from common.bus import Bus
 from common.errors import BifrostError, StaleError
 from common.g1 import LOWER_BODY_INDICES, layout
-from common.geometry import quat_from_mat
+from common.geometry import mat_from_quat, quat_from_mat, transform
 from common.lifecycle import stop_on_signals
-from common.messages import ActionChunk, CameraFrame, RobotState, now_ns
+from common.messages import ActionChunk, CameraFrame, Reference, RobotState, now_ns
 from common.realtime import Ticker
-from common.topics import ACTION_CHUNK, ROBOT_CAMERA, ROBOT_STATE
+from common.topics import ACTION_CHUNK, REFERENCE, ROBOT_CAMERA, ROBOT_STATE
 from services.policy.action import decode_chunk
 from services.policy.config import ServiceConfig
 from services.policy.dataset import decode_image, interp_linear
@@ -39,8 +49,8 @@ from services.policy.latency import LatencyCalibration, history_stamps_ns, sched
 
 __all__ = ["ObservationError", "PolicyService", "robot_fk", "run"]
 
-#: (robot state) -> (K, 4, 4) keypoint poses in the current pelvis frame.
-FK = Callable[[RobotState], np.ndarray]
+#: (29 joint angles [rad]) -> (K, 4, 4) keypoint poses in the pelvis frame.
+FK = Callable[[np.ndarray], np.ndarray]
 
 
 class ObservationError(BifrostError):
@@ -48,14 +58,15 @@ class ObservationError(BifrostError):
 
 
 def robot_fk(num_keypoints: int) -> FK:
-    """Keypoint FK of the G1 (Pinocchio) in the current pelvis frame; root-pose independent."""
+    """Keypoint FK of the G1 (Pinocchio) in the pelvis frame of a joint configuration (the
+    root pose cancels)."""
     from common.kinematics import G1Kinematics
 
     kin = G1Kinematics()
     kps = layout(num_keypoints)
 
-    def fk(state: RobotState) -> np.ndarray:
-        q = kin.configuration(state.q, (0.0, 0.0, 0.0), state.imu_quat)
+    def fk(joints: np.ndarray) -> np.ndarray:
+        q = kin.configuration(joints, (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0))
         return kin.keypoint_poses_in_pelvis(q, kps)
 
     return fk
@@ -106,13 +117,37 @@ class PolicyService:
         self.steps = cfg.inference_steps or self.pcfg.inference_steps
         self.gen = torch.Generator(device=self.device).manual_seed(cfg.seed)
         self._states: collections.deque[RobotState] = collections.deque(maxlen=400)
+        self._references: collections.deque[Reference] = collections.deque(maxlen=400)
         self._lock = threading.Lock()
-        self.stats = {"chunks": 0, "refused": 0, "dropped_steps": 0}
+        self.stats = {"chunks": 0, "refused": 0, "dropped_steps": 0, "measured_frame": 0}
         self.last_inference_ms = float("nan")
 
     def on_state(self, state: RobotState) -> None:
         with self._lock:
             self._states.append(state)
+
+    def on_reference(self, ref: Reference) -> None:
+        """A reference the controller tracks (the retarget service's, or a stand-in's)."""
+        with self._lock:
+            self._references.append(ref)
+
+    def query_frame(self, t_obs_ns: int, state: RobotState) -> tuple[np.ndarray, np.ndarray]:
+        """The keypoints (K, 4, 4) in their pelvis frame that a chunk observed at
+        ``t_obs_ns`` is decoded against, and that pelvis frame in the world (4, 4): the
+        reference in effect at ``t_obs_ns`` (module docstring, step 3), else the robot's
+        measured keypoints and pelvis."""
+        effect_ns = t_obs_ns - int(round(self.cal.robot_action_s * 1e9))
+        oldest_ns = effect_ns - int(round(self.cfg.max_obs_age_s * 1e9))
+        with self._lock:
+            live = [r for r in self._references if oldest_ns <= r.stamp_ns <= effect_ns]
+        if live:
+            ref = max(live, key=lambda r: r.stamp_ns)
+            joints, root_pos, root_quat = ref.joint_pos, ref.root_pos_m, ref.root_quat
+        else:
+            self.stats["measured_frame"] += 1
+            root_pos, root_quat = pelvis_world(state)
+            joints = state.q
+        return self.fk(np.asarray(joints)), transform(root_pos, mat_from_quat(root_quat))
 
     # ------------------------------------------------------------------ one prediction
     def predict(self, left: CameraFrame, right: CameraFrame, state: RobotState) -> ActionChunk:
@@ -163,7 +198,7 @@ class PolicyService:
             .numpy()
         )
         self.last_inference_ms = (time.perf_counter() - t0) * 1e3
-        current = self.fk(state)
+        current, pelvis = self.query_frame(t_obs, state)
         targets, widths = decode_chunk(current, actions)
         sched = schedule_steps(
             t_obs, self.pcfg.horizon, self.pcfg.step_dt_s, self.clock(), self.cal.robot_action_s
@@ -175,15 +210,14 @@ class PolicyService:
                 f"(inference {self.last_inference_ms:.0f} ms); lower inference_steps"
             )
         keep = sched.keep
-        pel_pos, pel_quat = pelvis_world(state)
         return ActionChunk(
             stamp_ns=t_obs,
             pos_m=targets[keep, :, :3, 3],
             quat=quat_from_mat(targets[keep, :, :3, :3]),
             gripper_width_m=widths[keep],
             step_stamps_ns=sched.send_ns,
-            pelvis_pos_m=pel_pos,
-            pelvis_quat=pel_quat,
+            pelvis_pos_m=pelvis[:3, 3].copy(),
+            pelvis_quat=quat_from_mat(pelvis[:3, :3]),
         )
 
     # ------------------------------------------------------------------ loop
@@ -199,6 +233,7 @@ class PolicyService:
                 ROBOT_CAMERA, callback=right_frames.append, newest_only=True, side="right"
             )
             state_sub = bus.subscriber(ROBOT_STATE, callback=self.on_state)
+            bus.subscriber(REFERENCE, callback=self.on_reference)
             pub = bus.publisher(ACTION_CHUNK)
             errors: collections.Counter[str] = collections.Counter()
             last_error, state_name = "", "starting"

@@ -23,16 +23,14 @@ service is where chunk steps become due, so the widths share that schedule, its 
 past steps and its newer-chunk-replaces rule, with no second scheduler.
 
 Deployment mode: each :class:`~common.messages.ActionChunk` from the policy holds targets
-in the query-time pelvis frame (already decoded against the robot's forward kinematics,
-eq. rel_decode); its steps are solved and published when they fall due, steps already in
-the past are dropped, and a newer chunk replaces the rest of the old one. The chunk's
-pelvis frame is placed in the world at the pelvis of the last accepted solve (the
-reference the controller tracks), and only the first chunk at the chunk's own measured
-``pelvis_pos_m``/``pelvis_quat``: placing every chunk at the measured pelvis makes each
-chunk boundary jump by the controller's tracking error (a root velocity spike in the
-direction the robot already drifts), turns every lean, turn and slide of the robot into
-the next reference, and cancels the controller's drift correction, so a policy that
-asks to stand still walks, spins and tips the G1 over. SKR runs with
+in its query-time pelvis frame (eq. rel_decode, decoded by the policy service against the
+keypoints of the reference the controller tracked at the observation time, the frame the
+training data encodes its actions in); its steps are solved and published when they fall
+due, steps already in the past are dropped, and a newer chunk replaces the rest of the
+old one. The chunk's targets are placed in the world by the chunk's own
+``pelvis_pos_m``/``pelvis_quat`` (that reference's root), so a chunk that asks to stand
+still continues the tracked reference exactly, and one observed while the reference
+moved continues it where it was at the observation time. SKR runs with
 ``deployment_reg_weight`` as λ_q: the policy's targets sit within millimetres of the
 robot's own keypoints, and with the collection-mode λ_q (1e-4 against foot weights of
 100) millimetre jitter of the pelvis–foot distance near a stretched knee (1–6 cm/rad)
@@ -312,13 +310,10 @@ class ChunkExecutor:
         self._next_step = 0
 
     def new_chunk(self, chunk: ActionChunk) -> None:
-        """Execute ``chunk`` from now on, its pelvis frame at the last accepted pelvis target
-        (the first chunk: at its measured pelvis)."""
+        """Execute ``chunk`` from now on, its pelvis frame at the chunk's
+        ``pelvis_pos_m``/``pelvis_quat``."""
         self.chunk, self._next_step = chunk, 0
-        if self._good is None:
-            self._anchor = transform(chunk.pelvis_pos_m, mat_from_quat(chunk.pelvis_quat))
-        else:
-            self._anchor = self._good[0][self.gate.keypoints.index(Keypoint.PELVIS)].copy()
+        self._anchor = transform(chunk.pelvis_pos_m, mat_from_quat(chunk.pelvis_quat))
 
     def _step_targets(self, chunk: ActionChunk, h: int) -> np.ndarray:
         return self._anchor @ transform(chunk.pos_m[h], mat_from_quat(chunk.quat[h]))
