@@ -37,10 +37,12 @@ def test_normalizer_inverts_and_ranges():
     lay = ActionLayout(5, 48)
     data = rng.normal(size=(200, 48, lay.dim)) * rng.uniform(0.01, 3, lay.dim)
     data[..., lay.gripper_idx[0]] = 0.04  # a constant dim stays finite
-    norm = Normalizer.fit(data, lay.scaled_mask)
+    mask = np.zeros(lay.dim, bool)
+    mask[np.r_[lay.translation_idx, lay.gripper_idx]] = True  # rotations unscaled
+    norm = Normalizer.fit(data, mask)
     x = norm.normalize(data)
     assert isinstance(x, np.ndarray)  # numpy in, numpy out
-    scaled = lay.scaled_mask.copy()
+    scaled = mask.copy()
     scaled[lay.gripper_idx[0]] = False
     assert np.allclose(x[..., scaled].min(axis=(0, 1)), -1) and np.allclose(
         x[..., scaled].max(axis=(0, 1)), 1

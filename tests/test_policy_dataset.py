@@ -323,6 +323,36 @@ def test_actions_are_robot_keypoint_frames_and_decode_back(recording, tmp_path):
     assert foot_h < foot_r - 0.1
 
 
+def test_clipped_predictions_turn_no_keypoint_more_than_the_data(recording, tmp_path):
+    """The action normalizer bounds every component, rotations included: any network output
+    the sampler clips to [-1, 1] decodes to a turn of each keypoint within what the data
+    holds. In a standing task the feet never turn (relative to their query pose) in the
+    data, so no prediction turns them."""
+    from common.geometry import rotation_angle
+    from services.policy.dataset import fit_normalizers
+
+    real_export(recording, tmp_path / "store")
+    cfg = PolicyConfig(horizon=8, step_dt_s=0.1, image_size=32)
+    ds = PolicyDataset(Store(tmp_path / "store"), cfg)
+    action_norm, _ = fit_normalizers(ds)
+    k = cfg.num_keypoints
+    query = np.tile(np.eye(4), (k, 1, 1))
+
+    def turns(actions):
+        return np.stack(
+            [rotation_angle(np.eye(3), decode_chunk(query, a)[0][..., :3, :3]) for a in actions]
+        )
+
+    data = turns(ds.actions.astype(np.float64))  # (N, H, K) [rad]
+    feet = [layout(k).index(Keypoint.LEFT_FOOT), layout(k).index(Keypoint.RIGHT_FOOT)]
+    assert data[..., feet].max() < np.radians(0.5)
+    rng = np.random.default_rng(0)
+    clipped = rng.choice([-1.0, 1.0], size=(64, cfg.horizon, ds.layout.dim))  # the corners
+    pred = turns(action_norm.unnormalize(clipped))
+    assert pred[..., feet].max() < np.radians(1.0)
+    assert np.all(pred.max(axis=(0, 1)) <= data.max(axis=(0, 1)) + np.radians(2.0))
+
+
 def test_lerobot_v3_export_reads_back_to_the_spec(recording, tmp_path):
     report = real_export(recording, tmp_path / "store", lerobot=str(tmp_path / "lerobot"))
     root = tmp_path / "lerobot"

@@ -58,14 +58,6 @@ class ActionLayout:
     def gripper_idx(self) -> np.ndarray:
         return np.array([9 * self.num_keypoints, 9 * self.num_keypoints + 1])
 
-    @property
-    def scaled_mask(self) -> np.ndarray:
-        """True for the dims that are min-max normalized (translations, gripper widths)."""
-        mask = np.zeros(self.dim, dtype=bool)
-        mask[self.translation_idx] = True
-        mask[self.gripper_idx] = True
-        return mask
-
 
 def in_pelvis_frame(world: np.ndarray, pelvis_world: np.ndarray) -> np.ndarray:
     """Poses (..., K, 4, 4) given in the world, expressed in a pelvis frame (..., 4, 4)."""

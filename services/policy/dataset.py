@@ -516,9 +516,18 @@ class PolicyDataset(torch.utils.data.Dataset):
 
 
 def fit_normalizers(dataset: PolicyDataset) -> tuple[Normalizer, Normalizer]:
-    """Action normalizer (translations and widths to [-1, 1], rotations unscaled) and q_low's."""
+    """Action normalizer (every dim to [-1, 1], the 6-D rotation components included; a
+    dim the data holds constant pinned there) and q_low's.
+
+    The sampler clips its normalized chunks to [-1, 1], so every predicted component stays
+    within the range the data holds. That bounds the rotations too: a keypoint that never
+    turns relative to its query pose in the data (the pelvis and feet of a standing
+    task) is not turned by the network's error, which each chunk's decode against the
+    tracked reference would otherwise accumulate from chunk to chunk. Any 6-D vector
+    decodes to a valid rotation (Gram–Schmidt, :func:`~services.policy.action.decode_chunk`).
+    """
     return (
-        Normalizer.fit(dataset.actions, dataset.layout.scaled_mask, pin_narrow=True),
+        Normalizer.fit(dataset.actions, pin_narrow=True),
         Normalizer.fit(dataset.q_low_rows()),
     )
 

@@ -1,7 +1,7 @@
 """Min-max normalization to [-1, 1] of selected dims; the rest pass through unscaled.
 
-Actions: translations and gripper widths are scaled, 6-D rotations are left as they are
-(so that decoded rotations stay valid). ``x_n = x * scale + offset`` with the exact
+Actions: every dim is scaled, the 6-D rotation components included
+(:func:`services.policy.dataset.fit_normalizers`). ``x_n = x * scale + offset`` with the exact
 inverse ``x = (x_n - offset) / scale``; the parameters are plain tensors so that a
 checkpoint (``torch.load(weights_only=True)``) carries them.
 """
