@@ -9,8 +9,10 @@ row:
   each recorded SKR :class:`~common.messages.Reference` (root pose and 29 joints, the
   calibrated offsets, leg scaling and alignment already applied by SKR), positions
   interpolated linearly and rotations by slerp to t_i. Deployment decodes the policy's
-  chunk against the robot's own keypoint FK (:func:`services.policy.action.decode_chunk`),
-  so the frames the actions are expressed in are the frames they are decoded in;
+  chunk (:func:`services.policy.action.decode_chunk`) against the keypoint FK of the
+  reference the controller tracked at the observation time
+  (:class:`services.policy.service.PolicyService`), so the frames the actions are
+  expressed in are the frames they are decoded in;
 - q_low (the retargeter's 15 lower-body joints) and the gripper widths are interpolated
   linearly;
 - each wrist image is the frame of that side nearest to t_i; a row whose nearest left or

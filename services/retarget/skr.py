@@ -43,9 +43,9 @@ One frame of human keypoints (K5 or K7, eq. keypoint_layout) becomes a 36-D G1 r
    Iterations are capped per stage; every solve reports residuals and convergence.
 
 Deployment (eq. rel_decode): the policy's relative keypoints are decoded against the
-robot's forward kinematics into robot-frame targets; :meth:`SkrRetargeter.solve` takes
-such targets directly (steps 1–4 do not apply) and :func:`targets_from_pelvis_frame` turns
-pelvis-frame targets into world targets.
+forward kinematics of the reference the robot tracks into robot-frame targets;
+:meth:`SkrRetargeter.solve` takes such targets directly (steps 1–4 do not apply) and
+:func:`targets_from_pelvis_frame` turns pelvis-frame targets into world targets.
 """
 
 from __future__ import annotations
