@@ -9,8 +9,10 @@ row:
   each recorded SKR :class:`~common.messages.Reference` (root pose and 29 joints, the
   calibrated offsets, leg scaling and alignment already applied by SKR), positions
   interpolated linearly and rotations by slerp to t_i. Deployment decodes the policy's
-  chunk against the robot's own keypoint FK (:func:`services.policy.action.decode_chunk`),
-  so the frames the actions are expressed in are the frames they are decoded in;
+  chunk (:func:`services.policy.action.decode_chunk`) against the keypoint FK of the
+  reference the controller tracked at the observation time
+  (:class:`services.policy.service.PolicyService`), so the frames the actions are
+  expressed in are the frames they are decoded in;
 - q_low (the retargeter's 15 lower-body joints) and the gripper widths are interpolated
   linearly;
 - each wrist image is the frame of that side nearest to t_i; a row whose nearest left or
@@ -516,9 +518,18 @@ class PolicyDataset(torch.utils.data.Dataset):
 
 
 def fit_normalizers(dataset: PolicyDataset) -> tuple[Normalizer, Normalizer]:
-    """Action normalizer (translations and widths to [-1, 1], rotations unscaled) and q_low's."""
+    """Action normalizer (every dim to [-1, 1], the 6-D rotation components included; a
+    dim the data holds constant pinned there) and q_low's.
+
+    The sampler clips its normalized chunks to [-1, 1], so every predicted component stays
+    within the range the data holds. That bounds the rotations too: a keypoint that never
+    turns relative to its query pose in the data (the pelvis and feet of a standing
+    task) is not turned by the network's error, which each chunk's decode against the
+    tracked reference would otherwise accumulate from chunk to chunk. Any 6-D vector
+    decodes to a valid rotation (Gram–Schmidt, :func:`~services.policy.action.decode_chunk`).
+    """
     return (
-        Normalizer.fit(dataset.actions, dataset.layout.scaled_mask, pin_narrow=True),
+        Normalizer.fit(dataset.actions, pin_narrow=True),
         Normalizer.fit(dataset.q_low_rows()),
     )
 
