@@ -42,12 +42,18 @@ demonstrator moves in the seed's instance.
 ``--ablations gmr``: the same seeds with the GMR-style retargeter at deployment
 (``retargeter:gmr``) in place of SKR.
 
-    .venv/bin/python -m benchmarks.task_eval --checkpoint runs/p1/best.pt
+``--oracle`` (in place of ``--checkpoint``): the deployment path's upper bound. Each seed's
+chunks are its demonstration's own future keypoints, encoded as the dataset encodes a row's
+action (:class:`DemonstrationOracle`, the demonstration retargeted with the bridge's
+settings), through the same observation timing, decoding, ChunkExecutor, TWIST2 and sim.
+
+    .venv/bin/python -m benchmarks.task_eval (--checkpoint runs/p1/best.pt | --oracle)
         [--tasks pick_place] [--seeds 20] [--first-seed 0] [--ablations gmr]
 
-Last line: one JSON object, per task ``success`` (rate), ``n``, ``falls``,
-``mean_time_to_success_s``, ``causes``, ``latency_ms`` (observation to chunk, p50 and
-max), ``<ablation>_success`` and ``<ablation>_falls``; and the load average.
+Last line: one JSON object, per task ``oracle`` (true: the oracle's figures), ``success``
+(rate), ``n``, ``falls``, ``mean_time_to_success_s``, ``causes``, ``latency_ms``
+(observation to chunk, p50 and max), ``<ablation>_success`` and ``<ablation>_falls``; and
+the load average.
 """
 
 from __future__ import annotations
@@ -92,6 +98,75 @@ def deployment_args(retargeter: str, num_keypoints: int) -> tuple[str, ...]:
     )
 
 
+class DemonstrationOracle:
+    """The deployment path's upper bound: a stand-in policy whose chunk is the seed's
+    demonstration's own future, as the dataset encodes a row's action.
+
+    The demonstration's time t [s] is that since ``start_ns`` (the first observation of a
+    trial). At an observation t_obs, its keypoints are the forward kinematics of the
+    demonstration retargeted as the bridge does (``skr_arm``'s retargeter,
+    :func:`deploy.bridge.retarget_config`, from its first frame), at t and at the chunk
+    steps t + (h+1) dt, h = 0 … H-1 (held at the demonstration's end); the chunk is eq.
+    rel_action of those in the pelvis frame at t
+    (:func:`~services.policy.action.encode_chunk`), with the demonstration's measured gripper
+    widths at the first frame at or after each step time. The images and the q_low history
+    are ignored. Its surface is the policy service's (``cfg``, ``eval()``, ``sample``); it
+    takes the observation time (``takes_observation_time``).
+
+    Args:
+        demo: The seed's demonstration.
+        start_ns: The observation time that is the demonstration's t = 0 [ns] (default: a
+            trial's first, ``LEAD_IN_S`` after the lockstep's start).
+        image_size: Side of the wrist images the trial renders [px] (unused by the oracle).
+    """
+
+    takes_observation_time = True
+
+    def __init__(self, demo: Demonstration, start_ns: int | None = None, image_size: int = 96):
+        from common.g1 import layout
+        from common.kinematics import G1Kinematics
+        from services.controller.loop import LOCKSTEP_T0_NS
+        from services.policy.config import PolicyConfig
+        from services.retarget.base import make_retargeter
+        from services.retarget.offline import SkrTrack
+
+        k = len(demo.frames[0].pos_m)
+        self.cfg = PolicyConfig(num_keypoints=k, image_size=image_size)
+        self.demo = demo
+        self.start_ns = (
+            LOCKSTEP_T0_NS + int(round(LEAD_IN_S * 1e9)) if start_ns is None else start_ns
+        )
+        bridge = retarget_config(CONTROLLER_VARIANT, demo.frames[0]).retargeter
+        self.track = SkrTrack(demo.frames, retargeter=make_retargeter(bridge))
+        self._kin, self._keypoints = G1Kinematics(), layout(k)
+
+    def eval(self) -> DemonstrationOracle:
+        return self
+
+    def keypoints_at(self, t_s: float) -> np.ndarray:
+        """(K, 4, 4) world keypoint poses of the retargeted demonstration at ``t_s`` [s]."""
+        q = self.track.q_at(float(np.clip(t_s, 0.0, self.track.duration_s)))
+        config = self._kin.configuration(q[7:], q[:3], q[3:7])
+        return self._kin.keypoint_poses(config, self._keypoints)
+
+    def sample(self, images, q_low, steps=None, generator=None, *, t_obs_ns: int):
+        """(1, H, K*9+2) the demonstration's chunk observed at ``t_obs_ns`` (class docstring)."""
+        import torch
+
+        from services.policy.action import encode_chunk, in_pelvis_frame
+
+        t = (t_obs_ns - self.start_ns) * 1e-9
+        ts = t + (np.arange(self.cfg.horizon) + 1) * self.cfg.step_dt_s
+        query = self.keypoints_at(t)
+        future = np.stack([self.keypoints_at(x) for x in ts])
+        i = np.minimum(np.searchsorted(self.demo.t_s, ts), len(self.demo.t_s) - 1)
+        pelvis = query[0]
+        chunk = encode_chunk(
+            in_pelvis_frame(query, pelvis), in_pelvis_frame(future, pelvis), self.demo.widths_m[i]
+        )
+        return torch.from_numpy(chunk)[None]
+
+
 def trial(
     task: str,
     seed: int,
@@ -105,7 +180,8 @@ def trial(
     """One closed-loop trial (module docstring); its figures.
 
     Args:
-        policy: A loaded :class:`~services.policy.diffusion.DiffusionPolicy` (eval mode).
+        policy: A loaded :class:`~services.policy.diffusion.DiffusionPolicy` (eval mode), or
+            the seed's :class:`DemonstrationOracle`.
         demo: The seed's demonstration (:func:`~benchmarks.task_replay.demonstrate`): its
             first keypoint frame (the standing pose), the objects it moves (the failure
             causes) and its duration.
@@ -290,7 +366,7 @@ def trial(
 
 def measure(
     task: str,
-    checkpoint: str,
+    checkpoint: str | None,
     seeds: int,
     first_seed: int = 0,
     ablations: tuple[str, ...] = (),
@@ -299,16 +375,18 @@ def measure(
     calibration: str | None = None,
 ) -> dict:
     """The trials of seeds ``first_seed`` … ``first_seed + seeds - 1`` with SKR at
-    deployment and with each ablation's retargeter; the task's figures (module docstring)."""
+    deployment and with each ablation's retargeter; the task's figures (module docstring).
+    ``checkpoint`` None: each seed's :class:`DemonstrationOracle` in place of a policy."""
     from services.policy.train import load_policy
 
-    policy = load_policy(checkpoint, "cpu")
+    policy = None if checkpoint is None else load_policy(checkpoint, "cpu")
     runs: dict[str, list[dict]] = {name: [] for name in ("skr", *ablations)}
     t_start = time.monotonic()
     for j, seed in enumerate(range(first_seed, first_seed + seeds)):
         demo = demonstrate(task, seed)
+        acting = DemonstrationOracle(demo) if policy is None else policy
         for name, rs in runs.items():
-            res = trial(task, seed, policy, demo, name, max_s, executed_steps, calibration)
+            res = trial(task, seed, acting, demo, name, max_s, executed_steps, calibration)
             res["seed"], res["demo_success"] = seed, demo.success
             rs.append(res)
             brief = {k: v for k, v in res.items() if k != "latency_ms"}
@@ -318,7 +396,7 @@ def measure(
         done = j + 1
         eta = (time.monotonic() - t_start) / done * (seeds - done)
         print(f"  {task}: {done}/{seeds} seeds, ETA {eta:.0f} s", flush=True)
-    out: dict = {}
+    out: dict = {"oracle": policy is None}
     for name, rs in runs.items():
         key = "" if name == "skr" else f"{name}_"
         out[f"{key}success"] = sum(r["success"] for r in rs) / seeds
@@ -340,12 +418,17 @@ def measure(
 def main() -> None:
     from benchmarks.task_demos import per_task
 
-    ap = argparse.ArgumentParser(description="closed-loop trials of a trained policy")
-    ap.add_argument(
+    ap = argparse.ArgumentParser(description="closed-loop trials of a policy or the oracle")
+    acting = ap.add_mutually_exclusive_group(required=True)
+    acting.add_argument(
         "--checkpoint",
         nargs="+",
-        required=True,
         help="policy checkpoint (best.pt); one per task, in --tasks order",
+    )
+    acting.add_argument(
+        "--oracle",
+        action="store_true",
+        help="the seed's demonstration as the predicted chunks (the deployment path's bound)",
     )
     ap.add_argument("--seeds", type=int, default=20, help="trials per task")
     ap.add_argument(
@@ -365,11 +448,11 @@ def main() -> None:
         import torch
 
         torch.set_num_threads(a.threads)
-        if len(a.checkpoint) != len(a.tasks):
+        if a.checkpoint is not None and len(a.checkpoint) != len(a.tasks):
             raise SystemExit(
                 f"{len(a.checkpoint)} checkpoints for {len(a.tasks)} tasks: give one per task"
             )
-        ckpt = a.checkpoint[a.tasks.index(task)]
+        ckpt = None if a.oracle else a.checkpoint[a.tasks.index(task)]
         return measure(
             task,
             ckpt,
@@ -386,7 +469,8 @@ def main() -> None:
             f", {x} {r[f'{x}_success']:.0%} (falls {r[f'{x}_falls']})" for x in a.ablations
         )
         return (
-            f"{task:12s} success {r['success']:.0%} of {r['n']}, falls {r['falls']}, "
+            f"{task:12s} {'oracle ' if r['oracle'] else ''}"
+            f"success {r['success']:.0%} of {r['n']}, falls {r['falls']}, "
             f"mean time to success {r['mean_time_to_success_s']} s, causes {r['causes']}, "
             f"latency {r['latency_ms']} ms{abl}"
         )

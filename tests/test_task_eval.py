@@ -3,14 +3,15 @@ random-weights policy in the pick_place world, through the deployment retarget p
 TWIST2 and the G1 with grippers and wrist cameras. Asserts a well-formed result, that
 references and gripper commands reached the robot, and that every chunk was decoded
 against the reference the controller tracked (the standing pose of the lead-in, then the
-chunks' own); nothing about success.
+chunks' own); nothing about success. Then the oracle (the demonstration's own chunks)
+through the same path: it reaches the bread and succeeds.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from benchmarks.task_eval import trial
+from benchmarks.task_eval import DemonstrationOracle, trial
 from benchmarks.task_replay import demonstrate
 from services.policy.train import load_policy
 from tests.test_policy_e2e import write_gentle_checkpoint
@@ -30,3 +31,15 @@ def test_one_short_trial_reaches_the_robot(tmp_path):
     assert r["gripper_commands"] > 0
     assert r["measured_frame"] == 0
     np.testing.assert_allclose(r["gripper_ctrl_m"], r["gripper_command_m"], atol=1e-4)
+
+
+def test_oracle_succeeds():
+    """The demonstration's own chunks through the deployment path: pick_place seed 0 is
+    done within 9 s, standing, with no chunk refused, the hand having come within 5 cm of
+    the bread."""
+    demo = demonstrate("pick_place", 0)
+    r = trial("pick_place", 0, DemonstrationOracle(demo), demo, max_s=9.0)
+    assert not r["fell"] and not r["refused"]
+    assert r["chunks"] >= 2 and r["measured_frame"] == 0
+    assert r["reach_m"]["bread"] < 0.05
+    assert r["success"], r["cause"]

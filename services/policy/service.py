@@ -85,7 +85,10 @@ class PolicyService:
     Args:
         cfg: Service config.
         policy: A loaded :class:`~services.policy.diffusion.DiffusionPolicy` (default: from
-            ``cfg.checkpoint``).
+            ``cfg.checkpoint``), or any object with its ``cfg``, ``eval()`` and
+            ``sample(images, q_low, steps=, generator=)``. A policy whose
+            ``takes_observation_time`` is true is also given ``t_obs_ns=`` (the observation
+            time [ns]): an oracle that answers from a recorded demonstration.
         fk: Keypoint FK (default: :func:`robot_fk`).
         calibration: Latencies (default: ``cfg.calibration`` or zeros).
         clock: The time [ns] that observation ages and the chunk schedule are taken
@@ -185,6 +188,7 @@ class PolicyService:
         images = np.stack([decode_image(left, size), decode_image(right, size)]).transpose(
             0, 3, 1, 2
         )
+        timed = {"t_obs_ns": t_obs} if getattr(self.policy, "takes_observation_time", False) else {}
         t0 = time.perf_counter()
         actions = (
             self.policy.sample(
@@ -192,6 +196,7 @@ class PolicyService:
                 torch.from_numpy(q_hist).float()[None].to(self.device),
                 steps=self.steps,
                 generator=self.gen,
+                **timed,
             )[0]
             .double()
             .cpu()
