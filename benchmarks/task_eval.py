@@ -452,7 +452,7 @@ def main() -> None:
             raise SystemExit(
                 f"{len(a.checkpoint)} checkpoints for {len(a.tasks)} tasks: give one per task"
             )
-        ckpt = None if a.oracle else a.checkpoint[a.tasks.index(task)]
+        ckpt = None if a.checkpoint is None else a.checkpoint[a.tasks.index(task)]
         return measure(
             task,
             ckpt,
