@@ -39,8 +39,13 @@ Failure causes as :class:`benchmarks.task_replay.Reach` gives them (``fall``, ``
 reach``, ``missed grasp``, ``missed release``, ``dropped object``), against the objects the
 demonstrator moves in the seed's instance.
 
-``--ablations gmr``: the same seeds with the GMR-style retargeter at deployment
-(``retargeter:gmr``) in place of SKR.
+Ablations, on the same seeds in the same run:
+
+- ``gmr``: the GMR-style retargeter at deployment (``retargeter:gmr``) in place of SKR;
+- ``k5``: K5 in place of K7 (a K7 task, ``under_table``): the demonstration's first five
+  keypoints (:func:`with_keypoints`; K5 is K7 without the knees), retargeted and decoded in
+  K5, and the policy of ``--k5-checkpoint`` (trained on the K5 export of the same
+  recordings); the oracle needs none.
 
 ``--oracle`` (in place of ``--checkpoint``): the deployment path's upper bound. Each seed's
 chunks are its demonstration's own future keypoints, encoded as the dataset encodes a row's
@@ -48,7 +53,8 @@ action (:class:`DemonstrationOracle`, the demonstration retargeted with the brid
 settings), through the same observation timing, decoding, ChunkExecutor, TWIST2 and sim.
 
     .venv/bin/python -m benchmarks.task_eval (--checkpoint runs/p1/best.pt | --oracle)
-        [--tasks pick_place] [--seeds 20] [--first-seed 0] [--ablations gmr]
+        [--tasks pick_place] [--seeds 20] [--first-seed 0] [--ablations gmr k5]
+        [--k5-checkpoint runs/p1_k5/best.pt]
 
 Last line: one JSON object, per task ``oracle`` (true: the oracle's figures), ``success``
 (rate), ``n``, ``falls``, ``mean_time_to_success_s``, ``causes``, ``latency_ms``
@@ -79,6 +85,7 @@ from deploy.bridge import (  # noqa: E402
 
 CONTROLLER_VARIANT = "skr_arm"
 RETARGETERS = ("skr", "gmr")  # the deployment retargeter of the baseline, and the ablation
+ABLATIONS = ("gmr", "k5")  # module docstring
 SEGMENT_S = 0.5  # the predicate is checked this often [s]
 JPEG_QUALITY = 90  # the simulated wrist cameras' (services.robot.cameras)
 
@@ -96,6 +103,19 @@ def deployment_args(retargeter: str, num_keypoints: int) -> tuple[str, ...]:
         "--retargeter.num-keypoints",
         str(num_keypoints),
     )
+
+
+def with_keypoints(demo: Demonstration, num_keypoints: int) -> Demonstration:
+    """The demonstration as a capture in a smaller layout records it: its frames' first
+    ``num_keypoints`` keypoints (layouts extend each other: K7 is K5 and the knees)."""
+    k = num_keypoints
+    if k > len(demo.frames[0].pos_m):
+        raise ValueError(f"a K{len(demo.frames[0].pos_m)} demonstration has no K{k} layout")
+    frames = [
+        dataclasses.replace(f, pos_m=f.pos_m[:k], quat=f.quat[:k], valid=f.valid[:k])
+        for f in demo.frames
+    ]
+    return dataclasses.replace(demo, frames=frames)
 
 
 class DemonstrationOracle:
@@ -315,20 +335,22 @@ def trial(
         core = ControllerCore(cfg)
         task_obj = make_task(task)
         t, fell, success_s = 0.0, False, None
-        end_s = LEAD_IN_S + max_s
-        while t < end_s - 1e-9:
-            seg = min(SEGMENT_S, end_s - t)
-            t0 = t
+        # Whole ticks: a remainder shorter than half a tick would run none, forever.
+        k, end_k = 0, int(np.ceil((LEAD_IN_S + max_s) / cfg.dt_s - 1e-9))
+        seg_k = int(round(SEGMENT_S / cfg.dt_s))
+        while k < end_k:
+            t0 = k * cfg.dt_s
             r = run_lockstep(
                 robot,
                 lambda s, t0=t0: reference_at(t0 + s),
-                seg,
+                min(seg_k, end_k - k) * cfg.dt_s,
                 cfg,
                 core=core,
                 on_tick=on_tick,
                 t0_ns=LOCKSTEP_T0_NS + int(round(t0 * 1e9)),
             )
-            t += r.ticks * cfg.dt_s
+            k += r.ticks
+            t = k * cfg.dt_s
             fell = fell or bool(r.fell)
             mujoco.mj_forward(m, d)
             if t > LEAD_IN_S and task_obj.success(m, d):
@@ -373,20 +395,35 @@ def measure(
     max_s: float | None = None,
     executed_steps: int = 16,
     calibration: str | None = None,
+    k5_checkpoint: str | None = None,
 ) -> dict:
     """The trials of seeds ``first_seed`` … ``first_seed + seeds - 1`` with SKR at
-    deployment and with each ablation's retargeter; the task's figures (module docstring).
-    ``checkpoint`` None: each seed's :class:`DemonstrationOracle` in place of a policy."""
+    deployment and with each ablation; the task's figures (module docstring).
+    ``checkpoint`` None: each seed's :class:`DemonstrationOracle` in place of a policy
+    (and of ``k5_checkpoint``'s)."""
     from services.policy.train import load_policy
 
-    policy = None if checkpoint is None else load_policy(checkpoint, "cpu")
+    unknown = set(ablations) - set(ABLATIONS)
+    if unknown:
+        raise ValueError(f"unknown ablations {sorted(unknown)}; valid: {', '.join(ABLATIONS)}")
+    if "k5" in ablations and (checkpoint is None) != (k5_checkpoint is None):
+        raise ValueError("the k5 ablation of a policy needs its K5 policy (k5_checkpoint)")
+    policies = {
+        name: None if path is None else load_policy(path, "cpu")
+        for name, path in (("skr", checkpoint), ("k5", k5_checkpoint))
+    }
     runs: dict[str, list[dict]] = {name: [] for name in ("skr", *ablations)}
     t_start = time.monotonic()
     for j, seed in enumerate(range(first_seed, first_seed + seeds)):
         demo = demonstrate(task, seed)
-        acting = DemonstrationOracle(demo) if policy is None else policy
+        if "k5" in ablations and len(demo.frames[0].pos_m) != 7:
+            raise ValueError(f"the k5 ablation needs a K7 task; {task} is demonstrated in K5")
         for name, rs in runs.items():
-            res = trial(task, seed, acting, demo, name, max_s, executed_steps, calibration)
+            shown = with_keypoints(demo, 5) if name == "k5" else demo
+            policy = policies["k5" if name == "k5" else "skr"]
+            acting = DemonstrationOracle(shown) if policy is None else policy
+            retargeter = "gmr" if name == "gmr" else "skr"
+            res = trial(task, seed, acting, shown, retargeter, max_s, executed_steps, calibration)
             res["seed"], res["demo_success"] = seed, demo.success
             rs.append(res)
             brief = {k: v for k, v in res.items() if k != "latency_ms"}
@@ -396,7 +433,7 @@ def measure(
         done = j + 1
         eta = (time.monotonic() - t_start) / done * (seeds - done)
         print(f"  {task}: {done}/{seeds} seeds, ETA {eta:.0f} s", flush=True)
-    out: dict = {"oracle": policy is None}
+    out: dict = {"oracle": checkpoint is None}
     for name, rs in runs.items():
         key = "" if name == "skr" else f"{name}_"
         out[f"{key}success"] = sum(r["success"] for r in rs) / seeds
@@ -435,7 +472,10 @@ def main() -> None:
         "--first-seed", type=int, default=0, help="seeds first … first + N - 1 (held out)"
     )
     ap.add_argument(
-        "--ablations", nargs="*", default=[], choices=RETARGETERS[1:], help="deployment retargeters"
+        "--ablations", nargs="*", default=[], choices=ABLATIONS, help="module docstring"
+    )
+    ap.add_argument(
+        "--k5-checkpoint", nargs="+", help="the k5 ablation's K5 policies, in --tasks order"
     )
     ap.add_argument(
         "--max-s", type=float, default=None, help="trial length [s] (default 1.5 × the demo's)"
@@ -448,21 +488,25 @@ def main() -> None:
         import torch
 
         torch.set_num_threads(a.threads)
-        if a.checkpoint is not None and len(a.checkpoint) != len(a.tasks):
-            raise SystemExit(
-                f"{len(a.checkpoint)} checkpoints for {len(a.tasks)} tasks: give one per task"
-            )
+        for flag, paths in (("--checkpoint", a.checkpoint), ("--k5-checkpoint", a.k5_checkpoint)):
+            if paths is not None and len(paths) != len(a.tasks):
+                raise SystemExit(f"{flag}: {len(paths)} for {len(a.tasks)} tasks: one per task")
         ckpt = None if a.checkpoint is None else a.checkpoint[a.tasks.index(task)]
-        return measure(
-            task,
-            ckpt,
-            a.seeds,
-            a.first_seed,
-            tuple(a.ablations),
-            a.max_s,
-            a.executed_steps,
-            a.calibration,
-        )
+        k5 = None if a.k5_checkpoint is None else a.k5_checkpoint[a.tasks.index(task)]
+        try:
+            return measure(
+                task,
+                ckpt,
+                a.seeds,
+                a.first_seed,
+                tuple(a.ablations),
+                a.max_s,
+                a.executed_steps,
+                a.calibration,
+                k5,
+            )
+        except ValueError as err:
+            raise SystemExit(f"task_eval: {err}") from None
 
     def line(task: str, r: dict, a: argparse.Namespace) -> str:
         abl = "".join(

@@ -8,6 +8,7 @@ import msgpack
 import numpy as np
 import pytest
 
+from common import messages
 from common.errors import (
     DecodeError,
     MessageError,
@@ -16,22 +17,7 @@ from common.errors import (
     SchemaError,
     ShapeError,
 )
-from common.messages import (
-    SCHEMAS,
-    ActionChunk,
-    CameraFrame,
-    GripperCommand,
-    GripperState,
-    Heartbeat,
-    JointCommand,
-    KeypointFrame,
-    LowerBody,
-    Reference,
-    RobotState,
-    SafetyCommand,
-    decode,
-    encode,
-)
+from common.messages import SCHEMAS, decode, encode
 
 IDENT = np.array([1.0, 0.0, 0.0, 0.0])
 
@@ -39,22 +25,24 @@ IDENT = np.array([1.0, 0.0, 0.0, 0.0])
 def samples():
     k = 5
     return [
-        KeypointFrame(
+        messages.KeypointFrame(
             stamp_ns=1,
             pos_m=np.random.rand(k, 3),
             quat=np.tile(IDENT, (k, 1)),
             valid=np.ones(k, bool),
         ),
-        GripperState(stamp_ns=2, width_m=np.array([0.05, 0.08]), valid=np.array([True, False])),
-        CameraFrame(stamp_ns=3, side="left", data=b"\xff\xd8jpeg"),
-        Reference(
+        messages.GripperState(
+            stamp_ns=2, width_m=np.array([0.05, 0.08]), valid=np.array([True, False])
+        ),
+        messages.CameraFrame(stamp_ns=3, side="left", data=b"\xff\xd8jpeg"),
+        messages.Reference(
             stamp_ns=4,
             root_pos_m=np.array([0, 0, 0.79]),
             root_quat=IDENT,
             joint_pos=np.random.rand(29),
         ),
-        LowerBody(stamp_ns=5, joint_pos=np.zeros(15)),
-        RobotState(
+        messages.LowerBody(stamp_ns=5, joint_pos=np.zeros(15)),
+        messages.RobotState(
             stamp_ns=6,
             q=np.zeros(29),
             dq=np.zeros(29),
@@ -66,8 +54,8 @@ def samples():
             gripper_width_m=np.array([0.09, 0.03]),
             sim_qpos=np.zeros(40),
         ),
-        JointCommand(stamp_ns=7, q_des=np.zeros(29), kp=np.full(29, 40.0), kd=np.ones(29)),
-        ActionChunk(
+        messages.JointCommand(stamp_ns=7, q_des=np.zeros(29), kp=np.full(29, 40.0), kd=np.ones(29)),
+        messages.ActionChunk(
             stamp_ns=8,
             pos_m=np.zeros((48, 5, 3)),
             quat=np.tile(IDENT, (48, 5, 1)),
@@ -76,11 +64,11 @@ def samples():
             pelvis_pos_m=np.zeros(3),
             pelvis_quat=IDENT,
         ),
-        Heartbeat(
+        messages.Heartbeat(
             stamp_ns=9, service="retarget", rates_hz={"keypoints": 90.0}, errors={"ShapeError": 2}
         ),
-        SafetyCommand(stamp_ns=10, action="estop", reason="operator"),
-        GripperCommand(stamp_ns=11, width_m=np.array([0.09, 0.0])),
+        messages.SafetyCommand(stamp_ns=10, action="estop", reason="operator"),
+        messages.GripperCommand(stamp_ns=11, width_m=np.array([0.09, 0.0])),
     ]
 
 
@@ -122,7 +110,7 @@ def test_nan_is_rejected():
     with pytest.raises(NonFiniteError):
         decode(tamper(ref, joint_pos=arr(bad)))
     with pytest.raises(NonFiniteError):
-        Reference(
+        messages.Reference(
             stamp_ns=1, root_pos_m=np.array([0, 0, np.inf]), root_quat=IDENT, joint_pos=np.zeros(29)
         )
 
@@ -131,11 +119,11 @@ def test_wrong_shape_is_rejected():
     with pytest.raises(ShapeError, match=r"expected \(29,\)"):
         decode(tamper(samples()[3], joint_pos=arr(np.zeros(28))))
     with pytest.raises(ShapeError, match="valid layouts"):
-        KeypointFrame(
+        messages.KeypointFrame(
             stamp_ns=1, pos_m=np.zeros((4, 3)), quat=np.tile(IDENT, (4, 1)), valid=np.ones(4, bool)
         )
     with pytest.raises(ShapeError):  # K must agree across fields
-        KeypointFrame(
+        messages.KeypointFrame(
             stamp_ns=1, pos_m=np.zeros((5, 3)), quat=np.tile(IDENT, (7, 1)), valid=np.ones(5, bool)
         )
 
@@ -150,16 +138,16 @@ def test_bytes_that_do_not_fill_the_shape_are_rejected():
 def test_gripper_command_rejects_nan_and_wrong_shapes():
     cmd = samples()[-1]
     with pytest.raises(NonFiniteError):
-        decode(tamper(cmd, width_m=arr([np.nan, 0.05])), GripperCommand)
+        decode(tamper(cmd, width_m=arr([np.nan, 0.05])), messages.GripperCommand)
     with pytest.raises(ShapeError, match=r"expected \(2,\)"):
-        decode(tamper(cmd, width_m=arr([0.05])), GripperCommand)
+        decode(tamper(cmd, width_m=arr([0.05])), messages.GripperCommand)
     with pytest.raises(ShapeError, match="required"):
-        GripperCommand(stamp_ns=1, width_m=None)  # pyright: ignore[reportArgumentType]  # the bad input
+        messages.GripperCommand(stamp_ns=1, width_m=None)  # pyright: ignore[reportArgumentType]  # the bad input
 
 
 def test_robot_state_gripper_widths_are_optional_and_checked():
     state = samples()[5]
-    without = decode(encode(dataclasses.replace(state, gripper_width_m=None)), RobotState)
+    without = decode(encode(dataclasses.replace(state, gripper_width_m=None)), messages.RobotState)
     assert without.gripper_width_m is None
     np.testing.assert_array_equal(decode(encode(state)).gripper_width_m, [0.09, 0.03])
     with pytest.raises(NonFiniteError):
@@ -177,12 +165,14 @@ def test_unknown_schema_and_version_are_rejected():
     with pytest.raises(SchemaError, match="version 2"):
         decode(tamper(samples()[3], v=2))
     with pytest.raises(SchemaError, match="expected bifrost.RobotState"):
-        decode(encode(samples()[3]), RobotState)
+        decode(encode(samples()[3]), messages.RobotState)
 
 
 def test_zero_and_non_unit_quaternions_are_rejected():
     with pytest.raises(QuaternionError):
-        Reference(stamp_ns=1, root_pos_m=np.zeros(3), root_quat=np.zeros(4), joint_pos=np.zeros(29))
+        messages.Reference(
+            stamp_ns=1, root_pos_m=np.zeros(3), root_quat=np.zeros(4), joint_pos=np.zeros(29)
+        )
     with pytest.raises(QuaternionError):
         decode(tamper(samples()[3], root_quat=arr([1.0, 1.0, 0.0, 0.0])))
 
@@ -190,7 +180,7 @@ def test_zero_and_non_unit_quaternions_are_rejected():
 def test_invalid_keypoints_skip_the_quaternion_check():
     quat = np.tile(IDENT, (5, 1))
     quat[2] = 0.0
-    frame = KeypointFrame(
+    frame = messages.KeypointFrame(
         stamp_ns=1,
         pos_m=np.zeros((5, 3)),
         quat=quat,
@@ -198,7 +188,9 @@ def test_invalid_keypoints_skip_the_quaternion_check():
     )
     assert not frame.valid[2]
     with pytest.raises(QuaternionError):
-        KeypointFrame(stamp_ns=1, pos_m=np.zeros((5, 3)), quat=quat, valid=np.ones(5, bool))
+        messages.KeypointFrame(
+            stamp_ns=1, pos_m=np.zeros((5, 3)), quat=quat, valid=np.ones(5, bool)
+        )
 
 
 @pytest.mark.parametrize(
@@ -238,4 +230,4 @@ def test_decoded_arrays_are_read_only():
 
 def test_safety_command_rejects_unknown_actions():
     with pytest.raises(ShapeError, match="valid actions: estop, rearm"):
-        SafetyCommand(stamp_ns=1, action="stop")
+        messages.SafetyCommand(stamp_ns=1, action="stop")

@@ -23,24 +23,13 @@ import zenoh
 
 from benchmarks.harness import free_port
 from bifrost_cli.profiles import PROFILES, PROGRAMS, SECURE_SETTINGS
+from common import topics
 from common.bus import Bus, BusConfig, open_session
 from common.errors import ConfigError
 from common.messages import (
     LowerBody,
     SafetyCommand,
     now_ns,
-)
-from common.topics import (
-    HEARTBEAT,
-    JOINT_COMMAND,
-    KEYPOINTS,
-    LOWER_BODY,
-    REFERENCE,
-    ROBOT_STATE,
-    SAFETY,
-    TOPICS,
-    alive_key,
-    recorder_control_key,
 )
 from tests.samples import joint_command, keypoints, reference, robot_state
 
@@ -153,7 +142,7 @@ SERVICES = sorted(
 #: Every key a sender tries: each topic of the table (every service's heartbeat) and the recorder's
 #: control key.
 PROBES = sorted(
-    {t.suffix.format(side="left", service=s) for t in TOPICS for s in SERVICES}
+    {t.suffix.format(side="left", service=s) for t in topics.TOPICS for s in SERVICES}
     | {"recorder/control"}
 )
 
@@ -200,7 +189,7 @@ def test_identity_publishes_only_its_own_keys(tls_router, certs, identity):
             base + "**", lambda s: delivered.update([str(s.key_expr).removeprefix(base)])
         )
         tokens = [
-            sender.session.liveliness().declare_token(alive_key(ROBOT_ID, s))
+            sender.session.liveliness().declare_token(topics.alive_key(ROBOT_ID, s))
             for s in SERVICES
             if s != identity
         ]
@@ -229,13 +218,13 @@ def test_estop_and_rearm_only_from_operator_controller_robot(tls_router, certs):
     """The robot bridge receives SafetyCommands from the operator, the controller and the robot
     identity only."""
     with Bus(client_cfg(certs, tls_router, "robot"), "robot") as robot:
-        sub = robot.subscriber(SAFETY)
+        sub = robot.subscriber(topics.SAFETY)
         senders = [
             Bus(client_cfg(certs, tls_router, identity), identity)
             for identity in sorted(MAY_PUBLISH)
         ]
         try:
-            pubs = [bus.publisher(SAFETY) for bus in senders]
+            pubs = [bus.publisher(topics.SAFETY) for bus in senders]
             time.sleep(0.5)
             for pub in pubs:
                 pub.put(SafetyCommand(stamp_ns=now_ns(), action="estop", reason="test"))
@@ -259,12 +248,12 @@ def test_replay_identity_never_drives_a_robot(tls_router, certs):
     """A replay's keypoints and q_low are delivered; its references, commands, state and re-arm are
     not."""
     sent = [
-        (KEYPOINTS, keypoints()),
-        (LOWER_BODY, LowerBody(stamp_ns=0, joint_pos=np.zeros(15))),
-        (REFERENCE, reference(root_pos_m=(0.0, 0.0, 0.0))),
-        (JOINT_COMMAND, joint_command()),
-        (ROBOT_STATE, robot_state()),
-        (SAFETY, SafetyCommand(stamp_ns=0, action="rearm")),
+        (topics.KEYPOINTS, keypoints()),
+        (topics.LOWER_BODY, LowerBody(stamp_ns=0, joint_pos=np.zeros(15))),
+        (topics.REFERENCE, reference(root_pos_m=(0.0, 0.0, 0.0))),
+        (topics.JOINT_COMMAND, joint_command()),
+        (topics.ROBOT_STATE, robot_state()),
+        (topics.SAFETY, SafetyCommand(stamp_ns=0, action="rearm")),
     ]
     with (
         Bus(client_cfg(certs, tls_router, "controller"), "controller") as live,
@@ -292,7 +281,7 @@ def test_replay_identity_never_drives_a_robot(tls_router, certs):
 def test_only_the_recorder_answers_and_only_status_and_operator_ask(tls_router, certs):
     """Episode control: an impostor's queryable gets no query, and only status and operator reach
     the recorder."""
-    key = recorder_control_key(ROBOT_ID)
+    key = topics.recorder_control_key(ROBOT_ID)
     cfgs = {
         i: client_cfg(certs, tls_router, i)
         for i in ("recorder", "capture", "status", "operator", "replay", "retarget")
@@ -344,11 +333,11 @@ def test_mtls_replay_cannot_command(certs):
             Bus(client_cfg(certs, port, "replay"), "replay") as replay,
         ):
             sub, heard = (
-                robot.subscriber(JOINT_COMMAND),
-                robot.subscriber(HEARTBEAT, service="replay"),
+                robot.subscriber(topics.JOINT_COMMAND),
+                robot.subscriber(topics.HEARTBEAT, service="replay"),
             )
             time.sleep(0.5)
-            pub = replay.publisher(JOINT_COMMAND)
+            pub = replay.publisher(topics.JOINT_COMMAND)
             for _ in range(10):
                 pub.put(joint_command(now_ns()))
                 replay.heartbeat(force=True)
@@ -376,9 +365,9 @@ def test_mtls_stolen_password_without_certificate(certs, tmp_path):
             Bus(client_cfg(certs, port, "recorder"), "recorder") as listener,
             Bus(cfg, "thief") as thief,
         ):
-            sub = listener.subscriber(JOINT_COMMAND)
+            sub = listener.subscriber(topics.JOINT_COMMAND)
             time.sleep(0.5)
-            pub = thief.publisher(JOINT_COMMAND)
+            pub = thief.publisher(topics.JOINT_COMMAND)
             for _ in range(20):
                 pub.put(joint_command(now_ns()))
                 time.sleep(0.02)
@@ -455,11 +444,11 @@ def test_bifrost_up_sim_secure(certs, tmp_path):
         while time.monotonic() < deadline:
             try:
                 body = fetch_status(run.status_url(), timeout_s=1.0)
-                topics = fetch_json(run.status_url(), "/topics")["topics"]
+                rates = fetch_json(run.status_url(), "/topics")["topics"]
                 if (
                     body["ok"]
                     and body["services"]["controller"]["state"] == "active"
-                    and topics.get("bifrost/g1/controller/command", {}).get("rate_hz", 0) > 5
+                    and rates.get("bifrost/g1/controller/command", {}).get("rate_hz", 0) > 5
                     and body["services"]["robot"]["rates_hz"].get("state", 0) > 5
                 ):
                     break

@@ -10,8 +10,9 @@ through the same path: it reaches the bread and succeeds.
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from benchmarks.task_eval import DemonstrationOracle, trial
+from benchmarks.task_eval import DemonstrationOracle, measure, trial, with_keypoints
 from benchmarks.task_replay import demonstrate
 from services.policy.train import load_policy
 from tests.test_policy_e2e import write_gentle_checkpoint
@@ -43,3 +44,18 @@ def test_oracle_succeeds():
     assert r["chunks"] >= 2 and r["measured_frame"] == 0
     assert r["reach_m"]["bread"] < 0.05
     assert r["success"], r["cause"]
+
+
+def test_k5_ablation_shows_the_oracle_five_of_seven_keypoints():
+    """The k5 ablation's demonstration is the K7 capture's first five keypoints (pelvis,
+    feet, TCPs), and its oracle predicts K5 chunks; a K5 task has no k5 ablation."""
+    demo = demonstrate("under_table", 0)
+    k5 = with_keypoints(demo, 5)
+    assert len(demo.frames[0].pos_m) == 7 and len(k5.frames[0].pos_m) == 5
+    np.testing.assert_array_equal(k5.frames[-1].pos_m, demo.frames[-1].pos_m[:5])
+    oracle = DemonstrationOracle(k5)
+    chunk = oracle.sample(None, None, t_obs_ns=oracle.start_ns)
+    assert oracle.cfg.num_keypoints == 5
+    assert chunk.shape == (1, oracle.cfg.horizon, 5 * 9 + 2)
+    with pytest.raises(ValueError, match="K7 task"):
+        measure("pick_place", None, seeds=1, ablations=("k5",))
