@@ -45,7 +45,11 @@ Ablations, on the same seeds in the same run:
 - ``k5``: K5 in place of K7 (a K7 task, ``under_table``): the demonstration's first five
   keypoints (:func:`with_keypoints`; K5 is K7 without the knees), retargeted and decoded in
   K5, and the policy of ``--k5-checkpoint`` (trained on the K5 export of the same
-  recordings); the oracle needs none.
+  recordings); the oracle needs none;
+- ``no_latency_match``: with latencies injected into the robot (``--camera-delay-s``,
+  ``--action-delay-s``: :class:`InjectedLatency`), the service does not know them; the
+  baseline of the same run does (its calibration holds them). The oracle's chunks follow
+  the clock, not the images, so this ablation tells only for a policy.
 
 ``--oracle`` (in place of ``--checkpoint``): the deployment path's upper bound. Each seed's
 chunks are its demonstration's own future keypoints, encoded as the dataset encodes a row's
@@ -55,6 +59,7 @@ settings), through the same observation timing, decoding, ChunkExecutor, TWIST2 
     .venv/bin/python -m benchmarks.task_eval (--checkpoint runs/p1/best.pt | --oracle)
         [--tasks pick_place] [--seeds 20] [--first-seed 0] [--ablations gmr k5]
         [--k5-checkpoint runs/p1_k5/best.pt]
+        [--ablations no_latency_match --camera-delay-s 0.1 --action-delay-s 0.1]
 
 Last line: one JSON object, per task ``oracle`` (true: the oracle's figures), ``success``
 (rate), ``n``, ``falls``, ``mean_time_to_success_s``, ``causes``, ``latency_ms``
@@ -85,7 +90,7 @@ from deploy.bridge import (  # noqa: E402
 
 CONTROLLER_VARIANT = "skr_arm"
 RETARGETERS = ("skr", "gmr")  # the deployment retargeter of the baseline, and the ablation
-ABLATIONS = ("gmr", "k5")  # module docstring
+ABLATIONS = ("gmr", "k5", "no_latency_match")  # module docstring
 SEGMENT_S = 0.5  # the predicate is checked this often [s]
 JPEG_QUALITY = 90  # the simulated wrist cameras' (services.robot.cameras)
 
@@ -103,6 +108,32 @@ def deployment_args(retargeter: str, num_keypoints: int) -> tuple[str, ...]:
         "--retargeter.num-keypoints",
         str(num_keypoints),
     )
+
+
+@dataclasses.dataclass(frozen=True)
+class InjectedLatency:
+    """Latencies a trial adds to the simulated robot's cameras and actuation [s], and
+    whether the policy service knows them (latency matching, as UMI calibrates it).
+
+    Attributes:
+        camera_s: An image shows the world ``camera_s`` before it arrives.
+        action_s: A reference or gripper command takes effect ``action_s`` after it is sent.
+        matched: The service's calibration holds both: the image stamps are the photon
+            time (the bus contract: the camera publisher corrects them), so q_low and the
+            chunk's time origin are taken there, and every step is sent ``action_s`` before
+            its time. False: the stamps are the arrival time and the steps are sent at
+            their time, so they take effect ``action_s`` late.
+    """
+
+    camera_s: float = 0.0
+    action_s: float = 0.0
+    matched: bool = True
+
+    def calibration(self):
+        """The :class:`~services.policy.latency.LatencyCalibration` the service runs with."""
+        from services.policy.latency import LatencyCalibration
+
+        return LatencyCalibration(robot_action_s=self.action_s if self.matched else 0.0)
 
 
 def with_keypoints(demo: Demonstration, num_keypoints: int) -> Demonstration:
@@ -196,6 +227,7 @@ def trial(
     max_s: float | None = None,
     executed_steps: int = 16,
     calibration: str | None = None,
+    latency: InjectedLatency | None = None,
 ) -> dict:
     """One closed-loop trial (module docstring); its figures.
 
@@ -209,6 +241,8 @@ def trial(
         max_s: Trial length after the lead-in [s] (None: 1.5 × the demonstration's).
         executed_steps: Chunk steps executed before the next observation.
         calibration: Latency calibration JSON (its ``robot_action_s`` schedules the steps).
+        latency: Injected camera and action latencies (None: none); the service's
+            calibration is then theirs, so ``calibration`` must be None.
 
     Returns:
         ``success``, ``fell``, ``cause``, ``time_to_success_s`` (None on failure), reach
@@ -252,11 +286,18 @@ def trial(
         extra = 0 if wall0 is None else int((time.perf_counter() - wall0) * 1e9)
         return clock["sim_ns"] + extra
 
+    if latency is not None and calibration is not None:
+        raise ValueError("injected latencies bring their own calibration: give one or the other")
     service = PolicyService(
         ServiceConfig(checkpoint="", calibration=calibration, executed_steps=executed_steps),
         policy=policy,
         clock=now,
+        calibration=None if latency is None else latency.calibration(),
     )
+    latency = latency or InjectedLatency()
+    action_ns = int(round(latency.action_s * 1e9))
+    seen = collections.deque()  # (t [s], qpos): what the wrist cameras show camera_s later
+    outbox = collections.deque()  # (effect time [s], Reference | None, widths [m] | None)
     period_s = executed_steps * pcfg.step_dt_s
     params = [int(cv2.IMWRITE_JPEG_QUALITY), JPEG_QUALITY]
     fig = collections.Counter()
@@ -273,7 +314,10 @@ def trial(
 
         def observe(t_s: float, state) -> None:
             clock["wall0"] = time.perf_counter()
-            d_cam.qpos[:] = d.qpos
+            while len(seen) > 1 and seen[1][0] <= t_s - latency.camera_s + 1e-9:
+                seen.popleft()
+            d_cam.qpos[:] = seen[0][1]
+            shown_ns = clock["sim_ns"] - int(round(latency.camera_s * 1e9))
             mujoco.mj_kinematics(m, d_cam)
             mujoco.mj_camlight(m, d_cam)
             frames = []
@@ -283,7 +327,7 @@ def trial(
                 size = rgb.shape[0]
                 frames.append(
                     CameraFrame(
-                        stamp_ns=clock["sim_ns"],
+                        stamp_ns=shown_ns if latency.matched else clock["sim_ns"],
                         side=side,
                         width=size,
                         height=size,
@@ -301,9 +345,24 @@ def trial(
             latency_ms.append((ready_ns - clock["sim_ns"]) * 1e-6)
             pending.append(((ready_ns - LOCKSTEP_T0_NS) * 1e-9, chunk))
 
+        def sent(t_s: float):
+            """What the retarget service sends at ``t_s``: (Reference | None, widths | None)."""
+            step = executor.due_step(clock["sim_ns"])
+            if step is not None:
+                fig["gripper_commands"] += 1
+                ref = None
+                if step.result is not None:
+                    fig["references"] += 1
+                    ref = reference_of(step.stamp_ns, step.result)
+                return ref, step.width_m
+            if executor.chunk is None:  # stand until the first chunk takes effect
+                return dataclasses.replace(standing, stamp_ns=clock["sim_ns"]), None
+            return None, None
+
         def reference_at(t_s: float):
             nonlocal next_obs_s
             clock["sim_ns"] = LOCKSTEP_T0_NS + int(round(t_s * 1e9))
+            seen.append((t_s, d.qpos.copy()))
             state = dataclasses.replace(robot.read_state(), stamp_ns=clock["sim_ns"])
             service.on_state(state)
             while pending and pending[0][0] <= t_s:
@@ -312,22 +371,19 @@ def trial(
             if t_s >= next_obs_s and not pending:
                 observe(t_s, state)
                 next_obs_s = max([t_s + period_s] + [p[0] for p in pending])
-            step = executor.due_step(clock["sim_ns"])
-            if step is not None:
-                robot.command_grippers(step.width_m)
-                fig["gripper_commands"] += 1
-                last_grip[:] = step.width_m
-                if step.result is not None:
-                    fig["references"] += 1
-                    ref = reference_of(step.stamp_ns, step.result)
-                    service.on_reference(ref)
-                    return ref
-                return None
-            if executor.chunk is None:  # stand until the first chunk takes effect
-                ref = dataclasses.replace(standing, stamp_ns=clock["sim_ns"])
-                service.on_reference(ref)
-                return ref
-            return None
+            ref, width = sent(t_s)
+            if ref is not None:
+                service.on_reference(ref)  # the bus's retarget/reference, as it is sent
+            outbox.append((t_s + latency.action_s, ref, width))
+            effect = None  # the reference the controller gets now, stamped action_s later
+            while outbox and outbox[0][0] <= t_s + 1e-9:
+                _, ref, width = outbox.popleft()
+                if width is not None:
+                    robot.command_grippers(width)
+                    last_grip[:] = width
+                if ref is not None:
+                    effect = dataclasses.replace(ref, stamp_ns=ref.stamp_ns + action_ns)
+            return effect
 
         def on_tick(k: int, cmd, info) -> None:
             reach.update(d)
@@ -396,11 +452,14 @@ def measure(
     executed_steps: int = 16,
     calibration: str | None = None,
     k5_checkpoint: str | None = None,
+    camera_delay_s: float = 0.0,
+    action_delay_s: float = 0.0,
 ) -> dict:
     """The trials of seeds ``first_seed`` … ``first_seed + seeds - 1`` with SKR at
     deployment and with each ablation; the task's figures (module docstring).
     ``checkpoint`` None: each seed's :class:`DemonstrationOracle` in place of a policy
-    (and of ``k5_checkpoint``'s)."""
+    (and of ``k5_checkpoint``'s). Nonzero delays are injected into every variant's trials
+    (:class:`InjectedLatency`), matched but for ``no_latency_match``'s."""
     from services.policy.train import load_policy
 
     unknown = set(ablations) - set(ABLATIONS)
@@ -408,6 +467,9 @@ def measure(
         raise ValueError(f"unknown ablations {sorted(unknown)}; valid: {', '.join(ABLATIONS)}")
     if "k5" in ablations and (checkpoint is None) != (k5_checkpoint is None):
         raise ValueError("the k5 ablation of a policy needs its K5 policy (k5_checkpoint)")
+    injected = camera_delay_s > 0 or action_delay_s > 0
+    if "no_latency_match" in ablations and not injected:
+        raise ValueError("the no_latency_match ablation needs injected delays (camera, action)")
     policies = {
         name: None if path is None else load_policy(path, "cpu")
         for name, path in (("skr", checkpoint), ("k5", k5_checkpoint))
@@ -423,7 +485,22 @@ def measure(
             policy = policies["k5" if name == "k5" else "skr"]
             acting = DemonstrationOracle(shown) if policy is None else policy
             retargeter = "gmr" if name == "gmr" else "skr"
-            res = trial(task, seed, acting, shown, retargeter, max_s, executed_steps, calibration)
+            latency = (
+                InjectedLatency(camera_delay_s, action_delay_s, name != "no_latency_match")
+                if injected
+                else None
+            )
+            res = trial(
+                task,
+                seed,
+                acting,
+                shown,
+                retargeter,
+                max_s,
+                executed_steps,
+                calibration,
+                latency,
+            )
             res["seed"], res["demo_success"] = seed, demo.success
             rs.append(res)
             brief = {k: v for k, v in res.items() if k != "latency_ms"}
@@ -483,6 +560,10 @@ def main() -> None:
     ap.add_argument("--executed-steps", type=int, default=16, help="chunk steps per observation")
     ap.add_argument("--calibration", default=None, help="latency JSON (robot_action_s)")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    ap.add_argument(
+        "--camera-delay-s", type=float, default=0.0, help="injected wrist camera latency [s]"
+    )
+    ap.add_argument("--action-delay-s", type=float, default=0.0, help="injected action latency [s]")
 
     def run_task(task: str, a: argparse.Namespace) -> dict:
         import torch
@@ -504,6 +585,8 @@ def main() -> None:
                 a.executed_steps,
                 a.calibration,
                 k5,
+                a.camera_delay_s,
+                a.action_delay_s,
             )
         except ValueError as err:
             raise SystemExit(f"task_eval: {err}") from None

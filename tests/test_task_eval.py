@@ -12,7 +12,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from benchmarks.task_eval import DemonstrationOracle, measure, trial, with_keypoints
+from benchmarks.task_eval import (
+    DemonstrationOracle,
+    InjectedLatency,
+    measure,
+    trial,
+    with_keypoints,
+)
 from benchmarks.task_replay import demonstrate
 from services.policy.train import load_policy
 from tests.test_policy_e2e import write_gentle_checkpoint
@@ -59,3 +65,34 @@ def test_k5_ablation_shows_the_oracle_five_of_seven_keypoints():
     assert chunk.shape == (1, oracle.cfg.horizon, 5 * 9 + 2)
     with pytest.raises(ValueError, match="K7 task"):
         measure("pick_place", None, seeds=1, ablations=("k5",))
+
+
+def test_latency_matching_sends_each_step_its_latency_early():
+    """Camera and action latencies of 0.1 s injected: matched, each chunk's time origin is
+    the photon time and its steps are sent 0.1 s early, so (0.1 + 0.1) / (1/30 s) = 6 more
+    past steps per chunk are dropped than unmatched; the references reach the robot in both."""
+    demo = demonstrate("pick_place", 0)
+    runs = {
+        matched: trial(
+            "pick_place",
+            0,
+            DemonstrationOracle(demo),
+            demo,
+            max_s=3.0,
+            latency=InjectedLatency(0.1, 0.1, matched),
+        )
+        for matched in (True, False)
+    }
+    for r in runs.values():
+        assert not r["fell"] and r["chunks"] >= 4 and r["robot_commands"] > 0
+    extra = runs[True]["dropped_steps"] - runs[False]["dropped_steps"]
+    assert 5 * runs[True]["chunks"] <= extra <= 7 * runs[True]["chunks"]
+    with pytest.raises(ValueError, match="own calibration"):
+        trial(
+            "pick_place",
+            0,
+            DemonstrationOracle(demo),
+            demo,
+            calibration="x.json",
+            latency=InjectedLatency(0.1),
+        )
