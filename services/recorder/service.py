@@ -38,6 +38,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -55,10 +56,21 @@ from services.recorder.mcap_file import COMPRESSIONS, McapFile
 from services.recorder.recovery import find_unfinished, recover
 from services.recorder.schema import REJECTED_PREFIX
 
-__all__ = ["Recorder", "RecorderConfig", "run", "software_version"]
+__all__ = [
+    "EPISODE",
+    "EPISODE_END",
+    "Recorder",
+    "RecorderConfig",
+    "episode_end_metadata",
+    "episode_metadata",
+    "run",
+    "software_version",
+]
 
 SERVICE = "recorder"
 LAYOUTS = ("K5", "K7")
+#: Names of the metadata records that open and close every part file.
+EPISODE, EPISODE_END = "bifrost.episode", "bifrost.episode_end"
 
 
 @dataclass(frozen=True)
@@ -141,6 +153,60 @@ def software_version() -> str:
     except (OSError, subprocess.SubprocessError):
         pass
     return ver
+
+
+def episode_metadata(
+    episode_id: str,
+    fields: Mapping[str, Any],
+    *,
+    operator: str,
+    software_version: str,
+    robot_id: str,
+    started_ns: int,
+) -> dict[str, str]:
+    """The ``bifrost.episode`` record of an episode (without its ``part``) from the fields
+    of a ``start`` command (``task`` and ``layout`` resolved; ``operator`` the default
+    when the fields name none)."""
+    return {
+        "episode": episode_id,
+        "task": str(fields["task"]),
+        "operator": str(fields.get("operator", operator)),
+        "layout": str(fields["layout"]),
+        "calibration": json.dumps(fields.get("calibration", {}), sort_keys=True),
+        "notes": str(fields.get("notes", "")),
+        "seed": str(fields.get("seed", "")),
+        "software_version": software_version,
+        "robot_id": robot_id,
+        "started_ns": str(started_ns),
+    }
+
+
+def episode_end_metadata(
+    episode_id: str,
+    part: int,
+    reason: str,
+    *,
+    stopped_ns: int,
+    messages: int,
+    errors: Mapping[str, int],
+    seq_gaps: Mapping[str, int],
+    unwritten: int,
+    demo_success: bool | None,
+) -> dict[str, str]:
+    """The ``bifrost.episode_end`` record that closes a part file: why it closed, its
+    message count, the errors and sequence gaps seen, and the scripted demonstrator's
+    success (``"true"``/``"false"``; ``""`` when the episode has none)."""
+    return {
+        "episode": episode_id,
+        "part": str(part),
+        "reason": reason,
+        "stopped_ns": str(stopped_ns),
+        "messages": str(messages),
+        "errors": json.dumps(dict(errors), sort_keys=True),
+        "seq_gaps": json.dumps(dict(seq_gaps), sort_keys=True),
+        "unwritten": str(unwritten),
+        "demo_success": "" if demo_success is None else str(bool(demo_success)).lower(),
+    }
 
 
 def _slug(text: str) -> str:
@@ -237,19 +303,14 @@ class Recorder:
         while any(self.out_dir.glob(f"{episode_id}_*")):
             n += 1
             episode_id = f"{base}-{n}"
-        calibration = fields.get("calibration", {})
-        meta = {
-            "episode": episode_id,
-            "task": task,
-            "operator": str(fields.get("operator", self.cfg.operator)),
-            "layout": layout,
-            "calibration": json.dumps(calibration, sort_keys=True),
-            "notes": str(fields.get("notes", "")),
-            "seed": str(fields.get("seed", "")),
-            "software_version": self.version,
-            "robot_id": self.cfg.bus.robot_id,
-            "started_ns": str(time.time_ns()),
-        }
+        meta = episode_metadata(
+            episode_id,
+            {**fields, "task": task, "layout": layout},
+            operator=self.cfg.operator,
+            software_version=self.version,
+            robot_id=self.cfg.bus.robot_id,
+            started_ns=time.time_ns(),
+        )
         self._episode = _Episode(episode_id, meta)
         part = self._open_part()
         return {"ok": True, "episode": episode_id, "file": str(part.path)}
@@ -265,7 +326,7 @@ class Recorder:
             compression=self.cfg.compression,
             fsync=self.cfg.fsync,
         )
-        ep.file.metadata("bifrost.episode", {**ep.meta, "part": str(ep.part)})
+        ep.file.metadata(EPISODE, {**ep.meta, "part": str(ep.part)})
         ep.file.flush()
         return ep.file
 
@@ -274,18 +335,18 @@ class Recorder:
         assert ep is not None and ep.file is not None  # an episode has a part open
         f = ep.file
         f.metadata(
-            "bifrost.episode_end",
-            {
-                "episode": ep.episode_id,
-                "part": str(ep.part),
-                "reason": reason,
-                "stopped_ns": str(time.time_ns()),
-                "messages": str(f.messages),
-                "errors": json.dumps(self.errors.snapshot(), sort_keys=True),
-                "seq_gaps": json.dumps(dict(self.seq_gaps), sort_keys=True),
-                "unwritten": str(self.unwritten),
-                "demo_success": "" if demo_success is None else str(bool(demo_success)).lower(),
-            },
+            EPISODE_END,
+            episode_end_metadata(
+                ep.episode_id,
+                ep.part,
+                reason,
+                stopped_ns=time.time_ns(),
+                messages=f.messages,
+                errors=self.errors.snapshot(),
+                seq_gaps=dict(self.seq_gaps),
+                unwritten=self.unwritten,
+                demo_success=demo_success,
+            ),
         )
         ep.files.append(str(f.close()))
         ep.file = None
