@@ -12,9 +12,8 @@ as the CPU allows (about 40-60 s per live episode becomes a few seconds):
   as the demo runs it), polled at the capture's ``rate_hz`` (90 Hz) on a simulated clock
   ``t_i = t_0 + i / rate_hz`` instead of the wall clock: its keypoint frames, measured
   gripper widths and wrist images (rendered by its :class:`world.camera.WristCamera`, JPEG,
-  one pair once the demonstration time is ``1 / camera_hz`` past the last pair's: about
-  25 Hz at 90 Hz polls for ``camera_hz`` 30, one pair only during the lead-in, as live)
-  with the same stamps the live capture gives them, on the same keys.
+  at ``camera_hz`` on the capture clock, as live) with the same stamps the live capture
+  gives them, on the same keys.
 - **Retarget.** Each keypoint frame goes through the retarget service's collection path
   with the bridge's settings (:func:`deploy.bridge.retarget_config` of the demonstration's
   first frame, ``skr_arm`` by default): :func:`~services.retarget.base.validate_keypoints`,

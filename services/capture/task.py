@@ -247,8 +247,14 @@ class TaskSource(Source):
         t = max((now_ns - self._t0_ns) * 1e-9 - self.cfg.lead_in_s, 0.0) * self.cfg.time_scale
         demo.step_to(t)
         out = pose_emissions(demo.pose_at(demo.time_s), now_ns, demo.widths_m())
-        if self._camera is not None and demo.time_s >= self._next_image_s:
-            self._next_image_s = demo.time_s + 1.0 / self.cfg.camera_hz
+        # Images on the capture clock's grid k / camera_hz (the lead-in's too); a late poll
+        # takes the next one at the first poll after it, without catching up missed ones.
+        elapsed_s = (now_ns - self._t0_ns) * 1e-9
+        if self._camera is not None and elapsed_s >= self._next_image_s - 1e-6:
+            period_s = 1.0 / self.cfg.camera_hz
+            self._next_image_s += period_s
+            if self._next_image_s < elapsed_s:
+                self._next_image_s = elapsed_s + period_s
             out.extend(self._images(now_ns))
         if demo.done:
             self._success = demo.success()
