@@ -60,6 +60,18 @@ def _check(variant: str) -> None:
         raise ValueError(f"unknown variant {variant!r}; variants: {', '.join(VARIANTS)}")
 
 
+def check_task_and_bridge(task: str, bridge: str) -> None:
+    """Raise a :class:`~common.errors.ConfigError` that lists the valid choices when
+    ``task`` is no task of the world or ``bridge`` no variant."""
+    from common.errors import ConfigError
+    from world.tasks import available_tasks
+
+    if task not in available_tasks():
+        raise ConfigError(f"unknown task {task!r}; available tasks: {', '.join(available_tasks())}")
+    if bridge not in VARIANTS:
+        raise ConfigError(f"unknown bridge {bridge!r}; bridges: {', '.join(VARIANTS)}")
+
+
 def grip_args() -> tuple[str, ...]:
     """The retarget service's gripper-command arguments, every variant's: ``SQUEEZE_M``
     narrower while a jaw is held ``HELD_MARGIN_M`` short of the demonstrator's open width

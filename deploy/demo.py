@@ -60,7 +60,12 @@ from common.messages import Heartbeat, RobotState, decode  # noqa: E402
 from common.realtime import set_rt_priority  # noqa: E402
 from common.recording import recorder_command  # noqa: E402
 from common.topics import HEARTBEAT, REFERENCE, ROBOT_STATE, topic_for_key  # noqa: E402
-from deploy.bridge import LEAD_IN_S, VARIANTS, controller_args, retarget_args  # noqa: E402
+from deploy.bridge import (  # noqa: E402
+    LEAD_IN_S,
+    check_task_and_bridge,
+    controller_args,
+    retarget_args,
+)
 from services.capture.task import TaskConfig, TaskDemo  # noqa: E402
 from world.g1_sim import SimConfig, SimScene  # noqa: E402
 
@@ -117,14 +122,7 @@ class DemoConfig:
     up_timeout_s: float = 120.0
 
     def __post_init__(self) -> None:
-        from world.tasks import available_tasks
-
-        if self.task not in available_tasks():
-            raise ConfigError(
-                f"unknown task {self.task!r}; available tasks: {', '.join(available_tasks())}"
-            )
-        if self.bridge not in VARIANTS:
-            raise ConfigError(f"unknown bridge {self.bridge!r}; bridges: {', '.join(VARIANTS)}")
+        check_task_and_bridge(self.task, self.bridge)
         if self.tail_s < _VELOCITY_WINDOW_S:
             raise ConfigError(f"tail_s must be at least {_VELOCITY_WINDOW_S} s, got {self.tail_s}")
 

@@ -52,6 +52,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # the demonstrator's wrist cameras, h
 
 import tyro  # noqa: E402
 
+from common.bounds import NonNegative, Positive, check_bounds  # noqa: E402
 from common.errors import BifrostError, ConfigError  # noqa: E402
 from common.messages import (  # noqa: E402
     GripperCommand,
@@ -62,7 +63,7 @@ from common.messages import (  # noqa: E402
     encode,
 )
 from common.topics import GRIPPER_COMMAND, LOWER_BODY, REFERENCE, Topic  # noqa: E402
-from deploy.bridge import LEAD_IN_S, VARIANTS, retarget_config  # noqa: E402
+from deploy.bridge import LEAD_IN_S, check_task_and_bridge, retarget_config  # noqa: E402
 
 __all__ = ["EpisodeResult", "RecordConfig", "main", "parse_seeds", "record_episode"]
 
@@ -97,31 +98,19 @@ class RecordConfig:
     out: str = "recordings/offline"
     image_size: int = 224
     bridge: str = "skr_arm"
-    rate_hz: float = 90.0
-    camera_hz: float = 30.0
+    rate_hz: Positive[float] = 90.0
+    camera_hz: Positive[float] = 30.0
     jpeg_quality: int = 90
-    lead_in_s: float = LEAD_IN_S
+    lead_in_s: NonNegative[float] = LEAD_IN_S
     robot_id: str = "g1"
     overwrite: bool = False
     progress: bool = True
 
     def __post_init__(self) -> None:
-        from world.tasks import available_tasks
-
-        if self.task not in available_tasks():
-            raise ConfigError(
-                f"unknown task {self.task!r}; available tasks: {', '.join(available_tasks())}"
-            )
-        if self.bridge not in VARIANTS:
-            raise ConfigError(f"unknown bridge {self.bridge!r}; bridges: {', '.join(VARIANTS)}")
+        check_task_and_bridge(self.task, self.bridge)
+        check_bounds(self)
         if self.image_size < 8:
             raise ConfigError(f"image_size must be at least 8 px, got {self.image_size}")
-        if self.rate_hz <= 0 or self.camera_hz <= 0:
-            raise ConfigError(
-                f"rate_hz and camera_hz must be positive, got {self.rate_hz}, {self.camera_hz}"
-            )
-        if self.lead_in_s < 0:
-            raise ConfigError(f"lead_in_s must not be negative, got {self.lead_in_s}")
         parse_seeds(self.seeds)
 
 
