@@ -551,4 +551,7 @@ def _report(cfg, files, judged, replayed, viewer, view, robot_id, t_start) -> in
 
 
 if __name__ == "__main__":
-    sys.exit(main(tyro.cli(DemoConfig, description=__doc__)))
+    try:
+        sys.exit(main(tyro.cli(DemoConfig, description=__doc__)))
+    except BifrostError as err:
+        sys.exit(f"error: {type(err).__name__}: {err}")

@@ -372,7 +372,7 @@ def main(cfg: RecordConfig) -> int:
     print(
         "export them with: .venv/bin/python -m services.policy.dataset --recordings"
         f" {out_dir}/{cfg.task}_seed*.mcap --out data/policy_store --image-size 96"
-        " --validity-bounds max_limit_fraction 1.0 --max-dropped-fraction 0.4"
+        " --validity-bounds max_limit_fraction 1.0"
     )
     return 0
 
