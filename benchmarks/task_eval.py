@@ -213,7 +213,10 @@ class DemonstrationOracle:
         i = np.minimum(np.searchsorted(self.demo.t_s, ts), len(self.demo.t_s) - 1)
         pelvis = query[0]
         chunk = encode_chunk(
-            in_pelvis_frame(query, pelvis), in_pelvis_frame(future, pelvis), self.demo.widths_m[i]
+            in_pelvis_frame(query, pelvis),
+            in_pelvis_frame(future, pelvis),
+            self.demo.widths_m[i],
+            pelvis[:3, :3],
         )
         return torch.from_numpy(chunk)[None]
 

@@ -22,6 +22,7 @@ __all__ = [
     "rel_decode",
     "rot6d_from_mat",
     "rotation_angle",
+    "tilt_of",
     "transform",
     "transform_from_pose9",
     "transform_inv",
@@ -176,6 +177,19 @@ def rel_action(t_query: np.ndarray, t_future: np.ndarray) -> np.ndarray:
 def rel_decode(t_current: np.ndarray, t_rel: np.ndarray) -> np.ndarray:
     """Eq. rel_decode: T_hat = T_current T_rel (inverse of :func:`rel_action`)."""
     return np.asarray(t_current, dtype=float) @ t_rel
+
+
+def tilt_of(rot: np.ndarray) -> np.ndarray:
+    """The tilt of rotations (..., 3, 3): R with its heading removed, R_z(ψ)ᵀ R, where
+    ψ = atan2(R₁₀, R₀₀) is the heading of its x axis. A rotation about the world z axis
+    has no tilt (the identity); pitch and roll are kept."""
+    rot = np.asarray(rot, dtype=float)
+    yaw = np.arctan2(rot[..., 1, 0], rot[..., 0, 0])
+    c, s = np.cos(yaw), np.sin(yaw)
+    rz_t = np.zeros(rot.shape)
+    rz_t[..., 0, 0], rz_t[..., 0, 1], rz_t[..., 1, 0], rz_t[..., 1, 1] = c, s, -s, c
+    rz_t[..., 2, 2] = 1.0
+    return rz_t @ rot
 
 
 def rotation_angle(r_a: np.ndarray, r_b: np.ndarray) -> np.ndarray:

@@ -25,11 +25,38 @@ def test_round_trip_and_dims(k):
     world_f = random_poses(rng, (48, k))
     query, future = in_pelvis_frame(world_t, pelvis_t), in_pelvis_frame(world_f, pelvis_t)
     widths = rng.uniform(0, 0.09, (48, 2))
-    a = encode_chunk(query, future, widths)
+    a = encode_chunk(query, future, widths, pelvis_t[:3, :3])
     assert a.shape == (48, lay.dim)
-    decoded, w = decode_chunk(query, a)
+    decoded, w = decode_chunk(query, a, pelvis_t[:3, :3])
     assert np.abs(decoded - future).max() <= 1e-9
     assert np.array_equal(w, widths)
+
+
+def test_the_pelvis_tilt_does_not_add_up_from_chunk_to_chunk():
+    """The pelvis's rotation is read in the heading frame: a chunk decoded against a
+    tracked pelvis that already leans commands the demonstrated tilt, not that lean plus
+    the chunk's, while its yaw stays relative to the query's (module docstring)."""
+    from common.geometry import tilt_of
+
+    def rot(yaw, pitch):
+        cy, sy, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch)
+        return np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]]) @ np.array(
+            [[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]]
+        )
+
+    k, h = 5, 4
+    query = np.tile(np.eye(4), (k, 1, 1))
+    future = np.tile(np.eye(4), (h, k, 1, 1))
+    future[:, 0, :3, :3] = rot(0.0, 0.05)  # the pelvis pitches 0.05 rad more than at the query
+    a = encode_chunk(query, future, np.full((h, 2), 0.05), rot(0.3, 0.1))  # query: 0.1 rad
+    for yaw, lean in ((0.3, 0.1), (-1.0, 0.4), (2.0, -0.2)):
+        tracked = rot(yaw, lean)
+        decoded, _ = decode_chunk(query, a, tracked)
+        world = tracked @ decoded[:, 0, :3, :3]
+        assert np.allclose(tilt_of(world), rot(0.0, 0.15), atol=1e-12)  # 0.1 + 0.05, always
+        assert np.allclose(np.arctan2(world[:, 1, 0], world[:, 0, 0]), yaw, atol=1e-12)
+    for j in range(1, k):  # the other keypoints are relative to their query pose
+        assert np.allclose(decode_chunk(query, a, rot(2.0, -0.2))[0][:, j], np.eye(4))
 
 
 def test_normalizer_inverts_and_ranges():
@@ -64,7 +91,7 @@ def test_decoded_rotations_are_valid_for_noisy_6d():
     rng = np.random.default_rng(1)
     current = random_poses(rng, (5,))
     a = rng.normal(size=(48, 47))  # what an untrained network might output
-    poses, _ = decode_chunk(current, a)
+    poses, _ = decode_chunk(current, a, np.eye(3))
     r = poses[..., :3, :3]
     assert np.abs(np.swapaxes(r, -1, -2) @ r - np.eye(3)).max() < 1e-9
     assert np.abs(np.linalg.det(r) - 1).max() < 1e-9

@@ -306,7 +306,9 @@ def test_actions_are_robot_keypoint_frames_and_decode_back(recording, tmp_path):
         assert len(q[0]) == 7 + NUM_JOINTS
         world = np.stack([kin.keypoint_poses(qj, (Keypoint.PELVIS, *kps)) for qj in q])
         current_pel = transform_inv(world[0, 0]) @ world[0, 1:]  # robot FK in its pelvis frame
-        targets, widths = decode_chunk(current_pel, ds[i]["action"].double().numpy())
+        targets, widths = decode_chunk(
+            current_pel, ds[i]["action"].double().numpy(), world[0, 0, :3, :3]
+        )
         expect = transform_inv(world[0, 0])[None, None] @ world[1:, 1:]
         assert np.abs(targets[:, :, :3, 3] - expect[:, :, :3, 3]).max() < 0.01
         assert np.allclose(widths, store.all("gripper")[future], atol=1e-5)
@@ -340,7 +342,10 @@ def test_clipped_predictions_turn_no_keypoint_more_than_the_data(recording, tmp_
 
     def turns(actions):
         return np.stack(
-            [rotation_angle(np.eye(3), decode_chunk(query, a)[0][..., :3, :3]) for a in actions]
+            [
+                rotation_angle(np.eye(3), decode_chunk(query, a, np.eye(3))[0][..., :3, :3])
+                for a in actions
+            ]
         )
 
     data = turns(ds.actions.astype(np.float64))  # (N, H, K) [rad]

@@ -58,7 +58,7 @@ def write_gentle_checkpoint(path: Path, span_m: float = 0.01) -> Path:
     for _ in range(16):
         future = np.tile(np.eye(4), (h, k, 1, 1))
         future[..., :3, 3] = rng.uniform(-span_m / 2, span_m / 2, (h, k, 3))
-        chunks.append(encode_chunk(query, future, rng.uniform(0.03, 0.07, (h, 2))))
+        chunks.append(encode_chunk(query, future, rng.uniform(0.03, 0.07, (h, 2)), np.eye(3)))
     action_norm = Normalizer.fit(
         np.stack(chunks), range_eps=1e-3, pin_narrow=True
     )  # every dim, rotations pinned

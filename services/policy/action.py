@@ -4,6 +4,14 @@ One action step is ``K * 9 + 2`` numbers: for each keypoint of the layout (K5 or
 pose relative to its own query-time pose, both in the query-time pelvis frame, as a 3-D
 translation [m] then the 6-D rotation (columns 0 and 1 of the rotation matrix); then the
 two absolute gripper widths [m] (left, right). 47-D for K5, 65-D for K7.
+
+One departure from eq. rel_action, for the pelvis (keypoint 0) alone: its rotation is
+its orientation in the query-time *heading* frame (the pelvis frame with its tilt
+removed, :func:`~common.geometry.tilt_of`), R_tilt(t) R_rel(τ) = R_z(ψ_t)ᵀ R(τ): the yaw
+relative to the query's, the pitch and roll absolute. Each chunk is decoded against the
+tracked reference, so a relative pitch error would add up from chunk to chunk (a policy
+that keeps seeing the same phase of a reach keeps leaning the pelvis: -48° after 30
+chunks, a fall); the absolute tilt stays where the demonstrations held it.
 """
 
 from __future__ import annotations
@@ -18,6 +26,7 @@ from common.geometry import (
     pose9_from_transform,
     rel_action,
     rel_decode,
+    tilt_of,
     transform_from_pose9,
     transform_inv,
 )
@@ -64,33 +73,44 @@ def in_pelvis_frame(world: np.ndarray, pelvis_world: np.ndarray) -> np.ndarray:
     return transform_inv(np.asarray(pelvis_world))[..., None, :, :] @ world
 
 
-def encode_chunk(query_pel: np.ndarray, future_pel: np.ndarray, widths_m: np.ndarray) -> np.ndarray:
-    """Action chunk (H, K*9+2) of eq. rel_action.
+def encode_chunk(
+    query_pel: np.ndarray, future_pel: np.ndarray, widths_m: np.ndarray, pelvis_rot: np.ndarray
+) -> np.ndarray:
+    """Action chunk (H, K*9+2) of eq. rel_action, the pelvis's rotation in the heading frame
+    (module docstring).
 
     Args:
         query_pel: (K, 4, 4) keypoint poses at query time t, in the pelvis frame at t.
         future_pel: (H, K, 4, 4) keypoint poses at t+1..t+H, in the pelvis frame at t.
         widths_m: (H, 2) absolute gripper widths [m] at t+1..t+H.
+        pelvis_rot: (3, 3) the world rotation of the pelvis frame at t.
     """
     query_pel, future_pel = np.asarray(query_pel, float), np.asarray(future_pel, float)
     h, k = future_pel.shape[:2]
-    if query_pel.shape != (k, 4, 4) or np.shape(widths_m) != (h, 2):
+    shapes_ok = query_pel.shape == (k, 4, 4) and np.shape(widths_m) == (h, 2)
+    if not shapes_ok or np.shape(pelvis_rot) != (3, 3):
         raise ShapeError(
             f"encode_chunk: query {query_pel.shape}, future {future_pel.shape}, "
-            f"widths {np.shape(widths_m)} do not agree; expected (K,4,4), (H,K,4,4), (H,2)"
+            f"widths {np.shape(widths_m)}, pelvis {np.shape(pelvis_rot)} do not agree;"
+            " expected (K,4,4), (H,K,4,4), (H,2), (3,3)"
         )
     rel = rel_action(query_pel[None], future_pel)
+    rel[:, 0, :3, :3] = tilt_of(pelvis_rot) @ rel[:, 0, :3, :3]
     return np.concatenate(
         [pose9_from_transform(rel).reshape(h, k * 9), np.asarray(widths_m, float)], axis=-1
     )
 
 
-def decode_chunk(current_pel: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pelvis-referenced targets of eq. rel_decode from an (unnormalized) action chunk.
+def decode_chunk(
+    current_pel: np.ndarray, actions: np.ndarray, pelvis_rot: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pelvis-referenced targets of eq. rel_decode from an (unnormalized) action chunk,
+    the pelvis's rotation read in the heading frame (module docstring).
 
     Args:
-        current_pel: (K, 4, 4) current keypoint poses (robot FK) in the current pelvis frame.
+        current_pel: (K, 4, 4) current keypoint poses in the current pelvis frame.
         actions: (H, K*9+2) chunk; its 6-D rotations need not be orthonormal (Gram-Schmidt).
+        pelvis_rot: (3, 3) the world rotation of the current pelvis frame.
 
     Returns:
         (H, K, 4, 4) target poses in the current pelvis frame, and (H, 2) gripper widths [m].
@@ -102,6 +122,9 @@ def decode_chunk(current_pel: np.ndarray, actions: np.ndarray) -> tuple[np.ndarr
             f"decode_chunk: actions {actions.shape} do not fit {k} keypoints "
             f"(expected (H, {9 * k + 2}))"
         )
+    if np.shape(pelvis_rot) != (3, 3):
+        raise ShapeError(f"decode_chunk: pelvis rotation {np.shape(pelvis_rot)}, expected (3, 3)")
     h = actions.shape[0]
     rel = transform_from_pose9(actions[:, : 9 * k].reshape(h, k, 9))
+    rel[:, 0, :3, :3] = tilt_of(pelvis_rot).T @ rel[:, 0, :3, :3]
     return rel_decode(current_pel[None], rel), actions[:, 9 * k :].copy()

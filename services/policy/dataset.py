@@ -34,8 +34,9 @@ when too many image rows are dropped, or when the file is truncated.
 Samples (:class:`PolicyDataset`): at each row i whose images are there, observation =
 the image pair at i and q_low at rows i-2, i-1, i (clamped to the episode start); action
 = the keypoints at rows i+1..i+H (padded with the episode's last row, as Diffusion Policy
-pads) relative to their pose at i in the pelvis frame at i (eq. rel_action), plus the
-absolute widths.
+pads) relative to their pose at i in the pelvis frame at i (eq. rel_action; the pelvis's
+rotation in the heading frame at i, :mod:`services.policy.action`), plus the absolute
+widths.
 """
 
 from __future__ import annotations
@@ -492,7 +493,7 @@ class PolicyDataset(torch.utils.data.Dataset):
         pelvis = self._poses[row, 0]
         query = in_pelvis_frame(self._poses[row], pelvis)
         future = in_pelvis_frame(self._poses[fut], pelvis)
-        return encode_chunk(query, future, self._gripper[fut])
+        return encode_chunk(query, future, self._gripper[fut], pelvis[:3, :3])
 
     def history_rows(self, row: int) -> np.ndarray:
         return np.maximum(np.arange(row - self.cfg.q_low_history + 1, row + 1), self._start[row])
@@ -523,9 +524,10 @@ def fit_normalizers(dataset: PolicyDataset) -> tuple[Normalizer, Normalizer]:
 
     The sampler clips its normalized chunks to [-1, 1], so every predicted component stays
     within the range the data holds. That bounds the rotations too: a keypoint that never
-    turns relative to its query pose in the data (the pelvis and feet of a standing
-    task) is not turned by the network's error, which each chunk's decode against the
-    tracked reference would otherwise accumulate from chunk to chunk. Any 6-D vector
+    turns relative to its query pose in the data (the feet of a standing task) is not
+    turned by the network's error, which each chunk's decode against the tracked
+    reference would otherwise accumulate from chunk to chunk; the pelvis's tilt, absolute
+    (:mod:`services.policy.action`), stays within the tilts the demonstrations held. Any 6-D vector
     decodes to a valid rotation (Gram–Schmidt, :func:`~services.policy.action.decode_chunk`).
     """
     return (

@@ -11,14 +11,16 @@ Loop (absolute deadlines, one prediction every ``executed_steps`` keypoint steps
    targets against the keypoints the robot tracks at the observation time: the forward
    kinematics of the newest :class:`~common.messages.Reference` in effect by then (stamped
    at or before t_obs − robot_action_s, at most ``max_obs_age_s`` before that), in its
-   pelvis frame, and that reference's root as the chunk's pelvis. This is the frame the
-   training data encodes the actions in (each row's query pose is the forward kinematics
-   of its SKR reference): a chunk decoded against the *measured* keypoints instead would
-   start from the robot's tracking error (a leaning pelvis shifts the feet by centimetres
-   in the pelvis frame) and every chunk boundary would command that error as a step of
-   the feet. With no reference in effect (the first chunk of a run, before the retarget
-   service published one) the chunk is decoded against the robot's measured keypoints
-   and placed at its measured pelvis (counted as ``measured_frame``).
+   pelvis frame, and that reference's root as the chunk's pelvis (whose tilt the
+   pelvis's heading-frame rotation is read against, :mod:`services.policy.action`). This
+   is the frame the training data encodes the actions in (each row's query pose is the
+   forward kinematics of its SKR reference): a chunk decoded against the *measured*
+   keypoints instead would start from the robot's tracking error (a leaning pelvis shifts
+   the feet by centimetres in the pelvis frame) and every chunk boundary would command
+   that error as a step of the feet. With no reference in effect (the first chunk of a
+   run, before the retarget service published one) the chunk is decoded against the
+   robot's measured keypoints and placed at its measured pelvis (counted as
+   ``measured_frame``).
 4. Schedule: step h is due at t_obs + (h+1) dt and sent robot_action_s earlier; steps
    already past when the chunk is ready are dropped. ``step_stamps_ns`` carries the send
    times; a consumer executes a chunk until a newer one arrives.
@@ -204,7 +206,7 @@ class PolicyService:
         )
         self.last_inference_ms = (time.perf_counter() - t0) * 1e3
         current, pelvis = self.query_frame(t_obs, state)
-        targets, widths = decode_chunk(current, actions)
+        targets, widths = decode_chunk(current, actions, pelvis[:3, :3])
         sched = schedule_steps(
             t_obs, self.pcfg.horizon, self.pcfg.step_dt_s, self.clock(), self.cal.robot_action_s
         )

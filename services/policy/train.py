@@ -46,7 +46,8 @@ __all__ = [
     "train",
 ]
 
-CKPT_FORMAT = "bifrost.policy.ckpt/1"
+#: /2: the pelvis's rotation in the heading frame (services.policy.action); /1 was relative.
+CKPT_FORMAT = "bifrost.policy.ckpt/2"
 
 
 def resolve_device(name: str) -> torch.device:
@@ -74,6 +75,12 @@ def load_checkpoint(path: str | Path) -> dict:
             f"checkpoint {path} does not exist; train one with `python -m services.policy.train`"
         )
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    if ckpt.get("format") == "bifrost.policy.ckpt/1":
+        raise ConfigError(
+            f"{path} predicts the pelvis's rotation relative to its query pose (format"
+            f" bifrost.policy.ckpt/1); this version reads it in the heading frame"
+            f" ({CKPT_FORMAT}): retrain it"
+        )
     if ckpt.get("format") != CKPT_FORMAT:
         raise ConfigError(
             f"{path} is not a policy checkpoint (format {ckpt.get('format')!r}, expected"
