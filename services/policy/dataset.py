@@ -527,8 +527,9 @@ def fit_normalizers(dataset: PolicyDataset) -> tuple[Normalizer, Normalizer]:
     turns relative to its query pose in the data (the feet of a standing task) is not
     turned by the network's error, which each chunk's decode against the tracked
     reference would otherwise accumulate from chunk to chunk; the pelvis's tilt, absolute
-    (:mod:`services.policy.action`), stays within the tilts the demonstrations held. Any 6-D vector
-    decodes to a valid rotation (Gram–Schmidt, :func:`~services.policy.action.decode_chunk`).
+    (:mod:`services.policy.action`), stays within the tilts the demonstrations held. Any
+    6-D vector decodes to a valid rotation (Gram–Schmidt,
+    :func:`~services.policy.action.decode_chunk`).
     """
     return (
         Normalizer.fit(dataset.actions, pin_narrow=True),
