@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from common.bus import Bus
+from common.errors import ConfigError
 from common.messages import CameraFrame, RobotState, now_ns
 from common.topics import ACTION_CHUNK, HEARTBEAT, ROBOT_CAMERA, ROBOT_STATE
 from services.policy.config import ServiceConfig
@@ -199,3 +200,58 @@ def test_chunks_are_decoded_against_the_tracked_reference(tmp_path, fk):
     np.testing.assert_allclose(chunk.pelvis_pos_m, q_meas[:3], atol=1e-9)
     assert np.abs(world_targets(chunk) - meas_kp).max() < 0.01
     assert fresh.stats["measured_frame"] == 1
+
+
+def test_the_lower_body_history_is_the_tracked_references_by_default(fk):
+    """The policy sees q_low as the training data holds it, the retargeter's: by default the
+    joints of the references in effect at the history stamps (interpolated between them),
+    not the robot's measured ones, which the ``robot`` source gives."""
+    from common.g1 import JOINT_NAMES, LOWER_BODY_INDICES
+    from common.kinematics import G1Kinematics
+    from common.messages import Reference
+
+    q = G1Kinematics().standing_configuration()[7:]
+    knee = JOINT_NAMES.index("left_knee_joint")
+    t = 5_000_000_000
+    dt_ns = int(round(TINY_POLICY.step_dt_s * 1e9))
+    state = RobotState(
+        stamp_ns=t,
+        q=q,  # measured: the knee at the standing configuration's
+        dq=np.zeros(29),
+        tau=np.zeros(29),
+        imu_quat=np.array([1.0, 0, 0, 0]),
+        imu_gyro=np.zeros(3),
+        imu_acc=np.zeros(3),
+    )
+
+    def reference(stamp_ns, knee_rad):
+        joints = q.copy()
+        joints[knee] = knee_rad
+        return Reference(
+            stamp_ns=stamp_ns, root_pos_m=np.zeros(3), root_quat=np.array([1.0, 0, 0, 0]),
+            joint_pos=joints,
+        )  # fmt: skip
+
+    action_s = 0.02
+    histories = {}
+    for source in ("reference", "robot"):
+        service = PolicyService(
+            ServiceConfig(q_low_source=source, max_obs_age_s=0.5),
+            policy=tiny_policy(),
+            fk=fk,
+            calibration=LatencyCalibration(robot_action_s=action_s),
+            clock=lambda: t,
+        )
+        service.on_state(state)
+        shift = int(action_s * 1e9)  # a reference takes effect action_s after its stamp
+        service.on_reference(reference(t - 3 * dt_ns - shift, 0.2))
+        service.on_reference(reference(t - shift, 0.8))
+        service.on_reference(reference(t + dt_ns, 5.0))  # not in effect yet
+        histories[source] = service.q_low_history(t, state)
+    lower = list(LOWER_BODY_INDICES)
+    assert histories["reference"].shape == (TINY_POLICY.q_low_history, 15)
+    expect = 0.2 + 0.6 * (3 - np.arange(TINY_POLICY.q_low_history)[::-1]) / 3
+    np.testing.assert_allclose(histories["reference"][:, lower.index(knee)], expect, atol=1e-9)
+    np.testing.assert_allclose(histories["robot"], np.tile(q[lower], (len(expect), 1)), atol=1e-12)
+    with pytest.raises(ConfigError, match="q_low_source"):
+        ServiceConfig(q_low_source="encoders")  # type: ignore[arg-type]

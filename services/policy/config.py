@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 from common.bus import BusConfig
 from common.errors import ConfigError
@@ -153,6 +153,9 @@ class ServiceConfig:
             robot's action latency, so steps survive the drop of past ones, and short
             enough to re-plan three times per chunk.
         max_obs_age_s: Observations (images, robot state) older than this are refused [s].
+        q_low_source: Where the lower-body history comes from: ``reference`` (the tracked
+            references' joints, as the training data's q_low is the retargeter's) or
+            ``robot`` (the measured joints); :mod:`services.policy.service`, step 2.
         max_pair_skew_s: Largest left/right image stamp difference accepted [s].
         correct_camera_stamps: Subtract the calibrated camera latency from image stamps
             (only for cameras that publish uncorrected stamps; the bus contract has
@@ -167,6 +170,7 @@ class ServiceConfig:
     calibration: str | None = None
     executed_steps: int = 16
     max_obs_age_s: float = 0.2
+    q_low_source: Literal["reference", "robot"] = "reference"
     max_pair_skew_s: float = 0.02
     correct_camera_stamps: bool = False
     inference_steps: int | None = None
@@ -174,6 +178,12 @@ class ServiceConfig:
     num_threads: int = 0
     seed: int = 0
     service: str = "policy"
+
+    def __post_init__(self) -> None:
+        if self.q_low_source not in ("reference", "robot"):
+            raise ConfigError(
+                f"q_low_source {self.q_low_source!r} is unknown; valid: reference, robot"
+            )
 
 
 def from_dict(cls: type, data: dict[str, Any]):

@@ -5,8 +5,15 @@ Loop (absolute deadlines, one prediction every ``executed_steps`` keypoint steps
 1. Take the newest left/right robot wrist images and robot state, each younger than
    ``max_obs_age_s`` (on arrival and by stamp); refuse otherwise, with the reason in the
    heartbeat. The observation time is the left image's stamp.
-2. q_low history: the 15 lower-body joints of the robot state, interpolated to the image
-   stamp and the two step periods before it (latency matching: time-aligned observation).
+2. q_low history: the 15 lower-body joints at the image stamp and the two step periods
+   before it (latency matching: time-aligned observation), interpolated linearly. By
+   default (``q_low_source`` ``reference``) they are the joints of the references the
+   controller tracks then (each in effect ``robot_action_s`` after its stamp): the
+   training data's q_low is the retargeter's, and the simulated G1 under TWIST2 stands
+   with its knees at 0.41 rad where SKR's standing reference holds 0.59 rad, a history
+   no demonstration shows (a pick_place policy then reaches 6 cm back on its first
+   chunk, against 1 cm from the reference's). ``robot``: the robot states' measured
+   joints, the paper's encoders. With no reference in effect, the robot states'.
 3. Predict the relative chunk and decode it (eq. rel_decode) into pelvis-referenced
    targets against the keypoints the robot tracks at the observation time: the forward
    kinematics of the newest :class:`~common.messages.Reference` in effect by then (stamped
@@ -136,23 +143,57 @@ class PolicyService:
         with self._lock:
             self._references.append(ref)
 
+    def _references_in_effect(self, first_ns: int, last_ns: int) -> list[Reference]:
+        """The references the controller tracked from ``first_ns`` to ``last_ns`` (observation
+        times, shifted by ``robot_action_s``), the one in effect at ``first_ns`` included,
+        oldest first; none older than ``max_obs_age_s`` before the first."""
+        shift_ns = int(round(self.cal.robot_action_s * 1e9))
+        oldest_ns = first_ns - shift_ns - int(round(self.cfg.max_obs_age_s * 1e9))
+        with self._lock:
+            refs = [r for r in self._references if oldest_ns <= r.stamp_ns <= last_ns - shift_ns]
+        refs.sort(key=lambda r: r.stamp_ns)
+        before = [r for r in refs if r.stamp_ns <= first_ns - shift_ns]
+        return refs[len(before) - 1 :] if before else refs
+
     def query_frame(self, t_obs_ns: int, state: RobotState) -> tuple[np.ndarray, np.ndarray]:
         """The keypoints (K, 4, 4) in their pelvis frame that a chunk observed at
         ``t_obs_ns`` is decoded against, and that pelvis frame in the world (4, 4): the
         reference in effect at ``t_obs_ns`` (module docstring, step 3), else the robot's
         measured keypoints and pelvis."""
-        effect_ns = t_obs_ns - int(round(self.cal.robot_action_s * 1e9))
-        oldest_ns = effect_ns - int(round(self.cfg.max_obs_age_s * 1e9))
-        with self._lock:
-            live = [r for r in self._references if oldest_ns <= r.stamp_ns <= effect_ns]
+        live = self._references_in_effect(t_obs_ns, t_obs_ns)
         if live:
-            ref = max(live, key=lambda r: r.stamp_ns)
+            ref = live[-1]
             joints, root_pos, root_quat = ref.joint_pos, ref.root_pos_m, ref.root_quat
         else:
             self.stats["measured_frame"] += 1
             root_pos, root_quat = pelvis_world(state)
             joints = state.q
         return self.fk(np.asarray(joints)), transform(root_pos, mat_from_quat(root_quat))
+
+    def q_low_history(self, t_obs_ns: int, state: RobotState) -> np.ndarray:
+        """(q_low_history, 15) lower-body joints [rad] at the history stamps (module
+        docstring, step 2), from ``cfg.q_low_source``: the references in effect then, or
+        the robot states (also when no reference is in effect)."""
+        t_hist = history_stamps_ns(t_obs_ns, self.pcfg.q_low_history, self.pcfg.step_dt_s)
+        refs = (
+            self._references_in_effect(int(t_hist[0]), t_obs_ns)
+            if self.cfg.q_low_source == "reference"
+            else []
+        )
+        if refs:
+            shift_ns = int(round(self.cal.robot_action_s * 1e9))
+            stamps = np.array([r.stamp_ns + shift_ns for r in refs], np.int64)
+            joints = np.stack([np.asarray(r.joint_pos) for r in refs])
+        else:
+            with self._lock:
+                states = sorted(self._states or [state], key=lambda s: s.stamp_ns)
+            stamps = np.array([s.stamp_ns for s in states], np.int64)
+            joints = np.stack([np.asarray(s.q) for s in states])
+        return interp_linear(
+            (stamps - t_obs_ns) * 1e-9,
+            joints[:, list(LOWER_BODY_INDICES)],
+            (t_hist - t_obs_ns) * 1e-9,
+        )
 
     # ------------------------------------------------------------------ one prediction
     def predict(self, left: CameraFrame, right: CameraFrame, state: RobotState) -> ActionChunk:
@@ -177,15 +218,7 @@ class PolicyService:
                 f"left/right images are {skew * 1e3:.1f} ms apart "
                 f"(max {self.cfg.max_pair_skew_s * 1e3:.1f} ms); not a synchronized pair"
             )
-        with self._lock:
-            states = list(self._states) or [state]
-        t_hist = history_stamps_ns(t_obs, self.pcfg.q_low_history, self.pcfg.step_dt_s)
-        stamps = np.array([s.stamp_ns for s in states], np.int64)
-        q_low = np.stack([np.asarray(s.q)[list(LOWER_BODY_INDICES)] for s in states])
-        order = np.argsort(stamps, kind="stable")
-        q_hist = interp_linear(
-            (stamps[order] - t_obs) * 1e-9, q_low[order], (t_hist - t_obs) * 1e-9
-        )
+        q_hist = self.q_low_history(t_obs, state)
         size = self.pcfg.image_size
         images = np.stack([decode_image(left, size), decode_image(right, size)]).transpose(
             0, 3, 1, 2
