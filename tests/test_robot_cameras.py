@@ -212,3 +212,39 @@ def test_a_missing_real_camera_is_a_device_error_and_publishes_nothing(bus_confi
     assert frames == []
     assert beats and beats[-1].state == "no device" and "gone.avi" in beats[-1].last_error
     assert beats[-1].errors == {"DeviceError": 1}
+
+
+def test_the_robots_wrist_cameras_see_what_the_demonstrators_see():
+    """The policy learns from the demonstrator's wrist images and acts on the robot's: with
+    the free grippers of the demonstrator's world put where the robot's mounted ones are
+    (same task instance, same jaw widths), both worlds render the same views (same
+    lighting, same near plane: no dark arc of the palm's edge in one only)."""
+    import mujoco
+
+    from services.capture.task import TaskDemo
+    from world.camera import WristCamera
+    from world.fisheye import FisheyeLens
+    from world.gripper import Gripper
+
+    demo = TaskDemo(SIM.task, SIM.task_seed, 5)
+    with MujocoSimRobot(SIM) as robot:
+        m, d = robot.model, robot.data
+        assert m is not None and d is not None
+        mujoco.mj_forward(m, d)
+        for side in SIDES:
+            body = m.body(f"{side}_gripper").id
+            g = Gripper(demo.model, side)
+            g.place(demo.data, d.xpos[body].copy(), d.xquat[body].copy())
+            g.set_width(demo.data, Gripper(m, side).width_m(d))
+        mujoco.mj_forward(demo.model, demo.data)
+        lens = FisheyeLens(size_px=64)
+        cams = WristCamera(m, lens), WristCamera(demo.model, lens)
+        try:
+            for side in SIDES:
+                robot_view, demo_view = cams[0].render(d, side), cams[1].render(demo.data, side)
+                assert _changed(robot_view, demo_view) < 0.02, side
+                diff = np.abs(robot_view.astype(int) - demo_view).mean()
+                assert diff < 2.0, (side, diff)
+        finally:
+            for c in cams:
+                c.close()

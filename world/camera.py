@@ -14,13 +14,18 @@ import numpy as np
 from common.errors import ConfigError
 from world.fisheye import FisheyeLens
 
-__all__ = ["ROBOT_VISUAL_GROUP", "WristCamera", "ensure_gl"]
+__all__ = ["NEAR_M", "ROBOT_VISUAL_GROUP", "WristCamera", "ensure_gl"]
 
 
 def ensure_gl() -> None:
     """Select EGL (headless) rendering unless the user chose a backend."""
     os.environ.setdefault("MUJOCO_GL", "egl")
 
+
+#: The wrist cameras' near clipping plane, from the lens [m]: MuJoCo's is ``vis.map.znear``
+#: times the model's extent, which differs from world to world (the demonstrator's
+#: pick_place world 3.2 m, the G1's 2.4 m, where the palm's edge then shows as a dark arc).
+NEAR_M = 0.032
 
 #: Geom group of the G1's visual meshes in the mjlab MJCF (its collision geoms are in 3,
 #: which MuJoCo does not draw by default; grippers, floor, tables and objects are in 0).
@@ -34,6 +39,7 @@ class WristCamera:
     before the renderer's context is made; visual fields only, physics is untouched), and
     by default without the G1's visual meshes: what a wrist camera sees of the robot is
     its own gripper, and the meshes' 393k faces cost several times the rest of a frame.
+    The near plane is :data:`NEAR_M` from the lens in every world (set on the model).
 
     Args:
         model: A model with gripper cameras (:func:`world.gripper.add_gripper`).
@@ -58,6 +64,7 @@ class WristCamera:
         px = self.lens.render_px
         model.vis.quality.shadowsize = 0
         model.vis.quality.offsamples = 0
+        model.vis.map.znear = NEAR_M / model.stat.extent
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, px)
         model.vis.global_.offheight = max(model.vis.global_.offheight, px)
         self._renderer = mujoco.Renderer(model, height=px, width=px)

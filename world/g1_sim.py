@@ -20,7 +20,7 @@ from common.assets import g1_mjcf_path
 from common.errors import ConfigError
 from common.g1 import ARMATURE, DEFAULT_JOINT_POS, EFFORT_LIMIT, JOINT_NAMES, NUM_JOINTS
 from common.messages import RobotState
-from world import Table, add_room, configure_grasping
+from world import Table, add_room, configure_grasping, configure_rendering
 from world.mount import mount_grippers
 from world.tasks import make_task
 
@@ -153,6 +153,12 @@ def build_model(cfg: SimConfig) -> mujoco.MjModel:
     if cfg.grippers:  # after the PD actuators: those keep indices 0..28
         mount_grippers(spec)
         configure_grasping(spec)
+    # Lit as the demonstrator's world is (world.scene.demo_scene), so that the wrist cameras
+    # see in both what the policy learned from: the room's lights and headlight only, not
+    # the mjlab G1's own light above its pelvis.
+    for light in [x for x in spec.lights if x.parent.name != spec.worldbody.name]:
+        spec.delete(light)
+    configure_rendering(spec, 640)
     return spec.compile()
 
 
