@@ -52,6 +52,7 @@ from common.bus import BusConfig, ErrorCounter, Publisher, Subscriber, open_sess
 from common.errors import BifrostError
 from common.messages import Heartbeat, SafetyCommand, now_ns
 from common.realtime import Ticker
+from common.recording import STOP_TIMEOUT_S
 from common.topics import HEARTBEAT, SAFETY
 
 __all__ = ["main"]
@@ -355,7 +356,12 @@ def recording_command(
     base = url or run.status_url()
     query = f"?task={urllib.parse.quote(task)}" if task else ""
     try:
-        code, body = _http("POST", f"{base}/recording/{action}{query}", token=run.token())
+        code, body = _http(  # longer than the status service waits for the recorder
+            "POST",
+            f"{base}/recording/{action}{query}",
+            token=run.token(),
+            timeout_s=STOP_TIMEOUT_S + 10,
+        )
     except OSError as err:
         raise BifrostError(f"no status service at {base} ({err}); is a profile up?") from None
     if code != 200:

@@ -40,7 +40,9 @@ class StatusConfig:
             (the service is read-only).
         token_env: Environment variable holding the token.
         heartbeat_period_s: Period of the service's own heartbeat [s].
-        recorder_timeout_s: How long a recorder command waits for the reply [s].
+        recorder_timeout_s: How long a recorder command waits for the reply [s]; None:
+            :func:`common.recording.recorder_command`'s own (5 s, ``stop`` 30 s: the
+            recorder answers it after writing what it had queued, seconds on a loaded host).
         robot_service: Name of the robot bridge's service (its heartbeat carries the
             guard counters and the e-stop, standby and damping flags).
         controller_service: Name of the controller's service (its heartbeat state is its
@@ -65,7 +67,7 @@ class StatusConfig:
     token: str | None = None
     token_env: str = "BIFROST_STATUS_TOKEN"
     heartbeat_period_s: float = 0.5
-    recorder_timeout_s: float = 5.0
+    recorder_timeout_s: float | None = None
     robot_service: str = "robot"
     controller_service: str = "controller"
     publisher_window_s: float = 2.0
