@@ -254,7 +254,8 @@ def trial(
         grippers), ``robot_commands`` (joint commands the robot received),
         ``gripper_command_m`` (the last gripper command) and ``gripper_ctrl_m`` (the
         grippers' servo targets at the end), ``held``, ``limited``, ``dropped_steps``,
-        ``measured_frame`` (chunks decoded against the measured keypoints: no reference).
+        ``measured_frame`` (chunks decoded against the measured keypoints: no reference),
+        ``clamped_steps`` (steps whose targets the policy's keypoint box bounded).
     """
     import cv2
     import mujoco
@@ -440,6 +441,7 @@ def trial(
         "limited": executor.limited,
         "dropped_steps": executor.dropped + service.stats["dropped_steps"],
         "measured_frame": service.stats["measured_frame"],
+        "clamped_steps": service.stats["clamped_steps"],
         "refused": {k[8:]: v for k, v in fig.items() if k.startswith("refused_")},
         "sim_s": round(t, 2),
     }

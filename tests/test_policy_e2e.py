@@ -37,12 +37,15 @@ ROOT = Path(__file__).resolve().parents[1]
 START_S = 60.0  # generous: five Python processes import torch/mujoco/pinocchio on 2 cores
 
 
-def write_gentle_checkpoint(path: Path, span_m: float = 0.01) -> Path:
+def write_gentle_checkpoint(
+    path: Path, span_m: float = 0.01, keypoint_box: np.ndarray | None = None
+) -> Path:
     """A loadable policy checkpoint (``services.policy.train`` format) whose chunks are gentle.
 
     Random weights; the action normalizer is fitted (pinned narrow) on chunks that move
     each keypoint by at most ``span_m / 2`` with identity rotations, so a prediction clipped
-    to [-1, 1] decodes to within millimetres of the query-time keypoints.
+    to [-1, 1] decodes to within millimetres of the query-time keypoints. ``keypoint_box``
+    (K, 2, 3): where its training chunks put each keypoint (default: ±5 m, no bound).
     """
     from services.policy.action import encode_chunk
     from services.policy.config import TrainConfig
@@ -75,6 +78,9 @@ def write_gentle_checkpoint(path: Path, span_m: float = 0.01) -> Path:
             "action": action_norm.state_dict(),
             "q_low": Normalizer.identity(15).state_dict(),
         },
+        "keypoint_box": torch.from_numpy(
+            np.tile([[-5.0], [5.0]], (k, 1, 3)) if keypoint_box is None else keypoint_box
+        ),
     }
     torch.save(state, path)
     return path

@@ -255,3 +255,43 @@ def test_the_lower_body_history_is_the_tracked_references_by_default(fk):
     np.testing.assert_allclose(histories["robot"], np.tile(q[lower], (len(expect), 1)), atol=1e-12)
     with pytest.raises(ConfigError, match="q_low_source"):
         ServiceConfig(q_low_source="encoders")  # type: ignore[arg-type]
+
+
+def test_decoded_targets_stay_where_the_demonstrations_put_each_keypoint(tmp_path, fk):
+    """The checkpoint's keypoint box (pelvis frame) widened by ``workspace_margin_m`` bounds
+    every decoded target, and the steps moved onto it are counted; a box around where the
+    robot stands bounds nothing."""
+    from common.g1 import Keypoint, layout
+    from common.kinematics import G1Kinematics
+    from common.messages import Reference
+    from services.policy.train import load_policy
+    from tests.test_policy_e2e import write_gentle_checkpoint
+
+    q = G1Kinematics().standing_configuration()
+    t = 5_000_000_000
+    state = RobotState(
+        stamp_ns=t, q=q[7:], dq=np.zeros(29), tau=np.zeros(29), imu_quat=q[3:7],
+        imu_gyro=np.zeros(3), imu_acc=np.zeros(3), base_pos_m=q[:3], base_quat=q[3:7],
+    )  # fmt: skip
+    ref = Reference(stamp_ns=t - 20_000_000, root_pos_m=q[:3], root_quat=q[3:7], joint_pos=q[7:])
+    k = TINY_POLICY.num_keypoints
+    standing = fk(q[7:])[:, :3, 3]  # (K, 3) where the keypoints stand, in the pelvis frame
+    rtcp = layout(k).index(Keypoint.RIGHT_TCP)
+    for shift_m, clamped in ((0.0, False), (0.2, True)):
+        box = np.stack([standing - 0.05, standing + 0.05], axis=1)
+        box[rtcp, :, 0] += shift_m  # the demonstrations' right hand 20 cm further ahead
+        path = write_gentle_checkpoint(tmp_path / f"box{shift_m}.pt", keypoint_box=box)
+        service = PolicyService(
+            ServiceConfig(executed_steps=4, max_obs_age_s=0.5, workspace_margin_m=0.01),
+            policy=load_policy(path, "cpu"),
+            fk=fk,
+            clock=lambda: t,
+        )
+        service.on_reference(ref)
+        service.on_state(state)
+        chunk = service.predict(_standing_frame("left", t), _standing_frame("right", t), state)
+        pos = np.asarray(chunk.pos_m)
+        assert np.all(pos >= box[:, 0] - 0.01 - 1e-12) and np.all(pos <= box[:, 1] + 0.01 + 1e-12)
+        assert (service.stats["clamped_steps"] == len(pos)) is clamped
+        if clamped:  # moved onto the box's near face, 14 cm short of where it stands
+            np.testing.assert_allclose(pos[:, rtcp, 0], standing[rtcp, 0] + 0.14, atol=1e-9)

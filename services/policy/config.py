@@ -153,6 +153,8 @@ class ServiceConfig:
             robot's action latency, so steps survive the drop of past ones, and short
             enough to re-plan three times per chunk.
         max_obs_age_s: Observations (images, robot state) older than this are refused [s].
+        workspace_margin_m: Decoded targets stay within the policy's keypoint box widened
+            by this [m] (:mod:`services.policy.service`, step 4).
         q_low_source: Where the lower-body history comes from: ``reference`` (the tracked
             references' joints, as the training data's q_low is the retargeter's) or
             ``robot`` (the measured joints); :mod:`services.policy.service`, step 2.
@@ -170,6 +172,7 @@ class ServiceConfig:
     calibration: str | None = None
     executed_steps: int = 16
     max_obs_age_s: float = 0.2
+    workspace_margin_m: float = 0.05
     q_low_source: Literal["reference", "robot"] = "reference"
     max_pair_skew_s: float = 0.02
     correct_camera_stamps: bool = False
@@ -180,6 +183,8 @@ class ServiceConfig:
     service: str = "policy"
 
     def __post_init__(self) -> None:
+        if not self.workspace_margin_m >= 0:
+            raise ConfigError(f"workspace_margin_m must be >= 0, got {self.workspace_margin_m}")
         if self.q_low_source not in ("reference", "robot"):
             raise ConfigError(
                 f"q_low_source {self.q_low_source!r} is unknown; valid: reference, robot"

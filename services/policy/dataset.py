@@ -56,7 +56,7 @@ from tqdm import tqdm
 
 from common.errors import BifrostError, ConfigError, MessageError
 from common.g1 import layout
-from common.geometry import mat_from_quat, quat_from_mat, quat_normalize, transform
+from common.geometry import mat_from_quat, quat_from_mat, quat_normalize, transform, transform_inv
 from common.kinematics import G1Kinematics
 from common.messages import CameraFrame, GripperState, LowerBody, Reference, decode
 from common.topics import (
@@ -504,6 +504,24 @@ class PolicyDataset(torch.utils.data.Dataset):
 
     def q_low_rows(self) -> np.ndarray:
         return self._q_low[self._rows]
+
+    def keypoint_box(self, block: int = 1024) -> np.ndarray:
+        """(K, 2, 3) the lowest and highest position [m] of each keypoint over every sample's
+        chunk steps, in the sample's query-time pelvis frame: where the demonstrations put
+        each keypoint (:class:`services.policy.service.PolicyService` keeps a policy's
+        targets within it)."""
+        k = self.cfg.num_keypoints
+        lo, hi = np.full((k, 3), np.inf), np.full((k, 3), -np.inf)
+        for start in range(0, len(self._rows), block):
+            rows = self._rows[start : start + block]
+            fut = np.minimum(
+                rows[:, None] + np.arange(1, self.cfg.horizon + 1), self._end[rows, None] - 1
+            )
+            pelvis_inv = transform_inv(self._poses[rows, 0])  # (B, 4, 4)
+            pos = (pelvis_inv[:, None, None] @ self._poses[fut])[..., :3, 3]  # (B, H, K, 3)
+            lo = np.minimum(lo, pos.min(axis=(0, 1)))
+            hi = np.maximum(hi, pos.max(axis=(0, 1)))
+        return np.stack([lo, hi], axis=1)
 
     def __len__(self) -> int:
         return len(self._rows)

@@ -15,6 +15,7 @@ import copy
 import math
 from typing import Generic, TypeVar
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -63,6 +64,10 @@ class DiffusionPolicy(nn.Module):
         cfg: Model config.
         action_norm: Action normalizer (translations and widths scaled, rotations not).
         q_low_norm: Normalizer of the 15-D q_low.
+        keypoint_box: (K, 2, 3) where the training chunks put each keypoint, lowest and
+            highest, in the query-time pelvis frame [m]
+            (:meth:`~services.policy.dataset.PolicyDataset.keypoint_box`); None: unbounded.
+            Deployment keeps the decoded targets within it.
     """
 
     # Buffers (register_buffer in __init__), declared for type checkers.
@@ -79,9 +84,11 @@ class DiffusionPolicy(nn.Module):
         cfg: PolicyConfig,
         action_norm: Normalizer | None = None,
         q_low_norm: Normalizer | None = None,
+        keypoint_box: np.ndarray | None = None,
     ):
         super().__init__()
         self.cfg = cfg
+        self.keypoint_box = keypoint_box
         self.layout = ActionLayout(cfg.num_keypoints, cfg.horizon)
         action_norm = action_norm or Normalizer.identity(cfg.action_dim)
         q_low_norm = q_low_norm or Normalizer.identity(Q_LOW_DIM)

@@ -28,7 +28,13 @@ Loop (absolute deadlines, one prediction every ``executed_steps`` keypoint steps
    run, before the retarget service published one) the chunk is decoded against the
    robot's measured keypoints and placed at its measured pelvis (counted as
    ``measured_frame``).
-4. Schedule: step h is due at t_obs + (h+1) dt and sent robot_action_s earlier; steps
+4. Bound: each target position stays within the policy's ``keypoint_box`` (where the
+   training chunks put that keypoint, in the query-time pelvis frame) widened by
+   ``workspace_margin_m``; a step moved onto it counts as ``clamped_steps``. Chunks decoded
+   against the tracked reference integrate a policy's errors: an undertrained pick_place
+   policy led the right TCP to 0.65 m ahead of the pelvis (the demonstrations' 0.42 m at
+   most), and the G1 fell forward.
+5. Schedule: step h is due at t_obs + (h+1) dt and sent robot_action_s earlier; steps
    already past when the chunk is ready are dropped. ``step_stamps_ns`` carries the send
    times; a consumer executes a chunk until a newer one arrives.
 """
@@ -131,7 +137,13 @@ class PolicyService:
         self._states: collections.deque[RobotState] = collections.deque(maxlen=400)
         self._references: collections.deque[Reference] = collections.deque(maxlen=400)
         self._lock = threading.Lock()
-        self.stats = {"chunks": 0, "refused": 0, "dropped_steps": 0, "measured_frame": 0}
+        self.stats = {
+            "chunks": 0,
+            "refused": 0,
+            "dropped_steps": 0,
+            "measured_frame": 0,
+            "clamped_steps": 0,
+        }
         self.last_inference_ms = float("nan")
 
     def on_state(self, state: RobotState) -> None:
@@ -250,9 +262,16 @@ class PolicyService:
                 f"(inference {self.last_inference_ms:.0f} ms); lower inference_steps"
             )
         keep = sched.keep
+        pos = targets[keep, :, :3, 3]
+        box = getattr(self.policy, "keypoint_box", None)  # the oracle's chunks need none
+        if box is not None:
+            margin = self.cfg.workspace_margin_m
+            bounded = np.clip(pos, box[:, 0] - margin, box[:, 1] + margin)
+            self.stats["clamped_steps"] += int(np.any(bounded != pos, axis=(1, 2)).sum())
+            pos = bounded
         return ActionChunk(
             stamp_ns=t_obs,
-            pos_m=targets[keep, :, :3, 3],
+            pos_m=pos,
             quat=quat_from_mat(targets[keep, :, :3, :3]),
             gripper_width_m=widths[keep],
             step_stamps_ns=sched.send_ns,

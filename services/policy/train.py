@@ -97,10 +97,16 @@ def load_policy(
     pcfg = from_dict(PolicyConfig, ckpt["config"]["policy"])
     pcfg = dataclasses.replace(pcfg, dinov2_weights=None)  # the checkpoint holds every weight
     norms = ckpt["normalizers"]
+    if "keypoint_box" not in ckpt:
+        raise ConfigError(
+            f"{path} holds no keypoint_box (where the demonstrations put each keypoint); resume"
+            " its run with this version (`python -m services.policy.train --out RUN_DIR`)"
+        )
     model = DiffusionPolicy(
         pcfg,
         Normalizer.from_state_dict(norms["action"]),
         Normalizer.from_state_dict(norms["q_low"]),
+        ckpt["keypoint_box"].double().numpy(),
     )
     model.load_state_dict(ckpt["ema"]["model"] if use_ema else ckpt["model"])
     return model.to(resolve_device(str(device)) if isinstance(device, str) else device).eval()
@@ -280,7 +286,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     else:
         action_norm = Normalizer.from_state_dict(ckpt["normalizers"]["action"])
         q_low_norm = Normalizer.from_state_dict(ckpt["normalizers"]["q_low"])
-    model = DiffusionPolicy(cfg.policy, action_norm, q_low_norm).to(device)
+    keypoint_box = train_ds.keypoint_box()
+    model = DiffusionPolicy(cfg.policy, action_norm, q_low_norm, keypoint_box).to(device)
     ema = EMA(model, cfg.ema_power, cfg.ema_max)
     enc = [p for p in model.encoder.parameters() if p.requires_grad]
     enc_ids = {id(p) for p in enc}
@@ -314,6 +321,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             "ema": ema.state_dict(),
             "optimizer": opt.state_dict(),
             "normalizers": norms,
+            "keypoint_box": torch.from_numpy(keypoint_box),
             "history": json.dumps(history),
             "best_val_loss": best_val,
         }
