@@ -10,6 +10,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from common.bounds import NonNegative, check_bounds
 from common.bus import BusConfig
 from common.errors import ConfigError
 
@@ -172,7 +173,7 @@ class ServiceConfig:
     calibration: str | None = None
     executed_steps: int = 16
     max_obs_age_s: float = 0.2
-    workspace_margin_m: float = 0.05
+    workspace_margin_m: NonNegative[float] = 0.05
     q_low_source: Literal["reference", "robot"] = "reference"
     max_pair_skew_s: float = 0.02
     correct_camera_stamps: bool = False
@@ -183,8 +184,7 @@ class ServiceConfig:
     service: str = "policy"
 
     def __post_init__(self) -> None:
-        if not self.workspace_margin_m >= 0:
-            raise ConfigError(f"workspace_margin_m must be >= 0, got {self.workspace_margin_m}")
+        check_bounds(self)
         if self.q_low_source not in ("reference", "robot"):
             raise ConfigError(
                 f"q_low_source {self.q_low_source!r} is unknown; valid: reference, robot"

@@ -56,7 +56,7 @@ from tqdm import tqdm
 
 from common.errors import BifrostError, ConfigError, MessageError
 from common.g1 import layout
-from common.geometry import mat_from_quat, quat_from_mat, quat_normalize, transform, transform_inv
+from common.geometry import mat_from_quat, quat_from_mat, quat_normalize, transform
 from common.kinematics import G1Kinematics
 from common.messages import CameraFrame, GripperState, LowerBody, Reference, decode
 from common.topics import (
@@ -488,8 +488,15 @@ class PolicyDataset(torch.utils.data.Dataset):
             else np.zeros((0, cfg.horizon, self.layout.dim), np.float32)
         )
 
+    def _future_rows(self, rows):
+        """(..., H) the rows of the chunk steps after each of ``rows`` (padded with the
+        episode's last row)."""
+        rows = np.asarray(rows)
+        steps = rows[..., None] + np.arange(1, self.cfg.horizon + 1)
+        return np.minimum(steps, self._end[rows][..., None] - 1)
+
     def _action(self, row: int) -> np.ndarray:
-        fut = np.minimum(np.arange(row + 1, row + 1 + self.cfg.horizon), self._end[row] - 1)
+        fut = self._future_rows(row)
         pelvis = self._poses[row, 0]
         query = in_pelvis_frame(self._poses[row], pelvis)
         future = in_pelvis_frame(self._poses[fut], pelvis)
@@ -514,11 +521,8 @@ class PolicyDataset(torch.utils.data.Dataset):
         lo, hi = np.full((k, 3), np.inf), np.full((k, 3), -np.inf)
         for start in range(0, len(self._rows), block):
             rows = self._rows[start : start + block]
-            fut = np.minimum(
-                rows[:, None] + np.arange(1, self.cfg.horizon + 1), self._end[rows, None] - 1
-            )
-            pelvis_inv = transform_inv(self._poses[rows, 0])  # (B, 4, 4)
-            pos = (pelvis_inv[:, None, None] @ self._poses[fut])[..., :3, 3]  # (B, H, K, 3)
+            pelvis = self._poses[rows, 0][:, None]  # (B, 1, 4, 4)
+            pos = in_pelvis_frame(self._poses[self._future_rows(rows)], pelvis)[..., :3, 3]
             lo = np.minimum(lo, pos.min(axis=(0, 1)))
             hi = np.maximum(hi, pos.max(axis=(0, 1)))
         return np.stack([lo, hi], axis=1)
