@@ -18,6 +18,7 @@ import re
 import shlex
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 from common.errors import ConfigError
 
@@ -31,6 +32,13 @@ __all__ = [
     "get_profile",
     "render_supervisor",
 ]
+
+_Entry = TypeVar("_Entry", "Program", "Profile")
+
+
+def _by_name(*entries: _Entry) -> dict[str, _Entry]:
+    """``{entry.name: entry}`` for each entry, in order."""
+    return {entry.name: entry for entry in entries}
 
 
 @dataclass(frozen=True)
@@ -86,97 +94,94 @@ class Program:
         return common + self.args
 
 
-PROGRAMS: dict[str, Program] = {
-    p.name: p
-    for p in (
-        # SCHED_FIFO priorities of the control path (controller > robot bridge > router > SKR): on a
-        # loaded 2-core host the 50 Hz tick misses its 2 ms jitter budget without them
-        # (benchmarks/controller_timing.py). Without the privilege a service warns and runs
-        # normally.
-        Program(
-            "router",
-            "common.router",
-            None,
-            ("--listen", "{LISTEN}", "--config", "{ZENOH_ROUTER}", "--rt-priority", "40"),
-            bus=False,
-            priority=10,
-            startsecs=1,
+PROGRAMS: dict[str, Program] = _by_name(
+    # SCHED_FIFO priorities of the control path (controller > robot bridge > router > SKR): on a
+    # loaded 2-core host the 50 Hz tick misses its 2 ms jitter budget without them
+    # (benchmarks/controller_timing.py). Without the privilege a service warns and runs
+    # normally.
+    Program(
+        "router",
+        "common.router",
+        None,
+        ("--listen", "{LISTEN}", "--config", "{ZENOH_ROUTER}", "--rt-priority", "40"),
+        bus=False,
+        priority=10,
+        startsecs=1,
+    ),
+    Program(
+        "robot",
+        "services.robot",
+        "services.robot.service:RobotServiceConfig",
+        ("--rt-priority", "45"),
+        priority=20,
+    ),
+    # The robot's wrist cameras (simulated or real); the robot's identity on a secured bus.
+    Program(
+        "cameras",
+        "services.robot.cameras",
+        "services.robot.cameras.service:CamerasConfig",
+        priority=25,
+        identity="robot",
+    ),
+    Program(
+        "controller",
+        "services.controller",
+        "services.controller.config:ControllerConfig",
+        ("--rt-priority", "50"),
+        priority=30,
+    ),
+    Program(
+        "retarget",
+        "services.retarget",
+        "services.retarget.service:RetargetConfig",
+        ("--rt-priority", "30", "--mode", "{RETARGET_MODE}"),
+        priority=40,
+    ),
+    Program(
+        "capture",
+        "services.capture",
+        "services.capture.service:CaptureConfig",
+        priority=50,
+        dry_run=True,
+    ),
+    Program(
+        "recorder",
+        "services.recorder",
+        "services.recorder.service:RecorderConfig",
+        ("--out-dir", "{RECORDINGS}", "{RECORDER_AUTOSTART}"),
+        priority=60,
+    ),
+    Program(
+        "policy",
+        "services.policy",
+        "services.policy.config:ServiceConfig",
+        ("--checkpoint", "{POLICY_CHECKPOINT}"),
+        priority=70,
+    ),
+    Program(
+        "viewer",
+        "services.capture.viewer",
+        "services.capture.viewer:ViewerConfig",
+        ("--host", "{VIEWER_HOST}", "--port", "{VIEWER_PORT}"),
+        priority=80,
+    ),
+    Program(
+        "status",
+        "services.status",
+        "services.status.config:StatusConfig",
+        (
+            "--host",
+            "{STATUS_HOST}",
+            "--port",
+            "{STATUS_PORT}",
+            "--uds",
+            "{RUN_DIR}/status.sock",
+            "--supervisor-url",
+            "unix://{RUN_DIR}/supervisor.sock",
         ),
-        Program(
-            "robot",
-            "services.robot",
-            "services.robot.service:RobotServiceConfig",
-            ("--rt-priority", "45"),
-            priority=20,
-        ),
-        # The robot's wrist cameras (simulated or real); the robot's identity on a secured bus.
-        Program(
-            "cameras",
-            "services.robot.cameras",
-            "services.robot.cameras.service:CamerasConfig",
-            priority=25,
-            identity="robot",
-        ),
-        Program(
-            "controller",
-            "services.controller",
-            "services.controller.config:ControllerConfig",
-            ("--rt-priority", "50"),
-            priority=30,
-        ),
-        Program(
-            "retarget",
-            "services.retarget",
-            "services.retarget.service:RetargetConfig",
-            ("--rt-priority", "30", "--mode", "{RETARGET_MODE}"),
-            priority=40,
-        ),
-        Program(
-            "capture",
-            "services.capture",
-            "services.capture.service:CaptureConfig",
-            priority=50,
-            dry_run=True,
-        ),
-        Program(
-            "recorder",
-            "services.recorder",
-            "services.recorder.service:RecorderConfig",
-            ("--out-dir", "{RECORDINGS}", "{RECORDER_AUTOSTART}"),
-            priority=60,
-        ),
-        Program(
-            "policy",
-            "services.policy",
-            "services.policy.config:ServiceConfig",
-            ("--checkpoint", "{POLICY_CHECKPOINT}"),
-            priority=70,
-        ),
-        Program(
-            "viewer",
-            "services.capture.viewer",
-            "services.capture.viewer:ViewerConfig",
-            ("--host", "{VIEWER_HOST}", "--port", "{VIEWER_PORT}"),
-            priority=80,
-        ),
-        Program(
-            "status",
-            "services.status",
-            "services.status.config:StatusConfig",
-            (
-                "--host",
-                "{STATUS_HOST}",
-                "--port",
-                "{STATUS_PORT}",
-                "--uds",
-                "{RUN_DIR}/status.sock",
-                "--supervisor-url",
-                "unix://{RUN_DIR}/supervisor.sock",
-            ),
-            priority=90,
-        ),
-    )
-}
+        priority=90,
+    ),
+)
 
 
 #: Settings every profile provides (name → default). ``ROOT``, ``PYTHON`` and ``RUN_DIR``
@@ -278,100 +283,97 @@ class Profile:
         return values
 
 
-PROFILES: dict[str, Profile] = {
-    p.name: p
-    for p in (
-        Profile(
-            "sim",
-            "everything on one host with the MuJoCo G1 and the simulated demonstrator",
-            (
-                "router",
-                "capture",
-                "retarget",
-                "robot",
-                "controller",
-                "recorder",
-                "viewer",
-                "status",
-            ),
-            # λ_leg is the operator's calibration (paper: leg-length difference to the G1): the
-            # simulated operator's pelvis stands at 0.95 m, the G1's at ~0.75 m (TWIST2's default).
-            args={
-                "robot": ("robot:mujoco",),
-                "capture": ("source:sim",),
-                "retarget": ("retargeter:skr", "--retargeter.leg-scale", "0.82"),
-            },
-        ),
-        Profile(
-            "sim-deploy",
-            "the policy driving the MuJoCo G1 on one host: sim, its wrist cameras, policy, SKR"
-            " in deployment mode, controller",
-            ("router", "robot", "cameras", "policy", "retarget", "controller", "status"),
-            settings={"RETARGET_MODE": "deployment"},
-            args={"robot": ("robot:mujoco",), "cameras": ("camera:sim",)},
-        ),
-        Profile(
-            "collect",
-            "a real collection: PICO, gripper servos and wrist cameras, SKR, viewer, recorder",
-            ("router", "capture", "retarget", "recorder", "viewer", "status"),
-            args={
-                "capture": (
-                    "source:rig",
-                    "--source.gripper.left",
-                    "{LEFT_GRIPPER}",
-                    "--source.gripper.right",
-                    "{RIGHT_GRIPPER}",
-                    "--source.camera.left",
-                    "{LEFT_CAMERA}",
-                    "--source.camera.right",
-                    "{RIGHT_CAMERA}",
-                    "--source.camera.latency-s",
-                    "{CAMERA_LATENCY_S}",
-                ),
-            },
-        ),
-        # ``bifrost up robot --mode deployment`` with ``bifrost up gpu`` on the GPU host closes
-        # the loop: cameras → policy → chunks → SKR → controller → robot.
-        Profile(
+PROFILES: dict[str, Profile] = _by_name(
+    Profile(
+        "sim",
+        "everything on one host with the MuJoCo G1 and the simulated demonstrator",
+        (
+            "router",
+            "capture",
+            "retarget",
             "robot",
-            "router, wrist cameras, SKR (collection or deployment mode), 50 Hz controller,"
-            " recorder and status next to a real G1",
-            ("router", "retarget", "robot", "cameras", "controller", "recorder", "status"),
-            settings={
-                "LISTEN": "tcp/0.0.0.0:7447",
-                "ZENOH_ROUTER": "deploy/zenoh/multi_host_router.json5",
-                "ZENOH_CLIENT": "deploy/zenoh/multi_host_client.json5",
-            },
-            args={
-                "robot": (
-                    "robot:unitree",
-                    "--robot.network-interface",
-                    "{NETWORK_INTERFACE}",
-                    "--robot.left-gripper",
-                    "{LEFT_GRIPPER}",
-                    "--robot.right-gripper",
-                    "{RIGHT_GRIPPER}",
-                ),
-                "cameras": (
-                    "camera:opencv",
-                    "--camera.left",
-                    "{LEFT_CAMERA}",
-                    "--camera.right",
-                    "{RIGHT_CAMERA}",
-                    "--camera.latency-s",
-                    "{CAMERA_LATENCY_S}",
-                ),
-            },
+            "controller",
+            "recorder",
+            "viewer",
+            "status",
         ),
-        Profile(
-            "gpu",
-            "the diffusion policy on a GPU host, a client of the robot's router",
-            ("policy",),
-            settings={"CONNECT": "", "ZENOH_CLIENT": "deploy/zenoh/multi_host_client.json5"},
-            required=("CONNECT",),
-        ),
-    )
-}
+        # λ_leg is the operator's calibration (paper: leg-length difference to the G1): the
+        # simulated operator's pelvis stands at 0.95 m, the G1's at ~0.75 m (TWIST2's default).
+        args={
+            "robot": ("robot:mujoco",),
+            "capture": ("source:sim",),
+            "retarget": ("retargeter:skr", "--retargeter.leg-scale", "0.82"),
+        },
+    ),
+    Profile(
+        "sim-deploy",
+        "the policy driving the MuJoCo G1 on one host: sim, its wrist cameras, policy, SKR"
+        " in deployment mode, controller",
+        ("router", "robot", "cameras", "policy", "retarget", "controller", "status"),
+        settings={"RETARGET_MODE": "deployment"},
+        args={"robot": ("robot:mujoco",), "cameras": ("camera:sim",)},
+    ),
+    Profile(
+        "collect",
+        "a real collection: PICO, gripper servos and wrist cameras, SKR, viewer, recorder",
+        ("router", "capture", "retarget", "recorder", "viewer", "status"),
+        args={
+            "capture": (
+                "source:rig",
+                "--source.gripper.left",
+                "{LEFT_GRIPPER}",
+                "--source.gripper.right",
+                "{RIGHT_GRIPPER}",
+                "--source.camera.left",
+                "{LEFT_CAMERA}",
+                "--source.camera.right",
+                "{RIGHT_CAMERA}",
+                "--source.camera.latency-s",
+                "{CAMERA_LATENCY_S}",
+            ),
+        },
+    ),
+    # ``bifrost up robot --mode deployment`` with ``bifrost up gpu`` on the GPU host closes
+    # the loop: cameras → policy → chunks → SKR → controller → robot.
+    Profile(
+        "robot",
+        "router, wrist cameras, SKR (collection or deployment mode), 50 Hz controller,"
+        " recorder and status next to a real G1",
+        ("router", "retarget", "robot", "cameras", "controller", "recorder", "status"),
+        settings={
+            "LISTEN": "tcp/0.0.0.0:7447",
+            "ZENOH_ROUTER": "deploy/zenoh/multi_host_router.json5",
+            "ZENOH_CLIENT": "deploy/zenoh/multi_host_client.json5",
+        },
+        args={
+            "robot": (
+                "robot:unitree",
+                "--robot.network-interface",
+                "{NETWORK_INTERFACE}",
+                "--robot.left-gripper",
+                "{LEFT_GRIPPER}",
+                "--robot.right-gripper",
+                "{RIGHT_GRIPPER}",
+            ),
+            "cameras": (
+                "camera:opencv",
+                "--camera.left",
+                "{LEFT_CAMERA}",
+                "--camera.right",
+                "{RIGHT_CAMERA}",
+                "--camera.latency-s",
+                "{CAMERA_LATENCY_S}",
+            ),
+        },
+    ),
+    Profile(
+        "gpu",
+        "the diffusion policy on a GPU host, a client of the robot's router",
+        ("policy",),
+        settings={"CONNECT": "", "ZENOH_CLIENT": "deploy/zenoh/multi_host_client.json5"},
+        required=("CONNECT",),
+    ),
+)
 
 
 def get_profile(name: str) -> Profile:

@@ -46,11 +46,10 @@ import math
 import termios
 import threading
 import time
-from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -373,28 +372,29 @@ class ServoBus:
             self._call(servo_id, "goal", lambda pk, po: pk.write2ByteTxRx(po, servo_id, addr, raw))
 
 
-class GripperDriver(ABC):
-    """One gripper: its opening read, and goal openings for a robot's gripper."""
+class GripperDriver(Protocol):
+    """One gripper: its opening read, and goal openings for a robot's gripper (what a driver
+    provides: :class:`ServoGripper`, :class:`SimGripper`)."""
 
-    @abstractmethod
     def open(self) -> None:
         """Connect; raises a :class:`GripperError` when the gripper is not there."""
+        ...
 
-    @abstractmethod
     def close(self) -> None:
         """Release (a servo's torque goes off if :meth:`set_goal_m` turned it on)."""
+        ...
 
-    @abstractmethod
     def release(self) -> None:
         """Torque off, so that a hand moves the jaws (the handheld gripper)."""
+        ...
 
-    @abstractmethod
     def width_m(self) -> float:
         """The measured opening [m]; raises a :class:`GripperError`, never guesses."""
+        ...
 
-    @abstractmethod
     def set_goal_m(self, width_m: float) -> None:
         """Servo to an opening [m], clipped to the stroke; raises a :class:`GripperError`."""
+        ...
 
 
 class ServoGripper(GripperDriver):

@@ -41,11 +41,13 @@ class Registry(Generic[T]):
 
     def register(self, name: str, config_type: type) -> Callable[[C], C]:
         """Class decorator: ``make(config)`` builds the class for a ``config_type`` config;
-        sets ``cls.name`` (the backend's name in subcommands, heartbeats and logs)."""
+        sets ``cls.name`` (the backend's name in subcommands, heartbeats and logs) and
+        ``cls.config_type``."""
 
         def deco(cls: C) -> C:
             self._entries[config_type] = cls
             cls.name = name  # type: ignore[attr-defined]
+            cls.config_type = config_type  # type: ignore[attr-defined]
             return cls
 
         return deco

@@ -70,6 +70,8 @@ class ArmCorrectionConfig:
         rot_weight: w_rot, the weight of the orientation error against the position
             error [m/rad]: 0.03 counts 1 rad of TCP rotation like 3 cm of position, so
             the position is met first and the orientation as far as the arm then allows.
+        gravity: Add the static sag of each arm joint, g(q)/kp (g the generalized gravity
+            torque at the solution on the measured base), to its target.
         kp_scale: The arm joints' stiffness is this times the tracker's. The robot
             bridge's guard caps every gain at 2× TWIST2's by default; 2 is the stiffest
             arm it lets through, which halves what the hand lags behind a moving target
@@ -88,17 +90,15 @@ class ArmCorrectionConfig:
             reach pull the robot after them.
         base_error_fade_m: The correction fades out over this much base error before
             ``base_error_off_m`` [m].
-        gravity: Add the static sag of each arm joint, g(q)/kp (g the generalized gravity
-            torque at the solution on the measured base), to its target.
     """
 
     enabled: bool = False
     iterations: Positive[int] = 5
     damping: Positive[float] = 0.02
     rot_weight: NonNegative[float] = 0.03
+    gravity: bool = True
     kp_scale: Positive[float] = 2.0
     kd_scale: Positive[float] = 2.0
-    gravity: bool = True
     max_offset_rad: NonNegative[float] = 1.5
     off_while_walking: bool = True
     base_error_off_m: NonNegative[float] = 0.3

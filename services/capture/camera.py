@@ -22,12 +22,11 @@ __all__ = ["CameraConfig", "CameraSource"]
 
 
 @register_source("camera", CameraConfig)
-class CameraSource(Source):
+class CameraSource(Source[CameraConfig]):
     """The two wrist cameras."""
 
     def __init__(self, cfg: CameraConfig | None = None):
-        super().__init__()
-        self.cfg = cfg or CameraConfig()
+        super().__init__(cfg)
         if not self.cfg.specs():
             raise ConfigError("camera source without cameras: set camera.left and/or camera.right")
         self._frames: collections.deque[CameraFrame] = collections.deque(maxlen=64)

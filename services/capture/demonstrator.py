@@ -20,6 +20,7 @@ World frame: z up, x forward at the start, origin on the floor under the start p
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Literal
 
 import numpy as np
 
@@ -196,11 +197,11 @@ class Script:
 
     def step(
         self,
-        foot: str,
+        foot: Literal["left", "right"],
         forward_m: float,
+        *,
         left_m: float = 0.0,
         turn_rad: float = 0.0,
-        *,
         duration_s: float = 0.7,
         phase: str = "step",
     ) -> None:

@@ -41,12 +41,11 @@ class GripperConfig:
 
 
 @register_source("gripper", GripperConfig)
-class GripperSource(Source):
+class GripperSource(Source[GripperConfig]):
     """Both grippers' openings as one GripperState per poll."""
 
     def __init__(self, cfg: GripperConfig | None = None):
-        super().__init__()
-        self.cfg = cfg or GripperConfig()
+        super().__init__(cfg)
         self.poller: GripperPoller | None = None
 
     def connect(self) -> None:

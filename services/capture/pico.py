@@ -59,12 +59,11 @@ class PicoConfig:
 
 
 @register_source("pico", PicoConfig)
-class PicoSource(Source):
+class PicoSource(Source[PicoConfig]):
     """Keypoints from the PICO headset, controllers and body trackers."""
 
     def __init__(self, cfg: PicoConfig | None = None):
-        super().__init__()
-        self.cfg = cfg or PicoConfig()
+        super().__init__(cfg)
         self.gate = PicoGate(self.cfg.num_keypoints, self.cfg.calibration, self.cfg.max_age_s)
         self._xrt = None
 

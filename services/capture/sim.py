@@ -56,12 +56,11 @@ class SimConfig:
 
 
 @register_source("sim", SimConfig)
-class SimSource(Source):
+class SimSource(Source[SimConfig]):
     """The scripted demonstrator (keypoints, grippers, rendered wrist images)."""
 
     def __init__(self, cfg: SimConfig | None = None):
-        super().__init__()
-        self.cfg = cfg or SimConfig()
+        super().__init__(cfg)
         self.demo = Demonstrator(self.cfg.num_keypoints)
         self._t0_ns = 0
         self._frames: collections.deque[CameraFrame] = collections.deque(maxlen=64)

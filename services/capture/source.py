@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Self
+from typing import Any, ClassVar, Generic, Self, TypeVar
 
 from common.errors import BifrostError, DeviceError
 from common.messages import Message
@@ -64,17 +64,24 @@ available_sources = _SOURCES.available
 make_source = _SOURCES.make
 
 
-class Source(ABC):
-    """A producer of capture messages.
+C = TypeVar("C")
+
+
+class Source(ABC, Generic[C]):
+    """A producer of capture messages, built from its config (its registered
+    ``config_type``'s defaults when none is given).
 
     Attributes:
+        cfg: The source's config.
         state: ``"running"``, ``"no device"``, ``"stale"`` ... shown in the heartbeat.
         last_error: Text of the most recent rejected sample ("" when none).
     """
 
     name: ClassVar[str] = ""
+    config_type: ClassVar[type]
 
-    def __init__(self) -> None:
+    def __init__(self, cfg: C | None = None) -> None:
+        self.cfg: C = cfg if cfg is not None else self.config_type()
         self.state = "disconnected"
         self.last_error = ""
         self.errors: dict[str, int] = {}

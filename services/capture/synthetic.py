@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -29,14 +30,6 @@ def _smooth(x: float) -> float:
     return x * x * (3 - 2 * x)
 
 
-@dataclass
-class _Pose:
-    x: float = 0.0
-    y: float = 0.0
-    yaw: float = 0.0
-    z: float = STAND_HEIGHT_M
-
-
 @dataclass(frozen=True)
 class Segment:
     """A piece of motion: joint pose and root motion as functions of local time.
@@ -49,9 +42,20 @@ class Segment:
     fn: Callable[[float, _Pose], tuple[np.ndarray, float, float, float, float]]
 
 
+class _Pose(NamedTuple):
+    """Where a segment starts: the root's position x, y [m] and heading yaw [rad], standing
+    (pelvis at :data:`STAND_HEIGHT_M`)."""
+
+    x: float = 0.0
+    y: float = 0.0
+    yaw: float = 0.0
+
+
 def _stand(duration_s: float) -> Segment:
     return Segment(
-        "stand", duration_s, lambda t, s: (np.array(DEFAULT_JOINT_POS), s.x, s.y, s.yaw, s.z)
+        "stand",
+        duration_s,
+        lambda t, s: (np.array(DEFAULT_JOINT_POS), s.x, s.y, s.yaw, STAND_HEIGHT_M),
     )
 
 
@@ -86,7 +90,7 @@ def _walk(distance_m: float, speed_m_s: float = 0.4, step_hz: float = 1.6) -> Se
             d = speed_m_s * (ramp / 2 + cruise + (u + ramp / np.pi * np.sin(np.pi * u / ramp)) / 2)
         env = _smooth(t / 0.5) * _smooth((duration - t) / 0.5)
         q = _gait(np.array(DEFAULT_JOINT_POS), 2 * np.pi * step_hz * t, 0.25 * env)
-        return q, s.x + d * np.cos(s.yaw), s.y + d * np.sin(s.yaw), s.yaw, s.z
+        return q, s.x + d * np.cos(s.yaw), s.y + d * np.sin(s.yaw), s.yaw, STAND_HEIGHT_M
 
     return Segment("walk", duration, fn)
 
@@ -98,7 +102,7 @@ def _turn(angle_rad: float, rate_rad_s: float = 0.5, step_hz: float = 1.6) -> Se
         a = angle_rad * _smooth(t / duration)
         env = _smooth(t / 0.5) * _smooth((duration - t) / 0.5)
         q = _gait(np.array(DEFAULT_JOINT_POS), 2 * np.pi * step_hz * t, 0.15 * env)
-        return q, s.x, s.y, s.yaw + a, s.z
+        return q, s.x, s.y, s.yaw + a, STAND_HEIGHT_M
 
     return Segment("turn", duration, fn)
 
@@ -115,7 +119,7 @@ def _crouch(
         th = 0.2 + a * (depth_theta - 0.2)
         for hip, knee, ank in ((_L_HIP, _L_KNEE, _L_ANK), (_R_HIP, _R_KNEE, _R_ANK)):
             q[hip], q[knee], q[ank] = -th, 2 * th, -th
-        return q, s.x, s.y, s.yaw, s.z + a * (height_m - STAND_HEIGHT_M)
+        return q, s.x, s.y, s.yaw, STAND_HEIGHT_M + a * (height_m - STAND_HEIGHT_M)
 
     return Segment("crouch", duration, fn)
 
@@ -134,7 +138,7 @@ def _reach(side: str, duration_s: float = 3.0) -> Segment:
         q[sp] += a * -1.3
         q[roll] += a * (-0.3 if side == "left" else 0.3)
         q[el] += a * (0.3 - q[el])
-        return q, s.x, s.y, s.yaw, s.z
+        return q, s.x, s.y, s.yaw, STAND_HEIGHT_M
 
     return Segment(f"reach_{side}", duration_s, fn)
 
@@ -190,7 +194,7 @@ class motion:  # noqa: N801 - reads as a function: motion("walk")(t)
         for seg in self.segments:
             starts.append(pose)
             _, x, y, yaw, z = seg.fn(seg.duration_s, pose)
-            pose = _Pose(x, y, yaw, STAND_HEIGHT_M)
+            pose = _Pose(x, y, yaw)
         self._starts = starts
 
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:

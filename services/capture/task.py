@@ -51,8 +51,8 @@ class TaskDemo:
             :func:`~services.capture.task_scripts.script_for`).
 
     Raises:
-        ConfigError: unknown task, or a layout the task cannot be demonstrated in
-            (``under_table`` needs K7: the knees).
+        ConfigError: unknown task, or K5 for a task demonstrated in K7
+            (:attr:`world.tasks.Task.num_keypoints`; ``under_table``: the knees).
     """
 
     def __init__(
@@ -70,10 +70,10 @@ class TaskDemo:
         from world.scene import demo_scene
         from world.tasks import make_task
 
-        if task == "under_table" and num_keypoints != 7:
-            raise ConfigError("task 'under_table' is demonstrated in K7 (num_keypoints=7)")
         self._mj = mujoco
         self.task = make_task(task)
+        if self.task.num_keypoints == 7 and num_keypoints != 7:
+            raise ConfigError(f"task {task!r} is demonstrated in K7 (num_keypoints=7)")
         self.instance = self.task.sample(seed)
         self.demo = Demonstrator(
             num_keypoints, script=script or script_for(self.task, self.instance), loop=False
@@ -138,8 +138,8 @@ class TaskConfig:
     Attributes:
         task: Task to demonstrate: pick_place, bimanual, throw, under_table, deliver.
         seed: Instance seed (object and target poses).
-        num_keypoints: 5 (K5) or 7 (K7); None: the task's layout (K7 for under_table,
-            K5 otherwise).
+        num_keypoints: 5 (K5) or 7 (K7); None: the task's layout
+            (:attr:`world.tasks.Task.num_keypoints`: K7 for under_table, K5 otherwise).
         cameras: Render wrist images (off: keypoints and grippers only).
         camera_hz: Image rate per camera [Hz].
         image_size: Image side [px].
@@ -181,16 +181,17 @@ class TaskConfig:
         """The number of keypoints demonstrated."""
         if self.num_keypoints is not None:
             return self.num_keypoints
-        return 7 if self.task == "under_table" else 5
+        from world.tasks import make_task
+
+        return make_task(self.task).num_keypoints
 
 
 @register_source("task", TaskConfig)
-class TaskSource(Source):
+class TaskSource(Source[TaskConfig]):
     """One physical demonstration of one task instance (module docstring)."""
 
     def __init__(self, cfg: TaskConfig | None = None):
-        super().__init__()
-        self.cfg = cfg or TaskConfig()
+        super().__init__(cfg)
         self.demo: TaskDemo | None = None
         self._camera = None
         self._t0_ns: int | None = None

@@ -96,6 +96,8 @@ class Task(ABC):
         fixtures: Static objects and containers placed per seed (a plate, a basket, a bin).
         objects: Free objects (free joints), placed per seed.
         regions: Where each fixture and object is scattered, by name.
+        num_keypoints: The layout the task is demonstrated in: 5 (K5), or 7 (K7) where the
+            knees matter.
     """
 
     name: ClassVar[str]
@@ -103,6 +105,7 @@ class Task(ABC):
     fixtures: ClassVar[tuple[ObjectSpec | Container, ...]] = ()
     objects: ClassVar[tuple[ObjectSpec, ...]]
     regions: ClassVar[dict[str, Region]]
+    num_keypoints: ClassVar[int] = 5
 
     def sample(self, seed: int) -> TaskInstance:
         """Scatter fixtures then objects in their regions, yaw uniform; on one surface

@@ -14,7 +14,6 @@ from world.tasks.base import FLOOR, ContainerTask, Region, register_task
 
 __all__ = ["Throw"]
 
-TABLE = Table("table", pos_m=(0.5, 0.0, 0.72), size_m=(0.4, 0.8))
 TARGET = Container("target", (0.2, 0.2), 0.15, (0.85, 0.3, 0.2, 1))
 BALL = ObjectSpec("ball", "sphere", (0.035,), (0.95, 0.95, 0.2, 1), mass_kg=0.1)
 
@@ -23,7 +22,7 @@ BALL = ObjectSpec("ball", "sphere", (0.035,), (0.95, 0.95, 0.2, 1), mass_kg=0.1)
 class Throw(ContainerTask):
     """The ball into the target on the floor."""
 
-    tables = (TABLE,)
+    tables = (Table("table", pos_m=(0.5, 0.0, 0.72), size_m=(0.4, 0.8)),)
     container = TARGET
     objects = (BALL,)
     regions = {

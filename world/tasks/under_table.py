@@ -23,6 +23,7 @@ PAPER = ObjectSpec("paper_ball", "sphere", (0.03,), (0.95, 0.95, 0.95, 1), mass_
 class UnderTable(ContainerTask):
     """The paper ball from the table top into the bin under it."""
 
+    num_keypoints = 7
     tables = (TABLE,)
     container = BIN
     objects = (PAPER,)
