@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import signal
 import subprocess
 import sys
 
@@ -120,6 +121,43 @@ def test_augment_crops_and_jitters_deterministically():
     bright = dataclasses.replace(off, brightness=0.3)
     ratio = augment(flat, bright, torch.Generator().manual_seed(0)) / 100.0
     assert torch.allclose(ratio, ratio.flatten()[0]) and 0.7 <= float(ratio.flatten()[0]) <= 1.3
+
+
+def test_a_stopped_training_command_keeps_its_last_step(store, tmp_path):
+    """SIGTERM during ``python -m services.policy.train``: the step under way finishes,
+    ``last.pt`` holds it, the process exits with 128 + 15 and says how to resume."""
+    out = tmp_path / "stopped"
+    args = [
+        "--dataset", str(store), "--out", str(out), "--steps", "100000", "--batch-size", "4",
+        "--log-every", "1", "--ckpt-every", "100000", "--val-fraction", "0.34",
+        "--device", "cpu", "--num-threads", "1", "--policy.horizon", "8",
+        "--policy.image-size", "32", "--policy.cnn-channels", "8", "8",
+        "--policy.feature-dim", "16", "--policy.down-dims", "16", "32",
+        "--policy.step-embed-dim", "16", "--policy.train-timesteps", "20",
+        "--policy.inference-steps", "2",
+    ]  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.policy.train", *args],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        for line in proc.stdout:  # the first logged step: training runs
+            if line.startswith("step "):
+                break
+        assert not (out / "last.pt").exists()  # no interval checkpoint before the signal
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 128 + signal.SIGTERM, stderr[-2000:]
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    assert summary["stopped"] and summary["steps"] >= 1
+    assert load_checkpoint(out / "last.pt")["step"] == summary["steps"]
+    assert "SIGTERM" in stderr and "the same command resumes" in stderr
 
 
 def test_the_training_command_prints_progress_with_an_eta(store, tmp_path):

@@ -9,7 +9,10 @@ Diffusion Policy and UMI do: a random crop of ``crop_ratio`` of the side, resize
 then colour jitter (brightness, contrast, saturation factors and a hue rotation drawn per
 image), in torch.
 
-Run directory: ``last.pt`` (every ``ckpt_every`` steps and at the end), ``step_XXXXXX.pt``
+Run directory: ``last.pt`` (every ``ckpt_every`` steps, at the end, and when the command
+is stopped by SIGTERM or SIGINT: the step under way finishes, ``last.pt`` is written, and
+the process exits with status 128 + the signal's number; the same command resumes),
+``step_XXXXXX.pt``
 (the same interval, kept), ``best.pt`` (lowest validation loss so far), ``metrics.jsonl``
 (one record per ``log_every`` steps), ``losses.json`` and ``losses.png`` (the train and
 validation loss curves). Checkpoints are plain dicts of tensors and builtins (config,
@@ -22,6 +25,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import signal
+import sys
+import threading
 import time
 from pathlib import Path
 
@@ -253,8 +259,11 @@ def _validation_loss(
     return float(np.mean(losses))
 
 
-def train(cfg: TrainConfig, progress: bool = True) -> dict:
-    """Train (or resume) a policy; returns a summary (losses, steps, paths, timing)."""
+def train(cfg: TrainConfig, progress: bool = True, stop: threading.Event | None = None) -> dict:
+    """Train (or resume) a policy; returns a summary (losses, steps, paths, timing).
+
+    ``stop``, once set, ends the run after the step under way, with ``last.pt`` written at
+    that step (the summary's ``stopped`` is then True)."""
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     device = resolve_device(cfg.device)
@@ -345,7 +354,12 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     t0 = time.monotonic()
     bar = tqdm(total=cfg.steps, initial=step, desc="train", unit="step", disable=not progress)
     model.train()
+    stopped = False
     while step < cfg.steps:
+        if stop is not None and stop.is_set():
+            stopped = True
+            checkpoint(step, last)
+            break
         epoch, k = divmod(step, per_epoch)
         order = _epoch_order(n, cfg.seed, epoch)
         idx = order[k * cfg.batch_size : (k + 1) * cfg.batch_size]
@@ -407,6 +421,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     elapsed = time.monotonic() - t0
     return {
         "steps": step,
+        "stopped": stopped,
         "checkpoint": str(last),
         "best": str(out / "best.pt") if (out / "best.pt").exists() else None,
         "first_loss": float(np.mean(first_losses)) if first_losses else float("nan"),
@@ -423,12 +438,30 @@ def main(argv=None) -> None:
     import tyro
 
     cfg = tyro.cli(TrainConfig, args=argv)
+    stop = threading.Event()
+    received: list[int] = []
+
+    def on_signal(signum: int, _frame) -> None:
+        received.append(signum)
+        stop.set()
+        for sig in (signal.SIGTERM, signal.SIGINT):  # a second signal ends the process at once
+            signal.signal(sig, signal.SIG_DFL)
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, on_signal)
     try:
-        summary = train(cfg)
+        summary = train(cfg, stop=stop)
     except BifrostError as err:
         raise SystemExit(f"error: {err}") from None
     summary.pop("losses")
     print(json.dumps(summary))
+    if summary["stopped"]:
+        print(
+            f"stopped by {signal.Signals(received[0]).name} at step {summary['steps']} of "
+            f"{cfg.steps}: {summary['checkpoint']} holds it; the same command resumes",
+            file=sys.stderr,
+        )
+        raise SystemExit(128 + received[0])
 
 
 if __name__ == "__main__":
