@@ -43,15 +43,18 @@ arguments.
 
     .venv/bin/python -m benchmarks.real_walks [--walks 0807_yanjie_walk_001 ...]
         [--drift on|off] [--no-align] [--controller-args="..."] [--no-oracle] [--peers]
-        [--synthetic [MOTION ...]] [--baseline-args="--drift.kp-pos 1 ..."]
+        [--synthetic [MOTION ...]] [--repeats N] [--baseline-args="--drift.kp-pos 1 ..."]
 
 Last line: one JSON object: ``falls`` (count), ``joint_err_rad`` and ``tcp_err_mm`` (worst
 walk), ``end_err_m_median``, ``end_err_m_max``, ``yaw_err_deg_max``, ``foot_slide_mm``
 (median over walks), ``oracle_joint_err_rad`` and ``oracle_tcp_err_mm`` (worst walk),
 ``oracle_end_err_m_median``,
 ``walks`` (per-walk figures), ``synthetic`` (per motion: fell, mean joint error, final root
-drift and yaw error), with ``--baseline-args`` ``synthetic_baseline`` (the same motions
-under those controller flags, e.g. an earlier default), and the load averages.
+drift and yaw error; with ``--repeats`` N > 1, whether any run fell, the medians over the N
+runs and each run's final drift as ``final_root_drift_runs_m``), with ``--baseline-args``
+``synthetic_baseline`` (the same motions under those controller flags, e.g. an earlier
+default; each setting's runs of a motion alternate with the other's), and the load
+averages.
 """
 
 from __future__ import annotations
@@ -402,6 +405,19 @@ def oracle_walk(name: str, kin: G1Kinematics, cfg, lead_s: float, tail_s: float)
     return {"walk": name, "oracle": True, "fell": fell, **_rounded(fig)}
 
 
+def _synthetic_entry(runs: list[dict]) -> dict:
+    """One motion's figures over its runs: the run's own with one run; otherwise whether any
+    fell, the medians of the numeric figures and each run's final drift."""
+    if len(runs) == 1:
+        return {k: runs[0][k] for k in SYNTHETIC_KEYS}
+    entry = {k: runs[-1][k] for k in SYNTHETIC_KEYS}
+    entry["fell"] = any(r["fell"] for r in runs)
+    for k in ("mean_joint_error_rad", "final_root_drift_m", "final_yaw_error_rad"):
+        entry[k] = float(np.median([r[k] for r in runs]))
+    entry["final_root_drift_runs_m"] = [r["final_root_drift_m"] for r in runs]
+    return entry
+
+
 def _rounded(fig: dict) -> dict:
     return {k: round(v, 4) if isinstance(v, float) else v for k, v in fig.items()}
 
@@ -490,6 +506,12 @@ def main() -> None:
         default=list(SYNTHETIC_MOTIONS),
         help="synthetic motions run after the walks (none: --synthetic alone)",
     )
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=1,
+        help="runs of each synthetic motion per setting (their end drift varies run to run)",
+    )
     a = ap.parse_args()
     rt = not a.no_rt
     if rt:  # the keypoint publisher is the capture side of the pipeline
@@ -528,14 +550,17 @@ def main() -> None:
         settings = {"synthetic": controller_args}
         if a.baseline_args is not None:
             settings["synthetic_baseline"] = shlex.split(a.baseline_args)
-        for key, args in settings.items():
-            out[key] = []
-            for motion in a.synthetic:
-                d = Path(tmp) / f"{key}_{motion}"
-                d.mkdir()
-                t = tracking_run(motion, ccfg.drift.enabled, d, rt=rt, controller_args=args)
-                out[key].append({k: t[k] for k in SYNTHETIC_KEYS})
-                print(json.dumps({"settings": key, **t}), flush=True)
+        runs_of: dict[tuple[str, str], list[dict]] = {}
+        for motion in a.synthetic:
+            for i in range(a.repeats):
+                for key, args in settings.items():
+                    d = Path(tmp) / f"{key}_{motion}_{i}"
+                    d.mkdir()
+                    t = tracking_run(motion, ccfg.drift.enabled, d, rt=rt, controller_args=args)
+                    runs_of.setdefault((key, motion), []).append(t)
+                    print(json.dumps({"settings": key, "repeat": i, **t}), flush=True)
+        for key in settings:
+            out[key] = [_synthetic_entry(runs_of[key, motion]) for motion in a.synthetic]
     end = [r["end_err_m"] for r in runs]
     slides = [r["foot_slide_mm"] for r in runs if r["foot_slide_mm"] is not None]
     oracle = [r for r in runs if "oracle_tcp_err_mm" in r]
