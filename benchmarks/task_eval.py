@@ -161,8 +161,9 @@ class DemonstrationOracle:
     rel_action of those in the pelvis frame at t
     (:func:`~services.policy.action.encode_chunk`), with the demonstration's measured gripper
     widths at the first frame at or after each step time. The images and the q_low history
-    are ignored. Its surface is the policy service's (``cfg``, ``eval()``, ``sample``); it
-    takes the observation time (``takes_observation_time``).
+    are ignored. Its surface is the policy service's (``cfg``, ``eval()``, ``sample``,
+    ``keypoint_box``: None, its chunks are the demonstration's own); it takes the
+    observation time (``takes_observation_time``).
 
     Args:
         demo: The seed's demonstration.
@@ -172,6 +173,7 @@ class DemonstrationOracle:
     """
 
     takes_observation_time = True
+    keypoint_box = None
 
     def __init__(self, demo: Demonstration, start_ns: int | None = None, image_size: int = 96):
         from common.g1 import layout

@@ -31,9 +31,8 @@ Loop (absolute deadlines, one prediction every ``executed_steps`` keypoint steps
 4. Bound: each target position stays within the policy's ``keypoint_box`` (where the
    training chunks put that keypoint, in the query-time pelvis frame) widened by
    ``workspace_margin_m``; a step moved onto it counts as ``clamped_steps``. Chunks decoded
-   against the tracked reference integrate a policy's errors: an undertrained pick_place
-   policy led the right TCP to 0.65 m ahead of the pelvis (the demonstrations' 0.42 m at
-   most), and the G1 fell forward.
+   against the tracked reference integrate a policy's errors, and the box keeps them
+   where the demonstrations went.
 5. Schedule: step h is due at t_obs + (h+1) dt and sent robot_action_s earlier; steps
    already past when the chunk is ready are dropped. ``step_stamps_ns`` carries the send
    times; a consumer executes a chunk until a newer one arrives.
@@ -263,7 +262,7 @@ class PolicyService:
             )
         keep = sched.keep
         pos = targets[keep, :, :3, 3]
-        box = getattr(self.policy, "keypoint_box", None)  # the oracle's chunks need none
+        box = self.policy.keypoint_box
         if box is not None:
             margin = self.cfg.workspace_margin_m
             bounded = np.clip(pos, box[:, 0] - margin, box[:, 1] + margin)
