@@ -87,6 +87,22 @@ def test_normalizer_inverts_and_ranges():
     assert torch.allclose(back, torch.from_numpy(data), atol=1e-12)
 
 
+def test_an_input_that_hardly_varies_is_not_blown_up_by_its_normalizer():
+    """q_low's normalizer widens a joint range narrower than ``min_span`` to that span: a
+    standing knee that varies by 3 mrad in the data, 10 mrad off at deployment, is an
+    input near its centre, not one 6 ranges away; wide ranges still map to [-1, 1]."""
+    rng = np.random.default_rng(2)
+    data = np.c_[0.586 + 0.003 * rng.random(500), rng.uniform(-0.5, 0.4, 500)]
+    tight, wide = Normalizer.fit(data), Normalizer.fit(data, min_span=0.2)
+    off = np.array([0.576, 0.0])  # the knee 10 mrad below the data's lowest
+    assert tight.normalize(off)[0] < -5
+    assert abs(wide.normalize(off)[0]) < 0.2
+    x = wide.normalize(data)
+    assert np.isclose(x[:, 1].min(), -1) and np.isclose(x[:, 1].max(), 1)
+    assert np.abs(x[:, 0]).max() < 0.02
+    assert np.abs(wide.unnormalize(x) - data).max() <= 1e-12
+
+
 def test_decoded_rotations_are_valid_for_noisy_6d():
     rng = np.random.default_rng(1)
     current = random_poses(rng, (5,))

@@ -27,6 +27,11 @@ class PolicyConfig:
         num_keypoints: 5 (K5, 47-D actions) or 7 (K7, 65-D).
         horizon: Action chunk length H (48 in the paper).
         q_low_history: Frames of the 15-D lower-body history (3 in the paper).
+        q_low_min_span_rad: The q_low normalizer maps at least this span of each joint
+            to [-1, 1] [rad]. The legs of a standing task vary by milliradians in the data
+            (the IK's noise), and scaled to their own range a deviation of 0.01 rad at
+            deployment (the deployment IK's, or the robot's) is an input of 5–100: far
+            outside anything the network saw, it outweighs the images.
         step_dt_s: Time between two chunk steps and two history frames [s] (the
             keypoint rate is 1 / step_dt_s; 30 Hz, the wrist cameras' rate, by default).
         encoder: ``cnn`` (small, from scratch) or ``dinov2_vits14``.
@@ -50,6 +55,7 @@ class PolicyConfig:
     num_keypoints: int = 5
     horizon: int = 48
     q_low_history: int = 3
+    q_low_min_span_rad: float = 0.2
     step_dt_s: float = 1.0 / 30.0
     encoder: str = "cnn"
     dinov2_weights: str | None = None
@@ -114,6 +120,11 @@ class TrainConfig:
         brightness, contrast, saturation: Colour jitter: each factor is drawn uniformly in
             [1 - j, 1 + j] per image (UMI: 0.3, 0.4, 0.5).
         hue: Colour jitter: the chroma turns by up to ±hue·π [rad] (UMI: 0.08).
+        q_low_noise_rad: Standard deviation of the Gaussian noise added to every q_low
+            history value of a training batch [rad] (0: none). At deployment the history
+            comes from the tracked references (or the encoders), which differ from the
+            demonstrations' retargeting by about a centimetre-radian; noise of that size
+            teaches the policy not to read the task's phase from it.
     """
 
     dataset: str = "data/policy_store"
@@ -140,6 +151,7 @@ class TrainConfig:
     contrast: float = 0.4
     saturation: float = 0.5
     hue: float = 0.08
+    q_low_noise_rad: float = 0.02
 
 
 @dataclass(frozen=True)

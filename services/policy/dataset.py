@@ -542,7 +542,8 @@ class PolicyDataset(torch.utils.data.Dataset):
 
 def fit_normalizers(dataset: PolicyDataset) -> tuple[Normalizer, Normalizer]:
     """Action normalizer (every dim to [-1, 1], the 6-D rotation components included; a
-    dim the data holds constant pinned there) and q_low's.
+    dim the data holds constant pinned there) and q_low's (each joint's range widened to
+    at least ``q_low_min_span_rad``, :meth:`~services.policy.normalizer.Normalizer.fit`).
 
     The sampler clips its normalized chunks to [-1, 1], so every predicted component stays
     within the range the data holds. That bounds the rotations too: a keypoint that never
@@ -555,7 +556,7 @@ def fit_normalizers(dataset: PolicyDataset) -> tuple[Normalizer, Normalizer]:
     """
     return (
         Normalizer.fit(dataset.actions, pin_narrow=True),
-        Normalizer.fit(dataset.q_low_rows()),
+        Normalizer.fit(dataset.q_low_rows(), min_span=dataset.cfg.q_low_min_span_rad),
     )
 
 

@@ -42,6 +42,7 @@ class Normalizer:
         mask: np.ndarray | None = None,
         range_eps: float = 1e-4,
         pin_narrow: bool = False,
+        min_span: float = 0.0,
     ) -> Normalizer:
         """Fit on samples (..., D): masked dims map [min, max] to [-1, 1].
 
@@ -49,11 +50,17 @@ class Normalizer:
         (Diffusion Policy's choice), so that a constant input dim stays finite. With
         ``pin_narrow`` (for outputs) it is scaled by ``2 / range_eps`` instead: a clipped
         prediction in [-1, 1] then stays within ``range_eps / 2`` of what the data held.
+        ``min_span`` (for inputs) widens every narrower range to that span about its
+        centre: an input that hardly varies in the data (a standing task's knee, 3 mrad)
+        would otherwise be scaled so that a deviation of its noise's size at deployment
+        lands far outside [-1, 1].
         """
         flat = np.asarray(data, dtype=np.float64).reshape(-1, np.shape(data)[-1])
         d = flat.shape[1]
         mask = np.ones(d, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
         lo, hi = flat.min(axis=0), flat.max(axis=0)
+        mid, half = (lo + hi) / 2.0, np.maximum(hi - lo, min_span) / 2.0
+        lo, hi = mid - half, mid + half
         span = hi - lo
         wide = span >= range_eps
         scale = np.where(

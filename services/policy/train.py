@@ -7,7 +7,7 @@ the same batches, crops and noise as an uninterrupted one (its next loss is the 
 Augmentation (training batches only; validation and deployment see the full frame), as
 Diffusion Policy and UMI do: a random crop of ``crop_ratio`` of the side, resized back,
 then colour jitter (brightness, contrast, saturation factors and a hue rotation drawn per
-image), in torch.
+image), in torch; and Gaussian noise of ``q_low_noise_rad`` on the q_low history.
 
 Run directory: ``last.pt`` (every ``ckpt_every`` steps, at the end, and when the command
 is stopped by SIGTERM or SIGINT: the step under way finishes, ``last.pt`` is written, and
@@ -366,11 +366,15 @@ def train(cfg: TrainConfig, progress: bool = True, stop: threading.Event | None 
         batch = collate([train_ds[int(i)] for i in idx], device)
         aug_gen = torch.Generator().manual_seed(cfg.seed * 2_000_003 + step)
         images = augment(batch["images"], cfg, aug_gen)
+        q_low = batch["q_low"]
+        if cfg.q_low_noise_rad > 0:
+            noise = torch.randn(q_low.shape, generator=aug_gen) * cfg.q_low_noise_rad
+            q_low = q_low + noise.to(q_low.device, q_low.dtype)
         gen = torch.Generator(device=device).manual_seed(cfg.seed * 1_000_003 + step)
         factor = _lr_factor(step, cfg.steps, cfg.warmup_steps)
         for g in opt.param_groups:
             g["lr"] = cfg.lr * factor * g["lr_scale"]
-        loss = model.loss(images, batch["q_low"], batch["action"], generator=gen)
+        loss = model.loss(images, q_low, batch["action"], generator=gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
