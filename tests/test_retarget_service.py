@@ -406,3 +406,46 @@ def test_deployment_places_each_chunk_at_its_pelvis(deployment, bus_config):
         assert len(roots) >= 4 and all(r.ok for r in got)
         assert np.abs(roots[:first] - poses[0, :3, 3]).max() < 0.01, roots
         assert np.abs(roots[-1] - poses[0, :3, 3] - shift).max() < 0.01, roots
+
+
+@pytest.mark.parametrize("blend", [0, 4])
+def test_a_new_chunk_is_blended_into_the_one_it_replaces(blend):
+    """Two chunks that disagree by 4 cm at the left TCP: with ``chunk_blend_steps`` n the
+    new chunk's first n executed steps move the target (and SKR's solved TCP) there in
+    n + 1 equal parts; with 0 it jumps at once."""
+    from services.retarget.service import ChunkExecutor
+
+    kin = G1Kinematics()
+    poses = kin.keypoint_poses(kin.standing_configuration(), K5)
+    rel = np.linalg.inv(poses[0]) @ poses
+    h_steps, dt_ns, t0 = 24, 33_333_333, 10_000_000_000
+    quat = np.repeat(quat_from_mat(rel[:, :3, :3])[None], h_steps, axis=0)
+    shift = np.array([0.04, 0.0, 0.0])
+
+    def chunk(start_ns: int, dx: np.ndarray) -> ActionChunk:
+        pos = np.repeat(rel[None, :, :3, 3], h_steps, axis=0)
+        pos[:, 3] += dx
+        return ActionChunk(
+            stamp_ns=start_ns,
+            pos_m=pos,
+            quat=quat,
+            gripper_width_m=np.zeros((h_steps, 2)),
+            step_stamps_ns=start_ns + dt_ns * np.arange(h_steps),
+            pelvis_pos_m=poses[0, :3, 3],
+            pelvis_quat=quat_from_mat(poses[0, :3, :3]),
+        )
+
+    ex = ChunkExecutor(RetargetConfig(mode="deployment", chunk_blend_steps=blend))
+    tcp = []
+    ex.new_chunk(chunk(t0, np.zeros(3)))
+    for h in range(4):
+        step = ex.due_step(t0 + h * dt_ns)
+        assert step is not None and step.result is not None
+    ex.new_chunk(chunk(t0 + 4 * dt_ns, shift))
+    for h in range(blend + 3):
+        step = ex.due_step(t0 + (4 + h) * dt_ns)
+        assert step is not None and step.result is not None and step.result.ok
+        tcp.append(kin.keypoint_poses(step.result.q, K5)[3, :3, 3] - poses[3, :3, 3])
+    moved = np.array(tcp) @ shift / (shift @ shift)  # the fraction of the way to the new one
+    expected = np.minimum(np.arange(1, blend + 4) / (blend + 1), 1.0)
+    np.testing.assert_allclose(moved, expected, atol=0.07)  # the IK lags its target a little

@@ -108,6 +108,7 @@ from services.retarget.base import (
 )
 from services.retarget.gate import GateConfig, KeypointGate
 from services.retarget.gmr import GmrConfig
+from services.retarget.resample import slerp
 from services.retarget.skr import SkrConfig
 from tracking.reference import ReferenceLimits, StateGate
 
@@ -176,6 +177,9 @@ class RetargetConfig:
         gate: Stamp and speed bounds of keypoint frames (collection) and chunk steps (deployment).
         max_step_lead_m: Deployment: a step's keypoint target moves at most this far from
             the last accepted solve's [m].
+        chunk_blend_steps: Deployment: a new chunk's first n executed steps are blended
+            with the chunk it replaces (:meth:`ChunkExecutor.new_chunk`); 0 switches at
+            once.
         max_turn_rad_s: Deployment: orientation speed bounds of the keypoint targets
             (pelvis, feet and knees, TCPs) [rad/s]: a person turns on the spot at up to
             ~3 rad/s, a foot rolls through a step at ~6, a wrist turns at up to ~10.
@@ -206,6 +210,7 @@ class RetargetConfig:
     retargeter: RetargeterConfig = field(default_factory=SkrConfig)
     gate: GateConfig = field(default_factory=GateConfig)
     max_step_lead_m: float = 0.3
+    chunk_blend_steps: NonNegative[int] = 8
     max_turn_rad_s: tuple[float, float, float] = (3.0, 6.0, 10.0)
     turn_slack_rad: float = 0.05
     deployment_reg_weight: float = 0.1
@@ -308,15 +313,50 @@ class ChunkExecutor:
         self.chunk: ActionChunk | None = None
         self._anchor = np.eye(4)  # world pose of the current chunk's pelvis frame
         self._next_step = 0
+        self._outgoing: tuple[ActionChunk, np.ndarray] | None = None  # replaced chunk, anchor
+        self._blended = 0  # steps of the current chunk executed while blending
 
     def new_chunk(self, chunk: ActionChunk) -> None:
         """Execute ``chunk`` from now on, its pelvis frame at the chunk's
-        ``pelvis_pos_m``/``pelvis_quat``."""
-        self.chunk, self._next_step = chunk, 0
+        ``pelvis_pos_m``/``pelvis_quat``.
+
+        Its first n = ``chunk_blend_steps`` executed steps are blended with the replaced
+        chunk's targets at the same stamp (interpolated between its steps): the j-th
+        (j = 1 … n) takes positions (1 − w) p_old + w p_new and orientations slerp(R_old,
+        R_new, w), w = j / (n + 1); a stamp past the replaced chunk's last step takes the
+        new targets. Two chunks predicted half a second apart disagree by centimetres (a
+        learned policy's by up to 10 cm at the hands), and a switch at once hands the IK
+        that jump in one step: the arms' and waist's solves then move tenths of a radian
+        in 20 ms, which TWIST2 does not track standing.
+        """
+        if self.chunk is not None:
+            self._outgoing = (self.chunk, self._anchor)
+        self.chunk, self._next_step, self._blended = chunk, 0, 0
         self._anchor = transform(chunk.pelvis_pos_m, mat_from_quat(chunk.pelvis_quat))
 
     def _step_targets(self, chunk: ActionChunk, h: int) -> np.ndarray:
-        return self._anchor @ transform(chunk.pos_m[h], mat_from_quat(chunk.quat[h]))
+        """Step ``h``'s world targets (K, 4, 4), blended with the replaced chunk's
+        (:meth:`new_chunk`)."""
+        new = self._anchor @ transform(chunk.pos_m[h], mat_from_quat(chunk.quat[h]))
+        stamp, n = chunk.step_stamps_ns[h], self.cfg.chunk_blend_steps
+        if self._outgoing is None or self._blended >= n:
+            return new
+        old_chunk, old_anchor = self._outgoing
+        stamps = old_chunk.step_stamps_ns
+        if stamp > stamps[-1]:
+            return new
+        self._blended += 1
+        w = self._blended / (n + 1)
+        i = int(np.clip(np.searchsorted(stamps, stamp), 1, len(stamps) - 1))
+        a = float(np.clip((stamp - stamps[i - 1]) / (stamps[i] - stamps[i - 1]), 0.0, 1.0))
+        old_pos = (1 - a) * old_chunk.pos_m[i - 1] + a * old_chunk.pos_m[i]
+        old_quat = slerp(old_chunk.quat[i - 1], old_chunk.quat[i], a)
+        old = old_anchor @ transform(old_pos, mat_from_quat(old_quat))
+        out = new.copy()
+        out[:, :3, 3] = (1 - w) * old[:, :3, 3] + w * new[:, :3, 3]
+        turn = slerp(quat_from_mat(old[:, :3, :3]), quat_from_mat(new[:, :3, :3]), w)
+        out[:, :3, :3] = mat_from_quat(turn)
+        return out
 
     def due_step(self, now_ns: int) -> DueStep | None:
         """The newest step of the current chunk due by ``now_ns`` [ns] and not yet handled,
