@@ -38,13 +38,15 @@ typecheck: setup node_modules/.installed
 lint: typecheck
 	$(VENV)/bin/ruff check .
 
-# task_eval needs a trained policy: make bench CHECKPOINT=runs/pick_place/best.pt
+# task_eval and policy_grounding need a trained policy: make bench CHECKPOINT=runs/pick_place/best.pt
+POLICY_BENCHES := task_eval policy_grounding
 bench: setup
-	@for b in $(filter-out __init__ harness task_eval,$(basename $(notdir $(wildcard benchmarks/*.py)))); do \
+	@for b in $(filter-out __init__ harness $(POLICY_BENCHES),$(basename $(notdir $(wildcard benchmarks/*.py)))); do \
 		echo "== benchmarks.$$b"; $(PY) -m benchmarks.$$b || exit 1; done
-	@if [ -n "$(CHECKPOINT)" ]; then echo "== benchmarks.task_eval"; \
-		$(PY) -m benchmarks.task_eval --checkpoint $(CHECKPOINT) || exit 1; \
-	else echo "== benchmarks.task_eval skipped (make bench CHECKPOINT=path/to/best.pt)"; fi
+	@for b in $(POLICY_BENCHES); do \
+		if [ -n "$(CHECKPOINT)" ]; then echo "== benchmarks.$$b"; \
+			$(PY) -m benchmarks.$$b --checkpoint $(CHECKPOINT) || exit 1; \
+		else echo "== benchmarks.$$b skipped (make bench CHECKPOINT=path/to/best.pt)"; fi; done
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis node_modules

@@ -1,0 +1,134 @@
+"""Does a trained policy see where things are? Its chunk ends against the demonstrations'.
+
+For each seed (held out by default), at ``--at-s`` into the seed's demonstration in the
+demonstrator's world (:class:`services.capture.task.TaskDemo`): the wrist images its
+cameras render there (JPEG round trip, as the cameras send them) and the q_low history of
+the demonstration as the bridge retargets it (the training data's), one prediction,
+decoded against the demonstration's keypoints at that time (:class:`benchmarks.task_eval
+.DemonstrationOracle`). Compared at the chunk's last step: the ``--side`` TCP's predicted
+position against the demonstration's.
+
+Per axis (world x, y, z): the spread of the true positions over the seeds, and the slope
+of a least-squares line of predicted on true. A policy that reads the object's place from
+the images has slope ~1; one that predicts the demonstrations' mean reach whatever it
+sees has slope ~0, and its error is then the spread: closed-loop trials of such a policy
+end "out of reach" on every seed whose object is not near the mean.
+
+    .venv/bin/python -m benchmarks.policy_grounding --checkpoint runs/p1/last.pt
+        [--task pick_place] [--seeds 10] [--first-seed 100] [--at-s 1.0] [--side right]
+
+Last line: JSON with ``slope`` and ``spread_mm`` per axis, ``median_err_mm`` and ``n``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is first imported
+
+import numpy as np  # noqa: E402
+
+
+def chunk_end(
+    policy, task: str, seed: int, at_s: float, side: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """The ``side`` TCP's world position at the last step of the chunk predicted ``at_s``
+    into the seed's demonstration, and the demonstration's there [m] (module docstring)."""
+    import cv2
+    import mujoco
+    import torch
+
+    from benchmarks.task_eval import JPEG_QUALITY, DemonstrationOracle
+    from benchmarks.task_replay import demonstrate
+    from common.g1 import LOWER_BODY_INDICES, Keypoint, layout
+    from common.messages import CameraFrame
+    from services.capture.task import TaskDemo
+    from services.policy.action import decode_chunk, in_pelvis_frame
+    from services.policy.dataset import decode_image
+    from world.camera import WristCamera
+    from world.fisheye import FisheyeLens
+
+    pcfg = policy.cfg
+    oracle = DemonstrationOracle(demonstrate(task, seed))
+    world = TaskDemo(task, seed, pcfg.num_keypoints, pcfg.image_size)
+    world.step_to(at_s)
+    mujoco.mj_kinematics(world.model, world.data)
+    mujoco.mj_camlight(world.model, world.data)
+    camera = WristCamera(world.model, FisheyeLens(size_px=pcfg.image_size))
+    size = pcfg.image_size
+    try:
+        images = []
+        for s in ("left", "right"):  # as the service decodes the cameras' JPEG frames
+            _, jpg = cv2.imencode(
+                ".jpg",
+                camera.render(world.data, s)[:, :, ::-1],
+                [int(cv2.IMWRITE_JPEG_QUALITY), JPEG_QUALITY],
+            )
+            frame = CameraFrame(stamp_ns=0, side=s, width=size, height=size, data=jpg.tobytes())
+            images.append(decode_image(frame, size))
+    finally:
+        camera.close()
+    dt = pcfg.step_dt_s
+    history = [max(at_s - k * dt, 0.0) for k in range(pcfg.q_low_history - 1, -1, -1)]
+    q_low = np.stack([oracle.track.q_at(t)[7:][list(LOWER_BODY_INDICES)] for t in history])
+    actions = (
+        policy.sample(
+            torch.from_numpy(np.ascontiguousarray(np.stack(images).transpose(0, 3, 1, 2)))[None],
+            torch.from_numpy(q_low).float()[None],
+            generator=torch.Generator().manual_seed(0),
+        )[0]
+        .double()
+        .numpy()
+    )
+    query = oracle.keypoints_at(at_s)
+    pelvis = query[0]
+    targets, _ = decode_chunk(in_pelvis_frame(query, pelvis), actions, pelvis[:3, :3])
+    k = layout(pcfg.num_keypoints).index(Keypoint(f"{side}_tcp"))
+    predicted = (pelvis @ targets[-1, k])[:3, 3]
+    true = oracle.keypoints_at(at_s + pcfg.horizon * dt)[k, :3, 3]
+    return predicted, true
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
+    ap.add_argument("--checkpoint", required=True, help="policy checkpoint (last.pt, best.pt)")
+    ap.add_argument("--task", default="pick_place")
+    ap.add_argument("--seeds", type=int, default=10, help="seeds compared")
+    ap.add_argument("--first-seed", type=int, default=100, help="seeds first … first + N - 1")
+    ap.add_argument("--at-s", type=float, default=1.0, help="time into the demonstration [s]")
+    ap.add_argument("--side", default="right", choices=("left", "right"), help="which TCP")
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    a = ap.parse_args()
+    if a.seeds < 3:
+        raise SystemExit("policy_grounding: a slope needs 3 seeds or more")
+    import torch
+
+    from services.policy.train import load_policy
+
+    torch.set_num_threads(a.threads)
+    policy = load_policy(a.checkpoint, "cpu")
+    pred, true = [], []
+    for seed in range(a.first_seed, a.first_seed + a.seeds):
+        p, t = chunk_end(policy, a.task, seed, a.at_s, a.side)
+        pred.append(p)
+        true.append(t)
+        err_mm = 1e3 * float(np.linalg.norm(p - t))
+        print(f"seed {seed}: true {np.round(t, 3)} predicted {np.round(p, 3)} ({err_mm:.0f} mm)")
+    pred_a, true_a = np.array(pred), np.array(true)
+    out: dict = {"slope": {}, "spread_mm": {}}
+    for i, axis in enumerate("xyz"):
+        spread = float(true_a[:, i].std())
+        slope = float(np.polyfit(true_a[:, i], pred_a[:, i], 1)[0]) if spread > 1e-4 else None
+        out["slope"][axis] = None if slope is None else round(slope, 2)
+        out["spread_mm"][axis] = round(1e3 * spread, 1)
+        shown = "-" if slope is None else f"{slope:.2f}"
+        print(f"{axis}: true spread {1e3 * spread:.0f} mm, slope predicted/true {shown}")
+    out["median_err_mm"] = round(1e3 * float(np.median(np.linalg.norm(pred_a - true_a, axis=1))), 1)
+    out["n"] = a.seeds
+    print(json.dumps({a.task: out}))
+
+
+if __name__ == "__main__":
+    main()
