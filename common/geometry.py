@@ -1,4 +1,4 @@
-"""SE(3), quaternion and 6-D rotation helpers.
+"""SE(3), quaternion and 6-D rotation helpers, and interpolation in time.
 
 Conventions (ARCHITECTURE.md, "Frames and units"): quaternions are (w, x, y, z); poses
 are 4x4 homogeneous matrices; the 6-D rotation is the first two columns of the rotation
@@ -11,6 +11,8 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
+    "interp_linear",
+    "interp_quat",
     "mat_from_quat",
     "mat_from_rot6d",
     "pose9_from_transform",
@@ -22,6 +24,7 @@ __all__ = [
     "rel_decode",
     "rot6d_from_mat",
     "rotation_angle",
+    "slerp",
     "tilt_of",
     "transform",
     "transform_from_pose9",
@@ -197,3 +200,60 @@ def rotation_angle(r_a: np.ndarray, r_b: np.ndarray) -> np.ndarray:
     rel = np.swapaxes(r_a, -1, -2) @ r_b
     cos = (np.trace(rel, axis1=-2, axis2=-1) - 1.0) / 2.0
     return np.arccos(np.clip(cos, -1.0, 1.0))
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, alpha: np.ndarray | float) -> np.ndarray:
+    """Spherical interpolation of (w, x, y, z) quaternions, shorter arc; broadcasts over rows.
+
+    Args:
+        q0, q1: (..., 4) unit quaternions.
+        alpha: (...,) fractions in [0, 1].
+    """
+    q0 = np.asarray(q0, dtype=float)
+    q1 = np.asarray(q1, dtype=float)
+    alpha = np.asarray(alpha, dtype=float)[..., None]
+    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
+    q1 = np.where(dot < 0.0, -q1, q1)
+    dot = np.abs(dot)
+    theta = np.arccos(np.clip(dot, -1.0, 1.0))
+    sin = np.sin(theta)
+    small = sin < 1e-9
+    safe = np.where(small, 1.0, sin)
+    w0 = np.where(small, 1.0 - alpha, np.sin((1.0 - alpha) * theta) / safe)
+    w1 = np.where(small, alpha, np.sin(alpha * theta) / safe)
+    out = w0 * q0 + w1 * q1
+    return out / np.linalg.norm(out, axis=-1, keepdims=True)
+
+
+def _bracket(t_src: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each time in ``t``: the index of the sample after it (1 … N-1) and the
+    fraction of the way there from the one before, clipped to [0, 1] (held at the ends).
+    ``t_src`` holds two or more increasing times."""
+    hi = np.clip(np.searchsorted(t_src, t), 1, len(t_src) - 1)
+    lo = hi - 1
+    w = np.clip((t - t_src[lo]) / np.maximum(t_src[hi] - t_src[lo], 1e-12), 0.0, 1.0)
+    return hi, w
+
+
+def interp_linear(t_src: np.ndarray, v_src: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Values (len(t), ...) linearly interpolated in time, held constant outside the samples."""
+    t_src = np.asarray(t_src, dtype=np.float64)
+    v_src = np.asarray(v_src, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)
+    if len(t_src) == 1:
+        return np.repeat(v_src[:1], len(t), axis=0)
+    hi, w = _bracket(t_src, t)
+    w = w.reshape((-1,) + (1,) * (v_src.ndim - 1))
+    return v_src[hi - 1] * (1 - w) + v_src[hi] * w
+
+
+def interp_quat(t_src: np.ndarray, q_src: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(w, x, y, z) quaternions (len(t), ..., 4) slerped in time, held outside the samples,
+    each with w ≥ 0 (:func:`quat_normalize`)."""
+    t_src, t = np.asarray(t_src, np.float64), np.asarray(t, np.float64)
+    q_src = np.asarray(q_src, np.float64)
+    if len(t_src) == 1:
+        return np.repeat(q_src[:1], len(t), axis=0)
+    hi, w = _bracket(t_src, t)
+    w = w.reshape((-1,) + (1,) * (q_src.ndim - 2))
+    return quat_normalize(slerp(q_src[hi - 1], q_src[hi], w))

@@ -56,7 +56,7 @@ from tqdm import tqdm
 
 from common.errors import BifrostError, ConfigError, MessageError
 from common.g1 import layout
-from common.geometry import mat_from_quat, quat_from_mat, quat_normalize, transform
+from common.geometry import interp_linear, interp_quat, mat_from_quat, quat_from_mat, transform
 from common.kinematics import G1Kinematics
 from common.messages import CameraFrame, GripperState, LowerBody, Reference, decode
 from common.topics import (
@@ -80,60 +80,12 @@ __all__ = [
     "decode_image",
     "export_recordings",
     "fit_normalizers",
-    "interp_linear",
-    "interp_quat",
     "step_grid_ns",
 ]
 
 
 class GridError(BifrostError):
     """The rows an export produced are not on the fixed step grid (a builder bug)."""
-
-
-# ---------------------------------------------------------------------------- interpolation
-
-
-def interp_linear(t_src: np.ndarray, v_src: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Values (len(t), ...) linearly interpolated in time, held constant outside the samples."""
-    t_src = np.asarray(t_src, dtype=np.float64)
-    v_src = np.asarray(v_src, dtype=np.float64)
-    t = np.asarray(t, dtype=np.float64)
-    hi = (
-        np.clip(np.searchsorted(t_src, t), 1, len(t_src) - 1)
-        if len(t_src) > 1
-        else np.zeros(len(t), int)
-    )
-    if len(t_src) == 1:
-        return np.repeat(v_src[:1], len(t), axis=0)
-    lo = hi - 1
-    w = np.clip((t - t_src[lo]) / np.maximum(t_src[hi] - t_src[lo], 1e-12), 0.0, 1.0)
-    w = w.reshape((-1,) + (1,) * (v_src.ndim - 1))
-    return v_src[lo] * (1 - w) + v_src[hi] * w
-
-
-def _slerp(q0: np.ndarray, q1: np.ndarray, w: np.ndarray) -> np.ndarray:
-    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
-    q1 = np.where(dot < 0, -q1, q1)
-    dot = np.abs(dot)
-    theta = np.arccos(np.clip(dot, -1.0, 1.0))
-    small = theta < 1e-6
-    s = np.sin(np.where(small, 1.0, theta))
-    a = np.where(small, 1 - w, np.sin((1 - w) * theta) / s)
-    b = np.where(small, w, np.sin(w * theta) / s)
-    return quat_normalize(a * q0 + b * q1)
-
-
-def interp_quat(t_src: np.ndarray, q_src: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """(w, x, y, z) quaternions (len(t), ..., 4) slerped in time, held outside the samples."""
-    t_src, t = np.asarray(t_src, np.float64), np.asarray(t, np.float64)
-    q_src = np.asarray(q_src, np.float64)
-    if len(t_src) == 1:
-        return np.repeat(q_src[:1], len(t), axis=0)
-    hi = np.clip(np.searchsorted(t_src, t), 1, len(t_src) - 1)
-    lo = hi - 1
-    w = np.clip((t - t_src[lo]) / np.maximum(t_src[hi] - t_src[lo], 1e-12), 0.0, 1.0)
-    w = w.reshape((-1,) + (1,) * (q_src.ndim - 1))
-    return _slerp(q_src[lo], q_src[hi], w)
 
 
 def decode_image(frame: CameraFrame, size: int) -> np.ndarray:

@@ -51,14 +51,14 @@ import torch
 from common.bus import Bus
 from common.errors import BifrostError, StaleError
 from common.g1 import LOWER_BODY_INDICES, layout
-from common.geometry import mat_from_quat, quat_from_mat, transform
+from common.geometry import interp_linear, mat_from_quat, quat_from_mat, transform
 from common.lifecycle import stop_on_signals
 from common.messages import ActionChunk, CameraFrame, Reference, RobotState, now_ns
 from common.realtime import Ticker
 from common.topics import ACTION_CHUNK, REFERENCE, ROBOT_CAMERA, ROBOT_STATE
 from services.policy.action import decode_chunk
 from services.policy.config import ServiceConfig
-from services.policy.dataset import decode_image, interp_linear
+from services.policy.dataset import decode_image
 from services.policy.latency import LatencyCalibration, history_stamps_ns, schedule_steps
 
 __all__ = ["ObservationError", "PolicyService", "robot_fk", "run"]

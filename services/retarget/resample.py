@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from common.errors import RetargetError, StaleError
+from common.geometry import slerp
 from common.kinematics import NQ
 
 __all__ = [
@@ -28,29 +29,6 @@ CONTROL_DT_S = 0.02  #: the controller's period [s] (50 Hz)
 
 class StampOrderError(RetargetError):
     """A reference stamp is not strictly newer than the previous one (out of order or duplicate)."""
-
-
-def slerp(q0: np.ndarray, q1: np.ndarray, alpha: np.ndarray | float) -> np.ndarray:
-    """Spherical interpolation of (w, x, y, z) quaternions, shorter arc; broadcasts over rows.
-
-    Args:
-        q0, q1: (..., 4) unit quaternions.
-        alpha: (...,) fractions in [0, 1].
-    """
-    q0 = np.asarray(q0, dtype=float)
-    q1 = np.asarray(q1, dtype=float)
-    alpha = np.asarray(alpha, dtype=float)[..., None]
-    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
-    q1 = np.where(dot < 0.0, -q1, q1)
-    dot = np.abs(dot)
-    theta = np.arccos(np.clip(dot, -1.0, 1.0))
-    sin = np.sin(theta)
-    small = sin < 1e-9
-    safe = np.where(small, 1.0, sin)
-    w0 = np.where(small, 1.0 - alpha, np.sin((1.0 - alpha) * theta) / safe)
-    w1 = np.where(small, alpha, np.sin(alpha * theta) / safe)
-    out = w0 * q0 + w1 * q1
-    return out / np.linalg.norm(out, axis=-1, keepdims=True)
 
 
 def _check_stamps(stamps_ns: np.ndarray) -> None:

@@ -80,7 +80,16 @@ from common.bounds import NonNegative, Positive, check_bounds
 from common.bus import Bus, BusConfig
 from common.errors import BifrostError, ConfigError
 from common.g1 import Keypoint
-from common.geometry import mat_from_quat, quat_conj, quat_from_mat, quat_mul, transform
+from common.geometry import (
+    interp_linear,
+    interp_quat,
+    mat_from_quat,
+    quat_conj,
+    quat_from_mat,
+    quat_mul,
+    slerp,
+    transform,
+)
 from common.lifecycle import stop_on_signals
 from common.messages import (
     ActionChunk,
@@ -108,7 +117,6 @@ from services.retarget.base import (
 )
 from services.retarget.gate import GateConfig, KeypointGate
 from services.retarget.gmr import GmrConfig
-from services.retarget.resample import slerp
 from services.retarget.skr import SkrConfig
 from tracking.reference import ReferenceLimits, StateGate
 
@@ -347,10 +355,9 @@ class ChunkExecutor:
             return new
         self._blended += 1
         w = self._blended / (n + 1)
-        i = int(np.clip(np.searchsorted(stamps, stamp), 1, len(stamps) - 1))
-        a = float(np.clip((stamp - stamps[i - 1]) / (stamps[i] - stamps[i - 1]), 0.0, 1.0))
-        old_pos = (1 - a) * old_chunk.pos_m[i - 1] + a * old_chunk.pos_m[i]
-        old_quat = slerp(old_chunk.quat[i - 1], old_chunk.quat[i], a)
+        at = np.array([stamp])
+        old_pos = interp_linear(stamps, old_chunk.pos_m, at)[0]
+        old_quat = interp_quat(stamps, old_chunk.quat, at)[0]
         old = old_anchor @ transform(old_pos, mat_from_quat(old_quat))
         out = new.copy()
         out[:, :3, 3] = (1 - w) * old[:, :3, 3] + w * new[:, :3, 3]
