@@ -36,14 +36,13 @@ def chunk_end(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The ``side`` TCP's world position at the last step of the chunk predicted ``at_s``
     into the seed's demonstration, and the demonstration's there [m] (module docstring)."""
-    import cv2
     import mujoco
     import torch
 
     from benchmarks.task_eval import JPEG_QUALITY, DemonstrationOracle
     from benchmarks.task_replay import demonstrate
     from common.g1 import LOWER_BODY_INDICES, Keypoint, layout
-    from common.messages import CameraFrame
+    from common.wrist_camera import jpeg_frame
     from services.capture.task import TaskDemo
     from services.policy.action import decode_chunk, in_pelvis_frame
     from services.policy.dataset import decode_image
@@ -61,12 +60,7 @@ def chunk_end(
     try:
         images = []
         for s in ("left", "right"):  # as the service decodes the cameras' JPEG frames
-            _, jpg = cv2.imencode(
-                ".jpg",
-                camera.render(world.data, s)[:, :, ::-1],
-                [int(cv2.IMWRITE_JPEG_QUALITY), JPEG_QUALITY],
-            )
-            frame = CameraFrame(stamp_ns=0, side=s, width=size, height=size, data=jpg.tobytes())
+            frame = jpeg_frame(camera.render(world.data, s), s, 0, JPEG_QUALITY)
             images.append(decode_image(frame, size))
     finally:
         camera.close()

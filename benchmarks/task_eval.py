@@ -259,12 +259,12 @@ def trial(
         ``measured_frame`` (chunks decoded against the measured keypoints: no reference),
         ``clamped_steps`` (steps whose targets the policy's keypoint box bounded).
     """
-    import cv2
     import mujoco
     import tyro
 
     from common.errors import BifrostError
-    from common.messages import CameraFrame, Reference
+    from common.messages import Reference
+    from common.wrist_camera import jpeg_frame
     from services.controller.loop import LOCKSTEP_T0_NS, ControllerCore, run_lockstep
     from services.policy.config import ServiceConfig
     from services.policy.service import PolicyService
@@ -305,7 +305,6 @@ def trial(
     seen = collections.deque()  # (t [s], qpos): what the wrist cameras show camera_s later
     outbox = collections.deque()  # (effect time [s], Reference | None, widths [m] | None)
     period_s = executed_steps * pcfg.step_dt_s
-    params = [int(cv2.IMWRITE_JPEG_QUALITY), JPEG_QUALITY]
     fig = collections.Counter()
     latency_ms: list[float] = []
     pending: list = []  # (ready time [s], chunk)
@@ -328,18 +327,8 @@ def trial(
             mujoco.mj_camlight(m, d_cam)
             frames = []
             for side in ("left", "right"):
-                rgb = camera.render(d_cam, side)
-                _, jpg = cv2.imencode(".jpg", rgb[:, :, ::-1], params)
-                size = rgb.shape[0]
-                frames.append(
-                    CameraFrame(
-                        stamp_ns=shown_ns if latency.matched else clock["sim_ns"],
-                        side=side,
-                        width=size,
-                        height=size,
-                        data=jpg.tobytes(),
-                    )
-                )
+                stamp_ns = shown_ns if latency.matched else clock["sim_ns"]
+                frames.append(jpeg_frame(camera.render(d_cam, side), side, stamp_ns, JPEG_QUALITY))
             try:
                 chunk = service.predict(frames[0], frames[1], state)
             except BifrostError as err:  # refused (every step late): observed again next period

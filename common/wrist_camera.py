@@ -38,6 +38,7 @@ __all__ = [
     "CameraConfig",
     "VideoCamera",
     "encode_jpeg",
+    "jpeg_frame",
     "latency_stamp_ns",
     "open_cameras",
     "probe_cameras",
@@ -109,6 +110,18 @@ def encode_jpeg(bgr: np.ndarray, quality: int) -> bytes:
     if not ok:
         raise ConfigError(f"OpenCV could not JPEG-encode a {bgr.shape} image")
     return buf.tobytes()
+
+
+def jpeg_frame(rgb: np.ndarray, side: str, stamp_ns: int, quality: int) -> CameraFrame:
+    """The JPEG :class:`~common.messages.CameraFrame` of an RGB image (a rendered view:
+    MuJoCo's and :class:`world.camera.WristCamera`'s channel order), stamped ``stamp_ns``.
+
+    Raises:
+        ConfigError: OpenCV could not encode it.
+    """
+    height, width = rgb.shape[:2]
+    data = encode_jpeg(np.ascontiguousarray(rgb[..., ::-1]), quality)
+    return CameraFrame(stamp_ns=stamp_ns, side=side, width=width, height=height, data=data)
 
 
 class VideoCamera:

@@ -19,7 +19,7 @@ from common.bus import Bus
 from common.errors import ConfigError, DeviceError
 from common.messages import CameraFrame, Heartbeat, now_ns
 from common.topics import HEARTBEAT, ROBOT_CAMERA, ROBOT_STATE
-from common.wrist_camera import SIDES, CameraConfig, square_resize
+from common.wrist_camera import SIDES, CameraConfig, jpeg_frame, square_resize
 from services.robot.cameras import CamerasConfig, SceneConfig, WristCameraScene
 from services.robot.cameras import run as run_cameras
 from services.robot.mujoco_sim import MujocoSimRobot
@@ -120,6 +120,21 @@ def _collect(bus: Bus, frames: dict, n: int, timeout_s: float) -> None:
             ROBOT_CAMERA, callback=lambda f, got=got: got.append((now_ns(), f)), side=side
         )
     wait_until(lambda: min(len(f) for f in frames.values()) >= n, timeout_s)
+
+
+def test_a_rendered_view_becomes_a_jpeg_frame_that_decodes_to_the_same_colours():
+    """:func:`jpeg_frame` takes a render's RGB and writes JPEG's BGR: the frame decodes as
+    the policy service decodes it to the same image, red where it was red; its size and
+    stamp are the view's."""
+    from services.policy.dataset import decode_image
+
+    rgb = np.zeros((48, 48, 3), np.uint8)
+    rgb[:, :24] = (220, 20, 20)  # red left half
+    rgb[:, 24:] = (20, 20, 220)  # blue right half
+    frame = jpeg_frame(rgb, "left", 123, 95)
+    assert (frame.side, frame.stamp_ns, frame.width, frame.height) == ("left", 123, 48, 48)
+    assert frame.encoding == "jpeg"
+    assert np.abs(decode_image(frame, 48).astype(int) - rgb.astype(int)).mean() < 4
 
 
 def test_real_cameras_publish_what_the_sim_cameras_publish(bus_config, tmp_path):

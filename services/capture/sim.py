@@ -20,6 +20,7 @@ from common.errors import ConfigError
 from common.messages import CameraFrame
 from common.realtime import Ticker
 from common.topics import WRIST_CAMERA
+from common.wrist_camera import jpeg_frame
 from services.capture.demonstrator import Demonstrator, pose_emissions
 from services.capture.source import Emission, Source, register_source
 
@@ -122,8 +123,6 @@ class SimSource(Source[SimConfig]):
         }
 
     def _render_loop(self, ready: threading.Event) -> None:
-        import cv2
-
         from services.capture.sim_scene import WristScene
 
         try:
@@ -135,7 +134,6 @@ class SimSource(Source[SimConfig]):
         ready.set()
         # Behind: render as fast as possible, without a burst to catch up.
         ticker = Ticker(1.0 / self.cfg.camera_hz, max_lag_s=0.0, spin_s=0.0)
-        params = [int(cv2.IMWRITE_JPEG_QUALITY), int(self.cfg.jpeg_quality)]
         try:
             while not self._stop.is_set():
                 stamp = time.time_ns()
@@ -149,17 +147,7 @@ class SimSource(Source[SimConfig]):
                     )
                 for side in ("left", "right"):
                     rgb = scene.render(side)
-                    ok, jpg = cv2.imencode(".jpg", rgb[:, :, ::-1], params)
-                    if ok:
-                        self._frames.append(
-                            CameraFrame(
-                                stamp_ns=stamp,
-                                side=side,
-                                width=rgb.shape[1],
-                                height=rgb.shape[0],
-                                data=jpg.tobytes(),
-                            )
-                        )
+                    self._frames.append(jpeg_frame(rgb, side, stamp, self.cfg.jpeg_quality))
                 self.rendered += 1
                 self.render_ms.append((time.perf_counter() - t_render) * 1e3)
                 self._render_times.append(time.monotonic())

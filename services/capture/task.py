@@ -29,8 +29,8 @@ import numpy as np
 
 from common.bounds import NonNegative, Positive, check_bounds
 from common.errors import ConfigError
-from common.messages import CameraFrame
 from common.topics import WRIST_CAMERA
+from common.wrist_camera import jpeg_frame
 from services.capture.demonstrator import Demonstrator, Pose, Script, pose_emissions
 from services.capture.source import Emission, Source, register_source
 
@@ -263,28 +263,18 @@ class TaskSource(Source[TaskConfig]):
         return out
 
     def _images(self, stamp_ns: int) -> list[Emission]:
-        import cv2
         import mujoco
 
         assert self.demo is not None and self._camera is not None  # connected, with cameras
         m, d = self.demo.model, self.demo.data
         mujoco.mj_kinematics(m, d)
         mujoco.mj_camlight(m, d)
-        params = [int(cv2.IMWRITE_JPEG_QUALITY), int(self.cfg.jpeg_quality)]
         out = []
         t = time.perf_counter()
         for side in SIDES:
             rgb = self._camera.render(d, side)
-            ok, jpg = cv2.imencode(".jpg", rgb[:, :, ::-1], params)
-            if ok:
-                frame = CameraFrame(
-                    stamp_ns=stamp_ns,
-                    side=side,
-                    width=rgb.shape[1],
-                    height=rgb.shape[0],
-                    data=jpg.tobytes(),
-                )
-                out.append(Emission(WRIST_CAMERA, frame, {"side": side}))
+            frame = jpeg_frame(rgb, side, stamp_ns, self.cfg.jpeg_quality)
+            out.append(Emission(WRIST_CAMERA, frame, {"side": side}))
         self.rendered += 1
         self.render_ms = (time.perf_counter() - t) * 1e3
         return out

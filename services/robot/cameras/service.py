@@ -41,7 +41,7 @@ from common.lifecycle import stop_on_signals
 from common.messages import CameraFrame, now_ns
 from common.realtime import Ticker
 from common.topics import ROBOT_CAMERA, ROBOT_STATE
-from common.wrist_camera import CameraConfig, encode_jpeg, open_cameras
+from common.wrist_camera import CameraConfig, jpeg_frame, open_cameras
 from services.robot.cameras.scene import SceneConfig, WristCameraScene
 from world.mount import SIDES
 
@@ -193,23 +193,13 @@ def _run_sim(cfg: CamerasConfig, scene_cfg: SceneConfig, stop: threading.Event) 
                     scene.set_state(state)
                     images = {side: scene.render(side) for side in SIDES}
                     t1 = time.perf_counter()
-                    jpegs = {
-                        side: encode_jpeg(
-                            np.ascontiguousarray(rgb[..., ::-1]), scene_cfg.jpeg_quality
-                        )
+                    frames = {
+                        side: jpeg_frame(rgb, side, state.stamp_ns, scene_cfg.jpeg_quality)
                         for side, rgb in images.items()
                     }
                     t2 = time.perf_counter()
                     for side in SIDES:
-                        pubs[side].put(
-                            CameraFrame(
-                                stamp_ns=state.stamp_ns,
-                                side=side,
-                                width=size,
-                                height=size,
-                                data=jpegs[side],
-                            )
-                        )
+                        pubs[side].put(frames[side])
                     render_ms.append((t1 - t0) * 1e3)
                     encode_ms.append((t2 - t1) * 1e3)
                     latency_ms.append((now_ns() - state.stamp_ns) * 1e-6)
