@@ -25,7 +25,8 @@ __all__ = ["PickPlace"]
 TABLE = Table("table", pos_m=(0.42, 0.0, 0.72), size_m=(0.4, 0.8))
 PLATE = ObjectSpec("plate", "cylinder", (0.1, 0.008), (0.95, 0.95, 0.95, 1), mass_kg=0.3)
 # 5 cm across its grasped (narrow) axis: the gripper opens 8 cm, leaving 1.5 cm a side.
-BREAD = ObjectSpec("bread", "box", (0.05, 0.025, 0.03), (0.85, 0.6, 0.3, 1), mass_kg=0.1)
+# A dark crust: under the wrist cameras' headlight a tan loaf shows as pale as the wood.
+BREAD = ObjectSpec("bread", "box", (0.05, 0.025, 0.03), (0.45, 0.22, 0.08, 1), mass_kg=0.1)
 DISTRACTORS = (
     ObjectSpec("apple", "sphere", (0.035,), (0.8, 0.1, 0.1, 1), mass_kg=0.15),
     ObjectSpec("cup", "cylinder", (0.035, 0.05), (0.2, 0.4, 0.85, 1), mass_kg=0.1),
