@@ -42,7 +42,7 @@ from services.policy.dataset import (
     export_recordings,
     step_grid_ns,
 )
-from services.policy.store import Store
+from services.policy.store import Store, StoreWriter
 
 T0 = 1_700_000_000_000_000_000
 DT = 1 / 30
@@ -186,6 +186,14 @@ def test_known_trajectory_on_the_grid(tmp_path):
         PolicyDataset(store, PolicyConfig(horizon=8, image_size=32, step_dt_s=0.1))
     with pytest.raises(ConfigError, match="image_size"):
         PolicyDataset(store, PolicyConfig(horizon=8))  # 224 px
+
+
+def test_a_store_whose_export_kept_no_episode_is_refused_by_name(tmp_path):
+    """An export that skipped every episode writes a store without arrays: a dataset of it
+    says so and where the reasons are, rather than failing on a missing array."""
+    StoreWriter(tmp_path / "empty").close()
+    with pytest.raises(ConfigError, match="holds no episode.*export_report.json"):
+        PolicyDataset(Store(tmp_path / "empty"), PolicyConfig())
 
 
 # ---------------------------------------------------------------------------- real recording

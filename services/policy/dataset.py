@@ -400,6 +400,11 @@ class PolicyDataset(torch.utils.data.Dataset):
         self.store = store if isinstance(store, Store) else Store(store)
         self.cfg = cfg
         self.layout = ActionLayout(cfg.num_keypoints, cfg.horizon)
+        if not len(self.store.episode_ends):
+            raise ConfigError(
+                f"store {self.store.path} holds no episode: its export kept none"
+                f" ({self.store.path / 'export_report.json'} says why each was skipped)"
+            )
         k_store = self.store.arrays["kp_pos"][1][0]
         if k_store < cfg.num_keypoints:
             raise ConfigError(
