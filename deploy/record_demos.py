@@ -369,10 +369,15 @@ def main(cfg: RecordConfig) -> int:
             else ""
         )
     )
+    from world.tasks import make_task
+
+    k7 = make_task(cfg.task).num_keypoints == 7  # SKR leaves K7's knees ~8 cm off (README)
     print(
         "export them with: .venv/bin/python -m services.policy.dataset --recordings"
         f" {out_dir}/{cfg.task}_seed*.mcap --out data/policy_store --image-size 96"
-        " --validity-bounds max_limit_fraction 1.0"
+        + (" --num-keypoints 7" if k7 else "")
+        + " --validity-bounds max_limit_fraction 1.0"
+        + (" max_residual_fraction 1.0" if k7 else "")
     )
     return 0
 
