@@ -13,6 +13,8 @@ on the wall clock ``time.time_ns()``), ``seq`` (per-publisher counter) and ``sou
 from __future__ import annotations
 
 import dataclasses
+import functools
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, TypeVar
@@ -131,7 +133,7 @@ class Message:
                 continue
             arr = _as_array(self.SCHEMA, name, value, spec)
             _check_shape(self.SCHEMA, name, arr, spec, dims)
-            if spec.finite and not np.all(np.isfinite(arr)):
+            if spec.finite and not np.isfinite(arr).all():
                 raise NonFiniteError(f"{self.SCHEMA}.{name} holds NaN or inf")
             if spec.quat:
                 self._check_quat(name, arr)
@@ -169,12 +171,15 @@ class Message:
         return ((now_ns() if now is None else now) - self.stamp_ns) * 1e-9
 
 
+#: The dtype kinds an array field of each kind accepts: widening is fine (int -> float),
+#: narrowing a float to an int or bool is not.
+_WIDENS_FROM = {"f": "biuf", "i": "biu", "u": "bu", "b": "b"}
+
+
 def _as_array(schema: str, name: str, value: Any, spec: ArraySpec) -> np.ndarray:
     arr = np.asarray(value)
     target = np.dtype(spec.dtype)
-    # Widening is fine (int -> float); narrowing a float to an int or bool is not.
-    compatible = {"f": "biuf", "i": "biu", "u": "bu", "b": "b"}[target.kind]
-    if arr.dtype.kind not in compatible:
+    if arr.dtype.kind not in _WIDENS_FROM[target.kind]:
         raise ShapeError(f"{schema}.{name} has dtype {arr.dtype}, expected {target}")
     return np.array(arr, dtype=target)  # an owned copy, frozen by the caller
 
@@ -518,12 +523,17 @@ def _unpack_array(schema: str, name: str, raw: Any, spec: ArraySpec) -> np.ndarr
     if not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
         raise ShapeError(f"{schema}.{name} has invalid shape {shape!r}")
     data = raw["data"]
-    if not isinstance(data, bytes) or len(data) != dtype.itemsize * int(np.prod(shape)):
+    if not isinstance(data, bytes) or len(data) != dtype.itemsize * math.prod(shape):
         raise ShapeError(
             f"{schema}.{name}: {len(data) if isinstance(data, bytes) else '?'} bytes "
             f"do not fill shape {shape} of {dtype}"
         )
     return np.frombuffer(data, dtype=dtype).reshape(shape)
+
+
+@functools.cache
+def _field_names(cls: type[Message]) -> frozenset[str]:
+    return frozenset(f.name for f in dataclasses.fields(cls))
 
 
 def decode(data: bytes, expected: type[M] | None = None) -> M:
@@ -554,7 +564,7 @@ def decode(data: bytes, expected: type[M] | None = None) -> M:
         )
     if expected is not None and cls is not expected:
         raise SchemaError(f"expected {expected.SCHEMA}, got {name}")
-    names = {f.name for f in dataclasses.fields(cls)}
+    names = _field_names(cls)
     if not set(body) <= names:
         raise DecodeError(f"{name} has unknown fields {sorted(set(body) - names)}")
     for key, spec in cls.ARRAYS.items():

@@ -224,6 +224,38 @@ def test_garbage_and_unknown_schemas_are_counted_and_kept_raw(bus_config, tmp_pa
     assert all(m.schema == "" for m in raw)
 
 
+def test_an_idle_recorder_drops_samples_unread_and_counts_gaps_only_within_episodes(
+    bus_config, tmp_path
+):
+    """Samples between episodes are dropped without being decoded (garbage then is not a
+    rejection), and the seq run they skip is not a gap of the next episode; a gap inside an
+    episode is."""
+    cfg = RecorderConfig(bus=bus_config, out_dir=str(tmp_path))
+    with RecorderThread(cfg) as rt, Bus(bus_config, "capture") as bus:
+        pub = bus.publisher(KEYPOINTS)
+        recorder_command(bus.session, "test", "start", task="first")
+        for i in range(3):
+            pub.put(keypoints(i))  # seq 1-3
+        assert wait_until(lambda: rt.recorder.written >= 3, 5.0)
+        recorder_command(bus.session, "test", "stop")
+        for i in range(3):
+            pub.put(keypoints(i))  # seq 4-6, idle
+        bus.session.put(pub.key, b"\xc1garbage")
+        assert wait_until(lambda: rt.recorder.idle_dropped >= 4, 5.0)
+        assert rt.recorder.rejected == 0
+        recorder_command(bus.session, "test", "start", task="second")
+        pub.put(keypoints(0))  # seq 7
+        pub.seq += 1  # seq 8 is lost on the way
+        pub.put(keypoints(1))  # seq 9
+        assert wait_until(lambda: rt.recorder.written >= 5, 5.0)
+        stop = recorder_command(bus.session, "test", "stop")
+    (path,) = stop["files"]
+    rec = read_recording(path)
+    assert [m.sequence for m in rec.by_topic(pub.key)] == [7, 9]
+    end = rec.metadata_named("bifrost.episode_end")[0]
+    assert json.loads(end["seq_gaps"]) == {pub.key: 1}
+
+
 def test_rotation_by_size_keeps_every_message(bus_config, tmp_path):
     cfg = RecorderConfig(
         bus=bus_config,

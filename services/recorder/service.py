@@ -24,7 +24,9 @@ kept raw on channel ``_rejected/<key>`` (no schema, encoding
 ``application/octet-stream``, the error class in ``publish_time``-less form: the channel
 metadata names the first error) so that nothing seen on the bus is silently lost. They
 never stop the recorder. Messages arriving while no episode runs are counted
-(``idle_dropped``) and dropped.
+(``idle_dropped``) and dropped unread: an idle recorder does not decode them, so a backlog
+queued on a starved host drains fast and a ``start`` behind it is answered soon. Sequence
+gaps (``seq_gaps``) are counted within episodes: each start forgets the last ``seq`` seen.
 """
 
 from __future__ import annotations
@@ -312,6 +314,7 @@ class Recorder:
             started_ns=time.time_ns(),
         )
         self._episode = _Episode(episode_id, meta)
+        self._last_seq.clear()  # a gap across the idle time before this episode is none
         part = self._open_part()
         return {"ok": True, "episode": episode_id, "file": str(part.path)}
 
@@ -404,22 +407,22 @@ class Recorder:
         self.received += 1
         self._rate_in.tick()
         ep = self._episode
+        if ep is None:
+            self.idle_dropped += 1
+            return
         topic = topic_for_key(self.cfg.bus.robot_id, key)
         try:
             msg = decode(payload, topic.msg_type if topic is not None else None)
         except MessageError as err:
             self.rejected += 1
             self.errors.add(err, key)
-            if ep is not None and self.cfg.keep_rejected:
+            if self.cfg.keep_rejected:
                 part = self._maybe_rotate(len(payload))
                 cid = part.channel(REJECTED_PREFIX + key, "", {"first_error": type(err).__name__})
                 part.write(cid, payload, log_time_ns=t_ns, publish_time_ns=t_ns, sequence=0)
                 ep.messages += 1
             return
         self._track_seq(key, msg.source, msg.seq)
-        if ep is None:
-            self.idle_dropped += 1
-            return
         part = self._maybe_rotate(len(payload))
         cid = part.channel(key, msg.SCHEMA, {"source": msg.source})
         part.write(cid, payload, log_time_ns=t_ns, publish_time_ns=msg.stamp_ns, sequence=msg.seq)
