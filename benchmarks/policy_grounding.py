@@ -92,7 +92,9 @@ def observe(policy, task: str, seed: int, at_s: float, side: str) -> Sample:
     )
 
 
-def chunk_end(policy, images: np.ndarray, q_low: np.ndarray, query: np.ndarray, side: str):
+def chunk_end(
+    policy, images: np.ndarray, q_low: np.ndarray, query: np.ndarray, side: str
+) -> np.ndarray:
     """The ``side`` TCP's world position [m] at the last step of the chunk the policy
     predicts from ``images`` and ``q_low``, decoded against ``query``."""
     import torch
@@ -137,7 +139,8 @@ def main() -> None:
     samples = [observe(policy, a.task, seed, a.at_s, a.side) for seed in seeds]
     pred, image_effect, q_low_effect, true_diff = [], [], [], []
     for i, (seed, s) in enumerate(zip(seeds, samples, strict=True)):
-        other = samples[(i + 1) % len(samples)]
+        j = (i + 1) % len(samples)  # the next seed, the last one's being the first
+        other = samples[j]
         p = chunk_end(policy, s.images, s.q_low, s.query, a.side)
         with_images = chunk_end(policy, other.images, s.q_low, s.query, a.side)
         with_q_low = chunk_end(policy, s.images, other.q_low, s.query, a.side)
@@ -148,7 +151,7 @@ def main() -> None:
         err_mm = 1e3 * float(np.linalg.norm(p - s.true))
         print(
             f"seed {seed}: true {np.round(s.true, 3)} predicted {np.round(p, 3)} ({err_mm:.0f} mm);"
-            f" with seed {seeds[(i + 1) % len(seeds)]}'s images it moves"
+            f" with seed {seeds[j]}'s images it moves"
             f" {1e3 * image_effect[-1]:.0f} mm, with its q_low {1e3 * q_low_effect[-1]:.0f} mm"
             f" (their true chunk ends are {1e3 * true_diff[-1]:.0f} mm apart)"
         )
