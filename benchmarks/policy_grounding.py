@@ -112,7 +112,9 @@ def chunk_end(
         .numpy()
     )
     pelvis = query[0]
-    targets, _ = decode_chunk(in_pelvis_frame(query, pelvis), actions, pelvis[:3, :3])
+    targets, _ = decode_chunk(
+        in_pelvis_frame(query, pelvis), actions, pelvis[:3, :3], policy.cfg.action_frame
+    )
     k = layout(policy.cfg.num_keypoints).index(Keypoint(f"{side}_tcp"))
     return (pelvis @ targets[-1, k])[:3, 3]
 

@@ -62,9 +62,11 @@ settings), through the same observation timing, decoding, ChunkExecutor, TWIST2 
         [--ablations no_latency_match --camera-delay-s 0.1 --action-delay-s 0.1]
 
 Last line: one JSON object, per task ``oracle`` (true: the oracle's figures), ``success``
-(rate), ``n``, ``falls``, ``mean_time_to_success_s``, ``causes``, ``latency_ms``
-(observation to chunk, p50 and max), ``<ablation>_success`` and ``<ablation>_falls``; and
-the load average.
+(rate), ``n``, ``falls``, ``mean_time_to_success_s``, ``causes``, ``reach_m_median`` (per
+object the median over trials of the hands' closest approach [m]),
+``clamped_steps_median`` (steps whose targets the policy's keypoint box bounded),
+``latency_ms`` (observation to chunk, p50 and max), ``<ablation>_success`` and
+``<ablation>_falls``; and the load average.
 """
 
 from __future__ import annotations
@@ -87,6 +89,7 @@ from deploy.bridge import (  # noqa: E402
     grip_args,
     retarget_config,
 )
+from services.policy.config import ActionFrame  # noqa: E402
 
 CONTROLLER_VARIANT = "skr_arm"
 RETARGETERS = ("skr", "gmr")  # the deployment retargeter of the baseline, and the ablation
@@ -158,9 +161,9 @@ class DemonstrationOracle:
     demonstration retargeted as the bridge does (``skr_arm``'s retargeter,
     :func:`deploy.bridge.retarget_config`, from its first frame), at t and at the chunk
     steps t + (h+1) dt, h = 0 … H-1 (held at the demonstration's end); the chunk is eq.
-    rel_action of those in the pelvis frame at t
-    (:func:`~services.policy.action.encode_chunk`), with the demonstration's measured gripper
-    widths at the first frame at or after each step time. The images and the q_low history
+    rel_action of those in the pelvis frame at t (:func:`~services.policy.action.encode_chunk`,
+    in ``action_frame``), with the demonstration's measured gripper widths at the first
+    frame at or after each step time. The images and the q_low history
     are ignored. Its surface is the policy service's (``cfg``, ``eval()``, ``sample``,
     ``keypoint_box``: None, its chunks are the demonstration's own); it takes the
     observation time (``takes_observation_time``).
@@ -170,12 +173,19 @@ class DemonstrationOracle:
         start_ns: The observation time that is the demonstration's t = 0 [ns] (default: a
             trial's first, ``LEAD_IN_S`` after the lockstep's start).
         image_size: Side of the wrist images the trial renders [px] (unused by the oracle).
+        action_frame: The chunks' action frame (``PolicyConfig.action_frame``).
     """
 
     takes_observation_time = True
     keypoint_box = None
 
-    def __init__(self, demo: Demonstration, start_ns: int | None = None, image_size: int = 96):
+    def __init__(
+        self,
+        demo: Demonstration,
+        start_ns: int | None = None,
+        image_size: int = 96,
+        action_frame: ActionFrame = "keypoint",
+    ):
         from common.g1 import layout
         from common.kinematics import G1Kinematics
         from services.controller.loop import LOCKSTEP_T0_NS
@@ -184,7 +194,7 @@ class DemonstrationOracle:
         from services.retarget.offline import SkrTrack
 
         k = len(demo.frames[0].pos_m)
-        self.cfg = PolicyConfig(num_keypoints=k, image_size=image_size)
+        self.cfg = PolicyConfig(num_keypoints=k, image_size=image_size, action_frame=action_frame)
         self.demo = demo
         self.start_ns = (
             LOCKSTEP_T0_NS + int(round(LEAD_IN_S * 1e9)) if start_ns is None else start_ns
@@ -219,6 +229,7 @@ class DemonstrationOracle:
             in_pelvis_frame(future, pelvis),
             self.demo.widths_m[i],
             pelvis[:3, :3],
+            self.cfg.action_frame,
         )
         return torch.from_numpy(chunk)[None]
 
@@ -514,6 +525,11 @@ def measure(
         times = [r["time_to_success_s"] for r in rs if r["success"]]
         out[f"{key}mean_time_to_success_s"] = round(float(np.mean(times)), 2) if times else None
         out[f"{key}causes"] = dict(collections.Counter(r["cause"] for r in rs if r["cause"]))
+        out[f"{key}reach_m_median"] = {
+            obj: round(float(np.median([r["reach_m"][obj] for r in rs])), 3)
+            for obj in rs[0]["reach_m"]
+        }
+        out[f"{key}clamped_steps_median"] = float(np.median([r["clamped_steps"] for r in rs]))
         lat = [v for r in rs for v in r["latency_ms"]]
         out[f"{key}latency_ms"] = (
             {"p50": round(float(np.median(lat)), 1), "max": round(float(np.max(lat)), 1)}
@@ -595,6 +611,7 @@ def main() -> None:
             f"{task:12s} {'oracle ' if r['oracle'] else ''}"
             f"success {r['success']:.0%} of {r['n']}, falls {r['falls']}, "
             f"mean time to success {r['mean_time_to_success_s']} s, causes {r['causes']}, "
+            f"closest approach (median) {r['reach_m_median']} m, "
             f"latency {r['latency_ms']} ms{abl}"
         )
 

@@ -15,8 +15,9 @@ def random_poses(rng, shape, spread=0.8):
     return transform(rng.uniform(-spread, spread, shape + (3,)), mat_from_quat(q))
 
 
+@pytest.mark.parametrize("frame", ["keypoint", "pelvis"])
 @pytest.mark.parametrize("k", [5, 7])
-def test_round_trip_and_dims(k):
+def test_round_trip_and_dims(k, frame):
     rng = np.random.default_rng(k)
     lay = ActionLayout(num_keypoints=k, horizon=48)
     assert lay.dim == {5: 47, 7: 65}[k]
@@ -25,9 +26,9 @@ def test_round_trip_and_dims(k):
     world_f = random_poses(rng, (48, k))
     query, future = in_pelvis_frame(world_t, pelvis_t), in_pelvis_frame(world_f, pelvis_t)
     widths = rng.uniform(0, 0.09, (48, 2))
-    a = encode_chunk(query, future, widths, pelvis_t[:3, :3])
+    a = encode_chunk(query, future, widths, pelvis_t[:3, :3], frame)
     assert a.shape == (48, lay.dim)
-    decoded, w = decode_chunk(query, a, pelvis_t[:3, :3])
+    decoded, w = decode_chunk(query, a, pelvis_t[:3, :3], frame)
     assert np.abs(decoded - future).max() <= 1e-9
     assert np.array_equal(w, widths)
 
@@ -57,6 +58,33 @@ def test_the_pelvis_tilt_does_not_add_up_from_chunk_to_chunk():
         assert np.allclose(np.arctan2(world[:, 1, 0], world[:, 0, 0]), yaw, atol=1e-12)
     for j in range(1, k):  # the other keypoints are relative to their query pose
         assert np.allclose(decode_chunk(query, a, rot(2.0, -0.2))[0][:, j], np.eye(4))
+
+
+def test_in_the_pelvis_frame_the_keypoints_do_not_add_up_from_chunk_to_chunk():
+    """With ``frame="pelvis"`` a chunk decoded against a tracked reference whose hands
+    have already drifted commands the demonstrated hand poses, not the drift plus the
+    chunk's motion; the pelvis stays relative to the tracked one; a policy config with
+    another frame is refused."""
+    from common.errors import ConfigError
+    from services.policy.config import PolicyConfig
+
+    rng = np.random.default_rng(3)
+    k, h = 5, 6
+    query = np.concatenate([np.eye(4)[None], random_poses(rng, (k - 1,), 0.4)])
+    future = np.concatenate([random_poses(rng, (h, 1), 0.05), random_poses(rng, (h, k - 1))], 1)
+    a = encode_chunk(query, future, np.full((h, 2), 0.05), np.eye(3), "pelvis")
+    drifted = query.copy()
+    drifted[1:] = random_poses(rng, (k - 1,), 0.4)  # the tracked hands are elsewhere now
+    drifted[0] = random_poses(rng, (), 0.05)
+    targets, _ = decode_chunk(drifted, a, np.eye(3), "pelvis")
+    assert np.allclose(targets[:, 1:], future[:, 1:], atol=1e-12)
+    assert np.allclose(targets[:, 0], drifted[0] @ future[:, 0], atol=1e-12)
+    relative, _ = decode_chunk(
+        drifted, encode_chunk(query, future, a[:, -2:], np.eye(3)), np.eye(3)
+    )
+    assert np.abs(relative[:, 1:] - future[:, 1:]).max() > 0.1  # eq. rel_decode follows the drift
+    with pytest.raises(ConfigError, match="valid: keypoint, pelvis"):
+        PolicyConfig(action_frame="world")  # pyright: ignore[reportArgumentType]
 
 
 def test_normalizer_inverts_and_ranges():

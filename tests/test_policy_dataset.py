@@ -278,10 +278,12 @@ def test_rejected_episodes_are_left_out_and_listed(recording, tmp_path):
     assert (ep["task"], ep["seed"]) == ("pick_place", "0") and ep["rows"] > 50
 
 
-def test_actions_are_robot_keypoint_frames_and_decode_back(recording, tmp_path):
-    """A sample's chunk, decoded (eq. rel_decode) against the robot's keypoint FK at its row as
-    the policy service does, gives the FK of SKR's recorded references at the future rows;
-    the human keypoints the operator's tracker gave are elsewhere (leg scaling, offsets)."""
+@pytest.mark.parametrize("frame", ["keypoint", "pelvis"])
+def test_actions_are_robot_keypoint_frames_and_decode_back(recording, tmp_path, frame):
+    """A sample's chunk, decoded (eq. rel_decode, or in the pelvis frame) against the robot's
+    keypoint FK at its row as the policy service does, gives the FK of SKR's recorded
+    references at the future rows; the human keypoints the operator's tracker gave are
+    elsewhere (leg scaling, offsets)."""
     from mcap.reader import make_reader
 
     real_export(recording, tmp_path / "store")
@@ -297,7 +299,7 @@ def test_actions_are_robot_keypoint_frames_and_decode_back(recording, tmp_path):
     human.sort(key=lambda m: m.stamp_ns)
     t_ref = np.array([m.stamp_ns for m in refs])
     kin, kps = G1Kinematics(), layout(5)
-    cfg = PolicyConfig(horizon=8, step_dt_s=0.1, image_size=32)
+    cfg = PolicyConfig(horizon=8, step_dt_s=0.1, image_size=32, action_frame=frame)
     ds = PolicyDataset(store, cfg)
     stamps = store.all("stamp_ns")
     checked = 0
@@ -315,7 +317,7 @@ def test_actions_are_robot_keypoint_frames_and_decode_back(recording, tmp_path):
         world = np.stack([kin.keypoint_poses(qj, (Keypoint.PELVIS, *kps)) for qj in q])
         current_pel = transform_inv(world[0, 0]) @ world[0, 1:]  # robot FK in its pelvis frame
         targets, widths = decode_chunk(
-            current_pel, ds[i]["action"].double().numpy(), world[0, 0, :3, :3]
+            current_pel, ds[i]["action"].double().numpy(), world[0, 0, :3, :3], frame
         )
         expect = transform_inv(world[0, 0])[None, None] @ world[1:, 1:]
         assert np.abs(targets[:, :, :3, 3] - expect[:, :, :3, 3]).max() < 0.01

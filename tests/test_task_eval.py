@@ -40,12 +40,14 @@ def test_one_short_trial_reaches_the_robot(tmp_path):
     np.testing.assert_allclose(r["gripper_ctrl_m"], r["gripper_command_m"], atol=1e-4)
 
 
-def test_oracle_succeeds():
-    """The demonstration's own chunks through the deployment path: pick_place seed 0 is
+@pytest.mark.parametrize("frame", ["keypoint", "pelvis"])
+def test_oracle_succeeds(frame):
+    """The demonstration's own chunks through the deployment path, in either action frame
+    (decoded as the policy service decodes a policy's of that frame): pick_place seed 0 is
     done within 9 s, standing, with no chunk refused, the hand having come within 5 cm of
     the bread."""
     demo = demonstrate("pick_place", 0)
-    r = trial("pick_place", 0, DemonstrationOracle(demo), demo, max_s=9.0)
+    r = trial("pick_place", 0, DemonstrationOracle(demo, action_frame=frame), demo, max_s=9.0)
     assert not r["fell"] and not r["refused"]
     assert r["chunks"] >= 2 and r["measured_frame"] == 0
     assert r["reach_m"]["bread"] < 0.05

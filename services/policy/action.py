@@ -12,6 +12,12 @@ relative to the query's, the pitch and roll absolute. Each chunk is decoded agai
 tracked reference, so a relative pitch error would add up from chunk to chunk (a policy
 that keeps seeing the same phase of a reach keeps leaning the pelvis: -48° after 30
 chunks, a fall); the absolute tilt stays where the demonstrations held it.
+
+The same holds for the other keypoints, which the policy does not observe (no upper-body
+proprioception, by the paper's design): a relative chunk decoded against the tracked
+reference adds each chunk's error to the last. ``frame="pelvis"``
+(``PolicyConfig.action_frame``) therefore expresses keypoints 1..K-1 as their poses in
+the query-time pelvis frame, T_pel(τ), decoded as they are; the pelvis stays as above.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ from common.geometry import (
     transform_from_pose9,
     transform_inv,
 )
+from services.policy.config import ActionFrame
 
 __all__ = ["ActionLayout", "decode_chunk", "encode_chunk", "in_pelvis_frame"]
 
@@ -74,16 +81,21 @@ def in_pelvis_frame(world: np.ndarray, pelvis_world: np.ndarray) -> np.ndarray:
 
 
 def encode_chunk(
-    query_pel: np.ndarray, future_pel: np.ndarray, widths_m: np.ndarray, pelvis_rot: np.ndarray
+    query_pel: np.ndarray,
+    future_pel: np.ndarray,
+    widths_m: np.ndarray,
+    pelvis_rot: np.ndarray,
+    frame: ActionFrame = "keypoint",
 ) -> np.ndarray:
     """Action chunk (H, K*9+2) of eq. rel_action, the pelvis's rotation in the heading frame
-    (module docstring).
+    and, with ``frame="pelvis"``, the other keypoints in the pelvis frame (module docstring).
 
     Args:
         query_pel: (K, 4, 4) keypoint poses at query time t, in the pelvis frame at t.
         future_pel: (H, K, 4, 4) keypoint poses at t+1..t+H, in the pelvis frame at t.
         widths_m: (H, 2) absolute gripper widths [m] at t+1..t+H.
         pelvis_rot: (3, 3) the world rotation of the pelvis frame at t.
+        frame: ``keypoint`` or ``pelvis`` (``PolicyConfig.action_frame``).
     """
     query_pel, future_pel = np.asarray(query_pel, float), np.asarray(future_pel, float)
     h, k = future_pel.shape[:2]
@@ -95,6 +107,8 @@ def encode_chunk(
             " expected (K,4,4), (H,K,4,4), (H,2), (3,3)"
         )
     rel = rel_action(query_pel[None], future_pel)
+    if frame == "pelvis":
+        rel[:, 1:] = future_pel[:, 1:]
     rel[:, 0, :3, :3] = tilt_of(pelvis_rot) @ rel[:, 0, :3, :3]
     return np.concatenate(
         [pose9_from_transform(rel).reshape(h, k * 9), np.asarray(widths_m, float)], axis=-1
@@ -102,15 +116,20 @@ def encode_chunk(
 
 
 def decode_chunk(
-    current_pel: np.ndarray, actions: np.ndarray, pelvis_rot: np.ndarray
+    current_pel: np.ndarray,
+    actions: np.ndarray,
+    pelvis_rot: np.ndarray,
+    frame: ActionFrame = "keypoint",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pelvis-referenced targets of eq. rel_decode from an (unnormalized) action chunk,
-    the pelvis's rotation read in the heading frame (module docstring).
+    the pelvis's rotation read in the heading frame and, with ``frame="pelvis"``, the
+    other keypoints read as they are (module docstring).
 
     Args:
         current_pel: (K, 4, 4) current keypoint poses in the current pelvis frame.
         actions: (H, K*9+2) chunk; its 6-D rotations need not be orthonormal (Gram-Schmidt).
         pelvis_rot: (3, 3) the world rotation of the current pelvis frame.
+        frame: ``keypoint`` or ``pelvis``, as the chunk was encoded.
 
     Returns:
         (H, K, 4, 4) target poses in the current pelvis frame, and (H, 2) gripper widths [m].
@@ -127,4 +146,7 @@ def decode_chunk(
     h = actions.shape[0]
     rel = transform_from_pose9(actions[:, : 9 * k].reshape(h, k, 9))
     rel[:, 0, :3, :3] = tilt_of(pelvis_rot).T @ rel[:, 0, :3, :3]
-    return rel_decode(current_pel[None], rel), actions[:, 9 * k :].copy()
+    targets = rel_decode(current_pel[None], rel)
+    if frame == "pelvis":
+        targets[:, 1:] = rel[:, 1:]
+    return targets, actions[:, 9 * k :].copy()

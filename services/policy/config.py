@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from common.bounds import NonNegative, check_bounds
 from common.bus import BusConfig
@@ -17,6 +17,8 @@ from common.errors import ConfigError
 __all__ = ["ENCODERS", "PolicyConfig", "ServiceConfig", "TrainConfig", "from_dict"]
 
 ENCODERS = ("cnn", "dinov2_vits14")
+ActionFrame = Literal["keypoint", "pelvis"]
+ACTION_FRAMES: tuple[str, ...] = get_args(ActionFrame)
 
 
 @dataclass(frozen=True)
@@ -50,6 +52,10 @@ class PolicyConfig:
             and UMI's default) or ``sample`` (the clean chunk; Diffusion Policy's other
             option, which learns a near-deterministic mapping in far fewer steps).
         inference_steps: DDIM steps at inference.
+        action_frame: What an action step's keypoint poses are relative to
+            (:mod:`services.policy.action`): ``keypoint``, each keypoint's own query-time
+            pose (eq. rel_action, the paper's), or ``pelvis``, the query-time pelvis frame
+            (the pelvis itself as with ``keypoint``).
     """
 
     num_keypoints: int = 5
@@ -70,6 +76,7 @@ class PolicyConfig:
     train_timesteps: int = 100
     prediction_type: str = "epsilon"
     inference_steps: int = 8
+    action_frame: ActionFrame = "keypoint"
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -79,6 +86,10 @@ class PolicyConfig:
         if self.prediction_type not in ("epsilon", "sample"):
             raise ConfigError(
                 f"prediction_type {self.prediction_type!r} is unknown; valid: epsilon, sample"
+            )
+        if self.action_frame not in ACTION_FRAMES:
+            raise ConfigError(
+                f"action_frame {self.action_frame!r} is unknown; valid: {', '.join(ACTION_FRAMES)}"
             )
         if self.num_keypoints not in (5, 7):
             raise ConfigError(

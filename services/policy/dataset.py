@@ -457,7 +457,9 @@ class PolicyDataset(torch.utils.data.Dataset):
         pelvis = self._poses[row, 0]
         query = in_pelvis_frame(self._poses[row], pelvis)
         future = in_pelvis_frame(self._poses[fut], pelvis)
-        return encode_chunk(query, future, self._gripper[fut], pelvis[:3, :3])
+        return encode_chunk(
+            query, future, self._gripper[fut], pelvis[:3, :3], self.cfg.action_frame
+        )
 
     def history_rows(self, row: int) -> np.ndarray:
         return np.maximum(np.arange(row - self.cfg.q_low_history + 1, row + 1), self._start[row])

@@ -250,7 +250,7 @@ class PolicyService:
         )
         self.last_inference_ms = (time.perf_counter() - t0) * 1e3
         current, pelvis = self.query_frame(t_obs, state)
-        targets, widths = decode_chunk(current, actions, pelvis[:3, :3])
+        targets, widths = decode_chunk(current, actions, pelvis[:3, :3], self.pcfg.action_frame)
         sched = schedule_steps(
             t_obs, self.pcfg.horizon, self.pcfg.step_dt_s, self.clock(), self.cal.robot_action_s
         )
