@@ -49,7 +49,12 @@ Ablations, on the same seeds in the same run:
 - ``no_latency_match``: with latencies injected into the robot (``--camera-delay-s``,
   ``--action-delay-s``: :class:`InjectedLatency`), the service does not know them; the
   baseline of the same run does (its calibration holds them). The oracle's chunks follow
-  the clock, not the images, so this ablation tells only for a policy.
+  the clock, not the images, so this ablation tells only for a policy;
+- ``reference_cameras`` (a diagnosis, not one of the paper's): the wrist cameras render the
+  robot posed at the reference last sent (its root and joints; the jaws and the objects as
+  simulated), the poses the training images were rendered at, in place of the robot's
+  measured ones. What it gains on the baseline is what the controller's tracking error of
+  the wrists (the cameras' poses) costs the policy. For a policy only, as above.
 
 ``--oracle`` (in place of ``--checkpoint``): the deployment path's upper bound. Each seed's
 chunks are its demonstration's own future keypoints, encoded as the dataset encodes a row's
@@ -93,7 +98,7 @@ from services.policy.config import ActionFrame  # noqa: E402
 
 CONTROLLER_VARIANT = "skr_arm"
 RETARGETERS = ("skr", "gmr")  # the deployment retargeter of the baseline, and the ablation
-ABLATIONS = ("gmr", "k5", "no_latency_match")  # module docstring
+ABLATIONS = ("gmr", "k5", "no_latency_match", "reference_cameras")  # module docstring
 SEGMENT_S = 0.5  # the predicate is checked this often [s]
 JPEG_QUALITY = 90  # the simulated wrist cameras' (services.robot.cameras)
 
@@ -244,6 +249,7 @@ def trial(
     executed_steps: int = 16,
     calibration: str | None = None,
     latency: InjectedLatency | None = None,
+    reference_cameras: bool = False,
 ) -> dict:
     """One closed-loop trial (module docstring); its figures.
 
@@ -259,6 +265,8 @@ def trial(
         calibration: Latency calibration JSON (its ``robot_action_s`` schedules the steps).
         latency: Injected camera and action latencies (None: none); the service's
             calibration is then theirs, so ``calibration`` must be None.
+        reference_cameras: Render the wrist views with the robot posed at the reference last
+            sent (the ``reference_cameras`` ablation).
 
     Returns:
         ``success``, ``fell``, ``cause``, ``time_to_success_s`` (None on failure), reach
@@ -274,6 +282,7 @@ def trial(
     import tyro
 
     from common.errors import BifrostError
+    from common.g1 import JOINT_NAMES
     from common.messages import Reference
     from common.wrist_camera import jpeg_frame
     from services.controller.loop import LOCKSTEP_T0_NS, ControllerCore, run_lockstep
@@ -321,18 +330,25 @@ def trial(
     pending: list = []  # (ready time [s], chunk)
     next_obs_s = LEAD_IN_S
     last_grip = np.full(2, np.nan)  # the last gripper command [m]
+    last_ref: list = []  # the reference last sent (the reference_cameras ablation)
     with MujocoSimRobot(SimConfig(task=task, task_seed=seed)) as robot:
         m, d = robot.model, robot.data
         assert m is not None and d is not None  # connected
         reach = Reach(m, d, demo.moved)
         d_cam = mujoco.MjData(m)
         camera = WristCamera(m, FisheyeLens(size_px=pcfg.image_size))
+        root = int(m.jnt_qposadr[m.joint("floating_base_joint").id])
+        joint_adr = np.array([m.jnt_qposadr[m.joint(n).id] for n in JOINT_NAMES])
 
         def observe(t_s: float, state) -> None:
             clock["wall0"] = time.perf_counter()
             while len(seen) > 1 and seen[1][0] <= t_s - latency.camera_s + 1e-9:
                 seen.popleft()
             d_cam.qpos[:] = seen[0][1]
+            if reference_cameras and last_ref:
+                ref = last_ref[-1]
+                d_cam.qpos[root : root + 7] = np.r_[ref.root_pos_m, ref.root_quat]
+                d_cam.qpos[joint_adr] = ref.joint_pos
             shown_ns = clock["sim_ns"] - int(round(latency.camera_s * 1e9))
             mujoco.mj_kinematics(m, d_cam)
             mujoco.mj_camlight(m, d_cam)
@@ -380,6 +396,7 @@ def trial(
             ref, width = sent(t_s)
             if ref is not None:
                 service.on_reference(ref)  # the bus's retarget/reference, as it is sent
+                last_ref[:] = [ref]
             outbox.append((t_s + latency.action_s, ref, width))
             effect = None  # the reference the controller gets now, stamped action_s later
             while outbox and outbox[0][0] <= t_s + 1e-9:
@@ -507,6 +524,7 @@ def measure(
                 executed_steps,
                 calibration,
                 latency,
+                reference_cameras=name == "reference_cameras",
             )
             res["seed"], res["demo_success"] = seed, demo.success
             rs.append(res)

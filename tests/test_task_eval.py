@@ -24,10 +24,19 @@ from services.policy.train import load_policy
 from tests.test_policy_e2e import write_gentle_checkpoint
 
 
-def test_one_short_trial_reaches_the_robot(tmp_path):
+@pytest.mark.parametrize("reference_cameras", [False, True])
+def test_one_short_trial_reaches_the_robot(tmp_path, reference_cameras):
     policy = load_policy(write_gentle_checkpoint(tmp_path / "tiny.pt"), "cpu")
     demo = demonstrate("pick_place", 0)
-    r = trial("pick_place", 0, policy, demo, max_s=2.0, executed_steps=8)
+    r = trial(
+        "pick_place",
+        0,
+        policy,
+        demo,
+        max_s=2.0,
+        executed_steps=8,
+        reference_cameras=reference_cameras,
+    )
     assert isinstance(r["success"], bool) and isinstance(r["fell"], bool)
     assert r["success"] or r["cause"]  # a failure names its cause
     assert set(r["reach_m"]) == {"bread"} and set(r["rise_m"]) == {"bread"}
