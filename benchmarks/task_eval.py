@@ -87,7 +87,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is first imported
 
 import numpy as np  # noqa: E402
 
-from benchmarks.task_replay import Demonstration, Reach, demonstrate  # noqa: E402
+from benchmarks.task_replay import Demonstration, Reach, RobotPose, demonstrate  # noqa: E402
 from deploy.bridge import (  # noqa: E402
     LEAD_IN_S,
     controller_config,
@@ -282,7 +282,6 @@ def trial(
     import tyro
 
     from common.errors import BifrostError
-    from common.g1 import JOINT_NAMES
     from common.messages import Reference
     from common.wrist_camera import jpeg_frame
     from services.controller.loop import LOCKSTEP_T0_NS, ControllerCore, run_lockstep
@@ -330,25 +329,22 @@ def trial(
     pending: list = []  # (ready time [s], chunk)
     next_obs_s = LEAD_IN_S
     last_grip = np.full(2, np.nan)  # the last gripper command [m]
-    last_ref: list = []  # the reference last sent (the reference_cameras ablation)
+    last_ref: Reference | None = None  # the reference last sent (reference_cameras)
     with MujocoSimRobot(SimConfig(task=task, task_seed=seed)) as robot:
         m, d = robot.model, robot.data
         assert m is not None and d is not None  # connected
         reach = Reach(m, d, demo.moved)
         d_cam = mujoco.MjData(m)
         camera = WristCamera(m, FisheyeLens(size_px=pcfg.image_size))
-        root = int(m.jnt_qposadr[m.joint("floating_base_joint").id])
-        joint_adr = np.array([m.jnt_qposadr[m.joint(n).id] for n in JOINT_NAMES])
+        pose = RobotPose(m)
 
         def observe(t_s: float, state) -> None:
             clock["wall0"] = time.perf_counter()
             while len(seen) > 1 and seen[1][0] <= t_s - latency.camera_s + 1e-9:
                 seen.popleft()
             d_cam.qpos[:] = seen[0][1]
-            if reference_cameras and last_ref:
-                ref = last_ref[-1]
-                d_cam.qpos[root : root + 7] = np.r_[ref.root_pos_m, ref.root_quat]
-                d_cam.qpos[joint_adr] = ref.joint_pos
+            if reference_cameras and last_ref is not None:
+                pose.set(d_cam, last_ref.as_vector())
             shown_ns = clock["sim_ns"] - int(round(latency.camera_s * 1e9))
             mujoco.mj_kinematics(m, d_cam)
             mujoco.mj_camlight(m, d_cam)
@@ -382,7 +378,7 @@ def trial(
             return None, None
 
         def reference_at(t_s: float):
-            nonlocal next_obs_s
+            nonlocal next_obs_s, last_ref
             clock["sim_ns"] = LOCKSTEP_T0_NS + int(round(t_s * 1e9))
             seen.append((t_s, d.qpos.copy()))
             state = dataclasses.replace(robot.read_state(), stamp_ns=clock["sim_ns"])
@@ -396,7 +392,7 @@ def trial(
             ref, width = sent(t_s)
             if ref is not None:
                 service.on_reference(ref)  # the bus's retarget/reference, as it is sent
-                last_ref[:] = [ref]
+                last_ref = ref
             outbox.append((t_s + latency.action_s, ref, width))
             effect = None  # the reference the controller gets now, stamped action_s later
             while outbox and outbox[0][0] <= t_s + 1e-9:

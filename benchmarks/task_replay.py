@@ -167,6 +167,27 @@ class Reach:
         }
 
 
+class RobotPose:
+    """Where the G1's configuration sits in a model's qpos: ``root`` (the floating base's 7,
+    position then wxyz quaternion) and ``joints`` (the 29 joints, SDK order).
+
+    Args:
+        m: The robot's world (a compiled model).
+    """
+
+    def __init__(self, m):
+        from common.g1 import JOINT_NAMES
+
+        self.root = int(m.jnt_qposadr[m.joint("floating_base_joint").id])
+        self.joints = np.array([m.jnt_qposadr[m.joint(n).id] for n in JOINT_NAMES])
+
+    def set(self, d, q: np.ndarray) -> None:
+        """Pose the robot in ``d`` at the 36-D configuration ``q`` (root pose, 29 joints);
+        the rest of the scene as it is, no kinematics run."""
+        d.qpos[self.root : self.root + 7] = q[:7]
+        d.qpos[self.joints] = q[7:]
+
+
 def replay(task: str, seed: int, demo: Demonstration, variant: str, tail_s: float) -> dict:
     """One open-loop replay of ``demo`` in lockstep: its keypoints through ``variant``'s
     retargeter (:class:`~services.retarget.offline.SkrTrack`), its widths as the retarget
@@ -174,7 +195,6 @@ def replay(task: str, seed: int, demo: Demonstration, variant: str, tail_s: floa
     task instance."""
     import mujoco
 
-    from common.g1 import JOINT_NAMES
     from services.controller.loop import LOCKSTEP_T0_NS, run_lockstep
     from services.retarget.base import make_retargeter
     from services.retarget.offline import SkrTrack
@@ -194,8 +214,7 @@ def replay(task: str, seed: int, demo: Demonstration, variant: str, tail_s: floa
         reach = Reach(m, d, demo.moved)
         # The reference pose on a scratch copy of the robot (forward kinematics only).
         d_ref = mujoco.MjData(m)
-        root = int(m.jnt_qposadr[m.joint("floating_base_joint").id])
-        qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in JOINT_NAMES])
+        pose = RobotPose(m)
         pelvis = m.body("pelvis").id
         nearest = {n: {"ref_reach_m": np.inf} for n in reach.bodies}
 
@@ -206,8 +225,7 @@ def replay(task: str, seed: int, demo: Demonstration, variant: str, tail_s: floa
             i = min(int(np.searchsorted(demo.t_s, max(t, 0.0))), len(demo.t_s) - 1)
             robot.command_grippers(commands[i])
             q = track.q_at(float(np.clip(k * cfg.dt_s - LEAD_IN_S, 0.0, track.duration_s)))
-            d_ref.qpos[root : root + 7] = q[:7]
-            d_ref.qpos[qadr] = q[7:]
+            pose.set(d_ref, q)
             mujoco.mj_kinematics(m, d_ref)
             tips = reach.update(d)
             ref_tips = [g.fingertip_midpoint_m(d_ref) for g in reach.grippers]
@@ -215,7 +233,10 @@ def replay(task: str, seed: int, demo: Demonstration, variant: str, tail_s: floa
                 gap = [float(np.linalg.norm(p - d.xpos[b])) for p in ref_tips]
                 j = int(np.argmin(gap))
                 if gap[j] < nearest[n]["ref_reach_m"]:
-                    yaw = rpy_from_quat(d.qpos[root + 3 : root + 7])[2] - rpy_from_quat(q[3:7])[2]
+                    yaw = (
+                        rpy_from_quat(d.qpos[pose.root + 3 : pose.root + 7])[2]
+                        - rpy_from_quat(q[3:7])[2]
+                    )
                     nearest[n] = {
                         "ref_reach_m": gap[j],
                         "tcp_error_m": float(np.linalg.norm(tips[j] - ref_tips[j])),
