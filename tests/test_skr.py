@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from common.errors import ConfigError, NonFiniteError, QuaternionError, RetargetError, ShapeError
-from common.g1 import K5, K7, Keypoint
+from common.g1 import K5, K7, Keypoint, joint_index
 from common.kinematics import G1Kinematics, random_stance, smooth_stance_trajectory
 from common.messages import KeypointFrame
 from common.walks import load_walk
@@ -23,7 +23,7 @@ from services.retarget import (
     make_retargeter,
     targets_from_pelvis_frame,
 )
-from services.retarget.skr import calibrated_leg_scale
+from services.retarget.skr import TWIST2_STANDING_KNEE_RAD, calibrated_leg_scale
 
 #: Largest joint step between consecutive 90 Hz frames on a smooth input [rad]: 13.5 rad/s,
 #: below every G1 actuator's velocity limit (20-37 rad/s) and far below a jump to another
@@ -99,16 +99,19 @@ def test_tcp_world_height_keeps_the_tcps_where_the_human_put_them(kin, stance):
 
 def test_calibrated_leg_scale_makes_the_operators_stance_the_g1s(kin):
     """The scripted operator (pelvis 0.95 m) standing retargets to the pelvis height of the G1
-    standing with its knees bent 0.6 rad; the paper's 0.75 (its taller operator) squats it."""
+    standing with TWIST2's knee bend, its knees at that bend; the paper's 0.75 (its taller
+    operator) squats it."""
     from services.capture.demonstrator import Demonstrator
 
     p = Demonstrator(5).pose_at(0.0)
     frame = KeypointFrame(stamp_ns=0, pos_m=p.pos_m, quat=p.quat, valid=np.ones(5, bool))
     lam = calibrated_leg_scale(frame, kin)
-    standing_z = kin.standing_configuration(0.6)[2]
+    standing_z = kin.standing_configuration(TWIST2_STANDING_KNEE_RAD)[2]
     calibrated = SkrRetargeter(SkrConfig(leg_scale=lam), kin).retarget(frame)
     paper = SkrRetargeter(SkrConfig(), kin).retarget(frame)
     assert calibrated.ok and abs(calibrated.q[2] - standing_z) < 0.005
+    knees = [7 + joint_index(f"{side}_knee_joint") for side in ("left", "right")]
+    np.testing.assert_allclose(calibrated.q[knees], TWIST2_STANDING_KNEE_RAD, atol=0.03)
     assert standing_z - paper.q[2] > 0.05
     upside_down = p.pos_m.copy()
     upside_down[K5.index(Keypoint.PELVIS), 2] = 0.0

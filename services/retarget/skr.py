@@ -76,6 +76,7 @@ __all__ = [
     "KeypointOffset",
     "SkrConfig",
     "SkrRetargeter",
+    "TWIST2_STANDING_KNEE_RAD",
     "calibrated_leg_scale",
     "human_from_robot_poses",
     "targets_from_pelvis_frame",
@@ -337,8 +338,15 @@ def targets_from_pelvis_frame(
     return pelvis @ np.asarray(targets_pel, dtype=float)
 
 
+#: The knee bend [rad] the G1 stands with under TWIST2 (0.41–0.43 measured in the MuJoCo
+#: G1), which :func:`calibrated_leg_scale` gives the operator's standing by default.
+TWIST2_STANDING_KNEE_RAD = 0.42
+
+
 def calibrated_leg_scale(
-    standing: KeypointFrame, kin: G1Kinematics | None = None, knee_rad: float = 0.6
+    standing: KeypointFrame,
+    kin: G1Kinematics | None = None,
+    knee_rad: float = TWIST2_STANDING_KNEE_RAD,
 ) -> float:
     """λ_leg of eq. leg_scaling calibrated to one operator: the pelvis height of the G1
     standing with its knees bent ``knee_rad`` over the operator's standing pelvis-to-foot
@@ -348,9 +356,12 @@ def calibrated_leg_scale(
 
     with ``standing`` a frame of the operator standing upright (the paper's 0.75 is such a
     ratio for its demonstrator) and z_pelvis,G1 the pelvis height of
-    :meth:`~common.kinematics.G1Kinematics.standing_configuration` [m]. The knee bend leaves
-    the G1's legs the slack to make the operator's steps (horizontal displacements are not
-    scaled); with 0.3 rad they are nearly straight and a 0.25 m step is out of their reach.
+    :meth:`~common.kinematics.G1Kinematics.standing_configuration` [m]. The default bend is
+    the one TWIST2 stands with: handed a standing reference bent deeper, TWIST2 does not
+    bend its knees to it but walks, forward while standing and back under a reach (the
+    pelvis height differs by centimetres, the knee angle by tenths of a radian). Some bend
+    leaves the legs the slack to make the operator's steps (horizontal displacements are
+    not scaled); with 0.3 rad they are nearly straight and a 0.25 m step is out of reach.
     """
     kps = layout(len(standing.pos_m))
     z = np.asarray(standing.pos_m, dtype=float)[:, 2]
