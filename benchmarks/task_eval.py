@@ -27,12 +27,13 @@ Each trial, in lockstep (the simulator waits for the policy), on a seed ``--firs
   newest frame of a 30 Hz stream), and a chunk takes effect at the first 50 Hz control tick
   after it is ready.
 
-The robot stands ``LEAD_IN_S`` (the controller's start blend) on the first reference of the
-seed's demonstration as the bridge retargets it (``skr_arm``'s retargeter,
-:func:`deploy.bridge.retarget_config`: the operator standing, where every demonstration
-and every open-loop replay starts; the retarget service's warm start), then the policy
-observes every ``executed_steps`` chunk steps (later when
-a prediction overran). A trial ends when the task's predicate holds (checked every 0.5 s;
+The robot, spawned in its default pose with its feet on the first reference's
+(:func:`benchmarks.task_replay.stance_spawn`), stands ``LEAD_IN_S`` (the controller's start
+blend) on the first reference of the seed's demonstration as the bridge retargets it
+(``skr_arm``'s retargeter, :func:`deploy.bridge.retarget_config`: the operator standing,
+where every demonstration and every open-loop replay starts; the retarget service's warm
+start), then the policy observes every ``executed_steps`` chunk steps (later when a
+prediction overran). A trial ends when the task's predicate holds (checked every 0.5 s;
 the time to success counts from the first observation), when the controller reports a
 fall, or after ``--max-s`` (default 1.5 times the demonstrator's duration for the seed).
 Failure causes as :class:`benchmarks.task_replay.Reach` gives them (``fall``, ``out of
@@ -87,7 +88,13 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is first imported
 
 import numpy as np  # noqa: E402
 
-from benchmarks.task_replay import Demonstration, Reach, RobotPose, demonstrate  # noqa: E402
+from benchmarks.task_replay import (  # noqa: E402
+    Demonstration,
+    Reach,
+    RobotPose,
+    demonstrate,
+    stance_spawn,
+)
 from deploy.bridge import (  # noqa: E402
     LEAD_IN_S,
     controller_config,
@@ -330,7 +337,8 @@ def trial(
     next_obs_s = LEAD_IN_S
     last_grip = np.full(2, np.nan)  # the last gripper command [m]
     last_ref: Reference | None = None  # the reference last sent (reference_cameras)
-    with MujocoSimRobot(SimConfig(task=task, task_seed=seed)) as robot:
+    spawn = stance_spawn(q0)
+    with MujocoSimRobot(SimConfig(task=task, task_seed=seed, init_base_xy_yaw=spawn)) as robot:
         m, d = robot.model, robot.data
         assert m is not None and d is not None  # connected
         reach = Reach(m, d, demo.moved)

@@ -10,8 +10,9 @@ core) on the simulated G1 with grippers in the same task instance
 ``skr``, ``gmr``, ``skr_paper``, ``skr_hold``, ``skr_arm``, ``gmr_arm``) are
 :mod:`deploy.bridge`'s.
 
-The robot holds the first reference for ``LEAD_IN_S`` (the controller's start blend), then
-the stream plays; the gripper commands are the recorded widths at their recorded times,
+The robot, spawned in its default pose with its feet on the first reference's
+(:func:`stance_spawn`), holds the first reference for ``LEAD_IN_S`` (the controller's start
+blend), then the stream plays; the gripper commands are the recorded widths at their recorded times,
 squeezed as the retarget service squeezes them (:mod:`deploy.bridge`). After the
 demonstration and ``--tail-s`` the task's predicate decides success.
 
@@ -26,6 +27,7 @@ per replay. The predicate is judged on the robot's world from the robot's states
 controller's 2 s hold of its last reference (the lockstep replays keep streaming the
 last reference through ``--tail-s``); reach and rise come from the robot's states (every
 ~20 ms), falls from the controller's fall fault count. Where it differs from lockstep: the
+robot spawns at the origin in its default pose (lockstep: on the first reference's feet), the
 retarget service places the demonstration at the robot's measured pelvis (lockstep: the
 nominal standing pose at the origin), gates the keypoint frames (stamps, speeds), and the
 streams cross the bus with their latencies and the host's scheduling. Each live replay's
@@ -188,6 +190,30 @@ class RobotPose:
         d.qpos[self.joints] = q[7:]
 
 
+def stance_spawn(q_ref: np.ndarray) -> tuple[float, float, float]:
+    """The base x, y [m] and yaw [rad] at which the G1, spawned in its default pose, has its
+    feet where the reference ``q_ref`` (36-D) has them: the midpoint of its two foot
+    keypoints on the reference's, heading the reference's. The G1's default pose stands
+    its feet 4.7 cm ahead of its pelvis and the operator's standing reference over it;
+    spawned at the reference's root, it stands up that far ahead of its reference."""
+    from common.g1 import DEFAULT_JOINT_POS, Keypoint
+    from common.kinematics import G1Kinematics
+    from tracking.reference import rpy_from_quat
+
+    feet = (Keypoint.LEFT_FOOT, Keypoint.RIGHT_FOOT)
+    kin = G1Kinematics()
+    yaw = float(rpy_from_quat(q_ref[3:7])[2])
+    at_origin = kin.keypoint_poses(
+        kin.configuration(
+            DEFAULT_JOINT_POS, (0.0, 0.0, 0.8), (np.cos(yaw / 2), 0, 0, np.sin(yaw / 2))
+        ),
+        feet,
+    )[:, :2, 3].mean(axis=0)
+    wanted = kin.keypoint_poses(q_ref, feet)[:, :2, 3].mean(axis=0)
+    x, y = wanted - at_origin
+    return float(x), float(y), yaw
+
+
 def replay(task: str, seed: int, demo: Demonstration, variant: str, tail_s: float) -> dict:
     """One open-loop replay of ``demo`` in lockstep: its keypoints through ``variant``'s
     retargeter (:class:`~services.retarget.offline.SkrTrack`), its widths as the retarget
@@ -208,7 +234,8 @@ def replay(task: str, seed: int, demo: Demonstration, variant: str, tail_s: floa
     track = SkrTrack(demo.frames, retargeter=make_retargeter(rc.retargeter))
     commands = squeezed_widths(demo.widths_m, rc.grip_held_below_m, rc.grip_squeeze_m)
     arm_s: list[float] = []
-    with MujocoSimRobot(SimConfig(task=task, task_seed=seed)) as robot:
+    spawn = stance_spawn(track.q[0])
+    with MujocoSimRobot(SimConfig(task=task, task_seed=seed, init_base_xy_yaw=spawn)) as robot:
         m, d = robot.model, robot.data
         assert m is not None and d is not None  # connected
         reach = Reach(m, d, demo.moved)

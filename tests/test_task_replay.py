@@ -1,17 +1,22 @@
-"""benchmarks.task_replay: a live replay's services run the lockstep variants' settings, and
-one live replay of one seed runs through the real processes to a well-formed result."""
+"""benchmarks.task_replay: the lockstep spawn stands the G1's feet on its first reference's,
+a live replay's services run the lockstep variants' settings, and one live replay of one
+seed runs through the real processes to a well-formed result."""
 
 from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 import tyro
 
-from benchmarks.task_replay import demonstrate, realtime_profile, realtime_replay
+from benchmarks.task_replay import demonstrate, realtime_profile, realtime_replay, stance_spawn
 from bifrost_cli.profiles import program_argv
+from common.g1 import Keypoint
+from common.kinematics import G1Kinematics
 from deploy.bridge import VARIANTS, controller_config, retarget_config
 from services.controller import ControllerConfig
+from services.retarget.base import make_retargeter
 from services.retarget.service import RetargetConfig
 from services.retarget.skr import SkrConfig, calibrated_leg_scale
 
@@ -21,6 +26,35 @@ CAUSES = {"", "fall", "out of reach", "missed grasp", "dropped object"}
 @pytest.fixture(scope="module")
 def demo():
     return demonstrate("pick_place", 0)
+
+
+def test_the_spawned_g1_stands_on_its_first_references_feet(demo):
+    """Spawned at stance_spawn, the simulated G1's feet (its default pose, put on the floor by
+    the sim) are centred where the demonstration's first reference has them and as far
+    forward; spawned at the reference's root, they are 4.7 cm ahead."""
+    from services.robot.mujoco_sim import MujocoSimRobot
+    from world.g1_sim import SimConfig
+
+    q0 = (
+        make_retargeter(retarget_config("skr_arm", demo.frames[0]).retargeter)
+        .retarget(demo.frames[0])
+        .q
+    )
+    kin, feet = G1Kinematics(), (Keypoint.LEFT_FOOT, Keypoint.RIGHT_FOOT)
+    wanted = kin.keypoint_poses(q0, feet)[:, :2, 3]
+
+    def spawned_feet(spawn) -> np.ndarray:
+        cfg = SimConfig(task="pick_place", task_seed=0, init_base_xy_yaw=spawn)
+        with MujocoSimRobot(cfg) as robot:
+            s = robot.read_state()
+        q = kin.configuration(s.q, s.base_pos_m, s.base_quat)
+        return kin.keypoint_poses(q, feet)[:, :2, 3]
+
+    spawned = spawned_feet(stance_spawn(q0))  # the default stance is 1.7 cm wider
+    np.testing.assert_allclose(spawned.mean(axis=0), wanted.mean(axis=0), atol=0.005)
+    np.testing.assert_allclose(spawned[:, 0], wanted[:, 0], atol=0.005)
+    at_root = spawned_feet((float(q0[0]), float(q0[1]), 0.0))
+    assert np.all(at_root[:, 0] - wanted[:, 0] > 0.03)
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
