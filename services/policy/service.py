@@ -9,11 +9,10 @@ Loop (absolute deadlines, one prediction every ``executed_steps`` keypoint steps
    before it (latency matching: time-aligned observation), interpolated linearly. By
    default (``q_low_source`` ``reference``) they are the joints of the references the
    controller tracks then (each in effect ``robot_action_s`` after its stamp): the
-   training data's q_low is the retargeter's, and the simulated G1 under TWIST2 stands
-   with its knees at 0.41 rad where SKR's standing reference holds 0.59 rad, a history
-   no demonstration shows (a pick_place policy then reaches 6 cm back on its first
-   chunk, against 1 cm from the reference's). ``robot``: the robot states' measured
-   joints, the paper's encoders. With no reference in effect, the robot states'.
+   training data's q_low is the retargeter's, and the robot's tracking errors (a leaning
+   pelvis, knees off their reference's) make a history no demonstration shows.
+   ``robot``: the robot states' measured joints, the paper's encoders. With no
+   reference in effect, the robot states'.
 3. Predict the relative chunk and decode it (eq. rel_decode) into pelvis-referenced
    targets against the keypoints the robot tracks at the observation time: the forward
    kinematics of the newest :class:`~common.messages.Reference` in effect by then (stamped
