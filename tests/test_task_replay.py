@@ -47,6 +47,7 @@ def test_the_spawned_g1_stands_on_its_first_references_feet(demo):
         cfg = SimConfig(task="pick_place", task_seed=0, init_base_xy_yaw=spawn)
         with MujocoSimRobot(cfg) as robot:
             s = robot.read_state()
+        assert s.base_pos_m is not None and s.base_quat is not None  # the sim reports it
         q = kin.configuration(s.q, s.base_pos_m, s.base_quat)
         return kin.keypoint_poses(q, feet)[:, :2, 3]
 
