@@ -59,10 +59,13 @@ Ablations, on the same seeds in the same run:
 
 ``--oracle`` (in place of ``--checkpoint``): the deployment path's upper bound. Each seed's
 chunks are its demonstration's own future keypoints, encoded as the dataset encodes a row's
-action (:class:`DemonstrationOracle`, the demonstration retargeted with the bridge's
-settings), through the same observation timing, decoding, ChunkExecutor, TWIST2 and sim.
+action in ``--oracle-action-frame`` (``keypoint``, the default, or ``pelvis``: the frame of
+the policy it bounds; :class:`DemonstrationOracle`, the demonstration retargeted with the
+bridge's settings), through the same observation timing, decoding, ChunkExecutor, TWIST2
+and sim.
 
-    .venv/bin/python -m benchmarks.task_eval (--checkpoint runs/p1/best.pt | --oracle)
+    .venv/bin/python -m benchmarks.task_eval (--checkpoint runs/p1/best.pt
+        | --oracle [--oracle-action-frame pelvis])
         [--tasks pick_place] [--seeds 20] [--first-seed 0] [--ablations gmr k5]
         [--k5-checkpoint runs/p1_k5/best.pt]
         [--ablations no_latency_match --camera-delay-s 0.1 --action-delay-s 0.1]
@@ -101,7 +104,7 @@ from deploy.bridge import (  # noqa: E402
     grip_args,
     retarget_config,
 )
-from services.policy.config import ActionFrame  # noqa: E402
+from services.policy.config import ACTION_FRAMES, ActionFrame  # noqa: E402
 
 CONTROLLER_VARIANT = "skr_arm"
 RETARGETERS = ("skr", "gmr")  # the deployment retargeter of the baseline, and the ablation
@@ -482,12 +485,14 @@ def measure(
     k5_checkpoint: str | None = None,
     camera_delay_s: float = 0.0,
     action_delay_s: float = 0.0,
+    oracle_action_frame: ActionFrame = "keypoint",
 ) -> dict:
     """The trials of seeds ``first_seed`` … ``first_seed + seeds - 1`` with SKR at
     deployment and with each ablation; the task's figures (module docstring).
     ``checkpoint`` None: each seed's :class:`DemonstrationOracle` in place of a policy
-    (and of ``k5_checkpoint``'s). Nonzero delays are injected into every variant's trials
-    (:class:`InjectedLatency`), matched but for ``no_latency_match``'s."""
+    (and of ``k5_checkpoint``'s), its chunks in ``oracle_action_frame``. Nonzero delays are
+    injected into every variant's trials (:class:`InjectedLatency`), matched but for
+    ``no_latency_match``'s."""
     from services.policy.train import load_policy
 
     unknown = set(ablations) - set(ABLATIONS)
@@ -511,7 +516,11 @@ def measure(
         for name, rs in runs.items():
             shown = with_keypoints(demo, 5) if name == "k5" else demo
             policy = policies["k5" if name == "k5" else "skr"]
-            acting = DemonstrationOracle(shown) if policy is None else policy
+            acting = (
+                DemonstrationOracle(shown, action_frame=oracle_action_frame)
+                if policy is None
+                else policy
+            )
             retargeter = "gmr" if name == "gmr" else "skr"
             latency = (
                 InjectedLatency(camera_delay_s, action_delay_s, name != "no_latency_match")
@@ -591,6 +600,12 @@ def main() -> None:
     ap.add_argument(
         "--max-s", type=float, default=None, help="trial length [s] (default 1.5 × the demo's)"
     )
+    ap.add_argument(
+        "--oracle-action-frame",
+        default="keypoint",
+        choices=ACTION_FRAMES,
+        help="the oracle's chunks' action frame (a policy's is its checkpoint's)",
+    )
     ap.add_argument("--executed-steps", type=int, default=16, help="chunk steps per observation")
     ap.add_argument("--calibration", default=None, help="latency JSON (robot_action_s)")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
@@ -621,6 +636,7 @@ def main() -> None:
                 k5,
                 a.camera_delay_s,
                 a.action_delay_s,
+                a.oracle_action_frame,
             )
         except ValueError as err:
             raise SystemExit(f"task_eval: {err}") from None

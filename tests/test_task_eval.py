@@ -20,6 +20,7 @@ from benchmarks.task_eval import (
     with_keypoints,
 )
 from benchmarks.task_replay import demonstrate
+from common.errors import ConfigError
 from services.policy.train import load_policy
 from tests.test_policy_e2e import write_gentle_checkpoint
 
@@ -61,6 +62,16 @@ def test_oracle_succeeds(frame):
     assert r["chunks"] >= 2 and r["measured_frame"] == 0
     assert r["reach_m"]["bread"] < 0.05
     assert r["success"], r["cause"]
+
+
+def test_measure_runs_the_oracle_in_the_frame_asked():
+    """``--oracle-action-frame pelvis``: measure's oracle encodes its chunks in the pelvis
+    frame (an unknown frame is refused by the oracle's policy config) and succeeds on
+    seed 0."""
+    r = measure("pick_place", None, 1, 0, max_s=9.0, oracle_action_frame="pelvis")
+    assert r["oracle"] and r["n"] == 1 and r["success"] == 1.0 and r["falls"] == 0
+    with pytest.raises(ConfigError, match="action_frame"):
+        measure("pick_place", None, 1, 0, max_s=1.0, oracle_action_frame="world")  # type: ignore[arg-type]
 
 
 def test_k5_ablation_shows_the_oracle_five_of_seven_keypoints():
