@@ -74,6 +74,10 @@ Last line: one JSON object, per task ``oracle`` (true: the oracle's figures), ``
 (rate), ``n``, ``falls``, ``mean_time_to_success_s``, ``causes``, ``reach_m_median`` (per
 object the median over trials of the hands' closest approach [m]),
 ``clamped_steps_median`` (steps whose targets the policy's keypoint box bounded),
+``camera_error_median`` (the robot's wrist cameras against the cameras of the robot posed
+at the reference last sent, at each observation, both sides: the median over trials of
+each trial's median angle [deg] and distance [cm]; what the controller's tracking error of
+the wrists makes the policy see, in the ``reference_cameras`` ablation too),
 ``latency_ms`` (observation to chunk, p50 and max), ``<ablation>_success`` and
 ``<ablation>_falls``; and the load average.
 """
@@ -249,6 +253,23 @@ class DemonstrationOracle:
         return torch.from_numpy(chunk)[None]
 
 
+def camera_offsets(model, a, b) -> np.ndarray:
+    """(2, 2): per wrist camera (left, right), the angle [deg] and the distance [cm] between
+    its pose in ``a`` and in ``b`` (two MjData of ``model``, posed; kinematics run here)."""
+    import mujoco
+
+    for d in (a, b):
+        mujoco.mj_kinematics(model, d)
+        mujoco.mj_camlight(model, d)
+    out = np.zeros((2, 2))
+    for i, side in enumerate(("left", "right")):
+        c = model.camera(f"{side}_wrist").id
+        rel = a.cam_xmat[c].reshape(3, 3).T @ b.cam_xmat[c].reshape(3, 3)
+        out[i, 0] = np.degrees(np.arccos(np.clip((np.trace(rel) - 1.0) / 2.0, -1.0, 1.0)))
+        out[i, 1] = 100.0 * np.linalg.norm(a.cam_xpos[c] - b.cam_xpos[c])
+    return out
+
+
 def trial(
     task: str,
     seed: int,
@@ -286,7 +307,10 @@ def trial(
         ``gripper_command_m`` (the last gripper command) and ``gripper_ctrl_m`` (the
         grippers' servo targets at the end), ``held``, ``limited``, ``dropped_steps``,
         ``measured_frame`` (chunks decoded against the measured keypoints: no reference),
-        ``clamped_steps`` (steps whose targets the policy's keypoint box bounded).
+        ``clamped_steps`` (steps whose targets the policy's keypoint box bounded),
+        ``camera_error`` (median over observations and sides of the angle [deg] and the
+        distance [cm] between the robot's wrist cameras and those of the robot posed at
+        the reference last sent; None before the first).
     """
     import mujoco
     import tyro
@@ -340,12 +364,13 @@ def trial(
     next_obs_s = LEAD_IN_S
     last_grip = np.full(2, np.nan)  # the last gripper command [m]
     last_ref: Reference | None = None  # the reference last sent (reference_cameras)
+    camera_error: list[np.ndarray] = []  # per observation, (2 sides, [deg, cm])
     spawn = stance_spawn(q0)
     with MujocoSimRobot(SimConfig(task=task, task_seed=seed, init_base_xy_yaw=spawn)) as robot:
         m, d = robot.model, robot.data
         assert m is not None and d is not None  # connected
         reach = Reach(m, d, demo.moved)
-        d_cam = mujoco.MjData(m)
+        d_cam, d_ref = mujoco.MjData(m), mujoco.MjData(m)
         camera = WristCamera(m, FisheyeLens(size_px=pcfg.image_size))
         pose = RobotPose(m)
 
@@ -354,6 +379,9 @@ def trial(
             while len(seen) > 1 and seen[1][0] <= t_s - latency.camera_s + 1e-9:
                 seen.popleft()
             d_cam.qpos[:] = seen[0][1]
+            if last_ref is not None:
+                pose.set(d_ref, last_ref.as_vector())
+                camera_error.append(camera_offsets(m, d_cam, d_ref))
             if reference_cameras and last_ref is not None:
                 pose.set(d_cam, last_ref.as_vector())
             shown_ns = clock["sim_ns"] - int(round(latency.camera_s * 1e9))
@@ -468,6 +496,17 @@ def trial(
         "dropped_steps": executor.dropped + service.stats["dropped_steps"],
         "measured_frame": service.stats["measured_frame"],
         "clamped_steps": service.stats["clamped_steps"],
+        "camera_error": (
+            dict(
+                zip(
+                    ("deg", "cm"),
+                    np.round(np.median(np.concatenate(camera_error), 0), 1).tolist(),
+                    strict=True,
+                )
+            )
+            if camera_error
+            else None
+        ),
         "refused": {k[8:]: v for k, v in fig.items() if k.startswith("refused_")},
         "sim_s": round(t, 2),
     }
@@ -561,6 +600,12 @@ def measure(
             for obj in rs[0]["reach_m"]
         }
         out[f"{key}clamped_steps_median"] = float(np.median([r["clamped_steps"] for r in rs]))
+        errs = [r["camera_error"] for r in rs if r["camera_error"] is not None]
+        out[f"{key}camera_error_median"] = (
+            {u: round(float(np.median([e[u] for e in errs])), 1) for u in ("deg", "cm")}
+            if errs
+            else None
+        )
         lat = [v for r in rs for v in r["latency_ms"]]
         out[f"{key}latency_ms"] = (
             {"p50": round(float(np.median(lat)), 1), "max": round(float(np.max(lat)), 1)}

@@ -18,7 +18,8 @@ from benchmarks.harness import ROOT
 from common.errors import ConfigError
 from services.policy.config import PolicyConfig, TrainConfig
 from services.policy.synthetic import write_synthetic_store
-from services.policy.train import augment, load_checkpoint, load_policy, train
+from services.policy.train import augment, load_checkpoint, load_policy, rotate_views, train
+from world.fisheye import FisheyeLens
 
 TINY = PolicyConfig(
     horizon=8,
@@ -121,6 +122,55 @@ def test_augment_crops_and_jitters_deterministically():
     bright = dataclasses.replace(off, brightness=0.3)
     ratio = augment(flat, bright, torch.Generator().manual_seed(0)) / 100.0
     assert torch.allclose(ratio, ratio.flatten()[0]) and 0.7 <= float(ratio.flatten()[0]) <= 1.3
+
+
+def _turn_about_y(deg: float) -> torch.Tensor:
+    a = np.radians(deg)
+    return torch.tensor(
+        [[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]],
+        dtype=torch.float32,
+    )
+
+
+def test_a_turned_view_moves_the_scene_by_the_lens_focal_length_times_the_angle():
+    lens = FisheyeLens(size_px=96)
+    dot = torch.zeros(1, 3, 96, 96)
+    dot[..., 47:49, 47:49] = 255.0  # a 2x2 dot on the optical axis
+    centred = np.arange(96) + 0.5 - 48.0
+    for deg in (4.0, -10.0):
+        out = rotate_views(dot, _turn_about_y(deg)[None], lens.fov_deg)[0, 0]
+        w = out / out.sum()
+        x, y = (
+            float((w.sum(0) * torch.from_numpy(centred)).sum()),
+            float((w.sum(1) * torch.from_numpy(centred)).sum()),
+        )
+        assert x == pytest.approx(-lens.focal_px * np.radians(deg), abs=0.05)
+        assert y == pytest.approx(0.0, abs=0.05)
+    same = rotate_views(dot, torch.eye(3)[None], lens.fov_deg)
+    assert torch.allclose(same, dot, atol=0.01)
+
+
+def test_view_jitter_turns_each_view_by_at_most_its_bound():
+    lens = FisheyeLens(size_px=64)
+    dot = torch.zeros(1, 1, 3, 64, 64)
+    dot[..., 31:33, 31:33] = 255.0
+    off = dataclasses.replace(
+        tiny_train("s", "o"), crop_ratio=1.0, brightness=0.0, contrast=0.0, saturation=0.0, hue=0.0
+    )
+    jitter = dataclasses.replace(off, view_jitter_deg=12.0, fisheye_fov_deg=lens.fov_deg)
+    centred = torch.from_numpy(np.arange(64) + 0.5 - 32.0).float()
+    moved = []
+    for seed in range(40):
+        out = augment(dot, jitter, torch.Generator().manual_seed(seed))[0, 0, 0]
+        w = out / out.sum()
+        moved.append(float(torch.hypot((w.sum(0) * centred).sum(), (w.sum(1) * centred).sum())))
+    # Off the axis a turn about the optical axis moves nothing: the dot moves by at most f·12°.
+    assert max(moved) <= lens.focal_px * np.radians(12.0) + 0.1
+    assert max(moved) > 0.5 * lens.focal_px * np.radians(12.0)
+    with pytest.raises(ConfigError, match="fisheye_fov_deg"):
+        dataclasses.replace(off, fisheye_fov_deg=200.0)
+    with pytest.raises(ConfigError, match="view_jitter_deg"):
+        dataclasses.replace(off, view_jitter_deg=-1.0)
 
 
 def test_a_stopped_training_command_keeps_its_last_step(store, tmp_path):

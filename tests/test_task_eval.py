@@ -15,11 +15,12 @@ import pytest
 from benchmarks.task_eval import (
     DemonstrationOracle,
     InjectedLatency,
+    camera_offsets,
     measure,
     trial,
     with_keypoints,
 )
-from benchmarks.task_replay import demonstrate
+from benchmarks.task_replay import RobotPose, demonstrate
 from common.errors import ConfigError
 from services.policy.train import load_policy
 from tests.test_policy_e2e import write_gentle_checkpoint
@@ -48,6 +49,39 @@ def test_one_short_trial_reaches_the_robot(tmp_path, reference_cameras):
     assert r["gripper_commands"] > 0
     assert r["measured_frame"] == 0
     np.testing.assert_allclose(r["gripper_ctrl_m"], r["gripper_command_m"], atol=1e-4)
+    # The robot's cameras against the reference's: measured from the robot's own pose, the
+    # same whichever pose the views are rendered at.
+    assert set(r["camera_error"]) == {"deg", "cm"}
+    assert 0.0 < r["camera_error"]["deg"] < 90.0 and 0.0 < r["camera_error"]["cm"] < 50.0
+
+
+def test_camera_offsets_of_a_robot_turned_about_its_base():
+    """A robot turned by 10 deg about the vertical through its base: each wrist camera turns
+    by 10 deg and moves by the chord 2 r sin(5 deg), r its horizontal distance from that
+    axis; the same pose gives zeros."""
+    import mujoco
+
+    from common.g1 import DEFAULT_JOINT_POS
+    from services.robot.mujoco_sim import MujocoSimRobot
+    from world.g1_sim import SimConfig
+
+    with MujocoSimRobot(SimConfig(task="pick_place", task_seed=0)) as robot:
+        m = robot.model
+        assert m is not None  # connected
+        a, b = mujoco.MjData(m), mujoco.MjData(m)
+        q = np.concatenate([[0.1, -0.2, 0.78, 1.0, 0.0, 0.0, 0.0], DEFAULT_JOINT_POS])
+        pose = RobotPose(m)
+        pose.set(a, q)
+        pose.set(b, q)
+        np.testing.assert_allclose(camera_offsets(m, a, b), 0.0, atol=1e-6)
+        turned = q.copy()
+        turned[3:7] = [np.cos(np.radians(5.0)), 0.0, 0.0, np.sin(np.radians(5.0))]
+        pose.set(b, turned)
+        off = camera_offsets(m, a, b)
+        for i, side in enumerate(("left", "right")):
+            r = np.linalg.norm(a.cam_xpos[m.camera(f"{side}_wrist").id][:2] - q[:2])
+            assert off[i, 0] == pytest.approx(10.0, abs=1e-6)
+            assert off[i, 1] == pytest.approx(100.0 * 2.0 * r * np.sin(np.radians(5.0)), rel=1e-6)
 
 
 @pytest.mark.parametrize("frame", ["keypoint", "pelvis"])

@@ -126,6 +126,16 @@ class TrainConfig:
         resume: Continue from ``out/last.pt`` if it exists.
         val_fraction: Episodes held out for the validation loss.
         val_batches: Batches of held-out samples (fixed once) the validation loss averages.
+        view_jitter_deg: Each training image's camera is turned by up to this about a
+            random axis (uniform axis, angle uniform in [0, view_jitter_deg]) [deg]: the
+            robot's wrist cameras look 5-25 deg away from the demonstrator's views (its
+            body turns and leans under TWIST2, its wrists are at their pitch limit with
+            the gripper pointing down), and a policy that never saw a turned view reads
+            the turn as a displaced object (0: off). A pure rotation of the fisheye
+            (``services.policy.train.rotate_views``): the gripper's own jaws turn with the
+            view, which a rigidly mounted camera would not show.
+        fisheye_fov_deg: The wrist cameras' equidistant field of view across the image
+            side [deg] (the recorded images': ``world.fisheye.FisheyeLens.fov_deg``).
         crop_ratio: Training images are cropped to this share of their side at a random
             place and resized back (Diffusion Policy, UMI: ~0.9-0.95; 1: off).
         brightness, contrast, saturation: Colour jitter: each factor is drawn uniformly in
@@ -157,12 +167,19 @@ class TrainConfig:
     resume: bool = True
     val_fraction: float = 0.1
     val_batches: int = 2
+    view_jitter_deg: NonNegative[float] = 0.0
+    fisheye_fov_deg: float = 140.0
     crop_ratio: float = 0.95
     brightness: float = 0.3
     contrast: float = 0.4
     saturation: float = 0.5
     hue: float = 0.08
     q_low_noise_rad: float = 0.02
+
+    def __post_init__(self) -> None:
+        check_bounds(self)
+        if not 10.0 <= self.fisheye_fov_deg <= 180.0:
+            raise ConfigError(f"fisheye_fov_deg must be in [10, 180], got {self.fisheye_fov_deg}")
 
 
 @dataclass(frozen=True)

@@ -4,10 +4,12 @@ Deterministic given the seed: model init, the per-epoch batch order, the per-ste
 augmentation and the per-step diffusion noise all derive from it, so a resumed run draws
 the same batches, crops and noise as an uninterrupted one (its next loss is the same).
 
-Augmentation (training batches only; validation and deployment see the full frame), as
-Diffusion Policy and UMI do: a random crop of ``crop_ratio`` of the side, resized back,
-then colour jitter (brightness, contrast, saturation factors and a hue rotation drawn per
-image), in torch; and Gaussian noise of ``q_low_noise_rad`` on the q_low history.
+Augmentation (training batches only; validation and deployment see the full frame): each
+camera's view turned by a random rotation of up to ``view_jitter_deg`` (the fisheye
+re-projected, :func:`rotate_views`), then, as Diffusion Policy and UMI do, a random crop of
+``crop_ratio`` of the side, resized back, then colour jitter (brightness, contrast,
+saturation factors and a hue rotation drawn per image), in torch; and Gaussian noise of
+``q_low_noise_rad`` on the q_low history.
 
 Run directory: ``last.pt`` (every ``ckpt_every`` steps, at the end, and when the command
 is stopped by SIGTERM or SIGINT: the step under way finishes, ``last.pt`` is written, and
@@ -49,6 +51,7 @@ __all__ = [
     "load_policy",
     "plot_losses",
     "resolve_device",
+    "rotate_views",
     "train",
 ]
 
@@ -133,12 +136,61 @@ def _save(path: Path, state: dict) -> None:
     tmp.replace(path)
 
 
+def rotate_views(images: torch.Tensor, rotations: torch.Tensor, fov_deg: float) -> torch.Tensor:
+    """The views of equidistant fisheye cameras turned by ``rotations`` about their centres.
+
+    Each output pixel's ray d (camera frame: x right, y down, z the optical axis; θ = r / f
+    from the axis, f = (S / 2) / (fov / 2) [px/rad], r the pixel's distance from the image
+    centre) is looked up where the original camera saw the ray R d, bilinearly; rays the
+    original image does not hold come out black. A rotation about the camera's y axis by
+    +α moves what the camera sees by f·α pixels towards -x.
+
+    Args:
+        images: (N, 3, S, S) float.
+        rotations: (N, 3, 3) rotation matrices R.
+        fov_deg: The lens's field of view across the image side through its centre [deg].
+
+    Returns:
+        (N, 3, S, S) float.
+    """
+    n, _, size, _ = images.shape
+    f = (size / 2) / (math.radians(fov_deg) / 2)
+    c = torch.arange(size, device=images.device, dtype=images.dtype) + 0.5 - size / 2
+    y, x = torch.meshgrid(c, c, indexing="ij")
+    theta, phi = torch.hypot(x, y) / f, torch.atan2(y, x)
+    ray = torch.stack(
+        (torch.sin(theta) * torch.cos(phi), torch.sin(theta) * torch.sin(phi), torch.cos(theta)),
+        dim=-1,
+    )  # (S, S, 3)
+    src = torch.einsum("nij,hwj->nhwi", rotations.to(images), ray)
+    r = f * torch.acos(src[..., 2].clamp(-1.0, 1.0))
+    phi_s = torch.atan2(src[..., 1], src[..., 0])
+    grid = torch.stack((r * torch.cos(phi_s), r * torch.sin(phi_s)), dim=-1) * (2.0 / size)
+    return torch.nn.functional.grid_sample(
+        images, grid, mode="bilinear", padding_mode="zeros", align_corners=False
+    )
+
+
+def _random_rotations(n: int, max_deg: float, generator: torch.Generator) -> torch.Tensor:
+    """(n, 3, 3) rotations about axes uniform on the sphere by angles uniform in
+    [0, ``max_deg``] (Rodrigues' formula)."""
+    axis = torch.nn.functional.normalize(torch.randn(n, 3, generator=generator), dim=1)
+    angle = torch.rand(n, generator=generator) * math.radians(max_deg)
+    k = torch.zeros(n, 3, 3)
+    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+    k = k - k.transpose(1, 2)
+    s, c = torch.sin(angle)[:, None, None], torch.cos(angle)[:, None, None]
+    return torch.eye(3) + s * k + (1.0 - c) * (k @ k)
+
+
 def augment(images: torch.Tensor, cfg: TrainConfig, generator: torch.Generator) -> torch.Tensor:
-    """Randomly cropped and colour-jittered copies of a batch of camera images.
+    """Randomly turned, cropped and colour-jittered copies of a batch of camera images.
 
     Args:
         images: (B, C, 3, S, S) uint8 or float RGB in [0, 255].
-        cfg: ``crop_ratio`` (crop side / S; 1: no crop), ``brightness``, ``contrast``,
+        cfg: ``view_jitter_deg`` (each camera's view turned by up to that much about a
+            random axis, :func:`rotate_views` with ``fisheye_fov_deg``; 0: off),
+            ``crop_ratio`` (crop side / S; 1: no crop), ``brightness``, ``contrast``,
             ``saturation`` (each factor drawn uniformly in [1 - j, 1 + j]) and ``hue``
             (a rotation of the chroma plane by up to ±hue·π [rad]).
         generator: Draws every random number (a CPU generator).
@@ -150,6 +202,9 @@ def augment(images: torch.Tensor, cfg: TrainConfig, generator: torch.Generator) 
     x = images.reshape(b * c, 3, size, size).float()
     n = b * c
     rand = lambda *shape: torch.rand(*shape, generator=generator).to(x.device)  # noqa: E731
+    if cfg.view_jitter_deg > 0:
+        turns = _random_rotations(n, cfg.view_jitter_deg, generator)
+        x = rotate_views(x, turns, cfg.fisheye_fov_deg)
     crop = max(1, round(cfg.crop_ratio * size))
     if crop < size:
         off = (rand(n, 2) * (size - crop + 1)).long().clamp_(max=size - crop)
