@@ -88,6 +88,9 @@ class RecordConfig:
         jpeg_quality: JPEG quality of the wrist images (0-100).
         lead_in_s: The demonstrator stands in its first pose this long before it starts
             [s] (the demo's ``deploy.bridge.LEAD_IN_S``).
+        recovery_m: Each reach first ends up to this far beside its pre-grasp point and
+            corrects to it before the descent, DART-style recovery data
+            (:mod:`services.capture.task_scripts`) [m]; 0: straight.
         robot_id: Robot id of the keys (``bifrost/<robot_id>/...``).
         overwrite: Record a seed whose file already exists again (else it is skipped).
         progress: Show the progress bar.
@@ -102,6 +105,7 @@ class RecordConfig:
     camera_hz: Positive[float] = 30.0
     jpeg_quality: int = 90
     lead_in_s: NonNegative[float] = LEAD_IN_S
+    recovery_m: NonNegative[float] = 0.0
     robot_id: str = "g1"
     overwrite: bool = False
     progress: bool = True
@@ -227,6 +231,7 @@ def record_episode(
             jpeg_quality=cfg.jpeg_quality,
             lead_in_s=cfg.lead_in_s,
             record=True,
+            recovery_m=cfg.recovery_m,
         )
     )
     source.connect()

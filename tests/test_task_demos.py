@@ -52,6 +52,29 @@ def test_the_held_object_moves_with_the_gripper_and_an_open_one_leaves_it():
     assert abs(open_hand.data.xpos[bread][2] - z0) < 0.01
 
 
+def test_a_recovery_reach_ends_beside_the_pre_grasp_and_corrects_to_it():
+    """``recovery_m``: the reach ends 2-4 cm beside the straight script's pre-grasp point, the
+    correction brings the TCP back to it before the descent, and the demonstration still
+    succeeds; the offset is the instance's (the same seed, the same offset)."""
+    straight = TaskDemo("pick_place", 5)
+    t_reach = straight.demo.phase_span_s("reach_right")[1]
+    pre_grasp = straight.pose_at(t_reach).keypoint_frame(0).pos_m[4]
+    offsets = []
+    for _ in range(2):
+        demo = TaskDemo("pick_place", 5, recovery_m=0.04)
+        t_off = demo.demo.phase_span_s("reach_right")[1]
+        t_back = demo.demo.phase_span_s("correct_right")[1]
+        offsets.append(demo.pose_at(t_off).keypoint_frame(0).pos_m[4] - pre_grasp)
+        back = demo.pose_at(t_back).keypoint_frame(0).pos_m[4]
+        np.testing.assert_allclose(back, pre_grasp, atol=1e-9)
+    np.testing.assert_array_equal(offsets[0], offsets[1])
+    assert 0.02 - 1e-9 <= np.linalg.norm(offsets[0][:2]) <= 0.04 + 1e-9
+    assert abs(offsets[0][2]) < 1e-9
+    assert demo.run()
+    with pytest.raises(ConfigError, match="recovery_m"):
+        script_for(demo.task, demo.instance, -0.01)
+
+
 def test_task_config_errors():
     with pytest.raises(ConfigError, match="available tasks"):
         TaskConfig(task="juggle")

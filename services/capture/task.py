@@ -49,6 +49,7 @@ class TaskDemo:
         image_size: Wrist image side that may be rendered [px].
         script: What the demonstrator does (default: the task's script for the instance,
             :func:`~services.capture.task_scripts.script_for`).
+        recovery_m: The default script's recovery offset (``script_for``) [m].
 
     Raises:
         ConfigError: unknown task, or K5 for a task demonstrated in K7
@@ -62,6 +63,7 @@ class TaskDemo:
         num_keypoints: int = 5,
         image_size: int = 224,
         script: Script | None = None,
+        recovery_m: float = 0.0,
     ):
         import mujoco
 
@@ -76,7 +78,9 @@ class TaskDemo:
             raise ConfigError(f"task {task!r} is demonstrated in K7 (num_keypoints=7)")
         self.instance = self.task.sample(seed)
         self.demo = Demonstrator(
-            num_keypoints, script=script or script_for(self.task, self.instance), loop=False
+            num_keypoints,
+            script=script or script_for(self.task, self.instance, recovery_m),
+            loop=False,
         )
         self.duration_s = self.demo.period_s
         self.model = demo_scene(self.task, self.instance, image_size).compile()
@@ -150,6 +154,9 @@ class TaskConfig:
             (wall time).
         record: Make the run one recorder episode (started with task, seed and layout,
             stopped with the demonstrator's success); off: the operator starts episodes.
+        recovery_m: Each reach first ends up to this far beside its pre-grasp point and
+            then corrects to it (:mod:`services.capture.task_scripts`, recovery) [m]; 0:
+            straight.
     """
 
     task: str = "pick_place"
@@ -162,6 +169,7 @@ class TaskConfig:
     time_scale: Positive[float] = 1.0
     lead_in_s: NonNegative[float] = 0.0
     record: bool = True
+    recovery_m: NonNegative[float] = 0.0
 
     def __post_init__(self) -> None:
         from world.tasks import available_tasks
@@ -204,7 +212,7 @@ class TaskSource(Source[TaskConfig]):
         if self.demo is not None:
             return
         c = self.cfg
-        self.demo = TaskDemo(c.task, c.seed, c.layout_size, c.image_size)
+        self.demo = TaskDemo(c.task, c.seed, c.layout_size, c.image_size, recovery_m=c.recovery_m)
         if c.cameras:
             from world.camera import WristCamera
             from world.fisheye import FisheyeLens

@@ -12,6 +12,13 @@ the body state of that same keyframe, so while the body stands still the hand mo
 straight line in the world.
 
 The demonstrator starts standing at the world origin facing +x (the robot's start pose).
+
+Recovery (``recovery_m`` > 0, DART-style data for a policy that must find its way back to
+an object from where its own errors put the hand): every reach of :meth:`_Writer.pick`
+first ends above a point offset horizontally from the pre-grasp point, by a magnitude
+uniform in [recovery_m / 2, recovery_m] in a uniform direction (drawn from the instance's
+seed), and the hand then corrects to the pre-grasp point in ``_CORRECT_S`` before it
+descends: the demonstrations then show, from off-path hands, the way back to the object.
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from common.errors import ConfigError
 from services.capture.demonstrator import (
     GRIP_CLOSED_M,
     GRIP_OPEN_M,
@@ -51,6 +59,7 @@ _G = 9.81
 # The ball leaves the opening jaws at this fraction of the hand's planned peak speed (the
 # gripper lags its mocap target through the weld); the thrower aims for it.
 _RELEASE_SPEED_RATIO = 0.94
+_CORRECT_S = 0.6  # the recovery's correction from the offset point to the pre-grasp [s]
 
 
 def _rz(a: float) -> np.ndarray:
@@ -59,10 +68,13 @@ def _rz(a: float) -> np.ndarray:
 
 
 class _Writer:
-    """Appends hand moves given in world coordinates to a script."""
+    """Appends hand moves given in world coordinates to a script; ``recovery_m`` and
+    ``rng`` draw each reach's offset (module docstring; 0: none)."""
 
-    def __init__(self, sc: Script) -> None:
+    def __init__(self, sc: Script, recovery_m: float, rng: np.random.Generator) -> None:
         self.sc = sc
+        self.recovery_m = recovery_m
+        self.rng = rng
 
     def hand(
         self,
@@ -105,7 +117,14 @@ class _Writer:
             jaw = yaw_rad if obj.shape in ("box", "capsule") else self.sc.state.yaw
         z = _grasp_z(obj, pos_m[2])
         above = np.array([pos_m[0], pos_m[1], z + _ABOVE_M])
-        self.hand(side, 1.4, f"reach_{side}", above, jaw, GRIP_OPEN_M, bend=_BEND)
+        if self.recovery_m > 0:
+            r = self.recovery_m * self.rng.uniform(0.5, 1.0)
+            a = self.rng.uniform(-np.pi, np.pi)
+            off = above + [r * np.cos(a), r * np.sin(a), 0.0]
+            self.hand(side, 1.4, f"reach_{side}", off, jaw, GRIP_OPEN_M, bend=_BEND)
+            self.hand(side, _CORRECT_S, f"correct_{side}", above)
+        else:
+            self.hand(side, 1.4, f"reach_{side}", above, jaw, GRIP_OPEN_M, bend=_BEND)
         self.hand(side, 0.8, f"descend_{side}", above - [0, 0, _ABOVE_M])
         self.hand(side, 0.5, f"grasp_{side}", width_m=GRIP_CLOSED_M)
         self.hand(side, 1.0, f"lift_{side}", [pos_m[0], pos_m[1], _CARRY_Z_M])
@@ -144,7 +163,7 @@ def _wrap_half_turn(a: float) -> float:
     return float((a + np.pi / 2) % np.pi - np.pi / 2)
 
 
-def _begin() -> tuple[Script, _Writer]:
+def _begin(inst: TaskInstance, recovery_m: float) -> tuple[Script, _Writer]:
     rest = BodyState(
         lhand=_REST_HAND_M["left"],
         rhand=_REST_HAND_M["right"],
@@ -153,7 +172,7 @@ def _begin() -> tuple[Script, _Writer]:
     )
     sc = Script(rest)
     sc.hold(1.0)
-    return sc, _Writer(sc)
+    return sc, _Writer(sc, recovery_m, np.random.default_rng([inst.seed, 1]))
 
 
 def _end(sc: Script) -> Script:
@@ -161,10 +180,10 @@ def _end(sc: Script) -> Script:
     return sc
 
 
-def _pick_place(inst: TaskInstance) -> Script:
+def _pick_place(inst: TaskInstance, recovery_m: float) -> Script:
     from world.tasks.pick_place import BREAD, PLATE
 
-    sc, w = _begin()
+    sc, w = _begin(inst, recovery_m)
     bread, plate = inst.placement("bread"), inst.placement("plate")
     held = w.pick("right", BREAD, bread.pos_m, bread.yaw_rad)
     top = plate.pos_m[2] + PLATE.half_height_m + BREAD.half_height_m
@@ -173,10 +192,10 @@ def _pick_place(inst: TaskInstance) -> Script:
     return _end(sc)
 
 
-def _bimanual(inst: TaskInstance) -> Script:
+def _bimanual(inst: TaskInstance, recovery_m: float) -> Script:
     from world.tasks.bimanual import BASKET, CUCUMBER, EGGPLANT
 
-    sc, w = _begin()
+    sc, w = _begin(inst, recovery_m)
     basket = inst.placement("basket")
     bx = _rz(basket.yaw_rad)[:, 1]  # the basket's y axis; the vegetables lie across it
     if bx[1] > 0:
@@ -192,10 +211,10 @@ def _bimanual(inst: TaskInstance) -> Script:
     return _end(sc)
 
 
-def _deliver(inst: TaskInstance) -> Script:
+def _deliver(inst: TaskInstance, recovery_m: float) -> Script:
     from world.tasks.deliver import CUP, TABLE_B
 
-    sc, w = _begin()
+    sc, w = _begin(inst, recovery_m)
     cup = inst.placement("cup")
     held = w.pick("right", CUP, cup.pos_m, cup.yaw_rad)
     # Carried in front of the chest, high enough to clear both tables.
@@ -211,10 +230,10 @@ def _deliver(inst: TaskInstance) -> Script:
     return _end(sc)
 
 
-def _throw(inst: TaskInstance) -> Script:
+def _throw(inst: TaskInstance, recovery_m: float) -> Script:
     from world.tasks.throw import BALL, TARGET
 
-    sc, w = _begin()
+    sc, w = _begin(inst, recovery_m)
     ball, target = inst.placement("ball"), inst.placement("target")
     # Ballistic aim: release at p0 with speed v at elevation α so that the ball's centre
     # passes the target's centre at aim height: v² = g D² / (2 cos²α (z0 + D tanα − z_aim)).
@@ -241,10 +260,10 @@ def _throw(inst: TaskInstance) -> Script:
     return _end(sc)
 
 
-def _under_table(inst: TaskInstance) -> Script:
+def _under_table(inst: TaskInstance, recovery_m: float) -> Script:
     from world.tasks.under_table import PAPER
 
-    sc, w = _begin()
+    sc, w = _begin(inst, recovery_m)
     ball, bin_ = inst.placement("paper_ball"), inst.placement("bin")
     # The left hand held at the side, low and back, clear of the table in the crouch.
     sc.go(0.8, "left_aside", lhand=(0.0, 0.28, -0.45))
@@ -263,8 +282,8 @@ def _under_table(inst: TaskInstance) -> Script:
     return _end(sc)
 
 
-#: Task name → the script of its demonstration from an instance.
-SCRIPTS: dict[str, Callable[[TaskInstance], Script]] = {
+#: Task name → the script of its demonstration from an instance and ``recovery_m``.
+SCRIPTS: dict[str, Callable[[TaskInstance, float], Script]] = {
     "pick_place": _pick_place,
     "bimanual": _bimanual,
     "deliver": _deliver,
@@ -273,6 +292,13 @@ SCRIPTS: dict[str, Callable[[TaskInstance], Script]] = {
 }
 
 
-def script_for(task: Task, instance: TaskInstance) -> Script:
-    """The scripted demonstration of ``instance`` (a sample of ``task``)."""
-    return SCRIPTS[task.name](instance)
+def script_for(task: Task, instance: TaskInstance, recovery_m: float = 0.0) -> Script:
+    """The scripted demonstration of ``instance`` (a sample of ``task``), with each reach's
+    recovery offset of up to ``recovery_m`` [m] (module docstring; 0: none).
+
+    Raises:
+        ConfigError: ``recovery_m`` negative.
+    """
+    if recovery_m < 0:
+        raise ConfigError(f"recovery_m must be non-negative, got {recovery_m}")
+    return SCRIPTS[task.name](instance, recovery_m)
