@@ -258,15 +258,16 @@ def camera_offsets(model, a, b) -> np.ndarray:
     its pose in ``a`` and in ``b`` (two MjData of ``model``, posed; kinematics run here)."""
     import mujoco
 
+    from common.geometry import rotation_angle
+
     for d in (a, b):
         mujoco.mj_kinematics(model, d)
         mujoco.mj_camlight(model, d)
     out = np.zeros((2, 2))
     for i, side in enumerate(("left", "right")):
         c = model.camera(f"{side}_wrist").id
-        rel = a.cam_xmat[c].reshape(3, 3).T @ b.cam_xmat[c].reshape(3, 3)
-        out[i, 0] = np.degrees(np.arccos(np.clip((np.trace(rel) - 1.0) / 2.0, -1.0, 1.0)))
-        out[i, 1] = 100.0 * np.linalg.norm(a.cam_xpos[c] - b.cam_xpos[c])
+        angle = rotation_angle(a.cam_xmat[c].reshape(3, 3), b.cam_xmat[c].reshape(3, 3))
+        out[i] = np.degrees(angle), 100.0 * np.linalg.norm(a.cam_xpos[c] - b.cam_xpos[c])
     return out
 
 
@@ -478,6 +479,10 @@ def trial(
         ]
         commands = robot.commands_received
     ok = success_s is not None
+    camera_error_median = None
+    if camera_error:
+        deg, cm = np.median(np.concatenate(camera_error), axis=0)
+        camera_error_median = {"deg": round(float(deg), 1), "cm": round(float(cm), 1)}
     return {
         "success": ok,
         "fell": fell,
@@ -496,17 +501,7 @@ def trial(
         "dropped_steps": executor.dropped + service.stats["dropped_steps"],
         "measured_frame": service.stats["measured_frame"],
         "clamped_steps": service.stats["clamped_steps"],
-        "camera_error": (
-            dict(
-                zip(
-                    ("deg", "cm"),
-                    np.round(np.median(np.concatenate(camera_error), 0), 1).tolist(),
-                    strict=True,
-                )
-            )
-            if camera_error
-            else None
-        ),
+        "camera_error": camera_error_median,
         "refused": {k[8:]: v for k, v in fig.items() if k.startswith("refused_")},
         "sim_s": round(t, 2),
     }

@@ -117,14 +117,14 @@ class _Writer:
             jaw = yaw_rad if obj.shape in ("box", "capsule") else self.sc.state.yaw
         z = _grasp_z(obj, pos_m[2])
         above = np.array([pos_m[0], pos_m[1], z + _ABOVE_M])
+        off = np.zeros(3)
         if self.recovery_m > 0:
             r = self.recovery_m * self.rng.uniform(0.5, 1.0)
             a = self.rng.uniform(-np.pi, np.pi)
-            off = above + [r * np.cos(a), r * np.sin(a), 0.0]
-            self.hand(side, 1.4, f"reach_{side}", off, jaw, GRIP_OPEN_M, bend=_BEND)
+            off[:2] = r * np.cos(a), r * np.sin(a)
+        self.hand(side, 1.4, f"reach_{side}", above + off, jaw, GRIP_OPEN_M, bend=_BEND)
+        if self.recovery_m > 0:
             self.hand(side, _CORRECT_S, f"correct_{side}", above)
-        else:
-            self.hand(side, 1.4, f"reach_{side}", above, jaw, GRIP_OPEN_M, bend=_BEND)
         self.hand(side, 0.8, f"descend_{side}", above - [0, 0, _ABOVE_M])
         self.hand(side, 0.5, f"grasp_{side}", width_m=GRIP_CLOSED_M)
         self.hand(side, 1.0, f"lift_{side}", [pos_m[0], pos_m[1], _CARRY_Z_M])
