@@ -57,6 +57,13 @@ Ablations, on the same seeds in the same run:
   measured ones. What it gains on the baseline is what the controller's tracking error of
   the wrists (the cameras' poses) costs the policy. For a policy only, as above.
 
+``--realtime``: each seed also runs live, in real time over a real Zenoh bus
+(:func:`realtime_trial`, figures under ``realtime_``): the ``sim-deploy`` profile's robot
+bridge, wrist cameras, retarget service and controller as processes under supervisord in
+the task instance, the policy service in this process, the standing lead-in published on
+the bus; the latencies are then the host's own. Its figures sit beside the lockstep
+baseline's of the same seeds.
+
 ``--oracle`` (in place of ``--checkpoint``): the deployment path's upper bound. Each seed's
 chunks are its demonstration's own future keypoints, encoded as the dataset encodes a row's
 action in ``--oracle-action-frame`` (``keypoint``, the default, or ``pelvis``: the frame of
@@ -69,6 +76,7 @@ and sim.
         [--tasks pick_place] [--seeds 20] [--first-seed 0] [--ablations gmr k5]
         [--k5-checkpoint runs/p1_k5/best.pt]
         [--ablations no_latency_match --camera-delay-s 0.1 --action-delay-s 0.1]
+        [--realtime [--run-dir run/task_eval]]
 
 Last line: one JSON object, per task ``oracle`` (true: the oracle's figures), ``success``
 (rate), ``n``, ``falls``, ``mean_time_to_success_s``, ``causes``, ``reach_m_median`` (per
@@ -79,7 +87,8 @@ at the reference last sent, at each observation, both sides: the median over tri
 each trial's median angle [deg] and distance [cm]; what the controller's tracking error of
 the wrists makes the policy see, in the ``reference_cameras`` ablation too),
 ``latency_ms`` (observation to chunk, p50 and max), ``<ablation>_success`` and
-``<ablation>_falls``; and the load average.
+``<ablation>_falls`` (and ``realtime_success``, ``realtime_falls`` with ``--realtime``);
+and the load average.
 """
 
 from __future__ import annotations
@@ -104,6 +113,7 @@ from benchmarks.task_replay import (  # noqa: E402
 )
 from deploy.bridge import (  # noqa: E402
     LEAD_IN_S,
+    controller_args,
     controller_config,
     grip_args,
     retarget_config,
@@ -115,6 +125,10 @@ RETARGETERS = ("skr", "gmr")  # the deployment retargeter of the baseline, and t
 ABLATIONS = ("gmr", "k5", "no_latency_match", "reference_cameras")  # module docstring
 SEGMENT_S = 0.5  # the predicate is checked this often [s]
 JPEG_QUALITY = 90  # the simulated wrist cameras' (services.robot.cameras)
+# Live trials: the standing reference's period [s] (the retarget service's 50 Hz), and the
+# SCHED_FIFO priority of it and of the policy service (the retarget service's, 30).
+_STAND_PERIOD_S = 0.02
+_LIVE_PRIORITY = 30
 
 
 def deployment_args(retargeter: str, num_keypoints: int) -> tuple[str, ...]:
@@ -507,6 +521,211 @@ def trial(
     }
 
 
+def realtime_profile(
+    task: str,
+    seed: int,
+    spawn: tuple[float, float, float],
+    retargeter: str,
+    num_keypoints: int,
+    image_size: int,
+):
+    """The supervisor profile of a live trial: the ``sim-deploy`` profile without its policy
+    program (the trial runs the policy service, after the lead-in): the robot bridge's
+    MuJoCo G1 in the task instance, spawned at ``spawn`` (x, y [m], yaw [rad]: the lockstep
+    trial's :func:`~benchmarks.task_replay.stance_spawn`), its wrist cameras in the same
+    world at the policy's ``image_size`` [px], the retarget service with
+    :func:`deployment_args`, the controller with the ``skr_arm`` arguments."""
+    from bifrost_cli.profiles import get_profile
+
+    base = get_profile("sim-deploy")
+    programs = tuple(p for p in base.programs if p != "policy")
+    args = {
+        "robot": (
+            "robot:mujoco",
+            "--robot.task",
+            task,
+            "--robot.task-seed",
+            str(seed),
+            "--robot.init-base-xy-yaw",
+            *(repr(float(v)) for v in spawn),
+        ),
+        "cameras": (
+            "camera:sim",
+            "--camera.sim.task",
+            task,
+            "--camera.sim.task-seed",
+            str(seed),
+            "--camera.size-px",
+            str(image_size),
+        ),
+        "retarget": deployment_args(retargeter, num_keypoints),
+        "controller": controller_args(CONTROLLER_VARIANT),
+    }
+    return dataclasses.replace(
+        base,
+        description=f"{base.description}, in the {task} world (seed {seed}), the policy apart",
+        programs=programs,
+        args={k: v for k, v in {**base.args, **args}.items() if k in programs},
+    )
+
+
+def realtime_trial(
+    task: str,
+    seed: int,
+    policy,
+    demo: Demonstration,
+    run_dir: str,
+    retargeter: str = "skr",
+    max_s: float | None = None,
+    executed_steps: int = 16,
+    calibration: str | None = None,
+    up_timeout_s: float = 120.0,
+) -> dict:
+    """One closed-loop trial live, in real time over a real Zenoh bus (``--realtime``).
+
+    The stack of :func:`realtime_profile` runs under supervisord in ``run_dir`` (router,
+    robot bridge, wrist cameras, retarget service in deployment mode, controller, status:
+    each its own process). This process publishes the lockstep trial's standing reference
+    (the demonstration's first, as the bridge retargets it) on ``retarget/reference`` at
+    50 Hz for ``LEAD_IN_S``, then runs the policy service
+    (:meth:`~services.policy.service.PolicyService.run`, on its own bus session, at
+    SCHED_FIFO 30 where allowed) until the trial ends; the standing reference stops with
+    the first chunk on the bus. The robot's states (every ~20 ms) give the reach and, every
+    ``SEGMENT_S``, the task's predicate (:func:`deploy.demo.robot_success`, velocities over
+    ``VELOCITY_WINDOW_S``); a fall is the controller's fall fault. The trial ends on
+    success, on a fall, or ``max_s`` after the policy started. What differs from lockstep:
+    the latencies are the host's (rendering, the bus, inference on a core shared with the
+    services), not applied ones, and the cameras publish at their own rate.
+
+    ``policy``: as :func:`trial`'s; a :class:`DemonstrationOracle`'s time 0 is set to the
+    policy service's start.
+
+    Returns:
+        :func:`trial`'s figures that a live run has (``camera_error`` None; ``refused``,
+        the observations the policy service refused, a count), ``errors`` (each live
+        service's error counts during the trial: the retarget service's held steps as
+        ``ResidualError``, its dropped ones as ``StepDropped``) and ``wall_s``.
+
+    Raises:
+        BifrostError: the stack did not come up, or no robot state came.
+        StaleError: the robot's states stopped for a second.
+    """
+    import threading
+
+    from benchmarks.task_replay import errors_since, live_stack, service_errors
+    from bifrost_cli import fetch_json
+    from common.bus import Bus
+    from common.errors import BifrostError
+    from common.messages import Reference, now_ns
+    from common.realtime import Ticker, set_rt_priority
+    from common.topics import ACTION_CHUNK, REFERENCE, ROBOT_STATE
+    from deploy.demo import VELOCITY_WINDOW_S, in_thread, robot_success
+    from services.policy.config import ServiceConfig
+    from services.policy.service import PolicyService
+    from services.retarget.base import make_retargeter
+    from world.g1_sim import SimConfig, SimScene
+
+    t0 = time.monotonic()
+    pcfg = policy.cfg
+    bridge = make_retargeter(retarget_config(CONTROLLER_VARIANT, demo.frames[0]).retargeter)
+    q0 = bridge.retarget(demo.frames[0]).q  # the demonstration's first reference (36-D)
+    max_s = 1.5 * demo.duration_s if max_s is None else max_s
+    profile = realtime_profile(
+        task, seed, stance_spawn(q0), retargeter, pcfg.num_keypoints, pcfg.image_size
+    )
+    scene = SimScene(SimConfig(task=task, task_seed=seed))  # the robot's world
+    stop = threading.Event()
+    latency_ms: list[float] = []  # per chunk on the bus: arrival - its observation stamp
+
+    def on_chunk(chunk) -> None:
+        latency_ms.append((now_ns() - chunk.stamp_ns) * 1e-6)
+
+    def stand(pub) -> None:
+        set_rt_priority(_LIVE_PRIORITY, "task_eval stand")
+        ticker = Ticker(_STAND_PERIOD_S)
+        while not stop.is_set() and not latency_ms:
+            pub.put(
+                Reference(stamp_ns=now_ns(), root_pos_m=q0[:3], root_quat=q0[3:7], joint_pos=q0[7:])
+            )
+            ticker.wait(stop)
+
+    def act(service) -> None:
+        set_rt_priority(_LIVE_PRIORITY, "task_eval policy")
+        service.run(stop)
+
+    with live_stack(profile, run_dir, up_timeout_s) as (bus_cfg, url):
+        try:
+            with Bus(bus_cfg, "task_eval") as bus:
+                states = bus.subscriber(ROBOT_STATE, newest_only=True)
+                if not states.wait(5.0):
+                    raise BifrostError("no robot state within 5 s of the services being up")
+                bus.subscriber(ACTION_CHUNK, callback=on_chunk)
+                cfg = ServiceConfig(
+                    checkpoint="",
+                    bus=bus_cfg,
+                    calibration=calibration,
+                    executed_steps=executed_steps,
+                )
+                service = PolicyService(cfg, policy=policy)
+                before = service_errors(url)
+                scene.set_state(states.latest(1.0))
+                reach = Reach(scene.model, scene.data, demo.moved)
+                in_thread(stand, bus.publisher(REFERENCE))
+                policy_at = time.monotonic() + LEAD_IN_S
+                next_check = policy_at + SEGMENT_S
+                acting: tuple | None = None  # the policy's thread and its outcome
+                recent: collections.deque = collections.deque()  # the last window's states
+                window_ns = int(round(VELOCITY_WINDOW_S * 1e9))
+                success_s, fell = None, False
+                while acting is None or time.monotonic() < policy_at + max_s:
+                    now = time.monotonic()
+                    if acting is None and now >= policy_at:
+                        if isinstance(policy, DemonstrationOracle):
+                            policy.start_ns = now_ns()
+                        acting = in_thread(act, service)
+                    state = states.latest(1.0)
+                    scene.set_state(state)
+                    reach.update(scene.data)
+                    if not recent or state.stamp_ns > recent[-1].stamp_ns:
+                        recent.append(state)
+                    while len(recent) > 2 and recent[1].stamp_ns <= state.stamp_ns - window_ns:
+                        recent.popleft()
+                    if acting is not None and now >= next_check:
+                        next_check += SEGMENT_S
+                        if "error" in acting[1]:
+                            raise acting[1]["error"]
+                        falls = fetch_json(url, "/services/controller")["errors"].get("fall", 0)
+                        if falls > before["controller"].get("fall", 0):
+                            fell = True
+                            break
+                        if len(recent) > 1 and robot_success(scene, task, recent[0], state)[0]:
+                            success_s = now - policy_at
+                            break
+                    time.sleep(0.02)
+                errors = errors_since(before, service_errors(url))
+        finally:
+            stop.set()
+        if acting is not None:
+            acting[0].join(5.0)
+    ok = success_s is not None
+    return {
+        "success": ok,
+        "fell": fell,
+        "cause": reach.cause(task, ok, fell),
+        "time_to_success_s": None if success_s is None else round(success_s, 2),
+        **reach.figures(),
+        "chunks": service.stats["chunks"],
+        "latency_ms": [round(v, 1) for v in latency_ms],
+        "refused": service.stats["refused"],
+        "dropped_steps": service.stats["dropped_steps"],
+        "measured_frame": service.stats["measured_frame"],
+        "clamped_steps": service.stats["clamped_steps"],
+        "camera_error": None,
+        "errors": errors,
+        "wall_s": round(time.monotonic() - t0, 1),
+    }
+
+
 def measure(
     task: str,
     checkpoint: str | None,
@@ -520,9 +739,12 @@ def measure(
     camera_delay_s: float = 0.0,
     action_delay_s: float = 0.0,
     oracle_action_frame: ActionFrame = "keypoint",
+    realtime_run_dir: str | None = None,
 ) -> dict:
     """The trials of seeds ``first_seed`` … ``first_seed + seeds - 1`` with SKR at
     deployment and with each ablation; the task's figures (module docstring).
+    ``realtime_run_dir``: each seed also runs live (:func:`realtime_trial`, the stack's
+    run directory), its figures under ``realtime_``.
     ``checkpoint`` None: each seed's :class:`DemonstrationOracle` in place of a policy
     (and of ``k5_checkpoint``'s), its chunks in ``oracle_action_frame``. Nonzero delays are
     injected into every variant's trials (:class:`InjectedLatency`), matched but for
@@ -537,11 +759,14 @@ def measure(
     injected = camera_delay_s > 0 or action_delay_s > 0
     if "no_latency_match" in ablations and not injected:
         raise ValueError("the no_latency_match ablation needs injected delays (camera, action)")
+    if injected and realtime_run_dir is not None:
+        raise ValueError("a live trial has the host's latencies: inject none with --realtime")
     policies = {
         name: None if path is None else load_policy(path, "cpu")
         for name, path in (("skr", checkpoint), ("k5", k5_checkpoint))
     }
-    runs: dict[str, list[dict]] = {name: [] for name in ("skr", *ablations)}
+    live = () if realtime_run_dir is None else ("realtime",)
+    runs: dict[str, list[dict]] = {name: [] for name in ("skr", *ablations, *live)}
     t_start = time.monotonic()
     for j, seed in enumerate(range(first_seed, first_seed + seeds)):
         demo = demonstrate(task, seed)
@@ -561,18 +786,32 @@ def measure(
                 if injected
                 else None
             )
-            res = trial(
-                task,
-                seed,
-                acting,
-                shown,
-                retargeter,
-                max_s,
-                executed_steps,
-                calibration,
-                latency,
-                reference_cameras=name == "reference_cameras",
-            )
+            if name == "realtime":
+                assert realtime_run_dir is not None  # the variant runs only with one
+                res = realtime_trial(
+                    task,
+                    seed,
+                    acting,
+                    shown,
+                    realtime_run_dir,
+                    "skr",
+                    max_s,
+                    executed_steps,
+                    calibration,
+                )
+            else:
+                res = trial(
+                    task,
+                    seed,
+                    acting,
+                    shown,
+                    retargeter,
+                    max_s,
+                    executed_steps,
+                    calibration,
+                    latency,
+                    reference_cameras=name == "reference_cameras",
+                )
             res["seed"], res["demo_success"] = seed, demo.success
             rs.append(res)
             brief = {k: v for k, v in res.items() if k != "latency_ms"}
@@ -653,6 +892,12 @@ def main() -> None:
         "--camera-delay-s", type=float, default=0.0, help="injected wrist camera latency [s]"
     )
     ap.add_argument("--action-delay-s", type=float, default=0.0, help="injected action latency [s]")
+    ap.add_argument(
+        "--realtime",
+        action="store_true",
+        help="each seed also live, in real time over a real bus (realtime_trial)",
+    )
+    ap.add_argument("--run-dir", default="run/task_eval", help="--realtime: supervisord's")
 
     def run_task(task: str, a: argparse.Namespace) -> dict:
         import torch
@@ -677,13 +922,15 @@ def main() -> None:
                 a.camera_delay_s,
                 a.action_delay_s,
                 a.oracle_action_frame,
+                a.run_dir if a.realtime else None,
             )
         except ValueError as err:
             raise SystemExit(f"task_eval: {err}") from None
 
     def line(task: str, r: dict, a: argparse.Namespace) -> str:
         abl = "".join(
-            f", {x} {r[f'{x}_success']:.0%} (falls {r[f'{x}_falls']})" for x in a.ablations
+            f", {x} {r[f'{x}_success']:.0%} (falls {r[f'{x}_falls']})"
+            for x in (*a.ablations, *(["realtime"] if a.realtime else []))
         )
         return (
             f"{task:12s} {'oracle ' if r['oracle'] else ''}"

@@ -64,6 +64,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import json
 import os
 import time
@@ -309,6 +310,49 @@ def _pelvis_pose(state) -> list[float]:
     ]
 
 
+@contextlib.contextmanager
+def live_stack(profile, run_dir: str, up_timeout_s: float = 120.0):
+    """``profile`` under supervisord in ``run_dir`` on free loopback ports, yielded as (the
+    bus config of its router, its status URL) once every program is up; stopped on the way
+    out.
+
+    Raises:
+        BifrostError: the stack did not come up within ``up_timeout_s`` [s].
+    """
+    from benchmarks.harness import free_port
+    from bifrost_cli import down, up
+    from bifrost_cli.cli import bus_from_run_dir
+    from common.bus import BusConfig
+    from deploy.demo import wait_up
+
+    router = f"tcp/127.0.0.1:{free_port()}"
+    overrides = {"LISTEN": router, "CONNECT": router, "STATUS_PORT": str(free_port())}
+    run = up(profile, run_dir, overrides=overrides)
+    try:
+        url = run.status_url()
+        wait_up(url, up_timeout_s, run_dir, profile.programs)
+        yield bus_from_run_dir(BusConfig(), run_dir), url
+    finally:
+        down(run_dir)
+
+
+def service_errors(url: str) -> dict[str, dict[str, int]]:
+    """The error counts of the live services that the figures report (``_COUNTED``), from
+    the status service at ``url``."""
+    from bifrost_cli import fetch_json
+
+    return {n: fetch_json(url, f"/services/{n}")["errors"] for n in _COUNTED}
+
+
+def errors_since(before: dict, after: dict) -> dict[str, dict[str, int]]:
+    """Per service, the error counts that grew from ``before`` to ``after``
+    (:func:`service_errors`), by how much."""
+    return {
+        n: {k: v - before[n].get(k, 0) for k, v in after[n].items() if v > before[n].get(k, 0)}
+        for n in after
+    }
+
+
 def realtime_profile(task: str, seed: int, demo: Demonstration, variant: str):
     """The supervisor profile of a live replay: the ``sim`` profile in the task instance
     (:func:`deploy.demo.demo_profile`) without capture, recorder and viewer, the retarget
@@ -345,63 +389,50 @@ def realtime_replay(
     """
     import threading
 
-    from benchmarks.harness import free_port
-    from bifrost_cli import down, fetch_json, up
-    from bifrost_cli.cli import bus_from_run_dir
-    from common.bus import Bus, BusConfig
+    from common.bus import Bus
     from common.errors import BifrostError
     from common.topics import ROBOT_STATE
-    from deploy.demo import Phase, in_thread, run_demonstrator, wait_up
+    from deploy.demo import Phase, in_thread, run_demonstrator
     from services.capture.task import TaskConfig
     from world.g1_sim import SimConfig, SimScene
 
     t0 = time.monotonic()
     profile = realtime_profile(task, seed, demo, variant)
-    router = f"tcp/127.0.0.1:{free_port()}"
-    overrides = {"LISTEN": router, "CONNECT": router, "STATUS_PORT": str(free_port())}
     scene = SimScene(SimConfig(task=task, task_seed=seed))  # the robot's world
     source = TaskConfig(task=task, seed=seed, cameras=False, record=False, lead_in_s=LEAD_IN_S)
     stop = threading.Event()
-    run = up(profile, run_dir, overrides=overrides)
-    try:
-        url = run.status_url()
-        wait_up(url, up_timeout_s, run_dir, profile.programs)
-        bus_cfg = bus_from_run_dir(BusConfig(), run_dir)
-        with Bus(bus_cfg, "task_replay") as bus:
-            states = bus.subscriber(ROBOT_STATE, newest_only=True)
-            if not states.wait(5.0):
-                raise BifrostError("no robot state within 5 s of the services being up")
-            phase = Phase(states, scene, task)
-            before = {n: fetch_json(url, f"/services/{n}")["errors"] for n in _COUNTED}
-            scene.set_state(phase.start)
-            start_pelvis = _pelvis_pose(phase.start)
-            reach = Reach(scene.model, scene.data, demo.moved)
-            lowest = float("inf")
-            thread, out = in_thread(
-                run_demonstrator, source, bus_cfg, stop, LEAD_IN_S + demo.duration_s + 0.1
-            )
-            t_end = None
-            while t_end is None or time.monotonic() < t_end:
-                state = states.latest(1.0)
-                scene.set_state(state)
-                reach.update(scene.data)
-                if state.base_pos_m is not None:
-                    lowest = min(lowest, float(state.base_pos_m[2]))
-                if t_end is None and not thread.is_alive():
-                    if "error" in out:
-                        raise out["error"]
-                    t_end = time.monotonic() + tail_s
-                time.sleep(0.02)
-            judged = phase.judge()
-            after = {n: fetch_json(url, f"/services/{n}")["errors"] for n in _COUNTED}
-    finally:
-        stop.set()
-        down(run_dir)
+    with live_stack(profile, run_dir, up_timeout_s) as (bus_cfg, url):
+        try:
+            with Bus(bus_cfg, "task_replay") as bus:
+                states = bus.subscriber(ROBOT_STATE, newest_only=True)
+                if not states.wait(5.0):
+                    raise BifrostError("no robot state within 5 s of the services being up")
+                phase = Phase(states, scene, task)
+                before = service_errors(url)
+                scene.set_state(phase.start)
+                start_pelvis = _pelvis_pose(phase.start)
+                reach = Reach(scene.model, scene.data, demo.moved)
+                lowest = float("inf")
+                thread, out = in_thread(
+                    run_demonstrator, source, bus_cfg, stop, LEAD_IN_S + demo.duration_s + 0.1
+                )
+                t_end = None
+                while t_end is None or time.monotonic() < t_end:
+                    state = states.latest(1.0)
+                    scene.set_state(state)
+                    reach.update(scene.data)
+                    if state.base_pos_m is not None:
+                        lowest = min(lowest, float(state.base_pos_m[2]))
+                    if t_end is None and not thread.is_alive():
+                        if "error" in out:
+                            raise out["error"]
+                        t_end = time.monotonic() + tail_s
+                    time.sleep(0.02)
+                judged = phase.judge()
+                errors = errors_since(before, service_errors(url))
+        finally:
+            stop.set()
     wall_s = time.monotonic() - t0
-    errors = {  # counted during the replay
-        n: {k: v - before[n].get(k, 0) for k, v in after[n].items() if v > before[n].get(k, 0)}
-        for n in _COUNTED
-    }
     fell = errors["controller"].get("fall", 0) > 0
     return {
         "success": bool(judged["success"]),

@@ -85,7 +85,7 @@ FALLEN_BELOW_M = (
     0.30  # a pelvis lower than this means the G1 is on the floor (the crouch goes to ~0.5 m) [m]
 )
 _RESTARTED = ("robot", "controller", "retarget")  # the programs phase 2 restarts, in start order
-_VELOCITY_WINDOW_S = 0.1  # the two states the predicate's velocities come from, this far apart [s]
+VELOCITY_WINDOW_S = 0.1  # the two states the predicate's velocities come from, this far apart [s]
 _MOVED_M = 0.02  # an object that moved farther than this is listed [m]
 # SCHED_FIFO priority of the demonstrator and of the replay (threads of this process): the
 # control path's input, below SKR's 30 (bifrost_cli/profiles.py); at normal priority the
@@ -123,8 +123,8 @@ class DemoConfig:
 
     def __post_init__(self) -> None:
         check_task_and_bridge(self.task, self.bridge)
-        if self.tail_s < _VELOCITY_WINDOW_S:
-            raise ConfigError(f"tail_s must be at least {_VELOCITY_WINDOW_S} s, got {self.tail_s}")
+        if self.tail_s < VELOCITY_WINDOW_S:
+            raise ConfigError(f"tail_s must be at least {VELOCITY_WINDOW_S} s, got {self.tail_s}")
 
 
 def demo_profile(
@@ -275,7 +275,7 @@ class Phase:
 
     def judge(self) -> dict:
         before = self._state()
-        time.sleep(_VELOCITY_WINDOW_S)
+        time.sleep(VELOCITY_WINDOW_S)
         after = self._state()
         ok, _ = robot_success(self.scene, self.task, before, after)
         _, moved = robot_success(self.scene, self.task, self.start, after)

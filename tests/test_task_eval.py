@@ -13,10 +13,14 @@ import numpy as np
 import pytest
 
 from benchmarks.task_eval import (
+    CONTROLLER_VARIANT,
     DemonstrationOracle,
     InjectedLatency,
     camera_offsets,
+    deployment_args,
     measure,
+    realtime_profile,
+    realtime_trial,
     trial,
     with_keypoints,
 )
@@ -152,3 +156,62 @@ def test_latency_matching_sends_each_step_its_latency_early():
             calibration="x.json",
             latency=InjectedLatency(0.1),
         )
+
+
+def test_the_live_trials_services_run_the_lockstep_trials_settings():
+    """The live profile is sim-deploy without its policy program (the trial runs the policy
+    service), and its programs parse to the lockstep trial's settings: the robot and its
+    wrist cameras in the same task instance, the robot at the lockstep spawn, the cameras
+    at the policy's image size, the deployment retarget service and the skr_arm
+    controller."""
+    import dataclasses
+
+    import tyro
+
+    from bifrost_cli.profiles import get_profile, program_argv
+    from deploy.bridge import controller_config
+    from services.controller import ControllerConfig
+    from services.retarget.service import RetargetConfig
+    from services.robot.cameras import CamerasConfig
+    from services.robot.service import RobotServiceConfig
+
+    spawn = (0.1, -0.05, 0.2)
+    profile = realtime_profile("pick_place", 7, spawn, "skr", 5, 96)
+    assert set(profile.programs) == set(get_profile("sim-deploy").programs) - {"policy"}
+    values = profile.resolved({"ROOT": "/r", "PYTHON": "python", "RUN_DIR": "/r/run"})
+
+    def parsed(cls, name):
+        return tyro.cli(cls, args=program_argv(profile, name, values))
+
+    sim = parsed(RobotServiceConfig, "robot").robot
+    assert (sim.task, sim.task_seed, sim.mode) == ("pick_place", 7, "realtime")
+    np.testing.assert_allclose(sim.init_base_xy_yaw, spawn)
+    scene = parsed(CamerasConfig, "cameras").camera
+    assert (scene.sim.task, scene.sim.task_seed, scene.size_px) == ("pick_place", 7, 96)
+    retarget = parsed(RetargetConfig, "retarget")
+    lockstep = tyro.cli(RetargetConfig, args=list(deployment_args("skr", 5)))
+    assert dataclasses.replace(retarget, bus=lockstep.bus, rt_priority=0) == dataclasses.replace(
+        lockstep, rt_priority=0
+    )
+    assert retarget.mode == "deployment"
+    controller = parsed(ControllerConfig, "controller")
+    expected = controller_config(CONTROLLER_VARIANT)
+    assert dataclasses.replace(controller, bus=expected.bus, rt_priority=0) == expected
+
+
+@pytest.mark.slow
+def test_one_live_trial_of_the_oracle_reaches_the_bread(tmp_path):
+    """The oracle live over the bus (realtime_trial) for 4 s: the policy service's chunks
+    were decoded against the standing reference published on the bus (none against the
+    measured keypoints), crossed the retarget service and the controller, and brought the
+    hand within 6 cm of the bread."""
+    demo = demonstrate("pick_place", 0)
+    oracle = DemonstrationOracle(demo, action_frame="pelvis")
+    r = realtime_trial("pick_place", 0, oracle, demo, str(tmp_path / "run"), max_s=4.0)
+    assert isinstance(r["success"], bool) and not r["fell"]
+    assert r["success"] or r["cause"]
+    assert r["chunks"] >= 2 and len(r["latency_ms"]) >= 2
+    assert all(v > 0 for v in r["latency_ms"])
+    assert r["measured_frame"] == 0
+    assert set(r["errors"]) == {"controller", "retarget", "robot"}
+    assert r["reach_m"]["bread"] < 0.06
