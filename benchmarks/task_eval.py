@@ -614,11 +614,9 @@ def realtime_trial(
 
     from benchmarks.task_replay import errors_since, live_stack, service_errors
     from bifrost_cli import fetch_json
-    from common.bus import Bus
-    from common.errors import BifrostError
     from common.messages import Reference, now_ns
     from common.realtime import Ticker, set_rt_priority
-    from common.topics import ACTION_CHUNK, REFERENCE, ROBOT_STATE
+    from common.topics import ACTION_CHUNK, REFERENCE
     from deploy.demo import VELOCITY_WINDOW_S, in_thread, robot_success
     from services.policy.config import ServiceConfig
     from services.policy.service import PolicyService
@@ -653,56 +651,52 @@ def realtime_trial(
         set_rt_priority(_LIVE_PRIORITY, "task_eval policy")
         service.run(stop)
 
-    with live_stack(profile, run_dir, up_timeout_s) as (bus_cfg, url):
+    with live_stack(profile, run_dir, "task_eval", up_timeout_s) as live:
         try:
-            with Bus(bus_cfg, "task_eval") as bus:
-                states = bus.subscriber(ROBOT_STATE, newest_only=True)
-                if not states.wait(5.0):
-                    raise BifrostError("no robot state within 5 s of the services being up")
-                bus.subscriber(ACTION_CHUNK, callback=on_chunk)
-                cfg = ServiceConfig(
-                    checkpoint="",
-                    bus=bus_cfg,
-                    calibration=calibration,
-                    executed_steps=executed_steps,
-                )
-                service = PolicyService(cfg, policy=policy)
-                before = service_errors(url)
-                scene.set_state(states.latest(1.0))
-                reach = Reach(scene.model, scene.data, demo.moved)
-                in_thread(stand, bus.publisher(REFERENCE))
-                policy_at = time.monotonic() + LEAD_IN_S
-                next_check = policy_at + SEGMENT_S
-                acting: tuple | None = None  # the policy's thread and its outcome
-                recent: collections.deque = collections.deque()  # the last window's states
-                window_ns = int(round(VELOCITY_WINDOW_S * 1e9))
-                success_s, fell = None, False
-                while acting is None or time.monotonic() < policy_at + max_s:
-                    now = time.monotonic()
-                    if acting is None and now >= policy_at:
-                        if isinstance(policy, DemonstrationOracle):
-                            policy.start_ns = now_ns()
-                        acting = in_thread(act, service)
-                    state = states.latest(1.0)
-                    scene.set_state(state)
-                    reach.update(scene.data)
-                    if not recent or state.stamp_ns > recent[-1].stamp_ns:
-                        recent.append(state)
-                    while len(recent) > 2 and recent[1].stamp_ns <= state.stamp_ns - window_ns:
-                        recent.popleft()
-                    if acting is not None and now >= next_check:
-                        next_check += SEGMENT_S
-                        if "error" in acting[1]:
-                            raise acting[1]["error"]
-                        falls = fetch_json(url, "/services/controller")["errors"].get("fall", 0)
-                        if falls > before["controller"].get("fall", 0):
-                            fell = True
-                            break
-                        if len(recent) > 1 and robot_success(scene, task, recent[0], state)[0]:
-                            success_s = now - policy_at
-                            break
-                    time.sleep(0.02)
-                errors = errors_since(before, service_errors(url))
+            live.bus.subscriber(ACTION_CHUNK, callback=on_chunk)
+            cfg = ServiceConfig(
+                checkpoint="",
+                bus=live.bus_cfg,
+                calibration=calibration,
+                executed_steps=executed_steps,
+            )
+            service = PolicyService(cfg, policy=policy)
+            before = service_errors(live.url)
+            scene.set_state(live.states.latest(1.0))
+            reach = Reach(scene.model, scene.data, demo.moved)
+            in_thread(stand, live.bus.publisher(REFERENCE))
+            policy_at = time.monotonic() + LEAD_IN_S
+            next_check = policy_at + SEGMENT_S
+            acting: tuple | None = None  # the policy's thread and its outcome
+            recent: collections.deque = collections.deque()  # the last window's states
+            window_ns = int(round(VELOCITY_WINDOW_S * 1e9))
+            success_s, fell = None, False
+            while acting is None or time.monotonic() < policy_at + max_s:
+                now = time.monotonic()
+                if acting is None and now >= policy_at:
+                    if isinstance(policy, DemonstrationOracle):
+                        policy.start_ns = now_ns()
+                    acting = in_thread(act, service)
+                state = live.states.latest(1.0)
+                scene.set_state(state)
+                reach.update(scene.data)
+                if not recent or state.stamp_ns > recent[-1].stamp_ns:
+                    recent.append(state)
+                while len(recent) > 2 and recent[1].stamp_ns <= state.stamp_ns - window_ns:
+                    recent.popleft()
+                if acting is not None and now >= next_check:
+                    next_check += SEGMENT_S
+                    if "error" in acting[1]:
+                        raise acting[1]["error"]
+                    falls = fetch_json(live.url, "/services/controller")["errors"].get("fall", 0)
+                    if falls > before["controller"].get("fall", 0):
+                        fell = True
+                        break
+                    if len(recent) > 1 and robot_success(scene, task, recent[0], state)[0]:
+                        success_s = now - policy_at
+                        break
+                time.sleep(0.02)
+            errors = errors_since(before, service_errors(live.url))
         finally:
             stop.set()
         if acting is not None:

@@ -69,6 +69,7 @@ import json
 import os
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is first imported
 
@@ -82,6 +83,9 @@ from deploy.bridge import (  # noqa: E402
     retarget_args,
     retarget_config,
 )
+
+if TYPE_CHECKING:
+    from common.bus import Bus, BusConfig, Subscriber
 
 RATE_HZ = 90.0  # the capture rate of the keypoints and widths
 REACH_M = 0.05
@@ -310,19 +314,33 @@ def _pelvis_pose(state) -> list[float]:
     ]
 
 
+@dataclass
+class LiveStack:
+    """A stack up under supervisord (:func:`live_stack`): a bus session on its router, the
+    robot's states on it, that bus's config and the status service's URL."""
+
+    bus: Bus
+    states: Subscriber
+    bus_cfg: BusConfig
+    url: str
+
+
 @contextlib.contextmanager
-def live_stack(profile, run_dir: str, up_timeout_s: float = 120.0):
-    """``profile`` under supervisord in ``run_dir`` on free loopback ports, yielded as (the
-    bus config of its router, its status URL) once every program is up; stopped on the way
-    out.
+def live_stack(profile, run_dir: str, session: str, up_timeout_s: float = 120.0):
+    """``profile`` under supervisord in ``run_dir`` on free loopback ports, yielded as a
+    :class:`LiveStack` (bus session ``session``) once every program is up and a robot state
+    came; the session closed and the stack stopped on the way out.
 
     Raises:
-        BifrostError: the stack did not come up within ``up_timeout_s`` [s].
+        BifrostError: the stack did not come up within ``up_timeout_s`` [s], or no robot
+            state came within 5 s of it.
     """
     from benchmarks.harness import free_port
     from bifrost_cli import down, up
     from bifrost_cli.cli import bus_from_run_dir
-    from common.bus import BusConfig
+    from common.bus import Bus, BusConfig
+    from common.errors import BifrostError
+    from common.topics import ROBOT_STATE
     from deploy.demo import wait_up
 
     router = f"tcp/127.0.0.1:{free_port()}"
@@ -331,7 +349,12 @@ def live_stack(profile, run_dir: str, up_timeout_s: float = 120.0):
     try:
         url = run.status_url()
         wait_up(url, up_timeout_s, run_dir, profile.programs)
-        yield bus_from_run_dir(BusConfig(), run_dir), url
+        bus_cfg = bus_from_run_dir(BusConfig(), run_dir)
+        with Bus(bus_cfg, session) as bus:
+            states = bus.subscriber(ROBOT_STATE, newest_only=True)
+            if not states.wait(5.0):
+                raise BifrostError("no robot state within 5 s of the services being up")
+            yield LiveStack(bus, states, bus_cfg, url)
     finally:
         down(run_dir)
 
@@ -389,9 +412,6 @@ def realtime_replay(
     """
     import threading
 
-    from common.bus import Bus
-    from common.errors import BifrostError
-    from common.topics import ROBOT_STATE
     from deploy.demo import Phase, in_thread, run_demonstrator
     from services.capture.task import TaskConfig
     from world.g1_sim import SimConfig, SimScene
@@ -401,35 +421,31 @@ def realtime_replay(
     scene = SimScene(SimConfig(task=task, task_seed=seed))  # the robot's world
     source = TaskConfig(task=task, seed=seed, cameras=False, record=False, lead_in_s=LEAD_IN_S)
     stop = threading.Event()
-    with live_stack(profile, run_dir, up_timeout_s) as (bus_cfg, url):
+    with live_stack(profile, run_dir, "task_replay", up_timeout_s) as live:
         try:
-            with Bus(bus_cfg, "task_replay") as bus:
-                states = bus.subscriber(ROBOT_STATE, newest_only=True)
-                if not states.wait(5.0):
-                    raise BifrostError("no robot state within 5 s of the services being up")
-                phase = Phase(states, scene, task)
-                before = service_errors(url)
-                scene.set_state(phase.start)
-                start_pelvis = _pelvis_pose(phase.start)
-                reach = Reach(scene.model, scene.data, demo.moved)
-                lowest = float("inf")
-                thread, out = in_thread(
-                    run_demonstrator, source, bus_cfg, stop, LEAD_IN_S + demo.duration_s + 0.1
-                )
-                t_end = None
-                while t_end is None or time.monotonic() < t_end:
-                    state = states.latest(1.0)
-                    scene.set_state(state)
-                    reach.update(scene.data)
-                    if state.base_pos_m is not None:
-                        lowest = min(lowest, float(state.base_pos_m[2]))
-                    if t_end is None and not thread.is_alive():
-                        if "error" in out:
-                            raise out["error"]
-                        t_end = time.monotonic() + tail_s
-                    time.sleep(0.02)
-                judged = phase.judge()
-                errors = errors_since(before, service_errors(url))
+            phase = Phase(live.states, scene, task)
+            before = service_errors(live.url)
+            scene.set_state(phase.start)
+            start_pelvis = _pelvis_pose(phase.start)
+            reach = Reach(scene.model, scene.data, demo.moved)
+            lowest = float("inf")
+            thread, out = in_thread(
+                run_demonstrator, source, live.bus_cfg, stop, LEAD_IN_S + demo.duration_s + 0.1
+            )
+            t_end = None
+            while t_end is None or time.monotonic() < t_end:
+                state = live.states.latest(1.0)
+                scene.set_state(state)
+                reach.update(scene.data)
+                if state.base_pos_m is not None:
+                    lowest = min(lowest, float(state.base_pos_m[2]))
+                if t_end is None and not thread.is_alive():
+                    if "error" in out:
+                        raise out["error"]
+                    t_end = time.monotonic() + tail_s
+                time.sleep(0.02)
+            judged = phase.judge()
+            errors = errors_since(before, service_errors(live.url))
         finally:
             stop.set()
     wall_s = time.monotonic() - t0
