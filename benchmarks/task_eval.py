@@ -589,10 +589,11 @@ def realtime_trial(
     (the demonstration's first, as the bridge retargets it) on ``retarget/reference`` at
     50 Hz for ``LEAD_IN_S``, then runs the policy service
     (:meth:`~services.policy.service.PolicyService.run`, on its own bus session, at
-    SCHED_FIFO 30 where allowed) until the trial ends; the standing reference stops with
-    the first chunk on the bus. The robot's states (every ~20 ms) give the reach and, every
-    ``SEGMENT_S``, the task's predicate (:func:`deploy.demo.robot_success`, velocities over
-    ``VELOCITY_WINDOW_S``); a fall is the controller's fall fault. The trial ends on
+    SCHED_FIFO 30 where allowed) until the trial ends; the standing reference stops when
+    the retarget service's first reference (a chunk's step) is on the bus. The robot's
+    states (every ~20 ms) give the reach and, every ``SEGMENT_S``, the task's predicate
+    (:func:`deploy.demo.robot_success`, velocities over ``VELOCITY_WINDOW_S``); a fall is
+    the controller's fall fault. The trial ends on
     success, on a fall, or ``max_s`` after the policy started. What differs from lockstep:
     the latencies are the host's (rendering, the bus, inference on a core shared with the
     services), not applied ones, and the cameras publish at their own rate.
@@ -634,14 +635,20 @@ def realtime_trial(
     scene = SimScene(SimConfig(task=task, task_seed=seed))  # the robot's world
     stop = threading.Event()
     latency_ms: list[float] = []  # per chunk on the bus: arrival - its observation stamp
+    session = "task_eval"  # this process's bus session, the standing reference's source
+    driven = threading.Event()  # the retarget service's first reference is on the bus
 
     def on_chunk(chunk) -> None:
         latency_ms.append((now_ns() - chunk.stamp_ns) * 1e-6)
 
+    def on_reference(ref) -> None:
+        if ref.source != session:
+            driven.set()
+
     def stand(pub) -> None:
         set_rt_priority(_LIVE_PRIORITY, "task_eval stand")
         ticker = Ticker(_STAND_PERIOD_S)
-        while not stop.is_set() and not latency_ms:
+        while not stop.is_set() and not driven.is_set():
             pub.put(
                 Reference(stamp_ns=now_ns(), root_pos_m=q0[:3], root_quat=q0[3:7], joint_pos=q0[7:])
             )
@@ -651,9 +658,10 @@ def realtime_trial(
         set_rt_priority(_LIVE_PRIORITY, "task_eval policy")
         service.run(stop)
 
-    with live_stack(profile, run_dir, "task_eval", up_timeout_s) as live:
+    with live_stack(profile, run_dir, session, up_timeout_s) as live:
         try:
             live.bus.subscriber(ACTION_CHUNK, callback=on_chunk)
+            live.bus.subscriber(REFERENCE, callback=on_reference)
             cfg = ServiceConfig(
                 checkpoint="",
                 bus=live.bus_cfg,
