@@ -140,6 +140,39 @@ def _standing_frame(side: str, stamp_ns: int) -> CameraFrame:
     return CameraFrame(stamp_ns=stamp_ns, side=side, width=64, height=64, data=jpg.tobytes())
 
 
+def test_a_warmed_up_service_predicts_what_a_cold_one_does(fk):
+    """The warm-up's prediction draws from its own generator: a service warmed up predicts,
+    for the same observation, the chunk of one that was not."""
+    from common.kinematics import G1Kinematics
+
+    q = G1Kinematics().standing_configuration()
+    t = 5_000_000_000
+    state = RobotState(
+        stamp_ns=t,
+        q=q[7:],
+        dq=np.zeros(29),
+        tau=np.zeros(29),
+        imu_quat=q[3:7],
+        imu_gyro=np.zeros(3),
+        imu_acc=np.zeros(3),
+        base_pos_m=q[:3],
+        base_quat=q[3:7],
+    )
+    chunks = []
+    for warm in (False, True):
+        cfg = ServiceConfig(executed_steps=4, max_obs_age_s=0.5)
+        service = PolicyService(cfg, policy=tiny_policy(), fk=fk, clock=lambda: t)
+        if warm:
+            service.warm_up()
+        service.on_state(state)
+        chunks.append(
+            service.predict(_standing_frame("left", t), _standing_frame("right", t), state)
+        )
+    cold, warmed = chunks
+    np.testing.assert_array_equal(warmed.pos_m, cold.pos_m)
+    np.testing.assert_array_equal(warmed.gripper_width_m, cold.gripper_width_m)
+
+
 def test_chunks_are_decoded_against_the_tracked_reference(tmp_path, fk):
     """The robot leans off its reference (hips pitched, pelvis moved): a chunk that asks to
     stand still targets the reference's keypoints, not the measured ones, and is placed at

@@ -1,6 +1,7 @@
 """The inference service: wrist images + robot state -> latency-matched, decoded action chunks.
 
-Loop (absolute deadlines, one prediction every ``executed_steps`` keypoint steps):
+Loop (absolute deadlines, one prediction every ``executed_steps`` keypoint steps), after
+one prediction on blank inputs (:meth:`PolicyService.warm_up`):
 
 1. Take the newest left/right robot wrist images and robot state, each younger than
    ``max_obs_age_s`` (on arrival and by stamp); refuse otherwise, with the reason in the
@@ -277,10 +278,26 @@ class PolicyService:
             pelvis_quat=quat_from_mat(pelvis[:3, :3]),
         )
 
+    def warm_up(self) -> None:
+        """One prediction on blank inputs, its chunk discarded: a model's first forward
+        pass allocates its buffers and picks its kernels (on a CPU it can take longer than
+        a chunk's steps last), so without it the first observation may be refused. It
+        draws from a generator of its own: the chunks that follow are those of a service
+        without it. A policy that takes the observation time (the evaluation's oracle) has
+        no model to warm."""
+        if getattr(self.policy, "takes_observation_time", False):
+            return
+        s, p = self.pcfg.image_size, self.pcfg
+        images = torch.zeros((1, 2, 3, s, s), dtype=torch.uint8, device=self.device)
+        q_low = torch.zeros((1, p.q_low_history, len(LOWER_BODY_INDICES)), device=self.device)
+        gen = torch.Generator(device=self.device).manual_seed(0)
+        self.policy.sample(images, q_low, steps=self.steps, generator=gen)
+
     # ------------------------------------------------------------------ loop
     def run(self, stop: threading.Event | None = None, max_chunks: int | None = None) -> None:
         stop = stop_on_signals(stop)
         cfg = self.cfg
+        self.warm_up()
         with Bus(cfg.bus, cfg.service) as bus:
             # Right frames are kept a few deep so the left frame gets its own pair's partner:
             # reading both "latest" separately can straddle the arrival of a new pair.
