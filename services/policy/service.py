@@ -280,11 +280,11 @@ class PolicyService:
 
     def warm_up(self) -> None:
         """One prediction on blank inputs, its chunk discarded: a model's first forward
-        pass allocates its buffers and picks its kernels (on a CPU it can take longer than
-        a chunk's steps last), so without it the first observation may be refused. It
-        draws from a generator of its own: the chunks that follow are those of a service
-        without it. A policy that takes the observation time (the evaluation's oracle) has
-        no model to warm."""
+        pass allocates its buffers and picks its kernels (on a CPU, about a second: most of
+        a chunk's steps), and without it the first chunk's steps would mostly be past, and
+        dropped, when it is ready. It draws from a generator of its own: the chunks that
+        follow are those of a service without it. A policy that takes the observation time
+        (the evaluation's oracle) has no model to warm."""
         if getattr(self.policy, "takes_observation_time", False):
             return
         s, p = self.pcfg.image_size, self.pcfg
