@@ -62,7 +62,8 @@ Ablations, on the same seeds in the same run:
 bridge, wrist cameras, retarget service and controller as processes under supervisord in
 the task instance, the policy service in this process, the standing lead-in published on
 the bus; the latencies are then the host's own. Its figures sit beside the lockstep
-baseline's of the same seeds.
+baseline's of the same seeds. A live trial whose stack failed (did not come up, the
+robot's states stopped) counts as ``live run failed`` and the trials go on.
 
 ``--oracle`` (in place of ``--checkpoint``): the deployment path's upper bound. Each seed's
 chunks are its demonstration's own future keypoints, encoded as the dataset encodes a row's
@@ -105,6 +106,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is first imported
 import numpy as np  # noqa: E402
 
 from benchmarks.task_replay import (  # noqa: E402
+    LIVE_FAILED,
     Demonstration,
     Reach,
     RobotPose,
@@ -751,6 +753,7 @@ def measure(
     (and of ``k5_checkpoint``'s), its chunks in ``oracle_action_frame``. Nonzero delays are
     injected into every variant's trials (:class:`InjectedLatency`), matched but for
     ``no_latency_match``'s."""
+    from common.errors import BifrostError
     from services.policy.train import load_policy
 
     unknown = set(ablations) - set(ABLATIONS)
@@ -790,17 +793,21 @@ def measure(
             )
             if name == "realtime":
                 assert realtime_run_dir is not None  # the variant runs only with one
-                res = realtime_trial(
-                    task,
-                    seed,
-                    acting,
-                    shown,
-                    realtime_run_dir,
-                    "skr",
-                    max_s,
-                    executed_steps,
-                    calibration,
-                )
+                try:
+                    res = realtime_trial(
+                        task,
+                        seed,
+                        acting,
+                        shown,
+                        realtime_run_dir,
+                        "skr",
+                        max_s,
+                        executed_steps,
+                        calibration,
+                    )
+                except BifrostError as err:  # a stack that failed: counted, the rest goes on
+                    res = {"success": False, "fell": False, "cause": LIVE_FAILED}
+                    res["error"] = f"{type(err).__name__}: {err}"
             else:
                 res = trial(
                     task,
@@ -817,7 +824,7 @@ def measure(
             res["seed"], res["demo_success"] = seed, demo.success
             rs.append(res)
             brief = {k: v for k, v in res.items() if k != "latency_ms"}
-            lat = res["latency_ms"]
+            lat = res.get("latency_ms")
             brief["latency_ms_p50"] = round(float(np.median(lat)), 1) if lat else None
             print(f"  {task} seed {seed} {name}: {json.dumps(brief)}", flush=True)
         done = j + 1
@@ -831,18 +838,21 @@ def measure(
         times = [r["time_to_success_s"] for r in rs if r["success"]]
         out[f"{key}mean_time_to_success_s"] = round(float(np.mean(times)), 2) if times else None
         out[f"{key}causes"] = dict(collections.Counter(r["cause"] for r in rs if r["cause"]))
+        ran = [r for r in rs if r["cause"] != LIVE_FAILED]  # the figures of the trials that ran
         out[f"{key}reach_m_median"] = {
-            obj: round(float(np.median([r["reach_m"][obj] for r in rs])), 3)
-            for obj in rs[0]["reach_m"]
+            obj: round(float(np.median([r["reach_m"][obj] for r in ran])), 3)
+            for obj in (ran[0]["reach_m"] if ran else ())
         }
-        out[f"{key}clamped_steps_median"] = float(np.median([r["clamped_steps"] for r in rs]))
-        errs = [r["camera_error"] for r in rs if r["camera_error"] is not None]
+        out[f"{key}clamped_steps_median"] = (
+            float(np.median([r["clamped_steps"] for r in ran])) if ran else None
+        )
+        errs = [r["camera_error"] for r in ran if r["camera_error"] is not None]
         out[f"{key}camera_error_median"] = (
             {u: round(float(np.median([e[u] for e in errs])), 1) for u in ("deg", "cm")}
             if errs
             else None
         )
-        lat = [v for r in rs for v in r["latency_ms"]]
+        lat = [v for r in ran for v in r["latency_ms"]]
         out[f"{key}latency_ms"] = (
             {"p50": round(float(np.median(lat)), 1), "max": round(float(np.max(lat)), 1)}
             if lat
@@ -899,7 +909,11 @@ def main() -> None:
         action="store_true",
         help="each seed also live, in real time over a real bus (realtime_trial)",
     )
-    ap.add_argument("--run-dir", default="run/task_eval", help="--realtime: supervisord's")
+    ap.add_argument(
+        "--run-dir",
+        default="run/task_eval",
+        help="--realtime: the live stack's run directory (supervisord's socket and logs)",
+    )
 
     def run_task(task: str, a: argparse.Namespace) -> dict:
         import torch

@@ -93,6 +93,7 @@ LIFT_M = 0.03
 LOCKSTEP_TAIL_S = 2.0  # the predicate this long after the demonstration [s], lockstep
 REALTIME_TAIL_S = 1.0  # and live
 _COUNTED = ("controller", "retarget", "robot")  # live: the services whose errors are reported
+LIVE_FAILED = "live run failed"  # the cause of a live run whose stack failed
 
 
 @dataclass
@@ -491,7 +492,7 @@ def measure(
                 try:
                     res = realtime_replay(task, seed, demo, name, run_dir, tail_s)
                 except BifrostError as err:  # a stack that failed: counted, the rest goes on
-                    res = {"success": False, "fell": False, "cause": "live run failed"}
+                    res = {"success": False, "fell": False, "cause": LIVE_FAILED}
                     res["error"] = f"{type(err).__name__}: {err}"
             res["seed"], res["demo_success"] = seed, demo.success
             runs[name].append(res)

@@ -45,19 +45,7 @@ class FakeRobot(threading.Thread):
         ok, jpg = cv2.imencode(".jpg", np.full((64, 64, 3), 128, np.uint8))
         while not self.stop.is_set():
             t = now_ns()
-            state_pub.put(
-                RobotState(
-                    stamp_ns=t,
-                    q=self.q[7:],
-                    dq=np.zeros(29),
-                    tau=np.zeros(29),
-                    imu_quat=self.q[3:7],
-                    imu_gyro=np.zeros(3),
-                    imu_acc=np.zeros(3),
-                    base_pos_m=self.q[:3],
-                    base_quat=self.q[3:7],
-                )
-            )
+            state_pub.put(_state(self.q, t))
             stamp = t - int(self.image_age_s * 1e9)
             for side, pub in pubs.items():
                 pub.put(
@@ -135,6 +123,21 @@ def test_service_refuses_stale_observation_with_reason(bus_config, fk):
     assert not got["chunks"] and service.stats["chunks"] == 0
 
 
+def _state(q: np.ndarray, stamp_ns: int) -> RobotState:
+    """A still robot state of the 36-D configuration ``q``, its base pose included."""
+    return RobotState(
+        stamp_ns=stamp_ns,
+        q=q[7:],
+        dq=np.zeros(29),
+        tau=np.zeros(29),
+        imu_quat=q[3:7],
+        imu_gyro=np.zeros(3),
+        imu_acc=np.zeros(3),
+        base_pos_m=q[:3],
+        base_quat=q[3:7],
+    )
+
+
 def _standing_frame(side: str, stamp_ns: int) -> CameraFrame:
     ok, jpg = cv2.imencode(".jpg", np.full((64, 64, 3), 128, np.uint8))
     return CameraFrame(stamp_ns=stamp_ns, side=side, width=64, height=64, data=jpg.tobytes())
@@ -147,17 +150,7 @@ def test_a_warmed_up_service_predicts_what_a_cold_one_does(fk):
 
     q = G1Kinematics().standing_configuration()
     t = 5_000_000_000
-    state = RobotState(
-        stamp_ns=t,
-        q=q[7:],
-        dq=np.zeros(29),
-        tau=np.zeros(29),
-        imu_quat=q[3:7],
-        imu_gyro=np.zeros(3),
-        imu_acc=np.zeros(3),
-        base_pos_m=q[:3],
-        base_quat=q[3:7],
-    )
+    state = _state(q, t)
     chunks = []
     for warm in (False, True):
         cfg = ServiceConfig(executed_steps=4, max_obs_age_s=0.5)
@@ -191,17 +184,7 @@ def test_chunks_are_decoded_against_the_tracked_reference(tmp_path, fk):
     for side in ("left", "right"):
         q_meas[7 + JOINT_NAMES.index(f"{side}_hip_pitch_joint")] += 0.12
     t = 5_000_000_000
-    state = RobotState(
-        stamp_ns=t,
-        q=q_meas[7:],
-        dq=np.zeros(29),
-        tau=np.zeros(29),
-        imu_quat=q_meas[3:7],
-        imu_gyro=np.zeros(3),
-        imu_acc=np.zeros(3),
-        base_pos_m=q_meas[:3],
-        base_quat=q_meas[3:7],
-    )
+    state = _state(q_meas, t)
     policy = load_policy(write_gentle_checkpoint(tmp_path / "gentle.pt"), "cpu")
     kps = layout(policy.cfg.num_keypoints)
 

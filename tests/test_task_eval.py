@@ -199,6 +199,28 @@ def test_the_live_trials_services_run_the_lockstep_trials_settings():
     assert dataclasses.replace(controller, bus=expected.bus, rt_priority=0) == expected
 
 
+def test_a_live_trial_whose_stack_fails_is_counted_and_the_run_goes_on(tmp_path):
+    """A stack that cannot start (its run directory is another supervisord's, alive) makes
+    the seed's live trial ``live run failed``; the lockstep figures of the run are whole."""
+    import os
+
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "supervisord.pid").write_text(str(os.getpid()))
+    r = measure(
+        "pick_place",
+        None,
+        1,
+        0,
+        max_s=1.0,
+        oracle_action_frame="pelvis",
+        realtime_run_dir=str(run_dir),
+    )
+    assert r["realtime_success"] == 0.0 and r["realtime_causes"] == {"live run failed": 1}
+    assert r["realtime_reach_m_median"] == {} and r["realtime_latency_ms"] is None
+    assert set(r["reach_m_median"]) == {"bread"} and r["latency_ms"] is not None
+
+
 @pytest.mark.slow
 def test_one_live_trial_of_the_oracle_reaches_the_bread(tmp_path):
     """The oracle live over the bus (realtime_trial) for 4 s: the policy service's chunks
