@@ -277,8 +277,12 @@ def test_guard_rejections_make_the_robot_not_ok_while_they_rise(status_server, b
                 },
             )
 
+        def seen(d: dict) -> bool:  # its heartbeat and its liveliness token (two callbacks)
+            robot = d["services"].get("robot", {})
+            return bool(robot.get("heartbeats") and robot.get("up"))
+
         beat({}, 0)
-        assert robot_doc(base, lambda d: d["services"].get("robot", {}).get("heartbeats"))["ok"]
+        assert robot_doc(base, seen)["ok"]
         beat({"guard_stale": 3, "guard_foreign": 2}, 5)
         doc = robot_doc(base, lambda d: d["robot"]["guard"]["rejected"] == 5)
         assert not doc["ok"]
