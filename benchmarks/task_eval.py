@@ -269,6 +269,18 @@ class DemonstrationOracle:
         return torch.from_numpy(chunk)[None]
 
 
+def first_reference(demo: Demonstration):
+    """The :class:`~common.messages.Reference` a trial stands on before its first chunk:
+    the demonstration's first keypoint frame retargeted as the bridge does (``skr_arm``'s
+    retargeter, :func:`deploy.bridge.retarget_config`), stamped 0."""
+    from common.messages import Reference
+    from services.retarget.base import make_retargeter
+
+    bridge = make_retargeter(retarget_config(CONTROLLER_VARIANT, demo.frames[0]).retargeter)
+    q0 = bridge.retarget(demo.frames[0]).q  # 36-D
+    return Reference(stamp_ns=0, root_pos_m=q0[:3], root_quat=q0[3:7], joint_pos=q0[7:])
+
+
 def camera_offsets(model, a, b) -> np.ndarray:
     """(2, 2): per wrist camera (left, right), the angle [deg] and the distance [cm] between
     its pose in ``a`` and in ``b`` (two MjData of ``model``, posed; kinematics run here)."""
@@ -338,7 +350,6 @@ def trial(
     from services.controller.loop import LOCKSTEP_T0_NS, ControllerCore, run_lockstep
     from services.policy.config import ServiceConfig
     from services.policy.service import PolicyService
-    from services.retarget.base import make_retargeter
     from services.retarget.service import ChunkExecutor, RetargetConfig, reference_of
     from services.robot.mujoco_sim import MujocoSimRobot
     from world.camera import WristCamera
@@ -350,10 +361,9 @@ def trial(
     rc = tyro.cli(RetargetConfig, args=list(deployment_args(retargeter, pcfg.num_keypoints)))
     cfg = controller_config(CONTROLLER_VARIANT)
     executor = ChunkExecutor(rc)
-    bridge = make_retargeter(retarget_config(CONTROLLER_VARIANT, demo.frames[0]).retargeter)
-    q0 = bridge.retarget(demo.frames[0]).q  # the demonstration's first reference (36-D)
+    standing = first_reference(demo)
+    q0 = standing.as_vector()
     executor.retargeter.reset(q0)
-    standing = Reference(stamp_ns=0, root_pos_m=q0[:3], root_quat=q0[3:7], joint_pos=q0[7:])
     max_s = 1.5 * demo.duration_s if max_s is None else max_s
     clock = {"sim_ns": LOCKSTEP_T0_NS, "wall0": None}
 
@@ -617,22 +627,25 @@ def realtime_trial(
 
     from benchmarks.task_replay import errors_since, live_stack, service_errors
     from bifrost_cli import fetch_json
-    from common.messages import Reference, now_ns
+    from common.messages import now_ns
     from common.realtime import Ticker, set_rt_priority
     from common.topics import ACTION_CHUNK, REFERENCE
     from deploy.demo import VELOCITY_WINDOW_S, in_thread, robot_success
     from services.policy.config import ServiceConfig
     from services.policy.service import PolicyService
-    from services.retarget.base import make_retargeter
     from world.g1_sim import SimConfig, SimScene
 
     t0 = time.monotonic()
     pcfg = policy.cfg
-    bridge = make_retargeter(retarget_config(CONTROLLER_VARIANT, demo.frames[0]).retargeter)
-    q0 = bridge.retarget(demo.frames[0]).q  # the demonstration's first reference (36-D)
+    standing = first_reference(demo)
     max_s = 1.5 * demo.duration_s if max_s is None else max_s
     profile = realtime_profile(
-        task, seed, stance_spawn(q0), retargeter, pcfg.num_keypoints, pcfg.image_size
+        task,
+        seed,
+        stance_spawn(standing.as_vector()),
+        retargeter,
+        pcfg.num_keypoints,
+        pcfg.image_size,
     )
     scene = SimScene(SimConfig(task=task, task_seed=seed))  # the robot's world
     stop = threading.Event()
@@ -651,9 +664,7 @@ def realtime_trial(
         set_rt_priority(_LIVE_PRIORITY, "task_eval stand")
         ticker = Ticker(_STAND_PERIOD_S)
         while not stop.is_set() and not driven.is_set():
-            pub.put(
-                Reference(stamp_ns=now_ns(), root_pos_m=q0[:3], root_quat=q0[3:7], joint_pos=q0[7:])
-            )
+            pub.put(dataclasses.replace(standing, stamp_ns=now_ns()))
             ticker.wait(stop)
 
     def act(service) -> None:

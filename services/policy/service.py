@@ -287,8 +287,10 @@ class PolicyService:
         (the evaluation's oracle) has no model to warm."""
         if getattr(self.policy, "takes_observation_time", False):
             return
-        s, p = self.pcfg.image_size, self.pcfg
-        images = torch.zeros((1, 2, 3, s, s), dtype=torch.uint8, device=self.device)
+        p = self.pcfg
+        images = torch.zeros(
+            (1, 2, 3, p.image_size, p.image_size), dtype=torch.uint8, device=self.device
+        )
         q_low = torch.zeros((1, p.q_low_history, len(LOWER_BODY_INDICES)), device=self.device)
         gen = torch.Generator(device=self.device).manual_seed(0)
         self.policy.sample(images, q_low, steps=self.steps, generator=gen)
